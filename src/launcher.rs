@@ -1,0 +1,283 @@
+//! `sgloc run`: validates the whole pipeline, starts one OS process per stage, reaps and
+//! restarts them by policy, and stops them all on Ctrl-C or when the source is exhausted.
+
+use anyhow::{anyhow, bail, Context as _, Result};
+use sgloc_runtime::{ConfigError, PipelineConfig, RestartMode, StageSection};
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::os::unix::net::UnixStream;
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus};
+use std::time::{Duration, Instant};
+
+/// Validates every stage's section: built-in stages in process; a user's own executable by
+/// running it with `--check-config` (the contract every stage binary honours).
+pub fn validate(config: &PipelineConfig) -> Result<(), ConfigError> {
+    for (name, section) in &config.stages {
+        match builtin(&section.exe) {
+            Some(Builtin::Capture) => sgloc_runtime::validate_stage::<sgloc_capture::Capture>(config, name)?,
+            Some(Builtin::Detect) => sgloc_runtime::validate_stage::<sgloc_detect::Detect>(config, name)?,
+            None => check_external(config, name, section)?,
+        }
+    }
+    Ok(())
+}
+
+enum Builtin {
+    Capture,
+    Detect,
+}
+
+fn builtin(exe: &str) -> Option<Builtin> {
+    match exe {
+        "sgloc-capture" => Some(Builtin::Capture),
+        "sgloc-detect" => Some(Builtin::Detect),
+        _ => None,
+    }
+}
+
+fn check_external(config: &PipelineConfig, name: &str, section: &StageSection) -> Result<(), ConfigError> {
+    let err = |msg: String| ConfigError::new(&config.path, Some(name), Some("exe"), msg);
+    let exe = resolve_exe(config, &section.exe).map_err(|e| err(format!("{e:#}")))?;
+    let out = Command::new(&exe)
+        .args(["--config", &config.path.to_string_lossy(), "--stage", name, "--check-config"])
+        .output()
+        .map_err(|e| err(format!("cannot run {} --check-config: {e}", exe.display())))?;
+    if !out.status.success() {
+        return Err(err(format!(
+            "{} --check-config refused the section: {}",
+            exe.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        )));
+    }
+    Ok(())
+}
+
+/// A bare name is looked up beside the `sgloc` executable, then on PATH; a path is taken
+/// relative to the config file.
+pub fn resolve_exe(config: &PipelineConfig, exe: &str) -> Result<PathBuf> {
+    if exe.contains('/') {
+        let path = config.resolve(exe);
+        return if path.is_file() { Ok(path) } else { Err(anyhow!("{} does not exist", path.display())) };
+    }
+    let beside = std::env::current_exe().ok().and_then(|p| p.parent().map(|d| d.join(exe)));
+    let on_path = std::env::var_os("PATH")
+        .into_iter()
+        .flat_map(|paths| std::env::split_paths(&paths).collect::<Vec<_>>())
+        .map(|dir| dir.join(exe));
+    beside
+        .into_iter()
+        .chain(on_path)
+        .find(|p| p.is_file())
+        .ok_or_else(|| anyhow!("executable `{exe}` is neither beside sgloc nor on PATH"))
+}
+
+struct StageProcess {
+    exe: PathBuf,
+    mode: RestartMode,
+    max_restarts: u32,
+    restarts: u32,
+    child: Option<Child>,
+    finished: bool,
+    is_source: bool,
+}
+
+pub struct RunOptions {
+    pub config_path: PathBuf,
+    pub run_id: Option<String>,
+}
+
+/// Outcome of a run, for the exit code.
+#[derive(Debug, PartialEq, Eq)]
+pub enum RunEnd {
+    /// Every stage finished on its own (the source was exhausted).
+    Completed,
+    /// Ctrl-C / SIGTERM.
+    Interrupted,
+    /// A stage failed beyond its restart policy.
+    Failed(String),
+}
+
+pub fn run(options: RunOptions) -> Result<RunEnd> {
+    let config = PipelineConfig::load(&options.config_path)?;
+    validate(&config)?;
+    // Stages get an absolute config path: they do not share the launcher's directory.
+    let config_abs = std::fs::canonicalize(&config.path)
+        .with_context(|| format!("cannot resolve {}", config.path.display()))?;
+    let run_id = options.run_id.unwrap_or_else(sgloc_runtime::new_run_id);
+    if run_id.is_empty() || !run_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+        bail!("run id `{run_id}`: use only [A-Za-z0-9_-]");
+    }
+    let run_dir = config.recordings_dir().join(&run_id);
+    if run_dir.join("pipeline.toml").exists() {
+        bail!("run `{run_id}` already exists in {}: choose another --run-id", run_dir.display());
+    }
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
+    // The configuration travels with its recording.
+    std::fs::copy(&config_abs, run_dir.join("pipeline.toml")).context("cannot copy the config into the run")?;
+
+    let mut stages = BTreeMap::new();
+    for (name, section) in &config.stages {
+        stages.insert(
+            name.clone(),
+            StageProcess {
+                exe: resolve_exe(&config, &section.exe)?,
+                mode: section.restart.mode,
+                max_restarts: section.restart.max_restarts,
+                restarts: 0,
+                child: None,
+                finished: false,
+                is_source: section.inputs.is_empty(),
+            },
+        );
+    }
+
+    // Signals arrive on a socket so the supervisor can wait on them with a timeout.
+    let (mut wake_rx, wake_tx) = UnixStream::pair()?;
+    for signal in [libc::SIGCHLD, libc::SIGINT, libc::SIGTERM] {
+        signal_hook::low_level::pipe::register(signal, wake_tx.try_clone()?)?;
+    }
+    let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        signal_hook::flag::register(signal, interrupted.clone())?;
+    }
+    let iox_config = sgloc_runtime::run_config(&run_id)?;
+
+    eprintln!("sgloc: run {run_id}: {} stages, recording to {}", stages.len(), run_dir.display());
+    for (name, stage) in stages.iter_mut() {
+        stage.child = Some(spawn(&stage.exe, &config_abs, name, &run_id, 0)?);
+    }
+
+    let grace = Duration::from_millis(config.run.shutdown_grace_ms);
+    let mut drain_deadline: Option<Instant> = None;
+    let end = loop {
+        if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
+            break RunEnd::Interrupted;
+        }
+        let mut failure = None;
+        for (name, stage) in stages.iter_mut() {
+            let Some(child) = stage.child.as_mut() else { continue };
+            let Some(status) = child.try_wait()? else { continue };
+            stage.child = None;
+            if status.success() {
+                eprintln!("sgloc: stage `{name}` finished");
+                stage.finished = true;
+                continue;
+            }
+            eprintln!("sgloc: stage `{name}` {}", describe(status));
+            // What the dead process held in shared memory must go before its successor opens.
+            sgloc_runtime::ports::remove_dead_nodes(&iox_config);
+            if stage.mode == RestartMode::OnFailure && stage.restarts < stage.max_restarts {
+                stage.restarts += 1;
+                eprintln!("sgloc: restarting `{name}` ({} of {})", stage.restarts, stage.max_restarts);
+                stage.child = Some(spawn(&stage.exe, &config_abs, name, &run_id, stage.restarts)?);
+            } else {
+                failure = Some(format!("stage `{name}` {} and may not restart", describe(status)));
+            }
+        }
+        if let Some(why) = failure {
+            break RunEnd::Failed(why);
+        }
+        if stages.values().all(|s| s.finished) {
+            break RunEnd::Completed;
+        }
+        // Once the sources are done the rest drain; whoever is still up after the grace
+        // period is stopped.
+        if drain_deadline.is_none() && stages.values().filter(|s| s.is_source).all(|s| s.finished) {
+            drain_deadline = Some(Instant::now() + grace);
+        }
+        if drain_deadline.is_some_and(|d| Instant::now() >= d) {
+            eprintln!("sgloc: source finished; stopping stages still running after {grace:?}");
+            break RunEnd::Completed;
+        }
+        let timeout = drain_deadline.map(|d| d.saturating_duration_since(Instant::now()));
+        wait_readable(&mut wake_rx, timeout)?;
+    };
+
+    stop_all(&mut stages, grace);
+    sgloc_runtime::ports::remove_dead_nodes(&iox_config);
+    eprintln!("sgloc: recording: {}  (view: sgloc view {run_id})", run_dir.display());
+    Ok(end)
+}
+
+fn describe(status: ExitStatus) -> String {
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exited with code {code}"),
+        (None, Some(sig)) => format!("was killed by signal {sig}"),
+        _ => "ended".into(),
+    }
+}
+
+fn spawn(exe: &Path, config: &Path, stage: &str, run_id: &str, attempt: u32) -> Result<Child> {
+    let mut command = Command::new(exe);
+    command.args([
+        "--config",
+        &config.to_string_lossy(),
+        "--stage",
+        stage,
+        "--run-id",
+        run_id,
+        "--attempt",
+        &attempt.to_string(),
+    ]);
+    // Stages must not outlive the launcher, however it dies.
+    unsafe {
+        command.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    command.spawn().with_context(|| format!("cannot start stage `{stage}` ({})", exe.display()))
+}
+
+/// Blocks until a signal arrives (or the timeout passes), then clears the wake-ups.
+fn wait_readable(socket: &mut UnixStream, timeout: Option<Duration>) -> Result<()> {
+    let mut fds = libc::pollfd { fd: std::os::fd::AsRawFd::as_raw_fd(socket), events: libc::POLLIN, revents: 0 };
+    let ms = timeout.map_or(-1, |t| t.as_millis().min(i32::MAX as u128) as i32);
+    let rc = unsafe { libc::poll(&mut fds, 1, ms) };
+    if rc < 0 {
+        let e = std::io::Error::last_os_error();
+        if e.kind() != std::io::ErrorKind::Interrupted {
+            return Err(e.into());
+        }
+    }
+    if rc > 0 {
+        socket.set_nonblocking(true)?;
+        let mut buf = [0u8; 64];
+        while let Ok(n) = socket.read(&mut buf) {
+            if n == 0 {
+                break;
+            }
+        }
+        socket.set_nonblocking(false)?;
+    }
+    Ok(())
+}
+
+/// SIGTERM to every running stage, SIGKILL to any still up after the grace period; all reaped.
+fn stop_all(stages: &mut BTreeMap<String, StageProcess>, grace: Duration) {
+    for stage in stages.values_mut() {
+        if let Some(child) = &stage.child {
+            unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        }
+    }
+    let deadline = Instant::now() + grace;
+    for (name, stage) in stages.iter_mut() {
+        let Some(mut child) = stage.child.take() else { continue };
+        loop {
+            match child.try_wait() {
+                Ok(Some(_)) => break,
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(10)),
+                _ => {
+                    eprintln!("sgloc: stage `{name}` ignored SIGTERM for {grace:?}; killing it");
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    break;
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,247 @@
+//! Capture stage: reads frames from a source and publishes each one, written once into a
+//! loaned iceoryx2 sample, on the `frames` output. Frames also go to Rerun as JPEG.
+
+pub mod source;
+
+use anyhow::{anyhow, Result};
+use opencv::core::{Mat, Vector};
+use opencv::prelude::*;
+use opencv::{imgcodecs, imgproc};
+use serde::Deserialize;
+use sgloc_msgs::{FrameHeader, PixelFormat, FRAMES};
+use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Stage};
+use source::{FrameSource, Next, SourceSpec};
+use std::time::Duration;
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum PixelFormatParam {
+    #[default]
+    Gray,
+    Bgr,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageLogMode {
+    /// JPEG-encoded (small recordings).
+    #[default]
+    Jpeg,
+    /// Uncompressed pixels.
+    Raw,
+    Off,
+}
+
+fn default_repeat() -> u32 {
+    1
+}
+fn default_quality() -> i32 {
+    85
+}
+fn default_every() -> u64 {
+    1
+}
+fn default_max_frame_bytes() -> usize {
+    sgloc_runtime::ports::DEFAULT_MAX_FRAME_BYTES
+}
+fn default_retry_ms() -> u64 {
+    2_000
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CaptureParams {
+    /// `dir:PATH`, `dir:GLOB`, `video:FILE`, `camera:N`, `camera:/dev/videoN`, or a stream URL.
+    pub source: String,
+    /// Frames per second; 0 sends each frame as soon as every reader took the last one.
+    #[serde(default)]
+    pub rate_hz: f64,
+    #[serde(default)]
+    pub pixel_format: PixelFormatParam,
+    /// Plays of a finite source (dir, video).
+    #[serde(default = "default_repeat")]
+    pub repeat: u32,
+    #[serde(default)]
+    pub camera_id: u32,
+    #[serde(default)]
+    pub log_image: ImageLogMode,
+    #[serde(default = "default_quality")]
+    pub log_jpeg_quality: i32,
+    /// Log every n-th frame's image (all frames are published regardless).
+    #[serde(default = "default_every")]
+    pub log_every_n: u64,
+    #[serde(default = "default_max_frame_bytes")]
+    pub max_frame_bytes: usize,
+    /// Delay before reopening a vanished camera or stream.
+    #[serde(default = "default_retry_ms")]
+    pub reconnect_ms: u64,
+}
+
+pub struct Capture {
+    params: CaptureParams,
+    source: FrameSource,
+    format: PixelFormat,
+    sequence: u64,
+    /// BGR -> grey conversion target for video frames, reused between frames.
+    converted: Mat,
+}
+
+impl Stage for Capture {
+    type Params = CaptureParams;
+    const INPUTS: &'static [PortSpec] = &[];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec { name: "frames", kind: FRAMES }];
+
+    fn validate(p: &CaptureParams, config: &PipelineConfig) -> Result<(), (String, String)> {
+        let spec = SourceSpec::parse(&p.source).map_err(|e| ("source".to_owned(), e))?;
+        match spec.resolved(&config.resolve("")) {
+            SourceSpec::Dir(d) => {
+                source::list_images(&d).map_err(|e| ("source".to_owned(), format!("{e:#}")))?;
+            }
+            SourceSpec::Video(f) if !std::path::Path::new(&f).is_file() => {
+                return Err(("source".into(), format!("video file {f} does not exist")));
+            }
+            _ => {}
+        }
+        if !(p.rate_hz >= 0.0 && p.rate_hz.is_finite()) {
+            return Err(("rate_hz".into(), "must be a finite number >= 0 (0: as fast as readers take frames)".into()));
+        }
+        if !(0..=100).contains(&p.log_jpeg_quality) {
+            return Err(("log_jpeg_quality".into(), "must be 0..=100".into()));
+        }
+        if p.log_every_n == 0 {
+            return Err(("log_every_n".into(), "must be >= 1".into()));
+        }
+        if p.repeat == 0 {
+            return Err(("repeat".into(), "must be >= 1".into()));
+        }
+        Ok(())
+    }
+
+    fn new(params: CaptureParams, ctx: &mut Context) -> Result<Self> {
+        let spec = SourceSpec::parse(&params.source)
+            .map_err(|e| anyhow!(e))?
+            .resolved(&ctx.config.resolve(""));
+        let colour = params.pixel_format == PixelFormatParam::Bgr;
+        let source = FrameSource::open(&spec, colour, params.repeat, Duration::from_millis(params.reconnect_ms))?;
+        ctx.info(&format!("source {spec:?}, {:?}, rate {} Hz", params.pixel_format, params.rate_hz));
+        let format = if colour { PixelFormat::Bgr8 } else { PixelFormat::Gray8 };
+        Ok(Self { params, source, format, sequence: 0, converted: Mat::default() })
+    }
+
+    fn pacing(&self) -> Pacing {
+        if self.params.rate_hz > 0.0 {
+            Pacing::Interval(Duration::from_secs_f64(1.0 / self.params.rate_hz))
+        } else {
+            Pacing::Downstream
+        }
+    }
+
+    fn max_frame_bytes(&self) -> usize {
+        self.params.max_frame_bytes
+    }
+
+    fn produce(&mut self, ctx: &mut Context) -> Result<Produced> {
+        let what = self.source.describe_next();
+        let frame = match self.source.next() {
+            Next::Frame(frame) => frame,
+            Next::Waiting => return Ok(Produced::Nothing),
+            Next::Exhausted => return Ok(Produced::Exhausted),
+            Next::Failed(e) => {
+                ctx.error(&format!("frame from {what} skipped: {e:#}"));
+                return Ok(Produced::Nothing);
+            }
+        };
+        let frame = self.to_format(frame)?;
+        let capture_time_ns = now_ns();
+        let sequence = self.sequence;
+        self.sequence += 1;
+        let (rows, cols) = (frame.rows(), frame.cols());
+        let stride = cols as usize * self.format.bytes_per_pixel() as usize;
+        let header = FrameHeader {
+            sequence,
+            capture_time_ns,
+            width_px: cols as u32,
+            height_px: rows as u32,
+            stride_bytes: stride as u32,
+            pixel_format: self.format as u32,
+            camera_id: self.params.camera_id,
+            flags: 0,
+        };
+        ctx.set_frame_time(sequence, capture_time_ns);
+        ctx.send_frame(0, header, stride * rows as usize, |bytes| {
+            // A Mat header over the loaned shared memory: copy_to writes every byte once.
+            let mut target = unsafe {
+                Mat::new_rows_cols_with_data_unsafe(
+                    rows,
+                    cols,
+                    frame.typ(),
+                    bytes.as_mut_ptr().cast(),
+                    stride,
+                )?
+            };
+            frame.copy_to(&mut target)?;
+            Ok(())
+        })?;
+        if sequence % self.params.log_every_n == 0 {
+            self.log_image(ctx, &frame)?;
+        }
+        let _ = ctx.rec.log("capture/source", &rerun::TextLog::new(what).with_level(rerun::TextLogLevel::DEBUG));
+        Ok(Produced::Sent)
+    }
+}
+
+impl Capture {
+    /// Brings a decoded or captured frame to the configured pixel format.
+    fn to_format(&mut self, frame: Mat) -> Result<Mat> {
+        let wanted = if self.format == PixelFormat::Bgr8 { 3 } else { 1 };
+        let code = match (frame.channels(), wanted) {
+            (c, w) if c == w => return Ok(frame),
+            (3, 1) => imgproc::COLOR_BGR2GRAY,
+            (4, 1) => imgproc::COLOR_BGRA2GRAY,
+            (1, 3) => imgproc::COLOR_GRAY2BGR,
+            (4, 3) => imgproc::COLOR_BGRA2BGR,
+            (c, _) => return Err(anyhow!("frame with {c} channels cannot be converted")),
+        };
+        imgproc::cvt_color_def(&frame, &mut self.converted, code)?;
+        Ok(std::mem::take(&mut self.converted))
+    }
+
+    fn log_image(&self, ctx: &Context, frame: &Mat) -> Result<()> {
+        match self.params.log_image {
+            ImageLogMode::Off => Ok(()),
+            ImageLogMode::Jpeg => {
+                let mut jpeg = Vector::<u8>::new();
+                let quality = Vector::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, self.params.log_jpeg_quality]);
+                imgcodecs::imencode(".jpg", frame, &mut jpeg, &quality)?;
+                ctx.rec.log(
+                    "camera/image",
+                    &rerun::EncodedImage::from_file_contents(jpeg.to_vec()).with_media_type(rerun::MediaType::JPEG),
+                )?;
+                Ok(())
+            }
+            ImageLogMode::Raw => {
+                let (w, h) = (frame.cols() as u32, frame.rows() as u32);
+                let bytes = frame.data_bytes()?.to_vec();
+                let image = if self.format == PixelFormat::Bgr8 {
+                    rerun::Image::from_color_model_and_bytes(
+                        bytes,
+                        [w, h],
+                        rerun::ColorModel::BGR,
+                        rerun::ChannelDatatype::U8,
+                    )
+                } else {
+                    rerun::Image::from_l8(bytes, [w, h])
+                };
+                ctx.rec.log("camera/image", &image)?;
+                Ok(())
+            }
+        }
+    }
+}
+
+pub fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}

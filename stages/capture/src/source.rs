@@ -1,0 +1,326 @@
+//! Frame sources: a directory or glob of images, a video file, a V4L2 camera, or a stream URL
+//! that OpenCV's FFmpeg backend opens. Pure OpenCV, no IPC, so it is tested on its own.
+
+use anyhow::{anyhow, bail, Context as _, Result};
+use opencv::core::{Mat, Vector};
+use opencv::prelude::*;
+use opencv::{imgcodecs, videoio};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// A parsed `source` parameter.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SourceSpec {
+    /// `dir:PATH` (every image in the directory, in name order) or `dir:GLOB`.
+    Dir(String),
+    /// `video:FILE`.
+    Video(String),
+    /// `camera:N` or `camera:/dev/videoN`.
+    Camera(String),
+    /// `rtsp://`, `rtsps://`, `http://`, `https://`: an OpenCV/FFmpeg stream.
+    Url(String),
+}
+
+const IMAGE_EXTENSIONS: &[&str] = &["jpg", "jpeg", "png", "bmp", "tif", "tiff", "pgm", "ppm", "webp"];
+
+impl SourceSpec {
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let text = text.trim();
+        if let Some(rest) = text.strip_prefix("dir:") {
+            return Ok(Self::Dir(rest.to_owned()));
+        }
+        if let Some(rest) = text.strip_prefix("video:") {
+            return Ok(Self::Video(rest.to_owned()));
+        }
+        if let Some(rest) = text.strip_prefix("camera:") {
+            return Ok(Self::Camera(rest.to_owned()));
+        }
+        for scheme in ["rtsp://", "rtsps://", "http://", "https://"] {
+            if text.starts_with(scheme) {
+                return Ok(Self::Url(text.to_owned()));
+            }
+        }
+        Err(format!(
+            "`{text}` is not a source: use dir:PATH, dir:GLOB, video:FILE, camera:N, camera:/dev/videoN or an rtsp:// / http:// URL"
+        ))
+    }
+
+    /// Resolves relative paths against `base` (the config file's directory).
+    pub fn resolved(self, base: &Path) -> Self {
+        let join = |p: String| {
+            if Path::new(&p).is_absolute() {
+                p
+            } else {
+                base.join(p).to_string_lossy().into_owned()
+            }
+        };
+        match self {
+            Self::Dir(p) => Self::Dir(join(p)),
+            Self::Video(p) => Self::Video(join(p)),
+            other => other,
+        }
+    }
+}
+
+/// The image files a `dir:` source plays, in name order.
+pub fn list_images(spec: &str) -> Result<Vec<PathBuf>> {
+    let path = Path::new(spec);
+    let mut files: Vec<PathBuf> = if path.is_dir() {
+        std::fs::read_dir(path)
+            .with_context(|| format!("cannot list {}", path.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.extension()
+                    .and_then(|e| e.to_str())
+                    .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+            })
+            .collect()
+    } else {
+        glob::glob(spec)
+            .map_err(|e| anyhow!("`{spec}` is neither a directory nor a valid glob: {e}"))?
+            .filter_map(|p| p.ok())
+            .filter(|p| p.is_file())
+            .collect()
+    };
+    files.sort();
+    if files.is_empty() {
+        bail!("no image files in `{spec}`");
+    }
+    Ok(files)
+}
+
+/// What reading the next frame gave.
+pub enum Next {
+    Frame(Mat),
+    /// A frame could not be had this time (unreadable file, dropped stream); the source goes on.
+    Failed(anyhow::Error),
+    /// Waiting before the next reconnection attempt.
+    Waiting,
+    Exhausted,
+}
+
+pub struct FrameSource {
+    kind: SourceKind,
+    /// Whole plays of a finite source still to go after this one.
+    plays_left: u32,
+    colour: bool,
+}
+
+enum SourceKind {
+    Files { files: Vec<PathBuf>, next: usize },
+    Video { path: String, capture: videoio::VideoCapture },
+    Live { spec: SourceSpec, capture: Option<videoio::VideoCapture>, retry_at: Instant, retry: Duration },
+}
+
+fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
+    let capture = match spec {
+        SourceSpec::Video(path) => videoio::VideoCapture::from_file(path, videoio::CAP_ANY)?,
+        SourceSpec::Url(url) => videoio::VideoCapture::from_file(url, videoio::CAP_FFMPEG)?,
+        SourceSpec::Camera(dev) => match dev.parse::<i32>() {
+            Ok(index) => videoio::VideoCapture::new(index, videoio::CAP_V4L2)?,
+            Err(_) => videoio::VideoCapture::from_file(dev, videoio::CAP_V4L2)?,
+        },
+        SourceSpec::Dir(_) => unreachable!("directories are not opened with VideoCapture"),
+    };
+    if !capture.is_opened()? {
+        bail!("OpenCV cannot open {spec:?}");
+    }
+    Ok(capture)
+}
+
+impl FrameSource {
+    /// `repeat`: how many times a finite source (dir, video) is played; live sources never end.
+    pub fn open(spec: &SourceSpec, colour: bool, repeat: u32, retry: Duration) -> Result<Self> {
+        let kind = match spec {
+            SourceSpec::Dir(d) => SourceKind::Files { files: list_images(d)?, next: 0 },
+            SourceSpec::Video(path) => {
+                if !Path::new(path).is_file() {
+                    bail!("video file {path} does not exist");
+                }
+                SourceKind::Video { path: path.clone(), capture: open_capture(spec)? }
+            }
+            SourceSpec::Camera(_) | SourceSpec::Url(_) => {
+                SourceKind::Live { spec: spec.clone(), capture: None, retry_at: Instant::now(), retry }
+            }
+        };
+        Ok(Self { kind, plays_left: repeat.max(1) - 1, colour })
+    }
+
+    fn imread_flags(&self) -> i32 {
+        if self.colour {
+            imgcodecs::IMREAD_COLOR
+        } else {
+            imgcodecs::IMREAD_GRAYSCALE
+        }
+    }
+
+    /// A short description of where the current frame came from, for error messages.
+    pub fn describe_next(&self) -> String {
+        match &self.kind {
+            SourceKind::Files { files, next } => files
+                .get(*next)
+                .map(|p| p.display().to_string())
+                .unwrap_or_else(|| "end of directory".into()),
+            SourceKind::Video { path, .. } => path.clone(),
+            SourceKind::Live { spec, .. } => format!("{spec:?}"),
+        }
+    }
+
+    pub fn next(&mut self) -> Next {
+        let flags = self.imread_flags();
+        match &mut self.kind {
+            SourceKind::Files { files, next } => {
+                if *next == files.len() {
+                    if self.plays_left == 0 {
+                        return Next::Exhausted;
+                    }
+                    self.plays_left -= 1;
+                    *next = 0;
+                }
+                let path = files[*next].clone();
+                *next += 1;
+                match read_image(&path, flags) {
+                    Ok(mat) => Next::Frame(mat),
+                    Err(e) => Next::Failed(e),
+                }
+            }
+            SourceKind::Video { path, capture } => {
+                let mut mat = Mat::default();
+                match capture.read(&mut mat) {
+                    Ok(true) if !mat.empty() => Next::Frame(mat),
+                    Ok(_) if self.plays_left > 0 => {
+                        self.plays_left -= 1;
+                        match capture.set(videoio::CAP_PROP_POS_FRAMES, 0.0) {
+                            Ok(_) => self.next(),
+                            Err(e) => Next::Failed(anyhow!("cannot rewind {path}: {e}")),
+                        }
+                    }
+                    Ok(_) => Next::Exhausted,
+                    Err(e) => Next::Failed(anyhow!("reading {path}: {e}")),
+                }
+            }
+            SourceKind::Live { spec, capture, retry_at, retry } => {
+                if capture.is_none() {
+                    if Instant::now() < *retry_at {
+                        return Next::Waiting;
+                    }
+                    match open_capture(spec) {
+                        Ok(c) => *capture = Some(c),
+                        Err(e) => {
+                            *retry_at = Instant::now() + *retry;
+                            return Next::Failed(e.context(format!("will retry in {retry:?}")));
+                        }
+                    }
+                }
+                let mut mat = Mat::default();
+                let ok = capture.as_mut().map(|c| c.read(&mut mat));
+                match ok {
+                    Some(Ok(true)) if !mat.empty() => Next::Frame(mat),
+                    other => {
+                        // A vanished camera or dropped stream: reopen after the retry delay.
+                        *capture = None;
+                        *retry_at = Instant::now() + *retry;
+                        let why = match other {
+                            Some(Err(e)) => e.to_string(),
+                            _ => "no frame".into(),
+                        };
+                        Next::Failed(anyhow!("{spec:?} lost ({why}); will retry in {retry:?}"))
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Reads an image file; errors name the file.
+pub fn read_image(path: &Path, flags: i32) -> Result<Mat> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    let mat = imgcodecs::imdecode(&Vector::<u8>::from_slice(&bytes), flags)
+        .with_context(|| format!("cannot decode image {}", path.display()))?;
+    if mat.empty() {
+        bail!("{} is not a readable image", path.display());
+    }
+    Ok(mat)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_sources() {
+        assert_eq!(SourceSpec::parse("dir:a/b"), Ok(SourceSpec::Dir("a/b".into())));
+        assert_eq!(SourceSpec::parse("camera:0"), Ok(SourceSpec::Camera("0".into())));
+        assert_eq!(
+            SourceSpec::parse("rtsp://10.0.0.5/stream1"),
+            Ok(SourceSpec::Url("rtsp://10.0.0.5/stream1".into()))
+        );
+        assert!(SourceSpec::parse("ftp://x").is_err());
+        assert_eq!(
+            SourceSpec::Dir("imgs".into()).resolved(Path::new("/conf")),
+            SourceSpec::Dir("/conf/imgs".into())
+        );
+    }
+
+    fn temp_dir(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("sgloc-capture-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    fn write_png(path: &Path, value: u8) {
+        let mat = Mat::new_rows_cols_with_default(4, 6, opencv::core::CV_8UC1, opencv::core::Scalar::all(f64::from(value))).unwrap();
+        imgcodecs::imwrite(path.to_str().unwrap(), &mat, &Vector::new()).unwrap();
+    }
+
+    #[test]
+    fn directory_plays_in_name_order_and_repeats() {
+        let dir = temp_dir("order");
+        write_png(&dir.join("b.png"), 20);
+        write_png(&dir.join("a.png"), 10);
+        std::fs::write(dir.join("notes.txt"), "not an image").unwrap();
+        let spec = SourceSpec::Dir(dir.to_string_lossy().into());
+        let mut source = FrameSource::open(&spec, false, 2, Duration::from_secs(1)).unwrap();
+        let mut values = Vec::new();
+        loop {
+            match source.next() {
+                Next::Frame(m) => values.push(*m.at_2d::<u8>(0, 0).unwrap()),
+                Next::Exhausted => break,
+                _ => panic!("unexpected"),
+            }
+        }
+        assert_eq!(values, vec![10, 20, 10, 20]);
+    }
+
+    #[test]
+    fn unreadable_file_fails_alone() {
+        let dir = temp_dir("bad");
+        write_png(&dir.join("a.png"), 10);
+        std::fs::write(dir.join("b.png"), "garbage").unwrap();
+        write_png(&dir.join("c.png"), 30);
+        let spec = SourceSpec::Dir(dir.to_string_lossy().into());
+        let mut source = FrameSource::open(&spec, true, 1, Duration::from_secs(1)).unwrap();
+        assert!(matches!(source.next(), Next::Frame(m) if m.channels() == 3));
+        match source.next() {
+            Next::Failed(e) => assert!(e.to_string().contains("b.png"), "{e}"),
+            _ => panic!("b.png must fail"),
+        }
+        assert!(matches!(source.next(), Next::Frame(_)));
+        assert!(matches!(source.next(), Next::Exhausted));
+    }
+
+    #[test]
+    fn empty_directory_is_an_error() {
+        let dir = temp_dir("empty");
+        assert!(list_images(dir.to_str().unwrap()).is_err());
+    }
+
+    #[test]
+    fn missing_camera_is_retried_not_fatal() {
+        let spec = SourceSpec::Camera("/dev/video-does-not-exist".into());
+        let mut source = FrameSource::open(&spec, false, 1, Duration::from_secs(60)).unwrap();
+        assert!(matches!(source.next(), Next::Failed(_)));
+        assert!(matches!(source.next(), Next::Waiting));
+    }
+}

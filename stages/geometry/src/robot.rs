@@ -1,0 +1,270 @@
+//! The robot model: claws and their markers, the fixed claw pattern after a crawl cycle,
+//! planar leg kinematics, the 3-DOF inspection arm with its two probe guide tubes, and the
+//! body pose that best fits the anchored claws.
+
+use crate::GeometryError;
+use nalgebra::{Point2, Rotation2, Vector2};
+use serde::Deserialize;
+
+/// One claw and the marker on its leg.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClawSpec {
+    /// Claw number as the operator names it (1..=4 on the paper's robot).
+    pub claw: u32,
+    /// ArUco id of the marker on this claw's leg.
+    pub marker_id: u32,
+    /// Marker centre relative to the claw axis, in the marker's own frame (x along the
+    /// marker's top edge, y towards its top), mm. Zero when the marker is centred on the axis.
+    #[serde(default)]
+    pub marker_offset_mm: [f64; 2],
+    /// Marker face below the tube-sheet plane (towards the camera), mm.
+    pub marker_depth_mm: f64,
+    /// This claw's place in the fixed crawl pattern, tube-sheet axes, mm.
+    pub pattern_mm: [f64; 2],
+}
+
+/// A planar leg: revolute joints from the body to the claw.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LegSpec {
+    pub claw: u32,
+    /// First joint's position in the body frame, mm.
+    pub base_mm: [f64; 2],
+    /// Direction of the first link at zero joint angle, body frame, degrees.
+    #[serde(default)]
+    pub base_angle_deg: f64,
+    /// Link lengths from joint to joint, the last ending at the claw axis, mm.
+    pub link_lengths_mm: Vec<f64>,
+}
+
+impl LegSpec {
+    /// Claw axis in the body frame for the given joint angles (radians).
+    pub fn forward(&self, joints_rad: &[f64]) -> Result<Point2<f64>, GeometryError> {
+        if joints_rad.len() != self.link_lengths_mm.len() {
+            return Err(GeometryError::Invalid(format!(
+                "leg of claw {}: {} joint angles for {} links",
+                self.claw,
+                joints_rad.len(),
+                self.link_lengths_mm.len()
+            )));
+        }
+        let mut angle = self.base_angle_deg.to_radians();
+        let mut p = Point2::new(self.base_mm[0], self.base_mm[1]);
+        for (theta, length) in joints_rad.iter().zip(&self.link_lengths_mm) {
+            angle += theta;
+            p += Vector2::new(angle.cos(), angle.sin()) * *length;
+        }
+        Ok(p)
+    }
+}
+
+/// The 3-DOF inspection arm: two links and a wrist that turns the pair of guide tubes.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmSpec {
+    pub base_mm: [f64; 2],
+    pub link_lengths_mm: [f64; 2],
+    /// Distance between the two guide tubes (one pitch), mm.
+    pub guide_spacing_mm: f64,
+}
+
+impl ArmSpec {
+    /// The two guide tubes' axes in the body frame for joint angles (θ1, θ2, θ3), radians.
+    pub fn guides(&self, joints_rad: [f64; 3]) -> [Point2<f64>; 2] {
+        let a1 = joints_rad[0];
+        let a2 = a1 + joints_rad[1];
+        let wrist = a2 + joints_rad[2];
+        let end = Point2::new(self.base_mm[0], self.base_mm[1])
+            + Vector2::new(a1.cos(), a1.sin()) * self.link_lengths_mm[0]
+            + Vector2::new(a2.cos(), a2.sin()) * self.link_lengths_mm[1];
+        let half = Vector2::new(wrist.cos(), wrist.sin()) * (self.guide_spacing_mm / 2.0);
+        [end - half, end + half]
+    }
+}
+
+/// A body pose on the tube sheet: position of the body centre and heading.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BodyPose {
+    pub centre_mm: Point2<f64>,
+    pub heading_rad: f64,
+}
+
+impl BodyPose {
+    pub fn to_world(&self, body: &Point2<f64>) -> Point2<f64> {
+        self.centre_mm + Rotation2::new(self.heading_rad) * body.coords
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotModel {
+    /// Side of the square markers, mm (the paper: 45).
+    pub marker_size_mm: f64,
+    pub claws: Vec<ClawSpec>,
+    #[serde(default)]
+    pub legs: Vec<LegSpec>,
+    pub arm: Option<ArmSpec>,
+}
+
+impl RobotModel {
+    /// The paper's robot: four 45 mm markers centred on the claw axes, claws in the Table 1
+    /// pattern (claw 1 at (+389.70, +125), 2 at (0, +125), 3 at (0, 0), 4 at (+389.70, 0) mm:
+    /// 18 columns by 5 pitches). Marker ids 0..3 of the dictionary; marker depth 60 mm and
+    /// the leg and arm geometry are placeholders for the real robot's drawing.
+    pub fn paper_default() -> Self {
+        let dx = 18.0 * 25.0 * 3f64.sqrt() / 2.0;
+        let pattern = [[dx, 125.0], [0.0, 125.0], [0.0, 0.0], [dx, 0.0]];
+        let claws = pattern
+            .iter()
+            .enumerate()
+            .map(|(i, p)| ClawSpec {
+                claw: i as u32 + 1,
+                marker_id: i as u32,
+                marker_offset_mm: [0.0, 0.0],
+                marker_depth_mm: 60.0,
+                pattern_mm: *p,
+            })
+            .collect();
+        let centre = [dx / 2.0, 62.5];
+        let legs = pattern
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                // Two-link legs from body corners, folded so the claw lands on its pattern spot.
+                let base = [centre[0] + (p[0] - centre[0]) * 0.5, centre[1] + (p[1] - centre[1]) * 0.5];
+                LegSpec { claw: i as u32 + 1, base_mm: [base[0] - centre[0], base[1] - centre[1]], base_angle_deg: 0.0, link_lengths_mm: vec![60.0, 60.0] }
+            })
+            .collect();
+        Self {
+            marker_size_mm: 45.0,
+            claws,
+            legs,
+            arm: Some(ArmSpec { base_mm: [0.0, 0.0], link_lengths_mm: [120.0, 100.0], guide_spacing_mm: 25.0 }),
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), GeometryError> {
+        if !(self.marker_size_mm > 0.0) {
+            return Err(GeometryError::Invalid("marker_size_mm must be > 0".into()));
+        }
+        if self.claws.is_empty() {
+            return Err(GeometryError::Invalid("claws: the robot needs at least one claw".into()));
+        }
+        for (i, a) in self.claws.iter().enumerate() {
+            for b in &self.claws[i + 1..] {
+                if a.claw == b.claw || a.marker_id == b.marker_id {
+                    return Err(GeometryError::Invalid(format!(
+                        "claws {} and {}: claw numbers and marker ids must be distinct",
+                        a.claw, b.claw
+                    )));
+                }
+            }
+        }
+        for leg in &self.legs {
+            if self.claw(leg.claw).is_none() {
+                return Err(GeometryError::Invalid(format!("legs: claw {} is not among the claws", leg.claw)));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn claw(&self, claw: u32) -> Option<&ClawSpec> {
+        self.claws.iter().find(|c| c.claw == claw)
+    }
+
+    pub fn claw_for_marker(&self, marker_id: u32) -> Option<&ClawSpec> {
+        self.claws.iter().find(|c| c.marker_id == marker_id)
+    }
+
+    /// Body pose that best fits the anchored claws' tube centres (world) given the legs'
+    /// joint angles (2-d Procrustes, closed form). Returns the pose and the RMS misfit, which
+    /// exposes an encoder or anchoring fault. Needs two claws.
+    pub fn body_pose(&self, anchored: &[(u32, Point2<f64>, Vec<f64>)]) -> Result<(BodyPose, f64), GeometryError> {
+        let mut body_pts = Vec::new();
+        let mut world_pts = Vec::new();
+        for (claw, world, joints) in anchored {
+            let leg = self
+                .legs
+                .iter()
+                .find(|l| l.claw == *claw)
+                .ok_or_else(|| GeometryError::Invalid(format!("no leg is modelled for claw {claw}")))?;
+            body_pts.push(leg.forward(joints)?);
+            world_pts.push(*world);
+        }
+        if body_pts.len() < 2 {
+            return Err(GeometryError::Invalid("the body pose needs at least two anchored claws".into()));
+        }
+        let n = body_pts.len() as f64;
+        let cb = body_pts.iter().fold(Vector2::zeros(), |a, p| a + p.coords) / n;
+        let cw = world_pts.iter().fold(Vector2::zeros(), |a, p| a + p.coords) / n;
+        let (mut dot, mut cross) = (0.0, 0.0);
+        for (b, w) in body_pts.iter().zip(&world_pts) {
+            let (b, w) = (b.coords - cb, w.coords - cw);
+            dot += b.dot(&w);
+            cross += b.x * w.y - b.y * w.x;
+        }
+        let heading = cross.atan2(dot);
+        let centre = Point2::from(cw - Rotation2::new(heading) * cb);
+        let pose = BodyPose { centre_mm: centre, heading_rad: heading };
+        let rms = (body_pts
+            .iter()
+            .zip(&world_pts)
+            .map(|(b, w)| (pose.to_world(b) - w).norm_squared())
+            .sum::<f64>()
+            / n)
+            .sqrt();
+        Ok((pose, rms))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_pattern_is_18_columns_by_5_pitches() {
+        let robot = RobotModel::paper_default();
+        robot.validate().unwrap();
+        let c1 = robot.claw(1).unwrap().pattern_mm;
+        assert!((c1[0] - 389.71).abs() < 0.01 && c1[1] == 125.0);
+        assert_eq!(robot.claw_for_marker(2).unwrap().claw, 3);
+    }
+
+    #[test]
+    fn body_pose_recovers_a_known_placement() {
+        let robot = RobotModel::paper_default();
+        let truth = BodyPose { centre_mm: Point2::new(1200.0, 800.0), heading_rad: 0.2 };
+        let anchored: Vec<(u32, Point2<f64>, Vec<f64>)> = robot
+            .legs
+            .iter()
+            .enumerate()
+            .map(|(i, leg)| {
+                let joints = vec![0.3 * i as f64 - 0.4, 0.5 - 0.2 * i as f64];
+                (leg.claw, truth.to_world(&leg.forward(&joints).unwrap()), joints)
+            })
+            .collect();
+        let (pose, rms) = robot.body_pose(&anchored).unwrap();
+        assert!((pose.centre_mm - truth.centre_mm).norm() < 1e-9 && (pose.heading_rad - 0.2).abs() < 1e-12);
+        assert!(rms < 1e-9);
+        // A wrong encoder reading shows up as misfit.
+        let mut bad = anchored.clone();
+        bad[0].2[0] += 0.1;
+        assert!(robot.body_pose(&bad).unwrap().1 > 1.0);
+    }
+
+    #[test]
+    fn arm_guides_are_one_pitch_apart() {
+        let arm = RobotModel::paper_default().arm.unwrap();
+        let [a, b] = arm.guides([0.3, -0.8, 1.1]);
+        assert!(((a - b).norm() - 25.0).abs() < 1e-12);
+        let [a, _] = arm.guides([0.0, 0.0, std::f64::consts::FRAC_PI_2]);
+        assert!((a - Point2::new(220.0, -12.5)).norm() < 1e-9, "{a}");
+    }
+
+    #[test]
+    fn leg_joint_count_is_checked() {
+        let leg = &RobotModel::paper_default().legs[0];
+        assert!(leg.forward(&[0.1]).is_err());
+    }
+}

@@ -1,0 +1,386 @@
+//! `pipeline.toml`: the graph of stages, their ports and their parameters.
+//!
+//! The launcher validates the whole file before it starts anything; each stage process reads
+//! its own section again with the same code. Every error names the file, the stage and the
+//! field.
+
+use serde::de::DeserializeOwned;
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+/// A configuration error: where it is (file, stage, field) and what is wrong.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigError {
+    pub file: PathBuf,
+    /// `None` for errors outside any stage section.
+    pub stage: Option<String>,
+    /// Dotted path of the offending field inside the section, when known.
+    pub field: Option<String>,
+    pub message: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file.display())?;
+        if let Some(stage) = &self.stage {
+            write!(f, ": stage `{stage}`")?;
+        }
+        if let Some(field) = &self.field {
+            write!(f, ": field `{field}`")?;
+        }
+        write!(f, ": {}", self.message)
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+impl ConfigError {
+    pub fn new(file: &Path, stage: Option<&str>, field: Option<&str>, message: impl Into<String>) -> Self {
+        Self {
+            file: file.to_path_buf(),
+            stage: stage.map(str::to_owned),
+            field: field.map(str::to_owned),
+            message: message.into(),
+        }
+    }
+}
+
+fn default_recordings_dir() -> PathBuf {
+    PathBuf::from("recordings")
+}
+fn default_application_id() -> String {
+    "sgloc".to_owned()
+}
+fn default_upstream_timeout_ms() -> u64 {
+    5_000
+}
+fn default_shutdown_grace_ms() -> u64 {
+    5_000
+}
+
+/// The `[run]` section: settings shared by every stage of a run.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    /// Where `<run-id>/<stage>.rrd` files go; relative paths are relative to the config file.
+    #[serde(default = "default_recordings_dir")]
+    pub recordings_dir: PathBuf,
+    /// Rerun application id shared by all stages, `[A-Za-z0-9_-]` only.
+    #[serde(default = "default_application_id")]
+    pub application_id: String,
+    /// An input silent for this long is reported (logged once per silence), not fatal.
+    #[serde(default = "default_upstream_timeout_ms")]
+    pub upstream_timeout_ms: u64,
+    /// How long the launcher waits after SIGTERM before it kills a stage.
+    #[serde(default = "default_shutdown_grace_ms")]
+    pub shutdown_grace_ms: u64,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        Self {
+            recordings_dir: default_recordings_dir(),
+            application_id: default_application_id(),
+            upstream_timeout_ms: default_upstream_timeout_ms(),
+            shutdown_grace_ms: default_shutdown_grace_ms(),
+        }
+    }
+}
+
+/// When the launcher restarts a stage whose process ended.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartMode {
+    /// Never restart; a crash stops the whole run.
+    Never,
+    /// Restart after a crash or a non-zero exit (the default).
+    #[default]
+    OnFailure,
+}
+
+fn default_max_restarts() -> u32 {
+    3
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct RestartPolicy {
+    #[serde(default)]
+    pub mode: RestartMode,
+    /// Restarts allowed over the whole run; one more crash stops the run.
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+}
+
+impl Default for RestartPolicy {
+    fn default() -> Self {
+        Self { mode: RestartMode::OnFailure, max_restarts: default_max_restarts() }
+    }
+}
+
+/// One `[stages.<name>]` section.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StageSection {
+    /// Executable: a bare name is looked up beside the `sgloc` binary, then on `PATH`.
+    pub exe: String,
+    /// Input port name -> topic (iceoryx2 service name).
+    #[serde(default)]
+    pub inputs: BTreeMap<String, String>,
+    /// Output port name -> topic.
+    #[serde(default)]
+    pub outputs: BTreeMap<String, String>,
+    #[serde(default)]
+    pub restart: RestartPolicy,
+    /// Stage-specific parameters, parsed by the stage itself (`deny_unknown_fields`).
+    #[serde(default)]
+    pub params: toml::Table,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PipelineFile {
+    #[serde(default)]
+    run: RunSection,
+    stages: BTreeMap<String, StageSection>,
+}
+
+/// A parsed `pipeline.toml`.
+#[derive(Debug, Clone)]
+pub struct PipelineConfig {
+    /// The file it came from (as given).
+    pub path: PathBuf,
+    pub run: RunSection,
+    pub stages: BTreeMap<String, StageSection>,
+}
+
+impl PipelineConfig {
+    /// Reads and checks the graph (not the stages' own parameters: see `stage_params`).
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError::new(path, None, None, format!("cannot read: {e}")))?;
+        Self::parse(path, &text)
+    }
+
+    pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let file: PipelineFile = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
+        let config = Self { path: path.to_path_buf(), run: file.run, stages: file.stages };
+        config.check_graph()?;
+        Ok(config)
+    }
+
+    fn check_graph(&self) -> Result<(), ConfigError> {
+        let err = |stage: Option<&str>, field: Option<&str>, msg: String| {
+            Err(ConfigError::new(&self.path, stage, field, msg))
+        };
+        if !self
+            .run
+            .application_id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+            || self.run.application_id.is_empty()
+        {
+            return err(None, Some("run.application_id"), "use only [A-Za-z0-9_-]".into());
+        }
+        if self.stages.is_empty() {
+            return err(None, Some("stages"), "no stage is declared".into());
+        }
+        let mut producers: BTreeMap<&str, &str> = BTreeMap::new();
+        for (name, stage) in &self.stages {
+            if !is_plain_name(name) {
+                return err(Some(name), None, "stage names use only [A-Za-z0-9_-]".into());
+            }
+            if stage.exe.trim().is_empty() {
+                return err(Some(name), Some("exe"), "must name an executable".into());
+            }
+            for (port, topic) in stage.inputs.iter().chain(&stage.outputs) {
+                if !is_topic_name(topic) {
+                    return err(
+                        Some(name),
+                        Some(port),
+                        format!("topic `{topic}`: use only [A-Za-z0-9_/-], not starting with /"),
+                    );
+                }
+            }
+            for (port, topic) in &stage.outputs {
+                if let Some(other) = producers.insert(topic, name) {
+                    return err(
+                        Some(name),
+                        Some(&format!("outputs.{port}")),
+                        format!("topic `{topic}` is already published by stage `{other}`"),
+                    );
+                }
+            }
+        }
+        for (name, stage) in &self.stages {
+            for (port, topic) in &stage.inputs {
+                if !producers.contains_key(topic.as_str()) {
+                    return err(
+                        Some(name),
+                        Some(&format!("inputs.{port}")),
+                        format!("no stage publishes topic `{topic}`"),
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+
+    pub fn stage(&self, name: &str) -> Result<&StageSection, ConfigError> {
+        self.stages.get(name).ok_or_else(|| {
+            ConfigError::new(&self.path, Some(name), None, "no such stage in this file")
+        })
+    }
+
+    /// Parses a stage's `params` table into its parameter type, naming the offending field.
+    pub fn stage_params<P: DeserializeOwned>(&self, stage: &str) -> Result<P, ConfigError> {
+        let section = self.stage(stage)?;
+        let value = toml::Value::Table(section.params.clone());
+        serde_path_to_error::deserialize::<_, P>(value).map_err(|e| {
+            let path = e.path().to_string();
+            let field = if path == "." { "params".to_owned() } else { format!("params.{path}") };
+            ConfigError::new(&self.path, Some(stage), Some(&field), e.into_inner().message().to_owned())
+        })
+    }
+
+    /// Number of stages that read `topic`: a source waits for them before its first frame.
+    pub fn consumers_of(&self, topic: &str) -> usize {
+        self.stages.values().filter(|s| s.inputs.values().any(|t| t == topic)).count()
+    }
+
+    /// The recordings directory, resolved against the config file's directory.
+    pub fn recordings_dir(&self) -> PathBuf {
+        resolve_relative(&self.path, &self.run.recordings_dir)
+    }
+
+    /// A path given in this file, resolved against the file's directory.
+    pub fn resolve(&self, path: impl AsRef<Path>) -> PathBuf {
+        resolve_relative(&self.path, path.as_ref())
+    }
+}
+
+fn resolve_relative(config_path: &Path, path: &Path) -> PathBuf {
+    if path.is_absolute() {
+        return path.to_path_buf();
+    }
+    let base = config_path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    base.join(path)
+}
+
+fn is_plain_name(name: &str) -> bool {
+    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+}
+
+fn is_topic_name(name: &str) -> bool {
+    !name.is_empty()
+        && !name.starts_with('/')
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '/'))
+}
+
+/// Turns a toml error into one naming the stage and field, from the error's span.
+fn toml_error(path: &Path, text: &str, e: &toml::de::Error) -> ConfigError {
+    let (line, stage) = match e.span() {
+        Some(span) => {
+            let before = &text[..span.start.min(text.len())];
+            let line = before.matches('\n').count() + 1;
+            // The last `[stages.NAME...]` header above the error names the stage.
+            let stage = before.lines().rev().find_map(|l| {
+                let l = l.trim();
+                l.strip_prefix("[stages.").map(|rest| {
+                    rest.trim_end_matches(']').split('.').next().unwrap_or("").to_owned()
+                })
+            });
+            (Some(line), stage)
+        }
+        None => (None, None),
+    };
+    let message = e.message().to_owned();
+    // serde's messages quote the field: "unknown field `x`", "missing field `x`".
+    let field = message.split('`').nth(1).map(str::to_owned);
+    let located = match line {
+        Some(line) => format!("line {line}: {message}"),
+        None => message,
+    };
+    ConfigError { file: path.to_path_buf(), stage, field, message: located }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+[run]
+recordings_dir = "rec"
+
+[stages.capture]
+exe = "sgloc-capture"
+outputs = { frames = "cam0/frames" }
+params = { source = "dir:images" }
+
+[stages.detect]
+exe = "sgloc-detect"
+inputs = { frames = "cam0/frames" }
+outputs = { detections = "cam0/markers" }
+restart = { mode = "on-failure", max_restarts = 2 }
+"#;
+
+    fn parse(text: &str) -> Result<PipelineConfig, ConfigError> {
+        PipelineConfig::parse(Path::new("conf/pipeline.toml"), text)
+    }
+
+    #[test]
+    fn parses_graph() {
+        let config = parse(GOOD).unwrap();
+        assert_eq!(config.stages.len(), 2);
+        assert_eq!(config.consumers_of("cam0/frames"), 1);
+        assert_eq!(config.stages["detect"].restart.max_restarts, 2);
+        assert_eq!(config.recordings_dir(), PathBuf::from("conf/rec"));
+    }
+
+    #[test]
+    fn unknown_field_names_stage_and_field() {
+        let bad = GOOD.replace("restart = {", "retsart = {");
+        let e = parse(&bad).unwrap_err();
+        assert_eq!(e.stage.as_deref(), Some("detect"));
+        assert_eq!(e.field.as_deref(), Some("retsart"));
+        let text = e.to_string();
+        assert!(text.contains("conf/pipeline.toml") && text.contains("retsart"), "{text}");
+    }
+
+    #[test]
+    fn wrong_type_names_field() {
+        let bad = GOOD.replace("max_restarts = 2", "max_restarts = \"two\"");
+        let e = parse(&bad).unwrap_err();
+        assert_eq!(e.stage.as_deref(), Some("detect"));
+        assert!(e.to_string().contains("line"), "{e}");
+    }
+
+    #[test]
+    fn dangling_input_is_rejected() {
+        let bad = GOOD.replace("inputs = { frames = \"cam0/frames\" }", "inputs = { frames = \"cam1/frames\" }");
+        let e = parse(&bad).unwrap_err();
+        assert_eq!(e.stage.as_deref(), Some("detect"));
+        assert_eq!(e.field.as_deref(), Some("inputs.frames"));
+    }
+
+    #[test]
+    fn stage_params_errors_name_the_field() {
+        #[derive(Debug, Deserialize)]
+        #[serde(deny_unknown_fields)]
+        #[allow(dead_code)]
+        struct Params {
+            source: String,
+            #[serde(default)]
+            rate_hz: f64,
+        }
+        let config = parse(GOOD).unwrap();
+        let p: Params = config.stage_params("capture").unwrap();
+        assert_eq!(p.source, "dir:images");
+        let bad = parse(&GOOD.replace("source = \"dir:images\"", "source = \"dir:images\", rate_hz = \"x\"")).unwrap();
+        let e = bad.stage_params::<Params>("capture").unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("params.rate_hz"));
+        assert_eq!(e.stage.as_deref(), Some("capture"));
+    }
+}

@@ -1,0 +1,14 @@
+//! The runtime every sgloc stage is built on: `pipeline.toml` loading, iceoryx2 ports paired
+//! with event services, the event-driven stage loop, and the stage's Rerun recording.
+
+pub mod config;
+pub mod ports;
+pub mod stage;
+
+pub use config::{ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection};
+pub use ports::{run_config, Output, Received};
+pub use stage::{
+    new_run_id, recording_path, run_stage, validate_stage, Context, Pacing, PortSpec, Produced,
+    Stage, StageArgs,
+};
+pub use {anyhow, rerun};

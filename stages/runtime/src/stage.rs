@@ -1,0 +1,632 @@
+//! The stage loop, written once for every stage.
+//!
+//! A stage binary's `main` is `sgloc_runtime::run_stage::<MyStage>()`. The runtime parses the
+//! command line the launcher passes, loads the stage's section of `pipeline.toml`, opens the
+//! iceoryx2 node and ports under the run's prefix and the Rerun recording, and then waits on
+//! the input listeners (or a source's pacing) in a WaitSet until the stream ends or SIGTERM /
+//! SIGINT arrives. It returns normally in every case, so the `.rrd` footer is written.
+
+use crate::config::{ConfigError, PipelineConfig, StageSection};
+use crate::ports::{create_node, run_config, Input, Ipc, Output, Received, DEFAULT_MAX_FRAME_BYTES};
+use anyhow::{anyhow, bail, Result};
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use serde::de::DeserializeOwned;
+use sgloc_msgs::TopicKind;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+/// A port a stage declares: its name in `pipeline.toml` and what it carries.
+#[derive(Debug, Clone, Copy)]
+pub struct PortSpec {
+    pub name: &'static str,
+    pub kind: TopicKind,
+}
+
+/// How a source stage (no inputs) is driven.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pacing {
+    /// One `produce` call per period.
+    Interval(Duration),
+    /// Next `produce` once every reader acknowledged the last sample ("as fast as downstream
+    /// takes them"); a reader silent for the upstream timeout is given up on for that sample.
+    Downstream,
+}
+
+/// What a source's `produce` did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Produced {
+    /// A sample went out.
+    Sent,
+    /// Nothing this time (a camera hiccup, a skipped file); try again at the next wake-up.
+    Nothing,
+    /// The source has no more data: the runtime sends end-of-stream and the stage exits.
+    Exhausted,
+}
+
+/// A stage: a pure core behind these hooks. Handlers get samples borrowed from shared memory.
+pub trait Stage: Sized {
+    /// The stage's `params` table (use `#[serde(deny_unknown_fields)]`).
+    type Params: DeserializeOwned;
+
+    const INPUTS: &'static [PortSpec];
+    const OUTPUTS: &'static [PortSpec];
+
+    /// Checks the parameters beyond their types (files exist, names are known), so the
+    /// launcher can refuse a bad config before any process starts. Return the field and why.
+    fn validate(params: &Self::Params, config: &PipelineConfig) -> Result<(), (String, String)>;
+
+    fn new(params: Self::Params, ctx: &mut Context) -> Result<Self>;
+
+    /// One input sample. An error is logged and the sample skipped; the stage goes on.
+    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
+        let _ = (ctx, sample);
+        bail!("this stage takes no input (got one on port {input})")
+    }
+
+    /// Sources only.
+    fn pacing(&self) -> Pacing {
+        Pacing::Downstream
+    }
+
+    /// Sources only: read and publish the next sample.
+    fn produce(&mut self, ctx: &mut Context) -> Result<Produced> {
+        let _ = ctx;
+        Ok(Produced::Exhausted)
+    }
+
+    /// Largest frame an output publisher should preallocate for.
+    fn max_frame_bytes(&self) -> usize {
+        DEFAULT_MAX_FRAME_BYTES
+    }
+}
+
+/// Validates a built-in stage's parameters in `config` (used by the launcher and `--check-config`).
+pub fn validate_stage<S: Stage>(config: &PipelineConfig, stage: &str) -> Result<(), ConfigError> {
+    let section = config.stage(stage)?;
+    check_ports(config, stage, section, S::INPUTS, S::OUTPUTS)?;
+    let params: S::Params = config.stage_params(stage)?;
+    S::validate(&params, config).map_err(|(field, message)| {
+        ConfigError::new(&config.path, Some(stage), Some(&format!("params.{field}")), message)
+    })
+}
+
+fn check_ports(
+    config: &PipelineConfig,
+    stage: &str,
+    section: &StageSection,
+    inputs: &[PortSpec],
+    outputs: &[PortSpec],
+) -> Result<(), ConfigError> {
+    for (what, declared, given) in
+        [("inputs", inputs, &section.inputs), ("outputs", outputs, &section.outputs)]
+    {
+        for port in given.keys() {
+            if !declared.iter().any(|p| p.name == port) {
+                let known: Vec<_> = declared.iter().map(|p| p.name).collect();
+                return Err(ConfigError::new(
+                    &config.path,
+                    Some(stage),
+                    Some(&format!("{what}.{port}")),
+                    format!("this stage has no such port (it has: {})", known.join(", ")),
+                ));
+            }
+        }
+        for port in declared {
+            if !given.contains_key(port.name) {
+                return Err(ConfigError::new(
+                    &config.path,
+                    Some(stage),
+                    Some(&format!("{what}.{}", port.name)),
+                    "port is not connected to a topic",
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// What the launcher passes to every stage process.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageArgs {
+    pub config: PathBuf,
+    pub stage: String,
+    pub run_id: String,
+    /// 0 for the first start, n for the n-th restart (its recording goes to a file of its own).
+    pub attempt: u32,
+    /// Only validate the stage's section and exit.
+    pub check_config: bool,
+}
+
+impl StageArgs {
+    pub const USAGE: &'static str =
+        "usage: STAGE --config FILE --stage NAME [--run-id ID] [--attempt N] [--check-config]";
+
+    pub fn parse(args: impl IntoIterator<Item = String>) -> Result<Self> {
+        let mut config = None;
+        let mut stage = None;
+        let mut run_id = None;
+        let mut attempt = 0;
+        let mut check_config = false;
+        let mut args = args.into_iter();
+        while let Some(arg) = args.next() {
+            let mut value = |name: &str| args.next().ok_or_else(|| anyhow!("{name} needs a value"));
+            match arg.as_str() {
+                "--config" => config = Some(PathBuf::from(value("--config")?)),
+                "--stage" => stage = Some(value("--stage")?),
+                "--run-id" => run_id = Some(value("--run-id")?),
+                "--attempt" => {
+                    attempt = value("--attempt")?.parse().map_err(|e| anyhow!("--attempt: {e}"))?
+                }
+                "--check-config" => check_config = true,
+                other => bail!("unknown argument `{other}`\n{}", Self::USAGE),
+            }
+        }
+        Ok(Self {
+            config: config.ok_or_else(|| anyhow!("--config is required\n{}", Self::USAGE))?,
+            stage: stage.ok_or_else(|| anyhow!("--stage is required\n{}", Self::USAGE))?,
+            run_id: run_id.unwrap_or_else(crate::new_run_id),
+            attempt,
+            check_config,
+        })
+    }
+}
+
+/// Where a stage's recording goes: `<recordings>/<run>/<stage>.rrd`, and for the n-th restart
+/// `<stage>.restart<n>.rrd`, so a crash never overwrites what was already recorded.
+pub fn recording_path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
+    if attempt == 0 {
+        run_dir.join(format!("{stage}.rrd"))
+    } else {
+        run_dir.join(format!("{stage}.restart{attempt}.rrd"))
+    }
+}
+
+/// What a stage's hooks can use.
+pub struct Context {
+    pub stage: String,
+    pub run_id: String,
+    pub config: PipelineConfig,
+    pub rec: rerun::RecordingStream,
+    /// Shared so a WaitSet can watch the outputs' listeners while the stage sends.
+    pub outputs: std::rc::Rc<[Output]>,
+    /// Sequence number and capture time of the last frame a source sent.
+    pub last_sent: Option<(u64, u64)>,
+    log_entity: String,
+}
+
+impl Context {
+    /// Puts everything logged next on the capture frame's timelines.
+    pub fn set_frame_time(&self, sequence: u64, capture_time_ns: u64) {
+        self.rec.set_time_sequence("frame", sequence as i64);
+        self.rec.set_timestamp_nanos_since_epoch("capture_time", capture_time_ns as i64);
+    }
+
+    pub fn info(&self, message: &str) {
+        self.log(rerun::TextLogLevel::INFO, message);
+    }
+
+    pub fn warn(&self, message: &str) {
+        self.log(rerun::TextLogLevel::WARN, message);
+    }
+
+    pub fn error(&self, message: &str) {
+        self.log(rerun::TextLogLevel::ERROR, message);
+    }
+
+    /// To stderr (the launcher's terminal) and to the Rerun text log.
+    fn log(&self, level: &str, message: &str) {
+        eprintln!("[{}] {level}: {message}", self.stage);
+        let _ = self.rec.log(
+            self.log_entity.as_str(),
+            &rerun::TextLog::new(message).with_level(level),
+        );
+    }
+
+    pub fn output(&self, index: usize) -> &Output {
+        &self.outputs[index]
+    }
+
+    /// A source's send: see `Output::send_frame`; remembers the frame for end-of-stream.
+    pub fn send_frame(
+        &mut self,
+        output: usize,
+        header: sgloc_msgs::FrameHeader,
+        len: usize,
+        fill: impl FnOnce(&mut [core::mem::MaybeUninit<u8>]) -> Result<()>,
+    ) -> Result<()> {
+        self.outputs[output].send_frame(header, len, fill)?;
+        self.last_sent = Some((header.sequence, header.capture_time_ns));
+        Ok(())
+    }
+}
+
+/// A fresh run id: UTC time and pid, usable in file names and iceoryx2 prefixes.
+pub fn new_run_id() -> String {
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    let secs = now.as_secs();
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    let (y, m, d) = civil_from_days(days as i64);
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}-{}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60,
+        std::process::id()
+    )
+}
+
+// Howard Hinnant's days-to-civil algorithm (proleptic Gregorian, UTC).
+fn civil_from_days(z: i64) -> (i64, u32, u32) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    (yoe + era * 400 + i64::from(m <= 2), m, d)
+}
+
+/// `main` of every stage binary.
+pub fn run_stage<S: Stage>() -> ExitCode {
+    let args = match StageArgs::parse(std::env::args().skip(1)) {
+        Ok(args) => args,
+        Err(e) => {
+            eprintln!("{e:#}");
+            return ExitCode::from(2);
+        }
+    };
+    let config = match PipelineConfig::load(&args.config)
+        .and_then(|c| validate_stage::<S>(&c, &args.stage).map(|()| c))
+    {
+        Ok(config) => config,
+        Err(e) => {
+            eprintln!("[{}] config error: {e}", args.stage);
+            return ExitCode::from(2);
+        }
+    };
+    if args.check_config {
+        return ExitCode::SUCCESS;
+    }
+    match run_loaded::<S>(&args, config) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("[{}] fatal: {e:#}", args.stage);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig) -> Result<()> {
+    let section = config.stage(&args.stage)?.clone();
+    let params: S::Params = config.stage_params(&args.stage)?;
+    let run_dir = config.recordings_dir().join(&args.run_id);
+    std::fs::create_dir_all(&run_dir)
+        .map_err(|e| anyhow!("cannot create recordings directory {}: {e}", run_dir.display()))?;
+    let rrd = recording_path(&run_dir, &args.stage, args.attempt);
+    let rec = rerun::RecordingStreamBuilder::new(
+        rerun::ApplicationId::try_from(config.run.application_id.clone())
+            .map_err(|e| anyhow!("run.application_id: {e}"))?,
+    )
+        .recording_id(args.run_id.as_str())
+        .save(&rrd)
+        .map_err(|e| anyhow!("cannot open recording {}: {e}", rrd.display()))?;
+    let iox_config = run_config(&args.run_id)?;
+    let node = create_node(&args.stage, &iox_config)?;
+    let upstream_timeout = Duration::from_millis(config.run.upstream_timeout_ms.max(1));
+
+    let mut ctx = Context {
+        stage: args.stage.clone(),
+        run_id: args.run_id.clone(),
+        config,
+        rec,
+        outputs: std::rc::Rc::from(Vec::new()),
+        last_sent: None,
+        log_entity: format!("logs/{}", args.stage),
+    };
+    ctx.info(&format!(
+        "stage `{}` ({}) attempt {} of run {}, recording to {}",
+        args.stage,
+        section.exe,
+        args.attempt,
+        args.run_id,
+        rrd.display()
+    ));
+    let mut stage = S::new(params, &mut ctx)?;
+    let mut outputs = Vec::new();
+    for spec in S::OUTPUTS {
+        let topic = &section.outputs[spec.name];
+        outputs.push(Output::open(&node, topic, &spec.kind, stage.max_frame_bytes())?);
+    }
+    ctx.outputs = outputs.into();
+    let mut inputs = Vec::new();
+    for spec in S::INPUTS {
+        inputs.push(Input::open(&node, spec.name, &section.inputs[spec.name], &spec.kind)?);
+    }
+
+    let outcome = if inputs.is_empty() {
+        run_source(&mut stage, &mut ctx, upstream_timeout)
+    } else {
+        run_filter(&mut stage, &mut ctx, &inputs, upstream_timeout)
+    };
+    match &outcome {
+        Ok(Ending::EndOfStream) => ctx.info("end of stream: finished"),
+        Ok(Ending::Signal) => ctx.info("termination requested: stopping"),
+        Err(e) => ctx.error(&format!("stopping on error: {e:#}")),
+    }
+    drop(stage);
+    // The footer is written when the stream is dropped; flush first so nothing is lost.
+    let _ = ctx.rec.flush_blocking();
+    outcome.map(|_| ())
+}
+
+enum Ending {
+    EndOfStream,
+    Signal,
+}
+
+fn waitset() -> Result<WaitSet<Ipc>> {
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Ipc>()
+        .map_err(|e| anyhow!("cannot create WaitSet: {e:?}"))
+}
+
+fn is_signal(result: &WaitSetRunResult) -> bool {
+    matches!(result, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt)
+}
+
+fn run_filter<S: Stage>(
+    stage: &mut S,
+    ctx: &mut Context,
+    inputs: &[Input],
+    upstream_timeout: Duration,
+) -> Result<Ending> {
+    let ws = waitset()?;
+    let guards = inputs
+        .iter()
+        .map(|input| {
+            ws.attach_deadline(&input.listener, upstream_timeout)
+                .map_err(|e| anyhow!("cannot wait on `{}`: {e:?}", input.topic))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut ended = vec![false; inputs.len()];
+    let mut silent = vec![false; inputs.len()];
+    let mut last = (0u64, 0u64);
+    loop {
+        let mut woke = vec![false; inputs.len()];
+        let mut missed = vec![false; inputs.len()];
+        let result = ws
+            .wait_and_process_once(|id| {
+                for (i, guard) in guards.iter().enumerate() {
+                    if id.has_event_from(guard) {
+                        woke[i] = true;
+                    } else if id.has_missed_deadline(guard) {
+                        missed[i] = true;
+                    }
+                }
+                CallbackProgression::Continue
+            })
+            .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
+        if is_signal(&result) {
+            return Ok(Ending::Signal);
+        }
+        for (i, input) in inputs.iter().enumerate() {
+            if missed[i] && !woke[i] && !ended[i] && !silent[i] {
+                silent[i] = true;
+                ctx.warn(&format!(
+                    "input `{}` (topic `{}`) silent for {:?}",
+                    input.port, input.topic, upstream_timeout
+                ));
+            }
+            if !woke[i] {
+                continue;
+            }
+            input.drain_wakeups();
+            if silent[i] {
+                silent[i] = false;
+                ctx.info(&format!("input `{}` is back", input.port));
+            }
+            input.receive_each(|sample| match sample {
+                Err(why) => ctx.error(&format!("input `{}`: skipped a bad sample: {why}", input.port)),
+                Ok(sample) if sample.is_end_of_stream() => {
+                    ended[i] = true;
+                    last = sample.sequence_and_time();
+                }
+                Ok(sample) => {
+                    let (sequence, time_ns) = sample.sequence_and_time();
+                    last = (sequence, time_ns);
+                    ctx.set_frame_time(sequence, time_ns);
+                    if let Err(e) = stage.on_input(ctx, i, sample) {
+                        ctx.error(&format!(
+                            "input `{}`, frame {sequence}: skipped: {e:#}",
+                            input.port
+                        ));
+                    }
+                }
+            })?;
+        }
+        if ended.iter().all(|&e| e) {
+            finish_outputs(ctx, last, upstream_timeout)?;
+            return Ok(Ending::EndOfStream);
+        }
+    }
+}
+
+/// Sends end-of-stream on every output and waits (bounded) until readers took it, so the
+/// last samples are not lost with this process's shared memory.
+fn finish_outputs(ctx: &Context, (sequence, time_ns): (u64, u64), timeout: Duration) -> Result<()> {
+    for output in ctx.outputs.iter() {
+        let readers = output.subscriber_count();
+        drain_acks(output);
+        output.send_end_of_stream(sequence, time_ns)?;
+        wait_for_acks(output, readers, timeout)?;
+    }
+    Ok(())
+}
+
+fn drain_acks(output: &Output) -> u64 {
+    output.consumed_listener().try_wait(|_| {}).unwrap_or(0)
+}
+
+/// Waits until `readers` acknowledgements arrived or `timeout` passed; false on timeout.
+fn wait_for_acks(output: &Output, readers: usize, timeout: Duration) -> Result<bool> {
+    let mut acks = 0u64;
+    let deadline = Instant::now() + timeout;
+    while acks < readers as u64 {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ok(false);
+        }
+        acks += output
+            .consumed_listener()
+            .timed_wait(|_| {}, left)
+            .map_err(|e| anyhow!("waiting for readers of `{}`: {e:?}", output.topic()))?;
+    }
+    Ok(true)
+}
+
+fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Duration) -> Result<Ending> {
+    let ws = waitset()?;
+    // Frames sent before every reader is connected would be lost (history 0): wait for them.
+    let startup = ws
+        .attach_interval(Duration::from_millis(20))
+        .map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
+    let started = Instant::now();
+    loop {
+        let pending: Vec<String> = ctx
+            .outputs
+            .iter()
+            .filter(|o| o.subscriber_count() < ctx.config.consumers_of(o.topic()))
+            .map(|o| o.topic().to_owned())
+            .collect();
+        if pending.is_empty() {
+            break;
+        }
+        if started.elapsed() > upstream_timeout {
+            ctx.warn(&format!("starting without all readers of {pending:?}"));
+            break;
+        }
+        let result = ws
+            .wait_and_process_once(|_| CallbackProgression::Continue)
+            .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
+        if is_signal(&result) {
+            return Ok(Ending::Signal);
+        }
+    }
+    drop(startup);
+
+    let mut last = (0u64, 0u64);
+    let produce = |stage: &mut S, ctx: &mut Context| -> Result<Option<Produced>> {
+        match stage.produce(ctx) {
+            Ok(produced) => Ok(Some(produced)),
+            Err(e) => {
+                ctx.error(&format!("{e:#}"));
+                Ok(None)
+            }
+        }
+    };
+    match stage.pacing() {
+        Pacing::Interval(period) => {
+            let _tick = ws.attach_interval(period).map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
+            loop {
+                let result = ws
+                    .wait_and_process_once(|_| CallbackProgression::Continue)
+                    .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
+                if is_signal(&result) {
+                    return Ok(Ending::Signal);
+                }
+                if let Some(Produced::Exhausted) = produce(stage, ctx)? {
+                    break;
+                }
+                last = ctx.last_sent.unwrap_or(last);
+            }
+        }
+        Pacing::Downstream => {
+            let outputs = std::rc::Rc::clone(&ctx.outputs);
+            let guards = outputs
+                .iter()
+                .map(|o| {
+                    ws.attach_deadline(o.consumed_listener(), upstream_timeout)
+                        .map_err(|e| anyhow!("cannot wait on readers of `{}`: {e:?}", o.topic()))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            // Per output: acknowledgements still owed for the sample in flight.
+            let mut owed: Vec<u64> = vec![0; ctx.outputs.len()];
+            loop {
+                if owed.iter().all(|&n| n == 0) {
+                    let readers: Vec<u64> = ctx.outputs.iter().map(|o| o.subscriber_count() as u64).collect();
+                    match produce(stage, ctx)? {
+                        Some(Produced::Exhausted) => break,
+                        Some(Produced::Sent) => owed = readers,
+                        Some(Produced::Nothing) | None => {}
+                    }
+                    last = ctx.last_sent.unwrap_or(last);
+                    if owed.iter().all(|&n| n == 0) {
+                        continue;
+                    }
+                }
+                let mut timed_out = false;
+                let result = ws
+                    .wait_and_process_once(|id| {
+                        for (i, guard) in guards.iter().enumerate() {
+                            if id.has_event_from(guard) {
+                                let n = outputs[i].consumed_listener().try_wait(|_| {}).unwrap_or(0);
+                                owed[i] = owed[i].saturating_sub(n);
+                            } else if id.has_missed_deadline(guard) {
+                                timed_out = true;
+                            }
+                        }
+                        CallbackProgression::Continue
+                    })
+                    .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
+                if is_signal(&result) {
+                    return Ok(Ending::Signal);
+                }
+                if timed_out && owed.iter().any(|&n| n > 0) {
+                    ctx.warn(&format!("a reader did not take frame {} within {upstream_timeout:?}; going on", last.0));
+                    owed.iter_mut().for_each(|n| *n = 0);
+                }
+            }
+        }
+    }
+    finish_outputs(ctx, last, upstream_timeout)?;
+    Ok(Ending::EndOfStream)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn args_parse() {
+        let a = StageArgs::parse(
+            ["--config", "p.toml", "--stage", "detect", "--run-id", "r1", "--attempt", "2"]
+                .map(String::from),
+        )
+        .unwrap();
+        assert_eq!(a.stage, "detect");
+        assert_eq!(a.attempt, 2);
+        assert!(!a.check_config);
+        assert!(StageArgs::parse(["--stage", "x"].map(String::from)).is_err());
+        assert!(StageArgs::parse(["--bogus"].map(String::from)).is_err());
+    }
+
+    #[test]
+    fn restart_recordings_do_not_overwrite() {
+        let dir = Path::new("rec/run1");
+        assert_eq!(recording_path(dir, "detect", 0), dir.join("detect.rrd"));
+        assert_eq!(recording_path(dir, "detect", 1), dir.join("detect.restart1.rrd"));
+    }
+
+    #[test]
+    fn run_ids_are_dated() {
+        assert_eq!(civil_from_days(0), (1970, 1, 1));
+        assert_eq!(civil_from_days(20_801), (2026, 12, 14));
+        let id = new_run_id();
+        assert!(id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'), "{id}");
+    }
+}

@@ -1,0 +1,282 @@
+//! End-to-end tests: `sgloc run` starting real stage processes over iceoryx2, checked through
+//! the recordings with Rerun's own reader (`tests/rrd_query.py`, rerun-sdk 0.36.3).
+//!
+//! The stage binaries must be built beside `sgloc` (`cargo build --workspace --bins`).
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const REPO: &str = env!("CARGO_MANIFEST_DIR");
+
+fn sgloc() -> Command {
+    let exe = PathBuf::from(env!("CARGO_BIN_EXE_sgloc"));
+    for stage in ["sgloc-capture", "sgloc-detect"] {
+        assert!(
+            exe.with_file_name(stage).is_file(),
+            "{stage} is not built beside {}: run `cargo build --workspace --bins` first",
+            exe.display()
+        );
+    }
+    Command::new(exe)
+}
+
+/// A scratch directory for one test, holding its pipeline file and recordings.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sgloc-it-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn pipeline(dir: &Path, source: &str, rate_hz: f64, repeat: u32, refinement: &str) -> PathBuf {
+    let text = format!(
+        r#"
+[run]
+recordings_dir = "recordings"
+upstream_timeout_ms = 3000
+shutdown_grace_ms = 3000
+
+[stages.capture]
+exe = "sgloc-capture"
+outputs = {{ frames = "it/frames" }}
+restart = {{ mode = "on-failure", max_restarts = 2 }}
+
+[stages.capture.params]
+source = "{source}"
+rate_hz = {rate_hz}
+repeat = {repeat}
+log_image = "jpeg"
+
+[stages.detect]
+exe = "sgloc-detect"
+inputs = {{ frames = "it/frames" }}
+outputs = {{ detections = "it/detections" }}
+restart = {{ mode = "on-failure", max_restarts = 2 }}
+
+[stages.detect.params]
+robot_marker_ids = [40, 98, 62, 23, 124, 203]
+
+[stages.detect.params.aruco]
+dictionary = "DICT_6X6_250"
+corner_refinement = "{refinement}"
+"#
+    );
+    let path = dir.join("pipeline.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn aruco_dir() -> String {
+    format!("dir:{REPO}/tests/data/aruco")
+}
+
+fn wait_with_timeout(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            panic!("sgloc run did not finish within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn rrd_query(files: &[PathBuf]) -> Value {
+    let out = Command::new("python3")
+        .arg(format!("{REPO}/tests/rrd_query.py"))
+        .args(files)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "rrd_query.py failed (pip install rerun-sdk==0.36.3): {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn rerun_verify(file: &Path) {
+    let out = Command::new("rerun").args(["rrd", "verify"]).arg(file).output().expect("rerun CLI");
+    assert!(
+        out.status.success(),
+        "rerun rrd verify {}: {}{}",
+        file.display(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn frames_of(q: &Value, file: &Path) -> Vec<u64> {
+    q["files"][file.to_str().unwrap()]["markers"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(|k| k.parse().unwrap())
+        .collect()
+}
+
+#[test]
+fn real_photo_markers_match_published_gold_corners() {
+    let dir = scratch("gold");
+    // The contrib test's condition: default detector parameters, no corner refinement.
+    let config = pipeline(&dir, &aruco_dir(), 0.0, 1, "none");
+    let out = sgloc()
+        .args(["run", "--run-id", "gold", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "sgloc run failed: {stderr}");
+    assert!(stderr.contains("recording:"), "{stderr}");
+
+    let run = dir.join("recordings/gold");
+    let detect = run.join("detect.rrd");
+    rerun_verify(&detect);
+    rerun_verify(&run.join("capture.rrd"));
+    let q = rrd_query(&[detect.clone(), run.join("capture.rrd")]);
+    let file = &q["files"][detect.to_str().unwrap()];
+    assert_eq!(file["application_id"].as_str().unwrap_or_default().contains("sgloc"), true, "{file}");
+    let markers = file["markers"]["0"].as_array().expect("frame 0 has markers");
+
+    let gold: Value = serde_json::from_str(
+        &std::fs::read_to_string(format!("{REPO}/tests/data/aruco/gold_reference.json")).unwrap(),
+    )
+    .unwrap();
+    let gold = gold["tests"]["can_find_singlemarkersoriginal"]["markers"].as_array().unwrap();
+    assert_eq!(markers.len(), 4 * gold.len(), "four corners per gold marker: {markers:?}");
+    for g in gold {
+        let id = g["id"].as_u64().unwrap();
+        let want: Vec<f64> = g["corners"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        let got: Vec<(f64, f64)> = markers
+            .iter()
+            .filter(|m| m[0].as_u64() == Some(id))
+            .map(|m| (m[1].as_f64().unwrap(), m[2].as_f64().unwrap()))
+            .collect();
+        assert_eq!(got.len(), 4, "marker {id} in the recording");
+        for (k, (x, y)) in got.iter().enumerate() {
+            let (gx, gy) = (want[2 * k], want[2 * k + 1]);
+            assert!(
+                (x - gx).abs() <= 1.0 && (y - gy).abs() <= 1.0,
+                "marker {id} corner {k}: ({x}, {y}) vs gold ({gx}, {gy})"
+            );
+        }
+    }
+    // The capture stage logged the frame image on the same timeline.
+    let capture = &q["files"][run.join("capture.rrd").to_str().unwrap()];
+    assert_eq!(capture["frames"], serde_json::json!([0]));
+}
+
+fn stage_pid(run_id: &str, stage: &str) -> Option<i32> {
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
+        let args: Vec<String> =
+            cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
+        if has("--run-id", run_id) && has("--stage", stage) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+#[test]
+fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
+    let dir = scratch("kill");
+    // 300 frames at 60 Hz: five seconds of run, killed after about one.
+    let config = pipeline(&dir, &aruco_dir(), 60.0, 300, "subpix");
+    let run_id = format!("kill-{}", std::process::id());
+    let mut child = sgloc()
+        .args(["run", "--run-id", &run_id, "--config"])
+        .arg(&config)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run = dir.join("recordings").join(&run_id);
+    let start = Instant::now();
+    let pid = loop {
+        if let Some(pid) = stage_pid(&run_id, "detect") {
+            if start.elapsed() > Duration::from_millis(1500) {
+                break pid;
+            }
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "detect never started");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let status = wait_with_timeout(&mut child, Duration::from_secs(60));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "run did not complete: {stderr}");
+    assert!(stderr.contains("restarting `detect`"), "{stderr}");
+
+    let before = run.join("detect.rrd");
+    let after = run.join("detect.restart1.rrd");
+    assert!(after.is_file(), "restart recording missing: {stderr}");
+    rerun_verify(&after);
+    let q = rrd_query(&[before.clone(), after.clone(), run.join("capture.rrd")]);
+    let frames_before = frames_of(&q, &before);
+    let frames_after = frames_of(&q, &after);
+    assert!(frames_before.len() >= 20, "detections before the kill: {}", frames_before.len());
+    assert!(frames_after.len() >= 20, "detections after the restart: {}", frames_after.len());
+    let last_before = *frames_before.iter().max().unwrap();
+    let first_after = *frames_after.iter().min().unwrap();
+    assert!(first_after > last_before, "restart continues the timeline: {last_before} then {first_after}");
+    let captured = q["files"][run.join("capture.rrd").to_str().unwrap()]["frames"].as_array().unwrap().len();
+    assert_eq!(captured, 300, "capture logged every frame");
+}
+
+fn run_bad(name: &str, edit: impl Fn(String) -> String) -> (Output, PathBuf) {
+    let dir = scratch(name);
+    let config = pipeline(&dir, &aruco_dir(), 0.0, 1, "subpix");
+    let text = edit(std::fs::read_to_string(&config).unwrap());
+    std::fs::write(&config, text).unwrap();
+    let out = sgloc().args(["run", "--run-id", "bad", "--config"]).arg(&config).output().unwrap();
+    (out, dir)
+}
+
+fn assert_refused(name: &str, edit: impl Fn(String) -> String, must_mention: &[&str]) {
+    let (out, dir) = run_bad(name, edit);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{name}: a bad config must fail");
+    for needle in must_mention {
+        assert!(stderr.contains(needle), "{name}: error should mention `{needle}`: {stderr}");
+    }
+    assert!(stderr.contains("pipeline.toml"), "{name}: error names the file: {stderr}");
+    // Nothing started: no run directory, no recording.
+    assert!(!dir.join("recordings/bad").exists(), "{name}: a stage was started");
+}
+
+#[test]
+fn bad_config_is_refused_before_any_process_starts() {
+    assert_refused(
+        "unknown-field",
+        |t| t.replace("rate_hz =", "rate_hzz ="),
+        &["stage `capture`", "rate_hzz"],
+    );
+    assert_refused(
+        "wrong-type",
+        |t| t.replace("repeat = 1", "repeat = \"once\""),
+        &["stage `capture`", "params.repeat"],
+    );
+    assert_refused(
+        "missing-dir",
+        |t| t.replace("/tests/data/aruco", "/tests/data/no-such-dir"),
+        &["stage `capture`", "params.source", "no-such-dir"],
+    );
+    assert_refused(
+        "unknown-dictionary",
+        |t| t.replace("DICT_6X6_250", "DICT_6X6_251"),
+        &["stage `detect`", "params.aruco.dictionary", "DICT_6X6_251"],
+    );
+    let (out, _) = run_bad("missing-file", |t| t);
+    assert!(out.status.success(), "control run must pass: {}", String::from_utf8_lossy(&out.stderr));
+    let out = sgloc().args(["run", "--config", "/nonexistent/pipeline.toml"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/pipeline.toml"));
+}
