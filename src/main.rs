@@ -1,5 +1,6 @@
 //! `sgloc`: runs the localisation pipeline and its tools.
 
+mod chessboard;
 mod launcher;
 
 use anyhow::{bail, Context as _, Result};
@@ -24,6 +25,41 @@ enum Commands {
         /// Run id (recording id and iceoryx2 prefix); default: UTC time and pid.
         #[arg(long)]
         run_id: Option<String>,
+    },
+    /// Zhang calibration from chessboard images (OpenCV), written as an OpenCV camera file.
+    CalibrateIntrinsics {
+        /// Inner corners, COLSxROWS.
+        #[arg(long)]
+        chessboard: chessboard::Board,
+        /// Square side, in the unit extrinsics should come out in (e.g. metres).
+        #[arg(long)]
+        square: f64,
+        /// Keep fx/fy at 1 (OpenCV's CALIB_FIX_ASPECT_RATIO).
+        #[arg(long)]
+        fix_aspect_ratio: bool,
+        /// Output camera file (OpenCV FileStorage YAML).
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Use corners from this JSON file instead of detecting them.
+        #[arg(long)]
+        corners: Option<PathBuf>,
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+    },
+    /// Camera pose (rvec, tvec) of a chessboard in each image, with sgloc's own solver.
+    Pose {
+        /// Camera file (OpenCV or ROS YAML).
+        #[arg(long)]
+        camera: PathBuf,
+        #[arg(long)]
+        chessboard: chessboard::Board,
+        #[arg(long)]
+        square: f64,
+        /// Use corners from this JSON file instead of detecting them.
+        #[arg(long)]
+        corners: Option<PathBuf>,
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
     },
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     View {
@@ -59,6 +95,31 @@ fn real_main() -> Result<ExitCode> {
             })
         }
         Commands::View { run, config } => view(&run, &config),
+        Commands::CalibrateIntrinsics { chessboard: board, square, fix_aspect_ratio, output, corners, images } => {
+            let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;
+            let c = chessboard::calibrate(board, square, fix_aspect_ratio, &images, corners.as_ref())?;
+            for path in &c.rejected {
+                eprintln!("rejected: {}: chessboard {}x{} not found", path.display(), board.cols, board.rows);
+            }
+            for (path, e) in &c.per_view_px {
+                println!("view {} reprojection_error_px {e:.9}", path.display());
+            }
+            let k = &c.camera;
+            println!("fx {:.12} fy {:.12} cx {:.12} cy {:.12}", k.fx, k.fy, k.cx, k.cy);
+            println!("distortion {:?}", k.distortion.to_vec());
+            println!("avg_reprojection_error_px {:.12}", c.avg_reprojection_error_px);
+            std::fs::write(&output, chessboard::calibration_yaml(&c, board, square, fix_aspect_ratio))
+                .with_context(|| format!("cannot write {}", output.display()))?;
+            println!("written: {}", output.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Commands::Pose { camera, chessboard: board, square, corners, images } => {
+            let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;
+            for (path, solution) in chessboard::pose(&camera, board, square, &images, corners.as_ref())? {
+                println!("{}", chessboard::format_pose_line(&path, &solution));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
     }
 }
 

@@ -23,6 +23,8 @@ pub const DEFAULT_MAX_FRAME_BYTES: usize = 1920 * 1080 * 3;
 
 /// The iceoryx2 configuration of a run: its own file prefix, so two runs never see each other.
 pub fn run_config(run_id: &str) -> Result<Config> {
+    // iceoryx2 warns on every start that it uses its built-in defaults; that is intended here.
+    set_log_level_from_env_or(LogLevel::Error);
     let mut config = Config::global_config().clone();
     let prefix = format!("sgloc_{run_id}_");
     config.global.prefix = FileName::new(prefix.as_bytes())
