@@ -280,3 +280,25 @@ fn bad_config_is_refused_before_any_process_starts() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/pipeline.toml"));
 }
+
+#[test]
+fn stages_end_when_the_launcher_dies() {
+    let dir = scratch("orphans");
+    let config = pipeline(&dir, &aruco_dir(), 20.0, 1000, "subpix");
+    let run_id = format!("orphans-{}", std::process::id());
+    let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).spawn().unwrap();
+    let start = Instant::now();
+    while stage_pid(&run_id, "detect").is_none() || stage_pid(&run_id, "capture").is_none() {
+        assert!(start.elapsed() < Duration::from_secs(30), "stages never started");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+    child.wait().unwrap();
+    let start = Instant::now();
+    while stage_pid(&run_id, "detect").is_some() || stage_pid(&run_id, "capture").is_some() {
+        assert!(start.elapsed() < Duration::from_secs(15), "stages outlived the launcher");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // They stopped by returning, so their recordings are complete files.
+    rerun_verify(&dir.join("recordings").join(&run_id).join("detect.rrd"));
+}

@@ -317,6 +317,46 @@ mod tests {
     }
 
     #[test]
+    fn video_file_plays_every_frame_and_repeats() {
+        let dir = temp_dir("video");
+        let path = dir.join("clip.avi");
+        let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
+        let mut writer =
+            videoio::VideoWriter::new(path.to_str().unwrap(), fourcc, 10.0, opencv::core::Size::new(64, 48), true).unwrap();
+        assert!(writer.is_opened().unwrap(), "OpenCV cannot write MJPG AVI here");
+        for i in 0..5 {
+            let frame = Mat::new_rows_cols_with_default(48, 64, opencv::core::CV_8UC3, opencv::core::Scalar::all(40.0 * i as f64)).unwrap();
+            writer.write(&frame).unwrap();
+        }
+        writer.release().unwrap();
+        let spec = SourceSpec::Video(path.to_string_lossy().into());
+        let mut source = FrameSource::open(&spec, true, 2, Duration::from_secs(1)).unwrap();
+        let mut levels = Vec::new();
+        loop {
+            match source.next() {
+                Next::Frame(m) => {
+                    assert_eq!((m.cols(), m.rows()), (64, 48));
+                    levels.push(m.at_2d::<opencv::core::Vec3b>(10, 10).unwrap()[0]);
+                }
+                Next::Exhausted => break,
+                Next::Failed(e) => panic!("{e:#}"),
+                Next::Waiting => panic!("a file never waits"),
+            }
+        }
+        assert_eq!(levels.len(), 10, "two plays of five frames");
+        // MJPG is lossy: the levels come back close, in order, twice.
+        for (i, level) in levels.iter().enumerate() {
+            assert!((*level as i32 - 40 * (i as i32 % 5)).abs() <= 3, "frame {i}: {level}");
+        }
+    }
+
+    #[test]
+    fn missing_video_is_an_error_naming_it() {
+        let e = FrameSource::open(&SourceSpec::Video("/nonexistent/clip.avi".into()), false, 1, Duration::from_secs(1)).err().unwrap();
+        assert!(e.to_string().contains("/nonexistent/clip.avi"), "{e}");
+    }
+
+    #[test]
     fn missing_camera_is_retried_not_fatal() {
         let spec = SourceSpec::Camera("/dev/video-does-not-exist".into());
         let mut source = FrameSource::open(&spec, false, 1, Duration::from_secs(60)).unwrap();

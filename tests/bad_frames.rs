@@ -1,0 +1,117 @@
+//! A malformed message never kills a stage: this test plays the capture side itself, sending
+//! the real `sgloc-detect` process good frames, frames with bad headers, and end-of-stream,
+//! and reads the detections back over iceoryx2 like any other robot process would.
+
+use opencv::imgcodecs;
+use opencv::prelude::*;
+use sgloc_msgs::{FrameHeader, PixelFormat, FRAMES, MARKER_DETECTIONS};
+use sgloc_runtime::ports::{create_node, run_config, Input, Output};
+use sgloc_runtime::Received;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const REPO: &str = env!("CARGO_MANIFEST_DIR");
+
+#[test]
+fn detect_skips_bad_frames_and_keeps_going() {
+    let dir = std::env::temp_dir().join(format!("sgloc-it-badframes-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("pipeline.toml");
+    // The capture stage is declared for the graph but this test publishes in its place.
+    std::fs::write(
+        &config,
+        format!(
+            r#"
+[run]
+upstream_timeout_ms = 2000
+[stages.capture]
+exe = "sgloc-capture"
+outputs = {{ frames = "bad/frames" }}
+params = {{ source = "dir:{REPO}/tests/data/aruco" }}
+[stages.detect]
+exe = "sgloc-detect"
+inputs = {{ frames = "bad/frames" }}
+outputs = {{ detections = "bad/detections" }}
+[stages.detect.params]
+robot_marker_ids = [40, 98, 62, 23]
+[stages.detect.params.aruco]
+dictionary = "DICT_6X6_250"
+"#
+        ),
+    )
+    .unwrap();
+    let run_id = format!("badframes-{}", std::process::id());
+    let node = create_node("test-capture", &run_config(&run_id).unwrap()).unwrap();
+    let frames = Output::open(&node, "bad/frames", &FRAMES, 640 * 480).unwrap();
+    let detections = Input::open(&node, "detections", "bad/detections", &MARKER_DETECTIONS).unwrap();
+
+    let detect = std::path::PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name("sgloc-detect");
+    let mut child = Command::new(detect)
+        .args(["--config", config.to_str().unwrap(), "--stage", "detect", "--run-id", &run_id])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while frames.subscriber_count() == 0 {
+        assert!(start.elapsed() < Duration::from_secs(20), "detect never subscribed");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    let image = imgcodecs::imread(&format!("{REPO}/tests/data/aruco/singlemarkersoriginal.jpg"), imgcodecs::IMREAD_GRAYSCALE).unwrap();
+    let pixels = image.data_bytes().unwrap();
+    let good = |sequence| FrameHeader {
+        sequence,
+        capture_time_ns: 1_000 + sequence,
+        width_px: 640,
+        height_px: 480,
+        stride_bytes: 640,
+        pixel_format: PixelFormat::Gray8 as u32,
+        camera_id: 0,
+        flags: 0,
+    };
+    let send = |header: FrameHeader, len: usize| {
+        frames
+            .send_frame(header, len, |out| {
+                for (o, p) in out.iter_mut().zip(pixels) {
+                    o.write(*p);
+                }
+                Ok(())
+            })
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    send(good(0), pixels.len());
+    send(FrameHeader { pixel_format: 99, ..good(1) }, pixels.len()); // unknown pixel format
+    send(FrameHeader { height_px: 960, ..good(2) }, pixels.len()); // header larger than payload
+    send(good(3), pixels.len());
+    frames.send_end_of_stream(3, 1_003).unwrap();
+
+    let mut got = Vec::new();
+    let mut ended = false;
+    let mut take = |got: &mut Vec<(u64, u64, u32, u32)>, ended: &mut bool| {
+        detections
+            .receive_each(|sample| match sample.unwrap() {
+                Received::Detections(d) if d.is_end_of_stream() => *ended = true,
+                Received::Detections(d) => got.push((d.sequence, d.capture_time_ns, d.marker_count, d.foreign_marker_count)),
+                Received::Frame { .. } => panic!("frames on the detections topic"),
+            })
+            .unwrap();
+    };
+    let status = loop {
+        take(&mut got, &mut ended);
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "detect did not finish");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    take(&mut got, &mut ended);
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "detect died: {stderr}");
+    assert!(stderr.contains("frame 1: skipped") && stderr.contains("unknown pixel format"), "{stderr}");
+    assert!(stderr.contains("frame 2: payload"), "{stderr}");
+    // Four robot ids configured, two of the photo's six are foreign; the bad frames are gone.
+    assert_eq!(got, vec![(0, 1_000, 4, 2), (3, 1_003, 4, 2)]);
+    assert!(ended, "end of stream was passed on");
+}
