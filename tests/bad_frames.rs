@@ -88,7 +88,7 @@ dictionary = "DICT_6X6_250"
 
     let mut got = Vec::new();
     let mut ended = false;
-    let mut take = |got: &mut Vec<(u64, u64, u32, u32)>, ended: &mut bool| {
+    let take = |got: &mut Vec<(u64, u64, u32, u32)>, ended: &mut bool| {
         detections
             .receive_each(|sample| match sample.unwrap() {
                 Received::Detections(d) if d.is_end_of_stream() => *ended = true,

@@ -288,7 +288,8 @@ fn stages_end_when_the_launcher_dies() {
     let run_id = format!("orphans-{}", std::process::id());
     let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).spawn().unwrap();
     let start = Instant::now();
-    while stage_pid(&run_id, "detect").is_none() || stage_pid(&run_id, "capture").is_none() {
+    let detect_rrd = dir.join("recordings").join(&run_id).join("detect.rrd");
+    while stage_pid(&run_id, "detect").is_none() || stage_pid(&run_id, "capture").is_none() || !detect_rrd.exists() {
         assert!(start.elapsed() < Duration::from_secs(30), "stages never started");
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -300,5 +301,5 @@ fn stages_end_when_the_launcher_dies() {
         std::thread::sleep(Duration::from_millis(50));
     }
     // They stopped by returning, so their recordings are complete files.
-    rerun_verify(&dir.join("recordings").join(&run_id).join("detect.rrd"));
+    rerun_verify(&detect_rrd);
 }

@@ -263,6 +263,37 @@ mod tests {
     }
 
     #[test]
+    fn robot_model_reads_from_config() {
+        let text = r#"
+marker_size_mm = 45.0
+arm = { base_mm = [0.0, 0.0], link_lengths_mm = [120.0, 100.0], guide_spacing_mm = 25.0 }
+[[claws]]
+claw = 1
+marker_id = 7
+marker_depth_mm = 55.0
+pattern_mm = [389.71, 125.0]
+[[claws]]
+claw = 2
+marker_id = 8
+marker_offset_mm = [3.0, -2.0]
+marker_depth_mm = 55.0
+pattern_mm = [0.0, 125.0]
+[[legs]]
+claw = 1
+base_mm = [100.0, 50.0]
+link_lengths_mm = [60.0, 60.0]
+"#;
+        let robot: RobotModel = toml::from_str(text).unwrap();
+        robot.validate().unwrap();
+        assert_eq!(robot.claw_for_marker(8).unwrap().marker_offset_mm, [3.0, -2.0]);
+        let typo = text.replace("marker_depth_mm = 55.0\npattern_mm = [0.0", "marker_dept_mm = 55.0\npattern_mm = [0.0");
+        let e = toml::from_str::<RobotModel>(&typo).unwrap_err().to_string();
+        assert!(e.contains("marker_dept_mm"), "{e}");
+        let duplicate = text.replace("marker_id = 8", "marker_id = 7");
+        assert!(toml::from_str::<RobotModel>(&duplicate).unwrap().validate().is_err());
+    }
+
+    #[test]
     fn leg_joint_count_is_checked() {
         let leg = &RobotModel::paper_default().legs[0];
         assert!(leg.forward(&[0.1]).is_err());

@@ -272,6 +272,9 @@ fn civil_from_days(z: i64) -> (i64, u32, u32) {
 
 /// `main` of every stage binary.
 pub fn run_stage<S: Stage>() -> ExitCode {
+    // Install iceoryx2's SIGTERM/SIGINT handler now (it is lazy): a stop request during start-up
+    // must end the stage by returning, with its recording's footer, not by the default action.
+    let _ = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
     let args = match StageArgs::parse(std::env::args().skip(1)) {
         Ok(args) => args,
         Err(e) => {
@@ -489,35 +492,53 @@ fn wait_for_acks(output: &Output, readers: usize, timeout: Duration) -> Result<b
     Ok(true)
 }
 
-fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Duration) -> Result<Ending> {
-    let ws = waitset()?;
-    // Frames sent before every reader is connected would be lost (history 0): wait for them.
-    let startup = ws
+/// Waits (bounded) until every output has as many readers as the pipeline declares; true when
+/// a termination signal arrived meanwhile.
+fn wait_for_readers(ws: &WaitSet<Ipc>, ctx: &Context, timeout: Duration, what: &str) -> Result<bool> {
+    let pending = || -> Vec<String> {
+        ctx.outputs
+            .iter()
+            .filter(|o| o.subscriber_count() < ctx.config.consumers_of(o.topic()))
+            .map(|o| o.topic().to_owned())
+            .collect()
+    };
+    if pending().is_empty() {
+        return Ok(false);
+    }
+    let _poll = ws
         .attach_interval(Duration::from_millis(20))
         .map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
     let started = Instant::now();
     loop {
-        let pending: Vec<String> = ctx
-            .outputs
-            .iter()
-            .filter(|o| o.subscriber_count() < ctx.config.consumers_of(o.topic()))
-            .map(|o| o.topic().to_owned())
-            .collect();
-        if pending.is_empty() {
-            break;
+        let missing = pending();
+        if missing.is_empty() {
+            return Ok(false);
         }
-        if started.elapsed() > upstream_timeout {
-            ctx.warn(&format!("starting without all readers of {pending:?}"));
-            break;
+        if started.elapsed() > timeout {
+            ctx.warn(&format!("{what} without all readers of {missing:?}"));
+            return Ok(false);
         }
         let result = ws
-            .wait_and_process_once(|_| CallbackProgression::Continue)
+            .wait_and_process_once(|_| {
+                // Stale acknowledgements would keep the listeners readable and spin this wait.
+                for output in ctx.outputs.iter() {
+                    drain_acks(output);
+                }
+                CallbackProgression::Continue
+            })
             .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
         if is_signal(&result) {
-            return Ok(Ending::Signal);
+            return Ok(true);
         }
     }
-    drop(startup);
+}
+
+fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Duration) -> Result<Ending> {
+    let ws = waitset()?;
+    // Frames sent before every reader is connected would be lost (history 0): wait for them.
+    if wait_for_readers(&ws, ctx, upstream_timeout, "starting")? {
+        return Ok(Ending::Signal);
+    }
 
     let mut last = (0u64, 0u64);
     let produce = |stage: &mut S, ctx: &mut Context| -> Result<Option<Produced>> {
@@ -554,19 +575,31 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                         .map_err(|e| anyhow!("cannot wait on readers of `{}`: {e:?}", o.topic()))
                 })
                 .collect::<Result<Vec<_>>>()?;
+            // Wakes the loop when nothing else does: a source with nothing to give (a camera
+            // reconnecting) retries, and a reader that died is noticed by its count.
+            let _tick = ws
+                .attach_interval(Duration::from_millis(100))
+                .map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
             // Per output: acknowledgements still owed for the sample in flight.
             let mut owed: Vec<u64> = vec![0; ctx.outputs.len()];
             loop {
                 if owed.iter().all(|&n| n == 0) {
-                    let readers: Vec<u64> = ctx.outputs.iter().map(|o| o.subscriber_count() as u64).collect();
-                    match produce(stage, ctx)? {
-                        Some(Produced::Exhausted) => break,
-                        Some(Produced::Sent) => owed = readers,
-                        Some(Produced::Nothing) | None => {}
+                    // A reader that is restarting would miss what is sent now: wait for it.
+                    if wait_for_readers(&ws, ctx, upstream_timeout, "going on")? {
+                        return Ok(Ending::Signal);
                     }
+                    let readers: Vec<u64> = ctx.outputs.iter().map(|o| o.subscriber_count() as u64).collect();
+                    let produced = produce(stage, ctx)?;
                     last = ctx.last_sent.unwrap_or(last);
-                    if owed.iter().all(|&n| n == 0) {
-                        continue;
+                    match produced {
+                        Some(Produced::Exhausted) => break,
+                        Some(Produced::Sent) => {
+                            owed = readers;
+                            if owed.iter().all(|&n| n == 0) {
+                                continue; // nobody reads this topic: nothing to wait for
+                            }
+                        }
+                        Some(Produced::Nothing) | None => {} // wait for the next tick
                     }
                 }
                 let mut timed_out = false;
@@ -574,8 +607,7 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                     .wait_and_process_once(|id| {
                         for (i, guard) in guards.iter().enumerate() {
                             if id.has_event_from(guard) {
-                                let n = outputs[i].consumed_listener().try_wait(|_| {}).unwrap_or(0);
-                                owed[i] = owed[i].saturating_sub(n);
+                                owed[i] = owed[i].saturating_sub(drain_acks(&outputs[i]));
                             } else if id.has_missed_deadline(guard) {
                                 timed_out = true;
                             }
@@ -585,6 +617,10 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                     .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
                 if is_signal(&result) {
                     return Ok(Ending::Signal);
+                }
+                // A reader that died owes nothing.
+                for (n, output) in owed.iter_mut().zip(outputs.iter()) {
+                    *n = (*n).min(output.subscriber_count() as u64);
                 }
                 if timed_out && owed.iter().any(|&n| n > 0) {
                     ctx.warn(&format!("a reader did not take frame {} within {upstream_timeout:?}; going on", last.0));
