@@ -303,3 +303,40 @@ fn stages_end_when_the_launcher_dies() {
     // They stopped by returning, so their recordings are complete files.
     rerun_verify(&detect_rrd);
 }
+
+#[test]
+fn a_crash_beyond_the_restart_limit_stops_the_run() {
+    let dir = scratch("limit");
+    let config = pipeline(&dir, &aruco_dir(), 30.0, 1000, "subpix");
+    std::fs::write(&config, std::fs::read_to_string(&config).unwrap().replace("max_restarts = 2", "max_restarts = 0")).unwrap();
+    let run_id = format!("limit-{}", std::process::id());
+    let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).stderr(Stdio::piped()).spawn().unwrap();
+    let run = dir.join("recordings").join(&run_id);
+    let start = Instant::now();
+    let pid = loop {
+        match stage_pid(&run_id, "detect") {
+            Some(pid) if run.join("detect.rrd").exists() => break pid,
+            _ => {}
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "detect never started");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let status = wait_with_timeout(&mut child, Duration::from_secs(30));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert_eq!(status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("stage `detect` was killed by signal 9 and may not restart"), "{stderr}");
+    // The surviving stage was stopped cleanly and the run's recordings stay readable.
+    assert!(stage_pid(&run_id, "capture").is_none());
+    rerun_verify(&run.join("capture.rrd"));
+    assert!(stderr.contains("recording:"), "{stderr}");
+}
+
+#[test]
+fn view_names_a_missing_run() {
+    let out = sgloc().args(["view", "/nonexistent/run-dir-xyz"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("run-dir-xyz"));
+}
