@@ -320,15 +320,7 @@ mod tests {
     fn video_file_plays_every_frame_and_repeats() {
         let dir = temp_dir("video");
         let path = dir.join("clip.avi");
-        let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
-        let mut writer =
-            videoio::VideoWriter::new(path.to_str().unwrap(), fourcc, 10.0, opencv::core::Size::new(64, 48), true).unwrap();
-        assert!(writer.is_opened().unwrap(), "OpenCV cannot write MJPG AVI here");
-        for i in 0..5 {
-            let frame = Mat::new_rows_cols_with_default(48, 64, opencv::core::CV_8UC3, opencv::core::Scalar::all(40.0 * i as f64)).unwrap();
-            writer.write(&frame).unwrap();
-        }
-        writer.release().unwrap();
+        write_clip(&path);
         let spec = SourceSpec::Video(path.to_string_lossy().into());
         let mut source = FrameSource::open(&spec, true, 2, Duration::from_secs(1)).unwrap();
         let mut levels = Vec::new();
@@ -348,6 +340,65 @@ mod tests {
         for (i, level) in levels.iter().enumerate() {
             assert!((*level as i32 - 40 * (i as i32 % 5)).abs() <= 3, "frame {i}: {level}");
         }
+    }
+
+    /// Writes a 5-frame MJPG AVI whose frames have grey levels 0, 40, 80, 120, 160.
+    fn write_clip(path: &Path) {
+        let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
+        let mut writer =
+            videoio::VideoWriter::new(path.to_str().unwrap(), fourcc, 10.0, opencv::core::Size::new(64, 48), true).unwrap();
+        assert!(writer.is_opened().unwrap(), "OpenCV cannot write MJPG AVI here");
+        for i in 0..5 {
+            let frame = Mat::new_rows_cols_with_default(48, 64, opencv::core::CV_8UC3, opencv::core::Scalar::all(40.0 * i as f64)).unwrap();
+            writer.write(&frame).unwrap();
+        }
+        writer.release().unwrap();
+    }
+
+    /// A stream source over HTTP from a server on loopback: frames arrive, and when the stream
+    /// ends the source reports it lost and retries instead of ending (a camera does not end).
+    #[test]
+    fn http_stream_is_read_and_retried_when_it_ends() {
+        use std::io::{Read, Write};
+        let dir = temp_dir("http");
+        let clip = dir.join("clip.avi");
+        write_clip(&clip);
+        let body = std::fs::read(&clip).unwrap();
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = listener.local_addr().unwrap().port();
+        std::thread::spawn(move || {
+            for stream in listener.incoming().take(8) {
+                let Ok(mut stream) = stream else { continue };
+                let mut request = [0u8; 4096];
+                let _ = stream.read(&mut request);
+                let head = format!("HTTP/1.1 200 OK\r\nContent-Type: video/x-msvideo\r\nContent-Length: {}\r\nConnection: close\r\n\r\n", body.len());
+                let _ = stream.write_all(head.as_bytes());
+                let _ = stream.write_all(&body);
+            }
+        });
+        let spec = SourceSpec::parse(&format!("http://127.0.0.1:{port}/clip.avi")).unwrap();
+        let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(10)).unwrap();
+        let mut frames = 0;
+        let mut lost = false;
+        for _ in 0..50 {
+            match source.next() {
+                Next::Frame(m) => {
+                    assert_eq!((m.cols(), m.rows()), (64, 48));
+                    frames += 1;
+                }
+                Next::Failed(e) if frames > 0 => {
+                    assert!(e.to_string().contains("will retry"), "{e:#}");
+                    lost = true;
+                    break;
+                }
+                Next::Failed(e) => panic!("stream did not open: {e:#}"),
+                Next::Waiting => std::thread::sleep(Duration::from_millis(5)),
+                Next::Exhausted => panic!("a stream never ends"),
+            }
+        }
+        assert_eq!(frames, 5);
+        assert!(lost);
+        assert!(matches!(source.next(), Next::Waiting | Next::Frame(_) | Next::Failed(_)));
     }
 
     #[test]
