@@ -57,7 +57,7 @@ dictionary = "DICT_6X6_250"
         std::thread::sleep(Duration::from_millis(20));
     }
 
-    let image = imgcodecs::imread(&format!("{REPO}/tests/data/aruco/singlemarkersoriginal.jpg"), imgcodecs::IMREAD_GRAYSCALE).unwrap();
+    let image = imgcodecs::imread(format!("{REPO}/tests/data/aruco/singlemarkersoriginal.jpg").as_str(), imgcodecs::IMREAD_GRAYSCALE).unwrap();
     let pixels = image.data_bytes().unwrap();
     let good = |sequence| FrameHeader {
         sequence,

@@ -140,7 +140,8 @@ fn real_photo_markers_match_published_gold_corners() {
     rerun_verify(&run.join("capture.rrd"));
     let q = rrd_query(&[detect.clone(), run.join("capture.rrd")]);
     let file = &q["files"][detect.to_str().unwrap()];
-    assert_eq!(file["application_id"].as_str().unwrap_or_default().contains("sgloc"), true, "{file}");
+    assert_eq!(file["application_id"].as_str(), Some("sgloc"), "{file}");
+    assert_eq!(file["recording_id"].as_str(), Some("gold"), "{file}");
     let markers = file["markers"]["0"].as_array().expect("frame 0 has markers");
 
     let gold: Value = serde_json::from_str(

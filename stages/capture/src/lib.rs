@@ -142,7 +142,7 @@ impl Stage for Capture {
 
     fn produce(&mut self, ctx: &mut Context) -> Result<Produced> {
         let what = self.source.describe_next();
-        let frame = match self.source.next() {
+        let frame = match self.source.next_frame() {
             Next::Frame(frame) => frame,
             Next::Waiting => return Ok(Produced::Nothing),
             Next::Exhausted => return Ok(Produced::Exhausted),
@@ -151,7 +151,7 @@ impl Stage for Capture {
                 return Ok(Produced::Nothing);
             }
         };
-        let frame = self.to_format(frame)?;
+        let frame = self.convert_format(frame)?;
         let capture_time_ns = now_ns();
         let sequence = self.sequence;
         self.sequence += 1;
@@ -182,7 +182,7 @@ impl Stage for Capture {
             frame.copy_to(&mut target)?;
             Ok(())
         })?;
-        if sequence % self.params.log_every_n == 0 {
+        if sequence.is_multiple_of(self.params.log_every_n) {
             self.log_image(ctx, &frame)?;
         }
         let _ = ctx.rec.log("capture/source", &rerun::TextLog::new(what).with_level(rerun::TextLogLevel::DEBUG));
@@ -192,7 +192,7 @@ impl Stage for Capture {
 
 impl Capture {
     /// Brings a decoded or captured frame to the configured pixel format.
-    fn to_format(&mut self, frame: Mat) -> Result<Mat> {
+    fn convert_format(&mut self, frame: Mat) -> Result<Mat> {
         let wanted = if self.format == PixelFormat::Bgr8 { 3 } else { 1 };
         let code = match (frame.channels(), wanted) {
             (c, w) if c == w => return Ok(frame),

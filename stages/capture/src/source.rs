@@ -166,7 +166,7 @@ impl FrameSource {
         }
     }
 
-    pub fn next(&mut self) -> Next {
+    pub fn next_frame(&mut self) -> Next {
         let flags = self.imread_flags();
         match &mut self.kind {
             SourceKind::Files { files, next } => {
@@ -191,7 +191,7 @@ impl FrameSource {
                     Ok(_) if self.plays_left > 0 => {
                         self.plays_left -= 1;
                         match capture.set(videoio::CAP_PROP_POS_FRAMES, 0.0) {
-                            Ok(_) => self.next(),
+                            Ok(_) => self.next_frame(),
                             Err(e) => Next::Failed(anyhow!("cannot rewind {path}: {e}")),
                         }
                     }
@@ -284,7 +284,7 @@ mod tests {
         let mut source = FrameSource::open(&spec, false, 2, Duration::from_secs(1)).unwrap();
         let mut values = Vec::new();
         loop {
-            match source.next() {
+            match source.next_frame() {
                 Next::Frame(m) => values.push(*m.at_2d::<u8>(0, 0).unwrap()),
                 Next::Exhausted => break,
                 _ => panic!("unexpected"),
@@ -301,13 +301,13 @@ mod tests {
         write_png(&dir.join("c.png"), 30);
         let spec = SourceSpec::Dir(dir.to_string_lossy().into());
         let mut source = FrameSource::open(&spec, true, 1, Duration::from_secs(1)).unwrap();
-        assert!(matches!(source.next(), Next::Frame(m) if m.channels() == 3));
-        match source.next() {
+        assert!(matches!(source.next_frame(), Next::Frame(m) if m.channels() == 3));
+        match source.next_frame() {
             Next::Failed(e) => assert!(e.to_string().contains("b.png"), "{e}"),
             _ => panic!("b.png must fail"),
         }
-        assert!(matches!(source.next(), Next::Frame(_)));
-        assert!(matches!(source.next(), Next::Exhausted));
+        assert!(matches!(source.next_frame(), Next::Frame(_)));
+        assert!(matches!(source.next_frame(), Next::Exhausted));
     }
 
     #[test]
@@ -325,7 +325,7 @@ mod tests {
         let mut source = FrameSource::open(&spec, true, 2, Duration::from_secs(1)).unwrap();
         let mut levels = Vec::new();
         loop {
-            match source.next() {
+            match source.next_frame() {
                 Next::Frame(m) => {
                     assert_eq!((m.cols(), m.rows()), (64, 48));
                     levels.push(m.at_2d::<opencv::core::Vec3b>(10, 10).unwrap()[0]);
@@ -381,7 +381,7 @@ mod tests {
         let mut frames = 0;
         let mut lost = false;
         for _ in 0..50 {
-            match source.next() {
+            match source.next_frame() {
                 Next::Frame(m) => {
                     assert_eq!((m.cols(), m.rows()), (64, 48));
                     frames += 1;
@@ -398,7 +398,7 @@ mod tests {
         }
         assert_eq!(frames, 5);
         assert!(lost);
-        assert!(matches!(source.next(), Next::Waiting | Next::Frame(_) | Next::Failed(_)));
+        assert!(matches!(source.next_frame(), Next::Waiting | Next::Frame(_) | Next::Failed(_)));
     }
 
     #[test]
@@ -411,7 +411,7 @@ mod tests {
     fn missing_camera_is_retried_not_fatal() {
         let spec = SourceSpec::Camera("/dev/video-does-not-exist".into());
         let mut source = FrameSource::open(&spec, false, 1, Duration::from_secs(60)).unwrap();
-        assert!(matches!(source.next(), Next::Failed(_)));
-        assert!(matches!(source.next(), Next::Waiting));
+        assert!(matches!(source.next_frame(), Next::Failed(_)));
+        assert!(matches!(source.next_frame(), Next::Waiting));
     }
 }

@@ -24,7 +24,7 @@ fn gold() -> Vec<(u32, Vec<f64>)> {
 }
 
 fn image() -> opencv::core::Mat {
-    imgcodecs::imread(&format!("{DATA}/singlemarkersoriginal.jpg"), imgcodecs::IMREAD_GRAYSCALE).unwrap()
+    imgcodecs::imread(format!("{DATA}/singlemarkersoriginal.jpg").as_str(), imgcodecs::IMREAD_GRAYSCALE).unwrap()
 }
 
 /// The contrib test's own condition: default detector parameters (no corner refinement).

@@ -354,7 +354,7 @@ mod tests {
     #[test]
     fn reads_opencv_yaml() {
         let c = left_camera();
-        assert_eq!(c.fx, 535.915_733_961_631_99);
+        assert!((c.fx - 535.915_733_961_632).abs() < 1e-12);
         assert_eq!(c.cy, 235.570_829_097_881_73);
         assert_eq!(c.distortion.k3, 0.238_391_530_808_784_86);
         assert_eq!((c.width_px, c.height_px), (640, 480));

@@ -145,7 +145,7 @@ impl RobotModel {
     }
 
     pub fn validate(&self) -> Result<(), GeometryError> {
-        if !(self.marker_size_mm > 0.0) {
+        if self.marker_size_mm.is_nan() || self.marker_size_mm <= 0.0 {
             return Err(GeometryError::Invalid("marker_size_mm must be > 0".into()));
         }
         if self.claws.is_empty() {
