@@ -16,8 +16,12 @@ use std::time::{Duration, Instant};
 pub fn validate(config: &PipelineConfig) -> Result<(), ConfigError> {
     for (name, section) in &config.stages {
         match builtin(&section.exe) {
-            Some(Builtin::Capture) => sgloc_runtime::validate_stage::<sgloc_capture::Capture>(config, name)?,
-            Some(Builtin::Detect) => sgloc_runtime::validate_stage::<sgloc_detect::Detect>(config, name)?,
+            Some(Builtin::Capture) => {
+                sgloc_runtime::validate_stage::<sgloc_capture::Capture>(config, name)?;
+            }
+            Some(Builtin::Detect) => {
+                sgloc_runtime::validate_stage::<sgloc_detect::Detect>(config, name)?;
+            }
             None => check_external(config, name, section)?,
         }
     }

@@ -132,7 +132,11 @@ impl Lattice {
 
     /// A tube that exists (inside the outline) and may be used.
     pub fn is_usable(&self, id: TubeId) -> bool {
-        self.outline.is_none_or(|o| o.contains(&self.lattice_centre(id))) && !self.excluded.contains(&id)
+        self.usable_at(id, &self.lattice_centre(id))
+    }
+
+    fn usable_at(&self, id: TubeId, centre: &Point2<f64>) -> bool {
+        self.outline.is_none_or(|o| o.contains(centre)) && !self.excluded.contains(&id)
     }
 
     /// Nearest usable tube in constant time: the candidates are the 3x3 lattice neighbourhood
@@ -149,10 +153,11 @@ impl Lattice {
                 let r0 = ((local.y - c.rem_euclid(2) as f64 * shift) / dy).round() as i32;
                 for r in (r0 - reach)..=(r0 + reach) {
                     let id = TubeId { row: r + self.first_row, col: c + self.first_col };
-                    if !self.is_usable(id) {
+                    let centre = self.lattice_centre(id);
+                    if !self.usable_at(id, &centre) {
                         continue;
                     }
-                    let d = (self.lattice_centre(id) - p).norm();
+                    let d = (centre - p).norm();
                     match best {
                         Some((bd, _)) if d >= bd => second = second.min(d),
                         Some((bd, _)) => {

@@ -82,14 +82,16 @@ pub trait Stage: Sized {
     }
 }
 
-/// Validates a built-in stage's parameters in `config` (used by the launcher and `--check-config`).
-pub fn validate_stage<S: Stage>(config: &PipelineConfig, stage: &str) -> Result<(), ConfigError> {
+/// Validates a stage's section in `config` (ports and parameters) and returns its parameters
+/// (used by the launcher, `--check-config` and the stage itself).
+pub fn validate_stage<S: Stage>(config: &PipelineConfig, stage: &str) -> Result<S::Params, ConfigError> {
     let section = config.stage(stage)?;
     check_ports(config, stage, section, S::INPUTS, S::OUTPUTS)?;
     let params: S::Params = config.stage_params(stage)?;
     S::validate(&params, config).map_err(|(field, message)| {
         ConfigError::new(&config.path, Some(stage), Some(&format!("params.{field}")), message)
-    })
+    })?;
+    Ok(params)
 }
 
 fn check_ports(
@@ -282,10 +284,10 @@ pub fn run_stage<S: Stage>() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let config = match PipelineConfig::load(&args.config)
-        .and_then(|c| validate_stage::<S>(&c, &args.stage).map(|()| c))
+    let (config, params) = match PipelineConfig::load(&args.config)
+        .and_then(|c| validate_stage::<S>(&c, &args.stage).map(|p| (c, p)))
     {
-        Ok(config) => config,
+        Ok(loaded) => loaded,
         Err(e) => {
             eprintln!("[{}] config error: {e}", args.stage);
             return ExitCode::from(2);
@@ -294,7 +296,7 @@ pub fn run_stage<S: Stage>() -> ExitCode {
     if args.check_config {
         return ExitCode::SUCCESS;
     }
-    match run_loaded::<S>(&args, config) {
+    match run_loaded::<S>(&args, config, params) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("[{}] fatal: {e:#}", args.stage);
@@ -303,9 +305,8 @@ pub fn run_stage<S: Stage>() -> ExitCode {
     }
 }
 
-fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig) -> Result<()> {
+fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Params) -> Result<()> {
     let section = config.stage(&args.stage)?.clone();
-    let params: S::Params = config.stage_params(&args.stage)?;
     let run_dir = config.recordings_dir().join(&args.run_id);
     std::fs::create_dir_all(&run_dir)
         .map_err(|e| anyhow!("cannot create recordings directory {}: {e}", run_dir.display()))?;
