@@ -131,7 +131,7 @@ impl RobotModel {
             .iter()
             .enumerate()
             .map(|(i, p)| {
-                // Two-link legs from body corners, folded so the claw lands on its pattern spot.
+                // Placeholder two-link legs, based halfway from the body centre to each claw.
                 let base = [centre[0] + (p[0] - centre[0]) * 0.5, centre[1] + (p[1] - centre[1]) * 0.5];
                 LegSpec { claw: i as u32 + 1, base_mm: [base[0] - centre[0], base[1] - centre[1]], base_angle_deg: 0.0, link_lengths_mm: vec![60.0, 60.0] }
             })
