@@ -48,15 +48,21 @@ pub struct View {
     pub corners: Vector<Point2f>,
 }
 
-/// Finds the board with OpenCV's calibration-sample recipe: `findChessboardCorners` with
-/// ADAPTIVE_THRESH | FAST_CHECK | NORMALIZE_IMAGE, then `cornerSubPix` (11x11, 30 iterations
-/// or 0.1 px). `Ok(None)` when the board is not in the image.
-pub fn detect(path: &Path, board: Board) -> Result<Option<View>> {
+/// An image as greyscale; errors name the file.
+fn read_gray(path: &Path) -> Result<Mat> {
     let gray = imgcodecs::imread(path, imgcodecs::IMREAD_GRAYSCALE)
         .with_context(|| format!("cannot read {}", path.display()))?;
     if gray.empty() {
         bail!("{} is not a readable image", path.display());
     }
+    Ok(gray)
+}
+
+/// Finds the board with OpenCV's calibration-sample recipe: `findChessboardCorners` with
+/// ADAPTIVE_THRESH | FAST_CHECK | NORMALIZE_IMAGE, then `cornerSubPix` (11x11, 30 iterations
+/// or 0.1 px). `Ok(None)` when the board is not in the image.
+pub fn detect(path: &Path, board: Board) -> Result<Option<View>> {
+    let gray = read_gray(path)?;
     let pattern = Size::new(board.cols, board.rows);
     let mut corners = Vector::<Point2f>::new();
     let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_FAST_CHECK | calib3d::CALIB_CB_NORMALIZE_IMAGE;
@@ -106,11 +112,8 @@ impl CornerFile {
         if corners.len() != (board.cols * board.rows) as usize {
             bail!("{}: image {name} has {} corners, the {}x{} board {}", self.path.display(), corners.len(), board.cols, board.rows, board.cols * board.rows);
         }
-        let image_mat = imgcodecs::imread(image, imgcodecs::IMREAD_GRAYSCALE)?;
-        if image_mat.empty() {
-            bail!("{} is not a readable image", image.display());
-        }
-        Ok(View { path: image.to_path_buf(), size: image_mat.size()?, corners: corners.clone() })
+        let size = read_gray(image)?.size()?;
+        Ok(View { path: image.to_path_buf(), size, corners: corners.clone() })
     }
 }
 
