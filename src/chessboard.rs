@@ -58,15 +58,34 @@ fn read_gray(path: &Path) -> Result<Mat> {
     Ok(gray)
 }
 
+/// Images wider than this are searched for the board at a reduced size (OpenCV's search time
+/// grows steeply with the image: minutes for a 2560x1440 view), and the corners then refined at
+/// full resolution, so the result keeps full-resolution accuracy.
+const SEARCH_WIDTH_PX: i32 = 1280;
+
 /// Finds the board with OpenCV's calibration-sample recipe: `findChessboardCorners` with
 /// ADAPTIVE_THRESH | FAST_CHECK | NORMALIZE_IMAGE, then `cornerSubPix` (11x11, 30 iterations
-/// or 0.1 px). `Ok(None)` when the board is not in the image.
+/// or 0.1 px). `Ok(None)` when the board is not in the image. Images up to 1280 px wide
+/// (OpenCV's own sets) follow the recipe exactly.
 pub fn detect(path: &Path, board: Board) -> Result<Option<View>> {
     let gray = read_gray(path)?;
     let pattern = Size::new(board.cols, board.rows);
     let mut corners = Vector::<Point2f>::new();
     let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_FAST_CHECK | calib3d::CALIB_CB_NORMALIZE_IMAGE;
-    if !calib3d::find_chessboard_corners(&gray, pattern, &mut corners, flags)? {
+    if gray.cols() > SEARCH_WIDTH_PX {
+        let scale = SEARCH_WIDTH_PX as f64 / gray.cols() as f64;
+        let mut small = Mat::default();
+        imgproc::resize(&gray, &mut small, Size::default(), scale, scale, imgproc::INTER_AREA)?;
+        if !calib3d::find_chessboard_corners(&small, pattern, &mut corners, flags)? {
+            return Ok(None);
+        }
+        // Pixel centres map as (x + 0.5) / scale - 0.5.
+        let scaled: Vec<Point2f> = corners
+            .iter()
+            .map(|c| Point2f::new(((c.x as f64 + 0.5) / scale - 0.5) as f32, ((c.y as f64 + 0.5) / scale - 0.5) as f32))
+            .collect();
+        corners = Vector::from_slice(&scaled);
+    } else if !calib3d::find_chessboard_corners(&gray, pattern, &mut corners, flags)? {
         return Ok(None);
     }
     let criteria = TermCriteria::new(opencv::core::TermCriteria_EPS + opencv::core::TermCriteria_COUNT, 30, 0.1)?;

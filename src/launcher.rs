@@ -11,37 +11,22 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
-/// Validates every stage's section: built-in stages in process; a user's own executable by
-/// running it with `--check-config` (the contract every stage binary honours).
+/// Validates every stage's section the one way any stage is checked: its executable is run with
+/// `--check-config` (the contract every stage binary honours), so a built-in stage is swapped
+/// exactly as a user's own is. The stages are checked in parallel.
 pub fn validate(config: &PipelineConfig) -> Result<(), ConfigError> {
-    for (name, section) in &config.stages {
-        match builtin(&section.exe) {
-            Some(Builtin::Capture) => {
-                sgloc_runtime::validate_stage::<sgloc_capture::Capture>(config, name)?;
-            }
-            Some(Builtin::Detect) => {
-                sgloc_runtime::validate_stage::<sgloc_detect::Detect>(config, name)?;
-            }
-            None => check_external(config, name, section)?,
-        }
-    }
-    Ok(())
+    let results: Vec<Result<(), ConfigError>> = std::thread::scope(|scope| {
+        let checks: Vec<_> = config
+            .stages
+            .iter()
+            .map(|(name, section)| scope.spawn(move || check_stage(config, name, section)))
+            .collect();
+        checks.into_iter().map(|c| c.join().expect("config check thread")).collect()
+    });
+    results.into_iter().collect()
 }
 
-enum Builtin {
-    Capture,
-    Detect,
-}
-
-fn builtin(exe: &str) -> Option<Builtin> {
-    match exe {
-        "sgloc-capture" => Some(Builtin::Capture),
-        "sgloc-detect" => Some(Builtin::Detect),
-        _ => None,
-    }
-}
-
-fn check_external(config: &PipelineConfig, name: &str, section: &StageSection) -> Result<(), ConfigError> {
+fn check_stage(config: &PipelineConfig, name: &str, section: &StageSection) -> Result<(), ConfigError> {
     let err = |msg: String| ConfigError::new(&config.path, Some(name), Some("exe"), msg);
     let exe = resolve_exe(config, &section.exe).map_err(|e| err(format!("{e:#}")))?;
     let out = Command::new(&exe)
@@ -49,6 +34,12 @@ fn check_external(config: &PipelineConfig, name: &str, section: &StageSection) -
         .output()
         .map_err(|e| err(format!("cannot run {} --check-config: {e}", exe.display())))?;
     if !out.status.success() {
+        // A stage reports its own error (file, stage, field) as JSON on stdout; a stage that
+        // does not is reported by its stderr.
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        if let Some(e) = stdout.lines().find_map(ConfigError::from_json) {
+            return Err(e);
+        }
         return Err(err(format!(
             "{} --check-config refused the section: {}",
             exe.display(),

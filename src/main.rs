@@ -2,6 +2,7 @@
 
 mod chessboard;
 mod launcher;
+mod progress;
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Parser, Subcommand};
@@ -61,6 +62,15 @@ enum Commands {
         #[arg(required = true)]
         images: Vec<PathBuf>,
     },
+    /// Render a simulated crawl session as a dataset: frames, truth, calibration views.
+    Sim {
+        /// Scenario file (TOML); see scenarios/paper.toml.
+        #[arg(long, default_value = "scenarios/paper.toml")]
+        scenario: PathBuf,
+        /// Output directory (created).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     View {
         /// A run id under the recordings directory, or a run directory.
@@ -95,6 +105,7 @@ fn real_main() -> Result<ExitCode> {
             })
         }
         Commands::View { run, config } => view(&run, &config),
+        Commands::Sim { scenario, out } => sim(&scenario, &out),
         Commands::CalibrateIntrinsics { chessboard: board, square, fix_aspect_ratio, output, corners, images } => {
             let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;
             let c = chessboard::calibrate(board, square, fix_aspect_ratio, &images, corners.as_ref())?;
@@ -121,6 +132,35 @@ fn real_main() -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+fn sim(scenario: &Path, out: &Path) -> Result<ExitCode> {
+    let started = std::time::Instant::now();
+    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
+    let s = cached.sim.scenario();
+    eprintln!(
+        "sgloc sim: {} ({}): {} frames of {}x{}, {} calibration views; cache {}",
+        s.name,
+        scenario.display(),
+        cached.sim.frame_count(),
+        s.camera.width_px,
+        s.camera.height_px,
+        s.calibration.views,
+        cached.dir.display()
+    );
+    let mut bar = progress::Bar::new("rendering");
+    let summary = sgloc_sim::dataset::write_dataset(&cached, out, &mut |done, total| bar.update(done, total))?;
+    bar.finish();
+    let seconds = started.elapsed().as_secs_f64();
+    println!(
+        "written: {} ({} frames, {} rendered now, {} calibration views, {:.1} MB, {seconds:.1} s)",
+        out.display(),
+        summary.frames,
+        summary.rendered,
+        summary.calibration_views,
+        summary.bytes as f64 / 1e6
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 /// The `.rrd` files of a run, in name order.

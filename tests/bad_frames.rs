@@ -4,9 +4,8 @@
 
 use opencv::imgcodecs;
 use opencv::prelude::*;
-use sgloc_msgs::{FrameHeader, PixelFormat, FRAMES, MARKER_DETECTIONS};
-use sgloc_runtime::ports::{create_node, run_config, Input, Output};
-use sgloc_runtime::Received;
+use sgloc_msgs::{FrameHeader, MarkerDetections, PixelFormat};
+use sgloc_runtime::ports::{create_node, run_config, FrameOutput, InputPort, MessageInput, OutputPort};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -42,8 +41,8 @@ dictionary = "DICT_6X6_250"
     .unwrap();
     let run_id = format!("badframes-{}", std::process::id());
     let node = create_node("test-capture", &run_config(&run_id).unwrap()).unwrap();
-    let frames = Output::open(&node, "bad/frames", &FRAMES, 640 * 480).unwrap();
-    let detections = Input::open(&node, "detections", "bad/detections", &MARKER_DETECTIONS).unwrap();
+    let frames = FrameOutput::open(&node, "bad/frames", 640 * 480).unwrap();
+    let detections = MessageInput::<MarkerDetections>::open(&node, "detections", "bad/detections").unwrap();
 
     let detect = std::path::PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name("sgloc-detect");
     let mut child = Command::new(detect)
@@ -90,10 +89,13 @@ dictionary = "DICT_6X6_250"
     let mut ended = false;
     let take = |got: &mut Vec<(u64, u64, u32, u32)>, ended: &mut bool| {
         detections
-            .receive_each(|sample| match sample.unwrap() {
-                Received::Detections(d) if d.is_end_of_stream() => *ended = true,
-                Received::Detections(d) => got.push((d.sequence, d.capture_time_ns, d.marker_count, d.foreign_marker_count)),
-                Received::Frame { .. } => panic!("frames on the detections topic"),
+            .receive_each(&mut |sample| {
+                let d = sample.unwrap().message::<MarkerDetections>().unwrap();
+                if d.flags & sgloc_msgs::FRAME_FLAG_END_OF_STREAM != 0 {
+                    *ended = true;
+                } else {
+                    got.push((d.sequence, d.capture_time_ns, d.marker_count, d.foreign_marker_count));
+                }
             })
             .unwrap();
     };

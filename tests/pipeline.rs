@@ -1,7 +1,7 @@
 //! End-to-end tests: `sgloc run` starting real stage processes over iceoryx2, checked through
 //! the recordings with Rerun's own reader (`tests/rrd_query.py`, rerun-sdk 0.36.3).
 //!
-//! The stage binaries must be built beside `sgloc` (`cargo build --workspace --bins`).
+//! The stage binaries must be built beside `sgloc` (`cargo build --release --workspace --bins`).
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -12,10 +12,10 @@ const REPO: &str = env!("CARGO_MANIFEST_DIR");
 
 fn sgloc() -> Command {
     let exe = PathBuf::from(env!("CARGO_BIN_EXE_sgloc"));
-    for stage in ["sgloc-capture", "sgloc-detect"] {
+    for stage in ["sgloc-capture", "sgloc-detect", "sgloc-robot-sim"] {
         assert!(
             exe.with_file_name(stage).is_file(),
-            "{stage} is not built beside {}: run `cargo build --workspace --bins` first",
+            "{stage} is not built beside {}: run `cargo build --release --workspace --bins` first",
             exe.display()
         );
     }

@@ -7,8 +7,9 @@
 #include <stddef.h>
 
 /**
- * `FrameHeader::flags` bit: the source has no more frames. A frame with this flag carries no
- * pixels (`width_px == height_px == 0`); each stage passes it on downstream and then exits.
+ * `flags` bit of every message: the source has no more data. An end-of-stream message carries
+ * nothing else (a frame has `width_px == height_px == 0`); each stage passes it on downstream
+ * and then exits.
  */
 #define SGLOC_FRAME_FLAG_END_OF_STREAM 1
 
@@ -16,6 +17,36 @@
  * Most markers one `MarkerDetections` message carries.
  */
 #define SGLOC_MAX_MARKERS 16
+
+/**
+ * Legs of the robot (one claw each) that a `JointState` can carry.
+ */
+#define SGLOC_MAX_LEGS 4
+
+/**
+ * Revolute joints per leg that a `JointState` can carry.
+ */
+#define SGLOC_MAX_LEG_JOINTS 3
+
+/**
+ * Joints of the inspection arm (shoulder, elbow, wrist turning the pair of guide tubes).
+ */
+#define SGLOC_ARM_JOINTS 3
+
+/**
+ * Resolution of the robot's absolute joint encoders (the paper's robot: 17 bit).
+ */
+#define SGLOC_ENCODER_BITS 17
+
+/**
+ * Encoder counts per turn.
+ */
+#define SGLOC_ENCODER_COUNTS_PER_TURN (1 << SGLOC_ENCODER_BITS)
+
+/**
+ * Claws and markers a `GroundTruth` can carry.
+ */
+#define SGLOC_MAX_TRUTH_CLAWS 8
 
 /**
  * Pixel layout of a frame's payload bytes.
@@ -41,12 +72,88 @@ typedef uint32_t SglocPixelFormat;
 #endif // __STDC_VERSION__ >= 202311L
 
 /**
+ * What a `GaitEvent` reports.
+ */
+enum SglocGaitEventKind
+#if __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * Crawl cycle `cycle` began: the body is about to move by the commanded step.
+   */
+  SglocGaitEventKind_CycleStarted = 1,
+  /**
+   * The claw of `claw` let go of its tube and retracted.
+   */
+  SglocGaitEventKind_LegReleased = 2,
+  /**
+   * The claw of `claw` is inserted and locked in its new tube.
+   */
+  SglocGaitEventKind_LegAnchored = 3,
+  /**
+   * Every claw is anchored again: the robot stands at its new position.
+   */
+  SglocGaitEventKind_CycleComplete = 4,
+};
+#if __STDC_VERSION__ >= 202311L
+typedef enum SglocGaitEventKind SglocGaitEventKind;
+#else
+typedef uint32_t SglocGaitEventKind;
+#endif // __STDC_VERSION__ >= 202311L
+
+/**
+ * Where the crawl cycle stands at a frame.
+ */
+enum SglocCrawlPhase
+#if __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * Standing at the install position, before the first cycle.
+   */
+  SglocCrawlPhase_Install = 0,
+  /**
+   * The body moves while every claw holds.
+   */
+  SglocCrawlPhase_BodyMove = 1,
+  /**
+   * One claw retracts from its tube.
+   */
+  SglocCrawlPhase_LegRelease = 2,
+  /**
+   * The released claw swings to its new tube.
+   */
+  SglocCrawlPhase_LegSwing = 3,
+  /**
+   * The claw rises into its new tube and locks.
+   */
+  SglocCrawlPhase_LegAnchor = 4,
+  /**
+   * Every claw anchored: the frame where the cycle completes.
+   */
+  SglocCrawlPhase_Settled = 5,
+};
+#if __STDC_VERSION__ >= 202311L
+typedef enum SglocCrawlPhase SglocCrawlPhase;
+#else
+typedef uint32_t SglocCrawlPhase;
+#endif // __STDC_VERSION__ >= 202311L
+
+/**
+ * Quality of service of one kind of topic, the same for every publisher and subscriber.
+ */
+typedef struct TopicQos TopicQos;
+
+/**
  * User header of the `frames` topic; the payload is the pixel bytes as a `[u8]` slice of
  * `stride_bytes * height_px` bytes.
  */
 typedef struct SglocFrameHeader {
   /**
-   * Frame number assigned by the capture stage, starting at 0, one per frame read.
+   * Frame number assigned by the capture stage. It never repeats within a run: a restarted
+   * capture continues after the last frame it published.
    */
   uint64_t sequence;
   /**
@@ -114,5 +221,155 @@ typedef struct SglocMarkerDetections {
   uint32_t foreign_marker_count;
   struct SglocMarkerDetection markers[SGLOC_MAX_MARKERS];
 } SglocMarkerDetections;
+
+/**
+ * The robot controller's joint readings for one camera frame (the `joint_state` topic).
+ *
+ * Leg `k` carries claw `k + 1`. Angles are decoded from the encoder counts beside them.
+ */
+typedef struct SglocJointState {
+  /**
+   * The camera frame these readings go with.
+   */
+  uint64_t sequence;
+  uint64_t capture_time_ns;
+  /**
+   * Controller clock when the encoders were latched, ns since the Unix epoch.
+   */
+  uint64_t controller_time_ns;
+  uint32_t flags;
+  /**
+   * Valid legs in the arrays below.
+   */
+  uint32_t leg_count;
+  /**
+   * Valid joints per leg.
+   */
+  uint32_t joints_per_leg;
+  /**
+   * Bit `k`: the claw of leg `k` is anchored in a tube (its pneumatic lock confirmed).
+   */
+  uint32_t anchored_mask;
+  /**
+   * Raw absolute encoder readings, `ENCODER_BITS` bits each.
+   */
+  uint32_t leg_encoder_counts[SGLOC_MAX_LEGS][SGLOC_MAX_LEG_JOINTS];
+  uint32_t arm_encoder_counts[SGLOC_ARM_JOINTS];
+  uint32_t reserved;
+  /**
+   * Joint angles, rad, from base to claw.
+   */
+  double leg_joints_rad[SGLOC_MAX_LEGS][SGLOC_MAX_LEG_JOINTS];
+  double arm_joints_rad[SGLOC_ARM_JOINTS];
+} SglocJointState;
+
+/**
+ * A step of the robot's gait (the `gait_events` topic). `sequence` is the first camera frame
+ * taken at or after the event.
+ */
+typedef struct SglocGaitEvent {
+  uint64_t sequence;
+  uint64_t capture_time_ns;
+  /**
+   * Controller clock at the event, ns since the Unix epoch.
+   */
+  uint64_t controller_time_ns;
+  uint32_t flags;
+  /**
+   * A `GaitEventKind` value.
+   */
+  uint32_t kind;
+  /**
+   * Crawl cycle number, 1 for the first cycle after install.
+   */
+  uint32_t cycle;
+  /**
+   * Claw number (1-based) for leg events, 0 otherwise.
+   */
+  uint32_t claw;
+  /**
+   * The cycle's commanded body translation on the tube sheet, mm.
+   */
+  double commanded_body_step_mm[2];
+} SglocGaitEvent;
+
+/**
+ * One claw's true state.
+ */
+typedef struct SglocTruthClaw {
+  uint32_t claw;
+  uint32_t marker_id;
+  /**
+   * 1 when the claw is inserted in `tube_row`, `tube_col`; 0 in the air.
+   */
+  uint32_t anchored;
+  uint32_t reserved;
+  int32_t tube_row;
+  int32_t tube_col;
+  /**
+   * Claw axis on the tube-sheet plane, mm.
+   */
+  double x_mm;
+  double y_mm;
+} SglocTruthClaw;
+
+/**
+ * One marker's true image.
+ */
+typedef struct SglocTruthMarker {
+  uint32_t marker_id;
+  /**
+   * 1 when the whole marker is in the image, facing the camera and not covered.
+   */
+  uint32_t visible;
+  /**
+   * Its four corners projected through the true camera, OpenCV order, px.
+   */
+  double corners_px[4][2];
+  /**
+   * Share of the marker's face that the camera sees (0..1).
+   */
+  double visible_fraction;
+} SglocTruthMarker;
+
+/**
+ * The simulator's truth for one frame (the `truth` topic), the dataset's `truth.jsonl` record.
+ */
+typedef struct SglocGroundTruth {
+  uint64_t sequence;
+  uint64_t capture_time_ns;
+  /**
+   * Simulated session time of the frame, ns from the session's start.
+   */
+  uint64_t session_time_ns;
+  uint32_t flags;
+  /**
+   * Crawl cycle (0: install).
+   */
+  uint32_t cycle;
+  /**
+   * A `CrawlPhase` value.
+   */
+  uint32_t phase;
+  uint32_t claw_count;
+  /**
+   * The true camera: world (tube sheet, mm) to camera, as OpenCV rvec / tvec.
+   */
+  double camera_rvec[3];
+  double camera_tvec_mm[3];
+  double body_x_mm;
+  double body_y_mm;
+  double body_heading_rad;
+  /**
+   * The tubes the two probe guides face, (row, col) each.
+   */
+  int32_t guide_tubes[2][2];
+  struct SglocTruthClaw claws[SGLOC_MAX_TRUTH_CLAWS];
+  struct SglocTruthMarker markers[SGLOC_MAX_TRUTH_CLAWS];
+  double leg_joints_rad[SGLOC_MAX_LEGS][SGLOC_MAX_LEG_JOINTS];
+  double arm_joints_rad[SGLOC_ARM_JOINTS];
+} SglocGroundTruth;
+
+
 
 #endif  /* SGLOC_MSGS_H */

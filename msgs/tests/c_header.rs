@@ -32,7 +32,7 @@ fn c_header_is_fresh() {
 /// A C compiler sees the same sizes and offsets as Rust.
 #[test]
 fn c_layout_matches_rust() {
-    use sgloc_msgs::{FrameHeader, MarkerDetection, MarkerDetections};
+    use sgloc_msgs::{FrameHeader, GaitEvent, GroundTruth, JointState, MarkerDetection, MarkerDetections, TruthMarker};
     use std::mem::{offset_of, size_of};
     let crate_dir = Path::new(env!("CARGO_MANIFEST_DIR"));
     let dir = std::env::temp_dir().join(format!("sgloc-msgs-c-{}", std::process::id()));
@@ -46,6 +46,11 @@ int main(void) {
   printf("%zu %zu %zu %zu %zu %zu %d\n", sizeof(SglocFrameHeader), offsetof(SglocFrameHeader, flags),
          sizeof(SglocMarkerDetection), offsetof(SglocMarkerDetection, corners_px),
          sizeof(SglocMarkerDetections), offsetof(SglocMarkerDetections, markers), SGLOC_MAX_MARKERS);
+  printf("%zu %zu %zu %zu %zu\n", sizeof(SglocJointState), offsetof(SglocJointState, leg_joints_rad),
+         offsetof(SglocJointState, arm_joints_rad), sizeof(SglocGaitEvent), offsetof(SglocGaitEvent, commanded_body_step_mm));
+  printf("%zu %zu %zu %zu %zu %d\n", sizeof(SglocGroundTruth), offsetof(SglocGroundTruth, claws),
+         offsetof(SglocGroundTruth, markers), offsetof(SglocGroundTruth, arm_joints_rad), sizeof(SglocTruthMarker),
+         (int)SGLOC_ENCODER_COUNTS_PER_TURN);
   return 0;
 }
 "#,
@@ -65,14 +70,25 @@ int main(void) {
     assert!(status.success(), "the header does not compile");
     let out = std::process::Command::new(&exe).output().unwrap();
     let expected = format!(
-        "{} {} {} {} {} {} {}\n",
+        "{} {} {} {} {} {} {}\n{} {} {} {} {}\n{} {} {} {} {} {}\n",
         size_of::<FrameHeader>(),
         offset_of!(FrameHeader, flags),
         size_of::<MarkerDetection>(),
         offset_of!(MarkerDetection, corners_px),
         size_of::<MarkerDetections>(),
         offset_of!(MarkerDetections, markers),
-        sgloc_msgs::MAX_MARKERS
+        sgloc_msgs::MAX_MARKERS,
+        size_of::<JointState>(),
+        offset_of!(JointState, leg_joints_rad),
+        offset_of!(JointState, arm_joints_rad),
+        size_of::<GaitEvent>(),
+        offset_of!(GaitEvent, commanded_body_step_mm),
+        size_of::<GroundTruth>(),
+        offset_of!(GroundTruth, claws),
+        offset_of!(GroundTruth, markers),
+        offset_of!(GroundTruth, arm_joints_rad),
+        size_of::<TruthMarker>(),
+        sgloc_msgs::ENCODER_COUNTS_PER_TURN,
     );
     assert_eq!(String::from_utf8_lossy(&out.stdout), expected);
 }

@@ -1,5 +1,11 @@
 //! Capture stage: reads frames from a source and publishes each one, written once into a
-//! loaned iceoryx2 sample, on the `frames` output. Frames also go to Rerun as JPEG.
+//! loaned iceoryx2 sample, on the `frames` output. Frames also go to Rerun as JPEG. A `sim:`
+//! source also publishes each frame's `GroundTruth` on the optional `truth` output, which only
+//! scoring sinks read.
+//!
+//! Sequence numbers never repeat within a run: a file, video or `sim:` source numbers each
+//! frame by its place in the play order, and a restarted capture resumes after the last frame
+//! it published (kept in `<run>/<stage>.cursor`); a camera continues from that number.
 
 pub mod source;
 
@@ -8,9 +14,10 @@ use opencv::core::{Mat, Vector};
 use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
 use serde::Deserialize;
-use sgloc_msgs::{FrameHeader, PixelFormat, FRAMES};
+use sgloc_msgs::{FrameHeader, GroundTruth, PixelFormat};
 use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Stage};
 use source::{FrameSource, Next, SourceSpec};
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
@@ -51,7 +58,8 @@ fn default_retry_ms() -> u64 {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CaptureParams {
-    /// `dir:PATH`, `dir:GLOB`, `video:FILE`, `camera:N`, `camera:/dev/videoN`, or a stream URL.
+    /// `dir:PATH`, `dir:GLOB`, `video:FILE`, `sim:SCENARIO.toml`, `camera:N`,
+    /// `camera:/dev/videoN`, or a stream URL.
     pub source: String,
     /// Frames per second; 0 sends each frame as soon as every reader took the last one.
     #[serde(default)]
@@ -81,15 +89,43 @@ pub struct Capture {
     params: CaptureParams,
     source: FrameSource,
     format: PixelFormat,
-    sequence: u64,
+    /// Next sequence number of a live source (finite sources number by play position).
+    live_sequence: u64,
+    cursor: PathBuf,
     /// BGR -> grey conversion target for video frames, reused between frames.
     converted: Mat,
+}
+
+/// Where a capture stage of a run keeps the number of the next frame it would publish.
+pub fn cursor_path(run_dir: &Path, stage: &str) -> PathBuf {
+    run_dir.join(format!("{stage}.cursor"))
+}
+
+/// The next sequence number a restarted capture must use (0 on a first start).
+pub fn read_cursor(path: &Path) -> Result<u64> {
+    match std::fs::read_to_string(path) {
+        Ok(text) => {
+            let value: serde_json::Value =
+                serde_json::from_str(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+            value["next_sequence"].as_u64().ok_or_else(|| anyhow!("{}: no `next_sequence`", path.display()))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
+        Err(e) => Err(anyhow!("cannot read {}: {e}", path.display())),
+    }
+}
+
+fn write_cursor(path: &Path, next_sequence: u64) -> Result<()> {
+    let tmp = path.with_extension("cursor.tmp");
+    std::fs::write(&tmp, format!("{{\"next_sequence\": {next_sequence}}}\n"))
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
 }
 
 impl Stage for Capture {
     type Params = CaptureParams;
     const INPUTS: &'static [PortSpec] = &[];
-    const OUTPUTS: &'static [PortSpec] = &[PortSpec { name: "frames", kind: FRAMES }];
+    const OUTPUTS: &'static [PortSpec] =
+        &[PortSpec::frames("frames"), PortSpec::message::<GroundTruth>("truth").optional()];
 
     fn validate(p: &CaptureParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         let spec = SourceSpec::parse(&p.source).map_err(|e| ("source".to_owned(), e))?;
@@ -99,6 +135,10 @@ impl Stage for Capture {
             }
             SourceSpec::Video(f) if !std::path::Path::new(&f).is_file() => {
                 return Err(("source".into(), format!("video file {f} does not exist")));
+            }
+            SourceSpec::Sim(f) => {
+                let scenario = sgloc_sim::scenario::Scenario::load(Path::new(&f)).map_err(|e| ("source".to_owned(), format!("{e:#}")))?;
+                sgloc_sim::plan::Session::plan(&scenario).map_err(|e| ("source".to_owned(), format!("{f}: {e:#}")))?;
             }
             _ => {}
         }
@@ -122,10 +162,21 @@ impl Stage for Capture {
             .map_err(|e| anyhow!(e))?
             .resolved(&ctx.config.resolve(""));
         let colour = params.pixel_format == PixelFormatParam::Bgr;
-        let source = FrameSource::open(&spec, colour, params.repeat, Duration::from_millis(params.reconnect_ms))?;
+        let mut source = FrameSource::open(&spec, colour, params.repeat, Duration::from_millis(params.reconnect_ms))?;
         ctx.info(&format!("source {spec:?}, {:?}, rate {} Hz", params.pixel_format, params.rate_hz));
         let format = if colour { PixelFormat::Bgr8 } else { PixelFormat::Gray8 };
-        Ok(Self { params, source, format, sequence: 0, converted: Mat::default() })
+        let cursor = cursor_path(&ctx.run_dir, &ctx.stage);
+        let next_sequence = if ctx.attempt > 0 { read_cursor(&cursor)? } else { 0 };
+        if next_sequence > 0 {
+            if source.is_live() {
+                ctx.info(&format!("restarted: the camera continues at frame {next_sequence}"));
+            } else if source.seek(next_sequence)? {
+                ctx.info(&format!("restarted: resuming the source after frame {}", next_sequence - 1));
+            } else {
+                ctx.info(&format!("restarted: the source had already ended (next frame {next_sequence})"));
+            }
+        }
+        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default() })
     }
 
     fn pacing(&self) -> Pacing {
@@ -142,6 +193,7 @@ impl Stage for Capture {
 
     fn produce(&mut self, ctx: &mut Context) -> Result<Produced> {
         let what = self.source.describe_next();
+        let position = self.source.position();
         let frame = match self.source.next_frame() {
             Next::Frame(frame) => frame,
             Next::Waiting => return Ok(Produced::Nothing),
@@ -153,8 +205,12 @@ impl Stage for Capture {
         };
         let frame = self.convert_format(frame)?;
         let capture_time_ns = now_ns();
-        let sequence = self.sequence;
-        self.sequence += 1;
+        let sequence = if self.source.is_live() {
+            self.live_sequence += 1;
+            self.live_sequence - 1
+        } else {
+            position
+        };
         let (rows, cols) = (frame.rows(), frame.cols());
         let stride = cols as usize * self.format.bytes_per_pixel() as usize;
         let header = FrameHeader {
@@ -168,6 +224,10 @@ impl Stage for Capture {
             flags: 0,
         };
         ctx.set_frame_time(sequence, capture_time_ns);
+        // The truth goes out first, so a scoring sink has it when the frame's results arrive.
+        if let (Some(truth), true) = (self.source.last_truth.take(), ctx.is_connected(1)) {
+            ctx.send(1, &truth.to_message(sequence, capture_time_ns))?;
+        }
         ctx.send_frame(0, header, stride * rows as usize, |bytes| {
             // A Mat header over the loaned shared memory: copy_to writes every byte once.
             let mut target = unsafe {
@@ -182,10 +242,14 @@ impl Stage for Capture {
             frame.copy_to(&mut target)?;
             Ok(())
         })?;
+        write_cursor(&self.cursor, sequence + 1)?;
         if sequence.is_multiple_of(self.params.log_every_n) {
             self.log_image(ctx, &frame)?;
         }
         let _ = ctx.rec.log("capture/source", &rerun::TextLog::new(what).with_level(rerun::TextLogLevel::DEBUG));
+        if self.source.rendered() > 0 {
+            let _ = ctx.rec.log("capture/sim_frames_rendered", &rerun::Scalars::single(self.source.rendered() as f64));
+        }
         Ok(Produced::Sent)
     }
 }

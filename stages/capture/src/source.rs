@@ -19,6 +19,8 @@ pub enum SourceSpec {
     Camera(String),
     /// `rtsp://`, `rtsps://`, `http://`, `https://`: an OpenCV/FFmpeg stream.
     Url(String),
+    /// `sim:SCENARIO.toml`: the simulated water chamber, rendered or read from the cache.
+    Sim(String),
 }
 
 const IMAGE_EXTENSIONS: &[&str] = &["jpg", "jpeg", "png", "bmp", "tif", "tiff", "pgm", "ppm", "webp"];
@@ -35,13 +37,16 @@ impl SourceSpec {
         if let Some(rest) = text.strip_prefix("camera:") {
             return Ok(Self::Camera(rest.to_owned()));
         }
+        if let Some(rest) = text.strip_prefix("sim:") {
+            return Ok(Self::Sim(rest.to_owned()));
+        }
         for scheme in ["rtsp://", "rtsps://", "http://", "https://"] {
             if text.starts_with(scheme) {
                 return Ok(Self::Url(text.to_owned()));
             }
         }
         Err(format!(
-            "`{text}` is not a source: use dir:PATH, dir:GLOB, video:FILE, camera:N, camera:/dev/videoN or an rtsp:// / http:// URL"
+            "`{text}` is not a source: use dir:PATH, dir:GLOB, video:FILE, sim:SCENARIO.toml, camera:N, camera:/dev/videoN or an rtsp:// / http:// URL"
         ))
     }
 
@@ -57,6 +62,7 @@ impl SourceSpec {
         match self {
             Self::Dir(p) => Self::Dir(join(p)),
             Self::Video(p) => Self::Video(join(p)),
+            Self::Sim(p) => Self::Sim(join(p)),
             other => other,
         }
     }
@@ -104,11 +110,17 @@ pub struct FrameSource {
     /// Whole plays of a finite source still to go after this one.
     plays_left: u32,
     colour: bool,
+    /// Frames taken from a finite source so far, over all plays (failed ones included): the
+    /// next frame's place in the play order.
+    position: u64,
+    /// The simulator's truth of the frame `next_frame` returned last (`sim:` only).
+    pub last_truth: Option<sgloc_sim::truth::TruthRecord>,
 }
 
 enum SourceKind {
     Files { files: Vec<PathBuf>, next: usize },
-    Video { path: String, capture: videoio::VideoCapture },
+    Video { path: String, capture: videoio::VideoCapture, length: u64 },
+    Sim { cached: Box<sgloc_sim::dataset::CachedSession>, next: u32, rendered: u32 },
     Live { spec: SourceSpec, capture: Option<videoio::VideoCapture>, retry_at: Instant, retry: Duration },
 }
 
@@ -120,7 +132,7 @@ fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
             Ok(index) => videoio::VideoCapture::new(index, videoio::CAP_V4L2)?,
             Err(_) => videoio::VideoCapture::from_file(dev, videoio::CAP_V4L2)?,
         },
-        SourceSpec::Dir(_) => unreachable!("directories are not opened with VideoCapture"),
+        SourceSpec::Dir(_) | SourceSpec::Sim(_) => unreachable!("not opened with VideoCapture"),
     };
     if !capture.is_opened()? {
         bail!("OpenCV cannot open {spec:?}");
@@ -137,13 +149,84 @@ impl FrameSource {
                 if !Path::new(path).is_file() {
                     bail!("video file {path} does not exist");
                 }
-                SourceKind::Video { path: path.clone(), capture: open_capture(spec)? }
+                let capture = open_capture(spec)?;
+                let length = capture.get(videoio::CAP_PROP_FRAME_COUNT).unwrap_or(0.0).max(0.0) as u64;
+                SourceKind::Video { path: path.clone(), capture, length }
+            }
+            SourceSpec::Sim(scenario) => {
+                let sim = sgloc_sim::Simulator::load(Path::new(scenario))?;
+                SourceKind::Sim { cached: Box::new(sgloc_sim::dataset::CachedSession::new(sim)), next: 0, rendered: 0 }
             }
             SourceSpec::Camera(_) | SourceSpec::Url(_) => {
                 SourceKind::Live { spec: spec.clone(), capture: None, retry_at: Instant::now(), retry }
             }
         };
-        Ok(Self { kind, plays_left: repeat.max(1) - 1, colour })
+        Ok(Self { kind, plays_left: repeat.max(1) - 1, colour, position: 0, last_truth: None })
+    }
+
+    /// Frames in one play of a finite source (`None` for a live one, or a video that does not
+    /// say).
+    pub fn play_length(&self) -> Option<u64> {
+        match &self.kind {
+            SourceKind::Files { files, .. } => Some(files.len() as u64),
+            SourceKind::Video { length, .. } => (*length > 0).then_some(*length),
+            SourceKind::Sim { cached, .. } => Some(cached.sim.frame_count() as u64),
+            SourceKind::Live { .. } => None,
+        }
+    }
+
+    /// Whether the source is a camera or stream (it cannot be rewound or resumed).
+    pub fn is_live(&self) -> bool {
+        matches!(self.kind, SourceKind::Live { .. })
+    }
+
+    /// The next frame's place in the play order (plays times play length plus index).
+    pub fn position(&self) -> u64 {
+        self.position
+    }
+
+    /// Frames this source rendered itself (a `sim:` source without a cached render).
+    pub fn rendered(&self) -> u32 {
+        match &self.kind {
+            SourceKind::Sim { rendered, .. } => *rendered,
+            _ => 0,
+        }
+    }
+
+    /// Moves a finite source to `position` in its play order, so a restarted capture goes on
+    /// after the last frame it published. Returns false when that is past the end.
+    pub fn seek(&mut self, position: u64) -> Result<bool> {
+        let Some(length) = self.play_length() else {
+            return Ok(true);
+        };
+        let plays_total = self.plays_left as u64 + 1;
+        if position >= length * plays_total {
+            self.plays_left = 0;
+            match &mut self.kind {
+                SourceKind::Files { files, next } => *next = files.len(),
+                SourceKind::Sim { cached, next, .. } => *next = cached.sim.frame_count(),
+                SourceKind::Video { capture, length, .. } => {
+                    capture.set(videoio::CAP_PROP_POS_FRAMES, *length as f64)?;
+                }
+                SourceKind::Live { .. } => {}
+            }
+            self.position = position;
+            return Ok(false);
+        }
+        let (play, index) = (position / length, position % length);
+        self.plays_left -= play as u32;
+        match &mut self.kind {
+            SourceKind::Files { next, .. } => *next = index as usize,
+            SourceKind::Sim { next, .. } => *next = index as u32,
+            SourceKind::Video { capture, path, .. } => {
+                if !capture.set(videoio::CAP_PROP_POS_FRAMES, index as f64)? {
+                    bail!("cannot seek {path} to frame {index}");
+                }
+            }
+            SourceKind::Live { .. } => {}
+        }
+        self.position = position;
+        Ok(true)
     }
 
     fn imread_flags(&self) -> i32 {
@@ -162,12 +245,23 @@ impl FrameSource {
                 .map(|p| p.display().to_string())
                 .unwrap_or_else(|| "end of directory".into()),
             SourceKind::Video { path, .. } => path.clone(),
+            SourceKind::Sim { cached, next, .. } => format!("{} frame {next}", cached.sim.scenario().name),
             SourceKind::Live { spec, .. } => format!("{spec:?}"),
         }
     }
 
     pub fn next_frame(&mut self) -> Next {
+        let before = self.position;
+        let next = self.read_next();
+        if !self.is_live() && !matches!(next, Next::Exhausted | Next::Waiting) {
+            self.position = before + 1;
+        }
+        next
+    }
+
+    fn read_next(&mut self) -> Next {
         let flags = self.imread_flags();
+        self.last_truth = None;
         match &mut self.kind {
             SourceKind::Files { files, next } => {
                 if *next == files.len() {
@@ -184,14 +278,39 @@ impl FrameSource {
                     Err(e) => Next::Failed(e),
                 }
             }
-            SourceKind::Video { path, capture } => {
+            SourceKind::Sim { cached, next, rendered } => {
+                if *next == cached.sim.frame_count() {
+                    if self.plays_left == 0 {
+                        return Next::Exhausted;
+                    }
+                    self.plays_left -= 1;
+                    *next = 0;
+                }
+                let index = *next;
+                *next += 1;
+                match cached.frame_png(index) {
+                    Ok((png, truth, fresh)) => {
+                        *rendered += u32::from(fresh);
+                        match imgcodecs::imdecode(&Vector::<u8>::from_slice(&png), flags) {
+                            Ok(mat) if !mat.empty() => {
+                                self.last_truth = Some(truth);
+                                Next::Frame(mat)
+                            }
+                            Ok(_) => Next::Failed(anyhow!("simulated frame {index} does not decode")),
+                            Err(e) => Next::Failed(anyhow!("simulated frame {index}: {e}")),
+                        }
+                    }
+                    Err(e) => Next::Failed(e.context(format!("simulated frame {index}"))),
+                }
+            }
+            SourceKind::Video { path, capture, .. } => {
                 let mut mat = Mat::default();
                 match capture.read(&mut mat) {
                     Ok(true) if !mat.empty() => Next::Frame(mat),
                     Ok(_) if self.plays_left > 0 => {
                         self.plays_left -= 1;
                         match capture.set(videoio::CAP_PROP_POS_FRAMES, 0.0) {
-                            Ok(_) => self.next_frame(),
+                            Ok(_) => self.read_next(),
                             Err(e) => Next::Failed(anyhow!("cannot rewind {path}: {e}")),
                         }
                     }

@@ -64,6 +64,11 @@ pub enum CornerRefinement {
     Subpix,
     Contour,
     Apriltag,
+    /// sgloc's own: OpenCV's `cornerSubPix` start, then each outer edge located to a fraction
+    /// of a pixel along many profiles across it, a line fitted to each edge, and the corners
+    /// taken where adjacent lines meet. Unbiased where `cornerSubPix` on a small marker is not
+    /// (its window reaches the marker's bits), and it averages the noise over the whole edge.
+    Edges,
 }
 
 fn default_win() -> i32 {
@@ -125,6 +130,9 @@ pub struct Detector {
     corners: Vector<Vector<Point2f>>,
     ids: Vector<i32>,
     rejected: Vector<Vector<Point2f>>,
+    edges: bool,
+    /// Greyscale conversion of a colour frame, reused between frames.
+    grey: Mat,
 }
 
 impl Detector {
@@ -133,7 +141,7 @@ impl Detector {
         let mut parameters = aruco::DetectorParameters::create()?;
         let method = match settings.corner_refinement {
             CornerRefinement::None => aruco::CORNER_REFINE_NONE,
-            CornerRefinement::Subpix => aruco::CORNER_REFINE_SUBPIX,
+            CornerRefinement::Subpix | CornerRefinement::Edges => aruco::CORNER_REFINE_SUBPIX,
             CornerRefinement::Contour => aruco::CORNER_REFINE_CONTOUR,
             CornerRefinement::Apriltag => aruco::CORNER_REFINE_APRILTAG,
         };
@@ -159,6 +167,8 @@ impl Detector {
             corners: Vector::new(),
             ids: Vector::new(),
             rejected: Vector::new(),
+            edges: settings.corner_refinement == CornerRefinement::Edges,
+            grey: Mat::default(),
         })
     }
 
@@ -183,11 +193,209 @@ impl Detector {
             }
             found.push(Found { id: id as u32, corners_px });
         }
+        if self.edges && !found.is_empty() {
+            let grey = if image.channels() == 1 {
+                image
+            } else {
+                opencv::imgproc::cvt_color_def(image, &mut self.grey, opencv::imgproc::COLOR_BGR2GRAY)?;
+                &self.grey
+            };
+            let view = GreyView::new(grey)?;
+            for f in &mut found {
+                if let Some(refined) = refine_edges(&view, &f.corners_px) {
+                    f.corners_px = refined;
+                }
+            }
+        }
         Ok(found)
     }
 
     /// Candidates that looked like markers but did not decode (from the last `detect`).
     pub fn rejected_count(&self) -> usize {
         self.rejected.len()
+    }
+}
+
+/// A borrowed 8-bit grey image with bilinear sampling.
+pub struct GreyView<'a> {
+    pixels: &'a [u8],
+    width: usize,
+    height: usize,
+    stride: usize,
+}
+
+impl<'a> GreyView<'a> {
+    pub fn new(mat: &'a Mat) -> Result<Self> {
+        if mat.typ() != opencv::core::CV_8UC1 {
+            return Err(anyhow!("edge refinement needs an 8-bit grey image"));
+        }
+        let stride = mat.step1(0)?;
+        let height = mat.rows() as usize;
+        let width = mat.cols() as usize;
+        // Safety: a continuous or strided 8-bit Mat of `rows` rows of `step` bytes.
+        let pixels = unsafe { std::slice::from_raw_parts(mat.data(), stride * (height.saturating_sub(1)) + width) };
+        Ok(Self { pixels, width, height, stride })
+    }
+
+    pub fn from_slice(pixels: &'a [u8], width: usize, height: usize) -> Self {
+        Self { pixels, width, height, stride: width }
+    }
+
+    /// Bilinear intensity at (x, y) (pixel centres at integers); `None` outside.
+    fn at(&self, x: f64, y: f64) -> Option<f64> {
+        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64) {
+            return None;
+        }
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+        let p = |xx: usize, yy: usize| self.pixels[yy * self.stride + xx] as f64;
+        Some((p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx) * (1.0 - fy) + (p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx) * fy)
+    }
+}
+
+/// Where the intensity crosses halfway between the dark inside and the light outside, along
+/// the outward normal `n` through `q`: the edge's position to a fraction of a pixel. `reach`
+/// bounds the profile so it stays within the marker's border cell and its quiet zone.
+fn edge_crossing(view: &GreyView, q: [f64; 2], n: [f64; 2], reach: f64) -> Option<[f64; 2]> {
+    const STEP: f64 = 0.25;
+    let steps = (2.0 * reach / STEP).round() as usize;
+    let mut profile = Vec::with_capacity(steps + 1);
+    for k in 0..=steps {
+        let s = -reach + k as f64 * STEP;
+        profile.push((s, view.at(q[0] + n[0] * s, q[1] + n[1] * s)?));
+    }
+    let end = (0.75 / STEP) as usize + 1;
+    let dark = profile[..end].iter().map(|p| p.1).sum::<f64>() / end as f64;
+    let light = profile[profile.len() - end..].iter().map(|p| p.1).sum::<f64>() / end as f64;
+    if light - dark < 12.0 {
+        return None; // no edge here: covered, or too little contrast
+    }
+    let mid = (dark + light) / 2.0;
+    let k = profile.windows(2).position(|w| w[0].1 < mid && w[1].1 >= mid)?;
+    // One crossing only: a second edge in the profile means it is not a clean marker edge.
+    if profile[k + 1..].windows(2).any(|w| w[0].1 >= mid && w[1].1 < mid) {
+        return None;
+    }
+    let (a, b) = (profile[k], profile[k + 1]);
+    let s = a.0 + (mid - a.1) / (b.1 - a.1) * (b.0 - a.0);
+    Some([q[0] + n[0] * s, q[1] + n[1] * s])
+}
+
+/// A line through `points` by total least squares: (centroid, unit direction).
+fn fit_line(points: &[[f64; 2]]) -> Option<([f64; 2], [f64; 2], f64)> {
+    if points.len() < 5 {
+        return None;
+    }
+    let n = points.len() as f64;
+    let c = [points.iter().map(|p| p[0]).sum::<f64>() / n, points.iter().map(|p| p[1]).sum::<f64>() / n];
+    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+    for p in points {
+        let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
+        sxx += dx * dx;
+        sxy += dx * dy;
+        syy += dy * dy;
+    }
+    let angle = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let d = [angle.cos(), angle.sin()];
+    let rms = (points.iter().map(|p| ((p[0] - c[0]) * -d[1] + (p[1] - c[1]) * d[0]).powi(2)).sum::<f64>() / n).sqrt();
+    Some((c, d, rms))
+}
+
+/// Refines a marker's four corners (OpenCV order, clockwise in the image) from its outer
+/// edges; `None` when an edge cannot be measured (the caller keeps the corners it had).
+pub fn refine_edges(view: &GreyView, corners: &[[f64; 2]; 4]) -> Option<[[f64; 2]; 4]> {
+    let mut current = *corners;
+    for _ in 0..2 {
+        let centre = [current.iter().map(|c| c[0]).sum::<f64>() / 4.0, current.iter().map(|c| c[1]).sum::<f64>() / 4.0];
+        let mut lines = Vec::with_capacity(4);
+        for k in 0..4 {
+            let (p0, p1) = (current[k], current[(k + 1) % 4]);
+            let len = (p1[0] - p0[0]).hypot(p1[1] - p0[1]);
+            if len < 8.0 {
+                return None;
+            }
+            let t = [(p1[0] - p0[0]) / len, (p1[1] - p0[1]) / len];
+            let mut n = [t[1], -t[0]];
+            let mid = [(p0[0] + p1[0]) / 2.0, (p0[1] + p1[1]) / 2.0];
+            if (mid[0] - centre[0]) * n[0] + (mid[1] - centre[1]) * n[1] < 0.0 {
+                n = [-n[0], -n[1]];
+            }
+            // The border and the quiet zone are each one cell (a 4x4..7x7 marker: len/6..len/9).
+            let reach = (len / 9.0 * 0.55).clamp(1.0, 4.0);
+            let samples = (len * 0.7).round().max(8.0) as usize;
+            let points: Vec<[f64; 2]> = (0..samples)
+                .filter_map(|i| {
+                    let f = 0.15 + 0.7 * (i as f64 + 0.5) / samples as f64;
+                    edge_crossing(view, [p0[0] + t[0] * len * f, p0[1] + t[1] * len * f], n, reach)
+                })
+                .collect();
+            if points.len() * 2 < samples {
+                return None;
+            }
+            let (c, d, rms) = fit_line(&points)?;
+            if rms > 0.5 {
+                return None;
+            }
+            lines.push((c, d));
+        }
+        let mut refined = [[0.0; 2]; 4];
+        for k in 0..4 {
+            // Corner k joins the edge ending at it (k − 1) and the one starting at it (k).
+            let (a, b) = (lines[(k + 3) % 4], lines[k]);
+            let det = a.1[0] * -b.1[1] + b.1[0] * a.1[1];
+            if det.abs() < 1e-6 {
+                return None;
+            }
+            let (rx, ry) = (b.0[0] - a.0[0], b.0[1] - a.0[1]);
+            let s = (rx * -b.1[1] + b.1[0] * ry) / det;
+            refined[k] = [a.0[0] + a.1[0] * s, a.0[1] + a.1[1] * s];
+            // A refinement that moves a corner by more than a pixel and a half is not one.
+            if (refined[k][0] - corners[k][0]).hypot(refined[k][1] - corners[k][1]) > 1.5 {
+                return None;
+            }
+        }
+        current = refined;
+    }
+    Some(current)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A dark square on light grey, box-filtered exactly (a perfectly sharp lens, the hardest
+    /// case for interpolating between pixels): the edge fit puts its corners where they are to
+    /// a tenth of a pixel.
+    #[test]
+    fn edge_refinement_finds_an_exact_square() {
+        let (w, h) = (80usize, 80usize);
+        let corners = [[20.3, 18.7], [61.1, 22.9], [57.0, 63.6], [16.2, 59.4]];
+        // Coverage by 16x16 supersampling of a convex quadrilateral.
+        let inside = |x: f64, y: f64| {
+            (0..4).all(|k| {
+                let (a, b) = (corners[k], corners[(k + 1) % 4]);
+                (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0]) >= 0.0
+            })
+        };
+        let mut pixels = vec![0u8; w * h];
+        for j in 0..h {
+            for i in 0..w {
+                let mut dark = 0;
+                for sj in 0..16 {
+                    for si in 0..16 {
+                        let (x, y) = (i as f64 - 0.5 + (si as f64 + 0.5) / 16.0, j as f64 - 0.5 + (sj as f64 + 0.5) / 16.0);
+                        dark += usize::from(inside(x, y));
+                    }
+                }
+                pixels[j * w + i] = (200.0 - 180.0 * dark as f64 / 256.0).round() as u8;
+            }
+        }
+        let view = GreyView::from_slice(&pixels, w, h);
+        let start = corners.map(|c| [c[0].round(), c[1].round()]);
+        let refined = refine_edges(&view, &start).unwrap();
+        for (r, c) in refined.iter().zip(&corners) {
+            assert!((r[0] - c[0]).hypot(r[1] - c[1]) < 0.1, "{r:?} vs {c:?}");
+        }
     }
 }

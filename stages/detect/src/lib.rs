@@ -7,7 +7,7 @@ use anyhow::{anyhow, Result};
 use detector::{Detector, DetectorSettings, Found};
 use opencv::core::Mat;
 use serde::Deserialize;
-use sgloc_msgs::{MarkerDetection, MarkerDetections, PixelFormat, FRAMES, MARKER_DETECTIONS, MAX_MARKERS};
+use sgloc_msgs::{MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
 
@@ -26,7 +26,7 @@ pub fn partition(found: Vec<Found>, robot_ids: &[u32]) -> (Vec<Found>, Vec<Found
 
 /// Builds the outgoing message for one frame (at most `MAX_MARKERS` robot markers).
 pub fn to_message(robot: &[Found], foreign: usize, sequence: u64, capture_time_ns: u64, camera_id: u32, duration_ns: u64) -> MarkerDetections {
-    let mut msg = MarkerDetections::empty();
+    let mut msg = MarkerDetections::default();
     msg.sequence = sequence;
     msg.capture_time_ns = capture_time_ns;
     msg.camera_id = camera_id;
@@ -46,8 +46,8 @@ pub struct Detect {
 
 impl Stage for Detect {
     type Params = DetectParams;
-    const INPUTS: &'static [PortSpec] = &[PortSpec { name: "frames", kind: FRAMES }];
-    const OUTPUTS: &'static [PortSpec] = &[PortSpec { name: "detections", kind: MARKER_DETECTIONS }];
+    const INPUTS: &'static [PortSpec] = &[PortSpec::frames("frames")];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec::message::<MarkerDetections>("detections")];
 
     fn validate(p: &DetectParams, _config: &PipelineConfig) -> Result<(), (String, String)> {
         if p.robot_marker_ids.is_empty() {
@@ -80,9 +80,7 @@ impl Stage for Detect {
     }
 
     fn on_input(&mut self, ctx: &mut Context, _input: usize, sample: Received<'_>) -> Result<()> {
-        let Received::Frame { header, pixels } = sample else {
-            return Err(anyhow!("expected a frame"));
-        };
+        let (header, pixels) = sample.frame()?;
         let typ = match PixelFormat::from_u32(header.pixel_format) {
             Some(PixelFormat::Gray8) => opencv::core::CV_8UC1,
             Some(PixelFormat::Bgr8) => opencv::core::CV_8UC3,
@@ -103,7 +101,7 @@ impl Stage for Detect {
         let duration_ns = started.elapsed().as_nanos() as u64;
         let (robot, foreign) = partition(found, &self.params.robot_marker_ids);
         let msg = to_message(&robot, foreign.len(), header.sequence, header.capture_time_ns, header.camera_id, duration_ns);
-        ctx.output(0).send_detections(&msg)?;
+        ctx.send(0, &msg)?;
         log_frame(ctx, &robot, &foreign, duration_ns, self.detector.rejected_count())?;
         Ok(())
     }

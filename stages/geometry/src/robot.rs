@@ -59,6 +59,29 @@ impl LegSpec {
     }
 }
 
+/// Joint angles (θ1, θ2) of a two-link planar chain from `base` (first link at `base_angle`
+/// when θ1 = 0) that put its end at `target`; `elbow` (+1 or −1) picks the bend. `None` when
+/// the target is out of reach.
+pub fn two_link_ik(
+    base: Point2<f64>,
+    base_angle_rad: f64,
+    lengths: [f64; 2],
+    target: Point2<f64>,
+    elbow: f64,
+) -> Option<[f64; 2]> {
+    let d = target - base;
+    let r2 = d.norm_squared();
+    let [l1, l2] = lengths;
+    let c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2);
+    if !(-1.0..=1.0).contains(&c2) {
+        return None;
+    }
+    let t2 = elbow.signum() * c2.acos();
+    let t1 = d.y.atan2(d.x) - (l2 * t2.sin()).atan2(l1 + l2 * t2.cos()) - base_angle_rad;
+    let wrap = |a: f64| (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    Some([wrap(t1), wrap(t2)])
+}
+
 /// The 3-DOF inspection arm: two links and a wrist that turns the pair of guide tubes.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -108,10 +131,16 @@ pub struct RobotModel {
 }
 
 impl RobotModel {
-    /// The paper's robot: four 45 mm markers centred on the claw axes, claws in the Table 1
-    /// pattern (claw 1 at (+389.70, +125), 2 at (0, +125), 3 at (0, 0), 4 at (+389.70, 0) mm:
-    /// 18 columns by 5 pitches). Marker ids 0..3 of the dictionary; marker depth 60 mm and
-    /// the leg and arm geometry are placeholders for the real robot's drawing.
+    /// The paper's robot as sgloc models it. What comes from the paper: four 45 mm markers
+    /// centred on the claw axes, and the claws' pattern of Table 1 (claw 1 at (+389.71, +125),
+    /// 2 at (0, +125), 3 at (0, 0), 4 at (+389.71, 0) mm: 18 columns by 5 pitches). What is
+    /// sized here, not taken from the robot's drawings (we have none): two-link planar legs of
+    /// 80 + 80 mm from hips at (±150, ±40) mm about the body centre, the shortest that reach
+    /// both ends of a crawl step of four columns (86.6 mm) or two pitches (50 mm); a 110 + 90 mm
+    /// arm from the body centre whose wrist turns a pair of guide tubes one pitch apart; marker
+    /// faces 60 mm below the sheet (a claw's expanding mandrel in the tube and its foot plate).
+    /// Marker ids 0..3; each marker is fixed to its leg's distal link, so its yaw follows the
+    /// leg's joints.
     pub fn paper_default() -> Self {
         let dx = 18.0 * 25.0 * 3f64.sqrt() / 2.0;
         let pattern = [[dx, 125.0], [0.0, 125.0], [0.0, 0.0], [dx, 0.0]];
@@ -131,17 +160,29 @@ impl RobotModel {
             .iter()
             .enumerate()
             .map(|(i, p)| {
-                // Placeholder two-link legs, based halfway from the body centre to each claw.
-                let base = [centre[0] + (p[0] - centre[0]) * 0.5, centre[1] + (p[1] - centre[1]) * 0.5];
-                LegSpec { claw: i as u32 + 1, base_mm: [base[0] - centre[0], base[1] - centre[1]], base_angle_deg: 0.0, link_lengths_mm: vec![60.0, 60.0] }
+                let (sx, sy) = ((p[0] - centre[0]).signum(), (p[1] - centre[1]).signum());
+                LegSpec {
+                    claw: i as u32 + 1,
+                    base_mm: [150.0 * sx, 40.0 * sy],
+                    // First link pointing outwards along the body at zero angle.
+                    base_angle_deg: if sx > 0.0 { 0.0 } else { 180.0 },
+                    link_lengths_mm: vec![80.0, 80.0],
+                }
             })
             .collect();
         Self {
             marker_size_mm: 45.0,
             claws,
             legs,
-            arm: Some(ArmSpec { base_mm: [0.0, 0.0], link_lengths_mm: [120.0, 100.0], guide_spacing_mm: 25.0 }),
+            arm: Some(ArmSpec { base_mm: [0.0, 0.0], link_lengths_mm: [110.0, 90.0], guide_spacing_mm: 25.0 }),
         }
+    }
+
+    /// The body centre in the claw pattern's frame (claw 3 at the origin): the pattern's middle.
+    pub fn pattern_centre_mm(&self) -> Point2<f64> {
+        let n = self.claws.len().max(1) as f64;
+        let sum = self.claws.iter().fold(Vector2::zeros(), |a, c| a + Vector2::new(c.pattern_mm[0], c.pattern_mm[1]));
+        Point2::from(sum / n)
     }
 
     pub fn validate(&self) -> Result<(), GeometryError> {
@@ -259,7 +300,30 @@ mod tests {
         let [a, b] = arm.guides([0.3, -0.8, 1.1]);
         assert!(((a - b).norm() - 25.0).abs() < 1e-12);
         let [a, _] = arm.guides([0.0, 0.0, std::f64::consts::FRAC_PI_2]);
-        assert!((a - Point2::new(220.0, -12.5)).norm() < 1e-9, "{a}");
+        assert!((a - Point2::new(200.0, -12.5)).norm() < 1e-9, "{a}");
+    }
+
+    #[test]
+    fn leg_ik_inverts_forward_kinematics() {
+        let robot = RobotModel::paper_default();
+        for leg in &robot.legs {
+            let base = Point2::new(leg.base_mm[0], leg.base_mm[1]);
+            let lengths = [leg.link_lengths_mm[0], leg.link_lengths_mm[1]];
+            for target in [base + Vector2::new(60.0, 30.0), base + Vector2::new(-100.0, -50.0), base + Vector2::new(0.0, 150.0)] {
+                for elbow in [1.0, -1.0] {
+                    let joints = two_link_ik(base, leg.base_angle_deg.to_radians(), lengths, target, elbow).unwrap();
+                    assert!((leg.forward(&joints).unwrap() - target).norm() < 1e-9);
+                    assert!(joints[1] * elbow >= 0.0);
+                }
+            }
+            assert!(two_link_ik(base, 0.0, lengths, base + Vector2::new(170.0, 0.0), 1.0).is_none());
+        }
+        // Every claw of the pattern is in reach at its nominal stance.
+        let centre = robot.pattern_centre_mm();
+        for (leg, claw) in robot.legs.iter().zip(&robot.claws) {
+            let target = Point2::new(claw.pattern_mm[0], claw.pattern_mm[1]) - centre.coords;
+            assert!(two_link_ik(Point2::new(leg.base_mm[0], leg.base_mm[1]), 0.0, [80.0, 80.0], target, 1.0).is_some());
+        }
     }
 
     #[test]

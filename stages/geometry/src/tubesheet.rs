@@ -93,9 +93,20 @@ pub struct Lattice {
     pub excluded: HashSet<TubeId>,
 }
 
-/// Fitted so that every claw position of the paper's Table 1 is a tube centre (to 0.008 mm,
-/// the table's rounding): column 0 at x = 6.6844 mm, tubes of even columns at y = 25·k, odd
-/// columns at y = 12.5 + 25·k. The outline is a placeholder: load the plant's tube map.
+/// The Hualong One tube sheet as sgloc models it.
+///
+/// * Lattice: fitted so that every claw position of the paper's Table 1 is a tube centre (to
+///   0.008 mm, the table's rounding): triangular, 25 mm pitch, columns 21.65 mm apart, column 8
+///   at x = 6.6844 mm, tubes of even columns at y = 25·k and of odd columns at y = 12.5 + 25·k.
+/// * Numbering: rows count 25 mm steps from the divider lane's centre line (y = 0); columns are
+///   numbered so the outermost column of the tube field is column 1 (Table 1's claws stand in
+///   columns 37 to 107, rows 22 to 41).
+/// * Outline: a tube field of radius 1550 mm about (1400, 0) with a divider lane of ±60 mm.
+///   These are estimates, not the plant's drawing: the centre is the middle of Table 1's
+///   x range (634.56..2150.09 mm) and the radius the smallest that holds every position of the
+///   paper's path with the robot's body; they give 6,600 tube ends in each chamber, inside the
+///   5,000–10,000 tubes of sheets of this class. The lane half width is the innermost U-bend's
+///   leg spacing of such sheets (about 120 mm). Load the plant's tube map for real use.
 pub fn hualong_one() -> Lattice {
     Lattice {
         kind: PitchKind::Triangular,
@@ -103,8 +114,8 @@ pub fn hualong_one() -> Lattice {
         origin_mm: [6.6844, 0.0],
         orientation_deg: 0.0,
         first_row: 0,
-        first_col: 0,
-        outline: Some(Outline { centre_mm: [1800.0, 0.0], radius_mm: 1750.0, lane_y_mm: 0.0, lane_half_width_mm: 10.0 }),
+        first_col: 8,
+        outline: Some(Outline { centre_mm: [1400.0, 0.0], radius_mm: 1550.0, lane_y_mm: 0.0, lane_half_width_mm: 60.0 }),
         excluded: HashSet::new(),
     }
 }
@@ -372,6 +383,26 @@ mod tests {
         assert_eq!(cols[1] - cols[0], 18);
         let s = sheet.snap(&Point2::new(634.56, 562.5)).unwrap();
         assert!((s.centre_mm.y - (12.5 + 25.0 * 22.0)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn hualong_outline_holds_a_chamber_of_this_class() {
+        let sheet = hualong_one();
+        let mut upper = 0;
+        let mut first_col = i32::MAX;
+        for col in -20..200 {
+            for row in -80..80 {
+                let id = TubeId { row, col };
+                if sheet.is_usable(id) {
+                    first_col = first_col.min(col);
+                    upper += usize::from(sheet.lattice_centre(id).y > 0.0);
+                }
+            }
+        }
+        assert_eq!(first_col, 1);
+        assert!((6_000..7_200).contains(&upper), "{upper} tube ends in one chamber");
+        let s = sheet.snap(&Point2::new(634.56, 1037.5)).unwrap();
+        assert_eq!(s.tube, TubeId { row: 41, col: 37 });
     }
 
     #[test]

@@ -37,6 +37,26 @@ impl fmt::Display for ConfigError {
 impl std::error::Error for ConfigError {}
 
 impl ConfigError {
+    /// One JSON line: how a stage's `--check-config` hands its error to the launcher.
+    pub fn to_json(&self) -> String {
+        serde_json::json!({
+            "config_error": {
+                "file": self.file.to_string_lossy(),
+                "stage": self.stage,
+                "field": self.field,
+                "message": self.message,
+            }
+        })
+        .to_string()
+    }
+
+    pub fn from_json(line: &str) -> Option<Self> {
+        let value: serde_json::Value = serde_json::from_str(line).ok()?;
+        let e = value.get("config_error")?;
+        let text = |key: &str| e.get(key).and_then(|v| v.as_str()).map(str::to_owned);
+        Some(Self { file: PathBuf::from(text("file")?), stage: text("stage"), field: text("field"), message: text("message")? })
+    }
+
     pub fn new(file: &Path, stage: Option<&str>, field: Option<&str>, message: impl Into<String>) -> Self {
         Self {
             file: file.to_path_buf(),

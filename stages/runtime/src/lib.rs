@@ -6,7 +6,7 @@ pub mod ports;
 pub mod stage;
 
 pub use config::{ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection};
-pub use ports::{run_config, Output, Received};
+pub use ports::{run_config, FrameOutput, MessageOutput, OutputPort, Received};
 pub use stage::{
     new_run_id, recording_path, run_stage, validate_stage, Context, Pacing, PortSpec, Produced,
     Stage, StageArgs,

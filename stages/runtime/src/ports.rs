@@ -1,17 +1,20 @@
-//! iceoryx2 ports of a stage: every pub/sub service is paired with an event service so readers
-//! can wait on a listener (a subscriber cannot join a WaitSet), and with a `consumed` event
-//! service on which readers acknowledge each sample, which lets a source pace itself to the
-//! slowest reader.
+//! iceoryx2 ports of a stage, generic over the payload: any `sgloc_msgs::Message` as a fixed
+//! value, and frames (`FrameHeader` over a `[u8]` pixel slice) as the one slice payload.
+//!
+//! Every pub/sub service is paired with an event service so readers can wait on a listener (a
+//! subscriber cannot join a WaitSet), and with a `consumed` event service on which readers
+//! acknowledge each sample, which lets a source pace itself to the slowest reader.
 
-use anyhow::{anyhow, Context as _, Result};
-use iceoryx2::prelude::*;
+use anyhow::{anyhow, bail, Context as _, Result};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::Builder as PubSubBuilder;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use sgloc_msgs::{FrameHeader, MarkerDetections, PayloadKind, TopicKind, EVENT_SUFFIX};
+use sgloc_msgs::{type_name_of, FrameHeader, Message, EVENT_SUFFIX};
+use std::any::Any;
 
 pub type Ipc = ipc::Service;
 
@@ -54,13 +57,14 @@ fn open_event(node: &Node<Ipc>, name: &str) -> Result<iceoryx2::service::port_fa
         .map_err(|e| anyhow!("cannot open event service `{name}`: {e:?}"))
 }
 
-/// A pub/sub builder for `topic` with its kind's QoS (shared by both payload shapes).
-fn pubsub_builder<P: ?Sized + core::fmt::Debug + IceoryxSend, H: core::fmt::Debug + ZeroCopySend>(
-    node: &Node<Ipc>,
-    topic: &str,
-    kind: &TopicKind,
-) -> Result<PubSubBuilder<P, H, Ipc>> {
-    let q = kind.qos;
+/// A pub/sub builder for `topic` with the QoS of `M` (shared by both payload shapes).
+fn pubsub_builder<P, H, M>(node: &Node<Ipc>, topic: &str) -> Result<PubSubBuilder<P, H, Ipc>>
+where
+    P: ?Sized + core::fmt::Debug + IceoryxSend,
+    H: core::fmt::Debug + ZeroCopySend,
+    M: Message,
+{
+    let q = M::QOS;
     Ok(node
         .service_builder(&service_name(topic)?)
         .publish_subscribe::<P>()
@@ -72,38 +76,30 @@ fn pubsub_builder<P: ?Sized + core::fmt::Debug + IceoryxSend, H: core::fmt::Debu
         .enable_safe_overflow(q.safe_overflow))
 }
 
-fn open_frames(node: &Node<Ipc>, topic: &str, kind: &TopicKind) -> Result<PubSubFactory<Ipc, [u8], FrameHeader>> {
-    pubsub_builder::<[u8], FrameHeader>(node, topic, kind)?
+fn open_error<M: Message>(topic: &str, e: impl core::fmt::Debug) -> anyhow::Error {
+    anyhow!("cannot open topic `{topic}` ({}, {}): {e:?}", M::KIND, type_name_of::<M>())
+}
+
+/// Opens (or creates) the service of `topic` carrying fixed-size messages `M`.
+fn open_message_service<M: Message>(node: &Node<Ipc>, topic: &str) -> Result<PubSubFactory<Ipc, M, ()>> {
+    pubsub_builder::<M, (), M>(node, topic)?.open_or_create().map_err(|e| open_error::<M>(topic, e))
+}
+
+/// Opens (or creates) the service of `topic` carrying frames.
+fn open_frame_service(node: &Node<Ipc>, topic: &str) -> Result<PubSubFactory<Ipc, [u8], FrameHeader>> {
+    pubsub_builder::<[u8], FrameHeader, FrameHeader>(node, topic)?
         .open_or_create()
-        .map_err(|e| anyhow!("cannot open topic `{topic}` ({}): {e:?}", kind.name))
+        .map_err(|e| open_error::<FrameHeader>(topic, e))
 }
 
-fn open_detections(node: &Node<Ipc>, topic: &str, kind: &TopicKind) -> Result<PubSubFactory<Ipc, MarkerDetections, ()>> {
-    pubsub_builder::<MarkerDetections, ()>(node, topic, kind)?
-        .open_or_create()
-        .map_err(|e| anyhow!("cannot open topic `{topic}` ({}): {e:?}", kind.name))
+/// The wake-up notifier and acknowledgement listener every output has.
+struct OutputEvents {
+    notifier: Notifier<Ipc>,
+    consumed: Listener<Ipc>,
 }
 
-/// Publishers of one output port; `T` is the payload kind.
-pub enum Output {
-    Frames {
-        topic: String,
-        service: PubSubFactory<Ipc, [u8], FrameHeader>,
-        publisher: Publisher<Ipc, [u8], FrameHeader>,
-        notifier: Notifier<Ipc>,
-        consumed: Listener<Ipc>,
-    },
-    Detections {
-        topic: String,
-        service: PubSubFactory<Ipc, MarkerDetections, ()>,
-        publisher: Publisher<Ipc, MarkerDetections, ()>,
-        notifier: Notifier<Ipc>,
-        consumed: Listener<Ipc>,
-    },
-}
-
-impl Output {
-    pub fn open(node: &Node<Ipc>, topic: &str, kind: &TopicKind, max_frame_bytes: usize) -> Result<Self> {
+impl OutputEvents {
+    fn open(node: &Node<Ipc>, topic: &str) -> Result<Self> {
         let notifier = open_event(node, &format!("{topic}{EVENT_SUFFIX}"))?
             .notifier_builder()
             .create()
@@ -112,53 +108,91 @@ impl Output {
             .listener_builder()
             .create()
             .map_err(|e| anyhow!("cannot create listener on `{topic}{CONSUMED_SUFFIX}`: {e:?}"))?;
-        Ok(match kind.payload {
-            PayloadKind::Frame => {
-                let service = open_frames(node, topic, kind)?;
-                let publisher = service
-                    .publisher_builder()
-                    .initial_max_slice_len(max_frame_bytes)
-                    .allocation_strategy(AllocationStrategy::PowerOfTwo)
-                    .create()
-                    .map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
-                Output::Frames { topic: topic.into(), service, publisher, notifier, consumed }
-            }
-            PayloadKind::MarkerDetections => {
-                let service = open_detections(node, topic, kind)?;
-                let publisher = service
-                    .publisher_builder()
-                    .create()
-                    .map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
-                Output::Detections { topic: topic.into(), service, publisher, notifier, consumed }
-            }
-        })
+        Ok(Self { notifier, consumed })
     }
 
-    pub fn topic(&self) -> &str {
-        match self {
-            Output::Frames { topic, .. } | Output::Detections { topic, .. } => topic,
-        }
-    }
-
-    pub fn subscriber_count(&self) -> usize {
-        match self {
-            Output::Frames { service, .. } => service.dynamic_config().number_of_subscribers(),
-            Output::Detections { service, .. } => service.dynamic_config().number_of_subscribers(),
-        }
-    }
-
-    pub fn consumed_listener(&self) -> &Listener<Ipc> {
-        match self {
-            Output::Frames { consumed, .. } | Output::Detections { consumed, .. } => consumed,
-        }
-    }
-
-    fn notify(&self) -> Result<()> {
-        let notifier = match self {
-            Output::Frames { notifier, .. } | Output::Detections { notifier, .. } => notifier,
-        };
-        notifier.notify().map_err(|e| anyhow!("cannot notify readers of `{}`: {e:?}", self.topic()))?;
+    fn notify(&self, topic: &str) -> Result<()> {
+        self.notifier.notify().map_err(|e| anyhow!("cannot notify readers of `{topic}`: {e:?}"))?;
         Ok(())
+    }
+}
+
+/// What the stage loop needs of any output, whatever it carries.
+pub trait OutputPort: Any {
+    fn topic(&self) -> &str;
+    fn type_name(&self) -> &'static str;
+    fn subscriber_count(&self) -> usize;
+    fn consumed_listener(&self) -> &Listener<Ipc>;
+    /// Tells readers the stream is over.
+    fn send_end_of_stream(&self, sequence: u64, capture_time_ns: u64) -> Result<()>;
+    fn as_any(&self) -> &dyn Any;
+}
+
+/// Publisher of fixed-size messages `M`.
+pub struct MessageOutput<M: Message> {
+    topic: String,
+    service: PubSubFactory<Ipc, M, ()>,
+    publisher: Publisher<Ipc, M, ()>,
+    events: OutputEvents,
+}
+
+impl<M: Message> MessageOutput<M> {
+    pub fn open(node: &Node<Ipc>, topic: &str) -> Result<Self> {
+        let events = OutputEvents::open(node, topic)?;
+        let service = open_message_service::<M>(node, topic)?;
+        let publisher =
+            service.publisher_builder().create().map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
+        Ok(Self { topic: topic.into(), service, publisher, events })
+    }
+
+    pub fn send(&self, value: &M) -> Result<()> {
+        let topic = &self.topic;
+        let sample = self.publisher.loan_uninit().map_err(|e| anyhow!("cannot loan on `{topic}`: {e:?}"))?;
+        sample.write_payload(*value).send().map_err(|e| anyhow!("cannot send on `{topic}`: {e:?}"))?;
+        self.events.notify(topic)
+    }
+}
+
+impl<M: Message> OutputPort for MessageOutput<M> {
+    fn topic(&self) -> &str {
+        &self.topic
+    }
+    fn type_name(&self) -> &'static str {
+        type_name_of::<M>()
+    }
+    fn subscriber_count(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+    fn consumed_listener(&self) -> &Listener<Ipc> {
+        &self.events.consumed
+    }
+    fn send_end_of_stream(&self, sequence: u64, capture_time_ns: u64) -> Result<()> {
+        self.send(&M::end_of_stream(sequence, capture_time_ns))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+/// Publisher of frames: a `FrameHeader` over pixel bytes written once into shared memory.
+pub struct FrameOutput {
+    topic: String,
+    service: PubSubFactory<Ipc, [u8], FrameHeader>,
+    publisher: Publisher<Ipc, [u8], FrameHeader>,
+    events: OutputEvents,
+}
+
+impl FrameOutput {
+    pub fn open(node: &Node<Ipc>, topic: &str, max_frame_bytes: usize) -> Result<Self> {
+        let events = OutputEvents::open(node, topic)?;
+        let service = open_frame_service(node, topic)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(max_frame_bytes)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
+        Ok(Self { topic: topic.into(), service, publisher, events })
     }
 
     /// Loans a frame sample of `len` bytes, lets `fill` write the pixels once, straight into
@@ -170,10 +204,9 @@ impl Output {
         len: usize,
         fill: impl FnOnce(&mut [core::mem::MaybeUninit<u8>]) -> Result<()>,
     ) -> Result<()> {
-        let Output::Frames { publisher, topic, .. } = self else {
-            return Err(anyhow!("output `{}` does not carry frames", self.topic()));
-        };
-        let mut sample = publisher
+        let topic = &self.topic;
+        let mut sample = self
+            .publisher
             .loan_slice_uninit(len)
             .map_err(|e| anyhow!("cannot loan a {len}-byte frame on `{topic}`: {e:?}"))?;
         *sample.user_header_mut() = header;
@@ -181,87 +214,85 @@ impl Output {
         // Safety: `fill` wrote every byte (its contract).
         let sample = unsafe { sample.assume_init() };
         sample.send().map_err(|e| anyhow!("cannot send frame on `{topic}`: {e:?}"))?;
-        self.notify()
+        self.events.notify(topic)
     }
+}
 
-    pub fn send_detections(&self, value: &MarkerDetections) -> Result<()> {
-        let Output::Detections { publisher, topic, .. } = self else {
-            return Err(anyhow!("output `{}` does not carry marker detections", self.topic()));
-        };
-        let sample = publisher
-            .loan_uninit()
-            .map_err(|e| anyhow!("cannot loan on `{topic}`: {e:?}"))?;
-        sample.write_payload(*value).send().map_err(|e| anyhow!("cannot send on `{topic}`: {e:?}"))?;
-        self.notify()
+impl OutputPort for FrameOutput {
+    fn topic(&self) -> &str {
+        &self.topic
     }
+    fn type_name(&self) -> &'static str {
+        type_name_of::<FrameHeader>()
+    }
+    fn subscriber_count(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+    fn consumed_listener(&self) -> &Listener<Ipc> {
+        &self.events.consumed
+    }
+    fn send_end_of_stream(&self, sequence: u64, capture_time_ns: u64) -> Result<()> {
+        self.send_frame(FrameHeader::end_of_stream(sequence, capture_time_ns), 0, |_| Ok(()))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
 
-    /// Tells readers the stream is over.
-    pub fn send_end_of_stream(&self, sequence: u64, capture_time_ns: u64) -> Result<()> {
-        let flags = sgloc_msgs::FRAME_FLAG_END_OF_STREAM;
-        match self {
-            Output::Frames { .. } => self.send_frame(
-                FrameHeader {
-                    sequence,
-                    capture_time_ns,
-                    width_px: 0,
-                    height_px: 0,
-                    stride_bytes: 0,
-                    pixel_format: 0,
-                    camera_id: 0,
-                    flags,
-                },
-                0,
-                |_| Ok(()),
-            ),
-            Output::Detections { .. } => {
-                let mut value = MarkerDetections::empty();
-                value.sequence = sequence;
-                value.capture_time_ns = capture_time_ns;
-                value.flags = flags;
-                self.send_detections(&value)
-            }
-        }
-    }
+/// What a received sample holds.
+enum Body<'a> {
+    Message { value: &'a dyn Any, type_name: &'static str },
+    Frame { header: &'a FrameHeader, pixels: &'a [u8] },
 }
 
 /// One received sample, borrowed from shared memory for the duration of a handler call.
-pub enum Received<'a> {
-    Frame { header: &'a FrameHeader, pixels: &'a [u8] },
-    Detections(&'a MarkerDetections),
+pub struct Received<'a> {
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    pub end_of_stream: bool,
+    body: Body<'a>,
 }
 
-impl Received<'_> {
-    pub fn sequence_and_time(&self) -> (u64, u64) {
-        match self {
-            Received::Frame { header, .. } => (header.sequence, header.capture_time_ns),
-            Received::Detections(d) => (d.sequence, d.capture_time_ns),
+impl<'a> Received<'a> {
+    /// The message, if this port carries `M`.
+    pub fn message<M: Message>(&self) -> Result<&'a M> {
+        match self.body {
+            Body::Message { value, type_name } => value.downcast_ref::<M>().ok_or_else(|| {
+                anyhow!("sample is a {type_name}, not a {}", type_name_of::<M>())
+            }),
+            Body::Frame { .. } => bail!("sample is a frame, not a {}", type_name_of::<M>()),
         }
     }
 
-    pub fn is_end_of_stream(&self) -> bool {
-        match self {
-            Received::Frame { header, .. } => header.is_end_of_stream(),
-            Received::Detections(d) => d.is_end_of_stream(),
+    /// The frame header and its pixel bytes, if this port carries frames.
+    pub fn frame(&self) -> Result<(&'a FrameHeader, &'a [u8])> {
+        match self.body {
+            Body::Frame { header, pixels } => Ok((header, pixels)),
+            Body::Message { type_name, .. } => bail!("sample is a {type_name}, not a frame"),
         }
     }
 }
 
-pub enum InputKind {
-    Frames(Subscriber<Ipc, [u8], FrameHeader>),
-    Detections(Subscriber<Ipc, MarkerDetections, ()>),
+/// What the stage loop needs of any input.
+pub trait InputPort {
+    fn port(&self) -> &str;
+    fn topic(&self) -> &str;
+    fn listener(&self) -> &Listener<Ipc>;
+    /// Calls `handle` for every sample waiting, in order, and acknowledges each. A sample that
+    /// cannot be interpreted is passed as an error string.
+    fn receive_each(&self, handle: &mut dyn FnMut(Result<Received<'_>, String>)) -> Result<usize>;
 }
 
-/// Subscriber of one input port with its wake-up listener and its acknowledgement notifier.
-pub struct Input {
-    pub port: String,
-    pub topic: String,
-    pub kind: InputKind,
-    pub listener: Listener<Ipc>,
+/// Wake-up listener and acknowledgement notifier every input has.
+struct InputEvents {
+    port: String,
+    topic: String,
+    listener: Listener<Ipc>,
     consumed: Notifier<Ipc>,
 }
 
-impl Input {
-    pub fn open(node: &Node<Ipc>, port: &str, topic: &str, kind: &TopicKind) -> Result<Self> {
+impl InputEvents {
+    fn open(node: &Node<Ipc>, port: &str, topic: &str) -> Result<Self> {
         let listener = open_event(node, &format!("{topic}{EVENT_SUFFIX}"))?
             .listener_builder()
             .create()
@@ -270,72 +301,122 @@ impl Input {
             .notifier_builder()
             .create()
             .map_err(|e| anyhow!("cannot create notifier on `{topic}{CONSUMED_SUFFIX}`: {e:?}"))?;
-        let sub_err = |e: &dyn core::fmt::Debug| anyhow!("cannot subscribe to `{topic}`: {e:?}");
-        let kind = match kind.payload {
-            PayloadKind::Frame => InputKind::Frames(
-                open_frames(node, topic, kind)?
-                    .subscriber_builder()
-                    .create()
-                    .map_err(|e| sub_err(&e))?,
-            ),
-            PayloadKind::MarkerDetections => InputKind::Detections(
-                open_detections(node, topic, kind)?
-                    .subscriber_builder()
-                    .create()
-                    .map_err(|e| sub_err(&e))?,
-            ),
-        };
-        Ok(Self { port: port.into(), topic: topic.into(), kind, listener, consumed })
+        Ok(Self { port: port.into(), topic: topic.into(), listener, consumed })
     }
 
-    /// Clears pending wake-ups; the samples themselves are read with `receive_each`.
-    pub fn drain_wakeups(&self) {
-        let _ = self.listener.try_wait(|_| {});
+    fn acknowledge(&self) {
+        // An upstream source paces itself on these; a lost ack only delays it.
+        self.consumed.notify().context("acknowledge sample").ok();
     }
+}
 
-    /// Calls `handle` for every sample waiting on this input, in order, then acknowledges each.
-    /// A sample that cannot be interpreted is reported to `handle` as an error string.
-    pub fn receive_each(
-        &self,
-        mut handle: impl FnMut(Result<Received<'_>, String>),
-    ) -> Result<usize> {
+/// Subscriber of fixed-size messages `M`.
+pub struct MessageInput<M: Message> {
+    events: InputEvents,
+    subscriber: Subscriber<Ipc, M, ()>,
+}
+
+impl<M: Message> MessageInput<M> {
+    pub fn open(node: &Node<Ipc>, port: &str, topic: &str) -> Result<Self> {
+        let events = InputEvents::open(node, port, topic)?;
+        let subscriber = open_message_service::<M>(node, topic)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("cannot subscribe to `{topic}`: {e:?}"))?;
+        Ok(Self { events, subscriber })
+    }
+}
+
+impl<M: Message> InputPort for MessageInput<M> {
+    fn port(&self) -> &str {
+        &self.events.port
+    }
+    fn topic(&self) -> &str {
+        &self.events.topic
+    }
+    fn listener(&self) -> &Listener<Ipc> {
+        &self.events.listener
+    }
+    fn receive_each(&self, handle: &mut dyn FnMut(Result<Received<'_>, String>)) -> Result<usize> {
         let mut count = 0;
-        loop {
-            let got = match &self.kind {
-                InputKind::Frames(sub) => match sub.receive() {
-                    Ok(Some(sample)) => {
-                        let header = sample.user_header();
-                        let pixels: &[u8] = sample.payload();
-                        if pixels.len() < header.payload_len_bytes() {
-                            handle(Err(format!(
-                                "frame {}: payload of {} bytes is shorter than its header's {}x{} with stride {}",
-                                header.sequence, pixels.len(), header.width_px, header.height_px, header.stride_bytes
-                            )));
-                        } else {
-                            handle(Ok(Received::Frame { header, pixels }));
-                        }
-                        true
-                    }
-                    Ok(None) => false,
-                    Err(e) => return Err(anyhow!("receive on `{}` failed: {e:?}", self.topic)),
-                },
-                InputKind::Detections(sub) => match sub.receive() {
-                    Ok(Some(sample)) => {
-                        handle(Ok(Received::Detections(sample.payload())));
-                        true
-                    }
-                    Ok(None) => false,
-                    Err(e) => return Err(anyhow!("receive on `{}` failed: {e:?}", self.topic)),
-                },
-            };
-            if !got {
-                return Ok(count);
+        while let Some(sample) =
+            self.subscriber.receive().map_err(|e| anyhow!("receive on `{}` failed: {e:?}", self.events.topic))?
+        {
+            let value: &M = sample.payload();
+            handle(Ok(Received {
+                sequence: value.sequence(),
+                capture_time_ns: value.capture_time_ns(),
+                end_of_stream: value.is_end_of_stream(),
+                body: Body::Message { value, type_name: type_name_of::<M>() },
+            }));
+            count += 1;
+            self.events.acknowledge();
+        }
+        Ok(count)
+    }
+}
+
+/// Subscriber of frames.
+pub struct FrameInput {
+    events: InputEvents,
+    subscriber: Subscriber<Ipc, [u8], FrameHeader>,
+}
+
+impl FrameInput {
+    pub fn open(node: &Node<Ipc>, port: &str, topic: &str) -> Result<Self> {
+        let events = InputEvents::open(node, port, topic)?;
+        let subscriber = open_frame_service(node, topic)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("cannot subscribe to `{topic}`: {e:?}"))?;
+        Ok(Self { events, subscriber })
+    }
+}
+
+impl InputPort for FrameInput {
+    fn port(&self) -> &str {
+        &self.events.port
+    }
+    fn topic(&self) -> &str {
+        &self.events.topic
+    }
+    fn listener(&self) -> &Listener<Ipc> {
+        &self.events.listener
+    }
+    fn receive_each(&self, handle: &mut dyn FnMut(Result<Received<'_>, String>)) -> Result<usize> {
+        let mut count = 0;
+        while let Some(sample) =
+            self.subscriber.receive().map_err(|e| anyhow!("receive on `{}` failed: {e:?}", self.events.topic))?
+        {
+            let header = sample.user_header();
+            let pixels: &[u8] = sample.payload();
+            if !header.is_end_of_stream() && pixels.len() < header.payload_len_bytes() {
+                handle(Err(format!(
+                    "frame {}: payload of {} bytes is shorter than its header's {}x{} with stride {}",
+                    header.sequence,
+                    pixels.len(),
+                    header.width_px,
+                    header.height_px,
+                    header.stride_bytes
+                )));
+            } else {
+                handle(Ok(Received {
+                    sequence: header.sequence,
+                    capture_time_ns: header.capture_time_ns,
+                    end_of_stream: header.is_end_of_stream(),
+                    body: Body::Frame { header, pixels },
+                }));
             }
             count += 1;
-            // An upstream source paces itself on these; a lost ack only delays it.
-            self.consumed.notify().context("acknowledge sample").ok();
+            self.events.acknowledge();
         }
+        Ok(count)
     }
+}
+
+/// Clears pending wake-ups of an input; the samples themselves are read with `receive_each`.
+pub fn drain_wakeups(input: &dyn InputPort) {
+    let _ = input.listener().try_wait(|_| {});
 }
 
 /// Removes what dead stage processes of a run left in shared memory (the launcher calls this

@@ -7,21 +7,96 @@
 //! SIGINT arrives. It returns normally in every case, so the `.rrd` footer is written.
 
 use crate::config::{ConfigError, PipelineConfig, StageSection};
-use crate::ports::{create_node, run_config, Input, Ipc, Output, Received, DEFAULT_MAX_FRAME_BYTES};
+use crate::ports::{
+    create_node, drain_wakeups, run_config, FrameInput, FrameOutput, InputPort, Ipc, MessageInput, MessageOutput,
+    OutputPort, Received, DEFAULT_MAX_FRAME_BYTES,
+};
 use anyhow::{anyhow, bail, Result};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use serde::de::DeserializeOwned;
-use sgloc_msgs::TopicKind;
+use sgloc_msgs::{type_name_of, FrameHeader, Message};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-/// A port a stage declares: its name in `pipeline.toml` and what it carries.
-#[derive(Debug, Clone, Copy)]
+type OpenInput = fn(&Node<Ipc>, &str, &str) -> Result<Box<dyn InputPort>>;
+type OpenOutput = fn(&Node<Ipc>, &str, usize) -> Result<Box<dyn OutputPort>>;
+
+/// A port a stage declares: its name in `pipeline.toml` and what it carries. Built with
+/// `PortSpec::message::<M>(name)` for any message or `PortSpec::frames(name)`.
+#[derive(Clone, Copy)]
 pub struct PortSpec {
     pub name: &'static str,
-    pub kind: TopicKind,
+    /// The message kind (`M::KIND`).
+    pub kind: &'static str,
+    /// An optional port may be left unconnected in `pipeline.toml`.
+    pub optional: bool,
+    type_name: fn() -> &'static str,
+    open_input: OpenInput,
+    open_output: OpenOutput,
+}
+
+impl std::fmt::Debug for PortSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PortSpec")
+            .field("name", &self.name)
+            .field("type", &(self.type_name)())
+            .field("optional", &self.optional)
+            .finish()
+    }
+}
+
+fn open_message_input<M: Message>(node: &Node<Ipc>, port: &str, topic: &str) -> Result<Box<dyn InputPort>> {
+    Ok(Box::new(MessageInput::<M>::open(node, port, topic)?))
+}
+
+fn open_message_output<M: Message>(node: &Node<Ipc>, topic: &str, _max_frame_bytes: usize) -> Result<Box<dyn OutputPort>> {
+    Ok(Box::new(MessageOutput::<M>::open(node, topic)?))
+}
+
+fn open_frame_input(node: &Node<Ipc>, port: &str, topic: &str) -> Result<Box<dyn InputPort>> {
+    Ok(Box::new(FrameInput::open(node, port, topic)?))
+}
+
+fn open_frame_output(node: &Node<Ipc>, topic: &str, max_frame_bytes: usize) -> Result<Box<dyn OutputPort>> {
+    Ok(Box::new(FrameOutput::open(node, topic, max_frame_bytes)?))
+}
+
+impl PortSpec {
+    /// A port carrying fixed-size messages `M`.
+    pub const fn message<M: Message>(name: &'static str) -> Self {
+        Self {
+            name,
+            kind: M::KIND,
+            optional: false,
+            type_name: type_name_of::<M>,
+            open_input: open_message_input::<M>,
+            open_output: open_message_output::<M>,
+        }
+    }
+
+    /// A port carrying frames (`FrameHeader` over pixel bytes).
+    pub const fn frames(name: &'static str) -> Self {
+        Self {
+            name,
+            kind: <FrameHeader as Message>::KIND,
+            optional: false,
+            type_name: type_name_of::<FrameHeader>,
+            open_input: open_frame_input,
+            open_output: open_frame_output,
+        }
+    }
+
+    /// The same port, allowed to stay unconnected.
+    pub const fn optional(self) -> Self {
+        Self { optional: true, ..self }
+    }
+
+    /// The versioned type name the port carries.
+    pub fn type_name(&self) -> &'static str {
+        (self.type_name)()
+    }
 }
 
 /// How a source stage (no inputs) is driven.
@@ -116,7 +191,7 @@ fn check_ports(
             }
         }
         for port in declared {
-            if !given.contains_key(port.name) {
+            if !port.optional && !given.contains_key(port.name) {
                 return Err(ConfigError::new(
                     &config.path,
                     Some(stage),
@@ -191,9 +266,14 @@ pub struct Context {
     pub run_id: String,
     pub config: PipelineConfig,
     pub rec: rerun::RecordingStream,
-    /// Shared so a WaitSet can watch the outputs' listeners while the stage sends.
-    pub outputs: std::rc::Rc<[Output]>,
-    /// Sequence number and capture time of the last frame a source sent.
+    /// `<recordings>/<run>/`: where this run's files go (a stage may keep its resume state here).
+    pub run_dir: PathBuf,
+    /// 0 for the first start, n for the n-th restart.
+    pub attempt: u32,
+    /// One entry per declared output, `None` where an optional port is not connected. Shared so
+    /// a WaitSet can watch the outputs' listeners while the stage sends.
+    pub outputs: std::rc::Rc<[Option<Box<dyn OutputPort>>]>,
+    /// Sequence number and capture time of the last sample a source sent.
     pub last_sent: Option<(u64, u64)>,
     log_entity: String,
 }
@@ -226,21 +306,52 @@ impl Context {
         );
     }
 
-    pub fn output(&self, index: usize) -> &Output {
-        &self.outputs[index]
+    /// Whether output `index` is connected (optional ports may not be).
+    pub fn is_connected(&self, index: usize) -> bool {
+        self.outputs.get(index).is_some_and(Option::is_some)
     }
 
-    /// A source's send: see `Output::send_frame`; remembers the frame for end-of-stream.
+    fn port(&self, index: usize) -> Result<&dyn OutputPort> {
+        match self.outputs.get(index) {
+            Some(Some(port)) => Ok(port.as_ref()),
+            Some(None) => bail!("output {index} is not connected"),
+            None => bail!("the stage has no output {index}"),
+        }
+    }
+
+    /// Publishes `value` on output `index`, which must carry `M`; remembers it for
+    /// end-of-stream.
+    pub fn send<M: Message>(&mut self, index: usize, value: &M) -> Result<()> {
+        let port = self.port(index)?;
+        let output = port.as_any().downcast_ref::<MessageOutput<M>>().ok_or_else(|| {
+            anyhow!("output `{}` carries {}, not {}", port.topic(), port.type_name(), type_name_of::<M>())
+        })?;
+        output.send(value)?;
+        self.last_sent = Some((value.sequence(), value.capture_time_ns()));
+        Ok(())
+    }
+
+    /// A frame on output `index`: see `FrameOutput::send_frame`; remembered for end-of-stream.
     pub fn send_frame(
         &mut self,
-        output: usize,
-        header: sgloc_msgs::FrameHeader,
+        index: usize,
+        header: FrameHeader,
         len: usize,
         fill: impl FnOnce(&mut [core::mem::MaybeUninit<u8>]) -> Result<()>,
     ) -> Result<()> {
-        self.outputs[output].send_frame(header, len, fill)?;
+        let port = self.port(index)?;
+        let output = port
+            .as_any()
+            .downcast_ref::<FrameOutput>()
+            .ok_or_else(|| anyhow!("output `{}` carries {}, not frames", port.topic(), port.type_name()))?;
+        output.send_frame(header, len, fill)?;
         self.last_sent = Some((header.sequence, header.capture_time_ns));
         Ok(())
+    }
+
+    /// The connected outputs.
+    fn connected(&self) -> impl Iterator<Item = &dyn OutputPort> {
+        self.outputs.iter().filter_map(|o| o.as_deref())
     }
 }
 
@@ -290,6 +401,9 @@ pub fn run_stage<S: Stage>() -> ExitCode {
         Ok(loaded) => loaded,
         Err(e) => {
             eprintln!("[{}] config error: {e}", args.stage);
+            if args.check_config {
+                println!("{}", e.to_json());
+            }
             return ExitCode::from(2);
         }
     };
@@ -327,6 +441,8 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         run_id: args.run_id.clone(),
         config,
         rec,
+        run_dir: run_dir.clone(),
+        attempt: args.attempt,
         outputs: std::rc::Rc::from(Vec::new()),
         last_sent: None,
         log_entity: format!("logs/{}", args.stage),
@@ -342,16 +458,21 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     let mut stage = S::new(params, &mut ctx)?;
     let mut outputs = Vec::new();
     for spec in S::OUTPUTS {
-        let topic = &section.outputs[spec.name];
-        outputs.push(Output::open(&node, topic, &spec.kind, stage.max_frame_bytes())?);
+        outputs.push(match section.outputs.get(spec.name) {
+            Some(topic) => Some((spec.open_output)(&node, topic, stage.max_frame_bytes())?),
+            None => None,
+        });
     }
     ctx.outputs = outputs.into();
-    let mut inputs = Vec::new();
-    for spec in S::INPUTS {
-        inputs.push(Input::open(&node, spec.name, &section.inputs[spec.name], &spec.kind)?);
+    // Inputs keep their declared index, so `on_input` knows which port a sample came from.
+    let mut inputs: Vec<(usize, Box<dyn InputPort>)> = Vec::new();
+    for (index, spec) in S::INPUTS.iter().enumerate() {
+        if let Some(topic) = section.inputs.get(spec.name) {
+            inputs.push((index, (spec.open_input)(&node, spec.name, topic)?));
+        }
     }
 
-    let outcome = if inputs.is_empty() {
+    let outcome = if S::INPUTS.is_empty() {
         run_source(&mut stage, &mut ctx, upstream_timeout)
     } else {
         run_filter(&mut stage, &mut ctx, &inputs, upstream_timeout)
@@ -386,15 +507,15 @@ fn is_signal(result: &WaitSetRunResult) -> bool {
 fn run_filter<S: Stage>(
     stage: &mut S,
     ctx: &mut Context,
-    inputs: &[Input],
+    inputs: &[(usize, Box<dyn InputPort>)],
     upstream_timeout: Duration,
 ) -> Result<Ending> {
     let ws = waitset()?;
     let guards = inputs
         .iter()
-        .map(|input| {
-            ws.attach_deadline(&input.listener, upstream_timeout)
-                .map_err(|e| anyhow!("cannot wait on `{}`: {e:?}", input.topic))
+        .map(|(_, input)| {
+            ws.attach_deadline(input.listener(), upstream_timeout)
+                .map_err(|e| anyhow!("cannot wait on `{}`: {e:?}", input.topic()))
         })
         .collect::<Result<Vec<_>>>()?;
     let mut ended = vec![false; inputs.len()];
@@ -418,37 +539,37 @@ fn run_filter<S: Stage>(
         if is_signal(&result) {
             return Ok(Ending::Signal);
         }
-        for (i, input) in inputs.iter().enumerate() {
+        for (i, (index, input)) in inputs.iter().enumerate() {
             if missed[i] && !woke[i] && !ended[i] && !silent[i] {
                 silent[i] = true;
                 ctx.warn(&format!(
                     "input `{}` (topic `{}`) silent for {:?}",
-                    input.port, input.topic, upstream_timeout
+                    input.port(),
+                    input.topic(),
+                    upstream_timeout
                 ));
             }
             if !woke[i] {
                 continue;
             }
-            input.drain_wakeups();
+            drain_wakeups(input.as_ref());
             if silent[i] {
                 silent[i] = false;
-                ctx.info(&format!("input `{}` is back", input.port));
+                ctx.info(&format!("input `{}` is back", input.port()));
             }
-            input.receive_each(|sample| match sample {
-                Err(why) => ctx.error(&format!("input `{}`: skipped a bad sample: {why}", input.port)),
-                Ok(sample) if sample.is_end_of_stream() => {
+            let port = input.port();
+            input.receive_each(&mut |sample| match sample {
+                Err(why) => ctx.error(&format!("input `{port}`: skipped a bad sample: {why}")),
+                Ok(sample) if sample.end_of_stream => {
                     ended[i] = true;
-                    last = sample.sequence_and_time();
+                    last = (sample.sequence, sample.capture_time_ns);
                 }
                 Ok(sample) => {
-                    let (sequence, time_ns) = sample.sequence_and_time();
-                    last = (sequence, time_ns);
-                    ctx.set_frame_time(sequence, time_ns);
-                    if let Err(e) = stage.on_input(ctx, i, sample) {
-                        ctx.error(&format!(
-                            "input `{}`, frame {sequence}: skipped: {e:#}",
-                            input.port
-                        ));
+                    let sequence = sample.sequence;
+                    last = (sequence, sample.capture_time_ns);
+                    ctx.set_frame_time(sequence, sample.capture_time_ns);
+                    if let Err(e) = stage.on_input(ctx, *index, sample) {
+                        ctx.error(&format!("input `{port}`, frame {sequence}: skipped: {e:#}"));
                     }
                 }
             })?;
@@ -463,7 +584,7 @@ fn run_filter<S: Stage>(
 /// Sends end-of-stream on every output and waits (bounded) until readers took it, so the
 /// last samples are not lost with this process's shared memory.
 fn finish_outputs(ctx: &Context, (sequence, time_ns): (u64, u64), timeout: Duration) -> Result<()> {
-    for output in ctx.outputs.iter() {
+    for output in ctx.connected() {
         let readers = output.subscriber_count();
         drain_acks(output);
         output.send_end_of_stream(sequence, time_ns)?;
@@ -472,12 +593,12 @@ fn finish_outputs(ctx: &Context, (sequence, time_ns): (u64, u64), timeout: Durat
     Ok(())
 }
 
-fn drain_acks(output: &Output) -> u64 {
+fn drain_acks(output: &dyn OutputPort) -> u64 {
     output.consumed_listener().try_wait(|_| {}).unwrap_or(0)
 }
 
 /// Waits until `readers` acknowledgements arrived or `timeout` passed; false on timeout.
-fn wait_for_acks(output: &Output, readers: usize, timeout: Duration) -> Result<bool> {
+fn wait_for_acks(output: &dyn OutputPort, readers: usize, timeout: Duration) -> Result<bool> {
     let mut acks = 0u64;
     let deadline = Instant::now() + timeout;
     while acks < readers as u64 {
@@ -497,8 +618,7 @@ fn wait_for_acks(output: &Output, readers: usize, timeout: Duration) -> Result<b
 /// a termination signal arrived meanwhile.
 fn wait_for_readers(ws: &WaitSet<Ipc>, ctx: &Context, timeout: Duration, what: &str) -> Result<bool> {
     let pending = || -> Vec<String> {
-        ctx.outputs
-            .iter()
+        ctx.connected()
             .filter(|o| o.subscriber_count() < ctx.config.consumers_of(o.topic()))
             .map(|o| o.topic().to_owned())
             .collect()
@@ -522,7 +642,7 @@ fn wait_for_readers(ws: &WaitSet<Ipc>, ctx: &Context, timeout: Duration, what: &
         let result = ws
             .wait_and_process_once(|_| {
                 // Stale acknowledgements would keep the listeners readable and spin this wait.
-                for output in ctx.outputs.iter() {
+                for output in ctx.connected() {
                     drain_acks(output);
                 }
                 CallbackProgression::Continue
@@ -568,7 +688,8 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
             }
         }
         Pacing::Downstream => {
-            let outputs = std::rc::Rc::clone(&ctx.outputs);
+            let all_outputs = std::rc::Rc::clone(&ctx.outputs);
+            let outputs: Vec<&dyn OutputPort> = all_outputs.iter().filter_map(|o| o.as_deref()).collect();
             let guards = outputs
                 .iter()
                 .map(|o| {
@@ -582,14 +703,14 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                 .attach_interval(Duration::from_millis(100))
                 .map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
             // Per output: acknowledgements still owed for the sample in flight.
-            let mut owed: Vec<u64> = vec![0; ctx.outputs.len()];
+            let mut owed: Vec<u64> = vec![0; outputs.len()];
             loop {
                 if owed.iter().all(|&n| n == 0) {
                     // A reader that is restarting would miss what is sent now: wait for it.
                     if wait_for_readers(&ws, ctx, upstream_timeout, "going on")? {
                         return Ok(Ending::Signal);
                     }
-                    let readers: Vec<u64> = ctx.outputs.iter().map(|o| o.subscriber_count() as u64).collect();
+                    let readers: Vec<u64> = outputs.iter().map(|o| o.subscriber_count() as u64).collect();
                     let produced = produce(stage, ctx)?;
                     last = ctx.last_sent.unwrap_or(last);
                     match produced {
@@ -608,7 +729,7 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                     .wait_and_process_once(|id| {
                         for (i, guard) in guards.iter().enumerate() {
                             if id.has_event_from(guard) {
-                                owed[i] = owed[i].saturating_sub(drain_acks(&outputs[i]));
+                                owed[i] = owed[i].saturating_sub(drain_acks(outputs[i]));
                             } else if id.has_missed_deadline(guard) {
                                 timed_out = true;
                             }

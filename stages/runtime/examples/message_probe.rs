@@ -1,0 +1,80 @@
+//! A stage of your own, built on the runtime like the built-in ones: it subscribes to any of
+//! the robot controller's and the simulator's topics that `pipeline.toml` connects and writes
+//! every message it receives as a JSON line to `params.out`. It shows what a user's stage needs
+//! (a `Stage` impl and `run_stage` in `main`), and the tests use it to check that new message
+//! types travel between processes.
+//!
+//! Swap it in with `exe = "target/release/examples/message_probe"` (a path, relative to the
+//! pipeline file) and connect any of the inputs `joint_state`, `gait_events`, `truth`,
+//! `detections`.
+
+use anyhow::Result;
+use serde::Deserialize;
+use serde_json::json;
+use sgloc_msgs::{GaitEvent, GroundTruth, JointState, MarkerDetections};
+use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
+use std::io::Write;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Params {
+    /// JSON-lines file to append to.
+    out: String,
+}
+
+struct Probe {
+    out: std::fs::File,
+}
+
+impl Stage for Probe {
+    type Params = Params;
+    const INPUTS: &'static [PortSpec] = &[
+        PortSpec::message::<JointState>("joint_state").optional(),
+        PortSpec::message::<GaitEvent>("gait_events").optional(),
+        PortSpec::message::<GroundTruth>("truth").optional(),
+        PortSpec::message::<MarkerDetections>("detections").optional(),
+    ];
+    const OUTPUTS: &'static [PortSpec] = &[];
+
+    fn validate(_: &Params, _: &PipelineConfig) -> Result<(), (String, String)> {
+        Ok(())
+    }
+
+    fn new(params: Params, ctx: &mut Context) -> Result<Self> {
+        let path = ctx.config.resolve(&params.out);
+        let out = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
+        Ok(Self { out })
+    }
+
+    fn on_input(&mut self, _ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
+        let line = match input {
+            0 => {
+                let m = sample.message::<JointState>()?;
+                json!({"port": "joint_state", "sequence": m.sequence, "anchored_mask": m.anchored_mask,
+                       "leg_joints_rad": m.leg_joints_rad, "leg_encoder_counts": m.leg_encoder_counts})
+            }
+            1 => {
+                let m = sample.message::<GaitEvent>()?;
+                json!({"port": "gait_events", "sequence": m.sequence, "kind": m.kind, "cycle": m.cycle,
+                       "claw": m.claw, "step_mm": m.commanded_body_step_mm})
+            }
+            2 => {
+                let m = sample.message::<GroundTruth>()?;
+                let visible: Vec<u32> = m.markers().iter().filter(|t| t.visible == 1).map(|t| t.marker_id).collect();
+                json!({"port": "truth", "sequence": m.sequence, "cycle": m.cycle, "phase": m.phase,
+                       "body_x_mm": m.body_x_mm, "visible_markers": visible})
+            }
+            _ => {
+                let m = sample.message::<MarkerDetections>()?;
+                let ids: Vec<u32> = m.markers().iter().map(|d| d.marker_id).collect();
+                json!({"port": "detections", "sequence": m.sequence, "marker_ids": ids})
+            }
+        };
+        writeln!(self.out, "{line}")?;
+        Ok(())
+    }
+}
+
+fn main() -> std::process::ExitCode {
+    sgloc_runtime::run_stage::<Probe>()
+}

@@ -1,0 +1,201 @@
+//! Datasets (a contract other tools read; see the README) and the render cache.
+//!
+//! A dataset directory holds `frames/NNNNNN.png` (8-bit grey, lossless), `truth.jsonl` (one
+//! `TruthRecord` per frame), `events.jsonl` (the gait events), `camera_true.yml` (the true
+//! intrinsics, OpenCV FileStorage), `calibration/NN.png` (chessboard views, 9x6 inner corners,
+//! 25 mm squares), `scenario.toml` and `preview.jpg` (one frame, downscaled).
+//!
+//! The cache keeps rendered frames by scenario (`Simulator::cache_key`) under
+//! `$SGLOC_CACHE_DIR` (default `$XDG_CACHE_HOME/sgloc` or `~/.cache/sgloc`), so a session is
+//! rendered once per machine and every later run or test reads it back.
+
+use crate::render::Frame;
+use crate::truth::TruthRecord;
+use crate::Simulator;
+use anyhow::{anyhow, Context as _, Result};
+use serde::Serialize;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Where rendered sessions are cached.
+pub fn cache_root() -> PathBuf {
+    if let Some(dir) = std::env::var_os("SGLOC_CACHE_DIR") {
+        return PathBuf::from(dir);
+    }
+    if let Some(dir) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(dir).join("sgloc");
+    }
+    match std::env::var_os("HOME") {
+        Some(home) => PathBuf::from(home).join(".cache/sgloc"),
+        None => std::env::temp_dir().join("sgloc-cache"),
+    }
+}
+
+pub fn frame_name(index: u32) -> String {
+    format!("{index:06}.png")
+}
+
+/// Writes `bytes` to `path` so that a reader never sees half a file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().ok_or_else(|| anyhow!("{} has no directory", path.display()))?;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let tmp = dir.join(format!(".{}.{}.tmp", path.file_name().and_then(|n| n.to_str()).unwrap_or("file"), std::process::id()));
+    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} into place", path.display()))?;
+    Ok(())
+}
+
+/// A simulator with its frames cached on disk.
+pub struct CachedSession {
+    pub sim: Simulator,
+    pub dir: PathBuf,
+}
+
+impl CachedSession {
+    pub fn new(sim: Simulator) -> Self {
+        let dir = cache_root().join("sim").join(sim.cache_key());
+        Self { sim, dir }
+    }
+
+    pub fn frame_path(&self, index: u32) -> PathBuf {
+        self.dir.join("frames").join(frame_name(index))
+    }
+
+    /// Frame `index` as PNG bytes and its truth: from the cache, or rendered and cached.
+    /// The second value says whether it had to be rendered.
+    pub fn frame_png(&self, index: u32) -> Result<(Vec<u8>, TruthRecord, bool)> {
+        let path = self.frame_path(index);
+        if let Ok(bytes) = std::fs::read(&path) {
+            return Ok((bytes, self.sim.truth(index)?, false));
+        }
+        let (frame, truth) = self.sim.render(index)?;
+        let png = crate::encode(&frame, ".png", &[])?;
+        // The cache is an optimisation: a full disk must not stop the session.
+        if let Err(e) = write_atomic(&path, &png) {
+            eprintln!("sgloc-sim: not cached: {e:#}");
+        }
+        Ok((png, truth, true))
+    }
+
+    /// A rendered calibration view, cached like the frames.
+    pub fn calibration_png(&self, k: u32) -> Result<Vec<u8>> {
+        let path = self.dir.join(format!("calibration-v{}", crate::CALIBRATION_VERSION)).join(format!("{k:02}.png"));
+        if let Ok(bytes) = std::fs::read(&path) {
+            return Ok(bytes);
+        }
+        let png = crate::encode(&self.sim.calibration_view(k)?, ".png", &[])?;
+        if let Err(e) = write_atomic(&path, &png) {
+            eprintln!("sgloc-sim: not cached: {e:#}");
+        }
+        Ok(png)
+    }
+}
+
+#[derive(Serialize)]
+struct EventRecord {
+    frame: u32,
+    kind: &'static str,
+    cycle: u32,
+    claw: u32,
+    step_mm: [f64; 2],
+}
+
+/// What `write_dataset` wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetSummary {
+    pub frames: u32,
+    pub rendered: u32,
+    pub calibration_views: u32,
+    pub bytes: u64,
+}
+
+/// Writes the session as a dataset into `out`, reusing and filling the cache.
+/// `progress(done, total)` is called after every image.
+pub fn write_dataset(cached: &CachedSession, out: &Path, progress: &mut dyn FnMut(u32, u32)) -> Result<DatasetSummary> {
+    let sim = &cached.sim;
+    std::fs::create_dir_all(out.join("frames")).with_context(|| format!("cannot create {}", out.display()))?;
+    let views = sim.scenario().calibration.views;
+    let total = sim.frame_count() + views;
+    let mut bytes = 0u64;
+    let mut rendered = 0;
+    let mut truth = std::io::BufWriter::new(
+        std::fs::File::create(out.join("truth.jsonl")).with_context(|| format!("cannot write {}/truth.jsonl", out.display()))?,
+    );
+    for index in 0..sim.frame_count() {
+        let (png, record, fresh) = cached.frame_png(index)?;
+        rendered += u32::from(fresh);
+        bytes += png.len() as u64;
+        write_atomic(&out.join("frames").join(frame_name(index)), &png)?;
+        serde_json::to_writer(&mut truth, &record)?;
+        truth.write_all(b"\n")?;
+        progress(index + 1, total);
+    }
+    truth.flush()?;
+    for k in 0..views {
+        let png = cached.calibration_png(k)?;
+        bytes += png.len() as u64;
+        write_atomic(&out.join("calibration").join(format!("{k:02}.png")), &png)?;
+        progress(sim.frame_count() + k + 1, total);
+    }
+    let mut events = String::new();
+    for e in &sim.session.events {
+        let kind = match e.kind {
+            sgloc_msgs::GaitEventKind::CycleStarted => "cycle_started",
+            sgloc_msgs::GaitEventKind::LegReleased => "leg_released",
+            sgloc_msgs::GaitEventKind::LegAnchored => "leg_anchored",
+            sgloc_msgs::GaitEventKind::CycleComplete => "cycle_complete",
+        };
+        events += &serde_json::to_string(&EventRecord { frame: e.frame, kind, cycle: e.cycle, claw: e.claw, step_mm: e.step_mm })?;
+        events.push('\n');
+    }
+    write_atomic(&out.join("events.jsonl"), events.as_bytes())?;
+    let camera = &sim.session.world.camera.model;
+    write_atomic(
+        &out.join("camera_true.yml"),
+        camera.to_opencv_yaml(&[("sgloc_note", "\"the simulator's true camera: for scoring only\"".into())]).as_bytes(),
+    )?;
+    write_atomic(&out.join("scenario.toml"), sim.scenario_text.as_bytes())?;
+    write_atomic(&out.join("preview.jpg"), &preview(cached)?)?;
+    Ok(DatasetSummary { frames: sim.frame_count(), rendered, calibration_views: views, bytes })
+}
+
+/// A frame with a leg in the air (the first swing, or the last frame), downscaled to 1280 px
+/// wide, as JPEG: a look at the session without opening 2560x1440 PNGs.
+pub fn preview(cached: &CachedSession) -> Result<Vec<u8>> {
+    use opencv::prelude::*;
+    let frames = &cached.sim.session.frames;
+    let index = frames
+        .iter()
+        .find(|f| f.phase == sgloc_msgs::CrawlPhase::LegSwing)
+        .map_or(frames.len() as u32 - 1, |f| f.index);
+    let (png, _, _) = cached.frame_png(index)?;
+    let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+    let scale = 1280.0 / image.cols().max(1) as f64;
+    let mut small = opencv::core::Mat::default();
+    opencv::imgproc::resize(&image, &mut small, opencv::core::Size::default(), scale, scale, opencv::imgproc::INTER_AREA)?;
+    let mut jpeg = opencv::core::Vector::<u8>::new();
+    opencv::imgcodecs::imencode(".jpg", &small, &mut jpeg, &opencv::core::Vector::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, 88]))?;
+    Ok(jpeg.to_vec())
+}
+
+/// Reads a dataset's `truth.jsonl`; errors name the line.
+pub fn read_truth(dir: &Path) -> Result<Vec<TruthRecord>> {
+    let path = dir.join("truth.jsonl");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).map_err(|e| anyhow!("{}: line {}: {e}", path.display(), i + 1)))
+        .collect()
+}
+
+/// Frame `f` of the dataset as a grey image (for tools and tests).
+pub fn read_frame(dir: &Path, index: u32) -> Result<Frame> {
+    let path = dir.join("frames").join(frame_name(index));
+    let mat = opencv::imgcodecs::imread(path.to_string_lossy().as_ref(), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+    use opencv::prelude::*;
+    if mat.empty() {
+        return Err(anyhow!("{} is not a readable image", path.display()));
+    }
+    Ok(Frame { width: mat.cols() as usize, height: mat.rows() as usize, pixels: mat.data_bytes()?.to_vec() })
+}

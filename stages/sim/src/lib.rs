@@ -1,0 +1,208 @@
+//! The simulated water chamber: the stand-in for a plant we do not have.
+//!
+//! A scenario (`scenario`) is planned into a crawl session (`plan`): every frame's true body,
+//! claws, joints and camera, and the gait events. Each frame is ray-cast (`scene`, `render`)
+//! through the true camera with OpenCV's real marker bits, and its truth (`truth`) is kept apart:
+//! estimating stages get the pixels, the joint encoders and the gait events, never this.
+//! Sessions are written as datasets (`dataset`) and cached by scenario, so a session is rendered
+//! once per machine.
+
+pub mod dataset;
+pub mod plan;
+pub mod render;
+pub mod rng;
+pub mod scenario;
+pub mod scene;
+pub mod truth;
+pub mod world;
+
+use anyhow::{anyhow, bail, Context as _, Result};
+use nalgebra::{Point3, Rotation3, Vector3};
+use opencv::core::{Mat, Vector};
+use opencv::prelude::*;
+use plan::Session;
+use render::{Frame, Lighting, RayGrid};
+use scenario::Scenario;
+use scene::{Background, Scene, Texture};
+use sgloc_geometry::pose::Pose;
+
+/// Bumped whenever a change to the renderer or planner changes what a scenario renders to,
+/// so cached sessions of older versions are not reused.
+pub const RENDER_VERSION: u32 = 2;
+
+/// The same for the calibration views (cached apart, so a change to them keeps the frames).
+pub const CALIBRATION_VERSION: u32 = 2;
+
+/// A planned session ready to render.
+pub struct Simulator {
+    pub session: Session,
+    /// The scenario's text as given (written into datasets).
+    pub scenario_text: String,
+    grid: RayGrid,
+    markers: Vec<(u32, Texture)>,
+}
+
+impl Simulator {
+    /// Plans `text` (a scenario file's contents; `origin` names it in errors).
+    pub fn new(text: &str, origin: &str) -> Result<Self> {
+        let scenario = Scenario::parse(text, origin)?;
+        let session = Session::plan(&scenario).map_err(|e| anyhow!("{origin}: {e}"))?;
+        let grid = RayGrid::new(&session.world.camera.model)?;
+        let dictionary = opencv::aruco::get_predefined_dictionary_i32(session.world.dictionary)?;
+        let mut markers = Vec::new();
+        for m in &session.world.robot.markers {
+            markers.push((m.marker_id, marker_cells(&dictionary, m.marker_id)?));
+        }
+        Ok(Self { session, scenario_text: text.to_owned(), grid, markers })
+    }
+
+    pub fn load(path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read scenario {}", path.display()))?;
+        Self::new(&text, &path.display().to_string())
+    }
+
+    pub fn scenario(&self) -> &Scenario {
+        &self.session.scenario
+    }
+
+    pub fn frame_count(&self) -> u32 {
+        self.session.frame_count()
+    }
+
+    /// A key that changes with anything that changes the render: the parsed scenario (so
+    /// comments and formatting do not matter) and the renderer version.
+    pub fn cache_key(&self) -> String {
+        let text = format!("{:?}/{RENDER_VERSION}", self.session.scenario);
+        format!("{}-{:016x}", self.session.scenario.name, rng::hash(&text.bytes().map(u64::from).collect::<Vec<_>>()))
+    }
+
+    /// The scene of frame `index`.
+    pub fn scene(&self, index: u32) -> Result<Scene> {
+        let f = self.session.frames.get(index as usize).ok_or_else(|| anyhow!("frame {index} is past the session's end"))?;
+        let texture = |id: u32| {
+            self.markers.iter().find(|(m, _)| *m == id).map(|(_, t)| t.clone()).unwrap_or(Texture::Uniform(0.5))
+        };
+        Ok(scene::chamber_scene(&self.session, f, &texture))
+    }
+
+    fn lighting(&self, camera_position: Point3<f64>) -> Lighting {
+        let r = &self.session.scenario.render;
+        let o = r.lamp_offset_mm;
+        Lighting { lamp: camera_position + Vector3::new(o[0], o[1], o[2]), ambient: r.ambient, reference_mm: 1500.0 }
+    }
+
+    /// Renders frame `index` and its truth.
+    pub fn render(&self, index: u32) -> Result<(Frame, truth::TruthRecord)> {
+        let scene = self.scene(index)?;
+        let f = &self.session.frames[index as usize];
+        let record = truth::truth_record(&self.session, f, &scene);
+        let lighting = self.lighting(self.session.world.camera.position_mm);
+        let key = rng::hash(&[self.session.scenario.seed, 0xF4A3, index as u64]);
+        let frame = render::render(&scene, &self.grid, &f.camera_from_world, &self.session.scenario.render, &lighting, key);
+        Ok((self.compress(frame)?, record))
+    }
+
+    /// The truth of frame `index` without rendering it.
+    pub fn truth(&self, index: u32) -> Result<truth::TruthRecord> {
+        let scene = self.scene(index)?;
+        Ok(truth::truth_record(&self.session, &self.session.frames[index as usize], &scene))
+    }
+
+    /// Rendered view `k` of the calibration chessboard, seen by the same camera.
+    pub fn calibration_view(&self, k: u32) -> Result<Frame> {
+        let spec = &self.session.scenario.calibration;
+        let camera = &self.session.world.camera.model;
+        let (centre, x, y) = board_pose(camera, spec, k)?;
+        let board = scene::chessboard_plate(centre, x, y, spec.inner_corners, spec.square_mm);
+        let scene = Scene::new(vec![board], vec![], Background::Wall { albedo: 0.3, distance_mm: 2500.0 });
+        let identity = Pose { rotation: Rotation3::identity(), translation: Vector3::zeros() };
+        let lighting = self.lighting(Point3::origin());
+        let key = rng::hash(&[self.session.scenario.seed, 0xCA1B, k as u64]);
+        let frame = render::render(&scene, &self.grid, &identity, &self.session.scenario.render, &lighting, key);
+        self.compress(frame)
+    }
+
+    /// Passes a frame through JPEG when the scenario asks for it.
+    fn compress(&self, frame: Frame) -> Result<Frame> {
+        let quality = self.session.scenario.render.jpeg_quality;
+        if quality == 0 {
+            return Ok(frame);
+        }
+        let jpeg = encode(&frame, ".jpg", &[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, quality as i32])?;
+        let mat = opencv::imgcodecs::imdecode(&Vector::<u8>::from_slice(&jpeg), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+        Ok(Frame { width: frame.width, height: frame.height, pixels: mat.data_bytes()?.to_vec() })
+    }
+}
+
+/// A grey frame as an OpenCV `Mat` (copied).
+pub fn to_mat(frame: &Frame) -> Result<Mat> {
+    let mat = Mat::new_rows_cols_with_data(frame.height as i32, frame.width as i32, &frame.pixels)?;
+    Ok(mat.try_clone()?)
+}
+
+/// Encodes a frame (".png" or ".jpg") with OpenCV.
+pub fn encode(frame: &Frame, ext: &str, params: &[i32]) -> Result<Vec<u8>> {
+    let mat = Mat::new_rows_cols_with_data(frame.height as i32, frame.width as i32, &frame.pixels)?;
+    let mut out = Vector::<u8>::new();
+    opencv::imgcodecs::imencode(ext, &mat, &mut out, &Vector::from_slice(params))?;
+    Ok(out.to_vec())
+}
+
+/// A marker's cells from OpenCV's own dictionary (so the detector decodes what we draw).
+fn marker_cells(dictionary: &opencv::core::Ptr<opencv::aruco::Dictionary>, id: u32) -> Result<Texture> {
+    use opencv::aruco::DictionaryTraitConst;
+    let bits = dictionary.marker_size() as usize;
+    let side = bits + 2;
+    let mut image = Mat::default();
+    opencv::aruco::draw_marker(dictionary, id as i32, side as i32, &mut image, 1)
+        .with_context(|| format!("marker id {id} is not in the dictionary"))?;
+    let bytes = image.data_bytes()?;
+    if bytes.len() != side * side {
+        bail!("OpenCV drew marker {id} as {} pixels, not {side}x{side}", bytes.len());
+    }
+    Ok(scene::marker_texture(&bytes.iter().map(|&b| b > 127).collect::<Vec<_>>(), side))
+}
+
+/// Pose of calibration view `k` in the camera frame: the board's centre and axes. Views sweep
+/// the image (its corners, where distortion shows most) at several distances and tilts.
+fn board_pose(
+    camera: &sgloc_geometry::CameraModel,
+    spec: &scenario::CalibrationSpec,
+    k: u32,
+) -> Result<(Point3<f64>, Vector3<f64>, Vector3<f64>)> {
+    const SPOTS: [(f64, f64); 9] =
+        [(0.0, 0.0), (-0.62, -0.55), (0.62, -0.55), (0.62, 0.55), (-0.62, 0.55), (0.0, -0.6), (0.0, 0.6), (-0.65, 0.0), (0.65, 0.0)];
+    let (sx, sy) = SPOTS[k as usize % SPOTS.len()];
+    let round = k as usize / SPOTS.len();
+    let t = (k as f64 * 0.618_034).fract();
+    let distance = spec.distance_mm[0] + (spec.distance_mm[1] - spec.distance_mm[0]) * t;
+    let tilt_x = [0.35, -0.3, 0.2][(k as usize + round) % 3] * if sy > 0.0 { -1.0 } else { 1.0 };
+    let tilt_y = [-0.3, 0.35, 0.15][(k as usize + 2 * round) % 3] * if sx > 0.0 { -1.0 } else { 1.0 };
+    let roll = [0.0, 0.15, -0.1, 0.3][k as usize % 4];
+    // Towards the image's corners the wide lens already foreshortens the board: tilt it less,
+    // so OpenCV's search still finds it.
+    let gentle = if sx != 0.0 && sy != 0.0 { 0.5 } else { 1.0 };
+    let (tilt_x, tilt_y) = (tilt_x * gentle, tilt_y * gentle);
+    let rotation = Rotation3::from_axis_angle(&Vector3::x_axis(), tilt_x)
+        * Rotation3::from_axis_angle(&Vector3::y_axis(), tilt_y)
+        * Rotation3::from_axis_angle(&Vector3::z_axis(), roll);
+    // Board x along the image's x, y towards the image's top, facing the camera.
+    let (x, y) = (rotation * Vector3::x(), rotation * -Vector3::y());
+    let half = [(spec.inner_corners[0] + 3) as f64 * spec.square_mm / 2.0, (spec.inner_corners[1] + 3) as f64 * spec.square_mm / 2.0];
+    let (w, h) = (camera.width_px as f64, camera.height_px as f64);
+    // Pull the board towards the centre until all of it is in the image.
+    for shrink in 0..20 {
+        let scale = 1.0 - 0.05 * shrink as f64;
+        let px = nalgebra::Point2::new(w / 2.0 + sx * scale * w / 2.0, h / 2.0 + sy * scale * h / 2.0);
+        let ray = camera.back_project(&px)?;
+        let centre = Point3::from(ray * (distance / ray.z));
+        let fits = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)].iter().all(|(a, b)| {
+            let corner = centre + x * (a * half[0]) + y * (b * half[1]);
+            camera.project(&corner.coords).is_ok_and(|p| p.x > 8.0 && p.y > 8.0 && p.x < w - 9.0 && p.y < h - 9.0)
+        });
+        if fits {
+            return Ok((centre, x, y));
+        }
+    }
+    bail!("calibration view {k}: the chessboard does not fit in the image at {distance:.0} mm")
+}

@@ -1,0 +1,472 @@
+//! The scenario file (TOML): the tube sheet, the camera and its moves, the robot as built, the
+//! install position, the crawl path, the renderer's settings and the faults to inject.
+//!
+//! Every field has a default (the paper's experiment, `scenarios/paper.toml`), so a scenario
+//! names only what it changes. Unknown fields are errors naming the file and the field.
+
+use anyhow::{anyhow, bail, Result};
+use serde::Deserialize;
+use std::path::Path;
+
+/// A whole scenario.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Scenario {
+    /// Short name, written into the dataset and the summaries.
+    pub name: String,
+    /// Seeds every random draw: tolerances, noise, the pan/tilt head's error.
+    pub seed: u64,
+    pub camera: CameraSpec,
+    pub sheet: SheetSpec,
+    pub robot: RobotBuild,
+    pub install: Install,
+    pub gait: Gait,
+    /// The crawl path: each entry is `cycles` crawl cycles moving the robot by the same step.
+    pub path: Vec<PathLeg>,
+    pub render: RenderSpec,
+    pub faults: Vec<Fault>,
+    pub calibration: CalibrationSpec,
+}
+
+impl Default for Scenario {
+    fn default() -> Self {
+        Self {
+            name: "paper".into(),
+            seed: 2026,
+            camera: CameraSpec::default(),
+            sheet: SheetSpec::default(),
+            robot: RobotBuild::default(),
+            install: Install::default(),
+            gait: Gait::default(),
+            path: paper_path(),
+            render: RenderSpec::default(),
+            faults: Vec::new(),
+            calibration: CalibrationSpec::default(),
+        }
+    }
+}
+
+/// The true camera. The pipeline never sees these values: it calibrates its intrinsics from the
+/// rendered chessboard views and solves its extrinsics from the markers.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraSpec {
+    pub width_px: u32,
+    pub height_px: u32,
+    /// Horizontal field of view of the undistorted pinhole: fx = (width/2) / tan(hfov/2).
+    pub hfov_deg: f64,
+    /// Principal point offset from the image centre, px (a real lens is never centred).
+    pub principal_offset_px: [f64; 2],
+    /// OpenCV coefficients k1, k2, p1, p2, k3.
+    pub distortion: [f64; 5],
+    /// Camera centre in tube-sheet coordinates, mm (z < 0: below the sheet).
+    pub position_mm: [f64; 3],
+    /// The point on the sheet the optical axis meets at pan = tilt = 0.
+    pub look_at_mm: [f64; 3],
+    /// Standard deviation of where the pan/tilt head stops against where it was sent, per axis.
+    pub pan_tilt_repeatability_deg: f64,
+}
+
+impl Default for CameraSpec {
+    fn default() -> Self {
+        Self {
+            width_px: 2560,
+            height_px: 1440,
+            hfov_deg: 89.0,
+            principal_offset_px: [3.2, -2.1],
+            distortion: [-0.08, 0.015, 0.0003, -0.0002, 0.0],
+            position_mm: [1400.0, 800.0, -1450.0],
+            look_at_mm: [1400.0, 800.0, 0.0],
+            pan_tilt_repeatability_deg: 0.05,
+        }
+    }
+}
+
+impl CameraSpec {
+    pub fn fx_px(&self) -> f64 {
+        self.width_px as f64 / 2.0 / (self.hfov_deg.to_radians() / 2.0).tan()
+    }
+}
+
+/// The tube sheet as drilled.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SheetSpec {
+    /// `hualong_one`: the triangular 25 mm lattice of `sgloc_geometry::tubesheet::hualong_one`.
+    pub layout: String,
+    /// Drilling tolerance: each true tube centre is off its nominal place by this (per axis).
+    pub tube_position_sigma_mm: f64,
+    pub tube_outer_diameter_mm: f64,
+    pub tube_inner_diameter_mm: f64,
+    /// Inner radius of the channel head (the hemispherical water chamber) at the sheet.
+    pub shell_radius_mm: f64,
+    pub divider_thickness_mm: f64,
+}
+
+impl Default for SheetSpec {
+    fn default() -> Self {
+        Self {
+            layout: "hualong_one".into(),
+            tube_position_sigma_mm: 0.03,
+            tube_outer_diameter_mm: 17.48,
+            tube_inner_diameter_mm: 15.46,
+            shell_radius_mm: 1700.0,
+            divider_thickness_mm: 50.0,
+        }
+    }
+}
+
+/// How the real robot differs from its drawing (`sgloc_geometry::robot::RobotModel`).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotBuild {
+    /// OpenCV predefined dictionary the four markers (ids of the robot model, 0..3) come from.
+    pub dictionary: String,
+    /// Marker centre off the claw axis (machining and gluing), per axis.
+    pub marker_position_sigma_mm: f64,
+    /// Marker face depth off its nominal depth.
+    pub marker_depth_sigma_mm: f64,
+    /// Marker turned on its mount.
+    pub marker_yaw_sigma_deg: f64,
+    /// Marker face tilted from the sheet's plane, per axis.
+    pub marker_tilt_sigma_deg: f64,
+    /// Leg and arm link lengths off their drawing.
+    pub link_length_sigma_mm: f64,
+    /// How far a released claw retracts out of its tube.
+    pub retract_mm: f64,
+}
+
+impl Default for RobotBuild {
+    fn default() -> Self {
+        Self {
+            dictionary: "DICT_4X4_50".into(),
+            marker_position_sigma_mm: 0.2,
+            marker_depth_sigma_mm: 0.3,
+            marker_yaw_sigma_deg: 0.3,
+            marker_tilt_sigma_deg: 0.2,
+            link_length_sigma_mm: 0.05,
+            retract_mm: 35.0,
+        }
+    }
+}
+
+/// The install position: each claw's tube, as the operator counted it.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Install {
+    /// `[row, col]` of claws 1, 2, 3, 4.
+    pub tubes: Vec<[i32; 2]>,
+}
+
+impl Default for Install {
+    fn default() -> Self {
+        // Fig. 6a's position moved back three cycles of four columns.
+        Self { tubes: vec![[41, 43], [41, 25], [36, 25], [36, 43]] }
+    }
+}
+
+/// Frames rendered per phase of a crawl cycle, and the simulated clock.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Gait {
+    pub install_frames: u32,
+    pub body_move_frames: u32,
+    pub leg_release_frames: u32,
+    pub leg_swing_frames: u32,
+    pub leg_anchor_frames: u32,
+    /// Frames once every claw is anchored again (the first is where the cycle completes).
+    pub settled_frames: u32,
+    /// Simulated time between two frames.
+    pub frame_interval_ms: u64,
+    /// The order the legs step in, by claw number.
+    pub leg_order: Vec<u32>,
+}
+
+impl Default for Gait {
+    fn default() -> Self {
+        Self {
+            install_frames: 2,
+            body_move_frames: 1,
+            leg_release_frames: 0,
+            leg_swing_frames: 1,
+            leg_anchor_frames: 0,
+            settled_frames: 1,
+            frame_interval_ms: 500,
+            leg_order: vec![1, 4, 2, 3],
+        }
+    }
+}
+
+/// `cycles` crawl cycles, each moving all four claws by `rows` and `cols` tubes.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PathLeg {
+    #[serde(default)]
+    pub rows: i32,
+    #[serde(default)]
+    pub cols: i32,
+    #[serde(default = "one")]
+    pub cycles: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+
+/// The paper's 40 positions through Fig. 6 a–d: install three cycles before 6a; 6a after
+/// cycle 3, 6b after cycle 10, 6c after cycle 19, 6d after cycle 23; then back up the sheet.
+pub fn paper_path() -> Vec<PathLeg> {
+    vec![
+        PathLeg { rows: 0, cols: 4, cycles: 3 },
+        PathLeg { rows: -2, cols: 0, cycles: 7 },
+        PathLeg { rows: 0, cols: 4, cycles: 9 },
+        PathLeg { rows: 0, cols: 4, cycles: 4 },
+        PathLeg { rows: 2, cols: 0, cycles: 7 },
+        PathLeg { rows: 0, cols: -4, cycles: 10 },
+    ]
+}
+
+/// The image formation.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RenderSpec {
+    /// Samples per axis in a pixel that straddles an edge (a flat pixel takes its corners).
+    pub edge_samples: u32,
+    /// The same where the edge belongs to a marker (its corners must be right to a small
+    /// fraction of a pixel).
+    pub marker_edge_samples: u32,
+    /// Gaussian defocus of the whole image, px.
+    pub defocus_sigma_px: f64,
+    /// Read noise, standard deviation in grey levels.
+    pub read_noise_dn: f64,
+    /// Shot noise: variance per grey level of signal.
+    pub shot_noise_gain: f64,
+    /// Exposure: grey level of a white surface at 1.5 m lit head-on, over 255.
+    pub exposure: f64,
+    /// Diffuse light from the chamber walls, relative to the lamp at 1.5 m.
+    pub ambient: f64,
+    /// Lamp position relative to the camera centre (tube-sheet axes), mm.
+    pub lamp_offset_mm: [f64; 3],
+    /// Exponent on cos⁴ of the off-axis angle (0: no vignetting, 1: the natural law).
+    pub vignetting: f64,
+    /// 0: lossless frames; 1..=100: frames pass through JPEG at this quality.
+    pub jpeg_quality: u32,
+    /// Noise and blur off: the exact ray-cast image (for tests of the geometry).
+    pub ideal: bool,
+}
+
+impl Default for RenderSpec {
+    fn default() -> Self {
+        Self {
+            edge_samples: 4,
+            marker_edge_samples: 8,
+            defocus_sigma_px: 0.7,
+            read_noise_dn: 2.0,
+            shot_noise_gain: 0.05,
+            exposure: 1.2,
+            ambient: 0.25,
+            lamp_offset_mm: [120.0, 0.0, 0.0],
+            vignetting: 0.5,
+            jpeg_quality: 0,
+            ideal: false,
+        }
+    }
+}
+
+/// The chessboard views rendered for the pipeline's intrinsic calibration.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrationSpec {
+    pub views: u32,
+    /// Inner corners, columns x rows.
+    pub inner_corners: [u32; 2],
+    pub square_mm: f64,
+    /// Board distance from the camera, mm (nearest, farthest).
+    pub distance_mm: [f64; 2],
+}
+
+impl Default for CalibrationSpec {
+    fn default() -> Self {
+        Self { views: 15, inner_corners: [9, 6], square_mm: 25.0, distance_mm: [450.0, 750.0] }
+    }
+}
+
+/// Something going wrong on purpose.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Fault {
+    /// A hose loop sags between the camera and each listed claw's marker during the cycles.
+    Cable { claws: Vec<u32>, cycles: Vec<u32> },
+    /// A marker plate knocked on its mount: its marker sits `offset_mm` (sheet axes) off the
+    /// claw axis during the cycles, so its claw appears that far away.
+    MarkerShift { claw: u32, offset_mm: [f64; 2], cycles: Vec<u32> },
+    /// The pan/tilt head is sent by (pan, tilt) while the robot stands, just before the cycle.
+    /// It stops within `camera.pan_tilt_repeatability_deg` of where it was sent.
+    CameraPan { before_cycle: u32, pan_deg: f64, tilt_deg: f64 },
+}
+
+impl Fault {
+    /// Whether a cable covers `claw` during `cycle`.
+    pub fn cable_over(&self, claw: u32, cycle: u32) -> bool {
+        matches!(self, Fault::Cable { claws, cycles } if claws.contains(&claw) && cycles.contains(&cycle))
+    }
+}
+
+impl Scenario {
+    /// Parses a scenario; errors name the file and the field.
+    pub fn parse(text: &str, origin: &str) -> Result<Self> {
+        let de = toml::Deserializer::parse(text).map_err(|e| anyhow!("{origin}: {e}"))?;
+        let scenario: Scenario = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            anyhow!("{origin}: field `{path}`: {}", e.into_inner().message())
+        })?;
+        scenario.validate().map_err(|e| anyhow!("{origin}: {e}"))?;
+        Ok(scenario)
+    }
+
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow!("cannot read scenario {}: {e}", path.display()))?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Range checks beyond the types; each error names its field.
+    pub fn validate(&self) -> Result<()> {
+        let c = &self.camera;
+        if !(64..=8192).contains(&c.width_px) || !(64..=8192).contains(&c.height_px) {
+            bail!("field `camera.width_px`/`camera.height_px`: 64..=8192 px");
+        }
+        if !(10.0..=150.0).contains(&c.hfov_deg) {
+            bail!("field `camera.hfov_deg`: 10..=150 degrees");
+        }
+        if c.position_mm[2] >= -100.0 {
+            bail!("field `camera.position_mm`: the camera must be below the sheet (z < -100 mm)");
+        }
+        if self.sheet.layout != "hualong_one" {
+            bail!("field `sheet.layout`: `{}` is not a known layout (hualong_one)", self.sheet.layout);
+        }
+        if !(self.sheet.tube_inner_diameter_mm > 0.0 && self.sheet.tube_inner_diameter_mm < self.sheet.tube_outer_diameter_mm)
+        {
+            bail!("field `sheet.tube_inner_diameter_mm`: must be > 0 and below the outer diameter");
+        }
+        if self.install.tubes.len() != 4 {
+            bail!("field `install.tubes`: give the tubes of claws 1, 2, 3 and 4 ({} given)", self.install.tubes.len());
+        }
+        let r = &self.render;
+        if !(1..=16).contains(&r.edge_samples) || !(1..=16).contains(&r.marker_edge_samples) {
+            bail!("field `render.edge_samples`/`render.marker_edge_samples`: 1..=16");
+        }
+        if r.jpeg_quality > 100 {
+            bail!("field `render.jpeg_quality`: 0 (off) or 1..=100");
+        }
+        for (name, v) in [
+            ("render.defocus_sigma_px", r.defocus_sigma_px),
+            ("render.read_noise_dn", r.read_noise_dn),
+            ("render.shot_noise_gain", r.shot_noise_gain),
+            ("render.exposure", r.exposure),
+            ("render.ambient", r.ambient),
+            ("render.vignetting", r.vignetting),
+            ("robot.retract_mm", self.robot.retract_mm),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("field `{name}`: must be a finite number >= 0");
+            }
+        }
+        let mut order = self.gait.leg_order.clone();
+        order.sort_unstable();
+        if order != [1, 2, 3, 4] {
+            bail!("field `gait.leg_order`: each of claws 1..4 exactly once ({:?})", self.gait.leg_order);
+        }
+        if self.gait.settled_frames == 0 {
+            bail!("field `gait.settled_frames`: at least 1 (the frame where a cycle completes)");
+        }
+        if self.gait.install_frames == 0 {
+            bail!("field `gait.install_frames`: at least 1");
+        }
+        for (i, f) in self.faults.iter().enumerate() {
+            let claws: Vec<u32> = match f {
+                Fault::Cable { claws, .. } => claws.clone(),
+                Fault::MarkerShift { claw, .. } => vec![*claw],
+                Fault::CameraPan { .. } => vec![],
+            };
+            if let Some(c) = claws.iter().find(|c| !(1..=4).contains(*c)) {
+                bail!("field `faults[{i}]`: claw {c} is not one of 1..4");
+            }
+        }
+        if self.calibration.views > 0 && self.calibration.views < 4 {
+            bail!("field `calibration.views`: 0 or at least 4");
+        }
+        Ok(())
+    }
+
+    /// Number of crawl cycles after install.
+    pub fn cycles(&self) -> u32 {
+        self.path.iter().map(|p| p.cycles).sum()
+    }
+
+    /// The step of cycle `n` (1-based), in tubes (rows, cols).
+    pub fn step(&self, cycle: u32) -> Option<(i32, i32)> {
+        let mut first = 1;
+        for leg in &self.path {
+            if cycle < first + leg.cycles {
+                return Some((leg.rows, leg.cols));
+            }
+            first += leg.cycles;
+        }
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_forty_positions() {
+        let s = Scenario::default();
+        s.validate().unwrap();
+        assert_eq!(s.cycles(), 40);
+        assert_eq!(s.step(1), Some((0, 4)));
+        assert_eq!(s.step(4), Some((-2, 0)));
+        assert_eq!(s.step(40), Some((0, -4)));
+        assert_eq!(s.step(41), None);
+        assert!((s.camera.fx_px() - 1300.0).abs() < 15.0, "{}", s.camera.fx_px());
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let e = Scenario::parse("[camera]\nwidth_px = \"wide\"\n", "s.toml").unwrap_err().to_string();
+        assert!(e.contains("s.toml") && e.contains("camera.width_px"), "{e}");
+        let e = Scenario::parse("[render]\nsamples = 3\n", "s.toml").unwrap_err().to_string();
+        assert!(e.contains("samples"), "{e}");
+        let e = Scenario::parse("[[faults]]\nkind = \"cable\"\nclaws = [7]\ncycles = [1]\n", "s.toml").unwrap_err().to_string();
+        assert!(e.contains("faults[0]") && e.contains("claw 7"), "{e}");
+        let e = Scenario::parse("[[faults]]\nkind = \"meteor\"\n", "s.toml").unwrap_err().to_string();
+        assert!(e.contains("meteor"), "{e}");
+    }
+
+    #[test]
+    fn faults_parse() {
+        let s = Scenario::parse(
+            r#"
+[[faults]]
+kind = "cable"
+claws = [2, 3]
+cycles = [1]
+[[faults]]
+kind = "marker_shift"
+claw = 1
+offset_mm = [14.0, 0.0]
+cycles = [2]
+[[faults]]
+kind = "camera_pan"
+before_cycle = 3
+pan_deg = 2.0
+tilt_deg = -1.0
+"#,
+            "f.toml",
+        )
+        .unwrap();
+        assert_eq!(s.faults.len(), 3);
+        assert!(s.faults[0].cable_over(3, 1) && !s.faults[0].cable_over(1, 1));
+    }
+}

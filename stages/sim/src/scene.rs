@@ -1,0 +1,542 @@
+//! The scene a ray meets: the tube sheet with a hole at every tube as drilled, the divider plate
+//! and the channel head's bowl; the robot's body, legs, arm, probe guides and marker plates;
+//! hoses; or, for calibration views, a chessboard. Each surface has an id that changes across
+//! every edge of the image (tube, cell, part), which the renderer uses to find the pixels that
+//! need more samples.
+
+use crate::plan::{FrameState, MarkerPlacement, Session};
+use crate::world::TrueSheet;
+use nalgebra::{Point2, Point3, Vector3};
+use sgloc_geometry::tubesheet::{PitchKind, TubeId};
+
+/// What a ray hit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hit {
+    pub t: f64,
+    /// Constant over a region of uniform albedo; different across every edge.
+    pub id: u64,
+    pub albedo: f32,
+    pub point: Point3<f64>,
+    pub normal: Vector3<f64>,
+}
+
+const CLASS_SHIFT: u32 = 56;
+const OBJECT_SHIFT: u32 = 24;
+/// Class bit set on every surface of a marker plate.
+pub const MARKER_CLASS: u64 = 0x80;
+
+fn id(class: u64, object: u64, part: u64) -> u64 {
+    (class << CLASS_SHIFT) | ((object & 0xFFFF_FFFF) << OBJECT_SHIFT) | (part & 0xFF_FFFF)
+}
+
+/// The class of an id (`MARKER_CLASS` set for markers).
+pub fn class_of(id: u64) -> u64 {
+    id >> CLASS_SHIFT
+}
+
+/// The object number of an id (a marker's plate: its marker id).
+pub fn object_of(id: u64) -> u64 {
+    (id >> OBJECT_SHIFT) & 0xFFFF_FFFF
+}
+
+/// A flat rectangle (or disc) with a texture, seen from either side.
+#[derive(Debug, Clone)]
+pub struct Plate {
+    pub centre: Point3<f64>,
+    pub x: Vector3<f64>,
+    pub y: Vector3<f64>,
+    pub normal: Vector3<f64>,
+    pub half_mm: [f64; 2],
+    pub round: bool,
+    pub texture: Texture,
+    pub class: u64,
+    pub object: u64,
+}
+
+#[derive(Debug, Clone)]
+pub enum Texture {
+    Uniform(f32),
+    /// Square cells, `cols` x `rows`, row-major from the top-left; true = white.
+    Cells { cols: usize, rows: usize, white: Vec<bool>, white_albedo: f32, black_albedo: f32 },
+}
+
+/// A capsule: a hose.
+#[derive(Debug, Clone, Copy)]
+pub struct Capsule {
+    pub a: Point3<f64>,
+    pub b: Point3<f64>,
+    pub radius_mm: f64,
+    pub albedo: f32,
+    pub object: u64,
+}
+
+/// What lies behind the foreground objects.
+#[derive(Debug, Clone)]
+pub enum Background {
+    /// The water chamber: tube sheet, divider plate, bowl.
+    Chamber(Chamber),
+    /// A flat grey wall facing the camera (calibration views).
+    Wall { albedo: f32, distance_mm: f64 },
+}
+
+#[derive(Debug, Clone)]
+pub struct Chamber {
+    pub sheet: TrueSheet,
+    /// The side of the divider plate the camera is on (+1 or −1 in y).
+    pub side: f64,
+}
+
+/// Albedos: what the lamp sees of each material.
+pub mod albedo {
+    pub const CLADDING: f32 = 0.30;
+    pub const TUBE_WALL: f32 = 0.55;
+    pub const TUBE_BORE: f32 = 0.03;
+    pub const BOWL: f32 = 0.22;
+    pub const DIVIDER: f32 = 0.35;
+    pub const BODY: f32 = 0.50;
+    pub const LEG: f32 = 0.42;
+    pub const ARM: f32 = 0.60;
+    pub const GUIDE: f32 = 0.10;
+    pub const HOSE: f32 = 0.12;
+    pub const MARKER_WHITE: f32 = 0.85;
+    pub const MARKER_BLACK: f32 = 0.05;
+}
+
+#[derive(Debug, Clone)]
+pub struct Scene {
+    pub plates: Vec<Plate>,
+    pub capsules: Vec<Capsule>,
+    bounds: Option<(Point3<f64>, Point3<f64>)>,
+    pub background: Background,
+}
+
+impl Scene {
+    pub fn new(plates: Vec<Plate>, capsules: Vec<Capsule>, background: Background) -> Self {
+        let mut scene = Self { plates, capsules, bounds: None, background };
+        scene.bounds = scene.compute_bounds();
+        scene
+    }
+
+    fn compute_bounds(&self) -> Option<(Point3<f64>, Point3<f64>)> {
+        let mut lo = Point3::new(f64::INFINITY, f64::INFINITY, f64::INFINITY);
+        let mut hi = -lo;
+        let mut grow = |p: Point3<f64>, r: f64| {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k] - r);
+                hi[k] = hi[k].max(p[k] + r);
+            }
+        };
+        for p in &self.plates {
+            grow(p.centre, p.half_mm[0].hypot(p.half_mm[1]) + 1.0);
+        }
+        for c in &self.capsules {
+            grow(c.a, c.radius_mm + 1.0);
+            grow(c.b, c.radius_mm + 1.0);
+        }
+        (lo.x.is_finite()).then_some((lo, hi))
+    }
+
+    /// The nearest surface along `o + t·d`, t > 0 (`d` need not be unit).
+    pub fn trace(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Hit {
+        let mut best = self.background_hit(o, d);
+        if let Some((lo, hi)) = &self.bounds {
+            if slab_hit(o, d, lo, hi, best.t) {
+                for (i, plate) in self.plates.iter().enumerate() {
+                    if let Some(hit) = plate.intersect(o, d, i as u64) {
+                        if hit.t < best.t {
+                            best = hit;
+                        }
+                    }
+                }
+                for c in &self.capsules {
+                    if let Some(hit) = c.intersect(o, d) {
+                        if hit.t < best.t {
+                            best = hit;
+                        }
+                    }
+                }
+            }
+        }
+        best
+    }
+
+    fn background_hit(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Hit {
+        match &self.background {
+            Background::Wall { albedo, distance_mm } => {
+                let t = distance_mm / d.norm();
+                Hit { t, id: id(6, 0, 0), albedo: *albedo, point: o + d * t, normal: -d.normalize() }
+            }
+            Background::Chamber(chamber) => chamber.hit(o, d),
+        }
+    }
+}
+
+/// Whether the ray meets the box before `t_max`.
+fn slab_hit(o: &Point3<f64>, d: &Vector3<f64>, lo: &Point3<f64>, hi: &Point3<f64>, t_max: f64) -> bool {
+    let (mut t0, mut t1) = (0.0f64, t_max);
+    for k in 0..3 {
+        if d[k].abs() < 1e-15 {
+            if o[k] < lo[k] || o[k] > hi[k] {
+                return false;
+            }
+            continue;
+        }
+        let inv = 1.0 / d[k];
+        let (mut a, mut b) = ((lo[k] - o[k]) * inv, (hi[k] - o[k]) * inv);
+        if a > b {
+            std::mem::swap(&mut a, &mut b);
+        }
+        t0 = t0.max(a);
+        t1 = t1.min(b);
+        if t0 > t1 {
+            return false;
+        }
+    }
+    true
+}
+
+impl Plate {
+    fn intersect(&self, o: &Point3<f64>, d: &Vector3<f64>, index: u64) -> Option<Hit> {
+        let denom = d.dot(&self.normal);
+        if denom.abs() < 1e-12 {
+            return None;
+        }
+        let t = (self.centre - o).dot(&self.normal) / denom;
+        if t <= 1e-9 {
+            return None;
+        }
+        let q = o + d * t;
+        let r = q - self.centre;
+        let (a, b) = (r.dot(&self.x), r.dot(&self.y));
+        let inside = if self.round {
+            a * a + b * b <= self.half_mm[0] * self.half_mm[0]
+        } else {
+            a.abs() <= self.half_mm[0] && b.abs() <= self.half_mm[1]
+        };
+        if !inside {
+            return None;
+        }
+        let normal = if denom < 0.0 { self.normal } else { -self.normal };
+        let object = if self.class & MARKER_CLASS != 0 { self.object } else { index };
+        let (part, albedo) = match &self.texture {
+            Texture::Uniform(albedo) => (0, *albedo),
+            Texture::Cells { cols, rows, white, white_albedo, black_albedo } => {
+                let cell = 2.0 * self.half_mm[0] / *cols as f64;
+                let i = (((a + self.half_mm[0]) / cell).floor() as isize).clamp(0, *cols as isize - 1) as usize;
+                let j = (((self.half_mm[1] - b) / cell).floor() as isize).clamp(0, *rows as isize - 1) as usize;
+                let is_white = white[j * cols + i];
+                (1 + (j * cols + i) as u64, if is_white { *white_albedo } else { *black_albedo })
+            }
+        };
+        Some(Hit { t, id: id(self.class, object, part), albedo, point: q, normal })
+    }
+}
+
+impl Capsule {
+    fn intersect(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<Hit> {
+        let axis = self.b - self.a;
+        let len2 = axis.norm_squared();
+        let r2 = self.radius_mm * self.radius_mm;
+        let mut best: Option<(f64, Vector3<f64>)> = None;
+        // The cylinder body.
+        let oa = o - self.a;
+        let (dd, da, oad) = (d.dot(d), d.dot(&axis), oa.dot(&axis));
+        let a = dd * len2 - da * da;
+        let b = len2 * oa.dot(d) - oad * da;
+        let c = len2 * oa.dot(&oa) - oad * oad - r2 * len2;
+        if a.abs() > 1e-12 {
+            let disc = b * b - a * c;
+            if disc >= 0.0 {
+                let t = (-b - disc.sqrt()) / a;
+                let s = oad + t * da;
+                if t > 1e-9 && s > 0.0 && s < len2 {
+                    let p = o + d * t;
+                    let foot = self.a + axis * (s / len2);
+                    best = Some((t, (p - foot).normalize()));
+                }
+            }
+        }
+        // The rounded ends.
+        for centre in [self.a, self.b] {
+            let oc = o - centre;
+            let (bb, cc) = (oc.dot(d), oc.dot(&oc) - r2);
+            let disc = bb * bb - dd * cc;
+            if disc >= 0.0 {
+                let t = (-bb - disc.sqrt()) / dd;
+                if t > 1e-9 && best.is_none_or(|(bt, _)| t < bt) {
+                    best = Some((t, (o + d * t - centre).normalize()));
+                }
+            }
+        }
+        best.map(|(t, normal)| Hit { t, id: id(7, self.object, 0), albedo: self.albedo, point: o + d * t, normal })
+    }
+}
+
+impl Chamber {
+    fn hit(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Hit {
+        let sheet = &self.sheet;
+        let c = sheet.centre();
+        let radius = sheet.shell_radius_mm;
+        let face_y = sheet.lane_y_mm() + self.side * sheet.divider_half_thickness_mm;
+        // The bowl: a hemisphere about the sheet's centre; the camera is inside it.
+        let centre = Point3::new(c.x, c.y, 0.0);
+        let oc = o - centre;
+        let (a, b, cc) = (d.dot(d), oc.dot(d), oc.dot(&oc) - radius * radius);
+        let disc = (b * b - a * cc).max(0.0);
+        let t_bowl = (-b + disc.sqrt()) / a;
+        let mut best = {
+            let p = o + d * t_bowl;
+            Hit { t: t_bowl, id: id(4, 0, 0), albedo: albedo::BOWL, point: p, normal: (centre - p).normalize() }
+        };
+        if d.z > 1e-12 {
+            let t = -o.z / d.z;
+            let p = o + d * t;
+            if t > 0.0 && t <= best.t && (p.y - face_y) * self.side >= 0.0 {
+                best = self.sheet_hit(t, p);
+            }
+        }
+        if d.y.abs() > 1e-12 {
+            let t = (face_y - o.y) / d.y;
+            if t > 0.0 && t < best.t {
+                let p = o + d * t;
+                if p.z < 0.0 {
+                    best = Hit { t, id: id(5, 0, 0), albedo: albedo::DIVIDER, point: p, normal: Vector3::new(0.0, self.side, 0.0) };
+                }
+            }
+        }
+        best
+    }
+
+    /// The sheet's face at `p` (z = 0): a tube bore, a tube wall, or the cladding.
+    fn sheet_hit(&self, t: f64, p: Point3<f64>) -> Hit {
+        let normal = -Vector3::z();
+        let (surface, object, albedo) = match self.tube_at(&Point2::new(p.x, p.y)) {
+            Some((tube, r)) if r < self.sheet.tube_inner_radius_mm => (2, tube_key(tube), albedo::TUBE_BORE),
+            Some((tube, r)) if r < self.sheet.tube_outer_radius_mm => (3, tube_key(tube), albedo::TUBE_WALL),
+            _ => (1, 0, albedo::CLADDING),
+        };
+        Hit { t, id: id(surface, object, 0), albedo, point: p, normal }
+    }
+
+    /// The usable tube whose true centre is nearest to `p`, and the distance, when that is
+    /// within a tube's outer radius.
+    fn tube_at(&self, p: &Point2<f64>) -> Option<(TubeId, f64)> {
+        let l = &self.sheet.lattice;
+        let (dx, dy, shift) = match l.kind {
+            PitchKind::Triangular => (l.pitch_mm * 3f64.sqrt() / 2.0, l.pitch_mm, l.pitch_mm / 2.0),
+            PitchKind::Square => (l.pitch_mm, l.pitch_mm, 0.0),
+        };
+        let (s, cth) = l.orientation_deg.to_radians().sin_cos();
+        let (vx, vy) = (p.x - l.origin_mm[0], p.y - l.origin_mm[1]);
+        let (lx, ly) = (cth * vx + s * vy, -s * vx + cth * vy);
+        let c0 = (lx / dx).round() as i32;
+        let mut nearest: Option<(f64, i32, i32)> = None;
+        for c in c0 - 1..=c0 + 1 {
+            let odd = c.rem_euclid(2) as f64;
+            let r = ((ly - odd * shift) / dy).round() as i32;
+            let (ex, ey) = (lx - c as f64 * dx, ly - (r as f64 * dy + odd * shift));
+            let d2 = ex * ex + ey * ey;
+            if nearest.is_none_or(|(b, _, _)| d2 < b) {
+                nearest = Some((d2, r, c));
+            }
+        }
+        let (d2, r, c) = nearest?;
+        let reach = self.sheet.tube_outer_radius_mm + 4.0 * self.sheet.sigma_mm + 0.5;
+        if d2 > reach * reach {
+            return None;
+        }
+        let tube = TubeId { row: r + l.first_row, col: c + l.first_col };
+        if !l.is_usable(tube) {
+            return None;
+        }
+        let distance = (self.sheet.true_centre(tube) - p).norm();
+        (distance < self.sheet.tube_outer_radius_mm).then_some((tube, distance))
+    }
+}
+
+fn tube_key(t: TubeId) -> u64 {
+    ((t.row as u32 as u64) << 16) ^ (t.col as u32 as u64)
+}
+
+/// A marker's cells: its bits from OpenCV's dictionary (`marker_bits`, row-major, true =
+/// white, including the black border) framed by one cell of white quiet zone.
+pub fn marker_texture(bits: &[bool], bits_side: usize) -> Texture {
+    let n = bits_side + 2;
+    let mut white = vec![true; n * n];
+    for j in 0..bits_side {
+        for i in 0..bits_side {
+            white[(j + 1) * n + (i + 1)] = bits[j * bits_side + i];
+        }
+    }
+    Texture::Cells { cols: n, rows: n, white, white_albedo: albedo::MARKER_WHITE, black_albedo: albedo::MARKER_BLACK }
+}
+
+/// A chessboard of `inner` corners (cols, rows) and `square_mm` squares with a one-square white
+/// margin, centred on `centre` with the given axes (x along its rows, y towards its top).
+pub fn chessboard_plate(centre: Point3<f64>, x: Vector3<f64>, y: Vector3<f64>, inner: [u32; 2], square_mm: f64) -> Plate {
+    let (cols, rows) = (inner[0] as usize + 3, inner[1] as usize + 3);
+    let mut white = vec![true; cols * rows];
+    for j in 1..rows - 1 {
+        for i in 1..cols - 1 {
+            white[j * cols + i] = (i + j) % 2 == 1;
+        }
+    }
+    Plate {
+        centre,
+        x,
+        y,
+        normal: x.cross(&y),
+        half_mm: [cols as f64 * square_mm / 2.0, rows as f64 * square_mm / 2.0],
+        round: false,
+        texture: Texture::Cells { cols, rows, white, white_albedo: 0.8, black_albedo: 0.05 },
+        class: 0x30,
+        object: 0,
+    }
+}
+
+/// A horizontal rectangle (normal −z, towards the camera) at height `z`.
+fn flat(centre: Point2<f64>, z: f64, yaw: f64, half: [f64; 2], albedo: f32, class: u64) -> Plate {
+    let x = Vector3::new(yaw.cos(), yaw.sin(), 0.0);
+    let normal = -Vector3::z();
+    Plate {
+        centre: Point3::new(centre.x, centre.y, z),
+        x,
+        y: normal.cross(&x),
+        normal,
+        half_mm: half,
+        round: false,
+        texture: Texture::Uniform(albedo),
+        class,
+        object: 0,
+    }
+}
+
+/// Heights of the robot's parts below the sheet, mm (the markers are lowest, so nothing of the
+/// robot hides them from a camera below).
+pub const BODY_Z_MM: f64 = -45.0;
+pub const LEG_Z_MM: f64 = -50.0;
+pub const ARM_Z_MM: f64 = -55.0;
+pub const GUIDE_Z_MM: f64 = -57.0;
+/// Body plate half sizes, mm.
+pub const BODY_HALF_MM: [f64; 2] = [165.0, 55.0];
+
+/// The chamber and the robot at frame `f`. `marker_bits(marker_id)` gives each marker's cells.
+pub fn chamber_scene(session: &Session, f: &FrameState, marker_bits: &dyn Fn(u32) -> Texture) -> Scene {
+    let world = &session.world;
+    let robot = &world.robot;
+    let mut plates = Vec::new();
+    plates.push(flat(f.body.centre_mm, BODY_Z_MM, f.body.heading_rad, BODY_HALF_MM, albedo::BODY, 16));
+    for (leg, joints) in robot.legs.iter().zip(&f.leg_joints_rad) {
+        let mut angle = f.body.heading_rad + leg.base_angle_deg.to_radians();
+        let mut p = f.body.to_world(&Point2::new(leg.base_mm[0], leg.base_mm[1]));
+        for (theta, length) in joints.iter().zip(&leg.link_lengths_mm) {
+            angle += theta;
+            let next = p + nalgebra::Vector2::new(angle.cos(), angle.sin()) * *length;
+            let mid = Point2::from((p.coords + next.coords) / 2.0);
+            plates.push(flat(mid, LEG_Z_MM, angle, [length / 2.0 + 12.0, 12.0], albedo::LEG, 17));
+            p = next;
+        }
+    }
+    let arm = &robot.arm;
+    let mut angle = f.body.heading_rad;
+    let mut p = f.body.to_world(&Point2::new(arm.base_mm[0], arm.base_mm[1]));
+    for (theta, length) in f.arm_joints_rad.iter().take(2).zip(arm.link_lengths_mm) {
+        angle += theta;
+        let next = p + nalgebra::Vector2::new(angle.cos(), angle.sin()) * length;
+        let mid = Point2::from((p.coords + next.coords) / 2.0);
+        plates.push(flat(mid, ARM_Z_MM, angle, [length / 2.0 + 10.0, 10.0], albedo::ARM, 18));
+        p = next;
+    }
+    for g in arm.guides(f.arm_joints_rad) {
+        let mut disc = flat(f.body.to_world(&g), GUIDE_Z_MM, 0.0, [8.0, 8.0], albedo::GUIDE, 19);
+        disc.round = true;
+        plates.push(disc);
+    }
+    for m in session.markers(f) {
+        plates.push(marker_plate(&m, marker_bits(m.marker_id)));
+    }
+    let capsules = session
+        .hoses(f)
+        .into_iter()
+        .enumerate()
+        .map(|(i, h)| Capsule { a: h.a, b: h.b, radius_mm: h.radius_mm, albedo: albedo::HOSE, object: i as u64 })
+        .collect();
+    let camera_y = world.camera.position_mm.y;
+    let side = if camera_y >= world.sheet.lane_y_mm() { 1.0 } else { -1.0 };
+    Scene::new(plates, capsules, Background::Chamber(Chamber { sheet: world.sheet.clone(), side }))
+}
+
+/// A marker's plate: the black square of `size_mm` plus one cell of white quiet zone around it.
+pub fn marker_plate(m: &MarkerPlacement, texture: Texture) -> Plate {
+    let n = match &texture {
+        Texture::Cells { cols, .. } => *cols,
+        Texture::Uniform(_) => 1,
+    };
+    let cell = m.size_mm / (n as f64 - 2.0).max(1.0);
+    let half = cell * n as f64 / 2.0;
+    Plate {
+        centre: m.centre,
+        x: m.x,
+        y: m.y,
+        normal: m.normal,
+        half_mm: [half, half],
+        round: false,
+        texture,
+        class: 0x20 | MARKER_CLASS,
+        object: m.marker_id as u64,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::Scenario;
+
+    #[test]
+    fn rays_find_tubes_markers_and_hoses() {
+        let scenario = Scenario::parse("[[path]]\ncols = 4\n[[faults]]\nkind = \"cable\"\nclaws = [2]\ncycles = [1]\n", "t").unwrap();
+        let session = Session::plan(&scenario).unwrap();
+        let bits = |_id: u32| marker_texture(&[false; 36], 6);
+        let install = &session.frames[0];
+        let scene = chamber_scene(&session, install, &bits);
+        let o = session.world.camera.position_mm;
+        // Straight at a tube centre far from the robot: its bore.
+        let tube = TubeId { row: 30, col: 120 };
+        let c = session.world.sheet.true_centre(tube);
+        let hit = scene.trace(&o, &(Point3::new(c.x, c.y, 0.0) - o));
+        assert_eq!(class_of(hit.id), 2);
+        assert!((hit.point.z).abs() < 1e-9);
+        // Just outside the wall: cladding.
+        let off = Point3::new(c.x + 9.5, c.y, 0.0);
+        assert_eq!(class_of(scene.trace(&o, &(off - o)).id), 1);
+        // At a marker's centre: the marker, in front of the leg and body.
+        let m = session.marker(install, 3);
+        let hit = scene.trace(&o, &(m.centre - o));
+        assert_eq!(class_of(hit.id) & MARKER_CLASS, MARKER_CLASS);
+        assert_eq!(object_of(hit.id), 2);
+        // In cycle 1 a hose hangs between the camera and marker 1 (claw 2).
+        let f = session.frames.iter().find(|f| f.cycle == 1).unwrap();
+        let scene = chamber_scene(&session, f, &bits);
+        let m = session.marker(f, 2);
+        assert_eq!(class_of(scene.trace(&o, &(m.centre - o)).id), 7);
+        // Away from the sheet, towards the wall: the bowl.
+        assert_eq!(class_of(scene.trace(&o, &Vector3::new(1.0, 0.0, 0.05)).id), 4);
+        // Towards the divider plate (y = 25 mm face).
+        let hit = scene.trace(&o, &Vector3::new(0.0, -1.0, 0.1));
+        assert_eq!(class_of(hit.id), 5);
+        assert!((hit.point.y - 25.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn capsule_and_plate_intersections() {
+        let cap = Capsule { a: Point3::new(-10.0, 0.0, 0.0), b: Point3::new(10.0, 0.0, 0.0), radius_mm: 2.0, albedo: 0.1, object: 0 };
+        let hit = cap.intersect(&Point3::new(0.0, 0.0, -10.0), &Vector3::z()).unwrap();
+        assert!((hit.t - 8.0).abs() < 1e-12);
+        let hit = cap.intersect(&Point3::new(11.0, 0.0, -10.0), &Vector3::z()).unwrap();
+        assert!((hit.t - (10.0 - 3f64.sqrt())).abs() < 1e-9);
+        assert!(cap.intersect(&Point3::new(13.0, 0.0, -10.0), &Vector3::z()).is_none());
+        let plate = flat(Point2::new(0.0, 0.0), -5.0, 0.3, [4.0, 2.0], 0.5, 16);
+        assert!(plate.intersect(&Point3::new(0.0, 0.0, -20.0), &Vector3::z(), 0).is_some());
+        assert!(plate.intersect(&Point3::new(4.5, 0.0, -20.0), &Vector3::z(), 0).is_none());
+    }
+}

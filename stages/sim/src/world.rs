@@ -1,0 +1,217 @@
+//! The world as it truly is: the sheet as drilled, the robot as built, the camera as mounted.
+//! Drawn once per scenario from its seed. Only the simulator and scoring see this; the pipeline
+//! gets the nominal drawings (`RobotModel::paper_default`, `hualong_one`) and pixels.
+
+use crate::rng::{gauss_from, hash, Rng};
+use crate::scenario::Scenario;
+use anyhow::{anyhow, Result};
+use nalgebra::{Matrix3, Point2, Point3, Rotation3, Vector3};
+use sgloc_geometry::pose::Pose;
+use sgloc_geometry::robot::{ArmSpec, LegSpec, RobotModel};
+use sgloc_geometry::tubesheet::{hualong_one, Lattice, TubeId};
+use sgloc_geometry::{CameraModel, Distortion};
+
+/// The sheet as drilled: the nominal lattice, each tube off its place by the drilling error.
+#[derive(Debug, Clone)]
+pub struct TrueSheet {
+    pub lattice: Lattice,
+    pub sigma_mm: f64,
+    seed: u64,
+    pub tube_outer_radius_mm: f64,
+    pub tube_inner_radius_mm: f64,
+    pub shell_radius_mm: f64,
+    pub divider_half_thickness_mm: f64,
+}
+
+impl TrueSheet {
+    /// Where tube `id` really is.
+    pub fn true_centre(&self, id: TubeId) -> Point2<f64> {
+        let nominal = self.lattice.lattice_centre(id);
+        if self.sigma_mm == 0.0 {
+            return nominal;
+        }
+        let key = [self.seed, id.row as u64, id.col as u64];
+        let h = |k: u64| hash(&[key[0], key[1], key[2], k]);
+        nominal + nalgebra::Vector2::new(gauss_from(h(1), h(2)), gauss_from(h(3), h(4))) * self.sigma_mm
+    }
+
+    /// The usable tube nearest to a point, by the nominal lattice.
+    pub fn nearest(&self, p: &Point2<f64>) -> Option<TubeId> {
+        self.lattice.snap(p).map(|s| s.tube)
+    }
+
+    /// Centre of the channel head (the tube field's centre).
+    pub fn centre(&self) -> Point2<f64> {
+        let c = self.lattice.outline.map_or([0.0, 0.0], |o| o.centre_mm);
+        Point2::new(c[0], c[1])
+    }
+
+    pub fn lane_y_mm(&self) -> f64 {
+        self.lattice.outline.map_or(0.0, |o| o.lane_y_mm)
+    }
+}
+
+/// A marker as mounted on its leg's distal link.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MarkerMount {
+    pub claw: u32,
+    pub marker_id: u32,
+    /// Marker centre from the claw axis, in the distal link's frame, mm.
+    pub offset_mm: [f64; 2],
+    /// Marker face below the sheet when the claw is anchored, mm.
+    pub depth_mm: f64,
+    /// Marker turned on the link, rad.
+    pub yaw_rad: f64,
+    /// Face tilt about the marker's x and y axes, rad.
+    pub tilt_rad: [f64; 2],
+}
+
+/// The robot as built.
+#[derive(Debug, Clone)]
+pub struct TrueRobot {
+    /// The drawing the pipeline uses.
+    pub nominal: RobotModel,
+    pub legs: Vec<LegSpec>,
+    pub arm: ArmSpec,
+    pub markers: Vec<MarkerMount>,
+    pub marker_size_mm: f64,
+}
+
+/// The camera as mounted, before the pan/tilt head moves.
+#[derive(Debug, Clone)]
+pub struct TrueCamera {
+    pub model: CameraModel,
+    pub position_mm: Point3<f64>,
+    /// Orientation at pan = tilt = 0: columns are the camera's x, y, z in world axes.
+    pub world_from_camera_base: Rotation3<f64>,
+}
+
+impl TrueCamera {
+    /// `camera_from_world` with the head at (pan, tilt): pan turns about the world's vertical
+    /// axis, tilt about the camera's own x axis.
+    pub fn camera_from_world(&self, pan_rad: f64, tilt_rad: f64) -> Pose {
+        let world_from_camera = Rotation3::from_axis_angle(&Vector3::z_axis(), pan_rad)
+            * self.world_from_camera_base
+            * Rotation3::from_axis_angle(&Vector3::x_axis(), tilt_rad);
+        let rotation = world_from_camera.inverse();
+        Pose { rotation, translation: -(rotation * self.position_mm.coords) }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct World {
+    pub sheet: TrueSheet,
+    pub robot: TrueRobot,
+    pub camera: TrueCamera,
+    /// ArUco dictionary (OpenCV's enum value) the markers are printed from.
+    pub dictionary: i32,
+}
+
+impl World {
+    pub fn new(scenario: &Scenario) -> Result<Self> {
+        let mut rng = Rng::new(scenario.seed, "world");
+        let s = &scenario.sheet;
+        let sheet = TrueSheet {
+            lattice: hualong_one(),
+            sigma_mm: s.tube_position_sigma_mm,
+            seed: hash(&[scenario.seed, 0x7475_6265]),
+            tube_outer_radius_mm: s.tube_outer_diameter_mm / 2.0,
+            tube_inner_radius_mm: s.tube_inner_diameter_mm / 2.0,
+            shell_radius_mm: s.shell_radius_mm,
+            divider_half_thickness_mm: s.divider_thickness_mm / 2.0,
+        };
+
+        let nominal = RobotModel::paper_default();
+        let b = &scenario.robot;
+        let mut jitter = |length: f64| length + b.link_length_sigma_mm * rng.gauss();
+        let legs: Vec<LegSpec> = nominal
+            .legs
+            .iter()
+            .map(|l| LegSpec { link_lengths_mm: l.link_lengths_mm.iter().map(|&len| jitter(len)).collect(), ..l.clone() })
+            .collect();
+        let arm_nominal = nominal.arm.clone().ok_or_else(|| anyhow!("the robot model has no arm"))?;
+        let arm = ArmSpec {
+            link_lengths_mm: [jitter(arm_nominal.link_lengths_mm[0]), jitter(arm_nominal.link_lengths_mm[1])],
+            ..arm_nominal
+        };
+        let markers = nominal
+            .claws
+            .iter()
+            .map(|c| MarkerMount {
+                claw: c.claw,
+                marker_id: c.marker_id,
+                offset_mm: [
+                    c.marker_offset_mm[0] + b.marker_position_sigma_mm * rng.gauss(),
+                    c.marker_offset_mm[1] + b.marker_position_sigma_mm * rng.gauss(),
+                ],
+                depth_mm: c.marker_depth_mm + b.marker_depth_sigma_mm * rng.gauss(),
+                yaw_rad: (b.marker_yaw_sigma_deg * rng.gauss()).to_radians(),
+                tilt_rad: [
+                    (b.marker_tilt_sigma_deg * rng.gauss()).to_radians(),
+                    (b.marker_tilt_sigma_deg * rng.gauss()).to_radians(),
+                ],
+            })
+            .collect();
+        let robot = TrueRobot { marker_size_mm: nominal.marker_size_mm, nominal, legs, arm, markers };
+
+        let c = &scenario.camera;
+        let fx = c.fx_px();
+        let d = c.distortion;
+        let model = CameraModel::new(
+            fx,
+            fx,
+            (c.width_px as f64 - 1.0) / 2.0 + c.principal_offset_px[0],
+            (c.height_px as f64 - 1.0) / 2.0 + c.principal_offset_px[1],
+            Distortion::from_slice(&d).map_err(|e| anyhow!("camera.distortion: {e}"))?,
+            c.width_px,
+            c.height_px,
+        );
+        let position = Point3::from(c.position_mm);
+        let z = (Point3::from(c.look_at_mm) - position).try_normalize(1e-9).ok_or_else(|| {
+            anyhow!("camera.look_at_mm: must differ from camera.position_mm")
+        })?;
+        // Image x along the sheet's x axis as far as the optical axis allows.
+        let x = (Vector3::x() - z * z.x).try_normalize(1e-9).ok_or_else(|| anyhow!("camera.look_at_mm: the optical axis may not lie along the sheet's x axis"))?;
+        let y = z.cross(&x);
+        let base = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
+        let camera = TrueCamera { model, position_mm: position, world_from_camera_base: base };
+        let dictionary = dictionary_id(&scenario.robot.dictionary)?;
+        Ok(Self { sheet, robot, camera, dictionary })
+    }
+
+    pub fn mount(&self, claw: u32) -> &MarkerMount {
+        self.robot.markers.iter().find(|m| m.claw == claw).expect("every claw has a marker")
+    }
+}
+
+/// OpenCV's `PREDEFINED_DICTIONARY_NAME` value of a dictionary name.
+pub fn dictionary_id(name: &str) -> Result<i32> {
+    const NAMES: [&str; 21] = [
+        "DICT_4X4_50",
+        "DICT_4X4_100",
+        "DICT_4X4_250",
+        "DICT_4X4_1000",
+        "DICT_5X5_50",
+        "DICT_5X5_100",
+        "DICT_5X5_250",
+        "DICT_5X5_1000",
+        "DICT_6X6_50",
+        "DICT_6X6_100",
+        "DICT_6X6_250",
+        "DICT_6X6_1000",
+        "DICT_7X7_50",
+        "DICT_7X7_100",
+        "DICT_7X7_250",
+        "DICT_7X7_1000",
+        "DICT_ARUCO_ORIGINAL",
+        "DICT_APRILTAG_16h5",
+        "DICT_APRILTAG_25h9",
+        "DICT_APRILTAG_36h10",
+        "DICT_APRILTAG_36h11",
+    ];
+    NAMES
+        .iter()
+        .position(|n| *n == name)
+        .map(|i| i as i32)
+        .ok_or_else(|| anyhow!("field `robot.dictionary`: `{name}` is not an OpenCV predefined dictionary"))
+}

@@ -1,0 +1,308 @@
+//! The simulator's outlets through the real binaries: `sgloc sim` datasets (the full default
+//! session, and the calibration views against the true camera), and a simulated pipeline whose
+//! new message types (joint states, gait events, ground truth) travel between processes.
+//!
+//! Rendered sessions are cached by scenario outside the checkout (`$SGLOC_CACHE_DIR`), so only
+//! the first run on a machine renders them.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const REPO: &str = env!("CARGO_MANIFEST_DIR");
+
+fn exe(name: &str) -> PathBuf {
+    let sgloc = PathBuf::from(env!("CARGO_BIN_EXE_sgloc"));
+    let path = if name == "sgloc" { sgloc.clone() } else { sgloc.with_file_name(name) };
+    assert!(path.is_file(), "{} is not built: run `cargo build --release --workspace --bins --examples`", path.display());
+    path
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sgloc-it-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn sim(scenario: &Path, out: &Path) -> String {
+    let output = Command::new(exe("sgloc")).args(["sim", "--scenario"]).arg(scenario).arg("--out").arg(out).output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "sgloc sim failed: {stderr}");
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+fn truth(dir: &Path) -> Vec<Value> {
+    std::fs::read_to_string(dir.join("truth.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+fn dir_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| if e.path().is_dir() { dir_bytes(&e.path()) } else { e.metadata().unwrap().len() })
+        .sum()
+}
+
+/// The full default session: install plus 40 positions, Table 1's true claw positions among the
+/// anchored claws, under 1 GB on disk.
+#[test]
+fn default_session_is_the_papers_experiment() {
+    let dir = scratch("paper-dataset");
+    let started = Instant::now();
+    let stdout = sim(&Path::new(REPO).join("scenarios/paper.toml"), &dir.join("ds"));
+    eprintln!("sgloc sim (default scenario): {:.1} s: {stdout}", started.elapsed().as_secs_f64());
+    let ds = dir.join("ds");
+    let records = truth(&ds);
+    let frames = std::fs::read_dir(ds.join("frames")).unwrap().count();
+    assert_eq!(records.len(), frames);
+    // Positions: the install and every completed cycle.
+    let mut positions: Vec<u64> =
+        records.iter().filter(|r| r["phase"] == "settled" || r["phase"] == "install").map(|r| r["cycle"].as_u64().unwrap()).collect();
+    positions.dedup();
+    assert_eq!(positions, (0..=40).collect::<Vec<_>>());
+    let events = std::fs::read_to_string(ds.join("events.jsonl")).unwrap();
+    assert_eq!(events.lines().filter(|l| l.contains("\"cycle_complete\"")).count(), 40);
+
+    // Table 1 (tests/data/table1_claw_positions.csv): every true claw position is an anchored
+    // claw's true position in the session (to the drilling tolerance and the table's rounding).
+    let table = std::fs::read_to_string(format!("{REPO}/tests/data/table1_claw_positions.csv")).unwrap();
+    let rows: Vec<(u64, f64, f64)> = table
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.starts_with("figure"))
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[1].parse().unwrap(), f[4].parse().unwrap(), f[5].parse().unwrap())
+        })
+        .collect();
+    assert_eq!(rows.len(), 16);
+    for (claw, x, y) in rows {
+        let near = records.iter().any(|r| {
+            r["claws"].as_array().unwrap().iter().any(|c| {
+                c["claw"].as_u64() == Some(claw)
+                    && c["anchored"] == true
+                    && (c["x_mm"].as_f64().unwrap() - x).hypot(c["y_mm"].as_f64().unwrap() - y) < 0.2
+            })
+        });
+        assert!(near, "Table 1: claw {claw} at ({x}, {y}) is not a true claw position of the session");
+    }
+    // Every marker of every frame is visible in the paper's experiment (no faults).
+    assert!(records.iter().all(|r| r["markers"].as_array().unwrap().iter().all(|m| m["visible"] == true)));
+    let bytes = dir_bytes(&ds);
+    eprintln!("dataset: {frames} frames, {:.0} MB", bytes as f64 / 1e6);
+    assert!(bytes < 1_000_000_000, "{bytes} bytes");
+    assert_eq!(std::fs::read_dir(ds.join("calibration")).unwrap().count(), 15);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn yaml_matrix(text: &str, key: &str) -> Vec<f64> {
+    let start = text.find(&format!("{key}:")).unwrap_or_else(|| panic!("{key} missing"));
+    let data = &text[start..];
+    let open = data.find('[').unwrap();
+    let close = data.find(']').unwrap();
+    data[open + 1..close].split(',').map(|v| v.trim().parse().unwrap()).collect()
+}
+
+/// `sgloc calibrate-intrinsics` on the rendered chessboard views recovers the true camera.
+#[test]
+fn calibration_views_recover_the_true_intrinsics() {
+    let dir = scratch("calibration");
+    let scenario = dir.join("calib.toml");
+    std::fs::write(&scenario, "name = \"calib-test\"\n[[path]]\ncols = 4\n").unwrap();
+    sim(&scenario, &dir.join("ds"));
+    let ds = dir.join("ds");
+    let mut views: Vec<PathBuf> = std::fs::read_dir(ds.join("calibration")).unwrap().map(|e| e.unwrap().path()).collect();
+    views.sort();
+    let out = Command::new(exe("sgloc"))
+        .args(["calibrate-intrinsics", "--chessboard", "9x6", "--square", "25", "-o"])
+        .arg(dir.join("camera.yml"))
+        .args(&views)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    // OpenCV's board search misses a strongly foreshortened view now and then; the tool names
+    // it and calibrates from the rest.
+    let rejected = String::from_utf8_lossy(&out.stderr).matches("rejected").count();
+    eprintln!("views rejected by OpenCV's board search: {rejected} of {}", views.len());
+    assert!(rejected <= 2, "{}", String::from_utf8_lossy(&out.stderr));
+    let value = |key: &str| -> f64 {
+        let line = stdout.lines().find(|l| l.starts_with(key)).unwrap_or_else(|| panic!("{key}: {stdout}"));
+        line.split_whitespace().nth(1).unwrap().parse().unwrap()
+    };
+    let truth = std::fs::read_to_string(ds.join("camera_true.yml")).unwrap();
+    let k = yaml_matrix(&truth, "camera_matrix");
+    let fx_line = stdout.lines().find(|l| l.starts_with("fx ")).unwrap();
+    let got: Vec<f64> = fx_line.split_whitespace().skip(1).step_by(2).map(|v| v.parse().unwrap()).collect();
+    for ((name, got), want) in ["fx", "fy", "cx", "cy"].iter().zip(&got).zip([k[0], k[4], k[2], k[5]]) {
+        let rel = (got - want).abs() / want;
+        eprintln!("{name}: calibrated {got:.3}, true {want:.3} ({:.4} %)", rel * 100.0);
+        assert!(rel < 0.005, "{name}: {got} vs {want}");
+    }
+    let rms = value("avg_reprojection_error_px");
+    eprintln!("reprojection RMS {rms:.4} px");
+    assert!(rms < 0.3, "{rms}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A simulated pipeline at 1920x1080: capture (sim, with truth), the controller stand-in,
+/// detection, and a user's own stage (`examples/message_probe`) reading the new messages.
+fn sim_pipeline(dir: &Path, scenario: &str, rate_hz: f64) -> PathBuf {
+    let scenario_path = dir.join("scenario.toml");
+    std::fs::write(&scenario_path, scenario).unwrap();
+    let probe = exe("examples/message_probe");
+    let text = format!(
+        r#"
+[run]
+upstream_timeout_ms = 4000
+shutdown_grace_ms = 3000
+
+[stages.capture]
+exe = "sgloc-capture"
+outputs = {{ frames = "it/frames", truth = "it/truth" }}
+restart = {{ mode = "on-failure", max_restarts = 2 }}
+[stages.capture.params]
+source = "sim:scenario.toml"
+rate_hz = {rate_hz}
+log_image = "off"
+
+[stages.robot]
+exe = "sgloc-robot-sim"
+inputs = {{ frames = "it/frames" }}
+outputs = {{ joint_state = "it/joints", gait_events = "it/gait" }}
+[stages.robot.params]
+scenario = "scenario.toml"
+
+[stages.detect]
+exe = "sgloc-detect"
+inputs = {{ frames = "it/frames" }}
+outputs = {{ detections = "it/detections" }}
+[stages.detect.params]
+robot_marker_ids = [0, 1, 2, 3]
+[stages.detect.params.aruco]
+dictionary = "DICT_4X4_50"
+corner_refinement = "edges"
+corner_refinement_win_size = 3
+
+[stages.probe]
+exe = "{}"
+inputs = {{ joint_state = "it/joints", gait_events = "it/gait", truth = "it/truth", detections = "it/detections" }}
+[stages.probe.params]
+out = "probe.jsonl"
+"#,
+        probe.display()
+    );
+    let path = dir.join("pipeline.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn probe_lines(dir: &Path) -> Vec<Value> {
+    std::fs::read_to_string(dir.join("probe.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn by_port<'a>(lines: &'a [Value], port: &str) -> Vec<&'a Value> {
+    lines.iter().filter(|l| l["port"] == port).collect()
+}
+
+const SMALL: &str = "name = \"pipeline-test\"\n[camera]\nwidth_px = 1920\nheight_px = 1080\n[[path]]\ncols = 4\ncycles = 2\n";
+
+#[test]
+fn new_messages_travel_between_processes_in_step_with_the_frames() {
+    let dir = scratch("sim-pipeline");
+    let config = sim_pipeline(&dir, SMALL, 0.0);
+    let out = Command::new(exe("sgloc")).args(["run", "--run-id", "simit", "--config"]).arg(&config).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "sgloc run failed: {stderr}");
+    let lines = probe_lines(&dir);
+    // 2 install frames + 2 cycles of 6.
+    let frames = 14u64;
+    let sequences = |port: &str| by_port(&lines, port).iter().map(|l| l["sequence"].as_u64().unwrap()).collect::<Vec<_>>();
+    assert_eq!(sequences("truth"), (0..frames).collect::<Vec<_>>(), "{stderr}");
+    assert_eq!(sequences("joint_state"), (0..frames).collect::<Vec<_>>());
+    assert_eq!(sequences("detections"), (0..frames).collect::<Vec<_>>());
+    // Gait events: per cycle, started, four releases and anchorings, complete.
+    let gait = by_port(&lines, "gait_events");
+    assert_eq!(gait.len(), 2 * 10, "{gait:?}");
+    let complete: Vec<u64> = gait.iter().filter(|g| g["kind"] == 4).map(|g| g["sequence"].as_u64().unwrap()).collect();
+    assert_eq!(complete, vec![7, 13]);
+    let truth_at = |seq: u64| by_port(&lines, "truth").into_iter().find(|t| t["sequence"] == seq).unwrap().clone();
+    assert_eq!(truth_at(7)["phase"], 5, "the cycle completes on a settled frame");
+    // The controller reports a claw in the air: during a leg swing three claws hold.
+    let joints_at = |seq: u64| by_port(&lines, "joint_state").into_iter().find(|t| t["sequence"] == seq).unwrap().clone();
+    assert_eq!(joints_at(3)["anchored_mask"].as_u64().unwrap().count_ones(), 3);
+    assert_eq!(joints_at(7)["anchored_mask"], 15);
+    // The detector found every marker the truth calls visible.
+    for d in by_port(&lines, "detections") {
+        let seq = d["sequence"].as_u64().unwrap();
+        let mut found: Vec<u64> = d["marker_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        found.sort();
+        let visible: Vec<u64> = truth_at(seq)["visible_markers"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        assert_eq!(found, visible, "frame {seq}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn stage_pid(run_id: &str, stage: &str) -> Option<i32> {
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
+        let args: Vec<String> = cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
+        if has("--run-id", run_id) && has("--stage", stage) && has("--attempt", "0") {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+/// A capture killed mid-session restarts after the last frame it published: no frame number
+/// is used twice on the run's timeline, and the session still reaches its end.
+#[test]
+fn a_restarted_sim_capture_resumes_after_its_last_frame() {
+    let dir = scratch("sim-resume");
+    let config = sim_pipeline(&dir, SMALL, 8.0);
+    let run_id = format!("resume-{}", std::process::id());
+    let mut child = Command::new(exe("sgloc"))
+        .args(["run", "--run-id", &run_id, "--config"])
+        .arg(&config)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    // Kill the capture once the probe has seen a few frames.
+    loop {
+        assert!(start.elapsed() < Duration::from_secs(300), "the session never started");
+        if by_port(&probe_lines(&dir), "truth").len() >= 5 {
+            if let Some(pid) = stage_pid(&run_id, "capture") {
+                unsafe { libc::kill(pid, libc::SIGKILL) };
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(start.elapsed() < Duration::from_secs(600), "the run did not finish");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{stderr}");
+    assert!(stderr.contains("restarting `capture`"), "{stderr}");
+    assert!(stderr.contains("resuming the source after frame"), "{stderr}");
+    let lines = probe_lines(&dir);
+    let seen: Vec<u64> = by_port(&lines, "truth").iter().map(|l| l["sequence"].as_u64().unwrap()).collect();
+    assert!(seen.windows(2).all(|w| w[0] < w[1]), "frame numbers repeat or go back: {seen:?}");
+    assert_eq!(seen.last(), Some(&13), "the session reaches its last frame: {seen:?}");
+    // At most the frame in flight at the kill is lost.
+    assert!(seen.len() >= 13, "{seen:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
