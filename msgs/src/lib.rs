@@ -482,11 +482,10 @@ mod tests {
 
     #[test]
     fn markers_slice_is_bounded_by_capacity() {
-        let mut detections = MarkerDetections::default();
-        detections.marker_count = 99; // a corrupt count from a foreign writer
+        // Corrupt counts from a foreign writer.
+        let detections = MarkerDetections { marker_count: 99, ..Default::default() };
         assert_eq!(detections.markers().len(), MAX_MARKERS);
-        let mut truth = GroundTruth::default();
-        truth.claw_count = 1000;
+        let truth = GroundTruth { claw_count: 1000, ..Default::default() };
         assert_eq!(truth.claws().len(), MAX_TRUTH_CLAWS);
     }
 
@@ -503,7 +502,7 @@ mod tests {
     #[test]
     fn encoders_round_trip_to_a_count() {
         let step = core::f64::consts::TAU / ENCODER_COUNTS_PER_TURN as f64;
-        for angle in [-3.1, -1.0, -1e-6, 0.0, 0.5, 2.0, 3.14159] {
+        for angle in [-3.1, -1.0, -1e-6, 0.0, 0.5, 2.0, 3.1] {
             let back = encoder_counts_to_rad(rad_to_encoder_counts(angle));
             assert!((back - angle).abs() <= step / 2.0 + 1e-12, "{angle} -> {back}");
         }

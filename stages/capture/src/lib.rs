@@ -224,6 +224,9 @@ impl Stage for Capture {
             flags: 0,
         };
         ctx.set_frame_time(sequence, capture_time_ns);
+        // The number is claimed before anything goes out: a capture killed mid-send restarts
+        // after it (at worst a gap on the timeline, never the same number twice).
+        write_cursor(&self.cursor, sequence + 1)?;
         // The truth goes out first, so a scoring sink has it when the frame's results arrive.
         if let (Some(truth), true) = (self.source.last_truth.take(), ctx.is_connected(1)) {
             ctx.send(1, &truth.to_message(sequence, capture_time_ns))?;
@@ -242,7 +245,6 @@ impl Stage for Capture {
             frame.copy_to(&mut target)?;
             Ok(())
         })?;
-        write_cursor(&self.cursor, sequence + 1)?;
         if sequence.is_multiple_of(self.params.log_every_n) {
             self.log_image(ctx, &frame)?;
         }

@@ -26,12 +26,14 @@ pub fn partition(found: Vec<Found>, robot_ids: &[u32]) -> (Vec<Found>, Vec<Found
 
 /// Builds the outgoing message for one frame (at most `MAX_MARKERS` robot markers).
 pub fn to_message(robot: &[Found], foreign: usize, sequence: u64, capture_time_ns: u64, camera_id: u32, duration_ns: u64) -> MarkerDetections {
-    let mut msg = MarkerDetections::default();
-    msg.sequence = sequence;
-    msg.capture_time_ns = capture_time_ns;
-    msg.camera_id = camera_id;
-    msg.detect_duration_ns = duration_ns;
-    msg.foreign_marker_count = foreign as u32;
+    let mut msg = MarkerDetections {
+        sequence,
+        capture_time_ns,
+        camera_id,
+        detect_duration_ns: duration_ns,
+        foreign_marker_count: foreign as u32,
+        ..Default::default()
+    };
     for (slot, f) in msg.markers.iter_mut().zip(robot) {
         *slot = MarkerDetection { marker_id: f.id, reserved: 0, corners_px: f.corners_px };
     }

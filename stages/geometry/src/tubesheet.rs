@@ -461,8 +461,8 @@ mod tests {
 
     fn map_csv(lattice: &Lattice, plugged: &[TubeId]) -> String {
         let mut csv = String::from("row,col,x_mm,y_mm,status\n");
-        for col in 0..120 {
-            for row in 0..90 {
+        for col in 0..150 {
+            for row in 0..66 {
                 let id = TubeId { row, col };
                 if lattice.is_usable(id) {
                     let c = lattice.lattice_centre(id);
@@ -484,7 +484,7 @@ mod tests {
         let mut seed = 9;
         for _ in 0..20_000 {
             // Interior tubes, so the runner-up is on the map too.
-            let id = TubeId { row: 2 + (lcg(&mut seed) * 86.0) as i32, col: 2 + (lcg(&mut seed) * 116.0) as i32 };
+            let id = TubeId { row: 2 + (lcg(&mut seed) * 62.0) as i32, col: 2 + (lcg(&mut seed) * 146.0) as i32 };
             let Some(t) = map.get(id) else { continue };
             let p = t.centre_mm + random_offset(&mut seed, 12.49);
             let s = map.snap(&p).unwrap();

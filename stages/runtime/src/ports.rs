@@ -414,9 +414,27 @@ impl InputPort for FrameInput {
     }
 }
 
+/// Takes every pending notification of `listener`; returns how many there were.
+///
+/// iceoryx2 0.10 can leave a listener marked "notified" with its wake-up datagram already
+/// consumed (a notifier that lands between the listener's state reset and its buffer drain);
+/// later notifications then send no datagram and a WaitSet is not woken. Draining until a pass
+/// finds nothing resets that state, and the stage loop also polls on a short tick, so a lost
+/// wake-up costs at most one tick.
+pub fn drain_notifications(listener: &Listener<Ipc>) -> u64 {
+    let mut total = 0;
+    for _ in 0..64 {
+        match listener.try_wait(|_| {}) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => total += n,
+        }
+    }
+    total
+}
+
 /// Clears pending wake-ups of an input; the samples themselves are read with `receive_each`.
 pub fn drain_wakeups(input: &dyn InputPort) {
-    let _ = input.listener().try_wait(|_| {});
+    drain_notifications(input.listener());
 }
 
 /// Removes what dead stage processes of a run left in shared memory (the launcher calls this

@@ -511,54 +511,31 @@ fn run_filter<S: Stage>(
     upstream_timeout: Duration,
 ) -> Result<Ending> {
     let ws = waitset()?;
-    let guards = inputs
+    let _guards = inputs
         .iter()
         .map(|(_, input)| {
-            ws.attach_deadline(input.listener(), upstream_timeout)
+            ws.attach_notification(input.listener())
                 .map_err(|e| anyhow!("cannot wait on `{}`: {e:?}", input.topic()))
         })
         .collect::<Result<Vec<_>>>()?;
+    let _tick = ws.attach_interval(SAFETY_TICK).map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
     let mut ended = vec![false; inputs.len()];
     let mut silent = vec![false; inputs.len()];
+    let mut last_sample = vec![Instant::now(); inputs.len()];
     let mut last = (0u64, 0u64);
     loop {
-        let mut woke = vec![false; inputs.len()];
-        let mut missed = vec![false; inputs.len()];
         let result = ws
-            .wait_and_process_once(|id| {
-                for (i, guard) in guards.iter().enumerate() {
-                    if id.has_event_from(guard) {
-                        woke[i] = true;
-                    } else if id.has_missed_deadline(guard) {
-                        missed[i] = true;
-                    }
-                }
-                CallbackProgression::Continue
-            })
+            .wait_and_process_once(|_| CallbackProgression::Continue)
             .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
         if is_signal(&result) {
             return Ok(Ending::Signal);
         }
+        // Every wake-up (a sample, a deadline, the safety tick) reads every input: a sample
+        // whose wake-up was lost is taken at the latest on the next tick.
         for (i, (index, input)) in inputs.iter().enumerate() {
-            if missed[i] && !woke[i] && !ended[i] && !silent[i] {
-                silent[i] = true;
-                ctx.warn(&format!(
-                    "input `{}` (topic `{}`) silent for {:?}",
-                    input.port(),
-                    input.topic(),
-                    upstream_timeout
-                ));
-            }
-            if !woke[i] {
-                continue;
-            }
             drain_wakeups(input.as_ref());
-            if silent[i] {
-                silent[i] = false;
-                ctx.info(&format!("input `{}` is back", input.port()));
-            }
             let port = input.port();
-            input.receive_each(&mut |sample| match sample {
+            let received = input.receive_each(&mut |sample| match sample {
                 Err(why) => ctx.error(&format!("input `{port}`: skipped a bad sample: {why}")),
                 Ok(sample) if sample.end_of_stream => {
                     ended[i] = true;
@@ -573,6 +550,16 @@ fn run_filter<S: Stage>(
                     }
                 }
             })?;
+            if received > 0 {
+                last_sample[i] = Instant::now();
+                if silent[i] {
+                    silent[i] = false;
+                    ctx.info(&format!("input `{port}` is back"));
+                }
+            } else if !ended[i] && !silent[i] && last_sample[i].elapsed() >= upstream_timeout {
+                silent[i] = true;
+                ctx.warn(&format!("input `{port}` (topic `{}`) silent for {upstream_timeout:?}", input.topic()));
+            }
         }
         if ended.iter().all(|&e| e) {
             finish_outputs(ctx, last, upstream_timeout)?;
@@ -594,8 +581,12 @@ fn finish_outputs(ctx: &Context, (sequence, time_ns): (u64, u64), timeout: Durat
 }
 
 fn drain_acks(output: &dyn OutputPort) -> u64 {
-    output.consumed_listener().try_wait(|_| {}).unwrap_or(0)
+    crate::ports::drain_notifications(output.consumed_listener())
 }
+
+/// How often a stage polls its ports even when no wake-up arrived (a lost iceoryx2 wake-up,
+/// see `ports::drain_notifications`, costs at most this).
+const SAFETY_TICK: Duration = Duration::from_millis(20);
 
 /// Waits until `readers` acknowledgements arrived or `timeout` passed; false on timeout.
 fn wait_for_acks(output: &dyn OutputPort, readers: usize, timeout: Duration) -> Result<bool> {
@@ -690,20 +681,23 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
         Pacing::Downstream => {
             let all_outputs = std::rc::Rc::clone(&ctx.outputs);
             let outputs: Vec<&dyn OutputPort> = all_outputs.iter().filter_map(|o| o.as_deref()).collect();
-            let guards = outputs
+            let _guards = outputs
                 .iter()
                 .map(|o| {
-                    ws.attach_deadline(o.consumed_listener(), upstream_timeout)
+                    ws.attach_notification(o.consumed_listener())
                         .map_err(|e| anyhow!("cannot wait on readers of `{}`: {e:?}", o.topic()))
                 })
                 .collect::<Result<Vec<_>>>()?;
             // Wakes the loop when nothing else does: a source with nothing to give (a camera
             // reconnecting) retries, and a reader that died is noticed by its count.
             let _tick = ws
-                .attach_interval(Duration::from_millis(100))
+                .attach_interval(SAFETY_TICK)
                 .map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
             // Per output: acknowledgements still owed for the sample in flight.
             let mut owed: Vec<u64> = vec![0; outputs.len()];
+            // When the sample in flight was sent or a reader last acknowledged it; the time
+            // is ours, not a WaitSet deadline's (a lost wake-up would fake a silent reader).
+            let mut progress = Instant::now();
             loop {
                 if owed.iter().all(|&n| n == 0) {
                     // A reader that is restarting would miss what is sent now: wait for it.
@@ -717,6 +711,7 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                         Some(Produced::Exhausted) => break,
                         Some(Produced::Sent) => {
                             owed = readers;
+                            progress = Instant::now();
                             if owed.iter().all(|&n| n == 0) {
                                 continue; // nobody reads this topic: nothing to wait for
                             }
@@ -724,27 +719,25 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                         Some(Produced::Nothing) | None => {} // wait for the next tick
                     }
                 }
-                let mut timed_out = false;
                 let result = ws
-                    .wait_and_process_once(|id| {
-                        for (i, guard) in guards.iter().enumerate() {
-                            if id.has_event_from(guard) {
-                                owed[i] = owed[i].saturating_sub(drain_acks(outputs[i]));
-                            } else if id.has_missed_deadline(guard) {
-                                timed_out = true;
-                            }
-                        }
-                        CallbackProgression::Continue
-                    })
+                    .wait_and_process_once(|_| CallbackProgression::Continue)
                     .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
                 if is_signal(&result) {
                     return Ok(Ending::Signal);
+                }
+                // Whatever woke the loop, take every acknowledgement that arrived.
+                for (n, output) in owed.iter_mut().zip(outputs.iter()) {
+                    let acks = drain_acks(*output);
+                    if acks > 0 {
+                        progress = Instant::now();
+                    }
+                    *n = n.saturating_sub(acks);
                 }
                 // A reader that died owes nothing.
                 for (n, output) in owed.iter_mut().zip(outputs.iter()) {
                     *n = (*n).min(output.subscriber_count() as u64);
                 }
-                if timed_out && owed.iter().any(|&n| n > 0) {
+                if owed.iter().any(|&n| n > 0) && progress.elapsed() >= upstream_timeout {
                     ctx.warn(&format!("a reader did not take frame {} within {upstream_timeout:?}; going on", last.0));
                     owed.iter_mut().for_each(|n| *n = 0);
                 }

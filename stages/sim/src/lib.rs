@@ -28,7 +28,7 @@ use sgloc_geometry::pose::Pose;
 
 /// Bumped whenever a change to the renderer or planner changes what a scenario renders to,
 /// so cached sessions of older versions are not reused.
-pub const RENDER_VERSION: u32 = 2;
+pub const RENDER_VERSION: u32 = 3;
 
 /// The same for the calibration views (cached apart, so a change to them keeps the frames).
 pub const CALIBRATION_VERSION: u32 = 2;

@@ -163,20 +163,19 @@ impl Session {
                 continue;
             }
             let m = self.marker(f, claw);
-            // The low run crosses the marker's line of sight HOSE_DROP_MM below it, across
-            // that line; two runs climb back to the leg's hip.
+            // The hose sags from the leg's hip to a loop that crosses the marker's line of sight
+            // HOSE_DROP_MM below it and runs on outwards, away from the other markers.
             let sight = (camera - m.centre).normalize();
             let s = HOSE_DROP_MM / sight.z.abs().max(0.2);
             let low = m.centre + sight * s;
-            let across = sight.cross(&Vector3::z()).try_normalize(1e-9).unwrap_or(Vector3::x());
-            let half = 140.0;
-            let (a, b) = (low - across * half, low + across * half);
+            let out = m.centre.coords.xy() - f.body.centre_mm.coords;
+            let out = Vector3::new(out.x, out.y, 0.0).try_normalize(1e-9).unwrap_or(Vector3::x());
+            let (a, b) = (low - out * 40.0, low + out * 220.0);
             let leg = &self.world.robot.legs[(claw - 1) as usize];
             let hip = f.body.to_world(&Point2::new(leg.base_mm[0], leg.base_mm[1]));
             let hip = Point3::new(hip.x, hip.y, -50.0);
             hoses.push(Hose { a, b, radius_mm: HOSE_RADIUS_MM });
             hoses.push(Hose { a: hip, b: a, radius_mm: HOSE_RADIUS_MM });
-            hoses.push(Hose { a: hip, b, radius_mm: HOSE_RADIUS_MM });
         }
         hoses
     }

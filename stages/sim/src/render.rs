@@ -61,7 +61,9 @@ pub fn parallel_rows<T: Send>(rows: usize, f: impl Fn(usize) -> T + Sync) -> Vec
     std::thread::scope(|scope| {
         let f = &f;
         let slots: Vec<&mut [Option<T>]> = out.chunks_mut(chunk).collect();
-        let mut per_thread: Vec<Vec<(usize, &mut [Option<T>])>> = (0..threads).map(|_| Vec::new()).collect();
+        // Per thread: (band number, that band's rows).
+        type Bands<'a, T> = Vec<(usize, &'a mut [Option<T>])>;
+        let mut per_thread: Vec<Bands<T>> = (0..threads).map(|_| Vec::new()).collect();
         // Interleaved bands balance the cost (the robot is in a few bands only).
         for (band, slot) in slots.into_iter().enumerate() {
             per_thread[band % threads].push((band, slot));
