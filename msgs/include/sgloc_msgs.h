@@ -49,6 +49,45 @@
 #define SGLOC_MAX_TRUTH_CLAWS 8
 
 /**
+ * Where the crawl cycle stands at a frame.
+ */
+enum SglocCrawlPhase
+#if __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * Standing at the install position, before the first cycle.
+   */
+  SglocCrawlPhase_Install = 0,
+  /**
+   * The body moves while every claw holds.
+   */
+  SglocCrawlPhase_BodyMove = 1,
+  /**
+   * One claw retracts from its tube.
+   */
+  SglocCrawlPhase_LegRelease = 2,
+  /**
+   * The released claw swings to its new tube.
+   */
+  SglocCrawlPhase_LegSwing = 3,
+  /**
+   * The claw rises into its new tube and locks.
+   */
+  SglocCrawlPhase_LegAnchor = 4,
+  /**
+   * Every claw anchored: the frame where the cycle completes.
+   */
+  SglocCrawlPhase_Settled = 5,
+};
+#if __STDC_VERSION__ >= 202311L
+typedef enum SglocCrawlPhase SglocCrawlPhase;
+#else
+typedef uint32_t SglocCrawlPhase;
+#endif // __STDC_VERSION__ >= 202311L
+
+/**
  * Pixel layout of a frame's payload bytes.
  */
 enum SglocPixelFormat
@@ -100,45 +139,6 @@ enum SglocGaitEventKind
 typedef enum SglocGaitEventKind SglocGaitEventKind;
 #else
 typedef uint32_t SglocGaitEventKind;
-#endif // __STDC_VERSION__ >= 202311L
-
-/**
- * Where the crawl cycle stands at a frame.
- */
-enum SglocCrawlPhase
-#if __STDC_VERSION__ >= 202311L
-  : uint32_t
-#endif // __STDC_VERSION__ >= 202311L
- {
-  /**
-   * Standing at the install position, before the first cycle.
-   */
-  SglocCrawlPhase_Install = 0,
-  /**
-   * The body moves while every claw holds.
-   */
-  SglocCrawlPhase_BodyMove = 1,
-  /**
-   * One claw retracts from its tube.
-   */
-  SglocCrawlPhase_LegRelease = 2,
-  /**
-   * The released claw swings to its new tube.
-   */
-  SglocCrawlPhase_LegSwing = 3,
-  /**
-   * The claw rises into its new tube and locks.
-   */
-  SglocCrawlPhase_LegAnchor = 4,
-  /**
-   * Every claw anchored: the frame where the cycle completes.
-   */
-  SglocCrawlPhase_Settled = 5,
-};
-#if __STDC_VERSION__ >= 202311L
-typedef enum SglocCrawlPhase SglocCrawlPhase;
-#else
-typedef uint32_t SglocCrawlPhase;
 #endif // __STDC_VERSION__ >= 202311L
 
 /**
@@ -371,5 +371,7 @@ typedef struct SglocGroundTruth {
 } SglocGroundTruth;
 
 
+
+#define SglocCrawlPhase_ALL { SglocCrawlPhase_Install, SglocCrawlPhase_BodyMove, SglocCrawlPhase_LegRelease, SglocCrawlPhase_LegSwing, SglocCrawlPhase_LegAnchor, SglocCrawlPhase_Settled, }
 
 #endif  /* SGLOC_MSGS_H */

@@ -345,9 +345,16 @@ pub enum CrawlPhase {
 }
 
 impl CrawlPhase {
+    pub const ALL: [CrawlPhase; 6] =
+        [Self::Install, Self::BodyMove, Self::LegRelease, Self::LegSwing, Self::LegAnchor, Self::Settled];
+
     pub fn from_u32(value: u32) -> Option<Self> {
-        use CrawlPhase::*;
-        [Install, BodyMove, LegRelease, LegSwing, LegAnchor, Settled].into_iter().find(|p| *p as u32 == value)
+        Self::ALL.into_iter().find(|p| *p as u32 == value)
+    }
+
+    /// The phase named as `name()` gives it (the dataset's `phase` field).
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == name)
     }
 
     pub fn name(self) -> &'static str {
@@ -509,5 +516,6 @@ mod tests {
         assert_eq!(rad_to_encoder_counts(-step), ENCODER_COUNTS_PER_TURN - 1);
         assert_eq!(GaitEventKind::from_u32(4), Some(GaitEventKind::CycleComplete));
         assert_eq!(CrawlPhase::from_u32(5).map(CrawlPhase::name), Some("settled"));
+        assert!(CrawlPhase::ALL.iter().all(|p| CrawlPhase::from_name(p.name()) == Some(*p)));
     }
 }

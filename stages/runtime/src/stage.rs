@@ -530,8 +530,8 @@ fn run_filter<S: Stage>(
         if is_signal(&result) {
             return Ok(Ending::Signal);
         }
-        // Every wake-up (a sample, a deadline, the safety tick) reads every input: a sample
-        // whose wake-up was lost is taken at the latest on the next tick.
+        // Every wake-up (a sample or the safety tick) reads every input: a sample whose
+        // wake-up was lost is taken at the latest on the next tick.
         for (i, (index, input)) in inputs.iter().enumerate() {
             drain_wakeups(input.as_ref());
             let port = input.port();
@@ -597,10 +597,13 @@ fn wait_for_acks(output: &dyn OutputPort, readers: usize, timeout: Duration) -> 
         if left.is_zero() {
             return Ok(false);
         }
+        // In slices, draining after each: a lost wake-up (see `ports::drain_notifications`)
+        // must not hold the end of the stream for the whole timeout.
         acks += output
             .consumed_listener()
-            .timed_wait(|_| {}, left)
+            .timed_wait(|_| {}, left.min(SAFETY_TICK))
             .map_err(|e| anyhow!("waiting for readers of `{}`: {e:?}", output.topic()))?;
+        acks += drain_acks(output);
     }
     Ok(true)
 }

@@ -4,7 +4,7 @@ use crate::plan::{FrameState, Session};
 use crate::scene::{class_of, object_of, Scene, MARKER_CLASS};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
-use sgloc_msgs::{GroundTruth, TruthClaw, TruthMarker, MAX_LEGS, MAX_TRUTH_CLAWS};
+use sgloc_msgs::{CrawlPhase, GroundTruth, TruthClaw, TruthMarker, MAX_LEGS, MAX_TRUTH_CLAWS};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraTruth {
@@ -139,10 +139,7 @@ pub fn truth_record(session: &Session, f: &FrameState, scene: &Scene) -> TruthRe
 impl TruthRecord {
     /// The `GroundTruth` message of this record for the frame published as `sequence`.
     pub fn to_message(&self, sequence: u64, capture_time_ns: u64) -> GroundTruth {
-        let phase = ["install", "body_move", "leg_release", "leg_swing", "leg_anchor", "settled"]
-            .iter()
-            .position(|p| *p == self.phase)
-            .unwrap_or(0) as u32;
+        let phase = CrawlPhase::from_name(&self.phase).unwrap_or(CrawlPhase::Install) as u32;
         let mut msg = GroundTruth {
             sequence,
             capture_time_ns,
