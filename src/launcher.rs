@@ -81,6 +81,95 @@ struct StageProcess {
 pub struct RunOptions {
     pub config_path: PathBuf,
     pub run_id: Option<String>,
+    /// Also stream every stage to a Rerun viewer: `Some(None)` spawns one, `Some(Some(url))`
+    /// connects to one already running. Nothing listens on the network otherwise.
+    pub viewer: Option<Option<String>>,
+    /// Show a finite source's progress on stderr.
+    pub progress: bool,
+}
+
+/// The viewer URL for the stages: the given one, or a viewer spawned now.
+fn viewer_url(viewer: &Option<Option<String>>) -> Result<Option<String>> {
+    match viewer {
+        None => Ok(None),
+        Some(Some(url)) => Ok(Some(url.clone())),
+        Some(None) => {
+            let opts = sgloc_runtime::rerun::SpawnOptions::default();
+            sgloc_runtime::rerun::spawn(&opts).map_err(|e| anyhow!("cannot spawn the Rerun viewer: {e}"))?;
+            Ok(Some(format!("rerun+http://127.0.0.1:{}/proxy", opts.port)))
+        }
+    }
+}
+
+/// Frames so far (from the capture's cursor) and what the score has summed up.
+fn progress_line(run_dir: &Path) -> Option<(u32, u32, String)> {
+    let cursor = std::fs::read_dir(run_dir).ok()?.flatten().map(|e| e.path()).find(|p| p.extension().is_some_and(|e| e == "cursor"))?;
+    let c: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(cursor).ok()?).ok()?;
+    let done = c["next_sequence"].as_u64()? as u32;
+    let total = c["total_frames"].as_u64()? as u32;
+    let extra = std::fs::read_to_string(run_dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .map(|s| {
+            format!(
+                "cycles {}, claws in true tube {}/{}, review flags {}",
+                s["claws"]["positions"],
+                s["claws"]["in_true_tube"],
+                s["claws"]["snapped"],
+                s["claws"]["needs_review"]
+            )
+        })
+        .unwrap_or_default();
+    Some((done, total, extra))
+}
+
+/// The per-cycle table of a run's summary, for the end of `sgloc run`.
+pub fn cycle_table(summary: &serde_json::Value) -> String {
+    let mut out = String::new();
+    let Some(cycles) = summary["cycles"].as_array() else { return out };
+    let num = |v: &serde_json::Value| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.2}"));
+    out.push_str("cycle  claw: tube (true tube if wrong) error mm [flags]\n");
+    for c in cycles {
+        let claws: Vec<String> = c["claws"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|k| {
+                let tube = |t: &serde_json::Value| match (t[0].as_i64(), t[1].as_i64()) {
+                    (Some(r), Some(col)) => format!("R{r}C{col}"),
+                    _ => "unseen".into(),
+                };
+                let wrong = k["tube"].is_array() && k["tube"] != k["true_tube"];
+                let flags: Vec<&str> = k["flags"].as_array().into_iter().flatten().filter_map(|f| f.as_str()).collect();
+                format!(
+                    "{}: {}{} {}{}",
+                    k["claw"],
+                    tube(&k["tube"]),
+                    if wrong { format!(" (true {})", tube(&k["true_tube"])) } else { String::new() },
+                    num(&k["error_mm"]),
+                    if flags.is_empty() { String::new() } else { format!(" [{}]", flags.join(",")) }
+                )
+            })
+            .collect();
+        out.push_str(&format!("{:>5}  {}\n", c["cycle"], claws.join("   ")));
+    }
+    let claws = &summary["claws"];
+    let err = &summary["claw_error_mm"];
+    out.push_str(&format!(
+        "claws: {} estimates, {} in their true tube, {} corrected, {} flagged for review, {} wrong and unflagged; error mean {} max {} p95 {} mm; body error mean {} mm; probe guides right {}/{}\n",
+        claws["estimates"],
+        claws["in_true_tube"],
+        claws["corrected"],
+        claws["needs_review"],
+        claws["wrong_unflagged"],
+        num(&err["mean"]),
+        num(&err["max"]),
+        num(&err["p95"]),
+        num(&summary["body_error_mm"]["mean"]),
+        summary["probe_guides"]["right_tubes"],
+        summary["probe_guides"]["cycles"],
+    ));
+    out
 }
 
 /// Outcome of a run, for the exit code.
@@ -139,10 +228,16 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     }
     let iox_config = sgloc_runtime::run_config(&run_id)?;
 
+    let viewer = viewer_url(&options.viewer)?;
     eprintln!("sgloc: run {run_id}: {} stages, recording to {}", stages.len(), run_dir.display());
-    for (name, stage) in stages.iter_mut() {
-        stage.child = Some(spawn(&stage.exe, &config_abs, name, &run_id, 0)?);
+    if let Some(url) = &viewer {
+        eprintln!("sgloc: streaming every stage to the Rerun viewer at {url}");
     }
+    let viewer = viewer.as_deref();
+    for (name, stage) in stages.iter_mut() {
+        stage.child = Some(spawn(&stage.exe, &config_abs, name, &run_id, 0, viewer)?);
+    }
+    let mut bar = options.progress.then(|| crate::progress::Bar::new("frames"));
 
     let grace = Duration::from_millis(config.run.shutdown_grace_ms);
     let mut drain_deadline: Option<Instant> = None;
@@ -166,7 +261,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             if stage.mode == RestartMode::OnFailure && stage.restarts < stage.max_restarts {
                 stage.restarts += 1;
                 eprintln!("sgloc: restarting `{name}` ({} of {})", stage.restarts, stage.max_restarts);
-                stage.child = Some(spawn(&stage.exe, &config_abs, name, &run_id, stage.restarts)?);
+                stage.child = Some(spawn(&stage.exe, &config_abs, name, &run_id, stage.restarts, viewer)?);
             } else {
                 failure = Some(format!("stage `{name}` {} and may not restart", describe(status)));
             }
@@ -186,12 +281,28 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             eprintln!("sgloc: source finished; stopping stages still running after {grace:?}");
             break RunEnd::Completed;
         }
-        let timeout = drain_deadline.map(|d| d.saturating_duration_since(Instant::now()));
+        let mut timeout = drain_deadline.map(|d| d.saturating_duration_since(Instant::now()));
+        if let Some(bar) = bar.as_mut() {
+            if let Some((done, total, extra)) = progress_line(&run_dir) {
+                bar.update_with(done, total, &extra);
+            }
+            timeout = Some(timeout.map_or(PROGRESS_TICK, |t| t.min(PROGRESS_TICK)));
+        }
         wait_readable(&mut wake_rx, timeout)?;
     };
+    if let Some(bar) = &bar {
+        bar.finish();
+    }
 
     stop_all(&mut stages, grace);
     sgloc_runtime::ports::remove_dead_nodes(&iox_config);
+    let summary_path = run_dir.join("summary.json");
+    if let Some(summary) =
+        std::fs::read_to_string(&summary_path).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    {
+        println!("{}", cycle_table(&summary));
+        println!("summary: {}", summary_path.display());
+    }
     eprintln!("sgloc: recording: {}  (view: sgloc view {run_id})", run_dir.display());
     Ok(end)
 }
@@ -204,7 +315,10 @@ fn describe(status: ExitStatus) -> String {
     }
 }
 
-fn spawn(exe: &Path, config: &Path, stage: &str, run_id: &str, attempt: u32) -> Result<Child> {
+/// How often the progress line is redrawn.
+const PROGRESS_TICK: Duration = Duration::from_millis(500);
+
+fn spawn(exe: &Path, config: &Path, stage: &str, run_id: &str, attempt: u32, viewer: Option<&str>) -> Result<Child> {
     let mut command = Command::new(exe);
     command.args([
         "--config",
@@ -216,6 +330,9 @@ fn spawn(exe: &Path, config: &Path, stage: &str, run_id: &str, attempt: u32) -> 
         "--attempt",
         &attempt.to_string(),
     ]);
+    if let Some(url) = viewer {
+        command.args(["--viewer", url]);
+    }
     // Stages must not outlive the launcher, however it dies.
     unsafe {
         command.pre_exec(|| {

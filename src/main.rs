@@ -1,5 +1,6 @@
 //! `sgloc`: runs the localisation pipeline and its tools.
 
+mod calibrate;
 mod chessboard;
 mod launcher;
 mod progress;
@@ -26,6 +27,31 @@ enum Commands {
         /// Run id (recording id and iceoryx2 prefix); default: UTC time and pid.
         #[arg(long)]
         run_id: Option<String>,
+        /// Also stream every stage to a Rerun viewer: one already running at URL
+        /// (rerun+http://HOST:PORT/proxy), or a viewer spawned now when no URL is given.
+        #[arg(long, num_args = 0..=1, value_name = "URL")]
+        viewer: Option<Option<String>>,
+        /// No progress line.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Send the operator's install entry (each claw's tube) to a running pipeline's
+    /// extrinsics stage, and print the extrinsics it solves.
+    Calibrate {
+        /// The run id of the running pipeline.
+        run: String,
+        /// A claw's tube, CLAW=ROW,COL (at least three).
+        #[arg(long = "claw", value_name = "CLAW=ROW,COL", required = true)]
+        claws: Vec<String>,
+        /// Pipeline file of the run (its `install` topic).
+        #[arg(long, default_value = "pipeline.toml")]
+        config: PathBuf,
+        /// The extrinsics stage's name in that file.
+        #[arg(long, default_value = "extrinsics")]
+        stage: String,
+        /// How long to wait for the extrinsics, seconds.
+        #[arg(long, default_value_t = 30.0)]
+        timeout: f64,
     },
     /// Zhang calibration from chessboard images (OpenCV), written as an OpenCV camera file.
     CalibrateIntrinsics {
@@ -93,8 +119,11 @@ fn main() -> ExitCode {
 
 fn real_main() -> Result<ExitCode> {
     match Cli::parse().command {
-        Commands::Run { config, run_id } => {
-            let end = launcher::run(launcher::RunOptions { config_path: config, run_id })?;
+        Commands::Calibrate { run, claws, config, stage, timeout } => {
+            calibrate::run(&run, &claws, &config, &stage, std::time::Duration::from_secs_f64(timeout))
+        }
+        Commands::Run { config, run_id, viewer, quiet } => {
+            let end = launcher::run(launcher::RunOptions { config_path: config, run_id, viewer, progress: !quiet })?;
             Ok(match end {
                 launcher::RunEnd::Completed => ExitCode::SUCCESS,
                 launcher::RunEnd::Interrupted => ExitCode::from(130),

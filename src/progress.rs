@@ -16,15 +16,21 @@ impl Bar {
     }
 
     pub fn update(&mut self, done: u32, total: u32) {
+        self.update_with(done, total, "");
+    }
+
+    /// The same, with `extra` after the counts ("cycles 12, review 0").
+    pub fn update_with(&mut self, done: u32, total: u32, extra: &str) {
         let total = total.max(1);
         let elapsed = self.started.elapsed().as_secs_f64();
         let eta = if done > 0 { elapsed / done as f64 * (total - done.min(total)) as f64 } else { 0.0 };
         let line = format!(
-            "{} {:>5.1}% {done}/{total}  {:.2} s each, {:.0} s left",
+            "{} {:>5.1}% {done}/{total}  {:.2} s each, {:.0} s left{}{extra}",
             self.what,
             100.0 * done as f64 / total as f64,
             if done > 0 { elapsed / done as f64 } else { 0.0 },
-            eta
+            eta,
+            if extra.is_empty() { "" } else { "  " }
         );
         if self.terminal {
             let width = 30;

@@ -133,6 +133,15 @@ fn calibration_views_recover_the_true_intrinsics() {
     };
     let truth = std::fs::read_to_string(ds.join("camera_true.yml")).unwrap();
     let k = yaml_matrix(&truth, "camera_matrix");
+    // The pipelines' camera file is this calibration of the default camera's views (same
+    // camera, seed and views as scenarios/paper.toml): regenerate it when the renderer changes.
+    let committed = std::fs::read_to_string(format!("{REPO}/scenarios/paper.camera.yml")).unwrap();
+    let ours = std::fs::read_to_string(dir.join("camera.yml")).unwrap();
+    for key in ["camera_matrix", "distortion_coefficients"] {
+        for (a, b) in yaml_matrix(&committed, key).iter().zip(yaml_matrix(&ours, key)) {
+            assert!((a - b).abs() <= 1e-6 * a.abs().max(1e-3), "scenarios/paper.camera.yml is stale: {key} {a} vs {b}");
+        }
+    }
     let fx_line = stdout.lines().find(|l| l.starts_with("fx ")).unwrap();
     let got: Vec<f64> = fx_line.split_whitespace().skip(1).step_by(2).map(|v| v.parse().unwrap()).collect();
     for ((name, got), want) in ["fx", "fy", "cx", "cy"].iter().zip(&got).zip([k[0], k[4], k[2], k[5]]) {

@@ -49,6 +49,63 @@
 #define SGLOC_MAX_TRUTH_CLAWS 8
 
 /**
+ * Claws a localisation message can carry.
+ */
+#define SGLOC_MAX_CLAWS 8
+
+/**
+ * `ClawObservation::claw_flags` and `SnappedClaw::claw_flags` bits.
+ */
+#define SGLOC_CLAW_SEEN 1
+
+/**
+ * The controller reports the claw locked in a tube (a claw in the air is in no tube).
+ */
+#define SGLOC_CLAW_ANCHORED 2
+
+/**
+ * `SnappedClaw`: a tube was assigned.
+ */
+#define SGLOC_CLAW_SNAPPED 4
+
+/**
+ * The consistency check moved the claw to the tube the other claws' pattern puts it in.
+ */
+#define SGLOC_CLAW_CORRECTED 8
+
+/**
+ * An operator must confirm this claw's tube.
+ */
+#define SGLOC_CLAW_NEEDS_REVIEW 16
+
+/**
+ * The margin to the second-nearest tube is too small for the estimate's covariance.
+ */
+#define SGLOC_CLAW_AMBIGUOUS 32
+
+/**
+ * The estimate is farther than half a pitch from any usable tube.
+ */
+#define SGLOC_CLAW_OFF_TUBE 64
+
+/**
+ * `RobotPose`: the claw's tube comes from vision (snapped) at this frame.
+ */
+#define SGLOC_CLAW_FROM_VISION 128
+
+/**
+ * `RobotPose`: the claw's tube comes from the kinematics (its marker is hidden).
+ */
+#define SGLOC_CLAW_FROM_KINEMATICS 256
+
+/**
+ * `ClawEstimates::events` and `SnappedClaws::events` bits.
+ */
+#define SGLOC_EVENT_CYCLE_COMPLETE 1
+
+#define SGLOC_EVENT_CYCLE_STARTED 2
+
+/**
  * Where the crawl cycle stands at a frame.
  */
 enum SglocCrawlPhase
@@ -139,6 +196,127 @@ enum SglocGaitEventKind
 typedef enum SglocGaitEventKind SglocGaitEventKind;
 #else
 typedef uint32_t SglocGaitEventKind;
+#endif // __STDC_VERSION__ >= 202311L
+
+/**
+ * How a claw's position was estimated (`ClawEstimates::method`).
+ */
+enum SglocClawMethod
+#if __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * The paper's: the marker's own pose (PnP) taken into the world.
+   */
+  SglocClawMethod_MarkerPose = 1,
+  /**
+   * Rays through the corners intersected with the known marker plane.
+   */
+  SglocClawMethod_Plane = 2,
+};
+#if __STDC_VERSION__ >= 202311L
+typedef enum SglocClawMethod SglocClawMethod;
+#else
+typedef uint32_t SglocClawMethod;
+#endif // __STDC_VERSION__ >= 202311L
+
+/**
+ * Why the extrinsics changed (`CameraExtrinsics::reason`).
+ */
+enum SglocExtrinsicsReason
+#if __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * No extrinsics yet: waiting for the install entry or for three of its claws' markers.
+   */
+  SglocExtrinsicsReason_Waiting = 0,
+  /**
+   * Solved from the operator's install entry.
+   */
+  SglocExtrinsicsReason_Install = 1,
+  /**
+   * Re-solved from the snapped claws when a cycle completed.
+   */
+  SglocExtrinsicsReason_DynamicUpdate = 2,
+  /**
+   * The camera moved while the robot stood: re-solved from the last snapped claws.
+   */
+  SglocExtrinsicsReason_CameraMoved = 3,
+  /**
+   * A restarted stage took up its last published extrinsics.
+   */
+  SglocExtrinsicsReason_Resumed = 4,
+};
+#if __STDC_VERSION__ >= 202311L
+typedef enum SglocExtrinsicsReason SglocExtrinsicsReason;
+#else
+typedef uint32_t SglocExtrinsicsReason;
+#endif // __STDC_VERSION__ >= 202311L
+
+/**
+ * Outcome of the four-claw consistency check (`SnappedClaws::verdict`).
+ */
+enum SglocVerdict
+#if __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * Not checked at this frame (no cycle completed).
+   */
+  SglocVerdict_NotChecked = 0,
+  SglocVerdict_Consistent = 1,
+  /**
+   * One claw disagreed with three that agree: corrected and flagged for review.
+   */
+  SglocVerdict_Corrected = 2,
+  /**
+   * Disagreement without a majority of three: flagged, nothing corrected.
+   */
+  SglocVerdict_Ambiguous = 3,
+  /**
+   * Fewer than two claws seen: nothing to compare.
+   */
+  SglocVerdict_TooFew = 4,
+};
+#if __STDC_VERSION__ >= 202311L
+typedef enum SglocVerdict SglocVerdict;
+#else
+typedef uint32_t SglocVerdict;
+#endif // __STDC_VERSION__ >= 202311L
+
+/**
+ * Where the robot's pose comes from (`RobotPose::pose_source`).
+ */
+enum SglocPoseSource
+#if __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * No pose yet (no extrinsics, nothing known).
+   */
+  SglocPoseSource_None = 0,
+  /**
+   * Every anchored claw's tube seen at this frame.
+   */
+  SglocPoseSource_Vision = 1,
+  /**
+   * Some claws seen, the others from the kinematics.
+   */
+  SglocPoseSource_VisionAndKinematics = 2,
+  /**
+   * No marker seen: the vision fix is missing; the pose comes from the kinematics alone.
+   */
+  SglocPoseSource_KinematicsOnly = 3,
+};
+#if __STDC_VERSION__ >= 202311L
+typedef enum SglocPoseSource SglocPoseSource;
+#else
+typedef uint32_t SglocPoseSource;
 #endif // __STDC_VERSION__ >= 202311L
 
 /**
@@ -255,7 +433,11 @@ typedef struct SglocJointState {
    */
   uint32_t leg_encoder_counts[SGLOC_MAX_LEGS][SGLOC_MAX_LEG_JOINTS];
   uint32_t arm_encoder_counts[SGLOC_ARM_JOINTS];
-  uint32_t reserved;
+  /**
+   * Gait events the controller published for this frame (same `sequence`) before this
+   * message: a reader knows when it has them all.
+   */
+  uint32_t gait_event_count;
   /**
    * Joint angles, rad, from base to claw.
    */
@@ -369,6 +551,272 @@ typedef struct SglocGroundTruth {
   double leg_joints_rad[SGLOC_MAX_LEGS][SGLOC_MAX_LEG_JOINTS];
   double arm_joints_rad[SGLOC_ARM_JOINTS];
 } SglocGroundTruth;
+
+/**
+ * One claw's position on the tube sheet at one frame.
+ */
+typedef struct SglocClawObservation {
+  uint32_t claw;
+  uint32_t marker_id;
+  /**
+   * `CLAW_SEEN`, `CLAW_ANCHORED`.
+   */
+  uint32_t claw_flags;
+  uint32_t reserved;
+  /**
+   * Claw axis on the tube sheet, mm (valid when `CLAW_SEEN`).
+   */
+  double position_mm[2];
+  /**
+   * Covariance of `position_mm`: xx, xy, yy, mm².
+   */
+  double covariance_mm2[3];
+  /**
+   * Marker yaw on the sheet, rad.
+   */
+  double yaw_rad;
+  /**
+   * RMS reprojection error of the marker's corners, px.
+   */
+  double rms_px;
+} SglocClawObservation;
+
+/**
+ * Every claw's position at one frame (the `claw_estimates` topic), one message per frame.
+ */
+typedef struct SglocClawEstimates {
+  uint64_t sequence;
+  uint64_t capture_time_ns;
+  uint32_t flags;
+  /**
+   * Crawl cycle (0: install).
+   */
+  uint32_t cycle;
+  /**
+   * `EVENT_*` bits of this frame.
+   */
+  uint32_t events;
+  /**
+   * A `ClawMethod` value.
+   */
+  uint32_t method;
+  /**
+   * `CameraExtrinsics::version` the estimates were made with (0: none yet, no estimates).
+   */
+  uint32_t extrinsics_version;
+  uint32_t claw_count;
+  struct SglocClawObservation claws[SGLOC_MAX_CLAWS];
+} SglocClawEstimates;
+
+/**
+ * The camera's extrinsics (the `extrinsics` topic, latched): sent on every change.
+ */
+typedef struct SglocCameraExtrinsics {
+  /**
+   * The frame whose markers gave this solution.
+   */
+  uint64_t sequence;
+  uint64_t capture_time_ns;
+  uint32_t flags;
+  /**
+   * Increases with every new solution; 0 while there is none.
+   */
+  uint32_t version;
+  /**
+   * An `ExtrinsicsReason` value.
+   */
+  uint32_t reason;
+  /**
+   * Markers (claws) the solution used.
+   */
+  uint32_t points_used;
+  /**
+   * While waiting: bit `claw - 1` for each install claw whose marker the frame lacked.
+   */
+  uint32_t missing_claws_mask;
+  uint32_t reserved;
+  /**
+   * RMS corner reprojection error of the solution, px.
+   */
+  double rms_px;
+  /**
+   * `camera_from_world` as OpenCV rvec / tvec (world: tube sheet, mm).
+   */
+  double camera_rvec[3];
+  double camera_tvec_mm[3];
+  /**
+   * The camera centre in the world, mm.
+   */
+  double camera_position_mm[3];
+} SglocCameraExtrinsics;
+
+/**
+ * One claw after snapping.
+ */
+typedef struct SglocSnappedClaw {
+  uint32_t claw;
+  /**
+   * `CLAW_*` bits.
+   */
+  uint32_t claw_flags;
+  /**
+   * The tube (valid with `CLAW_SNAPPED`), after any correction.
+   */
+  int32_t tube_row;
+  int32_t tube_col;
+  /**
+   * The estimate before snapping, mm.
+   */
+  double measured_mm[2];
+  /**
+   * Centre of `tube_row`, `tube_col`, mm.
+   */
+  double snapped_mm[2];
+  /**
+   * From the estimate to the nearest tube centre (before any correction), mm.
+   */
+  double distance_mm;
+  /**
+   * How much closer the nearest tube is than the second nearest, mm.
+   */
+  double margin_mm;
+  /**
+   * The estimate's standard deviation along its worst direction, mm.
+   */
+  double sigma_mm;
+} SglocSnappedClaw;
+
+/**
+ * Every anchored, seen claw's tube at one frame (the `snapped_claws` topic), one per frame.
+ */
+typedef struct SglocSnappedClaws {
+  uint64_t sequence;
+  uint64_t capture_time_ns;
+  uint32_t flags;
+  uint32_t cycle;
+  /**
+   * `EVENT_*` bits of this frame.
+   */
+  uint32_t events;
+  /**
+   * A `Verdict` value (checked when a cycle completes).
+   */
+  uint32_t verdict;
+  uint32_t claw_count;
+  uint32_t reserved;
+  struct SglocSnappedClaw claws[SGLOC_MAX_CLAWS];
+} SglocSnappedClaws;
+
+/**
+ * One claw in the fused pose.
+ */
+typedef struct SglocPoseClaw {
+  uint32_t claw;
+  /**
+   * `CLAW_ANCHORED`, `CLAW_FROM_VISION`, `CLAW_FROM_KINEMATICS`, `CLAW_NEEDS_REVIEW`.
+   */
+  uint32_t claw_flags;
+  /**
+   * The tube the claw stands in (valid when anchored and known).
+   */
+  int32_t tube_row;
+  int32_t tube_col;
+  /**
+   * The claw axis, mm.
+   */
+  double x_mm;
+  double y_mm;
+} SglocPoseClaw;
+
+/**
+ * A probe guide tube and the tube it faces.
+ */
+typedef struct SglocGuideTube {
+  int32_t tube_row;
+  int32_t tube_col;
+  /**
+   * The guide's axis on the sheet, mm.
+   */
+  double x_mm;
+  double y_mm;
+  /**
+   * From the guide's axis to the centre of the tube it faces, mm.
+   */
+  double misalignment_mm;
+} SglocGuideTube;
+
+/**
+ * The robot on the tube sheet at one frame (the `robot_pose` topic): for other robot processes.
+ */
+typedef struct SglocRobotPose {
+  uint64_t sequence;
+  uint64_t capture_time_ns;
+  uint32_t flags;
+  uint32_t cycle;
+  /**
+   * A `PoseSource` value.
+   */
+  uint32_t pose_source;
+  /**
+   * Claws whose tube was seen at this frame.
+   */
+  uint32_t vision_claws;
+  /**
+   * Bit `claw - 1`: the claw's tube awaits an operator's review.
+   */
+  uint32_t review_mask;
+  /**
+   * 1 when the arm and both guides stay inside the tube field.
+   */
+  uint32_t arm_inside_field;
+  /**
+   * 1 when the guides' tubes are valid.
+   */
+  uint32_t guides_valid;
+  uint32_t claw_count;
+  /**
+   * Body centre on the sheet, mm, and heading (body x from world x), rad.
+   */
+  double body_x_mm;
+  double body_y_mm;
+  double body_heading_rad;
+  /**
+   * RMS misfit of the legs' kinematics to the anchored claws' tubes, mm.
+   */
+  double fit_rms_mm;
+  struct SglocPoseClaw claws[SGLOC_MAX_LEGS];
+  struct SglocGuideTube guides[2];
+} SglocRobotPose;
+
+/**
+ * One claw's tube as the operator counted it.
+ */
+typedef struct SglocInstallClaw {
+  uint32_t claw;
+  uint32_t reserved;
+  int32_t tube_row;
+  int32_t tube_col;
+} SglocInstallClaw;
+
+/**
+ * The operator's install entry (the `install` topic): each claw's tube, sent by
+ * `sgloc calibrate RUN --claw N=ROW,COL ...`.
+ */
+typedef struct SglocInstallEntry {
+  /**
+   * Not a frame: 0.
+   */
+  uint64_t sequence;
+  /**
+   * When the entry was made, ns since the Unix epoch.
+   */
+  uint64_t capture_time_ns;
+  uint32_t flags;
+  uint32_t claw_count;
+  struct SglocInstallClaw claws[SGLOC_MAX_CLAWS];
+} SglocInstallEntry;
+
+
 
 
 

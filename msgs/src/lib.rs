@@ -240,7 +240,7 @@ pub fn rad_to_encoder_counts(angle_rad: f64) -> u32 {
 /// Leg `k` carries claw `k + 1`. Angles are decoded from the encoder counts beside them.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("sgloc/JointState/v1")]
+#[type_name("sgloc/JointState/v2")]
 pub struct JointState {
     /// The camera frame these readings go with.
     pub sequence: u64,
@@ -257,7 +257,9 @@ pub struct JointState {
     /// Raw absolute encoder readings, `ENCODER_BITS` bits each.
     pub leg_encoder_counts: [[u32; MAX_LEG_JOINTS]; MAX_LEGS],
     pub arm_encoder_counts: [u32; ARM_JOINTS],
-    pub reserved: u32,
+    /// Gait events the controller published for this frame (same `sequence`) before this
+    /// message: a reader knows when it has them all.
+    pub gait_event_count: u32,
     /// Joint angles, rad, from base to claw.
     pub leg_joints_rad: [[f64; MAX_LEG_JOINTS]; MAX_LEGS],
     pub arm_joints_rad: [f64; ARM_JOINTS],
@@ -441,6 +443,357 @@ impl GroundTruth {
 
 impl_message!(GroundTruth, "ground_truth", PER_FRAME_QOS);
 
+// ---------------------------------------------------------------------------------------------
+// Localisation: claw estimates, extrinsics, snapped claws, robot pose, install entry
+
+/// Claws a localisation message can carry.
+pub const MAX_CLAWS: usize = 8;
+
+/// Latched state: a reader that connects late (or restarts) gets the last value at once.
+pub const LATCHED_QOS: TopicQos =
+    TopicQos { history_size: 1, subscriber_buffer: 16, max_publishers: 2, max_subscribers: 8, safe_overflow: true };
+
+/// `ClawObservation::claw_flags` and `SnappedClaw::claw_flags` bits.
+pub const CLAW_SEEN: u32 = 1;
+/// The controller reports the claw locked in a tube (a claw in the air is in no tube).
+pub const CLAW_ANCHORED: u32 = 2;
+/// `SnappedClaw`: a tube was assigned.
+pub const CLAW_SNAPPED: u32 = 4;
+/// The consistency check moved the claw to the tube the other claws' pattern puts it in.
+pub const CLAW_CORRECTED: u32 = 8;
+/// An operator must confirm this claw's tube.
+pub const CLAW_NEEDS_REVIEW: u32 = 16;
+/// The margin to the second-nearest tube is too small for the estimate's covariance.
+pub const CLAW_AMBIGUOUS: u32 = 32;
+/// The estimate is farther than half a pitch from any usable tube.
+pub const CLAW_OFF_TUBE: u32 = 64;
+/// `RobotPose`: the claw's tube comes from vision (snapped) at this frame.
+pub const CLAW_FROM_VISION: u32 = 128;
+/// `RobotPose`: the claw's tube comes from the kinematics (its marker is hidden).
+pub const CLAW_FROM_KINEMATICS: u32 = 256;
+
+/// `ClawEstimates::events` and `SnappedClaws::events` bits.
+pub const EVENT_CYCLE_COMPLETE: u32 = 1;
+pub const EVENT_CYCLE_STARTED: u32 = 2;
+
+/// How a claw's position was estimated (`ClawEstimates::method`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClawMethod {
+    /// The paper's: the marker's own pose (PnP) taken into the world.
+    MarkerPose = 1,
+    /// Rays through the corners intersected with the known marker plane.
+    Plane = 2,
+}
+
+/// One claw's position on the tube sheet at one frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/ClawObservation/v1")]
+pub struct ClawObservation {
+    pub claw: u32,
+    pub marker_id: u32,
+    /// `CLAW_SEEN`, `CLAW_ANCHORED`.
+    pub claw_flags: u32,
+    pub reserved: u32,
+    /// Claw axis on the tube sheet, mm (valid when `CLAW_SEEN`).
+    pub position_mm: [f64; 2],
+    /// Covariance of `position_mm`: xx, xy, yy, mm².
+    pub covariance_mm2: [f64; 3],
+    /// Marker yaw on the sheet, rad.
+    pub yaw_rad: f64,
+    /// RMS reprojection error of the marker's corners, px.
+    pub rms_px: f64,
+}
+
+/// Every claw's position at one frame (the `claw_estimates` topic), one message per frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/ClawEstimates/v1")]
+pub struct ClawEstimates {
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    pub flags: u32,
+    /// Crawl cycle (0: install).
+    pub cycle: u32,
+    /// `EVENT_*` bits of this frame.
+    pub events: u32,
+    /// A `ClawMethod` value.
+    pub method: u32,
+    /// `CameraExtrinsics::version` the estimates were made with (0: none yet, no estimates).
+    pub extrinsics_version: u32,
+    pub claw_count: u32,
+    pub claws: [ClawObservation; MAX_CLAWS],
+}
+
+impl ClawEstimates {
+    pub fn claws(&self) -> &[ClawObservation] {
+        &self.claws[..(self.claw_count as usize).min(MAX_CLAWS)]
+    }
+}
+
+impl_message!(ClawEstimates, "claw_estimates", PER_FRAME_QOS);
+
+/// Why the extrinsics changed (`CameraExtrinsics::reason`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExtrinsicsReason {
+    /// No extrinsics yet: waiting for the install entry or for three of its claws' markers.
+    Waiting = 0,
+    /// Solved from the operator's install entry.
+    Install = 1,
+    /// Re-solved from the snapped claws when a cycle completed.
+    DynamicUpdate = 2,
+    /// The camera moved while the robot stood: re-solved from the last snapped claws.
+    CameraMoved = 3,
+    /// A restarted stage took up its last published extrinsics.
+    Resumed = 4,
+}
+
+impl ExtrinsicsReason {
+    pub fn from_u32(value: u32) -> Option<Self> {
+        [Self::Waiting, Self::Install, Self::DynamicUpdate, Self::CameraMoved, Self::Resumed]
+            .into_iter()
+            .find(|r| *r as u32 == value)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Waiting => "waiting",
+            Self::Install => "install",
+            Self::DynamicUpdate => "dynamic_update",
+            Self::CameraMoved => "camera_moved",
+            Self::Resumed => "resumed",
+        }
+    }
+}
+
+/// The camera's extrinsics (the `extrinsics` topic, latched): sent on every change.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/CameraExtrinsics/v1")]
+pub struct CameraExtrinsics {
+    /// The frame whose markers gave this solution.
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    pub flags: u32,
+    /// Increases with every new solution; 0 while there is none.
+    pub version: u32,
+    /// An `ExtrinsicsReason` value.
+    pub reason: u32,
+    /// Markers (claws) the solution used.
+    pub points_used: u32,
+    /// While waiting: bit `claw - 1` for each install claw whose marker the frame lacked.
+    pub missing_claws_mask: u32,
+    pub reserved: u32,
+    /// RMS corner reprojection error of the solution, px.
+    pub rms_px: f64,
+    /// `camera_from_world` as OpenCV rvec / tvec (world: tube sheet, mm).
+    pub camera_rvec: [f64; 3],
+    pub camera_tvec_mm: [f64; 3],
+    /// The camera centre in the world, mm.
+    pub camera_position_mm: [f64; 3],
+}
+
+impl_message!(CameraExtrinsics, "extrinsics", LATCHED_QOS);
+
+/// Outcome of the four-claw consistency check (`SnappedClaws::verdict`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// Not checked at this frame (no cycle completed).
+    NotChecked = 0,
+    Consistent = 1,
+    /// One claw disagreed with three that agree: corrected and flagged for review.
+    Corrected = 2,
+    /// Disagreement without a majority of three: flagged, nothing corrected.
+    Ambiguous = 3,
+    /// Fewer than two claws seen: nothing to compare.
+    TooFew = 4,
+}
+
+impl Verdict {
+    pub fn from_u32(value: u32) -> Option<Self> {
+        [Self::NotChecked, Self::Consistent, Self::Corrected, Self::Ambiguous, Self::TooFew]
+            .into_iter()
+            .find(|v| *v as u32 == value)
+    }
+}
+
+/// One claw after snapping.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/SnappedClaw/v1")]
+pub struct SnappedClaw {
+    pub claw: u32,
+    /// `CLAW_*` bits.
+    pub claw_flags: u32,
+    /// The tube (valid with `CLAW_SNAPPED`), after any correction.
+    pub tube_row: i32,
+    pub tube_col: i32,
+    /// The estimate before snapping, mm.
+    pub measured_mm: [f64; 2],
+    /// Centre of `tube_row`, `tube_col`, mm.
+    pub snapped_mm: [f64; 2],
+    /// From the estimate to the nearest tube centre (before any correction), mm.
+    pub distance_mm: f64,
+    /// How much closer the nearest tube is than the second nearest, mm.
+    pub margin_mm: f64,
+    /// The estimate's standard deviation along its worst direction, mm.
+    pub sigma_mm: f64,
+}
+
+/// Every anchored, seen claw's tube at one frame (the `snapped_claws` topic), one per frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/SnappedClaws/v1")]
+pub struct SnappedClaws {
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    pub flags: u32,
+    pub cycle: u32,
+    /// `EVENT_*` bits of this frame.
+    pub events: u32,
+    /// A `Verdict` value (checked when a cycle completes).
+    pub verdict: u32,
+    pub claw_count: u32,
+    pub reserved: u32,
+    pub claws: [SnappedClaw; MAX_CLAWS],
+}
+
+impl SnappedClaws {
+    pub fn claws(&self) -> &[SnappedClaw] {
+        &self.claws[..(self.claw_count as usize).min(MAX_CLAWS)]
+    }
+}
+
+impl_message!(SnappedClaws, "snapped_claws", PER_FRAME_QOS);
+
+/// Where the robot's pose comes from (`RobotPose::pose_source`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PoseSource {
+    /// No pose yet (no extrinsics, nothing known).
+    None = 0,
+    /// Every anchored claw's tube seen at this frame.
+    Vision = 1,
+    /// Some claws seen, the others from the kinematics.
+    VisionAndKinematics = 2,
+    /// No marker seen: the vision fix is missing; the pose comes from the kinematics alone.
+    KinematicsOnly = 3,
+}
+
+impl PoseSource {
+    pub fn from_u32(value: u32) -> Option<Self> {
+        [Self::None, Self::Vision, Self::VisionAndKinematics, Self::KinematicsOnly].into_iter().find(|v| *v as u32 == value)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Vision => "vision",
+            Self::VisionAndKinematics => "vision+kinematics",
+            Self::KinematicsOnly => "kinematics_only",
+        }
+    }
+}
+
+/// One claw in the fused pose.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/PoseClaw/v1")]
+pub struct PoseClaw {
+    pub claw: u32,
+    /// `CLAW_ANCHORED`, `CLAW_FROM_VISION`, `CLAW_FROM_KINEMATICS`, `CLAW_NEEDS_REVIEW`.
+    pub claw_flags: u32,
+    /// The tube the claw stands in (valid when anchored and known).
+    pub tube_row: i32,
+    pub tube_col: i32,
+    /// The claw axis, mm.
+    pub x_mm: f64,
+    pub y_mm: f64,
+}
+
+/// A probe guide tube and the tube it faces.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/GuideTube/v1")]
+pub struct GuideTube {
+    pub tube_row: i32,
+    pub tube_col: i32,
+    /// The guide's axis on the sheet, mm.
+    pub x_mm: f64,
+    pub y_mm: f64,
+    /// From the guide's axis to the centre of the tube it faces, mm.
+    pub misalignment_mm: f64,
+}
+
+/// The robot on the tube sheet at one frame (the `robot_pose` topic): for other robot processes.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/RobotPose/v1")]
+pub struct RobotPose {
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    pub flags: u32,
+    pub cycle: u32,
+    /// A `PoseSource` value.
+    pub pose_source: u32,
+    /// Claws whose tube was seen at this frame.
+    pub vision_claws: u32,
+    /// Bit `claw - 1`: the claw's tube awaits an operator's review.
+    pub review_mask: u32,
+    /// 1 when the arm and both guides stay inside the tube field.
+    pub arm_inside_field: u32,
+    /// 1 when the guides' tubes are valid.
+    pub guides_valid: u32,
+    pub claw_count: u32,
+    /// Body centre on the sheet, mm, and heading (body x from world x), rad.
+    pub body_x_mm: f64,
+    pub body_y_mm: f64,
+    pub body_heading_rad: f64,
+    /// RMS misfit of the legs' kinematics to the anchored claws' tubes, mm.
+    pub fit_rms_mm: f64,
+    pub claws: [PoseClaw; MAX_LEGS],
+    pub guides: [GuideTube; 2],
+}
+
+impl_message!(RobotPose, "robot_pose", PER_FRAME_QOS);
+
+/// One claw's tube as the operator counted it.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/InstallClaw/v1")]
+pub struct InstallClaw {
+    pub claw: u32,
+    pub reserved: u32,
+    pub tube_row: i32,
+    pub tube_col: i32,
+}
+
+/// The operator's install entry (the `install` topic): each claw's tube, sent by
+/// `sgloc calibrate RUN --claw N=ROW,COL ...`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/InstallEntry/v1")]
+pub struct InstallEntry {
+    /// Not a frame: 0.
+    pub sequence: u64,
+    /// When the entry was made, ns since the Unix epoch.
+    pub capture_time_ns: u64,
+    pub flags: u32,
+    pub claw_count: u32,
+    pub claws: [InstallClaw; MAX_CLAWS],
+}
+
+impl InstallEntry {
+    pub fn claws(&self) -> &[InstallClaw] {
+        &self.claws[..(self.claw_count as usize).min(MAX_CLAWS)]
+    }
+}
+
+impl_message!(InstallEntry, "install_entry", LATCHED_QOS);
+
 /// Suffix of the event service paired with each pub/sub service.
 pub const EVENT_SUFFIX: &str = "/event";
 
@@ -479,10 +832,27 @@ mod tests {
     }
 
     #[test]
+    fn localisation_messages_have_no_padding_holes() {
+        assert_eq!(size_of::<ClawObservation>(), 16 + 8 * 7);
+        assert_eq!(size_of::<ClawEstimates>(), 40 + 72 * MAX_CLAWS);
+        assert_eq!(size_of::<CameraExtrinsics>(), 40 + 8 + 72);
+        assert_eq!(size_of::<SnappedClaw>(), 16 + 8 * 7);
+        assert_eq!(size_of::<SnappedClaws>(), 40 + 72 * MAX_CLAWS);
+        assert_eq!(size_of::<PoseClaw>(), 32);
+        assert_eq!(size_of::<GuideTube>(), 32);
+        assert_eq!(size_of::<RobotPose>(), 48 + 32 + 32 * MAX_LEGS + 64);
+        assert_eq!(size_of::<InstallEntry>(), 24 + 16 * MAX_CLAWS);
+        assert_eq!(ExtrinsicsReason::from_u32(3), Some(ExtrinsicsReason::CameraMoved));
+        assert_eq!(Verdict::from_u32(2), Some(Verdict::Corrected));
+        assert_eq!(PoseSource::from_u32(3).map(PoseSource::name), Some("kinematics_only"));
+    }
+
+    #[test]
     fn type_names_are_versioned() {
         assert_eq!(type_name_of::<FrameHeader>(), "sgloc/FrameHeader/v1");
         assert_eq!(type_name_of::<MarkerDetections>(), "sgloc/MarkerDetections/v1");
-        assert_eq!(type_name_of::<JointState>(), "sgloc/JointState/v1");
+        assert_eq!(type_name_of::<JointState>(), "sgloc/JointState/v2");
+        assert_eq!(type_name_of::<RobotPose>(), "sgloc/RobotPose/v1");
         assert_eq!(type_name_of::<GaitEvent>(), "sgloc/GaitEvent/v1");
         assert_eq!(type_name_of::<GroundTruth>(), "sgloc/GroundTruth/v1");
     }

@@ -114,9 +114,11 @@ pub fn read_cursor(path: &Path) -> Result<u64> {
     }
 }
 
-fn write_cursor(path: &Path, next_sequence: u64) -> Result<()> {
+/// `total_frames` (a finite source's frames over all plays) lets `sgloc run` show progress.
+fn write_cursor(path: &Path, next_sequence: u64, total_frames: Option<u64>) -> Result<()> {
     let tmp = path.with_extension("cursor.tmp");
-    std::fs::write(&tmp, format!("{{\"next_sequence\": {next_sequence}}}\n"))
+    let total = total_frames.map_or("null".to_owned(), |t| t.to_string());
+    std::fs::write(&tmp, format!("{{\"next_sequence\": {next_sequence}, \"total_frames\": {total}}}\n"))
         .and_then(|_| std::fs::rename(&tmp, path))
         .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
 }
@@ -226,7 +228,8 @@ impl Stage for Capture {
         ctx.set_frame_time(sequence, capture_time_ns);
         // The number is claimed before anything goes out: a capture killed mid-send restarts
         // after it (at worst a gap on the timeline, never the same number twice).
-        write_cursor(&self.cursor, sequence + 1)?;
+        let total = self.source.play_length().map(|n| n * self.params.repeat.max(1) as u64);
+        write_cursor(&self.cursor, sequence + 1, total)?;
         // The truth goes out first, so a scoring sink has it when the frame's results arrive.
         if let (Some(truth), true) = (self.source.last_truth.take(), ctx.is_connected(1)) {
             ctx.send(1, &truth.to_message(sequence, capture_time_ns))?;

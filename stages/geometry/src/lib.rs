@@ -10,6 +10,7 @@
 pub mod camera;
 pub mod claw;
 pub mod consistency;
+pub mod extrinsics;
 pub mod lm;
 pub mod pose;
 pub mod robot;

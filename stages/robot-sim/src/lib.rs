@@ -111,11 +111,15 @@ impl Stage for RobotSim {
         // A repeated session plays the same crawl again: frame `sequence` is its place in plays.
         let index = (header.sequence % count) as u32;
         let f = &self.session.frames[index as usize];
+        let mut events = 0;
+        // Events first: the joint state says how many went out for its frame.
         for e in self.session.events.iter().filter(|e| e.frame == index) {
             ctx.send(1, &gait_event(e, header.sequence, header.capture_time_ns))?;
+            events += 1;
             let _ = ctx.rec.log("robot/gait", &rerun::TextLog::new(describe(e)).with_level(rerun::TextLogLevel::INFO));
         }
-        let joints = joint_state(f, header.sequence, header.capture_time_ns);
+        let mut joints = joint_state(f, header.sequence, header.capture_time_ns);
+        joints.gait_event_count = events;
         ctx.send(0, &joints)?;
         for leg in 0..joints.leg_count as usize {
             for j in 0..joints.joints_per_leg as usize {

@@ -96,6 +96,10 @@ pub struct RunSection {
     /// How long the launcher waits after SIGTERM before it kills a stage.
     #[serde(default = "default_shutdown_grace_ms")]
     pub shutdown_grace_ms: u64,
+    /// Topics published by processes outside this file (the robot's controller,
+    /// `sgloc calibrate`): stages may read them though no stage here publishes them.
+    #[serde(default)]
+    pub external_topics: Vec<String>,
 }
 
 impl Default for RunSection {
@@ -105,6 +109,7 @@ impl Default for RunSection {
             application_id: default_application_id(),
             upstream_timeout_ms: default_upstream_timeout_ms(),
             shutdown_grace_ms: default_shutdown_grace_ms(),
+            external_topics: Vec::new(),
         }
     }
 }
@@ -236,11 +241,11 @@ impl PipelineConfig {
         }
         for (name, stage) in &self.stages {
             for (port, topic) in &stage.inputs {
-                if !producers.contains_key(topic.as_str()) {
+                if !producers.contains_key(topic.as_str()) && !self.run.external_topics.contains(topic) {
                     return err(
                         Some(name),
                         Some(&format!("inputs.{port}")),
-                        format!("no stage publishes topic `{topic}`"),
+                        format!("no stage publishes topic `{topic}` (list it in run.external_topics if another process does)"),
                     );
                 }
             }

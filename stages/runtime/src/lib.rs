@@ -1,10 +1,13 @@
 //! The runtime every sgloc stage is built on: `pipeline.toml` loading, iceoryx2 ports paired
 //! with event services, the event-driven stage loop, and the stage's Rerun recording.
 
+pub mod align;
 pub mod config;
 pub mod ports;
+pub mod site;
 pub mod stage;
 
+pub use align::{FrameJoin, Joined};
 pub use config::{ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection};
 pub use ports::{run_config, FrameOutput, MessageOutput, OutputPort, Received};
 pub use stage::{

@@ -126,6 +126,9 @@ pub trait OutputPort: Any {
     /// Tells readers the stream is over.
     fn send_end_of_stream(&self, sequence: u64, capture_time_ns: u64) -> Result<()>;
     fn as_any(&self) -> &dyn Any;
+    /// Latched topics (history > 0): hands the last sample to readers that connected since
+    /// the last call, and wakes them. Called by the stage loop on every wake-up.
+    fn refresh(&self) {}
 }
 
 /// Publisher of fixed-size messages `M`.
@@ -134,6 +137,8 @@ pub struct MessageOutput<M: Message> {
     service: PubSubFactory<Ipc, M, ()>,
     publisher: Publisher<Ipc, M, ()>,
     events: OutputEvents,
+    /// Readers seen at the last `refresh`.
+    readers: std::cell::Cell<usize>,
 }
 
 impl<M: Message> MessageOutput<M> {
@@ -142,7 +147,7 @@ impl<M: Message> MessageOutput<M> {
         let service = open_message_service::<M>(node, topic)?;
         let publisher =
             service.publisher_builder().create().map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
-        Ok(Self { topic: topic.into(), service, publisher, events })
+        Ok(Self { topic: topic.into(), service, publisher, events, readers: std::cell::Cell::new(0) })
     }
 
     pub fn send(&self, value: &M) -> Result<()> {
@@ -171,6 +176,20 @@ impl<M: Message> OutputPort for MessageOutput<M> {
     }
     fn as_any(&self) -> &dyn Any {
         self
+    }
+    fn refresh(&self) {
+        if M::QOS.history_size == 0 {
+            return;
+        }
+        let readers = self.subscriber_count();
+        if readers > self.readers.get() {
+            // iceoryx2 delivers the history to new subscribers when connections are updated.
+            use iceoryx2::port::update_connections::UpdateConnections;
+            if self.publisher.update_connections().is_ok() {
+                let _ = self.events.notify(&self.topic);
+            }
+        }
+        self.readers.set(readers);
     }
 }
 

@@ -32,6 +32,9 @@ pub struct PortSpec {
     pub kind: &'static str,
     /// An optional port may be left unconnected in `pipeline.toml`.
     pub optional: bool,
+    /// A side input (feedback from downstream, operator commands): it may stay silent, and
+    /// the stage ends without waiting for its end of stream.
+    pub side: bool,
     type_name: fn() -> &'static str,
     open_input: OpenInput,
     open_output: OpenOutput,
@@ -70,6 +73,7 @@ impl PortSpec {
             name,
             kind: M::KIND,
             optional: false,
+            side: false,
             type_name: type_name_of::<M>,
             open_input: open_message_input::<M>,
             open_output: open_message_output::<M>,
@@ -82,6 +86,7 @@ impl PortSpec {
             name,
             kind: <FrameHeader as Message>::KIND,
             optional: false,
+            side: false,
             type_name: type_name_of::<FrameHeader>,
             open_input: open_frame_input,
             open_output: open_frame_output,
@@ -91,6 +96,11 @@ impl PortSpec {
     /// The same port, allowed to stay unconnected.
     pub const fn optional(self) -> Self {
         Self { optional: true, ..self }
+    }
+
+    /// The same port as a side input (see `side`); side inputs are optional.
+    pub const fn side(self) -> Self {
+        Self { side: true, optional: true, ..self }
     }
 
     /// The versioned type name the port carries.
@@ -134,10 +144,24 @@ pub trait Stage: Sized {
 
     fn new(params: Self::Params, ctx: &mut Context) -> Result<Self>;
 
+    /// Called once the outputs are open, before the first input: a stage may publish its
+    /// state here (a restarted stage's last extrinsics, say).
+    fn on_start(&mut self, ctx: &mut Context) -> Result<()> {
+        let _ = ctx;
+        Ok(())
+    }
+
     /// One input sample. An error is logged and the sample skipped; the stage goes on.
     fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
         let _ = (ctx, sample);
         bail!("this stage takes no input (got one on port {input})")
+    }
+
+    /// Called when every input ended (before end of stream goes downstream) or a stop was
+    /// requested: flush what is held, write reports.
+    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+        let _ = ctx;
+        Ok(())
     }
 
     /// Sources only.
@@ -214,11 +238,13 @@ pub struct StageArgs {
     pub attempt: u32,
     /// Only validate the stage's section and exit.
     pub check_config: bool,
+    /// Also stream the recording to this Rerun viewer / server (a `rerun+http://` URL).
+    pub viewer: Option<String>,
 }
 
 impl StageArgs {
     pub const USAGE: &'static str =
-        "usage: STAGE --config FILE --stage NAME [--run-id ID] [--attempt N] [--check-config]";
+        "usage: STAGE --config FILE --stage NAME [--run-id ID] [--attempt N] [--viewer URL] [--check-config]";
 
     pub fn parse(args: impl IntoIterator<Item = String>) -> Result<Self> {
         let mut config = None;
@@ -226,6 +252,7 @@ impl StageArgs {
         let mut run_id = None;
         let mut attempt = 0;
         let mut check_config = false;
+        let mut viewer = None;
         let mut args = args.into_iter();
         while let Some(arg) = args.next() {
             let mut value = |name: &str| args.next().ok_or_else(|| anyhow!("{name} needs a value"));
@@ -237,6 +264,7 @@ impl StageArgs {
                     attempt = value("--attempt")?.parse().map_err(|e| anyhow!("--attempt: {e}"))?
                 }
                 "--check-config" => check_config = true,
+                "--viewer" => viewer = Some(value("--viewer")?),
                 other => bail!("unknown argument `{other}`\n{}", Self::USAGE),
             }
         }
@@ -246,6 +274,7 @@ impl StageArgs {
             run_id: run_id.unwrap_or_else(crate::new_run_id),
             attempt,
             check_config,
+            viewer,
         })
     }
 }
@@ -425,13 +454,21 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     std::fs::create_dir_all(&run_dir)
         .map_err(|e| anyhow!("cannot create recordings directory {}: {e}", run_dir.display()))?;
     let rrd = recording_path(&run_dir, &args.stage, args.attempt);
-    let rec = rerun::RecordingStreamBuilder::new(
+    let builder = rerun::RecordingStreamBuilder::new(
         rerun::ApplicationId::try_from(config.run.application_id.clone())
             .map_err(|e| anyhow!("run.application_id: {e}"))?,
     )
-        .recording_id(args.run_id.as_str())
-        .save(&rrd)
-        .map_err(|e| anyhow!("cannot open recording {}: {e}", rrd.display()))?;
+    .recording_id(args.run_id.as_str());
+    let rec = match &args.viewer {
+        None => builder.save(&rrd),
+        Some(url) => {
+            // The file as always, and the live stream beside it.
+            let uri = url.parse::<rerun::external::re_uri::ProxyUri>().map_err(|e| anyhow!("--viewer {url}: {e}"))?;
+            let file = rerun::sink::FileSink::new(&rrd).map_err(|e| anyhow!("cannot open recording {}: {e}", rrd.display()))?;
+            builder.set_sinks((file, rerun::sink::GrpcSink::new(uri)))
+        }
+    }
+    .map_err(|e| anyhow!("cannot open recording {}: {e}", rrd.display()))?;
     let iox_config = run_config(&args.run_id)?;
     let node = create_node(&args.stage, &iox_config)?;
     let upstream_timeout = Duration::from_millis(config.run.upstream_timeout_ms.max(1));
@@ -464,6 +501,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         });
     }
     ctx.outputs = outputs.into();
+    stage.on_start(&mut ctx)?;
     // Inputs keep their declared index, so `on_input` knows which port a sample came from.
     let mut inputs: Vec<(usize, Box<dyn InputPort>)> = Vec::new();
     for (index, spec) in S::INPUTS.iter().enumerate() {
@@ -471,11 +509,12 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
             inputs.push((index, (spec.open_input)(&node, spec.name, topic)?));
         }
     }
+    let side: Vec<bool> = inputs.iter().map(|(index, _)| S::INPUTS[*index].side).collect();
 
     let outcome = if S::INPUTS.is_empty() {
         run_source(&mut stage, &mut ctx, upstream_timeout)
     } else {
-        run_filter(&mut stage, &mut ctx, &inputs, upstream_timeout)
+        run_filter(&mut stage, &mut ctx, &inputs, &side, upstream_timeout)
     };
     match &outcome {
         Ok(Ending::EndOfStream) => ctx.info("end of stream: finished"),
@@ -508,6 +547,7 @@ fn run_filter<S: Stage>(
     stage: &mut S,
     ctx: &mut Context,
     inputs: &[(usize, Box<dyn InputPort>)],
+    side: &[bool],
     upstream_timeout: Duration,
 ) -> Result<Ending> {
     let ws = waitset()?;
@@ -519,7 +559,8 @@ fn run_filter<S: Stage>(
         })
         .collect::<Result<Vec<_>>>()?;
     let _tick = ws.attach_interval(SAFETY_TICK).map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
-    let mut ended = vec![false; inputs.len()];
+    // Side inputs never hold the stage open.
+    let mut ended: Vec<bool> = side.to_vec();
     let mut silent = vec![false; inputs.len()];
     let mut last_sample = vec![Instant::now(); inputs.len()];
     let mut last = (0u64, 0u64);
@@ -528,7 +569,11 @@ fn run_filter<S: Stage>(
             .wait_and_process_once(|_| CallbackProgression::Continue)
             .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
         if is_signal(&result) {
+            end_stage(stage, ctx);
             return Ok(Ending::Signal);
+        }
+        for output in ctx.connected() {
+            output.refresh();
         }
         // Every wake-up (a sample or the safety tick) reads every input: a sample whose
         // wake-up was lost is taken at the latest on the next tick.
@@ -556,15 +601,22 @@ fn run_filter<S: Stage>(
                     silent[i] = false;
                     ctx.info(&format!("input `{port}` is back"));
                 }
-            } else if !ended[i] && !silent[i] && last_sample[i].elapsed() >= upstream_timeout {
+            } else if !ended[i] && !side[i] && !silent[i] && last_sample[i].elapsed() >= upstream_timeout {
                 silent[i] = true;
                 ctx.warn(&format!("input `{port}` (topic `{}`) silent for {upstream_timeout:?}", input.topic()));
             }
         }
         if ended.iter().all(|&e| e) {
+            end_stage(stage, ctx);
             finish_outputs(ctx, last, upstream_timeout)?;
             return Ok(Ending::EndOfStream);
         }
+    }
+}
+
+fn end_stage<S: Stage>(stage: &mut S, ctx: &mut Context) {
+    if let Err(e) = stage.on_end(ctx) {
+        ctx.error(&format!("at the end: {e:#}"));
     }
 }
 

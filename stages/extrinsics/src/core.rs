@@ -1,0 +1,761 @@
+//! The extrinsics stage's pure core: no IPC, no logging. It holds `camera_from_world`, solves
+//! it from the install entry, re-solves it after each crawl cycle from the snapped claws
+//! (the paper's dynamic update) and after a camera move, and estimates every seen claw.
+
+use nalgebra::Point2;
+use serde::{Deserialize, Serialize};
+use sgloc_geometry::claw::{claw_from_marker_plane, claw_from_marker_pose, ClawEstimate};
+use sgloc_geometry::extrinsics::{marker_centre_px, solve_extrinsics, AnchoredMarker, ExtrinsicsSolution};
+use sgloc_geometry::robot::RobotModel;
+use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
+use sgloc_msgs::{
+    ClawEstimates, ClawMethod, ClawObservation, ExtrinsicsReason, GaitEvent, GaitEventKind, SnappedClaws, CLAW_AMBIGUOUS, CLAW_CORRECTED, CLAW_NEEDS_REVIEW,
+    CLAW_ANCHORED, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, EVENT_CYCLE_STARTED, MAX_CLAWS,
+};
+use std::collections::{BTreeMap, VecDeque};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The paper's: each marker's own pose (PnP) taken into the world.
+    MarkerPose,
+    /// Rays through the corners intersected with the known marker plane.
+    Plane,
+}
+
+impl Method {
+    pub fn wire(self) -> ClawMethod {
+        match self {
+            Method::MarkerPose => ClawMethod::MarkerPose,
+            Method::Plane => ClawMethod::Plane,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Settings {
+    pub method: Method,
+    pub dynamic_update: bool,
+    /// Corner noise the covariances are propagated from, px.
+    pub corner_sigma_px: f64,
+    /// Median shift of the anchored claws' marker centres that means the camera moved, px
+    /// (0: not watched).
+    pub camera_move_threshold_px: f64,
+    /// Consecutive frames the shift must last.
+    pub camera_move_frames: u32,
+}
+
+/// A claw whose tube is known and which has stayed anchored since.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct KnownTube {
+    pub claw: u32,
+    pub row: i32,
+    pub col: i32,
+    /// Where its marker's centre was in the image when the tube became known (or the camera
+    /// was last re-solved), px; the camera-move watch compares against it.
+    pub reference_px: Option<[f64; 2]>,
+}
+
+/// The extrinsics in force.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Current {
+    pub camera_from_world: Pose,
+    pub version: u32,
+    pub reason: ExtrinsicsReason,
+    pub rms_px: f64,
+    pub points_used: u32,
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+}
+
+/// What changed, to publish.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Change {
+    pub current: Option<Current>,
+    /// While waiting for the install: the install claws whose markers the frame lacked.
+    pub missing_claws: Vec<u32>,
+    pub reason: ExtrinsicsReason,
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    pub message: String,
+}
+
+/// One frame's inputs, joined.
+#[derive(Debug, Clone, Default)]
+pub struct FrameInput {
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    /// (marker id, corners) of the robot markers seen.
+    pub markers: Vec<(u32, [Point2<f64>; 4])>,
+    /// Bit `leg`: claw `leg + 1` anchored; `None` when the frame's joint state was lost.
+    pub anchored_mask: Option<u32>,
+    pub gait: Vec<GaitEvent>,
+}
+
+/// What one frame gave.
+#[derive(Debug, Clone)]
+pub struct FrameOutput {
+    pub estimates: ClawEstimates,
+    pub changes: Vec<Change>,
+    /// Per seen claw: its estimate (for logging).
+    pub claws: Vec<(u32, ClawEstimate)>,
+    /// The camera-move watch's median shift this frame, px.
+    pub shift_px: Option<f64>,
+}
+
+/// What a restarted stage takes up (`<run>/extrinsics.state.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SavedState {
+    pub version: u32,
+    pub reason: String,
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    pub rvec: [f64; 3],
+    pub tvec_mm: [f64; 3],
+    pub rms_px: f64,
+    pub points_used: u32,
+    pub cycle: u32,
+    pub known: Vec<KnownTube>,
+    pub install: Option<Vec<(u32, i32, i32)>>,
+}
+
+pub struct ExtrinsicsCore {
+    camera: CameraModel,
+    robot: RobotModel,
+    sheet: TubeSheet,
+    settings: Settings,
+    current: Option<Current>,
+    /// The operator's entry, until it is solved.
+    install: Option<Vec<(u32, TubeId)>>,
+    /// Claws in known tubes.
+    known: BTreeMap<u32, KnownTube>,
+    cycle: u32,
+    /// Recent frames' markers, for re-solving when their snapped claws come back.
+    recent: VecDeque<(u64, u64, Vec<(u32, [Point2<f64>; 4])>)>,
+    move_frames: u32,
+    camera_moved: bool,
+    last_missing: Option<Vec<u32>>,
+}
+
+const RECENT_FRAMES: usize = 64;
+
+impl ExtrinsicsCore {
+    pub fn new(camera: CameraModel, robot: RobotModel, sheet: TubeSheet, settings: Settings) -> Self {
+        Self {
+            camera,
+            robot,
+            sheet,
+            settings,
+            current: None,
+            install: None,
+            known: BTreeMap::new(),
+            cycle: 0,
+            recent: VecDeque::new(),
+            move_frames: 0,
+            camera_moved: false,
+            last_missing: None,
+        }
+    }
+
+    pub fn current(&self) -> Option<&Current> {
+        self.current.as_ref()
+    }
+
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    pub fn known_tubes(&self) -> impl Iterator<Item = &KnownTube> {
+        self.known.values()
+    }
+
+    /// The operator's entry: each claw's tube. It replaces any extrinsics at the next frame
+    /// with three of its claws' markers.
+    pub fn set_install(&mut self, claws: Vec<(u32, TubeId)>) -> Result<(), String> {
+        for (claw, tube) in &claws {
+            if self.robot.claw(*claw).is_none() {
+                return Err(format!("claw {claw} is not one of the robot's claws"));
+            }
+            if self.sheet.centre(*tube).is_none() {
+                return Err(format!("claw {claw}: tube {tube} is not a usable tube of the sheet"));
+            }
+        }
+        if claws.len() < 3 {
+            return Err(format!("{} claws given: the install entry needs at least 3", claws.len()));
+        }
+        self.install = Some(claws);
+        self.last_missing = None;
+        Ok(())
+    }
+
+    pub fn install_pending(&self) -> bool {
+        self.install.is_some()
+    }
+
+    fn anchored_markers(
+        &self,
+        tubes: &[(u32, TubeId)],
+        markers: &[(u32, [Point2<f64>; 4])],
+    ) -> (Vec<AnchoredMarker>, Vec<u32>) {
+        let mut found = Vec::new();
+        let mut missing = Vec::new();
+        for (claw, tube) in tubes {
+            let spec = self.robot.claw(*claw).expect("checked claw");
+            let centre = self.sheet.centre(*tube);
+            match (markers.iter().find(|(id, _)| *id == spec.marker_id), centre) {
+                (Some((_, corners)), Some(c)) => {
+                    found.push(AnchoredMarker { claw: spec.clone(), claw_mm: c, corners_px: *corners })
+                }
+                _ => missing.push(*claw),
+            }
+        }
+        (found, missing)
+    }
+
+    fn solve(&self, markers: &[AnchoredMarker]) -> Result<ExtrinsicsSolution, String> {
+        let start = self.current.as_ref().map(|c| c.camera_from_world);
+        // From the last extrinsics when there are some; a bad start falls back to closed form.
+        let solved = solve_extrinsics(&self.camera, self.robot.marker_size_mm, markers, start.as_ref())
+            .or_else(|_| solve_extrinsics(&self.camera, self.robot.marker_size_mm, markers, None));
+        solved.map_err(|e| e.to_string())
+    }
+
+    fn adopt(&mut self, s: &ExtrinsicsSolution, reason: ExtrinsicsReason, n: usize, sequence: u64, time: u64) -> Current {
+        let version = self.current.as_ref().map_or(0, |c| c.version) + 1;
+        let current = Current {
+            camera_from_world: s.camera_from_world,
+            version,
+            reason,
+            rms_px: s.rms_px,
+            points_used: n as u32,
+            sequence,
+            capture_time_ns: time,
+        };
+        self.current = Some(current.clone());
+        self.move_frames = 0;
+        self.camera_moved = false;
+        current
+    }
+
+    /// Re-references every known claw's marker centre to this frame's image.
+    fn rereference(&mut self, markers: &[(u32, [Point2<f64>; 4])]) {
+        let ids: Vec<(u32, u32)> = self.known.keys().filter_map(|c| self.robot.claw(*c).map(|s| (*c, s.marker_id))).collect();
+        for (claw, marker_id) in ids {
+            let reference = markers.iter().find(|(id, _)| *id == marker_id).map(|(_, c)| {
+                let p = marker_centre_px(c);
+                [p.x, p.y]
+            });
+            if let Some(k) = self.known.get_mut(&claw) {
+                k.reference_px = reference;
+            }
+        }
+    }
+
+    /// One frame: gait events, the install entry, the camera-move watch, the claw estimates.
+    pub fn frame(&mut self, input: &FrameInput) -> FrameOutput {
+        let mut changes = Vec::new();
+        let mut events = 0;
+        for e in &input.gait {
+            match GaitEventKind::from_u32(e.kind) {
+                Some(GaitEventKind::CycleStarted) => {
+                    self.cycle = e.cycle;
+                    events |= EVENT_CYCLE_STARTED;
+                }
+                Some(GaitEventKind::LegReleased) => {
+                    self.known.remove(&e.claw);
+                }
+                Some(GaitEventKind::CycleComplete) => {
+                    self.cycle = e.cycle;
+                    events |= EVENT_CYCLE_COMPLETE;
+                }
+                Some(GaitEventKind::LegAnchored) | None => {}
+            }
+        }
+        let anchored = |claw: u32| input.anchored_mask.is_none_or(|m| claw >= 1 && m & (1 << (claw - 1)) != 0);
+        // The operator counted the tubes where the robot stood: once it moves, the entry is void.
+        let moved = input.gait.iter().any(|e| {
+            matches!(GaitEventKind::from_u32(e.kind), Some(GaitEventKind::CycleStarted | GaitEventKind::LegReleased))
+        });
+        if moved && self.install.is_some() {
+            self.install = None;
+            self.last_missing = None;
+            changes.push(self.waiting(
+                input,
+                Vec::new(),
+                "install entry dropped: the robot moved before three of its claws' markers were seen; count the tubes again and re-enter it".into(),
+            ));
+        }
+        // A claw the controller reports in the air has left its tube, whatever events were lost.
+        self.known.retain(|claw, _| anchored(*claw));
+
+        if let Some(install) = self.install.clone() {
+            let (found, missing) = self.anchored_markers(&install, &input.markers);
+            if found.len() >= 3 {
+                match self.solve(&found) {
+                    Ok(s) => {
+                        let current = self.adopt(&s, ExtrinsicsReason::Install, found.len(), input.sequence, input.capture_time_ns);
+                        self.known = install
+                            .iter()
+                            .map(|(claw, t)| (*claw, KnownTube { claw: *claw, row: t.row, col: t.col, reference_px: None }))
+                            .collect();
+                        self.rereference(&input.markers);
+                        self.install = None;
+                        changes.push(Change {
+                            message: format!(
+                                "install: extrinsics from {} markers, RMS {:.3} px{}",
+                                found.len(),
+                                s.rms_px,
+                                if missing.is_empty() { String::new() } else { format!(" (claws {missing:?} not seen)") }
+                            ),
+                            current: Some(current),
+                            missing_claws: missing,
+                            reason: ExtrinsicsReason::Install,
+                            sequence: input.sequence,
+                            capture_time_ns: input.capture_time_ns,
+                        });
+                    }
+                    Err(e) => changes.push(self.waiting(input, missing, format!("install: the solve failed: {e}"))),
+                }
+            } else if self.last_missing.as_ref() != Some(&missing) {
+                self.last_missing = Some(missing.clone());
+                let message = format!(
+                    "install entry waits for three of its claws' markers in one frame: the markers of claws {missing:?} are not seen"
+                );
+                changes.push(self.waiting(input, missing, message));
+            }
+        }
+
+        let shift_px = self.watch_camera(input, &mut changes);
+
+        let mut estimates = ClawEstimates {
+            sequence: input.sequence,
+            capture_time_ns: input.capture_time_ns,
+            cycle: self.cycle,
+            events,
+            method: self.settings.method.wire() as u32,
+            extrinsics_version: self.current.as_ref().map_or(0, |c| c.version),
+            ..Default::default()
+        };
+        let mut claws = Vec::new();
+        for (slot, spec) in self.robot.claws.iter().take(MAX_CLAWS).enumerate() {
+            let mut obs = ClawObservation { claw: spec.claw, marker_id: spec.marker_id, ..Default::default() };
+            if anchored(spec.claw) && input.anchored_mask.is_some() {
+                obs.claw_flags |= CLAW_ANCHORED;
+            }
+            if let (Some(current), Some((_, corners))) =
+                (&self.current, input.markers.iter().find(|(id, _)| *id == spec.marker_id))
+            {
+                let estimate = match self.settings.method {
+                    Method::MarkerPose => claw_from_marker_pose(
+                        &self.camera,
+                        &current.camera_from_world,
+                        spec,
+                        self.robot.marker_size_mm,
+                        corners,
+                        self.settings.corner_sigma_px,
+                    ),
+                    Method::Plane => claw_from_marker_plane(
+                        &self.camera,
+                        &current.camera_from_world,
+                        spec,
+                        self.robot.marker_size_mm,
+                        corners,
+                        self.settings.corner_sigma_px,
+                    ),
+                };
+                if let Ok(e) = estimate {
+                    obs.claw_flags |= CLAW_SEEN;
+                    obs.position_mm = [e.position_mm.x, e.position_mm.y];
+                    let c = e.covariance_mm2;
+                    obs.covariance_mm2 = [c[(0, 0)], c[(0, 1)], c[(1, 1)]];
+                    obs.yaw_rad = e.yaw_rad;
+                    obs.rms_px = e.rms_px;
+                    claws.push((spec.claw, e));
+                }
+            }
+            estimates.claws[slot] = obs;
+            estimates.claw_count = slot as u32 + 1;
+        }
+
+        self.recent.push_back((input.sequence, input.capture_time_ns, input.markers.clone()));
+        while self.recent.len() > RECENT_FRAMES {
+            self.recent.pop_front();
+        }
+        FrameOutput { estimates, changes, claws, shift_px }
+    }
+
+    fn waiting(&self, input: &FrameInput, missing: Vec<u32>, message: String) -> Change {
+        Change {
+            current: self.current.clone(),
+            missing_claws: missing,
+            reason: ExtrinsicsReason::Waiting,
+            sequence: input.sequence,
+            capture_time_ns: input.capture_time_ns,
+            message,
+        }
+    }
+
+    /// The camera moved if the anchored claws' marker centres all shifted in the image
+    /// (their tubes did not move). Then re-solve from those claws' known tubes.
+    fn watch_camera(&mut self, input: &FrameInput, changes: &mut Vec<Change>) -> Option<f64> {
+        if self.settings.camera_move_threshold_px <= 0.0 || self.current.is_none() || self.install.is_some() {
+            return None;
+        }
+        let mut shifts = Vec::new();
+        for k in self.known.values() {
+            let (Some(reference), Some(spec)) = (k.reference_px, self.robot.claw(k.claw)) else { continue };
+            if let Some((_, corners)) = input.markers.iter().find(|(id, _)| *id == spec.marker_id) {
+                shifts.push((marker_centre_px(corners) - Point2::new(reference[0], reference[1])).norm());
+            }
+        }
+        let median = (shifts.len() >= 2).then(|| {
+            shifts.sort_by(f64::total_cmp);
+            let n = shifts.len();
+            if n % 2 == 1 { shifts[n / 2] } else { 0.5 * (shifts[n / 2 - 1] + shifts[n / 2]) }
+        });
+        if !self.camera_moved {
+            match median {
+                Some(m) if m > self.settings.camera_move_threshold_px => self.move_frames += 1,
+                Some(_) => self.move_frames = 0,
+                None => {}
+            }
+            if self.move_frames >= self.settings.camera_move_frames.max(1) {
+                self.camera_moved = true;
+            }
+        }
+        if self.camera_moved {
+            let tubes: Vec<(u32, TubeId)> =
+                self.known.values().map(|k| (k.claw, TubeId { row: k.row, col: k.col })).collect();
+            let (found, missing) = self.anchored_markers(&tubes, &input.markers);
+            if found.len() >= 3 {
+                if let Ok(s) = self.solve(&found) {
+                    let current =
+                        self.adopt(&s, ExtrinsicsReason::CameraMoved, found.len(), input.sequence, input.capture_time_ns);
+                    self.rereference(&input.markers);
+                    changes.push(Change {
+                        message: format!(
+                            "camera moved (anchored markers shifted {:.1} px): re-solved from {} snapped claws, RMS {:.3} px",
+                            median.unwrap_or(0.0),
+                            found.len(),
+                            s.rms_px
+                        ),
+                        current: Some(current),
+                        missing_claws: missing,
+                        reason: ExtrinsicsReason::CameraMoved,
+                        sequence: input.sequence,
+                        capture_time_ns: input.capture_time_ns,
+                    });
+                }
+            } else if self.move_frames == self.settings.camera_move_frames.max(1) {
+                self.move_frames += 1; // say it once
+                changes.push(self.waiting(
+                    input,
+                    missing,
+                    format!("camera moved, but only {} anchored claws in known tubes are seen: keeping the extrinsics until three are", found.len()),
+                ));
+            }
+        }
+        median
+    }
+
+    /// The snap stage's result for a frame. When a cycle completed there, the snapped claws'
+    /// tubes become known, and with the dynamic update on, the extrinsics are re-solved from
+    /// them (with at least three).
+    pub fn snapped(&mut self, snapped: &SnappedClaws) -> Option<Change> {
+        if snapped.events & EVENT_CYCLE_COMPLETE == 0 || self.current.is_none() {
+            return None;
+        }
+        let usable: Vec<(u32, TubeId)> = snapped
+            .claws()
+            .iter()
+            .filter(|c| c.claw_flags & CLAW_SNAPPED != 0 && c.claw_flags & CLAW_AMBIGUOUS == 0)
+            .filter(|c| c.claw_flags & CLAW_ANCHORED != 0)
+            .map(|c| (c.claw, TubeId { row: c.tube_row, col: c.tube_col }))
+            .filter(|(claw, _)| self.robot.claw(*claw).is_some())
+            .collect();
+        let frame = self.recent.iter().find(|(s, _, _)| *s == snapped.sequence).cloned();
+        let markers = frame.as_ref().map(|(_, _, m)| m.clone()).unwrap_or_default();
+        for (claw, tube) in &usable {
+            let reference = self.robot.claw(*claw).and_then(|spec| {
+                markers.iter().find(|(id, _)| *id == spec.marker_id).map(|(_, c)| {
+                    let p = marker_centre_px(c);
+                    [p.x, p.y]
+                })
+            });
+            self.known.insert(*claw, KnownTube { claw: *claw, row: tube.row, col: tube.col, reference_px: reference });
+        }
+        if !self.settings.dynamic_update {
+            return None;
+        }
+        let Some((sequence, time, markers)) = frame else {
+            return Some(self.kept(snapped, "its frame's markers are no longer held".into()));
+        };
+        // A claw the check corrected (or flagged) disagreed for a reason, often its marker
+        // knocked off the axis: its tube stands, but its marker must not pull the camera.
+        let trusted: Vec<(u32, TubeId)> = usable
+            .iter()
+            .copied()
+            .filter(|(claw, _)| {
+                snapped.claws().iter().any(|c| c.claw == *claw && c.claw_flags & (CLAW_CORRECTED | CLAW_NEEDS_REVIEW) == 0)
+            })
+            .collect();
+        let (found, _) = self.anchored_markers(&trusted, &markers);
+        if found.len() < 3 {
+            return Some(self.kept(snapped, format!("{} snapped claws seen, the update needs 3", found.len())));
+        }
+        match self.solve(&found) {
+            Ok(s) => {
+                let current = self.adopt(&s, ExtrinsicsReason::DynamicUpdate, found.len(), sequence, time);
+                self.rereference(&markers);
+                Some(Change {
+                    message: format!(
+                        "cycle {}: dynamic update from {} snapped claws, RMS {:.3} px",
+                        snapped.cycle,
+                        found.len(),
+                        s.rms_px
+                    ),
+                    current: Some(current),
+                    missing_claws: Vec::new(),
+                    reason: ExtrinsicsReason::DynamicUpdate,
+                    sequence,
+                    capture_time_ns: time,
+                })
+            }
+            Err(e) => Some(self.kept(snapped, format!("the solve failed: {e}"))),
+        }
+    }
+
+    fn kept(&self, snapped: &SnappedClaws, why: String) -> Change {
+        Change {
+            current: self.current.clone(),
+            missing_claws: Vec::new(),
+            reason: ExtrinsicsReason::Waiting,
+            sequence: snapped.sequence,
+            capture_time_ns: snapped.capture_time_ns,
+            message: format!("cycle {}: extrinsics kept ({why})", snapped.cycle),
+        }
+    }
+
+    pub fn save(&self) -> Option<SavedState> {
+        let c = self.current.as_ref()?;
+        let rvec = c.camera_from_world.rvec();
+        let t = c.camera_from_world.translation;
+        Some(SavedState {
+            version: c.version,
+            reason: c.reason.name().into(),
+            sequence: c.sequence,
+            capture_time_ns: c.capture_time_ns,
+            rvec: [rvec.x, rvec.y, rvec.z],
+            tvec_mm: [t.x, t.y, t.z],
+            rms_px: c.rms_px,
+            points_used: c.points_used,
+            cycle: self.cycle,
+            known: self.known.values().copied().collect(),
+            install: self.install.as_ref().map(|v| v.iter().map(|(c, t)| (*c, t.row, t.col)).collect()),
+        })
+    }
+
+    /// Takes up a saved state: the extrinsics in force, the claws' known tubes and the cycle.
+    pub fn resume(&mut self, s: &SavedState) {
+        let pose = Pose::from_rvec_tvec(s.rvec.into(), s.tvec_mm.into());
+        self.current = Some(Current {
+            camera_from_world: pose,
+            version: s.version,
+            reason: ExtrinsicsReason::Resumed,
+            rms_px: s.rms_px,
+            points_used: s.points_used,
+            sequence: s.sequence,
+            capture_time_ns: s.capture_time_ns,
+        });
+        self.cycle = s.cycle;
+        self.known = s.known.iter().map(|k| (k.claw, *k)).collect();
+        self.install = s.install.as_ref().map(|v| v.iter().map(|(c, r, k)| (*c, TubeId { row: *r, col: *k })).collect());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Rotation3, Vector2, Vector3};
+    use sgloc_geometry::claw::marker_corners;
+    use sgloc_geometry::tubesheet::hualong_one;
+    use sgloc_msgs::SnappedClaw;
+
+    fn camera() -> CameraModel {
+        CameraModel::new(1300.0, 1300.0, 1280.0, 720.0, Default::default(), 2560, 1440)
+    }
+
+    fn truth_pose(pan: f64) -> Pose {
+        let r = Rotation3::from_euler_angles(0.01, pan, 0.02);
+        Pose { rotation: r, translation: -(r * Vector3::new(1400.0, 800.0, -1450.0)) }
+    }
+
+    fn sheet() -> TubeSheet {
+        TubeSheet::Lattice(hualong_one())
+    }
+
+    const INSTALL: [(u32, TubeId); 4] = [
+        (1, TubeId { row: 41, col: 43 }),
+        (2, TubeId { row: 41, col: 25 }),
+        (3, TubeId { row: 36, col: 25 }),
+        (4, TubeId { row: 36, col: 43 }),
+    ];
+
+    /// Markers of claws standing in `tubes`, seen by `pose`, each at its own yaw.
+    fn markers(pose: &Pose, tubes: &[(u32, TubeId)]) -> Vec<(u32, [Point2<f64>; 4])> {
+        let robot = RobotModel::paper_default();
+        tubes
+            .iter()
+            .map(|(claw, tube)| {
+                let spec = robot.claw(*claw).unwrap();
+                let c = sheet().centre(*tube).unwrap();
+                let yaw = 0.3 * *claw as f64 - 0.5;
+                let mut px = [Point2::origin(); 4];
+                for (o, m) in px.iter_mut().zip(marker_corners(45.0).iter()) {
+                    let local = Vector2::new(m.x, -m.y);
+                    let turned = nalgebra::Rotation2::new(yaw) * local;
+                    let w = nalgebra::Point3::new(c.x + turned.x, c.y + turned.y, -spec.marker_depth_mm);
+                    *o = camera().project(&pose.transform(&w)).unwrap();
+                }
+                (spec.marker_id, px)
+            })
+            .collect()
+    }
+
+    fn core(dynamic: bool) -> ExtrinsicsCore {
+        ExtrinsicsCore::new(
+            camera(),
+            RobotModel::paper_default(),
+            sheet(),
+            Settings {
+                method: Method::Plane,
+                dynamic_update: dynamic,
+                corner_sigma_px: 0.1,
+                camera_move_threshold_px: 4.0,
+                camera_move_frames: 2,
+            },
+        )
+    }
+
+    fn input(sequence: u64, markers: Vec<(u32, [Point2<f64>; 4])>, gait: Vec<GaitEvent>) -> FrameInput {
+        FrameInput { sequence, capture_time_ns: sequence * 10, markers, anchored_mask: Some(0b1111), gait }
+    }
+
+    #[test]
+    fn install_needs_three_markers_and_names_the_missing_claws() {
+        let mut core = core(true);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        let out = core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL[..2]), vec![]));
+        assert_eq!(out.changes.len(), 1);
+        assert_eq!(out.changes[0].reason, ExtrinsicsReason::Waiting);
+        assert_eq!(out.changes[0].missing_claws, vec![3, 4]);
+        assert!(out.changes[0].message.contains("[3, 4]"));
+        assert_eq!(out.estimates.extrinsics_version, 0);
+        // The same frame again says nothing new.
+        assert!(core.frame(&input(1, markers(&truth_pose(0.0), &INSTALL[..2]), vec![])).changes.is_empty());
+        let out = core.frame(&input(2, markers(&truth_pose(0.0), &INSTALL[..3]), vec![]));
+        assert_eq!(out.changes[0].reason, ExtrinsicsReason::Install);
+        let got = out.changes[0].current.as_ref().unwrap().camera_from_world;
+        assert!((got.inverse().translation - truth_pose(0.0).inverse().translation).norm() < 1e-4);
+        // Every seen claw is estimated at its tube.
+        for (claw, e) in &out.claws {
+            let tube = INSTALL.iter().find(|(c, _)| c == claw).unwrap().1;
+            assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-4);
+        }
+        assert!(core.set_install(vec![(9, TubeId { row: 1, col: 1 })]).is_err());
+    }
+
+    fn snapped_at(sequence: u64, tubes: &[(u32, TubeId)]) -> SnappedClaws {
+        let mut s = SnappedClaws { sequence, events: EVENT_CYCLE_COMPLETE, cycle: 1, ..Default::default() };
+        for (i, (claw, t)) in tubes.iter().enumerate() {
+            s.claws[i] = SnappedClaw {
+                claw: *claw,
+                claw_flags: CLAW_SEEN | CLAW_ANCHORED | CLAW_SNAPPED,
+                tube_row: t.row,
+                tube_col: t.col,
+                ..Default::default()
+            };
+        }
+        s.claw_count = tubes.len() as u32;
+        s
+    }
+
+    #[test]
+    fn dynamic_update_resolves_from_snapped_claws_only_when_on() {
+        for dynamic in [true, false] {
+            let mut core = core(dynamic);
+            core.set_install(INSTALL.to_vec()).unwrap();
+            core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+            let moved: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+            let complete = GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() };
+            let out = core.frame(&input(5, markers(&truth_pose(0.0), &moved), vec![complete]));
+            assert_eq!(out.estimates.events & EVENT_CYCLE_COMPLETE, EVENT_CYCLE_COMPLETE);
+            let change = core.snapped(&snapped_at(5, &moved));
+            if dynamic {
+                let c = change.unwrap();
+                assert_eq!(c.reason, ExtrinsicsReason::DynamicUpdate);
+                assert_eq!(c.current.unwrap().version, 2);
+            } else {
+                assert!(change.is_none());
+                assert_eq!(core.current().unwrap().version, 1);
+            }
+            // Two snapped claws are not enough: the extrinsics stay.
+            if dynamic {
+                let c = core.snapped(&snapped_at(5, &moved[..2])).unwrap();
+                assert_eq!(c.reason, ExtrinsicsReason::Waiting);
+                assert_eq!(core.current().unwrap().version, 2);
+            }
+        }
+    }
+
+    #[test]
+    fn a_camera_pan_while_standing_is_noticed_and_resolved() {
+        let mut core = core(false);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+        assert!(core.frame(&input(1, markers(&truth_pose(0.0), &INSTALL), vec![])).changes.is_empty());
+        let panned = truth_pose(0.03);
+        assert!(core.frame(&input(2, markers(&panned, &INSTALL), vec![])).changes.is_empty(), "one frame is not enough");
+        let out = core.frame(&input(3, markers(&panned, &INSTALL), vec![]));
+        assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
+        assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
+        let got = core.current().unwrap().camera_from_world;
+        assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
+        // Back to quiet.
+        assert!(core.frame(&input(4, markers(&panned, &INSTALL), vec![])).changes.is_empty());
+    }
+
+    #[test]
+    fn an_install_entry_is_dropped_when_the_robot_moves_first() {
+        let mut core = core(true);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        let started = GaitEvent { kind: GaitEventKind::CycleStarted as u32, cycle: 1, ..Default::default() };
+        let out = core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL[..2]), vec![started]));
+        assert!(out.changes.iter().any(|c| c.message.contains("dropped")), "{:?}", out.changes);
+        assert!(!core.install_pending());
+        // Markers seen later are not taken for the old entry.
+        assert!(core.frame(&input(1, markers(&truth_pose(0.0), &INSTALL), vec![])).changes.is_empty());
+        assert!(core.current().is_none());
+    }
+
+    #[test]
+    fn a_released_claw_leaves_its_tube_and_state_round_trips() {
+        let mut core = core(true);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+        let release = GaitEvent { kind: GaitEventKind::LegReleased as u32, cycle: 1, claw: 2, ..Default::default() };
+        core.frame(&input(1, markers(&truth_pose(0.0), &INSTALL), vec![release]));
+        assert_eq!(core.known_tubes().map(|k| k.claw).collect::<Vec<_>>(), vec![1, 3, 4]);
+        let saved = core.save().unwrap();
+        let mut other = self::core(true);
+        other.resume(&saved);
+        assert_eq!(other.current().unwrap().version, 1);
+        assert_eq!(other.current().unwrap().reason, ExtrinsicsReason::Resumed);
+        assert_eq!(other.known_tubes().count(), 3);
+        let json = serde_json::to_string(&saved).unwrap();
+        let back = serde_json::from_str::<SavedState>(&json).unwrap();
+        let tubes = |s: &SavedState| s.known.iter().map(|k| (k.claw, k.row, k.col)).collect::<Vec<_>>();
+        assert_eq!((back.version, tubes(&back), back.install.is_none()), (saved.version, tubes(&saved), true));
+        assert!(back.tvec_mm.iter().zip(&saved.tvec_mm).all(|(a, b)| (a - b).abs() < 1e-9));
+    }
+}

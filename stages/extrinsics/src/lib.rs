@@ -1,0 +1,438 @@
+//! `sgloc-extrinsics`: holds `camera_from_world` and estimates every seen claw each frame.
+//!
+//! Inputs: `detections` (MarkerDetections), `joint_state` (JointState: anchored claws),
+//! `gait_events` (GaitEvent), and two side inputs: `snapped` (the snap stage's SnappedClaws,
+//! feedback for the dynamic update) and `install` (InstallEntry from `sgloc calibrate`).
+//! Outputs: `claw_estimates` (ClawEstimates, one per frame) and `extrinsics`
+//! (CameraExtrinsics, latched, on every change). The core is in [`core`].
+
+pub mod core;
+
+use crate::core::{Change, ExtrinsicsCore, FrameInput, Method, SavedState, Settings};
+use anyhow::{anyhow, Context as _, Result};
+use nalgebra::Point2;
+use serde::Deserialize;
+use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
+use sgloc_msgs::{
+    CameraExtrinsics, ClawEstimates, ExtrinsicsReason, GaitEvent, InstallEntry, JointState, MarkerDetections, SnappedClaws,
+};
+use sgloc_runtime::site::{load_camera, SiteParams};
+use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
+use std::path::PathBuf;
+
+fn default_sigma() -> f64 {
+    0.1
+}
+fn default_move_px() -> f64 {
+    4.0
+}
+fn default_move_frames() -> u32 {
+    2
+}
+fn default_true() -> bool {
+    true
+}
+
+/// The operator's install entry in `pipeline.toml`: each claw's tube, by hand or from the
+/// simulated scenario (the operator's count for a simulated session).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InstallParams {
+    /// `[row, col]` of claws 1, 2, ... in order.
+    pub tubes: Option<Vec<[i32; 2]>>,
+    /// A scenario file whose `[install] tubes` are taken.
+    pub scenario: Option<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExtrinsicsParams {
+    /// Calibrated intrinsics (OpenCV or ROS YAML), from `sgloc calibrate-intrinsics`.
+    pub camera: String,
+    /// `marker_pose` (the paper's) or `plane`.
+    pub method: Method,
+    #[serde(default = "default_true")]
+    pub dynamic_update: bool,
+    /// Corner noise for the covariances, px.
+    #[serde(default = "default_sigma")]
+    pub corner_sigma_px: f64,
+    /// Shift of the anchored claws' markers that means the camera moved, px; 0 turns the watch off.
+    #[serde(default = "default_move_px")]
+    pub camera_move_threshold_px: f64,
+    #[serde(default = "default_move_frames")]
+    pub camera_move_frames: u32,
+    /// Without it the stage waits for `sgloc calibrate`.
+    pub install: Option<InstallParams>,
+    #[serde(default = "SiteParams::default_robot")]
+    pub robot: String,
+    #[serde(default = "SiteParams::default_sheet")]
+    pub sheet: String,
+    #[serde(default = "SiteParams::default_pitch")]
+    pub sheet_pitch_mm: f64,
+}
+
+impl ExtrinsicsParams {
+    fn site(&self) -> SiteParams {
+        SiteParams { robot: self.robot.clone(), sheet: self.sheet.clone(), sheet_pitch_mm: self.sheet_pitch_mm }
+    }
+}
+
+type FieldError = (String, String);
+
+fn install_tubes(p: &InstallParams, config: &PipelineConfig) -> Result<Vec<(u32, TubeId)>, FieldError> {
+    let tubes = match (&p.tubes, &p.scenario) {
+        (Some(t), None) => t.clone(),
+        (None, Some(s)) => {
+            let path = config.resolve(s);
+            let scenario =
+                sgloc_sim::scenario::Scenario::load(&path).map_err(|e| ("install.scenario".to_owned(), format!("{e:#}")))?;
+            scenario.install.tubes.clone()
+        }
+        _ => return Err(("install".into(), "give exactly one of `tubes` or `scenario`".into())),
+    };
+    Ok(tubes.iter().enumerate().map(|(i, t)| (i as u32 + 1, TubeId { row: t[0], col: t[1] })).collect())
+}
+
+struct Loaded {
+    camera: CameraModel,
+    robot: sgloc_geometry::robot::RobotModel,
+    sheet: TubeSheet,
+    install: Option<Vec<(u32, TubeId)>>,
+}
+
+fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldError> {
+    let camera = load_camera(config, "camera", &p.camera)?;
+    let site = p.site();
+    let robot = site.robot(config)?;
+    let sheet = site.sheet(config)?;
+    if !(p.corner_sigma_px > 0.0) {
+        return Err(("corner_sigma_px".into(), "must be > 0".into()));
+    }
+    if !(p.camera_move_threshold_px >= 0.0) {
+        return Err(("camera_move_threshold_px".into(), "must be >= 0 (0: off)".into()));
+    }
+    let install = p.install.as_ref().map(|i| install_tubes(i, config)).transpose()?;
+    if let Some(tubes) = &install {
+        let mut probe = ExtrinsicsCore::new(camera.clone(), robot.clone(), sheet.clone(), settings(p));
+        probe.set_install(tubes.clone()).map_err(|e| ("install".to_owned(), e))?;
+    }
+    Ok(Loaded { camera, robot, sheet, install })
+}
+
+fn settings(p: &ExtrinsicsParams) -> Settings {
+    Settings {
+        method: p.method,
+        dynamic_update: p.dynamic_update,
+        corner_sigma_px: p.corner_sigma_px,
+        camera_move_threshold_px: p.camera_move_threshold_px,
+        camera_move_frames: p.camera_move_frames,
+    }
+}
+
+/// One frame's parts as they arrive.
+#[derive(Default)]
+struct Parts {
+    detections: Option<MarkerDetections>,
+    joints: Option<JointState>,
+    gait: Vec<GaitEvent>,
+}
+
+impl Parts {
+    fn complete(&self) -> bool {
+        match (&self.detections, &self.joints) {
+            (Some(_), Some(j)) => self.gait.len() >= j.gait_event_count as usize,
+            _ => false,
+        }
+    }
+}
+
+pub struct ExtrinsicsStage {
+    core: ExtrinsicsCore,
+    join: FrameJoin<Parts>,
+    state_path: PathBuf,
+    camera: CameraModel,
+    last_published: Option<CameraExtrinsics>,
+}
+
+const IN_DETECTIONS: usize = 0;
+const IN_JOINTS: usize = 1;
+const IN_GAIT: usize = 2;
+const IN_SNAPPED: usize = 3;
+const IN_INSTALL: usize = 4;
+const OUT_ESTIMATES: usize = 0;
+const OUT_EXTRINSICS: usize = 1;
+
+impl Stage for ExtrinsicsStage {
+    type Params = ExtrinsicsParams;
+    const INPUTS: &'static [PortSpec] = &[
+        PortSpec::message::<MarkerDetections>("detections"),
+        PortSpec::message::<JointState>("joint_state"),
+        PortSpec::message::<GaitEvent>("gait_events"),
+        PortSpec::message::<SnappedClaws>("snapped").side(),
+        PortSpec::message::<InstallEntry>("install").side(),
+    ];
+    const OUTPUTS: &'static [PortSpec] =
+        &[PortSpec::message::<ClawEstimates>("claw_estimates"), PortSpec::message::<CameraExtrinsics>("extrinsics")];
+
+    fn validate(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<(), FieldError> {
+        load(p, config).map(|_| ())
+    }
+
+    fn new(params: ExtrinsicsParams, ctx: &mut Context) -> Result<Self> {
+        let loaded = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
+        let mut core = ExtrinsicsCore::new(loaded.camera.clone(), loaded.robot, loaded.sheet.clone(), settings(&params));
+        let state_path = ctx.run_dir.join(format!("{}.state.json", ctx.stage));
+        let saved: Option<SavedState> = match std::fs::read_to_string(&state_path) {
+            Ok(text) => Some(serde_json::from_str(&text).with_context(|| format!("{}: unreadable", state_path.display()))?),
+            Err(_) => None,
+        };
+        match &saved {
+            Some(s) => {
+                core.resume(s);
+                ctx.warn(&format!(
+                    "resuming from {}: extrinsics version {} of frame {} ({}), {} claws in known tubes",
+                    state_path.display(),
+                    s.version,
+                    s.sequence,
+                    s.reason,
+                    s.known.len()
+                ));
+            }
+            None => {
+                if let Some(tubes) = loaded.install {
+                    let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+                    ctx.info(&format!("install entry from pipeline.toml: {}", text.join(", ")));
+                    core.set_install(tubes).map_err(|e| anyhow!("install: {e}"))?;
+                } else {
+                    ctx.info("no install entry: waiting for `sgloc calibrate`");
+                }
+            }
+        }
+        ctx.info(&format!(
+            "method {:?}, dynamic update {}, camera-move watch {} px over {} frames",
+            params.method, params.dynamic_update, params.camera_move_threshold_px, params.camera_move_frames
+        ));
+        log_sheet(ctx, &loaded.sheet)?;
+        Ok(Self { core, join: FrameJoin::new(32), state_path, camera: loaded.camera, last_published: None })
+    }
+
+    fn on_start(&mut self, ctx: &mut Context) -> Result<()> {
+        // A restarted stage publishes what it resumed at once (latched for late readers).
+        if let Some(c) = self.core.current().cloned() {
+            let change = Change {
+                current: Some(c.clone()),
+                missing_claws: Vec::new(),
+                reason: ExtrinsicsReason::Resumed,
+                sequence: c.sequence,
+                capture_time_ns: c.capture_time_ns,
+                message: "resumed".into(),
+            };
+            self.publish(ctx, &change)?;
+        }
+        Ok(())
+    }
+
+    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
+        match input {
+            IN_DETECTIONS => {
+                let d = *sample.message::<MarkerDetections>()?;
+                if let Some(p) = self.join.entry(d.sequence) {
+                    p.detections = Some(d);
+                }
+            }
+            IN_JOINTS => {
+                let j = *sample.message::<JointState>()?;
+                if let Some(p) = self.join.entry(j.sequence) {
+                    p.joints = Some(j);
+                }
+            }
+            IN_GAIT => {
+                let g = *sample.message::<GaitEvent>()?;
+                match self.join.entry(g.sequence) {
+                    Some(p) => p.gait.push(g),
+                    None => ctx.warn(&format!("gait event of frame {} came after the frame was processed", g.sequence)),
+                }
+            }
+            IN_SNAPPED => {
+                let s = sample.message::<SnappedClaws>()?;
+                if let Some(change) = self.core.snapped(s) {
+                    self.apply(ctx, &change)?;
+                }
+                return Ok(());
+            }
+            IN_INSTALL => {
+                let e = sample.message::<InstallEntry>()?;
+                let tubes: Vec<(u32, TubeId)> =
+                    e.claws().iter().map(|c| (c.claw, TubeId { row: c.tube_row, col: c.tube_col })).collect();
+                let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+                match self.core.set_install(tubes) {
+                    Ok(()) => ctx.info(&format!("install entry from `sgloc calibrate`: {}", text.join(", "))),
+                    Err(why) => ctx.error(&format!("install entry refused: {why}")),
+                }
+                return Ok(());
+            }
+            other => return Err(anyhow!("no input {other}")),
+        }
+        for joined in self.join.take_ready(Parts::complete) {
+            self.process(ctx, joined.sequence, joined.parts, joined.complete)?;
+        }
+        Ok(())
+    }
+
+    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+        for joined in self.join.drain(Parts::complete) {
+            self.process(ctx, joined.sequence, joined.parts, joined.complete)?;
+        }
+        Ok(())
+    }
+}
+
+impl ExtrinsicsStage {
+    fn process(&mut self, ctx: &mut Context, sequence: u64, parts: Parts, complete: bool) -> Result<()> {
+        let Some(detections) = parts.detections else {
+            ctx.warn(&format!("frame {sequence}: no detections arrived; frame skipped"));
+            return Ok(());
+        };
+        if !complete {
+            ctx.warn(&format!("frame {sequence}: processed without all its joint state / gait events"));
+        }
+        ctx.set_frame_time(sequence, detections.capture_time_ns);
+        let input = FrameInput {
+            sequence,
+            capture_time_ns: detections.capture_time_ns,
+            markers: detections
+                .markers()
+                .iter()
+                .filter(|m| m.corners_px.iter().flatten().all(|v| v.is_finite()))
+                .map(|m| (m.marker_id, m.corners_px.map(|c| Point2::new(c[0], c[1]))))
+                .collect(),
+            anchored_mask: parts.joints.map(|j| j.anchored_mask),
+            gait: parts.gait,
+        };
+        let out = self.core.frame(&input);
+        for change in &out.changes {
+            self.apply(ctx, change)?;
+        }
+        ctx.send(OUT_ESTIMATES, &out.estimates)?;
+        let rec = &ctx.rec;
+        let points: Vec<[f32; 3]> =
+            out.claws.iter().map(|(_, e)| [e.position_mm.x as f32, e.position_mm.y as f32, 0.0]).collect();
+        rec.log(
+            "world/claws/estimates",
+            &rerun::Points3D::new(points)
+                .with_labels(out.claws.iter().map(|(c, _)| format!("claw {c}")))
+                .with_radii([4.0f32])
+                .with_colors([rerun::Color::from_rgb(255, 160, 0)]),
+        )?;
+        for (claw, e) in &out.claws {
+            rec.log(format!("extrinsics/claw{claw}/sigma_mm"), &rerun::Scalars::single(e.sigma_max_mm()))?;
+            rec.log(format!("extrinsics/claw{claw}/marker_rms_px"), &rerun::Scalars::single(e.rms_px))?;
+        }
+        if let Some(shift) = out.shift_px {
+            rec.log("extrinsics/anchored_marker_shift_px", &rerun::Scalars::single(shift))?;
+        }
+        Ok(())
+    }
+
+    fn apply(&mut self, ctx: &mut Context, change: &Change) -> Result<()> {
+        ctx.set_frame_time(change.sequence, change.capture_time_ns);
+        if change.reason == ExtrinsicsReason::Waiting {
+            ctx.warn(&change.message);
+        } else {
+            ctx.info(&change.message);
+        }
+        self.publish(ctx, change)?;
+        if change.reason != ExtrinsicsReason::Waiting {
+            if let Some(state) = self.core.save() {
+                // Written before anything else happens, and atomically: a kill now leaves the
+                // old state or the new one, never half of one.
+                let tmp = self.state_path.with_extension("json.tmp");
+                std::fs::write(&tmp, serde_json::to_vec_pretty(&state)?)
+                    .and_then(|_| std::fs::rename(&tmp, &self.state_path))
+                    .with_context(|| format!("cannot save {}", self.state_path.display()))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn publish(&mut self, ctx: &mut Context, change: &Change) -> Result<()> {
+        let mut msg = CameraExtrinsics {
+            sequence: change.sequence,
+            capture_time_ns: change.capture_time_ns,
+            reason: change.reason as u32,
+            missing_claws_mask: change.missing_claws.iter().filter(|c| (1..=32).contains(*c)).fold(0, |m, c| m | 1 << (c - 1)),
+            ..Default::default()
+        };
+        if let Some(c) = &change.current {
+            let rvec = c.camera_from_world.rvec();
+            let t = c.camera_from_world.translation;
+            let centre = c.camera_from_world.inverse().translation;
+            msg.version = c.version;
+            msg.points_used = c.points_used;
+            msg.rms_px = c.rms_px;
+            msg.camera_rvec = [rvec.x, rvec.y, rvec.z];
+            msg.camera_tvec_mm = [t.x, t.y, t.z];
+            msg.camera_position_mm = [centre.x, centre.y, centre.z];
+            log_camera(ctx, &self.camera, &c.camera_from_world)?;
+            ctx.rec.log("extrinsics/rms_px", &rerun::Scalars::single(c.rms_px))?;
+            ctx.rec.log("extrinsics/version", &rerun::Scalars::single(c.version as f64))?;
+        }
+        if self.last_published.as_ref().is_some_and(|last| *last == msg) {
+            return Ok(());
+        }
+        ctx.send(OUT_EXTRINSICS, &msg)?;
+        self.last_published = Some(msg);
+        Ok(())
+    }
+}
+
+/// The camera in the world view: where it is and what it sees.
+fn log_camera(ctx: &Context, camera: &CameraModel, camera_from_world: &Pose) -> Result<()> {
+    let world_from_camera = camera_from_world.inverse();
+    let q = nalgebra::UnitQuaternion::from_rotation_matrix(&world_from_camera.rotation);
+    let t = world_from_camera.translation;
+    ctx.rec.log(
+        "world/camera",
+        &rerun::Transform3D::from_translation_rotation(
+            [t.x as f32, t.y as f32, t.z as f32],
+            rerun::Quaternion::from_xyzw([q.i as f32, q.j as f32, q.k as f32, q.w as f32]),
+        ),
+    )?;
+    ctx.rec.log(
+        "world/camera",
+        &rerun::Pinhole::new([
+            [camera.fx as f32, 0.0, 0.0],
+            [0.0, camera.fy as f32, 0.0],
+            [camera.cx as f32, camera.cy as f32, 1.0],
+        ])
+        .with_resolution([camera.width_px as f32, camera.height_px as f32])
+        .with_image_plane_distance(300.0f32),
+    )?;
+    Ok(())
+}
+
+/// The tube sheet once, as static 3D points (z = 0) in the world view.
+fn log_sheet(ctx: &Context, sheet: &TubeSheet) -> Result<()> {
+    let centres: Vec<[f32; 3]> = match sheet {
+        TubeSheet::Lattice(l) => {
+            let mut out = Vec::new();
+            for col in l.first_col - 200..l.first_col + 200 {
+                for row in l.first_row - 200..l.first_row + 200 {
+                    let id = TubeId { row, col };
+                    if l.is_usable(id) {
+                        let c = l.lattice_centre(id);
+                        out.push([c.x as f32, c.y as f32, 0.0]);
+                    }
+                }
+            }
+            out
+        }
+        TubeSheet::Map(m) => m.tubes().iter().map(|t| [t.centre_mm.x as f32, t.centre_mm.y as f32, 0.0]).collect(),
+    };
+    ctx.rec.log_static(
+        "world/tube_sheet",
+        &rerun::Points3D::new(centres).with_radii([3.0f32]).with_colors([rerun::Color::from_rgb(90, 90, 110)]),
+    )?;
+    ctx.rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
+    Ok(())
+}

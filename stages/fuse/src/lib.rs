@@ -1,0 +1,422 @@
+//! `sgloc-fuse`: the robot on the tube sheet from the snapped claws and the controller's joint
+//! angles: body centre and heading, the tubes the two probe guides face, and whether the arm
+//! stays inside the tube field.
+//!
+//! Inputs: `snapped` (SnappedClaws) and `joint_state` (JointState), joined by frame. Output:
+//! `robot_pose` (RobotPose), one per frame, for other robot processes.
+//!
+//! A claw seen at this frame stands in its snapped tube. A hidden claw that stayed anchored
+//! keeps its tube; a hidden claw that anchored somewhere new is placed by the kinematics (body
+//! pose from the other claws plus its leg's joints) and snapped. With no marker seen the pose
+//! is kinematics-only and says so.
+
+use anyhow::{anyhow, Result};
+use nalgebra::Point2;
+use serde::Deserialize;
+use sgloc_geometry::robot::{BodyPose, RobotModel};
+use sgloc_geometry::{TubeId, TubeSheet};
+use sgloc_msgs::{
+    GuideTube, JointState, PoseClaw, PoseSource, RobotPose, SnappedClaws, CLAW_ANCHORED, CLAW_FROM_KINEMATICS,
+    CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_SNAPPED, MAX_LEGS,
+};
+use sgloc_runtime::site::SiteParams;
+use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
+use std::collections::BTreeMap;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FuseParams {
+    #[serde(default = "SiteParams::default_robot")]
+    pub robot: String,
+    #[serde(default = "SiteParams::default_sheet")]
+    pub sheet: String,
+    #[serde(default = "SiteParams::default_pitch")]
+    pub sheet_pitch_mm: f64,
+}
+
+impl FuseParams {
+    fn site(&self) -> SiteParams {
+        SiteParams { robot: self.robot.clone(), sheet: self.sheet.clone(), sheet_pitch_mm: self.sheet_pitch_mm }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ClawTube {
+    tube: TubeId,
+    centre: Point2<f64>,
+    from_vision: bool,
+    review: bool,
+}
+
+pub struct FuseCore {
+    robot: RobotModel,
+    sheet: TubeSheet,
+    tubes: BTreeMap<u32, ClawTube>,
+    last_pose: Option<BodyPose>,
+}
+
+impl FuseCore {
+    pub fn new(robot: RobotModel, sheet: TubeSheet) -> Self {
+        Self { robot, sheet, tubes: BTreeMap::new(), last_pose: None }
+    }
+
+    fn leg_joints(joints: &JointState, leg: usize) -> Vec<f64> {
+        let n = (joints.joints_per_leg as usize).min(sgloc_msgs::MAX_LEG_JOINTS);
+        joints.leg_joints_rad[leg][..n].to_vec()
+    }
+
+    /// Body pose fitted to the claws in known tubes (two or more); with one, the last heading.
+    fn body_pose(&self, joints: &JointState) -> Option<(BodyPose, f64)> {
+        let anchored: Vec<(u32, Point2<f64>, Vec<f64>)> = self
+            .tubes
+            .iter()
+            .filter_map(|(claw, t)| {
+                let leg = (*claw as usize).checked_sub(1).filter(|l| *l < MAX_LEGS)?;
+                Some((*claw, t.centre, Self::leg_joints(joints, leg)))
+            })
+            .collect();
+        if anchored.len() >= 2 {
+            return self.robot.body_pose(&anchored).ok();
+        }
+        let (claw, centre, q) = anchored.first()?;
+        let heading = self.last_pose?.heading_rad;
+        let leg = self.robot.legs.iter().find(|l| l.claw == *claw)?;
+        let in_body = leg.forward(q).ok()?;
+        let centre = centre - nalgebra::Rotation2::new(heading) * in_body.coords;
+        Some((BodyPose { centre_mm: centre, heading_rad: heading }, 0.0))
+    }
+
+    pub fn process(&mut self, snapped: &SnappedClaws, joints: &JointState) -> RobotPose {
+        let mut pose = RobotPose {
+            sequence: snapped.sequence,
+            capture_time_ns: snapped.capture_time_ns,
+            cycle: snapped.cycle,
+            ..Default::default()
+        };
+        let legs = (joints.leg_count as usize).min(MAX_LEGS);
+        let anchored = |claw: u32| claw >= 1 && (claw as usize) <= legs && joints.is_anchored(claw as usize - 1);
+        // A claw in the air has left its tube.
+        self.tubes.retain(|claw, _| anchored(*claw));
+        let mut vision = 0;
+        for s in snapped.claws() {
+            if s.claw_flags & CLAW_SNAPPED != 0 && anchored(s.claw) {
+                let tube = TubeId { row: s.tube_row, col: s.tube_col };
+                let centre = Point2::new(s.snapped_mm[0], s.snapped_mm[1]);
+                self.tubes.insert(s.claw, ClawTube { tube, centre, from_vision: true, review: s.claw_flags & CLAW_NEEDS_REVIEW != 0 });
+                vision += 1;
+            }
+        }
+        let seen: Vec<u32> =
+            snapped.claws().iter().filter(|s| s.claw_flags & CLAW_SNAPPED != 0 && anchored(s.claw)).map(|s| s.claw).collect();
+        for t in self.tubes.iter_mut().filter(|(c, _)| !seen.contains(c)) {
+            t.1.from_vision = false;
+        }
+        // Hidden claws that anchored in a tube not yet known: placed by the kinematics.
+        let mut body = self.body_pose(joints);
+        if let Some((b, _)) = body {
+            let mut placed = false;
+            for spec in &self.robot.claws {
+                if !anchored(spec.claw) || self.tubes.contains_key(&spec.claw) {
+                    continue;
+                }
+                let Some(leg) = self.robot.legs.iter().find(|l| l.claw == spec.claw) else { continue };
+                let Ok(in_body) = leg.forward(&Self::leg_joints(joints, spec.claw as usize - 1)) else { continue };
+                if let Some(snap) = self.sheet.snap(&b.to_world(&in_body)) {
+                    if snap.distance_mm < self.sheet.pitch_mm() / 2.0 {
+                        self.tubes.insert(
+                            spec.claw,
+                            ClawTube { tube: snap.tube, centre: snap.centre_mm, from_vision: false, review: false },
+                        );
+                        placed = true;
+                    }
+                }
+            }
+            if placed {
+                body = self.body_pose(joints);
+            }
+        }
+        pose.vision_claws = vision;
+        let Some((b, rms)) = body else {
+            pose.pose_source = PoseSource::None as u32;
+            return pose;
+        };
+        self.last_pose = Some(b);
+        let anchored_count = (1..=legs as u32).filter(|c| anchored(*c)).count() as u32;
+        pose.pose_source = if vision == 0 {
+            PoseSource::KinematicsOnly
+        } else if vision >= anchored_count {
+            PoseSource::Vision
+        } else {
+            PoseSource::VisionAndKinematics
+        } as u32;
+        pose.body_x_mm = b.centre_mm.x;
+        pose.body_y_mm = b.centre_mm.y;
+        pose.body_heading_rad = b.heading_rad;
+        pose.fit_rms_mm = rms;
+        for (slot, spec) in self.robot.claws.iter().take(MAX_LEGS).enumerate() {
+            let mut c = PoseClaw { claw: spec.claw, ..Default::default() };
+            if let Some(t) = self.tubes.get(&spec.claw) {
+                c.claw_flags = CLAW_ANCHORED | if t.from_vision { CLAW_FROM_VISION } else { CLAW_FROM_KINEMATICS };
+                if t.review {
+                    c.claw_flags |= CLAW_NEEDS_REVIEW;
+                    pose.review_mask |= 1 << (spec.claw - 1).min(31);
+                }
+                c.tube_row = t.tube.row;
+                c.tube_col = t.tube.col;
+                c.x_mm = t.centre.x;
+                c.y_mm = t.centre.y;
+            } else if let Some(leg) = self.robot.legs.iter().find(|l| l.claw == spec.claw) {
+                // In the air (or unplaced): where the leg puts it.
+                if let Ok(p) = leg.forward(&Self::leg_joints(joints, slot)) {
+                    let w = b.to_world(&p);
+                    c.claw_flags = CLAW_FROM_KINEMATICS | if anchored(spec.claw) { CLAW_ANCHORED } else { 0 };
+                    c.x_mm = w.x;
+                    c.y_mm = w.y;
+                }
+            }
+            pose.claws[slot] = c;
+            pose.claw_count = slot as u32 + 1;
+        }
+        if let Some(arm) = &self.robot.arm {
+            let q = joints.arm_joints_rad;
+            let guides = arm.guides(q);
+            let mut valid = true;
+            for (g, out) in guides.iter().zip(pose.guides.iter_mut()) {
+                let w = b.to_world(g);
+                out.x_mm = w.x;
+                out.y_mm = w.y;
+                match self.sheet.snap(&w) {
+                    Some(s) => {
+                        out.tube_row = s.tube.row;
+                        out.tube_col = s.tube.col;
+                        out.misalignment_mm = s.distance_mm;
+                    }
+                    None => valid = false,
+                }
+            }
+            pose.guides_valid = valid as u32;
+            pose.arm_inside_field = self.arm_inside(&b, arm, q, &pose.guides) as u32;
+        }
+        pose
+    }
+
+    /// The elbow, the wrist and both guides over the tube field (a guide facing no tube within
+    /// half a pitch is outside it).
+    fn arm_inside(&self, b: &BodyPose, arm: &sgloc_geometry::robot::ArmSpec, q: [f64; 3], guides: &[GuideTube; 2]) -> bool {
+        let base = Point2::new(arm.base_mm[0], arm.base_mm[1]);
+        let elbow = base + nalgebra::Vector2::new(q[0].cos(), q[0].sin()) * arm.link_lengths_mm[0];
+        let points = [b.to_world(&elbow)];
+        let half = self.sheet.pitch_mm() / 2.0;
+        let over_field = |p: &Point2<f64>| match &self.sheet {
+            TubeSheet::Lattice(l) => l.outline.as_ref().is_none_or(|o| {
+                (p - Point2::new(o.centre_mm[0], o.centre_mm[1])).norm() <= o.radius_mm
+            }),
+            TubeSheet::Map(_) => self.sheet.snap(p).is_some_and(|s| s.distance_mm < 2.0 * self.sheet.pitch_mm()),
+        };
+        points.iter().all(over_field) && guides.iter().all(|g| g.misalignment_mm < half && over_field(&Point2::new(g.x_mm, g.y_mm)))
+    }
+}
+
+#[derive(Default)]
+struct Parts {
+    snapped: Option<SnappedClaws>,
+    joints: Option<JointState>,
+}
+
+pub struct FuseStage {
+    core: FuseCore,
+    join: FrameJoin<Parts>,
+    last_source: Option<u32>,
+}
+
+fn complete(p: &Parts) -> bool {
+    p.snapped.is_some() && p.joints.is_some()
+}
+
+impl Stage for FuseStage {
+    type Params = FuseParams;
+    const INPUTS: &'static [PortSpec] =
+        &[PortSpec::message::<SnappedClaws>("snapped"), PortSpec::message::<JointState>("joint_state")];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec::message::<RobotPose>("robot_pose")];
+
+    fn validate(p: &FuseParams, config: &PipelineConfig) -> Result<(), (String, String)> {
+        let robot = p.site().robot(config)?;
+        if robot.legs.is_empty() {
+            return Err(("robot".into(), "the robot model has no legs: the kinematics need them".into()));
+        }
+        p.site().sheet(config)?;
+        Ok(())
+    }
+
+    fn new(p: FuseParams, ctx: &mut Context) -> Result<Self> {
+        let robot = p.site().robot(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
+        let sheet = p.site().sheet(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
+        ctx.info(&format!("{} legs, arm {}", robot.legs.len(), if robot.arm.is_some() { "modelled" } else { "not modelled" }));
+        Ok(Self { core: FuseCore::new(robot, sheet), join: FrameJoin::new(32), last_source: None })
+    }
+
+    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
+        match input {
+            0 => {
+                let s = *sample.message::<SnappedClaws>()?;
+                if let Some(p) = self.join.entry(s.sequence) {
+                    p.snapped = Some(s);
+                }
+            }
+            _ => {
+                let j = *sample.message::<JointState>()?;
+                if let Some(p) = self.join.entry(j.sequence) {
+                    p.joints = Some(j);
+                }
+            }
+        }
+        for joined in self.join.take_ready(complete) {
+            self.process(ctx, joined.sequence, joined.parts)?;
+        }
+        Ok(())
+    }
+
+    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+        for joined in self.join.drain(complete) {
+            self.process(ctx, joined.sequence, joined.parts)?;
+        }
+        Ok(())
+    }
+}
+
+impl FuseStage {
+    fn process(&mut self, ctx: &mut Context, sequence: u64, parts: Parts) -> Result<()> {
+        let (Some(snapped), Some(joints)) = (parts.snapped, parts.joints) else {
+            ctx.warn(&format!("frame {sequence}: snapped claws or joint state missing; no pose for it"));
+            return Ok(());
+        };
+        ctx.set_frame_time(sequence, snapped.capture_time_ns);
+        let pose = self.core.process(&snapped, &joints);
+        ctx.send(0, &pose)?;
+        if self.last_source != Some(pose.pose_source) {
+            let name = PoseSource::from_u32(pose.pose_source).map_or("?", PoseSource::name);
+            let text = match PoseSource::from_u32(pose.pose_source) {
+                Some(PoseSource::KinematicsOnly) => format!("no marker seen: the vision fix is missing, pose from the kinematics alone ({name})"),
+                _ => format!("pose source: {name}"),
+            };
+            if pose.pose_source == PoseSource::KinematicsOnly as u32 { ctx.warn(&text) } else { ctx.info(&text) }
+            self.last_source = Some(pose.pose_source);
+        }
+        log_pose(ctx, &pose)
+    }
+}
+
+fn log_pose(ctx: &Context, pose: &RobotPose) -> Result<()> {
+    if pose.pose_source == PoseSource::None as u32 {
+        return Ok(());
+    }
+    let rec = &ctx.rec;
+    let claws = &pose.claws[..(pose.claw_count as usize).min(MAX_LEGS)];
+    let (x, y) = (pose.body_x_mm as f32, pose.body_y_mm as f32);
+    // The body: lines from its centre to each claw; the guides and the tubes they face.
+    rec.log(
+        "world/robot/legs",
+        &rerun::LineStrips3D::new(claws.iter().map(|c| vec![[x, y, -40.0], [c.x_mm as f32, c.y_mm as f32, 0.0]]))
+            .with_colors([rerun::Color::from_rgb(80, 160, 255)]),
+    )?;
+    rec.log(
+        "world/robot/body",
+        &rerun::Points3D::new([[x, y, -40.0]]).with_radii([12.0f32]).with_labels([format!("cycle {}", pose.cycle)]),
+    )?;
+    rec.log(
+        "world/robot/guides",
+        &rerun::Points3D::new(pose.guides.iter().map(|g| [g.x_mm as f32, g.y_mm as f32, 0.0]))
+            .with_labels(pose.guides.iter().map(|g| format!("R{}C{} ({:.1} mm)", g.tube_row, g.tube_col, g.misalignment_mm)))
+            .with_radii([5.0f32])
+            .with_colors([rerun::Color::from_rgb(250, 230, 60)]),
+    )?;
+    rec.log("fuse/body_x_mm", &rerun::Scalars::single(pose.body_x_mm))?;
+    rec.log("fuse/body_y_mm", &rerun::Scalars::single(pose.body_y_mm))?;
+    rec.log("fuse/fit_rms_mm", &rerun::Scalars::single(pose.fit_rms_mm))?;
+    rec.log("fuse/vision_claws", &rerun::Scalars::single(pose.vision_claws as f64))?;
+    rec.log("fuse/arm_inside_field", &rerun::Scalars::single(pose.arm_inside_field as f64))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sgloc_geometry::robot::two_link_ik;
+    use sgloc_geometry::tubesheet::hualong_one;
+    use sgloc_msgs::SnappedClaw;
+
+    fn sheet() -> TubeSheet {
+        TubeSheet::Lattice(hualong_one())
+    }
+
+    /// The robot standing with claw 3 in `origin`, body at the pattern's centre: joints by IK.
+    fn standing(origin: TubeId) -> (Vec<(u32, TubeId, Point2<f64>)>, JointState, BodyPose) {
+        let robot = RobotModel::paper_default();
+        let o = sheet().centre(origin).unwrap();
+        let body = BodyPose { centre_mm: o + robot.pattern_centre_mm().coords, heading_rad: 0.0 };
+        let mut joints = JointState { leg_count: 4, joints_per_leg: 2, anchored_mask: 15, ..Default::default() };
+        let mut claws = Vec::new();
+        for (i, c) in robot.claws.iter().enumerate() {
+            let w = o + nalgebra::Vector2::new(c.pattern_mm[0], c.pattern_mm[1]);
+            let s = sheet().snap(&w).unwrap();
+            claws.push((c.claw, s.tube, s.centre_mm));
+            let leg = &robot.legs[i];
+            let local = w - body.centre_mm;
+            let q = two_link_ik(Point2::new(leg.base_mm[0], leg.base_mm[1]), leg.base_angle_deg.to_radians(), [80.0, 80.0], Point2::from(local), 1.0).unwrap();
+            joints.leg_joints_rad[i][..2].copy_from_slice(&q);
+        }
+        // The arm aims its guides at two tubes of one column, 150 mm ahead of the body.
+        let a = sheet().snap(&(body.centre_mm + nalgebra::Vector2::new(150.0, 0.0))).unwrap().centre_mm;
+        let mid = a + nalgebra::Vector2::new(0.0, 12.5) - body.centre_mm;
+        let q = two_link_ik(Point2::origin(), 0.0, [110.0, 90.0], Point2::from(mid), 1.0).unwrap();
+        joints.arm_joints_rad = [q[0], q[1], std::f64::consts::FRAC_PI_2 - q[0] - q[1]];
+        (claws, joints, body)
+    }
+
+    fn snapped(claws: &[(u32, TubeId, Point2<f64>)], seen: &[u32]) -> SnappedClaws {
+        let mut s = SnappedClaws { claw_count: claws.len() as u32, ..Default::default() };
+        for (i, (claw, tube, c)) in claws.iter().enumerate() {
+            s.claws[i] = SnappedClaw { claw: *claw, ..Default::default() };
+            if seen.contains(claw) {
+                s.claws[i].claw_flags = CLAW_SNAPPED | CLAW_ANCHORED;
+                s.claws[i].tube_row = tube.row;
+                s.claws[i].tube_col = tube.col;
+                s.claws[i].snapped_mm = [c.x, c.y];
+            }
+        }
+        s
+    }
+
+    #[test]
+    fn body_and_guides_from_four_seen_claws() {
+        let (claws, joints, body) = standing(TubeId { row: 22, col: 37 });
+        let mut core = FuseCore::new(RobotModel::paper_default(), sheet());
+        let pose = core.process(&snapped(&claws, &[1, 2, 3, 4]), &joints);
+        assert_eq!(pose.pose_source, PoseSource::Vision as u32);
+        assert!((Point2::new(pose.body_x_mm, pose.body_y_mm) - body.centre_mm).norm() < 1e-3);
+        assert!(pose.fit_rms_mm < 1e-3);
+        assert_eq!(pose.guides_valid, 1);
+        assert!(pose.guides.iter().all(|g| g.misalignment_mm < 1e-6), "{:?}", pose.guides);
+        assert_eq!(pose.arm_inside_field, 1);
+    }
+
+    #[test]
+    fn hidden_claws_come_from_kinematics_and_none_seen_says_so() {
+        let (claws, joints, body) = standing(TubeId { row: 22, col: 37 });
+        let mut core = FuseCore::new(RobotModel::paper_default(), sheet());
+        let pose = core.process(&snapped(&claws, &[1, 3]), &joints);
+        assert_eq!(pose.pose_source, PoseSource::VisionAndKinematics as u32);
+        // Claws 2 and 4 placed by the kinematics in their true tubes.
+        for (slot, (_, tube, _)) in claws.iter().enumerate() {
+            assert_eq!((pose.claws[slot].tube_row, pose.claws[slot].tube_col), (tube.row, tube.col));
+        }
+        assert_ne!(pose.claws[1].claw_flags & CLAW_FROM_KINEMATICS, 0);
+        let pose = core.process(&snapped(&claws, &[]), &joints);
+        assert_eq!(pose.pose_source, PoseSource::KinematicsOnly as u32);
+        assert_eq!(pose.vision_claws, 0);
+        assert!((Point2::new(pose.body_x_mm, pose.body_y_mm) - body.centre_mm).norm() < 1e-3);
+        // Nothing known at all: no pose.
+        let mut fresh = FuseCore::new(RobotModel::paper_default(), sheet());
+        assert_eq!(fresh.process(&snapped(&claws, &[]), &joints).pose_source, PoseSource::None as u32);
+    }
+}

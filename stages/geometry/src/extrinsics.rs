@@ -1,0 +1,321 @@
+//! The camera's extrinsics from the robot's markers: `camera_from_world` given, for at least
+//! three claws, the tube each claw stands in (from the operator's install entry, or snapped
+//! after a crawl cycle) and the four detected corners of its marker.
+//!
+//! A marker's yaw on the sheet is not known at install: it follows the leg's distal link, and
+//! deriving it from the joint angles would need the body heading (which the extrinsics are
+//! there to find) and the legs' as-built link lengths. So each marker's yaw is solved with the
+//! camera pose: one Levenberg–Marquardt problem over the pose (6) and one yaw per marker on
+//! the reprojection error of every corner (the paper's equation 1, with 8 residuals and one
+//! unknown more per marker). The start is closed form: each marker's own PnP puts its centre
+//! in the camera frame, and the centres' 3D–3D fit to their world positions (Kabsch) gives
+//! the pose; the yaws then follow from each marker's PnP rotation.
+
+use crate::camera::CameraModel;
+use crate::claw::marker_corners;
+use crate::lm::{self, Loss, Options, Problem, Report};
+use crate::pose::{skew, solve_pnp, PnpOptions, Pose};
+use crate::robot::ClawSpec;
+use crate::GeometryError;
+use faer::Mat;
+use nalgebra::{Matrix3, Point2, Point3, Rotation3, Vector2, Vector3};
+
+/// One claw whose tube is known, with its marker's detected corners.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AnchoredMarker {
+    pub claw: ClawSpec,
+    /// The claw axis on the sheet (the tube centre), world mm.
+    pub claw_mm: Point2<f64>,
+    pub corners_px: [Point2<f64>; 4],
+}
+
+/// Where a marker's corners are in the world for a yaw: the marker faces the camera, so its
+/// (x, y) map to world (x, −y) before turning by the yaw (see `claw::flip`).
+fn corner_world(claw: &ClawSpec, claw_mm: &Point2<f64>, corner: &Point3<f64>, yaw: f64) -> (Point3<f64>, Vector3<f64>) {
+    let local = Vector2::new(corner.x - claw.marker_offset_mm[0], -(corner.y - claw.marker_offset_mm[1]));
+    let (s, c) = yaw.sin_cos();
+    let turned = Vector2::new(c * local.x - s * local.y, s * local.x + c * local.y);
+    let d_yaw = Vector3::new(-s * local.x - c * local.y, c * local.x - s * local.y, 0.0);
+    (Point3::new(claw_mm.x + turned.x, claw_mm.y + turned.y, -claw.marker_depth_mm), d_yaw)
+}
+
+/// The extrinsics with every marker's yaw.
+#[derive(Debug, Clone)]
+pub struct ExtrinsicsSolution {
+    pub camera_from_world: Pose,
+    /// One per marker, in the input's order, radians.
+    pub yaws_rad: Vec<f64>,
+    /// RMS corner reprojection error, px.
+    pub rms_px: f64,
+    /// Per marker: RMS reprojection error of its corners, px.
+    pub marker_rms_px: Vec<f64>,
+    pub report: Report,
+}
+
+struct MarkerExtrinsics<'a> {
+    camera: &'a CameraModel,
+    markers: &'a [AnchoredMarker],
+    corners: [Point3<f64>; 4],
+}
+
+#[derive(Clone)]
+struct PoseAndYaws {
+    pose: Pose,
+    yaws: Vec<f64>,
+}
+
+impl Problem for MarkerExtrinsics<'_> {
+    type Params = PoseAndYaws;
+
+    fn dof(&self) -> usize {
+        6 + self.markers.len()
+    }
+    fn residual_count(&self) -> usize {
+        8 * self.markers.len()
+    }
+    fn block_size(&self) -> usize {
+        2
+    }
+
+    fn evaluate(&self, x: &PoseAndYaws, r: &mut [f64], mut jacobian: Option<&mut Mat<f64>>) -> bool {
+        if let Some(j) = jacobian.as_deref_mut() {
+            for row in 0..j.nrows() {
+                for col in 0..j.ncols() {
+                    j[(row, col)] = 0.0;
+                }
+            }
+        }
+        for (i, m) in self.markers.iter().enumerate() {
+            for (k, corner) in self.corners.iter().enumerate() {
+                let (w, d_yaw) = corner_world(&m.claw, &m.claw_mm, corner, x.yaws[i]);
+                let rx = x.pose.rotation * w.coords;
+                let Ok((px, jp)) = self.camera.project_with_jacobian(&(rx + x.pose.translation)) else {
+                    return false;
+                };
+                let row = 8 * i + 2 * k;
+                r[row] = px.x - m.corners_px[k].x;
+                r[row + 1] = px.y - m.corners_px[k].y;
+                if let Some(j) = jacobian.as_deref_mut() {
+                    let jw = jp * (-skew(&rx));
+                    let jy = jp * (x.pose.rotation * d_yaw);
+                    for a in 0..2 {
+                        for c in 0..3 {
+                            j[(row + a, c)] = jw[(a, c)];
+                            j[(row + a, 3 + c)] = jp[(a, c)];
+                        }
+                        j[(row + a, 6 + i)] = jy[a];
+                    }
+                }
+            }
+        }
+        true
+    }
+
+    fn retract(&self, x: &PoseAndYaws, delta: &[f64]) -> PoseAndYaws {
+        PoseAndYaws {
+            pose: x.pose.retract(&delta[..6]),
+            yaws: x.yaws.iter().zip(&delta[6..]).map(|(y, d)| y + d).collect(),
+        }
+    }
+}
+
+/// Rigid fit `b ≈ R a + t` of matched 3D points (Kabsch), at least three not collinear.
+pub fn kabsch(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Result<Pose, GeometryError> {
+    if a.len() != b.len() || a.len() < 3 {
+        return Err(GeometryError::Invalid(format!("{} and {} points: a rigid fit needs 3 pairs", a.len(), b.len())));
+    }
+    let n = a.len() as f64;
+    let ca = a.iter().sum::<Vector3<f64>>() / n;
+    let cb = b.iter().sum::<Vector3<f64>>() / n;
+    let mut h = Matrix3::zeros();
+    for (p, q) in a.iter().zip(b) {
+        h += (p - ca) * (q - cb).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, v_t) = (svd.u.unwrap(), svd.v_t.unwrap());
+    let s = &svd.singular_values;
+    if s.min() < 1e-9 * s.max().max(1e-300) && s.iter().filter(|v| **v > 1e-9 * s.max()).count() < 2 {
+        return Err(GeometryError::Invalid("the points are collinear".into()));
+    }
+    let d = (v_t.transpose() * u.transpose()).determinant().signum();
+    let r = v_t.transpose() * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();
+    let rotation = Rotation3::from_matrix_unchecked(r);
+    Ok(Pose { rotation, translation: cb - rotation * ca })
+}
+
+/// `camera_from_world` from three or more claws in known tubes (see the module comment).
+/// Markers must be distinct claws; `start` (the last extrinsics) skips the closed-form start.
+pub fn solve_extrinsics(
+    camera: &CameraModel,
+    marker_size_mm: f64,
+    markers: &[AnchoredMarker],
+    start: Option<&Pose>,
+) -> Result<ExtrinsicsSolution, GeometryError> {
+    if markers.len() < 3 {
+        return Err(GeometryError::Invalid(format!(
+            "{} marker(s) of claws in known tubes: the extrinsics need at least 3",
+            markers.len()
+        )));
+    }
+    let corners = marker_corners(marker_size_mm);
+    // Each marker's own pose: its centre in the camera frame and its rotation.
+    let mut in_camera = Vec::new();
+    let mut rotations = Vec::new();
+    for m in markers {
+        let s = solve_pnp(camera, &corners, &m.corners_px, &PnpOptions::default())?;
+        let offset = Vector3::new(m.claw.marker_offset_mm[0], m.claw.marker_offset_mm[1], 0.0);
+        // The claw axis at marker depth, in the camera frame.
+        in_camera.push(s.camera_from_world.rotation * (-offset) + s.camera_from_world.translation);
+        rotations.push(s.camera_from_world.rotation);
+    }
+    let pose0 = match start {
+        Some(p) => *p,
+        None => {
+            let world: Vec<Vector3<f64>> =
+                markers.iter().map(|m| Vector3::new(m.claw_mm.x, m.claw_mm.y, -m.claw.marker_depth_mm)).collect();
+            kabsch(&world, &in_camera)?
+        }
+    };
+    // Yaw from the marker's x axis taken into the world.
+    let yaws0: Vec<f64> = rotations
+        .iter()
+        .map(|r| {
+            let x = pose0.rotation.inverse() * (r * Vector3::x());
+            x.y.atan2(x.x)
+        })
+        .collect();
+    let problem = MarkerExtrinsics { camera, markers, corners };
+    let options = Options { loss: Loss::Squared, ..Options::default() };
+    let (x, report) =
+        lm::solve(&problem, PoseAndYaws { pose: pose0, yaws: yaws0 }, &options).map_err(GeometryError::Numerical)?;
+    let mut residuals = vec![0.0; problem.residual_count()];
+    problem.evaluate(&x, &mut residuals, None);
+    let marker_rms_px = residuals.chunks(8).map(|c| (c.iter().map(|v| v * v).sum::<f64>() / 4.0).sqrt()).collect();
+    Ok(ExtrinsicsSolution {
+        camera_from_world: x.pose,
+        yaws_rad: x.yaws,
+        rms_px: report.rms_block_norm,
+        marker_rms_px,
+        report,
+    })
+}
+
+/// Where the image of a marker's centre is, given its claw's tube (yaw-free: the centre of a
+/// marker centred on the claw axis does not move as the leg turns).
+pub fn project_claw_marker(
+    camera: &CameraModel,
+    camera_from_world: &Pose,
+    claw: &ClawSpec,
+    claw_mm: &Point2<f64>,
+) -> Result<Point2<f64>, GeometryError> {
+    camera.project(&camera_from_world.transform(&Point3::new(claw_mm.x, claw_mm.y, -claw.marker_depth_mm)))
+}
+
+/// The image of a square's centre: the intersection of its projected diagonals (exact under
+/// perspective, before distortion; distortion moves it by far less than a pixel at marker size).
+pub fn marker_centre_px(corners: &[Point2<f64>; 4]) -> Point2<f64> {
+    let (p, r) = (corners[0], corners[2] - corners[0]);
+    let (q, s) = (corners[1], corners[3] - corners[1]);
+    let denom = r.x * s.y - r.y * s.x;
+    if denom.abs() < 1e-12 {
+        return Point2::from((corners[0].coords + corners[1].coords + corners[2].coords + corners[3].coords) / 4.0);
+    }
+    let t = ((q - p).x * s.y - (q - p).y * s.x) / denom;
+    p + r * t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pose::tests::{gauss, test_camera};
+    use crate::robot::RobotModel;
+
+    fn looking_up(at: Vector3<f64>, tilt: f64) -> Pose {
+        // Camera below the sheet looking up (+z world), image x near world x.
+        let r = Rotation3::from_euler_angles(tilt, 0.02, 0.1);
+        let camera_centre = at;
+        Pose { rotation: r, translation: -(r * camera_centre) }
+    }
+
+    fn observe(camera: &CameraModel, pose: &Pose, claw: &ClawSpec, at: Point2<f64>, yaw: f64, noise: f64, seed: &mut u64) -> [Point2<f64>; 4] {
+        let mut out = [Point2::origin(); 4];
+        for (o, c) in out.iter_mut().zip(marker_corners(45.0).iter()) {
+            let (w, _) = corner_world(claw, &at, c, yaw);
+            let mut px = camera.project(&pose.transform(&w)).unwrap();
+            px.x += noise * gauss(seed);
+            px.y += noise * gauss(seed);
+            *o = px;
+        }
+        out
+    }
+
+    #[test]
+    fn recovers_pose_and_yaws_from_three_or_four_markers() {
+        let camera = test_camera();
+        let robot = RobotModel::paper_default();
+        let mut seed = 5;
+        for n in [3usize, 4] {
+            for trial in 0..10 {
+                let truth = looking_up(Vector3::new(1400.0 + 30.0 * gauss(&mut seed), 800.0, -1450.0), 0.05 * gauss(&mut seed));
+                let base = Point2::new(1300.0 + 100.0 * gauss(&mut seed), 780.0 + 60.0 * gauss(&mut seed));
+                let mut markers = Vec::new();
+                let mut yaws = Vec::new();
+                for claw in robot.claws.iter().take(n) {
+                    let at = base + Vector2::new(claw.pattern_mm[0], claw.pattern_mm[1]);
+                    let yaw = 0.9 * gauss(&mut seed);
+                    let corners = observe(&camera, &truth, claw, at, yaw, 0.0, &mut seed);
+                    markers.push(AnchoredMarker { claw: claw.clone(), claw_mm: at, corners_px: corners });
+                    yaws.push(yaw);
+                }
+                let s = solve_extrinsics(&camera, 45.0, &markers, None).unwrap();
+                let centre_err = (s.camera_from_world.inverse().translation - truth.inverse().translation).norm();
+                assert!(centre_err < 1e-5, "n {n} trial {trial}: camera centre off by {centre_err} mm");
+                for (got, want) in s.yaws_rad.iter().zip(&yaws) {
+                    let d = (got - want + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+                    assert!(d.abs() < 1e-8, "yaw {got} vs {want}");
+                }
+                assert!(s.rms_px < 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn noisy_corners_give_a_bounded_error_and_two_markers_are_refused() {
+        let camera = test_camera();
+        let robot = RobotModel::paper_default();
+        let mut seed = 9;
+        let truth = looking_up(Vector3::new(1400.0, 800.0, -1450.0), 0.0);
+        let base = Point2::new(1250.0, 760.0);
+        let markers: Vec<AnchoredMarker> = robot
+            .claws
+            .iter()
+            .map(|claw| {
+                let at = base + Vector2::new(claw.pattern_mm[0], claw.pattern_mm[1]);
+                let corners = observe(&camera, &truth, claw, at, 0.3, 0.1, &mut seed);
+                AnchoredMarker { claw: claw.clone(), claw_mm: at, corners_px: corners }
+            })
+            .collect();
+        let s = solve_extrinsics(&camera, 45.0, &markers, None).unwrap();
+        // A point on the sheet between the claws lands where it should, to a fraction of a mm.
+        let probe = Point3::new(1450.0, 820.0, 0.0);
+        let want = camera.project(&truth.transform(&probe)).unwrap();
+        let got = camera.project(&s.camera_from_world.transform(&probe)).unwrap();
+        assert!((got - want).norm() < 0.5, "{}", (got - want).norm());
+        assert!((0.03..0.2).contains(&s.rms_px), "rms {}", s.rms_px);
+        assert!(solve_extrinsics(&camera, 45.0, &markers[..2], None).is_err());
+    }
+
+    #[test]
+    fn diagonal_intersection_is_the_projected_centre() {
+        let camera = CameraModel::new(1000.0, 1000.0, 640.0, 360.0, Default::default(), 1280, 720);
+        let robot = RobotModel::paper_default();
+        let pose = looking_up(Vector3::new(1300.0, 700.0, -1400.0), 0.2);
+        let mut seed = 1;
+        let at = Point2::new(1200.0, 650.0);
+        let corners = observe(&camera, &pose, &robot.claws[0], at, 0.7, 0.0, &mut seed);
+        let want = project_claw_marker(&camera, &pose, &robot.claws[0], &at).unwrap();
+        assert!((marker_centre_px(&corners) - want).norm() < 1e-9);
+        let k = kabsch(&[Vector3::x(), Vector3::y(), Vector3::z()], &[Vector3::x(), Vector3::y(), Vector3::z()]).unwrap();
+        assert!((k.rotation.matrix() - Matrix3::identity()).norm() < 1e-12);
+    }
+}

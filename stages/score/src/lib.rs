@@ -1,0 +1,433 @@
+//! `sgloc-score`: a sink for pipelines with a simulated source. It compares every output with
+//! the simulator's `GroundTruth`, logs the errors as time series, and writes
+//! `recordings/<run>/summary.json` (the contract in the README). It is the only stage that
+//! reads the truth, and nothing reads what it writes during the run.
+//!
+//! Claw estimates are scored where each crawl cycle completes (the truth's first settled frame
+//! of a cycle), as the paper does: 4 claws x 40 positions on the default session.
+
+use anyhow::{Context as _, Result};
+use serde::{Deserialize, Serialize};
+use sgloc_msgs::{
+    CameraExtrinsics, ClawEstimates, CrawlPhase, ExtrinsicsReason, GroundTruth, PoseSource, RobotPose, SnappedClaws,
+    CLAW_AMBIGUOUS, CLAW_CORRECTED, CLAW_NEEDS_REVIEW, CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED,
+};
+use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
+use std::collections::BTreeMap;
+
+fn default_out() -> String {
+    "summary.json".into()
+}
+fn default_estimator() -> String {
+    "extrinsics".into()
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScoreParams {
+    /// File in the run's directory.
+    #[serde(default = "default_out")]
+    pub out: String,
+    /// The scenario's name for the summary (a label; the truth comes from the topic).
+    #[serde(default)]
+    pub scenario: String,
+    /// The stage whose `method` and `dynamic_update` the summary reports.
+    #[serde(default = "default_estimator")]
+    pub estimator_stage: String,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ClawScore {
+    pub claw: u32,
+    /// [row, col] after snapping and any correction; null when the claw was not seen.
+    pub tube: Option<[i32; 2]>,
+    pub true_tube: [i32; 2],
+    /// Estimate (before snapping) to the true claw axis, mm; null when not seen.
+    pub error_mm: Option<f64>,
+    pub flags: Vec<&'static str>,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct CycleScore {
+    pub cycle: u32,
+    pub frame: u64,
+    pub claws: Vec<ClawScore>,
+    pub body_error_mm: Option<f64>,
+    /// The fused body centre, mm (what `RobotPose` said at this frame).
+    pub body_mm: Option<[f64; 2]>,
+    pub pose_source: &'static str,
+    /// The tubes the probe guides face, [row, col] each, and the truth's.
+    pub guide_tubes: Option<[[i32; 2]; 2]>,
+    pub true_guide_tubes: [[i32; 2]; 2],
+    pub guides_right: Option<bool>,
+}
+
+#[derive(Debug, Clone, Serialize, Default, PartialEq)]
+pub struct Stats {
+    pub mean: Option<f64>,
+    pub max: Option<f64>,
+    pub p95: Option<f64>,
+}
+
+impl Stats {
+    pub fn of(values: &[f64]) -> Self {
+        if values.is_empty() {
+            return Self::default();
+        }
+        let mut v = values.to_vec();
+        v.sort_by(f64::total_cmp);
+        let rank = ((0.95 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+        Self { mean: Some(v.iter().sum::<f64>() / v.len() as f64), max: v.last().copied(), p95: Some(v[rank]) }
+    }
+}
+
+/// Accumulates the scores of a run.
+#[derive(Debug, Default)]
+pub struct Scorer {
+    pub cycles: Vec<CycleScore>,
+    /// Per-frame errors of every seen anchored claw (all frames).
+    pub frame_claw_errors_mm: Vec<f64>,
+    pub extrinsics_changes: BTreeMap<String, u32>,
+    pub camera_position_errors_mm: Vec<f64>,
+    last_cycle_scored: Option<u32>,
+    pub frames: u64,
+}
+
+fn flag_names(flags: u32) -> Vec<&'static str> {
+    let mut out = Vec::new();
+    for (bit, name) in [
+        (CLAW_CORRECTED, "corrected"),
+        (CLAW_NEEDS_REVIEW, "needs_review"),
+        (CLAW_AMBIGUOUS, "ambiguous"),
+        (CLAW_OFF_TUBE, "off_tube"),
+    ] {
+        if flags & bit != 0 {
+            out.push(name);
+        }
+    }
+    out
+}
+
+/// A frame's parts.
+#[derive(Default)]
+pub struct Parts {
+    pub truth: Option<GroundTruth>,
+    pub estimates: Option<ClawEstimates>,
+    pub snapped: Option<SnappedClaws>,
+    pub pose: Option<RobotPose>,
+}
+
+impl Parts {
+    pub fn complete(&self) -> bool {
+        self.truth.is_some() && self.estimates.is_some() && self.snapped.is_some() && self.pose.is_some()
+    }
+}
+
+/// Per-frame errors for the time series: (claw, error mm) and the body error.
+pub struct FrameErrors {
+    pub claws: Vec<(u32, f64)>,
+    pub body_mm: Option<f64>,
+    pub scored_cycle: Option<u32>,
+}
+
+impl Scorer {
+    pub fn frame(&mut self, sequence: u64, p: &Parts) -> FrameErrors {
+        self.frames += 1;
+        let mut errors = FrameErrors { claws: Vec::new(), body_mm: None, scored_cycle: None };
+        let Some(truth) = &p.truth else { return errors };
+        let truth_claw = |claw: u32| truth.claws().iter().find(|c| c.claw == claw).copied();
+        if let Some(est) = &p.estimates {
+            for o in est.claws().iter().filter(|o| o.claw_flags & CLAW_SEEN != 0) {
+                if let Some(t) = truth_claw(o.claw).filter(|t| t.anchored == 1) {
+                    let e = ((o.position_mm[0] - t.x_mm).powi(2) + (o.position_mm[1] - t.y_mm).powi(2)).sqrt();
+                    errors.claws.push((o.claw, e));
+                    self.frame_claw_errors_mm.push(e);
+                }
+            }
+        }
+        let pose_valid = p.pose.as_ref().filter(|q| q.pose_source != PoseSource::None as u32);
+        if let Some(q) = pose_valid {
+            errors.body_mm = Some(((q.body_x_mm - truth.body_x_mm).powi(2) + (q.body_y_mm - truth.body_y_mm).powi(2)).sqrt());
+        }
+        // Where the cycle completes: the cycle's first settled frame.
+        let settled = truth.phase == CrawlPhase::Settled as u32 && truth.cycle > 0;
+        if settled && self.last_cycle_scored != Some(truth.cycle) {
+            self.last_cycle_scored = Some(truth.cycle);
+            errors.scored_cycle = Some(truth.cycle);
+            let mut claws = Vec::new();
+            for t in truth.claws() {
+                let est = p.estimates.as_ref().and_then(|e| e.claws().iter().find(|o| o.claw == t.claw && o.claw_flags & CLAW_SEEN != 0).copied());
+                let snap = p.snapped.as_ref().and_then(|s| s.claws().iter().find(|c| c.claw == t.claw && c.claw_flags & CLAW_SNAPPED != 0).copied());
+                claws.push(ClawScore {
+                    claw: t.claw,
+                    tube: snap.map(|s| [s.tube_row, s.tube_col]),
+                    true_tube: [t.tube_row, t.tube_col],
+                    error_mm: est.map(|o| ((o.position_mm[0] - t.x_mm).powi(2) + (o.position_mm[1] - t.y_mm).powi(2)).sqrt()),
+                    flags: snap.map(|s| flag_names(s.claw_flags)).unwrap_or_default(),
+                });
+            }
+            let guides_right = pose_valid.filter(|q| q.guides_valid == 1).map(|q| {
+                let mut got: Vec<[i32; 2]> = q.guides.iter().map(|g| [g.tube_row, g.tube_col]).collect();
+                let mut want = truth.guide_tubes.to_vec();
+                got.sort();
+                want.sort();
+                got == want
+            });
+            self.cycles.push(CycleScore {
+                cycle: truth.cycle,
+                frame: sequence,
+                claws,
+                body_error_mm: errors.body_mm,
+                body_mm: pose_valid.map(|q| [q.body_x_mm, q.body_y_mm]),
+                guide_tubes: pose_valid
+                    .filter(|q| q.guides_valid == 1)
+                    .map(|q| q.guides.map(|g| [g.tube_row, g.tube_col])),
+                true_guide_tubes: truth.guide_tubes,
+                pose_source: p.pose.as_ref().and_then(|q| PoseSource::from_u32(q.pose_source)).map_or("missing", PoseSource::name),
+                guides_right,
+            });
+        }
+        errors
+    }
+
+    pub fn extrinsics(&mut self, e: &CameraExtrinsics, truth: Option<&GroundTruth>) -> Option<f64> {
+        let name = ExtrinsicsReason::from_u32(e.reason).map_or("unknown", ExtrinsicsReason::name);
+        *self.extrinsics_changes.entry(name.to_owned()).or_default() += 1;
+        let (truth, true) = (truth?, e.version > 0) else { return None };
+        // The true camera centre: −Rᵀ t of the truth's rvec / tvec.
+        let r = nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::from(truth.camera_rvec));
+        let centre = -(r.inverse() * nalgebra::Vector3::from(truth.camera_tvec_mm));
+        let err = (nalgebra::Vector3::from(e.camera_position_mm) - centre).norm();
+        self.camera_position_errors_mm.push(err);
+        Some(err)
+    }
+
+    pub fn summary(&self, run_id: &str, scenario: &str, method: &str, dynamic_update: Option<bool>) -> serde_json::Value {
+        let all: Vec<&ClawScore> = self.cycles.iter().flat_map(|c| &c.claws).collect();
+        let estimated: Vec<&&ClawScore> = all.iter().filter(|c| c.error_mm.is_some()).collect();
+        let errors: Vec<f64> = estimated.iter().filter_map(|c| c.error_mm).collect();
+        let has = |c: &ClawScore, f: &str| c.flags.contains(&f);
+        let snapped: Vec<&&ClawScore> = all.iter().filter(|c| c.tube.is_some()).collect();
+        let in_true = snapped.iter().filter(|c| c.tube == Some(c.true_tube)).count();
+        let wrong_unflagged = snapped.iter().filter(|c| c.tube != Some(c.true_tube) && !has(c, "needs_review")).count();
+        let body: Vec<f64> = self.cycles.iter().filter_map(|c| c.body_error_mm).collect();
+        let guide_cycles = self.cycles.iter().filter(|c| c.guides_right.is_some()).count();
+        let guides_right = self.cycles.iter().filter(|c| c.guides_right == Some(true)).count();
+        let body_stats = Stats::of(&body);
+        serde_json::json!({
+            "run_id": run_id,
+            "scenario": scenario,
+            "method": method,
+            "dynamic_update": dynamic_update,
+            "frames": self.frames,
+            "claws": {
+                "positions": self.cycles.len(),
+                "estimates": estimated.len(),
+                "snapped": snapped.len(),
+                "missing": all.len() - estimated.len(),
+                "in_true_tube": in_true,
+                "corrected": snapped.iter().filter(|c| has(c, "corrected")).count(),
+                "needs_review": snapped.iter().filter(|c| has(c, "needs_review")).count(),
+                "ambiguous": snapped.iter().filter(|c| has(c, "ambiguous")).count(),
+                "wrong_unflagged": wrong_unflagged,
+            },
+            "claw_error_mm": Stats::of(&errors),
+            "claw_error_all_frames_mm": Stats::of(&self.frame_claw_errors_mm),
+            "probe_guides": { "cycles": guide_cycles, "right_tubes": guides_right },
+            "body_error_mm": { "mean": body_stats.mean, "max": body_stats.max },
+            "extrinsics": {
+                "changes": self.extrinsics_changes,
+                "camera_position_error_mm": Stats::of(&self.camera_position_errors_mm),
+            },
+            "cycles": self.cycles,
+        })
+    }
+}
+
+pub struct ScoreStage {
+    scorer: Scorer,
+    join: FrameJoin<Parts>,
+    out: std::path::PathBuf,
+    scenario: String,
+    method: String,
+    dynamic_update: Option<bool>,
+    last_truth: Option<GroundTruth>,
+}
+
+const IN_TRUTH: usize = 0;
+const IN_ESTIMATES: usize = 1;
+const IN_SNAPPED: usize = 2;
+const IN_POSE: usize = 3;
+const IN_EXTRINSICS: usize = 4;
+
+impl Stage for ScoreStage {
+    type Params = ScoreParams;
+    const INPUTS: &'static [PortSpec] = &[
+        PortSpec::message::<GroundTruth>("truth"),
+        PortSpec::message::<ClawEstimates>("claw_estimates"),
+        PortSpec::message::<SnappedClaws>("snapped"),
+        PortSpec::message::<RobotPose>("robot_pose"),
+        PortSpec::message::<CameraExtrinsics>("extrinsics").side(),
+    ];
+    const OUTPUTS: &'static [PortSpec] = &[];
+
+    fn validate(p: &ScoreParams, _config: &PipelineConfig) -> Result<(), (String, String)> {
+        if p.out.is_empty() || p.out.contains('/') {
+            return Err(("out".into(), "a file name in the run's directory".into()));
+        }
+        Ok(())
+    }
+
+    fn new(p: ScoreParams, ctx: &mut Context) -> Result<Self> {
+        let (method, dynamic_update) = match ctx.config.stages.get(&p.estimator_stage) {
+            Some(s) => (
+                s.params.get("method").and_then(|v| v.as_str()).unwrap_or("unknown").to_owned(),
+                Some(s.params.get("dynamic_update").and_then(|v| v.as_bool()).unwrap_or(true)),
+            ),
+            None => ("unknown".to_owned(), None),
+        };
+        Ok(Self {
+            scorer: Scorer::default(),
+            join: FrameJoin::new(64),
+            out: ctx.run_dir.join(&p.out),
+            scenario: p.scenario,
+            method,
+            dynamic_update,
+            last_truth: None,
+        })
+    }
+
+    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
+        let seq = sample.sequence;
+        match input {
+            IN_EXTRINSICS => {
+                let e = *sample.message::<CameraExtrinsics>()?;
+                if let Some(err) = self.scorer.extrinsics(&e, self.last_truth.as_ref()) {
+                    ctx.rec.log("score/camera_position_error_mm", &rerun::Scalars::single(err))?;
+                }
+                return Ok(());
+            }
+            IN_TRUTH => {
+                let t = *sample.message::<GroundTruth>()?;
+                self.last_truth = Some(t);
+                if let Some(p) = self.join.entry(seq) {
+                    p.truth = Some(t);
+                }
+            }
+            IN_ESTIMATES => {
+                let m = *sample.message::<ClawEstimates>()?;
+                if let Some(p) = self.join.entry(seq) {
+                    p.estimates = Some(m);
+                }
+            }
+            IN_SNAPPED => {
+                let m = *sample.message::<SnappedClaws>()?;
+                if let Some(p) = self.join.entry(seq) {
+                    p.snapped = Some(m);
+                }
+            }
+            IN_POSE => {
+                let m = *sample.message::<RobotPose>()?;
+                if let Some(p) = self.join.entry(seq) {
+                    p.pose = Some(m);
+                }
+            }
+            _ => {}
+        }
+        for joined in self.join.take_ready(Parts::complete) {
+            self.score(ctx, joined.sequence, &joined.parts)?;
+        }
+        Ok(())
+    }
+
+    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+        for joined in self.join.drain(Parts::complete) {
+            self.score(ctx, joined.sequence, &joined.parts)?;
+        }
+        self.write(ctx)?;
+        ctx.info(&format!("summary: {}", self.out.display()));
+        Ok(())
+    }
+}
+
+impl ScoreStage {
+    fn score(&mut self, ctx: &mut Context, sequence: u64, parts: &Parts) -> Result<()> {
+        if let Some(t) = &parts.truth {
+            ctx.set_frame_time(sequence, t.capture_time_ns);
+        }
+        let errors = self.scorer.frame(sequence, parts);
+        for (claw, e) in &errors.claws {
+            ctx.rec.log(format!("score/claw{claw}/error_mm"), &rerun::Scalars::single(*e))?;
+        }
+        if let Some(b) = errors.body_mm {
+            ctx.rec.log("score/body_error_mm", &rerun::Scalars::single(b))?;
+        }
+        if let Some(cycle) = errors.scored_cycle {
+            let c = self.scorer.cycles.last().expect("just scored");
+            let text: Vec<String> = c
+                .claws
+                .iter()
+                .map(|s| match (s.tube, s.error_mm) {
+                    (Some(t), Some(e)) => format!(
+                        "{}:R{}C{}{} {e:.2}mm",
+                        s.claw,
+                        t[0],
+                        t[1],
+                        if t == s.true_tube { "" } else { "(WRONG)" }
+                    ),
+                    _ => format!("{}:unseen", s.claw),
+                })
+                .collect();
+            ctx.info(&format!("cycle {cycle}: {}", text.join("  ")));
+            let wrong = c.claws.iter().filter(|s| s.tube.is_some_and(|t| t != s.true_tube)).count();
+            ctx.rec.log("score/wrong_tubes", &rerun::Scalars::single(wrong as f64))?;
+            // A run cut short still leaves its summary so far.
+            self.write(ctx)?;
+        }
+        Ok(())
+    }
+
+    fn write(&self, ctx: &Context) -> Result<()> {
+        let summary = self.scorer.summary(&ctx.run_id, &self.scenario, &self.method, self.dynamic_update);
+        let tmp = self.out.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_vec_pretty(&summary)?)
+            .and_then(|_| std::fs::rename(&tmp, &self.out))
+            .with_context(|| format!("cannot write {}", self.out.display()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sgloc_msgs::{ClawObservation, SnappedClaw, TruthClaw, CLAW_ANCHORED};
+
+    fn parts(cycle: u32, phase: CrawlPhase, est_x: f64, tube_col: i32, flags: u32) -> Parts {
+        let mut truth = GroundTruth { cycle, phase: phase as u32, claw_count: 1, ..Default::default() };
+        truth.claws[0] = TruthClaw { claw: 1, anchored: 1, tube_row: 5, tube_col: 9, x_mm: 100.0, y_mm: 50.0, ..Default::default() };
+        let mut est = ClawEstimates { claw_count: 1, ..Default::default() };
+        est.claws[0] = ClawObservation { claw: 1, claw_flags: CLAW_SEEN | CLAW_ANCHORED, position_mm: [est_x, 50.0], ..Default::default() };
+        let mut snapped = SnappedClaws { claw_count: 1, ..Default::default() };
+        snapped.claws[0] = SnappedClaw { claw: 1, claw_flags: CLAW_SNAPPED | flags, tube_row: 5, tube_col, ..Default::default() };
+        Parts { truth: Some(truth), estimates: Some(est), snapped: Some(snapped), pose: Some(RobotPose::default()) }
+    }
+
+    #[test]
+    fn claws_are_scored_once_per_cycle_and_wrong_tubes_count_unless_flagged() {
+        let mut s = Scorer::default();
+        s.frame(0, &parts(1, CrawlPhase::BodyMove, 103.0, 9, 0));
+        s.frame(1, &parts(1, CrawlPhase::Settled, 102.0, 9, 0));
+        s.frame(2, &parts(1, CrawlPhase::Settled, 101.0, 9, 0)); // same cycle: not again
+        s.frame(3, &parts(2, CrawlPhase::Settled, 104.0, 10, 0)); // wrong, unflagged
+        s.frame(4, &parts(3, CrawlPhase::Settled, 100.5, 11, CLAW_NEEDS_REVIEW)); // wrong, flagged
+        let j = s.summary("r", "t", "plane", Some(true));
+        assert_eq!(j["claws"]["estimates"], 3);
+        assert_eq!(j["claws"]["in_true_tube"], 1);
+        assert_eq!(j["claws"]["wrong_unflagged"], 1);
+        assert_eq!(j["claws"]["needs_review"], 1);
+        assert_eq!(j["claw_error_mm"]["max"], 4.0);
+        assert!((j["claw_error_mm"]["mean"].as_f64().unwrap() - 6.5 / 3.0).abs() < 1e-12);
+        assert_eq!(j["cycles"].as_array().unwrap().len(), 3);
+        assert_eq!(j["cycles"][0]["claws"][0]["tube"], serde_json::json!([5, 9]));
+        assert_eq!(Stats::of(&[1.0, 2.0, 3.0, 4.0]).p95, Some(4.0));
+    }
+}

@@ -1,0 +1,317 @@
+//! `sgloc-snap`: snaps each anchored, seen claw to the nearest usable tube, with its margin, and
+//! runs the four-claw consistency check when a crawl cycle completes.
+//!
+//! Input: `claw_estimates` (ClawEstimates). Output: `snapped` (SnappedClaws, one per frame).
+//! A claw checked at a cycle's completion keeps its checked tube while it stays anchored; a
+//! claw in the air is in no tube.
+
+use anyhow::Result;
+use nalgebra::{Matrix2, Point2, Vector2};
+use serde::Deserialize;
+use sgloc_geometry::consistency::{self, Verdict as CheckVerdict};
+use sgloc_geometry::robot::RobotModel;
+use sgloc_geometry::{TubeId, TubeSheet};
+use sgloc_msgs::{
+    ClawEstimates, SnappedClaw, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_NEEDS_REVIEW,
+    CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, MAX_CLAWS,
+};
+use sgloc_runtime::site::SiteParams;
+use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
+use std::collections::BTreeMap;
+
+fn default_sigmas() -> f64 {
+    3.0
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SnapParams {
+    /// A snap is ambiguous when the margin to the second-nearest tube is below this many
+    /// standard deviations of the estimate.
+    #[serde(default = "default_sigmas")]
+    pub ambiguity_sigmas: f64,
+    #[serde(default = "SiteParams::default_robot")]
+    pub robot: String,
+    #[serde(default = "SiteParams::default_sheet")]
+    pub sheet: String,
+    #[serde(default = "SiteParams::default_pitch")]
+    pub sheet_pitch_mm: f64,
+}
+
+/// What the consistency check said, for the log.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Review {
+    pub claw: u32,
+    pub message: String,
+}
+
+pub struct SnapCore {
+    robot: RobotModel,
+    sheet: TubeSheet,
+    ambiguity_sigmas: f64,
+    /// Tubes checked when the last cycle completed, with their flags, while still anchored.
+    checked: BTreeMap<u32, (TubeId, u32)>,
+}
+
+impl SnapCore {
+    pub fn new(robot: RobotModel, sheet: TubeSheet, ambiguity_sigmas: f64) -> Self {
+        Self { robot, sheet, ambiguity_sigmas, checked: BTreeMap::new() }
+    }
+
+    /// One frame's estimates to snapped claws, and the reviews the check raised.
+    pub fn process(&mut self, est: &ClawEstimates) -> (SnappedClaws, Vec<Review>) {
+        let mut out = SnappedClaws {
+            sequence: est.sequence,
+            capture_time_ns: est.capture_time_ns,
+            cycle: est.cycle,
+            events: est.events,
+            ..Default::default()
+        };
+        let half_pitch = self.sheet.pitch_mm() / 2.0;
+        for (slot, obs) in est.claws().iter().enumerate().take(MAX_CLAWS) {
+            let mut s = SnappedClaw { claw: obs.claw, claw_flags: obs.claw_flags & (CLAW_SEEN | CLAW_ANCHORED), ..Default::default() };
+            let anchored = obs.claw_flags & CLAW_ANCHORED != 0;
+            if !anchored {
+                self.checked.remove(&obs.claw);
+            }
+            let finite = obs.position_mm.iter().chain(&obs.covariance_mm2).all(|v| v.is_finite());
+            if anchored && obs.claw_flags & CLAW_SEEN != 0 && finite {
+                let p = Point2::new(obs.position_mm[0], obs.position_mm[1]);
+                s.measured_mm = obs.position_mm;
+                let c = obs.covariance_mm2;
+                s.sigma_mm = Matrix2::new(c[0], c[1], c[1], c[2]).symmetric_eigenvalues().max().max(0.0).sqrt();
+                if let Some(snap) = self.sheet.snap(&p) {
+                    s.claw_flags |= CLAW_SNAPPED;
+                    s.tube_row = snap.tube.row;
+                    s.tube_col = snap.tube.col;
+                    s.snapped_mm = [snap.centre_mm.x, snap.centre_mm.y];
+                    s.distance_mm = snap.distance_mm;
+                    s.margin_mm = snap.margin_mm();
+                    if snap.distance_mm >= half_pitch {
+                        s.claw_flags |= CLAW_OFF_TUBE | CLAW_NEEDS_REVIEW;
+                    }
+                    if s.margin_mm < self.ambiguity_sigmas * s.sigma_mm {
+                        s.claw_flags |= CLAW_AMBIGUOUS | CLAW_NEEDS_REVIEW;
+                    }
+                }
+            }
+            out.claws[slot] = s;
+            out.claw_count = slot as u32 + 1;
+        }
+
+        let mut reviews = Vec::new();
+        if est.events & EVENT_CYCLE_COMPLETE != 0 {
+            out.verdict = self.check(&mut out, &mut reviews) as u32;
+        } else {
+            // Claws checked at the cycle's end keep their tube while anchored.
+            for s in out.claws.iter_mut().take(out.claw_count as usize) {
+                if let Some((tube, flags)) = self.checked.get(&s.claw) {
+                    if s.claw_flags & CLAW_SNAPPED != 0 {
+                        self.set_tube(s, *tube);
+                        s.claw_flags |= flags & (CLAW_CORRECTED | CLAW_NEEDS_REVIEW);
+                    }
+                }
+            }
+        }
+        (out, reviews)
+    }
+
+    fn set_tube(&self, s: &mut SnappedClaw, tube: TubeId) {
+        s.tube_row = tube.row;
+        s.tube_col = tube.col;
+        if let Some(c) = self.sheet.centre(tube) {
+            s.snapped_mm = [c.x, c.y];
+        }
+    }
+
+    fn check(&mut self, out: &mut SnappedClaws, reviews: &mut Vec<Review>) -> Verdict {
+        let n = out.claw_count as usize;
+        let mut placed = Vec::new();
+        for s in out.claws[..n].iter().filter(|s| s.claw_flags & CLAW_SNAPPED != 0) {
+            let Some(spec) = self.robot.claw(s.claw) else { continue };
+            placed.push(consistency::SnappedClaw {
+                claw: s.claw,
+                tube: TubeId { row: s.tube_row, col: s.tube_col },
+                centre_mm: Point2::new(s.snapped_mm[0], s.snapped_mm[1]),
+                pattern_mm: Vector2::new(spec.pattern_mm[0], spec.pattern_mm[1]),
+            });
+        }
+        let verdict = consistency::check(&placed, &self.sheet);
+        let wire = match &verdict {
+            CheckVerdict::Consistent => Verdict::Consistent,
+            CheckVerdict::TooFew => Verdict::TooFew,
+            CheckVerdict::Corrected { claw, observed, expected, .. } => {
+                if let Some(s) = out.claws[..n].iter_mut().find(|s| s.claw == *claw) {
+                    let tube = *expected;
+                    self.set_tube(s, tube);
+                    s.claw_flags |= CLAW_CORRECTED | CLAW_NEEDS_REVIEW;
+                }
+                reviews.push(Review {
+                    claw: *claw,
+                    message: format!(
+                        "cycle {}: claw {claw} snapped to {observed} but the other claws put it in {expected}: corrected, review it",
+                        out.cycle
+                    ),
+                });
+                Verdict::Corrected
+            }
+            CheckVerdict::Ambiguous { disagreeing, reason } => {
+                for s in out.claws[..n].iter_mut().filter(|s| disagreeing.contains(&s.claw)) {
+                    s.claw_flags |= CLAW_NEEDS_REVIEW;
+                }
+                for claw in disagreeing {
+                    reviews.push(Review {
+                        claw: *claw,
+                        message: format!("cycle {}: claw {claw} disagrees with the others, not corrected ({reason}): review it", out.cycle),
+                    });
+                }
+                Verdict::Ambiguous
+            }
+        };
+        for s in out.claws[..n].iter().filter(|s| s.claw_flags & (CLAW_AMBIGUOUS | CLAW_OFF_TUBE) != 0) {
+            reviews.push(Review {
+                claw: s.claw,
+                message: format!(
+                    "cycle {}: claw {} at {:.1} mm from R{}C{}, margin {:.1} mm for sigma {:.1} mm: review it",
+                    out.cycle, s.claw, s.distance_mm, s.tube_row, s.tube_col, s.margin_mm, s.sigma_mm
+                ),
+            });
+        }
+        self.checked = out.claws[..n]
+            .iter()
+            .filter(|s| s.claw_flags & CLAW_SNAPPED != 0)
+            .map(|s| (s.claw, (TubeId { row: s.tube_row, col: s.tube_col }, s.claw_flags)))
+            .collect();
+        wire
+    }
+}
+
+pub struct SnapStage {
+    core: SnapCore,
+}
+
+impl Stage for SnapStage {
+    type Params = SnapParams;
+    const INPUTS: &'static [PortSpec] = &[PortSpec::message::<ClawEstimates>("claw_estimates")];
+    const OUTPUTS: &'static [PortSpec] = &[PortSpec::message::<SnappedClaws>("snapped")];
+
+    fn validate(p: &SnapParams, config: &PipelineConfig) -> Result<(), (String, String)> {
+        if !(p.ambiguity_sigmas >= 0.0) {
+            return Err(("ambiguity_sigmas".into(), "must be >= 0".into()));
+        }
+        let site = SiteParams { robot: p.robot.clone(), sheet: p.sheet.clone(), sheet_pitch_mm: p.sheet_pitch_mm };
+        site.robot(config)?;
+        site.sheet(config)?;
+        Ok(())
+    }
+
+    fn new(p: SnapParams, ctx: &mut Context) -> Result<Self> {
+        let site = SiteParams { robot: p.robot.clone(), sheet: p.sheet.clone(), sheet_pitch_mm: p.sheet_pitch_mm };
+        let robot = site.robot(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
+        let sheet = site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
+        ctx.info(&format!("snapping to {} (pitch {} mm), ambiguous below {} sigma", p.sheet, sheet.pitch_mm(), p.ambiguity_sigmas));
+        Ok(Self { core: SnapCore::new(robot, sheet, p.ambiguity_sigmas) })
+    }
+
+    fn on_input(&mut self, ctx: &mut Context, _input: usize, sample: Received<'_>) -> Result<()> {
+        let est = sample.message::<ClawEstimates>()?;
+        let (out, reviews) = self.core.process(est);
+        ctx.send(0, &out)?;
+        for r in &reviews {
+            ctx.warn(&format!("REVIEW {}", r.message));
+        }
+        if out.events & EVENT_CYCLE_COMPLETE != 0 {
+            let tubes: Vec<String> = out
+                .claws()
+                .iter()
+                .map(|s| if s.claw_flags & CLAW_SNAPPED != 0 { format!("{}:R{}C{}", s.claw, s.tube_row, s.tube_col) } else { format!("{}:-", s.claw) })
+                .collect();
+            ctx.info(&format!("cycle {} complete: {} ({:?})", out.cycle, tubes.join(" "), Verdict::from_u32(out.verdict)));
+        }
+        let snapped: Vec<&SnappedClaw> = out.claws().iter().filter(|s| s.claw_flags & CLAW_SNAPPED != 0).collect();
+        ctx.rec.log(
+            "world/claws/snapped",
+            &rerun::Points3D::new(snapped.iter().map(|s| [s.snapped_mm[0] as f32, s.snapped_mm[1] as f32, 0.0]))
+                .with_labels(snapped.iter().map(|s| format!("claw {} R{}C{}", s.claw, s.tube_row, s.tube_col)))
+                .with_radii([8.0f32])
+                .with_colors(snapped.iter().map(|s| {
+                    if s.claw_flags & CLAW_NEEDS_REVIEW != 0 { rerun::Color::from_rgb(230, 40, 40) } else { rerun::Color::from_rgb(40, 200, 80) }
+                })),
+        )?;
+        for s in &snapped {
+            ctx.rec.log(format!("snap/claw{}/distance_mm", s.claw), &rerun::Scalars::single(s.distance_mm))?;
+            ctx.rec.log(format!("snap/claw{}/margin_mm", s.claw), &rerun::Scalars::single(s.margin_mm))?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sgloc_geometry::tubesheet::hualong_one;
+    use sgloc_msgs::ClawObservation;
+
+    fn sheet() -> TubeSheet {
+        TubeSheet::Lattice(hualong_one())
+    }
+
+    /// Estimates of the four claws standing with claw 3 in `origin`, each `offset` mm off.
+    fn estimates(origin: TubeId, offsets: [[f64; 2]; 4], events: u32, anchored: u32) -> ClawEstimates {
+        let robot = RobotModel::paper_default();
+        let o = sheet().centre(origin).unwrap();
+        let mut e = ClawEstimates { sequence: 9, events, cycle: 2, claw_count: 4, ..Default::default() };
+        for (i, c) in robot.claws.iter().enumerate() {
+            let p = o + Vector2::new(c.pattern_mm[0], c.pattern_mm[1]) + Vector2::new(offsets[i][0], offsets[i][1]);
+            let flags = CLAW_SEEN | if anchored & (1 << i) != 0 { CLAW_ANCHORED } else { 0 };
+            e.claws[i] = ClawObservation {
+                claw: c.claw,
+                marker_id: c.marker_id,
+                claw_flags: flags,
+                position_mm: [p.x, p.y],
+                covariance_mm2: [0.25, 0.0, 0.25],
+                ..Default::default()
+            };
+        }
+        e
+    }
+
+    #[test]
+    fn claws_snap_with_margins_and_a_claw_in_the_air_is_in_no_tube() {
+        let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
+        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[2.0, -1.0]; 4], 0, 0b1011));
+        assert!(reviews.is_empty());
+        let claws = out.claws();
+        assert_eq!(claws[2].claw_flags & CLAW_SNAPPED, 0, "claw 3 is in the air");
+        assert_eq!((claws[2].tube_row, claws[2].tube_col), (0, 0));
+        assert_eq!((claws[0].tube_row, claws[0].tube_col), (27, 55));
+        assert!((claws[0].distance_mm - 5f64.sqrt()).abs() < 1e-3);
+        assert!(claws[0].margin_mm > 15.0);
+        assert_eq!(out.verdict, Verdict::NotChecked as u32);
+    }
+
+    #[test]
+    fn a_claw_off_by_a_tube_is_corrected_and_kept_while_anchored() {
+        let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
+        // Claw 2's estimate lands 20 mm off: nearer the next tube.
+        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]], EVENT_CYCLE_COMPLETE, 15));
+        assert_eq!(out.verdict, Verdict::Corrected as u32);
+        let c2 = out.claws()[1];
+        assert_eq!(c2.claw_flags & (CLAW_CORRECTED | CLAW_NEEDS_REVIEW), CLAW_CORRECTED | CLAW_NEEDS_REVIEW);
+        assert_eq!((c2.tube_row, c2.tube_col), (27, 37));
+        assert_eq!(reviews.len(), 1);
+        assert!(reviews[0].message.contains("claw 2"));
+        // The next standing frame keeps the checked tube.
+        let (out, _) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]], 0, 15));
+        assert_eq!((out.claws()[1].tube_row, out.claws()[1].tube_col), (27, 37));
+        assert_ne!(out.claws()[1].claw_flags & CLAW_CORRECTED, 0);
+    }
+
+    #[test]
+    fn a_snap_between_two_tubes_is_ambiguous() {
+        let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
+        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 12.0], [0.0; 2], [0.0; 2], [0.0; 2]], EVENT_CYCLE_COMPLETE, 15));
+        assert_ne!(out.claws()[0].claw_flags & CLAW_AMBIGUOUS, 0);
+        assert!(reviews.iter().any(|r| r.claw == 1));
+    }
+}

@@ -1,0 +1,401 @@
+//! The localisation chain end to end through real processes: `sgloc run` on simulated crawl
+//! sessions (sim capture, robot-sim, detect, extrinsics, snap, fuse, score), checked through
+//! each run's `summary.json` (written by the score sink, the only reader of the truth) and its
+//! recordings.
+//!
+//! Each test runs the smallest session that makes its point (rendered sessions are cached in
+//! `$SGLOC_CACHE_DIR` by scenario); the default 40-position session runs in the first test.
+//! The stage binaries must be built beside `sgloc` (`cargo build --release --workspace --bins`).
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const REPO: &str = env!("CARGO_MANIFEST_DIR");
+
+fn exe(name: &str) -> PathBuf {
+    let path = PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name(name);
+    assert!(path.is_file(), "{} is not built: run `cargo build --release --workspace --bins`", path.display());
+    path
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sgloc-loc-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The repository's `pipeline.toml` (or `pipeline.paper.toml`) pointed at `scenario` (TOML
+/// text, or `None` for the default session), with `edits` applied as (from, to) replacements.
+fn pipeline(dir: &Path, base: &str, scenario: Option<&str>, edits: &[(&str, &str)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(Path::new(REPO).join(base)).unwrap();
+    let scenario_path = match scenario {
+        Some(s) => {
+            let p = dir.join("scenario.toml");
+            std::fs::write(&p, s).unwrap();
+            p
+        }
+        None => Path::new(REPO).join("scenarios/paper.toml"),
+    };
+    text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
+    text = text.replace("scenarios/paper.toml", scenario_path.to_str().unwrap());
+    for (from, to) in edits {
+        assert!(text.contains(from), "{base} has no `{from}`");
+        text = text.replace(from, to);
+    }
+    let path = dir.join("pipeline.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn start(config: &Path, run_id: &str) -> Child {
+    Command::new(exe("sgloc"))
+        .args(["run", "--quiet", "--run-id", run_id, "--config"])
+        .arg(config)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+struct Finished {
+    stdout: String,
+    stderr: String,
+}
+
+fn finish(mut child: Child, limit: Duration) -> Finished {
+    let started = Instant::now();
+    // Drain the pipes while waiting: a full pipe would stall the launcher.
+    let mut out = child.stdout.take().unwrap();
+    let mut err = child.stderr.take().unwrap();
+    let reader_out = std::thread::spawn(move || {
+        let mut s = String::new();
+        std::io::Read::read_to_string(&mut out, &mut s).ok();
+        s
+    });
+    let reader_err = std::thread::spawn(move || {
+        let mut s = String::new();
+        std::io::Read::read_to_string(&mut err, &mut s).ok();
+        s
+    });
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if started.elapsed() > limit {
+            let _ = child.kill();
+            panic!("sgloc run did not finish within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let f = Finished { stdout: reader_out.join().unwrap(), stderr: reader_err.join().unwrap() };
+    assert!(status.success(), "sgloc run failed ({status}):\n{}", f.stderr);
+    f
+}
+
+fn run(config: &Path, run_id: &str) -> Finished {
+    finish(start(config, run_id), Duration::from_secs(1200))
+}
+
+fn summary(dir: &Path, run_id: &str) -> Value {
+    let path = dir.join("recordings").join(run_id).join("summary.json");
+    serde_json::from_str(&std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}
+
+fn cycle<'a>(s: &'a Value, n: u64) -> &'a Value {
+    s["cycles"].as_array().unwrap().iter().find(|c| c["cycle"] == n).unwrap_or_else(|| panic!("no cycle {n}"))
+}
+
+fn claw<'a>(c: &'a Value, n: u64) -> &'a Value {
+    c["claws"].as_array().unwrap().iter().find(|k| k["claw"] == n).unwrap()
+}
+
+fn has_flag(claw: &Value, flag: &str) -> bool {
+    claw["flags"].as_array().unwrap().iter().any(|f| f == flag)
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+/// Three cycles of four columns: 2 install frames + 3 x 6.
+const SMALL: &str = "name = \"loc-small\"\n[[path]]\ncols = 4\ncycles = 3\n";
+
+#[test]
+fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
+    let dir = scratch("default");
+    let mut errors = Vec::new();
+    for (dynamic, run_id) in [(true, "dyn-on"), (false, "dyn-off")] {
+        let value = if dynamic { "dynamic_update = true " } else { "dynamic_update = false" };
+        let config = pipeline(&dir, "pipeline.toml", None, &[("dynamic_update = true ", value)]);
+        let out = run(&config, run_id);
+        let s = summary(&dir, run_id);
+        assert_eq!(s["dynamic_update"], dynamic);
+        assert_eq!(s["method"], "plane");
+        assert_eq!(s["claws"]["positions"], 40);
+        assert_eq!(s["claws"]["estimates"], 160, "{}", s["claws"]);
+        assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
+        if dynamic {
+            assert_eq!(s["claws"]["in_true_tube"], 160, "{}", s["claws"]);
+            assert_eq!(s["probe_guides"]["right_tubes"], 40);
+            assert_eq!(s["extrinsics"]["changes"]["dynamic_update"], 40);
+        } else {
+            assert!(s["extrinsics"]["changes"].get("dynamic_update").is_none());
+        }
+        let mean = f(&s["claw_error_mm"]["mean"]);
+        let max = f(&s["claw_error_mm"]["max"]);
+        assert!(mean > 0.0 && max >= mean && max < 12.5, "{}", s["claw_error_mm"]);
+        assert_eq!(s["cycles"].as_array().unwrap().len(), 40);
+        // The end of the run prints each cycle's claws and the summary's path.
+        assert!(out.stdout.contains("summary: "), "{}", out.stdout);
+        assert!(out.stdout.lines().any(|l| l.trim_start().starts_with("40 ")), "{}", out.stdout);
+        eprintln!("dynamic_update {dynamic}: claw error mean {mean:.3} max {max:.3} mm; {}", s["claws"]);
+        errors.push((mean, max));
+    }
+    // The recording of the main job: image with detections, 3D camera, sheet, claws, robot and
+    // the error series, all on the frame timeline (the sheet is static).
+    let run_dir = dir.join("recordings/dyn-on");
+    let files: Vec<PathBuf> = ["capture", "detect", "extrinsics", "snap", "fuse", "score"]
+        .iter()
+        .map(|s| run_dir.join(format!("{s}.rrd")))
+        .collect();
+    let entities = [
+        "/camera/image",
+        "/camera/image/markers",
+        "/world/camera",
+        "/world/tube_sheet",
+        "/world/claws/estimates",
+        "/world/claws/snapped",
+        "/world/robot/body",
+        "/world/robot/guides",
+        "/score/claw1/error_mm",
+        "/score/body_error_mm",
+    ];
+    let out = Command::new("python3")
+        .arg(format!("{REPO}/tests/rrd_entities.py"))
+        .arg(entities.join(","))
+        .args(&files)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "rrd_entities.py: {}", String::from_utf8_lossy(&out.stderr));
+    let q: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for e in entities {
+        assert!(!q[e]["columns"].as_array().unwrap().is_empty(), "{e} is not recorded: {q}");
+        if e != "/world/tube_sheet" {
+            assert!(f(&q[e]["frame_rows"]) >= 40.0, "{e} has few rows on the frame timeline: {}", q[e]);
+        }
+    }
+    assert!(q["/world/camera"]["columns"].as_array().unwrap().iter().any(|c| c == "Pinhole:image_from_camera"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
+    // Claw 1's marker knocked 18 mm off its axis for cycle 2: farther than any point of a
+    // 25 mm triangular lattice is from its nearest tube (14.4 mm), so it snaps to a neighbour.
+    let scenario = format!(
+        "{SMALL}[[faults]]\nkind = \"marker_shift\"\nclaw = 1\noffset_mm = [0.0, 18.0]\ncycles = [2]\n"
+    )
+    .replace("loc-small", "loc-shift");
+    let dir = scratch("shift");
+    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[]);
+    let out = run(&config, "shift");
+    let s = summary(&dir, "shift");
+    let c1 = claw(cycle(&s, 2), 1);
+    assert!(f(&c1["error_mm"]) > 12.5, "the displaced claw's estimate: {c1}");
+    assert!(has_flag(c1, "corrected") && has_flag(c1, "needs_review"), "{c1}");
+    assert_eq!(c1["tube"], c1["true_tube"], "corrected into its true tube: {c1}");
+    for n in [1, 3] {
+        assert!(claw(cycle(&s, n), 1)["flags"].as_array().unwrap().is_empty(), "cycle {n}");
+    }
+    assert_eq!(s["claws"]["wrong_unflagged"], 0);
+    assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
+    assert!(out.stderr.contains("REVIEW cycle 2: claw 1"), "review flags go to stderr:\n{}", out.stderr);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
+    let scenario = format!(
+        "name = \"loc-pan\"\n[[path]]\ncols = 4\ncycles = 4\n[[faults]]\nkind = \"camera_pan\"\nbefore_cycle = 3\npan_deg = 3.0\ntilt_deg = -1.0\n"
+    );
+    let dir = scratch("pan");
+    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[]);
+    let out = run(&config, "pan");
+    let s = summary(&dir, "pan");
+    assert!(s["extrinsics"]["changes"]["camera_moved"].as_u64().unwrap_or(0) >= 1, "{}\n{}", s["extrinsics"], out.stderr);
+    assert_eq!(s["claws"]["in_true_tube"], 16, "{}", s["claws"]);
+    assert_eq!(s["claws"]["wrong_unflagged"], 0);
+    assert!(f(&s["claw_error_mm"]["max"]) < 3.0, "{}", s["claw_error_mm"]);
+    // Without the watch the same pan puts claws in wrong tubes (the test can fail).
+    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[
+        ("camera_move_threshold_px = 4.0", "camera_move_threshold_px = 0.0"),
+        ("dynamic_update = true ", "dynamic_update = false"),
+    ]);
+    run(&config, "pan-unwatched");
+    let s = summary(&dir, "pan-unwatched");
+    assert!(s["claws"]["in_true_tube"].as_u64().unwrap() < 16, "a 3 degree pan must matter: {}", s["claws"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers() {
+    let scenario = "name = \"loc-cable\"\n[[path]]\ncols = 4\ncycles = 3\n[[faults]]\nkind = \"cable\"\nclaws = [1, 2, 3, 4]\ncycles = [2]\n";
+    let dir = scratch("cable");
+    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[]);
+    run(&config, "cable");
+    let s = summary(&dir, "cable");
+    let covered = cycle(&s, 2);
+    for k in covered["claws"].as_array().unwrap() {
+        assert!(k["tube"].is_null() && k["error_mm"].is_null(), "no claw position is invented: {k}");
+    }
+    assert_eq!(covered["pose_source"], "kinematics_only", "{covered}");
+    // The kinematics kept the body within a fraction of a pitch.
+    assert!(f(&covered["body_error_mm"]) < 5.0, "{covered}");
+    let next = cycle(&s, 3);
+    assert_eq!(next["pose_source"], "vision");
+    for k in next["claws"].as_array().unwrap() {
+        assert_eq!(k["tube"], k["true_tube"], "{k}");
+    }
+    assert_eq!(s["claws"]["estimates"], 8);
+    assert_eq!(s["claws"]["missing"], 4);
+    assert_eq!(s["claws"]["wrong_unflagged"], 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn stage_pid(run_id: &str, stage: &str, attempt: &str) -> Option<i32> {
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
+        let args: Vec<String> = cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
+        if has("--run-id", run_id) && has("--stage", stage) && has("--attempt", attempt) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+#[test]
+fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
+    let dir = scratch("kill");
+    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 0.0 ", "rate_hz = 5.0 ")]);
+    let run_id = format!("kill-{}", std::process::id());
+    let child = start(&config, &run_id);
+    let state = dir.join("recordings").join(&run_id).join("extrinsics.state.json");
+    let started = Instant::now();
+    // Kill it once the first dynamic update is saved (cycle 1 completes at frame 7).
+    loop {
+        assert!(started.elapsed() < Duration::from_secs(600), "no dynamic update was saved");
+        let version = std::fs::read_to_string(&state)
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .and_then(|v| v["version"].as_u64());
+        if version >= Some(2) {
+            let pid = stage_pid(&run_id, "extrinsics", "0").expect("extrinsics is running");
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = finish(child, Duration::from_secs(600));
+    assert!(out.stderr.contains("restarting `extrinsics`"), "{}", out.stderr);
+    assert!(out.stderr.contains("resuming from"), "{}", out.stderr);
+    let s = summary(&dir, &run_id);
+    assert!(s["extrinsics"]["changes"]["resumed"].as_u64().unwrap_or(0) >= 1, "{}", s["extrinsics"]);
+    assert_eq!(s["extrinsics"]["changes"].get("install").and_then(Value::as_u64), Some(1), "not re-installed: {}", s["extrinsics"]);
+    // At most the frames in flight at the kill lost their estimates; every scored claw is right.
+    assert_eq!(s["claws"]["wrong_unflagged"], 0);
+    assert_eq!(s["claws"]["in_true_tube"], s["claws"]["snapped"]);
+    assert!(s["claws"]["snapped"].as_u64().unwrap() >= 8, "{}", s["claws"]);
+    assert!(dir.join("recordings").join(&run_id).join("extrinsics.restart1.rrd").is_file());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_python_example_reads_robot_poses_that_match_the_summary() {
+    let dir = scratch("python");
+    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 0.0 ", "rate_hz = 5.0 ")]);
+    let run_id = format!("py-{}", std::process::id());
+    let child = start(&config, &run_id);
+    let python = Command::new("python3")
+        .arg(format!("{REPO}/examples/robot_pose_subscriber.py"))
+        .arg(&run_id)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    finish(child, Duration::from_secs(600));
+    let out = python.wait_with_output().unwrap();
+    assert!(out.status.success(), "the example failed (pip install iceoryx2==0.10.0): {}", String::from_utf8_lossy(&out.stderr));
+    let poses: Vec<Value> =
+        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let s = summary(&dir, &run_id);
+    assert_eq!(s["cycles"].as_array().unwrap().len(), 3);
+    for c in s["cycles"].as_array().unwrap() {
+        let pose = poses.iter().find(|p| p["sequence"] == c["frame"]).unwrap_or_else(|| panic!("no pose of frame {}", c["frame"]));
+        for k in 0..2 {
+            assert!((f(&pose["body_mm"][k]) - f(&c["body_mm"][k])).abs() < 1e-9, "{pose} vs {c}");
+        }
+        assert_eq!(pose["guide_tubes"], c["guide_tubes"]);
+        assert_eq!(pose["pose_source"], c["pose_source"]);
+        for k in c["claws"].as_array().unwrap() {
+            let p = pose["claws"].as_array().unwrap().iter().find(|p| p["claw"] == k["claw"]).unwrap();
+            assert_eq!(p["tube"], k["tube"]);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() {
+    // The robot stands 20 frames (10 s at 2 Hz) at install with claw 4's marker under a hose.
+    let scenario = "name = \"loc-calibrate\"\n[gait]\ninstall_frames = 20\n[[path]]\ncols = 4\ncycles = 2\n[[faults]]\nkind = \"cable\"\nclaws = [4]\ncycles = [0]\n";
+    let dir = scratch("calibrate");
+    // Rendered beforehand, so the frames flow at the configured rate while the operator types.
+    std::fs::write(dir.join("render.toml"), scenario).unwrap();
+    let out = Command::new(exe("sgloc")).args(["sim", "--scenario"]).arg(dir.join("render.toml")).arg("--out").arg(dir.join("ds")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let _ = std::fs::remove_dir_all(dir.join("ds"));
+    // No install entry in the file: the stage waits for the operator.
+    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
+        ("[stages.extrinsics.params.install]\nscenario = ", "# no install entry: "),
+        ("rate_hz = 0.0 ", "rate_hz = 2.0 "),
+    ]);
+    let run_id = format!("cal-{}", std::process::id());
+    let child = start(&config, &run_id);
+    let calibrate = |claws: &[&str], timeout: &str| {
+        let mut c = Command::new(exe("sgloc"));
+        c.args(["calibrate", &run_id, "--config"]).arg(&config).args(["--timeout", timeout]);
+        for claw in claws {
+            c.args(["--claw", claw]);
+        }
+        c.output().unwrap()
+    };
+    // Claws 1, 2 and 4: only two of their markers are seen, and the answer says which is not.
+    let out = calibrate(&["1=41,43", "2=41,25", "4=36,43"], "3");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("claws [4]"), "{stderr}");
+    // All four: three markers are enough.
+    let out = calibrate(&["1=41,43", "2=41,25", "3=36,25", "4=36,43"], "30");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("extrinsics version 1") && stdout.contains("3 markers"), "{stdout}");
+    let out = finish(child, Duration::from_secs(900));
+    assert!(out.stderr.contains("install entry from `sgloc calibrate`"), "{}", out.stderr);
+    let s = summary(&dir, &run_id);
+    assert_eq!(s["claws"]["wrong_unflagged"], 0);
+    assert_eq!(s["claws"]["in_true_tube"], 8, "{}", s["claws"]);
+    // A run that is not there is named.
+    let out = Command::new(exe("sgloc"))
+        .args(["calibrate", "no-such-run", "--claw", "1=1,1", "--claw", "2=1,2", "--claw", "3=2,2", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-run"), "{}", String::from_utf8_lossy(&out.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,32 @@
+"""What sgloc recordings hold, read with the Rerun SDK's own reader: per entity path, its
+component columns and the rows logged on the `frame` timeline (static data has columns and
+no frame rows).
+
+Usage: python3 tests/rrd_entities.py ENTITY[,ENTITY...] FILE.rrd [FILE.rrd ...]
+Prints {entity: {"columns": [...], "frame_rows": n}} over all the files.
+"""
+
+import json
+import sys
+
+from rerun.experimental import RrdReader
+
+
+def main() -> None:
+    entities = sys.argv[1].split(",")
+    out = {e: {"columns": [], "frame_rows": 0} for e in entities}
+    for path in sys.argv[2:]:
+        store = RrdReader(path).stream().collect()
+        for entity in entities:
+            table = store.reader(index="frame", contents=entity).to_arrow_table()
+            data = [c for c in table.column_names if c.startswith(entity + ":")]
+            out[entity]["columns"] = sorted(set(out[entity]["columns"]) | {c.split(":", 1)[1] for c in data})
+            if data and "frame" in table.column_names:
+                frames = table.column("frame").to_pylist()
+                values = table.column(data[0]).to_pylist()
+                out[entity]["frame_rows"] += sum(1 for f, v in zip(frames, values) if f is not None and v is not None)
+    json.dump(out, sys.stdout)
+
+
+if __name__ == "__main__":
+    main()
