@@ -393,3 +393,29 @@ fn stop_all(stages: &mut BTreeMap<String, StageProcess>, grace: Duration) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_cycle_table_names_wrong_tubes_and_flags() {
+        let summary = serde_json::json!({
+            "claws": {"estimates": 2, "in_true_tube": 1, "corrected": 0, "needs_review": 1, "wrong_unflagged": 0},
+            "claw_error_mm": {"mean": 1.0, "max": 2.0, "p95": 2.0},
+            "body_error_mm": {"mean": 0.5},
+            "probe_guides": {"cycles": 1, "right_tubes": 1},
+            "cycles": [{"cycle": 3, "claws": [
+                {"claw": 1, "tube": [5, 9], "true_tube": [5, 9], "error_mm": 1.0, "flags": []},
+                {"claw": 2, "tube": [6, 9], "true_tube": [5, 11], "error_mm": 2.0, "flags": ["needs_review"]},
+                {"claw": 3, "tube": null, "true_tube": [5, 13], "error_mm": null, "flags": []}
+            ]}]
+        });
+        let table = cycle_table(&summary);
+        let row = table.lines().find(|l| l.trim_start().starts_with("3 ")).unwrap();
+        assert!(row.contains("1: R5C9 1.00"), "{row}");
+        assert!(row.contains("2: R6C9 (true R5C11) 2.00 [needs_review]"), "{row}");
+        assert!(row.contains("3: unseen -"), "{row}");
+        assert!(table.contains("1 flagged for review"), "{table}");
+    }
+}

@@ -104,11 +104,11 @@ fn summary(dir: &Path, run_id: &str) -> Value {
     serde_json::from_str(&std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
-fn cycle<'a>(s: &'a Value, n: u64) -> &'a Value {
+fn cycle(s: &Value, n: u64) -> &Value {
     s["cycles"].as_array().unwrap().iter().find(|c| c["cycle"] == n).unwrap_or_else(|| panic!("no cycle {n}"))
 }
 
-fn claw<'a>(c: &'a Value, n: u64) -> &'a Value {
+fn claw(c: &Value, n: u64) -> &Value {
     c["claws"].as_array().unwrap().iter().find(|k| k["claw"] == n).unwrap()
 }
 
@@ -218,11 +218,9 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
 
 #[test]
 fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
-    let scenario = format!(
-        "name = \"loc-pan\"\n[[path]]\ncols = 4\ncycles = 4\n[[faults]]\nkind = \"camera_pan\"\nbefore_cycle = 3\npan_deg = 3.0\ntilt_deg = -1.0\n"
-    );
+    let scenario = "name = \"loc-pan\"\n[[path]]\ncols = 4\ncycles = 4\n[[faults]]\nkind = \"camera_pan\"\nbefore_cycle = 3\npan_deg = 3.0\ntilt_deg = -1.0\n";
     let dir = scratch("pan");
-    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[]);
+    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[]);
     let out = run(&config, "pan");
     let s = summary(&dir, "pan");
     assert!(s["extrinsics"]["changes"]["camera_moved"].as_u64().unwrap_or(0) >= 1, "{}\n{}", s["extrinsics"], out.stderr);
@@ -230,7 +228,7 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
     assert_eq!(s["claws"]["wrong_unflagged"], 0);
     assert!(f(&s["claw_error_mm"]["max"]) < 3.0, "{}", s["claw_error_mm"]);
     // Without the watch the same pan puts claws in wrong tubes (the test can fail).
-    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[
+    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
         ("camera_move_threshold_px = 4.0", "camera_move_threshold_px = 0.0"),
         ("dynamic_update = true ", "dynamic_update = false"),
     ]);
@@ -397,5 +395,47 @@ fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() 
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-run"), "{}", String::from_utf8_lossy(&out.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn viewer_streams_every_stage_live_beside_the_files() {
+    // A Rerun gRPC server that saves what it receives stands in for an operator's viewer.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let dir = scratch("viewer");
+    let saved = dir.join("viewer.rrd");
+    let mut server = Command::new("rerun")
+        .args(["--port", &port.to_string(), "--save"])
+        .arg(&saved)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("the rerun CLI (pip install rerun-sdk==0.36.3)");
+    let started = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(started.elapsed() < Duration::from_secs(20), "rerun did not listen on {port}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[]);
+    let child = Command::new(exe("sgloc"))
+        .args(["run", "--quiet", "--run-id", "viewer", "--viewer", &format!("rerun+http://127.0.0.1:{port}/proxy"), "--config"])
+        .arg(&config)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = finish(child, Duration::from_secs(600));
+    assert!(out.stderr.contains("streaming every stage to the Rerun viewer"), "{}", out.stderr);
+    unsafe { libc::kill(server.id() as i32, libc::SIGINT) };
+    let _ = server.wait();
+    // The files are written as before, and the viewer got every stage's data.
+    assert_eq!(summary(&dir, "viewer")["claws"]["in_true_tube"], 12);
+    let entities = ["/camera/image", "/world/claws/estimates", "/world/claws/snapped", "/world/robot/body", "/score/claw1/error_mm"];
+    let q = Command::new("python3").arg(format!("{REPO}/tests/rrd_entities.py")).arg(entities.join(",")).arg(&saved).output().unwrap();
+    assert!(q.status.success(), "{}", String::from_utf8_lossy(&q.stderr));
+    let q: Value = serde_json::from_slice(&q.stdout).unwrap();
+    for e in entities {
+        assert!(f(&q[e]["frame_rows"]) >= 10.0, "{e} did not reach the viewer: {q}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -131,13 +131,16 @@ pub struct ExtrinsicsCore {
     known: BTreeMap<u32, KnownTube>,
     cycle: u32,
     /// Recent frames' markers, for re-solving when their snapped claws come back.
-    recent: VecDeque<(u64, u64, Vec<(u32, [Point2<f64>; 4])>)>,
+    recent: VecDeque<RecentFrame>,
     move_frames: u32,
     camera_moved: bool,
     last_missing: Option<Vec<u32>>,
 }
 
 const RECENT_FRAMES: usize = 64;
+
+/// A frame's markers kept for its snapped claws' return: (sequence, capture time, markers).
+type RecentFrame = (u64, u64, Vec<(u32, [Point2<f64>; 4])>);
 
 impl ExtrinsicsCore {
     pub fn new(camera: CameraModel, robot: RobotModel, sheet: TubeSheet, settings: Settings) -> Self {
@@ -345,24 +348,18 @@ impl ExtrinsicsCore {
             if let (Some(current), Some((_, corners))) =
                 (&self.current, input.markers.iter().find(|(id, _)| *id == spec.marker_id))
             {
-                let estimate = match self.settings.method {
-                    Method::MarkerPose => claw_from_marker_pose(
-                        &self.camera,
-                        &current.camera_from_world,
-                        spec,
-                        self.robot.marker_size_mm,
-                        corners,
-                        self.settings.corner_sigma_px,
-                    ),
-                    Method::Plane => claw_from_marker_plane(
-                        &self.camera,
-                        &current.camera_from_world,
-                        spec,
-                        self.robot.marker_size_mm,
-                        corners,
-                        self.settings.corner_sigma_px,
-                    ),
+                let estimate_claw = match self.settings.method {
+                    Method::MarkerPose => claw_from_marker_pose,
+                    Method::Plane => claw_from_marker_plane,
                 };
+                let estimate = estimate_claw(
+                    &self.camera,
+                    &current.camera_from_world,
+                    spec,
+                    self.robot.marker_size_mm,
+                    corners,
+                    self.settings.corner_sigma_px,
+                );
                 if let Ok(e) = estimate {
                     obs.claw_flags |= CLAW_SEEN;
                     obs.position_mm = [e.position_mm.x, e.position_mm.y];

@@ -63,18 +63,9 @@ pub struct ExtrinsicsParams {
     pub camera_move_frames: u32,
     /// Without it the stage waits for `sgloc calibrate`.
     pub install: Option<InstallParams>,
-    #[serde(default = "SiteParams::default_robot")]
-    pub robot: String,
-    #[serde(default = "SiteParams::default_sheet")]
-    pub sheet: String,
-    #[serde(default = "SiteParams::default_pitch")]
-    pub sheet_pitch_mm: f64,
-}
-
-impl ExtrinsicsParams {
-    fn site(&self) -> SiteParams {
-        SiteParams { robot: self.robot.clone(), sheet: self.sheet.clone(), sheet_pitch_mm: self.sheet_pitch_mm }
-    }
+    /// The robot model and the tube sheet (`site = { robot = ..., sheet = ... }`).
+    #[serde(default)]
+    pub site: SiteParams,
 }
 
 type FieldError = (String, String);
@@ -102,13 +93,12 @@ struct Loaded {
 
 fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldError> {
     let camera = load_camera(config, "camera", &p.camera)?;
-    let site = p.site();
-    let robot = site.robot(config)?;
-    let sheet = site.sheet(config)?;
-    if !(p.corner_sigma_px > 0.0) {
+    let robot = p.site.robot(config)?;
+    let sheet = p.site.sheet(config)?;
+    if p.corner_sigma_px.is_nan() || p.corner_sigma_px <= 0.0 {
         return Err(("corner_sigma_px".into(), "must be > 0".into()));
     }
-    if !(p.camera_move_threshold_px >= 0.0) {
+    if p.camera_move_threshold_px.is_nan() || p.camera_move_threshold_px < 0.0 {
         return Err(("camera_move_threshold_px".into(), "must be >= 0 (0: off)".into()));
     }
     let install = p.install.as_ref().map(|i| install_tubes(i, config)).transpose()?;
@@ -297,15 +287,18 @@ impl ExtrinsicsStage {
             ctx.warn(&format!("frame {sequence}: processed without all its joint state / gait events"));
         }
         ctx.set_frame_time(sequence, detections.capture_time_ns);
+        let mut markers = Vec::new();
+        for m in detections.markers() {
+            if m.corners_px.iter().flatten().all(|v| v.is_finite()) {
+                markers.push((m.marker_id, m.corners_px.map(|c| Point2::new(c[0], c[1]))));
+            } else {
+                ctx.warn(&format!("frame {sequence}: marker {} has non-finite corners; skipped", m.marker_id));
+            }
+        }
         let input = FrameInput {
             sequence,
             capture_time_ns: detections.capture_time_ns,
-            markers: detections
-                .markers()
-                .iter()
-                .filter(|m| m.corners_px.iter().flatten().all(|v| v.is_finite()))
-                .map(|m| (m.marker_id, m.corners_px.map(|c| Point2::new(c[0], c[1]))))
-                .collect(),
+            markers,
             anchored_mask: parts.joints.map(|j| j.anchored_mask),
             gait: parts.gait,
         };

@@ -26,18 +26,9 @@ use std::collections::BTreeMap;
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FuseParams {
-    #[serde(default = "SiteParams::default_robot")]
-    pub robot: String,
-    #[serde(default = "SiteParams::default_sheet")]
-    pub sheet: String,
-    #[serde(default = "SiteParams::default_pitch")]
-    pub sheet_pitch_mm: f64,
-}
-
-impl FuseParams {
-    fn site(&self) -> SiteParams {
-        SiteParams { robot: self.robot.clone(), sheet: self.sheet.clone(), sheet_pitch_mm: self.sheet_pitch_mm }
-    }
+    /// The robot model and the tube sheet (`site = { robot = ..., sheet = ... }`).
+    #[serde(default)]
+    pub site: SiteParams,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -240,17 +231,17 @@ impl Stage for FuseStage {
     const OUTPUTS: &'static [PortSpec] = &[PortSpec::message::<RobotPose>("robot_pose")];
 
     fn validate(p: &FuseParams, config: &PipelineConfig) -> Result<(), (String, String)> {
-        let robot = p.site().robot(config)?;
+        let robot = p.site.robot(config)?;
         if robot.legs.is_empty() {
-            return Err(("robot".into(), "the robot model has no legs: the kinematics need them".into()));
+            return Err(("site.robot".into(), "the robot model has no legs: the kinematics need them".into()));
         }
-        p.site().sheet(config)?;
+        p.site.sheet(config)?;
         Ok(())
     }
 
     fn new(p: FuseParams, ctx: &mut Context) -> Result<Self> {
-        let robot = p.site().robot(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
-        let sheet = p.site().sheet(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
+        let robot = p.site.robot(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
+        let sheet = p.site.sheet(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
         ctx.info(&format!("{} legs, arm {}", robot.legs.len(), if robot.arm.is_some() { "modelled" } else { "not modelled" }));
         Ok(Self { core: FuseCore::new(robot, sheet), join: FrameJoin::new(32), last_source: None })
     }
@@ -350,7 +341,10 @@ mod tests {
     }
 
     /// The robot standing with claw 3 in `origin`, body at the pattern's centre: joints by IK.
-    fn standing(origin: TubeId) -> (Vec<(u32, TubeId, Point2<f64>)>, JointState, BodyPose) {
+    /// Each claw's (number, tube, tube centre).
+    type Placed = Vec<(u32, TubeId, Point2<f64>)>;
+
+    fn standing(origin: TubeId) -> (Placed, JointState, BodyPose) {
         let robot = RobotModel::paper_default();
         let o = sheet().centre(origin).unwrap();
         let body = BodyPose { centre_mm: o + robot.pattern_centre_mm().coords, heading_rad: 0.0 };

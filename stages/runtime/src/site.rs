@@ -8,7 +8,7 @@ use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::tubesheet::{hualong_one, TubeMap};
 use sgloc_geometry::{CameraModel, TubeSheet};
 
-/// The robot and the sheet, as every localisation stage's params name them.
+/// The robot and the sheet, as every localisation stage's params name them (`site = {...}`).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SiteParams {
@@ -51,10 +51,10 @@ impl SiteParams {
             RobotModel::paper_default()
         } else {
             let path = config.resolve(&self.robot);
-            let text = std::fs::read_to_string(&path).map_err(|e| ("robot".to_owned(), format!("{}: {e}", path.display())))?;
-            toml::from_str::<RobotModel>(&text).map_err(|e| ("robot".to_owned(), format!("{}: {e}", path.display())))?
+            let text = std::fs::read_to_string(&path).map_err(|e| ("site.robot".to_owned(), format!("{}: {e}", path.display())))?;
+            toml::from_str::<RobotModel>(&text).map_err(|e| ("site.robot".to_owned(), format!("{}: {e}", path.display())))?
         };
-        robot.validate().map_err(|e| ("robot".to_owned(), format!("{}: {e}", self.robot)))?;
+        robot.validate().map_err(|e| ("site.robot".to_owned(), format!("{}: {e}", self.robot)))?;
         Ok(robot)
     }
 
@@ -62,11 +62,11 @@ impl SiteParams {
         if self.sheet == "hualong_one" {
             return Ok(TubeSheet::Lattice(hualong_one()));
         }
-        if !(self.sheet_pitch_mm > 0.0) {
-            return Err(("sheet_pitch_mm".into(), "must be > 0".into()));
+        if self.sheet_pitch_mm.is_nan() || self.sheet_pitch_mm <= 0.0 {
+            return Err(("site.sheet_pitch_mm".into(), "must be > 0".into()));
         }
         let path = config.resolve(&self.sheet);
-        TubeMap::load(&path, self.sheet_pitch_mm).map(TubeSheet::Map).map_err(|e| ("sheet".to_owned(), e.to_string()))
+        TubeMap::load(&path, self.sheet_pitch_mm).map(TubeSheet::Map).map_err(|e| ("site.sheet".to_owned(), e.to_string()))
     }
 }
 

@@ -30,12 +30,9 @@ pub struct SnapParams {
     /// standard deviations of the estimate.
     #[serde(default = "default_sigmas")]
     pub ambiguity_sigmas: f64,
-    #[serde(default = "SiteParams::default_robot")]
-    pub robot: String,
-    #[serde(default = "SiteParams::default_sheet")]
-    pub sheet: String,
-    #[serde(default = "SiteParams::default_pitch")]
-    pub sheet_pitch_mm: f64,
+    /// The robot model and the tube sheet (`site = { robot = ..., sheet = ... }`).
+    #[serde(default)]
+    pub site: SiteParams,
 }
 
 /// What the consistency check said, for the log.
@@ -196,20 +193,19 @@ impl Stage for SnapStage {
     const OUTPUTS: &'static [PortSpec] = &[PortSpec::message::<SnappedClaws>("snapped")];
 
     fn validate(p: &SnapParams, config: &PipelineConfig) -> Result<(), (String, String)> {
-        if !(p.ambiguity_sigmas >= 0.0) {
+        if p.ambiguity_sigmas.is_nan() || p.ambiguity_sigmas < 0.0 {
             return Err(("ambiguity_sigmas".into(), "must be >= 0".into()));
         }
-        let site = SiteParams { robot: p.robot.clone(), sheet: p.sheet.clone(), sheet_pitch_mm: p.sheet_pitch_mm };
-        site.robot(config)?;
-        site.sheet(config)?;
+        p.site.robot(config)?;
+        p.site.sheet(config)?;
         Ok(())
     }
 
     fn new(p: SnapParams, ctx: &mut Context) -> Result<Self> {
-        let site = SiteParams { robot: p.robot.clone(), sheet: p.sheet.clone(), sheet_pitch_mm: p.sheet_pitch_mm };
+        let site = &p.site;
         let robot = site.robot(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
         let sheet = site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
-        ctx.info(&format!("snapping to {} (pitch {} mm), ambiguous below {} sigma", p.sheet, sheet.pitch_mm(), p.ambiguity_sigmas));
+        ctx.info(&format!("snapping to {} (pitch {} mm), ambiguous below {} sigma", p.site.sheet, sheet.pitch_mm(), p.ambiguity_sigmas));
         Ok(Self { core: SnapCore::new(robot, sheet, p.ambiguity_sigmas) })
     }
 
