@@ -45,22 +45,72 @@ fn now_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }
 
-pub fn run(run_id: &str, claws: &[String], config_path: &Path, stage: &str, timeout: Duration) -> Result<ExitCode> {
-    let entry = entry(claws)?;
+/// The `install` input and `extrinsics` output topics of the extrinsics stage `stage`.
+fn topics(config_path: &Path, stage: &str) -> Result<(String, String)> {
     let config = PipelineConfig::load(config_path)?;
     let section = config.stages.get(stage).ok_or_else(|| anyhow!("{}: no stage `{stage}`", config_path.display()))?;
-    let install_topic = section
-        .inputs
-        .get("install")
-        .ok_or_else(|| anyhow!("{}: stage `{stage}` has no `install` input", config_path.display()))?;
-    let extrinsics_topic = section
-        .outputs
-        .get("extrinsics")
-        .ok_or_else(|| anyhow!("{}: stage `{stage}` has no `extrinsics` output", config_path.display()))?;
+    let port = |ports: &std::collections::BTreeMap<String, String>, name: &str, what: &str| {
+        ports
+            .get(name)
+            .cloned()
+            .ok_or_else(|| anyhow!("{}: stage `{stage}` has no `{name}` {what}", config_path.display()))
+    };
+    Ok((port(&section.inputs, "install", "input")?, port(&section.outputs, "extrinsics", "output")?))
+}
+
+fn latest(results: &MessageInput<CameraExtrinsics>) -> Result<Option<CameraExtrinsics>> {
+    let mut last = None;
+    results.receive_each(&mut |s| {
+        if let Ok(e) = s.and_then(|s| s.message::<CameraExtrinsics>().copied().map_err(|e| e.to_string())) {
+            last = Some(e);
+        }
+    })?;
+    Ok(last)
+}
+
+fn describe(e: &CameraExtrinsics) -> String {
+    format!(
+        "extrinsics version {} ({}) from frame {}: {} markers, RMS {:.3} px, camera at ({:.1}, {:.1}, {:.1}) mm, rvec {:?}, tvec_mm {:?}",
+        e.version,
+        ExtrinsicsReason::from_u32(e.reason).map_or("?", ExtrinsicsReason::name),
+        e.sequence,
+        e.points_used,
+        e.rms_px,
+        e.camera_position_mm[0],
+        e.camera_position_mm[1],
+        e.camera_position_mm[2],
+        e.camera_rvec,
+        e.camera_tvec_mm
+    )
+}
+
+/// Prints the extrinsics a running pipeline holds (the topic is latched: they arrive at once).
+pub fn show(run_id: &str, config_path: &Path, stage: &str, timeout: Duration) -> Result<ExitCode> {
+    let (_, extrinsics_topic) = topics(config_path, stage)?;
+    let node = create_node(&format!("calibrate-{}", std::process::id()), &run_config(run_id)?)?;
+    let results = MessageInput::<CameraExtrinsics>::open(&node, "extrinsics", &extrinsics_topic)?;
+    let started = Instant::now();
+    while started.elapsed() < timeout.min(Duration::from_secs(5)) {
+        if let Some(e) = latest(&results)? {
+            if e.version == 0 {
+                println!("no extrinsics yet (waiting for the install entry)");
+            } else {
+                println!("{}", describe(&e));
+            }
+            return Ok(ExitCode::SUCCESS);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    bail!("run `{run_id}`: nothing on `{extrinsics_topic}` (is the pipeline running?)")
+}
+
+pub fn run(run_id: &str, claws: &[String], config_path: &Path, stage: &str, timeout: Duration) -> Result<ExitCode> {
+    let entry = entry(claws)?;
+    let (install_topic, extrinsics_topic) = topics(config_path, stage)?;
     let iox = run_config(run_id)?;
     let node = create_node(&format!("calibrate-{}", std::process::id()), &iox)?;
-    let results = MessageInput::<CameraExtrinsics>::open(&node, "extrinsics", extrinsics_topic)?;
-    let output = MessageOutput::<InstallEntry>::open(&node, install_topic)?;
+    let results = MessageInput::<CameraExtrinsics>::open(&node, "extrinsics", &extrinsics_topic)?;
+    let output = MessageOutput::<InstallEntry>::open(&node, &install_topic)?;
     let started = Instant::now();
     // The stage must be up and listening: a pipeline that is not running has no reader.
     while output.subscriber_count() == 0 {
@@ -71,38 +121,16 @@ pub fn run(run_id: &str, claws: &[String], config_path: &Path, stage: &str, time
     }
     // What the stage had before (latched): the answer to this entry is a newer version.
     std::thread::sleep(Duration::from_millis(100));
-    let mut before = 0;
-    results.receive_each(&mut |s| {
-        if let Ok(e) = s.and_then(|s| s.message::<CameraExtrinsics>().copied().map_err(|e| e.to_string())) {
-            before = before.max(e.version);
-        }
-    })?;
+    let before = latest(&results)?.map_or(0, |e| e.version);
     output.send(&entry).context("cannot send the install entry")?;
     let text: Vec<String> = entry.claws().iter().map(|c| format!("claw {} R{}C{}", c.claw, c.tube_row, c.tube_col)).collect();
     eprintln!("sgloc calibrate: sent to run {run_id}: {}", text.join(", "));
     let mut last_missing = None;
     while started.elapsed() < timeout {
-        let mut answer = None;
-        results.receive_each(&mut |s| {
-            if let Ok(e) = s.and_then(|s| s.message::<CameraExtrinsics>().copied().map_err(|e| e.to_string())) {
-                answer = Some(e);
-            }
-        })?;
-        if let Some(e) = answer {
+        if let Some(e) = latest(&results)? {
             match ExtrinsicsReason::from_u32(e.reason) {
                 Some(ExtrinsicsReason::Install) if e.version > before => {
-                    println!(
-                        "extrinsics version {} from frame {}: {} markers, RMS {:.3} px, camera at ({:.1}, {:.1}, {:.1}) mm, rvec {:?}, tvec_mm {:?}",
-                        e.version,
-                        e.sequence,
-                        e.points_used,
-                        e.rms_px,
-                        e.camera_position_mm[0],
-                        e.camera_position_mm[1],
-                        e.camera_position_mm[2],
-                        e.camera_rvec,
-                        e.camera_tvec_mm
-                    );
+                    println!("{}", describe(&e));
                     return Ok(ExitCode::SUCCESS);
                 }
                 Some(ExtrinsicsReason::Waiting) if last_missing != Some(e.missing_claws_mask) => {

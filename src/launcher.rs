@@ -151,7 +151,7 @@ pub fn cycle_table(summary: &serde_json::Value) -> String {
                 )
             })
             .collect();
-        out.push_str(&format!("{:>5}  {}\n", c["cycle"], claws.join("   ")));
+        out.push_str(&format!("{:>5}  {}\n", c["cycle"].as_u64().unwrap_or(0), claws.join("   ")));
     }
     let claws = &summary["claws"];
     let err = &summary["claw_error_mm"];

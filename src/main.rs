@@ -41,8 +41,11 @@ enum Commands {
         /// The run id of the running pipeline.
         run: String,
         /// A claw's tube, CLAW=ROW,COL (at least three).
-        #[arg(long = "claw", value_name = "CLAW=ROW,COL", required = true)]
+        #[arg(long = "claw", value_name = "CLAW=ROW,COL", required_unless_present = "show")]
         claws: Vec<String>,
+        /// Send nothing: print the extrinsics the running pipeline uses now.
+        #[arg(long, conflicts_with = "claws")]
+        show: bool,
         /// Pipeline file of the run (its `install` topic).
         #[arg(long, default_value = "pipeline.toml")]
         config: PathBuf,
@@ -119,8 +122,13 @@ fn main() -> ExitCode {
 
 fn real_main() -> Result<ExitCode> {
     match Cli::parse().command {
-        Commands::Calibrate { run, claws, config, stage, timeout } => {
-            calibrate::run(&run, &claws, &config, &stage, std::time::Duration::from_secs_f64(timeout))
+        Commands::Calibrate { run, claws, show, config, stage, timeout } => {
+            let timeout = std::time::Duration::from_secs_f64(timeout);
+            if show {
+                calibrate::show(&run, &config, &stage, timeout)
+            } else {
+                calibrate::run(&run, &claws, &config, &stage, timeout)
+            }
         }
         Commands::Run { config, run_id, viewer, quiet } => {
             let end = launcher::run(launcher::RunOptions { config_path: config, run_id, viewer, progress: !quiet })?;

@@ -39,7 +39,8 @@ impl Bar {
             let _ = std::io::stderr().flush();
         } else {
             let tenth = 10 * done / total;
-            if tenth > self.last_tenth || done == total {
+            // Once per tenth (the last at 100 %), however often it is called.
+            if tenth > self.last_tenth {
                 self.last_tenth = tenth;
                 eprintln!("{line}");
             }

@@ -382,6 +382,10 @@ fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() 
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("extrinsics version 1") && stdout.contains("3 markers"), "{stdout}");
+    // Latched: a late reader gets the extrinsics in force at once.
+    let out = Command::new(exe("sgloc")).args(["calibrate", &run_id, "--show", "--config"]).arg(&config).output().unwrap();
+    let shown = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && shown.contains("extrinsics version 1 (install)"), "{shown}{}", String::from_utf8_lossy(&out.stderr));
     let out = finish(child, Duration::from_secs(900));
     assert!(out.stderr.contains("install entry from `sgloc calibrate`"), "{}", out.stderr);
     let s = summary(&dir, &run_id);
