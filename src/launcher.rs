@@ -86,6 +86,10 @@ pub struct RunOptions {
     pub viewer: Option<Option<String>>,
     /// Show a finite source's progress on stderr.
     pub progress: bool,
+    /// Print the per-cycle table of the run's summary at the end.
+    pub report: bool,
+    /// Send the stages' stderr (their logs) to this file instead of the launcher's stderr.
+    pub stage_log: Option<PathBuf>,
 }
 
 /// The viewer URL for the stages: the given one, or a viewer spawned now.
@@ -234,8 +238,17 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         eprintln!("sgloc: streaming every stage to the Rerun viewer at {url}");
     }
     let viewer = viewer.as_deref();
+    let log = options
+        .stage_log
+        .as_ref()
+        .map(|p| std::fs::OpenOptions::new().create(true).append(true).open(p).with_context(|| format!("cannot open {}", p.display())))
+        .transpose()?;
+    let spawn = |exe: &Path, name: &str, attempt: u32| -> Result<Child> {
+        let stderr = log.as_ref().map(|f| f.try_clone()).transpose()?;
+        spawn(exe, &config_abs, name, &run_id, attempt, viewer, stderr)
+    };
     for (name, stage) in stages.iter_mut() {
-        stage.child = Some(spawn(&stage.exe, &config_abs, name, &run_id, 0, viewer)?);
+        stage.child = Some(spawn(&stage.exe, name, 0)?);
     }
     let mut bar = options.progress.then(|| crate::progress::Bar::new("frames"));
 
@@ -261,7 +274,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             if stage.mode == RestartMode::OnFailure && stage.restarts < stage.max_restarts {
                 stage.restarts += 1;
                 eprintln!("sgloc: restarting `{name}` ({} of {})", stage.restarts, stage.max_restarts);
-                stage.child = Some(spawn(&stage.exe, &config_abs, name, &run_id, stage.restarts, viewer)?);
+                stage.child = Some(spawn(&stage.exe, name, stage.restarts)?);
             } else {
                 failure = Some(format!("stage `{name}` {} and may not restart", describe(status)));
             }
@@ -297,9 +310,8 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     stop_all(&mut stages, grace);
     sgloc_runtime::ports::remove_dead_nodes(&iox_config);
     let summary_path = run_dir.join("summary.json");
-    if let Some(summary) =
-        std::fs::read_to_string(&summary_path).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-    {
+    let summary = if options.report { std::fs::read_to_string(&summary_path).ok() } else { None };
+    if let Some(summary) = summary.and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()) {
         println!("{}", cycle_table(&summary));
         println!("summary: {}", summary_path.display());
     }
@@ -318,8 +330,19 @@ fn describe(status: ExitStatus) -> String {
 /// How often the progress line is redrawn.
 const PROGRESS_TICK: Duration = Duration::from_millis(500);
 
-fn spawn(exe: &Path, config: &Path, stage: &str, run_id: &str, attempt: u32, viewer: Option<&str>) -> Result<Child> {
+fn spawn(
+    exe: &Path,
+    config: &Path,
+    stage: &str,
+    run_id: &str,
+    attempt: u32,
+    viewer: Option<&str>,
+    stderr: Option<std::fs::File>,
+) -> Result<Child> {
     let mut command = Command::new(exe);
+    if let Some(file) = stderr {
+        command.stderr(file);
+    }
     command.args([
         "--config",
         &config.to_string_lossy(),

@@ -2,6 +2,7 @@
 
 mod calibrate;
 mod chessboard;
+mod eval;
 mod launcher;
 mod progress;
 
@@ -100,6 +101,25 @@ enum Commands {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The paper's experiment through the real pipeline: Table 2's counterpart for the paper's
+    /// method and sgloc's default, without and with the dynamic update, and Fig. 7 as a PNG.
+    Eval {
+        /// Scenario file (TOML).
+        #[arg(long, default_value = "scenarios/paper.toml")]
+        scenario: PathBuf,
+        /// Runs: the scenario, then the same with the next seeds (each seed renders its session).
+        #[arg(long, default_value_t = 1)]
+        runs: u32,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Directory for the runs, camera calibrations and the figure.
+        #[arg(long, default_value = "recordings/eval")]
+        out: PathBuf,
+        /// Directory holding pipeline.toml and pipeline.paper.toml.
+        #[arg(long, default_value = ".")]
+        pipelines: PathBuf,
+    },
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     View {
         /// A run id under the recordings directory, or a run directory.
@@ -131,7 +151,14 @@ fn real_main() -> Result<ExitCode> {
             }
         }
         Commands::Run { config, run_id, viewer, quiet } => {
-            let end = launcher::run(launcher::RunOptions { config_path: config, run_id, viewer, progress: !quiet })?;
+            let end = launcher::run(launcher::RunOptions {
+                config_path: config,
+                run_id,
+                viewer,
+                progress: !quiet,
+                report: true,
+                stage_log: None,
+            })?;
             Ok(match end {
                 launcher::RunEnd::Completed => ExitCode::SUCCESS,
                 launcher::RunEnd::Interrupted => ExitCode::from(130),
@@ -142,6 +169,15 @@ fn real_main() -> Result<ExitCode> {
             })
         }
         Commands::View { run, config } => view(&run, &config),
+        Commands::Eval { scenario, runs, json, out, pipelines } => {
+            let report = eval::run(&eval::EvalOptions { scenario, runs, json: json.clone(), out, pipelines })?;
+            print!("{}", eval::table(&report));
+            println!("figure: {}", report["figure"].as_str().unwrap_or(""));
+            if let Some(path) = json {
+                println!("written: {}", path.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Commands::Sim { scenario, out } => sim(&scenario, &out),
         Commands::CalibrateIntrinsics { chessboard: board, square, fix_aspect_ratio, output, corners, images } => {
             let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;

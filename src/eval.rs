@@ -1,0 +1,387 @@
+//! `sgloc eval`: the paper's experiment (Li et al. 2026, Table 2 and Fig. 7) through the real
+//! multi-process pipeline. For each run (the scenario, then the same with other seeds) it
+//! calibrates the camera on the session's rendered chessboard views, runs the paper's method
+//! (`pipeline.paper.toml`) and sgloc's default (`pipeline.toml`) without and with the dynamic
+//! update, and sets their claw errors beside the paper's own figures.
+
+use crate::launcher::{self, RunEnd, RunOptions};
+use anyhow::{bail, Context as _, Result};
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+
+/// The paper's Table 2 (docs/paper/table2_errors.csv).
+const PAPER_TABLE2: &str = include_str!("../docs/paper/table2_errors.csv");
+const FONT: &[u8] = include_bytes!("../docs/fonts/DejaVuSans.ttf");
+
+pub struct EvalOptions {
+    pub scenario: PathBuf,
+    pub runs: u32,
+    pub json: Option<PathBuf>,
+    /// Where the runs, camera files and figure go.
+    pub out: PathBuf,
+    /// Directory holding `pipeline.toml` and `pipeline.paper.toml`.
+    pub pipelines: PathBuf,
+}
+
+/// The two methods compared: the name in the JSON and the pipeline file that runs it.
+const METHODS: [(&str, &str); 2] = [("paper", "pipeline.paper.toml"), ("plane", "pipeline.toml")];
+const UPDATES: [(&str, bool); 2] = [("no_update", false), ("update", true)];
+
+/// The paper's Table 2 as JSON: `{no_update: {mean_mm, max_mm}, update: {...}, reduction_percent: {mean, max}}`.
+pub fn paper_table2() -> Result<Value> {
+    let mut rows = std::collections::BTreeMap::new();
+    for line in PAPER_TABLE2.lines().filter(|l| !l.starts_with('#') && !l.starts_with("metric")) {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != 4 {
+            bail!("docs/paper/table2_errors.csv: bad row `{line}`");
+        }
+        let num = |s: &str| s.trim().parse::<f64>().with_context(|| format!("docs/paper/table2_errors.csv: `{s}`"));
+        rows.insert(f[0].to_owned(), (num(f[1])?, num(f[2])?, num(f[3])?));
+    }
+    let get = |k: &str| rows.get(k).copied().with_context(|| format!("docs/paper/table2_errors.csv: no `{k}` row"));
+    let (mean, max) = (get("mean_error")?, get("max_error")?);
+    Ok(json!({
+        "no_update": {"mean_mm": mean.0, "max_mm": max.0},
+        "update": {"mean_mm": mean.1, "max_mm": max.1},
+        "reduction_percent": {"mean": mean.2, "max": max.2},
+    }))
+}
+
+/// One pipeline run's claw errors, from its summary.
+#[derive(Debug, Clone, Default)]
+pub struct RunErrors {
+    pub errors_mm: Vec<f64>,
+    /// Per scored position: the mean error of its seen claws (Fig. 7).
+    pub per_position_mm: Vec<(u64, f64)>,
+    pub in_true_tube: u64,
+    pub wrong_unflagged: u64,
+    pub estimates: u64,
+}
+
+pub fn run_errors(summary: &Value) -> RunErrors {
+    let mut out = RunErrors {
+        in_true_tube: summary["claws"]["in_true_tube"].as_u64().unwrap_or(0),
+        wrong_unflagged: summary["claws"]["wrong_unflagged"].as_u64().unwrap_or(0),
+        estimates: summary["claws"]["estimates"].as_u64().unwrap_or(0),
+        ..Default::default()
+    };
+    for c in summary["cycles"].as_array().into_iter().flatten() {
+        let e: Vec<f64> = c["claws"].as_array().into_iter().flatten().filter_map(|k| k["error_mm"].as_f64()).collect();
+        if !e.is_empty() {
+            out.per_position_mm.push((c["cycle"].as_u64().unwrap_or(0), e.iter().sum::<f64>() / e.len() as f64));
+        }
+        out.errors_mm.extend(e);
+    }
+    out
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+fn max(v: &[f64]) -> Option<f64> {
+    v.iter().copied().reduce(f64::max)
+}
+
+fn sd(v: &[f64]) -> Option<f64> {
+    let m = mean(v)?;
+    (v.len() > 1).then(|| (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt())
+}
+
+/// One configuration over all runs.
+pub fn aggregate(runs: &[RunErrors]) -> Value {
+    let pooled: Vec<f64> = runs.iter().flat_map(|r| r.errors_mm.iter().copied()).collect();
+    let means: Vec<f64> = runs.iter().filter_map(|r| mean(&r.errors_mm)).collect();
+    let maxes: Vec<f64> = runs.iter().filter_map(|r| max(&r.errors_mm)).collect();
+    json!({
+        "mean_mm": mean(&pooled),
+        "max_mm": max(&pooled),
+        "estimates": runs.iter().map(|r| r.estimates).sum::<u64>(),
+        "in_true_tube": runs.iter().map(|r| r.in_true_tube).sum::<u64>(),
+        "wrong_unflagged": runs.iter().map(|r| r.wrong_unflagged).sum::<u64>(),
+        "wrong_unflagged_per_run": runs.iter().map(|r| r.wrong_unflagged).collect::<Vec<_>>(),
+        "per_run": {"mean_mm": means, "max_mm": maxes},
+        "spread": {"mean_mm_sd": sd(&means), "max_mm_sd": sd(&maxes)},
+    })
+}
+
+fn reduction(no: &Value, with: &Value, key: &str) -> Option<f64> {
+    let (a, b) = (no[key].as_f64()?, with[key].as_f64()?);
+    (a > 0.0).then(|| 100.0 * (a - b) / a)
+}
+
+/// The scenario of run `r`: the given one, or a copy with another seed.
+fn scenario_for_run(base: &Path, r: u32, out: &Path) -> Result<(PathBuf, u64)> {
+    let scenario = sgloc_sim::scenario::Scenario::load(base)?;
+    if r == 0 {
+        return Ok((base.to_path_buf(), scenario.seed));
+    }
+    let text = std::fs::read_to_string(base).with_context(|| format!("cannot read {}", base.display()))?;
+    let mut table: toml::Table = toml::from_str(&text).with_context(|| format!("{}", base.display()))?;
+    let seed = scenario.seed + r as u64;
+    table.insert("seed".into(), toml::Value::Integer(seed as i64));
+    table.insert("name".into(), toml::Value::String(format!("{}-seed{seed}", scenario.name)));
+    let path = out.join(format!("scenario-seed{seed}.toml"));
+    std::fs::write(&path, toml::to_string(&table)?).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok((path, seed))
+}
+
+/// Intrinsics as an operator gets them: Zhang calibration on the session's chessboard views.
+fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBuf> {
+    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
+    let spec = cached.sim.scenario().calibration.clone();
+    let path = out.join(format!("camera-seed{seed}.yml"));
+    // The calibration of a session's views is kept beside them in the render cache (it is a
+    // function of those images alone): a repeated eval does not search the boards again.
+    let kept = cached.dir.join("calibration-zhang-opencv.yml");
+    if let Ok(text) = std::fs::read(&kept) {
+        std::fs::write(&path, text)?;
+        return Ok(path);
+    }
+    let dir = out.join(format!("calibration-seed{seed}"));
+    std::fs::create_dir_all(&dir)?;
+    let mut images = Vec::new();
+    for k in 0..spec.views {
+        let path = dir.join(format!("{k:02}.png"));
+        std::fs::write(&path, cached.calibration_png(k)?)?;
+        images.push(path);
+    }
+    let board = crate::chessboard::Board { cols: spec.inner_corners[0] as i32, rows: spec.inner_corners[1] as i32 };
+    let c = crate::chessboard::calibrate(board, spec.square_mm, false, &images, None)?;
+    let yaml = crate::chessboard::calibration_yaml(&c, board, spec.square_mm, false);
+    std::fs::write(&path, &yaml)?;
+    let _ = sgloc_sim::dataset::write_atomic(&kept, yaml.as_bytes());
+    Ok(path)
+}
+
+/// `pipelines/<file>` pointed at this run's scenario and camera, with the update on or off.
+fn pipeline_for(pipelines: &Path, file: &str, scenario: &Path, camera: &Path, dynamic: bool, out: &Path, name: &str) -> Result<PathBuf> {
+    let source = pipelines.join(file);
+    let mut text = std::fs::read_to_string(&source).with_context(|| format!("cannot read {}", source.display()))?;
+    let abs = |p: &Path| std::fs::canonicalize(p).map(|p| p.to_string_lossy().into_owned());
+    text = text.replace("scenarios/paper.camera.yml", &abs(camera)?);
+    text = text.replace("scenarios/paper.toml", &abs(scenario)?);
+    let from = "dynamic_update = true ";
+    if !text.contains(from) {
+        bail!("{}: no `{from}` line to switch", source.display());
+    }
+    text = text.replacen(from, if dynamic { "dynamic_update = true " } else { "dynamic_update = false" }, 1);
+    text = text.replacen("recordings_dir = \"recordings\"", &format!("recordings_dir = {:?}", abs(out)?), 1);
+    let path = out.join(format!("{name}.toml"));
+    std::fs::write(&path, text)?;
+    Ok(path)
+}
+
+pub fn run(options: &EvalOptions) -> Result<Value> {
+    if options.runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
+    let stage_log = options.out.join("stages.log");
+    let total = options.runs * (METHODS.len() * UPDATES.len()) as u32;
+    let mut bar = crate::progress::Bar::new("eval pipelines");
+    let mut results: Vec<Vec<Vec<RunErrors>>> = vec![vec![Vec::new(); UPDATES.len()]; METHODS.len()];
+    let mut seeds = Vec::new();
+    let mut done = 0;
+    for r in 0..options.runs {
+        let (scenario, seed) = scenario_for_run(&options.scenario, r, &options.out)?;
+        seeds.push(seed);
+        let camera = calibrate_camera(&scenario, &options.out, seed)?;
+        for (m, (method, file)) in METHODS.iter().enumerate() {
+            for (u, (update, dynamic)) in UPDATES.iter().enumerate() {
+                let name = format!("{method}-{update}-seed{seed}");
+                let config = pipeline_for(&options.pipelines, file, &scenario, &camera, *dynamic, &options.out, &name)?;
+                let run_id = format!("eval-{name}-{}", std::process::id());
+                let end = launcher::run(RunOptions {
+                    config_path: config,
+                    run_id: Some(run_id.clone()),
+                    viewer: None,
+                    progress: false,
+                    report: false,
+                    stage_log: Some(stage_log.clone()),
+                })?;
+                if end != RunEnd::Completed {
+                    bail!("run {run_id} did not complete ({end:?}); stage logs in {}", stage_log.display());
+                }
+                let path = options.out.join(&run_id).join("summary.json");
+                let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?;
+                results[m][u].push(run_errors(&serde_json::from_str(&text)?));
+                done += 1;
+                bar.update(done, total);
+            }
+        }
+    }
+    bar.finish();
+    let mut methods = serde_json::Map::new();
+    for (m, (method, _)) in METHODS.iter().enumerate() {
+        let no = aggregate(&results[m][0]);
+        let with = aggregate(&results[m][1]);
+        let red = json!({"mean": reduction(&no, &with, "mean_mm"), "max": reduction(&no, &with, "max_mm")});
+        methods.insert((*method).into(), json!({"no_update": no, "update": with, "reduction_percent": red}));
+    }
+    let figure = options.out.join("fig7_claw_error_by_position.png");
+    draw_fig7(&figure, &results)?;
+    let report = json!({
+        "scenario": options.scenario.to_string_lossy(),
+        "runs": options.runs,
+        "seeds": seeds,
+        "claws": results[0][1].iter().map(|r| r.estimates).sum::<u64>(),
+        "methods": methods,
+        "paper_table2": paper_table2()?,
+        "figure": figure.to_string_lossy(),
+        "stage_logs": stage_log.to_string_lossy(),
+    });
+    if let Some(path) = &options.json {
+        std::fs::write(path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(report)
+}
+
+/// The counterpart of the paper's Table 2, as printed by `sgloc eval`.
+pub fn table(report: &Value) -> String {
+    let n = |v: &Value| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.2}"));
+    let pct = |v: &Value| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.1} %"));
+    let row = |name: &str, t: &Value| {
+        format!(
+            "{name:<28} {:>8} {:>8}   {:>8} {:>8}   {:>8} {:>8}\n",
+            n(&t["no_update"]["mean_mm"]),
+            n(&t["no_update"]["max_mm"]),
+            n(&t["update"]["mean_mm"]),
+            n(&t["update"]["max_mm"]),
+            pct(&t["reduction_percent"]["mean"]),
+            pct(&t["reduction_percent"]["max"]),
+        )
+    };
+    let mut out = format!(
+        "claw error over {} estimates, mm   {:>17}   {:>17}   {:>17}\n{:<28} {:>8} {:>8}   {:>8} {:>8}   {:>8} {:>8}\n",
+        report["claws"], "without update", "with update", "reduction", "", "mean", "max", "mean", "max", "mean", "max"
+    );
+    out.push_str(&row("Li et al. 2026 (Table 2)", &report["paper_table2"]));
+    out.push_str(&row("sgloc, the paper's method", &report["methods"]["paper"]));
+    out.push_str(&row("sgloc, plane (default)", &report["methods"]["plane"]));
+    for (key, name) in [("paper", "the paper's method"), ("plane", "plane")] {
+        let m = &report["methods"][key];
+        out.push_str(&format!(
+            "{name}: in the true tube {}/{} without and {}/{} with the update; wrong and unflagged {} / {}\n",
+            m["no_update"]["in_true_tube"],
+            m["no_update"]["estimates"],
+            m["update"]["in_true_tube"],
+            m["update"]["estimates"],
+            m["no_update"]["wrong_unflagged"],
+            m["update"]["wrong_unflagged"],
+        ));
+        if report["runs"].as_u64().unwrap_or(1) > 1 {
+            out.push_str(&format!(
+                "  spread over runs (sd): mean {} / {} mm, max {} / {} mm\n",
+                n(&m["no_update"]["spread"]["mean_mm_sd"]),
+                n(&m["update"]["spread"]["mean_mm_sd"]),
+                n(&m["no_update"]["spread"]["max_mm_sd"]),
+                n(&m["update"]["spread"]["max_mm_sd"]),
+            ));
+        }
+    }
+    out
+}
+
+/// Fig. 7's counterpart: the four claws' mean error against position, without and with the
+/// update, for both methods (averaged over runs).
+fn draw_fig7(path: &Path, results: &[Vec<Vec<RunErrors>>]) -> Result<()> {
+    use plotters::prelude::*;
+    // The font is in the binary: the figure does not depend on the machine's fonts.
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
+        .map_err(|_| anyhow::anyhow!("cannot load the bundled font"))?;
+    /// A line of the plot: its label, (position, mean error) points and colour.
+    struct Line {
+        label: String,
+        points: Vec<(f64, f64)>,
+        colour: RGBColor,
+    }
+    let mut series: Vec<Line> = Vec::new();
+    let colours = [[RGBColor(200, 60, 40), RGBColor(40, 90, 200)], [RGBColor(240, 150, 130), RGBColor(120, 170, 240)]];
+    for (m, (method, _)) in METHODS.iter().enumerate() {
+        for (u, (update, _)) in UPDATES.iter().enumerate() {
+            let mut by_position: std::collections::BTreeMap<u64, Vec<f64>> = Default::default();
+            for r in &results[m][u] {
+                for (p, e) in &r.per_position_mm {
+                    by_position.entry(*p).or_default().push(*e);
+                }
+            }
+            let points = by_position.iter().map(|(p, e)| (*p as f64, e.iter().sum::<f64>() / e.len() as f64)).collect();
+            let label = format!("{} method, {}", if *method == "paper" { "paper's" } else { "plane" }, update.replace('_', " "));
+            series.push(Line { label, points, colour: colours[u][m] });
+        }
+    }
+    let x_max = series.iter().flat_map(|s| s.points.iter().map(|p| p.0)).fold(1.0, f64::max);
+    // Headroom above the data for the legend.
+    let y_max = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).fold(1.0, f64::max) * 1.5;
+    let root = BitMapBackend::new(path, (1200, 700)).into_drawing_area();
+    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption("Mean error of the four claws by position (cf. Li et al. 2026, Fig. 7)", ("sans-serif", 26))
+            .margin(20)
+            .x_label_area_size(50)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0.0..x_max + 1.0, 0.0..y_max)?;
+        chart.configure_mesh().x_desc("position (crawl cycle)").y_desc("claw error, mm").label_style(("sans-serif", 18)).draw()?;
+        for line in &series {
+            let c = line.colour;
+            chart
+                .draw_series(LineSeries::new(line.points.iter().copied(), c.stroke_width(2)))?
+                .label(line.label.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+            chart.draw_series(line.points.iter().map(|p| Circle::new(*p, 3, c.filled())))?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 18))
+            .draw()?;
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| anyhow::anyhow!("cannot draw {}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_papers_table2_is_read_and_reductions_follow_it() {
+        let t = paper_table2().unwrap();
+        assert_eq!(t["no_update"]["mean_mm"], 4.57);
+        assert_eq!(t["update"]["max_mm"], 6.75);
+        let r = reduction(&t["no_update"], &t["update"], "mean_mm").unwrap();
+        assert!((r - t["reduction_percent"]["mean"].as_f64().unwrap()).abs() < 0.05, "{r}");
+    }
+
+    #[test]
+    fn later_runs_use_the_next_seeds() {
+        let dir = std::env::temp_dir().join(format!("sgloc-eval-seed-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let base = dir.join("s.toml");
+        std::fs::write(&base, "name = \"t\"\nseed = 7\n[[path]]\ncols = 4\n").unwrap();
+        assert_eq!(scenario_for_run(&base, 0, &dir).unwrap(), (base.clone(), 7));
+        let (path, seed) = scenario_for_run(&base, 2, &dir).unwrap();
+        assert_eq!(seed, 9);
+        let s = sgloc_sim::scenario::Scenario::load(&path).unwrap();
+        assert_eq!((s.seed, s.name.as_str(), s.cycles()), (9, "t-seed9", 1));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn runs_aggregate_pooled_and_per_run() {
+        let a = RunErrors { errors_mm: vec![1.0, 3.0], in_true_tube: 2, estimates: 2, ..Default::default() };
+        let b = RunErrors { errors_mm: vec![2.0, 6.0], in_true_tube: 1, wrong_unflagged: 1, estimates: 2, ..Default::default() };
+        let v = aggregate(&[a, b]);
+        assert_eq!(v["mean_mm"], 3.0);
+        assert_eq!(v["max_mm"], 6.0);
+        assert_eq!(v["in_true_tube"], 3);
+        assert_eq!(v["wrong_unflagged_per_run"], json!([0, 1]));
+        assert_eq!(v["per_run"]["mean_mm"], json!([2.0, 4.0]));
+        assert!((v["spread"]["mean_mm_sd"].as_f64().unwrap() - 2f64.sqrt()).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,53 @@
+//! `sgloc eval` through the real pipeline on a small session: the Table 2 counterpart for both
+//! methods without and with the update, the JSON contract, and the Fig. 7 plot.
+
+use serde_json::Value;
+use std::path::PathBuf;
+use std::process::Command;
+
+const REPO: &str = env!("CARGO_MANIFEST_DIR");
+
+#[test]
+fn eval_reports_table2_for_both_methods_and_draws_fig7() {
+    let dir = std::env::temp_dir().join(format!("sgloc-eval-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let scenario = dir.join("small.toml");
+    std::fs::write(&scenario, "name = \"loc-small\"\n[[path]]\ncols = 4\ncycles = 3\n").unwrap();
+    let json = dir.join("eval.json");
+    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
+        .current_dir(REPO)
+        .args(["eval", "--scenario"])
+        .arg(&scenario)
+        .arg("--out")
+        .arg(dir.join("runs"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("Li et al. 2026 (Table 2)") && stdout.contains("sgloc, the paper's method"), "{stdout}");
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["runs"], 1);
+    assert_eq!(report["claws"], 12);
+    assert_eq!(report["paper_table2"]["no_update"]["mean_mm"], 4.57);
+    for method in ["paper", "plane"] {
+        for update in ["no_update", "update"] {
+            let m = &report["methods"][method][update];
+            let (mean, max) = (m["mean_mm"].as_f64().unwrap(), m["max_mm"].as_f64().unwrap());
+            assert!(mean > 0.0 && max >= mean && max < 12.5, "{method} {update}: {m}");
+            assert_eq!(m["in_true_tube"], 12, "{method} {update}: {m}");
+            assert_eq!(m["wrong_unflagged"], 0);
+        }
+        let red = &report["methods"][method]["reduction_percent"];
+        assert!(red["mean"].is_number() && red["max"].is_number(), "{red}");
+    }
+    // On the same frames the plane method is the more accurate one.
+    assert!(report["methods"]["plane"]["update"]["max_mm"].as_f64() < report["methods"]["paper"]["update"]["max_mm"].as_f64());
+    let png = std::fs::read(report["figure"].as_str().unwrap()).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let (w, h) = (u32::from_be_bytes(png[16..20].try_into().unwrap()), u32::from_be_bytes(png[20..24].try_into().unwrap()));
+    assert_eq!((w, h), (1200, 700));
+    let _ = std::fs::remove_dir_all(&dir);
+}
