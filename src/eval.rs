@@ -19,8 +19,11 @@ pub struct EvalOptions {
     pub json: Option<PathBuf>,
     /// Where the runs, camera files and figure go.
     pub out: PathBuf,
-    /// Directory holding `pipeline.toml` and `pipeline.paper.toml`.
+    /// Directory holding `pipeline.toml` and `pipeline.paper.toml` (and `reference/`).
     pub pipelines: PathBuf,
+    /// A Python with `reference/requirements.txt` installed: also run the Python reference of
+    /// the paper's method on the first run's frames and compare it with sgloc's.
+    pub python: Option<PathBuf>,
 }
 
 /// The two methods compared: the name in the JSON and the pipeline file that runs it.
@@ -183,6 +186,8 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
     let mut results: Vec<Vec<Vec<RunErrors>>> = vec![vec![Vec::new(); UPDATES.len()]; METHODS.len()];
     let mut seeds = Vec::new();
     let mut done = 0;
+    // sgloc's paper method with the update on the first run: (summary, ms per frame, scenario, camera).
+    let mut first_paper_run = None;
     for r in 0..options.runs {
         let (scenario, seed) = scenario_for_run(&options.scenario, r, &options.out)?;
         seeds.push(seed);
@@ -192,6 +197,7 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
                 let name = format!("{method}-{update}-seed{seed}");
                 let config = pipeline_for(&options.pipelines, file, &scenario, &camera, *dynamic, &options.out, &name)?;
                 let run_id = format!("eval-{name}-{}", std::process::id());
+                let started = std::time::Instant::now();
                 let end = launcher::run(RunOptions {
                     config_path: config,
                     run_id: Some(run_id.clone()),
@@ -205,7 +211,12 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
                 }
                 let path = options.out.join(&run_id).join("summary.json");
                 let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?;
-                results[m][u].push(run_errors(&serde_json::from_str(&text)?));
+                let summary: Value = serde_json::from_str(&text)?;
+                if r == 0 && *method == "paper" && *dynamic {
+                    let frames = summary["frames"].as_f64().unwrap_or(1.0).max(1.0);
+                    first_paper_run = Some((summary.clone(), 1000.0 * started.elapsed().as_secs_f64() / frames, scenario.clone(), camera.clone()));
+                }
+                results[m][u].push(run_errors(&summary));
                 done += 1;
                 bar.update(done, total);
             }
@@ -221,7 +232,14 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
     }
     let figure = options.out.join("fig7_claw_error_by_position.png");
     draw_fig7(&figure, &results)?;
+    let python_reference = match (&options.python, &first_paper_run) {
+        (Some(python), Some((summary, sgloc_ms, scenario, camera))) => {
+            Some(python_reference(options, python, summary, *sgloc_ms, scenario, camera)?)
+        }
+        _ => None,
+    };
     let report = json!({
+        "python_reference": python_reference,
         "scenario": options.scenario.to_string_lossy(),
         "runs": options.runs,
         "seeds": seeds,
@@ -235,6 +253,59 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
         std::fs::write(path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(report)
+}
+
+/// The Python reference (`reference/paper_method.py`, OpenCV's Python stack) on the same frames
+/// as sgloc's paper method with the update: its errors, its time per frame, and how far its
+/// claw estimates are from sgloc's.
+fn python_reference(options: &EvalOptions, python: &Path, sgloc: &Value, sgloc_ms: f64, scenario: &Path, camera: &Path) -> Result<Value> {
+    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
+    let dataset = options.out.join("dataset");
+    let _ = std::fs::remove_dir_all(&dataset);
+    sgloc_sim::dataset::write_dataset(&cached, &dataset, &mut |_, _| {})?;
+    let script = options.pipelines.join("reference/paper_method.py");
+    let out_json = options.out.join("python-reference.json");
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .arg(&dataset)
+        .arg("--camera")
+        .arg(camera)
+        .arg("--json")
+        .arg(&out_json)
+        .output()
+        .with_context(|| format!("cannot run {} {}", python.display(), script.display()))?;
+    if !out.status.success() {
+        bail!(
+            "{} {} failed (pip install -r reference/requirements.txt in its environment): {}",
+            python.display(),
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let reference: Value = serde_json::from_str(&std::fs::read_to_string(&out_json)?)?;
+    let _ = std::fs::remove_dir_all(&dataset);
+    // Claw by claw at every scored position.
+    let mut diffs = Vec::new();
+    for e in reference["estimates"].as_array().into_iter().flatten() {
+        let cycle = sgloc["cycles"].as_array().into_iter().flatten().find(|c| c["cycle"] == e["cycle"]);
+        let ours = cycle.and_then(|c| c["claws"].as_array()?.iter().find(|k| k["claw"] == e["claw"]).cloned());
+        match ours.and_then(|k| Some((k["estimate_mm"][0].as_f64()?, k["estimate_mm"][1].as_f64()?))) {
+            Some((x, y)) => diffs.push(((x - e["x_mm"].as_f64().unwrap_or(f64::NAN)).powi(2) + (y - e["y_mm"].as_f64().unwrap_or(f64::NAN)).powi(2)).sqrt()),
+            None => bail!("the reference estimated claw {} at cycle {} where sgloc has no estimate", e["claw"], e["cycle"]),
+        }
+    }
+    let ours: Vec<f64> = run_errors(sgloc).errors_mm;
+    let ms = reference["ms_per_frame"].as_f64();
+    Ok(json!({
+        "mean_mm": reference["mean_mm"],
+        "max_mm": reference["max_mm"],
+        "in_true_tube": reference["in_true_tube"],
+        "estimates": diffs.len(),
+        "max_abs_diff_mm": max(&diffs),
+        "ms_per_frame": ms,
+        "sgloc_paper_method": {"mean_mm": mean(&ours), "max_mm": max(&ours), "ms_per_frame": sgloc_ms},
+        "opencv": reference["method"],
+    }))
 }
 
 /// The counterpart of the paper's Table 2, as printed by `sgloc eval`.
@@ -259,6 +330,19 @@ pub fn table(report: &Value) -> String {
     out.push_str(&row("Li et al. 2026 (Table 2)", &report["paper_table2"]));
     out.push_str(&row("sgloc, the paper's method", &report["methods"]["paper"]));
     out.push_str(&row("sgloc, plane (default)", &report["methods"]["plane"]));
+    let p = &report["python_reference"];
+    if p.is_object() {
+        out.push_str(&format!(
+            "paper's method with the update, same frames: Python reference (OpenCV, the paper's stack) mean {} max {} mm, {} ms/frame; sgloc mean {} max {} mm, {} ms/frame (the whole pipeline); claws at most {} mm apart\n",
+            n(&p["mean_mm"]),
+            n(&p["max_mm"]),
+            n(&p["ms_per_frame"]),
+            n(&p["sgloc_paper_method"]["mean_mm"]),
+            n(&p["sgloc_paper_method"]["max_mm"]),
+            n(&p["sgloc_paper_method"]["ms_per_frame"]),
+            p["max_abs_diff_mm"].as_f64().map_or("-".into(), |x| format!("{x:.4}")),
+        ));
+    }
     for (key, name) in [("paper", "the paper's method"), ("plane", "plane")] {
         let m = &report["methods"][key];
         out.push_str(&format!(

@@ -116,9 +116,13 @@ enum Commands {
         /// Directory for the runs, camera calibrations and the figure.
         #[arg(long, default_value = "recordings/eval")]
         out: PathBuf,
-        /// Directory holding pipeline.toml and pipeline.paper.toml.
+        /// Directory holding pipeline.toml and pipeline.paper.toml (and reference/).
         #[arg(long, default_value = ".")]
         pipelines: PathBuf,
+        /// A Python with reference/requirements.txt installed: also run the Python reference of
+        /// the paper's method on the same frames (default: $SGLOC_REF_PYTHON if set).
+        #[arg(long, env = "SGLOC_REF_PYTHON")]
+        python: Option<PathBuf>,
     },
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     View {
@@ -169,8 +173,8 @@ fn real_main() -> Result<ExitCode> {
             })
         }
         Commands::View { run, config } => view(&run, &config),
-        Commands::Eval { scenario, runs, json, out, pipelines } => {
-            let report = eval::run(&eval::EvalOptions { scenario, runs, json: json.clone(), out, pipelines })?;
+        Commands::Eval { scenario, runs, json, out, pipelines, python } => {
+            let report = eval::run(&eval::EvalOptions { scenario, runs, json: json.clone(), out, pipelines, python })?;
             print!("{}", eval::table(&report));
             println!("figure: {}", report["figure"].as_str().unwrap_or(""));
             if let Some(path) = json {

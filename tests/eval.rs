@@ -15,9 +15,15 @@ fn eval_reports_table2_for_both_methods_and_draws_fig7() {
     let scenario = dir.join("small.toml");
     std::fs::write(&scenario, "name = \"loc-small\"\n[[path]]\ncols = 4\ncycles = 3\n").unwrap();
     let json = dir.join("eval.json");
+    // The paper's Python stack in its own environment (`.ci/setup` makes it).
+    let python = std::env::var("SGLOC_REF_PYTHON").unwrap_or_else(|_| "/var/tmp/sgloc-venv-ref/bin/python".into());
+    assert!(
+        std::path::Path::new(&python).is_file(),
+        "{python} missing: run .ci/setup (a venv with reference/requirements.txt)"
+    );
     let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
         .current_dir(REPO)
-        .args(["eval", "--scenario"])
+        .args(["eval", "--python", &python, "--scenario"])
         .arg(&scenario)
         .arg("--out")
         .arg(dir.join("runs"))
@@ -45,6 +51,12 @@ fn eval_reports_table2_for_both_methods_and_draws_fig7() {
     }
     // On the same frames the plane method is the more accurate one.
     assert!(report["methods"]["plane"]["update"]["max_mm"].as_f64() < report["methods"]["paper"]["update"]["max_mm"].as_f64());
+    // The Python reference of the paper's method agrees with sgloc's, claw by claw.
+    let p = &report["python_reference"];
+    assert_eq!(p["estimates"], 12, "{p}");
+    assert!(p["max_abs_diff_mm"].as_f64().unwrap() <= 0.5, "{p}");
+    assert!(p["ms_per_frame"].as_f64().unwrap() > 0.0);
+    assert_eq!(p["in_true_tube"], 12);
     let png = std::fs::read(report["figure"].as_str().unwrap()).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     let (w, h) = (u32::from_be_bytes(png[16..20].try_into().unwrap()), u32::from_be_bytes(png[20..24].try_into().unwrap()));

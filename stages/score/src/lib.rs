@@ -44,6 +44,8 @@ pub struct ClawScore {
     pub true_tube: [i32; 2],
     /// Estimate (before snapping) to the true claw axis, mm; null when not seen.
     pub error_mm: Option<f64>,
+    /// The estimate itself (before snapping), mm.
+    pub estimate_mm: Option<[f64; 2]>,
     pub flags: Vec<&'static str>,
 }
 
@@ -163,6 +165,7 @@ impl Scorer {
                     tube: snap.map(|s| [s.tube_row, s.tube_col]),
                     true_tube: [t.tube_row, t.tube_col],
                     error_mm: est.map(|o| ((o.position_mm[0] - t.x_mm).powi(2) + (o.position_mm[1] - t.y_mm).powi(2)).sqrt()),
+                    estimate_mm: est.map(|o| o.position_mm),
                     flags: snap.map(|s| flag_names(s.claw_flags)).unwrap_or_default(),
                 });
             }
