@@ -240,14 +240,20 @@ impl ExtrinsicsCore {
         current
     }
 
+    /// Where the marker of `claw` has its centre among `markers`, px.
+    fn marker_centre(&self, claw: u32, markers: &[(u32, [Point2<f64>; 4])]) -> Option<[f64; 2]> {
+        let spec = self.robot.claw(claw)?;
+        markers.iter().find(|(id, _)| *id == spec.marker_id).map(|(_, c)| {
+            let p = marker_centre_px(c);
+            [p.x, p.y]
+        })
+    }
+
     /// Re-references every known claw's marker centre to this frame's image.
     fn rereference(&mut self, markers: &[(u32, [Point2<f64>; 4])]) {
-        let ids: Vec<(u32, u32)> = self.known.keys().filter_map(|c| self.robot.claw(*c).map(|s| (*c, s.marker_id))).collect();
-        for (claw, marker_id) in ids {
-            let reference = markers.iter().find(|(id, _)| *id == marker_id).map(|(_, c)| {
-                let p = marker_centre_px(c);
-                [p.x, p.y]
-            });
+        let references: Vec<(u32, Option<[f64; 2]>)> =
+            self.known.keys().map(|claw| (*claw, self.marker_centre(*claw, markers))).collect();
+        for (claw, reference) in references {
             if let Some(k) = self.known.get_mut(&claw) {
                 k.reference_px = reference;
             }
@@ -400,9 +406,8 @@ impl ExtrinsicsCore {
         }
         let mut shifts = Vec::new();
         for k in self.known.values() {
-            let (Some(reference), Some(spec)) = (k.reference_px, self.robot.claw(k.claw)) else { continue };
-            if let Some((_, corners)) = input.markers.iter().find(|(id, _)| *id == spec.marker_id) {
-                shifts.push((marker_centre_px(corners) - Point2::new(reference[0], reference[1])).norm());
+            if let (Some(reference), Some(now)) = (k.reference_px, self.marker_centre(k.claw, &input.markers)) {
+                shifts.push((now[0] - reference[0]).hypot(now[1] - reference[1]));
             }
         }
         let median = (shifts.len() >= 2).then(|| {
@@ -471,14 +476,8 @@ impl ExtrinsicsCore {
             .filter(|(claw, _)| self.robot.claw(*claw).is_some())
             .collect();
         let frame = self.recent.iter().find(|(s, _, _)| *s == snapped.sequence).cloned();
-        let markers = frame.as_ref().map(|(_, _, m)| m.clone()).unwrap_or_default();
         for (claw, tube) in &usable {
-            let reference = self.robot.claw(*claw).and_then(|spec| {
-                markers.iter().find(|(id, _)| *id == spec.marker_id).map(|(_, c)| {
-                    let p = marker_centre_px(c);
-                    [p.x, p.y]
-                })
-            });
+            let reference = frame.as_ref().and_then(|(_, _, markers)| self.marker_centre(*claw, markers));
             self.known.insert(*claw, KnownTube { claw: *claw, row: tube.row, col: tube.col, reference_px: reference });
         }
         if !self.settings.dynamic_update {
