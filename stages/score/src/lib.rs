@@ -9,7 +9,7 @@
 use anyhow::{Context as _, Result};
 use serde::{Deserialize, Serialize};
 use sgloc_msgs::{
-    CameraExtrinsics, ClawEstimates, CrawlPhase, ExtrinsicsReason, GroundTruth, PoseSource, RobotPose, SnappedClaws,
+    CameraExtrinsics, ClawEstimates, ClawObservation, CrawlPhase, ExtrinsicsReason, GroundTruth, PoseSource, RobotPose, SnappedClaws, TruthClaw,
     CLAW_AMBIGUOUS, CLAW_CORRECTED, CLAW_NEEDS_REVIEW, CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED,
 };
 use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
@@ -110,6 +110,11 @@ fn flag_names(flags: u32) -> Vec<&'static str> {
     out
 }
 
+/// From a claw's estimate (before snapping) to its true axis, mm.
+fn claw_error_mm(o: &ClawObservation, t: &TruthClaw) -> f64 {
+    (o.position_mm[0] - t.x_mm).hypot(o.position_mm[1] - t.y_mm)
+}
+
 /// A frame's parts.
 #[derive(Default)]
 pub struct Parts {
@@ -141,7 +146,7 @@ impl Scorer {
         if let Some(est) = &p.estimates {
             for o in est.claws().iter().filter(|o| o.claw_flags & CLAW_SEEN != 0) {
                 if let Some(t) = truth_claw(o.claw).filter(|t| t.anchored == 1) {
-                    let e = ((o.position_mm[0] - t.x_mm).powi(2) + (o.position_mm[1] - t.y_mm).powi(2)).sqrt();
+                    let e = claw_error_mm(o, &t);
                     errors.claws.push((o.claw, e));
                     self.frame_claw_errors_mm.push(e);
                 }
@@ -149,7 +154,7 @@ impl Scorer {
         }
         let pose_valid = p.pose.as_ref().filter(|q| q.pose_source != PoseSource::None as u32);
         if let Some(q) = pose_valid {
-            errors.body_mm = Some(((q.body_x_mm - truth.body_x_mm).powi(2) + (q.body_y_mm - truth.body_y_mm).powi(2)).sqrt());
+            errors.body_mm = Some((q.body_x_mm - truth.body_x_mm).hypot(q.body_y_mm - truth.body_y_mm));
         }
         // Where the cycle completes: the cycle's first settled frame.
         let settled = truth.phase == CrawlPhase::Settled as u32 && truth.cycle > 0;
@@ -164,7 +169,7 @@ impl Scorer {
                     claw: t.claw,
                     tube: snap.map(|s| [s.tube_row, s.tube_col]),
                     true_tube: [t.tube_row, t.tube_col],
-                    error_mm: est.map(|o| ((o.position_mm[0] - t.x_mm).powi(2) + (o.position_mm[1] - t.y_mm).powi(2)).sqrt()),
+                    error_mm: est.map(|o| claw_error_mm(&o, t)),
                     estimate_mm: est.map(|o| o.position_mm),
                     flags: snap.map(|s| flag_names(s.claw_flags)).unwrap_or_default(),
                 });
