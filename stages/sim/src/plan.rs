@@ -188,6 +188,8 @@ struct Planner<'a> {
     tubes: Vec<TubeId>,
     head_commanded: [f64; 2],
     head_actual: [f64; 2],
+    /// How far the head has crept, rad; a commanded move does not undo it.
+    head_creep: [f64; 2],
     head_rng: Rng,
 }
 
@@ -201,6 +203,7 @@ impl<'a> Planner<'a> {
             tubes,
             head_commanded: [0.0; 2],
             head_actual: [0.0; 2],
+            head_creep: [0.0; 2],
             head_rng: Rng::new(scenario.seed, "pan-tilt"),
         };
         planner.check_pattern(&planner.tubes, 0)?;
@@ -273,6 +276,13 @@ impl<'a> Planner<'a> {
                     }
                 }
             }
+            // The head creeps while the robot's body moves; it is not commanded, so it does
+            // not move `head_commanded`.
+            let creep = self.scenario.camera.pan_tilt_creep_deg_per_cycle;
+            for (axis, deg) in creep.iter().enumerate() {
+                self.head_creep[axis] += deg.to_radians();
+                self.head_actual[axis] += deg.to_radians();
+            }
             let (rows, cols) = self.scenario.step(cycle).expect("cycle within the path");
             let old = self.tubes.clone();
             let new: Vec<TubeId> = old.iter().map(|t| TubeId { row: t.row + rows, col: t.col + cols }).collect();
@@ -321,8 +331,8 @@ impl<'a> Planner<'a> {
         self.head_commanded[0] += pan_deg.to_radians();
         self.head_commanded[1] += tilt_deg.to_radians();
         self.head_actual = [
-            self.head_commanded[0] + sigma * self.head_rng.gauss(),
-            self.head_commanded[1] + sigma * self.head_rng.gauss(),
+            self.head_commanded[0] + self.head_creep[0] + sigma * self.head_rng.gauss(),
+            self.head_commanded[1] + self.head_creep[1] + sigma * self.head_rng.gauss(),
         ];
     }
 
@@ -493,6 +503,20 @@ mod tests {
         assert_ne!(before.camera_from_world, after.camera_from_world);
         // The extra standing frames do not complete the cycle again.
         assert_eq!(s.events.iter().filter(|e| e.kind == GaitEventKind::CycleComplete).count(), 3);
+    }
+
+    #[test]
+    fn the_head_creeps_each_cycle_and_a_commanded_move_keeps_the_creep() {
+        let mut scenario = small();
+        scenario.camera.pan_tilt_repeatability_deg = 0.0;
+        scenario.camera.pan_tilt_creep_deg_per_cycle = [0.01, -0.02];
+        scenario.faults.push(Fault::CameraPan { before_cycle: 3, pan_deg: 1.0, tilt_deg: 0.0 });
+        let s = Session::plan(&scenario).unwrap();
+        let head = |cycle: u32| s.frames.iter().find(|f| f.cycle == cycle && f.phase == CrawlPhase::Settled).unwrap().head_rad;
+        let deg = |v: f64| v.to_radians();
+        assert_eq!(s.frames[0].head_rad, [0.0, 0.0], "no creep before the first cycle");
+        assert!((head(2)[0] - deg(0.02)).abs() < 1e-12 && (head(2)[1] - deg(-0.04)).abs() < 1e-12, "{:?}", head(2));
+        assert!((head(3)[0] - deg(1.03)).abs() < 1e-12 && (head(3)[1] - deg(-0.06)).abs() < 1e-12, "{:?}", head(3));
     }
 
     #[test]

@@ -65,6 +65,10 @@ pub struct CameraSpec {
     pub look_at_mm: [f64; 3],
     /// Standard deviation of where the pan/tilt head stops against where it was sent, per axis.
     pub pan_tilt_repeatability_deg: f64,
+    /// How far the head creeps per crawl cycle, (pan, tilt): the robot's vibration through the
+    /// chamber walks an unlocked head slowly off, which is why the paper's error grows with
+    /// position when the extrinsics are not updated.
+    pub pan_tilt_creep_deg_per_cycle: [f64; 2],
 }
 
 impl Default for CameraSpec {
@@ -78,6 +82,7 @@ impl Default for CameraSpec {
             position_mm: [1400.0, 800.0, -1450.0],
             look_at_mm: [1400.0, 800.0, 0.0],
             pan_tilt_repeatability_deg: 0.05,
+            pan_tilt_creep_deg_per_cycle: [0.005, 0.008],
         }
     }
 }
@@ -260,7 +265,7 @@ impl Default for RenderSpec {
         Self {
             edge_samples: 4,
             marker_edge_samples: 8,
-            defocus_sigma_px: 0.7,
+            defocus_sigma_px: 0.35,
             read_noise_dn: 2.0,
             shot_noise_gain: 0.05,
             exposure: 1.2,
@@ -337,6 +342,9 @@ impl Scenario {
         }
         if !(10.0..=150.0).contains(&c.hfov_deg) {
             bail!("field `camera.hfov_deg`: 10..=150 degrees");
+        }
+        if !c.pan_tilt_creep_deg_per_cycle.iter().all(|v| v.is_finite() && v.abs() <= 1.0) {
+            bail!("field `camera.pan_tilt_creep_deg_per_cycle`: finite, at most 1 degree per cycle");
         }
         if c.position_mm[2] >= -100.0 {
             bail!("field `camera.position_mm`: the camera must be below the sheet (z < -100 mm)");
