@@ -80,10 +80,21 @@ class RobotPose(ctypes.Structure):
 assert ctypes.sizeof(RobotPose) == 48 + 32 + 32 * 4 + 64
 
 
-def as_dict(p: RobotPose) -> dict:
-    """A pose as plain JSON values."""
+class SampleStamp(ctypes.Structure):
+    """SglocSampleStamp: the user header of every sgloc message topic."""
+
+    _fields_ = [("published_ns", ctypes.c_uint64)]  # CLOCK_MONOTONIC, as time.monotonic_ns()
+
+    @staticmethod
+    def type_name() -> str:
+        return "sgloc/SampleStamp/v1"
+
+
+def as_dict(p: RobotPose, age_us: float) -> dict:
+    """A pose as plain JSON values; `age_us`: from its publication to this read."""
     return {
         "sequence": p.sequence,
+        "age_us": round(age_us, 1),
         "capture_time_ns": p.capture_time_ns,
         "cycle": p.cycle,
         "pose_source": POSE_SOURCES.get(p.pose_source, p.pose_source),
@@ -119,7 +130,7 @@ def main() -> int:
     deadline = time.monotonic() + args.wait
     while True:
         try:
-            service = node.service_builder(iox2.ServiceName.new(args.topic)).publish_subscribe(RobotPose).open()
+            service = node.service_builder(iox2.ServiceName.new(args.topic)).publish_subscribe(RobotPose).user_header(SampleStamp).open()
             break
         except iox2.PublishSubscribeOpenError as e:
             if time.monotonic() > deadline:
@@ -136,9 +147,10 @@ def main() -> int:
                 time.sleep(0.002)  # a robot process would wait on the topic's event service
                 continue
             pose = sample.payload().contents
+            age_us = (time.monotonic_ns() - sample.user_header().contents.published_ns) / 1000.0
             if pose.flags & FRAME_FLAG_END_OF_STREAM:
                 return 0
-            print(json.dumps(as_dict(pose)), flush=True)
+            print(json.dumps(as_dict(pose, age_us)), flush=True)
             seen += 1
             if args.count and seen >= args.count:
                 return 0

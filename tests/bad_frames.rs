@@ -41,7 +41,7 @@ dictionary = "DICT_6X6_250"
     .unwrap();
     let run_id = format!("badframes-{}", std::process::id());
     let node = create_node("test-capture", &run_config(&run_id).unwrap()).unwrap();
-    let frames = FrameOutput::open(&node, "bad/frames", 640 * 480).unwrap();
+    let frames = FrameOutput::open(&node, "bad/frames", 640 * 480, 1).unwrap();
     let detections = MessageInput::<MarkerDetections>::open(&node, "detections", "bad/detections").unwrap();
 
     let detect = std::path::PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name("sgloc-detect");
@@ -61,6 +61,7 @@ dictionary = "DICT_6X6_250"
     let good = |sequence| FrameHeader {
         sequence,
         capture_time_ns: 1_000 + sequence,
+        published_ns: 0,
         width_px: 640,
         height_px: 480,
         stride_bytes: 640,

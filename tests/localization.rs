@@ -330,6 +330,8 @@ fn the_python_example_reads_robot_poses_that_match_the_summary() {
     assert!(out.status.success(), "the example failed (pip install iceoryx2==0.10.0): {}", String::from_utf8_lossy(&out.stderr));
     let poses: Vec<Value> =
         String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    // Each pose's age since its publication, from the topic's SampleStamp header (one clock).
+    assert!(poses.iter().all(|p| (0.0..1e6).contains(&f(&p["age_us"]))), "{poses:?}");
     let s = summary(&dir, &run_id);
     assert_eq!(s["cycles"].as_array().unwrap().len(), 3);
     for c in s["cycles"].as_array().unwrap() {

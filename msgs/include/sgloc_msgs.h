@@ -325,6 +325,18 @@ typedef uint32_t SglocPoseSource;
 typedef struct TopicQos TopicQos;
 
 /**
+ * User header of every message topic: when the publisher sent the sample, so a reader can
+ * time the hop. Frames carry the same in `FrameHeader::published_ns`.
+ */
+typedef struct SglocSampleStamp {
+  /**
+   * CLOCK_MONOTONIC of the host, ns (`monotonic_ns`): comparable between the processes of
+   * one machine, never stepped by NTP.
+   */
+  uint64_t published_ns;
+} SglocSampleStamp;
+
+/**
  * User header of the `frames` topic; the payload is the pixel bytes as a `[u8]` slice of
  * `stride_bytes * height_px` bytes.
  */
@@ -338,6 +350,10 @@ typedef struct SglocFrameHeader {
    * Capture time, nanoseconds since the Unix epoch (CLOCK_REALTIME of the capture host).
    */
   uint64_t capture_time_ns;
+  /**
+   * When the frame was published, CLOCK_MONOTONIC ns (`monotonic_ns`; set by the runtime).
+   */
+  uint64_t published_ns;
   uint32_t width_px;
   uint32_t height_px;
   /**

@@ -58,14 +58,46 @@ pub struct TopicQos {
     pub subscriber_buffer: usize,
     pub max_publishers: usize,
     pub max_subscribers: usize,
+    /// Samples a subscriber may hold at once (sgloc's stages hold one while handling it).
+    pub subscriber_borrowed: usize,
     /// A full subscriber buffer drops the oldest sample (live data) rather than blocking.
     pub safe_overflow: bool,
+    /// `max_subscribers` is the pipeline's readers of the topic plus a few spare (a viewer, a
+    /// tap) instead: each reader costs `subscriber_buffer + subscriber_borrowed` samples of
+    /// the publisher's pool, which for frames is megabytes each.
+    pub sized_to_readers: bool,
 }
 
 /// Small per-frame messages: a deep buffer keeps every frame's value for a slow reader. Two
 /// publishers: a restarted stage may briefly overlap its dead predecessor.
-pub const PER_FRAME_QOS: TopicQos =
-    TopicQos { history_size: 0, subscriber_buffer: 64, max_publishers: 2, max_subscribers: 8, safe_overflow: true };
+pub const PER_FRAME_QOS: TopicQos = TopicQos {
+    history_size: 0,
+    subscriber_buffer: 64,
+    max_publishers: 2,
+    max_subscribers: 8,
+    subscriber_borrowed: 2,
+    safe_overflow: true,
+    sized_to_readers: false,
+};
+
+/// User header of every message topic: when the publisher sent the sample, so a reader can
+/// time the hop. Frames carry the same in `FrameHeader::published_ns`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("sgloc/SampleStamp/v1")]
+pub struct SampleStamp {
+    /// CLOCK_MONOTONIC of the host, ns (`monotonic_ns`): comparable between the processes of
+    /// one machine, never stepped by NTP.
+    pub published_ns: u64,
+}
+
+/// The clock of `published_ns`: CLOCK_MONOTONIC, ns.
+pub fn monotonic_ns() -> u64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // Safety: a valid out-pointer; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
 
 /// What the runtime needs to know of every payload: its QoS and the frame it belongs to.
 ///
@@ -123,13 +155,15 @@ macro_rules! impl_message {
 /// `stride_bytes * height_px` bytes.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("sgloc/FrameHeader/v1")]
+#[type_name("sgloc/FrameHeader/v2")]
 pub struct FrameHeader {
     /// Frame number assigned by the capture stage. It never repeats within a run: a restarted
     /// capture continues after the last frame it published.
     pub sequence: u64,
     /// Capture time, nanoseconds since the Unix epoch (CLOCK_REALTIME of the capture host).
     pub capture_time_ns: u64,
+    /// When the frame was published, CLOCK_MONOTONIC ns (`monotonic_ns`; set by the runtime).
+    pub published_ns: u64,
     pub width_px: u32,
     pub height_px: u32,
     /// Bytes from the start of one row to the next.
@@ -149,11 +183,20 @@ impl FrameHeader {
     }
 }
 
-// Frames: a few in flight, old ones overwritten so a slow reader sees the newest image.
+// Frames: two in flight per reader, old ones overwritten so a slow reader sees the newest
+// image; the pool is sized to the pipeline's readers (2560x1440 grey, 2 readers: 13 frames).
 impl_message!(
     FrameHeader,
     "frames",
-    TopicQos { history_size: 0, subscriber_buffer: 4, max_publishers: 2, max_subscribers: 8, safe_overflow: true }
+    TopicQos {
+        history_size: 0,
+        subscriber_buffer: 2,
+        max_publishers: 2,
+        max_subscribers: 16,
+        subscriber_borrowed: 1,
+        safe_overflow: true,
+        sized_to_readers: true,
+    }
 );
 
 // ---------------------------------------------------------------------------------------------
@@ -450,8 +493,15 @@ impl_message!(GroundTruth, "ground_truth", PER_FRAME_QOS);
 pub const MAX_CLAWS: usize = 8;
 
 /// Latched state: a reader that connects late (or restarts) gets the last value at once.
-pub const LATCHED_QOS: TopicQos =
-    TopicQos { history_size: 1, subscriber_buffer: 16, max_publishers: 2, max_subscribers: 8, safe_overflow: true };
+pub const LATCHED_QOS: TopicQos = TopicQos {
+    history_size: 1,
+    subscriber_buffer: 16,
+    max_publishers: 2,
+    max_subscribers: 8,
+    subscriber_borrowed: 2,
+    safe_overflow: true,
+    sized_to_readers: false,
+};
 
 /// `ClawObservation::claw_flags` and `SnappedClaw::claw_flags` bits.
 pub const CLAW_SEEN: u32 = 1;
@@ -805,11 +855,13 @@ mod tests {
     // The C header and other-language readers depend on these exact layouts.
     #[test]
     fn frame_header_layout_is_stable() {
-        assert_eq!(size_of::<FrameHeader>(), 40);
+        assert_eq!(size_of::<FrameHeader>(), 48);
+        assert_eq!(size_of::<SampleStamp>(), 8);
         assert_eq!(align_of::<FrameHeader>(), 8);
         assert_eq!(offset_of!(FrameHeader, capture_time_ns), 8);
-        assert_eq!(offset_of!(FrameHeader, width_px), 16);
-        assert_eq!(offset_of!(FrameHeader, flags), 36);
+        assert_eq!(offset_of!(FrameHeader, published_ns), 16);
+        assert_eq!(offset_of!(FrameHeader, width_px), 24);
+        assert_eq!(offset_of!(FrameHeader, flags), 44);
     }
 
     #[test]
@@ -849,7 +901,8 @@ mod tests {
 
     #[test]
     fn type_names_are_versioned() {
-        assert_eq!(type_name_of::<FrameHeader>(), "sgloc/FrameHeader/v1");
+        assert_eq!(type_name_of::<FrameHeader>(), "sgloc/FrameHeader/v2");
+        assert_eq!(type_name_of::<SampleStamp>(), "sgloc/SampleStamp/v1");
         assert_eq!(type_name_of::<MarkerDetections>(), "sgloc/MarkerDetections/v1");
         assert_eq!(type_name_of::<JointState>(), "sgloc/JointState/v2");
         assert_eq!(type_name_of::<RobotPose>(), "sgloc/RobotPose/v1");

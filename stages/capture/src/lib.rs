@@ -48,8 +48,8 @@ fn default_quality() -> i32 {
 fn default_every() -> u64 {
     1
 }
-fn default_max_frame_bytes() -> usize {
-    sgloc_runtime::ports::DEFAULT_MAX_FRAME_BYTES
+fn default_preload_max_mb() -> usize {
+    4096
 }
 fn default_retry_ms() -> u64 {
     2_000
@@ -78,8 +78,18 @@ pub struct CaptureParams {
     /// Log every n-th frame's image (all frames are published regardless).
     #[serde(default = "default_every")]
     pub log_every_n: u64,
-    #[serde(default = "default_max_frame_bytes")]
-    pub max_frame_bytes: usize,
+    /// Bytes of the largest frame the shared-memory pool is laid out for (larger ones grow
+    /// it). Unset: the source's own frame size where it says (a sim scenario, a video, a
+    /// preloaded play), else 2560x1440 grey.
+    #[serde(default)]
+    pub max_frame_bytes: Option<usize>,
+    /// Decode one play of a finite source into memory before the first frame goes out, so
+    /// frames can go out faster than they decode (`sgloc bench`, soaks).
+    #[serde(default)]
+    pub preload: bool,
+    /// Largest preload, MB of pixels.
+    #[serde(default = "default_preload_max_mb")]
+    pub preload_max_mb: usize,
     /// Delay before reopening a vanished camera or stream.
     #[serde(default = "default_retry_ms")]
     pub reconnect_ms: u64,
@@ -153,6 +163,9 @@ impl Stage for Capture {
         if p.log_every_n == 0 {
             return Err(("log_every_n".into(), "must be >= 1".into()));
         }
+        if p.max_frame_bytes == Some(0) {
+            return Err(("max_frame_bytes".into(), "must be > 0 (or left out)".into()));
+        }
         if p.repeat == 0 {
             return Err(("repeat".into(), "must be >= 1".into()));
         }
@@ -165,6 +178,15 @@ impl Stage for Capture {
             .resolved(&ctx.config.resolve(""));
         let colour = params.pixel_format == PixelFormatParam::Bgr;
         let mut source = FrameSource::open(&spec, colour, params.repeat, Duration::from_millis(params.reconnect_ms))?;
+        if params.preload {
+            let started = std::time::Instant::now();
+            source.preload(params.preload_max_mb << 20)?;
+            ctx.info(&format!(
+                "preloaded {} frames in {:.1} s",
+                source.play_length().unwrap_or(0),
+                started.elapsed().as_secs_f64()
+            ));
+        }
         ctx.info(&format!("source {spec:?}, {:?}, rate {} Hz", params.pixel_format, params.rate_hz));
         let format = if colour { PixelFormat::Bgr8 } else { PixelFormat::Gray8 };
         let cursor = cursor_path(&ctx.run_dir, &ctx.stage);
@@ -190,7 +212,10 @@ impl Stage for Capture {
     }
 
     fn max_frame_bytes(&self) -> usize {
-        self.params.max_frame_bytes
+        self.params
+            .max_frame_bytes
+            .or_else(|| self.source.frame_bytes_hint())
+            .unwrap_or(sgloc_runtime::ports::DEFAULT_MAX_FRAME_BYTES)
     }
 
     fn produce(&mut self, ctx: &mut Context) -> Result<Produced> {
@@ -218,6 +243,7 @@ impl Stage for Capture {
         let header = FrameHeader {
             sequence,
             capture_time_ns,
+            published_ns: 0, // the runtime stamps it as it sends
             width_px: cols as u32,
             height_px: rows as u32,
             stride_bytes: stride as u32,

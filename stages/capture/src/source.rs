@@ -122,6 +122,8 @@ enum SourceKind {
     Video { path: String, capture: videoio::VideoCapture, length: u64 },
     Sim { cached: Box<sgloc_sim::dataset::CachedSession>, next: u32, rendered: u32 },
     Live { spec: SourceSpec, capture: Option<videoio::VideoCapture>, retry_at: Instant, retry: Duration },
+    /// One play of a finite source, decoded into memory (`preload`).
+    Memory { name: String, frames: Vec<(Mat, Option<sgloc_sim::truth::TruthRecord>)>, next: usize },
 }
 
 fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
@@ -164,10 +166,66 @@ impl FrameSource {
         Ok(Self { kind, plays_left: repeat.max(1) - 1, colour, position: 0, last_truth: None })
     }
 
+    /// Decodes one play of a finite source into memory, so frames go out at rates decoding
+    /// could not keep up with (benchmarks, soaks). A frame that fails to decode is skipped;
+    /// more than `max_bytes` of pixels is refused.
+    pub fn preload(&mut self, max_bytes: usize) -> Result<()> {
+        if self.is_live() {
+            bail!("field `preload`: a live source cannot be preloaded");
+        }
+        let Some(length) = self.play_length() else {
+            bail!("field `preload`: the source does not say how many frames it has");
+        };
+        let (plays_left, name) = (self.plays_left, self.describe_next());
+        self.plays_left = 0;
+        let mut frames = Vec::new();
+        let mut bytes = 0usize;
+        for _ in 0..length {
+            let what = self.describe_next();
+            match self.read_next() {
+                Next::Frame(mat) => {
+                    bytes += mat.total() * mat.elem_size()?;
+                    if bytes > max_bytes {
+                        bail!("field `preload`: one play of {name} is over {} MB of pixels", max_bytes >> 20);
+                    }
+                    frames.push((mat, self.last_truth.take()));
+                }
+                Next::Exhausted | Next::Waiting => break,
+                Next::Failed(e) => eprintln!("sgloc-capture: preload skips {what}: {e:#}"),
+            }
+        }
+        if frames.is_empty() {
+            bail!("field `preload`: {name} gave no frame");
+        }
+        self.kind = SourceKind::Memory { name, frames, next: 0 };
+        self.plays_left = plays_left;
+        self.position = 0;
+        Ok(())
+    }
+
+    /// Bytes of one frame, where the source says before its first frame.
+    pub fn frame_bytes_hint(&self) -> Option<usize> {
+        let bpp = if self.colour { 3 } else { 1 };
+        match &self.kind {
+            SourceKind::Sim { cached, .. } => {
+                let c = &cached.sim.scenario().camera;
+                Some(c.width_px as usize * c.height_px as usize * bpp)
+            }
+            SourceKind::Memory { frames, .. } => frames.iter().map(|(m, _)| m.cols() as usize * m.rows() as usize * bpp).max(),
+            SourceKind::Video { capture, .. } => {
+                let w = capture.get(videoio::CAP_PROP_FRAME_WIDTH).unwrap_or(0.0);
+                let h = capture.get(videoio::CAP_PROP_FRAME_HEIGHT).unwrap_or(0.0);
+                (w > 0.0 && h > 0.0).then_some(w as usize * h as usize * bpp)
+            }
+            SourceKind::Files { .. } | SourceKind::Live { .. } => None,
+        }
+    }
+
     /// Frames in one play of a finite source (`None` for a live one, or a video that does not
     /// say).
     pub fn play_length(&self) -> Option<u64> {
         match &self.kind {
+            SourceKind::Memory { frames, .. } => Some(frames.len() as u64),
             SourceKind::Files { files, .. } => Some(files.len() as u64),
             SourceKind::Video { length, .. } => (*length > 0).then_some(*length),
             SourceKind::Sim { cached, .. } => Some(cached.sim.frame_count() as u64),
@@ -205,6 +263,7 @@ impl FrameSource {
             match &mut self.kind {
                 SourceKind::Files { files, next } => *next = files.len(),
                 SourceKind::Sim { cached, next, .. } => *next = cached.sim.frame_count(),
+                SourceKind::Memory { frames, next, .. } => *next = frames.len(),
                 SourceKind::Video { capture, length, .. } => {
                     capture.set(videoio::CAP_PROP_POS_FRAMES, *length as f64)?;
                 }
@@ -218,6 +277,7 @@ impl FrameSource {
         match &mut self.kind {
             SourceKind::Files { next, .. } => *next = index as usize,
             SourceKind::Sim { next, .. } => *next = index as u32,
+            SourceKind::Memory { next, .. } => *next = index as usize,
             SourceKind::Video { capture, path, .. } => {
                 if !capture.set(videoio::CAP_PROP_POS_FRAMES, index as f64)? {
                     bail!("cannot seek {path} to frame {index}");
@@ -246,6 +306,7 @@ impl FrameSource {
                 .unwrap_or_else(|| "end of directory".into()),
             SourceKind::Video { path, .. } => path.clone(),
             SourceKind::Sim { cached, next, .. } => format!("{} frame {next}", cached.sim.scenario().name),
+            SourceKind::Memory { name, next, .. } => format!("{name} (preloaded) frame {next}"),
             SourceKind::Live { spec, .. } => format!("{spec:?}"),
         }
     }
@@ -301,6 +362,35 @@ impl FrameSource {
                         }
                     }
                     Err(e) => Next::Failed(e.context(format!("simulated frame {index}"))),
+                }
+            }
+            SourceKind::Memory { frames, next, .. } => {
+                if *next == frames.len() {
+                    if self.plays_left == 0 {
+                        return Next::Exhausted;
+                    }
+                    self.plays_left -= 1;
+                    *next = 0;
+                }
+                let (mat, truth) = &frames[*next];
+                *next += 1;
+                self.last_truth = truth.clone();
+                // A header over the stored pixels, not a copy (`Mat::clone` copies): the capture
+                // copies them once, into the shared-memory loan.
+                // Safety: the stored frames are never changed or dropped while the source lives,
+                // and the capture drops each frame before asking for the next.
+                let header = unsafe {
+                    Mat::new_rows_cols_with_data_unsafe(
+                        mat.rows(),
+                        mat.cols(),
+                        mat.typ(),
+                        mat.data() as *mut std::ffi::c_void,
+                        opencv::core::Mat_AUTO_STEP,
+                    )
+                };
+                match header {
+                    Ok(m) => Next::Frame(m),
+                    Err(e) => Next::Failed(anyhow!("preloaded frame: {e}")),
                 }
             }
             SourceKind::Video { path, capture, .. } => {

@@ -101,6 +101,8 @@ pub struct FrameOutput {
     pub claws: Vec<(u32, ClawEstimate)>,
     /// The camera-move watch's median shift this frame, px.
     pub shift_px: Option<f64>,
+    /// How long each claw estimate took, ns (the paper reports 0.02 s per claw).
+    pub claw_estimate_ns: Vec<u64>,
 }
 
 /// What a restarted stage takes up (`<run>/extrinsics.state.json`).
@@ -135,6 +137,8 @@ pub struct ExtrinsicsCore {
     move_frames: u32,
     camera_moved: bool,
     last_missing: Option<Vec<u32>>,
+    /// How long each extrinsics solve took, ns, until `take_solve_ns`.
+    solve_ns: Vec<u64>,
 }
 
 const RECENT_FRAMES: usize = 64;
@@ -157,6 +161,7 @@ impl ExtrinsicsCore {
             move_frames: 0,
             camera_moved: false,
             last_missing: None,
+            solve_ns: Vec::new(),
         }
     }
 
@@ -215,12 +220,19 @@ impl ExtrinsicsCore {
         (found, missing)
     }
 
-    fn solve(&self, markers: &[AnchoredMarker]) -> Result<ExtrinsicsSolution, String> {
+    fn solve(&mut self, markers: &[AnchoredMarker]) -> Result<ExtrinsicsSolution, String> {
+        let started = std::time::Instant::now();
         let start = self.current.as_ref().map(|c| c.camera_from_world);
         // From the last extrinsics when there are some; a bad start falls back to closed form.
         let solved = solve_extrinsics(&self.camera, self.robot.marker_size_mm, markers, start.as_ref())
             .or_else(|_| solve_extrinsics(&self.camera, self.robot.marker_size_mm, markers, None));
+        self.solve_ns.push(started.elapsed().as_nanos() as u64);
         solved.map_err(|e| e.to_string())
+    }
+
+    /// The durations of the solves since the last call, ns.
+    pub fn take_solve_ns(&mut self) -> Vec<u64> {
+        std::mem::take(&mut self.solve_ns)
     }
 
     fn adopt(&mut self, s: &ExtrinsicsSolution, reason: ExtrinsicsReason, n: usize, sequence: u64, time: u64) -> Current {
@@ -346,6 +358,7 @@ impl ExtrinsicsCore {
             ..Default::default()
         };
         let mut claws = Vec::new();
+        let mut claw_estimate_ns = Vec::new();
         for (slot, spec) in self.robot.claws.iter().take(MAX_CLAWS).enumerate() {
             let mut obs = ClawObservation { claw: spec.claw, marker_id: spec.marker_id, ..Default::default() };
             if anchored(spec.claw) && input.anchored_mask.is_some() {
@@ -358,6 +371,7 @@ impl ExtrinsicsCore {
                     Method::MarkerPose => claw_from_marker_pose,
                     Method::Plane => claw_from_marker_plane,
                 };
+                let started = std::time::Instant::now();
                 let estimate = estimate_claw(
                     &self.camera,
                     &current.camera_from_world,
@@ -366,6 +380,7 @@ impl ExtrinsicsCore {
                     corners,
                     self.settings.corner_sigma_px,
                 );
+                claw_estimate_ns.push(started.elapsed().as_nanos() as u64);
                 if let Ok(e) = estimate {
                     obs.claw_flags |= CLAW_SEEN;
                     obs.position_mm = [e.position_mm.x, e.position_mm.y];
@@ -384,7 +399,7 @@ impl ExtrinsicsCore {
         while self.recent.len() > RECENT_FRAMES {
             self.recent.pop_front();
         }
-        FrameOutput { estimates, changes, claws, shift_px }
+        FrameOutput { estimates, changes, claws, shift_px, claw_estimate_ns }
     }
 
     fn waiting(&self, input: &FrameInput, missing: Vec<u32>, message: String) -> Change {

@@ -245,7 +245,9 @@ impl Stage for ExtrinsicsStage {
             }
             IN_SNAPPED => {
                 let s = sample.message::<SnappedClaws>()?;
-                if let Some(change) = self.core.snapped(s) {
+                let change = self.core.snapped(s);
+                self.record_solves(ctx, s.sequence);
+                if let Some(change) = change {
                     self.apply(ctx, &change)?;
                 }
                 return Ok(());
@@ -278,6 +280,13 @@ impl Stage for ExtrinsicsStage {
 }
 
 impl ExtrinsicsStage {
+    /// The solves' durations, in the stage's measurements (`sgloc eval`'s timing).
+    fn record_solves(&mut self, ctx: &mut Context, sequence: u64) {
+        for ns in self.core.take_solve_ns() {
+            ctx.measure("extrinsics_solve", sequence, ns);
+        }
+    }
+
     fn process(&mut self, ctx: &mut Context, sequence: u64, parts: Parts, complete: bool) -> Result<()> {
         let Some(detections) = parts.detections else {
             ctx.warn(&format!("frame {sequence}: no detections arrived; frame skipped"));
@@ -303,6 +312,10 @@ impl ExtrinsicsStage {
             gait: parts.gait,
         };
         let out = self.core.frame(&input);
+        for ns in &out.claw_estimate_ns {
+            ctx.measure("claw_estimate", sequence, *ns);
+        }
+        self.record_solves(ctx, sequence);
         for change in &out.changes {
             self.apply(ctx, change)?;
         }

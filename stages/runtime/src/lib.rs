@@ -6,6 +6,7 @@ pub mod config;
 pub mod ports;
 pub mod site;
 pub mod stage;
+pub mod stats;
 
 pub use align::{FrameJoin, Joined};
 pub use config::{ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection};

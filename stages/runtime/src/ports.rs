@@ -13,7 +13,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::Builder as PubSubBuilder;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use sgloc_msgs::{type_name_of, FrameHeader, Message, EVENT_SUFFIX};
+use sgloc_msgs::{monotonic_ns, type_name_of, FrameHeader, Message, SampleStamp, EVENT_SUFFIX};
 use std::any::Any;
 
 pub type Ipc = ipc::Service;
@@ -21,8 +21,21 @@ pub type Ipc = ipc::Service;
 /// Suffix of the event service on which readers acknowledge samples.
 pub const CONSUMED_SUFFIX: &str = "/consumed";
 
-/// Largest frame (bytes) a frame publisher preallocates for; larger frames grow the pool.
-pub const DEFAULT_MAX_FRAME_BYTES: usize = 1920 * 1080 * 3;
+/// Largest frame (bytes) a frame publisher preallocates for when its source does not say
+/// (2560x1440 grey); larger frames grow the pool.
+pub const DEFAULT_MAX_FRAME_BYTES: usize = 2560 * 1440;
+
+/// Reader slots a topic sized to its readers keeps beyond the pipeline's own (a viewer, a tap).
+pub const SPARE_READERS: usize = 2;
+
+/// Subscriber slots of `topic` carrying `M`: every port of the run must ask for the same.
+pub fn max_subscribers<M: Message>(readers: usize) -> usize {
+    if M::QOS.sized_to_readers {
+        readers + SPARE_READERS
+    } else {
+        M::QOS.max_subscribers
+    }
+}
 
 /// The iceoryx2 configuration of a run: its own file prefix, so two runs never see each other.
 pub fn run_config(run_id: &str) -> Result<Config> {
@@ -57,8 +70,9 @@ fn open_event(node: &Node<Ipc>, name: &str) -> Result<iceoryx2::service::port_fa
         .map_err(|e| anyhow!("cannot open event service `{name}`: {e:?}"))
 }
 
-/// A pub/sub builder for `topic` with the QoS of `M` (shared by both payload shapes).
-fn pubsub_builder<P, H, M>(node: &Node<Ipc>, topic: &str) -> Result<PubSubBuilder<P, H, Ipc>>
+/// A pub/sub builder for `topic` with the QoS of `M` (shared by both payload shapes);
+/// `readers`: the pipeline's readers of the topic.
+fn pubsub_builder<P, H, M>(node: &Node<Ipc>, topic: &str, readers: usize) -> Result<PubSubBuilder<P, H, Ipc>>
 where
     P: ?Sized + core::fmt::Debug + IceoryxSend,
     H: core::fmt::Debug + ZeroCopySend,
@@ -72,7 +86,8 @@ where
         .history_size(q.history_size)
         .subscriber_max_buffer_size(q.subscriber_buffer)
         .max_publishers(q.max_publishers)
-        .max_subscribers(q.max_subscribers)
+        .max_subscribers(max_subscribers::<M>(readers))
+        .subscriber_max_borrowed_samples(q.subscriber_borrowed)
         .enable_safe_overflow(q.safe_overflow))
 }
 
@@ -81,13 +96,13 @@ fn open_error<M: Message>(topic: &str, e: impl core::fmt::Debug) -> anyhow::Erro
 }
 
 /// Opens (or creates) the service of `topic` carrying fixed-size messages `M`.
-fn open_message_service<M: Message>(node: &Node<Ipc>, topic: &str) -> Result<PubSubFactory<Ipc, M, ()>> {
-    pubsub_builder::<M, (), M>(node, topic)?.open_or_create().map_err(|e| open_error::<M>(topic, e))
+fn open_message_service<M: Message>(node: &Node<Ipc>, topic: &str) -> Result<PubSubFactory<Ipc, M, SampleStamp>> {
+    pubsub_builder::<M, SampleStamp, M>(node, topic, 0)?.open_or_create().map_err(|e| open_error::<M>(topic, e))
 }
 
-/// Opens (or creates) the service of `topic` carrying frames.
-fn open_frame_service(node: &Node<Ipc>, topic: &str) -> Result<PubSubFactory<Ipc, [u8], FrameHeader>> {
-    pubsub_builder::<[u8], FrameHeader, FrameHeader>(node, topic)?
+/// Opens (or creates) the service of `topic` carrying frames, for `readers` pipeline readers.
+fn open_frame_service(node: &Node<Ipc>, topic: &str, readers: usize) -> Result<PubSubFactory<Ipc, [u8], FrameHeader>> {
+    pubsub_builder::<[u8], FrameHeader, FrameHeader>(node, topic, readers)?
         .open_or_create()
         .map_err(|e| open_error::<FrameHeader>(topic, e))
 }
@@ -134,8 +149,8 @@ pub trait OutputPort: Any {
 /// Publisher of fixed-size messages `M`.
 pub struct MessageOutput<M: Message> {
     topic: String,
-    service: PubSubFactory<Ipc, M, ()>,
-    publisher: Publisher<Ipc, M, ()>,
+    service: PubSubFactory<Ipc, M, SampleStamp>,
+    publisher: Publisher<Ipc, M, SampleStamp>,
     events: OutputEvents,
     /// Readers seen at the last `refresh`.
     readers: std::cell::Cell<usize>,
@@ -152,7 +167,8 @@ impl<M: Message> MessageOutput<M> {
 
     pub fn send(&self, value: &M) -> Result<()> {
         let topic = &self.topic;
-        let sample = self.publisher.loan_uninit().map_err(|e| anyhow!("cannot loan on `{topic}`: {e:?}"))?;
+        let mut sample = self.publisher.loan_uninit().map_err(|e| anyhow!("cannot loan on `{topic}`: {e:?}"))?;
+        sample.user_header_mut().published_ns = monotonic_ns();
         sample.write_payload(*value).send().map_err(|e| anyhow!("cannot send on `{topic}`: {e:?}"))?;
         self.events.notify(topic)
     }
@@ -202,12 +218,15 @@ pub struct FrameOutput {
 }
 
 impl FrameOutput {
-    pub fn open(node: &Node<Ipc>, topic: &str, max_frame_bytes: usize) -> Result<Self> {
+    /// `readers`: the pipeline's readers of the topic, which size the frame pool.
+    pub fn open(node: &Node<Ipc>, topic: &str, max_frame_bytes: usize, readers: usize) -> Result<Self> {
         let events = OutputEvents::open(node, topic)?;
-        let service = open_frame_service(node, topic)?;
+        let service = open_frame_service(node, topic, readers)?;
         let publisher = service
             .publisher_builder()
             .initial_max_slice_len(max_frame_bytes)
+            // One frame is filled at a time; each loan slot is a frame of shared memory.
+            .max_loaned_samples(1)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
@@ -231,7 +250,8 @@ impl FrameOutput {
         *sample.user_header_mut() = header;
         fill(sample.payload_mut())?;
         // Safety: `fill` wrote every byte (its contract).
-        let sample = unsafe { sample.assume_init() };
+        let mut sample = unsafe { sample.assume_init() };
+        sample.user_header_mut().published_ns = monotonic_ns();
         sample.send().map_err(|e| anyhow!("cannot send frame on `{topic}`: {e:?}"))?;
         self.events.notify(topic)
     }
@@ -261,13 +281,15 @@ impl OutputPort for FrameOutput {
 /// What a received sample holds.
 enum Body<'a> {
     Message { value: &'a dyn Any, type_name: &'static str },
-    Frame { header: &'a FrameHeader, pixels: &'a [u8] },
+    Frame { header: &'a FrameHeader, pixels: &'a [u8], in_shared_memory: bool },
 }
 
 /// One received sample, borrowed from shared memory for the duration of a handler call.
 pub struct Received<'a> {
     pub sequence: u64,
     pub capture_time_ns: u64,
+    /// When the publisher sent it (`sgloc_msgs::monotonic_ns`).
+    pub published_ns: u64,
     pub end_of_stream: bool,
     body: Body<'a>,
 }
@@ -283,10 +305,26 @@ impl<'a> Received<'a> {
         }
     }
 
+    /// Pixel bytes of a frame that are not read in place from shared memory (0 for a message).
+    pub fn frame_bytes_copied(&self) -> usize {
+        match self.body {
+            Body::Frame { pixels, in_shared_memory: false, .. } => pixels.len(),
+            _ => 0,
+        }
+    }
+
+    /// Pixel bytes of a frame (0 for a message).
+    pub fn frame_bytes(&self) -> usize {
+        match self.body {
+            Body::Frame { pixels, .. } => pixels.len(),
+            Body::Message { .. } => 0,
+        }
+    }
+
     /// The frame header and its pixel bytes, if this port carries frames.
     pub fn frame(&self) -> Result<(&'a FrameHeader, &'a [u8])> {
         match self.body {
-            Body::Frame { header, pixels } => Ok((header, pixels)),
+            Body::Frame { header, pixels, .. } => Ok((header, pixels)),
             Body::Message { type_name, .. } => bail!("sample is a {type_name}, not a frame"),
         }
     }
@@ -332,7 +370,7 @@ impl InputEvents {
 /// Subscriber of fixed-size messages `M`.
 pub struct MessageInput<M: Message> {
     events: InputEvents,
-    subscriber: Subscriber<Ipc, M, ()>,
+    subscriber: Subscriber<Ipc, M, SampleStamp>,
 }
 
 impl<M: Message> MessageInput<M> {
@@ -365,6 +403,7 @@ impl<M: Message> InputPort for MessageInput<M> {
             handle(Ok(Received {
                 sequence: value.sequence(),
                 capture_time_ns: value.capture_time_ns(),
+                published_ns: sample.user_header().published_ns,
                 end_of_stream: value.is_end_of_stream(),
                 body: Body::Message { value, type_name: type_name_of::<M>() },
             }));
@@ -379,17 +418,50 @@ impl<M: Message> InputPort for MessageInput<M> {
 pub struct FrameInput {
     events: InputEvents,
     subscriber: Subscriber<Ipc, [u8], FrameHeader>,
+    shared: std::cell::RefCell<SharedMappings>,
 }
 
 impl FrameInput {
-    pub fn open(node: &Node<Ipc>, port: &str, topic: &str) -> Result<Self> {
+    /// `readers`: the pipeline's readers of the topic (the publisher sizes its pool by it).
+    pub fn open(node: &Node<Ipc>, port: &str, topic: &str, readers: usize) -> Result<Self> {
         let events = InputEvents::open(node, port, topic)?;
-        let subscriber = open_frame_service(node, topic)?
+        let subscriber = open_frame_service(node, topic, readers)?
             .subscriber_builder()
             .create()
             .map_err(|e| anyhow!("cannot subscribe to `{topic}`: {e:?}"))?;
-        Ok(Self { events, subscriber })
+        Ok(Self { events, subscriber, shared: Default::default() })
     }
+}
+
+/// This process's mappings of shared-memory files (`/dev/shm`), read from `/proc/self/maps`
+/// when an address is not in the ones already known: proof that a frame's pixels are read in
+/// place from the publisher's segment, not from a copy.
+#[derive(Default)]
+pub struct SharedMappings {
+    ranges: Vec<(usize, usize)>,
+}
+
+impl SharedMappings {
+    pub fn contains(&mut self, bytes: &[u8]) -> bool {
+        let (start, end) = (bytes.as_ptr() as usize, bytes.as_ptr() as usize + bytes.len());
+        let inside = |ranges: &[(usize, usize)]| ranges.iter().any(|&(a, b)| a <= start && end <= b);
+        if inside(&self.ranges) {
+            return true;
+        }
+        self.ranges = shared_memory_ranges();
+        inside(&self.ranges)
+    }
+}
+
+fn shared_memory_ranges() -> Vec<(usize, usize)> {
+    let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
+    maps.lines()
+        .filter(|line| line.contains("/dev/shm/"))
+        .filter_map(|line| {
+            let (a, b) = line.split_whitespace().next()?.split_once('-')?;
+            Some((usize::from_str_radix(a, 16).ok()?, usize::from_str_radix(b, 16).ok()?))
+        })
+        .collect()
 }
 
 impl InputPort for FrameInput {
@@ -419,11 +491,13 @@ impl InputPort for FrameInput {
                     header.stride_bytes
                 )));
             } else {
+                let in_shared_memory = pixels.is_empty() || self.shared.borrow_mut().contains(pixels);
                 handle(Ok(Received {
                     sequence: header.sequence,
                     capture_time_ns: header.capture_time_ns,
+                    published_ns: header.published_ns,
                     end_of_stream: header.is_end_of_stream(),
-                    body: Body::Frame { header, pixels },
+                    body: Body::Frame { header, pixels, in_shared_memory },
                 }));
             }
             count += 1;

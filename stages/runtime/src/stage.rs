@@ -15,13 +15,16 @@ use anyhow::{anyhow, bail, Result};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use serde::de::DeserializeOwned;
-use sgloc_msgs::{type_name_of, FrameHeader, Message};
+use crate::stats::StageStats;
+use sgloc_msgs::{monotonic_ns, type_name_of, FrameHeader, Message};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-type OpenInput = fn(&Node<Ipc>, &str, &str) -> Result<Box<dyn InputPort>>;
-type OpenOutput = fn(&Node<Ipc>, &str, usize) -> Result<Box<dyn OutputPort>>;
+/// (node, port, topic, the pipeline's readers of the topic).
+type OpenInput = fn(&Node<Ipc>, &str, &str, usize) -> Result<Box<dyn InputPort>>;
+/// (node, topic, largest frame, the pipeline's readers of the topic).
+type OpenOutput = fn(&Node<Ipc>, &str, usize, usize) -> Result<Box<dyn OutputPort>>;
 
 /// A port a stage declares: its name in `pipeline.toml` and what it carries. Built with
 /// `PortSpec::message::<M>(name)` for any message or `PortSpec::frames(name)`.
@@ -50,20 +53,25 @@ impl std::fmt::Debug for PortSpec {
     }
 }
 
-fn open_message_input<M: Message>(node: &Node<Ipc>, port: &str, topic: &str) -> Result<Box<dyn InputPort>> {
+fn open_message_input<M: Message>(node: &Node<Ipc>, port: &str, topic: &str, _readers: usize) -> Result<Box<dyn InputPort>> {
     Ok(Box::new(MessageInput::<M>::open(node, port, topic)?))
 }
 
-fn open_message_output<M: Message>(node: &Node<Ipc>, topic: &str, _max_frame_bytes: usize) -> Result<Box<dyn OutputPort>> {
+fn open_message_output<M: Message>(
+    node: &Node<Ipc>,
+    topic: &str,
+    _max_frame_bytes: usize,
+    _readers: usize,
+) -> Result<Box<dyn OutputPort>> {
     Ok(Box::new(MessageOutput::<M>::open(node, topic)?))
 }
 
-fn open_frame_input(node: &Node<Ipc>, port: &str, topic: &str) -> Result<Box<dyn InputPort>> {
-    Ok(Box::new(FrameInput::open(node, port, topic)?))
+fn open_frame_input(node: &Node<Ipc>, port: &str, topic: &str, readers: usize) -> Result<Box<dyn InputPort>> {
+    Ok(Box::new(FrameInput::open(node, port, topic, readers)?))
 }
 
-fn open_frame_output(node: &Node<Ipc>, topic: &str, max_frame_bytes: usize) -> Result<Box<dyn OutputPort>> {
-    Ok(Box::new(FrameOutput::open(node, topic, max_frame_bytes)?))
+fn open_frame_output(node: &Node<Ipc>, topic: &str, max_frame_bytes: usize, readers: usize) -> Result<Box<dyn OutputPort>> {
+    Ok(Box::new(FrameOutput::open(node, topic, max_frame_bytes, readers)?))
 }
 
 impl PortSpec {
@@ -305,6 +313,8 @@ pub struct Context {
     /// Sequence number and capture time of the last sample a source sent.
     pub last_sent: Option<(u64, u64)>,
     log_entity: String,
+    /// What the stage loop measures (see `stats`).
+    pub(crate) stats: StageStats,
 }
 
 impl Context {
@@ -357,6 +367,7 @@ impl Context {
         })?;
         output.send(value)?;
         self.last_sent = Some((value.sequence(), value.capture_time_ns()));
+        self.count_sent(index, value.sequence(), value.capture_time_ns());
         Ok(())
     }
 
@@ -375,7 +386,24 @@ impl Context {
             .ok_or_else(|| anyhow!("output `{}` carries {}, not frames", port.topic(), port.type_name()))?;
         output.send_frame(header, len, fill)?;
         self.last_sent = Some((header.sequence, header.capture_time_ns));
+        self.count_sent(index, header.sequence, header.capture_time_ns);
         Ok(())
+    }
+
+    /// Adds a measurement of the stage's own work (ns) to its measurements file.
+    pub fn measure(&mut self, name: &str, sequence: u64, ns: u64) {
+        self.stats.custom.entry(name.to_owned()).or_default().push(sequence, ns);
+    }
+
+    fn count_sent(&mut self, index: usize, sequence: u64, capture_time_ns: u64) {
+        let Some(Some(port)) = self.outputs.get(index) else { return };
+        let topic = port.topic();
+        *self.stats.sent.entry(topic.to_owned()).or_default() += 1;
+        let now = crate::stats::realtime_ns();
+        self.stats.first_sent_ns.get_or_insert(now);
+        self.stats.last_sent_ns = Some(now);
+        let since = now.saturating_sub(capture_time_ns);
+        self.stats.since_capture.entry(topic.to_owned()).or_default().push(sequence, since);
     }
 
     /// The connected outputs.
@@ -483,6 +511,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         outputs: std::rc::Rc::from(Vec::new()),
         last_sent: None,
         log_entity: format!("logs/{}", args.stage),
+        stats: StageStats::new(&args.stage, args.attempt),
     };
     ctx.info(&format!(
         "stage `{}` ({}) attempt {} of run {}, recording to {}",
@@ -496,7 +525,9 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     let mut outputs = Vec::new();
     for spec in S::OUTPUTS {
         outputs.push(match section.outputs.get(spec.name) {
-            Some(topic) => Some((spec.open_output)(&node, topic, stage.max_frame_bytes())?),
+            Some(topic) => {
+                Some((spec.open_output)(&node, topic, stage.max_frame_bytes(), ctx.config.consumers_of(topic))?)
+            }
             None => None,
         });
     }
@@ -506,7 +537,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     let mut inputs: Vec<(usize, Box<dyn InputPort>)> = Vec::new();
     for (index, spec) in S::INPUTS.iter().enumerate() {
         if let Some(topic) = section.inputs.get(spec.name) {
-            inputs.push((index, (spec.open_input)(&node, spec.name, topic)?));
+            inputs.push((index, (spec.open_input)(&node, spec.name, topic, ctx.config.consumers_of(topic))?));
         }
     }
     let side: Vec<bool> = inputs.iter().map(|(index, _)| S::INPUTS[*index].side).collect();
@@ -522,6 +553,9 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         Err(e) => ctx.error(&format!("stopping on error: {e:#}")),
     }
     drop(stage);
+    if let Err(e) = ctx.stats.write(&run_dir) {
+        ctx.warn(&format!("cannot write the stage's measurements under {}: {e:#}", run_dir.display()));
+    }
     // The footer is written when the stream is dropped; flush first so nothing is lost.
     let _ = ctx.rec.flush_blocking();
     outcome.map(|_| ())
@@ -565,9 +599,11 @@ fn run_filter<S: Stage>(
     let mut last_sample = vec![Instant::now(); inputs.len()];
     let mut last = (0u64, 0u64);
     loop {
+        let idle_since = monotonic_ns();
         let result = ws
             .wait_and_process_once(|_| CallbackProgression::Continue)
             .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
+        let woke = monotonic_ns();
         if is_signal(&result) {
             end_stage(stage, ctx);
             return Ok(Ending::Signal);
@@ -581,7 +617,10 @@ fn run_filter<S: Stage>(
             drain_wakeups(input.as_ref());
             let port = input.port();
             let received = input.receive_each(&mut |sample| match sample {
-                Err(why) => ctx.error(&format!("input `{port}`: skipped a bad sample: {why}")),
+                Err(why) => {
+                    ctx.stats.skipped += 1;
+                    ctx.error(&format!("input `{port}`: skipped a bad sample: {why}"));
+                }
                 Ok(sample) if sample.end_of_stream => {
                     ended[i] = true;
                     last = (sample.sequence, sample.capture_time_ns);
@@ -589,8 +628,13 @@ fn run_filter<S: Stage>(
                 Ok(sample) => {
                     let sequence = sample.sequence;
                     last = (sequence, sample.capture_time_ns);
+                    ctx.stats.count_received(port, &sample, idle_since, woke);
                     ctx.set_frame_time(sequence, sample.capture_time_ns);
-                    if let Err(e) = stage.on_input(ctx, *index, sample) {
+                    let started = monotonic_ns();
+                    let handled = stage.on_input(ctx, *index, sample);
+                    ctx.stats.process.push(sequence, monotonic_ns() - started);
+                    if let Err(e) = handled {
+                        ctx.stats.skipped += 1;
                         ctx.error(&format!("input `{port}`, frame {sequence}: skipped: {e:#}"));
                     }
                 }
@@ -709,9 +753,16 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
 
     let mut last = (0u64, 0u64);
     let produce = |stage: &mut S, ctx: &mut Context| -> Result<Option<Produced>> {
+        let started = monotonic_ns();
         match stage.produce(ctx) {
-            Ok(produced) => Ok(Some(produced)),
+            Ok(produced) => {
+                if let (Produced::Sent, Some((sequence, _))) = (produced, ctx.last_sent) {
+                    ctx.stats.process.push(sequence, monotonic_ns() - started);
+                }
+                Ok(Some(produced))
+            }
             Err(e) => {
+                ctx.stats.skipped += 1;
                 ctx.error(&format!("{e:#}"));
                 Ok(None)
             }
