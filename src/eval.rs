@@ -7,6 +7,7 @@
 use crate::launcher::{self, RunEnd, RunOptions};
 use anyhow::{bail, Context as _, Result};
 use serde_json::{json, Value};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The paper's Table 2 (docs/paper/table2_errors.csv).
@@ -130,7 +131,7 @@ fn scenario_for_run(base: &Path, r: u32, out: &Path) -> Result<(PathBuf, u64)> {
 }
 
 /// Intrinsics as an operator gets them: Zhang calibration on the session's chessboard views.
-fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBuf> {
+pub(crate) fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBuf> {
     let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
     let spec = cached.sim.scenario().calibration.clone();
     let path = out.join(format!("camera-seed{seed}.yml"));
@@ -185,8 +186,10 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
     let mut bar = crate::progress::Bar::new("eval pipelines");
     let mut results: Vec<Vec<Vec<RunErrors>>> = vec![vec![Vec::new(); UPDATES.len()]; METHODS.len()];
     let mut seeds = Vec::new();
+    let mut timing = Timing::default();
     let mut done = 0;
-    // sgloc's paper method with the update on the first run: (summary, ms per frame, scenario, camera).
+    // sgloc's paper method with the update on the first run: (summary, its end-to-end p50 in
+    // ms, scenario, camera).
     let mut first_paper_run = None;
     for r in 0..options.runs {
         let (scenario, seed) = scenario_for_run(&options.scenario, r, &options.out)?;
@@ -197,7 +200,6 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
                 let name = format!("{method}-{update}-seed{seed}");
                 let config = pipeline_for(&options.pipelines, file, &scenario, &camera, *dynamic, &options.out, &name)?;
                 let run_id = format!("eval-{name}-{}", std::process::id());
-                let started = std::time::Instant::now();
                 let end = launcher::run(RunOptions {
                     config_path: config,
                     run_id: Some(run_id.clone()),
@@ -213,10 +215,10 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
                 let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?;
                 let summary: Value = serde_json::from_str(&text)?;
                 if r == 0 && *method == "paper" && *dynamic {
-                    let frames = summary["frames"].as_f64().unwrap_or(1.0).max(1.0);
-                    first_paper_run = Some((summary.clone(), 1000.0 * started.elapsed().as_secs_f64() / frames, scenario.clone(), camera.clone()));
+                    first_paper_run = Some((summary.clone(), end_to_end_p50_ms(&options.out.join(&run_id))?, scenario.clone(), camera.clone()));
                 }
                 results[m][u].push(run_errors(&summary));
+                timing.add(method, &options.out.join(&run_id))?;
                 done += 1;
                 bar.update(done, total);
             }
@@ -246,6 +248,7 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
         "claws": results[0][1].iter().map(|r| r.estimates).sum::<u64>(),
         "methods": methods,
         "paper_table2": paper_table2()?,
+        "timing_ms": timing.report(),
         "figure": figure.to_string_lossy(),
         "stage_logs": stage_log.to_string_lossy(),
     });
@@ -258,31 +261,12 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
 /// The Python reference (`reference/paper_method.py`, OpenCV's Python stack) on the same frames
 /// as sgloc's paper method with the update: its errors, its time per frame, and how far its
 /// claw estimates are from sgloc's.
-fn python_reference(options: &EvalOptions, python: &Path, sgloc: &Value, sgloc_ms: f64, scenario: &Path, camera: &Path) -> Result<Value> {
+fn python_reference(options: &EvalOptions, python: &Path, sgloc: &Value, sgloc_ms: Option<f64>, scenario: &Path, camera: &Path) -> Result<Value> {
     let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
     let dataset = options.out.join("dataset");
     let _ = std::fs::remove_dir_all(&dataset);
     sgloc_sim::dataset::write_dataset(&cached, &dataset, &mut |_, _| {})?;
-    let script = options.pipelines.join("reference/paper_method.py");
-    let out_json = options.out.join("python-reference.json");
-    let out = std::process::Command::new(python)
-        .arg(&script)
-        .arg(&dataset)
-        .arg("--camera")
-        .arg(camera)
-        .arg("--json")
-        .arg(&out_json)
-        .output()
-        .with_context(|| format!("cannot run {} {}", python.display(), script.display()))?;
-    if !out.status.success() {
-        bail!(
-            "{} {} failed (pip install -r reference/requirements.txt in its environment): {}",
-            python.display(),
-            script.display(),
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    let reference: Value = serde_json::from_str(&std::fs::read_to_string(&out_json)?)?;
+    let reference = run_python_reference(&options.pipelines, python, &dataset, camera, &options.out.join("python-reference.json"))?;
     let _ = std::fs::remove_dir_all(&dataset);
     // Claw by claw at every scored position.
     let mut diffs = Vec::new();
@@ -308,9 +292,100 @@ fn python_reference(options: &EvalOptions, python: &Path, sgloc: &Value, sgloc_m
     }))
 }
 
+/// Capture to `RobotPose`, p50 over a run's frames, ms (the fuse stage's measurements).
+fn end_to_end_p50_ms(run_dir: &Path) -> Result<Option<f64>> {
+    let stats = crate::bench::read_stats(run_dir)?;
+    let e2e: Vec<u64> = stats
+        .get("fuse")
+        .into_iter()
+        .flatten()
+        .flat_map(|s| s.since_capture.values().flat_map(|x| x.records.iter().map(|r| r.1)))
+        .collect();
+    Ok(crate::bench::quantiles(&e2e, 1e-6)["p50"].as_f64())
+}
+
+/// Runs `reference/paper_method.py` on a dataset with the given intrinsics; its JSON report.
+pub(crate) fn run_python_reference(pipelines: &Path, python: &Path, dataset: &Path, camera: &Path, out_json: &Path) -> Result<Value> {
+    let script = pipelines.join("reference/paper_method.py");
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .arg(dataset)
+        .arg("--camera")
+        .arg(camera)
+        .arg("--json")
+        .arg(out_json)
+        .output()
+        .with_context(|| format!("cannot run {} {}", python.display(), script.display()))?;
+    if !out.status.success() {
+        bail!(
+            "{} {} failed (pip install -r reference/requirements.txt in its environment): {}",
+            python.display(),
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let text = std::fs::read_to_string(out_json).with_context(|| format!("{}: not written", out_json.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}", out_json.display()))
+}
+
+/// Durations the stages measured of their own work over the runs (`<run>/stats/`), ns.
+#[derive(Default)]
+struct Timing {
+    /// The install solve of each run: one extrinsic calibration.
+    install_solve: Vec<u64>,
+    /// The re-solves after it (dynamic update, camera moves).
+    update_solve: Vec<u64>,
+    claw_estimate: BTreeMap<String, Vec<u64>>,
+    detection: Vec<u64>,
+    /// Claws seen per detected frame, to put detection per claw beside the paper's figure.
+    claws_per_frame: Vec<f64>,
+}
+
+impl Timing {
+    fn add(&mut self, method: &str, run_dir: &Path) -> Result<()> {
+        let stats = crate::bench::read_stats(run_dir)?;
+        for s in stats.get("extrinsics").into_iter().flatten() {
+            if let Some(solves) = s.custom.get("extrinsics_solve") {
+                let mut ns = solves.records.iter().map(|r| r.1);
+                if s.attempt == 0 {
+                    self.install_solve.extend(ns.next());
+                }
+                self.update_solve.extend(ns);
+            }
+            if let Some(e) = s.custom.get("claw_estimate") {
+                self.claw_estimate.entry(method.to_owned()).or_default().extend(e.records.iter().map(|r| r.1));
+                let frames = s.process.records.len().max(1);
+                self.claws_per_frame.push(e.records.len() as f64 / frames as f64);
+            }
+        }
+        for s in stats.get("detect").into_iter().flatten() {
+            self.detection.extend(s.process.records.iter().map(|r| r.1));
+        }
+        Ok(())
+    }
+
+    fn report(&self) -> Value {
+        let q = |v: &[u64]| crate::bench::quantiles(v, 1e-6);
+        let claws = mean(&self.claws_per_frame).unwrap_or(0.0);
+        let detection = q(&self.detection);
+        json!({
+            "extrinsic_calibration": q(&self.install_solve)["p50"],
+            "claw_estimate": q(self.claw_estimate.get("plane").map_or(&[][..], |v| v.as_slice()))["p50"],
+            "claw_estimate_by_method": self.claw_estimate.iter().map(|(m, v)| (m.clone(), q(v))).collect::<BTreeMap<_, _>>(),
+            "extrinsic_calibration_all": q(&self.install_solve),
+            "extrinsic_update": q(&self.update_solve),
+            "detection_per_frame": detection,
+            "detection_per_claw": detection["p50"].as_f64().filter(|_| claws > 0.0).map(|d| d / claws),
+            "paper": {"extrinsic_calibration": 50.0, "claw_estimate": 20.0},
+            "note": "p50 over every run, ms; the paper's figures are Python on an i7-10700K, its claw estimate including detection",
+        })
+    }
+}
+
 /// The counterpart of the paper's Table 2, as printed by `sgloc eval`.
 pub fn table(report: &Value) -> String {
     let n = |v: &Value| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.2}"));
+    let n3 = |v: &Value| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.3}"));
     let pct = |v: &Value| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.1} %"));
     let row = |name: &str, t: &Value| {
         format!(
@@ -333,7 +408,7 @@ pub fn table(report: &Value) -> String {
     let p = &report["python_reference"];
     if p.is_object() {
         out.push_str(&format!(
-            "paper's method with the update, same frames: Python reference (OpenCV, the paper's stack) mean {} max {} mm, {} ms/frame; sgloc mean {} max {} mm, {} ms/frame (the whole pipeline); claws at most {} mm apart\n",
+            "paper's method with the update, same frames: Python reference (OpenCV, the paper's stack) mean {} max {} mm, {} ms/frame; sgloc mean {} max {} mm, {} ms/frame (capture to RobotPose, p50); claws at most {} mm apart\n",
             n(&p["mean_mm"]),
             n(&p["max_mm"]),
             n(&p["ms_per_frame"]),
@@ -343,6 +418,15 @@ pub fn table(report: &Value) -> String {
             p["max_abs_diff_mm"].as_f64().map_or("-".into(), |x| format!("{x:.4}")),
         ));
     }
+    let t = &report["timing_ms"];
+    out.push_str(&format!(
+        "time (p50): extrinsic calibration {} ms (paper 50), claw estimate {} ms (paper's method {} ms), detection {} ms per frame, {} ms per seen claw (paper 20 per claw)\n",
+        n3(&t["extrinsic_calibration"]),
+        n3(&t["claw_estimate"]),
+        n3(&t["claw_estimate_by_method"]["paper"]["p50"]),
+        n(&t["detection_per_frame"]["p50"]),
+        n(&t["detection_per_claw"]),
+    ));
     for (key, name) in [("paper", "the paper's method"), ("plane", "plane")] {
         let m = &report["methods"][key];
         out.push_str(&format!(

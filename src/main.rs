@@ -1,5 +1,6 @@
 //! `sgloc`: runs the localisation pipeline and its tools.
 
+mod bench;
 mod calibrate;
 mod chessboard;
 mod eval;
@@ -124,6 +125,36 @@ enum Commands {
         #[arg(long, env = "SGLOC_REF_PYTHON")]
         python: Option<PathBuf>,
     },
+    /// Latency, throughput and memory of the real pipeline on this machine: each stage's time,
+    /// the iceoryx2 hop, capture to RobotPose, the highest frame rate with none dropped, resident
+    /// and shared memory, and proof that frames are not copied between processes.
+    Bench {
+        /// Frame sizes to measure, WIDTHxHEIGHT, comma-separated.
+        #[arg(long, default_value = "2560x1440,1920x1080", value_delimiter = ',')]
+        resolutions: Vec<String>,
+        /// Frame rates tried, ascending, comma-separated; the ladder stops at the first that drops.
+        #[arg(long, default_value = "5,10,15,20,30,45,60,90,120", value_delimiter = ',')]
+        rates: Vec<f64>,
+        /// Length of each trial, seconds (at least one play of the bench session).
+        #[arg(long, default_value_t = 8.0)]
+        seconds: f64,
+        /// The detect stage's mode: tracked (the default pipeline's) or full (every frame whole).
+        #[arg(long, default_value = "tracked")]
+        detect_mode: String,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Directory for the runs, sessions and camera files.
+        #[arg(long, default_value = "recordings/bench")]
+        out: PathBuf,
+        /// Directory holding pipeline.toml (and reference/).
+        #[arg(long, default_value = ".")]
+        pipelines: PathBuf,
+        /// A Python with reference/requirements.txt installed: time the Python reference of the
+        /// paper's method on the same frames (default: $SGLOC_REF_PYTHON if set).
+        #[arg(long, env = "SGLOC_REF_PYTHON")]
+        python: Option<PathBuf>,
+    },
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     View {
         /// A run id under the recordings directory, or a run directory.
@@ -177,6 +208,16 @@ fn real_main() -> Result<ExitCode> {
             let report = eval::run(&eval::EvalOptions { scenario, runs, json: json.clone(), out, pipelines, python })?;
             print!("{}", eval::table(&report));
             println!("figure: {}", report["figure"].as_str().unwrap_or(""));
+            if let Some(path) = json {
+                println!("written: {}", path.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Commands::Bench { resolutions, rates, seconds, detect_mode, json, out, pipelines, python } => {
+            let resolutions = resolutions.iter().map(|r| bench::parse_resolution(r)).collect::<Result<Vec<_>>>()?;
+            let options = bench::BenchOptions { resolutions, rates_hz: rates, seconds, detect_mode, json: json.clone(), out, pipelines, python };
+            let report = bench::run(&options)?;
+            print!("{}", bench::table(&report));
             if let Some(path) = json {
                 println!("written: {}", path.display());
             }

@@ -57,6 +57,15 @@ fn eval_reports_table2_for_both_methods_and_draws_fig7() {
     assert!(p["max_abs_diff_mm"].as_f64().unwrap() <= 0.5, "{p}");
     assert!(p["ms_per_frame"].as_f64().unwrap() > 0.0);
     assert_eq!(p["in_true_tube"], 12);
+    assert!(p["sgloc_paper_method"]["ms_per_frame"].as_f64().unwrap() > 0.0, "{p}");
+    // What one extrinsic calibration and one claw estimate cost (the paper: 50 ms and 20 ms).
+    let t = &report["timing_ms"];
+    for key in ["extrinsic_calibration", "claw_estimate"] {
+        let ms = t[key].as_f64().unwrap_or(-1.0);
+        assert!(ms > 0.0 && ms < 1000.0, "{key}: {t}");
+    }
+    assert!(t["detection_per_frame"]["p50"].as_f64().unwrap() > 0.0, "{t}");
+    assert!(t["claw_estimate_by_method"]["paper"]["count"].as_u64().unwrap() >= 12, "{t}");
     let png = std::fs::read(report["figure"].as_str().unwrap()).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     let (w, h) = (u32::from_be_bytes(png[16..20].try_into().unwrap()), u32::from_be_bytes(png[20..24].try_into().unwrap()));

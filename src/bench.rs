@@ -1,0 +1,473 @@
+//! `sgloc bench`: latency, throughput and memory of the real multi-process pipeline on this
+//! machine, per frame size.
+//!
+//! For each resolution it renders a short round-trip crawl (the robot ends where it started, so
+//! the session can be played again and again), calibrates the camera on its chessboard views as
+//! an operator would, and streams the frames, preloaded into the capture's memory, through the
+//! default pipeline (`pipeline.toml` without its scoring sink) at a ladder of frame rates. Every
+//! figure comes from the stages' own measurements (`<run>/stats/`, see
+//! `sgloc_runtime::stats`) and from `/dev/shm` while the run is up. The highest rate at which
+//! every frame reached `RobotPose` and the capture kept its rate is `max_fps_no_drop`; the
+//! latencies reported are those of that run. The Python reference of the paper's method runs on
+//! the same frames for comparison.
+
+use crate::launcher::{self, RunEnd, RunOptions};
+use anyhow::{bail, Context as _, Result};
+use serde_json::{json, Value};
+use sgloc_runtime::stats::StageStats;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+pub struct BenchOptions {
+    pub resolutions: Vec<(u32, u32)>,
+    /// Frame rates tried, ascending; the ladder stops at the first that drops frames.
+    pub rates_hz: Vec<f64>,
+    /// Length of each trial.
+    pub seconds: f64,
+    /// The detect stage's `mode`: `full` or `tracked`.
+    pub detect_mode: String,
+    pub json: Option<PathBuf>,
+    pub out: PathBuf,
+    /// Directory holding `pipeline.toml` (and `reference/`).
+    pub pipelines: PathBuf,
+    /// A Python with `reference/requirements.txt`: time the Python reference on the same frames.
+    pub python: Option<PathBuf>,
+}
+
+pub fn parse_resolution(text: &str) -> Result<(u32, u32)> {
+    let (w, h) = text.split_once('x').with_context(|| format!("resolution `{text}`: write WIDTHxHEIGHT"))?;
+    let (w, h) = (w.trim().parse::<u32>(), h.trim().parse::<u32>());
+    match (w, h) {
+        (Ok(w), Ok(h)) if (320..=8192).contains(&w) && (240..=8192).contains(&h) => Ok((w, h)),
+        _ => bail!("resolution `{text}`: WIDTHxHEIGHT, 320x240 to 8192x8192"),
+    }
+}
+
+/// Topics of the default pipeline the report is made of.
+const FRAMES: &str = "sgloc/camera0/frames";
+const DETECTIONS: &str = "sgloc/camera0/marker_detections";
+const POSE: &str = "sgloc/robot/pose";
+
+/// The bench session at one resolution: install, 3 cycles of 4 columns out and 3 back.
+fn scenario_text(w: u32, h: u32) -> String {
+    format!(
+        "# sgloc bench: a round trip, so the session can be played again and again.\n\
+         name = \"bench-{w}x{h}\"\n[camera]\nwidth_px = {w}\nheight_px = {h}\n\
+         [[path]]\ncols = 4\ncycles = 3\n[[path]]\ncols = -4\ncycles = 3\n"
+    )
+}
+
+/// `pipeline.toml` streaming the bench session at `rate_hz`, `plays` times, without scoring.
+#[allow(clippy::too_many_arguments)]
+fn pipeline_for(
+    pipelines: &Path,
+    scenario: &Path,
+    camera: &Path,
+    rate_hz: f64,
+    plays: u32,
+    detect_mode: &str,
+    out: &Path,
+    name: &str,
+) -> Result<PathBuf> {
+    let source = pipelines.join("pipeline.toml");
+    let text = std::fs::read_to_string(&source).with_context(|| format!("cannot read {}", source.display()))?;
+    let mut table: toml::Table = toml::from_str(&text).with_context(|| format!("{}", source.display()))?;
+    let abs = |p: &Path| -> Result<String> {
+        Ok(std::fs::canonicalize(p).with_context(|| format!("{}", p.display()))?.to_string_lossy().into_owned())
+    };
+    let (scenario, camera) = (abs(scenario)?, abs(camera)?);
+    let set = |t: &mut toml::Table, path: &[&str], key: &str, value: toml::Value| {
+        let mut v = &mut *t;
+        for p in path {
+            v = v.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default())).as_table_mut().expect("table");
+        }
+        v.insert(key.into(), value);
+    };
+    use toml::Value as V;
+    set(&mut table, &["run"], "recordings_dir", V::String(abs(out)?));
+    let p = ["stages", "capture", "params"];
+    set(&mut table, &p, "source", V::String(format!("sim:{scenario}")));
+    set(&mut table, &p, "rate_hz", V::Float(rate_hz));
+    set(&mut table, &p, "repeat", V::Integer(plays as i64));
+    set(&mut table, &p, "preload", V::Boolean(true));
+    // One image a second in the recording, as a long session would keep (every frame is still
+    // published and processed).
+    set(&mut table, &p, "log_every_n", V::Integer(rate_hz.round().max(1.0) as i64));
+    set(&mut table, &["stages", "detect", "params"], "mode", V::String(detect_mode.into()));
+    set(&mut table, &["stages", "robot", "params"], "scenario", V::String(scenario.clone()));
+    set(&mut table, &["stages", "extrinsics", "params"], "camera", V::String(camera));
+    set(&mut table, &["stages", "extrinsics", "params", "install"], "scenario", V::String(scenario));
+    // Scoring reads the simulator's truth; it is not part of what a plant runs.
+    if let Some(stages) = table.get_mut("stages").and_then(V::as_table_mut) {
+        stages.remove("score");
+    }
+    if let Some(outputs) = table
+        .get_mut("stages")
+        .and_then(|s| s.get_mut("capture"))
+        .and_then(|c| c.get_mut("outputs"))
+        .and_then(V::as_table_mut)
+    {
+        outputs.remove("truth");
+    }
+    let path = out.join(format!("{name}.toml"));
+    std::fs::write(&path, toml::to_string(&table)?).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
+}
+
+/// p50 / p99 (nearest rank) of `values`, scaled by `scale`.
+pub(crate) fn quantiles(values: &[u64], scale: f64) -> Value {
+    if values.is_empty() {
+        return json!({"p50": null, "p99": null, "count": 0});
+    }
+    let mut v = values.to_vec();
+    v.sort_unstable();
+    let at = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1] as f64 * scale;
+    json!({"p50": at(0.50), "p99": at(0.99), "max": *v.last().unwrap() as f64 * scale, "count": v.len()})
+}
+
+/// Every stage's measurements of a run (restarts merged into their stage).
+pub(crate) fn read_stats(run_dir: &Path) -> Result<BTreeMap<String, Vec<StageStats>>> {
+    let dir = run_dir.join("stats");
+    let mut out: BTreeMap<String, Vec<StageStats>> = BTreeMap::new();
+    for entry in std::fs::read_dir(&dir).with_context(|| format!("no measurements in {}", dir.display()))? {
+        let path = entry?.path();
+        if path.extension().is_some_and(|e| e == "json") {
+            let s: StageStats = serde_json::from_slice(&std::fs::read(&path)?).with_context(|| format!("{}", path.display()))?;
+            out.entry(s.stage.clone()).or_default().push(s);
+        }
+    }
+    Ok(out)
+}
+
+/// Samples the size of this run's shared-memory files until stopped; the peak, bytes.
+struct ShmWatch {
+    stop: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<u64>,
+}
+
+impl ShmWatch {
+    fn start(run_id: &str) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let prefix = format!("sgloc_{run_id}_");
+        let flag = Arc::clone(&stop);
+        let thread = std::thread::spawn(move || {
+            let mut peak = 0u64;
+            while !flag.load(Ordering::Relaxed) {
+                peak = peak.max(shm_bytes(&prefix));
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+            peak
+        });
+        Self { stop, thread }
+    }
+
+    fn peak_bytes(self) -> u64 {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread.join().unwrap_or(0)
+    }
+}
+
+/// Bytes of `/dev/shm` files whose names start with `prefix` (the run's iceoryx2 prefix).
+pub fn shm_bytes(prefix: &str) -> u64 {
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else { return 0 };
+    dir.filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        .filter_map(|e| e.metadata().ok())
+        .map(|m| m.len())
+        .sum()
+}
+
+/// One trial: the pipeline at one rate, for `seconds` (at least one play of the session).
+fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path, rate: f64, play_length: u64) -> Result<Value> {
+    let frames_wanted = ((rate * options.seconds).ceil() as u64).max(play_length);
+    let plays = frames_wanted.div_ceil(play_length) as u32;
+    let name = format!("bench-{}x{}-{}-{rate}hz", res.0, res.1, options.detect_mode);
+    let config = pipeline_for(&options.pipelines, scenario, camera, rate, plays, &options.detect_mode, &options.out, &name)?;
+    let run_id = format!("{name}-{}", std::process::id()).replace('.', "_");
+    let run_dir = options.out.join(&run_id);
+    let _ = std::fs::remove_dir_all(&run_dir);
+    let watch = ShmWatch::start(&run_id);
+    let end = launcher::run(RunOptions {
+        config_path: config,
+        run_id: Some(run_id.clone()),
+        viewer: None,
+        progress: false,
+        report: false,
+        stage_log: Some(options.out.join("stages.log")),
+    });
+    let shm_peak = watch.peak_bytes();
+    if end? != RunEnd::Completed {
+        bail!("bench run {run_id} did not complete; stage logs in {}", options.out.join("stages.log").display());
+    }
+    let stats = read_stats(&run_dir)?;
+    let all = |stage: &str| stats.get(stage).map(|v| v.as_slice()).unwrap_or(&[]);
+    let series = |stage: &str, pick: &dyn Fn(&StageStats) -> Vec<(u64, u64)>| -> Vec<(u64, u64)> {
+        all(stage).iter().flat_map(pick).collect()
+    };
+    let capture = all("capture");
+    let sent: u64 = capture.iter().filter_map(|s| s.sent.get(FRAMES)).sum();
+    let first = capture.iter().filter_map(|s| s.first_sent_ns).min();
+    let last = capture.iter().filter_map(|s| s.last_sent_ns).max();
+    let achieved_hz = match (first, last) {
+        (Some(a), Some(b)) if b > a && sent > 1 => (sent - 1) as f64 * 1e9 / (b - a) as f64,
+        _ => 0.0,
+    };
+    let poses = series("fuse", &|s| s.since_capture.get(POSE).map(|x| x.records.clone()).unwrap_or_default());
+    let posed: BTreeSet<u64> = poses.iter().map(|(q, _)| *q).collect();
+    let dropped = sent.saturating_sub(posed.len() as u64);
+    let detected: BTreeMap<u64, u64> =
+        series("detect", &|s| s.since_capture.get(DETECTIONS).map(|x| x.records.clone()).unwrap_or_default()).into_iter().collect();
+    let after_detect: Vec<u64> =
+        poses.iter().filter_map(|(q, pose)| detected.get(q).map(|d| pose.saturating_sub(*d))).collect();
+    let mut stages_ms = serde_json::Map::new();
+    let mut rss_mb = serde_json::Map::new();
+    let mut hops = Vec::new();
+    let mut hop_by_input = serde_json::Map::new();
+    let (mut frame_bytes, mut copied) = (0u64, 0u64);
+    for (stage, runs) in &stats {
+        // Per frame: every handler call the frame caused (its detections, joint state, gait
+        // events and the feedback of its snapped claws all carry its sequence).
+        let mut per_frame: BTreeMap<u64, u64> = BTreeMap::new();
+        for r in runs.iter().flat_map(|s| &s.process.records) {
+            *per_frame.entry(r.0).or_default() += r.1;
+        }
+        stages_ms.insert(stage.clone(), quantiles(&per_frame.into_values().collect::<Vec<_>>(), 1e-6));
+        rss_mb.insert(stage.clone(), json!(runs.iter().map(|s| s.memory.peak_rss_mb).fold(0.0, f64::max)));
+        for s in runs {
+            for (port, h) in &s.hops {
+                let v: Vec<u64> = h.records.iter().map(|r| r.1).collect();
+                hops.extend(&v);
+                hop_by_input.insert(format!("{stage}.{port}"), quantiles(&v, 1e-3));
+            }
+            frame_bytes += s.frame_bytes_received;
+            copied += s.frame_bytes_copied;
+        }
+    }
+    let e2e: Vec<u64> = poses.iter().map(|r| r.1).collect();
+    let sustained = dropped == 0 && sent > 0 && achieved_hz >= 0.95 * rate;
+    Ok(json!({
+        "rate_hz": rate,
+        "achieved_hz": achieved_hz,
+        "sustained": sustained,
+        "frames": sent,
+        "dropped": dropped,
+        "stages_ms": stages_ms,
+        "after_detect_ms": quantiles(&after_detect, 1e-6),
+        "hop_us": quantiles(&hops, 1e-3),
+        "hop_us_by_input": hop_by_input,
+        "end_to_end_ms": quantiles(&e2e, 1e-6),
+        "rss_mb": rss_mb,
+        "shm_mb": shm_peak as f64 / (1 << 20) as f64,
+        "frame_bytes_received": frame_bytes,
+        "frame_bytes_copied_between_processes": copied,
+        "run": run_dir.to_string_lossy(),
+    }))
+}
+
+/// The Python reference's time per processed frame on the bench session's frames.
+fn python_ms_per_frame(options: &BenchOptions, python: &Path, scenario: &Path, camera: &Path) -> Result<f64> {
+    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
+    let dataset = options.out.join("dataset");
+    let _ = std::fs::remove_dir_all(&dataset);
+    sgloc_sim::dataset::write_dataset(&cached, &dataset, &mut |_, _| {})?;
+    let report = crate::eval::run_python_reference(&options.pipelines, python, &dataset, camera, &options.out.join("python-reference.json"))?;
+    let _ = std::fs::remove_dir_all(&dataset);
+    report["ms_per_frame"].as_f64().context("the Python reference reported no ms_per_frame")
+}
+
+pub fn run(options: &BenchOptions) -> Result<Value> {
+    if options.rates_hz.is_empty() || options.rates_hz.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
+        bail!("--rates: one or more frame rates > 0");
+    }
+    if !matches!(options.detect_mode.as_str(), "full" | "tracked") {
+        bail!("--detect-mode: full or tracked, not `{}`", options.detect_mode);
+    }
+    if !(options.seconds.is_finite() && options.seconds > 0.0) {
+        bail!("--seconds must be > 0");
+    }
+    std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
+    let mut resolutions = serde_json::Map::new();
+    let mut python_ms = serde_json::Map::new();
+    let mut speedup = serde_json::Map::new();
+    for &(w, h) in &options.resolutions {
+        let key = format!("{w}x{h}");
+        let scenario = options.out.join(format!("bench-{key}.toml"));
+        std::fs::write(&scenario, scenario_text(w, h)).with_context(|| format!("cannot write {}", scenario.display()))?;
+        let sim = sgloc_sim::Simulator::load(&scenario)?;
+        let play_length = sim.frame_count() as u64;
+        let seed = sim.scenario().seed;
+        eprintln!("sgloc bench {key}: rendering {play_length} frames and the calibration views (cached after the first time)");
+        let cached = sgloc_sim::dataset::CachedSession::new(sim);
+        let mut bar = crate::progress::Bar::new("bench render");
+        for i in 0..play_length as u32 {
+            cached.frame_png(i)?;
+            bar.update(i + 1, play_length as u32);
+        }
+        bar.finish();
+        let camera_dir = options.out.join(format!("camera-{key}"));
+        std::fs::create_dir_all(&camera_dir)?;
+        let camera = crate::eval::calibrate_camera(&scenario, &camera_dir, seed)?;
+        let mut trials = Vec::new();
+        for &rate in &options.rates_hz {
+            eprintln!("sgloc bench {key}: {rate} frames/s for {} s", options.seconds);
+            let t = trial(options, (w, h), &scenario, &camera, rate, play_length)?;
+            let ok = t["sustained"].as_bool().unwrap_or(false);
+            eprintln!(
+                "  {} frames at {:.1}/s, {} dropped, end to end p99 {:.2} ms",
+                t["frames"],
+                t["achieved_hz"].as_f64().unwrap_or(0.0),
+                t["dropped"],
+                t["end_to_end_ms"]["p99"].as_f64().unwrap_or(f64::NAN)
+            );
+            trials.push(t);
+            if !ok {
+                break;
+            }
+        }
+        let best = trials.iter().rev().find(|t| t["sustained"].as_bool() == Some(true)).unwrap_or(&trials[0]).clone();
+        let max_fps = trials.iter().filter(|t| t["sustained"].as_bool() == Some(true)).filter_map(|t| t["rate_hz"].as_f64()).fold(0.0, f64::max);
+        let mut entry = best.as_object().cloned().unwrap_or_default();
+        entry.insert("max_fps_no_drop".into(), json!(max_fps));
+        entry.insert("measured_at_hz".into(), best["rate_hz"].clone());
+        entry.insert("trials".into(), Value::Array(trials));
+        if let Some(python) = &options.python {
+            let ms = python_ms_per_frame(options, python, &scenario, &camera)?;
+            python_ms.insert(key.clone(), json!(ms));
+            if let Some(ours) = best["end_to_end_ms"]["p50"].as_f64() {
+                speedup.insert(key.clone(), json!(ms / ours));
+            }
+        }
+        resolutions.insert(key, Value::Object(entry));
+    }
+    let mut machine = machine();
+    machine["wakeup_floor_us"] = wakeup_floor_us()?;
+    let report = json!({
+        "machine": machine,
+        "detect_mode": options.detect_mode,
+        "seconds_per_trial": options.seconds,
+        "resolutions": resolutions,
+        "python_reference_ms_per_frame": python_ms,
+        "speedup_vs_python": speedup,
+        "speedup_basis": "the Python reference's time per frame over sgloc's end-to-end p50 (capture to RobotPose) at max_fps_no_drop",
+    });
+    if let Some(path) = &options.json {
+        std::fs::write(path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(report)
+}
+
+/// This machine's floor under any wake-up hop: a thread blocked on a Unix datagram socket (what
+/// iceoryx2's events use) woken by another, idle otherwise, µs.
+fn wakeup_floor_us() -> Result<Value> {
+    let (tx, rx) = std::os::unix::net::UnixDatagram::pair()?;
+    let receiver = std::thread::spawn(move || -> Vec<u64> {
+        let mut buf = [0u8; 8];
+        let mut out = Vec::new();
+        while let Ok(8) = rx.recv(&mut buf) {
+            let sent = u64::from_le_bytes(buf);
+            if sent == 0 {
+                break;
+            }
+            out.push(sgloc_msgs::monotonic_ns().saturating_sub(sent));
+        }
+        out
+    });
+    for _ in 0..400 {
+        // Long enough apart for the receiver's core to go idle, as a stage's does between frames.
+        std::thread::sleep(std::time::Duration::from_millis(2));
+        tx.send(&sgloc_msgs::monotonic_ns().to_le_bytes())?;
+    }
+    tx.send(&0u64.to_le_bytes())?;
+    let samples = receiver.join().map_err(|_| anyhow::anyhow!("wake-up probe thread failed"))?;
+    Ok(quantiles(&samples, 1e-3))
+}
+
+fn machine() -> Value {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpuinfo.lines().find_map(|l| l.strip_prefix("model name")?.split_once(':').map(|(_, m)| m.trim().to_owned()));
+    json!({
+        "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        "cpu_model": model,
+        "cpuidle_driver": std::fs::read_to_string("/sys/devices/system/cpu/cpuidle/current_driver").ok().map(|s| s.trim().to_owned()),
+    })
+}
+
+/// The report as a table.
+pub fn table(report: &Value) -> String {
+    let n = |v: &Value, d: usize| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.d$}"));
+    let floor = &report["machine"]["wakeup_floor_us"];
+    let mut out = format!(
+        "sgloc bench on {} cpus ({}), detection {}; this machine wakes a blocked thread in {} us p50, {} us p99\n",
+        report["machine"]["cpus"],
+        report["machine"]["cpu_model"].as_str().unwrap_or("?"),
+        report["detect_mode"].as_str().unwrap_or("?"),
+        n(&floor["p50"], 1),
+        n(&floor["p99"], 1),
+    );
+    for (key, r) in report["resolutions"].as_object().into_iter().flatten() {
+        out.push_str(&format!(
+            "\n{key}: {} frames/s with none dropped (figures at {} frames/s, {} frames, {} dropped)\n",
+            n(&r["max_fps_no_drop"], 0),
+            n(&r["measured_at_hz"], 0),
+            r["frames"],
+            r["dropped"]
+        ));
+        out.push_str(&format!("  {:<28} {:>10} {:>10}\n", "", "p50", "p99"));
+        for (stage, q) in r["stages_ms"].as_object().into_iter().flatten() {
+            out.push_str(&format!("  {:<28} {:>7} ms {:>7} ms\n", format!("stage {stage}"), n(&q["p50"], 2), n(&q["p99"], 2)));
+        }
+        for (what, k, unit, d) in [
+            ("after detection", "after_detect_ms", "ms", 2),
+            ("end to end", "end_to_end_ms", "ms", 2),
+            ("iceoryx2 hop", "hop_us", "us", 1),
+        ] {
+            out.push_str(&format!("  {what:<28} {:>7} {unit} {:>7} {unit}\n", n(&r[k]["p50"], d), n(&r[k]["p99"], d)));
+        }
+        let rss: Vec<String> =
+            r["rss_mb"].as_object().into_iter().flatten().map(|(s, v)| format!("{s} {}", n(v, 0))).collect();
+        out.push_str(&format!("  resident MB: {}\n", rss.join(", ")));
+        out.push_str(&format!(
+            "  shared memory {} MB; frame bytes copied between processes {} of {}\n",
+            n(&r["shm_mb"], 1),
+            r["frame_bytes_copied_between_processes"],
+            r["frame_bytes_received"]
+        ));
+        if let Some(ms) = report["python_reference_ms_per_frame"][key].as_f64() {
+            out.push_str(&format!(
+                "  Python reference {ms:.1} ms/frame: sgloc {}x faster (end-to-end p50)\n",
+                n(&report["speedup_vs_python"][key], 1)
+            ));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_are_nearest_rank() {
+        let v: Vec<u64> = (1..=100).collect();
+        let q = quantiles(&v, 1.0);
+        assert_eq!((q["p50"].as_f64(), q["p99"].as_f64(), q["max"].as_f64()), (Some(50.0), Some(99.0), Some(100.0)));
+        assert_eq!(quantiles(&[], 1.0)["p50"], Value::Null);
+    }
+
+    #[test]
+    fn resolutions_parse_or_name_the_text() {
+        assert_eq!(parse_resolution("2560x1440").unwrap(), (2560, 1440));
+        assert!(parse_resolution("2560*1440").unwrap_err().to_string().contains("2560*1440"));
+        assert!(parse_resolution("10x10").is_err());
+    }
+
+    #[test]
+    fn the_bench_session_returns_to_its_start() {
+        let s = sgloc_sim::scenario::Scenario::parse(&scenario_text(1920, 1080), "bench").unwrap();
+        let total: (i32, i32) = (1..=s.cycles()).map(|c| s.step(c).unwrap()).fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        assert_eq!(total, (0, 0));
+        assert_eq!((s.camera.width_px, s.camera.height_px), (1920, 1080));
+    }
+}

@@ -1,0 +1,67 @@
+//! `sgloc bench` through the real pipeline, in its shortest form: one small frame size, one
+//! rate, one play of the bench session. It checks the report's contract and what the figures
+//! must satisfy whatever the machine: every frame reached `RobotPose`, no frame byte was copied
+//! between processes, the frame pool is sized to its readers, every stage measured itself.
+//! The figures themselves are for `sgloc bench` at its defaults (README, "Results").
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+const REPO: &str = env!("CARGO_MANIFEST_DIR");
+
+#[test]
+fn bench_streams_frames_through_every_stage_without_copying_them() {
+    let dir = std::env::temp_dir().join(format!("sgloc-bench-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = dir.join("bench.json");
+    let python = std::env::var("SGLOC_REF_PYTHON").unwrap_or_else(|_| "/var/tmp/sgloc-venv-ref/bin/python".into());
+    assert!(Path::new(&python).is_file(), "{python} missing: run .ci/setup (a venv with reference/requirements.txt)");
+    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
+        .current_dir(REPO)
+        .args(["bench", "--resolutions", "1280x720", "--rates", "5", "--seconds", "2", "--python", &python, "--out"])
+        .arg(dir.join("runs"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("1280x720") && stdout.contains("end to end"), "{stdout}");
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(report["machine"]["cpus"].as_u64().unwrap() >= 1);
+    assert!(report["machine"]["cpu_model"].is_string());
+    assert_eq!(report["detect_mode"], "tracked");
+    let r = &report["resolutions"]["1280x720"];
+    // One play of the round trip: install (2 frames) and 6 cycles of 6 frames.
+    let frames = r["frames"].as_u64().unwrap();
+    assert_eq!(frames, 38, "{r}");
+    assert_eq!(r["dropped"], 0, "{r}");
+    assert_eq!(r["max_fps_no_drop"], 5.0, "{r}");
+    let stages = ["capture", "robot", "detect", "extrinsics", "snap", "fuse"];
+    for stage in stages {
+        let q = &r["stages_ms"][stage];
+        let (p50, p99) = (q["p50"].as_f64().unwrap(), q["p99"].as_f64().unwrap());
+        assert!(p50 >= 0.0 && p99 >= p50, "{stage}: {q}");
+        assert!(r["rss_mb"][stage].as_f64().unwrap() > 1.0, "{stage}: {}", r["rss_mb"]);
+    }
+    assert!(r["stages_ms"].get("score").is_none(), "the bench runs no scoring: {}", r["stages_ms"]);
+    for key in ["after_detect_ms", "hop_us", "end_to_end_ms"] {
+        let q = &r[key];
+        assert!(q["p50"].as_f64().unwrap() > 0.0 && q["p99"].as_f64().unwrap() >= q["p50"].as_f64().unwrap(), "{key}: {q}");
+    }
+    // The whole chain takes longer than detection alone, and detection is in it.
+    assert!(r["end_to_end_ms"]["p50"].as_f64() > r["stages_ms"]["detect"]["p50"].as_f64());
+    // Zero copy: both frame readers (detect, robot) read every frame in place.
+    assert_eq!(r["frame_bytes_received"].as_u64().unwrap(), 2 * frames * 1280 * 720, "{r}");
+    assert_eq!(r["frame_bytes_copied_between_processes"], 0, "{r}");
+    // The frame pool: (2 readers + 2 spare) x (2 buffered + 1 held) + 1 loaned = 13 frames.
+    let shm = r["shm_mb"].as_f64().unwrap();
+    let frame_mb = 1280.0 * 720.0 / 1048576.0;
+    assert!(shm > 13.0 * frame_mb && shm < 13.0 * frame_mb + 8.0, "shared memory {shm} MB");
+    assert!(report["python_reference_ms_per_frame"]["1280x720"].as_f64().unwrap() > 0.0);
+    assert!(report["speedup_vs_python"]["1280x720"].as_f64().unwrap() > 0.0);
+    assert!(report["machine"]["wakeup_floor_us"]["p50"].as_f64().unwrap() > 0.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
