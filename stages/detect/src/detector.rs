@@ -2,7 +2,8 @@
 
 use anyhow::{anyhow, Result};
 use opencv::aruco;
-use opencv::core::{Mat, Point2f, Ptr, Vector};
+use crate::tracker::Region;
+use opencv::core::{Mat, Point2f, Ptr, Rect, Vector};
 use opencv::prelude::*;
 use serde::Deserialize;
 
@@ -133,6 +134,9 @@ pub struct Detector {
     edges: bool,
     /// Greyscale conversion of a colour frame, reused between frames.
     grey: Mat,
+    /// The full-frame perimeter limits (OpenCV's, relative to the image's larger side).
+    min_perimeter_rate: f64,
+    max_perimeter_rate: f64,
 }
 
 impl Detector {
@@ -161,6 +165,8 @@ impl Detector {
         if let Some(v) = settings.adaptive_thresh_win_size_step {
             parameters.set_adaptive_thresh_win_size_step(v);
         }
+        let (min_perimeter_rate, max_perimeter_rate) =
+            (parameters.min_marker_perimeter_rate(), parameters.max_marker_perimeter_rate());
         Ok(Self {
             dictionary,
             parameters,
@@ -169,11 +175,49 @@ impl Detector {
             rejected: Vector::new(),
             edges: settings.corner_refinement == CornerRefinement::Edges,
             grey: Mat::default(),
+            min_perimeter_rate,
+            max_perimeter_rate,
         })
     }
 
     /// Markers in a greyscale or BGR image, in OpenCV's output order.
     pub fn detect(&mut self, image: &Mat) -> Result<Vec<Found>> {
+        let mut found = Vec::new();
+        self.detect_into(image, (0, 0), &mut found)?;
+        self.refine(image, &mut found)?;
+        Ok(found)
+    }
+
+    /// Markers inside `regions` of `image` only (tracked mode). Each region is searched as an
+    /// image of its own (a header over the frame's pixels, not a copy), with OpenCV's perimeter
+    /// limits rescaled to it so a region accepts the marker sizes a full-frame search does;
+    /// corners come back in frame pixels and are refined on the whole frame, as `detect`'s are.
+    /// A marker found in two regions is kept once. `rejected_count` covers the last region.
+    pub fn detect_regions(&mut self, image: &Mat, regions: &[Region]) -> Result<Vec<Found>> {
+        let frame_side = f64::from(image.cols().max(image.rows()));
+        let mut found = Vec::new();
+        for r in regions {
+            let roi = Mat::roi(image, Rect::new(r.x, r.y, r.width, r.height))?;
+            let scale = frame_side / f64::from(r.width.max(r.height).max(1));
+            self.parameters.set_min_marker_perimeter_rate(self.min_perimeter_rate * scale);
+            self.parameters.set_max_marker_perimeter_rate(self.max_perimeter_rate * scale);
+            let searched = self.detect_into(&roi, (r.x, r.y), &mut found);
+            self.parameters.set_min_marker_perimeter_rate(self.min_perimeter_rate);
+            self.parameters.set_max_marker_perimeter_rate(self.max_perimeter_rate);
+            searched?;
+        }
+        let mut seen = Vec::with_capacity(found.len());
+        found.retain(|f| {
+            let first = !seen.contains(&f.id);
+            seen.push(f.id);
+            first
+        });
+        self.refine(image, &mut found)?;
+        Ok(found)
+    }
+
+    /// OpenCV's detection on `image`, corners shifted by `offset` into `found`.
+    fn detect_into(&mut self, image: &impl opencv::core::ToInputArray, offset: (i32, i32), found: &mut Vec<Found>) -> Result<()> {
         aruco::detect_markers(
             image,
             &self.dictionary,
@@ -182,17 +226,22 @@ impl Detector {
             &self.parameters,
             &mut self.rejected,
         )?;
-        let mut found = Vec::with_capacity(self.ids.len());
+        let (dx, dy) = (f64::from(offset.0), f64::from(offset.1));
         for (id, corners) in self.ids.iter().zip(self.corners.iter()) {
             if corners.len() != 4 {
                 return Err(anyhow!("marker {id} came back with {} corners", corners.len()));
             }
             let mut corners_px = [[0.0; 2]; 4];
             for (k, p) in corners.iter().enumerate() {
-                corners_px[k] = [f64::from(p.x), f64::from(p.y)];
+                corners_px[k] = [f64::from(p.x) + dx, f64::from(p.y) + dy];
             }
             found.push(Found { id: id as u32, corners_px });
         }
+        Ok(())
+    }
+
+    /// sgloc's edge refinement (when configured), on the whole frame.
+    fn refine(&mut self, image: &Mat, found: &mut [Found]) -> Result<()> {
         if self.edges && !found.is_empty() {
             let grey = if image.channels() == 1 {
                 image
@@ -201,13 +250,13 @@ impl Detector {
                 &self.grey
             };
             let view = GreyView::new(grey)?;
-            for f in &mut found {
+            for f in found.iter_mut() {
                 if let Some(refined) = refine_edges(&view, &f.corners_px) {
                     f.corners_px = refined;
                 }
             }
         }
-        Ok(found)
+        Ok(())
     }
 
     /// Candidates that looked like markers but did not decode (from the last `detect`).

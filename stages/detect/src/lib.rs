@@ -2,12 +2,15 @@
 //! (the configured ids) are published; other ids of the dictionary are logged and kept apart.
 
 pub mod detector;
+pub mod tracker;
 
 use anyhow::{anyhow, Result};
 use detector::{Detector, DetectorSettings, Found};
 use opencv::core::Mat;
+use opencv::prelude::*;
 use serde::Deserialize;
-use sgloc_msgs::{MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS};
+use sgloc_msgs::{CameraExtrinsics, ExtrinsicsReason, MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS};
+use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
 
@@ -17,6 +20,56 @@ pub struct DetectParams {
     /// Marker ids on the robot (one per claw); other ids are foreign.
     pub robot_marker_ids: Vec<u32>,
     pub aruco: DetectorSettings,
+    /// Threads OpenCV may use in this process (0: one per core, OpenCV's default).
+    #[serde(default)]
+    pub opencv_threads: u32,
+    /// `tracked` (default): search around each robot marker's last corners, the full frame when
+    /// needed (see `tracker`); `full`: every frame whole.
+    #[serde(default)]
+    pub mode: DetectMode,
+    #[serde(default)]
+    pub tracking: TrackingSettings,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum DetectMode {
+    Full,
+    #[default]
+    Tracked,
+}
+
+/// What one frame's search covered.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Searched {
+    /// Why the whole frame was scanned (`None`: the regions were enough).
+    pub full: Option<FullReason>,
+    /// The regions searched first (empty when the plan was a full scan).
+    pub regions: Vec<Region>,
+}
+
+/// One frame's detection in the configured mode: the markers found and what was searched.
+pub fn detect_frame(detector: &mut Detector, tracker: Option<&mut Tracker>, image: &Mat, robot_ids: &[u32]) -> Result<(Vec<Found>, Searched)> {
+    let Some(tracker) = tracker else {
+        return Ok((detector.detect(image)?, Searched { full: Some(FullReason::Mode), regions: Vec::new() }));
+    };
+    let (found, searched) = match tracker.plan(image.cols(), image.rows()) {
+        Plan::Full(reason) => (detector.detect(image)?, Searched { full: Some(reason), regions: Vec::new() }),
+        Plan::Regions(regions) => {
+            let found = detector.detect_regions(image, &regions)?;
+            let ids: Vec<u32> = found.iter().map(|f| f.id).collect();
+            if tracker.regions_complete(&ids) {
+                (found, Searched { full: None, regions })
+            } else {
+                // A marker left its region (or went behind something): look everywhere now.
+                (detector.detect(image)?, Searched { full: Some(FullReason::RegionMiss), regions })
+            }
+        }
+    };
+    let robot: Vec<(u32, [[f64; 2]; 4])> =
+        found.iter().filter(|f| robot_ids.contains(&f.id)).map(|f| (f.id, f.corners_px)).collect();
+    tracker.observe(&robot, searched.full.is_some());
+    Ok((found, searched))
 }
 
 /// Splits detections into robot markers and foreign ones.
@@ -44,11 +97,18 @@ pub fn to_message(robot: &[Found], foreign: usize, sequence: u64, capture_time_n
 pub struct Detect {
     params: DetectParams,
     detector: Detector,
+    tracker: Option<Tracker>,
 }
+
+const IN_FRAMES: usize = 0;
+const IN_EXTRINSICS: usize = 1;
 
 impl Stage for Detect {
     type Params = DetectParams;
-    const INPUTS: &'static [PortSpec] = &[PortSpec::frames("frames")];
+    // `extrinsics` (optional): a camera move the extrinsics stage saw makes the next frame a
+    // full scan.
+    const INPUTS: &'static [PortSpec] =
+        &[PortSpec::frames("frames"), PortSpec::message::<CameraExtrinsics>("extrinsics").optional().side()];
     const OUTPUTS: &'static [PortSpec] = &[PortSpec::message::<MarkerDetections>("detections")];
 
     fn validate(p: &DetectParams, _config: &PipelineConfig) -> Result<(), (String, String)> {
@@ -65,6 +125,10 @@ impl Stage for Detect {
                 format!("id {id} is not in {:?} (ids 0..{size})", p.aruco.dictionary),
             ));
         }
+        p.tracking.validate()?;
+        if p.opencv_threads > 64 {
+            return Err(("opencv_threads".into(), "0 (one per core) to 64".into()));
+        }
         let w = p.aruco.corner_refinement_win_size;
         if !(1..=50).contains(&w) {
             return Err(("aruco.corner_refinement_win_size".into(), "must be 1..=50".into()));
@@ -73,15 +137,39 @@ impl Stage for Detect {
     }
 
     fn new(params: DetectParams, ctx: &mut Context) -> Result<Self> {
+        if params.opencv_threads > 0 {
+            opencv::core::set_num_threads(params.opencv_threads as i32)?;
+        }
         let detector = Detector::new(&params.aruco)?;
+        let tracker = (params.mode == DetectMode::Tracked)
+            .then(|| Tracker::new(params.tracking.clone(), params.robot_marker_ids.clone()));
         ctx.info(&format!(
-            "dictionary {:?}, refinement {:?}, aruco3 {}, robot ids {:?}",
-            params.aruco.dictionary, params.aruco.corner_refinement, params.aruco.aruco3, params.robot_marker_ids
+            "mode {:?} ({:?}), dictionary {:?}, refinement {:?}, aruco3 {}, robot ids {:?}, OpenCV threads {}",
+            params.mode,
+            params.tracking,
+            params.aruco.dictionary,
+            params.aruco.corner_refinement,
+            params.aruco.aruco3,
+            params.robot_marker_ids,
+            opencv::core::get_num_threads()?
         ));
-        Ok(Self { params, detector })
+        Ok(Self { params, detector, tracker })
     }
 
-    fn on_input(&mut self, ctx: &mut Context, _input: usize, sample: Received<'_>) -> Result<()> {
+    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
+        if input == IN_EXTRINSICS {
+            let e = sample.message::<CameraExtrinsics>()?;
+            if ExtrinsicsReason::from_u32(e.reason) == Some(ExtrinsicsReason::CameraMoved) {
+                if let Some(t) = &mut self.tracker {
+                    t.camera_moved();
+                    ctx.info(&format!("the camera moved (frame {}): the next frame is scanned whole", e.sequence));
+                }
+            }
+            return Ok(());
+        }
+        if input != IN_FRAMES {
+            return Err(anyhow!("no input {input}"));
+        }
         let (header, pixels) = sample.frame()?;
         let typ = match PixelFormat::from_u32(header.pixel_format) {
             Some(PixelFormat::Gray8) => opencv::core::CV_8UC1,
@@ -99,12 +187,16 @@ impl Stage for Detect {
             )?
         };
         let started = Instant::now();
-        let found = self.detector.detect(&image)?;
+        let (found, searched) =
+            detect_frame(&mut self.detector, self.tracker.as_mut(), &image, &self.params.robot_marker_ids)?;
         let duration_ns = started.elapsed().as_nanos() as u64;
         let (robot, foreign) = partition(found, &self.params.robot_marker_ids);
         let msg = to_message(&robot, foreign.len(), header.sequence, header.capture_time_ns, header.camera_id, duration_ns);
         ctx.send(0, &msg)?;
         log_frame(ctx, &robot, &foreign, duration_ns, self.detector.rejected_count())?;
+        if self.tracker.is_some() {
+            log_search(ctx, &searched, f64::from(header.width_px) * f64::from(header.height_px))?;
+        }
         Ok(())
     }
 }
@@ -138,6 +230,29 @@ fn log_frame(ctx: &Context, robot: &[Found], foreign: &[Found], duration_ns: u64
     if !foreign.is_empty() {
         let ids: Vec<u32> = foreign.iter().map(|f| f.id).collect();
         rec.log("detect/foreign", &rerun::TextLog::new(format!("foreign marker ids {ids:?}")).with_level(rerun::TextLogLevel::DEBUG))?;
+    }
+    Ok(())
+}
+
+/// Which search ran this frame, the regions searched, and the share of the frame they cover.
+fn log_search(ctx: &Context, searched: &Searched, frame_px: f64) -> Result<()> {
+    let rec = &ctx.rec;
+    let regions = &searched.regions;
+    rec.log(
+        "camera/image/search_regions",
+        &rerun::Boxes2D::from_mins_and_sizes(
+            regions.iter().map(|r| [r.x as f32, r.y as f32]),
+            regions.iter().map(|r| [r.width as f32, r.height as f32]),
+        )
+        .with_colors([rerun::Color::from_rgb(0, 160, 255)]),
+    )?;
+    let region_px: f64 = regions.iter().map(|r| r.area() as f64).sum();
+    let searched_px = if searched.full.is_some() { frame_px } else { region_px };
+    rec.log("detect/searched_fraction", &rerun::Scalars::single(searched_px / frame_px.max(1.0)))?;
+    rec.log("detect/full_scan", &rerun::Scalars::single(f64::from(u8::from(searched.full.is_some()))))?;
+    if let Some(reason) = searched.full {
+        let text = format!("full-frame scan: {}", reason.name());
+        rec.log("detect/search", &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::DEBUG))?;
     }
     Ok(())
 }
