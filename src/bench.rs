@@ -8,7 +8,8 @@
 //! figure comes from the stages' own measurements (`<run>/stats/`, see
 //! `sgloc_runtime::stats`) and from `/dev/shm` while the run is up. The highest rate at which
 //! every frame reached `RobotPose` and the capture kept its rate is `max_fps_no_drop`; the
-//! latencies reported are those of that run. The Python reference of the paper's method runs on
+//! latencies reported are those of that run (its first second left out). The highest rate at
+//! which no frame was dropped after the first second is `max_fps_sustained_after_start`. The Python reference of the paper's method runs on
 //! the same frames for comparison.
 
 use crate::launcher::{self, RunEnd, RunOptions};
@@ -28,6 +29,8 @@ pub struct BenchOptions {
     pub seconds: f64,
     /// The detect stage's `mode`: `full` or `tracked`.
     pub detect_mode: String,
+    /// The start of each trial left out of the latencies (its drops are reported apart).
+    pub warmup_seconds: f64,
     pub json: Option<PathBuf>,
     pub out: PathBuf,
     /// Directory holding `pipeline.toml` (and `reference/`).
@@ -214,9 +217,17 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
         (Some(a), Some(b)) if b > a && sent > 1 => (sent - 1) as f64 * 1e9 / (b - a) as f64,
         _ => 0.0,
     };
-    let poses = series("fuse", &|s| s.since_capture.get(POSE).map(|x| x.records.clone()).unwrap_or_default());
-    let posed: BTreeSet<u64> = poses.iter().map(|(q, _)| *q).collect();
-    let dropped = sent.saturating_sub(posed.len() as u64);
+    // The first second is the start: the first frame is scanned whole and the frames behind it
+    // queue. Its frames count for drops (reported apart) but not for the latencies.
+    let warmup = (rate * options.warmup_seconds).ceil() as u64;
+    let steady = |q: u64| q >= warmup;
+    let frame_sequences: BTreeSet<u64> =
+        series("capture", &|s| s.since_capture.get(FRAMES).map(|x| x.records.clone()).unwrap_or_default()).iter().map(|r| r.0).collect();
+    let all_poses = series("fuse", &|s| s.since_capture.get(POSE).map(|x| x.records.clone()).unwrap_or_default());
+    let posed: BTreeSet<u64> = all_poses.iter().map(|(q, _)| *q).collect();
+    let dropped = frame_sequences.difference(&posed).count() as u64;
+    let dropped_at_start = frame_sequences.difference(&posed).filter(|q| !steady(**q)).count() as u64;
+    let poses: Vec<(u64, u64)> = all_poses.into_iter().filter(|r| steady(r.0)).collect();
     let detected: BTreeMap<u64, u64> =
         series("detect", &|s| s.since_capture.get(DETECTIONS).map(|x| x.records.clone()).unwrap_or_default()).into_iter().collect();
     let after_detect: Vec<u64> =
@@ -230,14 +241,14 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
         // Per frame: every handler call the frame caused (its detections, joint state, gait
         // events and the feedback of its snapped claws all carry its sequence).
         let mut per_frame: BTreeMap<u64, u64> = BTreeMap::new();
-        for r in runs.iter().flat_map(|s| &s.process.records) {
+        for r in runs.iter().flat_map(|s| &s.process.records).filter(|r| steady(r.0)) {
             *per_frame.entry(r.0).or_default() += r.1;
         }
         stages_ms.insert(stage.clone(), quantiles(&per_frame.into_values().collect::<Vec<_>>(), 1e-6));
         rss_mb.insert(stage.clone(), json!(runs.iter().map(|s| s.memory.peak_rss_mb).fold(0.0, f64::max)));
         for s in runs {
             for (port, h) in &s.hops {
-                let v: Vec<u64> = h.records.iter().map(|r| r.1).collect();
+                let v: Vec<u64> = h.records.iter().filter(|r| steady(r.0)).map(|r| r.1).collect();
                 hops.extend(&v);
                 hop_by_input.insert(format!("{stage}.{port}"), quantiles(&v, 1e-3));
             }
@@ -246,13 +257,16 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
         }
     }
     let e2e: Vec<u64> = poses.iter().map(|r| r.1).collect();
-    let sustained = dropped == 0 && sent > 0 && achieved_hz >= 0.95 * rate;
+    // Sustained: after the start, every frame reached RobotPose and the capture kept its rate.
+    let sustained = dropped == dropped_at_start && sent > 0 && achieved_hz >= 0.95 * rate;
     Ok(json!({
         "rate_hz": rate,
         "achieved_hz": achieved_hz,
         "sustained": sustained,
         "frames": sent,
-        "dropped": dropped,
+        "dropped": dropped - dropped_at_start,
+        "dropped_at_start": dropped_at_start,
+        "warmup_frames": warmup,
         "stages_ms": stages_ms,
         "after_detect_ms": quantiles(&after_detect, 1e-6),
         "hop_us": quantiles(&hops, 1e-3),
@@ -283,6 +297,9 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
     }
     if !matches!(options.detect_mode.as_str(), "full" | "tracked") {
         bail!("--detect-mode: full or tracked, not `{}`", options.detect_mode);
+    }
+    if !(options.warmup_seconds.is_finite() && options.warmup_seconds >= 0.0 && options.warmup_seconds < options.seconds) {
+        bail!("--warmup-seconds: 0 or more, less than --seconds");
     }
     if !(options.seconds.is_finite() && options.seconds > 0.0) {
         bail!("--seconds must be > 0");
@@ -326,10 +343,15 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
                 break;
             }
         }
-        let best = trials.iter().rev().find(|t| t["sustained"].as_bool() == Some(true)).unwrap_or(&trials[0]).clone();
-        let max_fps = trials.iter().filter(|t| t["sustained"].as_bool() == Some(true)).filter_map(|t| t["rate_hz"].as_f64()).fold(0.0, f64::max);
+        // No drop at all, the start included; the figures are those of that trial.
+        let clean = |t: &&Value| t["sustained"].as_bool() == Some(true) && t["dropped_at_start"].as_u64() == Some(0);
+        let best = trials.iter().rev().find(clean).unwrap_or(&trials[0]).clone();
+        let rate_of = |pick: &dyn Fn(&&Value) -> bool| trials.iter().filter(pick).filter_map(|t| t["rate_hz"].as_f64()).fold(0.0, f64::max);
+        let max_fps = rate_of(&clean);
+        let max_sustained = rate_of(&|t: &&Value| t["sustained"].as_bool() == Some(true));
         let mut entry = best.as_object().cloned().unwrap_or_default();
         entry.insert("max_fps_no_drop".into(), json!(max_fps));
+        entry.insert("max_fps_sustained_after_start".into(), json!(max_sustained));
         entry.insert("measured_at_hz".into(), best["rate_hz"].clone());
         entry.insert("trials".into(), Value::Array(trials));
         if let Some(python) = &options.python {
@@ -408,11 +430,12 @@ pub fn table(report: &Value) -> String {
     );
     for (key, r) in report["resolutions"].as_object().into_iter().flatten() {
         out.push_str(&format!(
-            "\n{key}: {} frames/s with none dropped (figures at {} frames/s, {} frames, {} dropped)\n",
+            "\n{key}: {} frames/s with none dropped, {} frames/s sustained after the first second (figures at {} frames/s: {} frames, none dropped; the first {} left out of the latencies)\n",
             n(&r["max_fps_no_drop"], 0),
+            n(&r["max_fps_sustained_after_start"], 0),
             n(&r["measured_at_hz"], 0),
             r["frames"],
-            r["dropped"]
+            r["warmup_frames"]
         ));
         out.push_str(&format!("  {:<28} {:>10} {:>10}\n", "", "p50", "p99"));
         for (stage, q) in r["stages_ms"].as_object().into_iter().flatten() {

@@ -335,15 +335,20 @@ struct Timing {
     install_solve: Vec<u64>,
     /// The re-solves after it (dynamic update, camera moves).
     update_solve: Vec<u64>,
-    claw_estimate: BTreeMap<String, Vec<u64>>,
+    methods: BTreeMap<String, MethodTiming>,
+}
+
+#[derive(Default)]
+struct MethodTiming {
+    claw_estimate: Vec<u64>,
+    /// Each frame's detection (the detect stage's handler).
     detection: Vec<u64>,
-    /// Claws seen per detected frame, to put detection per claw beside the paper's figure.
-    claws_per_frame: Vec<f64>,
 }
 
 impl Timing {
     fn add(&mut self, method: &str, run_dir: &Path) -> Result<()> {
         let stats = crate::bench::read_stats(run_dir)?;
+        let m = self.methods.entry(method.to_owned()).or_default();
         for s in stats.get("extrinsics").into_iter().flatten() {
             if let Some(solves) = s.custom.get("extrinsics_solve") {
                 let mut ns = solves.records.iter().map(|r| r.1);
@@ -353,31 +358,40 @@ impl Timing {
                 self.update_solve.extend(ns);
             }
             if let Some(e) = s.custom.get("claw_estimate") {
-                self.claw_estimate.entry(method.to_owned()).or_default().extend(e.records.iter().map(|r| r.1));
-                let frames = s.process.records.len().max(1);
-                self.claws_per_frame.push(e.records.len() as f64 / frames as f64);
+                m.claw_estimate.extend(e.records.iter().map(|r| r.1));
             }
         }
-        for s in stats.get("detect").into_iter().flatten() {
-            self.detection.extend(s.process.records.iter().map(|r| r.1));
+        // Per frame: the frame's handler call (a side input's message carries its own frame).
+        let mut per_frame: BTreeMap<u64, u64> = BTreeMap::new();
+        for r in stats.get("detect").into_iter().flatten().flat_map(|s| &s.process.records) {
+            *per_frame.entry(r.0).or_default() += r.1;
         }
+        m.detection.extend(per_frame.into_values());
         Ok(())
     }
 
     fn report(&self) -> Value {
         let q = |v: &[u64]| crate::bench::quantiles(v, 1e-6);
-        let claws = mean(&self.claws_per_frame).unwrap_or(0.0);
-        let detection = q(&self.detection);
+        let by_method: BTreeMap<&String, Value> = self
+            .methods
+            .iter()
+            .map(|(name, m)| {
+                let detection = q(&m.detection);
+                // Detection is per frame; the paper gives its time per claw.
+                let claws_per_frame = m.claw_estimate.len() as f64 / m.detection.len().max(1) as f64;
+                let per_claw = detection["p50"].as_f64().filter(|_| claws_per_frame > 0.0).map(|d| d / claws_per_frame);
+                (name, json!({"claw_estimate": q(&m.claw_estimate), "detection_per_frame": detection, "detection_per_claw": per_claw}))
+            })
+            .collect();
+        let plane = self.methods.get("plane").map_or(&[][..], |m| m.claw_estimate.as_slice());
         json!({
             "extrinsic_calibration": q(&self.install_solve)["p50"],
-            "claw_estimate": q(self.claw_estimate.get("plane").map_or(&[][..], |v| v.as_slice()))["p50"],
-            "claw_estimate_by_method": self.claw_estimate.iter().map(|(m, v)| (m.clone(), q(v))).collect::<BTreeMap<_, _>>(),
+            "claw_estimate": q(plane)["p50"],
             "extrinsic_calibration_all": q(&self.install_solve),
             "extrinsic_update": q(&self.update_solve),
-            "detection_per_frame": detection,
-            "detection_per_claw": detection["p50"].as_f64().filter(|_| claws > 0.0).map(|d| d / claws),
+            "by_method": by_method,
             "paper": {"extrinsic_calibration": 50.0, "claw_estimate": 20.0},
-            "note": "p50 over every run, ms; the paper's figures are Python on an i7-10700K, its claw estimate including detection",
+            "note": "p50 over every run, ms; claw_estimate is sgloc's default (plane) method; the paper's figures are Python on an i7-10700K, its claw estimate including detection",
         })
     }
 }
@@ -419,13 +433,14 @@ pub fn table(report: &Value) -> String {
         ));
     }
     let t = &report["timing_ms"];
+    let (p, d) = (&t["by_method"]["paper"], &t["by_method"]["plane"]);
     out.push_str(&format!(
-        "time (p50): extrinsic calibration {} ms (paper 50), claw estimate {} ms (paper's method {} ms), detection {} ms per frame, {} ms per seen claw (paper 20 per claw)\n",
+        "time (p50): extrinsic calibration {} ms (paper 50); claw estimate {} ms, the paper's method {} ms; detection per claw {} ms full-frame (the paper's method), {} ms tracked (plane); the paper 20 ms per claw\n",
         n3(&t["extrinsic_calibration"]),
         n3(&t["claw_estimate"]),
-        n3(&t["claw_estimate_by_method"]["paper"]["p50"]),
-        n(&t["detection_per_frame"]["p50"]),
-        n(&t["detection_per_claw"]),
+        n3(&p["claw_estimate"]["p50"]),
+        n(&p["detection_per_claw"]),
+        n(&d["detection_per_claw"]),
     ));
     for (key, name) in [("paper", "the paper's method"), ("plane", "plane")] {
         let m = &report["methods"][key];

@@ -141,6 +141,9 @@ enum Commands {
         /// The detect stage's mode: tracked (the default pipeline's) or full (every frame whole).
         #[arg(long, default_value = "tracked")]
         detect_mode: String,
+        /// The start of each trial, left out of the latencies (its drops are reported apart).
+        #[arg(long, default_value_t = 1.0)]
+        warmup_seconds: f64,
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -213,9 +216,19 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Bench { resolutions, rates, seconds, detect_mode, json, out, pipelines, python } => {
+        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python } => {
             let resolutions = resolutions.iter().map(|r| bench::parse_resolution(r)).collect::<Result<Vec<_>>>()?;
-            let options = bench::BenchOptions { resolutions, rates_hz: rates, seconds, detect_mode, json: json.clone(), out, pipelines, python };
+            let options = bench::BenchOptions {
+                resolutions,
+                rates_hz: rates,
+                seconds,
+                detect_mode,
+                warmup_seconds,
+                json: json.clone(),
+                out,
+                pipelines,
+                python,
+            };
             let report = bench::run(&options)?;
             print!("{}", bench::table(&report));
             if let Some(path) = json {

@@ -38,7 +38,10 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
     let frames = r["frames"].as_u64().unwrap();
     assert_eq!(frames, 38, "{r}");
     assert_eq!(r["dropped"], 0, "{r}");
+    assert_eq!(r["dropped_at_start"], 0, "{r}");
+    assert_eq!(r["warmup_frames"], 5, "{r}");
     assert_eq!(r["max_fps_no_drop"], 5.0, "{r}");
+    assert_eq!(r["max_fps_sustained_after_start"], 5.0, "{r}");
     let stages = ["capture", "robot", "detect", "extrinsics", "snap", "fuse"];
     for stage in stages {
         let q = &r["stages_ms"][stage];
@@ -56,7 +59,7 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
     // Zero copy: both frame readers (detect, robot) read every frame in place.
     assert_eq!(r["frame_bytes_received"].as_u64().unwrap(), 2 * frames * 1280 * 720, "{r}");
     assert_eq!(r["frame_bytes_copied_between_processes"], 0, "{r}");
-    // The frame pool: (2 readers + 2 spare) x (2 buffered + 1 held) + 1 loaned = 13 frames.
+    // The frame pool: (2 readers + 1 spare) x (3 buffered + 1 held) + 1 loaned = 13 frames.
     let shm = r["shm_mb"].as_f64().unwrap();
     let frame_mb = 1280.0 * 720.0 / 1048576.0;
     assert!(shm > 13.0 * frame_mb && shm < 13.0 * frame_mb + 8.0, "shared memory {shm} MB");

@@ -64,8 +64,12 @@ fn eval_reports_table2_for_both_methods_and_draws_fig7() {
         let ms = t[key].as_f64().unwrap_or(-1.0);
         assert!(ms > 0.0 && ms < 1000.0, "{key}: {t}");
     }
-    assert!(t["detection_per_frame"]["p50"].as_f64().unwrap() > 0.0, "{t}");
-    assert!(t["claw_estimate_by_method"]["paper"]["count"].as_u64().unwrap() >= 12, "{t}");
+    for method in ["paper", "plane"] {
+        let m = &t["by_method"][method];
+        assert!(m["detection_per_frame"]["p50"].as_f64().unwrap() > 0.0, "{t}");
+        assert!(m["detection_per_claw"].as_f64().unwrap() > 0.0, "{t}");
+        assert!(m["claw_estimate"]["count"].as_u64().unwrap() >= 24, "{method}: {t}");
+    }
     let png = std::fs::read(report["figure"].as_str().unwrap()).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     let (w, h) = (u32::from_be_bytes(png[16..20].try_into().unwrap()), u32::from_be_bytes(png[20..24].try_into().unwrap()));

@@ -183,14 +183,15 @@ impl FrameHeader {
     }
 }
 
-// Frames: two in flight per reader, old ones overwritten so a slow reader sees the newest
-// image; the pool is sized to the pipeline's readers (2560x1440 grey, 2 readers: 13 frames).
+// Frames: three queued per reader (100 ms at 30 frames/s: a full-frame scan's worth), old ones
+// overwritten so a slow reader sees the newest image; the pool is sized to the pipeline's
+// readers (2560x1440 grey, 2 readers: 13 frames, 48 MB).
 impl_message!(
     FrameHeader,
     "frames",
     TopicQos {
         history_size: 0,
-        subscriber_buffer: 2,
+        subscriber_buffer: 3,
         max_publishers: 2,
         max_subscribers: 16,
         subscriber_borrowed: 1,

@@ -94,10 +94,81 @@ pub fn to_message(robot: &[Found], foreign: usize, sequence: u64, capture_time_n
     msg
 }
 
+/// Full-frame scans on a worker thread, over a copy of the frame (tracked mode's periodic scan,
+/// which only looks for markers entering the view and so need not hold the frame's results).
+pub struct BackgroundScan {
+    to_worker: Option<std::sync::mpsc::SyncSender<(u64, Mat)>>,
+    from_worker: std::sync::mpsc::Receiver<ScanResult>,
+    worker: Option<std::thread::JoinHandle<()>>,
+    busy: bool,
+    /// The frame copy's buffer, back from the worker for the next scan (no per-scan allocation).
+    spare: Mat,
+}
+
+pub struct ScanResult {
+    pub sequence: u64,
+    pub found: Result<Vec<Found>, String>,
+    pub duration_ns: u64,
+    buffer: Mat,
+}
+
+impl BackgroundScan {
+    pub fn start(settings: &DetectorSettings) -> Result<Self> {
+        let (to_worker, jobs) = std::sync::mpsc::sync_channel::<(u64, Mat)>(1);
+        let (results, from_worker) = std::sync::mpsc::channel();
+        let mut detector = Detector::new(settings)?;
+        let worker = std::thread::Builder::new().name("full-scan".into()).spawn(move || {
+            // Below the stage's own thread and the light stages: the scan takes what the frame
+            // path leaves. (Linux: nice is per thread.) Failing to lower it is harmless.
+            unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 10) };
+            for (sequence, frame) in jobs {
+                let started = Instant::now();
+                let found = detector.detect(&frame).map_err(|e| format!("{e:#}"));
+                let duration_ns = started.elapsed().as_nanos() as u64;
+                if results.send(ScanResult { sequence, found, duration_ns, buffer: frame }).is_err() {
+                    break;
+                }
+            }
+        })?;
+        Ok(Self { to_worker: Some(to_worker), from_worker, worker: Some(worker), busy: false, spare: Mat::default() })
+    }
+
+    /// Starts a scan of `image` unless one is running; true if it started.
+    pub fn offer(&mut self, sequence: u64, image: &Mat) -> Result<bool> {
+        if self.busy {
+            return Ok(false);
+        }
+        let mut buffer = std::mem::take(&mut self.spare);
+        image.copy_to(&mut buffer)?;
+        let sender = self.to_worker.as_ref().ok_or_else(|| anyhow!("the scan worker is stopped"))?;
+        sender.send((sequence, buffer)).map_err(|_| anyhow!("the full-scan worker stopped"))?;
+        self.busy = true;
+        Ok(true)
+    }
+
+    /// The finished scan, if one finished.
+    pub fn poll(&mut self) -> Option<ScanResult> {
+        let mut result = self.from_worker.try_recv().ok()?;
+        self.busy = false;
+        self.spare = std::mem::take(&mut result.buffer);
+        Some(result)
+    }
+}
+
+impl Drop for BackgroundScan {
+    fn drop(&mut self) {
+        self.to_worker = None; // ends the worker's loop
+        if let Some(w) = self.worker.take() {
+            let _ = w.join();
+        }
+    }
+}
+
 pub struct Detect {
     params: DetectParams,
     detector: Detector,
     tracker: Option<Tracker>,
+    background: Option<BackgroundScan>,
 }
 
 const IN_FRAMES: usize = 0;
@@ -153,7 +224,11 @@ impl Stage for Detect {
             params.robot_marker_ids,
             opencv::core::get_num_threads()?
         ));
-        Ok(Self { params, detector, tracker })
+        let background = match &tracker {
+            Some(_) if params.tracking.background_scan => Some(BackgroundScan::start(&params.aruco)?),
+            _ => None,
+        };
+        Ok(Self { params, detector, tracker, background })
     }
 
     fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
@@ -186,10 +261,16 @@ impl Stage for Detect {
                 header.stride_bytes as usize,
             )?
         };
+        self.take_background_scan(ctx)?;
         let started = Instant::now();
         let (found, searched) =
             detect_frame(&mut self.detector, self.tracker.as_mut(), &image, &self.params.robot_marker_ids)?;
         let duration_ns = started.elapsed().as_nanos() as u64;
+        if let (Some(tracker), Some(background)) = (self.tracker.as_mut(), self.background.as_mut()) {
+            if searched.full.is_none() && tracker.periodic_due() && background.offer(header.sequence, &image)? {
+                tracker.background_scan_started();
+            }
+        }
         let (robot, foreign) = partition(found, &self.params.robot_marker_ids);
         let msg = to_message(&robot, foreign.len(), header.sequence, header.capture_time_ns, header.camera_id, duration_ns);
         ctx.send(0, &msg)?;
@@ -232,6 +313,31 @@ fn log_frame(ctx: &Context, robot: &[Found], foreign: &[Found], duration_ns: u64
         rec.log("detect/foreign", &rerun::TextLog::new(format!("foreign marker ids {ids:?}")).with_level(rerun::TextLogLevel::DEBUG))?;
     }
     Ok(())
+}
+
+impl Detect {
+    /// A finished background scan: its robot markers join the tracker; it is logged.
+    fn take_background_scan(&mut self, ctx: &Context) -> Result<()> {
+        let Some(result) = self.background.as_mut().and_then(BackgroundScan::poll) else { return Ok(()) };
+        let found = match result.found {
+            Ok(found) => found,
+            Err(e) => {
+                ctx.warn(&format!("background full-frame scan of frame {} failed: {e}", result.sequence));
+                return Ok(());
+            }
+        };
+        let (robot, foreign) = partition(found, &self.params.robot_marker_ids);
+        if let Some(t) = &mut self.tracker {
+            t.merge_background(&robot.iter().map(|f| (f.id, f.corners_px)).collect::<Vec<_>>());
+        }
+        ctx.rec.log("detect/background_scan_ms", &rerun::Scalars::single(result.duration_ns as f64 / 1e6))?;
+        if !foreign.is_empty() {
+            let ids: Vec<u32> = foreign.iter().map(|f| f.id).collect();
+            let text = format!("background scan of frame {}: foreign marker ids {ids:?}", result.sequence);
+            ctx.rec.log("detect/foreign", &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::DEBUG))?;
+        }
+        Ok(())
+    }
 }
 
 /// Which search ran this frame, the regions searched, and the share of the frame they cover.

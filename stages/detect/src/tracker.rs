@@ -35,11 +35,25 @@ pub struct TrackingSettings {
     /// The margin is at least this, px.
     #[serde(default = "default_min_pad_px")]
     pub min_pad_px: f64,
+    /// The periodic full-frame scan runs on a worker thread over a copy of the frame, off the
+    /// frame's path, while every robot marker is tracked (it is there to find markers entering
+    /// the view); a missing marker or a camera move still scans the frame itself, at once.
+    #[serde(default = "default_background_scan")]
+    pub background_scan: bool,
+}
+
+fn default_background_scan() -> bool {
+    true
 }
 
 impl Default for TrackingSettings {
     fn default() -> Self {
-        Self { full_every_n: default_full_every_n(), pad_sides: default_pad_sides(), min_pad_px: default_min_pad_px() }
+        Self {
+            full_every_n: default_full_every_n(),
+            pad_sides: default_pad_sides(),
+            min_pad_px: default_min_pad_px(),
+            background_scan: default_background_scan(),
+        }
     }
 }
 
@@ -147,10 +161,30 @@ impl Tracker {
         if self.expected.iter().any(|id| !self.last.contains_key(id)) {
             return Plan::Full(FullReason::Missing);
         }
-        if self.since_full + 1 >= self.settings.full_every_n {
+        if self.periodic_due() && !self.settings.background_scan {
             return Plan::Full(FullReason::Periodic);
         }
         Plan::Regions(self.regions(width, height))
+    }
+
+    /// A periodic full-frame scan is due (run it in the background when `background_scan`).
+    pub fn periodic_due(&self) -> bool {
+        self.since_full + 1 >= self.settings.full_every_n
+    }
+
+    /// A background scan of the current frame started: the period restarts.
+    pub fn background_scan_started(&mut self) {
+        self.since_full = 0;
+    }
+
+    /// What a background scan of an earlier frame found: expected markers not tracked now are
+    /// searched from there on (their region is padded, and a miss scans the frame whole).
+    pub fn merge_background(&mut self, found: &[(u32, [[f64; 2]; 4])]) {
+        for (id, corners) in found {
+            if self.expected.contains(id) {
+                self.last.entry(*id).or_insert(*corners);
+            }
+        }
     }
 
     /// The padded boxes around the last corners, clipped to the frame, overlapping ones merged.
@@ -222,7 +256,7 @@ mod tests {
 
     #[test]
     fn full_scans_first_then_regions_until_the_period() {
-        let s = TrackingSettings { full_every_n: 3, ..Default::default() };
+        let s = TrackingSettings { full_every_n: 3, background_scan: false, ..Default::default() };
         let mut t = Tracker::new(s, vec![0, 1]);
         assert_eq!(t.plan(1000, 800), Plan::Full(FullReason::First));
         t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0)), (7, square(10.0, 10.0, 40.0))], true);
@@ -233,6 +267,27 @@ mod tests {
         assert!(matches!(t.plan(1000, 800), Plan::Regions(_)));
         t.observe(&[(0, square(104.0, 100.0, 40.0)), (1, square(600.0, 506.0, 40.0))], false);
         assert_eq!(t.plan(1000, 800), Plan::Full(FullReason::Periodic));
+    }
+
+    #[test]
+    fn background_scans_leave_the_frame_to_the_regions() {
+        let s = TrackingSettings { full_every_n: 2, background_scan: true, ..Default::default() };
+        let mut t = Tracker::new(s, vec![0, 1]);
+        let (a, b) = (square(100.0, 100.0, 40.0), square(600.0, 500.0, 40.0));
+        t.observe(&[(0, a), (1, b)], true);
+        assert!(!t.periodic_due());
+        t.observe(&[(0, a), (1, b)], false);
+        assert!(t.periodic_due());
+        assert!(matches!(t.plan(1000, 800), Plan::Regions(_)), "the periodic scan is in the background");
+        t.background_scan_started();
+        assert!(!t.periodic_due());
+        // A background scan's find is tracked from then on; a foreign id is not.
+        let mut u = Tracker::new(TrackingSettings::default(), vec![0, 1]);
+        u.observe(&[(0, a)], true);
+        assert_eq!(u.plan(1000, 800), Plan::Full(FullReason::Missing));
+        u.merge_background(&[(1, b), (9, square(0.0, 0.0, 40.0))]);
+        let Plan::Regions(r) = u.plan(1000, 800) else { panic!("regions expected") };
+        assert_eq!(r.len(), 2, "{r:?}");
     }
 
     #[test]

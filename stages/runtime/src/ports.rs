@@ -26,7 +26,7 @@ pub const CONSUMED_SUFFIX: &str = "/consumed";
 pub const DEFAULT_MAX_FRAME_BYTES: usize = 2560 * 1440;
 
 /// Reader slots a topic sized to its readers keeps beyond the pipeline's own (a viewer, a tap).
-pub const SPARE_READERS: usize = 2;
+pub const SPARE_READERS: usize = 1;
 
 /// Subscriber slots of `topic` carrying `M`: every port of the run must ask for the same.
 pub fn max_subscribers<M: Message>(readers: usize) -> usize {
