@@ -193,8 +193,18 @@ impl Detector {
     /// limits rescaled to it so a region accepts the marker sizes a full-frame search does;
     /// corners come back in frame pixels and are refined on the whole frame, as `detect`'s are.
     /// A marker found in two regions is kept once. `rejected_count` covers the last region.
-    pub fn detect_regions(&mut self, image: &Mat, regions: &[Region]) -> Result<Vec<Found>> {
+    /// `threshold_window_px` (> 0): one adaptive-threshold window for the regions instead of
+    /// the configured range.
+    pub fn detect_regions(&mut self, image: &Mat, regions: &[Region], threshold_window_px: i32) -> Result<Vec<Found>> {
         let frame_side = f64::from(image.cols().max(image.rows()));
+        let windows = (
+            self.parameters.adaptive_thresh_win_size_min(),
+            self.parameters.adaptive_thresh_win_size_max(),
+        );
+        if threshold_window_px > 0 {
+            self.parameters.set_adaptive_thresh_win_size_min(threshold_window_px);
+            self.parameters.set_adaptive_thresh_win_size_max(threshold_window_px);
+        }
         let mut found = Vec::new();
         for r in regions {
             let roi = Mat::roi(image, Rect::new(r.x, r.y, r.width, r.height))?;
@@ -204,8 +214,14 @@ impl Detector {
             let searched = self.detect_into(&roi, (r.x, r.y), &mut found);
             self.parameters.set_min_marker_perimeter_rate(self.min_perimeter_rate);
             self.parameters.set_max_marker_perimeter_rate(self.max_perimeter_rate);
+            if searched.is_err() {
+                self.parameters.set_adaptive_thresh_win_size_min(windows.0);
+                self.parameters.set_adaptive_thresh_win_size_max(windows.1);
+            }
             searched?;
         }
+        self.parameters.set_adaptive_thresh_win_size_min(windows.0);
+        self.parameters.set_adaptive_thresh_win_size_max(windows.1);
         let mut seen = Vec::with_capacity(found.len());
         found.retain(|f| {
             let first = !seen.contains(&f.id);

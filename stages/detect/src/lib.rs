@@ -56,9 +56,15 @@ pub fn detect_frame(detector: &mut Detector, tracker: Option<&mut Tracker>, imag
     let (found, searched) = match tracker.plan(image.cols(), image.rows()) {
         Plan::Full(reason) => (detector.detect(image)?, Searched { full: Some(reason), regions: Vec::new() }),
         Plan::Regions(regions) => {
-            let found = detector.detect_regions(image, &regions)?;
-            let ids: Vec<u32> = found.iter().map(|f| f.id).collect();
-            if tracker.regions_complete(&ids) {
+            let window = tracker.settings().region_threshold_window_px;
+            let mut found = detector.detect_regions(image, &regions, window)?;
+            let complete = |found: &[Found]| tracker.regions_complete(&found.iter().map(|f| f.id).collect::<Vec<_>>());
+            if !complete(&found) && window > 0 {
+                // One threshold window lost a marker (a smaller one, other lighting): the
+                // regions again with every window before the whole frame.
+                found = detector.detect_regions(image, &regions, 0)?;
+            }
+            if complete(&found) {
                 (found, Searched { full: None, regions })
             } else {
                 // A marker left its region (or went behind something): look everywhere now.

@@ -40,6 +40,15 @@ pub struct TrackingSettings {
     /// the view); a missing marker or a camera move still scans the frame itself, at once.
     #[serde(default = "default_background_scan")]
     pub background_scan: bool,
+    /// One adaptive-threshold window (px, odd) for the region searches, where the markers'
+    /// scale is known: about two of their cells (OpenCV's default tries 3, 13 and 23 px, each a
+    /// pass over the image). 0: the full scan's windows.
+    #[serde(default = "default_region_window")]
+    pub region_threshold_window_px: i32,
+}
+
+fn default_region_window() -> i32 {
+    13
 }
 
 fn default_background_scan() -> bool {
@@ -53,6 +62,7 @@ impl Default for TrackingSettings {
             pad_sides: default_pad_sides(),
             min_pad_px: default_min_pad_px(),
             background_scan: default_background_scan(),
+            region_threshold_window_px: default_region_window(),
         }
     }
 }
@@ -64,6 +74,10 @@ impl TrackingSettings {
         }
         if !(self.pad_sides.is_finite() && (0.25..=20.0).contains(&self.pad_sides)) {
             return Err(("tracking.pad_sides".into(), "must be 0.25..=20".into()));
+        }
+        let w = self.region_threshold_window_px;
+        if w != 0 && !((3..=255).contains(&w) && w % 2 == 1) {
+            return Err(("tracking.region_threshold_window_px".into(), "0, or an odd number of pixels 3..=255".into()));
         }
         if !(self.min_pad_px.is_finite() && (4.0..=2000.0).contains(&self.min_pad_px)) {
             return Err(("tracking.min_pad_px".into(), "must be 4..=2000".into()));
@@ -143,6 +157,10 @@ pub struct Tracker {
 impl Tracker {
     pub fn new(settings: TrackingSettings, expected: Vec<u32>) -> Self {
         Self { settings, expected, last: BTreeMap::new(), since_full: 0, camera_moved: false }
+    }
+
+    pub fn settings(&self) -> &TrackingSettings {
+        &self.settings
     }
 
     /// The next frame is scanned whole (a camera move was reported).
