@@ -282,12 +282,7 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
 
 /// The Python reference's time per processed frame on the bench session's frames.
 fn python_ms_per_frame(options: &BenchOptions, python: &Path, scenario: &Path, camera: &Path) -> Result<f64> {
-    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
-    let dataset = options.out.join("dataset");
-    let _ = std::fs::remove_dir_all(&dataset);
-    sgloc_sim::dataset::write_dataset(&cached, &dataset, &mut |_, _| {})?;
-    let report = crate::eval::run_python_reference(&options.pipelines, python, &dataset, camera, &options.out.join("python-reference.json"))?;
-    let _ = std::fs::remove_dir_all(&dataset);
+    let report = crate::eval::run_python_reference(&options.pipelines, python, scenario, camera, &options.out)?;
     report["ms_per_frame"].as_f64().context("the Python reference reported no ms_per_frame")
 }
 

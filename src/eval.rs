@@ -262,12 +262,7 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
 /// as sgloc's paper method with the update: its errors, its time per frame, and how far its
 /// claw estimates are from sgloc's.
 fn python_reference(options: &EvalOptions, python: &Path, sgloc: &Value, sgloc_ms: Option<f64>, scenario: &Path, camera: &Path) -> Result<Value> {
-    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
-    let dataset = options.out.join("dataset");
-    let _ = std::fs::remove_dir_all(&dataset);
-    sgloc_sim::dataset::write_dataset(&cached, &dataset, &mut |_, _| {})?;
-    let reference = run_python_reference(&options.pipelines, python, &dataset, camera, &options.out.join("python-reference.json"))?;
-    let _ = std::fs::remove_dir_all(&dataset);
+    let reference = run_python_reference(&options.pipelines, python, scenario, camera, &options.out)?;
     // Claw by claw at every scored position.
     let mut diffs = Vec::new();
     for e in reference["estimates"].as_array().into_iter().flatten() {
@@ -304,8 +299,20 @@ fn end_to_end_p50_ms(run_dir: &Path) -> Result<Option<f64>> {
     Ok(crate::bench::quantiles(&e2e, 1e-6)["p50"].as_f64())
 }
 
-/// Runs `reference/paper_method.py` on a dataset with the given intrinsics; its JSON report.
-pub(crate) fn run_python_reference(pipelines: &Path, python: &Path, dataset: &Path, camera: &Path, out_json: &Path) -> Result<Value> {
+/// Runs `reference/paper_method.py` on the session of `scenario`, written as a dataset under
+/// `out` for the run, with the given intrinsics; its JSON report (also `out/python-reference.json`).
+pub(crate) fn run_python_reference(pipelines: &Path, python: &Path, scenario: &Path, camera: &Path, out: &Path) -> Result<Value> {
+    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
+    let dataset = out.join("dataset");
+    let _ = std::fs::remove_dir_all(&dataset);
+    sgloc_sim::dataset::write_dataset(&cached, &dataset, &mut |_, _| {})?;
+    let out_json = out.join("python-reference.json");
+    let report = run_reference_script(pipelines, python, &dataset, camera, &out_json);
+    let _ = std::fs::remove_dir_all(&dataset);
+    report
+}
+
+fn run_reference_script(pipelines: &Path, python: &Path, dataset: &Path, camera: &Path, out_json: &Path) -> Result<Value> {
     let script = pipelines.join("reference/paper_method.py");
     let out = std::process::Command::new(python)
         .arg(&script)
