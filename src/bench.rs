@@ -53,12 +53,17 @@ const FRAMES: &str = "sgloc/camera0/frames";
 const DETECTIONS: &str = "sgloc/camera0/marker_detections";
 const POSE: &str = "sgloc/robot/pose";
 
-/// The bench session at one resolution: install, 3 cycles of 4 columns out and 3 back.
+/// The bench session at one resolution: install, a cycle of 4 columns out and one back (a round
+/// trip, so it plays again and again without a jump), rendered at video rate: 126 frames a
+/// cycle, so a swinging leg's marker moves about 5 px a frame at 2560x1440 (faster than the
+/// robot's legs at 60 frames/s), as tracked detection sees a real camera's stream.
 fn scenario_text(w: u32, h: u32) -> String {
     format!(
-        "# sgloc bench: a round trip, so the session can be played again and again.\n\
+        "# sgloc bench: a round trip at video rate, so the session can be played again and again.\n\
          name = \"bench-{w}x{h}\"\n[camera]\nwidth_px = {w}\nheight_px = {h}\n\
-         [[path]]\ncols = 4\ncycles = 3\n[[path]]\ncols = -4\ncycles = 3\n"
+         [gait]\ninstall_frames = 2\nbody_move_frames = 24\nleg_release_frames = 4\nleg_swing_frames = 16\n\
+         leg_anchor_frames = 4\nsettled_frames = 6\nframe_interval_ms = 17\n\
+         [[path]]\ncols = 4\ncycles = 1\n[[path]]\ncols = -4\ncycles = 1\n"
     )
 }
 
@@ -233,6 +238,7 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
     let after_detect: Vec<u64> =
         poses.iter().filter_map(|(q, pose)| detected.get(q).map(|d| pose.saturating_sub(*d))).collect();
     let mut stages_ms = serde_json::Map::new();
+    let mut measures_ms = serde_json::Map::new();
     let mut rss_mb = serde_json::Map::new();
     let mut hops = Vec::new();
     let mut hop_by_input = serde_json::Map::new();
@@ -245,6 +251,16 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
             *per_frame.entry(r.0).or_default() += r.1;
         }
         stages_ms.insert(stage.clone(), quantiles(&per_frame.into_values().collect::<Vec<_>>(), 1e-6));
+        // The stage's own measurements of parts of its work (detection alone, a solve).
+        let mut custom: BTreeMap<&str, Vec<u64>> = BTreeMap::new();
+        for s in runs {
+            for (name, m) in &s.custom {
+                custom.entry(name).or_default().extend(m.records.iter().filter(|r| steady(r.0)).map(|r| r.1));
+            }
+        }
+        for (name, v) in custom {
+            measures_ms.insert(format!("{stage}.{name}"), quantiles(&v, 1e-6));
+        }
         rss_mb.insert(stage.clone(), json!(runs.iter().map(|s| s.memory.peak_rss_mb).fold(0.0, f64::max)));
         for s in runs {
             for (port, h) in &s.hops {
@@ -268,6 +284,7 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
         "dropped_at_start": dropped_at_start,
         "warmup_frames": warmup,
         "stages_ms": stages_ms,
+        "measures_ms": measures_ms,
         "after_detect_ms": quantiles(&after_detect, 1e-6),
         "hop_us": quantiles(&hops, 1e-3),
         "hop_us_by_input": hop_by_input,
@@ -435,6 +452,9 @@ pub fn table(report: &Value) -> String {
         out.push_str(&format!("  {:<28} {:>10} {:>10}\n", "", "p50", "p99"));
         for (stage, q) in r["stages_ms"].as_object().into_iter().flatten() {
             out.push_str(&format!("  {:<28} {:>7} ms {:>7} ms\n", format!("stage {stage}"), n(&q["p50"], 2), n(&q["p99"], 2)));
+        }
+        for (name, q) in r["measures_ms"].as_object().into_iter().flatten() {
+            out.push_str(&format!("  {:<28} {:>7} ms {:>7} ms\n", format!("  {}", name.replace('.', ": ")), n(&q["p50"], 2), n(&q["p99"], 2)));
         }
         for (what, k, unit, d) in [
             ("after detection", "after_detect_ms", "ms", 2),

@@ -9,7 +9,7 @@
 
 pub mod source;
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, Context as _, Result};
 use opencv::core::{Mat, Vector};
 use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
@@ -104,6 +104,70 @@ pub struct Capture {
     cursor: PathBuf,
     /// BGR -> grey conversion target for video frames, reused between frames.
     converted: Mat,
+    /// Encodes and records the logged images off the frame's path.
+    image_log: Option<ImageLog>,
+}
+
+/// The image log's worker: a logged frame is copied to it (into a buffer it hands back), and it
+/// encodes and records the image on its own thread, below the stage's priority, so a 20 ms
+/// JPEG encode at 2560x1440 does not delay the frame. A frame logged while it is busy is left
+/// out of the recording (counted, and said at the end).
+struct ImageLog {
+    to_worker: Option<std::sync::mpsc::SyncSender<(u64, u64, Mat)>>,
+    spare: std::sync::mpsc::Receiver<Mat>,
+    worker: Option<std::thread::JoinHandle<Result<()>>>,
+    skipped: u64,
+}
+
+impl ImageLog {
+    fn start(rec: rerun::RecordingStream, mode: ImageLogMode, quality: i32, format: PixelFormat) -> Result<Self> {
+        let (to_worker, jobs) = std::sync::mpsc::sync_channel::<(u64, u64, Mat)>(0);
+        let (give_back, spare) = std::sync::mpsc::channel();
+        let worker = std::thread::Builder::new().name("image-log".into()).spawn(move || -> Result<()> {
+            // Linux: nice is per thread. Failing to lower it is harmless.
+            unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 10) };
+            for (sequence, capture_time_ns, frame) in jobs {
+                // Rerun's time is per thread: this image on its frame's place on the timelines.
+                rec.set_time_sequence("frame", sequence as i64);
+                rec.set_timestamp_nanos_since_epoch("capture_time", capture_time_ns as i64);
+                log_image(&rec, mode, quality, format, &frame)?;
+                let _ = give_back.send(frame);
+            }
+            Ok(())
+        })?;
+        Ok(Self { to_worker: Some(to_worker), spare, worker: Some(worker), skipped: 0 })
+    }
+
+    /// Hands `frame` to the worker unless it is busy (then it is not logged).
+    fn offer(&mut self, sequence: u64, capture_time_ns: u64, frame: &Mat) -> Result<()> {
+        let mut buffer = self.spare.try_recv().unwrap_or_default();
+        frame.copy_to(&mut buffer)?;
+        let sender = self.to_worker.as_ref().ok_or_else(|| anyhow!("the image log is stopped"))?;
+        match sender.try_send((sequence, capture_time_ns, buffer)) {
+            Ok(()) => Ok(()),
+            Err(std::sync::mpsc::TrySendError::Full(_)) => {
+                self.skipped += 1;
+                Ok(())
+            }
+            Err(std::sync::mpsc::TrySendError::Disconnected(_)) => self.stop(),
+        }
+    }
+
+    /// Waits for the last image; the worker's error, if it stopped on one.
+    fn stop(&mut self) -> Result<()> {
+        self.to_worker = None;
+        match self.worker.take().map(|w| w.join()) {
+            Some(Ok(result)) => result.context("the image log failed"),
+            Some(Err(_)) => Err(anyhow!("the image log's thread panicked")),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for ImageLog {
+    fn drop(&mut self) {
+        let _ = self.stop();
+    }
 }
 
 /// Where a capture stage of a run keeps the number of the next frame it would publish.
@@ -172,6 +236,16 @@ impl Stage for Capture {
         Ok(())
     }
 
+    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+        if let Some(mut log) = self.image_log.take() {
+            log.stop()?;
+            if log.skipped > 0 {
+                ctx.info(&format!("{} images left out of the recording: the image log was still encoding the last one", log.skipped));
+            }
+        }
+        Ok(())
+    }
+
     fn new(params: CaptureParams, ctx: &mut Context) -> Result<Self> {
         let spec = SourceSpec::parse(&params.source)
             .map_err(|e| anyhow!(e))?
@@ -200,7 +274,11 @@ impl Stage for Capture {
                 ctx.info(&format!("restarted: the source had already ended (next frame {next_sequence})"));
             }
         }
-        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default() })
+        let image_log = match params.log_image {
+            ImageLogMode::Off => None,
+            mode => Some(ImageLog::start(ctx.rec.clone(), mode, params.log_jpeg_quality, format)?),
+        };
+        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log })
     }
 
     fn pacing(&self) -> Pacing {
@@ -274,8 +352,8 @@ impl Stage for Capture {
             frame.copy_to(&mut target)?;
             Ok(())
         })?;
-        if sequence.is_multiple_of(self.params.log_every_n) {
-            self.log_image(ctx, &frame)?;
+        if let Some(log) = self.image_log.as_mut().filter(|_| sequence.is_multiple_of(self.params.log_every_n)) {
+            log.offer(sequence, capture_time_ns, &frame)?;
         }
         let _ = ctx.rec.log("capture/source", &rerun::TextLog::new(what).with_level(rerun::TextLogLevel::DEBUG));
         if self.source.rendered() > 0 {
@@ -300,36 +378,29 @@ impl Capture {
         imgproc::cvt_color_def(&frame, &mut self.converted, code)?;
         Ok(std::mem::take(&mut self.converted))
     }
+}
 
-    fn log_image(&self, ctx: &Context, frame: &Mat) -> Result<()> {
-        match self.params.log_image {
-            ImageLogMode::Off => Ok(()),
-            ImageLogMode::Jpeg => {
-                let mut jpeg = Vector::<u8>::new();
-                let quality = Vector::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, self.params.log_jpeg_quality]);
-                imgcodecs::imencode(".jpg", frame, &mut jpeg, &quality)?;
-                ctx.rec.log(
-                    "camera/image",
-                    &rerun::EncodedImage::from_file_contents(jpeg.to_vec()).with_media_type(rerun::MediaType::JPEG),
-                )?;
-                Ok(())
-            }
-            ImageLogMode::Raw => {
-                let (w, h) = (frame.cols() as u32, frame.rows() as u32);
-                let bytes = frame.data_bytes()?.to_vec();
-                let image = if self.format == PixelFormat::Bgr8 {
-                    rerun::Image::from_color_model_and_bytes(
-                        bytes,
-                        [w, h],
-                        rerun::ColorModel::BGR,
-                        rerun::ChannelDatatype::U8,
-                    )
-                } else {
-                    rerun::Image::from_l8(bytes, [w, h])
-                };
-                ctx.rec.log("camera/image", &image)?;
-                Ok(())
-            }
+/// One frame's image into the recording, as `log_image` says.
+fn log_image(rec: &rerun::RecordingStream, mode: ImageLogMode, quality: i32, format: PixelFormat, frame: &Mat) -> Result<()> {
+    match mode {
+        ImageLogMode::Off => Ok(()),
+        ImageLogMode::Jpeg => {
+            let mut jpeg = Vector::<u8>::new();
+            let quality = Vector::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, quality]);
+            imgcodecs::imencode(".jpg", frame, &mut jpeg, &quality)?;
+            rec.log("camera/image", &rerun::EncodedImage::from_file_contents(jpeg.to_vec()).with_media_type(rerun::MediaType::JPEG))?;
+            Ok(())
+        }
+        ImageLogMode::Raw => {
+            let (w, h) = (frame.cols() as u32, frame.rows() as u32);
+            let bytes = frame.data_bytes()?.to_vec();
+            let image = if format == PixelFormat::Bgr8 {
+                rerun::Image::from_color_model_and_bytes(bytes, [w, h], rerun::ColorModel::BGR, rerun::ChannelDatatype::U8)
+            } else {
+                rerun::Image::from_l8(bytes, [w, h])
+            };
+            rec.log("camera/image", &image)?;
+            Ok(())
         }
     }
 }

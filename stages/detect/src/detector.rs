@@ -134,6 +134,8 @@ pub struct Detector {
     edges: bool,
     /// Greyscale conversion of a colour frame, reused between frames.
     grey: Mat,
+    /// A full scan's reduced image, reused between frames.
+    reduced: Mat,
     /// The full-frame perimeter limits (OpenCV's, relative to the image's larger side).
     min_perimeter_rate: f64,
     max_perimeter_rate: f64,
@@ -175,6 +177,7 @@ impl Detector {
             rejected: Vector::new(),
             edges: settings.corner_refinement == CornerRefinement::Edges,
             grey: Mat::default(),
+            reduced: Mat::default(),
             min_perimeter_rate,
             max_perimeter_rate,
         })
@@ -183,9 +186,86 @@ impl Detector {
     /// Markers in a greyscale or BGR image, in OpenCV's output order.
     pub fn detect(&mut self, image: &Mat) -> Result<Vec<Found>> {
         let mut found = Vec::new();
-        self.detect_into(image, (0, 0), &mut found)?;
-        self.refine(image, &mut found)?;
+        self.detect_appending(image, &mut found)?;
         Ok(found)
+    }
+
+    /// `detect`, its markers appended to `found` (whose buffer is reused between frames).
+    pub fn detect_appending(&mut self, image: &Mat, found: &mut Vec<Found>) -> Result<()> {
+        let from = found.len();
+        self.detect_into(image, (0, 0), found)?;
+        self.refine(image, &mut found[from..])
+    }
+
+    /// `detect` on `image` reduced by `scale` (< 1; an area average) to find the candidates,
+    /// each then searched for at full resolution in a box around it: the markers and corners
+    /// of a full-resolution search, for the cost of a reduced one. Appends to `found`.
+    /// `full_resolution: false` keeps the reduced image's corners, mapped back (to learn where
+    /// markers are, for less).
+    pub fn detect_reduced(&mut self, image: &Mat, scale: f64, full_resolution: bool, found: &mut Vec<Found>) -> Result<()> {
+        if scale >= 1.0 {
+            return self.detect_appending(image, found);
+        }
+        let from = found.len();
+        let size = opencv::core::Size::new(
+            ((f64::from(image.cols()) * scale).round() as i32).max(1),
+            ((f64::from(image.rows()) * scale).round() as i32).max(1),
+        );
+        opencv::imgproc::resize(image, &mut self.reduced, size, 0.0, 0.0, opencv::imgproc::INTER_AREA)?;
+        let reduced = std::mem::take(&mut self.reduced);
+        let detected = self.detect_into(&reduced, (0, 0), found);
+        self.reduced = reduced;
+        detected?;
+        // Each candidate found again at full resolution in a box around it, so its corners are
+        // the ones a full-resolution search gives (a reduced image rounds a partly covered
+        // corner differently). Pixel centres: x_full + 0.5 = (x_reduced + 0.5) · full / reduced.
+        let (sx, sy) = (f64::from(image.cols()) / f64::from(size.width), f64::from(image.rows()) / f64::from(size.height));
+        if !full_resolution {
+            for f in &mut found[from..] {
+                for c in &mut f.corners_px {
+                    *c = [(c[0] + 0.5) * sx - 0.5, (c[1] + 0.5) * sy - 0.5];
+                }
+            }
+            return Ok(());
+        }
+        let mut regions = Vec::with_capacity(found.len() - from);
+        for f in found.drain(from..) {
+            let xs = f.corners_px.map(|c| (c[0] + 0.5) * sx - 0.5);
+            let ys = f.corners_px.map(|c| (c[1] + 0.5) * sy - 0.5);
+            let (x0, x1) = (xs.iter().cloned().fold(f64::MAX, f64::min), xs.iter().cloned().fold(f64::MIN, f64::max));
+            let (y0, y1) = (ys.iter().cloned().fold(f64::MAX, f64::min), ys.iter().cloned().fold(f64::MIN, f64::max));
+            let pad = 0.5 * (x1 - x0).max(y1 - y0) + 2.0 * sx.max(sy);
+            let (rx0, ry0) = (((x0 - pad).floor() as i32).max(0), ((y0 - pad).floor() as i32).max(0));
+            let (rx1, ry1) = (((x1 + pad).ceil() as i32).min(image.cols()), ((y1 + pad).ceil() as i32).min(image.rows()));
+            if rx1 > rx0 && ry1 > ry0 {
+                regions.push(Region { x: rx0, y: ry0, width: rx1 - rx0, height: ry1 - ry0 });
+            }
+        }
+        crate::tracker::merge_overlapping(&mut regions);
+        self.detect_regions_appending(image, &regions, 0, found)
+    }
+
+    /// Cells a side of the dictionary's markers, border included.
+    pub fn marker_cells(&self) -> u32 {
+        (self.dictionary.marker_size() + 2) as u32
+    }
+
+    /// Each of `ids` as the dictionary draws it, one cell a pixel, border included.
+    pub fn patterns(&self, ids: &[u32]) -> Result<Vec<MarkerPattern>> {
+        let cells = self.dictionary.marker_size() + 2;
+        ids.iter()
+            .map(|&id| {
+                let mut image = Mat::default();
+                aruco::draw_marker(&self.dictionary, id as i32, cells, &mut image, 1)?;
+                let mut white = Vec::with_capacity((cells * cells) as usize);
+                for row in 0..cells {
+                    for col in 0..cells {
+                        white.push(*image.at_2d::<u8>(row, col)? > 127);
+                    }
+                }
+                Ok(MarkerPattern::new(id, cells as usize, white))
+            })
+            .collect()
     }
 
     /// Markers inside `regions` of `image` only (tracked mode). Each region is searched as an
@@ -196,6 +276,20 @@ impl Detector {
     /// `threshold_window_px` (> 0): one adaptive-threshold window for the regions instead of
     /// the configured range.
     pub fn detect_regions(&mut self, image: &Mat, regions: &[Region], threshold_window_px: i32) -> Result<Vec<Found>> {
+        let mut found = Vec::new();
+        self.detect_regions_appending(image, regions, threshold_window_px, &mut found)?;
+        Ok(found)
+    }
+
+    /// `detect_regions`, its markers appended to `found` (none twice, counting those there).
+    pub fn detect_regions_appending(
+        &mut self,
+        image: &Mat,
+        regions: &[Region],
+        threshold_window_px: i32,
+        found: &mut Vec<Found>,
+    ) -> Result<()> {
+        let from = found.len();
         let frame_side = f64::from(image.cols().max(image.rows()));
         let windows = (
             self.parameters.adaptive_thresh_win_size_min(),
@@ -205,13 +299,12 @@ impl Detector {
             self.parameters.set_adaptive_thresh_win_size_min(threshold_window_px);
             self.parameters.set_adaptive_thresh_win_size_max(threshold_window_px);
         }
-        let mut found = Vec::new();
         for r in regions {
             let roi = Mat::roi(image, Rect::new(r.x, r.y, r.width, r.height))?;
             let scale = frame_side / f64::from(r.width.max(r.height).max(1));
             self.parameters.set_min_marker_perimeter_rate(self.min_perimeter_rate * scale);
             self.parameters.set_max_marker_perimeter_rate(self.max_perimeter_rate * scale);
-            let searched = self.detect_into(&roi, (r.x, r.y), &mut found);
+            let searched = self.detect_into(&roi, (r.x, r.y), found);
             self.parameters.set_min_marker_perimeter_rate(self.min_perimeter_rate);
             self.parameters.set_max_marker_perimeter_rate(self.max_perimeter_rate);
             if searched.is_err() {
@@ -222,14 +315,25 @@ impl Detector {
         }
         self.parameters.set_adaptive_thresh_win_size_min(windows.0);
         self.parameters.set_adaptive_thresh_win_size_max(windows.1);
-        let mut seen = Vec::with_capacity(found.len());
-        found.retain(|f| {
-            let first = !seen.contains(&f.id);
-            seen.push(f.id);
-            first
-        });
-        self.refine(image, &mut found)?;
-        Ok(found)
+        // A marker in two regions (or already found) is kept once: the first time.
+        let mut k = from;
+        while k < found.len() {
+            if found[..k].iter().any(|f| f.id == found[k].id) {
+                found.remove(k);
+            } else {
+                k += 1;
+            }
+        }
+        self.refine(image, &mut found[from..])
+    }
+
+    /// `image` as 8-bit grey (converted into a buffer reused between frames if it is colour).
+    pub fn grey<'a>(&'a mut self, image: &'a Mat) -> Result<GreyView<'a>> {
+        if image.channels() == 1 {
+            return GreyView::new(image);
+        }
+        opencv::imgproc::cvt_color_def(image, &mut self.grey, opencv::imgproc::COLOR_BGR2GRAY)?;
+        GreyView::new(&self.grey)
     }
 
     /// OpenCV's detection on `image`, corners shifted by `offset` into `found`.
@@ -273,6 +377,12 @@ impl Detector {
             }
         }
         Ok(())
+    }
+
+    /// Whether corners end on sgloc's edge refinement (`corner_refinement = "edges"`): then a
+    /// marker followed by its edges gets the corners a search would.
+    pub fn refines_edges(&self) -> bool {
+        self.edges
     }
 
     /// Candidates that looked like markers but did not decode (from the last `detect`).
@@ -319,18 +429,26 @@ impl<'a> GreyView<'a> {
     }
 }
 
+/// Steps along an edge profile, px.
+const PROFILE_STEP: f64 = 0.25;
+/// The longest profile: a reach of 4 px each side.
+const MAX_PROFILE: usize = 33;
+/// Profiles across one edge at most: plenty for a line fit, in a fixed buffer (the tracked
+/// path allocates nothing per frame).
+const MAX_EDGE_SAMPLES: usize = 96;
+
 /// Where the intensity crosses halfway between the dark inside and the light outside, along
 /// the outward normal `n` through `q`: the edge's position to a fraction of a pixel. `reach`
 /// bounds the profile so it stays within the marker's border cell and its quiet zone.
 fn edge_crossing(view: &GreyView, q: [f64; 2], n: [f64; 2], reach: f64) -> Option<[f64; 2]> {
-    const STEP: f64 = 0.25;
-    let steps = (2.0 * reach / STEP).round() as usize;
-    let mut profile = Vec::with_capacity(steps + 1);
-    for k in 0..=steps {
-        let s = -reach + k as f64 * STEP;
-        profile.push((s, view.at(q[0] + n[0] * s, q[1] + n[1] * s)?));
+    let steps = ((2.0 * reach / PROFILE_STEP).round() as usize).min(MAX_PROFILE - 1);
+    let mut profile = [(0.0, 0.0); MAX_PROFILE];
+    for (k, slot) in profile.iter_mut().enumerate().take(steps + 1) {
+        let s = -reach + k as f64 * PROFILE_STEP;
+        *slot = (s, view.at(q[0] + n[0] * s, q[1] + n[1] * s)?);
     }
-    let end = (0.75 / STEP) as usize + 1;
+    let profile = &profile[..=steps];
+    let end = (0.75 / PROFILE_STEP) as usize + 1;
     let dark = profile[..end].iter().map(|p| p.1).sum::<f64>() / end as f64;
     let light = profile[profile.len() - end..].iter().map(|p| p.1).sum::<f64>() / end as f64;
     if light - dark < 12.0 {
@@ -347,7 +465,7 @@ fn edge_crossing(view: &GreyView, q: [f64; 2], n: [f64; 2], reach: f64) -> Optio
     Some([q[0] + n[0] * s, q[1] + n[1] * s])
 }
 
-/// A line through `points` by total least squares: (centroid, unit direction).
+/// A line through `points` by total least squares: (centroid, unit direction, rms distance).
 fn fit_line(points: &[[f64; 2]]) -> Option<([f64; 2], [f64; 2], f64)> {
     if points.len() < 5 {
         return None;
@@ -367,62 +485,196 @@ fn fit_line(points: &[[f64; 2]]) -> Option<([f64; 2], [f64; 2], f64)> {
     Some((c, d, rms))
 }
 
+/// One pass over a marker's outer edges from its `current` corners: each edge located along
+/// profiles across it (at least `min_found` of them must find it) and a line fitted, the
+/// corners taken where adjacent lines meet.
+fn edge_pass(view: &GreyView, current: &[[f64; 2]; 4], min_found: f64) -> Option<[[f64; 2]; 4]> {
+    let centre = [current.iter().map(|c| c[0]).sum::<f64>() / 4.0, current.iter().map(|c| c[1]).sum::<f64>() / 4.0];
+    let mut lines = [([0.0; 2], [0.0; 2]); 4];
+    let mut points = [[0.0; 2]; MAX_EDGE_SAMPLES];
+    for (k, line) in lines.iter_mut().enumerate() {
+        let (p0, p1) = (current[k], current[(k + 1) % 4]);
+        let len = (p1[0] - p0[0]).hypot(p1[1] - p0[1]);
+        if len < 8.0 {
+            return None;
+        }
+        let t = [(p1[0] - p0[0]) / len, (p1[1] - p0[1]) / len];
+        let mut n = [t[1], -t[0]];
+        let mid = [(p0[0] + p1[0]) / 2.0, (p0[1] + p1[1]) / 2.0];
+        if (mid[0] - centre[0]) * n[0] + (mid[1] - centre[1]) * n[1] < 0.0 {
+            n = [-n[0], -n[1]];
+        }
+        // The border and the quiet zone are each one cell (a 4x4..7x7 marker: len/6..len/9).
+        let reach = (len / 9.0 * 0.55).clamp(1.0, 4.0);
+        let samples = ((len * 0.7).round().max(8.0) as usize).min(MAX_EDGE_SAMPLES);
+        let mut found = 0;
+        for i in 0..samples {
+            let f = 0.15 + 0.7 * (i as f64 + 0.5) / samples as f64;
+            if let Some(p) = edge_crossing(view, [p0[0] + t[0] * len * f, p0[1] + t[1] * len * f], n, reach) {
+                points[found] = p;
+                found += 1;
+            }
+        }
+        if (found as f64) < min_found * samples as f64 {
+            return None;
+        }
+        let (c, d, rms) = fit_line(&points[..found])?;
+        if rms > 0.5 {
+            return None;
+        }
+        *line = (c, d);
+    }
+    let mut corners = [[0.0; 2]; 4];
+    for (k, corner) in corners.iter_mut().enumerate() {
+        // Corner k joins the edge ending at it (k − 1) and the one starting at it (k).
+        let (a, b) = (lines[(k + 3) % 4], lines[k]);
+        let det = a.1[0] * -b.1[1] + b.1[0] * a.1[1];
+        if det.abs() < 1e-6 {
+            return None;
+        }
+        let (rx, ry) = (b.0[0] - a.0[0], b.0[1] - a.0[1]);
+        let s = (rx * -b.1[1] + b.1[0] * ry) / det;
+        *corner = [a.0[0] + a.1[0] * s, a.0[1] + a.1[1] * s];
+    }
+    Some(corners)
+}
+
+fn corner_distance(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4]) -> f64 {
+    (0..4).map(|k| (a[k][0] - b[k][0]).hypot(a[k][1] - b[k][1])).fold(0.0, f64::max)
+}
+
+/// Edge passes from `start` until the corners settle (the lines' fixed point, whatever the
+/// start: full-frame and tracked detection end on the same corners); `None` if a pass fails,
+/// they do not settle, or a corner ends more than `max_move_px` from `start`.
+fn settle_edges(view: &GreyView, start: &[[f64; 2]; 4], min_found: f64, max_move_px: f64) -> Option<[[f64; 2]; 4]> {
+    const SETTLED_PX: f64 = 5e-3;
+    const MAX_PASSES: usize = 8;
+    let mut current = *start;
+    for _ in 0..MAX_PASSES {
+        let next = edge_pass(view, &current, min_found)?;
+        let change = corner_distance(&next, &current);
+        current = next;
+        if corner_distance(&current, start) > max_move_px {
+            return None;
+        }
+        if change < SETTLED_PX {
+            return Some(current);
+        }
+    }
+    // Still moving after the last pass: only a hundredth of a pixel is close enough.
+    (corner_distance(&edge_pass(view, &current, min_found)?, &current) < 1e-2).then_some(current)
+}
+
 /// Refines a marker's four corners (OpenCV order, clockwise in the image) from its outer
 /// edges; `None` when an edge cannot be measured (the caller keeps the corners it had).
+/// A refinement that moves a corner by more than a pixel and a half is not one.
 pub fn refine_edges(view: &GreyView, corners: &[[f64; 2]; 4]) -> Option<[[f64; 2]; 4]> {
-    let mut current = *corners;
-    for _ in 0..2 {
-        let centre = [current.iter().map(|c| c[0]).sum::<f64>() / 4.0, current.iter().map(|c| c[1]).sum::<f64>() / 4.0];
-        let mut lines = Vec::with_capacity(4);
-        for k in 0..4 {
-            let (p0, p1) = (current[k], current[(k + 1) % 4]);
-            let len = (p1[0] - p0[0]).hypot(p1[1] - p0[1]);
-            if len < 8.0 {
-                return None;
-            }
-            let t = [(p1[0] - p0[0]) / len, (p1[1] - p0[1]) / len];
-            let mut n = [t[1], -t[0]];
-            let mid = [(p0[0] + p1[0]) / 2.0, (p0[1] + p1[1]) / 2.0];
-            if (mid[0] - centre[0]) * n[0] + (mid[1] - centre[1]) * n[1] < 0.0 {
-                n = [-n[0], -n[1]];
-            }
-            // The border and the quiet zone are each one cell (a 4x4..7x7 marker: len/6..len/9).
-            let reach = (len / 9.0 * 0.55).clamp(1.0, 4.0);
-            let samples = (len * 0.7).round().max(8.0) as usize;
-            let points: Vec<[f64; 2]> = (0..samples)
-                .filter_map(|i| {
-                    let f = 0.15 + 0.7 * (i as f64 + 0.5) / samples as f64;
-                    edge_crossing(view, [p0[0] + t[0] * len * f, p0[1] + t[1] * len * f], n, reach)
-                })
-                .collect();
-            if points.len() * 2 < samples {
-                return None;
-            }
-            let (c, d, rms) = fit_line(&points)?;
-            if rms > 0.5 {
-                return None;
-            }
-            lines.push((c, d));
-        }
-        let mut refined = [[0.0; 2]; 4];
-        for k in 0..4 {
-            // Corner k joins the edge ending at it (k − 1) and the one starting at it (k).
-            let (a, b) = (lines[(k + 3) % 4], lines[k]);
-            let det = a.1[0] * -b.1[1] + b.1[0] * a.1[1];
-            if det.abs() < 1e-6 {
-                return None;
-            }
-            let (rx, ry) = (b.0[0] - a.0[0], b.0[1] - a.0[1]);
-            let s = (rx * -b.1[1] + b.1[0] * ry) / det;
-            refined[k] = [a.0[0] + a.1[0] * s, a.0[1] + a.1[1] * s];
-            // A refinement that moves a corner by more than a pixel and a half is not one.
-            if (refined[k][0] - corners[k][0]).hypot(refined[k][1] - corners[k][1]) > 1.5 {
-                return None;
-            }
-        }
-        current = refined;
+    settle_edges(view, corners, 0.5, 1.5)
+}
+
+/// A marker's cells as its dictionary draws it, border included: what tracking checks a
+/// marker it followed by its edges against.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MarkerPattern {
+    pub id: u32,
+    /// Cells per side, border included.
+    cells: usize,
+    /// Row-major, true for white.
+    white: Vec<bool>,
+}
+
+impl MarkerPattern {
+    pub fn new(id: u32, cells: usize, white: Vec<bool>) -> Self {
+        assert_eq!(white.len(), cells * cells);
+        Self { id, cells, white }
     }
-    Some(current)
+
+    /// Whether the marker with `corners` (its own TL, TR, BR, BL) reads as this pattern: every
+    /// white cell clearly lighter than every dark one. Each cell is read at 3x3 points of its
+    /// middle half, through the square-to-quad homography (the marker is planar).
+    pub fn matches(&self, view: &GreyView, corners: &[[f64; 2]; 4]) -> bool {
+        let Some(h) = SquareToQuad::new(corners) else { return false };
+        let n = self.cells as f64;
+        let (mut min_white, mut max_dark) = (f64::MAX, f64::MIN);
+        let (mut sum_white, mut sum_dark, mut whites) = (0.0, 0.0, 0usize);
+        for row in 0..self.cells {
+            for col in 0..self.cells {
+                let mut sum = 0.0;
+                for dv in [-0.25, 0.0, 0.25] {
+                    for du in [-0.25, 0.0, 0.25] {
+                        let (x, y) = h.map((col as f64 + 0.5 + du) / n, (row as f64 + 0.5 + dv) / n);
+                        let Some(v) = view.at(x, y) else { return false };
+                        sum += v;
+                    }
+                }
+                let mean = sum / 9.0;
+                if self.white[row * self.cells + col] {
+                    min_white = min_white.min(mean);
+                    sum_white += mean;
+                    whites += 1;
+                } else {
+                    max_dark = max_dark.max(mean);
+                    sum_dark += mean;
+                }
+            }
+        }
+        let darks = self.cells * self.cells - whites;
+        if whites == 0 || darks == 0 {
+            return false;
+        }
+        let contrast = sum_white / whites as f64 - sum_dark / darks as f64;
+        contrast >= 20.0 && min_white - max_dark > 0.25 * contrast
+    }
+}
+
+/// The projective map of the unit square onto a quadrilateral (Heckbert's closed form).
+struct SquareToQuad {
+    a: f64,
+    b: f64,
+    c: f64,
+    d: f64,
+    e: f64,
+    f: f64,
+    g: f64,
+    h: f64,
+}
+
+impl SquareToQuad {
+    /// (0,0), (1,0), (1,1), (0,1) onto `q[0..4]`.
+    fn new(q: &[[f64; 2]; 4]) -> Option<Self> {
+        let (dx1, dx2, dx3) = (q[1][0] - q[2][0], q[3][0] - q[2][0], q[0][0] - q[1][0] + q[2][0] - q[3][0]);
+        let (dy1, dy2, dy3) = (q[1][1] - q[2][1], q[3][1] - q[2][1], q[0][1] - q[1][1] + q[2][1] - q[3][1]);
+        let det = dx1 * dy2 - dx2 * dy1;
+        if det.abs() < 1e-9 {
+            return None;
+        }
+        let g = (dx3 * dy2 - dx2 * dy3) / det;
+        let h = (dx1 * dy3 - dx3 * dy1) / det;
+        Some(Self {
+            a: q[1][0] - q[0][0] + g * q[1][0],
+            b: q[3][0] - q[0][0] + h * q[3][0],
+            c: q[0][0],
+            d: q[1][1] - q[0][1] + g * q[1][1],
+            e: q[3][1] - q[0][1] + h * q[3][1],
+            f: q[0][1],
+            g,
+            h,
+        })
+    }
+
+    fn map(&self, u: f64, v: f64) -> (f64, f64) {
+        let w = self.g * u + self.h * v + 1.0;
+        ((self.a * u + self.b * v + self.c) / w, (self.d * u + self.e * v + self.f) / w)
+    }
+}
+
+/// Follows a marker from `predicted` corners by its edges alone, without a search: edge passes
+/// until the corners settle (at most `max_move_px` from the prediction), then its cells must
+/// read as `pattern`. Nearly every profile must find its edge (a cable over an edge fails the
+/// marker, which is then searched for as OpenCV finds markers).
+pub fn track_edges(view: &GreyView, predicted: &[[f64; 2]; 4], pattern: &MarkerPattern, max_move_px: f64) -> Option<[[f64; 2]; 4]> {
+    let corners = settle_edges(view, predicted, 0.9, max_move_px)?;
+    pattern.matches(view, &corners).then_some(corners)
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@ pub mod detector;
 pub mod tracker;
 
 use anyhow::{anyhow, Result};
-use detector::{Detector, DetectorSettings, Found};
+use detector::{track_edges, Detector, DetectorSettings, Found, MarkerPattern};
 use opencv::core::Mat;
 use opencv::prelude::*;
 use serde::Deserialize;
@@ -40,42 +40,139 @@ pub enum DetectMode {
 }
 
 /// What one frame's search covered.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Searched {
-    /// Why the whole frame was scanned (`None`: the regions were enough).
+    /// Why the whole frame was scanned (`None`: it was not).
     pub full: Option<FullReason>,
-    /// The regions searched first (empty when the plan was a full scan).
+    /// The full scan ran on a reduced image (`tracking.multiscale`).
+    pub multiscale: bool,
+    /// Markers followed by their edges from the last frame, without a search.
+    pub followed: Vec<u32>,
+    /// Regions searched as OpenCV searches a frame (around markers not followed).
     pub regions: Vec<Region>,
 }
 
-/// One frame's detection in the configured mode: the markers found and what was searched.
-pub fn detect_frame(detector: &mut Detector, tracker: Option<&mut Tracker>, image: &Mat, robot_ids: &[u32]) -> Result<(Vec<Found>, Searched)> {
-    let Some(tracker) = tracker else {
-        return Ok((detector.detect(image)?, Searched { full: Some(FullReason::Mode), regions: Vec::new() }));
-    };
-    let (found, searched) = match tracker.plan(image.cols(), image.rows()) {
-        Plan::Full(reason) => (detector.detect(image)?, Searched { full: Some(reason), regions: Vec::new() }),
-        Plan::Regions(regions) => {
-            let window = tracker.settings().region_threshold_window_px;
-            let mut found = detector.detect_regions(image, &regions, window)?;
-            let complete = |found: &[Found]| tracker.regions_complete(&found.iter().map(|f| f.id).collect::<Vec<_>>());
-            if !complete(&found) && window > 0 {
-                // One threshold window lost a marker (a smaller one, other lighting): the
-                // regions again with every window before the whole frame.
-                found = detector.detect_regions(image, &regions, 0)?;
-            }
-            if complete(&found) {
-                (found, Searched { full: None, regions })
-            } else {
-                // A marker left its region (or went behind something): look everywhere now.
-                (detector.detect(image)?, Searched { full: Some(FullReason::RegionMiss), regions })
+/// One frame's detection: the markers found (OpenCV's order for a search, followed markers
+/// first) and what was searched. Reused from frame to frame, so its buffers are too.
+#[derive(Debug, Clone, Default)]
+pub struct FrameDetection {
+    pub found: Vec<Found>,
+    pub searched: Searched,
+}
+
+impl FrameDetection {
+    fn clear(&mut self) {
+        self.found.clear();
+        self.searched.full = None;
+        self.searched.multiscale = false;
+        self.searched.followed.clear();
+        self.searched.regions.clear();
+    }
+}
+
+/// Detection in the configured mode. `full`: every frame searched whole at full resolution.
+/// `tracked`: markers followed by their edges, regions searched around those that were not,
+/// and the full frame (reduced) when the tracker asks for it (see `tracker`).
+pub struct Detection {
+    detector: Detector,
+    tracker: Option<Tracker>,
+    patterns: Vec<MarkerPattern>,
+    robot_ids: Vec<u32>,
+    lost: Vec<u32>,
+}
+
+impl Detection {
+    pub fn new(params: &DetectParams) -> Result<Self> {
+        let detector = Detector::new(&params.aruco)?;
+        let tracked = params.mode == DetectMode::Tracked;
+        let patterns = if tracked && params.tracking.follow_edges && detector.refines_edges() {
+            detector.patterns(&params.robot_marker_ids)?
+        } else {
+            Vec::new()
+        };
+        let tracker = tracked.then(|| Tracker::new(params.tracking.clone(), params.robot_marker_ids.clone()));
+        let robot_ids = params.robot_marker_ids.clone();
+        Ok(Self { detector, tracker, patterns, lost: Vec::with_capacity(robot_ids.len()), robot_ids })
+    }
+
+    pub fn tracker_mut(&mut self) -> Option<&mut Tracker> {
+        self.tracker.as_mut()
+    }
+
+    /// Cells a side of the dictionary's markers, border included.
+    pub fn marker_cells(&self) -> u32 {
+        self.detector.marker_cells()
+    }
+
+    /// Candidates OpenCV rejected in its last search.
+    pub fn rejected_count(&self) -> usize {
+        self.detector.rejected_count()
+    }
+
+    /// One frame, into `out` (cleared first).
+    pub fn detect(&mut self, image: &Mat, out: &mut FrameDetection) -> Result<()> {
+        out.clear();
+        let Some(tracker) = self.tracker.as_mut() else {
+            out.searched.full = Some(FullReason::Mode);
+            return self.detector.detect_appending(image, &mut out.found);
+        };
+        let plan = tracker.plan();
+        match plan {
+            Plan::Full(reason) => out.searched.full = Some(reason),
+            Plan::Track => {
+                self.lost.clear();
+                if self.patterns.is_empty() {
+                    self.lost.extend(tracker.predicted().map(|(id, _, _)| id));
+                } else {
+                    let max_move = tracker.settings().follow_max_move_px;
+                    let view = self.detector.grey(image)?;
+                    for (id, moved, last) in tracker.predicted() {
+                        let Some(pattern) = self.patterns.iter().find(|p| p.id == id) else { continue };
+                        // At its speed first; a marker that just stopped is where it was.
+                        let followed = track_edges(&view, &moved, pattern, max_move)
+                            .or_else(|| track_edges(&view, &last, pattern, max_move));
+                        match followed {
+                            Some(corners_px) => {
+                                out.found.push(Found { id, corners_px });
+                                out.searched.followed.push(id);
+                            }
+                            None => self.lost.push(id),
+                        }
+                    }
+                }
+                if !self.lost.is_empty() {
+                    tracker.regions_of(&self.lost, image.cols(), image.rows(), &mut out.searched.regions);
+                    let window = tracker.settings().region_threshold_window_px;
+                    let from = out.found.len();
+                    self.detector.detect_regions_appending(image, &out.searched.regions, window, &mut out.found)?;
+                    let lost = &self.lost;
+                    let complete = |found: &[Found]| lost.iter().all(|id| found.iter().any(|f| f.id == *id));
+                    if !complete(&out.found[from..]) && window > 0 {
+                        // One threshold window lost a marker (a smaller one, other lighting): the
+                        // regions again with every window before the whole frame.
+                        out.found.truncate(from);
+                        self.detector.detect_regions_appending(image, &out.searched.regions, 0, &mut out.found)?;
+                    }
+                    if !complete(&out.found[from..]) {
+                        // A marker left its region (or went behind something): look everywhere now.
+                        out.searched.full = Some(FullReason::RegionMiss);
+                    }
+                }
             }
         }
-    };
-    let robot: Vec<(u32, [[f64; 2]; 4])> =
-        found.iter().filter(|f| robot_ids.contains(&f.id)).map(|f| (f.id, f.corners_px)).collect();
-    tracker.observe(&robot, searched.full.is_some());
-    Ok((found, searched))
+        if out.searched.full.is_some() {
+            out.found.clear();
+            let scale = tracker.scan_scale(self.detector.marker_cells());
+            self.detector.detect_reduced(image, scale, true, &mut out.found)?;
+            out.searched.multiscale = scale < 1.0;
+        }
+        let (found, robot_ids) = (&out.found, &self.robot_ids);
+        tracker.observe_with(
+            |id| found.iter().find(|f| f.id == id && robot_ids.contains(&id)).map(|f| f.corners_px),
+            out.searched.full.is_some(),
+        );
+        Ok(())
+    }
 }
 
 /// Splits detections into robot markers and foreign ones.
@@ -84,7 +181,14 @@ pub fn partition(found: Vec<Found>, robot_ids: &[u32]) -> (Vec<Found>, Vec<Found
 }
 
 /// Builds the outgoing message for one frame (at most `MAX_MARKERS` robot markers).
-pub fn to_message(robot: &[Found], foreign: usize, sequence: u64, capture_time_ns: u64, camera_id: u32, duration_ns: u64) -> MarkerDetections {
+pub fn to_message<'a>(
+    robot: impl IntoIterator<Item = &'a Found>,
+    foreign: usize,
+    sequence: u64,
+    capture_time_ns: u64,
+    camera_id: u32,
+    duration_ns: u64,
+) -> MarkerDetections {
     let mut msg = MarkerDetections {
         sequence,
         capture_time_ns,
@@ -93,17 +197,21 @@ pub fn to_message(robot: &[Found], foreign: usize, sequence: u64, capture_time_n
         foreign_marker_count: foreign as u32,
         ..Default::default()
     };
+    let mut count = 0;
     for (slot, f) in msg.markers.iter_mut().zip(robot) {
         *slot = MarkerDetection { marker_id: f.id, reserved: 0, corners_px: f.corners_px };
+        count += 1;
     }
-    msg.marker_count = robot.len().min(MAX_MARKERS) as u32;
+    msg.marker_count = count;
     msg
 }
 
 /// Full-frame scans on a worker thread, over a copy of the frame (tracked mode's periodic scan,
 /// which only looks for markers entering the view and so need not hold the frame's results).
+/// It keeps the reduced image's corners: a marker it finds is searched for at full resolution
+/// in its region on the next frame.
 pub struct BackgroundScan {
-    to_worker: Option<std::sync::mpsc::SyncSender<(u64, Mat)>>,
+    to_worker: Option<std::sync::mpsc::SyncSender<(u64, Mat, f64)>>,
     from_worker: std::sync::mpsc::Receiver<ScanResult>,
     worker: Option<std::thread::JoinHandle<()>>,
     busy: bool,
@@ -120,16 +228,17 @@ pub struct ScanResult {
 
 impl BackgroundScan {
     pub fn start(settings: &DetectorSettings) -> Result<Self> {
-        let (to_worker, jobs) = std::sync::mpsc::sync_channel::<(u64, Mat)>(1);
+        let (to_worker, jobs) = std::sync::mpsc::sync_channel::<(u64, Mat, f64)>(1);
         let (results, from_worker) = std::sync::mpsc::channel();
         let mut detector = Detector::new(settings)?;
         let worker = std::thread::Builder::new().name("full-scan".into()).spawn(move || {
             // Below the stage's own thread and the light stages: the scan takes what the frame
             // path leaves. (Linux: nice is per thread.) Failing to lower it is harmless.
             unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 10) };
-            for (sequence, frame) in jobs {
+            for (sequence, frame, scale) in jobs {
                 let started = Instant::now();
-                let found = detector.detect(&frame).map_err(|e| format!("{e:#}"));
+                let mut found = Vec::new();
+                let found = detector.detect_reduced(&frame, scale, false, &mut found).map(|()| found).map_err(|e| format!("{e:#}"));
                 let duration_ns = started.elapsed().as_nanos() as u64;
                 if results.send(ScanResult { sequence, found, duration_ns, buffer: frame }).is_err() {
                     break;
@@ -139,15 +248,15 @@ impl BackgroundScan {
         Ok(Self { to_worker: Some(to_worker), from_worker, worker: Some(worker), busy: false, spare: Mat::default() })
     }
 
-    /// Starts a scan of `image` unless one is running; true if it started.
-    pub fn offer(&mut self, sequence: u64, image: &Mat) -> Result<bool> {
+    /// Starts a scan of `image` (reduced by `scale`) unless one is running; true if it started.
+    pub fn offer(&mut self, sequence: u64, image: &Mat, scale: f64) -> Result<bool> {
         if self.busy {
             return Ok(false);
         }
         let mut buffer = std::mem::take(&mut self.spare);
         image.copy_to(&mut buffer)?;
         let sender = self.to_worker.as_ref().ok_or_else(|| anyhow!("the scan worker is stopped"))?;
-        sender.send((sequence, buffer)).map_err(|_| anyhow!("the full-scan worker stopped"))?;
+        sender.send((sequence, buffer, scale)).map_err(|_| anyhow!("the full-scan worker stopped"))?;
         self.busy = true;
         Ok(true)
     }
@@ -172,8 +281,9 @@ impl Drop for BackgroundScan {
 
 pub struct Detect {
     params: DetectParams,
-    detector: Detector,
-    tracker: Option<Tracker>,
+    detection: Detection,
+    /// This frame's detection (its buffers kept for the next frame).
+    frame: FrameDetection,
     background: Option<BackgroundScan>,
 }
 
@@ -217,9 +327,7 @@ impl Stage for Detect {
         if params.opencv_threads > 0 {
             opencv::core::set_num_threads(params.opencv_threads as i32)?;
         }
-        let detector = Detector::new(&params.aruco)?;
-        let tracker = (params.mode == DetectMode::Tracked)
-            .then(|| Tracker::new(params.tracking.clone(), params.robot_marker_ids.clone()));
+        let detection = Detection::new(&params)?;
         ctx.info(&format!(
             "mode {:?} ({:?}), dictionary {:?}, refinement {:?}, aruco3 {}, robot ids {:?}, OpenCV threads {}",
             params.mode,
@@ -230,18 +338,19 @@ impl Stage for Detect {
             params.robot_marker_ids,
             opencv::core::get_num_threads()?
         ));
-        let background = match &tracker {
-            Some(_) if params.tracking.background_scan => Some(BackgroundScan::start(&params.aruco)?),
-            _ => None,
+        let background = if params.mode == DetectMode::Tracked && params.tracking.background_scan {
+            Some(BackgroundScan::start(&params.aruco)?)
+        } else {
+            None
         };
-        Ok(Self { params, detector, tracker, background })
+        Ok(Self { params, detection, frame: FrameDetection::default(), background })
     }
 
     fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
         if input == IN_EXTRINSICS {
             let e = sample.message::<CameraExtrinsics>()?;
             if ExtrinsicsReason::from_u32(e.reason) == Some(ExtrinsicsReason::CameraMoved) {
-                if let Some(t) = &mut self.tracker {
+                if let Some(t) = self.detection.tracker_mut() {
                     t.camera_moved();
                     ctx.info(&format!("the camera moved (frame {}): the next frame is scanned whole", e.sequence));
                 }
@@ -269,20 +378,31 @@ impl Stage for Detect {
         };
         self.take_background_scan(ctx)?;
         let started = Instant::now();
-        let (found, searched) =
-            detect_frame(&mut self.detector, self.tracker.as_mut(), &image, &self.params.robot_marker_ids)?;
+        self.detection.detect(&image, &mut self.frame)?;
         let duration_ns = started.elapsed().as_nanos() as u64;
-        if let (Some(tracker), Some(background)) = (self.tracker.as_mut(), self.background.as_mut()) {
-            if searched.full.is_none() && tracker.periodic_due() && background.offer(header.sequence, &image)? {
+        ctx.measure("detection", header.sequence, duration_ns);
+        let full = self.frame.searched.full.is_some();
+        let cells = self.detection.marker_cells();
+        if let (Some(tracker), Some(background)) = (self.detection.tracker_mut(), self.background.as_mut()) {
+            let scale = tracker.scan_scale(cells);
+            if !full && tracker.periodic_due() && background.offer(header.sequence, &image, scale)? {
                 tracker.background_scan_started();
             }
         }
-        let (robot, foreign) = partition(found, &self.params.robot_marker_ids);
-        let msg = to_message(&robot, foreign.len(), header.sequence, header.capture_time_ns, header.camera_id, duration_ns);
+        let robot_ids = &self.params.robot_marker_ids;
+        let msg = to_message(
+            self.frame.found.iter().filter(|f| robot_ids.contains(&f.id)),
+            self.frame.found.iter().filter(|f| !robot_ids.contains(&f.id)).count(),
+            header.sequence,
+            header.capture_time_ns,
+            header.camera_id,
+            duration_ns,
+        );
         ctx.send(0, &msg)?;
-        log_frame(ctx, &robot, &foreign, duration_ns, self.detector.rejected_count())?;
-        if self.tracker.is_some() {
-            log_search(ctx, &searched, f64::from(header.width_px) * f64::from(header.height_px))?;
+        let (robot, foreign) = partition(self.frame.found.clone(), robot_ids);
+        log_frame(ctx, &robot, &foreign, duration_ns, self.detection.rejected_count())?;
+        if self.params.mode == DetectMode::Tracked {
+            log_search(ctx, &self.frame.searched, &self.frame.found, f64::from(header.width_px) * f64::from(header.height_px))?;
         }
         Ok(())
     }
@@ -333,7 +453,7 @@ impl Detect {
             }
         };
         let (robot, foreign) = partition(found, &self.params.robot_marker_ids);
-        if let Some(t) = &mut self.tracker {
+        if let Some(t) = self.detection.tracker_mut() {
             t.merge_background(&robot.iter().map(|f| (f.id, f.corners_px)).collect::<Vec<_>>());
         }
         ctx.rec.log("detect/background_scan_ms", &rerun::Scalars::single(result.duration_ns as f64 / 1e6))?;
@@ -346,8 +466,9 @@ impl Detect {
     }
 }
 
-/// Which search ran this frame, the regions searched, and the share of the frame they cover.
-fn log_search(ctx: &Context, searched: &Searched, frame_px: f64) -> Result<()> {
+/// Which search ran this frame: the regions searched, the boxes the followed markers' edges
+/// were read in, and the share of the frame they cover.
+fn log_search(ctx: &Context, searched: &Searched, found: &[Found], frame_px: f64) -> Result<()> {
     let rec = &ctx.rec;
     let regions = &searched.regions;
     rec.log(
@@ -358,12 +479,32 @@ fn log_search(ctx: &Context, searched: &Searched, frame_px: f64) -> Result<()> {
         )
         .with_colors([rerun::Color::from_rgb(0, 160, 255)]),
     )?;
-    let region_px: f64 = regions.iter().map(|r| r.area() as f64).sum();
+    // A followed marker's edges are read within 4 px of its corners' box.
+    let followed: Vec<[f32; 4]> = found
+        .iter()
+        .filter(|f| searched.followed.contains(&f.id))
+        .map(|f| {
+            let xs = f.corners_px.map(|c| c[0]);
+            let ys = f.corners_px.map(|c| c[1]);
+            let (x0, x1) = (xs.iter().cloned().fold(f64::MAX, f64::min) - 4.0, xs.iter().cloned().fold(f64::MIN, f64::max) + 4.0);
+            let (y0, y1) = (ys.iter().cloned().fold(f64::MAX, f64::min) - 4.0, ys.iter().cloned().fold(f64::MIN, f64::max) + 4.0);
+            [x0 as f32, y0 as f32, (x1 - x0) as f32, (y1 - y0) as f32]
+        })
+        .collect();
+    rec.log(
+        "camera/image/followed_markers",
+        &rerun::Boxes2D::from_mins_and_sizes(followed.iter().map(|b| [b[0], b[1]]), followed.iter().map(|b| [b[2], b[3]]))
+            .with_colors([rerun::Color::from_rgb(255, 200, 0)]),
+    )?;
+    let region_px: f64 = regions.iter().map(|r| r.area() as f64).sum::<f64>() + followed.iter().map(|b| f64::from(b[2] * b[3])).sum::<f64>();
     let searched_px = if searched.full.is_some() { frame_px } else { region_px };
     rec.log("detect/searched_fraction", &rerun::Scalars::single(searched_px / frame_px.max(1.0)))?;
     rec.log("detect/full_scan", &rerun::Scalars::single(f64::from(u8::from(searched.full.is_some()))))?;
+    rec.log("detect/followed_markers", &rerun::Scalars::single(searched.followed.len() as f64))?;
+    rec.log("detect/region_searches", &rerun::Scalars::single(regions.len() as f64))?;
     if let Some(reason) = searched.full {
-        let text = format!("full-frame scan: {}", reason.name());
+        let scale = if searched.multiscale { "reduced image" } else { "full resolution" };
+        let text = format!("full-frame scan ({scale}): {}", reason.name());
         rec.log("detect/search", &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::DEBUG))?;
     }
     Ok(())

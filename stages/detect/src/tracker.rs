@@ -9,7 +9,6 @@
 //! camera move, and on the same frame when a region did not give back its marker.
 
 use serde::Deserialize;
-use std::collections::BTreeMap;
 
 fn default_full_every_n() -> u32 {
     30
@@ -45,6 +44,37 @@ pub struct TrackingSettings {
     /// pass over the image). 0: the full scan's windows.
     #[serde(default = "default_region_window")]
     pub region_threshold_window_px: i32,
+    /// Follow each marker from where it is predicted by its edges alone, no search (when the
+    /// corners are edge-refined, so a followed marker gets the corners a search gives it); its
+    /// cells must read as its id. A marker not followed is searched for in its region.
+    #[serde(default = "yes")]
+    pub follow_edges: bool,
+    /// How far a followed marker's corners may end from the prediction, px.
+    #[serde(default = "default_follow_max_move")]
+    pub follow_max_move_px: f64,
+    /// Full scans on a reduced image: candidates found where the smallest marker a scan must
+    /// find has cells of `multiscale_cell_px`, corners refined on the full-resolution frame.
+    #[serde(default = "yes")]
+    pub multiscale: bool,
+    #[serde(default = "default_cell_px")]
+    pub multiscale_cell_px: f64,
+    /// The smallest marker side a full scan must find, frame px, before any marker was seen
+    /// (after, 0.8 of the smallest robot marker's last side).
+    #[serde(default = "default_min_side")]
+    pub multiscale_min_marker_side_px: f64,
+}
+
+fn yes() -> bool {
+    true
+}
+fn default_follow_max_move() -> f64 {
+    8.0
+}
+fn default_cell_px() -> f64 {
+    3.0
+}
+fn default_min_side() -> f64 {
+    32.0
 }
 
 fn default_region_window() -> i32 {
@@ -63,6 +93,11 @@ impl Default for TrackingSettings {
             min_pad_px: default_min_pad_px(),
             background_scan: default_background_scan(),
             region_threshold_window_px: default_region_window(),
+            follow_edges: true,
+            follow_max_move_px: default_follow_max_move(),
+            multiscale: true,
+            multiscale_cell_px: default_cell_px(),
+            multiscale_min_marker_side_px: default_min_side(),
         }
     }
 }
@@ -78,6 +113,15 @@ impl TrackingSettings {
         let w = self.region_threshold_window_px;
         if w != 0 && !((3..=255).contains(&w) && w % 2 == 1) {
             return Err(("tracking.region_threshold_window_px".into(), "0, or an odd number of pixels 3..=255".into()));
+        }
+        if !(self.follow_max_move_px.is_finite() && (0.5..=100.0).contains(&self.follow_max_move_px)) {
+            return Err(("tracking.follow_max_move_px".into(), "must be 0.5..=100".into()));
+        }
+        if !(self.multiscale_cell_px.is_finite() && (1.5..=50.0).contains(&self.multiscale_cell_px)) {
+            return Err(("tracking.multiscale_cell_px".into(), "must be 1.5..=50".into()));
+        }
+        if !(self.multiscale_min_marker_side_px.is_finite() && (8.0..=4000.0).contains(&self.multiscale_min_marker_side_px)) {
+            return Err(("tracking.multiscale_min_marker_side_px".into(), "must be 8..=4000".into()));
         }
         if !(self.min_pad_px.is_finite() && (4.0..=2000.0).contains(&self.min_pad_px)) {
             return Err(("tracking.min_pad_px".into(), "must be 4..=2000".into()));
@@ -139,24 +183,73 @@ impl FullReason {
     }
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Plan {
     Full(FullReason),
-    Regions(Vec<Region>),
+    /// Every expected marker was found in the last frame: follow them (`predicted`), search
+    /// their regions for those not followed.
+    Track,
+}
+
+/// One expected marker's last two sightings (consecutive frames), corners in frame pixels.
+#[derive(Debug, Clone, Copy)]
+struct Track {
+    id: u32,
+    last: Option<[[f64; 2]; 4]>,
+    before: Option<[[f64; 2]; 4]>,
 }
 
 pub struct Tracker {
     settings: TrackingSettings,
-    expected: Vec<u32>,
-    /// Each robot marker's corners where it was last found (last frame only).
-    last: BTreeMap<u32, [[f64; 2]; 4]>,
+    /// One per expected marker, in the configured order (fixed: no per-frame allocation).
+    tracks: Vec<Track>,
     since_full: u32,
     camera_moved: bool,
 }
 
 impl Tracker {
     pub fn new(settings: TrackingSettings, expected: Vec<u32>) -> Self {
-        Self { settings, expected, last: BTreeMap::new(), since_full: 0, camera_moved: false }
+        let tracks = expected.iter().map(|&id| Track { id, last: None, before: None }).collect();
+        Self { settings, tracks, since_full: 0, camera_moved: false }
+    }
+
+    /// The markers found in the last frame, with where each should be in the next: moved on
+    /// as it moved between the last two frames (constant velocity), and where it was.
+    pub fn predicted(&self) -> impl Iterator<Item = (u32, [[f64; 2]; 4], [[f64; 2]; 4])> + '_ {
+        self.tracks.iter().filter_map(|t| {
+            let last = t.last?;
+            let moved = match t.before {
+                Some(before) => std::array::from_fn(|k| [2.0 * last[k][0] - before[k][0], 2.0 * last[k][1] - before[k][1]]),
+                None => last,
+            };
+            Some((t.id, moved, last))
+        })
+    }
+
+    /// The scale of a full scan's reduced image for markers of `cells` cells a side (border
+    /// included): the smallest marker it must find gets `multiscale_cell_px` cells; 1 when
+    /// `multiscale` is off or the markers are too small to reduce.
+    pub fn scan_scale(&self, cells: u32) -> f64 {
+        if !self.settings.multiscale {
+            return 1.0;
+        }
+        let smallest_seen = self.tracks.iter().filter_map(|t| t.last.as_ref()).map(shortest_side).fold(f64::MAX, f64::min);
+        let min_side = if smallest_seen < f64::MAX { 0.8 * smallest_seen } else { self.settings.multiscale_min_marker_side_px };
+        (f64::from(cells) * self.settings.multiscale_cell_px / min_side).clamp(0.25, 1.0)
+    }
+
+    /// Padded boxes around the last corners of `ids` (clipped, overlapping ones merged) into
+    /// `out`, which is cleared first.
+    pub fn regions_of(&self, ids: &[u32], width: i32, height: i32, out: &mut Vec<Region>) {
+        out.clear();
+        for t in self.tracks.iter().filter(|t| ids.contains(&t.id)) {
+            if let Some(corners) = &t.last {
+                if let Some(r) = self.padded(corners, width, height) {
+                    out.push(r);
+                }
+            }
+        }
+        merge_overlapping(out);
     }
 
     pub fn settings(&self) -> &TrackingSettings {
@@ -169,20 +262,20 @@ impl Tracker {
     }
 
     /// Where to look in the next frame of `width` x `height` px.
-    pub fn plan(&self, width: i32, height: i32) -> Plan {
-        if self.last.is_empty() {
+    pub fn plan(&self) -> Plan {
+        if self.tracks.iter().all(|t| t.last.is_none()) {
             return Plan::Full(FullReason::First);
         }
         if self.camera_moved {
             return Plan::Full(FullReason::CameraMoved);
         }
-        if self.expected.iter().any(|id| !self.last.contains_key(id)) {
+        if self.tracks.iter().any(|t| t.last.is_none()) {
             return Plan::Full(FullReason::Missing);
         }
         if self.periodic_due() && !self.settings.background_scan {
             return Plan::Full(FullReason::Periodic);
         }
-        Plan::Regions(self.regions(width, height))
+        Plan::Track
     }
 
     /// A periodic full-frame scan is due (run it in the background when `background_scan`).
@@ -199,67 +292,86 @@ impl Tracker {
     /// searched from there on (their region is padded, and a miss scans the frame whole).
     pub fn merge_background(&mut self, found: &[(u32, [[f64; 2]; 4])]) {
         for (id, corners) in found {
-            if self.expected.contains(id) {
-                self.last.entry(*id).or_insert(*corners);
+            if let Some(t) = self.tracks.iter_mut().find(|t| t.id == *id && t.last.is_none()) {
+                t.last = Some(*corners);
             }
         }
     }
 
-    /// The padded boxes around the last corners, clipped to the frame, overlapping ones merged.
+    /// The padded boxes around every tracked marker's last corners, clipped to the frame,
+    /// overlapping ones merged.
     pub fn regions(&self, width: i32, height: i32) -> Vec<Region> {
-        let mut boxes: Vec<Region> = Vec::with_capacity(self.last.len());
-        for corners in self.last.values() {
-            let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-            for [x, y] in corners {
-                x0 = x0.min(*x);
-                y0 = y0.min(*y);
-                x1 = x1.max(*x);
-                y1 = y1.max(*y);
-            }
-            let side = (0..4)
-                .map(|k| {
-                    let (a, b) = (corners[k], corners[(k + 1) % 4]);
-                    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
-                })
-                .fold(0.0, f64::max);
-            let pad = (side * self.settings.pad_sides).max(self.settings.min_pad_px);
-            let (rx0, ry0) = (((x0 - pad).floor() as i32).max(0), ((y0 - pad).floor() as i32).max(0));
-            let (rx1, ry1) = (((x1 + pad).ceil() as i32).min(width), ((y1 + pad).ceil() as i32).min(height));
-            if rx1 > rx0 && ry1 > ry0 {
-                boxes.push(Region { x: rx0, y: ry0, width: rx1 - rx0, height: ry1 - ry0 });
-            }
-        }
-        // Merge until no two overlap: a marker is searched once, whole.
-        let mut merged = true;
-        while merged {
-            merged = false;
-            'outer: for i in 0..boxes.len() {
-                for j in i + 1..boxes.len() {
-                    if boxes[i].overlaps(&boxes[j]) {
-                        boxes[i] = boxes[i].union(&boxes[j]);
-                        boxes.swap_remove(j);
-                        merged = true;
-                        break 'outer;
-                    }
-                }
-            }
-        }
+        let ids: Vec<u32> = self.tracks.iter().map(|t| t.id).collect();
+        let mut boxes = Vec::with_capacity(ids.len());
+        self.regions_of(&ids, width, height, &mut boxes);
         boxes
+    }
+
+    /// The padded box around `corners`, clipped to the frame (`None` if outside it).
+    fn padded(&self, corners: &[[f64; 2]; 4], width: i32, height: i32) -> Option<Region> {
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for [x, y] in corners {
+            x0 = x0.min(*x);
+            y0 = y0.min(*y);
+            x1 = x1.max(*x);
+            y1 = y1.max(*y);
+        }
+        let side = (0..4)
+            .map(|k| {
+                let (a, b) = (corners[k], corners[(k + 1) % 4]);
+                ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+            })
+            .fold(0.0, f64::max);
+        let pad = (side * self.settings.pad_sides).max(self.settings.min_pad_px);
+        let (rx0, ry0) = (((x0 - pad).floor() as i32).max(0), ((y0 - pad).floor() as i32).max(0));
+        let (rx1, ry1) = (((x1 + pad).ceil() as i32).min(width), ((y1 + pad).ceil() as i32).min(height));
+        (rx1 > rx0 && ry1 > ry0).then_some(Region { x: rx0, y: ry0, width: rx1 - rx0, height: ry1 - ry0 })
     }
 
     /// Whether a region search found every marker it was looking for.
     pub fn regions_complete(&self, found_ids: &[u32]) -> bool {
-        self.last.keys().all(|id| found_ids.contains(id))
+        self.tracks.iter().filter(|t| t.last.is_some()).all(|t| found_ids.contains(&t.id))
     }
 
     /// What this frame's search found (robot markers), `full` if the whole frame was scanned.
     pub fn observe(&mut self, found: &[(u32, [[f64; 2]; 4])], full: bool) {
-        self.last = found.iter().filter(|(id, _)| self.expected.contains(id)).cloned().collect();
+        self.observe_with(|id| found.iter().find(|(i, _)| *i == id).map(|(_, c)| *c), full);
+    }
+
+    /// `observe`, each expected marker's corners looked up by id (`None`: not found).
+    pub fn observe_with(&mut self, found: impl Fn(u32) -> Option<[[f64; 2]; 4]>, full: bool) {
+        for t in &mut self.tracks {
+            let now = found(t.id);
+            t.before = if now.is_some() { t.last } else { None };
+            t.last = now;
+        }
         if full {
             self.since_full = 0;
             self.camera_moved = false;
         } else {
             self.since_full += 1;
+        }
+    }
+}
+
+fn shortest_side(corners: &[[f64; 2]; 4]) -> f64 {
+    (0..4).map(|k| (corners[k][0] - corners[(k + 1) % 4][0]).hypot(corners[k][1] - corners[(k + 1) % 4][1])).fold(f64::MAX, f64::min)
+}
+
+/// Merges boxes until no two overlap: a marker is searched once, whole.
+pub(crate) fn merge_overlapping(boxes: &mut Vec<Region>) {
+    let mut merged = true;
+    while merged {
+        merged = false;
+        'outer: for i in 0..boxes.len() {
+            for j in i + 1..boxes.len() {
+                if boxes[i].overlaps(&boxes[j]) {
+                    boxes[i] = boxes[i].union(&boxes[j]);
+                    boxes.swap_remove(j);
+                    merged = true;
+                    break 'outer;
+                }
+            }
         }
     }
 }
@@ -276,15 +388,16 @@ mod tests {
     fn full_scans_first_then_regions_until_the_period() {
         let s = TrackingSettings { full_every_n: 3, background_scan: false, ..Default::default() };
         let mut t = Tracker::new(s, vec![0, 1]);
-        assert_eq!(t.plan(1000, 800), Plan::Full(FullReason::First));
+        assert_eq!(t.plan(), Plan::Full(FullReason::First));
         t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0)), (7, square(10.0, 10.0, 40.0))], true);
-        let Plan::Regions(r) = t.plan(1000, 800) else { panic!("regions expected") };
+        assert_eq!(t.plan(), Plan::Track);
+        let r = t.regions(1000, 800);
         // Pad 1.5 sides = 60 px around each 40 px marker; the foreign marker 7 is not tracked.
         assert_eq!(r, vec![Region { x: 40, y: 40, width: 160, height: 160 }, Region { x: 540, y: 440, width: 160, height: 160 }]);
         t.observe(&[(0, square(102.0, 100.0, 40.0)), (1, square(600.0, 503.0, 40.0))], false);
-        assert!(matches!(t.plan(1000, 800), Plan::Regions(_)));
+        assert_eq!(t.plan(), Plan::Track);
         t.observe(&[(0, square(104.0, 100.0, 40.0)), (1, square(600.0, 506.0, 40.0))], false);
-        assert_eq!(t.plan(1000, 800), Plan::Full(FullReason::Periodic));
+        assert_eq!(t.plan(), Plan::Full(FullReason::Periodic));
     }
 
     #[test]
@@ -296,30 +409,30 @@ mod tests {
         assert!(!t.periodic_due());
         t.observe(&[(0, a), (1, b)], false);
         assert!(t.periodic_due());
-        assert!(matches!(t.plan(1000, 800), Plan::Regions(_)), "the periodic scan is in the background");
+        assert_eq!(t.plan(), Plan::Track, "the periodic scan is in the background");
         t.background_scan_started();
         assert!(!t.periodic_due());
         // A background scan's find is tracked from then on; a foreign id is not.
         let mut u = Tracker::new(TrackingSettings::default(), vec![0, 1]);
         u.observe(&[(0, a)], true);
-        assert_eq!(u.plan(1000, 800), Plan::Full(FullReason::Missing));
+        assert_eq!(u.plan(), Plan::Full(FullReason::Missing));
         u.merge_background(&[(1, b), (9, square(0.0, 0.0, 40.0))]);
-        let Plan::Regions(r) = u.plan(1000, 800) else { panic!("regions expected") };
-        assert_eq!(r.len(), 2, "{r:?}");
+        assert_eq!(u.plan(), Plan::Track);
+        assert_eq!(u.regions(1000, 800).len(), 2);
     }
 
     #[test]
     fn a_missing_marker_or_a_camera_move_scans_the_whole_frame() {
         let mut t = Tracker::new(TrackingSettings::default(), vec![0, 1]);
         t.observe(&[(0, square(100.0, 100.0, 40.0))], true);
-        assert_eq!(t.plan(1000, 800), Plan::Full(FullReason::Missing));
+        assert_eq!(t.plan(), Plan::Full(FullReason::Missing));
         t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
-        assert!(matches!(t.plan(1000, 800), Plan::Regions(_)));
+        assert_eq!(t.plan(), Plan::Track);
         assert!(t.regions_complete(&[1, 0]) && !t.regions_complete(&[0]));
         t.camera_moved();
-        assert_eq!(t.plan(1000, 800), Plan::Full(FullReason::CameraMoved));
+        assert_eq!(t.plan(), Plan::Full(FullReason::CameraMoved));
         t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
-        assert!(matches!(t.plan(1000, 800), Plan::Regions(_)));
+        assert_eq!(t.plan(), Plan::Track);
     }
 
     #[test]
@@ -330,6 +443,27 @@ mod tests {
         assert_eq!(r.len(), 2, "{r:?}");
         assert!(r.contains(&Region { x: 0, y: 0, width: 170, height: 120 }), "{r:?}");
         assert!(r.contains(&Region { x: 840, y: 640, width: 120, height: 120 }), "{r:?}");
+    }
+
+    #[test]
+    fn a_marker_is_predicted_on_at_the_speed_it_moved() {
+        let mut t = Tracker::new(TrackingSettings::default(), vec![0, 1]);
+        t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
+        t.observe(&[(0, square(103.0, 98.0, 40.0)), (1, square(600.0, 500.0, 40.0))], false);
+        let p: Vec<_> = t.predicted().collect();
+        assert_eq!(p[0], (0, square(106.0, 96.0, 40.0), square(103.0, 98.0, 40.0)));
+        assert_eq!(p[1].1, square(600.0, 500.0, 40.0));
+        // Lost for a frame: no speed from before it.
+        t.observe(&[(1, square(600.0, 500.0, 40.0))], false);
+        t.observe(&[(0, square(110.0, 90.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
+        assert_eq!(t.predicted().next().unwrap().1, square(110.0, 90.0, 40.0));
+        let mut only = Vec::new();
+        t.regions_of(&[1], 1000, 800, &mut only);
+        assert_eq!(only, vec![Region { x: 540, y: 440, width: 160, height: 160 }]);
+        // 6-cell markers of 40 px (the smallest, 0.8 of it: 32 px) at 3 px a cell: 18 / 32.
+        assert!((t.scan_scale(6) - 18.0 / 32.0).abs() < 1e-9);
+        let fresh = Tracker::new(TrackingSettings { multiscale_min_marker_side_px: 12.0, ..Default::default() }, vec![0]);
+        assert_eq!(fresh.scan_scale(6), 1.0, "too small to reduce");
     }
 
     #[test]

@@ -1,11 +1,12 @@
 //! Detection timings on rendered 2560x1440 frames of the default session (`scenarios/paper.toml`,
-//! from the render cache): the full frame as the paper searches it, OpenCV's ArUco3 on the full
-//! frame, and tracked mode's regions (the padded boxes around the four markers' corners).
+//! from the render cache): the full frame as the paper searches it, tracked mode's reduced full
+//! scan, its regions (the padded boxes around the four markers' corners) and its following of
+//! the four markers by their edges.
 //! Run: `cargo bench -p sgloc-sim --bench detection`.
 
 use opencv::core::Mat;
 use opencv::prelude::*;
-use sgloc_detect::detector::{Detector, DetectorSettings};
+use sgloc_detect::detector::{track_edges, Detector, DetectorSettings, GreyView};
 use sgloc_detect::tracker::{Region, Tracker, TrackingSettings};
 use sgloc_sim::dataset::CachedSession;
 use sgloc_sim::Simulator;
@@ -55,10 +56,44 @@ fn full_frame(b: divan::Bencher) {
     b.bench_local(|| for (image, _) in frames { divan::black_box(d.detect(image).unwrap()); });
 }
 
+/// Tracked mode's full scan: candidates on the frame reduced so the smallest marker (0.8 of
+/// the 37 px ones here) has 3 px cells, each found again at full resolution in its box.
 #[divan::bench(sample_count = 10)]
-fn full_frame_aruco3(b: divan::Bencher) {
-    let (frames, mut d) = (frames(), detector("aruco3 = true\naruco3_min_side_length_canonical_px = 16\naruco3_min_marker_length_ratio = 0.01"));
-    b.bench_local(|| for (image, _) in frames { divan::black_box(d.detect(image).unwrap()); });
+fn full_frame_reduced(b: divan::Bencher) {
+    let (frames, mut d) = (frames(), detector(""));
+    let scale = 6.0 * 3.0 / (0.8 * 37.0);
+    let mut found = Vec::new();
+    b.bench_local(|| {
+        for (image, _) in frames {
+            found.clear();
+            d.detect_reduced(image, scale, true, &mut found).unwrap();
+            divan::black_box(&found);
+        }
+    });
+}
+
+/// Tracked mode's usual frame: the four markers followed by their edges from where they were
+/// (the frame itself: they stand still), their cells checked against their ids.
+#[divan::bench(sample_count = 20)]
+fn followed_by_edges(b: divan::Bencher) {
+    let frames = frames();
+    let d = detector("");
+    let patterns = d.patterns(&ROBOT).unwrap();
+    let corners: Vec<Vec<(usize, [[f64; 2]; 4])>> = frames
+        .iter()
+        .map(|(image, _)| {
+            let found = detector("").detect(image).unwrap();
+            found.iter().filter_map(|f| patterns.iter().position(|p| p.id == f.id).map(|k| (k, f.corners_px))).collect()
+        })
+        .collect();
+    b.bench_local(|| {
+        for ((image, _), markers) in frames.iter().zip(&corners) {
+            let view = GreyView::new(image).unwrap();
+            for (k, c) in markers {
+                divan::black_box(track_edges(&view, c, &patterns[*k], 8.0));
+            }
+        }
+    });
 }
 
 #[divan::bench(sample_count = 20)]
