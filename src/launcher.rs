@@ -309,6 +309,11 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
 
     stop_all(&mut stages, grace);
     sgloc_runtime::ports::remove_dead_nodes(&iox_config);
+    // Every stage is reaped: nothing of this run may stay in /dev/shm (iceoryx2 keeps its
+    // management file, and a killed stage's services, after the last node is gone).
+    if let Err(e) = sgloc_runtime::ports::remove_run_files(&run_id) {
+        eprintln!("sgloc: {e:#}");
+    }
     let summary_path = run_dir.join("summary.json");
     let summary = if options.report { std::fs::read_to_string(&summary_path).ok() } else { None };
     if let Some(summary) = summary.and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()) {

@@ -20,7 +20,7 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
     assert!(Path::new(&python).is_file(), "{python} missing: run .ci/setup (a venv with reference/requirements.txt)");
     let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
         .current_dir(REPO)
-        .args(["bench", "--resolutions", "1280x720", "--rates", "5", "--seconds", "2", "--python", &python, "--out"])
+        .args(["bench", "--resolutions", "1280x720", "--rates", "20", "--seconds", "2", "--python", &python, "--out"])
         .arg(dir.join("runs"))
         .arg("--json")
         .arg(&json)
@@ -34,14 +34,18 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
     assert!(report["machine"]["cpu_model"].is_string());
     assert_eq!(report["detect_mode"], "tracked");
     let r = &report["resolutions"]["1280x720"];
-    // One play of the round trip: install (2 frames) and 6 cycles of 6 frames.
+    // One play of the round trip at video rate: install (2 frames) and 2 cycles of 126 frames.
     let frames = r["frames"].as_u64().unwrap();
-    assert_eq!(frames, 38, "{r}");
+    assert_eq!(frames, 254, "{r}");
     assert_eq!(r["dropped"], 0, "{r}");
     assert_eq!(r["dropped_at_start"], 0, "{r}");
-    assert_eq!(r["warmup_frames"], 5, "{r}");
-    assert_eq!(r["max_fps_no_drop"], 5.0, "{r}");
-    assert_eq!(r["max_fps_sustained_after_start"], 5.0, "{r}");
+    assert_eq!(r["warmup_frames"], 20, "{r}");
+    assert_eq!(r["max_fps_no_drop"], 20.0, "{r}");
+    assert_eq!(r["max_fps_sustained_after_start"], 20.0, "{r}");
+    // The detect stage's own measure of detection alone, within its handler's time.
+    let detection = &r["measures_ms"]["detect.detection"];
+    assert!(detection["p50"].as_f64().unwrap() > 0.0, "{}", r["measures_ms"]);
+    assert!(detection["p50"].as_f64() <= r["stages_ms"]["detect"]["p50"].as_f64(), "{r}");
     let stages = ["capture", "robot", "detect", "extrinsics", "snap", "fuse"];
     for stage in stages {
         let q = &r["stages_ms"][stage];

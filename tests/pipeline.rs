@@ -230,6 +230,14 @@ fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
     assert!(first_after > last_before, "restart continues the timeline: {last_before} then {first_after}");
     let captured = q["files"][run.join("capture.rrd").to_str().unwrap()]["frames"].as_array().unwrap().len();
     assert_eq!(captured, 300, "capture logged every frame");
+    // A run with a killed stage leaves nothing in /dev/shm.
+    let prefix = format!("sgloc_{run_id}_");
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|n| n.starts_with(&prefix))
+        .collect();
+    assert!(left.is_empty(), "left in /dev/shm: {left:?}");
 }
 
 fn run_bad(name: &str, edit: impl Fn(String) -> String) -> (Output, PathBuf) {

@@ -109,23 +109,25 @@ pub struct Capture {
 }
 
 /// The image log's worker: a logged frame is copied to it (into a buffer it hands back), and it
-/// encodes and records the image on its own thread, below the stage's priority, so a 20 ms
-/// JPEG encode at 2560x1440 does not delay the frame. A frame logged while it is busy is left
-/// out of the recording (counted, and said at the end).
+/// encodes and records the image on its own thread, below every frame-path thread, so a 20 ms
+/// JPEG encode at 2560x1440 does not delay the frame. Up to `QUEUED` images wait for it; beyond
+/// that the capture waits too (an image is never left out of the recording).
 struct ImageLog {
     to_worker: Option<std::sync::mpsc::SyncSender<(u64, u64, Mat)>>,
     spare: std::sync::mpsc::Receiver<Mat>,
     worker: Option<std::thread::JoinHandle<Result<()>>>,
-    skipped: u64,
+    /// Times the capture waited for the worker (it was `QUEUED` images behind).
+    waited: u64,
 }
+
+const QUEUED: usize = 2;
 
 impl ImageLog {
     fn start(rec: rerun::RecordingStream, mode: ImageLogMode, quality: i32, format: PixelFormat) -> Result<Self> {
-        let (to_worker, jobs) = std::sync::mpsc::sync_channel::<(u64, u64, Mat)>(0);
+        let (to_worker, jobs) = std::sync::mpsc::sync_channel::<(u64, u64, Mat)>(QUEUED);
         let (give_back, spare) = std::sync::mpsc::channel();
         let worker = std::thread::Builder::new().name("image-log".into()).spawn(move || -> Result<()> {
-            // Linux: nice is per thread. Failing to lower it is harmless.
-            unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 10) };
+            sgloc_runtime::background::lower_this_thread();
             for (sequence, capture_time_ns, frame) in jobs {
                 // Rerun's time is per thread: this image on its frame's place on the timelines.
                 rec.set_time_sequence("frame", sequence as i64);
@@ -135,22 +137,24 @@ impl ImageLog {
             }
             Ok(())
         })?;
-        Ok(Self { to_worker: Some(to_worker), spare, worker: Some(worker), skipped: 0 })
+        Ok(Self { to_worker: Some(to_worker), spare, worker: Some(worker), waited: 0 })
     }
 
-    /// Hands `frame` to the worker unless it is busy (then it is not logged).
+    /// Hands a copy of `frame` to the worker (waiting if it is `QUEUED` images behind).
     fn offer(&mut self, sequence: u64, capture_time_ns: u64, frame: &Mat) -> Result<()> {
         let mut buffer = self.spare.try_recv().unwrap_or_default();
         frame.copy_to(&mut buffer)?;
         let sender = self.to_worker.as_ref().ok_or_else(|| anyhow!("the image log is stopped"))?;
-        match sender.try_send((sequence, capture_time_ns, buffer)) {
-            Ok(()) => Ok(()),
-            Err(std::sync::mpsc::TrySendError::Full(_)) => {
-                self.skipped += 1;
-                Ok(())
-            }
-            Err(std::sync::mpsc::TrySendError::Disconnected(_)) => self.stop(),
+        let job = match sender.try_send((sequence, capture_time_ns, buffer)) {
+            Ok(()) => return Ok(()),
+            Err(std::sync::mpsc::TrySendError::Full(job)) => job,
+            Err(std::sync::mpsc::TrySendError::Disconnected(_)) => return self.stop(),
+        };
+        self.waited += 1;
+        if sender.send(job).is_err() {
+            return self.stop();
         }
+        Ok(())
     }
 
     /// Waits for the last image; the worker's error, if it stopped on one.
@@ -239,8 +243,8 @@ impl Stage for Capture {
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
         if let Some(mut log) = self.image_log.take() {
             log.stop()?;
-            if log.skipped > 0 {
-                ctx.info(&format!("{} images left out of the recording: the image log was still encoding the last one", log.skipped));
+            if log.waited > 0 {
+                ctx.info(&format!("the frame path waited {} times for the image log ({QUEUED} images behind)", log.waited));
             }
         }
         Ok(())

@@ -232,9 +232,8 @@ impl BackgroundScan {
         let (results, from_worker) = std::sync::mpsc::channel();
         let mut detector = Detector::new(settings)?;
         let worker = std::thread::Builder::new().name("full-scan".into()).spawn(move || {
-            // Below the stage's own thread and the light stages: the scan takes what the frame
-            // path leaves. (Linux: nice is per thread.) Failing to lower it is harmless.
-            unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 10) };
+            // Below every frame-path thread: the scan takes what the frame path leaves.
+            sgloc_runtime::background::lower_this_thread();
             for (sequence, frame, scale) in jobs {
                 let started = Instant::now();
                 let mut found = Vec::new();

@@ -2,6 +2,7 @@
 //! with event services, the event-driven stage loop, and the stage's Rerun recording.
 
 pub mod align;
+pub mod background;
 pub mod config;
 pub mod ports;
 pub mod site;
