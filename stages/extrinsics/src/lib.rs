@@ -158,7 +158,7 @@ impl Stage for ExtrinsicsStage {
         PortSpec::message::<MarkerDetections>("detections"),
         PortSpec::message::<JointState>("joint_state"),
         PortSpec::message::<GaitEvent>("gait_events"),
-        PortSpec::message::<SnappedClaws>("snapped").side(),
+        PortSpec::message::<SnappedClaws>("snapped").feedback(),
         PortSpec::message::<InstallEntry>("install").side(),
     ];
     const OUTPUTS: &'static [PortSpec] =

@@ -136,8 +136,14 @@ impl CameraModel {
         if k.len() != 9 {
             return Err(GeometryError::Invalid(format!("camera_matrix has {} values, not 9", k.len())));
         }
+        if k.iter().any(|v| !v.is_finite()) || dist.iter().any(|v| !v.is_finite()) {
+            return Err(GeometryError::Invalid(format!("camera_matrix {k:?} / distortion {dist:?}: a value is not a number")));
+        }
         if k[0] <= 0.0 || k[4] <= 0.0 || k[3] != 0.0 || k[6] != 0.0 || k[7] != 0.0 || k[8] != 1.0 {
             return Err(GeometryError::Invalid(format!("camera_matrix {k:?} is not a pinhole matrix")));
+        }
+        if width_px == 0 || height_px == 0 {
+            return Err(GeometryError::Invalid(format!("image size {width_px}x{height_px}: both must be > 0")));
         }
         Ok(Self {
             fx: k[0],

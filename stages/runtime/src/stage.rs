@@ -38,6 +38,10 @@ pub struct PortSpec {
     /// A side input (feedback from downstream, operator commands): it may stay silent, and
     /// the stage ends without waiting for its end of stream.
     pub side: bool,
+    /// A side input carrying downstream's answer to this stage's own output, frame by frame:
+    /// at the end of stream the stage waits (at most `FEEDBACK_GRACE`) for the answer to the
+    /// last frame, so the last frame's feedback is handled like every other's.
+    pub feedback: bool,
     type_name: fn() -> &'static str,
     open_input: OpenInput,
     open_output: OpenOutput,
@@ -82,6 +86,7 @@ impl PortSpec {
             kind: M::KIND,
             optional: false,
             side: false,
+            feedback: false,
             type_name: type_name_of::<M>,
             open_input: open_message_input::<M>,
             open_output: open_message_output::<M>,
@@ -95,6 +100,7 @@ impl PortSpec {
             kind: <FrameHeader as Message>::KIND,
             optional: false,
             side: false,
+            feedback: false,
             type_name: type_name_of::<FrameHeader>,
             open_input: open_frame_input,
             open_output: open_frame_output,
@@ -109,6 +115,11 @@ impl PortSpec {
     /// The same port as a side input (see `side`); side inputs are optional.
     pub const fn side(self) -> Self {
         Self { side: true, optional: true, ..self }
+    }
+
+    /// The same port as a feedback input (see `feedback`): a side input the end waits for.
+    pub const fn feedback(self) -> Self {
+        Self { side: true, optional: true, feedback: true, ..self }
     }
 
     /// The versioned type name the port carries.
@@ -540,7 +551,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
             inputs.push((index, (spec.open_input)(&node, spec.name, topic, ctx.config.consumers_of(topic))?));
         }
     }
-    let side: Vec<bool> = inputs.iter().map(|(index, _)| S::INPUTS[*index].side).collect();
+    let side: Vec<(bool, bool)> = inputs.iter().map(|(index, _)| (S::INPUTS[*index].side, S::INPUTS[*index].feedback)).collect();
 
     let outcome = if S::INPUTS.is_empty() {
         run_source(&mut stage, &mut ctx, upstream_timeout)
@@ -581,9 +592,11 @@ fn run_filter<S: Stage>(
     stage: &mut S,
     ctx: &mut Context,
     inputs: &[(usize, Box<dyn InputPort>)],
-    side: &[bool],
+    kinds: &[(bool, bool)],
     upstream_timeout: Duration,
 ) -> Result<Ending> {
+    let side: Vec<bool> = kinds.iter().map(|k| k.0).collect();
+    let feedback: Vec<bool> = kinds.iter().map(|k| k.1).collect();
     let ws = waitset()?;
     let _guards = inputs
         .iter()
@@ -598,6 +611,9 @@ fn run_filter<S: Stage>(
     let mut silent = vec![false; inputs.len()];
     let mut last_sample = vec![Instant::now(); inputs.len()];
     let mut last = (0u64, 0u64);
+    // The newest frame each input delivered, and when the main inputs all ended.
+    let mut newest: Vec<Option<u64>> = vec![None; inputs.len()];
+    let mut main_ended_at: Option<Instant> = None;
     loop {
         let idle_since = monotonic_ns();
         let result = ws
@@ -627,7 +643,10 @@ fn run_filter<S: Stage>(
                 }
                 Ok(sample) => {
                     let sequence = sample.sequence;
-                    last = (sequence, sample.capture_time_ns);
+                    newest[i] = newest[i].max(Some(sequence));
+                    if !feedback[i] {
+                        last = (sequence, sample.capture_time_ns);
+                    }
                     ctx.stats.count_received(port, &sample, idle_since, woke);
                     ctx.set_frame_time(sequence, sample.capture_time_ns);
                     let started = monotonic_ns();
@@ -651,12 +670,27 @@ fn run_filter<S: Stage>(
             }
         }
         if ended.iter().all(|&e| e) {
-            end_stage(stage, ctx);
-            finish_outputs(ctx, last, upstream_timeout)?;
-            return Ok(Ending::EndOfStream);
+            // Feedback on the last frame may still be on its way back: wait for it, briefly.
+            let since = *main_ended_at.get_or_insert_with(Instant::now);
+            let main_last = (0..inputs.len()).filter(|&i| !side[i]).filter_map(|i| newest[i]).max();
+            let waiting: Vec<&str> = (0..inputs.len())
+                .filter(|&i| feedback[i] && main_last.is_some_and(|m| newest[i].is_none_or(|n| n < m)))
+                .map(|i| inputs[i].1.port())
+                .collect();
+            if waiting.is_empty() || since.elapsed() >= FEEDBACK_GRACE {
+                if !waiting.is_empty() {
+                    ctx.warn(&format!("ending without the feedback on the last frame from {waiting:?} ({FEEDBACK_GRACE:?})"));
+                }
+                end_stage(stage, ctx);
+                finish_outputs(ctx, last, upstream_timeout)?;
+                return Ok(Ending::EndOfStream);
+            }
         }
     }
 }
+
+/// How long a stage whose inputs ended waits for feedback on its last frame.
+pub const FEEDBACK_GRACE: Duration = Duration::from_secs(2);
 
 fn end_stage<S: Stage>(stage: &mut S, ctx: &mut Context) {
     if let Err(e) = stage.on_end(ctx) {
