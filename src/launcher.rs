@@ -197,6 +197,16 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     if run_id.is_empty() || !run_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
         bail!("run id `{run_id}`: use only [A-Za-z0-9_-]");
     }
+    // Runs that ended without cleaning their shared memory (a killed launcher) are cleaned
+    // now; this one holds its lock until it ends.
+    match sgloc_runtime::shm::clean_stale_runs() {
+        Ok((runs, files)) if !runs.is_empty() => {
+            eprintln!("sgloc: removed {files} shared-memory files of runs that ended without cleaning up: {runs:?}")
+        }
+        Ok(_) => {}
+        Err(e) => eprintln!("sgloc: cleaning runs that ended without cleaning up: {e:#}"),
+    }
+    let _run_lock = sgloc_runtime::shm::RunLock::acquire(&run_id)?;
     let run_dir = config.recordings_dir().join(&run_id);
     if run_dir.join("pipeline.toml").exists() {
         bail!("run `{run_id}` already exists in {}: choose another --run-id", run_dir.display());
@@ -231,6 +241,10 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         signal_hook::flag::register(signal, interrupted.clone())?;
     }
     let iox_config = sgloc_runtime::run_config(&run_id)?;
+    // The launcher's node creates the run's iceoryx2 management files before any stage does,
+    // so they are made owner-only before anything else can open them.
+    let _launcher_node = sgloc_runtime::ports::create_node("launcher", &iox_config)?;
+    sgloc_runtime::shm::restrict_run_files(&run_id)?;
 
     let viewer = viewer_url(&options.viewer)?;
     eprintln!("sgloc: run {run_id}: {} stages, recording to {}", stages.len(), run_dir.display());
@@ -311,7 +325,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     sgloc_runtime::ports::remove_dead_nodes(&iox_config);
     // Every stage is reaped: nothing of this run may stay in /dev/shm (iceoryx2 keeps its
     // management file, and a killed stage's services, after the last node is gone).
-    if let Err(e) = sgloc_runtime::ports::remove_run_files(&run_id) {
+    if let Err(e) = sgloc_runtime::shm::remove_run_files(&run_id) {
         eprintln!("sgloc: {e:#}");
     }
     let summary_path = run_dir.join("summary.json");

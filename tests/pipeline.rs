@@ -311,6 +311,24 @@ fn stages_end_when_the_launcher_dies() {
     }
     // They stopped by returning, so their recordings are complete files.
     rerun_verify(&detect_rrd);
+    // The killed launcher could not clean its shared memory: the next run does, and its own
+    // at its end.
+    let files_of = |run: &str| -> Vec<String> {
+        let prefix = format!("sgloc_{run}_");
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+            .filter(|n| n.starts_with(&prefix))
+            .collect()
+    };
+    assert!(!files_of(&run_id).is_empty(), "the killed run left no shared memory: nothing to show");
+    let next_id = format!("orphans-next-{}", std::process::id());
+    let next = pipeline(&dir, &aruco_dir(), 0.0, 1, "subpix");
+    let out = sgloc().args(["run", "--run-id", &next_id, "--config"]).arg(&next).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains(&run_id), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(files_of(&run_id), Vec::<String>::new(), "the stale run's files");
+    assert_eq!(files_of(&next_id), Vec::<String>::new(), "the next run's own files");
 }
 
 #[test]
@@ -348,4 +366,99 @@ fn view_names_a_missing_run() {
     let out = sgloc().args(["view", "/nonexistent/run-dir-xyz"]).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("run-dir-xyz"));
+}
+
+/// Every process of run `run_id` (the launcher and its stages).
+fn run_pids(run_id: &str) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
+        let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
+        if args.windows(2).any(|w| w[0] == b"--run-id" && w[1] == run_id.as_bytes()) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+/// The socket inodes listed in `/proc/net/<table>` (column 10 of each row).
+fn socket_inodes(table: &str) -> Vec<u64> {
+    let text = std::fs::read_to_string(format!("/proc/net/{table}")).unwrap_or_default();
+    let column = if table == "unix" { 6 } else { 9 };
+    text.lines().skip(1).filter_map(|l| l.split_whitespace().nth(column)?.parse().ok()).collect()
+}
+
+/// Whether `script` (`sh -c`, the file as `$0`) succeeds, as user `uid` if given.
+fn sh_as(uid: Option<u32>, script: &str, file: &Path) -> bool {
+    use std::os::unix::process::CommandExt;
+    let mut cmd = Command::new("sh");
+    cmd.args(["-c", script]).arg(file).stdout(Stdio::null()).stderr(Stdio::null());
+    if let Some(uid) = uid {
+        cmd.uid(uid).gid(uid);
+    }
+    cmd.status().unwrap().success()
+}
+
+/// Who may touch a run: its shared memory is its user's only (another user can neither read a
+/// frame nor write a message), and no process of it opens a network socket.
+#[test]
+fn a_run_is_its_users_only_and_opens_no_network_socket() {
+    let dir = scratch("sockets");
+    let config = pipeline(&dir, &aruco_dir(), 20.0, 1000, "subpix");
+    let run_id = format!("sockets-{}", std::process::id());
+    let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).spawn().unwrap();
+    let start = Instant::now();
+    let detect_rrd = dir.join("recordings").join(&run_id).join("detect.rrd");
+    while stage_pid(&run_id, "detect").is_none() || stage_pid(&run_id, "capture").is_none() || !detect_rrd.exists() {
+        assert!(start.elapsed() < Duration::from_secs(30), "stages never started");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500)); // every port open, frames flowing
+    let network: Vec<u64> = ["tcp", "tcp6", "udp", "udp6", "raw", "raw6"].iter().flat_map(|t| socket_inodes(t)).collect();
+    let unix = socket_inodes("unix");
+    let (mut sockets, mut seen) = (0, Vec::new());
+    for pid in run_pids(&run_id) {
+        let Ok(fds) = std::fs::read_dir(format!("/proc/{pid}/fd")) else { continue };
+        for fd in fds.flatten() {
+            let Ok(target) = std::fs::read_link(fd.path()) else { continue };
+            let target = target.to_string_lossy().into_owned();
+            let Some(inode) = target.strip_prefix("socket:[").and_then(|t| t.strip_suffix(']')).and_then(|t| t.parse::<u64>().ok()) else {
+                continue;
+            };
+            sockets += 1;
+            assert!(!network.contains(&inode), "process {pid} of the run has a network socket ({target})");
+            seen.push(unix.contains(&inode));
+        }
+    }
+    // Shared memory: owner-only modes, and (as root, which can become another user) another
+    // user's reads and writes refused where the run's user's own succeed.
+    use std::os::unix::fs::PermissionsExt;
+    let prefix = format!("sgloc_{run_id}_");
+    let files: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect();
+    assert!(files.len() >= 5, "the run's shared memory: {files:?}");
+    let frames = files.iter().filter(|f| f.extension().is_some_and(|e| e == "data")).max_by_key(|f| f.metadata().unwrap().len()).unwrap();
+    assert!(frames.metadata().unwrap().len() >= 3 * 640 * 480, "the frames' segment: {frames:?}");
+    let root = unsafe { libc::geteuid() } == 0;
+    for file in &files {
+        let mode = file.metadata().unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode & 0o077, 0, "{} is mode {mode:o}", file.display());
+        if root {
+            let (read, write) = ("cat \"$0\" > /dev/null", ": >> \"$0\"");
+            assert!(sh_as(None, read, file) && sh_as(None, write, file), "the run's user reads and writes {}", file.display());
+            assert!(!sh_as(Some(65534), read, file), "another user read {}", file.display());
+            assert!(!sh_as(Some(65534), write, file), "another user wrote {}", file.display());
+        }
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let status = wait_with_timeout(&mut child, Duration::from_secs(30));
+    assert!(status.success() || status.code().is_some(), "{status:?}");
+    // The check saw the run's sockets (iceoryx2's events and the launcher's signal pipe are
+    // Unix sockets), so it would have seen a network one.
+    assert!(sockets >= 2 && seen.iter().any(|&u| u), "{sockets} sockets seen");
 }

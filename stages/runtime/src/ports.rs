@@ -532,26 +532,6 @@ pub fn drain_wakeups(input: &dyn InputPort) {
 
 /// Removes what dead stage processes of a run left in shared memory (the launcher calls this
 /// after reaping a crashed stage and at the end of a run). Returns how many nodes were cleaned.
-/// Removes every shared-memory file of run `run_id` (`/dev/shm/sgloc_<run_id>_*`: its
-/// services, its nodes' and iceoryx2's management files) once none of its processes is left;
-/// the number removed. The launcher calls it at the end of every run, however the stages ended.
-pub fn remove_run_files(run_id: &str) -> Result<usize> {
-    let prefix = format!("sgloc_{run_id}_");
-    let dir = std::path::Path::new("/dev/shm");
-    let mut removed = 0;
-    for entry in std::fs::read_dir(dir).map_err(|e| anyhow!("cannot list {}: {e}", dir.display()))? {
-        let Ok(entry) = entry else { continue };
-        if entry.file_name().to_string_lossy().starts_with(&prefix) {
-            match std::fs::remove_file(entry.path()) {
-                Ok(()) => removed += 1,
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-                Err(e) => return Err(anyhow!("cannot remove {}: {e}", entry.path().display())),
-            }
-        }
-    }
-    Ok(removed)
-}
-
 pub fn remove_dead_nodes(config: &Config) -> usize {
     let mut cleaned = 0;
     let _ = Node::<Ipc>::list(config, |state| {

@@ -1,0 +1,148 @@
+//! A run's shared-memory files in `/dev/shm`: every iceoryx2 file of run `R` is named
+//! `sgloc_R_...` (its config prefix, `ports::run_config`). A live run holds an exclusive lock
+//! on `/dev/shm/sgloc-runs/R.lock`; the lock goes with its launcher, however that ends, so a
+//! run whose lock can be taken is over, and its files can go.
+
+use anyhow::{anyhow, Context as _, Result};
+use std::os::fd::AsRawFd;
+use std::path::{Path, PathBuf};
+
+const SHM: &str = "/dev/shm";
+
+fn locks_dir() -> PathBuf {
+    Path::new(SHM).join("sgloc-runs")
+}
+
+/// Removes every shared-memory file of run `run_id`; the number removed. Call it only when no
+/// process of the run is left.
+pub fn remove_run_files(run_id: &str) -> Result<usize> {
+    let prefix = format!("sgloc_{run_id}_");
+    let mut removed = 0;
+    for entry in std::fs::read_dir(SHM).with_context(|| format!("cannot list {SHM}"))? {
+        let Ok(entry) = entry else { continue };
+        if entry.file_name().to_string_lossy().starts_with(&prefix) {
+            match std::fs::remove_file(entry.path()) {
+                Ok(()) => removed += 1,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(anyhow!("cannot remove {}: {e}", entry.path().display())),
+            }
+        }
+    }
+    Ok(removed)
+}
+
+/// Makes every shared-memory file of run `run_id` readable and writable by its owner only
+/// (iceoryx2 creates its node-id file world-writable; everything else it makes owner-only).
+/// The number of files changed.
+pub fn restrict_run_files(run_id: &str) -> Result<usize> {
+    use std::os::unix::fs::PermissionsExt;
+    let prefix = format!("sgloc_{run_id}_");
+    let mut changed = 0;
+    for entry in std::fs::read_dir(SHM).with_context(|| format!("cannot list {SHM}"))?.flatten() {
+        if !entry.file_name().to_string_lossy().starts_with(&prefix) {
+            continue;
+        }
+        let Ok(meta) = entry.metadata() else { continue };
+        let mode = meta.permissions().mode() & 0o777;
+        if mode & 0o077 != 0 {
+            std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(mode & 0o700))
+                .with_context(|| format!("cannot restrict {}", entry.path().display()))?;
+            changed += 1;
+        }
+    }
+    Ok(changed)
+}
+
+/// The lock a live run holds (released when dropped or when its process dies).
+pub struct RunLock {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl RunLock {
+    /// Takes run `run_id`'s lock; an error if another live process holds it.
+    pub fn acquire(run_id: &str) -> Result<Self> {
+        let dir = locks_dir();
+        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let path = dir.join(format!("{run_id}.lock"));
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        if !try_lock(&file) {
+            return Err(anyhow!("run `{run_id}` is live (another process holds {})", path.display()));
+        }
+        Ok(Self { file, path })
+    }
+}
+
+impl Drop for RunLock {
+    fn drop(&mut self) {
+        // Unlinked while still locked: a cleaner never takes a lock a live run is giving up.
+        let _ = std::fs::remove_file(&self.path);
+        // Safety: unlocking our own descriptor (closing it would do the same).
+        unsafe { libc::flock(self.file.as_raw_fd(), libc::LOCK_UN) };
+    }
+}
+
+fn try_lock(file: &std::fs::File) -> bool {
+    // Safety: flock on an open file descriptor.
+    unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) == 0 }
+}
+
+/// Whether a process of run `run_id` (a stage or its launcher) is still alive.
+fn run_has_processes(run_id: &str) -> bool {
+    let Ok(entries) = std::fs::read_dir("/proc") else { return false };
+    entries.flatten().any(|entry| {
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { return false };
+        let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
+        args.windows(2).any(|w| w[0] == b"--run-id" && w[1] == run_id.as_bytes())
+    })
+}
+
+/// Cleans the shared memory of runs that ended without cleaning it (a launcher killed, a
+/// machine that lost power without clearing `/dev/shm`): every run whose lock is free and which
+/// has no process left. Returns the runs cleaned and the files removed.
+pub fn clean_stale_runs() -> Result<(Vec<String>, usize)> {
+    let dir = locks_dir();
+    let Ok(entries) = std::fs::read_dir(&dir) else { return Ok((Vec::new(), 0)) };
+    let (mut runs, mut files) = (Vec::new(), 0);
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let Some(run_id) = path.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_suffix(".lock")).map(str::to_owned) else {
+            continue;
+        };
+        let Ok(file) = std::fs::OpenOptions::new().write(true).open(&path) else { continue };
+        if !try_lock(&file) || run_has_processes(&run_id) {
+            continue; // live
+        }
+        files += remove_run_files(&run_id)?;
+        let _ = std::fs::remove_file(&path);
+        runs.push(run_id);
+    }
+    Ok((runs, files))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_live_run_is_left_alone_and_a_dead_one_cleaned() {
+        let run = format!("shmtest-{}", std::process::id());
+        let file = Path::new(SHM).join(format!("sgloc_{run}_service"));
+        std::fs::write(&file, b"x").unwrap();
+        let lock = RunLock::acquire(&run).unwrap();
+        assert!(RunLock::acquire(&run).is_err(), "a second live run with the same id");
+        let (cleaned, _) = clean_stale_runs().unwrap();
+        assert!(!cleaned.contains(&run) && file.exists(), "a live run is left alone");
+        drop(lock);
+        // A launcher that died leaves its lock file, locked by nobody.
+        std::fs::write(locks_dir().join(format!("{run}.lock")), b"").unwrap();
+        let (cleaned, files) = clean_stale_runs().unwrap();
+        assert!(cleaned.contains(&run) && files >= 1, "{cleaned:?}");
+        assert!(!file.exists() && !locks_dir().join(format!("{run}.lock")).exists());
+    }
+}
