@@ -2,6 +2,7 @@
 //! restarts them by policy, and stops them all on Ctrl-C or when the source is exhausted.
 
 use anyhow::{anyhow, bail, Context as _, Result};
+use sgloc_runtime::stage::heartbeat_path;
 use sgloc_runtime::{ConfigError, PipelineConfig, RestartMode, StageSection};
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -76,6 +77,8 @@ struct StageProcess {
     child: Option<Child>,
     finished: bool,
     is_source: bool,
+    /// When the current attempt's predecessor died, until the new one's loop beats.
+    restarting_since: Option<Instant>,
 }
 
 pub struct RunOptions {
@@ -227,6 +230,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                 child: None,
                 finished: false,
                 is_source: section.inputs.is_empty(),
+                restarting_since: None,
             },
         );
     }
@@ -267,6 +271,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     let mut bar = options.progress.then(|| crate::progress::Bar::new("frames"));
 
     let grace = Duration::from_millis(config.run.shutdown_grace_ms);
+    let liveness = Duration::from_millis(config.run.liveness_timeout_ms);
     let mut drain_deadline: Option<Instant> = None;
     let end = loop {
         if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
@@ -276,6 +281,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         for (name, stage) in stages.iter_mut() {
             let Some(child) = stage.child.as_mut() else { continue };
             let Some(status) = child.try_wait()? else { continue };
+            let died = Instant::now();
             stage.child = None;
             if status.success() {
                 eprintln!("sgloc: stage `{name}` finished");
@@ -289,12 +295,35 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                 stage.restarts += 1;
                 eprintln!("sgloc: restarting `{name}` ({} of {})", stage.restarts, stage.max_restarts);
                 stage.child = Some(spawn(&stage.exe, name, stage.restarts)?);
+                stage.restarting_since = Some(died);
             } else {
                 failure = Some(format!("stage `{name}` {} and may not restart", describe(status)));
             }
         }
         if let Some(why) = failure {
             break RunEnd::Failed(why);
+        }
+        // Liveness: a stage whose loop stopped beating is killed; the next pass restarts it.
+        if liveness > Duration::ZERO {
+            for (name, stage) in stages.iter_mut() {
+                let Some(child) = stage.child.as_ref() else { continue };
+                let beat = heartbeat_path(&run_dir, name, stage.restarts);
+                let Ok(modified) = std::fs::metadata(&beat).and_then(|m| m.modified()) else { continue };
+                let silent = modified.elapsed().unwrap_or_default();
+                if silent >= liveness {
+                    eprintln!("sgloc: stage `{name}` showed no sign of life for {silent:.1?} (stopped or hung): killing it");
+                    let _ = std::fs::remove_file(&beat);
+                    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+                }
+            }
+        }
+        // A restarted stage is back once its loop beats: how long the restart took.
+        for (name, stage) in stages.iter_mut() {
+            let Some(since) = stage.restarting_since else { continue };
+            if heartbeat_path(&run_dir, name, stage.restarts).exists() {
+                stage.restarting_since = None;
+                eprintln!("sgloc: `{name}` is back, {} ms after it died", since.elapsed().as_millis());
+            }
         }
         if stages.values().all(|s| s.finished) {
             break RunEnd::Completed;
@@ -314,6 +343,9 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                 bar.update_with(done, total, &extra);
             }
             timeout = Some(timeout.map_or(PROGRESS_TICK, |t| t.min(PROGRESS_TICK)));
+        }
+        if liveness > Duration::ZERO || stages.values().any(|s| s.restarting_since.is_some()) {
+            timeout = Some(timeout.map_or(LIVENESS_TICK, |t| t.min(LIVENESS_TICK)));
         }
         wait_readable(&mut wake_rx, timeout)?;
     };
@@ -348,6 +380,8 @@ fn describe(status: ExitStatus) -> String {
 
 /// How often the progress line is redrawn.
 const PROGRESS_TICK: Duration = Duration::from_millis(500);
+/// How often the launcher looks at the stages' heartbeats.
+const LIVENESS_TICK: Duration = Duration::from_millis(100);
 
 fn spawn(
     exe: &Path,

@@ -462,3 +462,48 @@ fn a_run_is_its_users_only_and_opens_no_network_socket() {
     // Unix sockets), so it would have seen a network one.
     assert!(sockets >= 2 && seen.iter().any(|&u| u), "{sockets} sockets seen");
 }
+
+/// Liveness: a stage stopped with SIGSTOP (as a hang or a deadlock would stop it) is noticed
+/// within `liveness_timeout_ms`, killed and restarted like a crashed one, and the restart is
+/// back within a second.
+#[test]
+fn a_stopped_stage_is_noticed_and_restarted() {
+    let dir = scratch("stopped");
+    let config = pipeline(&dir, &aruco_dir(), 30.0, 300, "subpix");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, text.replace("shutdown_grace_ms = 3000", "shutdown_grace_ms = 3000\nliveness_timeout_ms = 1000")).unwrap();
+    let run_id = format!("stopped-{}", std::process::id());
+    let mut child = sgloc()
+        .args(["run", "--run-id", &run_id, "--config"])
+        .arg(&config)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run = dir.join("recordings").join(&run_id);
+    let start = Instant::now();
+    let pid = loop {
+        if let Some(pid) = stage_pid(&run_id, "detect") {
+            if start.elapsed() > Duration::from_millis(1500) {
+                break pid;
+            }
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "detect never started");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    let status = wait_with_timeout(&mut child, Duration::from_secs(60));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "run did not complete: {stderr}");
+    assert!(stderr.contains("stage `detect` showed no sign of life"), "{stderr}");
+    assert!(stderr.contains("restarting `detect`"), "{stderr}");
+    let back_ms: u64 = stderr
+        .lines()
+        .find_map(|l| l.split("`detect` is back, ").nth(1)?.split(" ms").next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no restart time: {stderr}"));
+    assert!(back_ms < 1000, "the restart took {back_ms} ms");
+    let after = run.join("detect.restart1.rrd");
+    rerun_verify(&after);
+    let q = rrd_query(&[after.clone()]);
+    assert!(frames_of(&q, &after).len() >= 20, "detections after the restart");
+}

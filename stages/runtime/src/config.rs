@@ -100,6 +100,14 @@ pub struct RunSection {
     /// `sgloc calibrate`): stages may read them though no stage here publishes them.
     #[serde(default)]
     pub external_topics: Vec<String>,
+    /// A stage whose loop shows no sign of life for this long (stopped, hung, deadlocked in a
+    /// library) is killed and restarted like a crashed one; 0: never.
+    #[serde(default = "default_liveness_timeout_ms")]
+    pub liveness_timeout_ms: u64,
+}
+
+fn default_liveness_timeout_ms() -> u64 {
+    10_000
 }
 
 impl Default for RunSection {
@@ -110,6 +118,7 @@ impl Default for RunSection {
             upstream_timeout_ms: default_upstream_timeout_ms(),
             shutdown_grace_ms: default_shutdown_grace_ms(),
             external_topics: Vec::new(),
+            liveness_timeout_ms: default_liveness_timeout_ms(),
         }
     }
 }

@@ -326,9 +326,55 @@ pub struct Context {
     log_entity: String,
     /// What the stage loop measures (see `stats`).
     pub(crate) stats: StageStats,
+    /// The stage loop's proof of life for the launcher (see `heartbeat_path`).
+    heartbeat: Option<Heartbeat>,
+}
+
+/// A file whose modification time the stage loop moves on, at most every `HEARTBEAT_EVERY`:
+/// a stage stopped (`SIGSTOP`), hung or deadlocked in a handler stops moving it, and the
+/// launcher restarts it once it is older than `run.liveness_timeout_ms`.
+struct Heartbeat {
+    file: std::fs::File,
+    path: PathBuf,
+    last: Instant,
+}
+
+const HEARTBEAT_EVERY: Duration = Duration::from_millis(100);
+
+/// Where stage `stage`'s attempt `attempt` of a run keeps its heartbeat (while its loop runs).
+pub fn heartbeat_path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
+    run_dir.join("live").join(format!("{stage}.{attempt}"))
 }
 
 impl Context {
+    /// The stage loop is alive: moves the heartbeat on (cheaply; at most every 100 ms).
+    fn beat(&mut self) {
+        if let Some(h) = &mut self.heartbeat {
+            if h.last.elapsed() >= HEARTBEAT_EVERY {
+                h.last = Instant::now();
+                let _ = h.file.set_modified(std::time::SystemTime::now());
+            }
+        }
+    }
+
+    /// The loop starts beating (the stage is set up: a long start is not a hang).
+    fn start_heartbeat(&mut self) -> Result<()> {
+        let path = heartbeat_path(&self.run_dir, &self.stage, self.attempt);
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
+        }
+        let file = std::fs::File::create(&path).map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?;
+        self.heartbeat = Some(Heartbeat { file, path, last: Instant::now() });
+        Ok(())
+    }
+
+    /// The stage is ending (its last waits for readers are not a hang): no more heartbeat.
+    fn stop_heartbeat(&mut self) {
+        if let Some(h) = self.heartbeat.take() {
+            let _ = std::fs::remove_file(&h.path);
+        }
+    }
+
     /// Puts everything logged next on the capture frame's timelines.
     pub fn set_frame_time(&self, sequence: u64, capture_time_ns: u64) {
         self.rec.set_time_sequence("frame", sequence as i64);
@@ -523,6 +569,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         last_sent: None,
         log_entity: format!("logs/{}", args.stage),
         stats: StageStats::new(&args.stage, args.attempt),
+        heartbeat: None,
     };
     ctx.info(&format!(
         "stage `{}` ({}) attempt {} of run {}, recording to {}",
@@ -552,6 +599,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         }
     }
     let side: Vec<(bool, bool)> = inputs.iter().map(|(index, _)| (S::INPUTS[*index].side, S::INPUTS[*index].feedback)).collect();
+    ctx.start_heartbeat()?;
 
     let outcome = if S::INPUTS.is_empty() {
         run_source(&mut stage, &mut ctx, upstream_timeout)
@@ -620,7 +668,9 @@ fn run_filter<S: Stage>(
             .wait_and_process_once(|_| CallbackProgression::Continue)
             .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
         let woke = monotonic_ns();
+        ctx.beat();
         if is_signal(&result) {
+            ctx.stop_heartbeat();
             end_stage(stage, ctx);
             return Ok(Ending::Signal);
         }
@@ -681,6 +731,7 @@ fn run_filter<S: Stage>(
                 if !waiting.is_empty() {
                     ctx.warn(&format!("ending without the feedback on the last frame from {waiting:?} ({FEEDBACK_GRACE:?})"));
                 }
+                ctx.stop_heartbeat();
                 end_stage(stage, ctx);
                 finish_outputs(ctx, last, upstream_timeout)?;
                 return Ok(Ending::EndOfStream);
@@ -740,14 +791,14 @@ fn wait_for_acks(output: &dyn OutputPort, readers: usize, timeout: Duration) -> 
 
 /// Waits (bounded) until every output has as many readers as the pipeline declares; true when
 /// a termination signal arrived meanwhile.
-fn wait_for_readers(ws: &WaitSet<Ipc>, ctx: &Context, timeout: Duration, what: &str) -> Result<bool> {
-    let pending = || -> Vec<String> {
+fn wait_for_readers(ws: &WaitSet<Ipc>, ctx: &mut Context, timeout: Duration, what: &str) -> Result<bool> {
+    let pending = |ctx: &Context| -> Vec<String> {
         ctx.connected()
             .filter(|o| o.subscriber_count() < ctx.config.consumers_of(o.topic()))
             .map(|o| o.topic().to_owned())
             .collect()
     };
-    if pending().is_empty() {
+    if pending(ctx).is_empty() {
         return Ok(false);
     }
     let _poll = ws
@@ -755,10 +806,11 @@ fn wait_for_readers(ws: &WaitSet<Ipc>, ctx: &Context, timeout: Duration, what: &
         .map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
     let started = Instant::now();
     loop {
-        let missing = pending();
+        let missing = pending(ctx);
         if missing.is_empty() {
             return Ok(false);
         }
+        ctx.beat(); // waiting for a restarting reader is progress
         if started.elapsed() > timeout {
             ctx.warn(&format!("{what} without all readers of {missing:?}"));
             return Ok(false);
@@ -809,7 +861,9 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                 let result = ws
                     .wait_and_process_once(|_| CallbackProgression::Continue)
                     .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
+                ctx.beat();
                 if is_signal(&result) {
+                    ctx.stop_heartbeat();
                     return Ok(Ending::Signal);
                 }
                 if let Some(Produced::Exhausted) = produce(stage, ctx)? {
@@ -862,7 +916,9 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                 let result = ws
                     .wait_and_process_once(|_| CallbackProgression::Continue)
                     .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
+                ctx.beat();
                 if is_signal(&result) {
+                    ctx.stop_heartbeat();
                     return Ok(Ending::Signal);
                 }
                 // Whatever woke the loop, take every acknowledgement that arrived.
@@ -884,6 +940,7 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
             }
         }
     }
+    ctx.stop_heartbeat();
     finish_outputs(ctx, last, upstream_timeout)?;
     Ok(Ending::EndOfStream)
 }
