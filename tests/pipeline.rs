@@ -504,6 +504,6 @@ fn a_stopped_stage_is_noticed_and_restarted() {
     assert!(back_ms < 1000, "the restart took {back_ms} ms");
     let after = run.join("detect.restart1.rrd");
     rerun_verify(&after);
-    let q = rrd_query(&[after.clone()]);
+    let q = rrd_query(std::slice::from_ref(&after));
     assert!(frames_of(&q, &after).len() >= 20, "detections after the restart");
 }
