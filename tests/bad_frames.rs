@@ -40,6 +40,14 @@ dictionary = "DICT_6X6_250"
     )
     .unwrap();
     let run_id = format!("badframes-{}", std::process::id());
+    // The run's shared memory goes when the test ends, pass or fail (dropped after the node).
+    struct RemoveRunFiles(String);
+    impl Drop for RemoveRunFiles {
+        fn drop(&mut self) {
+            let _ = sgloc_runtime::shm::remove_run_files(&self.0);
+        }
+    }
+    let _clean = RemoveRunFiles(run_id.clone());
     let node = create_node("test-capture", &run_config(&run_id).unwrap()).unwrap();
     let frames = FrameOutput::open(&node, "bad/frames", 640 * 480, 1).unwrap();
     let detections = MessageInput::<MarkerDetections>::open(&node, "detections", "bad/detections").unwrap();
