@@ -186,22 +186,18 @@ fn stage_pid(run_id: &str, stage: &str) -> Option<i32> {
     None
 }
 
-#[test]
-fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
-    let dir = scratch("kill");
-    // 300 frames at 60 Hz: five seconds of run, killed after about one.
-    let config = pipeline(&dir, &aruco_dir(), 60.0, 300, "subpix");
-    let run_id = format!("kill-{}", std::process::id());
+/// Runs `config` as `run_id`, sends `signal` to its detect stage once it has run 1.5 s, and
+/// returns the launcher's stderr once the run completed (which it must).
+fn signal_detect_during_run(config: &Path, run_id: &str, signal: i32) -> String {
     let mut child = sgloc()
-        .args(["run", "--run-id", &run_id, "--config"])
-        .arg(&config)
+        .args(["run", "--run-id", run_id, "--config"])
+        .arg(config)
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let run = dir.join("recordings").join(&run_id);
     let start = Instant::now();
     let pid = loop {
-        if let Some(pid) = stage_pid(&run_id, "detect") {
+        if let Some(pid) = stage_pid(run_id, "detect") {
             if start.elapsed() > Duration::from_millis(1500) {
                 break pid;
             }
@@ -209,11 +205,22 @@ fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
         assert!(start.elapsed() < Duration::from_secs(30), "detect never started");
         std::thread::sleep(Duration::from_millis(50));
     };
-    unsafe { libc::kill(pid, libc::SIGKILL) };
+    unsafe { libc::kill(pid, signal) };
     let status = wait_with_timeout(&mut child, Duration::from_secs(60));
     let mut stderr = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
     assert!(status.success(), "run did not complete: {stderr}");
+    stderr
+}
+
+#[test]
+fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
+    let dir = scratch("kill");
+    // 300 frames at 60 Hz: five seconds of run, killed after about one.
+    let config = pipeline(&dir, &aruco_dir(), 60.0, 300, "subpix");
+    let run_id = format!("kill-{}", std::process::id());
+    let run = dir.join("recordings").join(&run_id);
+    let stderr = signal_detect_during_run(&config, &run_id, libc::SIGKILL);
     assert!(stderr.contains("restarting `detect`"), "{stderr}");
 
     let before = run.join("detect.rrd");
@@ -473,28 +480,8 @@ fn a_stopped_stage_is_noticed_and_restarted() {
     let text = std::fs::read_to_string(&config).unwrap();
     std::fs::write(&config, text.replace("shutdown_grace_ms = 3000", "shutdown_grace_ms = 3000\nliveness_timeout_ms = 1000")).unwrap();
     let run_id = format!("stopped-{}", std::process::id());
-    let mut child = sgloc()
-        .args(["run", "--run-id", &run_id, "--config"])
-        .arg(&config)
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
     let run = dir.join("recordings").join(&run_id);
-    let start = Instant::now();
-    let pid = loop {
-        if let Some(pid) = stage_pid(&run_id, "detect") {
-            if start.elapsed() > Duration::from_millis(1500) {
-                break pid;
-            }
-        }
-        assert!(start.elapsed() < Duration::from_secs(30), "detect never started");
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    unsafe { libc::kill(pid, libc::SIGSTOP) };
-    let status = wait_with_timeout(&mut child, Duration::from_secs(60));
-    let mut stderr = String::new();
-    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
-    assert!(status.success(), "run did not complete: {stderr}");
+    let stderr = signal_detect_during_run(&config, &run_id, libc::SIGSTOP);
     assert!(stderr.contains("stage `detect` showed no sign of life"), "{stderr}");
     assert!(stderr.contains("restarting `detect`"), "{stderr}");
     let back_ms: u64 = stderr
