@@ -69,7 +69,7 @@ fn scenario_text(w: u32, h: u32) -> String {
 
 /// `pipeline.toml` streaming the bench session at `rate_hz`, `plays` times, without scoring.
 #[allow(clippy::too_many_arguments)]
-fn pipeline_for(
+pub(crate) fn pipeline_for(
     pipelines: &Path,
     scenario: &Path,
     camera: &Path,
@@ -303,6 +303,29 @@ fn python_ms_per_frame(options: &BenchOptions, python: &Path, scenario: &Path, c
     report["ms_per_frame"].as_f64().context("the Python reference reported no ms_per_frame")
 }
 
+/// The bench session at `w`x`h` under `out`: its scenario file, the camera calibrated on its
+/// chessboard views (as an operator would), and its frame count; rendered once, then cached.
+pub(crate) fn prepare_session(out: &Path, w: u32, h: u32) -> Result<(PathBuf, PathBuf, u64)> {
+    let key = format!("{w}x{h}");
+    let scenario = out.join(format!("bench-{key}.toml"));
+    std::fs::write(&scenario, scenario_text(w, h)).with_context(|| format!("cannot write {}", scenario.display()))?;
+    let sim = sgloc_sim::Simulator::load(&scenario)?;
+    let play_length = sim.frame_count() as u64;
+    let seed = sim.scenario().seed;
+    eprintln!("sgloc: session {key}: rendering {play_length} frames and the calibration views (cached after the first time)");
+    let cached = sgloc_sim::dataset::CachedSession::new(sim);
+    let mut bar = crate::progress::Bar::new("render");
+    for i in 0..play_length as u32 {
+        cached.frame_png(i)?;
+        bar.update(i + 1, play_length as u32);
+    }
+    bar.finish();
+    let camera_dir = out.join(format!("camera-{key}"));
+    std::fs::create_dir_all(&camera_dir)?;
+    let camera = crate::eval::calibrate_camera(&scenario, &camera_dir, seed)?;
+    Ok((scenario, camera, play_length))
+}
+
 pub fn run(options: &BenchOptions) -> Result<Value> {
     if options.rates_hz.is_empty() || options.rates_hz.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
         bail!("--rates: one or more frame rates > 0");
@@ -322,22 +345,7 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
     let mut speedup = serde_json::Map::new();
     for &(w, h) in &options.resolutions {
         let key = format!("{w}x{h}");
-        let scenario = options.out.join(format!("bench-{key}.toml"));
-        std::fs::write(&scenario, scenario_text(w, h)).with_context(|| format!("cannot write {}", scenario.display()))?;
-        let sim = sgloc_sim::Simulator::load(&scenario)?;
-        let play_length = sim.frame_count() as u64;
-        let seed = sim.scenario().seed;
-        eprintln!("sgloc bench {key}: rendering {play_length} frames and the calibration views (cached after the first time)");
-        let cached = sgloc_sim::dataset::CachedSession::new(sim);
-        let mut bar = crate::progress::Bar::new("bench render");
-        for i in 0..play_length as u32 {
-            cached.frame_png(i)?;
-            bar.update(i + 1, play_length as u32);
-        }
-        bar.finish();
-        let camera_dir = options.out.join(format!("camera-{key}"));
-        std::fs::create_dir_all(&camera_dir)?;
-        let camera = crate::eval::calibrate_camera(&scenario, &camera_dir, seed)?;
+        let (scenario, camera, play_length) = prepare_session(&options.out, w, h)?;
         let mut trials = Vec::new();
         for &rate in &options.rates_hz {
             eprintln!("sgloc bench {key}: {rate} frames/s for {} s", options.seconds);

@@ -84,9 +84,19 @@ fn describe(e: &CameraExtrinsics) -> String {
     )
 }
 
+/// A run that is not live is refused before anything is opened under its name (an iceoryx2
+/// node would leave its files in /dev/shm); a launcher that is starting it gets 5 s.
+fn require_live(run_id: &str) -> Result<()> {
+    if !sgloc_runtime::shm::wait_until_live(run_id, Duration::from_secs(5)) {
+        bail!("run `{run_id}` is not running (no live `sgloc run` holds its lock)");
+    }
+    Ok(())
+}
+
 /// Prints the extrinsics a running pipeline holds (the topic is latched: they arrive at once).
 pub fn show(run_id: &str, config_path: &Path, stage: &str, timeout: Duration) -> Result<ExitCode> {
     let (_, extrinsics_topic) = topics(config_path, stage)?;
+    require_live(run_id)?;
     let node = create_node(&format!("calibrate-{}", std::process::id()), &run_config(run_id)?)?;
     let results = MessageInput::<CameraExtrinsics>::open(&node, "extrinsics", &extrinsics_topic)?;
     let started = Instant::now();
@@ -108,6 +118,7 @@ pub fn run(run_id: &str, claws: &[String], config_path: &Path, stage: &str, time
     let entry = entry(claws)?;
     let (install_topic, extrinsics_topic) = topics(config_path, stage)?;
     let iox = run_config(run_id)?;
+    require_live(run_id)?;
     let node = create_node(&format!("calibrate-{}", std::process::id()), &iox)?;
     let results = MessageInput::<CameraExtrinsics>::open(&node, "extrinsics", &extrinsics_topic)?;
     let output = MessageOutput::<InstallEntry>::open(&node, &install_topic)?;

@@ -204,7 +204,17 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     // now; this one holds its lock until it ends.
     match sgloc_runtime::shm::clean_stale_runs() {
         Ok((runs, files)) if !runs.is_empty() => {
-            eprintln!("sgloc: removed {files} shared-memory files of runs that ended without cleaning up: {runs:?}")
+            eprintln!("sgloc: removed {files} shared-memory files of runs that ended without cleaning up: {runs:?}");
+            // Their recordings here lack the footers their launcher would have given them.
+            for stale in &runs {
+                let dir = config.recordings_dir().join(stale);
+                if dir.is_dir() {
+                    match sgloc_runtime::recording::finalize_ended_run(&dir) {
+                        Ok(n) => eprintln!("sgloc: finalized {n} recording files of {}", dir.display()),
+                        Err(e) => eprintln!("sgloc: {e:#}"),
+                    }
+                }
+            }
         }
         Ok(_) => {}
         Err(e) => eprintln!("sgloc: cleaning runs that ended without cleaning up: {e:#}"),
@@ -269,6 +279,8 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         stage.child = Some(spawn(&stage.exe, name, 0)?);
     }
     let mut bar = options.progress.then(|| crate::progress::Bar::new("frames"));
+    let mut finalizer = Finalizer::start();
+    let mut finalized_at = Instant::now();
 
     let grace = Duration::from_millis(config.run.shutdown_grace_ms);
     let liveness = Duration::from_millis(config.run.liveness_timeout_ms);
@@ -291,6 +303,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             eprintln!("sgloc: stage `{name}` {}", describe(status));
             // What the dead process held in shared memory must go before its successor opens.
             sgloc_runtime::ports::remove_dead_nodes(&iox_config);
+
             if stage.mode == RestartMode::OnFailure && stage.restarts < stage.max_restarts {
                 stage.restarts += 1;
                 eprintln!("sgloc: restarting `{name}` ({} of {})", stage.restarts, stage.max_restarts);
@@ -325,6 +338,11 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                 eprintln!("sgloc: `{name}` is back, {} ms after it died", since.elapsed().as_millis());
             }
         }
+        // Closed segments get their footer while the run goes on.
+        if finalized_at.elapsed() >= FINALIZE_EVERY {
+            finalized_at = Instant::now();
+            finalizer.closed(&run_dir, &live_attempts(&stages));
+        }
         if stages.values().all(|s| s.finished) {
             break RunEnd::Completed;
         }
@@ -355,6 +373,12 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
 
     stop_all(&mut stages, grace);
     sgloc_runtime::ports::remove_dead_nodes(&iox_config);
+    // Every stage is gone: every segment is closed and gets its footer now.
+    finalizer.closed(&run_dir, &[]);
+    finalizer.finish();
+    if let Err(e) = std::fs::write(sgloc_runtime::recording::whole_marker(&run_dir), b"") {
+        eprintln!("sgloc: cannot mark the run's recordings whole: {e}");
+    }
     // Every stage is reaped: nothing of this run may stay in /dev/shm (iceoryx2 keeps its
     // management file, and a killed stage's services, after the last node is gone).
     if let Err(e) = sgloc_runtime::shm::remove_run_files(&run_id) {
@@ -443,6 +467,59 @@ fn wait_readable(socket: &mut UnixStream, timeout: Option<Duration>) -> Result<(
         socket.set_nonblocking(false)?;
     }
     Ok(())
+}
+
+/// How often the launcher looks for closed recording segments.
+const FINALIZE_EVERY: Duration = Duration::from_secs(2);
+
+/// The stage attempts running now (their newest segment is still being written).
+fn live_attempts(stages: &BTreeMap<String, StageProcess>) -> Vec<(String, u32)> {
+    stages.iter().filter(|(_, s)| s.child.is_some()).map(|(name, s)| (name.clone(), s.restarts)).collect()
+}
+
+/// Gives closed recording segments their footer (`recording::finalize`), one at a time on a
+/// thread below the pipeline's, so neither a restart nor a frame waits for it.
+struct Finalizer {
+    queue: Option<std::sync::mpsc::Sender<PathBuf>>,
+    worker: std::thread::JoinHandle<()>,
+    queued: std::collections::HashSet<PathBuf>,
+}
+
+impl Finalizer {
+    fn start() -> Self {
+        let (queue, jobs) = std::sync::mpsc::channel::<PathBuf>();
+        let worker = std::thread::spawn(move || {
+            sgloc_runtime::background::lower_this_thread();
+            for path in jobs {
+                match sgloc_runtime::recording::finalize(&path) {
+                    Ok(sgloc_runtime::recording::Finalized::Repaired { dropped_bytes, .. }) if dropped_bytes > 0 => eprintln!(
+                        "sgloc: {} ended in a torn message (its stage was killed): kept every whole message, dropped the last {dropped_bytes} bytes",
+                        path.display()
+                    ),
+                    Ok(_) => {}
+                    Err(e) => eprintln!("sgloc: {e:#}"),
+                }
+            }
+        });
+        Self { queue: Some(queue), worker, queued: Default::default() }
+    }
+
+    /// Queues every segment of the run that no live attempt writes any more.
+    fn closed(&mut self, run_dir: &Path, live: &[(String, u32)]) {
+        for path in sgloc_runtime::recording::closed_segments(run_dir, live, &self.queued) {
+            if let Some(queue) = &self.queue {
+                let _ = queue.send(path.clone());
+            }
+            self.queued.insert(path);
+        }
+    }
+
+    /// Waits until every queued segment is finalized (the run's files are whole when `sgloc
+    /// run` returns).
+    fn finish(mut self) {
+        self.queue = None;
+        let _ = self.worker.join();
+    }
 }
 
 /// SIGTERM to every running stage, SIGKILL to any still up after the grace period; all reaped.

@@ -6,6 +6,7 @@ mod chessboard;
 mod eval;
 mod launcher;
 mod progress;
+mod soak;
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Parser, Subcommand};
@@ -158,6 +159,43 @@ enum Commands {
         #[arg(long, env = "SGLOC_REF_PYTHON")]
         python: Option<PathBuf>,
     },
+    /// Run the pipeline for hours on the bench session played again and again, and report each
+    /// stage's memory, open files and latency over time, and the recording's size per hour.
+    Soak {
+        /// How long, hours.
+        #[arg(long, required_unless_present = "report")]
+        hours: Option<f64>,
+        /// Do not run: report on the soak run in this directory (its vitals and files).
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Frames per second.
+        #[arg(long, default_value_t = 30.0)]
+        rate: f64,
+        /// Frame size, WIDTHxHEIGHT.
+        #[arg(long, default_value = "2560x1440")]
+        resolution: String,
+        /// The detect stage's mode.
+        #[arg(long, default_value = "tracked")]
+        detect_mode: String,
+        /// Memory growth is measured from this far into the run.
+        #[arg(long, default_value_t = 5.0)]
+        warmup_minutes: f64,
+        /// Latency is summed up over windows this long.
+        #[arg(long, default_value_t = 10.0)]
+        window_minutes: f64,
+        /// The run's `run.segment_minutes` (default: the pipeline's default).
+        #[arg(long)]
+        segment_minutes: Option<f64>,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Directory for the run, the session and the camera file.
+        #[arg(long, default_value = "recordings/soak")]
+        out: PathBuf,
+        /// Directory holding pipeline.toml.
+        #[arg(long, default_value = ".")]
+        pipelines: PathBuf,
+    },
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     View {
         /// A run id under the recordings directory, or a run directory.
@@ -207,6 +245,35 @@ fn real_main() -> Result<ExitCode> {
             })
         }
         Commands::View { run, config } => view(&run, &config),
+        Commands::Soak { hours, report, rate, resolution, detect_mode, warmup_minutes, window_minutes, segment_minutes, json, out, pipelines } => {
+            if let Some(run_dir) = report {
+                let report = soak::report(&run_dir, warmup_minutes, window_minutes)?;
+                print!("{}", soak::table(&report));
+                if let Some(path) = json {
+                    std::fs::write(&path, serde_json::to_vec_pretty(&report)?)?;
+                    println!("written: {}", path.display());
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
+            let options = soak::SoakOptions {
+                hours: hours.unwrap_or_default(),
+                rate_hz: rate,
+                resolution: bench::parse_resolution(&resolution)?,
+                detect_mode,
+                warmup_minutes,
+                window_minutes,
+                segment_minutes,
+                json: json.clone(),
+                out,
+                pipelines,
+            };
+            let report = soak::run(&options)?;
+            print!("{}", soak::table(&report));
+            if let Some(path) = json {
+                println!("written: {}", path.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Commands::Eval { scenario, runs, json, out, pipelines, python } => {
             let report = eval::run(&eval::EvalOptions { scenario, runs, json: json.clone(), out, pipelines, python })?;
             print!("{}", eval::table(&report));
@@ -294,20 +361,6 @@ fn sim(scenario: &Path, out: &Path) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// The `.rrd` files of a run, in name order.
-pub fn run_recordings(run_dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(run_dir)
-        .with_context(|| format!("cannot list {}", run_dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "rrd"))
-        .collect();
-    files.sort();
-    if files.is_empty() {
-        bail!("no .rrd files in {}", run_dir.display());
-    }
-    Ok(files)
-}
-
 fn view(run: &str, config: &Path) -> Result<ExitCode> {
     let as_dir = PathBuf::from(run);
     let run_dir = if as_dir.is_dir() {
@@ -320,8 +373,22 @@ fn view(run: &str, config: &Path) -> Result<ExitCode> {
         };
         recordings.join(run)
     };
-    let files = run_recordings(&run_dir)?;
-    // Same application and recording id in every file: the viewer shows them as one recording.
+    // A run whose launcher was killed left segments without their footer: given now, unless
+    // the run is still live (its newest segments are being written).
+    let run_id = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    if run_dir.is_dir() && !sgloc_runtime::shm::run_is_live(&run_id) {
+        let changed = sgloc_runtime::recording::finalize_ended_run(&run_dir)?;
+        if changed > 0 {
+            eprintln!("sgloc: gave {changed} recording files of {} their footer", run_dir.display());
+        }
+    }
+    let files = sgloc_runtime::recording::run_recordings(&run_dir)?;
+    if files.is_empty() {
+        bail!("no .rrd files in {}", run_dir.display());
+    }
+    // Every segment of every stage attempt carries the run's application and recording id:
+    // the viewer shows them all as one recording, on one `frame` timeline.
+    eprintln!("sgloc: opening {} recording files of {}", files.len(), run_dir.display());
     let status = std::process::Command::new("rerun").args(&files).status();
     match status {
         Ok(s) if s.success() => Ok(ExitCode::SUCCESS),

@@ -401,6 +401,12 @@ fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() 
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-run"), "{}", String::from_utf8_lossy(&out.stderr));
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|n| n.starts_with("sgloc_no-such-run_"))
+        .collect();
+    assert!(left.is_empty(), "calibrating a run that is not there left {left:?} in /dev/shm");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

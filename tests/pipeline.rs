@@ -48,6 +48,7 @@ source = "{source}"
 rate_hz = {rate_hz}
 repeat = {repeat}
 log_image = "jpeg"
+log_image_max_hz = 0.0
 
 [stages.detect]
 exe = "sgloc-detect"
@@ -216,27 +217,56 @@ fn signal_detect_during_run(config: &Path, run_id: &str, signal: i32) -> String 
 #[test]
 fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
     let dir = scratch("kill");
-    // 300 frames at 60 Hz: five seconds of run, killed after about one.
+    // 300 frames at 60 Hz: five seconds of run, killed after about one and a half; each
+    // stage's recording cut into segments of 0.6 s, so the kill lands in a run of segments,
+    // and its logs written every 0.1 s (a kill loses at most the last `record_flush_ms`).
     let config = pipeline(&dir, &aruco_dir(), 60.0, 300, "subpix");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, text.replace("[run]\n", "[run]\nsegment_minutes = 0.01\nrecord_flush_ms = 100\n")).unwrap();
     let run_id = format!("kill-{}", std::process::id());
     let run = dir.join("recordings").join(&run_id);
     let stderr = signal_detect_during_run(&config, &run_id, libc::SIGKILL);
     assert!(stderr.contains("restarting `detect`"), "{stderr}");
 
-    let before = run.join("detect.rrd");
-    let after = run.join("detect.restart1.rrd");
-    assert!(after.is_file(), "restart recording missing: {stderr}");
-    rerun_verify(&after);
-    let q = rrd_query(&[before.clone(), after.clone(), run.join("capture.rrd")]);
-    let frames_before = frames_of(&q, &before);
-    let frames_after = frames_of(&q, &after);
+    // Every file of the run is whole, the killed attempt's last segment too.
+    let files = sgloc_runtime::recording::run_recordings(&run).unwrap();
+    let out = Command::new("rerun").args(["rrd", "verify"]).args(&files).output().expect("rerun CLI");
+    assert!(out.status.success(), "rerun rrd verify: {}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let of = |stage: &str, attempt: u32| -> Vec<PathBuf> {
+        files
+            .iter()
+            .filter(|f| {
+                let name = f.file_name().unwrap().to_string_lossy().into_owned();
+                sgloc_runtime::recording::parse_segment_name(&name, stage).is_some_and(|(a, _)| a == attempt)
+            })
+            .cloned()
+            .collect()
+    };
+    let (before, after, capture) = (of("detect", 0), of("detect", 1), of("capture", 0));
+    assert!(before.len() >= 2 && after.len() >= 2 && capture.len() >= 3, "segments: {files:?}");
+    let q = rrd_query(&files);
+    // Frames in a stage's files, each once: no frame number repeats on its timeline.
+    let frames = |segments: &[PathBuf], pick: &dyn Fn(&Value, &Path) -> Vec<u64>| -> Vec<u64> {
+        let mut all: Vec<u64> = segments.iter().flat_map(|f| pick(&q, f)).collect();
+        let n = all.len();
+        all.sort_unstable();
+        all.dedup();
+        assert_eq!(all.len(), n, "a frame repeats across {segments:?}");
+        all
+    };
+    let images = |q: &Value, f: &Path| -> Vec<u64> {
+        q["files"][f.to_str().unwrap()]["frames"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect()
+    };
+    let frames_before = frames(&before, &frames_of);
+    let frames_after = frames(&after, &frames_of);
     assert!(frames_before.len() >= 20, "detections before the kill: {}", frames_before.len());
     assert!(frames_after.len() >= 20, "detections after the restart: {}", frames_after.len());
-    let last_before = *frames_before.iter().max().unwrap();
-    let first_after = *frames_after.iter().min().unwrap();
+    let last_before = *frames_before.last().unwrap();
+    let first_after = *frames_after.first().unwrap();
     assert!(first_after > last_before, "restart continues the timeline: {last_before} then {first_after}");
-    let captured = q["files"][run.join("capture.rrd").to_str().unwrap()]["frames"].as_array().unwrap().len();
-    assert_eq!(captured, 300, "capture logged every frame");
+    // What the killed attempt recorded is there without a gap up to its last frame.
+    assert_eq!(frames_before.len() as u64, last_before - frames_before[0] + 1, "a gap before the kill: {frames_before:?}");
+    assert_eq!(frames(&capture, &images), (0..300).collect::<Vec<u64>>(), "capture logged every frame, once");
     // A run with a killed stage leaves nothing in /dev/shm.
     let prefix = format!("sgloc_{run_id}_");
     let left: Vec<String> = std::fs::read_dir("/dev/shm")
@@ -316,10 +346,8 @@ fn stages_end_when_the_launcher_dies() {
         assert!(start.elapsed() < Duration::from_secs(15), "stages outlived the launcher");
         std::thread::sleep(Duration::from_millis(50));
     }
-    // They stopped by returning, so their recordings are complete files.
-    rerun_verify(&detect_rrd);
-    // The killed launcher could not clean its shared memory: the next run does, and its own
-    // at its end.
+    // The killed launcher could neither clean its shared memory nor give its stages' last
+    // segments their footers: the next run does both, and cleans its own at its end.
     let files_of = |run: &str| -> Vec<String> {
         let prefix = format!("sgloc_{run}_");
         std::fs::read_dir("/dev/shm")
@@ -336,6 +364,8 @@ fn stages_end_when_the_launcher_dies() {
     assert!(String::from_utf8_lossy(&out.stderr).contains(&run_id), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(files_of(&run_id), Vec::<String>::new(), "the stale run's files");
     assert_eq!(files_of(&next_id), Vec::<String>::new(), "the next run's own files");
+    rerun_verify(&detect_rrd);
+    assert!(sgloc_runtime::recording::whole_marker(detect_rrd.parent().unwrap()).exists(), "the stale run is marked whole");
 }
 
 #[test]

@@ -115,6 +115,11 @@ pub trait Message: ZeroCopySend + Copy + core::fmt::Debug + Send + Sync + 'stati
     }
     /// The message that tells readers the stream is over.
     fn end_of_stream(sequence: u64, capture_time_ns: u64) -> Self;
+    /// Whether the message is well formed: every count within its array's capacity. Readers
+    /// skip (and log) one that is not, rather than read its arrays clamped.
+    fn check(&self) -> Result<(), String> {
+        Ok(())
+    }
 }
 
 /// The versioned type name iceoryx2 checks when a port connects.
@@ -129,6 +134,9 @@ pub fn type_name_of<M: ZeroCopySend>() -> &'static str {
 #[macro_export]
 macro_rules! impl_message {
     ($ty:ty, $kind:literal, $qos:expr) => {
+        $crate::impl_message!($ty, $kind, $qos, counts {});
+    };
+    ($ty:ty, $kind:literal, $qos:expr, counts { $($count:ident <= $cap:expr),* $(,)? }) => {
         impl $crate::Message for $ty {
             const KIND: &'static str = $kind;
             const QOS: $crate::TopicQos = $qos;
@@ -143,6 +151,14 @@ macro_rules! impl_message {
             }
             fn end_of_stream(sequence: u64, capture_time_ns: u64) -> Self {
                 Self { sequence, capture_time_ns, flags: $crate::FRAME_FLAG_END_OF_STREAM, ..Default::default() }
+            }
+            fn check(&self) -> Result<(), String> {
+                $(
+                    if self.$count as usize > $cap {
+                        return Err(format!("{} = {} is over its capacity {}", stringify!($count), self.$count, $cap));
+                    }
+                )*
+                Ok(())
             }
         }
     };
@@ -244,7 +260,7 @@ impl MarkerDetections {
     }
 }
 
-impl_message!(MarkerDetections, "marker_detections", PER_FRAME_QOS);
+impl_message!(MarkerDetections, "marker_detections", PER_FRAME_QOS, counts { marker_count <= MAX_MARKERS });
 
 // ---------------------------------------------------------------------------------------------
 // Robot controller: joint state and gait events
@@ -315,7 +331,7 @@ impl JointState {
     }
 }
 
-impl_message!(JointState, "joint_state", PER_FRAME_QOS);
+impl_message!(JointState, "joint_state", PER_FRAME_QOS, counts { leg_count <= MAX_LEGS, joints_per_leg <= MAX_LEG_JOINTS });
 
 /// What a `GaitEvent` reports.
 #[repr(u32)]
@@ -485,7 +501,7 @@ impl GroundTruth {
     }
 }
 
-impl_message!(GroundTruth, "ground_truth", PER_FRAME_QOS);
+impl_message!(GroundTruth, "ground_truth", PER_FRAME_QOS, counts { claw_count <= MAX_TRUTH_CLAWS });
 
 // ---------------------------------------------------------------------------------------------
 // Localisation: claw estimates, extrinsics, snapped claws, robot pose, install entry
@@ -583,7 +599,7 @@ impl ClawEstimates {
     }
 }
 
-impl_message!(ClawEstimates, "claw_estimates", PER_FRAME_QOS);
+impl_message!(ClawEstimates, "claw_estimates", PER_FRAME_QOS, counts { claw_count <= MAX_CLAWS });
 
 /// Why the extrinsics changed (`CameraExtrinsics::reason`).
 #[repr(u32)]
@@ -718,7 +734,7 @@ impl SnappedClaws {
     }
 }
 
-impl_message!(SnappedClaws, "snapped_claws", PER_FRAME_QOS);
+impl_message!(SnappedClaws, "snapped_claws", PER_FRAME_QOS, counts { claw_count <= MAX_CLAWS });
 
 /// Where the robot's pose comes from (`RobotPose::pose_source`).
 #[repr(u32)]
@@ -809,7 +825,7 @@ pub struct RobotPose {
     pub guides: [GuideTube; 2],
 }
 
-impl_message!(RobotPose, "robot_pose", PER_FRAME_QOS);
+impl_message!(RobotPose, "robot_pose", PER_FRAME_QOS, counts { claw_count <= MAX_LEGS });
 
 /// One claw's tube as the operator counted it.
 #[repr(C)]
@@ -843,7 +859,7 @@ impl InstallEntry {
     }
 }
 
-impl_message!(InstallEntry, "install_entry", LATCHED_QOS);
+impl_message!(InstallEntry, "install_entry", LATCHED_QOS, counts { claw_count <= MAX_CLAWS });
 
 /// Suffix of the event service paired with each pub/sub service.
 pub const EVENT_SUFFIX: &str = "/event";
@@ -918,6 +934,12 @@ mod tests {
         assert_eq!(detections.markers().len(), MAX_MARKERS);
         let truth = GroundTruth { claw_count: 1000, ..Default::default() };
         assert_eq!(truth.claws().len(), MAX_TRUTH_CLAWS);
+        // ... and such a message is refused by its readers.
+        assert!(detections.check().unwrap_err().contains("marker_count = 99"));
+        assert!(truth.check().is_err());
+        assert!(JointState { joints_per_leg: 4, ..Default::default() }.check().is_err());
+        assert!(MarkerDetections { marker_count: MAX_MARKERS as u32, ..Default::default() }.check().is_ok());
+        assert!(GaitEvent::default().check().is_ok());
     }
 
     #[test]

@@ -39,6 +39,10 @@ pub enum ImageLogMode {
     Off,
 }
 
+fn default_log_image_max_hz() -> f64 {
+    0.4
+}
+
 fn default_repeat() -> u32 {
     1
 }
@@ -78,6 +82,11 @@ pub struct CaptureParams {
     /// Log every n-th frame's image (all frames are published regardless).
     #[serde(default = "default_every")]
     pub log_every_n: u64,
+    /// At most this many images a second into the recording, by capture time (0: no limit).
+    /// The default keeps a 30 frames/s 2560x1440 session's recording under 2 GB an hour (a
+    /// 2560x1440 JPEG at quality 85 of the simulated frames is about 0.9 MB).
+    #[serde(default = "default_log_image_max_hz")]
+    pub log_image_max_hz: f64,
     /// Bytes of the largest frame the shared-memory pool is laid out for (larger ones grow
     /// it). Unset: the source's own frame size where it says (a sim scenario, a video, a
     /// preloaded play), else 2560x1440 grey.
@@ -106,6 +115,8 @@ pub struct Capture {
     converted: Mat,
     /// Encodes and records the logged images off the frame's path.
     image_log: Option<ImageLog>,
+    /// Capture time of the last frame whose image went into the recording.
+    last_image_ns: Option<u64>,
 }
 
 /// The image log's worker: a logged frame is copied to it (into a buffer it hands back), and it
@@ -231,6 +242,9 @@ impl Stage for Capture {
         if p.log_every_n == 0 {
             return Err(("log_every_n".into(), "must be >= 1".into()));
         }
+        if !(p.log_image_max_hz.is_finite() && p.log_image_max_hz >= 0.0) {
+            return Err(("log_image_max_hz".into(), "must be >= 0 (0: no limit)".into()));
+        }
         if p.max_frame_bytes == Some(0) {
             return Err(("max_frame_bytes".into(), "must be > 0 (or left out)".into()));
         }
@@ -282,7 +296,7 @@ impl Stage for Capture {
             ImageLogMode::Off => None,
             mode => Some(ImageLog::start(ctx.rec.clone(), mode, params.log_jpeg_quality, format)?),
         };
-        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log })
+        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None })
     }
 
     fn pacing(&self) -> Pacing {
@@ -356,8 +370,12 @@ impl Stage for Capture {
             frame.copy_to(&mut target)?;
             Ok(())
         })?;
-        if let Some(log) = self.image_log.as_mut().filter(|_| sequence.is_multiple_of(self.params.log_every_n)) {
+        let min_gap_ns = if self.params.log_image_max_hz > 0.0 { (1e9 / self.params.log_image_max_hz) as u64 } else { 0 };
+        let due = sequence.is_multiple_of(self.params.log_every_n)
+            && self.last_image_ns.is_none_or(|last| capture_time_ns.saturating_sub(last) >= min_gap_ns);
+        if let Some(log) = self.image_log.as_mut().filter(|_| due) {
             log.offer(sequence, capture_time_ns, &frame)?;
+            self.last_image_ns = Some(capture_time_ns);
         }
         let _ = ctx.rec.log("capture/source", &rerun::TextLog::new(what).with_level(rerun::TextLogLevel::DEBUG));
         if self.source.rendered() > 0 {

@@ -566,7 +566,7 @@ impl ExtrinsicsCore {
         })
     }
 
-    /// Takes up a saved state: the extrinsics in force, the claws' known tubes and the cycle.
+    /// Takes up a saved state: the extrinsics in force, the cycle and any pending install entry.
     pub fn resume(&mut self, s: &SavedState) {
         let pose = Pose::from_rvec_tvec(s.rvec.into(), s.tvec_mm.into());
         self.current = Some(Current {
@@ -579,7 +579,12 @@ impl ExtrinsicsCore {
             capture_time_ns: s.capture_time_ns,
         });
         self.cycle = s.cycle;
-        self.known = s.known.iter().map(|k| (k.claw, *k)).collect();
+        // The claws' tubes are not taken up: the robot may have stepped while the stage was
+        // down (the state is saved at extrinsics changes, not at every step), and a claw held
+        // in its old tube would make the step read as a camera move. The extrinsics stand;
+        // the tubes come back with the next cycle's snapped claws (until then the camera-move
+        // watch has nothing to compare).
+        self.known.clear();
         self.install = s.install.as_ref().map(|v| v.iter().map(|(c, r, k)| (*c, TubeId { row: *r, col: *k })).collect());
     }
 }
@@ -762,7 +767,15 @@ mod tests {
         other.resume(&saved);
         assert_eq!(other.current().unwrap().version, 1);
         assert_eq!(other.current().unwrap().reason, ExtrinsicsReason::Resumed);
-        assert_eq!(other.known_tubes().count(), 3);
+        assert_eq!(other.known_tubes().count(), 0, "tubes are not taken up over a restart");
+        // The robot stepped while the stage was down: its markers shifted by four columns is
+        // not a camera move to the resumed stage.
+        let stepped: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        for seq in 2..6 {
+            let out = other.frame(&input(seq, markers(&truth_pose(0.0), &stepped), vec![]));
+            assert!(out.changes.is_empty(), "frame {seq}: {:?}", out.changes);
+        }
+        assert_eq!(other.current().unwrap().version, 1);
         let json = serde_json::to_string(&saved).unwrap();
         let back = serde_json::from_str::<SavedState>(&json).unwrap();
         let tubes = |s: &SavedState| s.known.iter().map(|k| (k.claw, k.row, k.col)).collect::<Vec<_>>();

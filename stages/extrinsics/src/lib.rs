@@ -288,16 +288,25 @@ impl ExtrinsicsStage {
     }
 
     fn process(&mut self, ctx: &mut Context, sequence: u64, parts: Parts, complete: bool) -> Result<()> {
-        let Some(detections) = parts.detections else {
-            ctx.warn(&format!("frame {sequence}: no detections arrived; frame skipped"));
-            return Ok(());
+        // A frame whose detections never came (detect restarting) still carries the robot's
+        // gait: a leg released and re-anchored meanwhile must not read as a camera move when
+        // the markers are seen again. It goes on with no marker seen, as a covered view would.
+        let capture_time_ns = match (&parts.detections, &parts.joints) {
+            (Some(d), _) => d.capture_time_ns,
+            (None, Some(j)) => j.capture_time_ns,
+            (None, None) => {
+                ctx.warn(&format!("frame {sequence}: neither detections nor joint state arrived; frame skipped"));
+                return Ok(());
+            }
         };
-        if !complete {
+        if parts.detections.is_none() {
+            ctx.warn(&format!("frame {sequence}: no detections arrived; its gait is applied with no marker seen"));
+        } else if !complete {
             ctx.warn(&format!("frame {sequence}: processed without all its joint state / gait events"));
         }
-        ctx.set_frame_time(sequence, detections.capture_time_ns);
+        ctx.set_frame_time(sequence, capture_time_ns);
         let mut markers = Vec::new();
-        for m in detections.markers() {
+        for m in parts.detections.iter().flat_map(|d| d.markers()) {
             if m.corners_px.iter().flatten().all(|v| v.is_finite()) {
                 markers.push((m.marker_id, m.corners_px.map(|c| Point2::new(c[0], c[1]))));
             } else {
@@ -306,7 +315,7 @@ impl ExtrinsicsStage {
         }
         let input = FrameInput {
             sequence,
-            capture_time_ns: detections.capture_time_ns,
+            capture_time_ns,
             markers,
             anchored_mask: parts.joints.map(|j| j.anchored_mask),
             gait: parts.gait,

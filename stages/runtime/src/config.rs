@@ -104,6 +104,24 @@ pub struct RunSection {
     /// library) is killed and restarted like a crashed one; 0: never.
     #[serde(default = "default_liveness_timeout_ms")]
     pub liveness_timeout_ms: u64,
+    /// Each stage's recording is cut into files of this many minutes (`<stage>.rrd`, then
+    /// `<stage>.seg1.rrd`, ...), so a crash loses no finished segment and no file grows
+    /// without bound; 0: one file per stage attempt.
+    #[serde(default = "default_segment_minutes")]
+    pub segment_minutes: f64,
+    /// How long a stage's Rerun logs are gathered into one chunk before they go to the file.
+    /// Longer: a smaller recording (each chunk carries its schema) and less footer memory;
+    /// shorter: a livelier viewer stream, and less lost when a stage is killed.
+    #[serde(default = "default_record_flush_ms")]
+    pub record_flush_ms: u64,
+}
+
+fn default_record_flush_ms() -> u64 {
+    1000
+}
+
+fn default_segment_minutes() -> f64 {
+    10.0
 }
 
 fn default_liveness_timeout_ms() -> u64 {
@@ -119,6 +137,8 @@ impl Default for RunSection {
             shutdown_grace_ms: default_shutdown_grace_ms(),
             external_topics: Vec::new(),
             liveness_timeout_ms: default_liveness_timeout_ms(),
+            segment_minutes: default_segment_minutes(),
+            record_flush_ms: default_record_flush_ms(),
         }
     }
 }
@@ -217,6 +237,13 @@ impl PipelineConfig {
             || self.run.application_id.is_empty()
         {
             return err(None, Some("run.application_id"), "use only [A-Za-z0-9_-]".into());
+        }
+        let minutes = self.run.segment_minutes;
+        if !(minutes == 0.0 || (minutes.is_finite() && (0.01..=1440.0).contains(&minutes))) {
+            return err(None, Some("run.segment_minutes"), format!("{minutes}: 0 (one file) or 0.01 to 1440 minutes"));
+        }
+        if !(1..=60_000).contains(&self.run.record_flush_ms) {
+            return err(None, Some("run.record_flush_ms"), format!("{}: 1 to 60000 ms", self.run.record_flush_ms));
         }
         if self.stages.is_empty() {
             return err(None, Some("stages"), "no stage is declared".into());

@@ -5,6 +5,7 @@ pub mod align;
 pub mod background;
 pub mod config;
 pub mod ports;
+pub mod recording;
 pub mod shm;
 pub mod site;
 pub mod stage;

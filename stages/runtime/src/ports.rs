@@ -400,6 +400,12 @@ impl<M: Message> InputPort for MessageInput<M> {
             self.subscriber.receive().map_err(|e| anyhow!("receive on `{}` failed: {e:?}", self.events.topic))?
         {
             let value: &M = sample.payload();
+            if let Err(why) = value.check() {
+                handle(Err(format!("{} of frame {}: {why}", M::KIND, value.sequence())));
+                count += 1;
+                self.events.acknowledge();
+                continue;
+            }
             handle(Ok(Received {
                 sequence: value.sequence(),
                 capture_time_ns: value.capture_time_ns(),

@@ -92,6 +92,37 @@ fn try_lock(file: &std::fs::File) -> bool {
     unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) == 0 }
 }
 
+/// Whether run `run_id` is live: its launcher holds its lock.
+pub fn run_is_live(run_id: &str) -> bool {
+    let path = locks_dir().join(format!("{run_id}.lock"));
+    match std::fs::OpenOptions::new().write(true).open(&path) {
+        // Taking the lock to look would race a starting launcher: a live lock refuses it.
+        Ok(file) => {
+            let free = try_lock(&file);
+            if free {
+                // Safety: unlocking our own descriptor.
+                unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_UN) };
+            }
+            !free
+        }
+        Err(_) => false,
+    }
+}
+
+/// Waits up to `timeout` for run `run_id` to be live (a launcher may still be starting it).
+pub fn wait_until_live(run_id: &str, timeout: std::time::Duration) -> bool {
+    let started = std::time::Instant::now();
+    loop {
+        if run_is_live(run_id) {
+            return true;
+        }
+        if started.elapsed() >= timeout {
+            return false;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
 /// Whether a process of run `run_id` (a stage or its launcher) is still alive.
 fn run_has_processes(run_id: &str) -> bool {
     let Ok(entries) = std::fs::read_dir("/proc") else { return false };
@@ -134,11 +165,14 @@ mod tests {
         let run = format!("shmtest-{}", std::process::id());
         let file = Path::new(SHM).join(format!("sgloc_{run}_service"));
         std::fs::write(&file, b"x").unwrap();
+        assert!(!run_is_live(&run));
         let lock = RunLock::acquire(&run).unwrap();
         assert!(RunLock::acquire(&run).is_err(), "a second live run with the same id");
+        assert!(run_is_live(&run) && wait_until_live(&run, std::time::Duration::ZERO));
         let (cleaned, _) = clean_stale_runs().unwrap();
         assert!(!cleaned.contains(&run) && file.exists(), "a live run is left alone");
         drop(lock);
+        assert!(!run_is_live(&run));
         // A launcher that died leaves its lock file, locked by nobody.
         std::fs::write(locks_dir().join(format!("{run}.lock")), b"").unwrap();
         let (cleaned, files) = clean_stale_runs().unwrap();

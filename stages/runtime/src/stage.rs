@@ -298,14 +298,11 @@ impl StageArgs {
     }
 }
 
-/// Where a stage's recording goes: `<recordings>/<run>/<stage>.rrd`, and for the n-th restart
-/// `<stage>.restart<n>.rrd`, so a crash never overwrites what was already recorded.
+/// Where a stage's recording starts: `<recordings>/<run>/<stage>.rrd`, and for the n-th restart
+/// `<stage>.restart<n>.rrd`, so a crash never overwrites what was already recorded (later
+/// segments: `recording::segment_path`).
 pub fn recording_path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
-    if attempt == 0 {
-        run_dir.join(format!("{stage}.rrd"))
-    } else {
-        run_dir.join(format!("{stage}.restart{attempt}.rrd"))
-    }
+    crate::recording::segment_path(run_dir, stage, attempt, 0)
 }
 
 /// What a stage's hooks can use.
@@ -328,6 +325,25 @@ pub struct Context {
     pub(crate) stats: StageStats,
     /// The stage loop's proof of life for the launcher (see `heartbeat_path`).
     heartbeat: Option<Heartbeat>,
+    /// When the recording moves on to its next file (`run.segment_minutes`).
+    segments: Option<Segments>,
+    /// Where and when the stage's `stats::Vitals` go.
+    vitals: Option<VitalsLog>,
+}
+
+struct VitalsLog {
+    file: std::fs::File,
+    started: Instant,
+    last: Instant,
+}
+
+/// The recording's current segment (see `recording`).
+struct Segments {
+    every: Duration,
+    started: Instant,
+    index: u32,
+    /// The live viewer stream beside the file, reconnected with each new file.
+    viewer: Option<rerun::external::re_uri::ProxyUri>,
 }
 
 /// A file whose modification time the stage loop moves on, at most every `HEARTBEAT_EVERY`:
@@ -347,14 +363,77 @@ pub fn heartbeat_path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
 }
 
 impl Context {
-    /// The stage loop is alive: moves the heartbeat on (cheaply; at most every 100 ms).
+    /// The stage loop is alive: moves the heartbeat on (cheaply; at most every 100 ms), and
+    /// starts the recording's next segment when it is time.
     fn beat(&mut self) {
         if let Some(h) = &mut self.heartbeat {
             if h.last.elapsed() >= HEARTBEAT_EVERY {
                 h.last = Instant::now();
                 let _ = h.file.set_modified(std::time::SystemTime::now());
+                if self.segments.as_ref().is_some_and(|s| s.started.elapsed() >= s.every) {
+                    self.next_segment();
+                }
+                if self.vitals.as_ref().is_some_and(|v| v.last.elapsed() >= crate::stats::VITALS_EVERY) {
+                    self.write_vitals();
+                }
             }
         }
+    }
+
+    /// One line of vitals to the stage's file and to the recording.
+    fn write_vitals(&mut self) {
+        let Some(log) = self.vitals.as_mut() else { return };
+        log.last = Instant::now();
+        let v = self.stats.vitals(log.started.elapsed());
+        if let Ok(mut line) = serde_json::to_vec(&v) {
+            line.push(b'\n');
+            use std::io::Write as _;
+            let _ = log.file.write_all(&line);
+        }
+        let base = format!("vitals/{}", self.stage);
+        let scalar = |name: &str, value: f64| {
+            let _ = self.rec.log(format!("{base}/{name}"), &rerun::Scalars::single(value));
+        };
+        scalar("rss_mb", v.memory.rss_mb);
+        scalar("anon_mb", v.memory.anon_mb);
+        scalar("open_files", v.open_files as f64);
+        scalar("threads", v.threads as f64);
+        if let Some(w) = v.process_ms {
+            scalar("process_p99_ms", w.p99);
+        }
+        for (topic, w) in &v.since_capture_ms {
+            scalar(&format!("since_capture_p99_ms/{}", topic.replace('/', "_")), w.p99);
+        }
+    }
+
+    /// Closes the recording's current file (its footer is written) and goes on in the next.
+    /// Every thread's next log goes to the new file: the sink is swapped under all of them.
+    fn next_segment(&mut self) {
+        let Some(segments) = self.segments.as_mut() else { return };
+        let next = segments.index + 1;
+        let path = crate::recording::segment_path(&self.run_dir, &self.stage, self.attempt, next);
+        let file = match crate::recording::open_segment(&path) {
+            Ok(file) => file,
+            Err(e) => {
+                // Recording on in the current file beats losing it; retried next segment time.
+                segments.started = Instant::now();
+                self.warn(&format!("cannot open the next recording segment {}: {e}; the current one goes on", path.display()));
+                return;
+            }
+        };
+        segments.index = next;
+        segments.started = Instant::now();
+        match segments.viewer.clone() {
+            None => self.rec.set_sink(Box::new(file)),
+            Some(uri) => self.rec.set_sinks((file, rerun::sink::GrpcSink::new(uri))),
+        }
+        // The swap has flushed and closed the previous file: the launcher may finalize it.
+        let marker = crate::recording::writing_marker(&self.run_dir, &self.stage, self.attempt);
+        let tmp = marker.with_extension("segment.tmp");
+        if let Err(e) = std::fs::write(&tmp, next.to_string()).and_then(|_| std::fs::rename(&tmp, &marker)) {
+            self.warn(&format!("cannot write {}: {e}", marker.display()));
+        }
+        self.info(&format!("recording segment {next}: {}", path.display()));
     }
 
     /// The loop starts beating (the stage is set up: a long start is not a hang).
@@ -365,6 +444,16 @@ impl Context {
         }
         let file = std::fs::File::create(&path).map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?;
         self.heartbeat = Some(Heartbeat { file, path, last: Instant::now() });
+        let vitals = crate::stats::Vitals::path(&self.run_dir, &self.stage, self.attempt);
+        if let Some(dir) = vitals.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&vitals)
+            .map_err(|e| anyhow!("cannot open {}: {e}", vitals.display()))?;
+        self.vitals = Some(VitalsLog { file, started: Instant::now(), last: Instant::now() });
         Ok(())
     }
 
@@ -373,6 +462,31 @@ impl Context {
         if let Some(h) = self.heartbeat.take() {
             let _ = std::fs::remove_file(&h.path);
         }
+    }
+
+    /// Where this stage keeps what a restarted attempt resumes from: `<run>/<stage>.state.json`.
+    pub fn state_path(&self) -> PathBuf {
+        self.run_dir.join(format!("{}.state.json", self.stage))
+    }
+
+    /// Saves the stage's resume state (written whole, then renamed: a kill leaves the old one).
+    pub fn save_state<T: serde::Serialize>(&self, state: &T) -> Result<()> {
+        let path = self.state_path();
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_vec(state)?)
+            .and_then(|_| std::fs::rename(&tmp, &path))
+            .map_err(|e| anyhow!("cannot save the resume state {}: {e}", path.display()))
+    }
+
+    /// A restarted attempt's resume state (`None` on a first start or when none was saved); an
+    /// unreadable one is an error naming the file.
+    pub fn load_state<T: serde::de::DeserializeOwned>(&self) -> Result<Option<T>> {
+        let path = self.state_path();
+        if self.attempt == 0 || !path.exists() {
+            return Ok(None);
+        }
+        let text = std::fs::read(&path).map_err(|e| anyhow!("cannot read {}: {e}", path.display()))?;
+        serde_json::from_slice(&text).map(Some).map_err(|e| anyhow!("{}: not a resume state of `{}`: {e}", path.display(), self.stage))
     }
 
     /// Puts everything logged next on the capture frame's timelines.
@@ -543,17 +657,30 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         rerun::ApplicationId::try_from(config.run.application_id.clone())
             .map_err(|e| anyhow!("run.application_id: {e}"))?,
     )
-    .recording_id(args.run_id.as_str());
-    let rec = match &args.viewer {
-        None => builder.save(&rrd),
-        Some(url) => {
-            // The file as always, and the live stream beside it.
-            let uri = url.parse::<rerun::external::re_uri::ProxyUri>().map_err(|e| anyhow!("--viewer {url}: {e}"))?;
-            let file = rerun::sink::FileSink::new(&rrd).map_err(|e| anyhow!("cannot open recording {}: {e}", rrd.display()))?;
-            builder.set_sinks((file, rerun::sink::GrpcSink::new(uri)))
-        }
+    .recording_id(args.run_id.as_str())
+    .batcher_config(rerun::log::ChunkBatcherConfig {
+        flush_tick: Duration::from_millis(config.run.record_flush_ms),
+        ..rerun::log::ChunkBatcherConfig::DEFAULT
+    });
+    let viewer = args
+        .viewer
+        .as_ref()
+        .map(|url| url.parse::<rerun::external::re_uri::ProxyUri>().map_err(|e| anyhow!("--viewer {url}: {e}")))
+        .transpose()?;
+    let file = crate::recording::open_segment(&rrd).map_err(|e| anyhow!("cannot open recording {}: {e}", rrd.display()))?;
+    let rec = match &viewer {
+        None => builder.set_sinks((file,)),
+        // The file as always, and the live stream beside it.
+        Some(uri) => builder.set_sinks((file, rerun::sink::GrpcSink::new(uri.clone()))),
     }
     .map_err(|e| anyhow!("cannot open recording {}: {e}", rrd.display()))?;
+    let segment_minutes = config.run.segment_minutes;
+    let segments = (segment_minutes > 0.0).then(|| Segments {
+        every: Duration::from_secs_f64(segment_minutes * 60.0),
+        started: Instant::now(),
+        index: 0,
+        viewer,
+    });
     let iox_config = run_config(&args.run_id)?;
     let node = create_node(&args.stage, &iox_config)?;
     let upstream_timeout = Duration::from_millis(config.run.upstream_timeout_ms.max(1));
@@ -570,6 +697,8 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         log_entity: format!("logs/{}", args.stage),
         stats: StageStats::new(&args.stage, args.attempt),
         heartbeat: None,
+        segments,
+        vitals: None,
     };
     ctx.info(&format!(
         "stage `{}` ({}) attempt {} of run {}, recording to {}",

@@ -10,29 +10,132 @@
 //!   process's resident memory.
 //!
 //! Records keep their frame's sequence so runs can be joined frame by frame; each series keeps
-//! at most `MAX_RECORDS` (about 9 hours at 30 frames/s) and counts what it left out.
+//! the most recent `MAX_RECORDS` (18 minutes at 30 frames/s) in memory laid out at its first
+//! record, and counts the older ones it let go, so an hours-long session's stage does not grow.
+//!
+//! Every `VITALS_EVERY` the stage loop also appends one line of `Vitals` (memory, open files,
+//! threads, counts, the latencies of the last interval) to `<run>/stats/<stage>.<attempt>.vitals.jsonl`
+//! and logs it to the recording: a long session's health over time (`sgloc soak` reads it).
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-pub const MAX_RECORDS: usize = 1 << 20;
+pub const MAX_RECORDS: usize = 1 << 15;
+/// Values a series keeps for the current vitals interval (beyond: counted, not kept).
+const WINDOW: usize = 4096;
 
 /// (sequence, nanoseconds) records of one measured quantity.
 #[derive(Debug, Default, Clone, Serialize, Deserialize)]
 pub struct Series {
+    /// Oldest first (in memory, a ring once full; `in_order` before reading).
     pub records: Vec<(u64, u64)>,
+    /// Older records let go to keep `MAX_RECORDS`.
     pub left_out: u64,
+    /// Where the ring writes next once full.
+    #[serde(skip)]
+    next: usize,
+    /// Values since the last `Vitals`.
+    #[serde(skip)]
+    window: Vec<u64>,
+    #[serde(skip)]
+    window_count: u64,
 }
 
 impl Series {
     pub fn push(&mut self, sequence: u64, ns: u64) {
+        if self.records.capacity() == 0 {
+            self.lay_out();
+        }
         if self.records.len() < MAX_RECORDS {
             self.records.push((sequence, ns));
         } else {
+            self.records[self.next] = (sequence, ns);
+            self.next = (self.next + 1) % MAX_RECORDS;
             self.left_out += 1;
         }
+        if self.window.len() < WINDOW {
+            self.window.push(ns);
+        }
+        self.window_count += 1;
     }
+
+    /// All the memory the series will use, taken and touched now: its resident size does not
+    /// creep up over the first minutes of a session (which a soak would read as a leak).
+    fn lay_out(&mut self) {
+        self.records.reserve_exact(MAX_RECORDS);
+        self.window.reserve_exact(WINDOW);
+        let page = 4096 / std::mem::size_of::<(u64, u64)>();
+        for slot in self.records.spare_capacity_mut().iter_mut().step_by(page) {
+            slot.write((0, 0));
+        }
+        for slot in self.window.spare_capacity_mut().iter_mut().step_by(page) {
+            slot.write(0);
+        }
+    }
+
+    /// Puts the records oldest first (the ring's start at index 0).
+    pub fn in_order(&mut self) {
+        self.records.rotate_left(self.next);
+        self.next = 0;
+    }
+
+    /// The values since the last call, summed up, and the window emptied.
+    pub fn take_window(&mut self, scale: f64) -> Option<Window> {
+        if self.window_count == 0 {
+            return None;
+        }
+        self.window.sort_unstable();
+        let v = &self.window;
+        let at = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1] as f64 * scale;
+        let w = Window { count: self.window_count, p50: at(0.5), p99: at(0.99), max: at(1.0) };
+        self.window.clear();
+        self.window_count = 0;
+        Some(w)
+    }
+}
+
+/// One interval's values of a series: count, and p50 / p99 / max of those kept.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Window {
+    pub count: u64,
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+/// How often a stage writes its `Vitals`.
+pub const VITALS_EVERY: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// A stage's health at one moment, and its latencies over the interval before it (ms).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Vitals {
+    pub realtime_ns: u64,
+    pub uptime_s: f64,
+    pub memory: Memory,
+    pub open_files: u64,
+    pub threads: u64,
+    pub received: BTreeMap<String, u64>,
+    pub sent: BTreeMap<String, u64>,
+    pub skipped: u64,
+    pub process_ms: Option<Window>,
+    pub since_capture_ms: BTreeMap<String, Window>,
+    pub custom_ms: BTreeMap<String, Window>,
+}
+
+impl Vitals {
+    pub fn path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
+        run_dir.join("stats").join(format!("{stage}.{attempt}.vitals.jsonl"))
+    }
+}
+
+/// Open file descriptors and threads of this process.
+fn open_files_and_threads() -> (u64, u64) {
+    let fds = std::fs::read_dir("/proc/self/fd").map(|d| d.count() as u64).unwrap_or(0);
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let threads = status.lines().find_map(|l| l.strip_prefix("Threads:")?.trim().parse().ok()).unwrap_or(0);
+    // read_dir's own descriptor is among those it listed.
+    (fds.saturating_sub(1), threads)
 }
 
 #[derive(Debug, Default, Serialize, Deserialize)]
@@ -107,9 +210,44 @@ impl StageStats {
         run_dir.join("stats").join(format!("{stage}.{attempt}.json"))
     }
 
+    fn all_series(&mut self) -> impl Iterator<Item = &mut Series> {
+        std::iter::once(&mut self.process)
+            .chain(self.hops.values_mut())
+            .chain(self.since_capture.values_mut())
+            .chain(self.custom.values_mut())
+    }
+
+    /// The stage's vitals now, over the interval since the last call.
+    pub fn vitals(&mut self, uptime: std::time::Duration) -> Vitals {
+        let (open_files, threads) = open_files_and_threads();
+        let windows = |m: &mut BTreeMap<String, Series>| -> BTreeMap<String, Window> {
+            m.iter_mut().filter_map(|(k, s)| Some((k.clone(), s.take_window(1e-6)?))).collect()
+        };
+        // Hops are not summed up per interval; their windows are emptied all the same.
+        for s in self.hops.values_mut() {
+            s.take_window(1.0);
+        }
+        Vitals {
+            realtime_ns: realtime_ns(),
+            uptime_s: uptime.as_secs_f64(),
+            memory: Memory::of_this_process(),
+            open_files,
+            threads,
+            received: self.received.clone(),
+            sent: self.sent.clone(),
+            skipped: self.skipped,
+            process_ms: self.process.take_window(1e-6),
+            since_capture_ms: windows(&mut self.since_capture),
+            custom_ms: windows(&mut self.custom),
+        }
+    }
+
     /// Writes the file (taking the memory reading now); a failure is reported, not fatal.
     pub fn write(&mut self, run_dir: &Path) -> anyhow::Result<PathBuf> {
         self.memory = Memory::of_this_process();
+        for series in self.all_series() {
+            series.in_order();
+        }
         let path = Self::path(run_dir, &self.stage, self.attempt);
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;
@@ -138,12 +276,35 @@ mod tests {
     }
 
     #[test]
-    fn series_are_bounded() {
+    fn series_keep_the_most_recent_records_in_fixed_memory() {
         let mut s = Series::default();
-        for i in 0..(MAX_RECORDS as u64 + 3) {
+        s.push(0, 0);
+        let (capacity, at) = (s.records.capacity(), s.records.as_ptr());
+        for i in 1..(MAX_RECORDS as u64 + 3) {
             s.push(i, i);
         }
         assert_eq!((s.records.len(), s.left_out), (MAX_RECORDS, 3));
+        assert_eq!((s.records.capacity(), s.records.as_ptr()), (capacity, at), "no reallocation");
+        s.in_order();
+        assert_eq!(s.records.first(), Some(&(3, 3)), "the oldest kept comes first");
+        assert_eq!(s.records.last(), Some(&(MAX_RECORDS as u64 + 2, MAX_RECORDS as u64 + 2)));
+        assert!(s.records.windows(2).all(|w| w[0].0 + 1 == w[1].0));
+    }
+
+    #[test]
+    fn vitals_sum_up_the_interval_and_start_the_next() {
+        let mut stats = StageStats::new("fuse", 0);
+        for (i, ms) in [1.0, 2.0, 3.0, 100.0].iter().enumerate() {
+            stats.since_capture.entry("sgloc/robot/pose".into()).or_default().push(i as u64, (ms * 1e6) as u64);
+        }
+        let v = stats.vitals(std::time::Duration::from_secs(10));
+        let w = v.since_capture_ms["sgloc/robot/pose"];
+        assert_eq!((w.count, w.p50, w.max), (4, 2.0, 100.0));
+        assert!(v.open_files >= 3 && v.threads >= 1 && v.memory.rss_mb > 0.0);
+        assert!(v.process_ms.is_none(), "nothing processed");
+        let next = stats.vitals(std::time::Duration::from_secs(20));
+        assert!(next.since_capture_ms.is_empty(), "the interval starts empty");
+        assert_eq!(stats.since_capture["sgloc/robot/pose"].records.len(), 4, "the records stay");
     }
 
     #[test]

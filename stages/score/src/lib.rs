@@ -36,7 +36,7 @@ pub struct ScoreParams {
     pub estimator_stage: String,
 }
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct ClawScore {
     pub claw: u32,
     /// [row, col] after snapping and any correction; null when the claw was not seen.
@@ -46,10 +46,10 @@ pub struct ClawScore {
     pub error_mm: Option<f64>,
     /// The estimate itself (before snapping), mm.
     pub estimate_mm: Option<[f64; 2]>,
-    pub flags: Vec<&'static str>,
+    pub flags: Vec<String>,
 }
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct CycleScore {
     pub cycle: u32,
     pub frame: u64,
@@ -57,7 +57,7 @@ pub struct CycleScore {
     pub body_error_mm: Option<f64>,
     /// The fused body centre, mm (what `RobotPose` said at this frame).
     pub body_mm: Option<[f64; 2]>,
-    pub pose_source: &'static str,
+    pub pose_source: String,
     /// The tubes the probe guides face, [row, col] each, and the truth's.
     pub guide_tubes: Option<[[i32; 2]; 2]>,
     pub true_guide_tubes: [[i32; 2]; 2],
@@ -83,8 +83,9 @@ impl Stats {
     }
 }
 
-/// Accumulates the scores of a run.
-#[derive(Debug, Default)]
+/// Accumulates the scores of a run (saved as the stage's resume state: a restarted score
+/// stage goes on from what it had summed up).
+#[derive(Debug, Default, Serialize, Deserialize)]
 pub struct Scorer {
     pub cycles: Vec<CycleScore>,
     /// Per-frame errors of every seen anchored claw (all frames).
@@ -95,8 +96,8 @@ pub struct Scorer {
     pub frames: u64,
 }
 
-fn flag_names(flags: u32) -> Vec<&'static str> {
-    let mut out = Vec::new();
+fn flag_names(flags: u32) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
     for (bit, name) in [
         (CLAW_CORRECTED, "corrected"),
         (CLAW_NEEDS_REVIEW, "needs_review"),
@@ -104,7 +105,7 @@ fn flag_names(flags: u32) -> Vec<&'static str> {
         (CLAW_OFF_TUBE, "off_tube"),
     ] {
         if flags & bit != 0 {
-            out.push(name);
+            out.push(name.to_owned());
         }
     }
     out
@@ -156,9 +157,19 @@ impl Scorer {
         if let Some(q) = pose_valid {
             errors.body_mm = Some((q.body_x_mm - truth.body_x_mm).hypot(q.body_y_mm - truth.body_y_mm));
         }
-        // Where the cycle completes: the cycle's first settled frame.
+        // Where the cycle completes: the cycle's first settled frame, or, if no claw was
+        // snapped on it (the view covered, a stage restarting), the next settled frame that has
+        // one: the robot still stands in that position.
         let settled = truth.phase == CrawlPhase::Settled as u32 && truth.cycle > 0;
-        if settled && self.last_cycle_scored != Some(truth.cycle) {
+        let any_snapped = |p: &Parts| p.snapped.as_ref().is_some_and(|s| s.claws().iter().any(|c| c.claw_flags & CLAW_SNAPPED != 0));
+        let rescore = settled
+            && self.last_cycle_scored == Some(truth.cycle)
+            && any_snapped(p)
+            && self.cycles.last().is_some_and(|c| c.cycle == truth.cycle && c.claws.iter().all(|k| k.tube.is_none()));
+        if rescore {
+            self.cycles.pop();
+        }
+        if settled && (self.last_cycle_scored != Some(truth.cycle) || rescore) {
             self.last_cycle_scored = Some(truth.cycle);
             errors.scored_cycle = Some(truth.cycle);
             let mut claws = Vec::new();
@@ -191,7 +202,7 @@ impl Scorer {
                     .filter(|q| q.guides_valid == 1)
                     .map(|q| q.guides.map(|g| [g.tube_row, g.tube_col])),
                 true_guide_tubes: truth.guide_tubes,
-                pose_source: p.pose.as_ref().and_then(|q| PoseSource::from_u32(q.pose_source)).map_or("missing", PoseSource::name),
+                pose_source: p.pose.as_ref().and_then(|q| PoseSource::from_u32(q.pose_source)).map_or("missing", PoseSource::name).to_owned(),
                 guides_right,
             });
         }
@@ -214,7 +225,7 @@ impl Scorer {
         let all: Vec<&ClawScore> = self.cycles.iter().flat_map(|c| &c.claws).collect();
         let estimated: Vec<&&ClawScore> = all.iter().filter(|c| c.error_mm.is_some()).collect();
         let errors: Vec<f64> = estimated.iter().filter_map(|c| c.error_mm).collect();
-        let has = |c: &ClawScore, f: &str| c.flags.contains(&f);
+        let has = |c: &ClawScore, f: &str| c.flags.iter().any(|x| x == f);
         let snapped: Vec<&&ClawScore> = all.iter().filter(|c| c.tube.is_some()).collect();
         let in_true = snapped.iter().filter(|c| c.tube == Some(c.true_tube)).count();
         let wrong_unflagged = snapped.iter().filter(|c| c.tube != Some(c.true_tube) && !has(c, "needs_review")).count();
@@ -294,8 +305,20 @@ impl Stage for ScoreStage {
             ),
             None => ("unknown".to_owned(), None),
         };
+        let scorer = match ctx.load_state::<Scorer>()? {
+            Some(resumed) => {
+                ctx.info(&format!(
+                    "restarted: resuming from {} with {} cycles scored over {} frames",
+                    ctx.state_path().display(),
+                    resumed.cycles.len(),
+                    resumed.frames
+                ));
+                resumed
+            }
+            None => Scorer::default(),
+        };
         Ok(Self {
-            scorer: Scorer::default(),
+            scorer,
             join: FrameJoin::new(64),
             out: ctx.run_dir.join(&p.out),
             scenario: p.scenario,
@@ -389,8 +412,9 @@ impl ScoreStage {
             ctx.info(&format!("cycle {cycle}: {}", text.join("  ")));
             let wrong = c.claws.iter().filter(|s| s.tube.is_some_and(|t| t != s.true_tube)).count();
             ctx.rec.log("score/wrong_tubes", &rerun::Scalars::single(wrong as f64))?;
-            // A run cut short still leaves its summary so far.
+            // A run cut short still leaves its summary so far, and a restarted stage its sums.
             self.write(ctx)?;
+            ctx.save_state(&self.scorer)?;
         }
         Ok(())
     }
@@ -437,5 +461,19 @@ mod tests {
         assert_eq!(j["cycles"].as_array().unwrap().len(), 3);
         assert_eq!(j["cycles"][0]["claws"][0]["tube"], serde_json::json!([5, 9]));
         assert_eq!(Stats::of(&[1.0, 2.0, 3.0, 4.0]).p95, Some(4.0));
+    }
+
+    #[test]
+    fn a_cycle_unseen_on_its_first_standing_frame_is_scored_on_the_next_seen_one() {
+        let mut s = Scorer::default();
+        let mut unseen = parts(1, CrawlPhase::Settled, 102.0, 9, 0);
+        unseen.snapped.as_mut().unwrap().claws[0].claw_flags = 0;
+        s.frame(0, &unseen);
+        assert_eq!(s.cycles.len(), 1);
+        assert!(s.cycles[0].claws[0].tube.is_none());
+        s.frame(1, &parts(1, CrawlPhase::Settled, 101.0, 9, 0));
+        s.frame(2, &parts(1, CrawlPhase::Settled, 103.0, 10, 0)); // scored already: not again
+        assert_eq!(s.cycles.len(), 1);
+        assert_eq!((s.cycles[0].frame, s.cycles[0].claws[0].tube), (1, Some([5, 9])));
     }
 }

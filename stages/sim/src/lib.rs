@@ -38,7 +38,9 @@ pub struct Simulator {
     pub session: Session,
     /// The scenario's text as given (written into datasets).
     pub scenario_text: String,
-    grid: RayGrid,
+    /// Every pixel's ray, made at the first render: a session read from the cache (a capture
+    /// restarting mid-session) never pays for it (half a second at 2560x1440).
+    grid: std::sync::OnceLock<RayGrid>,
     markers: Vec<(u32, Texture)>,
 }
 
@@ -47,13 +49,22 @@ impl Simulator {
     pub fn new(text: &str, origin: &str) -> Result<Self> {
         let scenario = Scenario::parse(text, origin)?;
         let session = Session::plan(&scenario).map_err(|e| anyhow!("{origin}: {e}"))?;
-        let grid = RayGrid::new(&session.world.camera.model)?;
+        // Checked now (a camera it cannot trace is the scenario's error), built when rendering.
+        RayGrid::check(&session.world.camera.model)?;
         let dictionary = opencv::aruco::get_predefined_dictionary_i32(session.world.dictionary)?;
         let mut markers = Vec::new();
         for m in &session.world.robot.markers {
             markers.push((m.marker_id, marker_cells(&dictionary, m.marker_id)?));
         }
-        Ok(Self { session, scenario_text: text.to_owned(), grid, markers })
+        Ok(Self { session, scenario_text: text.to_owned(), grid: std::sync::OnceLock::new(), markers })
+    }
+
+    fn grid(&self) -> Result<&RayGrid> {
+        if let Some(grid) = self.grid.get() {
+            return Ok(grid);
+        }
+        let grid = RayGrid::new(&self.session.world.camera.model)?;
+        Ok(self.grid.get_or_init(|| grid))
     }
 
     pub fn load(path: &std::path::Path) -> Result<Self> {
@@ -98,7 +109,7 @@ impl Simulator {
         let record = truth::truth_record(&self.session, f, &scene);
         let lighting = self.lighting(self.session.world.camera.position_mm);
         let key = rng::hash(&[self.session.scenario.seed, 0xF4A3, index as u64]);
-        let frame = render::render(&scene, &self.grid, &f.camera_from_world, &self.session.scenario.render, &lighting, key);
+        let frame = render::render(&scene, self.grid()?, &f.camera_from_world, &self.session.scenario.render, &lighting, key);
         Ok((self.compress(frame)?, record))
     }
 
@@ -118,7 +129,7 @@ impl Simulator {
         let identity = Pose { rotation: Rotation3::identity(), translation: Vector3::zeros() };
         let lighting = self.lighting(Point3::origin());
         let key = rng::hash(&[self.session.scenario.seed, 0xCA1B, k as u64]);
-        let frame = render::render(&scene, &self.grid, &identity, &self.session.scenario.render, &lighting, key);
+        let frame = render::render(&scene, self.grid()?, &identity, &self.session.scenario.render, &lighting, key);
         self.compress(frame)
     }
 

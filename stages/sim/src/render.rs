@@ -23,6 +23,22 @@ pub struct RayGrid {
 }
 
 impl RayGrid {
+    /// Whether `camera` can be traced, on a coarse grid of pixel corners and the image's
+    /// border (where a distortion model fails first), without building the grid.
+    pub fn check(camera: &CameraModel) -> Result<()> {
+        let (width, height) = (camera.width_px as usize, camera.height_px as usize);
+        let step = 32;
+        let xs: Vec<usize> = (0..=width).step_by(step).chain([width]).collect();
+        let ys: Vec<usize> = (0..=height).step_by(step).chain([height]).collect();
+        for &j in &ys {
+            for &i in &xs {
+                let px = Point2::new(i as f64 - 0.5, j as f64 - 0.5);
+                camera.normalize(&px).map_err(|e| anyhow::anyhow!("camera model: corner row {j}: {e}"))?;
+            }
+        }
+        Ok(())
+    }
+
     pub fn new(camera: &CameraModel) -> Result<Self> {
         let (width, height) = (camera.width_px as usize, camera.height_px as usize);
         let rows = parallel_rows(height + 1, |j| {

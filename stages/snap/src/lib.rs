@@ -48,15 +48,44 @@ pub struct SnapCore {
     ambiguity_sigmas: f64,
     /// Tubes checked when the last cycle completed, with their flags, while still anchored.
     checked: BTreeMap<u32, (TubeId, u32)>,
+    /// The last frame processed: frames missing after it (a stage upstream restarting) may
+    /// hide a step, so the checked tubes are not kept across them.
+    last_sequence: Option<u64>,
+}
+
+/// What a restarted snap stage resumes from.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SnapState {
+    pub last_sequence: Option<u64>,
+    /// (claw, row, col, flags) of the claws checked at the last cycle's completion.
+    pub checked: Vec<(u32, i32, i32, u32)>,
 }
 
 impl SnapCore {
     pub fn new(robot: RobotModel, sheet: TubeSheet, ambiguity_sigmas: f64) -> Self {
-        Self { robot, sheet, ambiguity_sigmas, checked: BTreeMap::new() }
+        Self { robot, sheet, ambiguity_sigmas, checked: BTreeMap::new(), last_sequence: None }
+    }
+
+    /// What a restarted stage resumes from.
+    pub fn state(&self) -> SnapState {
+        SnapState {
+            last_sequence: self.last_sequence,
+            checked: self.checked.iter().map(|(claw, (tube, flags))| (*claw, tube.row, tube.col, *flags)).collect(),
+        }
+    }
+
+    pub fn resume(&mut self, state: &SnapState) {
+        self.last_sequence = state.last_sequence;
+        self.checked = state.checked.iter().map(|&(claw, row, col, flags)| (claw, (TubeId { row, col }, flags))).collect();
     }
 
     /// One frame's estimates to snapped claws, and the reviews the check raised.
     pub fn process(&mut self, est: &ClawEstimates) -> (SnappedClaws, Vec<Review>) {
+        // A claw "still anchored" across frames that never came may have stepped meanwhile.
+        if self.last_sequence.is_some_and(|last| est.sequence > last + 1) {
+            self.checked.clear();
+        }
+        self.last_sequence = Some(est.sequence);
         let mut out = SnappedClaws {
             sequence: est.sequence,
             capture_time_ns: est.capture_time_ns,
@@ -185,6 +214,8 @@ impl SnapCore {
 
 pub struct SnapStage {
     core: SnapCore,
+    /// The checked claws last saved in the resume state.
+    saved: Vec<(u32, i32, i32, u32)>,
 }
 
 impl Stage for SnapStage {
@@ -206,13 +237,32 @@ impl Stage for SnapStage {
         let robot = site.robot(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
         let sheet = site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
         ctx.info(&format!("snapping to {} (pitch {} mm), ambiguous below {} sigma", p.site.sheet, sheet.pitch_mm(), p.ambiguity_sigmas));
-        Ok(Self { core: SnapCore::new(robot, sheet, p.ambiguity_sigmas) })
+        let mut core = SnapCore::new(robot, sheet, p.ambiguity_sigmas);
+        let mut saved = Vec::new();
+        if let Some(state) = ctx.load_state::<SnapState>()? {
+            ctx.info(&format!(
+                "restarted: resuming after frame {:?} with {} checked claws from {}",
+                state.last_sequence,
+                state.checked.len(),
+                ctx.state_path().display()
+            ));
+            core.resume(&state);
+            saved = state.checked;
+        }
+        Ok(Self { core, saved })
     }
 
     fn on_input(&mut self, ctx: &mut Context, _input: usize, sample: Received<'_>) -> Result<()> {
         let est = sample.message::<ClawEstimates>()?;
         let (out, reviews) = self.core.process(est);
         ctx.send(0, &out)?;
+        // The consistency check's memory survives a restart (saved when it changes; the
+        // frame it was saved at tells the restarted stage whether frames went missing since).
+        let state = self.core.state();
+        if state.checked != self.saved {
+            ctx.save_state(&state)?;
+            self.saved = state.checked;
+        }
         for r in &reviews {
             ctx.warn(&format!("REVIEW {}", r.message));
         }
@@ -301,6 +351,27 @@ mod tests {
         let (out, _) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]], 0, 15));
         assert_eq!((out.claws()[1].tube_row, out.claws()[1].tube_col), (27, 37));
         assert_ne!(out.claws()[1].claw_flags & CLAW_CORRECTED, 0);
+    }
+
+    #[test]
+    fn checked_tubes_are_not_kept_across_missing_frames() {
+        let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
+        let offsets = [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]];
+        let (out, _) = core.process(&estimates(TubeId { row: 22, col: 37 }, offsets, EVENT_CYCLE_COMPLETE, 15));
+        assert_eq!(out.claws()[1].claw_flags & CLAW_CORRECTED, CLAW_CORRECTED);
+        let state = core.state();
+        assert_eq!((state.last_sequence, state.checked.len()), (Some(9), 4));
+        // Frame 10 never came (a stage upstream restarting): the robot may have stepped.
+        let mut later = estimates(TubeId { row: 22, col: 37 }, offsets, 0, 15);
+        later.sequence = 11;
+        let (out, _) = core.process(&later);
+        let c2 = out.claws()[1];
+        assert_eq!(c2.claw_flags & CLAW_CORRECTED, 0, "not held in its checked tube");
+        assert_ne!((c2.tube_row, c2.tube_col), (27, 37));
+        // A restarted stage resumes the state it saved.
+        let mut other = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
+        other.resume(&state);
+        assert_eq!(other.state(), state);
     }
 
     #[test]

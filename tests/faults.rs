@@ -1,0 +1,367 @@
+//! Fault injection through real processes: the default pipeline on a short simulated session,
+//! with one stage killed (`kill -9`) or stopped (`SIGSTOP`) at a random frame, and the launcher
+//! itself killed. After each fault:
+//!
+//! * the claws' identification matches the fault-free run's, cycle by cycle, and no claw is in
+//!   a wrong tube unflagged;
+//! * no frame number repeats on the `frame` timeline of the faulted stage's recordings;
+//! * everything the faulted attempt recorded up to shortly before the fault is in its files,
+//!   and every file of the run passes `rerun rrd verify`;
+//! * the restart took under a second (the launcher's "is back, N ms after it died");
+//! * nothing of the run is left in `/dev/shm`.
+//!
+//! CI runs `SGLOC_FAULT_TRIALS` (default 1) trials per stage and fault; the long form is
+//! `SGLOC_FAULT_TRIALS=20 cargo test --release -p sgloc --test faults -- --nocapture`, which
+//! prints the restart times' p50 / p99 per stage. `SGLOC_FAULT_SEED` picks the frames.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const REPO: &str = env!("CARGO_MANIFEST_DIR");
+
+/// Three crawl cycles of four columns, played at 8 frames/s, each standing 1.5 s once its
+/// legs are anchored: longer than a fault's outage (a stopped stage is noticed after 1 s and
+/// back within a fraction of one), as a real robot stands for many seconds between steps. The
+/// frames of an outage are lost; the cycle is still checked on a standing frame after it.
+const SESSION: &str = "name = \"faults\"\n[gait]\nsettled_frames = 12\n[[path]]\ncols = 4\ncycles = 3\n";
+const RATE: &str = "rate_hz = 8.0 ";
+/// Frames of the session: 2 install + 3 cycles of (1 body move + 4 swings + 12 settled).
+const FRAMES: u64 = 53;
+
+/// The stages, each with an entity it logs on every frame it handles.
+const STAGES: &[(&str, &str)] = &[
+    ("capture", "/camera/image"),
+    ("robot", "/robot/anchored_claws"),
+    ("detect", "/detect/time_ms"),
+    ("extrinsics", "/world/claws/estimates"),
+    ("snap", "/world/claws/snapped"),
+    ("fuse", "/fuse/body_x_mm"),
+    ("score", "/score/body_error_mm"),
+];
+
+fn exe(name: &str) -> PathBuf {
+    let path = PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name(name);
+    assert!(path.is_file(), "{} is not built: run `cargo build --release --workspace --bins`", path.display());
+    path
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sgloc-faults-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The repository's pipeline.toml on the fault session: segments of 1.2 s and logs flushed
+/// every 0.1 s (so a fault lands amid segments, and what it may lose is bounded), a stopped
+/// stage noticed after 1 s.
+fn pipeline(dir: &Path) -> PathBuf {
+    pipeline_with_liveness(dir, 1000)
+}
+
+fn pipeline_with_liveness(dir: &Path, liveness_ms: u64) -> PathBuf {
+    let mut text = std::fs::read_to_string(Path::new(REPO).join("pipeline.toml")).unwrap();
+    let scenario = dir.join("scenario.toml");
+    std::fs::write(&scenario, SESSION).unwrap();
+    text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
+    text = text.replace("scenarios/paper.toml", scenario.to_str().unwrap());
+    for (from, to) in [
+        ("rate_hz = 0.0 ", RATE),
+        ("liveness_timeout_ms = 10000 ", &format!("liveness_timeout_ms = {liveness_ms} ")),
+        ("segment_minutes = 10.0 ", "segment_minutes = 0.02\nrecord_flush_ms = 100 "),
+    ] {
+        assert!(text.contains(from), "pipeline.toml has no `{from}`");
+        text = text.replace(from, to);
+    }
+    let path = dir.join("pipeline.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn start(config: &Path, run_id: &str) -> Child {
+    Command::new(exe("sgloc"))
+        .args(["run", "--quiet", "--run-id", run_id, "--config"])
+        .arg(config)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits for the launcher (bounded), returning its stderr and whether it succeeded.
+fn finish(mut child: Child, limit: Duration) -> (bool, String) {
+    let mut err = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        std::io::Read::read_to_string(&mut err, &mut s).ok();
+        s
+    });
+    let started = Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if started.elapsed() > limit {
+            let _ = child.kill();
+            panic!("sgloc run did not finish within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    (status.success(), reader.join().unwrap())
+}
+
+fn pid_of(run_id: &str, stage: Option<&str>) -> Option<i32> {
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
+        let args: Vec<String> = cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
+        let found = match stage {
+            Some(stage) => has("--run-id", run_id) && has("--stage", stage) && has("--attempt", "0"),
+            None => args.get(1).is_some_and(|a| a == "run") && has("--run-id", run_id),
+        };
+        if found {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+/// The next frame the capture will send (its cursor), once it has one.
+fn next_frame(run: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(run.join("capture.cursor")).ok()?;
+    serde_json::from_str::<Value>(&text).ok()?["next_sequence"].as_u64()
+}
+
+fn summary(run: &Path) -> Value {
+    let path = run.join("summary.json");
+    serde_json::from_str(&std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}
+
+/// Per cycle, each claw's tube.
+fn identification(s: &Value) -> Vec<(u64, Vec<Value>)> {
+    s["cycles"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| (c["cycle"].as_u64().unwrap(), c["claws"].as_array().unwrap().iter().map(|k| k["tube"].clone()).collect()))
+        .collect()
+}
+
+fn verify_all(run: &Path) {
+    let files = sgloc_runtime::recording::run_recordings(run).unwrap();
+    assert!(!files.is_empty(), "no recordings in {}", run.display());
+    let out = Command::new("rerun").args(["rrd", "verify"]).args(&files).output().expect("rerun CLI");
+    assert!(out.status.success(), "rerun rrd verify: {}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+}
+
+/// The frames `entity` was logged at in `files`, in file order, repeats kept.
+fn logged_frames(entity: &str, files: &[PathBuf]) -> Vec<u64> {
+    let out = Command::new("python3").arg(format!("{REPO}/tests/rrd_entities.py")).arg(entity).args(files).output().unwrap();
+    assert!(out.status.success(), "rrd_entities.py: {}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    v[entity]["frames"].as_array().unwrap().iter().map(|f| f.as_u64().unwrap()).collect()
+}
+
+fn stage_files(run: &Path, stage: &str, attempt: Option<u32>) -> Vec<PathBuf> {
+    sgloc_runtime::recording::run_recordings(run)
+        .unwrap()
+        .into_iter()
+        .filter(|f| {
+            let name = f.file_name().unwrap().to_string_lossy().into_owned();
+            sgloc_runtime::recording::parse_segment_name(&name, stage).is_some_and(|(a, _)| attempt.is_none_or(|w| w == a))
+        })
+        .collect()
+}
+
+fn shm_left(run_id: &str) -> Vec<String> {
+    let prefix = format!("sgloc_{run_id}_");
+    std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|n| n.starts_with(&prefix))
+        .collect()
+}
+
+/// A small seeded generator (the frames faults land on).
+struct Lcg(u64);
+
+impl Lcg {
+    fn below(&mut self, n: u64) -> u64 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (self.0 >> 33) % n
+    }
+}
+
+fn env_u64(name: &str, default: u64) -> u64 {
+    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+}
+
+/// One fault: `signal` to `stage` (which logs `entity` every frame) once the capture is at
+/// frame `at`; trial `n` of its kind.
+struct Fault<'a> {
+    stage: &'a str,
+    entity: &'a str,
+    signal: i32,
+    at: u64,
+    n: u32,
+}
+
+/// Runs one fault and checks the run against `baseline`; returns the restart time, ms.
+fn trial(dir: &Path, config: &Path, baseline: &[(u64, Vec<Value>)], fault: Fault<'_>) -> u64 {
+    let Fault { stage, entity, signal, at, n } = fault;
+    let kind = if signal == libc::SIGKILL { "kill" } else { "stop" };
+    let run_id = format!("{kind}-{stage}-{n}-{}", std::process::id());
+    let run = dir.join("recordings").join(&run_id);
+    let child = start(config, &run_id);
+    let started = Instant::now();
+    let pid = loop {
+        assert!(started.elapsed() < Duration::from_secs(120), "{run_id}: frame {at} never came");
+        if next_frame(&run).is_some_and(|f| f >= at) {
+            if let Some(pid) = pid_of(&run_id, Some(stage)) {
+                break pid;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    unsafe { libc::kill(pid, signal) };
+    let faulted_at = next_frame(&run).unwrap();
+    let (ok, stderr) = finish(child, Duration::from_secs(300));
+    let what = format!("{run_id} ({kind} of `{stage}` at frame {faulted_at})");
+    assert!(ok, "{what}: the run failed:\n{stderr}");
+    assert!(stderr.contains(&format!("restarting `{stage}`")), "{what}: no restart:\n{stderr}");
+    let back = format!("`{stage}` is back, ");
+    let restart_ms: u64 = stderr
+        .lines()
+        .find_map(|l| l.split_once(&back).and_then(|(_, rest)| rest.split(' ').next()?.parse().ok()))
+        .unwrap_or_else(|| panic!("{what}: the launcher did not say when `{stage}` was back:\n{stderr}"));
+    // A stopped stage is noticed after the liveness deadline; the restart is what follows it.
+    let deadline_ms = if signal == libc::SIGKILL { 0 } else { 1000 };
+    assert!(restart_ms < deadline_ms + 1000, "{what}: back {restart_ms} ms after it died");
+
+    let s = summary(&run);
+    assert_eq!(s["claws"]["wrong_unflagged"], 0, "{what}: {}", s["claws"]);
+    assert_eq!(identification(&s), baseline, "{what}: the claws' identification differs from the fault-free run");
+
+    verify_all(&run);
+    let all = logged_frames(entity, &stage_files(&run, stage, None));
+    let mut unique = all.clone();
+    unique.sort_unstable();
+    unique.dedup();
+    assert_eq!(unique.len(), all.len(), "{what}: a frame repeats on `{stage}`'s timeline: {all:?}");
+    // What the faulted attempt did up to two frames (0.25 s) before the fault is in its files.
+    let before = logged_frames(entity, &stage_files(&run, stage, Some(0)));
+    if let (Some(first), Some(last)) = (before.iter().min(), before.iter().max()) {
+        assert!(*last + 3 >= faulted_at.min(FRAMES), "{what}: its files end at frame {last}");
+        let expected = if stage == "score" { before.len() as u64 } else { last - first + 1 };
+        assert_eq!(before.len() as u64, expected, "{what}: a gap in what it recorded: {before:?}");
+    } else {
+        assert!(faulted_at <= 3, "{what}: the faulted attempt recorded nothing");
+    }
+    assert!(shm_left(&run_id).is_empty(), "{what}: left in /dev/shm: {:?}", shm_left(&run_id));
+    let _ = std::fs::remove_dir_all(&run);
+    restart_ms
+}
+
+/// The fault-free run every faulted one is held to: per cycle, each claw's tube. Run once
+/// per test process, with the default liveness deadline: its first play renders the session
+/// into the cache (seconds a frame), which a 1 s deadline would take for a hang.
+fn baseline() -> &'static [(u64, Vec<Value>)] {
+    static BASELINE: std::sync::OnceLock<Vec<(u64, Vec<Value>)>> = std::sync::OnceLock::new();
+    BASELINE.get_or_init(|| {
+        let dir = scratch("baseline");
+        let config = pipeline_with_liveness(&dir, 10_000);
+        let run_id = format!("baseline-{}", std::process::id());
+        let (ok, stderr) = finish(start(&config, &run_id), Duration::from_secs(900));
+        assert!(ok, "the fault-free run failed:\n{stderr}");
+        let run = dir.join("recordings").join(&run_id);
+        let s = summary(&run);
+        assert_eq!(s["claws"]["wrong_unflagged"], 0);
+        let ids = identification(&s);
+        assert_eq!(ids.len(), 3, "three cycles scored: {s}");
+        assert!(ids.iter().all(|(_, claws)| claws.len() == 4 && claws.iter().all(Value::is_array)), "every claw identified: {s}");
+        verify_all(&run);
+        let _ = std::fs::remove_dir_all(&dir);
+        ids
+    })
+}
+
+fn quantile(v: &mut [u64], q: f64) -> u64 {
+    v.sort_unstable();
+    v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
+#[test]
+fn every_stage_killed_or_stopped_at_a_random_frame_costs_a_restart_not_the_session() {
+    let trials = env_u64("SGLOC_FAULT_TRIALS", 1) as u32;
+    let baseline = baseline();
+    let mut rng = Lcg(env_u64("SGLOC_FAULT_SEED", 2026));
+    let dir = scratch("matrix");
+    let config = pipeline(&dir);
+    let mut report = Vec::new();
+    for &(stage, entity) in STAGES {
+        for (signal, name) in [(libc::SIGKILL, "kill -9"), (libc::SIGSTOP, "SIGSTOP")] {
+            let mut times = Vec::new();
+            for n in 0..trials {
+                // Anywhere from the first crawl frame to the last cycle's settling.
+                let at = 3 + rng.below(FRAMES - 5);
+                times.push(trial(&dir, &config, baseline, Fault { stage, entity, signal, at, n }));
+            }
+            let line = format!(
+                "{stage:<10} {name:<8} {trials} trials: back after p50 {} ms, p99 {} ms, max {} ms",
+                quantile(&mut times.clone(), 0.5),
+                quantile(&mut times.clone(), 0.99),
+                times.iter().max().unwrap()
+            );
+            eprintln!("{line}");
+            report.push(line);
+        }
+    }
+    eprintln!("fault matrix ({trials} trials per stage and fault, seed {}):\n{}", env_u64("SGLOC_FAULT_SEED", 2026), report.join("\n"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_killed_launcher_leaves_whole_recordings_and_the_next_run_cleans_up() {
+    baseline(); // the session rendered
+    let dir = scratch("launcher");
+    let config = pipeline(&dir);
+    let mut rng = Lcg(env_u64("SGLOC_FAULT_SEED", 2026) ^ 0x5eed);
+    let run_id = format!("launcher-{}", std::process::id());
+    let run = dir.join("recordings").join(&run_id);
+    let child = start(&config, &run_id);
+    let at = 3 + rng.below(FRAMES - 6);
+    let started = Instant::now();
+    while next_frame(&run).is_none_or(|f| f < at) {
+        assert!(started.elapsed() < Duration::from_secs(120), "frame {at} never came");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let launcher = pid_of(&run_id, None).expect("the launcher runs");
+    unsafe { libc::kill(launcher, libc::SIGKILL) };
+    let _ = finish(child, Duration::from_secs(30));
+    // Its stages end on their own (they are told when their parent dies).
+    let started = Instant::now();
+    while STAGES.iter().any(|(stage, _)| pid_of(&run_id, Some(stage)).is_some()) {
+        assert!(started.elapsed() < Duration::from_secs(30), "stages outlived their launcher");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // The next run cleans the dead run's shared memory and gives its recordings their footer.
+    let next_id = format!("after-launcher-{}", std::process::id());
+    let (ok, stderr) = finish(start(&config, &next_id), Duration::from_secs(900));
+    assert!(ok, "the next run failed:\n{stderr}");
+    assert!(shm_left(&run_id).is_empty() && shm_left(&next_id).is_empty(), "left in /dev/shm");
+    verify_all(&run);
+    assert!(sgloc_runtime::recording::whole_marker(&run).exists(), "the dead run is marked whole");
+    for (stage, entity) in STAGES {
+        let frames = logged_frames(entity, &stage_files(&run, stage, None));
+        let mut unique = frames.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), frames.len(), "`{stage}` repeats a frame: {frames:?}");
+    }
+    let capture = logged_frames("/camera/image", &stage_files(&run, "capture", None));
+    assert!(capture.len() as u64 + 3 >= at, "the capture's images up to the kill: {capture:?} (killed at frame {at})");
+    let _ = std::fs::remove_dir_all(&dir);
+}
