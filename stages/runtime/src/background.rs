@@ -19,6 +19,7 @@ pub fn lower_this_thread() -> bool {
 mod tests {
     #[test]
     fn a_lowered_thread_is_in_the_idle_class() {
+        let caller = unsafe { libc::sched_getscheduler(0) };
         let policy = std::thread::spawn(|| {
             assert!(super::lower_this_thread());
             unsafe { libc::sched_getscheduler(0) }
@@ -26,7 +27,7 @@ mod tests {
         .join()
         .unwrap();
         assert_eq!(policy, libc::SCHED_IDLE);
-        // The caller's thread is untouched.
-        assert_eq!(unsafe { libc::sched_getscheduler(0) }, libc::SCHED_OTHER);
+        // The caller's thread is untouched (whatever class it runs in).
+        assert_eq!(unsafe { libc::sched_getscheduler(0) }, caller);
     }
 }
