@@ -97,17 +97,34 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
     }
     let mut stages = serde_json::Map::new();
     let mut worst_growth: f64 = 0.0;
+    let mut worst_trend: f64 = 0.0;
     for (stage, lines) in &vitals {
         let after: Vec<&Vitals> = lines.iter().filter(|v| minutes(v) >= warmup_minutes).collect();
         let (Some(first), Some(last)) = (after.first(), after.last()) else { continue };
+        // The first and the last whole window after the warm-up: their typical (median) level
+        // is the trend; the peak over the value at the warm-up bounds what the stage ever took.
+        let in_window = |v: &&&Vitals, from: f64| (from..from + window_minutes).contains(&minutes(v));
+        let last_from = warmup_minutes + ((end_minutes - warmup_minutes) / window_minutes).floor().max(1.0) * window_minutes - window_minutes;
         let growth = |pick: &dyn Fn(&Vitals) -> f64| -> Value {
             let base = pick(first);
             let max = after.iter().map(|v| pick(v)).fold(f64::MIN, f64::max);
-            let pct = |x: f64| if base > 0.0 { (x - base) / base * 100.0 } else { 0.0 };
-            json!({"at_warmup": base, "max": max, "last": pick(last), "max_growth_pct": pct(max), "last_growth_pct": pct(pick(last))})
+            let pct = |x: f64, of: f64| if of > 0.0 { (x - of) / of * 100.0 } else { 0.0 };
+            let mut early: Vec<f64> = after.iter().filter(|v| in_window(v, warmup_minutes)).map(|v| pick(v)).collect();
+            let mut late: Vec<f64> = after.iter().filter(|v| in_window(v, last_from)).map(|v| pick(v)).collect();
+            let (early, late) = (median(&mut early), median(&mut late));
+            json!({
+                "at_warmup": base,
+                "max": max,
+                "last": pick(last),
+                "max_growth_pct": pct(max, base),
+                "first_window_median": early,
+                "last_window_median": late,
+                "trend_pct": match (early, late) { (Some(e), Some(l)) => json!(pct(l, e)), _ => Value::Null },
+            })
         };
         let rss = growth(&|v| v.memory.rss_mb);
         worst_growth = worst_growth.max(rss["max_growth_pct"].as_f64().unwrap_or(0.0));
+        worst_trend = worst_trend.max(rss["trend_pct"].as_f64().unwrap_or(0.0));
         let restarts = lines.windows(2).filter(|w| w[1].uptime_s < w[0].uptime_s).count();
         stages.insert(
             stage.clone(),
@@ -181,7 +198,7 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
         }
         total
     };
-    let stats = crate::bench::read_stats(run_dir).ok();
+    let stats = crate::bench::read_stats(run_dir).ok().filter(|s| !s.is_empty());
     let sent_total = |stage: &str, topic: &str| -> Option<u64> {
         stats.as_ref().map(|s| s.get(stage).into_iter().flatten().filter_map(|x| x.sent.get(topic)).sum())
     };
@@ -206,6 +223,7 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
         "frames_without_pose": frames.saturating_sub(poses),
         "stages": stages,
         "worst_rss_growth_pct": worst_growth,
+        "worst_rss_trend_pct": worst_trend,
         "end_to_end_ms_over_time": over_time,
         "end_to_end_drift": drift,
         "end_to_end_p50_slope_ms_per_hour": slope(&p50_points),
@@ -345,15 +363,18 @@ pub fn table(report: &Value) -> String {
         report["run"].as_str().unwrap_or("?"),
     );
     out.push_str(&format!(
-        "stage        RSS MB at {} min -> max (growth %)   private MB -> max   open files -> max   threads   restarts\n",
+        "stage        RSS MB at {} min -> max (growth %)  first -> last window median (trend %)   private MB -> max   open files -> max   threads   restarts\n",
         report["warmup_minutes"]
     ));
     for (stage, s) in report["stages"].as_object().into_iter().flatten() {
         out.push_str(&format!(
-            "{stage:<12} {:>7} -> {:>7} ({:>5})        {:>6} -> {:>6}      {:>4} -> {:>4}        {:>3}       {}\n",
+            "{stage:<12} {:>7} -> {:>7} ({:>5})  {:>7} -> {:>7} ({:>5})        {:>6} -> {:>6}      {:>4} -> {:>4}        {:>3}       {}\n",
             n(&s["rss_mb"]["at_warmup"], 1),
             n(&s["rss_mb"]["max"], 1),
             n(&s["rss_mb"]["max_growth_pct"], 2),
+            n(&s["rss_mb"]["first_window_median"], 1),
+            n(&s["rss_mb"]["last_window_median"], 1),
+            n(&s["rss_mb"]["trend_pct"], 2),
             n(&s["anon_mb"]["at_warmup"], 1),
             n(&s["anon_mb"]["max"], 1),
             n(&s["open_files"]["at_warmup"], 0),

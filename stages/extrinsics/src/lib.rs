@@ -142,6 +142,9 @@ pub struct ExtrinsicsStage {
     state_path: PathBuf,
     camera: CameraModel,
     last_published: Option<CameraExtrinsics>,
+    /// Whether a robot controller feeds `joint_state` (without one, every claw counts as
+    /// anchored; with one, a frame whose joint state never came has no claw known anchored).
+    joints_connected: bool,
 }
 
 const IN_DETECTIONS: usize = 0;
@@ -203,7 +206,8 @@ impl Stage for ExtrinsicsStage {
             params.method, params.dynamic_update, params.camera_move_threshold_px, params.camera_move_frames
         ));
         log_sheet(ctx, &loaded.sheet)?;
-        Ok(Self { core, join: FrameJoin::new(32), state_path, camera: loaded.camera, last_published: None })
+        let joints_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key("joint_state"));
+        Ok(Self { core, join: FrameJoin::new(32), state_path, camera: loaded.camera, last_published: None, joints_connected })
     }
 
     fn on_start(&mut self, ctx: &mut Context) -> Result<()> {
@@ -304,6 +308,14 @@ impl ExtrinsicsStage {
         } else if !complete {
             ctx.warn(&format!("frame {sequence}: processed without all its joint state / gait events"));
         }
+        // The robot's state of a frame that never came (its controller restarting) is unknown:
+        // a claw may be stepping, so none is taken as anchored (none is held in its tube, and
+        // the markers' moving is not read as a camera move) until the joint state is back.
+        let anchored_mask = match parts.joints {
+            Some(j) => Some(j.anchored_mask),
+            None if self.joints_connected => Some(0),
+            None => None,
+        };
         ctx.set_frame_time(sequence, capture_time_ns);
         let mut markers = Vec::new();
         for m in parts.detections.iter().flat_map(|d| d.markers()) {
@@ -317,7 +329,7 @@ impl ExtrinsicsStage {
             sequence,
             capture_time_ns,
             markers,
-            anchored_mask: parts.joints.map(|j| j.anchored_mask),
+            anchored_mask,
             gait: parts.gait,
         };
         let out = self.core.frame(&input);
