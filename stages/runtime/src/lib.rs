@@ -19,3 +19,12 @@ pub use stage::{
     Stage, StageArgs,
 };
 pub use {anyhow, rerun};
+
+/// Writes `bytes` to `path` through a temporary file beside it and a rename, so a reader (or a
+/// restarted stage) never sees half a file, even when the writer is killed.
+pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)
+}

@@ -1,5 +1,5 @@
-//! A stage's Rerun recording on disk: its segment files, and the repair of a segment whose
-//! process was killed before it could write the footer.
+//! A stage's Rerun recording on disk: its segment files, and giving each closed segment the
+//! footer its stage does not write (`finalize`), whole messages kept when a kill tore it.
 //!
 //! A stage attempt records into `<stage>.rrd`, then `<stage>.seg1.rrd`, `<stage>.seg2.rrd`, ...
 //! (a restart into `<stage>.restart<n>.rrd`, `<stage>.restart<n>.seg1.rrd`, ...), a new file every
@@ -65,19 +65,6 @@ pub fn run_recordings(run_dir: &Path) -> Result<Vec<PathBuf>> {
         (stage, order, name)
     });
     Ok(files)
-}
-
-/// The last segment an attempt of a stage wrote (the one a kill can leave without a footer).
-pub fn last_segment(run_dir: &Path, stage: &str, attempt: u32) -> Option<PathBuf> {
-    let dir = std::fs::read_dir(run_dir).ok()?;
-    dir.filter_map(|e| e.ok())
-        .filter_map(|e| {
-            let name = e.file_name().to_string_lossy().into_owned();
-            let (a, s) = parse_segment_name(&name, stage)?;
-            (a == attempt).then_some((s, e.path()))
-        })
-        .max_by_key(|(s, _)| *s)
-        .map(|(_, p)| p)
 }
 
 /// What `finalize` found.
@@ -183,16 +170,21 @@ pub fn writing_marker(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
 /// a live one those below the segment it writes, skipping those in `done`.
 pub fn closed_segments(run_dir: &Path, live: &[(String, u32)], done: &std::collections::HashSet<PathBuf>) -> Vec<PathBuf> {
     let Ok(files) = run_recordings(run_dir) else { return Vec::new() };
-    let writing = |stage: &str, attempt: u32| -> u32 {
-        std::fs::read_to_string(writing_marker(run_dir, stage, attempt)).ok().and_then(|t| t.trim().parse().ok()).unwrap_or(0)
-    };
+    // Each live attempt's marker, read once.
+    let writing: Vec<(&str, u32, u32)> = live
+        .iter()
+        .map(|(stage, attempt)| {
+            let marker = std::fs::read_to_string(writing_marker(run_dir, stage, *attempt));
+            (stage.as_str(), *attempt, marker.ok().and_then(|t| t.trim().parse().ok()).unwrap_or(0))
+        })
+        .collect();
     files
         .into_iter()
         .filter(|f| !done.contains(f))
         .filter(|f| {
             let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            !live.iter().any(|(stage, attempt)| {
-                parse_segment_name(&name, stage).is_some_and(|(a, segment)| a == *attempt && segment >= writing(stage, a))
+            !writing.iter().any(|&(stage, attempt, current)| {
+                parse_segment_name(&name, stage).is_some_and(|(a, segment)| a == attempt && segment >= current)
             })
         })
         .collect()
@@ -315,9 +307,6 @@ mod tests {
         let names: Vec<String> =
             run_recordings(&dir).unwrap().iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
         assert_eq!(names, ["detect.rrd", "detect.seg2.rrd", "detect.seg10.rrd", "detect.restart1.rrd", "snap.rrd"]);
-        assert_eq!(last_segment(&dir, "detect", 0), Some(dir.join("detect.seg10.rrd")));
-        assert_eq!(last_segment(&dir, "detect", 1), Some(dir.join("detect.restart1.rrd")));
-        assert_eq!(last_segment(&dir, "detect", 2), None);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

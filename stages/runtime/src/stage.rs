@@ -406,8 +406,8 @@ impl Context {
         }
     }
 
-    /// Closes the recording's current file (its footer is written) and goes on in the next.
-    /// Every thread's next log goes to the new file: the sink is swapped under all of them.
+    /// Closes the recording's current file (the launcher gives it its footer) and goes on in
+    /// the next. Every thread's next log goes to the new file: the sink is swapped under all.
     fn next_segment(&mut self) {
         let Some(segments) = self.segments.as_mut() else { return };
         let next = segments.index + 1;
@@ -429,8 +429,7 @@ impl Context {
         }
         // The swap has flushed and closed the previous file: the launcher may finalize it.
         let marker = crate::recording::writing_marker(&self.run_dir, &self.stage, self.attempt);
-        let tmp = marker.with_extension("segment.tmp");
-        if let Err(e) = std::fs::write(&tmp, next.to_string()).and_then(|_| std::fs::rename(&tmp, &marker)) {
+        if let Err(e) = crate::write_atomic(&marker, next.to_string().as_bytes()) {
             self.warn(&format!("cannot write {}: {e}", marker.display()));
         }
         self.info(&format!("recording segment {next}: {}", path.display()));
@@ -472,9 +471,7 @@ impl Context {
     /// Saves the stage's resume state (written whole, then renamed: a kill leaves the old one).
     pub fn save_state<T: serde::Serialize>(&self, state: &T) -> Result<()> {
         let path = self.state_path();
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_vec(state)?)
-            .and_then(|_| std::fs::rename(&tmp, &path))
+        crate::write_atomic(&path, &serde_json::to_vec(state)?)
             .map_err(|e| anyhow!("cannot save the resume state {}: {e}", path.display()))
     }
 

@@ -252,9 +252,7 @@ impl StageStats {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;
         }
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_vec(self)?)?;
-        std::fs::rename(&tmp, &path)?;
+        crate::write_atomic(&path, &serde_json::to_vec(self)?)?;
         Ok(path)
     }
 }
