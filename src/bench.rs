@@ -37,6 +37,8 @@ pub struct BenchOptions {
     pub pipelines: PathBuf,
     /// A Python with `reference/requirements.txt`: time the Python reference on the same frames.
     pub python: Option<PathBuf>,
+    /// `run.realtime_priority` of the runs (`None`: the pipeline's).
+    pub realtime_priority: Option<u32>,
 }
 
 pub fn parse_resolution(text: &str) -> Result<(u32, u32)> {
@@ -187,12 +189,28 @@ pub fn shm_bytes(prefix: &str) -> u64 {
         .sum()
 }
 
+/// The stages' SCHED_FIFO priority in the runs (0: the normal class).
+fn realtime_priority(options: &BenchOptions) -> Result<u32> {
+    if let Some(p) = options.realtime_priority {
+        return Ok(p);
+    }
+    let path = options.pipelines.join("pipeline.toml");
+    Ok(sgloc_runtime::PipelineConfig::load(&path).map_err(|e| anyhow::anyhow!("{e}"))?.run.realtime_priority)
+}
+
 /// One trial: the pipeline at one rate, for `seconds` (at least one play of the session).
 fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path, rate: f64, play_length: u64) -> Result<Value> {
     let frames_wanted = ((rate * options.seconds).ceil() as u64).max(play_length);
     let plays = frames_wanted.div_ceil(play_length) as u32;
     let name = format!("bench-{}x{}-{}-{rate}hz", res.0, res.1, options.detect_mode);
     let config = pipeline_for(&options.pipelines, scenario, camera, rate, plays, &options.detect_mode, &options.out, &name)?;
+    if let Some(priority) = options.realtime_priority {
+        let mut table: toml::Table = toml::from_str(&std::fs::read_to_string(&config)?)?;
+        if let Some(run) = table.get_mut("run").and_then(toml::Value::as_table_mut) {
+            run.insert("realtime_priority".into(), toml::Value::Integer(priority.into()));
+        }
+        std::fs::write(&config, toml::to_string(&table)?)?;
+    }
     let run_id = format!("{name}-{}", std::process::id()).replace('.', "_");
     let run_dir = options.out.join(&run_id);
     let _ = std::fs::remove_dir_all(&run_dir);
@@ -388,6 +406,7 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
     let report = json!({
         "machine": machine,
         "detect_mode": options.detect_mode,
+        "realtime_priority": realtime_priority(options)?,
         "seconds_per_trial": options.seconds,
         "resolutions": resolutions,
         "python_reference_ms_per_frame": python_ms,
@@ -441,10 +460,11 @@ pub fn table(report: &Value) -> String {
     let n = |v: &Value, d: usize| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.d$}"));
     let floor = &report["machine"]["wakeup_floor_us"];
     let mut out = format!(
-        "sgloc bench on {} cpus ({}), detection {}; this machine wakes a blocked thread in {} us p50, {} us p99\n",
+        "sgloc bench on {} cpus ({}), detection {}, stages' SCHED_FIFO priority {}; this machine wakes a blocked thread in {} us p50, {} us p99\n",
         report["machine"]["cpus"],
         report["machine"]["cpu_model"].as_str().unwrap_or("?"),
         report["detect_mode"].as_str().unwrap_or("?"),
+        report["realtime_priority"],
         n(&floor["p50"], 1),
         n(&floor["p99"], 1),
     );

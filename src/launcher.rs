@@ -258,7 +258,12 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     // The launcher's node creates the run's iceoryx2 management files before any stage does,
     // so they are made owner-only before anything else can open them.
     let _launcher_node = sgloc_runtime::ports::create_node("launcher", &iox_config)?;
-    sgloc_runtime::shm::restrict_run_files(&run_id)?;
+    let access = match &config.run.shm_group {
+        Some(group) => sgloc_runtime::shm::Access::Group(sgloc_runtime::shm::group_id(group)?),
+        None => sgloc_runtime::shm::Access::User,
+    };
+    sgloc_runtime::shm::restrict_run_files(&run_id, access)?;
+    let mut restricted_at = Instant::now();
 
     let viewer = viewer_url(&options.viewer)?;
     eprintln!("sgloc: run {run_id}: {} stages, recording to {}", stages.len(), run_dir.display());
@@ -271,9 +276,19 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         .as_ref()
         .map(|p| std::fs::OpenOptions::new().create(true).append(true).open(p).with_context(|| format!("cannot open {}", p.display())))
         .transpose()?;
+    let realtime = config.run.realtime_priority;
+    if realtime > 0 {
+        sgloc_runtime::background::may_raise(realtime).map_err(|e| {
+            anyhow!(
+                "{}: run.realtime_priority = {realtime}: this user may not run SCHED_FIFO threads at that priority ({e}); \
+                 give it CAP_SYS_NICE or an RLIMIT_RTPRIO of {realtime}, or set 0",
+                config.path.display()
+            )
+        })?;
+    }
     let spawn = |exe: &Path, name: &str, attempt: u32| -> Result<Child> {
         let stderr = log.as_ref().map(|f| f.try_clone()).transpose()?;
-        spawn(exe, &config_abs, name, &run_id, attempt, viewer, stderr)
+        spawn(exe, &config_abs, name, &run_id, attempt, viewer, stderr, realtime)
     };
     for (name, stage) in stages.iter_mut() {
         stage.child = Some(spawn(&stage.exe, name, 0)?);
@@ -338,6 +353,13 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                 eprintln!("sgloc: `{name}` is back, {} ms after it died", since.elapsed().as_millis());
             }
         }
+        // Files the stages opened since (their ports, a restart's) get the run's access.
+        if restricted_at.elapsed() >= ACCESS_EVERY {
+            restricted_at = Instant::now();
+            if let Err(e) = sgloc_runtime::shm::restrict_run_files(&run_id, access) {
+                eprintln!("sgloc: {e:#}");
+            }
+        }
         // Closed segments get their footer while the run goes on.
         if finalized_at.elapsed() >= FINALIZE_EVERY {
             finalized_at = Instant::now();
@@ -365,6 +387,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         if liveness > Duration::ZERO || stages.values().any(|s| s.restarting_since.is_some()) {
             timeout = Some(timeout.map_or(LIVENESS_TICK, |t| t.min(LIVENESS_TICK)));
         }
+        timeout = Some(timeout.map_or(ACCESS_EVERY, |t| t.min(ACCESS_EVERY)));
         wait_readable(&mut wake_rx, timeout)?;
     };
     if let Some(bar) = &bar {
@@ -406,7 +429,10 @@ fn describe(status: ExitStatus) -> String {
 const PROGRESS_TICK: Duration = Duration::from_millis(500);
 /// How often the launcher looks at the stages' heartbeats.
 const LIVENESS_TICK: Duration = Duration::from_millis(100);
+/// How often the run's shared-memory files get its access (`restrict_run_files`).
+const ACCESS_EVERY: Duration = Duration::from_millis(250);
 
+#[allow(clippy::too_many_arguments)] // one process's command line and its place in the machine
 fn spawn(
     exe: &Path,
     config: &Path,
@@ -415,6 +441,7 @@ fn spawn(
     attempt: u32,
     viewer: Option<&str>,
     stderr: Option<std::fs::File>,
+    realtime_priority: u32,
 ) -> Result<Child> {
     let mut command = Command::new(exe);
     if let Some(file) = stderr {
@@ -435,9 +462,13 @@ fn spawn(
     }
     // Stages must not outlive the launcher, however it dies.
     unsafe {
-        command.pre_exec(|| {
+        command.pre_exec(move || {
             if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
                 return Err(std::io::Error::last_os_error());
+            }
+            // The stage's main thread is its frame path; the threads it starts are not.
+            if realtime_priority > 0 {
+                sgloc_runtime::background::raise_this_thread(realtime_priority)?;
             }
             Ok(())
         });

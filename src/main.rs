@@ -158,6 +158,9 @@ enum Commands {
         /// paper's method on the same frames (default: $SGLOC_REF_PYTHON if set).
         #[arg(long, env = "SGLOC_REF_PYTHON")]
         python: Option<PathBuf>,
+        /// The stages' `run.realtime_priority` (SCHED_FIFO 1 to 99, 0 off; default: pipeline.toml's).
+        #[arg(long)]
+        realtime_priority: Option<u32>,
     },
     /// Run the pipeline for hours on the bench session played again and again, and report each
     /// stage's memory, open files and latency over time, and the recording's size per hour.
@@ -283,7 +286,7 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python } => {
+        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python, realtime_priority } => {
             let resolutions = resolutions.iter().map(|r| bench::parse_resolution(r)).collect::<Result<Vec<_>>>()?;
             let options = bench::BenchOptions {
                 resolutions,
@@ -295,6 +298,7 @@ fn real_main() -> Result<ExitCode> {
                 out,
                 pipelines,
                 python,
+                realtime_priority,
             };
             let report = bench::run(&options)?;
             print!("{}", bench::table(&report));

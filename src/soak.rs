@@ -7,7 +7,9 @@
 //! one line every `stats::VITALS_EVERY`, see `sgloc_runtime::stats`), the stages' final
 //! measurements and the run's files. Memory growth is measured from the first vitals after
 //! `warmup_minutes` (the first frames allocate the stages' buffers) to the largest value after
-//! it; latency drift compares the first and the last `window_minutes` after the warm-up.
+//! it, for the resident set and for the process's own part of it (less the pages of the run's
+//! shared memory it has touched, which a fixed frame pool bounds); latency drift compares the
+//! first and the last `window_minutes` after the warm-up.
 
 use crate::launcher::{self, RunEnd, RunOptions};
 use anyhow::{bail, Context as _, Result};
@@ -98,6 +100,8 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
     let mut stages = serde_json::Map::new();
     let mut worst_growth: f64 = 0.0;
     let mut worst_trend: f64 = 0.0;
+    let mut worst_own_growth: f64 = 0.0;
+    let mut worst_own_trend: f64 = 0.0;
     for (stage, lines) in &vitals {
         let after: Vec<&Vitals> = lines.iter().filter(|v| minutes(v) >= warmup_minutes).collect();
         let (Some(first), Some(last)) = (after.first(), after.last()) else { continue };
@@ -125,11 +129,20 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
         let rss = growth(&|v| v.memory.rss_mb);
         worst_growth = worst_growth.max(rss["max_growth_pct"].as_f64().unwrap_or(0.0));
         worst_trend = worst_trend.max(rss["trend_pct"].as_f64().unwrap_or(0.0));
+        // RSS counts the pages of the run's shared memory (the frame pool, every topic's
+        // samples) this process has touched so far; a reader touches more of a fixed pool as
+        // more frames are in flight at once (the machine loaded), which is not growth. What
+        // the process holds of its own is the rest.
+        let own = growth(&|v| v.memory.rss_mb - v.memory.shared_mb);
+        worst_own_trend = worst_own_trend.max(own["trend_pct"].as_f64().unwrap_or(0.0));
+        worst_own_growth = worst_own_growth.max(own["max_growth_pct"].as_f64().unwrap_or(0.0));
         let restarts = lines.windows(2).filter(|w| w[1].uptime_s < w[0].uptime_s).count();
         stages.insert(
             stage.clone(),
             json!({
                 "rss_mb": rss,
+                "own_mb": own,
+                "shared_mb": growth(&|v| v.memory.shared_mb),
                 "anon_mb": growth(&|v| v.memory.anon_mb),
                 "open_files": growth(&|v| v.open_files as f64),
                 "threads": growth(&|v| v.threads as f64),
@@ -224,6 +237,8 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
         "stages": stages,
         "worst_rss_growth_pct": worst_growth,
         "worst_rss_trend_pct": worst_trend,
+        "worst_own_growth_pct": worst_own_growth,
+        "worst_own_trend_pct": worst_own_trend,
         "end_to_end_ms_over_time": over_time,
         "end_to_end_drift": drift,
         "end_to_end_p50_slope_ms_per_hour": slope(&p50_points),
@@ -363,20 +378,23 @@ pub fn table(report: &Value) -> String {
         report["run"].as_str().unwrap_or("?"),
     );
     out.push_str(&format!(
-        "stage        RSS MB at {} min -> max (growth %)  first -> last window median (trend %)   private MB -> max   open files -> max   threads   restarts\n",
+        "stage        RSS MB at {} min -> max (growth %)  first -> last window median (trend %)   own MB first -> last window (trend %)   shared MB -> max   open files -> max   threads   restarts\n",
         report["warmup_minutes"]
     ));
     for (stage, s) in report["stages"].as_object().into_iter().flatten() {
         out.push_str(&format!(
-            "{stage:<12} {:>7} -> {:>7} ({:>5})  {:>7} -> {:>7} ({:>5})        {:>6} -> {:>6}      {:>4} -> {:>4}        {:>3}       {}\n",
+            "{stage:<12} {:>7} -> {:>7} ({:>5})  {:>7} -> {:>7} ({:>5})        {:>7} -> {:>7} ({:>5})        {:>6} -> {:>6}      {:>4} -> {:>4}        {:>3}       {}\n",
             n(&s["rss_mb"]["at_warmup"], 1),
             n(&s["rss_mb"]["max"], 1),
             n(&s["rss_mb"]["max_growth_pct"], 2),
             n(&s["rss_mb"]["first_window_median"], 1),
             n(&s["rss_mb"]["last_window_median"], 1),
             n(&s["rss_mb"]["trend_pct"], 2),
-            n(&s["anon_mb"]["at_warmup"], 1),
-            n(&s["anon_mb"]["max"], 1),
+            n(&s["own_mb"]["first_window_median"], 1),
+            n(&s["own_mb"]["last_window_median"], 1),
+            n(&s["own_mb"]["trend_pct"], 2),
+            n(&s["shared_mb"]["at_warmup"], 1),
+            n(&s["shared_mb"]["max"], 1),
             n(&s["open_files"]["at_warmup"], 0),
             n(&s["open_files"]["max"], 0),
             n(&s["threads"]["max"], 0),
@@ -399,6 +417,13 @@ pub fn table(report: &Value) -> String {
         n(&report["end_to_end_drift"]["p99_pct"], 1),
         n(&report["end_to_end_p50_slope_ms_per_hour"], 3),
         n(&report["end_to_end_p99_slope_ms_per_hour"], 3),
+    ));
+    out.push_str(&format!(
+        "memory, worst stage: RSS growth {} %, trend {} %; own (RSS less shared memory) growth {} %, trend {} %\n",
+        n(&report["worst_rss_growth_pct"], 2),
+        n(&report["worst_rss_trend_pct"], 2),
+        n(&report["worst_own_growth_pct"], 2),
+        n(&report["worst_own_trend_pct"], 2),
     ));
     let r = &report["recording"];
     out.push_str(&format!(

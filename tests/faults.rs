@@ -5,8 +5,9 @@
 //! * the claws' identification matches the fault-free run's, cycle by cycle, and no claw is in
 //!   a wrong tube unflagged;
 //! * no frame number repeats on the `frame` timeline of the faulted stage's recordings;
-//! * everything the faulted attempt recorded up to shortly before the fault is in its files,
-//!   and every file of the run passes `rerun rrd verify`;
+//! * everything the faulted attempt recorded up to shortly before the fault is in its files
+//!   (every frame its upstream stage sent in that span), and every file of the run passes
+//!   `rerun rrd verify`;
 //! * the restart took under a second (the launcher's "is back, N ms after it died");
 //! * nothing of the run is left in `/dev/shm`.
 //!
@@ -14,12 +15,13 @@
 //! `SGLOC_FAULT_TRIALS=20 cargo test --release -p sgloc --test faults -- --nocapture`, which
 //! prints the restart times' p50 / p99 per stage. `SGLOC_FAULT_SEED` picks the frames.
 
+mod common;
+use common::{REPO, env_u64, exe, scratch};
+
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-const REPO: &str = env!("CARGO_MANIFEST_DIR");
 
 /// Three crawl cycles of four columns, played at 8 frames/s, each standing 1.5 s once its
 /// legs are anchored: longer than a fault's outage (a stopped stage is noticed after 1 s and
@@ -41,17 +43,21 @@ const STAGES: &[(&str, &str)] = &[
     ("score", "/score/body_error_mm"),
 ];
 
-fn exe(name: &str) -> PathBuf {
-    let path = PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name(name);
-    assert!(path.is_file(), "{} is not built: run `cargo build --release --workspace --bins`", path.display());
-    path
+/// The stage whose output each stage handles frame by frame: a frame it never sent (lost to
+/// it, say, in a stall of the machine) is not a frame the faulted stage failed to record.
+/// Capture has none (its frames are its own); score logs only standing frames (no such check).
+fn upstream(stage: &str) -> Option<&'static str> {
+    match stage {
+        "robot" | "detect" => Some("capture"),
+        "extrinsics" => Some("detect"),
+        "snap" => Some("extrinsics"),
+        "fuse" => Some("snap"),
+        _ => None,
+    }
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sgloc-faults-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+fn entity_of(stage: &str) -> &'static str {
+    STAGES.iter().find(|(s, _)| *s == stage).map(|(_, e)| *e).expect("a known stage")
 }
 
 /// The repository's pipeline.toml on the fault session: segments of 1.2 s and logs flushed
@@ -195,10 +201,6 @@ impl Lcg {
     }
 }
 
-fn env_u64(name: &str, default: u64) -> u64 {
-    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
-}
-
 /// One fault: `signal` to `stage` (which logs `entity` every frame) once the capture is at
 /// frame `at`; trial `n` of its kind.
 struct Fault<'a> {
@@ -255,8 +257,20 @@ fn trial(dir: &Path, config: &Path, baseline: &[(u64, Vec<Value>)], fault: Fault
     let before = logged_frames(entity, &stage_files(&run, stage, Some(0)));
     if let (Some(first), Some(last)) = (before.iter().min(), before.iter().max()) {
         assert!(*last + 3 >= faulted_at.min(FRAMES), "{what}: its files end at frame {last}");
-        let expected = if stage == "score" { before.len() as u64 } else { last - first + 1 };
-        assert_eq!(before.len() as u64, expected, "{what}: a gap in what it recorded: {before:?}");
+        // Every frame handed to it in that span is in its files.
+        let handed: Vec<u64> = match (stage, upstream(stage)) {
+            ("score", _) => before.clone(),
+            (_, None) => (*first..=*last).collect(),
+            (_, Some(up)) => {
+                let mut sent = logged_frames(entity_of(up), &stage_files(&run, up, None));
+                sent.retain(|f| (*first..=*last).contains(f));
+                sent.sort_unstable();
+                sent.dedup();
+                sent
+            }
+        };
+        let missing: Vec<u64> = handed.iter().copied().filter(|f| !before.contains(f)).collect();
+        assert!(missing.is_empty(), "{what}: frames {missing:?} were handed to it but are not in its files: {before:?}");
     } else {
         assert!(faulted_at <= 3, "{what}: the faulted attempt recorded nothing");
     }
@@ -271,7 +285,7 @@ fn trial(dir: &Path, config: &Path, baseline: &[(u64, Vec<Value>)], fault: Fault
 fn baseline() -> &'static [(u64, Vec<Value>)] {
     static BASELINE: std::sync::OnceLock<Vec<(u64, Vec<Value>)>> = std::sync::OnceLock::new();
     BASELINE.get_or_init(|| {
-        let dir = scratch("baseline");
+        let dir = scratch("faults", "baseline");
         let config = pipeline_with_liveness(&dir, 10_000);
         let run_id = format!("baseline-{}", std::process::id());
         let (ok, stderr) = finish(start(&config, &run_id), Duration::from_secs(900));
@@ -298,7 +312,7 @@ fn every_stage_killed_or_stopped_at_a_random_frame_costs_a_restart_not_the_sessi
     let trials = env_u64("SGLOC_FAULT_TRIALS", 1) as u32;
     let baseline = baseline();
     let mut rng = Lcg(env_u64("SGLOC_FAULT_SEED", 2026));
-    let dir = scratch("matrix");
+    let dir = scratch("faults", "matrix");
     let config = pipeline(&dir);
     let mut report = Vec::new();
     for &(stage, entity) in STAGES {
@@ -326,7 +340,7 @@ fn every_stage_killed_or_stopped_at_a_random_frame_costs_a_restart_not_the_sessi
 #[test]
 fn a_killed_launcher_leaves_whole_recordings_and_the_next_run_cleans_up() {
     baseline(); // the session rendered
-    let dir = scratch("launcher");
+    let dir = scratch("faults", "launcher");
     let config = pipeline(&dir);
     let mut rng = Lcg(env_u64("SGLOC_FAULT_SEED", 2026) ^ 0x5eed);
     let run_id = format!("launcher-{}", std::process::id());

@@ -5,12 +5,13 @@
 //! number of cases, `SGLOC_FUZZ_SEED` the seed. A failing case is written beside the test's
 //! scratch directory and named in the failure.
 
+mod common;
+use common::{REPO, scratch};
+
 use sgloc_runtime::{validate_stage, PipelineConfig};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::{Duration, Instant};
-
-const REPO: &str = env!("CARGO_MANIFEST_DIR");
 
 /// xorshift64*: small, seeded, good enough to pick mutations.
 struct Rng(u64);
@@ -80,13 +81,6 @@ fn seed() -> u64 {
     std::env::var("SGLOC_FUZZ_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(0x5e10c)
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sgloc-fuzz-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 /// Runs `parse` on mutated copies of `seed_text`, each written to `file` first (the parser
 /// reads it from there). Every case must return within a second; an error must name `file`.
 /// Returns (accepted, refused).
@@ -134,7 +128,7 @@ fn fuzz(name: &str, file: &Path, seed_text: &[u8], parse: impl Fn(&Path) -> Resu
 /// binary checks it (`--check-config`), in this process.
 #[test]
 fn pipeline_toml() {
-    let dir = scratch("pipeline");
+    let dir = scratch("fuzz", "pipeline");
     // The repository's file, its relative paths made absolute so it can live elsewhere.
     let text = std::fs::read_to_string(Path::new(REPO).join("pipeline.toml")).unwrap();
     let text = text.replace("\"scenarios/", &format!("\"{REPO}/scenarios/")).replace("\"sim:scenarios/", &format!("\"sim:{REPO}/scenarios/"));
@@ -166,7 +160,7 @@ fn pipeline_toml() {
 
 #[test]
 fn tube_map_csv() {
-    let dir = scratch("tubes");
+    let dir = scratch("fuzz", "tubes");
     let mut text = String::from("# row,col,x_mm,y_mm[,status]\nrow,col,x_mm,y_mm,status\n");
     for row in 0..6 {
         for col in 0..8 {
@@ -181,7 +175,7 @@ fn tube_map_csv() {
 
 #[test]
 fn camera_yaml() {
-    let dir = scratch("camera");
+    let dir = scratch("fuzz", "camera");
     let text = std::fs::read(Path::new(REPO).join("scenarios/paper.camera.yml")).unwrap();
     fuzz("camera YAML", &dir.join("camera.yml"), &text, |path| {
         let camera = sgloc_geometry::camera::CameraModel::load(path).map_err(|e| e.to_string())?;
@@ -194,7 +188,7 @@ fn camera_yaml() {
 
 #[test]
 fn scenario_toml() {
-    let dir = scratch("scenario");
+    let dir = scratch("fuzz", "scenario");
     let text = std::fs::read(Path::new(REPO).join("scenarios/paper.toml")).unwrap();
     fuzz("scenario", &dir.join("scenario.toml"), &text, |path| {
         sgloc_sim::scenario::Scenario::load(path).map_err(|e| format!("{e:#}"))?;
@@ -209,7 +203,7 @@ fn scenario_toml() {
 
 #[test]
 fn dataset_truth_jsonl() {
-    let dir = scratch("truth");
+    let dir = scratch("fuzz", "truth");
     let sim = sgloc_sim::Simulator::load(&Path::new(REPO).join("scenarios/paper.toml")).unwrap();
     let mut text = String::new();
     for index in [0, 5, 9] {

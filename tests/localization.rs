@@ -7,25 +7,13 @@
 //! `$SGLOC_CACHE_DIR` by scenario); the default 40-position session runs in the first test.
 //! The stage binaries must be built beside `sgloc` (`cargo build --release --workspace --bins`).
 
+mod common;
+use common::{REPO, exe, scratch, stage_pid};
+
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-const REPO: &str = env!("CARGO_MANIFEST_DIR");
-
-fn exe(name: &str) -> PathBuf {
-    let path = PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name(name);
-    assert!(path.is_file(), "{} is not built: run `cargo build --release --workspace --bins`", path.display());
-    path
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sgloc-loc-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// The repository's `pipeline.toml` (or `pipeline.paper.toml`) pointed at `scenario` (TOML
 /// text, or `None` for the default session), with `edits` applied as (from, to) replacements.
@@ -125,7 +113,7 @@ const SMALL: &str = "name = \"loc-small\"\n[[path]]\ncols = 4\ncycles = 3\n";
 
 #[test]
 fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
-    let dir = scratch("default");
+    let dir = scratch("loc", "default");
     let mut errors = Vec::new();
     for (dynamic, run_id) in [(true, "dyn-on"), (false, "dyn-off")] {
         let value = if dynamic { "dynamic_update = true " } else { "dynamic_update = false" };
@@ -199,7 +187,7 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
         "{SMALL}[[faults]]\nkind = \"marker_shift\"\nclaw = 1\noffset_mm = [0.0, 18.0]\ncycles = [2]\n"
     )
     .replace("loc-small", "loc-shift");
-    let dir = scratch("shift");
+    let dir = scratch("loc", "shift");
     let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[]);
     let out = run(&config, "shift");
     let s = summary(&dir, "shift");
@@ -219,7 +207,7 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
 #[test]
 fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
     let scenario = "name = \"loc-pan\"\n[[path]]\ncols = 4\ncycles = 4\n[[faults]]\nkind = \"camera_pan\"\nbefore_cycle = 3\npan_deg = 3.0\ntilt_deg = -1.0\n";
-    let dir = scratch("pan");
+    let dir = scratch("loc", "pan");
     let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[]);
     let out = run(&config, "pan");
     let s = summary(&dir, "pan");
@@ -241,7 +229,7 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
 #[test]
 fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers() {
     let scenario = "name = \"loc-cable\"\n[[path]]\ncols = 4\ncycles = 3\n[[faults]]\nkind = \"cable\"\nclaws = [1, 2, 3, 4]\ncycles = [2]\n";
-    let dir = scratch("cable");
+    let dir = scratch("loc", "cable");
     let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[]);
     run(&config, "cable");
     let s = summary(&dir, "cable");
@@ -263,22 +251,9 @@ fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers()
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-fn stage_pid(run_id: &str, stage: &str, attempt: &str) -> Option<i32> {
-    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
-        let args: Vec<String> = cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
-        if has("--run-id", run_id) && has("--stage", stage) && has("--attempt", attempt) {
-            return Some(pid);
-        }
-    }
-    None
-}
-
 #[test]
 fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
-    let dir = scratch("kill");
+    let dir = scratch("loc", "kill");
     let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 0.0 ", "rate_hz = 5.0 ")]);
     let run_id = format!("kill-{}", std::process::id());
     let child = start(&config, &run_id);
@@ -292,7 +267,7 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
             .and_then(|t| serde_json::from_str::<Value>(&t).ok())
             .and_then(|v| v["version"].as_u64());
         if version >= Some(2) {
-            let pid = stage_pid(&run_id, "extrinsics", "0").expect("extrinsics is running");
+            let pid = stage_pid(&run_id, "extrinsics", Some(0)).expect("extrinsics is running");
             unsafe { libc::kill(pid, libc::SIGKILL) };
             break;
         }
@@ -314,7 +289,7 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
 
 #[test]
 fn the_python_example_reads_robot_poses_that_match_the_summary() {
-    let dir = scratch("python");
+    let dir = scratch("loc", "python");
     let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 0.0 ", "rate_hz = 5.0 ")]);
     let run_id = format!("py-{}", std::process::id());
     let child = start(&config, &run_id);
@@ -353,7 +328,7 @@ fn the_python_example_reads_robot_poses_that_match_the_summary() {
 fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() {
     // The robot stands 20 frames (10 s at 2 Hz) at install with claw 4's marker under a hose.
     let scenario = "name = \"loc-calibrate\"\n[gait]\ninstall_frames = 20\n[[path]]\ncols = 4\ncycles = 2\n[[faults]]\nkind = \"cable\"\nclaws = [4]\ncycles = [0]\n";
-    let dir = scratch("calibrate");
+    let dir = scratch("loc", "calibrate");
     // Rendered beforehand, so the frames flow at the configured rate while the operator types.
     std::fs::write(dir.join("render.toml"), scenario).unwrap();
     let out = Command::new(exe("sgloc")).args(["sim", "--scenario"]).arg(dir.join("render.toml")).arg("--out").arg(dir.join("ds")).output().unwrap();
@@ -414,7 +389,7 @@ fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() 
 fn viewer_streams_every_stage_live_beside_the_files() {
     // A Rerun gRPC server that saves what it receives stands in for an operator's viewer.
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let dir = scratch("viewer");
+    let dir = scratch("loc", "viewer");
     let saved = dir.join("viewer.rrd");
     let mut server = Command::new("rerun")
         .args(["--port", &port.to_string(), "--save"])

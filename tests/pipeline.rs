@@ -3,12 +3,13 @@
 //!
 //! The stage binaries must be built beside `sgloc` (`cargo build --release --workspace --bins`).
 
+mod common;
+use common::{REPO, scratch, stage_pid};
+
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
-
-const REPO: &str = env!("CARGO_MANIFEST_DIR");
 
 fn sgloc() -> Command {
     let exe = PathBuf::from(env!("CARGO_BIN_EXE_sgloc"));
@@ -20,14 +21,6 @@ fn sgloc() -> Command {
         );
     }
     Command::new(exe)
-}
-
-/// A scratch directory for one test, holding its pipeline file and recordings.
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sgloc-it-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }
 
 fn pipeline(dir: &Path, source: &str, rate_hz: f64, repeat: u32, refinement: &str) -> PathBuf {
@@ -123,7 +116,7 @@ fn frames_of(q: &Value, file: &Path) -> Vec<u64> {
 
 #[test]
 fn real_photo_markers_match_published_gold_corners() {
-    let dir = scratch("gold");
+    let dir = scratch("it", "gold");
     // The contrib test's condition: default detector parameters, no corner refinement.
     let config = pipeline(&dir, &aruco_dir(), 0.0, 1, "none");
     let out = sgloc()
@@ -173,20 +166,6 @@ fn real_photo_markers_match_published_gold_corners() {
     assert_eq!(capture["frames"], serde_json::json!([0]));
 }
 
-fn stage_pid(run_id: &str, stage: &str) -> Option<i32> {
-    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
-        let args: Vec<String> =
-            cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
-        if has("--run-id", run_id) && has("--stage", stage) {
-            return Some(pid);
-        }
-    }
-    None
-}
-
 /// Runs `config` as `run_id`, sends `signal` to its detect stage once it has run 1.5 s, and
 /// returns the launcher's stderr once the run completed (which it must).
 fn signal_detect_during_run(config: &Path, run_id: &str, signal: i32) -> String {
@@ -198,7 +177,7 @@ fn signal_detect_during_run(config: &Path, run_id: &str, signal: i32) -> String 
         .unwrap();
     let start = Instant::now();
     let pid = loop {
-        if let Some(pid) = stage_pid(run_id, "detect") {
+        if let Some(pid) = stage_pid(run_id, "detect", None) {
             if start.elapsed() > Duration::from_millis(1500) {
                 break pid;
             }
@@ -216,7 +195,7 @@ fn signal_detect_during_run(config: &Path, run_id: &str, signal: i32) -> String 
 
 #[test]
 fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
-    let dir = scratch("kill");
+    let dir = scratch("it", "kill");
     // 300 frames at 60 Hz: five seconds of run, killed after about one and a half; each
     // stage's recording cut into segments of 0.6 s, so the kill lands in a run of segments,
     // and its logs written every 0.1 s (a kill loses at most the last `record_flush_ms`).
@@ -278,7 +257,7 @@ fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
 }
 
 fn run_bad(name: &str, edit: impl Fn(String) -> String) -> (Output, PathBuf) {
-    let dir = scratch(name);
+    let dir = scratch("it", name);
     let config = pipeline(&dir, &aruco_dir(), 0.0, 1, "subpix");
     let text = edit(std::fs::read_to_string(&config).unwrap());
     std::fs::write(&config, text).unwrap();
@@ -329,20 +308,20 @@ fn bad_config_is_refused_before_any_process_starts() {
 
 #[test]
 fn stages_end_when_the_launcher_dies() {
-    let dir = scratch("orphans");
+    let dir = scratch("it", "orphans");
     let config = pipeline(&dir, &aruco_dir(), 20.0, 1000, "subpix");
     let run_id = format!("orphans-{}", std::process::id());
     let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).spawn().unwrap();
     let start = Instant::now();
     let detect_rrd = dir.join("recordings").join(&run_id).join("detect.rrd");
-    while stage_pid(&run_id, "detect").is_none() || stage_pid(&run_id, "capture").is_none() || !detect_rrd.exists() {
+    while stage_pid(&run_id, "detect", None).is_none() || stage_pid(&run_id, "capture", None).is_none() || !detect_rrd.exists() {
         assert!(start.elapsed() < Duration::from_secs(30), "stages never started");
         std::thread::sleep(Duration::from_millis(50));
     }
     unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
     child.wait().unwrap();
     let start = Instant::now();
-    while stage_pid(&run_id, "detect").is_some() || stage_pid(&run_id, "capture").is_some() {
+    while stage_pid(&run_id, "detect", None).is_some() || stage_pid(&run_id, "capture", None).is_some() {
         assert!(start.elapsed() < Duration::from_secs(15), "stages outlived the launcher");
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -370,7 +349,7 @@ fn stages_end_when_the_launcher_dies() {
 
 #[test]
 fn a_crash_beyond_the_restart_limit_stops_the_run() {
-    let dir = scratch("limit");
+    let dir = scratch("it", "limit");
     let config = pipeline(&dir, &aruco_dir(), 30.0, 1000, "subpix");
     std::fs::write(&config, std::fs::read_to_string(&config).unwrap().replace("max_restarts = 2", "max_restarts = 0")).unwrap();
     let run_id = format!("limit-{}", std::process::id());
@@ -378,7 +357,7 @@ fn a_crash_beyond_the_restart_limit_stops_the_run() {
     let run = dir.join("recordings").join(&run_id);
     let start = Instant::now();
     let pid = loop {
-        match stage_pid(&run_id, "detect") {
+        match stage_pid(&run_id, "detect", None) {
             Some(pid) if run.join("detect.rrd").exists() => break pid,
             _ => {}
         }
@@ -393,7 +372,7 @@ fn a_crash_beyond_the_restart_limit_stops_the_run() {
     assert_eq!(status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("stage `detect` was killed by signal 9 and may not restart"), "{stderr}");
     // The surviving stage was stopped cleanly and the run's recordings stay readable.
-    assert!(stage_pid(&run_id, "capture").is_none());
+    assert!(stage_pid(&run_id, "capture", None).is_none());
     rerun_verify(&run.join("capture.rrd"));
     assert!(stderr.contains("recording:"), "{stderr}");
 }
@@ -441,13 +420,13 @@ fn sh_as(uid: Option<u32>, script: &str, file: &Path) -> bool {
 /// frame nor write a message), and no process of it opens a network socket.
 #[test]
 fn a_run_is_its_users_only_and_opens_no_network_socket() {
-    let dir = scratch("sockets");
+    let dir = scratch("it", "sockets");
     let config = pipeline(&dir, &aruco_dir(), 20.0, 1000, "subpix");
     let run_id = format!("sockets-{}", std::process::id());
     let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).spawn().unwrap();
     let start = Instant::now();
     let detect_rrd = dir.join("recordings").join(&run_id).join("detect.rrd");
-    while stage_pid(&run_id, "detect").is_none() || stage_pid(&run_id, "capture").is_none() || !detect_rrd.exists() {
+    while stage_pid(&run_id, "detect", None).is_none() || stage_pid(&run_id, "capture", None).is_none() || !detect_rrd.exists() {
         assert!(start.elapsed() < Duration::from_secs(30), "stages never started");
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -500,12 +479,69 @@ fn a_run_is_its_users_only_and_opens_no_network_socket() {
     assert!(sockets >= 2 && seen.iter().any(|&u| u), "{sockets} sockets seen");
 }
 
+/// `run.shm_group`: the run's shared memory is also its group's (another robot process under
+/// its own user), and still nobody else's.
+#[test]
+fn a_configured_group_shares_the_run_and_nobody_else_does() {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let dir = scratch("it", "group");
+    let config = pipeline(&dir, &aruco_dir(), 20.0, 1000, "subpix");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, text.replacen("[run]\n", "[run]\nshm_group = \"nogroup\"\n", 1)).unwrap();
+    let gid = sgloc_runtime::shm::group_id("nogroup").expect("Debian's `nogroup`");
+    let run_id = format!("group-{}", std::process::id());
+    let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).spawn().unwrap();
+    let start = Instant::now();
+    let detect_rrd = dir.join("recordings").join(&run_id).join("detect.rrd");
+    while stage_pid(&run_id, "detect", None).is_none() || !detect_rrd.exists() {
+        assert!(start.elapsed() < Duration::from_secs(30), "stages never started");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(800)); // every port open, and the launcher's next pass
+    let prefix = format!("sgloc_{run_id}_");
+    let files: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect();
+    assert!(files.len() >= 5, "the run's shared memory: {files:?}");
+    let root = unsafe { libc::geteuid() } == 0;
+    for file in &files {
+        let meta = file.metadata().unwrap();
+        let mode = meta.permissions().mode() & 0o777;
+        assert_eq!((meta.gid(), mode & 0o007, (mode >> 3) & 0o7), (gid, 0, (mode >> 6) & 0o7), "{} is mode {mode:o}, group {}", file.display(), meta.gid());
+        if root {
+            let (read, write) = ("cat \"$0\" > /dev/null", ": >> \"$0\"");
+            // nobody's group is nogroup; 65533 is in neither.
+            assert!(sh_as(Some(65534), read, file) && sh_as(Some(65534), write, file), "the group reads and writes {}", file.display());
+            assert!(!sh_as(Some(65533), read, file), "another user read {}", file.display());
+            assert!(!sh_as(Some(65533), write, file), "another user wrote {}", file.display());
+        }
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let status = wait_with_timeout(&mut child, Duration::from_secs(30));
+    assert!(status.code().is_some(), "{status:?}");
+}
+
+/// An unknown group is refused before the run starts, naming the field.
+#[test]
+fn an_unknown_shm_group_is_refused() {
+    let dir = scratch("it", "nogroupname");
+    let config = pipeline(&dir, &aruco_dir(), 20.0, 1, "subpix");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(&config, text.replacen("[run]\n", "[run]\nshm_group = \"no-such-group-xyz\"\n", 1)).unwrap();
+    let out = sgloc().args(["run", "--config"]).arg(&config).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("run.shm_group") && err.contains("no-such-group-xyz"), "{err}");
+}
+
 /// Liveness: a stage stopped with SIGSTOP (as a hang or a deadlock would stop it) is noticed
 /// within `liveness_timeout_ms`, killed and restarted like a crashed one, and the restart is
 /// back within a second.
 #[test]
 fn a_stopped_stage_is_noticed_and_restarted() {
-    let dir = scratch("stopped");
+    let dir = scratch("it", "stopped");
     let config = pipeline(&dir, &aruco_dir(), 30.0, 300, "subpix");
     let text = std::fs::read_to_string(&config).unwrap();
     std::fs::write(&config, text.replace("shutdown_grace_ms = 3000", "shutdown_grace_ms = 3000\nliveness_timeout_ms = 1000")).unwrap();

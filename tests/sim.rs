@@ -5,26 +5,13 @@
 //! Rendered sessions are cached by scenario outside the checkout (`$SGLOC_CACHE_DIR`), so only
 //! the first run on a machine renders them.
 
+mod common;
+use common::{REPO, exe, scratch, stage_pid};
+
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-const REPO: &str = env!("CARGO_MANIFEST_DIR");
-
-fn exe(name: &str) -> PathBuf {
-    let sgloc = PathBuf::from(env!("CARGO_BIN_EXE_sgloc"));
-    let path = if name == "sgloc" { sgloc.clone() } else { sgloc.with_file_name(name) };
-    assert!(path.is_file(), "{} is not built: run `cargo build --release --workspace --bins --examples`", path.display());
-    path
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sgloc-it-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 fn sim(scenario: &Path, out: &Path) -> String {
     let output = Command::new(exe("sgloc")).args(["sim", "--scenario"]).arg(scenario).arg("--out").arg(out).output().unwrap();
@@ -49,7 +36,7 @@ fn dir_bytes(dir: &Path) -> u64 {
 /// anchored claws, under 1 GB on disk.
 #[test]
 fn default_session_is_the_papers_experiment() {
-    let dir = scratch("paper-dataset");
+    let dir = scratch("it", "paper-dataset");
     let started = Instant::now();
     let stdout = sim(&Path::new(REPO).join("scenarios/paper.toml"), &dir.join("ds"));
     eprintln!("sgloc sim (default scenario): {:.1} s: {stdout}", started.elapsed().as_secs_f64());
@@ -107,7 +94,7 @@ fn yaml_matrix(text: &str, key: &str) -> Vec<f64> {
 /// `sgloc calibrate-intrinsics` on the rendered chessboard views recovers the true camera.
 #[test]
 fn calibration_views_recover_the_true_intrinsics() {
-    let dir = scratch("calibration");
+    let dir = scratch("it", "calibration");
     let scenario = dir.join("calib.toml");
     std::fs::write(&scenario, "name = \"calib-test\"\n[[path]]\ncols = 4\n").unwrap();
     sim(&scenario, &dir.join("ds"));
@@ -223,7 +210,7 @@ const SMALL: &str = "name = \"pipeline-test\"\n[camera]\nwidth_px = 1920\nheight
 
 #[test]
 fn new_messages_travel_between_processes_in_step_with_the_frames() {
-    let dir = scratch("sim-pipeline");
+    let dir = scratch("it", "sim-pipeline");
     let config = sim_pipeline(&dir, SMALL, 0.0);
     let out = Command::new(exe("sgloc")).args(["run", "--run-id", "simit", "--config"]).arg(&config).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -257,24 +244,11 @@ fn new_messages_travel_between_processes_in_step_with_the_frames() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-fn stage_pid(run_id: &str, stage: &str) -> Option<i32> {
-    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
-        let args: Vec<String> = cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
-        if has("--run-id", run_id) && has("--stage", stage) && has("--attempt", "0") {
-            return Some(pid);
-        }
-    }
-    None
-}
-
 /// A capture killed mid-session restarts after the last frame it published: no frame number
 /// is used twice on the run's timeline, and the session still reaches its end.
 #[test]
 fn a_restarted_sim_capture_resumes_after_its_last_frame() {
-    let dir = scratch("sim-resume");
+    let dir = scratch("it", "sim-resume");
     let config = sim_pipeline(&dir, SMALL, 8.0);
     let run_id = format!("resume-{}", std::process::id());
     let mut child = Command::new(exe("sgloc"))
@@ -288,7 +262,7 @@ fn a_restarted_sim_capture_resumes_after_its_last_frame() {
     loop {
         assert!(start.elapsed() < Duration::from_secs(300), "the session never started");
         if by_port(&probe_lines(&dir), "truth").len() >= 5 {
-            if let Some(pid) = stage_pid(&run_id, "capture") {
+            if let Some(pid) = stage_pid(&run_id, "capture", Some(0)) {
                 unsafe { libc::kill(pid, libc::SIGKILL) };
                 break;
             }

@@ -122,11 +122,16 @@ pub struct Capture {
 /// The image log's worker: a logged frame is copied to it (into a buffer it hands back), and it
 /// encodes and records the image on its own thread, below every frame-path thread, so a 20 ms
 /// JPEG encode at 2560x1440 does not delay the frame. Up to `QUEUED` images wait for it; beyond
-/// that the capture waits too (an image is never left out of the recording).
+/// that the capture waits too (an image is never left out of the recording), and lifts the
+/// worker to the normal class while it waits: below everything, a machine busy with other work
+/// would starve the worker, and the capture with it, for as long as that work lasts. Only the
+/// capture's thread changes the worker's class, so a lift is never undone during its wait.
 struct ImageLog {
     to_worker: Option<std::sync::mpsc::SyncSender<(u64, u64, Mat)>>,
     spare: std::sync::mpsc::Receiver<Mat>,
     worker: Option<std::thread::JoinHandle<Result<()>>>,
+    /// The worker's thread id, once it runs (0 before).
+    worker_tid: std::sync::Arc<std::sync::atomic::AtomicI32>,
     /// Times the capture waited for the worker (it was `QUEUED` images behind).
     waited: u64,
 }
@@ -137,7 +142,12 @@ impl ImageLog {
     fn start(rec: rerun::RecordingStream, mode: ImageLogMode, quality: i32, format: PixelFormat) -> Result<Self> {
         let (to_worker, jobs) = std::sync::mpsc::sync_channel::<(u64, u64, Mat)>(QUEUED);
         let (give_back, spare) = std::sync::mpsc::channel();
+        let worker_tid = std::sync::Arc::new(std::sync::atomic::AtomicI32::new(0));
+        let tid = worker_tid.clone();
         let worker = std::thread::Builder::new().name("image-log".into()).spawn(move || -> Result<()> {
+            // Known before it is lowered: lowered first, it could be starved before the
+            // capture could ever lift it.
+            tid.store(sgloc_runtime::background::this_thread_id(), std::sync::atomic::Ordering::Release);
             sgloc_runtime::background::lower_this_thread();
             for (sequence, capture_time_ns, frame) in jobs {
                 // Rerun's time is per thread: this image on its frame's place on the timelines.
@@ -148,7 +158,7 @@ impl ImageLog {
             }
             Ok(())
         })?;
-        Ok(Self { to_worker: Some(to_worker), spare, worker: Some(worker), waited: 0 })
+        Ok(Self { to_worker: Some(to_worker), spare, worker: Some(worker), worker_tid, waited: 0 })
     }
 
     /// Hands a copy of `frame` to the worker (waiting if it is `QUEUED` images behind).
@@ -162,15 +172,26 @@ impl ImageLog {
             Err(std::sync::mpsc::TrySendError::Disconnected(_)) => return self.stop(),
         };
         self.waited += 1;
-        if sender.send(job).is_err() {
+        let tid = self.worker_tid.load(std::sync::atomic::Ordering::Acquire);
+        let lifted = tid != 0 && sgloc_runtime::background::lift(tid);
+        let sent = sender.send(job);
+        if lifted {
+            sgloc_runtime::background::lower(tid);
+        }
+        if sent.is_err() {
             return self.stop();
         }
         Ok(())
     }
 
-    /// Waits for the last image; the worker's error, if it stopped on one.
+    /// Waits for the last image (the worker lifted for good); the worker's error, if it
+    /// stopped on one.
     fn stop(&mut self) -> Result<()> {
         self.to_worker = None;
+        let tid = self.worker_tid.load(std::sync::atomic::Ordering::Acquire);
+        if tid != 0 && self.worker.is_some() {
+            sgloc_runtime::background::lift(tid);
+        }
         match self.worker.take().map(|w| w.join()) {
             Some(Ok(result)) => result.context("the image log failed"),
             Some(Err(_)) => Err(anyhow!("the image log's thread panicked")),
@@ -432,4 +453,63 @@ pub fn now_ns() -> u64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_nanos() as u64)
         .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+
+    /// The image log's worker runs below everything. When it is behind, the capture waits for
+    /// it; a machine kept busy by other normal work must not hold the capture there (it would
+    /// miss its heartbeat and be killed for a hang, again and again): it lifts the worker.
+    #[test]
+    fn a_busy_machine_does_not_hold_the_capture_behind_its_image_log() {
+        // Every core busy with normal-class work (whatever class the test runs in).
+        let stop = Arc::new(AtomicBool::new(false));
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let hogs: Vec<_> = (0..cores)
+            .map(|_| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    sgloc_runtime::background::lift(sgloc_runtime::background::this_thread_id());
+                    let mut x = 0u64;
+                    while !stop.load(Ordering::Relaxed) {
+                        x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                    }
+                })
+            })
+            .collect();
+        let frame = Mat::new_rows_cols_with_default(1440, 2560, opencv::core::CV_8UC1, opencv::core::Scalar::all(128.0)).unwrap();
+        let (done, finished) = std::sync::mpsc::channel();
+        let capture = std::thread::spawn(move || {
+            // A capture in the normal class (the test may run below it), whose threads (the
+            // recording's, the worker before it lowers itself) start there too.
+            sgloc_runtime::background::lift(sgloc_runtime::background::this_thread_id());
+            let (rec, _storage) = rerun::RecordingStreamBuilder::new("capture-test").memory().unwrap();
+            let mut log = ImageLog::start(rec, ImageLogMode::Jpeg, 85, PixelFormat::Gray8).unwrap();
+            let mut longest = Duration::ZERO;
+            for i in 0..(2 * QUEUED as u64 + 4) {
+                let started = std::time::Instant::now();
+                log.offer(i, i, &frame).unwrap();
+                longest = longest.max(started.elapsed());
+            }
+            let waited = log.waited;
+            log.stop().unwrap();
+            let _ = done.send((waited, longest));
+        });
+        let result = finished.recv_timeout(Duration::from_secs(120));
+        stop.store(true, Ordering::Relaxed);
+        for h in hogs {
+            h.join().unwrap();
+        }
+        let (waited, longest) = result.expect("the capture was held behind its image log for minutes");
+        capture.join().unwrap();
+        assert!(waited > 0, "the capture never got ahead of its image log: nothing was checked");
+        // A starved worker holds it for seconds an image (its class's share of a busy core);
+        // lifted, one encode at a normal share. A second is the liveness deadline the fault
+        // tests run with, far beyond an encode.
+        assert!(longest < Duration::from_secs(1), "the capture waited {longest:?} for its image log");
+    }
 }

@@ -114,6 +114,16 @@ pub struct RunSection {
     /// shorter: a livelier viewer stream, and less lost when a stage is killed.
     #[serde(default = "default_record_flush_ms")]
     pub record_flush_ms: u64,
+    /// A group whose members may also read and write the run's shared memory (another robot
+    /// process under its own user); unset, the run's user only. The run's user must be in it.
+    #[serde(default)]
+    pub shm_group: Option<String>,
+    /// 1 to 99: each stage's frame-path thread runs in Linux's `SCHED_FIFO` class at this
+    /// priority (its other threads stay in the normal class), so a frame wakes it at once
+    /// however loaded the cores are; 0: the normal class. Needs `CAP_SYS_NICE` or an
+    /// `RLIMIT_RTPRIO` of at least this.
+    #[serde(default)]
+    pub realtime_priority: u32,
 }
 
 fn default_record_flush_ms() -> u64 {
@@ -139,6 +149,8 @@ impl Default for RunSection {
             liveness_timeout_ms: default_liveness_timeout_ms(),
             segment_minutes: default_segment_minutes(),
             record_flush_ms: default_record_flush_ms(),
+            shm_group: None,
+            realtime_priority: 0,
         }
     }
 }
@@ -244,6 +256,14 @@ impl PipelineConfig {
         }
         if !(1..=60_000).contains(&self.run.record_flush_ms) {
             return err(None, Some("run.record_flush_ms"), format!("{}: 1 to 60000 ms", self.run.record_flush_ms));
+        }
+        if let Some(group) = &self.run.shm_group {
+            if let Err(e) = crate::shm::group_id(group) {
+                return err(None, Some("run.shm_group"), format!("{e:#}"));
+            }
+        }
+        if self.run.realtime_priority > 99 {
+            return err(None, Some("run.realtime_priority"), format!("{}: 0 (off) or 1 to 99", self.run.realtime_priority));
         }
         if self.stages.is_empty() {
             return err(None, Some("stages"), "no stage is declared".into());

@@ -31,23 +31,71 @@ pub fn remove_run_files(run_id: &str) -> Result<usize> {
     Ok(removed)
 }
 
-/// Makes every shared-memory file of run `run_id` readable and writable by its owner only
-/// (iceoryx2 creates its node-id file world-writable; everything else it makes owner-only).
-/// The number of files changed.
-pub fn restrict_run_files(run_id: &str) -> Result<usize> {
-    use std::os::unix::fs::PermissionsExt;
+/// The id of group `name`, from the system's group database.
+pub fn group_id(name: &str) -> Result<u32> {
+    let c_name = std::ffi::CString::new(name).map_err(|_| anyhow!("group `{name}`: a NUL in the name"))?;
+    // Safety: getgrnam returns a pointer to static storage or null; read at once.
+    let group = unsafe { libc::getgrnam(c_name.as_ptr()) };
+    if group.is_null() {
+        return Err(anyhow!("no group `{name}` on this machine (see /etc/group)"));
+    }
+    Ok(unsafe { (*group).gr_gid })
+}
+
+/// Who may use a run's shared memory besides its user.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Access {
+    /// The run's user only.
+    #[default]
+    User,
+    /// The run's user and the members of this group.
+    Group(u32),
+}
+
+/// Gives every shared-memory file of run `run_id` its access: readable and writable by its
+/// owner only, or also by the configured group (iceoryx2 creates its node-id file
+/// world-writable and everything else owner-only; the launcher calls this as the stages open
+/// their ports, so a group member waits at most one call for a new file). Files of another
+/// owner (a group member's own iceoryx2 files) are left to it. The number of files changed.
+pub fn restrict_run_files(run_id: &str, access: Access) -> Result<usize> {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
     let prefix = format!("sgloc_{run_id}_");
+    let me = unsafe { libc::geteuid() };
     let mut changed = 0;
     for entry in std::fs::read_dir(SHM).with_context(|| format!("cannot list {SHM}"))?.flatten() {
         if !entry.file_name().to_string_lossy().starts_with(&prefix) {
             continue;
         }
         let Ok(meta) = entry.metadata() else { continue };
+        if meta.uid() != me {
+            continue;
+        }
         let mode = meta.permissions().mode() & 0o777;
-        if mode & 0o077 != 0 {
-            std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(mode & 0o700))
-                .with_context(|| format!("cannot restrict {}", entry.path().display()))?;
-            changed += 1;
+        let owner = mode & 0o700;
+        let want = match access {
+            Access::User => owner,
+            Access::Group(_) => owner | (owner >> 3),
+        };
+        if let Access::Group(gid) = access {
+            if meta.gid() != gid {
+                let path = std::ffi::CString::new(entry.path().as_os_str().as_encoded_bytes()).expect("no NUL in a path");
+                // Safety: a valid path; uid -1 leaves the owner.
+                if unsafe { libc::chown(path.as_ptr(), u32::MAX, gid) } != 0 {
+                    let e = std::io::Error::last_os_error();
+                    if e.kind() == std::io::ErrorKind::NotFound {
+                        continue;
+                    }
+                    return Err(anyhow!("cannot give {} to group {gid}: {e} (is the run's user in it?)", entry.path().display()));
+                }
+                changed += 1;
+            }
+        }
+        if mode != want {
+            match std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(want)) {
+                Ok(()) => changed += 1,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(anyhow!("cannot restrict {}: {e}", entry.path().display())),
+            }
         }
     }
     Ok(changed)

@@ -1,0 +1,42 @@
+//! Helpers the integration tests share: where the built executables are, a scratch directory
+//! per test, the processes of a run, seeded numbers. Each test crate uses part of it.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+pub const REPO: &str = env!("CARGO_MANIFEST_DIR");
+
+/// A built executable of the workspace (`sgloc`, a stage, `examples/NAME`), beside `sgloc`.
+pub fn exe(name: &str) -> PathBuf {
+    let path = PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name(name);
+    assert!(path.is_file(), "{} is not built: run `cargo build --release --workspace --bins --examples`", path.display());
+    path
+}
+
+/// An empty directory for test `name` of `suite`, this process's own.
+pub fn scratch(suite: &str, name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sgloc-{suite}-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The process of `stage` in run `run_id` (of one attempt, if given), from `/proc`.
+pub fn stage_pid(run_id: &str, stage: &str, attempt: Option<u32>) -> Option<i32> {
+    let attempt = attempt.map(|a| a.to_string());
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
+        let args: Vec<String> = cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
+        if has("--run-id", run_id) && has("--stage", stage) && attempt.as_deref().is_none_or(|a| has("--attempt", a)) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+/// A number from the environment, or `default`.
+pub fn env_u64(name: &str, default: u64) -> u64 {
+    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+}
