@@ -513,13 +513,17 @@ fn live_attempts(stages: &BTreeMap<String, StageProcess>) -> Vec<(String, u32)> 
 struct Finalizer {
     queue: Option<std::sync::mpsc::Sender<PathBuf>>,
     worker: std::thread::JoinHandle<()>,
+    /// The worker's thread id (lifted when the launcher waits for it at the end).
+    worker_tid: std::sync::mpsc::Receiver<i32>,
     queued: std::collections::HashSet<PathBuf>,
 }
 
 impl Finalizer {
     fn start() -> Self {
         let (queue, jobs) = std::sync::mpsc::channel::<PathBuf>();
+        let (tid, worker_tid) = std::sync::mpsc::channel();
         let worker = std::thread::spawn(move || {
+            let _ = tid.send(sgloc_runtime::background::this_thread_id());
             sgloc_runtime::background::lower_this_thread();
             for path in jobs {
                 match sgloc_runtime::recording::finalize(&path) {
@@ -532,7 +536,7 @@ impl Finalizer {
                 }
             }
         });
-        Self { queue: Some(queue), worker, queued: Default::default() }
+        Self { queue: Some(queue), worker, worker_tid, queued: Default::default() }
     }
 
     /// Queues every segment of the run that no live attempt writes any more.
@@ -549,6 +553,10 @@ impl Finalizer {
     /// run` returns).
     fn finish(mut self) {
         self.queue = None;
+        // Waited for now: in the normal class, or a busy machine would hold `sgloc run` open.
+        if let Ok(tid) = self.worker_tid.recv() {
+            sgloc_runtime::background::lift(tid);
+        }
         let _ = self.worker.join();
     }
 }
