@@ -311,6 +311,11 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             let died = Instant::now();
             stage.child = None;
             if status.success() {
+                // A restart that came back after the stream ended finishes before the launcher
+                // sees it beat: it was back by the time it finished.
+                if let Some(since) = stage.restarting_since.take() {
+                    eprintln!("sgloc: `{name}` is back, {} ms after it died (and finished: its stream had ended)", since.elapsed().as_millis());
+                }
                 eprintln!("sgloc: stage `{name}` finished");
                 stage.finished = true;
                 continue;

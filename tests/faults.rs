@@ -13,7 +13,8 @@
 //!
 //! CI runs `SGLOC_FAULT_TRIALS` (default 1) trials per stage and fault; the long form is
 //! `SGLOC_FAULT_TRIALS=20 cargo test --release -p sgloc --test faults -- --nocapture`, which
-//! prints the restart times' p50 / p99 per stage. `SGLOC_FAULT_SEED` picks the frames.
+//! prints the restart times' p50 / p99 per stage. `SGLOC_FAULT_SEED` picks the frames;
+//! `SGLOC_FAULT_STAGES=robot,detect` runs only those stages (to split the long form).
 
 mod common;
 use common::{REPO, env_u64, exe, scratch};
@@ -311,16 +312,21 @@ fn quantile(v: &mut [u64], q: f64) -> u64 {
 fn every_stage_killed_or_stopped_at_a_random_frame_costs_a_restart_not_the_session() {
     let trials = env_u64("SGLOC_FAULT_TRIALS", 1) as u32;
     let baseline = baseline();
-    let mut rng = Lcg(env_u64("SGLOC_FAULT_SEED", 2026));
+    // `SGLOC_FAULT_STAGES=a,b`: only those stages (the long form split across processes).
+    let only: Option<Vec<String>> = std::env::var("SGLOC_FAULT_STAGES").ok().map(|v| v.split(',').map(str::to_owned).collect());
     let dir = scratch("faults", "matrix");
     let config = pipeline(&dir);
     let mut report = Vec::new();
-    for &(stage, entity) in STAGES {
+    for &(stage, entity) in STAGES.iter().filter(|(s, _)| only.as_ref().is_none_or(|o| o.iter().any(|x| x == s))) {
         for (signal, name) in [(libc::SIGKILL, "kill -9"), (libc::SIGSTOP, "SIGSTOP")] {
+            // Each stage and fault its own draw of frames, whichever others run.
+            let mut rng = Lcg(env_u64("SGLOC_FAULT_SEED", 2026) ^ (stage.bytes().fold(signal as u64, |h, b| h.wrapping_mul(31).wrapping_add(b as u64)) << 8));
             let mut times = Vec::new();
             for n in 0..trials {
-                // Anywhere from the first crawl frame to the last cycle's settling.
-                let at = 3 + rng.below(FRAMES - 5);
+                // Anywhere from the first crawl frame to the last cycle's settling, early enough
+                // that the restart (a stop is noticed 1 s = 8 frames later) lands in the session.
+                let last = if signal == libc::SIGKILL { FRAMES - 8 } else { FRAMES - 14 };
+                let at = 3 + rng.below(last - 2);
                 times.push(trial(&dir, &config, baseline, Fault { stage, entity, signal, at, n }));
             }
             let line = format!(

@@ -6,27 +6,12 @@
 //! scratch directory and named in the failure.
 
 mod common;
-use common::{REPO, scratch};
+use common::{scratch, Rng, REPO};
 
 use sgloc_runtime::{validate_stage, PipelineConfig};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 use std::time::{Duration, Instant};
-
-/// xorshift64*: small, seeded, good enough to pick mutations.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
-    }
-}
 
 /// What a parser meets in a damaged file: numbers out of range or not numbers, structure
 /// characters, odd bytes.
@@ -40,23 +25,23 @@ const TOKENS: &[&str] = &[
 /// repeated, a line duplicated, or the file cut short.
 fn mutate(rng: &mut Rng, seed: &[u8]) -> Vec<u8> {
     let mut out = seed.to_vec();
-    for _ in 0..1 + rng.below(4) {
-        let at = rng.below(out.len() + 1);
-        match rng.below(6) {
+    for _ in 0..1 + rng.index(4) {
+        let at = rng.index(out.len() + 1);
+        match rng.index(6) {
             0 if !out.is_empty() => {
                 let i = at.min(out.len() - 1);
                 out[i] = rng.next() as u8;
             }
             1 => {
-                let token = TOKENS[rng.below(TOKENS.len())].as_bytes();
+                let token = TOKENS[rng.index(TOKENS.len())].as_bytes();
                 out.splice(at..at, token.iter().copied());
             }
             2 => {
-                let end = (at + 1 + rng.below(40)).min(out.len());
+                let end = (at + 1 + rng.index(40)).min(out.len());
                 out.drain(at.min(end)..end);
             }
             3 => {
-                let end = (at + 1 + rng.below(80)).min(out.len());
+                let end = (at + 1 + rng.index(80)).min(out.len());
                 let piece = out[at.min(end)..end].to_vec();
                 out.splice(at..at, piece);
             }
@@ -64,7 +49,7 @@ fn mutate(rng: &mut Rng, seed: &[u8]) -> Vec<u8> {
                 // A number where one was, replaced by a token.
                 let start = out[..at].iter().rposition(|b| !(b.is_ascii_digit() || *b == b'.' || *b == b'-')).map_or(0, |p| p + 1);
                 let end = out[at..].iter().position(|b| !(b.is_ascii_digit() || *b == b'.')).map_or(out.len(), |p| at + p);
-                let token = TOKENS[rng.below(10)].as_bytes();
+                let token = TOKENS[rng.index(10)].as_bytes();
                 out.splice(start..end, token.iter().copied());
             }
             _ => out.truncate(at),
@@ -85,7 +70,7 @@ fn seed() -> u64 {
 /// reads it from there). Every case must return within a second; an error must name `file`.
 /// Returns (accepted, refused).
 fn fuzz(name: &str, file: &Path, seed_text: &[u8], parse: impl Fn(&Path) -> Result<(), String>) -> (u32, u32) {
-    let mut rng = Rng(seed() ^ name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3)));
+    let mut rng = Rng::for_test(seed(), name);
     let (mut accepted, mut refused) = (0, 0);
     // The seed itself is valid.
     std::fs::write(file, seed_text).unwrap();

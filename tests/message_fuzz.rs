@@ -14,7 +14,7 @@
 //! connect (`a_message_of_another_layout_cannot_connect`).
 
 mod common;
-use common::{env_u64, exe, scratch, REPO};
+use common::{env_u64, exe, scratch, Rng, REPO};
 
 use iceoryx2::prelude::ZeroCopySend;
 use sgloc_msgs::{
@@ -33,24 +33,6 @@ use std::time::{Duration, Instant};
 const SESSION: &str = "name = \"message-fuzz\"\n[gait]\nsettled_frames = 3\n[[path]]\ncols = 4\ncycles = 2\n";
 const WIDTH: u32 = 640;
 const HEIGHT: u32 = 480;
-
-/// xorshift64*: seeded, so a failure repeats.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
-    }
-    fn below(&mut self, n: u64) -> u64 {
-        self.next() % n.max(1)
-    }
-    fn chance(&mut self, percent: u64) -> bool {
-        self.below(100) < percent
-    }
-}
 
 /// Overwrites one to four aligned words of `value` with what a damaged or hostile sender
 /// could put there. Every message is `#[repr(C)]` of integers and floats only, so any bytes
@@ -299,7 +281,7 @@ fn wait_exit(child: &mut Child, limit: Duration, tap: Option<&Tap>, seen: &mut V
 /// Fuzzes `stage` through its process; returns the messages sent.
 fn fuzz_stage(stage: &str) -> u64 {
     let frames = env_u64("SGLOC_FUZZ_FRAMES", 150);
-    let mut rng = Rng(env_u64("SGLOC_FUZZ_SEED", 2026) ^ stage.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3)));
+    let mut rng = Rng::for_test(env_u64("SGLOC_FUZZ_SEED", 2026), stage);
     let dir = scratch("msgfuzz", stage);
     let config_path = pipeline(&dir);
     let config = PipelineConfig::load(&config_path).unwrap();

@@ -416,6 +416,28 @@ fn sh_as(uid: Option<u32>, script: &str, file: &Path) -> bool {
     cmd.status().unwrap().success()
 }
 
+/// Starts run `run_id` of `config` and returns it live, frames flowing, every port open (and
+/// the launcher's access pass done), with its shared-memory files.
+fn live_run(dir: &Path, config: &Path, run_id: &str) -> (Child, Vec<PathBuf>) {
+    let child = sgloc().args(["run", "--run-id", run_id, "--config"]).arg(config).spawn().unwrap();
+    let start = Instant::now();
+    let detect_rrd = dir.join("recordings").join(run_id).join("detect.rrd");
+    while stage_pid(run_id, "detect", None).is_none() || stage_pid(run_id, "capture", None).is_none() || !detect_rrd.exists() {
+        assert!(start.elapsed() < Duration::from_secs(30), "stages never started");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(800));
+    let prefix = format!("sgloc_{run_id}_");
+    let files: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect();
+    assert!(files.len() >= 5, "the run's shared memory: {files:?}");
+    (child, files)
+}
+
 /// Who may touch a run: its shared memory is its user's only (another user can neither read a
 /// frame nor write a message), and no process of it opens a network socket.
 #[test]
@@ -423,14 +445,7 @@ fn a_run_is_its_users_only_and_opens_no_network_socket() {
     let dir = scratch("it", "sockets");
     let config = pipeline(&dir, &aruco_dir(), 20.0, 1000, "subpix");
     let run_id = format!("sockets-{}", std::process::id());
-    let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).spawn().unwrap();
-    let start = Instant::now();
-    let detect_rrd = dir.join("recordings").join(&run_id).join("detect.rrd");
-    while stage_pid(&run_id, "detect", None).is_none() || stage_pid(&run_id, "capture", None).is_none() || !detect_rrd.exists() {
-        assert!(start.elapsed() < Duration::from_secs(30), "stages never started");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    std::thread::sleep(Duration::from_millis(500)); // every port open, frames flowing
+    let (mut child, files) = live_run(&dir, &config, &run_id);
     let network: Vec<u64> = ["tcp", "tcp6", "udp", "udp6", "raw", "raw6"].iter().flat_map(|t| socket_inodes(t)).collect();
     let unix = socket_inodes("unix");
     let (mut sockets, mut seen) = (0, Vec::new());
@@ -450,14 +465,6 @@ fn a_run_is_its_users_only_and_opens_no_network_socket() {
     // Shared memory: owner-only modes, and (as root, which can become another user) another
     // user's reads and writes refused where the run's user's own succeed.
     use std::os::unix::fs::PermissionsExt;
-    let prefix = format!("sgloc_{run_id}_");
-    let files: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
-        .unwrap()
-        .flatten()
-        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
-        .map(|e| e.path())
-        .collect();
-    assert!(files.len() >= 5, "the run's shared memory: {files:?}");
     let frames = files.iter().filter(|f| f.extension().is_some_and(|e| e == "data")).max_by_key(|f| f.metadata().unwrap().len()).unwrap();
     assert!(frames.metadata().unwrap().len() >= 3 * 640 * 480, "the frames' segment: {frames:?}");
     let root = unsafe { libc::geteuid() } == 0;
@@ -490,22 +497,7 @@ fn a_configured_group_shares_the_run_and_nobody_else_does() {
     std::fs::write(&config, text.replacen("[run]\n", "[run]\nshm_group = \"nogroup\"\n", 1)).unwrap();
     let gid = sgloc_runtime::shm::group_id("nogroup").expect("Debian's `nogroup`");
     let run_id = format!("group-{}", std::process::id());
-    let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).spawn().unwrap();
-    let start = Instant::now();
-    let detect_rrd = dir.join("recordings").join(&run_id).join("detect.rrd");
-    while stage_pid(&run_id, "detect", None).is_none() || !detect_rrd.exists() {
-        assert!(start.elapsed() < Duration::from_secs(30), "stages never started");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    std::thread::sleep(Duration::from_millis(800)); // every port open, and the launcher's next pass
-    let prefix = format!("sgloc_{run_id}_");
-    let files: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
-        .unwrap()
-        .flatten()
-        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
-        .map(|e| e.path())
-        .collect();
-    assert!(files.len() >= 5, "the run's shared memory: {files:?}");
+    let (mut child, files) = live_run(&dir, &config, &run_id);
     let root = unsafe { libc::geteuid() } == 0;
     for file in &files {
         let meta = file.metadata().unwrap();
