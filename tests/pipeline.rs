@@ -166,8 +166,9 @@ fn real_photo_markers_match_published_gold_corners() {
     assert_eq!(capture["frames"], serde_json::json!([0]));
 }
 
-/// Runs `config` as `run_id`, sends `signal` to its detect stage once it has run 1.5 s, and
-/// returns the launcher's stderr once the run completed (which it must).
+/// Runs `config` as `run_id`, sends `signal` to its detect stage once it has handled frames
+/// for 1.5 s (from its first heartbeat: on a loaded machine its start alone may take that),
+/// and returns the launcher's stderr once the run completed (which it must).
 fn signal_detect_during_run(config: &Path, run_id: &str, signal: i32) -> String {
     let mut child = sgloc()
         .args(["run", "--run-id", run_id, "--config"])
@@ -175,15 +176,17 @@ fn signal_detect_during_run(config: &Path, run_id: &str, signal: i32) -> String 
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    let beat = sgloc_runtime::stage::heartbeat_path(&config.parent().unwrap().join("recordings").join(run_id), "detect", 0);
     let start = Instant::now();
+    let mut beating_since: Option<Instant> = None;
     let pid = loop {
         if let Some(pid) = stage_pid(run_id, "detect", None) {
-            if start.elapsed() > Duration::from_millis(1500) {
+            if beat.exists() && beating_since.get_or_insert_with(Instant::now).elapsed() > Duration::from_millis(1500) {
                 break pid;
             }
         }
-        assert!(start.elapsed() < Duration::from_secs(30), "detect never started");
-        std::thread::sleep(Duration::from_millis(50));
+        assert!(start.elapsed() < Duration::from_secs(60), "detect never started");
+        std::thread::sleep(Duration::from_millis(20));
     };
     unsafe { libc::kill(pid, signal) };
     let status = wait_with_timeout(&mut child, Duration::from_secs(60));

@@ -70,6 +70,9 @@ impl Outline {
     }
 }
 
+/// Farther than this from a lattice's origin, along either axis, no point has a tube.
+const MAX_EXTENT_MM: f64 = 1.0e6;
+
 /// A regular tube lattice.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -136,7 +139,8 @@ impl Lattice {
     /// Centre of a tube, whether or not it exists on the sheet.
     pub fn lattice_centre(&self, id: TubeId) -> Point2<f64> {
         let (dx, dy, shift) = self.spacing();
-        let (r, c) = (id.row - self.first_row, id.col - self.first_col);
+        // In i64: an id from a damaged message may be anywhere in i32.
+        let (r, c) = (i64::from(id.row) - i64::from(self.first_row), i64::from(id.col) - i64::from(self.first_col));
         let local = Vector2::new(c as f64 * dx, r as f64 * dy + c.rem_euclid(2) as f64 * shift);
         Point2::new(self.origin_mm[0], self.origin_mm[1]) + self.rotation() * local
     }
@@ -155,6 +159,11 @@ impl Lattice {
     pub fn snap(&self, p: &Point2<f64>) -> Option<Snap> {
         let (dx, dy, shift) = self.spacing();
         let local = self.rotation().inverse() * (p - Point2::new(self.origin_mm[0], self.origin_mm[1]));
+        // A point a kilometre off the sheet (a damaged estimate) has no tube, and its cell
+        // index would overflow.
+        if !(local.x.abs() <= MAX_EXTENT_MM && local.y.abs() <= MAX_EXTENT_MM) {
+            return None;
+        }
         let c0 = (local.x / dx).round() as i32;
         const MAX_REACH: i32 = 6;
         for reach in 2..=MAX_REACH {
@@ -364,6 +373,19 @@ impl TubeSheet {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_point_far_off_the_sheet_or_not_a_number_has_no_tube() {
+        let sheet = hualong_one();
+        for p in [[1e300, 0.0], [0.0, -1e300], [f64::MAX, f64::MAX], [f64::NAN, 10.0], [f64::INFINITY, 0.0], [2.0e6, 0.0]] {
+            assert!(sheet.snap(&Point2::new(p[0], p[1])).is_none(), "{p:?}");
+        }
+        assert!(sheet.snap(&Point2::new(100.0, 100.0)).is_some());
+        // Any id has a centre (far off the sheet) and is not usable.
+        for id in [TubeId { row: i32::MIN, col: i32::MAX }, TubeId { row: i32::MAX, col: i32::MIN }] {
+            assert!(sheet.lattice_centre(id).x.is_finite() && !sheet.is_usable(id), "{id:?}");
+        }
+    }
 
     const TABLE1_X: [f64; 6] = [634.56, 1024.26, 1413.98, 1760.39, 1803.68, 2150.09];
     const TABLE1_Y: [f64; 4] = [562.5, 687.5, 912.5, 1037.5];
