@@ -17,7 +17,7 @@
 //! `SGLOC_FAULT_STAGES=robot,detect` runs only those stages (to split the long form).
 
 mod common;
-use common::{REPO, env_u64, exe, scratch};
+use common::{env_u64, exe, find_pid, has_arg, scratch, stage_pid, REPO};
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -119,21 +119,12 @@ fn finish(mut child: Child, limit: Duration) -> (bool, String) {
     (status.success(), reader.join().unwrap())
 }
 
+/// The process of `stage`'s first attempt in run `run_id`, or of the run's launcher.
 fn pid_of(run_id: &str, stage: Option<&str>) -> Option<i32> {
-    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
-        let args: Vec<String> = cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
-        let found = match stage {
-            Some(stage) => has("--run-id", run_id) && has("--stage", stage) && has("--attempt", "0"),
-            None => args.get(1).is_some_and(|a| a == "run") && has("--run-id", run_id),
-        };
-        if found {
-            return Some(pid);
-        }
+    match stage {
+        Some(stage) => stage_pid(run_id, stage, Some(0)),
+        None => find_pid(|args| args.get(1).is_some_and(|a| a == "run") && has_arg(args, "--run-id", run_id)),
     }
-    None
 }
 
 /// The next frame the capture will send (its cursor), once it has one.

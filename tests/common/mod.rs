@@ -21,19 +21,32 @@ pub fn scratch(suite: &str, name: &str) -> PathBuf {
     dir
 }
 
-/// The process of `stage` in run `run_id` (of one attempt, if given), from `/proc`.
-pub fn stage_pid(run_id: &str, stage: &str, attempt: Option<u32>) -> Option<i32> {
-    let attempt = attempt.map(|a| a.to_string());
+/// The first process whose command line (its arguments, in order) `matches`, from `/proc`.
+pub fn find_pid(matches: impl Fn(&[String]) -> bool) -> Option<i32> {
     for entry in std::fs::read_dir("/proc").ok()?.flatten() {
         let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
         let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
         let args: Vec<String> = cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        let has = |flag: &str, value: &str| args.windows(2).any(|w| w[0] == flag && w[1] == value);
-        if has("--run-id", run_id) && has("--stage", stage) && attempt.as_deref().is_none_or(|a| has("--attempt", a)) {
+        if matches(&args) {
             return Some(pid);
         }
     }
     None
+}
+
+/// Whether `args` hold `flag` followed by `value`.
+pub fn has_arg(args: &[String], flag: &str, value: &str) -> bool {
+    args.windows(2).any(|w| w[0] == flag && w[1] == value)
+}
+
+/// The process of `stage` in run `run_id` (of one attempt, if given).
+pub fn stage_pid(run_id: &str, stage: &str, attempt: Option<u32>) -> Option<i32> {
+    let attempt = attempt.map(|a| a.to_string());
+    find_pid(|args| {
+        has_arg(args, "--run-id", run_id)
+            && has_arg(args, "--stage", stage)
+            && attempt.as_deref().is_none_or(|a| has_arg(args, "--attempt", a))
+    })
 }
 
 /// A number from the environment, or `default`.

@@ -5,14 +5,19 @@
 /// wants, and a waking frame-path thread preempts it at once (with `nice`, a waking thread can
 /// still wait a scheduler slice). Falls back to nice 19; false if neither took.
 pub fn lower_this_thread() -> bool {
-    let param = libc::sched_param { sched_priority: 0 };
-    // Safety: plain syscalls on the calling thread (0 = this thread for sched_setscheduler).
-    unsafe {
-        if libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) == 0 {
-            return true;
-        }
-        libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 19) == 0
+    // 0: the calling thread.
+    if lower(0) {
+        return true;
     }
+    // Safety: a plain syscall on the calling thread.
+    unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 19) == 0 }
+}
+
+/// Puts thread `tid` of this process (0: the calling thread) in scheduling class `policy`.
+fn set_class(tid: i32, policy: libc::c_int) -> bool {
+    let param = libc::sched_param { sched_priority: 0 };
+    // Safety: a plain syscall on a thread of this process.
+    unsafe { libc::sched_setscheduler(tid, policy, &param) == 0 }
 }
 
 /// The calling thread's kernel id (for [`lift`] from another thread).
@@ -26,16 +31,13 @@ pub fn this_thread_id() -> i32 {
 /// machine busy with other work cannot starve the thread it waits on (priority inheritance,
 /// by hand); once its wait is over it calls [`lower`]. False if it failed.
 pub fn lift(tid: i32) -> bool {
-    let param = libc::sched_param { sched_priority: 0 };
-    // Safety: a plain syscall on a thread of this process.
-    unsafe { libc::sched_setscheduler(tid, libc::SCHED_OTHER, &param) == 0 }
+    set_class(tid, libc::SCHED_OTHER)
 }
 
-/// Puts thread `tid` of this process back in `SCHED_IDLE` (after [`lift`]).
+/// Puts thread `tid` of this process (0: the calling thread) in `SCHED_IDLE` (again, after
+/// [`lift`]).
 pub fn lower(tid: i32) -> bool {
-    let param = libc::sched_param { sched_priority: 0 };
-    // Safety: a plain syscall on a thread of this process.
-    unsafe { libc::sched_setscheduler(tid, libc::SCHED_IDLE, &param) == 0 }
+    set_class(tid, libc::SCHED_IDLE)
 }
 
 /// Puts the calling thread in `SCHED_FIFO` at `priority` (1 to 99), its threads and processes
