@@ -329,6 +329,10 @@ pub struct Context {
     segments: Option<Segments>,
     /// Where and when the stage's `stats::Vitals` go.
     vitals: Option<VitalsLog>,
+    /// The run's shared memory this process has made resident (see `memory`), and when to
+    /// look for newly mapped segments next.
+    populated: crate::memory::Populated,
+    populate_at: Instant,
 }
 
 struct VitalsLog {
@@ -356,6 +360,8 @@ struct Heartbeat {
 }
 
 const HEARTBEAT_EVERY: Duration = Duration::from_millis(100);
+/// How often a stage looks for shared memory it maps but has not made resident.
+const POPULATE_EVERY: Duration = Duration::from_secs(10);
 
 /// Where stage `stage`'s attempt `attempt` of a run keeps its heartbeat (while its loop runs).
 pub fn heartbeat_path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
@@ -373,10 +379,27 @@ impl Context {
                 if self.segments.as_ref().is_some_and(|s| s.started.elapsed() >= s.every) {
                     self.next_segment();
                 }
+                if Instant::now() >= self.populate_at {
+                    self.populate_shared_memory();
+                }
                 if self.vitals.as_ref().is_some_and(|v| v.last.elapsed() >= crate::stats::VITALS_EVERY) {
                     self.write_vitals();
                 }
             }
+        }
+    }
+
+    /// The run's shared memory this process maps, made resident now rather than page by page
+    /// on the frame path (`memory`).
+    /// Looked for at the start (outputs), a second later (inputs connect as their first samples
+    /// arrive), then every `POPULATE_EVERY` (an upstream restart's new segments).
+    fn populate_shared_memory(&mut self) {
+        let starting = self.heartbeat.is_none();
+        self.populate_at = Instant::now() + if starting { Duration::from_secs(1) } else { POPULATE_EVERY };
+        match self.populated.run_mappings(&self.run_id) {
+            Ok(0) => {}
+            Ok(bytes) => self.info(&format!("{} kB of the run's shared memory made resident", bytes / 1000)),
+            Err(e) => self.warn(&format!("cannot make the run's shared memory resident: {e}")),
         }
     }
 
@@ -645,6 +668,7 @@ pub fn run_stage<S: Stage>() -> ExitCode {
 }
 
 fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Params) -> Result<()> {
+    crate::memory::keep_freed_memory();
     let section = config.stage(&args.stage)?.clone();
     let run_dir = config.recordings_dir().join(&args.run_id);
     std::fs::create_dir_all(&run_dir)
@@ -696,6 +720,8 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         heartbeat: None,
         segments,
         vitals: None,
+        populated: Default::default(),
+        populate_at: Instant::now(),
     };
     ctx.info(&format!(
         "stage `{}` ({}) attempt {} of run {}, recording to {}",
@@ -725,6 +751,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         }
     }
     let side: Vec<(bool, bool)> = inputs.iter().map(|(index, _)| (S::INPUTS[*index].side, S::INPUTS[*index].feedback)).collect();
+    ctx.populate_shared_memory();
     ctx.start_heartbeat()?;
 
     let outcome = if S::INPUTS.is_empty() {
