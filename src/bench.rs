@@ -482,7 +482,13 @@ pub fn table(report: &Value) -> String {
             out.push_str(&format!("  {:<28} {:>7} ms {:>7} ms\n", format!("stage {stage}"), n(&q["p50"], 2), n(&q["p99"], 2)));
         }
         for (name, q) in r["measures_ms"].as_object().into_iter().flatten() {
-            out.push_str(&format!("  {:<28} {:>7} ms {:>7} ms\n", format!("  {}", name.replace('.', ": ")), n(&q["p50"], 2), n(&q["p99"], 2)));
+            out.push_str(&format!(
+                "  {:<28} {:>7} ms {:>7} ms  ({} frames)\n",
+                format!("  {}", name.replace('.', ": ")),
+                n(&q["p50"], 2),
+                n(&q["p99"], 2),
+                q["count"]
+            ));
         }
         for (what, k, unit, d) in [
             ("after detection", "after_detect_ms", "ms", 2),

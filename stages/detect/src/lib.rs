@@ -52,6 +52,20 @@ pub struct Searched {
     pub regions: Vec<Region>,
 }
 
+impl Searched {
+    /// The measurement name of the frame's search: the whole frame (`detection_full`, whatever
+    /// else ran first), regions (`detection_regions`), or markers followed alone.
+    pub fn path(&self) -> &'static str {
+        if self.full.is_some() {
+            "detection_full"
+        } else if !self.regions.is_empty() {
+            "detection_regions"
+        } else {
+            "detection_followed"
+        }
+    }
+}
+
 /// One frame's detection: the markers found (OpenCV's order for a search, followed markers
 /// first) and what was searched. Reused from frame to frame, so its buffers are too.
 #[derive(Debug, Clone, Default)]
@@ -380,6 +394,8 @@ impl Stage for Detect {
         self.detection.detect(&image, &mut self.frame)?;
         let duration_ns = started.elapsed().as_nanos() as u64;
         ctx.measure("detection", header.sequence, duration_ns);
+        // Each search path apart: which of them makes the tail.
+        ctx.measure(self.frame.searched.path(), header.sequence, duration_ns);
         let full = self.frame.searched.full.is_some();
         let cells = self.detection.marker_cells();
         if let (Some(tracker), Some(background)) = (self.detection.tracker_mut(), self.background.as_mut()) {
@@ -523,5 +539,16 @@ mod tests {
         assert_eq!(msg.markers().len(), 2);
         assert_eq!(msg.foreign_marker_count, 1);
         assert_eq!(msg.sequence, 5);
+    }
+
+    #[test]
+    fn each_search_path_is_measured_apart() {
+        let mut s = Searched::default();
+        assert_eq!(s.path(), "detection_followed");
+        s.regions.push(Region { x: 0, y: 0, width: 10, height: 10 });
+        assert_eq!(s.path(), "detection_regions");
+        // Regions that missed their marker end in a full scan: the frame is a full scan's.
+        s.full = Some(FullReason::RegionMiss);
+        assert_eq!(s.path(), "detection_full");
     }
 }
