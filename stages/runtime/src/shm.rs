@@ -111,14 +111,17 @@ impl RunLock {
     /// Takes run `run_id`'s lock; an error if another live process holds it.
     pub fn acquire(run_id: &str) -> Result<Self> {
         let dir = locks_dir();
-        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let path = dir.join(format!("{run_id}.lock"));
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .with_context(|| format!("cannot open {}", path.display()))?;
+        // The last run to end removes the directory: one that ends between our creating it and
+        // opening our lock in it costs another try.
+        let mut tries = 0;
+        let file = loop {
+            std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            match std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path) {
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound && tries < 3 => tries += 1,
+                opened => break opened.with_context(|| format!("cannot open {}", path.display()))?,
+            }
+        };
         if !try_lock(&file) {
             return Err(anyhow!("run `{run_id}` is live (another process holds {})", path.display()));
         }
@@ -130,6 +133,7 @@ impl Drop for RunLock {
     fn drop(&mut self) {
         // Unlinked while still locked: a cleaner never takes a lock a live run is giving up.
         let _ = std::fs::remove_file(&self.path);
+        remove_locks_dir_if_empty();
         // Safety: unlocking our own descriptor (closing it would do the same).
         unsafe { libc::flock(self.file.as_raw_fd(), libc::LOCK_UN) };
     }
@@ -201,7 +205,14 @@ pub fn clean_stale_runs() -> Result<(Vec<String>, usize)> {
         let _ = std::fs::remove_file(&path);
         runs.push(run_id);
     }
+    remove_locks_dir_if_empty();
     Ok((runs, files))
+}
+
+/// Nothing of sgloc stays in `/dev/shm` once no run is live: the last lock out removes the
+/// directory (`remove_dir` refuses while another run's lock is in it).
+fn remove_locks_dir_if_empty() {
+    let _ = std::fs::remove_dir(locks_dir());
 }
 
 #[cfg(test)]
@@ -222,9 +233,15 @@ mod tests {
         drop(lock);
         assert!(!run_is_live(&run));
         // A launcher that died leaves its lock file, locked by nobody.
+        std::fs::create_dir_all(locks_dir()).unwrap();
         std::fs::write(locks_dir().join(format!("{run}.lock")), b"").unwrap();
         let (cleaned, files) = clean_stale_runs().unwrap();
         assert!(cleaned.contains(&run) && files >= 1, "{cleaned:?}");
         assert!(!file.exists() && !locks_dir().join(format!("{run}.lock")).exists());
+        // Other runs on this machine may be live; otherwise the directory went with the last lock.
+        let dir = locks_dir();
+        assert!(!dir.exists() || std::fs::read_dir(&dir).unwrap().next().is_some(), "an empty {} stays", dir.display());
+        let again = RunLock::acquire(&run).expect("a lock after the directory went");
+        drop(again);
     }
 }
