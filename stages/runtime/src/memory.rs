@@ -38,7 +38,7 @@ pub struct Mapping {
 
 /// The shared mappings of run `run_id`'s files in one `/proc/<pid>/maps` text.
 pub fn run_mappings(maps: &str, run_id: &str) -> Vec<Mapping> {
-    let prefix = format!("/dev/shm/sgloc_{run_id}_");
+    let prefix = format!("/dev/shm/{}", crate::shm::run_file_prefix(run_id));
     maps.lines()
         .filter_map(|line| {
             // start-end perms offset dev inode path

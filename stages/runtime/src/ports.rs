@@ -42,7 +42,7 @@ pub fn run_config(run_id: &str) -> Result<Config> {
     // iceoryx2 warns on every start that it uses its built-in defaults; that is intended here.
     set_log_level_from_env_or(LogLevel::Error);
     let mut config = Config::global_config().clone();
-    let prefix = format!("sgloc_{run_id}_");
+    let prefix = crate::shm::run_file_prefix(run_id);
     config.global.prefix = FileName::new(prefix.as_bytes())
         .map_err(|e| anyhow!("run id `{run_id}` does not make a valid iceoryx2 prefix: {e:?}"))?;
     Ok(config)

@@ -9,6 +9,11 @@ use std::path::{Path, PathBuf};
 
 const SHM: &str = "/dev/shm";
 
+/// How every `/dev/shm` file of run `run_id` is named at its start (`ports::run_config`).
+pub fn run_file_prefix(run_id: &str) -> String {
+    format!("sgloc_{run_id}_")
+}
+
 fn locks_dir() -> PathBuf {
     Path::new(SHM).join("sgloc-runs")
 }
@@ -16,7 +21,7 @@ fn locks_dir() -> PathBuf {
 /// Removes every shared-memory file of run `run_id`; the number removed. Call it only when no
 /// process of the run is left.
 pub fn remove_run_files(run_id: &str) -> Result<usize> {
-    let prefix = format!("sgloc_{run_id}_");
+    let prefix = run_file_prefix(run_id);
     let mut removed = 0;
     for entry in std::fs::read_dir(SHM).with_context(|| format!("cannot list {SHM}"))? {
         let Ok(entry) = entry else { continue };
@@ -59,7 +64,7 @@ pub enum Access {
 /// owner (a group member's own iceoryx2 files) are left to it. The number of files changed.
 pub fn restrict_run_files(run_id: &str, access: Access) -> Result<usize> {
     use std::os::unix::fs::{MetadataExt, PermissionsExt};
-    let prefix = format!("sgloc_{run_id}_");
+    let prefix = run_file_prefix(run_id);
     let me = unsafe { libc::geteuid() };
     let mut changed = 0;
     for entry in std::fs::read_dir(SHM).with_context(|| format!("cannot list {SHM}"))?.flatten() {
