@@ -111,9 +111,9 @@ fn viewer_url(viewer: &Option<Option<String>>) -> Result<Option<String>> {
 /// Frames so far (from the capture's cursor) and what the score has summed up.
 fn progress_line(run_dir: &Path) -> Option<(u32, u32, String)> {
     let cursor = std::fs::read_dir(run_dir).ok()?.flatten().map(|e| e.path()).find(|p| p.extension().is_some_and(|e| e == "cursor"))?;
-    let c: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(cursor).ok()?).ok()?;
-    let done = c["next_sequence"].as_u64()? as u32;
-    let total = c["total_frames"].as_u64()? as u32;
+    let c = sgloc_runtime::cursor::read(&cursor).ok()??;
+    let done = c.next_sequence as u32;
+    let total = c.total_frames? as u32;
     let extra = std::fs::read_to_string(run_dir.join("summary.json"))
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())

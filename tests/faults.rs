@@ -129,8 +129,7 @@ fn pid_of(run_id: &str, stage: Option<&str>) -> Option<i32> {
 
 /// The next frame the capture will send (its cursor), once it has one.
 fn next_frame(run: &Path) -> Option<u64> {
-    let text = std::fs::read_to_string(run.join("capture.cursor")).ok()?;
-    serde_json::from_str::<Value>(&text).ok()?["next_sequence"].as_u64()
+    Some(sgloc_runtime::cursor::read(&run.join("capture.cursor")).ok()??.next_sequence)
 }
 
 fn summary(run: &Path) -> Value {

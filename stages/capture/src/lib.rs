@@ -15,9 +15,10 @@ use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
 use serde::Deserialize;
 use sgloc_msgs::{FrameHeader, GroundTruth, PixelFormat};
+use sgloc_runtime::cursor::{Cursor, CursorState};
 use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Stage};
 use source::{FrameSource, Next, SourceSpec};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
@@ -110,7 +111,7 @@ pub struct Capture {
     format: PixelFormat,
     /// Next sequence number of a live source (finite sources number by play position).
     live_sequence: u64,
-    cursor: PathBuf,
+    cursor: Cursor,
     /// BGR -> grey conversion target for video frames, reused between frames.
     converted: Mat,
     /// Encodes and records the logged images off the frame's path.
@@ -206,31 +207,11 @@ impl Drop for ImageLog {
     }
 }
 
-/// Where a capture stage of a run keeps the number of the next frame it would publish.
-pub fn cursor_path(run_dir: &Path, stage: &str) -> PathBuf {
-    run_dir.join(format!("{stage}.cursor"))
-}
+pub use sgloc_runtime::cursor::cursor_path;
 
 /// The next sequence number a restarted capture must use (0 on a first start).
 pub fn read_cursor(path: &Path) -> Result<u64> {
-    match std::fs::read_to_string(path) {
-        Ok(text) => {
-            let value: serde_json::Value =
-                serde_json::from_str(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-            value["next_sequence"].as_u64().ok_or_else(|| anyhow!("{}: no `next_sequence`", path.display()))
-        }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
-        Err(e) => Err(anyhow!("cannot read {}: {e}", path.display())),
-    }
-}
-
-/// `total_frames` (a finite source's frames over all plays) lets `sgloc run` show progress.
-fn write_cursor(path: &Path, next_sequence: u64, total_frames: Option<u64>) -> Result<()> {
-    let tmp = path.with_extension("cursor.tmp");
-    let total = total_frames.map_or("null".to_owned(), |t| t.to_string());
-    std::fs::write(&tmp, format!("{{\"next_sequence\": {next_sequence}, \"total_frames\": {total}}}\n"))
-        .and_then(|_| std::fs::rename(&tmp, path))
-        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
+    Ok(sgloc_runtime::cursor::read(path)?.map_or(0, |c| c.next_sequence))
 }
 
 impl Stage for Capture {
@@ -302,8 +283,9 @@ impl Stage for Capture {
         }
         ctx.info(&format!("source {spec:?}, {:?}, rate {} Hz", params.pixel_format, params.rate_hz));
         let format = if colour { PixelFormat::Bgr8 } else { PixelFormat::Gray8 };
-        let cursor = cursor_path(&ctx.run_dir, &ctx.stage);
-        let next_sequence = if ctx.attempt > 0 { read_cursor(&cursor)? } else { 0 };
+        let cursor_file = cursor_path(&ctx.run_dir, &ctx.stage);
+        let next_sequence = if ctx.attempt > 0 { read_cursor(&cursor_file)? } else { 0 };
+        let cursor = Cursor::open(&cursor_file)?;
         if next_sequence > 0 {
             if source.is_live() {
                 ctx.info(&format!("restarted: the camera continues at frame {next_sequence}"));
@@ -372,7 +354,7 @@ impl Stage for Capture {
         // The number is claimed before anything goes out: a capture killed mid-send restarts
         // after it (at worst a gap on the timeline, never the same number twice).
         let total = self.source.play_length().map(|n| n * self.params.repeat.max(1) as u64);
-        write_cursor(&self.cursor, sequence + 1, total)?;
+        self.cursor.write(CursorState { next_sequence: sequence + 1, total_frames: total })?;
         // The truth goes out first, so a scoring sink has it when the frame's results arrive.
         if let (Some(truth), true) = (self.source.last_truth.take(), ctx.is_connected(1)) {
             ctx.send(1, &truth.to_message(sequence, capture_time_ns))?;

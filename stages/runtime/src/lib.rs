@@ -4,6 +4,7 @@
 pub mod align;
 pub mod background;
 pub mod config;
+pub mod cursor;
 pub mod memory;
 pub mod ports;
 pub mod recording;
