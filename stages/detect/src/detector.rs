@@ -417,15 +417,31 @@ impl<'a> GreyView<'a> {
     }
 
     /// Bilinear intensity at (x, y) (pixel centres at integers); `None` outside.
+    #[inline]
     fn at(&self, x: f64, y: f64) -> Option<f64> {
-        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64) {
-            return None;
-        }
-        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+        self.contains(x, y).then(|| self.at_inside(x, y))
+    }
+
+    #[inline(always)]
+    fn contains(&self, x: f64, y: f64) -> bool {
+        x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64
+    }
+
+    /// `at` for a point known to be inside (`contains`): the edge profiles' inner loop.
+    #[inline(always)]
+    fn at_inside(&self, x: f64, y: f64) -> f64 {
+        // Truncation is the floor here (both are >= 0), and far cheaper: without SSE4.1 in the
+        // baseline x86-64 target, `floor` is a libm call, two per sample of every edge profile.
+        let (x0, y0) = (x as usize, y as usize);
         let (fx, fy) = (x - x0 as f64, y - y0 as f64);
-        let p = |xx: usize, yy: usize| self.pixels[yy * self.stride + xx] as f64;
-        Some((p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx) * (1.0 - fy) + (p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx) * fy)
+        let row0 = y0 * self.stride;
+        // On the last row or column the weight of the one beyond is 0: read the edge pixel again.
+        let dx = usize::from(x0 + 1 < self.width);
+        let row1 = if y0 + 1 < self.height { row0 + self.stride } else { row0 };
+        let p = |i: usize| f64::from(self.pixels[i]);
+        let top = p(row0 + x0) + (p(row0 + x0 + dx) - p(row0 + x0)) * fx;
+        let bottom = p(row1 + x0) + (p(row1 + x0 + dx) - p(row1 + x0)) * fx;
+        top + (bottom - top) * fy
     }
 }
 
@@ -443,9 +459,14 @@ const MAX_EDGE_SAMPLES: usize = 96;
 fn edge_crossing(view: &GreyView, q: [f64; 2], n: [f64; 2], reach: f64) -> Option<[f64; 2]> {
     let steps = ((2.0 * reach / PROFILE_STEP).round() as usize).min(MAX_PROFILE - 1);
     let mut profile = [(0.0, 0.0); MAX_PROFILE];
+    // A straight profile is inside the image when both its ends are: one check for all of it.
+    let last = -reach + steps as f64 * PROFILE_STEP;
+    if !(view.contains(q[0] - n[0] * reach, q[1] - n[1] * reach) && view.contains(q[0] + n[0] * last, q[1] + n[1] * last)) {
+        return None;
+    }
     for (k, slot) in profile.iter_mut().enumerate().take(steps + 1) {
         let s = -reach + k as f64 * PROFILE_STEP;
-        *slot = (s, view.at(q[0] + n[0] * s, q[1] + n[1] * s)?);
+        *slot = (s, view.at_inside(q[0] + n[0] * s, q[1] + n[1] * s));
     }
     let profile = &profile[..=steps];
     let end = (0.75 / PROFILE_STEP) as usize + 1;
@@ -627,6 +648,85 @@ impl MarkerPattern {
     }
 }
 
+/// The most cells a side of any ArUco dictionary's marker, border included (7x7 data cells).
+const MAX_CELLS: usize = 9;
+
+impl MarkerPattern {
+    /// Where the marker of `corners` lies now, when it moved too far for its edges to be
+    /// followed (it started or stopped within the frame): the translation, within `reach_px`
+    /// of any point between no move and `moved`, at which its cells read with the most
+    /// contrast between this pattern's white and dark cells. The edges then take it from there
+    /// to full accuracy, and its cells are read again as `track_edges` reads them: a wrong
+    /// shift fails there, never here. `None` when no shift gives the contrast of a marker.
+    ///
+    /// A cell centre per cell, sampled on a grid of a third of a cell, then refined to a
+    /// ninth: about 10^4 samples, against 10^5-10^6 for a search of the marker's region.
+    pub fn best_shift(&self, view: &GreyView, corners: &[[f64; 2]; 4], moved: [f64; 2], reach_px: f64) -> Option<[f64; 2]> {
+        let h = SquareToQuad::new(corners)?;
+        let n = self.cells;
+        if n > MAX_CELLS {
+            return None;
+        }
+        // Each cell read at its centre (`ONE`), or at 3x3 points spread over 0.7 of it
+        // (`SPREAD`): read at its centre alone, a cell reads the same however it is shifted
+        // within half a cell, too wide a plateau for the edges to start from.
+        const ONE: [f64; 1] = [0.0];
+        const SPREAD: [f64; 3] = [-0.35, 0.0, 0.35];
+        let mut points = [[0.0; 2]; MAX_CELLS * MAX_CELLS * 9];
+        let place = |offsets: &[f64], points: &mut [[f64; 2]]| -> usize {
+            let mut k = 0;
+            for row in 0..n {
+                for col in 0..n {
+                    for dv in offsets {
+                        for du in offsets {
+                            let (x, y) = h.map((col as f64 + 0.5 + du) / n as f64, (row as f64 + 0.5 + dv) / n as f64);
+                            points[k] = [x, y];
+                            k += 1;
+                        }
+                    }
+                }
+            }
+            k
+        };
+        // Mean of the white cells' points minus the dark ones', the marker shifted by (dx, dy).
+        let contrast = |points: &[[f64; 2]], per_cell: usize, dx: f64, dy: f64| -> Option<f64> {
+            let (mut white, mut dark, mut whites) = (0.0, 0.0, 0usize);
+            for (k, p) in points.iter().enumerate() {
+                let v = view.at(p[0] + dx, p[1] + dy)?;
+                if self.white[k / per_cell] {
+                    white += v;
+                    whites += 1;
+                } else {
+                    dark += v;
+                }
+            }
+            let darks = points.len() - whites;
+            (whites > 0 && darks > 0).then(|| white / whites as f64 - dark / darks as f64)
+        };
+        let side = (0..4).map(|k| (corners[k][0] - corners[(k + 1) % 4][0]).hypot(corners[k][1] - corners[(k + 1) % 4][1])).fold(f64::MAX, f64::min);
+        let cell = side / n as f64;
+        let best_on = |points: &[[f64; 2]], per_cell: usize, grid: &mut dyn Iterator<Item = [f64; 2]>| {
+            grid.filter_map(|d| Some((contrast(points, per_cell, d[0], d[1])?, d))).fold(None, |best: Option<(f64, [f64; 2])>, c| {
+                if best.is_none_or(|b| c.0 > b.0) { Some(c) } else { best }
+            })
+        };
+        // Coarse: cell centres on a grid of a third of a cell over the whole reach.
+        let used = place(&ONE, &mut points);
+        let step = (cell / 3.0).max(0.5);
+        let (x0, y0) = (moved[0].min(0.0) - reach_px, moved[1].min(0.0) - reach_px);
+        let (nx, ny) = (((moved[0].abs() + 2.0 * reach_px) / step) as i32, ((moved[1].abs() + 2.0 * reach_px) / step) as i32);
+        let mut coarse_grid = (0..=ny).flat_map(|j| (0..=nx).map(move |i| [x0 + f64::from(i) * step, y0 + f64::from(j) * step]));
+        let (_, coarse) = best_on(&points[..used], 1, &mut coarse_grid)?;
+        // Fine: the spread points, a sixth of a cell apart, over a cell around the coarse best.
+        let used = place(&SPREAD, &mut points);
+        let fine = cell / 6.0;
+        let mut fine_grid = (-3..=3).flat_map(|j| (-3..=3).map(move |i| [coarse[0] + f64::from(i) * fine, coarse[1] + f64::from(j) * fine]));
+        let best = best_on(&points[..used], 9, &mut fine_grid);
+        // The contrast `matches` asks of a marker's cells.
+        best.filter(|b| b.0 >= 20.0).map(|b| b.1)
+    }
+}
+
 /// The projective map of the unit square onto a quadrilateral (Heckbert's closed form).
 struct SquareToQuad {
     a: f64,
@@ -714,5 +814,64 @@ mod tests {
         for (r, c) in refined.iter().zip(&corners) {
             assert!((r[0] - c[0]).hypot(r[1] - c[1]) < 0.1, "{r:?} vs {c:?}");
         }
+    }
+
+    /// A 6x6-cell marker (a 4x4 code in its dark border), `side` px, its top-left corner at
+    /// `origin`, on light grey: 16x16 supersampled.
+    fn marker_image(pattern: &MarkerPattern, origin: [f64; 2], side: f64, w: usize, h: usize) -> Vec<u8> {
+        let n = pattern.cells as f64;
+        let shade = |x: f64, y: f64| -> f64 {
+            let (u, v) = ((x - origin[0]) / side, (y - origin[1]) / side);
+            if !(0.0..1.0).contains(&u) || !(0.0..1.0).contains(&v) {
+                return 190.0;
+            }
+            let (col, row) = ((u * n) as usize, (v * n) as usize);
+            if pattern.white[row * pattern.cells + col] { 200.0 } else { 25.0 }
+        };
+        let mut pixels = vec![0u8; w * h];
+        for j in 0..h {
+            for i in 0..w {
+                let mut sum = 0.0;
+                for sj in 0..16 {
+                    for si in 0..16 {
+                        sum += shade(i as f64 - 0.5 + (si as f64 + 0.5) / 16.0, j as f64 - 0.5 + (sj as f64 + 0.5) / 16.0);
+                    }
+                }
+                pixels[j * w + i] = (sum / 256.0).round() as u8;
+            }
+        }
+        pixels
+    }
+
+    /// A marker that started moving within the frame (it was still before, so its prediction
+    /// is where it was) is 6 px away: too far for its edges to be followed, found by its cells.
+    #[test]
+    fn a_marker_that_started_moving_is_found_by_its_cells_then_followed_to_its_edges() {
+        // Border dark; the 4x4 code inside, row-major.
+        let code = [1, 0, 0, 1, 0, 1, 1, 0, 1, 1, 0, 0, 0, 0, 1, 1];
+        let mut white = vec![false; 36];
+        for (k, &bit) in code.iter().enumerate() {
+            white[(1 + k / 4) * 6 + 1 + k % 4] = bit == 1;
+        }
+        let pattern = MarkerPattern::new(7, 6, white);
+        let (side, w, h) = (42.0, 120, 120);
+        let was = [30.4, 33.7];
+        let now = [was[0] + 5.2, was[1] - 3.1];
+        let pixels = marker_image(&pattern, now, side, w, h);
+        let view = GreyView::from_slice(&pixels, w, h);
+        let square = |o: [f64; 2]| [[o[0], o[1]], [o[0] + side, o[1]], [o[0] + side, o[1] + side], [o[0], o[1] + side]];
+        let (truth, last) = (square(now), square(was));
+        assert!(track_edges(&view, &last, &pattern, 8.0).is_none(), "too far for the edges alone");
+        let shift = pattern.best_shift(&view, &last, [0.0, 0.0], 8.0).expect("a shift");
+        assert!((shift[0] - 5.2).hypot(shift[1] + 3.1) < 1.5, "{shift:?}");
+        let shifted = last.map(|c| [c[0] + shift[0], c[1] + shift[1]]);
+        let followed = track_edges(&view, &shifted, &pattern, 8.0).expect("followed from the shift");
+        for (f, t) in followed.iter().zip(&truth) {
+            assert!((f[0] - t[0]).hypot(f[1] - t[1]) < 0.1, "{f:?} vs {t:?}: {}", (f[0] - t[0]).hypot(f[1] - t[1]));
+        }
+        // Another marker's code does not read there: no shift passes its cells' check.
+        let other = MarkerPattern::new(8, 6, pattern.white.iter().map(|w| !w).collect());
+        let wrong = other.best_shift(&view, &last, [0.0, 0.0], 8.0);
+        assert!(wrong.is_none_or(|s| track_edges(&view, &last.map(|c| [c[0] + s[0], c[1] + s[1]]), &other, 8.0).is_none()));
     }
 }

@@ -142,9 +142,17 @@ impl Detection {
                     let view = self.detector.grey(image)?;
                     for (id, moved, last) in tracker.predicted() {
                         let Some(pattern) = self.patterns.iter().find(|p| p.id == id) else { continue };
-                        // At its speed first; a marker that just stopped is where it was.
+                        // At its speed first; a marker that just stopped is where it was; one
+                        // that started or stopped within the frame is where its cells read
+                        // best, between the two.
                         let followed = track_edges(&view, &moved, pattern, max_move)
-                            .or_else(|| track_edges(&view, &last, pattern, max_move));
+                            .or_else(|| track_edges(&view, &last, pattern, max_move))
+                            .or_else(|| {
+                                let velocity = [moved[0][0] - last[0][0], moved[0][1] - last[0][1]];
+                                let shift = pattern.best_shift(&view, &last, velocity, max_move)?;
+                                let shifted = last.map(|c| [c[0] + shift[0], c[1] + shift[1]]);
+                                track_edges(&view, &shifted, pattern, max_move)
+                            });
                         match followed {
                             Some(corners_px) => {
                                 out.found.push(Found { id, corners_px });
@@ -396,14 +404,6 @@ impl Stage for Detect {
         ctx.measure("detection", header.sequence, duration_ns);
         // Each search path apart: which of them makes the tail.
         ctx.measure(self.frame.searched.path(), header.sequence, duration_ns);
-        let full = self.frame.searched.full.is_some();
-        let cells = self.detection.marker_cells();
-        if let (Some(tracker), Some(background)) = (self.detection.tracker_mut(), self.background.as_mut()) {
-            let scale = tracker.scan_scale(cells);
-            if !full && tracker.periodic_due() && background.offer(header.sequence, &image, scale)? {
-                tracker.background_scan_started();
-            }
-        }
         let robot_ids = &self.params.robot_marker_ids;
         let msg = to_message(
             self.frame.found.iter().filter(|f| robot_ids.contains(&f.id)),
@@ -414,6 +414,16 @@ impl Stage for Detect {
             duration_ns,
         );
         ctx.send(0, &msg)?;
+        // The periodic scan's copy of the frame (0.6 ms at 2560x1440) after the detections
+        // went out, not before.
+        let full = self.frame.searched.full.is_some();
+        let cells = self.detection.marker_cells();
+        if let (Some(tracker), Some(background)) = (self.detection.tracker_mut(), self.background.as_mut()) {
+            let scale = tracker.scan_scale(cells);
+            if !full && tracker.periodic_due() && background.offer(header.sequence, &image, scale)? {
+                tracker.background_scan_started();
+            }
+        }
         let (robot, foreign) = partition(self.frame.found.clone(), robot_ids);
         log_frame(ctx, &robot, &foreign, duration_ns, self.detection.rejected_count())?;
         if self.params.mode == DetectMode::Tracked {
