@@ -39,6 +39,8 @@ pub struct BenchOptions {
     pub python: Option<PathBuf>,
     /// `run.realtime_priority` of the runs (`None`: the pipeline's).
     pub realtime_priority: Option<u32>,
+    /// `run.cpu_dma_latency_us` of the runs (`None`: the pipeline's).
+    pub cpu_dma_latency_us: Option<u32>,
 }
 
 pub fn parse_resolution(text: &str) -> Result<(u32, u32)> {
@@ -189,13 +191,12 @@ pub fn shm_bytes(prefix: &str) -> u64 {
         .sum()
 }
 
-/// The stages' SCHED_FIFO priority in the runs (0: the normal class).
-fn realtime_priority(options: &BenchOptions) -> Result<u32> {
-    if let Some(p) = options.realtime_priority {
-        return Ok(p);
-    }
+/// The runs' `run` settings that shape latency: the stages' SCHED_FIFO priority (0: the normal
+/// class) and the CPU wake-up latency request, as the options or `pipeline.toml` give them.
+fn run_settings(options: &BenchOptions) -> Result<(u32, Option<u32>)> {
     let path = options.pipelines.join("pipeline.toml");
-    Ok(sgloc_runtime::PipelineConfig::load(&path).map_err(|e| anyhow::anyhow!("{e}"))?.run.realtime_priority)
+    let run = sgloc_runtime::PipelineConfig::load(&path).map_err(|e| anyhow::anyhow!("{e}"))?.run;
+    Ok((options.realtime_priority.unwrap_or(run.realtime_priority), options.cpu_dma_latency_us.or(run.cpu_dma_latency_us)))
 }
 
 /// One trial: the pipeline at one rate, for `seconds` (at least one play of the session).
@@ -204,10 +205,15 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
     let plays = frames_wanted.div_ceil(play_length) as u32;
     let name = format!("bench-{}x{}-{}-{rate}hz", res.0, res.1, options.detect_mode);
     let config = pipeline_for(&options.pipelines, scenario, camera, rate, plays, &options.detect_mode, &options.out, &name)?;
-    if let Some(priority) = options.realtime_priority {
+    let run_settings = [("realtime_priority", options.realtime_priority), ("cpu_dma_latency_us", options.cpu_dma_latency_us)];
+    if run_settings.iter().any(|(_, v)| v.is_some()) {
         let mut table: toml::Table = toml::from_str(&std::fs::read_to_string(&config)?)?;
         if let Some(run) = table.get_mut("run").and_then(toml::Value::as_table_mut) {
-            run.insert("realtime_priority".into(), toml::Value::Integer(priority.into()));
+            for (key, value) in run_settings {
+                if let Some(v) = value {
+                    run.insert(key.into(), toml::Value::Integer(v.into()));
+                }
+            }
         }
         std::fs::write(&config, toml::to_string(&table)?)?;
     }
@@ -401,12 +407,18 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
         }
         resolutions.insert(key, Value::Object(entry));
     }
+    let (realtime_priority, cpu_dma_latency_us) = run_settings(options)?;
     let mut machine = machine();
-    machine["wakeup_floor_us"] = wakeup_floor_us()?;
+    {
+        // The floor under the same CPU wake-up request the runs held.
+        let _held = cpu_dma_latency_us.map(sgloc_runtime::pm_qos::request_cpu_latency).transpose()?;
+        machine["wakeup_floor_us"] = wakeup_floor_us()?;
+    }
     let report = json!({
         "machine": machine,
         "detect_mode": options.detect_mode,
-        "realtime_priority": realtime_priority(options)?,
+        "realtime_priority": realtime_priority,
+        "cpu_dma_latency_us": cpu_dma_latency_us,
         "seconds_per_trial": options.seconds,
         "resolutions": resolutions,
         "python_reference_ms_per_frame": python_ms,
@@ -460,11 +472,12 @@ pub fn table(report: &Value) -> String {
     let n = |v: &Value, d: usize| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.d$}"));
     let floor = &report["machine"]["wakeup_floor_us"];
     let mut out = format!(
-        "sgloc bench on {} cpus ({}), detection {}, stages' SCHED_FIFO priority {}; this machine wakes a blocked thread in {} us p50, {} us p99\n",
+        "sgloc bench on {} cpus ({}), detection {}, stages' SCHED_FIFO priority {}, CPU wake-up latency request {}; this machine wakes a blocked thread in {} us p50, {} us p99\n",
         report["machine"]["cpus"],
         report["machine"]["cpu_model"].as_str().unwrap_or("?"),
         report["detect_mode"].as_str().unwrap_or("?"),
         report["realtime_priority"],
+        report["cpu_dma_latency_us"].as_u64().map_or("none".to_owned(), |us| format!("{us} us")),
         n(&floor["p50"], 1),
         n(&floor["p99"], 1),
     );

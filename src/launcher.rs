@@ -276,18 +276,34 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         .as_ref()
         .map(|p| std::fs::OpenOptions::new().create(true).append(true).open(p).with_context(|| format!("cannot open {}", p.display())))
         .transpose()?;
-    let realtime = config.run.realtime_priority;
+    // The highest any stage asks for: allowed that, the user is allowed every lower one.
+    let realtime = config.stages.values().map(|s| s.realtime_priority(&config.run)).max().unwrap_or(0);
     if realtime > 0 {
         sgloc_runtime::background::may_raise(realtime).map_err(|e| {
             anyhow!(
-                "{}: run.realtime_priority = {realtime}: this user may not run SCHED_FIFO threads at that priority ({e}); \
+                "{}: realtime_priority = {realtime}: this user may not run SCHED_FIFO threads at that priority ({e}); \
                  give it CAP_SYS_NICE or an RLIMIT_RTPRIO of {realtime}, or set 0",
                 config.path.display()
             )
         })?;
     }
+    // Held until the run ends (and dropped with the launcher however it ends).
+    let _cpu_latency = config
+        .run
+        .cpu_dma_latency_us
+        .map(|us| {
+            sgloc_runtime::pm_qos::request_cpu_latency(us).map_err(|e| {
+                anyhow!(
+                    "{}: run.cpu_dma_latency_us = {us}: cannot hold {} ({e}); run as a user who may write it, or unset it",
+                    config.path.display(),
+                    sgloc_runtime::pm_qos::DEVICE
+                )
+            })
+        })
+        .transpose()?;
     let spawn = |exe: &Path, name: &str, attempt: u32| -> Result<Child> {
         let stderr = log.as_ref().map(|f| f.try_clone()).transpose()?;
+        let realtime = config.stages.get(name).map_or(0, |s| s.realtime_priority(&config.run));
         spawn(exe, &config_abs, name, &run_id, attempt, viewer, stderr, realtime)
     };
     for (name, stage) in stages.iter_mut() {

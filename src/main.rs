@@ -161,6 +161,10 @@ enum Commands {
         /// The stages' `run.realtime_priority` (SCHED_FIFO 1 to 99, 0 off; default: pipeline.toml's).
         #[arg(long)]
         realtime_priority: Option<u32>,
+        /// The runs' `run.cpu_dma_latency_us`: no idle core slower than this to wake (0: idle
+        /// cores poll; default: pipeline.toml's).
+        #[arg(long)]
+        cpu_dma_latency_us: Option<u32>,
     },
     /// Run the pipeline for hours on the bench session played again and again, and report each
     /// stage's memory, open files and latency over time, and the recording's size per hour.
@@ -286,7 +290,7 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python, realtime_priority } => {
+        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python, realtime_priority, cpu_dma_latency_us } => {
             let resolutions = resolutions.iter().map(|r| bench::parse_resolution(r)).collect::<Result<Vec<_>>>()?;
             let options = bench::BenchOptions {
                 resolutions,
@@ -299,6 +303,7 @@ fn real_main() -> Result<ExitCode> {
                 pipelines,
                 python,
                 realtime_priority,
+                cpu_dma_latency_us,
             };
             let report = bench::run(&options)?;
             print!("{}", bench::table(&report));

@@ -124,6 +124,11 @@ pub struct RunSection {
     /// `RLIMIT_RTPRIO` of at least this.
     #[serde(default)]
     pub realtime_priority: u32,
+    /// Set: for the whole run, no idle core may take longer than this to wake (Linux's
+    /// `/dev/cpu_dma_latency`; 0: idle cores poll). Cuts every hop's wake-up, above all on a
+    /// virtual machine, for power. Needs write access to the device (root by default).
+    #[serde(default)]
+    pub cpu_dma_latency_us: Option<u32>,
 }
 
 fn default_record_flush_ms() -> u64 {
@@ -151,6 +156,7 @@ impl Default for RunSection {
             record_flush_ms: default_record_flush_ms(),
             shm_group: None,
             realtime_priority: 0,
+            cpu_dma_latency_us: None,
         }
     }
 }
@@ -200,9 +206,20 @@ pub struct StageSection {
     pub outputs: BTreeMap<String, String>,
     #[serde(default)]
     pub restart: RestartPolicy,
+    /// This stage's frame-path thread's `SCHED_FIFO` priority in place of
+    /// `run.realtime_priority` (0: the normal class); unset, the run's.
+    #[serde(default)]
+    pub realtime_priority: Option<u32>,
     /// Stage-specific parameters, parsed by the stage itself (`deny_unknown_fields`).
     #[serde(default)]
     pub params: toml::Table,
+}
+
+impl StageSection {
+    /// The `SCHED_FIFO` priority this stage's frame path runs at (0: the normal class).
+    pub fn realtime_priority(&self, run: &RunSection) -> u32 {
+        self.realtime_priority.unwrap_or(run.realtime_priority)
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -265,6 +282,9 @@ impl PipelineConfig {
         if self.run.realtime_priority > 99 {
             return err(None, Some("run.realtime_priority"), format!("{}: 0 (off) or 1 to 99", self.run.realtime_priority));
         }
+        if let Some(us @ 1_000_001..) = self.run.cpu_dma_latency_us {
+            return err(None, Some("run.cpu_dma_latency_us"), format!("{us}: 0 (idle cores poll) to 1000000 us"));
+        }
         if self.stages.is_empty() {
             return err(None, Some("stages"), "no stage is declared".into());
         }
@@ -275,6 +295,9 @@ impl PipelineConfig {
             }
             if stage.exe.trim().is_empty() {
                 return err(Some(name), Some("exe"), "must name an executable".into());
+            }
+            if let Some(p @ 100..) = stage.realtime_priority {
+                return err(Some(name), Some("realtime_priority"), format!("{p}: 0 (the normal class) or 1 to 99"));
             }
             for (port, topic) in stage.inputs.iter().chain(&stage.outputs) {
                 if !is_topic_name(topic) {
@@ -436,6 +459,27 @@ restart = { mode = "on-failure", max_restarts = 2 }
         let e = parse(&bad).unwrap_err();
         assert_eq!(e.stage.as_deref(), Some("detect"));
         assert!(e.to_string().contains("line"), "{e}");
+    }
+
+    #[test]
+    fn a_stage_may_run_at_its_own_realtime_priority() {
+        let text = GOOD
+            .replace("recordings_dir = \"rec\"", "recordings_dir = \"rec\"\nrealtime_priority = 50")
+            .replace("exe = \"sgloc-detect\"", "exe = \"sgloc-detect\"\nrealtime_priority = 0");
+        let config = parse(&text).unwrap();
+        assert_eq!(config.stages["capture"].realtime_priority(&config.run), 50, "unset: the run's");
+        assert_eq!(config.stages["detect"].realtime_priority(&config.run), 0, "its own, even the normal class");
+        let e = parse(&text.replace("realtime_priority = 0", "realtime_priority = 100")).unwrap_err();
+        assert_eq!((e.stage.as_deref(), e.field.as_deref()), (Some("detect"), Some("realtime_priority")));
+    }
+
+    #[test]
+    fn a_cpu_latency_request_out_of_range_names_the_field() {
+        let ok = parse(&GOOD.replace("recordings_dir = \"rec\"", "recordings_dir = \"rec\"\ncpu_dma_latency_us = 0")).unwrap();
+        assert_eq!(ok.run.cpu_dma_latency_us, Some(0));
+        assert_eq!(parse(GOOD).unwrap().run.cpu_dma_latency_us, None, "unset: no request");
+        let e = parse(&GOOD.replace("recordings_dir = \"rec\"", "recordings_dir = \"rec\"\ncpu_dma_latency_us = 5000000")).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("run.cpu_dma_latency_us"));
     }
 
     #[test]

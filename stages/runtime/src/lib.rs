@@ -6,6 +6,7 @@ pub mod background;
 pub mod config;
 pub mod cursor;
 pub mod memory;
+pub mod pm_qos;
 pub mod ports;
 pub mod recording;
 pub mod shm;
