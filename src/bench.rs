@@ -7,7 +7,7 @@
 //! default pipeline (`pipeline.toml` without its scoring sink) at a ladder of frame rates. Every
 //! figure comes from the stages' own measurements (`<run>/stats/`, see
 //! `sgloc_runtime::stats`) and from `/dev/shm` while the run is up. The highest rate at which
-//! every frame reached `RobotPose` and the capture kept its rate is `max_fps_no_drop`; the
+//! every frame was detected and reached `RobotPose` and the capture kept its rate is `max_fps_no_drop`; the
 //! latencies reported are those of that run (its first second left out). The highest rate at
 //! which no frame was dropped after the first second is `max_fps_sustained_after_start`. The Python reference of the paper's method runs on
 //! the same frames for comparison.
@@ -252,13 +252,20 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
     let steady = |q: u64| q >= warmup;
     let frame_sequences: BTreeSet<u64> =
         series("capture", &|s| s.since_capture.get(FRAMES).map(|x| x.records.clone()).unwrap_or_default()).iter().map(|r| r.0).collect();
-    let all_poses = series("fuse", &|s| s.since_capture.get(POSE).map(|x| x.records.clone()).unwrap_or_default());
+    let detected: BTreeMap<u64, u64> =
+        series("detect", &|s| s.since_capture.get(DETECTIONS).map(|x| x.records.clone()).unwrap_or_default()).into_iter().collect();
+    // A frame counts when it was detected and reached RobotPose. A detect stage that falls
+    // behind skips frames (its queue overflows) while the robot's joint state still gives those
+    // frames a pose (no marker seen): posed alone, a full-frame detect at 56 ms a frame passed
+    // 45 frames/s with "none dropped".
+    let all_poses: Vec<(u64, u64)> = series("fuse", &|s| s.since_capture.get(POSE).map(|x| x.records.clone()).unwrap_or_default())
+        .into_iter()
+        .filter(|(q, _)| detected.contains_key(q))
+        .collect();
     let posed: BTreeSet<u64> = all_poses.iter().map(|(q, _)| *q).collect();
     let dropped = frame_sequences.difference(&posed).count() as u64;
     let dropped_at_start = frame_sequences.difference(&posed).filter(|q| !steady(**q)).count() as u64;
     let poses: Vec<(u64, u64)> = all_poses.into_iter().filter(|r| steady(r.0)).collect();
-    let detected: BTreeMap<u64, u64> =
-        series("detect", &|s| s.since_capture.get(DETECTIONS).map(|x| x.records.clone()).unwrap_or_default()).into_iter().collect();
     let after_detect: Vec<u64> =
         poses.iter().filter_map(|(q, pose)| detected.get(q).map(|d| pose.saturating_sub(*d))).collect();
     let mut stages_ms = serde_json::Map::new();
@@ -297,7 +304,7 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
         }
     }
     let e2e: Vec<u64> = poses.iter().map(|r| r.1).collect();
-    // Sustained: after the start, every frame reached RobotPose and the capture kept its rate.
+    // Sustained: after the start, every frame was detected and reached RobotPose, and the capture kept its rate.
     let sustained = dropped == dropped_at_start && sent > 0 && achieved_hz >= 0.95 * rate;
     Ok(json!({
         "rate_hz": rate,

@@ -72,3 +72,31 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
     assert!(report["machine"]["wakeup_floor_us"]["p50"].as_f64().unwrap() > 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A detect stage slower than the frames (full-frame search, 10 ms or more a frame, at 240
+/// frames/s) skips frames while the robot's joint state still gives them a pose: the bench
+/// counts those frames as dropped, so the rate does not pass.
+#[test]
+fn frames_the_detect_stage_skipped_count_as_dropped() {
+    let dir = std::env::temp_dir().join(format!("sgloc-bench-behind-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = dir.join("bench.json");
+    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
+        .current_dir(REPO)
+        .args(["bench", "--resolutions", "1280x720", "--rates", "240", "--seconds", "1.5", "--detect-mode", "full", "--out"])
+        .arg(dir.join("runs"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let r = &report["resolutions"]["1280x720"];
+    let detected = r["measures_ms"]["detect.detection"]["count"].as_u64().unwrap();
+    let frames = r["frames"].as_u64().unwrap();
+    assert!(detected < frames, "the detect stage kept up at 240 frames/s? {r}");
+    assert!(r["dropped"].as_u64().unwrap() + r["dropped_at_start"].as_u64().unwrap() > 0, "{r}");
+    assert_eq!(r["max_fps_no_drop"], 0.0, "{r}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
