@@ -795,19 +795,7 @@ mod tests {
                 (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0]) >= 0.0
             })
         };
-        let mut pixels = vec![0u8; w * h];
-        for j in 0..h {
-            for i in 0..w {
-                let mut dark = 0;
-                for sj in 0..16 {
-                    for si in 0..16 {
-                        let (x, y) = (i as f64 - 0.5 + (si as f64 + 0.5) / 16.0, j as f64 - 0.5 + (sj as f64 + 0.5) / 16.0);
-                        dark += usize::from(inside(x, y));
-                    }
-                }
-                pixels[j * w + i] = (200.0 - 180.0 * dark as f64 / 256.0).round() as u8;
-            }
-        }
+        let pixels = supersampled(w, h, |x, y| if inside(x, y) { 20.0 } else { 200.0 });
         let view = GreyView::from_slice(&pixels, w, h);
         let start = corners.map(|c| [c[0].round(), c[1].round()]);
         let refined = refine_edges(&view, &start).unwrap();
@@ -817,7 +805,7 @@ mod tests {
     }
 
     /// A 6x6-cell marker (a 4x4 code in its dark border), `side` px, its top-left corner at
-    /// `origin`, on light grey: 16x16 supersampled.
+    /// `origin`, on light grey.
     fn marker_image(pattern: &MarkerPattern, origin: [f64; 2], side: f64, w: usize, h: usize) -> Vec<u8> {
         let n = pattern.cells as f64;
         let shade = |x: f64, y: f64| -> f64 {
@@ -828,6 +816,12 @@ mod tests {
             let (col, row) = ((u * n) as usize, (v * n) as usize);
             if pattern.white[row * pattern.cells + col] { 200.0 } else { 25.0 }
         };
+        supersampled(w, h, shade)
+    }
+
+    /// A `w` x `h` image of `shade` (intensity at a point, pixel centres at integers), each
+    /// pixel the mean of 16x16 points over its square.
+    fn supersampled(w: usize, h: usize, shade: impl Fn(f64, f64) -> f64) -> Vec<u8> {
         let mut pixels = vec![0u8; w * h];
         for j in 0..h {
             for i in 0..w {
