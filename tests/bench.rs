@@ -10,26 +10,35 @@ use std::process::Command;
 
 const REPO: &str = env!("CARGO_MANIFEST_DIR");
 
-#[test]
-fn bench_streams_frames_through_every_stage_without_copying_them() {
-    let dir = std::env::temp_dir().join(format!("sgloc-bench-{}", std::process::id()));
+/// `sgloc bench` with `args` in a directory of its own (`name`); its table and its report.
+fn bench(name: &str, args: &[&str]) -> (String, Value, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let json = dir.join("bench.json");
-    let python = std::env::var("SGLOC_REF_PYTHON").unwrap_or_else(|_| "/var/tmp/sgloc-venv-ref/bin/python".into());
-    assert!(Path::new(&python).is_file(), "{python} missing: run .ci/setup (a venv with reference/requirements.txt)");
     let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
         .current_dir(REPO)
-        .args(["bench", "--resolutions", "1280x720", "--rates", "20", "--seconds", "2", "--python", &python, "--out"])
+        .arg("bench")
+        .args(args)
+        .arg("--out")
         .arg(dir.join("runs"))
         .arg("--json")
         .arg(&json)
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("1280x720") && stdout.contains("end to end"), "{stdout}");
     let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    (stdout, report, dir)
+}
+
+#[test]
+fn bench_streams_frames_through_every_stage_without_copying_them() {
+    let python = std::env::var("SGLOC_REF_PYTHON").unwrap_or_else(|_| "/var/tmp/sgloc-venv-ref/bin/python".into());
+    assert!(Path::new(&python).is_file(), "{python} missing: run .ci/setup (a venv with reference/requirements.txt)");
+    let (stdout, report, dir) =
+        bench("sgloc-bench", &["--resolutions", "1280x720", "--rates", "20", "--seconds", "2", "--python", &python]);
+    assert!(stdout.contains("1280x720") && stdout.contains("end to end"), "{stdout}");
     assert!(report["machine"]["cpus"].as_u64().unwrap() >= 1);
     assert!(report["machine"]["cpu_model"].is_string());
     assert_eq!(report["detect_mode"], "tracked");
@@ -78,20 +87,8 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
 /// counts those frames as dropped, so the rate does not pass.
 #[test]
 fn frames_the_detect_stage_skipped_count_as_dropped() {
-    let dir = std::env::temp_dir().join(format!("sgloc-bench-behind-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let json = dir.join("bench.json");
-    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
-        .current_dir(REPO)
-        .args(["bench", "--resolutions", "1280x720", "--rates", "240", "--seconds", "1.5", "--detect-mode", "full", "--out"])
-        .arg(dir.join("runs"))
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let (_, report, dir) =
+        bench("sgloc-bench-behind", &["--resolutions", "1280x720", "--rates", "240", "--seconds", "1.5", "--detect-mode", "full"]);
     let r = &report["resolutions"]["1280x720"];
     let detected = r["measures_ms"]["detect.detection"]["count"].as_u64().unwrap();
     let frames = r["frames"].as_u64().unwrap();

@@ -2,7 +2,7 @@
 
 use anyhow::{anyhow, Result};
 use opencv::aruco;
-use crate::tracker::Region;
+use crate::tracker::{shortest_side, Region};
 use opencv::core::{Mat, Point2f, Ptr, Rect, Vector};
 use opencv::prelude::*;
 use serde::Deserialize;
@@ -644,9 +644,13 @@ impl MarkerPattern {
             return false;
         }
         let contrast = sum_white / whites as f64 - sum_dark / darks as f64;
-        contrast >= 20.0 && min_white - max_dark > 0.25 * contrast
+        contrast >= MIN_CELL_CONTRAST && min_white - max_dark > 0.25 * contrast
     }
 }
+
+/// The least difference, grey levels, between a marker's white and dark cells' means: below it
+/// the cells are not read as a marker (`matches`, `best_shift`).
+const MIN_CELL_CONTRAST: f64 = 20.0;
 
 /// The most cells a side of any ArUco dictionary's marker, border included (7x7 data cells).
 const MAX_CELLS: usize = 9;
@@ -659,8 +663,9 @@ impl MarkerPattern {
     /// to full accuracy, and its cells are read again as `track_edges` reads them: a wrong
     /// shift fails there, never here. `None` when no shift gives the contrast of a marker.
     ///
-    /// A cell centre per cell, sampled on a grid of a third of a cell, then refined to a
-    /// ninth: about 10^4 samples, against 10^5-10^6 for a search of the marker's region.
+    /// A cell centre per cell on a grid of a third of a cell, then 3x3 points per cell on a
+    /// grid of a sixth around the best: about 10^4 samples, against 10^5-10^6 for a search of
+    /// the marker's region.
     pub fn best_shift(&self, view: &GreyView, corners: &[[f64; 2]; 4], moved: [f64; 2], reach_px: f64) -> Option<[f64; 2]> {
         let h = SquareToQuad::new(corners)?;
         let n = self.cells;
@@ -703,8 +708,7 @@ impl MarkerPattern {
             let darks = points.len() - whites;
             (whites > 0 && darks > 0).then(|| white / whites as f64 - dark / darks as f64)
         };
-        let side = (0..4).map(|k| (corners[k][0] - corners[(k + 1) % 4][0]).hypot(corners[k][1] - corners[(k + 1) % 4][1])).fold(f64::MAX, f64::min);
-        let cell = side / n as f64;
+        let cell = shortest_side(corners) / n as f64;
         let best_on = |points: &[[f64; 2]], per_cell: usize, grid: &mut dyn Iterator<Item = [f64; 2]>| {
             grid.filter_map(|d| Some((contrast(points, per_cell, d[0], d[1])?, d))).fold(None, |best: Option<(f64, [f64; 2])>, c| {
                 if best.is_none_or(|b| c.0 > b.0) { Some(c) } else { best }
@@ -722,8 +726,7 @@ impl MarkerPattern {
         let fine = cell / 6.0;
         let mut fine_grid = (-3..=3).flat_map(|j| (-3..=3).map(move |i| [coarse[0] + f64::from(i) * fine, coarse[1] + f64::from(j) * fine]));
         let best = best_on(&points[..used], 9, &mut fine_grid);
-        // The contrast `matches` asks of a marker's cells.
-        best.filter(|b| b.0 >= 20.0).map(|b| b.1)
+        best.filter(|b| b.0 >= MIN_CELL_CONTRAST).map(|b| b.1)
     }
 }
 

@@ -354,7 +354,7 @@ impl Tracker {
     }
 }
 
-fn shortest_side(corners: &[[f64; 2]; 4]) -> f64 {
+pub(crate) fn shortest_side(corners: &[[f64; 2]; 4]) -> f64 {
     (0..4).map(|k| (corners[k][0] - corners[(k + 1) % 4][0]).hypot(corners[k][1] - corners[(k + 1) % 4][1])).fold(f64::MAX, f64::min)
 }
 

@@ -56,10 +56,15 @@ impl Cursor {
 
     pub fn write(&mut self, state: CursorState) -> Result<()> {
         use std::io::Write as _;
-        let total = state.total_frames.map_or("null".to_owned(), |t| t.to_string());
         let n = state.next_sequence;
+        // Written into the kept buffer: nothing allocated per frame.
         self.record.clear();
-        write!(self.record, "{{\"next_sequence\": {n}, \"total_frames\": {total}, \"next_sequence_check\": {n}}}")?;
+        write!(self.record, "{{\"next_sequence\": {n}, \"total_frames\": ")?;
+        match state.total_frames {
+            Some(total) => write!(self.record, "{total}")?,
+            None => self.record.extend_from_slice(b"null"),
+        }
+        write!(self.record, ", \"next_sequence_check\": {n}}}")?;
         debug_assert!(self.record.len() < WIDTH, "the widest record fits");
         // Padded to the fixed width, so a shorter record never leaves the tail of a longer one.
         self.record.resize(WIDTH - 1, b' ');

@@ -390,8 +390,9 @@ impl Context {
     }
 
     /// The run's shared memory this process maps, made resident now rather than page by page
-    /// on the frame path (`memory`). Looked for at the start (outputs), a second later (inputs connect as their first samples
-    /// arrive), then every `POPULATE_EVERY` (an upstream restart's new segments).
+    /// on the frame path (`memory`). Looked for at the start (outputs), a second later (inputs
+    /// connect as their first samples arrive), then every `POPULATE_EVERY` (an upstream
+    /// restart's new segments).
     fn populate_shared_memory(&mut self) {
         let starting = self.heartbeat.is_none();
         self.populate_at = Instant::now() + if starting { Duration::from_secs(1) } else { POPULATE_EVERY };
