@@ -274,6 +274,8 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
     let mut hops = Vec::new();
     let mut hop_by_input = serde_json::Map::new();
     let (mut frame_bytes, mut copied) = (0u64, 0u64);
+    // Per stage input that takes the newest frame: frames it skipped to keep up.
+    let mut frames_skipped: BTreeMap<String, u64> = BTreeMap::new();
     for (stage, runs) in &stats {
         // Per frame: every handler call the frame caused (its detections, joint state, gait
         // events and the feedback of its snapped claws all carry its sequence).
@@ -301,6 +303,9 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
             }
             frame_bytes += s.frame_bytes_received;
             copied += s.frame_bytes_copied;
+            for (port, n) in &s.frames_skipped {
+                *frames_skipped.entry(format!("{stage}.{port}")).or_default() += n;
+            }
         }
     }
     let e2e: Vec<u64> = poses.iter().map(|r| r.1).collect();
@@ -324,6 +329,7 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
         "shm_mb": shm_peak as f64 / (1 << 20) as f64,
         "frame_bytes_received": frame_bytes,
         "frame_bytes_copied_between_processes": copied,
+        "frames_skipped": frames_skipped,
         "run": run_dir.to_string_lossy(),
     }))
 }
@@ -383,10 +389,11 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
             let t = trial(options, (w, h), &scenario, &camera, rate, play_length)?;
             let ok = t["sustained"].as_bool().unwrap_or(false);
             eprintln!(
-                "  {} frames at {:.1}/s, {} dropped, end to end p99 {:.2} ms",
+                "  {} frames at {:.1}/s, {} dropped, {}, end to end p99 {:.2} ms",
                 t["frames"],
                 t["achieved_hz"].as_f64().unwrap_or(0.0),
                 t["dropped"],
+                skipped_text(&t["frames_skipped"]),
                 t["end_to_end_ms"]["p99"].as_f64().unwrap_or(f64::NAN)
             );
             trials.push(t);
@@ -474,6 +481,22 @@ fn machine() -> Value {
     })
 }
 
+/// `detect.frames 12, ...`: the frames each stage input skipped, or that none did.
+fn skipped_text(skipped: &Value) -> String {
+    let parts: Vec<String> = skipped
+        .as_object()
+        .into_iter()
+        .flatten()
+        .filter(|(_, n)| n.as_u64().unwrap_or(0) > 0)
+        .map(|(input, n)| format!("{input} {n}"))
+        .collect();
+    if parts.is_empty() {
+        "no stage skipped a frame".to_owned()
+    } else {
+        format!("frames skipped by {}", parts.join(", "))
+    }
+}
+
 /// The report as a table.
 pub fn table(report: &Value) -> String {
     let n = |v: &Value, d: usize| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.d$}"));
@@ -490,11 +513,12 @@ pub fn table(report: &Value) -> String {
     );
     for (key, r) in report["resolutions"].as_object().into_iter().flatten() {
         out.push_str(&format!(
-            "\n{key}: {} frames/s with none dropped, {} frames/s sustained after the first second (figures at {} frames/s: {} frames, none dropped; the first {} left out of the latencies)\n",
+            "\n{key}: {} frames/s with none dropped, {} frames/s sustained after the first second (figures at {} frames/s: {} frames, {} dropped; the first {} left out of the latencies)\n",
             n(&r["max_fps_no_drop"], 0),
             n(&r["max_fps_sustained_after_start"], 0),
             n(&r["measured_at_hz"], 0),
             r["frames"],
+            r["dropped"].as_u64().unwrap_or(0) + r["dropped_at_start"].as_u64().unwrap_or(0),
             r["warmup_frames"]
         ));
         out.push_str(&format!("  {:<28} {:>10} {:>10}\n", "", "p50", "p99"));
@@ -526,6 +550,16 @@ pub fn table(report: &Value) -> String {
             r["frame_bytes_copied_between_processes"],
             r["frame_bytes_received"]
         ));
+        out.push_str(&format!("  {}\n", skipped_text(&r["frames_skipped"])));
+        for t in r["trials"].as_array().into_iter().flatten().filter(|t| t["rate_hz"] != r["measured_at_hz"]) {
+            out.push_str(&format!(
+                "  at {} frames/s: {} of {} frames dropped, {}\n",
+                n(&t["rate_hz"], 0),
+                t["dropped"].as_u64().unwrap_or(0) + t["dropped_at_start"].as_u64().unwrap_or(0),
+                t["frames"],
+                skipped_text(&t["frames_skipped"])
+            ));
+        }
         if let Some(ms) = report["python_reference_ms_per_frame"][key].as_f64() {
             out.push_str(&format!(
                 "  Python reference {ms:.1} ms/frame: sgloc {}x faster (end-to-end p50)\n",

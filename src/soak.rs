@@ -148,6 +148,7 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
                 "threads": growth(&|v| v.threads as f64),
                 "restarts": restarts,
                 "skipped": last.skipped,
+                "frames_skipped": last.frames_skipped,
                 "vitals_lines": lines.len(),
             }),
         );

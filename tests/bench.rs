@@ -72,6 +72,9 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
     // Zero copy: both frame readers (detect, robot) read every frame in place.
     assert_eq!(r["frame_bytes_received"].as_u64().unwrap(), 2 * frames * 1280 * 720, "{r}");
     assert_eq!(r["frame_bytes_copied_between_processes"], 0, "{r}");
+    // Every frame handled: no stage input skipped one.
+    assert!(r["frames_skipped"].as_object().unwrap().values().all(|n| n == 0), "{}", r["frames_skipped"]);
+    assert!(stdout.contains("no stage skipped a frame"), "{stdout}");
     // The frame pool: (2 readers + 1 spare) x (3 buffered + 1 held) + 1 loaned = 13 frames.
     let shm = r["shm_mb"].as_f64().unwrap();
     let frame_mb = 1280.0 * 720.0 / 1048576.0;
@@ -83,16 +86,20 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
 }
 
 /// A detect stage slower than the frames (full-frame search, 10 ms or more a frame, at 240
-/// frames/s) skips frames while the robot's joint state still gives them a pose: the bench
-/// counts those frames as dropped, so the rate does not pass.
+/// frames/s) skips to the newest frame while the robot's joint state still gives the skipped
+/// ones a pose: the bench reports the frames it skipped and counts them as dropped, so the rate
+/// does not pass.
 #[test]
 fn frames_the_detect_stage_skipped_count_as_dropped() {
-    let (_, report, dir) =
+    let (stdout, report, dir) =
         bench("sgloc-bench-behind", &["--resolutions", "1280x720", "--rates", "240", "--seconds", "1.5", "--detect-mode", "full"]);
     let r = &report["resolutions"]["1280x720"];
     let detected = r["measures_ms"]["detect.detection"]["count"].as_u64().unwrap();
     let frames = r["frames"].as_u64().unwrap();
     assert!(detected < frames, "the detect stage kept up at 240 frames/s? {r}");
+    let skipped = r["frames_skipped"]["detect.frames"].as_u64().unwrap_or(0);
+    assert!(skipped > 0 && skipped < frames, "{}", r["frames_skipped"]);
+    assert!(stdout.contains("frames skipped by detect.frames"), "{stdout}");
     assert!(r["dropped"].as_u64().unwrap() + r["dropped_at_start"].as_u64().unwrap() > 0, "{r}");
     assert_eq!(r["max_fps_no_drop"], 0.0, "{r}");
     let _ = std::fs::remove_dir_all(&dir);

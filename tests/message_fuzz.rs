@@ -330,12 +330,7 @@ fn fuzz_stage(stage: &str) -> u64 {
         .spawn()
         .unwrap();
     // Drained as it runs (a stage logging every skip must never block on a full pipe).
-    let mut err = child.stderr.take().unwrap();
-    let stderr = std::thread::spawn(move || {
-        let mut s = String::new();
-        std::io::Read::read_to_string(&mut err, &mut s).ok();
-        s
-    });
+    let stderr = common::drain_stderr(&mut child);
     let started = Instant::now();
     let connected = |p: &Publisher| match p {
         Publisher::Frames(f) => f.subscriber_count() > 0,

@@ -555,3 +555,121 @@ fn a_stopped_stage_is_noticed_and_restarted() {
     let q = rrd_query(std::slice::from_ref(&after));
     assert!(frames_of(&q, &after).len() >= 20, "detections after the restart");
 }
+
+/// A 2560x1440 grey frame made of the real ArUco photo (scaled 3x, centred on grey), in `dir`.
+fn large_frame(dir: &Path) -> PathBuf {
+    use opencv::core::{Mat, Scalar, Size, Vector, BORDER_CONSTANT};
+    use opencv::prelude::*;
+    use opencv::{imgcodecs, imgproc};
+    let photo = imgcodecs::imread(&format!("{REPO}/tests/data/aruco/singlemarkersoriginal.jpg"), imgcodecs::IMREAD_GRAYSCALE).unwrap();
+    let mut scaled = Mat::default();
+    imgproc::resize(&photo, &mut scaled, Size::new(1920, 1440), 0.0, 0.0, imgproc::INTER_LINEAR).unwrap();
+    let mut frame = Mat::default();
+    opencv::core::copy_make_border(&scaled, &mut frame, 0, 0, 320, 320, BORDER_CONSTANT, Scalar::all(128.0)).unwrap();
+    assert_eq!((frame.cols(), frame.rows()), (2560, 1440));
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let path = frames.join("large.png");
+    assert!(imgcodecs::imwrite(path.to_str().unwrap(), &frame, &Vector::new()).unwrap());
+    path
+}
+
+/// The shortest of eight full-frame detections of `frame` in this process, with the detect
+/// stage's settings below: what the stage can keep up with on this machine, now (the stage,
+/// warm, takes about that).
+fn full_detection_seconds(frame: &Path) -> f64 {
+    use opencv::prelude::*;
+    let params: sgloc_detect::DetectParams = toml::from_str(
+        "robot_marker_ids = [40, 98, 62, 23, 124, 203]\nmode = \"full\"\n[aruco]\ndictionary = \"DICT_6X6_250\"\ncorner_refinement = \"subpix\"\n",
+    )
+    .unwrap();
+    let image = opencv::imgcodecs::imread(frame.to_str().unwrap(), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap();
+    assert!(image.cols() > 0);
+    let mut detection = sgloc_detect::Detection::new(&params).unwrap();
+    let mut out = sgloc_detect::FrameDetection::default();
+    let shortest = (0..8)
+        .map(|_| {
+            let started = Instant::now();
+            detection.detect(&image, &mut out).unwrap();
+            started.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min);
+    assert!(out.found.len() >= 4, "the large frame shows its markers: {:?}", out.found);
+    shortest
+}
+
+/// Overload: a full-frame detect fed about four times the frames it can handle (a 2560x1440
+/// frame), for 60 s (`SGLOC_OVERLOAD_SECONDS`). It must not be taken for hung: it handles the
+/// newest frame each time, counts the frames it skipped, handles none twice and keeps their
+/// order, and what it publishes is never older than two of its handling times.
+#[test]
+fn a_detect_stage_slower_than_its_camera_skips_to_the_newest_frame_and_lives() {
+    let dir = scratch("it", "overload");
+    let frame = large_frame(&dir);
+    let detection_s = full_detection_seconds(&frame);
+    let rate_hz = (4.0 / detection_s).clamp(8.0, 400.0).round();
+    let seconds = common::env_u64("SGLOC_OVERLOAD_SECONDS", 60) as f64;
+    let frames = (rate_hz * seconds).ceil() as u32;
+    let config = pipeline(&dir, &format!("dir:{}", frame.parent().unwrap().display()), rate_hz, frames, "subpix");
+    let text = std::fs::read_to_string(&config)
+        .unwrap()
+        .replace("shutdown_grace_ms = 3000", "shutdown_grace_ms = 3000\nliveness_timeout_ms = 3000")
+        .replace("log_image = \"jpeg\"", "log_image = \"off\"\npreload = true")
+        .replace("robot_marker_ids = [", "mode = \"full\"\nrobot_marker_ids = [");
+    std::fs::write(&config, text).unwrap();
+    let run_id = format!("overload-{}", std::process::id());
+    let mut child = sgloc()
+        .args(["run", "--run-id", &run_id, "--config"])
+        .arg(&config)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let reader = common::drain_stderr(&mut child);
+    let status = wait_with_timeout(&mut child, Duration::from_secs_f64(seconds * 2.0 + 60.0));
+    let stderr = reader.join().unwrap();
+    assert!(status.success(), "run did not complete: {stderr}");
+    assert!(!stderr.contains("showed no sign of life") && !stderr.contains("restarting"), "{stderr}");
+
+    let run = dir.join("recordings").join(&run_id);
+    let stats = |name: &str| -> sgloc_runtime::stats::StageStats {
+        let path = run.join("stats").join(name);
+        serde_json::from_slice(&std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+    };
+    assert!(!run.join("stats/detect.1.json").exists(), "detect was restarted: {stderr}");
+    let (capture, detect) = (stats("capture.0.json"), stats("detect.0.json"));
+    let sent = capture.sent["it/frames"];
+    let handled = detect.received["frames"];
+    let skipped = detect.frames_skipped.get("frames").copied().unwrap_or(0);
+    let handling_ms = |q: f64| {
+        let mut v: Vec<u64> = detect.process.records.iter().map(|r| r.1).collect();
+        v.sort_unstable();
+        v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1] as f64 / 1e6
+    };
+    let summary = format!(
+        "detection {:.1} ms in this process, {:.1} ms p50 in the stage; {rate_hz} frames/s for {seconds} s: {sent} sent, {handled} handled, {skipped} skipped",
+        detection_s * 1e3,
+        handling_ms(0.5)
+    );
+    eprintln!("{summary}");
+    assert_eq!(u64::from(frames), sent, "{summary}");
+    assert!(sent as f64 >= 2.0 * handled as f64, "not overloaded: {summary}");
+    // Every frame was handled or counted as skipped; only those that came before the stage's
+    // first (at most its queue of 3) go uncounted.
+    assert!(handled + skipped <= sent && handled + skipped + 3 >= sent, "{summary}");
+    // Nothing handled twice, and in order.
+    let sequences: Vec<u64> = detect.process.records.iter().map(|r| r.0).collect();
+    assert_eq!(sequences.len() as u64, handled, "{summary}");
+    assert!(sequences.windows(2).all(|w| w[0] < w[1]), "frames out of order or twice: {sequences:?}");
+    // The newest frame each time: what it publishes is at most about one handling old.
+    let mut ages: Vec<u64> = detect.since_capture["it/detections"].records.iter().map(|r| r.1).collect();
+    ages.sort_unstable();
+    let age_ms = ages[((0.99 * ages.len() as f64).ceil() as usize).clamp(1, ages.len()) - 1] as f64 / 1e6;
+    assert!(age_ms < 2.0 * handling_ms(0.5), "capture to detections p99 {age_ms:.1} ms: {summary}");
+    eprintln!("capture to detections p99 {age_ms:.1} ms");
+    assert_eq!(detect.age["frames"].records.len() as u64, handled, "each handled frame's age is measured");
+    // The stage's vitals (every 10 s) carry the count as it grows.
+    let vitals = std::fs::read_to_string(run.join("stats/detect.0.vitals.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(vitals.lines().last().unwrap()).unwrap();
+    assert!(last["frames_skipped"]["frames"].as_u64().unwrap_or(0) > 0, "vitals: {last}");
+    assert!(stderr.contains("input `frames` fell behind its stream"), "{stderr}");
+}

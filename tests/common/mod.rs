@@ -49,6 +49,17 @@ pub fn stage_pid(run_id: &str, stage: &str, attempt: Option<u32>) -> Option<i32>
     })
 }
 
+/// Reads `child`'s stderr as it comes, on a thread (a child that logs much must never block on
+/// a full pipe); join the handle for the text once the child ended.
+pub fn drain_stderr(child: &mut std::process::Child) -> std::thread::JoinHandle<String> {
+    let mut pipe = child.stderr.take().expect("stderr piped");
+    std::thread::spawn(move || {
+        let mut text = String::new();
+        std::io::Read::read_to_string(&mut pipe, &mut text).ok();
+        text
+    })
+}
+
 /// A number from the environment, or `default`.
 pub fn env_u64(name: &str, default: u64) -> u64 {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)

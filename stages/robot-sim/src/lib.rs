@@ -79,7 +79,9 @@ fn describe(e: &PlannedEvent) -> String {
 
 impl Stage for RobotSim {
     type Params = RobotSimParams;
-    const INPUTS: &'static [PortSpec] = &[PortSpec::frames("frames")];
+    // Every frame: the controller's stand-in answers each frame with its joint state, however
+    // far behind it runs.
+    const INPUTS: &'static [PortSpec] = &[PortSpec::frames("frames").every_sample()];
     const OUTPUTS: &'static [PortSpec] =
         &[PortSpec::message::<JointState>("joint_state"), PortSpec::message::<GaitEvent>("gait_events")];
 

@@ -16,7 +16,7 @@ pub mod stats;
 
 pub use align::{FrameJoin, Joined};
 pub use config::{ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection};
-pub use ports::{run_config, FrameOutput, MessageOutput, OutputPort, Received};
+pub use ports::{run_config, Delivery, FrameOutput, MessageOutput, OutputPort, Received};
 pub use stage::{
     new_run_id, recording_path, run_stage, validate_stage, Context, Pacing, PortSpec, Produced,
     Stage, StageArgs,

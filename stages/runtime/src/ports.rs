@@ -330,14 +330,88 @@ impl<'a> Received<'a> {
     }
 }
 
+/// Which of an input's waiting samples a stage handles: a port setting, declared with the port
+/// (`PortSpec::every_sample`, `PortSpec::newest_only`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Delivery {
+    /// Every sample, in order: a reader that falls behind works through its queue (per-frame
+    /// messages, each of which counts).
+    Every,
+    /// The newest only: a sample with a newer one waiting behind it is passed over, as a ROS
+    /// subscriber with `queue_size = 1` (a camera's frames: a reader that falls behind takes the
+    /// newest frame rather than an ever older one). End of stream is never passed over.
+    Newest,
+}
+
+/// One sample taken off an input.
+pub enum Taken<'a> {
+    Sample(Received<'a>),
+    /// A sample that cannot be interpreted, and why.
+    Bad(String),
+    /// Passed over for the newer sample waiting behind it (`Delivery::Newest`).
+    PassedOver { sequence: u64 },
+}
+
+/// What one `InputPort::take` did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Receipt {
+    /// Samples taken off the queue, passed over ones included.
+    pub received: usize,
+    /// It stopped at its limit with samples still waiting.
+    pub more: bool,
+}
+
+/// Counts one `take`'s samples against its delivery and limit.
+struct Taking {
+    delivery: Delivery,
+    limit: usize,
+    handed: usize,
+    receipt: Receipt,
+}
+
+impl Taking {
+    fn new(delivery: Delivery, limit: usize) -> Self {
+        let limit = if delivery == Delivery::Newest { 1 } else { limit.max(1) };
+        Self { delivery, limit, handed: 0, receipt: Receipt::default() }
+    }
+
+    /// A sample was just received: whether it is passed over (a newer one waits behind it).
+    fn passes_over(&mut self, end_of_stream: bool, newer_waiting: impl FnOnce() -> bool) -> bool {
+        self.receipt.received += 1;
+        self.delivery == Delivery::Newest && !end_of_stream && newer_waiting()
+    }
+
+    /// A sample was handed to the handler: whether this take is done (its limit reached).
+    fn handed(&mut self, more_waiting: impl FnOnce() -> bool) -> bool {
+        self.handed += 1;
+        if self.handed < self.limit {
+            return false;
+        }
+        self.receipt.more = more_waiting();
+        true
+    }
+}
+
 /// What the stage loop needs of any input.
 pub trait InputPort {
     fn port(&self) -> &str;
     fn topic(&self) -> &str;
     fn listener(&self) -> &Listener<Ipc>;
+    /// Takes the samples waiting, in order, acknowledging each, and hands them to `handle`: at
+    /// most `limit` of them (one for `Delivery::Newest`, the newest waiting), and every sample
+    /// passed over on the way.
+    fn take(&self, delivery: Delivery, limit: usize, handle: &mut dyn FnMut(Taken<'_>)) -> Result<Receipt>;
+
     /// Calls `handle` for every sample waiting, in order, and acknowledges each. A sample that
     /// cannot be interpreted is passed as an error string.
-    fn receive_each(&self, handle: &mut dyn FnMut(Result<Received<'_>, String>)) -> Result<usize>;
+    fn receive_each(&self, handle: &mut dyn FnMut(Result<Received<'_>, String>)) -> Result<usize> {
+        let receipt = self.take(Delivery::Every, usize::MAX, &mut |taken| match taken {
+            Taken::Sample(sample) => handle(Ok(sample)),
+            Taken::Bad(why) => handle(Err(why)),
+            Taken::PassedOver { .. } => {}
+        })?;
+        Ok(receipt.received)
+    }
 }
 
 /// Wake-up listener and acknowledgement notifier every input has.
@@ -394,29 +468,34 @@ impl<M: Message> InputPort for MessageInput<M> {
     fn listener(&self) -> &Listener<Ipc> {
         &self.events.listener
     }
-    fn receive_each(&self, handle: &mut dyn FnMut(Result<Received<'_>, String>)) -> Result<usize> {
-        let mut count = 0;
+    fn take(&self, delivery: Delivery, limit: usize, handle: &mut dyn FnMut(Taken<'_>)) -> Result<Receipt> {
+        let mut taking = Taking::new(delivery, limit);
+        let waiting = || self.subscriber.has_samples().unwrap_or(false);
         while let Some(sample) =
             self.subscriber.receive().map_err(|e| anyhow!("receive on `{}` failed: {e:?}", self.events.topic))?
         {
             let value: &M = sample.payload();
-            if let Err(why) = value.check() {
-                handle(Err(format!("{} of frame {}: {why}", M::KIND, value.sequence())));
-                count += 1;
+            if taking.passes_over(value.is_end_of_stream(), waiting) {
+                handle(Taken::PassedOver { sequence: value.sequence() });
+            } else if let Err(why) = value.check() {
+                handle(Taken::Bad(format!("{} of frame {}: {why}", M::KIND, value.sequence())));
+            } else {
+                handle(Taken::Sample(Received {
+                    sequence: value.sequence(),
+                    capture_time_ns: value.capture_time_ns(),
+                    published_ns: sample.user_header().published_ns,
+                    end_of_stream: value.is_end_of_stream(),
+                    body: Body::Message { value, type_name: type_name_of::<M>() },
+                }));
                 self.events.acknowledge();
+                if taking.handed(waiting) {
+                    break;
+                }
                 continue;
             }
-            handle(Ok(Received {
-                sequence: value.sequence(),
-                capture_time_ns: value.capture_time_ns(),
-                published_ns: sample.user_header().published_ns,
-                end_of_stream: value.is_end_of_stream(),
-                body: Body::Message { value, type_name: type_name_of::<M>() },
-            }));
-            count += 1;
             self.events.acknowledge();
         }
-        Ok(count)
+        Ok(taking.receipt)
     }
 }
 
@@ -480,15 +559,18 @@ impl InputPort for FrameInput {
     fn listener(&self) -> &Listener<Ipc> {
         &self.events.listener
     }
-    fn receive_each(&self, handle: &mut dyn FnMut(Result<Received<'_>, String>)) -> Result<usize> {
-        let mut count = 0;
+    fn take(&self, delivery: Delivery, limit: usize, handle: &mut dyn FnMut(Taken<'_>)) -> Result<Receipt> {
+        let mut taking = Taking::new(delivery, limit);
+        let waiting = || self.subscriber.has_samples().unwrap_or(false);
         while let Some(sample) =
             self.subscriber.receive().map_err(|e| anyhow!("receive on `{}` failed: {e:?}", self.events.topic))?
         {
             let header = sample.user_header();
             let pixels: &[u8] = sample.payload();
-            if !header.is_end_of_stream() && pixels.len() < header.payload_len_bytes() {
-                handle(Err(format!(
+            if taking.passes_over(header.is_end_of_stream(), waiting) {
+                handle(Taken::PassedOver { sequence: header.sequence });
+            } else if !header.is_end_of_stream() && pixels.len() < header.payload_len_bytes() {
+                handle(Taken::Bad(format!(
                     "frame {}: payload of {} bytes is shorter than its header's {}x{} with stride {}",
                     header.sequence,
                     pixels.len(),
@@ -498,18 +580,22 @@ impl InputPort for FrameInput {
                 )));
             } else {
                 let in_shared_memory = pixels.is_empty() || self.shared.borrow_mut().contains(pixels);
-                handle(Ok(Received {
+                handle(Taken::Sample(Received {
                     sequence: header.sequence,
                     capture_time_ns: header.capture_time_ns,
                     published_ns: header.published_ns,
                     end_of_stream: header.is_end_of_stream(),
                     body: Body::Frame { header, pixels, in_shared_memory },
                 }));
+                self.events.acknowledge();
+                if taking.handed(waiting) {
+                    break;
+                }
+                continue;
             }
-            count += 1;
             self.events.acknowledge();
         }
-        Ok(count)
+        Ok(taking.receipt)
     }
 }
 
@@ -549,4 +635,59 @@ pub fn remove_dead_nodes(config: &Config) -> usize {
         CallbackProgression::Continue
     });
     cleaned
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sgloc_msgs::MarkerDetections;
+
+    /// What one `take` handed over: (sequence, passed over).
+    fn take_all(input: &dyn InputPort, delivery: Delivery, limit: usize) -> (Vec<(u64, bool)>, Receipt) {
+        let mut seen = Vec::new();
+        let receipt = input
+            .take(delivery, limit, &mut |taken| match taken {
+                Taken::Sample(s) => seen.push((s.sequence, false)),
+                Taken::PassedOver { sequence } => seen.push((sequence, true)),
+                Taken::Bad(why) => panic!("bad sample: {why}"),
+            })
+            .unwrap();
+        (seen, receipt)
+    }
+
+    /// Both deliveries over a real iceoryx2 service, in this process, under a run prefix of its own.
+    #[test]
+    fn newest_only_passes_over_what_waits_and_every_sample_takes_each_in_order() {
+        let run_id = format!("ports-test-{}", std::process::id());
+        let config = run_config(&run_id).unwrap();
+        let node = create_node("ports-test", &config).unwrap();
+        let output = MessageOutput::<MarkerDetections>::open(&node, "t/detections").unwrap();
+        let input = MessageInput::<MarkerDetections>::open(&node, "detections", "t/detections").unwrap();
+        let send = |sequences: std::ops::Range<u64>| {
+            for sequence in sequences {
+                output.send(&MarkerDetections { sequence, ..Default::default() }).unwrap();
+            }
+        };
+        send(0..5);
+        let (seen, receipt) = take_all(&input, Delivery::Newest, 16);
+        assert_eq!(seen, [(0, true), (1, true), (2, true), (3, true), (4, false)]);
+        assert_eq!(receipt, Receipt { received: 5, more: false });
+        // End of stream is never passed over, even with a sample behind it.
+        output.send(&MarkerDetections::end_of_stream(4, 0)).unwrap();
+        send(5..6);
+        let (seen, _) = take_all(&input, Delivery::Newest, 16);
+        assert_eq!(seen, [(4, false)], "end of stream first");
+        assert_eq!(take_all(&input, Delivery::Newest, 16).0, [(5, false)]);
+        // Every sample, in order, at most `limit` a take, saying more wait.
+        send(6..11);
+        let (seen, receipt) = take_all(&input, Delivery::Every, 3);
+        assert_eq!(seen, [(6, false), (7, false), (8, false)]);
+        assert_eq!(receipt, Receipt { received: 3, more: true });
+        let (seen, receipt) = take_all(&input, Delivery::Every, 3);
+        assert_eq!(seen, [(9, false), (10, false)]);
+        assert_eq!(receipt, Receipt { received: 2, more: false });
+        assert_eq!(take_all(&input, Delivery::Newest, 3).1, Receipt::default(), "nothing twice");
+        drop((input, output, node));
+        let _ = crate::shm::remove_run_files(&run_id);
+    }
 }

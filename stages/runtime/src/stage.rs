@@ -8,8 +8,8 @@
 
 use crate::config::{ConfigError, PipelineConfig, StageSection};
 use crate::ports::{
-    create_node, drain_wakeups, run_config, FrameInput, FrameOutput, InputPort, Ipc, MessageInput, MessageOutput,
-    OutputPort, Received, DEFAULT_MAX_FRAME_BYTES,
+    create_node, drain_wakeups, run_config, Delivery, FrameInput, FrameOutput, InputPort, Ipc, MessageInput,
+    MessageOutput, OutputPort, Received, Taken, DEFAULT_MAX_FRAME_BYTES,
 };
 use anyhow::{anyhow, bail, Result};
 use iceoryx2::prelude::*;
@@ -42,6 +42,9 @@ pub struct PortSpec {
     /// at the end of stream the stage waits (at most `FEEDBACK_GRACE`) for the answer to the
     /// last frame, so the last frame's feedback is handled like every other's.
     pub feedback: bool,
+    /// Which waiting samples the stage handles when it falls behind: the newest frame only
+    /// (frames' default), or every sample in order (messages' default).
+    pub delivery: Delivery,
     type_name: fn() -> &'static str,
     open_input: OpenInput,
     open_output: OpenOutput,
@@ -53,6 +56,7 @@ impl std::fmt::Debug for PortSpec {
             .field("name", &self.name)
             .field("type", &(self.type_name)())
             .field("optional", &self.optional)
+            .field("delivery", &self.delivery)
             .finish()
     }
 }
@@ -87,13 +91,15 @@ impl PortSpec {
             optional: false,
             side: false,
             feedback: false,
+            delivery: Delivery::Every,
             type_name: type_name_of::<M>,
             open_input: open_message_input::<M>,
             open_output: open_message_output::<M>,
         }
     }
 
-    /// A port carrying frames (`FrameHeader` over pixel bytes).
+    /// A port carrying frames (`FrameHeader` over pixel bytes). As an input it takes the newest
+    /// frame waiting (`Delivery::Newest`): a stage slower than the camera skips to it.
     pub const fn frames(name: &'static str) -> Self {
         Self {
             name,
@@ -101,6 +107,7 @@ impl PortSpec {
             optional: false,
             side: false,
             feedback: false,
+            delivery: Delivery::Newest,
             type_name: type_name_of::<FrameHeader>,
             open_input: open_frame_input,
             open_output: open_frame_output,
@@ -120,6 +127,17 @@ impl PortSpec {
     /// The same port as a feedback input (see `feedback`): a side input the end waits for.
     pub const fn feedback(self) -> Self {
         Self { side: true, optional: true, feedback: true, ..self }
+    }
+
+    /// The same input, handling every sample in order however far behind it falls.
+    pub const fn every_sample(self) -> Self {
+        Self { delivery: Delivery::Every, ..self }
+    }
+
+    /// The same input, handling only the newest sample waiting (older ones are passed over and
+    /// counted in the stage's `frames_skipped`).
+    pub const fn newest_only(self) -> Self {
+        Self { delivery: Delivery::Newest, ..self }
     }
 
     /// The versioned type name the port carries.
@@ -427,6 +445,12 @@ impl Context {
         for (topic, w) in &v.since_capture_ms {
             scalar(&format!("since_capture_p99_ms/{}", topic.replace('/', "_")), w.p99);
         }
+        for (port, n) in &v.frames_skipped {
+            scalar(&format!("frames_skipped/{port}"), *n as f64);
+        }
+        for (port, w) in &v.age_ms {
+            scalar(&format!("frame_age_p99_ms/{port}"), w.p99);
+        }
     }
 
     /// Closes the recording's current file (the launcher gives it its footer) and goes on in
@@ -579,6 +603,19 @@ impl Context {
         self.last_sent = Some((header.sequence, header.capture_time_ns));
         self.count_sent(index, header.sequence, header.capture_time_ns);
         Ok(())
+    }
+
+    /// `n` more frames of input `port` passed over or overwritten unhandled (a newest-only
+    /// input that fell behind); the first time, the stage says so.
+    fn count_frames_skipped(&mut self, port: &str, n: u64) {
+        let count = self.stats.frames_skipped.entry(port.to_owned()).or_default();
+        let first = *count == 0;
+        *count += n;
+        if first {
+            self.warn(&format!(
+                "input `{port}` fell behind its stream: handling the newest frame, the ones before it are skipped (counted in frames_skipped)"
+            ));
+        }
     }
 
     /// Adds a measurement of the stage's own work (ns) to its measurements file.
@@ -744,20 +781,25 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     ctx.outputs = outputs.into();
     stage.on_start(&mut ctx)?;
     // Inputs keep their declared index, so `on_input` knows which port a sample came from.
-    let mut inputs: Vec<(usize, Box<dyn InputPort>)> = Vec::new();
+    let mut inputs: Vec<Input> = Vec::new();
     for (index, spec) in S::INPUTS.iter().enumerate() {
         if let Some(topic) = section.inputs.get(spec.name) {
-            inputs.push((index, (spec.open_input)(&node, spec.name, topic, ctx.config.consumers_of(topic))?));
+            inputs.push(Input {
+                index,
+                port: (spec.open_input)(&node, spec.name, topic, ctx.config.consumers_of(topic))?,
+                side: spec.side,
+                feedback: spec.feedback,
+                delivery: spec.delivery,
+            });
         }
     }
-    let side: Vec<(bool, bool)> = inputs.iter().map(|(index, _)| (S::INPUTS[*index].side, S::INPUTS[*index].feedback)).collect();
     ctx.populate_shared_memory();
     ctx.start_heartbeat()?;
 
     let outcome = if S::INPUTS.is_empty() {
         run_source(&mut stage, &mut ctx, upstream_timeout)
     } else {
-        run_filter(&mut stage, &mut ctx, &inputs, &side, upstream_timeout)
+        run_filter(&mut stage, &mut ctx, &inputs, upstream_timeout)
     };
     match &outcome {
         Ok(Ending::EndOfStream) => ctx.info("end of stream: finished"),
@@ -789,36 +831,90 @@ fn is_signal(result: &WaitSetRunResult) -> bool {
     matches!(result, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt)
 }
 
+/// One connected input of a filter stage, as declared.
+struct Input {
+    /// The port's place in `S::INPUTS` (what `on_input` is told).
+    index: usize,
+    port: Box<dyn InputPort>,
+    /// Side inputs never hold the stage open.
+    side: bool,
+    feedback: bool,
+    delivery: Delivery,
+}
+
+/// What the filter loop keeps of one input's stream.
+struct InputProgress {
+    ended: bool,
+    /// Warned about as silent (and not heard from since).
+    silent: bool,
+    last_sample: Instant,
+    /// The newest frame it delivered.
+    newest: Option<u64>,
+    skips: SkipCount,
+}
+
+/// Counts the frames of a newest-only input's stream the stage does not handle, from their
+/// sequence numbers (a frame stream numbers its frames one by one).
+#[derive(Debug, Default)]
+struct SkipCount {
+    /// The last sequence taken off the queue, handled or passed over.
+    last_taken: Option<u64>,
+}
+
+impl SkipCount {
+    /// Frames not handled, counted as `sequence` is taken: those between it and the last one
+    /// taken (overwritten in the queue while the stage was busy), and itself when it is passed
+    /// over. End of stream repeats the last frame's sequence, so there only the frames after
+    /// the last one taken count.
+    fn at(&mut self, sequence: u64, passed_over: bool, end_of_stream: bool) -> u64 {
+        let gap = match self.last_taken {
+            Some(last) if sequence > last => sequence - last - u64::from(!end_of_stream),
+            _ => 0,
+        };
+        self.last_taken = Some(self.last_taken.map_or(sequence, |last| last.max(sequence)));
+        gap + u64::from(passed_over)
+    }
+}
+
+/// Most samples of one every-sample input handled before the loop looks at its other inputs,
+/// its heartbeat and stop requests again.
+const EVERY_PER_PASS: usize = 16;
+
 fn run_filter<S: Stage>(
     stage: &mut S,
     ctx: &mut Context,
-    inputs: &[(usize, Box<dyn InputPort>)],
-    kinds: &[(bool, bool)],
+    inputs: &[Input],
     upstream_timeout: Duration,
 ) -> Result<Ending> {
-    let side: Vec<bool> = kinds.iter().map(|k| k.0).collect();
-    let feedback: Vec<bool> = kinds.iter().map(|k| k.1).collect();
     let ws = waitset()?;
     let _guards = inputs
         .iter()
-        .map(|(_, input)| {
-            ws.attach_notification(input.listener())
-                .map_err(|e| anyhow!("cannot wait on `{}`: {e:?}", input.topic()))
+        .map(|input| {
+            ws.attach_notification(input.port.listener())
+                .map_err(|e| anyhow!("cannot wait on `{}`: {e:?}", input.port.topic()))
         })
         .collect::<Result<Vec<_>>>()?;
     let _tick = ws.attach_interval(SAFETY_TICK).map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
-    // Side inputs never hold the stage open.
-    let mut ended: Vec<bool> = side.to_vec();
-    let mut silent = vec![false; inputs.len()];
-    let mut last_sample = vec![Instant::now(); inputs.len()];
+    let mut progress: Vec<InputProgress> = inputs
+        .iter()
+        .map(|input| InputProgress {
+            ended: input.side,
+            silent: false,
+            last_sample: Instant::now(),
+            newest: None,
+            skips: SkipCount::default(),
+        })
+        .collect();
     let mut last = (0u64, 0u64);
-    // The newest frame each input delivered, and when the main inputs all ended.
-    let mut newest: Vec<Option<u64>> = vec![None; inputs.len()];
+    // When the main inputs all ended, and whether the last pass left samples waiting.
     let mut main_ended_at: Option<Instant> = None;
+    let mut more = false;
     loop {
         let idle_since = monotonic_ns();
+        // Samples left waiting: look for stop requests and go on at once.
+        let timeout = if more { Duration::ZERO } else { Duration::MAX };
         let result = ws
-            .wait_and_process_once(|_| CallbackProgression::Continue)
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
             .map_err(|e| anyhow!("WaitSet failed: {e:?}"))?;
         let woke = monotonic_ns();
         ctx.beat();
@@ -830,55 +926,86 @@ fn run_filter<S: Stage>(
         for output in ctx.connected() {
             output.refresh();
         }
+        more = false;
         // Every wake-up (a sample or the safety tick) reads every input: a sample whose
         // wake-up was lost is taken at the latest on the next tick.
-        for (i, (index, input)) in inputs.iter().enumerate() {
-            drain_wakeups(input.as_ref());
-            let port = input.port();
-            let received = input.receive_each(&mut |sample| match sample {
-                Err(why) => {
-                    ctx.stats.skipped += 1;
-                    ctx.error(&format!("input `{port}`: skipped a bad sample: {why}"));
-                }
-                Ok(sample) if sample.end_of_stream => {
-                    ended[i] = true;
-                    last = (sample.sequence, sample.capture_time_ns);
-                }
-                Ok(sample) => {
-                    let sequence = sample.sequence;
-                    newest[i] = newest[i].max(Some(sequence));
-                    if !feedback[i] {
-                        last = (sequence, sample.capture_time_ns);
+        for (input, progress) in inputs.iter().zip(progress.iter_mut()) {
+            drain_wakeups(input.port.as_ref());
+            let (index, feedback, newest_only) = (input.index, input.feedback, input.delivery == Delivery::Newest);
+            let port = input.port.as_ref();
+            let name = port.port();
+            let (ended, newest, skips) = (&mut progress.ended, &mut progress.newest, &mut progress.skips);
+            let receipt = port.take(input.delivery, EVERY_PER_PASS, &mut |taken| {
+                let mut skipped = |ctx: &mut Context, sequence, passed_over, end_of_stream| {
+                    if newest_only {
+                        let n = skips.at(sequence, passed_over, end_of_stream);
+                        if n > 0 {
+                            ctx.count_frames_skipped(name, n);
+                        }
                     }
-                    ctx.stats.count_received(port, &sample, idle_since, woke);
-                    ctx.set_frame_time(sequence, sample.capture_time_ns);
-                    let started = monotonic_ns();
-                    let handled = stage.on_input(ctx, *index, sample);
-                    ctx.stats.process.push(sequence, monotonic_ns() - started);
-                    if let Err(e) = handled {
+                };
+                match taken {
+                    Taken::Bad(why) => {
                         ctx.stats.skipped += 1;
-                        ctx.error(&format!("input `{port}`, frame {sequence}: skipped: {e:#}"));
+                        ctx.error(&format!("input `{name}`: skipped a bad sample: {why}"));
+                    }
+                    Taken::PassedOver { sequence } => skipped(ctx, sequence, true, false),
+                    Taken::Sample(sample) if sample.end_of_stream => {
+                        skipped(ctx, sample.sequence, false, true);
+                        *ended = true;
+                        last = (sample.sequence, sample.capture_time_ns);
+                    }
+                    Taken::Sample(sample) => {
+                        let sequence = sample.sequence;
+                        skipped(ctx, sequence, false, false);
+                        *newest = (*newest).max(Some(sequence));
+                        if !feedback {
+                            last = (sequence, sample.capture_time_ns);
+                        }
+                        ctx.stats.count_received(name, &sample, idle_since, woke);
+                        if newest_only {
+                            // How old the frame is when its handling starts (both clocks REALTIME).
+                            let age = crate::stats::realtime_ns().saturating_sub(sample.capture_time_ns);
+                            ctx.stats.age.entry(name.to_owned()).or_default().push(sequence, age);
+                        }
+                        ctx.set_frame_time(sequence, sample.capture_time_ns);
+                        let started = monotonic_ns();
+                        let handled = stage.on_input(ctx, index, sample);
+                        ctx.stats.process.push(sequence, monotonic_ns() - started);
+                        if let Err(e) = handled {
+                            ctx.stats.skipped += 1;
+                            ctx.error(&format!("input `{name}`, frame {sequence}: skipped: {e:#}"));
+                        }
+                        // Busy is alive: the heartbeat goes on between handler calls, so only a
+                        // single call longer than the liveness timeout reads as hung.
+                        ctx.beat();
                     }
                 }
             })?;
-            if received > 0 {
-                last_sample[i] = Instant::now();
-                if silent[i] {
-                    silent[i] = false;
-                    ctx.info(&format!("input `{port}` is back"));
+            more |= receipt.more;
+            if receipt.received > 0 {
+                progress.last_sample = Instant::now();
+                if progress.silent {
+                    progress.silent = false;
+                    ctx.info(&format!("input `{name}` is back"));
                 }
-            } else if !ended[i] && !side[i] && !silent[i] && last_sample[i].elapsed() >= upstream_timeout {
-                silent[i] = true;
-                ctx.warn(&format!("input `{port}` (topic `{}`) silent for {upstream_timeout:?}", input.topic()));
+            } else if !progress.ended
+                && !input.side
+                && !progress.silent
+                && progress.last_sample.elapsed() >= upstream_timeout
+            {
+                progress.silent = true;
+                ctx.warn(&format!("input `{name}` (topic `{}`) silent for {upstream_timeout:?}", port.topic()));
             }
         }
-        if ended.iter().all(|&e| e) {
+        if progress.iter().all(|p| p.ended) {
             // Feedback on the last frame may still be on its way back: wait for it, briefly.
             let since = *main_ended_at.get_or_insert_with(Instant::now);
-            let main_last = (0..inputs.len()).filter(|&i| !side[i]).filter_map(|i| newest[i]).max();
-            let waiting: Vec<&str> = (0..inputs.len())
-                .filter(|&i| feedback[i] && main_last.is_some_and(|m| newest[i].is_none_or(|n| n < m)))
-                .map(|i| inputs[i].1.port())
+            let streams = || inputs.iter().zip(progress.iter());
+            let main_last = streams().filter(|(i, _)| !i.side).filter_map(|(_, p)| p.newest).max();
+            let waiting: Vec<&str> = streams()
+                .filter(|(i, p)| i.feedback && main_last.is_some_and(|m| p.newest.is_none_or(|n| n < m)))
+                .map(|(i, _)| i.port.port())
                 .collect();
             if waiting.is_empty() || since.elapsed() >= FEEDBACK_GRACE {
                 if !waiting.is_empty() {
@@ -1114,6 +1241,34 @@ mod tests {
         assert!(!a.check_config);
         assert!(StageArgs::parse(["--stage", "x"].map(String::from)).is_err());
         assert!(StageArgs::parse(["--bogus"].map(String::from)).is_err());
+    }
+
+    #[test]
+    fn skipped_frames_are_the_gaps_and_the_passed_over() {
+        let mut skips = SkipCount::default();
+        // The first frame taken: nothing before it is counted (a restart starts mid-stream).
+        assert_eq!(skips.at(5, false, false), 0);
+        assert_eq!(skips.at(6, false, false), 0);
+        // 7 and 8 were overwritten in the queue, 9 is passed over for 10.
+        assert_eq!(skips.at(9, true, false), 3);
+        assert_eq!(skips.at(10, false, false), 0);
+        // End of stream repeats the last frame's sequence: 11 and 12 never came out.
+        assert_eq!(skips.at(12, false, true), 2);
+        let mut all_taken = SkipCount::default();
+        assert_eq!(all_taken.at(0, false, false) + all_taken.at(1, false, false) + all_taken.at(1, false, true), 0);
+        // A sequence that goes back (it cannot on one stream) counts nothing, and the count
+        // goes on from the newest.
+        assert_eq!(all_taken.at(0, false, false), 0);
+        assert_eq!(all_taken.at(3, false, false), 1);
+    }
+
+    #[test]
+    fn ports_declare_their_delivery() {
+        assert_eq!(PortSpec::frames("frames").delivery, Delivery::Newest);
+        assert_eq!(PortSpec::frames("frames").every_sample().delivery, Delivery::Every);
+        let message = PortSpec::message::<sgloc_msgs::MarkerDetections>("detections");
+        assert_eq!(message.delivery, Delivery::Every);
+        assert_eq!(message.newest_only().side().delivery, Delivery::Newest);
     }
 
     #[test]

@@ -6,6 +6,9 @@
 //!   waited (a sample that queued behind a busy handler measures the handler, not the hop),
 //! * `since_capture`: per output, capture time to publish (the capture clock is REALTIME),
 //! * `custom`: what a stage times of its own work (the extrinsics solve, each claw estimate),
+//! * `age`: per newest-only input (frames), capture to the start of the frame's handling,
+//! * `frames_skipped`: per newest-only input, the frames of its stream the stage did not
+//!   handle because it was busy (passed over for a newer one, or overwritten in its queue),
 //! * counts, frame bytes received and those not read in place from shared memory, and the
 //!   process's resident memory.
 //!
@@ -118,9 +121,13 @@ pub struct Vitals {
     pub received: BTreeMap<String, u64>,
     pub sent: BTreeMap<String, u64>,
     pub skipped: u64,
+    #[serde(default)]
+    pub frames_skipped: BTreeMap<String, u64>,
     pub process_ms: Option<Window>,
     pub since_capture_ms: BTreeMap<String, Window>,
     pub custom_ms: BTreeMap<String, Window>,
+    #[serde(default)]
+    pub age_ms: BTreeMap<String, Window>,
 }
 
 impl Vitals {
@@ -148,12 +155,20 @@ pub struct StageStats {
     pub since_capture: BTreeMap<String, Series>,
     /// What the stage measures of its own work (`Context::measure`), ns.
     pub custom: BTreeMap<String, Series>,
+    /// Per newest-only input: capture to the start of the frame's handling, ns.
+    #[serde(default)]
+    pub age: BTreeMap<String, Series>,
+    /// Per input: samples handled (end of stream and bad samples not counted).
     pub received: BTreeMap<String, u64>,
     pub sent: BTreeMap<String, u64>,
     /// Realtime (ns since the Unix epoch) of the first and the last sample sent.
     pub first_sent_ns: Option<u64>,
     pub last_sent_ns: Option<u64>,
+    /// Bad samples and handler calls that failed.
     pub skipped: u64,
+    /// Per newest-only input: frames of its stream not handled because the stage was busy.
+    #[serde(default)]
+    pub frames_skipped: BTreeMap<String, u64>,
     pub frame_bytes_received: u64,
     pub frame_bytes_copied: u64,
     pub memory: Memory,
@@ -215,6 +230,7 @@ impl StageStats {
             .chain(self.hops.values_mut())
             .chain(self.since_capture.values_mut())
             .chain(self.custom.values_mut())
+            .chain(self.age.values_mut())
     }
 
     /// The stage's vitals now, over the interval since the last call.
@@ -236,9 +252,11 @@ impl StageStats {
             received: self.received.clone(),
             sent: self.sent.clone(),
             skipped: self.skipped,
+            frames_skipped: self.frames_skipped.clone(),
             process_ms: self.process.take_window(1e-6),
             since_capture_ms: windows(&mut self.since_capture),
             custom_ms: windows(&mut self.custom),
+            age_ms: windows(&mut self.age),
         }
     }
 
