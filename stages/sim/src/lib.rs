@@ -21,7 +21,7 @@ use nalgebra::{Point3, Rotation3, Vector3};
 use opencv::core::{Mat, Vector};
 use opencv::prelude::*;
 use plan::Session;
-use render::{Frame, Lighting, RayGrid};
+use render::{Frame, Lighting, RayGrid, StaticView};
 use scenario::Scenario;
 use scene::{Background, Scene, Texture};
 use sgloc_geometry::pose::Pose;
@@ -42,6 +42,16 @@ pub struct Simulator {
     /// restarting mid-session) never pays for it (half a second at 2560x1440).
     grid: std::sync::OnceLock<RayGrid>,
     markers: Vec<(u32, Texture)>,
+    /// What the camera sees behind the robot and the calibration boards (`render::StaticView`),
+    /// from the pose of the last frame that needed one: the frames a pose holds trace only the
+    /// tiles their moving objects may cover.
+    views: std::sync::Mutex<Views>,
+}
+
+#[derive(Default)]
+struct Views {
+    chamber: Option<std::sync::Arc<StaticView>>,
+    wall: Option<std::sync::Arc<StaticView>>,
 }
 
 impl Simulator {
@@ -56,7 +66,13 @@ impl Simulator {
         for m in &session.world.robot.markers {
             markers.push((m.marker_id, marker_cells(&dictionary, m.marker_id)?));
         }
-        Ok(Self { session, scenario_text: text.to_owned(), grid: std::sync::OnceLock::new(), markers })
+        Ok(Self {
+            session,
+            scenario_text: text.to_owned(),
+            grid: std::sync::OnceLock::new(),
+            markers,
+            views: Default::default(),
+        })
     }
 
     fn grid(&self) -> Result<&RayGrid> {
@@ -109,8 +125,34 @@ impl Simulator {
         let record = truth::truth_record(&self.session, f, &scene);
         let lighting = self.lighting(self.session.world.camera.position_mm);
         let key = rng::hash(&[self.session.scenario.seed, 0xF4A3, index as u64]);
-        let frame = render::render(&scene, self.grid()?, &f.camera_from_world, &self.session.scenario.render, &lighting, key);
+        let (grid, spec, pose) = (self.grid()?, &self.session.scenario.render, &f.camera_from_world);
+        let view = self.view(|v| &mut v.chamber, &scene, pose, &lighting)?;
+        let frame = render::render_over(&view, &scene, grid, pose, spec, &lighting, key);
         Ok((self.compress(frame)?, record))
+    }
+
+    /// The view `scene`'s background gives from `pose`, in `slot`: the one kept there if it
+    /// fits, else traced now (the head moved: it creeps once a cycle).
+    fn view(&self, slot: fn(&mut Views) -> &mut Option<std::sync::Arc<StaticView>>, scene: &Scene, pose: &Pose, lighting: &Lighting) -> Result<std::sync::Arc<StaticView>> {
+        let (grid, spec) = (self.grid()?, &self.session.scenario.render);
+        let mut views = self.views.lock().unwrap_or_else(|e| e.into_inner());
+        let kept = slot(&mut views);
+        if let Some(view) = kept.as_ref().filter(|v| v.fits(scene, grid, pose, spec, lighting)) {
+            return Ok(std::sync::Arc::clone(view));
+        }
+        let view = std::sync::Arc::new(StaticView::trace(scene, grid, pose, spec, lighting));
+        *kept = Some(std::sync::Arc::clone(&view));
+        Ok(view)
+    }
+
+    /// Frame `index` with every pixel traced, no static view: what `render` is checked against.
+    pub fn render_whole(&self, index: u32) -> Result<Frame> {
+        let scene = self.scene(index)?;
+        let f = &self.session.frames[index as usize];
+        let lighting = self.lighting(self.session.world.camera.position_mm);
+        let key = rng::hash(&[self.session.scenario.seed, 0xF4A3, index as u64]);
+        let frame = render::render(&scene, self.grid()?, &f.camera_from_world, &self.session.scenario.render, &lighting, key);
+        self.compress(frame)
     }
 
     /// The truth of frame `index` without rendering it.
@@ -121,16 +163,22 @@ impl Simulator {
 
     /// Rendered view `k` of the calibration chessboard, seen by the same camera.
     pub fn calibration_view(&self, k: u32) -> Result<Frame> {
-        let spec = &self.session.scenario.calibration;
-        let camera = &self.session.world.camera.model;
-        let (centre, x, y) = board_pose(camera, spec, k)?;
-        let board = scene::chessboard_plate(centre, x, y, spec.inner_corners, spec.square_mm);
-        let scene = Scene::new(vec![board], vec![], Background::Wall { albedo: 0.3, distance_mm: 2500.0 });
+        let scene = self.calibration_scene(k)?;
         let identity = Pose { rotation: Rotation3::identity(), translation: Vector3::zeros() };
         let lighting = self.lighting(Point3::origin());
         let key = rng::hash(&[self.session.scenario.seed, 0xCA1B, k as u64]);
-        let frame = render::render(&scene, self.grid()?, &identity, &self.session.scenario.render, &lighting, key);
+        let (grid, spec) = (self.grid()?, &self.session.scenario.render);
+        let view = self.view(|v| &mut v.wall, &scene, &identity, &lighting)?;
+        let frame = render::render_over(&view, &scene, grid, &identity, spec, &lighting, key);
         self.compress(frame)
+    }
+
+    /// Calibration view `k`'s scene: the chessboard before a grey wall, in the camera's frame.
+    fn calibration_scene(&self, k: u32) -> Result<Scene> {
+        let spec = &self.session.scenario.calibration;
+        let (centre, x, y) = board_pose(&self.session.world.camera.model, spec, k)?;
+        let board = scene::chessboard_plate(centre, x, y, spec.inner_corners, spec.square_mm);
+        Ok(Scene::new(vec![board], vec![], Background::Wall { albedo: 0.3, distance_mm: 2500.0 }))
     }
 
     /// Passes a frame through JPEG when the scenario asks for it.
@@ -216,4 +264,47 @@ fn board_pose(
         }
     }
     bail!("calibration view {k}: the chessboard does not fit in the image at {distance:.0} mm")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A short session at 640x360: install and two crawl cycles, `extra` added.
+    fn small(camera: &str, extra: &str) -> Simulator {
+        let text = format!(
+            "name = \"static-view\"\n[camera]\nwidth_px = 640\nheight_px = 360\n{camera}\n[[path]]\ncols = 2\ncycles = 2\n{extra}"
+        );
+        Simulator::new(&text, "static-view test").unwrap()
+    }
+
+    /// Frames over the chamber's static view are the frames traced whole, to the last bit: the
+    /// head creeping from cycle to cycle (a new view each time) or not, a hose hanging over a
+    /// marker; calibration views too.
+    #[test]
+    fn frames_over_static_views_are_the_frames_traced_whole() {
+        let still = small("pan_tilt_creep_deg_per_cycle = [0.0, 0.0]", "");
+        check_frames(&still, &[0, 1, still.frame_count() / 2, still.frame_count() - 1]);
+        let cable = small("", "[[faults]]\nkind = \"cable\"\nclaws = [1, 3]\ncycles = [1, 2]\n");
+        let with_hoses: Vec<u32> = (0..cable.frame_count()).filter(|&i| !cable.scene(i).unwrap().capsules.is_empty()).collect();
+        assert!(!with_hoses.is_empty(), "no frame shows a hose");
+        check_frames(&cable, &[0, with_hoses[0], with_hoses[with_hoses.len() / 2], cable.frame_count() - 1]);
+    }
+
+    fn check_frames(sim: &Simulator, frames: &[u32]) {
+        for &index in frames {
+            let (frame, _) = sim.render(index).unwrap();
+            assert!(frame.pixels == sim.render_whole(index).unwrap().pixels, "frame {index} differs");
+        }
+        assert!(sim.views.lock().unwrap().chamber.is_some(), "a static view served the frames");
+        for k in [0, 1] {
+            let view = sim.calibration_view(k).unwrap();
+            let identity = Pose { rotation: Rotation3::identity(), translation: Vector3::zeros() };
+            let key = rng::hash(&[sim.session.scenario.seed, 0xCA1B, k as u64]);
+            let scene = sim.calibration_scene(k).unwrap();
+            let scene_frame =
+                render::render(&scene, sim.grid().unwrap(), &identity, &sim.session.scenario.render, &sim.lighting(Point3::origin()), key);
+            assert!(view.pixels == sim.compress(scene_frame).unwrap().pixels, "calibration view {k} differs");
+        }
+    }
 }

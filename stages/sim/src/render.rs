@@ -20,6 +20,9 @@ pub struct RayGrid {
     pub height: usize,
     /// (width + 1) x (height + 1) corners, row-major; corner (i, j) is at pixel (i − ½, j − ½).
     rays: Vec<[f64; 2]>,
+    /// Per `TILE_PX` tile, row-major: the box [x min, y min, x max, y max] of its corners' rays
+    /// (every ray through the tile is inside it: a pixel's rays are blends of its corners').
+    tile_bounds: Vec<[f64; 4]>,
 }
 
 impl RayGrid {
@@ -53,7 +56,21 @@ impl RayGrid {
         for (j, row) in rows.into_iter().enumerate() {
             rays.extend(row.map_err(|e| anyhow::anyhow!("camera model: corner row {j}: {e}"))?);
         }
-        Ok(Self { width, height, rays })
+        let (cols, tile_rows) = (width.div_ceil(TILE_PX), height.div_ceil(TILE_PX));
+        let mut tile_bounds = vec![[f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY]; cols * tile_rows];
+        for j in 0..=height {
+            for i in 0..=width {
+                let [x, y] = rays[j * (width + 1) + i];
+                // A corner on a tile's edge belongs to every tile it bounds.
+                for tj in j.saturating_sub(1) / TILE_PX..=(j / TILE_PX).min(tile_rows - 1) {
+                    for ti in i.saturating_sub(1) / TILE_PX..=(i / TILE_PX).min(cols - 1) {
+                        let b = &mut tile_bounds[tj * cols + ti];
+                        *b = [b[0].min(x), b[1].min(y), b[2].max(x), b[3].max(y)];
+                    }
+                }
+            }
+        }
+        Ok(Self { width, height, rays, tile_bounds })
     }
 
     fn corner(&self, i: usize, j: usize) -> [f64; 2] {
@@ -125,6 +142,161 @@ pub struct Frame {
     pub pixels: Vec<u8>,
 }
 
+/// Side of the square tiles in which a frame's moving objects are traced again over a
+/// `StaticView` (16 px: a 2560x1440 frame has 14,400).
+const TILE_PX: usize = 16;
+
+/// What the traced pixels of a frame are made of: every traced pixel corner's surface id and
+/// radiance, each traced pixel's kind (0 flat, 1 straddles an edge, 2 straddles a marker's
+/// edge). Zeroed and full size, so pages no tile touches are never paid for.
+struct Corners {
+    ids: Vec<u64>,
+    radiance: Vec<f64>,
+    kinds: Vec<u8>,
+}
+
+impl Corners {
+    fn new(w: usize, h: usize) -> Self {
+        Self { ids: vec![0; (w + 1) * (h + 1)], radiance: vec![0.0; (w + 1) * (h + 1)], kinds: vec![0; w * h] }
+    }
+}
+
+/// The tiles of a frame to trace: all of them, or those a moving object may cover.
+struct Tiles {
+    cols: usize,
+    rows: usize,
+    dirty: Vec<bool>,
+}
+
+impl Tiles {
+    fn none(w: usize, h: usize) -> Self {
+        let (cols, rows) = (w.div_ceil(TILE_PX), h.div_ceil(TILE_PX));
+        Self { cols, rows, dirty: vec![false; cols * rows] }
+    }
+
+    fn all(w: usize, h: usize) -> Self {
+        let mut tiles = Self::none(w, h);
+        tiles.dirty.fill(true);
+        tiles
+    }
+
+    /// Whether pixel (i, j) is traced (coordinates past the image are clamped to it).
+    fn pixel(&self, i: usize, j: usize) -> bool {
+        self.dirty[(j / TILE_PX).min(self.rows - 1) * self.cols + (i / TILE_PX).min(self.cols - 1)]
+    }
+
+    /// Whether pixel corner (i, j) is traced: a corner of a traced pixel.
+    fn corner(&self, i: usize, j: usize) -> bool {
+        let (i0, j0) = (i.saturating_sub(1), j.saturating_sub(1));
+        self.pixel(i0, j0) || self.pixel(i, j0) || self.pixel(i0, j) || self.pixel(i, j)
+    }
+
+    fn any_in_rows(&self, tile_rows: std::ops::RangeInclusive<usize>) -> bool {
+        tile_rows.filter(|&r| r < self.rows).any(|r| self.dirty[r * self.cols..(r + 1) * self.cols].iter().any(|&d| d))
+    }
+
+    fn count(&self) -> usize {
+        self.dirty.iter().filter(|&&d| d).count()
+    }
+
+    /// Every tile in which a ray may meet one of `scene`'s objects (plates and hoses), and the
+    /// tiles around those: a pixel's value also depends on its neighbours' kinds, and the
+    /// defocus reaches past a tile's edge. `None` when an object reaches behind the camera.
+    fn of_objects(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose) -> Option<Self> {
+        let mut hit = Self::none(grid.width, grid.height);
+        for (lo, hi) in scene.object_boxes() {
+            let mut rect = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+            for k in 0..8 {
+                let corner = Point3::new(
+                    if k & 1 == 0 { lo.x } else { hi.x },
+                    if k & 2 == 0 { lo.y } else { hi.y },
+                    if k & 4 == 0 { lo.z } else { hi.z },
+                );
+                let p = camera_from_world.transform(&corner);
+                if p.z <= 1e-3 {
+                    return None;
+                }
+                let (x, y) = (p.x / p.z, p.y / p.z);
+                rect = [rect[0].min(x), rect[1].min(y), rect[2].max(x), rect[3].max(y)];
+            }
+            // A box in front of the camera projects inside the hull of its corners; the margin
+            // is for rounding.
+            let margin = 1e-6 * (1.0 + rect[2].abs().max(rect[3].abs()));
+            for (t, b) in grid.tile_bounds.iter().enumerate() {
+                if b[0] <= rect[2] + margin && b[2] >= rect[0] - margin && b[1] <= rect[3] + margin && b[3] >= rect[1] - margin {
+                    hit.dirty[t] = true;
+                }
+            }
+        }
+        let mut dirty = Self::none(grid.width, grid.height);
+        for r in 0..hit.rows {
+            for c in 0..hit.cols {
+                if hit.dirty[r * hit.cols + c] {
+                    for rr in r.saturating_sub(1)..(r + 2).min(hit.rows) {
+                        for cc in c.saturating_sub(1)..(c + 2).min(hit.cols) {
+                            dirty.dirty[rr * hit.cols + cc] = true;
+                        }
+                    }
+                }
+            }
+        }
+        Some(dirty)
+    }
+}
+
+/// What the camera sees of a scene's background (the chamber's sheet, bores, bowl and divider,
+/// or a calibration wall) from one pose, traced once, before vignetting: frames from that pose
+/// trace only the tiles their moving objects may cover (`render_over`) and come out the same
+/// to the last bit as frames traced whole.
+pub struct StaticView {
+    /// Everything besides the pose the view depends on, bit for bit.
+    key: Vec<u64>,
+    camera_from_world: Pose,
+    /// Per pixel, the background's radiance (the supersampled mean), before vignetting.
+    radiance: Vec<f64>,
+    /// Per pixel, the vignetting factor.
+    vignette: Vec<f64>,
+}
+
+impl StaticView {
+    /// The background of `scene` traced from `camera_from_world` under `lighting`.
+    pub fn trace(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose, spec: &RenderSpec, lighting: &Lighting) -> Self {
+        let background = scene.background_only();
+        let (w, h) = (grid.width, grid.height);
+        let mut radiance = vec![0.0; w * h];
+        trace_tiles(&background, grid, camera_from_world, spec, lighting, &Tiles::all(w, h), &mut radiance);
+        let vignette = parallel_rows(h, |j| (0..w).map(|i| vignetting(grid, i, j, spec)).collect::<Vec<_>>());
+        Self {
+            key: view_key(&background, grid, spec, lighting),
+            camera_from_world: *camera_from_world,
+            radiance,
+            vignette: vignette.into_iter().flatten().collect(),
+        }
+    }
+
+    /// Whether frames of `scene` from `camera_from_world` under `lighting` see this view.
+    pub fn fits(&self, scene: &Scene, grid: &RayGrid, camera_from_world: &Pose, spec: &RenderSpec, lighting: &Lighting) -> bool {
+        self.camera_from_world == *camera_from_world && self.key == view_key(scene, grid, spec, lighting)
+    }
+}
+
+/// Everything a view's pixels depend on besides the pose, bit for bit: the lamp, the sampling,
+/// the rays, the background.
+fn view_key(scene: &Scene, grid: &RayGrid, spec: &RenderSpec, lighting: &Lighting) -> Vec<u64> {
+    let mut key: Vec<u64> = lighting.lamp.iter().map(|v| v.to_bits()).collect();
+    key.extend([lighting.ambient.to_bits(), lighting.reference_mm.to_bits(), spec.vignetting.to_bits()]);
+    key.extend([spec.edge_samples as u64, spec.marker_edge_samples as u64, grid.width as u64, grid.height as u64]);
+    key.extend(grid.rays.iter().step_by(4099).flat_map(|r| [r[0].to_bits(), r[1].to_bits()]));
+    key.push(scene.background_key());
+    key
+}
+
+/// Pixel (i, j)'s vignetting factor.
+fn vignetting(grid: &RayGrid, i: usize, j: usize, spec: &RenderSpec) -> f64 {
+    let cos = 1.0 / grid.ray(i, j, 0.5, 0.5).norm();
+    cos.powf(4.0 * spec.vignetting)
+}
+
 /// Renders `scene` seen from `camera_from_world`. `noise_key` seeds this frame's noise.
 pub fn render(
     scene: &Scene,
@@ -135,6 +307,48 @@ pub fn render(
     noise_key: u64,
 ) -> Frame {
     let (w, h) = (grid.width, grid.height);
+    let mut radiance = vec![0.0; w * h];
+    trace_tiles(scene, grid, camera_from_world, spec, lighting, &Tiles::all(w, h), &mut radiance);
+    let vignette = parallel_rows(h, |j| (0..w).map(|i| vignetting(grid, i, j, spec)).collect::<Vec<_>>());
+    let vignette: Vec<f64> = vignette.into_iter().flatten().collect();
+    finish(&radiance, &vignette, w, h, spec, noise_key)
+}
+
+/// `render` over `view` (which must `fit`): only the tiles the scene's objects may cover are
+/// traced, the rest is the view's. Over a traced view, the same pixels as `render`.
+pub fn render_over(
+    view: &StaticView,
+    scene: &Scene,
+    grid: &RayGrid,
+    camera_from_world: &Pose,
+    spec: &RenderSpec,
+    lighting: &Lighting,
+    noise_key: u64,
+) -> Frame {
+    let Some(tiles) = Tiles::of_objects(scene, grid, camera_from_world) else {
+        return render(scene, grid, camera_from_world, spec, lighting, noise_key);
+    };
+    let mut radiance = view.radiance.clone();
+    trace_tiles(scene, grid, camera_from_world, spec, lighting, &tiles, &mut radiance);
+    finish(&radiance, &view.vignette, grid.width, grid.height, spec, noise_key)
+}
+
+/// Traces the pixels of `tiles` into `radiance` (the rest is left as it is): every corner of a
+/// traced pixel once, then each traced pixel's kind, then its value, a pixel that straddles an
+/// edge supersampled.
+fn trace_tiles(
+    scene: &Scene,
+    grid: &RayGrid,
+    camera_from_world: &Pose,
+    spec: &RenderSpec,
+    lighting: &Lighting,
+    tiles: &Tiles,
+    radiance: &mut [f64],
+) {
+    if tiles.count() == 0 {
+        return;
+    }
+    let (w, h) = (grid.width, grid.height);
     let world_from_camera = camera_from_world.inverse();
     let origin = Point3::from(world_from_camera.translation);
     let rot = world_from_camera.rotation;
@@ -142,41 +356,60 @@ pub fn render(
         let hit = scene.trace(&origin, &(rot * ray_cam));
         (hit.id, lighting.radiance(hit.albedo, &hit.point, &hit.normal))
     };
-    // Every pixel corner once.
-    let corners: Vec<Vec<(u64, f64)>> = parallel_rows(h + 1, |j| {
-        (0..=w)
-            .map(|i| {
+    let mut c = Corners::new(w, h);
+    // Every traced pixel's corners once, in bands of corner rows (each band owns its rows).
+    let band_rows = |band: usize| band.saturating_mul(TILE_PX).saturating_sub(1) / TILE_PX..=band + 1;
+    parallel_band_pairs(&mut c.ids, &mut c.radiance, TILE_PX * (w + 1), |band, ids, values| {
+        if !tiles.any_in_rows(band_rows(band)) {
+            return;
+        }
+        for (k, (id, value)) in ids.iter_mut().zip(values.iter_mut()).enumerate() {
+            let (i, j) = (k % (w + 1), band * TILE_PX + k / (w + 1));
+            if tiles.corner(i, j) {
                 let [x, y] = grid.corner(i, j);
-                trace(&Vector3::new(x, y, 1.0))
-            })
-            .collect()
+                (*id, *value) = trace(&Vector3::new(x, y, 1.0));
+            }
+        }
     });
-    // Per pixel: 0 flat, 1 straddles an edge, 2 straddles a marker's edge.
-    let kinds: Vec<Vec<u8>> = parallel_rows(h, |j| {
-        (0..w)
-            .map(|i| {
-                let c = [corners[j][i].0, corners[j][i + 1].0, corners[j + 1][i].0, corners[j + 1][i + 1].0];
-                if c.iter().all(|k| *k == c[0]) {
-                    0
-                } else if c.iter().any(|k| class_of(*k) & MARKER_CLASS != 0) {
-                    2
-                } else {
-                    1
-                }
-            })
-            .collect()
+    let (ids, corner_radiance) = (&c.ids, &c.radiance);
+    let corner_id = |i: usize, j: usize| ids[j * (w + 1) + i];
+    parallel_bands(&mut c.kinds, TILE_PX * w, |band, kinds| {
+        if !tiles.any_in_rows(band..=band) {
+            return;
+        }
+        for (k, kind) in kinds.iter_mut().enumerate() {
+            let (i, j) = (k % w, band * TILE_PX + k / w);
+            if !tiles.pixel(i, j) {
+                continue;
+            }
+            let c = [corner_id(i, j), corner_id(i + 1, j), corner_id(i, j + 1), corner_id(i + 1, j + 1)];
+            *kind = if c.iter().all(|k| *k == c[0]) {
+                0
+            } else if c.iter().any(|k| class_of(*k) & MARKER_CLASS != 0) {
+                2
+            } else {
+                1
+            };
+        }
     });
-    let vignetting = spec.vignetting;
-    let rows: Vec<Vec<f32>> = parallel_rows(h, |j| {
-        let mut row = Vec::with_capacity(w);
-        for i in 0..w {
-            let c = [corners[j][i], corners[j][i + 1], corners[j + 1][i], corners[j + 1][i + 1]];
+    let kinds = &c.kinds;
+    let corner_value = |i: usize, j: usize| corner_radiance[j * (w + 1) + i];
+    parallel_bands(radiance, TILE_PX * w, |band, out| {
+        if !tiles.any_in_rows(band..=band) {
+            return;
+        }
+        for (k, out) in out.iter_mut().enumerate() {
+            let (i, j) = (k % w, band * TILE_PX + k / w);
+            if !tiles.pixel(i, j) {
+                continue;
+            }
             // Next to a marker's edge a pixel is sampled too: a marker's corner can poke into
-            // a pixel without covering any of its corners.
+            // a pixel without covering any of its corners. (Untraced neighbours are
+            // background, never a marker's edge.)
             let near_marker = (j.saturating_sub(1)..(j + 2).min(h))
-                .any(|jj| (i.saturating_sub(1)..(i + 2).min(w)).any(|ii| kinds[jj][ii] == 2));
-            let value = if kinds[j][i] == 0 && !near_marker {
-                c.iter().map(|k| k.1).sum::<f64>() / 4.0
+                .any(|jj| (i.saturating_sub(1)..(i + 2).min(w)).any(|ii| tiles.pixel(ii, jj) && kinds[jj * w + ii] == 2));
+            *out = if kinds[j * w + i] == 0 && !near_marker {
+                (corner_value(i, j) + corner_value(i + 1, j) + corner_value(i, j + 1) + corner_value(i + 1, j + 1)) / 4.0
             } else {
                 let n = if near_marker { spec.marker_edge_samples } else { spec.edge_samples } as usize;
                 let mut sum = 0.0;
@@ -191,33 +424,62 @@ pub fn render(
                 }
                 sum / (n * n) as f64
             };
-            let centre = grid.ray(i, j, 0.5, 0.5);
-            let cos = 1.0 / centre.norm();
-            row.push((value * cos.powf(4.0 * vignetting)) as f32);
         }
-        row
     });
-    let mut image: Vec<f32> = rows.into_iter().flatten().collect();
+}
+
+/// Vignetting, defocus, exposure, shot and read noise: the pixels of a traced frame.
+fn finish(radiance: &[f64], vignette: &[f64], w: usize, h: usize, spec: &RenderSpec, noise_key: u64) -> Frame {
+    let mut image: Vec<f32> = radiance.iter().zip(vignette).map(|(value, v)| (value * v) as f32).collect();
     if !spec.ideal && spec.defocus_sigma_px > 0.0 {
         image = gaussian_blur(&image, w, h, spec.defocus_sigma_px);
     }
     let gain = FULL_SCALE_DN * spec.exposure;
-    let pixels: Vec<Vec<u8>> = parallel_rows(h, |j| {
-        (0..w)
-            .map(|i| {
-                let signal = image[j * w + i] as f64 * gain;
-                let noisy = if spec.ideal {
-                    signal
-                } else {
-                    let sigma = (spec.read_noise_dn.powi(2) + spec.shot_noise_gain * signal.max(0.0)).sqrt();
-                    let k = (j * w + i) as u64;
-                    signal + sigma * gauss_from(hash(&[noise_key, k, 1]), hash(&[noise_key, k, 2]))
-                };
-                noisy.round().clamp(0.0, 255.0) as u8
-            })
-            .collect()
+    let mut pixels = vec![0u8; w * h];
+    parallel_bands(&mut pixels, TILE_PX * w, |band, rows| {
+        for (k, out) in rows.iter_mut().enumerate() {
+            let k = band * TILE_PX * w + k;
+            let signal = image[k] as f64 * gain;
+            let noisy = if spec.ideal {
+                signal
+            } else {
+                let sigma = (spec.read_noise_dn.powi(2) + spec.shot_noise_gain * signal.max(0.0)).sqrt();
+                let k = k as u64;
+                signal + sigma * gauss_from(hash(&[noise_key, k, 1]), hash(&[noise_key, k, 2]))
+            };
+            *out = noisy.round().clamp(0.0, 255.0) as u8;
+        }
     });
-    Frame { width: w, height: h, pixels: pixels.into_iter().flatten().collect() }
+    Frame { width: w, height: h, pixels }
+}
+
+/// Runs `f(band, slice)` for every band of `band_len` items of `data` on all cores, bands dealt
+/// out in turn (which balances the cost: the robot is in a few bands only).
+fn parallel_bands<T: Send>(data: &mut [T], band_len: usize, f: impl Fn(usize, &mut [T]) + Sync) {
+    parallel_band_pairs(data, &mut [] as &mut [()], band_len, |band, slice, _| f(band, slice));
+}
+
+/// `parallel_bands` over two slices at once, band by band (`b` may be shorter, or empty).
+fn parallel_band_pairs<A: Send, B: Send>(a: &mut [A], b: &mut [B], band_len: usize, f: impl Fn(usize, &mut [A], &mut [B]) + Sync) {
+    let band_len = band_len.max(1);
+    let mut b_bands = b.chunks_mut(band_len);
+    let bands: Vec<(usize, &mut [A], &mut [B])> =
+        a.chunks_mut(band_len).enumerate().map(|(k, a)| (k, a, b_bands.next().unwrap_or(&mut []))).collect();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(bands.len().max(1));
+    let mut per_thread: Vec<Vec<(usize, &mut [A], &mut [B])>> = (0..threads).map(|_| Vec::new()).collect();
+    for (k, band) in bands.into_iter().enumerate() {
+        per_thread[k % threads].push(band);
+    }
+    let f = &f;
+    std::thread::scope(|scope| {
+        for bands in per_thread {
+            scope.spawn(move || {
+                for (band, a, b) in bands {
+                    f(band, a, b);
+                }
+            });
+        }
+    });
 }
 
 /// Separable Gaussian blur with edge clamping.

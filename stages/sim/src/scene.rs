@@ -117,6 +117,40 @@ impl Scene {
         scene
     }
 
+    /// The same scene without its objects: the background alone.
+    pub fn background_only(&self) -> Self {
+        Self::new(Vec::new(), Vec::new(), self.background.clone())
+    }
+
+    /// A number that changes with anything that changes how the background looks.
+    pub fn background_key(&self) -> u64 {
+        match &self.background {
+            Background::Wall { albedo, distance_mm } => crate::rng::hash(&[1, u64::from(albedo.to_bits()), distance_mm.to_bits()]),
+            Background::Chamber(c) => crate::rng::hash(&[2, c.side.to_bits(), c.sheet.key()]),
+        }
+    }
+
+    /// Boxes that hold every object in front of the background: one per plate, and a hose in
+    /// pieces of at most 100 mm (a long hose across the view would make one large box).
+    pub fn object_boxes(&self) -> Vec<(Point3<f64>, Point3<f64>)> {
+        let mut boxes = Vec::new();
+        for p in &self.plates {
+            // The rectangle's (or disc's) extent along each world axis.
+            let reach = Vector3::from_fn(|k, _| p.x[k].abs() * p.half_mm[0] + p.y[k].abs() * p.half_mm[1]);
+            boxes.push((p.centre - reach, p.centre + reach));
+        }
+        for c in &self.capsules {
+            let pieces = ((c.b - c.a).norm() / 100.0).ceil().max(1.0) as usize;
+            let r = Vector3::repeat(c.radius_mm);
+            for k in 0..pieces {
+                let (s0, s1) = (k as f64 / pieces as f64, (k + 1) as f64 / pieces as f64);
+                let (a, b) = (c.a + (c.b - c.a) * s0, c.a + (c.b - c.a) * s1);
+                boxes.push((a.inf(&b) - r, a.sup(&b) + r));
+            }
+        }
+        boxes
+    }
+
     fn compute_bounds(&self) -> Option<(Point3<f64>, Point3<f64>)> {
         let mut lo = Point3::new(f64::INFINITY, f64::INFINITY, f64::INFINITY);
         let mut hi = -lo;

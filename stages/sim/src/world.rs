@@ -24,6 +24,23 @@ pub struct TrueSheet {
 }
 
 impl TrueSheet {
+    /// A number that changes with anything that changes how the sheet looks.
+    pub fn key(&self) -> u64 {
+        let mut excluded: Vec<(i32, i32)> = self.lattice.excluded.iter().map(|t| (t.row, t.col)).collect();
+        excluded.sort_unstable();
+        let lattice = Lattice { excluded: Default::default(), ..self.lattice.clone() };
+        let text = format!(
+            "{lattice:?}/{excluded:?}/{}/{}/{}/{}/{}/{}",
+            self.sigma_mm,
+            self.seed,
+            self.tube_outer_radius_mm,
+            self.tube_inner_radius_mm,
+            self.shell_radius_mm,
+            self.divider_half_thickness_mm
+        );
+        hash(&text.bytes().map(u64::from).collect::<Vec<_>>())
+    }
+
     /// Where tube `id` really is.
     pub fn true_centre(&self, id: TubeId) -> Point2<f64> {
         let nominal = self.lattice.lattice_centre(id);
