@@ -1,7 +1,10 @@
 //! How long a session's frames take to render over static views against traced whole, and how
 //! far apart the two are: `cargo run --release -p sgloc-sim --example render_speed -- [SCENARIO]
-//! [FRAMES]` (default `scenarios/paper.toml`, its first 24 frames). Nothing is cached.
+//! [FRAMES]` (default `scenarios/paper.toml`, its first 24 frames). Nothing is cached; frames
+//! the render cache already holds (an earlier build's, `RENDER_VERSION` unchanged) are compared
+//! with these too.
 
+use opencv::prelude::*;
 use sgloc_sim::Simulator;
 use std::time::Instant;
 
@@ -16,6 +19,8 @@ fn main() -> anyhow::Result<()> {
     let (mut over_s, mut whole_s) = (Vec::new(), Vec::new());
     let mut diffs: Vec<u8> = Vec::new();
     let mut identical = 0;
+    let cached = sgloc_sim::dataset::CachedSession::new(Simulator::load(std::path::Path::new(&scenario))?);
+    let (mut compared, mut same_as_cached) = (0, 0);
     for index in 0..frames {
         let started = Instant::now();
         let (over, _) = sim.render(index)?;
@@ -26,6 +31,11 @@ fn main() -> anyhow::Result<()> {
         let before = diffs.len();
         diffs.extend(over.pixels.iter().zip(&whole.pixels).map(|(a, b)| a.abs_diff(*b)));
         identical += u32::from(diffs[before..].iter().all(|&d| d == 0));
+        if let Ok(png) = std::fs::read(cached.frame_path(index)) {
+            let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+            compared += 1;
+            same_as_cached += u32::from(image.data_bytes()? == over.pixels.as_slice());
+        }
     }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let total = diffs.len() as f64;
@@ -48,5 +58,8 @@ fn main() -> anyhow::Result<()> {
         at(0.999),
         diffs.last().copied().unwrap_or(0)
     );
+    if compared > 0 {
+        println!("{same_as_cached} of {compared} frames the same as in the render cache ({})", cached.dir.display());
+    }
     Ok(())
 }

@@ -7,7 +7,7 @@
 use crate::plan::{FrameState, MarkerPlacement, Session};
 use crate::world::TrueSheet;
 use nalgebra::{Point2, Point3, Vector3};
-use sgloc_geometry::tubesheet::{PitchKind, TubeId};
+use sgloc_geometry::tubesheet::TubeId;
 
 /// What a ray hit.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -356,11 +356,8 @@ impl Chamber {
     /// within a tube's outer radius.
     fn tube_at(&self, p: &Point2<f64>) -> Option<(TubeId, f64)> {
         let l = &self.sheet.lattice;
-        let (dx, dy, shift) = match l.kind {
-            PitchKind::Triangular => (l.pitch_mm * 3f64.sqrt() / 2.0, l.pitch_mm, l.pitch_mm / 2.0),
-            PitchKind::Square => (l.pitch_mm, l.pitch_mm, 0.0),
-        };
-        let (s, cth) = l.orientation_deg.to_radians().sin_cos();
+        let tubes = self.sheet.tubes();
+        let ((dx, dy, shift), (s, cth)) = (tubes.spacing, tubes.sin_cos);
         let (vx, vy) = (p.x - l.origin_mm[0], p.y - l.origin_mm[1]);
         let (lx, ly) = (cth * vx + s * vy, -s * vx + cth * vy);
         let c0 = (lx / dx).round() as i32;
@@ -380,10 +377,12 @@ impl Chamber {
             return None;
         }
         let tube = TubeId { row: r + l.first_row, col: c + l.first_col };
-        if !l.is_usable(tube) {
-            return None;
-        }
-        let distance = (self.sheet.true_centre(tube) - p).norm();
+        let centre = match tubes.get(r, c) {
+            Some(known) => known?,
+            None if l.is_usable(tube) => self.sheet.true_centre(tube),
+            None => return None,
+        };
+        let distance = (centre - p).norm();
         (distance < self.sheet.tube_outer_radius_mm).then_some((tube, distance))
     }
 }

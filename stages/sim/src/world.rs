@@ -8,7 +8,7 @@ use anyhow::{anyhow, Result};
 use nalgebra::{Matrix3, Point2, Point3, Rotation3, Vector3};
 use sgloc_geometry::pose::Pose;
 use sgloc_geometry::robot::{ArmSpec, LegSpec, RobotModel};
-use sgloc_geometry::tubesheet::{hualong_one, Lattice, TubeId};
+use sgloc_geometry::tubesheet::{hualong_one, Lattice, PitchKind, TubeId};
 use sgloc_geometry::{CameraModel, Distortion};
 
 /// The sheet as drilled: the nominal lattice, each tube off its place by the drilling error.
@@ -21,9 +21,100 @@ pub struct TrueSheet {
     pub tube_inner_radius_mm: f64,
     pub shell_radius_mm: f64,
     pub divider_half_thickness_mm: f64,
+    /// Every tube's true centre within the shell, worked out once (`tubes`).
+    table: std::sync::Arc<TubeTable>,
+}
+
+/// The renderer's look-up of the sheet's tubes, by lattice cell (row and column from the
+/// lattice's first): whether the tube is usable and where it truly is, computed once by
+/// `TrueSheet::true_centre` (a ray meets the sheet millions of times a frame), and the lattice's
+/// spacing and orientation as the renderer works them out.
+#[derive(Clone)]
+pub struct TubeTable {
+    /// (dx, dy, odd column shift) and the orientation's (sin, cos).
+    pub spacing: (f64, f64, f64),
+    pub sin_cos: (f64, f64),
+    first_cell: (i32, i32),
+    cols: usize,
+    rows: usize,
+    centres: Vec<Option<Point2<f64>>>,
+}
+
+impl std::fmt::Debug for TubeTable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "TubeTable({} x {} cells)", self.rows, self.cols)
+    }
+}
+
+impl TubeTable {
+    /// Cell (r, c)'s tube: `Some(None)` not usable, `Some(Some(centre))`, `None` outside the
+    /// table (work it out).
+    pub fn get(&self, r: i32, c: i32) -> Option<Option<Point2<f64>>> {
+        let (r, c) = (i64::from(r) - i64::from(self.first_cell.0), i64::from(c) - i64::from(self.first_cell.1));
+        if r < 0 || c < 0 || r >= self.rows as i64 || c >= self.cols as i64 {
+            return None;
+        }
+        Some(self.centres[r as usize * self.cols + c as usize])
+    }
 }
 
 impl TrueSheet {
+    /// Builds the sheet and its tube table.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        lattice: Lattice,
+        sigma_mm: f64,
+        seed: u64,
+        tube_outer_radius_mm: f64,
+        tube_inner_radius_mm: f64,
+        shell_radius_mm: f64,
+        divider_half_thickness_mm: f64,
+    ) -> Self {
+        let empty = TubeTable { spacing: (0.0, 0.0, 0.0), sin_cos: (0.0, 1.0), first_cell: (0, 0), cols: 0, rows: 0, centres: Vec::new() };
+        let mut sheet = Self {
+            lattice,
+            sigma_mm,
+            seed,
+            tube_outer_radius_mm,
+            tube_inner_radius_mm,
+            shell_radius_mm,
+            divider_half_thickness_mm,
+            table: std::sync::Arc::new(empty),
+        };
+        sheet.table = std::sync::Arc::new(sheet.build_table());
+        sheet
+    }
+
+    fn build_table(&self) -> TubeTable {
+        let l = &self.lattice;
+        // The renderer's own expressions, so a looked-up value is the one it would compute.
+        let spacing = match l.kind {
+            PitchKind::Triangular => (l.pitch_mm * 3f64.sqrt() / 2.0, l.pitch_mm, l.pitch_mm / 2.0),
+            PitchKind::Square => (l.pitch_mm, l.pitch_mm, 0.0),
+        };
+        let sin_cos = l.orientation_deg.to_radians().sin_cos();
+        let (s, cth) = sin_cos;
+        let centre = self.centre();
+        let (vx, vy) = (centre.x - l.origin_mm[0], centre.y - l.origin_mm[1]);
+        let (lx, ly) = (cth * vx + s * vy, -s * vx + cth * vy);
+        let (half_cols, half_rows) = ((self.shell_radius_mm / spacing.0).ceil() as i32 + 3, (self.shell_radius_mm / spacing.1).ceil() as i32 + 3);
+        let first_cell = ((ly / spacing.1).round() as i32 - half_rows, (lx / spacing.0).round() as i32 - half_cols);
+        let (rows, cols) = ((2 * half_rows + 1) as usize, (2 * half_cols + 1) as usize);
+        let mut centres = Vec::with_capacity(rows * cols);
+        for r in 0..rows as i32 {
+            for c in 0..cols as i32 {
+                let tube = TubeId { row: first_cell.0 + r + l.first_row, col: first_cell.1 + c + l.first_col };
+                centres.push(l.is_usable(tube).then(|| self.true_centre(tube)));
+            }
+        }
+        TubeTable { spacing, sin_cos, first_cell, cols, rows, centres }
+    }
+
+    /// The renderer's look-up of the tubes.
+    pub fn tubes(&self) -> &TubeTable {
+        &self.table
+    }
+
     /// A number that changes with anything that changes how the sheet looks.
     pub fn key(&self) -> u64 {
         let mut excluded: Vec<(i32, i32)> = self.lattice.excluded.iter().map(|t| (t.row, t.col)).collect();
@@ -128,15 +219,15 @@ impl World {
     pub fn new(scenario: &Scenario) -> Result<Self> {
         let mut rng = Rng::new(scenario.seed, "world");
         let s = &scenario.sheet;
-        let sheet = TrueSheet {
-            lattice: hualong_one(),
-            sigma_mm: s.tube_position_sigma_mm,
-            seed: hash(&[scenario.seed, 0x7475_6265]),
-            tube_outer_radius_mm: s.tube_outer_diameter_mm / 2.0,
-            tube_inner_radius_mm: s.tube_inner_diameter_mm / 2.0,
-            shell_radius_mm: s.shell_radius_mm,
-            divider_half_thickness_mm: s.divider_thickness_mm / 2.0,
-        };
+        let sheet = TrueSheet::new(
+            hualong_one(),
+            s.tube_position_sigma_mm,
+            hash(&[scenario.seed, 0x7475_6265]),
+            s.tube_outer_diameter_mm / 2.0,
+            s.tube_inner_diameter_mm / 2.0,
+            s.shell_radius_mm,
+            s.divider_thickness_mm / 2.0,
+        );
 
         let nominal = RobotModel::paper_default();
         let b = &scenario.robot;
