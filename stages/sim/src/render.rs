@@ -161,23 +161,30 @@ impl Corners {
     }
 }
 
-/// The tiles of a frame to trace: all of them, or those a moving object may cover.
+/// The tiles of a frame to trace (all of them, or those a moving object may cover), and per
+/// tile the objects a ray through it may meet (`Scene::trace_among`'s bits).
 struct Tiles {
     cols: usize,
     rows: usize,
     dirty: Vec<bool>,
+    objects: Vec<u64>,
 }
 
 impl Tiles {
     fn none(w: usize, h: usize) -> Self {
         let (cols, rows) = (w.div_ceil(TILE_PX), h.div_ceil(TILE_PX));
-        Self { cols, rows, dirty: vec![false; cols * rows] }
+        Self { cols, rows, dirty: vec![false; cols * rows], objects: vec![u64::MAX; cols * rows] }
     }
 
     fn all(w: usize, h: usize) -> Self {
         let mut tiles = Self::none(w, h);
         tiles.dirty.fill(true);
         tiles
+    }
+
+    /// The objects a ray through pixel (i, j), or through pixel corner (i, j), may meet.
+    fn objects_at(&self, i: usize, j: usize) -> u64 {
+        self.objects[(j / TILE_PX).min(self.rows - 1) * self.cols + (i / TILE_PX).min(self.cols - 1)]
     }
 
     /// Whether pixel (i, j) is traced (coordinates past the image are clamped to it).
@@ -204,7 +211,8 @@ impl Tiles {
     /// defocus reaches past a tile's edge. `None` when an object reaches behind the camera.
     fn of_objects(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose) -> Option<Self> {
         let mut hit = Self::none(grid.width, grid.height);
-        for (lo, hi) in scene.object_boxes() {
+        hit.objects.fill(0);
+        for (bit, lo, hi) in scene.object_boxes() {
             let mut rect = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
             for k in 0..8 {
                 let corner = Point3::new(
@@ -225,10 +233,12 @@ impl Tiles {
             for (t, b) in grid.tile_bounds.iter().enumerate() {
                 if b[0] <= rect[2] + margin && b[2] >= rect[0] - margin && b[1] <= rect[3] + margin && b[3] >= rect[1] - margin {
                     hit.dirty[t] = true;
+                    hit.objects[t] |= bit;
                 }
             }
         }
         let mut dirty = Self::none(grid.width, grid.height);
+        dirty.objects = hit.objects.clone();
         for r in 0..hit.rows {
             for c in 0..hit.cols {
                 if hit.dirty[r * hit.cols + c] {
@@ -352,8 +362,9 @@ fn trace_tiles(
     let world_from_camera = camera_from_world.inverse();
     let origin = Point3::from(world_from_camera.translation);
     let rot = world_from_camera.rotation;
-    let trace = |ray_cam: &Vector3<f64>| {
-        let hit = scene.trace(&origin, &(rot * ray_cam));
+    // A ray through a tile meets none of the objects whose boxes miss the tile's rays.
+    let trace = |ray_cam: &Vector3<f64>, among: u64| {
+        let hit = scene.trace_among(&origin, &(rot * ray_cam), among);
         (hit.id, lighting.radiance(hit.albedo, &hit.point, &hit.normal))
     };
     let mut c = Corners::new(w, h);
@@ -367,7 +378,7 @@ fn trace_tiles(
             let (i, j) = (k % (w + 1), band * TILE_PX + k / (w + 1));
             if tiles.corner(i, j) {
                 let [x, y] = grid.corner(i, j);
-                (*id, *value) = trace(&Vector3::new(x, y, 1.0));
+                (*id, *value) = trace(&Vector3::new(x, y, 1.0), tiles.objects_at(i, j));
             }
         }
     });
@@ -412,6 +423,7 @@ fn trace_tiles(
                 (corner_value(i, j) + corner_value(i + 1, j) + corner_value(i, j + 1) + corner_value(i + 1, j + 1)) / 4.0
             } else {
                 let n = if near_marker { spec.marker_edge_samples } else { spec.edge_samples } as usize;
+                let among = tiles.objects_at(i, j);
                 let mut sum = 0.0;
                 for sj in 0..n {
                     for si in 0..n {
@@ -419,7 +431,7 @@ fn trace_tiles(
                         // axis-aligned edge is resolved to 1/n² of a pixel.
                         let (fi, fj, nf) = (si as f64, sj as f64, n as f64);
                         let (u, v) = ((fi + (fj + 0.5) / nf) / nf, (fj + (fi + 0.5) / nf) / nf);
-                        sum += trace(&grid.ray(i, j, u, v)).1;
+                        sum += trace(&grid.ray(i, j, u, v), among).1;
                     }
                 }
                 sum / (n * n) as f64

@@ -130,25 +130,69 @@ impl Scene {
         }
     }
 
-    /// Boxes that hold every object in front of the background: one per plate, and a hose in
-    /// pieces of at most 100 mm (a long hose across the view would make one large box).
-    pub fn object_boxes(&self) -> Vec<(Point3<f64>, Point3<f64>)> {
+    /// Boxes that hold every object in front of the background, each with its object's bit
+    /// (`trace_among`): one per plate, and a hose in pieces of at most 100 mm (a long hose
+    /// across the view would make one large box).
+    pub fn object_boxes(&self) -> Vec<(u64, Point3<f64>, Point3<f64>)> {
         let mut boxes = Vec::new();
-        for p in &self.plates {
+        for (k, p) in self.plates.iter().enumerate() {
             // The rectangle's (or disc's) extent along each world axis.
             let reach = Vector3::from_fn(|k, _| p.x[k].abs() * p.half_mm[0] + p.y[k].abs() * p.half_mm[1]);
-            boxes.push((p.centre - reach, p.centre + reach));
+            boxes.push((self.object_bit(k), p.centre - reach, p.centre + reach));
         }
-        for c in &self.capsules {
+        for (k, c) in self.capsules.iter().enumerate() {
+            let bit = self.object_bit(self.plates.len() + k);
             let pieces = ((c.b - c.a).norm() / 100.0).ceil().max(1.0) as usize;
             let r = Vector3::repeat(c.radius_mm);
             for k in 0..pieces {
                 let (s0, s1) = (k as f64 / pieces as f64, (k + 1) as f64 / pieces as f64);
                 let (a, b) = (c.a + (c.b - c.a) * s0, c.a + (c.b - c.a) * s1);
-                boxes.push((a.inf(&b) - r, a.sup(&b) + r));
+                boxes.push((bit, a.inf(&b) - r, a.sup(&b) + r));
             }
         }
         boxes
+    }
+
+    /// Object `k`'s bit (plates first, then hoses); beyond 64 objects every bit stands for all.
+    fn object_bit(&self, k: usize) -> u64 {
+        if self.plates.len() + self.capsules.len() > 64 {
+            u64::MAX
+        } else {
+            1 << k
+        }
+    }
+
+    /// `trace` among the objects whose bits `among` holds (the others known to be missed).
+    pub fn trace_among(&self, o: &Point3<f64>, d: &Vector3<f64>, among: u64) -> Hit {
+        let mut best = self.background_hit(o, d);
+        if among == 0 {
+            return best;
+        }
+        if let Some((lo, hi)) = &self.bounds {
+            if slab_hit(o, d, lo, hi, best.t) {
+                for (i, plate) in self.plates.iter().enumerate() {
+                    if among & self.object_bit(i) == 0 {
+                        continue;
+                    }
+                    if let Some(hit) = plate.intersect(o, d, i as u64) {
+                        if hit.t < best.t {
+                            best = hit;
+                        }
+                    }
+                }
+                for (k, c) in self.capsules.iter().enumerate() {
+                    if among & self.object_bit(self.plates.len() + k) == 0 {
+                        continue;
+                    }
+                    if let Some(hit) = c.intersect(o, d) {
+                        if hit.t < best.t {
+                            best = hit;
+                        }
+                    }
+                }
+            }
+        }
+        best
     }
 
     fn compute_bounds(&self) -> Option<(Point3<f64>, Point3<f64>)> {
@@ -172,26 +216,7 @@ impl Scene {
 
     /// The nearest surface along `o + t·d`, t > 0 (`d` need not be unit).
     pub fn trace(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Hit {
-        let mut best = self.background_hit(o, d);
-        if let Some((lo, hi)) = &self.bounds {
-            if slab_hit(o, d, lo, hi, best.t) {
-                for (i, plate) in self.plates.iter().enumerate() {
-                    if let Some(hit) = plate.intersect(o, d, i as u64) {
-                        if hit.t < best.t {
-                            best = hit;
-                        }
-                    }
-                }
-                for c in &self.capsules {
-                    if let Some(hit) = c.intersect(o, d) {
-                        if hit.t < best.t {
-                            best = hit;
-                        }
-                    }
-                }
-            }
-        }
-        best
+        self.trace_among(o, d, u64::MAX)
     }
 
     fn background_hit(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Hit {
