@@ -275,12 +275,11 @@ impl StaticView {
         let (w, h) = (grid.width, grid.height);
         let mut radiance = vec![0.0; w * h];
         trace_tiles(&background, grid, camera_from_world, spec, lighting, &Tiles::all(w, h), &mut radiance);
-        let vignette = parallel_rows(h, |j| (0..w).map(|i| vignetting(grid, i, j, spec)).collect::<Vec<_>>());
         Self {
             key: view_key(&background, grid, spec, lighting),
             camera_from_world: *camera_from_world,
             radiance,
-            vignette: vignette.into_iter().flatten().collect(),
+            vignette: vignetting(grid, spec),
         }
     }
 
@@ -301,10 +300,17 @@ fn view_key(scene: &Scene, grid: &RayGrid, spec: &RenderSpec, lighting: &Lightin
     key
 }
 
-/// Pixel (i, j)'s vignetting factor.
-fn vignetting(grid: &RayGrid, i: usize, j: usize, spec: &RenderSpec) -> f64 {
-    let cos = 1.0 / grid.ray(i, j, 0.5, 0.5).norm();
-    cos.powf(4.0 * spec.vignetting)
+/// Every pixel's vignetting factor, row-major.
+fn vignetting(grid: &RayGrid, spec: &RenderSpec) -> Vec<f64> {
+    let rows = parallel_rows(grid.height, |j| {
+        (0..grid.width)
+            .map(|i| {
+                let cos = 1.0 / grid.ray(i, j, 0.5, 0.5).norm();
+                cos.powf(4.0 * spec.vignetting)
+            })
+            .collect::<Vec<_>>()
+    });
+    rows.into_iter().flatten().collect()
 }
 
 /// Renders `scene` seen from `camera_from_world`. `noise_key` seeds this frame's noise.
@@ -319,13 +325,11 @@ pub fn render(
     let (w, h) = (grid.width, grid.height);
     let mut radiance = vec![0.0; w * h];
     trace_tiles(scene, grid, camera_from_world, spec, lighting, &Tiles::all(w, h), &mut radiance);
-    let vignette = parallel_rows(h, |j| (0..w).map(|i| vignetting(grid, i, j, spec)).collect::<Vec<_>>());
-    let vignette: Vec<f64> = vignette.into_iter().flatten().collect();
-    finish(&radiance, &vignette, w, h, spec, noise_key)
+    finish(&radiance, &vignetting(grid, spec), w, h, spec, noise_key)
 }
 
 /// `render` over `view` (which must `fit`): only the tiles the scene's objects may cover are
-/// traced, the rest is the view's. Over a traced view, the same pixels as `render`.
+/// traced, the rest is the view's; the same pixels as `render`.
 pub fn render_over(
     view: &StaticView,
     scene: &Scene,
