@@ -2,7 +2,8 @@
 //! pixel whose four corners see one surface takes their mean, a pixel that straddles an edge
 //! is supersampled on a regular grid (more densely on markers), so edges land to a small
 //! fraction of a pixel. Then lamp falloff and vignetting, defocus blur, shot and read noise.
-//! Deterministic for a seed and parallel over rows.
+//! Deterministic for a seed and parallel over rows. A frame from a camera pose whose background
+//! was traced before (`StaticView`) traces only the tiles its moving objects may cover.
 
 use crate::rng::{gauss_from, hash};
 use crate::scenario::RenderSpec;
