@@ -6,8 +6,8 @@
 //!   a wrong tube unflagged;
 //! * no frame number repeats on the `frame` timeline of the faulted stage's recordings;
 //! * everything the faulted attempt recorded up to shortly before the fault is in its files
-//!   (every frame its upstream stage sent in that span), and every file of the run passes
-//!   `rerun rrd verify`;
+//!   (every frame its upstream stage sent in that span, less those it marked as skipped to take
+//!   a newer one), and every file of the run passes `rerun rrd verify`;
 //! * the restart took under a second (the launcher's "is back, N ms after it died");
 //! * nothing of the run is left in `/dev/shm`.
 //!
@@ -260,7 +260,9 @@ fn trial(dir: &Path, config: &Path, baseline: &[(u64, Vec<Value>)], fault: Fault
                 sent
             }
         };
-        let missing: Vec<u64> = handed.iter().copied().filter(|f| !before.contains(f)).collect();
+        // A frame the stage skipped to take a newer one (it fell behind) was not handed to it.
+        let skipped = logged_frames("/inputs/frames/skipped", &stage_files(&run, stage, Some(0)));
+        let missing: Vec<u64> = handed.iter().copied().filter(|f| !before.contains(f) && !skipped.contains(f)).collect();
         assert!(missing.is_empty(), "{what}: frames {missing:?} were handed to it but are not in its files: {before:?}");
     } else {
         assert!(faulted_at <= 3, "{what}: the faulted attempt recorded nothing");

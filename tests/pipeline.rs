@@ -672,4 +672,16 @@ fn a_detect_stage_slower_than_its_camera_skips_to_the_newest_frame_and_lives() {
     let last: serde_json::Value = serde_json::from_str(vitals.lines().last().unwrap()).unwrap();
     assert!(last["frames_skipped"]["frames"].as_u64().unwrap_or(0) > 0, "vitals: {last}");
     assert!(stderr.contains("input `frames` fell behind its stream"), "{stderr}");
+    // Each skipped frame is marked on its own frame in the recording, none of them handled.
+    let out = Command::new("python3")
+        .arg(format!("{REPO}/tests/rrd_entities.py"))
+        .arg("/inputs/frames/skipped")
+        .arg(run.join("detect.rrd"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "rrd_entities.py: {}", String::from_utf8_lossy(&out.stderr));
+    let marked: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let marked: Vec<u64> = marked["/inputs/frames/skipped"]["frames"].as_array().unwrap().iter().map(|f| f.as_u64().unwrap()).collect();
+    assert_eq!(marked.len() as u64, skipped, "frames marked skipped in detect.rrd");
+    assert!(marked.iter().all(|f| sequences.binary_search(f).is_err()), "a frame both handled and skipped");
 }

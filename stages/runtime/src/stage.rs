@@ -605,16 +605,26 @@ impl Context {
         Ok(())
     }
 
-    /// `n` more frames of input `port` passed over or overwritten unhandled (a newest-only
-    /// input that fell behind); the first time, the stage says so.
-    fn count_frames_skipped(&mut self, port: &str, n: u64) {
+    /// Frames `frames` of input `port` passed over or overwritten unhandled (a newest-only
+    /// input that fell behind): counted, each marked on its own frame in the recording
+    /// (`inputs/<port>/skipped`, so a frame missing from the stage's log is told from one it
+    /// lost), and the first time, the stage says so.
+    fn frames_skipped(&mut self, port: &str, frames: std::ops::Range<u64>) {
         let count = self.stats.frames_skipped.entry(port.to_owned()).or_default();
         let first = *count == 0;
-        *count += n;
+        *count += frames.end - frames.start;
         if first {
             self.warn(&format!(
                 "input `{port}` fell behind its stream: handling the newest frame, the ones before it are skipped (counted in frames_skipped)"
             ));
+        }
+        let entity = format!("inputs/{port}/skipped");
+        for sequence in frames.clone().take(MAX_SKIPS_MARKED) {
+            self.rec.set_time_sequence("frame", sequence as i64);
+            let _ = self.rec.log(entity.as_str(), &rerun::Scalars::single(1.0));
+        }
+        if frames.end - frames.start > MAX_SKIPS_MARKED as u64 {
+            self.warn(&format!("input `{port}`: frames {}..{} skipped, the first {MAX_SKIPS_MARKED} marked", frames.start, frames.end));
         }
     }
 
@@ -862,19 +872,23 @@ struct SkipCount {
 }
 
 impl SkipCount {
-    /// Frames not handled, counted as `sequence` is taken: those between it and the last one
+    /// The frames not handled, found as `sequence` is taken: those between it and the last one
     /// taken (overwritten in the queue while the stage was busy), and itself when it is passed
     /// over. End of stream repeats the last frame's sequence, so there only the frames after
     /// the last one taken count.
-    fn at(&mut self, sequence: u64, passed_over: bool, end_of_stream: bool) -> u64 {
-        let gap = match self.last_taken {
-            Some(last) if sequence > last => sequence - last - u64::from(!end_of_stream),
-            _ => 0,
+    fn at(&mut self, sequence: u64, passed_over: bool, end_of_stream: bool) -> std::ops::Range<u64> {
+        let skipped = match self.last_taken {
+            Some(last) if sequence > last => last + 1..sequence + u64::from(passed_over || end_of_stream),
+            None if passed_over => sequence..sequence + 1,
+            _ => 0..0,
         };
         self.last_taken = Some(self.last_taken.map_or(sequence, |last| last.max(sequence)));
-        gap + u64::from(passed_over)
+        skipped
     }
 }
+
+/// Most skipped frames of one gap marked in the recording one by one (a stream that jumped).
+const MAX_SKIPS_MARKED: usize = 256;
 
 /// Most samples of one every-sample input handled before the loop looks at its other inputs,
 /// its heartbeat and stop requests again.
@@ -938,9 +952,9 @@ fn run_filter<S: Stage>(
             let receipt = port.take(input.delivery, EVERY_PER_PASS, &mut |taken| {
                 let mut skipped = |ctx: &mut Context, sequence, passed_over, end_of_stream| {
                     if newest_only {
-                        let n = skips.at(sequence, passed_over, end_of_stream);
-                        if n > 0 {
-                            ctx.count_frames_skipped(name, n);
+                        let frames = skips.at(sequence, passed_over, end_of_stream);
+                        if !frames.is_empty() {
+                            ctx.frames_skipped(name, frames);
                         }
                     }
                 };
@@ -1247,19 +1261,23 @@ mod tests {
     fn skipped_frames_are_the_gaps_and_the_passed_over() {
         let mut skips = SkipCount::default();
         // The first frame taken: nothing before it is counted (a restart starts mid-stream).
-        assert_eq!(skips.at(5, false, false), 0);
-        assert_eq!(skips.at(6, false, false), 0);
+        assert!(skips.at(5, false, false).is_empty());
+        assert!(skips.at(6, false, false).is_empty());
         // 7 and 8 were overwritten in the queue, 9 is passed over for 10.
-        assert_eq!(skips.at(9, true, false), 3);
-        assert_eq!(skips.at(10, false, false), 0);
+        assert_eq!(skips.at(9, true, false), 7..10);
+        assert!(skips.at(10, false, false).is_empty());
         // End of stream repeats the last frame's sequence: 11 and 12 never came out.
-        assert_eq!(skips.at(12, false, true), 2);
+        assert_eq!(skips.at(12, false, true), 11..13);
         let mut all_taken = SkipCount::default();
-        assert_eq!(all_taken.at(0, false, false) + all_taken.at(1, false, false) + all_taken.at(1, false, true), 0);
+        for (sequence, end) in [(0, false), (1, false), (1, true)] {
+            assert!(all_taken.at(sequence, false, end).is_empty());
+        }
         // A sequence that goes back (it cannot on one stream) counts nothing, and the count
         // goes on from the newest.
-        assert_eq!(all_taken.at(0, false, false), 0);
-        assert_eq!(all_taken.at(3, false, false), 1);
+        assert!(all_taken.at(0, false, false).is_empty());
+        assert_eq!(all_taken.at(3, false, false), 2..3);
+        // The very first frame passed over counts.
+        assert_eq!(SkipCount::default().at(4, true, false), 4..5);
     }
 
     #[test]
