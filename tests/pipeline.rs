@@ -105,6 +105,19 @@ fn rerun_verify(file: &Path) {
     );
 }
 
+/// The frames a detect stage marked as skipped (it fell behind and took a newer one) in `files`.
+fn skipped_marks(files: &[PathBuf]) -> Vec<u64> {
+    let out = Command::new("python3")
+        .arg(format!("{REPO}/tests/rrd_entities.py"))
+        .arg("/inputs/frames/skipped")
+        .args(files)
+        .output()
+        .expect("python3 runs");
+    assert!(out.status.success(), "rrd_entities.py: {}", String::from_utf8_lossy(&out.stderr));
+    let marks: Value = serde_json::from_slice(&out.stdout).unwrap();
+    marks["/inputs/frames/skipped"]["frames"].as_array().unwrap().iter().map(|f| f.as_u64().unwrap()).collect()
+}
+
 fn frames_of(q: &Value, file: &Path) -> Vec<u64> {
     q["files"][file.to_str().unwrap()]["markers"]
         .as_object()
@@ -246,8 +259,12 @@ fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
     let last_before = *frames_before.last().unwrap();
     let first_after = *frames_after.first().unwrap();
     assert!(first_after > last_before, "restart continues the timeline: {last_before} then {first_after}");
-    // What the killed attempt recorded is there without a gap up to its last frame.
-    assert_eq!(frames_before.len() as u64, last_before - frames_before[0] + 1, "a gap before the kill: {frames_before:?}");
+    // What the killed attempt recorded is there without a gap up to its last frame, but for
+    // the frames it marked as skipped (it fell behind: its first frame takes longest).
+    let skipped = skipped_marks(&before);
+    let mut accounted: Vec<u64> = frames_before.iter().chain(&skipped).copied().filter(|f| *f <= last_before).collect();
+    accounted.sort_unstable();
+    assert_eq!(accounted.len() as u64, last_before - accounted[0] + 1, "a gap before the kill: {frames_before:?}, skipped {skipped:?}");
     assert_eq!(frames(&capture, &images), (0..300).collect::<Vec<u64>>(), "capture logged every frame, once");
     // A run with a killed stage leaves nothing in /dev/shm.
     let prefix = format!("sgloc_{run_id}_");
@@ -673,15 +690,7 @@ fn a_detect_stage_slower_than_its_camera_skips_to_the_newest_frame_and_lives() {
     assert!(last["frames_skipped"]["frames"].as_u64().unwrap_or(0) > 0, "vitals: {last}");
     assert!(stderr.contains("input `frames` fell behind its stream"), "{stderr}");
     // Each skipped frame is marked on its own frame in the recording, none of them handled.
-    let out = Command::new("python3")
-        .arg(format!("{REPO}/tests/rrd_entities.py"))
-        .arg("/inputs/frames/skipped")
-        .arg(run.join("detect.rrd"))
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "rrd_entities.py: {}", String::from_utf8_lossy(&out.stderr));
-    let marked: Value = serde_json::from_slice(&out.stdout).unwrap();
-    let marked: Vec<u64> = marked["/inputs/frames/skipped"]["frames"].as_array().unwrap().iter().map(|f| f.as_u64().unwrap()).collect();
+    let marked = skipped_marks(&[run.join("detect.rrd")]);
     assert_eq!(marked.len() as u64, skipped, "frames marked skipped in detect.rrd");
     assert!(marked.iter().all(|f| sequences.binary_search(f).is_err()), "a frame both handled and skipped");
 }
