@@ -980,7 +980,7 @@ fn run_filter<S: Stage>(
                         if newest_only {
                             // How old the frame is when its handling starts (both clocks REALTIME).
                             let age = crate::stats::realtime_ns().saturating_sub(sample.capture_time_ns);
-                            ctx.stats.age.entry(name.to_owned()).or_default().push(sequence, age);
+                            ctx.stats.push_age(name, sequence, age);
                         }
                         ctx.set_frame_time(sequence, sample.capture_time_ns);
                         let started = monotonic_ns();

@@ -221,6 +221,15 @@ impl StageStats {
         self.frame_bytes_copied += sample.frame_bytes_copied() as u64;
     }
 
+    /// Frame `sequence` of input `port` was `ns` old when its handling started (the port's
+    /// name is copied once, not per frame).
+    pub fn push_age(&mut self, port: &str, sequence: u64, ns: u64) {
+        match self.age.get_mut(port) {
+            Some(series) => series.push(sequence, ns),
+            None => self.age.entry(port.to_owned()).or_default().push(sequence, ns),
+        }
+    }
+
     pub fn path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
         run_dir.join("stats").join(format!("{stage}.{attempt}.json"))
     }
