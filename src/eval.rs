@@ -4,7 +4,7 @@
 //! (`pipeline.paper.toml`) and sgloc's default (`pipeline.toml`) without and with the dynamic
 //! update, and sets their claw errors beside the paper's own figures.
 
-use crate::launcher::{self, RunEnd, RunOptions};
+use crate::launcher;
 use anyhow::{bail, Context as _, Result};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -200,17 +200,7 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
                 let name = format!("{method}-{update}-seed{seed}");
                 let config = pipeline_for(&options.pipelines, file, &scenario, &camera, *dynamic, &options.out, &name)?;
                 let run_id = format!("eval-{name}-{}", std::process::id());
-                let end = launcher::run(RunOptions {
-                    config_path: config,
-                    run_id: Some(run_id.clone()),
-                    viewer: None,
-                    progress: false,
-                    report: false,
-                    stage_log: Some(stage_log.clone()),
-                })?;
-                if end != RunEnd::Completed {
-                    bail!("run {run_id} did not complete ({end:?}); stage logs in {}", stage_log.display());
-                }
+                launcher::run_to_end(config, &run_id, &stage_log)?;
                 let path = options.out.join(&run_id).join("summary.json");
                 let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?;
                 let summary: Value = serde_json::from_str(&text)?;

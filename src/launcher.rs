@@ -71,9 +71,11 @@ pub fn resolve_exe(config: &PipelineConfig, exe: &str) -> Result<PathBuf> {
 
 struct StageProcess {
     exe: PathBuf,
-    mode: RestartMode,
-    max_restarts: u32,
+    restart: sgloc_runtime::config::RestartPolicy,
+    /// Attempts started after the first (the current attempt's number).
     restarts: u32,
+    /// When each restart happened, since the run started (for the restart window).
+    restarted_at: Vec<Duration>,
     child: Option<Child>,
     finished: bool,
     is_source: bool,
@@ -190,6 +192,23 @@ pub enum RunEnd {
     Failed(String),
 }
 
+/// Runs `config` as `run_id` for a tool (no progress line, no report, the stages' logs
+/// appended to `stage_log`), to its end: an error naming the log unless it completed.
+pub fn run_to_end(config: PathBuf, run_id: &str, stage_log: &Path) -> Result<()> {
+    let end = run(RunOptions {
+        config_path: config,
+        run_id: Some(run_id.to_owned()),
+        viewer: None,
+        progress: false,
+        report: false,
+        stage_log: Some(stage_log.to_path_buf()),
+    })?;
+    if end != RunEnd::Completed {
+        bail!("run {run_id} did not complete ({end:?}); stage logs in {}", stage_log.display());
+    }
+    Ok(())
+}
+
 pub fn run(options: RunOptions) -> Result<RunEnd> {
     let config = PipelineConfig::load(&options.config_path)?;
     validate(&config)?;
@@ -234,9 +253,9 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             name.clone(),
             StageProcess {
                 exe: resolve_exe(&config, &section.exe)?,
-                mode: section.restart.mode,
-                max_restarts: section.restart.max_restarts,
+                restart: section.restart,
                 restarts: 0,
+                restarted_at: Vec::new(),
                 child: None,
                 finished: false,
                 is_source: section.inputs.is_empty(),
@@ -309,6 +328,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     for (name, stage) in stages.iter_mut() {
         stage.child = Some(spawn(&stage.exe, name, 0)?);
     }
+    let run_started = Instant::now();
     let mut bar = options.progress.then(|| crate::progress::Bar::new("frames"));
     let mut finalizer = Finalizer::start();
     let mut finalized_at = Instant::now();
@@ -340,13 +360,29 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             // What the dead process held in shared memory must go before its successor opens.
             sgloc_runtime::ports::remove_dead_nodes(&iox_config);
 
-            if stage.mode == RestartMode::OnFailure && stage.restarts < stage.max_restarts {
+            let since_start = died.duration_since(run_started);
+            if stage.restart.allows(&stage.restarted_at, since_start) {
                 stage.restarts += 1;
-                eprintln!("sgloc: restarting `{name}` ({} of {})", stage.restarts, stage.max_restarts);
+                stage.restarted_at.push(since_start);
+                let window = match stage.restart.window_s {
+                    0.0 => "in this run".to_owned(),
+                    w => format!("within {w} s"),
+                };
+                let recent = stage.restarted_at.iter().filter(|at| stage.restart.window_s == 0.0 || since_start.saturating_sub(**at).as_secs_f64() < stage.restart.window_s).count();
+                eprintln!("sgloc: restarting `{name}` (restart {recent} of {} {window}; attempt {})", stage.restart.max_restarts, stage.restarts);
                 stage.child = Some(spawn(&stage.exe, name, stage.restarts)?);
                 stage.restarting_since = Some(died);
             } else {
-                failure = Some(format!("stage `{name}` {} and may not restart", describe(status)));
+                let why = match stage.restart.mode {
+                    RestartMode::Never => "may not restart (restart mode never)".to_owned(),
+                    RestartMode::OnFailure if stage.restart.window_s == 0.0 => {
+                        format!("may not restart ({} restarts in this run already)", stage.restart.max_restarts)
+                    }
+                    RestartMode::OnFailure => {
+                        format!("may not restart ({} restarts within {} s already: a crash loop)", stage.restart.max_restarts, stage.restart.window_s)
+                    }
+                };
+                failure = Some(format!("stage `{name}` {} and {why}", describe(status)));
             }
         }
         if let Some(why) = failure {

@@ -3,6 +3,7 @@
 mod bench;
 mod calibrate;
 mod chessboard;
+mod clocks;
 mod eval;
 mod launcher;
 mod progress;
@@ -166,6 +167,22 @@ enum Commands {
         #[arg(long)]
         cpu_dma_latency_us: Option<u32>,
     },
+    /// Run the default pipeline with the simulated controller's clock off the host's by each
+    /// offset while the stages are told the clocks agree (then once estimating the offset), and
+    /// report the claws in their true tube, wrong and unflagged, flagged, and the errors.
+    Clocks {
+        /// The controller clock's offsets, ms.
+        #[arg(long, value_delimiter = ',', default_value = "0,10,50,200")]
+        offsets_ms: Vec<f64>,
+        #[arg(long, default_value = "pipeline.toml")]
+        config: PathBuf,
+        /// Directory for the runs.
+        #[arg(long, default_value = "recordings/clocks")]
+        out: PathBuf,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Run the pipeline for hours on the bench session played again and again, and report each
     /// stage's memory, open files and latency over time, and the recording's size per hour.
     Soak {
@@ -252,6 +269,15 @@ fn real_main() -> Result<ExitCode> {
             })
         }
         Commands::View { run, config } => view(&run, &config),
+        Commands::Clocks { offsets_ms, config, out, json } => {
+            let report = clocks::run(&clocks::ClocksOptions { config, offsets_ms, out })?;
+            print!("{}", clocks::table(&report));
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_vec_pretty(&report)?)?;
+                println!("written: {}", path.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Commands::Soak { hours, report, rate, resolution, detect_mode, warmup_minutes, window_minutes, segment_minutes, json, out, pipelines } => {
             if let Some(run_dir) = report {
                 let report = soak::report(&run_dir, warmup_minutes, window_minutes)?;

@@ -69,16 +69,16 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
     }
     // The whole chain takes longer than detection alone, and detection is in it.
     assert!(r["end_to_end_ms"]["p50"].as_f64() > r["stages_ms"]["detect"]["p50"].as_f64());
-    // Zero copy: both frame readers (detect, robot) read every frame in place.
-    assert_eq!(r["frame_bytes_received"].as_u64().unwrap(), 2 * frames * 1280 * 720, "{r}");
+    // Zero copy: the frame reader (detect; the controller reads none) reads every frame in place.
+    assert_eq!(r["frame_bytes_received"].as_u64().unwrap(), frames * 1280 * 720, "{r}");
     assert_eq!(r["frame_bytes_copied_between_processes"], 0, "{r}");
     // Every frame handled: no stage input skipped one.
     assert!(r["frames_skipped"].as_object().unwrap().values().all(|n| n == 0), "{}", r["frames_skipped"]);
     assert!(stdout.contains("no stage skipped a frame"), "{stdout}");
-    // The frame pool: (2 readers + 1 spare) x (3 buffered + 1 held) + 1 loaned = 13 frames.
+    // The frame pool: (1 reader + 1 spare) x (3 buffered + 1 held) + 1 loaned = 9 frames.
     let shm = r["shm_mb"].as_f64().unwrap();
     let frame_mb = 1280.0 * 720.0 / 1048576.0;
-    assert!(shm > 13.0 * frame_mb && shm < 13.0 * frame_mb + 8.0, "shared memory {shm} MB");
+    assert!(shm > 9.0 * frame_mb && shm < 9.0 * frame_mb + 8.0, "shared memory {shm} MB");
     assert!(report["python_reference_ms_per_frame"]["1280x720"].as_f64().unwrap() > 0.0);
     assert!(report["speedup_vs_python"]["1280x720"].as_f64().unwrap() > 0.0);
     assert!(report["machine"]["wakeup_floor_us"]["p50"].as_f64().unwrap() > 0.0);
@@ -86,9 +86,8 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
 }
 
 /// A detect stage slower than the frames (full-frame search, 10 ms or more a frame, at 240
-/// frames/s) skips to the newest frame while the robot's joint state still gives the skipped
-/// ones a pose: the bench reports the frames it skipped and counts them as dropped, so the rate
-/// does not pass.
+/// frames/s) skips to the newest frame: the bench reports the frames it skipped and counts them
+/// as dropped, so the rate does not pass.
 #[test]
 fn frames_the_detect_stage_skipped_count_as_dropped() {
     let (stdout, report, dir) =

@@ -49,7 +49,7 @@ const STAGES: &[(&str, &str)] = &[
 /// Capture has none (its frames are its own); score logs only standing frames (no such check).
 fn upstream(stage: &str) -> Option<&'static str> {
     match stage {
-        "robot" | "detect" => Some("capture"),
+        "detect" => Some("capture"),
         "extrinsics" => Some("detect"),
         "snap" => Some("extrinsics"),
         "fuse" => Some("snap"),
@@ -75,7 +75,7 @@ fn pipeline_with_liveness(dir: &Path, liveness_ms: u64) -> PathBuf {
     text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
     text = text.replace("scenarios/paper.toml", scenario.to_str().unwrap());
     for (from, to) in [
-        ("rate_hz = 0.0 ", RATE),
+        ("rate_hz = 8.0 ", RATE),
         ("liveness_timeout_ms = 10000 ", &format!("liveness_timeout_ms = {liveness_ms} ")),
         ("segment_minutes = 10.0 ", "segment_minutes = 0.02\nrecord_flush_ms = 100 "),
     ] {
@@ -239,6 +239,13 @@ fn trial(dir: &Path, config: &Path, baseline: &[(u64, Vec<Value>)], fault: Fault
     assert_eq!(identification(&s), baseline, "{what}: the claws' identification differs from the fault-free run");
 
     verify_all(&run);
+    if stage == "robot" {
+        // The controller runs on its own clock and logs no frames: its files are verified
+        // whole above; the frames went on while it was down (checked by the summary).
+        assert!(shm_left(&run_id).is_empty(), "{what}: left in /dev/shm: {:?}", shm_left(&run_id));
+        let _ = std::fs::remove_dir_all(&run);
+        return restart_ms;
+    }
     let all = logged_frames(entity, &stage_files(&run, stage, None));
     let mut unique = all.clone();
     unique.sort_unstable();

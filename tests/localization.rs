@@ -11,6 +11,7 @@ mod common;
 use common::{REPO, exe, scratch, stage_pid};
 
 use serde_json::Value;
+use sgloc_runtime::positions::{Position, TruePosition};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -111,6 +112,14 @@ fn f(v: &Value) -> f64 {
 /// Three cycles of four columns: 2 install frames + 3 x 6.
 const SMALL: &str = "name = \"loc-small\"\n[[path]]\ncols = 4\ncycles = 3\n";
 
+/// The run's inspection record and, beside it, the truth of the same frames.
+fn positions(run_dir: &Path) -> Vec<(Position, TruePosition)> {
+    let record: Vec<Position> = sgloc_runtime::positions::read_lines(&run_dir.join("positions.jsonl")).unwrap();
+    let truth: Vec<TruePosition> = sgloc_runtime::positions::read_lines(&run_dir.join("positions.truth.jsonl")).unwrap();
+    assert_eq!(record.len(), truth.len(), "a truth line per recorded cycle");
+    record.into_iter().zip(truth).inspect(|(r, t)| assert_eq!((r.sequence, r.cycle), (t.sequence, t.cycle))).collect()
+}
+
 #[test]
 fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
     let dir = scratch("loc", "default");
@@ -140,6 +149,20 @@ fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
         assert!(out.stdout.contains("summary: "), "{}", out.stdout);
         assert!(out.stdout.lines().any(|l| l.trim_start().starts_with("40 ")), "{}", out.stdout);
         eprintln!("dynamic_update {dynamic}: claw error mean {mean:.3} max {max:.3} mm; {}", s["claws"]);
+        // The inspection record: a line per completed cycle, in order, each claw in its true
+        // tube and the guides facing theirs.
+        let lines = positions(&dir.join("recordings").join(run_id));
+        assert_eq!(lines.len(), 40, "one line per cycle");
+        assert!(lines.windows(2).all(|w| w[0].0.cycle < w[1].0.cycle && w[0].0.time_ns < w[1].0.time_ns));
+        for (record, truth) in lines.iter().filter(|_| dynamic) {
+            for (claw, true_claw) in record.claws.iter().zip(&truth.claws) {
+                assert_eq!(claw.tube, true_claw.tube, "cycle {}: claw {}", record.cycle, claw.claw);
+            }
+            assert_eq!(record.guide_tubes, Some(truth.guide_tubes), "cycle {}", record.cycle);
+            let body = record.body.expect("a pose at every cycle");
+            assert!((body.x_mm - truth.body.x_mm).hypot(body.y_mm - truth.body.y_mm) < 2.0, "cycle {}: {body:?} against {:?}", record.cycle, truth.body);
+            assert_eq!(record.check, "consistent", "cycle {}", record.cycle);
+        }
         errors.push((mean, max));
     }
     // The recording of the main job: image with detections, 3D camera, sheet, claws, robot and
@@ -201,6 +224,13 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
     assert_eq!(s["claws"]["wrong_unflagged"], 0);
     assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
     assert!(out.stderr.contains("REVIEW cycle 2: claw 1"), "review flags go to stderr:\n{}", out.stderr);
+    // The inspection record says so too, with the corrected tube.
+    let lines = positions(&dir.join("recordings/shift"));
+    let (record, truth) = lines.iter().find(|(r, _)| r.cycle == 2).expect("cycle 2 recorded");
+    let c1 = &record.claws[0];
+    assert!(c1.flags.iter().any(|f| f == "corrected") && c1.flags.iter().any(|f| f == "needs_review"), "{record:?}");
+    assert_eq!(c1.tube, truth.claws[0].tube);
+    assert_eq!(record.check, "corrected");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -254,7 +284,7 @@ fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers()
 #[test]
 fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
     let dir = scratch("loc", "kill");
-    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 0.0 ", "rate_hz = 5.0 ")]);
+    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 8.0 ", "rate_hz = 5.0 ")]);
     let run_id = format!("kill-{}", std::process::id());
     let child = start(&config, &run_id);
     let state = dir.join("recordings").join(&run_id).join("extrinsics.state.json");
@@ -290,7 +320,7 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
 #[test]
 fn the_python_example_reads_robot_poses_that_match_the_summary() {
     let dir = scratch("loc", "python");
-    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 0.0 ", "rate_hz = 5.0 ")]);
+    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 8.0 ", "rate_hz = 5.0 ")]);
     let run_id = format!("py-{}", std::process::id());
     let child = start(&config, &run_id);
     let python = Command::new("python3")
@@ -337,7 +367,7 @@ fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() 
     // No install entry in the file: the stage waits for the operator.
     let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
         ("[stages.extrinsics.params.install]\nscenario = ", "# no install entry: "),
-        ("rate_hz = 0.0 ", "rate_hz = 2.0 "),
+        ("rate_hz = 8.0 ", "rate_hz = 2.0 "),
     ]);
     let run_id = format!("cal-{}", std::process::id());
     let child = start(&config, &run_id);

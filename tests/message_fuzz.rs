@@ -1,4 +1,4 @@
-//! Fuzzed messages through real processes: each stage that reads messages (robot-sim, detect,
+//! Fuzzed messages through real processes: each stage that reads messages (detect,
 //! extrinsics, snap, fuse, score) is started as its own process, and this test plays every
 //! one of its inputs over iceoryx2, as a foreign robot process would: a simulated session's
 //! messages, most of them damaged (NaN, infinite and huge numbers, counts over capacity,
@@ -153,6 +153,7 @@ fn sound(scenario: &Path) -> Sound {
         poses: vec![],
         extrinsics: vec![],
     };
+    let mut published = 0u32;
     for index in 0..sim.frame_count() {
         let t = sim.truth(index).unwrap();
         let (seq, time) = (index as u64, 1_000_000 + index as u64 * 33_000_000);
@@ -164,14 +165,23 @@ fn sound(scenario: &Path) -> Sound {
         }
         s.detections.push(d);
         let f = &session.frames[index as usize];
+        // The controller's messages on its own clock (here the frames' own), its events half a
+        // frame before the frame that shows them.
         let events: Vec<GaitEvent> = session
             .events
             .iter()
             .filter(|e| e.frame == index)
-            .map(|e| sgloc_robot_sim::gait_event(e, seq, time))
+            .map(|e| {
+                let mut g = sgloc_robot_sim::gait_event(e);
+                g.controller_time_ns = time.saturating_sub(16_000_000);
+                g
+            })
             .collect();
-        let mut j = sgloc_robot_sim::joint_state(f, seq, time);
-        j.gait_event_count = events.len() as u32;
+        published += events.len() as u32;
+        let anchored: Vec<bool> = f.claws.iter().map(|c| c.anchored).collect();
+        let mut j = sgloc_robot_sim::joint_state(f, f, 0.0, &anchored);
+        j.controller_time_ns = time;
+        j.gait_events_published = published;
         s.joints.push(j);
         s.gait.push(events);
         let mut e = ClawEstimates { sequence: seq, capture_time_ns: time, cycle: t.cycle, ..Default::default() };
@@ -224,7 +234,12 @@ fn pipeline(dir: &Path) -> PathBuf {
     let mut text = std::fs::read_to_string(Path::new(REPO).join("pipeline.toml")).unwrap();
     text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
     text = text.replace("scenarios/paper.toml", scenario.to_str().unwrap());
-    for (from, to) in [("upstream_timeout_ms = 5000 ", "upstream_timeout_ms = 1000 "), ("segment_minutes = 10.0 ", "segment_minutes = 0 ")] {
+    // The controller's clock is the frames' (offset 0), so the readings cover the frames.
+    for (from, to) in [
+        ("upstream_timeout_ms = 5000 ", "upstream_timeout_ms = 1000 "),
+        ("segment_minutes = 10.0 ", "segment_minutes = 0 "),
+        ("controller = { max_wait_ms = 100.0 }", "controller = { clock_offset_ms = 0.0, max_wait_ms = 100.0 }"),
+    ] {
         assert!(text.contains(from), "pipeline.toml has no `{from}`");
         text = text.replace(from, to);
     }
@@ -315,7 +330,6 @@ fn fuzz_stage(stage: &str) -> u64 {
     // The stage's per-frame output, read back as any robot process would.
     let topic = |port: &str| section.outputs[port].clone();
     let tap: Option<Tap> = match stage {
-        "robot" => Some(Tap(Box::new(MessageInput::<sgloc_msgs::JointState>::open(&node, "tap", &topic("joint_state")).unwrap()))),
         "detect" => Some(Tap(Box::new(MessageInput::<MarkerDetections>::open(&node, "tap", &topic("detections")).unwrap()))),
         "extrinsics" => Some(Tap(Box::new(MessageInput::<ClawEstimates>::open(&node, "tap", &topic("claw_estimates")).unwrap()))),
         "snap" => Some(Tap(Box::new(MessageInput::<SnappedClaws>::open(&node, "tap", &topic("snapped")).unwrap()))),
@@ -457,11 +471,6 @@ fn fuzz_stage(stage: &str) -> u64 {
     }
     let _ = std::fs::remove_dir_all(&dir);
     sent
-}
-
-#[test]
-fn robot_sim_survives_damaged_frames() {
-    fuzz_stage("robot");
 }
 
 #[test]

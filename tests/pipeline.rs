@@ -222,6 +222,8 @@ fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
     let run = dir.join("recordings").join(&run_id);
     let stderr = signal_detect_during_run(&config, &run_id, libc::SIGKILL);
     assert!(stderr.contains("restarting `detect`"), "{stderr}");
+    // A source's `on_end` runs too: the capture flushed its image log, every frame's image.
+    assert!(stderr.contains("[capture] INFO: the image log recorded 300 images"), "{stderr}");
 
     // Every file of the run is whole, the killed attempt's last segment too.
     let files = sgloc_runtime::recording::run_recordings(&run).unwrap();
@@ -390,11 +392,67 @@ fn a_crash_beyond_the_restart_limit_stops_the_run() {
     let mut stderr = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
     assert_eq!(status.code(), Some(1), "{stderr}");
-    assert!(stderr.contains("stage `detect` was killed by signal 9 and may not restart"), "{stderr}");
+    assert!(stderr.contains("stage `detect` was killed by signal 9 and may not restart (0 restarts"), "{stderr}");
     // The surviving stage was stopped cleanly and the run's recordings stay readable.
     assert!(stage_pid(&run_id, "capture", None).is_none());
     rerun_verify(&run.join("capture.rrd"));
     assert!(stderr.contains("recording:"), "{stderr}");
+}
+
+/// The pid of detect's attempt `attempt` once its loop beats.
+fn beating_detect(run_id: &str, run: &Path, attempt: u32) -> i32 {
+    let beat = sgloc_runtime::stage::heartbeat_path(run, "detect", attempt);
+    let start = Instant::now();
+    loop {
+        if let Some(pid) = stage_pid(run_id, "detect", Some(attempt)) {
+            if beat.exists() {
+                return pid;
+            }
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "detect attempt {attempt} never beat");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// An hours-long session keeps its restarts: crashes spread wider than the restart window each
+/// get one, more of them than `max_restarts`; two crashes inside the window (a crash loop)
+/// still stop the run.
+#[test]
+fn crashes_spread_over_the_restart_window_each_restart_and_a_crash_loop_stops_the_run() {
+    let dir = scratch("it", "window");
+    let config = pipeline(&dir, &aruco_dir(), 30.0, 3000, "subpix");
+    let text = std::fs::read_to_string(&config).unwrap();
+    let detect_restart = "detections = \"it/detections\" }\nrestart = { mode = \"on-failure\", max_restarts = 2 }";
+    assert!(text.contains(detect_restart));
+    std::fs::write(&config, text.replace(detect_restart, "detections = \"it/detections\" }\nrestart = { mode = \"on-failure\", max_restarts = 1, window_s = 4 }")).unwrap();
+    assert!(std::fs::read_to_string(&config).unwrap().contains("window_s = 4 }"));
+    let run_id = format!("window-{}", std::process::id());
+    let run = dir.join("recordings").join(&run_id);
+    let mut child = sgloc().args(["run", "--run-id", &run_id, "--config"]).arg(&config).stderr(Stdio::piped()).spawn().unwrap();
+    let reader = common::drain_stderr(&mut child);
+    // Three crashes, each more than the window after the one before: one more than
+    // `max_restarts`, and each restarts.
+    for attempt in 0..3 {
+        let pid = beating_detect(&run_id, &run, attempt);
+        std::thread::sleep(Duration::from_millis(if attempt == 0 { 500 } else { 4200 }));
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+    }
+    // Then two within the window: the second stops the run.
+    let pid = beating_detect(&run_id, &run, 3);
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let status = wait_with_timeout(&mut child, Duration::from_secs(60));
+    let stderr = reader.join().unwrap();
+    assert_eq!(status.code(), Some(1), "the crash loop did not stop the run: {stderr}");
+    for attempt in 1..=3 {
+        assert!(stderr.contains(&format!("attempt {attempt})")), "no restart to attempt {attempt}: {stderr}");
+    }
+    assert!(stderr.contains("may not restart (1 restarts within 4 s already: a crash loop)"), "{stderr}");
+    assert!(!run.join("stats/detect.4.json").exists() && stage_pid(&run_id, "detect", None).is_none());
+    // The attempts that lived seconds left whole files (the last, killed as it started, may
+    // have flushed nothing: an empty recording is removed).
+    for attempt in ["detect.restart1.rrd", "detect.restart2.rrd"] {
+        rerun_verify(&run.join(attempt));
+    }
 }
 
 #[test]

@@ -165,7 +165,6 @@ log_image = "off"
 
 [stages.robot]
 exe = "sgloc-robot-sim"
-inputs = {{ frames = "it/frames" }}
 outputs = {{ joint_state = "it/joints", gait_events = "it/gait" }}
 [stages.robot.params]
 scenario = "scenario.toml"
@@ -220,19 +219,40 @@ fn new_messages_travel_between_processes_in_step_with_the_frames() {
     let frames = 14u64;
     let sequences = |port: &str| by_port(&lines, port).iter().map(|l| l["sequence"].as_u64().unwrap()).collect::<Vec<_>>();
     assert_eq!(sequences("truth"), (0..frames).collect::<Vec<_>>(), "{stderr}");
-    assert_eq!(sequences("joint_state"), (0..frames).collect::<Vec<_>>());
     assert_eq!(sequences("detections"), (0..frames).collect::<Vec<_>>());
-    // Gait events: per cycle, started, four releases and anchorings, complete.
+    // The controller's readings: its own counter, at its own rate (200 Hz) on its own clock
+    // (here the host's), over the whole session (a frame every 0.5 s).
+    let readings = by_port(&lines, "joint_state");
+    let time = |l: &Value, key: &str| l[key].as_u64().unwrap();
+    assert_eq!(sequences("joint_state"), (0..readings.len() as u64).collect::<Vec<_>>());
+    let span_s = (time(readings.last().unwrap(), "controller_time_ns") - time(readings[0], "controller_time_ns")) as f64 / 1e9;
+    let rate = readings.len() as f64 / span_s;
+    assert!((150.0..=210.0).contains(&rate), "{} readings over {span_s:.2} s: {rate:.0} a second", readings.len());
+    let truth = by_port(&lines, "truth");
+    let exposure = |seq: u64| time(truth[seq as usize], "capture_time_ns");
+    // The controller starts with the world (its first frame): it covers every frame after it.
+    assert!(time(readings[0], "controller_time_ns") <= exposure(1), "first reading {} after frame 1", time(readings[0], "controller_time_ns"));
+    assert!(time(readings.last().unwrap(), "controller_time_ns") >= exposure(frames - 1));
+    // The frames are exposed on the world's schedule: 0.5 s apart.
+    assert!((1..frames).all(|s| exposure(s) - exposure(s - 1) == 500_000_000));
+    // Gait events: per cycle, started, four releases and anchorings, complete; each half a
+    // frame before the frame that first shows it.
     let gait = by_port(&lines, "gait_events");
     assert_eq!(gait.len(), 2 * 10, "{gait:?}");
-    let complete: Vec<u64> = gait.iter().filter(|g| g["kind"] == 4).map(|g| g["sequence"].as_u64().unwrap()).collect();
-    assert_eq!(complete, vec![7, 13]);
+    assert_eq!(sequences("gait_events"), (0..20).collect::<Vec<_>>());
+    let complete: Vec<u64> = gait.iter().filter(|g| g["kind"] == 4).map(|g| time(g, "controller_time_ns")).collect();
+    for (at, frame) in complete.iter().zip([7u64, 13]) {
+        assert!(exposure(frame - 1) < *at && *at <= exposure(frame), "cycle complete at {at}, frame {frame} at {}", exposure(frame));
+    }
     let truth_at = |seq: u64| by_port(&lines, "truth").into_iter().find(|t| t["sequence"] == seq).unwrap().clone();
     assert_eq!(truth_at(7)["phase"], 5, "the cycle completes on a settled frame");
     // The controller reports a claw in the air: during a leg swing three claws hold.
-    let joints_at = |seq: u64| by_port(&lines, "joint_state").into_iter().find(|t| t["sequence"] == seq).unwrap().clone();
-    assert_eq!(joints_at(3)["anchored_mask"].as_u64().unwrap().count_ones(), 3);
-    assert_eq!(joints_at(7)["anchored_mask"], 15);
+    let reading_at = |t: u64| readings.iter().min_by_key(|r| time(r, "controller_time_ns").abs_diff(t)).unwrap();
+    assert_eq!(reading_at(exposure(3))["anchored_mask"].as_u64().unwrap().count_ones(), 3);
+    assert_eq!(reading_at(exposure(7))["anchored_mask"], 15);
+    // Each reading counts the events published before it.
+    let last = readings.last().unwrap();
+    assert_eq!(last["gait_events_published"], 20);
     // The detector found every marker the truth calls visible.
     for d in by_port(&lines, "detections") {
         let seq = d["sequence"].as_u64().unwrap();
@@ -285,7 +305,15 @@ fn a_restarted_sim_capture_resumes_after_its_last_frame() {
     let seen: Vec<u64> = by_port(&lines, "truth").iter().map(|l| l["sequence"].as_u64().unwrap()).collect();
     assert!(seen.windows(2).all(|w| w[0] < w[1]), "frame numbers repeat or go back: {seen:?}");
     assert_eq!(seen.last(), Some(&13), "the session reaches its last frame: {seen:?}");
-    // At most the frame in flight at the kill is lost.
-    assert!(seen.len() >= 13, "{seen:?}");
+    // The world went on while the capture was down, as a camera does: the frames exposed
+    // meanwhile are lost, one run of them, no more than the restart took (well under a
+    // second, 8 frames).
+    let gaps: Vec<(u64, u64)> = seen.windows(2).filter(|w| w[1] > w[0] + 1).map(|w| (w[0], w[1])).collect();
+    assert!(gaps.len() <= 1 && gaps.iter().all(|(a, b)| b - a <= 9), "{seen:?}");
+    // Each frame keeps its place on the world's schedule.
+    let exposures: Vec<u64> = by_port(&lines, "truth").iter().map(|l| l["capture_time_ns"].as_u64().unwrap()).collect();
+    for (s, t) in seen.iter().zip(&exposures) {
+        assert_eq!(t - exposures[0], (s - seen[0]) * 125_000_000, "frame {s}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

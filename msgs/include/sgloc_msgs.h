@@ -64,7 +64,8 @@
 #define SGLOC_CLAW_ANCHORED 2
 
 /**
- * `SnappedClaw`: a tube was assigned.
+ * `SnappedClaw`: a tube was assigned. `PoseClaw`: the claw's tube is known (its
+ * `tube_row`/`tube_col` are valid).
  */
 #define SGLOC_CLAW_SNAPPED 4
 
@@ -79,7 +80,9 @@
 #define SGLOC_CLAW_NEEDS_REVIEW 16
 
 /**
- * The margin to the second-nearest tube is too small for the estimate's covariance.
+ * The margin to the second-nearest tube is too small for the estimate's covariance, or
+ * (`ClawObservation`, the marker-pose method) the marker's two poses, seen nearly face-on, put
+ * the claw in different tubes.
  */
 #define SGLOC_CLAW_AMBIGUOUS 32
 
@@ -104,6 +107,13 @@
 #define SGLOC_EVENT_CYCLE_COMPLETE 1
 
 #define SGLOC_EVENT_CYCLE_STARTED 2
+
+/**
+ * `RobotPose::flags`: the controller's joint state did not cover this frame (it is down or
+ * late): no kinematics, so no body, guides or claws placed by them; the claws seen are in
+ * their snapped tubes.
+ */
+#define POSE_FLAG_NO_KINEMATICS 2
 
 /**
  * Where the crawl cycle stands at a frame.
@@ -417,18 +427,21 @@ typedef struct SglocMarkerDetections {
 } SglocMarkerDetections;
 
 /**
- * The robot controller's joint readings for one camera frame (the `joint_state` topic).
+ * The robot controller's joint readings (the `joint_state` topic), on the controller's own
+ * clock and at its own rate (100 to 1000 Hz): no camera frame is named. A stage that needs the
+ * robot's state at a frame maps the controller's clock to the host's and interpolates between
+ * the readings around the frame's exposure.
  *
  * Leg `k` carries claw `k + 1`. Angles are decoded from the encoder counts beside them.
  */
 typedef struct SglocJointState {
   /**
-   * The camera frame these readings go with.
+   * The controller's own reading counter (0, 1, ...; from 0 again when it restarts).
    */
   uint64_t sequence;
-  uint64_t capture_time_ns;
   /**
-   * Controller clock when the encoders were latched, ns since the Unix epoch.
+   * The controller's clock when the encoders were latched, ns (its own epoch; the stages
+   * map it to the host's by `controller.clock_offset_ms` or by estimating it).
    */
   uint64_t controller_time_ns;
   uint32_t flags;
@@ -450,10 +463,10 @@ typedef struct SglocJointState {
   uint32_t leg_encoder_counts[SGLOC_MAX_LEGS][SGLOC_MAX_LEG_JOINTS];
   uint32_t arm_encoder_counts[SGLOC_ARM_JOINTS];
   /**
-   * Gait events the controller published for this frame (same `sequence`) before this
-   * message: a reader knows when it has them all.
+   * Gait events this controller published before this reading (a running count from its
+   * start): a reader knows whether it has every event up to this reading.
    */
-  uint32_t gait_event_count;
+  uint32_t gait_events_published;
   /**
    * Joint angles, rad, from base to claw.
    */
@@ -462,14 +475,17 @@ typedef struct SglocJointState {
 } SglocJointState;
 
 /**
- * A step of the robot's gait (the `gait_events` topic). `sequence` is the first camera frame
- * taken at or after the event.
+ * A step of the robot's gait (the `gait_events` topic), published by the controller as it
+ * happens, on its own clock.
  */
 typedef struct SglocGaitEvent {
-  uint64_t sequence;
-  uint64_t capture_time_ns;
   /**
-   * Controller clock at the event, ns since the Unix epoch.
+   * The event's place in the controller's stream of events (0, 1, ...; from 0 again when it
+   * restarts): `JointState::gait_events_published` counts them.
+   */
+  uint64_t sequence;
+  /**
+   * The controller's clock at the event, ns (its own epoch, as `JointState`'s).
    */
   uint64_t controller_time_ns;
   uint32_t flags;
@@ -729,11 +745,12 @@ typedef struct SglocSnappedClaws {
 typedef struct SglocPoseClaw {
   uint32_t claw;
   /**
-   * `CLAW_ANCHORED`, `CLAW_FROM_VISION`, `CLAW_FROM_KINEMATICS`, `CLAW_NEEDS_REVIEW`.
+   * `CLAW_ANCHORED`, `CLAW_SNAPPED` (tube known), `CLAW_FROM_VISION`,
+   * `CLAW_FROM_KINEMATICS`, `CLAW_NEEDS_REVIEW`.
    */
   uint32_t claw_flags;
   /**
-   * The tube the claw stands in (valid when anchored and known).
+   * The tube the claw stands in (valid with `CLAW_SNAPPED`).
    */
   int32_t tube_row;
   int32_t tube_col;
@@ -831,6 +848,8 @@ typedef struct SglocInstallEntry {
   uint32_t claw_count;
   struct SglocInstallClaw claws[SGLOC_MAX_CLAWS];
 } SglocInstallEntry;
+
+
 
 
 

@@ -80,6 +80,18 @@ pub const PER_FRAME_QOS: TopicQos = TopicQos {
     sized_to_readers: false,
 };
 
+/// QoS of the controller's topics: readings at up to 1000 Hz, so a reader busy with one frame
+/// (an extrinsics solve, say) finds a quarter of a second of them still queued.
+pub const CONTROLLER_QOS: TopicQos = TopicQos {
+    history_size: 0,
+    subscriber_buffer: 256,
+    max_publishers: 2,
+    max_subscribers: 8,
+    subscriber_borrowed: 2,
+    safe_overflow: true,
+    sized_to_readers: false,
+};
+
 /// User header of every message topic: when the publisher sent the sample, so a reader can
 /// time the hop. Frames carry the same in `FrameHeader::published_ns`.
 #[repr(C)]
@@ -107,6 +119,8 @@ pub trait Message: ZeroCopySend + Copy + core::fmt::Debug + Send + Sync + 'stati
     /// Short name of the kind, used in errors and docs ("marker_detections").
     const KIND: &'static str;
     const QOS: TopicQos;
+    /// Whose clock `sequence` and `capture_time_ns` are on.
+    const CLOCK: MessageClock = MessageClock::Frame;
     fn sequence(&self) -> u64;
     fn capture_time_ns(&self) -> u64;
     fn flags(&self) -> u32;
@@ -120,6 +134,15 @@ pub trait Message: ZeroCopySend + Copy + core::fmt::Debug + Send + Sync + 'stati
     fn check(&self) -> Result<(), String> {
         Ok(())
     }
+}
+
+/// Whose clock a message's `sequence` and time are on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MessageClock {
+    /// A capture frame's sequence and exposure time (the run's clock).
+    Frame,
+    /// The robot controller's own counter and clock (`JointState`, `GaitEvent`).
+    Controller,
 }
 
 /// The versioned type name iceoryx2 checks when a port connects.
@@ -137,20 +160,24 @@ macro_rules! impl_message {
         $crate::impl_message!($ty, $kind, $qos, counts {});
     };
     ($ty:ty, $kind:literal, $qos:expr, counts { $($count:ident <= $cap:expr),* $(,)? }) => {
+        $crate::impl_message!(@with $ty, $kind, $qos, capture_time_ns, Frame, { $($count <= $cap),* });
+    };
+    (@with $ty:ty, $kind:literal, $qos:expr, $time:ident, $clock:ident, { $($count:ident <= $cap:expr),* }) => {
         impl $crate::Message for $ty {
             const KIND: &'static str = $kind;
             const QOS: $crate::TopicQos = $qos;
+            const CLOCK: $crate::MessageClock = $crate::MessageClock::$clock;
             fn sequence(&self) -> u64 {
                 self.sequence
             }
             fn capture_time_ns(&self) -> u64 {
-                self.capture_time_ns
+                self.$time
             }
             fn flags(&self) -> u32 {
                 self.flags
             }
-            fn end_of_stream(sequence: u64, capture_time_ns: u64) -> Self {
-                Self { sequence, capture_time_ns, flags: $crate::FRAME_FLAG_END_OF_STREAM, ..Default::default() }
+            fn end_of_stream(sequence: u64, time_ns: u64) -> Self {
+                Self { sequence, $time: time_ns, flags: $crate::FRAME_FLAG_END_OF_STREAM, ..Default::default() }
             }
             fn check(&self) -> Result<(), String> {
                 $(
@@ -161,6 +188,18 @@ macro_rules! impl_message {
                 Ok(())
             }
         }
+    };
+}
+
+/// Implements [`Message`] for a controller message: `sequence` is the controller's own counter
+/// and `controller_time_ns` its clock (no capture frame); `capture_time_ns()` returns that clock.
+#[macro_export]
+macro_rules! impl_controller_message {
+    ($ty:ty, $kind:literal, $qos:expr) => {
+        $crate::impl_controller_message!($ty, $kind, $qos, counts {});
+    };
+    ($ty:ty, $kind:literal, $qos:expr, counts { $($count:ident <= $cap:expr),* $(,)? }) => {
+        $crate::impl_message!(@with $ty, $kind, $qos, controller_time_ns, Controller, { $($count <= $cap),* });
     };
 }
 
@@ -295,17 +334,20 @@ pub fn rad_to_encoder_counts(angle_rad: f64) -> u32 {
     ((turn * ENCODER_COUNTS_PER_TURN as f64).round() as u64 % ENCODER_COUNTS_PER_TURN as u64) as u32
 }
 
-/// The robot controller's joint readings for one camera frame (the `joint_state` topic).
+/// The robot controller's joint readings (the `joint_state` topic), on the controller's own
+/// clock and at its own rate (100 to 1000 Hz): no camera frame is named. A stage that needs the
+/// robot's state at a frame maps the controller's clock to the host's and interpolates between
+/// the readings around the frame's exposure.
 ///
 /// Leg `k` carries claw `k + 1`. Angles are decoded from the encoder counts beside them.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("sgloc/JointState/v2")]
+#[type_name("sgloc/JointState/v3")]
 pub struct JointState {
-    /// The camera frame these readings go with.
+    /// The controller's own reading counter (0, 1, ...; from 0 again when it restarts).
     pub sequence: u64,
-    pub capture_time_ns: u64,
-    /// Controller clock when the encoders were latched, ns since the Unix epoch.
+    /// The controller's clock when the encoders were latched, ns (its own epoch; the stages
+    /// map it to the host's by `controller.clock_offset_ms` or by estimating it).
     pub controller_time_ns: u64,
     pub flags: u32,
     /// Valid legs in the arrays below.
@@ -317,9 +359,9 @@ pub struct JointState {
     /// Raw absolute encoder readings, `ENCODER_BITS` bits each.
     pub leg_encoder_counts: [[u32; MAX_LEG_JOINTS]; MAX_LEGS],
     pub arm_encoder_counts: [u32; ARM_JOINTS],
-    /// Gait events the controller published for this frame (same `sequence`) before this
-    /// message: a reader knows when it has them all.
-    pub gait_event_count: u32,
+    /// Gait events this controller published before this reading (a running count from its
+    /// start): a reader knows whether it has every event up to this reading.
+    pub gait_events_published: u32,
     /// Joint angles, rad, from base to claw.
     pub leg_joints_rad: [[f64; MAX_LEG_JOINTS]; MAX_LEGS],
     pub arm_joints_rad: [f64; ARM_JOINTS],
@@ -331,7 +373,7 @@ impl JointState {
     }
 }
 
-impl_message!(JointState, "joint_state", PER_FRAME_QOS, counts { leg_count <= MAX_LEGS, joints_per_leg <= MAX_LEG_JOINTS });
+impl_controller_message!(JointState, "joint_state", CONTROLLER_QOS, counts { leg_count <= MAX_LEGS, joints_per_leg <= MAX_LEG_JOINTS });
 
 /// What a `GaitEvent` reports.
 #[repr(u32)]
@@ -359,15 +401,16 @@ impl GaitEventKind {
     }
 }
 
-/// A step of the robot's gait (the `gait_events` topic). `sequence` is the first camera frame
-/// taken at or after the event.
+/// A step of the robot's gait (the `gait_events` topic), published by the controller as it
+/// happens, on its own clock.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("sgloc/GaitEvent/v1")]
+#[type_name("sgloc/GaitEvent/v2")]
 pub struct GaitEvent {
+    /// The event's place in the controller's stream of events (0, 1, ...; from 0 again when it
+    /// restarts): `JointState::gait_events_published` counts them.
     pub sequence: u64,
-    pub capture_time_ns: u64,
-    /// Controller clock at the event, ns since the Unix epoch.
+    /// The controller's clock at the event, ns (its own epoch, as `JointState`'s).
     pub controller_time_ns: u64,
     pub flags: u32,
     /// A `GaitEventKind` value.
@@ -380,7 +423,7 @@ pub struct GaitEvent {
     pub commanded_body_step_mm: [f64; 2],
 }
 
-impl_message!(GaitEvent, "gait_events", PER_FRAME_QOS);
+impl_controller_message!(GaitEvent, "gait_events", CONTROLLER_QOS);
 
 // ---------------------------------------------------------------------------------------------
 // Ground truth (simulated sources only; read by scoring sinks, never by estimating stages)
@@ -524,13 +567,16 @@ pub const LATCHED_QOS: TopicQos = TopicQos {
 pub const CLAW_SEEN: u32 = 1;
 /// The controller reports the claw locked in a tube (a claw in the air is in no tube).
 pub const CLAW_ANCHORED: u32 = 2;
-/// `SnappedClaw`: a tube was assigned.
+/// `SnappedClaw`: a tube was assigned. `PoseClaw`: the claw's tube is known (its
+/// `tube_row`/`tube_col` are valid).
 pub const CLAW_SNAPPED: u32 = 4;
 /// The consistency check moved the claw to the tube the other claws' pattern puts it in.
 pub const CLAW_CORRECTED: u32 = 8;
 /// An operator must confirm this claw's tube.
 pub const CLAW_NEEDS_REVIEW: u32 = 16;
-/// The margin to the second-nearest tube is too small for the estimate's covariance.
+/// The margin to the second-nearest tube is too small for the estimate's covariance, or
+/// (`ClawObservation`, the marker-pose method) the marker's two poses, seen nearly face-on, put
+/// the claw in different tubes.
 pub const CLAW_AMBIGUOUS: u32 = 32;
 /// The estimate is farther than half a pitch from any usable tube.
 pub const CLAW_OFF_TUBE: u32 = 64;
@@ -771,9 +817,10 @@ impl PoseSource {
 #[type_name("sgloc/PoseClaw/v1")]
 pub struct PoseClaw {
     pub claw: u32,
-    /// `CLAW_ANCHORED`, `CLAW_FROM_VISION`, `CLAW_FROM_KINEMATICS`, `CLAW_NEEDS_REVIEW`.
+    /// `CLAW_ANCHORED`, `CLAW_SNAPPED` (tube known), `CLAW_FROM_VISION`,
+    /// `CLAW_FROM_KINEMATICS`, `CLAW_NEEDS_REVIEW`.
     pub claw_flags: u32,
-    /// The tube the claw stands in (valid when anchored and known).
+    /// The tube the claw stands in (valid with `CLAW_SNAPPED`).
     pub tube_row: i32,
     pub tube_col: i32,
     /// The claw axis, mm.
@@ -794,6 +841,11 @@ pub struct GuideTube {
     /// From the guide's axis to the centre of the tube it faces, mm.
     pub misalignment_mm: f64,
 }
+
+/// `RobotPose::flags`: the controller's joint state did not cover this frame (it is down or
+/// late): no kinematics, so no body, guides or claws placed by them; the claws seen are in
+/// their snapped tubes.
+pub const POSE_FLAG_NO_KINEMATICS: u32 = 2;
 
 /// The robot on the tube sheet at one frame (the `robot_pose` topic): for other robot processes.
 #[repr(C)]
@@ -892,9 +944,9 @@ mod tests {
     #[test]
     fn robot_messages_have_no_padding_holes() {
         // Sum of field sizes == struct size: nothing a C reader could misplace.
-        assert_eq!(size_of::<JointState>(), 8 * 3 + 4 * 4 + 4 * 12 + 4 * 3 + 4 + 8 * 12 + 8 * 3);
+        assert_eq!(size_of::<JointState>(), 8 * 2 + 4 * 4 + 4 * 12 + 4 * 3 + 4 + 8 * 12 + 8 * 3);
         assert_eq!(offset_of!(JointState, leg_joints_rad) % 8, 0);
-        assert_eq!(size_of::<GaitEvent>(), 8 * 3 + 4 * 4 + 16);
+        assert_eq!(size_of::<GaitEvent>(), 8 * 2 + 4 * 4 + 16);
         assert_eq!(size_of::<TruthClaw>(), 4 * 6 + 16);
         assert_eq!(size_of::<TruthMarker>(), 8 + 64 + 8);
         assert_eq!(offset_of!(GroundTruth, camera_rvec), 40);
@@ -921,9 +973,9 @@ mod tests {
         assert_eq!(type_name_of::<FrameHeader>(), "sgloc/FrameHeader/v2");
         assert_eq!(type_name_of::<SampleStamp>(), "sgloc/SampleStamp/v1");
         assert_eq!(type_name_of::<MarkerDetections>(), "sgloc/MarkerDetections/v1");
-        assert_eq!(type_name_of::<JointState>(), "sgloc/JointState/v2");
+        assert_eq!(type_name_of::<JointState>(), "sgloc/JointState/v3");
         assert_eq!(type_name_of::<RobotPose>(), "sgloc/RobotPose/v1");
-        assert_eq!(type_name_of::<GaitEvent>(), "sgloc/GaitEvent/v1");
+        assert_eq!(type_name_of::<GaitEvent>(), "sgloc/GaitEvent/v2");
         assert_eq!(type_name_of::<GroundTruth>(), "sgloc/GroundTruth/v1");
     }
 

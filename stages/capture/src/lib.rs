@@ -66,7 +66,9 @@ pub struct CaptureParams {
     /// `dir:PATH`, `dir:GLOB`, `video:FILE`, `sim:SCENARIO.toml`, `camera:N`,
     /// `camera:/dev/videoN`, or a stream URL.
     pub source: String,
-    /// Frames per second; 0 sends each frame as soon as every reader took the last one.
+    /// Frames per second; 0 sends each frame as soon as every reader took the last one. A
+    /// `sim:` source always runs on its world's clock: at this rate (the simulated world runs
+    /// faster or slower than real time to match), or at 0 at the scenario's own frame interval.
     #[serde(default)]
     pub rate_hz: f64,
     #[serde(default)]
@@ -116,16 +118,19 @@ pub struct Capture {
     converted: Mat,
     /// Encodes and records the logged images off the frame's path.
     image_log: Option<ImageLog>,
+    /// A `sim:` source's world: frames are exposed on its schedule (see
+    /// `sgloc_sim::world_clock`); `epoch_ns` is 0 until the first frame goes out.
+    world: Option<sgloc_sim::world_clock::WorldClock>,
     /// Capture time of the last frame whose image went into the recording.
     last_image_ns: Option<u64>,
 }
 
 /// The image log's worker: a logged frame is copied to it (into a buffer it hands back), and it
-/// encodes and records the image on its own thread, below every frame-path thread, so a 20 ms
+/// encodes and records the image on its own thread, at the background share, so a 20 ms
 /// JPEG encode at 2560x1440 does not delay the frame. Up to `QUEUED` images wait for it; beyond
 /// that the capture waits too (an image is never left out of the recording), and lifts the
-/// worker to the normal class while it waits: below everything, a machine busy with other work
-/// would starve the worker, and the capture with it, for as long as that work lasts. Only the
+/// worker to nice 0 while it waits (where the process may), so a machine busy with other work
+/// holds the capture no longer than one encode at a normal share. Only the
 /// capture's thread changes the worker's class, so a lift is never undone during its wait.
 struct ImageLog {
     to_worker: Option<std::sync::mpsc::SyncSender<(u64, u64, Mat)>>,
@@ -135,6 +140,8 @@ struct ImageLog {
     worker_tid: std::sync::Arc<std::sync::atomic::AtomicI32>,
     /// Times the capture waited for the worker (it was `QUEUED` images behind).
     waited: u64,
+    /// Images handed to the worker.
+    offered: u64,
 }
 
 const QUEUED: usize = 2;
@@ -159,13 +166,14 @@ impl ImageLog {
             }
             Ok(())
         })?;
-        Ok(Self { to_worker: Some(to_worker), spare, worker: Some(worker), worker_tid, waited: 0 })
+        Ok(Self { to_worker: Some(to_worker), spare, worker: Some(worker), worker_tid, waited: 0, offered: 0 })
     }
 
     /// Hands a copy of `frame` to the worker (waiting if it is `QUEUED` images behind).
     fn offer(&mut self, sequence: u64, capture_time_ns: u64, frame: &Mat) -> Result<()> {
         let mut buffer = self.spare.try_recv().unwrap_or_default();
         frame.copy_to(&mut buffer)?;
+        self.offered += 1;
         let sender = self.to_worker.as_ref().ok_or_else(|| anyhow!("the image log is stopped"))?;
         let job = match sender.try_send((sequence, capture_time_ns, buffer)) {
             Ok(()) => return Ok(()),
@@ -259,9 +267,10 @@ impl Stage for Capture {
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
         if let Some(mut log) = self.image_log.take() {
             log.stop()?;
-            if log.waited > 0 {
-                ctx.info(&format!("the frame path waited {} times for the image log ({QUEUED} images behind)", log.waited));
-            }
+            ctx.info(&format!(
+                "the image log recorded {} images; the frame path waited for it {} times ({QUEUED} images behind)",
+                log.offered, log.waited
+            ));
         }
         Ok(())
     }
@@ -272,6 +281,22 @@ impl Stage for Capture {
             .resolved(&ctx.config.resolve(""));
         let colour = params.pixel_format == PixelFormatParam::Bgr;
         let mut source = FrameSource::open(&spec, colour, params.repeat, Duration::from_millis(params.reconnect_ms))?;
+        let mut world = source.sim_frame_interval_ns().map(|interval_ns| sgloc_sim::world_clock::WorldClock {
+            epoch_ns: 0,
+            period_ns: if params.rate_hz > 0.0 { (1e9 / params.rate_hz) as u64 } else { interval_ns },
+            frames_per_play: source.play_length().unwrap_or(0) as u32,
+            plays: params.repeat.max(1),
+        });
+        if world.is_some() && !params.preload {
+            // The world's clock cannot wait for a render: every frame is rendered (or found in
+            // the cache) before the first one goes out.
+            let started = std::time::Instant::now();
+            ctx.info("rendering the session's frames not in the cache before starting the world's clock");
+            let rendered = source.render_all()?;
+            if rendered > 0 {
+                ctx.info(&format!("rendered {rendered} frames in {:.1} s before starting the world's clock", started.elapsed().as_secs_f64()));
+            }
+        }
         if params.preload {
             let started = std::time::Instant::now();
             source.preload(params.preload_max_mb << 20)?;
@@ -286,6 +311,19 @@ impl Stage for Capture {
         let cursor_file = cursor_path(&ctx.run_dir, &ctx.stage);
         let next_sequence = if ctx.attempt > 0 { read_cursor(&cursor_file)? } else { 0 };
         let cursor = Cursor::open(&cursor_file)?;
+        let mut next_sequence = next_sequence;
+        if let Some(w) = world.as_mut() {
+            if let Some(saved) = sgloc_sim::world_clock::WorldClock::read(&ctx.run_dir)? {
+                // Restarted: the world went on meanwhile, as a camera's would; the frames
+                // exposed while the capture was down are lost.
+                *w = saved;
+                let now = w.next_frame_at(now_ns());
+                if now > next_sequence {
+                    ctx.warn(&format!("restarted: the simulated world is at frame {now}; frames {next_sequence}..{now} were exposed while the capture was down"));
+                    next_sequence = now;
+                }
+            }
+        }
         if next_sequence > 0 {
             if source.is_live() {
                 ctx.info(&format!("restarted: the camera continues at frame {next_sequence}"));
@@ -299,11 +337,13 @@ impl Stage for Capture {
             ImageLogMode::Off => None,
             mode => Some(ImageLog::start(ctx.rec.clone(), mode, params.log_jpeg_quality, format)?),
         };
-        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None })
+        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None, world })
     }
 
     fn pacing(&self) -> Pacing {
-        if self.params.rate_hz > 0.0 {
+        if let Some(w) = &self.world {
+            Pacing::Interval(Duration::from_nanos(w.period_ns))
+        } else if self.params.rate_hz > 0.0 {
             Pacing::Interval(Duration::from_secs_f64(1.0 / self.params.rate_hz))
         } else {
             Pacing::Downstream
@@ -330,12 +370,22 @@ impl Stage for Capture {
             }
         };
         let frame = self.convert_format(frame)?;
-        let capture_time_ns = now_ns();
         let sequence = if self.source.is_live() {
             self.live_sequence += 1;
             self.live_sequence - 1
         } else {
             position
+        };
+        let capture_time_ns = match self.world.as_mut() {
+            Some(w) => {
+                if w.epoch_ns == 0 {
+                    // The world starts with its first frame, and the controller reads when.
+                    w.epoch_ns = now_ns().saturating_sub(sequence * w.period_ns);
+                    w.write(&ctx.run_dir)?;
+                }
+                w.exposure_ns(sequence)
+            }
+            None => now_ns(),
         };
         let (rows, cols) = (frame.rows(), frame.cols());
         let stride = cols as usize * self.format.bytes_per_pixel() as usize;
@@ -443,7 +493,7 @@ mod tests {
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
 
-    /// The image log's worker runs below everything. When it is behind, the capture waits for
+    /// The image log's worker runs at the background share. When it is behind, the capture waits for
     /// it; a machine kept busy by other normal work must not hold the capture there (it would
     /// miss its heartbeat and be killed for a hang, again and again): it lifts the worker.
     #[test]

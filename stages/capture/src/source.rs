@@ -233,6 +233,28 @@ impl FrameSource {
         }
     }
 
+    /// A `sim:` source's simulated time between frames, ns.
+    pub fn sim_frame_interval_ns(&self) -> Option<u64> {
+        match &self.kind {
+            SourceKind::Sim { cached, .. } => Some(cached.sim.scenario().gait.frame_interval_ms * 1_000_000),
+            _ => None,
+        }
+    }
+
+    /// Renders every frame of a `sim:` source not in the cache yet; how many it rendered.
+    pub fn render_all(&mut self) -> Result<u32> {
+        let SourceKind::Sim { cached, rendered, .. } = &mut self.kind else { return Ok(0) };
+        let mut count = 0;
+        for index in 0..cached.sim.frame_count() {
+            if !cached.frame_path(index).is_file() {
+                cached.frame_png(index).with_context(|| format!("simulated frame {index}"))?;
+                count += 1;
+            }
+        }
+        *rendered += count;
+        Ok(count)
+    }
+
     /// Whether the source is a camera or stream (it cannot be rewound or resumed).
     pub fn is_live(&self) -> bool {
         matches!(self.kind, SourceKind::Live { .. })

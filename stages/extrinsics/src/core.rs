@@ -383,6 +383,14 @@ impl ExtrinsicsCore {
                 claw_estimate_ns.push(started.elapsed().as_nanos() as u64);
                 if let Ok(e) = estimate {
                     obs.claw_flags |= CLAW_SEEN;
+                    // A marker seen nearly face-on whose two poses put its claw in different
+                    // tubes: which tube depends on the plane prior alone; snap flags it.
+                    if let Some(other) = e.alternative_mm {
+                        let tube = |p: &nalgebra::Point2<f64>| self.sheet.snap(p).map(|s| s.tube);
+                        if tube(&e.position_mm) != tube(&other) {
+                            obs.claw_flags |= sgloc_msgs::CLAW_AMBIGUOUS;
+                        }
+                    }
                     obs.position_mm = [e.position_mm.x, e.position_mm.y];
                     let c = e.covariance_mm2;
                     obs.covariance_mm2 = [c[(0, 0)], c[(0, 1)], c[(1, 1)]];

@@ -17,7 +17,7 @@ use sgloc_msgs::{
     CameraExtrinsics, ClawEstimates, ExtrinsicsReason, GaitEvent, InstallEntry, JointState, MarkerDetections, SnappedClaws,
 };
 use sgloc_runtime::site::{load_camera, SiteParams};
-use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::path::PathBuf;
 
 fn default_sigma() -> f64 {
@@ -63,6 +63,9 @@ pub struct ExtrinsicsParams {
     pub camera_move_frames: u32,
     /// Without it the stage waits for `sgloc calibrate`.
     pub install: Option<InstallParams>,
+    /// How the controller's clock maps to the host's, and how long a frame waits for it.
+    #[serde(default)]
+    pub controller: sgloc_runtime::controller::ControllerParams,
     /// The robot model and the tube sheet (`site = { robot = ..., sheet = ... }`).
     #[serde(default)]
     pub site: SiteParams,
@@ -101,6 +104,7 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
     if p.camera_move_threshold_px.is_nan() || p.camera_move_threshold_px < 0.0 {
         return Err(("camera_move_threshold_px".into(), "must be >= 0 (0: off)".into()));
     }
+    p.controller.check()?;
     let install = p.install.as_ref().map(|i| install_tubes(i, config)).transpose()?;
     if let Some(tubes) = &install {
         let mut probe = ExtrinsicsCore::new(camera.clone(), robot.clone(), sheet.clone(), settings(p));
@@ -119,32 +123,16 @@ fn settings(p: &ExtrinsicsParams) -> Settings {
     }
 }
 
-/// One frame's parts as they arrive.
-#[derive(Default)]
-struct Parts {
-    detections: Option<MarkerDetections>,
-    joints: Option<JointState>,
-    gait: Vec<GaitEvent>,
-}
-
-impl Parts {
-    fn complete(&self) -> bool {
-        match (&self.detections, &self.joints) {
-            (Some(_), Some(j)) => self.gait.len() >= j.gait_event_count as usize,
-            _ => false,
-        }
-    }
-}
-
 pub struct ExtrinsicsStage {
     core: ExtrinsicsCore,
-    join: FrameJoin<Parts>,
+    /// Frames whose robot state is not known yet, oldest first, with when each arrived.
+    pending: std::collections::VecDeque<(MarkerDetections, std::time::Instant)>,
+    /// The controller's readings and events on the host's clock; `None` without a controller
+    /// (then every claw counts as anchored).
+    controller: Option<sgloc_runtime::controller::ControllerTrack>,
     state_path: PathBuf,
     camera: CameraModel,
     last_published: Option<CameraExtrinsics>,
-    /// Whether a robot controller feeds `joint_state` (without one, every claw counts as
-    /// anchored; with one, a frame whose joint state never came has no claw known anchored).
-    joints_connected: bool,
 }
 
 const IN_DETECTIONS: usize = 0;
@@ -207,7 +195,13 @@ impl Stage for ExtrinsicsStage {
         ));
         log_sheet(ctx, &loaded.sheet)?;
         let joints_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key("joint_state"));
-        Ok(Self { core, join: FrameJoin::new(32), state_path, camera: loaded.camera, last_published: None, joints_connected })
+        let events_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key("gait_events"));
+        let controller =
+            joints_connected.then(|| sgloc_runtime::controller::ControllerTrack::with_events(params.controller, events_connected));
+        if let Some(c) = &controller {
+            ctx.info(&describe_controller(c.params()));
+        }
+        Ok(Self { core, pending: Default::default(), controller, state_path, camera: loaded.camera, last_published: None })
     }
 
     fn on_start(&mut self, ctx: &mut Context) -> Result<()> {
@@ -230,21 +224,19 @@ impl Stage for ExtrinsicsStage {
         match input {
             IN_DETECTIONS => {
                 let d = *sample.message::<MarkerDetections>()?;
-                if let Some(p) = self.join.entry(d.sequence) {
-                    p.detections = Some(d);
-                }
+                self.pending.push_back((d, std::time::Instant::now()));
             }
             IN_JOINTS => {
-                let j = *sample.message::<JointState>()?;
-                if let Some(p) = self.join.entry(j.sequence) {
-                    p.joints = Some(j);
+                let j = sample.message::<JointState>()?;
+                if let Some(c) = self.controller.as_mut() {
+                    let notes = c.reading(j, sgloc_runtime::stats::realtime_ns());
+                    log_clock(ctx, c, &notes);
                 }
             }
             IN_GAIT => {
-                let g = *sample.message::<GaitEvent>()?;
-                match self.join.entry(g.sequence) {
-                    Some(p) => p.gait.push(g),
-                    None => ctx.warn(&format!("gait event of frame {} came after the frame was processed", g.sequence)),
+                let g = sample.message::<GaitEvent>()?;
+                if let Some(c) = self.controller.as_mut() {
+                    c.event(g, sgloc_runtime::stats::realtime_ns());
                 }
             }
             IN_SNAPPED => {
@@ -269,17 +261,43 @@ impl Stage for ExtrinsicsStage {
             }
             other => return Err(anyhow!("no input {other}")),
         }
-        for joined in self.join.take_ready(Parts::complete) {
-            self.process(ctx, joined.sequence, joined.parts, joined.complete)?;
-        }
-        Ok(())
+        self.release(ctx, false)
+    }
+
+    fn on_inputs_ended(&mut self, ctx: &mut Context) -> Result<()> {
+        self.release(ctx, true)
     }
 
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
-        for joined in self.join.drain(Parts::complete) {
-            self.process(ctx, joined.sequence, joined.parts, joined.complete)?;
+        self.release(ctx, true)
+    }
+}
+
+/// The controller settings in a log line.
+pub fn describe_controller(p: &sgloc_runtime::controller::ControllerParams) -> String {
+    let clock = match p.clock_offset_ms {
+        Some(ms) => format!("offset {ms} ms (configured)"),
+        None => "offset estimated from the messages' arrival".to_owned(),
+    };
+    format!("controller clock: {clock}; a frame waits at most {} ms for its reading", p.max_wait_ms)
+}
+
+/// What the clock map noticed, in the log and the recording.
+pub fn log_clock(ctx: &Context, c: &sgloc_runtime::controller::ControllerTrack, notes: &[sgloc_runtime::controller::ClockNote]) {
+    use sgloc_runtime::controller::ClockNote;
+    for note in notes {
+        match note {
+            ClockNote::Locked { offset_ms } => ctx.info(&format!("controller clock: host = controller {offset_ms:+.3} ms")),
+            ClockNote::Jumped { by_ms, offset_ms } => ctx.warn(&format!(
+                "controller clock stepped by {by_ms:+.1} ms: host = controller {offset_ms:+.3} ms from now on"
+            )),
+            ClockNote::Restarted => ctx.warn("the controller restarted (its reading counter went back)"),
         }
-        Ok(())
+    }
+    if !notes.is_empty() {
+        if let Some(t) = c.covered_until_ns() {
+            let _ = ctx.rec.log("controller/offset_ms", &rerun::Scalars::single(c.clock.offset_ns(t).unwrap_or(f64::NAN) / 1e6));
+        }
     }
 }
 
@@ -291,34 +309,47 @@ impl ExtrinsicsStage {
         }
     }
 
-    fn process(&mut self, ctx: &mut Context, sequence: u64, parts: Parts, complete: bool) -> Result<()> {
-        // A frame whose detections never came (detect restarting) still carries the robot's
-        // gait: a leg released and re-anchored meanwhile must not read as a camera move when
-        // the markers are seen again. It goes on with no marker seen, as a covered view would.
-        let capture_time_ns = match (&parts.detections, &parts.joints) {
-            (Some(d), _) => d.capture_time_ns,
-            (None, Some(j)) => j.capture_time_ns,
-            (None, None) => {
-                ctx.warn(&format!("frame {sequence}: neither detections nor joint state arrived; frame skipped"));
-                return Ok(());
-            }
-        };
-        if parts.detections.is_none() {
-            ctx.warn(&format!("frame {sequence}: no detections arrived; its gait is applied with no marker seen"));
-        } else if !complete {
-            ctx.warn(&format!("frame {sequence}: processed without all its joint state / gait events"));
+    /// Hands on every waiting frame whose robot state is known (or waited long enough), in
+    /// order; `all` at the end of the stream.
+    fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
+        use sgloc_runtime::controller::Lookup;
+        while let Some((d, arrived)) = self.pending.front() {
+            let (d, waited_ms) = (*d, if all { f64::INFINITY } else { arrived.elapsed().as_secs_f64() * 1e3 });
+            let robot = match self.controller.as_mut() {
+                None => None,
+                Some(c) => match c.at(d.capture_time_ns, waited_ms) {
+                    Lookup::NotYet => break,
+                    Lookup::Ready(r) => Some(Some(r)),
+                    Lookup::Missing { why } => {
+                        ctx.set_frame_time(d.sequence, d.capture_time_ns);
+                        ctx.warn(&format!("frame {}: {why}: no claw taken as anchored", d.sequence));
+                        Some(None)
+                    }
+                },
+            };
+            // How long the frame waited for the controller (`controller_wait` in the stats).
+            ctx.measure("controller_wait", d.sequence, arrived.elapsed().as_nanos() as u64);
+            self.pending.pop_front();
+            self.process(ctx, &d, robot)?;
         }
-        // The robot's state of a frame that never came (its controller restarting) is unknown:
-        // a claw may be stepping, so none is taken as anchored (none is held in its tube, and
-        // the markers' moving is not read as a camera move) until the joint state is back.
-        let anchored_mask = match parts.joints {
-            Some(j) => Some(j.anchored_mask),
-            None if self.joints_connected => Some(0),
-            None => None,
+        Ok(())
+    }
+
+    /// One frame. `robot`: `None` without a controller, `Some(None)` when its state at this
+    /// frame is not known.
+    fn process(&mut self, ctx: &mut Context, d: &MarkerDetections, robot: Option<Option<sgloc_runtime::controller::RobotAt>>) -> Result<()> {
+        let (sequence, capture_time_ns) = (d.sequence, d.capture_time_ns);
+        // The robot's state at a frame the controller did not cover (it is restarting) is
+        // unknown: a claw may be stepping, so none is taken as anchored (none is held in its
+        // tube, and the markers' moving is not read as a camera move) until it is back.
+        let (anchored_mask, gait) = match robot {
+            None => (None, Vec::new()),
+            Some(None) => (Some(0), Vec::new()),
+            Some(Some(r)) => (Some(r.joints.anchored_mask), r.events),
         };
         ctx.set_frame_time(sequence, capture_time_ns);
         let mut markers = Vec::new();
-        for m in parts.detections.iter().flat_map(|d| d.markers()) {
+        for m in d.markers() {
             if m.corners_px.iter().flatten().all(|v| v.is_finite()) {
                 markers.push((m.marker_id, m.corners_px.map(|c| Point2::new(c[0], c[1]))));
             } else {
@@ -330,7 +361,7 @@ impl ExtrinsicsStage {
             capture_time_ns,
             markers,
             anchored_mask,
-            gait: parts.gait,
+            gait,
         };
         let out = self.core.frame(&input);
         for ns in &out.claw_estimate_ns {

@@ -20,7 +20,7 @@ use sgloc_msgs::{
     CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_SNAPPED, MAX_LEGS,
 };
 use sgloc_runtime::site::SiteParams;
-use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -29,6 +29,9 @@ pub struct FuseParams {
     /// The robot model and the tube sheet (`site = { robot = ..., sheet = ... }`).
     #[serde(default)]
     pub site: SiteParams,
+    /// How the controller's clock maps to the host's, and how long a frame waits for it.
+    #[serde(default)]
+    pub controller: sgloc_runtime::controller::ControllerParams,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -75,6 +78,38 @@ impl FuseCore {
         let in_body = leg.forward(q).ok()?;
         let centre = centre - nalgebra::Rotation2::new(heading) * in_body.coords;
         Some((BodyPose { centre_mm: centre, heading_rad: heading }, 0.0))
+    }
+
+    /// A frame without the controller's joint state: each claw seen in its snapped tube, no
+    /// body, no guides, `POSE_FLAG_NO_KINEMATICS` set. The tubes known are forgotten (a claw
+    /// may have stepped meanwhile).
+    pub fn without_kinematics(&mut self, snapped: &SnappedClaws) -> RobotPose {
+        self.tubes.clear();
+        let mut pose = RobotPose {
+            sequence: snapped.sequence,
+            capture_time_ns: snapped.capture_time_ns,
+            cycle: snapped.cycle,
+            flags: sgloc_msgs::POSE_FLAG_NO_KINEMATICS,
+            pose_source: PoseSource::None as u32,
+            ..Default::default()
+        };
+        for (slot, s) in snapped.claws().iter().take(MAX_LEGS).enumerate() {
+            let mut c = PoseClaw { claw: s.claw, ..Default::default() };
+            if s.claw_flags & CLAW_SNAPPED != 0 {
+                c.claw_flags = CLAW_SNAPPED | CLAW_FROM_VISION | (s.claw_flags & CLAW_NEEDS_REVIEW);
+                c.tube_row = s.tube_row;
+                c.tube_col = s.tube_col;
+                c.x_mm = s.snapped_mm[0];
+                c.y_mm = s.snapped_mm[1];
+                pose.vision_claws += 1;
+                if s.claw_flags & CLAW_NEEDS_REVIEW != 0 {
+                    pose.review_mask |= 1 << (s.claw - 1).min(31);
+                }
+            }
+            pose.claws[slot] = c;
+            pose.claw_count = slot as u32 + 1;
+        }
+        pose
     }
 
     pub fn process(&mut self, snapped: &SnappedClaws, joints: &JointState) -> RobotPose {
@@ -147,7 +182,7 @@ impl FuseCore {
         for (slot, spec) in self.robot.claws.iter().take(MAX_LEGS).enumerate() {
             let mut c = PoseClaw { claw: spec.claw, ..Default::default() };
             if let Some(t) = self.tubes.get(&spec.claw) {
-                c.claw_flags = CLAW_ANCHORED | if t.from_vision { CLAW_FROM_VISION } else { CLAW_FROM_KINEMATICS };
+                c.claw_flags = CLAW_ANCHORED | CLAW_SNAPPED | if t.from_vision { CLAW_FROM_VISION } else { CLAW_FROM_KINEMATICS };
                 if t.review {
                     c.claw_flags |= CLAW_NEEDS_REVIEW;
                     pose.review_mask |= 1 << (spec.claw - 1).min(31);
@@ -208,20 +243,14 @@ impl FuseCore {
     }
 }
 
-#[derive(Default)]
-struct Parts {
-    snapped: Option<SnappedClaws>,
-    joints: Option<JointState>,
-}
-
 pub struct FuseStage {
     core: FuseCore,
-    join: FrameJoin<Parts>,
+    /// Frames whose joint state is not known yet, oldest first, with when each arrived.
+    pending: std::collections::VecDeque<(SnappedClaws, std::time::Instant)>,
+    controller: sgloc_runtime::controller::ControllerTrack,
     last_source: Option<u32>,
-}
-
-fn complete(p: &Parts) -> bool {
-    p.snapped.is_some() && p.joints.is_some()
+    /// The inspection record: a line per completed crawl cycle.
+    positions: sgloc_runtime::positions::JsonLines,
 }
 
 impl Stage for FuseStage {
@@ -236,6 +265,7 @@ impl Stage for FuseStage {
             return Err(("site.robot".into(), "the robot model has no legs: the kinematics need them".into()));
         }
         p.site.sheet(config)?;
+        p.controller.check()?;
         Ok(())
     }
 
@@ -243,47 +273,81 @@ impl Stage for FuseStage {
         let robot = p.site.robot(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
         let sheet = p.site.sheet(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
         ctx.info(&format!("{} legs, arm {}", robot.legs.len(), if robot.arm.is_some() { "modelled" } else { "not modelled" }));
-        Ok(Self { core: FuseCore::new(robot, sheet), join: FrameJoin::new(32), last_source: None })
+        let positions = sgloc_runtime::positions::JsonLines::open(&ctx.run_dir, sgloc_runtime::positions::POSITIONS_FILE)
+            .map_err(|e| anyhow!("cannot open the inspection record in {}: {e}", ctx.run_dir.display()))?;
+        Ok(Self {
+            core: FuseCore::new(robot, sheet),
+            pending: Default::default(),
+            // Fuse reads the joints, not the gait events: no frame waits for an event.
+            controller: sgloc_runtime::controller::ControllerTrack::with_events(p.controller, false),
+            last_source: None,
+            positions,
+        })
     }
 
     fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
         match input {
             0 => {
                 let s = *sample.message::<SnappedClaws>()?;
-                if let Some(p) = self.join.entry(s.sequence) {
-                    p.snapped = Some(s);
-                }
+                self.pending.push_back((s, std::time::Instant::now()));
             }
             _ => {
-                let j = *sample.message::<JointState>()?;
-                if let Some(p) = self.join.entry(j.sequence) {
-                    p.joints = Some(j);
+                let j = sample.message::<JointState>()?;
+                let notes = self.controller.reading(j, sgloc_runtime::stats::realtime_ns());
+                for note in notes {
+                    if let sgloc_runtime::controller::ClockNote::Jumped { by_ms, .. } = note {
+                        ctx.warn(&format!("controller clock stepped by {by_ms:+.1} ms"));
+                    }
                 }
             }
         }
-        for joined in self.join.take_ready(complete) {
-            self.process(ctx, joined.sequence, joined.parts)?;
-        }
-        Ok(())
+        self.release(ctx, false)
     }
 
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
-        for joined in self.join.drain(complete) {
-            self.process(ctx, joined.sequence, joined.parts)?;
-        }
-        Ok(())
+        self.release(ctx, true)
     }
 }
 
 impl FuseStage {
-    fn process(&mut self, ctx: &mut Context, sequence: u64, parts: Parts) -> Result<()> {
-        let (Some(snapped), Some(joints)) = (parts.snapped, parts.joints) else {
-            ctx.warn(&format!("frame {sequence}: snapped claws or joint state missing; no pose for it"));
-            return Ok(());
-        };
+    /// Hands on every waiting frame whose joint state is known (or waited long enough).
+    fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
+        use sgloc_runtime::controller::Lookup;
+        while let Some((snapped, arrived)) = self.pending.front() {
+            let (snapped, waited_ms) = (*snapped, if all { f64::INFINITY } else { arrived.elapsed().as_secs_f64() * 1e3 });
+            let joints = match self.controller.at(snapped.capture_time_ns, waited_ms) {
+                Lookup::NotYet => break,
+                Lookup::Ready(r) => Some(r.joints),
+                Lookup::Missing { .. } => None,
+            };
+            ctx.measure("controller_wait", snapped.sequence, arrived.elapsed().as_nanos() as u64);
+            self.pending.pop_front();
+            self.process(ctx, snapped, joints)?;
+        }
+        Ok(())
+    }
+
+    fn process(&mut self, ctx: &mut Context, snapped: SnappedClaws, joints: Option<JointState>) -> Result<()> {
+        let sequence = snapped.sequence;
         ctx.set_frame_time(sequence, snapped.capture_time_ns);
+        let Some(joints) = joints else {
+            // Without the joints there are no kinematics: the claws' tubes as seen, no body.
+            let pose = self.core.without_kinematics(&snapped);
+            ctx.send(0, &pose)?;
+            if self.last_source != Some(u32::MAX) {
+                ctx.warn(&format!("frame {sequence}: no joint state from the controller at this frame: the pose has no kinematics"));
+                self.last_source = Some(u32::MAX);
+            }
+            return log_pose(ctx, &pose);
+        };
         let pose = self.core.process(&snapped, &joints);
         ctx.send(0, &pose)?;
+        if snapped.events & sgloc_msgs::EVENT_CYCLE_COMPLETE != 0 {
+            let record = sgloc_runtime::positions::Position::of(&pose, &snapped);
+            if let Err(e) = self.positions.append(&record) {
+                ctx.error(&format!("frame {sequence}: cycle {} not written to {}: {e}", pose.cycle, self.positions.path().display()));
+            }
+        }
         if self.last_source != Some(pose.pose_source) {
             let name = PoseSource::from_u32(pose.pose_source).map_or("?", PoseSource::name);
             let text = match PoseSource::from_u32(pose.pose_source) {

@@ -6,7 +6,7 @@
 //!     plane the marker moves in, fit the square.
 
 use crate::camera::CameraModel;
-use crate::pose::{solve_pnp, PnpOptions, Pose};
+use crate::pose::{solve_planar_pnp_both, PnpOptions, Pose, PoseSolution};
 use crate::robot::ClawSpec;
 use crate::GeometryError;
 use nalgebra::{Matrix2, Point2, Point3, Rotation2, Vector2, Vector3};
@@ -27,6 +27,9 @@ pub struct ClawEstimate {
     pub yaw_rad: f64,
     /// RMS reprojection error of the marker's corners, px.
     pub rms_px: f64,
+    /// Where the other pose of a marker seen nearly face-on puts the claw, when that pose fits
+    /// the corners about as well (the planar ambiguity); `None` when there is no such pose.
+    pub alternative_mm: Option<Point2<f64>>,
 }
 
 impl ClawEstimate {
@@ -36,7 +39,11 @@ impl ClawEstimate {
     }
 }
 
-/// (a) The paper's way: PnP on the marker, then into the world.
+/// (a) The paper's way: PnP on the marker, then into the world. A marker seen nearly face-on
+/// has two poses that fit its corners (the planar ambiguity): both are solved (IPPE), the one
+/// whose face agrees with the known marker plane (facing the camera, along −z of the world) is
+/// taken, and the other, where it fits the corners about as well, is kept as
+/// `alternative_mm`, for the caller to flag a claw the two put in different tubes.
 pub fn claw_from_marker_pose(
     camera: &CameraModel,
     camera_from_world: &Pose,
@@ -45,10 +52,28 @@ pub fn claw_from_marker_pose(
     corners_px: &[Point2<f64>; 4],
     sigma_px: f64,
 ) -> Result<ClawEstimate, GeometryError> {
-    let object = marker_corners(marker_size_mm);
-    let solution = solve_pnp(camera, &object, corners_px, &PnpOptions::default())?;
-    let camera_from_marker = solution.camera_from_world;
+    let plane: Vec<Point2<f64>> = marker_corners(marker_size_mm).iter().map(|p| Point2::new(p.x, p.y)).collect();
+    let (best, other) = solve_planar_pnp_both(camera, &plane, corners_px, &PnpOptions::default())?;
     let world_from_camera = camera_from_world.inverse();
+    // How far the marker's face is from facing the camera along −z of the world.
+    let facing = |s: &PoseSolution| -(world_from_camera.rotation * (s.camera_from_world.rotation * Vector3::z())).z;
+    // The other pose counts only where it fits the corners about as well as the best.
+    let fits = |o: &PoseSolution| o.report.rms_block_norm <= 2.0 * best.report.rms_block_norm + 3.0 * sigma_px;
+    let (chosen, rejected) = match other {
+        Some(o) if fits(&o) && facing(&o) > facing(&best) => (o, Some(best)),
+        Some(o) if fits(&o) => (best, Some(o)),
+        _ => (best, None),
+    };
+    let mut estimate = claw_from_solution(&world_from_camera, claw, &chosen, sigma_px)?;
+    if let Some(r) = rejected {
+        estimate.alternative_mm = claw_from_solution(&world_from_camera, claw, &r, sigma_px).ok().map(|e| e.position_mm);
+    }
+    Ok(estimate)
+}
+
+/// A claw from one marker pose: the marker's offset to the claw axis, into the world.
+fn claw_from_solution(world_from_camera: &Pose, claw: &ClawSpec, solution: &PoseSolution, sigma_px: f64) -> Result<ClawEstimate, GeometryError> {
+    let camera_from_marker = solution.camera_from_world;
     let offset = Vector3::new(claw.marker_offset_mm[0], claw.marker_offset_mm[1], 0.0);
     let rotated = camera_from_marker.rotation * offset;
     let in_camera = rotated + camera_from_marker.translation;
@@ -73,6 +98,7 @@ pub fn claw_from_marker_pose(
         covariance_mm2: j * cov6 * j.transpose(),
         yaw_rad: marker_x_world.y.atan2(marker_x_world.x),
         rms_px: solution.report.rms_block_norm,
+        alternative_mm: None,
     })
 }
 
@@ -113,6 +139,8 @@ pub fn claw_from_marker_plane(
         covariance_mm2: Matrix2::new(covariance[(0, 0)], covariance[(0, 1)], covariance[(1, 0)], covariance[(1, 1)]),
         yaw_rad: yaw,
         rms_px: (sum / 4.0).sqrt(),
+        // The plane leaves one square: no second pose.
+        alternative_mm: None,
     })
 }
 
@@ -197,6 +225,35 @@ mod tests {
             // The known plane constrains depth, so its estimate is far tighter.
             assert!(b.sigma_max_mm() < a.sigma_max_mm(), "{} vs {}", b.sigma_max_mm(), a.sigma_max_mm());
         }
+    }
+
+    #[test]
+    fn a_face_on_marker_keeps_both_poses_and_takes_the_one_facing_the_camera() {
+        let camera = test_camera();
+        let robot = RobotModel::paper_default();
+        let claw = robot.claws[0].clone();
+        // The camera 2 m straight below the marker, looking up at it: face-on.
+        let at = Point2::new(1300.0, 800.0);
+        let rotation = nalgebra::Rotation3::from_scaled_axis(Vector3::new(std::f64::consts::PI, 0.0, 0.0));
+        let below = Vector3::new(at.x, at.y, -claw.marker_depth_mm);
+        let pose = Pose { rotation, translation: Vector3::new(0.0, 0.0, 2000.0) - rotation * below };
+        let mut seed = 3;
+        let mut alternatives = 0;
+        for _ in 0..40 {
+            let mut corners = render(&camera, &pose, &claw, 45.0, at, 0.3);
+            for p in corners.iter_mut() {
+                p.x += 0.2 * gauss(&mut seed);
+                p.y += 0.2 * gauss(&mut seed);
+            }
+            let e = claw_from_marker_pose(&camera, &pose, &claw, 45.0, &corners, 0.2).unwrap();
+            // The pose facing the camera is the near-truth one, whichever fits a hair better.
+            assert!((e.position_mm - at).norm() < 3.0, "taken {} mm from the claw", (e.position_mm - at).norm());
+            if let Some(other) = e.alternative_mm {
+                alternatives += 1;
+                assert!((other - e.position_mm).norm() > 0.0);
+            }
+        }
+        assert!(alternatives >= 30, "face-on, the mirrored pose fits too: {alternatives} of 40");
     }
 
     #[test]

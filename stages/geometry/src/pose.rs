@@ -6,7 +6,7 @@ use crate::camera::CameraModel;
 use crate::lm::{self, Loss, Options, Problem, Report};
 use crate::GeometryError;
 use faer::Mat;
-use nalgebra::{DMatrix, Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{DMatrix, Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
 
 /// A rigid transform taking world points into the camera frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -159,6 +159,105 @@ pub fn refine_pose(
     let problem = Reprojection { camera, world, pixels };
     let (pose, report) = lm::solve(&problem, start, &options.lm).map_err(GeometryError::Numerical)?;
     Ok(PoseSolution { camera_from_world: pose, report })
+}
+
+/// The two poses of a planar target, both refined: a plane seen nearly face-on (or small in
+/// the image) fits its corners almost equally well tilted either way about the line of sight,
+/// the planar ambiguity every fiducial package reports. `plane` is the target in its own
+/// frame (z = 0). Best fit first; the second is `None` where it does not converge or lies
+/// behind the camera.
+pub fn solve_planar_pnp_both(
+    camera: &CameraModel,
+    plane: &[Point2<f64>],
+    pixels: &[Point2<f64>],
+    options: &PnpOptions,
+) -> Result<(PoseSolution, Option<PoseSolution>), GeometryError> {
+    if plane.len() != pixels.len() || plane.len() < 4 {
+        return Err(GeometryError::Invalid(format!("{} plane points and {} pixels: a planar pose needs 4 of each", plane.len(), pixels.len())));
+    }
+    let normalized = pixels.iter().map(|p| camera.normalize(p).map(Point2::from)).collect::<Result<Vec<_>, _>>()?;
+    let world: Vec<Point3<f64>> = plane.iter().map(|p| Point3::new(p.x, p.y, 0.0)).collect();
+    let [first, second] = ippe(plane, &normalized)?;
+    let a = refine_pose(camera, &world, pixels, first, options)?;
+    let b = refine_pose(camera, &world, pixels, second, options).ok();
+    let cost = |s: &PoseSolution| s.report.final_cost;
+    Ok(match b {
+        Some(b) if cost(&b) < cost(&a) => (b, Some(a)),
+        b => (a, b),
+    })
+}
+
+/// IPPE (Collins and Bartoli, "Infinitesimal Plane-Based Pose Estimation", IJCV 2014): the two
+/// rotations that explain the homography's first-order behaviour at the target's centroid,
+/// each with its least-squares translation. `image` is in normalised coordinates.
+pub fn ippe(plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<[Pose; 2], GeometryError> {
+    let n = plane.len() as f64;
+    let centroid = plane.iter().fold(Vector2::zeros(), |a, p| a + p.coords) / n;
+    let centred: Vec<Point2<f64>> = plane.iter().map(|p| p - centroid).map(Point2::from).collect();
+    let h = homography(&centred, image)?;
+    if h[(2, 2)].abs() < 1e-12 {
+        return Err(GeometryError::Numerical("the target's centre maps to infinity".into()));
+    }
+    let h = h / h[(2, 2)];
+    // Where the centre goes (v) and the homography's Jacobian there (J = dv/dx).
+    let v = Vector2::new(h[(0, 2)], h[(1, 2)]);
+    let j = nalgebra::Matrix2::new(
+        h[(0, 0)] - v.x * h[(2, 0)],
+        h[(0, 1)] - v.x * h[(2, 1)],
+        h[(1, 0)] - v.y * h[(2, 0)],
+        h[(1, 1)] - v.y * h[(2, 1)],
+    );
+    // With Rv turning the centre's ray onto the optical axis, J = B·M₂/t_z, where M = Rv·R
+    // and B = [I | −v]·Rv⁻¹ on its first two columns (the third maps to zero).
+    let ray = Vector3::new(v.x, v.y, 1.0).normalize();
+    let rv = Rotation3::rotation_between(&ray, &Vector3::z()).unwrap_or_else(Rotation3::identity);
+    let rv_t = rv.inverse();
+    let m_inv = rv_t.matrix();
+    let b = nalgebra::Matrix2::new(
+        m_inv[(0, 0)] - v.x * m_inv[(2, 0)],
+        m_inv[(0, 1)] - v.x * m_inv[(2, 1)],
+        m_inv[(1, 0)] - v.y * m_inv[(2, 0)],
+        m_inv[(1, 1)] - v.y * m_inv[(2, 1)],
+    );
+    let a = b.try_inverse().ok_or_else(|| GeometryError::Numerical("degenerate view of the target".into()))? * j;
+    // A rotation's 2x2 block has largest singular value 1: the scale is 1/t_z.
+    let gamma = a.singular_values().max();
+    if !(gamma > 0.0 && gamma.is_finite()) {
+        return Err(GeometryError::Numerical("degenerate homography".into()));
+    }
+    let r2 = a / gamma;
+    let b0 = (1.0 - r2[(0, 0)].powi(2) - r2[(1, 0)].powi(2)).max(0.0).sqrt();
+    let mut b1 = (1.0 - r2[(0, 1)].powi(2) - r2[(1, 1)].powi(2)).max(0.0).sqrt();
+    // The two columns are orthogonal: b0·b1 = −(r00·r01 + r10·r11).
+    if r2[(0, 0)] * r2[(0, 1)] + r2[(1, 0)] * r2[(1, 1)] > 0.0 {
+        b1 = -b1;
+    }
+    let pose = |sign: f64| -> Result<Pose, GeometryError> {
+        let c0 = Vector3::new(r2[(0, 0)], r2[(1, 0)], sign * b0);
+        let c1 = Vector3::new(r2[(0, 1)], r2[(1, 1)], sign * b1);
+        let m = Matrix3::from_columns(&[c0, c1, c0.cross(&c1)]);
+        let rotation = rv_t * nearest_rotation(&m);
+        let translation = planar_translation(&rotation, &centred, image)?;
+        // Back to the target's own origin: x = x' + centroid.
+        let translation = translation - rotation * Vector3::new(centroid.x, centroid.y, 0.0);
+        Ok(Pose { rotation, translation })
+    };
+    Ok([pose(-1.0)?, pose(1.0)?])
+}
+
+/// The translation that best fits `image` (normalised) for a given rotation of a planar target:
+/// x·(r₃·X + t_z) = r₁·X + t_x and the same in y, linear in t.
+fn planar_translation(rotation: &Rotation3<f64>, plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<Vector3<f64>, GeometryError> {
+    let mut ata = Matrix3::zeros();
+    let mut atb = Vector3::zeros();
+    for (p, q) in plane.iter().zip(image) {
+        let x = rotation * Vector3::new(p.x, p.y, 0.0);
+        for (row, rhs) in [(Vector3::new(1.0, 0.0, -q.x), q.x * x.z - x.x), (Vector3::new(0.0, 1.0, -q.y), q.y * x.z - x.y)] {
+            ata += row * row.transpose();
+            atb += row * rhs;
+        }
+    }
+    ata.try_inverse().map(|inv| inv * atb).ok_or_else(|| GeometryError::Numerical("the target's translation is undetermined".into()))
 }
 
 /// A closed-form pose that needs no prior.
@@ -346,6 +445,49 @@ pub(crate) mod tests {
 
     fn planar_points(seed: &mut u64, n: usize) -> Vec<Point3<f64>> {
         (0..n).map(|_| Point3::new(1000.0 + 800.0 * lcg(seed), 500.0 + 600.0 * lcg(seed), 0.0)).collect()
+    }
+
+    /// A 45 mm square seen at `tilt_rad` from face-on, 2 m from the camera, off the axis.
+    fn square_view(tilt_rad: f64, about: Vector3<f64>) -> (Vec<Point2<f64>>, Pose) {
+        let h = 22.5;
+        let plane = vec![Point2::new(-h, h), Point2::new(h, h), Point2::new(h, -h), Point2::new(-h, -h)];
+        let truth = Pose { rotation: Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(about), tilt_rad), translation: Vector3::new(150.0, -80.0, 2000.0) };
+        (plane, truth)
+    }
+
+    #[test]
+    fn ippe_gives_the_true_pose_and_its_mirror_for_a_face_on_square() {
+        let camera = test_camera();
+        for (tilt, about) in [(0.02, Vector3::new(1.0, 0.3, 0.0)), (0.15, Vector3::new(-0.2, 1.0, 0.0)), (0.6, Vector3::new(1.0, 1.0, 0.0))] {
+            let (plane, truth) = square_view(tilt, about);
+            let pixels: Vec<Point2<f64>> = plane.iter().map(|p| camera.project(&truth.transform(&Point3::new(p.x, p.y, 0.0))).unwrap()).collect();
+            let (best, other) = solve_planar_pnp_both(&camera, &plane, &pixels, &PnpOptions::default()).unwrap();
+            let angle = |a: &Pose, b: &Pose| UnitQuaternion::from_rotation_matrix(&(a.rotation * b.rotation.inverse())).angle();
+            assert!(angle(&best.camera_from_world, &truth) < 1e-7, "tilt {tilt}: {:?}", best.camera_from_world);
+            assert!((best.camera_from_world.translation - truth.translation).norm() < 1e-4);
+            let other = other.expect("the mirrored pose");
+            let normal = |p: &Pose| p.rotation * Vector3::z();
+            // The other minimum tilts the other way about the line of sight.
+            let tilt_other = normal(&other.camera_from_world).angle(&normal(&truth));
+            assert!(tilt_other > tilt, "tilt {tilt}: the other solution is {tilt_other} rad from the truth");
+            eprintln!("tilt {tilt}: the other pose is {tilt_other:.3} rad away, fitting to {:.2e} px", other.report.rms_block_norm);
+        }
+    }
+
+    #[test]
+    fn with_corner_noise_a_face_on_square_fits_both_ways() {
+        // The ambiguity: at 1 degree from face-on, 0.2 px of corner noise, both poses explain
+        // the corners within the noise.
+        let camera = test_camera();
+        let (plane, truth) = square_view(0.02, Vector3::new(1.0, 0.0, 0.0));
+        let mut seed = 5;
+        let pixels: Vec<Point2<f64>> = plane
+            .iter()
+            .map(|p| camera.project(&truth.transform(&Point3::new(p.x, p.y, 0.0))).unwrap() + Vector2::new(gauss(&mut seed), gauss(&mut seed)) * 0.2)
+            .collect();
+        let (best, other) = solve_planar_pnp_both(&camera, &plane, &pixels, &PnpOptions::default()).unwrap();
+        let other = other.unwrap();
+        assert!(best.report.rms_block_norm < 0.5 && other.report.rms_block_norm < 0.5, "{} {}", best.report.rms_block_norm, other.report.rms_block_norm);
     }
 
     #[test]

@@ -50,18 +50,19 @@ impl Stage for Probe {
         let line = match input {
             0 => {
                 let m = sample.message::<JointState>()?;
-                json!({"port": "joint_state", "sequence": m.sequence, "anchored_mask": m.anchored_mask,
+                json!({"port": "joint_state", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
+                       "anchored_mask": m.anchored_mask, "gait_events_published": m.gait_events_published,
                        "leg_joints_rad": m.leg_joints_rad, "leg_encoder_counts": m.leg_encoder_counts})
             }
             1 => {
                 let m = sample.message::<GaitEvent>()?;
-                json!({"port": "gait_events", "sequence": m.sequence, "kind": m.kind, "cycle": m.cycle,
-                       "claw": m.claw, "step_mm": m.commanded_body_step_mm})
+                json!({"port": "gait_events", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
+                       "kind": m.kind, "cycle": m.cycle, "claw": m.claw, "step_mm": m.commanded_body_step_mm})
             }
             2 => {
                 let m = sample.message::<GroundTruth>()?;
                 let visible: Vec<u32> = m.markers().iter().filter(|t| t.visible == 1).map(|t| t.marker_id).collect();
-                json!({"port": "truth", "sequence": m.sequence, "cycle": m.cycle, "phase": m.phase,
+                json!({"port": "truth", "sequence": m.sequence, "capture_time_ns": m.capture_time_ns, "cycle": m.cycle, "phase": m.phase,
                        "body_x_mm": m.body_x_mm, "visible_markers": visible})
             }
             _ => {

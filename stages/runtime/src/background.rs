@@ -1,23 +1,29 @@
-//! Threads that must never delay a frame: a stage's background work (a full-frame scan, an
-//! image log encode) runs below every frame-path thread of the machine.
+//! Threads that must not delay a frame but must still finish: a stage's background work (an
+//! image log encode, a full-frame scan, a recording's repair) runs at a lower share than the
+//! frame path, never below every other process of the machine.
+//!
+//! Not `SCHED_IDLE`: that class runs only when nothing else wants a core, so beside any busy
+//! process (even a `nice 19` one) it gets almost nothing, and a recording that falls behind is
+//! what a `kill -9` loses. At nice [`BACKGROUND_NICE`] it gets about a third of a normal
+//! thread's share of a contended core, and a waking frame-path thread preempts it.
 
-/// Puts the calling thread in Linux's `SCHED_IDLE` class: it runs only on a core nothing else
-/// wants, and a waking frame-path thread preempts it at once (with `nice`, a waking thread can
-/// still wait a scheduler slice). Falls back to nice 19; false if neither took.
+/// The nice value of a background thread (CFS weight 335 against 1024 at nice 0).
+pub const BACKGROUND_NICE: i32 = 5;
+
+/// Lowers the calling thread to nice [`BACKGROUND_NICE`] in the normal class. False if it
+/// did not take.
 pub fn lower_this_thread() -> bool {
     // 0: the calling thread.
-    if lower(0) {
-        return true;
-    }
-    // Safety: a plain syscall on the calling thread.
-    unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 19) == 0 }
+    lower(0)
 }
 
-/// Puts thread `tid` of this process (0: the calling thread) in scheduling class `policy`.
-fn set_class(tid: i32, policy: libc::c_int) -> bool {
-    let param = libc::sched_param { sched_priority: 0 };
-    // Safety: a plain syscall on a thread of this process.
-    unsafe { libc::sched_setscheduler(tid, policy, &param) == 0 }
+fn set_nice(tid: i32, nice: i32) -> bool {
+    let tid = if tid == 0 { this_thread_id() } else { tid };
+    // Safety: plain syscalls on a thread of this process (Linux's nice is per thread).
+    unsafe {
+        let param = libc::sched_param { sched_priority: 0 };
+        libc::sched_setscheduler(tid, libc::SCHED_OTHER, &param) == 0 && libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice) == 0
+    }
 }
 
 /// The calling thread's kernel id (for [`lift`] from another thread).
@@ -26,18 +32,28 @@ pub fn this_thread_id() -> i32 {
     unsafe { libc::gettid() }
 }
 
-/// Puts thread `tid` of this process, lowered by [`lower_this_thread`], back in the normal
-/// class: a frame-path thread about to wait for a background thread lends it its place, so a
-/// machine busy with other work cannot starve the thread it waits on (priority inheritance,
-/// by hand); once its wait is over it calls [`lower`]. False if it failed.
+/// Puts thread `tid` of this process, lowered by [`lower_this_thread`], back at nice 0: a
+/// frame-path thread about to wait for a background thread lends it its share (priority
+/// inheritance, by hand); once its wait is over it calls [`lower`]. Raising a nice value back
+/// needs `CAP_SYS_NICE` or an `RLIMIT_NICE` that allows it: false without (the thread then
+/// keeps its background share, which still runs).
 pub fn lift(tid: i32) -> bool {
-    set_class(tid, libc::SCHED_OTHER)
+    set_nice(tid, 0)
 }
 
-/// Puts thread `tid` of this process (0: the calling thread) in `SCHED_IDLE` (again, after
-/// [`lift`]).
+/// Puts thread `tid` of this process (0: the calling thread) at nice [`BACKGROUND_NICE`]
+/// (again, after [`lift`]).
 pub fn lower(tid: i32) -> bool {
-    set_class(tid, libc::SCHED_IDLE)
+    set_nice(tid, BACKGROUND_NICE)
+}
+
+/// The nice value of thread `tid` of this process.
+pub fn nice_of(tid: i32) -> i32 {
+    // Safety: a plain syscall; errno is cleared first, as getpriority can return -1.
+    unsafe {
+        *libc::__errno_location() = 0;
+        libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t)
+    }
 }
 
 /// Puts the calling thread in `SCHED_FIFO` at `priority` (1 to 99), its threads and processes
@@ -62,37 +78,40 @@ pub fn may_raise(priority: u32) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     #[test]
-    fn a_lowered_thread_is_in_the_idle_class() {
-        let caller = unsafe { libc::sched_getscheduler(0) };
-        let policy = std::thread::spawn(|| {
+    fn a_lowered_thread_runs_in_the_normal_class_at_the_background_nice() {
+        let caller = (unsafe { libc::sched_getscheduler(0) }, super::nice_of(super::this_thread_id()));
+        let (policy, nice) = std::thread::spawn(|| {
             assert!(super::lower_this_thread());
-            unsafe { libc::sched_getscheduler(0) }
+            (unsafe { libc::sched_getscheduler(0) }, super::nice_of(super::this_thread_id()))
         })
         .join()
         .unwrap();
-        assert_eq!(policy, libc::SCHED_IDLE);
+        assert_eq!((policy, nice), (libc::SCHED_OTHER, super::BACKGROUND_NICE));
         // The caller's thread is untouched (whatever class it runs in).
-        assert_eq!(unsafe { libc::sched_getscheduler(0) }, caller);
+        assert_eq!((unsafe { libc::sched_getscheduler(0) }, super::nice_of(super::this_thread_id())), caller);
     }
 
     #[test]
-    fn a_lowered_thread_is_lifted_back_to_the_normal_class() {
+    fn a_lowered_thread_is_lifted_back_where_the_process_may() {
         let (tx, rx) = std::sync::mpsc::channel();
         let (go, wait) = std::sync::mpsc::channel::<()>();
         let worker = std::thread::spawn(move || {
             assert!(super::lower_this_thread());
             tx.send(super::this_thread_id()).unwrap();
             wait.recv().unwrap();
-            unsafe { libc::sched_getscheduler(0) }
         });
         let tid = rx.recv().unwrap();
-        assert!(super::lift(tid));
-        assert_eq!(unsafe { libc::sched_getscheduler(tid) }, libc::SCHED_OTHER);
+        assert_eq!(super::nice_of(tid), super::BACKGROUND_NICE);
+        if super::lift(tid) {
+            assert_eq!(super::nice_of(tid), 0);
+        } else {
+            eprintln!("this process may not raise a nice value back: lift is a no-op here");
+            assert_eq!(super::nice_of(tid), super::BACKGROUND_NICE);
+        }
         assert!(super::lower(tid));
-        assert_eq!(unsafe { libc::sched_getscheduler(tid) }, libc::SCHED_IDLE);
-        assert!(super::lift(tid));
+        assert_eq!(super::nice_of(tid), super::BACKGROUND_NICE);
         go.send(()).unwrap();
-        assert_eq!(worker.join().unwrap(), libc::SCHED_OTHER);
+        worker.join().unwrap();
     }
 
     #[test]

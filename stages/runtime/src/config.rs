@@ -176,19 +176,40 @@ fn default_max_restarts() -> u32 {
     3
 }
 
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+fn default_restart_window_s() -> f64 {
+    600.0
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RestartPolicy {
     #[serde(default)]
     pub mode: RestartMode,
-    /// Restarts allowed over the whole run; one more crash stops the run.
+    /// Restarts allowed within any `window_s`; one more crash inside it stops the run (a crash
+    /// loop), while crashes spread over an hours-long session each get their restart.
     #[serde(default = "default_max_restarts")]
     pub max_restarts: u32,
+    /// The restart window, seconds (as dora's `restart_window`); 0 counts over the whole run.
+    #[serde(default = "default_restart_window_s")]
+    pub window_s: f64,
 }
 
 impl Default for RestartPolicy {
     fn default() -> Self {
-        Self { mode: RestartMode::OnFailure, max_restarts: default_max_restarts() }
+        Self { mode: RestartMode::OnFailure, max_restarts: default_max_restarts(), window_s: default_restart_window_s() }
+    }
+}
+
+impl RestartPolicy {
+    /// Whether a stage that restarted at `restarted` (oldest first, as long ago as the
+    /// run) may restart again `now`.
+    pub fn allows(&self, restarted: &[std::time::Duration], now: std::time::Duration) -> bool {
+        if self.mode == RestartMode::Never {
+            return false;
+        }
+        let window = std::time::Duration::from_secs_f64(self.window_s);
+        let recent = restarted.iter().filter(|at| self.window_s == 0.0 || now.saturating_sub(**at) < window).count();
+        recent < self.max_restarts as usize
     }
 }
 
@@ -295,6 +316,10 @@ impl PipelineConfig {
             }
             if stage.exe.trim().is_empty() {
                 return err(Some(name), Some("exe"), "must name an executable".into());
+            }
+            let window = stage.restart.window_s;
+            if !(window.is_finite() && (0.0..=86_400.0).contains(&window)) {
+                return err(Some(name), Some("restart.window_s"), format!("{window}: 0 (the whole run) or up to 86400 s"));
             }
             if let Some(p @ 100..) = stage.realtime_priority {
                 return err(Some(name), Some("realtime_priority"), format!("{p}: 0 (the normal class) or 1 to 99"));
@@ -480,6 +505,25 @@ restart = { mode = "on-failure", max_restarts = 2 }
         assert_eq!(parse(GOOD).unwrap().run.cpu_dma_latency_us, None, "unset: no request");
         let e = parse(&GOOD.replace("recordings_dir = \"rec\"", "recordings_dir = \"rec\"\ncpu_dma_latency_us = 5000000")).unwrap_err();
         assert_eq!(e.field.as_deref(), Some("run.cpu_dma_latency_us"));
+    }
+
+    #[test]
+    fn restarts_are_counted_within_their_window() {
+        let config = parse(&GOOD.replace("max_restarts = 2 }", "max_restarts = 2, window_s = 60 }")).unwrap();
+        let policy = config.stages["detect"].restart;
+        let s = std::time::Duration::from_secs;
+        assert!(policy.allows(&[], s(0)));
+        assert!(policy.allows(&[s(10)], s(20)));
+        assert!(!policy.allows(&[s(10), s(30)], s(40)), "a third crash within 60 s stops the run");
+        assert!(policy.allows(&[s(10), s(30)], s(75)), "the first restart left the window");
+        assert!(policy.allows(&[s(0), s(100), s(200), s(300)], s(301)), "crashes spread over hours each restart");
+        let whole = RestartPolicy { window_s: 0.0, ..policy };
+        assert!(!whole.allows(&[s(0), s(5000)], s(10_000)), "0: over the whole run");
+        let never = RestartPolicy { mode: RestartMode::Never, ..policy };
+        assert!(!never.allows(&[], s(0)));
+        assert_eq!(parse(GOOD).unwrap().stages["detect"].restart.window_s, 600.0, "the default window");
+        let e = parse(&GOOD.replace("max_restarts = 2 }", "max_restarts = 2, window_s = -1 }")).unwrap_err();
+        assert_eq!((e.stage.as_deref(), e.field.as_deref()), (Some("detect"), Some("restart.window_s")));
     }
 
     #[test]

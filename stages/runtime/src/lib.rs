@@ -4,10 +4,12 @@
 pub mod align;
 pub mod background;
 pub mod config;
+pub mod controller;
 pub mod cursor;
 pub mod memory;
 pub mod pm_qos;
 pub mod ports;
+pub mod positions;
 pub mod recording;
 pub mod shm;
 pub mod site;

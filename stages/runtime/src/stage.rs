@@ -16,7 +16,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use serde::de::DeserializeOwned;
 use crate::stats::StageStats;
-use sgloc_msgs::{monotonic_ns, type_name_of, FrameHeader, Message};
+use sgloc_msgs::{monotonic_ns, type_name_of, FrameHeader, Message, MessageClock};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -45,6 +45,9 @@ pub struct PortSpec {
     /// Which waiting samples the stage handles when it falls behind: the newest frame only
     /// (frames' default), or every sample in order (messages' default).
     pub delivery: Delivery,
+    /// Whose clock the port's `sequence` and time are on: a capture frame's, or the robot
+    /// controller's (its samples do not move the stage's frame timeline).
+    pub clock: MessageClock,
     type_name: fn() -> &'static str,
     open_input: OpenInput,
     open_output: OpenOutput,
@@ -92,6 +95,7 @@ impl PortSpec {
             side: false,
             feedback: false,
             delivery: Delivery::Every,
+            clock: M::CLOCK,
             type_name: type_name_of::<M>,
             open_input: open_message_input::<M>,
             open_output: open_message_output::<M>,
@@ -108,6 +112,7 @@ impl PortSpec {
             side: false,
             feedback: false,
             delivery: Delivery::Newest,
+            clock: MessageClock::Frame,
             type_name: type_name_of::<FrameHeader>,
             open_input: open_frame_input,
             open_output: open_frame_output,
@@ -194,8 +199,15 @@ pub trait Stage: Sized {
         bail!("this stage takes no input (got one on port {input})")
     }
 
-    /// Called when every input ended (before end of stream goes downstream) or a stop was
-    /// requested: flush what is held, write reports.
+    /// Called once every main input ended, before the stage waits for the feedback on its last
+    /// frame: hand on what waits for inputs that will not come.
+    fn on_inputs_ended(&mut self, ctx: &mut Context) -> Result<()> {
+        let _ = ctx;
+        Ok(())
+    }
+
+    /// Called when every input ended or a source is exhausted (before end of stream goes
+    /// downstream), or a stop was requested: flush what is held, write reports.
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
         let _ = ctx;
         Ok(())
@@ -582,7 +594,9 @@ impl Context {
         })?;
         output.send(value)?;
         self.last_sent = Some((value.sequence(), value.capture_time_ns()));
-        self.count_sent(index, value.sequence(), value.capture_time_ns());
+        // A controller's message has no capture time to measure from.
+        let captured = (M::CLOCK == MessageClock::Frame).then(|| value.capture_time_ns());
+        self.count_sent(index, value.sequence(), captured);
         Ok(())
     }
 
@@ -601,7 +615,7 @@ impl Context {
             .ok_or_else(|| anyhow!("output `{}` carries {}, not frames", port.topic(), port.type_name()))?;
         output.send_frame(header, len, fill)?;
         self.last_sent = Some((header.sequence, header.capture_time_ns));
-        self.count_sent(index, header.sequence, header.capture_time_ns);
+        self.count_sent(index, header.sequence, Some(header.capture_time_ns));
         Ok(())
     }
 
@@ -633,15 +647,17 @@ impl Context {
         self.stats.custom.entry(name.to_owned()).or_default().push(sequence, ns);
     }
 
-    fn count_sent(&mut self, index: usize, sequence: u64, capture_time_ns: u64) {
+    fn count_sent(&mut self, index: usize, sequence: u64, capture_time_ns: Option<u64>) {
         let Some(Some(port)) = self.outputs.get(index) else { return };
         let topic = port.topic();
         *self.stats.sent.entry(topic.to_owned()).or_default() += 1;
         let now = crate::stats::realtime_ns();
         self.stats.first_sent_ns.get_or_insert(now);
         self.stats.last_sent_ns = Some(now);
-        let since = now.saturating_sub(capture_time_ns);
-        self.stats.since_capture.entry(topic.to_owned()).or_default().push(sequence, since);
+        if let Some(captured) = capture_time_ns {
+            let since = now.saturating_sub(captured);
+            self.stats.since_capture.entry(topic.to_owned()).or_default().push(sequence, since);
+        }
     }
 
     /// The connected outputs.
@@ -800,6 +816,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
                 side: spec.side,
                 feedback: spec.feedback,
                 delivery: spec.delivery,
+                clock: spec.clock,
             });
         }
     }
@@ -850,6 +867,7 @@ struct Input {
     side: bool,
     feedback: bool,
     delivery: Delivery,
+    clock: MessageClock,
 }
 
 /// What the filter loop keeps of one input's stream.
@@ -946,6 +964,8 @@ fn run_filter<S: Stage>(
         for (input, progress) in inputs.iter().zip(progress.iter_mut()) {
             drain_wakeups(input.port.as_ref());
             let (index, feedback, newest_only) = (input.index, input.feedback, input.delivery == Delivery::Newest);
+            // A controller's samples carry its own counter and clock, not a frame's.
+            let on_frame_clock = input.clock == MessageClock::Frame;
             let port = input.port.as_ref();
             let name = port.port();
             let (ended, newest, skips) = (&mut progress.ended, &mut progress.newest, &mut progress.skips);
@@ -973,7 +993,7 @@ fn run_filter<S: Stage>(
                         let sequence = sample.sequence;
                         skipped(ctx, sequence, false, false);
                         *newest = (*newest).max(Some(sequence));
-                        if !feedback {
+                        if !feedback && on_frame_clock {
                             last = (sequence, sample.capture_time_ns);
                         }
                         ctx.stats.count_received(name, &sample, idle_since, woke);
@@ -982,7 +1002,9 @@ fn run_filter<S: Stage>(
                             let age = crate::stats::realtime_ns().saturating_sub(sample.capture_time_ns);
                             ctx.stats.push_age(name, sequence, age);
                         }
-                        ctx.set_frame_time(sequence, sample.capture_time_ns);
+                        if on_frame_clock {
+                            ctx.set_frame_time(sequence, sample.capture_time_ns);
+                        }
                         let started = monotonic_ns();
                         let handled = stage.on_input(ctx, index, sample);
                         ctx.stats.process.push(sequence, monotonic_ns() - started);
@@ -1013,10 +1035,18 @@ fn run_filter<S: Stage>(
             }
         }
         if progress.iter().all(|p| p.ended) {
+            if main_ended_at.is_none() {
+                // What waits for inputs that will not come goes on now, so the feedback on it
+                // can come back.
+                if let Err(e) = stage.on_inputs_ended(ctx) {
+                    ctx.error(&format!("at the end of the inputs: {e:#}"));
+                }
+            }
             // Feedback on the last frame may still be on its way back: wait for it, briefly.
             let since = *main_ended_at.get_or_insert_with(Instant::now);
             let streams = || inputs.iter().zip(progress.iter());
-            let main_last = streams().filter(|(i, _)| !i.side).filter_map(|(_, p)| p.newest).max();
+            // The last frame: a controller's counter is not one.
+            let main_last = streams().filter(|(i, _)| !i.side && i.clock == MessageClock::Frame).filter_map(|(_, p)| p.newest).max();
             let waiting: Vec<&str> = streams()
                 .filter(|(i, p)| i.feedback && main_last.is_some_and(|m| p.newest.is_none_or(|n| n < m)))
                 .map(|(i, _)| i.port.port())
@@ -1128,6 +1158,7 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
     let ws = waitset()?;
     // Frames sent before every reader is connected would be lost (history 0): wait for them.
     if wait_for_readers(&ws, ctx, upstream_timeout, "starting")? {
+        end_stage(stage, ctx);
         return Ok(Ending::Signal);
     }
 
@@ -1158,6 +1189,7 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                 ctx.beat();
                 if is_signal(&result) {
                     ctx.stop_heartbeat();
+                    end_stage(stage, ctx);
                     return Ok(Ending::Signal);
                 }
                 if let Some(Produced::Exhausted) = produce(stage, ctx)? {
@@ -1190,6 +1222,7 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                 if owed.iter().all(|&n| n == 0) {
                     // A reader that is restarting would miss what is sent now: wait for it.
                     if wait_for_readers(&ws, ctx, upstream_timeout, "going on")? {
+                        end_stage(stage, ctx);
                         return Ok(Ending::Signal);
                     }
                     let readers: Vec<u64> = outputs.iter().map(|o| o.subscriber_count() as u64).collect();
@@ -1213,6 +1246,7 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
                 ctx.beat();
                 if is_signal(&result) {
                     ctx.stop_heartbeat();
+                    end_stage(stage, ctx);
                     return Ok(Ending::Signal);
                 }
                 // Whatever woke the loop, take every acknowledgement that arrived.
@@ -1235,6 +1269,9 @@ fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Dura
         }
     }
     ctx.stop_heartbeat();
+    // A source flushes what it holds (its image log) before end of stream goes downstream,
+    // as a filter does.
+    end_stage(stage, ctx);
     finish_outputs(ctx, last, upstream_timeout)?;
     Ok(Ending::EndOfStream)
 }

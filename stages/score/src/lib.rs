@@ -271,6 +271,8 @@ pub struct ScoreStage {
     method: String,
     dynamic_update: Option<bool>,
     last_truth: Option<GroundTruth>,
+    /// The truth of each cycle the pipeline recorded, beside its `positions.jsonl`.
+    truth_positions: sgloc_runtime::positions::JsonLines,
 }
 
 const IN_TRUTH: usize = 0;
@@ -325,6 +327,8 @@ impl Stage for ScoreStage {
             method,
             dynamic_update,
             last_truth: None,
+            truth_positions: sgloc_runtime::positions::JsonLines::open(&ctx.run_dir, sgloc_runtime::positions::TRUTH_FILE)
+                .with_context(|| format!("cannot open {} in {}", sgloc_runtime::positions::TRUTH_FILE, ctx.run_dir.display()))?,
         })
     }
 
@@ -387,6 +391,14 @@ impl ScoreStage {
             ctx.set_frame_time(sequence, t.capture_time_ns);
         }
         let errors = self.scorer.frame(sequence, parts);
+        if let (Some(t), Some(snapped)) = (&parts.truth, &parts.snapped) {
+            if snapped.events & sgloc_msgs::EVENT_CYCLE_COMPLETE != 0 {
+                let line = true_position(snapped.cycle, t);
+                if let Err(e) = self.truth_positions.append(&line) {
+                    ctx.error(&format!("frame {sequence}: cannot write {}: {e}", self.truth_positions.path().display()));
+                }
+            }
+        }
         for (claw, e) in &errors.claws {
             ctx.rec.log(format!("score/claw{claw}/error_mm"), &rerun::Scalars::single(*e))?;
         }
@@ -425,6 +437,19 @@ impl ScoreStage {
         std::fs::write(&tmp, serde_json::to_vec_pretty(&summary)?)
             .and_then(|_| std::fs::rename(&tmp, &self.out))
             .with_context(|| format!("cannot write {}", self.out.display()))
+    }
+}
+
+/// Where the robot really was at the frame on which the pipeline recorded cycle `cycle`.
+pub fn true_position(cycle: u32, t: &GroundTruth) -> sgloc_runtime::positions::TruePosition {
+    use sgloc_runtime::positions::{Body, TrueClaw, TruePosition};
+    TruePosition {
+        cycle,
+        sequence: t.sequence,
+        time_ns: t.capture_time_ns,
+        claws: t.claws().iter().map(|c| TrueClaw { claw: c.claw, tube: (c.anchored != 0).then_some([c.tube_row, c.tube_col]) }).collect(),
+        body: Body { x_mm: t.body_x_mm, y_mm: t.body_y_mm, heading_rad: t.body_heading_rad },
+        guide_tubes: t.guide_tubes,
     }
 }
 

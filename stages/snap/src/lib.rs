@@ -96,6 +96,10 @@ impl SnapCore {
         let half_pitch = self.sheet.pitch_mm() / 2.0;
         for (slot, obs) in est.claws().iter().enumerate().take(MAX_CLAWS) {
             let mut s = SnappedClaw { claw: obs.claw, claw_flags: obs.claw_flags & (CLAW_SEEN | CLAW_ANCHORED), ..Default::default() };
+            // Extrinsics found the marker's two poses in different tubes (the planar ambiguity).
+            if obs.claw_flags & CLAW_AMBIGUOUS != 0 && obs.claw_flags & CLAW_ANCHORED != 0 {
+                s.claw_flags |= CLAW_AMBIGUOUS | CLAW_NEEDS_REVIEW;
+            }
             let anchored = obs.claw_flags & CLAW_ANCHORED != 0;
             if !anchored {
                 self.checked.remove(&obs.claw);

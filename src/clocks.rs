@@ -1,0 +1,136 @@
+//! `sgloc clocks`: what a controller clock that is off does to the localisation. The default
+//! pipeline is run with the simulated controller's clock off the host's by each given offset,
+//! while the stages are told the clocks agree (`controller.clock_offset_ms = 0`, a plant whose
+//! PTP or chrony is broken), and once more with the offset estimated from the messages'
+//! arrival at the largest one. The simulated world runs in real time. Each run's claws in their true tube, wrong and unflagged,
+//! flagged for review, and claw and body errors come from its `summary.json`.
+
+use crate::launcher;
+use anyhow::{bail, Context as _, Result};
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+
+pub struct ClocksOptions {
+    pub config: PathBuf,
+    pub offsets_ms: Vec<f64>,
+    pub out: PathBuf,
+}
+
+/// `config` with the controller's clock `offset_ms` off, and the stages' map `configured`
+/// (`Some(0)`: told the clocks agree; `None`: estimating it).
+fn pipeline_for(config: &Path, offset_ms: f64, configured: Option<f64>, out: &Path, name: &str) -> Result<PathBuf> {
+    let text = std::fs::read_to_string(config).with_context(|| format!("cannot read {}", config.display()))?;
+    let mut table: toml::Table = toml::from_str(&text).with_context(|| format!("{}", config.display()))?;
+    let base = config.parent().unwrap_or(Path::new("."));
+    let abs = |p: &str| -> String {
+        let p = Path::new(p);
+        if p.is_absolute() { p.to_string_lossy().into_owned() } else { base.join(p).to_string_lossy().into_owned() }
+    };
+    // Paths in the copy are relative to where it is written: make them absolute.
+    for (stage, key) in [("capture", "source"), ("robot", "scenario"), ("extrinsics", "camera"), ("score", "scenario")] {
+        if let Some(toml::Value::String(v)) = table_at(&mut table, &["stages", stage, "params"])?.get_mut(key) {
+            *v = match v.strip_prefix("sim:") {
+                Some(rest) => format!("sim:{}", abs(rest)),
+                None => abs(v),
+            };
+        }
+    }
+    if let Some(toml::Value::String(v)) = table_at(&mut table, &["stages", "extrinsics", "params", "install"])?.get_mut("scenario") {
+        *v = abs(v);
+    }
+    table_at(&mut table, &["stages", "robot", "params"])?.insert("clock_offset_ms".into(), toml::Value::Float(offset_ms));
+    // The simulated world in real time, so an offset of the clock means what it would on the
+    // plant (sped up, it would stand for that much more of the robot's motion).
+    table_at(&mut table, &["stages", "capture", "params"])?.insert("rate_hz".into(), toml::Value::Float(0.0));
+    for stage in ["extrinsics", "fuse"] {
+        let controller = table_at(&mut table, &["stages", stage, "params", "controller"])?;
+        match configured {
+            Some(ms) => controller.insert("clock_offset_ms".into(), toml::Value::Float(ms)),
+            None => controller.remove("clock_offset_ms"),
+        };
+    }
+    table_at(&mut table, &["run"])?.insert("recordings_dir".into(), toml::Value::String(out.to_string_lossy().into_owned()));
+    let path = out.join(format!("{name}.toml"));
+    std::fs::write(&path, toml::to_string(&table)?).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
+}
+
+/// The table at `path` (made where missing).
+fn table_at<'a>(t: &'a mut toml::Table, path: &[&str]) -> Result<&'a mut toml::Table> {
+    let mut v = t;
+    for (i, p) in path.iter().enumerate() {
+        v = v
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .with_context(|| format!("`{}` is not a table", path[..=i].join(".")))?;
+    }
+    Ok(v)
+}
+
+fn figures(summary: &Value) -> Value {
+    let c = &summary["claws"];
+    json!({
+        "estimates": c["estimates"],
+        "in_true_tube": c["in_true_tube"],
+        "wrong_unflagged": c["wrong_unflagged"],
+        "needs_review": c["needs_review"],
+        "corrected": c["corrected"],
+        "claw_error_mean_mm": summary["claw_error_mm"]["mean"],
+        "claw_error_max_mm": summary["claw_error_mm"]["max"],
+        "body_error_mean_mm": summary["body_error_mm"]["mean"],
+        "guides_right": summary["probe_guides"]["right_tubes"],
+        "cycles": summary["probe_guides"]["cycles"],
+    })
+}
+
+pub fn run(options: &ClocksOptions) -> Result<Value> {
+    if options.offsets_ms.is_empty() {
+        bail!("--offsets-ms: give at least one offset");
+    }
+    std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
+    let out = std::fs::canonicalize(&options.out)?;
+    let stage_log = out.join("stages.log");
+    let largest = options.offsets_ms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let mut trials: Vec<(f64, Option<f64>)> = options.offsets_ms.iter().map(|o| (*o, Some(0.0))).collect();
+    trials.push((largest, None));
+    let mut rows = Vec::new();
+    for (offset, configured) in trials {
+        let mode = if configured.is_some() { "configured 0" } else { "estimated" };
+        let name = format!("clock{}ms-{}", offset, if configured.is_some() { "configured" } else { "estimated" }).replace('.', "_");
+        let config = pipeline_for(&options.config, offset, configured, &out, &name)?;
+        let run_id = format!("{name}-{}", std::process::id());
+        eprintln!("sgloc clocks: controller clock {offset:+} ms off, the stages' offset {mode}");
+        launcher::run_to_end(config, &run_id, &stage_log)?;
+        let path = out.join(&run_id).join("summary.json");
+        let summary: Value = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?)?;
+        let mut row = figures(&summary);
+        row["controller_clock_off_ms"] = json!(offset);
+        row["stages_offset"] = json!(mode);
+        row["run"] = json!(run_id);
+        rows.push(row);
+    }
+    Ok(json!({ "config": options.config, "runs": rows }))
+}
+
+pub fn table(report: &Value) -> String {
+    let mut s = String::from("| controller clock off | stages' offset | claws in true tube | wrong, unflagged | flagged | claw error mean / max, mm | body error mean, mm | guides right |\n|---|---|---|---|---|---|---|---|\n");
+    for r in report["runs"].as_array().into_iter().flatten() {
+        let f = |v: &Value| v.as_f64().map_or("-".into(), |x| format!("{x:.2}"));
+        s += &format!(
+            "| {} ms | {} | {} / {} | {} | {} | {} / {} | {} | {} / {} |\n",
+            r["controller_clock_off_ms"],
+            r["stages_offset"].as_str().unwrap_or("?"),
+            r["in_true_tube"],
+            r["estimates"],
+            r["wrong_unflagged"],
+            r["needs_review"],
+            f(&r["claw_error_mean_mm"]),
+            f(&r["claw_error_max_mm"]),
+            f(&r["body_error_mean_mm"]),
+            r["guides_right"],
+            r["cycles"],
+        );
+    }
+    s
+}

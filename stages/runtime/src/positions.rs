@@ -1,0 +1,256 @@
+//! The inspection record, `<run>/positions.jsonl`: one line per completed crawl cycle, what
+//! the plant keeps and the eddy-current team reads (a contract: its fields are in the README).
+//!
+//! The fuse stage writes it, on a plant pipeline as on a simulated one. On a simulated source
+//! the score stage writes the truth of the same cycles beside it, in
+//! `<run>/positions.truth.jsonl`, so the plant's record never holds simulator fields.
+//!
+//! Each line is written whole with one `write` on a file opened for appending, so a stage
+//! killed mid-session loses no line it wrote, and a restarted one appends after them.
+
+use serde::{Deserialize, Serialize};
+use sgloc_msgs::{
+    PoseSource, RobotPose, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_FROM_KINEMATICS,
+    CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_OFF_TUBE, CLAW_SNAPPED,
+};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+pub const POSITIONS_FILE: &str = "positions.jsonl";
+pub const TRUTH_FILE: &str = "positions.truth.jsonl";
+
+/// A tube as `[row, col]`.
+pub type Tube = [i32; 2];
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClawPosition {
+    pub claw: u32,
+    /// The tube the claw stands in; `null` when it is not known (not seen and not placed).
+    pub tube: Option<Tube>,
+    /// Empty when none: `corrected`, `needs_review`, `ambiguous`, `off_tube`, `from_vision`,
+    /// `from_kinematics`, `not_anchored`, `no_kinematics` (the controller's state did not
+    /// cover the frame).
+    pub flags: Vec<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Body {
+    pub x_mm: f64,
+    pub y_mm: f64,
+    pub heading_rad: f64,
+}
+
+/// One line of `positions.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Position {
+    pub cycle: u32,
+    /// The capture frame at which the cycle completed, and its exposure time (ns since the
+    /// Unix epoch, the run's clock).
+    pub sequence: u64,
+    pub time_ns: u64,
+    pub claws: Vec<ClawPosition>,
+    /// `null` when there is no pose (`pose_source` `none`).
+    pub body: Option<Body>,
+    /// The tubes the two probe guides face; `null` when they are not known.
+    pub guide_tubes: Option<[Tube; 2]>,
+    /// `vision`, `vision+kinematics`, `kinematics_only` or `none`.
+    pub pose_source: String,
+    /// The four-claw check at this cycle: `consistent`, `corrected`, `ambiguous`, `too_few`.
+    pub check: String,
+    /// Whether the arm and both guides stay inside the tube field.
+    pub arm_inside_field: bool,
+}
+
+fn flag_names(snapped_flags: u32, pose_flags: u32, kinematics: bool) -> Vec<String> {
+    let mut names = Vec::new();
+    for (bit, name) in [(CLAW_CORRECTED, "corrected"), (CLAW_NEEDS_REVIEW, "needs_review"), (CLAW_AMBIGUOUS, "ambiguous"), (CLAW_OFF_TUBE, "off_tube")] {
+        if (snapped_flags | pose_flags) & bit != 0 {
+            names.push(name.to_owned());
+        }
+    }
+    for (bit, name) in [(CLAW_FROM_VISION, "from_vision"), (CLAW_FROM_KINEMATICS, "from_kinematics")] {
+        if pose_flags & bit != 0 {
+            names.push(name.to_owned());
+        }
+    }
+    if !kinematics {
+        names.push("no_kinematics".to_owned());
+    } else if pose_flags & CLAW_ANCHORED == 0 {
+        names.push("not_anchored".to_owned());
+    }
+    names
+}
+
+pub fn check_name(verdict: u32) -> &'static str {
+    match Verdict::from_u32(verdict) {
+        Some(Verdict::Consistent) => "consistent",
+        Some(Verdict::Corrected) => "corrected",
+        Some(Verdict::Ambiguous) => "ambiguous",
+        Some(Verdict::TooFew) => "too_few",
+        Some(Verdict::NotChecked) | None => "not_checked",
+    }
+}
+
+impl Position {
+    /// The record of the frame at which a cycle completed: its fused pose, and the snapped
+    /// claws the pose came from (for their flags and the check's verdict).
+    pub fn of(pose: &RobotPose, snapped: &SnappedClaws) -> Self {
+        let source = PoseSource::from_u32(pose.pose_source).unwrap_or(PoseSource::None);
+        let has_pose = source != PoseSource::None;
+        let kinematics = pose.flags & sgloc_msgs::POSE_FLAG_NO_KINEMATICS == 0;
+        let claws = pose.claws[..(pose.claw_count as usize).min(pose.claws.len())]
+            .iter()
+            .map(|c| {
+                let snapped_flags = snapped.claws().iter().find(|s| s.claw == c.claw).map_or(0, |s| s.claw_flags);
+                let known = c.claw_flags & CLAW_SNAPPED != 0;
+                ClawPosition { claw: c.claw, tube: known.then_some([c.tube_row, c.tube_col]), flags: flag_names(snapped_flags, c.claw_flags, kinematics) }
+            })
+            .collect();
+        Self {
+            cycle: pose.cycle,
+            sequence: pose.sequence,
+            time_ns: pose.capture_time_ns,
+            claws,
+            body: has_pose.then_some(Body { x_mm: pose.body_x_mm, y_mm: pose.body_y_mm, heading_rad: pose.body_heading_rad }),
+            guide_tubes: (has_pose && pose.guides_valid != 0)
+                .then(|| [[pose.guides[0].tube_row, pose.guides[0].tube_col], [pose.guides[1].tube_row, pose.guides[1].tube_col]]),
+            pose_source: source.name().to_owned(),
+            check: check_name(snapped.verdict).to_owned(),
+            arm_inside_field: pose.arm_inside_field != 0,
+        }
+    }
+}
+
+/// One line of `positions.truth.jsonl`: where the robot really was at that frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruePosition {
+    pub cycle: u32,
+    pub sequence: u64,
+    pub time_ns: u64,
+    /// Each claw's true tube (`null` while it is in the air).
+    pub claws: Vec<TrueClaw>,
+    pub body: Body,
+    pub guide_tubes: [Tube; 2],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrueClaw {
+    pub claw: u32,
+    pub tube: Option<Tube>,
+}
+
+/// Appends JSON lines to a run's file, each with one `write`.
+pub struct JsonLines {
+    path: PathBuf,
+    file: std::fs::File,
+    line: Vec<u8>,
+}
+
+impl JsonLines {
+    pub fn open(run_dir: &Path, name: &str) -> std::io::Result<Self> {
+        let path = run_dir.join(name);
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
+        Ok(Self { path, file, line: Vec::new() })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn append<T: Serialize>(&mut self, value: &T) -> std::io::Result<()> {
+        self.line.clear();
+        serde_json::to_writer(&mut self.line, value)?;
+        self.line.push(b'\n');
+        self.file.write_all(&self.line)
+    }
+}
+
+/// Reads a JSON-lines file; an unreadable line names the file and its line number.
+pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &Path) -> anyhow::Result<Vec<T>> {
+    use anyhow::Context as _;
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}:{}: not a record", path.display(), i + 1)))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sgloc_msgs::{GuideTube, PoseClaw, SnappedClaw};
+
+    fn pose() -> RobotPose {
+        let mut p = RobotPose {
+            sequence: 120,
+            capture_time_ns: 1_700_000_000_000_000_000,
+            cycle: 3,
+            pose_source: PoseSource::VisionAndKinematics as u32,
+            guides_valid: 1,
+            arm_inside_field: 1,
+            claw_count: 4,
+            body_x_mm: 12.5,
+            body_y_mm: -40.0,
+            body_heading_rad: 0.1,
+            ..Default::default()
+        };
+        for claw in 1..=4u32 {
+            let from = if claw == 4 { CLAW_FROM_KINEMATICS } else { CLAW_FROM_VISION };
+            p.claws[claw as usize - 1] = PoseClaw { claw, claw_flags: CLAW_ANCHORED | CLAW_SNAPPED | from, tube_row: 10, tube_col: claw as i32, ..Default::default() };
+        }
+        p.claws[1].claw_flags |= CLAW_NEEDS_REVIEW;
+        p.guides = [GuideTube { tube_row: 11, tube_col: 2, ..Default::default() }, GuideTube { tube_row: 11, tube_col: 4, ..Default::default() }];
+        p
+    }
+
+    #[test]
+    fn a_cycle_record_holds_each_claws_tube_and_flags_and_the_guides() {
+        let mut snapped = SnappedClaws { cycle: 3, sequence: 120, verdict: Verdict::Corrected as u32, claw_count: 3, ..Default::default() };
+        for claw in 1..=3u32 {
+            snapped.claws[claw as usize - 1] = SnappedClaw { claw, claw_flags: CLAW_SNAPPED, ..Default::default() };
+        }
+        snapped.claws[1].claw_flags |= CLAW_CORRECTED | CLAW_NEEDS_REVIEW;
+        let record = Position::of(&pose(), &snapped);
+        assert_eq!(record.cycle, 3);
+        assert_eq!(record.claws.len(), 4);
+        assert_eq!(record.claws[1].tube, Some([10, 2]));
+        assert_eq!(record.claws[1].flags, ["corrected", "needs_review", "from_vision"]);
+        assert_eq!(record.claws[3].flags, ["from_kinematics"]);
+        assert_eq!(record.guide_tubes, Some([[11, 2], [11, 4]]));
+        assert_eq!((record.pose_source.as_str(), record.check.as_str()), ("vision+kinematics", "corrected"));
+        let line = serde_json::to_string(&record).unwrap();
+        assert!(line.contains(r#""tube":[10,2]"#) && line.contains(r#""body":{"x_mm":12.5"#), "{line}");
+        assert_eq!(serde_json::from_str::<Position>(&line).unwrap(), record);
+    }
+
+    #[test]
+    fn no_pose_means_no_body_no_guides_and_unknown_tubes() {
+        let mut p = pose();
+        p.pose_source = PoseSource::None as u32;
+        for c in &mut p.claws {
+            c.claw_flags = 0;
+        }
+        let record = Position::of(&p, &SnappedClaws::default());
+        assert_eq!((record.body, record.guide_tubes), (None, None));
+        assert!(record.claws.iter().all(|c| c.tube.is_none() && c.flags == ["not_anchored"]));
+        assert_eq!(record.pose_source, "none");
+    }
+
+    #[test]
+    fn lines_survive_a_reopen_and_a_bad_line_names_its_place() {
+        let dir = std::env::temp_dir().join(format!("sgloc-positions-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let _ = std::fs::remove_file(dir.join(POSITIONS_FILE));
+        let record = Position::of(&pose(), &SnappedClaws::default());
+        JsonLines::open(&dir, POSITIONS_FILE).unwrap().append(&record).unwrap();
+        // A restarted stage appends after what was there.
+        JsonLines::open(&dir, POSITIONS_FILE).unwrap().append(&record).unwrap();
+        let back: Vec<Position> = read_lines(&dir.join(POSITIONS_FILE)).unwrap();
+        assert_eq!(back, [record.clone(), record]);
+        std::fs::write(dir.join(POSITIONS_FILE), "{\"cycle\": 1}\n").unwrap();
+        let e = read_lines::<Position>(&dir.join(POSITIONS_FILE)).unwrap_err();
+        assert!(format!("{e:#}").contains("positions.jsonl:1"), "{e:#}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
