@@ -21,7 +21,8 @@ pub struct ClocksOptions {
 fn pipeline_for(config: &Path, offset_ms: f64, configured: Option<f64>, out: &Path, name: &str) -> Result<PathBuf> {
     let text = std::fs::read_to_string(config).with_context(|| format!("cannot read {}", config.display()))?;
     let mut table: toml::Table = toml::from_str(&text).with_context(|| format!("{}", config.display()))?;
-    let base = config.parent().unwrap_or(Path::new("."));
+    let config = &std::fs::canonicalize(config).with_context(|| format!("cannot find {}", config.display()))?;
+    let base = config.parent().unwrap_or(Path::new("/"));
     let abs = |p: &str| -> String {
         let p = Path::new(p);
         if p.is_absolute() { p.to_string_lossy().into_owned() } else { base.join(p).to_string_lossy().into_owned() }
@@ -133,4 +134,31 @@ pub fn table(report: &Value) -> String {
         );
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_runs_config_puts_the_controller_off_and_tells_the_stages_the_clocks_agree() {
+        let out = std::env::temp_dir().join(format!("sgloc-clocks-{}", std::process::id()));
+        std::fs::create_dir_all(&out).unwrap();
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
+        for (configured, name) in [(Some(0.0), "told"), (None, "estimating")] {
+            let path = pipeline_for(&repo.join("pipeline.toml"), 50.0, configured, &out, name).unwrap();
+            let t: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+            let stage = |s: &str| &t["stages"][s]["params"];
+            assert_eq!(stage("robot")["clock_offset_ms"].as_float(), Some(50.0));
+            assert_eq!(stage("capture")["rate_hz"].as_float(), Some(0.0), "the world in real time");
+            for s in ["extrinsics", "fuse"] {
+                assert_eq!(stage(s)["controller"].get("clock_offset_ms").and_then(|v| v.as_float()), configured, "{s}");
+            }
+            // Paths point back at the repository's files.
+            let source = stage("capture")["source"].as_str().unwrap();
+            assert!(Path::new(source.strip_prefix("sim:").unwrap()).is_file(), "{source}");
+            assert!(Path::new(stage("extrinsics")["camera"].as_str().unwrap()).is_file());
+        }
+        std::fs::remove_dir_all(&out).unwrap();
+    }
 }
