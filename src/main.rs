@@ -103,6 +103,9 @@ enum Commands {
         /// Output directory (created).
         #[arg(long)]
         out: PathBuf,
+        /// Only the truth, the gait events and the scenario: no image rendered.
+        #[arg(long)]
+        truth_only: bool,
     },
     /// The paper's experiment through the real pipeline: Table 2's counterpart for the paper's
     /// method and sgloc's default, without and with the dynamic update, and Fig. 7 as a PNG.
@@ -338,7 +341,12 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Sim { scenario, out } => sim(&scenario, &out),
+        Commands::Sim { scenario, out, truth_only: true } => {
+            let frames = sgloc_sim::dataset::write_truth(&sgloc_sim::Simulator::load(&scenario)?, &out)?;
+            println!("written: {} (the truth of {frames} frames, the gait events, the scenario)", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Commands::Sim { scenario, out, truth_only: false } => sim(&scenario, &out),
         Commands::CalibrateIntrinsics { chessboard: board, square, fix_aspect_ratio, output, corners, images } => {
             let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;
             let c = chessboard::calibrate(board, square, fix_aspect_ratio, &images, corners.as_ref())?;

@@ -317,6 +317,55 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A controller written elsewhere drives the pipeline: `examples/controller.py` (Python,
+/// iceoryx2's bindings, the C header's layouts) publishes the joint readings and gait events on
+/// its own clock, 37 ms ahead of the host's, in place of `sgloc-robot-sim`; the stages estimate
+/// the offset and every claw lands in its true tube.
+#[test]
+fn a_python_controller_on_its_own_clock_drives_the_pipeline() {
+    let dir = scratch("loc", "py-controller");
+    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[]);
+    let mut table: toml::Table = toml::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
+    table["stages"].as_table_mut().unwrap().remove("robot");
+    let external = table["run"]["external_topics"].as_array_mut().unwrap();
+    external.extend(["sgloc/robot/joint_state", "sgloc/robot/gait_events"].map(|t| toml::Value::String(t.into())));
+    std::fs::write(&config, toml::to_string(&table).unwrap()).unwrap();
+    let run_id = format!("pyctl-{}", std::process::id());
+    let child = start(&config, &run_id);
+    let controller = Command::new("python3")
+        .arg(format!("{REPO}/examples/controller.py"))
+        .args(["--scenario", dir.join("scenario.toml").to_str().unwrap(), "--run-id", &run_id, "--clock-offset-ms", "37"])
+        .arg("--world-clock")
+        .arg(dir.join("recordings").join(&run_id).join("sim_clock.json"))
+        .arg("--sgloc")
+        .arg(exe("sgloc"))
+        .arg("--wait")
+        .arg("600")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = finish(child, Duration::from_secs(900));
+    let py = controller.wait_with_output().unwrap();
+    let py_err = String::from_utf8_lossy(&py.stderr);
+    assert!(py.status.success(), "controller.py: {py_err}");
+    assert!(py_err.contains("the session is over"), "{py_err}");
+    let s = summary(&dir, &run_id);
+    assert_eq!(s["claws"]["estimates"], 12, "{}", s["claws"]);
+    assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
+    assert_eq!(s["claws"]["wrong_unflagged"], 0);
+    assert_eq!(s["probe_guides"]["right_tubes"], 3, "{}", s["probe_guides"]);
+    // The stages found the controller's clock 37 ms ahead (within the transport's delay).
+    let offset: f64 = out
+        .stderr
+        .lines()
+        .find_map(|l| l.split("[extrinsics] INFO: controller clock: host = controller ").nth(1)?.split(" ms").next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no clock estimate logged: {}", out.stderr));
+    assert!((offset + 37.0).abs() < 5.0, "estimated {offset} ms");
+    assert_eq!(positions(&dir.join("recordings").join(&run_id)).len(), 3);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn the_python_example_reads_robot_poses_that_match_the_summary() {
     let dir = scratch("loc", "python");

@@ -137,6 +137,18 @@ pub fn write_dataset(cached: &CachedSession, out: &Path, progress: &mut dyn FnMu
         write_atomic(&out.join("calibration").join(format!("{k:02}.png")), &png)?;
         progress(sim.frame_count() + k + 1, total);
     }
+    write_events(sim, out)?;
+    let camera = &sim.session.world.camera.model;
+    write_atomic(
+        &out.join("camera_true.yml"),
+        camera.to_opencv_yaml(&[("sgloc_note", "\"the simulator's true camera: for scoring only\"".into())]).as_bytes(),
+    )?;
+    write_atomic(&out.join("scenario.toml"), sim.scenario_text.as_bytes())?;
+    write_atomic(&out.join("preview.jpg"), &preview(cached)?)?;
+    Ok(DatasetSummary { frames: sim.frame_count(), rendered, calibration_views: views, bytes })
+}
+
+fn write_events(sim: &crate::Simulator, out: &Path) -> Result<()> {
     let mut events = String::new();
     for e in &sim.session.events {
         let kind = match e.kind {
@@ -148,15 +160,22 @@ pub fn write_dataset(cached: &CachedSession, out: &Path, progress: &mut dyn FnMu
         events += &serde_json::to_string(&EventRecord { frame: e.frame, kind, cycle: e.cycle, claw: e.claw, step_mm: e.step_mm })?;
         events.push('\n');
     }
-    write_atomic(&out.join("events.jsonl"), events.as_bytes())?;
-    let camera = &sim.session.world.camera.model;
-    write_atomic(
-        &out.join("camera_true.yml"),
-        camera.to_opencv_yaml(&[("sgloc_note", "\"the simulator's true camera: for scoring only\"".into())]).as_bytes(),
-    )?;
+    write_atomic(&out.join("events.jsonl"), events.as_bytes())
+}
+
+/// The session's truth without its images: `truth.jsonl`, `events.jsonl` and `scenario.toml`
+/// of the dataset, planned in a moment (what a stand-in controller in another language plays).
+pub fn write_truth(sim: &crate::Simulator, out: &Path) -> Result<u32> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut truth = Vec::new();
+    for index in 0..sim.frame_count() {
+        serde_json::to_writer(&mut truth, &sim.truth(index)?)?;
+        truth.push(b'\n');
+    }
+    write_atomic(&out.join("truth.jsonl"), &truth)?;
+    write_events(sim, out)?;
     write_atomic(&out.join("scenario.toml"), sim.scenario_text.as_bytes())?;
-    write_atomic(&out.join("preview.jpg"), &preview(cached)?)?;
-    Ok(DatasetSummary { frames: sim.frame_count(), rendered, calibration_views: views, bytes })
+    Ok(sim.frame_count())
 }
 
 /// A frame with a leg in the air (the first swing, or the last frame), downscaled to 1280 px
