@@ -366,6 +366,67 @@ fn a_python_controller_on_its_own_clock_drives_the_pipeline() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The controller's clock is set a second ahead mid-session: the stages notice the step (it
+/// holds for more than a few readings), log it, re-base the clock, and the association goes
+/// on: every claw in its true tube.
+#[test]
+fn a_controller_clock_stepped_by_a_second_is_detected_and_the_association_recovers() {
+    let dir = scratch("loc", "clock-step");
+    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("jitter_ms = 0.0 ", "jitter_ms = 0.2\nclock_step = { at_s = 1.3, by_ms = 1000.0 } ")]);
+    let out = run(&config, "clock-step");
+    let stepped = |stage: &str| -> f64 {
+        out.stderr
+            .lines()
+            .find_map(|l| l.split(&format!("[{stage}] WARN: controller clock stepped by ")).nth(1)?.split(" ms").next()?.parse().ok())
+            .unwrap_or_else(|| panic!("{stage} did not notice the step: {}", out.stderr))
+    };
+    for stage in ["extrinsics", "fuse"] {
+        let by = stepped(stage);
+        assert!((by - 1000.0).abs() < 5.0, "{stage}: stepped by {by} ms");
+    }
+    let s = summary(&dir, "clock-step");
+    assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
+    assert_eq!(s["claws"]["wrong_unflagged"], 0);
+    assert_eq!(s["probe_guides"]["right_tubes"], 3, "{}", s["probe_guides"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The controller stops answering for 1.5 s mid-session (SIGSTOP, then SIGCONT; the liveness
+/// deadline is longer): the frames go on without it, the poses say the kinematics are missing,
+/// and once it is back (its missed gait events first) every claw is in its true tube.
+#[test]
+fn frames_go_on_while_the_controller_is_silent_and_the_pose_says_so() {
+    let dir = scratch("loc", "controller-silent");
+    // Standing 2 s at each position, so a standing frame follows the outage.
+    let scenario = format!("{SMALL}[gait]\nsettled_frames = 8\n").replace("loc-small", "loc-silent");
+    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[("rate_hz = 8.0 ", "rate_hz = 4.0 ")]);
+    let run_id = format!("silent-{}", std::process::id());
+    let child = start(&config, &run_id);
+    let run = dir.join("recordings").join(&run_id);
+    let started = Instant::now();
+    // Once the capture is into the first cycle (frame 4 of 41 at 4 frames/s).
+    let pid = loop {
+        assert!(started.elapsed() < Duration::from_secs(600), "the session never started");
+        let at = sgloc_runtime::cursor::read(&run.join("capture.cursor")).ok().flatten().map_or(0, |c| c.next_sequence);
+        if at >= 4 {
+            break stage_pid(&run_id, "robot", Some(0)).expect("the controller runs");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_millis(1500));
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    let out = finish(child, Duration::from_secs(600));
+    assert!(!out.stderr.contains("restarting `robot`"), "{}", out.stderr);
+    assert!(out.stderr.contains("no joint state from the controller at this frame: the pose has no kinematics"), "{}", out.stderr);
+    assert!(out.stderr.contains("no controller reading covers this frame's exposure"), "{}", out.stderr);
+    let s = summary(&dir, &run_id);
+    assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
+    assert_eq!(s["claws"]["in_true_tube"], s["claws"]["snapped"], "{}", s["claws"]);
+    assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn the_python_example_reads_robot_poses_that_match_the_summary() {
     let dir = scratch("loc", "python");

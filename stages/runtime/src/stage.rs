@@ -855,7 +855,13 @@ fn waitset() -> Result<WaitSet<Ipc>> {
 }
 
 fn is_signal(result: &WaitSetRunResult) -> bool {
-    matches!(result, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt)
+    match result {
+        WaitSetRunResult::TerminationRequest => true,
+        // Any signal interrupts the wait (a SIGCONT after a SIGSTOP, say): only SIGTERM or
+        // SIGINT stop the stage. A stage that took SIGCONT for a stop ended mid-session.
+        WaitSetRunResult::Interrupt => iceoryx2_bb_posix::signal::SignalHandler::termination_requested(),
+        _ => false,
+    }
 }
 
 /// One connected input of a filter stage, as declared.
