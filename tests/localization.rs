@@ -355,11 +355,12 @@ fn a_python_controller_on_its_own_clock_drives_the_pipeline() {
     assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
     assert_eq!(s["claws"]["wrong_unflagged"], 0);
     assert_eq!(s["probe_guides"]["right_tubes"], 3, "{}", s["probe_guides"]);
-    // The stages found the controller's clock 37 ms ahead (within the transport's delay).
+    // The stages found the controller's clock 37 ms ahead (within the transport's floor, the
+    // smallest delay of a second of readings).
     let offset: f64 = out
         .stderr
         .lines()
-        .find_map(|l| l.split("[extrinsics] INFO: controller clock: host = controller ").nth(1)?.split(" ms").next()?.parse().ok())
+        .find_map(|l| l.split("[extrinsics] INFO: controller clock at the end: host = controller ").nth(1)?.split(" ms").next()?.parse().ok())
         .unwrap_or_else(|| panic!("no clock estimate logged: {}", out.stderr));
     assert!((offset + 37.0).abs() < 5.0, "estimated {offset} ms");
     assert_eq!(positions(&dir.join("recordings").join(&run_id)).len(), 3);

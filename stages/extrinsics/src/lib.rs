@@ -125,8 +125,8 @@ fn settings(p: &ExtrinsicsParams) -> Settings {
 
 pub struct ExtrinsicsStage {
     core: ExtrinsicsCore,
-    /// Frames whose robot state is not known yet, oldest first, with when each arrived.
-    pending: std::collections::VecDeque<(MarkerDetections, std::time::Instant)>,
+    /// Frames whose robot state is not known yet.
+    waiting: sgloc_runtime::controller::Waiting<MarkerDetections>,
     /// The controller's readings and events on the host's clock; `None` without a controller
     /// (then every claw counts as anchored).
     controller: Option<sgloc_runtime::controller::ControllerTrack>,
@@ -201,7 +201,7 @@ impl Stage for ExtrinsicsStage {
         if let Some(c) = &controller {
             ctx.info(&describe_controller(c.params()));
         }
-        Ok(Self { core, pending: Default::default(), controller, state_path, camera: loaded.camera, last_published: None })
+        Ok(Self { core, waiting: Default::default(), controller, state_path, camera: loaded.camera, last_published: None })
     }
 
     fn on_start(&mut self, ctx: &mut Context) -> Result<()> {
@@ -224,7 +224,11 @@ impl Stage for ExtrinsicsStage {
         match input {
             IN_DETECTIONS => {
                 let d = *sample.message::<MarkerDetections>()?;
-                self.pending.push_back((d, std::time::Instant::now()));
+                match self.controller {
+                    // Without a controller every claw counts as anchored: nothing to wait for.
+                    None => return self.process(ctx, &d, None),
+                    Some(_) => self.waiting.push(d, d.capture_time_ns),
+                }
             }
             IN_JOINTS => {
                 let j = sample.message::<JointState>()?;
@@ -269,7 +273,15 @@ impl Stage for ExtrinsicsStage {
     }
 
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
-        self.release(ctx, true)
+        self.release(ctx, true)?;
+        // The clock map as the session left it (the first estimate is one message's delay).
+        if let Some(c) = &self.controller {
+            if let Some(offset) = c.covered_until_ns().and_then(|t| c.clock.offset_ns(t)) {
+                let drift = c.clock.drift_ppm().map_or(String::new(), |d| format!(", drift {d:+.1} ppm"));
+                ctx.info(&format!("controller clock at the end: host = controller {:+.3} ms{drift}", offset / 1e6));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -312,25 +324,20 @@ impl ExtrinsicsStage {
     /// Hands on every waiting frame whose robot state is known (or waited long enough), in
     /// order; `all` at the end of the stream.
     fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
-        use sgloc_runtime::controller::Lookup;
-        while let Some((d, arrived)) = self.pending.front() {
-            let (d, waited_ms) = (*d, if all { f64::INFINITY } else { arrived.elapsed().as_secs_f64() * 1e3 });
-            let robot = match self.controller.as_mut() {
-                None => None,
-                Some(c) => match c.at(d.capture_time_ns, waited_ms) {
-                    Lookup::NotYet => break,
-                    Lookup::Ready(r) => Some(Some(r)),
-                    Lookup::Missing { why } => {
-                        ctx.set_frame_time(d.sequence, d.capture_time_ns);
-                        ctx.warn(&format!("frame {}: {why}: no claw taken as anchored", d.sequence));
-                        Some(None)
-                    }
-                },
-            };
+        let Some(controller) = self.controller.as_mut() else { return Ok(()) };
+        for r in self.waiting.ready(controller, all) {
+            let d = r.frame;
             // How long the frame waited for the controller (`controller_wait` in the stats).
-            ctx.measure("controller_wait", d.sequence, arrived.elapsed().as_nanos() as u64);
-            self.pending.pop_front();
-            self.process(ctx, &d, robot)?;
+            ctx.measure("controller_wait", d.sequence, r.waited_ns);
+            let robot = match r.robot {
+                Ok(at) => Some(at),
+                Err(why) => {
+                    ctx.set_frame_time(d.sequence, d.capture_time_ns);
+                    ctx.warn(&format!("frame {}: {why}: no claw taken as anchored", d.sequence));
+                    None
+                }
+            };
+            self.process(ctx, &d, Some(robot))?;
         }
         Ok(())
     }

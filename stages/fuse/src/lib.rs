@@ -245,8 +245,8 @@ impl FuseCore {
 
 pub struct FuseStage {
     core: FuseCore,
-    /// Frames whose joint state is not known yet, oldest first, with when each arrived.
-    pending: std::collections::VecDeque<(SnappedClaws, std::time::Instant)>,
+    /// Frames whose joint state is not known yet.
+    waiting: sgloc_runtime::controller::Waiting<SnappedClaws>,
     controller: sgloc_runtime::controller::ControllerTrack,
     last_source: Option<u32>,
     /// The inspection record: a line per completed crawl cycle.
@@ -277,7 +277,7 @@ impl Stage for FuseStage {
             .map_err(|e| anyhow!("cannot open the inspection record in {}: {e}", ctx.run_dir.display()))?;
         Ok(Self {
             core: FuseCore::new(robot, sheet),
-            pending: Default::default(),
+            waiting: Default::default(),
             // Fuse reads the joints, not the gait events: no frame waits for an event.
             controller: sgloc_runtime::controller::ControllerTrack::with_events(p.controller, false),
             last_source: None,
@@ -289,7 +289,7 @@ impl Stage for FuseStage {
         match input {
             0 => {
                 let s = *sample.message::<SnappedClaws>()?;
-                self.pending.push_back((s, std::time::Instant::now()));
+                self.waiting.push(s, s.capture_time_ns);
             }
             _ => {
                 let j = sample.message::<JointState>()?;
@@ -312,17 +312,9 @@ impl Stage for FuseStage {
 impl FuseStage {
     /// Hands on every waiting frame whose joint state is known (or waited long enough).
     fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
-        use sgloc_runtime::controller::Lookup;
-        while let Some((snapped, arrived)) = self.pending.front() {
-            let (snapped, waited_ms) = (*snapped, if all { f64::INFINITY } else { arrived.elapsed().as_secs_f64() * 1e3 });
-            let joints = match self.controller.at(snapped.capture_time_ns, waited_ms) {
-                Lookup::NotYet => break,
-                Lookup::Ready(r) => Some(r.joints),
-                Lookup::Missing { .. } => None,
-            };
-            ctx.measure("controller_wait", snapped.sequence, arrived.elapsed().as_nanos() as u64);
-            self.pending.pop_front();
-            self.process(ctx, snapped, joints)?;
+        for r in self.waiting.ready(&mut self.controller, all) {
+            ctx.measure("controller_wait", r.frame.sequence, r.waited_ns);
+            self.process(ctx, r.frame, r.robot.ok().map(|at| at.joints))?;
         }
         Ok(())
     }

@@ -419,6 +419,48 @@ impl ControllerTrack {
     }
 }
 
+/// Frames waiting for the controller's state at their exposure, oldest first: what extrinsics
+/// and fuse hold between a frame's arrival and its reading.
+pub struct Waiting<T> {
+    frames: VecDeque<(T, u64, std::time::Instant)>,
+}
+
+impl<T> Default for Waiting<T> {
+    fn default() -> Self {
+        Self { frames: VecDeque::new() }
+    }
+}
+
+/// A frame handed on: the robot's state at it, or why it is not known; and how long it waited.
+pub struct Released<T> {
+    pub frame: T,
+    pub robot: Result<RobotAt, &'static str>,
+    pub waited_ns: u64,
+}
+
+impl<T> Waiting<T> {
+    pub fn push(&mut self, frame: T, exposure_ns: u64) {
+        self.frames.push_back((frame, exposure_ns, std::time::Instant::now()));
+    }
+
+    /// The frames whose state is known, or that waited `max_wait_ms` (every one, `all`: the
+    /// stream ended), in order; the first still waiting and those behind it stay.
+    pub fn ready(&mut self, track: &mut ControllerTrack, all: bool) -> Vec<Released<T>> {
+        let mut out = Vec::new();
+        while let Some((_, exposure_ns, arrived)) = self.frames.front() {
+            let waited_ms = if all { f64::INFINITY } else { arrived.elapsed().as_secs_f64() * 1e3 };
+            let robot = match track.at(*exposure_ns, waited_ms) {
+                Lookup::NotYet => break,
+                Lookup::Ready(r) => Ok(r),
+                Lookup::Missing { why } => Err(why),
+            };
+            let (frame, _, arrived) = self.frames.pop_front().expect("present");
+            out.push(Released { frame, robot, waited_ns: arrived.elapsed().as_nanos() as u64 });
+        }
+        out
+    }
+}
+
 /// An angle difference in (−π, π].
 fn wrap(d: f64) -> f64 {
     let tau = std::f64::consts::TAU;
@@ -576,6 +618,25 @@ mod tests {
         track.reading(&reading(0, 100, 0.0, 0b1111, 0), 100 * MS);
         track.reading(&reading(1, 105, 0.0, 0b1111, 3), 105 * MS);
         assert!(matches!(track.at(104 * MS, 0.0), Lookup::Ready(_)));
+    }
+
+    #[test]
+    fn waiting_frames_leave_in_order_once_covered_or_given_up_on() {
+        let mut track = ControllerTrack::new(configured(0.0));
+        let mut waiting = Waiting::default();
+        track.reading(&reading(0, 100, 0.0, 0b1111, 0), 100 * MS);
+        for (frame, at) in [(1u64, 101u64), (2, 103), (3, 107)] {
+            waiting.push(frame, at * MS);
+        }
+        assert!(waiting.ready(&mut track, false).is_empty(), "no reading covers frame 1 yet");
+        track.reading(&reading(1, 105, 0.0, 0b1111, 0), 105 * MS);
+        let out = waiting.ready(&mut track, false);
+        assert_eq!(out.iter().map(|r| r.frame).collect::<Vec<_>>(), [1, 2], "frame 3 (107) still waits");
+        assert!(out.iter().all(|r| r.robot.is_ok()));
+        // At the end of the stream the rest go, without a state.
+        let out = waiting.ready(&mut track, true);
+        assert_eq!(out.len(), 1);
+        assert_eq!((out[0].frame, out[0].robot.as_ref().err().copied()), (3, Some("no controller reading covers this frame's exposure")));
     }
 
     #[test]
