@@ -61,13 +61,18 @@ pub struct Position {
     pub arm_inside_field: bool,
 }
 
+/// The snapping's and the four-claw check's flags of `flags` by name (`summary.json` and
+/// `positions.jsonl` both name them so).
+pub fn review_flag_names(flags: u32) -> Vec<String> {
+    [(CLAW_CORRECTED, "corrected"), (CLAW_NEEDS_REVIEW, "needs_review"), (CLAW_AMBIGUOUS, "ambiguous"), (CLAW_OFF_TUBE, "off_tube")]
+        .into_iter()
+        .filter(|(bit, _)| flags & bit != 0)
+        .map(|(_, name)| name.to_owned())
+        .collect()
+}
+
 fn flag_names(snapped_flags: u32, pose_flags: u32, kinematics: bool) -> Vec<String> {
-    let mut names = Vec::new();
-    for (bit, name) in [(CLAW_CORRECTED, "corrected"), (CLAW_NEEDS_REVIEW, "needs_review"), (CLAW_AMBIGUOUS, "ambiguous"), (CLAW_OFF_TUBE, "off_tube")] {
-        if (snapped_flags | pose_flags) & bit != 0 {
-            names.push(name.to_owned());
-        }
-    }
+    let mut names = review_flag_names(snapped_flags | pose_flags);
     for (bit, name) in [(CLAW_FROM_VISION, "from_vision"), (CLAW_FROM_KINEMATICS, "from_kinematics")] {
         if pose_flags & bit != 0 {
             names.push(name.to_owned());

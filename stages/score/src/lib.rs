@@ -10,7 +10,7 @@ use anyhow::{Context as _, Result};
 use serde::{Deserialize, Serialize};
 use sgloc_msgs::{
     CameraExtrinsics, ClawEstimates, ClawObservation, CrawlPhase, ExtrinsicsReason, GroundTruth, PoseSource, RobotPose, SnappedClaws, TruthClaw,
-    CLAW_AMBIGUOUS, CLAW_CORRECTED, CLAW_NEEDS_REVIEW, CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED,
+    CLAW_SEEN, CLAW_SNAPPED,
 };
 use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
@@ -96,21 +96,6 @@ pub struct Scorer {
     pub frames: u64,
 }
 
-fn flag_names(flags: u32) -> Vec<String> {
-    let mut out: Vec<String> = Vec::new();
-    for (bit, name) in [
-        (CLAW_CORRECTED, "corrected"),
-        (CLAW_NEEDS_REVIEW, "needs_review"),
-        (CLAW_AMBIGUOUS, "ambiguous"),
-        (CLAW_OFF_TUBE, "off_tube"),
-    ] {
-        if flags & bit != 0 {
-            out.push(name.to_owned());
-        }
-    }
-    out
-}
-
 /// From a claw's estimate (before snapping) to its true axis, mm.
 fn claw_error_mm(o: &ClawObservation, t: &TruthClaw) -> f64 {
     (o.position_mm[0] - t.x_mm).hypot(o.position_mm[1] - t.y_mm)
@@ -182,7 +167,7 @@ impl Scorer {
                     true_tube: [t.tube_row, t.tube_col],
                     error_mm: est.map(|o| claw_error_mm(&o, t)),
                     estimate_mm: est.map(|o| o.position_mm),
-                    flags: snap.map(|s| flag_names(s.claw_flags)).unwrap_or_default(),
+                    flags: snap.map(|s| sgloc_runtime::positions::review_flag_names(s.claw_flags)).unwrap_or_default(),
                 });
             }
             let guides_right = pose_valid.filter(|q| q.guides_valid == 1).map(|q| {
@@ -456,7 +441,7 @@ pub fn true_position(cycle: u32, t: &GroundTruth) -> sgloc_runtime::positions::T
 #[cfg(test)]
 mod tests {
     use super::*;
-    use sgloc_msgs::{ClawObservation, SnappedClaw, TruthClaw, CLAW_ANCHORED};
+    use sgloc_msgs::{ClawObservation, SnappedClaw, TruthClaw, CLAW_ANCHORED, CLAW_NEEDS_REVIEW};
 
     fn parts(cycle: u32, phase: CrawlPhase, est_x: f64, tube_col: i32, flags: u32) -> Parts {
         let mut truth = GroundTruth { cycle, phase: phase as u32, claw_count: 1, ..Default::default() };
