@@ -383,7 +383,15 @@ impl Stage for Capture {
                     w.epoch_ns = now_ns().saturating_sub(sequence * w.period_ns);
                     w.write(&ctx.run_dir)?;
                 }
-                w.exposure_ns(sequence)
+                // No camera delivers a frame before it is exposed. The pacing ticks from before
+                // the first frame was read, so a frame read faster than the first one would go
+                // out early and wait downstream for a controller reading of its future.
+                let exposure = w.exposure_ns(sequence);
+                let early_ns = exposure.saturating_sub(now_ns()).min(w.period_ns);
+                if early_ns > 0 {
+                    std::thread::sleep(Duration::from_nanos(early_ns));
+                }
+                exposure
             }
             None => now_ns(),
         };

@@ -8,7 +8,10 @@
 //!   drift. A step of the controller's clock (a jump of more than `jump_ms`, held by
 //!   [`JUMP_CONFIRM`] readings in a row) is detected and taken up: the offset is re-based.
 //! - **Lookup.** A frame's joint angles are interpolated between the two readings around its
-//!   exposure; the anchored mask and encoder counts are those of the reading at or before it;
+//!   exposure (readings more than `max_gap_ms` apart are not interpolated: the controller was
+//!   silent, and the nearer reading serves only if it is within half of that); the anchored
+//!   mask is that of the reading at or before it, with the gait events it did not count yet
+//!   applied up to the exposure (after a silence that reading is old, the events are exact);
 //!   its gait events are those at or before it not yet given to an earlier frame. A frame is
 //!   ready once a reading at or after its exposure is in and every gait event published before
 //!   that reading has arrived (`gait_events_published`); a frame not covered within
@@ -33,6 +36,9 @@ fn default_max_wait_ms() -> f64 {
 fn default_jump_ms() -> f64 {
     250.0
 }
+fn default_max_gap_ms() -> f64 {
+    50.0
+}
 
 /// How a stage maps the controller's clock (`controller = { ... }` in its params).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -51,11 +57,21 @@ pub struct ControllerParams {
     /// (usually 0).
     #[serde(default)]
     pub latch_lead_ms: f64,
+    /// Two readings further apart than this are not interpolated between, ms (a controller
+    /// at 100 Hz or more reads every 10 ms; a longer gap is a silence).
+    #[serde(default = "default_max_gap_ms")]
+    pub max_gap_ms: f64,
 }
 
 impl Default for ControllerParams {
     fn default() -> Self {
-        Self { clock_offset_ms: None, max_wait_ms: default_max_wait_ms(), jump_ms: default_jump_ms(), latch_lead_ms: 0.0 }
+        Self {
+            clock_offset_ms: None,
+            max_wait_ms: default_max_wait_ms(),
+            jump_ms: default_jump_ms(),
+            latch_lead_ms: 0.0,
+            max_gap_ms: default_max_gap_ms(),
+        }
     }
 }
 
@@ -71,6 +87,9 @@ impl ControllerParams {
         }
         if !(finite(self.jump_ms) && self.jump_ms > 0.0) {
             return Err(("controller.jump_ms".into(), format!("{}: must be > 0 ms", self.jump_ms)));
+        }
+        if !(finite(self.max_gap_ms) && self.max_gap_ms > 0.0 && self.max_gap_ms <= 10_000.0) {
+            return Err(("controller.max_gap_ms".into(), format!("{}: more than 0, at most 10000 ms", self.max_gap_ms)));
         }
         if !(finite(self.latch_lead_ms) && self.latch_lead_ms.abs() <= 1000.0) {
             return Err(("controller.latch_lead_ms".into(), format!("{}: -1000 to 1000 ms", self.latch_lead_ms)));
@@ -226,6 +245,9 @@ pub struct RobotAt {
     pub events: Vec<GaitEvent>,
     /// How far the reading used for the mask is from the exposure, ns.
     pub reading_age_ns: u64,
+    /// Whether `joints`' angles are the robot's at the exposure: false when the controller was
+    /// silent around it (no reading within half of `max_gap_ms`); the mask is still exact.
+    pub angles_known: bool,
 }
 
 /// What a lookup found.
@@ -247,6 +269,9 @@ pub struct ControllerTrack {
     readings: VecDeque<(u64, JointState)>,
     /// (host time, event) not yet given to a frame, oldest first.
     events: VecDeque<(u64, GaitEvent)>,
+    /// (host time, event) of the last seconds, given or not: what changes the anchored mask
+    /// after a reading.
+    history: VecDeque<(u64, GaitEvent)>,
     /// Events received since the controller (re)started: the next expected `sequence`.
     events_received: u64,
     last_reading_sequence: Option<u64>,
@@ -280,6 +305,7 @@ impl ControllerTrack {
             params,
             readings: VecDeque::new(),
             events: VecDeque::new(),
+            history: VecDeque::new(),
             events_received: 0,
             last_reading_sequence: None,
             last_event_sequence: None,
@@ -346,11 +372,14 @@ impl ControllerTrack {
         let host = self.clock.to_host(e.controller_time_ns).filter(|h| *h <= arrival_ns + jump).unwrap_or(arrival_ns);
         let at = self.events.iter().rposition(|(t, _)| *t <= host).map_or(0, |i| i + 1);
         self.events.insert(at, (host, *e));
+        let at = self.history.iter().rposition(|(t, _)| *t <= host).map_or(0, |i| i + 1);
+        self.history.insert(at, (host, *e));
     }
 
     fn restarted(&mut self) -> ClockNote {
         self.clock.reset();
         self.readings.clear();
+        self.history.clear();
         self.held.clear();
         // The events' count restarts with the controller's first event (see `event`).
         ClockNote::Restarted
@@ -393,29 +422,56 @@ impl ControllerTrack {
             return Lookup::NotYet;
         }
         let (t0, r0) = if after > 0 { self.readings[after - 1] } else { (t1, r1) };
-        let mut joints = if t1 == exposure_ns || after == 0 { r1 } else { r0 };
-        if t1 > t0 {
-            let w = (exposure_ns.saturating_sub(t0)) as f64 / (t1 - t0) as f64;
-            let lerp = |a: f64, b: f64| a + w * wrap(b - a);
-            for leg in 0..MAX_LEGS {
-                for k in 0..MAX_LEG_JOINTS {
-                    joints.leg_joints_rad[leg][k] = lerp(r0.leg_joints_rad[leg][k], r1.leg_joints_rad[leg][k]);
+        let (at_or_before, before) = if t1 == exposure_ns || after == 0 { (t1, r1) } else { (t0, r0) };
+        let mut joints = before;
+        let max_gap_ns = (self.params.max_gap_ms * 1e6) as u64;
+        let angles_known = if t1 - t0 <= max_gap_ns {
+            if t1 > t0 {
+                let w = (exposure_ns.saturating_sub(t0)) as f64 / (t1 - t0) as f64;
+                let lerp = |a: f64, b: f64| a + w * wrap(b - a);
+                for leg in 0..MAX_LEGS {
+                    for k in 0..MAX_LEG_JOINTS {
+                        joints.leg_joints_rad[leg][k] = lerp(r0.leg_joints_rad[leg][k], r1.leg_joints_rad[leg][k]);
+                    }
+                }
+                for k in 0..joints.arm_joints_rad.len() {
+                    joints.arm_joints_rad[k] = lerp(r0.arm_joints_rad[k], r1.arm_joints_rad[k]);
                 }
             }
-            for k in 0..joints.arm_joints_rad.len() {
-                joints.arm_joints_rad[k] = lerp(r0.arm_joints_rad[k], r1.arm_joints_rad[k]);
+            true
+        } else {
+            // A silence around the exposure: the legs may have moved in it, so no
+            // interpolation; the nearer reading serves if it is close enough.
+            let (near_t, near) = if exposure_ns - t0 <= t1 - exposure_ns { (t0, r0) } else { (t1, r1) };
+            joints.leg_joints_rad = near.leg_joints_rad;
+            joints.arm_joints_rad = near.arm_joints_rad;
+            near_t.abs_diff(exposure_ns) <= max_gap_ns / 2
+        };
+        if self.takes_events {
+            // The events the reading had not counted, up to the exposure, change its mask.
+            for (_, e) in self.history.iter().filter(|(t, e)| *t <= exposure_ns && e.sequence >= u64::from(before.gait_events_published)) {
+                let bit = if (1..=32).contains(&e.claw) { 1u32 << (e.claw - 1) } else { 0 };
+                match sgloc_msgs::GaitEventKind::from_u32(e.kind) {
+                    Some(sgloc_msgs::GaitEventKind::LegReleased) => joints.anchored_mask &= !bit,
+                    Some(sgloc_msgs::GaitEventKind::LegAnchored) => joints.anchored_mask |= bit,
+                    _ => {}
+                }
             }
         }
-        let at_or_before = if t1 == exposure_ns { t1 } else { t0 };
         let mut events = Vec::new();
         while self.events.front().is_some_and(|(t, _)| *t <= exposure_ns) {
             events.push(self.events.pop_front().expect("present").1);
         }
-        // Readings long before this frame are not needed again (frames come in order).
-        while self.readings.len() > 2 && self.readings[1].0 < exposure_ns.saturating_sub(2_000_000_000) {
+        // Readings and events long before this frame are not needed again (frames come in order).
+        let horizon = exposure_ns.saturating_sub(2_000_000_000);
+        while self.readings.len() > 2 && self.readings[1].0 < horizon {
             self.readings.pop_front();
         }
-        Lookup::Ready(RobotAt { joints, events, reading_age_ns: exposure_ns.saturating_sub(at_or_before) })
+        let oldest_reading = self.readings.front().map_or(0, |(t, _)| *t);
+        while self.history.front().is_some_and(|(t, _)| *t < horizon.min(oldest_reading)) {
+            self.history.pop_front();
+        }
+        Lookup::Ready(RobotAt { joints, events, reading_age_ns: exposure_ns.saturating_sub(at_or_before), angles_known })
     }
 }
 
@@ -508,6 +564,27 @@ mod tests {
         // Past the newest reading: wait, then go on without.
         assert_eq!(track.at(11_006 * MS, 0.0), Lookup::NotYet);
         assert!(matches!(track.at(11_006 * MS, 100.0), Lookup::Missing { .. }));
+    }
+
+    #[test]
+    fn after_a_silence_the_mask_follows_the_events_and_the_angles_are_not_interpolated_across_it() {
+        let mut track = ControllerTrack::new(configured(0.0));
+        let claw = |mut e: GaitEvent, c: u32| {
+            e.claw = c;
+            e
+        };
+        track.reading(&reading(0, 100, 0.0, 0b1111, 0), 100 * MS);
+        // Silent from 100 to 1600 ms, while claw 1 was released (500) and anchored again (1200).
+        track.event(&claw(event(0, 500, GaitEventKind::LegReleased), 1), 1600 * MS);
+        track.event(&claw(event(1, 1200, GaitEventKind::LegAnchored), 1), 1600 * MS);
+        track.reading(&reading(1, 1600, 1.0, 0b1111, 2), 1600 * MS);
+        let Lookup::Ready(r) = track.at(800 * MS, 0.0) else { panic!() };
+        assert_eq!(r.joints.anchored_mask, 0b1110, "claw 1 was in the air at 800 ms");
+        assert!(!r.angles_known, "no reading within 25 ms of 800");
+        let Lookup::Ready(r) = track.at(1590 * MS, 0.0) else { panic!() };
+        assert_eq!(r.joints.anchored_mask, 0b1111, "claw 1 anchored again at 1200 ms");
+        assert!(r.angles_known);
+        assert_eq!(r.joints.leg_joints_rad[0][0], 1.0, "the nearer reading's angles, not a blend across the silence");
     }
 
     #[test]
