@@ -290,6 +290,10 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         eprintln!("sgloc: streaming every stage to the Rerun viewer at {url}");
     }
     let viewer = viewer.as_deref();
+    // The viewer's layout, once per run: in the run's files and on the live viewer.
+    if let Err(e) = sgloc_runtime::layout::write(&run_dir, &run_id, viewer) {
+        eprintln!("sgloc: WARN: the viewer layout was not written: {e:#}");
+    }
     let log = options
         .stage_log
         .as_ref()
@@ -469,6 +473,13 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     if let Some(summary) = summary.and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()) {
         println!("{}", cycle_table(&summary));
         println!("summary: {}", summary_path.display());
+    }
+    // The session's report, from what the run recorded (`sgloc report` writes it again).
+    if options.report && run_dir.join(sgloc_runtime::positions::POSITIONS_FILE).is_file() {
+        match crate::report::write(&run_dir) {
+            Ok(r) => println!("report: {}", r.dir.join("index.html").display()),
+            Err(e) => eprintln!("sgloc: the session report was not written: {e:#}"),
+        }
     }
     eprintln!("sgloc: recording: {}  (view: sgloc view {run_id})", run_dir.display());
     Ok(end)

@@ -7,6 +7,7 @@ mod clocks;
 mod eval;
 mod launcher;
 mod progress;
+mod report;
 mod soak;
 
 use anyhow::{bail, Context as _, Result};
@@ -224,6 +225,15 @@ enum Commands {
         pipelines: PathBuf,
     },
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
+    /// The session's report in RUN/report/: the tube-sheet map (PNG), the cycles and the
+    /// tubes the probe guides faced (CSV), and one HTML page with the run's figures.
+    Report {
+        /// A run id under the recordings directory, or a run directory.
+        run: String,
+        /// Pipeline file whose `run.recordings_dir` holds the run.
+        #[arg(long, default_value = "pipeline.toml")]
+        config: PathBuf,
+    },
     View {
         /// A run id under the recordings directory, or a run directory.
         run: String,
@@ -272,6 +282,11 @@ fn real_main() -> Result<ExitCode> {
             })
         }
         Commands::View { run, config } => view(&run, &config),
+        Commands::Report { run, config } => {
+            let written = report::write(&run_dir_of(&run, &config)?)?;
+            println!("{} cycles: {}", written.cycles, written.dir.join("index.html").display());
+            Ok(ExitCode::SUCCESS)
+        }
         Commands::Clocks { offsets_ms, config, out, json } => {
             let report = clocks::run(&clocks::ClocksOptions { config, offsets_ms, out })?;
             print!("{}", clocks::table(&report));
@@ -404,18 +419,18 @@ fn sim(scenario: &Path, out: &Path) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn view(run: &str, config: &Path) -> Result<ExitCode> {
+/// A run id under the pipeline's recordings directory, or a run directory.
+fn run_dir_of(run: &str, config: &Path) -> Result<PathBuf> {
     let as_dir = PathBuf::from(run);
-    let run_dir = if as_dir.is_dir() {
-        as_dir
-    } else {
-        let recordings = if config.exists() {
-            sgloc_runtime::PipelineConfig::load(config)?.recordings_dir()
-        } else {
-            PathBuf::from("recordings")
-        };
-        recordings.join(run)
-    };
+    if as_dir.is_dir() {
+        return Ok(as_dir);
+    }
+    let recordings = if config.exists() { sgloc_runtime::PipelineConfig::load(config)?.recordings_dir() } else { PathBuf::from("recordings") };
+    Ok(recordings.join(run))
+}
+
+fn view(run: &str, config: &Path) -> Result<ExitCode> {
+    let run_dir = run_dir_of(run, config)?;
     // A run whose launcher was killed left segments without their footer: given now, unless
     // the run is still live (its newest segments are being written).
     let run_id = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();

@@ -202,14 +202,15 @@ fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Claw 1's marker knocked 18 mm off its axis for cycle 2: farther than any point of a 25 mm
+/// triangular lattice is from its nearest tube (14.4 mm), so it snaps to a neighbour.
+fn shifted_marker_scenario() -> String {
+    format!("{SMALL}[[faults]]\nkind = \"marker_shift\"\nclaw = 1\noffset_mm = [0.0, 18.0]\ncycles = [2]\n").replace("loc-small", "loc-shift")
+}
+
 #[test]
 fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
-    // Claw 1's marker knocked 18 mm off its axis for cycle 2: farther than any point of a
-    // 25 mm triangular lattice is from its nearest tube (14.4 mm), so it snaps to a neighbour.
-    let scenario = format!(
-        "{SMALL}[[faults]]\nkind = \"marker_shift\"\nclaw = 1\noffset_mm = [0.0, 18.0]\ncycles = [2]\n"
-    )
-    .replace("loc-small", "loc-shift");
+    let scenario = shifted_marker_scenario();
     let dir = scratch("loc", "shift");
     let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[]);
     let out = run(&config, "shift");
@@ -565,5 +566,137 @@ fn viewer_streams_every_stage_live_beside_the_files() {
     for e in entities {
         assert!(f(&q[e]["frame_rows"]) >= 10.0, "{e} did not reach the viewer: {q}");
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// What a headless Chromium shows of a page: its DOM after load, and a screenshot.
+fn browse(page: &Path, shot: &Path) -> String {
+    let url = format!("file://{}", page.canonicalize().unwrap().display());
+    let base = ["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars"];
+    let dom = Command::new("chromium").args(base).args(["--dump-dom", &url]).output().expect("chromium (apt install chromium)");
+    assert!(dom.status.success(), "chromium --dump-dom: {}", String::from_utf8_lossy(&dom.stderr));
+    let screenshot = Command::new("chromium")
+        .args(base)
+        .args(["--window-size=1400,2400", &format!("--screenshot={}", shot.display()), &url])
+        .output()
+        .unwrap();
+    assert!(screenshot.status.success() && shot.is_file(), "chromium --screenshot: {}", String::from_utf8_lossy(&screenshot.stderr));
+    String::from_utf8(dom.stdout).unwrap()
+}
+
+/// Pixels of a screenshot within 12 of `rgb` on every channel.
+fn pixels_of(shot: &Path, rgb: [u8; 3]) -> usize {
+    use opencv::prelude::*;
+    let img = opencv::imgcodecs::imread(shot.to_str().unwrap(), opencv::imgcodecs::IMREAD_COLOR).unwrap();
+    let bytes = img.data_bytes().unwrap();
+    bytes.chunks_exact(3).filter(|p| (0..3).all(|k| (i32::from(p[2 - k]) - i32::from(rgb[k])).abs() <= 12)).count()
+}
+
+/// The session's report (`sgloc run` writes it at the end) as a browser shows it: the maps with
+/// the corrected claw's tube in doubt, a table row per recorded cycle, the figures; and the
+/// viewer layout in the run's recordings, read back with the Rerun SDK.
+#[test]
+fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_reads_back() {
+    use sgloc_runtime::sheet_map::Category;
+    let dir = scratch("loc", "report");
+    let config = pipeline(&dir, "pipeline.toml", Some(&shifted_marker_scenario()), &[]);
+    let out = run(&config, "report");
+    let run_dir = dir.join("recordings/report");
+    let index = run_dir.join("report/index.html");
+    assert!(out.stdout.contains("report: ") && index.is_file(), "{}", out.stdout);
+    let records = positions(&run_dir);
+    assert_eq!(records.len(), 3);
+
+    // The CSVs: a line per cycle; a line per guide and cycle with the record's tubes.
+    let report = run_dir.join("report");
+    let cycles = std::fs::read_to_string(report.join("cycles.csv")).unwrap();
+    assert_eq!(cycles.lines().count(), 1 + records.len(), "{cycles}");
+    let guides = std::fs::read_to_string(report.join("guide_tubes.csv")).unwrap();
+    let mut lines = guides.lines();
+    assert_eq!(lines.next(), Some("row,column,cycle,guide,time_utc,flags"));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 2 * records.len(), "{guides}");
+    for (r, _) in &records {
+        let g = r.guide_tubes.expect("guides known at every cycle");
+        for (k, tube) in g.iter().enumerate() {
+            let row = rows.iter().find(|f| f[2] == r.cycle.to_string() && f[3] == (k + 1).to_string()).unwrap();
+            assert_eq!((row[0].parse::<i32>().unwrap(), row[1].parse::<i32>().unwrap()), (tube[0], tube[1]));
+            assert_eq!(row[5].contains("corrected"), r.cycle == 2, "{row:?}");
+        }
+    }
+
+    // The page as Chromium shows it.
+    let shot = dir.join("report.png");
+    let dom = browse(&index, &shot);
+    assert!(dom.contains("<span id=\"run\">report</span>"), "{dom}");
+    assert_eq!(dom.matches("<tr data-cycle=").count(), records.len(), "a table row per cycle");
+    let flagged = dom.split("<tr data-cycle=\"2\">").nth(1).and_then(|r| r.split("</tr>").next()).expect("cycle 2's row");
+    assert!(flagged.contains("class=\"flag\"") && flagged.contains("corrected") && flagged.contains("needs_review"), "{flagged}");
+    for (key, value) in [("cycles", "3"), ("corrected", "1"), ("needs_review", "1"), ("doubt", "3")] {
+        assert!(dom.contains(&format!("<tr data-key=\"{key}\"><th>")), "{key}");
+        let row = dom.split(&format!("<tr data-key=\"{key}\">")).nth(1).unwrap().split("</tr>").next().unwrap();
+        assert!(row.ends_with(&format!("<td>{value}</td>")), "{key}: {row}");
+    }
+    assert!(dom.contains("<tr data-key=\"in_true_tube\"><th>claws in their true tube / estimated</th><td>12 / 12</td>"), "{dom}");
+    // The maps are on the screen: the faced tubes' green and the doubtful tubes' red fill far
+    // more than their legend dots (about 200 pixels each).
+    let faced = pixels_of(&shot, Category::Faced.rgb());
+    let doubt = pixels_of(&shot, Category::Doubt.rgb());
+    let visited = pixels_of(&shot, Category::Visited.rgb());
+    assert!(faced > 2000 && doubt > 1500 && visited > 2000, "faced {faced}, doubt {doubt}, visited {visited} pixels");
+
+    // The viewer layout: one blueprint in the run's files, the views of the table.
+    let files = sgloc_runtime::recording::run_recordings(&run_dir).unwrap();
+    let read = Command::new("python3").arg(format!("{REPO}/tests/rrd_blueprint.py")).args(&files).output().unwrap();
+    assert!(read.status.success(), "rrd_blueprint.py: {}", String::from_utf8_lossy(&read.stderr));
+    let layouts: Value = serde_json::from_slice(&read.stdout).unwrap();
+    let layouts = layouts["blueprints"].as_array().unwrap();
+    assert_eq!(layouts.len(), 1, "one layout per run: {layouts:?}");
+    let layout = &layouts[0];
+    assert_eq!(layout["application_id"], sgloc_runtime::layout::APPLICATION_ID);
+    assert_eq!(layout["auto_views"], false);
+    let views = layout["views"].as_array().unwrap();
+    assert_eq!(views.len(), sgloc_runtime::layout::VIEWS.len());
+    for spec in sgloc_runtime::layout::VIEWS {
+        let v = views.iter().find(|v| v["name"] == spec.name).unwrap_or_else(|| panic!("no view {}: {views:?}", spec.name));
+        assert_eq!((v["class"].as_str().unwrap(), v["origin"].as_str().unwrap()), (spec.kind.class(), spec.origin), "{}", spec.name);
+        assert_eq!(v["contents"], serde_json::json!(spec.contents), "{}", spec.name);
+    }
+    // Every view hangs under the root container.
+    let containers = layout["containers"].as_array().unwrap();
+    let mut reached = vec![format!("/container/{}", layout["root"].as_str().unwrap())];
+    let mut i = 0;
+    while i < reached.len() {
+        if let Some(c) = containers.iter().find(|c| format!("/container/{}", c["id"].as_str().unwrap()) == reached[i]) {
+            reached.extend(c["children"].as_array().unwrap().iter().map(|x| x.as_str().unwrap().to_owned()));
+        }
+        i += 1;
+    }
+    for v in views {
+        assert!(reached.contains(&format!("/view/{}", v["id"].as_str().unwrap())), "{} is not in the layout", v["name"]);
+    }
+    // And what the views show is in the recordings: the map, the camera, the plots.
+    let entities = [
+        "/map/tubes/in_service",
+        "/map/tubes/visited",
+        "/map/tubes/faced",
+        "/map/tubes/doubt",
+        "/map/path",
+        "/map/robot/claws",
+        "/map/robot/guides",
+        "/map/labels",
+        "/camera/image",
+        "/score/claw1/error_mm",
+        "/snap/claw1/margin_mm",
+        "/extrinsics/rms_px",
+        "/world/robot/body",
+    ];
+    let read = Command::new("python3").arg(format!("{REPO}/tests/rrd_entities.py")).arg(entities.join(",")).args(&files).output().unwrap();
+    assert!(read.status.success(), "rrd_entities.py: {}", String::from_utf8_lossy(&read.stderr));
+    let q: Value = serde_json::from_slice(&read.stdout).unwrap();
+    for e in entities {
+        assert!(!q[e]["columns"].as_array().unwrap().is_empty(), "{e} is not recorded: {}", q[e]);
+    }
+    assert_eq!(q["/map/tubes/doubt"]["frame_rows"].as_u64(), Some(3), "logged at each cycle: {}", q["/map/tubes/doubt"]);
     let _ = std::fs::remove_dir_all(&dir);
 }

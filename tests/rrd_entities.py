@@ -17,7 +17,11 @@ def main() -> None:
     entities = sys.argv[1].split(",")
     out = {e: {"columns": [], "frame_rows": 0, "frames": []} for e in entities}
     for path in sys.argv[2:]:
-        store = RrdReader(path).stream().collect()
+        reader = RrdReader(path)
+        if not reader.recordings():
+            # The run's viewer layout (a blueprint, no recording data).
+            continue
+        store = reader.stream().collect()
         for entity in entities:
             try:
                 table = store.reader(index="frame", contents=entity).to_arrow_table()

@@ -23,8 +23,11 @@ def column(table: pa.Table, suffix: str):
 def query(path: str) -> dict:
     reader = RrdReader(path)
     entries = reader.recordings()
-    store = reader.stream().collect()
     out = {"markers": {}, "frames": []}
+    if not entries:
+        # The run's viewer layout (a blueprint, no recording data).
+        return out
+    store = reader.stream().collect()
     if entries:
         out["recording_id"] = str(getattr(entries[0], "recording_id", ""))
         out["application_id"] = str(getattr(entries[0], "application_id", ""))

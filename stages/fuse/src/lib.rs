@@ -251,6 +251,8 @@ pub struct FuseStage {
     last_source: Option<u32>,
     /// The inspection record: a line per completed crawl cycle.
     positions: sgloc_runtime::positions::JsonLines,
+    /// The tube-sheet map, logged live at each completed cycle.
+    map: sgloc_runtime::sheet_map::SheetMap,
 }
 
 impl Stage for FuseStage {
@@ -275,7 +277,22 @@ impl Stage for FuseStage {
         ctx.info(&format!("{} legs, arm {}", robot.legs.len(), if robot.arm.is_some() { "modelled" } else { "not modelled" }));
         let positions = sgloc_runtime::positions::JsonLines::open(&ctx.run_dir, sgloc_runtime::positions::POSITIONS_FILE)
             .map_err(|e| anyhow!("cannot open the inspection record in {}: {e}", ctx.run_dir.display()))?;
+        let sheet_csv = ctx.run_dir.join(sgloc_runtime::sheet_map::SHEET_FILE);
+        if let Err(e) = sgloc_runtime::sheet_map::write_sheet_csv(&sheet, &sheet_csv) {
+            ctx.warn(&format!("cannot write {}: {e}", sheet_csv.display()));
+        }
+        let mut map = sgloc_runtime::sheet_map::SheetMap::new(&sheet);
+        // A restarted fuse stage draws the cycles its record already holds.
+        let earlier: Vec<sgloc_runtime::positions::Position> = sgloc_runtime::positions::read_lines(positions.path()).unwrap_or_default();
+        for p in &earlier {
+            map.add(p);
+        }
+        map.log_static(&ctx.rec)?;
+        if !earlier.is_empty() {
+            map.log_cycle(&ctx.rec)?;
+        }
         Ok(Self {
+            map,
             core: FuseCore::new(robot, sheet),
             waiting: Default::default(),
             // Fuse reads the joints, not the gait events: no frame waits for an event.
@@ -314,7 +331,7 @@ impl FuseStage {
     fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
         for r in self.waiting.ready(&mut self.controller, all) {
             ctx.measure("controller_wait", r.frame.sequence, r.waited_ns);
-            self.process(ctx, r.frame, r.robot.ok().map(|at| at.joints))?;
+            self.process(ctx, r.frame, r.robot.ok().filter(|at| at.angles_known).map(|at| at.joints))?;
         }
         Ok(())
     }
@@ -322,32 +339,33 @@ impl FuseStage {
     fn process(&mut self, ctx: &mut Context, snapped: SnappedClaws, joints: Option<JointState>) -> Result<()> {
         let sequence = snapped.sequence;
         ctx.set_frame_time(sequence, snapped.capture_time_ns);
-        let Some(joints) = joints else {
+        let pose = match &joints {
+            Some(joints) => self.core.process(&snapped, joints),
             // Without the joints there are no kinematics: the claws' tubes as seen, no body.
-            let pose = self.core.without_kinematics(&snapped);
-            ctx.send(0, &pose)?;
-            if self.last_source != Some(u32::MAX) {
-                ctx.warn(&format!("frame {sequence}: no joint state from the controller at this frame: the pose has no kinematics"));
-                self.last_source = Some(u32::MAX);
-            }
-            return log_pose(ctx, &pose);
+            None => self.core.without_kinematics(&snapped),
         };
-        let pose = self.core.process(&snapped, &joints);
         ctx.send(0, &pose)?;
         if snapped.events & sgloc_msgs::EVENT_CYCLE_COMPLETE != 0 {
+            // Every completed cycle is in the record, with or without the kinematics (its
+            // flags say which).
             let record = sgloc_runtime::positions::Position::of(&pose, &snapped);
             if let Err(e) = self.positions.append(&record) {
                 ctx.error(&format!("frame {sequence}: cycle {} not written to {}: {e}", pose.cycle, self.positions.path().display()));
             }
+            self.map.add(&record);
+            self.map.log_cycle(&ctx.rec)?;
         }
-        if self.last_source != Some(pose.pose_source) {
+        let source = if joints.is_none() { u32::MAX } else { pose.pose_source };
+        if self.last_source != Some(source) {
             let name = PoseSource::from_u32(pose.pose_source).map_or("?", PoseSource::name);
-            let text = match PoseSource::from_u32(pose.pose_source) {
-                Some(PoseSource::KinematicsOnly) => format!("no marker seen: the vision fix is missing, pose from the kinematics alone ({name})"),
-                _ => format!("pose source: {name}"),
-            };
-            if pose.pose_source == PoseSource::KinematicsOnly as u32 { ctx.warn(&text) } else { ctx.info(&text) }
-            self.last_source = Some(pose.pose_source);
+            match PoseSource::from_u32(source) {
+                None => ctx.warn(&format!("frame {sequence}: no joint state from the controller at this frame: the pose has no kinematics")),
+                Some(PoseSource::KinematicsOnly) => {
+                    ctx.warn(&format!("no marker seen: the vision fix is missing, pose from the kinematics alone ({name})"))
+                }
+                _ => ctx.info(&format!("pose source: {name}")),
+            }
+            self.last_source = Some(source);
         }
         log_pose(ctx, &pose)
     }

@@ -145,6 +145,40 @@ impl Lattice {
         Point2::new(self.origin_mm[0], self.origin_mm[1]) + self.rotation() * local
     }
 
+    /// Every tube of the sheet (inside the outline), excluded ones as plugged. Without an
+    /// outline a lattice has no edge: the 200 x 200 tubes about its first tube.
+    pub fn tubes(&self) -> Vec<Tube> {
+        let (dx, dy, _) = self.spacing();
+        let (cols, rows) = match &self.outline {
+            Some(o) => {
+                // The outline's box in lattice steps from the origin, whatever the rotation.
+                let inverse = self.rotation().inverse();
+                let (mut c, mut r) = ((f64::INFINITY, f64::NEG_INFINITY), (f64::INFINITY, f64::NEG_INFINITY));
+                for (sx, sy) in [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)] {
+                    let corner = Vector2::new(o.centre_mm[0] + sx * o.radius_mm - self.origin_mm[0], o.centre_mm[1] + sy * o.radius_mm - self.origin_mm[1]);
+                    let local = inverse * corner;
+                    c = (c.0.min(local.x / dx), c.1.max(local.x / dx));
+                    r = (r.0.min(local.y / dy), r.1.max(local.y / dy));
+                }
+                let span = |(lo, hi): (f64, f64), first: i32| (first + lo.floor() as i32 - 1, first + hi.ceil() as i32 + 1);
+                (span(c, self.first_col), span(r, self.first_row))
+            }
+            None => ((self.first_col - 100, self.first_col + 100), (self.first_row - 100, self.first_row + 100)),
+        };
+        let mut out = Vec::new();
+        for col in cols.0..=cols.1 {
+            for row in rows.0..=rows.1 {
+                let id = TubeId { row, col };
+                let centre = self.lattice_centre(id);
+                if self.outline.is_none_or(|o| o.contains(&centre)) {
+                    let status = if self.excluded.contains(&id) { TubeStatus::Plugged } else { TubeStatus::InService };
+                    out.push(Tube { id, centre_mm: centre, status });
+                }
+            }
+        }
+        out
+    }
+
     /// A tube that exists (inside the outline) and may be used.
     pub fn is_usable(&self, id: TubeId) -> bool {
         self.usable_at(id, &self.lattice_centre(id))
@@ -361,6 +395,14 @@ impl TubeSheet {
         }
     }
 
+    /// Every tube of the sheet with its status (what a map of the sheet draws).
+    pub fn tubes(&self) -> Vec<Tube> {
+        match self {
+            TubeSheet::Lattice(l) => l.tubes(),
+            TubeSheet::Map(m) => m.tubes().to_vec(),
+        }
+    }
+
     /// Centre of a usable tube.
     pub fn centre(&self, id: TubeId) -> Option<Point2<f64>> {
         match self {
@@ -373,6 +415,23 @@ impl TubeSheet {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_hualong_sheet_lists_every_tube_inside_its_outline_once() {
+        let mut sheet = hualong_one();
+        sheet.excluded.insert(TubeId { row: 30, col: 40 });
+        let tubes = sheet.tubes();
+        // The outline's estimate holds about 6,600 tube ends a chamber (both halves here).
+        assert!((12_000..14_500).contains(&tubes.len()), "{} tubes", tubes.len());
+        let ids: HashSet<TubeId> = tubes.iter().map(|t| t.id).collect();
+        assert_eq!(ids.len(), tubes.len());
+        assert!(tubes.iter().all(|t| sheet.is_usable(t.id) || t.status == TubeStatus::Plugged));
+        assert_eq!(tubes.iter().filter(|t| t.status == TubeStatus::Plugged).count(), 1);
+        // None missed: a tube just inside the edge of the field is there.
+        let inside_edge = (0..400).map(|c| TubeId { row: 5, col: c }).filter(|&id| sheet.is_usable(id));
+        assert!(inside_edge.clone().count() > 50);
+        assert!(inside_edge.into_iter().all(|id| ids.contains(&id)));
+    }
 
     #[test]
     fn a_point_far_off_the_sheet_or_not_a_number_has_no_tube() {

@@ -1,0 +1,413 @@
+//! The tube-sheet map the operator reads: every tube coloured by what happened to it, the
+//! robot's claws and probe guides now, and the path it took. One model, logged live by the
+//! fuse stage and drawn into the session's report (`sgloc report`).
+//!
+//! **Seen from below**, as the operator and the chamber's camera see the sheet: the sheet's
+//! +y axis points up the page and its +x axis to the *left* (the top view mirrored). Rows run
+//! up the page, columns right to left. [`from_below`] is that projection; everything on the
+//! map goes through it.
+//!
+//! A tube's category, the first that applies: `doubt` (a claw stood there with a review flag,
+//! or a guide faced it from such a position), `faced` (a probe guide faced it), `visited` (a
+//! claw stood in it at a completed cycle), `plugged` (the tube map says so), `in_service`.
+
+use crate::positions::{Position, Tube};
+use sgloc_geometry::tubesheet::TubeStatus;
+use sgloc_geometry::TubeSheet;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+
+/// Map coordinates (mm) of a sheet point `(x, y)`: the sheet seen from below.
+pub fn from_below(x_mm: f64, y_mm: f64) -> [f64; 2] {
+    [-x_mm, y_mm]
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Category {
+    InService,
+    Plugged,
+    Visited,
+    Faced,
+    Doubt,
+}
+
+impl Category {
+    pub const ALL: [Category; 5] = [Category::InService, Category::Plugged, Category::Visited, Category::Faced, Category::Doubt];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Category::InService => "in_service",
+            Category::Plugged => "plugged",
+            Category::Visited => "visited",
+            Category::Faced => "faced",
+            Category::Doubt => "doubt",
+        }
+    }
+
+    /// What the legend says.
+    pub fn label(self) -> &'static str {
+        match self {
+            Category::InService => "in service",
+            Category::Plugged => "plugged",
+            Category::Visited => "a claw stood in it",
+            Category::Faced => "a probe guide faced it",
+            Category::Doubt => "in doubt (flagged for review)",
+        }
+    }
+
+    /// RGB, the same in the viewer and the report.
+    pub fn rgb(self) -> [u8; 3] {
+        match self {
+            Category::InService => [205, 208, 214],
+            Category::Plugged => [40, 40, 40],
+            Category::Visited => [60, 120, 225],
+            Category::Faced => [30, 160, 70],
+            Category::Doubt => [225, 60, 40],
+        }
+    }
+}
+
+/// Colours of what is drawn over the tubes.
+pub const PATH_RGB: [u8; 3] = [250, 150, 20];
+pub const CLAW_RGB: [u8; 3] = [20, 60, 170];
+pub const GUIDE_RGB: [u8; 3] = [240, 200, 0];
+
+/// The flags that put a claw's tube in doubt.
+fn in_doubt(flags: &[String]) -> bool {
+    flags.iter().any(|f| matches!(f.as_str(), "needs_review" | "corrected" | "ambiguous" | "off_tube"))
+}
+
+pub struct SheetMap {
+    pub pitch_mm: f64,
+    /// Every tube: (tube, centre on the sheet, plugged or not in service).
+    pub tubes: Vec<(Tube, [f64; 2], bool)>,
+    centres: HashMap<Tube, [f64; 2]>,
+    visited: BTreeSet<Tube>,
+    /// The cycles at which a guide faced the tube.
+    faced: BTreeMap<Tube, Vec<u32>>,
+    doubt: BTreeSet<Tube>,
+    /// The body's centre at each completed cycle (sheet mm).
+    pub path_mm: Vec<[f64; 2]>,
+    /// The last cycle's record.
+    pub last: Option<Position>,
+    pub cycles: usize,
+}
+
+impl SheetMap {
+    pub fn new(sheet: &TubeSheet) -> Self {
+        let tubes: Vec<(Tube, [f64; 2], bool)> = sheet
+            .tubes()
+            .into_iter()
+            .map(|t| ([t.id.row, t.id.col], [t.centre_mm.x, t.centre_mm.y], t.status != TubeStatus::InService))
+            .collect();
+        let centres = tubes.iter().map(|(id, c, _)| (*id, *c)).collect();
+        Self {
+            pitch_mm: sheet.pitch_mm(),
+            tubes,
+            centres,
+            visited: BTreeSet::new(),
+            faced: BTreeMap::new(),
+            doubt: BTreeSet::new(),
+            path_mm: Vec::new(),
+            last: None,
+            cycles: 0,
+        }
+    }
+
+    /// A completed cycle's record.
+    pub fn add(&mut self, p: &Position) {
+        let doubtful = p.claws.iter().any(|c| in_doubt(&c.flags));
+        for c in &p.claws {
+            if let Some(tube) = c.tube {
+                self.visited.insert(tube);
+                if in_doubt(&c.flags) {
+                    self.doubt.insert(tube);
+                }
+            }
+        }
+        if let Some(guides) = p.guide_tubes {
+            for tube in guides {
+                self.faced.entry(tube).or_default().push(p.cycle);
+                if doubtful {
+                    self.doubt.insert(tube);
+                }
+            }
+        }
+        if let Some(b) = &p.body {
+            self.path_mm.push([b.x_mm, b.y_mm]);
+        }
+        self.cycles += 1;
+        self.last = Some(p.clone());
+    }
+
+    pub fn category(&self, tube: &Tube, plugged: bool) -> Category {
+        if self.doubt.contains(tube) {
+            Category::Doubt
+        } else if self.faced.contains_key(tube) {
+            Category::Faced
+        } else if self.visited.contains(tube) {
+            Category::Visited
+        } else if plugged {
+            Category::Plugged
+        } else {
+            Category::InService
+        }
+    }
+
+    /// The smallest distance between two columns' centres along the sheet's x (√3/2 of the
+    /// pitch on a triangular lattice), from the tubes themselves.
+    pub fn column_spacing_mm(&self) -> f64 {
+        let mut xs: BTreeMap<i32, f64> = BTreeMap::new();
+        for ([_, col], c, _) in &self.tubes {
+            xs.entry(*col).or_insert(c[0]);
+        }
+        let spacing = xs.values().zip(xs.values().skip(1)).map(|(a, b)| (b - a).abs()).filter(|d| *d > 1e-6).fold(f64::INFINITY, f64::min);
+        if spacing.is_finite() { spacing } else { self.pitch_mm }
+    }
+
+    pub fn centre(&self, tube: &Tube) -> Option<[f64; 2]> {
+        self.centres.get(tube).copied()
+    }
+
+    /// The tubes of each category, in the sheet's order.
+    pub fn by_category(&self) -> BTreeMap<Category, Vec<(Tube, [f64; 2])>> {
+        let mut out: BTreeMap<Category, Vec<(Tube, [f64; 2])>> = BTreeMap::new();
+        for (tube, centre, plugged) in &self.tubes {
+            out.entry(self.category(tube, *plugged)).or_default().push((*tube, *centre));
+        }
+        out
+    }
+
+    pub fn count(&self, category: Category) -> usize {
+        self.tubes.iter().filter(|(t, _, p)| self.category(t, *p) == category).count()
+    }
+
+    /// Row and column labels: (text, sheet point) every `every` rows and columns, rows at the
+    /// sheet's right edge as seen from below (its smallest x), columns below its lowest tube.
+    pub fn labels(&self, every: i32) -> Vec<(String, [f64; 2])> {
+        let mut rows: BTreeMap<i32, [f64; 2]> = BTreeMap::new();
+        let mut cols: BTreeMap<i32, [f64; 2]> = BTreeMap::new();
+        for ([row, col], c, _) in &self.tubes {
+            if row.rem_euclid(every) == 0 {
+                let e = rows.entry(*row).or_insert(*c);
+                if c[0] < e[0] {
+                    *e = *c;
+                }
+            }
+            if col.rem_euclid(every) == 0 {
+                let e = cols.entry(*col).or_insert(*c);
+                if c[1] < e[1] {
+                    *e = *c;
+                }
+            }
+        }
+        let off = 1.5 * self.pitch_mm;
+        rows.into_iter()
+            .map(|(r, c)| (format!("R{r}"), [c[0] - off, c[1]]))
+            .chain(cols.into_iter().map(|(k, c)| (format!("C{k}"), [c[0], c[1] - off])))
+            .collect()
+    }
+
+    /// The map's tubes and labels, once (static in the recording).
+    pub fn log_static(&self, rec: &rerun::RecordingStream) -> rerun::RecordingStreamResult<()> {
+        let radius = (0.4 * self.pitch_mm) as f32;
+        for category in [Category::InService, Category::Plugged] {
+            let points: Vec<[f32; 2]> = self
+                .tubes
+                .iter()
+                .filter(|(_, _, p)| *p == (category == Category::Plugged))
+                .map(|(_, c, _)| point(*c))
+                .collect();
+            rec.log_static(format!("map/tubes/{}", category.name()), &points2d(points, radius, category.rgb()))?;
+        }
+        let labels = self.labels(5);
+        rec.log_static(
+            "map/labels",
+            &rerun::Points2D::new(labels.iter().map(|(_, c)| point(*c)))
+                .with_radii([0.1f32])
+                .with_labels(labels.iter().map(|(t, _)| t.clone()))
+                .with_colors([rerun::Color::from_rgb(90, 90, 90)])
+                .with_show_labels(true),
+        )?;
+        Ok(())
+    }
+
+    /// What changed at a completed cycle: the visited, faced and doubtful tubes, the path,
+    /// and the claws and guides where they now stand.
+    pub fn log_cycle(&self, rec: &rerun::RecordingStream) -> rerun::RecordingStreamResult<()> {
+        let radius = (0.4 * self.pitch_mm) as f32;
+        let by = self.by_category();
+        for category in [Category::Visited, Category::Faced, Category::Doubt] {
+            let points: Vec<[f32; 2]> = by.get(&category).map_or(Vec::new(), |v| v.iter().map(|(_, c)| point(*c)).collect());
+            rec.log(format!("map/tubes/{}", category.name()), &points2d(points, radius, category.rgb()))?;
+        }
+        if self.path_mm.len() >= 2 {
+            rec.log(
+                "map/path",
+                &rerun::LineStrips2D::new([self.path_mm.iter().map(|p| point(*p)).collect::<Vec<_>>()])
+                    .with_colors([rgb(PATH_RGB)])
+                    .with_radii([(0.15 * self.pitch_mm) as f32]),
+            )?;
+        }
+        if let Some(p) = &self.last {
+            let claws: Vec<([f32; 2], String)> = p
+                .claws
+                .iter()
+                .filter_map(|c| {
+                    let t = c.tube?;
+                    Some((point(self.centre(&t)?), format!("claw {} R{}C{}", c.claw, t[0], t[1])))
+                })
+                .collect();
+            rec.log(
+                "map/robot/claws",
+                &rerun::Points2D::new(claws.iter().map(|(x, _)| *x))
+                    .with_radii([(0.6 * self.pitch_mm) as f32])
+                    .with_colors([rgb(CLAW_RGB)])
+                    .with_labels(claws.iter().map(|(_, l)| l.clone())),
+            )?;
+            let guides: Vec<([f32; 2], String)> = p
+                .guide_tubes
+                .iter()
+                .flatten()
+                .filter_map(|t| self.centre(t).map(|x| (point(x), format!("guide R{}C{}", t[0], t[1]))))
+                .collect();
+            rec.log(
+                "map/robot/guides",
+                &rerun::Points2D::new(guides.iter().map(|(x, _)| *x))
+                    .with_radii([(0.55 * self.pitch_mm) as f32])
+                    .with_colors([rgb(GUIDE_RGB)])
+                    .with_labels(guides.iter().map(|(_, l)| l.clone())),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// The sheet a run used, as a tube-map CSV (`row,col,x_mm,y_mm,status`, what `site.sheet`
+/// loads), with its pitch in a comment: the fuse stage writes it into the run so the report
+/// and the eddy-current team's tools read the same tubes.
+pub const SHEET_FILE: &str = "tube_sheet.csv";
+
+pub fn write_sheet_csv(sheet: &TubeSheet, path: &std::path::Path) -> std::io::Result<()> {
+    use std::fmt::Write as _;
+    let mut text = format!("# pitch_mm = {}\nrow,col,x_mm,y_mm,status\n", sheet.pitch_mm());
+    for t in sheet.tubes() {
+        let status = match t.status {
+            TubeStatus::InService => "ok",
+            TubeStatus::Plugged => "plugged",
+            TubeStatus::Unusable => "unusable",
+        };
+        let _ = writeln!(text, "{},{},{:.4},{:.4},{status}", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+    }
+    // Whole or not at all: written beside, then renamed.
+    let partial = path.with_extension("csv.partial");
+    std::fs::write(&partial, text)?;
+    std::fs::rename(&partial, path)
+}
+
+/// Reads a run's `tube_sheet.csv` back.
+pub fn read_sheet_csv(path: &std::path::Path) -> anyhow::Result<TubeSheet> {
+    use anyhow::Context as _;
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let pitch = text
+        .lines()
+        .find_map(|l| l.strip_prefix("# pitch_mm = "))
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .with_context(|| format!("{}: no `# pitch_mm = ` line", path.display()))?;
+    let map = sgloc_geometry::tubesheet::TubeMap::from_csv(&text, pitch).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(TubeSheet::Map(map))
+}
+
+fn point(sheet_mm: [f64; 2]) -> [f32; 2] {
+    let [u, v] = from_below(sheet_mm[0], sheet_mm[1]);
+    // Rerun's 2D views put +v down the page; the map puts the sheet's +y up.
+    [u as f32, -v as f32]
+}
+
+fn rgb(c: [u8; 3]) -> rerun::Color {
+    rerun::Color::from_rgb(c[0], c[1], c[2])
+}
+
+fn points2d(points: Vec<[f32; 2]>, radius: f32, colour: [u8; 3]) -> rerun::Points2D {
+    rerun::Points2D::new(points).with_radii([radius]).with_colors([rgb(colour)])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::positions::{Body, ClawPosition};
+
+    fn position(cycle: u32, claws: [(Tube, &[&str]); 4], guides: [Tube; 2]) -> Position {
+        Position {
+            cycle,
+            sequence: u64::from(cycle) * 6,
+            time_ns: 0,
+            claws: claws
+                .iter()
+                .enumerate()
+                .map(|(i, (t, f))| ClawPosition { claw: i as u32 + 1, tube: Some(*t), flags: f.iter().map(|s| s.to_string()).collect() })
+                .collect(),
+            body: Some(Body { x_mm: 800.0 + f64::from(cycle) * 86.6, y_mm: 700.0, heading_rad: 0.0 }),
+            guide_tubes: Some(guides),
+            pose_source: "vision".into(),
+            check: "consistent".into(),
+            arm_inside_field: true,
+        }
+    }
+
+    #[test]
+    fn the_sheet_csv_reads_back_to_the_same_tubes_plugged_ones_too() {
+        let mut lattice = sgloc_geometry::tubesheet::hualong_one();
+        lattice.excluded.insert(sgloc_geometry::TubeId { row: 12, col: 30 });
+        let sheet = TubeSheet::Lattice(lattice);
+        let path = std::env::temp_dir().join(format!("sgloc-sheet-{}.csv", std::process::id()));
+        write_sheet_csv(&sheet, &path).unwrap();
+        let back = read_sheet_csv(&path).unwrap();
+        let _ = std::fs::remove_file(&path);
+        let (a, b) = (SheetMap::new(&sheet), SheetMap::new(&back));
+        assert_eq!(a.tubes.len(), b.tubes.len());
+        let plugged: Vec<Tube> = b.tubes.iter().filter(|t| t.2).map(|t| t.0).collect();
+        assert_eq!(plugged, vec![[12, 30]]);
+        let p = nalgebra::Point2::new(1000.0, 700.0);
+        assert_eq!(sheet.snap(&p).unwrap().tube, back.snap(&p).unwrap().tube);
+    }
+
+    #[test]
+    fn categories_follow_the_records_and_doubt_wins() {
+        let mut sheet = sgloc_geometry::tubesheet::hualong_one();
+        sheet.excluded.insert(sgloc_geometry::TubeId { row: 10, col: 40 });
+        let mut map = SheetMap::new(&TubeSheet::Lattice(sheet));
+        map.add(&position(1, [([41, 47], &[]), ([41, 29], &[]), ([36, 29], &[]), ([36, 47], &[])], [[38, 40], [39, 40]]));
+        map.add(&position(2, [([41, 51], &[]), ([41, 33], &["needs_review", "corrected"]), ([36, 33], &[]), ([36, 51], &[])], [[38, 44], [39, 44]]));
+        assert_eq!(map.category(&[41, 47], false), Category::Visited);
+        assert_eq!(map.category(&[38, 40], false), Category::Faced);
+        assert_eq!(map.category(&[41, 33], false), Category::Doubt, "a corrected claw's tube");
+        assert_eq!(map.category(&[38, 44], false), Category::Doubt, "faced from a position in doubt");
+        assert_eq!(map.count(Category::Plugged), 1);
+        assert_eq!(map.count(Category::Visited), 7, "8 claw tubes, one in doubt");
+        assert_eq!(map.count(Category::Faced), 2);
+        assert_eq!(map.count(Category::Doubt), 3);
+        assert_eq!(map.path_mm.len(), 2);
+        assert_eq!(map.cycles, 2);
+    }
+
+    #[test]
+    fn seen_from_below_the_sheet_is_mirrored_left_to_right_and_labels_sit_outside_it() {
+        // +x goes left on the page, +y up.
+        assert_eq!(from_below(100.0, 50.0), [-100.0, 50.0]);
+        let map = SheetMap::new(&TubeSheet::Lattice(sgloc_geometry::tubesheet::hualong_one()));
+        let labels = map.labels(10);
+        let (rows, cols): (Vec<_>, Vec<_>) = labels.iter().partition(|(t, _)| t.starts_with('R'));
+        assert!(rows.iter().any(|(t, _)| t == "R40") && cols.iter().any(|(t, _)| t == "C50"), "{labels:?}");
+        // A row's label beyond its smallest-x tube (right of the row on the page), a column's
+        // below its lowest tube.
+        for (text, at) in &labels {
+            let n: i32 = text[1..].parse().unwrap();
+            let of_it = map.tubes.iter().filter(|([r, c], _, _)| if text.starts_with('R') { *r == n } else { *c == n });
+            if text.starts_with('R') {
+                assert!(of_it.into_iter().all(|(_, c, _)| at[0] < c[0]), "{text}");
+            } else {
+                assert!(of_it.into_iter().all(|(_, c, _)| at[1] < c[1]), "{text}");
+            }
+        }
+    }
+}
