@@ -684,8 +684,10 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
         "/map/path",
         "/map/robot/claws",
         "/map/robot/guides",
+        "/map/robot/body",
         "/map/labels",
         "/camera/image",
+        "/camera/image/snapped_tubes",
         "/score/claw1/error_mm",
         "/snap/claw1/margin_mm",
         "/extrinsics/rms_px",
@@ -698,5 +700,9 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
         assert!(!q[e]["columns"].as_array().unwrap().is_empty(), "{e} is not recorded: {}", q[e]);
     }
     assert_eq!(q["/map/tubes/doubt"]["frame_rows"].as_u64(), Some(3), "logged at each cycle: {}", q["/map/tubes/doubt"]);
+    // The robot on the map and the snapped tubes in the image: at every frame with a pose.
+    for e in ["/map/robot/claws", "/camera/image/snapped_tubes"] {
+        assert!(q[e]["frame_rows"].as_u64().unwrap() >= 15, "{e}: {}", q[e]);
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -165,6 +165,10 @@ impl ExtrinsicsCore {
         }
     }
 
+    pub fn robot(&self) -> &RobotModel {
+        &self.robot
+    }
+
     pub fn current(&self) -> Option<&Current> {
         self.current.as_ref()
     }

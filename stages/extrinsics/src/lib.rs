@@ -245,6 +245,7 @@ impl Stage for ExtrinsicsStage {
             }
             IN_SNAPPED => {
                 let s = sample.message::<SnappedClaws>()?;
+                self.log_snapped_in_image(ctx, s)?;
                 let change = self.core.snapped(s);
                 self.record_solves(ctx, s.sequence);
                 if let Some(change) = change {
@@ -314,6 +315,30 @@ pub fn log_clock(ctx: &Context, c: &sgloc_runtime::controller::ControllerTrack, 
 }
 
 impl ExtrinsicsStage {
+    /// The snapped claws' tubes projected back into the camera image (at their marker's
+    /// depth, with the extrinsics the frame was estimated with), over the detected markers: a
+    /// tube off its marker is a wrong tube the operator sees.
+    fn log_snapped_in_image(&self, ctx: &mut Context, s: &SnappedClaws) -> Result<()> {
+        let Some(current) = self.core.current() else { return Ok(()) };
+        let mut points = Vec::new();
+        let mut labels = Vec::new();
+        for c in s.claws().iter().filter(|c| c.claw_flags & sgloc_msgs::CLAW_SNAPPED != 0) {
+            let depth = self.core.robot().claw(c.claw).map_or(0.0, |spec| spec.marker_depth_mm);
+            let world = nalgebra::Point3::new(c.snapped_mm[0], c.snapped_mm[1], -depth);
+            if let Ok(px) = self.camera.project(&current.camera_from_world.transform(&world)) {
+                points.push([px.x as f32, px.y as f32]);
+                let review = if c.claw_flags & sgloc_msgs::CLAW_NEEDS_REVIEW != 0 { " (review)" } else { "" };
+                labels.push(format!("claw {} R{}C{}{review}", c.claw, c.tube_row, c.tube_col));
+            }
+        }
+        ctx.set_frame_time(s.sequence, s.capture_time_ns);
+        ctx.rec.log(
+            "camera/image/snapped_tubes",
+            &rerun::Points2D::new(points).with_labels(labels).with_radii([6.0f32]).with_colors([rerun::Color::from_rgb(40, 170, 80)]),
+        )?;
+        Ok(())
+    }
+
     /// The solves' durations, in the stage's measurements (`sgloc eval`'s timing).
     fn record_solves(&mut self, ctx: &mut Context, sequence: u64) {
         for ns in self.core.take_solve_ns() {

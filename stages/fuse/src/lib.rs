@@ -367,6 +367,7 @@ impl FuseStage {
             }
             self.last_source = Some(source);
         }
+        sgloc_runtime::sheet_map::log_robot(&ctx.rec, &pose, self.map.pitch_mm)?;
         log_pose(ctx, &pose)
     }
 }

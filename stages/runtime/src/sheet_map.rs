@@ -231,8 +231,7 @@ impl SheetMap {
         Ok(())
     }
 
-    /// What changed at a completed cycle: the visited, faced and doubtful tubes, the path,
-    /// and the claws and guides where they now stand.
+    /// What changed at a completed cycle: the visited, faced and doubtful tubes, the path.
     pub fn log_cycle(&self, rec: &rerun::RecordingStream) -> rerun::RecordingStreamResult<()> {
         let radius = (0.4 * self.pitch_mm) as f32;
         let by = self.by_category();
@@ -246,36 +245,6 @@ impl SheetMap {
                 &rerun::LineStrips2D::new([self.path_mm.iter().map(|p| point(*p)).collect::<Vec<_>>()])
                     .with_colors([rgb(PATH_RGB)])
                     .with_radii([(0.15 * self.pitch_mm) as f32]),
-            )?;
-        }
-        if let Some(p) = &self.last {
-            let claws: Vec<([f32; 2], String)> = p
-                .claws
-                .iter()
-                .filter_map(|c| {
-                    let t = c.tube?;
-                    Some((point(self.centre(&t)?), format!("claw {} R{}C{}", c.claw, t[0], t[1])))
-                })
-                .collect();
-            rec.log(
-                "map/robot/claws",
-                &rerun::Points2D::new(claws.iter().map(|(x, _)| *x))
-                    .with_radii([(0.6 * self.pitch_mm) as f32])
-                    .with_colors([rgb(CLAW_RGB)])
-                    .with_labels(claws.iter().map(|(_, l)| l.clone())),
-            )?;
-            let guides: Vec<([f32; 2], String)> = p
-                .guide_tubes
-                .iter()
-                .flatten()
-                .filter_map(|t| self.centre(t).map(|x| (point(x), format!("guide R{}C{}", t[0], t[1]))))
-                .collect();
-            rec.log(
-                "map/robot/guides",
-                &rerun::Points2D::new(guides.iter().map(|(x, _)| *x))
-                    .with_radii([(0.55 * self.pitch_mm) as f32])
-                    .with_colors([rgb(GUIDE_RGB)])
-                    .with_labels(guides.iter().map(|(_, l)| l.clone())),
             )?;
         }
         Ok(())
@@ -315,6 +284,46 @@ pub fn read_sheet_csv(path: &std::path::Path) -> anyhow::Result<TubeSheet> {
         .with_context(|| format!("{}: no `# pitch_mm = ` line", path.display()))?;
     let map = sgloc_geometry::tubesheet::TubeMap::from_csv(&text, pitch).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     Ok(TubeSheet::Map(map))
+}
+
+/// The robot at a frame on the map: its claws (anchored ones labelled with their tube), the
+/// probe guides with the tubes they face, the body's centre.
+pub fn log_robot(rec: &rerun::RecordingStream, pose: &sgloc_msgs::RobotPose, pitch_mm: f64) -> rerun::RecordingStreamResult<()> {
+    use sgloc_msgs::{PoseSource, CLAW_ANCHORED, CLAW_SNAPPED};
+    if pose.pose_source == PoseSource::None as u32 {
+        return Ok(());
+    }
+    let claws = &pose.claws[..(pose.claw_count as usize).min(pose.claws.len())];
+    let label = |c: &sgloc_msgs::PoseClaw| {
+        if c.claw_flags & CLAW_ANCHORED != 0 && c.claw_flags & CLAW_SNAPPED != 0 {
+            format!("claw {} R{}C{}", c.claw, c.tube_row, c.tube_col)
+        } else {
+            format!("claw {} (moving)", c.claw)
+        }
+    };
+    rec.log(
+        "map/robot/claws",
+        &rerun::Points2D::new(claws.iter().map(|c| point([c.x_mm, c.y_mm])))
+            .with_radii([(0.6 * pitch_mm) as f32])
+            .with_colors([rgb(CLAW_RGB)])
+            .with_labels(claws.iter().map(label)),
+    )?;
+    if pose.guides_valid != 0 {
+        rec.log(
+            "map/robot/guides",
+            &rerun::Points2D::new(pose.guides.iter().map(|g| point([g.x_mm, g.y_mm])))
+                .with_radii([(0.55 * pitch_mm) as f32])
+                .with_colors([rgb(GUIDE_RGB)])
+                .with_labels(pose.guides.iter().map(|g| format!("guide R{}C{}", g.tube_row, g.tube_col))),
+        )?;
+    }
+    if pose.body_x_mm.is_finite() && pose.body_y_mm.is_finite() {
+        rec.log(
+            "map/robot/body",
+            &rerun::Points2D::new([point([pose.body_x_mm, pose.body_y_mm])]).with_radii([(0.3 * pitch_mm) as f32]).with_colors([rgb(PATH_RGB)]),
+        )?;
+    }
+    Ok(())
 }
 
 fn point(sheet_mm: [f64; 2]) -> [f32; 2] {
