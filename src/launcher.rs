@@ -2,7 +2,7 @@
 //! restarts them by policy, and stops them all on Ctrl-C or when the source is exhausted.
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use sgloc_runtime::stage::heartbeat_path;
+use sgloc_runtime::stage::{heartbeat_path, StageDescription};
 use sgloc_runtime::{ConfigError, PipelineConfig, RestartMode, StageSection};
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -16,15 +16,75 @@ use std::time::{Duration, Instant};
 /// `--check-config` (the contract every stage binary honours), so a built-in stage is swapped
 /// exactly as a user's own is. The stages are checked in parallel.
 pub fn validate(config: &PipelineConfig) -> Result<(), ConfigError> {
-    let results: Vec<Result<(), ConfigError>> = std::thread::scope(|scope| {
+    let results: Vec<Result<Option<StageDescription>, ConfigError>> = std::thread::scope(|scope| {
         let checks: Vec<_> = config
             .stages
             .iter()
-            .map(|(name, section)| scope.spawn(move || check_stage(config, name, section)))
+            .map(|(name, section)| {
+                scope.spawn(move || {
+                    check_stage(config, name, section)?;
+                    Ok(describe_stage(config, name, section))
+                })
+            })
             .collect();
         checks.into_iter().map(|c| c.join().expect("config check thread")).collect()
     });
-    results.into_iter().collect()
+    let mut described = BTreeMap::new();
+    for (name, result) in config.stages.keys().zip(results) {
+        if let Some(d) = result? {
+            described.insert(name.as_str(), d);
+        }
+    }
+    check_topic_types(config, &described)
+}
+
+/// The stage's ports from `EXE --describe`; `None` (with a warning) for a binary that does not
+/// answer it: its topics' types are then not checked.
+fn describe_stage(config: &PipelineConfig, name: &str, section: &StageSection) -> Option<StageDescription> {
+    let exe = resolve_exe(config, &section.exe).ok()?;
+    let out = Command::new(&exe).arg("--describe").output().ok();
+    match out.filter(|o| o.status.success()).and_then(|o| serde_json::from_slice::<StageDescription>(&o.stdout).ok()) {
+        Some(d) => Some(d),
+        None => {
+            eprintln!("sgloc: WARN: stage `{name}` ({}) does not answer --describe: the types on its topics are not checked", exe.display());
+            None
+        }
+    }
+}
+
+/// Every topic's writer and readers carry the same message type, or the pipeline is refused,
+/// naming both stages, the topic and the two types.
+fn check_topic_types(config: &PipelineConfig, described: &BTreeMap<&str, StageDescription>) -> Result<(), ConfigError> {
+    let port_type = |d: &StageDescription, port: &str, output: bool| {
+        let ports = if output { &d.outputs } else { &d.inputs };
+        ports.iter().find(|p| p.port == port).map(|p| p.message_type.clone())
+    };
+    let mut writers: BTreeMap<&str, (&str, &str, String)> = BTreeMap::new();
+    for (name, section) in &config.stages {
+        let Some(d) = described.get(name.as_str()) else { continue };
+        for (port, topic) in &section.outputs {
+            if let Some(t) = port_type(d, port, true) {
+                writers.insert(topic.as_str(), (name.as_str(), port.as_str(), t));
+            }
+        }
+    }
+    for (name, section) in &config.stages {
+        let Some(d) = described.get(name.as_str()) else { continue };
+        for (port, topic) in &section.inputs {
+            let (Some(read), Some((writer, writer_port, written))) = (port_type(d, port, false), writers.get(topic.as_str())) else { continue };
+            if read != *written {
+                return Err(ConfigError::new(
+                    &config.path,
+                    Some(name),
+                    Some(&format!("inputs.{port}")),
+                    format!(
+                        "topic `{topic}`: stage `{writer}` writes `{written}` (port `{writer_port}`), stage `{name}` reads `{read}` (port `{port}`)"
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 fn check_stage(config: &PipelineConfig, name: &str, section: &StageSection) -> Result<(), ConfigError> {
@@ -291,7 +351,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     }
     let viewer = viewer.as_deref();
     // The viewer's layout, once per run: in the run's files and on the live viewer.
-    if let Err(e) = sgloc_runtime::layout::write(&run_dir, &run_id, viewer) {
+    if let Err(e) = sgloc_runtime::layout::write(&run_dir, &config.run.application_id, &run_id, viewer) {
         eprintln!("sgloc: WARN: the viewer layout was not written: {e:#}");
     }
     let log = options

@@ -653,7 +653,7 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
     let layouts = layouts["blueprints"].as_array().unwrap();
     assert_eq!(layouts.len(), 1, "one layout per run: {layouts:?}");
     let layout = &layouts[0];
-    assert_eq!(layout["application_id"], sgloc_runtime::layout::APPLICATION_ID);
+    assert_eq!(layout["application_id"], "sgloc", "the stages' application id (run.application_id)");
     assert_eq!(layout["auto_views"], false);
     let views = layout["views"].as_array().unwrap();
     assert_eq!(views.len(), sgloc_runtime::layout::VIEWS.len());

@@ -4,7 +4,7 @@
 //! The stage binaries must be built beside `sgloc` (`cargo build --release --workspace --bins`).
 
 mod common;
-use common::{REPO, scratch, stage_pid};
+use common::{REPO, exe, scratch, stage_pid};
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -320,6 +320,17 @@ fn bad_config_is_refused_before_any_process_starts() {
         "unknown-dictionary",
         |t| t.replace("DICT_6X6_250", "DICT_6X6_251"),
         &["stage `detect`", "params.aruco.dictionary", "DICT_6X6_251"],
+    );
+    // A topic's writer and reader disagree on its type (from the binaries' `--describe`).
+    assert_refused(
+        "type-mismatch",
+        |t| format!("{t}\n[stages.snap]\nexe = \"sgloc-snap\"\ninputs = {{ claw_estimates = \"it/detections\" }}\noutputs = {{ snapped = \"it/snapped\" }}\n"),
+        &[
+            "topic `it/detections`",
+            "stage `detect` writes `sgloc/MarkerDetections/v1` (port `detections`)",
+            "stage `snap` reads `sgloc/ClawEstimates/v1` (port `claw_estimates`)",
+            "inputs.claw_estimates",
+        ],
     );
     let (out, _) = run_bad("missing-file", |t| t);
     assert!(out.status.success(), "control run must pass: {}", String::from_utf8_lossy(&out.stderr));
@@ -757,4 +768,29 @@ fn a_detect_stage_slower_than_its_camera_skips_to_the_newest_frame_and_lives() {
     let marked = skipped_marks(&[run.join("detect.rrd")]);
     assert_eq!(marked.len() as u64, skipped, "frames marked skipped in detect.rrd");
     assert!(marked.iter().all(|f| sequences.binary_search(f).is_err()), "a frame both handled and skipped");
+}
+
+/// Every stage binary answers `--describe` with its ports and their message types, as JSON,
+/// without a pipeline file: what the launcher checks the topics with.
+#[test]
+fn stage_binaries_describe_their_ports() {
+    let describe = |exe_name: &str| -> Value {
+        let out = Command::new(exe(exe_name)).arg("--describe").output().unwrap();
+        assert!(out.status.success(), "{exe_name} --describe: {}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{exe_name}: {e}: {}", String::from_utf8_lossy(&out.stdout)))
+    };
+    let port = |d: &Value, side: &str, name: &str| -> Value {
+        d[side].as_array().unwrap().iter().find(|p| p["port"] == name).cloned().unwrap_or_else(|| panic!("no {side} port {name}: {d}"))
+    };
+    let detect = describe("sgloc-detect");
+    assert_eq!(port(&detect, "inputs", "frames")["message_type"], "sgloc/FrameHeader/v2");
+    assert_eq!(port(&detect, "inputs", "frames")["kind"], "frames");
+    assert_eq!(port(&detect, "outputs", "detections")["message_type"], "sgloc/MarkerDetections/v1");
+    let fuse = describe("sgloc-fuse");
+    assert_eq!(port(&fuse, "inputs", "joint_state")["message_type"], "sgloc/JointState/v3");
+    assert_eq!(port(&fuse, "outputs", "robot_pose")["message_type"], "sgloc/RobotPose/v1");
+    for stage in ["sgloc-capture", "sgloc-robot-sim", "sgloc-extrinsics", "sgloc-snap", "sgloc-score"] {
+        let d = describe(stage);
+        assert!(!d["inputs"].as_array().unwrap().is_empty() || !d["outputs"].as_array().unwrap().is_empty(), "{stage}: {d}");
+    }
 }

@@ -16,7 +16,12 @@ use opencv::{imgcodecs, imgproc};
 use serde::Deserialize;
 use sgloc_msgs::{FrameHeader, GroundTruth, PixelFormat};
 use sgloc_runtime::cursor::{Cursor, CursorState};
+use sgloc_runtime::handles::{FramesOut, Output};
 use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Stage};
+
+const FRAMES: FramesOut = FramesOut::new("frames");
+/// What only the simulator knows, for the scoring sink (a `sim:` source only).
+const TRUTH: Output<GroundTruth> = Output::new("truth");
 use source::{FrameSource, Next, SourceSpec};
 use std::path::Path;
 use std::time::Duration;
@@ -225,8 +230,7 @@ pub fn read_cursor(path: &Path) -> Result<u64> {
 impl Stage for Capture {
     type Params = CaptureParams;
     const INPUTS: &'static [PortSpec] = &[];
-    const OUTPUTS: &'static [PortSpec] =
-        &[PortSpec::frames("frames"), PortSpec::message::<GroundTruth>("truth").optional()];
+    const OUTPUTS: &'static [PortSpec] = &[FRAMES.spec(), TRUTH.spec().optional()];
 
     fn validate(p: &CaptureParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         let spec = SourceSpec::parse(&p.source).map_err(|e| ("source".to_owned(), e))?;
@@ -414,10 +418,10 @@ impl Stage for Capture {
         let total = self.source.play_length().map(|n| n * self.params.repeat.max(1) as u64);
         self.cursor.write(CursorState { next_sequence: sequence + 1, total_frames: total })?;
         // The truth goes out first, so a scoring sink has it when the frame's results arrive.
-        if let (Some(truth), true) = (self.source.last_truth.take(), ctx.is_connected(1)) {
-            ctx.send(1, &truth.to_message(sequence, capture_time_ns))?;
+        if let (Some(truth), true) = (self.source.last_truth.take(), ctx.has_output(TRUTH.name)) {
+            ctx.send_to(&TRUTH, &truth.to_message(sequence, capture_time_ns))?;
         }
-        ctx.send_frame(0, header, stride * rows as usize, |bytes| {
+        ctx.send_frame_to(&FRAMES, header, stride * rows as usize, |bytes| {
             // A Mat header over the loaned shared memory: copy_to writes every byte once.
             let mut target = unsafe {
                 Mat::new_rows_cols_with_data_unsafe(

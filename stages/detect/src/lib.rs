@@ -11,6 +11,7 @@ use opencv::prelude::*;
 use serde::Deserialize;
 use sgloc_msgs::{CameraExtrinsics, ExtrinsicsReason, MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS};
 use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};
+use sgloc_runtime::handles::{FramesIn, Input, Output};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
 
@@ -308,16 +309,16 @@ pub struct Detect {
     background: Option<BackgroundScan>,
 }
 
-const IN_FRAMES: usize = 0;
-const IN_EXTRINSICS: usize = 1;
+const FRAMES: FramesIn = FramesIn::new("frames");
+const EXTRINSICS: Input<CameraExtrinsics> = Input::new("extrinsics");
+const DETECTIONS: Output<MarkerDetections> = Output::new("detections");
 
 impl Stage for Detect {
     type Params = DetectParams;
     // `extrinsics` (optional): a camera move the extrinsics stage saw makes the next frame a
     // full scan.
-    const INPUTS: &'static [PortSpec] =
-        &[PortSpec::frames("frames"), PortSpec::message::<CameraExtrinsics>("extrinsics").optional().side()];
-    const OUTPUTS: &'static [PortSpec] = &[PortSpec::message::<MarkerDetections>("detections")];
+    const INPUTS: &'static [PortSpec] = &[FRAMES.spec(), EXTRINSICS.spec().optional().side()];
+    const OUTPUTS: &'static [PortSpec] = &[DETECTIONS.spec()];
 
     fn validate(p: &DetectParams, _config: &PipelineConfig) -> Result<(), (String, String)> {
         if p.robot_marker_ids.is_empty() {
@@ -367,9 +368,8 @@ impl Stage for Detect {
         Ok(Self { params, detection, frame: FrameDetection::default(), background })
     }
 
-    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
-        if input == IN_EXTRINSICS {
-            let e = sample.message::<CameraExtrinsics>()?;
+    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
+        if let Some(e) = sample.get(&EXTRINSICS)? {
             if ExtrinsicsReason::from_u32(e.reason) == Some(ExtrinsicsReason::CameraMoved) {
                 if let Some(t) = self.detection.tracker_mut() {
                     t.camera_moved();
@@ -378,10 +378,9 @@ impl Stage for Detect {
             }
             return Ok(());
         }
-        if input != IN_FRAMES {
-            return Err(anyhow!("no input {input}"));
-        }
-        let (header, pixels) = sample.frame()?;
+        let Some((header, pixels)) = sample.get_frame(&FRAMES)? else {
+            return Err(anyhow!("no input `{}`", sample.port));
+        };
         let typ = match PixelFormat::from_u32(header.pixel_format) {
             Some(PixelFormat::Gray8) => opencv::core::CV_8UC1,
             Some(PixelFormat::Bgr8) => opencv::core::CV_8UC3,
@@ -413,7 +412,7 @@ impl Stage for Detect {
             header.camera_id,
             duration_ns,
         );
-        ctx.send(0, &msg)?;
+        ctx.send_to(&DETECTIONS, &msg)?;
         // The periodic scan's copy of the frame (0.6 ms at 2560x1440) after the detections
         // went out, not before.
         let full = self.frame.searched.full.is_some();

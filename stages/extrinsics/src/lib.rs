@@ -17,6 +17,7 @@ use sgloc_msgs::{
     CameraExtrinsics, ClawEstimates, ExtrinsicsReason, GaitEvent, InstallEntry, JointState, MarkerDetections, SnappedClaws,
 };
 use sgloc_runtime::site::{load_camera, SiteParams};
+use sgloc_runtime::handles::{Input, Output};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::path::PathBuf;
 
@@ -135,25 +136,19 @@ pub struct ExtrinsicsStage {
     last_published: Option<CameraExtrinsics>,
 }
 
-const IN_DETECTIONS: usize = 0;
-const IN_JOINTS: usize = 1;
-const IN_GAIT: usize = 2;
-const IN_SNAPPED: usize = 3;
-const IN_INSTALL: usize = 4;
-const OUT_ESTIMATES: usize = 0;
-const OUT_EXTRINSICS: usize = 1;
+const DETECTIONS: Input<MarkerDetections> = Input::new("detections");
+const JOINTS: Input<JointState> = Input::new("joint_state");
+const GAIT: Input<GaitEvent> = Input::new("gait_events");
+const SNAPPED: Input<SnappedClaws> = Input::new("snapped");
+const INSTALL: Input<InstallEntry> = Input::new("install");
+const ESTIMATES: Output<ClawEstimates> = Output::new("claw_estimates");
+const EXTRINSICS: Output<CameraExtrinsics> = Output::new("extrinsics");
 
 impl Stage for ExtrinsicsStage {
     type Params = ExtrinsicsParams;
-    const INPUTS: &'static [PortSpec] = &[
-        PortSpec::message::<MarkerDetections>("detections"),
-        PortSpec::message::<JointState>("joint_state"),
-        PortSpec::message::<GaitEvent>("gait_events"),
-        PortSpec::message::<SnappedClaws>("snapped").feedback(),
-        PortSpec::message::<InstallEntry>("install").side(),
-    ];
-    const OUTPUTS: &'static [PortSpec] =
-        &[PortSpec::message::<ClawEstimates>("claw_estimates"), PortSpec::message::<CameraExtrinsics>("extrinsics")];
+    const INPUTS: &'static [PortSpec] =
+        &[DETECTIONS.spec(), JOINTS.spec(), GAIT.spec(), SNAPPED.spec().feedback(), INSTALL.spec().side()];
+    const OUTPUTS: &'static [PortSpec] = &[ESTIMATES.spec(), EXTRINSICS.spec()];
 
     fn validate(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<(), FieldError> {
         load(p, config).map(|_| ())
@@ -194,8 +189,8 @@ impl Stage for ExtrinsicsStage {
             params.method, params.dynamic_update, params.camera_move_threshold_px, params.camera_move_frames
         ));
         log_sheet(ctx, &loaded.sheet)?;
-        let joints_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key("joint_state"));
-        let events_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key("gait_events"));
+        let joints_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(JOINTS.name));
+        let events_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(GAIT.name));
         let controller =
             joints_connected.then(|| sgloc_runtime::controller::ControllerTrack::with_events(params.controller, events_connected));
         if let Some(c) = &controller {
@@ -220,51 +215,41 @@ impl Stage for ExtrinsicsStage {
         Ok(())
     }
 
-    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
-        match input {
-            IN_DETECTIONS => {
-                let d = *sample.message::<MarkerDetections>()?;
-                match self.controller {
-                    // Without a controller every claw counts as anchored: nothing to wait for.
-                    None => return self.process(ctx, &d, None),
-                    Some(_) => self.waiting.push(d, d.capture_time_ns),
-                }
+    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
+        if let Some(d) = sample.get(&DETECTIONS)? {
+            let d = *d;
+            match self.controller {
+                // Without a controller every claw counts as anchored: nothing to wait for.
+                None => return self.process(ctx, &d, None),
+                Some(_) => self.waiting.push(d, d.capture_time_ns),
             }
-            IN_JOINTS => {
-                let j = sample.message::<JointState>()?;
-                if let Some(c) = self.controller.as_mut() {
-                    let notes = c.reading(j, sgloc_runtime::stats::realtime_ns());
-                    log_clock(ctx, c, &notes);
-                }
+        } else if let Some(j) = sample.get(&JOINTS)? {
+            if let Some(c) = self.controller.as_mut() {
+                let notes = c.reading(j, sgloc_runtime::stats::realtime_ns());
+                log_clock(ctx, c, &notes);
             }
-            IN_GAIT => {
-                let g = sample.message::<GaitEvent>()?;
-                if let Some(c) = self.controller.as_mut() {
-                    c.event(g, sgloc_runtime::stats::realtime_ns());
-                }
+        } else if let Some(g) = sample.get(&GAIT)? {
+            if let Some(c) = self.controller.as_mut() {
+                c.event(g, sgloc_runtime::stats::realtime_ns());
             }
-            IN_SNAPPED => {
-                let s = sample.message::<SnappedClaws>()?;
-                self.log_snapped_in_image(ctx, s)?;
-                let change = self.core.snapped(s);
-                self.record_solves(ctx, s.sequence);
-                if let Some(change) = change {
-                    self.apply(ctx, &change)?;
-                }
-                return Ok(());
+        } else if let Some(s) = sample.get(&SNAPPED)? {
+            self.log_snapped_in_image(ctx, s)?;
+            let change = self.core.snapped(s);
+            self.record_solves(ctx, s.sequence);
+            if let Some(change) = change {
+                self.apply(ctx, &change)?;
             }
-            IN_INSTALL => {
-                let e = sample.message::<InstallEntry>()?;
-                let tubes: Vec<(u32, TubeId)> =
-                    e.claws().iter().map(|c| (c.claw, TubeId { row: c.tube_row, col: c.tube_col })).collect();
-                let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
-                match self.core.set_install(tubes) {
-                    Ok(()) => ctx.info(&format!("install entry from `sgloc calibrate`: {}", text.join(", "))),
-                    Err(why) => ctx.error(&format!("install entry refused: {why}")),
-                }
-                return Ok(());
+            return Ok(());
+        } else if let Some(e) = sample.get(&INSTALL)? {
+            let tubes: Vec<(u32, TubeId)> = e.claws().iter().map(|c| (c.claw, TubeId { row: c.tube_row, col: c.tube_col })).collect();
+            let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+            match self.core.set_install(tubes) {
+                Ok(()) => ctx.info(&format!("install entry from `sgloc calibrate`: {}", text.join(", "))),
+                Err(why) => ctx.error(&format!("install entry refused: {why}")),
             }
-            other => return Err(anyhow!("no input {other}")),
+            return Ok(());
+        } else {
+            return Err(anyhow!("no input `{}`", sample.port));
         }
         self.release(ctx, false)
     }
@@ -403,7 +388,7 @@ impl ExtrinsicsStage {
         for change in &out.changes {
             self.apply(ctx, change)?;
         }
-        ctx.send(OUT_ESTIMATES, &out.estimates)?;
+        ctx.send_to(&ESTIMATES, &out.estimates)?;
         let rec = &ctx.rec;
         let points: Vec<[f32; 3]> =
             out.claws.iter().map(|(_, e)| [e.position_mm.x as f32, e.position_mm.y as f32, 0.0]).collect();
@@ -470,7 +455,7 @@ impl ExtrinsicsStage {
         if self.last_published.as_ref().is_some_and(|last| *last == msg) {
             return Ok(());
         }
-        ctx.send(OUT_EXTRINSICS, &msg)?;
+        ctx.send_to(&EXTRINSICS, &msg)?;
         self.last_published = Some(msg);
         Ok(())
     }

@@ -20,6 +20,7 @@ use sgloc_msgs::{
     CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_SNAPPED, MAX_LEGS,
 };
 use sgloc_runtime::site::SiteParams;
+use sgloc_runtime::handles::{Input, Output};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
 
@@ -255,11 +256,14 @@ pub struct FuseStage {
     map: sgloc_runtime::sheet_map::SheetMap,
 }
 
+const SNAPPED: Input<SnappedClaws> = Input::new("snapped");
+const JOINTS: Input<JointState> = Input::new("joint_state");
+const POSE: Output<RobotPose> = Output::new("robot_pose");
+
 impl Stage for FuseStage {
     type Params = FuseParams;
-    const INPUTS: &'static [PortSpec] =
-        &[PortSpec::message::<SnappedClaws>("snapped"), PortSpec::message::<JointState>("joint_state")];
-    const OUTPUTS: &'static [PortSpec] = &[PortSpec::message::<RobotPose>("robot_pose")];
+    const INPUTS: &'static [PortSpec] = &[SNAPPED.spec(), JOINTS.spec()];
+    const OUTPUTS: &'static [PortSpec] = &[POSE.spec()];
 
     fn validate(p: &FuseParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         let robot = p.site.robot(config)?;
@@ -302,19 +306,14 @@ impl Stage for FuseStage {
         })
     }
 
-    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
-        match input {
-            0 => {
-                let s = *sample.message::<SnappedClaws>()?;
-                self.waiting.push(s, s.capture_time_ns);
-            }
-            _ => {
-                let j = sample.message::<JointState>()?;
-                let notes = self.controller.reading(j, sgloc_runtime::stats::realtime_ns());
-                for note in notes {
-                    if let sgloc_runtime::controller::ClockNote::Jumped { by_ms, .. } = note {
-                        ctx.warn(&format!("controller clock stepped by {by_ms:+.1} ms"));
-                    }
+    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
+        if let Some(s) = sample.get(&SNAPPED)? {
+            self.waiting.push(*s, s.capture_time_ns);
+        } else if let Some(j) = sample.get(&JOINTS)? {
+            let notes = self.controller.reading(j, sgloc_runtime::stats::realtime_ns());
+            for note in notes {
+                if let sgloc_runtime::controller::ClockNote::Jumped { by_ms, .. } = note {
+                    ctx.warn(&format!("controller clock stepped by {by_ms:+.1} ms"));
                 }
             }
         }
@@ -344,7 +343,7 @@ impl FuseStage {
             // Without the joints there are no kinematics: the claws' tubes as seen, no body.
             None => self.core.without_kinematics(&snapped),
         };
-        ctx.send(0, &pose)?;
+        ctx.send_to(&POSE, &pose)?;
         if snapped.events & sgloc_msgs::EVENT_CYCLE_COMPLETE != 0 {
             // Every completed cycle is in the record, with or without the kinematics (its
             // flags say which).

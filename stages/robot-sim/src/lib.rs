@@ -16,7 +16,11 @@ use serde::Deserialize;
 use sgloc_msgs::{
     encoder_counts_to_rad, rad_to_encoder_counts, GaitEvent, GaitEventKind, JointState, MAX_LEGS, MAX_LEG_JOINTS,
 };
+use sgloc_runtime::handles::Output;
 use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Stage};
+
+const JOINTS: Output<JointState> = Output::new("joint_state");
+const GAIT: Output<GaitEvent> = Output::new("gait_events");
 use sgloc_sim::plan::{FrameState, PlannedEvent, Session};
 use sgloc_sim::scenario::Scenario;
 use sgloc_sim::world_clock::WorldClock;
@@ -177,8 +181,7 @@ fn wait_for_world(ctx: &mut Context) -> Result<WorldClock> {
 impl Stage for RobotSim {
     type Params = RobotSimParams;
     const INPUTS: &'static [PortSpec] = &[];
-    const OUTPUTS: &'static [PortSpec] =
-        &[PortSpec::message::<JointState>("joint_state"), PortSpec::message::<GaitEvent>("gait_events")];
+    const OUTPUTS: &'static [PortSpec] = &[JOINTS.spec(), GAIT.spec()];
 
     fn validate(p: &RobotSimParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         let path = config.resolve(&p.scenario);
@@ -271,7 +274,7 @@ impl Stage for RobotSim {
             let mut msg = gait_event(&e);
             msg.sequence = self.events;
             msg.controller_time_ns = self.controller_ns(at_host as u64);
-            ctx.send(1, &msg)?;
+            ctx.send_to(&GAIT, &msg)?;
             self.events += 1;
             let _ = ctx.rec.log("robot/gait", &rerun::TextLog::new(describe(&e)).with_level(rerun::TextLogLevel::INFO));
         }
@@ -283,7 +286,7 @@ impl Stage for RobotSim {
         joints.sequence = self.readings;
         joints.controller_time_ns = self.controller_ns(host);
         joints.gait_events_published = self.events as u32;
-        ctx.send(0, &joints)?;
+        ctx.send_to(&JOINTS, &joints)?;
         self.readings += 1;
         // The readings at a tenth of their rate into the recording: enough to plot them.
         if self.readings % 10 == 1 {

@@ -12,6 +12,7 @@ use anyhow::Result;
 use serde::Deserialize;
 use serde_json::json;
 use sgloc_msgs::{GaitEvent, GroundTruth, JointState, MarkerDetections};
+use sgloc_runtime::handles::Input;
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::io::Write;
 
@@ -26,14 +27,16 @@ struct Probe {
     out: std::fs::File,
 }
 
+// Each port declared once, with its type; the handler asks which one a sample came in on.
+const JOINTS: Input<JointState> = Input::new("joint_state");
+const GAIT: Input<GaitEvent> = Input::new("gait_events");
+const TRUTH: Input<GroundTruth> = Input::new("truth");
+const DETECTIONS: Input<MarkerDetections> = Input::new("detections");
+
 impl Stage for Probe {
     type Params = Params;
-    const INPUTS: &'static [PortSpec] = &[
-        PortSpec::message::<JointState>("joint_state").optional(),
-        PortSpec::message::<GaitEvent>("gait_events").optional(),
-        PortSpec::message::<GroundTruth>("truth").optional(),
-        PortSpec::message::<MarkerDetections>("detections").optional(),
-    ];
+    const INPUTS: &'static [PortSpec] =
+        &[JOINTS.spec().optional(), GAIT.spec().optional(), TRUTH.spec().optional(), DETECTIONS.spec().optional()];
     const OUTPUTS: &'static [PortSpec] = &[];
 
     fn validate(_: &Params, _: &PipelineConfig) -> Result<(), (String, String)> {
@@ -46,30 +49,23 @@ impl Stage for Probe {
         Ok(Self { out })
     }
 
-    fn on_input(&mut self, _ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
-        let line = match input {
-            0 => {
-                let m = sample.message::<JointState>()?;
-                json!({"port": "joint_state", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
-                       "anchored_mask": m.anchored_mask, "gait_events_published": m.gait_events_published,
-                       "leg_joints_rad": m.leg_joints_rad, "leg_encoder_counts": m.leg_encoder_counts})
-            }
-            1 => {
-                let m = sample.message::<GaitEvent>()?;
-                json!({"port": "gait_events", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
-                       "kind": m.kind, "cycle": m.cycle, "claw": m.claw, "step_mm": m.commanded_body_step_mm})
-            }
-            2 => {
-                let m = sample.message::<GroundTruth>()?;
-                let visible: Vec<u32> = m.markers().iter().filter(|t| t.visible == 1).map(|t| t.marker_id).collect();
-                json!({"port": "truth", "sequence": m.sequence, "capture_time_ns": m.capture_time_ns, "cycle": m.cycle, "phase": m.phase,
-                       "body_x_mm": m.body_x_mm, "visible_markers": visible})
-            }
-            _ => {
-                let m = sample.message::<MarkerDetections>()?;
-                let ids: Vec<u32> = m.markers().iter().map(|d| d.marker_id).collect();
-                json!({"port": "detections", "sequence": m.sequence, "marker_ids": ids})
-            }
+    fn on_input(&mut self, _ctx: &mut Context, sample: Received<'_>) -> Result<()> {
+        let line = if let Some(m) = sample.get(&JOINTS)? {
+            json!({"port": "joint_state", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
+                   "anchored_mask": m.anchored_mask, "gait_events_published": m.gait_events_published,
+                   "leg_joints_rad": m.leg_joints_rad, "leg_encoder_counts": m.leg_encoder_counts})
+        } else if let Some(m) = sample.get(&GAIT)? {
+            json!({"port": "gait_events", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
+                   "kind": m.kind, "cycle": m.cycle, "claw": m.claw, "step_mm": m.commanded_body_step_mm})
+        } else if let Some(m) = sample.get(&TRUTH)? {
+            let visible: Vec<u32> = m.markers().iter().filter(|t| t.visible == 1).map(|t| t.marker_id).collect();
+            json!({"port": "truth", "sequence": m.sequence, "capture_time_ns": m.capture_time_ns, "cycle": m.cycle, "phase": m.phase,
+                   "body_x_mm": m.body_x_mm, "visible_markers": visible})
+        } else if let Some(m) = sample.get(&DETECTIONS)? {
+            let ids: Vec<u32> = m.markers().iter().map(|d| d.marker_id).collect();
+            json!({"port": "detections", "sequence": m.sequence, "marker_ids": ids})
+        } else {
+            anyhow::bail!("no input `{}`", sample.port)
         };
         writeln!(self.out, "{line}")?;
         Ok(())

@@ -37,7 +37,7 @@ fn default_jump_ms() -> f64 {
     250.0
 }
 fn default_max_gap_ms() -> f64 {
-    50.0
+    250.0
 }
 
 /// How a stage maps the controller's clock (`controller = { ... }` in its params).
@@ -57,8 +57,9 @@ pub struct ControllerParams {
     /// (usually 0).
     #[serde(default)]
     pub latch_lead_ms: f64,
-    /// Two readings further apart than this are not interpolated between, ms (a controller
-    /// at 100 Hz or more reads every 10 ms; a longer gap is a silence).
+    /// Two readings further apart than this are not interpolated between, ms: the controller
+    /// was silent (a controller at 100 Hz or more reads every 10 ms; a busy host delays a
+    /// reading by tens of ms, which interpolation bridges; the legs move a step in a second).
     #[serde(default = "default_max_gap_ms")]
     pub max_gap_ms: f64,
 }
@@ -580,7 +581,7 @@ mod tests {
         track.reading(&reading(1, 1600, 1.0, 0b1111, 2), 1600 * MS);
         let Lookup::Ready(r) = track.at(800 * MS, 0.0) else { panic!() };
         assert_eq!(r.joints.anchored_mask, 0b1110, "claw 1 was in the air at 800 ms");
-        assert!(!r.angles_known, "no reading within 25 ms of 800");
+        assert!(!r.angles_known, "no reading within 125 ms of 800");
         let Lookup::Ready(r) = track.at(1590 * MS, 0.0) else { panic!() };
         assert_eq!(r.joints.anchored_mask, 0b1111, "claw 1 anchored again at 1200 ms");
         assert!(r.angles_known);

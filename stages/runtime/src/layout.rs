@@ -9,8 +9,6 @@
 use rerun::blueprint::{Blueprint, BlueprintActivation, Horizontal, Spatial2DView, Spatial3DView, Tabs, TextLogView, TimeSeriesView, Vertical};
 use std::path::{Path, PathBuf};
 
-/// The application id every stage records under.
-pub const APPLICATION_ID: &str = "sgloc";
 pub const LAYOUT_FILE: &str = "layout.rrd";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -84,16 +82,18 @@ pub fn send(rec: &rerun::RecordingStream) -> rerun::RecordingStreamResult<()> {
     blueprint().send(rec, BlueprintActivation { make_active: true, make_default: true })
 }
 
-/// Writes `<run>/layout.rrd`, and sends the layout to the live viewer at `viewer` if any.
-pub fn write(run_dir: &Path, run_id: &str, viewer: Option<&str>) -> anyhow::Result<PathBuf> {
+/// Writes `<run>/layout.rrd`, and sends the layout to the live viewer at `viewer` if any, for
+/// the application the stages record under (`run.application_id`).
+pub fn write(run_dir: &Path, application_id: &str, run_id: &str, viewer: Option<&str>) -> anyhow::Result<PathBuf> {
     let path = run_dir.join(LAYOUT_FILE);
-    let rec = rerun::RecordingStreamBuilder::new(APPLICATION_ID).recording_id(run_id).save(&path)?;
+    let app = || rerun::ApplicationId::try_from(application_id.to_owned()).map_err(|e| anyhow::anyhow!("run.application_id: {e}"));
+    let rec = rerun::RecordingStreamBuilder::new(app()?).recording_id(run_id).save(&path)?;
     send(&rec)?;
     rec.flush_blocking()?;
     drop(rec);
     if let Some(url) = viewer {
         let uri = url.parse::<rerun::external::re_uri::ProxyUri>().map_err(|e| anyhow::anyhow!("viewer {url}: {e}"))?;
-        let live = rerun::RecordingStreamBuilder::new(APPLICATION_ID).recording_id(run_id).set_sinks((rerun::sink::GrpcSink::new(uri),))?;
+        let live = rerun::RecordingStreamBuilder::new(app()?).recording_id(run_id).set_sinks((rerun::sink::GrpcSink::new(uri),))?;
         send(&live)?;
         live.flush_blocking()?;
     }

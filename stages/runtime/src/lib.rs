@@ -6,6 +6,7 @@ pub mod background;
 pub mod config;
 pub mod controller;
 pub mod cursor;
+pub mod handles;
 pub mod layout;
 pub mod memory;
 pub mod pm_qos;

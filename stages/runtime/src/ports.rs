@@ -286,6 +286,8 @@ enum Body<'a> {
 
 /// One received sample, borrowed from shared memory for the duration of a handler call.
 pub struct Received<'a> {
+    /// The input port it came in on (its name in the stage's `INPUTS`).
+    pub port: &'static str,
     pub sequence: u64,
     pub capture_time_ns: u64,
     /// When the publisher sent it (`sgloc_msgs::monotonic_ns`).
@@ -295,6 +297,24 @@ pub struct Received<'a> {
 }
 
 impl<'a> Received<'a> {
+    /// The message, if the sample came in on `input` (`None` if on another port). Matching is
+    /// by the port's name, and the handle carries the port's type: reordering a stage's
+    /// `INPUTS` cannot route a sample to the wrong handler.
+    pub fn get<M: Message>(&self, input: &crate::handles::Input<M>) -> Result<Option<&'a M>> {
+        if self.port != input.name {
+            return Ok(None);
+        }
+        self.message::<M>().map(Some)
+    }
+
+    /// The frame header and pixels, if the sample came in on `input`.
+    pub fn get_frame(&self, input: &crate::handles::FramesIn) -> Result<Option<(&'a FrameHeader, &'a [u8])>> {
+        if self.port != input.name {
+            return Ok(None);
+        }
+        self.frame().map(Some)
+    }
+
     /// The message, if this port carries `M`.
     pub fn message<M: Message>(&self) -> Result<&'a M> {
         match self.body {
@@ -481,6 +501,7 @@ impl<M: Message> InputPort for MessageInput<M> {
                 handle(Taken::Bad(format!("{} of frame {}: {why}", M::KIND, value.sequence())));
             } else {
                 handle(Taken::Sample(Received {
+                    port: "",
                     sequence: value.sequence(),
                     capture_time_ns: value.capture_time_ns(),
                     published_ns: sample.user_header().published_ns,
@@ -581,6 +602,7 @@ impl InputPort for FrameInput {
             } else {
                 let in_shared_memory = pixels.is_empty() || self.shared.borrow_mut().contains(pixels);
                 handle(Taken::Sample(Received {
+                    port: "",
                     sequence: header.sequence,
                     capture_time_ns: header.capture_time_ns,
                     published_ns: header.published_ns,
@@ -641,6 +663,29 @@ pub fn remove_dead_nodes(config: &Config) -> usize {
 mod tests {
     use super::*;
     use sgloc_msgs::MarkerDetections;
+
+    #[test]
+    fn a_sample_goes_to_the_handle_of_the_port_it_came_in_on_whatever_the_order() {
+        use crate::handles::Input;
+        use sgloc_msgs::JointState;
+        const DETECTIONS: Input<MarkerDetections> = Input::new("detections");
+        const JOINTS: Input<JointState> = Input::new("joint_state");
+        // A reading that says it is a JointState and comes in on `joint_state`.
+        let joints = JointState { sequence: 7, ..Default::default() };
+        let sample = Received {
+            port: "joint_state",
+            sequence: 7,
+            capture_time_ns: 0,
+            published_ns: 0,
+            end_of_stream: false,
+            body: Body::Message { value: &joints, type_name: type_name_of::<JointState>() },
+        };
+        assert!(sample.get(&DETECTIONS).unwrap().is_none(), "not the detections port");
+        assert_eq!(sample.get(&JOINTS).unwrap().map(|j| j.sequence), Some(7));
+        // A handle of the port's name but another type is an error, never a reinterpretation.
+        const WRONG: Input<MarkerDetections> = Input::new("joint_state");
+        assert!(sample.get(&WRONG).is_err());
+    }
 
     /// What one `take` handed over: (sequence, passed over).
     fn take_all(input: &dyn InputPort, delivery: Delivery, limit: usize) -> (Vec<(u64, bool)>, Receipt) {

@@ -151,6 +151,38 @@ impl PortSpec {
     }
 }
 
+/// A port as `--describe` reports it: what another process must write or read on its topic.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct PortDescription {
+    pub port: String,
+    /// The versioned type name on the topic (`sgloc/MarkerDetections/v2`).
+    pub message_type: String,
+    /// `message` or `frames`.
+    pub kind: String,
+    pub optional: bool,
+}
+
+/// A stage binary's ports, as `STAGE --describe` prints them (JSON): the launcher checks that
+/// every topic's writer and readers agree on its type before anything starts. A foreign stage
+/// binary answers the same way.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct StageDescription {
+    pub inputs: Vec<PortDescription>,
+    pub outputs: Vec<PortDescription>,
+}
+
+impl StageDescription {
+    pub fn of<S: Stage>() -> Self {
+        let ports = |specs: &[PortSpec]| {
+            specs
+                .iter()
+                .map(|p| PortDescription { port: p.name.to_owned(), message_type: p.type_name().to_owned(), kind: p.kind.to_owned(), optional: p.optional })
+                .collect()
+        };
+        Self { inputs: ports(S::INPUTS), outputs: ports(S::OUTPUTS) }
+    }
+}
+
 /// How a source stage (no inputs) is driven.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Pacing {
@@ -193,10 +225,11 @@ pub trait Stage: Sized {
         Ok(())
     }
 
-    /// One input sample. An error is logged and the sample skipped; the stage goes on.
-    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
-        let _ = (ctx, sample);
-        bail!("this stage takes no input (got one on port {input})")
+    /// One input sample; `sample.get(&PORT)?` (a typed handle, see `handles`) says whether it
+    /// came in on that port. An error is logged and the sample skipped; the stage goes on.
+    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
+        let _ = ctx;
+        bail!("this stage takes no input (got one on port `{}`)", sample.port)
     }
 
     /// Called once every main input ended, before the stage waits for the feedback on its last
@@ -293,7 +326,7 @@ pub struct StageArgs {
 
 impl StageArgs {
     pub const USAGE: &'static str =
-        "usage: STAGE --config FILE --stage NAME [--run-id ID] [--attempt N] [--viewer URL] [--check-config]";
+        "usage: STAGE --config FILE --stage NAME [--run-id ID] [--attempt N] [--viewer URL] [--check-config]\n       STAGE --describe   (its ports and their message types, JSON)";
 
     pub fn parse(args: impl IntoIterator<Item = String>) -> Result<Self> {
         let mut config = None;
@@ -348,6 +381,8 @@ pub struct Context {
     /// One entry per declared output, `None` where an optional port is not connected. Shared so
     /// a WaitSet can watch the outputs' listeners while the stage sends.
     pub outputs: std::rc::Rc<[Option<Box<dyn OutputPort>>]>,
+    /// The declared outputs' names, in `outputs`' order (what `send_to` finds its port by).
+    output_names: Vec<&'static str>,
     /// Sequence number and capture time of the last sample a source sent.
     pub last_sent: Option<(u64, u64)>,
     log_entity: String,
@@ -565,7 +600,13 @@ impl Context {
 
     /// To stderr (the launcher's terminal) and to the Rerun text log.
     fn log(&self, level: &str, message: &str) {
-        eprintln!("[{}] {level}: {message}", self.stage);
+        // One write per line: the stages share the launcher's stderr, and a line written in
+        // pieces can interleave with another stage's (a pipe keeps writes of up to 4 kB whole).
+        {
+            use std::io::Write as _;
+            let line = format!("[{}] {level}: {message}\n", self.stage);
+            let _ = std::io::stderr().lock().write_all(line.as_bytes());
+        }
         let _ = self.rec.log(
             self.log_entity.as_str(),
             &rerun::TextLog::new(message).with_level(level),
@@ -573,8 +614,35 @@ impl Context {
     }
 
     /// Whether output `index` is connected (optional ports may not be).
-    pub fn is_connected(&self, index: usize) -> bool {
+    fn is_connected(&self, index: usize) -> bool {
         self.outputs.get(index).is_some_and(Option::is_some)
+    }
+
+    fn output_index(&self, name: &str) -> Result<usize> {
+        self.output_names.iter().position(|n| *n == name).ok_or_else(|| anyhow!("the stage declares no output `{name}`"))
+    }
+
+    /// Whether the output is connected in `pipeline.toml` (optional ports may not be).
+    pub fn has_output(&self, name: &str) -> bool {
+        self.output_index(name).is_ok_and(|i| self.is_connected(i))
+    }
+
+    /// Publishes `value` on `port`; remembers it for end-of-stream.
+    pub fn send_to<M: Message>(&mut self, port: &crate::handles::Output<M>, value: &M) -> Result<()> {
+        let index = self.output_index(port.name)?;
+        self.send(index, value)
+    }
+
+    /// A frame on `port`: see `FrameOutput::send_frame`; remembered for end-of-stream.
+    pub fn send_frame_to(
+        &mut self,
+        port: &crate::handles::FramesOut,
+        header: FrameHeader,
+        len: usize,
+        fill: impl FnOnce(&mut [core::mem::MaybeUninit<u8>]) -> Result<()>,
+    ) -> Result<()> {
+        let index = self.output_index(port.name)?;
+        self.send_frame(index, header, len, fill)
     }
 
     fn port(&self, index: usize) -> Result<&dyn OutputPort> {
@@ -587,7 +655,7 @@ impl Context {
 
     /// Publishes `value` on output `index`, which must carry `M`; remembers it for
     /// end-of-stream.
-    pub fn send<M: Message>(&mut self, index: usize, value: &M) -> Result<()> {
+    fn send<M: Message>(&mut self, index: usize, value: &M) -> Result<()> {
         let port = self.port(index)?;
         let output = port.as_any().downcast_ref::<MessageOutput<M>>().ok_or_else(|| {
             anyhow!("output `{}` carries {}, not {}", port.topic(), port.type_name(), type_name_of::<M>())
@@ -601,7 +669,7 @@ impl Context {
     }
 
     /// A frame on output `index`: see `FrameOutput::send_frame`; remembered for end-of-stream.
-    pub fn send_frame(
+    fn send_frame(
         &mut self,
         index: usize,
         header: FrameHeader,
@@ -699,6 +767,18 @@ pub fn run_stage<S: Stage>() -> ExitCode {
     // Install iceoryx2's SIGTERM/SIGINT handler now (it is lazy): a stop request during start-up
     // must end the stage by returning, with its recording's footer, not by the default action.
     let _ = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
+    if std::env::args().skip(1).eq(["--describe".to_owned()]) {
+        match serde_json::to_string(&StageDescription::of::<S>()) {
+            Ok(json) => {
+                println!("{json}");
+                return ExitCode::SUCCESS;
+            }
+            Err(e) => {
+                eprintln!("--describe: {e}");
+                return ExitCode::FAILURE;
+            }
+        }
+    }
     let args = match StageArgs::parse(std::env::args().skip(1)) {
         Ok(args) => args,
         Err(e) => {
@@ -777,6 +857,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         run_dir: run_dir.clone(),
         attempt: args.attempt,
         outputs: std::rc::Rc::from(Vec::new()),
+        output_names: S::OUTPUTS.iter().map(|spec| spec.name).collect(),
         last_sent: None,
         log_entity: format!("logs/{}", args.stage),
         stats: StageStats::new(&args.stage, args.attempt),
@@ -1012,7 +1093,9 @@ fn run_filter<S: Stage>(
                             ctx.set_frame_time(sequence, sample.capture_time_ns);
                         }
                         let started = monotonic_ns();
-                        let handled = stage.on_input(ctx, index, sample);
+                        let mut sample = sample;
+                        sample.port = S::INPUTS[index].name;
+                        let handled = stage.on_input(ctx, sample);
                         ctx.stats.process.push(sequence, monotonic_ns() - started);
                         if let Err(e) = handled {
                             ctx.stats.skipped += 1;

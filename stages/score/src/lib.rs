@@ -12,6 +12,7 @@ use sgloc_msgs::{
     CameraExtrinsics, ClawEstimates, ClawObservation, CrawlPhase, ExtrinsicsReason, GroundTruth, PoseSource, RobotPose, SnappedClaws, TruthClaw,
     CLAW_SEEN, CLAW_SNAPPED,
 };
+use sgloc_runtime::handles::Input;
 use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
 
@@ -260,21 +261,15 @@ pub struct ScoreStage {
     truth_positions: sgloc_runtime::positions::JsonLines,
 }
 
-const IN_TRUTH: usize = 0;
-const IN_ESTIMATES: usize = 1;
-const IN_SNAPPED: usize = 2;
-const IN_POSE: usize = 3;
-const IN_EXTRINSICS: usize = 4;
+const TRUTH: Input<GroundTruth> = Input::new("truth");
+const ESTIMATES: Input<ClawEstimates> = Input::new("claw_estimates");
+const SNAPPED: Input<SnappedClaws> = Input::new("snapped");
+const POSE: Input<RobotPose> = Input::new("robot_pose");
+const EXTRINSICS: Input<CameraExtrinsics> = Input::new("extrinsics");
 
 impl Stage for ScoreStage {
     type Params = ScoreParams;
-    const INPUTS: &'static [PortSpec] = &[
-        PortSpec::message::<GroundTruth>("truth"),
-        PortSpec::message::<ClawEstimates>("claw_estimates"),
-        PortSpec::message::<SnappedClaws>("snapped"),
-        PortSpec::message::<RobotPose>("robot_pose"),
-        PortSpec::message::<CameraExtrinsics>("extrinsics").side(),
-    ];
+    const INPUTS: &'static [PortSpec] = &[TRUTH.spec(), ESTIMATES.spec(), SNAPPED.spec(), POSE.spec(), EXTRINSICS.spec().side()];
     const OUTPUTS: &'static [PortSpec] = &[];
 
     fn validate(p: &ScoreParams, _config: &PipelineConfig) -> Result<(), (String, String)> {
@@ -317,42 +312,30 @@ impl Stage for ScoreStage {
         })
     }
 
-    fn on_input(&mut self, ctx: &mut Context, input: usize, sample: Received<'_>) -> Result<()> {
+    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
         let seq = sample.sequence;
-        match input {
-            IN_EXTRINSICS => {
-                let e = *sample.message::<CameraExtrinsics>()?;
-                if let Some(err) = self.scorer.extrinsics(&e, self.last_truth.as_ref()) {
-                    ctx.rec.log("score/camera_position_error_mm", &rerun::Scalars::single(err))?;
-                }
-                return Ok(());
+        if let Some(e) = sample.get(&EXTRINSICS)? {
+            if let Some(err) = self.scorer.extrinsics(e, self.last_truth.as_ref()) {
+                ctx.rec.log("score/camera_position_error_mm", &rerun::Scalars::single(err))?;
             }
-            IN_TRUTH => {
-                let t = *sample.message::<GroundTruth>()?;
-                self.last_truth = Some(t);
-                if let Some(p) = self.join.entry(seq) {
-                    p.truth = Some(t);
-                }
+            return Ok(());
+        } else if let Some(t) = sample.get(&TRUTH)? {
+            self.last_truth = Some(*t);
+            if let Some(p) = self.join.entry(seq) {
+                p.truth = Some(*t);
             }
-            IN_ESTIMATES => {
-                let m = *sample.message::<ClawEstimates>()?;
-                if let Some(p) = self.join.entry(seq) {
-                    p.estimates = Some(m);
-                }
+        } else if let Some(m) = sample.get(&ESTIMATES)? {
+            if let Some(p) = self.join.entry(seq) {
+                p.estimates = Some(*m);
             }
-            IN_SNAPPED => {
-                let m = *sample.message::<SnappedClaws>()?;
-                if let Some(p) = self.join.entry(seq) {
-                    p.snapped = Some(m);
-                }
+        } else if let Some(m) = sample.get(&SNAPPED)? {
+            if let Some(p) = self.join.entry(seq) {
+                p.snapped = Some(*m);
             }
-            IN_POSE => {
-                let m = *sample.message::<RobotPose>()?;
-                if let Some(p) = self.join.entry(seq) {
-                    p.pose = Some(m);
-                }
+        } else if let Some(m) = sample.get(&POSE)? {
+            if let Some(p) = self.join.entry(seq) {
+                p.pose = Some(*m);
             }
-            _ => {}
         }
         for joined in self.join.take_ready(Parts::complete) {
             self.score(ctx, joined.sequence, &joined.parts)?;

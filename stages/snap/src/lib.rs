@@ -5,7 +5,7 @@
 //! A claw checked at a cycle's completion keeps its checked tube while it stays anchored; a
 //! claw in the air is in no tube.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use nalgebra::{Matrix2, Point2, Vector2};
 use serde::Deserialize;
 use sgloc_geometry::consistency::{self, Verdict as CheckVerdict};
@@ -16,6 +16,7 @@ use sgloc_msgs::{
     CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, MAX_CLAWS,
 };
 use sgloc_runtime::site::SiteParams;
+use sgloc_runtime::handles::{Input, Output};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
 
@@ -222,10 +223,13 @@ pub struct SnapStage {
     saved: Vec<(u32, i32, i32, u32)>,
 }
 
+const ESTIMATES: Input<ClawEstimates> = Input::new("claw_estimates");
+const SNAPPED: Output<SnappedClaws> = Output::new("snapped");
+
 impl Stage for SnapStage {
     type Params = SnapParams;
-    const INPUTS: &'static [PortSpec] = &[PortSpec::message::<ClawEstimates>("claw_estimates")];
-    const OUTPUTS: &'static [PortSpec] = &[PortSpec::message::<SnappedClaws>("snapped")];
+    const INPUTS: &'static [PortSpec] = &[ESTIMATES.spec()];
+    const OUTPUTS: &'static [PortSpec] = &[SNAPPED.spec()];
 
     fn validate(p: &SnapParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         if p.ambiguity_sigmas.is_nan() || p.ambiguity_sigmas < 0.0 {
@@ -256,10 +260,10 @@ impl Stage for SnapStage {
         Ok(Self { core, saved })
     }
 
-    fn on_input(&mut self, ctx: &mut Context, _input: usize, sample: Received<'_>) -> Result<()> {
-        let est = sample.message::<ClawEstimates>()?;
+    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
+        let Some(est) = sample.get(&ESTIMATES)? else { bail!("no input `{}`", sample.port) };
         let (out, reviews) = self.core.process(est);
-        ctx.send(0, &out)?;
+        ctx.send_to(&SNAPPED, &out)?;
         // The consistency check's memory survives a restart (saved when it changes; the
         // frame it was saved at tells the restarted stage whether frames went missing since).
         let state = self.core.state();
