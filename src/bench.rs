@@ -41,6 +41,28 @@ pub struct BenchOptions {
     pub realtime_priority: Option<u32>,
     /// `run.cpu_dma_latency_us` of the runs (`None`: the pipeline's).
     pub cpu_dma_latency_us: Option<u32>,
+    /// Processes that spin on the CPUs beside every trial, in the normal class (what a
+    /// newcomer's build or another robot process does to the machine).
+    pub busy: u32,
+}
+
+/// `n` processes spinning at the normal priority while it lives; stopped when dropped.
+struct Busy(Vec<std::process::Child>);
+
+impl Busy {
+    fn start(n: u32) -> Result<Self> {
+        let spin = || std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn();
+        (0..n).map(|_| spin().context("cannot start a busy process (sh)")).collect::<Result<Vec<_>>>().map(Self)
+    }
+}
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        for child in &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
 }
 
 pub fn parse_resolution(text: &str) -> Result<(u32, u32)> {
@@ -378,6 +400,7 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
     }
     std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
     let mut resolutions = serde_json::Map::new();
+    let busy = Busy::start(options.busy)?;
     let mut python_ms = serde_json::Map::new();
     let mut speedup = serde_json::Map::new();
     for &(w, h) in &options.resolutions {
@@ -421,6 +444,7 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
         }
         resolutions.insert(key, Value::Object(entry));
     }
+    drop(busy);
     let (realtime_priority, cpu_dma_latency_us) = run_settings(options)?;
     let mut machine = machine();
     {
@@ -433,6 +457,7 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
         "detect_mode": options.detect_mode,
         "realtime_priority": realtime_priority,
         "cpu_dma_latency_us": cpu_dma_latency_us,
+        "busy_processes": options.busy,
         "seconds_per_trial": options.seconds,
         "resolutions": resolutions,
         "python_reference_ms_per_frame": python_ms,
@@ -502,11 +527,12 @@ pub fn table(report: &Value) -> String {
     let n = |v: &Value, d: usize| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.d$}"));
     let floor = &report["machine"]["wakeup_floor_us"];
     let mut out = format!(
-        "sgloc bench on {} cpus ({}), detection {}, stages' SCHED_FIFO priority {}, CPU wake-up latency request {}; this machine wakes a blocked thread in {} us p50, {} us p99\n",
+        "sgloc bench on {} cpus ({}), detection {}, stages' SCHED_FIFO priority {}, {} busy processes beside, CPU wake-up latency request {}; this machine wakes a blocked thread in {} us p50, {} us p99\n",
         report["machine"]["cpus"],
         report["machine"]["cpu_model"].as_str().unwrap_or("?"),
         report["detect_mode"].as_str().unwrap_or("?"),
         report["realtime_priority"],
+        report["busy_processes"].as_u64().unwrap_or(0),
         report["cpu_dma_latency_us"].as_u64().map_or("none".to_owned(), |us| format!("{us} us")),
         n(&floor["p50"], 1),
         n(&floor["p99"], 1),

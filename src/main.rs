@@ -170,6 +170,10 @@ enum Commands {
         /// cores poll; default: pipeline.toml's).
         #[arg(long)]
         cpu_dma_latency_us: Option<u32>,
+        /// Processes spinning on the CPUs beside every trial, in the normal class (a busy
+        /// machine: a build, another robot process).
+        #[arg(long, default_value_t = 0)]
+        busy: u32,
     },
     /// Run the default pipeline with the simulated controller's clock off the host's by each
     /// offset while the stages are told the clocks agree (then once estimating the offset), and
@@ -334,7 +338,7 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python, realtime_priority, cpu_dma_latency_us } => {
+        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python, realtime_priority, cpu_dma_latency_us, busy } => {
             let resolutions = resolutions.iter().map(|r| bench::parse_resolution(r)).collect::<Result<Vec<_>>>()?;
             let options = bench::BenchOptions {
                 resolutions,
@@ -348,6 +352,7 @@ fn real_main() -> Result<ExitCode> {
                 python,
                 realtime_priority,
                 cpu_dma_latency_us,
+                busy,
             };
             let report = bench::run(&options)?;
             print!("{}", bench::table(&report));
