@@ -321,7 +321,8 @@ fn html(run_id: &str, records: &[Position], map: &SheetMap, summary: Option<&ser
     figures.push(("corrected".into(), review("corrected").to_string(), "claws corrected by the four-claw check"));
     figures.push(("no_kinematics".into(), review("no_kinematics").to_string(), "claws without the controller's state"));
     figures.push(("flagged_cycles".into(), flagged_cycles.to_string(), "cycles with any flag"));
-    figures.push(("faced".into(), (map.count(Category::Faced) + map.count(Category::Doubt)).to_string(), "tubes the probe guides faced or in doubt"));
+    let faced: std::collections::BTreeSet<Tube> = records.iter().filter_map(|p| p.guide_tubes).flatten().collect();
+    figures.push(("faced".into(), faced.len().to_string(), "tubes the probe guides faced"));
     figures.push(("doubt".into(), map.count(Category::Doubt).to_string(), "tubes in doubt"));
     let mut sources: std::collections::BTreeMap<&str, usize> = Default::default();
     for p in records {

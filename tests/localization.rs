@@ -632,7 +632,7 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
     assert_eq!(dom.matches("<tr data-cycle=").count(), records.len(), "a table row per cycle");
     let flagged = dom.split("<tr data-cycle=\"2\">").nth(1).and_then(|r| r.split("</tr>").next()).expect("cycle 2's row");
     assert!(flagged.contains("class=\"flag\"") && flagged.contains("corrected") && flagged.contains("needs_review"), "{flagged}");
-    for (key, value) in [("cycles", "3"), ("corrected", "1"), ("needs_review", "1"), ("doubt", "3")] {
+    for (key, value) in [("cycles", "3"), ("corrected", "1"), ("needs_review", "1"), ("doubt", "3"), ("faced", "6")] {
         assert!(dom.contains(&format!("<tr data-key=\"{key}\"><th>")), "{key}");
         let row = dom.split(&format!("<tr data-key=\"{key}\">")).nth(1).unwrap().split("</tr>").next().unwrap();
         assert!(row.ends_with(&format!("<td>{value}</td>")), "{key}: {row}");
