@@ -244,13 +244,7 @@ impl FrameSource {
     /// Renders every frame of a `sim:` source not in the cache yet; how many it rendered.
     pub fn render_all(&mut self) -> Result<u32> {
         let SourceKind::Sim { cached, rendered, .. } = &mut self.kind else { return Ok(0) };
-        let mut count = 0;
-        for index in 0..cached.sim.frame_count() {
-            if !cached.frame_path(index).is_file() {
-                cached.frame_png(index).with_context(|| format!("simulated frame {index}"))?;
-                count += 1;
-            }
-        }
+        let count = cached.render_missing(&mut |_| {})?;
         *rendered += count;
         Ok(count)
     }

@@ -77,6 +77,38 @@ impl CachedSession {
         Ok((png, truth, true))
     }
 
+    /// Renders every frame the cache lacks, the encoding and writing of one frame on a thread of
+    /// its own while the next one renders (a frame's PNG takes a third of its render, on one
+    /// core); how many it rendered. `progress(done)` follows each frame.
+    pub fn render_missing(&self, progress: &mut dyn FnMut(u32)) -> Result<u32> {
+        let missing: Vec<u32> = (0..self.sim.frame_count()).filter(|&i| !self.frame_path(i).is_file()).collect();
+        let (frames, to_write) = std::sync::mpsc::sync_channel::<(u32, Frame)>(1);
+        std::thread::scope(|scope| {
+            let writer = scope.spawn(move || -> Result<()> {
+                for (index, frame) in to_write {
+                    let png = crate::encode(&frame, ".png", &[])?;
+                    // The cache is an optimisation: a full disk must not stop the session.
+                    if let Err(e) = write_atomic(&self.frame_path(index), &png) {
+                        eprintln!("sgloc-sim: not cached: {e:#}");
+                    }
+                }
+                Ok(())
+            });
+            let rendered = missing.iter().enumerate().try_for_each(|(done, &index)| {
+                let (frame, _) = self.sim.render(index).with_context(|| format!("simulated frame {index}"))?;
+                // A writer that stopped says why below.
+                if frames.send((index, frame)).is_ok() {
+                    progress(done as u32 + 1);
+                }
+                anyhow::Ok(())
+            });
+            drop(frames);
+            let written = writer.join().map_err(|_| anyhow!("the frame writer panicked"))?;
+            rendered.and(written)
+        })?;
+        Ok(missing.len() as u32)
+    }
+
     /// A rendered calibration view, cached like the frames.
     pub fn calibration_png(&self, k: u32) -> Result<Vec<u8>> {
         let path = self.dir.join(format!("calibration-v{}", crate::CALIBRATION_VERSION)).join(format!("{k:02}.png"));
@@ -117,7 +149,7 @@ pub fn write_dataset(cached: &CachedSession, out: &Path, progress: &mut dyn FnMu
     let views = sim.scenario().calibration.views;
     let total = sim.frame_count() + views;
     let mut bytes = 0u64;
-    let mut rendered = 0;
+    let mut rendered = cached.render_missing(&mut |done| progress(done, total))?;
     let mut truth = std::io::BufWriter::new(
         std::fs::File::create(out.join("truth.jsonl")).with_context(|| format!("cannot write {}/truth.jsonl", out.display()))?,
     );

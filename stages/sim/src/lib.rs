@@ -29,10 +29,10 @@ use sgloc_geometry::pose::Pose;
 
 /// Bumped whenever a change to the renderer or planner changes what a scenario renders to,
 /// so cached sessions of older versions are not reused.
-pub const RENDER_VERSION: u32 = 3;
+pub const RENDER_VERSION: u32 = 4;
 
 /// The same for the calibration views (cached apart, so a change to them keeps the frames).
-pub const CALIBRATION_VERSION: u32 = 2;
+pub const CALIBRATION_VERSION: u32 = 3;
 
 /// A planned session ready to render.
 pub struct Simulator {
@@ -47,13 +47,21 @@ pub struct Simulator {
     /// from the pose of the last frame that needed one: the frames a pose holds trace only the
     /// tiles their moving objects may cover.
     views: std::sync::Mutex<Views>,
+    /// The buffers frames are made in (`render::Scratch`), kept between frames.
+    scratch: std::sync::Mutex<render::Scratch>,
 }
 
 #[derive(Default)]
 struct Views {
     chamber: Option<std::sync::Arc<StaticView>>,
+    /// The chamber traced at the last pose that needed it: a pan or tilt resamples it.
+    chamber_traced: Option<std::sync::Arc<StaticView>>,
     wall: Option<std::sync::Arc<StaticView>>,
 }
+
+/// Most of a frame's tiles a resampled view may leave to trace (the rest of the frame turned
+/// out of the traced view's field): past it, the view is traced again at the new pose.
+const MOST_MISSING: f64 = 0.2;
 
 impl Simulator {
     /// Plans `text` (a scenario file's contents; `origin` names it in errors).
@@ -73,7 +81,12 @@ impl Simulator {
             grid: std::sync::OnceLock::new(),
             markers,
             views: Default::default(),
+            scratch: Default::default(),
         })
+    }
+
+    fn scratch(&self) -> std::sync::MutexGuard<'_, render::Scratch> {
+        self.scratch.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     fn grid(&self) -> Result<&RayGrid> {
@@ -127,22 +140,48 @@ impl Simulator {
         let lighting = self.lighting(self.session.world.camera.position_mm);
         let key = rng::hash(&[self.session.scenario.seed, 0xF4A3, index as u64]);
         let (grid, spec, pose) = (self.grid()?, &self.session.scenario.render, &f.camera_from_world);
-        let view = self.view(|v| &mut v.chamber, &scene, pose, &lighting)?;
-        let frame = render::render_over(&view, &scene, grid, pose, spec, &lighting, key);
+        let view = self.chamber_view(&scene, pose, &lighting)?;
+        let frame = render::render_over(&view, &scene, grid, pose, spec, &lighting, key, &mut self.scratch());
         Ok((self.compress(frame)?, record))
     }
 
-    /// The view `scene`'s background gives from `pose`, in `slot`: the one kept there if it
-    /// fits, else traced now (the head moved: it creeps once a cycle).
-    fn view(&self, slot: fn(&mut Views) -> &mut Option<std::sync::Arc<StaticView>>, scene: &Scene, pose: &Pose, lighting: &Lighting) -> Result<std::sync::Arc<StaticView>> {
+    /// The chamber's view from `pose`: the one kept if it fits, else the traced one resampled
+    /// for a pan or tilt of the head (it creeps once a cycle), else traced now.
+    fn chamber_view(&self, scene: &Scene, pose: &Pose, lighting: &Lighting) -> Result<std::sync::Arc<StaticView>> {
         let (grid, spec) = (self.grid()?, &self.session.scenario.render);
         let mut views = self.views.lock().unwrap_or_else(|e| e.into_inner());
-        let kept = slot(&mut views);
-        if let Some(view) = kept.as_ref().filter(|v| v.fits(scene, grid, pose, spec, lighting)) {
+        if let Some(view) = views.chamber.as_ref().filter(|v| v.fits(scene, grid, pose, spec, lighting)) {
             return Ok(std::sync::Arc::clone(view));
         }
-        let view = std::sync::Arc::new(StaticView::trace(scene, grid, pose, spec, lighting));
-        *kept = Some(std::sync::Arc::clone(&view));
+        let camera = &self.session.world.camera.model;
+        let turned = views
+            .chamber_traced
+            .as_ref()
+            .filter(|traced| traced.sees(scene, grid, spec, lighting))
+            .and_then(|traced| traced.resampled(camera, grid, pose))
+            .filter(|(_, missing)| *missing <= MOST_MISSING);
+        let view = std::sync::Arc::new(match turned {
+            Some((view, _)) => view,
+            None => {
+                let traced = std::sync::Arc::new(StaticView::trace(scene, grid, pose, spec, lighting, &mut self.scratch()));
+                views.chamber_traced = Some(std::sync::Arc::clone(&traced));
+                views.chamber = Some(std::sync::Arc::clone(&traced));
+                return Ok(traced);
+            }
+        });
+        views.chamber = Some(std::sync::Arc::clone(&view));
+        Ok(view)
+    }
+
+    /// The calibration wall's view (the camera does not move for the boards).
+    fn wall_view(&self, scene: &Scene, pose: &Pose, lighting: &Lighting) -> Result<std::sync::Arc<StaticView>> {
+        let (grid, spec) = (self.grid()?, &self.session.scenario.render);
+        let mut views = self.views.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(view) = views.wall.as_ref().filter(|v| v.fits(scene, grid, pose, spec, lighting)) {
+            return Ok(std::sync::Arc::clone(view));
+        }
+        let view = std::sync::Arc::new(StaticView::trace(scene, grid, pose, spec, lighting, &mut self.scratch()));
+        views.wall = Some(std::sync::Arc::clone(&view));
         Ok(view)
     }
 
@@ -169,8 +208,8 @@ impl Simulator {
         let lighting = self.lighting(Point3::origin());
         let key = rng::hash(&[self.session.scenario.seed, 0xCA1B, k as u64]);
         let (grid, spec) = (self.grid()?, &self.session.scenario.render);
-        let view = self.view(|v| &mut v.wall, &scene, &identity, &lighting)?;
-        let frame = render::render_over(&view, &scene, grid, &identity, spec, &lighting, key);
+        let view = self.wall_view(&scene, &identity, &lighting)?;
+        let frame = render::render_over(&view, &scene, grid, &identity, spec, &lighting, key, &mut self.scratch());
         self.compress(frame)
     }
 
@@ -279,17 +318,43 @@ mod tests {
         Simulator::new(&text, "static-view test").unwrap()
     }
 
-    /// Frames over the chamber's static view are the frames traced whole, to the last bit: the
-    /// head creeping from cycle to cycle (a new view each time) or not, a hose hanging over a
-    /// marker; calibration views too.
+    /// Frames over the chamber's static view are the frames traced whole, to the last bit, at
+    /// the pose the view was traced from, a hose hanging over a marker or not; calibration views
+    /// too. With the head creeping from cycle to cycle (a resampled view), the markers' pixels
+    /// are still the same to the bit and the background within the noise on average.
     #[test]
     fn frames_over_static_views_are_the_frames_traced_whole() {
-        let still = small("pan_tilt_creep_deg_per_cycle = [0.0, 0.0]", "");
+        let still = small("pan_tilt_creep_deg_per_cycle = [0.0, 0.0]\npan_tilt_repeatability_deg = 0.0", "");
         check_frames(&still, &[0, 1, still.frame_count() / 2, still.frame_count() - 1]);
-        let cable = small("", "[[faults]]\nkind = \"cable\"\nclaws = [1, 3]\ncycles = [1, 2]\n");
+        let cable = small("pan_tilt_creep_deg_per_cycle = [0.0, 0.0]\npan_tilt_repeatability_deg = 0.0", "[[faults]]\nkind = \"cable\"\nclaws = [1, 3]\ncycles = [1, 2]\n");
         let with_hoses: Vec<u32> = (0..cable.frame_count()).filter(|&i| !cable.scene(i).unwrap().capsules.is_empty()).collect();
         assert!(!with_hoses.is_empty(), "no frame shows a hose");
         check_frames(&cable, &[0, with_hoses[0], with_hoses[with_hoses.len() / 2], cable.frame_count() - 1]);
+
+        let creeping = small("pan_tilt_creep_deg_per_cycle = [0.05, -0.08]", "");
+        let last = creeping.frame_count() - 1;
+        let poses: Vec<Pose> = (0..=last).map(|i| creeping.session.frames[i as usize].camera_from_world).collect();
+        assert!(poses.iter().any(|p| *p != poses[0]), "the head did not move");
+        for index in [0, last / 2, last] {
+            let (over, truth) = creeping.render(index).unwrap();
+            let whole = creeping.render_whole(index).unwrap();
+            let diffs: Vec<u8> = over.pixels.iter().zip(&whole.pixels).map(|(a, b)| a.abs_diff(*b)).collect();
+            let mean = diffs.iter().map(|&d| f64::from(d)).sum::<f64>() / diffs.len() as f64;
+            // A lookup between traced pixels softens the bores' edges (at 640x360 a bore is six
+            // pixels across): about the noise's own spread, on average.
+            assert!(mean < 4.0, "frame {index}: background {mean:.2} grey levels off on average");
+            for marker in truth.markers.iter().filter(|m| m.visible) {
+                let (xs, ys): (Vec<f64>, Vec<f64>) = marker.corners_px.iter().map(|c| (c[0], c[1])).unzip();
+                let range = |v: &[f64]| (v.iter().cloned().fold(f64::INFINITY, f64::min) as usize, v.iter().cloned().fold(0.0, f64::max) as usize + 1);
+                let ((x0, x1), (y0, y1)) = (range(&xs), range(&ys));
+                for y in y0..=y1.min(over.height - 1) {
+                    for x in x0..=x1.min(over.width - 1) {
+                        let k = y * over.width + x;
+                        assert_eq!(over.pixels[k], whole.pixels[k], "frame {index}, marker {}, pixel ({x}, {y})", marker.id);
+                    }
+                }
+            }
+        }
     }
 
     fn check_frames(sim: &Simulator, frames: &[u32]) {

@@ -5,7 +5,6 @@
 //! Deterministic for a seed and parallel over rows. A frame from a camera pose whose background
 //! was traced before (`StaticView`) traces only the tiles its moving objects may cover.
 
-use crate::rng::{gauss_from, hash};
 use crate::scenario::RenderSpec;
 use crate::scene::{class_of, Scene, MARKER_CLASS};
 use anyhow::Result;
@@ -17,6 +16,8 @@ use sgloc_geometry::CameraModel;
 /// (undistortion is the costly part and does not change between frames).
 #[derive(Debug, Clone)]
 pub struct RayGrid {
+    /// The camera the rays are of (where a point lands, for the cells' corners).
+    camera: CameraModel,
     pub width: usize,
     pub height: usize,
     /// (width + 1) x (height + 1) corners, row-major; corner (i, j) is at pixel (i − ½, j − ½).
@@ -71,7 +72,7 @@ impl RayGrid {
                 }
             }
         }
-        Ok(Self { width, height, rays, tile_bounds })
+        Ok(Self { camera: camera.clone(), width, height, rays, tile_bounds })
     }
 
     fn corner(&self, i: usize, j: usize) -> [f64; 2] {
@@ -89,30 +90,8 @@ impl RayGrid {
 
 /// Runs `f(row)` for every row on all cores, in row order.
 pub fn parallel_rows<T: Send>(rows: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rows.max(1));
-    let mut out: Vec<Option<T>> = (0..rows).map(|_| None).collect();
-    let chunk = 8;
-    std::thread::scope(|scope| {
-        let f = &f;
-        let slots: Vec<&mut [Option<T>]> = out.chunks_mut(chunk).collect();
-        // Per thread: (band number, that band's rows).
-        type Bands<'a, T> = Vec<(usize, &'a mut [Option<T>])>;
-        let mut per_thread: Vec<Bands<T>> = (0..threads).map(|_| Vec::new()).collect();
-        // Interleaved bands balance the cost (the robot is in a few bands only).
-        for (band, slot) in slots.into_iter().enumerate() {
-            per_thread[band % threads].push((band, slot));
-        }
-        for bands in per_thread {
-            scope.spawn(move || {
-                for (band, slot) in bands {
-                    for (k, cell) in slot.iter_mut().enumerate() {
-                        *cell = Some(f(band * chunk + k));
-                    }
-                }
-            });
-        }
-    });
-    out.into_iter().map(|v| v.expect("every row rendered")).collect()
+    use rayon::prelude::*;
+    (0..rows).into_par_iter().map(|row| f(row)).collect()
 }
 
 /// The light: a lamp beside the camera, with falloff, plus diffuse light from the chamber.
@@ -147,18 +126,38 @@ pub struct Frame {
 /// `StaticView` (16 px: a 2560x1440 frame has 14,400).
 const TILE_PX: usize = 16;
 
-/// What the traced pixels of a frame are made of: every traced pixel corner's surface id and
-/// radiance, each traced pixel's kind (0 flat, 1 straddles an edge, 2 straddles a marker's
-/// edge). Zeroed and full size, so pages no tile touches are never paid for.
-struct Corners {
+/// The buffers a frame is made in, kept from frame to frame: a fresh 15 MB buffer costs more
+/// in page faults (and its release in TLB shootdowns across the cores) than filling it.
+/// Only what a frame's traced tiles write is read back, so nothing needs clearing.
+#[derive(Default)]
+pub struct Scratch {
+    /// Every traced pixel corner's surface id and radiance.
     ids: Vec<u64>,
-    radiance: Vec<f64>,
+    corner_radiance: Vec<f64>,
+    /// Each traced pixel's kind: 0 flat, 1 straddles an edge, 2 straddles a marker's edge.
     kinds: Vec<u8>,
+    /// Each traced pixel's radiance.
+    radiance: Vec<f64>,
+    /// The frame before defocus, and after defocus along its rows.
+    image: Vec<f32>,
+    rows_blurred: Vec<f32>,
 }
 
-impl Corners {
-    fn new(w: usize, h: usize) -> Self {
-        Self { ids: vec![0; (w + 1) * (h + 1)], radiance: vec![0.0; (w + 1) * (h + 1)], kinds: vec![0; w * h] }
+impl Scratch {
+    /// The buffers at the size of a `w` x `h` frame.
+    fn sized(&mut self, w: usize, h: usize) -> &mut Self {
+        fn size<T: Clone + Default>(v: &mut Vec<T>, n: usize) {
+            if v.len() != n {
+                *v = vec![T::default(); n];
+            }
+        }
+        size(&mut self.ids, (w + 1) * (h + 1));
+        size(&mut self.corner_radiance, (w + 1) * (h + 1));
+        size(&mut self.kinds, w * h);
+        size(&mut self.radiance, w * h);
+        size(&mut self.image, w * h);
+        size(&mut self.rows_blurred, w * h);
+        self
     }
 }
 
@@ -188,19 +187,10 @@ impl Tiles {
         self.objects[(j / TILE_PX).min(self.rows - 1) * self.cols + (i / TILE_PX).min(self.cols - 1)]
     }
 
-    /// Whether pixel (i, j) is traced (coordinates past the image are clamped to it).
-    fn pixel(&self, i: usize, j: usize) -> bool {
-        self.dirty[(j / TILE_PX).min(self.rows - 1) * self.cols + (i / TILE_PX).min(self.cols - 1)]
-    }
-
-    /// Whether pixel corner (i, j) is traced: a corner of a traced pixel.
-    fn corner(&self, i: usize, j: usize) -> bool {
-        let (i0, j0) = (i.saturating_sub(1), j.saturating_sub(1));
-        self.pixel(i0, j0) || self.pixel(i, j0) || self.pixel(i0, j) || self.pixel(i, j)
-    }
-
-    fn any_in_rows(&self, tile_rows: std::ops::RangeInclusive<usize>) -> bool {
-        tile_rows.filter(|&r| r < self.rows).any(|r| self.dirty[r * self.cols..(r + 1) * self.cols].iter().any(|&d| d))
+    /// The columns of the traced tiles in pixel row `j`.
+    fn in_row(&self, j: usize) -> impl Iterator<Item = usize> + '_ {
+        let r = (j / TILE_PX).min(self.rows - 1);
+        self.dirty[r * self.cols..(r + 1) * self.cols].iter().enumerate().filter(|(_, d)| **d).map(|(t, _)| t)
     }
 
     fn count(&self) -> usize {
@@ -256,37 +246,118 @@ impl Tiles {
 }
 
 /// What the camera sees of a scene's background (the chamber's sheet, bores, bowl and divider,
-/// or a calibration wall) from one pose, traced once, before vignetting: frames from that pose
-/// trace only the tiles their moving objects may cover (`render_over`) and come out the same
-/// to the last bit as frames traced whole.
+/// or a calibration wall) from one pose, before defocus and noise: frames from that pose trace
+/// only the tiles their moving objects may cover (`render_over`). A view traced at a pose gives
+/// frames the same to the last bit as frames traced whole; a view `resampled` for a pan or tilt
+/// of the head (a rotation about the camera's centre, which moves no surface in the rays'
+/// directions) looks the traced one up along the turned rays, and the tiles whose rays leave it
+/// are traced with the objects.
 pub struct StaticView {
     /// Everything besides the pose the view depends on, bit for bit.
     key: Vec<u64>,
     camera_from_world: Pose,
-    /// Per pixel, the background's radiance (the supersampled mean), before vignetting.
-    radiance: Vec<f64>,
-    /// Per pixel, the vignetting factor.
-    vignette: Vec<f64>,
+    /// Per pixel, the background's radiance times the vignetting, as frames start from it.
+    image: Vec<f32>,
+    /// Per pixel, the vignetting factor (one camera's views share it).
+    vignette: std::sync::Arc<Vec<f32>>,
+    /// A traced view's radiance before vignetting, per pixel: what a resampled view looks up.
+    radiance: Option<Vec<f64>>,
+    /// Per tile, whether the view has no background there (a resampled view's rays left the
+    /// traced one): frames trace it.
+    missing: Vec<bool>,
 }
 
 impl StaticView {
     /// The background of `scene` traced from `camera_from_world` under `lighting`.
-    pub fn trace(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose, spec: &RenderSpec, lighting: &Lighting) -> Self {
+    pub fn trace(
+        scene: &Scene,
+        grid: &RayGrid,
+        camera_from_world: &Pose,
+        spec: &RenderSpec,
+        lighting: &Lighting,
+        scratch: &mut Scratch,
+    ) -> Self {
         let background = scene.background_only();
         let (w, h) = (grid.width, grid.height);
-        let mut radiance = vec![0.0; w * h];
-        trace_tiles(&background, grid, camera_from_world, spec, lighting, &Tiles::all(w, h), &mut radiance);
+        let all = Tiles::all(w, h);
+        let scratch = scratch.sized(w, h);
+        trace_tiles(&background, grid, camera_from_world, spec, lighting, &all, scratch);
+        let vignette = std::sync::Arc::new(vignetting(grid, spec));
+        let mut image = vec![0.0; w * h];
+        vignetted(&scratch.radiance, &vignette, &all, w, &mut image);
         Self {
             key: view_key(&background, grid, spec, lighting),
             camera_from_world: *camera_from_world,
-            radiance,
-            vignette: vignetting(grid, spec),
+            image,
+            vignette,
+            radiance: Some(scratch.radiance.clone()),
+            missing: vec![false; all.dirty.len()],
         }
     }
 
     /// Whether frames of `scene` from `camera_from_world` under `lighting` see this view.
     pub fn fits(&self, scene: &Scene, grid: &RayGrid, camera_from_world: &Pose, spec: &RenderSpec, lighting: &Lighting) -> bool {
-        self.camera_from_world == *camera_from_world && self.key == view_key(scene, grid, spec, lighting)
+        self.camera_from_world == *camera_from_world && self.sees(scene, grid, spec, lighting)
+    }
+
+    /// Whether this view is of `scene`'s background under `lighting`, from whatever pose.
+    pub fn sees(&self, scene: &Scene, grid: &RayGrid, spec: &RenderSpec, lighting: &Lighting) -> bool {
+        self.key == view_key(scene, grid, spec, lighting)
+    }
+
+    /// This traced view turned to `camera_from_world`, a pose with the same centre (the head
+    /// panned or tilted; `None` otherwise or when the view is itself resampled): each pixel's
+    /// background is the traced radiance bilinearly interpolated where its ray meets the
+    /// traced image. The share of tiles left `missing` is the second value.
+    pub fn resampled(&self, camera: &CameraModel, grid: &RayGrid, camera_from_world: &Pose) -> Option<(Self, f64)> {
+        let radiance = self.radiance.as_ref()?;
+        let centre = |p: &Pose| p.inverse().translation;
+        if (centre(&self.camera_from_world) - centre(camera_from_world)).norm() > 1e-6 {
+            return None;
+        }
+        let (w, h) = (grid.width, grid.height);
+        // Rays of the new pose in the traced pose's camera frame.
+        let traced_from_new = self.camera_from_world.rotation * camera_from_world.rotation.inverse();
+        let cols = w.div_ceil(TILE_PX);
+        let mut image = vec![0.0f32; w * h];
+        let missing_pixels: Vec<Vec<usize>> = {
+            let mut bands: Vec<Vec<usize>> = Vec::new();
+            let lists = std::sync::Mutex::new(&mut bands);
+            parallel_bands(&mut image, TILE_PX * w, |band, out| {
+                let mut missing = Vec::new();
+                for (k, out) in out.iter_mut().enumerate() {
+                    let (i, j) = (k % w, band * TILE_PX + k / w);
+                    let ray = traced_from_new * grid.ray(i, j, 0.5, 0.5);
+                    let inside = |p: &nalgebra::Point2<f64>| p.x >= 0.0 && p.y >= 0.0 && p.x <= (w - 1) as f64 && p.y <= (h - 1) as f64;
+                    let Some(p) = camera.project(&ray).ok().filter(inside) else {
+                        missing.push((j / TILE_PX) * cols + i / TILE_PX);
+                        continue;
+                    };
+                    let (i0, j0) = ((p.x as usize).min(w - 2), (p.y as usize).min(h - 2));
+                    let (fx, fy) = (p.x - i0 as f64, p.y - j0 as f64);
+                    let at = |i: usize, j: usize| radiance[j * w + i];
+                    let value = (at(i0, j0) * (1.0 - fx) + at(i0 + 1, j0) * fx) * (1.0 - fy)
+                        + (at(i0, j0 + 1) * (1.0 - fx) + at(i0 + 1, j0 + 1) * fx) * fy;
+                    *out = (value * f64::from(self.vignette[j * w + i])) as f32;
+                }
+                lists.lock().unwrap_or_else(|e| e.into_inner()).push(missing);
+            });
+            bands
+        };
+        let mut missing = vec![false; self.missing.len()];
+        for t in missing_pixels.into_iter().flatten() {
+            missing[t] = true;
+        }
+        let share = missing.iter().filter(|&&m| m).count() as f64 / missing.len() as f64;
+        let view = Self {
+            key: self.key.clone(),
+            camera_from_world: *camera_from_world,
+            image,
+            vignette: std::sync::Arc::clone(&self.vignette),
+            radiance: None,
+            missing,
+        };
+        Some((view, share))
     }
 }
 
@@ -302,16 +373,29 @@ fn view_key(scene: &Scene, grid: &RayGrid, spec: &RenderSpec, lighting: &Lightin
 }
 
 /// Every pixel's vignetting factor, row-major.
-fn vignetting(grid: &RayGrid, spec: &RenderSpec) -> Vec<f64> {
-    let rows = parallel_rows(grid.height, |j| {
-        (0..grid.width)
-            .map(|i| {
-                let cos = 1.0 / grid.ray(i, j, 0.5, 0.5).norm();
-                cos.powf(4.0 * spec.vignetting)
-            })
-            .collect::<Vec<_>>()
+fn vignetting(grid: &RayGrid, spec: &RenderSpec) -> Vec<f32> {
+    let mut out = vec![0.0f32; grid.width * grid.height];
+    parallel_bands(&mut out, grid.width, |j, row| {
+        for (i, out) in row.iter_mut().enumerate() {
+            let cos = 1.0 / grid.ray(i, j, 0.5, 0.5).norm();
+            *out = cos.powf(4.0 * spec.vignetting) as f32;
+        }
     });
-    rows.into_iter().flatten().collect()
+    out
+}
+
+/// The traced pixels of `tiles`: radiance times vignetting, into `image` (one product for a
+/// frame traced whole and one over a view, so the two agree to the bit).
+fn vignetted(radiance: &[f64], vignette: &[f32], tiles: &Tiles, w: usize, image: &mut [f32]) {
+    parallel_bands(image, w, |j, row| {
+        for t in tiles.in_row(j) {
+            let span = t * TILE_PX..((t + 1) * TILE_PX).min(w);
+            let k = j * w;
+            for (out, (r, v)) in row[span.clone()].iter_mut().zip(radiance[k + span.start..k + span.end].iter().zip(&vignette[k + span.start..k + span.end])) {
+                *out = (r * f64::from(*v)) as f32;
+            }
+        }
+    });
 }
 
 /// Renders `scene` seen from `camera_from_world`. `noise_key` seeds this frame's noise.
@@ -324,13 +408,17 @@ pub fn render(
     noise_key: u64,
 ) -> Frame {
     let (w, h) = (grid.width, grid.height);
-    let mut radiance = vec![0.0; w * h];
-    trace_tiles(scene, grid, camera_from_world, spec, lighting, &Tiles::all(w, h), &mut radiance);
-    finish(&radiance, &vignetting(grid, spec), w, h, spec, noise_key)
+    let all = Tiles::all(w, h);
+    let mut scratch = Scratch::default();
+    let scratch = scratch.sized(w, h);
+    trace_tiles(scene, grid, camera_from_world, spec, lighting, &all, scratch);
+    vignetted(&scratch.radiance, &vignetting(grid, spec), &all, w, &mut scratch.image);
+    finish(scratch, w, h, spec, noise_key)
 }
 
-/// `render` over `view` (which must `fit`): only the tiles the scene's objects may cover are
-/// traced, the rest is the view's; the same pixels as `render`.
+/// `render` over `view` (which must `fit`): only the tiles the scene's objects may cover, and
+/// those the view lacks, are traced; the rest is the view's.
+#[allow(clippy::too_many_arguments)]
 pub fn render_over(
     view: &StaticView,
     scene: &Scene,
@@ -339,27 +427,26 @@ pub fn render_over(
     spec: &RenderSpec,
     lighting: &Lighting,
     noise_key: u64,
+    scratch: &mut Scratch,
 ) -> Frame {
-    let Some(tiles) = Tiles::of_objects(scene, grid, camera_from_world) else {
+    let Some(mut tiles) = Tiles::of_objects(scene, grid, camera_from_world) else {
         return render(scene, grid, camera_from_world, spec, lighting, noise_key);
     };
-    let mut radiance = view.radiance.clone();
-    trace_tiles(scene, grid, camera_from_world, spec, lighting, &tiles, &mut radiance);
-    finish(&radiance, &view.vignette, grid.width, grid.height, spec, noise_key)
+    for (dirty, missing) in tiles.dirty.iter_mut().zip(&view.missing) {
+        *dirty |= missing;
+    }
+    let (w, h) = (grid.width, grid.height);
+    let scratch = scratch.sized(w, h);
+    trace_tiles(scene, grid, camera_from_world, spec, lighting, &tiles, scratch);
+    scratch.image.copy_from_slice(&view.image);
+    vignetted(&scratch.radiance, &view.vignette, &tiles, w, &mut scratch.image);
+    finish(scratch, w, h, spec, noise_key)
 }
 
-/// Traces the pixels of `tiles` into `radiance` (the rest is left as it is): every corner of a
-/// traced pixel once, then each traced pixel's kind, then its value, a pixel that straddles an
-/// edge supersampled.
-fn trace_tiles(
-    scene: &Scene,
-    grid: &RayGrid,
-    camera_from_world: &Pose,
-    spec: &RenderSpec,
-    lighting: &Lighting,
-    tiles: &Tiles,
-    radiance: &mut [f64],
-) {
+/// Traces the pixels of `tiles` into the scratch's `radiance` (the rest is left as it is):
+/// every corner of a traced pixel once, then each traced pixel's kind, then its value, a pixel
+/// that straddles an edge supersampled.
+fn trace_tiles(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose, spec: &RenderSpec, lighting: &Lighting, tiles: &Tiles, scratch: &mut Scratch) {
     if tiles.count() == 0 {
         return;
     }
@@ -372,165 +459,198 @@ fn trace_tiles(
         let hit = scene.trace_among(&origin, &(rot * ray_cam), among);
         (hit.id, lighting.radiance(hit.albedo, &hit.point, &hit.normal))
     };
-    let mut c = Corners::new(w, h);
-    // Every traced pixel's corners once, in bands of corner rows (each band owns its rows).
-    let band_rows = |band: usize| band.saturating_mul(TILE_PX).saturating_sub(1) / TILE_PX..=band + 1;
-    parallel_band_pairs(&mut c.ids, &mut c.radiance, TILE_PX * (w + 1), |band, ids, values| {
-        if !tiles.any_in_rows(band_rows(band)) {
-            return;
-        }
-        for (k, (id, value)) in ids.iter_mut().zip(values.iter_mut()).enumerate() {
-            let (i, j) = (k % (w + 1), band * TILE_PX + k / (w + 1));
-            if tiles.corner(i, j) {
-                let [x, y] = grid.corner(i, j);
-                (*id, *value) = trace(&Vector3::new(x, y, 1.0), tiles.objects_at(i, j));
+    // Every traced pixel's corners once, a row of corners at a time.
+    parallel_band_pairs(&mut scratch.ids, &mut scratch.corner_radiance, w + 1, |j, ids, values| {
+        // Corner row j bounds pixel rows j - 1 and j; a tile's corners are one more than its
+        // pixels, shared with the next tile.
+        let mut traced = vec![false; w + 1];
+        for row in [j.saturating_sub(1), j.min(h - 1)] {
+            for t in tiles.in_row(row) {
+                traced[t * TILE_PX..((t + 1) * TILE_PX).min(w) + 1].fill(true);
             }
         }
+        for (i, _) in traced.iter().enumerate().filter(|(_, t)| **t) {
+            let [x, y] = grid.corner(i, j);
+            (ids[i], values[i]) = trace(&Vector3::new(x, y, 1.0), tiles.objects_at(i, j));
+        }
     });
-    let (ids, corner_radiance) = (&c.ids, &c.radiance);
+    let (ids, corner_radiance) = (&scratch.ids, &scratch.corner_radiance);
     let corner_id = |i: usize, j: usize| ids[j * (w + 1) + i];
-    parallel_bands(&mut c.kinds, TILE_PX * w, |band, kinds| {
-        if !tiles.any_in_rows(band..=band) {
-            return;
-        }
-        for (k, kind) in kinds.iter_mut().enumerate() {
-            let (i, j) = (k % w, band * TILE_PX + k / w);
-            if !tiles.pixel(i, j) {
-                continue;
+    parallel_bands(&mut scratch.kinds, w, |j, kinds| {
+        for t in tiles.in_row(j) {
+            for i in t * TILE_PX..((t + 1) * TILE_PX).min(w) {
+                let c = [corner_id(i, j), corner_id(i + 1, j), corner_id(i, j + 1), corner_id(i + 1, j + 1)];
+                kinds[i] = if c.iter().all(|k| *k == c[0]) {
+                    0
+                } else if c.iter().any(|k| class_of(*k) & MARKER_CLASS != 0) {
+                    2
+                } else {
+                    1
+                };
             }
-            let c = [corner_id(i, j), corner_id(i + 1, j), corner_id(i, j + 1), corner_id(i + 1, j + 1)];
-            *kind = if c.iter().all(|k| *k == c[0]) {
-                0
-            } else if c.iter().any(|k| class_of(*k) & MARKER_CLASS != 0) {
-                2
-            } else {
-                1
-            };
         }
     });
-    let kinds = &c.kinds;
+    let kinds = &scratch.kinds;
+    let pokes = poked_pixels(scene, grid, camera_from_world);
     let corner_value = |i: usize, j: usize| corner_radiance[j * (w + 1) + i];
-    parallel_bands(radiance, TILE_PX * w, |band, out| {
-        if !tiles.any_in_rows(band..=band) {
-            return;
-        }
-        for (k, out) in out.iter_mut().enumerate() {
-            let (i, j) = (k % w, band * TILE_PX + k / w);
-            if !tiles.pixel(i, j) {
-                continue;
-            }
-            // Next to a marker's edge a pixel is sampled too: a marker's corner can poke into
-            // a pixel without covering any of its corners. (Untraced neighbours are
-            // background, never a marker's edge.)
-            let near_marker = (j.saturating_sub(1)..(j + 2).min(h))
-                .any(|jj| (i.saturating_sub(1)..(i + 2).min(w)).any(|ii| tiles.pixel(ii, jj) && kinds[jj * w + ii] == 2));
-            *out = if kinds[j * w + i] == 0 && !near_marker {
-                (corner_value(i, j) + corner_value(i + 1, j) + corner_value(i, j + 1) + corner_value(i + 1, j + 1)) / 4.0
-            } else {
-                let n = if near_marker { spec.marker_edge_samples } else { spec.edge_samples } as usize;
-                let among = tiles.objects_at(i, j);
-                let mut sum = 0.0;
-                for sj in 0..n {
-                    for si in 0..n {
-                        // An n-rooks grid: n² distinct offsets along each axis, so even an
-                        // axis-aligned edge is resolved to 1/n² of a pixel.
-                        let (fi, fj, nf) = (si as f64, sj as f64, n as f64);
-                        let (u, v) = ((fi + (fj + 0.5) / nf) / nf, (fj + (fi + 0.5) / nf) / nf);
-                        sum += trace(&grid.ray(i, j, u, v), among).1;
+    parallel_bands(&mut scratch.radiance, w, |j, out| {
+        for t in tiles.in_row(j) {
+            for i in t * TILE_PX..((t + 1) * TILE_PX).min(w) {
+                // A pixel a cell's corner may poke into is sampled too, though its corners see
+                // one surface.
+                let poke = pokes.binary_search_by_key(&(j * w + i), |p| p.0).map_or(0, |k| pokes[k].1);
+                let kind = kinds[j * w + i].max(poke);
+                out[i] = if kind == 0 {
+                    (corner_value(i, j) + corner_value(i + 1, j) + corner_value(i, j + 1) + corner_value(i + 1, j + 1)) / 4.0
+                } else {
+                    let n = if kind == 2 { spec.marker_edge_samples } else { spec.edge_samples } as usize;
+                    let among = tiles.objects_at(i, j);
+                    let mut sum = 0.0;
+                    for sj in 0..n {
+                        for si in 0..n {
+                            // An n-rooks grid: n² distinct offsets along each axis, so even an
+                            // axis-aligned edge is resolved to 1/n² of a pixel.
+                            let (fi, fj, nf) = (si as f64, sj as f64, n as f64);
+                            let (u, v) = ((fi + (fj + 0.5) / nf) / nf, (fj + (fi + 0.5) / nf) / nf);
+                            sum += trace(&grid.ray(i, j, u, v), among).1;
+                        }
                     }
-                }
-                sum / (n * n) as f64
-            };
+                    sum / (n * n) as f64
+                };
+            }
         }
     });
 }
 
-/// Vignetting, defocus, exposure, shot and read noise: the pixels of a traced frame.
-fn finish(radiance: &[f64], vignette: &[f64], w: usize, h: usize, spec: &RenderSpec, noise_key: u64) -> Frame {
-    let mut image: Vec<f32> = radiance.iter().zip(vignette).map(|(value, v)| (value * v) as f32).collect();
-    if !spec.ideal && spec.defocus_sigma_px > 0.0 {
-        image = gaussian_blur(&image, w, h, spec.defocus_sigma_px);
-    }
-    let gain = FULL_SCALE_DN * spec.exposure;
-    let mut pixels = vec![0u8; w * h];
-    parallel_bands(&mut pixels, TILE_PX * w, |band, rows| {
-        for (k, out) in rows.iter_mut().enumerate() {
-            let k = band * TILE_PX * w + k;
-            let signal = image[k] as f64 * gain;
-            let noisy = if spec.ideal {
-                signal
-            } else {
-                let sigma = (spec.read_noise_dn.powi(2) + spec.shot_noise_gain * signal.max(0.0)).sqrt();
-                let k = k as u64;
-                signal + sigma * gauss_from(hash(&[noise_key, k, 1]), hash(&[noise_key, k, 2]))
-            };
-            *out = noisy.round().clamp(0.0, 255.0) as u8;
+/// The pixels a cell's corner of `scene`'s textured plates (`Scene::colour_vertices`) may
+/// lie in, with their kind (2 on a marker, 1 elsewhere), sorted by pixel: the pixel each corner
+/// projects into and the eight around it (the rays across a pixel are interpolated, so where a
+/// corner lands in the traced image can differ from its projection by a hair).
+fn poked_pixels(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose) -> Vec<(usize, u8)> {
+    let (w, h) = (grid.width as isize, grid.height as isize);
+    let mut pokes: Vec<(usize, u8)> = Vec::new();
+    for (point, marker) in scene.colour_vertices() {
+        let p = camera_from_world.transform(&point);
+        let Ok(px) = grid.camera.project(&p) else { continue };
+        let (i0, j0) = (px.x.round() as isize, px.y.round() as isize);
+        for j in j0 - 1..=j0 + 1 {
+            for i in i0 - 1..=i0 + 1 {
+                if i >= 0 && j >= 0 && i < w && j < h {
+                    pokes.push(((j * w + i) as usize, if marker { 2 } else { 1 }));
+                }
+            }
         }
-    });
+    }
+    // One entry per pixel, the marker's kind first.
+    pokes.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(b.1.cmp(&a.1)));
+    pokes.dedup_by_key(|p| p.0);
+    pokes
+}
+
+/// Defocus, exposure, shot and read noise: the pixels of the scratch's traced `image`.
+fn finish(scratch: &mut Scratch, w: usize, h: usize, spec: &RenderSpec, noise_key: u64) -> Frame {
+    let gain = (FULL_SCALE_DN * spec.exposure) as f32;
+    let (read2, shot) = ((spec.read_noise_dn * spec.read_noise_dn) as f32, spec.shot_noise_gain as f32);
+    let normal = crate::rng::standard_normal_table();
+    let ideal = spec.ideal;
+    let to_level = |k: usize, value: f32| {
+        let signal = value * gain;
+        let noisy = if ideal {
+            signal
+        } else {
+            let sigma = (read2 + shot * signal.max(0.0)).sqrt();
+            signal + sigma * normal.draw(crate::rng::mix(noise_key ^ (k as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)))
+        };
+        // Rounded to the nearest level; `as` saturates at 0 and 255.
+        (noisy + 0.5) as u8
+    };
+    let mut pixels = vec![0u8; w * h];
+    if !ideal && spec.defocus_sigma_px > 0.0 {
+        let kernel = gaussian_kernel(spec.defocus_sigma_px);
+        blur_rows(&scratch.image, w, &kernel, &mut scratch.rows_blurred);
+        let rows_blurred = &scratch.rows_blurred;
+        parallel_bands(&mut pixels, w, |j, out| {
+            let mut column = vec![0.0f32; w];
+            blur_column_into(rows_blurred, w, h, j, &kernel, &mut column);
+            for (i, (out, value)) in out.iter_mut().zip(&column).enumerate() {
+                *out = to_level(j * w + i, *value);
+            }
+        });
+    } else {
+        let image = &scratch.image;
+        parallel_bands(&mut pixels, w, |j, out| {
+            for (i, out) in out.iter_mut().enumerate() {
+                *out = to_level(j * w + i, image[j * w + i]);
+            }
+        });
+    }
     Frame { width: w, height: h, pixels }
 }
 
-/// Runs `f(band, slice)` for every band of `band_len` items of `data` on all cores, bands dealt
-/// out in turn (which balances the cost: the robot is in a few bands only).
+/// Runs `f(band, slice)` for every band of `band_len` items of `data` on all cores (the
+/// robot's bands cost more: the pool's threads take bands as they go).
 fn parallel_bands<T: Send>(data: &mut [T], band_len: usize, f: impl Fn(usize, &mut [T]) + Sync) {
-    parallel_band_pairs(data, &mut [] as &mut [()], band_len, |band, slice, _| f(band, slice));
+    use rayon::prelude::*;
+    data.par_chunks_mut(band_len.max(1)).enumerate().for_each(|(band, slice)| f(band, slice));
 }
 
-/// `parallel_bands` over two slices at once, band by band (`b` may be shorter, or empty).
+/// `parallel_bands` over two slices of one length at once, band by band.
 fn parallel_band_pairs<A: Send, B: Send>(a: &mut [A], b: &mut [B], band_len: usize, f: impl Fn(usize, &mut [A], &mut [B]) + Sync) {
+    use rayon::prelude::*;
+    assert_eq!(a.len(), b.len(), "paired bands");
     let band_len = band_len.max(1);
-    let mut b_bands = b.chunks_mut(band_len);
-    let bands: Vec<(usize, &mut [A], &mut [B])> =
-        a.chunks_mut(band_len).enumerate().map(|(k, a)| (k, a, b_bands.next().unwrap_or(&mut []))).collect();
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(bands.len().max(1));
-    let mut per_thread: Vec<Vec<(usize, &mut [A], &mut [B])>> = (0..threads).map(|_| Vec::new()).collect();
-    for (k, band) in bands.into_iter().enumerate() {
-        per_thread[k % threads].push(band);
-    }
-    let f = &f;
-    std::thread::scope(|scope| {
-        for bands in per_thread {
-            scope.spawn(move || {
-                for (band, a, b) in bands {
-                    f(band, a, b);
-                }
-            });
+    a.par_chunks_mut(band_len).zip(b.par_chunks_mut(band_len)).enumerate().for_each(|(band, (a, b))| f(band, a, b));
+}
+
+/// A normalised Gaussian kernel of `sigma` px, out to 3 sigma.
+fn gaussian_kernel(sigma: f64) -> Vec<f32> {
+    let radius = (3.0 * sigma).ceil() as usize;
+    let mut kernel: Vec<f32> =
+        (0..=2 * radius).map(|k| (-((k as f64 - radius as f64).powi(2)) / (2.0 * sigma * sigma)).exp() as f32).collect();
+    let total: f32 = kernel.iter().sum();
+    kernel.iter_mut().for_each(|k| *k /= total);
+    kernel
+}
+
+/// `image` blurred along its rows into `out`, edges clamped.
+fn blur_rows(image: &[f32], w: usize, kernel: &[f32], out: &mut [f32]) {
+    let radius = kernel.len() / 2;
+    parallel_bands(out, w, |j, out| {
+        let row = &image[j * w..(j + 1) * w];
+        // The row padded by its edge values, then each tap over the whole row at once.
+        let mut padded = vec![0.0f32; w + 2 * radius];
+        padded[..radius].fill(row[0]);
+        padded[radius..radius + w].copy_from_slice(row);
+        padded[radius + w..].fill(row[w - 1]);
+        out.fill(0.0);
+        for (t, k) in kernel.iter().enumerate() {
+            for (o, p) in out.iter_mut().zip(&padded[t..t + w]) {
+                *o += k * p;
+            }
         }
     });
+}
+
+/// Row `j` of `rows_blurred` blurred down its columns into `out`, edges clamped.
+fn blur_column_into(rows_blurred: &[f32], w: usize, h: usize, j: usize, kernel: &[f32], out: &mut [f32]) {
+    let radius = kernel.len() / 2;
+    out.fill(0.0);
+    for (t, k) in kernel.iter().enumerate() {
+        let source = (j + t).saturating_sub(radius).min(h - 1);
+        for (o, p) in out.iter_mut().zip(&rows_blurred[source * w..(source + 1) * w]) {
+            *o += k * p;
+        }
+    }
 }
 
 /// Separable Gaussian blur with edge clamping.
 pub fn gaussian_blur(image: &[f32], w: usize, h: usize, sigma: f64) -> Vec<f32> {
-    let radius = (3.0 * sigma).ceil() as isize;
-    let mut kernel: Vec<f32> = (-radius..=radius).map(|k| (-(k * k) as f64 / (2.0 * sigma * sigma)).exp() as f32).collect();
-    let total: f32 = kernel.iter().sum();
-    kernel.iter_mut().for_each(|k| *k /= total);
-    let kernel = &kernel;
-    let horizontal: Vec<Vec<f32>> = parallel_rows(h, |j| {
-        let row = &image[j * w..(j + 1) * w];
-        (0..w as isize)
-            .map(|i| {
-                kernel
-                    .iter()
-                    .enumerate()
-                    .map(|(k, wgt)| wgt * row[(i + k as isize - radius).clamp(0, w as isize - 1) as usize])
-                    .sum()
-            })
-            .collect()
-    });
-    let horizontal = &horizontal;
-    let vertical: Vec<Vec<f32>> = parallel_rows(h, |j| {
-        (0..w)
-            .map(|i| {
-                kernel
-                    .iter()
-                    .enumerate()
-                    .map(|(k, wgt)| wgt * horizontal[(j as isize + k as isize - radius).clamp(0, h as isize - 1) as usize][i])
-                    .sum()
-            })
-            .collect()
-    });
-    vertical.into_iter().flatten().collect()
+    let kernel = gaussian_kernel(sigma);
+    let mut rows = vec![0.0f32; w * h];
+    blur_rows(image, w, &kernel, &mut rows);
+    let mut out = vec![0.0f32; w * h];
+    parallel_bands(&mut out, w, |j, out| blur_column_into(&rows, w, h, j, &kernel, out));
+    out
 }
 
 #[cfg(test)]

@@ -153,6 +153,31 @@ impl Scene {
         boxes
     }
 
+    /// Where a textured plate's colour can change inside a pixel without reaching any of the
+    /// pixel's corners: the vertices of its cells where the cells around it are not all one
+    /// colour, and its own corners and border (a cell corner poking into a pixel). With
+    /// whether the plate is a marker's.
+    pub fn colour_vertices(&self) -> Vec<(Point3<f64>, bool)> {
+        let mut out = Vec::new();
+        for p in &self.plates {
+            let Texture::Cells { cols, rows, white, .. } = &p.texture else { continue };
+            let (cols, rows) = (*cols as isize, *rows as isize);
+            let cell = 2.0 * p.half_mm[0] / cols as f64;
+            let colour = |i: isize, j: isize| (i >= 0 && j >= 0 && i < cols && j < rows).then(|| white[(j * cols + i) as usize]);
+            for b in 0..=rows {
+                for a in 0..=cols {
+                    let around = [colour(a - 1, b - 1), colour(a, b - 1), colour(a - 1, b), colour(a, b)];
+                    if around.iter().all(|c| c.is_some() && *c == around[0]) {
+                        continue;
+                    }
+                    let point = p.centre + p.x * (-p.half_mm[0] + a as f64 * cell) + p.y * (p.half_mm[1] - b as f64 * cell);
+                    out.push((point, p.class & MARKER_CLASS != 0));
+                }
+            }
+        }
+        out
+    }
+
     /// Object `k`'s bit (plates first, then hoses); beyond 64 objects every bit stands for all.
     fn object_bit(&self, k: usize) -> u64 {
         if self.plates.len() + self.capsules.len() > 64 {
@@ -164,35 +189,35 @@ impl Scene {
 
     /// `trace` among the objects whose bits `among` holds (the others known to be missed).
     pub fn trace_among(&self, o: &Point3<f64>, d: &Vector3<f64>, among: u64) -> Hit {
-        let mut best = self.background_hit(o, d);
-        if among == 0 {
-            return best;
-        }
-        if let Some((lo, hi)) = &self.bounds {
-            if slab_hit(o, d, lo, hi, best.t) {
-                for (i, plate) in self.plates.iter().enumerate() {
-                    if among & self.object_bit(i) == 0 {
-                        continue;
-                    }
-                    if let Some(hit) = plate.intersect(o, d, i as u64) {
-                        if hit.t < best.t {
-                            best = hit;
+        // The objects first: the background behind a hit object is never looked up (a tube's
+        // bore is the costly part). An object wins only when strictly nearer, as when the
+        // background is traced first.
+        let mut nearest: Option<Hit> = None;
+        if among != 0 {
+            if let Some((lo, hi)) = &self.bounds {
+                if slab_hit(o, d, lo, hi, f64::INFINITY) {
+                    let mut consider = |hit: Option<Hit>| {
+                        if let Some(hit) = hit {
+                            if nearest.as_ref().is_none_or(|n| hit.t < n.t) {
+                                nearest = Some(hit);
+                            }
+                        }
+                    };
+                    for (i, plate) in self.plates.iter().enumerate() {
+                        if among & self.object_bit(i) != 0 {
+                            consider(plate.intersect(o, d, i as u64));
                         }
                     }
-                }
-                for (k, c) in self.capsules.iter().enumerate() {
-                    if among & self.object_bit(self.plates.len() + k) == 0 {
-                        continue;
-                    }
-                    if let Some(hit) = c.intersect(o, d) {
-                        if hit.t < best.t {
-                            best = hit;
+                    for (k, c) in self.capsules.iter().enumerate() {
+                        if among & self.object_bit(self.plates.len() + k) != 0 {
+                            consider(c.intersect(o, d));
                         }
                     }
                 }
             }
         }
-        best
+        let limit = nearest.as_ref().map_or(f64::INFINITY, |n| n.t);
+        self.background_hit_within(o, d, limit).or(nearest).expect("the background closes every ray")
     }
 
     fn compute_bounds(&self) -> Option<(Point3<f64>, Point3<f64>)> {
@@ -219,13 +244,15 @@ impl Scene {
         self.trace_among(o, d, u64::MAX)
     }
 
-    fn background_hit(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Hit {
+    /// The background's surface along the ray when it is at most `limit` away (the chamber
+    /// and the wall close every ray, so with no limit there always is one).
+    fn background_hit_within(&self, o: &Point3<f64>, d: &Vector3<f64>, limit: f64) -> Option<Hit> {
         match &self.background {
             Background::Wall { albedo, distance_mm } => {
                 let t = distance_mm / d.norm();
-                Hit { t, id: id(6, 0, 0), albedo: *albedo, point: o + d * t, normal: -d.normalize() }
+                (t <= limit).then(|| Hit { t, id: id(6, 0, 0), albedo: *albedo, point: o + d * t, normal: -d.normalize() })
             }
-            Background::Chamber(chamber) => chamber.hit(o, d),
+            Background::Chamber(chamber) => chamber.hit_within(o, d, limit),
         }
     }
 }
@@ -284,7 +311,8 @@ impl Plate {
                 let i = (((a + self.half_mm[0]) / cell).floor() as isize).clamp(0, *cols as isize - 1) as usize;
                 let j = (((self.half_mm[1] - b) / cell).floor() as isize).clamp(0, *rows as isize - 1) as usize;
                 let is_white = white[j * cols + i];
-                (1 + (j * cols + i) as u64, if is_white { *white_albedo } else { *black_albedo })
+                // A surface per colour, not per cell: only a change of colour is an edge to sample.
+                (1 + u64::from(is_white), if is_white { *white_albedo } else { *black_albedo })
             }
         };
         Some(Hit { t, id: id(self.class, object, part), albedo, point: q, normal })
@@ -332,7 +360,9 @@ impl Capsule {
 }
 
 impl Chamber {
-    fn hit(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Hit {
+    /// The nearest of the bowl, the sheet and the divider along the ray, when it is at most
+    /// `limit` away; the sheet's tubes are looked up only for a sheet that is.
+    fn hit_within(&self, o: &Point3<f64>, d: &Vector3<f64>, limit: f64) -> Option<Hit> {
         let sheet = &self.sheet;
         let c = sheet.centre();
         let radius = sheet.shell_radius_mm;
@@ -343,27 +373,35 @@ impl Chamber {
         let (a, b, cc) = (d.dot(d), oc.dot(d), oc.dot(&oc) - radius * radius);
         let disc = (b * b - a * cc).max(0.0);
         let t_bowl = (-b + disc.sqrt()) / a;
-        let mut best = {
-            let p = o + d * t_bowl;
-            Hit { t: t_bowl, id: id(4, 0, 0), albedo: albedo::BOWL, point: p, normal: (centre - p).normalize() }
-        };
+        enum Surface {
+            Bowl,
+            Sheet,
+            Divider,
+        }
+        let mut best = (t_bowl, Surface::Bowl);
         if d.z > 1e-12 {
             let t = -o.z / d.z;
             let p = o + d * t;
-            if t > 0.0 && t <= best.t && (p.y - face_y) * self.side >= 0.0 {
-                best = self.sheet_hit(t, p);
+            if t > 0.0 && t <= best.0 && (p.y - face_y) * self.side >= 0.0 {
+                best = (t, Surface::Sheet);
             }
         }
         if d.y.abs() > 1e-12 {
             let t = (face_y - o.y) / d.y;
-            if t > 0.0 && t < best.t {
-                let p = o + d * t;
-                if p.z < 0.0 {
-                    best = Hit { t, id: id(5, 0, 0), albedo: albedo::DIVIDER, point: p, normal: Vector3::new(0.0, self.side, 0.0) };
-                }
+            if t > 0.0 && t < best.0 && (o + d * t).z < 0.0 {
+                best = (t, Surface::Divider);
             }
         }
-        best
+        let (t, surface) = best;
+        if t > limit {
+            return None;
+        }
+        let p = o + d * t;
+        Some(match surface {
+            Surface::Bowl => Hit { t, id: id(4, 0, 0), albedo: albedo::BOWL, point: p, normal: (centre - p).normalize() },
+            Surface::Sheet => self.sheet_hit(t, p),
+            Surface::Divider => Hit { t, id: id(5, 0, 0), albedo: albedo::DIVIDER, point: p, normal: Vector3::new(0.0, self.side, 0.0) },
+        })
     }
 
     /// The sheet's face at `p` (z = 0): a tube bore, a tube wall, or the cladding.
@@ -385,11 +423,11 @@ impl Chamber {
         let ((dx, dy, shift), (s, cth)) = (tubes.spacing, tubes.sin_cos);
         let (vx, vy) = (p.x - l.origin_mm[0], p.y - l.origin_mm[1]);
         let (lx, ly) = (cth * vx + s * vy, -s * vx + cth * vy);
-        let c0 = (lx / dx).round() as i32;
+        let c0 = nearest_integer(lx / dx);
         let mut nearest: Option<(f64, i32, i32)> = None;
         for c in c0 - 1..=c0 + 1 {
             let odd = c.rem_euclid(2) as f64;
-            let r = ((ly - odd * shift) / dy).round() as i32;
+            let r = nearest_integer((ly - odd * shift) / dy);
             let (ex, ey) = (lx - c as f64 * dx, ly - (r as f64 * dy + odd * shift));
             let d2 = ex * ex + ey * ey;
             if nearest.is_none_or(|(b, _, _)| d2 < b) {
@@ -410,6 +448,15 @@ impl Chamber {
         let distance = (centre - p).norm();
         (distance < self.sheet.tube_outer_radius_mm).then_some((tube, distance))
     }
+}
+
+/// `x.round() as i32` without the library call `round` is on a CPU baseline without SSE4.1
+/// (a tube lookup makes four per ray); ties may go either way, which the nearest-centre
+/// search after it does not mind.
+fn nearest_integer(x: f64) -> i32 {
+    let y = x + 0.5;
+    let t = y as i32;
+    t - i32::from((t as f64) > y)
 }
 
 fn tube_key(t: TubeId) -> u64 {
