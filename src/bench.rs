@@ -157,7 +157,7 @@ pub(crate) fn quantiles(values: &[u64], scale: f64) -> Value {
     }
     let mut v = values.to_vec();
     v.sort_unstable();
-    let at = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1] as f64 * scale;
+    let at = |q: f64| sgloc_runtime::stats::nearest_rank(&v, q).map_or(0.0, |x| x as f64 * scale);
     json!({"p50": at(0.50), "p99": at(0.99), "max": *v.last().unwrap() as f64 * scale, "count": v.len()})
 }
 

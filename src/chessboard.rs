@@ -58,33 +58,41 @@ fn read_gray(path: &Path) -> Result<Mat> {
     Ok(gray)
 }
 
-/// Images wider than this are searched for the board at a reduced size (OpenCV's search time
-/// grows steeply with the image: minutes for a 2560x1440 view), and the corners then refined at
-/// full resolution, so the result keeps full-resolution accuracy.
-const SEARCH_WIDTH_PX: i32 = 1280;
+/// Images wider than these are searched for the board at a reduced size, the smaller first
+/// (OpenCV's search time grows steeply with the image: minutes for a 2560x1440 view, 3 s at
+/// 1280 px, under 1 s at 960), then the larger when the board is not found there; the corners
+/// are refined at full resolution, so the result keeps full-resolution accuracy.
+const SEARCH_WIDTHS_PX: [i32; 2] = [960, 1280];
 
 /// Finds the board with OpenCV's calibration-sample recipe: `findChessboardCorners` with
 /// ADAPTIVE_THRESH | FAST_CHECK | NORMALIZE_IMAGE, then `cornerSubPix` (11x11, 30 iterations
-/// or 0.1 px). `Ok(None)` when the board is not in the image. Images up to 1280 px wide
+/// or 0.1 px). `Ok(None)` when the board is not in the image. Images up to 960 px wide
 /// (OpenCV's own sets) follow the recipe exactly.
 pub fn detect(path: &Path, board: Board) -> Result<Option<View>> {
     let gray = read_gray(path)?;
     let pattern = Size::new(board.cols, board.rows);
     let mut corners = Vector::<Point2f>::new();
     let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_FAST_CHECK | calib3d::CALIB_CB_NORMALIZE_IMAGE;
-    if gray.cols() > SEARCH_WIDTH_PX {
-        let scale = SEARCH_WIDTH_PX as f64 / gray.cols() as f64;
-        let mut small = Mat::default();
-        imgproc::resize(&gray, &mut small, Size::default(), scale, scale, imgproc::INTER_AREA)?;
-        if !calib3d::find_chessboard_corners(&small, pattern, &mut corners, flags)? {
+    if gray.cols() > SEARCH_WIDTHS_PX[0] {
+        let mut found = false;
+        for width in SEARCH_WIDTHS_PX.into_iter().filter(|&w| w < gray.cols()) {
+            let scale = width as f64 / gray.cols() as f64;
+            let mut small = Mat::default();
+            imgproc::resize(&gray, &mut small, Size::default(), scale, scale, imgproc::INTER_AREA)?;
+            if calib3d::find_chessboard_corners(&small, pattern, &mut corners, flags)? {
+                // Pixel centres map as (x + 0.5) / scale - 0.5.
+                let scaled: Vec<Point2f> = corners
+                    .iter()
+                    .map(|c| Point2f::new(((c.x as f64 + 0.5) / scale - 0.5) as f32, ((c.y as f64 + 0.5) / scale - 0.5) as f32))
+                    .collect();
+                corners = Vector::from_slice(&scaled);
+                found = true;
+                break;
+            }
+        }
+        if !found {
             return Ok(None);
         }
-        // Pixel centres map as (x + 0.5) / scale - 0.5.
-        let scaled: Vec<Point2f> = corners
-            .iter()
-            .map(|c| Point2f::new(((c.x as f64 + 0.5) / scale - 0.5) as f32, ((c.y as f64 + 0.5) / scale - 0.5) as f32))
-            .collect();
-        corners = Vector::from_slice(&scaled);
     } else if !calib3d::find_chessboard_corners(&gray, pattern, &mut corners, flags)? {
         return Ok(None);
     }
@@ -139,15 +147,32 @@ impl CornerFile {
 /// Each image's corners, detected or from a corner file; images without the board come back
 /// in the second list.
 pub fn views(images: &[PathBuf], board: Board, corners: Option<&CornerFile>) -> Result<(Vec<View>, Vec<PathBuf>)> {
+    // OpenCV's board search runs on one core and takes seconds a large view: the views are
+    // searched on every core, each image's result kept in its place.
+    let searched: Vec<Result<Option<View>>> = match corners {
+        Some(file) => images.iter().map(|path| file.view(path, board).map(Some)).collect(),
+        None => {
+            let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(images.len().max(1));
+            let next = std::sync::atomic::AtomicUsize::new(0);
+            let slots: Vec<std::sync::Mutex<Option<Result<Option<View>>>>> = images.iter().map(|_| std::sync::Mutex::new(None)).collect();
+            std::thread::scope(|scope| {
+                for _ in 0..threads {
+                    scope.spawn(|| loop {
+                        let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let Some(path) = images.get(k) else { break };
+                        *slots[k].lock().unwrap_or_else(|e| e.into_inner()) = Some(detect(path, board));
+                    });
+                }
+            });
+            slots.into_iter().map(|s| s.into_inner().unwrap_or_else(|e| e.into_inner()).expect("every view searched")).collect()
+        }
+    };
     let mut found = Vec::new();
     let mut rejected = Vec::new();
-    for path in images {
-        match corners {
-            Some(file) => found.push(file.view(path, board)?),
-            None => match detect(path, board)? {
-                Some(view) => found.push(view),
-                None => rejected.push(path.clone()),
-            },
+    for (path, view) in images.iter().zip(searched) {
+        match view? {
+            Some(view) => found.push(view),
+            None => rejected.push(path.clone()),
         }
     }
     Ok((found, rejected))

@@ -136,8 +136,9 @@ pub(crate) fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result
     let spec = cached.sim.scenario().calibration.clone();
     let path = out.join(format!("camera-seed{seed}.yml"));
     // The calibration of a session's views is kept beside them in the render cache (it is a
-    // function of those images alone): a repeated eval does not search the boards again.
-    let kept = cached.dir.join("calibration-zhang-opencv.yml");
+    // function of those images and the search recipe, `v2` since the search at 960 px first):
+    // a repeated eval does not search the boards again.
+    let kept = cached.dir.join("calibration-zhang-opencv-v2.yml");
     if let Ok(text) = std::fs::read(&kept) {
         std::fs::write(&path, text)?;
         return Ok(path);
@@ -246,6 +247,181 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
         std::fs::write(path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(report)
+}
+
+/// `sgloc eval --family FILE --scenes N`: the real pipeline on `N` scenes drawn from a family.
+pub struct CampaignOptions {
+    pub family: PathBuf,
+    pub scenes: u32,
+    /// The first scene's index (a campaign can be split or resumed).
+    pub first: u32,
+    /// The paper's method too (`pipeline.paper.toml`), beside the default.
+    pub paper: bool,
+    pub json: Option<PathBuf>,
+    pub out: PathBuf,
+    pub pipelines: PathBuf,
+}
+
+/// One scene's result under one method (or why it has none).
+fn scene_result(scene: &crate::family::Scene, method: &str, summary: Option<&Value>, error: Option<String>, seconds: f64) -> Value {
+    let errors = summary.map(run_errors).unwrap_or_default();
+    let mut sorted = errors.errors_mm.clone();
+    sorted.sort_by(f64::total_cmp);
+    let q = |p: f64| sgloc_runtime::stats::nearest_rank(&sorted, p);
+    json!({
+        "scene": scene.index,
+        "scenario": scene.path.to_string_lossy(),
+        "drawn": scene.summary,
+        "smallest_marker_px": scene.smallest_marker_px,
+        "method": method,
+        "error": error,
+        "placements": errors.estimates,
+        "in_true_tube": errors.in_true_tube,
+        "wrong_unflagged": errors.wrong_unflagged,
+        "flagged": summary.and_then(|s| s["claws"]["needs_review"].as_u64()).unwrap_or(0),
+        "missing": summary.and_then(|s| s["claws"]["missing"].as_u64()).unwrap_or(0),
+        "claw_error_mm": {"p50": q(0.5), "p95": q(0.95), "p99": q(0.99), "max": sorted.last()},
+        "errors_mm": errors.errors_mm,
+        "seconds": seconds,
+    })
+}
+
+/// Every scene of `method` pooled: placements, tubes, flags and the error's quantiles.
+fn pooled(scenes: &[Value], method: &str) -> Value {
+    let of: Vec<&Value> = scenes.iter().filter(|s| s["method"] == method).collect();
+    let sum = |key: &str| of.iter().filter_map(|s| s[key].as_u64()).sum::<u64>();
+    let mut errors: Vec<f64> = of.iter().flat_map(|s| s["errors_mm"].as_array().into_iter().flatten().filter_map(Value::as_f64)).collect();
+    errors.sort_by(f64::total_cmp);
+    let q = |p: f64| sgloc_runtime::stats::nearest_rank(&errors, p);
+    // The default method's target holds on scenes whose markers are at least 24 px.
+    let large: Vec<&&Value> = of.iter().filter(|s| s["smallest_marker_px"].as_f64().is_some_and(|px| px >= 24.0) && s["error"].is_null()).collect();
+    let worst_large_p99 = large.iter().filter_map(|s| s["claw_error_mm"]["p99"].as_f64()).fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
+    json!({
+        "scenes": of.len(),
+        "failed_scenes": of.iter().filter(|s| !s["error"].is_null()).count(),
+        "placements": sum("placements"),
+        "in_true_tube": sum("in_true_tube"),
+        "wrong_unflagged": sum("wrong_unflagged"),
+        "flagged": sum("flagged"),
+        "missing": sum("missing"),
+        "claw_error_mm": {"p50": q(0.5), "p95": q(0.95), "p99": q(0.99), "max": errors.last()},
+        "scenes_with_markers_24px_or_more": large.len(),
+        "worst_p99_mm_with_markers_24px_or_more": worst_large_p99,
+    })
+}
+
+/// Runs the campaign: for each scene, draw it, calibrate its camera on its chessboard views,
+/// run the pipeline(s) on it, score it. A scene that fails is reported and the campaign goes on.
+pub fn campaign(options: &CampaignOptions) -> Result<Value> {
+    if options.scenes == 0 {
+        bail!("--scenes must be at least 1");
+    }
+    let family = crate::family::Family::load(&options.family)?;
+    let started = std::time::Instant::now();
+    std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
+    let stage_log = options.out.join("stages.log");
+    let methods: Vec<(&str, &str)> =
+        if options.paper { vec![("default", "pipeline.toml"), ("paper", "pipeline.paper.toml")] } else { vec![("default", "pipeline.toml")] };
+    let mut bar = crate::progress::Bar::new("eval scenes");
+    let mut scenes: Vec<Value> = Vec::new();
+    let mut placements = 0u64;
+    for k in options.first..options.first + options.scenes {
+        let scene = match family.draw(k, &options.out.join("scenes")) {
+            Ok(scene) => scene,
+            Err(e) => {
+                let failed = crate::family::Scene { index: k, path: PathBuf::new(), smallest_marker_px: 0.0, summary: String::new() };
+                scenes.push(scene_result(&failed, "default", None, Some(format!("{e:#}")), 0.0));
+                continue;
+            }
+        };
+        let camera = calibrate_camera(&scene.path, &options.out, u64::from(k)).map_err(|e| format!("calibration: {e:#}"));
+        for (method, file) in &methods {
+            let scene_started = std::time::Instant::now();
+            let run = |camera: &PathBuf| -> Result<Value> {
+                let name = format!("{method}-{}-{k:04}", family.name);
+                let config = pipeline_for(&options.pipelines, file, &scene.path, camera, true, &options.out, &name)?;
+                let run_id = format!("{name}-{}", std::process::id());
+                launcher::run_to_end(config, &run_id, &stage_log)?;
+                let path = options.out.join(&run_id).join("summary.json");
+                let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?;
+                Ok(serde_json::from_str(&text)?)
+            };
+            let outcome = match &camera {
+                Ok(camera) => run(camera).map_err(|e| format!("{e:#}")),
+                Err(e) => Err(e.clone()),
+            };
+            let seconds = scene_started.elapsed().as_secs_f64();
+            let result = match outcome {
+                Ok(summary) => scene_result(&scene, method, Some(&summary), None, seconds),
+                Err(e) => scene_result(&scene, method, None, Some(e), seconds),
+            };
+            if *method == "default" {
+                placements += result["placements"].as_u64().unwrap_or(0);
+            }
+            scenes.push(result);
+        }
+        bar.update(k - options.first + 1, options.scenes);
+        eprintln!("  scene {k}: {} placements so far, {:.0} s", placements, started.elapsed().as_secs_f64());
+    }
+    bar.finish();
+    // The worst scenes first: a wrong tube nobody was told about, then the largest p99.
+    let mut worst: Vec<&Value> = scenes.iter().filter(|s| s["method"] == "default").collect();
+    worst.sort_by(|a, b| {
+        let key = |s: &Value| (s["wrong_unflagged"].as_u64().unwrap_or(0), s["error"].is_null(), s["claw_error_mm"]["p99"].as_f64().unwrap_or(f64::INFINITY));
+        let (ka, kb) = (key(a), key(b));
+        kb.0.cmp(&ka.0).then(ka.1.cmp(&kb.1)).then(kb.2.total_cmp(&ka.2))
+    });
+    let worst: Vec<Value> = worst.iter().take(5).map(|s| {
+        json!({"scene": s["scene"], "scenario": s["scenario"], "drawn": s["drawn"], "error": s["error"],
+               "wrong_unflagged": s["wrong_unflagged"], "claw_error_mm": s["claw_error_mm"]})
+    }).collect();
+    let mut per_method = serde_json::Map::new();
+    for (method, _) in &methods {
+        per_method.insert((*method).into(), pooled(&scenes, method));
+    }
+    let report = json!({
+        "family": options.family.to_string_lossy(),
+        "scenes": options.scenes,
+        "first_scene": options.first,
+        "wall_seconds": started.elapsed().as_secs_f64(),
+        "pooled": per_method,
+        "worst_scenes": worst,
+        "per_scene": scenes.iter().map(|s| {
+            let mut s = s.clone();
+            s.as_object_mut().map(|o| o.remove("errors_mm"));
+            s
+        }).collect::<Vec<_>>(),
+        "stage_logs": stage_log.to_string_lossy(),
+    });
+    let path = options.json.clone().unwrap_or_else(|| options.out.join("campaign.json"));
+    std::fs::write(&path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(report)
+}
+
+/// The campaign's report as text.
+pub fn campaign_table(report: &Value) -> String {
+    let mut out = format!(
+        "campaign: {} scenes of {} in {:.0} s\n",
+        report["scenes"], report["family"].as_str().unwrap_or(""), report["wall_seconds"].as_f64().unwrap_or(0.0)
+    );
+    let mm = |v: &Value| v.as_f64().map_or("-".into(), |v| format!("{v:.3}"));
+    for (method, p) in report["pooled"].as_object().into_iter().flatten() {
+        out += &format!(
+            "  {method}: {} placements, {} in their true tube, {} wrong and unflagged, {} flagged, {} missing; {} scenes failed\n    claw error p50 {} p95 {} p99 {} max {} mm; worst p99 on scenes with markers >= 24 px: {} mm ({} scenes)\n",
+            p["placements"], p["in_true_tube"], p["wrong_unflagged"], p["flagged"], p["missing"], p["failed_scenes"],
+            mm(&p["claw_error_mm"]["p50"]), mm(&p["claw_error_mm"]["p95"]), mm(&p["claw_error_mm"]["p99"]), mm(&p["claw_error_mm"]["max"]),
+            mm(&p["worst_p99_mm_with_markers_24px_or_more"]), p["scenes_with_markers_24px_or_more"]
+        );
+    }
+    out += "  worst scenes:\n";
+    for s in report["worst_scenes"].as_array().into_iter().flatten() {
+        out += &format!(
+            "    scene {}: wrong unflagged {}, p99 {} mm, {}{}\n      {}\n",
+            s["scene"], s["wrong_unflagged"], mm(&s["claw_error_mm"]["p99"]), s["drawn"].as_str().unwrap_or(""),
+            s["error"].as_str().map(|e| format!(", failed: {e}")).unwrap_or_default(), s["scenario"].as_str().unwrap_or("")
+        );
+    }
+    out
 }
 
 /// The Python reference (`reference/paper_method.py`, OpenCV's Python stack) on the same frames

@@ -5,6 +5,7 @@ mod calibrate;
 mod chessboard;
 mod clocks;
 mod eval;
+mod family;
 mod launcher;
 mod progress;
 mod report;
@@ -107,6 +108,12 @@ enum Commands {
         /// Only the truth, the gait events and the scenario: no image rendered.
         #[arg(long)]
         truth_only: bool,
+        /// A family of scenes (TOML of ranges): draw `--scenes` scenes from it and write each
+        /// as a scenario file (OUT/scenes/) and a dataset (OUT/<scene name>/).
+        #[arg(long)]
+        family: Option<PathBuf>,
+        #[arg(long, default_value_t = 10)]
+        scenes: u32,
     },
     /// The paper's experiment through the real pipeline: Table 2's counterpart for the paper's
     /// method and sgloc's default, without and with the dynamic update, and Fig. 7 as a PNG.
@@ -130,6 +137,19 @@ enum Commands {
         /// the paper's method on the same frames (default: $SGLOC_REF_PYTHON if set).
         #[arg(long, env = "SGLOC_REF_PYTHON")]
         python: Option<PathBuf>,
+        /// A family of scenes (TOML of ranges, `scenarios/family.toml`): run the campaign over
+        /// `--scenes` scenes drawn from it instead of the paper's experiment.
+        #[arg(long)]
+        family: Option<PathBuf>,
+        /// Scenes drawn from the family.
+        #[arg(long, default_value_t = 10)]
+        scenes: u32,
+        /// The first scene's index (to split or resume a campaign).
+        #[arg(long, default_value_t = 0)]
+        first_scene: u32,
+        /// The campaign also runs the paper's method on every scene.
+        #[arg(long)]
+        paper: bool,
     },
     /// Latency, throughput and memory of the real pipeline on this machine: each stage's time,
     /// the iceoryx2 hop, capture to RobotPose, the highest frame rate with none dropped, resident
@@ -329,7 +349,14 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Eval { scenario, runs, json, out, pipelines, python } => {
+        Commands::Eval { family: Some(family), scenes, first_scene, paper, json, out, pipelines, .. } => {
+            let out = if out == Path::new("recordings/eval") { PathBuf::from("recordings/campaign") } else { out };
+            let report = eval::campaign(&eval::CampaignOptions { family, scenes, first: first_scene, paper, json: json.clone(), out, pipelines })?;
+            print!("{}", eval::campaign_table(&report));
+            let failed = report["pooled"]["default"]["wrong_unflagged"].as_u64().unwrap_or(0);
+            Ok(if failed == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
+        Commands::Eval { scenario, runs, json, out, pipelines, python, family: None, .. } => {
             let report = eval::run(&eval::EvalOptions { scenario, runs, json: json.clone(), out, pipelines, python })?;
             print!("{}", eval::table(&report));
             println!("figure: {}", report["figure"].as_str().unwrap_or(""));
@@ -361,12 +388,26 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Sim { scenario, out, truth_only: true } => {
+        Commands::Sim { family: Some(family), scenes, out, truth_only, .. } => {
+            let family = family::Family::load(&family)?;
+            for k in 0..scenes {
+                let scene = family.draw(k, &out.join("scenes"))?;
+                println!("scene {k}: {} ({})", scene.path.display(), scene.summary);
+                let name = scene.path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                if truth_only {
+                    sgloc_sim::dataset::write_truth(&sgloc_sim::Simulator::load(&scene.path)?, &out.join(&name))?;
+                } else {
+                    sim(&scene.path, &out.join(&name))?;
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Commands::Sim { scenario, out, truth_only: true, family: None, .. } => {
             let frames = sgloc_sim::dataset::write_truth(&sgloc_sim::Simulator::load(&scenario)?, &out)?;
             println!("written: {} (the truth of {frames} frames, the gait events, the scenario)", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Sim { scenario, out, truth_only: false } => sim(&scenario, &out),
+        Commands::Sim { scenario, out, truth_only: false, family: None, .. } => sim(&scenario, &out),
         Commands::CalibrateIntrinsics { chessboard: board, square, fix_aspect_ratio, output, corners, images } => {
             let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;
             let c = chessboard::calibrate(board, square, fix_aspect_ratio, &images, corners.as_ref())?;

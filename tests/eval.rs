@@ -76,3 +76,64 @@ fn eval_reports_table2_for_both_methods_and_draws_fig7() {
     assert_eq!((w, h), (1200, 700));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A campaign over a family: two scenes drawn, each written as a scenario file, calibrated on
+/// its own chessboard views and run through the real pipeline; the report pools them, names
+/// the worst with its scenario file, and a scene that cannot be run is reported, not hidden.
+#[test]
+fn a_campaign_over_a_family_runs_each_drawn_scene_and_pools_them() {
+    let dir = std::env::temp_dir().join(format!("sgloc-campaign-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let family = std::fs::read_to_string(format!("{REPO}/scenarios/family.toml")).unwrap();
+    // The committed family, small: 1920x1080 only, two or three cycles, no JPEG.
+    let small = family
+        .replace("resolutions = [[1920, 1080], [2560, 1440], [3840, 2160]]", "resolutions = [[1920, 1080]]")
+        .replace("cycles = [6, 12]", "cycles = [2, 3]")
+        .replace("jpeg_share = 0.33", "jpeg_share = 0.0")
+        .replace("name = \"family\"", "name = \"small\"");
+    assert_ne!(small, family);
+    std::fs::write(dir.join("small.toml"), &small).unwrap();
+    let json = dir.join("campaign.json");
+    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
+        .current_dir(REPO)
+        .args(["eval", "--scenes", "2", "--family"])
+        .arg(dir.join("small.toml"))
+        .arg("--out")
+        .arg(dir.join("runs"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let pooled = &report["pooled"]["default"];
+    assert_eq!(pooled["scenes"], 2, "{pooled}");
+    assert_eq!(pooled["failed_scenes"], 0, "{report}");
+    assert_eq!(pooled["wrong_unflagged"], 0, "{report}");
+    let scenes = report["per_scene"].as_array().unwrap();
+    let placements: u64 = scenes.iter().map(|s| s["placements"].as_u64().unwrap()).sum();
+    assert_eq!(pooled["placements"].as_u64().unwrap(), placements);
+    assert!(placements >= 2 * 2 * 4 - 4, "{report}");
+    for s in scenes {
+        // Each scene is a scenario file of its own that the simulator takes as it is.
+        let path = PathBuf::from(s["scenario"].as_str().unwrap());
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains("width_px = 1920") && text.starts_with("# Scene "), "{text}");
+        assert!(s["claw_error_mm"]["p99"].as_f64().unwrap() < 12.5, "{s}");
+    }
+    assert!(stdout.contains("worst scenes:") && stdout.contains("small-0000.toml"), "{stdout}");
+    // A family with an impossible range is refused, naming the file and the field.
+    std::fs::write(dir.join("bad.toml"), small.replace("hfov_deg = [70.0, 95.0]", "hfov_deg = [95.0, 70.0]")).unwrap();
+    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
+        .current_dir(REPO)
+        .args(["eval", "--scenes", "1", "--family"])
+        .arg(dir.join("bad.toml"))
+        .arg("--out")
+        .arg(dir.join("bad-runs"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("bad.toml") && stderr.contains("camera.hfov_deg"), "{stderr}");
+}

@@ -183,9 +183,13 @@ impl Detection {
                 }
             }
         }
-        if out.searched.full.is_some() {
+        if let Some(reason) = out.searched.full {
             out.found.clear();
-            let scale = tracker.scan_scale(self.detector.marker_cells());
+            // A first scan and every recovery scan (a marker missing or lost, the camera moved)
+            // are at full resolution: a reduced image loses markers a full scan finds (small or
+            // oblique ones, a partly covered one). Only the periodic look for markers entering
+            // the view may run reduced.
+            let scale = if reason == FullReason::Periodic { tracker.scan_scale(self.detector.marker_cells()) } else { 1.0 };
             self.detector.detect_reduced(image, scale, true, &mut out.found)?;
             out.searched.multiscale = scale < 1.0;
         }

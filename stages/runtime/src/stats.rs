@@ -90,7 +90,7 @@ impl Series {
         }
         self.window.sort_unstable();
         let v = &self.window;
-        let at = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1] as f64 * scale;
+        let at = |q: f64| nearest_rank(v, q).map_or(0.0, |x| x as f64 * scale);
         let w = Window { count: self.window_count, p50: at(0.5), p99: at(0.99), max: at(1.0) };
         self.window.clear();
         self.window_count = 0;
@@ -287,6 +287,13 @@ impl StageStats {
 /// Nanoseconds since the Unix epoch (the clock of `capture_time_ns`).
 pub fn realtime_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+}
+
+/// The nearest-rank quantile `q` (0..=1) of `sorted` (ascending); `None` when it is empty.
+/// The one definition every report and summary uses.
+pub fn nearest_rank<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
+    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len().max(1)) - 1;
+    sorted.get(rank).copied()
 }
 
 #[cfg(test)]

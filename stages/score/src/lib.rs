@@ -79,8 +79,7 @@ impl Stats {
         }
         let mut v = values.to_vec();
         v.sort_by(f64::total_cmp);
-        let rank = ((0.95 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
-        Self { mean: Some(v.iter().sum::<f64>() / v.len() as f64), max: v.last().copied(), p95: Some(v[rank]) }
+        Self { mean: Some(v.iter().sum::<f64>() / v.len() as f64), max: v.last().copied(), p95: sgloc_runtime::stats::nearest_rank(&v, 0.95) }
     }
 }
 

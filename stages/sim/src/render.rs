@@ -28,18 +28,55 @@ pub struct RayGrid {
 }
 
 impl RayGrid {
-    /// Whether `camera` can be traced, on a coarse grid of pixel corners and the image's
-    /// border (where a distortion model fails first), without building the grid.
+    /// Whether `camera` can be traced, without building the grid: its pixel corners on a
+    /// coarse grid and along the image's three outermost rows and columns (where a distortion
+    /// model fails first) undistort, and its radial distortion grows with the radius out past
+    /// the farthest of them (a model that folds over maps two rays to one pixel: no lens).
     pub fn check(camera: &CameraModel) -> Result<()> {
         let (width, height) = (camera.width_px as usize, camera.height_px as usize);
         let step = 32;
-        let xs: Vec<usize> = (0..=width).step_by(step).chain([width]).collect();
-        let ys: Vec<usize> = (0..=height).step_by(step).chain([height]).collect();
+        let edge = |n: usize| (0..3).chain(n.saturating_sub(2)..=n);
+        let xs: Vec<usize> = (0..=width).step_by(step).chain(edge(width)).collect();
+        let ys: Vec<usize> = (0..=height).step_by(step).chain(edge(height)).collect();
+        // The farthest pixel corner from the axis, in distorted normalised coordinates.
+        let mut farthest: f64 = 0.0;
+        let mut at = |i: usize, j: usize| -> Result<()> {
+            let px = Point2::new(i as f64 - 0.5, j as f64 - 0.5);
+            camera.normalize(&px).map_err(|e| anyhow::anyhow!("camera model: corner row {j}: {e}"))?;
+            let yd = (px.y - camera.cy) / camera.fy;
+            let xd = (px.x - camera.cx - camera.skew * yd) / camera.fx;
+            farthest = farthest.max(xd.hypot(yd));
+            Ok(())
+        };
         for &j in &ys {
             for &i in &xs {
-                let px = Point2::new(i as f64 - 0.5, j as f64 - 0.5);
-                camera.normalize(&px).map_err(|e| anyhow::anyhow!("camera model: corner row {j}: {e}"))?;
+                at(i, j)?;
             }
+        }
+        for j in 0..=height {
+            for i in edge(width) {
+                at(i, j)?;
+            }
+        }
+        for i in 0..=width {
+            for j in edge(height) {
+                at(i, j)?;
+            }
+        }
+        // The radial distortion must grow past the farthest corner before it turns back.
+        let d = &camera.distortion;
+        let radial = |r: f64| {
+            let r2 = r * r;
+            r * (1.0 + d.k1 * r2 + d.k2 * r2 * r2 + d.k3 * r2 * r2 * r2) / (1.0 + d.k4 * r2 + d.k5 * r2 * r2 + d.k6 * r2 * r2 * r2)
+        };
+        let (step, mut r) = (0.002, 0.0);
+        while radial(r) < 1.05 * farthest {
+            if radial(r + step) <= radial(r) || r > 20.0 {
+                anyhow::bail!(
+                    "camera model: the radial distortion turns back at {r:.3} of the focal length, before the image's corners ({farthest:.3}, distorted): no lens maps so"
+                );
+            }
+            r += step;
         }
         Ok(())
     }

@@ -1,0 +1,384 @@
+//! Scene families: ranges a scene is drawn from, with a seed (`scenarios/family.toml`). Each
+//! drawn scene is a scenario file of its own, so a scene that fails can be rerun alone.
+//!
+//! A scene is drawn in three steps: the install place and the crawl path (redrawn until the
+//! planner keeps every claw on the sheet), the camera relative to where that path goes (its
+//! centre anywhere in the channel head within the ranges, the optical axis near the path), and
+//! the image formation and faults. A scene whose camera does not see all four markers at
+//! install is drawn again: the operator installs the robot where the camera sees it.
+
+use anyhow::{anyhow, bail, Context as _, Result};
+use serde::Deserialize;
+use sgloc_sim::rng::Rng;
+use std::path::{Path, PathBuf};
+
+/// A closed range drawn uniformly.
+type Range = [f64; 2];
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Family {
+    pub name: String,
+    pub seed: u64,
+    pub camera: CameraRanges,
+    pub render: RenderRanges,
+    pub path: PathRanges,
+    #[serde(default)]
+    pub faults: FaultRanges,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraRanges {
+    /// Image sizes, `[width, height]`, one drawn per scene.
+    pub resolutions: Vec<[u32; 2]>,
+    pub hfov_deg: Range,
+    /// Each axis of the principal point's offset from the image centre, px.
+    pub principal_offset_px: Range,
+    /// OpenCV's k1 and k2; p1 and p2 each within `tangential`.
+    pub k1: Range,
+    pub k2: Range,
+    pub tangential: Range,
+    /// How far below the sheet the camera's centre is, mm.
+    pub below_sheet_mm: Range,
+    /// How far, along the sheet, the camera's centre is from the centre of the robot's path
+    /// (any direction; the channel head's wall bounds it): the camera looks obliquely.
+    pub off_path_mm: Range,
+    /// How far from the path's centre the optical axis meets the sheet, mm.
+    pub aim_off_path_mm: Range,
+    /// Each axis of the head's creep per cycle, and its repeatability, degrees.
+    pub creep_deg_per_cycle: Range,
+    pub repeatability_deg: Range,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderRanges {
+    pub defocus_sigma_px: Range,
+    pub read_noise_dn: Range,
+    pub exposure: Range,
+    pub ambient: Range,
+    /// How far the lamp is from the camera, mm (any direction across the sheet's plane).
+    pub lamp_offset_mm: Range,
+    /// The share of scenes whose frames pass through JPEG, and its quality.
+    pub jpeg_share: f64,
+    pub jpeg_quality: [u32; 2],
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PathRanges {
+    /// Claw 3's install tube (the lowest row, lowest column of the four), `[row, col]` ranges.
+    pub install_row: [i32; 2],
+    pub install_col: [i32; 2],
+    /// Crawl cycles per scene, and legs of the path they are split into (each leg one step,
+    /// `[0, ±4]` or `[±2, 0]` tubes a cycle).
+    pub cycles: [u32; 2],
+    pub legs: [u32; 2],
+    /// Frames per leg swing (0: a leg is seen only anchored).
+    pub leg_swing_frames: u32,
+    /// Simulated time between frames, ms.
+    pub frame_interval_ms: u64,
+}
+
+/// The share of scenes with each fault.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FaultRanges {
+    pub cable_share: f64,
+    pub marker_shift_share: f64,
+    pub camera_pan_share: f64,
+    /// The commanded pan and tilt of a `camera_pan`, each axis, degrees (either sign).
+    pub camera_pan_deg: Range,
+}
+
+/// A drawn scene: its scenario file and what it was drawn with.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    pub index: u32,
+    pub path: PathBuf,
+    /// The shortest side of a marker at install, px (what identification rests on).
+    pub smallest_marker_px: f64,
+    pub summary: String,
+}
+
+impl Family {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read family {}", path.display()))?;
+        let de = toml::Deserializer::parse(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        let family: Family = serde_path_to_error::deserialize(de).map_err(|e| {
+            let field = e.path().to_string();
+            anyhow!("{}: field `{field}`: {}", path.display(), e.into_inner().message())
+        })?;
+        family.validate().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        Ok(family)
+    }
+
+    fn validate(&self) -> Result<()> {
+        let ranges: [(&str, Range); 19] = [
+            ("camera.hfov_deg", self.camera.hfov_deg),
+            ("camera.principal_offset_px", self.camera.principal_offset_px),
+            ("camera.k1", self.camera.k1),
+            ("camera.k2", self.camera.k2),
+            ("camera.tangential", self.camera.tangential),
+            ("camera.below_sheet_mm", self.camera.below_sheet_mm),
+            ("camera.off_path_mm", self.camera.off_path_mm),
+            ("camera.aim_off_path_mm", self.camera.aim_off_path_mm),
+            ("camera.creep_deg_per_cycle", self.camera.creep_deg_per_cycle),
+            ("camera.repeatability_deg", self.camera.repeatability_deg),
+            ("render.defocus_sigma_px", self.render.defocus_sigma_px),
+            ("render.read_noise_dn", self.render.read_noise_dn),
+            ("render.exposure", self.render.exposure),
+            ("render.ambient", self.render.ambient),
+            ("render.lamp_offset_mm", self.render.lamp_offset_mm),
+            ("faults.camera_pan_deg", self.faults.camera_pan_deg),
+            ("path.install_row", self.path.install_row.map(f64::from)),
+            ("path.install_col", self.path.install_col.map(f64::from)),
+            ("path.cycles", self.path.cycles.map(f64::from)),
+        ];
+        for (field, [lo, hi]) in ranges {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                bail!("field `{field}`: [low, high] with low <= high, got [{lo}, {hi}]");
+            }
+        }
+        if self.camera.resolutions.is_empty() {
+            bail!("field `camera.resolutions`: at least one [width, height]");
+        }
+        if self.path.cycles[0] == 0 || self.path.legs[0] == 0 || self.path.legs[0] > self.path.legs[1] {
+            bail!("field `path.cycles` / `path.legs`: at least one cycle in at least one leg");
+        }
+        for (field, share) in [
+            ("render.jpeg_share", self.render.jpeg_share),
+            ("faults.cable_share", self.faults.cable_share),
+            ("faults.marker_shift_share", self.faults.marker_shift_share),
+            ("faults.camera_pan_share", self.faults.camera_pan_share),
+        ] {
+            if !(0.0..=1.0).contains(&share) {
+                bail!("field `{field}`: a share in 0..=1, got {share}");
+            }
+        }
+        Ok(())
+    }
+
+    /// Scene `index` drawn and written into `dir` as `<family>-<index>.toml`.
+    pub fn draw(&self, index: u32, dir: &Path) -> Result<Scene> {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let mut rng = Rng::new(self.seed, &format!("{}/{index}", self.name));
+        let mut why = String::new();
+        for attempt in 0..50 {
+            match self.try_draw(index, &mut rng)? {
+                Ok((text, smallest_marker_px, summary)) => {
+                    let path = dir.join(format!("{}-{index:04}.toml", self.name));
+                    let header = format!(
+                        "# Scene {index} of family `{}` (seed {}), drawn at attempt {attempt}: {summary}\n",
+                        self.name, self.seed
+                    );
+                    std::fs::write(&path, header + &text).with_context(|| format!("cannot write {}", path.display()))?;
+                    return Ok(Scene { index, path, smallest_marker_px, summary });
+                }
+                Err(reason) => why = reason,
+            }
+        }
+        bail!("family `{}`, scene {index}: no scene in 50 draws ({why})", self.name)
+    }
+
+    /// One draw: the scenario's text, the smallest marker side at install and a one-line
+    /// summary, or why the draw is not a scene.
+    fn try_draw(&self, index: u32, rng: &mut Rng) -> Result<std::result::Result<(String, f64, String), String>> {
+        let uniform = |rng: &mut Rng, [lo, hi]: Range| lo + (hi - lo) * rng.uniform();
+        let int = |rng: &mut Rng, [lo, hi]: [i32; 2]| lo + ((f64::from(hi - lo + 1) * rng.uniform()) as i32).min(hi - lo);
+        let signed = |rng: &mut Rng, r: Range| if rng.uniform() < 0.5 { -uniform(rng, r) } else { uniform(rng, r) };
+        let p = &self.path;
+        // The path: claw 3 at its install tube, the robot's fixed pattern for the others.
+        let (row, col) = (int(rng, p.install_row), int(rng, p.install_col));
+        let cycles = int(rng, [p.cycles[0] as i32, p.cycles[1] as i32]) as u32;
+        let legs = (int(rng, [p.legs[0] as i32, p.legs[1] as i32]) as u32).min(cycles);
+        let mut path = String::new();
+        for leg in 0..legs {
+            let n = cycles / legs + u32::from(leg < cycles % legs);
+            let (rows, cols) = match (rng.uniform() * 4.0) as u32 {
+                0 => (0, 4),
+                1 => (0, -4),
+                2 => (2, 0),
+                _ => (-2, 0),
+            };
+            path += &format!("[[path]]\nrows = {rows}\ncols = {cols}\ncycles = {n}\n\n");
+        }
+        let install = format!(
+            "[install]\ntubes = [[{}, {}], [{}, {}], [{row}, {col}], [{row}, {}]]\n\n",
+            row + 5,
+            col + 18,
+            row + 5,
+            col,
+            col + 18
+        );
+        let gait = format!("[gait]\nleg_swing_frames = {}\nframe_interval_ms = {}\n\n", p.leg_swing_frames, p.frame_interval_ms);
+        // Where the path goes, planned with the default camera (the plan does not depend on it).
+        let probe = format!("name = \"probe\"\n{install}{gait}{path}");
+        let sim = match sgloc_sim::Simulator::new(&probe, "drawn path") {
+            Ok(sim) => sim,
+            Err(e) => return Ok(Err(format!("path: {e:#}"))),
+        };
+        let claws: Vec<(f64, f64)> =
+            (0..sim.frame_count()).filter_map(|i| sim.truth(i).ok()).flat_map(|t| t.claws.into_iter().map(|c| (c.x_mm, c.y_mm))).collect();
+        let n = claws.len().max(1) as f64;
+        let centre = (claws.iter().map(|c| c.0).sum::<f64>() / n, claws.iter().map(|c| c.1).sum::<f64>() / n);
+        // The camera: anywhere in the channel head within the ranges, aimed near the path.
+        let c = &self.camera;
+        let [width, height] = c.resolutions[((rng.uniform() * c.resolutions.len() as f64) as usize).min(c.resolutions.len() - 1)];
+        let heading = rng.uniform() * std::f64::consts::TAU;
+        let off = uniform(rng, c.off_path_mm);
+        let position = [centre.0 + off * heading.cos(), centre.1 + off * heading.sin(), -uniform(rng, c.below_sheet_mm)];
+        let aim_heading = rng.uniform() * std::f64::consts::TAU;
+        let aim = uniform(rng, c.aim_off_path_mm);
+        let look_at = [centre.0 + aim * aim_heading.cos(), centre.1 + aim * aim_heading.sin(), 0.0];
+        // Inside the channel head (a hemisphere on the sheet) and on the robot's side of the
+        // divider plate, with room for the camera's mount.
+        let sheet = &sim.session.world.sheet;
+        let bowl = sheet.centre();
+        let from_bowl = ((position[0] - bowl.x).powi(2) + (position[1] - bowl.y).powi(2) + position[2].powi(2)).sqrt();
+        if from_bowl > sheet.shell_radius_mm - 150.0 || position[1] < 150.0 {
+            return Ok(Err(format!("the camera at {position:.0?} is outside the channel head")));
+        }
+        let hfov = uniform(rng, c.hfov_deg);
+        let camera = format!(
+            "[camera]\nwidth_px = {width}\nheight_px = {height}\nhfov_deg = {hfov:.3}\nprincipal_offset_px = [{:.2}, {:.2}]\n\
+             distortion = [{:.5}, {:.5}, {:.6}, {:.6}, 0.0]\nposition_mm = [{:.1}, {:.1}, {:.1}]\nlook_at_mm = [{:.1}, {:.1}, 0.0]\n\
+             pan_tilt_repeatability_deg = {:.4}\npan_tilt_creep_deg_per_cycle = [{:.5}, {:.5}]\n\n",
+            signed(rng, c.principal_offset_px),
+            signed(rng, c.principal_offset_px),
+            uniform(rng, c.k1),
+            uniform(rng, c.k2),
+            signed(rng, c.tangential),
+            signed(rng, c.tangential),
+            position[0],
+            position[1],
+            position[2],
+            look_at[0],
+            look_at[1],
+            uniform(rng, c.repeatability_deg),
+            signed(rng, c.creep_deg_per_cycle),
+            signed(rng, c.creep_deg_per_cycle),
+        );
+        let _ = look_at[2];
+        let r = &self.render;
+        let lamp_heading = rng.uniform() * std::f64::consts::TAU;
+        let lamp = uniform(rng, r.lamp_offset_mm);
+        let jpeg = if rng.uniform() < r.jpeg_share { int(rng, [r.jpeg_quality[0] as i32, r.jpeg_quality[1] as i32]) } else { 0 };
+        let render = format!(
+            "[render]\ndefocus_sigma_px = {:.3}\nread_noise_dn = {:.2}\nexposure = {:.3}\nambient = {:.3}\n\
+             lamp_offset_mm = [{:.1}, {:.1}, 0.0]\njpeg_quality = {jpeg}\n\n",
+            uniform(rng, r.defocus_sigma_px),
+            uniform(rng, r.read_noise_dn),
+            uniform(rng, r.exposure),
+            uniform(rng, r.ambient),
+            lamp * lamp_heading.cos(),
+            lamp * lamp_heading.sin(),
+        );
+        let f = &self.faults;
+        let mut faults = String::new();
+        let mut fault_names = Vec::new();
+        let some_cycles = |rng: &mut Rng| {
+            let first = 1 + (rng.uniform() * cycles as f64) as u32;
+            format!("[{}, {}]", first.min(cycles), (first + 1).min(cycles))
+        };
+        if rng.uniform() < f.cable_share {
+            let claw = 1 + (rng.uniform() * 4.0) as u32;
+            faults += &format!("[[faults]]\nkind = \"cable\"\nclaws = [{}]\ncycles = {}\n\n", claw.min(4), some_cycles(rng));
+            fault_names.push("cable");
+        }
+        if rng.uniform() < f.marker_shift_share {
+            let claw = (1 + (rng.uniform() * 4.0) as u32).min(4);
+            let offset = [signed(rng, [4.0, 9.0]), signed(rng, [4.0, 9.0])];
+            faults += &format!(
+                "[[faults]]\nkind = \"marker_shift\"\nclaw = {claw}\noffset_mm = [{:.2}, {:.2}]\ncycles = {}\n\n",
+                offset[0],
+                offset[1],
+                some_cycles(rng)
+            );
+            fault_names.push("marker_shift");
+        }
+        if rng.uniform() < f.camera_pan_share && cycles > 1 {
+            let before = 2 + (rng.uniform() * (cycles - 1) as f64) as u32;
+            faults += &format!(
+                "[[faults]]\nkind = \"camera_pan\"\nbefore_cycle = {}\npan_deg = {:.3}\ntilt_deg = {:.3}\n\n",
+                before.min(cycles),
+                signed(rng, f.camera_pan_deg),
+                signed(rng, f.camera_pan_deg)
+            );
+            fault_names.push("camera_pan");
+        }
+        let name = format!("{}-{index:04}", self.name);
+        let seed = self.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(index));
+        let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{install}{gait}{path}{faults}");
+        let sim = match sgloc_sim::Simulator::new(&text, &name) {
+            Ok(sim) => sim,
+            Err(e) => return Ok(Err(format!("scene: {e:#}"))),
+        };
+        let install = sim.truth(0)?;
+        if install.markers.iter().filter(|m| m.visible).count() < 4 {
+            return Ok(Err("the camera does not see all four markers at install".into()));
+        }
+        let side = |m: &sgloc_sim::truth::MarkerTruth| {
+            (0..4).map(|k| {
+                let (a, b) = (m.corners_px[k], m.corners_px[(k + 1) % 4]);
+                (a[0] - b[0]).hypot(a[1] - b[1])
+            })
+            .fold(f64::MAX, f64::min)
+        };
+        let smallest = install.markers.iter().map(side).fold(f64::MAX, f64::min);
+        let summary = format!(
+            "{width}x{height}, hfov {hfov:.0} deg, camera {off:.0} mm off the path and {:.0} mm below, markers {smallest:.0} px, \
+             {cycles} cycles, install claw 3 at [{row}, {col}], jpeg {jpeg}, faults [{}]",
+            -position[2],
+            fault_names.join(", ")
+        );
+        Ok(Ok((text, smallest, summary)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const FAMILY: &str = include_str!("../scenarios/family.toml");
+
+    /// The committed family draws scenes the simulator takes, the same for the same seed and
+    /// index, with the camera seeing the robot at install.
+    #[test]
+    fn the_family_draws_the_same_valid_scenes_from_its_seed() {
+        let dir = std::env::temp_dir().join(format!("sgloc-family-{}", std::process::id()));
+        let path = dir.join("family.toml");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(&path, FAMILY).unwrap();
+        let family = Family::load(&path).unwrap();
+        for k in 0..4 {
+            let (a, b) = (family.draw(k, &dir.join("a")).unwrap(), family.draw(k, &dir.join("b")).unwrap());
+            let text = std::fs::read_to_string(&a.path).unwrap();
+            assert_eq!(text, std::fs::read_to_string(&b.path).unwrap(), "scene {k} drawn twice differs");
+            let sim = sgloc_sim::Simulator::load(&a.path).unwrap();
+            assert!(sim.truth(0).unwrap().markers.iter().all(|m| m.visible), "scene {k}: {}", a.summary);
+            assert!(a.smallest_marker_px > 8.0, "scene {k}: {}", a.summary);
+        }
+        assert_ne!(
+            std::fs::read_to_string(family.draw(0, &dir.join("c")).unwrap().path).unwrap(),
+            std::fs::read_to_string(family.draw(1, &dir.join("c")).unwrap().path).unwrap()
+        );
+    }
+
+    #[test]
+    fn a_bad_family_names_its_field() {
+        let dir = std::env::temp_dir().join(format!("sgloc-family-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for (from, to, field) in [
+            ("jpeg_share = 0.33", "jpeg_share = 1.5", "render.jpeg_share"),
+            ("k1 = [-0.20, 0.02]", "k1 = [0.02, -0.20]", "camera.k1"),
+            ("legs = [1, 3]", "legs = [1, 3]\nsteps = 2", "path"),
+        ] {
+            let path = dir.join("bad.toml");
+            std::fs::write(&path, FAMILY.replace(from, to)).unwrap();
+            let e = format!("{:#}", Family::load(&path).unwrap_err());
+            assert!(e.contains("bad.toml") && e.contains(field), "{e}");
+        }
+    }
+}
