@@ -310,6 +310,24 @@ fn pooled(scenes: &[Value], method: &str) -> Value {
     })
 }
 
+/// Scene `k` drawn, its frames rendered into the cache and its camera calibrated on its
+/// chessboard views (as an operator would), on a thread at a background share: the scene, or
+/// why there is none, and the camera file, or why there is none.
+fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> (Result<crate::family::Scene, String>, Result<PathBuf, String>) {
+    sgloc_runtime::background::lower_this_thread();
+    let scene = family.draw(k, &out.join("scenes")).map_err(|e| format!("{e:#}"));
+    let camera = match &scene {
+        Ok(scene) => (|| -> Result<PathBuf> {
+            let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(&scene.path)?);
+            cached.render_missing(&mut |_| {})?;
+            calibrate_camera(&scene.path, out, u64::from(k))
+        })()
+        .map_err(|e| format!("calibration: {e:#}")),
+        Err(e) => Err(e.clone()),
+    };
+    (scene, camera)
+}
+
 /// Runs the campaign: for each scene, draw it, calibrate its camera on its chessboard views,
 /// run the pipeline(s) on it, score it. A scene that fails is reported and the campaign goes on.
 pub fn campaign(options: &CampaignOptions) -> Result<Value> {
@@ -325,16 +343,27 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     let mut bar = crate::progress::Bar::new("eval scenes");
     let mut scenes: Vec<Value> = Vec::new();
     let mut placements = 0u64;
-    for k in options.first..options.first + options.scenes {
-        let scene = match family.draw(k, &options.out.join("scenes")) {
+    // The next scene is drawn, rendered and calibrated while this one's pipeline plays it in
+    // real time (which leaves most of the machine idle), at a background share.
+    let prepare = |k: u32| {
+        let (family, out) = (family.clone(), options.out.clone());
+        std::thread::spawn(move || prepare_scene(&family, k, &out))
+    };
+    let last = options.first + options.scenes;
+    let mut next = Some(prepare(options.first));
+    for k in options.first..last {
+        let (scene, camera) = next.take().expect("a scene prepared").join().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
+        if k + 1 < last {
+            next = Some(prepare(k + 1));
+        }
+        let scene = match scene {
             Ok(scene) => scene,
             Err(e) => {
                 let failed = crate::family::Scene { index: k, path: PathBuf::new(), smallest_marker_px: 0.0, summary: String::new() };
-                scenes.push(scene_result(&failed, "default", None, Some(format!("{e:#}")), 0.0));
+                scenes.push(scene_result(&failed, "default", None, Some(e), 0.0));
                 continue;
             }
         };
-        let camera = calibrate_camera(&scene.path, &options.out, u64::from(k)).map_err(|e| format!("calibration: {e:#}"));
         for (method, file) in &methods {
             let scene_started = std::time::Instant::now();
             let run = |camera: &PathBuf| -> Result<Value> {

@@ -693,7 +693,10 @@ fn a_detect_stage_slower_than_its_camera_skips_to_the_newest_frame_and_lives() {
     let dir = scratch("it", "overload");
     let frame = large_frame(&dir);
     let detection_s = full_detection_seconds(&frame);
-    let rate_hz = (4.0 / detection_s).clamp(8.0, 400.0).round();
+    // At least 120 frames/s: a 2560x1440 full scan takes over 20 ms on any 2-core machine, and
+    // this process's own timing is inflated when the other tests share the cores (60 ms
+    // measured here against 24 ms in the stage gave less than twice the frames it can take).
+    let rate_hz = (4.0 / detection_s).clamp(120.0, 400.0).round();
     let seconds = common::env_u64("SGLOC_OVERLOAD_SECONDS", 60) as f64;
     let frames = (rate_hz * seconds).ceil() as u32;
     let config = pipeline(&dir, &format!("dir:{}", frame.parent().unwrap().display()), rate_hz, frames, "subpix");

@@ -102,6 +102,12 @@
 #define SGLOC_CLAW_FROM_KINEMATICS 256
 
 /**
+ * The estimate is nearest this tube but farther from its centre than a seated claw can be
+ * (`off_centre_mm`): its marker may be off its claw, or the extrinsics off.
+ */
+#define SGLOC_CLAW_OFF_CENTRE 512
+
+/**
  * `ClawEstimates::events` and `SnappedClaws::events` bits.
  */
 #define SGLOC_EVENT_CYCLE_COMPLETE 1

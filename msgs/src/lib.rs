@@ -584,6 +584,9 @@ pub const CLAW_OFF_TUBE: u32 = 64;
 pub const CLAW_FROM_VISION: u32 = 128;
 /// `RobotPose`: the claw's tube comes from the kinematics (its marker is hidden).
 pub const CLAW_FROM_KINEMATICS: u32 = 256;
+/// The estimate is nearest this tube but farther from its centre than a seated claw can be
+/// (`off_centre_mm`): its marker may be off its claw, or the extrinsics off.
+pub const CLAW_OFF_CENTRE: u32 = 512;
 
 /// `ClawEstimates::events` and `SnappedClaws::events` bits.
 pub const EVENT_CYCLE_COMPLETE: u32 = 1;

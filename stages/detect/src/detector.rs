@@ -588,9 +588,12 @@ fn settle_edges(view: &GreyView, start: &[[f64; 2]; 4], min_found: f64, max_move
 
 /// Refines a marker's four corners (OpenCV order, clockwise in the image) from its outer
 /// edges; `None` when an edge cannot be measured (the caller keeps the corners it had).
-/// A refinement that moves a corner by more than a pixel and a half is not one.
+/// A refinement that moves a corner by more than 2.5 px is not one: OpenCV's sub-pixel step
+/// sometimes leaves a corner where the contour put it, on the pixel grid (1.3 px off on a
+/// 40 px marker at 45 degrees in the default session's first frame), which 1.5 px did not
+/// leave room to correct; the next edge, a cell in, is more than 4 px away at 24 px markers.
 pub fn refine_edges(view: &GreyView, corners: &[[f64; 2]; 4]) -> Option<[[f64; 2]; 4]> {
-    settle_edges(view, corners, 0.5, 1.5)
+    settle_edges(view, corners, 0.5, 2.5)
 }
 
 /// A marker's cells as its dictionary draws it, border included: what tracking checks a

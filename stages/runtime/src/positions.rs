@@ -11,7 +11,7 @@
 use serde::{Deserialize, Serialize};
 use sgloc_msgs::{
     PoseSource, RobotPose, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_FROM_KINEMATICS,
-    CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_OFF_TUBE, CLAW_SNAPPED,
+    CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SNAPPED,
 };
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -27,7 +27,7 @@ pub struct ClawPosition {
     pub claw: u32,
     /// The tube the claw stands in; `null` when it is not known (not seen and not placed).
     pub tube: Option<Tube>,
-    /// Empty when none: `corrected`, `needs_review`, `ambiguous`, `off_tube`, `from_vision`,
+    /// Empty when none: `corrected`, `needs_review`, `ambiguous`, `off_tube`, `off_centre`, `from_vision`,
     /// `from_kinematics`, `not_anchored`, `no_kinematics` (the controller's state did not
     /// cover the frame).
     pub flags: Vec<String>,
@@ -64,7 +64,7 @@ pub struct Position {
 /// The snapping's and the four-claw check's flags of `flags` by name (`summary.json` and
 /// `positions.jsonl` both name them so).
 pub fn review_flag_names(flags: u32) -> Vec<String> {
-    [(CLAW_CORRECTED, "corrected"), (CLAW_NEEDS_REVIEW, "needs_review"), (CLAW_AMBIGUOUS, "ambiguous"), (CLAW_OFF_TUBE, "off_tube")]
+    [(CLAW_CORRECTED, "corrected"), (CLAW_NEEDS_REVIEW, "needs_review"), (CLAW_AMBIGUOUS, "ambiguous"), (CLAW_OFF_TUBE, "off_tube"), (CLAW_OFF_CENTRE, "off_centre")]
         .into_iter()
         .filter(|(bit, _)| flags & bit != 0)
         .map(|(_, name)| name.to_owned())

@@ -73,7 +73,7 @@ pub const GUIDE_RGB: [u8; 3] = [240, 200, 0];
 
 /// The flags that put a claw's tube in doubt.
 fn in_doubt(flags: &[String]) -> bool {
-    flags.iter().any(|f| matches!(f.as_str(), "needs_review" | "corrected" | "ambiguous" | "off_tube"))
+    flags.iter().any(|f| matches!(f.as_str(), "needs_review" | "corrected" | "ambiguous" | "off_tube" | "off_centre"))
 }
 
 pub struct SheetMap {

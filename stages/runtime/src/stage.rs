@@ -1187,6 +1187,12 @@ fn wait_for_acks(output: &dyn OutputPort, readers: usize, timeout: Duration) -> 
     let mut acks = 0u64;
     let deadline = Instant::now() + timeout;
     while acks < readers as u64 {
+        // Every reader gone: nobody is left to acknowledge. (A feedback reader ends once it
+        // has the answer to its last frame, without waiting for the end of this stream, so
+        // it may leave without acknowledging it.)
+        if output.subscriber_count() == 0 {
+            return Ok(true);
+        }
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
             return Ok(false);

@@ -13,7 +13,7 @@ use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{TubeId, TubeSheet};
 use sgloc_msgs::{
     ClawEstimates, SnappedClaw, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_NEEDS_REVIEW,
-    CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, MAX_CLAWS,
+    CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, MAX_CLAWS,
 };
 use sgloc_runtime::site::SiteParams;
 use sgloc_runtime::handles::{Input, Output};
@@ -24,6 +24,10 @@ fn default_sigmas() -> f64 {
     3.0
 }
 
+fn default_off_centre() -> f64 {
+    3.0
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SnapParams {
@@ -31,6 +35,14 @@ pub struct SnapParams {
     /// standard deviations of the estimate.
     #[serde(default = "default_sigmas")]
     pub ambiguity_sigmas: f64,
+    /// A claw whose estimate is farther than this from its tube's centre, though nearest it, is
+    /// flagged for review (`off_centre`): a seated claw is within the drilling tolerance of its
+    /// tube, and the default method's error stays under 1 mm, so an estimate this far off says
+    /// its marker is off its claw (knocked on its mount) or the extrinsics are off, and a few mm
+    /// more would be the wrong tube, unflagged. 0: off (the paper's method, whose errors reach
+    /// 6 mm, flags only what its consistency check does).
+    #[serde(default = "default_off_centre")]
+    pub off_centre_mm: f64,
     /// The robot model and the tube sheet (`site = { robot = ..., sheet = ... }`).
     #[serde(default)]
     pub site: SiteParams,
@@ -47,6 +59,8 @@ pub struct SnapCore {
     robot: RobotModel,
     sheet: TubeSheet,
     ambiguity_sigmas: f64,
+    /// `SnapParams::off_centre_mm` (0: off).
+    off_centre_mm: f64,
     /// Tubes checked when the last cycle completed, with their flags, while still anchored.
     checked: BTreeMap<u32, (TubeId, u32)>,
     /// The last frame processed: frames missing after it (a stage upstream restarting) may
@@ -64,7 +78,12 @@ pub struct SnapState {
 
 impl SnapCore {
     pub fn new(robot: RobotModel, sheet: TubeSheet, ambiguity_sigmas: f64) -> Self {
-        Self { robot, sheet, ambiguity_sigmas, checked: BTreeMap::new(), last_sequence: None }
+        Self { robot, sheet, ambiguity_sigmas, off_centre_mm: 0.0, checked: BTreeMap::new(), last_sequence: None }
+    }
+
+    /// The same core flagging claws farther than `mm` from their tube's centre (0: off).
+    pub fn with_off_centre_mm(self, mm: f64) -> Self {
+        Self { off_centre_mm: mm, ..self }
     }
 
     /// What a restarted stage resumes from.
@@ -120,6 +139,8 @@ impl SnapCore {
                     s.margin_mm = snap.margin_mm();
                     if snap.distance_mm >= half_pitch {
                         s.claw_flags |= CLAW_OFF_TUBE | CLAW_NEEDS_REVIEW;
+                    } else if self.off_centre_mm > 0.0 && snap.distance_mm > self.off_centre_mm {
+                        s.claw_flags |= CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW;
                     }
                     if s.margin_mm < self.ambiguity_sigmas * s.sigma_mm {
                         s.claw_flags |= CLAW_AMBIGUOUS | CLAW_NEEDS_REVIEW;
@@ -208,6 +229,15 @@ impl SnapCore {
                 ),
             });
         }
+        for s in out.claws[..n].iter().filter(|s| s.claw_flags & CLAW_OFF_CENTRE != 0) {
+            reviews.push(Review {
+                claw: s.claw,
+                message: format!(
+                    "cycle {}: claw {} at {:.1} mm from the centre of R{}C{}, more than a seated claw can be ({:.1} mm): its marker may be off its claw, review it",
+                    out.cycle, s.claw, s.distance_mm, s.tube_row, s.tube_col, self.off_centre_mm
+                ),
+            });
+        }
         self.checked = out.claws[..n]
             .iter()
             .filter(|s| s.claw_flags & CLAW_SNAPPED != 0)
@@ -235,6 +265,9 @@ impl Stage for SnapStage {
         if p.ambiguity_sigmas.is_nan() || p.ambiguity_sigmas < 0.0 {
             return Err(("ambiguity_sigmas".into(), "must be >= 0".into()));
         }
+        if !(p.off_centre_mm.is_finite() && p.off_centre_mm >= 0.0) {
+            return Err(("off_centre_mm".into(), "must be a finite number >= 0 (0: off)".into()));
+        }
         p.site.robot(config)?;
         p.site.sheet(config)?;
         Ok(())
@@ -245,7 +278,7 @@ impl Stage for SnapStage {
         let robot = site.robot(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
         let sheet = site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
         ctx.info(&format!("snapping to {} (pitch {} mm), ambiguous below {} sigma", p.site.sheet, sheet.pitch_mm(), p.ambiguity_sigmas));
-        let mut core = SnapCore::new(robot, sheet, p.ambiguity_sigmas);
+        let mut core = SnapCore::new(robot, sheet, p.ambiguity_sigmas).with_off_centre_mm(p.off_centre_mm);
         let mut saved = Vec::new();
         if let Some(state) = ctx.load_state::<SnapState>()? {
             ctx.info(&format!(
@@ -380,6 +413,23 @@ mod tests {
         let mut other = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
         other.resume(&state);
         assert_eq!(other.state(), state);
+    }
+
+    /// A claw 7 mm from its tube's centre (a marker knocked on its mount) still snaps to its
+    /// tube, and is flagged for review with `off_centre_mm` set; 2 mm off is not; 0 is off.
+    #[test]
+    fn a_claw_too_far_from_its_tube_centre_is_flagged() {
+        let offsets = [[0.0, 7.0], [2.0, 0.0], [0.0; 2], [0.0; 2]];
+        let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0).with_off_centre_mm(3.0);
+        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, offsets, EVENT_CYCLE_COMPLETE, 15));
+        let (c1, c2) = (out.claws()[0], out.claws()[1]);
+        assert_eq!((c1.tube_row, c1.tube_col), (27, 55), "still its tube");
+        assert_eq!(c1.claw_flags & (CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW), CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW);
+        assert_eq!(c2.claw_flags & (CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW), 0, "2 mm is a seated claw's error");
+        assert!(reviews.iter().any(|r| r.claw == 1 && r.message.contains("7.0 mm from the centre of R27C55")), "{reviews:?}");
+        let mut off = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
+        let (out, _) = off.process(&estimates(TubeId { row: 22, col: 37 }, offsets, EVENT_CYCLE_COMPLETE, 15));
+        assert_eq!(out.claws()[0].claw_flags & (CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW), 0);
     }
 
     #[test]
