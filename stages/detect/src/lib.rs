@@ -185,13 +185,22 @@ impl Detection {
         }
         if let Some(reason) = out.searched.full {
             out.found.clear();
-            // A first scan and every recovery scan (a marker missing or lost, the camera moved)
-            // are at full resolution: a reduced image loses markers a full scan finds (small or
-            // oblique ones, a partly covered one). Only the periodic look for markers entering
-            // the view may run reduced.
-            let scale = if reason == FullReason::Periodic { tracker.scan_scale(self.detector.marker_cells()) } else { 1.0 };
+            // A reduced image loses markers a full scan finds (small or oblique ones, a partly
+            // covered one). A scan for a marker missing or lost is at full resolution; the
+            // first scan, and the one after a camera move, run reduced and again at full
+            // resolution when an expected marker is not among what they found; only the
+            // periodic look for markers entering the view stays reduced.
+            let reduced = matches!(reason, FullReason::Periodic | FullReason::First | FullReason::CameraMoved);
+            let scale = if reduced { tracker.scan_scale(self.detector.marker_cells()) } else { 1.0 };
             self.detector.detect_reduced(image, scale, true, &mut out.found)?;
             out.searched.multiscale = scale < 1.0;
+            let robot_ids = &self.robot_ids;
+            let complete = |found: &[Found]| robot_ids.iter().all(|id| found.iter().any(|f| f.id == *id));
+            if scale < 1.0 && reason != FullReason::Periodic && !complete(&out.found) {
+                out.found.clear();
+                self.detector.detect_reduced(image, 1.0, true, &mut out.found)?;
+                out.searched.multiscale = false;
+            }
         }
         let (found, robot_ids) = (&out.found, &self.robot_ids);
         tracker.observe_with(
