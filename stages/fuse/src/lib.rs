@@ -2,13 +2,17 @@
 //! angles: body centre and heading, the tubes the two probe guides face, and whether the arm
 //! stays inside the tube field.
 //!
-//! Inputs: `snapped` (SnappedClaws) and `joint_state` (JointState), joined by frame. Output:
-//! `robot_pose` (RobotPose), one per frame, for other robot processes.
+//! Inputs: `snapped` (SnappedClaws) and `joint_state` (JointState), joined by frame, and
+//! `gait_events` (GaitEvent, optional). Output: `robot_pose` (RobotPose), one per frame, for
+//! other robot processes.
 //!
 //! A claw seen at this frame stands in its snapped tube. A hidden claw that stayed anchored
 //! keeps its tube; a hidden claw that anchored somewhere new is placed by the kinematics (body
 //! pose from the other claws plus its leg's joints) and snapped. With no marker seen the pose
-//! is kinematics-only and says so.
+//! is kinematics-only and says so. A step is known from the gait events since the last frame
+//! handled, not only from the anchored mask at this one: a claw can lift and anchor again
+//! between two frames handled (a slow scan makes detect skip frames), and its old tube would
+//! then be kept.
 
 use anyhow::{anyhow, Result};
 use nalgebra::Point2;
@@ -16,7 +20,7 @@ use serde::Deserialize;
 use sgloc_geometry::robot::{BodyPose, RobotModel};
 use sgloc_geometry::{TubeId, TubeSheet};
 use sgloc_msgs::{
-    GuideTube, JointState, PoseClaw, PoseSource, RobotPose, SnappedClaws, CLAW_ANCHORED, CLAW_FROM_KINEMATICS,
+    GaitEvent, GaitEventKind, GuideTube, JointState, PoseClaw, PoseSource, RobotPose, SnappedClaws, CLAW_ANCHORED, CLAW_FROM_KINEMATICS,
     CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_SNAPPED, MAX_LEGS,
 };
 use sgloc_runtime::site::SiteParams;
@@ -113,7 +117,10 @@ impl FuseCore {
         pose
     }
 
-    pub fn process(&mut self, snapped: &SnappedClaws, joints: &JointState) -> RobotPose {
+    /// The pose at a frame from its snapped claws, the joints at its exposure and the gait
+    /// events since the last frame handled (a claw released among them left its tube, whatever
+    /// the mask says now).
+    pub fn process(&mut self, snapped: &SnappedClaws, joints: &JointState, events: &[GaitEvent]) -> RobotPose {
         let mut pose = RobotPose {
             sequence: snapped.sequence,
             capture_time_ns: snapped.capture_time_ns,
@@ -122,8 +129,11 @@ impl FuseCore {
         };
         let legs = (joints.leg_count as usize).min(MAX_LEGS);
         let anchored = |claw: u32| claw >= 1 && (claw as usize) <= legs && joints.is_anchored(claw as usize - 1);
-        // A claw in the air has left its tube.
-        self.tubes.retain(|claw, _| anchored(*claw));
+        let stepped = |claw: u32| {
+            events.iter().any(|e| e.claw == claw && GaitEventKind::from_u32(e.kind) == Some(GaitEventKind::LegReleased))
+        };
+        // A claw in the air, or one that stepped since the last frame, has left its tube.
+        self.tubes.retain(|claw, _| anchored(*claw) && !stepped(*claw));
         let mut vision = 0;
         for s in snapped.claws() {
             if s.claw_flags & CLAW_SNAPPED != 0 && anchored(s.claw) {
@@ -258,11 +268,12 @@ pub struct FuseStage {
 
 const SNAPPED: Input<SnappedClaws> = Input::new("snapped");
 const JOINTS: Input<JointState> = Input::new("joint_state");
+const GAIT: Input<GaitEvent> = Input::new("gait_events");
 const POSE: Output<RobotPose> = Output::new("robot_pose");
 
 impl Stage for FuseStage {
     type Params = FuseParams;
-    const INPUTS: &'static [PortSpec] = &[SNAPPED.spec(), JOINTS.spec()];
+    const INPUTS: &'static [PortSpec] = &[SNAPPED.spec(), JOINTS.spec(), GAIT.spec().optional()];
     const OUTPUTS: &'static [PortSpec] = &[POSE.spec()];
 
     fn validate(p: &FuseParams, config: &PipelineConfig) -> Result<(), (String, String)> {
@@ -295,12 +306,16 @@ impl Stage for FuseStage {
         if !earlier.is_empty() {
             map.log_cycle(&ctx.rec)?;
         }
+        let events_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(GAIT.name));
+        if !events_connected {
+            ctx.warn("gait_events is not connected: a hidden claw that steps between two frames handled keeps its old tube");
+        }
         Ok(Self {
             map,
             core: FuseCore::new(robot, sheet),
             waiting: Default::default(),
-            // Fuse reads the joints, not the gait events: no frame waits for an event.
-            controller: sgloc_runtime::controller::ControllerTrack::with_events(p.controller, false),
+            // With the gait events, a frame waits for those published before its reading.
+            controller: sgloc_runtime::controller::ControllerTrack::with_events(p.controller, events_connected),
             last_source: None,
             positions,
         })
@@ -316,6 +331,8 @@ impl Stage for FuseStage {
                     ctx.warn(&format!("controller clock stepped by {by_ms:+.1} ms"));
                 }
             }
+        } else if let Some(e) = sample.get(&GAIT)? {
+            self.controller.event(e, sgloc_runtime::stats::realtime_ns());
         }
         self.release(ctx, false)
     }
@@ -330,16 +347,17 @@ impl FuseStage {
     fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
         for r in self.waiting.ready(&mut self.controller, all) {
             ctx.measure("controller_wait", r.frame.sequence, r.waited_ns);
-            self.process(ctx, r.frame, r.robot.ok().filter(|at| at.angles_known).map(|at| at.joints))?;
+            self.process(ctx, r.frame, r.robot.ok().filter(|at| at.angles_known))?;
         }
         Ok(())
     }
 
-    fn process(&mut self, ctx: &mut Context, snapped: SnappedClaws, joints: Option<JointState>) -> Result<()> {
+    fn process(&mut self, ctx: &mut Context, snapped: SnappedClaws, robot: Option<sgloc_runtime::controller::RobotAt>) -> Result<()> {
         let sequence = snapped.sequence;
         ctx.set_frame_time(sequence, snapped.capture_time_ns);
-        let pose = match &joints {
-            Some(joints) => self.core.process(&snapped, joints),
+        let joints = robot.as_ref().map(|at| at.joints);
+        let pose = match &robot {
+            Some(at) => self.core.process(&snapped, &at.joints, &at.events),
             // Without the joints there are no kinematics: the claws' tubes as seen, no body.
             None => self.core.without_kinematics(&snapped),
         };
@@ -428,10 +446,7 @@ mod tests {
             let w = o + nalgebra::Vector2::new(c.pattern_mm[0], c.pattern_mm[1]);
             let s = sheet().snap(&w).unwrap();
             claws.push((c.claw, s.tube, s.centre_mm));
-            let leg = &robot.legs[i];
-            let local = w - body.centre_mm;
-            let q = two_link_ik(Point2::new(leg.base_mm[0], leg.base_mm[1]), leg.base_angle_deg.to_radians(), [80.0, 80.0], Point2::from(local), 1.0).unwrap();
-            joints.leg_joints_rad[i][..2].copy_from_slice(&q);
+            reach(&mut joints, &body, i, s.centre_mm);
         }
         // The arm aims its guides at two tubes of one column, 150 mm ahead of the body.
         let a = sheet().snap(&(body.centre_mm + nalgebra::Vector2::new(150.0, 0.0))).unwrap().centre_mm;
@@ -439,6 +454,18 @@ mod tests {
         let q = two_link_ik(Point2::origin(), 0.0, [110.0, 90.0], Point2::from(mid), 1.0).unwrap();
         joints.arm_joints_rad = [q[0], q[1], std::f64::consts::FRAC_PI_2 - q[0] - q[1]];
         (claws, joints, body)
+    }
+
+    /// Leg `i`'s joints that put its claw at `w` (world) with the body at `body`.
+    fn reach(joints: &mut JointState, body: &BodyPose, i: usize, w: Point2<f64>) {
+        let leg = &RobotModel::paper_default().legs[i];
+        let local = nalgebra::Rotation2::new(-body.heading_rad) * (w - body.centre_mm);
+        let q = two_link_ik(Point2::new(leg.base_mm[0], leg.base_mm[1]), leg.base_angle_deg.to_radians(), [80.0, 80.0], Point2::from(local), 1.0).unwrap();
+        joints.leg_joints_rad[i][..2].copy_from_slice(&q);
+    }
+
+    fn gait(steps: &[(u32, GaitEventKind)]) -> Vec<GaitEvent> {
+        steps.iter().map(|(claw, kind)| GaitEvent { claw: *claw, kind: *kind as u32, ..Default::default() }).collect()
     }
 
     fn snapped(claws: &[(u32, TubeId, Point2<f64>)], seen: &[u32]) -> SnappedClaws {
@@ -459,7 +486,7 @@ mod tests {
     fn body_and_guides_from_four_seen_claws() {
         let (claws, joints, body) = standing(TubeId { row: 22, col: 37 });
         let mut core = FuseCore::new(RobotModel::paper_default(), sheet());
-        let pose = core.process(&snapped(&claws, &[1, 2, 3, 4]), &joints);
+        let pose = core.process(&snapped(&claws, &[1, 2, 3, 4]), &joints, &[]);
         assert_eq!(pose.pose_source, PoseSource::Vision as u32);
         assert!((Point2::new(pose.body_x_mm, pose.body_y_mm) - body.centre_mm).norm() < 1e-3);
         assert!(pose.fit_rms_mm < 1e-3);
@@ -472,19 +499,55 @@ mod tests {
     fn hidden_claws_come_from_kinematics_and_none_seen_says_so() {
         let (claws, joints, body) = standing(TubeId { row: 22, col: 37 });
         let mut core = FuseCore::new(RobotModel::paper_default(), sheet());
-        let pose = core.process(&snapped(&claws, &[1, 3]), &joints);
+        let pose = core.process(&snapped(&claws, &[1, 3]), &joints, &[]);
         assert_eq!(pose.pose_source, PoseSource::VisionAndKinematics as u32);
         // Claws 2 and 4 placed by the kinematics in their true tubes.
         for (slot, (_, tube, _)) in claws.iter().enumerate() {
             assert_eq!((pose.claws[slot].tube_row, pose.claws[slot].tube_col), (tube.row, tube.col));
         }
         assert_ne!(pose.claws[1].claw_flags & CLAW_FROM_KINEMATICS, 0);
-        let pose = core.process(&snapped(&claws, &[]), &joints);
+        let pose = core.process(&snapped(&claws, &[]), &joints, &[]);
         assert_eq!(pose.pose_source, PoseSource::KinematicsOnly as u32);
         assert_eq!(pose.vision_claws, 0);
         assert!((Point2::new(pose.body_x_mm, pose.body_y_mm) - body.centre_mm).norm() < 1e-3);
         // Nothing known at all: no pose.
         let mut fresh = FuseCore::new(RobotModel::paper_default(), sheet());
-        assert_eq!(fresh.process(&snapped(&claws, &[]), &joints).pose_source, PoseSource::None as u32);
+        assert_eq!(fresh.process(&snapped(&claws, &[]), &joints, &[]).pose_source, PoseSource::None as u32);
+    }
+
+    /// Every marker hidden while the robot crawls two columns and no frame handled shows a claw
+    /// in the air (detect skipped them): the gait events say which claws stepped, the
+    /// kinematics place them, and the body follows. Without the events the old tubes stay.
+    #[test]
+    fn a_claw_that_stepped_between_frames_handled_leaves_its_old_tube() {
+        let origin = TubeId { row: 22, col: 37 };
+        let ahead = TubeId { row: 22, col: 39 };
+        let (before, joints0, body0) = standing(origin);
+        let (after, joints2, body2) = standing(ahead);
+        // Claws 1 and 2 moved ahead, the body still where it was.
+        let mut joints1 = joints0;
+        for i in [0, 1] {
+            reach(&mut joints1, &body0, i, after[i].2);
+        }
+        let front = gait(&[(1, GaitEventKind::LegReleased), (1, GaitEventKind::LegAnchored), (2, GaitEventKind::LegReleased), (2, GaitEventKind::LegAnchored)]);
+        let rear = gait(&[(3, GaitEventKind::LegReleased), (3, GaitEventKind::LegAnchored), (4, GaitEventKind::LegReleased), (4, GaitEventKind::LegAnchored)]);
+        let tubes = |p: &RobotPose| p.claws[..4].iter().map(|c| TubeId { row: c.tube_row, col: c.tube_col }).collect::<Vec<_>>();
+        let ahead_tubes: Vec<TubeId> = after.iter().map(|c| c.1).collect();
+
+        let mut core = FuseCore::new(RobotModel::paper_default(), sheet());
+        core.process(&snapped(&before, &[1, 2, 3, 4]), &joints0, &[]);
+        let pose = core.process(&snapped(&before, &[]), &joints1, &front);
+        assert_eq!(tubes(&pose)[..2], ahead_tubes[..2], "{pose:?}");
+        assert_eq!(tubes(&pose)[2..], before.iter().map(|c| c.1).collect::<Vec<_>>()[2..]);
+        let pose = core.process(&snapped(&before, &[]), &joints2, &rear);
+        assert_eq!(pose.pose_source, PoseSource::KinematicsOnly as u32);
+        assert_eq!(tubes(&pose), ahead_tubes, "{pose:?}");
+        assert!((Point2::new(pose.body_x_mm, pose.body_y_mm) - body2.centre_mm).norm() < 1e-3, "{pose:?}");
+
+        let mut blind = FuseCore::new(RobotModel::paper_default(), sheet());
+        blind.process(&snapped(&before, &[1, 2, 3, 4]), &joints0, &[]);
+        blind.process(&snapped(&before, &[]), &joints1, &[]);
+        let pose = blind.process(&snapped(&before, &[]), &joints2, &[]);
+        assert_ne!(tubes(&pose), ahead_tubes, "without the events the claws stay in their old tubes");
     }
 }
