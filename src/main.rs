@@ -9,6 +9,7 @@ mod family;
 mod launcher;
 mod progress;
 mod report;
+mod serve_rtsp;
 mod soak;
 
 use anyhow::{bail, Context as _, Result};
@@ -114,6 +115,29 @@ enum Commands {
         family: Option<PathBuf>,
         #[arg(long, default_value_t = 10)]
         scenes: u32,
+    },
+    /// A simulated IP camera: the scenario's session rendered, encoded as H.264 and served live
+    /// from GStreamer's RTSP server at its own frame interval until stopped. The first line
+    /// printed is the stream's rtsp:// URL; the world clock (for examples/controller.py
+    /// --world-clock) goes to --clock.
+    ServeRtsp {
+        #[arg(long, default_value = "scenarios/stream.toml")]
+        scenario: PathBuf,
+        #[arg(long, default_value_t = 8554)]
+        port: u16,
+        #[arg(long, default_value = "127.0.0.1")]
+        address: String,
+        /// Frames between two IDR frames (0: two seconds' worth, an IP camera's default).
+        #[arg(long, default_value_t = 0)]
+        gop: u32,
+        #[arg(long, default_value_t = 6000)]
+        bitrate_kbps: u32,
+        /// Where the world clock is written (epoch of frame 0, frame interval).
+        #[arg(long, default_value = "recordings/serve-rtsp.clock.json")]
+        clock: PathBuf,
+        /// Keep the epoch already in --clock: a camera back from a reboot, mid-session.
+        #[arg(long)]
+        resume: bool,
     },
     /// The paper's experiment through the real pipeline: Table 2's counterpart for the paper's
     /// method and sgloc's default, without and with the dynamic update, and Fig. 7 as a PNG.
@@ -408,6 +432,10 @@ fn real_main() -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Commands::Sim { scenario, out, truth_only: false, family: None, .. } => sim(&scenario, &out),
+        Commands::ServeRtsp { scenario, port, address, gop, bitrate_kbps, clock, resume } => {
+            serve_rtsp::serve(&serve_rtsp::ServeOptions { scenario, port, address, gop, bitrate_kbps, clock, resume })?;
+            Ok(ExitCode::SUCCESS)
+        }
         Commands::CalibrateIntrinsics { chessboard: board, square, fix_aspect_ratio, output, corners, images } => {
             let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;
             let c = chessboard::calibrate(board, square, fix_aspect_ratio, &images, corners.as_ref())?;

@@ -8,6 +8,7 @@
 //! it published (kept in `<run>/<stage>.cursor`); a camera continues from that number.
 
 pub mod source;
+pub mod stream_clock;
 
 use anyhow::{anyhow, Context as _, Result};
 use opencv::core::{Mat, Vector};
@@ -110,6 +111,23 @@ pub struct CaptureParams {
     /// Delay before reopening a vanished camera or stream.
     #[serde(default = "default_retry_ms")]
     pub reconnect_ms: u64,
+    /// A live source's camera latency from exposure to sending the frame, ms: its frames are
+    /// stamped on the stream's own clock, mapped to the host's by the quickest arrival, less
+    /// this (see `stream_clock`). From the camera's data sheet or a measurement (film a clock).
+    #[serde(default)]
+    pub stream_latency_ms: f64,
+    /// How an `rtsp://` stream is carried: `tcp` (no frame torn by a lost packet) or `udp`.
+    /// `OPENCV_FFMPEG_CAPTURE_OPTIONS` in the environment, if set, is used instead.
+    #[serde(default)]
+    pub rtsp_transport: RtspTransport,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RtspTransport {
+    #[default]
+    Tcp,
+    Udp,
 }
 
 pub struct Capture {
@@ -128,6 +146,12 @@ pub struct Capture {
     world: Option<sgloc_sim::world_clock::WorldClock>,
     /// Capture time of the last frame whose image went into the recording.
     last_image_ns: Option<u64>,
+    /// A live source's frames on the host's clock.
+    stream_clock: stream_clock::StreamClock,
+    /// Live frames stamped at their arrival (no stream time).
+    arrival_stamps: u64,
+    /// Frames of the current connection's backlog not sent.
+    backlog: u64,
 }
 
 /// The image log's worker: a logged frame is copied to it (into a buffer it hands back), and it
@@ -284,6 +308,14 @@ impl Stage for Capture {
             .map_err(|e| anyhow!(e))?
             .resolved(&ctx.config.resolve(""));
         let colour = params.pixel_format == PixelFormatParam::Bgr;
+        if matches!(spec, SourceSpec::Url(_)) {
+            const OPTIONS: &str = "OPENCV_FFMPEG_CAPTURE_OPTIONS";
+            match std::env::var(OPTIONS) {
+                Ok(v) => ctx.info(&format!("{OPTIONS}={v} from the environment")),
+                // Read by OpenCV when the stream opens; set before any other thread reads it.
+                Err(_) => std::env::set_var(OPTIONS, if params.rtsp_transport == RtspTransport::Tcp { "rtsp_transport;tcp" } else { "rtsp_transport;udp" }),
+            }
+        }
         let mut source = FrameSource::open(&spec, colour, params.repeat, Duration::from_millis(params.reconnect_ms))?;
         let mut world = source.sim_frame_interval_ns().map(|interval_ns| sgloc_sim::world_clock::WorldClock {
             epoch_ns: 0,
@@ -341,7 +373,8 @@ impl Stage for Capture {
             ImageLogMode::Off => None,
             mode => Some(ImageLog::start(ctx.rec.clone(), mode, params.log_jpeg_quality, format)?),
         };
-        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None, world })
+        let stream_clock = stream_clock::StreamClock::new(params.stream_latency_ms);
+        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None, world, stream_clock, arrival_stamps: 0, backlog: 0 })
     }
 
     fn pacing(&self) -> Pacing {
@@ -373,6 +406,29 @@ impl Stage for Capture {
                 return Ok(Produced::Nothing);
             }
         };
+        let arrival_ns = now_ns();
+        if self.source.first_after_open {
+            self.stream_clock.reset();
+            if matches!(self.source.spec(), Some(SourceSpec::Url(_))) {
+                // FFmpeg's first frame after opening a stream was decoded while probing it,
+                // before the stream's timing was known: its time is not its exposure's.
+                ctx.info(&format!("{what}: connected; its first frame (probed, of unknown time) is not sent"));
+                return Ok(Produced::Nothing);
+            }
+        }
+        // A live frame's exposure, from the stream's clock (a sim: source has its world's).
+        let live_stamp = match self.source.is_live() && self.world.is_none() {
+            true => Some(self.stream_clock.stamp(self.source.last_stream_ms, arrival_ns)),
+            false => None,
+        };
+        if live_stamp == Some(stream_clock::Stamp::Backlog) {
+            self.backlog += 1;
+            return Ok(Produced::Nothing);
+        }
+        if live_stamp.is_some() && self.backlog > 0 {
+            ctx.info(&format!("{what}: live; {} frames read from the connection's backlog not sent (their exposure is not known)", self.backlog));
+            self.backlog = 0;
+        }
         let frame = self.convert_format(frame)?;
         let sequence = if self.source.is_live() {
             self.live_sequence += 1;
@@ -397,7 +453,19 @@ impl Stage for Capture {
                 }
                 exposure
             }
-            None => now_ns(),
+            None => match live_stamp {
+                Some(stamp) => {
+                    let _ = ctx.rec.log("capture/stream_delay_ms", &rerun::Scalars::single((arrival_ns as f64 - stamp.ns() as f64) / 1e6));
+                    if let stream_clock::Stamp::Arrival(_) = stamp {
+                        self.arrival_stamps += 1;
+                        if self.arrival_stamps.is_power_of_two() {
+                            ctx.warn(&format!("frame {sequence}: no stream time (or a repeated one): stamped at its arrival ({} frames so far)", self.arrival_stamps));
+                        }
+                    }
+                    stamp.ns()
+                }
+                None => arrival_ns,
+            },
         };
         let (rows, cols) = (frame.rows(), frame.cols());
         let stride = cols as usize * self.format.bytes_per_pixel() as usize;

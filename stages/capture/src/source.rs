@@ -115,6 +115,11 @@ pub struct FrameSource {
     position: u64,
     /// The simulator's truth of the frame `next_frame` returned last (`sim:` only).
     pub last_truth: Option<sgloc_sim::truth::TruthRecord>,
+    /// The stream's own time of the live frame `next_frame` returned last, ms (OpenCV's
+    /// position: an RTP stream's presentation time, a V4L2 buffer's timestamp).
+    pub last_stream_ms: Option<f64>,
+    /// Whether that frame was the first after the stream was (re)opened.
+    pub first_after_open: bool,
 }
 
 enum SourceKind {
@@ -126,10 +131,23 @@ enum SourceKind {
     Memory { name: String, frames: Vec<(Mat, Option<sgloc_sim::truth::TruthRecord>)>, next: usize },
 }
 
+const STREAM_OPEN_TIMEOUT_MS: i32 = 10_000;
+const STREAM_READ_TIMEOUT_MS: i32 = 3_000;
+
 fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
     let capture = match spec {
         SourceSpec::Video(path) => videoio::VideoCapture::from_file(path, videoio::CAP_ANY)?,
-        SourceSpec::Url(url) => videoio::VideoCapture::from_file(url, videoio::CAP_FFMPEG)?,
+        SourceSpec::Url(url) => {
+            // A stream that stops (a camera reboot) fails the read within seconds, so the
+            // source reconnects, instead of FFmpeg's 30 s.
+            let params = Vector::<i32>::from_slice(&[
+                videoio::CAP_PROP_OPEN_TIMEOUT_MSEC,
+                STREAM_OPEN_TIMEOUT_MS,
+                videoio::CAP_PROP_READ_TIMEOUT_MSEC,
+                STREAM_READ_TIMEOUT_MS,
+            ]);
+            videoio::VideoCapture::from_file_with_params(url, videoio::CAP_FFMPEG, &params)?
+        }
         SourceSpec::Camera(dev) => match dev.parse::<i32>() {
             Ok(index) => videoio::VideoCapture::new(index, videoio::CAP_V4L2)?,
             Err(_) => videoio::VideoCapture::from_file(dev, videoio::CAP_V4L2)?,
@@ -163,7 +181,7 @@ impl FrameSource {
                 SourceKind::Live { spec: spec.clone(), capture: None, retry_at: Instant::now(), retry }
             }
         };
-        Ok(Self { kind, plays_left: repeat.max(1) - 1, colour, position: 0, last_truth: None })
+        Ok(Self { kind, plays_left: repeat.max(1) - 1, colour, position: 0, last_truth: None, last_stream_ms: None, first_after_open: false })
     }
 
     /// Decodes one play of a finite source into memory, so frames go out at rates decoding
@@ -250,6 +268,14 @@ impl FrameSource {
     }
 
     /// Whether the source is a camera or stream (it cannot be rewound or resumed).
+    /// What a live source reads (None for the others).
+    pub fn spec(&self) -> Option<&SourceSpec> {
+        match &self.kind {
+            SourceKind::Live { spec, .. } => Some(spec),
+            _ => None,
+        }
+    }
+
     pub fn is_live(&self) -> bool {
         matches!(self.kind, SourceKind::Live { .. })
     }
@@ -425,6 +451,8 @@ impl FrameSource {
                 }
             }
             SourceKind::Live { spec, capture, retry_at, retry } => {
+                self.last_stream_ms = None;
+                self.first_after_open = capture.is_none();
                 if capture.is_none() {
                     if Instant::now() < *retry_at {
                         return Next::Waiting;
@@ -440,7 +468,10 @@ impl FrameSource {
                 let mut mat = Mat::default();
                 let ok = capture.as_mut().map(|c| c.read(&mut mat));
                 match ok {
-                    Some(Ok(true)) if !mat.empty() => Next::Frame(mat),
+                    Some(Ok(true)) if !mat.empty() => {
+                        self.last_stream_ms = capture.as_ref().and_then(|c| c.get(videoio::CAP_PROP_POS_MSEC).ok());
+                        Next::Frame(mat)
+                    }
                     other => {
                         // A vanished camera or dropped stream: reopen after the retry delay.
                         *capture = None;

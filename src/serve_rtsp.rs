@@ -1,0 +1,149 @@
+//! `sgloc serve-rtsp`: a simulated IP camera. The scenario's session is rendered (or read from
+//! the cache), encoded once as H.264 (an IDR every `gop` frames, as a camera's encoder sends
+//! them), and served live from GStreamer's RTSP server at the scenario's frame interval: frame
+//! `k` is exposed at `epoch + k * interval` whether or not anyone watches, as a camera's are.
+//! The world clock (epoch, interval) goes to a file the controller (`examples/controller.py
+//! --world-clock`) plays its joint readings on. The server is Python (`python3-gi` and
+//! `gir1.2-gst-rtsp-server-1.0`, Debian 12's packages): GStreamer's RTSP server is the one a
+//! camera vendor's reference stack uses, and it needs nothing outside Debian.
+
+use crate::progress;
+use anyhow::{anyhow, bail, Context as _, Result};
+use std::io::{BufRead, BufReader};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+const SERVER_PY: &str = include_str!("../stages/sim/rtsp/rtsp_server.py");
+
+pub struct ServeOptions {
+    pub scenario: PathBuf,
+    pub port: u16,
+    pub address: String,
+    /// Frames between two IDRs (0: two seconds' worth).
+    pub gop: u32,
+    pub bitrate_kbps: u32,
+    pub clock: PathBuf,
+    /// Keep the epoch already in `clock` (a camera back from a reboot).
+    pub resume: bool,
+}
+
+/// A Python that has GStreamer's RTSP server through `gi`: `SGLOC_GI_PYTHON`, else Debian's
+/// own (a `python3` earlier on the PATH, such as pyenv's, often lacks `gi`).
+fn gi_python() -> Result<String> {
+    let candidates: Vec<String> = match std::env::var("SGLOC_GI_PYTHON") {
+        Ok(p) => vec![p],
+        Err(_) => vec!["/usr/bin/python3".into(), "python3".into()],
+    };
+    let probe = "import gi; gi.require_version('GstRtspServer', '1.0'); from gi.repository import GstRtspServer";
+    for python in &candidates {
+        let ok = Command::new(python).args(["-c", probe]).stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
+        if ok {
+            return Ok(python.clone());
+        }
+    }
+    bail!(
+        "no Python with GStreamer's RTSP server among {candidates:?}: apt install python3-gi gir1.2-gst-rtsp-server-1.0 \
+         gstreamer1.0-plugins-base gstreamer1.0-plugins-good gstreamer1.0-plugins-ugly (or set SGLOC_GI_PYTHON)"
+    )
+}
+
+fn script() -> Result<PathBuf> {
+    let path = std::env::temp_dir().join(format!("sgloc-rtsp-server-{}.py", std::process::id()));
+    std::fs::write(&path, SERVER_PY).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
+}
+
+/// The child dies with this process (a `kill -9` of `sgloc serve-rtsp` leaves no server).
+fn die_with_parent(cmd: &mut Command) {
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+}
+
+pub fn serve(o: &ServeOptions) -> Result<()> {
+    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(&o.scenario)?);
+    let interval_ms = cached.sim.scenario().gait.frame_interval_ms;
+    if interval_ms == 0 || 1000 % interval_ms != 0 {
+        bail!("{}: gait.frame_interval_ms = {interval_ms}: a stream needs a whole number of frames a second (1000 / it)", o.scenario.display());
+    }
+    let fps = (1000 / interval_ms) as u32;
+    let gop = if o.gop == 0 { 2 * fps } else { o.gop };
+    let count = cached.sim.frame_count();
+    let python = gi_python()?;
+    let script = script()?;
+    let mut bar = progress::Bar::new("rendering");
+    let rendered = cached.render_missing(&mut |done| bar.update(done, count))?;
+    bar.finish();
+    let units = cached.dir.join(format!("h264-g{gop}-b{}", o.bitrate_kbps));
+    let complete = |dir: &Path| (0..count).all(|k| dir.join(format!("{k:06}.h264")).is_file());
+    if !complete(&units) {
+        let _ = std::fs::remove_dir_all(&units);
+        eprintln!("sgloc serve-rtsp: encoding {count} frames as H.264 ({} kbit/s, an IDR every {gop})", o.bitrate_kbps);
+        let status = Command::new(&python)
+            .arg(&script)
+            .args(["encode", "--frames"])
+            .arg(cached.dir.join("frames"))
+            .args(["--count", &count.to_string(), "--fps", &fps.to_string(), "--gop", &gop.to_string()])
+            .args(["--bitrate", &o.bitrate_kbps.to_string(), "--out"])
+            .arg(&units)
+            .status()
+            .context("cannot start the encoder")?;
+        if !status.success() || !complete(&units) {
+            bail!("encoding {} as H.264 failed ({status})", cached.dir.join("frames").display());
+        }
+    }
+    let mut cmd = Command::new(&python);
+    cmd.arg(&script)
+        .args(["serve", "--units"])
+        .arg(&units)
+        .args(["--count", &count.to_string(), "--fps", &fps.to_string(), "--gop", &gop.to_string()])
+        .args(["--address", &o.address, "--port", &o.port.to_string(), "--clock"])
+        .arg(&o.clock)
+        .stdout(Stdio::piped());
+    if o.resume {
+        cmd.arg("--resume");
+    }
+    die_with_parent(&mut cmd);
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        signal_hook::flag::register(signal, stop.clone())?;
+    }
+    let mut child = cmd.spawn().context("cannot start GStreamer's RTSP server")?;
+    let stdout = child.stdout.take().expect("piped");
+    let mut lines = BufReader::new(stdout).lines();
+    let ready = lines.next().transpose()?.unwrap_or_default();
+    let Some(url) = ready.strip_prefix("ready ") else {
+        let status = child.wait()?;
+        bail!("the RTSP server did not start ({status})");
+    };
+    // The first line is the URL (scripts read it).
+    println!("{url}");
+    eprintln!(
+        "sgloc serve-rtsp: {} frames of {}x{} at {fps} frames/s ({} rendered now), world clock {}",
+        count,
+        cached.sim.scenario().camera.width_px,
+        cached.sim.scenario().camera.height_px,
+        rendered,
+        o.clock.display()
+    );
+    std::thread::spawn(move || lines.map_while(Result::ok).for_each(|l| println!("{l}")));
+    loop {
+        if let Some(status) = child.try_wait()? {
+            let _ = std::fs::remove_file(&script);
+            return if status.success() { Ok(()) } else { Err(anyhow!("the RTSP server ended: {status}")) };
+        }
+        if stop.load(Ordering::Relaxed) {
+            unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+            let _ = child.wait();
+            let _ = std::fs::remove_file(&script);
+            return Ok(());
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}

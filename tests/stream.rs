@@ -1,0 +1,261 @@
+//! The plant procedure through real parts: GStreamer's RTSP server (`sgloc serve-rtsp`) streams
+//! a rendered video-rate session as H.264, `pipeline.camera.toml` reads it with `rtsp://`, the
+//! robot's controller is another process in another language (`examples/controller.py`) on its
+//! own clock, and the operator enters the install with `sgloc calibrate`. Scored afterwards
+//! against the simulator's truth, and against the same frames played in lockstep.
+
+mod common;
+
+use common::{drain_stderr, exe, scratch, REPO};
+use sgloc_runtime::positions::Position;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const SCENARIO: &str = "scenarios/stream.toml";
+/// The scenario's install tubes, as the operator reads them off the robot.
+const INSTALL: [&str; 4] = ["1=41,43", "2=41,25", "3=36,25", "4=36,43"];
+
+struct Server {
+    child: Child,
+    url: String,
+}
+
+impl Server {
+    fn start(clock: &Path, port: u16, resume: bool) -> Self {
+        let mut cmd = Command::new(exe("sgloc"));
+        cmd.args(["serve-rtsp", "--scenario", &format!("{REPO}/{SCENARIO}"), "--port", &port.to_string(), "--clock"]).arg(clock);
+        if resume {
+            cmd.arg("--resume");
+        }
+        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        let url = lines.next().and_then(Result::ok).unwrap_or_default();
+        assert!(url.starts_with("rtsp://"), "sgloc serve-rtsp printed `{url}` first, not its URL");
+        std::thread::spawn(move || lines.map_while(Result::ok).for_each(|l| eprintln!("serve-rtsp: {l}")));
+        Self { child, url }
+    }
+
+    fn stop(mut self) {
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let _ = self.child.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// `pipeline.camera.toml` on `url`, with the scenario camera's calibration.
+fn camera_pipeline(dir: &Path, url: &str) -> PathBuf {
+    let text = std::fs::read_to_string(format!("{REPO}/pipeline.camera.toml")).unwrap();
+    let mut table: toml::Value = toml::from_str(&text).unwrap();
+    table["stages"]["capture"]["params"].as_table_mut().unwrap().insert("source".into(), url.into());
+    let camera = format!("{REPO}/scenarios/paper.camera.yml");
+    table["stages"]["extrinsics"]["params"].as_table_mut().unwrap().insert("camera".into(), camera.into());
+    let path = dir.join("pipeline.camera.toml");
+    std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
+    path
+}
+
+fn world_frame(clock: &Path) -> f64 {
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(clock).unwrap()).unwrap();
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as f64;
+    (now - v["epoch_ns"].as_f64().unwrap()) / v["period_ns"].as_f64().unwrap()
+}
+
+struct Session {
+    positions: Vec<Position>,
+    stderr: String,
+    run_dir: PathBuf,
+}
+
+/// The camera pipeline on the stream, the Python controller, the operator's install entry;
+/// `outage_s`: the RTSP server stopped that long after the install entry, while the robot
+/// stands (it is back during cycle 2).
+fn session(dir: &Path, name: &str, outage_s: Option<f64>) -> Session {
+    let clock = dir.join(format!("{name}.clock.json"));
+    let port = free_port();
+    let mut server = Server::start(&clock, port, false);
+    let config = camera_pipeline(dir, &server.url);
+    let run_id = format!("{name}-{}", std::process::id());
+    let run_dir = dir.join("recordings").join(&run_id);
+    let mut run = Command::new(exe("sgloc"))
+        .args(["run", "--quiet", "--run-id", &run_id, "--config"])
+        .arg(&config)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run_err = drain_stderr(&mut run);
+    let mut controller = Command::new("python3")
+        .arg(format!("{REPO}/examples/controller.py"))
+        .args(["--scenario", &format!("{REPO}/{SCENARIO}"), "--run-id", &run_id, "--clock-offset-ms", "23"])
+        .arg("--world-clock")
+        .arg(&clock)
+        .arg("--sgloc")
+        .arg(exe("sgloc"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let controller_err = drain_stderr(&mut controller);
+    // The operator enters the install once the camera's first frames are in.
+    let started = Instant::now();
+    loop {
+        assert!(started.elapsed() < Duration::from_secs(120), "no frame from {} within 2 min", server.url);
+        let at = sgloc_runtime::cursor::read(&run_dir.join("capture.cursor")).ok().flatten().map_or(0, |c| c.next_sequence);
+        if at >= 5 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut calibrate = Command::new(exe("sgloc"));
+    calibrate.args(["calibrate", &run_id, "--timeout", "30", "--config"]).arg(&config);
+    for claw in INSTALL {
+        calibrate.args(["--claw", claw]);
+    }
+    let out = calibrate.output().unwrap();
+    assert!(out.status.success(), "sgloc calibrate: {}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(world_frame(&clock) < 100.0, "the install entry came after the robot started to crawl");
+    if let Some(seconds) = outage_s {
+        // A second after the install entry, the camera reboots.
+        while world_frame(&clock) < 30.0 {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        server.stop();
+        std::thread::sleep(Duration::from_secs_f64(seconds));
+        server = Server::start(&clock, port, true);
+    }
+    let started = Instant::now();
+    let status = loop {
+        if let Some(s) = controller.try_wait().unwrap() {
+            break s;
+        }
+        assert!(started.elapsed() < Duration::from_secs(120), "the controller did not finish");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let controller_err = controller_err.join().unwrap();
+    assert!(status.success() && controller_err.contains("the session is over"), "controller.py: {controller_err}");
+    // The last frames through the chain, then the operator stops the run.
+    std::thread::sleep(Duration::from_millis(1500));
+    unsafe { libc::kill(run.id() as i32, libc::SIGINT) };
+    let started = Instant::now();
+    while run.try_wait().unwrap().is_none() {
+        assert!(started.elapsed() < Duration::from_secs(60), "sgloc run did not stop on SIGINT");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    server.stop();
+    let stderr = run_err.join().unwrap();
+    let positions = sgloc_runtime::positions::read_lines(&run_dir.join("positions.jsonl")).unwrap_or_default();
+    Session { positions, stderr, run_dir }
+}
+
+#[derive(Debug, Default)]
+struct Score {
+    cycles: Vec<u32>,
+    claws: usize,
+    in_true_tube: usize,
+    wrong_unflagged: usize,
+    body_error_mm: Vec<f64>,
+}
+
+/// Each recorded cycle against the truth once the robot settled in it.
+fn score(positions: &[Position]) -> Score {
+    let sim = sgloc_sim::Simulator::load(Path::new(&format!("{REPO}/{SCENARIO}"))).unwrap();
+    let truth: Vec<_> = (0..sim.frame_count()).map(|k| sim.truth(k).unwrap()).collect();
+    let mut s = Score::default();
+    for p in positions {
+        let t = truth.iter().rev().find(|t| t.cycle == p.cycle).expect("a recorded cycle is in the session");
+        s.cycles.push(p.cycle);
+        for c in &p.claws {
+            let Some(tube) = c.tube else { continue };
+            s.claws += 1;
+            let true_tube = t.claws.iter().find(|k| k.claw == c.claw).unwrap().tube;
+            if tube == true_tube {
+                s.in_true_tube += 1;
+            } else if c.flags.iter().all(|f| f == "from_vision" || f == "from_kinematics") {
+                s.wrong_unflagged += 1;
+            }
+        }
+        if let Some(b) = &p.body {
+            s.body_error_mm.push(((b.x_mm - t.body.x_mm).powi(2) + (b.y_mm - t.body.y_mm).powi(2)).sqrt());
+        }
+    }
+    s
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+/// The same frames played in lockstep from the cache (`sim:` source at 25 frames/s).
+fn lockstep(dir: &Path) -> Score {
+    let mut text = std::fs::read_to_string(format!("{REPO}/pipeline.toml")).unwrap();
+    text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
+    text = text.replace("scenarios/paper.toml", &format!("{REPO}/{SCENARIO}"));
+    assert!(text.contains("rate_hz = 8.0 "));
+    text = text.replace("rate_hz = 8.0 ", "rate_hz = 25.0 ");
+    let config = dir.join("pipeline.lockstep.toml");
+    std::fs::write(&config, text).unwrap();
+    let run_id = format!("lockstep-{}", std::process::id());
+    let out = Command::new(exe("sgloc")).args(["run", "--quiet", "--run-id", &run_id, "--config"]).arg(&config).output().unwrap();
+    assert!(out.status.success(), "lockstep run: {}", String::from_utf8_lossy(&out.stderr));
+    score(&sgloc_runtime::positions::read_lines(&dir.join("recordings").join(&run_id).join("positions.jsonl")).unwrap())
+}
+
+/// Capture to RobotPose, ms (the frame's exposure stamp to the pose sent), p50 and p99.
+fn pose_latency_ms(run_dir: &Path) -> (f64, f64) {
+    let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run_dir.join("stats/fuse.0.json")).unwrap()).unwrap();
+    let mut ms: Vec<f64> = stats["since_capture"]["sgloc/robot/pose"]["records"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r[1].as_f64().unwrap() / 1e6)
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    let at = |q: f64| ms[((q * ms.len() as f64).ceil() as usize).clamp(1, ms.len()) - 1];
+    (at(0.5), at(0.99))
+}
+
+/// A real RTSP stream, a Python controller 23 ms off the host's clock, the operator's install:
+/// every claw of every cycle in its true tube, and the body within 20 % of the lockstep run's
+/// error on the same frames. Then the camera reboots mid-session (server stopped 5 s): the
+/// capture reconnects, numbering goes on, the extrinsics stay, identification is unchanged.
+#[test]
+fn the_camera_pipeline_on_a_real_rtsp_stream_and_a_python_controller() {
+    let dir = scratch("stream", "rtsp");
+    let live = session(&dir, "rtsp", None);
+    let s = score(&live.positions);
+    assert_eq!(s.cycles, vec![1, 2, 3], "every cycle recorded: {:?}\n{}", live.positions, live.stderr);
+    assert_eq!(s.claws, 12, "{s:?}");
+    assert_eq!(s.in_true_tube, 12, "{s:?}");
+    assert_eq!(s.wrong_unflagged, 0);
+    let (p50, p99) = pose_latency_ms(&live.run_dir);
+    let reference = lockstep(&dir);
+    assert_eq!(reference.in_true_tube, 12, "{reference:?}");
+    eprintln!(
+        "stream: body error mean {:.3} mm (lockstep {:.3} mm); capture to RobotPose p50 {p50:.1} ms, p99 {p99:.1} ms",
+        mean(&s.body_error_mm),
+        mean(&reference.body_error_mm)
+    );
+    assert!(
+        mean(&s.body_error_mm) <= 1.2 * mean(&reference.body_error_mm) + 0.01,
+        "stream {:?} vs lockstep {:?}",
+        s.body_error_mm,
+        reference.body_error_mm
+    );
+
+    let rebooted = session(&dir, "reboot", Some(5.0));
+    let connected = rebooted.stderr.matches("connected; its first frame").count();
+    assert!(connected >= 2, "the capture did not reconnect:\n{}", rebooted.stderr);
+    assert!(!rebooted.stderr.contains("camera moved"), "a reboot is not a camera move:\n{}", rebooted.stderr);
+    let s = score(&rebooted.positions);
+    assert_eq!(s.wrong_unflagged, 0, "{s:?}");
+    assert_eq!(s.in_true_tube, s.claws, "{s:?}");
+    assert_eq!(s.cycles.last(), Some(&3), "the session went on to its end: {s:?}");
+    let sequences: Vec<u64> = rebooted.positions.iter().map(|p| p.sequence).collect();
+    assert!(sequences.windows(2).all(|w| w[0] < w[1]), "sequence numbers go on: {sequences:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
