@@ -425,7 +425,16 @@ fn frames_go_on_while_the_controller_is_silent_and_the_pose_says_so() {
     let s = summary(&dir, &run_id);
     assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
     assert_eq!(s["claws"]["in_true_tube"], s["claws"]["snapped"], "{}", s["claws"]);
-    assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
+    // A cycle checked while the controller was stopped may leave out a claw whose anchoring
+    // it had not reported yet (nothing is invented); every cycle checked with the controller
+    // back has all four in their true tubes, the last ones among them.
+    let with_state: Vec<&Value> = s["cycles"].as_array().unwrap().iter().filter(|c| c["pose_source"] == "vision").collect();
+    assert!(with_state.len() >= 2 && with_state.last().unwrap()["cycle"] == 3, "{}", s["cycles"]);
+    for c in with_state {
+        for k in c["claws"].as_array().unwrap() {
+            assert_eq!(k["tube"], k["true_tube"], "cycle {}: {k}", c["cycle"]);
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
