@@ -4,31 +4,18 @@
 //! between processes, the frame pool is sized to its readers, every stage measured itself.
 //! The figures themselves are for `sgloc bench` at its defaults (README, "Results").
 
+mod common;
+
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-const REPO: &str = env!("CARGO_MANIFEST_DIR");
 
 /// `sgloc bench` with `args` in a directory of its own (`name`); its table and its report.
 fn bench(name: &str, args: &[&str]) -> (String, Value, PathBuf) {
     let dir = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    let json = dir.join("bench.json");
-    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
-        .current_dir(REPO)
-        .arg("bench")
-        .args(args)
-        .arg("--out")
-        .arg(dir.join("runs"))
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let args: Vec<&str> = std::iter::once("bench").chain(args.iter().copied()).collect();
+    let (stdout, report) = common::sgloc_report(&args, &dir);
     (stdout, report, dir)
 }
 

@@ -1,11 +1,11 @@
 //! `sgloc eval` through the real pipeline on a small session: the Table 2 counterpart for both
 //! methods without and with the update, the JSON contract, and the Fig. 7 plot.
 
-use serde_json::Value;
+mod common;
+
+use common::REPO;
 use std::path::PathBuf;
 use std::process::Command;
-
-const REPO: &str = env!("CARGO_MANIFEST_DIR");
 
 #[test]
 fn eval_reports_table2_for_both_methods_and_draws_fig7() {
@@ -14,27 +14,14 @@ fn eval_reports_table2_for_both_methods_and_draws_fig7() {
     std::fs::create_dir_all(&dir).unwrap();
     let scenario = dir.join("small.toml");
     std::fs::write(&scenario, "name = \"loc-small\"\n[[path]]\ncols = 4\ncycles = 3\n").unwrap();
-    let json = dir.join("eval.json");
     // The paper's Python stack in its own environment (`.ci/setup` makes it).
     let python = std::env::var("SGLOC_REF_PYTHON").unwrap_or_else(|_| "/var/tmp/sgloc-venv-ref/bin/python".into());
     assert!(
         std::path::Path::new(&python).is_file(),
         "{python} missing: run .ci/setup (a venv with reference/requirements.txt)"
     );
-    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
-        .current_dir(REPO)
-        .args(["eval", "--python", &python, "--scenario"])
-        .arg(&scenario)
-        .arg("--out")
-        .arg(dir.join("runs"))
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let (stdout, report) = common::sgloc_report(&["eval".as_ref(), "--python".as_ref(), python.as_ref(), "--scenario".as_ref(), scenario.as_os_str()], &dir);
     assert!(stdout.contains("Li et al. 2026 (Table 2)") && stdout.contains("sgloc, the paper's method"), "{stdout}");
-    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(report["runs"], 1);
     assert_eq!(report["claws"], 12);
     assert_eq!(report["paper_table2"]["no_update"]["mean_mm"], 4.57);
@@ -94,20 +81,8 @@ fn a_campaign_over_a_family_runs_each_drawn_scene_and_pools_them() {
         .replace("name = \"family\"", "name = \"small\"");
     assert_ne!(small, family);
     std::fs::write(dir.join("small.toml"), &small).unwrap();
-    let json = dir.join("campaign.json");
-    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
-        .current_dir(REPO)
-        .args(["eval", "--scenes", "2", "--family"])
-        .arg(dir.join("small.toml"))
-        .arg("--out")
-        .arg(dir.join("runs"))
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let family_file = dir.join("small.toml");
+    let (stdout, report) = common::sgloc_report(&["eval".as_ref(), "--scenes".as_ref(), "2".as_ref(), "--family".as_ref(), family_file.as_os_str()], &dir);
     let pooled = &report["pooled"]["default"];
     assert_eq!(pooled["scenes"], 2, "{pooled}");
     assert_eq!(pooled["failed_scenes"], 0, "{report}");

@@ -13,6 +13,25 @@ pub fn exe(name: &str) -> PathBuf {
     path
 }
 
+/// `sgloc ARGS --out DIR/runs --json DIR/report.json` run from the repository, as a user
+/// runs a tool: its stdout and its JSON report (a failure shows both output streams).
+pub fn sgloc_report<S: AsRef<std::ffi::OsStr>>(args: &[S], dir: &std::path::Path) -> (String, serde_json::Value) {
+    let json = dir.join("report.json");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sgloc"))
+        .current_dir(REPO)
+        .args(args)
+        .arg("--out")
+        .arg(dir.join("runs"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    (stdout, report)
+}
+
 /// An empty directory for test `name` of `suite`, this process's own.
 pub fn scratch(suite: &str, name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("sgloc-{suite}-{name}-{}", std::process::id()));
