@@ -417,10 +417,8 @@ impl Stage for Capture {
             }
         }
         // A live frame's exposure, from the stream's clock (a sim: source has its world's).
-        let live_stamp = match self.source.is_live() && self.world.is_none() {
-            true => Some(self.stream_clock.stamp(self.source.last_stream_ms, arrival_ns)),
-            false => None,
-        };
+        let live_stamp = (self.source.is_live() && self.world.is_none())
+            .then(|| self.stream_clock.stamp(self.source.last_stream_ms, arrival_ns));
         if live_stamp == Some(stream_clock::Stamp::Backlog) {
             self.backlog += 1;
             return Ok(Produced::Nothing);

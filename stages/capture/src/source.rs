@@ -267,7 +267,6 @@ impl FrameSource {
         Ok(count)
     }
 
-    /// Whether the source is a camera or stream (it cannot be rewound or resumed).
     /// What a live source reads (None for the others).
     pub fn spec(&self) -> Option<&SourceSpec> {
         match &self.kind {
@@ -276,6 +275,7 @@ impl FrameSource {
         }
     }
 
+    /// Whether the source is a camera or stream (it cannot be rewound or resumed).
     pub fn is_live(&self) -> bool {
         matches!(self.kind, SourceKind::Live { .. })
     }

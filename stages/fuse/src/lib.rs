@@ -129,11 +129,11 @@ impl FuseCore {
         };
         let legs = (joints.leg_count as usize).min(MAX_LEGS);
         let anchored = |claw: u32| claw >= 1 && (claw as usize) <= legs && joints.is_anchored(claw as usize - 1);
-        let stepped = |claw: u32| {
-            events.iter().any(|e| e.claw == claw && GaitEventKind::from_u32(e.kind) == Some(GaitEventKind::LegReleased))
-        };
-        // A claw in the air, or one that stepped since the last frame, has left its tube.
-        self.tubes.retain(|claw, _| anchored(*claw) && !stepped(*claw));
+        // A claw that stepped since the last frame, or is in the air, has left its tube.
+        for e in events.iter().filter(|e| GaitEventKind::from_u32(e.kind) == Some(GaitEventKind::LegReleased)) {
+            self.tubes.remove(&e.claw);
+        }
+        self.tubes.retain(|claw, _| anchored(*claw));
         let mut vision = 0;
         for s in snapped.claws() {
             if s.claw_flags & CLAW_SNAPPED != 0 && anchored(s.claw) {
@@ -355,7 +355,6 @@ impl FuseStage {
     fn process(&mut self, ctx: &mut Context, snapped: SnappedClaws, robot: Option<sgloc_runtime::controller::RobotAt>) -> Result<()> {
         let sequence = snapped.sequence;
         ctx.set_frame_time(sequence, snapped.capture_time_ns);
-        let joints = robot.as_ref().map(|at| at.joints);
         let pose = match &robot {
             Some(at) => self.core.process(&snapped, &at.joints, &at.events),
             // Without the joints there are no kinematics: the claws' tubes as seen, no body.
@@ -372,7 +371,7 @@ impl FuseStage {
             self.map.add(&record);
             self.map.log_cycle(&ctx.rec)?;
         }
-        let source = if joints.is_none() { u32::MAX } else { pose.pose_source };
+        let source = if robot.is_none() { u32::MAX } else { pose.pose_source };
         if self.last_source != Some(source) {
             let name = PoseSource::from_u32(pose.pose_source).map_or("?", PoseSource::name);
             match PoseSource::from_u32(source) {
