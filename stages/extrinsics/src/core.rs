@@ -103,6 +103,9 @@ pub struct FrameOutput {
     pub shift_px: Option<f64>,
     /// How long each claw estimate took, ns (the paper reports 0.02 s per claw).
     pub claw_estimate_ns: Vec<u64>,
+    /// Cycles completed and a claw released again before this frame: no frame showed the
+    /// claws in the tubes they left them in, so they have no check.
+    pub unchecked_cycles: Vec<u32>,
 }
 
 /// What a restarted stage takes up (`<run>/extrinsics.state.json`).
@@ -280,6 +283,12 @@ impl ExtrinsicsCore {
     pub fn frame(&mut self, input: &FrameInput) -> FrameOutput {
         let mut changes = Vec::new();
         let mut events = 0;
+        // A frame is a cycle's check only if the claws still stand in the tubes that cycle
+        // left them in (the body may have begun the next step: the claws stay until one is
+        // released). After an outage the events of several cycles come with one frame; a
+        // cycle whose claws were released again had no frame of its own (it goes unchecked).
+        let mut completed = None;
+        let mut unchecked_cycles = Vec::new();
         for e in &input.gait {
             match GaitEventKind::from_u32(e.kind) {
                 Some(GaitEventKind::CycleStarted) => {
@@ -287,14 +296,18 @@ impl ExtrinsicsCore {
                     events |= EVENT_CYCLE_STARTED;
                 }
                 Some(GaitEventKind::LegReleased) => {
+                    unchecked_cycles.extend(completed.take());
                     self.known.remove(&e.claw);
                 }
                 Some(GaitEventKind::CycleComplete) => {
                     self.cycle = e.cycle;
-                    events |= EVENT_CYCLE_COMPLETE;
+                    completed = Some(e.cycle);
                 }
                 Some(GaitEventKind::LegAnchored) | None => {}
             }
+        }
+        if completed.is_some() {
+            events |= EVENT_CYCLE_COMPLETE;
         }
         let anchored = |claw: u32| input.anchored_mask.is_none_or(|m| claw >= 1 && m & (1 << (claw - 1)) != 0);
         // The operator counted the tubes where the robot stood: once it moves, the entry is void.
@@ -355,7 +368,8 @@ impl ExtrinsicsCore {
         let mut estimates = ClawEstimates {
             sequence: input.sequence,
             capture_time_ns: input.capture_time_ns,
-            cycle: self.cycle,
+            // A check frame is its cycle's, though the next cycle's start came with it.
+            cycle: completed.unwrap_or(self.cycle),
             events,
             method: self.settings.method.wire() as u32,
             extrinsics_version: self.current.as_ref().map_or(0, |c| c.version),
@@ -411,7 +425,7 @@ impl ExtrinsicsCore {
         while self.recent.len() > RECENT_FRAMES {
             self.recent.pop_front();
         }
-        FrameOutput { estimates, changes, claws, shift_px, claw_estimate_ns }
+        FrameOutput { estimates, changes, claws, shift_px, claw_estimate_ns, unchecked_cycles }
     }
 
     fn waiting(&self, input: &FrameInput, missing: Vec<u32>, message: String) -> Change {
@@ -706,6 +720,35 @@ mod tests {
         }
         s.claw_count = tubes.len() as u32;
         s
+    }
+
+    /// After an outage one frame brings the events of cycles it did not see: a cycle whose
+    /// claws were released again is unchecked, and the frame is no cycle's check; a frame
+    /// with a completion and no release after it is that cycle's check.
+    #[test]
+    fn a_frame_after_an_outage_is_no_check_of_the_cycles_it_missed() {
+        let mut core = core(true);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+        let event = |kind: GaitEventKind, cycle: u32| GaitEvent { kind: kind as u32, cycle, ..Default::default() };
+        let released = GaitEvent { kind: GaitEventKind::LegReleased as u32, cycle: 0, claw: 1, ..Default::default() };
+        let mut missed = Vec::new();
+        for cycle in 1..=2 {
+            missed.extend([event(GaitEventKind::CycleStarted, cycle), released, event(GaitEventKind::CycleComplete, cycle)]);
+        }
+        missed.extend([event(GaitEventKind::CycleStarted, 3), released]);
+        let out = core.frame(&input(40, vec![], missed));
+        assert_eq!(out.estimates.events & EVENT_CYCLE_COMPLETE, 0, "mid-cycle 3, a claw in the air: no check");
+        assert_eq!(out.estimates.cycle, 3);
+        assert_eq!(out.unchecked_cycles, vec![1, 2]);
+        // Cycle 3 completes; the frame of its completion is skipped, and the next one comes
+        // as the body starts cycle 4 (no claw released yet): it is cycle 3's check.
+        let out = core.frame(&input(41, vec![], vec![event(GaitEventKind::CycleComplete, 3), event(GaitEventKind::CycleStarted, 4)]));
+        assert_eq!(out.estimates.events & EVENT_CYCLE_COMPLETE, EVENT_CYCLE_COMPLETE);
+        assert_eq!(out.estimates.cycle, 3);
+        assert!(out.unchecked_cycles.is_empty());
+        let out = core.frame(&input(42, vec![], vec![]));
+        assert_eq!(out.estimates.cycle, 4);
     }
 
     #[test]

@@ -381,6 +381,11 @@ impl ExtrinsicsStage {
             gait,
         };
         let out = self.core.frame(&input);
+        for cycle in &out.unchecked_cycles {
+            ctx.warn(&format!(
+                "frame {sequence}: cycle {cycle} completed and a claw stepped again with no frame between (the camera or the controller was away): cycle {cycle} has no check and no record line"
+            ));
+        }
         for ns in &out.claw_estimate_ns {
             ctx.measure("claw_estimate", sequence, *ns);
         }
