@@ -69,22 +69,14 @@ fn pipeline(dir: &Path) -> PathBuf {
 }
 
 fn pipeline_with_liveness(dir: &Path, liveness_ms: u64) -> PathBuf {
-    let mut text = std::fs::read_to_string(Path::new(REPO).join("pipeline.toml")).unwrap();
     let scenario = dir.join("scenario.toml");
     std::fs::write(&scenario, SESSION).unwrap();
-    text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
-    text = text.replace("scenarios/paper.toml", scenario.to_str().unwrap());
-    for (from, to) in [
+    let liveness = format!("liveness_timeout_ms = {liveness_ms} ");
+    common::repo_pipeline(dir, "pipeline.toml", &scenario, &[
         ("rate_hz = 8.0 ", RATE),
-        ("liveness_timeout_ms = 10000 ", &format!("liveness_timeout_ms = {liveness_ms} ")),
+        ("liveness_timeout_ms = 10000 ", &liveness),
         ("segment_minutes = 10.0 ", "segment_minutes = 0.02\nrecord_flush_ms = 100 "),
-    ] {
-        assert!(text.contains(from), "pipeline.toml has no `{from}`");
-        text = text.replace(from, to);
-    }
-    let path = dir.join("pipeline.toml");
-    std::fs::write(&path, text).unwrap();
-    path
+    ])
 }
 
 fn start(config: &Path, run_id: &str) -> Child {
@@ -304,7 +296,7 @@ fn baseline() -> &'static [(u64, Vec<Value>)] {
 
 fn quantile(v: &mut [u64], q: f64) -> u64 {
     v.sort_unstable();
-    v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+    sgloc_runtime::stats::nearest_rank(v, q).expect("at least one trial")
 }
 
 #[test]

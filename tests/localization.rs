@@ -19,7 +19,6 @@ use std::time::{Duration, Instant};
 /// The repository's `pipeline.toml` (or `pipeline.paper.toml`) pointed at `scenario` (TOML
 /// text, or `None` for the default session), with `edits` applied as (from, to) replacements.
 fn pipeline(dir: &Path, base: &str, scenario: Option<&str>, edits: &[(&str, &str)]) -> PathBuf {
-    let mut text = std::fs::read_to_string(Path::new(REPO).join(base)).unwrap();
     let scenario_path = match scenario {
         Some(s) => {
             let p = dir.join("scenario.toml");
@@ -28,15 +27,7 @@ fn pipeline(dir: &Path, base: &str, scenario: Option<&str>, edits: &[(&str, &str
         }
         None => Path::new(REPO).join("scenarios/paper.toml"),
     };
-    text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
-    text = text.replace("scenarios/paper.toml", scenario_path.to_str().unwrap());
-    for (from, to) in edits {
-        assert!(text.contains(from), "{base} has no `{from}`");
-        text = text.replace(from, to);
-    }
-    let path = dir.join("pipeline.toml");
-    std::fs::write(&path, text).unwrap();
-    path
+    common::repo_pipeline(dir, base, &scenario_path, edits)
 }
 
 fn start(config: &Path, run_id: &str) -> Child {

@@ -14,7 +14,7 @@
 //! connect (`a_message_of_another_layout_cannot_connect`).
 
 mod common;
-use common::{env_u64, exe, scratch, Rng, REPO};
+use common::{env_u64, exe, scratch, Rng};
 
 use iceoryx2::prelude::ZeroCopySend;
 use sgloc_msgs::{
@@ -231,21 +231,12 @@ fn sound(scenario: &Path) -> Sound {
 fn pipeline(dir: &Path) -> PathBuf {
     let scenario = dir.join("scenario.toml");
     std::fs::write(&scenario, SESSION).unwrap();
-    let mut text = std::fs::read_to_string(Path::new(REPO).join("pipeline.toml")).unwrap();
-    text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
-    text = text.replace("scenarios/paper.toml", scenario.to_str().unwrap());
     // The controller's clock is the frames' (offset 0), so the readings cover the frames.
-    for (from, to) in [
+    common::repo_pipeline(dir, "pipeline.toml", &scenario, &[
         ("upstream_timeout_ms = 5000 ", "upstream_timeout_ms = 1000 "),
         ("segment_minutes = 10.0 ", "segment_minutes = 0 "),
         ("controller = { max_wait_ms = 100.0 }", "controller = { clock_offset_ms = 0.0, max_wait_ms = 100.0 }"),
-    ] {
-        assert!(text.contains(from), "pipeline.toml has no `{from}`");
-        text = text.replace(from, to);
-    }
-    let path = dir.join("pipeline.toml");
-    std::fs::write(&path, text).unwrap();
-    path
+    ])
 }
 
 struct RemoveRunFiles(String);

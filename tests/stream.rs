@@ -192,13 +192,8 @@ fn mean(v: &[f64]) -> f64 {
 
 /// The same frames played in lockstep from the cache (`sim:` source at 25 frames/s).
 fn lockstep(dir: &Path) -> Score {
-    let mut text = std::fs::read_to_string(format!("{REPO}/pipeline.toml")).unwrap();
-    text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
-    text = text.replace("scenarios/paper.toml", &format!("{REPO}/{SCENARIO}"));
-    assert!(text.contains("rate_hz = 8.0 "));
-    text = text.replace("rate_hz = 8.0 ", "rate_hz = 25.0 ");
-    let config = dir.join("pipeline.lockstep.toml");
-    std::fs::write(&config, text).unwrap();
+    let scenario = PathBuf::from(format!("{REPO}/{SCENARIO}"));
+    let config = common::repo_pipeline(dir, "pipeline.toml", &scenario, &[("rate_hz = 8.0 ", "rate_hz = 25.0 ")]);
     let run_id = format!("lockstep-{}", std::process::id());
     let out = Command::new(exe("sgloc")).args(["run", "--quiet", "--run-id", &run_id, "--config"]).arg(&config).output().unwrap();
     assert!(out.status.success(), "lockstep run: {}", String::from_utf8_lossy(&out.stderr));
@@ -215,7 +210,7 @@ fn pose_latency_ms(run_dir: &Path) -> (f64, f64) {
         .map(|r| r[1].as_f64().unwrap() / 1e6)
         .collect();
     ms.sort_by(f64::total_cmp);
-    let at = |q: f64| ms[((q * ms.len() as f64).ceil() as usize).clamp(1, ms.len()) - 1];
+    let at = |q: f64| sgloc_runtime::stats::nearest_rank(&ms, q).expect("poses were sent");
     (at(0.5), at(0.99))
 }
 

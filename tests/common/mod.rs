@@ -32,6 +32,22 @@ pub fn sgloc_report<S: AsRef<std::ffi::OsStr>>(args: &[S], dir: &std::path::Path
     (stdout, report)
 }
 
+/// The repository's pipeline file `base` (`pipeline.toml`, ...) on the scenario file
+/// `scenario`, its camera file named in full, with `edits` as (from, to) replacements that
+/// must each be found: written as `DIR/pipeline.toml`, whose recordings go to `DIR/recordings`.
+pub fn repo_pipeline(dir: &std::path::Path, base: &str, scenario: &std::path::Path, edits: &[(&str, &str)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(std::path::Path::new(REPO).join(base)).unwrap();
+    text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
+    text = text.replace("scenarios/paper.toml", scenario.to_str().unwrap());
+    for (from, to) in edits {
+        assert!(text.contains(from), "{base} has no `{from}`");
+        text = text.replace(from, to);
+    }
+    let path = dir.join("pipeline.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
 /// An empty directory for test `name` of `suite`, this process's own.
 pub fn scratch(suite: &str, name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("sgloc-{suite}-{name}-{}", std::process::id()));
