@@ -66,6 +66,89 @@ fn die_with_parent(cmd: &mut Command) {
     }
 }
 
+/// Frames between two whose markers are measured (every frame is decoded and timed).
+const MEASURE_EVERY: u32 = 5;
+
+/// What the encoding costs: every access unit decoded as a client's FFmpeg decodes it (timed),
+/// and on every `MEASURE_EVERY`-th frame the markers of anchored claws found by sgloc's
+/// detector (edge refinement, whole frame) in the decoded and in the lossless frame, each
+/// corner against the truth. Written beside the units (`compression.json`) and read back while they stay.
+fn compression(cached: &sgloc_sim::dataset::CachedSession, units: &Path, count: u32) -> Result<serde_json::Value> {
+    use opencv::prelude::*;
+    let path = units.join("compression.json");
+    if let Some(v) = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()) {
+        return Ok(v);
+    }
+    let stream = units.join("session.h264");
+    let mut bytes = Vec::new();
+    for k in 0..count {
+        bytes.extend(std::fs::read(units.join(format!("{k:06}.h264")))?);
+    }
+    sgloc_sim::dataset::write_atomic(&stream, &bytes)?;
+    let mut capture = opencv::videoio::VideoCapture::from_file(&stream, opencv::videoio::CAP_FFMPEG)?;
+    if !capture.is_opened()? {
+        bail!("OpenCV cannot open {}", stream.display());
+    }
+    let settings: sgloc_detect::detector::DetectorSettings =
+        toml::from_str(&format!("dictionary = \"{}\"\ncorner_refinement = \"edges\"", cached.sim.scenario().robot.dictionary))?;
+    let mut detector = sgloc_detect::detector::Detector::new(&settings)?;
+    let (mut decode_ns, mut errors_h264, mut errors_png) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut visible, mut found_h264, mut found_png) = (0u32, 0u32, 0u32);
+    // The markers the localisation measures: on anchored claws (a swinging claw's is not).
+    let anchored_and_visible = |t: &sgloc_sim::truth::TruthRecord, m: &sgloc_sim::truth::MarkerTruth| {
+        m.visible && t.claws.iter().any(|c| c.marker_id == m.id && c.anchored)
+    };
+    let mut errors = |image: &opencv::core::Mat, truth: &sgloc_sim::truth::TruthRecord, out: &mut Vec<f64>| -> Result<u32> {
+        let found = detector.detect(image)?;
+        let mut n = 0;
+        for m in truth.markers.iter().filter(|m| anchored_and_visible(truth, m)) {
+            if let Some(f) = found.iter().find(|f| f.id == m.id) {
+                n += 1;
+                out.extend((0..4).map(|c| (f.corners_px[c][0] - m.corners_px[c][0]).hypot(f.corners_px[c][1] - m.corners_px[c][1])));
+            }
+        }
+        Ok(n)
+    };
+    for k in 0..count {
+        let mut frame = opencv::core::Mat::default();
+        let started = std::time::Instant::now();
+        if !capture.read(&mut frame)? || frame.empty() {
+            bail!("{}: frame {k} does not decode", stream.display());
+        }
+        decode_ns.push(started.elapsed().as_nanos() as u64);
+        if k % MEASURE_EVERY != 0 {
+            continue;
+        }
+        let mut grey = opencv::core::Mat::default();
+        opencv::imgproc::cvt_color_def(&frame, &mut grey, opencv::imgproc::COLOR_BGR2GRAY)?;
+        let truth = cached.sim.truth(k)?;
+        visible += truth.markers.iter().filter(|m| anchored_and_visible(&truth, m)).count() as u32;
+        found_h264 += errors(&grey, &truth, &mut errors_h264)?;
+        let (png, _, _) = cached.frame_png(k)?;
+        let lossless = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+        found_png += errors(&lossless, &truth, &mut errors_png)?;
+    }
+    let _ = std::fs::remove_file(&stream);
+    let summary = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let q = |q| sgloc_runtime::stats::nearest_rank(v, q);
+        serde_json::json!({ "corners": v.len(), "mean_px": v.iter().sum::<f64>() / v.len().max(1) as f64,
+            "p50_px": q(0.5), "p99_px": q(0.99), "max_px": v.last() })
+    };
+    decode_ns.sort_unstable();
+    let report = serde_json::json!({
+        "frames_decoded": count,
+        "decode_ms": { "p50": sgloc_runtime::stats::nearest_rank(&decode_ns, 0.5).map(|n| n as f64 / 1e6),
+                        "p99": sgloc_runtime::stats::nearest_rank(&decode_ns, 0.99).map(|n| n as f64 / 1e6) },
+        "frames_measured": count.div_ceil(MEASURE_EVERY),
+        "markers_visible": visible,
+        "markers_found": { "h264": found_h264, "lossless": found_png },
+        "corner_error": { "h264": summary(&mut errors_h264), "lossless": summary(&mut errors_png) },
+    });
+    sgloc_sim::dataset::write_atomic(&path, &serde_json::to_vec_pretty(&report)?)?;
+    Ok(report)
+}
+
 pub fn serve(o: &ServeOptions) -> Result<()> {
     let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(&o.scenario)?);
     let interval_ms = cached.sim.scenario().gait.frame_interval_ms;
@@ -98,6 +181,25 @@ pub fn serve(o: &ServeOptions) -> Result<()> {
             bail!("encoding {} as H.264 failed ({status})", cached.dir.join("frames").display());
         }
     }
+    let c = compression(&cached, &units, count)?;
+    let e = &c["corner_error"];
+    eprintln!(
+        "sgloc serve-rtsp: H.264 at {} kbit/s: decode p50 {:.1} ms, p99 {:.1} ms; markers found {} (lossless {}) of {}; \
+         corner error against the truth p50 {:.3} px, p99 {:.3} px, max {:.3} px (lossless {:.3} / {:.3} / {:.3}); {}",
+        o.bitrate_kbps,
+        c["decode_ms"]["p50"].as_f64().unwrap_or(f64::NAN),
+        c["decode_ms"]["p99"].as_f64().unwrap_or(f64::NAN),
+        c["markers_found"]["h264"],
+        c["markers_found"]["lossless"],
+        c["markers_visible"],
+        e["h264"]["p50_px"].as_f64().unwrap_or(f64::NAN),
+        e["h264"]["p99_px"].as_f64().unwrap_or(f64::NAN),
+        e["h264"]["max_px"].as_f64().unwrap_or(f64::NAN),
+        e["lossless"]["p50_px"].as_f64().unwrap_or(f64::NAN),
+        e["lossless"]["p99_px"].as_f64().unwrap_or(f64::NAN),
+        e["lossless"]["max_px"].as_f64().unwrap_or(f64::NAN),
+        units.join("compression.json").display()
+    );
     let mut cmd = Command::new(&python);
     cmd.arg(&script)
         .args(["serve", "--units"])

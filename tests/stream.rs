@@ -2,7 +2,8 @@
 //! a rendered video-rate session as H.264, `pipeline.camera.toml` reads it with `rtsp://`, the
 //! robot's controller is another process in another language (`examples/controller.py`) on its
 //! own clock, and the operator enters the install with `sgloc calibrate`. Scored afterwards
-//! against the simulator's truth, and against the same frames played in lockstep.
+//! against the simulator's truth, and against the same frames played in lockstep; what the
+//! H.264 encoding costs the marker corners comes from `sgloc serve-rtsp`'s own report.
 
 mod common;
 
@@ -20,6 +21,8 @@ const INSTALL: [&str; 4] = ["1=41,43", "2=41,25", "3=36,25", "4=36,43"];
 struct Server {
     child: Child,
     url: String,
+    /// What the encoding costs (`compression.json` beside the encoded session).
+    compression: serde_json::Value,
 }
 
 impl Server {
@@ -29,12 +32,25 @@ impl Server {
         if resume {
             cmd.arg("--resume");
         }
-        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
+        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        // Its log goes on to the test's, the line naming the compression report is kept.
+        let (report_tx, report_rx) = std::sync::mpsc::channel();
+        let err = BufReader::new(child.stderr.take().unwrap());
+        std::thread::spawn(move || {
+            for line in err.lines().map_while(Result::ok) {
+                if line.contains("H.264 at") {
+                    let _ = report_tx.send(line.rsplit("; ").next().unwrap_or_default().to_owned());
+                }
+                eprintln!("{line}");
+            }
+        });
         let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
         let url = lines.next().and_then(Result::ok).unwrap_or_default();
         assert!(url.starts_with("rtsp://"), "sgloc serve-rtsp printed `{url}` first, not its URL");
         std::thread::spawn(move || lines.map_while(Result::ok).for_each(|l| eprintln!("serve-rtsp: {l}")));
-        Self { child, url }
+        let report = report_rx.recv_timeout(Duration::from_secs(10)).expect("sgloc serve-rtsp names its compression report");
+        let compression = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        Self { child, url, compression }
     }
 
     fn stop(mut self) {
@@ -69,6 +85,7 @@ struct Session {
     positions: Vec<Position>,
     stderr: String,
     run_dir: PathBuf,
+    compression: serde_json::Value,
 }
 
 /// The camera pipeline on the stream, the Python controller, the operator's install entry;
@@ -146,10 +163,11 @@ fn session(dir: &Path, name: &str, outage_s: Option<f64>) -> Session {
         assert!(started.elapsed() < Duration::from_secs(60), "sgloc run did not stop on SIGINT");
         std::thread::sleep(Duration::from_millis(50));
     }
+    let compression = server.compression.clone();
     server.stop();
     let stderr = run_err.join().unwrap();
     let positions = sgloc_runtime::positions::read_lines(&run_dir.join("positions.jsonl")).unwrap_or_default();
-    Session { positions, stderr, run_dir }
+    Session { positions, stderr, run_dir, compression }
 }
 
 #[derive(Debug, Default)]
@@ -227,6 +245,12 @@ fn the_camera_pipeline_on_a_real_rtsp_stream_and_a_python_controller() {
     assert_eq!(s.claws, 12, "{s:?}");
     assert_eq!(s.in_true_tube, 12, "{s:?}");
     assert_eq!(s.wrong_unflagged, 0);
+    // The stream's H.264 loses no marker of an anchored claw a lossless frame shows, and
+    // costs its corners less than a quarter pixel at the median.
+    let c = &live.compression;
+    assert_eq!(c["markers_found"]["h264"], c["markers_found"]["lossless"], "{c}");
+    assert!(c["markers_found"]["h264"].as_u64().unwrap() > 0, "{c}");
+    assert!(c["corner_error"]["h264"]["p50_px"].as_f64().unwrap() < 0.25, "{c}");
     let (p50, p99) = pose_latency_ms(&live.run_dir);
     let reference = lockstep(&dir);
     assert_eq!(reference.in_true_tube, 12, "{reference:?}");
