@@ -103,7 +103,7 @@ def decoded(counts: int) -> float:
 
 class Topic:
     """A publisher of one sgloc topic with its wake-up event, as the Rust stages open them
-    (stages/runtime/src/ports.rs and msgs CONTROLLER_QOS)."""
+    (libs/runtime/src/ports.rs and msgs CONTROLLER_QOS)."""
 
     def __init__(self, node, name: str, payload):
         service = (
@@ -213,7 +213,7 @@ def main() -> int:
     frames, events = truth_of(args.scenario, args.sgloc)
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     config = iox2.config.default()
-    # sgloc runs each pipeline under its own prefix (stages/runtime/src/ports.rs: run_config).
+    # sgloc runs each pipeline under its own prefix (libs/runtime/src/ports.rs: run_config).
     config.global_cfg.prefix = iox2.FileName.new(f"sgloc_{args.run_id}_")
     node = iox2.NodeBuilder.new().config(config).create(iox2.ServiceType.Ipc)
     joints, gait = Topic(node, args.joint_topic, JointState), Topic(node, args.gait_topic, GaitEvent)

@@ -123,7 +123,7 @@ def main() -> int:
 
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     config = iox2.config.default()
-    # sgloc runs each pipeline under its own prefix (stages/runtime/src/ports.rs: run_config).
+    # sgloc runs each pipeline under its own prefix (libs/runtime/src/ports.rs: run_config).
     config.global_cfg.prefix = iox2.FileName.new(f"sgloc_{args.run_id}_")
     node = iox2.NodeBuilder.new().config(config).create(iox2.ServiceType.Ipc)
 

@@ -16,7 +16,7 @@ It never reads the truth; `truth.jsonl` is read only to score the estimates at t
     python3 -m venv .venv-ref && .venv-ref/bin/pip install -r reference/requirements.txt
     .venv-ref/bin/python reference/paper_method.py DATASET [--no-update] [--camera FILE] [--json OUT]
 
-Geometry, numbering and the robot are sgloc's models (stages/geometry: tubesheet::hualong_one,
+Geometry, numbering and the robot are sgloc's models (libs/geometry: tubesheet::hualong_one,
 robot::RobotModel::paper_default), written out here.
 """
 

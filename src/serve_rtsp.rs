@@ -16,7 +16,7 @@ use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-const SERVER_PY: &str = include_str!("../stages/sim/rtsp/rtsp_server.py");
+const SERVER_PY: &str = include_str!("../sim/chamber/rtsp/rtsp_server.py");
 
 pub struct ServeOptions {
     pub scenario: PathBuf,

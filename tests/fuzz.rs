@@ -124,7 +124,7 @@ fn pipeline_toml() {
                 return Ok(());
             }
             let r = match stage {
-                "capture" => validate_stage::<sgloc_capture::Capture>(&config, stage).map(drop),
+                "capture" => validate_stage::<sgloc_sim_camera::SimCamera>(&config, stage).map(drop),
                 "detect" => validate_stage::<sgloc_detect::Detect>(&config, stage).map(drop),
                 "extrinsics" => validate_stage::<sgloc_extrinsics::ExtrinsicsStage>(&config, stage).map(drop),
                 "snap" => validate_stage::<sgloc_snap::SnapStage>(&config, stage).map(drop),

@@ -1,7 +1,11 @@
 //! Capture stage: reads frames from a source and publishes each one, written once into a
-//! loaned iceoryx2 sample, on the `frames` output. Frames also go to Rerun as JPEG. A `sim:`
-//! source also publishes each frame's `GroundTruth` on the optional `truth` output, which only
-//! scoring sinks read.
+//! loaned iceoryx2 sample, on the `frames` output. Frames also go to Rerun as JPEG.
+//!
+//! The stage is generic over its simulation: the plant's `sgloc-capture` is
+//! `Capture<NoSimulation>` (cameras, streams, files; no simulator linked), and the simulator's
+//! camera (`sgloc-sim-camera`, in `sim/`) is the same stage with a `sim:` source, which also
+//! publishes each frame's `GroundTruth` on the optional `truth` output that only scoring sinks
+//! read.
 //!
 //! Sequence numbers never repeat within a run: a file, video or `sim:` source numbers each
 //! frame by its place in the play order, and a restarted capture resumes after the last frame
@@ -20,10 +24,10 @@ use sgloc_runtime::cursor::{Cursor, CursorState};
 use sgloc_runtime::handles::{FramesOut, Output};
 use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Stage};
 
-const FRAMES: FramesOut = FramesOut::new("frames");
+pub const FRAMES: FramesOut = FramesOut::new("frames");
 /// What only the simulator knows, for the scoring sink (a `sim:` source only).
-const TRUTH: Output<GroundTruth> = Output::new("truth");
-use source::{FrameSource, Next, SourceSpec};
+pub const TRUTH: Output<GroundTruth> = Output::new("truth");
+use source::{FrameSource, Next, OpenSession, SourceSpec};
 use std::path::Path;
 use std::time::Duration;
 
@@ -130,7 +134,29 @@ pub enum RtspTransport {
     Udp,
 }
 
-pub struct Capture {
+/// What a capture binary can play besides cameras, streams and files.
+pub trait Simulation: 'static {
+    /// The stage's outputs (a simulation adds the truth).
+    const OUTPUTS: &'static [PortSpec];
+    /// Opens a `sim:` scenario (`None`: this build has no simulator).
+    const SESSIONS: Option<OpenSession>;
+    /// Checks a `sim:` scenario before anything starts.
+    fn check(scenario: &Path) -> Result<(), String>;
+}
+
+/// The plant's capture: no simulator.
+pub struct NoSimulation;
+
+impl Simulation for NoSimulation {
+    const OUTPUTS: &'static [PortSpec] = &[FRAMES.spec()];
+    const SESSIONS: Option<OpenSession> = None;
+    fn check(_: &Path) -> Result<(), String> {
+        Err(source::NO_SIMULATOR.to_owned())
+    }
+}
+
+pub struct Capture<W: Simulation = NoSimulation> {
+    _simulation: std::marker::PhantomData<W>,
     params: CaptureParams,
     source: FrameSource,
     format: PixelFormat,
@@ -142,8 +168,8 @@ pub struct Capture {
     /// Encodes and records the logged images off the frame's path.
     image_log: Option<ImageLog>,
     /// A `sim:` source's world: frames are exposed on its schedule (see
-    /// `sgloc_sim::world_clock`); `epoch_ns` is 0 until the first frame goes out.
-    world: Option<sgloc_sim::world_clock::WorldClock>,
+    /// `sgloc_runtime::world_clock`); `epoch_ns` is 0 until the first frame goes out.
+    world: Option<sgloc_runtime::world_clock::WorldClock>,
     /// Capture time of the last frame whose image went into the recording.
     last_image_ns: Option<u64>,
     /// A live source's frames on the host's clock.
@@ -251,10 +277,10 @@ pub fn read_cursor(path: &Path) -> Result<u64> {
     Ok(sgloc_runtime::cursor::read(path)?.map_or(0, |c| c.next_sequence))
 }
 
-impl Stage for Capture {
+impl<W: Simulation> Stage for Capture<W> {
     type Params = CaptureParams;
     const INPUTS: &'static [PortSpec] = &[];
-    const OUTPUTS: &'static [PortSpec] = &[FRAMES.spec(), TRUTH.spec().optional()];
+    const OUTPUTS: &'static [PortSpec] = W::OUTPUTS;
 
     fn validate(p: &CaptureParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         let spec = SourceSpec::parse(&p.source).map_err(|e| ("source".to_owned(), e))?;
@@ -265,10 +291,7 @@ impl Stage for Capture {
             SourceSpec::Video(f) if !std::path::Path::new(&f).is_file() => {
                 return Err(("source".into(), format!("video file {f} does not exist")));
             }
-            SourceSpec::Sim(f) => {
-                let scenario = sgloc_sim::scenario::Scenario::load(Path::new(&f)).map_err(|e| ("source".to_owned(), format!("{e:#}")))?;
-                sgloc_sim::plan::Session::plan(&scenario).map_err(|e| ("source".to_owned(), format!("{f}: {e:#}")))?;
-            }
+            SourceSpec::Sim(f) => W::check(Path::new(&f)).map_err(|e| ("source".to_owned(), e))?,
             _ => {}
         }
         if !(p.rate_hz >= 0.0 && p.rate_hz.is_finite()) {
@@ -316,8 +339,8 @@ impl Stage for Capture {
                 Err(_) => std::env::set_var(OPTIONS, if params.rtsp_transport == RtspTransport::Tcp { "rtsp_transport;tcp" } else { "rtsp_transport;udp" }),
             }
         }
-        let mut source = FrameSource::open(&spec, colour, params.repeat, Duration::from_millis(params.reconnect_ms))?;
-        let mut world = source.sim_frame_interval_ns().map(|interval_ns| sgloc_sim::world_clock::WorldClock {
+        let mut source = FrameSource::open(&spec, colour, params.repeat, Duration::from_millis(params.reconnect_ms), W::SESSIONS)?;
+        let mut world = source.sim_frame_interval_ns().map(|interval_ns| sgloc_runtime::world_clock::WorldClock {
             epoch_ns: 0,
             period_ns: if params.rate_hz > 0.0 { (1e9 / params.rate_hz) as u64 } else { interval_ns },
             frames_per_play: source.play_length().unwrap_or(0) as u32,
@@ -349,7 +372,7 @@ impl Stage for Capture {
         let cursor = Cursor::open(&cursor_file)?;
         let mut next_sequence = next_sequence;
         if let Some(w) = world.as_mut() {
-            if let Some(saved) = sgloc_sim::world_clock::WorldClock::read(&ctx.run_dir)? {
+            if let Some(saved) = sgloc_runtime::world_clock::WorldClock::read(&ctx.run_dir)? {
                 // Restarted: the world went on meanwhile, as a camera's would; the frames
                 // exposed while the capture was down are lost.
                 *w = saved;
@@ -374,7 +397,7 @@ impl Stage for Capture {
             mode => Some(ImageLog::start(ctx.rec.clone(), mode, params.log_jpeg_quality, format)?),
         };
         let stream_clock = stream_clock::StreamClock::new(params.stream_latency_ms);
-        Ok(Self { params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None, world, stream_clock, arrival_stamps: 0, backlog: 0 })
+        Ok(Self { _simulation: std::marker::PhantomData, params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None, world, stream_clock, arrival_stamps: 0, backlog: 0 })
     }
 
     fn pacing(&self) -> Pacing {
@@ -485,7 +508,7 @@ impl Stage for Capture {
         self.cursor.write(CursorState { next_sequence: sequence + 1, total_frames: total })?;
         // The truth goes out first, so a scoring sink has it when the frame's results arrive.
         if let (Some(truth), true) = (self.source.last_truth.take(), ctx.has_output(TRUTH.name)) {
-            ctx.send_to(&TRUTH, &truth.to_message(sequence, capture_time_ns))?;
+            ctx.send_to(&TRUTH, &GroundTruth { sequence, capture_time_ns, ..truth })?;
         }
         ctx.send_frame_to(&FRAMES, header, stride * rows as usize, |bytes| {
             // A Mat header over the loaned shared memory: copy_to writes every byte once.
@@ -516,7 +539,7 @@ impl Stage for Capture {
     }
 }
 
-impl Capture {
+impl<W: Simulation> Capture<W> {
     /// Brings a decoded or captured frame to the configured pixel format.
     fn convert_format(&mut self, frame: Mat) -> Result<Mat> {
         let wanted = if self.format == PixelFormat::Bgr8 { 3 } else { 1 };

@@ -1,7 +1,10 @@
-//! Frame sources: a directory or glob of images, a video file, a V4L2 camera, or a stream URL
-//! that OpenCV's FFmpeg backend opens. Pure OpenCV, no IPC, so it is tested on its own.
+//! Frame sources: a directory or glob of images, a video file, a V4L2 camera, a stream URL
+//! that OpenCV's FFmpeg backend opens, or a simulated session (`sim:`, played through a
+//! `Session` the simulator provides: this crate does not link it). Pure OpenCV, no IPC, so it
+//! is tested on its own.
 
 use anyhow::{anyhow, bail, Context as _, Result};
+use sgloc_msgs::GroundTruth;
 use opencv::core::{Mat, Vector};
 use opencv::prelude::*;
 use opencv::{imgcodecs, videoio};
@@ -22,6 +25,25 @@ pub enum SourceSpec {
     /// `sim:SCENARIO.toml`: the simulated water chamber, rendered or read from the cache.
     Sim(String),
 }
+
+/// A simulated session a `sim:` source plays: rendered frames by index, each with the truth
+/// only a scoring sink reads, on the session's own clock. The simulator implements it (the
+/// `sgloc-sim-camera` stage); the plant's `sgloc-capture` has none and refuses `sim:`.
+pub trait Session: Send {
+    fn name(&self) -> &str;
+    fn frame_count(&self) -> u32;
+    /// Simulated time between two frames, ns.
+    fn frame_interval_ns(&self) -> u64;
+    fn frame_size_px(&self) -> (u32, u32);
+    /// Frame `index` as an encoded image, its truth (`sequence` and `capture_time_ns` are set
+    /// as it goes out) and whether it was rendered now (not found in the cache).
+    fn frame(&mut self, index: u32) -> Result<(Vec<u8>, GroundTruth, bool)>;
+    /// Renders every frame not in the cache yet; how many it rendered.
+    fn render_missing(&mut self) -> Result<u32>;
+}
+
+/// Opens the session of a `sim:` scenario file.
+pub type OpenSession = fn(&Path) -> Result<Box<dyn Session>>;
 
 const IMAGE_EXTENSIONS: &[&str] = &["jpg", "jpeg", "png", "bmp", "tif", "tiff", "pgm", "ppm", "webp"];
 
@@ -114,7 +136,7 @@ pub struct FrameSource {
     /// next frame's place in the play order.
     position: u64,
     /// The simulator's truth of the frame `next_frame` returned last (`sim:` only).
-    pub last_truth: Option<sgloc_sim::truth::TruthRecord>,
+    pub last_truth: Option<GroundTruth>,
     /// The stream's own time of the live frame `next_frame` returned last, ms (OpenCV's
     /// position: an RTP stream's presentation time, a V4L2 buffer's timestamp).
     pub last_stream_ms: Option<f64>,
@@ -125,11 +147,15 @@ pub struct FrameSource {
 enum SourceKind {
     Files { files: Vec<PathBuf>, next: usize },
     Video { path: String, capture: videoio::VideoCapture, length: u64 },
-    Sim { cached: Box<sgloc_sim::dataset::CachedSession>, next: u32, rendered: u32 },
+    Sim { session: Box<dyn Session>, next: u32, rendered: u32 },
     Live { spec: SourceSpec, capture: Option<videoio::VideoCapture>, retry_at: Instant, retry: Duration },
     /// One play of a finite source, decoded into memory (`preload`).
-    Memory { name: String, frames: Vec<(Mat, Option<sgloc_sim::truth::TruthRecord>)>, next: usize },
+    Memory { name: String, frames: Vec<(Mat, Option<GroundTruth>)>, next: usize },
 }
+
+/// Why a `sim:` source does not open in the plant's capture.
+pub const NO_SIMULATOR: &str =
+    "`sim:` sources are the simulator's: the plant's sgloc-capture has no simulator in it; run this stage as `exe = \"sgloc-sim-camera\"`";
 
 const STREAM_OPEN_TIMEOUT_MS: i32 = 10_000;
 const STREAM_READ_TIMEOUT_MS: i32 = 3_000;
@@ -162,7 +188,8 @@ fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
 
 impl FrameSource {
     /// `repeat`: how many times a finite source (dir, video) is played; live sources never end.
-    pub fn open(spec: &SourceSpec, colour: bool, repeat: u32, retry: Duration) -> Result<Self> {
+    /// `sessions` opens a `sim:` source's scenario (none in a plant build).
+    pub fn open(spec: &SourceSpec, colour: bool, repeat: u32, retry: Duration, sessions: Option<OpenSession>) -> Result<Self> {
         let kind = match spec {
             SourceSpec::Dir(d) => SourceKind::Files { files: list_images(d)?, next: 0 },
             SourceSpec::Video(path) => {
@@ -174,8 +201,8 @@ impl FrameSource {
                 SourceKind::Video { path: path.clone(), capture, length }
             }
             SourceSpec::Sim(scenario) => {
-                let sim = sgloc_sim::Simulator::load(Path::new(scenario))?;
-                SourceKind::Sim { cached: Box::new(sgloc_sim::dataset::CachedSession::new(sim)), next: 0, rendered: 0 }
+                let Some(open) = sessions else { bail!("{}", NO_SIMULATOR) };
+                SourceKind::Sim { session: open(Path::new(scenario))?, next: 0, rendered: 0 }
             }
             SourceSpec::Camera(_) | SourceSpec::Url(_) => {
                 SourceKind::Live { spec: spec.clone(), capture: None, retry_at: Instant::now(), retry }
@@ -225,9 +252,9 @@ impl FrameSource {
     pub fn frame_bytes_hint(&self) -> Option<usize> {
         let bpp = if self.colour { 3 } else { 1 };
         match &self.kind {
-            SourceKind::Sim { cached, .. } => {
-                let c = &cached.sim.scenario().camera;
-                Some(c.width_px as usize * c.height_px as usize * bpp)
+            SourceKind::Sim { session, .. } => {
+                let (w, h) = session.frame_size_px();
+                Some(w as usize * h as usize * bpp)
             }
             SourceKind::Memory { frames, .. } => frames.iter().map(|(m, _)| m.cols() as usize * m.rows() as usize * bpp).max(),
             SourceKind::Video { capture, .. } => {
@@ -246,7 +273,7 @@ impl FrameSource {
             SourceKind::Memory { frames, .. } => Some(frames.len() as u64),
             SourceKind::Files { files, .. } => Some(files.len() as u64),
             SourceKind::Video { length, .. } => (*length > 0).then_some(*length),
-            SourceKind::Sim { cached, .. } => Some(cached.sim.frame_count() as u64),
+            SourceKind::Sim { session, .. } => Some(session.frame_count() as u64),
             SourceKind::Live { .. } => None,
         }
     }
@@ -254,15 +281,15 @@ impl FrameSource {
     /// A `sim:` source's simulated time between frames, ns.
     pub fn sim_frame_interval_ns(&self) -> Option<u64> {
         match &self.kind {
-            SourceKind::Sim { cached, .. } => Some(cached.sim.scenario().gait.frame_interval_ms * 1_000_000),
+            SourceKind::Sim { session, .. } => Some(session.frame_interval_ns()),
             _ => None,
         }
     }
 
     /// Renders every frame of a `sim:` source not in the cache yet; how many it rendered.
     pub fn render_all(&mut self) -> Result<u32> {
-        let SourceKind::Sim { cached, rendered, .. } = &mut self.kind else { return Ok(0) };
-        let count = cached.render_missing(&mut |_| {})?;
+        let SourceKind::Sim { session, rendered, .. } = &mut self.kind else { return Ok(0) };
+        let count = session.render_missing()?;
         *rendered += count;
         Ok(count)
     }
@@ -304,7 +331,7 @@ impl FrameSource {
             self.plays_left = 0;
             match &mut self.kind {
                 SourceKind::Files { files, next } => *next = files.len(),
-                SourceKind::Sim { cached, next, .. } => *next = cached.sim.frame_count(),
+                SourceKind::Sim { session, next, .. } => *next = session.frame_count(),
                 SourceKind::Memory { frames, next, .. } => *next = frames.len(),
                 SourceKind::Video { capture, length, .. } => {
                     capture.set(videoio::CAP_PROP_POS_FRAMES, *length as f64)?;
@@ -347,7 +374,7 @@ impl FrameSource {
                 .map(|p| p.display().to_string())
                 .unwrap_or_else(|| "end of directory".into()),
             SourceKind::Video { path, .. } => path.clone(),
-            SourceKind::Sim { cached, next, .. } => format!("{} frame {next}", cached.sim.scenario().name),
+            SourceKind::Sim { session, next, .. } => format!("{} frame {next}", session.name()),
             SourceKind::Memory { name, next, .. } => format!("{name} (preloaded) frame {next}"),
             SourceKind::Live { spec, .. } => format!("{spec:?}"),
         }
@@ -381,8 +408,8 @@ impl FrameSource {
                     Err(e) => Next::Failed(e),
                 }
             }
-            SourceKind::Sim { cached, next, rendered } => {
-                if *next == cached.sim.frame_count() {
+            SourceKind::Sim { session, next, rendered } => {
+                if *next == session.frame_count() {
                     if self.plays_left == 0 {
                         return Next::Exhausted;
                     }
@@ -391,7 +418,7 @@ impl FrameSource {
                 }
                 let index = *next;
                 *next += 1;
-                match cached.frame_png(index) {
+                match session.frame(index) {
                     Ok((png, truth, fresh)) => {
                         *rendered += u32::from(fresh);
                         match imgcodecs::imdecode(&Vector::<u8>::from_slice(&png), flags) {
@@ -416,7 +443,7 @@ impl FrameSource {
                 }
                 let (mat, truth) = &frames[*next];
                 *next += 1;
-                self.last_truth = truth.clone();
+                self.last_truth = *truth;
                 // A header over the stored pixels, not a copy (`Mat::clone` copies): the capture
                 // copies them once, into the shared-memory loan.
                 // Safety: the stored frames are never changed or dropped while the source lives,
@@ -537,7 +564,7 @@ mod tests {
         write_png(&dir.join("a.png"), 10);
         std::fs::write(dir.join("notes.txt"), "not an image").unwrap();
         let spec = SourceSpec::Dir(dir.to_string_lossy().into());
-        let mut source = FrameSource::open(&spec, false, 2, Duration::from_secs(1)).unwrap();
+        let mut source = FrameSource::open(&spec, false, 2, Duration::from_secs(1), None).unwrap();
         let mut values = Vec::new();
         loop {
             match source.next_frame() {
@@ -556,7 +583,7 @@ mod tests {
         std::fs::write(dir.join("b.png"), "garbage").unwrap();
         write_png(&dir.join("c.png"), 30);
         let spec = SourceSpec::Dir(dir.to_string_lossy().into());
-        let mut source = FrameSource::open(&spec, true, 1, Duration::from_secs(1)).unwrap();
+        let mut source = FrameSource::open(&spec, true, 1, Duration::from_secs(1), None).unwrap();
         assert!(matches!(source.next_frame(), Next::Frame(m) if m.channels() == 3));
         match source.next_frame() {
             Next::Failed(e) => assert!(e.to_string().contains("b.png"), "{e}"),
@@ -578,7 +605,7 @@ mod tests {
         let path = dir.join("clip.avi");
         write_clip(&path);
         let spec = SourceSpec::Video(path.to_string_lossy().into());
-        let mut source = FrameSource::open(&spec, true, 2, Duration::from_secs(1)).unwrap();
+        let mut source = FrameSource::open(&spec, true, 2, Duration::from_secs(1), None).unwrap();
         let mut levels = Vec::new();
         loop {
             match source.next_frame() {
@@ -633,7 +660,7 @@ mod tests {
             }
         });
         let spec = SourceSpec::parse(&format!("http://127.0.0.1:{port}/clip.avi")).unwrap();
-        let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(10)).unwrap();
+        let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(10), None).unwrap();
         let mut frames = 0;
         let mut lost = false;
         for _ in 0..50 {
@@ -659,14 +686,14 @@ mod tests {
 
     #[test]
     fn missing_video_is_an_error_naming_it() {
-        let e = FrameSource::open(&SourceSpec::Video("/nonexistent/clip.avi".into()), false, 1, Duration::from_secs(1)).err().unwrap();
+        let e = FrameSource::open(&SourceSpec::Video("/nonexistent/clip.avi".into()), false, 1, Duration::from_secs(1), None).err().unwrap();
         assert!(e.to_string().contains("/nonexistent/clip.avi"), "{e}");
     }
 
     #[test]
     fn missing_camera_is_retried_not_fatal() {
         let spec = SourceSpec::Camera("/dev/video-does-not-exist".into());
-        let mut source = FrameSource::open(&spec, false, 1, Duration::from_secs(60)).unwrap();
+        let mut source = FrameSource::open(&spec, false, 1, Duration::from_secs(60), None).unwrap();
         assert!(matches!(source.next_frame(), Next::Failed(_)));
         assert!(matches!(source.next_frame(), Next::Waiting));
     }

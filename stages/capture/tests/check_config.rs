@@ -31,3 +31,19 @@ fn check_config_accepts_and_refuses() {
     assert!(!bad.status.success());
     assert!(stderr.contains("pipeline.toml") && stderr.contains("stage `cam`") && stderr.contains("params.source"), "{stderr}");
 }
+
+/// The plant's capture has no simulator: a `sim:` source is refused before start, naming the
+/// stage that plays one.
+#[test]
+fn the_plant_capture_refuses_a_simulated_source() {
+    let dir = std::env::temp_dir().join(format!("sgloc-capture-check-sim-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let scenario = concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/paper.toml");
+    let out = Command::new(env!("CARGO_BIN_EXE_sgloc-capture"))
+        .args(["--config", write(&dir, &format!("sim:{scenario}")).to_str().unwrap(), "--stage", "cam", "--check-config"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("params.source") && stderr.contains("sgloc-sim-camera"), "{stderr}");
+}

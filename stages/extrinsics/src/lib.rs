@@ -79,13 +79,24 @@ fn install_tubes(p: &InstallParams, config: &PipelineConfig) -> Result<Vec<(u32,
         (Some(t), None) => t.clone(),
         (None, Some(s)) => {
             let path = config.resolve(s);
-            let scenario =
-                sgloc_sim::scenario::Scenario::load(&path).map_err(|e| ("install.scenario".to_owned(), format!("{e:#}")))?;
-            scenario.install.tubes.clone()
+            scenario_install(&path).map_err(|e| ("install.scenario".to_owned(), format!("{}: {e}", path.display())))?.tubes
         }
         _ => return Err(("install".into(), "give exactly one of `tubes` or `scenario`".into())),
     };
     Ok(tubes.iter().enumerate().map(|(i, t)| (i as u32 + 1, TubeId { row: t[0], col: t[1] })).collect())
+}
+
+/// A simulated session's install: the scenario file's `[install]` table, or the default the
+/// simulator gives a scenario without one. Read here without the simulator (a plant build has
+/// none); the rest of the scenario is not this stage's.
+fn scenario_install(path: &std::path::Path) -> Result<sgloc_geometry::robot::Install, String> {
+    #[derive(serde::Deserialize)]
+    struct InstallOnly {
+        #[serde(default)]
+        install: sgloc_geometry::robot::Install,
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| e.to_string())?;
+    toml::from_str::<InstallOnly>(&text).map(|s| s.install).map_err(|e| e.to_string())
 }
 
 struct Loaded {

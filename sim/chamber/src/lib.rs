@@ -15,7 +15,7 @@ pub mod scenario;
 pub mod scene;
 pub mod truth;
 pub mod world;
-pub mod world_clock;
+
 
 use anyhow::{anyhow, bail, Context as _, Result};
 use nalgebra::{Point3, Rotation3, Vector3};

@@ -18,6 +18,7 @@ pub mod shm;
 pub mod site;
 pub mod stage;
 pub mod stats;
+pub mod world_clock;
 
 pub use align::{FrameJoin, Joined};
 pub use config::{ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection};

@@ -259,6 +259,23 @@ impl RobotModel {
     }
 }
 
+
+/// The install position: each claw's tube, as the operator counted it (a scenario's
+/// `[install]` table; the default is the paper's experiment's).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Install {
+    /// `[row, col]` of claws 1, 2, 3, 4.
+    pub tubes: Vec<[i32; 2]>,
+}
+
+impl Default for Install {
+    fn default() -> Self {
+        // Fig. 6a's position moved back three cycles of four columns.
+        Self { tubes: vec![[41, 43], [41, 25], [36, 25], [36, 43]] }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

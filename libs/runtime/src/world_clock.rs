@@ -50,7 +50,7 @@ impl WorldClock {
     }
 
     pub fn write(&self, run_dir: &Path) -> Result<()> {
-        crate::dataset::write_atomic(&Self::path(run_dir), &serde_json::to_vec_pretty(self)?)
+        Ok(crate::write_atomic(&Self::path(run_dir), &serde_json::to_vec_pretty(self)?)?)
     }
 
     pub fn read(run_dir: &Path) -> Result<Option<Self>> {

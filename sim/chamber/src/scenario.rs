@@ -155,20 +155,9 @@ impl Default for RobotBuild {
     }
 }
 
-/// The install position: each claw's tube, as the operator counted it.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct Install {
-    /// `[row, col]` of claws 1, 2, 3, 4.
-    pub tubes: Vec<[i32; 2]>,
-}
-
-impl Default for Install {
-    fn default() -> Self {
-        // Fig. 6a's position moved back three cycles of four columns.
-        Self { tubes: vec![[41, 43], [41, 25], [36, 25], [36, 43]] }
-    }
-}
+/// The install position (`[install] tubes`): shared with the extrinsics stage, which reads it
+/// from a scenario file without the simulator.
+pub use sgloc_geometry::robot::Install;
 
 /// Frames rendered per phase of a crawl cycle, and the simulated clock.
 #[derive(Debug, Clone, Deserialize, PartialEq)]

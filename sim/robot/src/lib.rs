@@ -23,7 +23,7 @@ const JOINTS: Output<JointState> = Output::new("joint_state");
 const GAIT: Output<GaitEvent> = Output::new("gait_events");
 use sgloc_sim::plan::{FrameState, PlannedEvent, Session};
 use sgloc_sim::scenario::Scenario;
-use sgloc_sim::world_clock::WorldClock;
+use sgloc_runtime::world_clock::WorldClock;
 use std::path::Path;
 use std::time::Duration;
 

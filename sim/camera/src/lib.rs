@@ -1,0 +1,72 @@
+//! The simulator's camera: the plant's capture stage (`sgloc_capture::Capture`) with a `sim:`
+//! source, which plays a rendered session (from the render cache, rendering what is missing)
+//! on the simulated world's clock and publishes each frame's truth on the `truth` output.
+//!
+//! It lives with the simulator so that the plant's `sgloc-capture` links no simulator: the
+//! frame path (pacing, the shared-memory frame, the cursor, the image log) is the same code.
+
+use anyhow::Result;
+use sgloc_capture::source::{OpenSession, Session};
+use sgloc_capture::{Capture, Simulation, FRAMES, TRUTH};
+use sgloc_msgs::GroundTruth;
+use sgloc_runtime::PortSpec;
+use sgloc_sim::dataset::CachedSession;
+use std::path::Path;
+
+/// A scenario's session, rendered or read from the render cache.
+struct RenderedSession {
+    cached: CachedSession,
+    name: String,
+}
+
+impl Session for RenderedSession {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn frame_count(&self) -> u32 {
+        self.cached.sim.frame_count()
+    }
+
+    fn frame_interval_ns(&self) -> u64 {
+        self.cached.sim.scenario().gait.frame_interval_ms * 1_000_000
+    }
+
+    fn frame_size_px(&self) -> (u32, u32) {
+        let c = &self.cached.sim.scenario().camera;
+        (c.width_px, c.height_px)
+    }
+
+    fn frame(&mut self, index: u32) -> Result<(Vec<u8>, GroundTruth, bool)> {
+        let (png, truth, fresh) = self.cached.frame_png(index)?;
+        // Sequence and capture time are the capture's to set as the frame goes out.
+        Ok((png, truth.to_message(0, 0), fresh))
+    }
+
+    fn render_missing(&mut self) -> Result<u32> {
+        self.cached.render_missing(&mut |_| {})
+    }
+}
+
+fn open(scenario: &Path) -> Result<Box<dyn Session>> {
+    let sim = sgloc_sim::Simulator::load(scenario)?;
+    let name = sim.scenario().name.clone();
+    Ok(Box::new(RenderedSession { cached: CachedSession::new(sim), name }))
+}
+
+/// The simulator as a capture's `sim:` source.
+pub struct Simulated;
+
+impl Simulation for Simulated {
+    const OUTPUTS: &'static [PortSpec] = &[FRAMES.spec(), TRUTH.spec().optional()];
+    const SESSIONS: Option<OpenSession> = Some(open);
+
+    fn check(scenario: &Path) -> Result<(), String> {
+        let parsed = sgloc_sim::scenario::Scenario::load(scenario).map_err(|e| format!("{e:#}"))?;
+        sgloc_sim::plan::Session::plan(&parsed).map_err(|e| format!("{}: {e:#}", scenario.display()))?;
+        Ok(())
+    }
+}
+
+/// The stage `sgloc-sim-camera` runs.
+pub type SimCamera = Capture<Simulated>;
