@@ -105,49 +105,17 @@ pub(crate) fn pipeline_for(
     out: &Path,
     name: &str,
 ) -> Result<PathBuf> {
-    let source = pipelines.join("pipeline.toml");
-    let text = std::fs::read_to_string(&source).with_context(|| format!("cannot read {}", source.display()))?;
-    let mut table: toml::Table = toml::from_str(&text).with_context(|| format!("{}", source.display()))?;
-    let abs = |p: &Path| -> Result<String> {
-        Ok(std::fs::canonicalize(p).with_context(|| format!("{}", p.display()))?.to_string_lossy().into_owned())
-    };
-    let (scenario, camera) = (abs(scenario)?, abs(camera)?);
-    let set = |t: &mut toml::Table, path: &[&str], key: &str, value: toml::Value| {
-        let mut v = &mut *t;
-        for p in path {
-            v = v.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default())).as_table_mut().expect("table");
-        }
-        v.insert(key.into(), value);
-    };
-    use toml::Value as V;
-    set(&mut table, &["run"], "recordings_dir", V::String(abs(out)?));
-    let p = ["stages", "capture", "params"];
-    set(&mut table, &p, "source", V::String(format!("sim:{scenario}")));
-    set(&mut table, &p, "rate_hz", V::Float(rate_hz));
-    set(&mut table, &p, "repeat", V::Integer(plays as i64));
-    set(&mut table, &p, "preload", V::Boolean(true));
-    // One image a second in the recording, as a long session would keep (every frame is still
-    // published and processed).
-    set(&mut table, &p, "log_every_n", V::Integer(rate_hz.round().max(1.0) as i64));
-    set(&mut table, &["stages", "detect", "params"], "mode", V::String(detect_mode.into()));
-    set(&mut table, &["stages", "robot", "params"], "scenario", V::String(scenario.clone()));
-    set(&mut table, &["stages", "extrinsics", "params"], "camera", V::String(camera));
-    set(&mut table, &["stages", "extrinsics", "params", "install"], "scenario", V::String(scenario));
-    // Scoring reads the simulator's truth; it is not part of what a plant runs.
-    if let Some(stages) = table.get_mut("stages").and_then(V::as_table_mut) {
-        stages.remove("score");
-    }
-    if let Some(outputs) = table
-        .get_mut("stages")
-        .and_then(|s| s.get_mut("capture"))
-        .and_then(|c| c.get_mut("outputs"))
-        .and_then(V::as_table_mut)
-    {
-        outputs.remove("truth");
-    }
-    let path = out.join(format!("{name}.toml"));
-    std::fs::write(&path, toml::to_string(&table)?).with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(path)
+    crate::harness::Variant::of(&pipelines.join("pipeline.toml"))?
+        .unscored()
+        .session(scenario, camera)?
+        .set("stages.capture.params.rate_hz", rate_hz)
+        .set("stages.capture.params.repeat", plays as i64)
+        .set("stages.capture.params.preload", true)
+        // One image a second in the recording, as a long session would keep (every frame is
+        // still published and processed).
+        .set("stages.capture.params.log_every_n", rate_hz.round().max(1.0) as i64)
+        .set("stages.detect.params.mode", detect_mode)
+        .write(out, name)
 }
 
 /// p50 / p99 (nearest rank) of `values`, scaled by `scale`.

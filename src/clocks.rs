@@ -19,54 +19,19 @@ pub struct ClocksOptions {
 /// `config` with the controller's clock `offset_ms` off, and the stages' map `configured`
 /// (`Some(0)`: told the clocks agree; `None`: estimating it).
 fn pipeline_for(config: &Path, offset_ms: f64, configured: Option<f64>, out: &Path, name: &str) -> Result<PathBuf> {
-    let text = std::fs::read_to_string(config).with_context(|| format!("cannot read {}", config.display()))?;
-    let mut table: toml::Table = toml::from_str(&text).with_context(|| format!("{}", config.display()))?;
-    let config = &std::fs::canonicalize(config).with_context(|| format!("cannot find {}", config.display()))?;
-    let base = config.parent().unwrap_or(Path::new("/"));
-    let abs = |p: &str| -> String {
-        let p = Path::new(p);
-        if p.is_absolute() { p.to_string_lossy().into_owned() } else { base.join(p).to_string_lossy().into_owned() }
-    };
-    // Paths in the copy are relative to where it is written: make them absolute.
-    for (stage, key) in [("capture", "source"), ("robot", "scenario"), ("extrinsics", "camera"), ("score", "scenario")] {
-        if let Some(toml::Value::String(v)) = table_at(&mut table, &["stages", stage, "params"])?.get_mut(key) {
-            *v = match v.strip_prefix("sim:") {
-                Some(rest) => format!("sim:{}", abs(rest)),
-                None => abs(v),
-            };
+    let mut variant = crate::harness::Variant::of(config)?;
+    variant
+        .set("stages.robot.params.clock_offset_ms", offset_ms)
+        // The simulated world in real time, so an offset of the clock means what it would on
+        // the plant (sped up, it would stand for that much more of the robot's motion).
+        .set("stages.capture.params.rate_hz", 0.0);
+    // Unset, the stages estimate the offset from the messages' arrival.
+    if let Some(ms) = configured {
+        for stage in ["extrinsics", "fuse"] {
+            variant.set(&format!("stages.{stage}.params.controller.clock_offset_ms"), ms);
         }
     }
-    if let Some(toml::Value::String(v)) = table_at(&mut table, &["stages", "extrinsics", "params", "install"])?.get_mut("scenario") {
-        *v = abs(v);
-    }
-    table_at(&mut table, &["stages", "robot", "params"])?.insert("clock_offset_ms".into(), toml::Value::Float(offset_ms));
-    // The simulated world in real time, so an offset of the clock means what it would on the
-    // plant (sped up, it would stand for that much more of the robot's motion).
-    table_at(&mut table, &["stages", "capture", "params"])?.insert("rate_hz".into(), toml::Value::Float(0.0));
-    for stage in ["extrinsics", "fuse"] {
-        let controller = table_at(&mut table, &["stages", stage, "params", "controller"])?;
-        match configured {
-            Some(ms) => controller.insert("clock_offset_ms".into(), toml::Value::Float(ms)),
-            None => controller.remove("clock_offset_ms"),
-        };
-    }
-    table_at(&mut table, &["run"])?.insert("recordings_dir".into(), toml::Value::String(out.to_string_lossy().into_owned()));
-    let path = out.join(format!("{name}.toml"));
-    std::fs::write(&path, toml::to_string(&table)?).with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(path)
-}
-
-/// The table at `path` (made where missing).
-fn table_at<'a>(t: &'a mut toml::Table, path: &[&str]) -> Result<&'a mut toml::Table> {
-    let mut v = t;
-    for (i, p) in path.iter().enumerate() {
-        v = v
-            .entry(p.to_string())
-            .or_insert_with(|| toml::Value::Table(Default::default()))
-            .as_table_mut()
-            .with_context(|| format!("`{}` is not a table", path[..=i].join(".")))?;
-    }
-    Ok(v)
+    variant.write(out, name)
 }
 
 fn figures(summary: &Value) -> Value {
@@ -147,8 +112,8 @@ mod tests {
         let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
         for (configured, name) in [(Some(0.0), "told"), (None, "estimating")] {
             let path = pipeline_for(&repo.join("pipeline.toml"), 50.0, configured, &out, name).unwrap();
-            let t: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-            let stage = |s: &str| &t["stages"][s]["params"];
+            let config = sgloc_runtime::PipelineConfig::load(&path).unwrap();
+            let stage = |s: &str| &config.stages[s].params;
             assert_eq!(stage("robot")["clock_offset_ms"].as_float(), Some(50.0));
             assert_eq!(stage("capture")["rate_hz"].as_float(), Some(0.0), "the world in real time");
             for s in ["extrinsics", "fuse"] {
@@ -156,8 +121,9 @@ mod tests {
             }
             // Paths point back at the repository's files.
             let source = stage("capture")["source"].as_str().unwrap();
-            assert!(Path::new(source.strip_prefix("sim:").unwrap()).is_file(), "{source}");
-            assert!(Path::new(stage("extrinsics")["camera"].as_str().unwrap()).is_file());
+            assert!(config.resolve(source.strip_prefix("sim:").unwrap()).is_file(), "{source}");
+            assert!(config.resolve(stage("extrinsics")["camera"].as_str().unwrap()).is_file());
+            assert_eq!(config.recordings_dir(), std::fs::canonicalize(&out).unwrap());
         }
         std::fs::remove_dir_all(&out).unwrap();
     }

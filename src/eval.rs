@@ -161,20 +161,10 @@ pub(crate) fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result
 
 /// `pipelines/<file>` pointed at this run's scenario and camera, with the update on or off.
 fn pipeline_for(pipelines: &Path, file: &str, scenario: &Path, camera: &Path, dynamic: bool, out: &Path, name: &str) -> Result<PathBuf> {
-    let source = pipelines.join(file);
-    let mut text = std::fs::read_to_string(&source).with_context(|| format!("cannot read {}", source.display()))?;
-    let abs = |p: &Path| std::fs::canonicalize(p).map(|p| p.to_string_lossy().into_owned());
-    text = text.replace("scenarios/paper.camera.yml", &abs(camera)?);
-    text = text.replace("scenarios/paper.toml", &abs(scenario)?);
-    let from = "dynamic_update = true ";
-    if !text.contains(from) {
-        bail!("{}: no `{from}` line to switch", source.display());
-    }
-    text = text.replacen(from, if dynamic { "dynamic_update = true " } else { "dynamic_update = false" }, 1);
-    text = text.replacen("recordings_dir = \"recordings\"", &format!("recordings_dir = {:?}", abs(out)?), 1);
-    let path = out.join(format!("{name}.toml"));
-    std::fs::write(&path, text)?;
-    Ok(path)
+    crate::harness::Variant::of(&pipelines.join(file))?
+        .session(scenario, camera)?
+        .set("stages.extrinsics.params.dynamic_update", dynamic)
+        .write(out, name)
 }
 
 pub fn run(options: &EvalOptions) -> Result<Value> {

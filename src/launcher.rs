@@ -269,6 +269,20 @@ pub fn run_to_end(config: PathBuf, run_id: &str, stage_log: &Path) -> Result<()>
     Ok(())
 }
 
+/// The pipeline as its stages read it: a single file as written (with its comments), an
+/// overlay merged into its base, headed by where it came from.
+pub fn resolved_text(config: &PipelineConfig) -> String {
+    match std::fs::read_to_string(&config.path) {
+        Ok(text) if !config.overlay => text,
+        _ => format!(
+            "# {} resolved on its base; relative paths are relative to {}\n{}",
+            config.path.display(),
+            config.dir.display(),
+            config.resolved_toml()
+        ),
+    }
+}
+
 pub fn run(options: RunOptions) -> Result<RunEnd> {
     let config = PipelineConfig::load(&options.config_path)?;
     validate(&config)?;
@@ -304,8 +318,8 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         bail!("run `{run_id}` already exists in {}: choose another --run-id", run_dir.display());
     }
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    // The configuration travels with its recording.
-    std::fs::copy(&config_abs, run_dir.join("pipeline.toml")).context("cannot copy the config into the run")?;
+    // The configuration travels with its recording (an overlay resolved on its base).
+    std::fs::write(run_dir.join("pipeline.toml"), resolved_text(&config)).context("cannot write the config into the run")?;
 
     let mut stages = BTreeMap::new();
     for (name, section) in &config.stages {

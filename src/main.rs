@@ -6,6 +6,7 @@ mod chessboard;
 mod clocks;
 mod eval;
 mod family;
+mod harness;
 mod launcher;
 mod progress;
 mod report;
@@ -41,6 +42,10 @@ enum Commands {
         /// No progress line.
         #[arg(long)]
         quiet: bool,
+        /// Start nothing: check the pipeline as a run would (every stage's section, the
+        /// types on its topics) and print it resolved (an overlay merged into its base).
+        #[arg(long)]
+        check: bool,
     },
     /// Send the operator's install entry (each claw's tube) to a running pipeline's
     /// extrinsics stage, and print the extrinsics it solves.
@@ -311,7 +316,15 @@ fn real_main() -> Result<ExitCode> {
                 calibrate::run(&run, &claws, &config, &stage, timeout)
             }
         }
-        Commands::Run { config, run_id, viewer, quiet } => {
+        Commands::Run { check: true, config, .. } => {
+            let config = sgloc_runtime::PipelineConfig::load(&config)?;
+            // Printed first: a pipeline refused below is shown as its stages would read it.
+            print!("{}", launcher::resolved_text(&config));
+            launcher::validate(&config)?;
+            eprintln!("sgloc: {}: {} stages, checked", config.path.display(), config.stages.len());
+            Ok(ExitCode::SUCCESS)
+        }
+        Commands::Run { config, run_id, viewer, quiet, check: false } => {
             let end = launcher::run(launcher::RunOptions {
                 config_path: config,
                 run_id,

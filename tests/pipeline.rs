@@ -792,7 +792,10 @@ fn stage_binaries_describe_their_ports() {
     let fuse = describe("sgloc-fuse");
     assert_eq!(port(&fuse, "inputs", "joint_state")["message_type"], "sgloc/JointState/v3");
     assert_eq!(port(&fuse, "outputs", "robot_pose")["message_type"], "sgloc/RobotPose/v1");
-    for stage in ["sgloc-capture", "sgloc-robot-sim", "sgloc-extrinsics", "sgloc-snap", "sgloc-score"] {
+    // The plant's capture has no truth port; the simulator's camera adds it.
+    assert!(describe("sgloc-capture")["outputs"].as_array().unwrap().iter().all(|p| p["port"] != "truth"));
+    assert_eq!(port(&describe("sgloc-sim-camera"), "outputs", "truth")["message_type"], "sgloc/GroundTruth/v1");
+    for stage in ["sgloc-capture", "sgloc-sim-camera", "sgloc-robot-sim", "sgloc-extrinsics", "sgloc-snap", "sgloc-score"] {
         let d = describe(stage);
         assert!(!d["inputs"].as_array().unwrap().is_empty() || !d["outputs"].as_array().unwrap().is_empty(), "{stage}: {d}");
     }

@@ -155,7 +155,7 @@ upstream_timeout_ms = 4000
 shutdown_grace_ms = 3000
 
 [stages.capture]
-exe = "sgloc-capture"
+exe = "sgloc-sim-camera"
 outputs = {{ frames = "it/frames", truth = "it/truth" }}
 restart = {{ mode = "on-failure", max_restarts = 2 }}
 [stages.capture.params]

@@ -63,15 +63,18 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
-/// `pipeline.camera.toml` on `url`, with the scenario camera's calibration.
+/// `pipeline.camera.toml` on `url`, with the scenario camera's calibration: an overlay on it,
+/// as a site would write its own.
 fn camera_pipeline(dir: &Path, url: &str) -> PathBuf {
-    let text = std::fs::read_to_string(format!("{REPO}/pipeline.camera.toml")).unwrap();
-    let mut table: toml::Value = toml::from_str(&text).unwrap();
-    table["stages"]["capture"]["params"].as_table_mut().unwrap().insert("source".into(), url.into());
-    let camera = format!("{REPO}/scenarios/paper.camera.yml");
-    table["stages"]["extrinsics"]["params"].as_table_mut().unwrap().insert("camera".into(), camera.into());
+    let overlay = format!(
+        "base = \"{REPO}/pipeline.camera.toml\"\n\
+         [run]\nrecordings_dir = \"{}\"\n\
+         [stages.capture.params]\nsource = \"{url}\"\n\
+         [stages.extrinsics.params]\ncamera = \"{REPO}/scenarios/paper.camera.yml\"\n",
+        dir.join("recordings").display()
+    );
     let path = dir.join("pipeline.camera.toml");
-    std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
+    std::fs::write(&path, overlay).unwrap();
     path
 }
 

@@ -3,7 +3,14 @@
 //! The launcher validates the whole file before it starts anything; each stage process reads
 //! its own section again with the same code. Every error names the file, the stage and the
 //! field.
+//!
+//! A pipeline may be an overlay: `base = "pipeline.toml"` takes that file, `remove = [...]`
+//! drops entries of it by dotted path (`"stages.score"`, `"stages.capture.outputs.truth"`), and
+//! whatever the overlay sets is merged in (tables key by key, any other value replaces the
+//! base's). Relative paths, in the base and the overlay alike, are relative to the directory of
+//! the first base (the installation's), so an overlay can live anywhere.
 
+use crate::site::SiteParams;
 use serde::de::DeserializeOwned;
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -248,31 +255,69 @@ impl StageSection {
 struct PipelineFile {
     #[serde(default)]
     run: RunSection,
+    #[serde(default)]
+    site: SiteParams,
     stages: BTreeMap<String, StageSection>,
 }
 
-/// A parsed `pipeline.toml`.
+/// A parsed `pipeline.toml` (an overlay resolved on its base).
 #[derive(Debug, Clone)]
 pub struct PipelineConfig {
     /// The file it came from (as given).
     pub path: PathBuf,
+    /// Where relative paths start: the directory of the file, or of an overlay's first base.
+    pub dir: PathBuf,
     pub run: RunSection,
+    /// The robot model and the tube sheet, declared once for the run.
+    pub site: SiteParams,
     pub stages: BTreeMap<String, StageSection>,
+    /// The whole pipeline as the stages read it, an overlay merged into its base.
+    pub resolved: toml::Table,
+    /// Whether the file is an overlay on a base.
+    pub overlay: bool,
 }
+
+/// Longest chain of overlays (a loop of bases is refused before this).
+const MAX_BASES: usize = 8;
 
 impl PipelineConfig {
     /// Reads and checks the graph (not the stages' own parameters: see `stage_params`).
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError::new(path, None, None, format!("cannot read: {e}")))?;
-        Self::parse(path, &text)
+        let text = read(path)?;
+        let table: toml::Table = toml::from_str(&text).map_err(|e| toml_error(path, &text, &e))?;
+        if !table.contains_key("base") {
+            // One file: parsed from its text, so an error gives its line.
+            return Self::parse(path, &text);
+        }
+        let (resolved, dir) = resolve_overlay(path, table, &mut Vec::new())?;
+        let file: PipelineFile = serde_path_to_error::deserialize(toml::Value::Table(resolved.clone())).map_err(|e| {
+            let field = e.path().to_string();
+            let stage = field.strip_prefix("stages.").and_then(|rest| rest.split('.').next()).map(str::to_owned);
+            let field = match &stage {
+                Some(name) => field.strip_prefix(&format!("stages.{name}.")).unwrap_or(&field).to_owned(),
+                None => field,
+            };
+            ConfigError::new(path, stage.as_deref(), Some(&field), format!("{} (after merging the overlay into its base)", e.into_inner().message()))
+        })?;
+        Self::checked(path, dir, file, resolved, true)
     }
 
     pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
         let file: PipelineFile = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
-        let config = Self { path: path.to_path_buf(), run: file.run, stages: file.stages };
+        let resolved = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
+        let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).to_path_buf();
+        Self::checked(path, dir, file, resolved, false)
+    }
+
+    fn checked(path: &Path, dir: PathBuf, file: PipelineFile, resolved: toml::Table, overlay: bool) -> Result<Self, ConfigError> {
+        let config = Self { path: path.to_path_buf(), dir, run: file.run, site: file.site, stages: file.stages, resolved, overlay };
         config.check_graph()?;
         Ok(config)
+    }
+
+    /// The resolved pipeline as TOML (what `sgloc run --check` prints).
+    pub fn resolved_toml(&self) -> String {
+        toml::to_string(&self.resolved).unwrap_or_default()
     }
 
     fn check_graph(&self) -> Result<(), ConfigError> {
@@ -366,6 +411,14 @@ impl PipelineConfig {
     /// Parses a stage's `params` table into its parameter type, naming the offending field.
     pub fn stage_params<P: DeserializeOwned>(&self, stage: &str) -> Result<P, ConfigError> {
         let section = self.stage(stage)?;
+        if section.params.contains_key("site") {
+            return Err(ConfigError::new(
+                &self.path,
+                Some(stage),
+                Some("params.site"),
+                "the site (robot model, tube sheet) is declared once for the run, in the top-level [site] table",
+            ));
+        }
         let value = toml::Value::Table(section.params.clone());
         serde_path_to_error::deserialize::<_, P>(value).map_err(|e| {
             let path = e.path().to_string();
@@ -379,23 +432,89 @@ impl PipelineConfig {
         self.stages.values().filter(|s| s.inputs.values().any(|t| t == topic)).count()
     }
 
-    /// The recordings directory, resolved against the config file's directory.
+    /// The recordings directory, resolved against the config's directory.
     pub fn recordings_dir(&self) -> PathBuf {
-        resolve_relative(&self.path, &self.run.recordings_dir)
+        self.resolve(&self.run.recordings_dir)
     }
 
-    /// A path given in this file, resolved against the file's directory.
+    /// A path given in the pipeline, resolved against its directory (`dir`).
     pub fn resolve(&self, path: impl AsRef<Path>) -> PathBuf {
-        resolve_relative(&self.path, path.as_ref())
+        let path = path.as_ref();
+        if path.is_absolute() {
+            path.to_path_buf()
+        } else {
+            self.dir.join(path)
+        }
     }
 }
 
-fn resolve_relative(config_path: &Path, path: &Path) -> PathBuf {
-    if path.is_absolute() {
-        return path.to_path_buf();
+fn read(path: &Path) -> Result<String, ConfigError> {
+    std::fs::read_to_string(path).map_err(|e| ConfigError::new(path, None, None, format!("cannot read: {e}")))
+}
+
+/// An overlay's table merged into its base's (recursively), and the first base's directory.
+fn resolve_overlay(path: &Path, mut overlay: toml::Table, chain: &mut Vec<PathBuf>) -> Result<(toml::Table, PathBuf), ConfigError> {
+    let err = |field: &str, message: String| ConfigError::new(path, None, Some(field), message);
+    let here = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+    if chain.contains(&here) {
+        return Err(err("base", format!("the bases form a loop: {}", chain.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" -> "))));
     }
-    let base = config_path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    base.join(path)
+    if chain.len() >= MAX_BASES {
+        return Err(err("base", format!("more than {MAX_BASES} overlays deep")));
+    }
+    chain.push(here);
+    let dir_of = |p: &Path| p.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new(".")).to_path_buf();
+    let Some(base) = overlay.remove("base") else {
+        if overlay.contains_key("remove") {
+            return Err(err("remove", "removes entries of a base: give `base` too".into()));
+        }
+        return Ok((overlay, dir_of(path)));
+    };
+    let toml::Value::String(base) = base else {
+        return Err(err("base", "the path of the pipeline this one changes (a string)".into()));
+    };
+    let removals = match overlay.remove("remove") {
+        None => Vec::new(),
+        Some(toml::Value::Array(entries)) => entries
+            .into_iter()
+            .map(|e| e.as_str().map(str::to_owned).ok_or_else(|| err("remove", "a list of dotted paths (strings)".into())))
+            .collect::<Result<Vec<_>, _>>()?,
+        Some(_) => return Err(err("remove", "a list of dotted paths, e.g. [\"stages.score\"]".into())),
+    };
+    let base_path = if Path::new(&base).is_absolute() { PathBuf::from(&base) } else { dir_of(path).join(&base) };
+    let text = read(&base_path).map_err(|e| err("base", e.to_string()))?;
+    let table: toml::Table = toml::from_str(&text).map_err(|e| toml_error(&base_path, &text, &e))?;
+    let (mut merged, dir) = resolve_overlay(&base_path, table, chain)?;
+    for entry in &removals {
+        if !remove_entry(&mut merged, entry) {
+            return Err(err("remove", format!("`{entry}` is not in the base {}", base_path.display())));
+        }
+    }
+    merge(&mut merged, overlay);
+    Ok((merged, dir))
+}
+
+/// Removes the entry at a dotted path; false if there is none.
+fn remove_entry(table: &mut toml::Table, dotted: &str) -> bool {
+    match dotted.split_once('.') {
+        None => table.remove(dotted).is_some(),
+        Some((head, rest)) => match table.get_mut(head) {
+            Some(toml::Value::Table(inner)) => remove_entry(inner, rest),
+            _ => false,
+        },
+    }
+}
+
+/// Tables merge key by key; any other value of `from` replaces `into`'s.
+fn merge(into: &mut toml::Table, from: toml::Table) {
+    for (key, value) in from {
+        match (into.get_mut(&key), value) {
+            (Some(toml::Value::Table(mine)), toml::Value::Table(theirs)) => merge(mine, theirs),
+            (_, value) => {
+                into.insert(key, value);
+            }
+        }
+    }
 }
 
 fn is_plain_name(name: &str) -> bool {
@@ -552,4 +671,70 @@ restart = { mode = "on-failure", max_restarts = 2 }
         assert_eq!(e.field.as_deref(), Some("params.rate_hz"));
         assert_eq!(e.stage.as_deref(), Some("capture"));
     }
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("sgloc-config-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    /// An overlay takes its base, drops what it removes and merges what it sets; its relative
+    /// paths start at the base's directory wherever the overlay is.
+    #[test]
+    fn an_overlay_is_merged_into_its_base() {
+        let base_dir = scratch("overlay-base");
+        std::fs::write(base_dir.join("pipeline.toml"), format!("{GOOD}\n[site]\nsheet = \"map.csv\"\n")).unwrap();
+        let elsewhere = scratch("overlay-site");
+        let overlay = elsewhere.join("site.toml");
+        std::fs::write(
+            &overlay,
+            format!(
+                "base = \"{}\"\nremove = [\"stages.detect.restart\"]\n[stages.capture.params]\nrate_hz = 5.0\n[stages.detect]\nrealtime_priority = 10\n",
+                base_dir.join("pipeline.toml").display()
+            ),
+        )
+        .unwrap();
+        let config = PipelineConfig::load(&overlay).unwrap();
+        assert!(config.overlay);
+        assert_eq!(config.path, overlay);
+        assert_eq!(config.stages["capture"].params["source"].as_str(), Some("dir:images"), "kept from the base");
+        assert_eq!(config.stages["capture"].params["rate_hz"].as_float(), Some(5.0), "set by the overlay");
+        assert_eq!(config.stages["detect"].restart, RestartPolicy::default(), "removed: the default again");
+        assert_eq!(config.stages["detect"].realtime_priority, Some(10));
+        assert_eq!(config.site.sheet, "map.csv");
+        assert_eq!(config.resolve("map.csv"), base_dir.join("map.csv"));
+        assert_eq!(config.recordings_dir(), base_dir.join("rec"));
+        let again: toml::Table = toml::from_str(&config.resolved_toml()).unwrap();
+        assert_eq!(again, config.resolved);
+    }
+
+    #[test]
+    fn a_bad_overlay_is_refused_naming_the_file_and_entry() {
+        let dir = scratch("overlay-bad");
+        std::fs::write(dir.join("pipeline.toml"), GOOD).unwrap();
+        let load = |text: &str| {
+            let path = dir.join("overlay.toml");
+            std::fs::write(&path, text).unwrap();
+            PipelineConfig::load(&path).unwrap_err()
+        };
+        let e = load("base = \"pipeline.toml\"\nremove = [\"stages.nope\"]\n");
+        assert!(e.file.ends_with("overlay.toml") && e.field.as_deref() == Some("remove") && e.message.contains("stages.nope"), "{e}");
+        let e = load("base = \"missing.toml\"\n");
+        assert!(e.field.as_deref() == Some("base") && e.message.contains("missing.toml"), "{e}");
+        let e = load("base = \"overlay.toml\"\n");
+        assert!(e.message.contains("loop"), "{e}");
+        let e = load("base = \"pipeline.toml\"\n[stages.detect]\nrestart = { mode = \"sometimes\" }\n");
+        assert!(e.stage.as_deref() == Some("detect") && e.field.as_deref() == Some("restart.mode"), "{e}");
+    }
+
+    /// The site is the run's: a stage section carrying its own is refused, not silently used.
+    #[test]
+    fn a_stage_site_is_refused() {
+        let config = parse(&format!("{GOOD}\n[stages.detect.params]\nsite = {{ sheet = \"x.csv\" }}\n")).unwrap();
+        let e = config.stage_params::<toml::Table>("detect").unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("params.site"));
+        assert!(e.message.contains("[site]"), "{e}");
+    }
+
 }

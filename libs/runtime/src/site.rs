@@ -1,6 +1,6 @@
-//! What the localisation stages are configured with besides their own knobs: the robot model,
-//! the tube sheet and the camera. Each stage names them in its `params` (`robot`, `sheet`,
-//! `camera`), so a stage can be swapped or moved to another plant by its section alone.
+//! What the localisation stages are configured with besides their own knobs: the robot model
+//! and the tube sheet, declared once for the run in the pipeline's `[site]` table (every stage
+//! reads the same), and the camera, which the stages that need it name in their `params`.
 
 use crate::config::PipelineConfig;
 use serde::Deserialize;
@@ -8,7 +8,7 @@ use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::tubesheet::{hualong_one, TubeMap};
 use sgloc_geometry::{CameraModel, TubeSheet};
 
-/// The robot and the sheet, as every localisation stage's params name them (`site = {...}`).
+/// The robot and the sheet: the pipeline's `[site]` table.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SiteParams {

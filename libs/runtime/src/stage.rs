@@ -270,7 +270,9 @@ pub fn validate_stage<S: Stage>(config: &PipelineConfig, stage: &str) -> Result<
     check_ports(config, stage, section, S::INPUTS, S::OUTPUTS)?;
     let params: S::Params = config.stage_params(stage)?;
     S::validate(&params, config).map_err(|(field, message)| {
-        ConfigError::new(&config.path, Some(stage), Some(&format!("params.{field}")), message)
+        // The run's `[site]` is no stage's params (the stage that refused it is still named).
+        let field = if field.starts_with("site.") { field } else { format!("params.{field}") };
+        ConfigError::new(&config.path, Some(stage), Some(&field), message)
     })?;
     Ok(params)
 }

@@ -16,7 +16,7 @@ use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::{
     CameraExtrinsics, ClawEstimates, ExtrinsicsReason, GaitEvent, InstallEntry, JointState, MarkerDetections, SnappedClaws,
 };
-use sgloc_runtime::site::{load_camera, SiteParams};
+use sgloc_runtime::site::load_camera;
 use sgloc_runtime::handles::{Input, Output};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::path::PathBuf;
@@ -67,9 +67,6 @@ pub struct ExtrinsicsParams {
     /// How the controller's clock maps to the host's, and how long a frame waits for it.
     #[serde(default)]
     pub controller: sgloc_runtime::controller::ControllerParams,
-    /// The robot model and the tube sheet (`site = { robot = ..., sheet = ... }`).
-    #[serde(default)]
-    pub site: SiteParams,
 }
 
 type FieldError = (String, String);
@@ -108,8 +105,8 @@ struct Loaded {
 
 fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldError> {
     let camera = load_camera(config, "camera", &p.camera)?;
-    let robot = p.site.robot(config)?;
-    let sheet = p.site.sheet(config)?;
+    let robot = config.site.robot(config)?;
+    let sheet = config.site.sheet(config)?;
     if p.corner_sigma_px.is_nan() || p.corner_sigma_px <= 0.0 {
         return Err(("corner_sigma_px".into(), "must be > 0".into()));
     }
@@ -166,7 +163,7 @@ impl Stage for ExtrinsicsStage {
     }
 
     fn new(params: ExtrinsicsParams, ctx: &mut Context) -> Result<Self> {
-        let loaded = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
+        let loaded = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
         let mut core = ExtrinsicsCore::new(loaded.camera.clone(), loaded.robot, loaded.sheet.clone(), settings(&params));
         let state_path = ctx.run_dir.join(format!("{}.state.json", ctx.stage));
         let saved: Option<SavedState> = match std::fs::read_to_string(&state_path) {

@@ -23,7 +23,6 @@ use sgloc_msgs::{
     GaitEvent, GaitEventKind, GuideTube, JointState, PoseClaw, PoseSource, RobotPose, SnappedClaws, CLAW_ANCHORED, CLAW_FROM_KINEMATICS,
     CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_SNAPPED, MAX_LEGS,
 };
-use sgloc_runtime::site::SiteParams;
 use sgloc_runtime::handles::{Input, Output};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
@@ -31,9 +30,6 @@ use std::collections::BTreeMap;
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FuseParams {
-    /// The robot model and the tube sheet (`site = { robot = ..., sheet = ... }`).
-    #[serde(default)]
-    pub site: SiteParams,
     /// How the controller's clock maps to the host's, and how long a frame waits for it.
     #[serde(default)]
     pub controller: sgloc_runtime::controller::ControllerParams,
@@ -277,18 +273,18 @@ impl Stage for FuseStage {
     const OUTPUTS: &'static [PortSpec] = &[POSE.spec()];
 
     fn validate(p: &FuseParams, config: &PipelineConfig) -> Result<(), (String, String)> {
-        let robot = p.site.robot(config)?;
+        let robot = config.site.robot(config)?;
         if robot.legs.is_empty() {
             return Err(("site.robot".into(), "the robot model has no legs: the kinematics need them".into()));
         }
-        p.site.sheet(config)?;
+        config.site.sheet(config)?;
         p.controller.check()?;
         Ok(())
     }
 
     fn new(p: FuseParams, ctx: &mut Context) -> Result<Self> {
-        let robot = p.site.robot(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
-        let sheet = p.site.sheet(&ctx.config).map_err(|(f, m)| anyhow!("params.{f}: {m}"))?;
+        let robot = ctx.config.site.robot(&ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
+        let sheet = ctx.config.site.sheet(&ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
         ctx.info(&format!("{} legs, arm {}", robot.legs.len(), if robot.arm.is_some() { "modelled" } else { "not modelled" }));
         let positions = sgloc_runtime::positions::JsonLines::open(&ctx.run_dir, sgloc_runtime::positions::POSITIONS_FILE)
             .map_err(|e| anyhow!("cannot open the inspection record in {}: {e}", ctx.run_dir.display()))?;

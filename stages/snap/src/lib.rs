@@ -15,7 +15,6 @@ use sgloc_msgs::{
     ClawEstimates, SnappedClaw, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_NEEDS_REVIEW,
     CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, MAX_CLAWS,
 };
-use sgloc_runtime::site::SiteParams;
 use sgloc_runtime::handles::{Input, Output};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
@@ -43,9 +42,6 @@ pub struct SnapParams {
     /// 6 mm, flags only what its consistency check does).
     #[serde(default = "default_off_centre")]
     pub off_centre_mm: f64,
-    /// The robot model and the tube sheet (`site = { robot = ..., sheet = ... }`).
-    #[serde(default)]
-    pub site: SiteParams,
 }
 
 /// What the consistency check said, for the log.
@@ -268,16 +264,16 @@ impl Stage for SnapStage {
         if !(p.off_centre_mm.is_finite() && p.off_centre_mm >= 0.0) {
             return Err(("off_centre_mm".into(), "must be a finite number >= 0 (0: off)".into()));
         }
-        p.site.robot(config)?;
-        p.site.sheet(config)?;
+        config.site.robot(config)?;
+        config.site.sheet(config)?;
         Ok(())
     }
 
     fn new(p: SnapParams, ctx: &mut Context) -> Result<Self> {
-        let site = &p.site;
-        let robot = site.robot(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
-        let sheet = site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("params.{f}: {m}"))?;
-        ctx.info(&format!("snapping to {} (pitch {} mm), ambiguous below {} sigma", p.site.sheet, sheet.pitch_mm(), p.ambiguity_sigmas));
+        let site = &ctx.config.site;
+        let robot = site.robot(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        let sheet = site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        ctx.info(&format!("snapping to {} (pitch {} mm), ambiguous below {} sigma", site.sheet, sheet.pitch_mm(), p.ambiguity_sigmas));
         let mut core = SnapCore::new(robot, sheet, p.ambiguity_sigmas).with_off_centre_mm(p.off_centre_mm);
         let mut saved = Vec::new();
         if let Some(state) = ctx.load_state::<SnapState>()? {
