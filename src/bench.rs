@@ -79,20 +79,6 @@ const FRAMES: &str = "sgloc/camera0/frames";
 const DETECTIONS: &str = "sgloc/camera0/marker_detections";
 const POSE: &str = "sgloc/robot/pose";
 
-/// The bench session at one resolution: install, a cycle of 4 columns out and one back (a round
-/// trip, so it plays again and again without a jump), rendered at video rate: 126 frames a
-/// cycle, so a swinging leg's marker moves about 5 px a frame at 2560x1440 (faster than the
-/// robot's legs at 60 frames/s), as tracked detection sees a real camera's stream.
-fn scenario_text(w: u32, h: u32) -> String {
-    format!(
-        "# sgloc bench: a round trip at video rate, so the session can be played again and again.\n\
-         name = \"bench-{w}x{h}\"\n[camera]\nwidth_px = {w}\nheight_px = {h}\n\
-         [gait]\ninstall_frames = 2\nbody_move_frames = 24\nleg_release_frames = 4\nleg_swing_frames = 16\n\
-         leg_anchor_frames = 4\nsettled_frames = 6\nframe_interval_ms = 17\n\
-         [[path]]\ncols = 4\ncycles = 1\n[[path]]\ncols = -4\ncycles = 1\n"
-    )
-}
-
 /// `pipeline.toml` streaming the bench session at `rate_hz`, `plays` times, without scoring.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn pipeline_for(
@@ -116,31 +102,6 @@ pub(crate) fn pipeline_for(
         .set("stages.capture.params.log_every_n", rate_hz.round().max(1.0) as i64)
         .set("stages.detect.params.mode", detect_mode)
         .write(out, name)
-}
-
-/// p50 / p99 (nearest rank) of `values`, scaled by `scale`.
-pub(crate) fn quantiles(values: &[u64], scale: f64) -> Value {
-    if values.is_empty() {
-        return json!({"p50": null, "p99": null, "count": 0});
-    }
-    let mut v = values.to_vec();
-    v.sort_unstable();
-    let at = |q: f64| sgloc_runtime::stats::nearest_rank(&v, q).map_or(0.0, |x| x as f64 * scale);
-    json!({"p50": at(0.50), "p99": at(0.99), "max": *v.last().unwrap() as f64 * scale, "count": v.len()})
-}
-
-/// Every stage's measurements of a run (restarts merged into their stage).
-pub(crate) fn read_stats(run_dir: &Path) -> Result<BTreeMap<String, Vec<StageStats>>> {
-    let dir = run_dir.join("stats");
-    let mut out: BTreeMap<String, Vec<StageStats>> = BTreeMap::new();
-    for entry in std::fs::read_dir(&dir).with_context(|| format!("no measurements in {}", dir.display()))? {
-        let path = entry?.path();
-        if path.extension().is_some_and(|e| e == "json") {
-            let s: StageStats = serde_json::from_slice(&std::fs::read(&path)?).with_context(|| format!("{}", path.display()))?;
-            out.entry(s.stage.clone()).or_default().push(s);
-        }
-    }
-    Ok(out)
 }
 
 /// Samples the size of this run's shared-memory files until stopped; the peak, bytes.
@@ -223,7 +184,7 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
     if end? != RunEnd::Completed {
         bail!("bench run {run_id} did not complete; stage logs in {}", options.out.join("stages.log").display());
     }
-    let stats = read_stats(&run_dir)?;
+    let stats = StageStats::read_run(&run_dir)?;
     let all = |stage: &str| stats.get(stage).map(|v| v.as_slice()).unwrap_or(&[]);
     let series = |stage: &str, pick: &dyn Fn(&StageStats) -> Vec<(u64, u64)>| -> Vec<(u64, u64)> {
         all(stage).iter().flat_map(pick).collect()
@@ -273,7 +234,7 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
         for r in runs.iter().flat_map(|s| &s.process.records).filter(|r| steady(r.0)) {
             *per_frame.entry(r.0).or_default() += r.1;
         }
-        stages_ms.insert(stage.clone(), quantiles(&per_frame.into_values().collect::<Vec<_>>(), 1e-6));
+        stages_ms.insert(stage.clone(), crate::harness::quantiles(&per_frame.into_values().collect::<Vec<_>>(), 1e-6));
         // The stage's own measurements of parts of its work (detection alone, a solve).
         let mut custom: BTreeMap<&str, Vec<u64>> = BTreeMap::new();
         for s in runs {
@@ -282,14 +243,14 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
             }
         }
         for (name, v) in custom {
-            measures_ms.insert(format!("{stage}.{name}"), quantiles(&v, 1e-6));
+            measures_ms.insert(format!("{stage}.{name}"), crate::harness::quantiles(&v, 1e-6));
         }
         rss_mb.insert(stage.clone(), json!(runs.iter().map(|s| s.memory.peak_rss_mb).fold(0.0, f64::max)));
         for s in runs {
             for (port, h) in &s.hops {
                 let v: Vec<u64> = h.records.iter().filter(|r| steady(r.0)).map(|r| r.1).collect();
                 hops.extend(&v);
-                hop_by_input.insert(format!("{stage}.{port}"), quantiles(&v, 1e-3));
+                hop_by_input.insert(format!("{stage}.{port}"), crate::harness::quantiles(&v, 1e-3));
             }
             frame_bytes += s.frame_bytes_received;
             copied += s.frame_bytes_copied;
@@ -311,10 +272,10 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
         "warmup_frames": warmup,
         "stages_ms": stages_ms,
         "measures_ms": measures_ms,
-        "after_detect_ms": quantiles(&after_detect, 1e-6),
-        "hop_us": quantiles(&hops, 1e-3),
+        "after_detect_ms": crate::harness::quantiles(&after_detect, 1e-6),
+        "hop_us": crate::harness::quantiles(&hops, 1e-3),
         "hop_us_by_input": hop_by_input,
-        "end_to_end_ms": quantiles(&e2e, 1e-6),
+        "end_to_end_ms": crate::harness::quantiles(&e2e, 1e-6),
         "rss_mb": rss_mb,
         "shm_mb": shm_peak as f64 / (1 << 20) as f64,
         "frame_bytes_received": frame_bytes,
@@ -326,31 +287,8 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
 
 /// The Python reference's time per processed frame on the bench session's frames.
 fn python_ms_per_frame(options: &BenchOptions, python: &Path, scenario: &Path, camera: &Path) -> Result<f64> {
-    let report = crate::eval::run_python_reference(&options.pipelines, python, scenario, camera, &options.out)?;
+    let report = crate::harness::run_python_reference(&options.pipelines, python, scenario, camera, &options.out)?;
     report["ms_per_frame"].as_f64().context("the Python reference reported no ms_per_frame")
-}
-
-/// The bench session at `w`x`h` under `out`: its scenario file, the camera calibrated on its
-/// chessboard views (as an operator would), and its frame count; rendered once, then cached.
-pub(crate) fn prepare_session(out: &Path, w: u32, h: u32) -> Result<(PathBuf, PathBuf, u64)> {
-    let key = format!("{w}x{h}");
-    let scenario = out.join(format!("bench-{key}.toml"));
-    std::fs::write(&scenario, scenario_text(w, h)).with_context(|| format!("cannot write {}", scenario.display()))?;
-    let sim = sgloc_sim::Simulator::load(&scenario)?;
-    let play_length = sim.frame_count() as u64;
-    let seed = sim.scenario().seed;
-    eprintln!("sgloc: session {key}: rendering {play_length} frames and the calibration views (cached after the first time)");
-    let cached = sgloc_sim::dataset::CachedSession::new(sim);
-    let mut bar = crate::progress::Bar::new("render");
-    for i in 0..play_length as u32 {
-        cached.frame_png(i)?;
-        bar.update(i + 1, play_length as u32);
-    }
-    bar.finish();
-    let camera_dir = out.join(format!("camera-{key}"));
-    std::fs::create_dir_all(&camera_dir)?;
-    let camera = crate::eval::calibrate_camera(&scenario, &camera_dir, seed)?;
-    Ok((scenario, camera, play_length))
 }
 
 pub fn run(options: &BenchOptions) -> Result<Value> {
@@ -373,7 +311,7 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
     let mut speedup = serde_json::Map::new();
     for &(w, h) in &options.resolutions {
         let key = format!("{w}x{h}");
-        let (scenario, camera, play_length) = prepare_session(&options.out, w, h)?;
+        let (scenario, camera, play_length) = crate::harness::bench_session(&options.out, w, h)?;
         let mut trials = Vec::new();
         for &rate in &options.rates_hz {
             eprintln!("sgloc bench {key}: {rate} frames/s for {} s", options.seconds);
@@ -461,7 +399,7 @@ fn wakeup_floor_us() -> Result<Value> {
     }
     tx.send(&0u64.to_le_bytes())?;
     let samples = receiver.join().map_err(|_| anyhow::anyhow!("wake-up probe thread failed"))?;
-    Ok(quantiles(&samples, 1e-3))
+    Ok(crate::harness::quantiles(&samples, 1e-3))
 }
 
 fn machine() -> Value {
@@ -571,9 +509,9 @@ mod tests {
     #[test]
     fn quantiles_are_nearest_rank() {
         let v: Vec<u64> = (1..=100).collect();
-        let q = quantiles(&v, 1.0);
+        let q = crate::harness::quantiles(&v, 1.0);
         assert_eq!((q["p50"].as_f64(), q["p99"].as_f64(), q["max"].as_f64()), (Some(50.0), Some(99.0), Some(100.0)));
-        assert_eq!(quantiles(&[], 1.0)["p50"], Value::Null);
+        assert_eq!(crate::harness::quantiles(&[], 1.0)["p50"], Value::Null);
     }
 
     #[test]
@@ -585,7 +523,7 @@ mod tests {
 
     #[test]
     fn the_bench_session_returns_to_its_start() {
-        let s = sgloc_sim::scenario::Scenario::parse(&scenario_text(1920, 1080), "bench").unwrap();
+        let s = sgloc_sim::scenario::Scenario::parse(&crate::harness::bench_scenario_text(1920, 1080), "bench").unwrap();
         let total: (i32, i32) = (1..=s.cycles()).map(|c| s.step(c).unwrap()).fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
         assert_eq!(total, (0, 0));
         assert_eq!((s.camera.width_px, s.camera.height_px), (1920, 1080));

@@ -7,6 +7,7 @@
 use crate::launcher;
 use anyhow::{bail, Context as _, Result};
 use serde_json::{json, Value};
+use sgloc_runtime::stats::StageStats;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -130,35 +131,6 @@ fn scenario_for_run(base: &Path, r: u32, out: &Path) -> Result<(PathBuf, u64)> {
     Ok((path, seed))
 }
 
-/// Intrinsics as an operator gets them: Zhang calibration on the session's chessboard views.
-pub(crate) fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBuf> {
-    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
-    let spec = cached.sim.scenario().calibration.clone();
-    let path = out.join(format!("camera-seed{seed}.yml"));
-    // The calibration of a session's views is kept beside them in the render cache (it is a
-    // function of those images and the search recipe, `v2` since the search at 960 px first):
-    // a repeated eval does not search the boards again.
-    let kept = cached.dir.join("calibration-zhang-opencv-v2.yml");
-    if let Ok(text) = std::fs::read(&kept) {
-        std::fs::write(&path, text)?;
-        return Ok(path);
-    }
-    let dir = out.join(format!("calibration-seed{seed}"));
-    std::fs::create_dir_all(&dir)?;
-    let mut images = Vec::new();
-    for k in 0..spec.views {
-        let path = dir.join(format!("{k:02}.png"));
-        std::fs::write(&path, cached.calibration_png(k)?)?;
-        images.push(path);
-    }
-    let board = crate::chessboard::Board { cols: spec.inner_corners[0] as i32, rows: spec.inner_corners[1] as i32 };
-    let c = crate::chessboard::calibrate(board, spec.square_mm, false, &images, None)?;
-    let yaml = crate::chessboard::calibration_yaml(&c, board, spec.square_mm, false);
-    std::fs::write(&path, &yaml)?;
-    let _ = sgloc_sim::dataset::write_atomic(&kept, yaml.as_bytes());
-    Ok(path)
-}
-
 /// `pipelines/<file>` pointed at this run's scenario and camera, with the update on or off.
 fn pipeline_for(pipelines: &Path, file: &str, scenario: &Path, camera: &Path, dynamic: bool, out: &Path, name: &str) -> Result<PathBuf> {
     crate::harness::Variant::of(&pipelines.join(file))?
@@ -185,7 +157,7 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
     for r in 0..options.runs {
         let (scenario, seed) = scenario_for_run(&options.scenario, r, &options.out)?;
         seeds.push(seed);
-        let camera = calibrate_camera(&scenario, &options.out, seed)?;
+        let camera = crate::harness::calibrate_camera(&scenario, &options.out, seed)?;
         for (m, (method, file)) in METHODS.iter().enumerate() {
             for (u, (update, dynamic)) in UPDATES.iter().enumerate() {
                 let name = format!("{method}-{update}-seed{seed}");
@@ -310,7 +282,7 @@ fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> (Result<
         Ok(scene) => (|| -> Result<PathBuf> {
             let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(&scene.path)?);
             cached.render_missing(&mut |_| {})?;
-            calibrate_camera(&scene.path, out, u64::from(k))
+            crate::harness::calibrate_camera(&scene.path, out, u64::from(k))
         })()
         .map_err(|e| format!("calibration: {e:#}")),
         Err(e) => Err(e.clone()),
@@ -447,7 +419,7 @@ pub fn campaign_table(report: &Value) -> String {
 /// as sgloc's paper method with the update: its errors, its time per frame, and how far its
 /// claw estimates are from sgloc's.
 fn python_reference(options: &EvalOptions, python: &Path, sgloc: &Value, sgloc_ms: Option<f64>, scenario: &Path, camera: &Path) -> Result<Value> {
-    let reference = run_python_reference(&options.pipelines, python, scenario, camera, &options.out)?;
+    let reference = crate::harness::run_python_reference(&options.pipelines, python, scenario, camera, &options.out)?;
     // Claw by claw at every scored position.
     let mut diffs = Vec::new();
     for e in reference["estimates"].as_array().into_iter().flatten() {
@@ -474,50 +446,14 @@ fn python_reference(options: &EvalOptions, python: &Path, sgloc: &Value, sgloc_m
 
 /// Capture to `RobotPose`, p50 over a run's frames, ms (the fuse stage's measurements).
 fn end_to_end_p50_ms(run_dir: &Path) -> Result<Option<f64>> {
-    let stats = crate::bench::read_stats(run_dir)?;
+    let stats = StageStats::read_run(run_dir)?;
     let e2e: Vec<u64> = stats
         .get("fuse")
         .into_iter()
         .flatten()
         .flat_map(|s| s.since_capture.values().flat_map(|x| x.records.iter().map(|r| r.1)))
         .collect();
-    Ok(crate::bench::quantiles(&e2e, 1e-6)["p50"].as_f64())
-}
-
-/// Runs `reference/paper_method.py` on the session of `scenario`, written as a dataset under
-/// `out` for the run, with the given intrinsics; its JSON report (also `out/python-reference.json`).
-pub(crate) fn run_python_reference(pipelines: &Path, python: &Path, scenario: &Path, camera: &Path, out: &Path) -> Result<Value> {
-    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
-    let dataset = out.join("dataset");
-    let _ = std::fs::remove_dir_all(&dataset);
-    sgloc_sim::dataset::write_dataset(&cached, &dataset, &mut |_, _| {})?;
-    let out_json = out.join("python-reference.json");
-    let report = run_reference_script(pipelines, python, &dataset, camera, &out_json);
-    let _ = std::fs::remove_dir_all(&dataset);
-    report
-}
-
-fn run_reference_script(pipelines: &Path, python: &Path, dataset: &Path, camera: &Path, out_json: &Path) -> Result<Value> {
-    let script = pipelines.join("reference/paper_method.py");
-    let out = std::process::Command::new(python)
-        .arg(&script)
-        .arg(dataset)
-        .arg("--camera")
-        .arg(camera)
-        .arg("--json")
-        .arg(out_json)
-        .output()
-        .with_context(|| format!("cannot run {} {}", python.display(), script.display()))?;
-    if !out.status.success() {
-        bail!(
-            "{} {} failed (pip install -r reference/requirements.txt in its environment): {}",
-            python.display(),
-            script.display(),
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    let text = std::fs::read_to_string(out_json).with_context(|| format!("{}: not written", out_json.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}", out_json.display()))
+    Ok(crate::harness::quantiles(&e2e, 1e-6)["p50"].as_f64())
 }
 
 /// Durations the stages measured of their own work over the runs (`<run>/stats/`), ns.
@@ -539,7 +475,7 @@ struct MethodTiming {
 
 impl Timing {
     fn add(&mut self, method: &str, run_dir: &Path) -> Result<()> {
-        let stats = crate::bench::read_stats(run_dir)?;
+        let stats = StageStats::read_run(run_dir)?;
         let m = self.methods.entry(method.to_owned()).or_default();
         for s in stats.get("extrinsics").into_iter().flatten() {
             if let Some(solves) = s.custom.get("extrinsics_solve") {
@@ -563,7 +499,7 @@ impl Timing {
     }
 
     fn report(&self) -> Value {
-        let q = |v: &[u64]| crate::bench::quantiles(v, 1e-6);
+        let q = |v: &[u64]| crate::harness::quantiles(v, 1e-6);
         let by_method: BTreeMap<&String, Value> = self
             .methods
             .iter()

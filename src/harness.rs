@@ -1,8 +1,11 @@
 //! What the tools (eval, bench, soak, clocks) share: a variant of one of the repository's
-//! pipelines, written as an overlay on it (`base = ...` and only what the variant changes), so
-//! a variant is edited as parsed TOML and reads as what it changes.
+//! pipelines, written as an overlay on it (`base = ...` and only what the variant changes, so
+//! a variant is edited as parsed TOML and reads as what it changes); the simulated sessions
+//! they play and the camera calibrated on their views; the Python reference of the paper's
+//! method; and the quantiles their reports give.
 
-use anyhow::{Context as _, Result};
+use anyhow::{bail, Context as _, Result};
+use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
 /// A pipeline variant: the base file and the values it sets or removes.
@@ -79,6 +82,119 @@ impl Variant {
         std::fs::write(&path, toml::to_string(&file)?).with_context(|| format!("cannot write {}", path.display()))?;
         Ok(path)
     }
+}
+
+/// Intrinsics as an operator gets them: Zhang calibration on the session's chessboard views.
+pub fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBuf> {
+    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
+    let spec = cached.sim.scenario().calibration.clone();
+    let path = out.join(format!("camera-seed{seed}.yml"));
+    // The calibration of a session's views is kept beside them in the render cache (it is a
+    // function of those images and the search recipe, `v2` since the search at 960 px first):
+    // a repeated eval does not search the boards again.
+    let kept = cached.dir.join("calibration-zhang-opencv-v2.yml");
+    if let Ok(text) = std::fs::read(&kept) {
+        std::fs::write(&path, text)?;
+        return Ok(path);
+    }
+    let dir = out.join(format!("calibration-seed{seed}"));
+    std::fs::create_dir_all(&dir)?;
+    let mut images = Vec::new();
+    for k in 0..spec.views {
+        let path = dir.join(format!("{k:02}.png"));
+        std::fs::write(&path, cached.calibration_png(k)?)?;
+        images.push(path);
+    }
+    let board = crate::chessboard::Board { cols: spec.inner_corners[0] as i32, rows: spec.inner_corners[1] as i32 };
+    let c = crate::chessboard::calibrate(board, spec.square_mm, false, &images, None)?;
+    let yaml = crate::chessboard::calibration_yaml(&c, board, spec.square_mm, false);
+    std::fs::write(&path, &yaml)?;
+    let _ = sgloc_sim::dataset::write_atomic(&kept, yaml.as_bytes());
+    Ok(path)
+}
+
+/// Runs `reference/paper_method.py` on the session of `scenario`, written as a dataset under
+/// `out` for the run, with the given intrinsics; its JSON report (also `out/python-reference.json`).
+pub fn run_python_reference(pipelines: &Path, python: &Path, scenario: &Path, camera: &Path, out: &Path) -> Result<Value> {
+    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
+    let dataset = out.join("dataset");
+    let _ = std::fs::remove_dir_all(&dataset);
+    sgloc_sim::dataset::write_dataset(&cached, &dataset, &mut |_, _| {})?;
+    let out_json = out.join("python-reference.json");
+    let report = run_reference_script(pipelines, python, &dataset, camera, &out_json);
+    let _ = std::fs::remove_dir_all(&dataset);
+    report
+}
+
+fn run_reference_script(pipelines: &Path, python: &Path, dataset: &Path, camera: &Path, out_json: &Path) -> Result<Value> {
+    let script = pipelines.join("reference/paper_method.py");
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .arg(dataset)
+        .arg("--camera")
+        .arg(camera)
+        .arg("--json")
+        .arg(out_json)
+        .output()
+        .with_context(|| format!("cannot run {} {}", python.display(), script.display()))?;
+    if !out.status.success() {
+        bail!(
+            "{} {} failed (pip install -r reference/requirements.txt in its environment): {}",
+            python.display(),
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let text = std::fs::read_to_string(out_json).with_context(|| format!("{}: not written", out_json.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}", out_json.display()))
+}
+
+/// p50 / p99 (nearest rank) of `values`, scaled by `scale`.
+pub fn quantiles(values: &[u64], scale: f64) -> Value {
+    if values.is_empty() {
+        return json!({"p50": null, "p99": null, "count": 0});
+    }
+    let mut v = values.to_vec();
+    v.sort_unstable();
+    let at = |q: f64| sgloc_runtime::stats::nearest_rank(&v, q).map_or(0.0, |x| x as f64 * scale);
+    json!({"p50": at(0.50), "p99": at(0.99), "max": *v.last().unwrap() as f64 * scale, "count": v.len()})
+}
+
+/// The bench session at one resolution: install, a cycle of 4 columns out and one back (a round
+/// trip, so it plays again and again without a jump), rendered at video rate: 126 frames a
+/// cycle, so a swinging leg's marker moves about 5 px a frame at 2560x1440 (faster than the
+/// robot's legs at 60 frames/s), as tracked detection sees a real camera's stream.
+pub fn bench_scenario_text(w: u32, h: u32) -> String {
+    format!(
+        "# sgloc bench: a round trip at video rate, so the session can be played again and again.\n\
+         name = \"bench-{w}x{h}\"\n[camera]\nwidth_px = {w}\nheight_px = {h}\n\
+         [gait]\ninstall_frames = 2\nbody_move_frames = 24\nleg_release_frames = 4\nleg_swing_frames = 16\n\
+         leg_anchor_frames = 4\nsettled_frames = 6\nframe_interval_ms = 17\n\
+         [[path]]\ncols = 4\ncycles = 1\n[[path]]\ncols = -4\ncycles = 1\n"
+    )
+}
+
+/// The bench session at `w`x`h` under `out`: its scenario file, the camera calibrated on its
+/// chessboard views (as an operator would), and its frame count; rendered once, then cached.
+pub fn bench_session(out: &Path, w: u32, h: u32) -> Result<(PathBuf, PathBuf, u64)> {
+    let key = format!("{w}x{h}");
+    let scenario = out.join(format!("bench-{key}.toml"));
+    std::fs::write(&scenario, bench_scenario_text(w, h)).with_context(|| format!("cannot write {}", scenario.display()))?;
+    let sim = sgloc_sim::Simulator::load(&scenario)?;
+    let play_length = sim.frame_count() as u64;
+    let seed = sim.scenario().seed;
+    eprintln!("sgloc: session {key}: rendering {play_length} frames and the calibration views (cached after the first time)");
+    let cached = sgloc_sim::dataset::CachedSession::new(sim);
+    let mut bar = crate::progress::Bar::new("render");
+    for i in 0..play_length as u32 {
+        cached.frame_png(i)?;
+        bar.update(i + 1, play_length as u32);
+    }
+    bar.finish();
+    let camera_dir = out.join(format!("camera-{key}"));
+    std::fs::create_dir_all(&camera_dir)?;
+    let camera = calibrate_camera(&scenario, &camera_dir, seed)?;
+    Ok((scenario, camera, play_length))
 }
 
 #[cfg(test)]

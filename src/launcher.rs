@@ -192,55 +192,6 @@ fn progress_line(run_dir: &Path) -> Option<(u32, u32, String)> {
     Some((done, total, extra))
 }
 
-/// The per-cycle table of a run's summary, for the end of `sgloc run`.
-pub fn cycle_table(summary: &serde_json::Value) -> String {
-    let mut out = String::new();
-    let Some(cycles) = summary["cycles"].as_array() else { return out };
-    let num = |v: &serde_json::Value| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.2}"));
-    out.push_str("cycle  claw: tube (true tube if wrong) error mm [flags]\n");
-    for c in cycles {
-        let claws: Vec<String> = c["claws"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .map(|k| {
-                let tube = |t: &serde_json::Value| match (t[0].as_i64(), t[1].as_i64()) {
-                    (Some(r), Some(col)) => format!("R{r}C{col}"),
-                    _ => "unseen".into(),
-                };
-                let wrong = k["tube"].is_array() && k["tube"] != k["true_tube"];
-                let flags: Vec<&str> = k["flags"].as_array().into_iter().flatten().filter_map(|f| f.as_str()).collect();
-                format!(
-                    "{}: {}{} {}{}",
-                    k["claw"],
-                    tube(&k["tube"]),
-                    if wrong { format!(" (true {})", tube(&k["true_tube"])) } else { String::new() },
-                    num(&k["error_mm"]),
-                    if flags.is_empty() { String::new() } else { format!(" [{}]", flags.join(",")) }
-                )
-            })
-            .collect();
-        out.push_str(&format!("{:>5}  {}\n", c["cycle"].as_u64().unwrap_or(0), claws.join("   ")));
-    }
-    let claws = &summary["claws"];
-    let err = &summary["claw_error_mm"];
-    out.push_str(&format!(
-        "claws: {} estimates, {} in their true tube, {} corrected, {} flagged for review, {} wrong and unflagged; error mean {} max {} p95 {} mm; body error mean {} mm; probe guides right {}/{}\n",
-        claws["estimates"],
-        claws["in_true_tube"],
-        claws["corrected"],
-        claws["needs_review"],
-        claws["wrong_unflagged"],
-        num(&err["mean"]),
-        num(&err["max"]),
-        num(&err["p95"]),
-        num(&summary["body_error_mm"]["mean"]),
-        summary["probe_guides"]["right_tubes"],
-        summary["probe_guides"]["cycles"],
-    ));
-    out
-}
-
 /// Outcome of a run, for the exit code.
 #[derive(Debug, PartialEq, Eq)]
 pub enum RunEnd {
@@ -542,10 +493,10 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     if let Err(e) = sgloc_runtime::shm::remove_run_files(&run_id) {
         eprintln!("sgloc: {e:#}");
     }
+    // What a scoring sink summed up, as it wrote it (the launcher knows no summary's format).
     let summary_path = run_dir.join("summary.json");
-    let summary = if options.report { std::fs::read_to_string(&summary_path).ok() } else { None };
-    if let Some(summary) = summary.and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()) {
-        println!("{}", cycle_table(&summary));
+    if let (true, Ok(text)) = (options.report, std::fs::read_to_string(run_dir.join("summary.txt"))) {
+        println!("{text}");
         println!("summary: {}", summary_path.display());
     }
     // The session's report, from what the run recorded (`sgloc report` writes it again).
@@ -725,31 +676,5 @@ fn stop_all(stages: &mut BTreeMap<String, StageProcess>, grace: Duration) {
                 }
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_cycle_table_names_wrong_tubes_and_flags() {
-        let summary = serde_json::json!({
-            "claws": {"estimates": 2, "in_true_tube": 1, "corrected": 0, "needs_review": 1, "wrong_unflagged": 0},
-            "claw_error_mm": {"mean": 1.0, "max": 2.0, "p95": 2.0},
-            "body_error_mm": {"mean": 0.5},
-            "probe_guides": {"cycles": 1, "right_tubes": 1},
-            "cycles": [{"cycle": 3, "claws": [
-                {"claw": 1, "tube": [5, 9], "true_tube": [5, 9], "error_mm": 1.0, "flags": []},
-                {"claw": 2, "tube": [6, 9], "true_tube": [5, 11], "error_mm": 2.0, "flags": ["needs_review"]},
-                {"claw": 3, "tube": null, "true_tube": [5, 13], "error_mm": null, "flags": []}
-            ]}]
-        });
-        let table = cycle_table(&summary);
-        let row = table.lines().find(|l| l.trim_start().starts_with("3 ")).unwrap();
-        assert!(row.contains("1: R5C9 1.00"), "{row}");
-        assert!(row.contains("2: R6C9 (true R5C11) 2.00 [needs_review]"), "{row}");
-        assert!(row.contains("3: unseen -"), "{row}");
-        assert!(table.contains("1 flagged for review"), "{table}");
     }
 }

@@ -14,7 +14,7 @@
 use crate::launcher::{self, RunEnd, RunOptions};
 use anyhow::{bail, Context as _, Result};
 use serde_json::{json, Value};
-use sgloc_runtime::stats::Vitals;
+use sgloc_runtime::stats::{StageStats, Vitals};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -212,7 +212,7 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
         }
         total
     };
-    let stats = crate::bench::read_stats(run_dir).ok().filter(|s| !s.is_empty());
+    let stats = StageStats::read_run(run_dir).ok().filter(|s| !s.is_empty());
     let sent_total = |stage: &str, topic: &str| -> Option<u64> {
         stats.as_ref().map(|s| s.get(stage).into_iter().flatten().filter_map(|x| x.sent.get(topic)).sum())
     };
@@ -269,7 +269,7 @@ pub fn run(options: &SoakOptions) -> Result<Value> {
     }
     std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
     let (w, h) = options.resolution;
-    let (scenario, camera, play_length) = crate::bench::prepare_session(&options.out, w, h)?;
+    let (scenario, camera, play_length) = crate::harness::bench_session(&options.out, w, h)?;
     let frames = (options.hours * 3600.0 * options.rate_hz).ceil() as u64;
     let plays = u32::try_from(frames.div_ceil(play_length)).context("--hours: too many plays")?;
     let name = format!("soak-{w}x{h}-{}hz", options.rate_hz).replace('.', "_");

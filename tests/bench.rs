@@ -2,7 +2,7 @@
 //! rate, one play of the bench session. It checks the report's contract and what the figures
 //! must satisfy whatever the machine: every frame reached `RobotPose`, no frame byte was copied
 //! between processes, the frame pool is sized to its readers, every stage measured itself.
-//! The figures themselves are for `sgloc bench` at its defaults (README, "Results").
+//! The figures themselves are for `sgloc bench` at its defaults (docs/results.md).
 
 mod common;
 

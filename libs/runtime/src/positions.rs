@@ -1,5 +1,5 @@
 //! The inspection record, `<run>/positions.jsonl`: one line per completed crawl cycle, what
-//! the plant keeps and the eddy-current team reads (a contract: its fields are in the README).
+//! the plant keeps and the eddy-current team reads (a contract: its fields are in docs/design.md).
 //!
 //! The fuse stage writes it, on a plant pipeline as on a simulated one. On a simulated source
 //! the score stage writes the truth of the same cycles beside it, in

@@ -269,6 +269,22 @@ impl StageStats {
         }
     }
 
+    /// Every stage's measurements of a run, as `write` left them (restarts merged into their
+    /// stage, one entry per attempt).
+    pub fn read_run(run_dir: &Path) -> anyhow::Result<BTreeMap<String, Vec<StageStats>>> {
+        use anyhow::Context as _;
+        let dir = run_dir.join("stats");
+        let mut out: BTreeMap<String, Vec<StageStats>> = BTreeMap::new();
+        for entry in std::fs::read_dir(&dir).with_context(|| format!("no measurements in {}", dir.display()))? {
+            let path = entry?.path();
+            if path.extension().is_some_and(|e| e == "json") {
+                let s: StageStats = serde_json::from_slice(&std::fs::read(&path)?).with_context(|| format!("{}", path.display()))?;
+                out.entry(s.stage.clone()).or_default().push(s);
+            }
+        }
+        Ok(out)
+    }
+
     /// Writes the file (taking the memory reading now); a failure is reported, not fatal.
     pub fn write(&mut self, run_dir: &Path) -> anyhow::Result<PathBuf> {
         self.memory = Memory::of_this_process();

@@ -1,4 +1,4 @@
-//! Datasets (a contract other tools read; see the README) and the render cache.
+//! Datasets (a contract other tools read; see docs/design.md, "The dataset") and the render cache.
 //!
 //! A dataset directory holds `frames/NNNNNN.png` (8-bit grey, lossless), `truth.jsonl` (one
 //! `TruthRecord` per frame), `events.jsonl` (the gait events), `camera_true.yml` (the true

@@ -1,10 +1,13 @@
 //! `sgloc-score`: a sink for pipelines with a simulated source. It compares every output with
 //! the simulator's `GroundTruth`, logs the errors as time series, and writes
-//! `recordings/<run>/summary.json` (the contract in the README). It is the only stage that
+//! `recordings/<run>/summary.json` (the contract in docs/design.md) and, as text, `summary.txt`
+//! (what `sgloc run` prints at its end). It is the only stage that
 //! reads the truth, and nothing reads what it writes during the run.
 //!
 //! Claw estimates are scored where each crawl cycle completes (the truth's first settled frame
 //! of a cycle), as the paper does: 4 claws x 40 positions on the default session.
+
+pub mod table;
 
 use anyhow::{Context as _, Result};
 use serde::{Deserialize, Serialize};
@@ -399,11 +402,12 @@ impl ScoreStage {
     }
 
     fn write(&self, ctx: &Context) -> Result<()> {
-        let summary = self.scorer.summary(&ctx.run_id, &self.scenario, &self.method, self.dynamic_update);
-        let tmp = self.out.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_vec_pretty(&summary)?)
-            .and_then(|_| std::fs::rename(&tmp, &self.out))
-            .with_context(|| format!("cannot write {}", self.out.display()))
+        let summary = serde_json::to_value(self.scorer.summary(&ctx.run_id, &self.scenario, &self.method, self.dynamic_update))?;
+        let text = self.out.with_extension("txt");
+        for (path, bytes) in [(&self.out, serde_json::to_vec_pretty(&summary)?), (&text, table::cycle_table(&summary).into_bytes())] {
+            sgloc_runtime::write_atomic(path, &bytes).with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        Ok(())
     }
 }
 

@@ -9,7 +9,7 @@
 pub mod core;
 
 use crate::core::{Change, ExtrinsicsCore, FrameInput, Method, SavedState, Settings};
-use anyhow::{anyhow, Context as _, Result};
+use anyhow::{anyhow, Result};
 use nalgebra::Point2;
 use serde::Deserialize;
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
@@ -19,7 +19,6 @@ use sgloc_msgs::{
 use sgloc_runtime::site::load_camera;
 use sgloc_runtime::handles::{Input, Output};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
-use std::path::PathBuf;
 
 fn default_sigma() -> f64 {
     0.1
@@ -139,7 +138,6 @@ pub struct ExtrinsicsStage {
     /// The controller's readings and events on the host's clock; `None` without a controller
     /// (then every claw counts as anchored).
     controller: Option<sgloc_runtime::controller::ControllerTrack>,
-    state_path: PathBuf,
     camera: CameraModel,
     last_published: Option<CameraExtrinsics>,
 }
@@ -165,17 +163,14 @@ impl Stage for ExtrinsicsStage {
     fn new(params: ExtrinsicsParams, ctx: &mut Context) -> Result<Self> {
         let loaded = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
         let mut core = ExtrinsicsCore::new(loaded.camera.clone(), loaded.robot, loaded.sheet.clone(), settings(&params));
-        let state_path = ctx.run_dir.join(format!("{}.state.json", ctx.stage));
-        let saved: Option<SavedState> = match std::fs::read_to_string(&state_path) {
-            Ok(text) => Some(serde_json::from_str(&text).with_context(|| format!("{}: unreadable", state_path.display()))?),
-            Err(_) => None,
-        };
+        // A restart takes up the extrinsics it had (the runtime's resume state, as every stage's).
+        let saved: Option<SavedState> = ctx.load_state()?;
         match &saved {
             Some(s) => {
                 core.resume(s);
                 ctx.warn(&format!(
                     "resuming from {}: extrinsics version {} of frame {} ({}), {} claws in known tubes",
-                    state_path.display(),
+                    ctx.state_path().display(),
                     s.version,
                     s.sequence,
                     s.reason,
@@ -204,7 +199,7 @@ impl Stage for ExtrinsicsStage {
         if let Some(c) = &controller {
             ctx.info(&describe_controller(c.params()));
         }
-        Ok(Self { core, waiting: Default::default(), controller, state_path, camera: loaded.camera, last_published: None })
+        Ok(Self { core, waiting: Default::default(), controller, camera: loaded.camera, last_published: None })
     }
 
     fn on_start(&mut self, ctx: &mut Context) -> Result<()> {
@@ -434,10 +429,7 @@ impl ExtrinsicsStage {
             if let Some(state) = self.core.save() {
                 // Written before anything else happens, and atomically: a kill now leaves the
                 // old state or the new one, never half of one.
-                let tmp = self.state_path.with_extension("json.tmp");
-                std::fs::write(&tmp, serde_json::to_vec_pretty(&state)?)
-                    .and_then(|_| std::fs::rename(&tmp, &self.state_path))
-                    .with_context(|| format!("cannot save {}", self.state_path.display()))?;
+                ctx.save_state(&state)?;
             }
         }
         Ok(())
