@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{drain_stderr, exe, scratch, REPO};
+use common::{drain_stderr, exe, scratch, stage_pid, REPO};
 use sgloc_runtime::positions::Position;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -64,11 +64,13 @@ fn free_port() -> u16 {
 }
 
 /// `pipeline.camera.toml` on `url`, with the scenario camera's calibration: an overlay on it,
-/// as a site would write its own.
+/// as a site would write its own. `SGLOC_STREAM_REALTIME=P` runs the stages' frame path in
+/// `SCHED_FIFO` at priority P (`run.realtime_priority`).
 fn camera_pipeline(dir: &Path, url: &str) -> PathBuf {
+    let realtime = std::env::var("SGLOC_STREAM_REALTIME").map_or(String::new(), |p| format!("realtime_priority = {p}\n"));
     let overlay = format!(
         "base = \"{REPO}/pipeline.camera.toml\"\n\
-         [run]\nrecordings_dir = \"{}\"\n\
+         [run]\n{realtime}recordings_dir = \"{}\"\n\
          [stages.capture.params]\nsource = \"{url}\"\n\
          [stages.extrinsics.params]\ncamera = \"{REPO}/scenarios/paper.camera.yml\"\n",
         dir.join("recordings").display()
@@ -84,6 +86,18 @@ fn world_frame(clock: &Path) -> f64 {
     (now - v["epoch_ns"].as_f64().unwrap()) / v["period_ns"].as_f64().unwrap()
 }
 
+/// Processes spinning beside a session, stopped with it (a failed test too).
+struct Busy(Vec<Child>);
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        for child in &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
 struct Session {
     positions: Vec<Position>,
     stderr: String,
@@ -96,9 +110,19 @@ struct Session {
 /// stands (it is back during cycle 2).
 fn session(dir: &Path, name: &str, outage_s: Option<f64>) -> Session {
     let clock = dir.join(format!("{name}.clock.json"));
+    // `SGLOC_STREAM_BUSY=N`: N processes spinning in the normal class beside the session, as
+    // other robot processes on the plant computer's cores.
+    let _busy = Busy(
+        (0..std::env::var("SGLOC_STREAM_BUSY").ok().and_then(|n| n.parse().ok()).unwrap_or(0))
+            .map(|_| Command::new("sh").args(["-c", "while :; do :; done"]).spawn().unwrap())
+            .collect(),
+    );
     let port = free_port();
-    let mut server = Server::start(&clock, port, false);
-    let config = camera_pipeline(dir, &server.url);
+    // The pipeline first, as on a plant whose camera may come up after it: the capture
+    // connects once the stream is there, and the install window (the scenario's first 4 s)
+    // is not spent starting the stages on a busy machine.
+    let url = format!("rtsp://127.0.0.1:{port}/sgloc");
+    let config = camera_pipeline(dir, &url);
     let run_id = format!("{name}-{}", std::process::id());
     let run_dir = dir.join("recordings").join(&run_id);
     let mut run = Command::new(exe("sgloc"))
@@ -109,6 +133,11 @@ fn session(dir: &Path, name: &str, outage_s: Option<f64>) -> Session {
         .spawn()
         .unwrap();
     let run_err = drain_stderr(&mut run);
+    while stage_pid(&run_id, "capture", None).is_none() {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut server = Server::start(&clock, port, false);
+    assert_eq!(server.url, url);
     let mut controller = Command::new("python3")
         .arg(format!("{REPO}/examples/controller.py"))
         .args(["--scenario", &format!("{REPO}/{SCENARIO}"), "--run-id", &run_id, "--clock-offset-ms", "23"])
@@ -235,6 +264,20 @@ fn pose_latency_ms(run_dir: &Path) -> (f64, f64) {
     (at(0.5), at(0.99))
 }
 
+/// Frames of a live session: exposed by the camera (the world clock's; the pipeline starts
+/// after the camera, so the first are never read), sent by the capture, skipped by detect (it
+/// fell behind and took the newest), and posed (a `RobotPose` sent).
+fn frame_counts(run_dir: &Path, clock: &Path) -> [u64; 4] {
+    let clock: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(clock).unwrap()).unwrap();
+    let stats = sgloc_runtime::stats::StageStats::read_run(run_dir).unwrap();
+    let exposed = clock["frames_per_play"].as_u64().unwrap() * clock["plays"].as_u64().unwrap_or(1);
+    let total = |stage: &str, pick: &dyn Fn(&sgloc_runtime::stats::StageStats) -> u64| stats.get(stage).map_or(0, |a| a.iter().map(pick).sum::<u64>());
+    let sent = total("capture", &|s| s.sent.values().sum());
+    let skipped = total("detect", &|s| s.frames_skipped.values().sum());
+    let posed = total("fuse", &|s| s.sent.values().sum());
+    [exposed, sent, skipped, posed]
+}
+
 /// A real RTSP stream, a Python controller 23 ms off the host's clock, the operator's install:
 /// every claw of every cycle in its true tube, and the body within 20 % of the lockstep run's
 /// error on the same frames. Then the camera reboots mid-session (server stopped 5 s): the
@@ -255,12 +298,16 @@ fn the_camera_pipeline_on_a_real_rtsp_stream_and_a_python_controller() {
     assert!(c["markers_found"]["h264"].as_u64().unwrap() > 0, "{c}");
     assert!(c["corner_error"]["h264"]["p50_px"].as_f64().unwrap() < 0.25, "{c}");
     let (p50, p99) = pose_latency_ms(&live.run_dir);
+    let [exposed, sent, skipped, posed] = frame_counts(&live.run_dir, &dir.join("rtsp.clock.json"));
+    assert!(posed > 0 && posed <= sent, "exposed {exposed}, sent {sent}, posed {posed}");
     let reference = lockstep(&dir);
     assert_eq!(reference.in_true_tube, 12, "{reference:?}");
     eprintln!(
-        "stream: body error mean {:.3} mm (lockstep {:.3} mm); capture to RobotPose p50 {p50:.1} ms, p99 {p99:.1} ms",
+        "stream: body error mean {:.3} mm (lockstep {:.3} mm); capture to RobotPose p50 {p50:.1} ms, p99 {p99:.1} ms; \
+         frames: {exposed} exposed, {sent} sent by the capture, {skipped} skipped by detect, {posed} posed ({} of those sent not posed)",
         mean(&s.body_error_mm),
-        mean(&reference.body_error_mm)
+        mean(&reference.body_error_mm),
+        sent - posed
     );
     assert!(
         mean(&s.body_error_mm) <= 1.2 * mean(&reference.body_error_mm) + 0.01,

@@ -1,7 +1,7 @@
 //! A stage of your own, built on the runtime like the built-in ones: it subscribes to any of
 //! the robot controller's and the simulator's topics that `pipeline.toml` connects and writes
 //! every message it receives as a JSON line to `params.out`. It shows what a user's stage needs
-//! (a `Stage` impl and `run_stage` in `main`), and the tests use it to check that new message
+//! (`Stage` and `Filter` impls and `run_filter_stage` in `main`), and the tests use it to check that new message
 //! types travel between processes.
 //!
 //! Swap it in with `exe = "target/release/examples/message_probe"` (a path, relative to the
@@ -13,7 +13,7 @@ use serde::Deserialize;
 use serde_json::json;
 use sgloc_msgs::{GaitEvent, GroundTruth, JointState, MarkerDetections};
 use sgloc_runtime::handles::Input;
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
 use std::io::Write;
 
 #[derive(Debug, Deserialize)]
@@ -48,7 +48,9 @@ impl Stage for Probe {
         let out = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
         Ok(Self { out })
     }
+}
 
+impl Filter for Probe {
     fn on_input(&mut self, _ctx: &mut Context, sample: Received<'_>) -> Result<()> {
         let line = if let Some(m) = sample.get(&JOINTS)? {
             json!({"port": "joint_state", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
@@ -73,5 +75,5 @@ impl Stage for Probe {
 }
 
 fn main() -> std::process::ExitCode {
-    sgloc_runtime::run_stage::<Probe>()
+    sgloc_runtime::run_filter_stage::<Probe>()
 }

@@ -24,8 +24,8 @@ pub use align::{FrameJoin, Joined};
 pub use config::{ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection};
 pub use ports::{run_config, Delivery, FrameOutput, MessageOutput, OutputPort, Received};
 pub use stage::{
-    new_run_id, recording_path, run_stage, validate_stage, Context, Pacing, PortSpec, Produced,
-    Stage, StageArgs,
+    new_run_id, recording_path, run_filter_stage, run_source_stage, validate_stage, Context, Filter, Pacing, PortSpec,
+    Produced, Source, Stage, StageArgs,
 };
 pub use {anyhow, rerun};
 

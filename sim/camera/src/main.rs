@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    sgloc_runtime::run_stage::<sgloc_sim_camera::SimCamera>()
+    sgloc_runtime::run_source_stage::<sgloc_sim_camera::SimCamera>()
 }

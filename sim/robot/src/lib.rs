@@ -17,7 +17,7 @@ use sgloc_msgs::{
     encoder_counts_to_rad, rad_to_encoder_counts, GaitEvent, GaitEventKind, JointState, MAX_LEGS, MAX_LEG_JOINTS,
 };
 use sgloc_runtime::handles::Output;
-use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Stage};
+use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Source, Stage};
 
 const JOINTS: Output<JointState> = Output::new("joint_state");
 const GAIT: Output<GaitEvent> = Output::new("gait_events");
@@ -243,7 +243,9 @@ impl Stage for RobotSim {
         let noise = 0x5eed ^ u64::from(ctx.attempt);
         Ok(Self { session, params, world, readings: 0, events: 0, last_frames, noise })
     }
+}
 
+impl Source for RobotSim {
     fn pacing(&self) -> Pacing {
         Pacing::Interval(Duration::from_secs_f64(1.0 / self.params.rate_hz))
     }

@@ -16,7 +16,7 @@ use sgloc_msgs::{
     CLAW_SEEN, CLAW_SNAPPED,
 };
 use sgloc_runtime::handles::Input;
-use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Filter, Received, Stage};
 use std::collections::BTreeMap;
 
 fn default_out() -> String {
@@ -314,6 +314,17 @@ impl Stage for ScoreStage {
         })
     }
 
+    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+        for joined in self.join.drain(Parts::complete) {
+            self.score(ctx, joined.sequence, &joined.parts)?;
+        }
+        self.write(ctx)?;
+        ctx.info(&format!("summary: {}", self.out.display()));
+        Ok(())
+    }
+}
+
+impl Filter for ScoreStage {
     fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
         let seq = sample.sequence;
         if let Some(e) = sample.get(&EXTRINSICS)? {
@@ -342,15 +353,6 @@ impl Stage for ScoreStage {
         for joined in self.join.take_ready(Parts::complete) {
             self.score(ctx, joined.sequence, &joined.parts)?;
         }
-        Ok(())
-    }
-
-    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
-        for joined in self.join.drain(Parts::complete) {
-            self.score(ctx, joined.sequence, &joined.parts)?;
-        }
-        self.write(ctx)?;
-        ctx.info(&format!("summary: {}", self.out.display()));
         Ok(())
     }
 }

@@ -22,7 +22,7 @@ use serde::Deserialize;
 use sgloc_msgs::{FrameHeader, GroundTruth, PixelFormat};
 use sgloc_runtime::cursor::{Cursor, CursorState};
 use sgloc_runtime::handles::{FramesOut, Output};
-use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Stage};
+use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Source, Stage};
 
 pub const FRAMES: FramesOut = FramesOut::new("frames");
 /// What only the simulator knows, for the scoring sink (a `sim:` source only).
@@ -399,7 +399,9 @@ impl<W: Simulation> Stage for Capture<W> {
         let stream_clock = stream_clock::StreamClock::new(params.stream_latency_ms);
         Ok(Self { _simulation: std::marker::PhantomData, params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None, world, stream_clock, arrival_stamps: 0, backlog: 0 })
     }
+}
 
+impl<W: Simulation> Source for Capture<W> {
     fn pacing(&self) -> Pacing {
         if let Some(w) = &self.world {
             Pacing::Interval(Duration::from_nanos(w.period_ns))

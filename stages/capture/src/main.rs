@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    sgloc_runtime::run_stage::<sgloc_capture::Capture>()
+    sgloc_runtime::run_source_stage::<sgloc_capture::Capture>()
 }

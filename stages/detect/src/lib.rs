@@ -12,7 +12,7 @@ use serde::Deserialize;
 use sgloc_msgs::{CameraExtrinsics, ExtrinsicsReason, MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS};
 use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};
 use sgloc_runtime::handles::{FramesIn, Input, Output};
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
 use std::time::Instant;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -380,7 +380,9 @@ impl Stage for Detect {
         };
         Ok(Self { params, detection, frame: FrameDetection::default(), background })
     }
+}
 
+impl Filter for Detect {
     fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
         if let Some(e) = sample.get(&EXTRINSICS)? {
             if ExtrinsicsReason::from_u32(e.reason) == Some(ExtrinsicsReason::CameraMoved) {

@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    sgloc_runtime::run_stage::<sgloc_detect::Detect>()
+    sgloc_runtime::run_filter_stage::<sgloc_detect::Detect>()
 }

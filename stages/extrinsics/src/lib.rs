@@ -18,7 +18,7 @@ use sgloc_msgs::{
 };
 use sgloc_runtime::site::load_camera;
 use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
 
 fn default_sigma() -> f64 {
     0.1
@@ -218,6 +218,20 @@ impl Stage for ExtrinsicsStage {
         Ok(())
     }
 
+    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+        self.release(ctx, true)?;
+        // The clock map as the session left it (the first estimate is one message's delay).
+        if let Some(c) = &self.controller {
+            if let Some(offset) = c.covered_until_ns().and_then(|t| c.clock.offset_ns(t)) {
+                let drift = c.clock.drift_ppm().map_or(String::new(), |d| format!(", drift {d:+.1} ppm"));
+                ctx.info(&format!("controller clock at the end: host = controller {:+.3} ms{drift}", offset / 1e6));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Filter for ExtrinsicsStage {
     fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
         if let Some(d) = sample.get(&DETECTIONS)? {
             let d = *d;
@@ -259,18 +273,6 @@ impl Stage for ExtrinsicsStage {
 
     fn on_inputs_ended(&mut self, ctx: &mut Context) -> Result<()> {
         self.release(ctx, true)
-    }
-
-    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
-        self.release(ctx, true)?;
-        // The clock map as the session left it (the first estimate is one message's delay).
-        if let Some(c) = &self.controller {
-            if let Some(offset) = c.covered_until_ns().and_then(|t| c.clock.offset_ns(t)) {
-                let drift = c.clock.drift_ppm().map_or(String::new(), |d| format!(", drift {d:+.1} ppm"));
-                ctx.info(&format!("controller clock at the end: host = controller {:+.3} ms{drift}", offset / 1e6));
-            }
-        }
-        Ok(())
     }
 }
 

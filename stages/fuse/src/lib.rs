@@ -24,7 +24,7 @@ use sgloc_msgs::{
     CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_SNAPPED, MAX_LEGS,
 };
 use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
 use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -317,6 +317,12 @@ impl Stage for FuseStage {
         })
     }
 
+    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+        self.release(ctx, true)
+    }
+}
+
+impl Filter for FuseStage {
     fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
         if let Some(s) = sample.get(&SNAPPED)? {
             self.waiting.push(*s, s.capture_time_ns);
@@ -331,10 +337,6 @@ impl Stage for FuseStage {
             self.controller.event(e, sgloc_runtime::stats::realtime_ns());
         }
         self.release(ctx, false)
-    }
-
-    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
-        self.release(ctx, true)
     }
 }
 

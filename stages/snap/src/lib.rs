@@ -16,7 +16,7 @@ use sgloc_msgs::{
     CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, MAX_CLAWS,
 };
 use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
 use std::collections::BTreeMap;
 
 fn default_sigmas() -> f64 {
@@ -288,7 +288,9 @@ impl Stage for SnapStage {
         }
         Ok(Self { core, saved })
     }
+}
 
+impl Filter for SnapStage {
     fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
         let Some(est) = sample.get(&ESTIMATES)? else { bail!("no input `{}`", sample.port) };
         let (out, reviews) = self.core.process(est);

@@ -58,7 +58,7 @@ pub(super) const MAX_SKIPS_MARKED: usize = 256;
 /// its heartbeat and stop requests again.
 pub(super) const EVERY_PER_PASS: usize = 16;
 
-pub(super) fn run_filter<S: Stage>(
+pub(super) fn run_filter<S: Filter>(
     stage: &mut S,
     ctx: &mut Context,
     inputs: &[Input],

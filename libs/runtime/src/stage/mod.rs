@@ -1,6 +1,7 @@
 //! The stage loop, written once for every stage.
 //!
-//! A stage binary's `main` is `sgloc_runtime::run_stage::<MyStage>()`. The runtime parses the
+//! A stage binary's `main` is `sgloc_runtime::run_filter_stage::<MyStage>()` (a stage with
+//! inputs) or `run_source_stage` (one without). The runtime parses the
 //! command line the launcher passes, loads the stage's section of `pipeline.toml`, opens the
 //! iceoryx2 node and ports under the run's prefix and the Rerun recording, and then waits on
 //! the input listeners (or a source's pacing) in a WaitSet until the stream ends or SIGTERM /
@@ -18,7 +19,7 @@ pub use args::StageArgs;
 pub use context::{heartbeat_path, recording_path, Context};
 pub use filter::FEEDBACK_GRACE;
 pub use run_id::new_run_id;
-pub use spec::{validate_stage, Pacing, PortDescription, PortSpec, Produced, Stage, StageDescription};
+pub use spec::{validate_stage, Filter, Pacing, PortDescription, PortSpec, Produced, Source, Stage, StageDescription};
 use context::*;
 use filter::*;
 use outputs::*;
@@ -40,8 +41,25 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 
-/// `main` of every stage binary.
-pub fn run_stage<S: Stage>() -> ExitCode {
+/// `main` of a stage with inputs.
+pub fn run_filter_stage<S: Filter>() -> ExitCode {
+    const { assert!(!S::INPUTS.is_empty(), "a filter stage declares inputs (a stage without is a Source)") };
+    run_stage::<S>(Drive { max_frame_bytes: |_| DEFAULT_MAX_FRAME_BYTES, run: run_filter::<S> })
+}
+
+/// `main` of a stage without inputs.
+pub fn run_source_stage<S: Source>() -> ExitCode {
+    const { assert!(S::INPUTS.is_empty(), "a source stage declares no inputs (a stage with them is a Filter)") };
+    run_stage::<S>(Drive { max_frame_bytes: S::max_frame_bytes, run: |stage, ctx, _, timeout| run_source(stage, ctx, timeout) })
+}
+
+/// What the loop that drives a stage needs of it beyond `Stage`.
+struct Drive<S> {
+    max_frame_bytes: fn(&S) -> usize,
+    run: fn(&mut S, &mut Context, &[Input], Duration) -> Result<Ending>,
+}
+
+fn run_stage<S: Stage>(drive: Drive<S>) -> ExitCode {
     // Install iceoryx2's SIGTERM/SIGINT handler now (it is lazy): a stop request during start-up
     // must end the stage by returning, with its recording's footer, not by the default action.
     let _ = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
@@ -79,7 +97,7 @@ pub fn run_stage<S: Stage>() -> ExitCode {
     if args.check_config {
         return ExitCode::SUCCESS;
     }
-    match run_loaded::<S>(&args, config, params) {
+    match run_loaded::<S>(&args, config, params, drive) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("[{}] fatal: {e:#}", args.stage);
@@ -88,7 +106,7 @@ pub fn run_stage<S: Stage>() -> ExitCode {
     }
 }
 
-fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Params) -> Result<()> {
+fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Params, drive: Drive<S>) -> Result<()> {
     crate::memory::keep_freed_memory();
     let section = config.stage(&args.stage)?.clone();
     let run_dir = config.recordings_dir().join(&args.run_id);
@@ -158,7 +176,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     for spec in S::OUTPUTS {
         outputs.push(match section.outputs.get(spec.name) {
             Some(topic) => {
-                Some((spec.open_output)(&node, topic, stage.max_frame_bytes(), ctx.config.consumers_of(topic))?)
+                Some((spec.open_output)(&node, topic, (drive.max_frame_bytes)(&stage), ctx.config.consumers_of(topic))?)
             }
             None => None,
         });
@@ -182,11 +200,7 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     ctx.populate_shared_memory();
     ctx.start_heartbeat()?;
 
-    let outcome = if S::INPUTS.is_empty() {
-        run_source(&mut stage, &mut ctx, upstream_timeout)
-    } else {
-        run_filter(&mut stage, &mut ctx, &inputs, upstream_timeout)
-    };
+    let outcome = (drive.run)(&mut stage, &mut ctx, &inputs, upstream_timeout);
     match &outcome {
         Ok(Ending::EndOfStream) => ctx.info("end of stream: finished"),
         Ok(Ending::Signal) => ctx.info("termination requested: stopping"),

@@ -44,7 +44,7 @@ pub(super) fn wait_for_readers(ws: &WaitSet<Ipc>, ctx: &mut Context, timeout: Du
     }
 }
 
-pub(super) fn run_source<S: Stage>(stage: &mut S, ctx: &mut Context, upstream_timeout: Duration) -> Result<Ending> {
+pub(super) fn run_source<S: Source>(stage: &mut S, ctx: &mut Context, upstream_timeout: Duration) -> Result<Ending> {
     let ws = waitset()?;
     // Frames sent before every reader is connected would be lost (history 0): wait for them.
     if wait_for_readers(&ws, ctx, upstream_timeout, "starting")? {

@@ -186,7 +186,9 @@ pub enum Produced {
     Exhausted,
 }
 
-/// A stage: a pure core behind these hooks. Handlers get samples borrowed from shared memory.
+/// A stage: a pure core behind these hooks, and those of the loop that drives it (`Filter`, a
+/// stage with inputs, or `Source`, one without). Handlers get samples borrowed from shared
+/// memory.
 pub trait Stage: Sized {
     /// The stage's `params` table (use `#[serde(deny_unknown_fields)]`).
     type Params: DeserializeOwned;
@@ -207,20 +209,6 @@ pub trait Stage: Sized {
         Ok(())
     }
 
-    /// One input sample; `sample.get(&PORT)?` (a typed handle, see `handles`) says whether it
-    /// came in on that port. An error is logged and the sample skipped; the stage goes on.
-    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
-        let _ = ctx;
-        bail!("this stage takes no input (got one on port `{}`)", sample.port)
-    }
-
-    /// Called once every main input ended, before the stage waits for the feedback on its last
-    /// frame: hand on what waits for inputs that will not come.
-    fn on_inputs_ended(&mut self, ctx: &mut Context) -> Result<()> {
-        let _ = ctx;
-        Ok(())
-    }
-
     /// Called when every input ended or a source is exhausted (before end of stream goes
     /// downstream), or a stop was requested: flush what is held, write reports.
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
@@ -228,18 +216,35 @@ pub trait Stage: Sized {
         Ok(())
     }
 
-    /// Sources only.
+}
+
+/// A stage driven by its inputs (`run_filter_stage`): the filter loop hands it each sample.
+pub trait Filter: Stage {
+    /// One input sample; `sample.get(&PORT)?` (a typed handle, see `handles`) says whether it
+    /// came in on that port. An error is logged and the sample skipped; the stage goes on.
+    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()>;
+
+    /// Called once every main input ended, before the stage waits for the feedback on its last
+    /// frame: hand on what waits for inputs that will not come.
+    fn on_inputs_ended(&mut self, ctx: &mut Context) -> Result<()> {
+        let _ = ctx;
+        Ok(())
+    }
+}
+
+/// A stage without inputs (`run_source_stage`): the source loop asks it for the next sample
+/// at its pacing, once its readers are there.
+pub trait Source: Stage {
+    /// How often `produce` is called.
     fn pacing(&self) -> Pacing {
         Pacing::Downstream
     }
 
-    /// Sources only: read and publish the next sample.
-    fn produce(&mut self, ctx: &mut Context) -> Result<Produced> {
-        let _ = ctx;
-        Ok(Produced::Exhausted)
-    }
+    /// Read and publish the next sample.
+    fn produce(&mut self, ctx: &mut Context) -> Result<Produced>;
 
-    /// Largest frame an output publisher should preallocate for.
+    /// Largest frame an output publisher should preallocate for (a filter's outputs carry
+    /// messages, or frames of the default size).
     fn max_frame_bytes(&self) -> usize {
         DEFAULT_MAX_FRAME_BYTES
     }
