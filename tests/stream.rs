@@ -304,10 +304,12 @@ fn the_camera_pipeline_on_a_real_rtsp_stream_and_a_python_controller() {
     assert_eq!(reference.in_true_tube, 12, "{reference:?}");
     eprintln!(
         "stream: body error mean {:.3} mm (lockstep {:.3} mm); capture to RobotPose p50 {p50:.1} ms, p99 {p99:.1} ms; \
-         frames: {exposed} exposed, {sent} sent by the capture, {skipped} skipped by detect, {posed} posed ({} of those sent not posed)",
+         frames: {exposed} exposed, {sent} sent by the capture, {skipped} skipped by detect, {posed} posed ({} of those sent not posed); \
+         {} warnings of repeated stream times",
         mean(&s.body_error_mm),
         mean(&reference.body_error_mm),
-        sent - posed
+        sent - posed,
+        live.stderr.matches("repeats the last one's").count()
     );
     assert!(
         mean(&s.body_error_mm) <= 1.2 * mean(&reference.body_error_mm) + 0.01,

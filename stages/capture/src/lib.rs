@@ -178,6 +178,8 @@ pub struct Capture<W: Simulation = NoSimulation> {
     arrival_stamps: u64,
     /// Frames of the current connection's backlog not sent.
     backlog: u64,
+    /// Live frames not sent because their stream time did not move on.
+    repeated: u64,
 }
 
 /// The image log's worker: a logged frame is copied to it (into a buffer it hands back), and it
@@ -397,7 +399,7 @@ impl<W: Simulation> Stage for Capture<W> {
             mode => Some(ImageLog::start(ctx.rec.clone(), mode, params.log_jpeg_quality, format)?),
         };
         let stream_clock = stream_clock::StreamClock::new(params.stream_latency_ms);
-        Ok(Self { _simulation: std::marker::PhantomData, params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None, world, stream_clock, arrival_stamps: 0, backlog: 0 })
+        Ok(Self { _simulation: std::marker::PhantomData, params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None, world, stream_clock, arrival_stamps: 0, backlog: 0, repeated: 0 })
     }
 }
 
@@ -448,6 +450,14 @@ impl<W: Simulation> Source for Capture<W> {
             self.backlog += 1;
             return Ok(Produced::Nothing);
         }
+        if live_stamp == Some(stream_clock::Stamp::Repeated) {
+            self.repeated += 1;
+            let _ = ctx.rec.log("capture/repeated_frames", &rerun::Scalars::single(self.repeated as f64));
+            if self.repeated.is_power_of_two() {
+                ctx.warn(&format!("{what}: a frame whose stream time repeats the last one's is not sent ({} so far)", self.repeated));
+            }
+            return Ok(Produced::Nothing);
+        }
         if live_stamp.is_some() && self.backlog > 0 {
             ctx.info(&format!("{what}: live; {} frames read from the connection's backlog not sent (their exposure is not known)", self.backlog));
             self.backlog = 0;
@@ -482,7 +492,7 @@ impl<W: Simulation> Source for Capture<W> {
                     if let stream_clock::Stamp::Arrival(_) = stamp {
                         self.arrival_stamps += 1;
                         if self.arrival_stamps.is_power_of_two() {
-                            ctx.warn(&format!("frame {sequence}: no stream time (or a repeated one): stamped at its arrival ({} frames so far)", self.arrival_stamps));
+                            ctx.warn(&format!("frame {sequence}: no stream time: stamped at its arrival ({} frames so far)", self.arrival_stamps));
                         }
                     }
                     stamp.ns()

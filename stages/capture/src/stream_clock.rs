@@ -25,8 +25,11 @@ const JUMP_FORWARD_NS: i64 = 10_000_000_000;
 pub enum Stamp {
     /// From the stream's clock.
     Stream(u64),
-    /// The frame's stream time is unknown or out of order: stamped at its arrival.
+    /// The frame has no stream time: stamped at its arrival.
     Arrival(u64),
+    /// The frame's stream time does not move on from the last one's (a frame delivered again,
+    /// or out of order): not to be sent, as its exposure is an earlier frame's at best.
+    Repeated,
     /// Read from the backlog after connecting: its exposure is not known (not to be sent).
     Backlog,
 }
@@ -35,7 +38,7 @@ impl Stamp {
     pub fn ns(self) -> u64 {
         match self {
             Stamp::Stream(t) | Stamp::Arrival(t) => t,
-            Stamp::Backlog => 0,
+            Stamp::Backlog | Stamp::Repeated => 0,
         }
     }
 }
@@ -74,8 +77,9 @@ impl StreamClock {
                 self.reset();
                 self.restarts += 1;
             } else if t <= last {
-                // A repeated or reordered frame: its stream time says nothing new.
-                return Stamp::Arrival(arrival_ns);
+                // Stamped at its arrival it would go out later than it was exposed, and its
+                // markers joined to the robot's state of another moment.
+                return Stamp::Repeated;
             }
         }
         let offset = arrival_ns as i64 - t;
@@ -148,11 +152,12 @@ mod tests {
     }
 
     #[test]
-    fn a_repeated_frame_is_stamped_at_arrival_and_a_new_stream_starts_over() {
+    fn a_repeated_frame_is_not_sent_and_a_new_stream_starts_over() {
         let mut clock = StreamClock::new(0.0);
         assert_eq!(clock.stamp(Some(1000.0), 10_000 * MS), Stamp::Backlog);
         assert!(matches!(clock.stamp(Some(1040.0), 10_040 * MS), Stamp::Stream(_)));
-        assert_eq!(clock.stamp(Some(1040.0), 10_050 * MS), Stamp::Arrival(10_050 * MS));
+        assert_eq!(clock.stamp(Some(1040.0), 10_050 * MS), Stamp::Repeated);
+        assert_eq!(clock.stamp(Some(1020.0), 10_055 * MS), Stamp::Repeated, "out of order");
         assert_eq!(clock.stamp(None, 10_060 * MS), Stamp::Arrival(10_060 * MS));
         // The camera restarted: its clock from 0 again, and a new floor.
         assert_eq!(clock.stamp(Some(0.0), 20_000 * MS), Stamp::Backlog);
