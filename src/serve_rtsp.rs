@@ -50,10 +50,22 @@ fn gi_python() -> Result<String> {
     )
 }
 
-fn script() -> Result<PathBuf> {
-    let path = std::env::temp_dir().join(format!("sgloc-rtsp-server-{}.py", std::process::id()));
-    std::fs::write(&path, SERVER_PY).with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(path)
+/// The server script, written out for Python and removed however `serve` ends (an error on the
+/// way included).
+struct Script(PathBuf);
+
+impl Script {
+    fn write() -> Result<Self> {
+        let path = std::env::temp_dir().join(format!("sgloc-rtsp-server-{}.py", std::process::id()));
+        std::fs::write(&path, SERVER_PY).with_context(|| format!("cannot write {}", path.display()))?;
+        Ok(Self(path))
+    }
+}
+
+impl Drop for Script {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
 }
 
 /// The child dies with this process (a `kill -9` of `sgloc serve-rtsp` leaves no server).
@@ -159,7 +171,8 @@ pub fn serve(o: &ServeOptions) -> Result<()> {
     let gop = if o.gop == 0 { 2 * fps } else { o.gop };
     let count = cached.sim.frame_count();
     let python = gi_python()?;
-    let script = script()?;
+    let script = Script::write()?;
+    let script = &script.0;
     let mut bar = progress::Bar::new("rendering");
     let rendered = cached.render_missing(&mut |done| bar.update(done, count))?;
     bar.finish();
@@ -169,7 +182,7 @@ pub fn serve(o: &ServeOptions) -> Result<()> {
         let _ = std::fs::remove_dir_all(&units);
         eprintln!("sgloc serve-rtsp: encoding {count} frames as H.264 ({} kbit/s, an IDR every {gop})", o.bitrate_kbps);
         let status = Command::new(&python)
-            .arg(&script)
+            .arg(script)
             .args(["encode", "--frames"])
             .arg(cached.dir.join("frames"))
             .args(["--count", &count.to_string(), "--fps", &fps.to_string(), "--gop", &gop.to_string()])
@@ -201,7 +214,7 @@ pub fn serve(o: &ServeOptions) -> Result<()> {
         units.join("compression.json").display()
     );
     let mut cmd = Command::new(&python);
-    cmd.arg(&script)
+    cmd.arg(script)
         .args(["serve", "--units"])
         .arg(&units)
         .args(["--count", &count.to_string(), "--fps", &fps.to_string(), "--gop", &gop.to_string()])
@@ -237,13 +250,11 @@ pub fn serve(o: &ServeOptions) -> Result<()> {
     std::thread::spawn(move || lines.map_while(Result::ok).for_each(|l| println!("{l}")));
     loop {
         if let Some(status) = child.try_wait()? {
-            let _ = std::fs::remove_file(&script);
             return if status.success() { Ok(()) } else { Err(anyhow!("the RTSP server ended: {status}")) };
         }
         if stop.load(Ordering::Relaxed) {
             unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
             let _ = child.wait();
-            let _ = std::fs::remove_file(&script);
             return Ok(());
         }
         std::thread::sleep(std::time::Duration::from_millis(50));
