@@ -54,24 +54,25 @@ impl Variant {
         self.set("stages.capture.params.source", format!("sim:{scenario}"))
             .set("stages.robot.params.scenario", scenario.clone())
             .set("stages.extrinsics.params.install.scenario", scenario.clone())
-            .set("stages.extrinsics.params.camera", camera);
-        if !self.remove.iter().any(|r| r == "stages.score") {
-            self.set("stages.score.params.scenario", scenario);
-        }
+            .set("stages.extrinsics.params.camera", camera)
+            .set("stages.score.params.scenario", scenario);
         Ok(self)
     }
 
     /// Without the scoring sink and the truth it reads (what a plant runs).
     pub fn unscored(&mut self) -> &mut Self {
-        self.remove("stages.score").remove("stages.capture.outputs.truth");
-        self.overlay.get_mut("stages").and_then(|s| s.as_table_mut()).map(|s| s.remove("score"));
-        self
+        self.remove("stages.score").remove("stages.capture.outputs.truth")
     }
 
     /// Writes the variant as `out/<name>.toml`, recording its runs under `out`.
     pub fn write(&mut self, out: &Path, name: &str) -> Result<PathBuf> {
         std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
         self.set("run.recordings_dir", absolute(out)?);
+        // What the variant sets inside an entry it removes would bring a part of it back
+        // (a stage with only its params): removed is removed, whatever the order of the calls.
+        for dotted in &self.remove {
+            sgloc_runtime::config::remove_entry(&mut self.overlay, dotted);
+        }
         let mut file = toml::Table::new();
         file.insert("base".into(), self.base.to_string_lossy().into_owned().into());
         if !self.remove.is_empty() {
@@ -221,6 +222,16 @@ mod tests {
         assert_eq!(variant.stages["capture"].params["rate_hz"].as_float(), Some(0.0));
         assert_eq!(variant.stages["detect"].params, paper.stages["detect"].params);
         assert_eq!(variant.stages["extrinsics"], paper.stages["extrinsics"]);
+        // `session` after `unscored` sets the scoring's scenario: the stage stays removed.
+        let path = Variant::of(&repo.join("pipeline.paper.toml"))
+            .unwrap()
+            .unscored()
+            .session(&repo.join("scenarios/paper.toml"), &repo.join("scenarios/paper.camera.yml"))
+            .unwrap()
+            .write(&out, "w")
+            .unwrap();
+        let variant = sgloc_runtime::PipelineConfig::load(&path).unwrap();
+        assert!(!variant.stages.contains_key("score") && !variant.stages["capture"].outputs.contains_key("truth"));
         let _ = std::fs::remove_dir_all(&out);
     }
 }

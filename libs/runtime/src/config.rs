@@ -494,8 +494,8 @@ fn resolve_overlay(path: &Path, mut overlay: toml::Table, chain: &mut Vec<PathBu
     Ok((merged, dir))
 }
 
-/// Removes the entry at a dotted path; false if there is none.
-fn remove_entry(table: &mut toml::Table, dotted: &str) -> bool {
+/// Removes the entry at a dotted path (`"stages.score"`); false if there is none.
+pub fn remove_entry(table: &mut toml::Table, dotted: &str) -> bool {
     match dotted.split_once('.') {
         None => table.remove(dotted).is_some(),
         Some((head, rest)) => match table.get_mut(head) {

@@ -16,12 +16,11 @@ use std::path::Path;
 /// A scenario's session, rendered or read from the render cache.
 struct RenderedSession {
     cached: CachedSession,
-    name: String,
 }
 
 impl Session for RenderedSession {
     fn name(&self) -> &str {
-        &self.name
+        &self.cached.sim.scenario().name
     }
 
     fn frame_count(&self) -> u32 {
@@ -50,8 +49,7 @@ impl Session for RenderedSession {
 
 fn open(scenario: &Path) -> Result<Box<dyn Session>> {
     let sim = sgloc_sim::Simulator::load(scenario)?;
-    let name = sim.scenario().name.clone();
-    Ok(Box::new(RenderedSession { cached: CachedSession::new(sim), name }))
+    Ok(Box::new(RenderedSession { cached: CachedSession::new(sim) }))
 }
 
 /// The simulator as a capture's `sim:` source.
