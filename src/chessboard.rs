@@ -58,41 +58,40 @@ fn read_gray(path: &Path) -> Result<Mat> {
     Ok(gray)
 }
 
-/// Images wider than these are searched for the board at a reduced size, the smaller first
-/// (OpenCV's search time grows steeply with the image: minutes for a 2560x1440 view, 3 s at
-/// 1280 px, under 1 s at 960), then the larger when the board is not found there; the corners
-/// are refined at full resolution, so the result keeps full-resolution accuracy.
-const SEARCH_WIDTHS_PX: [i32; 2] = [960, 1280];
+/// Images wider than this are searched for the board at this width, and the corners refined
+/// at full resolution, so the result keeps full-resolution accuracy. OpenCV's search time grows
+/// steeply with the image (3 s at 1280 px, minutes for a 2560x1440 view).
+const SEARCH_WIDTH_PX: i32 = 960;
 
-/// Finds the board with OpenCV's calibration-sample recipe: `findChessboardCorners` with
-/// ADAPTIVE_THRESH | FAST_CHECK | NORMALIZE_IMAGE, then `cornerSubPix` (11x11, 30 iterations
-/// or 0.1 px). `Ok(None)` when the board is not in the image. Images up to 960 px wide
-/// (OpenCV's own sets) follow the recipe exactly.
+/// Finds the board. Images up to [`SEARCH_WIDTH_PX`] wide (OpenCV's own sets) follow OpenCV's
+/// calibration-sample recipe exactly: `findChessboardCorners` with ADAPTIVE_THRESH |
+/// FAST_CHECK | NORMALIZE_IMAGE, then `cornerSubPix` (11x11, 30 iterations or 0.1 px). Larger
+/// images are searched at that width by the sector-based detector (`findChessboardCornersSB`)
+/// first: on rendered views of wide lenses the sample's search missed small or washed-out
+/// boards and spent up to a minute a view failing (SB: under 0.1 s, and found them), then by
+/// the sample's search; `cornerSubPix` at full resolution either way. `Ok(None)` when the
+/// board is not in the image.
 pub fn detect(path: &Path, board: Board) -> Result<Option<View>> {
     let gray = read_gray(path)?;
     let pattern = Size::new(board.cols, board.rows);
     let mut corners = Vector::<Point2f>::new();
     let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_FAST_CHECK | calib3d::CALIB_CB_NORMALIZE_IMAGE;
-    if gray.cols() > SEARCH_WIDTHS_PX[0] {
-        let mut found = false;
-        for width in SEARCH_WIDTHS_PX.into_iter().filter(|&w| w < gray.cols()) {
-            let scale = width as f64 / gray.cols() as f64;
-            let mut small = Mat::default();
-            imgproc::resize(&gray, &mut small, Size::default(), scale, scale, imgproc::INTER_AREA)?;
-            if calib3d::find_chessboard_corners(&small, pattern, &mut corners, flags)? {
-                // Pixel centres map as (x + 0.5) / scale - 0.5.
-                let scaled: Vec<Point2f> = corners
-                    .iter()
-                    .map(|c| Point2f::new(((c.x as f64 + 0.5) / scale - 0.5) as f32, ((c.y as f64 + 0.5) / scale - 0.5) as f32))
-                    .collect();
-                corners = Vector::from_slice(&scaled);
-                found = true;
-                break;
-            }
-        }
-        if !found {
+    if gray.cols() > SEARCH_WIDTH_PX {
+        let scale = SEARCH_WIDTH_PX as f64 / gray.cols() as f64;
+        let mut small = Mat::default();
+        imgproc::resize(&gray, &mut small, Size::default(), scale, scale, imgproc::INTER_AREA)?;
+        // Flags 0: NORMALIZE_IMAGE lost most of these boards to SB.
+        if !calib3d::find_chessboard_corners_sb(&small, pattern, &mut corners, 0)?
+            && !calib3d::find_chessboard_corners(&small, pattern, &mut corners, flags)?
+        {
             return Ok(None);
         }
+        // Pixel centres map as (x + 0.5) / scale - 0.5.
+        let scaled: Vec<Point2f> = corners
+            .iter()
+            .map(|c| Point2f::new(((c.x as f64 + 0.5) / scale - 0.5) as f32, ((c.y as f64 + 0.5) / scale - 0.5) as f32))
+            .collect();
+        corners = Vector::from_slice(&scaled);
     } else if !calib3d::find_chessboard_corners(&gray, pattern, &mut corners, flags)? {
         return Ok(None);
     }

@@ -219,13 +219,15 @@ pub struct CampaignOptions {
     pub first: u32,
     /// The paper's method too (`pipeline.paper.toml`), beside the default.
     pub paper: bool,
+    /// Keep each scene's renders in the cache once it has played.
+    pub keep_renders: bool,
     pub json: Option<PathBuf>,
     pub out: PathBuf,
     pub pipelines: PathBuf,
 }
 
 /// One scene's result under one method (or why it has none).
-fn scene_result(scene: &crate::family::Scene, method: &str, summary: Option<&Value>, error: Option<String>, seconds: f64) -> Value {
+fn scene_result(scene: &crate::family::Scene, method: &str, summary: Option<&Value>, error: Option<String>, seconds: f64, prepared: PrepareSeconds) -> Value {
     let errors = summary.map(run_errors).unwrap_or_default();
     let mut sorted = errors.errors_mm.clone();
     sorted.sort_by(f64::total_cmp);
@@ -245,6 +247,7 @@ fn scene_result(scene: &crate::family::Scene, method: &str, summary: Option<&Val
         "claw_error_mm": {"p50": q(0.5), "p95": q(0.95), "p99": q(0.99), "max": sorted.last()},
         "errors_mm": errors.errors_mm,
         "seconds": seconds,
+        "prepare_seconds": {"draw": prepared.draw, "render": prepared.render, "calibrate": prepared.calibrate},
     })
 }
 
@@ -272,22 +275,55 @@ fn pooled(scenes: &[Value], method: &str) -> Value {
     })
 }
 
+/// What preparing a scene cost, s: drawing it, rendering its frames and views, calibrating.
+#[derive(Debug, Clone, Copy, Default)]
+struct PrepareSeconds {
+    draw: f64,
+    render: f64,
+    calibrate: f64,
+}
+
 /// Scene `k` drawn, its frames rendered into the cache and its camera calibrated on its
 /// chessboard views (as an operator would), on a thread at a background share: the scene, or
-/// why there is none, and the camera file, or why there is none.
-fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> (Result<crate::family::Scene, String>, Result<PathBuf, String>) {
+/// why there is none, the camera file, or why there is none, and what each step took.
+fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> (Result<crate::family::Scene, String>, Result<PathBuf, String>, PrepareSeconds) {
     sgloc_runtime::background::lower_this_thread();
+    let mut took = PrepareSeconds::default();
+    let mut clock = std::time::Instant::now();
+    let mut lap = || {
+        let seconds = clock.elapsed().as_secs_f64();
+        clock = std::time::Instant::now();
+        seconds
+    };
     let scene = family.draw(k, &out.join("scenes")).map_err(|e| format!("{e:#}"));
+    took.draw = lap();
     let camera = match &scene {
         Ok(scene) => (|| -> Result<PathBuf> {
             let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(&scene.path)?);
             cached.render_missing(&mut |_| {})?;
-            crate::harness::calibrate_camera(&scene.path, out, u64::from(k))
+            for view in 0..cached.sim.scenario().calibration.views {
+                cached.calibration_png(view)?;
+            }
+            took.render = lap();
+            let camera = crate::harness::calibrate_camera(&scene.path, out, u64::from(k));
+            took.calibrate = lap();
+            camera
         })()
         .map_err(|e| format!("calibration: {e:#}")),
         Err(e) => Err(e.clone()),
     };
-    (scene, camera)
+    (scene, camera, took)
+}
+
+/// Removes a played scene's frames and views from the render cache (its scenario file renders
+/// them again); a scene that cannot be loaded has none.
+fn forget_renders(scenario: &Path) {
+    if let Ok(sim) = sgloc_sim::Simulator::load(scenario) {
+        let dir = sgloc_sim::dataset::CachedSession::new(sim).dir;
+        if let Err(e) = std::fs::remove_dir_all(&dir) {
+            eprintln!("sgloc eval: could not remove the renders in {}: {e}", dir.display());
+        }
+    }
 }
 
 /// Runs the campaign: for each scene, draw it, calibrate its camera on its chessboard views,
@@ -314,7 +350,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     let last = options.first + options.scenes;
     let mut next = Some(prepare(options.first));
     for k in options.first..last {
-        let (scene, camera) = next.take().expect("a scene prepared").join().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
+        let (scene, camera, prepared) = next.take().expect("a scene prepared").join().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
         if k + 1 < last {
             next = Some(prepare(k + 1));
         }
@@ -322,7 +358,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             Ok(scene) => scene,
             Err(e) => {
                 let failed = crate::family::Scene { index: k, path: PathBuf::new(), smallest_marker_px: 0.0, summary: String::new() };
-                scenes.push(scene_result(&failed, "default", None, Some(e), 0.0));
+                scenes.push(scene_result(&failed, "default", None, Some(e), 0.0, prepared));
                 continue;
             }
         };
@@ -343,13 +379,16 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             };
             let seconds = scene_started.elapsed().as_secs_f64();
             let result = match outcome {
-                Ok(summary) => scene_result(&scene, method, Some(&summary), None, seconds),
-                Err(e) => scene_result(&scene, method, None, Some(e), seconds),
+                Ok(summary) => scene_result(&scene, method, Some(&summary), None, seconds, prepared),
+                Err(e) => scene_result(&scene, method, None, Some(e), seconds, prepared),
             };
             if *method == "default" {
                 placements += result["placements"].as_u64().unwrap_or(0);
             }
             scenes.push(result);
+        }
+        if !options.keep_renders {
+            forget_renders(&scene.path);
         }
         bar.update(k - options.first + 1, options.scenes);
         eprintln!("  scene {k}: {} placements so far, {:.0} s", placements, started.elapsed().as_secs_f64());

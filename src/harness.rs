@@ -91,9 +91,9 @@ pub fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBu
     let spec = cached.sim.scenario().calibration.clone();
     let path = out.join(format!("camera-seed{seed}.yml"));
     // The calibration of a session's views is kept beside them in the render cache (it is a
-    // function of those images and the search recipe, `v2` since the search at 960 px first):
+    // function of those images and the search recipe, `v3` since the sector-based search at 960 px first):
     // a repeated eval does not search the boards again.
-    let kept = cached.dir.join("calibration-zhang-opencv-v2.yml");
+    let kept = cached.dir.join("calibration-zhang-opencv-v3.yml");
     if let Ok(text) = std::fs::read(&kept) {
         std::fs::write(&path, text)?;
         return Ok(path);
@@ -107,7 +107,10 @@ pub fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBu
         images.push(path);
     }
     let board = crate::chessboard::Board { cols: spec.inner_corners[0] as i32, rows: spec.inner_corners[1] as i32 };
-    let c = crate::chessboard::calibrate(board, spec.square_mm, false, &images, None)?;
+    let c = crate::chessboard::calibrate(board, spec.square_mm, false, &images, None);
+    // The views' files were only for the calibration's reading (the cache keeps the views).
+    let _ = std::fs::remove_dir_all(&dir);
+    let c = c?;
     let yaml = crate::chessboard::calibration_yaml(&c, board, spec.square_mm, false);
     std::fs::write(&path, &yaml)?;
     let _ = sgloc_sim::dataset::write_atomic(&kept, yaml.as_bytes());

@@ -179,6 +179,11 @@ enum Commands {
         /// The campaign also runs the paper's method on every scene.
         #[arg(long)]
         paper: bool,
+        /// Keep each campaign scene's rendered frames in the render cache (by default they are
+        /// removed once the scene has played: a campaign's renders would fill a disk, and a
+        /// scene's file renders it again).
+        #[arg(long)]
+        keep_renders: bool,
     },
     /// Latency, throughput and memory of the real pipeline on this machine: each stage's time,
     /// the iceoryx2 hop, capture to RobotPose, the highest frame rate with none dropped, resident
@@ -386,9 +391,9 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Eval { family: Some(family), scenes, first_scene, paper, json, out, pipelines, .. } => {
+        Commands::Eval { family: Some(family), scenes, first_scene, paper, keep_renders, json, out, pipelines, .. } => {
             let out = if out == Path::new("recordings/eval") { PathBuf::from("recordings/campaign") } else { out };
-            let report = eval::campaign(&eval::CampaignOptions { family, scenes, first: first_scene, paper, json: json.clone(), out, pipelines })?;
+            let report = eval::campaign(&eval::CampaignOptions { family, scenes, first: first_scene, paper, keep_renders, json: json.clone(), out, pipelines })?;
             print!("{}", eval::campaign_table(&report));
             let failed = report["pooled"]["default"]["wrong_unflagged"].as_u64().unwrap_or(0);
             Ok(if failed == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })

@@ -97,6 +97,10 @@ fn a_campaign_over_a_family_runs_each_drawn_scene_and_pools_them() {
         let text = std::fs::read_to_string(&path).unwrap();
         assert!(text.contains("width_px = 1920") && text.starts_with("# Scene "), "{text}");
         assert!(s["claw_error_mm"]["p99"].as_f64().unwrap() < 12.5, "{s}");
+        assert!(s["prepare_seconds"]["render"].as_f64().unwrap() > 0.0 && s["prepare_seconds"]["calibrate"].as_f64().unwrap() > 0.0, "{s}");
+        // A played scene's renders leave the cache (the scenario file renders them again).
+        let renders = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(&path).unwrap()).dir;
+        assert!(!renders.exists(), "{} is still in the render cache", renders.display());
     }
     assert!(stdout.contains("worst scenes:") && stdout.contains("small-0000.toml"), "{stdout}");
     // A family with an impossible range is refused, naming the file and the field.

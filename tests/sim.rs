@@ -109,11 +109,10 @@ fn calibration_views_recover_the_true_intrinsics() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
-    // OpenCV's board search misses a strongly foreshortened view now and then; the tool names
-    // it and calibrates from the rest.
+    // The sector-based search finds the board in every view (the sample's search alone missed
+    // a strongly foreshortened one).
     let rejected = String::from_utf8_lossy(&out.stderr).matches("rejected").count();
-    eprintln!("views rejected by OpenCV's board search: {rejected} of {}", views.len());
-    assert!(rejected <= 2, "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(rejected, 0, "{}", String::from_utf8_lossy(&out.stderr));
     let value = |key: &str| -> f64 {
         let line = stdout.lines().find(|l| l.starts_with(key)).unwrap_or_else(|| panic!("{key}: {stdout}"));
         line.split_whitespace().nth(1).unwrap().parse().unwrap()

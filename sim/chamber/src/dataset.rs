@@ -69,7 +69,7 @@ impl CachedSession {
             return Ok((bytes, self.sim.truth(index)?, false));
         }
         let (frame, truth) = self.sim.render(index)?;
-        let png = crate::encode(&frame, ".png", &[])?;
+        let png = crate::encode_png(&frame)?;
         // The cache is an optimisation: a full disk must not stop the session.
         if let Err(e) = write_atomic(&path, &png) {
             eprintln!("sgloc-sim: not cached: {e:#}");
@@ -86,7 +86,7 @@ impl CachedSession {
         std::thread::scope(|scope| {
             let writer = scope.spawn(move || -> Result<()> {
                 for (index, frame) in to_write {
-                    let png = crate::encode(&frame, ".png", &[])?;
+                    let png = crate::encode_png(&frame)?;
                     // The cache is an optimisation: a full disk must not stop the session.
                     if let Err(e) = write_atomic(&self.frame_path(index), &png) {
                         eprintln!("sgloc-sim: not cached: {e:#}");
@@ -115,7 +115,7 @@ impl CachedSession {
         if let Ok(bytes) = std::fs::read(&path) {
             return Ok(bytes);
         }
-        let png = crate::encode(&self.sim.calibration_view(k)?, ".png", &[])?;
+        let png = crate::encode_png(&self.sim.calibration_view(k)?)?;
         if let Err(e) = write_atomic(&path, &png) {
             eprintln!("sgloc-sim: not cached: {e:#}");
         }
