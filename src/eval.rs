@@ -392,8 +392,17 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         }
         bar.update(k - options.first + 1, options.scenes);
         eprintln!("  scene {k}: {} placements so far, {:.0} s", placements, started.elapsed().as_secs_f64());
+        if k + 1 < last {
+            write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), k - options.first + 1, &stage_log)?;
+        }
     }
     bar.finish();
+    write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), options.scenes, &stage_log)
+}
+
+/// The campaign's report over the scenes played so far (`done` of them), written to its JSON
+/// file: after every scene, so a campaign stopped part way keeps what it measured.
+fn write_campaign_report(options: &CampaignOptions, methods: &[(&str, &str)], scenes: &[Value], wall_seconds: f64, done: u32, stage_log: &Path) -> Result<Value> {
     // The worst scenes first: a wrong tube nobody was told about, then the largest p99.
     let mut worst: Vec<&Value> = scenes.iter().filter(|s| s["method"] == "default").collect();
     worst.sort_by(|a, b| {
@@ -406,14 +415,15 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                "wrong_unflagged": s["wrong_unflagged"], "claw_error_mm": s["claw_error_mm"]})
     }).collect();
     let mut per_method = serde_json::Map::new();
-    for (method, _) in &methods {
-        per_method.insert((*method).into(), pooled(&scenes, method));
+    for (method, _) in methods {
+        per_method.insert((*method).into(), pooled(scenes, method));
     }
     let report = json!({
         "family": options.family.to_string_lossy(),
         "scenes": options.scenes,
+        "scenes_played": done,
         "first_scene": options.first,
-        "wall_seconds": started.elapsed().as_secs_f64(),
+        "wall_seconds": wall_seconds,
         "pooled": per_method,
         "worst_scenes": worst,
         "per_scene": scenes.iter().map(|s| {
@@ -424,7 +434,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         "stage_logs": stage_log.to_string_lossy(),
     });
     let path = options.json.clone().unwrap_or_else(|| options.out.join("campaign.json"));
-    std::fs::write(&path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+    sgloc_sim::dataset::write_atomic(&path, &serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
     Ok(report)
 }
 

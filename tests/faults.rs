@@ -14,10 +14,12 @@
 //! CI runs `SGLOC_FAULT_TRIALS` (default 1) trials per stage and fault; the long form is
 //! `SGLOC_FAULT_TRIALS=20 cargo test --release -p sgloc --test faults -- --nocapture`, which
 //! prints the restart times' p50 / p99 per stage. `SGLOC_FAULT_SEED` picks the frames;
-//! `SGLOC_FAULT_STAGES=robot,detect` runs only those stages (to split the long form).
+//! `SGLOC_FAULT_STAGES=robot,detect` runs only those stages (to split the long form);
+//! `SGLOC_FAULT_BUSY=N` runs the trials beside N processes spinning at normal priority (the
+//! recordings must keep up beside other work on the cores).
 
 mod common;
-use common::{env_u64, exe, find_pid, has_arg, scratch, stage_pid, REPO};
+use common::{env_u64, exe, find_pid, has_arg, scratch, stage_pid, Busy, REPO};
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -308,6 +310,7 @@ fn every_stage_killed_or_stopped_at_a_random_frame_costs_a_restart_not_the_sessi
     let dir = scratch("faults", "matrix");
     let config = pipeline(&dir);
     let mut report = Vec::new();
+    let _busy = Busy::from_env("SGLOC_FAULT_BUSY");
     for &(stage, entity) in STAGES.iter().filter(|(s, _)| only.as_ref().is_none_or(|o| o.iter().any(|x| x == s))) {
         for (signal, name) in [(libc::SIGKILL, "kill -9"), (libc::SIGSTOP, "SIGSTOP")] {
             // Each stage and fault its own draw of frames, whichever others run.
@@ -330,7 +333,12 @@ fn every_stage_killed_or_stopped_at_a_random_frame_costs_a_restart_not_the_sessi
             report.push(line);
         }
     }
-    eprintln!("fault matrix ({trials} trials per stage and fault, seed {}):\n{}", env_u64("SGLOC_FAULT_SEED", 2026), report.join("\n"));
+    eprintln!(
+        "fault matrix ({trials} trials per stage and fault, seed {}, {} busy processes beside):\n{}",
+        env_u64("SGLOC_FAULT_SEED", 2026),
+        env_u64("SGLOC_FAULT_BUSY", 0),
+        report.join("\n")
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -105,7 +105,11 @@ const SMALL: &str = "name = \"loc-small\"\n[[path]]\ncols = 4\ncycles = 3\n";
 
 /// The run's inspection record and, beside it, the truth of the same frames.
 fn positions(run_dir: &Path) -> Vec<(Position, TruePosition)> {
-    let record: Vec<Position> = sgloc_runtime::positions::read_lines(&run_dir.join("positions.jsonl")).unwrap();
+    let record: Vec<Position> = sgloc_runtime::positions::read_lines::<Position>(&run_dir.join("positions.jsonl"))
+        .unwrap()
+        .into_iter()
+        .filter(|p| p.check != "not_checked")
+        .collect();
     let truth: Vec<TruePosition> = sgloc_runtime::positions::read_lines(&run_dir.join("positions.truth.jsonl")).unwrap();
     assert_eq!(record.len(), truth.len(), "a truth line per recorded cycle");
     record.into_iter().zip(truth).inspect(|(r, t)| assert_eq!((r.sequence, r.cycle), (t.sequence, t.cycle))).collect()

@@ -87,17 +87,6 @@ fn world_frame(clock: &Path) -> f64 {
 }
 
 /// Processes spinning beside a session, stopped with it (a failed test too).
-struct Busy(Vec<Child>);
-
-impl Drop for Busy {
-    fn drop(&mut self) {
-        for child in &mut self.0 {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-    }
-}
-
 struct Session {
     positions: Vec<Position>,
     stderr: String,
@@ -112,11 +101,7 @@ fn session(dir: &Path, name: &str, outage_s: Option<f64>) -> Session {
     let clock = dir.join(format!("{name}.clock.json"));
     // `SGLOC_STREAM_BUSY=N`: N processes spinning in the normal class beside the session, as
     // other robot processes on the plant computer's cores.
-    let _busy = Busy(
-        (0..std::env::var("SGLOC_STREAM_BUSY").ok().and_then(|n| n.parse().ok()).unwrap_or(0))
-            .map(|_| Command::new("sh").args(["-c", "while :; do :; done"]).spawn().unwrap())
-            .collect(),
-    );
+    let _busy = common::Busy::from_env("SGLOC_STREAM_BUSY");
     let port = free_port();
     // The pipeline first, as on a plant whose camera may come up after it: the capture
     // connects once the stream is there, and the install window (the scenario's first 4 s)
@@ -325,8 +310,11 @@ fn the_camera_pipeline_on_a_real_rtsp_stream_and_a_python_controller() {
     let s = score(&rebooted.positions);
     assert_eq!(s.wrong_unflagged, 0, "{s:?}");
     assert_eq!(s.in_true_tube, s.claws, "{s:?}");
-    assert_eq!(s.cycles.last(), Some(&3), "the session went on to its end: {s:?}");
-    let sequences: Vec<u64> = rebooted.positions.iter().map(|p| p.sequence).collect();
+    // Every cycle has its line, the one the outage hid too (`not_checked`, at the first frame
+    // after it).
+    assert_eq!(s.cycles, vec![1, 2, 3], "the session went on to its end, every cycle recorded: {s:?}");
+    let sequences: Vec<u64> = rebooted.positions.iter().filter(|p| p.check != "not_checked").map(|p| p.sequence).collect();
     assert!(sequences.windows(2).all(|w| w[0] < w[1]), "sequence numbers go on: {sequences:?}");
+    eprintln!("reboot: {} of 3 cycles not checked", rebooted.positions.iter().filter(|p| p.check == "not_checked").count());
     let _ = std::fs::remove_dir_all(&dir);
 }

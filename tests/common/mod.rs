@@ -127,3 +127,24 @@ impl Rng {
         self.below(100) < percent
     }
 }
+
+/// `n` processes spinning in the normal class beside a test, as other robot processes on the
+/// plant computer's cores; killed when dropped.
+pub struct Busy(Vec<std::process::Child>);
+
+impl Busy {
+    /// As many as the environment variable `name` says (none when unset).
+    pub fn from_env(name: &str) -> Self {
+        let n = std::env::var(name).ok().and_then(|n| n.parse().ok()).unwrap_or(0);
+        Busy((0..n).map(|_| std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn().unwrap()).collect())
+    }
+}
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        for child in &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}

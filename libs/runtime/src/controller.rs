@@ -262,6 +262,24 @@ pub enum Lookup {
     Missing { why: &'static str },
 }
 
+/// The cycles among a frame's gait events (those since the frame before, in order) that
+/// completed and had a claw released again before this frame: no frame showed their claws in
+/// the tubes they left them in, so they have no check (extrinsics warns, fuse records them
+/// as `not_checked`).
+pub fn cycles_without_a_frame(events: &[GaitEvent]) -> Vec<u32> {
+    use sgloc_msgs::GaitEventKind;
+    let mut completed = None;
+    let mut unchecked = Vec::new();
+    for e in events {
+        match GaitEventKind::from_u32(e.kind) {
+            Some(GaitEventKind::CycleComplete) => completed = Some(e.cycle),
+            Some(GaitEventKind::LegReleased) => unchecked.extend(completed.take()),
+            _ => {}
+        }
+    }
+    unchecked
+}
+
 /// The controller's readings and events on the host's clock.
 pub struct ControllerTrack {
     params: ControllerParams,

@@ -29,7 +29,7 @@ pub struct ClawPosition {
     pub tube: Option<Tube>,
     /// Empty when none: `corrected`, `needs_review`, `ambiguous`, `off_tube`, `off_centre`, `from_vision`,
     /// `from_kinematics`, `not_anchored`, `no_kinematics` (the controller's state did not
-    /// cover the frame).
+    /// cover the frame), `no_check` (no frame showed the cycle).
     pub flags: Vec<String>,
 }
 
@@ -55,9 +55,10 @@ pub struct Position {
     pub guide_tubes: Option<[Tube; 2]>,
     /// `vision`, `vision+kinematics`, `kinematics_only` or `none`.
     pub pose_source: String,
-    /// The four-claw check at this cycle: `consistent`, `corrected`, `ambiguous`, `too_few`.
+    /// The four-claw check at this cycle: `consistent`, `corrected`, `ambiguous`, `too_few`,
+    /// or `not_checked` (no frame showed the cycle).
     pub check: String,
-    /// Whether the arm and both guides stay inside the tube field.
+    /// Whether the arm and both guides stay inside the tube field (false when not known).
     pub arm_inside_field: bool,
 }
 
@@ -126,6 +127,30 @@ impl Position {
     }
 }
 
+impl Position {
+    /// The record of a cycle that completed with no frame showing its claws in the tubes they
+    /// left them in (the camera or the controller away until a claw stepped again): it took
+    /// place, nothing of it was seen. `pose` is the first frame after it (its sequence and
+    /// time, and the claws it knows); every claw `no_check`, check `not_checked`.
+    pub fn without_a_check(cycle: u32, pose: &RobotPose) -> Self {
+        let claws = pose.claws[..(pose.claw_count as usize).min(pose.claws.len())]
+            .iter()
+            .map(|c| ClawPosition { claw: c.claw, tube: None, flags: vec!["no_check".to_owned()] })
+            .collect();
+        Self {
+            cycle,
+            sequence: pose.sequence,
+            time_ns: pose.capture_time_ns,
+            claws,
+            body: None,
+            guide_tubes: None,
+            pose_source: PoseSource::None.name().to_owned(),
+            check: check_name(Verdict::NotChecked as u32).to_owned(),
+            arm_inside_field: false,
+        }
+    }
+}
+
 /// One line of `positions.truth.jsonl`: where the robot really was at that frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TruePosition {
@@ -183,6 +208,36 @@ pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &Path) -> anyhow::Result<V
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_cycle_no_frame_showed_has_a_line_that_says_so() {
+        let mut pose = RobotPose { sequence: 41, capture_time_ns: 7, claw_count: 4, ..Default::default() };
+        for (k, c) in pose.claws.iter_mut().enumerate() {
+            c.claw = k as u32 + 1;
+        }
+        let line = Position::without_a_check(6, &pose);
+        assert_eq!((line.cycle, line.sequence, line.time_ns), (6, 41, 7));
+        assert_eq!(line.claws.iter().map(|c| c.claw).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
+        assert!(line.claws.iter().all(|c| c.tube.is_none() && c.flags == ["no_check"]));
+        assert_eq!((line.check.as_str(), line.pose_source.as_str(), line.body, line.guide_tubes), ("not_checked", "none", None, None));
+        let text = serde_json::to_string(&line).unwrap();
+        assert_eq!(serde_json::from_str::<Position>(&text).unwrap(), line);
+    }
+
+    #[test]
+    fn a_cycle_released_again_before_a_frame_has_no_frame() {
+        use sgloc_msgs::{GaitEvent, GaitEventKind};
+        let e = |kind: GaitEventKind, cycle: u32| GaitEvent { kind: kind as u32, cycle, ..Default::default() };
+        let events = [
+            e(GaitEventKind::CycleComplete, 4),
+            e(GaitEventKind::CycleStarted, 5),
+            e(GaitEventKind::LegReleased, 5),
+            e(GaitEventKind::CycleComplete, 5),
+        ];
+        assert_eq!(crate::controller::cycles_without_a_frame(&events), vec![4], "cycle 5's claws still stand: this frame checks it");
+        assert!(crate::controller::cycles_without_a_frame(&events[..1]).is_empty());
+    }
+
     use super::*;
     use sgloc_msgs::{GuideTube, PoseClaw, SnappedClaw};
 

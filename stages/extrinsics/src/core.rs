@@ -288,7 +288,7 @@ impl ExtrinsicsCore {
         // released). After an outage the events of several cycles come with one frame; a
         // cycle whose claws were released again had no frame of its own (it goes unchecked).
         let mut completed = None;
-        let mut unchecked_cycles = Vec::new();
+        let unchecked_cycles = sgloc_runtime::controller::cycles_without_a_frame(&input.gait);
         for e in &input.gait {
             match GaitEventKind::from_u32(e.kind) {
                 Some(GaitEventKind::CycleStarted) => {
@@ -296,7 +296,7 @@ impl ExtrinsicsCore {
                     events |= EVENT_CYCLE_STARTED;
                 }
                 Some(GaitEventKind::LegReleased) => {
-                    unchecked_cycles.extend(completed.take());
+                    completed = None;
                     self.known.remove(&e.claw);
                 }
                 Some(GaitEventKind::CycleComplete) => {

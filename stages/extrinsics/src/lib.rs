@@ -388,7 +388,7 @@ impl ExtrinsicsStage {
         let out = self.core.frame(&input);
         for cycle in &out.unchecked_cycles {
             ctx.warn(&format!(
-                "frame {sequence}: cycle {cycle} completed and a claw stepped again with no frame between (the camera or the controller was away): cycle {cycle} has no check and no record line"
+                "frame {sequence}: cycle {cycle} completed and a claw stepped again with no frame between (the camera or the controller was away): cycle {cycle} has no check"
             ));
         }
         for ns in &out.claw_estimate_ns {

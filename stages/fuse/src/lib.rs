@@ -359,6 +359,14 @@ impl FuseStage {
             None => self.core.without_kinematics(&snapped),
         };
         ctx.send_to(&POSE, &pose)?;
+        // A cycle no frame showed still took place: its line says nothing was seen of it.
+        for cycle in robot.as_ref().map(|at| sgloc_runtime::controller::cycles_without_a_frame(&at.events)).unwrap_or_default() {
+            let record = sgloc_runtime::positions::Position::without_a_check(cycle, &pose);
+            ctx.info(&format!("frame {sequence}: cycle {cycle} recorded as `not_checked`"));
+            if let Err(e) = self.positions.append(&record) {
+                ctx.error(&format!("frame {sequence}: cycle {cycle} not written to {}: {e}", self.positions.path().display()));
+            }
+        }
         if snapped.events & sgloc_msgs::EVENT_CYCLE_COMPLETE != 0 {
             // Every completed cycle is in the record, with or without the kinematics (its
             // flags say which).
