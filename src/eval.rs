@@ -283,12 +283,23 @@ struct PrepareSeconds {
     calibrate: f64,
 }
 
+/// A scene made ready to play.
+struct Prepared {
+    /// The scene, or why there is none.
+    scene: Result<crate::family::Scene, String>,
+    /// Its calibrated camera file, or why there is none.
+    camera: Result<PathBuf, String>,
+    took: PrepareSeconds,
+    /// Its directory in the render cache, once it had one.
+    renders: Option<PathBuf>,
+}
+
 /// Scene `k` drawn, its frames rendered into the cache and its camera calibrated on its
-/// chessboard views (as an operator would), on a thread at a background share: the scene, or
-/// why there is none, the camera file, or why there is none, and what each step took.
-fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> (Result<crate::family::Scene, String>, Result<PathBuf, String>, PrepareSeconds) {
+/// chessboard views (as an operator would), on a thread at a background share.
+fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> Prepared {
     sgloc_runtime::background::lower_this_thread();
     let mut took = PrepareSeconds::default();
+    let mut renders = None;
     let mut clock = std::time::Instant::now();
     let mut lap = || {
         let seconds = clock.elapsed().as_secs_f64();
@@ -300,6 +311,7 @@ fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> (Result<
     let camera = match &scene {
         Ok(scene) => (|| -> Result<PathBuf> {
             let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(&scene.path)?);
+            renders = Some(cached.dir.clone());
             cached.render_missing(&mut |_| {})?;
             for view in 0..cached.sim.scenario().calibration.views {
                 cached.calibration_png(view)?;
@@ -312,18 +324,7 @@ fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> (Result<
         .map_err(|e| format!("calibration: {e:#}")),
         Err(e) => Err(e.clone()),
     };
-    (scene, camera, took)
-}
-
-/// Removes a played scene's frames and views from the render cache (its scenario file renders
-/// them again); a scene that cannot be loaded has none.
-fn forget_renders(scenario: &Path) {
-    if let Ok(sim) = sgloc_sim::Simulator::load(scenario) {
-        let dir = sgloc_sim::dataset::CachedSession::new(sim).dir;
-        if let Err(e) = std::fs::remove_dir_all(&dir) {
-            eprintln!("sgloc eval: could not remove the renders in {}: {e}", dir.display());
-        }
-    }
+    Prepared { scene, camera, took, renders }
 }
 
 /// Runs the campaign: for each scene, draw it, calibrate its camera on its chessboard views,
@@ -350,7 +351,8 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     let last = options.first + options.scenes;
     let mut next = Some(prepare(options.first));
     for k in options.first..last {
-        let (scene, camera, prepared) = next.take().expect("a scene prepared").join().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
+        let Prepared { scene, camera, took: prepared, renders } =
+            next.take().expect("a scene prepared").join().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
         if k + 1 < last {
             next = Some(prepare(k + 1));
         }
@@ -387,8 +389,12 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             }
             scenes.push(result);
         }
-        if !options.keep_renders {
-            forget_renders(&scene.path);
+        // A played scene's frames and views leave the render cache (its scenario file renders
+        // them again).
+        if let Some(dir) = renders.filter(|_| !options.keep_renders) {
+            if let Err(e) = std::fs::remove_dir_all(&dir) {
+                eprintln!("sgloc eval: could not remove the renders in {}: {e}", dir.display());
+            }
         }
         bar.update(k - options.first + 1, options.scenes);
         eprintln!("  scene {k}: {} placements so far, {:.0} s", placements, started.elapsed().as_secs_f64());

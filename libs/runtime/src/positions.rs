@@ -125,9 +125,7 @@ impl Position {
             arm_inside_field: pose.arm_inside_field != 0,
         }
     }
-}
 
-impl Position {
     /// The record of a cycle that completed with no frame showing its claws in the tubes they
     /// left them in (the camera or the controller away until a claw stepped again): it took
     /// place, nothing of it was seen. `pose` is the first frame after it (its sequence and
@@ -208,6 +206,8 @@ pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &Path) -> anyhow::Result<V
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use sgloc_msgs::{GuideTube, PoseClaw, SnappedClaw};
 
     #[test]
     fn a_cycle_no_frame_showed_has_a_line_that_says_so() {
@@ -237,9 +237,6 @@ mod tests {
         assert_eq!(crate::controller::cycles_without_a_frame(&events), vec![4], "cycle 5's claws still stand: this frame checks it");
         assert!(crate::controller::cycles_without_a_frame(&events[..1]).is_empty());
     }
-
-    use super::*;
-    use sgloc_msgs::{GuideTube, PoseClaw, SnappedClaw};
 
     fn pose() -> RobotPose {
         let mut p = RobotPose {
