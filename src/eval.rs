@@ -314,7 +314,7 @@ fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> Prepared
             renders = Some(cached.dir.clone());
             cached.render_missing(&mut |_| {})?;
             for view in 0..cached.sim.scenario().calibration.views {
-                cached.calibration_png(view)?;
+                cached.calibration_image(view)?;
             }
             took.render = lap();
             let camera = crate::harness::calibrate_camera(&scene.path, out, u64::from(k));
@@ -342,20 +342,25 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     let mut bar = crate::progress::Bar::new("eval scenes");
     let mut scenes: Vec<Value> = Vec::new();
     let mut placements = 0u64;
-    // The next scene is drawn, rendered and calibrated while this one's pipeline plays it in
-    // real time (which leaves most of the machine idle), at a background share.
-    let prepare = |k: u32| {
-        let (family, out) = (family.clone(), options.out.clone());
-        std::thread::spawn(move || prepare_scene(&family, k, &out))
-    };
+    // Scenes are drawn, rendered and calibrated one after another on a thread at a background
+    // share, up to two ahead of the one the pipeline plays in real time (which leaves most of
+    // the machine idle): the machine is never left waiting for either.
     let last = options.first + options.scenes;
-    let mut next = Some(prepare(options.first));
+    let (prepared, to_play) = std::sync::mpsc::sync_channel::<Prepared>(1);
+    let preparer = {
+        let (family, out, first) = (family.clone(), options.out.clone(), options.first);
+        std::thread::spawn(move || {
+            for k in first..last {
+                // A campaign that stopped takes no more scenes.
+                if prepared.send(prepare_scene(&family, k, &out)).is_err() {
+                    break;
+                }
+            }
+        })
+    };
     for k in options.first..last {
         let Prepared { scene, camera, took: prepared, renders } =
-            next.take().expect("a scene prepared").join().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
-        if k + 1 < last {
-            next = Some(prepare(k + 1));
-        }
+            to_play.recv().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
         let scene = match scene {
             Ok(scene) => scene,
             Err(e) => {
@@ -368,7 +373,13 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             let scene_started = std::time::Instant::now();
             let run = |camera: &PathBuf| -> Result<Value> {
                 let name = format!("{method}-{}-{k:04}", family.name);
-                let config = pipeline_for(&options.pipelines, file, &scene.path, camera, true, &options.out, &name)?;
+                // Each scene plays on its own clock (the family's frame interval), not at the
+                // pipeline's default rate.
+                let config = crate::harness::Variant::of(&options.pipelines.join(file))?
+                    .session(&scene.path, camera)?
+                    .set("stages.extrinsics.params.dynamic_update", true)
+                    .set("stages.capture.params.rate_hz", 0.0)
+                    .write(&options.out, &name)?;
                 let run_id = format!("{name}-{}", std::process::id());
                 launcher::run_to_end(config, &run_id, &stage_log)?;
                 let path = options.out.join(&run_id).join("summary.json");
@@ -403,6 +414,8 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         }
     }
     bar.finish();
+    drop(to_play);
+    preparer.join().map_err(|_| anyhow::anyhow!("the scene preparer panicked"))?;
     write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), options.scenes, &stage_log)
 }
 

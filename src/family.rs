@@ -24,7 +24,19 @@ pub struct Family {
     pub render: RenderRanges,
     pub path: PathRanges,
     #[serde(default)]
+    pub sheet: SheetRanges,
+    #[serde(default)]
     pub faults: FaultRanges,
+}
+
+/// The sheet: a tube map with a share of its tubes plugged (none by default: the layout).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SheetRanges {
+    /// The share of scenes whose sheet is a tube map with plugged tubes.
+    pub map_share: f64,
+    /// The share of such a sheet's tubes that are plugged (never a claw's along the path).
+    pub plugged_share: Range,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -115,7 +127,7 @@ impl Family {
     }
 
     fn validate(&self) -> Result<()> {
-        let ranges: [(&str, Range); 19] = [
+        let ranges: [(&str, Range); 20] = [
             ("camera.hfov_deg", self.camera.hfov_deg),
             ("camera.principal_offset_px", self.camera.principal_offset_px),
             ("camera.k1", self.camera.k1),
@@ -135,6 +147,7 @@ impl Family {
             ("path.install_row", self.path.install_row.map(f64::from)),
             ("path.install_col", self.path.install_col.map(f64::from)),
             ("path.cycles", self.path.cycles.map(f64::from)),
+            ("sheet.plugged_share", self.sheet.plugged_share),
         ];
         for (field, [lo, hi]) in ranges {
             if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
@@ -152,6 +165,9 @@ impl Family {
             ("faults.cable_share", self.faults.cable_share),
             ("faults.marker_shift_share", self.faults.marker_shift_share),
             ("faults.camera_pan_share", self.faults.camera_pan_share),
+            ("sheet.map_share", self.sheet.map_share),
+            ("sheet.plugged_share", self.sheet.plugged_share[0]),
+            ("sheet.plugged_share", self.sheet.plugged_share[1]),
         ] {
             if !(0.0..=1.0).contains(&share) {
                 bail!("field `{field}`: a share in 0..=1, got {share}");
@@ -166,7 +182,7 @@ impl Family {
         let mut rng = Rng::new(self.seed, &format!("{}/{index}", self.name));
         let mut why = String::new();
         for attempt in 0..50 {
-            match self.try_draw(index, &mut rng)? {
+            match self.try_draw(index, &mut rng, dir)? {
                 Ok((text, smallest_marker_px, summary)) => {
                     let path = dir.join(format!("{}-{index:04}.toml", self.name));
                     let header = format!(
@@ -183,8 +199,8 @@ impl Family {
     }
 
     /// One draw: the scenario's text, the smallest marker side at install and a one-line
-    /// summary, or why the draw is not a scene.
-    fn try_draw(&self, index: u32, rng: &mut Rng) -> Result<std::result::Result<(String, f64, String), String>> {
+    /// summary, or why the draw is not a scene. A drawn tube map is written into `dir`.
+    fn try_draw(&self, index: u32, rng: &mut Rng, dir: &Path) -> Result<std::result::Result<(String, f64, String), String>> {
         let uniform = |rng: &mut Rng, [lo, hi]: Range| lo + (hi - lo) * rng.uniform();
         let int = |rng: &mut Rng, [lo, hi]: [i32; 2]| lo + ((f64::from(hi - lo + 1) * rng.uniform()) as i32).min(hi - lo);
         let signed = |rng: &mut Rng, r: Range| if rng.uniform() < 0.5 { -uniform(rng, r) } else { uniform(rng, r) };
@@ -309,9 +325,22 @@ impl Family {
             fault_names.push("camera_pan");
         }
         let name = format!("{}-{index:04}", self.name);
+        // The sheet last, from a stream of its own (a family without maps draws as before).
+        let mut sheet_rng = Rng::new(self.seed, &format!("{}/{index}/sheet", self.name));
+        let (sheet, plugged) = if sheet_rng.uniform() < self.sheet.map_share {
+            let share = uniform(&mut sheet_rng, self.sheet.plugged_share);
+            let claws_tubes: std::collections::HashSet<_> = sim.session.frames.iter().flat_map(|f| f.claws.iter().map(|c| c.tube)).collect();
+            let file = format!("{name}.tubes.csv");
+            let plugged = write_tube_map(&dir.join(&file), share, &claws_tubes, &mut sheet_rng)?;
+            (format!("[sheet]\nmap = \"{file}\"\n\n"), plugged)
+        } else {
+            (String::new(), 0)
+        };
         let seed = self.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(index));
-        let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{install}{gait}{path}{faults}");
-        let sim = match sgloc_sim::Simulator::new(&text, &name) {
+        let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{sheet}{install}{gait}{path}{faults}");
+        // Parsed as the file it will be (a tube map is found beside it).
+        let origin = dir.join(format!("{name}.toml"));
+        let sim = match sgloc_sim::Simulator::new(&text, &origin.display().to_string()) {
             Ok(sim) => sim,
             Err(e) => return Ok(Err(format!("scene: {e:#}"))),
         };
@@ -329,12 +358,28 @@ impl Family {
         let smallest = install.markers.iter().map(side).fold(f64::MAX, f64::min);
         let summary = format!(
             "{width}x{height}, hfov {hfov:.0} deg, camera {off:.0} mm off the path and {:.0} mm below, markers {smallest:.0} px, \
-             {cycles} cycles, install claw 3 at [{row}, {col}], jpeg {jpeg}, faults [{}]",
+             {cycles} cycles, install claw 3 at [{row}, {col}], jpeg {jpeg}, {plugged} tubes plugged, faults [{}]",
             -position[2],
             fault_names.join(", ")
         );
         Ok(Ok((text, smallest, summary)))
     }
+}
+
+/// Writes the whole `hualong_one` sheet as a tube map (`row,col,x_mm,y_mm,status`) into
+/// `path`, about `share` of its tubes plugged, none of `keep` (the claws' tubes); how many.
+fn write_tube_map(path: &Path, share: f64, keep: &std::collections::HashSet<sgloc_geometry::tubesheet::TubeId>, rng: &mut Rng) -> Result<usize> {
+    use std::fmt::Write as _;
+    let mut text = String::from("# A drawn tube map: the hualong_one layout with plugged tubes.\nrow,col,x_mm,y_mm,status\n");
+    let mut plugged = 0;
+    for tube in sgloc_geometry::tubesheet::hualong_one().tubes() {
+        let plug = rng.uniform() < share && !keep.contains(&tube.id);
+        plugged += usize::from(plug);
+        let status = if plug { "plugged" } else { "ok" };
+        writeln!(text, "{},{},{:.4},{:.4},{status}", tube.id.row, tube.id.col, tube.centre_mm.x, tube.centre_mm.y)?;
+    }
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(plugged)
 }
 
 #[cfg(test)]
@@ -364,6 +409,39 @@ mod tests {
             std::fs::read_to_string(family.draw(0, &dir.join("c")).unwrap().path).unwrap(),
             std::fs::read_to_string(family.draw(1, &dir.join("c")).unwrap().path).unwrap()
         );
+    }
+
+    /// A family whose sheets are all tube maps: each scene's map is written beside its file,
+    /// plugs about the share asked and none of the claws' tubes (the scene plans), and the
+    /// pipeline is given it as its sheet.
+    #[test]
+    fn a_family_of_tube_maps_plugs_tubes_no_claw_stands_in() {
+        let dir = std::env::temp_dir().join(format!("sgloc-family-maps-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("family.toml");
+        let text = FAMILY.replace("map_share = 0.5", "map_share = 1.0").replace("plugged_share = [0.0, 0.03]", "plugged_share = [0.05, 0.05]");
+        std::fs::write(&path, text).unwrap();
+        let family = Family::load(&path).unwrap();
+        let scene = family.draw(2, &dir.join("scenes")).unwrap();
+        let sim = sgloc_sim::Simulator::load(&scene.path).unwrap();
+        let map = sim.scenario().sheet.map_tubes.clone().expect("a tube map");
+        let share = map.plugged.len() as f64 / sgloc_geometry::tubesheet::hualong_one().tubes().len() as f64;
+        assert!((0.04..0.06).contains(&share), "{} plugged ({share:.3})", map.plugged.len());
+        assert!(map.not_drilled.is_empty(), "the drawn map lists the whole sheet");
+        let plugged: std::collections::HashSet<_> = map.plugged.iter().copied().collect();
+        assert!(sim.session.frames.iter().all(|f| f.claws.iter().all(|c| !plugged.contains(&c.tube))));
+        assert!(scene.summary.contains(&format!("{} tubes plugged", map.plugged.len())), "{}", scene.summary);
+        let camera = dir.join("camera.yml");
+        std::fs::write(&camera, "").unwrap();
+        let config = crate::harness::Variant::of(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/pipeline.toml")))
+            .unwrap()
+            .session(&scene.path, &camera)
+            .unwrap()
+            .write(&dir, "mapped")
+            .unwrap();
+        let written = std::fs::read_to_string(config).unwrap();
+        assert!(written.contains("family-0002.tubes.csv"), "{written}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

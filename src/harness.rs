@@ -50,6 +50,11 @@ impl Variant {
     /// Plays `scenario` (the simulator's camera, the controller's stand-in, the install the
     /// operator would enter, the scoring) with `camera`'s intrinsics.
     pub fn session(&mut self, scenario: &Path, camera: &Path) -> Result<&mut Self> {
+        // A scenario's tube map is the plant's: the pipeline snaps to it.
+        let parsed = sgloc_sim::scenario::Scenario::load(scenario)?;
+        if let Some(map) = parsed.map_path(&scenario.display().to_string()) {
+            self.set("site.sheet", absolute(&map)?);
+        }
         let (scenario, camera) = (absolute(scenario)?, absolute(camera)?);
         self.set("stages.capture.params.source", format!("sim:{scenario}"))
             .set("stages.robot.params.scenario", scenario.clone())
@@ -102,8 +107,8 @@ pub fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBu
     std::fs::create_dir_all(&dir)?;
     let mut images = Vec::new();
     for k in 0..spec.views {
-        let path = dir.join(format!("{k:02}.png"));
-        std::fs::write(&path, cached.calibration_png(k)?)?;
+        let path = dir.join(format!("{k:02}.pgm"));
+        std::fs::write(&path, cached.calibration_image(k)?)?;
         images.push(path);
     }
     let board = crate::chessboard::Board { cols: spec.inner_corners[0] as i32, rows: spec.inner_corners[1] as i32 };
@@ -191,7 +196,7 @@ pub fn bench_session(out: &Path, w: u32, h: u32) -> Result<(PathBuf, PathBuf, u6
     let cached = sgloc_sim::dataset::CachedSession::new(sim);
     let mut bar = crate::progress::Bar::new("render");
     for i in 0..play_length as u32 {
-        cached.frame_png(i)?;
+        cached.frame_image(i)?;
         bar.update(i + 1, play_length as u32);
     }
     bar.finish();

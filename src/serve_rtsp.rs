@@ -136,7 +136,7 @@ fn compression(cached: &sgloc_sim::dataset::CachedSession, units: &Path, count: 
         let truth = cached.sim.truth(k)?;
         visible += truth.markers.iter().filter(|m| anchored_and_visible(&truth, m)).count() as u32;
         found_h264 += errors(&grey, &truth, &mut errors_h264)?;
-        let (png, _, _) = cached.frame_png(k)?;
+        let (png, _, _) = cached.frame_image(k)?;
         let lossless = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
         found_png += errors(&lossless, &truth, &mut errors_png)?;
     }

@@ -19,8 +19,8 @@ const REPO: &str = env!("CARGO_MANIFEST_DIR");
 fn face_on_markers_keep_both_poses_and_the_one_facing_the_camera_is_the_claw() {
     let sim = sgloc_sim::Simulator::load(&Path::new(REPO).join("scenarios/paper.toml")).unwrap();
     let cached = sgloc_sim::dataset::CachedSession::new(sim);
-    let (png, truth, _) = cached.frame_png(0).unwrap();
-    let image = opencv::imgcodecs::imdecode(&Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap();
+    let (encoded, truth, _) = cached.frame_image(0).unwrap();
+    let image = opencv::imgcodecs::imdecode(&Vector::<u8>::from_slice(&encoded), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap();
     assert!(image.cols() > 0);
     // Detected as the default pipeline detects it.
     let params: sgloc_detect::DetectParams = toml::from_str(

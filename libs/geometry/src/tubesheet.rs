@@ -179,6 +179,22 @@ impl Lattice {
         out
     }
 
+    /// The same lattice with every tube inside the outline usable (its exclusions are plugged
+    /// tubes, which still exist).
+    pub fn without_exclusions(&self) -> Lattice {
+        let Lattice { kind, pitch_mm, origin_mm, orientation_deg, first_row, first_col, outline, excluded: _ } = self;
+        Lattice {
+            kind: *kind,
+            pitch_mm: *pitch_mm,
+            origin_mm: *origin_mm,
+            orientation_deg: *orientation_deg,
+            first_row: *first_row,
+            first_col: *first_col,
+            outline: *outline,
+            excluded: HashSet::new(),
+        }
+    }
+
     /// A tube that exists (inside the outline) and may be used.
     pub fn is_usable(&self, id: TubeId) -> bool {
         self.usable_at(id, &self.lattice_centre(id))
@@ -270,6 +286,8 @@ pub struct TubeMap {
     by_id: HashMap<TubeId, usize>,
     /// Indices into `tubes` of usable tubes, arranged as an implicit k-d tree.
     tree: Vec<usize>,
+    /// The same over every tube, plugged ones too (`facing`).
+    tree_all: Vec<usize>,
 }
 
 impl TubeMap {
@@ -310,7 +328,9 @@ impl TubeMap {
         }
         let mut tree: Vec<usize> = (0..tubes.len()).filter(|&i| tubes[i].status == TubeStatus::InService).collect();
         build_tree(&tubes, &mut tree, 0);
-        Ok(Self { pitch_mm, tubes, by_id, tree })
+        let mut tree_all: Vec<usize> = (0..tubes.len()).collect();
+        build_tree(&tubes, &mut tree_all, 0);
+        Ok(Self { pitch_mm, tubes, by_id, tree, tree_all })
     }
 
     pub fn load(path: &std::path::Path, pitch_mm: f64) -> Result<Self, GeometryError> {
@@ -327,8 +347,17 @@ impl TubeMap {
     }
 
     pub fn snap(&self, p: &Point2<f64>) -> Option<Snap> {
+        self.nearest_in(&self.tree, p)
+    }
+
+    /// The tube of any status nearest to `p` (what a probe guide faces, plugged or not).
+    pub fn facing(&self, p: &Point2<f64>) -> Option<Snap> {
+        self.nearest_in(&self.tree_all, p)
+    }
+
+    fn nearest_in(&self, tree: &[usize], p: &Point2<f64>) -> Option<Snap> {
         let mut best = [(f64::INFINITY, usize::MAX); 2];
-        nearest_two(&self.tubes, &self.tree, 0, p, &mut best);
+        nearest_two(&self.tubes, tree, 0, p, &mut best);
         let (d, i) = best[0];
         (i != usize::MAX).then(|| Snap {
             tube: self.tubes[i].id,
@@ -392,6 +421,15 @@ impl TubeSheet {
         match self {
             TubeSheet::Lattice(l) => l.snap(p),
             TubeSheet::Map(m) => m.snap(p),
+        }
+    }
+
+    /// The tube of any status nearest to `p` (what a probe guide faces: a plugged tube too,
+    /// which a snap would pass over for the next usable one).
+    pub fn facing(&self, p: &Point2<f64>) -> Option<Snap> {
+        match self {
+            TubeSheet::Lattice(l) => l.without_exclusions().snap(p),
+            TubeSheet::Map(m) => m.facing(p),
         }
     }
 
@@ -576,6 +614,21 @@ mod tests {
                 let l = with_plugged.snap(&p).unwrap();
                 assert!((l.second_distance_mm - s.second_distance_mm).abs() < 1e-3, "{p}: {l:?} vs {s:?}");
             }
+        }
+    }
+
+    /// A probe guide over a plugged tube faces that tube: `facing` names it on a map and on a
+    /// lattice that excludes it, where a snap names the next usable one.
+    #[test]
+    fn a_guide_over_a_plugged_tube_faces_it() {
+        let lattice = hualong_one();
+        let plugged = TubeId { row: 30, col: 40 };
+        let over = lattice.lattice_centre(plugged) + Vector2::new(1.0, 0.5);
+        let map = TubeSheet::Map(TubeMap::from_csv(&map_csv(&lattice, &[plugged]), 25.0).unwrap());
+        let excluding = TubeSheet::Lattice(Lattice { excluded: [plugged].into_iter().collect(), ..lattice.clone() });
+        for sheet in [map, excluding] {
+            assert_eq!(sheet.facing(&over).unwrap().tube, plugged);
+            assert_ne!(sheet.snap(&over).unwrap().tube, plugged);
         }
     }
 

@@ -37,9 +37,9 @@ impl Session for RenderedSession {
     }
 
     fn frame(&mut self, index: u32) -> Result<(Vec<u8>, GroundTruth, bool)> {
-        let (png, truth, fresh) = self.cached.frame_png(index)?;
+        let (encoded, truth, fresh) = self.cached.frame_image(index)?;
         // Sequence and capture time are the capture's to set as the frame goes out.
-        Ok((png, truth.to_message(0, 0), fresh))
+        Ok((encoded, truth.to_message(0, 0), fresh))
     }
 
     fn render_missing(&mut self) -> Result<u32> {

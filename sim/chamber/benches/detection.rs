@@ -29,8 +29,8 @@ fn frames() -> &'static Vec<(Mat, Vec<Region>)> {
         (0..cached.sim.frame_count())
             .step_by(24)
             .map(|i| {
-                let (png, _, _) = cached.frame_png(i).expect("frame");
-                let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE)
+                let (encoded, _, _) = cached.frame_image(i).expect("frame");
+                let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&encoded), opencv::imgcodecs::IMREAD_GRAYSCALE)
                     .expect("decode");
                 let found = detector.detect(&image).expect("detect");
                 let mut tracker = Tracker::new(TrackingSettings::default(), ROBOT.to_vec());

@@ -31,8 +31,8 @@ fn main() -> anyhow::Result<()> {
         let before = diffs.len();
         diffs.extend(over.pixels.iter().zip(&whole.pixels).map(|(a, b)| a.abs_diff(*b)));
         identical += u32::from(diffs[before..].iter().all(|&d| d == 0));
-        if let Ok(png) = std::fs::read(cached.frame_path(index)) {
-            let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+        if let Ok(encoded) = std::fs::read(cached.frame_path(index)) {
+            let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&encoded), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
             compared += 1;
             same_as_cached += u32::from(image.data_bytes()? == over.pixels.as_slice());
         }

@@ -7,7 +7,10 @@
 //!
 //! The cache keeps rendered frames by scenario (`Simulator::cache_key`) under
 //! `$SGLOC_CACHE_DIR` (default `$XDG_CACHE_HOME/sgloc` or `~/.cache/sgloc`), so a session is
-//! rendered once per machine and every later run or test reads it back.
+//! rendered once per machine and every later run or test reads it back. It keeps them as
+//! binary PGM (`encode_pgm`): the sensor noise leaves a lossless coder little to find, so a PNG
+//! halved the bytes but its coding cost as much as the render, and its decoding the capture a
+//! core's share.
 
 use crate::render::Frame;
 use crate::truth::TruthRecord;
@@ -31,8 +34,14 @@ pub fn cache_root() -> PathBuf {
     }
 }
 
+/// A dataset's frame file.
 pub fn frame_name(index: u32) -> String {
     format!("{index:06}.png")
+}
+
+/// The render cache's frame file.
+fn cached_frame_name(index: u32) -> String {
+    format!("{index:06}.pgm")
 }
 
 /// Writes `bytes` to `path` so that a reader never sees half a file.
@@ -58,37 +67,36 @@ impl CachedSession {
     }
 
     pub fn frame_path(&self, index: u32) -> PathBuf {
-        self.dir.join("frames").join(frame_name(index))
+        self.dir.join("frames").join(cached_frame_name(index))
     }
 
-    /// Frame `index` as PNG bytes and its truth: from the cache, or rendered and cached.
-    /// The second value says whether it had to be rendered.
-    pub fn frame_png(&self, index: u32) -> Result<(Vec<u8>, TruthRecord, bool)> {
+    /// Frame `index` as an encoded image (binary PGM, which OpenCV's `imdecode` reads) and its
+    /// truth: from the cache, or rendered and cached. The third value says whether it had to
+    /// be rendered.
+    pub fn frame_image(&self, index: u32) -> Result<(Vec<u8>, TruthRecord, bool)> {
         let path = self.frame_path(index);
         if let Ok(bytes) = std::fs::read(&path) {
             return Ok((bytes, self.sim.truth(index)?, false));
         }
         let (frame, truth) = self.sim.render(index)?;
-        let png = crate::encode_png(&frame)?;
+        let pgm = crate::encode_pgm(&frame);
         // The cache is an optimisation: a full disk must not stop the session.
-        if let Err(e) = write_atomic(&path, &png) {
+        if let Err(e) = write_atomic(&path, &pgm) {
             eprintln!("sgloc-sim: not cached: {e:#}");
         }
-        Ok((png, truth, true))
+        Ok((pgm, truth, true))
     }
 
-    /// Renders every frame the cache lacks, the encoding and writing of one frame on a thread of
-    /// its own while the next one renders (a frame's PNG takes a third of its render, on one
-    /// core); how many it rendered. `progress(done)` follows each frame.
+    /// Renders every frame the cache lacks, the writing of one frame on a thread of its own
+    /// while the next one renders; how many it rendered. `progress(done)` follows each frame.
     pub fn render_missing(&self, progress: &mut dyn FnMut(u32)) -> Result<u32> {
         let missing: Vec<u32> = (0..self.sim.frame_count()).filter(|&i| !self.frame_path(i).is_file()).collect();
         let (frames, to_write) = std::sync::mpsc::sync_channel::<(u32, Frame)>(1);
         std::thread::scope(|scope| {
             let writer = scope.spawn(move || -> Result<()> {
                 for (index, frame) in to_write {
-                    let png = crate::encode_png(&frame)?;
                     // The cache is an optimisation: a full disk must not stop the session.
-                    if let Err(e) = write_atomic(&self.frame_path(index), &png) {
+                    if let Err(e) = write_atomic(&self.frame_path(index), &crate::encode_pgm(&frame)) {
                         eprintln!("sgloc-sim: not cached: {e:#}");
                     }
                 }
@@ -109,17 +117,17 @@ impl CachedSession {
         Ok(missing.len() as u32)
     }
 
-    /// A rendered calibration view, cached like the frames.
-    pub fn calibration_png(&self, k: u32) -> Result<Vec<u8>> {
-        let path = self.dir.join(format!("calibration-v{}", crate::CALIBRATION_VERSION)).join(format!("{k:02}.png"));
+    /// A rendered calibration view (binary PGM), cached like the frames.
+    pub fn calibration_image(&self, k: u32) -> Result<Vec<u8>> {
+        let path = self.dir.join(format!("calibration-v{}", crate::CALIBRATION_VERSION)).join(format!("{k:02}.pgm"));
         if let Ok(bytes) = std::fs::read(&path) {
             return Ok(bytes);
         }
-        let png = crate::encode_png(&self.sim.calibration_view(k)?)?;
-        if let Err(e) = write_atomic(&path, &png) {
+        let pgm = crate::encode_pgm(&self.sim.calibration_view(k)?);
+        if let Err(e) = write_atomic(&path, &pgm) {
             eprintln!("sgloc-sim: not cached: {e:#}");
         }
-        Ok(png)
+        Ok(pgm)
     }
 }
 
@@ -153,20 +161,34 @@ pub fn write_dataset(cached: &CachedSession, out: &Path, progress: &mut dyn FnMu
     let mut truth = std::io::BufWriter::new(
         std::fs::File::create(out.join("truth.jsonl")).with_context(|| format!("cannot write {}/truth.jsonl", out.display()))?,
     );
-    for index in 0..sim.frame_count() {
-        let (png, record, fresh) = cached.frame_png(index)?;
-        rendered += u32::from(fresh);
-        bytes += png.len() as u64;
-        write_atomic(&out.join("frames").join(frame_name(index)), &png)?;
-        serde_json::to_writer(&mut truth, &record)?;
-        truth.write_all(b"\n")?;
-        progress(index + 1, total);
+    // The dataset's frames are PNG (the cache's PGM coded again, on every core).
+    let to_png = |path: &Path, pgm: &[u8]| -> Result<u64> {
+        let png = crate::encode_png(&crate::decode_pgm(pgm).with_context(|| format!("the cached image for {}", path.display()))?)?;
+        write_atomic(path, &png)?;
+        Ok(png.len() as u64)
+    };
+    use rayon::prelude::*;
+    // A few frames at a time across the cores, the progress told between them.
+    let indices: Vec<u32> = (0..sim.frame_count()).collect();
+    for chunk in indices.chunks(8) {
+        let frames: Vec<(TruthRecord, bool, u64)> = chunk
+            .par_iter()
+            .map(|&index| {
+                let (pgm, record, fresh) = cached.frame_image(index)?;
+                Ok((record, fresh, to_png(&out.join("frames").join(frame_name(index)), &pgm)?))
+            })
+            .collect::<Result<_>>()?;
+        for (record, fresh, size) in &frames {
+            rendered += u32::from(*fresh);
+            bytes += size;
+            serde_json::to_writer(&mut truth, record)?;
+            truth.write_all(b"\n")?;
+        }
+        progress(chunk[chunk.len() - 1] + 1, total);
     }
     truth.flush()?;
     for k in 0..views {
-        let png = cached.calibration_png(k)?;
-        bytes += png.len() as u64;
-        write_atomic(&out.join("calibration").join(format!("{k:02}.png")), &png)?;
+        bytes += to_png(&out.join("calibration").join(format!("{k:02}.png")), &cached.calibration_image(k)?)?;
         progress(sim.frame_count() + k + 1, total);
     }
     write_events(sim, out)?;
@@ -219,8 +241,8 @@ pub fn preview(cached: &CachedSession) -> Result<Vec<u8>> {
         .iter()
         .find(|f| f.phase == sgloc_msgs::CrawlPhase::LegSwing)
         .map_or(frames.len() as u32 - 1, |f| f.index);
-    let (png, _, _) = cached.frame_png(index)?;
-    let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+    let (pgm, _, _) = cached.frame_image(index)?;
+    let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&pgm), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
     let scale = 1280.0 / image.cols().max(1) as f64;
     let mut small = opencv::core::Mat::default();
     opencv::imgproc::resize(&image, &mut small, opencv::core::Size::default(), scale, scale, opencv::imgproc::INTER_AREA)?;

@@ -29,7 +29,7 @@ use sgloc_geometry::pose::Pose;
 
 /// Bumped whenever a change to the renderer or planner changes what a scenario renders to,
 /// so cached sessions of older versions are not reused.
-pub const RENDER_VERSION: u32 = 4;
+pub const RENDER_VERSION: u32 = 5;
 
 /// The same for the calibration views (cached apart, so a change to them keeps the frames).
 pub const CALIBRATION_VERSION: u32 = 3;
@@ -239,9 +239,53 @@ pub fn to_mat(frame: &Frame) -> Result<Mat> {
     Ok(mat.try_clone()?)
 }
 
-/// Encodes a frame as a lossless PNG, the way the render cache keeps frames: Huffman coding
-/// only, as the sensor noise leaves LZ77 nothing to find (at 3840x2160: 4.3 MB in 0.19 s,
-/// against OpenCV's default level 3, 4.9 MB in 0.38 s, which made encoding as slow as rendering).
+/// A frame as binary PGM (P5), the way the render cache keeps frames: a header and the pixels
+/// (at 3840x2160, 8.3 MB written in milliseconds, where a Huffman-only PNG took 0.19 s of a
+/// core for 4.3 MB, as long as the render, and its decoding the capture's share of a core).
+pub fn encode_pgm(frame: &Frame) -> Vec<u8> {
+    let header = format!("P5\n{} {}\n255\n", frame.width, frame.height);
+    let mut out = Vec::with_capacity(header.len() + frame.pixels.len());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(&frame.pixels);
+    out
+}
+
+/// A binary PGM of 8-bit pixels (as `encode_pgm` writes it) back into a frame.
+pub fn decode_pgm(bytes: &[u8]) -> Result<Frame> {
+    // "P5", width, height, maxval, each after white space, then one white-space byte.
+    let mut fields = Vec::new();
+    let mut at = 0;
+    while fields.len() < 4 {
+        while at < bytes.len() && bytes[at].is_ascii_whitespace() {
+            at += 1;
+        }
+        let start = at;
+        while at < bytes.len() && !bytes[at].is_ascii_whitespace() {
+            at += 1;
+        }
+        if start == at {
+            bail!("not a binary PGM: its header ends after {} fields", fields.len());
+        }
+        fields.push(std::str::from_utf8(&bytes[start..at]).unwrap_or(""));
+    }
+    let number = |k: usize, what: &str| fields[k].parse::<usize>().map_err(|_| anyhow!("not a binary PGM: {what} `{}`", fields[k]));
+    if fields[0] != "P5" {
+        bail!("not a binary PGM: it starts `{}`, not `P5`", fields[0]);
+    }
+    let (width, height, maxval) = (number(1, "width")?, number(2, "height")?, number(3, "maximum")?);
+    if maxval != 255 {
+        bail!("a PGM of maximum {maxval}: only 8-bit (255) frames are read");
+    }
+    let pixels = bytes.get(at + 1..).unwrap_or(&[]);
+    if pixels.len() != width * height {
+        bail!("a {width}x{height} PGM with {} bytes of pixels, not {}", pixels.len(), width * height);
+    }
+    Ok(Frame { width, height, pixels: pixels.to_vec() })
+}
+
+/// Encodes a frame as a lossless PNG, the way datasets keep frames: Huffman coding only, as
+/// the sensor noise leaves LZ77 nothing to find (at 3840x2160: 4.3 MB in 0.19 s, against
+/// OpenCV's default level 3, 4.9 MB in 0.38 s).
 pub fn encode_png(frame: &Frame) -> Result<Vec<u8>> {
     use opencv::imgcodecs::{IMWRITE_PNG_COMPRESSION, IMWRITE_PNG_STRATEGY, IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY};
     encode(frame, ".png", &[IMWRITE_PNG_COMPRESSION, 1, IMWRITE_PNG_STRATEGY, IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
@@ -318,14 +362,21 @@ fn board_pose(
 mod tests {
     use super::*;
 
-    /// The cache's PNG (Huffman coding only) gives back the rendered pixels exactly.
+    /// The cache's PGM and the datasets' PNG (Huffman coding only) give back the rendered
+    /// pixels exactly, read by OpenCV and by `decode_pgm`; a damaged PGM is refused.
     #[test]
-    fn the_cached_png_is_lossless() {
+    fn the_cached_pgm_and_the_png_are_lossless() {
         let (frame, _) = small("", "").render(0).unwrap();
-        let png = encode_png(&frame).unwrap();
-        let decoded = opencv::imgcodecs::imdecode(&Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_UNCHANGED).unwrap();
-        assert_eq!((decoded.cols(), decoded.rows()), (640, 360));
-        assert_eq!(decoded.data_bytes().unwrap(), &frame.pixels[..]);
+        for bytes in [encode_png(&frame).unwrap(), encode_pgm(&frame)] {
+            let decoded = opencv::imgcodecs::imdecode(&Vector::<u8>::from_slice(&bytes), opencv::imgcodecs::IMREAD_UNCHANGED).unwrap();
+            assert_eq!((decoded.cols(), decoded.rows()), (640, 360));
+            assert_eq!(decoded.data_bytes().unwrap(), &frame.pixels[..]);
+        }
+        let pgm = encode_pgm(&frame);
+        assert_eq!(decode_pgm(&pgm).unwrap().pixels, frame.pixels);
+        let cut = decode_pgm(&pgm[..pgm.len() - 1]).err().expect("a cut PGM refused").to_string();
+        assert!(cut.contains("640x360 PGM with 230399 bytes"), "{cut}");
+        assert!(decode_pgm(b"P2\n2 2\n255\n").err().expect("a text PGM refused").to_string().contains("`P2`"));
     }
 
     /// A short session at 640x360: install and two crawl cycles, `extra` added.
@@ -362,15 +413,29 @@ mod tests {
             // pixels across): about the noise's own spread, on average.
             assert!(mean < 4.0, "frame {index}: background {mean:.2} grey levels off on average");
             for marker in truth.markers.iter().filter(|m| m.visible) {
-                let (xs, ys): (Vec<f64>, Vec<f64>) = marker.corners_px.iter().map(|c| (c[0], c[1])).unzip();
+                // The pixels inside the marker's black square: the quiet zone around it keeps
+                // the background's lookup (and its blur) off them.
+                let quad = &marker.corners_px;
+                let inside = |x: f64, y: f64| {
+                    let side = |k: usize| {
+                        let (a, b) = (quad[k], quad[(k + 1) % 4]);
+                        (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0])
+                    };
+                    let s: Vec<f64> = (0..4).map(side).collect();
+                    s.iter().all(|v| *v > 0.0) || s.iter().all(|v| *v < 0.0)
+                };
+                let (xs, ys): (Vec<f64>, Vec<f64>) = quad.iter().map(|c| (c[0], c[1])).unzip();
                 let range = |v: &[f64]| (v.iter().cloned().fold(f64::INFINITY, f64::min) as usize, v.iter().cloned().fold(0.0, f64::max) as usize + 1);
                 let ((x0, x1), (y0, y1)) = (range(&xs), range(&ys));
+                let mut compared = 0;
                 for y in y0..=y1.min(over.height - 1) {
-                    for x in x0..=x1.min(over.width - 1) {
+                    for x in (x0..=x1.min(over.width - 1)).filter(|&x| inside(x as f64, y as f64)) {
                         let k = y * over.width + x;
                         assert_eq!(over.pixels[k], whole.pixels[k], "frame {index}, marker {}, pixel ({x}, {y})", marker.id);
+                        compared += 1;
                     }
                 }
+                assert!(compared > 20, "frame {index}, marker {}: {compared} pixels inside", marker.id);
             }
         }
     }

@@ -373,7 +373,7 @@ impl<'a> Planner<'a> {
         let a3 = dir.y.atan2(dir.x) - body.heading_rad - a1 - a2;
         let arm_joints_rad = [a1, a2, a3];
         let guides = arm.guides(arm_joints_rad).map(|g| body.to_world(&g));
-        let guide_tubes = guides.map(|g| sheet.nearest(&g).unwrap_or(t1));
+        let guide_tubes = guides.map(|g| sheet.facing(&g).unwrap_or(t1));
         let camera_from_world = self.world.camera.camera_from_world(self.head_actual[0], self.head_actual[1]);
         self.frames.push(FrameState {
             index,

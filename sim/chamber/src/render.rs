@@ -3,10 +3,11 @@
 //! is supersampled on a regular grid (more densely on markers), so edges land to a small
 //! fraction of a pixel. Then lamp falloff and vignetting, defocus blur, shot and read noise.
 //! Deterministic for a seed and parallel over rows. A frame from a camera pose whose background
-//! was traced before (`StaticView`) traces only the tiles its moving objects may cover.
+//! was traced before (`StaticView`) traces only the tiles its moving objects may cover, and in
+//! them supersamples only the pixels whose corners see an object (the rest is the view's).
 
 use crate::scenario::RenderSpec;
-use crate::scene::{class_of, Scene, MARKER_CLASS};
+use crate::scene::{class_of, is_background, Scene, MARKER_CLASS};
 use anyhow::Result;
 use nalgebra::{Point2, Point3, Vector3};
 use sgloc_geometry::pose::Pose;
@@ -159,6 +160,20 @@ pub struct Frame {
     pub pixels: Vec<u8>,
 }
 
+/// A pixel's kind: its four corners see one surface (their mean is its value).
+const FLAT: u8 = 0;
+/// It straddles an edge (supersampled).
+const EDGE: u8 = 1;
+/// It straddles a marker's edge (supersampled more densely).
+const MARKER_EDGE: u8 = 2;
+/// Its corners see only the background, on more than one surface: it is the background's
+/// pixel, supersampled without the objects (an object that pokes in without reaching a corner
+/// is too thin to matter, as for a flat pixel; the plates' cell corners are sampled anyway).
+const BACKGROUND_EDGE: u8 = 3;
+/// Its corners see only the background and the view under the frame already has that pixel:
+/// it is kept, not traced again (the view holds what `BACKGROUND_EDGE` or `FLAT` would give).
+const KEPT: u8 = 4;
+
 /// Side of the square tiles in which a frame's moving objects are traced again over a
 /// `StaticView` (16 px: a 2560x1440 frame has 14,400).
 const TILE_PX: usize = 16;
@@ -171,7 +186,7 @@ pub struct Scratch {
     /// Every traced pixel corner's surface id and radiance.
     ids: Vec<u64>,
     corner_radiance: Vec<f64>,
-    /// Each traced pixel's kind: 0 flat, 1 straddles an edge, 2 straddles a marker's edge.
+    /// Each traced pixel's kind (`FLAT`, `EDGE`, `MARKER_EDGE`, `BACKGROUND_EDGE`, `KEPT`).
     kinds: Vec<u8>,
     /// Each traced pixel's radiance.
     radiance: Vec<f64>,
@@ -318,10 +333,10 @@ impl StaticView {
         let (w, h) = (grid.width, grid.height);
         let all = Tiles::all(w, h);
         let scratch = scratch.sized(w, h);
-        trace_tiles(&background, grid, camera_from_world, spec, lighting, &all, scratch);
+        trace_tiles(&background, grid, camera_from_world, spec, lighting, &all, None, scratch);
         let vignette = std::sync::Arc::new(vignetting(grid, spec));
         let mut image = vec![0.0; w * h];
-        vignetted(&scratch.radiance, &vignette, &all, w, &mut image);
+        vignetted(&scratch.radiance, &vignette, &all, &scratch.kinds, w, &mut image);
         Self {
             key: view_key(&background, grid, spec, lighting),
             camera_from_world: *camera_from_world,
@@ -421,15 +436,17 @@ fn vignetting(grid: &RayGrid, spec: &RenderSpec) -> Vec<f32> {
     out
 }
 
-/// The traced pixels of `tiles`: radiance times vignetting, into `image` (one product for a
-/// frame traced whole and one over a view, so the two agree to the bit).
-fn vignetted(radiance: &[f64], vignette: &[f32], tiles: &Tiles, w: usize, image: &mut [f32]) {
+/// The traced pixels of `tiles` (those not `KEPT` from a view): radiance times vignetting,
+/// into `image` (one product for a frame traced whole and one over a view, so the two agree to
+/// the bit).
+fn vignetted(radiance: &[f64], vignette: &[f32], tiles: &Tiles, kinds: &[u8], w: usize, image: &mut [f32]) {
     parallel_bands(image, w, |j, row| {
         for t in tiles.in_row(j) {
-            let span = t * TILE_PX..((t + 1) * TILE_PX).min(w);
-            let k = j * w;
-            for (out, (r, v)) in row[span.clone()].iter_mut().zip(radiance[k + span.start..k + span.end].iter().zip(&vignette[k + span.start..k + span.end])) {
-                *out = (r * f64::from(*v)) as f32;
+            for i in t * TILE_PX..((t + 1) * TILE_PX).min(w) {
+                let k = j * w + i;
+                if kinds[k] != KEPT {
+                    row[i] = (radiance[k] * f64::from(vignette[k])) as f32;
+                }
             }
         }
     });
@@ -448,8 +465,8 @@ pub fn render(
     let all = Tiles::all(w, h);
     let mut scratch = Scratch::default();
     let scratch = scratch.sized(w, h);
-    trace_tiles(scene, grid, camera_from_world, spec, lighting, &all, scratch);
-    vignetted(&scratch.radiance, &vignetting(grid, spec), &all, w, &mut scratch.image);
+    trace_tiles(scene, grid, camera_from_world, spec, lighting, &all, None, scratch);
+    vignetted(&scratch.radiance, &vignetting(grid, spec), &all, &scratch.kinds, w, &mut scratch.image);
     finish(scratch, w, h, spec, noise_key)
 }
 
@@ -474,16 +491,28 @@ pub fn render_over(
     }
     let (w, h) = (grid.width, grid.height);
     let scratch = scratch.sized(w, h);
-    trace_tiles(scene, grid, camera_from_world, spec, lighting, &tiles, scratch);
+    trace_tiles(scene, grid, camera_from_world, spec, lighting, &tiles, Some(&view.missing), scratch);
     scratch.image.copy_from_slice(&view.image);
-    vignetted(&scratch.radiance, &view.vignette, &tiles, w, &mut scratch.image);
+    vignetted(&scratch.radiance, &view.vignette, &tiles, &scratch.kinds, w, &mut scratch.image);
     finish(scratch, w, h, spec, noise_key)
 }
 
 /// Traces the pixels of `tiles` into the scratch's `radiance` (the rest is left as it is):
 /// every corner of a traced pixel once, then each traced pixel's kind, then its value, a pixel
-/// that straddles an edge supersampled.
-fn trace_tiles(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose, spec: &RenderSpec, lighting: &Lighting, tiles: &Tiles, scratch: &mut Scratch) {
+/// that straddles an edge supersampled. With `view_lacks` (per tile, whether the view under the
+/// frame lacks the background there) a pixel whose corners see only the background is `KEPT`
+/// from the view where it has it.
+#[allow(clippy::too_many_arguments)]
+fn trace_tiles(
+    scene: &Scene,
+    grid: &RayGrid,
+    camera_from_world: &Pose,
+    spec: &RenderSpec,
+    lighting: &Lighting,
+    tiles: &Tiles,
+    view_lacks: Option<&[bool]>,
+    scratch: &mut Scratch,
+) {
     if tiles.count() == 0 {
         return;
     }
@@ -513,47 +542,60 @@ fn trace_tiles(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose, spec: &R
     });
     let (ids, corner_radiance) = (&scratch.ids, &scratch.corner_radiance);
     let corner_id = |i: usize, j: usize| ids[j * (w + 1) + i];
+    // A pixel a cell's corner may poke into is sampled too, though its corners see one surface.
+    let pokes = poked_pixels(scene, grid, camera_from_world);
+    let poke_at = |i: usize, j: usize| pokes.binary_search_by_key(&(j * w + i), |p| p.0).map_or(0, |k| pokes[k].1);
+    let cols = w.div_ceil(TILE_PX);
     parallel_bands(&mut scratch.kinds, w, |j, kinds| {
         for t in tiles.in_row(j) {
+            let view_has = view_lacks.is_some_and(|lacks| !lacks[(j / TILE_PX) * cols + t]);
             for i in t * TILE_PX..((t + 1) * TILE_PX).min(w) {
                 let c = [corner_id(i, j), corner_id(i + 1, j), corner_id(i, j + 1), corner_id(i + 1, j + 1)];
-                kinds[i] = if c.iter().all(|k| *k == c[0]) {
-                    0
+                let poke = poke_at(i, j);
+                let background = poke == 0 && c.iter().all(|k| is_background(*k));
+                let one_surface = c.iter().all(|k| *k == c[0]);
+                kinds[i] = if background && view_has {
+                    KEPT
+                } else if one_surface {
+                    poke
+                } else if background {
+                    BACKGROUND_EDGE
                 } else if c.iter().any(|k| class_of(*k) & MARKER_CLASS != 0) {
-                    2
+                    MARKER_EDGE
                 } else {
-                    1
+                    EDGE.max(poke)
                 };
             }
         }
     });
     let kinds = &scratch.kinds;
-    let pokes = poked_pixels(scene, grid, camera_from_world);
     let corner_value = |i: usize, j: usize| corner_radiance[j * (w + 1) + i];
     parallel_bands(&mut scratch.radiance, w, |j, out| {
         for t in tiles.in_row(j) {
             for i in t * TILE_PX..((t + 1) * TILE_PX).min(w) {
-                // A pixel a cell's corner may poke into is sampled too, though its corners see
-                // one surface.
-                let poke = pokes.binary_search_by_key(&(j * w + i), |p| p.0).map_or(0, |k| pokes[k].1);
-                let kind = kinds[j * w + i].max(poke);
-                out[i] = if kind == 0 {
-                    (corner_value(i, j) + corner_value(i + 1, j) + corner_value(i, j + 1) + corner_value(i + 1, j + 1)) / 4.0
-                } else {
-                    let n = if kind == 2 { spec.marker_edge_samples } else { spec.edge_samples } as usize;
-                    let among = tiles.objects_at(i, j);
-                    let mut sum = 0.0;
-                    for sj in 0..n {
-                        for si in 0..n {
-                            // An n-rooks grid: n² distinct offsets along each axis, so even an
-                            // axis-aligned edge is resolved to 1/n² of a pixel.
-                            let (fi, fj, nf) = (si as f64, sj as f64, n as f64);
-                            let (u, v) = ((fi + (fj + 0.5) / nf) / nf, (fj + (fi + 0.5) / nf) / nf);
-                            sum += trace(&grid.ray(i, j, u, v), among).1;
-                        }
+                let kind = kinds[j * w + i];
+                let (n, among) = match kind {
+                    KEPT => continue,
+                    FLAT => {
+                        out[i] = (corner_value(i, j) + corner_value(i + 1, j) + corner_value(i, j + 1) + corner_value(i + 1, j + 1)) / 4.0;
+                        continue;
                     }
-                    sum / (n * n) as f64
+                    MARKER_EDGE => (spec.marker_edge_samples, tiles.objects_at(i, j)),
+                    BACKGROUND_EDGE => (spec.edge_samples, 0),
+                    _ => (spec.edge_samples, tiles.objects_at(i, j)),
                 };
+                let n = n as usize;
+                let mut sum = 0.0;
+                for sj in 0..n {
+                    for si in 0..n {
+                        // An n-rooks grid: n² distinct offsets along each axis, so even an
+                        // axis-aligned edge is resolved to 1/n² of a pixel.
+                        let (fi, fj, nf) = (si as f64, sj as f64, n as f64);
+                        let (u, v) = ((fi + (fj + 0.5) / nf) / nf, (fj + (fi + 0.5) / nf) / nf);
+                        sum += trace(&grid.ray(i, j, u, v), among).1;
+                    }
+                }
+                out[i] = sum / (n * n) as f64;
             }
         }
     });

@@ -106,6 +106,56 @@ pub struct SheetSpec {
     /// Inner radius of the channel head (the hemispherical water chamber) at the sheet.
     pub shell_radius_mm: f64,
     pub divider_thickness_mm: f64,
+    /// A tube map (CSV `row,col,x_mm,y_mm,status`, the file `[site] sheet` reads), relative to
+    /// the scenario file: every tube it lists must be one of the layout's at its place; its
+    /// `plugged` and `unusable` tubes are drawn plugged and no claw may stand in one, and a tube
+    /// of the layout it does not list is not drilled (plain sheet), as the pipeline reads it.
+    pub map: Option<String>,
+    /// What `map` says, read when the scenario is: its plugged tubes and the layout's tubes it
+    /// does not list, each sorted.
+    #[serde(skip)]
+    pub map_tubes: Option<SheetMapTubes>,
+}
+
+/// The tubes a scenario's tube map takes off the layout.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SheetMapTubes {
+    pub plugged: Vec<sgloc_geometry::tubesheet::TubeId>,
+    pub not_drilled: Vec<sgloc_geometry::tubesheet::TubeId>,
+}
+
+impl SheetMapTubes {
+    /// Reads and checks a tube map against the `hualong_one` layout; errors name the file and
+    /// the tube.
+    pub fn load(path: &Path) -> Result<Self> {
+        use sgloc_geometry::tubesheet::{hualong_one, TubeMap, TubeStatus};
+        let layout = hualong_one();
+        let map = TubeMap::load(path, layout.pitch_mm).map_err(|e| anyhow!("field `sheet.map`: {e}"))?;
+        let mut tubes = Self::default();
+        for tube in map.tubes() {
+            let place = layout.lattice_centre(tube.id);
+            let off = (place - tube.centre_mm).norm();
+            if !layout.is_usable(tube.id) || off > 0.5 {
+                bail!(
+                    "field `sheet.map`: {}: tube {} at ({:.2}, {:.2}) mm is not a tube of the hualong_one layout (its place there is ({:.2}, {:.2}) mm{})",
+                    path.display(),
+                    tube.id,
+                    tube.centre_mm.x,
+                    tube.centre_mm.y,
+                    place.x,
+                    place.y,
+                    if layout.is_usable(tube.id) { "" } else { ", outside the tube field" }
+                );
+            }
+            if tube.status != TubeStatus::InService {
+                tubes.plugged.push(tube.id);
+            }
+        }
+        tubes.not_drilled = layout.tubes().into_iter().map(|t| t.id).filter(|id| map.get(*id).is_none()).collect();
+        tubes.plugged.sort_unstable_by_key(|t| (t.row, t.col));
+        tubes.not_drilled.sort_unstable_by_key(|t| (t.row, t.col));
+        Ok(tubes)
+    }
 }
 
 impl Default for SheetSpec {
@@ -117,6 +167,8 @@ impl Default for SheetSpec {
             tube_inner_diameter_mm: 15.46,
             shell_radius_mm: 1700.0,
             divider_thickness_mm: 50.0,
+            map: None,
+            map_tubes: None,
         }
     }
 }
@@ -307,15 +359,29 @@ impl Fault {
 }
 
 impl Scenario {
-    /// Parses a scenario; errors name the file and the field.
+    /// Parses a scenario; errors name the file and the field. `origin` is the file it came
+    /// from: a tube map is found relative to it.
     pub fn parse(text: &str, origin: &str) -> Result<Self> {
         let de = toml::Deserializer::parse(text).map_err(|e| anyhow!("{origin}: {e}"))?;
-        let scenario: Scenario = serde_path_to_error::deserialize(de).map_err(|e| {
+        let mut scenario: Scenario = serde_path_to_error::deserialize(de).map_err(|e| {
             let path = e.path().to_string();
             anyhow!("{origin}: field `{path}`: {}", e.into_inner().message())
         })?;
+        if let Some(map) = &scenario.sheet.map {
+            let path = scenario.map_path(origin).unwrap_or_else(|| map.into());
+            scenario.sheet.map_tubes = Some(SheetMapTubes::load(&path).map_err(|e| anyhow!("{origin}: {e:#}"))?);
+        }
         scenario.validate().map_err(|e| anyhow!("{origin}: {e}"))?;
         Ok(scenario)
+    }
+
+    /// The tube map's file, relative to the scenario file `origin`.
+    pub fn map_path(&self, origin: &str) -> Option<std::path::PathBuf> {
+        let map = Path::new(self.sheet.map.as_ref()?);
+        Some(match Path::new(origin).parent() {
+            Some(dir) if map.is_relative() => dir.join(map),
+            _ => map.to_path_buf(),
+        })
     }
 
     pub fn load(path: &Path) -> Result<Self> {

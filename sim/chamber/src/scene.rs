@@ -34,6 +34,12 @@ pub fn class_of(id: u64) -> u64 {
     id >> CLASS_SHIFT
 }
 
+/// Whether an id is the background's (cladding, bore, tube wall, bowl, divider, calibration
+/// wall: classes 1 to 6), not a moving object's.
+pub fn is_background(id: u64) -> bool {
+    (1..=6).contains(&class_of(id))
+}
+
 /// The object number of an id (a marker's plate: its marker id).
 pub fn object_of(id: u64) -> u64 {
     (id >> OBJECT_SHIFT) & 0xFFFF_FFFF
@@ -91,6 +97,8 @@ pub mod albedo {
     pub const CLADDING: f32 = 0.30;
     pub const TUBE_WALL: f32 = 0.55;
     pub const TUBE_BORE: f32 = 0.03;
+    /// A plug welded into a tube's end: bare metal, duller than the tube's wall.
+    pub const PLUG: f32 = 0.40;
     pub const BOWL: f32 = 0.22;
     pub const DIVIDER: f32 = 0.35;
     pub const BODY: f32 = 0.50;
@@ -404,20 +412,22 @@ impl Chamber {
         })
     }
 
-    /// The sheet's face at `p` (z = 0): a tube bore, a tube wall, or the cladding.
+    /// The sheet's face at `p` (z = 0): a tube bore (or the plug in it), a tube wall, or the
+    /// cladding.
     fn sheet_hit(&self, t: f64, p: Point3<f64>) -> Hit {
         let normal = -Vector3::z();
-        let (surface, object, albedo) = match self.tube_at(&Point2::new(p.x, p.y)) {
-            Some((tube, r)) if r < self.sheet.tube_inner_radius_mm => (2, tube_key(tube), albedo::TUBE_BORE),
-            Some((tube, r)) if r < self.sheet.tube_outer_radius_mm => (3, tube_key(tube), albedo::TUBE_WALL),
-            _ => (1, 0, albedo::CLADDING),
+        let (surface, object, part, albedo) = match self.tube_at(&Point2::new(p.x, p.y)) {
+            Some((tube, r, true)) if r < self.sheet.tube_inner_radius_mm => (2, tube_key(tube), 1, albedo::PLUG),
+            Some((tube, r, false)) if r < self.sheet.tube_inner_radius_mm => (2, tube_key(tube), 0, albedo::TUBE_BORE),
+            Some((tube, r, _)) if r < self.sheet.tube_outer_radius_mm => (3, tube_key(tube), 0, albedo::TUBE_WALL),
+            _ => (1, 0, 0, albedo::CLADDING),
         };
-        Hit { t, id: id(surface, object, 0), albedo, point: p, normal }
+        Hit { t, id: id(surface, object, part), albedo, point: p, normal }
     }
 
-    /// The usable tube whose true centre is nearest to `p`, and the distance, when that is
-    /// within a tube's outer radius.
-    fn tube_at(&self, p: &Point2<f64>) -> Option<(TubeId, f64)> {
+    /// The drilled tube whose true centre is nearest to `p`, the distance and whether it is
+    /// plugged, when that is within a tube's outer radius.
+    fn tube_at(&self, p: &Point2<f64>) -> Option<(TubeId, f64, bool)> {
         let l = &self.sheet.lattice;
         let tubes = self.sheet.tubes();
         let ((dx, dy, shift), (s, cth)) = (tubes.spacing, tubes.sin_cos);
@@ -440,13 +450,12 @@ impl Chamber {
             return None;
         }
         let tube = TubeId { row: r + l.first_row, col: c + l.first_col };
-        let centre = match tubes.get(r, c) {
+        let cell = match tubes.get(r, c) {
             Some(known) => known?,
-            None if l.is_usable(tube) => self.sheet.true_centre(tube),
-            None => return None,
+            None => crate::world::TubeCell { centre: self.sheet.true_centre(tube), plugged: self.sheet.drilled(tube)? },
         };
-        let distance = (centre - p).norm();
-        (distance < self.sheet.tube_outer_radius_mm).then_some((tube, distance))
+        let distance = (cell.centre - p).norm();
+        (distance < self.sheet.tube_outer_radius_mm).then_some((tube, distance, cell.plugged))
     }
 }
 
@@ -630,6 +639,49 @@ mod tests {
         let hit = scene.trace(&o, &Vector3::new(0.0, -1.0, 0.1));
         assert_eq!(class_of(hit.id), 5);
         assert!((hit.point.y - 25.0).abs() < 1e-9);
+    }
+
+    /// A scenario's tube map: its plugged tube is drawn with a plug in its bore, a tube it does
+    /// not list is plain sheet, neither can hold a claw, and a map whose tube is off the layout
+    /// is refused naming the file and the tube.
+    #[test]
+    fn a_tube_map_plugs_tubes_and_is_checked_against_the_layout() {
+        let dir = std::env::temp_dir().join(format!("sgloc-tube-map-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let layout = sgloc_geometry::tubesheet::hualong_one();
+        let (plugged, missing) = (TubeId { row: 30, col: 120 }, TubeId { row: 31, col: 120 });
+        let mut csv = String::from("row,col,x_mm,y_mm,status\n");
+        for t in layout.tubes().iter().filter(|t| t.id != missing) {
+            let status = if t.id == plugged { "plugged" } else { "ok" };
+            csv += &format!("{},{},{:.4},{:.4},{status}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+        }
+        std::fs::write(dir.join("map.csv"), &csv).unwrap();
+        let origin = dir.join("scene.toml").display().to_string();
+        let scenario = Scenario::parse("[sheet]\nmap = \"map.csv\"\n[[path]]\ncols = 4\n", &origin).unwrap();
+        let session = Session::plan(&scenario).unwrap();
+        let scene = chamber_scene(&session, &session.frames[0], &|_| marker_texture(&[false; 36], 6));
+        let o = session.world.camera.position_mm;
+        let at = |t: TubeId| {
+            let c = session.world.sheet.true_centre(t);
+            scene.trace(&o, &(Point3::new(c.x, c.y, 0.0) - o))
+        };
+        let plug = at(plugged);
+        assert_eq!((class_of(plug.id), plug.id & 0xFF_FFFF, plug.albedo), (2, 1, albedo::PLUG), "the plugged tube's centre");
+        assert_eq!(class_of(at(missing).id), 1, "a tube the map does not list is plain sheet");
+        assert_eq!(class_of(at(TubeId { row: 32, col: 120 }).id), 2, "an open tube's bore");
+        assert!(!session.world.sheet.lattice.is_usable(plugged) && !session.world.sheet.lattice.is_usable(missing));
+        // A claw installed in the plugged tube.
+        let e = Scenario::parse("[sheet]\nmap = \"map.csv\"\n[install]\ntubes = [[30, 120], [30, 102], [25, 102], [25, 120]]\n[[path]]\ncols = 4\n", &origin)
+            .and_then(|s| Session::plan(&s).map(|_| ()))
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("R30C120"), "{e:#}");
+        // A tube 2 mm off its place.
+        let t = layout.tubes()[10];
+        let moved = csv.replace(&format!("{},{},{:.4},", t.id.row, t.id.col, t.centre_mm.x), &format!("{},{},{:.4},", t.id.row, t.id.col, t.centre_mm.x + 2.0));
+        std::fs::write(dir.join("moved.csv"), moved).unwrap();
+        let e = format!("{:#}", Scenario::parse("[sheet]\nmap = \"moved.csv\"\n", &origin).unwrap_err());
+        assert!(e.contains("moved.csv") && e.contains(&t.id.to_string()) && e.contains("sheet.map"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

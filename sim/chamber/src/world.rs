@@ -21,12 +21,14 @@ pub struct TrueSheet {
     pub tube_inner_radius_mm: f64,
     pub shell_radius_mm: f64,
     pub divider_half_thickness_mm: f64,
+    /// Tubes with a plug in them (drawn so; the lattice excludes them too).
+    pub plugged: std::sync::Arc<std::collections::HashSet<TubeId>>,
     /// Every tube's true centre within the shell, worked out once (`tubes`).
     table: std::sync::Arc<TubeTable>,
 }
 
 /// The renderer's look-up of the sheet's tubes, by lattice cell (row and column from the
-/// lattice's first): whether the tube is usable and where it truly is, computed once by
+/// lattice's first): whether the tube is usable or plugged and where it truly is, computed once by
 /// `TrueSheet::true_centre` (a ray meets the sheet millions of times a frame), and the lattice's
 /// spacing and orientation as the renderer works them out.
 #[derive(Clone)]
@@ -37,7 +39,14 @@ pub struct TubeTable {
     first_cell: (i32, i32),
     cols: usize,
     rows: usize,
-    centres: Vec<Option<Point2<f64>>>,
+    centres: Vec<Option<TubeCell>>,
+}
+
+/// A drilled tube of the renderer's table.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TubeCell {
+    pub centre: Point2<f64>,
+    pub plugged: bool,
 }
 
 impl std::fmt::Debug for TubeTable {
@@ -47,9 +56,9 @@ impl std::fmt::Debug for TubeTable {
 }
 
 impl TubeTable {
-    /// Cell (r, c)'s tube: `Some(None)` not usable, `Some(Some(centre))`, `None` outside the
-    /// table (work it out).
-    pub fn get(&self, r: i32, c: i32) -> Option<Option<Point2<f64>>> {
+    /// Cell (r, c)'s tube: `Some(None)` none drilled there, `Some(Some(cell))`, `None` outside
+    /// the table (work it out).
+    pub fn get(&self, r: i32, c: i32) -> Option<Option<TubeCell>> {
         let (r, c) = (i64::from(r) - i64::from(self.first_cell.0), i64::from(c) - i64::from(self.first_cell.1));
         if r < 0 || c < 0 || r >= self.rows as i64 || c >= self.cols as i64 {
             return None;
@@ -59,10 +68,11 @@ impl TubeTable {
 }
 
 impl TrueSheet {
-    /// Builds the sheet and its tube table.
+    /// Builds the sheet and its tube table (`plugged` tubes are in `lattice.excluded` too).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         lattice: Lattice,
+        plugged: std::collections::HashSet<TubeId>,
         sigma_mm: f64,
         seed: u64,
         tube_outer_radius_mm: f64,
@@ -79,6 +89,7 @@ impl TrueSheet {
             tube_inner_radius_mm,
             shell_radius_mm,
             divider_half_thickness_mm,
+            plugged: std::sync::Arc::new(plugged),
             table: std::sync::Arc::new(empty),
         };
         sheet.table = std::sync::Arc::new(sheet.build_table());
@@ -104,10 +115,19 @@ impl TrueSheet {
         for r in 0..rows as i32 {
             for c in 0..cols as i32 {
                 let tube = TubeId { row: first_cell.0 + r + l.first_row, col: first_cell.1 + c + l.first_col };
-                centres.push(l.is_usable(tube).then(|| self.true_centre(tube)));
+                centres.push(self.drilled(tube).map(|plugged| TubeCell { centre: self.true_centre(tube), plugged }));
             }
         }
         TubeTable { spacing, sin_cos, first_cell, cols, rows, centres }
+    }
+
+    /// Whether a tube is drilled at `tube`, and then whether it is plugged.
+    pub fn drilled(&self, tube: TubeId) -> Option<bool> {
+        if self.plugged.contains(&tube) {
+            Some(true)
+        } else {
+            self.lattice.is_usable(tube).then_some(false)
+        }
     }
 
     /// The renderer's look-up of the tubes.
@@ -117,11 +137,15 @@ impl TrueSheet {
 
     /// A number that changes with anything that changes how the sheet looks.
     pub fn key(&self) -> u64 {
-        let mut excluded: Vec<(i32, i32)> = self.lattice.excluded.iter().map(|t| (t.row, t.col)).collect();
-        excluded.sort_unstable();
+        let sorted = |set: &std::collections::HashSet<TubeId>| {
+            let mut v: Vec<(i32, i32)> = set.iter().map(|t| (t.row, t.col)).collect();
+            v.sort_unstable();
+            v
+        };
+        let (excluded, plugged) = (sorted(&self.lattice.excluded), sorted(&self.plugged));
         let lattice = Lattice { excluded: Default::default(), ..self.lattice.clone() };
         let text = format!(
-            "{lattice:?}/{excluded:?}/{}/{}/{}/{}/{}/{}",
+            "{lattice:?}/{excluded:?}/{plugged:?}/{}/{}/{}/{}/{}/{}",
             self.sigma_mm,
             self.seed,
             self.tube_outer_radius_mm,
@@ -146,6 +170,13 @@ impl TrueSheet {
     /// The usable tube nearest to a point, by the nominal lattice.
     pub fn nearest(&self, p: &Point2<f64>) -> Option<TubeId> {
         self.lattice.snap(p).map(|s| s.tube)
+    }
+
+    /// The drilled tube nearest to a point, plugged or not (what a probe guide faces).
+    pub fn facing(&self, p: &Point2<f64>) -> Option<TubeId> {
+        let mut drilled = self.lattice.clone();
+        drilled.excluded.retain(|t| !self.plugged.contains(t));
+        drilled.snap(p).map(|s| s.tube)
     }
 
     /// Centre of the channel head (the tube field's centre).
@@ -219,8 +250,16 @@ impl World {
     pub fn new(scenario: &Scenario) -> Result<Self> {
         let mut rng = Rng::new(scenario.seed, "world");
         let s = &scenario.sheet;
+        // A tube map takes its plugged tubes, and the tubes it does not list, off the layout.
+        let mut lattice = hualong_one();
+        let mut plugged = std::collections::HashSet::new();
+        if let Some(map) = &s.map_tubes {
+            plugged.extend(map.plugged.iter().copied());
+            lattice.excluded.extend(map.plugged.iter().chain(&map.not_drilled).copied());
+        }
         let sheet = TrueSheet::new(
-            hualong_one(),
+            lattice,
+            plugged,
             s.tube_position_sigma_mm,
             hash(&[scenario.seed, 0x7475_6265]),
             s.tube_outer_diameter_mm / 2.0,

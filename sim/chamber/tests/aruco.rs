@@ -16,8 +16,8 @@ fn detector() -> Detector {
 }
 
 /// Worst corner error of the visible markers; panics if one is missed or a hidden one found.
-fn check(png: &[u8], truth: &TruthRecord, detector: &mut Detector) -> f64 {
-    let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(png), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap();
+fn check(encoded: &[u8], truth: &TruthRecord, detector: &mut Detector) -> f64 {
+    let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(encoded), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap();
     let found = detector.detect(&image).unwrap();
     let mut worst: f64 = 0.0;
     for m in &truth.markers {
@@ -52,9 +52,9 @@ fn corners_match_the_truth_without_noise() {
     let mut detector = detector();
     let mut worst: f64 = 0.0;
     for index in (0..cached.sim.frame_count()).step_by(3) {
-        let (png, truth, _) = cached.frame_png(index).unwrap();
+        let (encoded, truth, _) = cached.frame_image(index).unwrap();
         assert!(truth.markers.iter().all(|m| m.visible), "frame {index}: nothing covers the markers here");
-        worst = worst.max(check(&png, &truth, &mut detector));
+        worst = worst.max(check(&encoded, &truth, &mut detector));
     }
     eprintln!("worst corner error without noise: {worst:.3} px");
     assert!(worst < 0.3, "{worst}");
@@ -66,8 +66,8 @@ fn corners_match_the_truth_with_default_noise() {
     let mut detector = detector();
     let mut worst: f64 = 0.0;
     for index in (1..cached.sim.frame_count()).step_by(3) {
-        let (png, truth, _) = cached.frame_png(index).unwrap();
-        worst = worst.max(check(&png, &truth, &mut detector));
+        let (encoded, truth, _) = cached.frame_image(index).unwrap();
+        worst = worst.max(check(&encoded, &truth, &mut detector));
     }
     eprintln!("worst corner error with default noise: {worst:.3} px");
     assert!(worst < 1.0, "{worst}");
@@ -86,8 +86,8 @@ fn hoses_hide_markers_from_the_truth_and_the_detector() {
         cached.sim.session.frames.iter().find(|f| f.cycle == cycle && f.phase == sgloc_msgs::CrawlPhase::Settled).unwrap().index
     };
     for (cycle, hidden) in [(1, vec![1u32]), (2, vec![0, 1, 2, 3])] {
-        let (png, truth, _) = cached.frame_png(settled(cycle)).unwrap();
-        let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap();
+        let (encoded, truth, _) = cached.frame_image(settled(cycle)).unwrap();
+        let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&encoded), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap();
         let found: Vec<u32> = detector.detect(&image).unwrap().iter().map(|f| f.id).collect();
         for m in &truth.markers {
             let covered = hidden.contains(&m.id);

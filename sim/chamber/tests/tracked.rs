@@ -42,8 +42,8 @@ fn detector() -> Detector {
     Detector::new(&settings).unwrap()
 }
 
-fn decode(png: &[u8]) -> opencv::core::Mat {
-    opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(png), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap()
+fn decode(encoded: &[u8]) -> opencv::core::Mat {
+    opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(encoded), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap()
 }
 
 fn robot(found: &[Found]) -> Vec<&Found> {
@@ -85,8 +85,8 @@ fn compare(cached: &CachedSession) -> (Tally, Vec<Vec<u32>>) {
     let mut ids = Vec::new();
     let mut prev: Vec<Found> = Vec::new(); // tracked mode's robot markers in the last frame
     for index in 0..cached.sim.frame_count() {
-        let (png, _, _) = cached.frame_png(index).unwrap();
-        let image = decode(&png);
+        let (encoded, _, _) = cached.frame_image(index).unwrap();
+        let image = decode(&encoded);
         let reference = full.detect(&image).unwrap();
         detection.detect(&image, &mut frame).unwrap();
         let searched = &frame.searched;
@@ -164,7 +164,7 @@ fn a_marker_is_found_again_on_the_frame_it_leaves_the_cable() {
 fn following_markers_allocates_nothing() {
     let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenarios/paper.toml");
     let cached = CachedSession::new(Simulator::load(&scenario).unwrap());
-    let (first, second) = (decode(&cached.frame_png(0).unwrap().0), decode(&cached.frame_png(1).unwrap().0));
+    let (first, second) = (decode(&cached.frame_image(0).unwrap().0), decode(&cached.frame_image(1).unwrap().0));
     let (mut detection, mut frame) = (tracked(), FrameDetection::default());
     detection.detect(&first, &mut frame).unwrap();
     detection.detect(&second, &mut frame).unwrap(); // the buffers reach their size

@@ -419,9 +419,9 @@ impl FrameSource {
                 let index = *next;
                 *next += 1;
                 match session.frame(index) {
-                    Ok((png, truth, fresh)) => {
+                    Ok((encoded, truth, fresh)) => {
                         *rendered += u32::from(fresh);
-                        match imgcodecs::imdecode(&Vector::<u8>::from_slice(&png), flags) {
+                        match imgcodecs::imdecode(&Vector::<u8>::from_slice(&encoded), flags) {
                             Ok(mat) if !mat.empty() => {
                                 self.last_truth = Some(truth);
                                 Next::Frame(mat)

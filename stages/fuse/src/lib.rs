@@ -218,7 +218,8 @@ impl FuseCore {
                 let w = b.to_world(g);
                 out.x_mm = w.x;
                 out.y_mm = w.y;
-                match self.sheet.snap(&w) {
+                // The tube straight ahead, plugged or not (a snap would name the next usable one).
+                match self.sheet.facing(&w) {
                     Some(s) => {
                         out.tube_row = s.tube.row;
                         out.tube_col = s.tube.col;
