@@ -209,6 +209,10 @@ pub fn format_pose_line(path: &Path, s: &PoseSolution) -> String {
     )
 }
 
+/// The largest reprojection error a calibration is given out with, px (OpenCV's own left
+/// set, found by its sample, fits to 0.39 px; the simulator's views to 0.06–0.25 px).
+const MAX_REPROJECTION_ERROR_PX: f64 = 1.0;
+
 /// Result of `calibrate-intrinsics`.
 pub struct Calibration {
     pub camera: CameraModel,
@@ -241,13 +245,33 @@ pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, images: &[Pa
         image_points.push(v.corners.clone());
     }
     // K starts as the identity, as in OpenCV's sample; with FIX_ASPECT_RATIO fx/fy stays at its ratio 1.
-    let mut k = Mat::eye(3, 3, opencv::core::CV_64F)?.to_mat()?;
-    let mut dist = Mat::default();
-    let mut rvecs = Vector::<Mat>::new();
-    let mut tvecs = Vector::<Mat>::new();
-    let flags = if fix_aspect_ratio { calib3d::CALIB_FIX_ASPECT_RATIO } else { 0 };
+    let aspect = if fix_aspect_ratio { calib3d::CALIB_FIX_ASPECT_RATIO } else { 0 };
     let criteria = TermCriteria::new(opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS, 30, f64::EPSILON)?;
-    calib3d::calibrate_camera(&object_points, &image_points, size, &mut k, &mut dist, &mut rvecs, &mut tvecs, flags, criteria)?;
+    let solve = |flags: i32, start: Option<(&Mat, &Mat)>| -> Result<(f64, Mat, Mat, Vector<Mat>, Vector<Mat>)> {
+        let (mut k, mut dist) = match start {
+            Some((k, dist)) => (k.try_clone()?, dist.try_clone()?),
+            None => (Mat::eye(3, 3, opencv::core::CV_64F)?.to_mat()?, Mat::default()),
+        };
+        let (mut rvecs, mut tvecs) = (Vector::<Mat>::new(), Vector::<Mat>::new());
+        let guess = if start.is_some() { calib3d::CALIB_USE_INTRINSIC_GUESS } else { 0 };
+        let rms = calib3d::calibrate_camera(&object_points, &image_points, size, &mut k, &mut dist, &mut rvecs, &mut tvecs, flags | guess | aspect, criteria)?;
+        Ok((rms, k, dist, rvecs, tvecs))
+    };
+    let mut best = solve(0, None)?;
+    // Beyond OpenCV's own sets' size (the sample's recipe, kept exactly up to that width), a
+    // wide lens can leave the sample's solve in a false minimum (every view several pixels off,
+    // k2 and k3 in the tens): solved again with k3 held at 0, and from there with k3 free, the
+    // lowest error kept.
+    if size.width > SEARCH_WIDTH_PX {
+        let held = solve(calib3d::CALIB_FIX_K3, None)?;
+        let freed = solve(0, Some((&held.1, &held.2)))?;
+        for candidate in [held, freed] {
+            if candidate.0 < best.0 {
+                best = candidate;
+            }
+        }
+    }
+    let (_, k, dist, rvecs, tvecs) = best;
 
     let kv: Vec<f64> = (0..9).map(|i| *k.at_2d::<f64>(i / 3, i % 3).unwrap()).collect();
     let dv: Vec<f64> = (0..dist.total() as i32).map(|i| *dist.at::<f64>(i).unwrap()).collect();
@@ -273,9 +297,20 @@ pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, images: &[Pa
         let e = |m: &Mat, j: i32| *m.at::<f64>(j).unwrap();
         extrinsics.push([e(&r, 0), e(&r, 1), e(&r, 2), e(&t, 0), e(&t, 1), e(&t, 2)]);
     }
+    let avg_reprojection_error_px = (total_sq / total_n as f64).sqrt();
+    // Corners found to a fraction of a pixel fit one camera to a fraction of a pixel: views that
+    // do not are not a calibration to localise with.
+    if avg_reprojection_error_px > MAX_REPROJECTION_ERROR_PX {
+        let (worst, e) = per_view.iter().max_by(|a, b| a.1.total_cmp(&b.1)).expect("at least 3 views");
+        bail!(
+            "the views do not fit one camera: reprojection error {avg_reprojection_error_px:.2} px over {} views (at most {MAX_REPROJECTION_ERROR_PX} px; worst {} at {e:.2} px)",
+            per_view.len(),
+            worst.display()
+        );
+    }
     Ok(Calibration {
         camera,
-        avg_reprojection_error_px: (total_sq / total_n as f64).sqrt(),
+        avg_reprojection_error_px,
         per_view_px: per_view,
         rejected,
         extrinsics,

@@ -132,11 +132,12 @@ fn scenario_for_run(base: &Path, r: u32, out: &Path) -> Result<(PathBuf, u64)> {
 }
 
 /// `pipelines/<file>` pointed at this run's scenario and camera, with the update on or off.
-fn pipeline_for(pipelines: &Path, file: &str, scenario: &Path, camera: &Path, dynamic: bool, out: &Path, name: &str) -> Result<PathBuf> {
-    crate::harness::Variant::of(&pipelines.join(file))?
-        .session(scenario, camera)?
-        .set("stages.extrinsics.params.dynamic_update", dynamic)
-        .write(out, name)
+/// The pipeline `file` of `pipelines` on a scenario and its calibrated camera, the update on
+/// or off.
+fn pipeline_for(pipelines: &Path, file: &str, scenario: &Path, camera: &Path, dynamic: bool) -> Result<crate::harness::Variant> {
+    let mut variant = crate::harness::Variant::of(&pipelines.join(file))?;
+    variant.session(scenario, camera)?.set("stages.extrinsics.params.dynamic_update", dynamic);
+    Ok(variant)
 }
 
 pub fn run(options: &EvalOptions) -> Result<Value> {
@@ -161,7 +162,7 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
         for (m, (method, file)) in METHODS.iter().enumerate() {
             for (u, (update, dynamic)) in UPDATES.iter().enumerate() {
                 let name = format!("{method}-{update}-seed{seed}");
-                let config = pipeline_for(&options.pipelines, file, &scenario, &camera, *dynamic, &options.out, &name)?;
+                let config = pipeline_for(&options.pipelines, file, &scenario, &camera, *dynamic)?.write(&options.out, &name)?;
                 let run_id = format!("eval-{name}-{}", std::process::id());
                 launcher::run_to_end(config, &run_id, &stage_log)?;
                 let path = options.out.join(&run_id).join("summary.json");
@@ -375,9 +376,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                 let name = format!("{method}-{}-{k:04}", family.name);
                 // Each scene plays on its own clock (the family's frame interval), not at the
                 // pipeline's default rate.
-                let config = crate::harness::Variant::of(&options.pipelines.join(file))?
-                    .session(&scene.path, camera)?
-                    .set("stages.extrinsics.params.dynamic_update", true)
+                let config = pipeline_for(&options.pipelines, file, &scene.path, camera, true)?
                     .set("stages.capture.params.rate_hz", 0.0)
                     .write(&options.out, &name)?;
                 let run_id = format!("{name}-{}", std::process::id());

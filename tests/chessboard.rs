@@ -164,3 +164,33 @@ fn calibration_names_rejected_views() {
     assert!(stderr.contains("rejected:") && stderr.contains("singlemarkersoriginal.jpg"), "{stderr}");
     assert_eq!(stdout.lines().filter(|l| l.starts_with("view ")).count(), 13);
 }
+
+/// Corners that do not fit one camera (one view's jittered by up to 8 px, as a board found
+/// wrongly would be) give no camera file: the error says so and names that view.
+#[test]
+fn views_that_fit_no_camera_are_refused_naming_the_worst() {
+    let text = std::fs::read_to_string(CORNERS).unwrap();
+    let mut doc: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let view = &mut doc["views"][4];
+    let name = view["image"].as_str().unwrap().to_owned();
+    for (k, c) in view["corners"].as_array_mut().unwrap().iter_mut().enumerate() {
+        // A fixed, irregular jitter: no homography takes it back.
+        let (dx, dy) = (8.0 * ((k * 37 % 17) as f64 / 8.0 - 1.0), 8.0 * ((k * 53 % 13) as f64 / 6.0 - 1.0));
+        c[0] = (c[0].as_f64().unwrap() + dx).into();
+        c[1] = (c[1].as_f64().unwrap() + dy).into();
+    }
+    let corners = std::env::temp_dir().join(format!("sgloc-calib-jitter-{}.json", std::process::id()));
+    std::fs::write(&corners, doc.to_string()).unwrap();
+    let out = std::env::temp_dir().join(format!("sgloc-calib-jitter-{}.yml", std::process::id()));
+    let output = Command::new(env!("CARGO_BIN_EXE_sgloc"))
+        .args(["calibrate-intrinsics", "--chessboard", "9x6", "--square", "0.025", "--fix-aspect-ratio", "-o", out.to_str().unwrap()])
+        .args(["--corners", corners.to_str().unwrap()])
+        .args(images())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "a calibration was given out: {stderr}");
+    assert!(stderr.contains("do not fit one camera") && stderr.contains(&name), "{stderr}");
+    assert!(!out.exists(), "{} was written", out.display());
+    let _ = std::fs::remove_file(&corners);
+}

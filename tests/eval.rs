@@ -73,13 +73,19 @@ fn a_campaign_over_a_family_runs_each_drawn_scene_and_pools_them() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let family = std::fs::read_to_string(format!("{REPO}/scenarios/family.toml")).unwrap();
-    // The committed family, small: 1920x1080 only, two or three cycles, no JPEG.
-    let small = family
-        .replace("resolutions = [[1920, 1080], [2560, 1440], [3840, 2160]]", "resolutions = [[1920, 1080]]")
-        .replace("cycles = [6, 12]", "cycles = [2, 3]")
-        .replace("jpeg_share = 0.33", "jpeg_share = 0.0")
-        .replace("name = \"family\"", "name = \"small\"");
-    assert_ne!(small, family);
+    // The committed family, small: 1920x1080 only, two or three cycles, no JPEG, every sheet
+    // a tube map (each line must be in the family, or the copy is not small).
+    let mut small = family.clone();
+    for (from, to) in [
+        ("resolutions = [[1920, 1080], [2560, 1440], [3840, 2160]]", "resolutions = [[1920, 1080]]"),
+        ("cycles = [8, 16]", "cycles = [2, 3]"),
+        ("jpeg_share = 0.33", "jpeg_share = 0.0"),
+        ("map_share = 0.5", "map_share = 1.0"),
+        ("name = \"family\"", "name = \"small\""),
+    ] {
+        assert!(small.contains(from), "scenarios/family.toml has no `{from}`");
+        small = small.replace(from, to);
+    }
     std::fs::write(dir.join("small.toml"), &small).unwrap();
     let family_file = dir.join("small.toml");
     let (stdout, report) = common::sgloc_report(&["eval".as_ref(), "--scenes".as_ref(), "2".as_ref(), "--family".as_ref(), family_file.as_os_str()], &dir);
