@@ -5,7 +5,7 @@ Run by `sgloc serve-rtsp` (which renders the session and embeds this file); it n
 `python3-gi`, `gir1.2-gst-rtsp-server-1.0`, `gstreamer1.0-plugins-base|good|ugly` (x264).
 
     rtsp_server.py encode --frames DIR --count N --fps F --gop G --bitrate KBPS --out DIR
-        Encodes frames DIR/000000.png ... once, one H.264 access unit per file (OUT/000000.h264
+        Encodes frames DIR/000000.pgm ... (the render cache's binary PGM) once, one H.264 access unit per file (OUT/000000.h264
         ...), an IDR every G frames with its SPS/PPS, no B-frames: what a camera's encoder
         sends. A camera encodes on its own chip, so the serving host does not.
     rtsp_server.py serve --units DIR --count N --fps F --gop G --port P --clock FILE [--resume]
@@ -37,8 +37,8 @@ MOUNT = "/sgloc"
 def encode(args) -> None:
     os.makedirs(args.out, exist_ok=True)
     pipeline = Gst.parse_launch(
-        f'multifilesrc location="{args.frames}/%06d.png" index=0 stop-index={args.count - 1} '
-        f'caps="image/png,framerate={args.fps}/1" ! pngdec ! queue ! videoconvert ! video/x-raw,format=I420 ! queue ! '
+        f'multifilesrc location="{args.frames}/%06d.pgm" index=0 stop-index={args.count - 1} '
+        f'caps="image/x-portable-graymap,framerate={args.fps}/1" ! pnmdec ! queue ! videoconvert ! video/x-raw,format=I420 ! queue ! '
         f"x264enc bitrate={args.bitrate} speed-preset=veryfast tune=zerolatency bframes=0 key-int-max={args.gop} "
         f'option-string="keyint={args.gop}:min-keyint={args.gop}:scenecut=0" ! '
         "h264parse config-interval=-1 ! video/x-h264,stream-format=byte-stream,alignment=au ! "
