@@ -2,7 +2,7 @@
 """A simulated IP camera: a rendered session as H.264 from GStreamer's RTSP server.
 
 Run by `sgloc serve-rtsp` (which renders the session and embeds this file); it needs Debian 12's
-`python3-gi`, `gir1.2-gst-rtsp-server-1.0`, `gstreamer1.0-plugins-base|good|ugly` (x264).
+`python3-gi`, `gir1.2-gst-rtsp-server-1.0`, `gstreamer1.0-plugins-base|good|bad|ugly` (pnmdec, x264).
 
     rtsp_server.py encode --frames DIR --count N --fps F --gop G --bitrate KBPS --out DIR
         Encodes frames DIR/000000.pgm ... (the render cache's binary PGM) once, one H.264 access unit per file (OUT/000000.h264
