@@ -367,8 +367,7 @@ impl Scenario {
             let path = e.path().to_string();
             anyhow!("{origin}: field `{path}`: {}", e.into_inner().message())
         })?;
-        if let Some(map) = &scenario.sheet.map {
-            let path = scenario.map_path(origin).unwrap_or_else(|| map.into());
+        if let Some(path) = scenario.map_path(origin) {
             scenario.sheet.map_tubes = Some(SheetMapTubes::load(&path).map_err(|e| anyhow!("{origin}: {e:#}"))?);
         }
         scenario.validate().map_err(|e| anyhow!("{origin}: {e}"))?;
