@@ -23,8 +23,11 @@ pub enum Verdict {
     /// One claw disagreed with at least three that agree: it belongs in `expected`.
     /// Always to be confirmed by an operator.
     Corrected { claw: u32, observed: TubeId, expected: TubeId, expected_centre_mm: Point2<f64> },
-    /// Disagreement without a majority of three: nothing is corrected.
-    Ambiguous { disagreeing: Vec<u32>, reason: String },
+    /// Disagreement without a majority of three: nothing is corrected. `unconfirmed` are the
+    /// claws that agree among themselves but are too few to outvote the rest: their tubes are
+    /// no surer than the dissenters' (after a camera move, the dissenters may be the right
+    /// ones), so they need review too.
+    Ambiguous { disagreeing: Vec<u32>, unconfirmed: Vec<u32>, reason: String },
     /// Fewer than two claws visible: nothing to compare.
     TooFew,
 }
@@ -71,12 +74,14 @@ pub fn check(claws: &[SnappedClaw], sheet: &TubeSheet) -> Verdict {
             },
             _ => Verdict::Ambiguous {
                 disagreeing: names(&outliers),
+                unconfirmed: Vec::new(),
                 reason: format!("the pattern puts claw {} at {predicted}, where there is no usable tube", claws[k].claw),
             },
         };
     }
     Verdict::Ambiguous {
         disagreeing: names(&outliers),
+        unconfirmed: names(&best),
         reason: format!(
             "{} of {} claws agree; at least three must agree to correct one",
             best.len(),
@@ -148,13 +153,21 @@ mod tests {
             claws[k].tube = wrong;
             claws[k].centre_mm = sheet.centre(wrong).unwrap();
         }
-        assert!(matches!(check(&claws, &sheet), Verdict::Ambiguous { .. }));
+        // Two against two: neither pair is confirmed.
+        match check(&claws, &sheet) {
+            Verdict::Ambiguous { mut disagreeing, mut unconfirmed, .. } => {
+                disagreeing.append(&mut unconfirmed);
+                disagreeing.sort();
+                assert_eq!(disagreeing, vec![1, 2, 3, 4]);
+            }
+            other => panic!("{other:?}"),
+        }
         // Three visible, one off: two agree, which is not enough to correct.
         let mut three = placed(&sheet, Point2::new(1413.98, 562.5))[..3].to_vec();
         let t = three[0].tube;
         three[0].tube = TubeId { row: t.row + 1, col: t.col };
         three[0].centre_mm = sheet.centre(three[0].tube).unwrap();
-        assert!(matches!(check(&three, &sheet), Verdict::Ambiguous { .. }));
+        assert!(matches!(check(&three, &sheet), Verdict::Ambiguous { ref unconfirmed, .. } if unconfirmed.len() == 2));
         assert_eq!(check(&three[..1], &sheet), Verdict::TooFew);
     }
 }

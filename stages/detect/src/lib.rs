@@ -51,6 +51,8 @@ pub struct Searched {
     pub followed: Vec<u32>,
     /// Regions searched as OpenCV searches a frame (around markers not followed).
     pub regions: Vec<Region>,
+    /// Wide regions around the last sightings of markers missing after a full scan.
+    pub missing_regions: Vec<Region>,
 }
 
 impl Searched {
@@ -59,7 +61,7 @@ impl Searched {
     pub fn path(&self) -> &'static str {
         if self.full.is_some() {
             "detection_full"
-        } else if !self.regions.is_empty() {
+        } else if !self.regions.is_empty() || !self.missing_regions.is_empty() {
             "detection_regions"
         } else {
             "detection_followed"
@@ -82,6 +84,7 @@ impl FrameDetection {
         self.searched.multiscale = false;
         self.searched.followed.clear();
         self.searched.regions.clear();
+        self.searched.missing_regions.clear();
     }
 }
 
@@ -94,6 +97,7 @@ pub struct Detection {
     patterns: Vec<MarkerPattern>,
     robot_ids: Vec<u32>,
     lost: Vec<u32>,
+    boxes: Vec<Region>,
 }
 
 impl Detection {
@@ -107,7 +111,7 @@ impl Detection {
         };
         let tracker = tracked.then(|| Tracker::new(params.tracking.clone(), params.robot_marker_ids.clone()));
         let robot_ids = params.robot_marker_ids.clone();
-        Ok(Self { detector, tracker, patterns, lost: Vec::with_capacity(robot_ids.len()), robot_ids })
+        Ok(Self { detector, tracker, patterns, lost: Vec::with_capacity(robot_ids.len()), robot_ids, boxes: Vec::new() })
     }
 
     pub fn tracker_mut(&mut self) -> Option<&mut Tracker> {
@@ -181,16 +185,37 @@ impl Detection {
                         out.searched.full = Some(FullReason::RegionMiss);
                     }
                 }
+                if out.searched.full.is_none() && tracker.missing_search_due() {
+                    // Where a marker a full scan missed was last seen (the worker scans the
+                    // rest); every window, as a full scan would.
+                    tracker.missing_regions(image.cols(), image.rows(), &mut self.boxes);
+                    let from = out.found.len();
+                    self.detector.detect_regions_appending(image, &self.boxes, 0, &mut out.found)?;
+                    // A wide box may hold a tracked marker again: only the missing ones count.
+                    let mut k = from;
+                    while k < out.found.len() {
+                        let id = out.found[k].id;
+                        if tracker.missing().any(|m| m == id) && !out.found[from..k].iter().any(|f| f.id == id) {
+                            k += 1;
+                        } else {
+                            out.found.remove(k);
+                        }
+                    }
+                    out.searched.missing_regions.extend_from_slice(&self.boxes);
+                }
             }
         }
         if let Some(reason) = out.searched.full {
             out.found.clear();
             // A reduced image loses markers a full scan finds (small or oblique ones, a partly
-            // covered one). A scan for a marker missing or lost is at full resolution; the
-            // first scan, and the one after a camera move, run reduced and again at full
-            // resolution when an expected marker is not among what they found; only the
-            // periodic look for markers entering the view stays reduced.
-            let reduced = matches!(reason, FullReason::Periodic | FullReason::First | FullReason::CameraMoved);
+            // covered one). A scan for a marker missing is at full resolution; the first scan,
+            // the one after a camera move and the one after a region lost its marker run
+            // reduced and again at full resolution when an expected marker is not among what
+            // they found (a pan moves every marker out of its region at once: at 3840x2160 a
+            // full-resolution scan would take 0.4 s and skip the frames that show the move);
+            // only the periodic look for markers entering the view stays reduced.
+            let reduced =
+                matches!(reason, FullReason::Periodic | FullReason::First | FullReason::CameraMoved | FullReason::RegionMiss);
             let scale = if reduced { tracker.scan_scale(self.detector.marker_cells()) } else { 1.0 };
             self.detector.detect_reduced(image, scale, true, &mut out.found)?;
             out.searched.multiscale = scale < 1.0;
@@ -433,8 +458,10 @@ impl Filter for Detect {
         let full = self.frame.searched.full.is_some();
         let cells = self.detection.marker_cells();
         if let (Some(tracker), Some(background)) = (self.detection.tracker_mut(), self.background.as_mut()) {
-            let scale = tracker.scan_scale(cells);
-            if !full && tracker.periodic_due() && background.offer(header.sequence, &image, scale)? {
+            // A missing marker is looked for at full resolution, frame after frame.
+            let missing = tracker.missing_search_due();
+            let scale = if missing { 1.0 } else { tracker.scan_scale(cells) };
+            if !full && (missing || tracker.periodic_due()) && background.offer(header.sequence, &image, scale)? {
                 tracker.background_scan_started();
             }
         }
@@ -518,6 +545,15 @@ fn log_search(ctx: &Context, searched: &Searched, found: &[Found], frame_px: f64
         )
         .with_colors([rerun::Color::from_rgb(0, 160, 255)]),
     )?;
+    let missing = &searched.missing_regions;
+    rec.log(
+        "camera/image/missing_search_regions",
+        &rerun::Boxes2D::from_mins_and_sizes(
+            missing.iter().map(|r| [r.x as f32, r.y as f32]),
+            missing.iter().map(|r| [r.width as f32, r.height as f32]),
+        )
+        .with_colors([rerun::Color::from_rgb(255, 90, 0)]),
+    )?;
     // A followed marker's edges are read within 4 px of its corners' box.
     let followed: Vec<[f32; 4]> = found
         .iter()
@@ -535,7 +571,7 @@ fn log_search(ctx: &Context, searched: &Searched, found: &[Found], frame_px: f64
         &rerun::Boxes2D::from_mins_and_sizes(followed.iter().map(|b| [b[0], b[1]]), followed.iter().map(|b| [b[2], b[3]]))
             .with_colors([rerun::Color::from_rgb(255, 200, 0)]),
     )?;
-    let region_px: f64 = regions.iter().map(|r| r.area() as f64).sum::<f64>() + followed.iter().map(|b| f64::from(b[2] * b[3])).sum::<f64>();
+    let region_px: f64 = regions.iter().chain(missing).map(|r| r.area() as f64).sum::<f64>() + followed.iter().map(|b| f64::from(b[2] * b[3])).sum::<f64>();
     let searched_px = if searched.full.is_some() { frame_px } else { region_px };
     rec.log("detect/searched_fraction", &rerun::Scalars::single(searched_px / frame_px.max(1.0)))?;
     rec.log("detect/full_scan", &rerun::Scalars::single(f64::from(u8::from(searched.full.is_some()))))?;

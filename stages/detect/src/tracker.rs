@@ -4,9 +4,16 @@
 //! The robot moves a few pixels a frame at video rate and its four markers are where they were
 //! a frame ago, so most frames are searched only in a padded box around each marker's last
 //! corners. The full frame is scanned on the first frame, every `full_every_n` frames (a
-//! marker that enters the view is found), whenever an expected marker was missing in the last
-//! frame (a marker reappearing from behind a cable is found on the frame it reappears), after a
-//! camera move, and on the same frame when a region did not give back its marker.
+//! marker that enters the view is found), after a camera move, on the same frame when a region
+//! did not give back its marker, and when an expected marker is missing.
+//!
+//! A marker that stays missing (behind a cable for a cycle) is not scanned for in the whole of
+//! every frame: at 3840x2160 a full-resolution scan takes 300–500 ms, and scanning each frame
+//! skipped two of every three frames, so whole crawl cycles went without a frame of their
+//! claws standing. Once a full scan has missed it, the frame path searches a wide box around
+//! where it was last seen (it reappears from behind the cable there, and is found on that
+//! frame), and the worker thread scans whole frames at full resolution, one after another, for
+//! it anywhere else. Without `background_scan` every frame is scanned whole while it is missing.
 
 use serde::Deserialize;
 
@@ -39,6 +46,11 @@ pub struct TrackingSettings {
     /// the view); a missing marker or a camera move still scans the frame itself, at once.
     #[serde(default = "default_background_scan")]
     pub background_scan: bool,
+    /// Margin around a missing marker's last sighting, in marker sides, for the frame path's
+    /// search while the worker scans whole frames for it (with `background_scan`): where a
+    /// claw's marker reappears from behind a cable, the leg's step included.
+    #[serde(default = "default_missing_pad_sides")]
+    pub missing_pad_sides: f64,
     /// One adaptive-threshold window (px, odd) for the region searches, where the markers'
     /// scale is known: about two of their cells (OpenCV's default tries 3, 13 and 23 px, each a
     /// pass over the image). 0: the full scan's windows.
@@ -64,6 +76,9 @@ pub struct TrackingSettings {
     pub multiscale_min_marker_side_px: f64,
 }
 
+fn default_missing_pad_sides() -> f64 {
+    4.0
+}
 fn yes() -> bool {
     true
 }
@@ -92,6 +107,7 @@ impl Default for TrackingSettings {
             pad_sides: default_pad_sides(),
             min_pad_px: default_min_pad_px(),
             background_scan: default_background_scan(),
+            missing_pad_sides: default_missing_pad_sides(),
             region_threshold_window_px: default_region_window(),
             follow_edges: true,
             follow_max_move_px: default_follow_max_move(),
@@ -109,6 +125,9 @@ impl TrackingSettings {
         }
         if !(self.pad_sides.is_finite() && (0.25..=20.0).contains(&self.pad_sides)) {
             return Err(("tracking.pad_sides".into(), "must be 0.25..=20".into()));
+        }
+        if !(self.missing_pad_sides.is_finite() && (0.25..=50.0).contains(&self.missing_pad_sides)) {
+            return Err(("tracking.missing_pad_sides".into(), "must be 0.25..=50".into()));
         }
         let w = self.region_threshold_window_px;
         if w != 0 && !((3..=255).contains(&w) && w % 2 == 1) {
@@ -197,6 +216,8 @@ struct Track {
     id: u32,
     last: Option<[[f64; 2]; 4]>,
     before: Option<[[f64; 2]; 4]>,
+    /// Its last sighting, however long ago.
+    seen: Option<[[f64; 2]; 4]>,
 }
 
 pub struct Tracker {
@@ -205,12 +226,15 @@ pub struct Tracker {
     tracks: Vec<Track>,
     since_full: u32,
     camera_moved: bool,
+    /// A full-resolution scan of the frame path missed an expected marker, which is missing
+    /// still: it is searched near its last sighting and by the worker.
+    missing_scanned: bool,
 }
 
 impl Tracker {
     pub fn new(settings: TrackingSettings, expected: Vec<u32>) -> Self {
-        let tracks = expected.iter().map(|&id| Track { id, last: None, before: None }).collect();
-        Self { settings, tracks, since_full: 0, camera_moved: false }
+        let tracks = expected.iter().map(|&id| Track { id, last: None, before: None, seen: None }).collect();
+        Self { settings, tracks, since_full: 0, camera_moved: false, missing_scanned: false }
     }
 
     /// The markers found in the last frame, with where each should be in the next: moved on
@@ -269,13 +293,38 @@ impl Tracker {
         if self.camera_moved {
             return Plan::Full(FullReason::CameraMoved);
         }
-        if self.tracks.iter().any(|t| t.last.is_none()) {
+        if self.tracks.iter().any(|t| t.last.is_none()) && !self.missing_search_due() {
             return Plan::Full(FullReason::Missing);
         }
         if self.periodic_due() && !self.settings.background_scan {
             return Plan::Full(FullReason::Periodic);
         }
         Plan::Track
+    }
+
+    /// An expected marker a full scan missed is missing still: search its last sighting's
+    /// wide box (`missing_regions`) and give the worker a whole frame at full resolution.
+    pub fn missing_search_due(&self) -> bool {
+        self.settings.background_scan && self.missing_scanned && self.tracks.iter().any(|t| t.last.is_none())
+    }
+
+    /// The ids of the expected markers missing in the last frame.
+    pub fn missing(&self) -> impl Iterator<Item = u32> + '_ {
+        self.tracks.iter().filter(|t| t.last.is_none()).map(|t| t.id)
+    }
+
+    /// Wide boxes around the last sightings of the missing markers (clipped, overlapping ones
+    /// merged) into `out`, which is cleared first.
+    pub fn missing_regions(&self, width: i32, height: i32, out: &mut Vec<Region>) {
+        out.clear();
+        for t in self.tracks.iter().filter(|t| t.last.is_none()) {
+            if let Some(corners) = &t.seen {
+                if let Some(r) = self.padded_by(corners, self.settings.missing_pad_sides, width, height) {
+                    out.push(r);
+                }
+            }
+        }
+        merge_overlapping(out);
     }
 
     /// A periodic full-frame scan is due (run it in the background when `background_scan`).
@@ -309,6 +358,10 @@ impl Tracker {
 
     /// The padded box around `corners`, clipped to the frame (`None` if outside it).
     fn padded(&self, corners: &[[f64; 2]; 4], width: i32, height: i32) -> Option<Region> {
+        self.padded_by(corners, self.settings.pad_sides, width, height)
+    }
+
+    fn padded_by(&self, corners: &[[f64; 2]; 4], pad_sides: f64, width: i32, height: i32) -> Option<Region> {
         let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
         for [x, y] in corners {
             x0 = x0.min(*x);
@@ -322,7 +375,7 @@ impl Tracker {
                 ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
             })
             .fold(0.0, f64::max);
-        let pad = (side * self.settings.pad_sides).max(self.settings.min_pad_px);
+        let pad = (side * pad_sides).max(self.settings.min_pad_px);
         let (rx0, ry0) = (((x0 - pad).floor() as i32).max(0), ((y0 - pad).floor() as i32).max(0));
         let (rx1, ry1) = (((x1 + pad).ceil() as i32).min(width), ((y1 + pad).ceil() as i32).min(height));
         (rx1 > rx0 && ry1 > ry0).then_some(Region { x: rx0, y: ry0, width: rx1 - rx0, height: ry1 - ry0 })
@@ -344,7 +397,12 @@ impl Tracker {
             let now = found(t.id);
             t.before = if now.is_some() { t.last } else { None };
             t.last = now;
+            t.seen = now.or(t.seen);
         }
+        let missing = self.tracks.iter().any(|t| t.last.is_none());
+        // Every full scan of the frame path that misses a marker is at full resolution (see
+        // `Detection::detect`).
+        self.missing_scanned = missing && (full || self.missing_scanned);
         if full {
             self.since_full = 0;
             self.camera_moved = false;
@@ -415,17 +473,21 @@ mod tests {
         // A background scan's find is tracked from then on; a foreign id is not.
         let mut u = Tracker::new(TrackingSettings::default(), vec![0, 1]);
         u.observe(&[(0, a)], true);
-        assert_eq!(u.plan(), Plan::Full(FullReason::Missing));
+        assert!(u.missing_search_due());
         u.merge_background(&[(1, b), (9, square(0.0, 0.0, 40.0))]);
         assert_eq!(u.plan(), Plan::Track);
+        assert!(!u.missing_search_due());
         assert_eq!(u.regions(1000, 800).len(), 2);
     }
 
     #[test]
     fn a_missing_marker_or_a_camera_move_scans_the_whole_frame() {
-        let mut t = Tracker::new(TrackingSettings::default(), vec![0, 1]);
+        let on_the_path = TrackingSettings { background_scan: false, ..TrackingSettings::default() };
+        let mut t = Tracker::new(on_the_path, vec![0, 1]);
         t.observe(&[(0, square(100.0, 100.0, 40.0))], true);
         assert_eq!(t.plan(), Plan::Full(FullReason::Missing));
+        t.observe(&[(0, square(100.0, 100.0, 40.0))], true);
+        assert_eq!(t.plan(), Plan::Full(FullReason::Missing), "every frame while it is missing");
         t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
         assert_eq!(t.plan(), Plan::Track);
         assert!(t.regions_complete(&[1, 0]) && !t.regions_complete(&[0]));
@@ -433,6 +495,35 @@ mod tests {
         assert_eq!(t.plan(), Plan::Full(FullReason::CameraMoved));
         t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
         assert_eq!(t.plan(), Plan::Track);
+    }
+
+    /// With the worker, a marker a full scan missed is searched near where it was last seen
+    /// on the frame path, and in whole frames by the worker, until it is back.
+    #[test]
+    fn a_marker_that_stays_missing_is_searched_near_its_last_sighting_and_by_the_worker() {
+        let mut t = Tracker::new(TrackingSettings::default(), vec![0, 1]);
+        let both = [(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))];
+        t.observe(&both, true);
+        assert!(!t.missing_search_due());
+        // Marker 1 goes behind a cable: its region misses, and the frame is scanned whole.
+        t.observe(&both[..1], false);
+        assert_eq!(t.plan(), Plan::Full(FullReason::Missing), "no full scan has missed it yet");
+        t.observe(&both[..1], true);
+        assert_eq!(t.plan(), Plan::Track);
+        assert!(t.missing_search_due());
+        assert_eq!(t.missing().collect::<Vec<_>>(), vec![1]);
+        let mut boxes = Vec::new();
+        t.missing_regions(2000, 2000, &mut boxes);
+        // 40 px marker, 4 sides a side: 600-160 .. 640+160.
+        assert_eq!(boxes, vec![Region { x: 440, y: 340, width: 360, height: 360 }]);
+        t.observe(&both[..1], false);
+        assert!(t.missing_search_due(), "still missing: still searched");
+        t.observe(&both, false);
+        assert!(!t.missing_search_due());
+        assert_eq!(t.plan(), Plan::Track);
+        // Missing again: a full scan first.
+        t.observe(&both[..1], false);
+        assert_eq!(t.plan(), Plan::Full(FullReason::Missing));
     }
 
     #[test]

@@ -203,14 +203,20 @@ impl SnapCore {
                 });
                 Verdict::Corrected
             }
-            CheckVerdict::Ambiguous { disagreeing, reason } => {
-                for s in out.claws[..n].iter_mut().filter(|s| disagreeing.contains(&s.claw)) {
+            CheckVerdict::Ambiguous { disagreeing, unconfirmed, reason } => {
+                for s in out.claws[..n].iter_mut().filter(|s| disagreeing.contains(&s.claw) || unconfirmed.contains(&s.claw)) {
                     s.claw_flags |= CLAW_NEEDS_REVIEW;
                 }
                 for claw in disagreeing {
                     reviews.push(Review {
                         claw: *claw,
                         message: format!("cycle {}: claw {claw} disagrees with the others, not corrected ({reason}): review it", out.cycle),
+                    });
+                }
+                for claw in unconfirmed {
+                    reviews.push(Review {
+                        claw: *claw,
+                        message: format!("cycle {}: claw {claw} agrees with too few of the others to be confirmed ({reason}): review it", out.cycle),
                     });
                 }
                 Verdict::Ambiguous
@@ -390,6 +396,20 @@ mod tests {
         let (out, _) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]], 0, 15));
         assert_eq!((out.claws()[1].tube_row, out.claws()[1].tube_col), (27, 37));
         assert_ne!(out.claws()[1].claw_flags & CLAW_CORRECTED, 0);
+    }
+
+    /// Two claws against two: the pair that agrees is no surer than the other, so all four
+    /// are for review (after a camera pan, the seated-looking pair was the wrong one).
+    #[test]
+    fn two_against_two_puts_every_claw_up_for_review() {
+        let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 0.0);
+        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 0.0], [0.0, 20.0], [0.0, 20.0], [0.0; 2]], EVENT_CYCLE_COMPLETE, 15));
+        assert_eq!(out.verdict, Verdict::Ambiguous as u32);
+        for c in out.claws() {
+            assert_eq!(c.claw_flags & CLAW_NEEDS_REVIEW, CLAW_NEEDS_REVIEW, "claw {}", c.claw);
+            assert_eq!(c.claw_flags & CLAW_CORRECTED, 0, "claw {}", c.claw);
+        }
+        assert_eq!(reviews.len(), 4, "{reviews:?}");
     }
 
     #[test]
