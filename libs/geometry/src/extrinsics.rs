@@ -144,7 +144,8 @@ pub fn kabsch(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Result<Pose, GeometryEr
 }
 
 /// `camera_from_world` from three or more claws in known tubes (see the module comment).
-/// Markers must be distinct claws; `start` (the last extrinsics) skips the closed-form start.
+/// Each marker is one claw at one frame (the same claw seen in two tubes at two frames is two
+/// markers, each with its own yaw); `start` (the last extrinsics) skips the closed-form start.
 pub fn solve_extrinsics(
     camera: &CameraModel,
     marker_size_mm: f64,

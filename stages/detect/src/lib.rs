@@ -536,24 +536,16 @@ impl Detect {
 /// were read in, and the share of the frame they cover.
 fn log_search(ctx: &Context, searched: &Searched, found: &[Found], frame_px: f64) -> Result<()> {
     let rec = &ctx.rec;
-    let regions = &searched.regions;
-    rec.log(
-        "camera/image/search_regions",
-        &rerun::Boxes2D::from_mins_and_sizes(
+    let boxes = |regions: &[Region], colour: rerun::Color| {
+        rerun::Boxes2D::from_mins_and_sizes(
             regions.iter().map(|r| [r.x as f32, r.y as f32]),
             regions.iter().map(|r| [r.width as f32, r.height as f32]),
         )
-        .with_colors([rerun::Color::from_rgb(0, 160, 255)]),
-    )?;
-    let missing = &searched.missing_regions;
-    rec.log(
-        "camera/image/missing_search_regions",
-        &rerun::Boxes2D::from_mins_and_sizes(
-            missing.iter().map(|r| [r.x as f32, r.y as f32]),
-            missing.iter().map(|r| [r.width as f32, r.height as f32]),
-        )
-        .with_colors([rerun::Color::from_rgb(255, 90, 0)]),
-    )?;
+        .with_colors([colour])
+    };
+    let (regions, missing) = (&searched.regions, &searched.missing_regions);
+    rec.log("camera/image/search_regions", &boxes(regions, rerun::Color::from_rgb(0, 160, 255)))?;
+    rec.log("camera/image/missing_search_regions", &boxes(missing, rerun::Color::from_rgb(255, 90, 0)))?;
     // A followed marker's edges are read within 4 px of its corners' box.
     let followed: Vec<[f32; 4]> = found
         .iter()

@@ -152,6 +152,10 @@ pub struct ExtrinsicsCore {
     move_frames: u32,
     camera_moved: bool,
     last_missing: Option<Vec<u32>>,
+    /// The markers the extrinsics in force were solved from (install or update), each with its
+    /// tube: a later update that sees fewer claws solves from them too (the camera has not
+    /// moved, so they still fit it). Cleared when the camera moves.
+    solved_from: Vec<AnchoredMarker>,
     /// How long each extrinsics solve took, ns, until `take_solve_ns`.
     solve_ns: Vec<u64>,
 }
@@ -182,6 +186,7 @@ impl ExtrinsicsCore {
             move_frames: 0,
             camera_moved: false,
             last_missing: None,
+            solved_from: Vec::new(),
             solve_ns: Vec::new(),
         }
     }
@@ -391,6 +396,7 @@ impl ExtrinsicsCore {
                 match self.solve(&found) {
                     Ok(s) => {
                         let current = self.adopt(&s, ExtrinsicsReason::Install, found.len(), input.sequence, input.capture_time_ns);
+                        self.solved_from = found.clone();
                         self.known = install
                             .iter()
                             .map(|(claw, t)| (*claw, KnownTube { claw: *claw, row: t.row, col: t.col }))
@@ -505,11 +511,17 @@ impl ExtrinsicsCore {
                 seen.push((*k, *corners, (now.x - k.reference_px[0]).hypot(now.y - k.reference_px[1])));
             }
         }
+        // The median shift; of two, the smaller (the mean of two would take one knocked
+        // marker for a camera move).
         let median = (seen.len() >= 2).then(|| {
             let mut shifts: Vec<f64> = seen.iter().map(|s| s.2).collect();
             shifts.sort_by(f64::total_cmp);
             let n = shifts.len();
-            if n % 2 == 1 { shifts[n / 2] } else { 0.5 * (shifts[n / 2 - 1] + shifts[n / 2]) }
+            match n {
+                2 => shifts[0],
+                _ if n % 2 == 1 => shifts[n / 2],
+                _ => 0.5 * (shifts[n / 2 - 1] + shifts[n / 2]),
+            }
         });
         if !self.camera_moved {
             match median {
@@ -565,6 +577,7 @@ impl ExtrinsicsCore {
                 }
             }
             if let Some((camera_from_world, rms_px, how)) = solved {
+                self.solved_from.clear();
                 let current = self.adopt_pose(
                     camera_from_world,
                     rms_px,
@@ -649,13 +662,22 @@ impl ExtrinsicsCore {
         if found.len() < 3 {
             return Some(self.kept(snapped, format!("{} snapped claws seen, the update needs 3", found.len())));
         }
-        match self.solve(&found) {
+        // Three claws fix the camera less well than four (at 1080p, 31 px markers: the fourth
+        // claw came back 2 mm off after a cycle solved from three). The camera has not moved
+        // since the last solve, so its claws, in their tubes then, still fit it: solve from both.
+        let mut markers_used = found.clone();
+        let earlier = if found.len() < self.robot.claws.len() { self.solved_from.len() } else { 0 };
+        markers_used.extend(self.solved_from.iter().take(earlier).cloned());
+        match self.solve(&markers_used) {
             Ok(s) => {
-                let current = self.adopt(&s, ExtrinsicsReason::DynamicUpdate, found.len(), sequence, time);
+                let current = self.adopt(&s, ExtrinsicsReason::DynamicUpdate, markers_used.len(), sequence, time);
+                self.solved_from = found.clone();
                 self.rereference();
+                let with_earlier =
+                    if earlier > 0 { format!(" and the last solve's {earlier} (a claw unseen)") } else { String::new() };
                 Some(Change {
                     message: format!(
-                        "cycle {}: dynamic update from {} snapped claws, RMS {:.3} px",
+                        "cycle {}: dynamic update from {} snapped claws{with_earlier}, RMS {:.3} px",
                         snapped.cycle,
                         found.len(),
                         s.rms_px
@@ -866,6 +888,58 @@ mod tests {
         assert_eq!(out.estimates.cycle, 4);
     }
 
+    /// Corners off by a fixed pseudo-random pattern of up to `px`.
+    fn jittered(mut m: Vec<(u32, [Point2<f64>; 4])>, px: f64, seed: u64) -> Vec<(u32, [Point2<f64>; 4])> {
+        let mut state = seed;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 2.0 * px
+        };
+        for (_, corners) in &mut m {
+            for c in corners.iter_mut() {
+                *c += Vector2::new(next(), next());
+            }
+        }
+        m
+    }
+
+    /// An update that sees three claws also solves from the four the last solve used (the
+    /// camera has not moved): nearer the truth than the three alone.
+    #[test]
+    fn an_update_from_three_claws_keeps_the_last_solves_four() {
+        let mut core = core(true);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 1), vec![]));
+        let moved: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        let mut gait = Vec::new();
+        for (claw, _) in &moved {
+            for kind in [GaitEventKind::LegReleased, GaitEventKind::LegAnchored] {
+                gait.push(GaitEvent { kind: kind as u32, cycle: 1, claw: *claw, ..Default::default() });
+            }
+        }
+        gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() });
+        let seen = jittered(markers(&truth_pose(0.0), &moved[1..]), 0.3, 2);
+        core.frame(&input(5, seen.clone(), gait));
+        let change = core.snapped(&snapped_at(5, &moved[1..])).unwrap();
+        assert_eq!(change.reason, ExtrinsicsReason::DynamicUpdate);
+        assert!(change.message.contains("3 snapped claws and the last solve's 4"), "{}", change.message);
+        let centre = |p: &Pose| p.inverse().translation;
+        let pooled = (centre(&core.current().unwrap().camera_from_world) - centre(&truth_pose(0.0))).norm();
+        let robot = RobotModel::paper_default();
+        let three: Vec<AnchoredMarker> = moved[1..]
+            .iter()
+            .zip(&seen)
+            .map(|((claw, tube), (_, corners))| AnchoredMarker {
+                claw: robot.claw(*claw).unwrap().clone(),
+                claw_mm: sheet().centre(*tube).unwrap(),
+                corners_px: *corners,
+            })
+            .collect();
+        let alone = solve_extrinsics(&camera(), 45.0, &three, None).unwrap();
+        let alone = (centre(&alone.camera_from_world) - centre(&truth_pose(0.0))).norm();
+        assert!(pooled < alone, "camera centre {pooled:.2} mm off pooled, {alone:.2} mm from three alone");
+    }
+
     #[test]
     fn dynamic_update_resolves_from_snapped_claws_only_when_on() {
         for dynamic in [true, false] {
@@ -996,6 +1070,14 @@ mod tests {
         let got = core.current().unwrap().camera_from_world;
         assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
         assert!((got.rotation.matrix() - panned.rotation.matrix()).norm() < 1e-6);
+        // Of two standing claws, one marker knocked is no camera move.
+        let mut knocked = markers_turned(&panned, &INSTALL[2..], 0.1);
+        knocked[0].1 = knocked[0].1.map(|p| p + Vector2::new(0.0, 25.0));
+        for seq in 4..8 {
+            let mut frame = input(seq, knocked.clone(), vec![]);
+            frame.anchored_mask = Some(0b1100);
+            assert!(core.frame(&frame).changes.is_empty(), "frame {seq}");
+        }
     }
 
     #[test]
