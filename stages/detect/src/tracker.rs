@@ -43,7 +43,8 @@ pub struct TrackingSettings {
     pub min_pad_px: f64,
     /// The periodic full-frame scan runs on a worker thread over a copy of the frame, off the
     /// frame's path, while every robot marker is tracked (it is there to find markers entering
-    /// the view); a missing marker or a camera move still scans the frame itself, at once.
+    /// the view), and the scans for a marker a full scan missed; a marker going missing or a
+    /// camera move still scans the frame itself, at once.
     #[serde(default = "default_background_scan")]
     pub background_scan: bool,
     /// Margin around a missing marker's last sighting, in marker sides, for the frame path's
@@ -265,15 +266,8 @@ impl Tracker {
     /// Padded boxes around the last corners of `ids` (clipped, overlapping ones merged) into
     /// `out`, which is cleared first.
     pub fn regions_of(&self, ids: &[u32], width: i32, height: i32, out: &mut Vec<Region>) {
-        out.clear();
-        for t in self.tracks.iter().filter(|t| ids.contains(&t.id)) {
-            if let Some(corners) = &t.last {
-                if let Some(r) = self.padded(corners, width, height) {
-                    out.push(r);
-                }
-            }
-        }
-        merge_overlapping(out);
+        let corners = self.tracks.iter().filter(|t| ids.contains(&t.id)).filter_map(|t| t.last.as_ref());
+        self.boxes_into(corners, self.settings.pad_sides, width, height, out);
     }
 
     pub fn settings(&self) -> &TrackingSettings {
@@ -316,14 +310,22 @@ impl Tracker {
     /// Wide boxes around the last sightings of the missing markers (clipped, overlapping ones
     /// merged) into `out`, which is cleared first.
     pub fn missing_regions(&self, width: i32, height: i32, out: &mut Vec<Region>) {
+        let corners = self.tracks.iter().filter(|t| t.last.is_none()).filter_map(|t| t.seen.as_ref());
+        self.boxes_into(corners, self.settings.missing_pad_sides, width, height, out);
+    }
+
+    /// Boxes `pad_sides` marker sides around each of `corners`, clipped, overlapping ones
+    /// merged, into `out` (cleared first).
+    fn boxes_into<'a>(
+        &self,
+        corners: impl Iterator<Item = &'a [[f64; 2]; 4]>,
+        pad_sides: f64,
+        width: i32,
+        height: i32,
+        out: &mut Vec<Region>,
+    ) {
         out.clear();
-        for t in self.tracks.iter().filter(|t| t.last.is_none()) {
-            if let Some(corners) = &t.seen {
-                if let Some(r) = self.padded_by(corners, self.settings.missing_pad_sides, width, height) {
-                    out.push(r);
-                }
-            }
-        }
+        out.extend(corners.filter_map(|c| self.padded_by(c, pad_sides, width, height)));
         merge_overlapping(out);
     }
 
@@ -356,11 +358,8 @@ impl Tracker {
         boxes
     }
 
-    /// The padded box around `corners`, clipped to the frame (`None` if outside it).
-    fn padded(&self, corners: &[[f64; 2]; 4], width: i32, height: i32) -> Option<Region> {
-        self.padded_by(corners, self.settings.pad_sides, width, height)
-    }
-
+    /// The box `pad_sides` marker sides around `corners`, clipped to the frame (`None` if
+    /// outside it).
     fn padded_by(&self, corners: &[[f64; 2]; 4], pad_sides: f64, width: i32, height: i32) -> Option<Region> {
         let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
         for [x, y] in corners {
