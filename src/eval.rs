@@ -451,8 +451,11 @@ fn write_campaign_report(options: &CampaignOptions, methods: &[(&str, &str)], sc
         }).collect::<Vec<_>>(),
         "stage_logs": stage_log.to_string_lossy(),
     });
-    let path = options.json.clone().unwrap_or_else(|| options.out.join("campaign.json"));
-    sgloc_sim::dataset::write_atomic(&path, &serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+    // Always beside the scenes; also where `--json` says.
+    let bytes = serde_json::to_vec_pretty(&report)?;
+    for path in std::iter::once(options.out.join("campaign.json")).chain(options.json.clone()) {
+        sgloc_sim::dataset::write_atomic(&path, &bytes).with_context(|| format!("cannot write {}", path.display()))?;
+    }
     Ok(report)
 }
 

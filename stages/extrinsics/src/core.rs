@@ -140,6 +140,10 @@ pub struct ExtrinsicsCore {
     move_frames: u32,
     camera_moved: bool,
     last_missing: Option<Vec<u32>>,
+    /// The markers the extrinsics in force were solved from (install or update), each with its
+    /// tube: an update that sees fewer claws solves from them too (the camera has not moved
+    /// since, so they still fit it). Cleared when the camera moves.
+    solved_from: Vec<AnchoredMarker>,
     /// How long each extrinsics solve took, ns, until `take_solve_ns`.
     solve_ns: Vec<u64>,
 }
@@ -164,6 +168,7 @@ impl ExtrinsicsCore {
             move_frames: 0,
             camera_moved: false,
             last_missing: None,
+            solved_from: Vec::new(),
             solve_ns: Vec::new(),
         }
     }
@@ -332,6 +337,7 @@ impl ExtrinsicsCore {
                 match self.solve(&found) {
                     Ok(s) => {
                         let current = self.adopt(&s, ExtrinsicsReason::Install, found.len(), input.sequence, input.capture_time_ns);
+                        self.solved_from = found.clone();
                         self.known = install
                             .iter()
                             .map(|(claw, t)| (*claw, KnownTube { claw: *claw, row: t.row, col: t.col, reference_px: None }))
@@ -474,6 +480,7 @@ impl ExtrinsicsCore {
                 if let Ok(s) = self.solve(&found) {
                     let current =
                         self.adopt(&s, ExtrinsicsReason::CameraMoved, found.len(), input.sequence, input.capture_time_ns);
+                    self.solved_from.clear();
                     self.rereference(&input.markers);
                     changes.push(Change {
                         message: format!(
@@ -540,13 +547,22 @@ impl ExtrinsicsCore {
         if found.len() < 3 {
             return Some(self.kept(snapped, format!("{} snapped claws seen, the update needs 3", found.len())));
         }
-        match self.solve(&found) {
+        // Three claws fix the camera less well than four (at 1080p, 31 px markers: the fourth
+        // claw came back 2 mm off after a cycle solved from three). The camera has not moved
+        // since the last solve, so its claws, in their tubes then, still fit it: solve from both.
+        let earlier = if found.len() < self.robot.claws.len() { self.solved_from.len() } else { 0 };
+        let mut markers_used = found.clone();
+        markers_used.extend(self.solved_from.iter().take(earlier).cloned());
+        match self.solve(&markers_used) {
             Ok(s) => {
-                let current = self.adopt(&s, ExtrinsicsReason::DynamicUpdate, found.len(), sequence, time);
+                let current = self.adopt(&s, ExtrinsicsReason::DynamicUpdate, markers_used.len(), sequence, time);
+                self.solved_from = found.clone();
                 self.rereference(&markers);
+                let with_earlier =
+                    if earlier > 0 { format!(" and the last solve's {earlier} (a claw unseen)") } else { String::new() };
                 Some(Change {
                     message: format!(
-                        "cycle {}: dynamic update from {} snapped claws, RMS {:.3} px",
+                        "cycle {}: dynamic update from {} snapped claws{with_earlier}, RMS {:.3} px",
                         snapped.cycle,
                         found.len(),
                         s.rms_px
@@ -611,6 +627,7 @@ impl ExtrinsicsCore {
         // the tubes come back with the next cycle's snapped claws (until then the camera-move
         // watch has nothing to compare).
         self.known.clear();
+        self.solved_from.clear();
         self.install = s.install.as_ref().map(|v| v.iter().map(|(c, r, k)| (*c, TubeId { row: *r, col: *k })).collect());
     }
 }
@@ -749,6 +766,71 @@ mod tests {
         assert!(out.unchecked_cycles.is_empty());
         let out = core.frame(&input(42, vec![], vec![]));
         assert_eq!(out.estimates.cycle, 4);
+    }
+
+    /// Corners off by a fixed pseudo-random pattern of up to `px`.
+    fn jittered(mut m: Vec<(u32, [Point2<f64>; 4])>, px: f64, seed: u64) -> Vec<(u32, [Point2<f64>; 4])> {
+        let mut state = seed;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 2.0 * px
+        };
+        for (_, corners) in &mut m {
+            for c in corners.iter_mut() {
+                *c += Vector2::new(next(), next());
+            }
+        }
+        m
+    }
+
+    /// An update that sees three claws also solves from the four the last solve used (the
+    /// camera has not moved): nearer the truth than the three alone. One that sees four does not.
+    #[test]
+    fn an_update_from_three_claws_keeps_the_last_solves_four() {
+        let mut core = core(true);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 1), vec![]));
+        let step = |tubes: &[(u32, TubeId)]| -> Vec<(u32, TubeId)> {
+            tubes.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect()
+        };
+        let cycle = |n: u32, tubes: &[(u32, TubeId)]| {
+            let mut gait = Vec::new();
+            for (claw, _) in tubes {
+                for kind in [GaitEventKind::LegReleased, GaitEventKind::LegAnchored] {
+                    gait.push(GaitEvent { kind: kind as u32, cycle: n, claw: *claw, ..Default::default() });
+                }
+            }
+            gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: n, ..Default::default() });
+            gait
+        };
+        let moved = step(&INSTALL);
+        let seen = jittered(markers(&truth_pose(0.0), &moved[1..]), 0.3, 2);
+        core.frame(&input(5, seen.clone(), cycle(1, &moved)));
+        let change = core.snapped(&snapped_at(5, &moved[1..])).unwrap();
+        assert_eq!(change.reason, ExtrinsicsReason::DynamicUpdate);
+        assert!(change.message.contains("3 snapped claws and the last solve's 4"), "{}", change.message);
+        let centre = |p: &Pose| p.inverse().translation;
+        let pooled = (centre(&core.current().unwrap().camera_from_world) - centre(&truth_pose(0.0))).norm();
+        let robot = RobotModel::paper_default();
+        let three: Vec<AnchoredMarker> = moved[1..]
+            .iter()
+            .zip(&seen)
+            .map(|((claw, tube), (_, corners))| AnchoredMarker {
+                claw: robot.claw(*claw).unwrap().clone(),
+                claw_mm: sheet().centre(*tube).unwrap(),
+                corners_px: *corners,
+            })
+            .collect();
+        let alone = solve_extrinsics(&camera(), 45.0, &three, None).unwrap();
+        let alone = (centre(&alone.camera_from_world) - centre(&truth_pose(0.0))).norm();
+        assert!(pooled < alone, "camera centre {pooled:.2} mm off pooled, {alone:.2} mm from three alone");
+        // The next cycle sees all four: solved from them alone.
+        let again = step(&moved);
+        core.frame(&input(9, jittered(markers(&truth_pose(0.0), &again), 0.3, 3), cycle(2, &again)));
+        let change = core.snapped(&snapped_at(9, &again)).unwrap();
+        assert_eq!(change.reason, ExtrinsicsReason::DynamicUpdate);
+        assert!(change.message.contains("from 4 snapped claws,"), "{}", change.message);
+        assert_eq!(core.current().unwrap().points_used, 4);
     }
 
     #[test]
