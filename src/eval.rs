@@ -328,6 +328,9 @@ fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> Prepared
     Prepared { scene, camera, took, renders }
 }
 
+/// How many scenes the campaign's preparer may have ready (or in hand) ahead of the one playing.
+const PREPARED_AHEAD: usize = 6;
+
 /// Runs the campaign: for each scene, draw it, calibrate its camera on its chessboard views,
 /// run the pipeline(s) on it, score it. A scene that fails is reported and the campaign goes on.
 pub fn campaign(options: &CampaignOptions) -> Result<Value> {
@@ -344,10 +347,13 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     let mut scenes: Vec<Value> = Vec::new();
     let mut placements = 0u64;
     // Scenes are drawn, rendered and calibrated one after another on a thread at a background
-    // share, up to two ahead of the one the pipeline plays in real time (which leaves most of
-    // the machine idle): the machine is never left waiting for either.
+    // share, up to PREPARED_AHEAD ahead of the one the pipeline plays in real time (which leaves
+    // most of the machine idle): the machine is never left waiting for either. A 1080p scene
+    // prepares in half its play and a 2160p one takes twice it, so the preparer banks scenes
+    // through a run of small ones instead of idling (each one ahead holds its renders on disk,
+    // about 1 GB at 2160p).
     let last = options.first + options.scenes;
-    let (prepared, to_play) = std::sync::mpsc::sync_channel::<Prepared>(1);
+    let (prepared, to_play) = std::sync::mpsc::sync_channel::<Prepared>(PREPARED_AHEAD - 1);
     let preparer = {
         let (family, out, first) = (family.clone(), options.out.clone(), options.first);
         std::thread::spawn(move || {

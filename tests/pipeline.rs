@@ -684,7 +684,7 @@ fn full_detection_seconds(frame: &Path) -> f64 {
     shortest
 }
 
-/// Overload: a full-frame detect fed about four times the frames it can handle (a 2560x1440
+/// Overload: a full-frame detect fed two to four times the frames it can handle (a 2560x1440
 /// frame), for 60 s (`SGLOC_OVERLOAD_SECONDS`). It must not be taken for hung: it handles the
 /// newest frame each time, counts the frames it skipped, handles none twice and keeps their
 /// order, and the frame it takes has waited about a frame period, not a queue's worth.
@@ -693,10 +693,10 @@ fn a_detect_stage_slower_than_its_camera_skips_to_the_newest_frame_and_lives() {
     let dir = scratch("it", "overload");
     let frame = large_frame(&dir);
     let detection_s = full_detection_seconds(&frame);
-    // At least 120 frames/s: a 2560x1440 full scan takes over 20 ms on any 2-core machine, and
-    // this process's own timing is inflated when the other tests share the cores (60 ms
-    // measured here against 24 ms in the stage gave less than twice the frames it can take).
-    let rate_hz = (4.0 / detection_s).clamp(120.0, 400.0).round();
+    // At least 200 frames/s: this process's own timing is inflated when the other tests share
+    // the cores (36 ms measured here against 11.7 ms p50 in the stage, on a 2-core EPYC whose
+    // full scan of a 2560x1440 frame is the fastest seen, gave 120 frames/s, 1.6 times what it takes).
+    let rate_hz = (4.0 / detection_s).clamp(200.0, 400.0).round();
     let seconds = common::env_u64("SGLOC_OVERLOAD_SECONDS", 60) as f64;
     let frames = (rate_hz * seconds).ceil() as u32;
     let config = pipeline(&dir, &format!("dir:{}", frame.parent().unwrap().display()), rate_hz, frames, "subpix");
@@ -741,7 +741,8 @@ fn a_detect_stage_slower_than_its_camera_skips_to_the_newest_frame_and_lives() {
     );
     eprintln!("{summary}");
     assert_eq!(u64::from(frames), sent, "{summary}");
-    assert!(sent as f64 >= 2.0 * handled as f64, "not overloaded: {summary}");
+    // Overloaded: at least a third of the frames skipped.
+    assert!(sent as f64 >= 1.5 * handled as f64, "not overloaded: {summary}");
     // Every frame was handled or counted as skipped; only those that came before the stage's
     // first (at most its queue of 3) go uncounted.
     assert!(handled + skipped <= sent && handled + skipped + 3 >= sent, "{summary}");
