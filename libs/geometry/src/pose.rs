@@ -193,7 +193,7 @@ pub fn solve_planar_pnp_both(
 pub fn ippe(plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<[Pose; 2], GeometryError> {
     let n = plane.len() as f64;
     let centroid = plane.iter().fold(Vector2::zeros(), |a, p| a + p.coords) / n;
-    let centred: Vec<Point2<f64>> = plane.iter().map(|p| p - centroid).map(Point2::from).collect();
+    let centred: Vec<Point2<f64>> = plane.iter().map(|p| p - centroid).collect();
     let h = homography(&centred, image)?;
     if h[(2, 2)].abs() < 1e-12 {
         return Err(GeometryError::Numerical("the target's centre maps to infinity".into()));

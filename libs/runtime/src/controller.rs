@@ -252,6 +252,8 @@ pub struct RobotAt {
 }
 
 /// What a lookup found.
+// Returned by value once a frame: boxing `Ready` would allocate on the frame path.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Lookup {
     Ready(RobotAt),
