@@ -550,16 +550,18 @@ impl ExtrinsicsCore {
         // Three claws fix the camera less well than four (at 1080p, 31 px markers: the fourth
         // claw came back 2 mm off after a cycle solved from three). The camera has not moved
         // since the last solve, so its claws, in their tubes then, still fit it: solve from both.
-        let earlier = if found.len() < self.robot.claws.len() { self.solved_from.len() } else { 0 };
         let mut markers_used = found.clone();
-        markers_used.extend(self.solved_from.iter().take(earlier).cloned());
+        let earlier = if found.len() < self.robot.claws.len() { self.solved_from.len() } else { 0 };
+        if earlier > 0 {
+            markers_used.extend(self.solved_from.iter().cloned());
+        }
         match self.solve(&markers_used) {
             Ok(s) => {
                 let current = self.adopt(&s, ExtrinsicsReason::DynamicUpdate, markers_used.len(), sequence, time);
                 self.solved_from = found.clone();
                 self.rereference(&markers);
                 let with_earlier =
-                    if earlier > 0 { format!(" and the last solve's {earlier} (a claw unseen)") } else { String::new() };
+                    if earlier > 0 { format!(" and the last solve's {earlier} (a claw unseen or not trusted)") } else { String::new() };
                 Some(Change {
                     message: format!(
                         "cycle {}: dynamic update from {} snapped claws{with_earlier}, RMS {:.3} px",
