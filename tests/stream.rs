@@ -276,6 +276,9 @@ fn the_camera_pipeline_on_a_real_rtsp_stream_and_a_python_controller() {
     assert_eq!(s.claws, 12, "{s:?}");
     assert_eq!(s.in_true_tube, 12, "{s:?}");
     assert_eq!(s.wrong_unflagged, 0);
+    // The camera stood still: the stream's estimated frame times put a landing's last frames
+    // among the anchored, and that must not pass for a camera move.
+    assert!(!live.stderr.contains("camera moved"), "the camera did not move:\n{}", live.stderr);
     // The stream's H.264 loses no marker of an anchored claw a lossless frame shows, and
     // costs its corners less than a quarter pixel at the median.
     let c = &live.compression;

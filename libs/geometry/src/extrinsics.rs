@@ -144,7 +144,8 @@ pub fn kabsch(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Result<Pose, GeometryEr
 }
 
 /// `camera_from_world` from three or more claws in known tubes (see the module comment).
-/// Markers must be distinct claws; `start` (the last extrinsics) skips the closed-form start.
+/// Each marker is one claw at one frame (the same claw seen in two tubes at two frames is two
+/// markers, each with its own yaw); `start` (the last extrinsics) skips the closed-form start.
 pub fn solve_extrinsics(
     camera: &CameraModel,
     marker_size_mm: f64,
@@ -200,6 +201,42 @@ pub fn solve_extrinsics(
     })
 }
 
+/// A camera turned about its own centre (a pan-tilt head) sees every still point along a ray
+/// turned by the same rotation, whatever its depth: so the turn follows from image points
+/// before and after alone, with no world positions (Wahba's problem, solved by SVD). Returns
+/// `turned_from_before` (camera frame before to after) and the RMS reprojection error of the
+/// points turned, px; a large error says the camera did more than turn, or a point moved (two
+/// points fix the turn, and their error checks only the angle between them).
+pub fn camera_turn(
+    camera: &CameraModel,
+    before_px: &[Point2<f64>],
+    after_px: &[Point2<f64>],
+) -> Result<(Rotation3<f64>, f64), GeometryError> {
+    if before_px.len() != after_px.len() || before_px.len() < 2 {
+        return Err(GeometryError::Invalid(format!(
+            "{} and {} image points: a camera turn needs 2 pairs",
+            before_px.len(),
+            after_px.len()
+        )));
+    }
+    let mut h = Matrix3::zeros();
+    let mut rays = Vec::with_capacity(before_px.len());
+    for (b, a) in before_px.iter().zip(after_px) {
+        let (rb, ra) = (camera.back_project(b)?, camera.back_project(a)?);
+        h += rb * ra.transpose();
+        rays.push(rb);
+    }
+    let svd = h.svd(true, true);
+    let (u, v_t) = (svd.u.unwrap(), svd.v_t.unwrap());
+    let d = (v_t.transpose() * u.transpose()).determinant().signum();
+    let turn = Rotation3::from_matrix_unchecked(v_t.transpose() * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose());
+    let mut sum = 0.0;
+    for (ray, a) in rays.iter().zip(after_px) {
+        sum += (camera.project(&(turn * ray))? - a).norm_squared();
+    }
+    Ok((turn, (sum / rays.len() as f64).sqrt()))
+}
+
 /// Where the image of a marker's centre is, given its claw's tube (yaw-free: the centre of a
 /// marker centred on the claw axis does not move as the leg turns).
 pub fn project_claw_marker(
@@ -229,6 +266,35 @@ mod tests {
     use super::*;
     use crate::pose::tests::{gauss, test_camera};
     use crate::robot::RobotModel;
+
+    #[test]
+    fn a_turn_about_the_camera_centre_is_found_from_image_points_alone() {
+        let camera = test_camera();
+        let before = looking_up(Vector3::new(1400.0, 800.0, -1450.0), 0.05);
+        let turned_from_before = Rotation3::from_euler_angles(0.02, -0.03, 0.01);
+        let after = Pose { rotation: turned_from_before * before.rotation, translation: turned_from_before * before.translation };
+        let mut seed = 3;
+        let world = [Point3::new(1300.0, 700.0, -60.0), Point3::new(1500.0, 720.0, -60.0), Point3::new(1420.0, 950.0, -75.0)];
+        let see = |pose: &Pose, seed: &mut u64| -> Vec<Point2<f64>> {
+            world.iter().map(|p| camera.project(&pose.transform(p)).unwrap() + Vector2::new(gauss(seed), gauss(seed)) * 0.1).collect()
+        };
+        let (b, a) = (see(&before, &mut seed), see(&after, &mut seed));
+        let (turn, rms) = camera_turn(&camera, &b, &a).unwrap();
+        assert!(turn.angle_to(&turned_from_before) < 1.5e-3, "{}", turn.angle_to(&turned_from_before));
+        assert!(rms < 0.3, "{rms}");
+        // A point of the sheet far from those seen lands within a pixel of where it is.
+        let far = Point3::new(1900.0, 400.0, 0.0);
+        let turned = Pose { rotation: turn * before.rotation, translation: turn * before.translation };
+        let miss = (camera.project(&turned.transform(&far)).unwrap() - camera.project(&after.transform(&far)).unwrap()).norm();
+        assert!(miss < 1.0, "{miss}");
+        // A camera that also came 100 mm nearer is no turn. (A small sideways shift passes
+        // for one: over a near-planar scene it looks like a turn, and the turn fitted puts
+        // the points seen where they are.)
+        let mut shifted = after;
+        shifted.translation -= Vector3::new(0.0, 0.0, 100.0);
+        let (_, rms) = camera_turn(&camera, &b, &see(&shifted, &mut seed)).unwrap();
+        assert!(rms > 1.0, "{rms}");
+    }
 
     fn looking_up(at: Vector3<f64>, tilt: f64) -> Pose {
         // Camera below the sheet looking up (+z world), image x near world x.

@@ -5,7 +5,7 @@
 use nalgebra::Point2;
 use serde::{Deserialize, Serialize};
 use sgloc_geometry::claw::{claw_from_marker_plane, claw_from_marker_pose, ClawEstimate};
-use sgloc_geometry::extrinsics::{marker_centre_px, solve_extrinsics, AnchoredMarker, ExtrinsicsSolution};
+use sgloc_geometry::extrinsics::{camera_turn, marker_centre_px, solve_extrinsics, AnchoredMarker, ExtrinsicsSolution};
 use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::{
@@ -51,9 +51,19 @@ pub struct KnownTube {
     pub claw: u32,
     pub row: i32,
     pub col: i32,
-    /// Where its marker's centre was in the image when the tube became known (or the camera
-    /// was last re-solved), px; the camera-move watch compares against it.
-    pub reference_px: Option<[f64; 2]>,
+}
+
+/// A claw anchored since it was first seen under the extrinsics in force: where its marker
+/// was in the image then, and where that put the claw. Its tube need not be known: the
+/// camera-move watch needs only that it has not moved, and a re-solve after a move takes the
+/// claw where the old extrinsics saw it (a pan can come when no cycle's tubes are known,
+/// for example after a cycle no frame showed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StandingClaw {
+    pub claw: u32,
+    pub reference_corners_px: [Point2<f64>; 4],
+    pub reference_px: [f64; 2],
+    pub position_mm: Point2<f64>,
 }
 
 /// The extrinsics in force.
@@ -134,6 +144,15 @@ pub struct ExtrinsicsCore {
     install: Option<Vec<(u32, TubeId)>>,
     /// Claws in known tubes.
     known: BTreeMap<u32, KnownTube>,
+    /// Claws anchored since they were referenced, for the camera-move watch.
+    standing: BTreeMap<u32, StandingClaw>,
+    /// Anchored claws not yet referenced: their marker's centre in the last frame, px, and how
+    /// many frames in a row it has stood still.
+    settling: BTreeMap<u32, ([f64; 2], u32)>,
+    /// The anchored claws' markers in the last frame handled: a camera turned between two
+    /// frames shifts them all at once, whether or not they are referenced yet (with one
+    /// leg swinging per frame, a claw stands only a few frames and may never be).
+    last_frame: BTreeMap<u32, [Point2<f64>; 4]>,
     cycle: u32,
     /// Recent frames' markers, for re-solving when their snapped claws come back.
     recent: VecDeque<RecentFrame>,
@@ -141,14 +160,28 @@ pub struct ExtrinsicsCore {
     camera_moved: bool,
     last_missing: Option<Vec<u32>>,
     /// The markers the extrinsics in force were solved from (install or update), each with its
-    /// tube: an update that sees fewer claws solves from them too (the camera has not moved
-    /// since, so they still fit it). Cleared when the camera moves.
+    /// tube: a later update that sees fewer claws solves from them too (the camera has not
+    /// moved, so they still fit it). Cleared when the camera moves.
     solved_from: Vec<AnchoredMarker>,
     /// How long each extrinsics solve took, ns, until `take_solve_ns`.
     solve_ns: Vec<u64>,
 }
 
 const RECENT_FRAMES: usize = 64;
+
+/// The largest RMS error, px, at which the markers' move is taken for a turn of the camera
+/// about its centre (corner noise is a few tenths; a knocked marker or a camera moved along
+/// its axis is tens).
+const MAX_TURN_RMS_PX: f64 = 1.5;
+
+/// A marker whose centre moved less than this between frames stood still, px (a standing
+/// marker's centre wanders a few tenths of a pixel on an H.264 stream).
+const STILL_PX: f64 = 1.0;
+
+/// Frames in a row a newly anchored claw's marker must stand still before it is referenced:
+/// a stream's frame times are estimates, and a `LegAnchored` placed a frame early would take
+/// the reference from the landing's last frames, which move the marker 4-5 px at 2560x1440.
+const SETTLED_FRAMES: u32 = 2;
 
 /// A frame's markers kept for its snapped claws' return: (sequence, capture time, markers).
 type RecentFrame = (u64, u64, Vec<(u32, [Point2<f64>; 4])>);
@@ -163,6 +196,9 @@ impl ExtrinsicsCore {
             current: None,
             install: None,
             known: BTreeMap::new(),
+            standing: BTreeMap::new(),
+            settling: BTreeMap::new(),
+            last_frame: BTreeMap::new(),
             cycle: 0,
             recent: VecDeque::new(),
             move_frames: 0,
@@ -248,12 +284,24 @@ impl ExtrinsicsCore {
     }
 
     fn adopt(&mut self, s: &ExtrinsicsSolution, reason: ExtrinsicsReason, n: usize, sequence: u64, time: u64) -> Current {
+        self.adopt_pose(s.camera_from_world, s.rms_px, reason, n, sequence, time)
+    }
+
+    fn adopt_pose(
+        &mut self,
+        camera_from_world: Pose,
+        rms_px: f64,
+        reason: ExtrinsicsReason,
+        n: usize,
+        sequence: u64,
+        time: u64,
+    ) -> Current {
         let version = self.current.as_ref().map_or(0, |c| c.version) + 1;
         let current = Current {
-            camera_from_world: s.camera_from_world,
+            camera_from_world,
             version,
             reason,
-            rms_px: s.rms_px,
+            rms_px,
             points_used: n as u32,
             sequence,
             capture_time_ns: time,
@@ -264,22 +312,64 @@ impl ExtrinsicsCore {
         current
     }
 
-    /// Where the marker of `claw` has its centre among `markers`, px.
-    fn marker_centre(&self, claw: u32, markers: &[(u32, [Point2<f64>; 4])]) -> Option<[f64; 2]> {
-        let spec = self.robot.claw(claw)?;
-        markers.iter().find(|(id, _)| *id == spec.marker_id).map(|(_, c)| {
-            let p = marker_centre_px(c);
-            [p.x, p.y]
-        })
+    /// Where the extrinsics in force put the claw of a marker, mm.
+    fn estimate_claw(&self, claw: u32, corners: &[Point2<f64>; 4]) -> Option<ClawEstimate> {
+        let (current, spec) = (self.current.as_ref()?, self.robot.claw(claw)?);
+        let estimate_claw = match self.settings.method {
+            Method::MarkerPose => claw_from_marker_pose,
+            Method::Plane => claw_from_marker_plane,
+        };
+        estimate_claw(&self.camera, &current.camera_from_world, spec, self.robot.marker_size_mm, corners, self.settings.corner_sigma_px)
+            .ok()
     }
 
-    /// Re-references every known claw's marker centre to this frame's image.
-    fn rereference(&mut self, markers: &[(u32, [Point2<f64>; 4])]) {
-        let references: Vec<(u32, Option<[f64; 2]>)> =
-            self.known.keys().map(|claw| (*claw, self.marker_centre(*claw, markers))).collect();
-        for (claw, reference) in references {
-            if let Some(k) = self.known.get_mut(&claw) {
-                k.reference_px = reference;
+    /// Takes the standing claws' references where the extrinsics now in force put them (after
+    /// an install or an update: the camera stood still, so their image places stand).
+    fn rereference(&mut self) {
+        let standing: Vec<StandingClaw> = self.standing.values().copied().collect();
+        for mut k in standing {
+            match self.estimate_claw(k.claw, &k.reference_corners_px) {
+                Some(e) => {
+                    k.position_mm = e.position_mm;
+                    self.standing.insert(k.claw, k);
+                }
+                None => {
+                    self.standing.remove(&k.claw);
+                }
+            }
+        }
+    }
+
+    /// References the claws `anchored` says stand, are seen and have no reference yet.
+    /// `settled`: the frame shows the robot standing (the install's), so no claw waits.
+    fn reference_new(&mut self, markers: &[(u32, [Point2<f64>; 4])], anchored: impl Fn(u32) -> bool, settled: bool) {
+        let claws: Vec<u32> = self.robot.claws.iter().map(|c| c.claw).collect();
+        for claw in claws {
+            if self.standing.contains_key(&claw) || !anchored(claw) {
+                self.settling.remove(&claw);
+                continue;
+            }
+            let Some(spec) = self.robot.claw(claw) else { continue };
+            let Some((_, corners)) = markers.iter().find(|(id, _)| *id == spec.marker_id) else {
+                self.settling.remove(&claw);
+                continue;
+            };
+            let c = marker_centre_px(corners);
+            let still = match self.settling.get(&claw) {
+                Some((p, n)) if (c.x - p[0]).hypot(c.y - p[1]) < STILL_PX => n + 1,
+                _ => 0,
+            };
+            self.settling.insert(claw, ([c.x, c.y], still));
+            if still < SETTLED_FRAMES && !settled {
+                continue;
+            }
+            self.settling.remove(&claw);
+            if let Some(e) = self.estimate_claw(claw, corners) {
+                let c = marker_centre_px(corners);
+                self.standing.insert(
+                    claw,
+                    StandingClaw { claw, reference_corners_px: *corners, reference_px: [c.x, c.y], position_mm: e.position_mm },
+                );
             }
         }
     }
@@ -303,6 +393,8 @@ impl ExtrinsicsCore {
                 Some(GaitEventKind::LegReleased) => {
                     completed = None;
                     self.known.remove(&e.claw);
+                    self.standing.remove(&e.claw);
+                    self.last_frame.remove(&e.claw);
                 }
                 Some(GaitEventKind::CycleComplete) => {
                     self.cycle = e.cycle;
@@ -330,6 +422,8 @@ impl ExtrinsicsCore {
         }
         // A claw the controller reports in the air has left its tube, whatever events were lost.
         self.known.retain(|claw, _| anchored(*claw));
+        self.standing.retain(|claw, _| anchored(*claw));
+        self.last_frame.retain(|claw, _| anchored(*claw));
 
         if let Some(install) = self.install.clone() {
             let (found, missing) = self.anchored_markers(&install, &input.markers);
@@ -340,9 +434,11 @@ impl ExtrinsicsCore {
                         self.solved_from = found.clone();
                         self.known = install
                             .iter()
-                            .map(|(claw, t)| (*claw, KnownTube { claw: *claw, row: t.row, col: t.col, reference_px: None }))
+                            .map(|(claw, t)| (*claw, KnownTube { claw: *claw, row: t.row, col: t.col }))
                             .collect();
-                        self.rereference(&input.markers);
+                        self.rereference();
+                        self.standing.clear();
+                        self.reference_new(&input.markers, anchored, true);
                         self.install = None;
                         changes.push(Change {
                             message: format!(
@@ -370,6 +466,16 @@ impl ExtrinsicsCore {
         }
 
         let shift_px = self.watch_camera(input, &mut changes);
+        if !self.camera_moved {
+            self.reference_new(&input.markers, anchored, false);
+        }
+        self.last_frame = self
+            .robot
+            .claws
+            .iter()
+            .filter(|c| anchored(c.claw))
+            .filter_map(|c| input.markers.iter().find(|(id, _)| *id == c.marker_id).map(|(_, corners)| (c.claw, *corners)))
+            .collect();
 
         let mut estimates = ClawEstimates {
             sequence: input.sequence,
@@ -388,24 +494,13 @@ impl ExtrinsicsCore {
             if anchored(spec.claw) && input.anchored_mask.is_some() {
                 obs.claw_flags |= CLAW_ANCHORED;
             }
-            if let (Some(current), Some((_, corners))) =
+            if let (Some(_), Some((_, corners))) =
                 (&self.current, input.markers.iter().find(|(id, _)| *id == spec.marker_id))
             {
-                let estimate_claw = match self.settings.method {
-                    Method::MarkerPose => claw_from_marker_pose,
-                    Method::Plane => claw_from_marker_plane,
-                };
                 let started = std::time::Instant::now();
-                let estimate = estimate_claw(
-                    &self.camera,
-                    &current.camera_from_world,
-                    spec,
-                    self.robot.marker_size_mm,
-                    corners,
-                    self.settings.corner_sigma_px,
-                );
+                let estimate = self.estimate_claw(spec.claw, corners);
                 claw_estimate_ns.push(started.elapsed().as_nanos() as u64);
-                if let Ok(e) = estimate {
+                if let Some(e) = estimate {
                     obs.claw_flags |= CLAW_SEEN;
                     // A marker seen nearly face-on whose two poses put its claw in different
                     // tubes: which tube depends on the plane prior alone; snap flags it.
@@ -445,63 +540,135 @@ impl ExtrinsicsCore {
         }
     }
 
-    /// The camera moved if the anchored claws' marker centres all shifted in the image
-    /// (their tubes did not move). Then re-solve from those claws' known tubes.
+    /// The camera moved if the standing claws' marker centres all shifted in the image (their
+    /// tubes did not move). Then re-solve from where the old extrinsics put those claws.
     fn watch_camera(&mut self, input: &FrameInput, changes: &mut Vec<Change>) -> Option<f64> {
         if self.settings.camera_move_threshold_px <= 0.0 || self.current.is_none() || self.install.is_some() {
             return None;
         }
-        let mut shifts = Vec::new();
-        for k in self.known.values() {
-            if let (Some(reference), Some(now)) = (k.reference_px, self.marker_centre(k.claw, &input.markers)) {
-                shifts.push((now[0] - reference[0]).hypot(now[1] - reference[1]));
+        // (standing claw, its marker's corners now, its shift px)
+        let mut seen: Vec<(StandingClaw, [Point2<f64>; 4], f64)> = Vec::new();
+        for k in self.standing.values() {
+            let Some(spec) = self.robot.claw(k.claw) else { continue };
+            if let Some((_, corners)) = input.markers.iter().find(|(id, _)| *id == spec.marker_id) {
+                let now = marker_centre_px(corners);
+                seen.push((*k, *corners, (now.x - k.reference_px[0]).hypot(now.y - k.reference_px[1])));
             }
         }
-        let median = (shifts.len() >= 2).then(|| {
-            shifts.sort_by(f64::total_cmp);
-            let n = shifts.len();
-            if n % 2 == 1 { shifts[n / 2] } else { 0.5 * (shifts[n / 2 - 1] + shifts[n / 2]) }
-        });
+        // Three or more claws anchored through the last two frames whose markers all jumped
+        // are a move between them (one leg swings at a time): their last frame's places are
+        // the references.
+        let threshold = self.settings.camera_move_threshold_px;
+        let mut jumps: Vec<(StandingClaw, [Point2<f64>; 4], f64)> = Vec::new();
+        if !self.camera_moved {
+            for (claw, before) in &self.last_frame {
+                let Some(spec) = self.robot.claw(*claw) else { continue };
+                let Some((_, corners)) = input.markers.iter().find(|(id, _)| *id == spec.marker_id) else { continue };
+                let (b, a) = (marker_centre_px(before), marker_centre_px(corners));
+                let Some(e) = self.estimate_claw(*claw, before) else { continue };
+                let reference = StandingClaw { claw: *claw, reference_corners_px: *before, reference_px: [b.x, b.y], position_mm: e.position_mm };
+                jumps.push((reference, *corners, (a - b).norm()));
+            }
+        }
+        let jumped = jumps.len() >= 3 && jumps.iter().all(|(_, _, shift)| *shift > threshold);
+        let median = median_shift(&seen);
         if !self.camera_moved {
             match median {
                 Some(m) if m > self.settings.camera_move_threshold_px => self.move_frames += 1,
                 Some(_) => self.move_frames = 0,
                 None => {}
             }
-            if self.move_frames >= self.settings.camera_move_frames.max(1) {
+            // Three or more standing claws all shifted is a move on the frame itself: no one
+            // bad corner does that, and the next frames may show a leg or two stepping (the
+            // claws that stood through the move are those that tell it).
+            let all_shifted = seen.len() >= 3 && seen.iter().all(|(_, _, shift)| *shift > threshold);
+            let by_standing = self.move_frames >= self.settings.camera_move_frames.max(1) || all_shifted;
+            if by_standing || jumped {
                 self.camera_moved = true;
+                self.move_frames = self.move_frames.max(self.settings.camera_move_frames.max(1));
+            }
+            if !by_standing && jumped {
+                seen = jumps;
             }
         }
         if self.camera_moved {
-            let tubes: Vec<(u32, TubeId)> =
-                self.known.values().map(|k| (k.claw, TubeId { row: k.row, col: k.col })).collect();
-            let (found, missing) = self.anchored_markers(&tubes, &input.markers);
-            if found.len() >= 3 {
-                if let Ok(s) = self.solve(&found) {
-                    let current =
-                        self.adopt(&s, ExtrinsicsReason::CameraMoved, found.len(), input.sequence, input.capture_time_ns);
-                    self.solved_from.clear();
-                    self.rereference(&input.markers);
-                    changes.push(Change {
-                        message: format!(
-                            "camera moved (anchored markers shifted {:.1} px): re-solved from {} snapped claws, RMS {:.3} px",
-                            median.unwrap_or(0.0),
-                            found.len(),
-                            s.rms_px
-                        ),
-                        current: Some(current),
-                        missing_claws: missing,
-                        reason: ExtrinsicsReason::CameraMoved,
-                        sequence: input.sequence,
-                        capture_time_ns: input.capture_time_ns,
-                    });
+            // A claw referenced after the move (it landed meanwhile) did not shift, and the old
+            // extrinsics put it in the wrong place: only the claws that shifted say where they are.
+            let stood: Vec<&(StandingClaw, [Point2<f64>; 4], f64)> =
+                seen.iter().filter(|(_, _, shift)| *shift > threshold).collect();
+            let claws: Vec<u32> = stood.iter().map(|(k, _, _)| k.claw).collect();
+            // A pan-tilt head turns the camera about its centre: the turn follows from the
+            // markers' centres before and after, from two claws on (not their corners: a
+            // standing claw's marker turns with its leg as the body moves). Else (the camera
+            // was moved or knocked) a full solve from where the old extrinsics put three or
+            // more claws.
+            let mut solved = None;
+            if stood.len() >= 2 {
+                let centre = |p: [f64; 2]| Point2::new(p[0], p[1]);
+                let before: Vec<Point2<f64>> = stood.iter().map(|(k, _, _)| centre(k.reference_px)).collect();
+                let after: Vec<Point2<f64>> = stood.iter().map(|(_, c, _)| marker_centre_px(c)).collect();
+                if let Ok((turn, rms_px)) = camera_turn(&self.camera, &before, &after) {
+                    if rms_px <= MAX_TURN_RMS_PX {
+                        let old = self.current.as_ref().expect("watched with extrinsics").camera_from_world;
+                        let turned = Pose { rotation: turn * old.rotation, translation: turn * old.translation };
+                        solved = Some((turned, rms_px, format!("turned about its centre, from claws {claws:?}")));
+                    }
                 }
+            }
+            if solved.is_none() && stood.len() >= 3 {
+                let found: Vec<AnchoredMarker> = stood
+                    .iter()
+                    .filter_map(|(k, corners, _)| {
+                        let spec = self.robot.claw(k.claw)?.clone();
+                        Some(AnchoredMarker { claw: spec, claw_mm: k.position_mm, corners_px: *corners })
+                    })
+                    .collect();
+                if let Ok(s) = self.solve(&found) {
+                    solved = Some((s.camera_from_world, s.rms_px, format!("re-solved from claws {claws:?} where the old extrinsics saw them")));
+                }
+            }
+            if let Some((camera_from_world, rms_px, how)) = solved {
+                self.solved_from.clear();
+                let current = self.adopt_pose(
+                    camera_from_world,
+                    rms_px,
+                    ExtrinsicsReason::CameraMoved,
+                    stood.len(),
+                    input.sequence,
+                    input.capture_time_ns,
+                );
+                // Every standing claw is referenced in this frame, under the new extrinsics.
+                let now: BTreeMap<u32, [Point2<f64>; 4]> = seen.iter().map(|(k, c, _)| (k.claw, *c)).collect();
+                self.standing.retain(|claw, _| now.contains_key(claw));
+                for (claw, corners) in &now {
+                    if let Some(k) = self.standing.get_mut(claw) {
+                        let c = marker_centre_px(corners);
+                        k.reference_corners_px = *corners;
+                        k.reference_px = [c.x, c.y];
+                    }
+                }
+                self.rereference();
+                changes.push(Change {
+                    message: format!(
+                        "camera moved (anchored markers shifted {:.1} px): {how}, RMS {rms_px:.3} px",
+                        median_shift(&seen).unwrap_or(0.0)
+                    ),
+                    current: Some(current),
+                    missing_claws: Vec::new(),
+                    reason: ExtrinsicsReason::CameraMoved,
+                    sequence: input.sequence,
+                    capture_time_ns: input.capture_time_ns,
+                });
             } else if self.move_frames == self.settings.camera_move_frames.max(1) {
                 self.move_frames += 1; // say it once
+                let missing: Vec<u32> = self.robot.claws.iter().map(|c| c.claw).filter(|c| !claws.contains(c)).collect();
                 changes.push(self.waiting(
                     input,
                     missing,
-                    format!("camera moved, but only {} anchored claws in known tubes are seen: keeping the extrinsics until three are", found.len()),
+                    format!(
+                        "camera moved, but the {} claws seen that stood through it ({claws:?}) fit no turn of the camera, and a full solve needs three: keeping the extrinsics",
+                        claws.len()
+                    ),
                 ));
             }
         }
@@ -525,8 +692,7 @@ impl ExtrinsicsCore {
             .collect();
         let frame = self.recent.iter().find(|(s, _, _)| *s == snapped.sequence).cloned();
         for (claw, tube) in &usable {
-            let reference = frame.as_ref().and_then(|(_, _, markers)| self.marker_centre(*claw, markers));
-            self.known.insert(*claw, KnownTube { claw: *claw, row: tube.row, col: tube.col, reference_px: reference });
+            self.known.insert(*claw, KnownTube { claw: *claw, row: tube.row, col: tube.col });
         }
         if !self.settings.dynamic_update {
             return None;
@@ -552,16 +718,14 @@ impl ExtrinsicsCore {
         // since the last solve, so its claws, in their tubes then, still fit it: solve from both.
         let mut markers_used = found.clone();
         let earlier = if found.len() < self.robot.claws.len() { self.solved_from.len() } else { 0 };
-        if earlier > 0 {
-            markers_used.extend(self.solved_from.iter().cloned());
-        }
+        markers_used.extend(self.solved_from.iter().take(earlier).cloned());
         match self.solve(&markers_used) {
             Ok(s) => {
                 let current = self.adopt(&s, ExtrinsicsReason::DynamicUpdate, markers_used.len(), sequence, time);
                 self.solved_from = found.clone();
-                self.rereference(&markers);
+                self.rereference();
                 let with_earlier =
-                    if earlier > 0 { format!(" and the last solve's {earlier} (a claw unseen or not trusted)") } else { String::new() };
+                    if earlier > 0 { format!(" and the last solve's {earlier} (a claw unseen)") } else { String::new() };
                 Some(Change {
                     message: format!(
                         "cycle {}: dynamic update from {} snapped claws{with_earlier}, RMS {:.3} px",
@@ -629,8 +793,22 @@ impl ExtrinsicsCore {
         // the tubes come back with the next cycle's snapped claws (until then the camera-move
         // watch has nothing to compare).
         self.known.clear();
-        self.solved_from.clear();
+        self.standing.clear();
         self.install = s.install.as_ref().map(|v| v.iter().map(|(c, r, k)| (*c, TubeId { row: *r, col: *k })).collect());
+    }
+}
+
+/// The median of the claws' shifts, px; of two, the smaller (the mean of two would take one
+/// knocked marker for a camera move).
+fn median_shift(seen: &[(StandingClaw, [Point2<f64>; 4], f64)]) -> Option<f64> {
+    let mut shifts: Vec<f64> = seen.iter().map(|s| s.2).collect();
+    shifts.sort_by(f64::total_cmp);
+    let n = shifts.len();
+    match n {
+        0 | 1 => None,
+        2 => Some(shifts[0]),
+        _ if n % 2 == 1 => Some(shifts[n / 2]),
+        _ => Some(0.5 * (shifts[n / 2 - 1] + shifts[n / 2])),
     }
 }
 
@@ -664,13 +842,18 @@ mod tests {
 
     /// Markers of claws standing in `tubes`, seen by `pose`, each at its own yaw.
     fn markers(pose: &Pose, tubes: &[(u32, TubeId)]) -> Vec<(u32, [Point2<f64>; 4])> {
+        markers_turned(pose, tubes, 0.0)
+    }
+
+    /// `markers`, each turned `turn` rad more about its claw (its leg turned as the body moved).
+    fn markers_turned(pose: &Pose, tubes: &[(u32, TubeId)], turn: f64) -> Vec<(u32, [Point2<f64>; 4])> {
         let robot = RobotModel::paper_default();
         tubes
             .iter()
             .map(|(claw, tube)| {
                 let spec = robot.claw(*claw).unwrap();
                 let c = sheet().centre(*tube).unwrap();
-                let yaw = 0.3 * *claw as f64 - 0.5;
+                let yaw = 0.3 * *claw as f64 - 0.5 + turn;
                 let mut px = [Point2::origin(); 4];
                 for (o, m) in px.iter_mut().zip(marker_corners(45.0).iter()) {
                     let local = Vector2::new(m.x, -m.y);
@@ -786,28 +969,22 @@ mod tests {
     }
 
     /// An update that sees three claws also solves from the four the last solve used (the
-    /// camera has not moved): nearer the truth than the three alone. One that sees four does not.
+    /// camera has not moved): nearer the truth than the three alone.
     #[test]
     fn an_update_from_three_claws_keeps_the_last_solves_four() {
         let mut core = core(true);
         core.set_install(INSTALL.to_vec()).unwrap();
         core.frame(&input(0, jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 1), vec![]));
-        let step = |tubes: &[(u32, TubeId)]| -> Vec<(u32, TubeId)> {
-            tubes.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect()
-        };
-        let cycle = |n: u32, tubes: &[(u32, TubeId)]| {
-            let mut gait = Vec::new();
-            for (claw, _) in tubes {
-                for kind in [GaitEventKind::LegReleased, GaitEventKind::LegAnchored] {
-                    gait.push(GaitEvent { kind: kind as u32, cycle: n, claw: *claw, ..Default::default() });
-                }
+        let moved: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        let mut gait = Vec::new();
+        for (claw, _) in &moved {
+            for kind in [GaitEventKind::LegReleased, GaitEventKind::LegAnchored] {
+                gait.push(GaitEvent { kind: kind as u32, cycle: 1, claw: *claw, ..Default::default() });
             }
-            gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: n, ..Default::default() });
-            gait
-        };
-        let moved = step(&INSTALL);
+        }
+        gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() });
         let seen = jittered(markers(&truth_pose(0.0), &moved[1..]), 0.3, 2);
-        core.frame(&input(5, seen.clone(), cycle(1, &moved)));
+        core.frame(&input(5, seen.clone(), gait));
         let change = core.snapped(&snapped_at(5, &moved[1..])).unwrap();
         assert_eq!(change.reason, ExtrinsicsReason::DynamicUpdate);
         assert!(change.message.contains("3 snapped claws and the last solve's 4"), "{}", change.message);
@@ -826,13 +1003,6 @@ mod tests {
         let alone = solve_extrinsics(&camera(), 45.0, &three, None).unwrap();
         let alone = (centre(&alone.camera_from_world) - centre(&truth_pose(0.0))).norm();
         assert!(pooled < alone, "camera centre {pooled:.2} mm off pooled, {alone:.2} mm from three alone");
-        // The next cycle sees all four: solved from them alone.
-        let again = step(&moved);
-        core.frame(&input(9, jittered(markers(&truth_pose(0.0), &again), 0.3, 3), cycle(2, &again)));
-        let change = core.snapped(&snapped_at(9, &again)).unwrap();
-        assert_eq!(change.reason, ExtrinsicsReason::DynamicUpdate);
-        assert!(change.message.contains("from 4 snapped claws,"), "{}", change.message);
-        assert_eq!(core.current().unwrap().points_used, 4);
     }
 
     #[test]
@@ -842,8 +1012,15 @@ mod tests {
             core.set_install(INSTALL.to_vec()).unwrap();
             core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
             let moved: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
-            let complete = GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() };
-            let out = core.frame(&input(5, markers(&truth_pose(0.0), &moved), vec![complete]));
+            // Each leg stepped (frames not shown), and the cycle completed.
+            let mut gait = Vec::new();
+            for (claw, _) in &moved {
+                for kind in [GaitEventKind::LegReleased, GaitEventKind::LegAnchored] {
+                    gait.push(GaitEvent { kind: kind as u32, cycle: 1, claw: *claw, ..Default::default() });
+                }
+            }
+            gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() });
+            let out = core.frame(&input(5, markers(&truth_pose(0.0), &moved), gait));
             assert_eq!(out.estimates.events & EVENT_CYCLE_COMPLETE, EVENT_CYCLE_COMPLETE);
             let change = core.snapped(&snapped_at(5, &moved));
             if dynamic {
@@ -870,14 +1047,150 @@ mod tests {
         core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
         assert!(core.frame(&input(1, markers(&truth_pose(0.0), &INSTALL), vec![])).changes.is_empty());
         let panned = truth_pose(0.03);
-        assert!(core.frame(&input(2, markers(&panned, &INSTALL), vec![])).changes.is_empty(), "one frame is not enough");
-        let out = core.frame(&input(3, markers(&panned, &INSTALL), vec![]));
+        // Four standing claws all shifted: the frame itself tells the move.
+        let out = core.frame(&input(2, markers(&panned, &INSTALL), vec![]));
         assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
         assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
         let got = core.current().unwrap().camera_from_world;
         assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
         // Back to quiet.
-        assert!(core.frame(&input(4, markers(&panned, &INSTALL), vec![])).changes.is_empty());
+        assert!(core.frame(&input(3, markers(&panned, &INSTALL), vec![])).changes.is_empty());
+        // One claw's marker shifted alone (knocked) is no camera move.
+        let mut knocked = markers(&panned, &INSTALL);
+        knocked[0].1 = knocked[0].1.map(|p| p + Vector2::new(30.0, 0.0));
+        for seq in 4..8 {
+            assert!(core.frame(&input(seq, knocked.clone(), vec![])).changes.is_empty(), "frame {seq}");
+        }
+    }
+
+    /// A cycle no frame checked leaves no claw in a known tube; a pan after it is still
+    /// noticed from the claws that stood through it (on the frame itself, three of them
+    /// shifted), and a claw that lands after it is placed under the new extrinsics.
+    #[test]
+    fn a_camera_pan_with_no_tube_known_is_resolved_from_the_claws_that_stood() {
+        let mut core = core(true);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+        let event = |kind: GaitEventKind, cycle: u32, claw: u32| GaitEvent { kind: kind as u32, cycle, claw, ..Default::default() };
+        // Cycle 1: every claw steps four columns; no frame shows them all standing, and no
+        // snapped claws come back, so no tube is known.
+        let stepped: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        let mut seq = 1;
+        for (i, (claw, _)) in stepped.iter().enumerate() {
+            let mut gait = vec![event(GaitEventKind::LegReleased, 1, *claw), event(GaitEventKind::LegAnchored, 1, *claw)];
+            if i == 0 {
+                gait.insert(0, event(GaitEventKind::CycleStarted, 1, 0));
+            }
+            let tubes: Vec<(u32, TubeId)> =
+                INSTALL.iter().zip(&stepped).enumerate().map(|(j, (old, new))| if j <= i { *new } else { *old }).collect();
+            core.frame(&input(seq, markers(&truth_pose(0.0), &tubes), gait));
+            seq += 1;
+        }
+        // The claws stand still for two frames (a newly anchored claw is referenced once settled).
+        for _ in 0..SETTLED_FRAMES {
+            core.frame(&input(seq, markers(&truth_pose(0.0), &stepped), vec![]));
+            seq += 1;
+        }
+        assert_eq!(core.known_tubes().count(), 0);
+        // Claw 1 is released as the camera pans, and lands again two frames later.
+        let panned = truth_pose(0.03);
+        let release = event(GaitEventKind::LegReleased, 2, 1);
+        let mut frame = input(seq, markers(&panned, &stepped[1..]), vec![event(GaitEventKind::CycleStarted, 2, 0), release]);
+        frame.anchored_mask = Some(0b1110);
+        let out = core.frame(&frame);
+        assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
+        assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
+        assert!(out.changes[0].message.contains("[2, 3, 4]"), "{}", out.changes[0].message);
+        let got = core.current().unwrap().camera_from_world;
+        assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
+        let landed = (1, TubeId { row: stepped[0].1.row, col: stepped[0].1.col + 4 });
+        let mut after: Vec<(u32, TubeId)> = vec![landed];
+        after.extend_from_slice(&stepped[1..]);
+        let out = core.frame(&input(seq + 1, markers(&panned, &after), vec![event(GaitEventKind::LegAnchored, 2, 1)]));
+        assert!(out.changes.is_empty(), "{:?}", out.changes);
+        // Every claw, the one that landed too, is where it stands.
+        let out = core.frame(&input(seq + 2, markers(&panned, &after), vec![]));
+        assert!(out.changes.is_empty(), "{:?}", out.changes);
+        for (claw, e) in &out.claws {
+            let tube = after.iter().find(|(c, _)| c == claw).unwrap().1;
+            assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3, "claw {claw}");
+        }
+    }
+
+    /// With a leg swinging in every frame, as few as two claws stand through a pan: the
+    /// camera's turn follows from their corners alone.
+    #[test]
+    fn a_pan_seen_by_two_standing_claws_is_taken_as_a_turn() {
+        let mut core = core(false);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+        let released = |claw| GaitEvent { kind: GaitEventKind::LegReleased as u32, cycle: 1, claw, ..Default::default() };
+        let mut frame = input(1, markers(&truth_pose(0.0), &INSTALL[2..]), vec![released(1), released(2)]);
+        frame.anchored_mask = Some(0b1100);
+        core.frame(&frame);
+        let panned = truth_pose(-0.04);
+        for seq in 2..4 {
+            // The body moved on meanwhile: the standing legs turned their markers.
+            let mut frame = input(seq, markers_turned(&panned, &INSTALL[2..], 0.1), vec![]);
+            frame.anchored_mask = Some(0b1100);
+            let out = core.frame(&frame);
+            assert_eq!(out.changes.len(), (seq == 3) as usize, "frame {seq}: {:?}", out.changes);
+        }
+        assert_eq!(core.current().unwrap().reason, ExtrinsicsReason::CameraMoved);
+        let got = core.current().unwrap().camera_from_world;
+        assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
+        assert!((got.rotation.matrix() - panned.rotation.matrix()).norm() < 1e-6);
+        // Of two standing claws, one marker knocked is no camera move.
+        let mut knocked = markers_turned(&panned, &INSTALL[2..], 0.1);
+        knocked[0].1 = knocked[0].1.map(|p| p + Vector2::new(0.0, 25.0));
+        for seq in 4..8 {
+            let mut frame = input(seq, knocked.clone(), vec![]);
+            frame.anchored_mask = Some(0b1100);
+            assert!(core.frame(&frame).changes.is_empty(), "frame {seq}");
+        }
+    }
+
+    /// With one leg swinging per frame a claw stands only a few frames: at a pan, the claws
+    /// may all have landed too lately to be referenced. Three or more anchored through the
+    /// two frames around it, all jumping at once, tell it; two jumping are no camera move.
+    #[test]
+    fn a_pan_just_after_every_claw_landed_is_told_by_their_jump() {
+        let event = |kind: GaitEventKind, claw: u32| GaitEvent { kind: kind as u32, cycle: 1, claw, ..Default::default() };
+        let stepped: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        let landing: Vec<GaitEvent> =
+            stepped.iter().flat_map(|(c, _)| [event(GaitEventKind::LegReleased, *c), event(GaitEventKind::LegAnchored, *c)]).collect();
+        let landed = |c: &mut ExtrinsicsCore| {
+            c.set_install(INSTALL.to_vec()).unwrap();
+            c.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+            assert!(c.frame(&input(1, markers(&truth_pose(0.0), &stepped), landing.clone())).changes.is_empty());
+        };
+
+        let mut c = core(false);
+        landed(&mut c);
+        let panned = truth_pose(0.03);
+        let out = c.frame(&input(2, markers(&panned, &stepped), vec![]));
+        assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
+        assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
+        assert!(out.changes[0].message.contains("[1, 2, 3, 4]"), "{}", out.changes[0].message);
+        let got = c.current().unwrap().camera_from_world;
+        assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
+        let out = c.frame(&input(3, markers(&panned, &stepped), vec![]));
+        assert!(out.changes.is_empty(), "{:?}", out.changes);
+        for (claw, e) in &out.claws {
+            let tube = stepped.iter().find(|(c, _)| c == claw).unwrap().1;
+            assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3, "claw {claw}");
+        }
+
+        // Two markers jumping (the others still) are no camera move.
+        let mut c = core(false);
+        landed(&mut c);
+        let mut two = markers(&truth_pose(0.0), &stepped);
+        for m in &mut two[..2] {
+            m.1 = m.1.map(|p| p + Vector2::new(30.0, 0.0));
+        }
+        for seq in 2..6 {
+            assert!(c.frame(&input(seq, two.clone(), vec![])).changes.is_empty(), "frame {seq}");
+        }
     }
 
     #[test]
