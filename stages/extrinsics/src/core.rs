@@ -555,9 +555,10 @@ impl ExtrinsicsCore {
                 seen.push((*k, *corners, (now.x - k.reference_px[0]).hypot(now.y - k.reference_px[1])));
             }
         }
-        // Three or more claws anchored through the last two frames whose markers all jumped
-        // are a move between them (one leg swings at a time): their last frame's places are
-        // the references.
+        // Three or more claws anchored through the last two frames whose markers jumped as one
+        // turn of the camera moves them are a move between them (one leg swings at a time, and
+        // a step is no turn): their last frame's places are the references. (A pan about the
+        // sheet's normal turns the image about a point: near it, a marker shifts little.)
         let threshold = self.settings.camera_move_threshold_px;
         let mut jumps: Vec<(StandingClaw, [Point2<f64>; 4], f64)> = Vec::new();
         if !self.camera_moved {
@@ -570,7 +571,12 @@ impl ExtrinsicsCore {
                 jumps.push((reference, *corners, (a - b).norm()));
             }
         }
-        let jumped = jumps.len() >= 3 && jumps.iter().all(|(_, _, shift)| *shift > threshold);
+        let jumped = jumps.len() >= 3 && median_shift(&jumps).is_some_and(|m| m > threshold) && {
+            let before: Vec<Point2<f64>> = jumps.iter().map(|(k, _, _)| Point2::new(k.reference_px[0], k.reference_px[1])).collect();
+            let after: Vec<Point2<f64>> = jumps.iter().map(|(_, c, _)| marker_centre_px(c)).collect();
+            camera_turn(&self.camera, &before, &after).is_ok_and(|(_, rms_px)| rms_px <= MAX_TURN_RMS_PX)
+        };
+        let mut from_jumps = false;
         let median = median_shift(&seen);
         if !self.camera_moved {
             match median {
@@ -589,13 +595,15 @@ impl ExtrinsicsCore {
             }
             if !by_standing && jumped {
                 seen = jumps;
+                from_jumps = true;
             }
         }
         if self.camera_moved {
             // A claw referenced after the move (it landed meanwhile) did not shift, and the old
-            // extrinsics put it in the wrong place: only the claws that shifted say where they are.
+            // extrinsics put it in the wrong place: only the claws that shifted say where they
+            // are. (The jumps' references are all from the frame before the move.)
             let stood: Vec<&(StandingClaw, [Point2<f64>; 4], f64)> =
-                seen.iter().filter(|(_, _, shift)| *shift > threshold).collect();
+                seen.iter().filter(|(_, _, shift)| from_jumps || *shift > threshold).collect();
             let claws: Vec<u32> = stood.iter().map(|(k, _, _)| k.claw).collect();
             // A pan-tilt head turns the camera about its centre: the turn follows from the
             // markers' centres before and after, from two claws on (not their corners: a
@@ -1181,7 +1189,26 @@ mod tests {
             assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3, "claw {claw}");
         }
 
-        // Two markers jumping (the others still) are no camera move.
+        // A turn about the ray to claw 4's marker (a pan about the sheet's normal turns the
+        // image about a point) leaves it in place, and claw 1 beside it shifts under the
+        // threshold: the others' jumps and the turn that fits all four still tell the move.
+        let mut c = core(false);
+        landed(&mut c);
+        let before = truth_pose(0.0);
+        let seen_before = markers(&before, &stepped);
+        let axis = camera().back_project(&marker_centre_px(&seen_before[3].1)).unwrap();
+        let turn = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), 0.03);
+        let panned = Pose { rotation: turn * before.rotation, translation: turn * before.translation };
+        let seen_after = markers(&panned, &stepped);
+        let shift = |i: usize| (marker_centre_px(&seen_after[i].1) - marker_centre_px(&seen_before[i].1)).norm();
+        assert!(shift(3) < 0.1 && shift(0) < 4.0 && shift(1) > 4.0 && shift(2) > 4.0, "{:?}", (0..4).map(shift).collect::<Vec<_>>());
+        let out = c.frame(&input(2, seen_after, vec![]));
+        assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
+        assert!(out.changes[0].message.contains("[1, 2, 3, 4]"), "{}", out.changes[0].message);
+        let got = c.current().unwrap().camera_from_world;
+        assert!((got.rotation.matrix() - panned.rotation.matrix()).norm() < 1e-6);
+
+        // Two markers jumping (the others still) are no camera move, and fit no turn.
         let mut c = core(false);
         landed(&mut c);
         let mut two = markers(&truth_pose(0.0), &stepped);
