@@ -978,18 +978,26 @@ mod tests {
 
     /// An update that sees three claws also solves from the four the last solve used (the
     /// camera has not moved): nearer the truth than the three alone.
+    /// Every claw stepped four columns on from its install tube (released and anchored again in
+    /// cycle 1): their tubes, and the gait events.
+    fn every_claw_stepped() -> (Vec<(u32, TubeId)>, Vec<GaitEvent>) {
+        let moved: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        let gait = moved
+            .iter()
+            .flat_map(|(claw, _)| {
+                [GaitEventKind::LegReleased, GaitEventKind::LegAnchored]
+                    .map(|kind| GaitEvent { kind: kind as u32, cycle: 1, claw: *claw, ..Default::default() })
+            })
+            .collect();
+        (moved, gait)
+    }
+
     #[test]
     fn an_update_from_three_claws_keeps_the_last_solves_four() {
         let mut core = core(true);
         core.set_install(INSTALL.to_vec()).unwrap();
         core.frame(&input(0, jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 1), vec![]));
-        let moved: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
-        let mut gait = Vec::new();
-        for (claw, _) in &moved {
-            for kind in [GaitEventKind::LegReleased, GaitEventKind::LegAnchored] {
-                gait.push(GaitEvent { kind: kind as u32, cycle: 1, claw: *claw, ..Default::default() });
-            }
-        }
+        let (moved, mut gait) = every_claw_stepped();
         gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() });
         let seen = jittered(markers(&truth_pose(0.0), &moved[1..]), 0.3, 2);
         core.frame(&input(5, seen.clone(), gait));
@@ -1019,14 +1027,8 @@ mod tests {
             let mut core = core(dynamic);
             core.set_install(INSTALL.to_vec()).unwrap();
             core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
-            let moved: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
             // Each leg stepped (frames not shown), and the cycle completed.
-            let mut gait = Vec::new();
-            for (claw, _) in &moved {
-                for kind in [GaitEventKind::LegReleased, GaitEventKind::LegAnchored] {
-                    gait.push(GaitEvent { kind: kind as u32, cycle: 1, claw: *claw, ..Default::default() });
-                }
-            }
+            let (moved, mut gait) = every_claw_stepped();
             gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() });
             let out = core.frame(&input(5, markers(&truth_pose(0.0), &moved), gait));
             assert_eq!(out.estimates.events & EVENT_CYCLE_COMPLETE, EVENT_CYCLE_COMPLETE);
@@ -1064,10 +1066,23 @@ mod tests {
         // Back to quiet.
         assert!(core.frame(&input(3, markers(&panned, &INSTALL), vec![])).changes.is_empty());
         // One claw's marker shifted alone (knocked) is no camera move.
-        let mut knocked = markers(&panned, &INSTALL);
-        knocked[0].1 = knocked[0].1.map(|p| p + Vector2::new(30.0, 0.0));
-        for seq in 4..8 {
-            assert!(core.frame(&input(seq, knocked.clone(), vec![])).changes.is_empty(), "frame {seq}");
+        assert_quiet(&mut core, 4..8, &knocked(markers(&panned, &INSTALL), 1, Vector2::new(30.0, 0.0)), 0b1111);
+    }
+
+    /// `m` with the first `n` markers moved by `by` px (knocked on their mounts).
+    fn knocked(mut m: Vec<(u32, [Point2<f64>; 4])>, n: usize, by: Vector2<f64>) -> Vec<(u32, [Point2<f64>; 4])> {
+        for marker in &mut m[..n] {
+            marker.1 = marker.1.map(|p| p + by);
+        }
+        m
+    }
+
+    /// Frames `sequences` showing `markers`, the claws in `anchored_mask` anchored, change nothing.
+    fn assert_quiet(core: &mut ExtrinsicsCore, sequences: std::ops::Range<u64>, markers: &[(u32, [Point2<f64>; 4])], anchored_mask: u32) {
+        for seq in sequences {
+            let mut frame = input(seq, markers.to_vec(), vec![]);
+            frame.anchored_mask = Some(anchored_mask);
+            assert!(core.frame(&frame).changes.is_empty(), "frame {seq}");
         }
     }
 
@@ -1149,13 +1164,7 @@ mod tests {
         assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
         assert!((got.rotation.matrix() - panned.rotation.matrix()).norm() < 1e-6);
         // Of two standing claws, one marker knocked is no camera move.
-        let mut knocked = markers_turned(&panned, &INSTALL[2..], 0.1);
-        knocked[0].1 = knocked[0].1.map(|p| p + Vector2::new(0.0, 25.0));
-        for seq in 4..8 {
-            let mut frame = input(seq, knocked.clone(), vec![]);
-            frame.anchored_mask = Some(0b1100);
-            assert!(core.frame(&frame).changes.is_empty(), "frame {seq}");
-        }
+        assert_quiet(&mut core, 4..8, &knocked(markers_turned(&panned, &INSTALL[2..], 0.1), 1, Vector2::new(0.0, 25.0)), 0b1100);
     }
 
     /// With one leg swinging per frame a claw stands only a few frames: at a pan, the claws
@@ -1163,10 +1172,7 @@ mod tests {
     /// two frames around it, all jumping at once, tell it; two jumping are no camera move.
     #[test]
     fn a_pan_just_after_every_claw_landed_is_told_by_their_jump() {
-        let event = |kind: GaitEventKind, claw: u32| GaitEvent { kind: kind as u32, cycle: 1, claw, ..Default::default() };
-        let stepped: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
-        let landing: Vec<GaitEvent> =
-            stepped.iter().flat_map(|(c, _)| [event(GaitEventKind::LegReleased, *c), event(GaitEventKind::LegAnchored, *c)]).collect();
+        let (stepped, landing) = every_claw_stepped();
         let landed = |c: &mut ExtrinsicsCore| {
             c.set_install(INSTALL.to_vec()).unwrap();
             c.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
@@ -1211,13 +1217,7 @@ mod tests {
         // Two markers jumping (the others still) are no camera move, and fit no turn.
         let mut c = core(false);
         landed(&mut c);
-        let mut two = markers(&truth_pose(0.0), &stepped);
-        for m in &mut two[..2] {
-            m.1 = m.1.map(|p| p + Vector2::new(30.0, 0.0));
-        }
-        for seq in 2..6 {
-            assert!(c.frame(&input(seq, two.clone(), vec![])).changes.is_empty(), "frame {seq}");
-        }
+        assert_quiet(&mut c, 2..6, &knocked(markers(&truth_pose(0.0), &stepped), 2, Vector2::new(30.0, 0.0)), 0b1111);
     }
 
     #[test]
