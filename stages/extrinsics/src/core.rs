@@ -62,8 +62,14 @@ pub struct KnownTube {
 pub struct StandingClaw {
     pub claw: u32,
     pub reference_corners_px: [Point2<f64>; 4],
-    pub reference_px: [f64; 2],
     pub position_mm: Point2<f64>,
+}
+
+impl StandingClaw {
+    /// Where its marker's centre was in the image, px.
+    pub fn reference_px(&self) -> Point2<f64> {
+        marker_centre_px(&self.reference_corners_px)
+    }
 }
 
 /// The extrinsics in force.
@@ -148,7 +154,7 @@ pub struct ExtrinsicsCore {
     standing: BTreeMap<u32, StandingClaw>,
     /// Anchored claws not yet referenced: their marker's centre in the last frame, px, and how
     /// many frames in a row it has stood still.
-    settling: BTreeMap<u32, ([f64; 2], u32)>,
+    settling: BTreeMap<u32, (Point2<f64>, u32)>,
     /// The anchored claws' markers in the last frame handled: a camera turned between two
     /// frames shifts them all at once, whether or not they are referenced yet (with one
     /// leg swinging per frame, a claw stands only a few frames and may never be).
@@ -356,20 +362,16 @@ impl ExtrinsicsCore {
             };
             let c = marker_centre_px(corners);
             let still = match self.settling.get(&claw) {
-                Some((p, n)) if (c.x - p[0]).hypot(c.y - p[1]) < STILL_PX => n + 1,
+                Some((p, n)) if (c.x - p.x).hypot(c.y - p.y) < STILL_PX => n + 1,
                 _ => 0,
             };
-            self.settling.insert(claw, ([c.x, c.y], still));
+            self.settling.insert(claw, (c, still));
             if still < SETTLED_FRAMES && !settled {
                 continue;
             }
             self.settling.remove(&claw);
             if let Some(e) = self.estimate_claw(claw, corners) {
-                let c = marker_centre_px(corners);
-                self.standing.insert(
-                    claw,
-                    StandingClaw { claw, reference_corners_px: *corners, reference_px: [c.x, c.y], position_mm: e.position_mm },
-                );
+                self.standing.insert(claw, StandingClaw { claw, reference_corners_px: *corners, position_mm: e.position_mm });
             }
         }
     }
@@ -552,7 +554,8 @@ impl ExtrinsicsCore {
             let Some(spec) = self.robot.claw(k.claw) else { continue };
             if let Some((_, corners)) = input.markers.iter().find(|(id, _)| *id == spec.marker_id) {
                 let now = marker_centre_px(corners);
-                seen.push((*k, *corners, (now.x - k.reference_px[0]).hypot(now.y - k.reference_px[1])));
+                let reference = k.reference_px();
+                seen.push((*k, *corners, (now.x - reference.x).hypot(now.y - reference.y)));
             }
         }
         // Three or more claws anchored through the last two frames whose markers jumped as one
@@ -567,12 +570,12 @@ impl ExtrinsicsCore {
                 let Some((_, corners)) = input.markers.iter().find(|(id, _)| *id == spec.marker_id) else { continue };
                 let (b, a) = (marker_centre_px(before), marker_centre_px(corners));
                 let Some(e) = self.estimate_claw(*claw, before) else { continue };
-                let reference = StandingClaw { claw: *claw, reference_corners_px: *before, reference_px: [b.x, b.y], position_mm: e.position_mm };
+                let reference = StandingClaw { claw: *claw, reference_corners_px: *before, position_mm: e.position_mm };
                 jumps.push((reference, *corners, (a - b).norm()));
             }
         }
         let jumped = jumps.len() >= 3 && median_shift(&jumps).is_some_and(|m| m > threshold) && {
-            let before: Vec<Point2<f64>> = jumps.iter().map(|(k, _, _)| Point2::new(k.reference_px[0], k.reference_px[1])).collect();
+            let before: Vec<Point2<f64>> = jumps.iter().map(|(k, _, _)| k.reference_px()).collect();
             let after: Vec<Point2<f64>> = jumps.iter().map(|(_, c, _)| marker_centre_px(c)).collect();
             camera_turn(&self.camera, &before, &after).is_ok_and(|(_, rms_px)| rms_px <= MAX_TURN_RMS_PX)
         };
@@ -612,8 +615,7 @@ impl ExtrinsicsCore {
             // more claws.
             let mut solved = None;
             if stood.len() >= 2 {
-                let centre = |p: [f64; 2]| Point2::new(p[0], p[1]);
-                let before: Vec<Point2<f64>> = stood.iter().map(|(k, _, _)| centre(k.reference_px)).collect();
+                let before: Vec<Point2<f64>> = stood.iter().map(|(k, _, _)| k.reference_px()).collect();
                 let after: Vec<Point2<f64>> = stood.iter().map(|(_, c, _)| marker_centre_px(c)).collect();
                 if let Ok((turn, rms_px)) = camera_turn(&self.camera, &before, &after) {
                     if rms_px <= MAX_TURN_RMS_PX {
@@ -650,9 +652,7 @@ impl ExtrinsicsCore {
                 self.standing.retain(|claw, _| now.contains_key(claw));
                 for (claw, corners) in &now {
                     if let Some(k) = self.standing.get_mut(claw) {
-                        let c = marker_centre_px(corners);
                         k.reference_corners_px = *corners;
-                        k.reference_px = [c.x, c.y];
                     }
                 }
                 self.rereference();
