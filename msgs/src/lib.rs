@@ -239,8 +239,9 @@ impl FrameHeader {
 }
 
 // Frames: three queued per reader (100 ms at 30 frames/s: a full-frame scan's worth), old ones
-// overwritten so a slow reader sees the newest image; the pool is sized to the pipeline's
-// readers (2560x1440 grey, 2 readers: 13 frames, 48 MB).
+// overwritten so a slow reader sees the newest image; two held by a reader (the newest one
+// waits for what follows it: a stream's last frame is not passed over for its end); the pool
+// is sized to the pipeline's readers (2560x1440 grey, 2 readers: 16 frames, 59 MB).
 impl_message!(
     FrameHeader,
     "frames",
@@ -249,7 +250,7 @@ impl_message!(
         subscriber_buffer: 3,
         max_publishers: 2,
         max_subscribers: 16,
-        subscriber_borrowed: 1,
+        subscriber_borrowed: 2,
         safe_overflow: true,
         sized_to_readers: true,
     }

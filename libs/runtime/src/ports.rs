@@ -359,7 +359,8 @@ pub enum Delivery {
     Every,
     /// The newest only: a sample with a newer one waiting behind it is passed over, as a ROS
     /// subscriber with `queue_size = 1` (a camera's frames: a reader that falls behind takes the
-    /// newest frame rather than an ever older one). End of stream is never passed over.
+    /// newest frame rather than an ever older one). End of stream is never passed over, nor the
+    /// sample just before it.
     Newest,
 }
 
@@ -381,35 +382,52 @@ pub struct Receipt {
     pub more: bool,
 }
 
-/// Counts one `take`'s samples against its delivery and limit.
-struct Taking {
+/// Takes samples off a queue, in order, by `delivery`, handing each to `deliver` with
+/// whether it is passed over (acknowledging it is `deliver`'s part).
+///
+/// `Delivery::Newest` holds the newest sample back until what follows it is known: a newer
+/// sample passes it over, but an end of stream does not, so a stream's last frame is handled
+/// before its end rather than lost to it (a session's last position, with a stage behind).
+/// It holds two samples at most (the QoS's `subscriber_borrowed`).
+fn take_in_order<S>(
     delivery: Delivery,
     limit: usize,
-    handed: usize,
-    receipt: Receipt,
-}
-
-impl Taking {
-    fn new(delivery: Delivery, limit: usize) -> Self {
-        let limit = if delivery == Delivery::Newest { 1 } else { limit.max(1) };
-        Self { delivery, limit, handed: 0, receipt: Receipt::default() }
-    }
-
-    /// A sample was just received: whether it is passed over (a newer one waits behind it).
-    fn passes_over(&mut self, end_of_stream: bool, newer_waiting: impl FnOnce() -> bool) -> bool {
-        self.receipt.received += 1;
-        self.delivery == Delivery::Newest && !end_of_stream && newer_waiting()
-    }
-
-    /// A sample was handed to the handler: whether this take is done (its limit reached).
-    fn handed(&mut self, more_waiting: impl FnOnce() -> bool) -> bool {
-        self.handed += 1;
-        if self.handed < self.limit {
-            return false;
+    mut receive: impl FnMut() -> Result<Option<S>>,
+    is_end: impl Fn(&S) -> bool,
+    waiting: impl Fn() -> bool,
+    mut deliver: impl FnMut(S, bool),
+) -> Result<Receipt> {
+    let mut receipt = Receipt::default();
+    if delivery == Delivery::Every {
+        while let Some(sample) = receive()? {
+            receipt.received += 1;
+            deliver(sample, false);
+            if receipt.received >= limit.max(1) {
+                receipt.more = waiting();
+                break;
+            }
         }
-        self.receipt.more = more_waiting();
-        true
+        return Ok(receipt);
     }
+    let mut held: Option<S> = None;
+    while let Some(sample) = receive()? {
+        receipt.received += 1;
+        if is_end(&sample) {
+            if let Some(last) = held.take() {
+                deliver(last, false);
+            }
+            deliver(sample, false);
+            receipt.more = waiting();
+            return Ok(receipt);
+        }
+        if let Some(older) = held.replace(sample) {
+            deliver(older, true);
+        }
+    }
+    if let Some(newest) = held {
+        deliver(newest, false);
+    }
+    Ok(receipt)
 }
 
 /// What the stage loop needs of any input.
@@ -418,8 +436,8 @@ pub trait InputPort {
     fn topic(&self) -> &str;
     fn listener(&self) -> &Listener<Ipc>;
     /// Takes the samples waiting, in order, acknowledging each, and hands them to `handle`: at
-    /// most `limit` of them (one for `Delivery::Newest`, the newest waiting), and every sample
-    /// passed over on the way.
+    /// most `limit` of them (for `Delivery::Newest`, the newest waiting, and the sample before
+    /// an end of stream), and every sample passed over on the way.
     fn take(&self, delivery: Delivery, limit: usize, handle: &mut dyn FnMut(Taken<'_>)) -> Result<Receipt>;
 
     /// Calls `handle` for every sample waiting, in order, and acknowledges each. A sample that
@@ -489,34 +507,32 @@ impl<M: Message> InputPort for MessageInput<M> {
         &self.events.listener
     }
     fn take(&self, delivery: Delivery, limit: usize, handle: &mut dyn FnMut(Taken<'_>)) -> Result<Receipt> {
-        let mut taking = Taking::new(delivery, limit);
-        let waiting = || self.subscriber.has_samples().unwrap_or(false);
-        while let Some(sample) =
-            self.subscriber.receive().map_err(|e| anyhow!("receive on `{}` failed: {e:?}", self.events.topic))?
-        {
-            let value: &M = sample.payload();
-            if taking.passes_over(value.is_end_of_stream(), waiting) {
-                handle(Taken::PassedOver { sequence: value.sequence() });
-            } else if let Err(why) = value.check() {
-                handle(Taken::Bad(format!("{} of frame {}: {why}", M::KIND, value.sequence())));
-            } else {
-                handle(Taken::Sample(Received {
-                    port: "",
-                    sequence: value.sequence(),
-                    capture_time_ns: value.capture_time_ns(),
-                    published_ns: sample.user_header().published_ns,
-                    end_of_stream: value.is_end_of_stream(),
-                    body: Body::Message { value, type_name: type_name_of::<M>() },
-                }));
-                self.events.acknowledge();
-                if taking.handed(waiting) {
-                    break;
+        let topic = &self.events.topic;
+        take_in_order(
+            delivery,
+            limit,
+            || self.subscriber.receive().map_err(|e| anyhow!("receive on `{topic}` failed: {e:?}")),
+            |sample| sample.payload().is_end_of_stream(),
+            || self.subscriber.has_samples().unwrap_or(false),
+            |sample, passed_over| {
+                let value: &M = sample.payload();
+                if passed_over {
+                    handle(Taken::PassedOver { sequence: value.sequence() });
+                } else if let Err(why) = value.check() {
+                    handle(Taken::Bad(format!("{} of frame {}: {why}", M::KIND, value.sequence())));
+                } else {
+                    handle(Taken::Sample(Received {
+                        port: "",
+                        sequence: value.sequence(),
+                        capture_time_ns: value.capture_time_ns(),
+                        published_ns: sample.user_header().published_ns,
+                        end_of_stream: value.is_end_of_stream(),
+                        body: Body::Message { value, type_name: type_name_of::<M>() },
+                    }));
                 }
-                continue;
-            }
-            self.events.acknowledge();
-        }
-        Ok(taking.receipt)
+                self.events.acknowledge();
+            },
+        )
     }
 }
 
@@ -581,43 +597,41 @@ impl InputPort for FrameInput {
         &self.events.listener
     }
     fn take(&self, delivery: Delivery, limit: usize, handle: &mut dyn FnMut(Taken<'_>)) -> Result<Receipt> {
-        let mut taking = Taking::new(delivery, limit);
-        let waiting = || self.subscriber.has_samples().unwrap_or(false);
-        while let Some(sample) =
-            self.subscriber.receive().map_err(|e| anyhow!("receive on `{}` failed: {e:?}", self.events.topic))?
-        {
-            let header = sample.user_header();
-            let pixels: &[u8] = sample.payload();
-            if taking.passes_over(header.is_end_of_stream(), waiting) {
-                handle(Taken::PassedOver { sequence: header.sequence });
-            } else if !header.is_end_of_stream() && pixels.len() < header.payload_len_bytes() {
-                handle(Taken::Bad(format!(
-                    "frame {}: payload of {} bytes is shorter than its header's {}x{} with stride {}",
-                    header.sequence,
-                    pixels.len(),
-                    header.width_px,
-                    header.height_px,
-                    header.stride_bytes
-                )));
-            } else {
-                let in_shared_memory = pixels.is_empty() || self.shared.borrow_mut().contains(pixels);
-                handle(Taken::Sample(Received {
-                    port: "",
-                    sequence: header.sequence,
-                    capture_time_ns: header.capture_time_ns,
-                    published_ns: header.published_ns,
-                    end_of_stream: header.is_end_of_stream(),
-                    body: Body::Frame { header, pixels, in_shared_memory },
-                }));
-                self.events.acknowledge();
-                if taking.handed(waiting) {
-                    break;
+        let topic = &self.events.topic;
+        take_in_order(
+            delivery,
+            limit,
+            || self.subscriber.receive().map_err(|e| anyhow!("receive on `{topic}` failed: {e:?}")),
+            |sample| sample.user_header().is_end_of_stream(),
+            || self.subscriber.has_samples().unwrap_or(false),
+            |sample, passed_over| {
+                let header = sample.user_header();
+                let pixels: &[u8] = sample.payload();
+                if passed_over {
+                    handle(Taken::PassedOver { sequence: header.sequence });
+                } else if !header.is_end_of_stream() && pixels.len() < header.payload_len_bytes() {
+                    handle(Taken::Bad(format!(
+                        "frame {}: payload of {} bytes is shorter than its header's {}x{} with stride {}",
+                        header.sequence,
+                        pixels.len(),
+                        header.width_px,
+                        header.height_px,
+                        header.stride_bytes
+                    )));
+                } else {
+                    let in_shared_memory = pixels.is_empty() || self.shared.borrow_mut().contains(pixels);
+                    handle(Taken::Sample(Received {
+                        port: "",
+                        sequence: header.sequence,
+                        capture_time_ns: header.capture_time_ns,
+                        published_ns: header.published_ns,
+                        end_of_stream: header.is_end_of_stream(),
+                        body: Body::Frame { header, pixels, in_shared_memory },
+                    }));
                 }
-                continue;
-            }
-            self.events.acknowledge();
-        }
-        Ok(taking.receipt)
+                self.events.acknowledge();
+            },
+        )
     }
 }
 
@@ -732,6 +746,13 @@ mod tests {
         assert_eq!(seen, [(9, false), (10, false)]);
         assert_eq!(receipt, Receipt { received: 2, more: false });
         assert_eq!(take_all(&input, Delivery::Newest, 3).1, Receipt::default(), "nothing twice");
+        // Nor is the sample an end of stream follows passed over: a stream's last frame is
+        // handled, then its end (before, the last frame of a stage behind was lost).
+        send(11..14);
+        output.send(&MarkerDetections::end_of_stream(13, 0)).unwrap();
+        let (seen, receipt) = take_all(&input, Delivery::Newest, 16);
+        assert_eq!(seen, [(11, true), (12, true), (13, false), (13, false)]);
+        assert_eq!(receipt, Receipt { received: 4, more: false });
         drop((input, output, node));
         let _ = crate::shm::remove_run_files(&run_id);
     }
