@@ -166,8 +166,9 @@ pub struct ExtrinsicsCore {
     camera_moved: bool,
     last_missing: Option<Vec<u32>>,
     /// The markers the extrinsics in force were solved from (install or update), each with its
-    /// tube: a later update that sees fewer claws solves from them too (the camera has not
-    /// moved, so they still fit it). Cleared when the camera moves.
+    /// tube, and for a claw unseen since, its last sighting: a later update that sees fewer
+    /// claws solves from them too (the camera has not moved, so they still fit it). Cleared
+    /// when the camera moves.
     solved_from: Vec<AnchoredMarker>,
     /// How long each extrinsics solve took, ns, until `take_solve_ns`.
     solve_ns: Vec<u64>,
@@ -730,7 +731,12 @@ impl ExtrinsicsCore {
         match self.solve(&markers_used) {
             Ok(s) => {
                 let current = self.adopt(&s, ExtrinsicsReason::DynamicUpdate, markers_used.len(), sequence, time);
+                // A claw unseen now keeps its last sighting for the next update: the camera has
+                // not moved since, and without it a claw hidden two cycles leaves the solve free
+                // where it stood (family scene 227: a claw back from under a hose 1.2 mm off).
+                let unseen_now = self.solved_from.iter().filter(|m| !found.iter().any(|f| f.claw.claw == m.claw.claw)).cloned().collect::<Vec<_>>();
                 self.solved_from = found.clone();
+                self.solved_from.extend(unseen_now);
                 self.rereference();
                 let with_earlier =
                     if earlier > 0 { format!(" and the last solve's {earlier} (a claw unseen)") } else { String::new() };
@@ -976,8 +982,6 @@ mod tests {
         m
     }
 
-    /// An update that sees three claws also solves from the four the last solve used (the
-    /// camera has not moved): nearer the truth than the three alone.
     /// Every claw stepped four columns on from its install tube (released and anchored again in
     /// cycle 1): their tubes, and the gait events.
     fn every_claw_stepped() -> (Vec<(u32, TubeId)>, Vec<GaitEvent>) {
@@ -992,6 +996,9 @@ mod tests {
         (moved, gait)
     }
 
+    /// An update that sees three claws also solves from the four the last solve used (the
+    /// camera has not moved): nearer the truth than the three alone. The unseen claw's
+    /// sighting stays for the update after, if it is still unseen.
     #[test]
     fn an_update_from_three_claws_keeps_the_last_solves_four() {
         let mut core = core(true);
@@ -1019,6 +1026,20 @@ mod tests {
         let alone = solve_extrinsics(&camera(), 45.0, &three, None).unwrap();
         let alone = (centre(&alone.camera_from_world) - centre(&truth_pose(0.0))).norm();
         assert!(pooled < alone, "camera centre {pooled:.2} mm off pooled, {alone:.2} mm from three alone");
+        // Cycle 2, claw 1 still unseen: its install sighting is in the pool beside the three
+        // claws' sightings of cycle 1.
+        let again: Vec<(u32, TubeId)> = moved.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        let mut gait: Vec<GaitEvent> = again
+            .iter()
+            .flat_map(|(claw, _)| {
+                [GaitEventKind::LegReleased, GaitEventKind::LegAnchored]
+                    .map(|kind| GaitEvent { kind: kind as u32, cycle: 2, claw: *claw, ..Default::default() })
+            })
+            .collect();
+        gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 2, ..Default::default() });
+        core.frame(&input(10, jittered(markers(&truth_pose(0.0), &again[1..]), 0.3, 3), gait));
+        let change = core.snapped(&snapped_at(10, &again[1..])).unwrap();
+        assert!(change.message.contains("3 snapped claws and the last solve's 4"), "{}", change.message);
     }
 
     #[test]
