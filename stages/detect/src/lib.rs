@@ -186,22 +186,7 @@ impl Detection {
                     }
                 }
                 if out.searched.full.is_none() && tracker.missing_search_due() {
-                    // Where a marker a full scan missed was last seen (the worker scans the
-                    // rest); every window, as a full scan would.
-                    tracker.missing_regions(image.cols(), image.rows(), &mut self.boxes);
-                    let from = out.found.len();
-                    self.detector.detect_regions_appending(image, &self.boxes, 0, &mut out.found)?;
-                    // A wide box may hold a tracked marker again: only the missing ones count.
-                    let mut k = from;
-                    while k < out.found.len() {
-                        let id = out.found[k].id;
-                        if tracker.missing().any(|m| m == id) && !out.found[from..k].iter().any(|f| f.id == id) {
-                            k += 1;
-                        } else {
-                            out.found.remove(k);
-                        }
-                    }
-                    out.searched.missing_regions.extend_from_slice(&self.boxes);
+                    search_missing_boxes(tracker, &mut self.detector, &mut self.boxes, image, out)?;
                 }
             }
         }
@@ -219,12 +204,23 @@ impl Detection {
             let scale = if reduced { tracker.scan_scale(self.detector.marker_cells()) } else { 1.0 };
             self.detector.detect_reduced(image, scale, true, &mut out.found)?;
             out.searched.multiscale = scale < 1.0;
+            // A marker a full-resolution scan already missed (behind a hose) is not what a
+            // region miss looks for: a swinging leg's marker is. Scanning the frame at full
+            // resolution again for the hidden one, at 3840x2160, took 250 ms on every frame a
+            // leg swung and skipped the frames between; its last sighting's wide box is searched
+            // at full resolution instead, as on a tracked frame, and the worker scans the rest.
+            let hidden: Vec<u32> =
+                if reason == FullReason::RegionMiss && tracker.missing_search_due() { tracker.missing().collect() } else { Vec::new() };
             let robot_ids = &self.robot_ids;
-            let complete = |found: &[Found]| robot_ids.iter().all(|id| found.iter().any(|f| f.id == *id));
+            let complete =
+                |found: &[Found]| robot_ids.iter().filter(|id| !hidden.contains(id)).all(|id| found.iter().any(|f| f.id == *id));
             if scale < 1.0 && reason != FullReason::Periodic && !complete(&out.found) {
                 out.found.clear();
                 self.detector.detect_reduced(image, 1.0, true, &mut out.found)?;
                 out.searched.multiscale = false;
+            }
+            if out.searched.multiscale && hidden.iter().any(|id| !out.found.iter().any(|f| f.id == *id)) {
+                search_missing_boxes(tracker, &mut self.detector, &mut self.boxes, image, out)?;
             }
         }
         let (found, robot_ids) = (&out.found, &self.robot_ids);
@@ -234,6 +230,27 @@ impl Detection {
         );
         Ok(())
     }
+}
+
+/// Searches the wide boxes where the markers a full scan missed were last seen, at full
+/// resolution and every threshold window, as a full scan would (the worker scans the rest of
+/// the frame), appending to `out` the missing markers found there, once each.
+fn search_missing_boxes(tracker: &Tracker, detector: &mut Detector, boxes: &mut Vec<Region>, image: &Mat, out: &mut FrameDetection) -> Result<()> {
+    tracker.missing_regions(image.cols(), image.rows(), boxes);
+    let from = out.found.len();
+    detector.detect_regions_appending(image, boxes, 0, &mut out.found)?;
+    // A wide box may hold a marker found already: only missing ones not yet found count.
+    let mut k = from;
+    while k < out.found.len() {
+        let id = out.found[k].id;
+        if tracker.missing().any(|m| m == id) && !out.found[..k].iter().any(|f| f.id == id) {
+            k += 1;
+        } else {
+            out.found.remove(k);
+        }
+    }
+    out.searched.missing_regions.extend_from_slice(boxes);
+    Ok(())
 }
 
 /// Splits detections into robot markers and foreign ones.

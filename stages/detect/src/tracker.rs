@@ -14,6 +14,8 @@
 //! where it was last seen (it reappears from behind the cable there, and is found on that
 //! frame), and the worker thread scans whole frames at full resolution, one after another, for
 //! it anywhere else. Without `background_scan` every frame is scanned whole while it is missing.
+//! A swinging leg's marker that leaves its region meanwhile is scanned for in a reduced frame,
+//! not a full-resolution one for the hidden marker's sake (`Detection::detect`).
 
 use serde::Deserialize;
 
