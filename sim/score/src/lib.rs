@@ -5,7 +5,9 @@
 //! reads the truth, and nothing reads what it writes during the run.
 //!
 //! Claw estimates are scored where each crawl cycle completes (the truth's first settled frame
-//! of a cycle), as the paper does: 4 claws x 40 positions on the default session.
+//! of a cycle), as the paper does: 4 claws x 40 positions on the default session. If no claw
+//! was snapped there, on the next settled frame with one or the frame the pipeline checked the
+//! cycle on, against the truth of that frame.
 
 pub mod table;
 
@@ -13,7 +15,7 @@ use anyhow::{Context as _, Result};
 use serde::{Deserialize, Serialize};
 use sgloc_msgs::{
     CameraExtrinsics, ClawEstimates, ClawObservation, CrawlPhase, ExtrinsicsReason, GroundTruth, PoseSource, RobotPose, SnappedClaws, TruthClaw,
-    CLAW_SEEN, CLAW_SNAPPED,
+    CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE,
 };
 use sgloc_runtime::handles::Input;
 use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Filter, Received, Stage};
@@ -146,24 +148,41 @@ impl Scorer {
             errors.body_mm = Some((q.body_x_mm - truth.body_x_mm).hypot(q.body_y_mm - truth.body_y_mm));
         }
         // Where the cycle completes: the cycle's first settled frame, or, if no claw was
-        // snapped on it (the view covered, a stage restarting), the next settled frame that has
-        // one: the robot still stands in that position.
+        // snapped on it (the view covered, a stage restarting or behind and skipping it), the
+        // next settled frame that has one, or the frame the pipeline checked the cycle on (its
+        // `EVENT_CYCLE_COMPLETE`; the body may be moving on by then, its claws still in their
+        // tubes), scored against the truth of that frame.
         let settled = truth.phase == CrawlPhase::Settled as u32 && truth.cycle > 0;
-        let any_snapped = |p: &Parts| p.snapped.as_ref().is_some_and(|s| s.claws().iter().any(|c| c.claw_flags & CLAW_SNAPPED != 0));
-        let rescore = settled
-            && self.last_cycle_scored == Some(truth.cycle)
-            && any_snapped(p)
-            && self.cycles.last().is_some_and(|c| c.cycle == truth.cycle && c.claws.iter().all(|k| k.tube.is_none()));
-        if rescore {
+        let any_snapped = p.snapped.as_ref().is_some_and(|s| s.claws().iter().any(|c| c.claw_flags & CLAW_SNAPPED != 0));
+        let unseen_so_far = |cycle: u32| self.cycles.last().is_some_and(|c| c.cycle == cycle && c.claws.iter().all(|k| k.tube.is_none()));
+        let checked = p.snapped.as_ref().filter(|s| s.events & EVENT_CYCLE_COMPLETE != 0).map(|s| s.cycle);
+        let rescore = if !any_snapped {
+            None
+        } else if settled && self.last_cycle_scored == Some(truth.cycle) && unseen_so_far(truth.cycle) {
+            Some(truth.cycle)
+        } else {
+            checked.filter(|c| self.last_cycle_scored == Some(*c) && unseen_so_far(*c))
+        };
+        if rescore.is_some() {
             self.cycles.pop();
         }
-        if settled && (self.last_cycle_scored != Some(truth.cycle) || rescore) {
-            self.last_cycle_scored = Some(truth.cycle);
-            errors.scored_cycle = Some(truth.cycle);
+        let scored = if settled && self.last_cycle_scored != Some(truth.cycle) { Some(truth.cycle) } else { rescore };
+        if let Some(cycle) = scored {
+            self.last_cycle_scored = Some(cycle);
+            errors.scored_cycle = Some(cycle);
             let mut claws = Vec::new();
             for t in truth.claws() {
-                let est = p.estimates.as_ref().and_then(|e| e.claws().iter().find(|o| o.claw == t.claw && o.claw_flags & CLAW_SEEN != 0).copied());
-                let snap = p.snapped.as_ref().and_then(|s| s.claws().iter().find(|c| c.claw == t.claw && c.claw_flags & CLAW_SNAPPED != 0).copied());
+                // A claw in the air on a frame scored late is not placed there.
+                let est = p
+                    .estimates
+                    .as_ref()
+                    .and_then(|e| e.claws().iter().find(|o| o.claw == t.claw && o.claw_flags & CLAW_SEEN != 0).copied())
+                    .filter(|_| t.anchored == 1);
+                let snap = p
+                    .snapped
+                    .as_ref()
+                    .and_then(|s| s.claws().iter().find(|c| c.claw == t.claw && c.claw_flags & CLAW_SNAPPED != 0).copied())
+                    .filter(|_| t.anchored == 1);
                 claws.push(ClawScore {
                     claw: t.claw,
                     tube: snap.map(|s| [s.tube_row, s.tube_col]),
@@ -181,7 +200,7 @@ impl Scorer {
                 got == want
             });
             self.cycles.push(CycleScore {
-                cycle: truth.cycle,
+                cycle,
                 frame: sequence,
                 claws,
                 body_error_mm: errors.body_mm,
@@ -364,7 +383,7 @@ impl ScoreStage {
         }
         let errors = self.scorer.frame(sequence, parts);
         if let (Some(t), Some(snapped)) = (&parts.truth, &parts.snapped) {
-            if snapped.events & sgloc_msgs::EVENT_CYCLE_COMPLETE != 0 {
+            if snapped.events & EVENT_CYCLE_COMPLETE != 0 {
                 let line = true_position(snapped.cycle, t);
                 if let Err(e) = self.truth_positions.append(&line) {
                     ctx.error(&format!("frame {sequence}: cannot write {}: {e}", self.truth_positions.path().display()));
@@ -473,5 +492,32 @@ mod tests {
         s.frame(2, &parts(1, CrawlPhase::Settled, 103.0, 10, 0)); // scored already: not again
         assert_eq!(s.cycles.len(), 1);
         assert_eq!((s.cycles[0].frame, s.cycles[0].claws[0].tube), (1, Some([5, 9])));
+    }
+
+    /// A cycle whose only settled frame showed no claw (skipped by a stage behind) is scored
+    /// on the frame the pipeline checked it, the body moving on, against the truth there; the
+    /// next cycle is scored on its own settled frame. A claw in the air then is not placed.
+    #[test]
+    fn a_cycle_checked_after_its_settled_frame_is_scored_where_it_was_checked() {
+        let mut s = Scorer::default();
+        let mut unseen = parts(1, CrawlPhase::Settled, 102.0, 9, 0);
+        unseen.snapped.as_mut().unwrap().claws[0].claw_flags = 0;
+        s.frame(0, &unseen);
+        let mut moving_on = parts(2, CrawlPhase::BodyMove, 100.2, 9, 0);
+        moving_on.snapped.as_mut().unwrap().events = EVENT_CYCLE_COMPLETE;
+        moving_on.snapped.as_mut().unwrap().cycle = 1;
+        s.frame(1, &moving_on);
+        s.frame(2, &moving_on); // checked already: not again
+        assert_eq!(s.cycles.len(), 1);
+        assert_eq!((s.cycles[0].cycle, s.cycles[0].frame, s.cycles[0].claws[0].tube), (1, 1, Some([5, 9])));
+        assert!((s.cycles[0].claws[0].error_mm.unwrap() - 0.2).abs() < 1e-9);
+        s.frame(3, &parts(2, CrawlPhase::Settled, 101.0, 9, 0));
+        assert_eq!(s.cycles.iter().map(|c| (c.cycle, c.frame)).collect::<Vec<_>>(), [(1, 1), (2, 3)]);
+
+        let mut s = Scorer::default();
+        s.frame(0, &unseen);
+        moving_on.truth.as_mut().unwrap().claws[0].anchored = 0;
+        s.frame(1, &moving_on);
+        assert_eq!((s.cycles[0].claws[0].tube, s.cycles[0].claws[0].error_mm), (None, None));
     }
 }
