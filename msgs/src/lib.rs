@@ -58,7 +58,8 @@ pub struct TopicQos {
     pub subscriber_buffer: usize,
     pub max_publishers: usize,
     pub max_subscribers: usize,
-    /// Samples a subscriber may hold at once (sgloc's stages hold one while handling it).
+    /// Samples a subscriber may hold at once (sgloc's stages hold one while handling it, and a
+    /// newest-only reader one more: the newest, until what follows it is known).
     pub subscriber_borrowed: usize,
     /// A full subscriber buffer drops the oldest sample (live data) rather than blocking.
     pub safe_overflow: bool,

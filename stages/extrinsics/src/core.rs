@@ -985,12 +985,17 @@ mod tests {
     /// Every claw stepped four columns on from its install tube (released and anchored again in
     /// cycle 1): their tubes, and the gait events.
     fn every_claw_stepped() -> (Vec<(u32, TubeId)>, Vec<GaitEvent>) {
-        let moved: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        every_claw_stepped_on(&INSTALL, 1)
+    }
+
+    /// Every claw stepped four columns on from `tubes` in `cycle`.
+    fn every_claw_stepped_on(tubes: &[(u32, TubeId)], cycle: u32) -> (Vec<(u32, TubeId)>, Vec<GaitEvent>) {
+        let moved: Vec<(u32, TubeId)> = tubes.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
         let gait = moved
             .iter()
             .flat_map(|(claw, _)| {
                 [GaitEventKind::LegReleased, GaitEventKind::LegAnchored]
-                    .map(|kind| GaitEvent { kind: kind as u32, cycle: 1, claw: *claw, ..Default::default() })
+                    .map(|kind| GaitEvent { kind: kind as u32, cycle, claw: *claw, ..Default::default() })
             })
             .collect();
         (moved, gait)
@@ -1028,14 +1033,7 @@ mod tests {
         assert!(pooled < alone, "camera centre {pooled:.2} mm off pooled, {alone:.2} mm from three alone");
         // Cycle 2, claw 1 still unseen: its install sighting is in the pool beside the three
         // claws' sightings of cycle 1.
-        let again: Vec<(u32, TubeId)> = moved.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
-        let mut gait: Vec<GaitEvent> = again
-            .iter()
-            .flat_map(|(claw, _)| {
-                [GaitEventKind::LegReleased, GaitEventKind::LegAnchored]
-                    .map(|kind| GaitEvent { kind: kind as u32, cycle: 2, claw: *claw, ..Default::default() })
-            })
-            .collect();
+        let (again, mut gait) = every_claw_stepped_on(&moved, 2);
         gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 2, ..Default::default() });
         core.frame(&input(10, jittered(markers(&truth_pose(0.0), &again[1..]), 0.3, 3), gait));
         let change = core.snapped(&snapped_at(10, &again[1..])).unwrap();
