@@ -154,15 +154,10 @@ impl Scorer {
         // tubes), scored against the truth of that frame.
         let settled = truth.phase == CrawlPhase::Settled as u32 && truth.cycle > 0;
         let any_snapped = p.snapped.as_ref().is_some_and(|s| s.claws().iter().any(|c| c.claw_flags & CLAW_SNAPPED != 0));
+        // The last cycle scored (`last_cycle_scored` is its number), if it had no claw snapped.
         let unseen_so_far = |cycle: u32| self.cycles.last().is_some_and(|c| c.cycle == cycle && c.claws.iter().all(|k| k.tube.is_none()));
         let checked = p.snapped.as_ref().filter(|s| s.events & EVENT_CYCLE_COMPLETE != 0).map(|s| s.cycle);
-        let rescore = if !any_snapped {
-            None
-        } else if settled && self.last_cycle_scored == Some(truth.cycle) && unseen_so_far(truth.cycle) {
-            Some(truth.cycle)
-        } else {
-            checked.filter(|c| self.last_cycle_scored == Some(*c) && unseen_so_far(*c))
-        };
+        let rescore = [settled.then_some(truth.cycle), checked].into_iter().flatten().find(|c| any_snapped && unseen_so_far(*c));
         if rescore.is_some() {
             self.cycles.pop();
         }
@@ -480,12 +475,17 @@ mod tests {
         assert_eq!(Stats::of(&[1.0, 2.0, 3.0, 4.0]).p95, Some(4.0));
     }
 
+    /// Cycle 1's settled frame with its claw seen but not snapped.
+    fn unseen_settled() -> Parts {
+        let mut unseen = parts(1, CrawlPhase::Settled, 102.0, 9, 0);
+        unseen.snapped.as_mut().unwrap().claws[0].claw_flags = 0;
+        unseen
+    }
+
     #[test]
     fn a_cycle_unseen_on_its_first_standing_frame_is_scored_on_the_next_seen_one() {
         let mut s = Scorer::default();
-        let mut unseen = parts(1, CrawlPhase::Settled, 102.0, 9, 0);
-        unseen.snapped.as_mut().unwrap().claws[0].claw_flags = 0;
-        s.frame(0, &unseen);
+        s.frame(0, &unseen_settled());
         assert_eq!(s.cycles.len(), 1);
         assert!(s.cycles[0].claws[0].tube.is_none());
         s.frame(1, &parts(1, CrawlPhase::Settled, 101.0, 9, 0));
@@ -500,9 +500,7 @@ mod tests {
     #[test]
     fn a_cycle_checked_after_its_settled_frame_is_scored_where_it_was_checked() {
         let mut s = Scorer::default();
-        let mut unseen = parts(1, CrawlPhase::Settled, 102.0, 9, 0);
-        unseen.snapped.as_mut().unwrap().claws[0].claw_flags = 0;
-        s.frame(0, &unseen);
+        s.frame(0, &unseen_settled());
         let mut moving_on = parts(2, CrawlPhase::BodyMove, 100.2, 9, 0);
         moving_on.snapped.as_mut().unwrap().events = EVENT_CYCLE_COMPLETE;
         moving_on.snapped.as_mut().unwrap().cycle = 1;
@@ -515,7 +513,7 @@ mod tests {
         assert_eq!(s.cycles.iter().map(|c| (c.cycle, c.frame)).collect::<Vec<_>>(), [(1, 1), (2, 3)]);
 
         let mut s = Scorer::default();
-        s.frame(0, &unseen);
+        s.frame(0, &unseen_settled());
         moving_on.truth.as_mut().unwrap().claws[0].anchored = 0;
         s.frame(1, &moving_on);
         assert_eq!((s.cycles[0].claws[0].tube, s.cycles[0].claws[0].error_mm), (None, None));
