@@ -192,12 +192,12 @@ out = "probe.jsonl"
     path
 }
 
+/// The probe's lines so far: only whole ones (read while it runs, its last line may be half
+/// written).
 fn probe_lines(dir: &Path) -> Vec<Value> {
-    std::fs::read_to_string(dir.join("probe.jsonl"))
-        .unwrap_or_default()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
+    let text = std::fs::read_to_string(dir.join("probe.jsonl")).unwrap_or_default();
+    let whole = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    whole.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
 }
 
 fn by_port<'a>(lines: &'a [Value], port: &str) -> Vec<&'a Value> {
