@@ -91,20 +91,6 @@ class Camera:
 
 
 def serve(args) -> None:
-    period_ns = round(1e9 / args.fps)
-    epoch_ns = None
-    if args.resume and os.path.isfile(args.clock):
-        with open(args.clock) as f:
-            epoch_ns = json.load(f)["epoch_ns"]
-    if epoch_ns is None:
-        epoch_ns = time.time_ns() + int(args.start_in_s * 1e9)
-        clock = {"epoch_ns": epoch_ns, "period_ns": period_ns, "frames_per_play": args.count, "plays": 1}
-        os.makedirs(os.path.dirname(os.path.abspath(args.clock)), exist_ok=True)
-        tmp = f"{args.clock}.{os.getpid()}.tmp"
-        with open(tmp, "w") as f:
-            json.dump(clock, f)
-        os.replace(tmp, args.clock)
-    camera = Camera(args, epoch_ns)
 
     factory = GstRtspServer.RTSPMediaFactory()
     factory.set_launch(
@@ -126,6 +112,22 @@ def serve(args) -> None:
     server.get_mount_points().add_factory(MOUNT, factory)
     if server.attach(None) == 0:
         raise SystemExit(f"cannot listen on {args.address}:{args.port}")
+    # The world clock starts once the camera is reachable: its first frame is exposed
+    # start_in_s after a client could connect, however long this process took to start.
+    period_ns = round(1e9 / args.fps)
+    epoch_ns = None
+    if args.resume and os.path.isfile(args.clock):
+        with open(args.clock) as f:
+            epoch_ns = json.load(f)["epoch_ns"]
+    if epoch_ns is None:
+        epoch_ns = time.time_ns() + int(args.start_in_s * 1e9)
+        clock = {"epoch_ns": epoch_ns, "period_ns": period_ns, "frames_per_play": args.count, "plays": 1}
+        os.makedirs(os.path.dirname(os.path.abspath(args.clock)), exist_ok=True)
+        tmp = f"{args.clock}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
+            json.dump(clock, f)
+        os.replace(tmp, args.clock)
+    camera = Camera(args, epoch_ns)
     loop = GLib.MainLoop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         GLib.unix_signal_add(GLib.PRIORITY_DEFAULT, sig, loop.quit)

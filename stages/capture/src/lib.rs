@@ -67,7 +67,7 @@ fn default_preload_max_mb() -> usize {
     4096
 }
 fn default_retry_ms() -> u64 {
-    2_000
+    1_000
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -112,7 +112,8 @@ pub struct CaptureParams {
     /// Largest preload, MB of pixels.
     #[serde(default = "default_preload_max_mb")]
     pub preload_max_mb: usize,
-    /// Delay before reopening a vanished camera or stream.
+    /// Longest delay between attempts to reopen a vanished camera or stream; attempts start
+    /// 100 ms apart and double up to it (1 s unless set).
     #[serde(default = "default_retry_ms")]
     pub reconnect_ms: u64,
     /// A live source's camera latency from exposure to sending the frame, ms: its frames are

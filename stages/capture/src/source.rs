@@ -148,7 +148,17 @@ enum SourceKind {
     Files { files: Vec<PathBuf>, next: usize },
     Video { path: String, capture: videoio::VideoCapture, length: u64 },
     Sim { session: Box<dyn Session>, next: u32, rendered: u32 },
-    Live { spec: SourceSpec, capture: Option<videoio::VideoCapture>, retry_at: Instant, retry: Duration },
+    /// `opening`: an attempt to open the source under way on its own thread (an RTSP open
+    /// can block for `STREAM_OPEN_TIMEOUT_MS`, and the stage must still stop when told).
+    /// `retry`: the delay before the next attempt, doubling from `FIRST_RETRY` up to `retry_max`.
+    Live {
+        spec: SourceSpec,
+        capture: Option<videoio::VideoCapture>,
+        opening: Option<std::sync::mpsc::Receiver<Result<videoio::VideoCapture>>>,
+        retry_at: Instant,
+        retry: Duration,
+        retry_max: Duration,
+    },
     /// One play of a finite source, decoded into memory (`preload`).
     Memory { name: String, frames: Vec<(Mat, Option<GroundTruth>)>, next: usize },
 }
@@ -158,6 +168,10 @@ pub const NO_SIMULATOR: &str =
     "`sim:` sources are the simulator's: the plant's sgloc-capture has no simulator in it; run this stage as `exe = \"sgloc-sim-camera\"`";
 
 const STREAM_OPEN_TIMEOUT_MS: i32 = 10_000;
+/// The first delay before reopening a live source: a camera that comes up after the pipeline,
+/// or back from a reboot, is read within a fifth of a second of being there, and attempts on
+/// one still down back off to the configured delay.
+const FIRST_RETRY: Duration = Duration::from_millis(100);
 const STREAM_READ_TIMEOUT_MS: i32 = 3_000;
 
 fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
@@ -186,8 +200,18 @@ fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
     Ok(capture)
 }
 
+/// Schedules the next attempt on a live source after a failed one, `retry` from now, and
+/// doubles the delay for the attempt after it; returns this delay.
+fn back_off(retry_at: &mut Instant, retry: &mut Duration, retry_max: Duration) -> Duration {
+    let delay = *retry;
+    *retry_at = Instant::now() + delay;
+    *retry = (delay * 2).min(retry_max);
+    delay
+}
+
 impl FrameSource {
     /// `repeat`: how many times a finite source (dir, video) is played; live sources never end.
+    /// `retry`: the longest delay between attempts to reopen a live source.
     /// `sessions` opens a `sim:` source's scenario (none in a plant build).
     pub fn open(spec: &SourceSpec, colour: bool, repeat: u32, retry: Duration, sessions: Option<OpenSession>) -> Result<Self> {
         let kind = match spec {
@@ -205,7 +229,14 @@ impl FrameSource {
                 SourceKind::Sim { session: open(Path::new(scenario))?, next: 0, rendered: 0 }
             }
             SourceSpec::Camera(_) | SourceSpec::Url(_) => {
-                SourceKind::Live { spec: spec.clone(), capture: None, retry_at: Instant::now(), retry }
+                SourceKind::Live {
+                spec: spec.clone(),
+                capture: None,
+                opening: None,
+                retry_at: Instant::now(),
+                retry: FIRST_RETRY.min(retry),
+                retry_max: retry,
+            }
             }
         };
         Ok(Self { kind, plays_left: repeat.max(1) - 1, colour, position: 0, last_truth: None, last_stream_ms: None, first_after_open: false })
@@ -477,18 +508,32 @@ impl FrameSource {
                     Err(e) => Next::Failed(anyhow!("reading {path}: {e}")),
                 }
             }
-            SourceKind::Live { spec, capture, retry_at, retry } => {
+            SourceKind::Live { spec, capture, opening, retry_at, retry, retry_max } => {
                 self.last_stream_ms = None;
                 self.first_after_open = capture.is_none();
                 if capture.is_none() {
-                    if Instant::now() < *retry_at {
+                    let Some(attempt) = opening else {
+                        if Instant::now() >= *retry_at {
+                            let (tx, rx) = std::sync::mpsc::channel();
+                            let spec = spec.clone();
+                            std::thread::spawn(move || {
+                                let _ = tx.send(open_capture(&spec));
+                            });
+                            *opening = Some(rx);
+                        }
                         return Next::Waiting;
-                    }
-                    match open_capture(spec) {
+                    };
+                    let opened = match attempt.try_recv() {
+                        Err(std::sync::mpsc::TryRecvError::Empty) => return Next::Waiting,
+                        Err(std::sync::mpsc::TryRecvError::Disconnected) => Err(anyhow!("opening {spec:?} panicked")),
+                        Ok(opened) => opened,
+                    };
+                    *opening = None;
+                    match opened {
                         Ok(c) => *capture = Some(c),
                         Err(e) => {
-                            *retry_at = Instant::now() + *retry;
-                            return Next::Failed(e.context(format!("will retry in {retry:?}")));
+                            let delay = back_off(retry_at, retry, *retry_max);
+                            return Next::Failed(e.context(format!("will retry in {delay:?}")));
                         }
                     }
                 }
@@ -497,17 +542,18 @@ impl FrameSource {
                 match ok {
                     Some(Ok(true)) if !mat.empty() => {
                         self.last_stream_ms = capture.as_ref().and_then(|c| c.get(videoio::CAP_PROP_POS_MSEC).ok());
+                        *retry = FIRST_RETRY.min(*retry_max);
                         Next::Frame(mat)
                     }
                     other => {
                         // A vanished camera or dropped stream: reopen after the retry delay.
                         *capture = None;
-                        *retry_at = Instant::now() + *retry;
+                        let delay = back_off(retry_at, retry, *retry_max);
                         let why = match other {
                             Some(Err(e)) => e.to_string(),
                             _ => "no frame".into(),
                         };
-                        Next::Failed(anyhow!("{spec:?} lost ({why}); will retry in {retry:?}"))
+                        Next::Failed(anyhow!("{spec:?} lost ({why}); will retry in {delay:?}"))
                     }
                 }
             }
@@ -663,7 +709,8 @@ mod tests {
         let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(10), None).unwrap();
         let mut frames = 0;
         let mut lost = false;
-        for _ in 0..50 {
+        let started = Instant::now();
+        while started.elapsed() < Duration::from_secs(60) {
             match source.next_frame() {
                 Next::Frame(m) => {
                     assert_eq!((m.cols(), m.rows()), (64, 48));
@@ -694,7 +741,67 @@ mod tests {
     fn missing_camera_is_retried_not_fatal() {
         let spec = SourceSpec::Camera("/dev/video-does-not-exist".into());
         let mut source = FrameSource::open(&spec, false, 1, Duration::from_secs(60), None).unwrap();
-        assert!(matches!(source.next_frame(), Next::Failed(_)));
+        assert!(matches!(until_not_waiting(&mut source), Next::Failed(_)));
         assert!(matches!(source.next_frame(), Next::Waiting));
+    }
+
+    /// The source's next answer other than `Waiting` (a hang guard, not a time bound).
+    fn until_not_waiting(source: &mut FrameSource) -> Next {
+        let started = Instant::now();
+        loop {
+            match source.next_frame() {
+                Next::Waiting if started.elapsed() < Duration::from_secs(60) => std::thread::sleep(Duration::from_millis(5)),
+                next => return next,
+            }
+        }
+    }
+
+    /// A stream whose server takes the connection and never answers (a camera half up):
+    /// opening it does not hold the stage, which goes on answering `Waiting` and so still
+    /// sees a stop signal.
+    #[test]
+    fn a_stream_that_never_answers_does_not_hold_the_stage() {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let (accepted_tx, accepted) = std::sync::mpsc::channel();
+        let (release_tx, release) = std::sync::mpsc::channel::<()>();
+        std::thread::spawn(move || {
+            let (held, _) = listener.accept().unwrap();
+            accepted_tx.send(()).unwrap();
+            let _ = release.recv();
+            drop(held);
+        });
+        let spec = SourceSpec::parse(&format!("rtsp://127.0.0.1:{port}/never")).unwrap();
+        let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(100), None).unwrap();
+        assert!(matches!(source.next_frame(), Next::Waiting), "the attempt starts on its own thread");
+        accepted.recv_timeout(Duration::from_secs(60)).expect("the source connects");
+        for _ in 0..3 {
+            assert!(matches!(source.next_frame(), Next::Waiting), "the server has not answered: nothing to give yet");
+        }
+        // The server goes away: the attempt fails and is retried.
+        release_tx.send(()).unwrap();
+        match until_not_waiting(&mut source) {
+            Next::Failed(e) => assert!(format!("{e:#}").contains("will retry in 100ms"), "{e:#}"),
+            _ => panic!("a server that hangs up is no stream"),
+        }
+    }
+
+    /// Attempts on a camera that is not there start 100 ms apart and back off to the
+    /// configured delay, so one that comes up is read soon without a busy loop on one that
+    /// stays down.
+    #[test]
+    fn reconnection_attempts_back_off_to_the_configured_delay() {
+        let spec = SourceSpec::Camera("/dev/video-does-not-exist".into());
+        let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(300), None).unwrap();
+        let mut delays = Vec::new();
+        while delays.len() < 4 {
+            match source.next_frame() {
+                Next::Failed(e) => delays.push(format!("{e:#}").split("will retry in ").nth(1).map(|d| d.split(':').next().unwrap().to_owned())),
+                Next::Waiting => std::thread::sleep(Duration::from_millis(10)),
+                _ => panic!("no such camera"),
+            }
+        }
+        let delays: Vec<_> = delays.into_iter().map(Option::unwrap).collect();
+        assert_eq!(delays, ["100ms", "200ms", "300ms", "300ms"]);
     }
 }
