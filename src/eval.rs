@@ -225,6 +225,38 @@ pub struct CampaignOptions {
     pub json: Option<PathBuf>,
     pub out: PathBuf,
     pub pipelines: PathBuf,
+    /// The campaign stops, before it renders or plays another scene, once a disk it writes
+    /// (its recordings', the render cache's) has less than this free, GB.
+    pub min_free_gb: f64,
+}
+
+/// Free space on the disk holding `path` (its nearest existing ancestor), bytes.
+fn free_bytes(path: &Path) -> Result<u64> {
+    let existing = path.ancestors().find(|p| p.exists()).unwrap_or(Path::new("/"));
+    let c_path = std::ffi::CString::new(existing.as_os_str().as_encoded_bytes())?;
+    let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statvfs(c_path.as_ptr(), &mut stat) } != 0 {
+        bail!("cannot read the free space of {}: {}", existing.display(), std::io::Error::last_os_error());
+    }
+    Ok(stat.f_bavail as u64 * stat.f_frsize as u64)
+}
+
+/// Why the campaign cannot go on to scene `k`: a disk it writes has less than `min_free_gb` free.
+/// A campaign that went on would play scenes whose recordings cannot be written.
+fn short_of_disk(disks: &[(&str, &Path)], min_free_gb: f64, k: u32) -> Option<String> {
+    disks.iter().find_map(|(what, path)| {
+        let free_gb = match free_bytes(path) {
+            Ok(bytes) => bytes as f64 / 1e9,
+            Err(e) => return Some(format!("{e:#}")),
+        };
+        (free_gb < min_free_gb).then(|| {
+            format!(
+                "only {free_gb:.1} GB free on the disk holding {what} ({}), less than --min-free-gb {min_free_gb}: \
+                 stopped before scene {k}; free some space and go on with --first-scene {k}",
+                path.display()
+            )
+        })
+    })
 }
 
 /// One scene's result under one method (or why it has none).
@@ -293,6 +325,8 @@ struct Prepared {
     took: PrepareSeconds,
     /// Its directory in the render cache, once it had one.
     renders: Option<PathBuf>,
+    /// Not prepared: a disk was short (the campaign stops there).
+    short_of_disk: Option<String>,
 }
 
 /// Scene `k` drawn, its frames rendered into the cache and its camera calibrated on its
@@ -325,7 +359,7 @@ fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> Prepared
         .map_err(|e| format!("calibration: {e:#}")),
         Err(e) => Err(e.clone()),
     };
-    Prepared { scene, camera, took, renders }
+    Prepared { scene, camera, took, renders, short_of_disk: None }
 }
 
 /// How many scenes the campaign's preparer may have ready (or in hand) ahead of the one playing.
@@ -355,9 +389,15 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     let last = options.first + options.scenes;
     let (prepared, to_play) = std::sync::mpsc::sync_channel::<Prepared>(PREPARED_AHEAD - 1);
     let preparer = {
-        let (family, out, first) = (family.clone(), options.out.clone(), options.first);
+        let (family, out, first, min_free_gb) = (family.clone(), options.out.clone(), options.first, options.min_free_gb);
         std::thread::spawn(move || {
+            let cache = sgloc_sim::dataset::cache_root();
             for k in first..last {
+                if let Some(why) = short_of_disk(&[("the render cache", &cache)], min_free_gb, k) {
+                    let (scene, camera) = (Err(why.clone()), Err(why.clone()));
+                    let _ = prepared.send(Prepared { scene, camera, took: PrepareSeconds::default(), renders: None, short_of_disk: Some(why) });
+                    break;
+                }
                 // A campaign that stopped takes no more scenes.
                 if prepared.send(prepare_scene(&family, k, &out)).is_err() {
                     break;
@@ -365,9 +405,18 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             }
         })
     };
+    let mut stopped = None;
     for k in options.first..last {
-        let Prepared { scene, camera, took: prepared, renders } =
+        if let Some(why) = short_of_disk(&[("the recordings", &options.out)], options.min_free_gb, k) {
+            stopped = Some(why);
+            break;
+        }
+        let Prepared { scene, camera, took: prepared, renders, short_of_disk } =
             to_play.recv().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
+        if let Some(why) = short_of_disk {
+            stopped = Some(why);
+            break;
+        }
         let scene = match scene {
             Ok(scene) => scene,
             Err(e) => {
@@ -415,18 +464,28 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         bar.update(k - options.first + 1, options.scenes);
         eprintln!("  scene {k}: {} placements so far, {:.0} s", placements, started.elapsed().as_secs_f64());
         if k + 1 < last {
-            write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), k - options.first + 1, &stage_log)?;
+            write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), k - options.first + 1, &stage_log, None)?;
         }
     }
     bar.finish();
     drop(to_play);
     preparer.join().map_err(|_| anyhow::anyhow!("the scene preparer panicked"))?;
-    write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), options.scenes, &stage_log)
+    let played = scenes.iter().filter(|s| s["method"] == "default").count() as u32;
+    write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), played, &stage_log, stopped.as_deref())
 }
 
 /// The campaign's report over the scenes played so far (`done` of them), written to its JSON
 /// file: after every scene, so a campaign stopped part way keeps what it measured.
-fn write_campaign_report(options: &CampaignOptions, methods: &[(&str, &str)], scenes: &[Value], wall_seconds: f64, done: u32, stage_log: &Path) -> Result<Value> {
+/// `stopped`: why the campaign ended before its last scene.
+fn write_campaign_report(
+    options: &CampaignOptions,
+    methods: &[(&str, &str)],
+    scenes: &[Value],
+    wall_seconds: f64,
+    done: u32,
+    stage_log: &Path,
+    stopped: Option<&str>,
+) -> Result<Value> {
     // The worst scenes first: a wrong tube nobody was told about, then the largest p99.
     let mut worst: Vec<&Value> = scenes.iter().filter(|s| s["method"] == "default").collect();
     worst.sort_by(|a, b| {
@@ -446,6 +505,7 @@ fn write_campaign_report(options: &CampaignOptions, methods: &[(&str, &str)], sc
         "family": options.family.to_string_lossy(),
         "scenes": options.scenes,
         "scenes_played": done,
+        "stopped": stopped,
         "first_scene": options.first,
         "wall_seconds": wall_seconds,
         "pooled": per_method,
@@ -468,9 +528,12 @@ fn write_campaign_report(options: &CampaignOptions, methods: &[(&str, &str)], sc
 /// The campaign's report as text.
 pub fn campaign_table(report: &Value) -> String {
     let mut out = format!(
-        "campaign: {} scenes of {} in {:.0} s\n",
-        report["scenes"], report["family"].as_str().unwrap_or(""), report["wall_seconds"].as_f64().unwrap_or(0.0)
+        "campaign: {} of {} scenes of {} in {:.0} s\n",
+        report["scenes_played"], report["scenes"], report["family"].as_str().unwrap_or(""), report["wall_seconds"].as_f64().unwrap_or(0.0)
     );
+    if let Some(why) = report["stopped"].as_str() {
+        out += &format!("  STOPPED: {why}\n");
+    }
     let mm = |v: &Value| v.as_f64().map_or("-".into(), |v| format!("{v:.3}"));
     for (method, p) in report["pooled"].as_object().into_iter().flatten() {
         out += &format!(

@@ -184,6 +184,10 @@ enum Commands {
         /// scene's file renders it again).
         #[arg(long)]
         keep_renders: bool,
+        /// The campaign stops (its report kept) before it renders or plays another scene once
+        /// the disk of its recordings or of the render cache has less than this free, GB.
+        #[arg(long, default_value_t = 2.0)]
+        min_free_gb: f64,
     },
     /// Latency, throughput and memory of the real pipeline on this machine: each stage's time,
     /// the iceoryx2 hop, capture to RobotPose, the highest frame rate with none dropped, resident
@@ -391,11 +395,16 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Eval { family: Some(family), scenes, first_scene, paper, keep_renders, json, out, pipelines, .. } => {
+        Commands::Eval { family: Some(family), scenes, first_scene, paper, keep_renders, min_free_gb, json, out, pipelines, .. } => {
             let out = if out == Path::new("recordings/eval") { PathBuf::from("recordings/campaign") } else { out };
-            let report = eval::campaign(&eval::CampaignOptions { family, scenes, first: first_scene, paper, keep_renders, json: json.clone(), out, pipelines })?;
+            let options = eval::CampaignOptions { family, scenes, first: first_scene, paper, keep_renders, json: json.clone(), out, pipelines, min_free_gb };
+            let report = eval::campaign(&options)?;
             print!("{}", eval::campaign_table(&report));
             let failed = report["pooled"]["default"]["wrong_unflagged"].as_u64().unwrap_or(0);
+            if let Some(why) = report["stopped"].as_str() {
+                eprintln!("sgloc eval: the campaign stopped part way (its report: {}): {why}", options.out.join("campaign.json").display());
+                return Ok(ExitCode::from(2));
+            }
             Ok(if failed == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Commands::Eval { scenario, runs, json, out, pipelines, python, family: None, .. } => {

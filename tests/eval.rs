@@ -121,4 +121,21 @@ fn a_campaign_over_a_family_runs_each_drawn_scene_and_pools_them() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("bad.toml") && stderr.contains("camera.hfov_deg"), "{stderr}");
+    // A disk too full for the next scene's recordings (here: a floor no disk has) stops the
+    // campaign before it plays it, naming the disk and where to go on; the report is kept.
+    let short = dir.join("short-runs");
+    let out = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
+        .current_dir(REPO)
+        .args(["eval", "--scenes", "2", "--min-free-gb", "1e9", "--family"])
+        .arg(&family_file)
+        .arg("--out")
+        .arg(&short)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains(&short.display().to_string()) && stderr.contains("--first-scene 0"), "{stderr}");
+    let kept: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(short.join("campaign.json")).unwrap()).unwrap();
+    assert_eq!(kept["scenes_played"], 0, "{kept}");
+    assert!(kept["stopped"].as_str().unwrap().contains("less than --min-free-gb"), "{kept}");
 }
