@@ -388,11 +388,17 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     // about 1 GB at 2160p).
     let last = options.first + options.scenes;
     let (prepared, to_play) = std::sync::mpsc::sync_channel::<Prepared>(PREPARED_AHEAD - 1);
+    // Set when the campaign stops early: the preparer takes no more scenes.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let preparer = {
         let (family, out, first, min_free_gb) = (family.clone(), options.out.clone(), options.first, options.min_free_gb);
+        let stop = stop.clone();
         std::thread::spawn(move || {
             let cache = sgloc_sim::dataset::cache_root();
             for k in first..last {
+                if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    break;
+                }
                 if let Some(why) = short_of_disk(&[("the render cache", &cache)], min_free_gb, k) {
                     let (scene, camera) = (Err(why.clone()), Err(why.clone()));
                     let _ = prepared.send(Prepared { scene, camera, took: PrepareSeconds::default(), renders: None, short_of_disk: Some(why) });
@@ -468,7 +474,14 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         }
     }
     bar.finish();
-    drop(to_play);
+    // Scenes prepared and not played (a campaign stopped short of disk) leave the render cache
+    // too: a short disk most of all needs their space.
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for unplayed in to_play.iter() {
+        if let Some(dir) = unplayed.renders.filter(|_| !options.keep_renders) {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
     preparer.join().map_err(|_| anyhow::anyhow!("the scene preparer panicked"))?;
     let played = scenes.iter().filter(|s| s["method"] == "default").count() as u32;
     write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), played, &stage_log, stopped.as_deref())

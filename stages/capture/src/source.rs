@@ -230,13 +230,13 @@ impl FrameSource {
             }
             SourceSpec::Camera(_) | SourceSpec::Url(_) => {
                 SourceKind::Live {
-                spec: spec.clone(),
-                capture: None,
-                opening: None,
-                retry_at: Instant::now(),
-                retry: FIRST_RETRY.min(retry),
-                retry_max: retry,
-            }
+                    spec: spec.clone(),
+                    capture: None,
+                    opening: None,
+                    retry_at: Instant::now(),
+                    retry: FIRST_RETRY.min(retry),
+                    retry_max: retry,
+                }
             }
         };
         Ok(Self { kind, plays_left: repeat.max(1) - 1, colour, position: 0, last_truth: None, last_stream_ms: None, first_after_open: false })
