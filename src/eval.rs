@@ -241,21 +241,20 @@ fn free_bytes(path: &Path) -> Result<u64> {
     Ok(stat.f_bavail as u64 * stat.f_frsize as u64)
 }
 
-/// Why the campaign cannot go on to scene `k`: a disk it writes has less than `min_free_gb` free.
-/// A campaign that went on would play scenes whose recordings cannot be written.
-fn short_of_disk(disks: &[(&str, &Path)], min_free_gb: f64, k: u32) -> Option<String> {
-    disks.iter().find_map(|(what, path)| {
-        let free_gb = match free_bytes(path) {
-            Ok(bytes) => bytes as f64 / 1e9,
-            Err(e) => return Some(format!("{e:#}")),
-        };
-        (free_gb < min_free_gb).then(|| {
-            format!(
-                "only {free_gb:.1} GB free on the disk holding {what} ({}), less than --min-free-gb {min_free_gb}: \
-                 stopped before scene {k}; free some space and go on with --first-scene {k}",
-                path.display()
-            )
-        })
+/// Why the campaign cannot go on to scene `k`: the disk holding `what` (at `path`) has less
+/// than `min_free_gb` free. A campaign that went on would play scenes whose recordings cannot
+/// be written.
+fn short_of_disk(what: &str, path: &Path, min_free_gb: f64, k: u32) -> Option<String> {
+    let free_gb = match free_bytes(path) {
+        Ok(bytes) => bytes as f64 / 1e9,
+        Err(e) => return Some(format!("{e:#}")),
+    };
+    (free_gb < min_free_gb).then(|| {
+        format!(
+            "only {free_gb:.1} GB free on the disk holding {what} ({}), less than --min-free-gb {min_free_gb}: \
+             stopped before scene {k}; free some space and go on with --first-scene {k}",
+            path.display()
+        )
     })
 }
 
@@ -399,7 +398,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                 if stop.load(std::sync::atomic::Ordering::Relaxed) {
                     break;
                 }
-                if let Some(why) = short_of_disk(&[("the render cache", &cache)], min_free_gb, k) {
+                if let Some(why) = short_of_disk("the render cache", &cache, min_free_gb, k) {
                     let (scene, camera) = (Err(why.clone()), Err(why.clone()));
                     let _ = prepared.send(Prepared { scene, camera, took: PrepareSeconds::default(), renders: None, short_of_disk: Some(why) });
                     break;
@@ -413,7 +412,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     };
     let mut stopped = None;
     for k in options.first..last {
-        if let Some(why) = short_of_disk(&[("the recordings", &options.out)], options.min_free_gb, k) {
+        if let Some(why) = short_of_disk("the recordings", &options.out, options.min_free_gb, k) {
             stopped = Some(why);
             break;
         }

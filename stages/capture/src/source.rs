@@ -172,6 +172,11 @@ const STREAM_OPEN_TIMEOUT_MS: i32 = 10_000;
 /// or back from a reboot, is read within a fifth of a second of being there, and attempts on
 /// one still down back off to the configured delay.
 const FIRST_RETRY: Duration = Duration::from_millis(100);
+
+/// The delay before the first attempt after a live source went (or before it was opened).
+fn first_retry(retry_max: Duration) -> Duration {
+    FIRST_RETRY.min(retry_max)
+}
 const STREAM_READ_TIMEOUT_MS: i32 = 3_000;
 
 fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
@@ -234,7 +239,7 @@ impl FrameSource {
                     capture: None,
                     opening: None,
                     retry_at: Instant::now(),
-                    retry: FIRST_RETRY.min(retry),
+                    retry: first_retry(retry),
                     retry_max: retry,
                 }
             }
@@ -542,7 +547,7 @@ impl FrameSource {
                 match ok {
                     Some(Ok(true)) if !mat.empty() => {
                         self.last_stream_ms = capture.as_ref().and_then(|c| c.get(videoio::CAP_PROP_POS_MSEC).ok());
-                        *retry = FIRST_RETRY.min(*retry_max);
+                        *retry = first_retry(*retry_max);
                         Next::Frame(mat)
                     }
                     other => {
@@ -795,9 +800,8 @@ mod tests {
         let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(300), None).unwrap();
         let mut delays = Vec::new();
         while delays.len() < 4 {
-            match source.next_frame() {
+            match until_not_waiting(&mut source) {
                 Next::Failed(e) => delays.push(format!("{e:#}").split("will retry in ").nth(1).map(|d| d.split(':').next().unwrap().to_owned())),
-                Next::Waiting => std::thread::sleep(Duration::from_millis(10)),
                 _ => panic!("no such camera"),
             }
         }
