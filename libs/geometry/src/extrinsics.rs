@@ -201,6 +201,175 @@ pub fn solve_extrinsics(
     })
 }
 
+/// One crawl cycle's claws in known tubes, with where to start that cycle's camera rotation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CycleSighting {
+    pub markers: Vec<AnchoredMarker>,
+    /// `camera_from_world`'s rotation to start from (the extrinsics in force then).
+    pub start_rotation: Rotation3<f64>,
+}
+
+/// The camera on a pan-tilt head, over several crawl cycles: one centre, one rotation a cycle.
+#[derive(Debug, Clone)]
+pub struct CentredSolution {
+    /// The camera's centre in the world, mm.
+    pub centre_mm: Point3<f64>,
+    /// `camera_from_world` at each cycle, in the input's order.
+    pub camera_from_world: Vec<Pose>,
+    /// RMS corner reprojection error over every marker, px.
+    pub rms_px: f64,
+    pub report: Report,
+}
+
+/// The cycles' camera rotations about one centre, and (`centre_free`) that centre, from their
+/// claws in known tubes. A head that creeps as the robot steps turns the camera between
+/// cycles and does not move it. So a cycle that sees only three claws needs only its turn:
+/// three unknowns with six equations to spare, where a full pose from three claws has none,
+/// and the centre comes from every cycle since the camera last moved, whose claws stood
+/// across a wider part of the sheet than one cycle's four. Each cycle needs two markers.
+pub fn solve_about_centre(
+    camera: &CameraModel,
+    marker_size_mm: f64,
+    cycles: &[CycleSighting],
+    centre_mm: &Point3<f64>,
+    centre_free: bool,
+) -> Result<CentredSolution, GeometryError> {
+    if cycles.is_empty() {
+        return Err(GeometryError::Invalid("no cycle to solve the camera's turn from".into()));
+    }
+    if let Some((k, c)) = cycles.iter().enumerate().find(|(_, c)| c.markers.len() < 2) {
+        return Err(GeometryError::Invalid(format!(
+            "cycle {k} of {}: {} marker(s) of claws in known tubes, the camera's turn needs at least 2",
+            cycles.len(),
+            c.markers.len()
+        )));
+    }
+    let corners = marker_corners(marker_size_mm);
+    let mut yaws0 = Vec::new();
+    for c in cycles {
+        for m in &c.markers {
+            let s = solve_pnp(camera, &corners, &m.corners_px, &PnpOptions::default())?;
+            let x = c.start_rotation.inverse() * (s.camera_from_world.rotation * Vector3::x());
+            yaws0.push(x.y.atan2(x.x));
+        }
+    }
+    let problem = AboutCentre { camera, cycles, corners, centre_free };
+    let x0 = Centred { centre: centre_mm.coords, rotations: cycles.iter().map(|c| c.start_rotation).collect(), yaws: yaws0 };
+    let options = Options { loss: Loss::Squared, ..Options::default() };
+    let (x, report) = lm::solve(&problem, x0, &options).map_err(GeometryError::Numerical)?;
+    Ok(CentredSolution {
+        centre_mm: Point3::from(x.centre),
+        camera_from_world: x.rotations.iter().map(|r| Pose { rotation: *r, translation: -(r * x.centre) }).collect(),
+        rms_px: report.rms_block_norm,
+        report,
+    })
+}
+
+struct AboutCentre<'a> {
+    camera: &'a CameraModel,
+    cycles: &'a [CycleSighting],
+    corners: [Point3<f64>; 4],
+    centre_free: bool,
+}
+
+#[derive(Clone)]
+struct Centred {
+    centre: Vector3<f64>,
+    rotations: Vec<Rotation3<f64>>,
+    /// One per marker, cycle after cycle.
+    yaws: Vec<f64>,
+}
+
+impl AboutCentre<'_> {
+    /// Unknowns: the centre (if free), 3 a cycle for its turn, then one yaw a marker.
+    fn centre_dof(&self) -> usize {
+        if self.centre_free {
+            3
+        } else {
+            0
+        }
+    }
+    fn markers(&self) -> usize {
+        self.cycles.iter().map(|c| c.markers.len()).sum()
+    }
+}
+
+impl Problem for AboutCentre<'_> {
+    type Params = Centred;
+
+    fn dof(&self) -> usize {
+        self.centre_dof() + 3 * self.cycles.len() + self.markers()
+    }
+    fn residual_count(&self) -> usize {
+        8 * self.markers()
+    }
+    fn block_size(&self) -> usize {
+        2
+    }
+
+    fn evaluate(&self, x: &Centred, r: &mut [f64], mut jacobian: Option<&mut Mat<f64>>) -> bool {
+        if let Some(j) = jacobian.as_deref_mut() {
+            for row in 0..j.nrows() {
+                for col in 0..j.ncols() {
+                    j[(row, col)] = 0.0;
+                }
+            }
+        }
+        let yaw_col0 = self.centre_dof() + 3 * self.cycles.len();
+        let mut i = 0;
+        for (k, cycle) in self.cycles.iter().enumerate() {
+            let rotation = x.rotations[k];
+            for m in &cycle.markers {
+                for (n, corner) in self.corners.iter().enumerate() {
+                    let (w, d_yaw) = corner_world(&m.claw, &m.claw_mm, corner, x.yaws[i]);
+                    // Camera coordinates R (w − c): a turn about the centre turns them whole.
+                    let in_camera = rotation * (w.coords - x.centre);
+                    let Ok((px, jp)) = self.camera.project_with_jacobian(&in_camera) else {
+                        return false;
+                    };
+                    let row = 8 * i + 2 * n;
+                    r[row] = px.x - m.corners_px[n].x;
+                    r[row + 1] = px.y - m.corners_px[n].y;
+                    if let Some(j) = jacobian.as_deref_mut() {
+                        let j_turn = jp * (-skew(&in_camera));
+                        let j_centre = jp * (-*rotation.matrix());
+                        let j_yaw = jp * (rotation * d_yaw);
+                        for a in 0..2 {
+                            for c in 0..3 {
+                                if self.centre_free {
+                                    j[(row + a, c)] = j_centre[(a, c)];
+                                }
+                                j[(row + a, self.centre_dof() + 3 * k + c)] = j_turn[(a, c)];
+                            }
+                            j[(row + a, yaw_col0 + i)] = j_yaw[a];
+                        }
+                    }
+                }
+                i += 1;
+            }
+        }
+        true
+    }
+
+    fn retract(&self, x: &Centred, delta: &[f64]) -> Centred {
+        let c0 = self.centre_dof();
+        let centre = if self.centre_free { x.centre + Vector3::new(delta[0], delta[1], delta[2]) } else { x.centre };
+        let rotations = x
+            .rotations
+            .iter()
+            .enumerate()
+            .map(|(k, r)| {
+                let d = &delta[c0 + 3 * k..c0 + 3 * k + 3];
+                let mut turned = Rotation3::from_scaled_axis(Vector3::new(d[0], d[1], d[2])) * r;
+                turned.renormalize();
+                turned
+            })
+            .collect();
+        let yaws = x.yaws.iter().zip(&delta[c0 + 3 * self.cycles.len()..]).map(|(y, d)| y + d).collect();
+        Centred { centre, rotations, yaws }
+    }
+}
+
 /// A camera turned about its own centre (a pan-tilt head) sees every still point along a ray
 /// turned by the same rotation, whatever its depth: so the turn follows from image points
 /// before and after alone, with no world positions (Wahba's problem, solved by SVD). Returns
@@ -369,6 +538,74 @@ mod tests {
         assert!((got - want).norm() < 0.5, "{}", (got - want).norm());
         assert!((0.03..0.2).contains(&s.rms_px), "rms {}", s.rms_px);
         assert!(solve_extrinsics(&camera, 45.0, &markers[..2], None).is_err());
+    }
+
+    /// A creeping head over cycles: one centre and a turn a cycle. Exact data give both back;
+    /// with noisy corners, a cycle of three claws puts the fourth nearer where it is than a
+    /// full pose from the three alone does.
+    #[test]
+    fn turns_about_one_centre_over_cycles() {
+        let camera = test_camera();
+        let robot = RobotModel::paper_default();
+        let centre = Vector3::new(1400.0, 800.0, -1450.0);
+        let install = looking_up(centre, 0.05);
+        let crept = |k: usize| {
+            let turn = Rotation3::from_euler_angles(0.0004 * k as f64, -0.0003 * k as f64, 0.0002 * k as f64);
+            Pose { rotation: turn * install.rotation, translation: turn * install.translation }
+        };
+        let mut seed = 11;
+        let sightings = |noise: f64, seed: &mut u64| -> (Vec<CycleSighting>, Vec<Pose>) {
+            let mut cycles = Vec::new();
+            let mut truths = Vec::new();
+            for k in 0..5 {
+                let truth = crept(k);
+                let base = Point2::new(1200.0 + 50.0 * k as f64, 760.0);
+                // The last cycle sees three claws.
+                let n = if k == 4 { 3 } else { 4 };
+                let markers = robot
+                    .claws
+                    .iter()
+                    .skip(4 - n)
+                    .map(|claw| {
+                        let at = base + Vector2::new(claw.pattern_mm[0], claw.pattern_mm[1]);
+                        let corners = observe(&camera, &truth, claw, at, 0.3 * claw.claw as f64, noise, seed);
+                        AnchoredMarker { claw: claw.clone(), claw_mm: at, corners_px: corners }
+                    })
+                    .collect();
+                cycles.push(CycleSighting { markers, start_rotation: install.rotation });
+                truths.push(truth);
+            }
+            (cycles, truths)
+        };
+        let start = Point3::from(centre + Vector3::new(15.0, -10.0, 20.0));
+        let (exact, truths) = sightings(0.0, &mut seed);
+        let s = solve_about_centre(&camera, 45.0, &exact, &start, true).unwrap();
+        assert!((s.centre_mm.coords - centre).norm() < 1e-5, "centre {:?}", s.centre_mm);
+        for (got, want) in s.camera_from_world.iter().zip(&truths) {
+            assert!((got.rotation.matrix() - want.rotation.matrix()).norm() < 1e-8);
+        }
+        assert!(s.rms_px < 1e-6);
+        // Held at a wrong centre, the turns cannot fit every cycle.
+        let held = solve_about_centre(&camera, 45.0, &exact, &start, false).unwrap();
+        assert!(held.rms_px > 0.05, "{}", held.rms_px);
+
+        let claw1 = &robot.claws[0];
+        let at = Point2::new(1400.0, 760.0) + Vector2::new(claw1.pattern_mm[0], claw1.pattern_mm[1]);
+        let (mut turned_sum, mut alone_sum) = (0.0, 0.0);
+        for _ in 0..10 {
+            let (noisy, truths) = sightings(0.3, &mut seed);
+            let truth = truths.last().unwrap();
+            let want = project_claw_marker(&camera, truth, claw1, &at).unwrap();
+            let turned = *solve_about_centre(&camera, 45.0, &noisy, &Point3::from(centre), true).unwrap().camera_from_world.last().unwrap();
+            let alone = solve_extrinsics(&camera, 45.0, &noisy.last().unwrap().markers, None).unwrap().camera_from_world;
+            turned_sum += (project_claw_marker(&camera, &turned, claw1, &at).unwrap() - want).norm();
+            alone_sum += (project_claw_marker(&camera, &alone, claw1, &at).unwrap() - want).norm();
+        }
+        assert!(turned_sum < 0.5 * alone_sum, "claw 1 off by {:.3} px turned, {:.3} px alone (mean)", turned_sum / 10.0, alone_sum / 10.0);
+        let mut short = exact.clone();
+        short[2].markers.truncate(1);
+        let e = solve_about_centre(&camera, 45.0, &short, &start, true).unwrap_err().to_string();
+        assert!(e.contains("cycle 2 of 5: 1 marker"), "{e}");
     }
 
     #[test]

@@ -2,10 +2,12 @@
 //! it from the install entry, re-solves it after each crawl cycle from the snapped claws
 //! (the paper's dynamic update) and after a camera move, and estimates every seen claw.
 
-use nalgebra::Point2;
+use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};
 use sgloc_geometry::claw::{claw_from_marker_plane, claw_from_marker_pose, ClawEstimate};
-use sgloc_geometry::extrinsics::{camera_turn, marker_centre_px, solve_extrinsics, AnchoredMarker, ExtrinsicsSolution};
+use sgloc_geometry::extrinsics::{
+    camera_turn, marker_centre_px, solve_about_centre, solve_extrinsics, AnchoredMarker, CycleSighting, ExtrinsicsSolution,
+};
 use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::{
@@ -165,14 +167,16 @@ pub struct ExtrinsicsCore {
     move_frames: u32,
     camera_moved: bool,
     last_missing: Option<Vec<u32>>,
-    /// The markers the extrinsics in force were solved from (install or update), each with its
-    /// tube, and for a claw unseen since, its last sighting: a later update that sees fewer
-    /// claws solves from them too (the camera has not moved, so they still fit it). Cleared
-    /// when the camera moves.
-    solved_from: Vec<AnchoredMarker>,
+    /// The trusted claws of each cycle since the install or the camera last moved (at most
+    /// `WINDOW_CYCLES`): an update that sees fewer than every claw solves the camera's centre
+    /// from them all and its turn at each.
+    window: VecDeque<CycleSighting>,
     /// How long each extrinsics solve took, ns, until `take_solve_ns`.
     solve_ns: Vec<u64>,
 }
+
+/// Cycles whose claws hold the camera's centre in an update that sees fewer than every claw.
+const WINDOW_CYCLES: usize = 16;
 
 const RECENT_FRAMES: usize = 64;
 
@@ -211,7 +215,7 @@ impl ExtrinsicsCore {
             move_frames: 0,
             camera_moved: false,
             last_missing: None,
-            solved_from: Vec::new(),
+            window: VecDeque::new(),
             solve_ns: Vec::new(),
         }
     }
@@ -434,7 +438,7 @@ impl ExtrinsicsCore {
                 match self.solve(&found) {
                     Ok(s) => {
                         let current = self.adopt(&s, ExtrinsicsReason::Install, found.len(), input.sequence, input.capture_time_ns);
-                        self.solved_from = found.clone();
+                        self.window = VecDeque::from([CycleSighting { markers: found.clone(), start_rotation: s.camera_from_world.rotation }]);
                         self.known = install
                             .iter()
                             .map(|(claw, t)| (*claw, KnownTube { claw: *claw, row: t.row, col: t.col }))
@@ -639,7 +643,7 @@ impl ExtrinsicsCore {
                 }
             }
             if let Some((camera_from_world, rms_px, how)) = solved {
-                self.solved_from.clear();
+                self.window.clear();
                 let current = self.adopt_pose(
                     camera_from_world,
                     rms_px,
@@ -722,30 +726,44 @@ impl ExtrinsicsCore {
         if found.len() < 3 {
             return Some(self.kept(snapped, format!("{} snapped claws seen, the update needs 3", found.len())));
         }
-        // Three claws fix the camera less well than four (at 1080p, 31 px markers: the fourth
-        // claw came back 2 mm off after a cycle solved from three). The camera has not moved
-        // since the last solve, so its claws, in their tubes then, still fit it: solve from both.
-        let mut markers_used = found.clone();
-        let earlier = if found.len() < self.robot.claws.len() { self.solved_from.len() } else { 0 };
-        markers_used.extend(self.solved_from.iter().take(earlier).cloned());
-        match self.solve(&markers_used) {
-            Ok(s) => {
-                let current = self.adopt(&s, ExtrinsicsReason::DynamicUpdate, markers_used.len(), sequence, time);
-                // A claw unseen now keeps its last sighting for the next update: the camera has
-                // not moved since, and without it a claw hidden two cycles leaves the solve free
-                // where it stood (family scene 227: a claw back from under a hose 1.2 mm off).
-                let unseen_now = self.solved_from.iter().filter(|m| !found.iter().any(|f| f.claw.claw == m.claw.claw)).cloned().collect::<Vec<_>>();
-                self.solved_from = found.clone();
-                self.solved_from.extend(unseen_now);
+        // With a claw unseen, a full pose from three claws has no equation to spare, and their
+        // as-built markers go straight into it (at 1080p, 31-39 px markers, the fourth claw
+        // came back 1-2 mm off). The camera's head creeps as the robot steps: it turns, and
+        // stays where it is mounted. So the update solves one centre over the cycles since the
+        // camera last moved, and this cycle's turn about it.
+        let about = self.current.as_ref().expect("checked above").camera_from_world;
+        self.window.push_back(CycleSighting { markers: found.clone(), start_rotation: about.rotation });
+        if self.window.len() > WINDOW_CYCLES {
+            self.window.pop_front();
+        }
+        let partial = found.len() < self.robot.claws.len();
+        let solved = if partial {
+            let started = std::time::Instant::now();
+            let cycles: Vec<CycleSighting> = self.window.iter().cloned().collect();
+            let centre = Point3::from(about.inverse().translation);
+            let s = solve_about_centre(&self.camera, self.robot.marker_size_mm, &cycles, &centre, cycles.len() > 1)
+                .map(|s| (*s.camera_from_world.last().expect("one pose a cycle"), s.rms_px))
+                .map_err(|e| e.to_string());
+            self.solve_ns.push(started.elapsed().as_nanos() as u64);
+            s
+        } else {
+            self.solve(&found).map(|s| (s.camera_from_world, s.rms_px))
+        };
+        match solved {
+            Ok((camera_from_world, rms_px)) => {
+                let current = self.adopt_pose(camera_from_world, rms_px, ExtrinsicsReason::DynamicUpdate, found.len(), sequence, time);
                 self.rereference();
-                let with_earlier =
-                    if earlier > 0 { format!(" and the last solve's {earlier} (a claw unseen)") } else { String::new() };
+                let how = if partial {
+                    format!(" of {}: the camera's turn, about its centre from {} cycles", self.robot.claws.len(), self.window.len())
+                } else {
+                    String::new()
+                };
                 Some(Change {
                     message: format!(
-                        "cycle {}: dynamic update from {} snapped claws{with_earlier}, RMS {:.3} px",
+                        "cycle {}: dynamic update from {} snapped claws{how}, RMS {:.3} px",
                         snapped.cycle,
                         found.len(),
-                        s.rms_px
+                        rms_px
                     ),
                     current: Some(current),
                     missing_claws: Vec::new(),
@@ -1001,43 +1019,56 @@ mod tests {
         (moved, gait)
     }
 
-    /// An update that sees three claws also solves from the four the last solve used (the
-    /// camera has not moved): nearer the truth than the three alone. The unseen claw's
-    /// sighting stays for the update after, if it is still unseen.
+    /// An update that sees three claws solves the camera's turn about its centre: the head
+    /// crept between cycles, and the claw unseen comes back where the turned camera sees it,
+    /// nearer than a full pose solved from the three alone puts it.
     #[test]
-    fn an_update_from_three_claws_keeps_the_last_solves_four() {
+    fn an_update_from_three_claws_solves_the_cameras_turn() {
         let mut core = core(true);
         core.set_install(INSTALL.to_vec()).unwrap();
         core.frame(&input(0, jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 1), vec![]));
-        let (moved, mut gait) = every_claw_stepped();
-        gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() });
-        let seen = jittered(markers(&truth_pose(0.0), &moved[1..]), 0.3, 2);
-        core.frame(&input(5, seen.clone(), gait));
-        let change = core.snapped(&snapped_at(5, &moved[1..])).unwrap();
-        assert_eq!(change.reason, ExtrinsicsReason::DynamicUpdate);
-        assert!(change.message.contains("3 snapped claws and the last solve's 4"), "{}", change.message);
-        let centre = |p: &Pose| p.inverse().translation;
-        let pooled = (centre(&core.current().unwrap().camera_from_world) - centre(&truth_pose(0.0))).norm();
         let robot = RobotModel::paper_default();
-        let three: Vec<AnchoredMarker> = moved[1..]
-            .iter()
-            .zip(&seen)
-            .map(|((claw, tube), (_, corners))| AnchoredMarker {
-                claw: robot.claw(*claw).unwrap().clone(),
-                claw_mm: sheet().centre(*tube).unwrap(),
-                corners_px: *corners,
-            })
-            .collect();
-        let alone = solve_extrinsics(&camera(), 45.0, &three, None).unwrap();
-        let alone = (centre(&alone.camera_from_world) - centre(&truth_pose(0.0))).norm();
-        assert!(pooled < alone, "camera centre {pooled:.2} mm off pooled, {alone:.2} mm from three alone");
-        // Cycle 2, claw 1 still unseen: its install sighting is in the pool beside the three
-        // claws' sightings of cycle 1.
-        let (again, mut gait) = every_claw_stepped_on(&moved, 2);
-        gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 2, ..Default::default() });
-        core.frame(&input(10, jittered(markers(&truth_pose(0.0), &again[1..]), 0.3, 3), gait));
-        let change = core.snapped(&snapped_at(10, &again[1..])).unwrap();
-        assert!(change.message.contains("3 snapped claws and the last solve's 4"), "{}", change.message);
+        let claw1 = robot.claw(1).unwrap().clone();
+        // Where a pose sees claw 1's marker centre in a tube, against where the truth does.
+        let miss = |pose: &Pose, crept: &Pose, tube: TubeId| {
+            let at = sheet().centre(tube).unwrap();
+            let px = |p: &Pose| sgloc_geometry::extrinsics::project_claw_marker(&camera(), p, &claw1, &at).unwrap();
+            (px(pose) - px(crept)).norm()
+        };
+        let mut tubes = INSTALL.to_vec();
+        for cycle in 1..=2u32 {
+            // The head creeps 0.5 mrad a cycle; claw 1 is under a hose.
+            let crept = truth_pose(0.0005 * cycle as f64);
+            let (moved, mut gait) = every_claw_stepped_on(&tubes, cycle);
+            gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle, ..Default::default() });
+            let sequence = 5 * cycle as u64;
+            let seen = jittered(markers(&crept, &moved[1..]), 0.3, 2 + cycle as u64);
+            core.frame(&input(sequence, seen.clone(), gait));
+            let change = core.snapped(&snapped_at(sequence, &moved[1..])).unwrap();
+            assert_eq!(change.reason, ExtrinsicsReason::DynamicUpdate);
+            let how = format!("3 snapped claws of 4: the camera's turn, about its centre from {} cycles, RMS", cycle + 1);
+            assert!(change.message.contains(&how), "{}", change.message);
+            let three: Vec<AnchoredMarker> = moved[1..]
+                .iter()
+                .zip(&seen)
+                .map(|((claw, tube), (_, corners))| AnchoredMarker {
+                    claw: robot.claw(*claw).unwrap().clone(),
+                    claw_mm: sheet().centre(*tube).unwrap(),
+                    corners_px: *corners,
+                })
+                .collect();
+            let alone = solve_extrinsics(&camera(), 45.0, &three, None).unwrap().camera_from_world;
+            let turned = core.current().unwrap().camera_from_world;
+            let (turned_px, alone_px) = (miss(&turned, &crept, moved[0].1), miss(&alone, &crept, moved[0].1));
+            assert!(turned_px < 0.5 && turned_px < alone_px, "cycle {cycle}: claw 1 {turned_px:.2} px off turned, {alone_px:.2} px from three alone");
+            tubes = moved;
+        }
+        // All four seen again: a full solve, the centre free.
+        let (moved, mut gait) = every_claw_stepped_on(&tubes, 3);
+        gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 3, ..Default::default() });
+        core.frame(&input(15, jittered(markers(&truth_pose(0.0015), &moved), 0.3, 9), gait));
+        let change = core.snapped(&snapped_at(15, &moved)).unwrap();
+        assert!(change.message.contains("from 4 snapped claws, RMS"), "{}", change.message);
     }
 
     #[test]
