@@ -78,13 +78,6 @@ impl Problem for MarkerExtrinsics<'_> {
     }
 
     fn evaluate(&self, x: &PoseAndYaws, r: &mut [f64], mut jacobian: Option<&mut Mat<f64>>) -> bool {
-        if let Some(j) = jacobian.as_deref_mut() {
-            for row in 0..j.nrows() {
-                for col in 0..j.ncols() {
-                    j[(row, col)] = 0.0;
-                }
-            }
-        }
         for (i, m) in self.markers.iter().enumerate() {
             for (k, corner) in self.corners.iter().enumerate() {
                 let (w, d_yaw) = corner_world(&m.claw, &m.claw_mm, corner, x.yaws[i]);
@@ -308,13 +301,6 @@ impl Problem for AboutCentre<'_> {
     }
 
     fn evaluate(&self, x: &Centred, r: &mut [f64], mut jacobian: Option<&mut Mat<f64>>) -> bool {
-        if let Some(j) = jacobian.as_deref_mut() {
-            for row in 0..j.nrows() {
-                for col in 0..j.ncols() {
-                    j[(row, col)] = 0.0;
-                }
-            }
-        }
         let yaw_col0 = self.centre_dof() + 3 * self.cycles.len();
         let mut i = 0;
         for (k, cycle) in self.cycles.iter().enumerate() {

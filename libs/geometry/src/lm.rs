@@ -22,7 +22,8 @@ pub trait Problem {
         1
     }
     /// Fills `residuals`, and the Jacobian with respect to the update (rows: residuals,
-    /// columns: dof) when asked. Returns false where the residual is undefined (a point
+    /// columns: dof) when asked; it comes zeroed, so a sparse problem writes only what is not
+    /// zero. Returns false where the residual is undefined (a point
     /// behind the camera), which makes the solver reject the step.
     fn evaluate(&self, x: &Self::Params, residuals: &mut [f64], jacobian: Option<&mut Mat<f64>>) -> bool;
     fn retract(&self, x: &Self::Params, delta: &[f64]) -> Self::Params;
@@ -114,6 +115,14 @@ pub struct Report {
     pub covariance: Option<Mat<f64>>,
 }
 
+fn zero(j: &mut Mat<f64>) {
+    for col in 0..j.ncols() {
+        for row in 0..j.nrows() {
+            j[(row, col)] = 0.0;
+        }
+    }
+}
+
 fn cost(loss: &Loss, residuals: &[f64], block: usize) -> f64 {
     0.5 * residuals.chunks(block).map(|b| loss.rho(b.iter().map(|v| v * v).sum())).sum::<f64>()
 }
@@ -171,6 +180,7 @@ pub fn solve<P: Problem>(problem: &P, x0: P::Params, options: &Options) -> Resul
                     let decrease = current_cost - trial_cost;
                     x = candidate;
                     std::mem::swap(&mut r, &mut trial_r);
+                    zero(&mut j);
                     problem.evaluate(&x, &mut r, Some(&mut j));
                     let converged_cost = decrease <= options.cost_tolerance * current_cost.max(f64::MIN_POSITIVE);
                     current_cost = trial_cost;
