@@ -23,8 +23,8 @@ pub trait Problem {
     }
     /// Fills `residuals`, and the Jacobian with respect to the update (rows: residuals,
     /// columns: dof) when asked; it comes zeroed, so a sparse problem writes only what is not
-    /// zero. Returns false where the residual is undefined (a point
-    /// behind the camera), which makes the solver reject the step.
+    /// zero. Returns false where the residual is undefined (a point behind the camera), which
+    /// makes the solver reject the step.
     fn evaluate(&self, x: &Self::Params, residuals: &mut [f64], jacobian: Option<&mut Mat<f64>>) -> bool;
     fn retract(&self, x: &Self::Params, delta: &[f64]) -> Self::Params;
 }

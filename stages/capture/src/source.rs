@@ -172,12 +172,12 @@ const STREAM_OPEN_TIMEOUT_MS: i32 = 10_000;
 /// or back from a reboot, is read within a fifth of a second of being there, and attempts on
 /// one still down back off to the configured delay.
 const FIRST_RETRY: Duration = Duration::from_millis(100);
+const STREAM_READ_TIMEOUT_MS: i32 = 3_000;
 
 /// The delay before the first attempt after a live source went (or before it was opened).
 fn first_retry(retry_max: Duration) -> Duration {
     FIRST_RETRY.min(retry_max)
 }
-const STREAM_READ_TIMEOUT_MS: i32 = 3_000;
 
 fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
     let capture = match spec {
