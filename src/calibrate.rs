@@ -4,7 +4,10 @@
 //! stage is still waiting for).
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use sgloc_msgs::{CameraExtrinsics, ExtrinsicsReason, InstallClaw, InstallEntry, MAX_CLAWS};
+use sgloc_msgs::{
+    CameraExtrinsics, ExtrinsicsReason, InstallCheck, InstallClaw, InstallEntry, InstallVerdict, INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED,
+    INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN, INSTALL_CLAW_WORST_FIT, INSTALL_DRY_RUN, INSTALL_FROM_SHEET, MAX_CLAWS,
+};
 use sgloc_runtime::ports::{create_node, InputPort, MessageInput, MessageOutput, OutputPort};
 use sgloc_runtime::{run_config, PipelineConfig};
 use std::path::Path;
@@ -114,13 +117,82 @@ pub fn show(run_id: &str, config_path: &Path, stage: &str, timeout: Duration) ->
     bail!("run `{run_id}`: nothing on `{extrinsics_topic}` (is the pipeline running?)")
 }
 
-pub fn run(run_id: &str, claws: &[String], config_path: &Path, stage: &str, timeout: Duration) -> Result<ExitCode> {
-    let entry = entry(claws)?;
+/// What the operator asks of the running pipeline.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Request {
+    /// Install these claws' tubes (`CLAW=ROW,COL`), checked against the sheet.
+    Entry(Vec<String>),
+    /// Print the tubes the sheet sees the claws in; install nothing.
+    AskSheet,
+    /// Install the tubes the sheet sees the claws in.
+    FromSheet,
+}
+
+/// The extrinsics stage's `install_check` output topic, when the pipeline has one.
+fn check_topic(config_path: &Path, stage: &str) -> Result<Option<String>> {
+    let config = PipelineConfig::load(config_path)?;
+    Ok(config.stages.get(stage).and_then(|s| s.outputs.get("install_check").cloned()))
+}
+
+fn latest_check(checks: &MessageInput<InstallCheck>) -> Result<Option<InstallCheck>> {
+    let mut last = None;
+    checks.receive_each(&mut |s| {
+        if let Ok(c) = s.and_then(|s| s.message::<InstallCheck>().copied().map_err(|e| e.to_string())) {
+            last = Some(c);
+        }
+    })?;
+    Ok(last)
+}
+
+/// Each claw of a check, a line each: entered, seen, agreement.
+pub fn describe_check(c: &InstallCheck) -> Vec<String> {
+    let tube = |row: i32, col: i32| format!("R{row}C{col}");
+    c.claws()
+        .iter()
+        .map(|k| {
+            let entered = (k.flags & INSTALL_CLAW_ENTERED != 0).then(|| tube(k.entered_row, k.entered_col));
+            let seen = (k.flags & INSTALL_CLAW_PLACED != 0).then(|| tube(k.sheet_row, k.sheet_col));
+            let mut line = format!("claw {}:", k.claw);
+            if let Some(e) = &entered {
+                line += &format!(" entered {e},");
+            }
+            line += &match (&seen, k.flags & INSTALL_CLAW_SEEN != 0) {
+                (Some(s), _) => format!(" the sheet sees it in {s}"),
+                (None, true) => " the sheet cannot place it".to_owned(),
+                (None, false) => " its marker is not seen".to_owned(),
+            };
+            if k.flags & INSTALL_CLAW_DISAGREES != 0 {
+                line += "  <-- DISAGREES";
+            }
+            if k.marker_rms_px > 0.0 {
+                line += &format!(" (marker fits to {:.2} px)", k.marker_rms_px);
+            }
+            if k.flags & INSTALL_CLAW_WORST_FIT != 0 {
+                line += "  <-- FITS WORST";
+            }
+            line
+        })
+        .collect()
+}
+
+pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, timeout: Duration) -> Result<ExitCode> {
+    let entry = match request {
+        Request::Entry(claws) => entry(claws)?,
+        Request::AskSheet | Request::FromSheet => {
+            let dry = if *request == Request::AskSheet { INSTALL_DRY_RUN } else { 0 };
+            InstallEntry { flags: INSTALL_FROM_SHEET | dry, capture_time_ns: now_ns(), ..Default::default() }
+        }
+    };
     let (install_topic, extrinsics_topic) = topics(config_path, stage)?;
+    let check_topic = check_topic(config_path, stage)?;
+    if check_topic.is_none() && !matches!(request, Request::Entry(_)) {
+        bail!("{}: stage `{stage}` has no `install_check` output: the sheet's tubes cannot be read back", config_path.display());
+    }
     let iox = run_config(run_id)?;
     require_live(run_id)?;
     let node = create_node(&format!("calibrate-{}", std::process::id()), &iox)?;
     let results = MessageInput::<CameraExtrinsics>::open(&node, "extrinsics", &extrinsics_topic)?;
+    let checks = check_topic.as_deref().map(|t| MessageInput::<InstallCheck>::open(&node, "install_check", t)).transpose()?;
     let output = MessageOutput::<InstallEntry>::open(&node, &install_topic)?;
     let started = Instant::now();
     // The stage must be up and listening: a pipeline that is not running has no reader.
@@ -130,31 +202,93 @@ pub fn run(run_id: &str, claws: &[String], config_path: &Path, stage: &str, time
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    // What the stage had before (latched): the answer to this entry is a newer version.
+    // What the stage had before (latched): the answer to this entry is newer.
     std::thread::sleep(Duration::from_millis(100));
     let before = latest(&results)?.map_or(0, |e| e.version);
+    let check_before = match &checks {
+        Some(c) => latest_check(c)?,
+        None => None,
+    };
     output.send(&entry).context("cannot send the install entry")?;
-    let text: Vec<String> = entry.claws().iter().map(|c| format!("claw {} R{}C{}", c.claw, c.tube_row, c.tube_col)).collect();
-    eprintln!("sgloc calibrate: sent to run {run_id}: {}", text.join(", "));
+    match request {
+        Request::Entry(_) => {
+            let text: Vec<String> = entry.claws().iter().map(|c| format!("claw {} R{}C{}", c.claw, c.tube_row, c.tube_col)).collect();
+            eprintln!("sgloc calibrate: sent to run {run_id}: {}", text.join(", "));
+        }
+        Request::AskSheet => eprintln!("sgloc calibrate: asked run {run_id} which tubes the sheet sees the claws in"),
+        Request::FromSheet => eprintln!("sgloc calibrate: asked run {run_id} to install the tubes the sheet sees"),
+    }
     let mut last_missing = None;
+    let mut answer: Option<InstallCheck> = None;
     while started.elapsed() < timeout {
-        if let Some(e) = latest(&results)? {
+        if let Some(c) = &checks {
+            if let Some(check) = latest_check(c)? {
+                if check_before.is_none_or(|b| b != check) {
+                    answer = Some(check);
+                }
+            }
+        }
+        if let Some(check) = &answer {
+            let verdict = InstallVerdict::from_u32(check.verdict);
+            match verdict {
+                Some(InstallVerdict::Proposed) => {
+                    println!("the sheet sees the claws in these tubes (nothing installed):");
+                    for line in describe_check(check) {
+                        println!("  {line}");
+                    }
+                    println!("install them: sgloc calibrate {run_id} --confirm");
+                    return Ok(ExitCode::SUCCESS);
+                }
+                Some(InstallVerdict::RefusedBySheet | InstallVerdict::RefusedResidual | InstallVerdict::SheetCannotSay) | None => {
+                    let name = verdict.map_or("unknown verdict", InstallVerdict::name);
+                    eprintln!("sgloc calibrate: REFUSED ({name}); nothing is installed:");
+                    for line in describe_check(check) {
+                        eprintln!("  {line}");
+                    }
+                    if check.pattern_shifted != 0 {
+                        eprintln!(
+                            "  the whole pattern is moved by {:+} rows and {:+} columns: the count is off, not one claw",
+                            check.shift_rows, check.shift_cols
+                        );
+                    }
+                    if check.rms_px > 0.0 {
+                        eprintln!("  the solve from the entry left {:.2} px RMS", check.rms_px);
+                    }
+                    return Ok(ExitCode::from(3));
+                }
+                Some(InstallVerdict::Verified | InstallVerdict::Unverified) => {
+                    if let Some(e) = latest(&results)?.filter(|e| e.version > before) {
+                        for line in describe_check(check) {
+                            println!("  {line}");
+                        }
+                        if verdict == Some(InstallVerdict::Unverified) {
+                            eprintln!("sgloc calibrate: UNVERIFIED: the sheet could not confirm these tubes; they rest on the entry alone");
+                        }
+                        println!("{}", describe(&e));
+                        return Ok(ExitCode::SUCCESS);
+                    }
+                }
+            }
+        } else if let Some(e) = latest(&results)? {
             match ExtrinsicsReason::from_u32(e.reason) {
-                Some(ExtrinsicsReason::Install) if e.version > before => {
+                // A pipeline without an install check says only this.
+                Some(ExtrinsicsReason::Install) if e.version > before && checks.is_none() => {
                     println!("{}", describe(&e));
                     return Ok(ExitCode::SUCCESS);
                 }
                 Some(ExtrinsicsReason::Waiting) if last_missing != Some(e.missing_claws_mask) => {
                     last_missing = Some(e.missing_claws_mask);
                     let missing: Vec<u32> = (0..32).filter(|b| e.missing_claws_mask & (1 << b) != 0).map(|b| b + 1).collect();
-                    eprintln!("sgloc calibrate: waiting: the markers of claws {missing:?} are not seen (three are needed)");
+                    if !missing.is_empty() {
+                        eprintln!("sgloc calibrate: waiting: the markers of claws {missing:?} are not seen (three are needed)");
+                    }
                 }
                 _ => {}
             }
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    bail!("no extrinsics from the install entry within {timeout:?}")
+    bail!("no answer to the install entry within {timeout:?}")
 }
 
 #[cfg(test)]

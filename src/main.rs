@@ -52,9 +52,13 @@ enum Commands {
     Calibrate {
         /// The run id of the running pipeline.
         run: String,
-        /// A claw's tube, CLAW=ROW,COL (at least three).
-        #[arg(long = "claw", value_name = "CLAW=ROW,COL", required_unless_present = "show")]
+        /// A claw's tube, CLAW=ROW,COL (at least three); checked against the tubes the
+        /// sheet sees. Without any: print the tubes the sheet sees the claws in.
+        #[arg(long = "claw", value_name = "CLAW=ROW,COL")]
         claws: Vec<String>,
+        /// With no --claw: install the tubes the sheet sees the claws in.
+        #[arg(long, conflicts_with_all = ["claws", "show"])]
+        confirm: bool,
         /// Send nothing: print the extrinsics the running pipeline uses now.
         #[arg(long, conflicts_with = "claws")]
         show: bool,
@@ -317,12 +321,17 @@ fn main() -> ExitCode {
 
 fn real_main() -> Result<ExitCode> {
     match Cli::parse().command {
-        Commands::Calibrate { run, claws, show, config, stage, timeout } => {
+        Commands::Calibrate { run, claws, confirm, show, config, stage, timeout } => {
             let timeout = std::time::Duration::from_secs_f64(timeout);
             if show {
                 calibrate::show(&run, &config, &stage, timeout)
             } else {
-                calibrate::run(&run, &claws, &config, &stage, timeout)
+                let request = match (claws.is_empty(), confirm) {
+                    (false, _) => calibrate::Request::Entry(claws),
+                    (true, true) => calibrate::Request::FromSheet,
+                    (true, false) => calibrate::Request::AskSheet,
+                };
+                calibrate::run(&run, &request, &config, &stage, timeout)
             }
         }
         Commands::Run { check: true, config, .. } => {

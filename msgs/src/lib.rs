@@ -918,6 +918,202 @@ impl InstallEntry {
 
 impl_message!(InstallEntry, "install_entry", LATCHED_QOS, counts { claw_count <= MAX_CLAWS });
 
+// ---------------------------------------------------------------------------------------------
+// The tube sheet as a second witness
+
+/// How far the sheet stage could place the camera (`SheetRegistration::state`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SheetState {
+    /// No lattice of tube openings in view (or too few openings to fit one).
+    NotInView = 0,
+    /// The lattice is fitted but its place on the sheet is not unique: the view holds no
+    /// outline, lane, plug or missing tube that tells one placement from another.
+    Relative = 1,
+    /// The lattice is registered on the site's sheet: one placement explains the view clearly
+    /// better than any other.
+    Absolute = 2,
+}
+
+impl SheetState {
+    pub fn from_u32(value: u32) -> Option<Self> {
+        [Self::NotInView, Self::Relative, Self::Absolute].into_iter().find(|s| *s as u32 == value)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::NotInView => "not_in_view",
+            Self::Relative => "relative",
+            Self::Absolute => "absolute",
+        }
+    }
+}
+
+/// `SheetRegistration::margin_cells` when no other placement fits at all.
+pub const SHEET_MARGIN_UNBOUNDED: u32 = u32::MAX;
+
+/// The camera placed on the tube sheet from the tube openings it sees (the `sheet` topic,
+/// latched): the sheet stage's answer for one frame, independent of the markers and of the
+/// operator's install entry.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/SheetRegistration/v1")]
+pub struct SheetRegistration {
+    /// The frame the openings were found in.
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    pub flags: u32,
+    /// A `SheetState` value.
+    pub state: u32,
+    /// Dark, round blobs the size of a tube opening.
+    pub openings_found: u32,
+    /// Openings on the fitted lattice (the points of the pose fit).
+    pub openings_matched: u32,
+    /// Cells seen without an opening (cladding or a plug): what tells placements apart.
+    pub informative_cells: u32,
+    /// Cells the registered placement does not explain.
+    pub unexplained_cells: u32,
+    /// How many more cells the runner-up placement fails to explain
+    /// (`SHEET_MARGIN_UNBOUNDED`: no other placement fits).
+    pub margin_cells: u32,
+    /// The lattice's turn on the sheet, in steps of 60° (triangular) or 90° (square).
+    pub lattice_turn: u32,
+    /// RMS reprojection error of the matched openings, px.
+    pub rms_px: f64,
+    /// `camera_from_world` as OpenCV rvec / tvec (world: tube sheet, mm); valid when `state`
+    /// is `Absolute`. When `Relative` it places the camera on the best placement, which is one
+    /// of several.
+    pub camera_rvec: [f64; 3],
+    pub camera_tvec_mm: [f64; 3],
+    /// The camera centre in the world, mm.
+    pub camera_position_mm: [f64; 3],
+    /// Covariance of `camera_from_world`'s update (ω rad, v mm; left-composed as the LM's),
+    /// the upper triangle of the 6x6 row by row (21 values), for the matched openings' fit
+    /// residual.
+    pub covariance: [f64; 21],
+    /// How long the frame took the sheet stage, ns.
+    pub duration_ns: u64,
+}
+
+impl_message!(SheetRegistration, "sheet_registration", LATCHED_QOS);
+
+/// `InstallEntry::flags`: take each claw's tube from the sheet's registration (the entry lists
+/// no claws).
+pub const INSTALL_FROM_SHEET: u32 = 2;
+/// `InstallEntry::flags`: only say what the entry would install (an `InstallCheck` comes
+/// back); nothing is installed.
+pub const INSTALL_DRY_RUN: u32 = 4;
+
+/// What became of an install entry (`InstallCheck::verdict`).
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InstallVerdict {
+    /// Installed, every claw's tube confirmed by the sheet.
+    Verified = 1,
+    /// Installed, but the sheet could not confirm it (its registration only relative, or no
+    /// sheet stage): the run's tubes rest on the entry alone.
+    Unverified = 2,
+    /// Refused: a claw's entered tube is not the tube the sheet sees it in.
+    RefusedBySheet = 3,
+    /// Refused: the markers do not fit the entered tubes (a solve residual far above the
+    /// corner noise).
+    RefusedResidual = 4,
+    /// A dry run: the tubes the sheet sees the claws in (nothing installed).
+    Proposed = 5,
+    /// An install from the sheet that the sheet cannot give (its registration is not absolute,
+    /// or too few claws' markers are seen): nothing installed.
+    SheetCannotSay = 6,
+}
+
+impl InstallVerdict {
+    pub fn from_u32(value: u32) -> Option<Self> {
+        [Self::Verified, Self::Unverified, Self::RefusedBySheet, Self::RefusedResidual, Self::Proposed, Self::SheetCannotSay]
+            .into_iter()
+            .find(|v| *v as u32 == value)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Verified => "verified",
+            Self::Unverified => "unverified",
+            Self::RefusedBySheet => "refused_by_sheet",
+            Self::RefusedResidual => "refused_residual",
+            Self::Proposed => "proposed",
+            Self::SheetCannotSay => "sheet_cannot_say",
+        }
+    }
+
+    /// Whether the entry was installed.
+    pub fn installed(self) -> bool {
+        matches!(self, Self::Verified | Self::Unverified)
+    }
+}
+
+/// `InstallCheckClaw::flags`: the claw's marker was seen in the install frame.
+pub const INSTALL_CLAW_SEEN: u32 = 1;
+/// The sheet sees the claw in its entered tube.
+pub const INSTALL_CLAW_AGREES: u32 = 2;
+/// The sheet sees the claw in another tube (`sheet_row`, `sheet_col`).
+pub const INSTALL_CLAW_DISAGREES: u32 = 4;
+/// The claw whose marker fits the entry worst.
+pub const INSTALL_CLAW_WORST_FIT: u32 = 8;
+/// The entry gave this claw a tube (`entered_row`, `entered_col`).
+pub const INSTALL_CLAW_ENTERED: u32 = 16;
+/// The sheet places the claw in `sheet_row`, `sheet_col`.
+pub const INSTALL_CLAW_PLACED: u32 = 32;
+
+/// One claw of an install check: the tube entered and the tube the sheet sees it in.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/InstallCheckClaw/v1")]
+pub struct InstallCheckClaw {
+    pub claw: u32,
+    /// `INSTALL_CLAW_*` bits.
+    pub flags: u32,
+    pub entered_row: i32,
+    pub entered_col: i32,
+    /// Valid with `INSTALL_CLAW_PLACED`.
+    pub sheet_row: i32,
+    pub sheet_col: i32,
+    /// RMS reprojection error of the claw's marker under the solve from the entry, px (0 when
+    /// not solved).
+    pub marker_rms_px: f64,
+}
+
+/// The extrinsics stage's answer to an install entry (the `install_check` topic, latched):
+/// installed or refused, and each claw's entered and seen tube.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("sgloc/InstallCheck/v1")]
+pub struct InstallCheck {
+    /// The frame the entry was checked on.
+    pub sequence: u64,
+    pub capture_time_ns: u64,
+    pub flags: u32,
+    /// An `InstallVerdict` value.
+    pub verdict: u32,
+    pub claw_count: u32,
+    /// The sheet's `SheetState` at the check.
+    pub sheet_state: u32,
+    /// 1 when every claw seen is off by the same step: the whole pattern moved (`shift_rows`,
+    /// `shift_cols`: the entry minus the sheet).
+    pub pattern_shifted: u32,
+    pub shift_rows: i32,
+    pub shift_cols: i32,
+    pub reserved: u32,
+    /// RMS corner reprojection error of the solve from the entry, px (0 when not solved).
+    pub rms_px: f64,
+    pub claws: [InstallCheckClaw; MAX_CLAWS],
+}
+
+impl InstallCheck {
+    pub fn claws(&self) -> &[InstallCheckClaw] {
+        &self.claws[..(self.claw_count as usize).min(MAX_CLAWS)]
+    }
+}
+
+impl_message!(InstallCheck, "install_check", LATCHED_QOS, counts { claw_count <= MAX_CLAWS });
+
 /// Suffix of the event service paired with each pub/sub service.
 pub const EVENT_SUFFIX: &str = "/event";
 
@@ -968,6 +1164,11 @@ mod tests {
         assert_eq!(size_of::<GuideTube>(), 32);
         assert_eq!(size_of::<RobotPose>(), 48 + 32 + 32 * MAX_LEGS + 64);
         assert_eq!(size_of::<InstallEntry>(), 24 + 16 * MAX_CLAWS);
+        assert_eq!(size_of::<SheetRegistration>(), 48 + 8 + 72 + 8 * 21 + 8);
+        assert_eq!(SheetState::from_u32(2), Some(SheetState::Absolute));
+        assert_eq!(size_of::<InstallCheckClaw>(), 4 * 6 + 8);
+        assert_eq!(size_of::<InstallCheck>(), 48 + 8 + 32 * MAX_CLAWS);
+        assert_eq!(InstallVerdict::from_u32(3), Some(InstallVerdict::RefusedBySheet));
         assert_eq!(ExtrinsicsReason::from_u32(3), Some(ExtrinsicsReason::CameraMoved));
         assert_eq!(Verdict::from_u32(2), Some(Verdict::Corrected));
         assert_eq!(PoseSource::from_u32(3).map(PoseSource::name), Some("kinematics_only"));
@@ -982,6 +1183,7 @@ mod tests {
         assert_eq!(type_name_of::<RobotPose>(), "sgloc/RobotPose/v1");
         assert_eq!(type_name_of::<GaitEvent>(), "sgloc/GaitEvent/v2");
         assert_eq!(type_name_of::<GroundTruth>(), "sgloc/GroundTruth/v1");
+        assert_eq!(type_name_of::<SheetRegistration>(), "sgloc/SheetRegistration/v1");
     }
 
     #[test]

@@ -14,6 +14,7 @@ pub mod extrinsics;
 pub mod lm;
 pub mod pose;
 pub mod robot;
+pub mod registration;
 pub mod tubesheet;
 
 pub use camera::{CameraModel, Distortion};

@@ -14,6 +14,8 @@ use sgloc_msgs::{
     ClawEstimates, ClawMethod, ClawObservation, ExtrinsicsReason, GaitEvent, GaitEventKind, SnappedClaws, CLAW_AMBIGUOUS, CLAW_CORRECTED, CLAW_NEEDS_REVIEW,
     CLAW_ANCHORED, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, EVENT_CYCLE_STARTED, MAX_CLAWS,
 };
+use crate::install::{self, PendingInstall, SheetFix};
+use sgloc_msgs::{InstallCheck, InstallVerdict, SheetState};
 use std::collections::{BTreeMap, VecDeque};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
@@ -45,6 +47,11 @@ pub struct Settings {
     pub camera_move_threshold_px: f64,
     /// Consecutive frames the shift must last.
     pub camera_move_frames: u32,
+    /// An install solve with a larger RMS corner error is refused, px (the markers do not
+    /// stand where the entry puts their claws).
+    pub max_install_rms_px: f64,
+    /// A sheet stage feeds this one: an install waits for its answer and is checked by it.
+    pub sheet_connected: bool,
 }
 
 /// A claw whose tube is known and which has stayed anchored since.
@@ -124,6 +131,8 @@ pub struct FrameOutput {
     /// Cycles completed and a claw released again before this frame: no frame showed the
     /// claws in the tubes they left them in, so they have no check.
     pub unchecked_cycles: Vec<u32>,
+    /// The answer to an install entry handled on this frame.
+    pub install_check: Option<InstallCheck>,
 }
 
 /// What a restarted stage takes up (`<run>/extrinsics.state.json`).
@@ -148,8 +157,10 @@ pub struct ExtrinsicsCore {
     sheet: TubeSheet,
     settings: Settings,
     current: Option<Current>,
-    /// The operator's entry, until it is solved.
-    install: Option<Vec<(u32, TubeId)>>,
+    /// The operator's entry, until it is solved (or refused).
+    install: Option<PendingInstall>,
+    /// The sheet stage's latest placement of the camera.
+    sheet_fix: Option<SheetFix>,
     /// Claws in known tubes.
     known: BTreeMap<u32, KnownTube>,
     /// Claws anchored since they were referenced, for the camera-move watch.
@@ -206,6 +217,7 @@ impl ExtrinsicsCore {
             settings,
             current: None,
             install: None,
+            sheet_fix: None,
             known: BTreeMap::new(),
             standing: BTreeMap::new(),
             settling: BTreeMap::new(),
@@ -250,9 +262,33 @@ impl ExtrinsicsCore {
         if claws.len() < 3 {
             return Err(format!("{} claws given: the install entry needs at least 3", claws.len()));
         }
-        self.install = Some(claws);
+        self.install = Some(PendingInstall::Entry(claws));
         self.last_missing = None;
         Ok(())
+    }
+
+    /// An install with no count: each claw's tube from the sheet's registration (`dry_run`:
+    /// only say which, as an `InstallCheck` with the verdict `Proposed`).
+    pub fn set_install_from_sheet(&mut self, dry_run: bool) {
+        self.install = Some(PendingInstall::FromSheet { dry_run });
+        self.last_missing = None;
+    }
+
+    /// The sheet stage's latest placement of the camera.
+    pub fn set_sheet(&mut self, fix: SheetFix) {
+        self.sheet_fix = Some(fix);
+    }
+
+    pub fn sheet_fix(&self) -> Option<&SheetFix> {
+        self.sheet_fix.as_ref()
+    }
+
+    /// Whether a frame must wait for the sheet's answer before it is handled: an install is
+    /// pending, a sheet stage feeds this one and it has not yet answered for this frame or a
+    /// later one (the sheet takes frames at its own pace; the install is checked on a frame
+    /// the sheet saw).
+    pub fn install_waits_for_sheet(&self, sequence: u64) -> bool {
+        self.install.is_some() && self.settings.sheet_connected && self.sheet_fix.is_none_or(|f| f.sequence < sequence)
     }
 
     pub fn install_pending(&self) -> bool {
@@ -432,44 +468,9 @@ impl ExtrinsicsCore {
         self.standing.retain(|claw, _| anchored(*claw));
         self.last_frame.retain(|claw, _| anchored(*claw));
 
-        if let Some(install) = self.install.clone() {
-            let (found, missing) = self.anchored_markers(&install, &input.markers);
-            if found.len() >= 3 {
-                match self.solve(&found) {
-                    Ok(s) => {
-                        let current = self.adopt(&s, ExtrinsicsReason::Install, found.len(), input.sequence, input.capture_time_ns);
-                        self.window = VecDeque::from([CycleSighting { markers: found.clone(), start_rotation: s.camera_from_world.rotation }]);
-                        self.known = install
-                            .iter()
-                            .map(|(claw, t)| (*claw, KnownTube { claw: *claw, row: t.row, col: t.col }))
-                            .collect();
-                        self.rereference();
-                        self.standing.clear();
-                        self.reference_new(&input.markers, anchored, true);
-                        self.install = None;
-                        changes.push(Change {
-                            message: format!(
-                                "install: extrinsics from {} markers, RMS {:.3} px{}",
-                                found.len(),
-                                s.rms_px,
-                                if missing.is_empty() { String::new() } else { format!(" (claws {missing:?} not seen)") }
-                            ),
-                            current: Some(current),
-                            missing_claws: missing,
-                            reason: ExtrinsicsReason::Install,
-                            sequence: input.sequence,
-                            capture_time_ns: input.capture_time_ns,
-                        });
-                    }
-                    Err(e) => changes.push(self.waiting(input, missing, format!("install: the solve failed: {e}"))),
-                }
-            } else if self.last_missing.as_ref() != Some(&missing) {
-                self.last_missing = Some(missing.clone());
-                let message = format!(
-                    "install entry waits for three of its claws' markers in one frame: the markers of claws {missing:?} are not seen"
-                );
-                changes.push(self.waiting(input, missing, message));
-            }
+        let mut install_check = None;
+        if let Some(pending) = self.install.clone() {
+            install_check = self.try_install(input, &pending, &anchored, &mut changes);
         }
 
         let shift_px = self.watch_camera(input, &mut changes);
@@ -533,7 +534,165 @@ impl ExtrinsicsCore {
         while self.recent.len() > RECENT_FRAMES {
             self.recent.pop_front();
         }
-        FrameOutput { estimates, changes, claws, shift_px, claw_estimate_ns, unchecked_cycles }
+        FrameOutput { estimates, changes, claws, shift_px, claw_estimate_ns, unchecked_cycles, install_check }
+    }
+
+    /// The pending install on this frame: checked against the sheet, solved, and refused when
+    /// the sheet sees a claw elsewhere or the markers do not fit the entry.
+    fn try_install(
+        &mut self,
+        input: &FrameInput,
+        pending: &PendingInstall,
+        anchored: &dyn Fn(u32) -> bool,
+        changes: &mut Vec<Change>,
+    ) -> Option<InstallCheck> {
+        let (sequence, time) = (input.sequence, input.capture_time_ns);
+        let mut check = install::check(
+            &self.camera,
+            &self.robot,
+            &self.sheet,
+            self.sheet_fix.as_ref(),
+            pending,
+            &input.markers,
+            anchored,
+            self.settings.corner_sigma_px,
+        );
+        let state = check.sheet_state;
+        let tubes = match pending {
+            PendingInstall::Entry(claws) => claws.clone(),
+            PendingInstall::FromSheet { dry_run } => {
+                let seen = check.sheet_tubes();
+                if seen.len() >= 3 && !dry_run {
+                    seen
+                } else {
+                    let listed: Vec<String> = seen.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+                    if *dry_run {
+                        self.install = None;
+                    }
+                    let (verdict, message) = if seen.len() >= 3 {
+                        (InstallVerdict::Proposed, format!("the sheet sees {} (nothing installed: confirm to install)", listed.join(", ")))
+                    } else {
+                        (
+                            InstallVerdict::SheetCannotSay,
+                            format!(
+                                "install from the sheet: the sheet's registration is {} and places {} claws ({}); it needs three, registered absolutely",
+                                state.name(),
+                                seen.len(),
+                                if listed.is_empty() { "none".to_owned() } else { listed.join(", ") }
+                            ),
+                        )
+                    };
+                    let missing: Vec<u32> = self.robot.claws.iter().map(|c| c.claw).filter(|c| !seen.iter().any(|(s, _)| s == c)).collect();
+                    if *dry_run || self.last_missing.as_ref() != Some(&missing) {
+                        self.last_missing = Some(missing.clone());
+                        changes.push(self.waiting(input, missing, message));
+                        return Some(install::message(&check, verdict, 0.0, sequence, time));
+                    }
+                    return None;
+                }
+            }
+        };
+        let disagreeing: Vec<u32> = check.disagreeing().map(|c| c.claw).collect();
+        if !disagreeing.is_empty() {
+            self.install = None;
+            self.last_missing = None;
+            changes.push(self.waiting(input, disagreeing, install::refusal(&check)));
+            return Some(install::message(&check, InstallVerdict::RefusedBySheet, 0.0, sequence, time));
+        }
+        let (found, missing) = self.anchored_markers(&tubes, &input.markers);
+        if found.len() < 3 {
+            if self.last_missing.as_ref() != Some(&missing) {
+                self.last_missing = Some(missing.clone());
+                let message = format!(
+                    "install entry waits for three of its claws' markers in one frame: the markers of claws {missing:?} are not seen"
+                );
+                changes.push(self.waiting(input, missing, message));
+            }
+            return None;
+        }
+        let s = match self.solve(&found) {
+            Ok(s) => s,
+            Err(e) => {
+                changes.push(self.waiting(input, missing, format!("install: the solve failed: {e}")));
+                return None;
+            }
+        };
+        for (m, rms) in found.iter().zip(&s.marker_rms_px) {
+            if let Some(c) = check.claws.iter_mut().find(|c| c.claw == m.claw.claw) {
+                c.marker_rms_px = *rms;
+            }
+        }
+        if s.rms_px > self.settings.max_install_rms_px {
+            // The claw that does not fit: the one whose leaving out lets the others fit (the
+            // solve spreads one wrong tube over every marker, so the largest residual need not
+            // be its own); failing that, the largest residual.
+            let limit = self.settings.max_install_rms_px;
+            let left_out = (found.len() >= 4)
+                .then(|| {
+                    (0..found.len())
+                        .filter_map(|k| {
+                            let others: Vec<AnchoredMarker> = found.iter().enumerate().filter(|(i, _)| *i != k).map(|(_, m)| m.clone()).collect();
+                            self.solve(&others).ok().map(|o| (k, o.rms_px))
+                        })
+                        .min_by(|a, b| a.1.total_cmp(&b.1))
+                        .filter(|(_, rms)| *rms <= limit)
+                })
+                .flatten();
+            let (worst, how) = match left_out {
+                Some((k, rms)) => (found[k].claw.claw, format!("the other claws fit to {rms:.2} px without it")),
+                None => {
+                    let (m, r) = found.iter().zip(&s.marker_rms_px).max_by(|a, b| a.1.total_cmp(b.1)).expect("three markers");
+                    (m.claw.claw, format!("its marker fits worst ({r:.2} px); more than one claw may be off"))
+                }
+            };
+            if let Some(c) = check.claws.iter_mut().find(|c| c.claw == worst) {
+                c.worst_fit = true;
+            }
+            let tube = tubes.iter().find(|(c, _)| *c == worst).map(|(_, t)| *t).expect("an entered claw");
+            self.install = None;
+            self.last_missing = None;
+            changes.push(self.waiting(
+                input,
+                vec![worst],
+                format!(
+                    "install entry refused: the markers do not fit the entered tubes (RMS {:.2} px, over the {limit:.2} px an entry may leave): claw {worst} does not fit ({how}); check claw {worst}'s tube {tube}. Nothing is installed",
+                    s.rms_px
+                ),
+            ));
+            return Some(install::message(&check, InstallVerdict::RefusedResidual, s.rms_px, sequence, time));
+        }
+        let verified = state == SheetState::Absolute && found.iter().all(|m| check.claws.iter().any(|c| c.claw == m.claw.claw && c.sheet.is_some()));
+        let verdict = if verified { InstallVerdict::Verified } else { InstallVerdict::Unverified };
+        let current = self.adopt(&s, ExtrinsicsReason::Install, found.len(), sequence, time);
+        self.window = VecDeque::from([CycleSighting { markers: found.clone(), start_rotation: s.camera_from_world.rotation }]);
+        self.known = tubes.iter().map(|(claw, t)| (*claw, KnownTube { claw: *claw, row: t.row, col: t.col })).collect();
+        self.rereference();
+        self.standing.clear();
+        self.reference_new(&input.markers, anchored, true);
+        self.install = None;
+        let source = match pending {
+            PendingInstall::Entry(_) => "the entry",
+            PendingInstall::FromSheet { .. } => "the sheet",
+        };
+        let witness = if verified {
+            "every claw's tube confirmed by the sheet".to_owned()
+        } else {
+            format!("UNVERIFIED: the sheet's registration is {}, so the tubes rest on the entry alone", state.name())
+        };
+        changes.push(Change {
+            message: format!(
+                "install from {source}: extrinsics from {} markers, RMS {:.3} px{}; {witness}",
+                found.len(),
+                s.rms_px,
+                if missing.is_empty() { String::new() } else { format!(" (claws {missing:?} not seen)") }
+            ),
+            current: Some(current),
+            missing_claws: missing,
+            reason: ExtrinsicsReason::Install,
+            sequence,
+            capture_time_ns: time,
+        });
+        Some(install::message(&check, verdict, s.rms_px, sequence, time))
     }
 
     fn waiting(&self, input: &FrameInput, missing: Vec<u32>, message: String) -> Change {
@@ -802,7 +961,10 @@ impl ExtrinsicsCore {
             points_used: c.points_used,
             cycle: self.cycle,
             known: self.known.values().copied().collect(),
-            install: self.install.as_ref().map(|v| v.iter().map(|(c, t)| (*c, t.row, t.col)).collect()),
+            install: match &self.install {
+                Some(PendingInstall::Entry(v)) => Some(v.iter().map(|(c, t)| (*c, t.row, t.col)).collect()),
+                Some(PendingInstall::FromSheet { .. }) | None => None,
+            },
         })
     }
 
@@ -826,7 +988,7 @@ impl ExtrinsicsCore {
         // watch has nothing to compare).
         self.known.clear();
         self.standing.clear();
-        self.install = s.install.as_ref().map(|v| v.iter().map(|(c, r, k)| (*c, TubeId { row: *r, col: *k })).collect());
+        self.install = s.install.as_ref().map(|v| PendingInstall::Entry(v.iter().map(|(c, r, k)| (*c, TubeId { row: *r, col: *k })).collect()));
     }
 }
 
@@ -850,7 +1012,7 @@ mod tests {
     use nalgebra::{Rotation3, Vector2, Vector3};
     use sgloc_geometry::claw::marker_corners;
     use sgloc_geometry::tubesheet::hualong_one;
-    use sgloc_msgs::SnappedClaw;
+    use sgloc_msgs::{SnappedClaw, INSTALL_CLAW_WORST_FIT};
 
     fn camera() -> CameraModel {
         CameraModel::new(1300.0, 1300.0, 1280.0, 720.0, Default::default(), 2560, 1440)
@@ -909,6 +1071,8 @@ mod tests {
                 corner_sigma_px: 0.1,
                 camera_move_threshold_px: 4.0,
                 camera_move_frames: 2,
+                max_install_rms_px: 2.0,
+                sheet_connected: false,
             },
         )
     }
@@ -983,6 +1147,114 @@ mod tests {
         assert!(out.unchecked_cycles.is_empty());
         let out = core.frame(&input(42, vec![], vec![]));
         assert_eq!(out.estimates.cycle, 4);
+    }
+
+    fn sheet_fix(pose: Pose, state: SheetState) -> SheetFix {
+        SheetFix { camera_from_world: pose, state, sequence: 0 }
+    }
+
+    fn moved(tubes: &[(u32, TubeId)], rows: i32, cols: i32) -> Vec<(u32, TubeId)> {
+        tubes.iter().map(|(c, t)| (*c, TubeId { row: t.row + rows, col: t.col + cols })).collect()
+    }
+
+    /// An entry the sheet contradicts is refused before anything is installed, naming each
+    /// claw with its entered tube and the sheet's: the whole pattern moved a step each way, and
+    /// one claw mistyped; the true entry is installed and verified.
+    #[test]
+    fn an_install_the_sheet_contradicts_is_refused_naming_both_tubes() {
+        let seen = jittered(markers(&truth_pose(0.0), &INSTALL), 0.2, 3);
+        let fix = sheet_fix(truth_pose(0.0), SheetState::Absolute);
+        // The pattern one step along the rows, the columns, the diagonal, and each claw alone.
+        let mut wrong: Vec<(Vec<(u32, TubeId)>, Option<(i32, i32)>)> =
+            [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1)].iter().map(|&(r, c)| (moved(&INSTALL, r, c), Some((r, c)))).collect();
+        for k in 0..INSTALL.len() {
+            let mut one = INSTALL.to_vec();
+            one[k].1.col += 1;
+            wrong.push((one, None));
+        }
+        for (entry, shift) in wrong {
+            let mut ext = core(true);
+            ext.set_sheet(fix);
+            ext.set_install(entry.clone()).unwrap();
+            let out = ext.frame(&input(0, seen.clone(), vec![]));
+            let check = out.install_check.expect("an answer");
+            assert_eq!(InstallVerdict::from_u32(check.verdict), Some(InstallVerdict::RefusedBySheet), "{entry:?}");
+            assert!(ext.current().is_none() && !ext.install_pending(), "nothing installed from {entry:?}");
+            assert_eq!(out.estimates.claws().iter().filter(|c| c.claw_flags & CLAW_SEEN != 0).count(), 0, "no claw placed");
+            let message = &out.changes.last().unwrap().message;
+            for ((claw, entered), (_, truth)) in entry.iter().zip(INSTALL.iter()) {
+                if entered != truth {
+                    assert!(message.contains(&format!("claw {claw} entered {entered}, the sheet sees it in {truth}")), "{message}");
+                }
+            }
+            assert_eq!(check.pattern_shifted != 0, shift.is_some(), "{message}");
+            if let Some((r, c)) = shift {
+                assert_eq!((check.shift_rows, check.shift_cols), (r, c));
+                assert!(message.contains("whole pattern"), "{message}");
+            }
+        }
+        let mut ext = core(true);
+        ext.set_sheet(fix);
+        ext.set_install(INSTALL.to_vec()).unwrap();
+        let out = ext.frame(&input(0, seen.clone(), vec![]));
+        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Verified as u32));
+        assert!(ext.current().is_some());
+        // Only relative: the entry stands, unverified.
+        let mut ext = core(true);
+        ext.set_sheet(sheet_fix(truth_pose(0.0), SheetState::Relative));
+        ext.set_install(moved(&INSTALL, 1, 0)).unwrap();
+        let out = ext.frame(&input(0, seen, vec![]));
+        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Unverified as u32));
+        assert!(out.changes.last().unwrap().message.contains("UNVERIFIED"));
+    }
+
+    /// Without a sheet, one claw mistyped by a tube leaves the solve far above the corner
+    /// noise: refused, naming that claw. The true entry at the same noise is installed.
+    #[test]
+    fn an_install_the_markers_do_not_fit_is_refused_naming_the_claw() {
+        let seen = jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 5);
+        for k in 0..INSTALL.len() {
+            let mut entry = INSTALL.to_vec();
+            entry[k].1.row += 1;
+            let mut ext = core(true);
+            ext.set_install(entry.clone()).unwrap();
+            let out = ext.frame(&input(0, seen.clone(), vec![]));
+            let check = out.install_check.expect("an answer");
+            assert_eq!(InstallVerdict::from_u32(check.verdict), Some(InstallVerdict::RefusedResidual), "claw {}", entry[k].0);
+            assert!(ext.current().is_none());
+            let worst = check.claws().iter().find(|c| c.flags & INSTALL_CLAW_WORST_FIT != 0).map(|c| c.claw);
+            assert_eq!(worst, Some(entry[k].0), "rms {}", check.rms_px);
+            assert!(out.changes.last().unwrap().message.contains(&format!("check claw {}'s tube {}", entry[k].0, entry[k].1)));
+        }
+        let mut ext = core(true);
+        ext.set_install(INSTALL.to_vec()).unwrap();
+        let out = ext.frame(&input(0, seen, vec![]));
+        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Unverified as u32));
+    }
+
+    /// No count: the sheet's tubes are proposed (a dry run installs nothing), then installed.
+    #[test]
+    fn an_install_from_the_sheet_needs_an_absolute_registration() {
+        let seen = markers(&truth_pose(0.0), &INSTALL);
+        let mut ext = core(true);
+        ext.set_sheet(sheet_fix(truth_pose(0.0), SheetState::Relative));
+        ext.set_install_from_sheet(false);
+        let out = ext.frame(&input(0, seen.clone(), vec![]));
+        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::SheetCannotSay as u32));
+        assert!(ext.current().is_none() && ext.install_pending());
+        ext.set_sheet(sheet_fix(truth_pose(0.0), SheetState::Absolute));
+        ext.set_install_from_sheet(true);
+        let out = ext.frame(&input(1, seen.clone(), vec![]));
+        let check = out.install_check.unwrap();
+        assert_eq!(check.verdict, InstallVerdict::Proposed as u32);
+        let proposed: Vec<(u32, TubeId)> = check.claws().iter().map(|c| (c.claw, TubeId { row: c.sheet_row, col: c.sheet_col })).collect();
+        assert_eq!(proposed, INSTALL.to_vec());
+        assert!(ext.current().is_none() && !ext.install_pending());
+        ext.set_install_from_sheet(false);
+        let out = ext.frame(&input(2, seen, vec![]));
+        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Verified as u32));
+        let known: Vec<(u32, TubeId)> = ext.known_tubes().map(|k| (k.claw, TubeId { row: k.row, col: k.col })).collect();
+        assert_eq!(known, INSTALL.to_vec());
     }
 
     /// Corners off by a fixed pseudo-random pattern of up to `px`.

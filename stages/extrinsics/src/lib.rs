@@ -7,14 +7,18 @@
 //! (CameraExtrinsics, latched, on every change). The core is in [`core`].
 
 pub mod core;
+pub mod install;
 
 use crate::core::{Change, ExtrinsicsCore, FrameInput, Method, SavedState, Settings};
+use crate::install::{PendingInstall, SheetFix};
 use anyhow::{anyhow, Result};
 use nalgebra::Point2;
 use serde::Deserialize;
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
+use sgloc_msgs::Message as _;
 use sgloc_msgs::{
-    CameraExtrinsics, ClawEstimates, ExtrinsicsReason, GaitEvent, InstallEntry, JointState, MarkerDetections, SnappedClaws,
+    CameraExtrinsics, ClawEstimates, ExtrinsicsReason, GaitEvent, InstallCheck, InstallEntry, JointState, MarkerDetections, SheetRegistration,
+    SheetState, SnappedClaws, INSTALL_DRY_RUN, INSTALL_FROM_SHEET,
 };
 use sgloc_runtime::site::load_camera;
 use sgloc_runtime::handles::{Input, Output};
@@ -32,6 +36,12 @@ fn default_move_frames() -> u32 {
 fn default_true() -> bool {
     true
 }
+fn default_install_rms() -> f64 {
+    2.0
+}
+fn default_sheet_wait() -> f64 {
+    3000.0
+}
 
 /// The operator's install entry in `pipeline.toml`: each claw's tube, by hand or from the
 /// simulated scenario (the operator's count for a simulated session).
@@ -42,6 +52,8 @@ pub struct InstallParams {
     pub tubes: Option<Vec<[i32; 2]>>,
     /// A scenario file whose `[install] tubes` are taken.
     pub scenario: Option<String>,
+    /// `"sheet"`: no count; each claw's tube from the sheet stage's registration.
+    pub from: Option<String>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -63,6 +75,14 @@ pub struct ExtrinsicsParams {
     pub camera_move_frames: u32,
     /// Without it the stage waits for `sgloc calibrate`.
     pub install: Option<InstallParams>,
+    /// An install solve whose RMS corner error is above this is refused, naming the claw that
+    /// fits worst, px.
+    #[serde(default = "default_install_rms")]
+    pub max_install_rms_px: f64,
+    /// With a sheet stage connected, frames wait at most this long for its answer while an
+    /// install is pending (after it, the install goes on unverified), ms.
+    #[serde(default = "default_sheet_wait")]
+    pub sheet_wait_ms: f64,
     /// How the controller's clock maps to the host's, and how long a frame waits for it.
     #[serde(default)]
     pub controller: sgloc_runtime::controller::ControllerParams,
@@ -70,16 +90,18 @@ pub struct ExtrinsicsParams {
 
 type FieldError = (String, String);
 
-fn install_tubes(p: &InstallParams, config: &PipelineConfig) -> Result<Vec<(u32, TubeId)>, FieldError> {
-    let tubes = match (&p.tubes, &p.scenario) {
-        (Some(t), None) => t.clone(),
-        (None, Some(s)) => {
+fn install_entry(p: &InstallParams, config: &PipelineConfig) -> Result<PendingInstall, FieldError> {
+    let tubes = match (&p.tubes, &p.scenario, p.from.as_deref()) {
+        (Some(t), None, None) => t.clone(),
+        (None, Some(s), None) => {
             let path = config.resolve(s);
             scenario_install(&path).map_err(|e| ("install.scenario".to_owned(), format!("{}: {e}", path.display())))?.tubes
         }
-        _ => return Err(("install".into(), "give exactly one of `tubes` or `scenario`".into())),
+        (None, None, Some("sheet")) => return Ok(PendingInstall::FromSheet { dry_run: false }),
+        (None, None, Some(other)) => return Err(("install.from".into(), format!("`{other}`: the one source is \"sheet\""))),
+        _ => return Err(("install".into(), "give exactly one of `tubes`, `scenario` or `from = \"sheet\"`".into())),
     };
-    Ok(tubes.iter().enumerate().map(|(i, t)| (i as u32 + 1, TubeId { row: t[0], col: t[1] })).collect())
+    Ok(PendingInstall::Entry(tubes.iter().enumerate().map(|(i, t)| (i as u32 + 1, TubeId { row: t[0], col: t[1] })).collect()))
 }
 
 /// A simulated session's install: the scenario file's `[install]` table, or the default the
@@ -99,7 +121,7 @@ struct Loaded {
     camera: CameraModel,
     robot: sgloc_geometry::robot::RobotModel,
     sheet: TubeSheet,
-    install: Option<Vec<(u32, TubeId)>>,
+    install: Option<PendingInstall>,
 }
 
 fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldError> {
@@ -113,16 +135,24 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
         return Err(("camera_move_threshold_px".into(), "must be >= 0 (0: off)".into()));
     }
     p.controller.check()?;
-    let install = p.install.as_ref().map(|i| install_tubes(i, config)).transpose()?;
-    if let Some(tubes) = &install {
-        let mut probe = ExtrinsicsCore::new(camera.clone(), robot.clone(), sheet.clone(), settings(p));
+    if !(p.max_install_rms_px > 0.0) {
+        return Err(("max_install_rms_px".into(), "must be > 0".into()));
+    }
+    if !(p.sheet_wait_ms >= 0.0) {
+        return Err(("sheet_wait_ms".into(), "must be >= 0".into()));
+    }
+    let install = p.install.as_ref().map(|i| install_entry(i, config)).transpose()?;
+    if let Some(PendingInstall::Entry(tubes)) = &install {
+        let mut probe = ExtrinsicsCore::new(camera.clone(), robot.clone(), sheet.clone(), settings(p, false));
         probe.set_install(tubes.clone()).map_err(|e| ("install".to_owned(), e))?;
     }
     Ok(Loaded { camera, robot, sheet, install })
 }
 
-fn settings(p: &ExtrinsicsParams) -> Settings {
+fn settings(p: &ExtrinsicsParams, sheet_connected: bool) -> Settings {
     Settings {
+        max_install_rms_px: p.max_install_rms_px,
+        sheet_connected,
         method: p.method,
         dynamic_update: p.dynamic_update,
         corner_sigma_px: p.corner_sigma_px,
@@ -140,6 +170,9 @@ pub struct ExtrinsicsStage {
     controller: Option<sgloc_runtime::controller::ControllerTrack>,
     camera: CameraModel,
     last_published: Option<CameraExtrinsics>,
+    /// Frames held for the sheet's answer while an install is pending, with when they came.
+    held: std::collections::VecDeque<(MarkerDetections, Option<Option<sgloc_runtime::controller::RobotAt>>, std::time::Instant)>,
+    sheet_wait: std::time::Duration,
 }
 
 const DETECTIONS: Input<MarkerDetections> = Input::new("detections");
@@ -147,14 +180,16 @@ const JOINTS: Input<JointState> = Input::new("joint_state");
 const GAIT: Input<GaitEvent> = Input::new("gait_events");
 const SNAPPED: Input<SnappedClaws> = Input::new("snapped");
 const INSTALL: Input<InstallEntry> = Input::new("install");
+const SHEET: Input<SheetRegistration> = Input::new("sheet");
+const INSTALL_CHECK: Output<InstallCheck> = Output::new("install_check");
 const ESTIMATES: Output<ClawEstimates> = Output::new("claw_estimates");
 const EXTRINSICS: Output<CameraExtrinsics> = Output::new("extrinsics");
 
 impl Stage for ExtrinsicsStage {
     type Params = ExtrinsicsParams;
     const INPUTS: &'static [PortSpec] =
-        &[DETECTIONS.spec(), JOINTS.spec(), GAIT.spec(), SNAPPED.spec().feedback(), INSTALL.spec().side()];
-    const OUTPUTS: &'static [PortSpec] = &[ESTIMATES.spec(), EXTRINSICS.spec()];
+        &[DETECTIONS.spec(), JOINTS.spec(), GAIT.spec(), SNAPPED.spec().feedback(), INSTALL.spec().side(), SHEET.spec().side()];
+    const OUTPUTS: &'static [PortSpec] = &[ESTIMATES.spec(), EXTRINSICS.spec(), INSTALL_CHECK.spec().optional()];
 
     fn validate(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<(), FieldError> {
         load(p, config).map(|_| ())
@@ -162,7 +197,8 @@ impl Stage for ExtrinsicsStage {
 
     fn new(params: ExtrinsicsParams, ctx: &mut Context) -> Result<Self> {
         let loaded = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
-        let mut core = ExtrinsicsCore::new(loaded.camera.clone(), loaded.robot, loaded.sheet.clone(), settings(&params));
+        let sheet_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(SHEET.name));
+        let mut core = ExtrinsicsCore::new(loaded.camera.clone(), loaded.robot, loaded.sheet.clone(), settings(&params, sheet_connected));
         // A restart takes up the extrinsics it had (the runtime's resume state, as every stage's).
         let saved: Option<SavedState> = ctx.load_state()?;
         match &saved {
@@ -178,12 +214,17 @@ impl Stage for ExtrinsicsStage {
                 ));
             }
             None => {
-                if let Some(tubes) = loaded.install {
-                    let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
-                    ctx.info(&format!("install entry from pipeline.toml: {}", text.join(", ")));
-                    core.set_install(tubes).map_err(|e| anyhow!("install: {e}"))?;
-                } else {
-                    ctx.info("no install entry: waiting for `sgloc calibrate`");
+                match loaded.install {
+                    Some(PendingInstall::Entry(tubes)) => {
+                        let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+                        ctx.info(&format!("install entry from pipeline.toml: {}", text.join(", ")));
+                        core.set_install(tubes).map_err(|e| anyhow!("install: {e}"))?;
+                    }
+                    Some(PendingInstall::FromSheet { .. }) => {
+                        ctx.info("install from the sheet (pipeline.toml): each claw's tube from the sheet's registration");
+                        core.set_install_from_sheet(false);
+                    }
+                    None => ctx.info("no install entry: waiting for `sgloc calibrate`"),
                 }
             }
         }
@@ -199,7 +240,21 @@ impl Stage for ExtrinsicsStage {
         if let Some(c) = &controller {
             ctx.info(&describe_controller(c.params()));
         }
-        Ok(Self { core, waiting: Default::default(), controller, camera: loaded.camera, last_published: None })
+        if sheet_connected {
+            ctx.info(&format!(
+                "the sheet stage checks every install entry; while one is pending a frame waits at most {} ms for its answer",
+                params.sheet_wait_ms
+            ));
+        }
+        Ok(Self {
+            core,
+            waiting: Default::default(),
+            controller,
+            camera: loaded.camera,
+            last_published: None,
+            held: Default::default(),
+            sheet_wait: std::time::Duration::from_secs_f64(params.sheet_wait_ms / 1e3),
+        })
     }
 
     fn on_start(&mut self, ctx: &mut Context) -> Result<()> {
@@ -220,6 +275,7 @@ impl Stage for ExtrinsicsStage {
 
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
         self.release(ctx, true)?;
+        self.release_held(ctx, true)?;
         // The clock map as the session left it (the first estimate is one message's delay).
         if let Some(c) = &self.controller {
             if let Some(offset) = c.covered_until_ns().and_then(|t| c.clock.offset_ns(t)) {
@@ -258,6 +314,16 @@ impl Filter for ExtrinsicsStage {
             }
             return Ok(());
         } else if let Some(e) = sample.get(&INSTALL)? {
+            if e.flags & INSTALL_FROM_SHEET != 0 {
+                let dry_run = e.flags & INSTALL_DRY_RUN != 0;
+                ctx.info(if dry_run {
+                    "`sgloc calibrate`: which tubes does the sheet see the claws in?"
+                } else {
+                    "install from the sheet (`sgloc calibrate --confirm`)"
+                });
+                self.core.set_install_from_sheet(dry_run);
+                return Ok(());
+            }
             let tubes: Vec<(u32, TubeId)> = e.claws().iter().map(|c| (c.claw, TubeId { row: c.tube_row, col: c.tube_col })).collect();
             let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
             match self.core.set_install(tubes) {
@@ -265,6 +331,12 @@ impl Filter for ExtrinsicsStage {
                 Err(why) => ctx.error(&format!("install entry refused: {why}")),
             }
             return Ok(());
+        } else if let Some(r) = sample.get(&SHEET)? {
+            if let (Some(state), false) = (SheetState::from_u32(r.state), r.is_end_of_stream()) {
+                let camera_from_world = Pose::from_rvec_tvec(r.camera_rvec.into(), r.camera_tvec_mm.into());
+                self.core.set_sheet(SheetFix { camera_from_world, state, sequence: r.sequence });
+            }
+            return self.release_held(ctx, false);
         } else {
             return Err(anyhow!("no input `{}`", sample.port));
         }
@@ -272,7 +344,8 @@ impl Filter for ExtrinsicsStage {
     }
 
     fn on_inputs_ended(&mut self, ctx: &mut Context) -> Result<()> {
-        self.release(ctx, true)
+        self.release(ctx, true)?;
+        self.release_held(ctx, true)
     }
 }
 
@@ -357,9 +430,41 @@ impl ExtrinsicsStage {
         Ok(())
     }
 
+    /// One frame, or held for the sheet's answer while an install waits for it (frames stay
+    /// in order: once one is held, the ones after it are too).
+    fn process(&mut self, ctx: &mut Context, d: &MarkerDetections, robot: Option<Option<sgloc_runtime::controller::RobotAt>>) -> Result<()> {
+        if !self.held.is_empty() || self.core.install_waits_for_sheet(d.sequence) {
+            self.held.push_back((*d, robot, std::time::Instant::now()));
+            return self.release_held(ctx, false);
+        }
+        self.process_now(ctx, d, robot)
+    }
+
+    /// Hands on the held frames the sheet has answered for, and those that waited
+    /// `sheet_wait_ms` (the install goes on unverified); `all` at the end of the stream.
+    fn release_held(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
+        while let Some((d, _, since)) = self.held.front() {
+            let waited = since.elapsed() >= self.sheet_wait;
+            if !all && !waited && self.core.install_waits_for_sheet(d.sequence) {
+                break;
+            }
+            if waited && self.core.install_waits_for_sheet(d.sequence) {
+                ctx.set_frame_time(d.sequence, d.capture_time_ns);
+                ctx.warn(&format!(
+                    "frame {}: the sheet stage gave no answer for it within {} ms: the install is checked without it",
+                    d.sequence,
+                    self.sheet_wait.as_millis()
+                ));
+            }
+            let (d, robot, _) = self.held.pop_front().expect("a held frame");
+            self.process_now(ctx, &d, robot)?;
+        }
+        Ok(())
+    }
+
     /// One frame. `robot`: `None` without a controller, `Some(None)` when its state at this
     /// frame is not known.
-    fn process(&mut self, ctx: &mut Context, d: &MarkerDetections, robot: Option<Option<sgloc_runtime::controller::RobotAt>>) -> Result<()> {
+    fn process_now(&mut self, ctx: &mut Context, d: &MarkerDetections, robot: Option<Option<sgloc_runtime::controller::RobotAt>>) -> Result<()> {
         let (sequence, capture_time_ns) = (d.sequence, d.capture_time_ns);
         // The robot's state at a frame the controller did not cover (it is restarting) is
         // unknown: a claw may be stepping, so none is taken as anchored (none is held in its
@@ -386,6 +491,9 @@ impl ExtrinsicsStage {
             gait,
         };
         let out = self.core.frame(&input);
+        if let Some(check) = &out.install_check {
+            ctx.send_to(&INSTALL_CHECK, check)?;
+        }
         for cycle in &out.unchecked_cycles {
             ctx.warn(&format!(
                 "frame {sequence}: cycle {cycle} completed and a claw stepped again with no frame between (the camera or the controller was away): cycle {cycle} has no check"

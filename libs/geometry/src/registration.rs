@@ -1,0 +1,987 @@
+//! The tube sheet as the camera sees it: thousands of tube openings on one plane, a lattice of
+//! known pitch. From the openings' pixels alone this module
+//!
+//! 1. grows the lattice (`fit_lattice`): each opening gets its cell (a, b) in a local lattice
+//!    frame L, from a seed near the image centre outwards, and `camera_from_lattice` is fitted
+//!    by Levenberg–Marquardt over every matched opening;
+//! 2. registers L on the site's sheet (`register`): which cell of the sheet is L's origin and
+//!    which of the lattice's turns (6 for a triangular pitch, 4 for a square one) L is in, by the
+//!    cells the camera sees without a tube (the field's outline, the divider lane, cells not
+//!    drilled) and the plugged tubes. Every hypothesis is scored by the cells it cannot
+//!    explain; the registration is absolute only when the best explains clearly more than the
+//!    runner-up.
+//!
+//! Neither step reads the markers or the operator's count: this is the second witness.
+
+use crate::camera::CameraModel;
+use crate::lm::{Loss, Options};
+use crate::pose::{initial_pose, refine_pose, PnpOptions, Pose};
+use crate::tubesheet::{PitchKind, TubeId, TubeSheet, TubeStatus};
+use crate::GeometryError;
+use nalgebra::{Point2, Point3, Rotation3, Vector2, Vector3};
+use std::collections::{HashMap, VecDeque};
+
+/// What the camera shows at a cell of the lattice.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum CellSeen {
+    /// A tube opening (a dark bore).
+    Open,
+    /// A tube end closed by a plug.
+    Plugged,
+    /// The sheet's cladding: no tube drilled here.
+    Empty,
+}
+
+/// A lattice cell the camera saw, in the local lattice frame's axial coordinates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ObservedCell {
+    pub a: i32,
+    pub b: i32,
+    pub seen: CellSeen,
+}
+
+/// The lattice's two basis vectors in its own frame (u along x, v turned by 60° or 90°), mm.
+pub fn lattice_basis(kind: PitchKind, pitch_mm: f64) -> (Vector2<f64>, Vector2<f64>) {
+    match kind {
+        PitchKind::Triangular => (Vector2::new(pitch_mm, 0.0), Vector2::new(0.5 * pitch_mm, 0.75f64.sqrt() * pitch_mm)),
+        PitchKind::Square => (Vector2::new(pitch_mm, 0.0), Vector2::new(0.0, pitch_mm)),
+    }
+}
+
+/// The turns that map the lattice onto itself: how many, and each as an integer matrix on
+/// axial coordinates (columns: where u and v go).
+fn turns(kind: PitchKind) -> Vec<[[i32; 2]; 2]> {
+    // One turn: u -> v, v -> v - u (60°) or v -> -u (90°).
+    let one = match kind {
+        PitchKind::Triangular => [[0, 1], [-1, 1]],
+        PitchKind::Square => [[0, 1], [-1, 0]],
+    };
+    let count = match kind {
+        PitchKind::Triangular => 6,
+        PitchKind::Square => 4,
+    };
+    let mut out = vec![[[1, 0], [0, 1]]];
+    for _ in 1..count {
+        let m: [[i32; 2]; 2] = *out.last().expect("one turn at least");
+        // Columns are images of u and v: apply `one` after `m`.
+        let apply = |c: [i32; 2]| [c[0] * one[0][0] + c[1] * one[1][0], c[0] * one[0][1] + c[1] * one[1][1]];
+        out.push([apply(m[0]), apply(m[1])]);
+    }
+    out
+}
+
+fn turn_cell(m: &[[i32; 2]; 2], a: i32, b: i32) -> (i32, i32) {
+    (a * m[0][0] + b * m[1][0], a * m[0][1] + b * m[1][1])
+}
+
+/// The site's sheet indexed by lattice cell: each cell's tube and status, or no tube. Built
+/// from the sheet's tubes (a lattice or a plant's map alike), whose lattice it infers.
+#[derive(Debug, Clone)]
+pub struct SheetGrid {
+    pub kind: PitchKind,
+    pub pitch_mm: f64,
+    /// World position of cell (0, 0), mm, and the world basis vectors of a and b.
+    origin_mm: Point2<f64>,
+    u_mm: Vector2<f64>,
+    v_mm: Vector2<f64>,
+    min: (i32, i32),
+    size: (usize, usize),
+    cells: Vec<Option<(TubeId, TubeStatus)>>,
+    /// Each cell's `CODE_*`, a byte each: the search reads millions a frame.
+    codes: Vec<u8>,
+    /// Cells with a tube in service (the anchors the search tries).
+    in_service: Vec<(i32, i32)>,
+}
+
+impl SheetGrid {
+    /// The sheet's lattice and every tube's cell. Refused, naming the tube, when a tube is off
+    /// its lattice place or two share a cell.
+    pub fn new(sheet: &TubeSheet) -> Result<Self, GeometryError> {
+        let tubes = sheet.tubes();
+        let pitch = sheet.pitch_mm();
+        if tubes.len() < 7 {
+            return Err(GeometryError::Invalid(format!("the sheet has {} tubes: too few to register on", tubes.len())));
+        }
+        // The lattice from a tube with a full ring of neighbours near the middle.
+        let n = tubes.len() as f64;
+        let mean = tubes.iter().fold(Vector2::zeros(), |s, t| s + t.centre_mm.coords) / n;
+        let mut by_distance: Vec<usize> = (0..tubes.len()).collect();
+        by_distance.sort_by(|&i, &j| {
+            let d = |k: usize| (tubes[k].centre_mm.coords - mean).norm_squared();
+            d(i).total_cmp(&d(j))
+        });
+        let neighbours_of = |i: usize| -> Vec<Vector2<f64>> {
+            let c = tubes[i].centre_mm;
+            tubes
+                .iter()
+                .map(|t| t.centre_mm - c)
+                .filter(|d| {
+                    let r = d.norm();
+                    r > 0.85 * pitch && r < 1.15 * pitch
+                })
+                .collect()
+        };
+        let (seed, neighbours) = by_distance
+            .iter()
+            .take(200)
+            .map(|&i| (i, neighbours_of(i)))
+            .find(|(_, ns)| ns.len() == 6 || ns.len() == 4)
+            .ok_or_else(|| GeometryError::Invalid("no tube of the sheet has a full ring of neighbours one pitch away: is the pitch right?".into()))?;
+        let kind = if neighbours.len() == 6 { PitchKind::Triangular } else { PitchKind::Square };
+        let step = match kind {
+            PitchKind::Triangular => std::f64::consts::FRAC_PI_3,
+            PitchKind::Square => std::f64::consts::FRAC_PI_2,
+        };
+        // u: the neighbour at the smallest angle from the x axis, counter-clockwise; v: u
+        // turned by the lattice's step.
+        let from_x = |d: &Vector2<f64>| (d.y.atan2(d.x) + 1e-6).rem_euclid(std::f64::consts::TAU);
+        let u = *neighbours.iter().min_by(|a, b| from_x(a).total_cmp(&from_x(b))).expect("a full ring");
+        let v = Rotation3::from_axis_angle(&Vector3::z_axis(), step);
+        let v = (v * Vector3::new(u.x, u.y, 0.0)).xy();
+        let origin = tubes[seed].centre_mm;
+        let inverse = nalgebra::Matrix2::from_columns(&[u, v])
+            .try_inverse()
+            .ok_or_else(|| GeometryError::Numerical("the sheet's lattice basis is singular".into()))?;
+        let mut placed = HashMap::with_capacity(tubes.len());
+        for t in &tubes {
+            let ab = inverse * (t.centre_mm - origin);
+            let (a, b) = (ab.x.round() as i32, ab.y.round() as i32);
+            let off = (t.centre_mm - (origin + u * a as f64 + v * b as f64)).norm();
+            if off > 0.2 * pitch {
+                return Err(GeometryError::Invalid(format!(
+                    "tube {} at ({:.2}, {:.2}) mm is {off:.2} mm off its place on the sheet's {kind:?} lattice of pitch {pitch} mm",
+                    t.id, t.centre_mm.x, t.centre_mm.y
+                )));
+            }
+            if let Some((other, _)) = placed.insert((a, b), (t.id, t.status)) {
+                return Err(GeometryError::Invalid(format!("tubes {other} and {} share one cell of the sheet's lattice", t.id)));
+            }
+        }
+        let (amin, amax) = placed.keys().fold((i32::MAX, i32::MIN), |(lo, hi), (a, _)| (lo.min(*a), hi.max(*a)));
+        let (bmin, bmax) = placed.keys().fold((i32::MAX, i32::MIN), |(lo, hi), (_, b)| (lo.min(*b), hi.max(*b)));
+        let size = ((amax - amin + 1) as usize, (bmax - bmin + 1) as usize);
+        let mut cells = vec![None; size.0 * size.1];
+        let mut codes = vec![CODE_NONE; size.0 * size.1];
+        let mut in_service = Vec::new();
+        for (&(a, b), &tube) in &placed {
+            let index = (b - bmin) as usize * size.0 + (a - amin) as usize;
+            cells[index] = Some(tube);
+            codes[index] = code(Some(tube.1));
+            if tube.1 == TubeStatus::InService {
+                in_service.push((a, b));
+            }
+        }
+        in_service.sort_unstable();
+        Ok(Self { kind, pitch_mm: pitch, origin_mm: origin, u_mm: u, v_mm: v, min: (amin, bmin), size, cells, codes, in_service })
+    }
+
+    /// The tube at a cell, and its status (`None`: no tube there, or off the sheet).
+    pub fn at(&self, a: i32, b: i32) -> Option<(TubeId, TubeStatus)> {
+        let (i, j) = (i64::from(a) - i64::from(self.min.0), i64::from(b) - i64::from(self.min.1));
+        if i < 0 || j < 0 || i >= self.size.0 as i64 || j >= self.size.1 as i64 {
+            return None;
+        }
+        self.cells[j as usize * self.size.0 + i as usize]
+    }
+
+    /// A cell's `CODE_*` (`CODE_NONE` off the sheet).
+    fn code_at(&self, a: i32, b: i32) -> u8 {
+        let (i, j) = (a.wrapping_sub(self.min.0) as u32 as usize, b.wrapping_sub(self.min.1) as u32 as usize);
+        if i >= self.size.0 || j >= self.size.1 {
+            return CODE_NONE;
+        }
+        self.codes[j * self.size.0 + i]
+    }
+
+    /// World position of a cell, mm.
+    pub fn world_mm(&self, a: i32, b: i32) -> Point2<f64> {
+        self.origin_mm + self.u_mm * f64::from(a) + self.v_mm * f64::from(b)
+    }
+
+    /// The angle of the world's u from the world's x axis, rad.
+    pub fn u_angle_rad(&self) -> f64 {
+        self.u_mm.y.atan2(self.u_mm.x)
+    }
+
+    /// The cell of a tube.
+    pub fn cell_of(&self, tube: TubeId) -> Option<(i32, i32)> {
+        // Tubes are few enough (10^4) that a scan is cheap next to a frame's work.
+        (0..self.size.1).find_map(|j| {
+            (0..self.size.0).find_map(|i| {
+                let c = self.cells[j * self.size.0 + i]?;
+                (c.0 == tube).then_some((i as i32 + self.min.0, j as i32 + self.min.1))
+            })
+        })
+    }
+}
+
+const CODE_NONE: u8 = 0;
+const CODE_IN_SERVICE: u8 = 1;
+const CODE_PLUGGED: u8 = 2;
+const CODE_UNUSABLE: u8 = 3;
+
+fn code(status: Option<TubeStatus>) -> u8 {
+    match status {
+        None => CODE_NONE,
+        Some(TubeStatus::InService) => CODE_IN_SERVICE,
+        Some(TubeStatus::Plugged) => CODE_PLUGGED,
+        Some(TubeStatus::Unusable) => CODE_UNUSABLE,
+    }
+}
+
+/// The sheet's code each observation is explained by.
+fn explaining_code(seen: CellSeen) -> u8 {
+    match seen {
+        CellSeen::Open => CODE_IN_SERVICE,
+        CellSeen::Plugged => CODE_PLUGGED,
+        CellSeen::Empty => CODE_NONE,
+    }
+}
+
+/// One placement of the local lattice on the sheet: L's cell (0, 0) at sheet cell `anchor`,
+/// turned by `turn` steps (of 60° or 90°) from the sheet's own axes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Placement {
+    pub turn: u8,
+    pub anchor: (i32, i32),
+    /// Cells it cannot explain: an opening where the sheet has no tube in service, a plug where
+    /// it has none, a cell without a tube where it has one.
+    pub mismatches: u32,
+}
+
+/// The lattice registered on the sheet.
+#[derive(Debug, Clone)]
+pub struct Registration {
+    pub best: Placement,
+    /// The next best placement (`None`: the sheet allows no other).
+    pub runner_up: Option<Placement>,
+    /// `world_from_lattice`: L's frame placed on the sheet (z = 0 on both).
+    pub world_from_lattice: Pose,
+    /// Cells seen without an opening (empty or plugged): what can tell one placement from another.
+    pub informative_cells: u32,
+    /// The runner-up explains this many cells fewer than the best.
+    pub margin: u32,
+    /// The best placement is the only one the view allows (see `RegistrationRule`).
+    pub absolute: bool,
+}
+
+/// When a placement is the only one the view allows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RegistrationRule {
+    /// Cells the runner-up must fail to explain beyond the best's failures.
+    pub min_margin_cells: u32,
+    /// The best may fail to explain at most this share of the cells seen without an opening
+    /// (a stain read as a plug, a glint as cladding).
+    pub max_unexplained_share: f64,
+}
+
+impl Default for RegistrationRule {
+    fn default() -> Self {
+        Self { min_margin_cells: 8, max_unexplained_share: 0.1 }
+    }
+}
+
+/// The placement of the observed cells on the sheet that explains them best, and how much
+/// better than the next. Every turn and every cell in service as L's origin is tried.
+pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &RegistrationRule) -> Option<Registration> {
+    // Cells without an opening first, then the openings next to them, then the rest: a wrong
+    // placement fails on them first, and leaves the search early.
+    let open: std::collections::HashSet<(i32, i32)> =
+        observed.iter().filter(|c| c.seen == CellSeen::Open).map(|c| (c.a, c.b)).collect();
+    let mut ordered: Vec<ObservedCell> = observed.iter().copied().filter(|c| c.seen != CellSeen::Open).collect();
+    // Spread over the view (a hash of the cell), so that the first few already sample every
+    // part of the outline, the lane and the plugs.
+    let spread = |c: &ObservedCell| (c.a as u32 as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (c.b as u32 as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+    ordered.sort_by_key(|c| spread(c).rotate_left(29).wrapping_mul(0x1656_67B1_9E37_79F9));
+    let informative = ordered.len() as u32;
+    let near_edge = |c: &ObservedCell| {
+        [(1, 0), (-1, 0), (0, 1), (0, -1), (1, -1), (-1, 1)].iter().any(|(da, db)| !open.contains(&(c.a + da, c.b + db)))
+    };
+    let (edge, inner): (Vec<ObservedCell>, Vec<ObservedCell>) =
+        observed.iter().copied().filter(|c| c.seen == CellSeen::Open).partition(near_edge);
+    ordered.extend(edge);
+    ordered.extend(inner);
+    let turns = turns(grid.kind);
+    // The sheet's codes padded by the view's reach on every side, so a placement's cell is
+    // the anchor's index plus a fixed offset, always inside (the padding has no tube).
+    let reach = ordered.iter().map(|c| c.a.abs() + c.b.abs()).max().unwrap_or(0) as usize + 1;
+    let (w, h) = (grid.size.0 + 2 * reach, grid.size.1 + 2 * reach);
+    let mut codes = vec![CODE_NONE; w * h];
+    for j in 0..grid.size.1 {
+        let row = &grid.codes[j * grid.size.0..(j + 1) * grid.size.0];
+        codes[(j + reach) * w + reach..(j + reach) * w + reach + grid.size.0].copy_from_slice(row);
+    }
+    let index_of = |a: i32, b: i32| -> usize {
+        ((b - grid.min.1) as i64 + reach as i64) as usize * w + ((a - grid.min.0) as i64 + reach as i64) as usize
+    };
+    // Each cell turned, as an offset from the anchor's index, with the code that explains it.
+    let turned: Vec<Vec<(isize, u8)>> = turns
+        .iter()
+        .map(|m| {
+            ordered
+                .iter()
+                .map(|c| {
+                    let (a, b) = turn_cell(m, c.a, c.b);
+                    (b as isize * w as isize + a as isize, explaining_code(c.seen))
+                })
+                .collect()
+        })
+        .collect();
+    let unexplained = |cells: &[(isize, u8)], anchor: (i32, i32), limit: u32| {
+        let base = index_of(anchor.0, anchor.1) as isize;
+        let mut mismatches = 0u32;
+        for &(offset, wanted) in cells {
+            if codes[(base + offset) as usize] != wanted {
+                mismatches += 1;
+                if mismatches > limit {
+                    break;
+                }
+            }
+        }
+        mismatches
+    };
+    // A bound first: what each placement leaves unexplained of the first cells (the most
+    // telling) is at most what it leaves of them all. Placements are then counted in full from
+    // the lowest bound up, until a bound passes the runner-up's count: no placement after it
+    // can beat the best two.
+    const PROBE: usize = 32;
+    let mut bounds: Vec<(u32, u8, (i32, i32))> = Vec::with_capacity(turns.len() * grid.in_service.len());
+    for (k, cells) in turned.iter().enumerate() {
+        let probe = &cells[..cells.len().min(PROBE)];
+        for &anchor in &grid.in_service {
+            bounds.push((unexplained(probe, anchor, u32::MAX), k as u8, anchor));
+        }
+    }
+    bounds.sort_unstable();
+    let mut best: [Option<Placement>; 2] = [None, None];
+    for &(bound, k, anchor) in &bounds {
+        let limit = best[1].map_or(u32::MAX, |p| p.mismatches);
+        if bound > limit {
+            break;
+        }
+        let mismatches = unexplained(&turned[k as usize], anchor, limit);
+        if mismatches > limit {
+            continue;
+        }
+        let p = Placement { turn: k, anchor, mismatches };
+        match best {
+            [None, _] => best[0] = Some(p),
+            [Some(b0), _] if mismatches < b0.mismatches => best = [Some(p), Some(b0)],
+            [Some(_), _] => best[1] = Some(p),
+        }
+    }
+    let best_placement = best[0]?;
+    let runner_up = best[1];
+    let margin = runner_up.map_or(u32::MAX, |r| r.mismatches - best_placement.mismatches);
+    let absolute = margin >= rule.min_margin_cells
+        && f64::from(best_placement.mismatches) <= rule.max_unexplained_share * f64::from(informative.max(1));
+    let angle = grid.u_angle_rad() + best_placement.turn as f64 * std::f64::consts::TAU / turns.len() as f64;
+    let origin = grid.world_mm(best_placement.anchor.0, best_placement.anchor.1);
+    let world_from_lattice =
+        Pose { rotation: Rotation3::from_axis_angle(&Vector3::z_axis(), angle), translation: Vector3::new(origin.x, origin.y, 0.0) };
+    Some(Registration { best: best_placement, runner_up, world_from_lattice, informative_cells: informative, margin, absolute })
+}
+
+/// The lattice fitted to the openings.
+#[derive(Debug, Clone)]
+pub struct LatticeFit {
+    pub kind: PitchKind,
+    pub pitch_mm: f64,
+    /// The local lattice frame L (cell (a, b) at a·u + b·v, z = 0 on the sheet, z into the tubes).
+    pub camera_from_lattice: Pose,
+    /// (a, b, index of the opening) of every opening matched to a cell.
+    pub matched: Vec<(i32, i32, usize)>,
+    /// Cells the fit puts in the image without an opening: (a, b, pixel).
+    pub unmatched: Vec<(i32, i32, Point2<f64>)>,
+    pub rms_px: f64,
+    /// 6x6 covariance of `camera_from_lattice`'s (ω, v) for unit pixel noise.
+    pub covariance: Option<nalgebra::Matrix6<f64>>,
+}
+
+impl LatticeFit {
+    /// Where the lattice frame puts cell (a, b), mm.
+    pub fn cell_mm(&self, a: i32, b: i32) -> Point2<f64> {
+        let (u, v) = lattice_basis(self.kind, self.pitch_mm);
+        Point2::from(u * f64::from(a) + v * f64::from(b))
+    }
+}
+
+/// How the lattice is grown and fitted.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LatticeOptions {
+    /// An opening belongs to a predicted cell when it is this share of a cell's spacing from it.
+    pub match_share: f64,
+    /// Fewest openings a fit needs.
+    pub min_openings: usize,
+    /// Cells up to this many steps from a matched opening are predicted (the cladding past the
+    /// field's outline, the divider lane; at most 250).
+    pub margin_cells: i32,
+}
+
+impl Default for LatticeOptions {
+    fn default() -> Self {
+        Self { match_share: 0.3, min_openings: 30, margin_cells: 5 }
+    }
+}
+
+/// Nearest-neighbour look-up of points in a dense grid of square buckets over their box.
+struct Buckets {
+    size: f64,
+    origin: (f64, f64),
+    cols: i64,
+    rows: i64,
+    /// Points of bucket k: `order[start[k]..start[k + 1]]`.
+    start: Vec<usize>,
+    order: Vec<usize>,
+}
+
+impl Buckets {
+    fn new(points: &[Point2<f64>], size: f64) -> Self {
+        let (mut lo, mut hi) = ((f64::INFINITY, f64::INFINITY), (f64::NEG_INFINITY, f64::NEG_INFINITY));
+        for p in points {
+            lo = (lo.0.min(p.x), lo.1.min(p.y));
+            hi = (hi.0.max(p.x), hi.1.max(p.y));
+        }
+        if points.is_empty() {
+            lo = (0.0, 0.0);
+            hi = (0.0, 0.0);
+        }
+        let cols = ((hi.0 - lo.0) / size).floor() as i64 + 1;
+        let rows = ((hi.1 - lo.1) / size).floor() as i64 + 1;
+        let mut buckets = Self { size, origin: lo, cols, rows, start: vec![0; (cols * rows) as usize + 1], order: vec![0; points.len()] };
+        let keys: Vec<usize> = points.iter().map(|p| buckets.index(buckets.key(p)).expect("inside the box")).collect();
+        for &k in &keys {
+            buckets.start[k + 1] += 1;
+        }
+        for k in 0..(cols * rows) as usize {
+            buckets.start[k + 1] += buckets.start[k];
+        }
+        let mut fill = buckets.start.clone();
+        for (i, &k) in keys.iter().enumerate() {
+            buckets.order[fill[k]] = i;
+            fill[k] += 1;
+        }
+        buckets
+    }
+
+    fn key(&self, p: &Point2<f64>) -> (i64, i64) {
+        (((p.x - self.origin.0) / self.size).floor() as i64, ((p.y - self.origin.1) / self.size).floor() as i64)
+    }
+
+    fn index(&self, (kx, ky): (i64, i64)) -> Option<usize> {
+        (kx >= 0 && ky >= 0 && kx < self.cols && ky < self.rows).then(|| (ky * self.cols + kx) as usize)
+    }
+
+    fn around(&self, p: &Point2<f64>) -> impl Iterator<Item = usize> + '_ {
+        let (kx, ky) = self.key(p);
+        (-1..=1).flat_map(move |dy| (-1..=1).filter_map(move |dx| self.index((kx + dx, ky + dy)))).flat_map(move |k| self.order[self.start[k]..self.start[k + 1]].iter().copied())
+    }
+
+    /// The nearest point within `radius` (at most one bucket size) of `p`.
+    fn nearest(&self, points: &[Point2<f64>], p: &Point2<f64>, radius: f64) -> Option<usize> {
+        let mut best: Option<(f64, usize)> = None;
+        for i in self.around(p) {
+            let d = (points[i] - p).norm_squared();
+            if d <= radius * radius && best.is_none_or(|(bd, _)| d < bd) {
+                best = Some((d, i));
+            }
+        }
+        best.map(|(_, i)| i)
+    }
+
+    /// Every point within `radius` (at most one bucket size) of `p`, but `p`'s own index.
+    fn within(&self, points: &[Point2<f64>], p: &Point2<f64>, radius: f64, own: usize) -> Vec<usize> {
+        self.around(p).filter(|&i| i != own && (points[i] - p).norm_squared() <= radius * radius).collect()
+    }
+}
+
+/// Grows the lattice over the openings (pixels) and fits `camera_from_lattice` to every
+/// opening it matched, then predicts the cells between and around them.
+pub fn fit_lattice(
+    camera: &CameraModel,
+    kind: PitchKind,
+    pitch_mm: f64,
+    openings_px: &[Point2<f64>],
+    options: &LatticeOptions,
+) -> Result<LatticeFit, GeometryError> {
+    if openings_px.len() < options.min_openings {
+        return Err(GeometryError::Invalid(format!(
+            "{} tube openings found: a lattice needs {}",
+            openings_px.len(),
+            options.min_openings
+        )));
+    }
+    let spacing = typical_spacing(openings_px)?;
+    let buckets = Buckets::new(openings_px, 2.0 * spacing);
+    let cells = grow(openings_px, &buckets, kind, spacing, options)?;
+    let (u, v) = lattice_basis(kind, pitch_mm);
+    let plane = |a: i32, b: i32| Point3::from((u * f64::from(a) + v * f64::from(b)).push(0.0));
+    let mut matched: Vec<(i32, i32, usize)> = cells.iter().map(|(&(a, b), &i)| (a, b, i)).collect();
+    matched.sort_unstable();
+    // Thousands of points: a pose good to 1e-9 of a step is far below what they say.
+    let robust = PnpOptions {
+        lm: Options {
+            loss: Loss::Huber { delta: 1.0 },
+            max_iterations: 30,
+            gradient_tolerance: 1e-9,
+            step_tolerance: 1e-9,
+            cost_tolerance: 1e-12,
+            ..Options::default()
+        },
+    };
+    let world: Vec<Point3<f64>> = matched.iter().map(|&(a, b, _)| plane(a, b)).collect();
+    let pixels: Vec<Point2<f64>> = matched.iter().map(|&(_, _, i)| openings_px[i]).collect();
+    let start = initial_pose(camera, &world, &pixels)?;
+    let mut solution = refine_pose(camera, &world, &pixels, start, &robust)?;
+    // Predict every cell around the grown region, match the openings the growth missed, and
+    // fit again (twice: the second pass sees the cells the better pose reaches).
+    let mut unmatched = Vec::new();
+    for _ in 0..2 {
+        let pose = solution.camera_from_world;
+        let (amin, amax) = matched.iter().fold((i32::MAX, i32::MIN), |(lo, hi), c| (lo.min(c.0), hi.max(c.0)));
+        let (bmin, bmax) = matched.iter().fold((i32::MAX, i32::MIN), |(lo, hi), c| (lo.min(c.1), hi.max(c.1)));
+        let m = options.margin_cells;
+        let (a0, b0) = (amin - m, bmin - m);
+        let (na, nb) = ((amax + m - a0 + 2) as usize, (bmax + m - b0 + 1) as usize);
+        // Every cell's pixel once (one column more: a cell's spacing is to its neighbour).
+        let projected: Vec<Option<Point2<f64>>> = (0..na * nb)
+            .map(|k| {
+                let (a, b) = (a0 + (k % na) as i32, b0 + (k / na) as i32);
+                camera.project(&pose.transform(&plane(a, b))).ok()
+            })
+            .collect();
+        let at = |a: i32, b: i32| projected[(b - b0) as usize * na + (a - a0) as usize];
+        // How many cells each cell is from the nearest matched opening (up to the margin): only
+        // cells near the openings are predicted, not the far side of the divider lane, which the
+        // divider plate hides.
+        let mut steps = vec![u8::MAX; na * nb];
+        let mut front: VecDeque<(i32, i32)> = matched.iter().map(|&(a, b, _)| (a, b)).collect();
+        for &(a, b) in &front {
+            steps[(b - b0) as usize * na + (a - a0) as usize] = 0;
+        }
+        while let Some((a, b)) = front.pop_front() {
+            let here = steps[(b - b0) as usize * na + (a - a0) as usize];
+            if i32::from(here) >= m {
+                continue;
+            }
+            for &(da, db) in neighbour_steps(kind) {
+                let (x, y) = (a + da, b + db);
+                if x < a0 || y < b0 || x >= a0 + na as i32 - 1 || y >= b0 + nb as i32 {
+                    continue;
+                }
+                let k = (y - b0) as usize * na + (x - a0) as usize;
+                if steps[k] == u8::MAX {
+                    steps[k] = here + 1;
+                    front.push_back((x, y));
+                }
+            }
+        }
+        let mut taken: HashMap<usize, (i32, i32, f64)> = HashMap::new();
+        let mut predicted = Vec::new();
+        for a in amin - m..=amax + m {
+            for b in bmin - m..=bmax + m {
+                if steps[(b - b0) as usize * na + (a - a0) as usize] == u8::MAX {
+                    continue;
+                }
+                let Some(px) = at(a, b) else { continue };
+                if px.x < 0.0 || px.y < 0.0 || px.x > f64::from(camera.width_px) - 1.0 || px.y > f64::from(camera.height_px) - 1.0 {
+                    continue;
+                }
+                // The cell's spacing in the image here: its neighbour's projection.
+                let local = at(a + 1, b).map_or(spacing, |q| (q - px).norm());
+                let found = buckets.nearest(openings_px, &px, options.match_share * local);
+                if let Some(i) = found {
+                    let d = (openings_px[i] - px).norm();
+                    if taken.get(&i).is_none_or(|&(_, _, bd)| d < bd) {
+                        if let Some((pa, pb, _)) = taken.insert(i, (a, b, d)) {
+                            predicted.push((pa, pb, None));
+                        }
+                        predicted.push((a, b, Some(i)));
+                        continue;
+                    }
+                }
+                predicted.push((a, b, None));
+            }
+        }
+        // An opening keeps only the cell nearest it; a cell that lost it is unmatched.
+        let mut next = Vec::new();
+        unmatched.clear();
+        let holding: std::collections::HashSet<(i32, i32)> = taken.values().map(|&(a, b, _)| (a, b)).collect();
+        let mut seen_cells = std::collections::HashSet::new();
+        for (a, b, opening) in predicted {
+            match opening {
+                Some(i) if taken.get(&i).is_some_and(|&(ta, tb, _)| (ta, tb) == (a, b)) => {
+                    if seen_cells.insert((a, b)) {
+                        next.push((a, b, i));
+                    }
+                }
+                _ => {
+                    if !holding.contains(&(a, b)) && seen_cells.insert((a, b)) {
+                        if let Some(px) = at(a, b) {
+                            unmatched.push((a, b, px));
+                        }
+                    }
+                }
+            }
+        }
+        next.sort_unstable();
+        matched = next;
+        let world: Vec<Point3<f64>> = matched.iter().map(|&(a, b, _)| plane(a, b)).collect();
+        let pixels: Vec<Point2<f64>> = matched.iter().map(|&(_, _, i)| openings_px[i]).collect();
+        solution = refine_pose(camera, &world, &pixels, pose, &robust)?;
+    }
+    // An opening far off its cell after the fit is something else that looks like one (a
+    // probe guide seen end on, a hose's dark edge): it leaves the fit, and its cell is unmatched.
+    let pose = solution.camera_from_world;
+    let limit = (5.0 * solution.report.rms_block_norm).max(1.0);
+    let (kept, dropped): (Vec<(i32, i32, usize)>, Vec<(i32, i32, usize)>) = matched.iter().partition(|&&(a, b, i)| {
+        camera.project(&pose.transform(&plane(a, b))).is_ok_and(|px| (px - openings_px[i]).norm() <= limit)
+    });
+    if !dropped.is_empty() {
+        for &(a, b, _) in &dropped {
+            if let Ok(px) = camera.project(&pose.transform(&plane(a, b))) {
+                unmatched.push((a, b, px));
+            }
+        }
+        matched = kept;
+        let world: Vec<Point3<f64>> = matched.iter().map(|&(a, b, _)| plane(a, b)).collect();
+        let pixels: Vec<Point2<f64>> = matched.iter().map(|&(_, _, i)| openings_px[i]).collect();
+        solution = refine_pose(camera, &world, &pixels, pose, &robust)?;
+    }
+    unmatched.sort_by_key(|&(a, b, _)| (a, b));
+    let covariance = solution.covariance(1.0);
+    Ok(LatticeFit {
+        kind,
+        pitch_mm,
+        camera_from_lattice: solution.camera_from_world,
+        matched,
+        unmatched,
+        rms_px: solution.report.rms_block_norm,
+        covariance,
+    })
+}
+
+/// The median distance from an opening to its nearest neighbour, px.
+fn typical_spacing(points: &[Point2<f64>]) -> Result<f64, GeometryError> {
+    let (mut lo, mut hi) = ((f64::INFINITY, f64::INFINITY), (f64::NEG_INFINITY, f64::NEG_INFINITY));
+    for p in points {
+        lo = (lo.0.min(p.x), lo.1.min(p.y));
+        hi = (hi.0.max(p.x), hi.1.max(p.y));
+    }
+    // Buckets twice the spacing of points spread evenly over their box.
+    let area = ((hi.0 - lo.0) * (hi.1 - lo.1)).max(1.0);
+    // (A lattice's nearest neighbours are within about this, whatever its kind; twice it reaches
+    // past gaps.)
+    let size = 2.0 * (area / points.len() as f64).sqrt().max(1.0);
+    let buckets = Buckets::new(points, size);
+    let mut nearest: Vec<f64> = Vec::with_capacity(points.len());
+    for (i, p) in points.iter().enumerate() {
+        let d = buckets.within(points, p, size, i).iter().map(|&j| (points[j] - p).norm()).fold(f64::INFINITY, f64::min);
+        if d.is_finite() {
+            nearest.push(d);
+        }
+    }
+    if nearest.len() < points.len() / 2 {
+        return Err(GeometryError::Invalid("the openings do not stand in a lattice (most have no near neighbour)".into()));
+    }
+    nearest.sort_by(f64::total_cmp);
+    Ok(nearest[nearest.len() / 2])
+}
+
+/// Axial steps to a cell's neighbours.
+fn neighbour_steps(kind: PitchKind) -> &'static [(i32, i32)] {
+    match kind {
+        PitchKind::Triangular => &[(1, 0), (-1, 0), (0, 1), (0, -1), (1, -1), (-1, 1)],
+        PitchKind::Square => &[(1, 0), (-1, 0), (0, 1), (0, -1)],
+    }
+}
+
+/// Assigns cells to openings from a seed near the middle outwards, each step predicted from
+/// the local image basis (a homography is locally affine, and the distortion smooth).
+fn grow(
+    points: &[Point2<f64>],
+    buckets: &Buckets,
+    kind: PitchKind,
+    spacing: f64,
+    options: &LatticeOptions,
+) -> Result<HashMap<(i32, i32), usize>, GeometryError> {
+    let step = match kind {
+        PitchKind::Triangular => std::f64::consts::FRAC_PI_3,
+        PitchKind::Square => std::f64::consts::FRAC_PI_2,
+    };
+    let ring = neighbour_steps(kind).len();
+    let centre = points.iter().fold(Vector2::zeros(), |s, p| s + p.coords) / points.len() as f64;
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by(|&i, &j| (points[i].coords - centre).norm_squared().total_cmp(&(points[j].coords - centre).norm_squared()));
+    // Try seeds from the middle outwards until one grows over most of the openings.
+    let mut best: HashMap<(i32, i32), usize> = HashMap::new();
+    for &seed in order.iter().take(40) {
+        let ns = buckets.within(points, &points[seed], 1.35 * spacing, seed);
+        if ns.len() != ring {
+            continue;
+        }
+        let vectors: Vec<Vector2<f64>> = ns.iter().map(|&j| points[j] - points[seed]).collect();
+        let angle = |d: &Vector2<f64>| d.y.atan2(d.x);
+        // e1: the neighbour nearest the image's +x; e2: the one nearest e1 turned by the
+        // lattice's step (the camera sees the sheet from the side its normal points away from,
+        // so the image keeps the sheet's sense of turning).
+        let e1 = *vectors.iter().min_by(|a, b| angle(a).abs().total_cmp(&angle(b).abs())).expect("a ring");
+        let target = angle(&e1) + step;
+        let e2 = *vectors
+            .iter()
+            .min_by(|a, b| {
+                let off = |d: &Vector2<f64>| (angle(d) - target + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+                off(a).abs().total_cmp(&off(b).abs())
+            })
+            .expect("a ring");
+        let cells = grow_from(points, buckets, kind, seed, e1, e2, options.match_share);
+        if cells.len() > best.len() {
+            best = cells;
+        }
+        if best.len() * 2 > points.len() {
+            break;
+        }
+    }
+    if best.len() < options.min_openings {
+        return Err(GeometryError::Invalid(format!(
+            "the lattice grew over {} of {} openings: too few to fit (the sheet is not in view, or the pitch is not the site's)",
+            best.len(),
+            points.len()
+        )));
+    }
+    Ok(best)
+}
+
+fn grow_from(
+    points: &[Point2<f64>],
+    buckets: &Buckets,
+    kind: PitchKind,
+    seed: usize,
+    e1: Vector2<f64>,
+    e2: Vector2<f64>,
+    match_share: f64,
+) -> HashMap<(i32, i32), usize> {
+    let mut cells: HashMap<(i32, i32), usize> = HashMap::with_capacity(points.len());
+    let mut owned = vec![false; points.len()];
+    // Each cell with its opening and the local basis it carries on.
+    let mut queue = VecDeque::from([((0, 0), seed, (e1, e2))]);
+    cells.insert((0, 0), seed);
+    owned[seed] = true;
+    while let Some(((a, b), index, (b1, b2))) = queue.pop_front() {
+        let here = points[index];
+        let tolerance = match_share * b1.norm().min(b2.norm());
+        for &(da, db) in neighbour_steps(kind) {
+            let cell = (a + da, b + db);
+            if cells.contains_key(&cell) {
+                continue;
+            }
+            let predicted = here + b1 * f64::from(da) + b2 * f64::from(db);
+            let Some(i) = buckets.nearest(points, &predicted, tolerance) else { continue };
+            if owned[i] {
+                continue;
+            }
+            let measured = points[i] - here;
+            // The step just taken measures one basis vector; the other is carried over.
+            let next = match (da, db) {
+                (1, 0) => (measured, b2),
+                (-1, 0) => (-measured, b2),
+                (0, 1) => (b1, measured),
+                (0, -1) => (b1, -measured),
+                _ => (b1, b2),
+            };
+            cells.insert(cell, i);
+            owned[i] = true;
+            queue.push_back((cell, i, next));
+        }
+    }
+    cells
+}
+
+/// `camera_from_world` of a lattice fit registered on the sheet.
+pub fn camera_from_world(fit: &LatticeFit, registration: &Registration) -> Pose {
+    let lattice_from_world = registration.world_from_lattice.inverse();
+    Pose {
+        rotation: fit.camera_from_lattice.rotation * lattice_from_world.rotation,
+        translation: fit.camera_from_lattice.rotation * lattice_from_world.translation + fit.camera_from_lattice.translation,
+    }
+}
+
+/// The sheet's tube at an observed cell under a registration.
+pub fn tube_at(grid: &SheetGrid, registration: &Registration, a: i32, b: i32) -> Option<(TubeId, TubeStatus)> {
+    let m = turns(grid.kind)[registration.best.turn as usize];
+    let (ta, tb) = turn_cell(&m, a, b);
+    grid.at(registration.best.anchor.0 + ta, registration.best.anchor.1 + tb)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tubesheet::hualong_one;
+    use crate::Distortion;
+
+    fn camera() -> CameraModel {
+        CameraModel::new(1293.0, 1293.0, 1282.7, 717.4, Distortion::from_slice(&[-0.08, 0.015, 0.0003, -0.0002, 0.0]).unwrap(), 2560, 1440)
+    }
+
+    /// A camera 1.45 m below the sheet at (x, y), looking up (image x along the sheet's x).
+    fn looking_up(x: f64, y: f64, yaw: f64) -> Pose {
+        let world_from_camera = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw);
+        let rotation = world_from_camera.inverse();
+        Pose { rotation, translation: -(rotation * Vector3::new(x, y, -1450.0)) }
+    }
+
+    /// Every tube in service the camera sees, as an opening (and the cells without one).
+    fn openings(sheet: &TubeSheet, pose: &Pose) -> (Vec<Point2<f64>>, Vec<TubeId>) {
+        let cam = camera();
+        let mut px = Vec::new();
+        let mut ids = Vec::new();
+        for t in sheet.tubes() {
+            if t.status != TubeStatus::InService {
+                continue;
+            }
+            let Ok(p) = cam.project(&pose.transform(&Point3::new(t.centre_mm.x, t.centre_mm.y, 0.0))) else { continue };
+            if p.x >= 0.0 && p.y >= 0.0 && p.x < 2559.0 && p.y < 1439.0 {
+                px.push(p);
+                ids.push(t.id);
+            }
+        }
+        (px, ids)
+    }
+
+    /// Cells the fit predicts without an opening, seen as the sheet has them (what the image
+    /// would show: cladding, or a plug).
+    fn observed(fit: &LatticeFit, truth: &dyn Fn(i32, i32) -> Option<TubeStatus>) -> Vec<ObservedCell> {
+        let mut out: Vec<ObservedCell> = fit.matched.iter().map(|&(a, b, _)| ObservedCell { a, b, seen: CellSeen::Open }).collect();
+        for &(a, b, _) in &fit.unmatched {
+            let seen = match truth(a, b) {
+                None => CellSeen::Empty,
+                Some(TubeStatus::Plugged) => CellSeen::Plugged,
+                Some(TubeStatus::InService | TubeStatus::Unusable) => continue,
+            };
+            out.push(ObservedCell { a, b, seen });
+        }
+        out
+    }
+
+    #[test]
+    fn turns_close_on_themselves() {
+        for kind in [PitchKind::Triangular, PitchKind::Square] {
+            let t = turns(kind);
+            let (u, v) = lattice_basis(kind, 1.0);
+            let step = std::f64::consts::TAU / t.len() as f64;
+            for (k, m) in t.iter().enumerate() {
+                // The integer turn is the geometric one.
+                let turned = Rotation3::from_axis_angle(&Vector3::z_axis(), step * k as f64);
+                for (a, b) in [(1, 0), (0, 1), (2, -1)] {
+                    let (ta, tb) = turn_cell(m, a, b);
+                    let want = turned * (u * f64::from(a) + v * f64::from(b)).push(0.0);
+                    let got = u * f64::from(ta) + v * f64::from(tb);
+                    assert!((want.xy() - got).norm() < 1e-9, "{kind:?} turn {k}: ({a},{b})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_hualong_sheet_is_a_triangular_grid_of_its_tubes() {
+        let sheet = TubeSheet::Lattice(hualong_one());
+        let grid = SheetGrid::new(&sheet).unwrap();
+        assert_eq!(grid.kind, PitchKind::Triangular);
+        for t in sheet.tubes().iter().step_by(97) {
+            let (a, b) = grid.cell_of(t.id).unwrap();
+            assert!((grid.world_mm(a, b) - t.centre_mm).norm() < 1e-6, "{}", t.id);
+            assert_eq!(grid.at(a, b), Some((t.id, t.status)));
+        }
+    }
+
+    #[test]
+    fn a_map_with_a_tube_off_its_place_or_two_in_one_cell_is_refused_by_name() {
+        let lattice = hualong_one();
+        let mut tubes = lattice.tubes();
+        tubes.truncate(400);
+        let csv = |tubes: &[crate::tubesheet::Tube]| {
+            let mut s = String::from("row,col,x_mm,y_mm,status\n");
+            for t in tubes {
+                s += &format!("{},{},{},{},in_service\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+            }
+            s
+        };
+        let mut off = tubes.clone();
+        off[200].centre_mm.x += 9.0;
+        let map = crate::tubesheet::TubeMap::from_csv(&csv(&off), 25.0).unwrap();
+        let e = SheetGrid::new(&TubeSheet::Map(map)).unwrap_err().to_string();
+        assert!(e.contains(&off[200].id.to_string()) && e.contains("off its place"), "{e}");
+        let mut twice = tubes.clone();
+        twice[201].centre_mm = twice[202].centre_mm + Vector2::new(1.0, 0.0);
+        let map = crate::tubesheet::TubeMap::from_csv(&csv(&twice), 25.0).unwrap();
+        let e = SheetGrid::new(&TubeSheet::Map(map)).unwrap_err().to_string();
+        assert!(e.contains("share one cell"), "{e}");
+    }
+
+    #[test]
+    fn the_field_seen_whole_registers_absolutely_in_its_true_place() {
+        let mut lattice = hualong_one();
+        // A few plugged tubes, as a sheet in service has.
+        for (row, col) in [(30, 40), (31, 77), (52, 101)] {
+            lattice.excluded.insert(TubeId { row, col });
+        }
+        let sheet = TubeSheet::Lattice(lattice.clone());
+        let grid = SheetGrid::new(&sheet).unwrap();
+        let truth_pose = looking_up(1400.0, 800.0, 0.003);
+        let (px, ids) = openings(&sheet, &truth_pose);
+        assert!(px.len() > 3000, "{} openings", px.len());
+        // Centroid noise of a tenth of a pixel.
+        let mut seed = 7u64;
+        let noisy: Vec<Point2<f64>> =
+            px.iter().map(|p| p + Vector2::new(crate::pose::tests::gauss(&mut seed), crate::pose::tests::gauss(&mut seed)) * 0.1).collect();
+        let fit = fit_lattice(&camera(), PitchKind::Triangular, 25.0, &noisy, &LatticeOptions::default()).unwrap();
+        assert!(fit.matched.len() * 100 >= px.len() * 99, "{} of {}", fit.matched.len(), px.len());
+        assert!(fit.rms_px < 0.2, "{}", fit.rms_px);
+        // What the image shows at the cells without an opening, from the sheet itself (the
+        // true placement is unknown to the search).
+        let cell_world = |a: i32, b: i32| {
+            let lattice_from_camera = fit.camera_from_lattice.inverse();
+            // The cell's point seen through the true camera: its tube, if any.
+            let p = fit.cell_mm(a, b);
+            let cam = fit.camera_from_lattice.transform(&Point3::new(p.x, p.y, 0.0));
+            let world = truth_pose.inverse().transform(&Point3::from(cam));
+            let _ = lattice_from_camera;
+            Point2::new(world.x, world.y)
+        };
+        let truth = |a: i32, b: i32| {
+            let w = cell_world(a, b);
+            let id = sheet.facing(&w).filter(|s| s.distance_mm < 5.0)?.tube;
+            sheet.tubes().iter().find(|t| t.id == id).map(|t| t.status)
+        };
+        let seen = observed(&fit, &truth);
+        let reg = register(&grid, &seen, &RegistrationRule::default()).unwrap();
+        assert!(reg.absolute, "margin {} best {:?} runner-up {:?}", reg.margin, reg.best, reg.runner_up);
+        assert_eq!(reg.best.mismatches, 0);
+        // Every matched opening is its true tube.
+        for &(a, b, i) in &fit.matched {
+            assert_eq!(tube_at(&grid, &reg, a, b).map(|t| t.0), Some(ids[i]), "cell ({a},{b})");
+        }
+        let pose = camera_from_world(&fit, &reg);
+        let centre = pose.inverse().translation;
+        let truth_centre = truth_pose.inverse().translation;
+        assert!((centre - truth_centre).norm() < 2.0, "camera at {centre:?}, truly {truth_centre:?}");
+    }
+
+    #[test]
+    fn a_view_inside_the_field_is_only_relative() {
+        let sheet = TubeSheet::Lattice(hualong_one());
+        let grid = SheetGrid::new(&sheet).unwrap();
+        // 300 mm below the middle of the field: no outline, lane or plug in view.
+        let pose = {
+            let world_from_camera = Rotation3::identity();
+            let rotation: Rotation3<f64> = world_from_camera.inverse();
+            Pose { rotation, translation: -(rotation * Vector3::new(1400.0, 700.0, -300.0)) }
+        };
+        let (px, _) = openings(&sheet, &pose);
+        let fit = fit_lattice(&camera(), PitchKind::Triangular, 25.0, &px, &LatticeOptions { margin_cells: 0, ..Default::default() }).unwrap();
+        let seen: Vec<ObservedCell> = fit.matched.iter().map(|&(a, b, _)| ObservedCell { a, b, seen: CellSeen::Open }).collect();
+        let reg = register(&grid, &seen, &RegistrationRule::default()).unwrap();
+        assert!(!reg.absolute);
+        assert_eq!(reg.margin, 0);
+    }
+}

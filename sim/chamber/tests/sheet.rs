@@ -1,0 +1,153 @@
+//! The sheet stage (`sgloc-sheet`) on rendered frames: the tube openings of the default scene
+//! registered absolutely on the site's sheet, every matched opening in its true tube and the
+//! camera where it truly is; a camera aimed into the field, with no outline, lane or plug in
+//! view, registered only relatively (never absolute and wrong). The stage reads the pixels and
+//! the calibrated camera; the truth is read here only to score.
+
+use nalgebra::{Point2, Vector3};
+use sgloc_geometry::registration::{tube_at, SheetGrid};
+use sgloc_geometry::tubesheet::hualong_one;
+use sgloc_geometry::{CameraModel, Pose, TubeSheet};
+use sgloc_msgs::SheetState;
+use sgloc_sheet::{SheetCore, SheetOutcome, SheetParams};
+use sgloc_sim::Simulator;
+use std::path::Path;
+
+fn repo(path: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(path)
+}
+
+/// The sheet stage's core as `pipeline.toml` configures it.
+fn core() -> SheetCore {
+    let params: SheetParams = toml::from_str(
+        "camera = \"scenarios/paper.camera.yml\"\ntube_inner_diameter_mm = 15.46\ntube_outer_diameter_mm = 17.48",
+    )
+    .unwrap();
+    let camera = CameraModel::load(&repo("scenarios/paper.camera.yml")).unwrap();
+    let grid = SheetGrid::new(&TubeSheet::Lattice(hualong_one())).unwrap();
+    SheetCore::new(camera, grid, params)
+}
+
+fn scenario(edit: &[(&str, &str)]) -> Simulator {
+    let mut text = std::fs::read_to_string(repo("scenarios/paper.toml")).unwrap();
+    for (from, to) in edit {
+        assert!(text.contains(from), "{from}");
+        text = text.replace(from, to);
+    }
+    Simulator::new(&text, "paper.toml (edited)").unwrap()
+}
+
+/// Frame `index` through the core, with the truth's camera.
+fn register(sim: &Simulator, core: &SheetCore, index: u32) -> (SheetOutcome, Pose, f64) {
+    let (frame, truth) = sim.render(index).unwrap();
+    let image = sgloc_sim::to_mat(&frame).unwrap();
+    let started = std::time::Instant::now();
+    let outcome = core.frame(&image).unwrap();
+    let ms = started.elapsed().as_secs_f64() * 1e3;
+    let c = &truth.camera_from_world;
+    (outcome, Pose::from_rvec_tvec(Vector3::from(c.rvec), Vector3::from(c.tvec)), ms)
+}
+
+/// The tube the true camera sees at a pixel (the ray through it meets the sheet).
+fn true_tube(truth: &Pose, camera: &CameraModel, px: &Point2<f64>) -> Option<sgloc_geometry::TubeId> {
+    let ray = camera.back_project(px).ok()?;
+    let world_from_camera = truth.inverse();
+    let origin = world_from_camera.translation;
+    let direction = world_from_camera.rotation * ray;
+    let t = -origin.z / direction.z;
+    let hit = origin + direction * t;
+    hualong_one().without_exclusions().snap(&Point2::new(hit.x, hit.y)).filter(|s| s.distance_mm < 6.0).map(|s| s.tube)
+}
+
+#[test]
+fn the_default_scene_registers_absolutely_with_every_opening_in_its_true_tube() {
+    let sim = scenario(&[]);
+    let core = core();
+    // The install frame, and a frame of the crawl with a leg swinging over the field.
+    for index in [0, 9] {
+        let (outcome, truth, ms) = register(&sim, &core, index);
+        let reg = outcome.registration.as_ref().unwrap_or_else(|| panic!("frame {index}: {:?}", outcome.failure));
+        let fit = outcome.fit.as_ref().unwrap();
+        eprintln!(
+            "frame {index}: {} openings, {} on the lattice, RMS {:.3} px; {} cells without an opening, {} unexplained, runner-up {:?} (margin {}); {ms:.0} ms",
+            outcome.openings_px.len(),
+            fit.matched.len(),
+            fit.rms_px,
+            reg.informative_cells,
+            reg.best.mismatches,
+            reg.runner_up,
+            reg.margin
+        );
+        eprintln!("  steps: {:?}", outcome.timings);
+        assert_eq!(outcome.state, SheetState::Absolute, "frame {index}");
+        assert!(fit.matched.len() > 3000, "frame {index}: {} openings matched", fit.matched.len());
+        let wrong: Vec<_> = fit
+            .matched
+            .iter()
+            .filter(|&&(a, b, i)| tube_at(core.grid(), reg, a, b).map(|t| t.0) != true_tube(&truth, &sim.session.world.camera.model, &outcome.openings_px[i]))
+            .collect();
+        for &&(a, b, i) in &wrong {
+            let px = outcome.openings_px[i];
+            eprintln!(
+                "  ({a},{b}) at {px:?}: registered {:?}, truly {:?}",
+                tube_at(core.grid(), reg, a, b),
+                true_tube(&truth, &sim.session.world.camera.model, &px)
+            );
+        }
+        assert!(wrong.is_empty(), "frame {index}: {} openings in a wrong tube, e.g. {:?}", wrong.len(), &wrong[..wrong.len().min(5)]);
+        let pose = outcome.camera_from_world.unwrap();
+        let (centre, true_centre) = (pose.inverse().translation, truth.inverse().translation);
+        let off = (centre - true_centre).norm();
+        eprintln!("frame {index}: the sheet puts the camera {off:.2} mm from where it is");
+        assert!(off < 10.0, "frame {index}: camera {centre:?}, truly {true_centre:?}");
+    }
+}
+
+#[test]
+fn a_camera_aimed_into_the_field_registers_only_relatively() {
+    // 0.6 m below the middle of the field with a 40° lens: no outline, lane or plug in view.
+    let sim = scenario(&[
+        ("hfov_deg = 89.0", "hfov_deg = 40.0"),
+        ("position_mm = [1400.0, 800.0, -1450.0]", "position_mm = [1500.0, 700.0, -600.0]"),
+        ("look_at_mm = [1400.0, 800.0, 0.0]", "look_at_mm = [1500.0, 700.0, 0.0]"),
+    ]);
+    // This lens is not the calibrated one: the core gets the scenario's own (true) camera.
+    let truth_camera = sim_camera(&sim);
+    let params: SheetParams =
+        toml::from_str("camera = \"unused\"\ntube_inner_diameter_mm = 15.46\ntube_outer_diameter_mm = 17.48").unwrap();
+    let core = SheetCore::new(truth_camera, SheetGrid::new(&TubeSheet::Lattice(hualong_one())).unwrap(), params);
+    let (outcome, _, _) = register(&sim, &core, 0);
+    let reg = outcome.registration.as_ref().unwrap_or_else(|| panic!("{:?}", outcome.failure));
+    eprintln!("inside the field: {} cells without an opening, margin {}", reg.informative_cells, reg.margin);
+    assert_eq!(outcome.state, SheetState::Relative);
+}
+
+fn sim_camera(sim: &Simulator) -> CameraModel {
+    sim.session.world.camera.model.clone()
+}
+
+#[test]
+#[ignore]
+fn steps_of_the_opening_search() {
+    let sim = scenario(&[]);
+    let (frame, _) = sim.render(0).unwrap();
+    let image = sgloc_sim::to_mat(&frame).unwrap();
+    let settings = sgloc_sheet::openings::OpeningSettings::default();
+    for _ in 0..3 {
+        let t = std::time::Instant::now();
+        let found = sgloc_sheet::openings::find_openings(&image, &settings).unwrap();
+        eprintln!("find_openings {:.1} ms ({} openings, window {})", t.elapsed().as_secs_f64() * 1e3, found.centres_px.len(), found.window_px);
+        let t = std::time::Instant::now();
+        let mut binary = opencv::core::Mat::default();
+        opencv::imgproc::adaptive_threshold(&image, &mut binary, 255.0, opencv::imgproc::ADAPTIVE_THRESH_MEAN_C, opencv::imgproc::THRESH_BINARY_INV, 31, 9.0).unwrap();
+        eprintln!("  threshold {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        let t = std::time::Instant::now();
+        let (mut l, mut st, mut c) = (opencv::core::Mat::default(), opencv::core::Mat::default(), opencv::core::Mat::default());
+        opencv::imgproc::connected_components_with_stats(&binary, &mut l, &mut st, &mut c, 8, opencv::core::CV_32S).unwrap();
+        eprintln!("  components {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        let core = core();
+        let t = std::time::Instant::now();
+        let fit = sgloc_geometry::registration::fit_lattice(core.camera(), core.grid().kind, 25.0, &found.centres_px, &Default::default()).unwrap();
+        eprintln!("  lattice {:.1} ms ({} matched)", t.elapsed().as_secs_f64() * 1e3, fit.matched.len());
+    }
+}

@@ -1,0 +1,180 @@
+//! The install entry checked against the second witness: each claw's tube as the sheet stage's
+//! `camera_from_world` and the claw's marker put it, beside the tube the operator entered. An
+//! entry the sheet contradicts is refused before anything is installed, naming each claw with
+//! both tubes; a whole pattern moved by one step is named as such.
+
+use nalgebra::Point2;
+use sgloc_geometry::claw::claw_from_marker_plane;
+use sgloc_geometry::robot::RobotModel;
+use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
+use sgloc_msgs::{
+    InstallCheck, InstallCheckClaw, InstallVerdict, SheetState, INSTALL_CLAW_AGREES, INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED,
+    INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN, INSTALL_CLAW_WORST_FIT, MAX_CLAWS,
+};
+
+/// The sheet stage's latest placement of the camera.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SheetFix {
+    pub camera_from_world: Pose,
+    pub state: SheetState,
+    /// The frame it was found on.
+    pub sequence: u64,
+}
+
+/// What the operator gave.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PendingInstall {
+    /// Each claw's tube, as counted.
+    Entry(Vec<(u32, TubeId)>),
+    /// No count: the claws' tubes from the sheet. `dry_run`: only say which they are.
+    FromSheet { dry_run: bool },
+}
+
+impl PendingInstall {
+    pub fn entered(&self) -> &[(u32, TubeId)] {
+        match self {
+            PendingInstall::Entry(claws) => claws,
+            PendingInstall::FromSheet { .. } => &[],
+        }
+    }
+}
+
+/// One claw at the check.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClawCheck {
+    pub claw: u32,
+    pub entered: Option<TubeId>,
+    /// Where the sheet's extrinsics and the claw's marker put it (`None`: marker not seen or
+    /// no absolute registration).
+    pub sheet: Option<TubeId>,
+    /// Its marker was seen in the frame.
+    pub seen: bool,
+    pub marker_rms_px: f64,
+    pub worst_fit: bool,
+}
+
+/// An entry against the sheet.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Check {
+    pub claws: Vec<ClawCheck>,
+    pub sheet_state: SheetState,
+    /// Every claw the sheet placed is off its entry by this (entry minus sheet), and there are
+    /// at least two.
+    pub pattern_shift: Option<(i32, i32)>,
+}
+
+impl Check {
+    pub fn disagreeing(&self) -> impl Iterator<Item = &ClawCheck> {
+        self.claws.iter().filter(|c| matches!((c.entered, c.sheet), (Some(e), Some(s)) if e != s))
+    }
+
+    pub fn sheet_tubes(&self) -> Vec<(u32, TubeId)> {
+        self.claws.iter().filter_map(|c| c.sheet.map(|t| (c.claw, t))).collect()
+    }
+}
+
+/// Each robot claw whose marker is seen (and, for a claw not in the entry, anchored), with its
+/// tube by the sheet when the sheet's registration is absolute.
+#[allow(clippy::too_many_arguments)]
+pub fn check(
+    camera: &CameraModel,
+    robot: &RobotModel,
+    sheet: &TubeSheet,
+    fix: Option<&SheetFix>,
+    pending: &PendingInstall,
+    markers: &[(u32, [Point2<f64>; 4])],
+    anchored: &dyn Fn(u32) -> bool,
+    corner_sigma_px: f64,
+) -> Check {
+    let sheet_state = fix.map_or(SheetState::NotInView, |f| f.state);
+    let absolute = fix.filter(|f| f.state == SheetState::Absolute);
+    let entered = pending.entered();
+    let mut claws = Vec::new();
+    for spec in &robot.claws {
+        let entry = entered.iter().find(|(c, _)| *c == spec.claw).map(|(_, t)| *t);
+        if entry.is_none() && (!entered.is_empty() || !anchored(spec.claw)) {
+            continue;
+        }
+        let Some((_, corners)) = markers.iter().find(|(id, _)| *id == spec.marker_id) else {
+            if entry.is_some() {
+                claws.push(ClawCheck { claw: spec.claw, entered: entry, sheet: None, seen: false, marker_rms_px: 0.0, worst_fit: false });
+            }
+            continue;
+        };
+        let seen = absolute.and_then(|f| {
+            let e = claw_from_marker_plane(camera, &f.camera_from_world, spec, robot.marker_size_mm, corners, corner_sigma_px).ok()?;
+            sheet.snap(&e.position_mm).map(|s| s.tube)
+        });
+        claws.push(ClawCheck { claw: spec.claw, entered: entry, sheet: seen, seen: true, marker_rms_px: 0.0, worst_fit: false });
+    }
+    let offsets: Vec<(i32, i32)> = claws
+        .iter()
+        .filter_map(|c| Some((c.entered?, c.sheet?)))
+        .map(|(e, s)| (e.row - s.row, e.col - s.col))
+        .collect();
+    let pattern_shift = (offsets.len() >= 2 && offsets[0] != (0, 0) && offsets.iter().all(|o| *o == offsets[0])).then(|| offsets[0]);
+    Check { claws, sheet_state, pattern_shift }
+}
+
+/// The refusal's words: each disagreeing claw with both tubes, and the pattern's move.
+pub fn refusal(check: &Check) -> String {
+    let claws: Vec<String> = check
+        .disagreeing()
+        .map(|c| format!("claw {} entered {}, the sheet sees it in {}", c.claw, c.entered.expect("entered"), c.sheet.expect("seen")))
+        .collect();
+    let mut text = format!("install entry refused: {}", claws.join("; "));
+    if let Some((rows, cols)) = check.pattern_shift {
+        text += &format!(
+            ". The whole pattern is moved by {rows:+} rows and {cols:+} columns: the count is off, not one claw"
+        );
+    }
+    text + ". Nothing is installed: count the tubes again, or install from the sheet (`sgloc calibrate RUN --confirm`)"
+}
+
+/// The `install_check` message.
+pub fn message(check: &Check, verdict: InstallVerdict, rms_px: f64, sequence: u64, capture_time_ns: u64) -> InstallCheck {
+    let mut msg = InstallCheck {
+        sequence,
+        capture_time_ns,
+        verdict: verdict as u32,
+        sheet_state: check.sheet_state as u32,
+        rms_px,
+        ..Default::default()
+    };
+    if let Some((rows, cols)) = check.pattern_shift {
+        (msg.pattern_shifted, msg.shift_rows, msg.shift_cols) = (1, rows, cols);
+    }
+    for (slot, c) in msg.claws.iter_mut().zip(check.claws.iter().take(MAX_CLAWS)) {
+        let mut flags = 0;
+        if c.seen {
+            flags |= INSTALL_CLAW_SEEN;
+        }
+        if c.entered.is_some() {
+            flags |= INSTALL_CLAW_ENTERED;
+        }
+        if c.sheet.is_some() {
+            flags |= INSTALL_CLAW_PLACED;
+        }
+        match (c.entered, c.sheet) {
+            (Some(e), Some(s)) if e == s => flags |= INSTALL_CLAW_AGREES,
+            (Some(_), Some(_)) => flags |= INSTALL_CLAW_DISAGREES,
+            (None, Some(_)) | (_, None) => {}
+        }
+        if c.worst_fit {
+            flags |= INSTALL_CLAW_WORST_FIT;
+        }
+        let entered = c.entered.unwrap_or(TubeId { row: 0, col: 0 });
+        let seen = c.sheet.unwrap_or(TubeId { row: 0, col: 0 });
+        *slot = InstallCheckClaw {
+            claw: c.claw,
+            flags,
+            entered_row: entered.row,
+            entered_col: entered.col,
+            sheet_row: seen.row,
+            sheet_col: seen.col,
+            marker_rms_px: c.marker_rms_px,
+        };
+    }
+    msg.claw_count = check.claws.len().min(MAX_CLAWS) as u32;
+    msg
+}

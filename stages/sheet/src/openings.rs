@@ -1,0 +1,291 @@
+//! The tube openings in a frame (OpenCV): dark, round blobs on the lighter cladding, each
+//! centred to a fraction of a pixel; and what a lattice cell without an opening shows (the
+//! cladding, a plug, or something in front of the sheet).
+
+use anyhow::Result;
+use nalgebra::Point2;
+use opencv::core::Mat;
+use opencv::prelude::*;
+use serde::Deserialize;
+use sgloc_geometry::registration::CellSeen;
+
+/// A grey image borrowed as bytes (a frame in shared memory, or a decoded file).
+#[derive(Clone, Copy)]
+pub struct GrayView<'a> {
+    pub data: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+    pub stride: usize,
+}
+
+impl<'a> GrayView<'a> {
+    /// The bytes of a `CV_8UC1` Mat.
+    pub fn of(mat: &'a Mat) -> Result<Self> {
+        anyhow::ensure!(mat.typ() == opencv::core::CV_8UC1, "the sheet stage reads grey frames (CV_8UC1), not type {}", mat.typ());
+        let (width, height) = (mat.cols() as usize, mat.rows() as usize);
+        let stride = mat.step1(0)?;
+        // Safety: a Mat of `height` rows of `stride` bytes from `data()`, alive for 'a.
+        let data = unsafe { std::slice::from_raw_parts(mat.data(), stride * height.saturating_sub(1) + width) };
+        Ok(Self { data, width, height, stride })
+    }
+
+    /// Bilinear grey level at (x, y); `None` off the image.
+    pub fn sample(&self, x: f64, y: f64) -> Option<f64> {
+        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64) {
+            return None;
+        }
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+        let p = |x: usize, y: usize| f64::from(self.data[y * self.stride + x]);
+        Some((p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx) * (1.0 - fy) + (p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx) * fy)
+    }
+
+    /// Mean and standard deviation of the samples on a circle (`None` if any is off the image).
+    pub fn circle(&self, centre: &Point2<f64>, radius: f64, samples: usize) -> Option<(f64, f64)> {
+        let mut sum = 0.0;
+        let mut sum2 = 0.0;
+        for k in 0..samples {
+            let t = std::f64::consts::TAU * k as f64 / samples as f64;
+            let v = self.sample(centre.x + radius * t.cos(), centre.y + radius * t.sin())?;
+            sum += v;
+            sum2 += v * v;
+        }
+        let n = samples as f64;
+        let mean = sum / n;
+        Some((mean, (sum2 / n - mean * mean).max(0.0).sqrt()))
+    }
+}
+
+/// How openings are found.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpeningSettings {
+    /// The adaptive threshold's window, px (odd); 0: three opening diameters, from a first pass.
+    #[serde(default)]
+    pub window_px: u32,
+    /// An opening is darker than its window's mean by this share of the frame's median level.
+    #[serde(default = "OpeningSettings::default_contrast")]
+    pub contrast: f64,
+    /// Smallest opening, px of area.
+    #[serde(default = "OpeningSettings::default_min_area")]
+    pub min_area_px: u32,
+}
+
+impl OpeningSettings {
+    fn default_contrast() -> f64 {
+        0.15
+    }
+    fn default_min_area() -> u32 {
+        12
+    }
+}
+
+impl Default for OpeningSettings {
+    fn default() -> Self {
+        Self { window_px: 0, contrast: Self::default_contrast(), min_area_px: Self::default_min_area() }
+    }
+}
+
+/// The openings of one frame.
+#[derive(Debug, Clone, Default)]
+pub struct Openings {
+    /// Centres, px (intensity-weighted centroids of the dark bore).
+    pub centres_px: Vec<Point2<f64>>,
+    /// The median opening's diameter, px.
+    pub diameter_px: f64,
+    /// The threshold window used, px.
+    pub window_px: i32,
+}
+
+/// A dark blob of the threshold: its box and area.
+#[derive(Debug, Clone, Copy)]
+struct Blob {
+    x: i32,
+    y: i32,
+    w: i32,
+    h: i32,
+    area: i32,
+}
+
+impl Blob {
+    /// Round enough for a tube's bore seen from any angle the sheet is viewed at.
+    fn is_round(&self) -> bool {
+        let (w, h) = (f64::from(self.w), f64::from(self.h));
+        let fill = f64::from(self.area) / (w * h);
+        w.max(h) <= 2.2 * w.min(h) && (0.55..=0.92).contains(&fill)
+    }
+}
+
+/// Finds the openings: an adaptive threshold (dark on its window's mean), connected
+/// components, round ones of the typical size kept, each centred on its darkness.
+pub fn find_openings(image: &Mat, settings: &OpeningSettings) -> Result<Openings> {
+    let view = GrayView::of(image)?;
+    let median = median_level(&view);
+    let c = (settings.contrast * median).max(2.0);
+    let (window, blobs, diameter) = if settings.window_px > 0 {
+        let window = settings.window_px as i32 | 1;
+        let blobs = threshold_blobs(image, window, c)?;
+        let d = round_blobs(&blobs, settings.min_area_px).map(|(_, d)| d);
+        (window, blobs, d)
+    } else {
+        // The openings' size first: at full resolution (8 to 40 px across) and on the frame
+        // reduced four times (40 px and more: a close camera or a long lens); the scale with
+        // more round blobs says. Then the threshold's window is three openings across.
+        let full = threshold_blobs(image, 31, c)?;
+        let mut reduced = Mat::default();
+        opencv::imgproc::resize(image, &mut reduced, opencv::core::Size::new(0, 0), 0.25, 0.25, opencv::imgproc::INTER_AREA)?;
+        let small = threshold_blobs(&reduced, 31, c)?;
+        let at_full = round_blobs(&full, settings.min_area_px);
+        let at_quarter = round_blobs(&small, settings.min_area_px).map(|(n, d)| (n, 4.0 * d)).filter(|(_, d)| *d > 40.0);
+        let d = match (at_full, at_quarter) {
+            (Some((n, d)), Some((m, e))) => Some(if m > n { e } else { d }),
+            (Some((_, d)), None) | (None, Some((_, d))) => Some(d),
+            (None, None) => None,
+        };
+        match d {
+            Some(d) => {
+                let window = ((3.0 * d).round() as i32).clamp(11, 401) | 1;
+                // The first pass's window serves from two thirds to one and a half of it.
+                let blobs = if !(21..=47).contains(&window) || at_full.is_none() { threshold_blobs(image, window, c)? } else { full };
+                let d = round_blobs(&blobs, settings.min_area_px).map(|(_, d)| d);
+                (window, blobs, d)
+            }
+            None => (31, full, None),
+        }
+    };
+    let Some(d) = diameter else { return Ok(Openings { centres_px: Vec::new(), diameter_px: 0.0, window_px: window }) };
+    let typical_area = std::f64::consts::FRAC_PI_4 * d * d;
+    let mut centres = Vec::new();
+    for b in &blobs {
+        let area = f64::from(b.area);
+        if b.area < settings.min_area_px as i32 || area < 0.3 * typical_area || area > 2.5 * typical_area || !b.is_round() {
+            continue;
+        }
+        // Not cut by the image's edge.
+        if b.x <= 1 || b.y <= 1 || b.x + b.w >= view.width as i32 - 1 || b.y + b.h >= view.height as i32 - 1 {
+            continue;
+        }
+        if let Some(p) = dark_centroid(&view, b) {
+            centres.push(p);
+        }
+    }
+    Ok(Openings { centres_px: centres, diameter_px: d, window_px: window })
+}
+
+fn median_level(view: &GrayView) -> f64 {
+    let mut histogram = [0u64; 256];
+    for y in (0..view.height).step_by(4) {
+        for x in (0..view.width).step_by(4) {
+            histogram[view.data[y * view.stride + x] as usize] += 1;
+        }
+    }
+    let total: u64 = histogram.iter().sum();
+    let mut seen = 0;
+    for (level, count) in histogram.iter().enumerate() {
+        seen += count;
+        if seen * 2 >= total {
+            return level as f64;
+        }
+    }
+    255.0
+}
+
+fn threshold_blobs(image: &Mat, window: i32, c: f64) -> Result<Vec<Blob>> {
+    let mut binary = Mat::default();
+    opencv::imgproc::adaptive_threshold(
+        image,
+        &mut binary,
+        255.0,
+        opencv::imgproc::ADAPTIVE_THRESH_MEAN_C,
+        opencv::imgproc::THRESH_BINARY_INV,
+        window,
+        c,
+    )?;
+    let (mut labels, mut stats, mut centroids) = (Mat::default(), Mat::default(), Mat::default());
+    let n = opencv::imgproc::connected_components_with_stats(&binary, &mut labels, &mut stats, &mut centroids, 8, opencv::core::CV_32S)?;
+    let mut out = Vec::with_capacity(n as usize);
+    for i in 1..n {
+        let at = |k: i32| stats.at_2d::<i32>(i, k).copied();
+        out.push(Blob {
+            x: at(opencv::imgproc::CC_STAT_LEFT)?,
+            y: at(opencv::imgproc::CC_STAT_TOP)?,
+            w: at(opencv::imgproc::CC_STAT_WIDTH)?,
+            h: at(opencv::imgproc::CC_STAT_HEIGHT)?,
+            area: at(opencv::imgproc::CC_STAT_AREA)?,
+        });
+    }
+    Ok(out)
+}
+
+/// How many round blobs there are and their median diameter, px (`None`: too few to say).
+fn round_blobs(blobs: &[Blob], min_area: u32) -> Option<(usize, f64)> {
+    let mut areas: Vec<i32> = blobs.iter().filter(|b| b.area >= min_area as i32 && b.is_round()).map(|b| b.area).collect();
+    if areas.len() < 20 {
+        return None;
+    }
+    areas.sort_unstable();
+    Some((areas.len(), (4.0 * f64::from(areas[areas.len() / 2]) / std::f64::consts::PI).sqrt()))
+}
+
+/// The centre of a blob's darkness below the level around it: each pixel of its box (grown by
+/// two) weighs by how much darker it is than the box's border, so an edge pixel counts by the
+/// share of the bore it holds.
+fn dark_centroid(view: &GrayView, b: &Blob) -> Option<Point2<f64>> {
+    let (x0, y0) = ((b.x - 2).max(0) as usize, (b.y - 2).max(0) as usize);
+    let (x1, y1) = (((b.x + b.w + 2) as usize).min(view.width), ((b.y + b.h + 2) as usize).min(view.height));
+    let p = |x: usize, y: usize| f64::from(view.data[y * view.stride + x]);
+    let mut border = 0.0;
+    let mut count = 0.0;
+    for x in x0..x1 {
+        border += p(x, y0) + p(x, y1 - 1);
+        count += 2.0;
+    }
+    for y in y0 + 1..y1 - 1 {
+        border += p(x0, y) + p(x1 - 1, y);
+        count += 2.0;
+    }
+    let level = border / count;
+    let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let w = (level - p(x, y)).max(0.0);
+            sw += w;
+            sx += w * x as f64;
+            sy += w * y as f64;
+        }
+    }
+    (sw > 0.0).then(|| Point2::new(sx / sw, sy / sw))
+}
+
+/// What a cell without an opening shows, from its disc and the ring of cladding around it
+/// against the cladding level of the openings near it: the cladding (no tube), a plug
+/// (lighter than the cladding, cladding around), or `None` (something in front of the sheet,
+/// off the image, or not clear).
+pub fn classify_cell(
+    view: &GrayView,
+    centre: &Point2<f64>,
+    bore_radius_px: f64,
+    cladding_radius_px: f64,
+    cladding_level: f64,
+) -> Option<CellSeen> {
+    if !(cladding_level > 0.0) {
+        return None;
+    }
+    let (disc, disc_spread) = view.circle(centre, 0.5 * bore_radius_px, 8)?;
+    let (middle, _) = view.sample(centre.x, centre.y).map(|v| (v, 0.0))?;
+    let (ring, ring_spread) = view.circle(centre, cladding_radius_px, 16)?;
+    let disc = 0.5 * (disc + middle);
+    let (d, r) = (disc / cladding_level, ring / cladding_level);
+    let uniform = disc_spread < 0.12 * cladding_level && ring_spread < 0.2 * cladding_level;
+    if !uniform || (r - 1.0).abs() > 0.2 {
+        return None;
+    }
+    if (d - 1.0).abs() < 0.15 {
+        Some(CellSeen::Empty)
+    } else if d > 1.18 && d < 2.5 {
+        Some(CellSeen::Plugged)
+    } else {
+        None
+    }
+}
