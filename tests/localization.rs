@@ -471,7 +471,7 @@ fn the_python_example_reads_robot_poses_that_match_the_summary() {
 }
 
 #[test]
-fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() {
+fn the_install_comes_from_sgloc_calibrate_checked_by_the_sheet_and_missing_markers_are_named() {
     // The robot stands 20 frames (10 s at 2 Hz) at install with claw 4's marker under a hose.
     let scenario = "name = \"loc-calibrate\"\n[gait]\ninstall_frames = 20\n[[path]]\ncols = 4\ncycles = 2\n[[faults]]\nkind = \"cable\"\nclaws = [4]\ncycles = [0]\n";
     let dir = scratch("loc", "calibrate");
@@ -495,22 +495,41 @@ fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() 
         }
         c.output().unwrap()
     };
+    // No count: the tubes the sheet sees the claws in (claw 4's marker is under the hose),
+    // and nothing installed.
+    let out = calibrate(&[], "30");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    for line in ["claw 1: the sheet sees it in R41C43", "claw 2: the sheet sees it in R41C25", "claw 3: the sheet sees it in R36C25"] {
+        assert!(stdout.contains(line), "{stdout}");
+    }
+    assert!(stdout.contains("--confirm") && !stdout.contains("extrinsics version"), "{stdout}");
+    // The whole pattern one tube along the rows: refused before anything is installed, each
+    // claw named with its entered tube and the sheet's.
+    let out = calibrate(&["1=41,45", "2=41,27", "3=36,27", "4=36,45"], "30");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    for line in ["claw 1: entered R41C45, the sheet sees it in R41C43", "claw 3: entered R36C27, the sheet sees it in R36C25"] {
+        assert!(stderr.contains(line), "{stderr}");
+    }
+    assert!(stderr.contains("REFUSED") && stderr.contains("whole pattern is moved by +0 rows and +2 columns"), "{stderr}");
     // Claws 1, 2 and 4: only two of their markers are seen, and the answer says which is not.
     let out = calibrate(&["1=41,43", "2=41,25", "4=36,43"], "3");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(stderr.contains("claws [4]"), "{stderr}");
-    // All four: three markers are enough.
-    let out = calibrate(&["1=41,43", "2=41,25", "3=36,25", "4=36,43"], "30");
+    // The sheet's tubes, confirmed: three claws' markers are enough.
+    let out = Command::new(exe("sgloc")).args(["calibrate", &run_id, "--confirm", "--timeout", "30", "--config"]).arg(&config).output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("extrinsics version 1") && stdout.contains("3 markers"), "{stdout}");
     // Latched: a late reader gets the extrinsics in force at once.
     let out = Command::new(exe("sgloc")).args(["calibrate", &run_id, "--show", "--config"]).arg(&config).output().unwrap();
     let shown = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success() && shown.contains("extrinsics version 1 (install)"), "{shown}{}", String::from_utf8_lossy(&out.stderr));
     let out = finish(child, Duration::from_secs(900));
-    assert!(out.stderr.contains("install entry from `sgloc calibrate`"), "{}", out.stderr);
+    assert!(out.stderr.contains("install entry refused: claw 1 entered R41C45"), "{}", out.stderr);
+    assert!(out.stderr.contains("install from the sheet: extrinsics from 3 markers") && out.stderr.contains("confirmed by the sheet"), "{}", out.stderr);
     let s = summary(&dir, &run_id);
     assert_eq!(s["claws"]["wrong_unflagged"], 0);
     assert_eq!(s["claws"]["in_true_tube"], 8, "{}", s["claws"]);
@@ -529,6 +548,47 @@ fn the_install_entry_comes_from_sgloc_calibrate_and_missing_markers_are_named() 
         .collect();
     assert!(left.is_empty(), "calibrating a run that is not there left {left:?} in /dev/shm");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// An install entry in the pipeline file is checked by the sheet as `sgloc calibrate`'s is:
+/// the whole pattern one row off is refused (on the launcher's stderr and in the recording,
+/// naming each claw with both tubes) and no claw is placed from it; `from = "sheet"` installs
+/// every claw in its true tube without a count.
+#[test]
+fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_needs_no_count() {
+    let scenario = "name = \"loc-entry\"\n[[path]]\ncols = 4\ncycles = 2\n";
+    for (name, entry) in [("shifted", "tubes = [[42, 43], [42, 25], [37, 25], [37, 43]]"), ("sheet", "from = \"sheet\"")] {
+        let dir = scratch("loc", &format!("entry-{name}"));
+        let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[(
+            "[stages.extrinsics.params.install]\nscenario = ",
+            &format!("[stages.extrinsics.params.install]\n{entry}\n# scenario = "),
+        )]);
+        let run_id = format!("entry-{name}-{}", std::process::id());
+        let out = finish(start(&config, &run_id), Duration::from_secs(600));
+        let s = summary(&dir, &run_id);
+        assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
+        let run = dir.join("recordings").join(&run_id);
+        let positions = std::fs::read_to_string(run.join("positions.jsonl")).unwrap();
+        if name == "shifted" {
+            for claw in 1..=4 {
+                let (row, col) = [(41, 43), (41, 25), (36, 25), (36, 43)][claw - 1];
+                let named = format!("claw {claw} entered R{}C{col}, the sheet sees it in R{row}C{col}", row + 1);
+                assert!(out.stderr.contains(&named), "{}", out.stderr);
+            }
+            assert!(out.stderr.contains("whole pattern is moved by +1 rows and +0 columns"), "{}", out.stderr);
+            assert_eq!(s["claws"]["estimates"], 0, "{}", s["claws"]);
+            assert!(!positions.is_empty() && !positions.contains("\"tube\":["), "a claw placed from a refused entry: {positions}");
+            let text = Command::new("python3").arg(format!("{REPO}/tests/rrd_text.py")).arg("/logs/extrinsics").arg(run.join("extrinsics.rrd")).output().unwrap();
+            assert!(text.status.success(), "rrd_text.py: {}", String::from_utf8_lossy(&text.stderr));
+            let texts = String::from_utf8_lossy(&text.stdout);
+            assert!(texts.contains("install entry refused: claw 1 entered R42C43, the sheet sees it in R41C43"), "{texts}");
+        } else {
+            assert!(out.stderr.contains("install from the sheet: extrinsics from 4 markers") && out.stderr.contains("confirmed by the sheet"), "{}", out.stderr);
+            assert!(f(&s["claws"]["estimates"]) >= 8.0, "{}", s["claws"]);
+            assert_eq!(s["claws"]["in_true_tube"], s["claws"]["estimates"], "{}", s["claws"]);
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
 
 #[test]

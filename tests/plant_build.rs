@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-const PLANT_STAGES: &[&str] = &["sgloc-capture", "sgloc-detect", "sgloc-extrinsics", "sgloc-snap", "sgloc-fuse"];
+const PLANT_STAGES: &[&str] = &["sgloc-capture", "sgloc-detect", "sgloc-sheet", "sgloc-extrinsics", "sgloc-snap", "sgloc-fuse"];
 /// The simulator's crates (`sim/`).
 const SIMULATOR: &[&str] = &["sgloc-sim", "sgloc-sim-camera", "sgloc-robot-sim", "sgloc-score"];
 

@@ -122,6 +122,53 @@
 #define POSE_FLAG_NO_KINEMATICS 2
 
 /**
+ * `SheetRegistration::margin_cells` when no other placement fits at all.
+ */
+#define SGLOC_SHEET_MARGIN_UNBOUNDED UINT32_MAX
+
+/**
+ * `InstallEntry::flags`: take each claw's tube from the sheet's registration (the entry lists
+ * no claws).
+ */
+#define SGLOC_INSTALL_FROM_SHEET 2
+
+/**
+ * `InstallEntry::flags`: only say what the entry would install (an `InstallCheck` comes
+ * back); nothing is installed.
+ */
+#define SGLOC_INSTALL_DRY_RUN 4
+
+/**
+ * `InstallCheckClaw::flags`: the claw's marker was seen in the install frame.
+ */
+#define SGLOC_INSTALL_CLAW_SEEN 1
+
+/**
+ * The sheet sees the claw in its entered tube.
+ */
+#define SGLOC_INSTALL_CLAW_AGREES 2
+
+/**
+ * The sheet sees the claw in another tube (`sheet_row`, `sheet_col`).
+ */
+#define SGLOC_INSTALL_CLAW_DISAGREES 4
+
+/**
+ * The claw whose marker fits the entry worst.
+ */
+#define SGLOC_INSTALL_CLAW_WORST_FIT 8
+
+/**
+ * The entry gave this claw a tube (`entered_row`, `entered_col`).
+ */
+#define SGLOC_INSTALL_CLAW_ENTERED 16
+
+/**
+ * The sheet places the claw in `sheet_row`, `sheet_col`.
+ */
+#define SGLOC_INSTALL_CLAW_PLACED 32
+
+/**
  * Where the crawl cycle stands at a frame.
  */
 enum SglocCrawlPhase
@@ -333,6 +380,77 @@ enum SglocPoseSource
 typedef enum SglocPoseSource SglocPoseSource;
 #else
 typedef uint32_t SglocPoseSource;
+#endif // __STDC_VERSION__ >= 202311L
+
+/**
+ * How far the sheet stage could place the camera (`SheetRegistration::state`).
+ */
+enum SglocSheetState
+#if __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * No lattice of tube openings in view (or too few openings to fit one).
+   */
+  SglocSheetState_NotInView = 0,
+  /**
+   * The lattice is fitted but its place on the sheet is not unique: the view holds no
+   * outline, lane, plug or missing tube that tells one placement from another.
+   */
+  SglocSheetState_Relative = 1,
+  /**
+   * The lattice is registered on the site's sheet: one placement explains the view clearly
+   * better than any other.
+   */
+  SglocSheetState_Absolute = 2,
+};
+#if __STDC_VERSION__ >= 202311L
+typedef enum SglocSheetState SglocSheetState;
+#else
+typedef uint32_t SglocSheetState;
+#endif // __STDC_VERSION__ >= 202311L
+
+/**
+ * What became of an install entry (`InstallCheck::verdict`).
+ */
+enum SglocInstallVerdict
+#if __STDC_VERSION__ >= 202311L
+  : uint32_t
+#endif // __STDC_VERSION__ >= 202311L
+ {
+  /**
+   * Installed, every claw's tube confirmed by the sheet.
+   */
+  SglocInstallVerdict_Verified = 1,
+  /**
+   * Installed, but the sheet could not confirm it (its registration only relative, or no
+   * sheet stage): the run's tubes rest on the entry alone.
+   */
+  SglocInstallVerdict_Unverified = 2,
+  /**
+   * Refused: a claw's entered tube is not the tube the sheet sees it in.
+   */
+  SglocInstallVerdict_RefusedBySheet = 3,
+  /**
+   * Refused: the markers do not fit the entered tubes (a solve residual far above the
+   * corner noise).
+   */
+  SglocInstallVerdict_RefusedResidual = 4,
+  /**
+   * A dry run: the tubes the sheet sees the claws in (nothing installed).
+   */
+  SglocInstallVerdict_Proposed = 5,
+  /**
+   * An install from the sheet that the sheet cannot give (its registration is not absolute,
+   * or too few claws' markers are seen): nothing installed.
+   */
+  SglocInstallVerdict_SheetCannotSay = 6,
+};
+#if __STDC_VERSION__ >= 202311L
+typedef enum SglocInstallVerdict SglocInstallVerdict;
+#else
+typedef uint32_t SglocInstallVerdict;
 #endif // __STDC_VERSION__ >= 202311L
 
 /**
@@ -854,6 +972,132 @@ typedef struct SglocInstallEntry {
   uint32_t claw_count;
   struct SglocInstallClaw claws[SGLOC_MAX_CLAWS];
 } SglocInstallEntry;
+
+/**
+ * The camera placed on the tube sheet from the tube openings it sees (the `sheet` topic,
+ * latched): the sheet stage's answer for one frame, independent of the markers and of the
+ * operator's install entry.
+ */
+typedef struct SglocSheetRegistration {
+  /**
+   * The frame the openings were found in.
+   */
+  uint64_t sequence;
+  uint64_t capture_time_ns;
+  uint32_t flags;
+  /**
+   * A `SheetState` value.
+   */
+  uint32_t state;
+  /**
+   * Dark, round blobs the size of a tube opening.
+   */
+  uint32_t openings_found;
+  /**
+   * Openings on the fitted lattice (the points of the pose fit).
+   */
+  uint32_t openings_matched;
+  /**
+   * Cells seen without an opening (cladding or a plug): what tells placements apart.
+   */
+  uint32_t informative_cells;
+  /**
+   * Cells the registered placement does not explain.
+   */
+  uint32_t unexplained_cells;
+  /**
+   * How many more cells the runner-up placement fails to explain
+   * (`SHEET_MARGIN_UNBOUNDED`: no other placement fits).
+   */
+  uint32_t margin_cells;
+  /**
+   * The lattice's turn on the sheet, in steps of 60° (triangular) or 90° (square).
+   */
+  uint32_t lattice_turn;
+  /**
+   * RMS reprojection error of the matched openings, px.
+   */
+  double rms_px;
+  /**
+   * `camera_from_world` as OpenCV rvec / tvec (world: tube sheet, mm); valid when `state`
+   * is `Absolute`. When `Relative` it places the camera on the best placement, which is one
+   * of several.
+   */
+  double camera_rvec[3];
+  double camera_tvec_mm[3];
+  /**
+   * The camera centre in the world, mm.
+   */
+  double camera_position_mm[3];
+  /**
+   * Covariance of `camera_from_world`'s update (ω rad, v mm; left-composed as the LM's),
+   * the upper triangle of the 6x6 row by row (21 values), for the matched openings' fit
+   * residual.
+   */
+  double covariance[21];
+  /**
+   * How long the frame took the sheet stage, ns.
+   */
+  uint64_t duration_ns;
+} SglocSheetRegistration;
+
+/**
+ * One claw of an install check: the tube entered and the tube the sheet sees it in.
+ */
+typedef struct SglocInstallCheckClaw {
+  uint32_t claw;
+  /**
+   * `INSTALL_CLAW_*` bits.
+   */
+  uint32_t flags;
+  int32_t entered_row;
+  int32_t entered_col;
+  /**
+   * Valid with `INSTALL_CLAW_PLACED`.
+   */
+  int32_t sheet_row;
+  int32_t sheet_col;
+  /**
+   * RMS reprojection error of the claw's marker under the solve from the entry, px (0 when
+   * not solved).
+   */
+  double marker_rms_px;
+} SglocInstallCheckClaw;
+
+/**
+ * The extrinsics stage's answer to an install entry (the `install_check` topic, latched):
+ * installed or refused, and each claw's entered and seen tube.
+ */
+typedef struct SglocInstallCheck {
+  /**
+   * The frame the entry was checked on.
+   */
+  uint64_t sequence;
+  uint64_t capture_time_ns;
+  uint32_t flags;
+  /**
+   * An `InstallVerdict` value.
+   */
+  uint32_t verdict;
+  uint32_t claw_count;
+  /**
+   * The sheet's `SheetState` at the check.
+   */
+  uint32_t sheet_state;
+  /**
+   * 1 when every claw seen is off by the same step: the whole pattern moved (`shift_rows`,
+   * `shift_cols`: the entry minus the sheet).
+   */
+  uint32_t pattern_shifted;
+  int32_t shift_rows;
+  int32_t shift_cols;
+  uint32_t reserved;
+  /**
+   * RMS corner reprojection error of the solve from the entry, px (0 when not solved).
+   */
+  double rms_px;
+  struct SglocInstallCheckClaw claws[SGLOC_MAX_CLAWS];
+} SglocInstallCheck;
 
 
 

@@ -184,15 +184,6 @@ impl SheetGrid {
         self.cells[j as usize * self.size.0 + i as usize]
     }
 
-    /// A cell's `CODE_*` (`CODE_NONE` off the sheet).
-    fn code_at(&self, a: i32, b: i32) -> u8 {
-        let (i, j) = (a.wrapping_sub(self.min.0) as u32 as usize, b.wrapping_sub(self.min.1) as u32 as usize);
-        if i >= self.size.0 || j >= self.size.1 {
-            return CODE_NONE;
-        }
-        self.codes[j * self.size.0 + i]
-    }
-
     /// World position of a cell, mm.
     pub fn world_mm(&self, a: i32, b: i32) -> Point2<f64> {
         self.origin_mm + self.u_mm * f64::from(a) + self.v_mm * f64::from(b)

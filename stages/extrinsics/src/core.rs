@@ -103,6 +103,8 @@ pub struct Change {
     pub sequence: u64,
     pub capture_time_ns: u64,
     pub message: String,
+    /// The operator's entry was refused (logged as an error, not a wait).
+    pub refused: bool,
 }
 
 /// One frame's inputs, joined.
@@ -562,41 +564,47 @@ impl ExtrinsicsCore {
             PendingInstall::Entry(claws) => claws.clone(),
             PendingInstall::FromSheet { dry_run } => {
                 let seen = check.sheet_tubes();
-                if seen.len() >= 3 && !dry_run {
-                    seen
-                } else {
-                    let listed: Vec<String> = seen.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+                let listed: Vec<String> = seen.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+                let missing: Vec<u32> = self.robot.claws.iter().map(|c| c.claw).filter(|c| !seen.iter().any(|(s, _)| s == c)).collect();
+                if state != SheetState::Absolute {
+                    // The sheet cannot say: a dry run is answered; an install waits for it
+                    // (the robot may uncover the outline), said once.
                     if *dry_run {
                         self.install = None;
                     }
-                    let (verdict, message) = if seen.len() >= 3 {
-                        (InstallVerdict::Proposed, format!("the sheet sees {} (nothing installed: confirm to install)", listed.join(", ")))
-                    } else {
-                        (
-                            InstallVerdict::SheetCannotSay,
-                            format!(
-                                "install from the sheet: the sheet's registration is {} and places {} claws ({}); it needs three, registered absolutely",
-                                state.name(),
-                                seen.len(),
-                                if listed.is_empty() { "none".to_owned() } else { listed.join(", ") }
-                            ),
-                        )
-                    };
-                    let missing: Vec<u32> = self.robot.claws.iter().map(|c| c.claw).filter(|c| !seen.iter().any(|(s, _)| s == c)).collect();
                     if *dry_run || self.last_missing.as_ref() != Some(&missing) {
                         self.last_missing = Some(missing.clone());
+                        let message = format!(
+                            "install from the sheet: the sheet's registration is {}; the claws' tubes need it absolute",
+                            state.name()
+                        );
                         changes.push(self.waiting(input, missing, message));
-                        return Some(install::message(&check, verdict, 0.0, sequence, time));
+                        return Some(install::message(&check, InstallVerdict::SheetCannotSay, 0.0, sequence, time));
                     }
                     return None;
                 }
+                if seen.len() < 3 {
+                    if self.last_missing.as_ref() != Some(&missing) {
+                        self.last_missing = Some(missing.clone());
+                        let message = format!("install from the sheet waits for three claws' markers in one frame: the markers of claws {missing:?} are not seen");
+                        changes.push(self.waiting(input, missing, message));
+                    }
+                    return None;
+                }
+                if *dry_run {
+                    self.install = None;
+                    self.last_missing = None;
+                    changes.push(self.waiting(input, missing, format!("the sheet sees {} (nothing installed: confirm to install)", listed.join(", "))));
+                    return Some(install::message(&check, InstallVerdict::Proposed, 0.0, sequence, time));
+                }
+                seen
             }
         };
         let disagreeing: Vec<u32> = check.disagreeing().map(|c| c.claw).collect();
         if !disagreeing.is_empty() {
             self.install = None;
             self.last_missing = None;
-            changes.push(self.waiting(input, disagreeing, install::refusal(&check)));
+            changes.push(Change { refused: true, ..self.waiting(input, disagreeing, install::refusal(&check)) });
             return Some(install::message(&check, InstallVerdict::RefusedBySheet, 0.0, sequence, time));
         }
         let (found, missing) = self.anchored_markers(&tubes, &input.markers);
@@ -651,14 +659,11 @@ impl ExtrinsicsCore {
             let tube = tubes.iter().find(|(c, _)| *c == worst).map(|(_, t)| *t).expect("an entered claw");
             self.install = None;
             self.last_missing = None;
-            changes.push(self.waiting(
-                input,
-                vec![worst],
-                format!(
-                    "install entry refused: the markers do not fit the entered tubes (RMS {:.2} px, over the {limit:.2} px an entry may leave): claw {worst} does not fit ({how}); check claw {worst}'s tube {tube}. Nothing is installed",
-                    s.rms_px
-                ),
-            ));
+            let message = format!(
+                "install entry refused: the markers do not fit the entered tubes (RMS {:.2} px, over the {limit:.2} px an entry may leave): claw {worst} does not fit ({how}); check claw {worst}'s tube {tube}. Nothing is installed",
+                s.rms_px
+            );
+            changes.push(Change { refused: true, ..self.waiting(input, vec![worst], message) });
             return Some(install::message(&check, InstallVerdict::RefusedResidual, s.rms_px, sequence, time));
         }
         let verified = state == SheetState::Absolute && found.iter().all(|m| check.claws.iter().any(|c| c.claw == m.claw.claw && c.sheet.is_some()));
@@ -691,6 +696,7 @@ impl ExtrinsicsCore {
             reason: ExtrinsicsReason::Install,
             sequence,
             capture_time_ns: time,
+            refused: false,
         });
         Some(install::message(&check, verdict, s.rms_px, sequence, time))
     }
@@ -703,6 +709,7 @@ impl ExtrinsicsCore {
             sequence: input.sequence,
             capture_time_ns: input.capture_time_ns,
             message,
+            refused: false,
         }
     }
 
@@ -830,6 +837,7 @@ impl ExtrinsicsCore {
                     reason: ExtrinsicsReason::CameraMoved,
                     sequence: input.sequence,
                     capture_time_ns: input.capture_time_ns,
+                    refused: false,
                 });
             } else if self.move_frames == self.settings.camera_move_frames.max(1) {
                 self.move_frames += 1; // say it once
@@ -929,6 +937,7 @@ impl ExtrinsicsCore {
                     reason: ExtrinsicsReason::DynamicUpdate,
                     sequence,
                     capture_time_ns: time,
+                    refused: false,
                 })
             }
             Err(e) => Some(self.kept(snapped, format!("the solve failed: {e}"))),
@@ -943,6 +952,7 @@ impl ExtrinsicsCore {
             sequence: snapped.sequence,
             capture_time_ns: snapped.capture_time_ns,
             message: format!("cycle {}: extrinsics kept ({why})", snapped.cycle),
+            refused: false,
         }
     }
 

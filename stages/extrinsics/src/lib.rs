@@ -267,6 +267,7 @@ impl Stage for ExtrinsicsStage {
                 sequence: c.sequence,
                 capture_time_ns: c.capture_time_ns,
                 message: "resumed".into(),
+                refused: false,
             };
             self.publish(ctx, &change)?;
         }
@@ -529,7 +530,9 @@ impl ExtrinsicsStage {
 
     fn apply(&mut self, ctx: &mut Context, change: &Change) -> Result<()> {
         ctx.set_frame_time(change.sequence, change.capture_time_ns);
-        if change.reason == ExtrinsicsReason::Waiting {
+        if change.refused {
+            ctx.error(&change.message);
+        } else if change.reason == ExtrinsicsReason::Waiting {
             ctx.warn(&change.message);
         } else {
             ctx.info(&change.message);
