@@ -493,7 +493,7 @@ fn score_survives_damaged_messages() {
 /// own header) under the same versioned type name.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
-#[type_name("sgloc/SnappedClaws/v1")]
+#[type_name("sgloc/SnappedClaws/v2")]
 struct ShortSnappedClaws {
     sequence: u64,
     capture_time_ns: u64,

@@ -328,7 +328,7 @@ fn bad_config_is_refused_before_any_process_starts() {
         &[
             "topic `it/detections`",
             "stage `detect` writes `sgloc/MarkerDetections/v1` (port `detections`)",
-            "stage `snap` reads `sgloc/ClawEstimates/v1` (port `claw_estimates`)",
+            "stage `snap` reads `sgloc/ClawEstimates/v2` (port `claw_estimates`)",
             "inputs.claw_estimates",
         ],
     );

@@ -108,6 +108,22 @@
 #define SGLOC_CLAW_OFF_CENTRE 512
 
 /**
+ * The sheet's witness placed the claw (`sheet_position_mm`; in a snapped claw, `sheet_tube_*`):
+ * an absolute registration of the sheet stood for the frame.
+ */
+#define SGLOC_CLAW_SHEET_PLACED 1024
+
+/**
+ * The sheet's witness puts the claw in the tube the markers do.
+ */
+#define SGLOC_CLAW_SHEET_AGREES 2048
+
+/**
+ * The sheet's witness puts the claw in another tube: review it.
+ */
+#define SGLOC_CLAW_SHEET_DISAGREES 4096
+
+/**
  * `ClawEstimates::events` and `SnappedClaws::events` bits.
  */
 #define SGLOC_EVENT_CYCLE_COMPLETE 1
@@ -735,6 +751,11 @@ typedef struct SglocClawObservation {
    * RMS reprojection error of the marker's corners, px.
    */
   double rms_px;
+  /**
+   * The claw axis as the sheet stage's `camera_from_world` and the same marker put it, mm
+   * (valid with `CLAW_SHEET_PLACED`): the second witness, independent of the install entry.
+   */
+  double sheet_position_mm[2];
 } SglocClawObservation;
 
 /**
@@ -840,6 +861,11 @@ typedef struct SglocSnappedClaw {
    * The estimate's standard deviation along its worst direction, mm.
    */
   double sigma_mm;
+  /**
+   * The tube the sheet's witness puts the claw in (valid with `CLAW_SHEET_PLACED`).
+   */
+  int32_t sheet_tube_row;
+  int32_t sheet_tube_col;
 } SglocSnappedClaw;
 
 /**

@@ -589,6 +589,13 @@ pub const CLAW_FROM_KINEMATICS: u32 = 256;
 /// The estimate is nearest this tube but farther from its centre than a seated claw can be
 /// (`off_centre_mm`): its marker may be off its claw, or the extrinsics off.
 pub const CLAW_OFF_CENTRE: u32 = 512;
+/// The sheet's witness placed the claw (`sheet_position_mm`; in a snapped claw, `sheet_tube_*`):
+/// an absolute registration of the sheet stood for the frame.
+pub const CLAW_SHEET_PLACED: u32 = 1024;
+/// The sheet's witness puts the claw in the tube the markers do.
+pub const CLAW_SHEET_AGREES: u32 = 2048;
+/// The sheet's witness puts the claw in another tube: review it.
+pub const CLAW_SHEET_DISAGREES: u32 = 4096;
 
 /// `ClawEstimates::events` and `SnappedClaws::events` bits.
 pub const EVENT_CYCLE_COMPLETE: u32 = 1;
@@ -607,7 +614,7 @@ pub enum ClawMethod {
 /// One claw's position on the tube sheet at one frame.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("sgloc/ClawObservation/v1")]
+#[type_name("sgloc/ClawObservation/v2")]
 pub struct ClawObservation {
     pub claw: u32,
     pub marker_id: u32,
@@ -622,12 +629,15 @@ pub struct ClawObservation {
     pub yaw_rad: f64,
     /// RMS reprojection error of the marker's corners, px.
     pub rms_px: f64,
+    /// The claw axis as the sheet stage's `camera_from_world` and the same marker put it, mm
+    /// (valid with `CLAW_SHEET_PLACED`): the second witness, independent of the install entry.
+    pub sheet_position_mm: [f64; 2],
 }
 
 /// Every claw's position at one frame (the `claw_estimates` topic), one message per frame.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("sgloc/ClawEstimates/v1")]
+#[type_name("sgloc/ClawEstimates/v2")]
 pub struct ClawEstimates {
     pub sequence: u64,
     pub capture_time_ns: u64,
@@ -741,7 +751,7 @@ impl Verdict {
 /// One claw after snapping.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("sgloc/SnappedClaw/v1")]
+#[type_name("sgloc/SnappedClaw/v2")]
 pub struct SnappedClaw {
     pub claw: u32,
     /// `CLAW_*` bits.
@@ -759,12 +769,15 @@ pub struct SnappedClaw {
     pub margin_mm: f64,
     /// The estimate's standard deviation along its worst direction, mm.
     pub sigma_mm: f64,
+    /// The tube the sheet's witness puts the claw in (valid with `CLAW_SHEET_PLACED`).
+    pub sheet_tube_row: i32,
+    pub sheet_tube_col: i32,
 }
 
 /// Every anchored, seen claw's tube at one frame (the `snapped_claws` topic), one per frame.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("sgloc/SnappedClaws/v1")]
+#[type_name("sgloc/SnappedClaws/v2")]
 pub struct SnappedClaws {
     pub sequence: u64,
     pub capture_time_ns: u64,
@@ -1155,11 +1168,11 @@ mod tests {
 
     #[test]
     fn localisation_messages_have_no_padding_holes() {
-        assert_eq!(size_of::<ClawObservation>(), 16 + 8 * 7);
-        assert_eq!(size_of::<ClawEstimates>(), 40 + 72 * MAX_CLAWS);
+        assert_eq!(size_of::<ClawObservation>(), 16 + 8 * 9);
+        assert_eq!(size_of::<ClawEstimates>(), 40 + 88 * MAX_CLAWS);
         assert_eq!(size_of::<CameraExtrinsics>(), 40 + 8 + 72);
-        assert_eq!(size_of::<SnappedClaw>(), 16 + 8 * 7);
-        assert_eq!(size_of::<SnappedClaws>(), 40 + 72 * MAX_CLAWS);
+        assert_eq!(size_of::<SnappedClaw>(), 16 + 8 * 8);
+        assert_eq!(size_of::<SnappedClaws>(), 40 + 80 * MAX_CLAWS);
         assert_eq!(size_of::<PoseClaw>(), 32);
         assert_eq!(size_of::<GuideTube>(), 32);
         assert_eq!(size_of::<RobotPose>(), 48 + 32 + 32 * MAX_LEGS + 64);

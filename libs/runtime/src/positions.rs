@@ -11,7 +11,7 @@
 use serde::{Deserialize, Serialize};
 use sgloc_msgs::{
     PoseSource, RobotPose, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_FROM_KINEMATICS,
-    CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SNAPPED,
+    CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SHEET_PLACED, CLAW_SNAPPED,
 };
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -31,6 +31,10 @@ pub struct ClawPosition {
     /// `from_kinematics`, `not_anchored`, `no_kinematics` (the controller's state did not
     /// cover the frame), `no_check` (no frame showed the cycle).
     pub flags: Vec<String>,
+    /// The tube the sheet's witness puts the claw in (its marker through the sheet stage's
+    /// extrinsics); `null` when the sheet did not place it.
+    #[serde(default)]
+    pub sheet_tube: Option<Tube>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -60,6 +64,18 @@ pub struct Position {
     pub check: String,
     /// Whether the arm and both guides stay inside the tube field (false when not known).
     pub arm_inside_field: bool,
+    /// The second witness: `sheet` when the sheet puts every claw placed in the tube the
+    /// markers do, `disagree` when it puts one elsewhere (`disagreeing` names them; each is
+    /// `needs_review`), `unverified` when it could not say for every claw (no absolute
+    /// registration, a claw placed from the kinematics).
+    #[serde(default = "unverified")]
+    pub verified: String,
+    #[serde(default)]
+    pub disagreeing: Vec<u32>,
+}
+
+fn unverified() -> String {
+    "unverified".to_owned()
 }
 
 /// The snapping's and the four-claw check's flags of `flags` by name (`summary.json` and
@@ -107,11 +123,26 @@ impl Position {
         let claws = pose.claws[..(pose.claw_count as usize).min(pose.claws.len())]
             .iter()
             .map(|c| {
-                let snapped_flags = snapped.claws().iter().find(|s| s.claw == c.claw).map_or(0, |s| s.claw_flags);
+                let s = snapped.claws().iter().find(|s| s.claw == c.claw);
+                let snapped_flags = s.map_or(0, |s| s.claw_flags);
                 let known = c.claw_flags & CLAW_SNAPPED != 0;
-                ClawPosition { claw: c.claw, tube: known.then_some([c.tube_row, c.tube_col]), flags: flag_names(snapped_flags, c.claw_flags, kinematics) }
+                ClawPosition {
+                    claw: c.claw,
+                    tube: known.then_some([c.tube_row, c.tube_col]),
+                    flags: flag_names(snapped_flags, c.claw_flags, kinematics),
+                    sheet_tube: s.filter(|s| s.claw_flags & CLAW_SHEET_PLACED != 0).map(|s| [s.sheet_tube_row, s.sheet_tube_col]),
+                }
             })
-            .collect();
+            .collect::<Vec<_>>();
+        let disagreeing: Vec<u32> = claws.iter().filter(|c| c.sheet_tube.is_some_and(|t| c.tube.is_some_and(|k| k != t))).map(|c| c.claw).collect();
+        let placed: Vec<&ClawPosition> = claws.iter().filter(|c| c.tube.is_some()).collect();
+        let verified = if !disagreeing.is_empty() {
+            "disagree"
+        } else if !placed.is_empty() && placed.iter().all(|c| c.sheet_tube == c.tube) {
+            "sheet"
+        } else {
+            "unverified"
+        };
         Self {
             cycle: pose.cycle,
             sequence: pose.sequence,
@@ -123,6 +154,8 @@ impl Position {
             pose_source: source.name().to_owned(),
             check: check_name(snapped.verdict).to_owned(),
             arm_inside_field: pose.arm_inside_field != 0,
+            verified: verified.to_owned(),
+            disagreeing,
         }
     }
 
@@ -133,7 +166,7 @@ impl Position {
     pub fn without_a_check(cycle: u32, pose: &RobotPose) -> Self {
         let claws = pose.claws[..(pose.claw_count as usize).min(pose.claws.len())]
             .iter()
-            .map(|c| ClawPosition { claw: c.claw, tube: None, flags: vec!["no_check".to_owned()] })
+            .map(|c| ClawPosition { claw: c.claw, tube: None, flags: vec!["no_check".to_owned()], sheet_tube: None })
             .collect();
         Self {
             cycle,
@@ -145,6 +178,8 @@ impl Position {
             pose_source: PoseSource::None.name().to_owned(),
             check: check_name(Verdict::NotChecked as u32).to_owned(),
             arm_inside_field: false,
+            verified: unverified(),
+            disagreeing: Vec::new(),
         }
     }
 }

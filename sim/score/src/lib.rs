@@ -14,7 +14,8 @@ pub mod table;
 use anyhow::{Context as _, Result};
 use serde::{Deserialize, Serialize};
 use sgloc_msgs::{
-    CameraExtrinsics, ClawEstimates, ClawObservation, CrawlPhase, ExtrinsicsReason, GroundTruth, PoseSource, RobotPose, SnappedClaws, TruthClaw,
+    CameraExtrinsics, ClawEstimates, ClawObservation, CrawlPhase, ExtrinsicsReason, GroundTruth, PoseSource, RobotPose, SheetRegistration,
+    SheetState, SnappedClaws, TruthClaw,
     CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE,
 };
 use sgloc_runtime::handles::Input;
@@ -53,6 +54,9 @@ pub struct ClawScore {
     /// The estimate itself (before snapping), mm.
     pub estimate_mm: Option<[f64; 2]>,
     pub flags: Vec<String>,
+    /// The tube the sheet's witness puts the claw in; null when the sheet did not place it.
+    #[serde(default)]
+    pub sheet_tube: Option<[i32; 2]>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -97,6 +101,9 @@ pub struct Scorer {
     pub frame_claw_errors_mm: Vec<f64>,
     pub extrinsics_changes: BTreeMap<String, u32>,
     pub camera_position_errors_mm: Vec<f64>,
+    /// The sheet stage's camera centre against the truth of its frame, mm (absolute ones).
+    #[serde(default)]
+    pub sheet_camera_errors_mm: Vec<f64>,
     last_cycle_scored: Option<u32>,
     pub frames: u64,
 }
@@ -185,6 +192,7 @@ impl Scorer {
                     error_mm: est.map(|o| claw_error_mm(&o, t)),
                     estimate_mm: est.map(|o| o.position_mm),
                     flags: snap.map(|s| sgloc_runtime::positions::review_flag_names(s.claw_flags)).unwrap_or_default(),
+                    sheet_tube: snap.filter(|s| s.claw_flags & sgloc_msgs::CLAW_SHEET_PLACED != 0).map(|s| [s.sheet_tube_row, s.sheet_tube_col]),
                 });
             }
             let guides_right = pose_valid.filter(|q| q.guides_valid == 1).map(|q| {
@@ -220,6 +228,20 @@ impl Scorer {
         let centre = -(r.inverse() * nalgebra::Vector3::from(truth.camera_tvec_mm));
         let err = (nalgebra::Vector3::from(e.camera_position_mm) - centre).norm();
         self.camera_position_errors_mm.push(err);
+        Some(err)
+    }
+
+    /// An absolute sheet registration against the truth of its frame: the camera centre's
+    /// error, mm.
+    pub fn sheet(&mut self, r: &SheetRegistration, truth: Option<&GroundTruth>) -> Option<f64> {
+        if SheetState::from_u32(r.state) != Some(SheetState::Absolute) {
+            return None;
+        }
+        let truth = truth.filter(|t| t.sequence == r.sequence)?;
+        let rotation = nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::from(truth.camera_rvec));
+        let centre = -(rotation.inverse() * nalgebra::Vector3::from(truth.camera_tvec_mm));
+        let err = (nalgebra::Vector3::from(r.camera_position_mm) - centre).norm();
+        self.sheet_camera_errors_mm.push(err);
         Some(err)
     }
 
@@ -260,7 +282,39 @@ impl Scorer {
                 "changes": self.extrinsics_changes,
                 "camera_position_error_mm": Stats::of(&self.camera_position_errors_mm),
             },
+            "sheet": self.sheet_summary(&snapped),
             "cycles": self.cycles,
+        })
+    }
+}
+
+impl Scorer {
+    /// The second witness: how many claws the sheet placed, agreed or disagreed on (and which
+    /// was right), and the cycles it verified; its camera against the truth.
+    fn sheet_summary(&self, snapped: &[&&ClawScore]) -> serde_json::Value {
+        let placed: Vec<&&&ClawScore> = snapped.iter().filter(|c| c.sheet_tube.is_some()).collect();
+        let disagree: Vec<&&&ClawScore> = placed.iter().copied().filter(|c| c.sheet_tube != c.tube).collect();
+        let cycle_state = |c: &CycleScore| {
+            let placed: Vec<&ClawScore> = c.claws.iter().filter(|k| k.tube.is_some()).collect();
+            if placed.iter().any(|k| k.sheet_tube.is_some_and(|t| Some(t) != k.tube)) {
+                "disagree"
+            } else if !placed.is_empty() && placed.iter().all(|k| k.sheet_tube == k.tube) {
+                "sheet"
+            } else {
+                "unverified"
+            }
+        };
+        let count = |state: &str| self.cycles.iter().filter(|c| cycle_state(c) == state).count();
+        serde_json::json!({
+            "claws_placed": placed.len(),
+            "claws_agree": placed.len() - disagree.len(),
+            "claws_disagree": disagree.len(),
+            "disagree_sheet_right": disagree.iter().filter(|c| c.sheet_tube == Some(c.true_tube)).count(),
+            "sheet_wrong": placed.iter().filter(|c| c.sheet_tube != Some(c.true_tube)).count(),
+            "cycles_verified": count("sheet"),
+            "cycles_unverified": count("unverified"),
+            "cycles_disagree": count("disagree"),
+            "camera_position_error_mm": Stats::of(&self.sheet_camera_errors_mm),
         })
     }
 }
@@ -273,6 +327,8 @@ pub struct ScoreStage {
     method: String,
     dynamic_update: Option<bool>,
     last_truth: Option<GroundTruth>,
+    /// The last frames' truth, for the sheet's registrations (it runs a few frames behind).
+    recent_truth: std::collections::VecDeque<GroundTruth>,
     /// The truth of each cycle the pipeline recorded, beside its `positions.jsonl`.
     truth_positions: sgloc_runtime::positions::JsonLines,
 }
@@ -282,10 +338,12 @@ const ESTIMATES: Input<ClawEstimates> = Input::new("claw_estimates");
 const SNAPPED: Input<SnappedClaws> = Input::new("snapped");
 const POSE: Input<RobotPose> = Input::new("robot_pose");
 const EXTRINSICS: Input<CameraExtrinsics> = Input::new("extrinsics");
+const SHEET: Input<SheetRegistration> = Input::new("sheet");
 
 impl Stage for ScoreStage {
     type Params = ScoreParams;
-    const INPUTS: &'static [PortSpec] = &[TRUTH.spec(), ESTIMATES.spec(), SNAPPED.spec(), POSE.spec(), EXTRINSICS.spec().side()];
+    const INPUTS: &'static [PortSpec] =
+        &[TRUTH.spec(), ESTIMATES.spec(), SNAPPED.spec(), POSE.spec(), EXTRINSICS.spec().side(), SHEET.spec().side()];
     const OUTPUTS: &'static [PortSpec] = &[];
 
     fn validate(p: &ScoreParams, _config: &PipelineConfig) -> Result<(), (String, String)> {
@@ -323,6 +381,7 @@ impl Stage for ScoreStage {
             method,
             dynamic_update,
             last_truth: None,
+            recent_truth: Default::default(),
             truth_positions: sgloc_runtime::positions::JsonLines::open(&ctx.run_dir, sgloc_runtime::positions::TRUTH_FILE)
                 .with_context(|| format!("cannot open {} in {}", sgloc_runtime::positions::TRUTH_FILE, ctx.run_dir.display()))?,
         })
@@ -346,7 +405,18 @@ impl Filter for ScoreStage {
                 ctx.rec.log("score/camera_position_error_mm", &rerun::Scalars::single(err))?;
             }
             return Ok(());
+        } else if let Some(r) = sample.get(&SHEET)? {
+            let truth = self.recent_truth.iter().rev().find(|t| t.sequence == r.sequence).copied();
+            if let Some(err) = self.scorer.sheet(r, truth.as_ref()) {
+                ctx.set_frame_time(r.sequence, r.capture_time_ns);
+                ctx.rec.log("score/sheet_camera_position_error_mm", &rerun::Scalars::single(err))?;
+            }
+            return Ok(());
         } else if let Some(t) = sample.get(&TRUTH)? {
+            self.recent_truth.push_back(*t);
+            while self.recent_truth.len() > 64 {
+                self.recent_truth.pop_front();
+            }
             self.last_truth = Some(*t);
             if let Some(p) = self.join.entry(seq) {
                 p.truth = Some(*t);

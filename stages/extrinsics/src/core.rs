@@ -15,7 +15,7 @@ use sgloc_msgs::{
     CLAW_ANCHORED, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, EVENT_CYCLE_STARTED, MAX_CLAWS,
 };
 use crate::install::{self, PendingInstall, SheetFix};
-use sgloc_msgs::{InstallCheck, InstallVerdict, SheetState};
+use sgloc_msgs::{InstallCheck, InstallVerdict, SheetState, CLAW_SHEET_PLACED};
 use std::collections::{BTreeMap, VecDeque};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
@@ -163,6 +163,8 @@ pub struct ExtrinsicsCore {
     install: Option<PendingInstall>,
     /// The sheet stage's latest placement of the camera.
     sheet_fix: Option<SheetFix>,
+    /// The frame the last camera move was seen on: a sheet fix from before it is stale.
+    moved_at: Option<u64>,
     /// Claws in known tubes.
     known: BTreeMap<u32, KnownTube>,
     /// Claws anchored since they were referenced, for the camera-move watch.
@@ -193,6 +195,10 @@ const WINDOW_CYCLES: usize = 16;
 
 const RECENT_FRAMES: usize = 64;
 
+/// Frames a sheet fix stands for: the sheet stage takes the newest frame at its own pace (a
+/// few frames a second), and the camera-move watch voids a fix from before a move.
+const SHEET_FIX_FRAMES: u64 = 30;
+
 /// The largest RMS error, px, at which the markers' move is taken for a turn of the camera
 /// about its centre (corner noise is a few tenths; a knocked marker or a camera moved along
 /// its axis is tens).
@@ -220,6 +226,7 @@ impl ExtrinsicsCore {
             current: None,
             install: None,
             sheet_fix: None,
+            moved_at: None,
             known: BTreeMap::new(),
             standing: BTreeMap::new(),
             settling: BTreeMap::new(),
@@ -356,9 +363,20 @@ impl ExtrinsicsCore {
             capture_time_ns: time,
         };
         self.current = Some(current.clone());
+        if reason == ExtrinsicsReason::CameraMoved {
+            self.moved_at = Some(sequence);
+        }
         self.move_frames = 0;
         self.camera_moved = false;
         current
+    }
+
+    /// The sheet's `camera_from_world` for frame `sequence`, when its registration is absolute,
+    /// from a frame at most `SHEET_FIX_FRAMES` away and not before the last camera move.
+    fn sheet_pose_for(&self, sequence: u64) -> Option<&Pose> {
+        let fix = self.sheet_fix.as_ref().filter(|f| f.state == SheetState::Absolute)?;
+        let fresh = fix.sequence.abs_diff(sequence) <= SHEET_FIX_FRAMES && self.moved_at.is_none_or(|m| fix.sequence >= m);
+        fresh.then_some(&fix.camera_from_world)
     }
 
     /// Where the extrinsics in force put the claw of a marker, mm.
@@ -525,6 +543,14 @@ impl ExtrinsicsCore {
                     obs.covariance_mm2 = [c[(0, 0)], c[(0, 1)], c[(1, 1)]];
                     obs.yaw_rad = e.yaw_rad;
                     obs.rms_px = e.rms_px;
+                    // The second witness: the same marker through the sheet's extrinsics.
+                    if let Some(pose) = self.sheet_pose_for(input.sequence) {
+                        let spec = self.robot.claw(spec.claw).expect("a robot claw");
+                        if let Ok(w) = claw_from_marker_plane(&self.camera, pose, spec, self.robot.marker_size_mm, corners, self.settings.corner_sigma_px) {
+                            obs.claw_flags |= CLAW_SHEET_PLACED;
+                            obs.sheet_position_mm = [w.position_mm.x, w.position_mm.y];
+                        }
+                    }
                     claws.push((spec.claw, e));
                 }
             }

@@ -12,7 +12,8 @@ use sgloc_geometry::consistency::{self, Verdict as CheckVerdict};
 use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{TubeId, TubeSheet};
 use sgloc_msgs::{
-    ClawEstimates, SnappedClaw, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_NEEDS_REVIEW,
+    ClawEstimates, SnappedClaw, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_NEEDS_REVIEW, CLAW_SHEET_AGREES,
+    CLAW_SHEET_DISAGREES, CLAW_SHEET_PLACED,
     CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, MAX_CLAWS,
 };
 use sgloc_runtime::handles::{Input, Output};
@@ -148,7 +149,8 @@ impl SnapCore {
         }
 
         let mut reviews = Vec::new();
-        if est.events & EVENT_CYCLE_COMPLETE != 0 {
+        let check_frame = est.events & EVENT_CYCLE_COMPLETE != 0;
+        if check_frame {
             out.verdict = self.check(&mut out, &mut reviews) as u32;
         } else {
             // Claws checked at the cycle's end keep their tube while anchored.
@@ -161,7 +163,43 @@ impl SnapCore {
                 }
             }
         }
+        self.witness(est, &mut out, check_frame, &mut reviews);
         (out, reviews)
+    }
+
+    /// The sheet's witness beside the markers' tube: each claw the sheet placed agrees or
+    /// disagrees; a disagreement is for review, and at a cycle's check says both tubes (and
+    /// names a whole pattern moved by one step).
+    fn witness(&self, est: &ClawEstimates, out: &mut SnappedClaws, check_frame: bool, reviews: &mut Vec<Review>) {
+        let mut disagreeing = Vec::new();
+        for (obs, s) in est.claws().iter().zip(out.claws.iter_mut()) {
+            if obs.claw_flags & CLAW_SHEET_PLACED == 0 || s.claw_flags & CLAW_SNAPPED == 0 || !obs.sheet_position_mm.iter().all(|v| v.is_finite()) {
+                continue;
+            }
+            let Some(seen) = self.sheet.snap(&Point2::new(obs.sheet_position_mm[0], obs.sheet_position_mm[1])) else { continue };
+            s.claw_flags |= CLAW_SHEET_PLACED;
+            (s.sheet_tube_row, s.sheet_tube_col) = (seen.tube.row, seen.tube.col);
+            let tube = TubeId { row: s.tube_row, col: s.tube_col };
+            if seen.tube == tube {
+                s.claw_flags |= CLAW_SHEET_AGREES;
+            } else {
+                s.claw_flags |= CLAW_SHEET_DISAGREES | CLAW_NEEDS_REVIEW;
+                disagreeing.push((s.claw, tube, seen.tube));
+            }
+        }
+        if !check_frame || disagreeing.is_empty() {
+            return;
+        }
+        let offsets: Vec<(i32, i32)> = disagreeing.iter().map(|(_, t, w)| (t.row - w.row, t.col - w.col)).collect();
+        let placed = out.claws().iter().filter(|c| c.claw_flags & CLAW_SHEET_PLACED != 0).count();
+        let pattern = (disagreeing.len() >= 2 && disagreeing.len() == placed && offsets.iter().all(|o| *o == offsets[0])).then(|| offsets[0]);
+        for (claw, tube, seen) in &disagreeing {
+            let whole = pattern.map_or(String::new(), |(r, c)| format!(" (the whole pattern is moved by {r:+} rows and {c:+} columns)"));
+            reviews.push(Review {
+                claw: *claw,
+                message: format!("cycle {}: claw {claw}: the markers put it in {tube}, the sheet sees it in {seen}{whole}: review it", out.cycle),
+            });
+        }
     }
 
     fn set_tube(&self, s: &mut SnappedClaw, tube: TubeId) {
@@ -400,6 +438,34 @@ mod tests {
 
     /// Two claws against two: the pair that agrees is no surer than the other, so all four
     /// are for review (after a camera pan, the seated-looking pair was the wrong one).
+    /// The sheet's witness beside the markers': agreeing claws say so; a whole pattern the sheet
+    /// puts one tube along is flagged for review with both tubes and named as a pattern move.
+    #[test]
+    fn the_sheet_witness_agrees_or_names_both_tubes() {
+        let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
+        let mut est = estimates(TubeId { row: 22, col: 37 }, [[0.0; 2]; 4], EVENT_CYCLE_COMPLETE, 15);
+        for c in est.claws.iter_mut().take(4) {
+            c.claw_flags |= CLAW_SHEET_PLACED;
+            c.sheet_position_mm = [c.position_mm[0] + 1.0, c.position_mm[1]];
+        }
+        let (out, reviews) = core.process(&est);
+        assert!(reviews.is_empty(), "{reviews:?}");
+        assert!(out.claws().iter().all(|c| c.claw_flags & CLAW_SHEET_AGREES != 0 && c.claw_flags & CLAW_NEEDS_REVIEW == 0));
+        // The sheet sees every claw one row on (25 mm along y): the markers' count is off.
+        for c in est.claws.iter_mut().take(4) {
+            c.sheet_position_mm = [c.position_mm[0], c.position_mm[1] + 25.0];
+        }
+        let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
+        let (out, reviews) = core.process(&est);
+        assert_eq!(reviews.len(), 4, "{reviews:?}");
+        for (c, r) in out.claws().iter().zip(&reviews) {
+            assert_eq!(c.claw_flags & (CLAW_SHEET_DISAGREES | CLAW_NEEDS_REVIEW), CLAW_SHEET_DISAGREES | CLAW_NEEDS_REVIEW);
+            assert_eq!((c.sheet_tube_row, c.sheet_tube_col), (c.tube_row + 1, c.tube_col));
+            let both = format!("the markers put it in R{}C{}, the sheet sees it in R{}C{}", c.tube_row, c.tube_col, c.tube_row + 1, c.tube_col);
+            assert!(r.message.contains(&both) && r.message.contains("whole pattern is moved by -1 rows"), "{}", r.message);
+        }
+    }
+
     #[test]
     fn two_against_two_puts_every_claw_up_for_review() {
         let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 0.0);
