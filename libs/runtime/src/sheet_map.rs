@@ -353,13 +353,15 @@ mod tests {
             claws: claws
                 .iter()
                 .enumerate()
-                .map(|(i, (t, f))| ClawPosition { claw: i as u32 + 1, tube: Some(*t), flags: f.iter().map(|s| s.to_string()).collect() })
+                .map(|(i, (t, f))| ClawPosition { claw: i as u32 + 1, tube: Some(*t), flags: f.iter().map(|s| s.to_string()).collect(), sheet_tube: Some(*t) })
                 .collect(),
             body: Some(Body { x_mm: 800.0 + f64::from(cycle) * 86.6, y_mm: 700.0, heading_rad: 0.0 }),
             guide_tubes: Some(guides),
             pose_source: "vision".into(),
             check: "consistent".into(),
             arm_inside_field: true,
+            verified: "sheet".into(),
+            disagreeing: Vec::new(),
         }
     }
 
