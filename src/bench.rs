@@ -101,6 +101,9 @@ pub(crate) fn pipeline_for(
         // still published and processed).
         .set("stages.capture.params.log_every_n", rate_hz.round().max(1.0) as i64)
         .set("stages.detect.params.mode", detect_mode)
+        // The frame path alone: the sheet witness takes frames off it, at its own pace.
+        .remove("stages.sheet")
+        .remove("stages.extrinsics.inputs.sheet")
         .write(out, name)
 }
 

@@ -311,6 +311,8 @@ pub struct SheetStage {
 }
 
 const FRAMES: FramesIn = FramesIn::new("frames");
+/// The sheet stage's niceness (the detect stage's background scan runs at 5).
+const SHEET_NICE: libc::c_int = 10;
 const SHEET: Output<SheetRegistration> = Output::new("sheet");
 
 fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetGrid), (String, String)> {
@@ -355,6 +357,11 @@ impl Stage for SheetStage {
             params.min_margin_cells,
             100.0 * params.max_unexplained_share
         ));
+        // Below the frame path's share of the cores: the chain must not wait for the witness.
+        // Safety: setpriority on this process, no pointers.
+        if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, SHEET_NICE) } != 0 {
+            ctx.warn(&format!("cannot lower the sheet stage's priority to nice {SHEET_NICE}: {}", std::io::Error::last_os_error()));
+        }
         let min_interval_ns = if params.max_rate_hz > 0.0 { (1e9 / params.max_rate_hz) as u64 } else { 0 };
         Ok(Self { core: SheetCore::new(camera, grid, params), min_interval_ns, last_ns: None, last_state: None, last_failure: None })
     }
