@@ -59,8 +59,12 @@ impl Variant {
         self.set("stages.capture.params.source", format!("sim:{scenario}"))
             .set("stages.robot.params.scenario", scenario.clone())
             .set("stages.extrinsics.params.install.scenario", scenario.clone())
-            .set("stages.extrinsics.params.camera", camera)
+            .set("stages.extrinsics.params.camera", camera.clone())
             .set("stages.score.params.scenario", scenario);
+        // The sheet stage reads the same calibration (where the base has one).
+        if sgloc_runtime::PipelineConfig::load(&self.base).is_ok_and(|c| c.stages.contains_key("sheet")) {
+            self.set("stages.sheet.params.camera", camera);
+        }
         Ok(self)
     }
 

@@ -262,7 +262,26 @@ fn cycle_flags(p: &Position) -> Vec<String> {
     if !p.arm_inside_field {
         flags.push("arm_outside_field".into());
     }
+    if p.verified == "disagree" {
+        flags.push("sheet_disagrees".into());
+    }
     flags
+}
+
+/// The second witness of a cycle, as a person reads it.
+fn witness(p: &Position) -> String {
+    match p.verified.as_str() {
+        "disagree" => {
+            let claws: Vec<String> = p
+                .claws
+                .iter()
+                .filter(|c| p.disagreeing.contains(&c.claw))
+                .map(|c| format!("claw {}: the sheet sees {}", c.claw, tube_name(c.sheet_tube)))
+                .collect();
+            format!("DISAGREES ({})", claws.join("; "))
+        }
+        other => other.to_owned(),
+    }
 }
 
 fn cycles_csv(records: &[Position]) -> String {
@@ -271,7 +290,7 @@ fn cycles_csv(records: &[Position]) -> String {
     for k in 1..=claws {
         let _ = write!(out, ",claw{k}_tube,claw{k}_flags");
     }
-    out.push_str(",guide1_tube,guide2_tube,arm_inside_field\n");
+    out.push_str(",guide1_tube,guide2_tube,arm_inside_field,verified,sheet_disagreeing\n");
     for p in records {
         let body = p.body.map_or(",,".to_owned(), |b| format!("{:.2},{:.2},{:.3}", b.x_mm, b.y_mm, b.heading_rad.to_degrees()));
         let _ = write!(out, "{},{},{},{body},{},{}", p.cycle, p.sequence, utc(p.time_ns), p.pose_source, p.check);
@@ -284,7 +303,16 @@ fn cycles_csv(records: &[Position]) -> String {
             }
         }
         let g = p.guide_tubes;
-        let _ = writeln!(out, ",{},{},{}", tube_name(g.map(|g| g[0])), tube_name(g.map(|g| g[1])), p.arm_inside_field);
+        let disagreeing: Vec<String> = p.disagreeing.iter().map(|c| c.to_string()).collect();
+        let _ = writeln!(
+            out,
+            ",{},{},{},{},{}",
+            tube_name(g.map(|g| g[0])),
+            tube_name(g.map(|g| g[1])),
+            p.arm_inside_field,
+            p.verified,
+            disagreeing.join(";")
+        );
     }
     out
 }
@@ -321,6 +349,10 @@ fn html(run_id: &str, records: &[Position], map: &SheetMap, summary: Option<&ser
     figures.push(("corrected".into(), review("corrected").to_string(), "claws corrected by the four-claw check"));
     figures.push(("no_kinematics".into(), review("no_kinematics").to_string(), "claws without the controller's state"));
     figures.push(("flagged_cycles".into(), flagged_cycles.to_string(), "cycles with any flag"));
+    let verified = |state: &str| records.iter().filter(|p| p.verified == state).count();
+    figures.push(("sheet_verified".into(), verified("sheet").to_string(), "cycles the sheet verified (both witnesses put every claw in one tube)"));
+    figures.push(("sheet_unverified".into(), verified("unverified").to_string(), "cycles the sheet could not verify"));
+    figures.push(("sheet_disagree".into(), verified("disagree").to_string(), "cycles the sheet disagrees with (review them)"));
     let faced: std::collections::BTreeSet<Tube> = records.iter().filter_map(|p| p.guide_tubes).flatten().collect();
     figures.push(("faced".into(), faced.len().to_string(), "tubes the probe guides faced"));
     figures.push(("doubt".into(), map.count(Category::Doubt).to_string(), "tubes in doubt"));
@@ -378,7 +410,7 @@ Maps are seen from below (the sheet's +x to the left, +y up). Files: \
         page.push_str("<figure><img id=\"map-detail\" src=\"map_detail.png\" alt=\"the robot's path on the tube sheet\"><figcaption>The path, cycle by cycle.</figcaption></figure>\n");
     }
     page.push_str("<figure><img id=\"map\" src=\"map.png\" alt=\"the whole tube sheet\"><figcaption>The whole tube sheet.</figcaption></figure>\n");
-    page.push_str("<h2>Cycles</h2>\n<table id=\"cycles\">\n<tr><th>cycle</th><th>frame</th><th>time (UTC)</th><th>claws' tubes</th><th>probe guides</th><th>pose</th><th>check</th><th>flags</th></tr>\n");
+    page.push_str("<h2>Cycles</h2>\n<table id=\"cycles\">\n<tr><th>cycle</th><th>frame</th><th>time (UTC)</th><th>claws' tubes</th><th>probe guides</th><th>pose</th><th>check</th><th>the sheet</th><th>flags</th></tr>\n");
     for p in records {
         let claws: Vec<String> = p.claws.iter().map(|c| format!("{}: {}", c.claw, if c.tube.is_some() { tube_name(c.tube) } else { "-".into() })).collect();
         let guides = p.guide_tubes.map_or("-".to_owned(), |g| format!("{} {}", tube_name(Some(g[0])), tube_name(Some(g[1]))));
@@ -386,7 +418,7 @@ Maps are seen from below (the sheet's +x to the left, +y up). Files: \
         let class = if flags.is_empty() { "" } else { " class=\"flag\"" };
         let _ = writeln!(
             page,
-            "<tr data-cycle=\"{}\"><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td{class}>{}</td></tr>",
+            "<tr data-cycle=\"{}\"><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td{class}>{}</td></tr>",
             p.cycle,
             p.cycle,
             p.sequence,
@@ -395,6 +427,7 @@ Maps are seen from below (the sheet's +x to the left, +y up). Files: \
             esc(&guides),
             esc(&p.pose_source),
             esc(&p.check),
+            esc(&witness(p)),
             esc(&flags.join(", "))
         );
     }

@@ -19,7 +19,7 @@ use common::{env_u64, exe, scratch, Rng};
 use iceoryx2::prelude::ZeroCopySend;
 use sgloc_msgs::{
     CameraExtrinsics, ClawEstimates, ClawObservation, FrameHeader, GaitEvent, GroundTruth, InstallEntry,
-    MarkerDetection, MarkerDetections, Message, PixelFormat, RobotPose, SnappedClaw, SnappedClaws, MAX_CLAWS,
+    MarkerDetection, MarkerDetections, Message, PixelFormat, RobotPose, SheetRegistration, SheetState, SnappedClaw, SnappedClaws, MAX_CLAWS,
     MAX_MARKERS,
 };
 use sgloc_runtime::ports::{create_node, run_config, FrameOutput, InputPort, MessageInput, MessageOutput, OutputPort};
@@ -232,10 +232,17 @@ fn pipeline(dir: &Path) -> PathBuf {
     let scenario = dir.join("scenario.toml");
     std::fs::write(&scenario, SESSION).unwrap();
     // The controller's clock is the frames' (offset 0), so the readings cover the frames.
+    // The sheet stage reads the fuzzed frames through a camera of their size.
+    let camera = dir.join("camera-640x480.yml");
+    let model = sgloc_geometry::CameraModel::new(500.0, 500.0, 319.5, 239.5, sgloc_geometry::Distortion::default(), WIDTH, HEIGHT);
+    std::fs::write(&camera, model.to_opencv_yaml(&[])).unwrap();
+    let sheet_camera = format!("[stages.sheet.params]\ncamera = \"{}\"", camera.display());
     common::repo_pipeline(dir, "pipeline.toml", &scenario, &[
         ("upstream_timeout_ms = 5000 ", "upstream_timeout_ms = 1000 "),
         ("segment_minutes = 10.0 ", "segment_minutes = 0 "),
         ("controller = { max_wait_ms = 100.0 }", "controller = { clock_offset_ms = 0.0, max_wait_ms = 100.0 }"),
+        ("[stages.sheet.params]\ncamera = \"", &format!("{sheet_camera}\n# camera = \"")),
+        ("max_rate_hz = 4.0 ", "max_rate_hz = 0.0 "),
     ])
 }
 
@@ -314,6 +321,26 @@ fn fuzz_stage(stage: &str) -> u64 {
                 output: MessageOutput::open(&node, topic).unwrap(),
                 session: (0..sound.truth.len()).map(|i| if i % 20 == 7 { vec![InstallEntry::default()] } else { vec![] }).collect(),
             })),
+            // The sheet's registration of a few frames, at the truth's camera.
+            "sheet" => Publisher::Message(Box::new(Typed::<SheetRegistration> {
+                output: MessageOutput::open(&node, topic).unwrap(),
+                session: sound
+                    .truth
+                    .iter()
+                    .enumerate()
+                    .map(|(i, t)| {
+                        let r = SheetRegistration {
+                            sequence: t.sequence,
+                            capture_time_ns: t.capture_time_ns,
+                            state: SheetState::Absolute as u32,
+                            camera_rvec: t.camera_rvec,
+                            camera_tvec_mm: t.camera_tvec_mm,
+                            ..Default::default()
+                        };
+                        if i % 5 == 0 { vec![r] } else { vec![] }
+                    })
+                    .collect(),
+            })),
             other => panic!("no fuzzer for input `{other}` of `{stage}`"),
         };
         inputs.push((port.clone(), publisher));
@@ -325,6 +352,7 @@ fn fuzz_stage(stage: &str) -> u64 {
         "extrinsics" => Some(Tap(Box::new(MessageInput::<ClawEstimates>::open(&node, "tap", &topic("claw_estimates")).unwrap()))),
         "snap" => Some(Tap(Box::new(MessageInput::<SnappedClaws>::open(&node, "tap", &topic("snapped")).unwrap()))),
         "fuse" => Some(Tap(Box::new(MessageInput::<RobotPose>::open(&node, "tap", &topic("robot_pose")).unwrap()))),
+        "sheet" => Some(Tap(Box::new(MessageInput::<SheetRegistration>::open(&node, "tap", &topic("sheet")).unwrap()))),
         _ => None,
     };
 
@@ -482,6 +510,11 @@ fn snap_survives_damaged_messages() {
 #[test]
 fn fuse_survives_damaged_messages() {
     fuzz_stage("fuse");
+}
+
+#[test]
+fn sheet_survives_damaged_messages() {
+    fuzz_stage("sheet");
 }
 
 #[test]

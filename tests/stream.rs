@@ -72,7 +72,8 @@ fn camera_pipeline(dir: &Path, url: &str) -> PathBuf {
         "base = \"{REPO}/pipeline.camera.toml\"\n\
          [run]\n{realtime}recordings_dir = \"{}\"\n\
          [stages.capture.params]\nsource = \"{url}\"\n\
-         [stages.extrinsics.params]\ncamera = \"{REPO}/scenarios/paper.camera.yml\"\n",
+         [stages.extrinsics.params]\ncamera = \"{REPO}/scenarios/paper.camera.yml\"\n\
+         [stages.sheet.params]\ncamera = \"{REPO}/scenarios/paper.camera.yml\"\n",
         dir.join("recordings").display()
     );
     let path = dir.join("pipeline.camera.toml");
@@ -119,6 +120,11 @@ fn session(dir: &Path, name: &str, outage_s: Option<f64>) -> Session {
         .unwrap();
     let run_err = drain_stderr(&mut run);
     while stage_pid(&run_id, "capture", None).is_none() {
+        // A pipeline refused at its check never starts a stage: say why rather than wait.
+        if let Ok(Some(status)) = run.try_wait() {
+            let stderr = run_err.join().unwrap_or_default();
+            panic!("`sgloc run` ended ({status}) before its capture stage started: {stderr}");
+        }
         std::thread::sleep(Duration::from_millis(20));
     }
     let mut server = Server::start(&clock, port, false);

@@ -151,3 +151,35 @@ fn steps_of_the_opening_search() {
         eprintln!("  lattice {:.1} ms ({} matched)", t.elapsed().as_secs_f64() * 1e3, fit.matched.len());
     }
 }
+
+/// A scene of one's own through the core: `SGLOC_SHEET_SCENE=SCENARIO.toml [SGLOC_SHEET_MAP=tubes.csv]
+/// [SGLOC_SHEET_FRAME=N] [SGLOC_SHEET_CAMERA=camera.yml] cargo test --release -p sgloc-sim --test sheet -- --ignored one_scene --nocapture`.
+#[test]
+#[ignore]
+fn one_scene() {
+    let Ok(path) = std::env::var("SGLOC_SHEET_SCENE") else { return };
+    let sim = Simulator::load(Path::new(&path)).unwrap();
+    let sheet = match std::env::var("SGLOC_SHEET_MAP") {
+        Ok(map) => TubeSheet::Map(sgloc_geometry::tubesheet::TubeMap::load(Path::new(&map), 25.0).unwrap()),
+        Err(_) => TubeSheet::Lattice(hualong_one()),
+    };
+    let params: SheetParams = toml::from_str("camera = \"unused\"\ntube_inner_diameter_mm = 15.46\ntube_outer_diameter_mm = 17.48").unwrap();
+    let camera = match std::env::var("SGLOC_SHEET_CAMERA") {
+        Ok(file) => CameraModel::load(Path::new(&file)).unwrap(),
+        Err(_) => sim.session.world.camera.model.clone(),
+    };
+    let core = SheetCore::new(camera, SheetGrid::new(&sheet).unwrap(), params);
+    let index = std::env::var("SGLOC_SHEET_FRAME").map_or(0, |f| f.parse().unwrap());
+    let (outcome, truth, ms) = register(&sim, &core, index);
+    let fit = outcome.fit.as_ref();
+    eprintln!("{} openings; fit {:?}; {ms:.0} ms", outcome.openings_px.len(), fit.map(|f| (f.matched.len(), f.rms_px)));
+    if let (Some(fit), Some(reg)) = (fit, outcome.registration.as_ref()) {
+        eprintln!("state {:?}, informative {}, best {:?}, runner-up {:?}", outcome.state, reg.informative_cells, reg.best, reg.runner_up);
+        let wrong = fit
+            .matched
+            .iter()
+            .filter(|&&(a, b, i)| tube_at(core.grid(), reg, a, b).map(|t| t.0) != true_tube(&truth, &sim.session.world.camera.model, &outcome.openings_px[i]))
+            .count();
+        eprintln!("{wrong} of {} matched openings in a wrong tube", fit.matched.len());
+    }
+}

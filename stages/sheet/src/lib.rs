@@ -31,6 +31,9 @@ fn default_min_margin() -> u32 {
 fn default_unexplained() -> f64 {
     RegistrationRule::default().max_unexplained_share
 }
+fn default_fit_rms() -> f64 {
+    1.0
+}
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -53,6 +56,10 @@ pub struct SheetParams {
     /// Frames a second at most (0: as fast as it goes; it takes the newest frame each time).
     #[serde(default)]
     pub max_rate_hz: f64,
+    /// The openings must fit the lattice to this RMS for an absolute registration, px (a good
+    /// fit is 0.1-0.3 px: thousands of centroids through the calibrated camera).
+    #[serde(default = "default_fit_rms")]
+    pub max_fit_rms_px: f64,
 }
 
 /// What the sheet stage made of one frame.
@@ -136,7 +143,16 @@ impl SheetCore {
         outcome.timings.search_ns = lap();
         if let Some(r) = &registration {
             outcome.camera_from_world = Some(camera_from_world(&fit, r));
-            outcome.state = if r.absolute { SheetState::Absolute } else { SheetState::Relative };
+            // A lattice the camera model does not fit (a calibration of another camera, a bad
+            // lens model) cannot be trusted to have its cells right: never absolute.
+            let fits = fit.rms_px <= self.params.max_fit_rms_px;
+            outcome.state = if r.absolute && fits { SheetState::Absolute } else { SheetState::Relative };
+            if r.absolute && !fits {
+                outcome.failure = Some(format!(
+                    "the openings fit the lattice to {:.2} px RMS, over max_fit_rms_px {:.2}: only relative (is params.camera this camera's calibration?)",
+                    fit.rms_px, self.params.max_fit_rms_px
+                ));
+            }
         }
         outcome.registration = registration;
         outcome.fit = Some(fit);
@@ -330,6 +346,9 @@ fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetG
     if !(p.max_unexplained_share >= 0.0 && p.max_unexplained_share < 1.0) {
         return Err(("max_unexplained_share".into(), "must be in [0, 1)".into()));
     }
+    if !(p.max_fit_rms_px > 0.0) {
+        return Err(("max_fit_rms_px".into(), "must be > 0".into()));
+    }
     if !(p.max_rate_hz >= 0.0) {
         return Err(("max_rate_hz".into(), "must be >= 0 (0: no limit)".into()));
     }
@@ -380,6 +399,17 @@ impl Filter for SheetStage {
             return Ok(());
         }
         self.last_ns = Some(now);
+        let camera = self.core.camera();
+        if (header.width_px, header.height_px) != (camera.width_px, camera.height_px) {
+            return Err(anyhow!(
+                "frame {} is {}x{} but the camera calibration (params.camera) is of a {}x{} camera: no registration from it",
+                header.sequence,
+                header.width_px,
+                header.height_px,
+                camera.width_px,
+                camera.height_px
+            ));
+        }
         // A read-only Mat header over the frame in shared memory: no copy.
         let image = unsafe {
             Mat::new_rows_cols_with_data_unsafe(
@@ -420,7 +450,7 @@ impl SheetStage {
                     msg.camera_position_mm[0],
                     msg.camera_position_mm[1],
                     msg.camera_position_mm[2],
-                ),
+                ) + &outcome.failure.as_ref().map_or(String::new(), |why| format!("; {why}")),
                 (None, Some(why)) => format!("frame {}: sheet not in view: {why}", msg.sequence),
                 (None, None) => format!("frame {}: sheet not in view", msg.sequence),
             };
