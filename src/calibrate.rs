@@ -61,11 +61,12 @@ fn topics(config_path: &Path, stage: &str) -> Result<(String, String)> {
     Ok((port(&section.inputs, "install", "input")?, port(&section.outputs, "extrinsics", "output")?))
 }
 
-fn latest(results: &MessageInput<CameraExtrinsics>) -> Result<Option<CameraExtrinsics>> {
+/// The newest message waiting on a latched topic (its history brings the last one at once).
+fn latest<M: sgloc_msgs::Message>(input: &MessageInput<M>) -> Result<Option<M>> {
     let mut last = None;
-    results.receive_each(&mut |s| {
-        if let Ok(e) = s.and_then(|s| s.message::<CameraExtrinsics>().copied().map_err(|e| e.to_string())) {
-            last = Some(e);
+    input.receive_each(&mut |s| {
+        if let Ok(m) = s.and_then(|s| s.message::<M>().copied().map_err(|e| e.to_string())) {
+            last = Some(m);
         }
     })?;
     Ok(last)
@@ -134,16 +135,6 @@ fn check_topic(config_path: &Path, stage: &str) -> Result<Option<String>> {
     Ok(config.stages.get(stage).and_then(|s| s.outputs.get("install_check").cloned()))
 }
 
-fn latest_check(checks: &MessageInput<InstallCheck>) -> Result<Option<InstallCheck>> {
-    let mut last = None;
-    checks.receive_each(&mut |s| {
-        if let Ok(c) = s.and_then(|s| s.message::<InstallCheck>().copied().map_err(|e| e.to_string())) {
-            last = Some(c);
-        }
-    })?;
-    Ok(last)
-}
-
 /// Each claw of a check, a line each: entered, seen, agreement.
 pub fn describe_check(c: &InstallCheck) -> Vec<String> {
     let tube = |row: i32, col: i32| format!("R{row}C{col}");
@@ -206,7 +197,7 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
     std::thread::sleep(Duration::from_millis(100));
     let before = latest(&results)?.map_or(0, |e| e.version);
     let check_before = match &checks {
-        Some(c) => latest_check(c)?,
+        Some(c) => latest(c)?,
         None => None,
     };
     output.send(&entry).context("cannot send the install entry")?;
@@ -222,7 +213,7 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
     let mut answer: Option<InstallCheck> = None;
     while started.elapsed() < timeout {
         if let Some(c) = &checks {
-            if let Some(check) = latest_check(c)? {
+            if let Some(check) = latest(c)? {
                 if check_before.is_none_or(|b| b != check) {
                     answer = Some(check);
                 }

@@ -373,6 +373,9 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
     Some(Registration { best: best_placement, runner_up, world_from_lattice, informative_cells: informative, margin, absolute })
 }
 
+/// A matched opening: its cell (a, b) and its index among the openings.
+type Matched = (i32, i32, usize);
+
 /// The lattice fitted to the openings.
 #[derive(Debug, Clone)]
 pub struct LatticeFit {
@@ -625,7 +628,7 @@ pub fn fit_lattice(
     // probe guide seen end on, a hose's dark edge): it leaves the fit, and its cell is unmatched.
     let pose = solution.camera_from_world;
     let limit = (5.0 * solution.report.rms_block_norm).max(1.0);
-    let (kept, dropped): (Vec<(i32, i32, usize)>, Vec<(i32, i32, usize)>) = matched.iter().partition(|&&(a, b, i)| {
+    let (kept, dropped): (Vec<Matched>, Vec<Matched>) = matched.iter().partition(|&&(a, b, i)| {
         camera.project(&pose.transform(&plane(a, b))).is_ok_and(|px| (px - openings_px[i]).norm() <= limit)
     });
     if !dropped.is_empty() {

@@ -135,10 +135,10 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
         return Err(("camera_move_threshold_px".into(), "must be >= 0 (0: off)".into()));
     }
     p.controller.check()?;
-    if !(p.max_install_rms_px > 0.0) {
+    if p.max_install_rms_px.is_nan() || p.max_install_rms_px <= 0.0 {
         return Err(("max_install_rms_px".into(), "must be > 0".into()));
     }
-    if !(p.sheet_wait_ms >= 0.0) {
+    if p.sheet_wait_ms.is_nan() || p.sheet_wait_ms < 0.0 {
         return Err(("sheet_wait_ms".into(), "must be >= 0".into()));
     }
     let install = p.install.as_ref().map(|i| install_entry(i, config)).transpose()?;

@@ -346,10 +346,10 @@ fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetG
     if !(p.max_unexplained_share >= 0.0 && p.max_unexplained_share < 1.0) {
         return Err(("max_unexplained_share".into(), "must be in [0, 1)".into()));
     }
-    if !(p.max_fit_rms_px > 0.0) {
+    if p.max_fit_rms_px.is_nan() || p.max_fit_rms_px <= 0.0 {
         return Err(("max_fit_rms_px".into(), "must be > 0".into()));
     }
-    if !(p.max_rate_hz >= 0.0) {
+    if p.max_rate_hz.is_nan() || p.max_rate_hz < 0.0 {
         return Err(("max_rate_hz".into(), "must be >= 0 (0: no limit)".into()));
     }
     if !(p.openings.contrast > 0.0 && p.openings.contrast < 1.0) {

@@ -269,7 +269,7 @@ pub fn classify_cell(
     cladding_radius_px: f64,
     cladding_level: f64,
 ) -> Option<CellSeen> {
-    if !(cladding_level > 0.0) {
+    if cladding_level.is_nan() || cladding_level <= 0.0 {
         return None;
     }
     let (disc, disc_spread) = view.circle(centre, 0.5 * bore_radius_px, 8)?;
