@@ -483,11 +483,13 @@ impl SheetStage {
                 "camera/image/sheet/openings",
                 &rerun::Points2D::new(matched).with_radii([1.5f32]).with_colors([rerun::Color::from_rgb(60, 200, 255)]),
             )?;
+            // Each cell's pixel by its cell: a search per cell would be quadratic, every frame.
+            let pixels: std::collections::HashMap<(i32, i32), Point2<f64>> = fit.unmatched.iter().map(|&(a, b, px)| ((a, b), px)).collect();
             let read: Vec<(Point2<f64>, CellSeen)> = outcome
                 .observed
                 .iter()
                 .filter(|c| c.seen != CellSeen::Open)
-                .filter_map(|c| fit.unmatched.iter().find(|u| (u.0, u.1) == (c.a, c.b)).map(|u| (u.2, c.seen)))
+                .filter_map(|c| pixels.get(&(c.a, c.b)).map(|px| (*px, c.seen)))
                 .collect();
             rec.log(
                 "camera/image/sheet/cells_without_opening",
