@@ -278,6 +278,8 @@ fn scene_result(scene: &crate::family::Scene, method: &str, summary: Option<&Val
         "missing": summary.and_then(|s| s["claws"]["missing"].as_u64()).unwrap_or(0),
         "claw_error_mm": {"p50": q(0.5), "p95": q(0.95), "p99": q(0.99), "max": sorted.last()},
         "errors_mm": errors.errors_mm,
+        // The session's own figures of the two witnesses (the sheet's, the markers' extrinsics).
+        "session": summary.map(|s| json!({"sheet": s["sheet"], "extrinsics": s["extrinsics"]})),
         "seconds": seconds,
         "prepare_seconds": {"draw": prepared.draw, "render": prepared.render, "calibrate": prepared.calibrate},
     })
@@ -293,7 +295,9 @@ fn pooled(scenes: &[Value], method: &str) -> Value {
     // The default method's target holds on scenes whose markers are at least 24 px.
     let large: Vec<&&Value> = of.iter().filter(|s| s["smallest_marker_px"].as_f64().is_some_and(|px| px >= 24.0) && s["error"].is_null()).collect();
     let worst_large_p99 = large.iter().filter_map(|s| s["claw_error_mm"]["p99"].as_f64()).fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
+    let install = pooled_install(&of);
     json!({
+        "install": install,
         "scenes": of.len(),
         "failed_scenes": of.iter().filter(|s| !s["error"].is_null()).count(),
         "placements": sum("placements"),
@@ -304,6 +308,53 @@ fn pooled(scenes: &[Value], method: &str) -> Value {
         "claw_error_mm": {"p50": q(0.5), "p95": q(0.95), "p99": q(0.99), "max": errors.last()},
         "scenes_with_markers_24px_or_more": large.len(),
         "worst_p99_mm_with_markers_24px_or_more": worst_large_p99,
+    })
+}
+
+/// The install trials of `scenes` pooled: the install from the sheet alone (right, wrong,
+/// relative only, no answer), the wrong entries refused of those tried (on scenes whose
+/// registration was absolute, and on the others), the camera's centre from the sheet and from
+/// the markers against the truth, and the sheet witness's claw error beside the markers'.
+fn pooled_install(scenes: &[&Value]) -> Value {
+    let trials: Vec<&Value> = scenes.iter().map(|s| &s["install"]).filter(|t| t.is_object() && t["error"].is_null()).collect();
+    if trials.is_empty() {
+        return Value::Null;
+    }
+    let count = |key: &str, value: &str| trials.iter().filter(|t| t[key] == value).count();
+    let sum = |of: &[&&Value], key: &str| of.iter().filter_map(|t| t[key].as_u64()).sum::<u64>();
+    let absolute: Vec<&&Value> = trials.iter().filter(|t| t["sheet_state"] == "absolute").collect();
+    let other: Vec<&&Value> = trials.iter().filter(|t| t["sheet_state"] != "absolute").collect();
+    let quantiles = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| sgloc_runtime::stats::nearest_rank(&v, p);
+        json!({"p50": q(0.5), "p99": q(0.99), "max": v.last(), "n": v.len()})
+    };
+    let of_trials = |key: &str| quantiles(trials.iter().filter_map(|t| t[key].as_f64()).collect());
+    let of_sessions = |path: [&str; 3]| quantiles(scenes.iter().filter_map(|s| s["session"][path[0]][path[1]][path[2]].as_f64()).collect());
+    json!({
+        "scenes": trials.len(),
+        "trial_errors": scenes.iter().filter(|s| s["install"]["error"].is_string()).count(),
+        "sheet_state": {"absolute": absolute.len(), "relative": count("sheet_state", "relative"), "failed": count("sheet_state", "failed")},
+        "install_from_sheet": {
+            "right": count("install_from_sheet", "right"),
+            "wrong": count("install_from_sheet", "wrong"),
+            "relative_only": count("install_from_sheet", "relative_only"),
+            "no_answer": count("install_from_sheet", "no_answer"),
+        },
+        "true_entry_refused": trials.iter().filter(|t| t["true_entry"].as_str().is_some_and(|a| a.starts_with("refused"))).count(),
+        "wrong_entries_tried": sum(&trials.iter().collect::<Vec<_>>(), "wrong_entries_tried"),
+        "wrong_entries_refused": sum(&trials.iter().collect::<Vec<_>>(), "wrong_entries_refused"),
+        "absolute": {"wrong_entries_tried": sum(&absolute, "wrong_entries_tried"), "wrong_entries_refused": sum(&absolute, "wrong_entries_refused")},
+        "not_absolute": {"wrong_entries_tried": sum(&other, "wrong_entries_tried"), "wrong_entries_refused": sum(&other, "wrong_entries_refused")},
+        "install_camera_error_mm": {"sheet": of_trials("sheet_camera_error_mm"), "markers": of_trials("marker_camera_error_mm")},
+        "session_camera_error_mm_mean": {
+            "sheet": of_sessions(["sheet", "camera_position_error_mm", "mean"]),
+            "markers": of_sessions(["extrinsics", "camera_position_error_mm", "mean"]),
+        },
+        "session_claw_error_mm_p99": {
+            "sheet": of_sessions(["sheet", "claw_error_mm", "p99"]),
+            "markers": of_sessions(["sheet", "marker_claw_error_mm", "p99"]),
+        },
     })
 }
 
@@ -432,7 +483,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         };
         for (method, file) in &methods {
             let scene_started = std::time::Instant::now();
-            let run = |camera: &PathBuf| -> Result<Value> {
+            let run = |camera: &PathBuf| -> Result<(Value, PathBuf)> {
                 let name = format!("{method}-{}-{k:04}", family.name);
                 // Each scene plays on its own clock (the family's frame interval), not at the
                 // pipeline's default rate.
@@ -440,20 +491,30 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                     .set("stages.capture.params.rate_hz", 0.0)
                     .write(&options.out, &name)?;
                 let run_id = format!("{name}-{}", std::process::id());
-                launcher::run_to_end(config, &run_id, &stage_log)?;
+                launcher::run_to_end(config.clone(), &run_id, &stage_log)?;
                 let path = options.out.join(&run_id).join("summary.json");
                 let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?;
-                Ok(serde_json::from_str(&text)?)
+                Ok((serde_json::from_str(&text)?, config))
             };
             let outcome = match &camera {
                 Ok(camera) => run(camera).map_err(|e| format!("{e:#}")),
                 Err(e) => Err(e.clone()),
             };
             let seconds = scene_started.elapsed().as_secs_f64();
-            let result = match outcome {
-                Ok(summary) => scene_result(&scene, method, Some(&summary), None, seconds, prepared),
-                Err(e) => scene_result(&scene, method, None, Some(e), seconds, prepared),
+            let mut result = match &outcome {
+                Ok((summary, _)) => scene_result(&scene, method, Some(summary), None, seconds, prepared),
+                Err(e) => scene_result(&scene, method, None, Some(e.clone()), seconds, prepared),
             };
+            // The install as operators would meet it: from the sheet alone, and every wrong
+            // entry by one tube, on the scene's install frame (a pipeline with a sheet stage).
+            if let Ok((_, config)) = &outcome {
+                if sgloc_runtime::PipelineConfig::load(config).is_ok_and(|c| c.stages.contains_key("sheet")) {
+                    result["install"] = match crate::install_trial::trial(config, &scene.path) {
+                        Ok(trial) => serde_json::to_value(trial)?,
+                        Err(e) => json!({"error": format!("{e:#}")}),
+                    };
+                }
+            }
             if *method == "default" {
                 placements += result["placements"].as_u64().unwrap_or(0);
             }
@@ -553,6 +614,21 @@ pub fn campaign_table(report: &Value) -> String {
             p["placements"], p["in_true_tube"], p["wrong_unflagged"], p["flagged"], p["missing"], p["failed_scenes"],
             mm(&p["claw_error_mm"]["p50"]), mm(&p["claw_error_mm"]["p95"]), mm(&p["claw_error_mm"]["p99"]), mm(&p["claw_error_mm"]["max"]),
             mm(&p["worst_p99_mm_with_markers_24px_or_more"]), p["scenes_with_markers_24px_or_more"]
+        );
+    }
+    for (method, p) in report["pooled"].as_object().into_iter().flatten() {
+        let i = &p["install"];
+        if i.is_null() {
+            continue;
+        }
+        let f = &i["install_from_sheet"];
+        out += &format!(
+            "  {method}, the install on its frame ({} scenes; the sheet absolute on {}, relative on {}, failed on {}):\n    from the sheet alone: {} right, {} wrong, {} relative only, {} no answer; the true entry refused on {} scenes\n    wrong entries refused: {} of {} ({} of {} where the sheet was absolute)\n    the camera's centre at install, p50 / max: the sheet {} / {} mm, the markers {} / {} mm\n",
+            i["scenes"], i["sheet_state"]["absolute"], i["sheet_state"]["relative"], i["sheet_state"]["failed"],
+            f["right"], f["wrong"], f["relative_only"], f["no_answer"], i["true_entry_refused"],
+            i["wrong_entries_refused"], i["wrong_entries_tried"], i["absolute"]["wrong_entries_refused"], i["absolute"]["wrong_entries_tried"],
+            mm(&i["install_camera_error_mm"]["sheet"]["p50"]), mm(&i["install_camera_error_mm"]["sheet"]["max"]),
+            mm(&i["install_camera_error_mm"]["markers"]["p50"]), mm(&i["install_camera_error_mm"]["markers"]["max"]),
         );
     }
     out += "  worst scenes:\n";

@@ -27,6 +27,23 @@ pub struct Family {
     pub sheet: SheetRanges,
     #[serde(default)]
     pub faults: FaultRanges,
+    #[serde(default)]
+    pub surface: SurfaceRanges,
+}
+
+/// What the sheet's face shows besides its tubes (the scenario's `[sheet.surface]`), each
+/// drawn uniformly in its range; a family without the table draws clean, matte sheets.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SurfaceRanges {
+    /// The share of scenes whose sheet shows any of it.
+    pub share: f64,
+    pub weld_crown_mm: Range,
+    pub stain_contrast: Range,
+    pub droplets_per_m2: Range,
+    pub gloss: Range,
+    pub plug_albedo: Range,
+    pub plug_gloss: Range,
 }
 
 /// The sheet: a tube map with a share of its tubes plugged (none by default: the layout).
@@ -127,7 +144,7 @@ impl Family {
     }
 
     fn validate(&self) -> Result<()> {
-        let ranges: [(&str, Range); 20] = [
+        let ranges: [(&str, Range); 26] = [
             ("camera.hfov_deg", self.camera.hfov_deg),
             ("camera.principal_offset_px", self.camera.principal_offset_px),
             ("camera.k1", self.camera.k1),
@@ -148,6 +165,12 @@ impl Family {
             ("path.install_col", self.path.install_col.map(f64::from)),
             ("path.cycles", self.path.cycles.map(f64::from)),
             ("sheet.plugged_share", self.sheet.plugged_share),
+            ("surface.weld_crown_mm", self.surface.weld_crown_mm),
+            ("surface.stain_contrast", self.surface.stain_contrast),
+            ("surface.droplets_per_m2", self.surface.droplets_per_m2),
+            ("surface.gloss", self.surface.gloss),
+            ("surface.plug_albedo", self.surface.plug_albedo),
+            ("surface.plug_gloss", self.surface.plug_gloss),
         ];
         for (field, [lo, hi]) in ranges {
             if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
@@ -166,6 +189,7 @@ impl Family {
             ("faults.marker_shift_share", self.faults.marker_shift_share),
             ("faults.camera_pan_share", self.faults.camera_pan_share),
             ("sheet.map_share", self.sheet.map_share),
+            ("surface.share", self.surface.share),
             ("sheet.plugged_share", self.sheet.plugged_share[0]),
             ("sheet.plugged_share", self.sheet.plugged_share[1]),
         ] {
@@ -336,8 +360,26 @@ impl Family {
         } else {
             (String::new(), 0)
         };
+        // The sheet's face, from a stream of its own too.
+        let mut surface_rng = Rng::new(self.seed, &format!("{}/{index}/surface", self.name));
+        let (surface, surface_summary) = if surface_rng.uniform() < self.surface.share {
+            let r = &self.surface;
+            let (crown, stains, droplets) =
+                (uniform(&mut surface_rng, r.weld_crown_mm), uniform(&mut surface_rng, r.stain_contrast), uniform(&mut surface_rng, r.droplets_per_m2));
+            let (gloss, plug_albedo, plug_gloss) =
+                (uniform(&mut surface_rng, r.gloss), uniform(&mut surface_rng, r.plug_albedo), uniform(&mut surface_rng, r.plug_gloss));
+            (
+                format!(
+                    "[sheet.surface]\nweld_crown_mm = {crown:.2}\nstain_contrast = {stains:.3}\ndroplets_per_m2 = {droplets:.0}\ngloss = {gloss:.3}\nplug_albedo = {plug_albedo:.3}\nplug_gloss = {plug_gloss:.3}\nseed = {}\n\n",
+                    surface_rng.next_u64() % 1_000_000
+                ),
+                format!(", sheet surface: crowns {crown:.1} mm, stains {stains:.2}, {droplets:.0} droplets/m2, gloss {gloss:.2}, plugs {plug_albedo:.2}/{plug_gloss:.2}"),
+            )
+        } else {
+            (String::new(), String::new())
+        };
         let seed = self.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(index));
-        let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{sheet}{install}{gait}{path}{faults}");
+        let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{sheet}{surface}{install}{gait}{path}{faults}");
         // Parsed as the file it will be (a tube map is found beside it).
         let origin = dir.join(format!("{name}.toml"));
         let sim = match sgloc_sim::Simulator::new(&text, &origin.display().to_string()) {
@@ -358,7 +400,7 @@ impl Family {
         let smallest = install.markers.iter().map(side).fold(f64::MAX, f64::min);
         let summary = format!(
             "{width}x{height}, hfov {hfov:.0} deg, camera {off:.0} mm off the path and {:.0} mm below, markers {smallest:.0} px, \
-             {cycles} cycles, install claw 3 at [{row}, {col}], jpeg {jpeg}, {plugged} tubes plugged, faults [{}]",
+             {cycles} cycles, install claw 3 at [{row}, {col}], jpeg {jpeg}, {plugged} tubes plugged, faults [{}]{surface_summary}",
             -position[2],
             fault_names.join(", ")
         );
@@ -409,6 +451,34 @@ mod tests {
             std::fs::read_to_string(family.draw(0, &dir.join("c")).unwrap().path).unwrap(),
             std::fs::read_to_string(family.draw(1, &dir.join("c")).unwrap().path).unwrap()
         );
+    }
+
+    /// The sheet family draws what a real sheet shows on about the share asked, each knob in
+    /// its range, and the scenes take it (the simulator validates it).
+    #[test]
+    fn the_sheet_family_draws_sheet_surfaces_in_their_ranges() {
+        let dir = std::env::temp_dir().join(format!("sgloc-family-surface-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("sheet.toml");
+        std::fs::write(&path, include_str!("../scenarios/sheet.toml")).unwrap();
+        let family = Family::load(&path).unwrap();
+        let mut with_surface = 0;
+        for k in 0..8 {
+            let scene = family.draw(k, &dir.join("scenes")).unwrap();
+            let sim = sgloc_sim::Simulator::load(&scene.path).unwrap();
+            let surface = &sim.scenario().sheet.surface;
+            if *surface != sgloc_sim::scenario::SurfaceSpec::default() {
+                with_surface += 1;
+                assert!((0.5..=2.5).contains(&surface.weld_crown_mm), "scene {k}: {}", scene.summary);
+                assert!((0.0..=600.0).contains(&surface.droplets_per_m2) && (0.0..=1.0).contains(&surface.gloss), "scene {k}");
+                assert!(scene.summary.contains("sheet surface"), "{}", scene.summary);
+            }
+        }
+        assert!((3..=8).contains(&with_surface), "{with_surface} of 8 scenes with a surface at share 0.75");
+        // A range the wrong way round is refused naming its field.
+        let bad = include_str!("../scenarios/sheet.toml").replace("gloss = [0.0, 1.0]", "gloss = [1.0, 0.0]");
+        std::fs::write(&path, bad).unwrap();
+        assert!(Family::load(&path).unwrap_err().to_string().contains("surface.gloss"));
     }
 
     /// A family whose sheets are all tube maps: each scene's map is written beside its file,

@@ -7,6 +7,7 @@ mod clocks;
 mod eval;
 mod family;
 mod harness;
+mod install_trial;
 mod launcher;
 mod progress;
 mod report;

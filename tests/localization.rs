@@ -241,14 +241,28 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
     assert_eq!(s["claws"]["in_true_tube"], 16, "{}", s["claws"]);
     assert_eq!(s["claws"]["wrong_unflagged"], 0);
     assert!(f(&s["claw_error_mm"]["max"]) < 3.0, "{}", s["claw_error_mm"]);
-    // Without the watch the same pan puts claws in wrong tubes (the test can fail).
+    // Without either watch (the markers', the sheet's) the same pan puts claws in wrong tubes
+    // (the test can fail).
     let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
         ("camera_move_threshold_px = 4.0", "camera_move_threshold_px = 0.0"),
+        ("sheet_move_threshold_px = 0.5", "sheet_move_threshold_px = 0.0"),
         ("dynamic_update = true ", "dynamic_update = false"),
     ]);
     run(&config, "pan-unwatched");
     let s = summary(&dir, "pan-unwatched");
     assert!(s["claws"]["in_true_tube"].as_u64().unwrap() < 16, "a 3 degree pan must matter: {}", s["claws"]);
+    // The sheet alone sees it (the markers' watch off, no update): re-solved from the sheet,
+    // every claw in its true tube.
+    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
+        ("camera_move_threshold_px = 4.0", "camera_move_threshold_px = 0.0"),
+        ("dynamic_update = true ", "dynamic_update = false"),
+    ]);
+    let out = run(&config, "pan-sheet");
+    let s = summary(&dir, "pan-sheet");
+    assert!(out.stderr.contains("re-solved from the sheet"), "{}", out.stderr);
+    assert!(s["extrinsics"]["changes"]["camera_moved"].as_u64().unwrap_or(0) >= 1, "{}", s["extrinsics"]);
+    assert_eq!(s["claws"]["in_true_tube"], 16, "{}", s["claws"]);
+    assert_eq!(s["claws"]["wrong_unflagged"], 0);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -756,6 +770,11 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
         "/snap/claw1/margin_mm",
         "/extrinsics/rms_px",
         "/world/robot/body",
+        // The second witness: the sheet's plots, its openings over the image, the shift of its view.
+        "/sheet/openings_matched",
+        "/sheet/runner_up_margin_cells",
+        "/camera/image/sheet/openings",
+        "/extrinsics/sheet_shift_px",
     ];
     let read = Command::new("python3").arg(format!("{REPO}/tests/rrd_entities.py")).arg(entities.join(",")).args(&files).output().unwrap();
     assert!(read.status.success(), "rrd_entities.py: {}", String::from_utf8_lossy(&read.stderr));

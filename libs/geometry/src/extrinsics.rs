@@ -416,11 +416,60 @@ pub fn marker_centre_px(corners: &[Point2<f64>; 4]) -> Point2<f64> {
     p + r * t
 }
 
+/// How far a change of `camera_from_world` moves the tube sheet in the image, px: the median,
+/// over a 5x5 grid of pixels across the image, of how far the sheet's point seen there under
+/// `before` moves under `after` (the sheet's face is z = 0). `None` when the sheet is in view
+/// at fewer than 3 of the pixels. A move of the camera shifts what it sees; this measures the
+/// shift where the sheet is, in the units the watch's thresholds are in.
+pub fn sheet_shift_px(camera: &CameraModel, before: &Pose, after: &Pose) -> Option<f64> {
+    let world_from_before = before.inverse();
+    let centre = world_from_before.translation;
+    let mut shifts = Vec::with_capacity(25);
+    for i in 0..5 {
+        for j in 0..5 {
+            let px = Point2::new((i as f64 + 0.5) * camera.width_px as f64 / 5.0, (j as f64 + 0.5) * camera.height_px as f64 / 5.0);
+            let Ok(ray) = camera.back_project(&px) else { continue };
+            let ray_world = world_from_before.rotation * ray;
+            if ray_world.z.abs() < 1e-9 {
+                continue;
+            }
+            let t = -centre.z / ray_world.z;
+            if t <= 0.0 {
+                continue;
+            }
+            let on_sheet = centre + ray_world * t;
+            let Ok(moved) = camera.project(&after.transform(&Point3::from(on_sheet))) else { continue };
+            shifts.push((moved - px).norm());
+        }
+    }
+    if shifts.len() < 3 {
+        return None;
+    }
+    shifts.sort_by(f64::total_cmp);
+    Some(shifts[shifts.len() / 2])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::pose::tests::{gauss, test_camera};
     use crate::robot::RobotModel;
+
+    #[test]
+    fn a_turn_of_the_camera_shifts_the_sheet_by_its_angle_times_the_focal_length() {
+        let camera = test_camera();
+        let before = looking_up(Vector3::new(1400.0, 800.0, -1450.0), 0.05);
+        assert!(sheet_shift_px(&camera, &before, &before).unwrap() < 1e-9);
+        let turn = Rotation3::from_euler_angles(0.0, 0.002, 0.0);
+        let after = Pose { rotation: turn * before.rotation, translation: turn * before.translation };
+        let shift = sheet_shift_px(&camera, &before, &after).unwrap();
+        // Near the image centre a small turn shifts the view by about f times the angle.
+        assert!((shift - camera.fx * 0.002).abs() < 0.2 * camera.fx * 0.002, "{shift} px");
+        // Looking away from the sheet it is not in view.
+        let rotation = Rotation3::from_euler_angles(std::f64::consts::PI, 0.0, 0.0) * before.rotation;
+        let away = Pose { rotation, translation: -(rotation * before.inverse().translation) };
+        assert!(sheet_shift_px(&camera, &away, &before).is_none());
+    }
 
     #[test]
     fn a_turn_about_the_camera_centre_is_found_from_image_points_alone() {

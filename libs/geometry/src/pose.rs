@@ -15,6 +15,14 @@ pub struct Pose {
     pub translation: Vector3<f64>,
 }
 
+/// Frames compose as their names say: `a_from_c = a_from_b * b_from_c`.
+impl std::ops::Mul for Pose {
+    type Output = Pose;
+    fn mul(self, b_from_c: Pose) -> Pose {
+        Pose { rotation: self.rotation * b_from_c.rotation, translation: self.rotation * b_from_c.translation + self.translation }
+    }
+}
+
 impl Pose {
     pub fn transform(&self, p: &Point3<f64>) -> Vector3<f64> {
         self.rotation * p.coords + self.translation

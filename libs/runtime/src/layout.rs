@@ -47,6 +47,15 @@ pub const VIEWS: &[ViewSpec] = &[
     ViewSpec { name: "Claw errors", kind: Kind::Plot, origin: "/score", contents: &["$origin/**"] },
     ViewSpec { name: "Snap margins", kind: Kind::Plot, origin: "/snap", contents: &["$origin/**"] },
     ViewSpec { name: "Extrinsics", kind: Kind::Plot, origin: "/extrinsics", contents: &["$origin/**", "/controller/**"] },
+    // The tube sheet as the second witness: its state (absolute, relative), the openings it
+    // matched, the runner-up placement's margin, its fit and its time; the sheet's view shifted
+    // against the extrinsics (a camera move it saw), and its camera against the truth.
+    ViewSpec {
+        name: "Sheet witness",
+        kind: Kind::Plot,
+        origin: "/sheet",
+        contents: &["$origin/**", "/extrinsics/sheet_shift_px", "/score/sheet_camera_position_error_mm"],
+    },
     // Each stage's latency since capture (p99), memory and threads.
     ViewSpec { name: "Latency and vitals", kind: Kind::Plot, origin: "/vitals", contents: &["$origin/**", "/detect/time_ms"] },
     ViewSpec { name: "Tube sheet (from below)", kind: Kind::Map, origin: "/map", contents: &["$origin/**"] },
@@ -68,7 +77,7 @@ fn view(spec: &ViewSpec) -> rerun::blueprint::ContainerLike {
 /// Left: the camera over the plots; right: the map over the chamber and the review log.
 pub fn blueprint() -> Blueprint {
     let by_name = |name: &str| view(VIEWS.iter().find(|v| v.name == name).expect("a view of the table"));
-    let plots = ["Claw errors", "Snap margins", "Extrinsics", "Latency and vitals"];
+    let plots = ["Claw errors", "Snap margins", "Extrinsics", "Sheet witness", "Latency and vitals"];
     Blueprint::new(Horizontal::new([
         Vertical::new([by_name("Camera"), Tabs::new(plots.map(by_name)).into()]).into(),
         Vertical::new([by_name("Tube sheet (from below)"), Tabs::new([by_name("Chamber"), by_name("Review log")]).into()]).into(),

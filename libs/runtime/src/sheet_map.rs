@@ -8,8 +8,10 @@
 //! map goes through it.
 //!
 //! A tube's category, the first that applies: `doubt` (a claw stood there with a review flag,
-//! or a guide faced it from such a position), `faced` (a probe guide faced it), `visited` (a
-//! claw stood in it at a completed cycle), `plugged` (the tube map says so), `in_service`.
+//! or a guide faced it from such a position; a claw the two witnesses put in different tubes
+//! is flagged so), `faced` (a probe guide faced it), `visited` (a claw stood in it at a
+//! completed cycle and the tube sheet's witness put it there too), `unwitnessed` (a claw stood
+//! in it, and the sheet could not say), `plugged` (the tube map says so), `in_service`.
 
 use crate::positions::{Position, Tube};
 use sgloc_geometry::tubesheet::TubeStatus;
@@ -25,18 +27,21 @@ pub fn from_below(x_mm: f64, y_mm: f64) -> [f64; 2] {
 pub enum Category {
     InService,
     Plugged,
+    Unwitnessed,
     Visited,
     Faced,
     Doubt,
 }
 
 impl Category {
-    pub const ALL: [Category; 5] = [Category::InService, Category::Plugged, Category::Visited, Category::Faced, Category::Doubt];
+    pub const ALL: [Category; 6] =
+        [Category::InService, Category::Plugged, Category::Unwitnessed, Category::Visited, Category::Faced, Category::Doubt];
 
     pub fn name(self) -> &'static str {
         match self {
             Category::InService => "in_service",
             Category::Plugged => "plugged",
+            Category::Unwitnessed => "unwitnessed",
             Category::Visited => "visited",
             Category::Faced => "faced",
             Category::Doubt => "doubt",
@@ -48,7 +53,8 @@ impl Category {
         match self {
             Category::InService => "in service",
             Category::Plugged => "plugged",
-            Category::Visited => "a claw stood in it",
+            Category::Unwitnessed => "a claw stood in it (the sheet could not confirm)",
+            Category::Visited => "a claw stood in it, confirmed by the sheet",
             Category::Faced => "a probe guide faced it",
             Category::Doubt => "in doubt (flagged for review)",
         }
@@ -59,6 +65,7 @@ impl Category {
         match self {
             Category::InService => [205, 208, 214],
             Category::Plugged => [40, 40, 40],
+            Category::Unwitnessed => [150, 110, 200],
             Category::Visited => [60, 120, 225],
             Category::Faced => [30, 160, 70],
             Category::Doubt => [225, 60, 40],
@@ -82,6 +89,8 @@ pub struct SheetMap {
     pub tubes: Vec<(Tube, [f64; 2], bool)>,
     centres: HashMap<Tube, [f64; 2]>,
     visited: BTreeSet<Tube>,
+    /// Tubes a claw stood in that the sheet's witness put it in too.
+    witnessed: BTreeSet<Tube>,
     /// The cycles at which a guide faced the tube.
     faced: BTreeMap<Tube, Vec<u32>>,
     doubt: BTreeSet<Tube>,
@@ -105,6 +114,7 @@ impl SheetMap {
             tubes,
             centres,
             visited: BTreeSet::new(),
+            witnessed: BTreeSet::new(),
             faced: BTreeMap::new(),
             doubt: BTreeSet::new(),
             path_mm: Vec::new(),
@@ -119,6 +129,9 @@ impl SheetMap {
         for c in &p.claws {
             if let Some(tube) = c.tube {
                 self.visited.insert(tube);
+                if c.sheet_tube == Some(tube) {
+                    self.witnessed.insert(tube);
+                }
                 if in_doubt(&c.flags) {
                     self.doubt.insert(tube);
                 }
@@ -144,8 +157,10 @@ impl SheetMap {
             Category::Doubt
         } else if self.faced.contains_key(tube) {
             Category::Faced
-        } else if self.visited.contains(tube) {
+        } else if self.witnessed.contains(tube) {
             Category::Visited
+        } else if self.visited.contains(tube) {
+            Category::Unwitnessed
         } else if plugged {
             Category::Plugged
         } else {
@@ -235,7 +250,7 @@ impl SheetMap {
     pub fn log_cycle(&self, rec: &rerun::RecordingStream) -> rerun::RecordingStreamResult<()> {
         let radius = (0.4 * self.pitch_mm) as f32;
         let by = self.by_category();
-        for category in [Category::Visited, Category::Faced, Category::Doubt] {
+        for category in [Category::Unwitnessed, Category::Visited, Category::Faced, Category::Doubt] {
             let points: Vec<[f32; 2]> = by.get(&category).map_or(Vec::new(), |v| v.iter().map(|(_, c)| point(*c)).collect());
             rec.log(format!("map/tubes/{}", category.name()), &points2d(points, radius, category.rgb()))?;
         }
@@ -399,6 +414,16 @@ mod tests {
         assert_eq!(map.count(Category::Doubt), 3);
         assert_eq!(map.path_mm.len(), 2);
         assert_eq!(map.cycles, 2);
+        // A cycle the sheet could not verify: its claws' tubes are visited, not witnessed.
+        let mut unverified = position(3, [([41, 55], &[]), ([41, 37], &[]), ([36, 37], &[]), ([36, 55], &[])], [[38, 48], [39, 48]]);
+        for c in &mut unverified.claws {
+            c.sheet_tube = None;
+        }
+        unverified.verified = "unverified".into();
+        map.add(&unverified);
+        assert_eq!(map.category(&[41, 55], false), Category::Unwitnessed);
+        assert_eq!(map.count(Category::Unwitnessed), 4);
+        assert_eq!(map.count(Category::Visited), 7, "the first two cycles' tubes stay witnessed");
     }
 
     #[test]

@@ -142,13 +142,29 @@ pub struct Lighting {
 }
 
 impl Lighting {
-    fn radiance(&self, albedo: f32, point: &Point3<f64>, normal: &Vector3<f64>) -> f64 {
+    /// What a surface sends to the eye at `eye`: Lambert's diffuse light, and a glossy
+    /// surface's glint where it mirrors the lamp towards the eye (Phong's lobe).
+    fn radiance(&self, hit: &crate::scene::Hit, eye: &Point3<f64>) -> f64 {
+        let (point, normal) = (&hit.point, &hit.normal);
         let to_lamp = self.lamp - point;
         let d2 = to_lamp.norm_squared();
         let cos = (normal.dot(&to_lamp) / d2.sqrt()).max(0.0);
-        albedo as f64 * (cos * self.reference_mm * self.reference_mm / d2 + self.ambient)
+        let irradiance = cos * self.reference_mm * self.reference_mm / d2;
+        let diffuse = hit.albedo as f64 * (irradiance + self.ambient);
+        if hit.gloss <= 0.0 || cos <= 0.0 {
+            return diffuse;
+        }
+        let l = to_lamp / d2.sqrt();
+        let mirrored = 2.0 * normal.dot(&l) * normal - l;
+        let to_eye = (eye - point).normalize();
+        let lobe = mirrored.dot(&to_eye).max(0.0).powi(GLINT_EXPONENT);
+        diffuse + hit.gloss as f64 * lobe * self.reference_mm * self.reference_mm / d2
     }
 }
+
+/// Phong's exponent of a glossy surface's glint: a wet, brushed sheet mirrors the lamp into a
+/// spot some ten degrees across.
+const GLINT_EXPONENT: i32 = 60;
 
 /// Grey level of radiance 1 at exposure 1.
 const FULL_SCALE_DN: f64 = 200.0;
@@ -523,7 +539,7 @@ fn trace_tiles(
     // A ray through a tile meets none of the objects whose boxes miss the tile's rays.
     let trace = |ray_cam: &Vector3<f64>, among: u64| {
         let hit = scene.trace_among(&origin, &(rot * ray_cam), among);
-        (hit.id, lighting.radiance(hit.albedo, &hit.point, &hit.normal))
+        (hit.id, lighting.radiance(&hit, &origin))
     };
     // Every traced pixel's corners once, a row of corners at a time.
     parallel_band_pairs(&mut scratch.ids, &mut scratch.corner_radiance, w + 1, |j, ids, values| {

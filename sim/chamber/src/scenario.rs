@@ -115,6 +115,131 @@ pub struct SheetSpec {
     /// does not list, each sorted.
     #[serde(skip)]
     pub map_tubes: Option<SheetMapTubes>,
+    /// How the sheet's face looks beyond its drilling (none of it by default: clean, matte).
+    pub surface: SurfaceSpec,
+}
+
+/// What a real tube sheet shows besides its tubes (`[sheet.surface]`): the weld crowns around
+/// the tube ends, deposits and stains on the cladding, water droplets, the wet metal's glint
+/// of the lamp, and plugs that shine. Each is off at its default.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SurfaceSpec {
+    /// The weld crown's width beyond each tube's outer radius, mm (0: none; the ligament
+    /// between two tubes of a 25 mm pitch is 7.5 mm).
+    pub weld_crown_mm: f64,
+    pub weld_crown_albedo: f32,
+    /// Deposits and stains: the cladding's albedo varies by up to this share either way, in
+    /// patches of about `stain_scale_mm` (0: even).
+    pub stain_contrast: f64,
+    pub stain_scale_mm: f64,
+    /// Water droplets on the cladding, per square metre, and their radius range, mm.
+    pub droplets_per_m2: f64,
+    pub droplet_radius_mm: [f64; 2],
+    /// A droplet's glint (the share of the lamp's light it mirrors).
+    pub droplet_gloss: f32,
+    /// The wet cladding's and tube ends' glint (0: matte).
+    pub gloss: f32,
+    /// A plug's albedo and glint: a plug standing proud of the sheet is bright machined metal.
+    pub plug_albedo: f32,
+    pub plug_gloss: f32,
+    /// Seeds the stains and droplets.
+    pub seed: u64,
+}
+
+impl Default for SurfaceSpec {
+    fn default() -> Self {
+        Self {
+            weld_crown_mm: 0.0,
+            weld_crown_albedo: 0.45,
+            stain_contrast: 0.0,
+            stain_scale_mm: 80.0,
+            droplets_per_m2: 0.0,
+            droplet_radius_mm: [1.0, 3.0],
+            droplet_gloss: 0.6,
+            gloss: 0.0,
+            plug_albedo: crate::scene::albedo::PLUG,
+            plug_gloss: 0.0,
+            seed: 0,
+        }
+    }
+}
+
+/// Droplets are drawn one at most per cell of this side, mm, clear of the cell's edges.
+const DROPLET_CELL_MM: f64 = 20.0;
+
+impl SurfaceSpec {
+    /// A number that changes with anything that changes how the surface looks.
+    pub fn key(&self) -> u64 {
+        crate::rng::hash(&[
+            self.weld_crown_mm.to_bits(),
+            u64::from(self.weld_crown_albedo.to_bits()),
+            self.stain_contrast.to_bits(),
+            self.stain_scale_mm.to_bits(),
+            self.droplets_per_m2.to_bits(),
+            self.droplet_radius_mm[0].to_bits(),
+            self.droplet_radius_mm[1].to_bits(),
+            u64::from(self.droplet_gloss.to_bits()),
+            u64::from(self.gloss.to_bits()),
+            u64::from(self.plug_albedo.to_bits()),
+            u64::from(self.plug_gloss.to_bits()),
+            self.seed,
+        ])
+    }
+
+    /// The cladding's albedo at `p` over its clean albedo: smooth value noise (bilinear over a
+    /// hashed grid of `stain_scale_mm`, smoothstepped), 1 when there are no stains.
+    pub fn stain(&self, p: &nalgebra::Point2<f64>) -> f64 {
+        if self.stain_contrast <= 0.0 {
+            return 1.0;
+        }
+        let (x, y) = (p.x / self.stain_scale_mm, p.y / self.stain_scale_mm);
+        let (i, j) = (x.floor(), y.floor());
+        let (fx, fy) = (x - i, y - j);
+        let smooth = |t: f64| t * t * (3.0 - 2.0 * t);
+        let (sx, sy) = (smooth(fx), smooth(fy));
+        let at = |di: f64, dj: f64| 2.0 * crate::rng::unit(crate::rng::hash(&[self.seed, 0x57A1, (i + di) as i64 as u64, (j + dj) as i64 as u64])) - 1.0;
+        let top = at(0.0, 0.0) * (1.0 - sx) + at(1.0, 0.0) * sx;
+        let bottom = at(0.0, 1.0) * (1.0 - sx) + at(1.0, 1.0) * sx;
+        (1.0 + self.stain_contrast * (top * (1.0 - sy) + bottom * sy)).max(0.05)
+    }
+
+    /// The droplet at `p`, as a number telling droplets apart, when there is one.
+    pub fn droplet_at(&self, p: &nalgebra::Point2<f64>) -> Option<u64> {
+        if self.droplets_per_m2 <= 0.0 {
+            return None;
+        }
+        let (i, j) = ((p.x / DROPLET_CELL_MM).floor(), (p.y / DROPLET_CELL_MM).floor());
+        let key = crate::rng::hash(&[self.seed, 0xD209, i as i64 as u64, j as i64 as u64]);
+        let chance = self.droplets_per_m2 * DROPLET_CELL_MM * DROPLET_CELL_MM / 1e6;
+        if crate::rng::unit(key) >= chance {
+            return None;
+        }
+        let [lo, hi] = self.droplet_radius_mm;
+        let radius = lo + (hi - lo) * crate::rng::unit(crate::rng::mix(key ^ 1));
+        let room = (DROPLET_CELL_MM - 2.0 * radius).max(0.0);
+        let cx = i * DROPLET_CELL_MM + radius + room * crate::rng::unit(crate::rng::mix(key ^ 2));
+        let cy = j * DROPLET_CELL_MM + radius + room * crate::rng::unit(crate::rng::mix(key ^ 3));
+        ((p.x - cx).hypot(p.y - cy) < radius).then_some(key)
+    }
+
+    /// Every field in its range; errors name it.
+    pub fn validate(&self) -> Result<()> {
+        let field = |name: &str, ok: bool, want: &str| if ok { Ok(()) } else { Err(anyhow!("field `sheet.surface.{name}`: {want}")) };
+        field("weld_crown_mm", (0.0..=3.5).contains(&self.weld_crown_mm), "must be within 0..=3.5 mm (the ligament between tubes)")?;
+        field("stain_contrast", (0.0..=0.9).contains(&self.stain_contrast), "must be within 0..=0.9")?;
+        field("stain_scale_mm", self.stain_scale_mm > 0.0, "must be > 0")?;
+        field("droplets_per_m2", self.droplets_per_m2 >= 0.0 && self.droplets_per_m2 <= 2500.0, "must be within 0..=2500 (one a 20 mm cell)")?;
+        let [lo, hi] = self.droplet_radius_mm;
+        field("droplet_radius_mm", lo > 0.0 && lo <= hi && hi <= 8.0, "must be [lo, hi] with 0 < lo <= hi <= 8 mm")?;
+        for (name, v) in [("weld_crown_albedo", self.weld_crown_albedo), ("plug_albedo", self.plug_albedo)] {
+            field(name, (0.0..=1.0).contains(&v), "must be within 0..=1")?;
+        }
+        for (name, v) in [("gloss", self.gloss), ("droplet_gloss", self.droplet_gloss), ("plug_gloss", self.plug_gloss)] {
+            field(name, (0.0..=5.0).contains(&v), "must be within 0..=5")?;
+        }
+        Ok(())
+    }
 }
 
 /// The tubes a scenario's tube map takes off the layout.
@@ -169,6 +294,7 @@ impl Default for SheetSpec {
             divider_thickness_mm: 50.0,
             map: None,
             map_tubes: None,
+            surface: SurfaceSpec::default(),
         }
     }
 }
@@ -410,6 +536,7 @@ impl Scenario {
         {
             bail!("field `sheet.tube_inner_diameter_mm`: must be > 0 and below the outer diameter");
         }
+        self.sheet.surface.validate()?;
         if self.install.tubes.len() != 4 {
             bail!("field `install.tubes`: give the tubes of claws 1, 2, 3 and 4 ({} given)", self.install.tubes.len());
         }

@@ -18,6 +18,9 @@ pub struct Hit {
     pub albedo: f32,
     pub point: Point3<f64>,
     pub normal: Vector3<f64>,
+    /// The share of the lamp's light the surface sends back as a mirror would (a wet or
+    /// polished surface's glint; 0: matte).
+    pub gloss: f32,
 }
 
 const CLASS_SHIFT: u32 = 56;
@@ -90,6 +93,8 @@ pub struct Chamber {
     pub sheet: TrueSheet,
     /// The side of the divider plate the camera is on (+1 or −1 in y).
     pub side: f64,
+    /// How the sheet's face looks beyond its tubes: weld crowns, stains, droplets, gloss.
+    pub surface: crate::scenario::SurfaceSpec,
 }
 
 /// Albedos: what the lamp sees of each material.
@@ -106,6 +111,8 @@ pub mod albedo {
     pub const ARM: f32 = 0.60;
     pub const GUIDE: f32 = 0.10;
     pub const HOSE: f32 = 0.12;
+    /// A water droplet on the cladding: darker than the dry metal around it.
+    pub const DROPLET: f32 = 0.16;
     pub const MARKER_WHITE: f32 = 0.85;
     pub const MARKER_BLACK: f32 = 0.05;
 }
@@ -134,7 +141,7 @@ impl Scene {
     pub fn background_key(&self) -> u64 {
         match &self.background {
             Background::Wall { albedo, distance_mm } => crate::rng::hash(&[1, u64::from(albedo.to_bits()), distance_mm.to_bits()]),
-            Background::Chamber(c) => crate::rng::hash(&[2, c.side.to_bits(), c.sheet.key()]),
+            Background::Chamber(c) => crate::rng::hash(&[2, c.side.to_bits(), c.sheet.key(), c.surface.key()]),
         }
     }
 
@@ -258,7 +265,7 @@ impl Scene {
         match &self.background {
             Background::Wall { albedo, distance_mm } => {
                 let t = distance_mm / d.norm();
-                (t <= limit).then(|| Hit { t, id: id(6, 0, 0), albedo: *albedo, point: o + d * t, normal: -d.normalize() })
+                (t <= limit).then(|| Hit { t, id: id(6, 0, 0), albedo: *albedo, point: o + d * t, normal: -d.normalize(), gloss: 0.0 })
             }
             Background::Chamber(chamber) => chamber.hit_within(o, d, limit),
         }
@@ -323,7 +330,7 @@ impl Plate {
                 (1 + u64::from(is_white), if is_white { *white_albedo } else { *black_albedo })
             }
         };
-        Some(Hit { t, id: id(self.class, object, part), albedo, point: q, normal })
+        Some(Hit { t, id: id(self.class, object, part), albedo, point: q, normal, gloss: 0.0 })
     }
 }
 
@@ -363,7 +370,7 @@ impl Capsule {
                 }
             }
         }
-        best.map(|(t, normal)| Hit { t, id: id(7, self.object, 0), albedo: self.albedo, point: o + d * t, normal })
+        best.map(|(t, normal)| Hit { t, id: id(7, self.object, 0), albedo: self.albedo, point: o + d * t, normal, gloss: 0.0 })
     }
 }
 
@@ -406,28 +413,45 @@ impl Chamber {
         }
         let p = o + d * t;
         Some(match surface {
-            Surface::Bowl => Hit { t, id: id(4, 0, 0), albedo: albedo::BOWL, point: p, normal: (centre - p).normalize() },
+            Surface::Bowl => Hit { t, id: id(4, 0, 0), albedo: albedo::BOWL, point: p, normal: (centre - p).normalize(), gloss: 0.0 },
             Surface::Sheet => self.sheet_hit(t, p),
-            Surface::Divider => Hit { t, id: id(5, 0, 0), albedo: albedo::DIVIDER, point: p, normal: Vector3::new(0.0, self.side, 0.0) },
+            Surface::Divider => Hit { t, id: id(5, 0, 0), albedo: albedo::DIVIDER, point: p, normal: Vector3::new(0.0, self.side, 0.0), gloss: 0.0 },
         })
     }
 
     /// The sheet's face at `p` (z = 0): a tube bore (or the plug in it), a tube wall, or the
     /// cladding.
     fn sheet_hit(&self, t: f64, p: Point3<f64>) -> Hit {
-        let normal = -Vector3::z();
-        let (surface, object, part, albedo) = match self.tube_at(&Point2::new(p.x, p.y)) {
-            Some((tube, r, true)) if r < self.sheet.tube_inner_radius_mm => (2, tube_key(tube), 1, albedo::PLUG),
-            Some((tube, r, false)) if r < self.sheet.tube_inner_radius_mm => (2, tube_key(tube), 0, albedo::TUBE_BORE),
-            Some((tube, r, _)) if r < self.sheet.tube_outer_radius_mm => (3, tube_key(tube), 0, albedo::TUBE_WALL),
-            _ => (1, 0, 0, albedo::CLADDING),
+        let flat = -Vector3::z();
+        let f = &self.surface;
+        let (outer, inner) = (self.sheet.tube_outer_radius_mm, self.sheet.tube_inner_radius_mm);
+        let on = Point2::new(p.x, p.y);
+        let (surface, object, part, albedo, gloss, normal) = match self.tube_at(&on) {
+            Some((tube, r, true, _)) if r < inner => (2, tube_key(tube), 1, f.plug_albedo, f.plug_gloss, flat),
+            Some((tube, r, false, _)) if r < inner => (2, tube_key(tube), 0, albedo::TUBE_BORE, 0.0, flat),
+            Some((tube, r, _, _)) if r < outer => (3, tube_key(tube), 0, albedo::TUBE_WALL, f.gloss, flat),
+            Some((tube, r, _, towards)) => {
+                // The weld crown: a bead around the tube's end, its face sloping down to the
+                // cladding on either side (lit unevenly by a lamp to one side), each weld a
+                // little brighter or duller than the next.
+                let across = (r - outer) / f.weld_crown_mm;
+                let slope = 0.8 * (std::f64::consts::PI * across).cos();
+                let normal = (flat + Vector3::new(towards.x, towards.y, 0.0) * slope).normalize();
+                let spread = 1.0 + 0.25 * (2.0 * crate::rng::unit(crate::rng::hash(&[tube_key(tube), 0xC0])) - 1.0);
+                (3, tube_key(tube), 1, (f.weld_crown_albedo as f64 * spread) as f32, f.gloss, normal)
+            }
+            None => match f.droplet_at(&on) {
+                Some(k) => (1, 0, 1 + (k & 0xFF_FFFE), albedo::DROPLET, f.droplet_gloss, flat),
+                None => (1, 0, 0, (albedo::CLADDING as f64 * f.stain(&on)) as f32, f.gloss, flat),
+            },
         };
-        Hit { t, id: id(surface, object, part), albedo, point: p, normal }
+        Hit { t, id: id(surface, object, part), albedo, point: p, normal, gloss }
     }
 
-    /// The drilled tube whose true centre is nearest to `p`, the distance and whether it is
-    /// plugged, when that is within a tube's outer radius.
-    fn tube_at(&self, p: &Point2<f64>) -> Option<(TubeId, f64, bool)> {
+    /// The drilled tube whose true centre is nearest to `p`, the distance, whether it is
+    /// plugged and the unit direction from its centre, when that is within a tube's outer
+    /// radius and its weld crown.
+    fn tube_at(&self, p: &Point2<f64>) -> Option<(TubeId, f64, bool, nalgebra::Vector2<f64>)> {
         let l = &self.sheet.lattice;
         let tubes = self.sheet.tubes();
         let ((dx, dy, shift), (s, cth)) = (tubes.spacing, tubes.sin_cos);
@@ -445,7 +469,8 @@ impl Chamber {
             }
         }
         let (d2, r, c) = nearest?;
-        let reach = self.sheet.tube_outer_radius_mm + 4.0 * self.sheet.sigma_mm + 0.5;
+        let outer = self.sheet.tube_outer_radius_mm + self.surface.weld_crown_mm;
+        let reach = outer + 4.0 * self.sheet.sigma_mm + 0.5;
         if d2 > reach * reach {
             return None;
         }
@@ -454,8 +479,9 @@ impl Chamber {
             Some(known) => known?,
             None => crate::world::TubeCell { centre: self.sheet.true_centre(tube), plugged: self.sheet.drilled(tube)? },
         };
-        let distance = (cell.centre - p).norm();
-        (distance < self.sheet.tube_outer_radius_mm).then_some((tube, distance, cell.plugged))
+        let from_centre = p - cell.centre;
+        let distance = from_centre.norm();
+        (distance < outer).then(|| (tube, distance, cell.plugged, from_centre / distance.max(1e-9)))
     }
 }
 
@@ -577,7 +603,8 @@ pub fn chamber_scene(session: &Session, f: &FrameState, marker_bits: &dyn Fn(u32
         .collect();
     let camera_y = world.camera.position_mm.y;
     let side = if camera_y >= world.sheet.lane_y_mm() { 1.0 } else { -1.0 };
-    Scene::new(plates, capsules, Background::Chamber(Chamber { sheet: world.sheet.clone(), side }))
+    let surface = session.scenario.sheet.surface.clone();
+    Scene::new(plates, capsules, Background::Chamber(Chamber { sheet: world.sheet.clone(), side, surface }))
 }
 
 /// A marker's plate: the black square of `size_mm` plus one cell of white quiet zone around it.
@@ -639,6 +666,50 @@ mod tests {
         let hit = scene.trace(&o, &Vector3::new(0.0, -1.0, 0.1));
         assert_eq!(class_of(hit.id), 5);
         assert!((hit.point.y - 25.0).abs() < 1e-9);
+    }
+
+    /// What a real sheet shows besides its tubes: a weld crown around each tube end (its own
+    /// surface, sloped), stains that vary the cladding, droplets on it, and the wet metal's
+    /// glint; none of it by default, and a bad value refused naming its field.
+    #[test]
+    fn the_sheet_surface_draws_crowns_stains_droplets_and_glints() {
+        let plain = Scenario::parse("", "t").unwrap();
+        let rough = Scenario::parse(
+            "[sheet.surface]\nweld_crown_mm = 1.5\nstain_contrast = 0.4\ndroplets_per_m2 = 2000.0\ngloss = 0.8\nseed = 3\n",
+            "t",
+        )
+        .unwrap();
+        let scene_of = |scenario: &Scenario| {
+            let session = Session::plan(scenario).unwrap();
+            let scene = chamber_scene(&session, &session.frames[0], &|_| marker_texture(&[false; 36], 6));
+            (scene, session.world.camera.position_mm)
+        };
+        let ((rough_scene, o), (plain_scene, _)) = (scene_of(&rough), scene_of(&plain));
+        let trace_at = |scene: &Scene, p: Point2<f64>| scene.trace(&o, &(Point3::new(p.x, p.y, 0.0) - o));
+        let session = Session::plan(&rough).unwrap();
+        let c = session.world.sheet.true_centre(TubeId { row: 30, col: 120 });
+        let outer = session.world.sheet.tube_outer_radius_mm;
+        // Just past the tube's outer radius: the crown, a surface of its own, sloped.
+        let crown = trace_at(&rough_scene, Point2::new(c.x + outer + 0.3, c.y));
+        assert_eq!((class_of(crown.id), crown.id & 0xFF_FFFF), (3, 1));
+        assert!(crown.normal.x.abs() > 0.1, "{:?}", crown.normal);
+        let bare = trace_at(&plain_scene, Point2::new(c.x + outer + 0.3, c.y));
+        assert_eq!((class_of(bare.id), bare.albedo, bare.gloss), (1, albedo::CLADDING, 0.0));
+        // The cladding varies from place to place, and glints.
+        let surface = &rough.sheet.surface;
+        let levels: Vec<f64> = (0..20).map(|k| surface.stain(&Point2::new(f64::from(k) * 37.0, 500.0))).collect();
+        let (lo, hi) = levels.iter().fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+        assert!(lo < 0.95 && hi > 1.05 && lo >= 0.6 && hi <= 1.4, "{lo} {hi}");
+        // A droplet: found by its cell, drawn as a surface of its own.
+        let droplet = (0..400)
+            .flat_map(|i| (0..400).map(move |j| Point2::new(1000.0 + f64::from(i) * 0.5, 300.0 + f64::from(j) * 0.5)))
+            .find(|p| surface.droplet_at(p).is_some() && trace_at(&plain_scene, *p).id == bare.id && class_of(trace_at(&rough_scene, *p).id) == 1)
+            .expect("a droplet on the cladding of a 200 mm square at 2000 a square metre");
+        let wet = trace_at(&rough_scene, droplet);
+        assert_eq!((class_of(wet.id), wet.albedo), (1, albedo::DROPLET));
+        assert_ne!(wet.id, bare.id, "a droplet's edge is an edge");
+        assert!(crown.gloss > 0.0 && wet.gloss > 0.0);
+        assert!(Scenario::parse("[sheet.surface]\nweld_crown_mm = 5.0\n", "t").unwrap_err().to_string().contains("sheet.surface.weld_crown_mm"));
     }
 
     /// A scenario's tube map: its plugged tube is drawn with a plug in its bore, a tube it does

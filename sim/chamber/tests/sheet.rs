@@ -103,6 +103,39 @@ fn the_default_scene_registers_absolutely_with_every_opening_in_its_true_tube() 
     }
 }
 
+/// What a real sheet shows besides its tubes (weld crowns, stains and deposits, droplets, the
+/// lamp's glint on the wet metal) on the default view: still absolute, every matched opening in
+/// its true tube, the camera where it is.
+#[test]
+fn a_sheet_with_crowns_stains_droplets_and_a_glint_registers_absolutely() {
+    let sim = scenario(&[(
+        "[robot]",
+        "[sheet.surface]\nweld_crown_mm = 2.0\nstain_contrast = 0.5\ndroplets_per_m2 = 600.0\ngloss = 1.0\nseed = 5\n\n[robot]",
+    )]);
+    let core = core();
+    let (outcome, truth, _) = register(&sim, &core, 0);
+    let reg = outcome.registration.as_ref().unwrap_or_else(|| panic!("{:?}", outcome.failure));
+    let fit = outcome.fit.as_ref().unwrap();
+    eprintln!(
+        "{} openings, {} on the lattice, RMS {:.3} px; {} cells without an opening, {} unexplained, margin {}",
+        outcome.openings_px.len(),
+        fit.matched.len(),
+        fit.rms_px,
+        reg.informative_cells,
+        reg.best.mismatches,
+        reg.margin
+    );
+    assert_eq!(outcome.state, SheetState::Absolute);
+    let wrong = fit
+        .matched
+        .iter()
+        .filter(|&&(a, b, i)| tube_at(core.grid(), reg, a, b).map(|t| t.0) != true_tube(&truth, &sim.session.world.camera.model, &outcome.openings_px[i]))
+        .count();
+    assert_eq!(wrong, 0, "of {} matched openings", fit.matched.len());
+    let off = (outcome.camera_from_world.unwrap().inverse().translation - truth.inverse().translation).norm();
+    assert!(off < 10.0, "the camera {off:.1} mm off");
+}
+
 #[test]
 fn a_camera_aimed_into_the_field_registers_only_relatively() {
     // 0.6 m below the middle of the field with a 40° lens: no outline, lane or plug in view.

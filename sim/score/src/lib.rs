@@ -57,6 +57,10 @@ pub struct ClawScore {
     /// The tube the sheet's witness puts the claw in; null when the sheet did not place it.
     #[serde(default)]
     pub sheet_tube: Option<[i32; 2]>,
+    /// The sheet's witness (the same marker through the sheet's extrinsics) to the true claw
+    /// axis, mm; null when the sheet did not place it.
+    #[serde(default)]
+    pub sheet_error_mm: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -104,6 +108,11 @@ pub struct Scorer {
     /// The sheet stage's camera centre against the truth of its frame, mm (absolute ones).
     #[serde(default)]
     pub sheet_camera_errors_mm: Vec<f64>,
+    /// How long each frame took the sheet stage, ms, and how many frames it registered so.
+    #[serde(default)]
+    pub sheet_frame_ms: Vec<f64>,
+    #[serde(default)]
+    pub sheet_states: BTreeMap<String, u32>,
     last_cycle_scored: Option<u32>,
     pub frames: u64,
 }
@@ -111,6 +120,11 @@ pub struct Scorer {
 /// From a claw's estimate (before snapping) to its true axis, mm.
 fn claw_error_mm(o: &ClawObservation, t: &TruthClaw) -> f64 {
     (o.position_mm[0] - t.x_mm).hypot(o.position_mm[1] - t.y_mm)
+}
+
+/// The sheet's witness of a claw against the truth, when it placed the claw.
+fn sheet_claw_error_mm(o: &ClawObservation, t: &TruthClaw) -> Option<f64> {
+    (o.claw_flags & sgloc_msgs::CLAW_SHEET_PLACED != 0).then(|| (o.sheet_position_mm[0] - t.x_mm).hypot(o.sheet_position_mm[1] - t.y_mm))
 }
 
 /// A frame's parts.
@@ -193,6 +207,7 @@ impl Scorer {
                     estimate_mm: est.map(|o| o.position_mm),
                     flags: snap.map(|s| sgloc_runtime::positions::review_flag_names(s.claw_flags)).unwrap_or_default(),
                     sheet_tube: snap.filter(|s| s.claw_flags & sgloc_msgs::CLAW_SHEET_PLACED != 0).map(|s| [s.sheet_tube_row, s.sheet_tube_col]),
+                    sheet_error_mm: est.and_then(|o| sheet_claw_error_mm(&o, t)),
                 });
             }
             let guides_right = pose_valid.filter(|q| q.guides_valid == 1).map(|q| {
@@ -234,6 +249,10 @@ impl Scorer {
     /// An absolute sheet registration against the truth of its frame: the camera centre's
     /// error, mm.
     pub fn sheet(&mut self, r: &SheetRegistration, truth: Option<&GroundTruth>) -> Option<f64> {
+        if !sgloc_msgs::Message::is_end_of_stream(r) {
+            self.sheet_frame_ms.push(r.duration_ns as f64 / 1e6);
+            *self.sheet_states.entry(SheetState::from_u32(r.state).map_or("unknown", SheetState::name).to_owned()).or_default() += 1;
+        }
         if SheetState::from_u32(r.state) != Some(SheetState::Absolute) {
             return None;
         }
@@ -305,7 +324,23 @@ impl Scorer {
             }
         };
         let count = |state: &str| self.cycles.iter().filter(|c| cycle_state(c) == state).count();
+        // Side by side on the claws both witnesses placed: the marker chain's error and the
+        // sheet's (the same marker through the sheet's extrinsics).
+        let both: Vec<(f64, f64)> = snapped.iter().filter_map(|c| Some((c.error_mm?, c.sheet_error_mm?))).collect();
+        let quantiles = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            let q = |p: f64| sgloc_runtime::stats::nearest_rank(&v, p);
+            serde_json::json!({"p50": q(0.5), "p99": q(0.99), "max": v.last()})
+        };
+        let frame_ms = {
+            let mut v = self.sheet_frame_ms.clone();
+            v.sort_by(f64::total_cmp);
+            serde_json::json!({"p50": sgloc_runtime::stats::nearest_rank(&v, 0.5), "p95": sgloc_runtime::stats::nearest_rank(&v, 0.95), "max": v.last()})
+        };
         serde_json::json!({
+            "claws_both_placed": both.len(),
+            "claw_error_mm": quantiles(both.iter().map(|b| b.1).collect()),
+            "marker_claw_error_mm": quantiles(both.iter().map(|b| b.0).collect()),
             "claws_placed": placed.len(),
             "claws_agree": placed.len() - disagree.len(),
             "claws_disagree": disagree.len(),
@@ -315,6 +350,8 @@ impl Scorer {
             "cycles_unverified": count("unverified"),
             "cycles_disagree": count("disagree"),
             "camera_position_error_mm": Stats::of(&self.sheet_camera_errors_mm),
+            "frames": self.sheet_states,
+            "frame_ms": frame_ms,
         })
     }
 }

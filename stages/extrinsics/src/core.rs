@@ -6,6 +6,7 @@ use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};
 use sgloc_geometry::claw::{claw_from_marker_plane, claw_from_marker_pose, ClawEstimate};
 use sgloc_geometry::extrinsics::{
+    sheet_shift_px,
     camera_turn, marker_centre_px, solve_about_centre, solve_extrinsics, AnchoredMarker, CycleSighting, ExtrinsicsSolution,
 };
 use sgloc_geometry::robot::RobotModel;
@@ -52,6 +53,30 @@ pub struct Settings {
     pub max_install_rms_px: f64,
     /// A sheet stage feeds this one: an install waits for its answer and is checked by it.
     pub sheet_connected: bool,
+    /// How far the sheet's view may shift against the extrinsics in force before the camera is
+    /// taken to have moved and is re-solved from the sheet, px (0: the sheet does not watch).
+    pub sheet_move_threshold_px: f64,
+}
+
+/// The sheet's placement of the camera on a frame, beside the extrinsics in force then: a later
+/// placement says how the camera moved since, and the extrinsics move with it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SheetAnchor {
+    sheet_camera_from_world: Pose,
+    camera_from_world: Pose,
+    sequence: u64,
+}
+
+/// A camera move the sheet saw, taken up on the next frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SheetMove {
+    camera_from_world: Pose,
+    /// How far the extrinsics in force are from the sheet's view, px.
+    shift_px: f64,
+    /// The sheet's frame and its exposure time, and the frame its view is compared with.
+    sequence: u64,
+    capture_time_ns: u64,
+    since: u64,
 }
 
 /// A claw whose tube is known and which has stayed anchored since.
@@ -165,6 +190,10 @@ pub struct ExtrinsicsCore {
     sheet_fix: Option<SheetFix>,
     /// The frame the last camera move was seen on: a sheet fix from before it is stale.
     moved_at: Option<u64>,
+    /// The sheet's view paired with the extrinsics, for the sheet's camera-move watch.
+    sheet_anchor: Option<SheetAnchor>,
+    /// A move the sheet saw, not yet taken up.
+    sheet_move: Option<SheetMove>,
     /// Claws in known tubes.
     known: BTreeMap<u32, KnownTube>,
     /// Claws anchored since they were referenced, for the camera-move watch.
@@ -227,6 +256,8 @@ impl ExtrinsicsCore {
             install: None,
             sheet_fix: None,
             moved_at: None,
+            sheet_anchor: None,
+            sheet_move: None,
             known: BTreeMap::new(),
             standing: BTreeMap::new(),
             settling: BTreeMap::new(),
@@ -283,9 +314,83 @@ impl ExtrinsicsCore {
         self.last_missing = None;
     }
 
-    /// The sheet stage's latest placement of the camera.
-    pub fn set_sheet(&mut self, fix: SheetFix) {
+    /// The sheet stage's latest placement of the camera. Returns how far its view has shifted
+    /// against the extrinsics in force, px, when it watches for camera moves.
+    pub fn set_sheet(&mut self, fix: SheetFix) -> Option<f64> {
         self.sheet_fix = Some(fix);
+        self.watch_sheet(&fix)
+    }
+
+    /// The sheet's camera-move watch. The first absolute placement on or after the frame the
+    /// extrinsics in force were solved on is paired with them; a later one moves them by the
+    /// camera's move between the two placements (thousands of openings fix it, where the
+    /// markers' watch has two to four claws, and it needs no claw to stand). The extrinsics
+    /// stay the markers': the sheet's own placement of the camera is a few mm off along the
+    /// view, an error that cancels between two placements. A move over the threshold is taken
+    /// up on the next frame. Only an absolute placement is compared: a relative one may be any
+    /// of several on the lattice.
+    fn watch_sheet(&mut self, fix: &SheetFix) -> Option<f64> {
+        let threshold = self.settings.sheet_move_threshold_px;
+        if threshold <= 0.0 || fix.state != SheetState::Absolute || self.install.is_some() {
+            return None;
+        }
+        let current = self.current.as_ref()?;
+        // A view from before the extrinsics in force were solved is no check of them.
+        if fix.sequence < current.sequence {
+            return None;
+        }
+        let Some(anchor) = self.sheet_anchor.filter(|a| a.sequence <= fix.sequence) else {
+            self.sheet_anchor =
+                Some(SheetAnchor { sheet_camera_from_world: fix.camera_from_world, camera_from_world: current.camera_from_world, sequence: fix.sequence });
+            return Some(0.0);
+        };
+        let now_from_then = fix.camera_from_world * anchor.sheet_camera_from_world.inverse();
+        let moved = now_from_then * anchor.camera_from_world;
+        let shift_px = sheet_shift_px(&self.camera, &current.camera_from_world, &moved)?;
+        if shift_px > threshold {
+            self.sheet_move = Some(SheetMove { camera_from_world: moved, shift_px, sequence: fix.sequence, capture_time_ns: fix.capture_time_ns, since: anchor.sequence });
+            self.sheet_anchor = Some(SheetAnchor { sheet_camera_from_world: fix.camera_from_world, camera_from_world: moved, sequence: fix.sequence });
+        }
+        Some(shift_px)
+    }
+
+    /// Takes up a move the sheet saw: the extrinsics it gives, and every standing claw
+    /// referenced in this frame under them (their old references are from before the move).
+    fn take_sheet_move(&mut self, input: &FrameInput, changes: &mut Vec<Change>) {
+        let Some(m) = self.sheet_move.take() else { return };
+        if self.install.is_some() || self.current.is_none() {
+            return;
+        }
+        let rms_px = self.current.as_ref().map_or(0.0, |c| c.rms_px);
+        self.window.clear();
+        let current = self.adopt_pose(m.camera_from_world, rms_px, ExtrinsicsReason::CameraMoved, 0, m.sequence, m.capture_time_ns);
+        let seen: BTreeMap<u32, [Point2<f64>; 4]> = self
+            .robot
+            .claws
+            .iter()
+            .filter_map(|c| input.markers.iter().find(|(id, _)| *id == c.marker_id).map(|(_, corners)| (c.claw, *corners)))
+            .collect();
+        self.standing.retain(|claw, _| seen.contains_key(claw));
+        for (claw, corners) in &seen {
+            if let Some(k) = self.standing.get_mut(claw) {
+                k.reference_corners_px = *corners;
+            }
+        }
+        self.rereference();
+        // This frame's markers are the references now: the markers' watch compares with them.
+        self.last_frame.clear();
+        changes.push(Change {
+            message: format!(
+                "camera moved (the sheet's view of frame {} is {:.1} px from the extrinsics in force): re-solved from the sheet, by the camera's move since frame {}",
+                m.sequence, m.shift_px, m.since
+            ),
+            current: Some(current),
+            missing_claws: Vec::new(),
+            reason: ExtrinsicsReason::CameraMoved,
+            sequence: input.sequence,
+            capture_time_ns: input.capture_time_ns,
+            refused: false,
+        });
     }
 
     pub fn sheet_fix(&self) -> Option<&SheetFix> {
@@ -365,6 +470,12 @@ impl ExtrinsicsCore {
         self.current = Some(current.clone());
         if reason == ExtrinsicsReason::CameraMoved {
             self.moved_at = Some(sequence);
+        } else {
+            // Solved afresh from the claws: the sheet's next view is paired with these. (After a
+            // move the markers' watch saw, the sheet's pair from before it stands: the sheet's
+            // view after the move checks the markers' re-solve.)
+            self.sheet_anchor = None;
+            self.sheet_move = None;
         }
         self.move_frames = 0;
         self.camera_moved = false;
@@ -493,6 +604,7 @@ impl ExtrinsicsCore {
             install_check = self.try_install(input, &pending, &anchored, &mut changes);
         }
 
+        self.take_sheet_move(input, &mut changes);
         let shift_px = self.watch_camera(input, &mut changes);
         if !self.camera_moved {
             self.reference_new(&input.markers, anchored, false);
@@ -1109,6 +1221,7 @@ mod tests {
                 camera_move_frames: 2,
                 max_install_rms_px: 2.0,
                 sheet_connected: false,
+                sheet_move_threshold_px: 1.0,
             },
         )
     }
@@ -1186,7 +1299,7 @@ mod tests {
     }
 
     fn sheet_fix(pose: Pose, state: SheetState) -> SheetFix {
-        SheetFix { camera_from_world: pose, state, sequence: 0 }
+        SheetFix { camera_from_world: pose, state, sequence: 0, capture_time_ns: 0 }
     }
 
     fn moved(tubes: &[(u32, TubeId)], rows: i32, cols: i32) -> Vec<(u32, TubeId)> {
@@ -1425,6 +1538,62 @@ mod tests {
         assert!(core.frame(&input(3, markers(&panned, &INSTALL), vec![])).changes.is_empty());
         // One claw's marker shifted alone (knocked) is no camera move.
         assert_quiet(&mut core, 4..8, &knocked(markers(&panned, &INSTALL), 1, Vector2::new(30.0, 0.0)), 0b1111);
+    }
+
+    /// The sheet sees a pan the markers cannot (no claw in view): the extrinsics move with the
+    /// sheet's view at the next frame, and the sheet's own few-mm error along its view (the
+    /// same in both of its placements) does not come into them. A view within the threshold,
+    /// and one from before the extrinsics in force, move nothing.
+    #[test]
+    fn a_camera_pan_the_sheet_sees_is_resolved_from_it_with_no_marker_in_view() {
+        let mut core = core(false);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+        let installed = core.current().unwrap().camera_from_world;
+        // The sheet's placement of the camera: 3 mm off along its view.
+        let sheet_error = Pose { rotation: Rotation3::identity(), translation: Vector3::new(0.4, -0.3, 3.0) };
+        let fix = |pose: Pose, sequence: u64| SheetFix { camera_from_world: sheet_error * pose, state: SheetState::Absolute, sequence, capture_time_ns: sequence * 10 };
+        assert_eq!(core.set_sheet(fix(truth_pose(0.0), 0)), Some(0.0));
+        // Still: its next view is no move.
+        let still = core.set_sheet(fix(truth_pose(0.0), 1)).unwrap();
+        assert!(still < 1e-6, "{still} px");
+        assert!(core.frame(&input(1, vec![], vec![])).changes.is_empty());
+        // Panned, with every marker hidden: only the sheet sees it.
+        let panned = truth_pose(0.03);
+        let shift = core.set_sheet(fix(panned, 2)).unwrap();
+        assert!(shift > 20.0, "{shift} px");
+        let out = core.frame(&input(3, vec![], vec![]));
+        assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
+        assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
+        assert!(out.changes[0].message.contains("re-solved from the sheet"), "{}", out.changes[0].message);
+        let got = core.current().unwrap();
+        assert_eq!(got.sequence, 2, "the extrinsics are the sheet's frame's");
+        let expected = fix(panned, 2).camera_from_world * fix(truth_pose(0.0), 0).camera_from_world.inverse() * installed;
+        assert!(sheet_shift_px(&camera(), &got.camera_from_world, &expected).unwrap() < 1e-6);
+        // The sheet's 3 mm error cancels in the move: the camera lands where the pan put it.
+        let off_mm = (got.camera_from_world.inverse().translation - panned.inverse().translation).norm();
+        assert!(off_mm < 0.2, "{off_mm} mm");
+        assert!(sheet_shift_px(&camera(), &got.camera_from_world, &panned).unwrap() < 0.1);
+        // A late view from before the pan moves nothing back; the next view of the panned
+        // camera agrees.
+        assert!(core.set_sheet(fix(truth_pose(0.0), 1)).is_none());
+        assert!(core.set_sheet(fix(panned, 4)).unwrap() < 1e-6);
+        assert!(core.frame(&input(4, markers(&panned, &INSTALL), vec![])).changes.is_empty());
+        // The markers' watch takes its references from the frame after the sheet's move:
+        // quiet on.
+        assert_quiet(&mut core, 5..8, &markers(&panned, &INSTALL), 0b1111);
+    }
+
+    /// A relative placement may be any of several on the lattice: it moves nothing.
+    #[test]
+    fn a_relative_sheet_placement_moves_no_extrinsics() {
+        let mut core = core(false);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+        let fix = |pose: Pose, sequence: u64, state| SheetFix { camera_from_world: pose, state, sequence, capture_time_ns: 0 };
+        core.set_sheet(fix(truth_pose(0.0), 0, SheetState::Absolute));
+        assert!(core.set_sheet(fix(truth_pose(0.03), 1, SheetState::Relative)).is_none());
+        assert!(core.frame(&input(2, vec![], vec![])).changes.is_empty());
     }
 
     /// `m` with the first `n` markers moved by `by` px (knocked on their mounts).

@@ -17,8 +17,9 @@ use sgloc_msgs::{
 pub struct SheetFix {
     pub camera_from_world: Pose,
     pub state: SheetState,
-    /// The frame it was found on.
+    /// The frame it was found on, and that frame's exposure time.
     pub sequence: u64,
+    pub capture_time_ns: u64,
 }
 
 /// What the operator gave.

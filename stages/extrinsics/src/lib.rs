@@ -30,6 +30,9 @@ fn default_sigma() -> f64 {
 fn default_move_px() -> f64 {
     4.0
 }
+fn default_sheet_move_px() -> f64 {
+    0.5
+}
 fn default_move_frames() -> u32 {
     2
 }
@@ -73,6 +76,10 @@ pub struct ExtrinsicsParams {
     pub camera_move_threshold_px: f64,
     #[serde(default = "default_move_frames")]
     pub camera_move_frames: u32,
+    /// How far the sheet's view may shift against the extrinsics before the camera counts as
+    /// moved and is re-solved from the sheet, px; 0 leaves camera moves to the markers' watch.
+    #[serde(default = "default_sheet_move_px")]
+    pub sheet_move_threshold_px: f64,
     /// Without it the stage waits for `sgloc calibrate`.
     pub install: Option<InstallParams>,
     /// An install solve whose RMS corner error is above this is refused, naming the claw that
@@ -134,6 +141,9 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
     if p.camera_move_threshold_px.is_nan() || p.camera_move_threshold_px < 0.0 {
         return Err(("camera_move_threshold_px".into(), "must be >= 0 (0: off)".into()));
     }
+    if p.sheet_move_threshold_px.is_nan() || p.sheet_move_threshold_px < 0.0 {
+        return Err(("sheet_move_threshold_px".into(), "must be >= 0 (0: off)".into()));
+    }
     p.controller.check()?;
     if p.max_install_rms_px.is_nan() || p.max_install_rms_px <= 0.0 {
         return Err(("max_install_rms_px".into(), "must be > 0".into()));
@@ -149,7 +159,8 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
     Ok(Loaded { camera, robot, sheet, install })
 }
 
-fn settings(p: &ExtrinsicsParams, sheet_connected: bool) -> Settings {
+/// The core's settings from the stage's parameters (`sheet_connected`: a sheet stage feeds it).
+pub fn settings(p: &ExtrinsicsParams, sheet_connected: bool) -> Settings {
     Settings {
         max_install_rms_px: p.max_install_rms_px,
         sheet_connected,
@@ -158,6 +169,7 @@ fn settings(p: &ExtrinsicsParams, sheet_connected: bool) -> Settings {
         corner_sigma_px: p.corner_sigma_px,
         camera_move_threshold_px: p.camera_move_threshold_px,
         camera_move_frames: p.camera_move_frames,
+        sheet_move_threshold_px: p.sheet_move_threshold_px,
     }
 }
 
@@ -335,7 +347,10 @@ impl Filter for ExtrinsicsStage {
         } else if let Some(r) = sample.get(&SHEET)? {
             if let (Some(state), false) = (SheetState::from_u32(r.state), r.is_end_of_stream()) {
                 let camera_from_world = Pose::from_rvec_tvec(r.camera_rvec.into(), r.camera_tvec_mm.into());
-                self.core.set_sheet(SheetFix { camera_from_world, state, sequence: r.sequence });
+                if let Some(shift_px) = self.core.set_sheet(SheetFix { camera_from_world, state, sequence: r.sequence, capture_time_ns: r.capture_time_ns }) {
+                    ctx.set_frame_time(r.sequence, r.capture_time_ns);
+                    ctx.rec.log("extrinsics/sheet_shift_px", &rerun::Scalars::single(shift_px))?;
+                }
             }
             return self.release_held(ctx, false);
         } else {
