@@ -379,7 +379,16 @@ impl Family {
             (String::new(), String::new())
         };
         let seed = self.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(index));
-        let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{sheet}{surface}{install}{gait}{path}{faults}");
+        // A narrow lens sees the calibration board from farther away: as far as it fills the
+        // image as much as at the default lens's 450-750 mm (a lens of 70 degrees or more
+        // takes the default).
+        let calibration = if hfov < 70.0 {
+            let farther = (89.0f64 / 2.0).to_radians().tan() / (hfov / 2.0).to_radians().tan();
+            format!("[calibration]\ndistance_mm = [{:.0}, {:.0}]\n\n", 450.0 * farther, 750.0 * farther)
+        } else {
+            String::new()
+        };
+        let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{sheet}{surface}{calibration}{install}{gait}{path}{faults}");
         // Parsed as the file it will be (a tube map is found beside it).
         let origin = dir.join(format!("{name}.toml"));
         let sim = match sgloc_sim::Simulator::new(&text, &origin.display().to_string()) {

@@ -87,8 +87,12 @@ pub struct SheetGrid {
     min: (i32, i32),
     size: (usize, usize),
     cells: Vec<Option<(TubeId, TubeStatus)>>,
-    /// Each cell's `CODE_*`, a byte each: the search reads millions a frame.
-    codes: Vec<u8>,
+    /// Each cell's leg (0 or 1: the side of the divider lane it is on; all 0 when the sheet
+    /// has no lane), and each cell's `CODE_*` as a camera in each leg sees it, a byte each (the
+    /// search reads millions a frame): the divider plate hides the other leg, whose tubes it
+    /// shows as plain plate (no tube).
+    legs: Vec<u8>,
+    codes_seen_from: [Vec<u8>; 2],
     /// Cells with a tube in service (the anchors the search tries).
     in_service: Vec<(i32, i32)>,
 }
@@ -172,7 +176,19 @@ impl SheetGrid {
             }
         }
         in_service.sort_unstable();
-        Ok(Self { kind, pitch_mm: pitch, origin_mm: origin, u_mm: u, v_mm: v, min: (amin, bmin), size, cells, codes, in_service })
+        let lane = divider_lane(sheet);
+        let mut legs = vec![0u8; size.0 * size.1];
+        if let Some(lane) = &lane {
+            for j in 0..size.1 {
+                for i in 0..size.0 {
+                    let p = origin + u * (i as i32 + amin) as f64 + v * (j as i32 + bmin) as f64;
+                    legs[j * size.0 + i] = lane.leg(&p);
+                }
+            }
+        }
+        let seen_from = |leg: u8| -> Vec<u8> { codes.iter().zip(&legs).map(|(c, l)| if *l == leg { *c } else { CODE_NONE }).collect() };
+        let codes_seen_from = if lane.is_some() { [seen_from(0), seen_from(1)] } else { [codes.clone(), codes.clone()] };
+        Ok(Self { kind, pitch_mm: pitch, origin_mm: origin, u_mm: u, v_mm: v, min: (amin, bmin), size, cells, legs, codes_seen_from, in_service })
     }
 
     /// The tube at a cell, and its status (`None`: no tube there, or off the sheet).
@@ -204,6 +220,44 @@ impl SheetGrid {
             })
         })
     }
+}
+
+/// The divider lane between a sheet's two legs (its hot and cold halves): a straight band along
+/// a world axis, `axis` 1 for a lane along x (at y = `at_mm`), 0 for one along y.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Lane {
+    axis: usize,
+    at_mm: f64,
+}
+
+impl Lane {
+    fn leg(&self, p: &Point2<f64>) -> u8 {
+        u8::from(p[self.axis] >= self.at_mm)
+    }
+}
+
+/// A sheet's divider lane: the layout's own, or for a tube map the widest band free of tubes
+/// across the field along x or y (at least two pitches wide, a tenth of the tubes or more on
+/// each side). `None`: one leg (no lane the map shows).
+fn divider_lane(sheet: &TubeSheet) -> Option<Lane> {
+    if let TubeSheet::Lattice(l) = sheet {
+        return l.outline.filter(|o| o.lane_half_width_mm > 0.0).map(|o| Lane { axis: 1, at_mm: o.lane_y_mm });
+    }
+    let tubes = sheet.tubes();
+    let pitch = sheet.pitch_mm();
+    let mut best: Option<(f64, Lane)> = None;
+    for axis in [1, 0] {
+        let mut along: Vec<f64> = tubes.iter().map(|t| t.centre_mm[axis]).collect();
+        along.sort_by(f64::total_cmp);
+        let tenth = along.len() / 10;
+        for k in tenth.max(1)..along.len().saturating_sub(tenth) {
+            let gap = along[k] - along[k - 1];
+            if gap >= 2.0 * pitch && best.is_none_or(|(g, _)| gap > g) {
+                best = Some((gap, Lane { axis, at_mm: 0.5 * (along[k] + along[k - 1]) }));
+            }
+        }
+    }
+    best.map(|(_, lane)| lane)
 }
 
 const CODE_NONE: u8 = 0;
@@ -262,13 +316,17 @@ pub struct RegistrationRule {
     /// Cells the runner-up must fail to explain beyond the best's failures.
     pub min_margin_cells: u32,
     /// The best may fail to explain at most this share of the cells seen without an opening
-    /// (a stain read as a plug, a glint as cladding).
+    /// by what nothing in front of the sheet makes: an opening where the site has no tube in
+    /// service, a plug where it has none (a stain read as a plug, a glint as a bore) ...
     pub max_unexplained_share: f64,
+    /// ... and at most this share by plain surface where the site has a tube, which a plate or
+    /// a hose in front of the sheet shows (the robot's body, lit as bright as the cladding).
+    pub max_covered_share: f64,
 }
 
 impl Default for RegistrationRule {
     fn default() -> Self {
-        Self { min_margin_cells: 8, max_unexplained_share: 0.1 }
+        Self { min_margin_cells: 8, max_unexplained_share: 0.1, max_covered_share: 0.3 }
     }
 }
 
@@ -297,11 +355,18 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
     // the anchor's index plus a fixed offset, always inside (the padding has no tube).
     let reach = ordered.iter().map(|c| c.a.abs() + c.b.abs()).max().unwrap_or(0) as usize + 1;
     let (w, h) = (grid.size.0 + 2 * reach, grid.size.1 + 2 * reach);
-    let mut codes = vec![CODE_NONE; w * h];
-    for j in 0..grid.size.1 {
-        let row = &grid.codes[j * grid.size.0..(j + 1) * grid.size.0];
-        codes[(j + reach) * w + reach..(j + reach) * w + reach + grid.size.0].copy_from_slice(row);
-    }
+    // As a camera in each leg sees the sheet: the divider hides the other leg's tubes (a view
+    // across it shows the plate, read as no tube).
+    let padded = |seen: &[u8]| {
+        let mut codes = vec![CODE_NONE; w * h];
+        for j in 0..grid.size.1 {
+            let row = &seen[j * grid.size.0..(j + 1) * grid.size.0];
+            codes[(j + reach) * w + reach..(j + reach) * w + reach + grid.size.0].copy_from_slice(row);
+        }
+        codes
+    };
+    let codes_from = [padded(&grid.codes_seen_from[0]), padded(&grid.codes_seen_from[1])];
+    let leg_of = |anchor: (i32, i32)| grid.legs[(anchor.1 - grid.min.1) as usize * grid.size.0 + (anchor.0 - grid.min.0) as usize] as usize;
     let index_of = |a: i32, b: i32| -> usize {
         ((b - grid.min.1) as i64 + reach as i64) as usize * w + ((a - grid.min.0) as i64 + reach as i64) as usize
     };
@@ -318,7 +383,9 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
                 .collect()
         })
         .collect();
+    // The anchor is a seen opening, so in the camera's leg.
     let unexplained = |cells: &[(isize, u8)], anchor: (i32, i32), limit: u32| {
+        let codes = &codes_from[leg_of(anchor)];
         let base = index_of(anchor.0, anchor.1) as isize;
         let mut mismatches = 0u32;
         for &(offset, wanted) in cells {
@@ -364,8 +431,17 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
     let best_placement = best[0]?;
     let runner_up = best[1];
     let margin = runner_up.map_or(u32::MAX, |r| r.mismatches - best_placement.mismatches);
+    // The best's failures by kind: plain surface where the site has a tube (something in front
+    // of the sheet can show that), and the rest (nothing in front of it can).
+    let k = best_placement.turn as usize;
+    let codes = &codes_from[leg_of(best_placement.anchor)];
+    let base = index_of(best_placement.anchor.0, best_placement.anchor.1) as isize;
+    let covered = turned[k].iter().filter(|&&(offset, wanted)| wanted == CODE_NONE && codes[(base + offset) as usize] != CODE_NONE).count() as u32;
+    let contradicted = best_placement.mismatches - covered;
+    let of_informative = |share: f64| share * f64::from(informative.max(1));
     let absolute = margin >= rule.min_margin_cells
-        && f64::from(best_placement.mismatches) <= rule.max_unexplained_share * f64::from(informative.max(1));
+        && f64::from(contradicted) <= of_informative(rule.max_unexplained_share)
+        && f64::from(best_placement.mismatches) <= of_informative(rule.max_covered_share);
     let angle = grid.u_angle_rad() + best_placement.turn as f64 * std::f64::consts::TAU / turns.len() as f64;
     let origin = grid.world_mm(best_placement.anchor.0, best_placement.anchor.1);
     let world_from_lattice =
@@ -922,7 +998,9 @@ mod tests {
         let sheet = TubeSheet::Lattice(lattice.clone());
         let grid = SheetGrid::new(&sheet).unwrap();
         let truth_pose = looking_up(1400.0, 800.0, 0.003);
-        let (px, ids) = openings(&sheet, &truth_pose);
+        // The camera's leg only: the divider plate hides the other.
+        let (px, ids): (Vec<Point2<f64>>, Vec<TubeId>) =
+            { let (px, ids) = openings(&sheet, &truth_pose); px.into_iter().zip(ids).filter(|(_, id)| id.row > 0).unzip() };
         assert!(px.len() > 3000, "{} openings", px.len());
         // Centroid noise of a tenth of a pixel.
         let mut seed = 7u64;
@@ -944,6 +1022,9 @@ mod tests {
         };
         let truth = |a: i32, b: i32| {
             let w = cell_world(a, b);
+            if w.y < 0.0 {
+                return None;
+            }
             let id = sheet.facing(&w).filter(|s| s.distance_mm < 5.0)?.tube;
             sheet.tubes().iter().find(|t| t.id == id).map(|t| t.status)
         };
@@ -959,6 +1040,49 @@ mod tests {
         let centre = pose.inverse().translation;
         let truth_centre = truth_pose.inverse().translation;
         assert!((centre - truth_centre).norm() < 2.0, "camera at {centre:?}, truly {truth_centre:?}");
+    }
+
+    /// The camera is in one leg's chamber: the divider plate hides the other leg, whose cells
+    /// the image shows as plain plate. A view across the lane registers in its true place, on
+    /// the layout and on a tube map of it (whose lane is inferred from its tubes).
+    #[test]
+    fn the_divider_hides_the_other_leg() {
+        let lattice = hualong_one();
+        let layout = TubeSheet::Lattice(lattice.clone());
+        let mut csv = String::from("row,col,x_mm,y_mm,status\n");
+        for t in lattice.tubes() {
+            csv += &format!("{},{},{},{},in_service\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+        }
+        let map = TubeSheet::Map(crate::tubesheet::TubeMap::from_csv(&csv, 25.0).unwrap());
+        // Above the lane, on the +y leg, looking across it.
+        let truth_pose = looking_up(1400.0, 250.0, 0.003);
+        let (px, ids) = openings(&layout, &truth_pose);
+        let camera_leg: Vec<Point2<f64>> = px.iter().zip(&ids).filter(|(_, id)| id.row > 0).map(|(p, _)| *p).collect();
+        let fit = fit_lattice(&camera(), PitchKind::Triangular, 25.0, &camera_leg, &LatticeOptions::default()).unwrap();
+        let truth = |a: i32, b: i32| {
+            let p = fit.cell_mm(a, b);
+            let cam = fit.camera_from_lattice.transform(&Point3::new(p.x, p.y, 0.0));
+            let w = truth_pose.inverse().transform(&Point3::from(cam));
+            // Across the lane: the plate, no tube seen.
+            if w.y < 0.0 {
+                return None;
+            }
+            let id = layout.facing(&Point2::new(w.x, w.y)).filter(|s| s.distance_mm < 5.0)?.tube;
+            layout.tubes().iter().find(|t| t.id == id).map(|t| t.status)
+        };
+        let seen = observed(&fit, &truth);
+        for sheet in [&layout, &map] {
+            let grid = SheetGrid::new(sheet).unwrap();
+            let reg = register(&grid, &seen, &RegistrationRule::default()).unwrap();
+            assert_eq!(reg.best.mismatches, 0, "{:?}", reg.best);
+            assert!(reg.absolute, "margin {}", reg.margin);
+            let &(a, b, i) = &fit.matched[fit.matched.len() / 2];
+            assert_eq!(tube_at(&grid, &reg, a, b).map(|t| t.0), Some(camera_leg_id(&px, &ids, &camera_leg[i])));
+        }
+    }
+
+    fn camera_leg_id(px: &[Point2<f64>], ids: &[TubeId], p: &Point2<f64>) -> TubeId {
+        ids[px.iter().position(|q| q == p).expect("an opening")]
     }
 
     #[test]

@@ -186,7 +186,7 @@ fn steps_of_the_opening_search() {
 }
 
 /// A scene of one's own through the core: `SGLOC_SHEET_SCENE=SCENARIO.toml [SGLOC_SHEET_MAP=tubes.csv]
-/// [SGLOC_SHEET_FRAME=N] [SGLOC_SHEET_CAMERA=camera.yml] cargo test --release -p sgloc-sim --test sheet -- --ignored one_scene --nocapture`.
+/// [SGLOC_SHEET_FRAME=N] [SGLOC_SHEET_CAMERA=camera.yml] [SGLOC_SHEET_SAVE=frame.png] cargo test --release -p sgloc-sim --test sheet -- --ignored one_scene --nocapture`.
 #[test]
 #[ignore]
 fn one_scene() {
@@ -204,6 +204,21 @@ fn one_scene() {
     let core = SheetCore::new(camera, SheetGrid::new(&sheet).unwrap(), params);
     let index = std::env::var("SGLOC_SHEET_FRAME").map_or(0, |f| f.parse().unwrap());
     let (outcome, truth, ms) = register(&sim, &core, index);
+    // SGLOC_SHEET_SAVE=frame.png keeps the frame.
+    // SGLOC_SHEET_SAVE=frame.png keeps the frame, the openings drawn on it: matched green, the
+    // others red.
+    if let Ok(file) = std::env::var("SGLOC_SHEET_SAVE") {
+        let (frame, _) = sim.render(index).unwrap();
+        let grey = sgloc_sim::to_mat(&frame).unwrap();
+        let mut colour = opencv::core::Mat::default();
+        opencv::imgproc::cvt_color_def(&grey, &mut colour, opencv::imgproc::COLOR_GRAY2BGR).unwrap();
+        let matched: std::collections::HashSet<usize> = outcome.fit.iter().flat_map(|f| f.matched.iter().map(|m| m.2)).collect();
+        for (i, p) in outcome.openings_px.iter().enumerate() {
+            let c = if matched.contains(&i) { opencv::core::Scalar::new(0.0, 200.0, 0.0, 0.0) } else { opencv::core::Scalar::new(0.0, 0.0, 255.0, 0.0) };
+            opencv::imgproc::circle(&mut colour, opencv::core::Point::new(p.x as i32, p.y as i32), 3, c, -1, opencv::imgproc::LINE_8, 0).unwrap();
+        }
+        opencv::imgcodecs::imwrite(&file, &colour, &opencv::core::Vector::new()).unwrap();
+    }
     let fit = outcome.fit.as_ref();
     eprintln!("{} openings; fit {:?}; {ms:.0} ms", outcome.openings_px.len(), fit.map(|f| (f.matched.len(), f.rms_px)));
     if let (Some(fit), Some(reg)) = (fit, outcome.registration.as_ref()) {
@@ -214,5 +229,47 @@ fn one_scene() {
             .filter(|&&(a, b, i)| tube_at(core.grid(), reg, a, b).map(|t| t.0) != true_tube(&truth, &sim.session.world.camera.model, &outcome.openings_px[i]))
             .count();
         eprintln!("{wrong} of {} matched openings in a wrong tube", fit.matched.len());
+        // The cells the registered placement does not explain, by what was seen and what the
+        // site has there (and where, with SGLOC_SHEET_VERBOSE).
+        let mut tally = std::collections::BTreeMap::new();
+        for c in &outcome.observed {
+            let status = tube_at(core.grid(), reg, c.a, c.b).map(|t| t.1);
+            let explained = match (c.seen, status) {
+                (sgloc_geometry::registration::CellSeen::Open, Some(sgloc_geometry::tubesheet::TubeStatus::InService)) => true,
+                (sgloc_geometry::registration::CellSeen::Plugged, Some(s)) => s != sgloc_geometry::tubesheet::TubeStatus::InService,
+                (sgloc_geometry::registration::CellSeen::Empty, None) => true,
+                _ => false,
+            };
+            if !explained {
+                *tally.entry(format!("{:?} where the site has {status:?}", c.seen)).or_insert(0) += 1;
+                if std::env::var("SGLOC_SHEET_VERBOSE").is_ok() {
+                    let px = fit.unmatched.iter().find(|u| (u.0, u.1) == (c.a, c.b)).map(|u| u.2);
+                    eprintln!("  cell ({}, {}) {:?} at {px:?}: site {status:?}", c.a, c.b, c.seen);
+                }
+            }
+        }
+        eprintln!("unexplained: {tally:?}");
+        // And under the truth's placement (the tube the true camera sees at each cell's pixel;
+        // a tube map's plugs are not looked up here).
+        let mut under_truth = std::collections::BTreeMap::new();
+        for c in &outcome.observed {
+            let px = fit.unmatched.iter().find(|u| (u.0, u.1) == (c.a, c.b)).map(|u| u.2).or_else(|| {
+                fit.matched.iter().find(|m| (m.0, m.1) == (c.a, c.b)).map(|m| outcome.openings_px[m.2])
+            });
+            let Some(px) = px else { continue };
+            let tube = true_tube(&truth, &sim.session.world.camera.model, &px);
+            let wrong = match c.seen {
+                sgloc_geometry::registration::CellSeen::Open => tube.is_none(),
+                sgloc_geometry::registration::CellSeen::Empty => tube.is_some(),
+                sgloc_geometry::registration::CellSeen::Plugged => false,
+            };
+            if wrong {
+                *under_truth.entry(format!("{:?}", c.seen)).or_insert(0) += 1;
+                if std::env::var("SGLOC_SHEET_VERBOSE").is_ok() {
+                    eprintln!("  under the truth: cell ({}, {}) {:?} at ({:.0}, {:.0}), truly {tube:?}", c.a, c.b, c.seen, px.x, px.y);
+                }
+            }
+        }
+        eprintln!("unexplained under the truth's placement: {under_truth:?}");
     }
 }

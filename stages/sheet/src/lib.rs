@@ -31,6 +31,9 @@ fn default_min_margin() -> u32 {
 fn default_unexplained() -> f64 {
     RegistrationRule::default().max_unexplained_share
 }
+fn default_covered() -> f64 {
+    RegistrationRule::default().max_covered_share
+}
 fn default_fit_rms() -> f64 {
     1.0
 }
@@ -50,9 +53,14 @@ pub struct SheetParams {
     #[serde(default = "default_min_margin")]
     pub min_margin_cells: u32,
     /// ... and the best leaves at most this share of the cells seen without an opening
-    /// unexplained.
+    /// unexplained by what nothing in front of the sheet makes (an opening or a plug where the
+    /// site has none) ...
     #[serde(default = "default_unexplained")]
     pub max_unexplained_share: f64,
+    /// ... and at most this share in all, plain surface where the site has a tube counted too
+    /// (the robot's body or a hose in front of the sheet, lit as bright as the cladding).
+    #[serde(default = "default_covered")]
+    pub max_covered_share: f64,
     /// Frames a second at most (0: as fast as it goes; it takes the newest frame each time).
     #[serde(default)]
     pub max_rate_hz: f64,
@@ -138,7 +146,11 @@ impl SheetCore {
         let view = GrayView::of(image)?;
         outcome.observed = self.observe(&view, &fit, &found.centres_px);
         outcome.timings.cells_ns = lap();
-        let rule = RegistrationRule { min_margin_cells: self.params.min_margin_cells, max_unexplained_share: self.params.max_unexplained_share };
+        let rule = RegistrationRule {
+            min_margin_cells: self.params.min_margin_cells,
+            max_unexplained_share: self.params.max_unexplained_share,
+            max_covered_share: self.params.max_covered_share,
+        };
         let registration = register(&self.grid, &outcome.observed, &rule);
         outcome.timings.search_ns = lap();
         if let Some(r) = &registration {
@@ -173,7 +185,14 @@ impl SheetCore {
         let outer_mm = 0.5 * self.params.tube_outer_diameter_mm;
         // The cladding ring: halfway from a tube's outside to the middle between two tubes.
         let cladding_mm = outer_mm + 0.5 * (0.5 * self.grid.pitch_mm - outer_mm).max(0.5);
-        let mut levels = LevelGrid::new(view.width, view.height, 64.0);
+        // The cladding's level is a median over squares of about two tube spacings (64 px at
+        // least): each holds a few openings whatever the lens and distance (a camera 0.7 m
+        // below a 4K sensor sees the tubes 67 px apart).
+        let mut spacings: Vec<f64> =
+            fit.matched.iter().step_by((fit.matched.len() / 64).max(1)).filter_map(|&(a, b, i)| scale(a, b, &openings[i])).map(|s| s * self.grid.pitch_mm).collect();
+        spacings.sort_by(f64::total_cmp);
+        let spacing_px = spacings.get(spacings.len() / 2).copied().unwrap_or(0.0);
+        let mut levels = LevelGrid::new(view.width, view.height, (2.0 * spacing_px).max(64.0));
         let mut out = Vec::with_capacity(fit.matched.len() + fit.unmatched.len());
         for &(a, b, i) in &fit.matched {
             out.push(ObservedCell { a, b, seen: CellSeen::Open });
@@ -346,6 +365,9 @@ fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetG
     if !(p.max_unexplained_share >= 0.0 && p.max_unexplained_share < 1.0) {
         return Err(("max_unexplained_share".into(), "must be in [0, 1)".into()));
     }
+    if !(p.max_covered_share >= p.max_unexplained_share && p.max_covered_share < 1.0) {
+        return Err(("max_covered_share".into(), "must be in [max_unexplained_share, 1)".into()));
+    }
     if p.max_fit_rms_px.is_nan() || p.max_fit_rms_px <= 0.0 {
         return Err(("max_fit_rms_px".into(), "must be > 0".into()));
     }
@@ -370,11 +392,12 @@ impl Stage for SheetStage {
     fn new(params: SheetParams, ctx: &mut Context) -> Result<Self> {
         let (camera, grid) = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
         ctx.info(&format!(
-            "sheet: {:?} lattice of pitch {} mm; absolute when the runner-up fails {} more cells and the best at most {:.0} % of the cells without an opening",
+            "sheet: {:?} lattice of pitch {} mm; absolute when the runner-up fails {} more cells and the best at most {:.0} % of the cells without an opening ({:.0} % counting plain surface where the site has a tube)",
             grid.kind,
             grid.pitch_mm,
             params.min_margin_cells,
-            100.0 * params.max_unexplained_share
+            100.0 * params.max_unexplained_share,
+            100.0 * params.max_covered_share
         ));
         // Below the frame path's share of the cores: the chain must not wait for the witness.
         // Safety: setpriority on this process, no pointers.

@@ -258,10 +258,13 @@ fn dark_centroid(view: &GrayView, b: &Blob) -> Option<Point2<f64>> {
     (sw > 0.0).then(|| Point2::new(sx / sw, sy / sw))
 }
 
+/// Grey levels this bright are taken as clipped.
+const SATURATED_DN: f64 = 245.0;
+
 /// What a cell without an opening shows, from its disc and the ring of cladding around it
 /// against the cladding level of the openings near it: the cladding (no tube), a plug
 /// (lighter than the cladding, cladding around), or `None` (something in front of the sheet,
-/// off the image, or not clear).
+/// off the image, clipped, or not clear).
 pub fn classify_cell(
     view: &GrayView,
     centre: &Point2<f64>,
@@ -276,14 +279,22 @@ pub fn classify_cell(
     let (middle, _) = view.sample(centre.x, centre.y).map(|v| (v, 0.0))?;
     let (ring, ring_spread) = view.circle(centre, cladding_radius_px, 16)?;
     let disc = 0.5 * (disc + middle);
+    // At the sensor's clipping every bright surface is the same grey: a robot's plate there
+    // would read as cladding. A disc clipped inside a ring of cladding well below it is a plug
+    // brighter than the sensor's range (bright machined metal under the lamp).
+    if ring.max(cladding_level) >= SATURATED_DN {
+        return None;
+    }
     let (d, r) = (disc / cladding_level, ring / cladding_level);
-    let uniform = disc_spread < 0.12 * cladding_level && ring_spread < 0.2 * cladding_level;
+    let uniform = (disc_spread < 0.12 * cladding_level || disc >= SATURATED_DN) && ring_spread < 0.2 * cladding_level;
     if !uniform || (r - 1.0).abs() > 0.2 {
         return None;
     }
-    if (d - 1.0).abs() < 0.15 {
+    if disc >= SATURATED_DN {
+        (cladding_level < 0.8 * SATURATED_DN).then_some(CellSeen::Plugged)
+    } else if (d - 1.0).abs() < 0.15 {
         Some(CellSeen::Empty)
-    } else if d > 1.18 && d < 2.5 {
+    } else if d > 1.18 {
         Some(CellSeen::Plugged)
     } else {
         None
