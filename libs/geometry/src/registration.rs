@@ -403,13 +403,24 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
     // the lowest bound up, until a bound passes the runner-up's count: no placement after it
     // can beat the best two.
     const PROBE: usize = 32;
-    let mut bounds: Vec<(u32, u8, (i32, i32))> = Vec::with_capacity(turns.len() * grid.in_service.len());
-    for (k, cells) in turned.iter().enumerate() {
-        let probe = &cells[..cells.len().min(PROBE)];
-        for &anchor in &grid.in_service {
-            bounds.push((unexplained(probe, anchor, u32::MAX), k as u8, anchor));
-        }
-    }
+    // The turns' bounds on the cores there are (the sheet stage is off the frame path, at a
+    // lower priority: it takes what the chain leaves).
+    let bounds_of = |k: usize| -> Vec<(u32, u8, (i32, i32))> {
+        let probe = &turned[k][..turned[k].len().min(PROBE)];
+        grid.in_service.iter().map(|&anchor| (unexplained(probe, anchor, u32::MAX), k as u8, anchor)).collect()
+    };
+    let n_turns = turns.len();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(n_turns).max(1);
+    let mut bounds: Vec<(u32, u8, (i32, i32))> = if threads > 1 {
+        std::thread::scope(|scope| {
+            let bounds_of = &bounds_of;
+            let handles: Vec<_> =
+                (0..threads).map(|t| scope.spawn(move || (t..n_turns).step_by(threads).flat_map(bounds_of).collect::<Vec<_>>())).collect();
+            handles.into_iter().flat_map(|h| h.join().expect("a bounds thread")).collect()
+        })
+    } else {
+        (0..n_turns).flat_map(bounds_of).collect()
+    };
     bounds.sort_unstable();
     let mut best: [Option<Placement>; 2] = [None, None];
     for &(bound, k, anchor) in &bounds {
