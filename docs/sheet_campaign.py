@@ -1,7 +1,8 @@
 """The sheet witness over a campaign: where its registration is absolute, and what every install
 trial gave, from the campaign's own report (`sgloc eval --family scenarios/sheet.toml`).
 
-Usage: python3 docs/sheet_campaign.py CAMPAIGN.json
+Usage: python3 docs/sheet_campaign.py CAMPAIGN.json [CAMPAIGN.json ...] (a campaign split over
+several runs, `--first-scene`: each scene once, from the first file that has it)
 Prints the tables of docs/results.md ("The sheet over drawn scenes"): the registration by what
 the install frame shows (the field's outline or lane in view, a tube map with plugged tubes, the
 sheet's surface, the lens), the install from the sheet alone, the wrong entries refused, the
@@ -26,9 +27,14 @@ def fmt(v, digits=2):
     return "-" if v is None else f"{v:.{digits}f}"
 
 
-def main(path):
-    report = json.load(open(path))
-    scenes = [s for s in report["per_scene"] if s["method"] == "default"]
+def main(paths):
+    scenes, seen = [], set()
+    for path in paths:
+        for s in json.load(open(path))["per_scene"]:
+            if s["method"] == "default" and s["scene"] not in seen:
+                seen.add(s["scene"])
+                scenes.append(s)
+    scenes.sort(key=lambda s: s["scene"])
     trials = [(s, s["install"]) for s in scenes if isinstance(s.get("install"), dict) and "error" not in s["install"]]
     print(f"{len(scenes)} scenes, {len(trials)} with an install trial; failed: "
           f"{sum(1 for s in scenes if s['error'])} ({'; '.join(sorted(set((s['error'] or '')[:60] for s in scenes if s['error'])))})")
@@ -124,10 +130,12 @@ def main(path):
     wrong_abs = [(s, t) for s, t in trials if t["install_from_sheet"] == "wrong"]
     for s, t in wrong_abs:
         print(f"ABSOLUTE AND WRONG: scene {s['scene']}: {s['drawn']}")
-    pooled = report["pooled"]["default"]
-    print(f"\nclaws: {pooled['placements']} placements, {pooled['in_true_tube']} in their true tube, {pooled['wrong_unflagged']} wrong and unflagged, "
-          f"{pooled['flagged']} flagged, {pooled['missing']} missing; p50 {fmt(pooled['claw_error_mm']['p50'], 3)}, p99 {fmt(pooled['claw_error_mm']['p99'], 3)} mm")
+    total = lambda key: sum(s[key] or 0 for s in scenes)
+    errors = [e for s in scenes for e in (s.get("errors_mm") or [])]
+    print(f"\nscenes {scenes[0]['scene']}-{scenes[-1]['scene']}; claws: {total('placements')} placements, {total('in_true_tube')} in their true tube, "
+          f"{total('wrong_unflagged')} wrong and unflagged, {total('flagged')} flagged, {total('missing')} missing"
+          + (f"; p50 {fmt(quantile(errors, .5), 3)}, p99 {fmt(quantile(errors, .99), 3)} mm" if errors else ""))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    main(sys.argv[1:])
