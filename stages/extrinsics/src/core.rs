@@ -370,13 +370,7 @@ impl ExtrinsicsCore {
             .iter()
             .filter_map(|c| input.markers.iter().find(|(id, _)| *id == c.marker_id).map(|(_, corners)| (c.claw, *corners)))
             .collect();
-        self.standing.retain(|claw, _| seen.contains_key(claw));
-        for (claw, corners) in &seen {
-            if let Some(k) = self.standing.get_mut(claw) {
-                k.reference_corners_px = *corners;
-            }
-        }
-        self.rereference();
+        self.reference_standing_at(&seen);
         // This frame's markers are the references now: the markers' watch compares with them.
         self.last_frame.clear();
         changes.push(Change {
@@ -499,6 +493,18 @@ impl ExtrinsicsCore {
         };
         estimate_claw(&self.camera, &current.camera_from_world, spec, self.robot.marker_size_mm, corners, self.settings.corner_sigma_px)
             .ok()
+    }
+
+    /// After a camera move: the standing claws seen in this frame (`now`, claw to corners) are
+    /// referenced at their corners here under the new extrinsics; the others stop standing.
+    fn reference_standing_at(&mut self, now: &BTreeMap<u32, [Point2<f64>; 4]>) {
+        self.standing.retain(|claw, _| now.contains_key(claw));
+        for (claw, corners) in now {
+            if let Some(k) = self.standing.get_mut(claw) {
+                k.reference_corners_px = *corners;
+            }
+        }
+        self.rereference();
     }
 
     /// Takes the standing claws' references where the extrinsics now in force put them (after
@@ -958,13 +964,7 @@ impl ExtrinsicsCore {
                 );
                 // Every standing claw is referenced in this frame, under the new extrinsics.
                 let now: BTreeMap<u32, [Point2<f64>; 4]> = seen.iter().map(|(k, c, _)| (k.claw, *c)).collect();
-                self.standing.retain(|claw, _| now.contains_key(claw));
-                for (claw, corners) in &now {
-                    if let Some(k) = self.standing.get_mut(claw) {
-                        k.reference_corners_px = *corners;
-                    }
-                }
-                self.rereference();
+                self.reference_standing_at(&now);
                 changes.push(Change {
                     message: format!(
                         "camera moved (anchored markers shifted {:.1} px): {how}, RMS {rms_px:.3} px",
