@@ -114,6 +114,10 @@ pub struct Scorer {
     #[serde(default)]
     pub sheet_states: BTreeMap<String, u32>,
     last_cycle_scored: Option<u32>,
+    /// The last cycle scored was on a frame where nothing showed any marker (a hose over them
+    /// all): seeing nothing was right there, so it is not scored again on a later frame.
+    #[serde(default)]
+    last_cycle_hidden: bool,
     pub frames: u64,
 }
 
@@ -175,8 +179,11 @@ impl Scorer {
         // tubes), scored against the truth of that frame.
         let settled = truth.phase == CrawlPhase::Settled as u32 && truth.cycle > 0;
         let any_snapped = p.snapped.as_ref().is_some_and(|s| s.claws().iter().any(|c| c.claw_flags & CLAW_SNAPPED != 0));
-        // The last cycle scored (`last_cycle_scored` is its number), if it had no claw snapped.
-        let unseen_so_far = |cycle: u32| self.cycles.last().is_some_and(|c| c.cycle == cycle && c.claws.iter().all(|k| k.tube.is_none()));
+        // The last cycle scored (`last_cycle_scored` is its number), if it had no claw snapped
+        // though a marker was in view (the pipeline missed it, not a cover).
+        let unseen_so_far = |cycle: u32| {
+            !self.last_cycle_hidden && self.cycles.last().is_some_and(|c| c.cycle == cycle && c.claws.iter().all(|k| k.tube.is_none()))
+        };
         let checked = p.snapped.as_ref().filter(|s| s.events & EVENT_CYCLE_COMPLETE != 0).map(|s| s.cycle);
         let rescore = [settled.then_some(truth.cycle), checked].into_iter().flatten().find(|c| any_snapped && unseen_so_far(*c));
         if rescore.is_some() {
@@ -185,6 +192,7 @@ impl Scorer {
         let scored = if settled && self.last_cycle_scored != Some(truth.cycle) { Some(truth.cycle) } else { rescore };
         if let Some(cycle) = scored {
             self.last_cycle_scored = Some(cycle);
+            self.last_cycle_hidden = truth.markers().iter().all(|m| m.visible == 0);
             errors.scored_cycle = Some(cycle);
             let mut claws = Vec::new();
             for t in truth.claws() {
@@ -550,7 +558,7 @@ pub fn true_position(cycle: u32, t: &GroundTruth) -> sgloc_runtime::positions::T
 #[cfg(test)]
 mod tests {
     use super::*;
-    use sgloc_msgs::{ClawObservation, SnappedClaw, TruthClaw, CLAW_ANCHORED, CLAW_NEEDS_REVIEW};
+    use sgloc_msgs::{ClawObservation, SnappedClaw, TruthClaw, TruthMarker, CLAW_ANCHORED, CLAW_NEEDS_REVIEW};
 
     fn parts(cycle: u32, phase: CrawlPhase, est_x: f64, tube_col: i32, flags: u32) -> Parts {
         let mut truth = GroundTruth { cycle, phase: phase as u32, claw_count: 1, ..Default::default() };
@@ -559,6 +567,7 @@ mod tests {
         est.claws[0] = ClawObservation { claw: 1, claw_flags: CLAW_SEEN | CLAW_ANCHORED, position_mm: [est_x, 50.0], ..Default::default() };
         let mut snapped = SnappedClaws { claw_count: 1, ..Default::default() };
         snapped.claws[0] = SnappedClaw { claw: 1, claw_flags: CLAW_SNAPPED | flags, tube_row: 5, tube_col, ..Default::default() };
+        truth.markers[0] = TruthMarker { marker_id: 1, visible: 1, visible_fraction: 1.0, ..Default::default() };
         Parts { truth: Some(truth), estimates: Some(est), snapped: Some(snapped), pose: Some(RobotPose::default()) }
     }
 
@@ -624,5 +633,25 @@ mod tests {
         moving_on.truth.as_mut().unwrap().claws[0].anchored = 0;
         s.frame(1, &moving_on);
         assert_eq!((s.cycles[0].claws[0].tube, s.cycles[0].claws[0].error_mm), (None, None));
+    }
+
+    /// A cycle whose settled frame showed no marker at all (a hose over every one) saw nothing
+    /// rightly: the frame the pipeline checked it on, the hose gone, does not score it again.
+    #[test]
+    fn a_cycle_every_marker_was_hidden_on_is_not_scored_again_when_they_show() {
+        let mut s = Scorer::default();
+        let mut covered = unseen_settled();
+        covered.truth.as_mut().unwrap().markers[0].visible = 0;
+        s.frame(0, &covered);
+        let mut moving_on = parts(2, CrawlPhase::BodyMove, 100.2, 9, 0);
+        moving_on.snapped.as_mut().unwrap().events = EVENT_CYCLE_COMPLETE;
+        moving_on.snapped.as_mut().unwrap().cycle = 1;
+        s.frame(1, &moving_on);
+        assert_eq!(s.cycles.iter().map(|c| (c.cycle, c.frame, c.claws[0].tube)).collect::<Vec<_>>(), [(1, 0, None)]);
+        // The same frames with the marker in view: missed, so scored where it was checked.
+        let mut s = Scorer::default();
+        s.frame(0, &unseen_settled());
+        s.frame(1, &moving_on);
+        assert_eq!(s.cycles.iter().map(|c| (c.cycle, c.frame, c.claws[0].tube)).collect::<Vec<_>>(), [(1, 1, Some([5, 9]))]);
     }
 }
