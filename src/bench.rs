@@ -44,6 +44,9 @@ pub struct BenchOptions {
     /// Processes that spin on the CPUs beside every trial, in the normal class (what a
     /// newcomer's build or another robot process does to the machine).
     pub busy: u32,
+    /// The sheet witness runs beside the chain in every trial (as a plant runs it), instead of
+    /// the frame path alone.
+    pub with_sheet: bool,
 }
 
 /// `n` processes spinning at the normal priority while it lives; stopped when dropped.
@@ -88,10 +91,12 @@ pub(crate) fn pipeline_for(
     rate_hz: f64,
     plays: u32,
     detect_mode: &str,
+    with_sheet: bool,
     out: &Path,
     name: &str,
 ) -> Result<PathBuf> {
-    crate::harness::Variant::of(&pipelines.join("pipeline.toml"))?
+    let mut variant = crate::harness::Variant::of(&pipelines.join("pipeline.toml"))?;
+    variant
         .unscored()
         .session(scenario, camera)?
         .set("stages.capture.params.rate_hz", rate_hz)
@@ -100,11 +105,12 @@ pub(crate) fn pipeline_for(
         // One image a second in the recording, as a long session would keep (every frame is
         // still published and processed).
         .set("stages.capture.params.log_every_n", rate_hz.round().max(1.0) as i64)
-        .set("stages.detect.params.mode", detect_mode)
+        .set("stages.detect.params.mode", detect_mode);
+    if !with_sheet {
         // The frame path alone: the sheet witness takes frames off it, at its own pace.
-        .remove("stages.sheet")
-        .remove("stages.extrinsics.inputs.sheet")
-        .write(out, name)
+        variant.remove("stages.sheet").remove("stages.extrinsics.inputs.sheet");
+    }
+    variant.write(out, name)
 }
 
 /// Samples the size of this run's shared-memory files until stopped; the peak, bytes.
@@ -158,7 +164,7 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
     let frames_wanted = ((rate * options.seconds).ceil() as u64).max(play_length);
     let plays = frames_wanted.div_ceil(play_length) as u32;
     let name = format!("bench-{}x{}-{}-{rate}hz", res.0, res.1, options.detect_mode);
-    let config = pipeline_for(&options.pipelines, scenario, camera, rate, plays, &options.detect_mode, &options.out, &name)?;
+    let config = pipeline_for(&options.pipelines, scenario, camera, rate, plays, &options.detect_mode, options.with_sheet, &options.out, &name)?;
     let run_settings = [("realtime_priority", options.realtime_priority), ("cpu_dma_latency_us", options.cpu_dma_latency_us)];
     if run_settings.iter().any(|(_, v)| v.is_some()) {
         let mut table: toml::Table = toml::from_str(&std::fs::read_to_string(&config)?)?;
@@ -289,6 +295,50 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
 }
 
 /// The Python reference's time per processed frame on the bench session's frames.
+/// Frames of the bench session the sheet witness is timed on.
+const SHEET_FRAMES: u32 = 16;
+
+/// The sheet witness's core on frames of the bench session (`pipeline.toml`'s sheet settings and
+/// site, the session's calibrated camera), one after another in this process: its time per
+/// frame and per step, and what it made of them. `None` when the pipeline has no sheet stage.
+/// The stage itself runs beside the chain at a lower priority, off the frame path.
+fn sheet_timing(options: &BenchOptions, scenario: &Path, camera: &Path, play_length: u64) -> Result<Option<Value>> {
+    let config = sgloc_runtime::PipelineConfig::load(&options.pipelines.join("pipeline.toml")).map_err(|e| anyhow::anyhow!("{e}"))?;
+    if !config.stages.contains_key("sheet") {
+        return Ok(None);
+    }
+    let params: sgloc_sheet::SheetParams = config.stage_params("sheet").map_err(|e| anyhow::anyhow!("{e}"))?;
+    let sheet = config.site.sheet(&config).map_err(|(f, e)| anyhow::anyhow!("{}: {f}: {e}", config.path.display()))?;
+    let grid = sgloc_geometry::registration::SheetGrid::new(&sheet).map_err(|e| anyhow::anyhow!("the site's sheet: {e}"))?;
+    let model = sgloc_geometry::CameraModel::load(camera).map_err(|e| anyhow::anyhow!("{}: {e}", camera.display()))?;
+    let core = sgloc_sheet::SheetCore::new(model, grid, params);
+    let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
+    let (mut total, mut steps) = (Vec::new(), [Vec::new(), Vec::new(), Vec::new(), Vec::new()]);
+    let mut states: BTreeMap<String, u32> = BTreeMap::new();
+    let frames = (SHEET_FRAMES as u64).min(play_length).max(1);
+    for k in 0..frames {
+        let index = (k * play_length / frames) as u32;
+        let (pgm, _, _) = cached.frame_image(index)?;
+        let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&pgm), opencv::imgcodecs::IMREAD_GRAYSCALE)
+            .with_context(|| format!("bench frame {index} does not decode"))?;
+        let clock = std::time::Instant::now();
+        let outcome = core.frame(&image)?;
+        total.push(clock.elapsed().as_nanos() as u64);
+        let t = outcome.timings;
+        for (v, ns) in steps.iter_mut().zip([t.openings_ns, t.lattice_ns, t.cells_ns, t.search_ns]) {
+            v.push(ns);
+        }
+        *states.entry(outcome.state.name().to_owned()).or_default() += 1;
+    }
+    let [openings, lattice, cells, search] = steps.map(|v| crate::harness::quantiles(&v, 1e-6));
+    Ok(Some(json!({
+        "frames": frames,
+        "frame_ms": crate::harness::quantiles(&total, 1e-6),
+        "steps_ms": { "openings": openings, "lattice": lattice, "cells": cells, "search": search },
+        "states": states,
+    })))
+}
+
 fn python_ms_per_frame(options: &BenchOptions, python: &Path, scenario: &Path, camera: &Path) -> Result<f64> {
     let report = crate::harness::run_python_reference(&options.pipelines, python, scenario, camera, &options.out)?;
     report["ms_per_frame"].as_f64().context("the Python reference reported no ms_per_frame")
@@ -344,6 +394,8 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
         entry.insert("max_fps_sustained_after_start".into(), json!(max_sustained));
         entry.insert("measured_at_hz".into(), best["rate_hz"].clone());
         entry.insert("trials".into(), Value::Array(trials));
+        eprintln!("sgloc bench {key}: the sheet witness on {SHEET_FRAMES} frames");
+        entry.insert("sheet".into(), sheet_timing(options, &scenario, &camera, play_length)?.unwrap_or(Value::Null));
         if let Some(python) = &options.python {
             let ms = python_ms_per_frame(options, python, &scenario, &camera)?;
             python_ms.insert(key.clone(), json!(ms));
@@ -367,6 +419,7 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
         "realtime_priority": realtime_priority,
         "cpu_dma_latency_us": cpu_dma_latency_us,
         "busy_processes": options.busy,
+        "sheet_beside_chain": options.with_sheet,
         "seconds_per_trial": options.seconds,
         "resolutions": resolutions,
         "python_reference_ms_per_frame": python_ms,
@@ -436,12 +489,13 @@ pub fn table(report: &Value) -> String {
     let n = |v: &Value, d: usize| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.d$}"));
     let floor = &report["machine"]["wakeup_floor_us"];
     let mut out = format!(
-        "sgloc bench on {} cpus ({}), detection {}, stages' SCHED_FIFO priority {}, {} busy processes beside, CPU wake-up latency request {}; this machine wakes a blocked thread in {} us p50, {} us p99\n",
+        "sgloc bench on {} cpus ({}), detection {}, stages' SCHED_FIFO priority {}, {} busy processes beside, {}, CPU wake-up latency request {}; this machine wakes a blocked thread in {} us p50, {} us p99\n",
         report["machine"]["cpus"],
         report["machine"]["cpu_model"].as_str().unwrap_or("?"),
         report["detect_mode"].as_str().unwrap_or("?"),
         report["realtime_priority"],
         report["busy_processes"].as_u64().unwrap_or(0),
+        if report["sheet_beside_chain"].as_bool() == Some(true) { "the sheet witness beside the chain" } else { "the frame path alone" },
         report["cpu_dma_latency_us"].as_u64().map_or("none".to_owned(), |us| format!("{us} us")),
         n(&floor["p50"], 1),
         n(&floor["p99"], 1),
@@ -493,6 +547,21 @@ pub fn table(report: &Value) -> String {
                 t["dropped"].as_u64().unwrap_or(0) + t["dropped_at_start"].as_u64().unwrap_or(0),
                 t["frames"],
                 skipped_text(&t["frames_skipped"])
+            ));
+        }
+        let sheet = &r["sheet"];
+        if !sheet.is_null() {
+            let states: Vec<String> = sheet["states"].as_object().into_iter().flatten().map(|(s, n)| format!("{n} {s}")).collect();
+            out.push_str(&format!(
+                "  sheet witness (off the frame path): {} ms p50, {} ms max a frame over {} frames ({}); openings {} ms, lattice {} ms, cells {} ms, search {} ms p50\n",
+                n(&sheet["frame_ms"]["p50"], 0),
+                n(&sheet["frame_ms"]["max"], 0),
+                sheet["frames"],
+                states.join(", "),
+                n(&sheet["steps_ms"]["openings"]["p50"], 1),
+                n(&sheet["steps_ms"]["lattice"]["p50"], 1),
+                n(&sheet["steps_ms"]["cells"]["p50"], 1),
+                n(&sheet["steps_ms"]["search"]["p50"], 1),
             ));
         }
         if let Some(ms) = report["python_reference_ms_per_frame"][key].as_f64() {

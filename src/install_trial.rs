@@ -224,11 +224,7 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
 
 /// Where the true camera's pixel meets the sheet, mm.
 fn on_sheet(camera: &CameraModel, camera_from_world: &sgloc_geometry::Pose, px: &Point2<f64>) -> Option<Point2<f64>> {
-    let ray = camera.back_project(px).ok()?;
-    let world_from_camera = camera_from_world.inverse();
-    let (origin, direction) = (world_from_camera.translation, world_from_camera.rotation * ray);
-    let t = -origin.z / direction.z;
-    (t > 0.0).then(|| Point2::new(origin.x + direction.x * t, origin.y + direction.y * t))
+    sgloc_geometry::pose::pixel_on_plane(camera, camera_from_world, px, 0.0).ok().map(|p| p.xy())
 }
 
 /// Whether the true view holds any of the sheet beyond the tube field (a pixel of a 32x18 grid

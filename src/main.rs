@@ -237,6 +237,10 @@ enum Commands {
         /// machine: a build, another robot process).
         #[arg(long, default_value_t = 0)]
         busy: u32,
+        /// The sheet witness beside the chain in every trial, as a plant runs it (the default
+        /// measures the frame path alone).
+        #[arg(long)]
+        with_sheet: bool,
     },
     /// Run the default pipeline with the simulated controller's clock off the host's by each
     /// offset while the stages are told the clocks agree (then once estimating the offset), and
@@ -426,7 +430,7 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python, realtime_priority, cpu_dma_latency_us, busy } => {
+        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python, realtime_priority, cpu_dma_latency_us, busy, with_sheet } => {
             let resolutions = resolutions.iter().map(|r| bench::parse_resolution(r)).collect::<Result<Vec<_>>>()?;
             let options = bench::BenchOptions {
                 resolutions,
@@ -441,6 +445,7 @@ fn real_main() -> Result<ExitCode> {
                 realtime_priority,
                 cpu_dma_latency_us,
                 busy,
+                with_sheet,
             };
             let report = bench::run(&options)?;
             print!("{}", bench::table(&report));

@@ -280,6 +280,7 @@ pub fn run(options: &SoakOptions) -> Result<Value> {
         options.rate_hz,
         plays,
         &options.detect_mode,
+        false,
         &options.out,
         &name,
     )?;

@@ -76,6 +76,17 @@ fn bench_streams_frames_through_every_stage_without_copying_them() {
     assert!(report["python_reference_ms_per_frame"]["1280x720"].as_f64().unwrap() > 0.0);
     assert!(report["speedup_vs_python"]["1280x720"].as_f64().unwrap() > 0.0);
     assert!(report["machine"]["wakeup_floor_us"]["p50"].as_f64().unwrap() > 0.0);
+    // The frame path alone, and the sheet witness's core timed on 16 of the session's frames.
+    assert_eq!(report["sheet_beside_chain"], false);
+    let sheet = &r["sheet"];
+    assert_eq!(sheet["frames"], 16, "{sheet}");
+    let states: u64 = sheet["states"].as_object().unwrap().values().map(|n| n.as_u64().unwrap()).sum();
+    assert_eq!(states, 16, "{sheet}");
+    assert!(sheet["frame_ms"]["p50"].as_f64().unwrap() > 0.0, "{sheet}");
+    for step in ["openings", "lattice", "cells", "search"] {
+        assert!(sheet["steps_ms"][step]["p50"].is_number(), "{step}: {sheet}");
+    }
+    assert!(stdout.contains("sheet witness (off the frame path)"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -6,7 +6,7 @@
 //!     plane the marker moves in, fit the square.
 
 use crate::camera::CameraModel;
-use crate::pose::{solve_planar_pnp_both, PnpOptions, Pose, PoseSolution};
+use crate::pose::{pixel_on_plane, solve_planar_pnp_both, PnpOptions, Pose, PoseSolution};
 use crate::robot::ClawSpec;
 use crate::GeometryError;
 use nalgebra::{Matrix2, Point2, Point3, Rotation2, Vector2, Vector3};
@@ -157,20 +157,9 @@ fn plane_fit(
     marker_size_mm: f64,
     corners_px: &[Point2<f64>; 4],
 ) -> Result<(Vector2<f64>, f64), GeometryError> {
-    let world_from_camera = camera_from_world.inverse();
-    let origin = world_from_camera.translation;
-    let plane_z = -claw.marker_depth_mm;
     let mut hits = [Vector2::zeros(); 4];
     for (hit, px) in hits.iter_mut().zip(corners_px) {
-        let ray = world_from_camera.rotation * camera.back_project(px)?;
-        if ray.z.abs() < 1e-12 {
-            return Err(GeometryError::Numerical("a corner's ray is parallel to the marker plane".into()));
-        }
-        let s = (plane_z - origin.z) / ray.z;
-        if s <= 0.0 {
-            return Err(GeometryError::BehindCamera);
-        }
-        let p = origin + ray * s;
+        let p = pixel_on_plane(camera, camera_from_world, px, -claw.marker_depth_mm)?;
         *hit = Vector2::new(p.x, p.y);
     }
     // Rigid 2-d fit of the (mirrored) model square to the four hits.

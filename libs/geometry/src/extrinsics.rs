@@ -14,7 +14,7 @@
 use crate::camera::CameraModel;
 use crate::claw::marker_corners;
 use crate::lm::{self, Loss, Options, Problem, Report};
-use crate::pose::{skew, solve_pnp, PnpOptions, Pose};
+use crate::pose::{pixel_on_plane, skew, solve_pnp, PnpOptions, Pose};
 use crate::robot::ClawSpec;
 use crate::GeometryError;
 use faer::Mat;
@@ -422,23 +422,12 @@ pub fn marker_centre_px(corners: &[Point2<f64>; 4]) -> Point2<f64> {
 /// at fewer than 3 of the pixels. A move of the camera shifts what it sees; this measures the
 /// shift where the sheet is, in the units the watch's thresholds are in.
 pub fn sheet_shift_px(camera: &CameraModel, before: &Pose, after: &Pose) -> Option<f64> {
-    let world_from_before = before.inverse();
-    let centre = world_from_before.translation;
     let mut shifts = Vec::with_capacity(25);
     for i in 0..5 {
         for j in 0..5 {
             let px = Point2::new((i as f64 + 0.5) * camera.width_px as f64 / 5.0, (j as f64 + 0.5) * camera.height_px as f64 / 5.0);
-            let Ok(ray) = camera.back_project(&px) else { continue };
-            let ray_world = world_from_before.rotation * ray;
-            if ray_world.z.abs() < 1e-9 {
-                continue;
-            }
-            let t = -centre.z / ray_world.z;
-            if t <= 0.0 {
-                continue;
-            }
-            let on_sheet = centre + ray_world * t;
-            let Ok(moved) = camera.project(&after.transform(&Point3::from(on_sheet))) else { continue };
+            let Ok(on_sheet) = pixel_on_plane(camera, before, &px, 0.0) else { continue };
+            let Ok(moved) = camera.project(&after.transform(&on_sheet)) else { continue };
             shifts.push((moved - px).norm());
         }
     }

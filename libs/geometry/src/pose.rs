@@ -115,6 +115,22 @@ impl Problem for Reprojection<'_> {
     }
 }
 
+/// Where a pixel's ray meets the world plane z = `plane_z_mm` (the sheet is z = 0, a marker
+/// hangs below it at its negative depth), in world coordinates.
+pub fn pixel_on_plane(camera: &CameraModel, camera_from_world: &Pose, px: &Point2<f64>, plane_z_mm: f64) -> Result<Point3<f64>, GeometryError> {
+    let world_from_camera = camera_from_world.inverse();
+    let origin = world_from_camera.translation;
+    let ray = world_from_camera.rotation * camera.back_project(px)?;
+    if ray.z.abs() < 1e-12 {
+        return Err(GeometryError::Numerical("a pixel's ray is parallel to the plane".into()));
+    }
+    let s = (plane_z_mm - origin.z) / ray.z;
+    if s <= 0.0 {
+        return Err(GeometryError::BehindCamera);
+    }
+    Ok(Point3::from(origin + ray * s))
+}
+
 /// A solved pose with its fit report.
 #[derive(Debug, Clone)]
 pub struct PoseSolution {

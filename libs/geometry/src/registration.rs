@@ -294,6 +294,37 @@ pub struct Placement {
     pub mismatches: u32,
 }
 
+/// A placement's bound: what it leaves unexplained of the first cells, its turn and anchor.
+type Bound = (u32, u8, (i32, i32));
+
+/// The two placements that explain the most, ranked by their count and then by their place in
+/// the search's order.
+#[derive(Debug, Default)]
+struct BestTwo([Option<(Placement, usize)>; 2]);
+
+impl BestTwo {
+    fn offer(&mut self, p: Placement, order: usize) {
+        let key = |e: &(Placement, usize)| (e.0.mismatches, e.1);
+        let entry = (p, order);
+        match self.0 {
+            [None, _] => self.0[0] = Some(entry),
+            [Some(b0), _] if key(&entry) < key(&b0) => self.0 = [Some(entry), Some(b0)],
+            [Some(_), None] => self.0[1] = Some(entry),
+            [Some(_), Some(b1)] if key(&entry) < key(&b1) => self.0[1] = Some(entry),
+            [Some(_), Some(_)] => {}
+        }
+    }
+
+    /// A placement counting more than this cannot be among the two.
+    fn limit(&self) -> u32 {
+        self.0[1].map_or(u32::MAX, |e| e.0.mismatches)
+    }
+
+    fn placements(&self) -> [Option<Placement>; 2] {
+        self.0.map(|e| e.map(|(p, _)| p))
+    }
+}
+
 /// The lattice registered on the sheet.
 #[derive(Debug, Clone)]
 pub struct Registration {
@@ -383,35 +414,35 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
                 .collect()
         })
         .collect();
-    // The anchor is a seen opening, so in the camera's leg.
-    let unexplained = |cells: &[(isize, u8)], anchor: (i32, i32), limit: u32| {
+    // The anchor is a seen opening, so in the camera's leg. Counts the cells from `from` on,
+    // `mismatches` already found before them, until more than `limit`.
+    let unexplained = |cells: &[(isize, u8)], anchor: (i32, i32), from: usize, mut mismatches: u32, limit: u32| {
         let codes = &codes_from[leg_of(anchor)];
         let base = index_of(anchor.0, anchor.1) as isize;
-        let mut mismatches = 0u32;
-        for &(offset, wanted) in cells {
-            if codes[(base + offset) as usize] != wanted {
-                mismatches += 1;
-                if mismatches > limit {
-                    break;
-                }
+        // Eight cells at a time without a branch each: whether a cell is explained is close
+        // to a coin toss for a wrong placement, which a branch per cell mispredicts.
+        for group in cells[from.min(cells.len())..].chunks(8) {
+            mismatches += group.iter().map(|&(offset, wanted)| u32::from(codes[(base + offset) as usize] != wanted)).sum::<u32>();
+            if mismatches > limit {
+                break;
             }
         }
         mismatches
     };
     // A bound first: what each placement leaves unexplained of the first cells (the most
     // telling) is at most what it leaves of them all. Placements are then counted in full from
-    // the lowest bound up, until a bound passes the runner-up's count: no placement after it
-    // can beat the best two.
+    // the lowest bound up (going on from the bound's cells), until a bound passes the
+    // runner-up's count: no placement after it can beat the best two.
     const PROBE: usize = 32;
-    // The turns' bounds on the cores there are (the sheet stage is off the frame path, at a
-    // lower priority: it takes what the chain leaves).
-    let bounds_of = |k: usize| -> Vec<(u32, u8, (i32, i32))> {
-        let probe = &turned[k][..turned[k].len().min(PROBE)];
-        grid.in_service.iter().map(|&anchor| (unexplained(probe, anchor, u32::MAX), k as u8, anchor)).collect()
+    // The search on the cores there are (the sheet stage is off the frame path, at a lower
+    // priority: it takes what the chain leaves).
+    let bounds_of = |k: usize| -> Vec<Bound> {
+        grid.in_service.iter().map(|&anchor| (unexplained(&turned[k][..turned[k].len().min(PROBE)], anchor, 0, 0, u32::MAX), k as u8, anchor)).collect()
     };
     let n_turns = turns.len();
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(n_turns).max(1);
-    let mut bounds: Vec<(u32, u8, (i32, i32))> = if threads > 1 {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).max(1);
+    let bounds: Vec<Bound> = if threads > 1 {
+        let threads = threads.min(n_turns);
         std::thread::scope(|scope| {
             let bounds_of = &bounds_of;
             let handles: Vec<_> =
@@ -421,24 +452,49 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
     } else {
         (0..n_turns).flat_map(bounds_of).collect()
     };
-    bounds.sort_unstable();
-    let mut best: [Option<Placement>; 2] = [None, None];
-    for &(bound, k, anchor) in &bounds {
-        let limit = best[1].map_or(u32::MAX, |p| p.mismatches);
-        if bound > limit {
-            break;
-        }
-        let mismatches = unexplained(&turned[k as usize], anchor, limit);
-        if mismatches > limit {
-            continue;
-        }
-        let p = Placement { turn: k, anchor, mismatches };
-        match best {
-            [None, _] => best[0] = Some(p),
-            [Some(b0), _] if mismatches < b0.mismatches => best = [Some(p), Some(b0)],
-            [Some(_), _] => best[1] = Some(p),
-        }
+    // From the lowest bound up (bounds are at most `PROBE`), in the order they came within one.
+    let mut by_bound: Vec<Vec<Bound>> = vec![Vec::new(); PROBE + 1];
+    for b in bounds {
+        by_bound[(b.0 as usize).min(PROBE)].push(b);
     }
+    let bounds: Vec<Bound> = by_bound.into_iter().flatten().collect();
+    // The best two so far by (count, place in the bound order): the same two whichever core
+    // counts which placement first.
+    let best = std::sync::Mutex::new(BestTwo::default());
+    let limit = std::sync::atomic::AtomicU32::new(u32::MAX);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    const CHUNK: usize = 256;
+    let count_from_bounds = || loop {
+        let start = next.fetch_add(CHUNK, std::sync::atomic::Ordering::Relaxed);
+        if start >= bounds.len() {
+            return;
+        }
+        for (order, &(bound, k, anchor)) in bounds.iter().enumerate().skip(start).take(CHUNK) {
+            let now = limit.load(std::sync::atomic::Ordering::Relaxed);
+            if bound > now {
+                // Every later placement's bound is as high: none can be among the best two.
+                next.store(bounds.len(), std::sync::atomic::Ordering::Relaxed);
+                return;
+            }
+            let mismatches = unexplained(&turned[k as usize], anchor, PROBE, bound, now);
+            if mismatches > now {
+                continue;
+            }
+            let mut top = best.lock().expect("the best two");
+            top.offer(Placement { turn: k, anchor, mismatches }, order);
+            limit.store(top.limit(), std::sync::atomic::Ordering::Relaxed);
+        }
+    };
+    if threads > 1 {
+        std::thread::scope(|scope| {
+            for _ in 0..threads {
+                scope.spawn(count_from_bounds);
+            }
+        });
+    } else {
+        count_from_bounds();
+    }
+    let best = best.into_inner().expect("the best two").placements();
     let best_placement = best[0]?;
     let runner_up = best[1];
     let margin = runner_up.map_or(u32::MAX, |r| r.mismatches - best_placement.mismatches);
@@ -610,14 +666,20 @@ pub fn fit_lattice(
             ..Options::default()
         },
     };
-    let world: Vec<Point3<f64>> = matched.iter().map(|&(a, b, _)| plane(a, b)).collect();
-    let pixels: Vec<Point2<f64>> = matched.iter().map(|&(_, _, i)| openings_px[i]).collect();
+    // The first pose from openings spread over the grown region (a few hundred say as much
+    // about it as thousands); every opening counts in the fits after it.
+    let spread = (matched.len() / FIRST_FIT_OPENINGS).max(1);
+    let world: Vec<Point3<f64>> = matched.iter().step_by(spread).map(|&(a, b, _)| plane(a, b)).collect();
+    let pixels: Vec<Point2<f64>> = matched.iter().step_by(spread).map(|&(_, _, i)| openings_px[i]).collect();
     let start = initial_pose(camera, &world, &pixels)?;
     let mut solution = refine_pose(camera, &world, &pixels, start, &robust)?;
     // Predict every cell around the grown region, match the openings the growth missed, and
-    // fit again (twice: the second pass sees the cells the better pose reaches).
+    // fit again: at least twice (the second pass sees the cells the better pose reaches), and on
+    // while a pass reaches more (the growth can stop short of part of the view: a local basis
+    // carried round the robot's body; the pose over thousands of openings carries on past it).
     let mut unmatched = Vec::new();
-    for _ in 0..2 {
+    for pass in 0..MAX_PREDICTION_PASSES {
+        let before = matched.len();
         let pose = solution.camera_from_world;
         let (amin, amax) = matched.iter().fold((i32::MAX, i32::MIN), |(lo, hi), c| (lo.min(c.0), hi.max(c.0)));
         let (bmin, bmax) = matched.iter().fold((i32::MAX, i32::MIN), |(lo, hi), c| (lo.min(c.1), hi.max(c.1)));
@@ -657,11 +719,13 @@ pub fn fit_lattice(
                 }
             }
         }
-        let mut taken: HashMap<usize, (i32, i32, f64)> = HashMap::new();
+        // Which cell each opening went to and how far off (flat tables: thousands of cells a pass).
+        let mut taken: Vec<Option<(i32, i32, f64)>> = vec![None; openings_px.len()];
+        let cell_index = |a: i32, b: i32| (b - b0) as usize * na + (a - a0) as usize;
         let mut predicted = Vec::new();
         for a in amin - m..=amax + m {
             for b in bmin - m..=bmax + m {
-                if steps[(b - b0) as usize * na + (a - a0) as usize] == u8::MAX {
+                if steps[cell_index(a, b)] == u8::MAX {
                     continue;
                 }
                 let Some(px) = at(a, b) else { continue };
@@ -673,8 +737,8 @@ pub fn fit_lattice(
                 let found = buckets.nearest(openings_px, &px, options.match_share * local);
                 if let Some(i) = found {
                     let d = (openings_px[i] - px).norm();
-                    if taken.get(&i).is_none_or(|&(_, _, bd)| d < bd) {
-                        if let Some((pa, pb, _)) = taken.insert(i, (a, b, d)) {
+                    if taken[i].is_none_or(|(_, _, bd)| d < bd) {
+                        if let Some((pa, pb, _)) = taken[i].replace((a, b, d)) {
                             predicted.push((pa, pb, None));
                         }
                         predicted.push((a, b, Some(i)));
@@ -687,17 +751,21 @@ pub fn fit_lattice(
         // An opening keeps only the cell nearest it; a cell that lost it is unmatched.
         let mut next = Vec::new();
         unmatched.clear();
-        let holding: std::collections::HashSet<(i32, i32)> = taken.values().map(|&(a, b, _)| (a, b)).collect();
-        let mut seen_cells = std::collections::HashSet::new();
+        let mut holding = vec![false; na * nb];
+        for &(a, b, _) in taken.iter().flatten() {
+            holding[cell_index(a, b)] = true;
+        }
+        let mut seen_cells = vec![false; na * nb];
         for (a, b, opening) in predicted {
+            let k = cell_index(a, b);
             match opening {
-                Some(i) if taken.get(&i).is_some_and(|&(ta, tb, _)| (ta, tb) == (a, b)) => {
-                    if seen_cells.insert((a, b)) {
+                Some(i) if taken[i].is_some_and(|(ta, tb, _)| (ta, tb) == (a, b)) => {
+                    if !std::mem::replace(&mut seen_cells[k], true) {
                         next.push((a, b, i));
                     }
                 }
                 _ => {
-                    if !holding.contains(&(a, b)) && seen_cells.insert((a, b)) {
+                    if !holding[k] && !std::mem::replace(&mut seen_cells[k], true) {
                         if let Some(px) = at(a, b) {
                             unmatched.push((a, b, px));
                         }
@@ -707,9 +775,15 @@ pub fn fit_lattice(
         }
         next.sort_unstable();
         matched = next;
-        let world: Vec<Point3<f64>> = matched.iter().map(|&(a, b, _)| plane(a, b)).collect();
-        let pixels: Vec<Point2<f64>> = matched.iter().map(|&(_, _, i)| openings_px[i]).collect();
+        // The passes' fits only carry the prediction on: openings spread over the matched
+        // ones; the last fit is to every opening.
+        let spread = (matched.len() / PASS_FIT_OPENINGS).max(1);
+        let world: Vec<Point3<f64>> = matched.iter().step_by(spread).map(|&(a, b, _)| plane(a, b)).collect();
+        let pixels: Vec<Point2<f64>> = matched.iter().step_by(spread).map(|&(_, _, i)| openings_px[i]).collect();
         solution = refine_pose(camera, &world, &pixels, pose, &robust)?;
+        if pass >= 1 && matched.len() <= before + (before / 100).max(3) {
+            break;
+        }
     }
     // An opening far off its cell after the fit is something else that looks like one (a
     // probe guide seen end on, a hose's dark edge): it leaves the fit, and its cell is unmatched.
@@ -718,17 +792,15 @@ pub fn fit_lattice(
     let (kept, dropped): (Vec<Matched>, Vec<Matched>) = matched.iter().partition(|&&(a, b, i)| {
         camera.project(&pose.transform(&plane(a, b))).is_ok_and(|px| (px - openings_px[i]).norm() <= limit)
     });
-    if !dropped.is_empty() {
-        for &(a, b, _) in &dropped {
-            if let Ok(px) = camera.project(&pose.transform(&plane(a, b))) {
-                unmatched.push((a, b, px));
-            }
+    for &(a, b, _) in &dropped {
+        if let Ok(px) = camera.project(&pose.transform(&plane(a, b))) {
+            unmatched.push((a, b, px));
         }
-        matched = kept;
-        let world: Vec<Point3<f64>> = matched.iter().map(|&(a, b, _)| plane(a, b)).collect();
-        let pixels: Vec<Point2<f64>> = matched.iter().map(|&(_, _, i)| openings_px[i]).collect();
-        solution = refine_pose(camera, &world, &pixels, pose, &robust)?;
     }
+    matched = kept;
+    let world: Vec<Point3<f64>> = matched.iter().map(|&(a, b, _)| plane(a, b)).collect();
+    let pixels: Vec<Point2<f64>> = matched.iter().map(|&(_, _, i)| openings_px[i]).collect();
+    solution = refine_pose(camera, &world, &pixels, pose, &robust)?;
     unmatched.sort_by_key(|&(a, b, _)| (a, b));
     let covariance = solution.covariance(1.0);
     Ok(LatticeFit {
@@ -741,6 +813,14 @@ pub fn fit_lattice(
         covariance,
     })
 }
+
+/// At most this many passes predict the cells around the matched ones.
+const MAX_PREDICTION_PASSES: usize = 8;
+
+/// How many of the grown region's openings the first pose is fitted to.
+const FIRST_FIT_OPENINGS: usize = 600;
+/// How many of the matched openings each prediction pass's fit takes.
+const PASS_FIT_OPENINGS: usize = 1500;
 
 /// The median distance from an opening to its nearest neighbour, px.
 fn typical_spacing(points: &[Point2<f64>]) -> Result<f64, GeometryError> {
@@ -755,14 +835,17 @@ fn typical_spacing(points: &[Point2<f64>]) -> Result<f64, GeometryError> {
     // past gaps.)
     let size = 2.0 * (area / points.len() as f64).sqrt().max(1.0);
     let buckets = Buckets::new(points, size);
-    let mut nearest: Vec<f64> = Vec::with_capacity(points.len());
-    for (i, p) in points.iter().enumerate() {
+    // A median over a thousand openings spread over the view says as much as over them all.
+    let sampled: Vec<usize> = (0..points.len()).step_by((points.len() / 1000).max(1)).collect();
+    let mut nearest: Vec<f64> = Vec::with_capacity(sampled.len());
+    for &i in &sampled {
+        let p = &points[i];
         let d = buckets.within(points, p, size, i).iter().map(|&j| (points[j] - p).norm()).fold(f64::INFINITY, f64::min);
         if d.is_finite() {
             nearest.push(d);
         }
     }
-    if nearest.len() < points.len() / 2 {
+    if nearest.len() < sampled.len() / 2 {
         return Err(GeometryError::Invalid("the openings do not stand in a lattice (most have no near neighbour)".into()));
     }
     nearest.sort_by(f64::total_cmp);
@@ -1051,6 +1134,73 @@ mod tests {
         let centre = pose.inverse().translation;
         let truth_centre = truth_pose.inverse().translation;
         assert!((centre - truth_centre).norm() < 2.0, "camera at {centre:?}, truly {truth_centre:?}");
+    }
+
+    /// The search's bounds, its order and its cores change nothing: its best two are those of
+    /// counting every placement over every cell.
+    #[test]
+    fn the_search_finds_the_best_two_of_counting_every_placement_in_full() {
+        let mut lattice = hualong_one();
+        for (row, col) in [(30, 40), (31, 77), (52, 101), (40, 60)] {
+            lattice.excluded.insert(TubeId { row, col });
+        }
+        let sheet = TubeSheet::Lattice(lattice);
+        let grid = SheetGrid::new(&sheet).unwrap();
+        // A view over the field's edge, in the lattice's own frame: the sheet's cells around a
+        // tube five cells in from the edge, turned once, some read wrong (a cover, a glint).
+        let mut rows: Vec<i32> = grid.in_service.iter().map(|c| c.1).collect();
+        rows.sort_unstable();
+        let middle = rows[rows.len() / 2];
+        let true_anchor =
+            *grid.in_service.iter().find(|&&(a, b)| b == middle && grid.at(a - 5, b).is_none() && (-4..=0).all(|d| grid.at(a + d, b).is_some())).unwrap();
+        let turn = turns(grid.kind)[1];
+        let mut seen = Vec::new();
+        for a in -12..12 {
+            for b in -8..8 {
+                let (ta, tb) = turn_cell(&turn, a, b);
+                let cell = grid.at(true_anchor.0 + ta, true_anchor.1 + tb);
+                let mut what = match cell.map(|c| c.1) {
+                    None => CellSeen::Empty,
+                    Some(TubeStatus::Plugged) => CellSeen::Plugged,
+                    Some(TubeStatus::InService) => CellSeen::Open,
+                    Some(TubeStatus::Unusable) => continue,
+                };
+                if (a * 7 + b * 3).rem_euclid(23) == 0 {
+                    what = CellSeen::Empty;
+                }
+                seen.push(ObservedCell { a, b, seen: what });
+            }
+        }
+        let reg = register(&grid, &seen, &RegistrationRule::default()).unwrap();
+        // Every placement counted over every cell, the plain way.
+        let code_at = |leg: usize, x: i32, y: i32| -> u8 {
+            let (i, j) = (x - grid.min.0, y - grid.min.1);
+            if i < 0 || j < 0 || i as usize >= grid.size.0 || j as usize >= grid.size.1 {
+                return CODE_NONE;
+            }
+            grid.codes_seen_from[leg][j as usize * grid.size.0 + i as usize]
+        };
+        let mut counts: Vec<(u32, u8, (i32, i32))> = Vec::new();
+        for (k, m) in turns(grid.kind).iter().enumerate() {
+            for &anchor in &grid.in_service {
+                let leg = grid.legs[(anchor.1 - grid.min.1) as usize * grid.size.0 + (anchor.0 - grid.min.0) as usize] as usize;
+                let n = seen
+                    .iter()
+                    .filter(|c| {
+                        let (ta, tb) = turn_cell(m, c.a, c.b);
+                        code_at(leg, anchor.0 + ta, anchor.1 + tb) != explaining_code(c.seen)
+                    })
+                    .count() as u32;
+                counts.push((n, k as u8, anchor));
+            }
+        }
+        counts.sort_unstable();
+        assert_eq!(reg.best.mismatches, counts[0].0, "{:?} vs {:?}", reg.best, counts[0]);
+        assert_eq!(reg.runner_up.map(|r| r.mismatches), Some(counts[1].0), "{:?} vs {:?}", reg.runner_up, counts[1]);
+        if counts[0].0 < counts[1].0 {
+            assert_eq!((reg.best.turn, reg.best.anchor), (counts[0].1, counts[0].2));
+        }
+        assert_eq!((reg.best.turn, reg.best.anchor), (1, true_anchor), "{:?}", reg.best);
     }
 
     /// The camera is in one leg's chamber: the divider plate hides the other leg, whose cells

@@ -50,12 +50,7 @@ fn register(sim: &Simulator, core: &SheetCore, index: u32) -> (SheetOutcome, Pos
 
 /// The tube the true camera sees at a pixel (the ray through it meets the sheet).
 fn true_tube(truth: &Pose, camera: &CameraModel, px: &Point2<f64>) -> Option<sgloc_geometry::TubeId> {
-    let ray = camera.back_project(px).ok()?;
-    let world_from_camera = truth.inverse();
-    let origin = world_from_camera.translation;
-    let direction = world_from_camera.rotation * ray;
-    let t = -origin.z / direction.z;
-    let hit = origin + direction * t;
+    let hit = sgloc_geometry::pose::pixel_on_plane(camera, truth, px, 0.0).ok()?;
     hualong_one().without_exclusions().snap(&Point2::new(hit.x, hit.y)).filter(|s| s.distance_mm < 6.0).map(|s| s.tube)
 }
 
@@ -221,6 +216,15 @@ fn one_scene() {
     }
     let fit = outcome.fit.as_ref();
     eprintln!("{} openings; fit {:?}; {ms:.0} ms", outcome.openings_px.len(), fit.map(|f| (f.matched.len(), f.rms_px)));
+    let t = outcome.timings;
+    let step_ms = |ns: u64| ns as f64 * 1e-6;
+    eprintln!(
+        "  openings {:.1} ms, lattice {:.1} ms, cells {:.1} ms, search {:.1} ms",
+        step_ms(t.openings_ns),
+        step_ms(t.lattice_ns),
+        step_ms(t.cells_ns),
+        step_ms(t.search_ns)
+    );
     if let (Some(fit), Some(reg)) = (fit, outcome.registration.as_ref()) {
         eprintln!("state {:?}, informative {}, best {:?}, runner-up {:?}", outcome.state, reg.informative_cells, reg.best, reg.runner_up);
         let wrong = fit

@@ -118,60 +118,91 @@ impl Blob {
 }
 
 /// Finds the openings: an adaptive threshold (dark on its window's mean), connected
-/// components, round ones of the typical size kept, each centred on its darkness.
+/// components, round ones of the typical size kept, each centred on its darkness at full
+/// resolution. The blobs are found on the frame reduced as far as the openings stay
+/// `DETECT_MIN_PX` across (a quarter of the pixels at half size): the threshold and the
+/// components are most of the stage's time, and the centre comes from the full frame anyway.
 pub fn find_openings(image: &Mat, settings: &OpeningSettings) -> Result<Openings> {
     let view = GrayView::of(image)?;
     let median = median_level(&view);
     let c = (settings.contrast * median).max(2.0);
-    let (window, blobs, diameter) = if settings.window_px > 0 {
+    let min_area_at = |scale: i32| (settings.min_area_px / (scale * scale) as u32).max(4);
+    let reduce = |from: &Mat| -> Result<Mat> {
+        let mut to = Mat::default();
+        opencv::imgproc::resize(from, &mut to, opencv::core::Size::new(0, 0), 0.5, 0.5, opencv::imgproc::INTER_AREA)?;
+        Ok(to)
+    };
+    // (scale, blobs at that scale, the openings' diameter in full-frame px)
+    let (window, scale, blobs, diameter) = if settings.window_px > 0 {
         let window = settings.window_px as i32 | 1;
         let blobs = threshold_blobs(image, window, c)?;
         let d = round_blobs(&blobs, settings.min_area_px).map(|(_, d)| d);
-        (window, blobs, d)
+        (window, 1, blobs, d)
     } else {
-        // The openings' size first: at full resolution (8 to 40 px across) and on the frame
-        // reduced four times (40 px and more: a close camera or a long lens); the scale with
-        // more round blobs says. Then the threshold's window is three openings across.
-        let full = threshold_blobs(image, 31, c)?;
-        let mut reduced = Mat::default();
-        opencv::imgproc::resize(image, &mut reduced, opencv::core::Size::new(0, 0), 0.25, 0.25, opencv::imgproc::INTER_AREA)?;
-        let small = threshold_blobs(&reduced, 31, c)?;
-        let at_full = round_blobs(&full, settings.min_area_px);
-        let at_quarter = round_blobs(&small, settings.min_area_px).map(|(n, d)| (n, 4.0 * d)).filter(|(_, d)| *d > 40.0);
-        let d = match (at_full, at_quarter) {
+        // The openings' size first, on the frame at half size (8 to 40 px across at full
+        // resolution) and at a quarter (40 px and more: a close camera or a long lens); the
+        // scale with more round blobs says. Then the threshold's window is three openings
+        // across, at the coarsest scale where an opening is still `DETECT_MIN_PX` across.
+        let half = reduce(image)?;
+        let quarter = reduce(&half)?;
+        let at_half_blobs = threshold_blobs(&half, PROBE_WINDOW_PX, c)?;
+        let at_quarter_blobs = threshold_blobs(&quarter, PROBE_WINDOW_PX, c)?;
+        let at_half = round_blobs(&at_half_blobs, min_area_at(2)).map(|(n, d)| (n, 2.0 * d));
+        let at_quarter = round_blobs(&at_quarter_blobs, min_area_at(4)).map(|(n, d)| (n, 4.0 * d)).filter(|(_, d)| *d > 40.0);
+        let d = match (at_half, at_quarter) {
             (Some((n, d)), Some((m, e))) => Some(if m > n { e } else { d }),
             (Some((_, d)), None) | (None, Some((_, d))) => Some(d),
             (None, None) => None,
         };
         match d {
             Some(d) => {
-                let window = ((3.0 * d).round() as i32).clamp(11, 401) | 1;
-                // The first pass's window serves from two thirds to one and a half of it.
-                let blobs = if !(21..=47).contains(&window) || at_full.is_none() { threshold_blobs(image, window, c)? } else { full };
-                let d = round_blobs(&blobs, settings.min_area_px).map(|(_, d)| d);
-                (window, blobs, d)
+                let scale = [(4, DETECT_MIN_PX[0]), (2, DETECT_MIN_PX[1])].into_iter().find(|&(s, min)| d / f64::from(s) >= min).map_or(1, |(s, _)| s);
+                let window = ((3.0 * d / f64::from(scale)).round() as i32).clamp(11, 401) | 1;
+                // The probe's window serves from two thirds to one and a half of it.
+                let reusable = (19..=47).contains(&window);
+                let blobs = match scale {
+                    4 if reusable && at_quarter.is_some() => at_quarter_blobs,
+                    4 => threshold_blobs(&quarter, window, c)?,
+                    2 if reusable && at_half.is_some() => at_half_blobs,
+                    2 => threshold_blobs(&half, window, c)?,
+                    _ => threshold_blobs(image, window, c)?,
+                };
+                let d = round_blobs(&blobs, min_area_at(scale)).map(|(_, d)| f64::from(scale) * d);
+                (window, scale, blobs, d)
             }
-            None => (31, full, None),
+            None => (PROBE_WINDOW_PX, 2, at_half_blobs, None),
         }
     };
     let Some(d) = diameter else { return Ok(Openings { centres_px: Vec::new(), diameter_px: 0.0, window_px: window }) };
-    let typical_area = std::f64::consts::FRAC_PI_4 * d * d;
+    // At the detection scale from here.
+    let ds = d / f64::from(scale);
+    let typical_area = std::f64::consts::FRAC_PI_4 * ds * ds;
+    let (width, height) = ((view.width as i32 + scale - 1) / scale, (view.height as i32 + scale - 1) / scale);
     let mut centres = Vec::new();
     for b in &blobs {
         let area = f64::from(b.area);
-        if b.area < settings.min_area_px as i32 || area < 0.3 * typical_area || area > 2.5 * typical_area || !b.is_round() {
+        if b.area < min_area_at(scale) as i32 || area < 0.3 * typical_area || area > 2.5 * typical_area || !b.is_round() {
             continue;
         }
         // Not cut by the image's edge.
-        if b.x <= 1 || b.y <= 1 || b.x + b.w >= view.width as i32 - 1 || b.y + b.h >= view.height as i32 - 1 {
+        if b.x <= 1 || b.y <= 1 || b.x + b.w >= width - 1 || b.y + b.h >= height - 1 {
             continue;
         }
-        if let Some(p) = dark_centroid(&view, b) {
+        // The box at full resolution, grown past what the reduction blurred.
+        let full = Blob { x: b.x * scale, y: b.y * scale, w: b.w * scale, h: b.h * scale, area: b.area * scale * scale };
+        if let Some(p) = dark_centroid(&view, &full, 1 + scale) {
             centres.push(p);
         }
     }
-    Ok(Openings { centres_px: centres, diameter_px: d, window_px: window })
+    Ok(Openings { centres_px: centres, diameter_px: d, window_px: window * scale })
 }
+
+/// The threshold's window while the openings' size is not known yet, px.
+const PROBE_WINDOW_PX: i32 = 31;
+/// The openings are found at the coarsest scale where they are at least this many px across
+/// (at a quarter, at half size): at a quarter, a bore's blob loses the droplets and weld
+/// crowns beside it to the reduction's blur only when it is large.
+const DETECT_MIN_PX: [f64; 2] = [10.0, 6.0];
 
 fn median_level(view: &GrayView) -> f64 {
     let mut histogram = [0u64; 256];
@@ -204,18 +235,22 @@ fn threshold_blobs(image: &Mat, window: i32, c: f64) -> Result<Vec<Blob>> {
     )?;
     let (mut labels, mut stats, mut centroids) = (Mat::default(), Mat::default(), Mat::default());
     let n = opencv::imgproc::connected_components_with_stats(&binary, &mut labels, &mut stats, &mut centroids, 8, opencv::core::CV_32S)?;
-    let mut out = Vec::with_capacity(n as usize);
-    for i in 1..n {
-        let at = |k: i32| stats.at_2d::<i32>(i, k).copied();
-        out.push(Blob {
-            x: at(opencv::imgproc::CC_STAT_LEFT)?,
-            y: at(opencv::imgproc::CC_STAT_TOP)?,
-            w: at(opencv::imgproc::CC_STAT_WIDTH)?,
-            h: at(opencv::imgproc::CC_STAT_HEIGHT)?,
-            area: at(opencv::imgproc::CC_STAT_AREA)?,
-        });
-    }
-    Ok(out)
+    // One row of CC_STAT_MAX values per component, the background first.
+    let columns = opencv::imgproc::CC_STAT_MAX as usize;
+    let table = stats.data_typed::<i32>()?;
+    anyhow::ensure!(table.len() >= n as usize * columns, "connected components: {} stats for {n} components", table.len());
+    Ok(table
+        .chunks_exact(columns)
+        .take(n as usize)
+        .skip(1)
+        .map(|row| Blob {
+            x: row[opencv::imgproc::CC_STAT_LEFT as usize],
+            y: row[opencv::imgproc::CC_STAT_TOP as usize],
+            w: row[opencv::imgproc::CC_STAT_WIDTH as usize],
+            h: row[opencv::imgproc::CC_STAT_HEIGHT as usize],
+            area: row[opencv::imgproc::CC_STAT_AREA as usize],
+        })
+        .collect())
 }
 
 /// How many round blobs there are and their median diameter, px (`None`: too few to say).
@@ -229,11 +264,11 @@ fn round_blobs(blobs: &[Blob], min_area: u32) -> Option<(usize, f64)> {
 }
 
 /// The centre of a blob's darkness below the level around it: each pixel of its box (grown by
-/// two) weighs by how much darker it is than the box's border, so an edge pixel counts by the
-/// share of the bore it holds.
-fn dark_centroid(view: &GrayView, b: &Blob) -> Option<Point2<f64>> {
-    let (x0, y0) = ((b.x - 2).max(0) as usize, (b.y - 2).max(0) as usize);
-    let (x1, y1) = (((b.x + b.w + 2) as usize).min(view.width), ((b.y + b.h + 2) as usize).min(view.height));
+/// `grow`) weighs by how much darker it is than the box's border, so an edge pixel counts by
+/// the share of the bore it holds.
+fn dark_centroid(view: &GrayView, b: &Blob, grow: i32) -> Option<Point2<f64>> {
+    let (x0, y0) = ((b.x - grow).max(0) as usize, (b.y - grow).max(0) as usize);
+    let (x1, y1) = (((b.x + b.w + grow) as usize).min(view.width), ((b.y + b.h + grow) as usize).min(view.height));
     let p = |x: usize, y: usize| f64::from(view.data[y * view.stride + x]);
     let mut border = 0.0;
     let mut count = 0.0;
