@@ -479,9 +479,14 @@ impl ExtrinsicsCore {
     /// The sheet's `camera_from_world` for frame `sequence`, when its registration is absolute,
     /// from a frame at most `SHEET_FIX_FRAMES` away and not before the last camera move.
     fn sheet_pose_for(&self, sequence: u64) -> Option<&Pose> {
-        let fix = self.sheet_fix.as_ref().filter(|f| f.state == SheetState::Absolute)?;
-        let fresh = fix.sequence.abs_diff(sequence) <= SHEET_FIX_FRAMES && self.moved_at.is_none_or(|m| fix.sequence >= m);
-        fresh.then_some(&fix.camera_from_world)
+        self.fresh_sheet_fix(sequence).filter(|f| f.state == SheetState::Absolute).map(|f| &f.camera_from_world)
+    }
+
+    /// The sheet's latest registration when it is of a frame at most `SHEET_FIX_FRAMES` from
+    /// frame `sequence` and not from before the last camera move: what checks that frame (its
+    /// claws, an install on it).
+    fn fresh_sheet_fix(&self, sequence: u64) -> Option<&SheetFix> {
+        self.sheet_fix.as_ref().filter(|f| f.sequence.abs_diff(sequence) <= SHEET_FIX_FRAMES && self.moved_at.is_none_or(|m| f.sequence >= m))
     }
 
     /// Where the extrinsics in force put the claw of a marker, mm.
@@ -697,7 +702,7 @@ impl ExtrinsicsCore {
             &self.camera,
             &self.robot,
             &self.sheet,
-            self.sheet_fix.as_ref(),
+            self.fresh_sheet_fix(sequence),
             pending,
             &input.markers,
             anchored,
@@ -1348,6 +1353,13 @@ mod tests {
         let out = ext.frame(&input(0, seen.clone(), vec![]));
         assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Verified as u32));
         assert!(ext.current().is_some());
+        // A registration of a frame long before the install's is no check of it (the stage
+        // waits for the sheet's view of the install's frame): the entry stands, unverified.
+        let mut ext = core(true);
+        ext.set_sheet(fix);
+        ext.set_install(moved(&INSTALL, 1, 0)).unwrap();
+        let out = ext.frame(&input(SHEET_FIX_FRAMES + 10, seen.clone(), vec![]));
+        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Unverified as u32));
         // Only relative: the entry stands, unverified.
         let mut ext = core(true);
         ext.set_sheet(sheet_fix(truth_pose(0.0), SheetState::Relative));

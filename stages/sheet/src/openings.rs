@@ -188,9 +188,14 @@ pub fn find_openings(image: &Mat, settings: &OpeningSettings) -> Result<Openings
         if b.x <= 1 || b.y <= 1 || b.x + b.w >= width - 1 || b.y + b.h >= height - 1 {
             continue;
         }
-        // The box at full resolution, grown past what the reduction blurred.
+        // The box at full resolution, grown past what the reduction blurred; then, about the
+        // centre it gives, a disc two pixels past the bore (the box's corners take in the weld
+        // crown's shading and the stains around the bore, and not symmetrically).
         let full = Blob { x: b.x * scale, y: b.y * scale, w: b.w * scale, h: b.h * scale, area: b.area * scale * scale };
-        if let Some(p) = dark_centroid(&view, &full, 1 + scale) {
+        let Some((first, level)) = dark_centroid(&view, &full, 1 + scale) else { continue };
+        // The bore's radius from the blob's area, two pixels past it.
+        let radius = (f64::from(full.area) / std::f64::consts::PI).sqrt() + 2.0;
+        if let Some(p) = dark_centroid_in_disc(&view, &first, radius, level) {
             centres.push(p);
         }
     }
@@ -266,7 +271,7 @@ fn round_blobs(blobs: &[Blob], min_area: u32) -> Option<(usize, f64)> {
 /// The centre of a blob's darkness below the level around it: each pixel of its box (grown by
 /// `grow`) weighs by how much darker it is than the box's border, so an edge pixel counts by
 /// the share of the bore it holds.
-fn dark_centroid(view: &GrayView, b: &Blob, grow: i32) -> Option<Point2<f64>> {
+fn dark_centroid(view: &GrayView, b: &Blob, grow: i32) -> Option<(Point2<f64>, f64)> {
     let (x0, y0) = ((b.x - grow).max(0) as usize, (b.y - grow).max(0) as usize);
     let (x1, y1) = (((b.x + b.w + grow) as usize).min(view.width), ((b.y + b.h + grow) as usize).min(view.height));
     let p = |x: usize, y: usize| f64::from(view.data[y * view.stride + x]);
@@ -285,6 +290,28 @@ fn dark_centroid(view: &GrayView, b: &Blob, grow: i32) -> Option<Point2<f64>> {
     for y in y0..y1 {
         for x in x0..x1 {
             let w = (level - p(x, y)).max(0.0);
+            sw += w;
+            sx += w * x as f64;
+            sy += w * y as f64;
+        }
+    }
+    (sw > 0.0).then(|| (Point2::new(sx / sw, sy / sw), level))
+}
+
+/// The centre of the darkness below `level` within `radius` of `around` (the pixels whose
+/// centres are within it): a window as symmetric about the bore as the first centre is near it.
+fn dark_centroid_in_disc(view: &GrayView, around: &Point2<f64>, radius: f64, level: f64) -> Option<Point2<f64>> {
+    let (x0, y0) = ((around.x - radius).floor().max(0.0) as usize, (around.y - radius).floor().max(0.0) as usize);
+    let (x1, y1) = (((around.x + radius).ceil() as usize + 1).min(view.width), ((around.y + radius).ceil() as usize + 1).min(view.height));
+    let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for y in y0..y1 {
+        let dy = y as f64 - around.y;
+        for x in x0..x1 {
+            let dx = x as f64 - around.x;
+            if dx * dx + dy * dy > radius * radius {
+                continue;
+            }
+            let w = (level - f64::from(view.data[y * view.stride + x])).max(0.0);
             sw += w;
             sx += w * x as f64;
             sy += w * y as f64;
