@@ -611,13 +611,18 @@ fn viewer_streams_every_stage_live_beside_the_files() {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let dir = scratch("loc", "viewer");
     let saved = dir.join("viewer.rrd");
-    let mut server = Command::new("rerun")
-        .args(["--port", &port.to_string(), "--save"])
-        .arg(&saved)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("the rerun CLI (pip install rerun-sdk==0.36.3)");
+    let mut server = Command::new("rerun");
+    server.args(["--port", &port.to_string(), "--save"]).arg(&saved).stdout(Stdio::null()).stderr(Stdio::null());
+    // A test run started in the background of a shell ignores SIGINT, and so would the server
+    // (it then installs no handler of its own): it stops on SIGINT as under a terminal.
+    // Safety: only async-signal-safe calls between fork and exec.
+    unsafe {
+        std::os::unix::process::CommandExt::pre_exec(&mut server, || {
+            libc::signal(libc::SIGINT, libc::SIG_DFL);
+            Ok(())
+        });
+    }
+    let mut server = server.spawn().expect("the rerun CLI (pip install rerun-sdk==0.36.3)");
     let started = Instant::now();
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
         assert!(started.elapsed() < Duration::from_secs(20), "rerun did not listen on {port}");
@@ -634,7 +639,14 @@ fn viewer_streams_every_stage_live_beside_the_files() {
     let out = finish(child, Duration::from_secs(600));
     assert!(out.stderr.contains("streaming every stage to the Rerun viewer"), "{}", out.stderr);
     unsafe { libc::kill(server.id() as i32, libc::SIGINT) };
-    let _ = server.wait();
+    let asked = Instant::now();
+    while server.try_wait().unwrap().is_none() {
+        if asked.elapsed() > Duration::from_secs(60) {
+            let _ = server.kill();
+            panic!("the rerun server did not stop within 60 s of SIGINT");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
     // The files are written as before, and the viewer got every stage's data.
     assert_eq!(summary(&dir, "viewer")["claws"]["in_true_tube"], 12);
     let entities = ["/camera/image", "/world/claws/estimates", "/world/claws/snapped", "/world/robot/body", "/score/claw1/error_mm"];
