@@ -307,11 +307,8 @@ fn sheet_timing(options: &BenchOptions, scenario: &Path, camera: &Path, play_len
     if !config.stages.contains_key("sheet") {
         return Ok(None);
     }
-    let params: sgloc_sheet::SheetParams = config.stage_params("sheet").map_err(|e| anyhow::anyhow!("{e}"))?;
-    let sheet = config.site.sheet(&config).map_err(|(f, e)| anyhow::anyhow!("{}: {f}: {e}", config.path.display()))?;
-    let grid = sgloc_geometry::registration::SheetGrid::new(&sheet).map_err(|e| anyhow::anyhow!("the site's sheet: {e}"))?;
     let model = sgloc_geometry::CameraModel::load(camera).map_err(|e| anyhow::anyhow!("{}: {e}", camera.display()))?;
-    let core = sgloc_sheet::SheetCore::new(model, grid, params);
+    let core = sgloc_sheet::core_from_config(&config, model)?;
     let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
     let (mut total, mut steps) = (Vec::new(), [Vec::new(), Vec::new(), Vec::new(), Vec::new()]);
     let mut states: BTreeMap<String, u32> = BTreeMap::new();

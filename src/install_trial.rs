@@ -13,7 +13,6 @@ use serde::Serialize;
 use sgloc_extrinsics::core::{ExtrinsicsCore, FrameInput};
 use sgloc_extrinsics::install::SheetFix;
 use sgloc_extrinsics::ExtrinsicsParams;
-use sgloc_geometry::registration::SheetGrid;
 use sgloc_geometry::{CameraModel, TubeId};
 use sgloc_msgs::{InstallVerdict, SheetState};
 use sgloc_runtime::PipelineConfig;
@@ -124,7 +123,6 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
     let sheet = config.site.sheet(&config).map_err(field)?;
     let robot = config.site.robot(&config).map_err(field)?;
     let ext_params: ExtrinsicsParams = config.stage_params("extrinsics").map_err(|e| anyhow!("{e}"))?;
-    let sheet_params: sgloc_sheet::SheetParams = config.stage_params("sheet").map_err(|e| anyhow!("{e}"))?;
     let mut detect_params: sgloc_detect::DetectParams = config.stage_params("detect").map_err(|e| anyhow!("{e}"))?;
     // One frame on its own: searched whole.
     detect_params.mode = sgloc_detect::DetectMode::Full;
@@ -141,7 +139,7 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
 
     let (outline_in_view, view_width_mm) = view_of_field(&cached.sim, &truth_pose);
     let hfov_deg = cached.sim.scenario().camera.hfov_deg;
-    let core = sgloc_sheet::SheetCore::new(camera.clone(), SheetGrid::new(&sheet).map_err(|e| anyhow!("the site's sheet: {e}"))?, sheet_params);
+    let core = sgloc_sheet::core_from_config(&config, camera.clone())?;
     let outcome = core.frame(&image)?;
     let fix = outcome.camera_from_world.map(|camera_from_world| SheetFix { camera_from_world, state: outcome.state, sequence: 0, capture_time_ns: 0 });
     let sheet_camera_error_mm =

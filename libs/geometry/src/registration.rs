@@ -668,9 +668,13 @@ pub fn fit_lattice(
     };
     // The first pose from openings spread over the grown region (a few hundred say as much
     // about it as thousands); every opening counts in the fits after it.
-    let spread = (matched.len() / FIRST_FIT_OPENINGS).max(1);
-    let world: Vec<Point3<f64>> = matched.iter().step_by(spread).map(|&(a, b, _)| plane(a, b)).collect();
-    let pixels: Vec<Point2<f64>> = matched.iter().step_by(spread).map(|&(_, _, i)| openings_px[i]).collect();
+    // Every `at_most`-th share of the matched openings, spread over them (sorted by cell): the
+    // sheet's points and their pixels.
+    let points = |matched: &[Matched], at_most: usize| -> (Vec<Point3<f64>>, Vec<Point2<f64>>) {
+        let every = (matched.len() / at_most).max(1);
+        matched.iter().step_by(every).map(|&(a, b, i)| (plane(a, b), openings_px[i])).unzip()
+    };
+    let (world, pixels) = points(&matched, FIRST_FIT_OPENINGS);
     let start = initial_pose(camera, &world, &pixels)?;
     let mut solution = refine_pose(camera, &world, &pixels, start, &robust)?;
     // Predict every cell around the grown region, match the openings the growth missed, and
@@ -686,6 +690,7 @@ pub fn fit_lattice(
         let m = options.margin_cells;
         let (a0, b0) = (amin - m, bmin - m);
         let (na, nb) = ((amax + m - a0 + 2) as usize, (bmax + m - b0 + 1) as usize);
+        let cell_index = |a: i32, b: i32| (b - b0) as usize * na + (a - a0) as usize;
         // Every cell's pixel once (one column more: a cell's spacing is to its neighbour).
         let projected: Vec<Option<Point2<f64>>> = (0..na * nb)
             .map(|k| {
@@ -693,17 +698,17 @@ pub fn fit_lattice(
                 camera.project(&pose.transform(&plane(a, b))).ok()
             })
             .collect();
-        let at = |a: i32, b: i32| projected[(b - b0) as usize * na + (a - a0) as usize];
+        let at = |a: i32, b: i32| projected[cell_index(a, b)];
         // How many cells each cell is from the nearest matched opening (up to the margin): only
         // cells near the openings are predicted, not the far side of the divider lane, which the
         // divider plate hides.
         let mut steps = vec![u8::MAX; na * nb];
         let mut front: VecDeque<(i32, i32)> = matched.iter().map(|&(a, b, _)| (a, b)).collect();
         for &(a, b) in &front {
-            steps[(b - b0) as usize * na + (a - a0) as usize] = 0;
+            steps[cell_index(a, b)] = 0;
         }
         while let Some((a, b)) = front.pop_front() {
-            let here = steps[(b - b0) as usize * na + (a - a0) as usize];
+            let here = steps[cell_index(a, b)];
             if i32::from(here) >= m {
                 continue;
             }
@@ -712,7 +717,7 @@ pub fn fit_lattice(
                 if x < a0 || y < b0 || x >= a0 + na as i32 - 1 || y >= b0 + nb as i32 {
                     continue;
                 }
-                let k = (y - b0) as usize * na + (x - a0) as usize;
+                let k = cell_index(x, y);
                 if steps[k] == u8::MAX {
                     steps[k] = here + 1;
                     front.push_back((x, y));
@@ -721,7 +726,6 @@ pub fn fit_lattice(
         }
         // Which cell each opening went to and how far off (flat tables: thousands of cells a pass).
         let mut taken: Vec<Option<(i32, i32, f64)>> = vec![None; openings_px.len()];
-        let cell_index = |a: i32, b: i32| (b - b0) as usize * na + (a - a0) as usize;
         let mut predicted = Vec::new();
         for a in amin - m..=amax + m {
             for b in bmin - m..=bmax + m {
@@ -777,9 +781,7 @@ pub fn fit_lattice(
         matched = next;
         // The passes' fits only carry the prediction on: openings spread over the matched
         // ones; the last fit is to every opening.
-        let spread = (matched.len() / PASS_FIT_OPENINGS).max(1);
-        let world: Vec<Point3<f64>> = matched.iter().step_by(spread).map(|&(a, b, _)| plane(a, b)).collect();
-        let pixels: Vec<Point2<f64>> = matched.iter().step_by(spread).map(|&(_, _, i)| openings_px[i]).collect();
+        let (world, pixels) = points(&matched, PASS_FIT_OPENINGS);
         solution = refine_pose(camera, &world, &pixels, pose, &robust)?;
         if pass >= 1 && matched.len() <= before + (before / 100).max(3) {
             break;
@@ -798,8 +800,7 @@ pub fn fit_lattice(
         }
     }
     matched = kept;
-    let world: Vec<Point3<f64>> = matched.iter().map(|&(a, b, _)| plane(a, b)).collect();
-    let pixels: Vec<Point2<f64>> = matched.iter().map(|&(_, _, i)| openings_px[i]).collect();
+    let (world, pixels) = points(&matched, usize::MAX);
     solution = refine_pose(camera, &world, &pixels, pose, &robust)?;
     unmatched.sort_by_key(|&(a, b, _)| (a, b));
     let covariance = solution.covariance(1.0);

@@ -352,6 +352,12 @@ const SHEET: Output<SheetRegistration> = Output::new("sheet");
 
 fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetGrid), (String, String)> {
     let camera = load_camera(config, "camera", &p.camera)?;
+    Ok((camera, site_grid(p, config)?))
+}
+
+/// The site's sheet as the search indexes it, with the settings checked against it; errors
+/// name the field.
+fn site_grid(p: &SheetParams, config: &PipelineConfig) -> Result<SheetGrid, (String, String)> {
     let sheet = config.site.sheet(config)?;
     let grid = SheetGrid::new(&sheet).map_err(|e| ("site.sheet".to_owned(), e.to_string()))?;
     for (field, v) in [("tube_inner_diameter_mm", p.tube_inner_diameter_mm), ("tube_outer_diameter_mm", p.tube_outer_diameter_mm)] {
@@ -377,7 +383,16 @@ fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetG
     if !(p.openings.contrast > 0.0 && p.openings.contrast < 1.0) {
         return Err(("openings.contrast".into(), "must be in (0, 1)".into()));
     }
-    Ok((camera, grid))
+    Ok(grid)
+}
+
+/// The sheet stage's core as pipeline file `config` declares it (its `[stages.sheet]` settings,
+/// the site's sheet), seeing through `camera`: for tools that run the core in their own
+/// process (an install trial, a bench) on the camera they calibrated.
+pub fn core_from_config(config: &PipelineConfig, camera: CameraModel) -> Result<SheetCore> {
+    let params: SheetParams = config.stage_params("sheet").map_err(|e| anyhow!("{e}"))?;
+    let grid = site_grid(&params, config).map_err(|(f, m)| anyhow!("{}: stages.sheet: {f}: {m}", config.path.display()))?;
+    Ok(SheetCore::new(camera, grid, params))
 }
 
 impl Stage for SheetStage {
