@@ -114,11 +114,52 @@ pub struct Scorer {
     #[serde(default)]
     pub sheet_states: BTreeMap<String, u32>,
     last_cycle_scored: Option<u32>,
-    /// The last cycle scored was on a frame where nothing showed any marker (a hose over them
-    /// all): seeing nothing was right there, so it is not scored again on a later frame.
+    /// What the frame the last cycle was scored on showed; whether a later frame may score it
+    /// again.
     #[serde(default)]
-    last_cycle_hidden: bool,
+    last_cycle_scored_on: ScoredOn,
     pub frames: u64,
+}
+
+/// What the frame a cycle was scored on showed.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum ScoredOn {
+    /// A claw snapped there: final.
+    #[default]
+    Seen,
+    /// The pipeline gave that frame no pose (a stage behind passed over it, or restarting):
+    /// the cycle is scored again on the next frame it did give one for.
+    Unprocessed,
+    /// The pipeline's frame, with every marker hidden in the truth (a hose over them all):
+    /// seeing nothing was right there, final.
+    Hidden,
+    /// The pipeline's frame, a marker in view and no claw snapped (the pipeline missed it):
+    /// scored again on a frame with a claw snapped.
+    Missed,
+}
+
+impl ScoredOn {
+    fn of(p: &Parts, truth: &GroundTruth, any_snapped: bool) -> Self {
+        if p.pose.is_none() {
+            Self::Unprocessed
+        } else if any_snapped {
+            Self::Seen
+        } else if truth.markers().iter().all(|m| m.visible == 0) {
+            Self::Hidden
+        } else {
+            Self::Missed
+        }
+    }
+
+    /// Whether a frame that showed `any_snapped` and has a pose or not scores the cycle again.
+    fn rescored_by(self, any_snapped: bool, has_pose: bool) -> bool {
+        match self {
+            Self::Seen | Self::Hidden => false,
+            Self::Unprocessed => has_pose,
+            Self::Missed => any_snapped,
+        }
+    }
 }
 
 /// From a claw's estimate (before snapping) to its true axis, mm.
@@ -179,20 +220,21 @@ impl Scorer {
         // tubes), scored against the truth of that frame.
         let settled = truth.phase == CrawlPhase::Settled as u32 && truth.cycle > 0;
         let any_snapped = p.snapped.as_ref().is_some_and(|s| s.claws().iter().any(|c| c.claw_flags & CLAW_SNAPPED != 0));
-        // The last cycle scored (`last_cycle_scored` is its number), if it had no claw snapped
-        // though a marker was in view (the pipeline missed it, not a cover).
-        let unseen_so_far = |cycle: u32| {
-            !self.last_cycle_hidden && self.cycles.last().is_some_and(|c| c.cycle == cycle && c.claws.iter().all(|k| k.tube.is_none()))
+        // The last cycle scored, if the frame it was scored on did not settle it (see
+        // `ScoredOn`) and this one does.
+        let open_last = |cycle: u32| {
+            self.cycles.last().is_some_and(|c| c.cycle == cycle)
+                && self.last_cycle_scored_on.rescored_by(any_snapped, p.pose.is_some())
         };
         let checked = p.snapped.as_ref().filter(|s| s.events & EVENT_CYCLE_COMPLETE != 0).map(|s| s.cycle);
-        let rescore = [settled.then_some(truth.cycle), checked].into_iter().flatten().find(|c| any_snapped && unseen_so_far(*c));
+        let rescore = [settled.then_some(truth.cycle), checked].into_iter().flatten().find(|c| open_last(*c));
         if rescore.is_some() {
             self.cycles.pop();
         }
         let scored = if settled && self.last_cycle_scored != Some(truth.cycle) { Some(truth.cycle) } else { rescore };
         if let Some(cycle) = scored {
             self.last_cycle_scored = Some(cycle);
-            self.last_cycle_hidden = truth.markers().iter().all(|m| m.visible == 0);
+            self.last_cycle_scored_on = ScoredOn::of(p, truth, any_snapped);
             errors.scored_cycle = Some(cycle);
             let mut claws = Vec::new();
             for t in truth.claws() {
@@ -653,5 +695,26 @@ mod tests {
         s.frame(0, &unseen_settled());
         s.frame(1, &moving_on);
         assert_eq!(s.cycles.iter().map(|c| (c.cycle, c.frame, c.claws[0].tube)).collect::<Vec<_>>(), [(1, 1, Some([5, 9]))]);
+    }
+
+    /// A covered cycle's settled frame the pipeline passed over (a stage behind: no pose for
+    /// it) is scored again on the next frame it processed, still covered: nothing snapped and
+    /// the kinematics' pose, not "missing"; the hose gone on the checked frame changes nothing.
+    #[test]
+    fn a_covered_cycle_on_a_frame_the_pipeline_passed_over_is_scored_on_the_next_it_processed() {
+        let mut s = Scorer::default();
+        let mut covered = unseen_settled();
+        covered.truth.as_mut().unwrap().markers[0].visible = 0;
+        let passed_over = Parts { truth: covered.truth, ..Default::default() };
+        s.frame(0, &passed_over);
+        assert_eq!((s.cycles.len(), s.cycles[0].pose_source.as_str()), (1, "missing"));
+        covered.pose.as_mut().unwrap().pose_source = PoseSource::KinematicsOnly as u32;
+        s.frame(1, &covered);
+        let mut moving_on = parts(2, CrawlPhase::BodyMove, 100.2, 9, 0);
+        moving_on.snapped.as_mut().unwrap().events = EVENT_CYCLE_COMPLETE;
+        moving_on.snapped.as_mut().unwrap().cycle = 1;
+        s.frame(2, &moving_on);
+        let scored: Vec<_> = s.cycles.iter().map(|c| (c.cycle, c.frame, c.claws[0].tube, c.pose_source.as_str())).collect();
+        assert_eq!(scored, [(1, 1, None, "kinematics_only")]);
     }
 }
