@@ -870,10 +870,6 @@ fn grow(
     spacing: f64,
     options: &LatticeOptions,
 ) -> Result<HashMap<(i32, i32), usize>, GeometryError> {
-    let step = match kind {
-        PitchKind::Triangular => std::f64::consts::FRAC_PI_3,
-        PitchKind::Square => std::f64::consts::FRAC_PI_2,
-    };
     let ring = neighbour_steps(kind).len();
     let centre = points.iter().fold(Vector2::zeros(), |s, p| s + p.coords) / points.len() as f64;
     let mut order: Vec<usize> = (0..points.len()).collect();
@@ -881,24 +877,7 @@ fn grow(
     // Try seeds from the middle outwards until one grows over most of the openings.
     let mut best: HashMap<(i32, i32), usize> = HashMap::new();
     for &seed in order.iter().take(40) {
-        let ns = buckets.within(points, &points[seed], 1.35 * spacing, seed);
-        if ns.len() != ring {
-            continue;
-        }
-        let vectors: Vec<Vector2<f64>> = ns.iter().map(|&j| points[j] - points[seed]).collect();
-        let angle = |d: &Vector2<f64>| d.y.atan2(d.x);
-        // e1: the neighbour nearest the image's +x; e2: the one nearest e1 turned by the
-        // lattice's step (the camera sees the sheet from the side its normal points away from,
-        // so the image keeps the sheet's sense of turning).
-        let e1 = *vectors.iter().min_by(|a, b| angle(a).abs().total_cmp(&angle(b).abs())).expect("a ring");
-        let target = angle(&e1) + step;
-        let e2 = *vectors
-            .iter()
-            .min_by(|a, b| {
-                let off = |d: &Vector2<f64>| (angle(d) - target + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-                off(a).abs().total_cmp(&off(b).abs())
-            })
-            .expect("a ring");
+        let Some([e1, e2]) = seed_basis(points, buckets, seed, ring, spacing) else { continue };
         let cells = grow_from(points, buckets, kind, seed, e1, e2, options.match_share);
         if cells.len() > best.len() {
             best = cells;
@@ -915,6 +894,35 @@ fn grow(
         )));
     }
     Ok(best)
+}
+
+/// The image's basis at `seed` from its ring of neighbours, or `None` where the ring is not a
+/// lattice's (a neighbour missing, a droplet beside it). The view may be oblique: the ring is an
+/// affine image of the lattice's, foreshortened up to half along one direction (so not every
+/// neighbour is within one spacing) but still the seed's `ring` nearest points, in opposite pairs.
+fn seed_basis(points: &[Point2<f64>], buckets: &Buckets, seed: usize, ring: usize, spacing: f64) -> Option<[Vector2<f64>; 2]> {
+    let here = points[seed];
+    let mut near: Vec<Vector2<f64>> = buckets.within(points, &here, 2.0 * spacing, seed).iter().map(|&j| points[j] - here).collect();
+    if near.len() < ring {
+        return None;
+    }
+    near.sort_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()));
+    near.truncate(ring);
+    if near[ring - 1].norm() > 2.0 * near[0].norm() {
+        return None;
+    }
+    // Each neighbour has its opposite (perspective makes them differ a little).
+    let paired = near.iter().all(|v| near.iter().any(|w| (v + w).norm() <= 0.2 * v.norm()));
+    if !paired {
+        return None;
+    }
+    // e1: the neighbour nearest the image's +x; e2: the next one turning the lattice's way (the
+    // camera sees the sheet from the side its normal points away from, so the image keeps the
+    // sheet's sense of turning, and an affine view keeps the ring's order).
+    let angle = |d: &Vector2<f64>| d.y.atan2(d.x);
+    near.sort_by(|a, b| angle(a).total_cmp(&angle(b)));
+    let first = (0..ring).min_by(|&i, &j| angle(&near[i]).abs().total_cmp(&angle(&near[j]).abs()))?;
+    Some([near[first], near[(first + 1) % ring]])
 }
 
 fn grow_from(
@@ -981,7 +989,7 @@ pub fn tube_at(grid: &SheetGrid, registration: &Registration, a: i32, b: i32) ->
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tubesheet::hualong_one;
+    use crate::tubesheet::{hualong_one, Lattice};
     use crate::Distortion;
 
     fn camera() -> CameraModel {
@@ -1135,6 +1143,42 @@ mod tests {
         let centre = pose.inverse().translation;
         let truth_centre = truth_pose.inverse().translation;
         assert!((centre - truth_centre).norm() < 2.0, "camera at {centre:?}, truly {truth_centre:?}");
+    }
+
+    /// A camera far off to the side, aimed across the field: the openings are foreshortened
+    /// by up to half along the view and span twice in spacing over the image, so a seed's ring is
+    /// not within one typical spacing. The lattice grows from an oblique ring all the same, on
+    /// either pitch, every opening in its true cell.
+    #[test]
+    fn an_oblique_view_grows_the_lattice_from_a_foreshortened_ring() {
+        for kind in [PitchKind::Triangular, PitchKind::Square] {
+            let sheet = TubeSheet::Lattice(Lattice { kind, ..hualong_one() });
+            // 0.6 m below (1400, 500), turned 55 degrees about the image's x axis: aimed 0.86 m
+            // along the sheet's y.
+            let tilt = Rotation3::from_axis_angle(&Vector3::x_axis(), -55f64.to_radians());
+            let rotation = tilt.inverse();
+            let pose = Pose { rotation, translation: -(rotation * Vector3::new(1400.0, 500.0, -600.0)) };
+            let (px, ids) = openings(&sheet, &pose);
+            // The ring of the opening nearest the openings' centre (where the seeds are) reaches
+            // well past the typical spacing.
+            let centre = px.iter().fold(Vector2::zeros(), |s, p| s + p.coords) / px.len() as f64;
+            let middle = (0..px.len()).min_by(|&i, &j| (px[i].coords - centre).norm().total_cmp(&(px[j].coords - centre).norm())).unwrap();
+            let mut ring: Vec<f64> = px.iter().map(|q| (q - px[middle]).norm()).filter(|d| *d > 0.0).collect();
+            ring.sort_by(f64::total_cmp);
+            let typical = typical_spacing(&px).unwrap();
+            assert!(ring[neighbour_steps(kind).len() - 1] > 1.4 * typical, "{kind:?}: the ring {:?}, typical {typical:.1} px", &ring[..8]);
+            let fit = fit_lattice(&camera(), kind, 25.0, &px, &LatticeOptions::default()).unwrap();
+            assert!(fit.matched.len() * 100 >= px.len() * 95, "{kind:?}: {} of {}", fit.matched.len(), px.len());
+            assert!(fit.rms_px < 0.05, "{kind:?}: {}", fit.rms_px);
+            // One cell per tube and one tube per cell: the fit's cells are the sheet's, moved.
+            let cell = |id: TubeId| sheet.tubes().iter().find(|t| t.id == id).map(|t| t.centre_mm).unwrap();
+            let (a0, b0, i0) = fit.matched[0];
+            for &(a, b, i) in fit.matched.iter().step_by(13) {
+                let step = fit.cell_mm(a, b) - fit.cell_mm(a0, b0);
+                let truth = cell(ids[i]) - cell(ids[i0]);
+                assert!((step.norm() - truth.norm()).abs() < 1e-6, "{kind:?}: cell ({a},{b})");
+            }
+        }
     }
 
     /// The search's bounds, its order and its cores change nothing: its best two are those of

@@ -48,11 +48,16 @@ fn register(sim: &Simulator, core: &SheetCore, index: u32) -> (SheetOutcome, Pos
     (outcome, Pose::from_rvec_tvec(Vector3::from(c.rvec), Vector3::from(c.tvec)), ms)
 }
 
-/// The tube the true camera sees at a pixel (the ray through it meets the sheet).
+/// The tube the true camera sees at a pixel (the ray through it meets the sheet within the
+/// bore: seen obliquely, the dark of a bore's centre lies off its axis at the face, towards the
+/// far wall).
 fn true_tube(truth: &Pose, camera: &CameraModel, px: &Point2<f64>) -> Option<sgloc_geometry::TubeId> {
     let hit = sgloc_geometry::pose::pixel_on_plane(camera, truth, px, 0.0).ok()?;
-    hualong_one().without_exclusions().snap(&Point2::new(hit.x, hit.y)).filter(|s| s.distance_mm < 6.0).map(|s| s.tube)
+    hualong_one().without_exclusions().snap(&Point2::new(hit.x, hit.y)).filter(|s| s.distance_mm < BORE_RADIUS_MM).map(|s| s.tube)
 }
+
+/// Hualong One's tube bore (15.46 mm across), mm.
+const BORE_RADIUS_MM: f64 = 15.46 / 2.0;
 
 #[test]
 fn the_default_scene_registers_absolutely_with_every_opening_in_its_true_tube() {
@@ -216,6 +221,9 @@ fn one_scene() {
     }
     let fit = outcome.fit.as_ref();
     eprintln!("{} openings; fit {:?}; {ms:.0} ms", outcome.openings_px.len(), fit.map(|f| (f.matched.len(), f.rms_px)));
+    if let Some(why) = &outcome.failure {
+        eprintln!("  failure: {why}");
+    }
     let t = outcome.timings;
     let step_ms = |ns: u64| ns as f64 * 1e-6;
     eprintln!(
@@ -233,6 +241,16 @@ fn one_scene() {
             .filter(|&&(a, b, i)| tube_at(core.grid(), reg, a, b).map(|t| t.0) != true_tube(&truth, &sim.session.world.camera.model, &outcome.openings_px[i]))
             .count();
         eprintln!("{wrong} of {} matched openings in a wrong tube", fit.matched.len());
+        if std::env::var("SGLOC_SHEET_VERBOSE").is_ok() {
+            for &(a, b, i) in &fit.matched {
+                let (got, want) = (tube_at(core.grid(), reg, a, b).map(|t| t.0), true_tube(&truth, &sim.session.world.camera.model, &outcome.openings_px[i]));
+                if got != want {
+                    let hit = sgloc_geometry::pose::pixel_on_plane(&sim.session.world.camera.model, &truth, &outcome.openings_px[i], 0.0).ok();
+                    let nearest = hit.and_then(|h| hualong_one().without_exclusions().snap(&Point2::new(h.x, h.y)));
+                    eprintln!("  cell ({a}, {b}) at {:?}: {got:?}, truly {want:?} (on the sheet at {hit:?}, the nearest tube {nearest:?})", outcome.openings_px[i]);
+                }
+            }
+        }
         // The cells the registered placement does not explain, by what was seen and what the
         // site has there (and where, with SGLOC_SHEET_VERBOSE).
         let mut tally = std::collections::BTreeMap::new();
