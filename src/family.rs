@@ -44,6 +44,8 @@ pub struct SurfaceRanges {
     pub gloss: Range,
     pub plug_albedo: Range,
     pub plug_gloss: Range,
+    /// How far the plugs' heads stand out of the sheet, mm ([0, 0] unless given: flush).
+    pub plug_proud_mm: Range,
 }
 
 /// The sheet: a tube map with a share of its tubes plugged (none by default: the layout).
@@ -144,7 +146,7 @@ impl Family {
     }
 
     fn validate(&self) -> Result<()> {
-        let ranges: [(&str, Range); 26] = [
+        let ranges: [(&str, Range); 27] = [
             ("camera.hfov_deg", self.camera.hfov_deg),
             ("camera.principal_offset_px", self.camera.principal_offset_px),
             ("camera.k1", self.camera.k1),
@@ -171,6 +173,7 @@ impl Family {
             ("surface.gloss", self.surface.gloss),
             ("surface.plug_albedo", self.surface.plug_albedo),
             ("surface.plug_gloss", self.surface.plug_gloss),
+            ("surface.plug_proud_mm", self.surface.plug_proud_mm),
         ];
         for (field, [lo, hi]) in ranges {
             if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
@@ -368,12 +371,15 @@ impl Family {
                 (uniform(&mut surface_rng, r.weld_crown_mm), uniform(&mut surface_rng, r.stain_contrast), uniform(&mut surface_rng, r.droplets_per_m2));
             let (gloss, plug_albedo, plug_gloss) =
                 (uniform(&mut surface_rng, r.gloss), uniform(&mut surface_rng, r.plug_albedo), uniform(&mut surface_rng, r.plug_gloss));
+            let seed = surface_rng.next_u64() % 1_000_000;
+            // Drawn after the rest (a family without it draws its sheets as before).
+            let proud = uniform(&mut surface_rng, r.plug_proud_mm);
+            let (proud_line, proud_text) = if proud > 0.0 { (format!("plug_proud_mm = {proud:.2}\n"), format!(", {proud:.1} mm proud")) } else { Default::default() };
             (
                 format!(
-                    "[sheet.surface]\nweld_crown_mm = {crown:.2}\nstain_contrast = {stains:.3}\ndroplets_per_m2 = {droplets:.0}\ngloss = {gloss:.3}\nplug_albedo = {plug_albedo:.3}\nplug_gloss = {plug_gloss:.3}\nseed = {}\n\n",
-                    surface_rng.next_u64() % 1_000_000
+                    "[sheet.surface]\nweld_crown_mm = {crown:.2}\nstain_contrast = {stains:.3}\ndroplets_per_m2 = {droplets:.0}\ngloss = {gloss:.3}\nplug_albedo = {plug_albedo:.3}\nplug_gloss = {plug_gloss:.3}\n{proud_line}seed = {seed}\n\n",
                 ),
-                format!(", sheet surface: crowns {crown:.1} mm, stains {stains:.2}, {droplets:.0} droplets/m2, gloss {gloss:.2}, plugs {plug_albedo:.2}/{plug_gloss:.2}"),
+                format!(", sheet surface: crowns {crown:.1} mm, stains {stains:.2}, {droplets:.0} droplets/m2, gloss {gloss:.2}, plugs {plug_albedo:.2}/{plug_gloss:.2}{proud_text}"),
             )
         } else {
             (String::new(), String::new())

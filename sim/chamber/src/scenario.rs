@@ -143,6 +143,9 @@ pub struct SurfaceSpec {
     /// A plug's albedo and glint: a plug standing proud of the sheet is bright machined metal.
     pub plug_albedo: f32,
     pub plug_gloss: f32,
+    /// How far a plug's head stands out of the sheet, mm (0: flush): seen off its axis, the
+    /// head moves off the bore's centre and its side shows.
+    pub plug_proud_mm: f64,
     /// Seeds the stains and droplets.
     pub seed: u64,
 }
@@ -160,6 +163,7 @@ impl Default for SurfaceSpec {
             gloss: 0.0,
             plug_albedo: crate::scene::albedo::PLUG,
             plug_gloss: 0.0,
+            plug_proud_mm: 0.0,
             seed: 0,
         }
     }
@@ -171,7 +175,9 @@ const DROPLET_CELL_MM: f64 = 20.0;
 impl SurfaceSpec {
     /// A number that changes with anything that changes how the surface looks.
     pub fn key(&self) -> u64 {
-        crate::rng::hash(&[
+        // A flush plug keeps the key a sheet had before plugs could stand proud.
+        let proud = (self.plug_proud_mm > 0.0).then(|| self.plug_proud_mm.to_bits());
+        let fields = [
             self.weld_crown_mm.to_bits(),
             u64::from(self.weld_crown_albedo.to_bits()),
             self.stain_contrast.to_bits(),
@@ -184,7 +190,8 @@ impl SurfaceSpec {
             u64::from(self.plug_albedo.to_bits()),
             u64::from(self.plug_gloss.to_bits()),
             self.seed,
-        ])
+        ];
+        crate::rng::hash(&fields.into_iter().chain(proud).collect::<Vec<u64>>())
     }
 
     /// The cladding's albedo at `p` over its clean albedo: smooth value noise (bilinear over a
@@ -232,6 +239,7 @@ impl SurfaceSpec {
         field("droplets_per_m2", self.droplets_per_m2 >= 0.0 && self.droplets_per_m2 <= 2500.0, "must be within 0..=2500 (one a 20 mm cell)")?;
         let [lo, hi] = self.droplet_radius_mm;
         field("droplet_radius_mm", lo > 0.0 && lo <= hi && hi <= 8.0, "must be [lo, hi] with 0 < lo <= hi <= 8 mm")?;
+        field("plug_proud_mm", (0.0..=20.0).contains(&self.plug_proud_mm), "must be within 0..=20 mm")?;
         for (name, v) in [("weld_crown_albedo", self.weld_crown_albedo), ("plug_albedo", self.plug_albedo)] {
             field(name, (0.0..=1.0).contains(&v), "must be within 0..=1")?;
         }

@@ -6,7 +6,7 @@
 
 use crate::plan::{FrameState, MarkerPlacement, Session};
 use crate::world::TrueSheet;
-use nalgebra::{Point2, Point3, Vector3};
+use nalgebra::{Point2, Point3, Vector2, Vector3};
 use sgloc_geometry::tubesheet::TubeId;
 
 /// What a ray hit.
@@ -414,9 +414,39 @@ impl Chamber {
         let p = o + d * t;
         Some(match surface {
             Surface::Bowl => Hit { t, id: id(4, 0, 0), albedo: albedo::BOWL, point: p, normal: (centre - p).normalize(), gloss: 0.0 },
-            Surface::Sheet => self.sheet_hit(t, p),
+            Surface::Sheet => self.proud_plug_hit(o, d, t).unwrap_or_else(|| self.sheet_hit(t, p)),
             Surface::Divider => Hit { t, id: id(5, 0, 0), albedo: albedo::DIVIDER, point: p, normal: Vector3::new(0.0, self.side, 0.0), gloss: 0.0 },
         })
+    }
+
+    /// A plug's head standing `plug_proud_mm` out of the sheet, or its side, in front of the
+    /// sheet the ray meets after `t` (upwards: `d.z > 0`). The side is looked for where the ray
+    /// is halfway up it and at the sheet: its path across the plug's height is a few mm, and
+    /// only a chord at the very edge of the plug slips between the two.
+    fn proud_plug_hit(&self, o: &Point3<f64>, d: &Vector3<f64>, t: f64) -> Option<Hit> {
+        let (h, f) = (self.surface.plug_proud_mm, &self.surface);
+        if h <= 0.0 || self.sheet.plugged.is_empty() {
+            return None;
+        }
+        let radius = self.sheet.tube_inner_radius_mm;
+        let plug_at = |q: &Point3<f64>| self.tube_at(&Point2::new(q.x, q.y)).filter(|&(_, r, plugged, _)| plugged && r < radius);
+        let t_head = (-h - o.z) / d.z;
+        if t_head > 0.0 {
+            let q = o + d * t_head;
+            if let Some((tube, ..)) = plug_at(&q) {
+                return Some(Hit { t: t_head, id: id(2, tube_key(tube), 1), albedo: f.plug_albedo, point: q, normal: -Vector3::z(), gloss: f.plug_gloss });
+            }
+        }
+        let (sample, (tube, r, _, towards)) = [o + d * (0.5 * (t + t_head.max(0.0))), o + d * t].into_iter().find_map(|q| plug_at(&q).map(|hit| (q, hit)))?;
+        // Where the ray enters the plug's cylinder: back along it from inside to the radius.
+        let centre = Point2::new(sample.x, sample.y) - towards * r;
+        let (from, along) = (Point2::new(o.x, o.y) - centre, Vector2::new(d.x, d.y));
+        let (a, b, c) = (along.norm_squared(), from.dot(&along), from.norm_squared() - radius * radius);
+        let enters = if a > 1e-12 { (-b - (b * b - a * c).max(0.0).sqrt()) / a } else { t };
+        let enters = enters.clamp(t_head.max(0.0), t);
+        let entry = o + d * enters;
+        let normal = Vector3::new(entry.x - centre.x, entry.y - centre.y, 0.0).try_normalize(1e-12).unwrap_or(-Vector3::z());
+        Some(Hit { t: enters, id: id(2, tube_key(tube), 2), albedo: f.plug_albedo, point: entry, normal, gloss: f.plug_gloss })
     }
 
     /// The sheet's face at `p` (z = 0): a tube bore (or the plug in it), a tube wall, or the
@@ -752,6 +782,52 @@ mod tests {
         std::fs::write(dir.join("moved.csv"), moved).unwrap();
         let e = format!("{:#}", Scenario::parse("[sheet]\nmap = \"moved.csv\"\n", &origin).unwrap_err());
         assert!(e.contains("moved.csv") && e.contains(&t.id.to_string()) && e.contains("sheet.map"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A plug standing 8 mm proud, seen 45 degrees off its axis: the ray to its centre on the
+    /// sheet meets its side, the ray to its head's centre the head, and the cladding just
+    /// behind it (the tube's end 8.2 mm on, away from the camera) is hidden by the head; flush,
+    /// the same rays meet the plug's face and the tube's end.
+    #[test]
+    fn a_proud_plug_shows_its_head_off_the_bore_and_hides_the_sheet_behind_it() {
+        let dir = std::env::temp_dir().join(format!("sgloc-proud-plug-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let plugged = TubeId { row: 30, col: 120 };
+        let mut csv = String::from("row,col,x_mm,y_mm,status\n");
+        for t in sgloc_geometry::tubesheet::hualong_one().tubes() {
+            let status = if t.id == plugged { "plugged" } else { "ok" };
+            csv += &format!("{},{},{:.4},{:.4},{status}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+        }
+        std::fs::write(dir.join("map.csv"), &csv).unwrap();
+        let origin = dir.join("scene.toml").display().to_string();
+        let trace = |proud: f64, aim: &dyn Fn(Point2<f64>) -> Point3<f64>| {
+            let text = format!("[sheet]\nmap = \"map.csv\"\n[sheet.surface]\nplug_proud_mm = {proud}\n[[path]]\ncols = 4\n");
+            let session = Session::plan(&Scenario::parse(&text, &origin).unwrap()).unwrap();
+            let scene = chamber_scene(&session, &session.frames[0], &|_| marker_texture(&[false; 36], 6));
+            let c = session.world.sheet.true_centre(plugged);
+            // 600 mm below and 600 mm along -x of the plug: 45 degrees off its axis.
+            let o = Point3::new(c.x - 600.0, c.y, -600.0);
+            scene.trace(&o, &(aim(c) - o))
+        };
+        let centre = |c: Point2<f64>| Point3::new(c.x, c.y, 0.0);
+        let head = |c: Point2<f64>| Point3::new(c.x, c.y, -8.0);
+        let behind = |c: Point2<f64>| Point3::new(c.x + 8.2, c.y, 0.0);
+        let part = |h: &Hit| (class_of(h.id), h.id & 0xFF_FFFF);
+        // Proud: the side (part 2) facing the camera, the head (part 1) at its height.
+        let side = trace(8.0, &centre);
+        assert_eq!(part(&side), (2, 2), "{side:?}");
+        assert!(side.normal.x < -0.99 && (-8.0..0.0).contains(&side.point.z), "{side:?}");
+        let top = trace(8.0, &head);
+        assert_eq!(part(&top), (2, 1));
+        assert!((top.point.z + 8.0).abs() < 1e-9 && top.albedo == albedo::PLUG);
+        assert_eq!(part(&trace(8.0, &behind)), (2, 1), "the head hides the sheet behind it");
+        // Flush: the plug's face on the sheet, and the tube's end behind it.
+        let face = trace(0.0, &centre);
+        assert_eq!(part(&face), (2, 1));
+        assert!(face.point.z.abs() < 1e-9);
+        assert_eq!(class_of(trace(0.0, &behind).id), 3, "the tube's end");
+        assert!(Scenario::parse("[sheet.surface]\nplug_proud_mm = 30.0\n", "t").unwrap_err().to_string().contains("sheet.surface.plug_proud_mm"));
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -266,7 +266,8 @@ fn one_scene() {
                 *tally.entry(format!("{:?} where the site has {status:?}", c.seen)).or_insert(0) += 1;
                 if std::env::var("SGLOC_SHEET_VERBOSE").is_ok() {
                     let px = fit.unmatched.iter().find(|u| (u.0, u.1) == (c.a, c.b)).map(|u| u.2);
-                    eprintln!("  cell ({}, {}) {:?} at {px:?}: site {status:?}", c.a, c.b, c.seen);
+                    let hit = px.and_then(|px| sgloc_geometry::pose::pixel_on_plane(&sim.session.world.camera.model, &truth, &px, 0.0).ok());
+                    eprintln!("  cell ({}, {}) {:?} at {px:?}: site {status:?}; the true camera's ray meets the sheet at {hit:?}", c.a, c.b, c.seen);
                 }
             }
         }
