@@ -56,6 +56,9 @@ pub struct SheetRanges {
     pub map_share: f64,
     /// The share of such a sheet's tubes that are plugged (never a claw's along the path).
     pub plugged_share: Range,
+    /// How many of such a sheet's cells hold a stay (a tie rod, threaded into the sheet's far
+    /// face: no tube, plain sheet from the water chamber) instead of a tube; never a claw's.
+    pub stay_cells: Range,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -146,7 +149,7 @@ impl Family {
     }
 
     fn validate(&self) -> Result<()> {
-        let ranges: [(&str, Range); 27] = [
+        let ranges: [(&str, Range); 28] = [
             ("camera.hfov_deg", self.camera.hfov_deg),
             ("camera.principal_offset_px", self.camera.principal_offset_px),
             ("camera.k1", self.camera.k1),
@@ -167,6 +170,7 @@ impl Family {
             ("path.install_col", self.path.install_col.map(f64::from)),
             ("path.cycles", self.path.cycles.map(f64::from)),
             ("sheet.plugged_share", self.sheet.plugged_share),
+            ("sheet.stay_cells", self.sheet.stay_cells),
             ("surface.weld_crown_mm", self.surface.weld_crown_mm),
             ("surface.stain_contrast", self.surface.stain_contrast),
             ("surface.droplets_per_m2", self.surface.droplets_per_m2),
@@ -354,14 +358,17 @@ impl Family {
         let name = format!("{}-{index:04}", self.name);
         // The sheet last, from a stream of its own (a family without maps draws as before).
         let mut sheet_rng = Rng::new(self.seed, &format!("{}/{index}/sheet", self.name));
-        let (sheet, plugged) = if sheet_rng.uniform() < self.sheet.map_share {
+        let (sheet, plugged, stays) = if sheet_rng.uniform() < self.sheet.map_share {
             let share = uniform(&mut sheet_rng, self.sheet.plugged_share);
             let claws_tubes: std::collections::HashSet<_> = sim.session.frames.iter().flat_map(|f| f.claws.iter().map(|c| c.tube)).collect();
             let file = format!("{name}.tubes.csv");
-            let plugged = write_tube_map(&dir.join(&file), share, &claws_tubes, &mut sheet_rng)?;
-            (format!("[sheet]\nmap = \"{file}\"\n\n"), plugged)
+            // The stays from a stream of their own (a family without them draws as before).
+            let mut stay_rng = Rng::new(self.seed, &format!("{}/{index}/stays", self.name));
+            let stays = uniform(&mut stay_rng, self.sheet.stay_cells).round().max(0.0) as usize;
+            let (plugged, stays) = write_tube_map(&dir.join(&file), share, stays, &claws_tubes, &mut sheet_rng, &mut stay_rng)?;
+            (format!("[sheet]\nmap = \"{file}\"\n\n"), plugged, stays)
         } else {
-            (String::new(), 0)
+            (String::new(), 0, 0)
         };
         // The sheet's face, from a stream of its own too.
         let mut surface_rng = Rng::new(self.seed, &format!("{}/{index}/surface", self.name));
@@ -415,8 +422,9 @@ impl Family {
         let smallest = install.markers.iter().map(side).fold(f64::MAX, f64::min);
         let summary = format!(
             "{width}x{height}, hfov {hfov:.0} deg, camera {off:.0} mm off the path and {:.0} mm below, markers {smallest:.0} px, \
-             {cycles} cycles, install claw 3 at [{row}, {col}], jpeg {jpeg}, {plugged} tubes plugged, faults [{}]{surface_summary}",
+             {cycles} cycles, install claw 3 at [{row}, {col}], jpeg {jpeg}, {plugged} tubes plugged{}, faults [{}]{surface_summary}",
             -position[2],
+            if stays > 0 { format!(", {stays} stay cells") } else { String::new() },
             fault_names.join(", ")
         );
         Ok(Ok((text, smallest, summary)))
@@ -424,19 +432,32 @@ impl Family {
 }
 
 /// Writes the whole `hualong_one` sheet as a tube map (`row,col,x_mm,y_mm,status`) into
-/// `path`, about `share` of its tubes plugged, none of `keep` (the claws' tubes); how many.
-fn write_tube_map(path: &Path, share: f64, keep: &std::collections::HashSet<sgloc_geometry::tubesheet::TubeId>, rng: &mut Rng) -> Result<usize> {
+/// `path`, about `share` of its tubes plugged and `stays` cells left out (a stay there, no
+/// tube), none of `keep` (the claws' tubes); how many of each.
+fn write_tube_map(
+    path: &Path,
+    share: f64,
+    stays: usize,
+    keep: &std::collections::HashSet<sgloc_geometry::tubesheet::TubeId>,
+    rng: &mut Rng,
+    stay_rng: &mut Rng,
+) -> Result<(usize, usize)> {
     use std::fmt::Write as _;
-    let mut text = String::from("# A drawn tube map: the hualong_one layout with plugged tubes.\nrow,col,x_mm,y_mm,status\n");
-    let mut plugged = 0;
-    for tube in sgloc_geometry::tubesheet::hualong_one().tubes() {
-        let plug = rng.uniform() < share && !keep.contains(&tube.id);
-        plugged += usize::from(plug);
-        let status = if plug { "plugged" } else { "ok" };
+    let tubes = sgloc_geometry::tubesheet::hualong_one().tubes();
+    let plugs: Vec<bool> = tubes.iter().map(|t| rng.uniform() < share && !keep.contains(&t.id)).collect();
+    let mut free: Vec<usize> = (0..tubes.len()).filter(|&i| !plugs[i] && !keep.contains(&tubes[i].id)).collect();
+    let mut stay = vec![false; tubes.len()];
+    for _ in 0..stays.min(free.len()) {
+        let k = ((stay_rng.uniform() * free.len() as f64) as usize).min(free.len() - 1);
+        stay[free.swap_remove(k)] = true;
+    }
+    let mut text = String::from("# A drawn tube map: the hualong_one layout with plugged tubes; the cells of stays are not listed.\nrow,col,x_mm,y_mm,status\n");
+    for (i, tube) in tubes.iter().enumerate().filter(|&(i, _)| !stay[i]) {
+        let status = if plugs[i] { "plugged" } else { "ok" };
         writeln!(text, "{},{},{:.4},{:.4},{status}", tube.id.row, tube.id.col, tube.centre_mm.x, tube.centre_mm.y)?;
     }
     std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(plugged)
+    Ok((plugs.iter().filter(|p| **p).count(), stay.iter().filter(|s| **s).count()))
 }
 
 #[cfg(test)]
@@ -497,14 +518,16 @@ mod tests {
     }
 
     /// A family whose sheets are all tube maps: each scene's map is written beside its file,
-    /// plugs about the share asked and none of the claws' tubes (the scene plans), and the
-    /// pipeline is given it as its sheet.
+    /// plugs about the share asked and the stays' cells left out, none of the claws' tubes (the
+    /// scene plans), and the pipeline is given it as its sheet.
     #[test]
     fn a_family_of_tube_maps_plugs_tubes_no_claw_stands_in() {
         let dir = std::env::temp_dir().join(format!("sgloc-family-maps-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("family.toml");
-        let text = FAMILY.replace("map_share = 0.5", "map_share = 1.0").replace("plugged_share = [0.0, 0.03]", "plugged_share = [0.05, 0.05]");
+        let text = FAMILY
+            .replace("map_share = 0.5", "map_share = 1.0")
+            .replace("plugged_share = [0.0, 0.03]", "plugged_share = [0.05, 0.05]\nstay_cells = [400, 400]");
         std::fs::write(&path, text).unwrap();
         let family = Family::load(&path).unwrap();
         let scene = family.draw(2, &dir.join("scenes")).unwrap();
@@ -512,10 +535,21 @@ mod tests {
         let map = sim.scenario().sheet.map_tubes.clone().expect("a tube map");
         let share = map.plugged.len() as f64 / sgloc_geometry::tubesheet::hualong_one().tubes().len() as f64;
         assert!((0.04..0.06).contains(&share), "{} plugged ({share:.3})", map.plugged.len());
-        assert!(map.not_drilled.is_empty(), "the drawn map lists the whole sheet");
+        // Stays: cells left out of the map, drawn as plain sheet; none a claw's, and no guide
+        // aimed at one.
+        assert_eq!(map.not_drilled.len(), 400, "the drawn map leaves out its stays' cells");
         let plugged: std::collections::HashSet<_> = map.plugged.iter().copied().collect();
-        assert!(sim.session.frames.iter().all(|f| f.claws.iter().all(|c| !plugged.contains(&c.tube))));
-        assert!(scene.summary.contains(&format!("{} tubes plugged", map.plugged.len())), "{}", scene.summary);
+        let stays: std::collections::HashSet<_> = map.not_drilled.iter().copied().collect();
+        for f in &sim.session.frames {
+            assert!(f.claws.iter().all(|c| !plugged.contains(&c.tube) && !stays.contains(&c.tube)), "frame {}", f.index);
+            // Each guide on the axis of the tube it faces (not a stay's cell beside it).
+            let guides = sim.session.world.robot.arm.guides(f.arm_joints_rad).map(|g| f.body.to_world(&g));
+            for (g, t) in guides.iter().zip(&f.guide_tubes) {
+                let off = (g - sim.session.world.sheet.true_centre(*t)).norm();
+                assert!(off < 0.5, "frame {}: a guide {off:.1} mm off tube {t}", f.index);
+            }
+        }
+        assert!(scene.summary.contains(&format!("{} tubes plugged, 400 stay cells", map.plugged.len())), "{}", scene.summary);
         let camera = dir.join("camera.yml");
         std::fs::write(&camera, "").unwrap();
         let config = crate::harness::Variant::of(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/pipeline.toml")))

@@ -359,11 +359,24 @@ impl<'a> Planner<'a> {
             leg_joints_rad.push(joints);
         }
         // The arm aims its guide pair at the tube nearest a point ahead of the body centre and
-        // the next tube along its column.
+        // the next tube along its column, both drilled (a pair with a stay's cell in it is
+        // passed over for the nearest without).
         let sheet = &self.world.sheet;
         let aim = body.to_world(&Point2::new(60.0, 0.0));
-        let t1 = sheet.nearest(&aim).ok_or_else(|| anyhow!("cycle {cycle}: no tube near the arm"))?;
-        let t2 = TubeId { row: t1.row + 1, col: t1.col };
+        let next = |t: TubeId| TubeId { row: t.row + 1, col: t.col };
+        let nearest = sheet.nearest(&aim).ok_or_else(|| anyhow!("cycle {cycle}: no tube near the arm"))?;
+        let t1 = if sheet.drilled(next(nearest)).is_some() {
+            nearest
+        } else {
+            sheet
+                .lattice
+                .tubes()
+                .into_iter()
+                .filter(|t| sheet.lattice.is_usable(t.id) && sheet.drilled(next(t.id)).is_some() && (t.centre_mm - aim).norm() < 3.0 * sheet.lattice.pitch_mm)
+                .min_by(|a, b| (a.centre_mm - aim).norm().total_cmp(&(b.centre_mm - aim).norm()))
+                .map_or(nearest, |t| t.id)
+        };
+        let t2 = next(t1);
         let (c1, c2) = (sheet.true_centre(t1), sheet.true_centre(t2));
         let wrist = to_body(&Point2::from((c1.coords + c2.coords) / 2.0));
         let arm = &robot.arm;

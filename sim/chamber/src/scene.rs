@@ -785,6 +785,33 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
     }
 
+    /// A stay's cell (a tube map leaving the tube out) where the arm would aim its second
+    /// guide: the plan aims the pair at the nearest two tubes that are there instead, each
+    /// guide on its tube's axis.
+    #[test]
+    fn the_guides_are_not_aimed_at_a_stays_cell() {
+        let dir = std::env::temp_dir().join(format!("sgloc-stay-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let origin = dir.join("scene.toml").display().to_string();
+        let plan = |left_out: Option<TubeId>| {
+            let mut csv = String::from("row,col,x_mm,y_mm,status\n");
+            for t in sgloc_geometry::tubesheet::hualong_one().tubes().iter().filter(|t| Some(t.id) != left_out) {
+                csv += &format!("{},{},{:.4},{:.4},ok\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+            }
+            std::fs::write(dir.join("map.csv"), &csv).unwrap();
+            Session::plan(&Scenario::parse("[sheet]\nmap = \"map.csv\"\n[[path]]\ncols = 4\n", &origin).unwrap()).unwrap()
+        };
+        let before = plan(None).frames[0].guide_tubes;
+        let session = plan(Some(before[1]));
+        let f = &session.frames[0];
+        assert!(!f.guide_tubes.contains(&before[1]), "{:?}", f.guide_tubes);
+        let guides = session.world.robot.arm.guides(f.arm_joints_rad).map(|g| f.body.to_world(&g));
+        for (g, t) in guides.iter().zip(&f.guide_tubes) {
+            assert!((g - session.world.sheet.true_centre(*t)).norm() < 0.5, "a guide off tube {t}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
     /// A plug standing 8 mm proud, seen 45 degrees off its axis: the ray to its centre on the
     /// sheet meets its side, the ray to its head's centre the head, and the cladding just
     /// behind it (the tube's end 8.2 mm on, away from the camera) is hidden by the head; flush,
