@@ -46,6 +46,10 @@ def main(paths):
     def surface(s):
         return "sheet surface" in s["drawn"]
 
+    def proud_mm(s):
+        m = re.search(r"([\d.]+) mm proud", s["drawn"])
+        return float(m.group(1)) if m else 0.0
+
     def hfov_bin(t):
         h = t["hfov_deg"]
         return "40-55" if h < 55 else "55-70" if h < 70 else "70-85" if h < 85 else "85-95"
@@ -57,6 +61,8 @@ def main(paths):
         ("a tube map with plugged tubes", lambda s, t: plugged(s) > 0),
         ("no plugged tube", lambda s, t: plugged(s) == 0),
         ("plugs and the outline or lane", lambda s, t: plugged(s) > 0 and t["outline_in_view"]),
+        ("plugs standing 5-10 mm proud", lambda s, t: plugged(s) > 0 and proud_mm(s) >= 5.0),
+        ("plugs flush or under 5 mm proud", lambda s, t: plugged(s) > 0 and proud_mm(s) < 5.0),
         ("the sheet's surface drawn", lambda s, t: surface(s)),
         ("a clean sheet", lambda s, t: not surface(s)),
     ] + [(f"lens {b} deg", (lambda b: lambda s, t: hfov_bin(t) == b)(b)) for b in ["40-55", "55-70", "70-85", "85-95"]]

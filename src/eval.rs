@@ -461,8 +461,19 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             }
         })
     };
+    // Ctrl-C or SIGTERM stops the campaign, not only the scene's run (whose launcher stops
+    // its stages): the scene it cut short is not scored, and the report says where to go on.
+    let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        signal_hook::flag::register(signal, interrupted.clone()).context("cannot watch for Ctrl-C and SIGTERM")?;
+    }
+    let interrupted_at = |k: u32| {
+        interrupted.load(std::sync::atomic::Ordering::Relaxed).then(|| {
+            format!("interrupted (Ctrl-C or SIGTERM) during scene {k}, which is not scored; go on with --first-scene {k}")
+        })
+    };
     let mut stopped = None;
-    for k in options.first..last {
+    'scenes: for k in options.first..last {
         if let Some(why) = short_of_disk("the recordings", &options.out, options.min_free_gb, k) {
             stopped = Some(why);
             break;
@@ -470,6 +481,10 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         let Prepared { scene, camera, took: prepared, renders, short_of_disk } =
             to_play.recv().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
         if let Some(why) = short_of_disk {
+            stopped = Some(why);
+            break;
+        }
+        if let Some(why) = interrupted_at(k) {
             stopped = Some(why);
             break;
         }
@@ -500,6 +515,10 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                 Ok(camera) => run(camera).map_err(|e| format!("{e:#}")),
                 Err(e) => Err(e.clone()),
             };
+            if let Some(why) = interrupted_at(k) {
+                stopped = Some(why);
+                break 'scenes;
+            }
             let seconds = scene_started.elapsed().as_secs_f64();
             let mut result = match &outcome {
                 Ok((summary, _)) => scene_result(&scene, method, Some(summary), None, seconds, prepared),
@@ -513,6 +532,10 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                         Ok(trial) => serde_json::to_value(trial)?,
                         Err(e) => json!({"error": format!("{e:#}")}),
                     };
+                    if let Some(why) = interrupted_at(k) {
+                        stopped = Some(why);
+                        break 'scenes;
+                    }
                 }
             }
             if *method == "default" {

@@ -138,4 +138,36 @@ fn a_campaign_over_a_family_runs_each_drawn_scene_and_pools_them() {
     let kept: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(short.join("campaign.json")).unwrap()).unwrap();
     assert_eq!(kept["scenes_played"], 0, "{kept}");
     assert!(kept["stopped"].as_str().unwrap().contains("less than --min-free-gb"), "{kept}");
+    // SIGTERM (or Ctrl-C) while a scene plays stops the campaign there, not only that scene's
+    // run: the scene cut short is not scored, the report is kept and says where to go on.
+    let cut = dir.join("cut-runs");
+    let mut child = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
+        .current_dir(REPO)
+        .args(["eval", "--scenes", "2", "--family"])
+        .arg(&family_file)
+        .arg("--out")
+        .arg(&cut)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut seen = String::new();
+    loop {
+        let mut line = String::new();
+        let n = std::io::BufRead::read_line(&mut stderr, &mut line).unwrap();
+        assert!(n > 0, "the campaign ended before its first scene played:\n{seen}");
+        seen += &line;
+        if line.contains("sgloc: run default-small-0000") {
+            break;
+        }
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    std::io::Read::read_to_string(&mut stderr, &mut seen).unwrap();
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(2), "{seen}");
+    assert!(seen.contains("interrupted") && seen.contains("--first-scene 0"), "{seen}");
+    let kept: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(cut.join("campaign.json")).unwrap()).unwrap();
+    assert_eq!(kept["scenes_played"], 0, "{kept}");
+    assert!(kept["per_scene"].as_array().unwrap().is_empty(), "{kept}");
+    assert!(kept["stopped"].as_str().unwrap().contains("during scene 0"), "{kept}");
 }
