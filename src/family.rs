@@ -184,6 +184,9 @@ impl Family {
                 bail!("field `{field}`: [low, high] with low <= high, got [{lo}, {hi}]");
             }
         }
+        if self.sheet.stay_cells[0] < 0.0 {
+            bail!("field `sheet.stay_cells`: a number of cells, at least 0, got {:?}", self.sheet.stay_cells);
+        }
         if self.camera.resolutions.is_empty() {
             bail!("field `camera.resolutions`: at least one [width, height]");
         }
@@ -507,7 +510,8 @@ mod tests {
                 with_surface += 1;
                 assert!((0.5..=2.5).contains(&surface.weld_crown_mm), "scene {k}: {}", scene.summary);
                 assert!((0.0..=600.0).contains(&surface.droplets_per_m2) && (0.0..=1.0).contains(&surface.gloss), "scene {k}");
-                assert!(scene.summary.contains("sheet surface"), "{}", scene.summary);
+                assert!((0.0..=10.0).contains(&surface.plug_proud_mm), "scene {k}");
+                assert!(scene.summary.contains("sheet surface") && scene.summary.contains("mm proud"), "{}", scene.summary);
             }
         }
         assert!((3..=8).contains(&with_surface), "{with_surface} of 8 scenes with a surface at share 0.75");
@@ -515,6 +519,10 @@ mod tests {
         let bad = include_str!("../scenarios/sheet.toml").replace("gloss = [0.0, 1.0]", "gloss = [1.0, 0.0]");
         std::fs::write(&path, bad).unwrap();
         assert!(Family::load(&path).unwrap_err().to_string().contains("surface.gloss"));
+        // So is a negative number of stays.
+        let bad = include_str!("../scenarios/sheet.toml").replace("# stay_cells = [0, 24]", "stay_cells = [-2, 3]");
+        std::fs::write(&path, bad).unwrap();
+        assert!(Family::load(&path).unwrap_err().to_string().contains("sheet.stay_cells"));
     }
 
     /// A family whose sheets are all tube maps: each scene's map is written beside its file,
