@@ -136,6 +136,69 @@ fn a_sheet_with_crowns_stains_droplets_and_a_glint_registers_absolutely() {
     assert!(off < 10.0, "the camera {off:.1} mm off");
 }
 
+/// Plugs standing 8 mm proud, seen from 0.5 m off the field's axis: each head is off its bore
+/// towards the camera, its side showing, so most plugged cells cannot be read where the sheet
+/// is; looked for along the line of sight, most read plugged, and no tube in service does.
+/// With the heads not looked for (`plug_max_proud_mm = 0`) under half of them read (the test
+/// can fail).
+#[test]
+fn plugs_standing_proud_are_read_along_the_line_of_sight() {
+    let dir = std::env::temp_dir().join(format!("sgloc-proud-sheet-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let oblique = [
+        ("position_mm = [1400.0, 800.0, -1450.0]", "position_mm = [900.0, 800.0, -1000.0]"),
+        ("look_at_mm = [1400.0, 800.0, 0.0]", "look_at_mm = [1300.0, 800.0, 0.0]"),
+    ];
+    // The claws' tubes along the path stay unplugged; one tube in 25 of the rest in view is.
+    let claws: std::collections::HashSet<_> = scenario(&oblique).session.frames.iter().flat_map(|f| f.claws.iter().map(|c| c.tube)).collect();
+    let mut plugged = std::collections::HashSet::new();
+    let mut csv = String::from("row,col,x_mm,y_mm,status\n");
+    for (k, t) in hualong_one().tubes().iter().enumerate() {
+        let near = (t.centre_mm - Point2::new(1300.0, 800.0)).norm() < 700.0;
+        let plug = near && k % 25 == 0 && !claws.contains(&t.id);
+        if plug {
+            plugged.insert(t.id);
+        }
+        csv += &format!("{},{},{:.4},{:.4},{}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y, if plug { "plugged" } else { "ok" });
+    }
+    let map = dir.join("map.csv");
+    std::fs::write(&map, csv).unwrap();
+    let mut edits = oblique.to_vec();
+    let with_map = format!("divider_thickness_mm = 50.0\nmap = \"{}\"", map.display());
+    edits.push(("divider_thickness_mm = 50.0", &with_map));
+    edits.push(("[robot]", "[sheet.surface]\nplug_albedo = 0.7\nplug_proud_mm = 8.0\n\n[robot]"));
+    let sim = scenario(&edits);
+    let read = |max_proud: f64| {
+        let text = format!("camera = \"unused\"\ntube_inner_diameter_mm = 15.46\ntube_outer_diameter_mm = 17.48\nplug_max_proud_mm = {max_proud}");
+        let core = SheetCore::new(sim_camera(&sim), SheetGrid::new(&TubeSheet::Lattice(hualong_one())).unwrap(), toml::from_str(&text).unwrap());
+        let (outcome, truth, _) = register(&sim, &core, 0);
+        let fit = outcome.fit.as_ref().unwrap_or_else(|| panic!("{:?}", outcome.failure));
+        // Each predicted cell's tube, from the truth: (plugs in view, read plugged; tubes in
+        // service read plugged).
+        let (mut in_view, mut read, mut false_plugs) = (0, 0, 0);
+        for &(a, b, px) in &fit.unmatched {
+            let Some(tube) = true_tube(&truth, &sim.session.world.camera.model, &px) else { continue };
+            let seen_plugged = outcome.observed.iter().any(|c| (c.a, c.b) == (a, b) && c.seen == sgloc_geometry::registration::CellSeen::Plugged);
+            if plugged.contains(&tube) {
+                in_view += 1;
+                read += usize::from(seen_plugged);
+            } else if seen_plugged && !claws.contains(&tube) {
+                eprintln!("  tube {tube} in service read plugged at {px:?}");
+                false_plugs += 1;
+            }
+        }
+        eprintln!("plug heads looked for to {max_proud} mm: {read} of {in_view} plugs in view read plugged, {false_plugs} tubes in service read plugged");
+        (in_view, read, false_plugs)
+    };
+    let (in_view, read_along, false_plugs) = read(12.0);
+    assert!(in_view >= 20, "{in_view} plugs in view");
+    assert!(read_along * 10 >= in_view * 8, "{read_along} of {in_view} read along the line of sight");
+    let (_, read_flat, flat_false) = read(0.0);
+    assert!(false_plugs <= flat_false + 1, "{false_plugs} tubes in service read plugged ({flat_false} where the sheet is)");
+    assert!(read_flat * 2 < in_view, "{read_flat} of {in_view} read where the sheet is");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn a_camera_aimed_into_the_field_registers_only_relatively() {
     // 0.6 m below the middle of the field with a 40° lens: no outline, lane or plug in view.
@@ -272,6 +335,16 @@ fn one_scene() {
             }
         }
         eprintln!("unexplained: {tally:?}");
+        // What was seen at the cells the placement has a plug in (a plug read as nothing says
+        // nothing; read as cladding it costs the placement).
+        let mut plugs = std::collections::BTreeMap::new();
+        for &(a, b, _) in &fit.unmatched {
+            if tube_at(core.grid(), reg, a, b).map(|t| t.1) == Some(sgloc_geometry::tubesheet::TubeStatus::Plugged) {
+                let seen = outcome.observed.iter().find(|c| (c.a, c.b) == (a, b)).map(|c| format!("{:?}", c.seen));
+                *plugs.entry(seen.unwrap_or_else(|| "nothing".into())).or_insert(0) += 1;
+            }
+        }
+        eprintln!("the placement's plugs in view, seen as: {plugs:?}");
         // And under the truth's placement (the tube the true camera sees at each cell's pixel;
         // a tube map's plugs are not looked up here).
         let mut under_truth = std::collections::BTreeMap::new();

@@ -11,13 +11,14 @@ pub mod openings;
 
 use anyhow::{anyhow, Result};
 use nalgebra::{Matrix3, Matrix6, Point2, Point3};
-use openings::{classify_cell, find_openings, GrayView, OpeningSettings};
+use openings::{classify_cell, find_openings, is_plug_head, GrayView, OpeningSettings};
 use opencv::core::Mat;
 use serde::Deserialize;
 use sgloc_geometry::registration::{
     camera_from_world, fit_lattice, register, tube_at, CellSeen, LatticeFit, LatticeOptions, ObservedCell, Registration,
     RegistrationRule, SheetGrid,
 };
+use sgloc_geometry::tubesheet::PitchKind;
 use sgloc_geometry::{CameraModel, Pose};
 use sgloc_msgs::{PixelFormat, SheetRegistration, SheetState, SHEET_MARGIN_UNBOUNDED};
 use sgloc_runtime::handles::{FramesIn, Output};
@@ -36,6 +37,9 @@ fn default_covered() -> f64 {
 }
 fn default_fit_rms() -> f64 {
     1.0
+}
+fn default_plug_proud() -> f64 {
+    12.0
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -68,7 +72,18 @@ pub struct SheetParams {
     /// fit is 0.1-0.3 px: thousands of centroids through the calibrated camera).
     #[serde(default = "default_fit_rms")]
     pub max_fit_rms_px: f64,
+    /// How far a plug's head may stand out of the sheet, mm: seen off its axis, the head is
+    /// looked for along the line of sight up to this far out (0: plugs flush).
+    #[serde(default = "default_plug_proud")]
+    pub plug_max_proud_mm: f64,
 }
+
+/// The heights a proud plug's head is looked for at, mm apart (its middle, half a bore's radius
+/// across, stays on the head between two of them at any angle up to 60 degrees off its axis).
+const PLUG_HEIGHT_STEP_MM: f64 = 2.0;
+
+/// A cell's centre this bright against the cladding is no bore (a bore is a tenth of it).
+const NOT_A_BORE: f64 = 0.6;
 
 /// What the sheet stage made of one frame.
 #[derive(Debug, Clone)]
@@ -204,10 +219,37 @@ impl SheetCore {
             }
         }
         let levels = levels.medians();
+        // A plug standing proud: its head is nearer the camera than the sheet, so it is seen
+        // off the cell's centre along the line of sight (and its side shows between). A cell
+        // that cannot be read where the sheet is may be one: its head is looked for at heights
+        // out to `plug_max_proud_mm`, towards the camera, in a cell amid openings (a cell under
+        // the robot or a hose has none around it).
+        let towards_camera = pose.inverse().translation.z.signum();
+        let head_px = |a: i32, b: i32, h: f64| {
+            let p = fit.cell_mm(a, b);
+            self.camera.project(&pose.transform(&Point3::new(p.x, p.y, towards_camera * h))).ok()
+        };
+        let open: std::collections::HashSet<(i32, i32)> = fit.matched.iter().map(|&(a, b, _)| (a, b)).collect();
+        let ring: &[(i32, i32)] = match self.grid.kind {
+            PitchKind::Triangular => &[(1, 0), (-1, 0), (0, 1), (0, -1), (1, -1), (-1, 1)],
+            PitchKind::Square => &[(1, 0), (-1, 0), (0, 1), (0, -1)],
+        };
+        let amid_openings = |a: i32, b: i32| 2 * ring.iter().filter(|(da, db)| open.contains(&(a + da, b + db))).count() >= ring.len();
+        let heights: Vec<f64> = (1..).map(|k| f64::from(k) * PLUG_HEIGHT_STEP_MM).take_while(|h| *h <= self.params.plug_max_proud_mm + 1e-9).collect();
         for &(a, b, px) in &fit.unmatched {
             let Some(s) = scale(a, b, &px) else { continue };
             let Some(level) = levels.near(&px) else { continue };
-            if let Some(seen) = classify_cell(view, &px, bore_mm * s, cladding_mm * s, level) {
+            let mut seen = classify_cell(view, &px, bore_mm * s, cladding_mm * s, level);
+            // (Not a bore whose opening was missed: that is dark at the cell's centre.)
+            let no_bore = view.sample(px.x, px.y).is_some_and(|v| v > NOT_A_BORE * level);
+            if seen.is_none() && !heights.is_empty() && no_bore && amid_openings(a, b) {
+                // Out to half a pitch off the cell: past it, the neighbour's.
+                let within = |q: &Point2<f64>| (q - px).norm() <= 0.5 * self.grid.pitch_mm * s;
+                if heights.iter().filter_map(|&h| head_px(a, b, h)).take_while(within).any(|q| is_plug_head(view, &q, bore_mm * s, level)) {
+                    seen = Some(CellSeen::Plugged);
+                }
+            }
+            if let Some(seen) = seen {
                 out.push(ObservedCell { a, b, seen });
             }
         }
@@ -376,6 +418,9 @@ fn site_grid(p: &SheetParams, config: &PipelineConfig) -> Result<SheetGrid, (Str
     }
     if p.max_fit_rms_px.is_nan() || p.max_fit_rms_px <= 0.0 {
         return Err(("max_fit_rms_px".into(), "must be > 0".into()));
+    }
+    if !(0.0..=50.0).contains(&p.plug_max_proud_mm) {
+        return Err(("plug_max_proud_mm".into(), "must be within 0..=50 mm (0: plugs flush)".into()));
     }
     if p.max_rate_hz.is_nan() || p.max_rate_hz < 0.0 {
         return Err(("max_rate_hz".into(), "must be >= 0 (0: no limit)".into()));

@@ -320,6 +320,30 @@ fn dark_centroid_in_disc(view: &GrayView, around: &Point2<f64>, radius: f64, lev
     (sw > 0.0).then(|| Point2::new(sx / sw, sy / sw))
 }
 
+/// A proud plug's head seen at `centre`: the middle of a bore's disc (half its radius) even and
+/// brighter than the cladding around (machined metal), or clipped where the cladding is not,
+/// and a disc: darker all round it, half a bore's radius past its edge (the plug's side, the
+/// sheet behind; not the robot's plate or a marker's white border, bright on past it). The
+/// ring at the cladding's level is not asked for: about a head off the sheet it takes in the
+/// plug's side.
+pub fn is_plug_head(view: &GrayView, centre: &Point2<f64>, bore_radius_px: f64, cladding_level: f64) -> bool {
+    if cladding_level.is_nan() || cladding_level <= 0.0 || cladding_level >= SATURATED_DN {
+        return false;
+    }
+    let (Some((disc, spread)), Some(middle)) = (view.circle(centre, 0.5 * bore_radius_px, 8), view.sample(centre.x, centre.y)) else { return false };
+    let disc = 0.5 * (disc + middle);
+    let bright = if disc >= SATURATED_DN { cladding_level < 0.8 * SATURATED_DN } else { spread < 0.12 * cladding_level && disc / cladding_level > 1.18 };
+    let around = 1.5 * bore_radius_px;
+    bright
+        && (0..16).all(|k| {
+            let (sin, cos) = (f64::from(k) * std::f64::consts::TAU / 16.0).sin_cos();
+            view.sample(centre.x + around * cos, centre.y + around * sin).is_some_and(|v| v < HEAD_EDGE * disc)
+        })
+}
+
+/// Past a plug head's edge the image is at most this share of the head's level.
+const HEAD_EDGE: f64 = 0.9;
+
 /// Grey levels this bright are taken as clipped.
 const SATURATED_DN: f64 = 245.0;
 
