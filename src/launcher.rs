@@ -141,6 +141,8 @@ struct StageProcess {
     is_source: bool,
     /// When the current attempt's predecessor died, until the new one's loop beats.
     restarting_since: Option<Instant>,
+    /// Silent this long, its loop is taken for hung (zero: never).
+    liveness: Duration,
 }
 
 pub struct RunOptions {
@@ -285,6 +287,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                 finished: false,
                 is_source: section.inputs.is_empty(),
                 restarting_since: None,
+                liveness: Duration::from_millis(section.liveness_timeout_ms(&config.run)),
             },
         );
     }
@@ -363,7 +366,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     let mut finalized_at = Instant::now();
 
     let grace = Duration::from_millis(config.run.shutdown_grace_ms);
-    let liveness = Duration::from_millis(config.run.liveness_timeout_ms);
+    let watched = stages.values().any(|s| s.liveness > Duration::ZERO);
     let mut drain_deadline: Option<Instant> = None;
     let end = loop {
         if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
@@ -418,9 +421,10 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             break RunEnd::Failed(why);
         }
         // Liveness: a stage whose loop stopped beating is killed; the next pass restarts it.
-        if liveness > Duration::ZERO {
+        if watched {
             for (name, stage) in stages.iter_mut() {
-                let Some(child) = stage.child.as_ref() else { continue };
+                let Some(child) = stage.child.as_ref().filter(|_| stage.liveness > Duration::ZERO) else { continue };
+                let liveness = stage.liveness;
                 let beat = heartbeat_path(&run_dir, name, stage.restarts);
                 let Ok(modified) = std::fs::metadata(&beat).and_then(|m| m.modified()) else { continue };
                 let silent = modified.elapsed().unwrap_or_default();
@@ -470,7 +474,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             }
             timeout = Some(timeout.map_or(PROGRESS_TICK, |t| t.min(PROGRESS_TICK)));
         }
-        if liveness > Duration::ZERO || stages.values().any(|s| s.restarting_since.is_some()) {
+        if watched || stages.values().any(|s| s.restarting_since.is_some()) {
             timeout = Some(timeout.map_or(LIVENESS_TICK, |t| t.min(LIVENESS_TICK)));
         }
         timeout = Some(timeout.map_or(ACCESS_EVERY, |t| t.min(ACCESS_EVERY)));

@@ -238,6 +238,11 @@ pub struct StageSection {
     /// `run.realtime_priority` (0: the normal class); unset, the run's.
     #[serde(default)]
     pub realtime_priority: Option<u32>,
+    /// This stage's liveness deadline in place of `run.liveness_timeout_ms`, ms (a stage one of
+    /// whose calls can take seconds on a loaded machine, the sheet's registration of a frame:
+    /// slow is not hung); unset, the run's.
+    #[serde(default)]
+    pub liveness_timeout_ms: Option<u64>,
     /// Stage-specific parameters, parsed by the stage itself (`deny_unknown_fields`).
     #[serde(default)]
     pub params: toml::Table,
@@ -247,6 +252,12 @@ impl StageSection {
     /// The `SCHED_FIFO` priority this stage's frame path runs at (0: the normal class).
     pub fn realtime_priority(&self, run: &RunSection) -> u32 {
         self.realtime_priority.unwrap_or(run.realtime_priority)
+    }
+
+    /// How long this stage's loop may show no sign of life before it is taken for hung, ms
+    /// (0: never).
+    pub fn liveness_timeout_ms(&self, run: &RunSection) -> u64 {
+        self.liveness_timeout_ms.unwrap_or(run.liveness_timeout_ms)
     }
 }
 
@@ -603,6 +614,16 @@ restart = { mode = "on-failure", max_restarts = 2 }
         let e = parse(&bad).unwrap_err();
         assert_eq!(e.stage.as_deref(), Some("detect"));
         assert!(e.to_string().contains("line"), "{e}");
+    }
+
+    #[test]
+    fn a_stage_may_have_its_own_liveness_deadline() {
+        let text = GOOD
+            .replace("recordings_dir = \"rec\"", "recordings_dir = \"rec\"\nliveness_timeout_ms = 1000")
+            .replace("exe = \"sgloc-detect\"", "exe = \"sgloc-detect\"\nliveness_timeout_ms = 30000");
+        let config = parse(&text).unwrap();
+        assert_eq!(config.stages["capture"].liveness_timeout_ms(&config.run), 1000, "unset: the run's");
+        assert_eq!(config.stages["detect"].liveness_timeout_ms(&config.run), 30000);
     }
 
     #[test]
