@@ -854,7 +854,7 @@ fn typical_spacing(points: &[Point2<f64>]) -> Result<f64, GeometryError> {
 }
 
 /// Axial steps to a cell's neighbours.
-fn neighbour_steps(kind: PitchKind) -> &'static [(i32, i32)] {
+pub fn neighbour_steps(kind: PitchKind) -> &'static [(i32, i32)] {
     match kind {
         PitchKind::Triangular => &[(1, 0), (-1, 0), (0, 1), (0, -1), (1, -1), (-1, 1)],
         PitchKind::Square => &[(1, 0), (-1, 0), (0, 1), (0, -1)],

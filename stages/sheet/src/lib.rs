@@ -15,10 +15,9 @@ use openings::{classify_cell, find_openings, is_plug_head, GrayView, OpeningSett
 use opencv::core::Mat;
 use serde::Deserialize;
 use sgloc_geometry::registration::{
-    camera_from_world, fit_lattice, register, tube_at, CellSeen, LatticeFit, LatticeOptions, ObservedCell, Registration,
+    camera_from_world, fit_lattice, neighbour_steps, register, tube_at, CellSeen, LatticeFit, LatticeOptions, ObservedCell, Registration,
     RegistrationRule, SheetGrid,
 };
-use sgloc_geometry::tubesheet::PitchKind;
 use sgloc_geometry::{CameraModel, Pose};
 use sgloc_msgs::{PixelFormat, SheetRegistration, SheetState, SHEET_MARGIN_UNBOUNDED};
 use sgloc_runtime::handles::{FramesIn, Output};
@@ -230,10 +229,7 @@ impl SheetCore {
             self.camera.project(&pose.transform(&Point3::new(p.x, p.y, towards_camera * h))).ok()
         };
         let open: std::collections::HashSet<(i32, i32)> = fit.matched.iter().map(|&(a, b, _)| (a, b)).collect();
-        let ring: &[(i32, i32)] = match self.grid.kind {
-            PitchKind::Triangular => &[(1, 0), (-1, 0), (0, 1), (0, -1), (1, -1), (-1, 1)],
-            PitchKind::Square => &[(1, 0), (-1, 0), (0, 1), (0, -1)],
-        };
+        let ring = neighbour_steps(self.grid.kind);
         let amid_openings = |a: i32, b: i32| 2 * ring.iter().filter(|(da, db)| open.contains(&(a + da, b + db))).count() >= ring.len();
         let heights: Vec<f64> = (1..).map(|k| f64::from(k) * PLUG_HEIGHT_STEP_MM).take_while(|h| *h <= self.params.plug_max_proud_mm + 1e-9).collect();
         for &(a, b, px) in &fit.unmatched {
