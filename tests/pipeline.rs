@@ -618,8 +618,8 @@ fn an_unknown_shm_group_is_refused() {
 }
 
 /// Liveness: a stage stopped with SIGSTOP (as a hang or a deadlock would stop it) is noticed
-/// within `liveness_timeout_ms`, killed and restarted like a crashed one, and the restart is
-/// back within a second.
+/// within `liveness_timeout_ms`, killed and restarted like a crashed one, and the restart
+/// comes back.
 #[test]
 fn a_stopped_stage_is_noticed_and_restarted() {
     let dir = scratch("it", "stopped");
@@ -635,7 +635,8 @@ fn a_stopped_stage_is_noticed_and_restarted() {
         .lines()
         .find_map(|l| l.split("`detect` is back, ").nth(1)?.split(" ms").next()?.parse().ok())
         .unwrap_or_else(|| panic!("no restart time: {stderr}"));
-    assert!(back_ms < 1000, "the restart took {back_ms} ms");
+    // How fast is the fault matrix's report; this only catches a restart that never comes.
+    assert!(back_ms < 10_000, "the restart took {back_ms} ms");
     let after = run.join("detect.restart1.rrd");
     rerun_verify(&after);
     let q = rrd_query(std::slice::from_ref(&after));
