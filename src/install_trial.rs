@@ -141,7 +141,7 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
     let hfov_deg = cached.sim.scenario().camera.hfov_deg;
     let core = sgloc_sheet::core_from_config(&config, camera.clone())?;
     let outcome = core.frame(&image)?;
-    let fix = outcome.camera_from_world.map(|camera_from_world| SheetFix { camera_from_world, state: outcome.state, sequence: 0, capture_time_ns: 0 });
+    let fix = outcome.camera_from_world.map(|camera_from_world| SheetFix { camera_from_world, state: outcome.state, fits: outcome.fits, sequence: 0, capture_time_ns: 0 });
     let sheet_camera_error_mm =
         fix.filter(|f| f.state == SheetState::Absolute).map(|f| (centre(&f.camera_from_world) - true_centre).norm());
 

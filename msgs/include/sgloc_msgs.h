@@ -143,6 +143,14 @@
 #define SGLOC_SHEET_MARGIN_UNBOUNDED UINT32_MAX
 
 /**
+ * `SheetRegistration::flags`: the openings fit the camera's projection of the lattice (within
+ * the stage's `max_fit_rms_px`), so the pose is the camera's, up to the placement when only
+ * relative. Without it the pose is not to be used (another camera's calibration, a bad lens
+ * model).
+ */
+#define SGLOC_SHEET_FLAG_FITS 2
+
+/**
  * `InstallEntry::flags`: take each claw's tube from the sheet's registration (the entry lists
  * no claws).
  */
@@ -1046,8 +1054,8 @@ typedef struct SglocSheetRegistration {
   double rms_px;
   /**
    * `camera_from_world` as OpenCV rvec / tvec (world: tube sheet, mm); valid when `state`
-   * is `Absolute`. When `Relative` it places the camera on the best placement, which is one
-   * of several.
+   * is `Absolute`. When `Relative` (with `SHEET_FLAG_FITS`) it places the camera on the best
+   * placement, which is one of several.
    */
   double camera_rvec[3];
   double camera_tvec_mm[3];

@@ -965,6 +965,12 @@ impl SheetState {
 /// `SheetRegistration::margin_cells` when no other placement fits at all.
 pub const SHEET_MARGIN_UNBOUNDED: u32 = u32::MAX;
 
+/// `SheetRegistration::flags`: the openings fit the camera's projection of the lattice (within
+/// the stage's `max_fit_rms_px`), so the pose is the camera's, up to the placement when only
+/// relative. Without it the pose is not to be used (another camera's calibration, a bad lens
+/// model).
+pub const SHEET_FLAG_FITS: u32 = 2;
+
 /// The camera placed on the tube sheet from the tube openings it sees (the `sheet` topic,
 /// latched): the sheet stage's answer for one frame, independent of the markers and of the
 /// operator's install entry.
@@ -994,8 +1000,8 @@ pub struct SheetRegistration {
     /// RMS reprojection error of the matched openings, px.
     pub rms_px: f64,
     /// `camera_from_world` as OpenCV rvec / tvec (world: tube sheet, mm); valid when `state`
-    /// is `Absolute`. When `Relative` it places the camera on the best placement, which is one
-    /// of several.
+    /// is `Absolute`. When `Relative` (with `SHEET_FLAG_FITS`) it places the camera on the best
+    /// placement, which is one of several.
     pub camera_rvec: [f64; 3],
     pub camera_tvec_mm: [f64; 3],
     /// The camera centre in the world, mm.

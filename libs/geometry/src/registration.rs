@@ -979,6 +979,48 @@ pub fn camera_from_world(fit: &LatticeFit, registration: &Registration) -> Pose 
     }
 }
 
+/// A relative placement of the camera taken onto the one of its lattice's placements nearest
+/// `reference`. A relative registration is right up to one of the lattice's own symmetries (a
+/// turn about a tube by the lattice's step, and a step along it): of `camera_from_world`
+/// composed with each, the one whose axes are nearest the reference's, with its camera centre
+/// nearest the reference's in the sheet's plane. Returns it and how far its centre is from the
+/// reference's in that plane, mm. Two views of one camera differ by its move between them, a
+/// few mm, where the next placement is a pitch away; a centre further than a quarter pitch
+/// cannot say which placement is the camera's.
+pub fn nearest_placement(grid: &SheetGrid, camera_from_world: &Pose, reference: &Pose) -> (Pose, f64) {
+    let (world_from_camera, world_from_reference) = (camera_from_world.inverse(), reference.inverse());
+    let step = match grid.kind {
+        PitchKind::Triangular => std::f64::consts::FRAC_PI_3,
+        PitchKind::Square => std::f64::consts::FRAC_PI_2,
+    };
+    let n_turns = turns(grid.kind).len();
+    // The turn about cell (0, 0) that brings the camera's axes nearest the reference's.
+    let turn = (0..n_turns)
+        .map(|k| Rotation3::from_axis_angle(&Vector3::z_axis(), step * k as f64))
+        .min_by(|a, b| {
+            let off = |t: &Rotation3<f64>| (t * world_from_camera.rotation * world_from_reference.rotation.inverse()).angle();
+            off(a).total_cmp(&off(b))
+        })
+        .expect("a lattice has turns");
+    let origin = Vector3::new(grid.origin_mm.x, grid.origin_mm.y, 0.0);
+    let centre = turn * (world_from_camera.translation - origin) + origin;
+    // The step of the lattice that brings the centre nearest the reference's.
+    let basis = nalgebra::Matrix2::from_columns(&[grid.u_mm, grid.v_mm]);
+    let want = (world_from_reference.translation - centre).xy();
+    let ab = basis.try_inverse().map_or(Vector2::zeros(), |inverse| inverse * want);
+    let (a0, b0) = (ab.x.round(), ab.y.round());
+    let (off_mm, shift) = (-1..=1)
+        .flat_map(|da| (-1..=1).map(move |db| (a0 + f64::from(da), b0 + f64::from(db))))
+        .map(|(a, b)| {
+            let d = grid.u_mm * a + grid.v_mm * b;
+            ((want - d).norm(), d)
+        })
+        .min_by(|x, y| x.0.total_cmp(&y.0))
+        .expect("nine steps");
+    let placed = Pose { rotation: turn * world_from_camera.rotation, translation: centre + Vector3::new(shift.x, shift.y, 0.0) };
+    (placed.inverse(), off_mm)
+}
+
 /// The sheet's tube at an observed cell under a registration.
 pub fn tube_at(grid: &SheetGrid, registration: &Registration, a: i32, b: i32) -> Option<(TubeId, TubeStatus)> {
     let m = turns(grid.kind)[registration.best.turn as usize];
@@ -994,6 +1036,40 @@ mod tests {
 
     fn camera() -> CameraModel {
         CameraModel::new(1293.0, 1293.0, 1282.7, 717.4, Distortion::from_slice(&[-0.08, 0.015, 0.0003, -0.0002, 0.0]).unwrap(), 2560, 1440)
+    }
+
+    /// A relative placement off by a turn and steps of the lattice is taken back onto the
+    /// camera's; a camera that moved a few mm between the views is found where it moved to; one
+    /// that moved half a pitch is told as too far to say.
+    #[test]
+    fn a_relative_placement_is_taken_onto_the_lattice_placement_nearest_the_last() {
+        for lattice in [hualong_one(), Lattice { kind: PitchKind::Square, ..hualong_one() }] {
+            let sheet = TubeSheet::Lattice(lattice.clone());
+            let grid = SheetGrid::new(&sheet).unwrap();
+            let truth = looking_up(1400.0, 800.0, 0.3);
+            let o = grid.origin_mm;
+            let step = if lattice.kind == PitchKind::Square { std::f64::consts::FRAC_PI_2 } else { std::f64::consts::FRAC_PI_3 };
+            for (k, (a, b)) in [(1, (2, -1)), (2, (0, 3)), (3, (-4, 1)), (0, (1, 1))] {
+                // A symmetry of the lattice: a turn about cell (0, 0) and a step.
+                let turn = Rotation3::from_axis_angle(&Vector3::z_axis(), step * f64::from(k));
+                let d = grid.u_mm * f64::from(a) + grid.v_mm * f64::from(b);
+                let centre = Vector3::new(o.x, o.y, 0.0);
+                let symmetry = Pose { rotation: turn, translation: centre - turn * centre + Vector3::new(d.x, d.y, 0.0) };
+                let relative = truth * symmetry;
+                let (placed, off_mm) = nearest_placement(&grid, &relative, &truth);
+                assert!(off_mm < 1e-6, "{:?} turn {k}: {off_mm} mm", lattice.kind);
+                assert!((placed.inverse().translation - truth.inverse().translation).norm() < 1e-6);
+                assert!((placed.rotation * truth.rotation.inverse()).angle() < 1e-7);
+                // The camera crept 4 mm and turned 1° between the two views.
+                let crept = Pose { rotation: Rotation3::from_euler_angles(0.0, 0.0, 0.0175), translation: Vector3::new(3.0, -2.6, 0.5) } * truth;
+                let (placed, off_mm) = nearest_placement(&grid, &(crept * symmetry), &truth);
+                let moved_mm = (placed.inverse().translation - crept.inverse().translation).norm();
+                assert!(moved_mm < 1e-6 && off_mm > 1.0 && off_mm < 0.25 * lattice.pitch_mm, "{moved_mm} mm, {off_mm} mm off");
+                // Half a pitch is past telling.
+                let far = Pose { rotation: Rotation3::identity(), translation: Vector3::new(0.5 * lattice.pitch_mm, 0.0, 0.0) } * truth;
+                assert!(nearest_placement(&grid, &(far * symmetry), &truth).1 > 0.25 * lattice.pitch_mm);
+            }
+        }
     }
 
     /// A camera 1.45 m below the sheet at (x, y), looking up (image x along the sheet's x).

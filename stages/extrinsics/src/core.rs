@@ -2,13 +2,14 @@
 //! it from the install entry, re-solves it after each crawl cycle from the snapped claws
 //! (the paper's dynamic update) and after a camera move, and estimates every seen claw.
 
-use nalgebra::{Point2, Point3};
+use nalgebra::{Point2, Point3, Vector2};
 use serde::{Deserialize, Serialize};
 use sgloc_geometry::claw::{claw_from_marker_plane, claw_from_marker_pose, ClawEstimate};
 use sgloc_geometry::extrinsics::{
     sheet_shift_px,
     camera_turn, marker_centre_px, solve_about_centre, solve_extrinsics, AnchoredMarker, CycleSighting, ExtrinsicsSolution,
 };
+use sgloc_geometry::registration::{nearest_placement, SheetGrid};
 use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::{
@@ -65,6 +66,45 @@ struct SheetAnchor {
     sheet_camera_from_world: Pose,
     camera_from_world: Pose,
     sequence: u64,
+    /// The version of the extrinsics it was paired with.
+    version: u32,
+    /// The sheet's registration was absolute (else its placement is one of the lattice's own).
+    absolute: bool,
+}
+
+/// The sheet's placement of an anchored claw, from a frame the sheet registered and that
+/// frame's own markers: it stands for the claw while the claw stays in that tube, whatever the
+/// camera did since (a view of another frame applied to this frame's markers would carry any
+/// move of the camera between the two into the claw).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SheetClaw {
+    position_mm: Point2<f64>,
+    /// The anchoring it was placed in: the first frame the claw was seen anchored in it.
+    anchored_since: u64,
+    /// The sheet's frame.
+    sequence: u64,
+}
+
+/// Extrinsics adopted: the frame they were solved on, the pose and its version.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Adopted {
+    sequence: u64,
+    camera_from_world: Pose,
+    version: u32,
+    /// Adopted for a camera move (seen on frame `sequence`).
+    moved: bool,
+}
+
+/// A frame handled, kept for its snapped claws' return and for the sheet's answer about it.
+#[derive(Debug, Clone)]
+struct RecentFrame {
+    sequence: u64,
+    capture_time_ns: u64,
+    markers: Vec<(u32, [Point2<f64>; 4])>,
+    /// (claw, the first frame of its anchoring) of the claws anchored in it.
+    anchorings: Vec<(u32, u64)>,
+    /// The version of the extrinsics its claws were estimated with.
+    extrinsics_version: u32,
 }
 
 /// A camera move the sheet saw, taken up on the next frame.
@@ -160,6 +200,8 @@ pub struct FrameOutput {
     pub unchecked_cycles: Vec<u32>,
     /// The answer to an install entry handled on this frame.
     pub install_check: Option<InstallCheck>,
+    /// What a person must look at again (logged as `REVIEW`).
+    pub reviews: Vec<String>,
 }
 
 /// What a restarted stage takes up (`<run>/extrinsics.state.json`).
@@ -182,18 +224,37 @@ pub struct ExtrinsicsCore {
     camera: CameraModel,
     robot: RobotModel,
     sheet: TubeSheet,
+    /// The sheet's lattice, to take a relative view onto the placement nearest the last
+    /// (`None`: a sheet whose tubes are off a lattice; its relative views are not compared).
+    grid: Option<SheetGrid>,
     settings: Settings,
     current: Option<Current>,
     /// The operator's entry, until it is solved (or refused).
     install: Option<PendingInstall>,
     /// The sheet stage's latest placement of the camera.
     sheet_fix: Option<SheetFix>,
+    /// Its latest absolute placements, oldest first: the sheet takes the newest frame at its
+    /// own pace, often one this stage has not reached yet.
+    absolute_fixes: VecDeque<SheetFix>,
     /// The frame the last camera move was seen on: a sheet fix from before it is stale.
     moved_at: Option<u64>,
     /// The sheet's view paired with the extrinsics, for the sheet's camera-move watch.
     sheet_anchor: Option<SheetAnchor>,
     /// A move the sheet saw, not yet taken up.
     sheet_move: Option<SheetMove>,
+    /// The extrinsics adopted lately, oldest first: a sheet view is compared with those in
+    /// force on its own frame (the sheet answers frames late, and an update may come between).
+    adopted: VecDeque<Adopted>,
+    /// Each anchored claw's anchoring: the first frame it was seen anchored in it.
+    anchored_since: BTreeMap<u32, u64>,
+    /// The sheet's placement of each anchored claw in its present anchoring.
+    sheet_claws: BTreeMap<u32, SheetClaw>,
+    /// The camera has been still since this frame, and how far the view has drifted since, px:
+    /// each frame after it showed two or more claws anchored in it and in the one before, and
+    /// their markers' drift stays within `STILL_CAMERA_PX`.
+    still_since: Option<(u64, Vector2<f64>)>,
+    /// Recent cycles' check frames: (frame, cycle).
+    checks: VecDeque<(u64, u32)>,
     /// Claws in known tubes.
     known: BTreeMap<u32, KnownTube>,
     /// Claws anchored since they were referenced, for the camera-move watch.
@@ -224,6 +285,24 @@ const WINDOW_CYCLES: usize = 16;
 
 const RECENT_FRAMES: usize = 64;
 
+/// A relative view is compared with the paired one only when the camera's centre moved less
+/// than this many pitches between them (past it, which of the lattice's placements is the
+/// camera's is not clear).
+const MAX_RELATIVE_MOVE_PITCHES: f64 = 0.25;
+
+/// Cycles' check frames kept, to name those a late-seen camera move puts in doubt.
+const RECENT_CHECKS: usize = 16;
+
+/// An update from the claws and the sheet's view of the same frame agree within this, px (the
+/// markers' watch calls 4 px a move; a tube is tens of px).
+const UPDATE_AGREES_PX: f64 = 4.0;
+
+/// The sheet's absolute placements kept for the frames they are of or follow.
+const ABSOLUTE_FIXES_KEPT: usize = 8;
+
+/// Extrinsics kept for the sheet's late views (a few seconds of updates and moves).
+const ADOPTED_KEPT: usize = 32;
+
 /// Frames a sheet fix stands for: the sheet stage takes the newest frame at its own pace (a
 /// few frames a second), and the camera-move watch voids a fix from before a move.
 const SHEET_FIX_FRAMES: u64 = 30;
@@ -232,6 +311,10 @@ const SHEET_FIX_FRAMES: u64 = 30;
 /// about its centre (corner noise is a few tenths; a knocked marker or a camera moved along
 /// its axis is tens).
 const MAX_TURN_RMS_PX: f64 = 1.5;
+
+/// The view drifted less than this since a frame: the camera is still since it, px (a tube is
+/// tens of px in the image; the markers' watch calls 4 px a move).
+const STILL_CAMERA_PX: f64 = 3.0;
 
 /// A marker whose centre moved less than this between frames stood still, px (a standing
 /// marker's centre wanders a few tenths of a pixel on an H.264 stream).
@@ -242,22 +325,27 @@ const STILL_PX: f64 = 1.0;
 /// the reference from the landing's last frames, which move the marker 4-5 px at 2560x1440.
 const SETTLED_FRAMES: u32 = 2;
 
-/// A frame's markers kept for its snapped claws' return: (sequence, capture time, markers).
-type RecentFrame = (u64, u64, Vec<(u32, [Point2<f64>; 4])>);
-
 impl ExtrinsicsCore {
     pub fn new(camera: CameraModel, robot: RobotModel, sheet: TubeSheet, settings: Settings) -> Self {
+        let grid = SheetGrid::new(&sheet).ok();
         Self {
             camera,
             robot,
             sheet,
+            grid,
             settings,
             current: None,
             install: None,
             sheet_fix: None,
+            absolute_fixes: VecDeque::new(),
             moved_at: None,
             sheet_anchor: None,
             sheet_move: None,
+            adopted: VecDeque::new(),
+            anchored_since: BTreeMap::new(),
+            sheet_claws: BTreeMap::new(),
+            still_since: None,
+            checks: VecDeque::new(),
             known: BTreeMap::new(),
             standing: BTreeMap::new(),
             settling: BTreeMap::new(),
@@ -315,55 +403,133 @@ impl ExtrinsicsCore {
     }
 
     /// The sheet stage's latest placement of the camera. Returns how far its view has shifted
-    /// against the extrinsics in force, px, when it watches for camera moves.
+    /// against the extrinsics in force on its frame, px, when it watches for camera moves.
     pub fn set_sheet(&mut self, fix: SheetFix) -> Option<f64> {
         self.sheet_fix = Some(fix);
+        if fix.state == SheetState::Absolute {
+            self.absolute_fixes.push_back(fix);
+            while self.absolute_fixes.len() > ABSOLUTE_FIXES_KEPT {
+                self.absolute_fixes.pop_front();
+            }
+        }
+        if let Some(frame) = self.recent.iter().find(|f| f.sequence == fix.sequence).cloned() {
+            self.place_claws_by_sheet(&fix, &frame.markers, &frame.anchorings);
+        }
         self.watch_sheet(&fix)
     }
 
-    /// The sheet's camera-move watch. The first absolute placement on or after the frame the
-    /// extrinsics in force were solved on is paired with them; a later one moves them by the
-    /// camera's move between the two placements (thousands of openings fix it, where the
-    /// markers' watch has two to four claws, and it needs no claw to stand). The extrinsics
-    /// stay the markers': the sheet's own placement of the camera is a few mm off along the
-    /// view, an error that cancels between two placements. A move over the threshold is taken
-    /// up on the next frame. Only an absolute placement is compared: a relative one may be any
-    /// of several on the lattice.
+    /// The sheet's placement of each claw anchored and seen on the fix's own frame, with that
+    /// frame's markers (absolute fixes only: a relative one may be any of several placements).
+    fn place_claws_by_sheet(&mut self, fix: &SheetFix, markers: &[(u32, [Point2<f64>; 4])], anchorings: &[(u32, u64)]) {
+        if fix.state != SheetState::Absolute {
+            return;
+        }
+        for &(claw, anchored_since) in anchorings {
+            let Some(spec) = self.robot.claw(claw) else { continue };
+            let Some((_, corners)) = markers.iter().find(|(id, _)| *id == spec.marker_id) else { continue };
+            if self.sheet_claws.get(&claw).is_some_and(|w| w.anchored_since == anchored_since && w.sequence >= fix.sequence) {
+                continue;
+            }
+            if let Ok(w) = claw_from_marker_plane(&self.camera, &fix.camera_from_world, spec, self.robot.marker_size_mm, corners, self.settings.corner_sigma_px) {
+                self.sheet_claws.insert(claw, SheetClaw { position_mm: w.position_mm, anchored_since, sequence: fix.sequence });
+            }
+        }
+    }
+
+    /// The extrinsics that stood for frame `sequence`: the latest adopted that were solved on
+    /// it or before it (`None`: older than those kept).
+    fn adopted_for(&self, sequence: u64) -> Option<Adopted> {
+        self.adopted.iter().rev().find(|a| a.sequence <= sequence).copied()
+    }
+
+    /// The sheet's camera-move watch. A placement is paired with the extrinsics that stood for
+    /// its own frame; a later one says how the camera moved since, and the extrinsics that stood
+    /// for its frame must have moved as much. If they are further off than the threshold, the
+    /// camera moved and they did not follow: they are moved by the camera's move between the
+    /// two placements, on the next frame (thousands of openings fix it, where the markers'
+    /// watch has two to four claws, and it needs no claw to stand). The extrinsics stay the
+    /// markers': the sheet's own placement of the camera is a few mm off along the view, an
+    /// error that cancels between two placements. When the claws re-solved the extrinsics
+    /// between two views and the sheet agrees with them, the pair is taken afresh.
+    ///
+    /// A relative placement is right up to one of the lattice's own symmetries: it is taken
+    /// onto the placement nearest the paired one, and compared only when that is clear (the
+    /// camera's centre moved under a quarter pitch between them; a pan turns the camera about
+    /// it). So a view that cannot say which tubes are where still sees the camera move.
     fn watch_sheet(&mut self, fix: &SheetFix) -> Option<f64> {
         let threshold = self.settings.sheet_move_threshold_px;
-        if threshold <= 0.0 || fix.state != SheetState::Absolute || self.install.is_some() {
+        let absolute = match fix.state {
+            SheetState::Absolute => true,
+            SheetState::Relative if fix.fits => false,
+            SheetState::Relative | SheetState::NotInView => return None,
+        };
+        if threshold <= 0.0 || self.install.is_some() || self.current.is_none() {
             return None;
         }
-        let current = self.current.as_ref()?;
-        // A view from before the extrinsics in force were solved is no check of them.
-        if fix.sequence < current.sequence {
-            return None;
-        }
-        let Some(anchor) = self.sheet_anchor.filter(|a| a.sequence <= fix.sequence) else {
-            self.sheet_anchor =
-                Some(SheetAnchor { sheet_camera_from_world: fix.camera_from_world, camera_from_world: current.camera_from_world, sequence: fix.sequence });
+        let then = self.adopted_for(fix.sequence)?;
+        let Some(anchor) = self.sheet_anchor else {
+            self.sheet_anchor = Some(SheetAnchor {
+                sheet_camera_from_world: fix.camera_from_world,
+                camera_from_world: then.camera_from_world,
+                sequence: fix.sequence,
+                version: then.version,
+                absolute,
+            });
             return Some(0.0);
         };
-        let now_from_then = fix.camera_from_world * anchor.sheet_camera_from_world.inverse();
+        // A view from before the pair is no check of what came after it.
+        if fix.sequence < anchor.sequence {
+            return None;
+        }
+        let sheet_camera_from_world = if absolute && anchor.absolute {
+            fix.camera_from_world
+        } else {
+            let (placed, off_mm) = nearest_placement(self.grid.as_ref()?, &fix.camera_from_world, &anchor.sheet_camera_from_world);
+            if off_mm > MAX_RELATIVE_MOVE_PITCHES * self.sheet.pitch_mm() {
+                return None;
+            }
+            placed
+        };
+        let pair = |camera_from_world: Pose, version: u32| SheetAnchor { sheet_camera_from_world, camera_from_world, sequence: fix.sequence, version, absolute };
+        let now_from_then = sheet_camera_from_world * anchor.sheet_camera_from_world.inverse();
         let moved = now_from_then * anchor.camera_from_world;
-        let shift_px = sheet_shift_px(&self.camera, &current.camera_from_world, &moved)?;
-        if shift_px > threshold {
+        let shift_px = sheet_shift_px(&self.camera, &then.camera_from_world, &moved)?;
+        // Re-solved from the claws since the pair: their update is news of the camera too, and
+        // differs from the sheet's by its noise; only a move the markers' watch would call one
+        // overrules it (a pan before the update, which it did not see).
+        let limit = if then.version == anchor.version { threshold } else { threshold.max(UPDATE_AGREES_PX) };
+        if shift_px > limit {
             self.sheet_move = Some(SheetMove { camera_from_world: moved, shift_px, sequence: fix.sequence, capture_time_ns: fix.capture_time_ns, since: anchor.sequence });
-            self.sheet_anchor = Some(SheetAnchor { sheet_camera_from_world: fix.camera_from_world, camera_from_world: moved, sequence: fix.sequence });
+            self.sheet_anchor = Some(pair(moved, anchor.version));
+        } else if then.version != anchor.version || absolute != anchor.absolute {
+            self.sheet_anchor = Some(pair(then.camera_from_world, then.version));
         }
         Some(shift_px)
     }
 
     /// Takes up a move the sheet saw: the extrinsics it gives, and every standing claw
     /// referenced in this frame under them (their old references are from before the move).
-    fn take_sheet_move(&mut self, input: &FrameInput, changes: &mut Vec<Change>) {
+    fn take_sheet_move(&mut self, input: &FrameInput, changes: &mut Vec<Change>, reviews: &mut Vec<String>) {
         let Some(m) = self.sheet_move.take() else { return };
         if self.install.is_some() || self.current.is_none() {
             return;
         }
+        // The sheet answers frames late: the cycles checked since its last view that agreed were
+        // placed under the extrinsics from before the move. A move the markers' watch would call
+        // one can put a claw in the next tube: those cycles are for review.
+        let stale: Vec<u32> = self.checks.iter().filter(|(sequence, _)| *sequence > m.since).map(|(_, cycle)| *cycle).collect();
+        if m.shift_px > self.settings.camera_move_threshold_px.max(STILL_CAMERA_PX) && !stale.is_empty() {
+            reviews.push(format!(
+                "cycles {stale:?}: checked after frame {} under the extrinsics from before the camera move the sheet saw on frame {} ({:.1} px): their claws' tubes may be off by the move; review them",
+                m.since, m.sequence, m.shift_px
+            ));
+        }
         let rms_px = self.current.as_ref().map_or(0.0, |c| c.rms_px);
         self.window.clear();
         let current = self.adopt_pose(m.camera_from_world, rms_px, ExtrinsicsReason::CameraMoved, 0, m.sequence, m.capture_time_ns);
+        if let Some(anchor) = &mut self.sheet_anchor {
+            anchor.version = current.version;
+        }
         let seen: BTreeMap<u32, [Point2<f64>; 4]> = self
             .robot
             .claws
@@ -462,24 +628,74 @@ impl ExtrinsicsCore {
             capture_time_ns: time,
         };
         self.current = Some(current.clone());
-        if reason == ExtrinsicsReason::CameraMoved {
-            self.moved_at = Some(sequence);
-        } else {
-            // Solved afresh from the claws: the sheet's next view is paired with these. (After a
-            // move the markers' watch saw, the sheet's pair from before it stands: the sheet's
-            // view after the move checks the markers' re-solve.)
-            self.sheet_anchor = None;
-            self.sheet_move = None;
+        self.adopted.push_back(Adopted { sequence, camera_from_world, version, moved: reason == ExtrinsicsReason::CameraMoved });
+        while self.adopted.len() > ADOPTED_KEPT {
+            self.adopted.pop_front();
+        }
+        match reason {
+            ExtrinsicsReason::CameraMoved => self.moved_at = Some(sequence),
+            // A new install: nothing from before it is a reference.
+            ExtrinsicsReason::Install => {
+                self.sheet_anchor = None;
+                self.sheet_move = None;
+            }
+            // Solved afresh from the claws: the sheet's pair stands (its next view checks these),
+            // and a move it saw on an earlier frame is void (the next view says if it stands).
+            ExtrinsicsReason::DynamicUpdate | ExtrinsicsReason::Resumed | ExtrinsicsReason::Waiting => {
+                if self.sheet_move.is_some_and(|m| m.sequence <= sequence) {
+                    self.sheet_move = None;
+                }
+            }
         }
         self.move_frames = 0;
         self.camera_moved = false;
         current
     }
 
-    /// The sheet's `camera_from_world` for frame `sequence`, when its registration is absolute,
-    /// from a frame at most `SHEET_FIX_FRAMES` away and not before the last camera move.
-    fn sheet_pose_for(&self, sequence: u64) -> Option<&Pose> {
-        self.fresh_sheet_fix(sequence).filter(|f| f.state == SheetState::Absolute).map(|f| &f.camera_from_world)
+    /// The sheet's absolute `camera_from_world` of an earlier frame, for this frame's markers:
+    /// only when the camera is shown not to have moved since (`still_since`).
+    fn sheet_pose_while_still(&self, input: &FrameInput) -> Option<Pose> {
+        let since = self.still_since.map_or(input.sequence, |(since, _)| since);
+        self.absolute_fixes
+            .iter()
+            .rev()
+            .find(|f| {
+                f.sequence <= input.sequence
+                    && input.sequence - f.sequence <= SHEET_FIX_FRAMES
+                    && self.moved_at.is_none_or(|m| f.sequence >= m)
+                    && (f.sequence == input.sequence || since <= f.sequence)
+            })
+            .map(|f| f.camera_from_world)
+    }
+
+    /// Whether the camera stayed still from the last frame to this one, carried on from the
+    /// frames before: two or more claws anchored in both frames are compared (one leg swings at
+    /// a time, so the chain goes on as the legs take turns). The drift is the median claw's
+    /// move summed over the frames (a landing claw's marker still moving a few px is not it); a
+    /// pan moves them all. A chain broken starts again at this frame.
+    fn still_chain(&self, input: &FrameInput, anchored: &dyn Fn(u32) -> bool) -> Option<(u64, Vector2<f64>)> {
+        let mut moves: Vec<Vector2<f64>> = self
+            .robot
+            .claws
+            .iter()
+            .filter(|c| anchored(c.claw))
+            .filter_map(|c| {
+                let before = self.last_frame.get(&c.claw)?;
+                let (_, now) = input.markers.iter().find(|(id, _)| *id == c.marker_id)?;
+                Some(marker_centre_px(now) - marker_centre_px(before))
+            })
+            .collect();
+        let restart = Some((input.sequence, Vector2::zeros()));
+        if moves.len() < 2 {
+            return restart;
+        }
+        moves.sort_by(|a, b| a.norm().total_cmp(&b.norm()));
+        // Of two, the smaller (as the markers' watch takes them).
+        let median = moves[(moves.len() - 1) / 2];
+        match self.still_since {
+            Some((since, drift)) if (drift + median).norm() <= STILL_CAMERA_PX => Some((since, drift + median)),
+            _ => restart,
+        }
     }
 
     /// The sheet's latest registration when it is of a frame at most `SHEET_FIX_FRAMES` from
@@ -609,13 +825,35 @@ impl ExtrinsicsCore {
         self.known.retain(|claw, _| anchored(*claw));
         self.standing.retain(|claw, _| anchored(*claw));
         self.last_frame.retain(|claw, _| anchored(*claw));
+        // Each claw's anchoring: a claw released (by its event or the controller's mask) begins a
+        // new one when it is next anchored; the sheet's placement of it stands within one.
+        for e in &input.gait {
+            if GaitEventKind::from_u32(e.kind) == Some(GaitEventKind::LegReleased) {
+                self.anchored_since.remove(&e.claw);
+            }
+        }
+        for spec in &self.robot.claws {
+            if anchored(spec.claw) {
+                self.anchored_since.entry(spec.claw).or_insert(input.sequence);
+            } else {
+                self.anchored_since.remove(&spec.claw);
+            }
+        }
+        let anchored_since = &self.anchored_since;
+        self.sheet_claws.retain(|claw, w| anchored_since.get(claw) == Some(&w.anchored_since));
+        let anchorings: Vec<(u32, u64)> = self.anchored_since.iter().map(|(c, s)| (*c, *s)).collect();
+        if let Some(fix) = self.absolute_fixes.iter().find(|f| f.sequence == input.sequence).copied() {
+            self.place_claws_by_sheet(&fix, &input.markers, &anchorings);
+        }
 
         let mut install_check = None;
         if let Some(pending) = self.install.clone() {
             install_check = self.try_install(input, &pending, &anchored, &mut changes);
         }
 
-        self.take_sheet_move(input, &mut changes);
+        let mut reviews = Vec::new();
+        self.take_sheet_move(input, &mut changes, &mut reviews);
+        self.still_since = self.still_chain(input, &anchored);
         let shift_px = self.watch_camera(input, &mut changes);
         if !self.camera_moved {
             self.reference_new(&input.markers, anchored, false);
@@ -640,6 +878,8 @@ impl ExtrinsicsCore {
         };
         let mut claws = Vec::new();
         let mut claw_estimate_ns = Vec::new();
+        let still_sheet_pose = self.sheet_pose_while_still(input);
+        let still_sheet_pose = still_sheet_pose.as_ref();
         for (slot, spec) in self.robot.claws.iter().take(MAX_CLAWS).enumerate() {
             let mut obs = ClawObservation { claw: spec.claw, marker_id: spec.marker_id, ..Default::default() };
             if anchored(spec.claw) && input.anchored_mask.is_some() {
@@ -666,13 +906,17 @@ impl ExtrinsicsCore {
                     obs.covariance_mm2 = [c[(0, 0)], c[(0, 1)], c[(1, 1)]];
                     obs.yaw_rad = e.yaw_rad;
                     obs.rms_px = e.rms_px;
-                    // The second witness: the same marker through the sheet's extrinsics.
-                    if let Some(pose) = self.sheet_pose_for(input.sequence) {
-                        let spec = self.robot.claw(spec.claw).expect("a robot claw");
-                        if let Ok(w) = claw_from_marker_plane(&self.camera, pose, spec, self.robot.marker_size_mm, corners, self.settings.corner_sigma_px) {
-                            obs.claw_flags |= CLAW_SHEET_PLACED;
-                            obs.sheet_position_mm = [w.position_mm.x, w.position_mm.y];
-                        }
+                    // The second witness: the sheet's placement of the claw in this anchoring, from
+                    // a frame the sheet registered; else this marker through the sheet's view of an
+                    // earlier frame, when the frames since show the camera still.
+                    let witness = self.sheet_claws.get(&spec.claw).map(|w| w.position_mm).or_else(|| {
+                        let pose = still_sheet_pose?;
+                        let spec = self.robot.claw(spec.claw)?;
+                        claw_from_marker_plane(&self.camera, pose, spec, self.robot.marker_size_mm, corners, self.settings.corner_sigma_px).ok().map(|w| w.position_mm)
+                    });
+                    if let Some(w) = witness {
+                        obs.claw_flags |= CLAW_SHEET_PLACED;
+                        obs.sheet_position_mm = [w.x, w.y];
                     }
                     claws.push((spec.claw, e));
                 }
@@ -681,11 +925,23 @@ impl ExtrinsicsCore {
             estimates.claw_count = slot as u32 + 1;
         }
 
-        self.recent.push_back((input.sequence, input.capture_time_ns, input.markers.clone()));
+        self.recent.push_back(RecentFrame {
+            sequence: input.sequence,
+            capture_time_ns: input.capture_time_ns,
+            markers: input.markers.clone(),
+            anchorings,
+            extrinsics_version: estimates.extrinsics_version,
+        });
         while self.recent.len() > RECENT_FRAMES {
             self.recent.pop_front();
         }
-        FrameOutput { estimates, changes, claws, shift_px, claw_estimate_ns, unchecked_cycles, install_check }
+        if let Some(cycle) = completed {
+            self.checks.push_back((input.sequence, cycle));
+            while self.checks.len() > RECENT_CHECKS {
+                self.checks.pop_front();
+            }
+        }
+        FrameOutput { estimates, changes, claws, shift_px, claw_estimate_ns, unchecked_cycles, install_check, reviews }
     }
 
     /// The pending install on this frame: checked against the sheet, solved, and refused when
@@ -1013,7 +1269,16 @@ impl ExtrinsicsCore {
             .map(|c| (c.claw, TubeId { row: c.tube_row, col: c.tube_col }))
             .filter(|(claw, _)| self.robot.claw(*claw).is_some())
             .collect();
-        let frame = self.recent.iter().find(|(s, _, _)| *s == snapped.sequence).cloned();
+        let frame = self.recent.iter().find(|f| f.sequence == snapped.sequence).cloned();
+        // A move seen late (the sheet answers frames late) on this frame or before it, taken up
+        // after the frame's claws were estimated: they were placed under the extrinsics from
+        // before the move, and their tubes may be off by the move. They are not taken (an
+        // update from them would undo the move).
+        if let Some(m) = frame.as_ref().and_then(|f| self.adopted.iter().find(|a| a.moved && a.version > f.extrinsics_version && a.sequence <= snapped.sequence)) {
+            let why = format!("its claws were placed under the extrinsics from before the camera move seen on frame {}: their tubes are not taken", m.sequence);
+            return Some(self.kept(snapped, why));
+        }
+        let frame = frame.map(|f| (f.sequence, f.capture_time_ns, f.markers));
         for (claw, tube) in &usable {
             self.known.insert(*claw, KnownTube { claw: *claw, row: tube.row, col: tube.col });
         }
@@ -1133,6 +1398,7 @@ impl ExtrinsicsCore {
             sequence: s.sequence,
             capture_time_ns: s.capture_time_ns,
         });
+        self.adopted = VecDeque::from([Adopted { sequence: s.sequence, camera_from_world: pose, version: s.version, moved: false }]);
         self.cycle = s.cycle;
         // The claws' tubes are not taken up: the robot may have stepped while the stage was
         // down (the state is saved at extrinsics changes, not at every step), and a claw held
@@ -1304,7 +1570,7 @@ mod tests {
     }
 
     fn sheet_fix(pose: Pose, state: SheetState) -> SheetFix {
-        SheetFix { camera_from_world: pose, state, sequence: 0, capture_time_ns: 0 }
+        SheetFix { camera_from_world: pose, state, fits: true, sequence: 0, capture_time_ns: 0 }
     }
 
     fn moved(tubes: &[(u32, TubeId)], rows: i32, cols: i32) -> Vec<(u32, TubeId)> {
@@ -1564,7 +1830,7 @@ mod tests {
         let installed = core.current().unwrap().camera_from_world;
         // The sheet's placement of the camera: 3 mm off along its view.
         let sheet_error = Pose { rotation: Rotation3::identity(), translation: Vector3::new(0.4, -0.3, 3.0) };
-        let fix = |pose: Pose, sequence: u64| SheetFix { camera_from_world: sheet_error * pose, state: SheetState::Absolute, sequence, capture_time_ns: sequence * 10 };
+        let fix = |pose: Pose, sequence: u64| SheetFix { camera_from_world: sheet_error * pose, state: SheetState::Absolute, fits: true, sequence, capture_time_ns: sequence * 10 };
         assert_eq!(core.set_sheet(fix(truth_pose(0.0), 0)), Some(0.0));
         // Still: its next view is no move.
         let still = core.set_sheet(fix(truth_pose(0.0), 1)).unwrap();
@@ -1596,16 +1862,168 @@ mod tests {
         assert_quiet(&mut core, 5..8, &markers(&panned, &INSTALL), 0b1111);
     }
 
-    /// A relative placement may be any of several on the lattice: it moves nothing.
+    /// Every claw steps one column through frames 2-3 while the camera pans 0.03 rad (43 mm at
+    /// the sheet, more than a tube): no claw stands through the pan, so no marker shows it.
+    /// Returns the tubes they stand in and the panned camera.
+    fn step_through_an_unseen_pan(core: &mut ExtrinsicsCore) -> (Vec<(u32, TubeId)>, Pose) {
+        let event = |kind: GaitEventKind, claw: u32| GaitEvent { kind: kind as u32, cycle: 1, claw, ..Default::default() };
+        let stepped = moved(&INSTALL, 0, 1);
+        let panned = truth_pose(0.03);
+        let mut released = input(2, vec![], (1..=4).map(|c| event(GaitEventKind::LegReleased, c)).collect());
+        released.anchored_mask = Some(0);
+        assert!(core.frame(&released).changes.is_empty());
+        let out = core.frame(&input(3, markers(&panned, &stepped), (1..=4).map(|c| event(GaitEventKind::LegAnchored, c)).collect()));
+        assert!(out.changes.is_empty(), "no watch saw the pan: {:?}", out.changes);
+        (stepped, panned)
+    }
+
+    fn absolute_fix(pose: Pose, sequence: u64) -> SheetFix {
+        SheetFix { camera_from_world: pose, state: SheetState::Absolute, fits: true, sequence, capture_time_ns: sequence * 10 }
+    }
+
+    /// The sheet's witness of a claw is its view of a frame on which the claw stood in the same
+    /// tube, with that frame's markers. Its view of a frame before a pan no watch saw verifies
+    /// no claw placed after it (it would have put each claw where the stale extrinsics do, a
+    /// tube or two off); its view of the panned camera places every claw in its true tube,
+    /// where the stale extrinsics do not.
     #[test]
-    fn a_relative_sheet_placement_moves_no_extrinsics() {
+    fn a_sheet_view_from_before_an_unseen_pan_verifies_no_claw_placed_after_it() {
         let mut core = core(false);
+        core.settings.sheet_move_threshold_px = 0.0;
         core.set_install(INSTALL.to_vec()).unwrap();
-        core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
-        let fix = |pose: Pose, sequence: u64, state| SheetFix { camera_from_world: pose, state, sequence, capture_time_ns: 0 };
-        core.set_sheet(fix(truth_pose(0.0), 0, SheetState::Absolute));
-        assert!(core.set_sheet(fix(truth_pose(0.03), 1, SheetState::Relative)).is_none());
-        assert!(core.frame(&input(2, vec![], vec![])).changes.is_empty());
+        let still = truth_pose(0.0);
+        core.frame(&input(0, markers(&still, &INSTALL), vec![]));
+        core.set_sheet(absolute_fix(still, 0));
+        let placed = |out: &FrameOutput| -> Vec<(u32, Point2<f64>, Point2<f64>)> {
+            out.estimates
+                .claws()
+                .iter()
+                .filter(|c| c.claw_flags & CLAW_SHEET_PLACED != 0)
+                .map(|c| (c.claw, Point2::from(c.position_mm), Point2::from(c.sheet_position_mm)))
+                .collect()
+        };
+        // Standing and unmoved: both witnesses on every claw, agreeing.
+        let out = core.frame(&input(1, markers(&still, &INSTALL), vec![]));
+        assert_eq!(placed(&out).len(), 4);
+        assert!(placed(&out).iter().all(|(_, markers, sheet)| (markers - sheet).norm() < 0.1));
+        let (stepped, panned) = step_through_an_unseen_pan(&mut core);
+        let out = core.frame(&input(4, markers(&panned, &stepped), vec![]));
+        for (claw, e) in &out.claws {
+            let tube = stepped.iter().find(|(c, _)| c == claw).unwrap().1;
+            assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() > 20.0, "the stale extrinsics put claw {claw} off its tube");
+        }
+        assert!(placed(&out).is_empty(), "no sheet view of a frame since the pan: {:?}", placed(&out));
+        // The sheet's view of frame 3 comes: each claw in its true tube, the markers' far from it.
+        core.set_sheet(absolute_fix(panned, 3));
+        let out = core.frame(&input(5, markers(&panned, &stepped), vec![]));
+        assert_eq!(placed(&out).len(), 4);
+        for (claw, markers, sheet_mm) in placed(&out) {
+            let tube = sheet().centre(stepped.iter().find(|(c, _)| *c == claw).unwrap().1).unwrap();
+            assert!((sheet_mm - tube).norm() < 0.1, "claw {claw}: the sheet {sheet_mm} mm, its tube {tube} mm");
+            assert!((markers - tube).norm() > 20.0, "claw {claw}");
+        }
+        // Claw 1 steps two columns, the camera still: the claws anchored through each frame
+        // show it still, so the view of frame 3 places claw 1 in its new tube too.
+        let event = |kind: GaitEventKind| GaitEvent { kind: kind as u32, cycle: 2, claw: 1, ..Default::default() };
+        let mut after = stepped.clone();
+        after[0].1.col += 2;
+        let mut released = input(6, markers(&panned, &stepped[1..]), vec![event(GaitEventKind::LegReleased)]);
+        released.anchored_mask = Some(0b1110);
+        core.frame(&released);
+        core.frame(&input(7, markers(&panned, &after), vec![event(GaitEventKind::LegAnchored)]));
+        let out = core.frame(&input(8, markers(&panned, &after), vec![]));
+        assert_eq!(placed(&out).len(), 4, "{:?}", placed(&out));
+        let (_, _, sheet_mm) = placed(&out)[0];
+        assert!((sheet_mm - sheet().centre(after[0].1).unwrap()).norm() < 0.1, "claw 1 at {sheet_mm} mm");
+    }
+
+    /// The sheet answers frames late: its view of a frame is checked against the extrinsics that
+    /// stood for that frame, not those in force when it comes. After a pan no marker showed,
+    /// the claws' update from their stale tubes on frame 5, then the sheet's view of frame 4:
+    /// the move is seen and taken up, every claw is placed in its true tube, the cycle checked
+    /// meanwhile is for review, and tubes snapped under the stale extrinsics move nothing back.
+    #[test]
+    fn a_late_sheet_view_is_checked_against_the_extrinsics_of_its_own_frame() {
+        let mut core = core(true);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        let still = truth_pose(0.0);
+        core.frame(&input(0, markers(&still, &INSTALL), vec![]));
+        assert_eq!(core.set_sheet(absolute_fix(still, 0)), Some(0.0));
+        let (stepped, panned) = step_through_an_unseen_pan(&mut core);
+        core.frame(&input(4, markers(&panned, &stepped), vec![]));
+        let complete = GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() };
+        let out = core.frame(&input(5, markers(&panned, &stepped), vec![complete]));
+        // The tubes the snap stage gives under the stale extrinsics, and the update from them.
+        let stale: Vec<(u32, TubeId)> = out.claws.iter().map(|(c, e)| (*c, sheet().snap(&e.position_mm).unwrap().tube)).collect();
+        assert_ne!(stale, stepped);
+        let update = core.snapped(&snapped_at(5, &stale)).unwrap();
+        assert_eq!(update.reason, ExtrinsicsReason::DynamicUpdate, "{}", update.message);
+        let shift = core.set_sheet(absolute_fix(panned, 4)).expect("the view of frame 4 is checked");
+        assert!(shift > 20.0, "{shift} px");
+        let out = core.frame(&input(6, markers(&panned, &stepped), vec![]));
+        assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
+        assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
+        // Cycle 1 was checked on frame 5, before the sheet's view of the move came: for review.
+        assert_eq!(out.reviews.len(), 1, "{:?}", out.reviews);
+        assert!(out.reviews[0].starts_with("cycles [1]: checked after frame 0"), "{}", out.reviews[0]);
+        for (claw, e) in &out.claws {
+            let tube = stepped.iter().find(|(c, _)| c == claw).unwrap().1;
+            assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3, "claw {claw}");
+        }
+        // The snap stage's answer for a frame estimated before the move was taken up comes
+        // late: its tubes are the stale ones, and they move nothing back.
+        let before = core.current().unwrap().clone();
+        let kept = core.snapped(&snapped_at(5, &stale)).unwrap();
+        assert_eq!(kept.reason, ExtrinsicsReason::Waiting);
+        assert!(kept.message.contains("before the camera move seen on frame 4"), "{}", kept.message);
+        assert_eq!(core.current().unwrap(), &before);
+    }
+
+    /// A relative placement is one of the lattice's own: taken onto the one nearest the last
+    /// view, it sees a pan as an absolute one does (the camera turns about its centre). A view
+    /// whose lattice the camera model does not fit moves nothing, and neither does one whose
+    /// camera centre is half a pitch from the last (which placement is the camera's is not clear).
+    #[test]
+    fn a_relative_sheet_placement_sees_a_pan_on_the_lattice_placement_nearest_the_last() {
+        // A symmetry of the sheet's lattice: 60° about claw 1's tube and two steps along it.
+        let tube = sheet().centre(INSTALL[0].1).unwrap();
+        let step = sheet().tubes().iter().map(|t| t.centre_mm - tube).find(|d| (d.norm() - sheet().pitch_mm()).abs() < 1e-6).unwrap();
+        let turn = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_3);
+        let about = Vector3::new(tube.x, tube.y, 0.0);
+        let symmetry = Pose { rotation: turn, translation: about - turn * about + Vector3::new(2.0 * step.x, 2.0 * step.y, 0.0) };
+        let relative = |pose: Pose, sequence: u64, fits: bool| SheetFix {
+            camera_from_world: pose * symmetry,
+            state: SheetState::Relative,
+            fits,
+            sequence,
+            capture_time_ns: sequence * 10,
+        };
+        let installed = || {
+            let mut core = core(false);
+            core.set_install(INSTALL.to_vec()).unwrap();
+            core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
+            assert_eq!(core.set_sheet(relative(truth_pose(0.0), 0, true)), Some(0.0));
+            core
+        };
+        let panned = truth_pose(0.03);
+        let mut core = installed();
+        assert!(core.set_sheet(relative(truth_pose(0.0), 1, true)).unwrap() < 1e-6, "still");
+        assert!(core.set_sheet(relative(panned, 2, true)).unwrap() > 20.0);
+        let out = core.frame(&input(3, vec![], vec![]));
+        assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
+        assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
+        let got = core.current().unwrap().camera_from_world;
+        assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-6);
+        assert!(sheet_shift_px(&camera(), &got, &panned).unwrap() < 1e-6);
+        // No claw is placed from a relative view.
+        let out = core.frame(&input(4, markers(&panned, &INSTALL), vec![]));
+        assert!(out.estimates.claws().iter().all(|c| c.claw_flags & CLAW_SHEET_PLACED == 0));
+
+        let mut core = installed();
+        assert!(core.set_sheet(relative(panned, 1, false)).is_none(), "a lattice the camera model does not fit");
+        let half_pitch = Pose { rotation: Rotation3::identity(), translation: Vector3::new(0.5 * sheet().pitch_mm(), 0.0, 0.0) } * panned;
+        assert!(core.set_sheet(relative(half_pitch, 2, true)).is_none(), "half a pitch");
+        assert!(core.frame(&input(3, vec![], vec![])).changes.is_empty());
     }
 
     /// `m` with the first `n` markers moved by `by` px (knocked on their mounts).

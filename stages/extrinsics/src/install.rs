@@ -17,6 +17,9 @@ use sgloc_msgs::{
 pub struct SheetFix {
     pub camera_from_world: Pose,
     pub state: SheetState,
+    /// The openings fit the camera's projection of the lattice: the pose is the camera's (up
+    /// to the placement when relative).
+    pub fits: bool,
     /// The frame it was found on, and that frame's exposure time.
     pub sequence: u64,
     pub capture_time_ns: u64,

@@ -18,7 +18,7 @@ use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::Message as _;
 use sgloc_msgs::{
     CameraExtrinsics, ClawEstimates, ExtrinsicsReason, GaitEvent, InstallCheck, InstallEntry, JointState, MarkerDetections, SheetRegistration,
-    SheetState, SnappedClaws, INSTALL_DRY_RUN, INSTALL_FROM_SHEET,
+    SheetState, SnappedClaws, INSTALL_DRY_RUN, INSTALL_FROM_SHEET, SHEET_FLAG_FITS,
 };
 use sgloc_runtime::site::load_camera;
 use sgloc_runtime::handles::{Input, Output};
@@ -347,7 +347,7 @@ impl Filter for ExtrinsicsStage {
         } else if let Some(r) = sample.get(&SHEET)? {
             if let (Some(state), false) = (SheetState::from_u32(r.state), r.is_end_of_stream()) {
                 let camera_from_world = Pose::from_rvec_tvec(r.camera_rvec.into(), r.camera_tvec_mm.into());
-                if let Some(shift_px) = self.core.set_sheet(SheetFix { camera_from_world, state, sequence: r.sequence, capture_time_ns: r.capture_time_ns }) {
+                if let Some(shift_px) = self.core.set_sheet(SheetFix { camera_from_world, state, fits: r.flags & SHEET_FLAG_FITS != 0, sequence: r.sequence, capture_time_ns: r.capture_time_ns }) {
                     ctx.set_frame_time(r.sequence, r.capture_time_ns);
                     ctx.rec.log("extrinsics/sheet_shift_px", &rerun::Scalars::single(shift_px))?;
                 }
@@ -521,6 +521,9 @@ impl ExtrinsicsStage {
         self.record_solves(ctx, sequence);
         for change in &out.changes {
             self.apply(ctx, change)?;
+        }
+        for review in &out.reviews {
+            ctx.warn(&format!("REVIEW {review}"));
         }
         ctx.send_to(&ESTIMATES, &out.estimates)?;
         let rec = &ctx.rec;

@@ -19,7 +19,7 @@ use sgloc_geometry::registration::{
     RegistrationRule, SheetGrid,
 };
 use sgloc_geometry::{CameraModel, Pose};
-use sgloc_msgs::{PixelFormat, SheetRegistration, SheetState, SHEET_MARGIN_UNBOUNDED};
+use sgloc_msgs::{PixelFormat, SheetRegistration, SheetState, SHEET_FLAG_FITS, SHEET_MARGIN_UNBOUNDED};
 use sgloc_runtime::handles::{FramesIn, Output};
 use sgloc_runtime::site::load_camera;
 use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
@@ -94,6 +94,9 @@ pub struct SheetOutcome {
     pub registration: Option<Registration>,
     pub camera_from_world: Option<Pose>,
     pub state: SheetState,
+    /// The openings fit the camera's projection of the lattice within `max_fit_rms_px`: the
+    /// pose is the camera's (up to the placement when relative).
+    pub fits: bool,
     /// Why the frame gave no registration.
     pub failure: Option<String>,
     /// How long each step took.
@@ -145,6 +148,7 @@ impl SheetCore {
             registration: None,
             camera_from_world: None,
             state: SheetState::NotInView,
+            fits: false,
             failure: None,
             timings: SheetTimings { openings_ns, ..Default::default() },
         };
@@ -172,6 +176,7 @@ impl SheetCore {
             // A lattice the camera model does not fit (a calibration of another camera, a bad
             // lens model) cannot be trusted to have its cells right: never absolute.
             let fits = fit.rms_px <= self.params.max_fit_rms_px;
+            outcome.fits = fits;
             outcome.state = if r.absolute && fits { SheetState::Absolute } else { SheetState::Relative };
             if r.absolute && !fits {
                 outcome.failure = Some(format!(
@@ -269,6 +274,9 @@ impl SheetCore {
         msg.margin_cells = if r.runner_up.is_some() { r.margin } else { SHEET_MARGIN_UNBOUNDED };
         msg.lattice_turn = u32::from(r.best.turn);
         msg.rms_px = fit.rms_px;
+        if outcome.fits {
+            msg.flags |= SHEET_FLAG_FITS;
+        }
         let rvec = pose.rvec();
         let centre = pose.inverse().translation;
         msg.camera_rvec = [rvec.x, rvec.y, rvec.z];
