@@ -48,6 +48,14 @@ pub fn lattice_basis(kind: PitchKind, pitch_mm: f64) -> (Vector2<f64>, Vector2<f
     }
 }
 
+/// The lattice's smallest turn onto itself, rad: 60° (triangular) or 90° (square).
+fn turn_step_rad(kind: PitchKind) -> f64 {
+    match kind {
+        PitchKind::Triangular => std::f64::consts::FRAC_PI_3,
+        PitchKind::Square => std::f64::consts::FRAC_PI_2,
+    }
+}
+
 /// The turns that map the lattice onto itself: how many, and each as an integer matrix on
 /// axial coordinates (columns: where u and v go).
 fn turns(kind: PitchKind) -> Vec<[[i32; 2]; 2]> {
@@ -132,10 +140,7 @@ impl SheetGrid {
             .find(|(_, ns)| ns.len() == 6 || ns.len() == 4)
             .ok_or_else(|| GeometryError::Invalid("no tube of the sheet has a full ring of neighbours one pitch away: is the pitch right?".into()))?;
         let kind = if neighbours.len() == 6 { PitchKind::Triangular } else { PitchKind::Square };
-        let step = match kind {
-            PitchKind::Triangular => std::f64::consts::FRAC_PI_3,
-            PitchKind::Square => std::f64::consts::FRAC_PI_2,
-        };
+        let step = turn_step_rad(kind);
         // u: the neighbour at the smallest angle from the x axis, counter-clockwise; v: u
         // turned by the lattice's step.
         let from_x = |d: &Vector2<f64>| (d.y.atan2(d.x) + 1e-6).rem_euclid(std::f64::consts::TAU);
@@ -989,10 +994,7 @@ pub fn camera_from_world(fit: &LatticeFit, registration: &Registration) -> Pose 
 /// cannot say which placement is the camera's.
 pub fn nearest_placement(grid: &SheetGrid, camera_from_world: &Pose, reference: &Pose) -> (Pose, f64) {
     let (world_from_camera, world_from_reference) = (camera_from_world.inverse(), reference.inverse());
-    let step = match grid.kind {
-        PitchKind::Triangular => std::f64::consts::FRAC_PI_3,
-        PitchKind::Square => std::f64::consts::FRAC_PI_2,
-    };
+    let step = turn_step_rad(grid.kind);
     let n_turns = turns(grid.kind).len();
     // The turn about cell (0, 0) that brings the camera's axes nearest the reference's.
     let turn = (0..n_turns)
@@ -1048,7 +1050,7 @@ mod tests {
             let grid = SheetGrid::new(&sheet).unwrap();
             let truth = looking_up(1400.0, 800.0, 0.3);
             let o = grid.origin_mm;
-            let step = if lattice.kind == PitchKind::Square { std::f64::consts::FRAC_PI_2 } else { std::f64::consts::FRAC_PI_3 };
+            let step = turn_step_rad(lattice.kind);
             for (k, (a, b)) in [(1, (2, -1)), (2, (0, 3)), (3, (-4, 1)), (0, (1, 1))] {
                 // A symmetry of the lattice: a turn about cell (0, 0) and a step.
                 let turn = Rotation3::from_axis_angle(&Vector3::z_axis(), step * f64::from(k));

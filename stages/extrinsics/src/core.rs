@@ -659,12 +659,7 @@ impl ExtrinsicsCore {
         self.absolute_fixes
             .iter()
             .rev()
-            .find(|f| {
-                f.sequence <= input.sequence
-                    && input.sequence - f.sequence <= SHEET_FIX_FRAMES
-                    && self.moved_at.is_none_or(|m| f.sequence >= m)
-                    && (f.sequence == input.sequence || since <= f.sequence)
-            })
+            .find(|f| self.is_fresh(f, input.sequence) && f.sequence <= input.sequence && (f.sequence == input.sequence || since <= f.sequence))
             .map(|f| f.camera_from_world)
     }
 
@@ -702,7 +697,13 @@ impl ExtrinsicsCore {
     /// frame `sequence` and not from before the last camera move: what checks that frame (its
     /// claws, an install on it).
     fn fresh_sheet_fix(&self, sequence: u64) -> Option<&SheetFix> {
-        self.sheet_fix.as_ref().filter(|f| f.sequence.abs_diff(sequence) <= SHEET_FIX_FRAMES && self.moved_at.is_none_or(|m| f.sequence >= m))
+        self.sheet_fix.as_ref().filter(|f| self.is_fresh(f, sequence))
+    }
+
+    /// A sheet fix stands for frame `sequence`: at most `SHEET_FIX_FRAMES` from it, and not from
+    /// before the last camera move.
+    fn is_fresh(&self, fix: &SheetFix, sequence: u64) -> bool {
+        fix.sequence.abs_diff(sequence) <= SHEET_FIX_FRAMES && self.moved_at.is_none_or(|m| fix.sequence >= m)
     }
 
     /// Where the extrinsics in force put the claw of a marker, mm.
@@ -796,6 +797,8 @@ impl ExtrinsicsCore {
                     self.known.remove(&e.claw);
                     self.standing.remove(&e.claw);
                     self.last_frame.remove(&e.claw);
+                    // Its anchoring ends: it begins a new one when it is next anchored.
+                    self.anchored_since.remove(&e.claw);
                 }
                 Some(GaitEventKind::CycleComplete) => {
                     self.cycle = e.cycle;
@@ -825,13 +828,8 @@ impl ExtrinsicsCore {
         self.known.retain(|claw, _| anchored(*claw));
         self.standing.retain(|claw, _| anchored(*claw));
         self.last_frame.retain(|claw, _| anchored(*claw));
-        // Each claw's anchoring: a claw released (by its event or the controller's mask) begins a
-        // new one when it is next anchored; the sheet's placement of it stands within one.
-        for e in &input.gait {
-            if GaitEventKind::from_u32(e.kind) == Some(GaitEventKind::LegReleased) {
-                self.anchored_since.remove(&e.claw);
-            }
-        }
+        // Each claw's anchoring: a claw released (by its event above or the controller's mask)
+        // begins a new one when it is next anchored; the sheet's placement of it stands within one.
         for spec in &self.robot.claws {
             if anchored(spec.claw) {
                 self.anchored_since.entry(spec.claw).or_insert(input.sequence);
