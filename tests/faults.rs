@@ -73,8 +73,12 @@ fn pipeline(dir: &Path) -> PathBuf {
 }
 
 fn pipeline_with_liveness(dir: &Path, liveness_ms: u64) -> PathBuf {
+    session_pipeline(dir, SESSION, liveness_ms)
+}
+
+fn session_pipeline(dir: &Path, session: &str, liveness_ms: u64) -> PathBuf {
     let scenario = dir.join("scenario.toml");
-    std::fs::write(&scenario, SESSION).unwrap();
+    std::fs::write(&scenario, session).unwrap();
     let liveness = format!("liveness_timeout_ms = {liveness_ms} ");
     common::repo_pipeline(dir, "pipeline.toml", &scenario, &[
         ("rate_hz = 8.0 ", RATE),
@@ -244,11 +248,20 @@ fn trial(dir: &Path, config: &Path, baseline: &[(u64, Vec<Value>)], fault: Fault
         let _ = std::fs::remove_dir_all(&run);
         return restart_ms;
     }
-    let all = logged_frames(entity, &stage_files(&run, stage, None));
-    let mut unique = all.clone();
-    unique.sort_unstable();
-    unique.dedup();
-    assert_eq!(unique.len(), all.len(), "{what}: a frame repeats on `{stage}`'s timeline: {all:?}");
+    // No attempt repeats a frame; across attempts only one the restart took up from the
+    // history (what the dead attempt had logged of the frame it died holding).
+    let took_up = taken_up(&stderr, stage);
+    let mut all = Vec::new();
+    for attempt in 0..=1 {
+        let frames = logged_frames(entity, &stage_files(&run, stage, Some(attempt)));
+        let mut unique = frames.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), frames.len(), "{what}: a frame repeats on `{stage}`'s timeline in attempt {attempt}: {frames:?}");
+        all.push(unique);
+    }
+    let again: Vec<u64> = all[1].iter().copied().filter(|f| all[0].contains(f) && !took_up.contains(f)).collect();
+    assert!(again.is_empty(), "{what}: frames {again:?} handled by both attempts of `{stage}` (taken up: {took_up:?})");
     // What the faulted attempt did up to two frames (0.25 s) before the fault is in its files.
     let before = logged_frames(entity, &stage_files(&run, stage, Some(0)));
     if let (Some(first), Some(last)) = (before.iter().min(), before.iter().max()) {
@@ -275,6 +288,17 @@ fn trial(dir: &Path, config: &Path, baseline: &[(u64, Vec<Value>)], fault: Fault
     assert!(shm_left(&run_id).is_empty(), "{what}: left in /dev/shm: {:?}", shm_left(&run_id));
     let _ = std::fs::remove_dir_all(&run);
     restart_ms
+}
+
+/// The frames a restarted `stage` took up from the history, from its log on the launcher's
+/// stderr (`input `frames`: restarted, took up frames [97, 98] ...`).
+fn taken_up(stderr: &str, stage: &str) -> Vec<u64> {
+    stderr
+        .lines()
+        .filter(|l| l.starts_with(&format!("[{stage}] ")) && l.contains("took up frames ["))
+        .filter_map(|l| l.split_once("took up frames [")?.1.split_once(']').map(|(list, _)| list.to_owned()))
+        .flat_map(|list| list.split(',').filter_map(|n| n.trim().parse().ok()).collect::<Vec<u64>>())
+        .collect()
 }
 
 /// The fault-free run every faulted one is held to: per cycle, each claw's tube. Run once
@@ -386,5 +410,139 @@ fn a_killed_launcher_leaves_whole_recordings_and_the_next_run_cleans_up() {
     }
     let capture = logged_frames("/camera/image", &stage_files(&run, "capture", None));
     assert!(capture.len() as u64 + 3 >= at, "the capture's images up to the kill: {capture:?} (killed at frame {at})");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Five crawl cycles with one settled frame each (the paper's gait): a cycle's check frame is
+/// the only frame that shows it, so a stage that dies holding it leaves the cycle to what the
+/// restarted stage takes up from the history.
+const ONE_SETTLED: &str = "name = \"faults-phases\"\n[gait]\nsettled_frames = 1\n[[path]]\ncols = 4\ncycles = 5\n";
+const PHASE_CYCLES: u32 = 5;
+
+/// The inspection record of `run`: its lines.
+fn record(run: &Path) -> Vec<sgloc_runtime::positions::Position> {
+    sgloc_runtime::positions::read_lines(&run.join(sgloc_runtime::positions::POSITIONS_FILE)).unwrap()
+}
+
+fn tubes(p: &sgloc_runtime::positions::Position) -> Vec<Option<[i32; 2]>> {
+    p.claws.iter().map(|c| c.tube).collect()
+}
+
+/// Runs the one-settled-frame session with `inject` (`SGLOC_FAULT_INJECT`), and `during` called
+/// with the run's directory while it plays; returns the launcher's stderr and the record.
+fn phases_run(dir: &Path, config: &Path, run_id: &str, inject: &str, during: impl FnOnce(&Path)) -> (String, Vec<sgloc_runtime::positions::Position>) {
+    let child = Command::new(exe("sgloc"))
+        .args(["run", "--quiet", "--run-id", run_id, "--config"])
+        .arg(config)
+        .env(sgloc_runtime::fault::FAULT_ENV, inject)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run = dir.join("recordings").join(run_id);
+    during(&run);
+    let (ok, stderr) = finish(child, Duration::from_secs(300));
+    assert!(ok, "{run_id} ({inject}): the run failed:\n{stderr}");
+    let s = summary(&run);
+    assert_eq!(s["claws"]["wrong_unflagged"], 0, "{run_id} ({inject}): {}", s["claws"]);
+    verify_all(&run);
+    let lines = record(&run);
+    assert!(shm_left(run_id).is_empty(), "{run_id}: left in /dev/shm: {:?}", shm_left(run_id));
+    (stderr, lines)
+}
+
+/// Every cycle has exactly one line; a checked one has the fault-free run's tubes.
+fn one_line_per_cycle(what: &str, lines: &[sgloc_runtime::positions::Position], baseline: &[sgloc_runtime::positions::Position]) {
+    let mut cycles: Vec<u32> = lines.iter().map(|p| p.cycle).collect();
+    cycles.sort_unstable();
+    assert_eq!(cycles, (1..=PHASE_CYCLES).collect::<Vec<_>>(), "{what}: the record's cycles");
+    for p in lines.iter().filter(|p| p.check != "not_checked") {
+        let base = baseline.iter().find(|b| b.cycle == p.cycle).unwrap();
+        assert_eq!(tubes(p), tubes(base), "{what}: cycle {}'s tubes against the fault-free run", p.cycle);
+    }
+}
+
+/// Each stage killed at each phase of a cycle: holding its settled (check) frame, once it sent
+/// that frame on, and on the frames around it (a leg swinging, the next cycle's body move), and
+/// one stopped through a whole cycle. Every cycle keeps exactly one line in `positions.jsonl`;
+/// where the frame survived (the restarted stage took it up from the history), the line has the
+/// fault-free run's tubes.
+#[test]
+fn every_stage_killed_at_each_phase_of_a_cycle_leaves_one_line_per_cycle() {
+    let dir = scratch("faults", "phases");
+    let _busy = Busy::from_env("SGLOC_FAULT_BUSY");
+    // The fault-free run (it renders the session on a first run: the default deadline).
+    let config = session_pipeline(&dir, ONE_SETTLED, 10_000);
+    let (_, baseline) = phases_run(&dir, &config, &format!("phases-baseline-{}", std::process::id()), "", |_| {});
+    let checked: Vec<u64> = baseline.iter().map(|p| p.sequence).collect();
+    assert_eq!(baseline.len(), PHASE_CYCLES as usize, "{baseline:?}");
+    assert!(baseline.iter().all(|p| p.check != "not_checked" && p.claws.iter().all(|c| c.tube.is_some())), "{baseline:?}");
+    let s = |k: usize| checked[k - 1];
+    let config = session_pipeline(&dir, ONE_SETTLED, 1000);
+    // Each run faults five stages, each in its own cycle (each stage once: its restart budget).
+    let runs: Vec<(&str, Vec<(&str, u64, &str)>)> = vec![
+        (
+            "holding the settled frame",
+            vec![("capture", s(1), "holding"), ("detect", s(2), "holding"), ("extrinsics", s(3), "holding"), ("snap", s(4), "holding"), ("fuse", s(5), "holding")],
+        ),
+        (
+            "once the settled frame was sent on",
+            vec![("detect", s(1), "handled"), ("extrinsics", s(2), "handled"), ("snap", s(3), "handled"), ("fuse", s(4), "handled"), ("capture", s(5), "handled"), ("score", s(5), "holding")],
+        ),
+        (
+            "a leg swinging, the next body move",
+            vec![("detect", s(1) + 1, "holding"), ("extrinsics", s(2) - 2, "holding"), ("snap", s(3) + 1, "holding"), ("fuse", s(4) - 2, "handled"), ("capture", s(5) - 2, "holding"), ("score", s(2), "handled")],
+        ),
+    ];
+    let mut report = Vec::new();
+    for (n, (phase, faults)) in runs.iter().enumerate() {
+        let inject: Vec<String> = faults.iter().map(|(stage, frame, when)| format!("{stage}:{frame}:{when}")).collect();
+        let inject = inject.join(",");
+        let run_id = format!("phases-{n}-{}", std::process::id());
+        let (stderr, lines) = phases_run(&dir, &config, &run_id, &inject, |_| {});
+        let what = format!("{phase} ({inject})");
+        for (stage, frame, _) in faults {
+            let fired = stderr.contains(&format!("[{stage}] fault injection: killed at frame {frame} "));
+            // Every stage but detect takes each frame; detect passes over one when it is behind.
+            assert!(fired || *stage == "detect", "{what}: `{stage}` was not killed at frame {frame}:\n{stderr}");
+            if fired {
+                assert!(stderr.contains(&format!("restarting `{stage}`")), "{what}: `{stage}` not restarted:\n{stderr}");
+            }
+        }
+        one_line_per_cycle(&what, &lines, &baseline);
+        // A stage that took its settled frame up from the history checked the cycle on it.
+        for (stage, frame, when) in faults {
+            if *when == "holding" && checked.contains(frame) && taken_up(&stderr, stage).contains(frame) && *stage != "extrinsics" {
+                let line = lines.iter().find(|p| p.sequence == *frame);
+                assert!(line.is_some_and(|p| p.check != "not_checked"), "{what}: `{stage}` took frame {frame} up, but its cycle is {line:?}");
+            }
+        }
+        let unchecked: Vec<u32> = lines.iter().filter(|p| p.check == "not_checked").map(|p| p.cycle).collect();
+        let line = format!("{phase}: {} lines for {PHASE_CYCLES} cycles, not checked {unchecked:?}", lines.len());
+        eprintln!("{line}");
+        report.push(line);
+    }
+    // Detect stopped from three frames before cycle 3's check to three after: it may come back
+    // on its own or be restarted; either way the cycle has its line.
+    let run_id = format!("phases-stop-{}", std::process::id());
+    let (stderr, lines) = phases_run(&dir, &config, &run_id, "", |run| {
+        let started = Instant::now();
+        let wait_for = |frame: u64| {
+            while next_frame(run).is_none_or(|f| f < frame) {
+                assert!(started.elapsed() < Duration::from_secs(120), "frame {frame} never came");
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        };
+        wait_for(s(3) - 3);
+        let pid = pid_of(&run_id, Some("detect")).expect("detect runs");
+        unsafe { libc::kill(pid, libc::SIGSTOP) };
+        wait_for(s(3) + 3);
+        unsafe { libc::kill(pid, libc::SIGCONT) };
+    });
+    one_line_per_cycle("detect stopped through cycle 3", &lines, &baseline);
+    let unchecked: Vec<u32> = lines.iter().filter(|p| p.check == "not_checked").map(|p| p.cycle).collect();
+    let restarted = stderr.contains("restarting `detect`");
+    report.push(format!("detect stopped through cycle 3 (restarted: {restarted}): {} lines, not checked {unchecked:?}", lines.len()));
+    eprintln!("fault phases:\n{}", report.join("\n"));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -573,10 +573,12 @@ fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_
     let scenario = "name = \"loc-entry\"\n[[path]]\ncols = 4\ncycles = 2\n";
     for (name, entry) in [("shifted", "tubes = [[42, 43], [42, 25], [37, 25], [37, 43]]"), ("sheet", "from = \"sheet\"")] {
         let dir = scratch("loc", &format!("entry-{name}"));
-        let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[(
-            "[stages.extrinsics.params.install]\nscenario = ",
-            &format!("[stages.extrinsics.params.install]\n{entry}\n# scenario = "),
-        )]);
+        // The install waits for the sheet's answer on its frame: on a loaded machine the sheet
+        // stage (nice 10) took over the default 3 s, and this test is about the answer.
+        let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
+            ("[stages.extrinsics.params.install]\nscenario = ", &format!("[stages.extrinsics.params.install]\n{entry}\n# scenario = ")),
+            ("sheet_wait_ms = 3000.0", "sheet_wait_ms = 60000.0"),
+        ]);
         let run_id = format!("entry-{name}-{}", std::process::id());
         let out = finish(start(&config, &run_id), Duration::from_secs(600));
         let s = summary(&dir, &run_id);

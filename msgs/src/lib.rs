@@ -67,18 +67,25 @@ pub struct TopicQos {
     /// tap) instead: each reader costs `subscriber_buffer + subscriber_borrowed` samples of
     /// the publisher's pool, which for frames is megabytes each.
     pub sized_to_readers: bool,
+    /// A stream of one sample per frame, numbered by the frame (`sequence` rising): a reader
+    /// restarted after a crash takes up, from the history, the samples its previous attempt
+    /// had not finished and drops any it is handed twice (see the runtime's `resume`).
+    pub resumable: bool,
 }
 
 /// Small per-frame messages: a deep buffer keeps every frame's value for a slow reader. Two
-/// publishers: a restarted stage may briefly overlap its dead predecessor.
+/// publishers: a restarted stage may briefly overlap its dead predecessor. The last 16 stay in
+/// the history: a reader restarted after a crash takes up those it had not finished (what it
+/// held when it died, and what it was waiting to join with the controller's state).
 pub const PER_FRAME_QOS: TopicQos = TopicQos {
-    history_size: 0,
+    history_size: 16,
     subscriber_buffer: 64,
     max_publishers: 2,
     max_subscribers: 8,
     subscriber_borrowed: 2,
     safe_overflow: true,
     sized_to_readers: false,
+    resumable: true,
 };
 
 /// QoS of the controller's topics: readings at up to 1000 Hz, so a reader busy with one frame
@@ -91,6 +98,7 @@ pub const CONTROLLER_QOS: TopicQos = TopicQos {
     subscriber_borrowed: 2,
     safe_overflow: true,
     sized_to_readers: false,
+    resumable: false,
 };
 
 /// User header of every message topic: when the publisher sent the sample, so a reader can
@@ -241,19 +249,22 @@ impl FrameHeader {
 
 // Frames: three queued per reader (100 ms at 30 frames/s: a full-frame scan's worth), old ones
 // overwritten so a slow reader sees the newest image; two held by a reader (the newest one
-// waits for what follows it: a stream's last frame is not passed over for its end); the pool
-// is sized to the pipeline's readers (2560x1440 grey, 2 readers: 16 frames, 59 MB).
+// waits for what follows it: a stream's last frame is not passed over for its end); the last
+// two kept in the history, so a reader restarted after a crash takes up the frame it died
+// holding; the pool is sized to the pipeline's readers (2560x1440 grey, 2 readers: 18 frames,
+// 66 MB).
 impl_message!(
     FrameHeader,
     "frames",
     TopicQos {
-        history_size: 0,
+        history_size: 2,
         subscriber_buffer: 3,
         max_publishers: 2,
         max_subscribers: 16,
         subscriber_borrowed: 2,
         safe_overflow: true,
         sized_to_readers: true,
+        resumable: true,
     }
 );
 
@@ -563,6 +574,7 @@ pub const LATCHED_QOS: TopicQos = TopicQos {
     subscriber_borrowed: 2,
     safe_overflow: true,
     sized_to_readers: false,
+    resumable: false,
 };
 
 /// `ClawObservation::claw_flags` and `SnappedClaw::claw_flags` bits.

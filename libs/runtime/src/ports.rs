@@ -141,9 +141,30 @@ pub trait OutputPort: Any {
     /// Tells readers the stream is over.
     fn send_end_of_stream(&self, sequence: u64, capture_time_ns: u64) -> Result<()>;
     fn as_any(&self) -> &dyn Any;
-    /// Latched topics (history > 0): hands the last sample to readers that connected since
-    /// the last call, and wakes them. Called by the stage loop on every wake-up.
+    /// Topics with a history: hands it to readers that connected since the last call (a late
+    /// or restarted reader), and wakes them. Called by the stage loop on every wake-up.
     fn refresh(&self) {}
+    /// One sample per frame, numbered by the frame (`TopicQos::resumable`).
+    fn resumable(&self) -> bool;
+}
+
+/// Hands a publisher's history to readers that connected since the last look (`readers`: the
+/// count then), and wakes them.
+fn deliver_history<P: ?Sized + core::fmt::Debug + IceoryxSend, H: core::fmt::Debug + ZeroCopySend>(
+    publisher: &Publisher<Ipc, P, H>,
+    events: &OutputEvents,
+    topic: &str,
+    now: usize,
+    readers: &std::cell::Cell<usize>,
+) {
+    if now > readers.get() {
+        // iceoryx2 delivers the history to new subscribers when connections are updated.
+        use iceoryx2::port::update_connections::UpdateConnections;
+        if publisher.update_connections().is_ok() {
+            let _ = events.notify(topic);
+        }
+    }
+    readers.set(now);
 }
 
 /// Publisher of fixed-size messages `M`.
@@ -194,18 +215,12 @@ impl<M: Message> OutputPort for MessageOutput<M> {
         self
     }
     fn refresh(&self) {
-        if M::QOS.history_size == 0 {
-            return;
+        if M::QOS.history_size > 0 {
+            deliver_history(&self.publisher, &self.events, &self.topic, self.subscriber_count(), &self.readers);
         }
-        let readers = self.subscriber_count();
-        if readers > self.readers.get() {
-            // iceoryx2 delivers the history to new subscribers when connections are updated.
-            use iceoryx2::port::update_connections::UpdateConnections;
-            if self.publisher.update_connections().is_ok() {
-                let _ = self.events.notify(&self.topic);
-            }
-        }
-        self.readers.set(readers);
+    }
+    fn resumable(&self) -> bool {
+        M::QOS.resumable
     }
 }
 
@@ -215,6 +230,8 @@ pub struct FrameOutput {
     service: PubSubFactory<Ipc, [u8], FrameHeader>,
     publisher: Publisher<Ipc, [u8], FrameHeader>,
     events: OutputEvents,
+    /// Readers seen at the last `refresh`.
+    readers: std::cell::Cell<usize>,
 }
 
 impl FrameOutput {
@@ -230,7 +247,7 @@ impl FrameOutput {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
-        Ok(Self { topic: topic.into(), service, publisher, events })
+        Ok(Self { topic: topic.into(), service, publisher, events, readers: std::cell::Cell::new(0) })
     }
 
     /// Loans a frame sample of `len` bytes, lets `fill` write the pixels once, straight into
@@ -275,6 +292,14 @@ impl OutputPort for FrameOutput {
     }
     fn as_any(&self) -> &dyn Any {
         self
+    }
+    fn refresh(&self) {
+        if FrameHeader::QOS.history_size > 0 {
+            deliver_history(&self.publisher, &self.events, &self.topic, self.subscriber_count(), &self.readers);
+        }
+    }
+    fn resumable(&self) -> bool {
+        FrameHeader::QOS.resumable
     }
 }
 
@@ -434,6 +459,8 @@ fn take_in_order<S>(
 pub trait InputPort {
     fn port(&self) -> &str;
     fn topic(&self) -> &str;
+    /// One sample per frame, numbered by the frame (`TopicQos::resumable`).
+    fn resumable(&self) -> bool;
     fn listener(&self) -> &Listener<Ipc>;
     /// Takes the samples waiting, in order, acknowledging each, and hands them to `handle`: at
     /// most `limit` of them (for `Delivery::Newest`, the newest waiting, and the sample before
@@ -499,6 +526,9 @@ impl<M: Message> MessageInput<M> {
 impl<M: Message> InputPort for MessageInput<M> {
     fn port(&self) -> &str {
         &self.events.port
+    }
+    fn resumable(&self) -> bool {
+        M::QOS.resumable
     }
     fn topic(&self) -> &str {
         &self.events.topic
@@ -589,6 +619,9 @@ fn shared_memory_ranges() -> Vec<(usize, usize)> {
 impl InputPort for FrameInput {
     fn port(&self) -> &str {
         &self.events.port
+    }
+    fn resumable(&self) -> bool {
+        FrameHeader::QOS.resumable
     }
     fn topic(&self) -> &str {
         &self.events.topic

@@ -27,6 +27,9 @@ use sgloc_runtime::handles::{Input, Output};
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
 use std::collections::BTreeMap;
 
+mod ledger;
+pub use ledger::CycleLedger;
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FuseParams {
@@ -261,6 +264,18 @@ pub struct FuseStage {
     positions: sgloc_runtime::positions::JsonLines,
     /// The tube-sheet map, logged live at each completed cycle.
     map: sgloc_runtime::sheet_map::SheetMap,
+    /// Which cycles the record holds and which the controller shows over (a line each).
+    ledger: CycleLedger,
+    /// The last pose sent (what a cycle found over at the end is recorded with).
+    last_pose: Option<RobotPose>,
+    /// The ledger's first cycle as last saved.
+    saved_first: Option<u32>,
+}
+
+/// What a restarted fuse stage takes up: where the session's cycles began.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
+struct FuseResume {
+    first_cycle: Option<u32>,
 }
 
 const SNAPPED: Input<SnappedClaws> = Input::new("snapped");
@@ -303,6 +318,8 @@ impl Stage for FuseStage {
         if !earlier.is_empty() {
             map.log_cycle(&ctx.rec)?;
         }
+        let saved: Option<FuseResume> = ctx.load_state()?;
+        let ledger = CycleLedger::new(earlier.iter().map(|p| p.cycle), saved.and_then(|s| s.first_cycle));
         let events_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(GAIT.name));
         if !events_connected {
             ctx.warn("gait_events is not connected: a hidden claw that steps between two frames handled keeps its old tube");
@@ -315,11 +332,20 @@ impl Stage for FuseStage {
             controller: sgloc_runtime::controller::ControllerTrack::with_events(p.controller, events_connected),
             last_source: None,
             positions,
+            saved_first: ledger.first(),
+            ledger,
+            last_pose: None,
         })
     }
 
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
-        self.release(ctx, true)
+        self.release(ctx, true)?;
+        // The session's last cycle completed, and no frame came to check it.
+        let pose = self.last_pose.unwrap_or_default();
+        for cycle in self.ledger.ended() {
+            self.not_checked(ctx, cycle, &pose, "the stream ended before a frame showed it");
+        }
+        Ok(())
     }
 }
 
@@ -359,25 +385,39 @@ impl FuseStage {
             // Without the joints there are no kinematics: the claws' tubes as seen, no body.
             None => self.core.without_kinematics(&snapped),
         };
-        ctx.send_to(&POSE, &pose)?;
-        // A cycle no frame showed still took place: its line says nothing was seen of it.
-        for cycle in robot.as_ref().map(|at| sgloc_runtime::controller::cycles_without_a_frame(&at.events)).unwrap_or_default() {
-            let record = sgloc_runtime::positions::Position::without_a_check(cycle, &pose);
-            ctx.info(&format!("frame {sequence}: cycle {cycle} recorded as `not_checked`"));
-            if let Err(e) = self.positions.append(&record) {
-                ctx.error(&format!("frame {sequence}: cycle {cycle} not written to {}: {e}", self.positions.path().display()));
-            }
-        }
+        // The record before the pose: a stage killed between the two takes the frame up again
+        // after its restart, and the ledger keeps it from writing the line twice.
         if snapped.events & sgloc_msgs::EVENT_CYCLE_COMPLETE != 0 {
-            // Every completed cycle is in the record, with or without the kinematics (its
-            // flags say which).
-            let record = sgloc_runtime::positions::Position::of(&pose, &snapped);
-            if let Err(e) = self.positions.append(&record) {
-                ctx.error(&format!("frame {sequence}: cycle {} not written to {}: {e}", pose.cycle, self.positions.path().display()));
+            let (over, own) = self.ledger.checked(pose.cycle);
+            for cycle in over {
+                self.not_checked(ctx, cycle, &pose, &format!("no frame showed it before cycle {}'s check", pose.cycle));
             }
-            self.map.add(&record);
-            self.map.log_cycle(&ctx.rec)?;
+            if own {
+                // Every completed cycle is in the record, with or without the kinematics (its
+                // flags say which).
+                let record = sgloc_runtime::positions::Position::of(&pose, &snapped);
+                if let Err(e) = self.positions.append(&record) {
+                    ctx.error(&format!("frame {sequence}: cycle {} not written to {}: {e}", pose.cycle, self.positions.path().display()));
+                }
+                self.ledger.recorded(pose.cycle);
+                self.map.add(&record);
+                self.map.log_cycle(&ctx.rec)?;
+            } else {
+                ctx.warn(&format!("frame {sequence}: cycle {} is in the record already: not written again", pose.cycle));
+            }
         }
+        // A cycle no frame showed still took place: its line says nothing was seen of it.
+        let events = robot.as_ref().map_or(&[][..], |at| at.events.as_slice());
+        for cycle in self.ledger.events(events) {
+            self.not_checked(ctx, cycle, &pose, "its claws left their tubes before a frame showed it");
+        }
+        let first = self.ledger.first();
+        if first.is_some() && self.saved_first != first {
+            ctx.save_state(&FuseResume { first_cycle: first })?;
+            self.saved_first = first;
+        }
+        ctx.send_to(&POSE, &pose)?;
+        self.last_pose = Some(pose);
         let source = if robot.is_none() { u32::MAX } else { pose.pose_source };
         if self.last_source != Some(source) {
             let name = PoseSource::from_u32(pose.pose_source).map_or("?", PoseSource::name);
@@ -392,6 +432,18 @@ impl FuseStage {
         }
         sgloc_runtime::sheet_map::log_robot(&ctx.rec, &pose, self.map.pitch_mm)?;
         log_pose(ctx, &pose)
+    }
+}
+
+impl FuseStage {
+    /// Cycle `cycle`'s line, with nothing seen of it.
+    fn not_checked(&mut self, ctx: &mut Context, cycle: u32, pose: &RobotPose, why: &str) {
+        let record = sgloc_runtime::positions::Position::without_a_check(cycle, pose);
+        ctx.warn(&format!("frame {}: cycle {cycle} recorded as `not_checked`: {why}", pose.sequence));
+        if let Err(e) = self.positions.append(&record) {
+            ctx.error(&format!("frame {}: cycle {cycle} not written to {}: {e}", pose.sequence, self.positions.path().display()));
+        }
+        self.ledger.recorded(cycle);
     }
 }
 

@@ -41,6 +41,10 @@ pub struct Context {
     /// look for newly mapped segments next.
     pub(super) populated: crate::memory::Populated,
     pub(super) populate_at: Instant,
+    /// What this attempt was done with, for the next one (a filter stage's; see `resume`).
+    pub(super) resume: Option<crate::resume::ResumeLog>,
+    /// Faults on cue (`SGLOC_FAULT_INJECT`; see `fault`).
+    pub(super) faults: crate::fault::FaultPlan,
 }
 
 pub(super) struct VitalsLog {
@@ -304,6 +308,10 @@ impl Context {
             anyhow!("output `{}` carries {}, not {}", port.topic(), port.type_name(), type_name_of::<M>())
         })?;
         output.send(value)?;
+        let resumable = output.resumable();
+        if resumable {
+            self.note_sent(value.sequence());
+        }
         self.last_sent = Some((value.sequence(), value.capture_time_ns()));
         // A controller's message has no capture time to measure from.
         let captured = (M::CLOCK == MessageClock::Frame).then(|| value.capture_time_ns());
@@ -325,9 +333,22 @@ impl Context {
             .downcast_ref::<FrameOutput>()
             .ok_or_else(|| anyhow!("output `{}` carries {}, not frames", port.topic(), port.type_name()))?;
         output.send_frame(header, len, fill)?;
+        self.note_sent(header.sequence);
         self.last_sent = Some((header.sequence, header.capture_time_ns));
         self.count_sent(index, header.sequence, Some(header.capture_time_ns));
         Ok(())
+    }
+
+    /// A frame sent on a per-frame output: recorded at once, so a restart after a kill does
+    /// not send it again (see `resume`).
+    fn note_sent(&mut self, sequence: u64) {
+        let failed = self.resume.as_mut().and_then(|r| {
+            r.state.note_sent(sequence);
+            r.flush().err()
+        });
+        if let Some(e) = failed {
+            self.warn(&format!("{e:#}"));
+        }
     }
 
     /// Frames `frames` of input `port` passed over or overwritten unhandled (a newest-only

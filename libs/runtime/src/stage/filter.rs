@@ -25,6 +25,14 @@ pub(super) struct InputProgress {
     /// The newest frame it delivered.
     pub(super) newest: Option<u64>,
     pub(super) skips: SkipCount,
+    /// A per-frame main input (`InputPort::resumable`): what the stage takes up after a
+    /// restart, and drops when handed twice.
+    pub(super) resumes: bool,
+    /// A restarted attempt taking up the history: every sample after the one its previous
+    /// attempt finished is handled, none passed over, until the queue is drained.
+    pub(super) catch_up: Option<Option<u64>>,
+    /// The newest sample taken (a repeat of it or of an older one is dropped).
+    pub(super) last_taken: Option<u64>,
 }
 
 /// Counts the frames of a newest-only input's stream the stage does not handle, from their
@@ -73,16 +81,36 @@ pub(super) fn run_filter<S: Filter>(
         })
         .collect::<Result<Vec<_>>>()?;
     let _tick = ws.attach_interval(SAFETY_TICK).map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
+    // What the previous attempt finished, so this one takes up the rest from the history.
+    let path = crate::resume::resume_path(&ctx.run_dir, &ctx.stage);
+    let previous = if ctx.attempt > 0 {
+        crate::resume::read(&path).unwrap_or_else(|e| {
+            ctx.warn(&format!("{e:#}: taking up every sample the history holds"));
+            None
+        })
+    } else {
+        None
+    };
+    let sends_frames = ctx.connected().any(|o| o.resumable());
     let mut progress: Vec<InputProgress> = inputs
         .iter()
-        .map(|input| InputProgress {
-            ended: input.side,
-            silent: false,
-            last_sample: Instant::now(),
-            newest: None,
-            skips: SkipCount::default(),
+        .map(|input| {
+            let resumes = input.port.resumable() && !input.side && !input.feedback && input.clock == MessageClock::Frame;
+            let catch_up = (resumes && ctx.attempt > 0)
+                .then(|| previous.as_ref().and_then(|p| p.finished(input.index, sends_frames)));
+            InputProgress {
+                ended: input.side,
+                silent: false,
+                last_sample: Instant::now(),
+                newest: None,
+                skips: SkipCount::default(),
+                resumes,
+                catch_up,
+                last_taken: None,
+            }
         })
         .collect();
+    ctx.resume = Some(crate::resume::ResumeLog::open(&path, previous.unwrap_or_default())?);
     let mut last = (0u64, 0u64);
     // When the main inputs all ended, and whether the last pass left samples waiting.
     let mut main_ended_at: Option<Instant> = None;
@@ -109,13 +137,42 @@ pub(super) fn run_filter<S: Filter>(
         // wake-up was lost is taken at the latest on the next tick.
         for (input, progress) in inputs.iter().zip(progress.iter_mut()) {
             drain_wakeups(input.port.as_ref());
-            let (index, feedback, newest_only) = (input.index, input.feedback, input.delivery == Delivery::Newest);
+            let catching_up = progress.catch_up.is_some();
+            // Catching up, every sample after the finished one is handled, in order.
+            let delivery = if catching_up { Delivery::Every } else { input.delivery };
+            let (index, feedback, newest_only) = (input.index, input.feedback, delivery == Delivery::Newest);
             // A controller's samples carry its own counter and clock, not a frame's.
             let on_frame_clock = input.clock == MessageClock::Frame;
+            let main = !input.side && !feedback && on_frame_clock;
             let port = input.port.as_ref();
             let name = port.port();
-            let (ended, newest, skips) = (&mut progress.ended, &mut progress.newest, &mut progress.skips);
-            let receipt = port.take(input.delivery, EVERY_PER_PASS, &mut |taken| {
+            let resumes = progress.resumes;
+            let finished = progress.catch_up.flatten();
+            let mut taken_up: Vec<u64> = Vec::new();
+            let (ended, newest, skips, last_taken) =
+                (&mut progress.ended, &mut progress.newest, &mut progress.skips, &mut progress.last_taken);
+            let receipt = port.take(delivery, EVERY_PER_PASS, &mut |taken| {
+                // A sample the previous attempt finished, or one handed twice (an upstream
+                // that died between sending it and noting it sent sends it again): dropped.
+                if let (true, Taken::Sample(sample)) = (resumes, &taken) {
+                    if !sample.end_of_stream {
+                        if catching_up && finished.is_some_and(|f| sample.sequence <= f) {
+                            return;
+                        }
+                        if last_taken.is_some_and(|l| sample.sequence <= l) {
+                            ctx.warn(&format!("input `{name}`: frame {} handed again: dropped (it was taken already)", sample.sequence));
+                            return;
+                        }
+                    }
+                }
+                let mut note_taken = |ctx: &mut Context, sequence: u64| {
+                    if resumes {
+                        *last_taken = Some(last_taken.map_or(sequence, |l| l.max(sequence)));
+                        if let Some(resume) = &mut ctx.resume {
+                            resume.state.note_taken(index, sequence);
+                        }
+                    }
+                };
                 let mut skipped = |ctx: &mut Context, sequence, passed_over, end_of_stream| {
                     if newest_only {
                         let frames = skips.at(sequence, passed_over, end_of_stream);
@@ -129,7 +186,10 @@ pub(super) fn run_filter<S: Filter>(
                         ctx.stats.skipped += 1;
                         ctx.error(&format!("input `{name}`: skipped a bad sample: {why}"));
                     }
-                    Taken::PassedOver { sequence } => skipped(ctx, sequence, true, false),
+                    Taken::PassedOver { sequence } => {
+                        skipped(ctx, sequence, true, false);
+                        note_taken(ctx, sequence);
+                    }
                     Taken::Sample(sample) if sample.end_of_stream => {
                         skipped(ctx, sample.sequence, false, true);
                         *ended = true;
@@ -151,11 +211,24 @@ pub(super) fn run_filter<S: Filter>(
                         if on_frame_clock {
                             ctx.set_frame_time(sequence, sample.capture_time_ns);
                         }
+                        if main {
+                            ctx.faults.at(sequence, crate::fault::Phase::Holding, &ctx.stage);
+                        }
+                        if catching_up {
+                            taken_up.push(sequence);
+                        }
                         let started = monotonic_ns();
                         let mut sample = sample;
                         sample.port = S::INPUTS[index].name;
                         let handled = stage.on_input(ctx, sample);
                         ctx.stats.process.push(sequence, monotonic_ns() - started);
+                        if main {
+                            ctx.faults.at(sequence, crate::fault::Phase::Handled, &ctx.stage);
+                        }
+                        note_taken(ctx, sequence);
+                        if let Some(e) = ctx.resume.as_mut().and_then(|r| r.flush().err()) {
+                            ctx.warn(&format!("{e:#}"));
+                        }
                         if let Err(e) = handled {
                             ctx.stats.skipped += 1;
                             ctx.error(&format!("input `{name}`, frame {sequence}: skipped: {e:#}"));
@@ -167,6 +240,17 @@ pub(super) fn run_filter<S: Filter>(
                 }
             })?;
             more |= receipt.more;
+            if !taken_up.is_empty() {
+                ctx.info(&format!(
+                    "input `{name}`: restarted, took up frames {taken_up:?} from the history (the previous attempt had finished {})",
+                    finished.map_or("none".to_owned(), |f| format!("frame {f}"))
+                ));
+            }
+            // The history comes with the first samples after the restart: once they are taken
+            // and the queue is drained, the input's own delivery goes on.
+            if catching_up && receipt.received > 0 && !receipt.more {
+                progress.catch_up = None;
+            }
             if receipt.received > 0 {
                 progress.last_sample = Instant::now();
                 if progress.silent {

@@ -162,6 +162,8 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
         vitals: None,
         populated: Default::default(),
         populate_at: Instant::now(),
+        resume: None,
+        faults: crate::fault::FaultPlan::from_env(&args.stage, args.attempt)?,
     };
     ctx.info(&format!(
         "stage `{}` ({}) attempt {} of run {}, recording to {}",

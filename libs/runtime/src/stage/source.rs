@@ -54,11 +54,15 @@ pub(super) fn run_source<S: Source>(stage: &mut S, ctx: &mut Context, upstream_t
 
     let mut last = (0u64, 0u64);
     let produce = |stage: &mut S, ctx: &mut Context| -> Result<Option<Produced>> {
+        if let Some((sequence, _)) = ctx.last_sent {
+            ctx.faults.at(sequence + 1, crate::fault::Phase::Holding, &ctx.stage);
+        }
         let started = monotonic_ns();
         match stage.produce(ctx) {
             Ok(produced) => {
                 if let (Produced::Sent, Some((sequence, _))) = (produced, ctx.last_sent) {
                     ctx.stats.process.push(sequence, monotonic_ns() - started);
+                    ctx.faults.at(sequence, crate::fault::Phase::Handled, &ctx.stage);
                 }
                 Ok(Some(produced))
             }
