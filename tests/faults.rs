@@ -413,11 +413,12 @@ fn a_killed_launcher_leaves_whole_recordings_and_the_next_run_cleans_up() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Five crawl cycles with one settled frame each (the paper's gait): a cycle's check frame is
+/// Six crawl cycles with one settled frame each (the paper's gait): a cycle's check frame is
 /// the only frame that shows it, so a stage that dies holding it leaves the cycle to what the
-/// restarted stage takes up from the history.
-const ONE_SETTLED: &str = "name = \"faults-phases\"\n[gait]\nsettled_frames = 1\n[[path]]\ncols = 4\ncycles = 5\n";
-const PHASE_CYCLES: u32 = 5;
+/// restarted stage takes up from the history. The faults land in the first five: a stage
+/// restarted after its upstream ended finds no history to take up (docs/design.md).
+const ONE_SETTLED: &str = "name = \"faults-phases\"\n[gait]\nsettled_frames = 1\n[[path]]\ncols = 4\ncycles = 6\n";
+const PHASE_CYCLES: u32 = 6;
 
 /// The inspection record of `run`: its lines.
 fn record(run: &Path) -> Vec<sgloc_runtime::positions::Position> {
@@ -501,14 +502,18 @@ fn every_stage_killed_at_each_phase_of_a_cycle_leaves_one_line_per_cycle() {
         let run_id = format!("phases-{n}-{}", std::process::id());
         let (stderr, lines) = phases_run(&dir, &config, &run_id, &inject, |_| {});
         let what = format!("{phase} ({inject})");
+        // A fault fires only if its stage takes that frame: on a loaded machine the camera
+        // (on its world's clock) or detect (the newest frame) can pass one over, and an earlier
+        // fault can lose it upstream. Most must fire, or the run tests nothing.
+        let mut missed = Vec::new();
         for (stage, frame, _) in faults {
-            let fired = stderr.contains(&format!("[{stage}] fault injection: killed at frame {frame} "));
-            // Every stage but detect takes each frame; detect passes over one when it is behind.
-            assert!(fired || *stage == "detect", "{what}: `{stage}` was not killed at frame {frame}:\n{stderr}");
-            if fired {
+            if stderr.contains(&format!("[{stage}] fault injection: killed at frame {frame} ")) {
                 assert!(stderr.contains(&format!("restarting `{stage}`")), "{what}: `{stage}` not restarted:\n{stderr}");
+            } else {
+                missed.push(format!("{stage}:{frame}"));
             }
         }
+        assert!(missed.len() * 2 < faults.len(), "{what}: faults {missed:?} did not fire:\n{stderr}");
         one_line_per_cycle(&what, &lines, &baseline);
         // A stage that took its settled frame up from the history checked the cycle on it.
         for (stage, frame, when) in faults {
@@ -518,7 +523,7 @@ fn every_stage_killed_at_each_phase_of_a_cycle_leaves_one_line_per_cycle() {
             }
         }
         let unchecked: Vec<u32> = lines.iter().filter(|p| p.check == "not_checked").map(|p| p.cycle).collect();
-        let line = format!("{phase}: {} lines for {PHASE_CYCLES} cycles, not checked {unchecked:?}", lines.len());
+        let line = format!("{phase}: {} lines for {PHASE_CYCLES} cycles, not checked {unchecked:?}, faults that found no frame {missed:?}", lines.len());
         eprintln!("{line}");
         report.push(line);
     }

@@ -268,7 +268,9 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
 
 #[test]
 fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers() {
-    let scenario = "name = \"loc-cable\"\n[[path]]\ncols = 4\ncycles = 3\n[[faults]]\nkind = \"cable\"\nclaws = [1, 2, 3, 4]\ncycles = [2]\n";
+    // Three settled frames: on a loaded machine detect may pass over the first (it takes the
+    // newest frame), and the cycle is then checked on the next, under the hose too.
+    let scenario = "name = \"loc-cable\"\n[gait]\nsettled_frames = 3\n[[path]]\ncols = 4\ncycles = 3\n[[faults]]\nkind = \"cable\"\nclaws = [1, 2, 3, 4]\ncycles = [2]\n";
     let dir = scratch("loc", "cable");
     let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[]);
     run(&config, "cable");

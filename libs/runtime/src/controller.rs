@@ -421,6 +421,18 @@ impl ControllerTrack {
         }
     }
 
+    /// The events no frame was given (the stream ended before a frame after them), in order.
+    pub fn take_remaining_events(&mut self) -> Vec<GaitEvent> {
+        for held in std::mem::take(&mut self.held) {
+            match held {
+                Held::Event(e, arrival) => self.push_event(&e, arrival),
+                // A reading no frame will look up again.
+                Held::Reading(_) => {}
+            }
+        }
+        self.events.drain(..).map(|(_, e)| e).collect()
+    }
+
     /// The newest reading's host time.
     pub fn covered_until_ns(&self) -> Option<u64> {
         self.readings.back().map(|(t, _)| *t)

@@ -76,8 +76,13 @@ pub struct RobotSim {
     events: u64,
     /// Where the world was at the last reading, frames since its epoch.
     last_frames: f64,
+    /// When the last reading was taken (host clock, ns).
+    last_reading_ns: Option<u64>,
     noise: u64,
 }
+
+/// Most readings a starved controller process sends at once to cover the time it missed.
+const MAX_CATCH_UP: u64 = 64;
 
 /// The true joint angles `w` of the way from frame `a` to frame `b`, with `b`'s anchored claws
 /// where `anchored_b` (the events between them happened), read as 17-bit encoders.
@@ -241,7 +246,7 @@ impl Stage for RobotSim {
             None => now,
         };
         let noise = 0x5eed ^ u64::from(ctx.attempt);
-        Ok(Self { session, params, world, readings: 0, events: 0, last_frames, noise })
+        Ok(Self { session, params, world, readings: 0, events: 0, last_frames, last_reading_ns: None, noise })
     }
 }
 
@@ -251,12 +256,36 @@ impl Source for RobotSim {
     }
 
     fn produce(&mut self, ctx: &mut Context) -> Result<Produced> {
-        let host = sgloc_runtime::stats::realtime_ns();
-        let frames = self.world.frames_at(host);
+        let now = sgloc_runtime::stats::realtime_ns();
         // The session is over once its last frame is covered by a reading after it.
-        if frames > self.world.total_frames() as f64 + 1.0 {
+        if self.world.frames_at(now) > self.world.total_frames() as f64 + 1.0 {
             return Ok(Produced::Exhausted);
         }
+        // A plant controller samples on its own machine whatever this one is doing: the
+        // readings it would have taken while this process was starved of the CPU go out now,
+        // each stamped when it was taken (late, as over a busy link), not one reading spanning
+        // the gap (which the pipeline would interpolate across a step of the body).
+        let period = (1e9 / self.params.rate_hz) as u64;
+        let mut at = match self.last_reading_ns {
+            Some(last) if now > last + 2 * period => (last + period).max(now - MAX_CATCH_UP * period),
+            _ => now,
+        };
+        loop {
+            self.publish_at(ctx, at)?;
+            if at + period / 2 >= now {
+                break;
+            }
+            at = (at + period).min(now);
+        }
+        self.last_reading_ns = Some(now);
+        Ok(Produced::Sent)
+    }
+}
+
+impl RobotSim {
+    /// The gait events due by host time `host`, then the reading taken then.
+    fn publish_at(&mut self, ctx: &mut Context, host: u64) -> Result<()> {
+        let frames = self.world.frames_at(host);
         // Events since the last reading, in order, each stamped when it happened.
         let per_play = self.world.frames_per_play;
         let first_play = (self.last_frames.max(0.0) / per_play as f64).floor() as u64;
@@ -280,9 +309,9 @@ impl Source for RobotSim {
             self.events += 1;
             let _ = ctx.rec.log("robot/gait", &rerun::TextLog::new(describe(&e)).with_level(rerun::TextLogLevel::INFO));
         }
-        self.last_frames = frames;
+        self.last_frames = self.last_frames.max(frames);
         if published {
-            ctx.save_state(&EventLog { published_until_frames: frames })?;
+            ctx.save_state(&EventLog { published_until_frames: self.last_frames })?;
         }
         let mut joints = self.state_at(frames);
         joints.sequence = self.readings;
@@ -303,7 +332,7 @@ impl Source for RobotSim {
             }
             let _ = ctx.rec.log("robot/anchored_claws", &rerun::Scalars::single(joints.anchored_mask.count_ones() as f64));
         }
-        Ok(Produced::Sent)
+        Ok(())
     }
 }
 
@@ -316,7 +345,7 @@ mod tests {
         let session = Session::plan(&scenario).unwrap();
         let world = WorldClock { epoch_ns: 1_000_000_000_000, period_ns: 100_000_000, frames_per_play: session.frame_count(), plays: 1 };
         let params = RobotSimParams { scenario: String::new(), rate_hz: 200.0, clock_offset_ms: 0.0, drift_ppm: 0.0, jitter_ms: 0.0, clock_step: None };
-        RobotSim { session, params, world, readings: 0, events: 0, last_frames: 0.0, noise: 1 }
+        RobotSim { session, params, world, readings: 0, events: 0, last_frames: 0.0, last_reading_ns: None, noise: 1 }
     }
 
     #[test]

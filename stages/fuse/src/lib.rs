@@ -340,8 +340,13 @@ impl Stage for FuseStage {
 
     fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
         self.release(ctx, true)?;
-        // The session's last cycle completed, and no frame came to check it.
+        // The session's last cycle completed, and no frame came to check it (its events came
+        // with no frame after them).
         let pose = self.last_pose.unwrap_or_default();
+        let events = self.controller.take_remaining_events();
+        for cycle in self.ledger.events(&events) {
+            self.not_checked(ctx, cycle, &pose, "its claws left their tubes before a frame showed it");
+        }
         for cycle in self.ledger.ended() {
             self.not_checked(ctx, cycle, &pose, "the stream ended before a frame showed it");
         }
