@@ -305,6 +305,20 @@ pub fn realtime_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
 }
 
+/// When a sample was published, on the REALTIME clock: its publisher's CLOCK_MONOTONIC stamp
+/// (`SampleStamp::published_ns`) moved by this moment's difference of the two clocks. A reader
+/// that was kept off the CPU handles a sample late; its arrival measured when handled would
+/// take that delay for the sender's (a controller's clock offset estimated from arrivals would
+/// be off by it). A stamp that is missing or ahead of now (a sender that does not set it) gives
+/// the time it is handled.
+pub fn published_realtime_ns(published_monotonic_ns: u64) -> u64 {
+    let (real, monotonic) = (realtime_ns(), sgloc_msgs::monotonic_ns());
+    if published_monotonic_ns == 0 || published_monotonic_ns > monotonic {
+        return real;
+    }
+    real.saturating_sub(monotonic - published_monotonic_ns)
+}
+
 /// The nearest-rank quantile `q` (0..=1) of `sorted` (ascending); `None` when it is empty.
 /// The one definition every report and summary uses.
 pub fn nearest_rank<T: Copy>(sorted: &[T], q: f64) -> Option<T> {

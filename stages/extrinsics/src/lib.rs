@@ -311,12 +311,12 @@ impl Filter for ExtrinsicsStage {
             }
         } else if let Some(j) = sample.get(&JOINTS)? {
             if let Some(c) = self.controller.as_mut() {
-                let notes = c.reading(j, sgloc_runtime::stats::realtime_ns());
+                let notes = c.reading(j, sgloc_runtime::stats::published_realtime_ns(sample.published_ns));
                 log_clock(ctx, c, &notes);
             }
         } else if let Some(g) = sample.get(&GAIT)? {
             if let Some(c) = self.controller.as_mut() {
-                c.event(g, sgloc_runtime::stats::realtime_ns());
+                c.event(g, sgloc_runtime::stats::published_realtime_ns(sample.published_ns));
             }
         } else if let Some(s) = sample.get(&SNAPPED)? {
             self.log_snapped_in_image(ctx, s)?;

@@ -22,14 +22,20 @@ pub struct CycleLedger {
     /// The first cycle of the session this stage saw (the record starts there: a pipeline
     /// started amid a controller's session does not invent the cycles before it).
     first: Option<u32>,
+    /// Every cycle up to this one is over (recorded, or named to be).
+    #[serde(default)]
+    over_through: Option<u32>,
 }
+
+/// The most cycles one event may end at once (a real session's gap is a few cycles).
+pub const MAX_CYCLE_JUMP: u32 = 1000;
 
 impl CycleLedger {
     /// The ledger of a record that already holds `recorded` (a restarted stage's).
     pub fn new(recorded: impl IntoIterator<Item = u32>, first: Option<u32>) -> Self {
         let recorded: BTreeSet<u32> = recorded.into_iter().collect();
         let first = first.into_iter().chain(recorded.first().copied()).min();
-        Self { recorded, completed: BTreeSet::new(), first }
+        Self { recorded, completed: BTreeSet::new(), first, over_through: None }
     }
 
     pub fn first(&self) -> Option<u32> {
@@ -42,15 +48,28 @@ impl CycleLedger {
         }
     }
 
-    /// Every cycle before `cycle` is over: those without a line.
+    /// Every cycle before `cycle` is over: those without a line. Only cycles after the newest
+    /// already over are looked at, and a number more than `MAX_CYCLE_JUMP` past it is no
+    /// controller's count (a damaged message): it ends nothing.
     fn over_before(&mut self, cycle: u32, out: &mut Vec<u32>) {
         let Some(first) = self.first else { return };
-        for c in first..cycle {
+        let from = self.over_through.map_or(first, |c| c.saturating_add(1)).max(first);
+        if cycle <= from || cycle - from > MAX_CYCLE_JUMP {
+            return;
+        }
+        for c in from..cycle {
             if !self.recorded.contains(&c) && !out.contains(&c) {
                 out.push(c);
             }
         }
+        self.over_through = Some(cycle - 1);
         self.completed.retain(|c| *c >= cycle);
+    }
+
+    /// Whether `cycle` can be the controller's count: not more than `MAX_CYCLE_JUMP` past
+    /// what is known.
+    fn plausible(&self, cycle: u32) -> bool {
+        self.over_through.or(self.first).is_none_or(|known| cycle <= known.saturating_add(MAX_CYCLE_JUMP))
     }
 
     /// Takes a frame's gait events; returns the cycles now over without a line (to record as
@@ -58,6 +77,14 @@ impl CycleLedger {
     pub fn events(&mut self, events: &[GaitEvent]) -> Vec<u32> {
         let mut over = Vec::new();
         for e in events {
+            if !self.plausible(e.cycle) {
+                // A damaged number: a release still ends the cycles seen complete.
+                if GaitEventKind::from_u32(e.kind) == Some(GaitEventKind::LegReleased) {
+                    let known = GaitEvent { cycle: 0, ..*e };
+                    over.extend(self.events(&[known]));
+                }
+                continue;
+            }
             match GaitEventKind::from_u32(e.kind) {
                 Some(GaitEventKind::CycleComplete) => {
                     self.seen(e.cycle);
@@ -87,6 +114,9 @@ impl CycleLedger {
     /// A cycle's check frame: the cycles before it are over. Returns those without a line, and
     /// whether this cycle still needs its own (false: it has one, this is a repeat).
     pub fn checked(&mut self, cycle: u32) -> (Vec<u32>, bool) {
+        if !self.plausible(cycle) {
+            return (Vec::new(), !self.recorded.contains(&cycle));
+        }
         let mut over = Vec::new();
         self.seen(cycle);
         self.over_before(cycle, &mut over);
@@ -165,6 +195,17 @@ mod tests {
         l.recorded(7);
         assert!(l.events(&[event(CycleComplete, 8)]).is_empty());
         assert_eq!(l.ended(), vec![8]);
+    }
+
+    #[test]
+    fn a_damaged_cycle_number_ends_nothing_and_costs_nothing() {
+        let mut l = CycleLedger::new([1], None);
+        let started = std::time::Instant::now();
+        assert!(l.events(&[event(CycleComplete, u32::MAX), event(LegReleased, u32::MAX - 1)]).is_empty());
+        assert_eq!(l.checked(u32::MAX), (vec![], true));
+        assert!(started.elapsed() < std::time::Duration::from_secs(5), "no loop over the numbers");
+        // The real count goes on.
+        assert_eq!(l.events(&[event(LegReleased, 3)]), vec![2]);
     }
 
     #[test]

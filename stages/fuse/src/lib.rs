@@ -359,14 +359,14 @@ impl Filter for FuseStage {
         if let Some(s) = sample.get(&SNAPPED)? {
             self.waiting.push(*s, s.capture_time_ns);
         } else if let Some(j) = sample.get(&JOINTS)? {
-            let notes = self.controller.reading(j, sgloc_runtime::stats::realtime_ns());
+            let notes = self.controller.reading(j, sgloc_runtime::stats::published_realtime_ns(sample.published_ns));
             for note in notes {
                 if let sgloc_runtime::controller::ClockNote::Jumped { by_ms, .. } = note {
                     ctx.warn(&format!("controller clock stepped by {by_ms:+.1} ms"));
                 }
             }
         } else if let Some(e) = sample.get(&GAIT)? {
-            self.controller.event(e, sgloc_runtime::stats::realtime_ns());
+            self.controller.event(e, sgloc_runtime::stats::published_realtime_ns(sample.published_ns));
         }
         self.release(ctx, false)
     }
