@@ -44,14 +44,7 @@ pub struct Cursor {
 impl Cursor {
     /// Opens (or creates) the cursor at `path`, keeping what it says until the first write.
     pub fn open(path: &Path) -> Result<Self> {
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(path)
-            .map_err(|e| anyhow!("cannot open {}: {e}", path.display()))?;
-        Ok(Self { file, path: path.to_owned(), record: Vec::with_capacity(WIDTH) })
+        Ok(Self { file: open_in_place(path)?, path: path.to_owned(), record: Vec::with_capacity(WIDTH) })
     }
 
     pub fn write(&mut self, state: CursorState) -> Result<()> {
@@ -66,12 +59,27 @@ impl Cursor {
         }
         write!(self.record, ", \"next_sequence_check\": {n}}}")?;
         debug_assert!(self.record.len() < WIDTH, "the widest record fits");
-        // Padded to the fixed width, so a shorter record never leaves the tail of a longer one.
-        self.record.resize(WIDTH - 1, b' ');
-        self.record.push(b'\n');
-        self.file.write_all_at(&self.record, 0).map_err(|e| anyhow!("cannot write {}: {e}", self.path.display()))?;
-        Ok(())
+        write_in_place(&self.file, &mut self.record, WIDTH, &self.path)
     }
+}
+
+/// Opens (or creates) a fixed-width record file written in place, keeping what it holds.
+pub(crate) fn open_in_place(path: &Path) -> Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(path)
+        .map_err(|e| anyhow!("cannot open {}: {e}", path.display()))
+}
+
+/// Writes `record` over the first `width` bytes of `file` with one `pwrite`, padded to the
+/// width so a shorter record never leaves the tail of a longer one.
+pub(crate) fn write_in_place(file: &std::fs::File, record: &mut Vec<u8>, width: usize, path: &Path) -> Result<()> {
+    record.resize(width - 1, b' ');
+    record.push(b'\n');
+    file.write_all_at(record, 0).map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
 }
 
 /// Parses a cursor record; `None` when it is not a whole one (torn by a racing write, or not a

@@ -19,7 +19,6 @@
 
 use anyhow::{anyhow, Result};
 use serde::{Deserialize, Serialize};
-use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
 /// The record's width (a stage of up to 16 inputs fits).
@@ -77,13 +76,7 @@ impl ResumeLog {
     /// Opens (or creates) the record at `path`, starting from `state` (what the previous
     /// attempt left, so a restart that dies before finishing anything keeps it).
     pub fn open(path: &Path, state: ResumeState) -> Result<Self> {
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(path)
-            .map_err(|e| anyhow!("cannot open {}: {e}", path.display()))?;
+        let file = crate::cursor::open_in_place(path)?;
         Ok(Self { file, path: path.to_owned(), written: state.clone(), state, record: Vec::with_capacity(WIDTH) })
     }
 
@@ -97,10 +90,7 @@ impl ResumeLog {
         if self.record.len() >= WIDTH {
             return Err(anyhow!("{}: a record of {} inputs does not fit", self.path.display(), self.state.taken.len()));
         }
-        // Padded to the fixed width: a shorter record leaves nothing of a longer one.
-        self.record.resize(WIDTH - 1, b' ');
-        self.record.push(b'\n');
-        self.file.write_all_at(&self.record, 0).map_err(|e| anyhow!("cannot write {}: {e}", self.path.display()))?;
+        crate::cursor::write_in_place(&self.file, &mut self.record, WIDTH, &self.path)?;
         self.written = self.state.clone();
         Ok(())
     }

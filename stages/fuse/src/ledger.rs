@@ -9,11 +9,10 @@
 //! the stream ended after it completed; its check frame cannot come after that (frames reach
 //! this stage in order, with the events before their exposure).
 
-use serde::{Deserialize, Serialize};
 use sgloc_msgs::{GaitEvent, GaitEventKind};
 use std::collections::BTreeSet;
 
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct CycleLedger {
     /// Cycles with a line in the record.
     recorded: BTreeSet<u32>,
@@ -23,7 +22,6 @@ pub struct CycleLedger {
     /// started amid a controller's session does not invent the cycles before it).
     first: Option<u32>,
     /// Every cycle up to this one is over (recorded, or named to be).
-    #[serde(default)]
     over_through: Option<u32>,
 }
 

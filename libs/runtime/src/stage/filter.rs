@@ -15,6 +15,14 @@ pub(super) struct Input {
     pub(super) clock: MessageClock,
 }
 
+impl Input {
+    /// A frame-by-frame input the stage is driven by (not a side input, feedback or the
+    /// controller's clock): where faults are cued and what a restart takes up.
+    fn is_main(&self) -> bool {
+        !self.side && !self.feedback && self.clock == MessageClock::Frame
+    }
+}
+
 /// What the filter loop keeps of one input's stream. Apart from `Input` because the WaitSet's
 /// guards borrow the ports for the whole loop, while this changes with every sample.
 pub(super) struct InputProgress {
@@ -95,7 +103,7 @@ pub(super) fn run_filter<S: Filter>(
     let mut progress: Vec<InputProgress> = inputs
         .iter()
         .map(|input| {
-            let resumes = input.port.resumable() && !input.side && !input.feedback && input.clock == MessageClock::Frame;
+            let resumes = input.port.resumable() && input.is_main();
             let catch_up = (resumes && ctx.attempt > 0)
                 .then(|| previous.as_ref().and_then(|p| p.finished(input.index, sends_frames)));
             InputProgress {
@@ -143,7 +151,7 @@ pub(super) fn run_filter<S: Filter>(
             let (index, feedback, newest_only) = (input.index, input.feedback, delivery == Delivery::Newest);
             // A controller's samples carry its own counter and clock, not a frame's.
             let on_frame_clock = input.clock == MessageClock::Frame;
-            let main = !input.side && !feedback && on_frame_clock;
+            let main = input.is_main();
             let port = input.port.as_ref();
             let name = port.port();
             let resumes = progress.resumes;
