@@ -1,4 +1,4 @@
-//! `sgloc calibrate RUN --claw N=ROW,COL ...`: the operator's install entry for a running
+//! `sgloc calibrate RUN --claw N=TUBE ...`: the operator's install entry for a running
 //! pipeline. It is published on the extrinsics stage's `install` topic of that run, and the
 //! command waits for the extrinsics the stage solves from it (or says which claws' markers the
 //! stage is still waiting for).
@@ -8,32 +8,41 @@ use sgloc_msgs::{
     CameraExtrinsics, ExtrinsicsReason, InstallCheck, InstallClaw, InstallEntry, InstallVerdict, INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED,
     INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN, INSTALL_CLAW_WORST_FIT, INSTALL_DRY_RUN, INSTALL_FROM_SHEET, MAX_CLAWS,
 };
+use sgloc_geometry::numbering::{Numbering, TubeNames};
+use sgloc_geometry::TubeId;
 use sgloc_runtime::ports::{create_node, InputPort, MessageInput, MessageOutput, OutputPort};
 use sgloc_runtime::{run_config, PipelineConfig};
 use std::path::Path;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-/// `CLAW=ROW,COL`.
-pub fn parse_claw(text: &str) -> Result<InstallClaw> {
-    let bad = || anyhow!("--claw {text}: expected CLAW=ROW,COL, e.g. 1=41,43");
+/// `CLAW=TUBE`, the tube as the plant writes it (`1=R41C43`, `2=R3C60 HL`); where the site
+/// keeps the sheet's own numbers, `CLAW=ROW,COL` too. A tube the plant's numbering does not
+/// have is refused, never read some other way.
+pub fn parse_claw(text: &str, names: &TubeNames) -> Result<InstallClaw> {
+    let example = names.numbering().format.replace("{row}", "41").replace("{col}", "43").replace("{leg}", "HL");
+    let bad = || anyhow!("--claw {text}: expected CLAW=TUBE, e.g. 1={example}");
     let (claw, tube) = text.split_once('=').ok_or_else(bad)?;
-    let (row, col) = tube.split_once(',').ok_or_else(bad)?;
-    Ok(InstallClaw {
-        claw: claw.trim().parse().map_err(|_| bad())?,
-        reserved: 0,
-        tube_row: row.trim().parse().map_err(|_| bad())?,
-        tube_col: col.trim().parse().map_err(|_| bad())?,
-    })
+    let claw: u32 = claw.trim().parse().map_err(|_| bad())?;
+    let sheet_numbers = || {
+        let (row, col) = tube.split_once(',')?;
+        Some(TubeId { row: row.trim().parse().ok()?, col: col.trim().parse().ok()? })
+    };
+    let id = match names.parse(tube) {
+        Ok(id) => id,
+        Err(_) if *names.numbering() == Numbering::default() && sheet_numbers().is_some() => sheet_numbers().expect("checked"),
+        Err(e) => bail!("--claw {text}: {e}"),
+    };
+    Ok(InstallClaw { claw, reserved: 0, tube_row: id.row, tube_col: id.col })
 }
 
-pub fn entry(claws: &[String]) -> Result<InstallEntry> {
+pub fn entry(claws: &[String], names: &TubeNames) -> Result<InstallEntry> {
     if claws.len() > MAX_CLAWS {
         bail!("at most {MAX_CLAWS} claws");
     }
     let mut entry = InstallEntry { claw_count: claws.len() as u32, capture_time_ns: now_ns(), ..Default::default() };
     for (slot, text) in entry.claws.iter_mut().zip(claws) {
-        *slot = parse_claw(text)?;
+        *slot = parse_claw(text, names)?;
     }
     let mut numbers: Vec<u32> = entry.claws().iter().map(|c| c.claw).collect();
     numbers.sort();
@@ -136,8 +145,8 @@ fn check_topic(config_path: &Path, stage: &str) -> Result<Option<String>> {
 }
 
 /// Each claw of a check, a line each: entered, seen, agreement.
-pub fn describe_check(c: &InstallCheck) -> Vec<String> {
-    let tube = |row: i32, col: i32| format!("R{row}C{col}");
+pub fn describe_check(c: &InstallCheck, names: &TubeNames) -> Vec<String> {
+    let tube = |row: i32, col: i32| names.label(TubeId { row, col });
     c.claws()
         .iter()
         .map(|k| {
@@ -166,9 +175,18 @@ pub fn describe_check(c: &InstallCheck) -> Vec<String> {
         .collect()
 }
 
+/// The plant's names of the tubes of the pipeline's site.
+fn site_names(config_path: &Path) -> Result<TubeNames> {
+    let config = PipelineConfig::load(config_path)?;
+    let field = |(f, m): (String, String)| anyhow!("{}: {f}: {m}", config_path.display());
+    let sheet = config.site.sheet(&config).map_err(field)?;
+    config.site.names(&sheet).map_err(field)
+}
+
 pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, timeout: Duration) -> Result<ExitCode> {
+    let names = site_names(config_path)?;
     let entry = match request {
-        Request::Entry(claws) => entry(claws)?,
+        Request::Entry(claws) => entry(claws, &names)?,
         Request::AskSheet | Request::FromSheet => {
             let dry = if *request == Request::AskSheet { INSTALL_DRY_RUN } else { 0 };
             InstallEntry { flags: INSTALL_FROM_SHEET | dry, capture_time_ns: now_ns(), ..Default::default() }
@@ -203,7 +221,8 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
     output.send(&entry).context("cannot send the install entry")?;
     match request {
         Request::Entry(_) => {
-            let text: Vec<String> = entry.claws().iter().map(|c| format!("claw {} R{}C{}", c.claw, c.tube_row, c.tube_col)).collect();
+            let text: Vec<String> =
+                entry.claws().iter().map(|c| format!("claw {} {}", c.claw, names.label(TubeId { row: c.tube_row, col: c.tube_col }))).collect();
             eprintln!("sgloc calibrate: sent to run {run_id}: {}", text.join(", "));
         }
         Request::AskSheet => eprintln!("sgloc calibrate: asked run {run_id} which tubes the sheet sees the claws in"),
@@ -224,7 +243,7 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
             match verdict {
                 Some(InstallVerdict::Proposed) => {
                     println!("the sheet sees the claws in these tubes (nothing installed):");
-                    for line in describe_check(check) {
+                    for line in describe_check(check, &names) {
                         println!("  {line}");
                     }
                     println!("install them: sgloc calibrate {run_id} --confirm");
@@ -233,7 +252,7 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
                 Some(InstallVerdict::RefusedBySheet | InstallVerdict::RefusedResidual | InstallVerdict::SheetCannotSay) | None => {
                     let name = verdict.map_or("unknown verdict", InstallVerdict::name);
                     eprintln!("sgloc calibrate: REFUSED ({name}); nothing is installed:");
-                    for line in describe_check(check) {
+                    for line in describe_check(check, &names) {
                         eprintln!("  {line}");
                     }
                     if check.pattern_shifted != 0 {
@@ -249,7 +268,7 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
                 }
                 Some(InstallVerdict::Verified | InstallVerdict::Unverified) => {
                     if let Some(e) = latest(&results)?.filter(|e| e.version > before) {
-                        for line in describe_check(check) {
+                        for line in describe_check(check, &names) {
                             println!("  {line}");
                         }
                         if verdict == Some(InstallVerdict::Unverified) {
@@ -288,10 +307,39 @@ mod tests {
 
     #[test]
     fn claw_entries_parse_and_bad_ones_are_named() {
-        let c = parse_claw("2=41,25").unwrap();
+        let sheet = sgloc_geometry::TubeSheet::Lattice(sgloc_geometry::tubesheet::hualong_one());
+        let names = TubeNames::sheet_numbers(&sheet);
+        let c = parse_claw("2=41,25", &names).unwrap();
         assert_eq!((c.claw, c.tube_row, c.tube_col), (2, 41, 25));
-        assert!(parse_claw("2:41,25").unwrap_err().to_string().contains("2:41,25"));
-        assert!(entry(&["1=1,1".into(), "1=2,2".into()]).is_err());
-        assert_eq!(entry(&["1=1,1".into(), "3=2,2".into()]).unwrap().claw_count, 2);
+        let c = parse_claw("2=r41c25", &names).unwrap();
+        assert_eq!((c.claw, c.tube_row, c.tube_col), (2, 41, 25));
+        assert!(parse_claw("2:41,25", &names).unwrap_err().to_string().contains("2:41,25"));
+        assert!(entry(&["1=1,1".into(), "1=2,2".into()], &names).is_err());
+        assert_eq!(entry(&["1=1,1".into(), "3=2,2".into()], &names).unwrap().claw_count, 2);
+    }
+
+    /// Under a plant's numbering a tube is read only as the plant writes it: the sheet's
+    /// `ROW,COL` (which the plant's row and column may look like) is refused, not guessed at.
+    #[test]
+    fn a_plants_numbering_reads_its_own_tubes_and_refuses_the_sheets() {
+        use sgloc_geometry::numbering::{Count, Legs};
+        let sheet = sgloc_geometry::TubeSheet::Lattice(sgloc_geometry::tubesheet::hualong_one());
+        let numbering = Numbering {
+            format: "R{row}C{col} {leg}".into(),
+            rows: Count::FromLane,
+            legs: Some(Legs { above_lane: "HL".into(), below_lane: "CL".into() }),
+            ..Numbering::default()
+        };
+        let names = TubeNames::new(&sheet, &numbering).unwrap();
+        let id = TubeId { row: 41, col: 37 };
+        let text = names.label(id);
+        let c = parse_claw(&format!("1={}", text.to_lowercase()), &names).unwrap();
+        assert_eq!((c.tube_row, c.tube_col), (41, 37));
+        let e = parse_claw("1=41,37", &names).unwrap_err().to_string();
+        assert!(e.contains("no tube of this sheet") && e.contains("R{row}C{col} {leg}"), "{e}");
+        // The same row and column on the other leg is the other end of the U-tube.
+        let other = text.replace("HL", "CL");
+        let c = parse_claw(&format!("1={other}"), &names).unwrap();
+        assert!(c.tube_row < 0, "{other} is below the lane");
     }
 }

@@ -266,6 +266,7 @@ fn scene_result(scene: &crate::family::Scene, method: &str, summary: Option<&Val
     let q = |p: f64| sgloc_runtime::stats::nearest_rank(&sorted, p);
     json!({
         "scene": scene.index,
+        "layout": scene.layout,
         "scenario": scene.path.to_string_lossy(),
         "drawn": scene.summary,
         "smallest_marker_px": scene.smallest_marker_px,
@@ -491,7 +492,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         let scene = match scene {
             Ok(scene) => scene,
             Err(e) => {
-                let failed = crate::family::Scene { index: k, path: PathBuf::new(), smallest_marker_px: 0.0, summary: String::new() };
+                let failed = crate::family::Scene { index: k, path: PathBuf::new(), smallest_marker_px: 0.0, summary: String::new(), layout: String::new() };
                 scenes.push(scene_result(&failed, "default", None, Some(e), 0.0, prepared));
                 continue;
             }
@@ -597,6 +598,21 @@ fn write_campaign_report(
     for (method, _) in methods {
         per_method.insert((*method).into(), pooled(scenes, method));
     }
+    // Each steam generator apart, where the family draws more than one.
+    let mut layouts: Vec<&str> = scenes.iter().filter_map(|s| s["layout"].as_str()).filter(|l| !l.is_empty()).collect();
+    layouts.sort_unstable();
+    layouts.dedup();
+    let mut per_layout = serde_json::Map::new();
+    if layouts.len() > 1 {
+        for layout in layouts {
+            let of: Vec<Value> = scenes.iter().filter(|s| s["layout"] == layout).cloned().collect();
+            let mut by_method = serde_json::Map::new();
+            for (method, _) in methods {
+                by_method.insert((*method).into(), pooled(&of, method));
+            }
+            per_layout.insert(layout.into(), Value::Object(by_method));
+        }
+    }
     let report = json!({
         "family": options.family.to_string_lossy(),
         "scenes": options.scenes,
@@ -605,6 +621,7 @@ fn write_campaign_report(
         "first_scene": options.first,
         "wall_seconds": wall_seconds,
         "pooled": per_method,
+        "per_layout": per_layout,
         "worst_scenes": worst,
         "per_scene": scenes.iter().map(|s| {
             let mut s = s.clone();
@@ -638,6 +655,16 @@ pub fn campaign_table(report: &Value) -> String {
             mm(&p["claw_error_mm"]["p50"]), mm(&p["claw_error_mm"]["p95"]), mm(&p["claw_error_mm"]["p99"]), mm(&p["claw_error_mm"]["max"]),
             mm(&p["worst_p99_mm_with_markers_24px_or_more"]), p["scenes_with_markers_24px_or_more"]
         );
+    }
+    for (layout, methods) in report["per_layout"].as_object().into_iter().flatten() {
+        for (method, p) in methods.as_object().into_iter().flatten() {
+            out += &format!(
+                "  {layout}, {method}: {} scenes, {} placements, {} in their true tube, {} wrong and unflagged, {} flagged; claw error p50 {} p99 {} max {} mm; worst p99 on scenes with markers >= 24 px: {} mm ({} scenes)\n",
+                p["scenes"], p["placements"], p["in_true_tube"], p["wrong_unflagged"], p["flagged"],
+                mm(&p["claw_error_mm"]["p50"]), mm(&p["claw_error_mm"]["p99"]), mm(&p["claw_error_mm"]["max"]),
+                mm(&p["worst_p99_mm_with_markers_24px_or_more"]), p["scenes_with_markers_24px_or_more"]
+            );
+        }
     }
     for (method, p) in report["pooled"].as_object().into_iter().flatten() {
         let i = &p["install"];

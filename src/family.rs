@@ -29,6 +29,50 @@ pub struct Family {
     pub faults: FaultRanges,
     #[serde(default)]
     pub surface: SurfaceRanges,
+    /// The sheets the scenes are drawn on, scene k on layout k mod n (none: Hualong One's with
+    /// the paper's robot, installed and stepped as `[path]` says).
+    #[serde(default)]
+    pub layouts: Vec<Layout>,
+    /// The family file's folder (layouts' site files are relative to it).
+    #[serde(skip)]
+    dir: PathBuf,
+}
+
+/// A steam generator the family draws scenes on (`[[layouts]]`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Layout {
+    pub name: String,
+    /// A file holding a `[site]` table (robot, sheet, numbering), relative to the family file;
+    /// the scene and the pipeline that plays it get the same.
+    pub site: String,
+    /// Claw 3's install tube, the sheet's `[row, col]` ranges; the other claws stand where the
+    /// robot's claw pattern puts them.
+    pub install_row: [i32; 2],
+    pub install_col: [i32; 2],
+    /// The crawl steps a path leg may take, the sheet's `[rows, cols]` a cycle (each a move
+    /// the robot's legs reach that keeps its claws in tubes).
+    pub steps: Vec<[i32; 2]>,
+}
+
+/// A layout read: its `[site]` table (paths absolute), the lattice, the robot.
+struct LayoutSite {
+    table: toml::Table,
+    lattice: sgloc_geometry::tubesheet::Lattice,
+    robot: sgloc_geometry::robot::RobotModel,
+}
+
+impl Layout {
+    fn read(&self, dir: &Path) -> Result<LayoutSite> {
+        let path = dir.join(&self.site);
+        let table = crate::harness::site_of(&path)?.ok_or_else(|| anyhow!("layout `{}`: {} has no [site] table", self.name, path.display()))?;
+        let spec: sgloc_geometry::site::SiteSpec =
+            table.clone().try_into().map_err(|e| anyhow!("layout `{}`: {}: [site]: {e}", self.name, path.display()))?;
+        let resolve = |p: &str| PathBuf::from(p);
+        let site = spec.load(&resolve).map_err(|e| anyhow!("layout `{}`: {}: {e}", self.name, path.display()))?;
+        let lattice = spec.lattice().ok_or_else(|| anyhow!("layout `{}`: {}: the simulator needs the sheet's lattice", self.name, path.display()))?;
+        Ok(LayoutSite { table, lattice, robot: site.robot })
+    }
 }
 
 /// What the sheet's face shows besides its tubes (the scenario's `[sheet.surface]`), each
@@ -134,17 +178,26 @@ pub struct Scene {
     /// The shortest side of a marker at install, px (what identification rests on).
     pub smallest_marker_px: f64,
     pub summary: String,
+    /// The layout's name (`hualong_one` for a family without layouts).
+    pub layout: String,
 }
 
 impl Family {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read family {}", path.display()))?;
         let de = toml::Deserializer::parse(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-        let family: Family = serde_path_to_error::deserialize(de).map_err(|e| {
+        let mut family: Family = serde_path_to_error::deserialize(de).map_err(|e| {
             let field = e.path().to_string();
             anyhow!("{}: field `{field}`: {}", path.display(), e.into_inner().message())
         })?;
+        family.dir = path.parent().unwrap_or(Path::new("")).to_path_buf();
         family.validate().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        for (k, layout) in family.layouts.iter().enumerate() {
+            layout.read(&family.dir).map_err(|e| anyhow!("{}: field `layouts[{k}].site`: {e:#}", path.display()))?;
+            if layout.steps.is_empty() || layout.install_row[0] > layout.install_row[1] || layout.install_col[0] > layout.install_col[1] {
+                bail!("{}: field `layouts[{k}]`: give at least one step and [low, high] install ranges", path.display());
+            }
+        }
         Ok(family)
     }
 
@@ -224,7 +277,8 @@ impl Family {
                         self.name, self.seed
                     );
                     std::fs::write(&path, header + &text).with_context(|| format!("cannot write {}", path.display()))?;
-                    return Ok(Scene { index, path, smallest_marker_px, summary });
+                    let layout = if self.layouts.is_empty() { "hualong_one".to_owned() } else { self.layouts[index as usize % self.layouts.len()].name.clone() };
+                    return Ok(Scene { index, path, smallest_marker_px, summary, layout });
                 }
                 Err(reason) => why = reason,
             }
@@ -239,32 +293,69 @@ impl Family {
         let int = |rng: &mut Rng, [lo, hi]: [i32; 2]| lo + ((f64::from(hi - lo + 1) * rng.uniform()) as i32).min(hi - lo);
         let signed = |rng: &mut Rng, r: Range| if rng.uniform() < 0.5 { -uniform(rng, r) } else { uniform(rng, r) };
         let p = &self.path;
+        // The scene's steam generator: scene k on layout k mod n (none: Hualong One's).
+        let layout = (!self.layouts.is_empty()).then(|| &self.layouts[index as usize % self.layouts.len()]);
+        let site = layout.map(|l| l.read(&self.dir)).transpose()?;
+        let (install_row, install_col) = layout.map_or((p.install_row, p.install_col), |l| (l.install_row, l.install_col));
         // The path: claw 3 at its install tube, the robot's fixed pattern for the others.
-        let (row, col) = (int(rng, p.install_row), int(rng, p.install_col));
+        let (row, col) = (int(rng, install_row), int(rng, install_col));
         let cycles = int(rng, [p.cycles[0] as i32, p.cycles[1] as i32]) as u32;
         let legs = (int(rng, [p.legs[0] as i32, p.legs[1] as i32]) as u32).min(cycles);
         let mut path = String::new();
         for leg in 0..legs {
             let n = cycles / legs + u32::from(leg < cycles % legs);
-            let (rows, cols) = match (rng.uniform() * 4.0) as u32 {
-                0 => (0, 4),
-                1 => (0, -4),
-                2 => (2, 0),
-                _ => (-2, 0),
+            let (rows, cols) = match layout {
+                Some(l) => {
+                    let [r, c] = l.steps[((rng.uniform() * l.steps.len() as f64) as usize).min(l.steps.len() - 1)];
+                    (r, c)
+                }
+                None => match (rng.uniform() * 4.0) as u32 {
+                    0 => (0, 4),
+                    1 => (0, -4),
+                    2 => (2, 0),
+                    _ => (-2, 0),
+                },
             };
             path += &format!("[[path]]\nrows = {rows}\ncols = {cols}\ncycles = {n}\n\n");
         }
-        let install = format!(
-            "[install]\ntubes = [[{}, {}], [{}, {}], [{row}, {col}], [{row}, {}]]\n\n",
-            row + 5,
-            col + 18,
-            row + 5,
-            col,
-            col + 18
-        );
+        let install = match &site {
+            None => format!(
+                "[install]\ntubes = [[{}, {}], [{}, {}], [{row}, {col}], [{row}, {}]]\n\n",
+                row + 5,
+                col + 18,
+                row + 5,
+                col,
+                col + 18
+            ),
+            Some(site) => {
+                // Each claw where the robot's pattern puts it from claw 3.
+                let claw3 = site.robot.claw(3).ok_or_else(|| anyhow!("layout `{}`: the robot has no claw 3", layout.map_or("", |l| &l.name)))?;
+                let origin = site.lattice.lattice_centre(sgloc_geometry::TubeId { row, col });
+                let open = sgloc_geometry::tubesheet::Lattice { outline: None, ..site.lattice.without_exclusions() };
+                let tubes: Vec<String> = site
+                    .robot
+                    .claws
+                    .iter()
+                    .map(|c| {
+                        let at = origin + nalgebra::Vector2::new(c.pattern_mm[0] - claw3.pattern_mm[0], c.pattern_mm[1] - claw3.pattern_mm[1]);
+                        let t = open.snap(&at).expect("a lattice without an outline has a tube everywhere").tube;
+                        format!("[{}, {}]", t.row, t.col)
+                    })
+                    .collect();
+                format!("[install]\ntubes = [{}]\n\n", tubes.join(", "))
+            }
+        };
+        let site_text = match &site {
+            Some(site) => {
+                let mut file = toml::Table::new();
+                file.insert("site".into(), toml::Value::Table(site.table.clone()));
+                format!("{}\n", toml::to_string(&file)?)
+            }
+            None => String::new(),
+        };
         let gait = format!("[gait]\nleg_swing_frames = {}\nframe_interval_ms = {}\n\n", p.leg_swing_frames, p.frame_interval_ms);
         // Where the path goes, planned with the default camera (the plan does not depend on it).
-        let probe = format!("name = \"probe\"\n{install}{gait}{path}");
+        let probe = format!("name = \"probe\"\n{install}{gait}{path}{site_text}");
         let sim = match sgloc_sim::Simulator::new(&probe, "drawn path") {
             Ok(sim) => sim,
             Err(e) => return Ok(Err(format!("path: {e:#}"))),
@@ -287,7 +378,7 @@ impl Family {
         let sheet = &sim.session.world.sheet;
         let bowl = sheet.centre();
         let from_bowl = ((position[0] - bowl.x).powi(2) + (position[1] - bowl.y).powi(2) + position[2].powi(2)).sqrt();
-        if from_bowl > sheet.shell_radius_mm - 150.0 || position[1] < 150.0 {
+        if from_bowl > sheet.shell_radius_mm - 150.0 || position[1] < sheet.lane_y_mm() + 150.0 {
             return Ok(Err(format!("the camera at {position:.0?} is outside the channel head")));
         }
         let hfov = uniform(rng, c.hfov_deg);
@@ -368,7 +459,8 @@ impl Family {
             // The stays from a stream of their own (a family without them draws as before).
             let mut stay_rng = Rng::new(self.seed, &format!("{}/{index}/stays", self.name));
             let stays = uniform(&mut stay_rng, self.sheet.stay_cells).round().max(0.0) as usize;
-            let (plugged, stays) = write_tube_map(&dir.join(&file), share, stays, &claws_tubes, &mut sheet_rng, &mut stay_rng)?;
+            let lattice = site.as_ref().map_or_else(sgloc_geometry::tubesheet::hualong_one, |s| s.lattice.clone());
+            let (plugged, stays) = write_tube_map(&dir.join(&file), &lattice, share, stays, &claws_tubes, &mut sheet_rng, &mut stay_rng)?;
             (format!("[sheet]\nmap = \"{file}\"\n\n"), plugged, stays)
         } else {
             (String::new(), 0, 0)
@@ -404,7 +496,7 @@ impl Family {
         } else {
             String::new()
         };
-        let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{sheet}{surface}{calibration}{install}{gait}{path}{faults}");
+        let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{sheet}{surface}{calibration}{install}{gait}{path}{faults}{site_text}");
         // Parsed as the file it will be (a tube map is found beside it).
         let origin = dir.join(format!("{name}.toml"));
         let sim = match sgloc_sim::Simulator::new(&text, &origin.display().to_string()) {
@@ -424,8 +516,9 @@ impl Family {
         };
         let smallest = install.markers.iter().map(side).fold(f64::MAX, f64::min);
         let summary = format!(
-            "{width}x{height}, hfov {hfov:.0} deg, camera {off:.0} mm off the path and {:.0} mm below, markers {smallest:.0} px, \
+            "{}{width}x{height}, hfov {hfov:.0} deg, camera {off:.0} mm off the path and {:.0} mm below, markers {smallest:.0} px, \
              {cycles} cycles, install claw 3 at [{row}, {col}], jpeg {jpeg}, {plugged} tubes plugged{}, faults [{}]{surface_summary}",
+            layout.map_or(String::new(), |l| format!("{}: ", l.name)),
             -position[2],
             if stays > 0 { format!(", {stays} stay cells") } else { String::new() },
             fault_names.join(", ")
@@ -434,11 +527,12 @@ impl Family {
     }
 }
 
-/// Writes the whole `hualong_one` sheet as a tube map (`row,col,x_mm,y_mm,status`) into
+/// Writes the whole sheet of `lattice` as a tube map (`row,col,x_mm,y_mm,status`) into
 /// `path`, about `share` of its tubes plugged and `stays` cells left out (a stay there, no
 /// tube), none of `keep` (the claws' tubes); how many of each.
 fn write_tube_map(
     path: &Path,
+    lattice: &sgloc_geometry::tubesheet::Lattice,
     share: f64,
     stays: usize,
     keep: &std::collections::HashSet<sgloc_geometry::tubesheet::TubeId>,
@@ -446,7 +540,7 @@ fn write_tube_map(
     stay_rng: &mut Rng,
 ) -> Result<(usize, usize)> {
     use std::fmt::Write as _;
-    let tubes = sgloc_geometry::tubesheet::hualong_one().tubes();
+    let tubes = lattice.tubes();
     let plugs: Vec<bool> = tubes.iter().map(|t| rng.uniform() < share && !keep.contains(&t.id)).collect();
     let mut free: Vec<usize> = (0..tubes.len()).filter(|&i| !plugs[i] && !keep.contains(&tubes[i].id)).collect();
     let mut stay = vec![false; tubes.len()];
@@ -454,7 +548,7 @@ fn write_tube_map(
         let k = ((stay_rng.uniform() * free.len() as f64) as usize).min(free.len() - 1);
         stay[free.swap_remove(k)] = true;
     }
-    let mut text = String::from("# A drawn tube map: the hualong_one layout with plugged tubes; the cells of stays are not listed.\nrow,col,x_mm,y_mm,status\n");
+    let mut text = String::from("# A drawn tube map: the sheet's lattice with plugged tubes; the cells of stays are not listed.\nrow,col,x_mm,y_mm,status\n");
     for (i, tube) in tubes.iter().enumerate().filter(|&(i, _)| !stay[i]) {
         let status = if plugs[i] { "plugged" } else { "ok" };
         writeln!(text, "{},{},{:.4},{:.4},{status}", tube.id.row, tube.id.col, tube.centre_mm.x, tube.centre_mm.y)?;
@@ -585,5 +679,37 @@ mod tests {
             let e = format!("{:#}", Family::load(&path).unwrap_err());
             assert!(e.contains("bad.toml") && e.contains(field), "{e}");
         }
+    }
+
+    /// A family over three steam generators: scene k on layout k mod 3, each drawn on its own
+    /// sheet (lattice, pitch) with its own robot, the claws installed in its robot's pattern
+    /// (the planner refuses a scene whose claws leave it), the site written into the scene for
+    /// the pipeline; a layout whose site file is missing is refused naming the field.
+    #[test]
+    fn a_family_of_layouts_draws_each_sheet_with_its_own_robot() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/layouts.toml");
+        let family = Family::load(&path).unwrap();
+        assert_eq!(family.layouts.len(), 3);
+        let dir = std::env::temp_dir().join(format!("sgloc-family-layouts-{}", std::process::id()));
+        for k in 0..3u32 {
+            let scene = family.draw(k, &dir).unwrap();
+            let layout = &family.layouts[k as usize];
+            assert_eq!(scene.layout, layout.name);
+            assert!(scene.summary.starts_with(&format!("{}: ", layout.name)), "{}", scene.summary);
+            let sim = sgloc_sim::Simulator::load(&scene.path).unwrap();
+            let site = layout.read(&family.dir).unwrap();
+            let drawn = &sim.scenario().site_drawing;
+            assert_eq!((drawn.lattice.kind, drawn.lattice.pitch_mm), (site.lattice.kind, site.lattice.pitch_mm), "{}", layout.name);
+            assert_eq!(drawn.robot, site.robot, "{}", layout.name);
+            let text = std::fs::read_to_string(&scene.path).unwrap();
+            assert!(text.contains("[site") && text.contains("numbering"), "{text}");
+        }
+        let bad = dir.join("bad.toml");
+        let sites = Path::new(env!("CARGO_MANIFEST_DIR")).join("sites");
+        let text = std::fs::read_to_string(&path).unwrap().replace("../sites/square.toml", "nowhere.toml").replace("\"../sites/", &format!("\"{}/", sites.display()));
+        std::fs::write(&bad, text).unwrap();
+        let e = format!("{:#}", Family::load(&bad).unwrap_err());
+        assert!(e.contains("layouts[1].site") && e.contains("nowhere.toml"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -52,8 +52,16 @@ impl Variant {
     pub fn session(&mut self, scenario: &Path, camera: &Path) -> Result<&mut Self> {
         // A scenario's tube map is the plant's: the pipeline snaps to it.
         let parsed = sgloc_sim::scenario::Scenario::load(scenario)?;
+        let site = site_of(scenario)?;
+        let described = site.as_ref().is_some_and(|s| s.get("sheet").is_some_and(toml::Value::is_table));
+        if let Some(site) = site {
+            // The scenario's site is the plant's: the pipeline is told the same robot, sheet
+            // and numbering (its files found where the scenario's are).
+            self.set("site", site);
+        }
         if let Some(map) = parsed.map_path(&scenario.display().to_string()) {
-            self.set("site.sheet", absolute(&map)?);
+            // On a sheet given as its lattice, the map goes with the lattice it is drilled on.
+            self.set(if described { "site.sheet.map" } else { "site.sheet" }, absolute(&map)?);
         }
         let (scenario, camera) = (absolute(scenario)?, absolute(camera)?);
         self.set("stages.capture.params.source", format!("sim:{scenario}"))
@@ -92,6 +100,35 @@ impl Variant {
         std::fs::write(&path, toml::to_string(&file)?).with_context(|| format!("cannot write {}", path.display()))?;
         Ok(path)
     }
+}
+
+/// A scenario file's `[site]` table with its paths made absolute, `None` where it has none.
+pub fn site_of(scenario: &Path) -> Result<Option<toml::Table>> {
+    let text = std::fs::read_to_string(scenario).with_context(|| format!("cannot read {}", scenario.display()))?;
+    let file: toml::Table = toml::from_str(&text).with_context(|| format!("{}", scenario.display()))?;
+    let Some(toml::Value::Table(mut site)) = file.get("site").cloned() else { return Ok(None) };
+    let dir = scenario.parent().unwrap_or(Path::new(""));
+    let resolve = |v: &mut toml::Value, keep: &str| -> Result<()> {
+        if let toml::Value::String(p) = v {
+            if p != keep {
+                *v = toml::Value::String(absolute(&dir.join(&*p))?);
+            }
+        }
+        Ok(())
+    };
+    if let Some(robot) = site.get_mut("robot") {
+        resolve(robot, "paper_default")?;
+    }
+    match site.get_mut("sheet") {
+        Some(toml::Value::Table(sheet)) => {
+            if let Some(map) = sheet.get_mut("map") {
+                resolve(map, "")?;
+            }
+        }
+        Some(sheet) => resolve(sheet, "hualong_one")?,
+        None => {}
+    }
+    Ok(Some(site))
 }
 
 /// Intrinsics as an operator gets them: Zhang calibration on the session's chessboard views.

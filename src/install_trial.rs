@@ -230,7 +230,7 @@ fn on_sheet(camera: &CameraModel, camera_from_world: &sgloc_geometry::Pose, px: 
 /// the width of the sheet the image's middle row spans, mm.
 fn view_of_field(sim: &sgloc_sim::Simulator, camera_from_world: &sgloc_geometry::Pose) -> (bool, f64) {
     let camera = &sim.session.world.camera.model;
-    let field = sgloc_geometry::tubesheet::hualong_one();
+    let field = sim.session.world.sheet.lattice.without_exclusions();
     let (w, h) = (camera.width_px as f64, camera.height_px as f64);
     let mut outside = false;
     for i in 0..32 {

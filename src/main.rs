@@ -53,9 +53,11 @@ enum Commands {
     Calibrate {
         /// The run id of the running pipeline.
         run: String,
-        /// A claw's tube, CLAW=ROW,COL (at least three); checked against the tubes the
-        /// sheet sees. Without any: print the tubes the sheet sees the claws in.
-        #[arg(long = "claw", value_name = "CLAW=ROW,COL")]
+        /// A claw's tube as the plant writes it (`[site] numbering`), CLAW=TUBE such as
+        /// `1=R41C37` or `1="R3C60 HL"` (at least three; CLAW=ROW,COL where the site keeps the
+        /// sheet's own numbers); checked against the tubes the sheet sees. Without any: print
+        /// the tubes the sheet sees the claws in.
+        #[arg(long = "claw", value_name = "CLAW=TUBE")]
         claws: Vec<String>,
         /// With no --claw: install the tubes the sheet sees the claws in.
         #[arg(long, conflicts_with_all = ["claws", "show"])]

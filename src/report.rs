@@ -30,8 +30,8 @@ pub fn write(run_dir: &Path) -> Result<Written> {
         bail!("{}: no inspection record here (a run directory holds {POSITIONS_FILE})", run_dir.display());
     }
     let records: Vec<Position> = read_lines(&record_path)?;
-    let sheet = read_sheet_csv(&run_dir.join(SHEET_FILE))?;
-    let mut map = SheetMap::new(&sheet);
+    let (sheet, names) = read_sheet_csv(&run_dir.join(SHEET_FILE))?;
+    let mut map = SheetMap::named(&sheet, names);
     for r in &records {
         map.add(r);
     }
@@ -44,8 +44,8 @@ pub fn write(run_dir: &Path) -> Result<Written> {
     if let Some(detail) = detail_view(&map) {
         save_png(&draw(&map, &detail, &format!("{run_id}: the robot's path, cycle by cycle"), true)?, &out.join("map_detail.png"))?;
     }
-    write_file(&out.join("cycles.csv"), &cycles_csv(&records))?;
-    write_file(&out.join("guide_tubes.csv"), &guides_csv(&records))?;
+    write_file(&out.join("cycles.csv"), &cycles_csv(&records, &map))?;
+    write_file(&out.join("guide_tubes.csv"), &guides_csv(&records, &map))?;
     let summary = std::fs::read_to_string(run_dir.join("summary.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
     write_file(&out.join("index.html"), &html(&run_id, &records, &map, summary.as_ref(), out.join("map_detail.png").exists()))?;
     Ok(Written { dir: out, cycles: records.len() })
@@ -146,12 +146,15 @@ fn draw(map: &SheetMap, view: &View, title: &str, detail: bool) -> Result<Mat> {
     let fits = |spacing_mm: f64, min_px: f64| steps.into_iter().find(|n| f64::from(*n) * spacing_mm * view.px_per_mm >= min_px).unwrap_or(100);
     let every_row = fits(map.pitch_mm, 18.0);
     let every_col = fits(map.column_spacing_mm(), 44.0);
-    let mut rows: std::collections::BTreeMap<i32, (f64, usize)> = Default::default();
+    // Labelled in the plant's numbering (a row on each leg where the plant names legs).
+    let mut rows: std::collections::BTreeMap<(i32, String), (f64, usize)> = Default::default();
     let mut cols: std::collections::BTreeMap<i32, (f64, usize)> = Default::default();
-    for ([row, col], centre, _) in map.tubes.iter().filter(|t| view.contains(t.1)) {
+    for (tube, centre, _) in map.tubes.iter().filter(|t| view.contains(t.1)) {
+        let Some(plant) = map.names.plant(sgloc_geometry::TubeId { row: tube[0], col: tube[1] }) else { continue };
+        let (row, col) = (&plant.row, &plant.col);
         let p = view.px(*centre);
         if row.rem_euclid(every_row) == 0 {
-            let e = rows.entry(*row).or_default();
+            let e = rows.entry((*row, plant.leg.clone())).or_default();
             *e = (e.0 + f64::from(p.y), e.1 + 1);
         }
         if col.rem_euclid(every_col) == 0 {
@@ -160,9 +163,9 @@ fn draw(map: &SheetMap, view: &View, title: &str, detail: bool) -> Result<Mat> {
         }
     }
     let label_scale = if detail { 0.45 } else { 0.4 };
-    for (row, (sum, n)) in rows {
+    for ((row, leg), (sum, n)) in rows {
         let y = (sum / n as f64).round() as i32 + 4;
-        text(&mut img, &format!("R{row}"), Point::new(w - MARGIN_PX + 6, y), label_scale, black, 1)?;
+        text(&mut img, &if leg.is_empty() { format!("R{row}") } else { format!("R{row} {leg}") }, Point::new(w - MARGIN_PX + 6, y), label_scale, black, 1)?;
     }
     for (col, (sum, n)) in cols {
         let x = (sum / n as f64).round() as i32 - 12;
@@ -223,9 +226,9 @@ fn draw(map: &SheetMap, view: &View, title: &str, detail: bool) -> Result<Mat> {
     Ok(img)
 }
 
-/// `R41C67`, or empty.
-fn tube_name(t: Option<Tube>) -> String {
-    t.map_or_else(String::new, |[r, c]| format!("R{r}C{c}"))
+/// The tube as the plant writes it (`R41C67`, `R3C60 HL`), or empty.
+fn tube_name(map: &SheetMap, t: Option<Tube>) -> String {
+    t.map_or_else(String::new, |t| map.label(&t))
 }
 
 /// UTC, to the millisecond (ISO 8601).
@@ -269,14 +272,14 @@ fn cycle_flags(p: &Position) -> Vec<String> {
 }
 
 /// The second witness of a cycle, as a person reads it.
-fn witness(p: &Position) -> String {
+fn witness(p: &Position, map: &SheetMap) -> String {
     match p.verified.as_str() {
         "disagree" => {
             let claws: Vec<String> = p
                 .claws
                 .iter()
                 .filter(|c| p.disagreeing.contains(&c.claw))
-                .map(|c| format!("claw {}: the sheet sees {}", c.claw, tube_name(c.sheet_tube)))
+                .map(|c| format!("claw {}: the sheet sees {}", c.claw, tube_name(map, c.sheet_tube)))
                 .collect();
             format!("DISAGREES ({})", claws.join("; "))
         }
@@ -284,7 +287,7 @@ fn witness(p: &Position) -> String {
     }
 }
 
-fn cycles_csv(records: &[Position]) -> String {
+fn cycles_csv(records: &[Position], map: &SheetMap) -> String {
     let claws = records.iter().map(|p| p.claws.len()).max().unwrap_or(4).max(1);
     let mut out = String::from("cycle,frame,time_utc,body_x_mm,body_y_mm,heading_deg,pose_source,check");
     for k in 1..=claws {
@@ -297,7 +300,7 @@ fn cycles_csv(records: &[Position]) -> String {
         for k in 0..claws {
             match p.claws.get(k) {
                 Some(c) => {
-                    let _ = write!(out, ",{},{}", tube_name(c.tube), c.flags.join(";"));
+                    let _ = write!(out, ",{},{}", tube_name(map, c.tube), c.flags.join(";"));
                 }
                 None => out.push_str(",,"),
             }
@@ -307,8 +310,8 @@ fn cycles_csv(records: &[Position]) -> String {
         let _ = writeln!(
             out,
             ",{},{},{},{},{}",
-            tube_name(g.map(|g| g[0])),
-            tube_name(g.map(|g| g[1])),
+            tube_name(map, g.map(|g| g[0])),
+            tube_name(map, g.map(|g| g[1])),
             p.arm_inside_field,
             p.verified,
             disagreeing.join(";")
@@ -317,16 +320,25 @@ fn cycles_csv(records: &[Position]) -> String {
     out
 }
 
-fn guides_csv(records: &[Position]) -> String {
-    let mut out = String::from("row,column,cycle,guide,time_utc,flags\n");
+/// `row,column` are the sheet's numbers, `tube` the plant's name, `status` what the guide
+/// faced (`in_service`, `plugged`, `sleeved`, `tie_rod`, `unusable`, or `off_sheet`).
+fn guides_csv(records: &[Position], map: &SheetMap) -> String {
+    let mut out = String::from("row,column,cycle,guide,time_utc,flags,tube,status\n");
     for p in records {
         let Some(guides) = p.guide_tubes else { continue };
         let flags = cycle_flags(p).join(";");
-        for (i, [row, col]) in guides.iter().enumerate() {
-            let _ = writeln!(out, "{row},{col},{},{},{},{flags}", p.cycle, i + 1, utc(p.time_ns));
+        for (i, tube) in guides.iter().enumerate() {
+            let [row, col] = *tube;
+            let status = map.status(tube).map_or("off_sheet", |s| s.name());
+            let _ = writeln!(out, "{row},{col},{},{},{},{flags},{},{status}", p.cycle, i + 1, utc(p.time_ns), csv_field(&map.label(tube)));
         }
     }
     out
+}
+
+/// A CSV field: quoted when a plant's name holds a comma or a quote.
+fn csv_field(text: &str) -> String {
+    if text.contains([',', '"']) { format!("\"{}\"", text.replace('"', "\"\"")) } else { text.to_owned() }
 }
 
 fn esc(s: &str) -> String {
@@ -412,8 +424,8 @@ Maps are seen from below (the sheet's +x to the left, +y up). Files: \
     page.push_str("<figure><img id=\"map\" src=\"map.png\" alt=\"the whole tube sheet\"><figcaption>The whole tube sheet.</figcaption></figure>\n");
     page.push_str("<h2>Cycles</h2>\n<table id=\"cycles\">\n<tr><th>cycle</th><th>frame</th><th>time (UTC)</th><th>claws' tubes</th><th>probe guides</th><th>pose</th><th>check</th><th>the sheet</th><th>flags</th></tr>\n");
     for p in records {
-        let claws: Vec<String> = p.claws.iter().map(|c| format!("{}: {}", c.claw, if c.tube.is_some() { tube_name(c.tube) } else { "-".into() })).collect();
-        let guides = p.guide_tubes.map_or("-".to_owned(), |g| format!("{} {}", tube_name(Some(g[0])), tube_name(Some(g[1]))));
+        let claws: Vec<String> = p.claws.iter().map(|c| format!("{}: {}", c.claw, if c.tube.is_some() { tube_name(map, c.tube) } else { "-".into() })).collect();
+        let guides = p.guide_tubes.map_or("-".to_owned(), |g| format!("{} {}", tube_name(map, Some(g[0])), tube_name(map, Some(g[1]))));
         let flags = cycle_flags(p);
         let class = if flags.is_empty() { "" } else { " class=\"flag\"" };
         let _ = writeln!(
@@ -427,7 +439,7 @@ Maps are seen from below (the sheet's +x to the left, +y up). Files: \
             esc(&guides),
             esc(&p.pose_source),
             esc(&p.check),
-            esc(&witness(p)),
+            esc(&witness(p, map)),
             esc(&flags.join(", "))
         );
     }

@@ -712,7 +712,7 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
     assert_eq!(cycles.lines().count(), 1 + records.len(), "{cycles}");
     let guides = std::fs::read_to_string(report.join("guide_tubes.csv")).unwrap();
     let mut lines = guides.lines();
-    assert_eq!(lines.next(), Some("row,column,cycle,guide,time_utc,flags"));
+    assert_eq!(lines.next(), Some("row,column,cycle,guide,time_utc,flags,tube,status"));
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     assert_eq!(rows.len(), 2 * records.len(), "{guides}");
     for (r, _) in &records {
@@ -721,6 +721,8 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
             let row = rows.iter().find(|f| f[2] == r.cycle.to_string() && f[3] == (k + 1).to_string()).unwrap();
             assert_eq!((row[0].parse::<i32>().unwrap(), row[1].parse::<i32>().unwrap()), (tube[0], tube[1]));
             assert_eq!(row[5].contains("corrected"), r.cycle == 2, "{row:?}");
+            // The plant's name (the default site keeps the sheet's numbers) and what it is.
+            assert_eq!((row[6], row[7]), (format!("R{}C{}", tube[0], tube[1]).as_str(), "in_service"), "{row:?}");
         }
     }
 
@@ -808,5 +810,97 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
     for e in ["/map/robot/claws", "/camera/image/snapped_tubes"] {
         assert!(q[e]["frame_rows"].as_u64().unwrap() >= 15, "{e}: {}", q[e]);
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `sgloc run --check --config CONFIG`: whether the pipeline file is refused, and the words.
+fn check(config: &Path) -> (bool, String) {
+    let out = Command::new(exe("sgloc")).args(["run", "--check", "--config"]).arg(config).output().unwrap();
+    (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+}
+
+/// Another steam generator: a square-pitch sheet (24.89 mm) with its own robot (16 columns by
+/// 5 rows) and the plant's numbering (`R{row}C{col} {leg}`, rows counted from the divider lane
+/// on both legs), as `pipeline.square.toml` plays it. The whole pipeline: every claw in its
+/// true tube and the sheet the second witness on that sheet; the record, the report and the
+/// summary write each tube as the plant does. An install entry in the plant's numbering with
+/// the pattern one row off is refused naming both tubes the plant's way; one in the sheet's
+/// own numbers, and a tube map that contradicts its lattice, are refused naming the field, the
+/// file, the line and the cell.
+#[test]
+fn a_square_sheet_runs_with_its_robot_and_every_tube_is_written_as_the_plant_numbers_it() {
+    let dir = scratch("loc", "square");
+    let square = Path::new(REPO).join("pipeline.square.toml");
+    let config = sgloc_runtime::PipelineConfig::load(&square).unwrap();
+    let sheet = config.site.sheet(&config).unwrap();
+    let names = config.site.names(&sheet).unwrap();
+    let overlay = |name: &str, extra: &str| {
+        let path = dir.join(format!("{name}.toml"));
+        let text = format!("base = \"{}\"\n{extra}\n[run]\nrecordings_dir = \"{}\"\n", square.display(), dir.join("recordings").display());
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let run_id = format!("square-{}", std::process::id());
+    let out = finish(start(&overlay("plays", ""), &run_id), Duration::from_secs(900));
+    let s = summary(&dir, &run_id);
+    assert_eq!(s["claws"]["estimates"], 32, "{}", s["claws"]);
+    assert_eq!(s["claws"]["in_true_tube"], 32, "{}\n{}", s["claws"], out.stderr);
+    let run = dir.join("recordings").join(&run_id);
+    let mut witnessed = 0;
+    for (p, t) in positions(&run) {
+        assert_ne!(p.verified, "disagree", "cycle {}: {p:?}", p.cycle);
+        witnessed += usize::from(p.verified == "sheet");
+        for (c, truth) in p.claws.iter().zip(&t.claws) {
+            let tube = c.tube.expect("placed");
+            assert_eq!(Some(tube), truth.tube);
+            let label = c.label.as_deref().expect("a placed claw's tube is named");
+            assert_eq!(label, names.label(sgloc_geometry::TubeId { row: tube[0], col: tube[1] }));
+            let (front, leg) = label.split_once(' ').expect("`R{row}C{col} {leg}`");
+            assert!(front.starts_with('R') && front.contains('C') && leg == "HL", "{label}");
+        }
+        assert_eq!(p.guide_status.clone(), Some(["in_service".to_owned(), "in_service".to_owned()]), "{p:?}");
+    }
+    assert!(witnessed >= 4, "the sheet verified {witnessed} of 8 cycles");
+    let guides = std::fs::read_to_string(run.join("report/guide_tubes.csv")).unwrap();
+    assert!(guides.starts_with("row,column,cycle,guide,time_utc,flags,tube,status\n"), "{guides}");
+    assert!(guides.lines().skip(1).all(|l| l.ends_with(" HL,in_service")), "{guides}");
+    let table = std::fs::read_to_string(run.join("summary.txt")).unwrap();
+    assert!(table.contains(" HL 0."), "{table}");
+
+    // The pattern one row off, in the plant's numbering: refused, in the plant's words.
+    let install: Vec<sgloc_geometry::TubeId> =
+        [[33, 56], [33, 40], [28, 40], [28, 56]].iter().map(|t| sgloc_geometry::TubeId { row: t[0], col: t[1] }).collect();
+    let off: Vec<String> = install.iter().map(|t| names.label(sgloc_geometry::TubeId { row: t.row + 1, col: t.col })).collect();
+    let entry = format!(
+        "remove = [\"stages.extrinsics.params.install.scenario\"]\n[stages.extrinsics.params]\nsheet_wait_ms = 60000.0\n[stages.extrinsics.params.install]\ntubes = [{}]\n",
+        off.iter().map(|t| format!("\"{t}\"")).collect::<Vec<_>>().join(", ")
+    );
+    let run_id = format!("square-off-{}", std::process::id());
+    let out = finish(start(&overlay("off", &entry), &run_id), Duration::from_secs(900));
+    let s = summary(&dir, &run_id);
+    assert_eq!(s["claws"]["estimates"], 0, "a claw placed from a refused entry: {}", s["claws"]);
+    for (claw, (t, typed)) in install.iter().zip(&off).enumerate() {
+        let named = format!("claw {} entered {typed}, the sheet sees it in {}", claw + 1, names.label(*t));
+        assert!(out.stderr.contains(&named), "`{named}` not in {}", out.stderr);
+    }
+
+    // The sheet's own numbers where the plant numbers its tubes otherwise: not guessed at.
+    let numbers = "remove = [\"stages.extrinsics.params.install.scenario\"]\n[stages.extrinsics.params.install]\ntubes = [[33, 56], [33, 40], [28, 40], [28, 56]]\n";
+    let (ok, words) = check(&overlay("numbers", numbers));
+    assert!(!ok && words.contains("install.tubes[0]") && words.contains("R{row}C{col} {leg}"), "{words}");
+
+    // A tube map whose line puts a tube in another's cell.
+    let mut csv = String::from("row,col,x_mm,y_mm,status\n");
+    let lattice = sheet.lattice().unwrap();
+    for t in lattice.tubes() {
+        csv += &format!("{},{},{:.3},{:.3},ok\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+    }
+    let lines: Vec<&str> = csv.lines().collect();
+    let (a, b): (Vec<&str>, Vec<&str>) = (lines[40].split(',').collect(), lines[41].split(',').collect());
+    let bad = csv.replacen(lines[41], &format!("{},{},{},{},ok", b[0], b[1], a[2], a[3]), 1);
+    std::fs::write(dir.join("tubes.csv"), bad).unwrap();
+    let map = format!("[site.sheet]\nmap = \"{}\"\n", dir.join("tubes.csv").display());
+    let (ok, words) = check(&overlay("map", &map));
+    assert!(!ok && words.contains("tubes.csv") && words.contains("line 42") && words.contains("two tubes in one cell"), "{words}");
     let _ = std::fs::remove_dir_all(&dir);
 }

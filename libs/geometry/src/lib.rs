@@ -12,9 +12,11 @@ pub mod claw;
 pub mod consistency;
 pub mod extrinsics;
 pub mod lm;
+pub mod numbering;
 pub mod pose;
 pub mod robot;
 pub mod registration;
+pub mod site;
 pub mod tubesheet;
 
 pub use camera::{CameraModel, Distortion};

@@ -109,7 +109,8 @@ impl SheetGrid {
     /// The sheet's lattice and every tube's cell. Refused, naming the tube, when a tube is off
     /// its lattice place or two share a cell.
     pub fn new(sheet: &TubeSheet) -> Result<Self, GeometryError> {
-        let tubes = sheet.tubes();
+        // A map's `no_tube` cells are as if it did not list them.
+        let tubes: Vec<_> = sheet.tubes().into_iter().filter(|t| t.status != TubeStatus::NoTube).collect();
         let pitch = sheet.pitch_mm();
         if tubes.len() < 7 {
             return Err(GeometryError::Invalid(format!("the sheet has {} tubes: too few to register on", tubes.len())));
@@ -176,7 +177,7 @@ impl SheetGrid {
             let index = (b - bmin) as usize * size.0 + (a - amin) as usize;
             cells[index] = Some(tube);
             codes[index] = code(Some(tube.1));
-            if tube.1 == TubeStatus::InService {
+            if code(Some(tube.1)) == CODE_IN_SERVICE {
                 in_service.push((a, b));
             }
         }
@@ -245,7 +246,7 @@ impl Lane {
 /// across the field along x or y (at least two pitches wide, a tenth of the tubes or more on
 /// each side). `None`: one leg (no lane the map shows).
 fn divider_lane(sheet: &TubeSheet) -> Option<Lane> {
-    if let TubeSheet::Lattice(l) = sheet {
+    if let Some(l) = sheet.lattice() {
         return l.outline.filter(|o| o.lane_half_width_mm > 0.0).map(|o| Lane { axis: 1, at_mm: o.lane_y_mm });
     }
     let tubes = sheet.tubes();
@@ -270,10 +271,12 @@ const CODE_IN_SERVICE: u8 = 1;
 const CODE_PLUGGED: u8 = 2;
 const CODE_UNUSABLE: u8 = 3;
 
+/// What the camera sees of a cell: a sleeved tube is open, a rod's cell or an empty one is
+/// plain cladding, an unusable tube explains nothing (it may be open or blocked).
 fn code(status: Option<TubeStatus>) -> u8 {
     match status {
-        None => CODE_NONE,
-        Some(TubeStatus::InService) => CODE_IN_SERVICE,
+        None | Some(TubeStatus::TieRod | TubeStatus::NoTube) => CODE_NONE,
+        Some(TubeStatus::InService | TubeStatus::Sleeved) => CODE_IN_SERVICE,
         Some(TubeStatus::Plugged) => CODE_PLUGGED,
         Some(TubeStatus::Unusable) => CODE_UNUSABLE,
     }
@@ -1107,7 +1110,8 @@ mod tests {
             let seen = match truth(a, b) {
                 None => CellSeen::Empty,
                 Some(TubeStatus::Plugged) => CellSeen::Plugged,
-                Some(TubeStatus::InService | TubeStatus::Unusable) => continue,
+                Some(TubeStatus::TieRod | TubeStatus::NoTube) => CellSeen::Empty,
+                Some(TubeStatus::InService | TubeStatus::Sleeved | TubeStatus::Unusable) => continue,
             };
             out.push(ObservedCell { a, b, seen });
         }
@@ -1285,7 +1289,8 @@ mod tests {
                 let mut what = match cell.map(|c| c.1) {
                     None => CellSeen::Empty,
                     Some(TubeStatus::Plugged) => CellSeen::Plugged,
-                    Some(TubeStatus::InService) => CellSeen::Open,
+                    Some(TubeStatus::InService | TubeStatus::Sleeved) => CellSeen::Open,
+                    Some(TubeStatus::TieRod | TubeStatus::NoTube) => CellSeen::Empty,
                     Some(TubeStatus::Unusable) => continue,
                 };
                 if (a * 7 + b * 3).rem_euclid(23) == 0 {

@@ -251,23 +251,59 @@ impl Lattice {
     }
 }
 
-/// Service state of a tube in a plant's map.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// What a cell of a plant's tube map holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum TubeStatus {
     InService,
     Plugged,
-    /// Any other reason not to anchor or inspect there.
+    /// Repaired with a sleeve: open and inspected (with a sleeve probe), but no claw expands in
+    /// it (the sleeve's joint is not to be loaded).
+    Sleeved,
+    /// A tie rod or stay rod's cell: no opening on the primary face.
+    TieRod,
+    /// A lattice cell the plant drilled no tube in.
+    NoTube,
+    /// Any other reason not to anchor or inspect there (blocked, damaged).
     Unusable,
 }
 
 impl TubeStatus {
-    fn parse(text: &str) -> Option<Self> {
-        match text.trim().to_ascii_lowercase().as_str() {
-            "" | "ok" | "active" | "in_service" | "in-service" | "open" => Some(Self::InService),
+    pub const ALL: [TubeStatus; 6] =
+        [Self::InService, Self::Plugged, Self::Sleeved, Self::TieRod, Self::NoTube, Self::Unusable];
+
+    /// What a tube map's `status` column may say for each.
+    pub fn parse(text: &str) -> Option<Self> {
+        match text.trim().to_ascii_lowercase().replace('-', "_").as_str() {
+            "" | "ok" | "active" | "in_service" | "open" => Some(Self::InService),
             "plugged" => Some(Self::Plugged),
-            "unusable" | "blocked" | "damaged" | "sleeved" => Some(Self::Unusable),
+            "sleeved" => Some(Self::Sleeved),
+            "tie_rod" | "stay_rod" | "tierod" | "stayrod" => Some(Self::TieRod),
+            "no_tube" | "none" | "empty" => Some(Self::NoTube),
+            "unusable" | "blocked" | "damaged" => Some(Self::Unusable),
             _ => None,
         }
+    }
+
+    /// The name the records and the map write.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::InService => "in_service",
+            Self::Plugged => "plugged",
+            Self::Sleeved => "sleeved",
+            Self::TieRod => "tie_rod",
+            Self::NoTube => "no_tube",
+            Self::Unusable => "unusable",
+        }
+    }
+
+    /// A claw may anchor only in a tube in service.
+    pub fn takes_claw(self) -> bool {
+        self == Self::InService
+    }
+
+    /// A tube end (what a probe guide faces and a person inspects): not a rod's or an empty cell.
+    pub fn is_tube(self) -> bool {
+        !matches!(self, Self::TieRod | Self::NoTube)
     }
 }
 
@@ -283,18 +319,24 @@ pub struct Tube {
 pub struct TubeMap {
     pub pitch_mm: f64,
     tubes: Vec<Tube>,
+    /// The file's line of each tube (for errors that name it).
+    lines: Vec<usize>,
     by_id: HashMap<TubeId, usize>,
-    /// Indices into `tubes` of usable tubes, arranged as an implicit k-d tree.
+    /// Indices into `tubes` of the tubes a claw may anchor in, arranged as an implicit k-d tree.
     tree: Vec<usize>,
-    /// The same over every tube, plugged ones too (`facing`).
+    /// The same over every cell a guide can face (all but `no_tube`).
     tree_all: Vec<usize>,
+    /// The lattice the map was checked against (`with_lattice`): its outline and lane.
+    pub lattice: Option<Lattice>,
 }
 
 impl TubeMap {
     /// Parses `row,col,x_mm,y_mm,status` lines; a header line, blank lines and `#` comments
-    /// are skipped. Errors name the line.
+    /// are skipped, and so are columns after the status (a run's `tube_sheet.csv` adds the
+    /// plant's names there). Errors name the line.
     pub fn from_csv(text: &str, pitch_mm: f64) -> Result<Self, GeometryError> {
         let mut tubes = Vec::new();
+        let mut lines = Vec::new();
         let mut by_id = HashMap::new();
         for (index, raw) in text.lines().enumerate() {
             let line_no = index + 1;
@@ -307,7 +349,7 @@ impl TubeMap {
                 continue;
             }
             let err = |msg: String| GeometryError::Invalid(format!("line {line_no}: {msg}: `{line}`"));
-            if !(4..=5).contains(&fields.len()) {
+            if fields.len() < 4 {
                 return Err(err(format!("{} fields, expected row,col,x_mm,y_mm[,status]", fields.len())));
             }
             let int = |i: usize, name: &str| fields[i].parse::<i32>().map_err(|e| err(format!("{name}: {e}")));
@@ -317,25 +359,81 @@ impl TubeMap {
             let id = TubeId { row: int(0, "row")?, col: int(1, "col")? };
             let centre_mm = Point2::new(num(2, "x_mm")?, num(3, "y_mm")?);
             let status = TubeStatus::parse(fields.get(4).copied().unwrap_or(""))
-                .ok_or_else(|| err(format!("status `{}` (use ok, plugged or unusable)", fields[4])))?;
+                .ok_or_else(|| err(format!("status `{}` (use ok, plugged, sleeved, tie_rod, stay_rod, no_tube or unusable)", fields[4])))?;
             if by_id.insert(id, tubes.len()).is_some() {
                 return Err(err(format!("tube {id} is listed twice")));
             }
             tubes.push(Tube { id, centre_mm, status });
+            lines.push(line_no);
         }
         if tubes.is_empty() {
             return Err(GeometryError::Invalid("the tube map lists no tubes".into()));
         }
-        let mut tree: Vec<usize> = (0..tubes.len()).filter(|&i| tubes[i].status == TubeStatus::InService).collect();
+        let mut tree: Vec<usize> = (0..tubes.len()).filter(|&i| tubes[i].status.takes_claw()).collect();
         build_tree(&tubes, &mut tree, 0);
-        let mut tree_all: Vec<usize> = (0..tubes.len()).collect();
+        let mut tree_all: Vec<usize> = (0..tubes.len()).filter(|&i| tubes[i].status != TubeStatus::NoTube).collect();
         build_tree(&tubes, &mut tree_all, 0);
-        Ok(Self { pitch_mm, tubes, by_id, tree, tree_all })
+        Ok(Self { pitch_mm, tubes, lines, by_id, tree, tree_all, lattice: None })
+    }
+
+    /// The map checked against the lattice the plant drilled: every cell it lists at its own
+    /// lattice place (within 1 mm, a map's rounding, or a tenth of a fine pitch) and inside the
+    /// lattice's outline. Errors name
+    /// the line and the cell: a tube off its place, two tubes in one cell, a tube outside the
+    /// field. The map then keeps the lattice for its outline and lane.
+    pub fn with_lattice(mut self, lattice: &Lattice) -> Result<Self, GeometryError> {
+        if (lattice.pitch_mm - self.pitch_mm).abs() > 1e-6 {
+            return Err(GeometryError::Invalid(format!(
+                "the map's pitch ({} mm) is not its lattice's ({} mm)",
+                self.pitch_mm, lattice.pitch_mm
+            )));
+        }
+        let open = Lattice { outline: None, ..lattice.without_exclusions() };
+        let tolerance = (0.1 * lattice.pitch_mm).min(1.0);
+        for (k, tube) in self.tubes.iter().enumerate() {
+            let line = self.lines[k];
+            let at = |id: TubeId| open.lattice_centre(id);
+            let off = (at(tube.id) - tube.centre_mm).norm();
+            if off > tolerance {
+                let cell = open.snap(&tube.centre_mm).map(|s| s.tube);
+                let other = cell.filter(|c| *c != tube.id).and_then(|c| self.by_id.get(&c).map(|&j| (c, self.lines[j])));
+                return Err(GeometryError::Invalid(match other {
+                    Some((c, other_line)) => format!(
+                        "line {line}: tube {} at ({:.2}, {:.2}) mm stands in cell {c} of the lattice, which line {other_line} gives to tube {c}: two tubes in one cell",
+                        tube.id, tube.centre_mm.x, tube.centre_mm.y
+                    ),
+                    None => format!(
+                        "line {line}: tube {} at ({:.2}, {:.2}) mm is {off:.2} mm off its lattice place ({:.2}, {:.2}) mm{}",
+                        tube.id,
+                        tube.centre_mm.x,
+                        tube.centre_mm.y,
+                        at(tube.id).x,
+                        at(tube.id).y,
+                        cell.filter(|c| *c != tube.id).map_or(String::new(), |c| format!(" (it stands in cell {c})"))
+                    ),
+                }));
+            }
+            if tube.status != TubeStatus::NoTube && lattice.outline.is_some_and(|o| !o.contains(&tube.centre_mm)) {
+                return Err(GeometryError::Invalid(format!(
+                    "line {line}: tube {} at ({:.2}, {:.2}) mm is outside the lattice's tube field (its outline or divider lane)",
+                    tube.id, tube.centre_mm.x, tube.centre_mm.y
+                )));
+            }
+        }
+        self.lattice = Some(lattice.clone());
+        Ok(self)
     }
 
     pub fn load(path: &std::path::Path, pitch_mm: f64) -> Result<Self, GeometryError> {
         let text = std::fs::read_to_string(path).map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))?;
         Self::from_csv(&text, pitch_mm).map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))
+    }
+
+    /// `load`, then `with_lattice`; errors name the file.
+    pub fn load_on(path: &std::path::Path, lattice: &Lattice) -> Result<Self, GeometryError> {
+        Self::load(path, lattice.pitch_mm)?
+            .with_lattice(lattice)
+            .map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))
     }
 
     pub fn tubes(&self) -> &[Tube] {
@@ -445,7 +543,26 @@ impl TubeSheet {
     pub fn centre(&self, id: TubeId) -> Option<Point2<f64>> {
         match self {
             TubeSheet::Lattice(l) => l.is_usable(id).then(|| l.lattice_centre(id)),
-            TubeSheet::Map(m) => m.get(id).filter(|t| t.status == TubeStatus::InService).map(|t| t.centre_mm),
+            TubeSheet::Map(m) => m.get(id).filter(|t| t.status.takes_claw()).map(|t| t.centre_mm),
+        }
+    }
+
+    /// What the sheet has at a cell (`None`: no cell of the sheet).
+    pub fn status(&self, id: TubeId) -> Option<TubeStatus> {
+        match self {
+            TubeSheet::Lattice(l) => {
+                let inside = l.outline.is_none_or(|o| o.contains(&l.lattice_centre(id)));
+                inside.then(|| if l.excluded.contains(&id) { TubeStatus::Plugged } else { TubeStatus::InService })
+            }
+            TubeSheet::Map(m) => m.get(id).map(|t| t.status),
+        }
+    }
+
+    /// The lattice the sheet is drilled on, where the site gives one.
+    pub fn lattice(&self) -> Option<&Lattice> {
+        match self {
+            TubeSheet::Lattice(l) => Some(l),
+            TubeSheet::Map(m) => m.lattice.as_ref(),
         }
     }
 }

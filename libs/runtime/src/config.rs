@@ -723,7 +723,7 @@ restart = { mode = "on-failure", max_restarts = 2 }
         assert_eq!(config.stages["capture"].params["rate_hz"].as_float(), Some(5.0), "set by the overlay");
         assert_eq!(config.stages["detect"].restart, RestartPolicy::default(), "removed: the default again");
         assert_eq!(config.stages["detect"].realtime_priority, Some(10));
-        assert_eq!(config.site.sheet, "map.csv");
+        assert_eq!(config.site.sheet, sgloc_geometry::site::SheetSource::Named("map.csv".into()));
         assert_eq!(config.resolve("map.csv"), base_dir.join("map.csv"));
         assert_eq!(config.recordings_dir(), base_dir.join("rec"));
         let again: toml::Table = toml::from_str(&config.resolved_toml()).unwrap();

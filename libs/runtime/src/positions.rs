@@ -13,6 +13,8 @@ use sgloc_msgs::{
     PoseSource, RobotPose, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_FROM_KINEMATICS,
     CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SHEET_PLACED, CLAW_SNAPPED,
 };
+use sgloc_geometry::numbering::TubeNames;
+use sgloc_geometry::{TubeId, TubeSheet};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -35,6 +37,11 @@ pub struct ClawPosition {
     /// extrinsics); `null` when the sheet did not place it.
     #[serde(default)]
     pub sheet_tube: Option<Tube>,
+    /// `tube` and `sheet_tube` as the plant writes them (`[site] numbering`); `null` with them.
+    #[serde(default)]
+    pub label: Option<String>,
+    #[serde(default)]
+    pub sheet_label: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -72,6 +79,12 @@ pub struct Position {
     pub verified: String,
     #[serde(default)]
     pub disagreeing: Vec<u32>,
+    /// `guide_tubes` as the plant writes them, and what each is (`in_service`, `plugged`,
+    /// `sleeved`, `tie_rod`, `unusable`; a guide facing a plugged or sleeved tube is said so).
+    #[serde(default)]
+    pub guide_labels: Option<[String; 2]>,
+    #[serde(default)]
+    pub guide_status: Option<[String; 2]>,
 }
 
 fn unverified() -> String {
@@ -131,6 +144,8 @@ impl Position {
                     tube: known.then_some([c.tube_row, c.tube_col]),
                     flags: flag_names(snapped_flags, c.claw_flags, kinematics),
                     sheet_tube: s.filter(|s| s.claw_flags & CLAW_SHEET_PLACED != 0).map(|s| [s.sheet_tube_row, s.sheet_tube_col]),
+                    label: None,
+                    sheet_label: None,
                 }
             })
             .collect::<Vec<_>>();
@@ -156,7 +171,21 @@ impl Position {
             arm_inside_field: pose.arm_inside_field != 0,
             verified: verified.to_owned(),
             disagreeing,
+            guide_labels: None,
+            guide_status: None,
         }
+    }
+
+    /// The record with its tubes written as the plant writes them, and what the guides face.
+    pub fn named(mut self, names: &TubeNames, sheet: &TubeSheet) -> Self {
+        let label = |t: Tube| names.label(TubeId { row: t[0], col: t[1] });
+        for c in &mut self.claws {
+            c.label = c.tube.map(label);
+            c.sheet_label = c.sheet_tube.map(label);
+        }
+        self.guide_labels = self.guide_tubes.map(|g| g.map(label));
+        self.guide_status = self.guide_tubes.map(|g| g.map(|t| sheet.status(TubeId { row: t[0], col: t[1] }).map_or("off_sheet", |s| s.name()).to_owned()));
+        self
     }
 
     /// The record of a cycle that completed with no frame showing its claws in the tubes they
@@ -166,7 +195,7 @@ impl Position {
     pub fn without_a_check(cycle: u32, pose: &RobotPose) -> Self {
         let claws = pose.claws[..(pose.claw_count as usize).min(pose.claws.len())]
             .iter()
-            .map(|c| ClawPosition { claw: c.claw, tube: None, flags: vec!["no_check".to_owned()], sheet_tube: None })
+            .map(|c| ClawPosition { claw: c.claw, tube: None, flags: vec!["no_check".to_owned()], sheet_tube: None, label: None, sheet_label: None })
             .collect();
         Self {
             cycle,
@@ -180,6 +209,8 @@ impl Position {
             arm_inside_field: false,
             verified: unverified(),
             disagreeing: Vec::new(),
+            guide_labels: None,
+            guide_status: None,
         }
     }
 }

@@ -14,8 +14,9 @@
 //! in it, and the sheet could not say), `plugged` (the tube map says so), `in_service`.
 
 use crate::positions::{Position, Tube};
+use sgloc_geometry::numbering::{Numbering, PlantTube, TubeNames};
 use sgloc_geometry::tubesheet::TubeStatus;
-use sgloc_geometry::TubeSheet;
+use sgloc_geometry::{TubeId, TubeSheet};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 /// Map coordinates (mm) of a sheet point `(x, y)`: the sheet seen from below.
@@ -27,6 +28,8 @@ pub fn from_below(x_mm: f64, y_mm: f64) -> [f64; 2] {
 pub enum Category {
     InService,
     Plugged,
+    Sleeved,
+    TieRod,
     Unwitnessed,
     Visited,
     Faced,
@@ -34,13 +37,36 @@ pub enum Category {
 }
 
 impl Category {
-    pub const ALL: [Category; 6] =
-        [Category::InService, Category::Plugged, Category::Unwitnessed, Category::Visited, Category::Faced, Category::Doubt];
+    pub const ALL: [Category; 8] = [
+        Category::InService,
+        Category::Plugged,
+        Category::Sleeved,
+        Category::TieRod,
+        Category::Unwitnessed,
+        Category::Visited,
+        Category::Faced,
+        Category::Doubt,
+    ];
+
+    /// The categories a sheet's cells have before any cycle (drawn once).
+    pub const STATIC: [Category; 4] = [Category::InService, Category::Plugged, Category::Sleeved, Category::TieRod];
+
+    fn of_status(status: TubeStatus) -> Category {
+        match status {
+            TubeStatus::InService => Category::InService,
+            TubeStatus::Plugged | TubeStatus::Unusable => Category::Plugged,
+            TubeStatus::Sleeved => Category::Sleeved,
+            // Not drawn (the map leaves them out); a rod's colour if one is asked for.
+            TubeStatus::TieRod | TubeStatus::NoTube => Category::TieRod,
+        }
+    }
 
     pub fn name(self) -> &'static str {
         match self {
             Category::InService => "in_service",
             Category::Plugged => "plugged",
+            Category::Sleeved => "sleeved",
+            Category::TieRod => "tie_rod",
             Category::Unwitnessed => "unwitnessed",
             Category::Visited => "visited",
             Category::Faced => "faced",
@@ -52,7 +78,9 @@ impl Category {
     pub fn label(self) -> &'static str {
         match self {
             Category::InService => "in service",
-            Category::Plugged => "plugged",
+            Category::Plugged => "plugged (or not to be used)",
+            Category::Sleeved => "sleeved",
+            Category::TieRod => "tie rod or stay rod",
             Category::Unwitnessed => "a claw stood in it (the sheet could not confirm)",
             Category::Visited => "a claw stood in it, confirmed by the sheet",
             Category::Faced => "a probe guide faced it",
@@ -65,6 +93,8 @@ impl Category {
         match self {
             Category::InService => [205, 208, 214],
             Category::Plugged => [40, 40, 40],
+            Category::Sleeved => [120, 200, 215],
+            Category::TieRod => [150, 95, 45],
             Category::Unwitnessed => [150, 110, 200],
             Category::Visited => [60, 120, 225],
             Category::Faced => [30, 160, 70],
@@ -85,9 +115,12 @@ fn in_doubt(flags: &[String]) -> bool {
 
 pub struct SheetMap {
     pub pitch_mm: f64,
-    /// Every tube: (tube, centre on the sheet, plugged or not in service).
-    pub tubes: Vec<(Tube, [f64; 2], bool)>,
+    /// Every cell with a tube or a rod: (tube, centre on the sheet, status).
+    pub tubes: Vec<(Tube, [f64; 2], TubeStatus)>,
+    /// The plant's names of the tubes.
+    pub names: TubeNames,
     centres: HashMap<Tube, [f64; 2]>,
+    statuses: HashMap<Tube, TubeStatus>,
     visited: BTreeSet<Tube>,
     /// Tubes a claw stood in that the sheet's witness put it in too.
     witnessed: BTreeSet<Tube>,
@@ -102,16 +135,26 @@ pub struct SheetMap {
 }
 
 impl SheetMap {
+    /// The map with the sheet's own numbers.
     pub fn new(sheet: &TubeSheet) -> Self {
-        let tubes: Vec<(Tube, [f64; 2], bool)> = sheet
+        Self::named(sheet, TubeNames::sheet_numbers(sheet))
+    }
+
+    /// The map with the plant's names of the tubes.
+    pub fn named(sheet: &TubeSheet, names: TubeNames) -> Self {
+        let tubes: Vec<(Tube, [f64; 2], TubeStatus)> = sheet
             .tubes()
             .into_iter()
-            .map(|t| ([t.id.row, t.id.col], [t.centre_mm.x, t.centre_mm.y], t.status != TubeStatus::InService))
+            .filter(|t| t.status != TubeStatus::NoTube)
+            .map(|t| ([t.id.row, t.id.col], [t.centre_mm.x, t.centre_mm.y], t.status))
             .collect();
         let centres = tubes.iter().map(|(id, c, _)| (*id, *c)).collect();
+        let statuses = tubes.iter().map(|(id, _, s)| (*id, *s)).collect();
         Self {
+            statuses,
             pitch_mm: sheet.pitch_mm(),
             tubes,
+            names,
             centres,
             visited: BTreeSet::new(),
             witnessed: BTreeSet::new(),
@@ -152,7 +195,12 @@ impl SheetMap {
         self.last = Some(p.clone());
     }
 
-    pub fn category(&self, tube: &Tube, plugged: bool) -> Category {
+    /// How a person reads a tube of the map.
+    pub fn label(&self, tube: &Tube) -> String {
+        self.names.label(TubeId { row: tube[0], col: tube[1] })
+    }
+
+    pub fn category(&self, tube: &Tube, status: TubeStatus) -> Category {
         if self.doubt.contains(tube) {
             Category::Doubt
         } else if self.faced.contains_key(tube) {
@@ -161,10 +209,8 @@ impl SheetMap {
             Category::Visited
         } else if self.visited.contains(tube) {
             Category::Unwitnessed
-        } else if plugged {
-            Category::Plugged
         } else {
-            Category::InService
+            Category::of_status(status)
         }
     }
 
@@ -179,6 +225,11 @@ impl SheetMap {
         if spacing.is_finite() { spacing } else { self.pitch_mm }
     }
 
+    /// What the sheet has at a tube (`None`: no tube of the sheet).
+    pub fn status(&self, tube: &Tube) -> Option<TubeStatus> {
+        self.statuses.get(tube).copied()
+    }
+
     pub fn centre(&self, tube: &Tube) -> Option<[f64; 2]> {
         self.centres.get(tube).copied()
     }
@@ -186,8 +237,8 @@ impl SheetMap {
     /// The tubes of each category, in the sheet's order.
     pub fn by_category(&self) -> BTreeMap<Category, Vec<(Tube, [f64; 2])>> {
         let mut out: BTreeMap<Category, Vec<(Tube, [f64; 2])>> = BTreeMap::new();
-        for (tube, centre, plugged) in &self.tubes {
-            out.entry(self.category(tube, *plugged)).or_default().push((*tube, *centre));
+        for (tube, centre, status) in &self.tubes {
+            out.entry(self.category(tube, *status)).or_default().push((*tube, *centre));
         }
         out
     }
@@ -196,14 +247,16 @@ impl SheetMap {
         self.tubes.iter().filter(|(t, _, p)| self.category(t, *p) == category).count()
     }
 
-    /// Row and column labels: (text, sheet point) every `every` rows and columns, rows at the
-    /// sheet's right edge as seen from below (its smallest x), columns below its lowest tube.
+    /// Row and column labels in the plant's numbering: (text, sheet point) every `every` rows
+    /// and columns, rows at the sheet's right edge as seen from below (its smallest x), with
+    /// their leg where the plant names legs, columns below the lowest tube.
     pub fn labels(&self, every: i32) -> Vec<(String, [f64; 2])> {
-        let mut rows: BTreeMap<i32, [f64; 2]> = BTreeMap::new();
+        let mut rows: BTreeMap<(i32, String), [f64; 2]> = BTreeMap::new();
         let mut cols: BTreeMap<i32, [f64; 2]> = BTreeMap::new();
-        for ([row, col], c, _) in &self.tubes {
+        for (tube, c, _) in &self.tubes {
+            let Some(PlantTube { row, col, leg, .. }) = self.names.plant(TubeId { row: tube[0], col: tube[1] }) else { continue };
             if row.rem_euclid(every) == 0 {
-                let e = rows.entry(*row).or_insert(*c);
+                let e = rows.entry((*row, leg.clone())).or_insert(*c);
                 if c[0] < e[0] {
                     *e = *c;
                 }
@@ -217,7 +270,7 @@ impl SheetMap {
         }
         let off = 1.5 * self.pitch_mm;
         rows.into_iter()
-            .map(|(r, c)| (format!("R{r}"), [c[0] - off, c[1]]))
+            .map(|((r, leg), c)| (if leg.is_empty() { format!("R{r}") } else { format!("R{r} {leg}") }, [c[0] - off, c[1]]))
             .chain(cols.into_iter().map(|(k, c)| (format!("C{k}"), [c[0], c[1] - off])))
             .collect()
     }
@@ -225,13 +278,9 @@ impl SheetMap {
     /// The map's tubes and labels, once (static in the recording).
     pub fn log_static(&self, rec: &rerun::RecordingStream) -> rerun::RecordingStreamResult<()> {
         let radius = (0.4 * self.pitch_mm) as f32;
-        for category in [Category::InService, Category::Plugged] {
-            let points: Vec<[f32; 2]> = self
-                .tubes
-                .iter()
-                .filter(|(_, _, p)| *p == (category == Category::Plugged))
-                .map(|(_, c, _)| point(*c))
-                .collect();
+        for category in Category::STATIC {
+            let points: Vec<[f32; 2]> =
+                self.tubes.iter().filter(|(_, _, s)| Category::of_status(*s) == category).map(|(_, c, _)| point(*c)).collect();
             rec.log_static(format!("map/tubes/{}", category.name()), &points2d(points, radius, category.rgb()))?;
         }
         let labels = self.labels(5);
@@ -271,16 +320,17 @@ impl SheetMap {
 /// and the eddy-current team's tools read the same tubes.
 pub const SHEET_FILE: &str = "tube_sheet.csv";
 
-pub fn write_sheet_csv(sheet: &TubeSheet, path: &std::path::Path) -> std::io::Result<()> {
+/// Beside each tube, the plant's name of it (`tube`, and its row, column and leg).
+pub fn write_sheet_csv(sheet: &TubeSheet, names: &TubeNames, path: &std::path::Path) -> std::io::Result<()> {
     use std::fmt::Write as _;
-    let mut text = format!("# pitch_mm = {}\nrow,col,x_mm,y_mm,status\n", sheet.pitch_mm());
+    let mut text = format!("# pitch_mm = {}\n# numbering = {}\nrow,col,x_mm,y_mm,status,tube,plant_row,plant_col,leg\n", sheet.pitch_mm(), names.numbering().format);
     for t in sheet.tubes() {
         let status = match t.status {
             TubeStatus::InService => "ok",
-            TubeStatus::Plugged => "plugged",
-            TubeStatus::Unusable => "unusable",
+            other => other.name(),
         };
-        let _ = writeln!(text, "{},{},{:.4},{:.4},{status}", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+        let plant = names.plant(t.id).map_or(",,,".to_owned(), |p| format!("{},{},{},{}", p.text, p.row, p.col, p.leg));
+        let _ = writeln!(text, "{},{},{:.4},{:.4},{status},{plant}", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
     }
     // Whole or not at all: written beside, then renamed.
     let partial = path.with_extension("csv.partial");
@@ -288,8 +338,9 @@ pub fn write_sheet_csv(sheet: &TubeSheet, path: &std::path::Path) -> std::io::Re
     std::fs::rename(&partial, path)
 }
 
-/// Reads a run's `tube_sheet.csv` back.
-pub fn read_sheet_csv(path: &std::path::Path) -> anyhow::Result<TubeSheet> {
+/// Reads a run's `tube_sheet.csv` back, with the plant's names where it has them (a file of
+/// an older run has none: the sheet's own numbers).
+pub fn read_sheet_csv(path: &std::path::Path) -> anyhow::Result<(TubeSheet, TubeNames)> {
     use anyhow::Context as _;
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let pitch = text
@@ -298,12 +349,31 @@ pub fn read_sheet_csv(path: &std::path::Path) -> anyhow::Result<TubeSheet> {
         .and_then(|v| v.trim().parse::<f64>().ok())
         .with_context(|| format!("{}: no `# pitch_mm = ` line", path.display()))?;
     let map = sgloc_geometry::tubesheet::TubeMap::from_csv(&text, pitch).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    Ok(TubeSheet::Map(map))
+    let sheet = TubeSheet::Map(map);
+    let format = text.lines().find_map(|l| l.strip_prefix("# numbering = ")).map(str::trim);
+    let Some(format) = format else {
+        let names = TubeNames::sheet_numbers(&sheet);
+        return Ok((sheet, names));
+    };
+    let mut plant = Vec::new();
+    for (k, line) in text.lines().enumerate() {
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        if line.starts_with('#') || f.len() < 9 || f[0] == "row" || f[5].is_empty() {
+            continue;
+        }
+        let bad = || anyhow::anyhow!("{}: line {}: the plant's row or column is not a number: `{line}`", path.display(), k + 1);
+        let id = TubeId { row: f[0].parse().map_err(|_| bad())?, col: f[1].parse().map_err(|_| bad())? };
+        let tube = PlantTube { row: f[6].parse().map_err(|_| bad())?, col: f[7].parse().map_err(|_| bad())?, leg: f[8].to_owned(), text: f[5].to_owned() };
+        plant.push((id, tube));
+    }
+    let numbering = Numbering { format: format.to_owned(), ..Numbering::default() };
+    let names = TubeNames::from_plant(numbering, plant).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok((sheet, names))
 }
 
 /// The robot at a frame on the map: its claws (anchored ones labelled with their tube), the
 /// probe guides with the tubes they face, the body's centre.
-pub fn log_robot(rec: &rerun::RecordingStream, pose: &sgloc_msgs::RobotPose, pitch_mm: f64) -> rerun::RecordingStreamResult<()> {
+pub fn log_robot(rec: &rerun::RecordingStream, pose: &sgloc_msgs::RobotPose, pitch_mm: f64, names: &TubeNames) -> rerun::RecordingStreamResult<()> {
     use sgloc_msgs::{PoseSource, CLAW_ANCHORED, CLAW_SNAPPED};
     if pose.pose_source == PoseSource::None as u32 {
         return Ok(());
@@ -311,7 +381,7 @@ pub fn log_robot(rec: &rerun::RecordingStream, pose: &sgloc_msgs::RobotPose, pit
     let claws = &pose.claws[..(pose.claw_count as usize).min(pose.claws.len())];
     let label = |c: &sgloc_msgs::PoseClaw| {
         if c.claw_flags & CLAW_ANCHORED != 0 && c.claw_flags & CLAW_SNAPPED != 0 {
-            format!("claw {} R{}C{}", c.claw, c.tube_row, c.tube_col)
+            format!("claw {} {}", c.claw, names.label(TubeId { row: c.tube_row, col: c.tube_col }))
         } else {
             format!("claw {} (moving)", c.claw)
         }
@@ -329,7 +399,7 @@ pub fn log_robot(rec: &rerun::RecordingStream, pose: &sgloc_msgs::RobotPose, pit
             &rerun::Points2D::new(pose.guides.iter().map(|g| point([g.x_mm, g.y_mm])))
                 .with_radii([(0.55 * pitch_mm) as f32])
                 .with_colors([rgb(GUIDE_RGB)])
-                .with_labels(pose.guides.iter().map(|g| format!("guide R{}C{}", g.tube_row, g.tube_col))),
+                .with_labels(pose.guides.iter().map(|g| format!("guide {}", names.label(TubeId { row: g.tube_row, col: g.tube_col })))),
         )?;
     }
     if pose.body_x_mm.is_finite() && pose.body_y_mm.is_finite() {
@@ -368,7 +438,7 @@ mod tests {
             claws: claws
                 .iter()
                 .enumerate()
-                .map(|(i, (t, f))| ClawPosition { claw: i as u32 + 1, tube: Some(*t), flags: f.iter().map(|s| s.to_string()).collect(), sheet_tube: Some(*t) })
+                .map(|(i, (t, f))| ClawPosition { claw: i as u32 + 1, tube: Some(*t), flags: f.iter().map(|s| s.to_string()).collect(), sheet_tube: Some(*t), label: None, sheet_label: None })
                 .collect(),
             body: Some(Body { x_mm: 800.0 + f64::from(cycle) * 86.6, y_mm: 700.0, heading_rad: 0.0 }),
             guide_tubes: Some(guides),
@@ -377,6 +447,8 @@ mod tests {
             arm_inside_field: true,
             verified: "sheet".into(),
             disagreeing: Vec::new(),
+            guide_labels: None,
+            guide_status: None,
         }
     }
 
@@ -386,12 +458,13 @@ mod tests {
         lattice.excluded.insert(sgloc_geometry::TubeId { row: 12, col: 30 });
         let sheet = TubeSheet::Lattice(lattice);
         let path = std::env::temp_dir().join(format!("sgloc-sheet-{}.csv", std::process::id()));
-        write_sheet_csv(&sheet, &path).unwrap();
-        let back = read_sheet_csv(&path).unwrap();
+        write_sheet_csv(&sheet, &TubeNames::sheet_numbers(&sheet), &path).unwrap();
+        let (back, names) = read_sheet_csv(&path).unwrap();
         let _ = std::fs::remove_file(&path);
-        let (a, b) = (SheetMap::new(&sheet), SheetMap::new(&back));
+        let (a, b) = (SheetMap::new(&sheet), SheetMap::named(&back, names));
         assert_eq!(a.tubes.len(), b.tubes.len());
-        let plugged: Vec<Tube> = b.tubes.iter().filter(|t| t.2).map(|t| t.0).collect();
+        assert_eq!(b.label(&[41, 37]), "R41C37");
+        let plugged: Vec<Tube> = b.tubes.iter().filter(|t| t.2 != TubeStatus::InService).map(|t| t.0).collect();
         assert_eq!(plugged, vec![[12, 30]]);
         let p = nalgebra::Point2::new(1000.0, 700.0);
         assert_eq!(sheet.snap(&p).unwrap().tube, back.snap(&p).unwrap().tube);
@@ -404,10 +477,10 @@ mod tests {
         let mut map = SheetMap::new(&TubeSheet::Lattice(sheet));
         map.add(&position(1, [([41, 47], &[]), ([41, 29], &[]), ([36, 29], &[]), ([36, 47], &[])], [[38, 40], [39, 40]]));
         map.add(&position(2, [([41, 51], &[]), ([41, 33], &["needs_review", "corrected"]), ([36, 33], &[]), ([36, 51], &[])], [[38, 44], [39, 44]]));
-        assert_eq!(map.category(&[41, 47], false), Category::Visited);
-        assert_eq!(map.category(&[38, 40], false), Category::Faced);
-        assert_eq!(map.category(&[41, 33], false), Category::Doubt, "a corrected claw's tube");
-        assert_eq!(map.category(&[38, 44], false), Category::Doubt, "faced from a position in doubt");
+        assert_eq!(map.category(&[41, 47], TubeStatus::InService), Category::Visited);
+        assert_eq!(map.category(&[38, 40], TubeStatus::InService), Category::Faced);
+        assert_eq!(map.category(&[41, 33], TubeStatus::InService), Category::Doubt, "a corrected claw's tube");
+        assert_eq!(map.category(&[38, 44], TubeStatus::InService), Category::Doubt, "faced from a position in doubt");
         assert_eq!(map.count(Category::Plugged), 1);
         assert_eq!(map.count(Category::Visited), 7, "8 claw tubes, one in doubt");
         assert_eq!(map.count(Category::Faced), 2);
@@ -421,7 +494,7 @@ mod tests {
         }
         unverified.verified = "unverified".into();
         map.add(&unverified);
-        assert_eq!(map.category(&[41, 55], false), Category::Unwitnessed);
+        assert_eq!(map.category(&[41, 55], TubeStatus::InService), Category::Unwitnessed);
         assert_eq!(map.count(Category::Unwitnessed), 4);
         assert_eq!(map.count(Category::Visited), 7, "the first two cycles' tubes stay witnessed");
     }

@@ -224,7 +224,7 @@ impl<'a> Planner<'a> {
             let off = (lattice.lattice_centre(*tube) - expected).norm();
             if off > 0.5 {
                 bail!(
-                    "field `{what}`: claw {} in tube {tube} is {off:.1} mm off the robot's claw pattern (18 columns by 5 pitches from claw 3)",
+                    "field `{what}`: claw {} in tube {tube} is {off:.1} mm off the robot's claw pattern (its place from claw 3 in the robot's drawing)",
                     k + 1
                 );
             }

@@ -6,6 +6,9 @@
 
 use anyhow::{anyhow, bail, Result};
 use serde::Deserialize;
+use sgloc_geometry::robot::RobotModel;
+use sgloc_geometry::site::{SheetSource, SiteSpec};
+use sgloc_geometry::tubesheet::Lattice;
 use std::path::Path;
 
 /// A whole scenario.
@@ -26,6 +29,26 @@ pub struct Scenario {
     pub render: RenderSpec,
     pub faults: Vec<Fault>,
     pub calibration: CalibrationSpec,
+    /// The robot, the sheet and the plant's numbering, as a pipeline's `[site]` declares them
+    /// (`sgloc_geometry::site`): the sheet is drilled on its lattice and the robot built to its
+    /// drawing. Paths are relative to the scenario file.
+    pub site: SiteSpec,
+    /// What `site` says, read when the scenario is.
+    #[serde(skip)]
+    pub site_drawing: SiteDrawing,
+}
+
+/// The lattice the sheet is drilled on and the robot's drawing, from the scenario's `[site]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SiteDrawing {
+    pub lattice: Lattice,
+    pub robot: RobotModel,
+}
+
+impl Default for SiteDrawing {
+    fn default() -> Self {
+        Self { lattice: sgloc_geometry::tubesheet::hualong_one(), robot: RobotModel::paper_default() }
+    }
 }
 
 impl Default for Scenario {
@@ -42,6 +65,8 @@ impl Default for Scenario {
             render: RenderSpec::default(),
             faults: Vec::new(),
             calibration: CalibrationSpec::default(),
+            site: SiteSpec::default(),
+            site_drawing: SiteDrawing::default(),
         }
     }
 }
@@ -97,19 +122,23 @@ impl CameraSpec {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SheetSpec {
-    /// `hualong_one`: the triangular 25 mm lattice of `sgloc_geometry::tubesheet::hualong_one`.
+    /// `hualong_one`, the one value: the sheet's lattice is `[site] sheet`'s (Hualong One's
+    /// by default).
     pub layout: String,
     /// Drilling tolerance: each true tube centre is off its nominal place by this (per axis).
     pub tube_position_sigma_mm: f64,
     pub tube_outer_diameter_mm: f64,
     pub tube_inner_diameter_mm: f64,
-    /// Inner radius of the channel head (the hemispherical water chamber) at the sheet.
-    pub shell_radius_mm: f64,
+    /// Inner radius of the channel head (the hemispherical water chamber) at the sheet; by
+    /// default 150 mm beyond the tube field's outline (1700 mm on Hualong One's).
+    pub shell_radius_mm: Option<f64>,
     pub divider_thickness_mm: f64,
     /// A tube map (CSV `row,col,x_mm,y_mm,status`, the file `[site] sheet` reads), relative to
-    /// the scenario file: every tube it lists must be one of the layout's at its place; its
-    /// `plugged` and `unusable` tubes are drawn plugged and no claw may stand in one, and a tube
-    /// of the layout it does not list is not drilled (plain sheet), as the pipeline reads it.
+    /// the scenario file: every tube it lists must be one of the lattice's at its place; its
+    /// `plugged` and `unusable` tubes are drawn plugged, its `sleeved` ones open, its
+    /// `tie_rod` and `no_tube` cells and the lattice's cells it does not list are not drilled
+    /// (plain sheet), and no claw may stand in any but a tube in service, as the pipeline
+    /// reads it. (Or give it as `[site] sheet = { lattice = ..., map = ... }`.)
     pub map: Option<String>,
     /// What `map` says, read when the scenario is: its plugged tubes and the layout's tubes it
     /// does not list, each sorted.
@@ -250,43 +279,34 @@ impl SurfaceSpec {
     }
 }
 
-/// The tubes a scenario's tube map takes off the layout.
+/// The tubes a scenario's tube map takes off the lattice.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SheetMapTubes {
     pub plugged: Vec<sgloc_geometry::tubesheet::TubeId>,
     pub not_drilled: Vec<sgloc_geometry::tubesheet::TubeId>,
+    /// Drilled and open, but no claw anchors there (sleeved tubes).
+    pub no_claw: Vec<sgloc_geometry::tubesheet::TubeId>,
 }
 
 impl SheetMapTubes {
-    /// Reads and checks a tube map against the `hualong_one` layout; errors name the file and
-    /// the tube.
-    pub fn load(path: &Path) -> Result<Self> {
-        use sgloc_geometry::tubesheet::{hualong_one, TubeMap, TubeStatus};
-        let layout = hualong_one();
-        let map = TubeMap::load(path, layout.pitch_mm).map_err(|e| anyhow!("field `sheet.map`: {e}"))?;
+    /// Reads a tube map and checks it against the lattice it was drilled on; errors name the
+    /// file, the line and the cell.
+    pub fn load(path: &Path, lattice: &Lattice) -> Result<Self> {
+        use sgloc_geometry::tubesheet::{TubeMap, TubeStatus};
+        let map = TubeMap::load_on(path, lattice).map_err(|e| anyhow!("{e}"))?;
         let mut tubes = Self::default();
         for tube in map.tubes() {
-            let place = layout.lattice_centre(tube.id);
-            let off = (place - tube.centre_mm).norm();
-            if !layout.is_usable(tube.id) || off > 0.5 {
-                bail!(
-                    "field `sheet.map`: {}: tube {} at ({:.2}, {:.2}) mm is not a tube of the hualong_one layout (its place there is ({:.2}, {:.2}) mm{})",
-                    path.display(),
-                    tube.id,
-                    tube.centre_mm.x,
-                    tube.centre_mm.y,
-                    place.x,
-                    place.y,
-                    if layout.is_usable(tube.id) { "" } else { ", outside the tube field" }
-                );
-            }
-            if tube.status != TubeStatus::InService {
-                tubes.plugged.push(tube.id);
+            match tube.status {
+                TubeStatus::InService => {}
+                TubeStatus::Plugged | TubeStatus::Unusable => tubes.plugged.push(tube.id),
+                TubeStatus::Sleeved => tubes.no_claw.push(tube.id),
+                TubeStatus::TieRod | TubeStatus::NoTube => tubes.not_drilled.push(tube.id),
             }
         }
-        tubes.not_drilled = layout.tubes().into_iter().map(|t| t.id).filter(|id| map.get(*id).is_none()).collect();
-        tubes.plugged.sort_unstable_by_key(|t| (t.row, t.col));
-        tubes.not_drilled.sort_unstable_by_key(|t| (t.row, t.col));
+        tubes.not_drilled.extend(lattice.tubes().into_iter().map(|t| t.id).filter(|id| map.get(*id).is_none()));
+        for list in [&mut tubes.plugged, &mut tubes.not_drilled, &mut tubes.no_claw] {
+            list.sort_unstable_by_key(|t| (t.row, t.col));
+        }
         Ok(tubes)
     }
 }
@@ -298,7 +318,7 @@ impl Default for SheetSpec {
             tube_position_sigma_mm: 0.03,
             tube_outer_diameter_mm: 17.48,
             tube_inner_diameter_mm: 15.46,
-            shell_radius_mm: 1700.0,
+            shell_radius_mm: None,
             divider_thickness_mm: 50.0,
             map: None,
             map_tubes: None,
@@ -501,11 +521,36 @@ impl Scenario {
             let path = e.path().to_string();
             anyhow!("{origin}: field `{path}`: {}", e.into_inner().message())
         })?;
-        if let Some(path) = scenario.map_path(origin) {
-            scenario.sheet.map_tubes = Some(SheetMapTubes::load(&path).map_err(|e| anyhow!("{origin}: {e:#}"))?);
-        }
+        scenario.read_site(origin).map_err(|e| anyhow!("{origin}: {e:#}"))?;
         scenario.validate().map_err(|e| anyhow!("{origin}: {e}"))?;
         Ok(scenario)
+    }
+
+    /// Reads the site's robot, lattice and tube map (relative to the scenario file `origin`).
+    fn read_site(&mut self, origin: &str) -> Result<()> {
+        let dir = Path::new(origin).parent().unwrap_or(Path::new("")).to_path_buf();
+        let resolve = SiteSpec::resolver(&dir);
+        let robot = self.site.robot_from(&resolve).map_err(|e| anyhow!("field `{}`: {}", e.field, e.message))?;
+        let Some(lattice) = self.site.lattice() else {
+            bail!("field `site.sheet`: the simulator drills the sheet on a lattice: give `sheet = {{ lattice = {{ ... }}, map = \"...\" }}` (a tube map alone has no lattice to draw)");
+        };
+        let site_map = match &self.site.sheet {
+            SheetSource::Described(d) => d.map.as_deref(),
+            SheetSource::Named(_) => None,
+        };
+        let map = match (site_map, self.sheet.map.as_deref()) {
+            (Some(_), Some(_)) => bail!("field `sheet.map`: the site's sheet has its map already (`site.sheet.map`): give it once"),
+            (Some(m), None) => Some(("site.sheet.map", resolve(m))),
+            (None, Some(_)) => self.map_path(origin).map(|p| ("sheet.map", p)),
+            (None, None) => None,
+        };
+        if let Some((field, path)) = map {
+            self.sheet.map_tubes = Some(SheetMapTubes::load(&path, &lattice).map_err(|e| anyhow!("field `{field}`: {e}"))?);
+        }
+        // The whole site as the pipeline would read it (its numbering too).
+        self.site.load(&resolve).map_err(|e| anyhow!("field `{}`: {}", e.field, e.message))?;
+        self.site_drawing = SiteDrawing { lattice, robot };
+        Ok(())
     }
 
     /// The tube map's file, relative to the scenario file `origin`.
@@ -538,7 +583,11 @@ impl Scenario {
             bail!("field `camera.position_mm`: the camera must be below the sheet (z < -100 mm)");
         }
         if self.sheet.layout != "hualong_one" {
-            bail!("field `sheet.layout`: `{}` is not a known layout (hualong_one)", self.sheet.layout);
+            bail!("field `sheet.layout`: `{}`: give another sheet as `[site] sheet` (a lattice, with its tube map)", self.sheet.layout);
+        }
+        let outline_mm = self.site_drawing.lattice.outline.map_or(0.0, |o| o.radius_mm);
+        if self.sheet.shell_radius_mm.is_some_and(|r| !(r.is_finite() && r >= outline_mm + 50.0)) {
+            bail!("field `sheet.shell_radius_mm`: the channel head must hold the tube field (radius {outline_mm} mm) with 50 mm to spare");
         }
         if !(self.sheet.tube_inner_diameter_mm > 0.0 && self.sheet.tube_inner_diameter_mm < self.sheet.tube_outer_diameter_mm)
         {
@@ -616,6 +665,65 @@ impl Scenario {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A scenario on another site: the square sheet of `sites/square.toml` with its map. The
+    /// world is drilled on that lattice and built to that robot; a sleeved tube is drilled open
+    /// and takes no claw, a tie rod's or an empty cell is plain sheet, a plugged tube is drawn
+    /// plugged; a map off its lattice is refused naming its field, file and line; a site the
+    /// simulator cannot drill (a map alone) is refused naming `site.sheet`.
+    #[test]
+    fn a_scenario_on_another_site_drills_its_lattice_and_builds_its_robot() {
+        use sgloc_geometry::tubesheet::{PitchKind, TubeId};
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let dir = std::env::temp_dir().join(format!("sgloc-scenario-site-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let site = std::fs::read_to_string(repo.join("sites/square.toml"))
+            .unwrap()
+            .replace("robot = \"square.robot.toml\"", &format!("robot = \"{}\"", repo.join("sites/square.robot.toml").display()));
+        let (sleeved, rod, empty, plugged) =
+            (TubeId { row: 30, col: 50 }, TubeId { row: 31, col: 50 }, TubeId { row: 32, col: 50 }, TubeId { row: 33, col: 50 });
+        let spec: SiteSpec = toml::from_str::<toml::Table>(&site).unwrap()["site"].clone().try_into().unwrap();
+        let lattice = spec.lattice().unwrap();
+        let mut csv = String::from("row,col,x_mm,y_mm,status\n");
+        for t in lattice.tubes() {
+            let status = [(sleeved, "sleeved"), (rod, "tie_rod"), (empty, "no_tube"), (plugged, "plugged")]
+                .iter()
+                .find(|(id, _)| *id == t.id)
+                .map_or("ok", |(_, s)| s);
+            csv += &format!("{},{},{:.3},{:.3},{status}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+        }
+        std::fs::write(dir.join("tubes.csv"), &csv).unwrap();
+        let origin = dir.join("scene.toml").display().to_string();
+        let text = format!(
+            "{site}\n[sheet]\nmap = \"tubes.csv\"\n[install]\ntubes = [[26, 76], [26, 60], [21, 60], [21, 76]]\n[[path]]\ncols = 3\ncycles = 2\n"
+        );
+        let scenario = Scenario::parse(&text, &origin).unwrap();
+        assert_eq!((scenario.site_drawing.lattice.kind, scenario.site_drawing.lattice.pitch_mm), (PitchKind::Square, 24.89));
+        let world = crate::world::World::new(&scenario).unwrap();
+        assert_eq!(world.robot.nominal.claws[0].pattern_mm, [398.24, 124.45]);
+        let sheet = &world.sheet;
+        assert_eq!(sheet.drilled(sleeved), Some(false), "a sleeved tube is open");
+        assert!(!sheet.lattice.is_usable(sleeved), "and takes no claw");
+        assert_eq!((sheet.drilled(rod), sheet.drilled(empty)), (None, None), "rods' and empty cells are plain sheet");
+        assert_eq!(sheet.drilled(plugged), Some(true));
+        assert!((sheet.shell_radius_mm - 1630.0).abs() < 1e-9, "150 mm beyond the field: {}", sheet.shell_radius_mm);
+        crate::plan::Session::plan(&scenario).unwrap();
+        // A claw installed in the sleeved tube is refused.
+        let e = Scenario::parse(&text.replace("[21, 60]", "[30, 50]").replace("[26, 76], [26, 60]", "[35, 66], [35, 50]").replace("[21, 76]", "[30, 66]"), &origin)
+            .and_then(|s| crate::plan::Session::plan(&s).map(|_| ()))
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("R30C50"), "{e:#}");
+        // A map off its lattice.
+        let moved = csv.replacen(&format!("{},{},", lattice.tubes()[7].id.row, lattice.tubes()[7].id.col), "900,900,", 1);
+        std::fs::write(dir.join("tubes.csv"), moved).unwrap();
+        let e = format!("{:#}", Scenario::parse(&text, &origin).unwrap_err());
+        assert!(e.contains("sheet.map") && e.contains("tubes.csv") && e.contains("line 9"), "{e}");
+        // A site whose sheet is a map alone: nothing to drill.
+        let alone = "[site]\nsheet = \"tubes.csv\"\n";
+        let e = format!("{:#}", Scenario::parse(alone, &origin).unwrap_err());
+        assert!(e.contains("site.sheet") && e.contains("lattice"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn defaults_are_the_papers_forty_positions() {

@@ -1,6 +1,6 @@
 //! The world as it truly is: the sheet as drilled, the robot as built, the camera as mounted.
 //! Drawn once per scenario from its seed. Only the simulator and scoring see this; the pipeline
-//! gets the nominal drawings (`RobotModel::paper_default`, `hualong_one`) and pixels.
+//! gets the nominal drawings (the site's robot and sheet) and pixels.
 
 use crate::rng::{gauss_from, hash, Rng};
 use crate::scenario::Scenario;
@@ -8,7 +8,7 @@ use anyhow::{anyhow, Result};
 use nalgebra::{Matrix3, Point2, Point3, Rotation3, Vector3};
 use sgloc_geometry::pose::Pose;
 use sgloc_geometry::robot::{ArmSpec, LegSpec, RobotModel};
-use sgloc_geometry::tubesheet::{hualong_one, Lattice, PitchKind, TubeId};
+use sgloc_geometry::tubesheet::{Lattice, PitchKind, TubeId};
 use sgloc_geometry::{CameraModel, Distortion};
 
 /// The sheet as drilled: the nominal lattice, each tube off its place by the drilling error.
@@ -23,6 +23,8 @@ pub struct TrueSheet {
     pub divider_half_thickness_mm: f64,
     /// Tubes with a plug in them (drawn so; the lattice excludes them too).
     pub plugged: std::sync::Arc<std::collections::HashSet<TubeId>>,
+    /// Tubes drilled and open that the lattice excludes (sleeved: no claw anchors there).
+    pub open: std::sync::Arc<std::collections::HashSet<TubeId>>,
     /// Every tube's true centre within the shell, worked out once (`tubes`).
     table: std::sync::Arc<TubeTable>,
 }
@@ -90,10 +92,21 @@ impl TrueSheet {
             shell_radius_mm,
             divider_half_thickness_mm,
             plugged: std::sync::Arc::new(plugged),
+            open: Default::default(),
             table: std::sync::Arc::new(empty),
         };
         sheet.table = std::sync::Arc::new(sheet.build_table());
         sheet
+    }
+
+    /// The same sheet with `tubes` drilled and open though the lattice excludes them.
+    pub fn with_open(mut self, tubes: Vec<TubeId>) -> Self {
+        if tubes.is_empty() {
+            return self;
+        }
+        self.open = std::sync::Arc::new(tubes.into_iter().collect());
+        self.table = std::sync::Arc::new(self.build_table());
+        self
     }
 
     fn build_table(&self) -> TubeTable {
@@ -126,7 +139,7 @@ impl TrueSheet {
         if self.plugged.contains(&tube) {
             Some(true)
         } else {
-            self.lattice.is_usable(tube).then_some(false)
+            (self.lattice.is_usable(tube) || self.open.contains(&tube)).then_some(false)
         }
     }
 
@@ -142,10 +155,10 @@ impl TrueSheet {
             v.sort_unstable();
             v
         };
-        let (excluded, plugged) = (sorted(&self.lattice.excluded), sorted(&self.plugged));
+        let (excluded, plugged, open) = (sorted(&self.lattice.excluded), sorted(&self.plugged), sorted(&self.open));
         let lattice = Lattice { excluded: Default::default(), ..self.lattice.clone() };
         let text = format!(
-            "{lattice:?}/{excluded:?}/{plugged:?}/{}/{}/{}/{}/{}/{}",
+            "{lattice:?}/{excluded:?}/{plugged:?}/{open:?}/{}/{}/{}/{}/{}/{}",
             self.sigma_mm,
             self.seed,
             self.tube_outer_radius_mm,
@@ -175,7 +188,7 @@ impl TrueSheet {
     /// The drilled tube nearest to a point, plugged or not (what a probe guide faces).
     pub fn facing(&self, p: &Point2<f64>) -> Option<TubeId> {
         let mut drilled = self.lattice.clone();
-        drilled.excluded.retain(|t| !self.plugged.contains(t));
+        drilled.excluded.retain(|t| !self.plugged.contains(t) && !self.open.contains(t));
         drilled.snap(p).map(|s| s.tube)
     }
 
@@ -250,13 +263,17 @@ impl World {
     pub fn new(scenario: &Scenario) -> Result<Self> {
         let mut rng = Rng::new(scenario.seed, "world");
         let s = &scenario.sheet;
-        // A tube map takes its plugged tubes, and the tubes it does not list, off the layout.
-        let mut lattice = hualong_one();
+        // A tube map takes its plugged tubes, the cells it has no tube in and its sleeved
+        // tubes off the lattice's claw places (a sleeved one is drawn open).
+        let mut lattice = scenario.site_drawing.lattice.clone();
         let mut plugged = std::collections::HashSet::new();
+        let mut sleeved = Vec::new();
         if let Some(map) = &s.map_tubes {
             plugged.extend(map.plugged.iter().copied());
-            lattice.excluded.extend(map.plugged.iter().chain(&map.not_drilled).copied());
+            lattice.excluded.extend(map.plugged.iter().chain(&map.not_drilled).chain(&map.no_claw).copied());
+            sleeved.extend(map.no_claw.iter().copied());
         }
+        let shell_radius_mm = s.shell_radius_mm.unwrap_or_else(|| lattice.outline.map_or(1700.0, |o| o.radius_mm + 150.0));
         let sheet = TrueSheet::new(
             lattice,
             plugged,
@@ -264,11 +281,15 @@ impl World {
             hash(&[scenario.seed, 0x7475_6265]),
             s.tube_outer_diameter_mm / 2.0,
             s.tube_inner_diameter_mm / 2.0,
-            s.shell_radius_mm,
+            shell_radius_mm,
             s.divider_thickness_mm / 2.0,
-        );
+        )
+        .with_open(sleeved);
 
-        let nominal = RobotModel::paper_default();
+        let nominal = scenario.site_drawing.robot.clone();
+        if nominal.legs.len() != nominal.claws.len() {
+            return Err(anyhow!("field `site.robot`: the simulator builds a robot with a leg for each claw ({} legs, {} claws)", nominal.legs.len(), nominal.claws.len()));
+        }
         let b = &scenario.robot;
         let mut jitter = |length: f64| length + b.link_length_sigma_mm * rng.gauss();
         let legs: Vec<LegSpec> = nominal

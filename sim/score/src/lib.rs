@@ -418,6 +418,8 @@ pub struct ScoreStage {
     recent_truth: std::collections::VecDeque<GroundTruth>,
     /// The truth of each cycle the pipeline recorded, beside its `positions.jsonl`.
     truth_positions: sgloc_runtime::positions::JsonLines,
+    /// How `summary.txt` writes a tube (the plant's numbering of the run's site).
+    names: sgloc_geometry::numbering::TubeNames,
 }
 
 const TRUTH: Input<GroundTruth> = Input::new("truth");
@@ -460,7 +462,10 @@ impl Stage for ScoreStage {
             }
             None => Scorer::default(),
         };
+        let sheet = ctx.config.site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        let names = ctx.config.site.names(&sheet).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
         Ok(Self {
+            names,
             scorer,
             join: FrameJoin::new(64),
             out: ctx.run_dir.join(&p.out),
@@ -555,10 +560,9 @@ impl ScoreStage {
                 .iter()
                 .map(|s| match (s.tube, s.error_mm) {
                     (Some(t), Some(e)) => format!(
-                        "{}:R{}C{}{} {e:.2}mm",
+                        "{}:{}{} {e:.2}mm",
                         s.claw,
-                        t[0],
-                        t[1],
+                        self.names.label(sgloc_geometry::TubeId { row: t[0], col: t[1] }),
                         if t == s.true_tube { "" } else { "(WRONG)" }
                     ),
                     _ => format!("{}:unseen", s.claw),
@@ -577,7 +581,7 @@ impl ScoreStage {
     fn write(&self, ctx: &Context) -> Result<()> {
         let summary = serde_json::to_value(self.scorer.summary(&ctx.run_id, &self.scenario, &self.method, self.dynamic_update))?;
         let text = self.out.with_extension("txt");
-        for (path, bytes) in [(&self.out, serde_json::to_vec_pretty(&summary)?), (&text, table::cycle_table(&summary).into_bytes())] {
+        for (path, bytes) in [(&self.out, serde_json::to_vec_pretty(&summary)?), (&text, table::cycle_table(&summary, &self.names).into_bytes())] {
             sgloc_runtime::write_atomic(path, &bytes).with_context(|| format!("cannot write {}", path.display()))?;
         }
         Ok(())

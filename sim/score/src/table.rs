@@ -3,7 +3,7 @@
 
 /// The per-cycle table of a run's summary and its totals (`summary.txt`, which `sgloc run`
 /// prints at the end).
-pub fn cycle_table(summary: &serde_json::Value) -> String {
+pub fn cycle_table(summary: &serde_json::Value, names: &sgloc_geometry::numbering::TubeNames) -> String {
     let mut out = String::new();
     let Some(cycles) = summary["cycles"].as_array() else { return out };
     let num = |v: &serde_json::Value| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.2}"));
@@ -15,7 +15,7 @@ pub fn cycle_table(summary: &serde_json::Value) -> String {
             .flatten()
             .map(|k| {
                 let tube = |t: &serde_json::Value| match (t[0].as_i64(), t[1].as_i64()) {
-                    (Some(r), Some(col)) => format!("R{r}C{col}"),
+                    (Some(r), Some(col)) => names.label(sgloc_geometry::TubeId { row: r as i32, col: col as i32 }),
                     _ => "unseen".into(),
                 };
                 let wrong = k["tube"].is_array() && k["tube"] != k["true_tube"];
@@ -68,7 +68,11 @@ mod tests {
                 {"claw": 3, "tube": null, "true_tube": [5, 13], "error_mm": null, "flags": []}
             ]}]
         });
-        let table = cycle_table(&summary);
+        let sheet = sgloc_geometry::TubeSheet::Lattice(sgloc_geometry::tubesheet::Lattice {
+            outline: None,
+            ..sgloc_geometry::tubesheet::hualong_one()
+        });
+        let table = cycle_table(&summary, &sgloc_geometry::numbering::TubeNames::sheet_numbers(&sheet));
         let row = table.lines().find(|l| l.trim_start().starts_with("3 ")).unwrap();
         assert!(row.contains("1: R5C9 1.00"), "{row}");
         assert!(row.contains("2: R6C9 (true R5C11) 2.00 [needs_review]"), "{row}");

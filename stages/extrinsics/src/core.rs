@@ -16,6 +16,7 @@ use sgloc_msgs::{
     ClawEstimates, ClawMethod, ClawObservation, ExtrinsicsReason, GaitEvent, GaitEventKind, SnappedClaws, CLAW_AMBIGUOUS, CLAW_CORRECTED, CLAW_NEEDS_REVIEW,
     CLAW_ANCHORED, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, EVENT_CYCLE_STARTED, MAX_CLAWS,
 };
+use sgloc_geometry::numbering::TubeNames;
 use crate::install::{self, PendingInstall, SheetFix};
 use sgloc_msgs::{InstallCheck, InstallVerdict, SheetState, CLAW_SHEET_PLACED};
 use std::collections::{BTreeMap, VecDeque};
@@ -224,6 +225,8 @@ pub struct ExtrinsicsCore {
     camera: CameraModel,
     robot: RobotModel,
     sheet: TubeSheet,
+    /// How refusals write a tube (the plant's numbering).
+    names: TubeNames,
     /// The sheet's lattice, to take a relative view onto the placement nearest the last
     /// (`None`: a sheet whose tubes are off a lattice; its relative views are not compared).
     grid: Option<SheetGrid>,
@@ -326,12 +329,23 @@ const STILL_PX: f64 = 1.0;
 const SETTLED_FRAMES: u32 = 2;
 
 impl ExtrinsicsCore {
+    /// The same core writing tubes in the plant's numbering.
+    pub fn with_names(self, names: TubeNames) -> Self {
+        Self { names, ..self }
+    }
+
+    pub fn names(&self) -> &TubeNames {
+        &self.names
+    }
+
     pub fn new(camera: CameraModel, robot: RobotModel, sheet: TubeSheet, settings: Settings) -> Self {
         let grid = SheetGrid::new(&sheet).ok();
+        let names = TubeNames::sheet_numbers(&sheet);
         Self {
             camera,
             robot,
             sheet,
+            names,
             grid,
             settings,
             current: None,
@@ -384,7 +398,11 @@ impl ExtrinsicsCore {
                 return Err(format!("claw {claw} is not one of the robot's claws"));
             }
             if self.sheet.centre(*tube).is_none() {
-                return Err(format!("claw {claw}: tube {tube} is not a usable tube of the sheet"));
+                let what = match self.sheet.status(*tube) {
+                    Some(status) => format!("is {} (no claw anchors there)", status.name().replace('_', " ")),
+                    None => "is not a tube of the sheet".to_owned(),
+                };
+                return Err(format!("claw {claw}: tube {} {what}", self.names.label(*tube)));
             }
         }
         if claws.len() < 3 {
@@ -1007,7 +1025,7 @@ impl ExtrinsicsCore {
         if !disagreeing.is_empty() {
             self.install = None;
             self.last_missing = None;
-            changes.push(Change { refused: true, ..self.waiting(input, disagreeing, install::refusal(&check)) });
+            changes.push(Change { refused: true, ..self.waiting(input, disagreeing, install::refusal(&check, &self.names)) });
             return Some(install::message(&check, InstallVerdict::RefusedBySheet, 0.0, sequence, time));
         }
         let (found, missing) = self.anchored_markers(&tubes, &input.markers);
@@ -1063,8 +1081,9 @@ impl ExtrinsicsCore {
             self.install = None;
             self.last_missing = None;
             let message = format!(
-                "install entry refused: the markers do not fit the entered tubes (RMS {:.2} px, over the {limit:.2} px an entry may leave): claw {worst} does not fit ({how}); check claw {worst}'s tube {tube}. Nothing is installed",
-                s.rms_px
+                "install entry refused: the markers do not fit the entered tubes (RMS {:.2} px, over the {limit:.2} px an entry may leave): claw {worst} does not fit ({how}); check claw {worst}'s tube {}. Nothing is installed",
+                s.rms_px,
+                self.names.label(tube)
             );
             changes.push(Change { refused: true, ..self.waiting(input, vec![worst], message) });
             return Some(install::message(&check, InstallVerdict::RefusedResidual, s.rms_px, sequence, time));
@@ -1521,6 +1540,30 @@ mod tests {
             assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-4);
         }
         assert!(core.set_install(vec![(9, TubeId { row: 1, col: 1 })]).is_err());
+    }
+
+    /// An entry naming a cell no claw anchors in is refused saying what the cell is, in the
+    /// plant's numbering: a sleeved tube, a tie rod's cell, a cell off the sheet.
+    #[test]
+    fn an_entry_in_a_cell_that_takes_no_claw_says_what_the_cell_is() {
+        use sgloc_geometry::numbering::{Numbering, TubeNames};
+        use sgloc_geometry::tubesheet::TubeMap;
+        let (sleeved, rod) = (INSTALL[0].1, INSTALL[1].1);
+        let mut csv = String::from("row,col,x_mm,y_mm,status\n");
+        for t in hualong_one().tubes() {
+            let status = if t.id == sleeved { "sleeved" } else if t.id == rod { "tie_rod" } else { "ok" };
+            csv += &format!("{},{},{:.4},{:.4},{status}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+        }
+        let sheet = TubeSheet::Map(TubeMap::from_csv(&csv, 25.0).unwrap().with_lattice(&hualong_one()).unwrap());
+        let numbering = Numbering { format: "T{row}/{col}".into(), ..Numbering::default() };
+        let names = TubeNames::new(&sheet, &numbering).unwrap();
+        let mut core = ExtrinsicsCore { sheet, ..core(true) }.with_names(names);
+        let e = core.set_install(INSTALL.to_vec()).unwrap_err();
+        assert!(e.contains("claw 1: tube T41/43 is sleeved (no claw anchors there)"), "{e}");
+        let e = core.set_install(INSTALL[1..].to_vec()).unwrap_err();
+        assert!(e.contains("claw 2: tube T41/25 is tie rod"), "{e}");
+        let e = core.set_install(vec![(1, TubeId { row: 900, col: 1 }), INSTALL[2], INSTALL[3]]).unwrap_err();
+        assert!(e.contains("is not a tube of the sheet"), "{e}");
     }
 
     fn snapped_at(sequence: u64, tubes: &[(u32, TubeId)]) -> SnappedClaws {

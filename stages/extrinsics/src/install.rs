@@ -121,15 +121,18 @@ pub fn check(
 }
 
 /// The refusal's words: each disagreeing claw with both tubes, and the pattern's move.
-pub fn refusal(check: &Check) -> String {
+pub fn refusal(check: &Check, names: &sgloc_geometry::numbering::TubeNames) -> String {
     let claws: Vec<String> = check
         .disagreeing()
-        .map(|c| format!("claw {} entered {}, the sheet sees it in {}", c.claw, c.entered.expect("entered"), c.sheet.expect("seen")))
+        .map(|c| {
+            let (entered, seen) = (names.label(c.entered.expect("entered")), names.label(c.sheet.expect("seen")));
+            format!("claw {} entered {entered}, the sheet sees it in {seen}", c.claw)
+        })
         .collect();
     let mut text = format!("install entry refused: {}", claws.join("; "));
     if let Some((rows, cols)) = check.pattern_shift {
         text += &format!(
-            ". The whole pattern is moved by {rows:+} rows and {cols:+} columns: the count is off, not one claw"
+            ". The whole pattern is moved by {rows:+} rows and {cols:+} columns of the sheet: the count is off, not one claw"
         );
     }
     text + ". Nothing is installed: count the tubes again, or install from the sheet (`sgloc calibrate RUN --confirm`)"

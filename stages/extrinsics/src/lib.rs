@@ -14,6 +14,7 @@ use crate::install::{PendingInstall, SheetFix};
 use anyhow::{anyhow, Result};
 use nalgebra::Point2;
 use serde::Deserialize;
+use sgloc_geometry::numbering::{Numbering, TubeNames};
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::Message as _;
 use sgloc_msgs::{
@@ -51,12 +52,23 @@ fn default_sheet_wait() -> f64 {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InstallParams {
-    /// `[row, col]` of claws 1, 2, ... in order.
-    pub tubes: Option<Vec<[i32; 2]>>,
+    /// The tubes of claws 1, 2, ... in order, as the plant writes them (`"R41C43"`,
+    /// `"R3C60 HL"`); or `[row, col]` where the site keeps the sheet's own numbers.
+    pub tubes: Option<Vec<TubeEntry>>,
     /// A scenario file whose `[install] tubes` are taken.
     pub scenario: Option<String>,
     /// `"sheet"`: no count; each claw's tube from the sheet stage's registration.
     pub from: Option<String>,
+}
+
+/// One claw's tube in an install entry.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum TubeEntry {
+    /// The sheet's own numbers.
+    Sheet([i32; 2]),
+    /// As the plant writes it.
+    Written(String),
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -97,9 +109,27 @@ pub struct ExtrinsicsParams {
 
 type FieldError = (String, String);
 
-fn install_entry(p: &InstallParams, config: &PipelineConfig) -> Result<PendingInstall, FieldError> {
+fn install_entry(p: &InstallParams, config: &PipelineConfig, names: &TubeNames) -> Result<PendingInstall, FieldError> {
     let tubes = match (&p.tubes, &p.scenario, p.from.as_deref()) {
-        (Some(t), None, None) => t.clone(),
+        (Some(t), None, None) => {
+            let mut tubes = Vec::with_capacity(t.len());
+            for (k, entry) in t.iter().enumerate() {
+                let field = format!("install.tubes[{k}]");
+                tubes.push(match entry {
+                    TubeEntry::Written(text) => names.parse(text).map(|id| [id.row, id.col]).map_err(|e| (field, format!("claw {}: {e}", k + 1)))?,
+                    // A plant's row and column are not the sheet's: typed as numbers they
+                    // would be read as the sheet's, so they are refused.
+                    TubeEntry::Sheet(rc) if *names.numbering() == Numbering::default() => *rc,
+                    TubeEntry::Sheet(rc) => {
+                        return Err((
+                            field,
+                            format!("claw {}: {rc:?} is the sheet's numbering; the site numbers its tubes `{}`: write the tube so", k + 1, names.numbering().format),
+                        ))
+                    }
+                });
+            }
+            tubes
+        }
         (None, Some(s), None) => {
             let path = config.resolve(s);
             scenario_install(&path).map_err(|e| ("install.scenario".to_owned(), format!("{}: {e}", path.display())))?.tubes
@@ -128,6 +158,7 @@ struct Loaded {
     camera: CameraModel,
     robot: sgloc_geometry::robot::RobotModel,
     sheet: TubeSheet,
+    names: TubeNames,
     install: Option<PendingInstall>,
 }
 
@@ -135,6 +166,7 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
     let camera = load_camera(config, "camera", &p.camera)?;
     let robot = config.site.robot(config)?;
     let sheet = config.site.sheet(config)?;
+    let names = config.site.names(&sheet)?;
     if p.corner_sigma_px.is_nan() || p.corner_sigma_px <= 0.0 {
         return Err(("corner_sigma_px".into(), "must be > 0".into()));
     }
@@ -151,12 +183,12 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
     if p.sheet_wait_ms.is_nan() || p.sheet_wait_ms < 0.0 {
         return Err(("sheet_wait_ms".into(), "must be >= 0".into()));
     }
-    let install = p.install.as_ref().map(|i| install_entry(i, config)).transpose()?;
+    let install = p.install.as_ref().map(|i| install_entry(i, config, &names)).transpose()?;
     if let Some(PendingInstall::Entry(tubes)) = &install {
-        let mut probe = ExtrinsicsCore::new(camera.clone(), robot.clone(), sheet.clone(), settings(p, false));
+        let mut probe = ExtrinsicsCore::new(camera.clone(), robot.clone(), sheet.clone(), settings(p, false)).with_names(names.clone());
         probe.set_install(tubes.clone()).map_err(|e| ("install".to_owned(), e))?;
     }
-    Ok(Loaded { camera, robot, sheet, install })
+    Ok(Loaded { camera, robot, sheet, names, install })
 }
 
 /// The core's settings from the stage's parameters (`sheet_connected`: a sheet stage feeds it).
@@ -210,7 +242,8 @@ impl Stage for ExtrinsicsStage {
     fn new(params: ExtrinsicsParams, ctx: &mut Context) -> Result<Self> {
         let loaded = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
         let sheet_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(SHEET.name));
-        let mut core = ExtrinsicsCore::new(loaded.camera.clone(), loaded.robot, loaded.sheet.clone(), settings(&params, sheet_connected));
+        let mut core = ExtrinsicsCore::new(loaded.camera.clone(), loaded.robot, loaded.sheet.clone(), settings(&params, sheet_connected))
+            .with_names(loaded.names.clone());
         // A restart takes up the extrinsics it had (the runtime's resume state, as every stage's).
         let saved: Option<SavedState> = ctx.load_state()?;
         match &saved {
@@ -407,7 +440,7 @@ impl ExtrinsicsStage {
             if let Ok(px) = self.camera.project(&current.camera_from_world.transform(&world)) {
                 points.push([px.x as f32, px.y as f32]);
                 let review = if c.claw_flags & sgloc_msgs::CLAW_NEEDS_REVIEW != 0 { " (review)" } else { "" };
-                labels.push(format!("claw {} R{}C{}{review}", c.claw, c.tube_row, c.tube_col));
+                labels.push(format!("claw {} {}{review}", c.claw, self.core.names().label(TubeId { row: c.tube_row, col: c.tube_col })));
             }
         }
         ctx.set_frame_time(s.sequence, s.capture_time_ns);

@@ -293,7 +293,8 @@ impl Stage for FuseStage {
         if robot.legs.is_empty() {
             return Err(("site.robot".into(), "the robot model has no legs: the kinematics need them".into()));
         }
-        config.site.sheet(config)?;
+        let sheet = config.site.sheet(config)?;
+        config.site.names(&sheet)?;
         p.controller.check()?;
         Ok(())
     }
@@ -301,14 +302,15 @@ impl Stage for FuseStage {
     fn new(p: FuseParams, ctx: &mut Context) -> Result<Self> {
         let robot = ctx.config.site.robot(&ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
         let sheet = ctx.config.site.sheet(&ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
+        let names = ctx.config.site.names(&sheet).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
         ctx.info(&format!("{} legs, arm {}", robot.legs.len(), if robot.arm.is_some() { "modelled" } else { "not modelled" }));
         let positions = sgloc_runtime::positions::JsonLines::open(&ctx.run_dir, sgloc_runtime::positions::POSITIONS_FILE)
             .map_err(|e| anyhow!("cannot open the inspection record in {}: {e}", ctx.run_dir.display()))?;
         let sheet_csv = ctx.run_dir.join(sgloc_runtime::sheet_map::SHEET_FILE);
-        if let Err(e) = sgloc_runtime::sheet_map::write_sheet_csv(&sheet, &sheet_csv) {
+        if let Err(e) = sgloc_runtime::sheet_map::write_sheet_csv(&sheet, &names, &sheet_csv) {
             ctx.warn(&format!("cannot write {}: {e}", sheet_csv.display()));
         }
-        let mut map = sgloc_runtime::sheet_map::SheetMap::new(&sheet);
+        let mut map = sgloc_runtime::sheet_map::SheetMap::named(&sheet, names);
         // A restarted fuse stage draws the cycles its record already holds.
         let earlier: Vec<sgloc_runtime::positions::Position> = sgloc_runtime::positions::read_lines(positions.path()).unwrap_or_default();
         for p in &earlier {
@@ -400,7 +402,7 @@ impl FuseStage {
             if own {
                 // Every completed cycle is in the record, with or without the kinematics (its
                 // flags say which).
-                let record = sgloc_runtime::positions::Position::of(&pose, &snapped);
+                let record = sgloc_runtime::positions::Position::of(&pose, &snapped).named(&self.map.names, &self.core.sheet);
                 if let Err(e) = self.positions.append(&record) {
                     ctx.error(&format!("frame {sequence}: cycle {} not written to {}: {e}", pose.cycle, self.positions.path().display()));
                 }
@@ -435,15 +437,15 @@ impl FuseStage {
             }
             self.last_source = Some(source);
         }
-        sgloc_runtime::sheet_map::log_robot(&ctx.rec, &pose, self.map.pitch_mm)?;
-        log_pose(ctx, &pose)
+        sgloc_runtime::sheet_map::log_robot(&ctx.rec, &pose, self.map.pitch_mm, &self.map.names)?;
+        log_pose(ctx, &pose, &self.map.names)
     }
 }
 
 impl FuseStage {
     /// Cycle `cycle`'s line, with nothing seen of it.
     fn not_checked(&mut self, ctx: &mut Context, cycle: u32, pose: &RobotPose, why: &str) {
-        let record = sgloc_runtime::positions::Position::without_a_check(cycle, pose);
+        let record = sgloc_runtime::positions::Position::without_a_check(cycle, pose).named(&self.map.names, &self.core.sheet);
         ctx.warn(&format!("frame {}: cycle {cycle} recorded as `not_checked`: {why}", pose.sequence));
         if let Err(e) = self.positions.append(&record) {
             ctx.error(&format!("frame {}: cycle {cycle} not written to {}: {e}", pose.sequence, self.positions.path().display()));
@@ -452,7 +454,7 @@ impl FuseStage {
     }
 }
 
-fn log_pose(ctx: &Context, pose: &RobotPose) -> Result<()> {
+fn log_pose(ctx: &Context, pose: &RobotPose, names: &sgloc_geometry::numbering::TubeNames) -> Result<()> {
     if pose.pose_source == PoseSource::None as u32 {
         return Ok(());
     }
@@ -472,7 +474,9 @@ fn log_pose(ctx: &Context, pose: &RobotPose) -> Result<()> {
     rec.log(
         "world/robot/guides",
         &rerun::Points3D::new(pose.guides.iter().map(|g| [g.x_mm as f32, g.y_mm as f32, 0.0]))
-            .with_labels(pose.guides.iter().map(|g| format!("R{}C{} ({:.1} mm)", g.tube_row, g.tube_col, g.misalignment_mm)))
+            .with_labels(pose.guides.iter().map(|g| {
+                format!("{} ({:.1} mm)", names.label(sgloc_geometry::TubeId { row: g.tube_row, col: g.tube_col }), g.misalignment_mm)
+            }))
             .with_radii([5.0f32])
             .with_colors([rerun::Color::from_rgb(250, 230, 60)]),
     )?;

@@ -10,6 +10,7 @@ use nalgebra::{Matrix2, Point2, Vector2};
 use serde::Deserialize;
 use sgloc_geometry::consistency::{self, Verdict as CheckVerdict};
 use sgloc_geometry::robot::RobotModel;
+use sgloc_geometry::numbering::TubeNames;
 use sgloc_geometry::{TubeId, TubeSheet};
 use sgloc_msgs::{
     ClawEstimates, SnappedClaw, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_NEEDS_REVIEW, CLAW_SHEET_AGREES,
@@ -55,6 +56,8 @@ pub struct Review {
 pub struct SnapCore {
     robot: RobotModel,
     sheet: TubeSheet,
+    /// How the REVIEW lines write a tube (the plant's numbering).
+    names: TubeNames,
     ambiguity_sigmas: f64,
     /// `SnapParams::off_centre_mm` (0: off).
     off_centre_mm: f64,
@@ -75,7 +78,17 @@ pub struct SnapState {
 
 impl SnapCore {
     pub fn new(robot: RobotModel, sheet: TubeSheet, ambiguity_sigmas: f64) -> Self {
-        Self { robot, sheet, ambiguity_sigmas, off_centre_mm: 0.0, checked: BTreeMap::new(), last_sequence: None }
+        let names = TubeNames::sheet_numbers(&sheet);
+        Self { robot, sheet, names, ambiguity_sigmas, off_centre_mm: 0.0, checked: BTreeMap::new(), last_sequence: None }
+    }
+
+    /// The same core writing tubes in the plant's numbering.
+    pub fn with_names(self, names: TubeNames) -> Self {
+        Self { names, ..self }
+    }
+
+    pub fn label(&self, row: i32, col: i32) -> String {
+        self.names.label(TubeId { row, col })
     }
 
     /// The same core flagging claws farther than `mm` from their tube's centre (0: off).
@@ -194,7 +207,8 @@ impl SnapCore {
         let placed = out.claws().iter().filter(|c| c.claw_flags & CLAW_SHEET_PLACED != 0).count();
         let pattern = (disagreeing.len() >= 2 && disagreeing.len() == placed && offsets.iter().all(|o| *o == offsets[0])).then(|| offsets[0]);
         for (claw, tube, seen) in &disagreeing {
-            let whole = pattern.map_or(String::new(), |(r, c)| format!(" (the whole pattern is moved by {r:+} rows and {c:+} columns)"));
+            let (tube, seen) = (self.names.label(*tube), self.names.label(*seen));
+            let whole = pattern.map_or(String::new(), |(r, c)| format!(" (the whole pattern is moved by {r:+} rows and {c:+} columns of the sheet)"));
             reviews.push(Review {
                 claw: *claw,
                 message: format!("cycle {}: claw {claw}: the markers put it in {tube}, the sheet sees it in {seen}{whole}: review it", out.cycle),
@@ -232,6 +246,7 @@ impl SnapCore {
                     self.set_tube(s, tube);
                     s.claw_flags |= CLAW_CORRECTED | CLAW_NEEDS_REVIEW;
                 }
+                let (observed, expected) = (self.names.label(*observed), self.names.label(*expected));
                 reviews.push(Review {
                     claw: *claw,
                     message: format!(
@@ -264,8 +279,13 @@ impl SnapCore {
             reviews.push(Review {
                 claw: s.claw,
                 message: format!(
-                    "cycle {}: claw {} at {:.1} mm from R{}C{}, margin {:.1} mm for sigma {:.1} mm: review it",
-                    out.cycle, s.claw, s.distance_mm, s.tube_row, s.tube_col, s.margin_mm, s.sigma_mm
+                    "cycle {}: claw {} at {:.1} mm from {}, margin {:.1} mm for sigma {:.1} mm: review it",
+                    out.cycle,
+                    s.claw,
+                    s.distance_mm,
+                    self.label(s.tube_row, s.tube_col),
+                    s.margin_mm,
+                    s.sigma_mm
                 ),
             });
         }
@@ -273,8 +293,12 @@ impl SnapCore {
             reviews.push(Review {
                 claw: s.claw,
                 message: format!(
-                    "cycle {}: claw {} at {:.1} mm from the centre of R{}C{}, more than a seated claw can be ({:.1} mm): its marker may be off its claw, review it",
-                    out.cycle, s.claw, s.distance_mm, s.tube_row, s.tube_col, self.off_centre_mm
+                    "cycle {}: claw {} at {:.1} mm from the centre of {}, more than a seated claw can be ({:.1} mm): its marker may be off its claw, review it",
+                    out.cycle,
+                    s.claw,
+                    s.distance_mm,
+                    self.label(s.tube_row, s.tube_col),
+                    self.off_centre_mm
                 ),
             });
         }
@@ -309,7 +333,8 @@ impl Stage for SnapStage {
             return Err(("off_centre_mm".into(), "must be a finite number >= 0 (0: off)".into()));
         }
         config.site.robot(config)?;
-        config.site.sheet(config)?;
+        let sheet = config.site.sheet(config)?;
+        config.site.names(&sheet)?;
         Ok(())
     }
 
@@ -317,8 +342,15 @@ impl Stage for SnapStage {
         let site = &ctx.config.site;
         let robot = site.robot(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
         let sheet = site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
-        ctx.info(&format!("snapping to {} (pitch {} mm), ambiguous below {} sigma", site.sheet, sheet.pitch_mm(), p.ambiguity_sigmas));
-        let mut core = SnapCore::new(robot, sheet, p.ambiguity_sigmas).with_off_centre_mm(p.off_centre_mm);
+        let names = site.names(&sheet).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        ctx.info(&format!(
+            "snapping to {} (pitch {} mm, tubes written `{}`), ambiguous below {} sigma",
+            site.sheet,
+            sheet.pitch_mm(),
+            names.numbering().format,
+            p.ambiguity_sigmas
+        ));
+        let mut core = SnapCore::new(robot, sheet, p.ambiguity_sigmas).with_off_centre_mm(p.off_centre_mm).with_names(names);
         let mut saved = Vec::new();
         if let Some(state) = ctx.load_state::<SnapState>()? {
             ctx.info(&format!(
@@ -353,7 +385,7 @@ impl Filter for SnapStage {
             let tubes: Vec<String> = out
                 .claws()
                 .iter()
-                .map(|s| if s.claw_flags & CLAW_SNAPPED != 0 { format!("{}:R{}C{}", s.claw, s.tube_row, s.tube_col) } else { format!("{}:-", s.claw) })
+                .map(|s| if s.claw_flags & CLAW_SNAPPED != 0 { format!("{}:{}", s.claw, self.core.label(s.tube_row, s.tube_col)) } else { format!("{}:-", s.claw) })
                 .collect();
             ctx.info(&format!("cycle {} complete: {} ({:?})", out.cycle, tubes.join(" "), Verdict::from_u32(out.verdict)));
         }
@@ -361,7 +393,7 @@ impl Filter for SnapStage {
         ctx.rec.log(
             "world/claws/snapped",
             &rerun::Points3D::new(snapped.iter().map(|s| [s.snapped_mm[0] as f32, s.snapped_mm[1] as f32, 0.0]))
-                .with_labels(snapped.iter().map(|s| format!("claw {} R{}C{}", s.claw, s.tube_row, s.tube_col)))
+                .with_labels(snapped.iter().map(|s| format!("claw {} {}", s.claw, self.core.label(s.tube_row, s.tube_col))))
                 .with_radii([8.0f32])
                 .with_colors(snapped.iter().map(|s| {
                     if s.claw_flags & CLAW_NEEDS_REVIEW != 0 { rerun::Color::from_rgb(230, 40, 40) } else { rerun::Color::from_rgb(40, 200, 80) }
