@@ -515,9 +515,14 @@ fn every_stage_killed_at_each_phase_of_a_cycle_leaves_one_line_per_cycle() {
         }
         assert!(missed.len() * 2 < faults.len(), "{what}: faults {missed:?} did not fire:\n{stderr}");
         one_line_per_cycle(&what, &lines, &baseline);
-        // A stage that took its settled frame up from the history checked the cycle on it.
+        // A stage that took its settled frame up from the history checked the cycle on it,
+        // unless the extrinsics restarted within the cycle before: a restarted extrinsics has
+        // no controller history (its clock map starts again), so the next cycle's completion
+        // may reach it too late for that frame (docs/design.md, "Long sessions and faults").
+        let extrinsics_restart = faults.iter().find(|(stage, _, _)| *stage == "extrinsics").map(|(_, frame, _)| *frame);
         for (stage, frame, when) in faults {
-            if *when == "holding" && checked.contains(frame) && taken_up(&stderr, stage).contains(frame) && *stage != "extrinsics" {
+            let after_extrinsics = extrinsics_restart.is_some_and(|e| *frame > e && *frame <= e + 6);
+            if *when == "holding" && checked.contains(frame) && taken_up(&stderr, stage).contains(frame) && *stage != "extrinsics" && !after_extrinsics {
                 let line = lines.iter().find(|p| p.sequence == *frame);
                 assert!(line.is_some_and(|p| p.check != "not_checked"), "{what}: `{stage}` took frame {frame} up, but its cycle is {line:?}");
             }
