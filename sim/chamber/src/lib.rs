@@ -69,7 +69,7 @@ impl Simulator {
         let scenario = Scenario::parse(text, origin)?;
         let session = Session::plan(&scenario).map_err(|e| anyhow!("{origin}: {e}"))?;
         // Checked now (a camera it cannot trace is the scenario's error), built when rendering.
-        RayGrid::check(&session.world.camera.model)?;
+        RayGrid::check(&session.world.camera.model).map_err(|e| anyhow!("{origin}: field `camera`: {e:#}"))?;
         let dictionary = opencv::aruco::get_predefined_dictionary_i32(session.world.dictionary)?;
         let mut markers = Vec::new();
         for m in &session.world.robot.markers {
