@@ -69,9 +69,14 @@ impl Variant {
             .set("stages.extrinsics.params.install.scenario", scenario.clone())
             .set("stages.extrinsics.params.camera", camera.clone())
             .set("stages.score.params.scenario", scenario);
-        // The sheet stage reads the same calibration (where the base has one).
-        if sgloc_runtime::PipelineConfig::load(&self.base).is_ok_and(|c| c.stages.contains_key("sheet")) {
-            self.set("stages.sheet.params.camera", camera);
+        // The sheet stage reads the same calibration (where the base has one), and the detect
+        // stage where its base gives it one.
+        let base = sgloc_runtime::PipelineConfig::load(&self.base).ok();
+        if base.as_ref().is_some_and(|c| c.stages.contains_key("sheet")) {
+            self.set("stages.sheet.params.camera", camera.clone());
+        }
+        if base.as_ref().is_some_and(|c| c.stage_params::<sgloc_detect::DetectParams>("detect").is_ok_and(|p| p.camera.is_some())) {
+            self.set("stages.detect.params.camera", camera);
         }
         Ok(self)
     }

@@ -145,7 +145,8 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
     let sheet_camera_error_mm =
         fix.filter(|f| f.state == SheetState::Absolute).map(|f| (centre(&f.camera_from_world) - true_centre).norm());
 
-    let mut detection = sgloc_detect::Detection::new(&detect_params)?;
+    let lens = detect_params.camera.is_some().then(|| camera.clone());
+    let mut detection = sgloc_detect::Detection::new(&detect_params, lens)?;
     let mut found = sgloc_detect::FrameDetection::default();
     detection.detect(&image, &mut found)?;
     let markers: Vec<(u32, [Point2<f64>; 4])> =

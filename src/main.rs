@@ -4,6 +4,7 @@ mod bench;
 mod calibrate;
 mod chessboard;
 mod clocks;
+mod corners;
 mod eval;
 mod family;
 mod harness;
@@ -297,6 +298,37 @@ enum Commands {
         #[arg(long, default_value = ".")]
         pipelines: PathBuf,
     },
+    /// How close detected corners come to the truth: single markers rendered at sizes, rolls
+    /// and obliquities drawn at random, detected as the detect stage detects them.
+    Corners {
+        /// Views rendered.
+        #[arg(long, default_value_t = 600)]
+        views: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Marker sides, px (the views cycle through them).
+        #[arg(long, default_value = "20,24,32,48,96")]
+        sides: String,
+        /// The largest angle between a marker's normal and the line of sight, degrees.
+        #[arg(long, default_value_t = 60.0)]
+        max_obliquity: f64,
+        /// Frame size, WIDTHxHEIGHT.
+        #[arg(long, default_value = "1920x1080")]
+        resolution: String,
+        /// The lens's horizontal field of view, degrees.
+        #[arg(long, default_value_t = 90.0)]
+        hfov: f64,
+        /// The lens's first radial distortion coefficient.
+        #[arg(long, default_value_t = -0.1, allow_hyphen_values = true)]
+        k1: f64,
+        /// Fit markers in the image's pixels, without the camera's calibration (the detect
+        /// stage without `camera`).
+        #[arg(long)]
+        no_lens: bool,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     /// The session's report in RUN/report/: the tube-sheet map (PNG), the cycles and the
     /// tubes the probe guides faced (CSV), and one HTML page with the run's figures.
@@ -496,6 +528,23 @@ fn real_main() -> Result<ExitCode> {
             std::fs::write(&output, chessboard::calibration_yaml(&c, board, square, fix_aspect_ratio))
                 .with_context(|| format!("cannot write {}", output.display()))?;
             println!("written: {}", output.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Commands::Corners { views, seed, sides, max_obliquity, resolution, hfov, k1, no_lens, json } => {
+            let (width_px, height_px) = bench::parse_resolution(&resolution)?;
+            let options = corners::CornerOptions {
+                views,
+                seed,
+                sides_px: corners::parse_sides(&sides)?,
+                max_obliquity_deg: max_obliquity,
+                width_px,
+                height_px,
+                hfov_deg: hfov,
+                k1,
+                json,
+                lens: !no_lens,
+            };
+            corners::print(&corners::run(&options)?);
             Ok(ExitCode::SUCCESS)
         }
         Commands::Pose { camera, chessboard: board, square, corners, images } => {

@@ -27,7 +27,7 @@ fn face_on_markers_keep_both_poses_and_the_one_facing_the_camera_is_the_claw() {
         "robot_marker_ids = [0, 1, 2, 3]\nmode = \"full\"\n[aruco]\ndictionary = \"DICT_4X4_50\"\ncorner_refinement = \"edges\"\n",
     )
     .unwrap();
-    let mut detection = sgloc_detect::Detection::new(&params).unwrap();
+    let mut detection = sgloc_detect::Detection::new(&params, None).unwrap();
     let mut out = sgloc_detect::FrameDetection::default();
     detection.detect(&image, &mut out).unwrap();
     // The pipeline's calibrated camera; the true extrinsics (this checks the claw method, not

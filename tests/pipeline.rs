@@ -672,7 +672,7 @@ fn full_detection_seconds(frame: &Path) -> f64 {
     .unwrap();
     let image = opencv::imgcodecs::imread(frame.to_str().unwrap(), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap();
     assert!(image.cols() > 0);
-    let mut detection = sgloc_detect::Detection::new(&params).unwrap();
+    let mut detection = sgloc_detect::Detection::new(&params, None).unwrap();
     let mut out = sgloc_detect::FrameDetection::default();
     let shortest = (0..8)
         .map(|_| {

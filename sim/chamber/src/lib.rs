@@ -8,6 +8,7 @@
 //! once per machine.
 
 pub mod dataset;
+pub mod marker_views;
 pub mod plan;
 pub mod render;
 pub mod rng;
@@ -300,7 +301,7 @@ pub fn encode(frame: &Frame, ext: &str, params: &[i32]) -> Result<Vec<u8>> {
 }
 
 /// A marker's cells from OpenCV's own dictionary (so the detector decodes what we draw).
-fn marker_cells(dictionary: &opencv::core::Ptr<opencv::aruco::Dictionary>, id: u32) -> Result<Texture> {
+pub fn marker_cells(dictionary: &opencv::core::Ptr<opencv::aruco::Dictionary>, id: u32) -> Result<Texture> {
     use opencv::aruco::DictionaryTraitConst;
     let bits = dictionary.marker_size() as usize;
     let side = bits + 2;

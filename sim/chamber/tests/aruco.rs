@@ -107,3 +107,47 @@ fn the_paper_scenario_file_is_the_default() {
     let file = sgloc_sim::scenario::Scenario::load(std::path::Path::new(path)).unwrap();
     assert_eq!(file, sgloc_sim::scenario::Scenario::default());
 }
+
+/// Small markers seen obliquely at any roll, rendered alone (`marker_views`) through a wide
+/// lens with noise and blur, detected by OpenCV and fitted whole (`corner_refinement =
+/// "marker"`, with the lens): every corner within 0.3 px of the truth, none dropped.
+#[test]
+fn the_whole_marker_fit_puts_small_oblique_markers_corners_at_the_pixels_limit() {
+    use sgloc_geometry::{CameraModel, Distortion};
+    use sgloc_sim::marker_views::{render_marker, MarkerView};
+    let camera = CameraModel::new(400.0, 400.0, 319.5, 239.5, Distortion { k1: -0.1, ..Distortion::default() }, 640, 480);
+    let grid = sgloc_sim::render::RayGrid::new(&camera).unwrap();
+    let spec = sgloc_sim::scenario::RenderSpec { read_noise_dn: 4.0, defocus_sigma_px: 0.6, ..Default::default() };
+    let settings: DetectorSettings =
+        toml::from_str("dictionary = \"DICT_4X4_50\"\ncorner_refinement = \"marker\"\ncorner_refinement_win_size = 3").unwrap();
+    let mut detector = Detector::new(&settings).unwrap();
+    detector.set_lens(Some(camera.clone()));
+    let dictionary =
+        opencv::aruco::get_predefined_dictionary(opencv::aruco::PREDEFINED_DICTIONARY_NAME::DICT_4X4_50).unwrap();
+    let texture = sgloc_sim::marker_cells(&dictionary, 3).unwrap();
+    let (mut worst, mut found) = (0.0f64, 0);
+    for k in 0..8 {
+        let view = MarkerView {
+            side_px: [20.0, 24.0][k % 2],
+            roll_deg: 17.0 + 41.0 * k as f64,
+            obliquity_deg: 50.0 + (k % 3) as f64 * 5.0,
+            tilt_axis_deg: 29.0 * k as f64,
+            centre_px: [120.0 + 55.0 * k as f64, 140.0 + 25.0 * k as f64],
+            white_level: 0.7,
+        };
+        let rendered = render_marker(&camera, &grid, &spec, &texture, 45.0, &view, k as u64).unwrap();
+        let image = opencv::core::Mat::new_rows_cols_with_data(480, 640, &rendered.frame.pixels).unwrap().clone_pointee();
+        let hit = detector.detect(&image).unwrap().into_iter().find(|f| f.id == 3);
+        let mut poor = Vec::new();
+        detector.take_poor_fits(&mut poor);
+        assert!(poor.is_empty(), "view {k}: {poor:?}");
+        let Some(hit) = hit else { continue };
+        found += 1;
+        for (c, t) in hit.corners_px.iter().zip(&rendered.corners_px) {
+            worst = worst.max((c[0] - t[0]).hypot(c[1] - t[1]));
+        }
+    }
+    eprintln!("{found} of 8 small oblique markers found; worst corner {worst:.3} px");
+    assert!(found >= 6, "OpenCV found {found} of 8");
+    assert!(worst <= 0.3, "worst corner {worst:.3} px");
+}

@@ -58,7 +58,7 @@ fn tracked() -> Detection {
         "robot_marker_ids = [0, 1, 2, 3]\nmode = \"tracked\"\n[aruco]\ndictionary = \"DICT_4X4_50\"\ncorner_refinement = \"edges\"\ncorner_refinement_win_size = 3",
     )
     .unwrap();
-    Detection::new(&params).unwrap()
+    Detection::new(&params, None).unwrap()
 }
 
 /// What tracked mode did over a session.

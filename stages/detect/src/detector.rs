@@ -2,6 +2,8 @@
 
 use anyhow::{anyhow, Result};
 use opencv::aruco;
+use crate::marker_fit::{fitted_corners, PoorFit};
+use sgloc_geometry::CameraModel;
 use crate::tracker::{shortest_side, Region};
 use opencv::core::{Mat, Point2f, Ptr, Rect, Vector};
 use opencv::prelude::*;
@@ -70,6 +72,11 @@ pub enum CornerRefinement {
     /// taken where adjacent lines meet. Unbiased where `cornerSubPix` on a small marker is not
     /// (its window reaches the marker's bits), and it averages the noise over the whole edge.
     Edges,
+    /// sgloc's whole-marker fit (`marker_fit`): from the edges' corners (or OpenCV's where the
+    /// edges cannot be measured), the marker's border, cells and quiet zone fitted to its
+    /// pixels as one projective model. A marker whose fit is poor (covered, too uncertain, or
+    /// not this marker) is dropped, never published with corners that are not its own.
+    Marker,
 }
 
 fn default_win() -> i32 {
@@ -132,6 +139,14 @@ pub struct Detector {
     ids: Vector<i32>,
     rejected: Vector<Vector<Point2f>>,
     edges: bool,
+    /// The whole-marker fit after the edges (`corner_refinement = "marker"`).
+    fit: bool,
+    /// The dictionary's markers fitted so far, drawn once each.
+    patterns: Vec<MarkerPattern>,
+    /// Markers dropped for a poor fit since `take_poor_fits` last ran.
+    poor: Vec<(u32, PoorFit)>,
+    /// The camera's calibration: the fit draws markers through its distortion.
+    lens: Option<CameraModel>,
     /// Greyscale conversion of a colour frame, reused between frames.
     grey: Mat,
     /// A full scan's reduced image, reused between frames.
@@ -147,7 +162,7 @@ impl Detector {
         let mut parameters = aruco::DetectorParameters::create()?;
         let method = match settings.corner_refinement {
             CornerRefinement::None => aruco::CORNER_REFINE_NONE,
-            CornerRefinement::Subpix | CornerRefinement::Edges => aruco::CORNER_REFINE_SUBPIX,
+            CornerRefinement::Subpix | CornerRefinement::Edges | CornerRefinement::Marker => aruco::CORNER_REFINE_SUBPIX,
             CornerRefinement::Contour => aruco::CORNER_REFINE_CONTOUR,
             CornerRefinement::Apriltag => aruco::CORNER_REFINE_APRILTAG,
         };
@@ -175,7 +190,11 @@ impl Detector {
             corners: Vector::new(),
             ids: Vector::new(),
             rejected: Vector::new(),
-            edges: settings.corner_refinement == CornerRefinement::Edges,
+            edges: matches!(settings.corner_refinement, CornerRefinement::Edges | CornerRefinement::Marker),
+            fit: settings.corner_refinement == CornerRefinement::Marker,
+            patterns: Vec::new(),
+            poor: Vec::new(),
+            lens: None,
             grey: Mat::default(),
             reduced: Mat::default(),
             min_perimeter_rate,
@@ -194,7 +213,7 @@ impl Detector {
     pub fn detect_appending(&mut self, image: &Mat, found: &mut Vec<Found>) -> Result<()> {
         let from = found.len();
         self.detect_into(image, (0, 0), found)?;
-        self.refine(image, &mut found[from..])
+        self.refine(image, found, from)
     }
 
     /// `detect` on `image` reduced by `scale` (< 1; an area average) to find the candidates,
@@ -324,7 +343,7 @@ impl Detector {
                 k += 1;
             }
         }
-        self.refine(image, &mut found[from..])
+        self.refine(image, found, from)
     }
 
     /// `image` as 8-bit grey (converted into a buffer reused between frames if it is colour).
@@ -360,23 +379,71 @@ impl Detector {
         Ok(())
     }
 
-    /// sgloc's edge refinement (when configured), on the whole frame.
-    fn refine(&mut self, image: &Mat, found: &mut [Found]) -> Result<()> {
-        if self.edges && !found.is_empty() {
-            let grey = if image.channels() == 1 {
-                image
-            } else {
-                opencv::imgproc::cvt_color_def(image, &mut self.grey, opencv::imgproc::COLOR_BGR2GRAY)?;
-                &self.grey
-            };
-            let view = GreyView::new(grey)?;
-            for f in found.iter_mut() {
-                if let Some(refined) = refine_edges(&view, &f.corners_px) {
-                    f.corners_px = refined;
+    /// sgloc's edge refinement and whole-marker fit (as configured), on the whole frame, of
+    /// `found[from..]`; a marker whose fit is poor is removed (and kept in `poor`).
+    fn refine(&mut self, image: &Mat, found: &mut Vec<Found>, from: usize) -> Result<()> {
+        if !self.edges || found.len() == from {
+            return Ok(());
+        }
+        if self.fit {
+            for id in found[from..].iter().map(|f| f.id) {
+                if !self.patterns.iter().any(|p| p.id == id) {
+                    let pattern = self.patterns(&[id])?.remove(0);
+                    self.patterns.push(pattern);
                 }
             }
         }
+        let grey = if image.channels() == 1 {
+            image
+        } else {
+            opencv::imgproc::cvt_color_def(image, &mut self.grey, opencv::imgproc::COLOR_BGR2GRAY)?;
+            &self.grey
+        };
+        let view = GreyView::new(grey)?;
+        let mut k = from;
+        while k < found.len() {
+            let f = &mut found[k];
+            let opencv = f.corners_px;
+            if let Some(refined) = refine_edges(&view, &f.corners_px) {
+                f.corners_px = refined;
+            }
+            if self.fit {
+                let pattern = self.patterns.iter().find(|p| p.id == f.id).expect("drawn above");
+                match fitted_corners(&view, pattern, &f.corners_px, &opencv, self.lens.as_ref()) {
+                    Ok(corners) => f.corners_px = corners,
+                    Err(why) => {
+                        // Kept for the caller to log; bounded where nobody takes them.
+                        if self.poor.len() >= 64 {
+                            self.poor.remove(0);
+                        }
+                        self.poor.push((f.id, why));
+                        found.remove(k);
+                        continue;
+                    }
+                }
+            }
+            k += 1;
+        }
         Ok(())
+    }
+
+    /// The markers dropped for a poor fit since the last call, and why.
+    pub fn take_poor_fits(&mut self, into: &mut Vec<(u32, PoorFit)>) {
+        into.append(&mut self.poor);
+    }
+
+    /// The camera's calibration, for the whole-marker fit to draw markers through its lens.
+    pub fn set_lens(&mut self, lens: Option<CameraModel>) {
+        self.lens = lens;
+    }
+
+    pub fn lens(&self) -> Option<&CameraModel> {
+        self.lens.as_ref()
+    }
+
+    /// Whether corners end on the whole-marker fit (`corner_refinement = "marker"`).
+    pub fn fits_markers(&self) -> bool {
+        self.fit
     }
 
     /// Whether corners end on sgloc's edge refinement (`corner_refinement = "edges"`): then a
@@ -414,6 +481,20 @@ impl<'a> GreyView<'a> {
 
     pub fn from_slice(pixels: &'a [u8], width: usize, height: usize) -> Self {
         Self { pixels, width, height, stride: width }
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// The grey level of pixel (x, y) (which must be inside).
+    #[inline(always)]
+    pub fn pixel(&self, x: usize, y: usize) -> f64 {
+        f64::from(self.pixels[y * self.stride + x])
     }
 
     /// Bilinear intensity at (x, y) (pixel centres at integers); `None` outside.
@@ -611,6 +692,17 @@ impl MarkerPattern {
     pub fn new(id: u32, cells: usize, white: Vec<bool>) -> Self {
         assert_eq!(white.len(), cells * cells);
         Self { id, cells, white }
+    }
+
+    /// Cells a side, border included.
+    pub fn cells(&self) -> usize {
+        self.cells
+    }
+
+    /// Whether the cell at `row`, `col` (from the top-left, border included) is white.
+    #[inline(always)]
+    pub fn is_white(&self, row: usize, col: usize) -> bool {
+        self.white[row * self.cells + col]
     }
 
     /// Whether the marker with `corners` (its own TL, TR, BR, BL) reads as this pattern: every

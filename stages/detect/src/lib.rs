@@ -2,16 +2,20 @@
 //! (the configured ids) are published; other ids of the dictionary are logged and kept apart.
 
 pub mod detector;
+pub mod marker_fit;
 pub mod tracker;
 
 use anyhow::{anyhow, Result};
 use detector::{track_edges, Detector, DetectorSettings, Found, MarkerPattern};
+use marker_fit::{fitted_corners, PoorFit};
 use opencv::core::Mat;
 use opencv::prelude::*;
 use serde::Deserialize;
 use sgloc_msgs::{CameraExtrinsics, ExtrinsicsReason, MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS};
 use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};
+use sgloc_geometry::CameraModel;
 use sgloc_runtime::handles::{FramesIn, Input, Output};
+use sgloc_runtime::site::load_camera;
 use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
 use std::time::Instant;
 
@@ -30,6 +34,11 @@ pub struct DetectParams {
     pub mode: DetectMode,
     #[serde(default)]
     pub tracking: TrackingSettings,
+    /// The camera's calibration (OpenCV or ROS YAML), optional: with it, the whole-marker fit
+    /// (`aruco.corner_refinement = "marker"`) draws each marker through the lens's distortion,
+    /// so a large marker near the frame's edge is fitted as the plane it is.
+    #[serde(default)]
+    pub camera: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
@@ -101,8 +110,10 @@ pub struct Detection {
 }
 
 impl Detection {
-    pub fn new(params: &DetectParams) -> Result<Self> {
-        let detector = Detector::new(&params.aruco)?;
+    /// `lens`: the camera's calibration, for the whole-marker fit (optional).
+    pub fn new(params: &DetectParams, lens: Option<CameraModel>) -> Result<Self> {
+        let mut detector = Detector::new(&params.aruco)?;
+        detector.set_lens(lens);
         let tracked = params.mode == DetectMode::Tracked;
         let patterns = if tracked && params.tracking.follow_edges && detector.refines_edges() {
             detector.patterns(&params.robot_marker_ids)?
@@ -128,6 +139,11 @@ impl Detection {
         self.detector.rejected_count()
     }
 
+    /// Markers dropped for a poor fit since the last call, and why.
+    pub fn take_poor_fits(&mut self, into: &mut Vec<(u32, PoorFit)>) {
+        self.detector.take_poor_fits(into);
+    }
+
     /// One frame, into `out` (cleared first).
     pub fn detect(&mut self, image: &Mat, out: &mut FrameDetection) -> Result<()> {
         out.clear();
@@ -144,6 +160,8 @@ impl Detection {
                     self.lost.extend(tracker.predicted().map(|(id, _, _)| id));
                 } else {
                     let max_move = tracker.settings().follow_max_move_px;
+                    let fits = self.detector.fits_markers();
+                    let lens = self.detector.lens().cloned();
                     let view = self.detector.grey(image)?;
                     for (id, moved, last) in tracker.predicted() {
                         let Some(pattern) = self.patterns.iter().find(|p| p.id == id) else { continue };
@@ -157,7 +175,9 @@ impl Detection {
                                 let shift = pattern.best_shift(&view, &last, velocity, max_move)?;
                                 let shifted = last.map(|c| [c[0] + shift[0], c[1] + shift[1]]);
                                 track_edges(&view, &shifted, pattern, max_move)
-                            });
+                            })
+                            // The fit as a search's corners get it: a poor one is searched for.
+                            .and_then(|edges| if fits { fitted_corners(&view, pattern, &edges, &edges, lens.as_ref()).ok() } else { Some(edges) });
                         match followed {
                             Some(corners_px) => {
                                 out.found.push(Found { id, corners_px });
@@ -375,7 +395,7 @@ impl Stage for Detect {
     const INPUTS: &'static [PortSpec] = &[FRAMES.spec(), EXTRINSICS.spec().optional().side()];
     const OUTPUTS: &'static [PortSpec] = &[DETECTIONS.spec()];
 
-    fn validate(p: &DetectParams, _config: &PipelineConfig) -> Result<(), (String, String)> {
+    fn validate(p: &DetectParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         if p.robot_marker_ids.is_empty() {
             return Err(("robot_marker_ids".into(), "list the robot's marker ids".into()));
         }
@@ -390,6 +410,9 @@ impl Stage for Detect {
             ));
         }
         p.tracking.validate()?;
+        if let Some(path) = &p.camera {
+            load_camera(config, "camera", path)?;
+        }
         if p.opencv_threads > 64 {
             return Err(("opencv_threads".into(), "0 (one per core) to 64".into()));
         }
@@ -404,7 +427,11 @@ impl Stage for Detect {
         if params.opencv_threads > 0 {
             opencv::core::set_num_threads(params.opencv_threads as i32)?;
         }
-        let detection = Detection::new(&params)?;
+        let lens = match &params.camera {
+            Some(path) => Some(load_camera(&ctx.config, "camera", path).map_err(|(f, m)| anyhow!("{f}: {m}"))?),
+            None => None,
+        };
+        let detection = Detection::new(&params, lens)?;
         ctx.info(&format!(
             "mode {:?} ({:?}), dictionary {:?}, refinement {:?}, aruco3 {}, robot ids {:?}, OpenCV threads {}",
             params.mode,
@@ -484,11 +511,26 @@ impl Filter for Detect {
         }
         let (robot, foreign) = partition(self.frame.found.clone(), robot_ids);
         log_frame(ctx, &robot, &foreign, duration_ns, self.detection.rejected_count())?;
+        let mut poor = Vec::new();
+        self.detection.take_poor_fits(&mut poor);
+        log_poor_fits(ctx, header.sequence, &poor, robot_ids)?;
         if self.params.mode == DetectMode::Tracked {
             log_search(ctx, &self.frame.searched, &self.frame.found, f64::from(header.width_px) * f64::from(header.height_px))?;
         }
         Ok(())
     }
+}
+
+/// Robot markers OpenCV found whose fit was poor (dropped): a warning each, and their count.
+fn log_poor_fits(ctx: &Context, sequence: u64, poor: &[(u32, PoorFit)], robot_ids: &[u32]) -> Result<()> {
+    let mut robot = 0;
+    for (id, why) in poor.iter().filter(|(id, _)| robot_ids.contains(id)) {
+        robot += 1;
+        let text = format!("frame {sequence}: marker {id} dropped, its fit is poor: {why}");
+        ctx.rec.log("detect/poor_fit", &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::WARN))?;
+    }
+    ctx.rec.log("detect/poor_fits", &rerun::Scalars::single(f64::from(robot)))?;
+    Ok(())
 }
 
 fn outline(f: &Found) -> Vec<[f32; 2]> {

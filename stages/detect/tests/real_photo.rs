@@ -125,7 +125,7 @@ fn the_first_scan_finds_every_small_tag_a_full_resolution_scan_finds() {
         let image = imgcodecs::imread(format!("{APRILTAG}/{name}.jpg").as_str(), imgcodecs::IMREAD_GRAYSCALE).unwrap();
         let reference = apriltag_reference(name);
         let full = Detector::new(&params.aruco).unwrap().detect(&image).unwrap();
-        let mut detection = sgloc_detect::Detection::new(&params).unwrap();
+        let mut detection = sgloc_detect::Detection::new(&params, None).unwrap();
         let mut first = sgloc_detect::FrameDetection::default();
         detection.detect(&image, &mut first).unwrap();
         assert!(first.searched.full.is_some() && !first.searched.multiscale, "{name}: the first scan is whole, at full resolution");

@@ -47,7 +47,7 @@ fn off(d: &FrameDetection, id: u32, at: [i32; 2]) -> f64 {
 #[test]
 fn a_region_miss_beside_a_hidden_marker_scans_reduced() {
     let params: DetectParams = toml::from_str("robot_marker_ids = [0, 1, 2, 3]\n[aruco]\ndictionary = \"DICT_4X4_50\"\n").unwrap();
-    let mut detection = Detection::new(&params).unwrap();
+    let mut detection = Detection::new(&params, None).unwrap();
     let at = [(0, [300, 300]), (1, [1400, 300]), (2, [300, 700]), (3, [1400, 700])];
     let mut d = FrameDetection::default();
 
