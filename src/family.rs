@@ -127,6 +127,10 @@ pub struct CameraRanges {
     /// Each axis of the head's creep per cycle, and its repeatability, degrees.
     pub creep_deg_per_cycle: Range,
     pub repeatability_deg: Range,
+    /// The camera's roll about its optical axis, degrees (unset: none). Drawn from a stream of
+    /// its own, so a family without it draws the scenes it drew before.
+    #[serde(default)]
+    pub roll_deg: Option<Range>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -402,6 +406,13 @@ impl Family {
             signed(rng, c.creep_deg_per_cycle),
         );
         let _ = look_at[2];
+        let camera = match c.roll_deg {
+            Some(range) => {
+                let roll = uniform(&mut Rng::new(self.seed, &format!("{}/{index}/roll", self.name)), range);
+                camera.replacen("\n\n", &format!("\nroll_deg = {roll:.2}\n\n"), 1)
+            }
+            None => camera,
+        };
         let r = &self.render;
         let lamp_heading = rng.uniform() * std::f64::consts::TAU;
         let lamp = uniform(rng, r.lamp_offset_mm);
@@ -584,6 +595,37 @@ mod tests {
             std::fs::read_to_string(family.draw(0, &dir.join("c")).unwrap().path).unwrap(),
             std::fs::read_to_string(family.draw(1, &dir.join("c")).unwrap().path).unwrap()
         );
+    }
+
+    /// The envelope family turns each camera about its axis (any angle) and the scenes take it;
+    /// a family without `roll_deg` draws its scenes as before (the roll has its own stream):
+    /// the committed family's scene 0 written with the range added differs only by its roll.
+    #[test]
+    fn the_envelope_family_rolls_the_camera_and_others_draw_as_before() {
+        let dir = std::env::temp_dir().join(format!("sgloc-family-roll-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("envelope.toml");
+        std::fs::write(&path, include_str!("../scenarios/envelope.toml")).unwrap();
+        let envelope = Family::load(&path).unwrap();
+        let mut rolls = Vec::new();
+        for k in 0..4 {
+            let scene = envelope.draw(k, &dir.join("e")).unwrap();
+            let text = std::fs::read_to_string(&scene.path).unwrap();
+            let file = sgloc_sim::scenario::Scenario::load(&scene.path).unwrap();
+            assert!(text.contains("roll_deg = "), "scene {k}");
+            rolls.push(file.camera.roll_deg);
+            assert!(sgloc_sim::Simulator::load(&scene.path).unwrap().truth(0).unwrap().markers.iter().all(|m| m.visible), "scene {k}");
+        }
+        assert!(rolls.iter().all(|r| (0.0..=360.0).contains(r)) && rolls.windows(2).any(|w| (w[0] - w[1]).abs() > 20.0), "{rolls:?}");
+        let plain = dir.join("family.toml");
+        std::fs::write(&plain, FAMILY).unwrap();
+        let rolled = dir.join("family-rolled.toml");
+        std::fs::write(&rolled, FAMILY.replace("repeatability_deg = [0.0, 0.08]", "repeatability_deg = [0.0, 0.08]\nroll_deg = [10.0, 20.0]")).unwrap();
+        let a = std::fs::read_to_string(Family::load(&plain).unwrap().draw(0, &dir.join("p")).unwrap().path).unwrap();
+        let b = std::fs::read_to_string(Family::load(&rolled).unwrap().draw(0, &dir.join("r")).unwrap().path).unwrap();
+        let without_roll: String = b.lines().filter(|l| !l.starts_with("roll_deg")).map(|l| format!("{l}\n")).collect();
+        assert_eq!(without_roll.trim_end(), a.trim_end());
+        assert_ne!(a, b);
     }
 
     /// The sheet family draws what a real sheet shows on about the share asked, each knob in

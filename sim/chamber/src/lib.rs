@@ -380,6 +380,26 @@ mod tests {
         assert!(decode_pgm(b"P2\n2 2\n255\n").err().expect("a text PGM refused").to_string().contains("`P2`"));
     }
 
+    /// A camera turned about its axis sees the same scene turned: each marker's corners, about
+    /// the principal point, are the unturned camera's rotated by the roll (the normalised
+    /// image; the distortion is radial and tangential terms are tiny).
+    #[test]
+    fn a_rolled_camera_sees_the_scene_turned() {
+        let plain = small("distortion = [0.0, 0.0, 0.0, 0.0, 0.0]", "");
+        let rolled = small("distortion = [0.0, 0.0, 0.0, 0.0, 0.0]\nroll_deg = 30.0", "");
+        let model = &plain.session.world.camera.model;
+        let (a, b) = (plain.truth(0).unwrap(), rolled.truth(0).unwrap());
+        let (sin, cos) = 30f64.to_radians().sin_cos();
+        for (ma, mb) in a.markers.iter().zip(&b.markers) {
+            for (pa, pb) in ma.corners_px.iter().zip(&mb.corners_px) {
+                let (x, y) = (pa[0] - model.cx, pa[1] - model.cy);
+                // The camera turned by +30° about its axis: the scene turns by -30° in the image.
+                let expected = [model.cx + x * cos + y * sin, model.cy - x * sin + y * cos];
+                assert!((expected[0] - pb[0]).hypot(expected[1] - pb[1]) < 1e-6, "marker {}: {expected:?} vs {pb:?}", ma.id);
+            }
+        }
+    }
+
     /// A short session at 640x360: install and two crawl cycles, `extra` added.
     fn small(camera: &str, extra: &str) -> Simulator {
         let text = format!(

@@ -88,6 +88,9 @@ pub struct CameraSpec {
     pub position_mm: [f64; 3],
     /// The point on the sheet the optical axis meets at pan = tilt = 0.
     pub look_at_mm: [f64; 3],
+    /// The camera turned about its optical axis, degrees (0: the image's rows along the sheet's
+    /// x axis as far as the axis allows): a camera on a mast is mounted at any angle.
+    pub roll_deg: f64,
     /// Standard deviation of where the pan/tilt head stops against where it was sent, per axis.
     pub pan_tilt_repeatability_deg: f64,
     /// How far the head creeps per crawl cycle, (pan, tilt): the robot's vibration through the
@@ -106,6 +109,7 @@ impl Default for CameraSpec {
             distortion: [-0.08, 0.015, 0.0003, -0.0002, 0.0],
             position_mm: [1400.0, 800.0, -1450.0],
             look_at_mm: [1400.0, 800.0, 0.0],
+            roll_deg: 0.0,
             pan_tilt_repeatability_deg: 0.05,
             pan_tilt_creep_deg_per_cycle: [0.005, 0.008],
         }

@@ -341,6 +341,9 @@ impl World {
         // Image x along the sheet's x axis as far as the optical axis allows.
         let x = (Vector3::x() - z * z.x).try_normalize(1e-9).ok_or_else(|| anyhow!("camera.look_at_mm: the optical axis may not lie along the sheet's x axis"))?;
         let y = z.cross(&x);
+        // Then turned about the optical axis by the mount's roll.
+        let (sin, cos) = c.roll_deg.to_radians().sin_cos();
+        let (x, y) = (x * cos + y * sin, y * cos - x * sin);
         let base = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
         let camera = TrueCamera { model, position_mm: position, world_from_camera_base: base };
         let dictionary = dictionary_id(&scenario.robot.dictionary)?;

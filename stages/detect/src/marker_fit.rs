@@ -68,9 +68,10 @@ impl std::fmt::Display for PoorFit {
 
 /// The least contrast, grey levels, of a marker's fit (as `MarkerPattern::matches` reads cells).
 const MIN_CONTRAST: f64 = 20.0;
-/// The most pixels the model may miss by more than the noise can: a cable over a corner
-/// covers more.
-const MAX_OUTLIERS: f64 = 0.03;
+/// The most pixels the model may miss (`far_off`): a marker a hose crosses is fitted on the
+/// rest of it, and its corners are as sure as that rest makes them (`corner_sigma_px`); one
+/// read as another code, or a cell off, misses a third of its pixels and more.
+const MAX_OUTLIERS: f64 = 0.2;
 /// The most a corner may be uncertain (one standard deviation) and still be published.
 const MAX_CORNER_SIGMA_PX: f64 = 0.3;
 
@@ -439,15 +440,17 @@ pub fn fit_marker(
     let mut perturbed = Vec::new();
     let mut residuals = Vec::new();
     let mut noise = (0.02 * 255.0f64).max(1.5);
+    // Nothing rejected until the first iteration has measured the noise and the contrast.
+    let mut reject = f64::INFINITY;
     for outer in 0..24 {
         iterations = outer + 1;
         let h = Homography::new(&corners, n)?;
         gather(&candidates, &h, n, &mut samples)?;
         let columns = jacobian(&cells, &corners, log_sigma, n, &samples, &mut shades)?;
-        let huber = 2.0 * noise;
-        let (light, cost) = solve_light(&samples, &shades, huber, &mut residuals)?;
+        let loss = Loss { huber: 2.0 * noise, reject };
+        let (light, cost) = solve_light(&samples, &shades, loss, &mut residuals)?;
         let columns = scaled(columns, &samples, &light);
-        let (jtj, jtr) = normal_equations(&columns, &residuals, huber);
+        let (jtj, jtr) = normal_equations(&columns, &residuals, loss);
         // Levenberg-Marquardt: a step that does not lower the cost is taken again damped more.
         let mut accepted = false;
         for _ in 0..8 {
@@ -477,7 +480,7 @@ pub fn fit_marker(
                     .map(|s| cells.shade(&hn, s.x, s.y, inv_sigma_n)),
             );
             let mut scratch = Vec::new();
-            let (_, next_cost) = solve_light(&samples, &perturbed, huber, &mut scratch)?;
+            let (_, next_cost) = solve_light(&samples, &perturbed, loss, &mut scratch)?;
             if next_cost < cost {
                 let moved = (0..4)
                     .map(|k| dist(next[k], corners[k]))
@@ -502,8 +505,9 @@ pub fn fit_marker(
             }
             lambda *= 10.0;
         }
-        // The noise the Huber weights are scaled to, from this iteration's residuals.
+        // The noise the weights are scaled to, from this iteration's residuals.
         noise = robust_sigma(&mut residuals).max(1.0);
+        reject = far_off(noise, light[3]);
         if !accepted {
             break; // no step lowers the cost: at the minimum to within the damping
         }
@@ -559,16 +563,16 @@ fn jacobian(
     Some(columns)
 }
 
-/// JᵀWJ and JᵀWr of the residuals' Jacobian `columns` under Huber weights at `huber`.
+/// JᵀWJ and JᵀWr of the residuals' Jacobian `columns` under `loss`'s weights.
 fn normal_equations(
     columns: &[[f64; PARAMS]],
     residuals: &[f64],
-    huber: f64,
+    loss: Loss,
 ) -> (SMatrix<f64, PARAMS, PARAMS>, SVector<f64, PARAMS>) {
     let mut upper = [[0.0; PARAMS]; PARAMS];
     let mut jtr = [0.0; PARAMS];
     for (col, &r) in columns.iter().zip(residuals) {
-        let w = huber_weight(r, huber);
+        let w = loss.weight(r);
         for a in 0..PARAMS {
             let wa = w * col[a];
             jtr[a] += wa * r;
@@ -620,13 +624,14 @@ fn finish(
         .map(|s| cells.shade(&h, s.x, s.y, inv_sigma))
         .collect();
     let mut residuals = Vec::new();
-    let (light, _) = solve_light(samples, &shades, f64::INFINITY, &mut residuals)?;
+    let (first, _) = solve_light(samples, &shades, Loss::SQUARES, &mut residuals)?;
+    let mut spread = residuals.clone();
+    let far = far_off(robust_sigma(&mut spread), first[3]);
+    let (light, _) = solve_light(samples, &shades, Loss { huber: f64::INFINITY, reject: far }, &mut residuals)?;
     let contrast = light[3];
     let mut spread = residuals.clone();
     let residual_sigma = robust_sigma(&mut spread).max(0.5);
-    // Far off the model: by a third of the contrast, what something in front of the marker or
-    // a cell of another colour gives, and beyond what the noise can (5 sigma).
-    let far = (5.0 * residual_sigma).max(contrast.abs() / 3.0);
+    let far = far_off(residual_sigma, contrast);
     let outliers =
         residuals.iter().filter(|r| r.abs() > far).count() as f64 / residuals.len() as f64;
     // The corners' standard deviation from the fit's information at the residuals' spread.
@@ -636,7 +641,8 @@ fn finish(
         samples,
         &light,
     );
-    let (jtj, _) = normal_equations(&columns, &residuals, f64::INFINITY);
+    // From the pixels the model explains: what lies in front of the marker tells nothing.
+    let (jtj, _) = normal_equations(&columns, &residuals, Loss { huber: f64::INFINITY, reject: far });
     let covariance = jtj.try_inverse()?;
     let corner_sigma_px = (0..4)
         .map(|k| {
@@ -727,23 +733,48 @@ fn gather(candidates: &[Sample], h: &Homography, n: f64, samples: &mut Vec<Sampl
     (samples.len() >= 50).then_some(())
 }
 
-#[inline(always)]
-fn huber_weight(r: f64, k: f64) -> f64 {
-    let a = r.abs();
-    if a <= k {
-        1.0
-    } else {
-        k / a
+/// The fit's loss on a residual: quadratic to `huber` grey levels, linear beyond it to
+/// `reject`, and flat past that: a pixel the model misses by more than the noise and a third of
+/// the contrast (under a hose, or a cell of another colour) pulls on nothing.
+#[derive(Debug, Clone, Copy)]
+struct Loss {
+    huber: f64,
+    reject: f64,
+}
+
+impl Loss {
+    const SQUARES: Loss = Loss { huber: f64::INFINITY, reject: f64::INFINITY };
+
+    #[inline(always)]
+    fn weight(&self, r: f64) -> f64 {
+        let a = r.abs();
+        if a <= self.huber {
+            1.0
+        } else if a <= self.reject {
+            self.huber / a
+        } else {
+            0.0
+        }
+    }
+
+    #[inline(always)]
+    fn cost(&self, r: f64) -> f64 {
+        let a = r.abs().min(self.reject);
+        if a <= self.huber {
+            0.5 * a * a
+        } else {
+            self.huber * (a - 0.5 * self.huber)
+        }
     }
 }
 
-/// The lighting that best explains the pixels given their shades (weighted least squares,
-/// Huber weights at `huber` grey levels on the residuals of an unweighted first solve);
-/// returns it, the robust cost, and the residuals in `residuals`.
+/// The lighting that best explains the pixels given their shades (least squares, then twice
+/// reweighted by `loss` on the residuals); returns it, the robust cost, and the residuals in
+/// `residuals`.
 fn solve_light(
     samples: &[Sample],
     shades: &[f64],
-    huber: f64,
+    loss: Loss,
     residuals: &mut Vec<f64>,
 ) -> Option<([f64; LIGHT], f64)> {
     let solve = |weight: &dyn Fn(usize) -> f64| -> Option<[f64; LIGHT]> {
@@ -782,24 +813,23 @@ fn solve_light(
         }));
     };
     let mut light = solve(&|_| 1.0)?;
-    if huber.is_finite() {
-        fill(&light, residuals);
-        let weights: Vec<f64> = residuals.iter().map(|r| huber_weight(*r, huber)).collect();
-        light = solve(&|k| weights[k])?;
+    if loss.huber.is_finite() || loss.reject.is_finite() {
+        for _ in 0..2 {
+            fill(&light, residuals);
+            let weights: Vec<f64> = residuals.iter().map(|r| loss.weight(*r)).collect();
+            light = solve(&|k| weights[k])?;
+        }
     }
     fill(&light, residuals);
-    let cost = residuals
-        .iter()
-        .map(|r| {
-            let a = r.abs();
-            if a <= huber {
-                0.5 * a * a
-            } else {
-                huber * (a - 0.5 * huber)
-            }
-        })
-        .sum();
+    let cost = residuals.iter().map(|r| loss.cost(*r)).sum();
     Some((light, cost))
+}
+
+/// How far off the model a pixel is an outlier: by a third of the contrast (what something in
+/// front of the marker, or a cell of another colour, gives) and beyond what the noise can (5
+/// sigma).
+fn far_off(noise: f64, contrast: f64) -> f64 {
+    (5.0 * noise).max(contrast.abs() / 3.0)
 }
 
 /// 1.4826 times the median absolute value (reorders `values`).
@@ -922,18 +952,33 @@ mod tests {
         assert!(fit.corner_sigma_px < 0.1, "{fit:?}");
     }
 
+    /// A hose across a marker: the fit on the rest of it puts the corners where they are (the
+    /// marker is planar: the edges it leaves give the corners it covers), or calls it poor;
+    /// never published off. Hoses from 3 to 14 px wide, at three angles; one wide enough to
+    /// leave little of the marker is poor. Another code where this one's cells are is poor.
     #[test]
-    fn a_covered_marker_or_another_code_is_a_poor_fit() {
+    fn a_marker_a_hose_crosses_is_fitted_on_the_rest_or_poor_and_another_code_is_poor() {
         let p = pattern(false);
         let (truth, start) = oblique();
-        // A hose 4 px wide across the marker.
-        let pixels = image(&p, &truth, 64, 64, 2.0, |x, y| (x - y - 2.0).abs() < 2.8);
-        let view = GreyView::from_slice(&pixels, 64, 64);
-        let fit = fit_marker(&view, &p, &start, None).expect("a fit");
-        assert!(
-            matches!(fit.judged(&p, &start), Err(PoorFit::Outliers(_))),
-            "{fit:?}"
-        );
+        let (mut published, mut poor) = (0, 0);
+        for width in [3.0, 6.0, 10.0, 14.0] {
+            for (a, b) in [(1.0, -1.0), (1.0, 0.3), (0.2, 1.0)] {
+                let norm = f64::hypot(a, b);
+                let cover = |x: f64, y: f64| ((x - 32.3) * a + (y - 31.7) * b).abs() / norm < width / 2.0;
+                let pixels = image(&p, &truth, 64, 64, 2.0, cover);
+                let view = GreyView::from_slice(&pixels, 64, 64);
+                match fitted_corners(&view, &p, &start, &start, None) {
+                    Ok(corners) => {
+                        published += 1;
+                        for (c, t) in corners.iter().zip(&truth) {
+                            assert!(dist(*c, *t) < 0.3, "hose {width} px at ({a}, {b}): {c:?} vs {t:?}");
+                        }
+                    }
+                    Err(_) => poor += 1,
+                }
+            }
+        }
+        assert!(published >= 3 && poor >= 1, "{published} published, {poor} poor");
         // Another marker's cells where this one's are.
         let pixels = image(&pattern(true), &truth, 64, 64, 2.0, |_, _| false);
         let view = GreyView::from_slice(&pixels, 64, 64);
