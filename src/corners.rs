@@ -8,7 +8,7 @@ use anyhow::{anyhow, Context as _, Result};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sgloc_detect::detector::{refine_edges, Detector, DetectorSettings, GreyView};
-use sgloc_detect::marker_fit::fit_marker;
+use sgloc_detect::marker_fit::{fit_marker, Start};
 use sgloc_geometry::{CameraModel, Distortion};
 use sgloc_sim::marker_views::{render_marker, MarkerView};
 use sgloc_sim::render::RayGrid;
@@ -172,10 +172,12 @@ pub fn run(options: &CornerOptions) -> Result<CornerReport> {
             let found = detector.detect(&mat)?;
             let Some(hit) = found.iter().find(|m| m.id == id) else { return Ok(Outcome { view, dim, found: None }) };
             let grey = GreyView::from_slice(&frame.pixels, frame.width, frame.height);
-            let edges = refine_edges(&grey, &hit.corners_px).unwrap_or(hit.corners_px);
+            let settled = refine_edges(&grey, &hit.corners_px);
+            let edges = settled.unwrap_or(hit.corners_px);
+            let start = settled.map_or(Start::Rough(hit.corners_px), Start::Settled);
             let pattern = detector.patterns(&[id])?.remove(0);
             let started = std::time::Instant::now();
-            let fit = fit_marker(&grey, &pattern, &edges, options.lens.then_some(&camera));
+            let fit = fit_marker(&grey, &pattern, &start, options.lens.then_some(&camera));
             let fit_ms = started.elapsed().as_secs_f64() * 1e3;
             let (fitted, good) = match fit {
                 Some(fit) => (fit.corners_px, fit.judged(&pattern, &hit.corners_px).is_ok()),

@@ -2,7 +2,7 @@
 
 use anyhow::{anyhow, Result};
 use opencv::aruco;
-use crate::marker_fit::{fitted_corners, PoorFit};
+use crate::marker_fit::{FitCache, PoorFit, Start};
 use sgloc_geometry::CameraModel;
 use crate::tracker::{shortest_side, Region};
 use opencv::core::{Mat, Point2f, Ptr, Rect, Vector};
@@ -145,6 +145,8 @@ pub struct Detector {
     patterns: Vec<MarkerPattern>,
     /// Markers dropped for a poor fit since `take_poor_fits` last ran.
     poor: Vec<(u32, PoorFit)>,
+    /// The last fit of each marker, kept while it stands still.
+    fits: FitCache,
     /// The camera's calibration: the fit draws markers through its distortion.
     lens: Option<CameraModel>,
     /// Greyscale conversion of a colour frame, reused between frames.
@@ -194,6 +196,7 @@ impl Detector {
             fit: settings.corner_refinement == CornerRefinement::Marker,
             patterns: Vec::new(),
             poor: Vec::new(),
+            fits: FitCache::default(),
             lens: None,
             grey: Mat::default(),
             reduced: Mat::default(),
@@ -404,12 +407,16 @@ impl Detector {
         while k < found.len() {
             let f = &mut found[k];
             let opencv = f.corners_px;
-            if let Some(refined) = refine_edges(&view, &f.corners_px) {
-                f.corners_px = refined;
-            }
+            let start = match refine_edges(&view, &f.corners_px) {
+                Some(refined) => {
+                    f.corners_px = refined;
+                    Start::Settled(refined)
+                }
+                None => Start::Rough(opencv),
+            };
             if self.fit {
                 let pattern = self.patterns.iter().find(|p| p.id == f.id).expect("drawn above");
-                match fitted_corners(&view, pattern, &f.corners_px, &opencv, self.lens.as_ref()) {
+                match self.fits.fitted_corners(f.id, &view, pattern, &start, &opencv, self.lens.as_ref()) {
                     Ok(corners) => f.corners_px = corners,
                     Err(why) => {
                         // Kept for the caller to log; bounded where nobody takes them.
@@ -439,6 +446,12 @@ impl Detector {
 
     pub fn lens(&self) -> Option<&CameraModel> {
         self.lens.as_ref()
+    }
+
+    /// The fits kept while markers stood still; the tracked path takes it out to fit the
+    /// markers it follows, and puts it back.
+    pub fn fit_cache(&mut self) -> &mut FitCache {
+        &mut self.fits
     }
 
     /// Whether corners end on the whole-marker fit (`corner_refinement = "marker"`).

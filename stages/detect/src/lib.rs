@@ -7,7 +7,7 @@ pub mod tracker;
 
 use anyhow::{anyhow, Result};
 use detector::{track_edges, Detector, DetectorSettings, Found, MarkerPattern};
-use marker_fit::{fitted_corners, PoorFit};
+use marker_fit::{PoorFit, Start};
 use opencv::core::Mat;
 use opencv::prelude::*;
 use serde::Deserialize;
@@ -62,6 +62,8 @@ pub struct Searched {
     pub regions: Vec<Region>,
     /// Wide regions around the last sightings of markers missing after a full scan.
     pub missing_regions: Vec<Region>,
+    /// Markers whose start had not moved since their last fit, which stood.
+    pub fits_kept: usize,
 }
 
 impl Searched {
@@ -94,6 +96,7 @@ impl FrameDetection {
         self.searched.followed.clear();
         self.searched.regions.clear();
         self.searched.missing_regions.clear();
+        self.searched.fits_kept = 0;
     }
 }
 
@@ -122,7 +125,14 @@ impl Detection {
         };
         let tracker = tracked.then(|| Tracker::new(params.tracking.clone(), params.robot_marker_ids.clone()));
         let robot_ids = params.robot_marker_ids.clone();
-        Ok(Self { detector, tracker, patterns, lost: Vec::with_capacity(robot_ids.len()), robot_ids, boxes: Vec::new() })
+        Ok(Self {
+            detector,
+            tracker,
+            patterns,
+            lost: Vec::with_capacity(robot_ids.len()),
+            robot_ids,
+            boxes: Vec::new(),
+        })
     }
 
     pub fn tracker_mut(&mut self) -> Option<&mut Tracker> {
@@ -162,6 +172,7 @@ impl Detection {
                     let max_move = tracker.settings().follow_max_move_px;
                     let fits = self.detector.fits_markers();
                     let lens = self.detector.lens().cloned();
+                    let mut cache = std::mem::take(self.detector.fit_cache());
                     let view = self.detector.grey(image)?;
                     for (id, moved, last) in tracker.predicted() {
                         let Some(pattern) = self.patterns.iter().find(|p| p.id == id) else { continue };
@@ -177,7 +188,12 @@ impl Detection {
                                 track_edges(&view, &shifted, pattern, max_move)
                             })
                             // The fit as a search's corners get it: a poor one is searched for.
-                            .and_then(|edges| if fits { fitted_corners(&view, pattern, &edges, &edges, lens.as_ref()).ok() } else { Some(edges) });
+                            .and_then(|edges| {
+                                if !fits {
+                                    return Some(edges);
+                                }
+                                cache.fitted_corners(id, &view, pattern, &Start::Settled(edges), &edges, lens.as_ref()).ok()
+                            });
                         match followed {
                             Some(corners_px) => {
                                 out.found.push(Found { id, corners_px });
@@ -186,6 +202,7 @@ impl Detection {
                             None => self.lost.push(id),
                         }
                     }
+                    *self.detector.fit_cache() = cache;
                 }
                 if !self.lost.is_empty() {
                     tracker.regions_of(&self.lost, image.cols(), image.rows(), &mut out.searched.regions);
@@ -243,6 +260,7 @@ impl Detection {
                 search_missing_boxes(tracker, &mut self.detector, &mut self.boxes, image, out)?;
             }
         }
+        out.searched.fits_kept = self.detector.fit_cache().take_kept();
         let (found, robot_ids) = (&out.found, &self.robot_ids);
         tracker.observe_with(
             |id| found.iter().find(|f| f.id == id && robot_ids.contains(&id)).map(|f| f.corners_px),
@@ -627,6 +645,7 @@ fn log_search(ctx: &Context, searched: &Searched, found: &[Found], frame_px: f64
     rec.log("detect/searched_fraction", &rerun::Scalars::single(searched_px / frame_px.max(1.0)))?;
     rec.log("detect/full_scan", &rerun::Scalars::single(f64::from(u8::from(searched.full.is_some()))))?;
     rec.log("detect/followed_markers", &rerun::Scalars::single(searched.followed.len() as f64))?;
+    rec.log("detect/fits_kept", &rerun::Scalars::single(searched.fits_kept as f64))?;
     rec.log("detect/region_searches", &rerun::Scalars::single(regions.len() as f64))?;
     if let Some(reason) = searched.full {
         let scale = if searched.multiscale { "reduced image" } else { "full resolution" };

@@ -109,13 +109,86 @@ impl MarkerFit {
 pub fn fitted_corners(
     view: &GreyView,
     pattern: &MarkerPattern,
-    start: &[[f64; 2]; 4],
+    start: &Start,
     found: &[[f64; 2]; 4],
     lens: Option<&CameraModel>,
 ) -> Result<[[f64; 2]; 4], PoorFit> {
     let fit = fit_marker(view, pattern, start, lens).ok_or(PoorFit::Unfitted)?;
     fit.judged(pattern, found)?;
     Ok(fit.corners_px)
+}
+
+/// Where a fit starts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Start {
+    /// The edge fit's settled corners: within a few hundredths of a pixel of the edges, so the
+    /// fit starts with a blur of a pixel.
+    Settled([[f64; 2]; 4]),
+    /// OpenCV's corners, up to a few pixels off: the fit starts with a blur of a third of a
+    /// cell, wide enough to pull in a corner a cell off.
+    Rough([[f64; 2]; 4]),
+}
+
+impl Start {
+    pub fn corners(&self) -> &[[f64; 2]; 4] {
+        match self {
+            Start::Settled(c) | Start::Rough(c) => c,
+        }
+    }
+}
+
+/// The fits of the markers last fitted, by id: a marker whose start has not moved since keeps
+/// its fit (most markers stand still on anchored claws, and a fit costs milliseconds).
+#[derive(Debug, Default)]
+pub struct FitCache {
+    fits: Vec<KeptFit>,
+    /// Fits kept since `take_kept` last ran.
+    kept: usize,
+}
+
+/// A marker's last fit: where it started, and its corners.
+#[derive(Debug, Clone, Copy)]
+struct KeptFit {
+    id: u32,
+    start: [[f64; 2]; 4],
+    corners: [[f64; 2]; 4],
+}
+
+/// How far a marker's start may be from the start of its last fit for that fit to stand, px,
+/// moved with it: the settled edges of a marker standing still move by a few hundredths from
+/// frame to frame, and what the fit corrects in the edges' corners (their bias where cells
+/// blur into the border) does not change over a tenth of a pixel.
+const STILL_PX: f64 = 0.1;
+
+impl FitCache {
+    /// `fitted_corners`, or the last fit of marker `id` moved as its start moved, if that start
+    /// is within `STILL_PX` of this one.
+    #[allow(clippy::too_many_arguments)]
+    pub fn fitted_corners(
+        &mut self,
+        id: u32,
+        view: &GreyView,
+        pattern: &MarkerPattern,
+        start: &Start,
+        found: &[[f64; 2]; 4],
+        lens: Option<&CameraModel>,
+    ) -> Result<[[f64; 2]; 4], PoorFit> {
+        let from = *start.corners();
+        let still = |s: &[[f64; 2]; 4]| (0..4).all(|c| dist(s[c], from[c]) <= STILL_PX);
+        if let Some(k) = self.fits.iter().find(|k| k.id == id && still(&k.start)) {
+            self.kept += 1;
+            let (s, c) = (&k.start, &k.corners);
+            return Ok(std::array::from_fn(|i| [c[i][0] + from[i][0] - s[i][0], c[i][1] + from[i][1] - s[i][1]]));
+        }
+        self.fits.retain(|k| k.id != id);
+        let corners = fitted_corners(view, pattern, start, found, lens)?;
+        self.fits.push(KeptFit { id, start: from, corners });
+        Ok(corners)
+    }
+
+    pub fn take_kept(&mut self) -> usize {
+        std::mem::take(&mut self.kept)
+    }
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -403,9 +476,10 @@ impl Local<'_> {
 pub fn fit_marker(
     view: &GreyView,
     pattern: &MarkerPattern,
-    start: &[[f64; 2]; 4],
+    from: &Start,
     lens: Option<&CameraModel>,
 ) -> Option<MarkerFit> {
+    let start = from.corners();
     let plane = lens.map_or(Plane::Image, Plane::Undistorted);
     let n = pattern.cells() as f64;
     let cells = Cells {
@@ -432,7 +506,10 @@ pub fn fit_marker(
         corners[k] = local.image_to_plane(start[k])?;
     }
     // Start wide (a blur of a third of a cell reaches a corner a cell off), then free.
-    let mut log_sigma = (0.33 * cell_px).clamp(0.7, 3.0).ln();
+    let mut log_sigma = match from {
+        Start::Settled(_) => 1.0f64.min(0.33 * cell_px).max(0.5).ln(),
+        Start::Rough(_) => (0.33 * cell_px).clamp(0.7, 3.0).ln(),
+    };
     let mut samples = Vec::new();
     let mut lambda = 1e-3;
     let mut iterations = 0;
@@ -489,7 +566,7 @@ pub fn fit_marker(
                 log_sigma = next_log_sigma;
                 lambda = (lambda * 0.3).max(1e-7);
                 accepted = true;
-                if moved < 2e-3 && step[8].abs() < 2e-3 {
+                if moved < 5e-3 && step[8].abs() < 5e-3 {
                     return finish(
                         &candidates,
                         &cells,
@@ -943,7 +1020,7 @@ mod tests {
         let (truth, start) = oblique();
         let pixels = image(&p, &truth, 64, 64, 4.0, |_, _| false);
         let view = GreyView::from_slice(&pixels, 64, 64);
-        let fit = fit_marker(&view, &p, &start, None).expect("a fit");
+        let fit = fit_marker(&view, &p, &Start::Rough(start), None).expect("a fit");
         for (k, (c, t)) in fit.corners_px.iter().zip(&truth).enumerate() {
             let e = dist(*c, *t);
             assert!(e < 0.1, "corner {k}: {e:.3} px off ({fit:?})");
@@ -967,7 +1044,7 @@ mod tests {
                 let cover = |x: f64, y: f64| ((x - 32.3) * a + (y - 31.7) * b).abs() / norm < width / 2.0;
                 let pixels = image(&p, &truth, 64, 64, 2.0, cover);
                 let view = GreyView::from_slice(&pixels, 64, 64);
-                match fitted_corners(&view, &p, &start, &start, None) {
+                match fitted_corners(&view, &p, &Start::Rough(start), &start, None) {
                     Ok(corners) => {
                         published += 1;
                         for (c, t) in corners.iter().zip(&truth) {
@@ -982,7 +1059,7 @@ mod tests {
         // Another marker's cells where this one's are.
         let pixels = image(&pattern(true), &truth, 64, 64, 2.0, |_, _| false);
         let view = GreyView::from_slice(&pixels, 64, 64);
-        assert!(fitted_corners(&view, &p, &start, &start, None).is_err());
+        assert!(fitted_corners(&view, &p, &Start::Rough(start), &start, None).is_err());
     }
 
     /// The analytic derivatives are the shade's: against central differences in each entry of
