@@ -577,7 +577,12 @@ fn the_install_comes_from_sgloc_calibrate_checked_by_the_sheet_and_missing_marke
 /// every claw in its true tube without a count.
 #[test]
 fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_needs_no_count() {
-    let scenario = "name = \"loc-entry\"\n[[path]]\ncols = 4\ncycles = 2\n";
+    // Four frames at install (the default two): frame 0 comes before the controller's first
+    // reading (no claw known anchored), and on a loaded machine the detect stage's first full
+    // scan can take longer than a frame, so frame 1 was skipped and the install never ran. A
+    // robot stands still at install for as long as the operator takes; this test is about the
+    // sheet's answer.
+    let scenario = "name = \"loc-entry\"\n[gait]\ninstall_frames = 4\n[[path]]\ncols = 4\ncycles = 2\n";
     for (name, entry) in [("shifted", "tubes = [[42, 43], [42, 25], [37, 25], [37, 43]]"), ("sheet", "from = \"sheet\"")] {
         let dir = scratch("loc", &format!("entry-{name}"));
         // The install waits for the sheet's answer on its frame: on a loaded machine the sheet
