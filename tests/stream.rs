@@ -72,6 +72,7 @@ fn camera_pipeline(dir: &Path, url: &str) -> PathBuf {
         "base = \"{REPO}/pipeline.camera.toml\"\n\
          [run]\n{realtime}recordings_dir = \"{}\"\n\
          [stages.capture.params]\nsource = \"{url}\"\n\
+         [stages.detect.params]\ncamera = \"{REPO}/scenarios/paper.camera.yml\"\n\
          [stages.extrinsics.params]\ncamera = \"{REPO}/scenarios/paper.camera.yml\"\n\
          [stages.sheet.params]\ncamera = \"{REPO}/scenarios/paper.camera.yml\"\n",
         dir.join("recordings").display()
