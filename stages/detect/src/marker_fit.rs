@@ -519,7 +519,7 @@ pub fn fit_marker(
     let mut noise = (0.02 * 255.0f64).max(1.5);
     // Nothing rejected until the first iteration has measured the noise and the contrast.
     let mut reject = f64::INFINITY;
-    for outer in 0..24 {
+    'fit: for outer in 0..24 {
         iterations = outer + 1;
         let h = Homography::new(&corners, n)?;
         gather(&candidates, &h, n, &mut samples)?;
@@ -567,16 +567,7 @@ pub fn fit_marker(
                 lambda = (lambda * 0.3).max(1e-7);
                 accepted = true;
                 if moved < 5e-3 && step[8].abs() < 5e-3 {
-                    return finish(
-                        &candidates,
-                        &cells,
-                        &corners,
-                        log_sigma,
-                        n,
-                        iterations,
-                        &mut samples,
-                        &local,
-                    );
+                    break 'fit; // converged
                 }
                 break;
             }
