@@ -115,7 +115,14 @@ def load_camera(path):
     dist = fs.getNode("distortion_coefficients").mat().ravel()
     if k is None or dist is None:
         sys.exit(f"{path}: no camera_matrix / distortion_coefficients")
-    return k, dist
+    # A fisheye file's four coefficients are cv::fisheye's, not the pinhole's k1 k2 p1 p2:
+    # the marker corners are undistorted through it once detected, and the method then runs
+    # on the pinhole K without distortion.
+    model = fs.getNode("distortion_model")
+    fisheye = not model.empty() and model.string() in ("equidistant", "fisheye")
+    if fisheye and dist.size != 4:
+        sys.exit(f"{path}: field `distortion_coefficients`: a fisheye takes 4, got {dist.size}")
+    return k, dist, fisheye
 
 
 # --- Extrinsics: LM over the pose and each marker's yaw --------------------------------------
@@ -226,7 +233,10 @@ def main():
     with open(os.path.join(args.dataset, "scenario.toml"), "rb") as f:
         scenario = tomllib.load(f)
     install = scenario.get("install", {}).get("tubes", [[41, 43], [41, 25], [36, 25], [36, 43]])
-    k, dist = load_camera(args.camera) if args.camera else calibrate(args.dataset, scenario)
+    k, dist, fisheye = load_camera(args.camera) if args.camera else (*calibrate(args.dataset, scenario), False)
+    fisheye_dist = dist if fisheye else None
+    if fisheye:
+        dist = np.zeros(5)
     events = [json.loads(l) for l in open(os.path.join(args.dataset, "events.jsonl")) if l.strip()]
     complete = {e["frame"]: e["cycle"] for e in events if e["kind"] == "cycle_complete"}
     frames = sorted(glob.glob(os.path.join(args.dataset, "frames", "*.png")))
@@ -246,7 +256,10 @@ def main():
         corners, ids, _ = cv2.aruco.detectMarkers(gray, dictionary, parameters=params)
         found = {}
         for c, i in zip(corners, [] if ids is None else ids.ravel()):
-            found[int(i)] = c.reshape(4, 2).astype(np.float64)
+            c = c.reshape(4, 2).astype(np.float64)
+            if fisheye_dist is not None:
+                c = cv2.fisheye.undistortPoints(c.reshape(-1, 1, 2), k, fisheye_dist, P=k).reshape(4, 2)
+            found[int(i)] = c
         return found
 
     timings, estimates = [], []

@@ -4,12 +4,13 @@
 //! compared with its published output.
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use nalgebra::{Point2, Point3};
+use nalgebra::{Point2, Point3, Vector3};
 use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Point3f, Size, TermCriteria, Vector};
 use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
-use sgloc_geometry::camera::{CameraModel, Distortion};
+use sgloc_geometry::camera::{CameraModel, Distortion, LensModel};
+use sgloc_geometry::Pose;
 use sgloc_geometry::pose::{solve_pnp, PnpOptions, PoseSolution};
 use std::path::{Path, PathBuf};
 
@@ -69,7 +70,7 @@ const SEARCH_WIDTH_PX: i32 = 960;
 /// images are searched at that width by the sector-based detector (`findChessboardCornersSB`)
 /// first: on rendered views of wide lenses the sample's search missed small or washed-out
 /// boards and spent up to a minute a view failing (SB: under 0.1 s, and found them), then by
-/// the sample's search; `cornerSubPix` at full resolution either way. `Ok(None)` when the
+/// the sample's search; `cornerSubPix` at full resolution either way (its window narrowed to the board's squares). `Ok(None)` when the
 /// board is not in the image.
 pub fn detect(path: &Path, board: Board) -> Result<Option<View>> {
     let gray = read_gray(path)?;
@@ -96,8 +97,28 @@ pub fn detect(path: &Path, board: Board) -> Result<Option<View>> {
         return Ok(None);
     }
     let criteria = TermCriteria::new(opencv::core::TermCriteria_EPS + opencv::core::TermCriteria_COUNT, 30, 0.1)?;
-    imgproc::corner_sub_pix(&gray, &mut corners, Size::new(11, 11), Size::new(-1, -1), criteria)?;
+    let half = if gray.cols() > SEARCH_WIDTH_PX { sub_pixel_half_window(&corners, board) } else { 11 };
+    imgproc::corner_sub_pix(&gray, &mut corners, Size::new(half, half), Size::new(-1, -1), criteria)?;
     Ok(Some(View { path: path.to_path_buf(), size: gray.size()?, corners }))
+}
+
+/// `cornerSubPix`'s half window beyond OpenCV's own sets' size (which keep the sample's 11 px):
+/// 11 px, narrowed where the board's squares are small in the image (a wide lens's views, foreshortened in its corners) so the window never
+/// reaches the next corner, whose edges would pull the corner off by pixels.
+fn sub_pixel_half_window(corners: &Vector<Point2f>, board: Board) -> i32 {
+    let at = |c: i32, r: i32| corners.get((r * board.cols + c) as usize).ok();
+    let mut closest = f32::INFINITY;
+    for r in 0..board.rows {
+        for c in 0..board.cols {
+            let Some(p) = at(c, r) else { continue };
+            for q in [at(c + 1, r).filter(|_| c + 1 < board.cols), at(c, r + 1)].into_iter().flatten() {
+                closest = closest.min((p.x - q.x).hypot(p.y - q.y));
+            }
+        }
+    }
+    // The window reaches `half` px each way: short of the nearest next corner (past it are
+    // that corner's other edges, which do not pass through this one).
+    ((closest / 2.0).ceil() as i32 - 1).clamp(3, 11)
 }
 
 /// Corners detected elsewhere (another detector, or a reference run), by image file name:
@@ -213,6 +234,24 @@ pub fn format_pose_line(path: &Path, s: &PoseSolution) -> String {
 /// set, found by its sample, fits to 0.39 px; the simulator's views to 0.06–0.25 px).
 const MAX_REPROJECTION_ERROR_PX: f64 = 1.0;
 
+/// Pinhole models within this of the best one's held-out error are as good: the simplest of
+/// them is chosen (a richer model fits the views as well and bends where they did not reach).
+const MODEL_MARGIN: f64 = 0.02;
+
+/// Held-out views need this many views in all (5 folds of at least one, trained on 5 or more).
+const MIN_VIEWS_TO_CHOOSE: usize = 6;
+
+/// One lens model tried on the views.
+#[derive(Debug, Clone)]
+pub struct ModelTrial {
+    pub model: LensModel,
+    /// RMS reprojection error of the views each left out of its fold's calibration, each posed
+    /// by sgloc's own PnP with the fold's camera, px; `None` with too few views to hold out.
+    pub held_out_px: Option<f64>,
+    /// RMS reprojection error of the calibration on all views, px.
+    pub fit_px: f64,
+}
+
 /// Result of `calibrate-intrinsics`.
 pub struct Calibration {
     pub camera: CameraModel,
@@ -222,32 +261,58 @@ pub struct Calibration {
     /// Images in which the board was not found.
     pub rejected: Vec<PathBuf>,
     pub extrinsics: Vec<[f64; 6]>,
+    /// Every model tried (the chosen one's is `camera.distortion.model()`), or failed and why.
+    pub trials: Vec<Result<ModelTrial, (LensModel, String)>>,
 }
 
-pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, images: &[PathBuf], corners: Option<&CornerFile>) -> Result<Calibration> {
-    let (views, rejected) = views(images, board, corners)?;
-    if views.len() < 3 {
-        bail!("the board was found in {} images; calibration needs at least 3", views.len());
+/// A camera solved by OpenCV on some of the views, with each view's pose.
+struct Solved {
+    camera: CameraModel,
+    camera_from_board: Vec<Pose>,
+}
+
+impl Solved {
+    /// Each view's squared reprojection errors summed, by sgloc's projection of the model.
+    fn view_errors(&self, object: &[Point3<f64>], views: &[&View]) -> Vec<f64> {
+        views
+            .iter()
+            .zip(&self.camera_from_board)
+            .map(|(v, pose)| squared_errors(&self.camera, pose, object, v))
+            .collect()
     }
-    let size = views[0].size;
-    if let Some(v) = views.iter().find(|v| v.size != size) {
-        bail!("{} is {}x{}, the others {}x{}", v.path.display(), v.size.width, v.size.height, size.width, size.height);
-    }
-    let object: Vector<Point3f> = board
-        .object_points(square)
+}
+
+fn squared_errors(camera: &CameraModel, camera_from_board: &Pose, object: &[Point3<f64>], view: &View) -> f64 {
+    object
         .iter()
-        .map(|p| Point3f::new(p.x as f32, p.y as f32, p.z as f32))
-        .collect();
+        .zip(view.corners.iter())
+        .map(|(p, q)| match camera.project(&camera_from_board.transform(p)) {
+            Ok(px) => (px.x - f64::from(q.x)).powi(2) + (px.y - f64::from(q.y)).powi(2),
+            Err(_) => f64::INFINITY,
+        })
+        .sum()
+}
+
+/// OpenCV's calibration of `model` on `views`: K from the identity, as in OpenCV's sample, and
+/// from each of `starts` (a simpler model's answer, or this model's on some of the views), the
+/// lowest error kept.
+fn solve(model: LensModel, views: &[&View], object: &[Point3<f64>], fix_aspect_ratio: bool, starts: &[&Solved]) -> Result<Solved> {
+    let size = views[0].size;
+    let object_f: Vector<Point3f> = object.iter().map(|p| Point3f::new(p.x as f32, p.y as f32, p.z as f32)).collect();
     let mut object_points = Vector::<Vector<Point3f>>::new();
     let mut image_points = Vector::<Vector<Point2f>>::new();
-    for v in &views {
-        object_points.push(object.clone());
+    for v in views {
+        object_points.push(object_f.clone());
         image_points.push(v.corners.clone());
     }
-    // K starts as the identity, as in OpenCV's sample; with FIX_ASPECT_RATIO fx/fy stays at its ratio 1.
     let aspect = if fix_aspect_ratio { calib3d::CALIB_FIX_ASPECT_RATIO } else { 0 };
-    let criteria = TermCriteria::new(opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS, 30, f64::EPSILON)?;
-    let solve = |flags: i32, start: Option<(&Mat, &Mat)>| -> Result<(f64, Mat, Mat, Vector<Mat>, Vector<Mat>)> {
+    // The sample's 30 iterations on OpenCV's own sets' size; beyond it a wide lens's solve was
+    // seen still far from its minimum at 30 (0.9 px where the true camera fits 0.08 px, fx 10 %
+    // off) and there at 300: it stops at convergence either way.
+    let iterations = if size.width > SEARCH_WIDTH_PX { 300 } else { 30 };
+    let criteria = TermCriteria::new(opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS, iterations, f64::EPSILON)?;
+    type Answer = (f64, Mat, Mat, Vector<Mat>, Vector<Mat>);
+    let pinhole = |flags: i32, start: Option<(&Mat, &Mat)>| -> Result<Answer> {
         let (mut k, mut dist) = match start {
             Some((k, dist)) => (k.try_clone()?, dist.try_clone()?),
             None => (Mat::eye(3, 3, opencv::core::CV_64F)?.to_mat()?, Mat::default()),
@@ -257,64 +322,308 @@ pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, images: &[Pa
         let rms = calib3d::calibrate_camera(&object_points, &image_points, size, &mut k, &mut dist, &mut rvecs, &mut tvecs, flags | guess | aspect, criteria)?;
         Ok((rms, k, dist, rvecs, tvecs))
     };
-    let mut best = solve(0, None)?;
-    // Beyond OpenCV's own sets' size (the sample's recipe, kept exactly up to that width), a
-    // wide lens can leave the sample's solve in a false minimum (every view several pixels off,
-    // k2 and k3 in the tens): solved again with k3 held at 0, and from there with k3 free, the
-    // lowest error kept.
-    if size.width > SEARCH_WIDTH_PX {
-        let held = solve(calib3d::CALIB_FIX_K3, None)?;
-        let freed = solve(0, Some((&held.1, &held.2)))?;
-        for candidate in [held, freed] {
-            if candidate.0 < best.0 {
-                best = candidate;
+    // A pinhole answer as a start: its K, and its coefficients padded with zeros.
+    let start_from = |s: &Solved, n: usize| -> Result<(Mat, Mat)> {
+        let k = Mat::from_slice_2d(&[[s.camera.fx, s.camera.skew, s.camera.cx], [0.0, s.camera.fy, s.camera.cy], [0.0, 0.0, 1.0]])?;
+        let mut d = s.camera.distortion.to_vec();
+        d.resize(n, 0.0);
+        Ok((k, Mat::from_slice(&d)?.try_clone()?))
+    };
+    let best = match model {
+        LensModel::Standard => {
+            let mut best = pinhole(0, None)?;
+            for s in starts {
+                let (k, d) = start_from(s, 5)?;
+                let started = pinhole(0, Some((&k, &d)))?;
+                if started.0 < best.0 {
+                    best = started;
+                }
             }
+            // Beyond OpenCV's own sets' size (the sample's recipe, kept exactly up to that
+            // width), a wide lens can leave the sample's solve in a false minimum (every view
+            // several pixels off, k2 and k3 in the tens): solved again with k3 held at 0, and
+            // from there with k3 free, the lowest error kept.
+            if size.width > SEARCH_WIDTH_PX {
+                let held = pinhole(calib3d::CALIB_FIX_K3, None)?;
+                let freed = pinhole(0, Some((&held.1, &held.2)))?;
+                for candidate in [held, freed] {
+                    if candidate.0 < best.0 {
+                        best = candidate;
+                    }
+                }
+            }
+            best
+        }
+        LensModel::Rational | LensModel::ThinPrism => {
+            let flags = calib3d::CALIB_RATIONAL_MODEL | if model == LensModel::ThinPrism { calib3d::CALIB_THIN_PRISM_MODEL } else { 0 };
+            let mut best = pinhole(flags, None)?;
+            for s in starts {
+                let (k, d) = start_from(s, model.coefficients())?;
+                let started = pinhole(flags, Some((&k, &d)))?;
+                if started.0 < best.0 {
+                    best = started;
+                }
+            }
+            best
+        }
+        LensModel::Fisheye => {
+            // cv::fisheye has no fixed aspect ratio; its skew is held at 0 as the pinhole's is.
+            // Its own start (the focal length from the views' homographies without distortion)
+            // was seen to fail or stall on views in a wide lens's corners (66 px); the standard
+            // model's K with no distortion starts it near (0.088 px on the same views).
+            let fisheye = |start: Option<&Solved>| -> Result<Answer> {
+                let (mut k, mut d, guess) = match start {
+                    // A fisheye's answer with its coefficients; a pinhole's K alone.
+                    Some(s) => {
+                        let (k, d) = start_from(s, 4)?;
+                        let d = if s.camera.distortion.model() == LensModel::Fisheye { d } else { Mat::zeros(4, 1, opencv::core::CV_64F)?.to_mat()? };
+                        (k, d, calib3d::Fisheye_CALIB_USE_INTRINSIC_GUESS)
+                    }
+                    None => (Mat::eye(3, 3, opencv::core::CV_64F)?.to_mat()?, Mat::zeros(4, 1, opencv::core::CV_64F)?.to_mat()?, 0),
+                };
+                let (mut rvecs, mut tvecs) = (Vector::<Mat>::new(), Vector::<Mat>::new());
+                let flags = calib3d::Fisheye_CALIB_RECOMPUTE_EXTRINSIC | calib3d::Fisheye_CALIB_FIX_SKEW | guess;
+                let criteria = TermCriteria::new(opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS, 100, f64::EPSILON)?;
+                let rms = calib3d::calibrate(&object_points, &image_points, size, &mut k, &mut d, &mut rvecs, &mut tvecs, flags, criteria)?;
+                Ok((rms, k, d, rvecs, tvecs))
+            };
+            let mut best = fisheye(None);
+            for s in starts {
+                match (&best, fisheye(Some(s))) {
+                    (Ok(b), Ok(started)) if started.0 < b.0 => best = Ok(started),
+                    (Err(_), Ok(started)) => best = Ok(started),
+                    _ => {}
+                }
+            }
+            best?
+        }
+    };
+    let (_, k, dist, rvecs, tvecs) = best;
+    let kv: Vec<f64> = (0..9).map(|i| k.at_2d::<f64>(i / 3, i % 3).copied()).collect::<opencv::Result<_>>()?;
+    let mut dv: Vec<f64> = (0..dist.total() as i32).map(|i| dist.at::<f64>(i).copied()).collect::<opencv::Result<_>>()?;
+    // OpenCV may hand back its longest vector (14) with the terms the model holds at zero.
+    if dv.len() > model.coefficients() && dv[model.coefficients()..].iter().all(|&v| v == 0.0) {
+        dv.truncate(model.coefficients());
+    }
+    if kv.iter().chain(&dv).any(|v| !v.is_finite()) {
+        bail!("the {} model's solve diverged", model.name());
+    }
+    let distortion = Distortion::for_model(model, &dv).map_err(|e| anyhow!("{e}"))?;
+    let mut camera = CameraModel::new(kv[0], kv[4], kv[2], kv[5], distortion, size.width as u32, size.height as u32);
+    camera.skew = kv[1];
+    let vec3 = |m: &Mat| -> Result<Vector3<f64>> { Ok(Vector3::new(*m.at::<f64>(0)?, *m.at::<f64>(1)?, *m.at::<f64>(2)?)) };
+    let camera_from_board = (0..views.len())
+        .map(|i| Ok(Pose::from_rvec_tvec(vec3(&rvecs.get(i)?)?, vec3(&tvecs.get(i)?)?)))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Solved { camera, camera_from_board })
+}
+
+/// A model solved on all views and, to choose among models, on each of 5 folds.
+struct Evaluated {
+    all: Solved,
+    folds: Vec<Solved>,
+    held_out_px: Option<f64>,
+}
+
+const FOLDS: usize = 5;
+
+/// `model` on all views, and with `hold_out` its held-out error: the views in 5 folds, each
+/// fold's views posed by sgloc's PnP with the camera calibrated on the other folds. The simpler
+/// model's answers (all views', each fold's) start the richer one's, and the folds' and the
+/// all-views solves start each other's (a wide CCTV lens's solves were seen in false minima:
+/// 0.33 px on all views where its folds' cameras fitted 0.13 px).
+fn evaluate(model: LensModel, views: &[&View], object: &[Point3<f64>], fix_aspect_ratio: bool, simpler: Option<&Evaluated>, hold_out: bool) -> Result<Evaluated> {
+    let all = solve(model, views, object, fix_aspect_ratio, &simpler.map(|s| &s.all).into_iter().collect::<Vec<_>>())?;
+    if !hold_out {
+        return Ok(Evaluated { all, folds: Vec::new(), held_out_px: None });
+    }
+    let (mut total, mut n, mut folds) = (0.0, 0usize, Vec::new());
+    for fold in 0..FOLDS {
+        let train: Vec<&View> = views.iter().enumerate().filter(|(i, _)| i % FOLDS != fold).map(|(_, v)| *v).collect();
+        // Each fold's solve is started from the solve on all views as well: only the lowest
+        // error on the fold's own views is kept, so the held-out views pick no answer.
+        let starts: Vec<&Solved> = simpler.and_then(|s| s.folds.get(fold)).into_iter().chain([&all]).collect();
+        let solved = solve(model, &train, object, fix_aspect_ratio, &starts)?;
+        for v in views.iter().skip(fold).step_by(FOLDS) {
+            let pose = solve_pnp(&solved.camera, object, &pixels(v), &PnpOptions::default())
+                .map_err(|e| anyhow!("{}: posing the held-out view: {e}", v.path.display()))?;
+            total += squared_errors(&solved.camera, &pose.camera_from_world, object, v);
+            n += object.len();
+        }
+        folds.push(solved);
+    }
+    let starts: Vec<&Solved> = [&all].into_iter().chain(&folds).collect();
+    let all = solve(model, views, object, fix_aspect_ratio, &starts)?;
+    Ok(Evaluated { all, folds, held_out_px: Some((total / n as f64).sqrt()) })
+}
+
+/// Calibrates the camera on the chessboard views: under `lens`, or under the model the views
+/// support best, by held-out views' reprojection (the simplest pinhole model within
+/// [`MODEL_MARGIN`] of the best pinhole model, or the fisheye where it does better than that).
+pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, lens: Option<LensModel>, images: &[PathBuf], corners: Option<&CornerFile>) -> Result<Calibration> {
+    let (views, rejected) = views(images, board, corners)?;
+    if views.len() < 3 {
+        bail!("the board was found in {} images; calibration needs at least 3", views.len());
+    }
+    let size = views[0].size;
+    if let Some(v) = views.iter().find(|v| v.size != size) {
+        bail!("{} is {}x{}, the others {}x{}", v.path.display(), v.size.width, v.size.height, size.width, size.height);
+    }
+    let object = board.object_points(square);
+    let all: Vec<&View> = views.iter().collect();
+    let choose = lens.is_none() && views.len() >= MIN_VIEWS_TO_CHOOSE;
+    let models: Vec<LensModel> = match lens {
+        Some(model) => vec![model],
+        // Too few views to hold any out: OpenCV's default model.
+        None if !choose => vec![LensModel::Standard],
+        // cv::fisheye cannot hold the aspect ratio.
+        None => LensModel::ALL.into_iter().filter(|m| !(fix_aspect_ratio && *m == LensModel::Fisheye)).collect(),
+    };
+    let mut trials = Vec::new();
+    let mut solved: Vec<(LensModel, Evaluated)> = Vec::new();
+    for model in models {
+        // A richer pinhole model starts from the last pinhole model solved; the fisheye from the standard's K.
+        let simpler = match model {
+            LensModel::Standard => None,
+            LensModel::Rational | LensModel::ThinPrism => solved.iter().rev().find(|s| s.0 != LensModel::Fisheye).map(|s| &s.1),
+            // The standard model's K, without its distortion.
+            LensModel::Fisheye => solved.iter().find(|s| s.0 == LensModel::Standard).map(|s| &s.1),
+        };
+        match evaluate(model, &all, &object, fix_aspect_ratio, simpler, choose) {
+            Ok(e) => {
+                let errors = e.all.view_errors(&object, &all);
+                let fit_px = (errors.iter().sum::<f64>() / (errors.len() * object.len()) as f64).sqrt();
+                trials.push(Ok(ModelTrial { model, held_out_px: e.held_out_px, fit_px }));
+                solved.push((model, e));
+            }
+            Err(e) => trials.push(Err((model, format!("{e:#}")))),
         }
     }
-    let (_, k, dist, rvecs, tvecs) = best;
-
-    let kv: Vec<f64> = (0..9).map(|i| *k.at_2d::<f64>(i / 3, i % 3).unwrap()).collect();
-    let dv: Vec<f64> = (0..dist.total() as i32).map(|i| *dist.at::<f64>(i).unwrap()).collect();
-    let mut camera = CameraModel::new(kv[0], kv[4], kv[2], kv[5], Distortion::from_slice(&dv).map_err(|e| anyhow!("{e}"))?, size.width as u32, size.height as u32);
-    camera.skew = kv[1];
-
-    let mut total_sq = 0.0;
-    let mut total_n = 0usize;
-    let mut per_view = Vec::new();
-    let mut extrinsics = Vec::new();
-    for (i, v) in views.iter().enumerate() {
-        let mut projected = Vector::<Point2f>::new();
-        let (r, t) = (rvecs.get(i)?, tvecs.get(i)?);
-        calib3d::project_points_def(&object, &r, &t, &k, &dist, &mut projected)?;
-        let sq: f64 = projected
-            .iter()
-            .zip(v.corners.iter())
-            .map(|(p, q)| f64::from(p.x - q.x).powi(2) + f64::from(p.y - q.y).powi(2))
-            .sum();
-        total_sq += sq;
-        total_n += object.len();
-        per_view.push((v.path.clone(), (sq / object.len() as f64).sqrt()));
-        let e = |m: &Mat, j: i32| *m.at::<f64>(j).unwrap();
-        extrinsics.push([e(&r, 0), e(&r, 1), e(&r, 2), e(&t, 0), e(&t, 1), e(&t, 2)]);
+    // The pinhole models nest (standard in rational in thin prism): of those within the margin
+    // of the best pinhole model, the simplest. The fisheye is another projection, not a
+    // simpler one: it is chosen where it predicts the held-out views better than that.
+    let held = |s: &(LensModel, Evaluated)| s.1.held_out_px.unwrap_or(f64::INFINITY);
+    let best_pinhole = solved.iter().filter(|s| s.0 != LensModel::Fisheye).map(held).fold(f64::INFINITY, f64::min);
+    let pinhole = solved
+        .iter()
+        .position(|s| s.0 != LensModel::Fisheye && (s.1.held_out_px.is_none() || held(s) <= best_pinhole * (1.0 + MODEL_MARGIN)));
+    let fisheye = solved.iter().position(|s| s.0 == LensModel::Fisheye);
+    let chosen = match (pinhole, fisheye) {
+        (Some(p), Some(f)) => Some(if held(&solved[f]) < held(&solved[p]) { f } else { p }),
+        (p, f) => p.or(f),
     }
-    let avg_reprojection_error_px = (total_sq / total_n as f64).sqrt();
+        .ok_or_else(|| anyhow!("no lens model could be solved on the views: {}", describe_trials(&trials)))?;
+    let (model, Evaluated { all: chosen, .. }) = solved.swap_remove(chosen);
+    let errors = chosen.view_errors(&object, &all);
+    let per_view: Vec<(PathBuf, f64)> = views.iter().zip(&errors).map(|(v, e)| (v.path.clone(), (e / object.len() as f64).sqrt())).collect();
+    let avg_reprojection_error_px = (errors.iter().sum::<f64>() / (errors.len() * object.len()) as f64).sqrt();
     // Corners found to a fraction of a pixel fit one camera to a fraction of a pixel: views that
     // do not are not a calibration to localise with.
+    let held_out_px = trials.iter().flatten().find(|t| t.model == model).and_then(|t| t.held_out_px);
     if avg_reprojection_error_px > MAX_REPROJECTION_ERROR_PX {
         let (worst, e) = per_view.iter().max_by(|a, b| a.1.total_cmp(&b.1)).expect("at least 3 views");
         bail!(
-            "the views do not fit one camera: reprojection error {avg_reprojection_error_px:.2} px over {} views (at most {MAX_REPROJECTION_ERROR_PX} px; worst {} at {e:.2} px)",
+            "the views do not fit one camera: reprojection error {avg_reprojection_error_px:.2} px over {} views under the {} model (at most {MAX_REPROJECTION_ERROR_PX} px; worst {} at {e:.2} px; models tried: {}). {}",
             per_view.len(),
-            worst.display()
+            model.name(),
+            worst.display(),
+            describe_trials(&trials),
+            advice(&views, images, lens)
         );
     }
-    Ok(Calibration {
-        camera,
-        avg_reprojection_error_px,
-        per_view_px: per_view,
-        rejected,
-        extrinsics,
-    })
+    // A camera the views fit but that does not predict the views left out of its solve is
+    // not pinned down by them (the focal length traded against the boards' distance, or the
+    // distortion against what the boards did not reach).
+    if let Some(held) = held_out_px.filter(|&h| h > MAX_REPROJECTION_ERROR_PX) {
+        bail!(
+            "the views do not pin the camera down: it fits them to {avg_reprojection_error_px:.2} px under the {} model, but the views left out of each solve to {held:.2} px (at most {MAX_REPROJECTION_ERROR_PX} px; models tried: {}). {}",
+            model.name(),
+            describe_trials(&trials),
+            advice(&views, images, lens).replace("To calibrate: ", "To calibrate: tilt the board more (30-45 degrees) and bring it closer, so the views tell the focal length from the board's distance; ").replace("Retake the worst views, with the board still, sharp and evenly lit.", "To calibrate: tilt the board more (30-45 degrees) and bring it closer, so the views tell the focal length from the board's distance.")
+        );
+    }
+    let extrinsics = chosen
+        .camera_from_board
+        .iter()
+        .map(|p| {
+            let (r, t) = (p.rvec(), p.translation);
+            [r.x, r.y, r.z, t.x, t.y, t.z]
+        })
+        .collect();
+    Ok(Calibration { camera: chosen.camera, avg_reprojection_error_px, per_view_px: per_view, rejected, extrinsics, trials })
+}
+
+/// `standard 2.17 px held out (2.10 fit), ...`.
+pub fn describe_trials(trials: &[Result<ModelTrial, (LensModel, String)>]) -> String {
+    trials
+        .iter()
+        .map(|t| match t {
+            Ok(t) => match t.held_out_px {
+                Some(h) => format!("{} {h:.3} px held out ({:.3} px fit)", t.model.name(), t.fit_px),
+                None => format!("{} {:.3} px fit", t.model.name(), t.fit_px),
+            },
+            Err((model, e)) => format!("{} not solved ({e})", model.name()),
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// What to change when the views do not calibrate: the image's corners the board never
+/// reached, compressed views, too few views, and the lens models not tried.
+fn advice(views: &[View], images: &[PathBuf], lens: Option<LensModel>) -> String {
+    let size = views[0].size;
+    let (w, h) = (f64::from(size.width), f64::from(size.height));
+    // The image's corner regions: the outer fifth of each side.
+    let reached = |right: bool, bottom: bool| {
+        views.iter().any(|v| {
+            v.corners.iter().any(|c| {
+                let (x, y) = (f64::from(c.x) / w, f64::from(c.y) / h);
+                (if right { x > 0.8 } else { x < 0.2 }) && (if bottom { y > 0.8 } else { y < 0.2 })
+            })
+        })
+    };
+    let mut advice = Vec::new();
+    let missing: Vec<&str> = [(false, false, "top-left"), (true, false, "top-right"), (false, true, "bottom-left"), (true, true, "bottom-right")]
+        .into_iter()
+        .filter(|(r, b, _)| !reached(*r, *b))
+        .map(|(_, _, name)| name)
+        .collect();
+    if !missing.is_empty() {
+        advice.push(format!(
+            "take views with the board near the image's {} corner{} (no board corner reaches the outer fifth there; a wide lens's distortion is strongest in the corners)",
+            missing.join(", "),
+            if missing.len() > 1 { "s" } else { "" }
+        ));
+    }
+    let jpeg = images
+        .iter()
+        .filter(|p| std::fs::read(p).is_ok_and(|b| b.starts_with(&[0xFF, 0xD8, 0xFF])))
+        .count();
+    if jpeg > 0 {
+        advice.push(format!("save the views without compression (PNG, or the camera's raw frames): {jpeg} of {} are JPEG, whose blocks move the corners", images.len()));
+    }
+    if views.len() < 15 {
+        advice.push(format!("take more views (15-25): the board was found in {}", views.len()));
+    }
+    if lens.is_some() {
+        advice.push("leave out --lens, so the model the views support is chosen".into());
+    }
+    if advice.is_empty() {
+        "Retake the worst views, with the board still, sharp and evenly lit.".into()
+    } else {
+        format!("To calibrate: {}.", advice.join("; "))
+    }
+}
+
+/// OpenCV's calibration flags of the model (`cv::fisheye`'s for the fisheye).
+fn calibration_flags(model: LensModel, fix_aspect_ratio: bool) -> i32 {
+    let aspect = if fix_aspect_ratio { calib3d::CALIB_FIX_ASPECT_RATIO } else { 0 };
+    match model {
+        LensModel::Standard => aspect,
+        LensModel::Rational => aspect | calib3d::CALIB_RATIONAL_MODEL,
+        LensModel::ThinPrism => aspect | calib3d::CALIB_RATIONAL_MODEL | calib3d::CALIB_THIN_PRISM_MODEL,
+        LensModel::Fisheye => calib3d::Fisheye_CALIB_RECOMPUTE_EXTRINSIC | calib3d::Fisheye_CALIB_FIX_SKEW,
+    }
 }
 
 /// The camera file OpenCV's sample writes (and `CameraModel::load` reads).
@@ -324,8 +633,9 @@ pub fn calibration_yaml(c: &Calibration, board: Board, square: f64, fix_aspect_r
         ("board_width", board.cols.to_string()),
         ("board_height", board.rows.to_string()),
         ("square_size", format!("{square:.16e}")),
-        ("flags", if fix_aspect_ratio { "2".to_owned() } else { "0".to_owned() }),
+        ("flags", calibration_flags(c.camera.distortion.model(), fix_aspect_ratio).to_string()),
         ("avg_reprojection_error", format!("{:.16e}", c.avg_reprojection_error_px)),
+        ("lens_models_tried", format!("\"{}\"", describe_trials(&c.trials).replace(['"', '\\'], "'"))),
     ];
     if fix_aspect_ratio {
         extra.push(("aspectRatio", "1.".into()));
@@ -336,4 +646,78 @@ pub fn calibration_yaml(c: &Calibration, board: Board, square: f64, fix_aspect_r
     let flat: Vec<f64> = c.extrinsics.iter().flatten().copied().collect();
     text += &sgloc_geometry::camera::yaml::opencv_matrix("extrinsic_parameters", c.extrinsics.len(), 6, &flat);
     text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sgloc_geometry::{Fisheye, Polynomial};
+
+    fn k_mat(c: &CameraModel) -> Mat {
+        Mat::from_slice_2d(&[[c.fx, c.skew, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]]).unwrap()
+    }
+
+    /// sgloc's projection of each model is OpenCV's (`projectPoints`, `fisheye::projectPoints`),
+    /// so a camera file OpenCV wrote reads as the camera it calibrated.
+    #[test]
+    fn every_model_projects_as_opencv_does() {
+        let prism = Polynomial { k1: -0.3, k2: 0.09, p1: 0.001, p2: -0.0007, k3: -0.01, k4: 0.02, k5: -0.003, k6: 0.001, s1: 0.002, s2: -0.0004, s3: -0.0015, s4: 0.0003 };
+        let fisheye = Fisheye { k1: 0.03, k2: -0.01, k3: 0.002, k4: -0.0004 };
+        let points: Vec<Point3f> = (0..60).map(|i| {
+            let (a, b) = ((i as f32 * 0.37).sin(), (i as f32 * 0.53).cos());
+            Point3f::new(1.4 * a, 0.9 * b, 1.0 + 0.02 * i as f32)
+        }).collect();
+        for distortion in [Distortion::Polynomial(prism), Distortion::Fisheye(fisheye)] {
+            let camera = CameraModel { skew: 0.0, ..CameraModel::new(900.0, 901.0, 960.5, 540.2, distortion, 1920, 1080) };
+            let (r, t) = (Mat::from_slice(&[0.0f64, 0.0, 0.0]).unwrap(), Mat::from_slice(&[0.0f64, 0.0, 0.0]).unwrap());
+            let coefficients = distortion.to_vec();
+            let d = Mat::from_slice(&coefficients).unwrap();
+            let mut projected = Vector::<Point2f>::new();
+            let object = Vector::<Point3f>::from_slice(&points);
+            match distortion.model() {
+                LensModel::Fisheye => calib3d::fisheye_project_points_vec_def(&object, &mut projected, &r, &t, &k_mat(&camera), &d).unwrap(),
+                _ => calib3d::project_points_def(&object, &r, &t, &k_mat(&camera), &d, &mut projected).unwrap(),
+            }
+            for (p, q) in points.iter().zip(projected.iter()) {
+                let ours = camera.project(&Vector3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z))).unwrap();
+                // OpenCV projects in double and hands back float: within float's rounding.
+                assert!((ours.x - f64::from(q.x)).abs() < 2e-3 && (ours.y - f64::from(q.y)).abs() < 2e-3, "{:?}: {ours} vs {q:?}", distortion.model());
+            }
+        }
+    }
+
+    fn view(name: &str, corners: &[(f32, f32)]) -> View {
+        View { path: PathBuf::from(name), size: Size::new(1000, 800), corners: corners.iter().map(|&(x, y)| Point2f::new(x, y)).collect() }
+    }
+
+    /// A refusal says what to change: the image corners no board reached, compressed views,
+    /// too few views.
+    #[test]
+    fn a_refusal_says_what_to_change() {
+        let dir = std::env::temp_dir().join(format!("sgloc-advice-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let jpeg = dir.join("a.jpg");
+        std::fs::write(&jpeg, [0xFF, 0xD8, 0xFF, 0xE0, 0, 0]).unwrap();
+        let png = dir.join("b.png");
+        std::fs::write(&png, [0x89, b'P', b'N', b'G']).unwrap();
+        // Boards in the middle and in the top-left corner only.
+        let views = [view("a.jpg", &[(400.0, 300.0), (600.0, 500.0)]), view("b.png", &[(50.0, 40.0), (300.0, 200.0)])];
+        let advice = advice(&views, &[jpeg, png], None);
+        assert!(advice.contains("top-right, bottom-left, bottom-right corners") && !advice.contains("top-left"), "{advice}");
+        assert!(advice.contains("1 of 2 are JPEG"), "{advice}");
+        assert!(advice.contains("more views (15-25): the board was found in 2"), "{advice}");
+        let covered: Vec<View> = (0..16).map(|k| view("v", &[(20.0 + 960.0 * (k % 2) as f32, 20.0 + 760.0 * (k / 2 % 2) as f32)])).collect();
+        let advice = super::advice(&covered, &[], Some(LensModel::Standard));
+        assert!(advice.contains("leave out --lens") && !advice.contains("corner"), "{advice}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_sub_pixel_window_stays_short_of_the_next_corner() {
+        let board = Board { cols: 3, rows: 2 };
+        let grid = |pitch: f32| -> Vector<Point2f> { (0..6).map(|i| Point2f::new(100.0 + pitch * (i % 3) as f32, 100.0 + pitch * (i / 3) as f32)).collect() };
+        assert_eq!(sub_pixel_half_window(&grid(40.0), board), 11);
+        assert_eq!(sub_pixel_half_window(&grid(16.0), board), 7);
+        assert_eq!(sub_pixel_half_window(&grid(4.0), board), 3);
+    }
 }

@@ -42,7 +42,7 @@ pub struct ErrorStats {
 }
 
 impl ErrorStats {
-    fn of(mut errors: Vec<f64>) -> Self {
+    pub fn of(mut errors: Vec<f64>) -> Self {
         errors.sort_by(f64::total_cmp);
         let at = |q: f64| {
             if errors.is_empty() {
@@ -108,10 +108,7 @@ fn errors(a: &[[f64; 2]; 4], truth: &[[f64; 2]; 4]) -> [f64; 4] {
 
 pub fn run(options: &CornerOptions) -> Result<CornerReport> {
     let f = f64::from(options.width_px) / 2.0 / (options.hfov_deg.to_radians() / 2.0).tan();
-    let distortion = Distortion {
-        k1: options.k1,
-        ..Distortion::default()
-    };
+    let distortion = Distortion::Polynomial(sgloc_geometry::Polynomial { k1: options.k1, ..Default::default() });
     let camera = CameraModel::new(
         f,
         f,

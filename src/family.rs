@@ -131,6 +131,20 @@ pub struct CameraRanges {
     /// its own, so a family without it draws the scenes it drew before.
     #[serde(default)]
     pub roll_deg: Option<Range>,
+    /// Fisheye lenses (`cv::fisheye`'s projection) on a share of the scenes, in place of the
+    /// standard lens drawn above (unset: none). Drawn from a stream of their own.
+    #[serde(default)]
+    pub fisheye: Option<FisheyeRanges>,
+}
+
+/// A fisheye lens: its field across the image's centre row and its first two coefficients.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FisheyeRanges {
+    pub share: f64,
+    pub hfov_deg: Range,
+    pub k1: Range,
+    pub k2: Range,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -243,6 +257,16 @@ impl Family {
         }
         if self.sheet.stay_cells[0] < 0.0 {
             bail!("field `sheet.stay_cells`: a number of cells, at least 0, got {:?}", self.sheet.stay_cells);
+        }
+        if let Some(f) = &self.camera.fisheye {
+            for (field, [lo, hi]) in [("camera.fisheye.hfov_deg", f.hfov_deg), ("camera.fisheye.k1", f.k1), ("camera.fisheye.k2", f.k2)] {
+                if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                    bail!("field `{field}`: [low, high] with low <= high, got [{lo}, {hi}]");
+                }
+            }
+            if !((0.0..=1.0).contains(&f.share) && f.hfov_deg[0] >= 10.0 && f.hfov_deg[1] <= 150.0) {
+                bail!("field `camera.fisheye`: a share in 0..=1 and fields of 10-150 degrees, got share {} and {:?}", f.share, f.hfov_deg);
+            }
         }
         if self.camera.resolutions.is_empty() {
             bail!("field `camera.resolutions`: at least one [width, height]");
@@ -413,6 +437,35 @@ impl Family {
             }
             None => camera,
         };
+        // The image's half width over the focal length (tan of the half field for a standard
+        // lens, θd of it for a fisheye).
+        let (camera, hfov, lens, half_width_over_f) = match c.fisheye {
+            Some(f) => {
+                let mut lens_rng = Rng::new(self.seed, &format!("{}/{index}/lens", self.name));
+                if lens_rng.uniform() < f.share {
+                    let hfov = uniform(&mut lens_rng, f.hfov_deg);
+                    let (k1, k2) = (uniform(&mut lens_rng, f.k1), uniform(&mut lens_rng, f.k2));
+                    let camera = camera
+                        .lines()
+                        .map(|l| {
+                            if l.starts_with("hfov_deg = ") {
+                                format!("lens = \"fisheye\"\nhfov_deg = {hfov:.3}")
+                            } else if l.starts_with("distortion = ") {
+                                format!("distortion = [{k1:.5}, {k2:.5}, 0.0, 0.0]")
+                            } else {
+                                l.to_owned()
+                            }
+                        })
+                        .map(|l| l + "\n")
+                        .collect::<String>();
+                    let theta: f64 = (hfov / 2.0).to_radians();
+                    (camera, hfov, "fisheye ", theta * (1.0 + k1 * theta.powi(2) + k2 * theta.powi(4)))
+                } else {
+                    (camera, hfov, "", (hfov / 2.0).to_radians().tan())
+                }
+            }
+            None => (camera, hfov, "", (hfov / 2.0).to_radians().tan()),
+        };
         let r = &self.render;
         let lamp_heading = rng.uniform() * std::f64::consts::TAU;
         let lamp = uniform(rng, r.lamp_offset_mm);
@@ -498,11 +551,12 @@ impl Family {
             (String::new(), String::new())
         };
         let seed = self.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(index));
-        // A narrow lens sees the calibration board from farther away: as far as it fills the
-        // image as much as at the default lens's 450-750 mm (a lens of 70 degrees or more
-        // takes the default).
-        let calibration = if hfov < 70.0 {
-            let farther = (89.0f64 / 2.0).to_radians().tan() / (hfov / 2.0).to_radians().tan();
+        // A narrow lens sees the calibration board from farther away, a lens wider than 95
+        // degrees from closer (its squares in the image's corners too small otherwise): as far
+        // as it fills the image as much as at the default lens's 450-750 mm (a lens of 70-95
+        // degrees takes the default).
+        let calibration = if !(70.0..=95.0).contains(&hfov) {
+            let farther = (89.0f64 / 2.0).to_radians().tan() / half_width_over_f;
             format!("[calibration]\ndistance_mm = [{:.0}, {:.0}]\n\n", 450.0 * farther, 750.0 * farther)
         } else {
             String::new()
@@ -527,7 +581,7 @@ impl Family {
         };
         let smallest = install.markers.iter().map(side).fold(f64::MAX, f64::min);
         let summary = format!(
-            "{}{width}x{height}, hfov {hfov:.0} deg, camera {off:.0} mm off the path and {:.0} mm below, markers {smallest:.0} px, \
+            "{}{width}x{height}, {lens}hfov {hfov:.0} deg, camera {off:.0} mm off the path and {:.0} mm below, markers {smallest:.0} px, \
              {cycles} cycles, install claw 3 at [{row}, {col}], jpeg {jpeg}, {plugged} tubes plugged{}, faults [{}]{surface_summary}",
             layout.map_or(String::new(), |l| format!("{}: ", l.name)),
             -position[2],
@@ -626,6 +680,44 @@ mod tests {
         let without_roll: String = b.lines().filter(|l| !l.starts_with("roll_deg")).map(|l| format!("{l}\n")).collect();
         assert_eq!(without_roll.trim_end(), a.trim_end());
         assert_ne!(a, b);
+    }
+
+    /// The envelope family mounts fisheye lenses on about its share of scenes (the simulator
+    /// takes them), drawn from a stream of their own: without them the same scenes are drawn,
+    /// their lens aside (its field, coefficients and the calibration distance it sets).
+    #[test]
+    fn the_envelope_family_mounts_fisheyes_and_the_rest_of_a_scene_is_as_drawn_without() {
+        let dir = std::env::temp_dir().join(format!("sgloc-family-fisheye-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let text = include_str!("../scenarios/envelope.toml");
+        let with = dir.join("envelope.toml");
+        std::fs::write(&with, text).unwrap();
+        let without = dir.join("envelope-no-fisheye.toml");
+        std::fs::write(&without, text.replace("[camera.fisheye]\nshare = 0.25", "[camera.fisheye]\nshare = 0.0")).unwrap();
+        assert_ne!(std::fs::read_to_string(&without).unwrap(), text);
+        let (with, without) = (Family::load(&with).unwrap(), Family::load(&without).unwrap());
+        let (mut fisheyes, mut compared) = (0, 0);
+        for k in 0..12 {
+            let a = std::fs::read_to_string(with.draw(k, &dir.join("a")).unwrap().path).unwrap();
+            let b = std::fs::read_to_string(without.draw(k, &dir.join("b")).unwrap().path).unwrap();
+            assert!(!b.contains("fisheye"), "scene {k}");
+            if !a.contains("lens = \"fisheye\"") {
+                assert_eq!(a, b, "scene {k}");
+                continue;
+            }
+            fisheyes += 1;
+            // A draw the lens made impossible (a standard lens that folds, markers out of a
+            // narrower field) is drawn again: then the scenes differ from that attempt on.
+            let attempt = |t: &str| t.split("drawn at attempt ").nth(1).and_then(|r| r.split(':').next()).map(str::to_owned);
+            if attempt(&a) != attempt(&b) {
+                continue;
+            }
+            compared += 1;
+            let lens_lines = |l: &&str| ["#", "lens = ", "hfov_deg = ", "distortion = ", "[calibration]", "distance_mm = "].iter().any(|p| l.starts_with(p)) || l.is_empty();
+            let (a, b): (Vec<&str>, Vec<&str>) = (a.lines().filter(|l| !lens_lines(l)).collect(), b.lines().filter(|l| !lens_lines(l)).collect());
+            assert_eq!(a, b, "scene {k}: more than the lens differs");
+        }
+        assert!((1..=7).contains(&fisheyes) && compared >= 1, "{fisheyes} fisheyes in 12 scenes at a share of 0.25, {compared} drawn at the same attempt");
     }
 
     /// The sheet family draws what a real sheet shows on about the share asked, each knob in

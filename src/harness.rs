@@ -142,15 +142,25 @@ pub fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBu
     let spec = cached.sim.scenario().calibration.clone();
     let path = out.join(format!("camera-seed{seed}.yml"));
     // The calibration of a session's views is kept beside them in the render cache (it is a
-    // function of those images and the search recipe, `v3` since the sector-based search at 960 px first):
+    // function of those images and the search recipe, `v4` since the lens model is chosen by held-out views):
     // a repeated eval does not search the boards again.
-    let kept = cached.dir.join("calibration-zhang-opencv-v3.yml");
+    let kept = cached.dir.join(format!("calibration-zhang-opencv-v4-views{}.yml", sgloc_sim::CALIBRATION_VERSION));
     if let Ok(text) = std::fs::read(&kept) {
         std::fs::write(&path, text)?;
         return Ok(path);
     }
-    let dir = out.join(format!("calibration-seed{seed}"));
-    std::fs::create_dir_all(&dir)?;
+    let (c, board) = calibrate_views(&cached, &out.join(format!("calibration-seed{seed}")))?;
+    let yaml = crate::chessboard::calibration_yaml(&c, board, spec.square_mm, false);
+    std::fs::write(&path, &yaml)?;
+    let _ = sgloc_sim::dataset::write_atomic(&kept, yaml.as_bytes());
+    Ok(path)
+}
+
+/// `sgloc calibrate-intrinsics`'s calibration of a session's chessboard views, the views
+/// written under `dir` for its reading and removed after.
+pub fn calibrate_views(cached: &sgloc_sim::dataset::CachedSession, dir: &Path) -> Result<(crate::chessboard::Calibration, crate::chessboard::Board)> {
+    let spec = cached.sim.scenario().calibration.clone();
+    std::fs::create_dir_all(dir)?;
     let mut images = Vec::new();
     for k in 0..spec.views {
         let path = dir.join(format!("{k:02}.pgm"));
@@ -158,14 +168,10 @@ pub fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBu
         images.push(path);
     }
     let board = crate::chessboard::Board { cols: spec.inner_corners[0] as i32, rows: spec.inner_corners[1] as i32 };
-    let c = crate::chessboard::calibrate(board, spec.square_mm, false, &images, None);
+    let c = crate::chessboard::calibrate(board, spec.square_mm, false, None, &images, None);
     // The views' files were only for the calibration's reading (the cache keeps the views).
-    let _ = std::fs::remove_dir_all(&dir);
-    let c = c?;
-    let yaml = crate::chessboard::calibration_yaml(&c, board, spec.square_mm, false);
-    std::fs::write(&path, &yaml)?;
-    let _ = sgloc_sim::dataset::write_atomic(&kept, yaml.as_bytes());
-    Ok(path)
+    let _ = std::fs::remove_dir_all(dir);
+    Ok((c?, board))
 }
 
 /// Runs `reference/paper_method.py` on the session of `scenario`, written as a dataset under

@@ -10,6 +10,7 @@ mod family;
 mod harness;
 mod install_trial;
 mod launcher;
+mod lenses;
 mod progress;
 mod report;
 mod serve_rtsp;
@@ -87,6 +88,10 @@ enum Commands {
         /// Keep fx/fy at 1 (OpenCV's CALIB_FIX_ASPECT_RATIO).
         #[arg(long)]
         fix_aspect_ratio: bool,
+        /// The lens model: standard, rational, thin_prism or fisheye. Unset: the one the views
+        /// support best, by the reprojection of views held out of the calibration.
+        #[arg(long, value_parser = |s: &str| sgloc_geometry::LensModel::parse(s).map_err(|e| e.to_string()))]
+        lens: Option<sgloc_geometry::LensModel>,
         /// Output camera file (OpenCV FileStorage YAML).
         #[arg(short, long)]
         output: PathBuf,
@@ -329,6 +334,23 @@ enum Commands {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// How a family's lenses calibrate: each scene's chessboard views rendered and calibrated
+    /// as a campaign calibrates them (the lens model chosen by held-out views), scored against
+    /// the true camera over the whole image.
+    Lenses {
+        /// The family whose scenes' lenses are calibrated.
+        #[arg(long, default_value = "scenarios/envelope.toml")]
+        family: PathBuf,
+        /// The first scene's index.
+        #[arg(long, default_value_t = 0)]
+        first: u32,
+        /// How many scenes' lenses.
+        #[arg(long, default_value_t = 24)]
+        lenses: u32,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     /// The session's report in RUN/report/: the tube-sheet map (PNG), the cycles and the
     /// tubes the probe guides faced (CSV), and one HTML page with the run's figures.
@@ -512,9 +534,9 @@ fn real_main() -> Result<ExitCode> {
             serve_rtsp::serve(&serve_rtsp::ServeOptions { scenario, port, address, gop, bitrate_kbps, clock, resume })?;
             Ok(ExitCode::SUCCESS)
         }
-        Commands::CalibrateIntrinsics { chessboard: board, square, fix_aspect_ratio, output, corners, images } => {
+        Commands::CalibrateIntrinsics { chessboard: board, square, fix_aspect_ratio, lens, output, corners, images } => {
             let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;
-            let c = chessboard::calibrate(board, square, fix_aspect_ratio, &images, corners.as_ref())?;
+            let c = chessboard::calibrate(board, square, fix_aspect_ratio, lens, &images, corners.as_ref())?;
             for path in &c.rejected {
                 eprintln!("rejected: {}: chessboard {}x{} not found", path.display(), board.cols, board.rows);
             }
@@ -523,11 +545,17 @@ fn real_main() -> Result<ExitCode> {
             }
             let k = &c.camera;
             println!("fx {:.12} fy {:.12} cx {:.12} cy {:.12}", k.fx, k.fy, k.cx, k.cy);
+            println!("lens_model {}", k.distortion.model().name());
+            println!("models_tried {}", chessboard::describe_trials(&c.trials));
             println!("distortion {:?}", k.distortion.to_vec());
             println!("avg_reprojection_error_px {:.12}", c.avg_reprojection_error_px);
             std::fs::write(&output, chessboard::calibration_yaml(&c, board, square, fix_aspect_ratio))
                 .with_context(|| format!("cannot write {}", output.display()))?;
             println!("written: {}", output.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Commands::Lenses { family, first, lenses, json } => {
+            lenses::print(&lenses::run(&lenses::LensOptions { family, first, lenses, json })?);
             Ok(ExitCode::SUCCESS)
         }
         Commands::Corners { views, seed, sides, max_obliquity, resolution, hfov, k1, no_lens, json } => {

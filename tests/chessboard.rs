@@ -191,6 +191,9 @@ fn views_that_fit_no_camera_are_refused_naming_the_worst() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(!output.status.success(), "a calibration was given out: {stderr}");
     assert!(stderr.contains("do not fit one camera") && stderr.contains(&name), "{stderr}");
+    // It names the models tried and what to change (OpenCV's left set is 13 JPEG views).
+    assert!(stderr.contains("models tried: standard") && stderr.contains("rational"), "{stderr}");
+    assert!(stderr.contains("To calibrate:") && stderr.contains("13 of 13 are JPEG") && stderr.contains("more views"), "{stderr}");
     assert!(!out.exists(), "{} was written", out.display());
     let _ = std::fs::remove_file(&corners);
 }

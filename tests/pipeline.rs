@@ -648,7 +648,7 @@ fn large_frame(dir: &Path) -> PathBuf {
     use opencv::core::{Mat, Scalar, Size, Vector, BORDER_CONSTANT};
     use opencv::prelude::*;
     use opencv::{imgcodecs, imgproc};
-    let photo = imgcodecs::imread(&format!("{REPO}/tests/data/aruco/singlemarkersoriginal.jpg"), imgcodecs::IMREAD_GRAYSCALE).unwrap();
+    let photo = imgcodecs::imread(format!("{REPO}/tests/data/aruco/singlemarkersoriginal.jpg"), imgcodecs::IMREAD_GRAYSCALE).unwrap();
     let mut scaled = Mat::default();
     imgproc::resize(&photo, &mut scaled, Size::new(1920, 1440), 0.0, 0.0, imgproc::INTER_LINEAR).unwrap();
     let mut frame = Mat::default();

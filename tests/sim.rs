@@ -96,7 +96,7 @@ fn yaml_matrix(text: &str, key: &str) -> Vec<f64> {
 fn calibration_views_recover_the_true_intrinsics() {
     let dir = scratch("it", "calibration");
     let scenario = dir.join("calib.toml");
-    std::fs::write(&scenario, "name = \"calib-test\"\n[[path]]\ncols = 4\n").unwrap();
+    std::fs::write(&scenario, "name = \"calib-test\"\n[calibration]\nviews = 15\n[[path]]\ncols = 4\n").unwrap();
     sim(&scenario, &dir.join("ds"));
     let ds = dir.join("ds");
     let mut views: Vec<PathBuf> = std::fs::read_dir(ds.join("calibration")).unwrap().map(|e| e.unwrap().path()).collect();
@@ -138,6 +138,64 @@ fn calibration_views_recover_the_true_intrinsics() {
     let rms = value("avg_reprojection_error_px");
     eprintln!("reprojection RMS {rms:.4} px");
     assert!(rms < 0.3, "{rms}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `sgloc calibrate-intrinsics` on the views of a lens a plant would mount picks the model the
+/// views support by the views it holds out, and writes it where OpenCV and sgloc read it: a
+/// common wide CCTV lens (98 degrees, k1 -0.26, JPEG views) is a pinhole model's; a
+/// 140-degree fisheye, which the standard model fits on the views it was solved on but fails
+/// to predict on the others, is calibrated as a fisheye.
+#[test]
+fn each_lens_is_calibrated_under_the_model_its_views_support() {
+    use sgloc_geometry::LensModel;
+    let dir = scratch("it", "lenses");
+    let lenses = [
+        ("cctv", "hfov_deg = 98.0\ndistortion = [-0.26, 0.05, 0.0004, -0.0003, 0.0]\n[render]\njpeg_quality = 80\n", &["standard", "rational", "thin_prism"][..]),
+        ("fisheye", "lens = \"fisheye\"\nhfov_deg = 140.0\ndistortion = [0.03, -0.01, 0.0, 0.0]\n", &["fisheye"][..]),
+    ];
+    for (name, lens, models) in lenses {
+        let scenario = dir.join(format!("{name}.toml"));
+        std::fs::write(&scenario, format!("name = \"lens-{name}\"\n[camera]\nwidth_px = 1280\nheight_px = 720\nprincipal_offset_px = [6.0, -4.0]\n{lens}[[path]]\ncols = 2\n")).unwrap();
+        let ds = dir.join(format!("ds-{name}"));
+        sim(&scenario, &ds);
+        let mut views: Vec<PathBuf> = std::fs::read_dir(ds.join("calibration")).unwrap().map(|e| e.unwrap().path()).collect();
+        views.sort();
+        let file = dir.join(format!("{name}.yml"));
+        let out = Command::new(exe("sgloc")).args(["calibrate-intrinsics", "--chessboard", "9x6", "--square", "25", "-o"]).arg(&file).args(&views).output().unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{name}: {stdout}{}", String::from_utf8_lossy(&out.stderr));
+        let line = |key: &str| stdout.lines().find_map(|l| l.strip_prefix(key)).unwrap_or_else(|| panic!("{key}: {stdout}")).trim().to_owned();
+        eprintln!("{name}: {} ({})", line("lens_model"), line("models_tried"));
+        assert!(models.contains(&line("lens_model").as_str()), "{name}: {stdout}");
+        let rms: f64 = line("avg_reprojection_error_px").parse().unwrap();
+        assert!(rms < 0.3, "{name}: {rms} px");
+        let ours = sgloc_geometry::CameraModel::load(&file).unwrap();
+        let truth = sgloc_geometry::CameraModel::load(&ds.join("camera_true.yml")).unwrap();
+        assert_eq!(ours.distortion.model() == LensModel::Fisheye, truth.distortion.model() == LensModel::Fisheye, "{name}");
+        assert!((ours.fx / truth.fx - 1.0).abs() < 0.005 && (ours.cx - truth.cx).abs() < 3.0, "{name}: {ours:?} vs {truth:?}");
+        // Across the image the calibrated camera images the true camera's rays to within 2 px
+        // (measured: the CCTV lens to 0.8 px, the fisheye to 1.6 px three quarters across; the
+        // image's far corners, past the boards, are `sgloc lenses`'s to measure).
+        for (u, v) in [(0.125, 0.125), (0.5, 0.5), (0.875, 0.2), (0.3, 0.85)] {
+            let px = nalgebra::Point2::new(u * 1280.0, v * 720.0);
+            let back = ours.project(&truth.back_project(&px).unwrap()).unwrap();
+            eprintln!("{name}: {px} comes back {:.2} px off", (back - px).norm());
+            assert!((back - px).norm() < 2.0, "{name}: {px} comes back at {back}");
+        }
+        if name == "fisheye" {
+            // The standard model does not predict the views it left out: at half the fisheye's
+            // accuracy at best, or its fold's camera cannot image them at all.
+            let held = |model: &str| -> Option<f64> {
+                let tried = line("models_tried");
+                let at = tried.find(&format!("{model} ")).unwrap_or_else(|| panic!("{tried}"));
+                tried[at + model.len() + 1..].split_whitespace().next().unwrap().parse().ok()
+            };
+            let fisheye = held("fisheye").unwrap();
+            assert!(held("standard").is_none_or(|standard| standard > 2.0 * fisheye), "{}", line("models_tried"));
+            assert!(std::fs::read_to_string(&file).unwrap().contains("distortion_model: equidistant"));
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -18,7 +18,7 @@ fn camera() -> CameraModel {
         1400.0,
         960.0,
         540.0,
-        Distortion { k1: -0.1, k2: 0.03, p1: 0.0005, p2: -0.0003, k3: 0.0, ..Default::default() },
+        Distortion::Polynomial(sgloc_geometry::Polynomial { k1: -0.1, k2: 0.03, p1: 0.0005, p2: -0.0003, k3: 0.0, ..Default::default() }),
         1920,
         1080,
     )

@@ -19,7 +19,7 @@ pub mod registration;
 pub mod site;
 pub mod tubesheet;
 
-pub use camera::{CameraModel, Distortion};
+pub use camera::{CameraModel, Distortion, Fisheye, LensModel, Polynomial};
 pub use pose::{solve_pnp, PnpOptions, Pose, PoseSolution};
 pub use tubesheet::{Snap, TubeId, TubeSheet};
 

@@ -440,7 +440,7 @@ pub(crate) mod tests {
             1195.0,
             960.0,
             540.0,
-            Distortion { k1: -0.12, k2: 0.05, p1: 0.001, p2: -0.0005, k3: -0.01, ..Default::default() },
+            Distortion::Polynomial(crate::Polynomial { k1: -0.12, k2: 0.05, p1: 0.001, p2: -0.0005, k3: -0.01, ..Default::default() }),
             1920,
             1080,
         )

@@ -33,7 +33,7 @@ use sgloc_geometry::pose::Pose;
 pub const RENDER_VERSION: u32 = 5;
 
 /// The same for the calibration views (cached apart, so a change to them keeps the frames).
-pub const CALIBRATION_VERSION: u32 = 3;
+pub const CALIBRATION_VERSION: u32 = 6;
 
 /// A planned session ready to render.
 pub struct Simulator {
@@ -323,31 +323,39 @@ fn board_pose(
     k: u32,
 ) -> Result<(Point3<f64>, Vector3<f64>, Vector3<f64>)> {
     const SPOTS: [(f64, f64); 9] =
-        [(0.0, 0.0), (-0.62, -0.55), (0.62, -0.55), (0.62, 0.55), (-0.62, 0.55), (0.0, -0.6), (0.0, 0.6), (-0.65, 0.0), (0.65, 0.0)];
+        [(0.0, 0.0), (-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (0.0, -1.0), (0.0, 1.0), (-1.0, 0.0), (1.0, 0.0)];
     let (sx, sy) = SPOTS[k as usize % SPOTS.len()];
     let round = k as usize / SPOTS.len();
     let t = (k as f64 * 0.618_034).fract();
     let distance = spec.distance_mm[0] + (spec.distance_mm[1] - spec.distance_mm[0]) * t;
-    let tilt_x = [0.35, -0.3, 0.2][(k as usize + round) % 3] * if sy > 0.0 { -1.0 } else { 1.0 };
-    let tilt_y = [-0.3, 0.35, 0.15][(k as usize + 2 * round) % 3] * if sx > 0.0 { -1.0 } else { 1.0 };
+    // Tilted by up to 35 degrees: foreshortening is what separates the focal length from the
+    // board's distance (boards tilted 20 degrees at most left a wide lens's fx 0.2-2 % off).
+    let tilt_x = [0.6, -0.5, 0.35][(k as usize + round) % 3] * if sy > 0.0 { -1.0 } else { 1.0 };
+    let tilt_y = [-0.5, 0.6, 0.25][(k as usize + 2 * round) % 3] * if sx > 0.0 { -1.0 } else { 1.0 };
     let roll = [0.0, 0.15, -0.1, 0.3][k as usize % 4];
-    // Towards the image's corners the wide lens already foreshortens the board: tilt it less,
-    // so OpenCV's search still finds it.
+    // Towards the image's corners the wide lens already shrinks the board: tilt it less, so
+    // OpenCV's search still finds it.
     let gentle = if sx != 0.0 && sy != 0.0 { 0.5 } else { 1.0 };
     let (tilt_x, tilt_y) = (tilt_x * gentle, tilt_y * gentle);
-    let rotation = Rotation3::from_axis_angle(&Vector3::x_axis(), tilt_x)
+    let tilt = Rotation3::from_axis_angle(&Vector3::x_axis(), tilt_x)
         * Rotation3::from_axis_angle(&Vector3::y_axis(), tilt_y)
         * Rotation3::from_axis_angle(&Vector3::z_axis(), roll);
-    // Board x along the image's x, y towards the image's top, facing the camera.
-    let (x, y) = (rotation * Vector3::x(), rotation * -Vector3::y());
     let half = [(spec.inner_corners[0] + 3) as f64 * spec.square_mm / 2.0, (spec.inner_corners[1] + 3) as f64 * spec.square_mm / 2.0];
     let (w, h) = (camera.width_px as f64, camera.height_px as f64);
-    // Pull the board towards the centre until all of it is in the image.
-    for shrink in 0..20 {
-        let scale = 1.0 - 0.05 * shrink as f64;
+    // From the image's corner or edge, pull the board towards the centre until all of it is in
+    // the image: the views reach the image's corners, where a wide lens's distortion is
+    // strongest and a model fitted short of them extrapolates.
+    for shrink in 0..50 {
+        let scale = 1.0 - 0.02 * shrink as f64;
         let px = nalgebra::Point2::new(w / 2.0 + sx * scale * w / 2.0, h / 2.0 + sy * scale * h / 2.0);
         let ray = camera.back_project(&px)?;
         let centre = Point3::from(ray * (distance / ray.z));
+        // Held as an operator holds it: facing the camera along its line of sight, then
+        // tilted (facing the optical axis instead, a wide lens's edge sees it edge-on).
+        let facing = Rotation3::rotation_between(&Vector3::z(), &ray).unwrap_or_else(Rotation3::identity);
+        let rotation = facing * tilt;
+        // Board x along the image's x, y towards the image's top, facing the camera.
+        let (x, y) = (rotation * Vector3::x(), rotation * -Vector3::y());
         let fits = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)].iter().all(|(a, b)| {
             let corner = centre + x * (a * half[0]) + y * (b * half[1]);
             camera.project(&corner.coords).is_ok_and(|p| p.x > 8.0 && p.y > 8.0 && p.x < w - 9.0 && p.y < h - 9.0)

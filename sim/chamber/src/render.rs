@@ -65,11 +65,7 @@ impl RayGrid {
             }
         }
         // The radial distortion must grow past the farthest corner before it turns back.
-        let d = &camera.distortion;
-        let radial = |r: f64| {
-            let r2 = r * r;
-            r * (1.0 + d.k1 * r2 + d.k2 * r2 * r2 + d.k3 * r2 * r2 * r2) / (1.0 + d.k4 * r2 + d.k5 * r2 * r2 + d.k6 * r2 * r2 * r2)
-        };
+        let radial = |r: f64| camera.distortion.radial(r);
         let (step, mut r) = (0.002, 0.0);
         while radial(r) < 1.05 * farthest {
             if radial(r + step) <= radial(r) || r > 20.0 {
@@ -129,7 +125,7 @@ impl RayGrid {
 /// Runs `f(row)` for every row on all cores, in row order.
 pub fn parallel_rows<T: Send>(rows: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
     use rayon::prelude::*;
-    (0..rows).into_par_iter().map(|row| f(row)).collect()
+    (0..rows).into_par_iter().map(&f).collect()
 }
 
 /// The light: a lamp beside the camera, with falloff, plus diffuse light from the chamber.

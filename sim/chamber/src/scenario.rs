@@ -78,12 +78,18 @@ impl Default for Scenario {
 pub struct CameraSpec {
     pub width_px: u32,
     pub height_px: u32,
-    /// Horizontal field of view of the undistorted pinhole: fx = (width/2) / tan(hfov/2).
+    /// The lens's projection: `standard` (a rectilinear lens with OpenCV's polynomial
+    /// distortion) or `fisheye` (`cv::fisheye`'s: the image radius grows with the ray's angle,
+    /// as in the wide lenses of 100 degrees and more).
+    pub lens: Lens,
+    /// Horizontal field of view. Standard lens: of the undistorted pinhole, fx = (width/2) /
+    /// tan(hfov/2). Fisheye: across the image's centre row, fx = (width/2) / θd(hfov/2).
     pub hfov_deg: f64,
     /// Principal point offset from the image centre, px (a real lens is never centred).
     pub principal_offset_px: [f64; 2],
-    /// OpenCV coefficients k1, k2, p1, p2, k3.
-    pub distortion: [f64; 5],
+    /// OpenCV coefficients: standard lens k1, k2, p1, p2, k3 (and k4 k5 k6 for a rational
+    /// lens, s1..s4 for thin prism: 5, 8 or 12 values); fisheye k1..k4.
+    pub distortion: Vec<f64>,
     /// Camera centre in tube-sheet coordinates, mm (z < 0: below the sheet).
     pub position_mm: [f64; 3],
     /// The point on the sheet the optical axis meets at pan = tilt = 0.
@@ -106,7 +112,8 @@ impl Default for CameraSpec {
             height_px: 1440,
             hfov_deg: 89.0,
             principal_offset_px: [3.2, -2.1],
-            distortion: [-0.08, 0.015, 0.0003, -0.0002, 0.0],
+            lens: Lens::Standard,
+            distortion: vec![-0.08, 0.015, 0.0003, -0.0002, 0.0],
             position_mm: [1400.0, 800.0, -1450.0],
             look_at_mm: [1400.0, 800.0, 0.0],
             roll_deg: 0.0,
@@ -116,9 +123,32 @@ impl Default for CameraSpec {
     }
 }
 
+/// The simulated lens's projection.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Lens {
+    #[default]
+    Standard,
+    Fisheye,
+}
+
 impl CameraSpec {
+    /// The lens's distortion, checked against its model.
+    pub fn distortion_model(&self) -> Result<sgloc_geometry::Distortion> {
+        let model = match self.lens {
+            Lens::Standard => sgloc_geometry::Distortion::from_slice(&self.distortion),
+            Lens::Fisheye => sgloc_geometry::Distortion::for_model(sgloc_geometry::LensModel::Fisheye, &self.distortion),
+        };
+        model.map_err(|e| anyhow!("field `camera.distortion`: {e}"))
+    }
+
     pub fn fx_px(&self) -> f64 {
-        self.width_px as f64 / 2.0 / (self.hfov_deg.to_radians() / 2.0).tan()
+        let half = (self.hfov_deg.to_radians() / 2.0).tan();
+        let half = match self.distortion_model() {
+            Ok(d @ sgloc_geometry::Distortion::Fisheye(_)) => d.radial(half),
+            _ => half,
+        };
+        self.width_px as f64 / 2.0 / half
     }
 }
 
@@ -491,7 +521,7 @@ pub struct CalibrationSpec {
 
 impl Default for CalibrationSpec {
     fn default() -> Self {
-        Self { views: 15, inner_corners: [9, 6], square_mm: 25.0, distance_mm: [450.0, 750.0] }
+        Self { views: 25, inner_corners: [9, 6], square_mm: 25.0, distance_mm: [450.0, 750.0] }
     }
 }
 
@@ -580,6 +610,7 @@ impl Scenario {
         if !(10.0..=150.0).contains(&c.hfov_deg) {
             bail!("field `camera.hfov_deg`: 10..=150 degrees");
         }
+        c.distortion_model()?;
         if !c.pan_tilt_creep_deg_per_cycle.iter().all(|v| v.is_finite() && v.abs() <= 1.0) {
             bail!("field `camera.pan_tilt_creep_deg_per_cycle`: finite, at most 1 degree per cycle");
         }

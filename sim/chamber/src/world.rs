@@ -9,7 +9,7 @@ use nalgebra::{Matrix3, Point2, Point3, Rotation3, Vector3};
 use sgloc_geometry::pose::Pose;
 use sgloc_geometry::robot::{ArmSpec, LegSpec, RobotModel};
 use sgloc_geometry::tubesheet::{Lattice, PitchKind, TubeId};
-use sgloc_geometry::{CameraModel, Distortion};
+use sgloc_geometry::CameraModel;
 
 /// The sheet as drilled: the nominal lattice, each tube off its place by the drilling error.
 #[derive(Debug, Clone)]
@@ -324,13 +324,12 @@ impl World {
 
         let c = &scenario.camera;
         let fx = c.fx_px();
-        let d = c.distortion;
         let model = CameraModel::new(
             fx,
             fx,
             (c.width_px as f64 - 1.0) / 2.0 + c.principal_offset_px[0],
             (c.height_px as f64 - 1.0) / 2.0 + c.principal_offset_px[1],
-            Distortion::from_slice(&d).map_err(|e| anyhow!("camera.distortion: {e}"))?,
+            c.distortion_model()?,
             c.width_px,
             c.height_px,
         );

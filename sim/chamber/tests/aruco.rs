@@ -115,7 +115,7 @@ fn the_paper_scenario_file_is_the_default() {
 fn the_whole_marker_fit_puts_small_oblique_markers_corners_at_the_pixels_limit() {
     use sgloc_geometry::{CameraModel, Distortion};
     use sgloc_sim::marker_views::{render_marker, MarkerView};
-    let camera = CameraModel::new(400.0, 400.0, 319.5, 239.5, Distortion { k1: -0.1, ..Distortion::default() }, 640, 480);
+    let camera = CameraModel::new(400.0, 400.0, 319.5, 239.5, Distortion::Polynomial(sgloc_geometry::Polynomial { k1: -0.1, ..Default::default() }), 640, 480);
     let grid = sgloc_sim::render::RayGrid::new(&camera).unwrap();
     let spec = sgloc_sim::scenario::RenderSpec { read_noise_dn: 4.0, defocus_sigma_px: 0.6, ..Default::default() };
     let settings: DetectorSettings =

@@ -1103,10 +1103,10 @@ mod tests {
             500.0,
             31.5,
             31.5,
-            sgloc_geometry::Distortion {
+            sgloc_geometry::Distortion::Polynomial(sgloc_geometry::Polynomial {
                 k1: -0.2,
                 ..Default::default()
-            },
+            }),
             64,
             64,
         );
