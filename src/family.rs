@@ -555,11 +555,12 @@ impl Family {
         // degrees from closer (its squares in the image's corners too small otherwise): as far
         // as it fills the image as much as at the default lens's 450-750 mm (a lens of 70-95
         // degrees takes the default).
+        // 25 views: the operator guidance's most, which pins a wide lens down better than 15.
         let calibration = if !(70.0..=95.0).contains(&hfov) {
             let farther = (89.0f64 / 2.0).to_radians().tan() / half_width_over_f;
-            format!("[calibration]\ndistance_mm = [{:.0}, {:.0}]\n\n", 450.0 * farther, 750.0 * farther)
+            format!("[calibration]\nviews = 25\ndistance_mm = [{:.0}, {:.0}]\n\n", 450.0 * farther, 750.0 * farther)
         } else {
-            String::new()
+            "[calibration]\nviews = 25\n\n".to_owned()
         };
         let text = format!("name = \"{name}\"\nseed = {seed}\n\n{camera}{render}{sheet}{surface}{calibration}{install}{gait}{path}{faults}{site_text}");
         // Parsed as the file it will be (a tube map is found beside it).

@@ -96,7 +96,7 @@ fn yaml_matrix(text: &str, key: &str) -> Vec<f64> {
 fn calibration_views_recover_the_true_intrinsics() {
     let dir = scratch("it", "calibration");
     let scenario = dir.join("calib.toml");
-    std::fs::write(&scenario, "name = \"calib-test\"\n[calibration]\nviews = 15\n[[path]]\ncols = 4\n").unwrap();
+    std::fs::write(&scenario, "name = \"calib-test\"\n[[path]]\ncols = 4\n").unwrap();
     sim(&scenario, &dir.join("ds"));
     let ds = dir.join("ds");
     let mut views: Vec<PathBuf> = std::fs::read_dir(ds.join("calibration")).unwrap().map(|e| e.unwrap().path()).collect();
@@ -156,7 +156,7 @@ fn each_lens_is_calibrated_under_the_model_its_views_support() {
     ];
     for (name, lens, models) in lenses {
         let scenario = dir.join(format!("{name}.toml"));
-        std::fs::write(&scenario, format!("name = \"lens-{name}\"\n[camera]\nwidth_px = 1280\nheight_px = 720\nprincipal_offset_px = [6.0, -4.0]\n{lens}[[path]]\ncols = 2\n")).unwrap();
+        std::fs::write(&scenario, format!("name = \"lens-{name}\"\n[camera]\nwidth_px = 1280\nheight_px = 720\nprincipal_offset_px = [6.0, -4.0]\n{lens}[calibration]\nviews = 25\n[[path]]\ncols = 2\n")).unwrap();
         let ds = dir.join(format!("ds-{name}"));
         sim(&scenario, &ds);
         let mut views: Vec<PathBuf> = std::fs::read_dir(ds.join("calibration")).unwrap().map(|e| e.unwrap().path()).collect();

@@ -521,7 +521,7 @@ pub struct CalibrationSpec {
 
 impl Default for CalibrationSpec {
     fn default() -> Self {
-        Self { views: 25, inner_corners: [9, 6], square_mm: 25.0, distance_mm: [450.0, 750.0] }
+        Self { views: 15, inner_corners: [9, 6], square_mm: 25.0, distance_mm: [450.0, 750.0] }
     }
 }
 
