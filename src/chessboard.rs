@@ -528,7 +528,7 @@ pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, lens: Option
             model.name(),
             worst.display(),
             describe_trials(&trials),
-            advice(&views, images, lens)
+            advice(&views, images, lens, false)
         );
     }
     // A camera the views fit but that does not predict the views left out of its solve is
@@ -539,7 +539,7 @@ pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, lens: Option
             "the views do not pin the camera down: it fits them to {avg_reprojection_error_px:.2} px under the {} model, but the views left out of each solve to {held:.2} px (at most {MAX_REPROJECTION_ERROR_PX} px; models tried: {}). {}",
             model.name(),
             describe_trials(&trials),
-            advice(&views, images, lens).replace("To calibrate: ", "To calibrate: tilt the board more (30-45 degrees) and bring it closer, so the views tell the focal length from the board's distance; ").replace("Retake the worst views, with the board still, sharp and evenly lit.", "To calibrate: tilt the board more (30-45 degrees) and bring it closer, so the views tell the focal length from the board's distance.")
+            advice(&views, images, lens, true)
         );
     }
     let extrinsics = chosen
@@ -570,7 +570,7 @@ pub fn describe_trials(trials: &[Result<ModelTrial, (LensModel, String)>]) -> St
 
 /// What to change when the views do not calibrate: the image's corners the board never
 /// reached, compressed views, too few views, and the lens models not tried.
-fn advice(views: &[View], images: &[PathBuf], lens: Option<LensModel>) -> String {
+fn advice(views: &[View], images: &[PathBuf], lens: Option<LensModel>, unpinned: bool) -> String {
     let size = views[0].size;
     let (w, h) = (f64::from(size.width), f64::from(size.height));
     // The image's corner regions: the outer fifth of each side.
@@ -583,6 +583,10 @@ fn advice(views: &[View], images: &[PathBuf], lens: Option<LensModel>) -> String
         })
     };
     let mut advice = Vec::new();
+    // A camera the views fit but do not pin down: the focal length traded against distance.
+    if unpinned {
+        advice.push("tilt the board more (30-45 degrees) and bring it closer, so the views tell the focal length from the board's distance".to_owned());
+    }
     let missing: Vec<&str> = [(false, false, "top-left"), (true, false, "top-right"), (false, true, "bottom-left"), (true, true, "bottom-right")]
         .into_iter()
         .filter(|(r, b, _)| !reached(*r, *b))
@@ -702,12 +706,12 @@ mod tests {
         std::fs::write(&png, [0x89, b'P', b'N', b'G']).unwrap();
         // Boards in the middle and in the top-left corner only.
         let views = [view("a.jpg", &[(400.0, 300.0), (600.0, 500.0)]), view("b.png", &[(50.0, 40.0), (300.0, 200.0)])];
-        let advice = advice(&views, &[jpeg, png], None);
+        let advice = advice(&views, &[jpeg, png], None, false);
         assert!(advice.contains("top-right, bottom-left, bottom-right corners") && !advice.contains("top-left"), "{advice}");
         assert!(advice.contains("1 of 2 are JPEG"), "{advice}");
         assert!(advice.contains("more views (15-25): the board was found in 2"), "{advice}");
         let covered: Vec<View> = (0..16).map(|k| view("v", &[(20.0 + 960.0 * (k % 2) as f32, 20.0 + 760.0 * (k / 2 % 2) as f32)])).collect();
-        let advice = super::advice(&covered, &[], Some(LensModel::Standard));
+        let advice = super::advice(&covered, &[], Some(LensModel::Standard), false);
         assert!(advice.contains("leave out --lens") && !advice.contains("corner"), "{advice}");
         let _ = std::fs::remove_dir_all(&dir);
     }
