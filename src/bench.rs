@@ -54,8 +54,15 @@ struct Busy(Vec<std::process::Child>);
 
 impl Busy {
     fn start(n: u32) -> Result<Self> {
-        let spin = || std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn();
-        (0..n).map(|_| spin().context("cannot start a busy process (sh)")).collect::<Result<Vec<_>>>().map(Self)
+        let spin = || {
+            std::process::Command::new("sh")
+                .args(["-c", "while :; do :; done"])
+                .spawn()
+        };
+        (0..n)
+            .map(|_| spin().context("cannot start a busy process (sh)"))
+            .collect::<Result<Vec<_>>>()
+            .map(Self)
     }
 }
 
@@ -69,7 +76,9 @@ impl Drop for Busy {
 }
 
 pub fn parse_resolution(text: &str) -> Result<(u32, u32)> {
-    let (w, h) = text.split_once('x').with_context(|| format!("resolution `{text}`: write WIDTHxHEIGHT"))?;
+    let (w, h) = text
+        .split_once('x')
+        .with_context(|| format!("resolution `{text}`: write WIDTHxHEIGHT"))?;
     let (w, h) = (w.trim().parse::<u32>(), h.trim().parse::<u32>());
     match (w, h) {
         (Ok(w), Ok(h)) if (320..=8192).contains(&w) && (240..=8192).contains(&h) => Ok((w, h)),
@@ -104,11 +113,16 @@ pub(crate) fn pipeline_for(
         .set("stages.capture.params.preload", true)
         // One image a second in the recording, as a long session would keep (every frame is
         // still published and processed).
-        .set("stages.capture.params.log_every_n", rate_hz.round().max(1.0) as i64)
+        .set(
+            "stages.capture.params.log_every_n",
+            rate_hz.round().max(1.0) as i64,
+        )
         .set("stages.detect.params.mode", detect_mode);
     if !with_sheet {
         // The frame path alone: the sheet witness takes frames off it, at its own pace.
-        variant.remove("stages.sheet").remove("stages.extrinsics.inputs.sheet");
+        variant
+            .remove("stages.sheet")
+            .remove("stages.extrinsics.inputs.sheet");
     }
     variant.write(out, name)
 }
@@ -143,7 +157,9 @@ impl ShmWatch {
 
 /// Bytes of `/dev/shm` files whose names start with `prefix` (the run's iceoryx2 prefix).
 pub fn shm_bytes(prefix: &str) -> u64 {
-    let Ok(dir) = std::fs::read_dir("/dev/shm") else { return 0 };
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else {
+        return 0;
+    };
     dir.filter_map(|e| e.ok())
         .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
         .filter_map(|e| e.metadata().ok())
@@ -155,17 +171,42 @@ pub fn shm_bytes(prefix: &str) -> u64 {
 /// class) and the CPU wake-up latency request, as the options or `pipeline.toml` give them.
 fn run_settings(options: &BenchOptions) -> Result<(u32, Option<u32>)> {
     let path = options.pipelines.join("pipeline.toml");
-    let run = sgloc_runtime::PipelineConfig::load(&path).map_err(|e| anyhow::anyhow!("{e}"))?.run;
-    Ok((options.realtime_priority.unwrap_or(run.realtime_priority), options.cpu_dma_latency_us.or(run.cpu_dma_latency_us)))
+    let run = sgloc_runtime::PipelineConfig::load(&path)
+        .map_err(|e| anyhow::anyhow!("{e}"))?
+        .run;
+    Ok((
+        options.realtime_priority.unwrap_or(run.realtime_priority),
+        options.cpu_dma_latency_us.or(run.cpu_dma_latency_us),
+    ))
 }
 
 /// One trial: the pipeline at one rate, for `seconds` (at least one play of the session).
-fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path, rate: f64, play_length: u64) -> Result<Value> {
+fn trial(
+    options: &BenchOptions,
+    res: (u32, u32),
+    scenario: &Path,
+    camera: &Path,
+    rate: f64,
+    play_length: u64,
+) -> Result<Value> {
     let frames_wanted = ((rate * options.seconds).ceil() as u64).max(play_length);
     let plays = frames_wanted.div_ceil(play_length) as u32;
     let name = format!("bench-{}x{}-{}-{rate}hz", res.0, res.1, options.detect_mode);
-    let config = pipeline_for(&options.pipelines, scenario, camera, rate, plays, &options.detect_mode, options.with_sheet, &options.out, &name)?;
-    let run_settings = [("realtime_priority", options.realtime_priority), ("cpu_dma_latency_us", options.cpu_dma_latency_us)];
+    let config = pipeline_for(
+        &options.pipelines,
+        scenario,
+        camera,
+        rate,
+        plays,
+        &options.detect_mode,
+        options.with_sheet,
+        &options.out,
+        &name,
+    )?;
+    let run_settings = [
+        ("realtime_priority", options.realtime_priority),
+        ("cpu_dma_latency_us", options.cpu_dma_latency_us),
+    ];
     if run_settings.iter().any(|(_, v)| v.is_some()) {
         let mut table: toml::Table = toml::from_str(&std::fs::read_to_string(&config)?)?;
         if let Some(run) = table.get_mut("run").and_then(toml::Value::as_table_mut) {
@@ -191,7 +232,10 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
     });
     let shm_peak = watch.peak_bytes();
     if end? != RunEnd::Completed {
-        bail!("bench run {run_id} did not complete; stage logs in {}", options.out.join("stages.log").display());
+        bail!(
+            "bench run {run_id} did not complete; stage logs in {}",
+            options.out.join("stages.log").display()
+        );
     }
     let stats = StageStats::read_run(&run_dir)?;
     let all = |stage: &str| stats.get(stage).map(|v| v.as_slice()).unwrap_or(&[]);
@@ -210,24 +254,47 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
     // queue. Its frames count for drops (reported apart) but not for the latencies.
     let warmup = (rate * options.warmup_seconds).ceil() as u64;
     let steady = |q: u64| q >= warmup;
-    let frame_sequences: BTreeSet<u64> =
-        series("capture", &|s| s.since_capture.get(FRAMES).map(|x| x.records.clone()).unwrap_or_default()).iter().map(|r| r.0).collect();
-    let detected: BTreeMap<u64, u64> =
-        series("detect", &|s| s.since_capture.get(DETECTIONS).map(|x| x.records.clone()).unwrap_or_default()).into_iter().collect();
+    let frame_sequences: BTreeSet<u64> = series("capture", &|s| {
+        s.since_capture
+            .get(FRAMES)
+            .map(|x| x.records.clone())
+            .unwrap_or_default()
+    })
+    .iter()
+    .map(|r| r.0)
+    .collect();
+    let detected: BTreeMap<u64, u64> = series("detect", &|s| {
+        s.since_capture
+            .get(DETECTIONS)
+            .map(|x| x.records.clone())
+            .unwrap_or_default()
+    })
+    .into_iter()
+    .collect();
     // A frame counts when it was detected and reached RobotPose. A detect stage that falls
     // behind skips frames (its queue overflows) while the robot's joint state still gives those
     // frames a pose (no marker seen): posed alone, a full-frame detect at 56 ms a frame passed
     // 45 frames/s with "none dropped".
-    let all_poses: Vec<(u64, u64)> = series("fuse", &|s| s.since_capture.get(POSE).map(|x| x.records.clone()).unwrap_or_default())
-        .into_iter()
-        .filter(|(q, _)| detected.contains_key(q))
-        .collect();
+    let all_poses: Vec<(u64, u64)> = series("fuse", &|s| {
+        s.since_capture
+            .get(POSE)
+            .map(|x| x.records.clone())
+            .unwrap_or_default()
+    })
+    .into_iter()
+    .filter(|(q, _)| detected.contains_key(q))
+    .collect();
     let posed: BTreeSet<u64> = all_poses.iter().map(|(q, _)| *q).collect();
     let dropped = frame_sequences.difference(&posed).count() as u64;
-    let dropped_at_start = frame_sequences.difference(&posed).filter(|q| !steady(**q)).count() as u64;
+    let dropped_at_start = frame_sequences
+        .difference(&posed)
+        .filter(|q| !steady(**q))
+        .count() as u64;
     let poses: Vec<(u64, u64)> = all_poses.into_iter().filter(|r| steady(r.0)).collect();
-    let after_detect: Vec<u64> =
-        poses.iter().filter_map(|(q, pose)| detected.get(q).map(|d| pose.saturating_sub(*d))).collect();
+    let after_detect: Vec<u64> = poses
+        .iter()
+        .filter_map(|(q, pose)| detected.get(q).map(|d| pose.saturating_sub(*d)))
+        .collect();
     let mut stages_ms = serde_json::Map::new();
     let mut measures_ms = serde_json::Map::new();
     let mut rss_mb = serde_json::Map::new();
@@ -240,26 +307,53 @@ fn trial(options: &BenchOptions, res: (u32, u32), scenario: &Path, camera: &Path
         // Per frame: every handler call the frame caused (its detections, joint state, gait
         // events and the feedback of its snapped claws all carry its sequence).
         let mut per_frame: BTreeMap<u64, u64> = BTreeMap::new();
-        for r in runs.iter().flat_map(|s| &s.process.records).filter(|r| steady(r.0)) {
+        for r in runs
+            .iter()
+            .flat_map(|s| &s.process.records)
+            .filter(|r| steady(r.0))
+        {
             *per_frame.entry(r.0).or_default() += r.1;
         }
-        stages_ms.insert(stage.clone(), crate::harness::quantiles(&per_frame.into_values().collect::<Vec<_>>(), 1e-6));
+        stages_ms.insert(
+            stage.clone(),
+            crate::harness::quantiles(&per_frame.into_values().collect::<Vec<_>>(), 1e-6),
+        );
         // The stage's own measurements of parts of its work (detection alone, a solve).
         let mut custom: BTreeMap<&str, Vec<u64>> = BTreeMap::new();
         for s in runs {
             for (name, m) in &s.custom {
-                custom.entry(name).or_default().extend(m.records.iter().filter(|r| steady(r.0)).map(|r| r.1));
+                custom
+                    .entry(name)
+                    .or_default()
+                    .extend(m.records.iter().filter(|r| steady(r.0)).map(|r| r.1));
             }
         }
         for (name, v) in custom {
-            measures_ms.insert(format!("{stage}.{name}"), crate::harness::quantiles(&v, 1e-6));
+            measures_ms.insert(
+                format!("{stage}.{name}"),
+                crate::harness::quantiles(&v, 1e-6),
+            );
         }
-        rss_mb.insert(stage.clone(), json!(runs.iter().map(|s| s.memory.peak_rss_mb).fold(0.0, f64::max)));
+        rss_mb.insert(
+            stage.clone(),
+            json!(runs
+                .iter()
+                .map(|s| s.memory.peak_rss_mb)
+                .fold(0.0, f64::max)),
+        );
         for s in runs {
             for (port, h) in &s.hops {
-                let v: Vec<u64> = h.records.iter().filter(|r| steady(r.0)).map(|r| r.1).collect();
+                let v: Vec<u64> = h
+                    .records
+                    .iter()
+                    .filter(|r| steady(r.0))
+                    .map(|r| r.1)
+                    .collect();
                 hops.extend(&v);
-                hop_by_input.insert(format!("{stage}.{port}"), crate::harness::quantiles(&v, 1e-3));
+                hop_by_input.insert(
+                    format!("{stage}.{port}"),
+                    crate::harness::quantiles(&v, 1e-3),
+                );
             }
             frame_bytes += s.frame_bytes_received;
             copied += s.frame_bytes_copied;
@@ -302,12 +396,19 @@ const SHEET_FRAMES: u32 = 16;
 /// site, the session's calibrated camera), one after another in this process: its time per
 /// frame and per step, and what it made of them. `None` when the pipeline has no sheet stage.
 /// The stage itself runs beside the chain at a lower priority, off the frame path.
-fn sheet_timing(options: &BenchOptions, scenario: &Path, camera: &Path, play_length: u64) -> Result<Option<Value>> {
-    let config = sgloc_runtime::PipelineConfig::load(&options.pipelines.join("pipeline.toml")).map_err(|e| anyhow::anyhow!("{e}"))?;
+fn sheet_timing(
+    options: &BenchOptions,
+    scenario: &Path,
+    camera: &Path,
+    play_length: u64,
+) -> Result<Option<Value>> {
+    let config = sgloc_runtime::PipelineConfig::load(&options.pipelines.join("pipeline.toml"))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     if !config.stages.contains_key("sheet") {
         return Ok(None);
     }
-    let model = sgloc_geometry::CameraModel::load(camera).map_err(|e| anyhow::anyhow!("{}: {e}", camera.display()))?;
+    let model = sgloc_geometry::CameraModel::load(camera)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", camera.display()))?;
     let core = sgloc_sheet::core_from_config(&config, model)?;
     let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
     let (mut total, mut steps) = (Vec::new(), [Vec::new(), Vec::new(), Vec::new(), Vec::new()]);
@@ -316,13 +417,19 @@ fn sheet_timing(options: &BenchOptions, scenario: &Path, camera: &Path, play_len
     for k in 0..frames {
         let index = (k * play_length / frames) as u32;
         let (pgm, _, _) = cached.frame_image(index)?;
-        let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&pgm), opencv::imgcodecs::IMREAD_GRAYSCALE)
-            .with_context(|| format!("bench frame {index} does not decode"))?;
+        let image = opencv::imgcodecs::imdecode(
+            &opencv::core::Vector::<u8>::from_slice(&pgm),
+            opencv::imgcodecs::IMREAD_GRAYSCALE,
+        )
+        .with_context(|| format!("bench frame {index} does not decode"))?;
         let clock = std::time::Instant::now();
         let outcome = core.frame(&image)?;
         total.push(clock.elapsed().as_nanos() as u64);
         let t = outcome.timings;
-        for (v, ns) in steps.iter_mut().zip([t.openings_ns, t.lattice_ns, t.cells_ns, t.search_ns]) {
+        for (v, ns) in steps
+            .iter_mut()
+            .zip([t.openings_ns, t.lattice_ns, t.cells_ns, t.search_ns])
+        {
             v.push(ns);
         }
         *states.entry(outcome.state.name().to_owned()).or_default() += 1;
@@ -336,25 +443,50 @@ fn sheet_timing(options: &BenchOptions, scenario: &Path, camera: &Path, play_len
     })))
 }
 
-fn python_ms_per_frame(options: &BenchOptions, python: &Path, scenario: &Path, camera: &Path) -> Result<f64> {
-    let report = crate::harness::run_python_reference(&options.pipelines, python, scenario, camera, &options.out)?;
-    report["ms_per_frame"].as_f64().context("the Python reference reported no ms_per_frame")
+fn python_ms_per_frame(
+    options: &BenchOptions,
+    python: &Path,
+    scenario: &Path,
+    camera: &Path,
+) -> Result<f64> {
+    let report = crate::harness::run_python_reference(
+        &options.pipelines,
+        python,
+        scenario,
+        camera,
+        &options.out,
+    )?;
+    report["ms_per_frame"]
+        .as_f64()
+        .context("the Python reference reported no ms_per_frame")
 }
 
 pub fn run(options: &BenchOptions) -> Result<Value> {
-    if options.rates_hz.is_empty() || options.rates_hz.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
+    if options.rates_hz.is_empty()
+        || options
+            .rates_hz
+            .iter()
+            .any(|r| !(r.is_finite() && *r > 0.0))
+    {
         bail!("--rates: one or more frame rates > 0");
     }
     if !matches!(options.detect_mode.as_str(), "full" | "tracked") {
-        bail!("--detect-mode: full or tracked, not `{}`", options.detect_mode);
+        bail!(
+            "--detect-mode: full or tracked, not `{}`",
+            options.detect_mode
+        );
     }
-    if !(options.warmup_seconds.is_finite() && options.warmup_seconds >= 0.0 && options.warmup_seconds < options.seconds) {
+    if !(options.warmup_seconds.is_finite()
+        && options.warmup_seconds >= 0.0
+        && options.warmup_seconds < options.seconds)
+    {
         bail!("--warmup-seconds: 0 or more, less than --seconds");
     }
     if !(options.seconds.is_finite() && options.seconds > 0.0) {
         bail!("--seconds must be > 0");
     }
-    std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
+    std::fs::create_dir_all(&options.out)
+        .with_context(|| format!("cannot create {}", options.out.display()))?;
     let mut resolutions = serde_json::Map::new();
     let busy = Busy::start(options.busy)?;
     let mut python_ms = serde_json::Map::new();
@@ -364,7 +496,10 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
         let (scenario, camera, play_length) = crate::harness::bench_session(&options.out, w, h)?;
         let mut trials = Vec::new();
         for &rate in &options.rates_hz {
-            eprintln!("sgloc bench {key}: {rate} frames/s for {} s", options.seconds);
+            eprintln!(
+                "sgloc bench {key}: {rate} frames/s for {} s",
+                options.seconds
+            );
             let t = trial(options, (w, h), &scenario, &camera, rate, play_length)?;
             let ok = t["sustained"].as_bool().unwrap_or(false);
             eprintln!(
@@ -381,9 +516,22 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
             }
         }
         // No drop at all, the start included; the figures are those of that trial.
-        let clean = |t: &&Value| t["sustained"].as_bool() == Some(true) && t["dropped_at_start"].as_u64() == Some(0);
-        let best = trials.iter().rev().find(clean).unwrap_or(&trials[0]).clone();
-        let rate_of = |pick: &dyn Fn(&&Value) -> bool| trials.iter().filter(pick).filter_map(|t| t["rate_hz"].as_f64()).fold(0.0, f64::max);
+        let clean = |t: &&Value| {
+            t["sustained"].as_bool() == Some(true) && t["dropped_at_start"].as_u64() == Some(0)
+        };
+        let best = trials
+            .iter()
+            .rev()
+            .find(clean)
+            .unwrap_or(&trials[0])
+            .clone();
+        let rate_of = |pick: &dyn Fn(&&Value) -> bool| {
+            trials
+                .iter()
+                .filter(pick)
+                .filter_map(|t| t["rate_hz"].as_f64())
+                .fold(0.0, f64::max)
+        };
         let max_fps = rate_of(&clean);
         let max_sustained = rate_of(&|t: &&Value| t["sustained"].as_bool() == Some(true));
         let mut entry = best.as_object().cloned().unwrap_or_default();
@@ -392,7 +540,10 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
         entry.insert("measured_at_hz".into(), best["rate_hz"].clone());
         entry.insert("trials".into(), Value::Array(trials));
         eprintln!("sgloc bench {key}: the sheet witness on {SHEET_FRAMES} frames");
-        entry.insert("sheet".into(), sheet_timing(options, &scenario, &camera, play_length)?.unwrap_or(Value::Null));
+        entry.insert(
+            "sheet".into(),
+            sheet_timing(options, &scenario, &camera, play_length)?.unwrap_or(Value::Null),
+        );
         if let Some(python) = &options.python {
             let ms = python_ms_per_frame(options, python, &scenario, &camera)?;
             python_ms.insert(key.clone(), json!(ms));
@@ -407,7 +558,9 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
     let mut machine = machine();
     {
         // The floor under the same CPU wake-up request the runs held.
-        let _held = cpu_dma_latency_us.map(sgloc_runtime::pm_qos::request_cpu_latency).transpose()?;
+        let _held = cpu_dma_latency_us
+            .map(sgloc_runtime::pm_qos::request_cpu_latency)
+            .transpose()?;
         machine["wakeup_floor_us"] = wakeup_floor_us()?;
     }
     let report = json!({
@@ -424,7 +577,8 @@ pub fn run(options: &BenchOptions) -> Result<Value> {
         "speedup_basis": "the Python reference's time per frame over sgloc's end-to-end p50 (capture to RobotPose) at max_fps_no_drop",
     });
     if let Some(path) = &options.json {
-        std::fs::write(path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+        std::fs::write(path, serde_json::to_vec_pretty(&report)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(report)
 }
@@ -451,13 +605,19 @@ fn wakeup_floor_us() -> Result<Value> {
         tx.send(&sgloc_msgs::monotonic_ns().to_le_bytes())?;
     }
     tx.send(&0u64.to_le_bytes())?;
-    let samples = receiver.join().map_err(|_| anyhow::anyhow!("wake-up probe thread failed"))?;
+    let samples = receiver
+        .join()
+        .map_err(|_| anyhow::anyhow!("wake-up probe thread failed"))?;
     Ok(crate::harness::quantiles(&samples, 1e-3))
 }
 
 fn machine() -> Value {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let model = cpuinfo.lines().find_map(|l| l.strip_prefix("model name")?.split_once(':').map(|(_, m)| m.trim().to_owned()));
+    let model = cpuinfo.lines().find_map(|l| {
+        l.strip_prefix("model name")?
+            .split_once(':')
+            .map(|(_, m)| m.trim().to_owned())
+    });
     json!({
         "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         "cpu_model": model,
@@ -509,7 +669,12 @@ pub fn table(report: &Value) -> String {
         ));
         out.push_str(&format!("  {:<28} {:>10} {:>10}\n", "", "p50", "p99"));
         for (stage, q) in r["stages_ms"].as_object().into_iter().flatten() {
-            out.push_str(&format!("  {:<28} {:>7} ms {:>7} ms\n", format!("stage {stage}"), n(&q["p50"], 2), n(&q["p99"], 2)));
+            out.push_str(&format!(
+                "  {:<28} {:>7} ms {:>7} ms\n",
+                format!("stage {stage}"),
+                n(&q["p50"], 2),
+                n(&q["p99"], 2)
+            ));
         }
         for (name, q) in r["measures_ms"].as_object().into_iter().flatten() {
             out.push_str(&format!(
@@ -525,10 +690,18 @@ pub fn table(report: &Value) -> String {
             ("end to end", "end_to_end_ms", "ms", 2),
             ("iceoryx2 hop", "hop_us", "us", 1),
         ] {
-            out.push_str(&format!("  {what:<28} {:>7} {unit} {:>7} {unit}\n", n(&r[k]["p50"], d), n(&r[k]["p99"], d)));
+            out.push_str(&format!(
+                "  {what:<28} {:>7} {unit} {:>7} {unit}\n",
+                n(&r[k]["p50"], d),
+                n(&r[k]["p99"], d)
+            ));
         }
-        let rss: Vec<String> =
-            r["rss_mb"].as_object().into_iter().flatten().map(|(s, v)| format!("{s} {}", n(v, 0))).collect();
+        let rss: Vec<String> = r["rss_mb"]
+            .as_object()
+            .into_iter()
+            .flatten()
+            .map(|(s, v)| format!("{s} {}", n(v, 0)))
+            .collect();
         out.push_str(&format!("  resident MB: {}\n", rss.join(", ")));
         out.push_str(&format!(
             "  shared memory {} MB; frame bytes copied between processes {} of {}\n",
@@ -537,7 +710,12 @@ pub fn table(report: &Value) -> String {
             r["frame_bytes_received"]
         ));
         out.push_str(&format!("  {}\n", skipped_text(&r["frames_skipped"])));
-        for t in r["trials"].as_array().into_iter().flatten().filter(|t| t["rate_hz"] != r["measured_at_hz"]) {
+        for t in r["trials"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter(|t| t["rate_hz"] != r["measured_at_hz"])
+        {
             out.push_str(&format!(
                 "  at {} frames/s: {} of {} frames dropped, {}\n",
                 n(&t["rate_hz"], 0),
@@ -548,7 +726,12 @@ pub fn table(report: &Value) -> String {
         }
         let sheet = &r["sheet"];
         if !sheet.is_null() {
-            let states: Vec<String> = sheet["states"].as_object().into_iter().flatten().map(|(s, n)| format!("{n} {s}")).collect();
+            let states: Vec<String> = sheet["states"]
+                .as_object()
+                .into_iter()
+                .flatten()
+                .map(|(s, n)| format!("{n} {s}"))
+                .collect();
             out.push_str(&format!(
                 "  sheet witness (off the frame path): {} ms p50, {} ms max a frame over {} frames ({}); openings {} ms, lattice {} ms, cells {} ms, search {} ms p50\n",
                 n(&sheet["frame_ms"]["p50"], 0),
@@ -579,21 +762,33 @@ mod tests {
     fn quantiles_are_nearest_rank() {
         let v: Vec<u64> = (1..=100).collect();
         let q = crate::harness::quantiles(&v, 1.0);
-        assert_eq!((q["p50"].as_f64(), q["p99"].as_f64(), q["max"].as_f64()), (Some(50.0), Some(99.0), Some(100.0)));
+        assert_eq!(
+            (q["p50"].as_f64(), q["p99"].as_f64(), q["max"].as_f64()),
+            (Some(50.0), Some(99.0), Some(100.0))
+        );
         assert_eq!(crate::harness::quantiles(&[], 1.0)["p50"], Value::Null);
     }
 
     #[test]
     fn resolutions_parse_or_name_the_text() {
         assert_eq!(parse_resolution("2560x1440").unwrap(), (2560, 1440));
-        assert!(parse_resolution("2560*1440").unwrap_err().to_string().contains("2560*1440"));
+        assert!(parse_resolution("2560*1440")
+            .unwrap_err()
+            .to_string()
+            .contains("2560*1440"));
         assert!(parse_resolution("10x10").is_err());
     }
 
     #[test]
     fn the_bench_session_returns_to_its_start() {
-        let s = sgloc_sim::scenario::Scenario::parse(&crate::harness::bench_scenario_text(1920, 1080), "bench").unwrap();
-        let total: (i32, i32) = (1..=s.cycles()).map(|c| s.step(c).unwrap()).fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        let s = sgloc_sim::scenario::Scenario::parse(
+            &crate::harness::bench_scenario_text(1920, 1080),
+            "bench",
+        )
+        .unwrap();
+        let total: (i32, i32) = (1..=s.cycles())
+            .map(|c| s.step(c).unwrap())
+            .fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
         assert_eq!(total, (0, 0));
         assert_eq!((s.camera.width_px, s.camera.height_px), (1920, 1080));
     }

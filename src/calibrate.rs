@@ -4,12 +4,13 @@
 //! stage is still waiting for).
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use sgloc_msgs::{
-    CameraExtrinsics, ExtrinsicsReason, InstallCheck, InstallClaw, InstallEntry, InstallVerdict, INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED,
-    INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN, INSTALL_CLAW_WORST_FIT, INSTALL_DRY_RUN, INSTALL_FROM_SHEET, MAX_CLAWS,
-};
 use sgloc_geometry::numbering::{Numbering, TubeNames};
 use sgloc_geometry::TubeId;
+use sgloc_msgs::{
+    CameraExtrinsics, ExtrinsicsReason, InstallCheck, InstallClaw, InstallEntry, InstallVerdict,
+    INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED, INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN,
+    INSTALL_CLAW_WORST_FIT, INSTALL_DRY_RUN, INSTALL_FROM_SHEET, MAX_CLAWS,
+};
 use sgloc_runtime::ports::{create_node, InputPort, MessageInput, MessageOutput, OutputPort};
 use sgloc_runtime::{run_config, PipelineConfig};
 use std::path::Path;
@@ -20,27 +21,46 @@ use std::time::{Duration, Instant};
 /// keeps the sheet's own numbers, `CLAW=ROW,COL` too. A tube the plant's numbering does not
 /// have is refused, never read some other way.
 pub fn parse_claw(text: &str, names: &TubeNames) -> Result<InstallClaw> {
-    let example = names.numbering().format.replace("{row}", "41").replace("{col}", "43").replace("{leg}", "HL");
+    let example = names
+        .numbering()
+        .format
+        .replace("{row}", "41")
+        .replace("{col}", "43")
+        .replace("{leg}", "HL");
     let bad = || anyhow!("--claw {text}: expected CLAW=TUBE, e.g. 1={example}");
     let (claw, tube) = text.split_once('=').ok_or_else(bad)?;
     let claw: u32 = claw.trim().parse().map_err(|_| bad())?;
     let sheet_numbers = || {
         let (row, col) = tube.split_once(',')?;
-        Some(TubeId { row: row.trim().parse().ok()?, col: col.trim().parse().ok()? })
+        Some(TubeId {
+            row: row.trim().parse().ok()?,
+            col: col.trim().parse().ok()?,
+        })
     };
     let id = match names.parse(tube) {
         Ok(id) => id,
-        Err(_) if *names.numbering() == Numbering::default() && sheet_numbers().is_some() => sheet_numbers().expect("checked"),
+        Err(_) if *names.numbering() == Numbering::default() && sheet_numbers().is_some() => {
+            sheet_numbers().expect("checked")
+        }
         Err(e) => bail!("--claw {text}: {e}"),
     };
-    Ok(InstallClaw { claw, reserved: 0, tube_row: id.row, tube_col: id.col })
+    Ok(InstallClaw {
+        claw,
+        reserved: 0,
+        tube_row: id.row,
+        tube_col: id.col,
+    })
 }
 
 pub fn entry(claws: &[String], names: &TubeNames) -> Result<InstallEntry> {
     if claws.len() > MAX_CLAWS {
         bail!("at most {MAX_CLAWS} claws");
     }
-    let mut entry = InstallEntry { claw_count: claws.len() as u32, capture_time_ns: now_ns(), ..Default::default() };
+    let mut entry = InstallEntry {
+        claw_count: claws.len() as u32,
+        capture_time_ns: now_ns(),
+        ..Default::default()
+    };
     for (slot, text) in entry.claws.iter_mut().zip(claws) {
         *slot = parse_claw(text, names)?;
     }
@@ -54,20 +74,30 @@ pub fn entry(claws: &[String], names: &TubeNames) -> Result<InstallEntry> {
 }
 
 fn now_ns() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 /// The `install` input and `extrinsics` output topics of the extrinsics stage `stage`.
 fn topics(config_path: &Path, stage: &str) -> Result<(String, String)> {
     let config = PipelineConfig::load(config_path)?;
-    let section = config.stages.get(stage).ok_or_else(|| anyhow!("{}: no stage `{stage}`", config_path.display()))?;
+    let section = config
+        .stages
+        .get(stage)
+        .ok_or_else(|| anyhow!("{}: no stage `{stage}`", config_path.display()))?;
     let port = |ports: &std::collections::BTreeMap<String, String>, name: &str, what: &str| {
-        ports
-            .get(name)
-            .cloned()
-            .ok_or_else(|| anyhow!("{}: stage `{stage}` has no `{name}` {what}", config_path.display()))
+        ports.get(name).cloned().ok_or_else(|| {
+            anyhow!(
+                "{}: stage `{stage}` has no `{name}` {what}",
+                config_path.display()
+            )
+        })
     };
-    Ok((port(&section.inputs, "install", "input")?, port(&section.outputs, "extrinsics", "output")?))
+    Ok((
+        port(&section.inputs, "install", "input")?,
+        port(&section.outputs, "extrinsics", "output")?,
+    ))
 }
 
 /// The newest message waiting on a latched topic (its history brings the last one at once).
@@ -110,7 +140,10 @@ fn require_live(run_id: &str) -> Result<()> {
 pub fn show(run_id: &str, config_path: &Path, stage: &str, timeout: Duration) -> Result<ExitCode> {
     let (_, extrinsics_topic) = topics(config_path, stage)?;
     require_live(run_id)?;
-    let node = create_node(&format!("calibrate-{}", std::process::id()), &run_config(run_id)?)?;
+    let node = create_node(
+        &format!("calibrate-{}", std::process::id()),
+        &run_config(run_id)?,
+    )?;
     let results = MessageInput::<CameraExtrinsics>::open(&node, "extrinsics", &extrinsics_topic)?;
     let started = Instant::now();
     while started.elapsed() < timeout.min(Duration::from_secs(5)) {
@@ -141,7 +174,10 @@ pub enum Request {
 /// The extrinsics stage's `install_check` output topic, when the pipeline has one.
 fn check_topic(config_path: &Path, stage: &str) -> Result<Option<String>> {
     let config = PipelineConfig::load(config_path)?;
-    Ok(config.stages.get(stage).and_then(|s| s.outputs.get("install_check").cloned()))
+    Ok(config
+        .stages
+        .get(stage)
+        .and_then(|s| s.outputs.get("install_check").cloned()))
 }
 
 /// Each claw of a check, a line each: entered, seen, agreement.
@@ -150,7 +186,8 @@ pub fn describe_check(c: &InstallCheck, names: &TubeNames) -> Vec<String> {
     c.claws()
         .iter()
         .map(|k| {
-            let entered = (k.flags & INSTALL_CLAW_ENTERED != 0).then(|| tube(k.entered_row, k.entered_col));
+            let entered =
+                (k.flags & INSTALL_CLAW_ENTERED != 0).then(|| tube(k.entered_row, k.entered_col));
             let seen = (k.flags & INSTALL_CLAW_PLACED != 0).then(|| tube(k.sheet_row, k.sheet_col));
             let mut line = format!("claw {}:", k.claw);
             if let Some(e) = &entered {
@@ -183,13 +220,27 @@ fn site_names(config_path: &Path) -> Result<TubeNames> {
     config.site.names(&sheet).map_err(field)
 }
 
-pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, timeout: Duration) -> Result<ExitCode> {
+pub fn run(
+    run_id: &str,
+    request: &Request,
+    config_path: &Path,
+    stage: &str,
+    timeout: Duration,
+) -> Result<ExitCode> {
     let names = site_names(config_path)?;
     let entry = match request {
         Request::Entry(claws) => entry(claws, &names)?,
         Request::AskSheet | Request::FromSheet => {
-            let dry = if *request == Request::AskSheet { INSTALL_DRY_RUN } else { 0 };
-            InstallEntry { flags: INSTALL_FROM_SHEET | dry, capture_time_ns: now_ns(), ..Default::default() }
+            let dry = if *request == Request::AskSheet {
+                INSTALL_DRY_RUN
+            } else {
+                0
+            };
+            InstallEntry {
+                flags: INSTALL_FROM_SHEET | dry,
+                capture_time_ns: now_ns(),
+                ..Default::default()
+            }
         }
     };
     let (install_topic, extrinsics_topic) = topics(config_path, stage)?;
@@ -201,7 +252,10 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
     require_live(run_id)?;
     let node = create_node(&format!("calibrate-{}", std::process::id()), &iox)?;
     let results = MessageInput::<CameraExtrinsics>::open(&node, "extrinsics", &extrinsics_topic)?;
-    let checks = check_topic.as_deref().map(|t| MessageInput::<InstallCheck>::open(&node, "install_check", t)).transpose()?;
+    let checks = check_topic
+        .as_deref()
+        .map(|t| MessageInput::<InstallCheck>::open(&node, "install_check", t))
+        .transpose()?;
     let output = MessageOutput::<InstallEntry>::open(&node, &install_topic)?;
     let started = Instant::now();
     // The stage must be up and listening: a pipeline that is not running has no reader.
@@ -218,15 +272,33 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
         Some(c) => latest(c)?,
         None => None,
     };
-    output.send(&entry).context("cannot send the install entry")?;
+    output
+        .send(&entry)
+        .context("cannot send the install entry")?;
     match request {
         Request::Entry(_) => {
-            let text: Vec<String> =
-                entry.claws().iter().map(|c| format!("claw {} {}", c.claw, names.label(TubeId { row: c.tube_row, col: c.tube_col }))).collect();
+            let text: Vec<String> = entry
+                .claws()
+                .iter()
+                .map(|c| {
+                    format!(
+                        "claw {} {}",
+                        c.claw,
+                        names.label(TubeId {
+                            row: c.tube_row,
+                            col: c.tube_col
+                        })
+                    )
+                })
+                .collect();
             eprintln!("sgloc calibrate: sent to run {run_id}: {}", text.join(", "));
         }
-        Request::AskSheet => eprintln!("sgloc calibrate: asked run {run_id} which tubes the sheet sees the claws in"),
-        Request::FromSheet => eprintln!("sgloc calibrate: asked run {run_id} to install the tubes the sheet sees"),
+        Request::AskSheet => {
+            eprintln!("sgloc calibrate: asked run {run_id} which tubes the sheet sees the claws in")
+        }
+        Request::FromSheet => {
+            eprintln!("sgloc calibrate: asked run {run_id} to install the tubes the sheet sees")
+        }
     }
     let mut last_missing = None;
     let mut answer: Option<InstallCheck> = None;
@@ -249,7 +321,12 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
                     println!("install them: sgloc calibrate {run_id} --confirm");
                     return Ok(ExitCode::SUCCESS);
                 }
-                Some(InstallVerdict::RefusedBySheet | InstallVerdict::RefusedResidual | InstallVerdict::SheetCannotSay) | None => {
+                Some(
+                    InstallVerdict::RefusedBySheet
+                    | InstallVerdict::RefusedResidual
+                    | InstallVerdict::SheetCannotSay,
+                )
+                | None => {
                     let name = verdict.map_or("unknown verdict", InstallVerdict::name);
                     eprintln!("sgloc calibrate: REFUSED ({name}); nothing is installed:");
                     for line in describe_check(check, &names) {
@@ -288,7 +365,10 @@ pub fn run(run_id: &str, request: &Request, config_path: &Path, stage: &str, tim
                 }
                 Some(ExtrinsicsReason::Waiting) if last_missing != Some(e.missing_claws_mask) => {
                     last_missing = Some(e.missing_claws_mask);
-                    let missing: Vec<u32> = (0..32).filter(|b| e.missing_claws_mask & (1 << b) != 0).map(|b| b + 1).collect();
+                    let missing: Vec<u32> = (0..32)
+                        .filter(|b| e.missing_claws_mask & (1 << b) != 0)
+                        .map(|b| b + 1)
+                        .collect();
                     if !missing.is_empty() {
                         eprintln!("sgloc calibrate: waiting: the markers of claws {missing:?} are not seen (three are needed)");
                     }
@@ -313,9 +393,17 @@ mod tests {
         assert_eq!((c.claw, c.tube_row, c.tube_col), (2, 41, 25));
         let c = parse_claw("2=r41c25", &names).unwrap();
         assert_eq!((c.claw, c.tube_row, c.tube_col), (2, 41, 25));
-        assert!(parse_claw("2:41,25", &names).unwrap_err().to_string().contains("2:41,25"));
+        assert!(parse_claw("2:41,25", &names)
+            .unwrap_err()
+            .to_string()
+            .contains("2:41,25"));
         assert!(entry(&["1=1,1".into(), "1=2,2".into()], &names).is_err());
-        assert_eq!(entry(&["1=1,1".into(), "3=2,2".into()], &names).unwrap().claw_count, 2);
+        assert_eq!(
+            entry(&["1=1,1".into(), "3=2,2".into()], &names)
+                .unwrap()
+                .claw_count,
+            2
+        );
     }
 
     /// Under a plant's numbering a tube is read only as the plant writes it: the sheet's
@@ -327,7 +415,10 @@ mod tests {
         let numbering = Numbering {
             format: "R{row}C{col} {leg}".into(),
             rows: Count::FromLane,
-            legs: Some(Legs { above_lane: "HL".into(), below_lane: "CL".into() }),
+            legs: Some(Legs {
+                above_lane: "HL".into(),
+                below_lane: "CL".into(),
+            }),
             ..Numbering::default()
         };
         let names = TubeNames::new(&sheet, &numbering).unwrap();
@@ -336,7 +427,10 @@ mod tests {
         let c = parse_claw(&format!("1={}", text.to_lowercase()), &names).unwrap();
         assert_eq!((c.tube_row, c.tube_col), (41, 37));
         let e = parse_claw("1=41,37", &names).unwrap_err().to_string();
-        assert!(e.contains("no tube of this sheet") && e.contains("R{row}C{col} {leg}"), "{e}");
+        assert!(
+            e.contains("no tube of this sheet") && e.contains("R{row}C{col} {leg}"),
+            "{e}"
+        );
         // The same row and column on the other leg is the other end of the U-tube.
         let other = text.replace("HL", "CL");
         let c = parse_claw(&format!("1={other}"), &names).unwrap();

@@ -10,8 +10,8 @@ use opencv::core::{Mat, Point2f, Point3f, Size, TermCriteria, Vector};
 use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
 use sgloc_geometry::camera::{CameraModel, Distortion, LensModel};
-use sgloc_geometry::Pose;
 use sgloc_geometry::pose::{solve_pnp, PnpOptions, PoseSolution};
+use sgloc_geometry::Pose;
 use std::path::{Path, PathBuf};
 
 /// Inner-corner grid of a board, "COLSxROWS".
@@ -24,7 +24,9 @@ pub struct Board {
 impl std::str::FromStr for Board {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let (c, r) = s.split_once(['x', 'X']).ok_or_else(|| format!("`{s}`: use COLSxROWS, e.g. 9x6"))?;
+        let (c, r) = s
+            .split_once(['x', 'X'])
+            .ok_or_else(|| format!("`{s}`: use COLSxROWS, e.g. 9x6"))?;
         let parse = |v: &str| v.trim().parse::<i32>().ok().filter(|&n| n >= 2);
         match (parse(c), parse(r)) {
             (Some(cols), Some(rows)) => Ok(Board { cols, rows }),
@@ -37,7 +39,9 @@ impl Board {
     /// Corner positions on the board (z = 0), x fastest, as OpenCV's sample orders them.
     pub fn object_points(&self, square: f64) -> Vec<Point3<f64>> {
         (0..self.rows)
-            .flat_map(|y| (0..self.cols).map(move |x| Point3::new(x as f64 * square, y as f64 * square, 0.0)))
+            .flat_map(|y| {
+                (0..self.cols).map(move |x| Point3::new(x as f64 * square, y as f64 * square, 0.0))
+            })
             .collect()
     }
 }
@@ -76,11 +80,20 @@ pub fn detect(path: &Path, board: Board) -> Result<Option<View>> {
     let gray = read_gray(path)?;
     let pattern = Size::new(board.cols, board.rows);
     let mut corners = Vector::<Point2f>::new();
-    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_FAST_CHECK | calib3d::CALIB_CB_NORMALIZE_IMAGE;
+    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH
+        | calib3d::CALIB_CB_FAST_CHECK
+        | calib3d::CALIB_CB_NORMALIZE_IMAGE;
     if gray.cols() > SEARCH_WIDTH_PX {
         let scale = SEARCH_WIDTH_PX as f64 / gray.cols() as f64;
         let mut small = Mat::default();
-        imgproc::resize(&gray, &mut small, Size::default(), scale, scale, imgproc::INTER_AREA)?;
+        imgproc::resize(
+            &gray,
+            &mut small,
+            Size::default(),
+            scale,
+            scale,
+            imgproc::INTER_AREA,
+        )?;
         // Flags 0: NORMALIZE_IMAGE lost most of these boards to SB.
         if !calib3d::find_chessboard_corners_sb(&small, pattern, &mut corners, 0)?
             && !calib3d::find_chessboard_corners(&small, pattern, &mut corners, flags)?
@@ -90,16 +103,39 @@ pub fn detect(path: &Path, board: Board) -> Result<Option<View>> {
         // Pixel centres map as (x + 0.5) / scale - 0.5.
         let scaled: Vec<Point2f> = corners
             .iter()
-            .map(|c| Point2f::new(((c.x as f64 + 0.5) / scale - 0.5) as f32, ((c.y as f64 + 0.5) / scale - 0.5) as f32))
+            .map(|c| {
+                Point2f::new(
+                    ((c.x as f64 + 0.5) / scale - 0.5) as f32,
+                    ((c.y as f64 + 0.5) / scale - 0.5) as f32,
+                )
+            })
             .collect();
         corners = Vector::from_slice(&scaled);
     } else if !calib3d::find_chessboard_corners(&gray, pattern, &mut corners, flags)? {
         return Ok(None);
     }
-    let criteria = TermCriteria::new(opencv::core::TermCriteria_EPS + opencv::core::TermCriteria_COUNT, 30, 0.1)?;
-    let half = if gray.cols() > SEARCH_WIDTH_PX { sub_pixel_half_window(&corners, board) } else { 11 };
-    imgproc::corner_sub_pix(&gray, &mut corners, Size::new(half, half), Size::new(-1, -1), criteria)?;
-    Ok(Some(View { path: path.to_path_buf(), size: gray.size()?, corners }))
+    let criteria = TermCriteria::new(
+        opencv::core::TermCriteria_EPS + opencv::core::TermCriteria_COUNT,
+        30,
+        0.1,
+    )?;
+    let half = if gray.cols() > SEARCH_WIDTH_PX {
+        sub_pixel_half_window(&corners, board)
+    } else {
+        11
+    };
+    imgproc::corner_sub_pix(
+        &gray,
+        &mut corners,
+        Size::new(half, half),
+        Size::new(-1, -1),
+        criteria,
+    )?;
+    Ok(Some(View {
+        path: path.to_path_buf(),
+        size: gray.size()?,
+        corners,
+    }))
 }
 
 /// `cornerSubPix`'s half window beyond OpenCV's own sets' size (which keep the sample's 11 px):
@@ -111,7 +147,10 @@ fn sub_pixel_half_window(corners: &Vector<Point2f>, board: Board) -> i32 {
     for r in 0..board.rows {
         for c in 0..board.cols {
             let Some(p) = at(c, r) else { continue };
-            for q in [at(c + 1, r).filter(|_| c + 1 < board.cols), at(c, r + 1)].into_iter().flatten() {
+            for q in [at(c + 1, r).filter(|_| c + 1 < board.cols), at(c, r + 1)]
+                .into_iter()
+                .flatten()
+            {
                 closest = closest.min((p.x - q.x).hypot(p.y - q.y));
             }
         }
@@ -130,14 +169,22 @@ pub struct CornerFile {
 
 impl CornerFile {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let json: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
         let mut views = std::collections::HashMap::new();
-        let list = json["views"].as_array().ok_or_else(|| anyhow!("{}: field `views` must be a list", path.display()))?;
+        let list = json["views"]
+            .as_array()
+            .ok_or_else(|| anyhow!("{}: field `views` must be a list", path.display()))?;
         for (i, v) in list.iter().enumerate() {
             let err = |what: &str| anyhow!("{}: views[{i}]: {what}", path.display());
-            let name = v["image"].as_str().ok_or_else(|| err("field `image` must be a file name"))?;
-            let corners = v["corners"].as_array().ok_or_else(|| err("field `corners` must be a list of [x, y]"))?;
+            let name = v["image"]
+                .as_str()
+                .ok_or_else(|| err("field `image` must be a file name"))?;
+            let corners = v["corners"]
+                .as_array()
+                .ok_or_else(|| err("field `corners` must be a list of [x, y]"))?;
             let corners = corners
                 .iter()
                 .map(|c| match (c[0].as_f64(), c[1].as_f64()) {
@@ -147,44 +194,79 @@ impl CornerFile {
                 .collect::<Result<Vector<Point2f>>>()?;
             views.insert(name.to_owned(), corners);
         }
-        Ok(Self { path: path.to_path_buf(), views })
+        Ok(Self {
+            path: path.to_path_buf(),
+            views,
+        })
     }
 
     fn view(&self, image: &Path, board: Board) -> Result<View> {
-        let name = image.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = image
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let corners = self
             .views
             .get(&name)
             .ok_or_else(|| anyhow!("{}: no corners for image {name}", self.path.display()))?;
         if corners.len() != (board.cols * board.rows) as usize {
-            bail!("{}: image {name} has {} corners, the {}x{} board {}", self.path.display(), corners.len(), board.cols, board.rows, board.cols * board.rows);
+            bail!(
+                "{}: image {name} has {} corners, the {}x{} board {}",
+                self.path.display(),
+                corners.len(),
+                board.cols,
+                board.rows,
+                board.cols * board.rows
+            );
         }
         let size = read_gray(image)?.size()?;
-        Ok(View { path: image.to_path_buf(), size, corners: corners.clone() })
+        Ok(View {
+            path: image.to_path_buf(),
+            size,
+            corners: corners.clone(),
+        })
     }
 }
 
 /// Each image's corners, detected or from a corner file; images without the board come back
 /// in the second list.
-pub fn views(images: &[PathBuf], board: Board, corners: Option<&CornerFile>) -> Result<(Vec<View>, Vec<PathBuf>)> {
+pub fn views(
+    images: &[PathBuf],
+    board: Board,
+    corners: Option<&CornerFile>,
+) -> Result<(Vec<View>, Vec<PathBuf>)> {
     // OpenCV's board search runs on one core and takes seconds a large view: the views are
     // searched on every core, each image's result kept in its place.
     let searched: Vec<Result<Option<View>>> = match corners {
-        Some(file) => images.iter().map(|path| file.view(path, board).map(Some)).collect(),
+        Some(file) => images
+            .iter()
+            .map(|path| file.view(path, board).map(Some))
+            .collect(),
         None => {
-            let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(images.len().max(1));
+            let threads = std::thread::available_parallelism()
+                .map_or(1, |n| n.get())
+                .min(images.len().max(1));
             let next = std::sync::atomic::AtomicUsize::new(0);
-            let slots: Vec<std::sync::Mutex<Option<Result<Option<View>>>>> = images.iter().map(|_| std::sync::Mutex::new(None)).collect();
+            let slots: Vec<std::sync::Mutex<Option<Result<Option<View>>>>> =
+                images.iter().map(|_| std::sync::Mutex::new(None)).collect();
             std::thread::scope(|scope| {
                 for _ in 0..threads {
                     scope.spawn(|| loop {
                         let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                         let Some(path) = images.get(k) else { break };
-                        *slots[k].lock().unwrap_or_else(|e| e.into_inner()) = Some(detect(path, board));
+                        *slots[k].lock().unwrap_or_else(|e| e.into_inner()) =
+                            Some(detect(path, board));
                     });
                 }
             });
-            slots.into_iter().map(|s| s.into_inner().unwrap_or_else(|e| e.into_inner()).expect("every view searched")).collect()
+            slots
+                .into_iter()
+                .map(|s| {
+                    s.into_inner()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .expect("every view searched")
+                })
+                .collect()
         }
     };
     let mut found = Vec::new();
@@ -199,16 +281,30 @@ pub fn views(images: &[PathBuf], board: Board, corners: Option<&CornerFile>) -> 
 }
 
 pub fn pixels(view: &View) -> Vec<Point2<f64>> {
-    view.corners.iter().map(|p| Point2::new(f64::from(p.x), f64::from(p.y))).collect()
+    view.corners
+        .iter()
+        .map(|p| Point2::new(f64::from(p.x), f64::from(p.y)))
+        .collect()
 }
 
 /// `sgloc pose`: one line per image: name, rvec, tvec, RMS reprojection error.
-pub fn pose(camera_file: &Path, board: Board, square: f64, images: &[PathBuf], corners: Option<&CornerFile>) -> Result<Vec<(PathBuf, PoseSolution)>> {
+pub fn pose(
+    camera_file: &Path,
+    board: Board,
+    square: f64,
+    images: &[PathBuf],
+    corners: Option<&CornerFile>,
+) -> Result<Vec<(PathBuf, PoseSolution)>> {
     let camera = CameraModel::load(camera_file).map_err(|e| anyhow!("{e}"))?;
     let object = board.object_points(square);
     let (views, rejected) = views(images, board, corners)?;
     if let Some(path) = rejected.first() {
-        bail!("{}: chessboard {}x{} not found", path.display(), board.cols, board.rows);
+        bail!(
+            "{}: chessboard {}x{} not found",
+            path.display(),
+            board.cols,
+            board.rows
+        );
     }
     views
         .iter()
@@ -223,7 +319,10 @@ pub fn pose(camera_file: &Path, board: Board, square: f64, images: &[PathBuf], c
 pub fn format_pose_line(path: &Path, s: &PoseSolution) -> String {
     let r = s.camera_from_world.rvec();
     let t = s.camera_from_world.translation;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     format!(
         "{name} rvec {:.12e} {:.12e} {:.12e} tvec {:.12e} {:.12e} {:.12e} rms_px {:.12e}",
         r.x, r.y, r.z, t.x, t.y, t.z, s.report.rms_block_norm
@@ -282,49 +381,98 @@ impl Solved {
     }
 }
 
-fn squared_errors(camera: &CameraModel, camera_from_board: &Pose, object: &[Point3<f64>], view: &View) -> f64 {
+fn squared_errors(
+    camera: &CameraModel,
+    camera_from_board: &Pose,
+    object: &[Point3<f64>],
+    view: &View,
+) -> f64 {
     object
         .iter()
         .zip(view.corners.iter())
-        .map(|(p, q)| match camera.project(&camera_from_board.transform(p)) {
-            Ok(px) => (px.x - f64::from(q.x)).powi(2) + (px.y - f64::from(q.y)).powi(2),
-            Err(_) => f64::INFINITY,
-        })
+        .map(
+            |(p, q)| match camera.project(&camera_from_board.transform(p)) {
+                Ok(px) => (px.x - f64::from(q.x)).powi(2) + (px.y - f64::from(q.y)).powi(2),
+                Err(_) => f64::INFINITY,
+            },
+        )
         .sum()
 }
 
 /// OpenCV's calibration of `model` on `views`: K from the identity, as in OpenCV's sample, and
 /// from each of `starts` (a simpler model's answer, or this model's on some of the views), the
 /// lowest error kept.
-fn solve(model: LensModel, views: &[&View], object: &[Point3<f64>], fix_aspect_ratio: bool, starts: &[&Solved]) -> Result<Solved> {
+fn solve(
+    model: LensModel,
+    views: &[&View],
+    object: &[Point3<f64>],
+    fix_aspect_ratio: bool,
+    starts: &[&Solved],
+) -> Result<Solved> {
     let size = views[0].size;
-    let object_f: Vector<Point3f> = object.iter().map(|p| Point3f::new(p.x as f32, p.y as f32, p.z as f32)).collect();
+    let object_f: Vector<Point3f> = object
+        .iter()
+        .map(|p| Point3f::new(p.x as f32, p.y as f32, p.z as f32))
+        .collect();
     let mut object_points = Vector::<Vector<Point3f>>::new();
     let mut image_points = Vector::<Vector<Point2f>>::new();
     for v in views {
         object_points.push(object_f.clone());
         image_points.push(v.corners.clone());
     }
-    let aspect = if fix_aspect_ratio { calib3d::CALIB_FIX_ASPECT_RATIO } else { 0 };
+    let aspect = if fix_aspect_ratio {
+        calib3d::CALIB_FIX_ASPECT_RATIO
+    } else {
+        0
+    };
     // The sample's 30 iterations on OpenCV's own sets' size; beyond it a wide lens's solve was
     // seen still far from its minimum at 30 (0.9 px where the true camera fits 0.08 px, fx 10 %
     // off) and there at 300: it stops at convergence either way.
-    let iterations = if size.width > SEARCH_WIDTH_PX { 300 } else { 30 };
-    let criteria = TermCriteria::new(opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS, iterations, f64::EPSILON)?;
+    let iterations = if size.width > SEARCH_WIDTH_PX {
+        300
+    } else {
+        30
+    };
+    let criteria = TermCriteria::new(
+        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+        iterations,
+        f64::EPSILON,
+    )?;
     type Answer = (f64, Mat, Mat, Vector<Mat>, Vector<Mat>);
     let pinhole = |flags: i32, start: Option<(&Mat, &Mat)>| -> Result<Answer> {
         let (mut k, mut dist) = match start {
             Some((k, dist)) => (k.try_clone()?, dist.try_clone()?),
-            None => (Mat::eye(3, 3, opencv::core::CV_64F)?.to_mat()?, Mat::default()),
+            None => (
+                Mat::eye(3, 3, opencv::core::CV_64F)?.to_mat()?,
+                Mat::default(),
+            ),
         };
         let (mut rvecs, mut tvecs) = (Vector::<Mat>::new(), Vector::<Mat>::new());
-        let guess = if start.is_some() { calib3d::CALIB_USE_INTRINSIC_GUESS } else { 0 };
-        let rms = calib3d::calibrate_camera(&object_points, &image_points, size, &mut k, &mut dist, &mut rvecs, &mut tvecs, flags | guess | aspect, criteria)?;
+        let guess = if start.is_some() {
+            calib3d::CALIB_USE_INTRINSIC_GUESS
+        } else {
+            0
+        };
+        let rms = calib3d::calibrate_camera(
+            &object_points,
+            &image_points,
+            size,
+            &mut k,
+            &mut dist,
+            &mut rvecs,
+            &mut tvecs,
+            flags | guess | aspect,
+            criteria,
+        )?;
         Ok((rms, k, dist, rvecs, tvecs))
     };
     // A pinhole answer as a start: its K, and its coefficients padded with zeros.
     let start_from = |s: &Solved, n: usize| -> Result<(Mat, Mat)> {
-        let k = Mat::from_slice_2d(&[[s.camera.fx, s.camera.skew, s.camera.cx], [0.0, s.camera.fy, s.camera.cy], [0.0, 0.0, 1.0]])?;
+        let k = Mat::from_slice_2d(&[
+            [s.camera.fx, s.camera.skew, s.camera.cx],
+            [0.0, s.camera.fy, s.camera.cy],
+            [0.0, 0.0, 1.0],
+        ])?;
         let mut d = s.camera.distortion.to_vec();
         d.resize(n, 0.0);
         Ok((k, Mat::from_slice(&d)?.try_clone()?))
@@ -355,7 +503,12 @@ fn solve(model: LensModel, views: &[&View], object: &[Point3<f64>], fix_aspect_r
             best
         }
         LensModel::Rational | LensModel::ThinPrism => {
-            let flags = calib3d::CALIB_RATIONAL_MODEL | if model == LensModel::ThinPrism { calib3d::CALIB_THIN_PRISM_MODEL } else { 0 };
+            let flags = calib3d::CALIB_RATIONAL_MODEL
+                | if model == LensModel::ThinPrism {
+                    calib3d::CALIB_THIN_PRISM_MODEL
+                } else {
+                    0
+                };
             let mut best = pinhole(flags, None)?;
             for s in starts {
                 let (k, d) = start_from(s, model.coefficients())?;
@@ -376,15 +529,39 @@ fn solve(model: LensModel, views: &[&View], object: &[Point3<f64>], fix_aspect_r
                     // A fisheye's answer with its coefficients; a pinhole's K alone.
                     Some(s) => {
                         let (k, d) = start_from(s, 4)?;
-                        let d = if s.camera.distortion.model() == LensModel::Fisheye { d } else { Mat::zeros(4, 1, opencv::core::CV_64F)?.to_mat()? };
+                        let d = if s.camera.distortion.model() == LensModel::Fisheye {
+                            d
+                        } else {
+                            Mat::zeros(4, 1, opencv::core::CV_64F)?.to_mat()?
+                        };
                         (k, d, calib3d::Fisheye_CALIB_USE_INTRINSIC_GUESS)
                     }
-                    None => (Mat::eye(3, 3, opencv::core::CV_64F)?.to_mat()?, Mat::zeros(4, 1, opencv::core::CV_64F)?.to_mat()?, 0),
+                    None => (
+                        Mat::eye(3, 3, opencv::core::CV_64F)?.to_mat()?,
+                        Mat::zeros(4, 1, opencv::core::CV_64F)?.to_mat()?,
+                        0,
+                    ),
                 };
                 let (mut rvecs, mut tvecs) = (Vector::<Mat>::new(), Vector::<Mat>::new());
-                let flags = calib3d::Fisheye_CALIB_RECOMPUTE_EXTRINSIC | calib3d::Fisheye_CALIB_FIX_SKEW | guess;
-                let criteria = TermCriteria::new(opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS, 100, f64::EPSILON)?;
-                let rms = calib3d::calibrate(&object_points, &image_points, size, &mut k, &mut d, &mut rvecs, &mut tvecs, flags, criteria)?;
+                let flags = calib3d::Fisheye_CALIB_RECOMPUTE_EXTRINSIC
+                    | calib3d::Fisheye_CALIB_FIX_SKEW
+                    | guess;
+                let criteria = TermCriteria::new(
+                    opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+                    100,
+                    f64::EPSILON,
+                )?;
+                let rms = calib3d::calibrate(
+                    &object_points,
+                    &image_points,
+                    size,
+                    &mut k,
+                    &mut d,
+                    &mut rvecs,
+                    &mut tvecs,
+                    flags,
+                    criteria,
+                )?;
                 Ok((rms, k, d, rvecs, tvecs))
             };
             let mut best = fisheye(None);
@@ -399,8 +576,12 @@ fn solve(model: LensModel, views: &[&View], object: &[Point3<f64>], fix_aspect_r
         }
     };
     let (_, k, dist, rvecs, tvecs) = best;
-    let kv: Vec<f64> = (0..9).map(|i| k.at_2d::<f64>(i / 3, i % 3).copied()).collect::<opencv::Result<_>>()?;
-    let mut dv: Vec<f64> = (0..dist.total() as i32).map(|i| dist.at::<f64>(i).copied()).collect::<opencv::Result<_>>()?;
+    let kv: Vec<f64> = (0..9)
+        .map(|i| k.at_2d::<f64>(i / 3, i % 3).copied())
+        .collect::<opencv::Result<_>>()?;
+    let mut dv: Vec<f64> = (0..dist.total() as i32)
+        .map(|i| dist.at::<f64>(i).copied())
+        .collect::<opencv::Result<_>>()?;
     // OpenCV may hand back its longest vector (14) with the terms the model holds at zero.
     if dv.len() > model.coefficients() && dv[model.coefficients()..].iter().all(|&v| v == 0.0) {
         dv.truncate(model.coefficients());
@@ -409,13 +590,35 @@ fn solve(model: LensModel, views: &[&View], object: &[Point3<f64>], fix_aspect_r
         bail!("the {} model's solve diverged", model.name());
     }
     let distortion = Distortion::for_model(model, &dv).map_err(|e| anyhow!("{e}"))?;
-    let mut camera = CameraModel::new(kv[0], kv[4], kv[2], kv[5], distortion, size.width as u32, size.height as u32);
+    let mut camera = CameraModel::new(
+        kv[0],
+        kv[4],
+        kv[2],
+        kv[5],
+        distortion,
+        size.width as u32,
+        size.height as u32,
+    );
     camera.skew = kv[1];
-    let vec3 = |m: &Mat| -> Result<Vector3<f64>> { Ok(Vector3::new(*m.at::<f64>(0)?, *m.at::<f64>(1)?, *m.at::<f64>(2)?)) };
+    let vec3 = |m: &Mat| -> Result<Vector3<f64>> {
+        Ok(Vector3::new(
+            *m.at::<f64>(0)?,
+            *m.at::<f64>(1)?,
+            *m.at::<f64>(2)?,
+        ))
+    };
     let camera_from_board = (0..views.len())
-        .map(|i| Ok(Pose::from_rvec_tvec(vec3(&rvecs.get(i)?)?, vec3(&tvecs.get(i)?)?)))
+        .map(|i| {
+            Ok(Pose::from_rvec_tvec(
+                vec3(&rvecs.get(i)?)?,
+                vec3(&tvecs.get(i)?)?,
+            ))
+        })
         .collect::<Result<Vec<_>>>()?;
-    Ok(Solved { camera, camera_from_board })
+    Ok(Solved {
+        camera,
+        camera_from_board,
+    })
 }
 
 /// A model solved on all views and, to choose among models, on each of 5 folds.
@@ -432,17 +635,43 @@ const FOLDS: usize = 5;
 /// model's answers (all views', each fold's) start the richer one's, and the folds' and the
 /// all-views solves start each other's (a wide CCTV lens's solves were seen in false minima:
 /// 0.33 px on all views where its folds' cameras fitted 0.13 px).
-fn evaluate(model: LensModel, views: &[&View], object: &[Point3<f64>], fix_aspect_ratio: bool, simpler: Option<&Evaluated>, hold_out: bool) -> Result<Evaluated> {
-    let all = solve(model, views, object, fix_aspect_ratio, &simpler.map(|s| &s.all).into_iter().collect::<Vec<_>>())?;
+fn evaluate(
+    model: LensModel,
+    views: &[&View],
+    object: &[Point3<f64>],
+    fix_aspect_ratio: bool,
+    simpler: Option<&Evaluated>,
+    hold_out: bool,
+) -> Result<Evaluated> {
+    let all = solve(
+        model,
+        views,
+        object,
+        fix_aspect_ratio,
+        &simpler.map(|s| &s.all).into_iter().collect::<Vec<_>>(),
+    )?;
     if !hold_out {
-        return Ok(Evaluated { all, folds: Vec::new(), held_out_px: None });
+        return Ok(Evaluated {
+            all,
+            folds: Vec::new(),
+            held_out_px: None,
+        });
     }
     let (mut total, mut n, mut folds) = (0.0, 0usize, Vec::new());
     for fold in 0..FOLDS {
-        let train: Vec<&View> = views.iter().enumerate().filter(|(i, _)| i % FOLDS != fold).map(|(_, v)| *v).collect();
+        let train: Vec<&View> = views
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| i % FOLDS != fold)
+            .map(|(_, v)| *v)
+            .collect();
         // Each fold's solve is started from the solve on all views as well: only the lowest
         // error on the fold's own views is kept, so the held-out views pick no answer.
-        let starts: Vec<&Solved> = simpler.and_then(|s| s.folds.get(fold)).into_iter().chain([&all]).collect();
+        let starts: Vec<&Solved> = simpler
+            .and_then(|s| s.folds.get(fold))
+            .into_iter()
+            .chain([&all])
+            .collect();
         let solved = solve(model, &train, object, fix_aspect_ratio, &starts)?;
         for v in views.iter().skip(fold).step_by(FOLDS) {
             let pose = solve_pnp(&solved.camera, object, &pixels(v), &PnpOptions::default())
@@ -454,20 +683,41 @@ fn evaluate(model: LensModel, views: &[&View], object: &[Point3<f64>], fix_aspec
     }
     let starts: Vec<&Solved> = [&all].into_iter().chain(&folds).collect();
     let all = solve(model, views, object, fix_aspect_ratio, &starts)?;
-    Ok(Evaluated { all, folds, held_out_px: Some((total / n as f64).sqrt()) })
+    Ok(Evaluated {
+        all,
+        folds,
+        held_out_px: Some((total / n as f64).sqrt()),
+    })
 }
 
 /// Calibrates the camera on the chessboard views: under `lens`, or under the model the views
 /// support best, by held-out views' reprojection (the simplest pinhole model within
 /// [`MODEL_MARGIN`] of the best pinhole model, or the fisheye where it does better than that).
-pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, lens: Option<LensModel>, images: &[PathBuf], corners: Option<&CornerFile>) -> Result<Calibration> {
+pub fn calibrate(
+    board: Board,
+    square: f64,
+    fix_aspect_ratio: bool,
+    lens: Option<LensModel>,
+    images: &[PathBuf],
+    corners: Option<&CornerFile>,
+) -> Result<Calibration> {
     let (views, rejected) = views(images, board, corners)?;
     if views.len() < 3 {
-        bail!("the board was found in {} images; calibration needs at least 3", views.len());
+        bail!(
+            "the board was found in {} images; calibration needs at least 3",
+            views.len()
+        );
     }
     let size = views[0].size;
     if let Some(v) = views.iter().find(|v| v.size != size) {
-        bail!("{} is {}x{}, the others {}x{}", v.path.display(), v.size.width, v.size.height, size.width, size.height);
+        bail!(
+            "{} is {}x{}, the others {}x{}",
+            v.path.display(),
+            v.size.width,
+            v.size.height,
+            size.width,
+            size.height
+        );
     }
     let object = board.object_points(square);
     let all: Vec<&View> = views.iter().collect();
@@ -477,7 +727,10 @@ pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, lens: Option
         // Too few views to hold any out: OpenCV's default model.
         None if !choose => vec![LensModel::Standard],
         // cv::fisheye cannot hold the aspect ratio.
-        None => LensModel::ALL.into_iter().filter(|m| !(fix_aspect_ratio && *m == LensModel::Fisheye)).collect(),
+        None => LensModel::ALL
+            .into_iter()
+            .filter(|m| !(fix_aspect_ratio && *m == LensModel::Fisheye))
+            .collect(),
     };
     let mut trials = Vec::new();
     let mut solved: Vec<(LensModel, Evaluated)> = Vec::new();
@@ -485,15 +738,27 @@ pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, lens: Option
         // A richer pinhole model starts from the last pinhole model solved; the fisheye from the standard's K.
         let simpler = match model {
             LensModel::Standard => None,
-            LensModel::Rational | LensModel::ThinPrism => solved.iter().rev().find(|s| s.0 != LensModel::Fisheye).map(|s| &s.1),
+            LensModel::Rational | LensModel::ThinPrism => solved
+                .iter()
+                .rev()
+                .find(|s| s.0 != LensModel::Fisheye)
+                .map(|s| &s.1),
             // The standard model's K, without its distortion.
-            LensModel::Fisheye => solved.iter().find(|s| s.0 == LensModel::Standard).map(|s| &s.1),
+            LensModel::Fisheye => solved
+                .iter()
+                .find(|s| s.0 == LensModel::Standard)
+                .map(|s| &s.1),
         };
         match evaluate(model, &all, &object, fix_aspect_ratio, simpler, choose) {
             Ok(e) => {
                 let errors = e.all.view_errors(&object, &all);
-                let fit_px = (errors.iter().sum::<f64>() / (errors.len() * object.len()) as f64).sqrt();
-                trials.push(Ok(ModelTrial { model, held_out_px: e.held_out_px, fit_px }));
+                let fit_px =
+                    (errors.iter().sum::<f64>() / (errors.len() * object.len()) as f64).sqrt();
+                trials.push(Ok(ModelTrial {
+                    model,
+                    held_out_px: e.held_out_px,
+                    fit_px,
+                }));
                 solved.push((model, e));
             }
             Err(e) => trials.push(Err((model, format!("{e:#}")))),
@@ -503,25 +768,51 @@ pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, lens: Option
     // of the best pinhole model, the simplest. The fisheye is another projection, not a
     // simpler one: it is chosen where it predicts the held-out views better than that.
     let held = |s: &(LensModel, Evaluated)| s.1.held_out_px.unwrap_or(f64::INFINITY);
-    let best_pinhole = solved.iter().filter(|s| s.0 != LensModel::Fisheye).map(held).fold(f64::INFINITY, f64::min);
-    let pinhole = solved
+    let best_pinhole = solved
         .iter()
-        .position(|s| s.0 != LensModel::Fisheye && (s.1.held_out_px.is_none() || held(s) <= best_pinhole * (1.0 + MODEL_MARGIN)));
+        .filter(|s| s.0 != LensModel::Fisheye)
+        .map(held)
+        .fold(f64::INFINITY, f64::min);
+    let pinhole = solved.iter().position(|s| {
+        s.0 != LensModel::Fisheye
+            && (s.1.held_out_px.is_none() || held(s) <= best_pinhole * (1.0 + MODEL_MARGIN))
+    });
     let fisheye = solved.iter().position(|s| s.0 == LensModel::Fisheye);
     let chosen = match (pinhole, fisheye) {
-        (Some(p), Some(f)) => Some(if held(&solved[f]) < held(&solved[p]) { f } else { p }),
+        (Some(p), Some(f)) => Some(if held(&solved[f]) < held(&solved[p]) {
+            f
+        } else {
+            p
+        }),
         (p, f) => p.or(f),
     }
-        .ok_or_else(|| anyhow!("no lens model could be solved on the views: {}", describe_trials(&trials)))?;
+    .ok_or_else(|| {
+        anyhow!(
+            "no lens model could be solved on the views: {}",
+            describe_trials(&trials)
+        )
+    })?;
     let (model, Evaluated { all: chosen, .. }) = solved.swap_remove(chosen);
     let errors = chosen.view_errors(&object, &all);
-    let per_view: Vec<(PathBuf, f64)> = views.iter().zip(&errors).map(|(v, e)| (v.path.clone(), (e / object.len() as f64).sqrt())).collect();
-    let avg_reprojection_error_px = (errors.iter().sum::<f64>() / (errors.len() * object.len()) as f64).sqrt();
+    let per_view: Vec<(PathBuf, f64)> = views
+        .iter()
+        .zip(&errors)
+        .map(|(v, e)| (v.path.clone(), (e / object.len() as f64).sqrt()))
+        .collect();
+    let avg_reprojection_error_px =
+        (errors.iter().sum::<f64>() / (errors.len() * object.len()) as f64).sqrt();
     // Corners found to a fraction of a pixel fit one camera to a fraction of a pixel: views that
     // do not are not a calibration to localise with.
-    let held_out_px = trials.iter().flatten().find(|t| t.model == model).and_then(|t| t.held_out_px);
+    let held_out_px = trials
+        .iter()
+        .flatten()
+        .find(|t| t.model == model)
+        .and_then(|t| t.held_out_px);
     if avg_reprojection_error_px > MAX_REPROJECTION_ERROR_PX {
-        let (worst, e) = per_view.iter().max_by(|a, b| a.1.total_cmp(&b.1)).expect("at least 3 views");
+        let (worst, e) = per_view
+            .iter()
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .expect("at least 3 views");
         bail!(
             "the views do not fit one camera: reprojection error {avg_reprojection_error_px:.2} px over {} views under the {} model (at most {MAX_REPROJECTION_ERROR_PX} px; worst {} at {e:.2} px; models tried: {}). {}",
             per_view.len(),
@@ -550,7 +841,14 @@ pub fn calibrate(board: Board, square: f64, fix_aspect_ratio: bool, lens: Option
             [r.x, r.y, r.z, t.x, t.y, t.z]
         })
         .collect();
-    Ok(Calibration { camera: chosen.camera, avg_reprojection_error_px, per_view_px: per_view, rejected, extrinsics, trials })
+    Ok(Calibration {
+        camera: chosen.camera,
+        avg_reprojection_error_px,
+        per_view_px: per_view,
+        rejected,
+        extrinsics,
+        trials,
+    })
 }
 
 /// `standard 2.17 px held out (2.10 fit), ...`.
@@ -559,7 +857,11 @@ pub fn describe_trials(trials: &[Result<ModelTrial, (LensModel, String)>]) -> St
         .iter()
         .map(|t| match t {
             Ok(t) => match t.held_out_px {
-                Some(h) => format!("{} {h:.3} px held out ({:.3} px fit)", t.model.name(), t.fit_px),
+                Some(h) => format!(
+                    "{} {h:.3} px held out ({:.3} px fit)",
+                    t.model.name(),
+                    t.fit_px
+                ),
                 None => format!("{} {:.3} px fit", t.model.name(), t.fit_px),
             },
             Err((model, e)) => format!("{} not solved ({e})", model.name()),
@@ -587,11 +889,16 @@ fn advice(views: &[View], images: &[PathBuf], lens: Option<LensModel>, unpinned:
     if unpinned {
         advice.push("tilt the board more (30-45 degrees) and bring it closer, so the views tell the focal length from the board's distance".to_owned());
     }
-    let missing: Vec<&str> = [(false, false, "top-left"), (true, false, "top-right"), (false, true, "bottom-left"), (true, true, "bottom-right")]
-        .into_iter()
-        .filter(|(r, b, _)| !reached(*r, *b))
-        .map(|(_, _, name)| name)
-        .collect();
+    let missing: Vec<&str> = [
+        (false, false, "top-left"),
+        (true, false, "top-right"),
+        (false, true, "bottom-left"),
+        (true, true, "bottom-right"),
+    ]
+    .into_iter()
+    .filter(|(r, b, _)| !reached(*r, *b))
+    .map(|(_, _, name)| name)
+    .collect();
     if !missing.is_empty() {
         advice.push(format!(
             "take views with the board near the image's {} corner{} (no board corner reaches the outer fifth there; a wide lens's distortion is strongest in the corners)",
@@ -607,7 +914,10 @@ fn advice(views: &[View], images: &[PathBuf], lens: Option<LensModel>, unpinned:
         advice.push(format!("save the views without compression (PNG, or the camera's raw frames): {jpeg} of {} are JPEG, whose blocks move the corners", images.len()));
     }
     if views.len() < 15 {
-        advice.push(format!("take more views (15-25): the board was found in {}", views.len()));
+        advice.push(format!(
+            "take more views (15-25): the board was found in {}",
+            views.len()
+        ));
     }
     if lens.is_some() {
         advice.push("leave out --lens, so the model the views support is chosen".into());
@@ -621,34 +931,69 @@ fn advice(views: &[View], images: &[PathBuf], lens: Option<LensModel>, unpinned:
 
 /// OpenCV's calibration flags of the model (`cv::fisheye`'s for the fisheye).
 fn calibration_flags(model: LensModel, fix_aspect_ratio: bool) -> i32 {
-    let aspect = if fix_aspect_ratio { calib3d::CALIB_FIX_ASPECT_RATIO } else { 0 };
+    let aspect = if fix_aspect_ratio {
+        calib3d::CALIB_FIX_ASPECT_RATIO
+    } else {
+        0
+    };
     match model {
         LensModel::Standard => aspect,
         LensModel::Rational => aspect | calib3d::CALIB_RATIONAL_MODEL,
-        LensModel::ThinPrism => aspect | calib3d::CALIB_RATIONAL_MODEL | calib3d::CALIB_THIN_PRISM_MODEL,
-        LensModel::Fisheye => calib3d::Fisheye_CALIB_RECOMPUTE_EXTRINSIC | calib3d::Fisheye_CALIB_FIX_SKEW,
+        LensModel::ThinPrism => {
+            aspect | calib3d::CALIB_RATIONAL_MODEL | calib3d::CALIB_THIN_PRISM_MODEL
+        }
+        LensModel::Fisheye => {
+            calib3d::Fisheye_CALIB_RECOMPUTE_EXTRINSIC | calib3d::Fisheye_CALIB_FIX_SKEW
+        }
     }
 }
 
 /// The camera file OpenCV's sample writes (and `CameraModel::load` reads).
-pub fn calibration_yaml(c: &Calibration, board: Board, square: f64, fix_aspect_ratio: bool) -> String {
+pub fn calibration_yaml(
+    c: &Calibration,
+    board: Board,
+    square: f64,
+    fix_aspect_ratio: bool,
+) -> String {
     let mut extra = vec![
         ("nframes", c.per_view_px.len().to_string()),
         ("board_width", board.cols.to_string()),
         ("board_height", board.rows.to_string()),
         ("square_size", format!("{square:.16e}")),
-        ("flags", calibration_flags(c.camera.distortion.model(), fix_aspect_ratio).to_string()),
-        ("avg_reprojection_error", format!("{:.16e}", c.avg_reprojection_error_px)),
-        ("lens_models_tried", format!("\"{}\"", describe_trials(&c.trials).replace(['"', '\\'], "'"))),
+        (
+            "flags",
+            calibration_flags(c.camera.distortion.model(), fix_aspect_ratio).to_string(),
+        ),
+        (
+            "avg_reprojection_error",
+            format!("{:.16e}", c.avg_reprojection_error_px),
+        ),
+        (
+            "lens_models_tried",
+            format!(
+                "\"{}\"",
+                describe_trials(&c.trials).replace(['"', '\\'], "'")
+            ),
+        ),
     ];
     if fix_aspect_ratio {
         extra.push(("aspectRatio", "1.".into()));
     }
     let mut text = c.camera.to_opencv_yaml(&extra);
     let per_view: Vec<f64> = c.per_view_px.iter().map(|(_, e)| *e).collect();
-    text += &sgloc_geometry::camera::yaml::opencv_matrix("per_view_reprojection_errors", per_view.len(), 1, &per_view);
+    text += &sgloc_geometry::camera::yaml::opencv_matrix(
+        "per_view_reprojection_errors",
+        per_view.len(),
+        1,
+        &per_view,
+    );
     let flat: Vec<f64> = c.extrinsics.iter().flatten().copied().collect();
-    text += &sgloc_geometry::camera::yaml::opencv_matrix("extrinsic_parameters", c.extrinsics.len(), 6, &flat);
+    text += &sgloc_geometry::camera::yaml::opencv_matrix(
+        "extrinsic_parameters",
+        c.extrinsics.len(),
+        6,
+        &flat,
+    );
     text
 }
 
@@ -665,33 +1010,90 @@ mod tests {
     /// so a camera file OpenCV wrote reads as the camera it calibrated.
     #[test]
     fn every_model_projects_as_opencv_does() {
-        let prism = Polynomial { k1: -0.3, k2: 0.09, p1: 0.001, p2: -0.0007, k3: -0.01, k4: 0.02, k5: -0.003, k6: 0.001, s1: 0.002, s2: -0.0004, s3: -0.0015, s4: 0.0003 };
-        let fisheye = Fisheye { k1: 0.03, k2: -0.01, k3: 0.002, k4: -0.0004 };
-        let points: Vec<Point3f> = (0..60).map(|i| {
-            let (a, b) = ((i as f32 * 0.37).sin(), (i as f32 * 0.53).cos());
-            Point3f::new(1.4 * a, 0.9 * b, 1.0 + 0.02 * i as f32)
-        }).collect();
+        let prism = Polynomial {
+            k1: -0.3,
+            k2: 0.09,
+            p1: 0.001,
+            p2: -0.0007,
+            k3: -0.01,
+            k4: 0.02,
+            k5: -0.003,
+            k6: 0.001,
+            s1: 0.002,
+            s2: -0.0004,
+            s3: -0.0015,
+            s4: 0.0003,
+        };
+        let fisheye = Fisheye {
+            k1: 0.03,
+            k2: -0.01,
+            k3: 0.002,
+            k4: -0.0004,
+        };
+        let points: Vec<Point3f> = (0..60)
+            .map(|i| {
+                let (a, b) = ((i as f32 * 0.37).sin(), (i as f32 * 0.53).cos());
+                Point3f::new(1.4 * a, 0.9 * b, 1.0 + 0.02 * i as f32)
+            })
+            .collect();
         for distortion in [Distortion::Polynomial(prism), Distortion::Fisheye(fisheye)] {
-            let camera = CameraModel { skew: 0.0, ..CameraModel::new(900.0, 901.0, 960.5, 540.2, distortion, 1920, 1080) };
-            let (r, t) = (Mat::from_slice(&[0.0f64, 0.0, 0.0]).unwrap(), Mat::from_slice(&[0.0f64, 0.0, 0.0]).unwrap());
+            let camera = CameraModel {
+                skew: 0.0,
+                ..CameraModel::new(900.0, 901.0, 960.5, 540.2, distortion, 1920, 1080)
+            };
+            let (r, t) = (
+                Mat::from_slice(&[0.0f64, 0.0, 0.0]).unwrap(),
+                Mat::from_slice(&[0.0f64, 0.0, 0.0]).unwrap(),
+            );
             let coefficients = distortion.to_vec();
             let d = Mat::from_slice(&coefficients).unwrap();
             let mut projected = Vector::<Point2f>::new();
             let object = Vector::<Point3f>::from_slice(&points);
             match distortion.model() {
-                LensModel::Fisheye => calib3d::fisheye_project_points_vec_def(&object, &mut projected, &r, &t, &k_mat(&camera), &d).unwrap(),
-                _ => calib3d::project_points_def(&object, &r, &t, &k_mat(&camera), &d, &mut projected).unwrap(),
+                LensModel::Fisheye => calib3d::fisheye_project_points_vec_def(
+                    &object,
+                    &mut projected,
+                    &r,
+                    &t,
+                    &k_mat(&camera),
+                    &d,
+                )
+                .unwrap(),
+                _ => calib3d::project_points_def(
+                    &object,
+                    &r,
+                    &t,
+                    &k_mat(&camera),
+                    &d,
+                    &mut projected,
+                )
+                .unwrap(),
             }
             for (p, q) in points.iter().zip(projected.iter()) {
-                let ours = camera.project(&Vector3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z))).unwrap();
+                let ours = camera
+                    .project(&Vector3::new(
+                        f64::from(p.x),
+                        f64::from(p.y),
+                        f64::from(p.z),
+                    ))
+                    .unwrap();
                 // OpenCV projects in double and hands back float: within float's rounding.
-                assert!((ours.x - f64::from(q.x)).abs() < 2e-3 && (ours.y - f64::from(q.y)).abs() < 2e-3, "{:?}: {ours} vs {q:?}", distortion.model());
+                assert!(
+                    (ours.x - f64::from(q.x)).abs() < 2e-3
+                        && (ours.y - f64::from(q.y)).abs() < 2e-3,
+                    "{:?}: {ours} vs {q:?}",
+                    distortion.model()
+                );
             }
         }
     }
 
     fn view(name: &str, corners: &[(f32, f32)]) -> View {
-        View { path: PathBuf::from(name), size: Size::new(1000, 800), corners: corners.iter().map(|&(x, y)| Point2f::new(x, y)).collect() }
+        View {
+            path: PathBuf::from(name),
+            size: Size::new(1000, 800),
+            corners: corners.iter().map(|&(x, y)| Point2f::new(x, y)).collect(),
+        }
     }
 
     /// A refusal says what to change: the image corners no board reached, compressed views,
@@ -705,21 +1107,53 @@ mod tests {
         let png = dir.join("b.png");
         std::fs::write(&png, [0x89, b'P', b'N', b'G']).unwrap();
         // Boards in the middle and in the top-left corner only.
-        let views = [view("a.jpg", &[(400.0, 300.0), (600.0, 500.0)]), view("b.png", &[(50.0, 40.0), (300.0, 200.0)])];
+        let views = [
+            view("a.jpg", &[(400.0, 300.0), (600.0, 500.0)]),
+            view("b.png", &[(50.0, 40.0), (300.0, 200.0)]),
+        ];
         let advice = advice(&views, &[jpeg, png], None, false);
-        assert!(advice.contains("top-right, bottom-left, bottom-right corners") && !advice.contains("top-left"), "{advice}");
+        assert!(
+            advice.contains("top-right, bottom-left, bottom-right corners")
+                && !advice.contains("top-left"),
+            "{advice}"
+        );
         assert!(advice.contains("1 of 2 are JPEG"), "{advice}");
-        assert!(advice.contains("more views (15-25): the board was found in 2"), "{advice}");
-        let covered: Vec<View> = (0..16).map(|k| view("v", &[(20.0 + 960.0 * (k % 2) as f32, 20.0 + 760.0 * (k / 2 % 2) as f32)])).collect();
+        assert!(
+            advice.contains("more views (15-25): the board was found in 2"),
+            "{advice}"
+        );
+        let covered: Vec<View> = (0..16)
+            .map(|k| {
+                view(
+                    "v",
+                    &[(
+                        20.0 + 960.0 * (k % 2) as f32,
+                        20.0 + 760.0 * (k / 2 % 2) as f32,
+                    )],
+                )
+            })
+            .collect();
         let advice = super::advice(&covered, &[], Some(LensModel::Standard), false);
-        assert!(advice.contains("leave out --lens") && !advice.contains("corner"), "{advice}");
+        assert!(
+            advice.contains("leave out --lens") && !advice.contains("corner"),
+            "{advice}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
     fn the_sub_pixel_window_stays_short_of_the_next_corner() {
         let board = Board { cols: 3, rows: 2 };
-        let grid = |pitch: f32| -> Vector<Point2f> { (0..6).map(|i| Point2f::new(100.0 + pitch * (i % 3) as f32, 100.0 + pitch * (i / 3) as f32)).collect() };
+        let grid = |pitch: f32| -> Vector<Point2f> {
+            (0..6)
+                .map(|i| {
+                    Point2f::new(
+                        100.0 + pitch * (i % 3) as f32,
+                        100.0 + pitch * (i / 3) as f32,
+                    )
+                })
+                .collect()
+        };
         assert_eq!(sub_pixel_half_window(&grid(40.0), board), 11);
         assert_eq!(sub_pixel_half_window(&grid(16.0), board), 7);
         assert_eq!(sub_pixel_half_window(&grid(4.0), board), 3);

@@ -18,7 +18,13 @@ pub struct ClocksOptions {
 
 /// `config` with the controller's clock `offset_ms` off, and the stages' map `configured`
 /// (`Some(0)`: told the clocks agree; `None`: estimating it).
-fn pipeline_for(config: &Path, offset_ms: f64, configured: Option<f64>, out: &Path, name: &str) -> Result<PathBuf> {
+fn pipeline_for(
+    config: &Path,
+    offset_ms: f64,
+    configured: Option<f64>,
+    out: &Path,
+    name: &str,
+) -> Result<PathBuf> {
     let mut variant = crate::harness::Variant::of(config)?;
     variant
         .set("stages.robot.params.clock_offset_ms", offset_ms)
@@ -28,7 +34,10 @@ fn pipeline_for(config: &Path, offset_ms: f64, configured: Option<f64>, out: &Pa
     // Unset, the stages estimate the offset from the messages' arrival.
     if let Some(ms) = configured {
         for stage in ["extrinsics", "fuse"] {
-            variant.set(&format!("stages.{stage}.params.controller.clock_offset_ms"), ms);
+            variant.set(
+                &format!("stages.{stage}.params.controller.clock_offset_ms"),
+                ms,
+            );
         }
     }
     variant.write(out, name)
@@ -54,22 +63,44 @@ pub fn run(options: &ClocksOptions) -> Result<Value> {
     if options.offsets_ms.is_empty() {
         bail!("--offsets-ms: give at least one offset");
     }
-    std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
+    std::fs::create_dir_all(&options.out)
+        .with_context(|| format!("cannot create {}", options.out.display()))?;
     let out = std::fs::canonicalize(&options.out)?;
     let stage_log = out.join("stages.log");
-    let largest = options.offsets_ms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let mut trials: Vec<(f64, Option<f64>)> = options.offsets_ms.iter().map(|o| (*o, Some(0.0))).collect();
+    let largest = options
+        .offsets_ms
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max);
+    let mut trials: Vec<(f64, Option<f64>)> =
+        options.offsets_ms.iter().map(|o| (*o, Some(0.0))).collect();
     trials.push((largest, None));
     let mut rows = Vec::new();
     for (offset, configured) in trials {
-        let mode = if configured.is_some() { "configured 0" } else { "estimated" };
-        let name = format!("clock{}ms-{}", offset, if configured.is_some() { "configured" } else { "estimated" }).replace('.', "_");
+        let mode = if configured.is_some() {
+            "configured 0"
+        } else {
+            "estimated"
+        };
+        let name = format!(
+            "clock{}ms-{}",
+            offset,
+            if configured.is_some() {
+                "configured"
+            } else {
+                "estimated"
+            }
+        )
+        .replace('.', "_");
         let config = pipeline_for(&options.config, offset, configured, &out, &name)?;
         let run_id = format!("{name}-{}", std::process::id());
         eprintln!("sgloc clocks: controller clock {offset:+} ms off, the stages' offset {mode}");
         launcher::run_to_end(config, &run_id, &stage_log)?;
         let path = out.join(&run_id).join("summary.json");
-        let summary: Value = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?)?;
+        let summary: Value = serde_json::from_str(
+            &std::fs::read_to_string(&path)
+                .with_context(|| format!("{}: no summary", path.display()))?,
+        )?;
         let mut row = figures(&summary);
         row["controller_clock_off_ms"] = json!(offset);
         row["stages_offset"] = json!(mode);
@@ -111,19 +142,40 @@ mod tests {
         std::fs::create_dir_all(&out).unwrap();
         let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
         for (configured, name) in [(Some(0.0), "told"), (None, "estimating")] {
-            let path = pipeline_for(&repo.join("pipeline.toml"), 50.0, configured, &out, name).unwrap();
+            let path =
+                pipeline_for(&repo.join("pipeline.toml"), 50.0, configured, &out, name).unwrap();
             let config = sgloc_runtime::PipelineConfig::load(&path).unwrap();
             let stage = |s: &str| &config.stages[s].params;
             assert_eq!(stage("robot")["clock_offset_ms"].as_float(), Some(50.0));
-            assert_eq!(stage("capture")["rate_hz"].as_float(), Some(0.0), "the world in real time");
+            assert_eq!(
+                stage("capture")["rate_hz"].as_float(),
+                Some(0.0),
+                "the world in real time"
+            );
             for s in ["extrinsics", "fuse"] {
-                assert_eq!(stage(s)["controller"].get("clock_offset_ms").and_then(|v| v.as_float()), configured, "{s}");
+                assert_eq!(
+                    stage(s)["controller"]
+                        .get("clock_offset_ms")
+                        .and_then(|v| v.as_float()),
+                    configured,
+                    "{s}"
+                );
             }
             // Paths point back at the repository's files.
             let source = stage("capture")["source"].as_str().unwrap();
-            assert!(config.resolve(source.strip_prefix("sim:").unwrap()).is_file(), "{source}");
-            assert!(config.resolve(stage("extrinsics")["camera"].as_str().unwrap()).is_file());
-            assert_eq!(config.recordings_dir(), std::fs::canonicalize(&out).unwrap());
+            assert!(
+                config
+                    .resolve(source.strip_prefix("sim:").unwrap())
+                    .is_file(),
+                "{source}"
+            );
+            assert!(config
+                .resolve(stage("extrinsics")["camera"].as_str().unwrap())
+                .is_file());
+            assert_eq!(
+                config.recordings_dir(),
+                std::fs::canonicalize(&out).unwrap()
+            );
         }
         std::fs::remove_dir_all(&out).unwrap();
     }

@@ -108,7 +108,10 @@ fn errors(a: &[[f64; 2]; 4], truth: &[[f64; 2]; 4]) -> [f64; 4] {
 
 pub fn run(options: &CornerOptions) -> Result<CornerReport> {
     let f = f64::from(options.width_px) / 2.0 / (options.hfov_deg.to_radians() / 2.0).tan();
-    let distortion = Distortion::Polynomial(sgloc_geometry::Polynomial { k1: options.k1, ..Default::default() });
+    let distortion = Distortion::Polynomial(sgloc_geometry::Polynomial {
+        k1: options.k1,
+        ..Default::default()
+    });
     let camera = CameraModel::new(
         f,
         f,

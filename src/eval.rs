@@ -35,15 +35,26 @@ const UPDATES: [(&str, bool); 2] = [("no_update", false), ("update", true)];
 /// The paper's Table 2 as JSON: `{no_update: {mean_mm, max_mm}, update: {...}, reduction_percent: {mean, max}}`.
 pub fn paper_table2() -> Result<Value> {
     let mut rows = std::collections::BTreeMap::new();
-    for line in PAPER_TABLE2.lines().filter(|l| !l.starts_with('#') && !l.starts_with("metric")) {
+    for line in PAPER_TABLE2
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.starts_with("metric"))
+    {
         let f: Vec<&str> = line.split(',').collect();
         if f.len() != 4 {
             bail!("docs/paper/table2_errors.csv: bad row `{line}`");
         }
-        let num = |s: &str| s.trim().parse::<f64>().with_context(|| format!("docs/paper/table2_errors.csv: `{s}`"));
+        let num = |s: &str| {
+            s.trim()
+                .parse::<f64>()
+                .with_context(|| format!("docs/paper/table2_errors.csv: `{s}`"))
+        };
         rows.insert(f[0].to_owned(), (num(f[1])?, num(f[2])?, num(f[3])?));
     }
-    let get = |k: &str| rows.get(k).copied().with_context(|| format!("docs/paper/table2_errors.csv: no `{k}` row"));
+    let get = |k: &str| {
+        rows.get(k)
+            .copied()
+            .with_context(|| format!("docs/paper/table2_errors.csv: no `{k}` row"))
+    };
     let (mean, max) = (get("mean_error")?, get("max_error")?);
     Ok(json!({
         "no_update": {"mean_mm": mean.0, "max_mm": max.0},
@@ -71,9 +82,17 @@ pub fn run_errors(summary: &Value) -> RunErrors {
         ..Default::default()
     };
     for c in summary["cycles"].as_array().into_iter().flatten() {
-        let e: Vec<f64> = c["claws"].as_array().into_iter().flatten().filter_map(|k| k["error_mm"].as_f64()).collect();
+        let e: Vec<f64> = c["claws"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|k| k["error_mm"].as_f64())
+            .collect();
         if !e.is_empty() {
-            out.per_position_mm.push((c["cycle"].as_u64().unwrap_or(0), e.iter().sum::<f64>() / e.len() as f64));
+            out.per_position_mm.push((
+                c["cycle"].as_u64().unwrap_or(0),
+                e.iter().sum::<f64>() / e.len() as f64,
+            ));
         }
         out.errors_mm.extend(e);
     }
@@ -90,12 +109,16 @@ fn max(v: &[f64]) -> Option<f64> {
 
 fn sd(v: &[f64]) -> Option<f64> {
     let m = mean(v)?;
-    (v.len() > 1).then(|| (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt())
+    (v.len() > 1)
+        .then(|| (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt())
 }
 
 /// One configuration over all runs.
 pub fn aggregate(runs: &[RunErrors]) -> Value {
-    let pooled: Vec<f64> = runs.iter().flat_map(|r| r.errors_mm.iter().copied()).collect();
+    let pooled: Vec<f64> = runs
+        .iter()
+        .flat_map(|r| r.errors_mm.iter().copied())
+        .collect();
     let means: Vec<f64> = runs.iter().filter_map(|r| mean(&r.errors_mm)).collect();
     let maxes: Vec<f64> = runs.iter().filter_map(|r| max(&r.errors_mm)).collect();
     json!({
@@ -121,22 +144,36 @@ fn scenario_for_run(base: &Path, r: u32, out: &Path) -> Result<(PathBuf, u64)> {
     if r == 0 {
         return Ok((base.to_path_buf(), scenario.seed));
     }
-    let text = std::fs::read_to_string(base).with_context(|| format!("cannot read {}", base.display()))?;
-    let mut table: toml::Table = toml::from_str(&text).with_context(|| format!("{}", base.display()))?;
+    let text =
+        std::fs::read_to_string(base).with_context(|| format!("cannot read {}", base.display()))?;
+    let mut table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("{}", base.display()))?;
     let seed = scenario.seed + r as u64;
     table.insert("seed".into(), toml::Value::Integer(seed as i64));
-    table.insert("name".into(), toml::Value::String(format!("{}-seed{seed}", scenario.name)));
+    table.insert(
+        "name".into(),
+        toml::Value::String(format!("{}-seed{seed}", scenario.name)),
+    );
     let path = out.join(format!("scenario-seed{seed}.toml"));
-    std::fs::write(&path, toml::to_string(&table)?).with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::write(&path, toml::to_string(&table)?)
+        .with_context(|| format!("cannot write {}", path.display()))?;
     Ok((path, seed))
 }
 
 /// `pipelines/<file>` pointed at this run's scenario and camera, with the update on or off.
 /// The pipeline `file` of `pipelines` on a scenario and its calibrated camera, the update on
 /// or off.
-fn pipeline_for(pipelines: &Path, file: &str, scenario: &Path, camera: &Path, dynamic: bool) -> Result<crate::harness::Variant> {
+fn pipeline_for(
+    pipelines: &Path,
+    file: &str,
+    scenario: &Path,
+    camera: &Path,
+    dynamic: bool,
+) -> Result<crate::harness::Variant> {
     let mut variant = crate::harness::Variant::of(&pipelines.join(file))?;
-    variant.session(scenario, camera)?.set("stages.extrinsics.params.dynamic_update", dynamic);
+    variant
+        .session(scenario, camera)?
+        .set("stages.extrinsics.params.dynamic_update", dynamic);
     Ok(variant)
 }
 
@@ -144,11 +181,13 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
     if options.runs == 0 {
         bail!("--runs must be at least 1");
     }
-    std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
+    std::fs::create_dir_all(&options.out)
+        .with_context(|| format!("cannot create {}", options.out.display()))?;
     let stage_log = options.out.join("stages.log");
     let total = options.runs * (METHODS.len() * UPDATES.len()) as u32;
     let mut bar = crate::progress::Bar::new("eval pipelines");
-    let mut results: Vec<Vec<Vec<RunErrors>>> = vec![vec![Vec::new(); UPDATES.len()]; METHODS.len()];
+    let mut results: Vec<Vec<Vec<RunErrors>>> =
+        vec![vec![Vec::new(); UPDATES.len()]; METHODS.len()];
     let mut seeds = Vec::new();
     let mut timing = Timing::default();
     let mut done = 0;
@@ -162,14 +201,21 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
         for (m, (method, file)) in METHODS.iter().enumerate() {
             for (u, (update, dynamic)) in UPDATES.iter().enumerate() {
                 let name = format!("{method}-{update}-seed{seed}");
-                let config = pipeline_for(&options.pipelines, file, &scenario, &camera, *dynamic)?.write(&options.out, &name)?;
+                let config = pipeline_for(&options.pipelines, file, &scenario, &camera, *dynamic)?
+                    .write(&options.out, &name)?;
                 let run_id = format!("eval-{name}-{}", std::process::id());
                 launcher::run_to_end(config, &run_id, &stage_log)?;
                 let path = options.out.join(&run_id).join("summary.json");
-                let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?;
+                let text = std::fs::read_to_string(&path)
+                    .with_context(|| format!("{}: no summary", path.display()))?;
                 let summary: Value = serde_json::from_str(&text)?;
                 if r == 0 && *method == "paper" && *dynamic {
-                    first_paper_run = Some((summary.clone(), end_to_end_p50_ms(&options.out.join(&run_id))?, scenario.clone(), camera.clone()));
+                    first_paper_run = Some((
+                        summary.clone(),
+                        end_to_end_p50_ms(&options.out.join(&run_id))?,
+                        scenario.clone(),
+                        camera.clone(),
+                    ));
                 }
                 results[m][u].push(run_errors(&summary));
                 timing.add(method, &options.out.join(&run_id))?;
@@ -184,14 +230,17 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
         let no = aggregate(&results[m][0]);
         let with = aggregate(&results[m][1]);
         let red = json!({"mean": reduction(&no, &with, "mean_mm"), "max": reduction(&no, &with, "max_mm")});
-        methods.insert((*method).into(), json!({"no_update": no, "update": with, "reduction_percent": red}));
+        methods.insert(
+            (*method).into(),
+            json!({"no_update": no, "update": with, "reduction_percent": red}),
+        );
     }
     let figure = options.out.join("fig7_claw_error_by_position.png");
     draw_fig7(&figure, &results)?;
     let python_reference = match (&options.python, &first_paper_run) {
-        (Some(python), Some((summary, sgloc_ms, scenario, camera))) => {
-            Some(python_reference(options, python, summary, *sgloc_ms, scenario, camera)?)
-        }
+        (Some(python), Some((summary, sgloc_ms, scenario, camera))) => Some(python_reference(
+            options, python, summary, *sgloc_ms, scenario, camera,
+        )?),
         _ => None,
     };
     let report = json!({
@@ -207,7 +256,8 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
         "stage_logs": stage_log.to_string_lossy(),
     });
     if let Some(path) = &options.json {
-        std::fs::write(path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+        std::fs::write(path, serde_json::to_vec_pretty(&report)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(report)
 }
@@ -232,11 +282,18 @@ pub struct CampaignOptions {
 
 /// Free space on the disk holding `path` (its nearest existing ancestor), bytes.
 fn free_bytes(path: &Path) -> Result<u64> {
-    let existing = path.ancestors().find(|p| p.exists()).unwrap_or(Path::new("/"));
+    let existing = path
+        .ancestors()
+        .find(|p| p.exists())
+        .unwrap_or(Path::new("/"));
     let c_path = std::ffi::CString::new(existing.as_os_str().as_encoded_bytes())?;
     let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
     if unsafe { libc::statvfs(c_path.as_ptr(), &mut stat) } != 0 {
-        bail!("cannot read the free space of {}: {}", existing.display(), std::io::Error::last_os_error());
+        bail!(
+            "cannot read the free space of {}: {}",
+            existing.display(),
+            std::io::Error::last_os_error()
+        );
     }
     Ok(stat.f_bavail as u64 * stat.f_frsize as u64)
 }
@@ -259,7 +316,14 @@ fn short_of_disk(what: &str, path: &Path, min_free_gb: f64, k: u32) -> Option<St
 }
 
 /// One scene's result under one method (or why it has none).
-fn scene_result(scene: &crate::family::Scene, method: &str, summary: Option<&Value>, error: Option<String>, seconds: f64, prepared: PrepareSeconds) -> Value {
+fn scene_result(
+    scene: &crate::family::Scene,
+    method: &str,
+    summary: Option<&Value>,
+    error: Option<String>,
+    seconds: f64,
+    prepared: PrepareSeconds,
+) -> Value {
     let errors = summary.map(run_errors).unwrap_or_default();
     let mut sorted = errors.errors_mm.clone();
     sorted.sort_by(f64::total_cmp);
@@ -290,12 +354,32 @@ fn scene_result(scene: &crate::family::Scene, method: &str, summary: Option<&Val
 fn pooled(scenes: &[Value], method: &str) -> Value {
     let of: Vec<&Value> = scenes.iter().filter(|s| s["method"] == method).collect();
     let sum = |key: &str| of.iter().filter_map(|s| s[key].as_u64()).sum::<u64>();
-    let mut errors: Vec<f64> = of.iter().flat_map(|s| s["errors_mm"].as_array().into_iter().flatten().filter_map(Value::as_f64)).collect();
+    let mut errors: Vec<f64> = of
+        .iter()
+        .flat_map(|s| {
+            s["errors_mm"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter_map(Value::as_f64)
+        })
+        .collect();
     errors.sort_by(f64::total_cmp);
     let q = |p: f64| sgloc_runtime::stats::nearest_rank(&errors, p);
     // The default method's target holds on scenes whose markers are at least 24 px.
-    let large: Vec<&&Value> = of.iter().filter(|s| s["smallest_marker_px"].as_f64().is_some_and(|px| px >= 24.0) && s["error"].is_null()).collect();
-    let worst_large_p99 = large.iter().filter_map(|s| s["claw_error_mm"]["p99"].as_f64()).fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
+    let large: Vec<&&Value> = of
+        .iter()
+        .filter(|s| {
+            s["smallest_marker_px"]
+                .as_f64()
+                .is_some_and(|px| px >= 24.0)
+                && s["error"].is_null()
+        })
+        .collect();
+    let worst_large_p99 = large
+        .iter()
+        .filter_map(|s| s["claw_error_mm"]["p99"].as_f64())
+        .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
     let install = pooled_install(&of);
     json!({
         "install": install,
@@ -317,21 +401,38 @@ fn pooled(scenes: &[Value], method: &str) -> Value {
 /// registration was absolute, and on the others), the camera's centre from the sheet and from
 /// the markers against the truth, and the sheet witness's claw error beside the markers'.
 fn pooled_install(scenes: &[&Value]) -> Value {
-    let trials: Vec<&Value> = scenes.iter().map(|s| &s["install"]).filter(|t| t.is_object() && t["error"].is_null()).collect();
+    let trials: Vec<&Value> = scenes
+        .iter()
+        .map(|s| &s["install"])
+        .filter(|t| t.is_object() && t["error"].is_null())
+        .collect();
     if trials.is_empty() {
         return Value::Null;
     }
     let count = |key: &str, value: &str| trials.iter().filter(|t| t[key] == value).count();
     let sum = |of: &[&&Value], key: &str| of.iter().filter_map(|t| t[key].as_u64()).sum::<u64>();
-    let absolute: Vec<&&Value> = trials.iter().filter(|t| t["sheet_state"] == "absolute").collect();
-    let other: Vec<&&Value> = trials.iter().filter(|t| t["sheet_state"] != "absolute").collect();
+    let absolute: Vec<&&Value> = trials
+        .iter()
+        .filter(|t| t["sheet_state"] == "absolute")
+        .collect();
+    let other: Vec<&&Value> = trials
+        .iter()
+        .filter(|t| t["sheet_state"] != "absolute")
+        .collect();
     let quantiles = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
         let q = |p: f64| sgloc_runtime::stats::nearest_rank(&v, p);
         json!({"p50": q(0.5), "p99": q(0.99), "max": v.last(), "n": v.len()})
     };
     let of_trials = |key: &str| quantiles(trials.iter().filter_map(|t| t[key].as_f64()).collect());
-    let of_sessions = |path: [&str; 3]| quantiles(scenes.iter().filter_map(|s| s["session"][path[0]][path[1]][path[2]].as_f64()).collect());
+    let of_sessions = |path: [&str; 3]| {
+        quantiles(
+            scenes
+                .iter()
+                .filter_map(|s| s["session"][path[0]][path[1]][path[2]].as_f64())
+                .collect(),
+        )
+    };
     json!({
         "scenes": trials.len(),
         "trial_errors": scenes.iter().filter(|s| s["install"]["error"].is_string()).count(),
@@ -392,11 +493,14 @@ fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> Prepared
         clock = std::time::Instant::now();
         seconds
     };
-    let scene = family.draw(k, &out.join("scenes")).map_err(|e| format!("{e:#}"));
+    let scene = family
+        .draw(k, &out.join("scenes"))
+        .map_err(|e| format!("{e:#}"));
     took.draw = lap();
     let camera = match &scene {
         Ok(scene) => (|| -> Result<PathBuf> {
-            let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(&scene.path)?);
+            let cached =
+                sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(&scene.path)?);
             renders = Some(cached.dir.clone());
             cached.render_missing(&mut |_| {})?;
             for view in 0..cached.sim.scenario().calibration.views {
@@ -410,7 +514,13 @@ fn prepare_scene(family: &crate::family::Family, k: u32, out: &Path) -> Prepared
         .map_err(|e| format!("calibration: {e:#}")),
         Err(e) => Err(e.clone()),
     };
-    Prepared { scene, camera, took, renders, short_of_disk: None }
+    Prepared {
+        scene,
+        camera,
+        took,
+        renders,
+        short_of_disk: None,
+    }
 }
 
 /// How many scenes the campaign's preparer may have ready (or in hand) ahead of the one playing.
@@ -424,10 +534,17 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     }
     let family = crate::family::Family::load(&options.family)?;
     let started = std::time::Instant::now();
-    std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
+    std::fs::create_dir_all(&options.out)
+        .with_context(|| format!("cannot create {}", options.out.display()))?;
     let stage_log = options.out.join("stages.log");
-    let methods: Vec<(&str, &str)> =
-        if options.paper { vec![("default", "pipeline.toml"), ("paper", "pipeline.paper.toml")] } else { vec![("default", "pipeline.toml")] };
+    let methods: Vec<(&str, &str)> = if options.paper {
+        vec![
+            ("default", "pipeline.toml"),
+            ("paper", "pipeline.paper.toml"),
+        ]
+    } else {
+        vec![("default", "pipeline.toml")]
+    };
     let mut bar = crate::progress::Bar::new("eval scenes");
     let mut scenes: Vec<Value> = Vec::new();
     let mut placements = 0u64;
@@ -442,7 +559,12 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     // Set when the campaign stops early: the preparer takes no more scenes.
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let preparer = {
-        let (family, out, first, min_free_gb) = (family.clone(), options.out.clone(), options.first, options.min_free_gb);
+        let (family, out, first, min_free_gb) = (
+            family.clone(),
+            options.out.clone(),
+            options.first,
+            options.min_free_gb,
+        );
         let stop = stop.clone();
         std::thread::spawn(move || {
             let cache = sgloc_sim::dataset::cache_root();
@@ -452,7 +574,13 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                 }
                 if let Some(why) = short_of_disk("the render cache", &cache, min_free_gb, k) {
                     let (scene, camera) = (Err(why.clone()), Err(why.clone()));
-                    let _ = prepared.send(Prepared { scene, camera, took: PrepareSeconds::default(), renders: None, short_of_disk: Some(why) });
+                    let _ = prepared.send(Prepared {
+                        scene,
+                        camera,
+                        took: PrepareSeconds::default(),
+                        renders: None,
+                        short_of_disk: Some(why),
+                    });
                     break;
                 }
                 // A campaign that stopped takes no more scenes.
@@ -466,7 +594,8 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     // its stages): the scene it cut short is not scored, and the report says where to go on.
     let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     for signal in [libc::SIGINT, libc::SIGTERM] {
-        signal_hook::flag::register(signal, interrupted.clone()).context("cannot watch for Ctrl-C and SIGTERM")?;
+        signal_hook::flag::register(signal, interrupted.clone())
+            .context("cannot watch for Ctrl-C and SIGTERM")?;
     }
     let interrupted_at = |k: u32| {
         interrupted.load(std::sync::atomic::Ordering::Relaxed).then(|| {
@@ -479,8 +608,15 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             stopped = Some(why);
             break;
         }
-        let Prepared { scene, camera, took: prepared, renders, short_of_disk } =
-            to_play.recv().map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
+        let Prepared {
+            scene,
+            camera,
+            took: prepared,
+            renders,
+            short_of_disk,
+        } = to_play
+            .recv()
+            .map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
         if let Some(why) = short_of_disk {
             stopped = Some(why);
             break;
@@ -492,8 +628,21 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         let scene = match scene {
             Ok(scene) => scene,
             Err(e) => {
-                let failed = crate::family::Scene { index: k, path: PathBuf::new(), smallest_marker_px: 0.0, summary: String::new(), layout: String::new() };
-                scenes.push(scene_result(&failed, "default", None, Some(e), 0.0, prepared));
+                let failed = crate::family::Scene {
+                    index: k,
+                    path: PathBuf::new(),
+                    smallest_marker_px: 0.0,
+                    summary: String::new(),
+                    layout: String::new(),
+                };
+                scenes.push(scene_result(
+                    &failed,
+                    "default",
+                    None,
+                    Some(e),
+                    0.0,
+                    prepared,
+                ));
                 continue;
             }
         };
@@ -509,7 +658,8 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                 let run_id = format!("{name}-{}", std::process::id());
                 launcher::run_to_end(config.clone(), &run_id, &stage_log)?;
                 let path = options.out.join(&run_id).join("summary.json");
-                let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no summary", path.display()))?;
+                let text = std::fs::read_to_string(&path)
+                    .with_context(|| format!("{}: no summary", path.display()))?;
                 Ok((serde_json::from_str(&text)?, config))
             };
             let outcome = match &camera {
@@ -522,13 +672,17 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             }
             let seconds = scene_started.elapsed().as_secs_f64();
             let mut result = match &outcome {
-                Ok((summary, _)) => scene_result(&scene, method, Some(summary), None, seconds, prepared),
+                Ok((summary, _)) => {
+                    scene_result(&scene, method, Some(summary), None, seconds, prepared)
+                }
                 Err(e) => scene_result(&scene, method, None, Some(e.clone()), seconds, prepared),
             };
             // The install as operators would meet it: from the sheet alone, and every wrong
             // entry by one tube, on the scene's install frame (a pipeline with a sheet stage).
             if let Ok((_, config)) = &outcome {
-                if sgloc_runtime::PipelineConfig::load(config).is_ok_and(|c| c.stages.contains_key("sheet")) {
+                if sgloc_runtime::PipelineConfig::load(config)
+                    .is_ok_and(|c| c.stages.contains_key("sheet"))
+                {
                     result["install"] = match crate::install_trial::trial(config, &scene.path) {
                         Ok(trial) => serde_json::to_value(trial)?,
                         Err(e) => json!({"error": format!("{e:#}")}),
@@ -548,13 +702,28 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         // them again).
         if let Some(dir) = renders.filter(|_| !options.keep_renders) {
             if let Err(e) = std::fs::remove_dir_all(&dir) {
-                eprintln!("sgloc eval: could not remove the renders in {}: {e}", dir.display());
+                eprintln!(
+                    "sgloc eval: could not remove the renders in {}: {e}",
+                    dir.display()
+                );
             }
         }
         bar.update(k - options.first + 1, options.scenes);
-        eprintln!("  scene {k}: {} placements so far, {:.0} s", placements, started.elapsed().as_secs_f64());
+        eprintln!(
+            "  scene {k}: {} placements so far, {:.0} s",
+            placements,
+            started.elapsed().as_secs_f64()
+        );
         if k + 1 < last {
-            write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), k - options.first + 1, &stage_log, None)?;
+            write_campaign_report(
+                options,
+                &methods,
+                &scenes,
+                started.elapsed().as_secs_f64(),
+                k - options.first + 1,
+                &stage_log,
+                None,
+            )?;
         }
     }
     bar.finish();
@@ -566,9 +735,19 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             let _ = std::fs::remove_dir_all(&dir);
         }
     }
-    preparer.join().map_err(|_| anyhow::anyhow!("the scene preparer panicked"))?;
+    preparer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the scene preparer panicked"))?;
     let played = scenes.iter().filter(|s| s["method"] == "default").count() as u32;
-    write_campaign_report(options, &methods, &scenes, started.elapsed().as_secs_f64(), played, &stage_log, stopped.as_deref())
+    write_campaign_report(
+        options,
+        &methods,
+        &scenes,
+        started.elapsed().as_secs_f64(),
+        played,
+        &stage_log,
+        stopped.as_deref(),
+    )
 }
 
 /// The campaign's report over the scenes played so far (`done` of them), written to its JSON
@@ -586,9 +765,17 @@ fn write_campaign_report(
     // The worst scenes first: a wrong tube nobody was told about, then the largest p99.
     let mut worst: Vec<&Value> = scenes.iter().filter(|s| s["method"] == "default").collect();
     worst.sort_by(|a, b| {
-        let key = |s: &Value| (s["wrong_unflagged"].as_u64().unwrap_or(0), s["error"].is_null(), s["claw_error_mm"]["p99"].as_f64().unwrap_or(f64::INFINITY));
+        let key = |s: &Value| {
+            (
+                s["wrong_unflagged"].as_u64().unwrap_or(0),
+                s["error"].is_null(),
+                s["claw_error_mm"]["p99"].as_f64().unwrap_or(f64::INFINITY),
+            )
+        };
         let (ka, kb) = (key(a), key(b));
-        kb.0.cmp(&ka.0).then(ka.1.cmp(&kb.1)).then(kb.2.total_cmp(&ka.2))
+        kb.0.cmp(&ka.0)
+            .then(ka.1.cmp(&kb.1))
+            .then(kb.2.total_cmp(&ka.2))
     });
     let worst: Vec<Value> = worst.iter().take(5).map(|s| {
         json!({"scene": s["scene"], "scenario": s["scenario"], "drawn": s["drawn"], "error": s["error"],
@@ -599,13 +786,21 @@ fn write_campaign_report(
         per_method.insert((*method).into(), pooled(scenes, method));
     }
     // Each steam generator apart, where the family draws more than one.
-    let mut layouts: Vec<&str> = scenes.iter().filter_map(|s| s["layout"].as_str()).filter(|l| !l.is_empty()).collect();
+    let mut layouts: Vec<&str> = scenes
+        .iter()
+        .filter_map(|s| s["layout"].as_str())
+        .filter(|l| !l.is_empty())
+        .collect();
     layouts.sort_unstable();
     layouts.dedup();
     let mut per_layout = serde_json::Map::new();
     if layouts.len() > 1 {
         for layout in layouts {
-            let of: Vec<Value> = scenes.iter().filter(|s| s["layout"] == layout).cloned().collect();
+            let of: Vec<Value> = scenes
+                .iter()
+                .filter(|s| s["layout"] == layout)
+                .cloned()
+                .collect();
             let mut by_method = serde_json::Map::new();
             for (method, _) in methods {
                 by_method.insert((*method).into(), pooled(&of, method));
@@ -633,7 +828,8 @@ fn write_campaign_report(
     // Always beside the scenes; also where `--json` says.
     let bytes = serde_json::to_vec_pretty(&report)?;
     for path in std::iter::once(options.out.join("campaign.json")).chain(options.json.clone()) {
-        sgloc_sim::dataset::write_atomic(&path, &bytes).with_context(|| format!("cannot write {}", path.display()))?;
+        sgloc_sim::dataset::write_atomic(&path, &bytes)
+            .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(report)
 }
@@ -642,7 +838,10 @@ fn write_campaign_report(
 pub fn campaign_table(report: &Value) -> String {
     let mut out = format!(
         "campaign: {} of {} scenes of {} in {:.0} s\n",
-        report["scenes_played"], report["scenes"], report["family"].as_str().unwrap_or(""), report["wall_seconds"].as_f64().unwrap_or(0.0)
+        report["scenes_played"],
+        report["scenes"],
+        report["family"].as_str().unwrap_or(""),
+        report["wall_seconds"].as_f64().unwrap_or(0.0)
     );
     if let Some(why) = report["stopped"].as_str() {
         out += &format!("  STOPPED: {why}\n");
@@ -685,8 +884,15 @@ pub fn campaign_table(report: &Value) -> String {
     for s in report["worst_scenes"].as_array().into_iter().flatten() {
         out += &format!(
             "    scene {}: wrong unflagged {}, p99 {} mm, {}{}\n      {}\n",
-            s["scene"], s["wrong_unflagged"], mm(&s["claw_error_mm"]["p99"]), s["drawn"].as_str().unwrap_or(""),
-            s["error"].as_str().map(|e| format!(", failed: {e}")).unwrap_or_default(), s["scenario"].as_str().unwrap_or("")
+            s["scene"],
+            s["wrong_unflagged"],
+            mm(&s["claw_error_mm"]["p99"]),
+            s["drawn"].as_str().unwrap_or(""),
+            s["error"]
+                .as_str()
+                .map(|e| format!(", failed: {e}"))
+                .unwrap_or_default(),
+            s["scenario"].as_str().unwrap_or("")
         );
     }
     out
@@ -695,16 +901,49 @@ pub fn campaign_table(report: &Value) -> String {
 /// The Python reference (`reference/paper_method.py`, OpenCV's Python stack) on the same frames
 /// as sgloc's paper method with the update: its errors, its time per frame, and how far its
 /// claw estimates are from sgloc's.
-fn python_reference(options: &EvalOptions, python: &Path, sgloc: &Value, sgloc_ms: Option<f64>, scenario: &Path, camera: &Path) -> Result<Value> {
-    let reference = crate::harness::run_python_reference(&options.pipelines, python, scenario, camera, &options.out)?;
+fn python_reference(
+    options: &EvalOptions,
+    python: &Path,
+    sgloc: &Value,
+    sgloc_ms: Option<f64>,
+    scenario: &Path,
+    camera: &Path,
+) -> Result<Value> {
+    let reference = crate::harness::run_python_reference(
+        &options.pipelines,
+        python,
+        scenario,
+        camera,
+        &options.out,
+    )?;
     // Claw by claw at every scored position.
     let mut diffs = Vec::new();
     for e in reference["estimates"].as_array().into_iter().flatten() {
-        let cycle = sgloc["cycles"].as_array().into_iter().flatten().find(|c| c["cycle"] == e["cycle"]);
-        let ours = cycle.and_then(|c| c["claws"].as_array()?.iter().find(|k| k["claw"] == e["claw"]).cloned());
-        match ours.and_then(|k| Some((k["estimate_mm"][0].as_f64()?, k["estimate_mm"][1].as_f64()?))) {
-            Some((x, y)) => diffs.push(((x - e["x_mm"].as_f64().unwrap_or(f64::NAN)).powi(2) + (y - e["y_mm"].as_f64().unwrap_or(f64::NAN)).powi(2)).sqrt()),
-            None => bail!("the reference estimated claw {} at cycle {} where sgloc has no estimate", e["claw"], e["cycle"]),
+        let cycle = sgloc["cycles"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .find(|c| c["cycle"] == e["cycle"]);
+        let ours = cycle.and_then(|c| {
+            c["claws"]
+                .as_array()?
+                .iter()
+                .find(|k| k["claw"] == e["claw"])
+                .cloned()
+        });
+        match ours
+            .and_then(|k| Some((k["estimate_mm"][0].as_f64()?, k["estimate_mm"][1].as_f64()?)))
+        {
+            Some((x, y)) => diffs.push(
+                ((x - e["x_mm"].as_f64().unwrap_or(f64::NAN)).powi(2)
+                    + (y - e["y_mm"].as_f64().unwrap_or(f64::NAN)).powi(2))
+                .sqrt(),
+            ),
+            None => bail!(
+                "the reference estimated claw {} at cycle {} where sgloc has no estimate",
+                e["claw"],
+                e["cycle"]
+            ),
         }
     }
     let ours: Vec<f64> = run_errors(sgloc).errors_mm;
@@ -728,7 +967,11 @@ fn end_to_end_p50_ms(run_dir: &Path) -> Result<Option<f64>> {
         .get("fuse")
         .into_iter()
         .flatten()
-        .flat_map(|s| s.since_capture.values().flat_map(|x| x.records.iter().map(|r| r.1)))
+        .flat_map(|s| {
+            s.since_capture
+                .values()
+                .flat_map(|x| x.records.iter().map(|r| r.1))
+        })
         .collect();
     Ok(crate::harness::quantiles(&e2e, 1e-6)["p50"].as_f64())
 }
@@ -768,7 +1011,12 @@ impl Timing {
         }
         // Per frame: the frame's handler call (a side input's message carries its own frame).
         let mut per_frame: BTreeMap<u64, u64> = BTreeMap::new();
-        for r in stats.get("detect").into_iter().flatten().flat_map(|s| &s.process.records) {
+        for r in stats
+            .get("detect")
+            .into_iter()
+            .flatten()
+            .flat_map(|s| &s.process.records)
+        {
             *per_frame.entry(r.0).or_default() += r.1;
         }
         m.detection.extend(per_frame.into_values());
@@ -788,7 +1036,10 @@ impl Timing {
                 (name, json!({"claw_estimate": q(&m.claw_estimate), "detection_per_frame": detection, "detection_per_claw": per_claw}))
             })
             .collect();
-        let plane = self.methods.get("plane").map_or(&[][..], |m| m.claw_estimate.as_slice());
+        let plane = self
+            .methods
+            .get("plane")
+            .map_or(&[][..], |m| m.claw_estimate.as_slice());
         json!({
             "extrinsic_calibration": q(&self.install_solve)["p50"],
             "claw_estimate": q(plane)["p50"],
@@ -822,7 +1073,10 @@ pub fn table(report: &Value) -> String {
         report["claws"], "without update", "with update", "reduction", "", "mean", "max", "mean", "max", "mean", "max"
     );
     out.push_str(&row("Li et al. 2026 (Table 2)", &report["paper_table2"]));
-    out.push_str(&row("sgloc, the paper's method", &report["methods"]["paper"]));
+    out.push_str(&row(
+        "sgloc, the paper's method",
+        &report["methods"]["paper"],
+    ));
     out.push_str(&row("sgloc, plane (default)", &report["methods"]["plane"]));
     let p = &report["python_reference"];
     if p.is_object() {
@@ -885,7 +1139,10 @@ fn draw_fig7(path: &Path, results: &[Vec<Vec<RunErrors>>]) -> Result<()> {
         colour: RGBColor,
     }
     let mut series: Vec<Line> = Vec::new();
-    let colours = [[RGBColor(200, 60, 40), RGBColor(40, 90, 200)], [RGBColor(240, 150, 130), RGBColor(120, 170, 240)]];
+    let colours = [
+        [RGBColor(200, 60, 40), RGBColor(40, 90, 200)],
+        [RGBColor(240, 150, 130), RGBColor(120, 170, 240)],
+    ];
     for (m, (method, _)) in METHODS.iter().enumerate() {
         for (u, (update, _)) in UPDATES.iter().enumerate() {
             let mut by_position: std::collections::BTreeMap<u64, Vec<f64>> = Default::default();
@@ -894,30 +1151,65 @@ fn draw_fig7(path: &Path, results: &[Vec<Vec<RunErrors>>]) -> Result<()> {
                     by_position.entry(*p).or_default().push(*e);
                 }
             }
-            let points = by_position.iter().map(|(p, e)| (*p as f64, e.iter().sum::<f64>() / e.len() as f64)).collect();
-            let label = format!("{} method, {}", if *method == "paper" { "paper's" } else { "plane" }, update.replace('_', " "));
-            series.push(Line { label, points, colour: colours[u][m] });
+            let points = by_position
+                .iter()
+                .map(|(p, e)| (*p as f64, e.iter().sum::<f64>() / e.len() as f64))
+                .collect();
+            let label = format!(
+                "{} method, {}",
+                if *method == "paper" {
+                    "paper's"
+                } else {
+                    "plane"
+                },
+                update.replace('_', " ")
+            );
+            series.push(Line {
+                label,
+                points,
+                colour: colours[u][m],
+            });
         }
     }
-    let x_max = series.iter().flat_map(|s| s.points.iter().map(|p| p.0)).fold(1.0, f64::max);
+    let x_max = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
     // Headroom above the data for the legend.
-    let y_max = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).fold(1.0, f64::max) * 1.5;
+    let y_max = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.1))
+        .fold(1.0, f64::max)
+        * 1.5;
     let root = BitMapBackend::new(path, (1200, 700)).into_drawing_area();
     let draw = || -> Result<(), Box<dyn std::error::Error>> {
         root.fill(&WHITE)?;
         let mut chart = ChartBuilder::on(&root)
-            .caption("Mean error of the four claws by position (cf. Li et al. 2026, Fig. 7)", ("sans-serif", 26))
+            .caption(
+                "Mean error of the four claws by position (cf. Li et al. 2026, Fig. 7)",
+                ("sans-serif", 26),
+            )
             .margin(20)
             .x_label_area_size(50)
             .y_label_area_size(70)
             .build_cartesian_2d(0.0..x_max + 1.0, 0.0..y_max)?;
-        chart.configure_mesh().x_desc("position (crawl cycle)").y_desc("claw error, mm").label_style(("sans-serif", 18)).draw()?;
+        chart
+            .configure_mesh()
+            .x_desc("position (crawl cycle)")
+            .y_desc("claw error, mm")
+            .label_style(("sans-serif", 18))
+            .draw()?;
         for line in &series {
             let c = line.colour;
             chart
-                .draw_series(LineSeries::new(line.points.iter().copied(), c.stroke_width(2)))?
+                .draw_series(LineSeries::new(
+                    line.points.iter().copied(),
+                    c.stroke_width(2),
+                ))?
                 .label(line.label.as_str())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
+                });
             chart.draw_series(line.points.iter().map(|p| Circle::new(*p, 3, c.filled())))?;
         }
         chart
@@ -943,7 +1235,10 @@ mod tests {
         assert_eq!(t["no_update"]["mean_mm"], 4.57);
         assert_eq!(t["update"]["max_mm"], 6.75);
         let r = reduction(&t["no_update"], &t["update"], "mean_mm").unwrap();
-        assert!((r - t["reduction_percent"]["mean"].as_f64().unwrap()).abs() < 0.05, "{r}");
+        assert!(
+            (r - t["reduction_percent"]["mean"].as_f64().unwrap()).abs() < 0.05,
+            "{r}"
+        );
     }
 
     #[test]
@@ -962,8 +1257,19 @@ mod tests {
 
     #[test]
     fn runs_aggregate_pooled_and_per_run() {
-        let a = RunErrors { errors_mm: vec![1.0, 3.0], in_true_tube: 2, estimates: 2, ..Default::default() };
-        let b = RunErrors { errors_mm: vec![2.0, 6.0], in_true_tube: 1, wrong_unflagged: 1, estimates: 2, ..Default::default() };
+        let a = RunErrors {
+            errors_mm: vec![1.0, 3.0],
+            in_true_tube: 2,
+            estimates: 2,
+            ..Default::default()
+        };
+        let b = RunErrors {
+            errors_mm: vec![2.0, 6.0],
+            in_true_tube: 1,
+            wrong_unflagged: 1,
+            estimates: 2,
+            ..Default::default()
+        };
         let v = aggregate(&[a, b]);
         assert_eq!(v["mean_mm"], 3.0);
         assert_eq!(v["max_mm"], 6.0);

@@ -65,13 +65,33 @@ struct LayoutSite {
 impl Layout {
     fn read(&self, dir: &Path) -> Result<LayoutSite> {
         let path = dir.join(&self.site);
-        let table = crate::harness::site_of(&path)?.ok_or_else(|| anyhow!("layout `{}`: {} has no [site] table", self.name, path.display()))?;
-        let spec: sgloc_geometry::site::SiteSpec =
-            table.clone().try_into().map_err(|e| anyhow!("layout `{}`: {}: [site]: {e}", self.name, path.display()))?;
+        let table = crate::harness::site_of(&path)?.ok_or_else(|| {
+            anyhow!(
+                "layout `{}`: {} has no [site] table",
+                self.name,
+                path.display()
+            )
+        })?;
+        let spec: sgloc_geometry::site::SiteSpec = table
+            .clone()
+            .try_into()
+            .map_err(|e| anyhow!("layout `{}`: {}: [site]: {e}", self.name, path.display()))?;
         let resolve = |p: &str| PathBuf::from(p);
-        let site = spec.load(&resolve).map_err(|e| anyhow!("layout `{}`: {}: {e}", self.name, path.display()))?;
-        let lattice = spec.lattice().ok_or_else(|| anyhow!("layout `{}`: {}: the simulator needs the sheet's lattice", self.name, path.display()))?;
-        Ok(LayoutSite { table, lattice, robot: site.robot })
+        let site = spec
+            .load(&resolve)
+            .map_err(|e| anyhow!("layout `{}`: {}: {e}", self.name, path.display()))?;
+        let lattice = spec.lattice().ok_or_else(|| {
+            anyhow!(
+                "layout `{}`: {}: the simulator needs the sheet's lattice",
+                self.name,
+                path.display()
+            )
+        })?;
+        Ok(LayoutSite {
+            table,
+            lattice,
+            robot: site.robot,
+        })
     }
 }
 
@@ -202,17 +222,30 @@ pub struct Scene {
 
 impl Family {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read family {}", path.display()))?;
-        let de = toml::Deserializer::parse(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read family {}", path.display()))?;
+        let de =
+            toml::Deserializer::parse(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
         let mut family: Family = serde_path_to_error::deserialize(de).map_err(|e| {
             let field = e.path().to_string();
-            anyhow!("{}: field `{field}`: {}", path.display(), e.into_inner().message())
+            anyhow!(
+                "{}: field `{field}`: {}",
+                path.display(),
+                e.into_inner().message()
+            )
         })?;
         family.dir = path.parent().unwrap_or(Path::new("")).to_path_buf();
-        family.validate().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        family
+            .validate()
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
         for (k, layout) in family.layouts.iter().enumerate() {
-            layout.read(&family.dir).map_err(|e| anyhow!("{}: field `layouts[{k}].site`: {e:#}", path.display()))?;
-            if layout.steps.is_empty() || layout.install_row[0] > layout.install_row[1] || layout.install_col[0] > layout.install_col[1] {
+            layout
+                .read(&family.dir)
+                .map_err(|e| anyhow!("{}: field `layouts[{k}].site`: {e:#}", path.display()))?;
+            if layout.steps.is_empty()
+                || layout.install_row[0] > layout.install_row[1]
+                || layout.install_col[0] > layout.install_col[1]
+            {
                 bail!("{}: field `layouts[{k}]`: give at least one step and [low, high] install ranges", path.display());
             }
         }
@@ -222,14 +255,20 @@ impl Family {
     fn validate(&self) -> Result<()> {
         let ranges: [(&str, Range); 28] = [
             ("camera.hfov_deg", self.camera.hfov_deg),
-            ("camera.principal_offset_px", self.camera.principal_offset_px),
+            (
+                "camera.principal_offset_px",
+                self.camera.principal_offset_px,
+            ),
             ("camera.k1", self.camera.k1),
             ("camera.k2", self.camera.k2),
             ("camera.tangential", self.camera.tangential),
             ("camera.below_sheet_mm", self.camera.below_sheet_mm),
             ("camera.off_path_mm", self.camera.off_path_mm),
             ("camera.aim_off_path_mm", self.camera.aim_off_path_mm),
-            ("camera.creep_deg_per_cycle", self.camera.creep_deg_per_cycle),
+            (
+                "camera.creep_deg_per_cycle",
+                self.camera.creep_deg_per_cycle,
+            ),
             ("camera.repeatability_deg", self.camera.repeatability_deg),
             ("render.defocus_sigma_px", self.render.defocus_sigma_px),
             ("render.read_noise_dn", self.render.read_noise_dn),
@@ -256,22 +295,33 @@ impl Family {
             }
         }
         if self.sheet.stay_cells[0] < 0.0 {
-            bail!("field `sheet.stay_cells`: a number of cells, at least 0, got {:?}", self.sheet.stay_cells);
+            bail!(
+                "field `sheet.stay_cells`: a number of cells, at least 0, got {:?}",
+                self.sheet.stay_cells
+            );
         }
         if let Some(f) = &self.camera.fisheye {
-            for (field, [lo, hi]) in [("camera.fisheye.hfov_deg", f.hfov_deg), ("camera.fisheye.k1", f.k1), ("camera.fisheye.k2", f.k2)] {
+            for (field, [lo, hi]) in [
+                ("camera.fisheye.hfov_deg", f.hfov_deg),
+                ("camera.fisheye.k1", f.k1),
+                ("camera.fisheye.k2", f.k2),
+            ] {
                 if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
                     bail!("field `{field}`: [low, high] with low <= high, got [{lo}, {hi}]");
                 }
             }
-            if !((0.0..=1.0).contains(&f.share) && f.hfov_deg[0] >= 10.0 && f.hfov_deg[1] <= 150.0) {
+            if !((0.0..=1.0).contains(&f.share) && f.hfov_deg[0] >= 10.0 && f.hfov_deg[1] <= 150.0)
+            {
                 bail!("field `camera.fisheye`: a share in 0..=1 and fields of 10-150 degrees, got share {} and {:?}", f.share, f.hfov_deg);
             }
         }
         if self.camera.resolutions.is_empty() {
             bail!("field `camera.resolutions`: at least one [width, height]");
         }
-        if self.path.cycles[0] == 0 || self.path.legs[0] == 0 || self.path.legs[0] > self.path.legs[1] {
+        if self.path.cycles[0] == 0
+            || self.path.legs[0] == 0
+            || self.path.legs[0] > self.path.legs[1]
+        {
             bail!("field `path.cycles` / `path.legs`: at least one cycle in at least one leg");
         }
         for (field, share) in [
@@ -304,27 +354,59 @@ impl Family {
                         "# Scene {index} of family `{}` (seed {}), drawn at attempt {attempt}: {summary}\n",
                         self.name, self.seed
                     );
-                    std::fs::write(&path, header + &text).with_context(|| format!("cannot write {}", path.display()))?;
-                    let layout = if self.layouts.is_empty() { "hualong_one".to_owned() } else { self.layouts[index as usize % self.layouts.len()].name.clone() };
-                    return Ok(Scene { index, path, smallest_marker_px, summary, layout });
+                    std::fs::write(&path, header + &text)
+                        .with_context(|| format!("cannot write {}", path.display()))?;
+                    let layout = if self.layouts.is_empty() {
+                        "hualong_one".to_owned()
+                    } else {
+                        self.layouts[index as usize % self.layouts.len()]
+                            .name
+                            .clone()
+                    };
+                    return Ok(Scene {
+                        index,
+                        path,
+                        smallest_marker_px,
+                        summary,
+                        layout,
+                    });
                 }
                 Err(reason) => why = reason,
             }
         }
-        bail!("family `{}`, scene {index}: no scene in 50 draws ({why})", self.name)
+        bail!(
+            "family `{}`, scene {index}: no scene in 50 draws ({why})",
+            self.name
+        )
     }
 
     /// One draw: the scenario's text, the smallest marker side at install and a one-line
     /// summary, or why the draw is not a scene. A drawn tube map is written into `dir`.
-    fn try_draw(&self, index: u32, rng: &mut Rng, dir: &Path) -> Result<std::result::Result<(String, f64, String), String>> {
+    fn try_draw(
+        &self,
+        index: u32,
+        rng: &mut Rng,
+        dir: &Path,
+    ) -> Result<std::result::Result<(String, f64, String), String>> {
         let uniform = |rng: &mut Rng, [lo, hi]: Range| lo + (hi - lo) * rng.uniform();
-        let int = |rng: &mut Rng, [lo, hi]: [i32; 2]| lo + ((f64::from(hi - lo + 1) * rng.uniform()) as i32).min(hi - lo);
-        let signed = |rng: &mut Rng, r: Range| if rng.uniform() < 0.5 { -uniform(rng, r) } else { uniform(rng, r) };
+        let int = |rng: &mut Rng, [lo, hi]: [i32; 2]| {
+            lo + ((f64::from(hi - lo + 1) * rng.uniform()) as i32).min(hi - lo)
+        };
+        let signed = |rng: &mut Rng, r: Range| {
+            if rng.uniform() < 0.5 {
+                -uniform(rng, r)
+            } else {
+                uniform(rng, r)
+            }
+        };
         let p = &self.path;
         // The scene's steam generator: scene k on layout k mod n (none: Hualong One's).
-        let layout = (!self.layouts.is_empty()).then(|| &self.layouts[index as usize % self.layouts.len()]);
+        let layout =
+            (!self.layouts.is_empty()).then(|| &self.layouts[index as usize % self.layouts.len()]);
         let site = layout.map(|l| l.read(&self.dir)).transpose()?;
-        let (install_row, install_col) = layout.map_or((p.install_row, p.install_col), |l| (l.install_row, l.install_col));
+        let (install_row, install_col) = layout.map_or((p.install_row, p.install_col), |l| {
+            (l.install_row, l.install_col)
+        });
         // The path: claw 3 at its install tube, the robot's fixed pattern for the others.
         let (row, col) = (int(rng, install_row), int(rng, install_col));
         let cycles = int(rng, [p.cycles[0] as i32, p.cycles[1] as i32]) as u32;
@@ -334,7 +416,8 @@ impl Family {
             let n = cycles / legs + u32::from(leg < cycles % legs);
             let (rows, cols) = match layout {
                 Some(l) => {
-                    let [r, c] = l.steps[((rng.uniform() * l.steps.len() as f64) as usize).min(l.steps.len() - 1)];
+                    let [r, c] = l.steps
+                        [((rng.uniform() * l.steps.len() as f64) as usize).min(l.steps.len() - 1)];
                     (r, c)
                 }
                 None => match (rng.uniform() * 4.0) as u32 {
@@ -357,16 +440,33 @@ impl Family {
             ),
             Some(site) => {
                 // Each claw where the robot's pattern puts it from claw 3.
-                let claw3 = site.robot.claw(3).ok_or_else(|| anyhow!("layout `{}`: the robot has no claw 3", layout.map_or("", |l| &l.name)))?;
-                let origin = site.lattice.lattice_centre(sgloc_geometry::TubeId { row, col });
-                let open = sgloc_geometry::tubesheet::Lattice { outline: None, ..site.lattice.without_exclusions() };
+                let claw3 = site.robot.claw(3).ok_or_else(|| {
+                    anyhow!(
+                        "layout `{}`: the robot has no claw 3",
+                        layout.map_or("", |l| &l.name)
+                    )
+                })?;
+                let origin = site
+                    .lattice
+                    .lattice_centre(sgloc_geometry::TubeId { row, col });
+                let open = sgloc_geometry::tubesheet::Lattice {
+                    outline: None,
+                    ..site.lattice.without_exclusions()
+                };
                 let tubes: Vec<String> = site
                     .robot
                     .claws
                     .iter()
                     .map(|c| {
-                        let at = origin + nalgebra::Vector2::new(c.pattern_mm[0] - claw3.pattern_mm[0], c.pattern_mm[1] - claw3.pattern_mm[1]);
-                        let t = open.snap(&at).expect("a lattice without an outline has a tube everywhere").tube;
+                        let at = origin
+                            + nalgebra::Vector2::new(
+                                c.pattern_mm[0] - claw3.pattern_mm[0],
+                                c.pattern_mm[1] - claw3.pattern_mm[1],
+                            );
+                        let t = open
+                            .snap(&at)
+                            .expect("a lattice without an outline has a tube everywhere")
+                            .tube;
                         format!("[{}, {}]", t.row, t.col)
                     })
                     .collect();
@@ -381,33 +481,54 @@ impl Family {
             }
             None => String::new(),
         };
-        let gait = format!("[gait]\nleg_swing_frames = {}\nframe_interval_ms = {}\n\n", p.leg_swing_frames, p.frame_interval_ms);
+        let gait = format!(
+            "[gait]\nleg_swing_frames = {}\nframe_interval_ms = {}\n\n",
+            p.leg_swing_frames, p.frame_interval_ms
+        );
         // Where the path goes, planned with the default camera (the plan does not depend on it).
         let probe = format!("name = \"probe\"\n{install}{gait}{path}{site_text}");
         let sim = match sgloc_sim::Simulator::new(&probe, "drawn path") {
             Ok(sim) => sim,
             Err(e) => return Ok(Err(format!("path: {e:#}"))),
         };
-        let claws: Vec<(f64, f64)> =
-            (0..sim.frame_count()).filter_map(|i| sim.truth(i).ok()).flat_map(|t| t.claws.into_iter().map(|c| (c.x_mm, c.y_mm))).collect();
+        let claws: Vec<(f64, f64)> = (0..sim.frame_count())
+            .filter_map(|i| sim.truth(i).ok())
+            .flat_map(|t| t.claws.into_iter().map(|c| (c.x_mm, c.y_mm)))
+            .collect();
         let n = claws.len().max(1) as f64;
-        let centre = (claws.iter().map(|c| c.0).sum::<f64>() / n, claws.iter().map(|c| c.1).sum::<f64>() / n);
+        let centre = (
+            claws.iter().map(|c| c.0).sum::<f64>() / n,
+            claws.iter().map(|c| c.1).sum::<f64>() / n,
+        );
         // The camera: anywhere in the channel head within the ranges, aimed near the path.
         let c = &self.camera;
-        let [width, height] = c.resolutions[((rng.uniform() * c.resolutions.len() as f64) as usize).min(c.resolutions.len() - 1)];
+        let [width, height] = c.resolutions
+            [((rng.uniform() * c.resolutions.len() as f64) as usize).min(c.resolutions.len() - 1)];
         let heading = rng.uniform() * std::f64::consts::TAU;
         let off = uniform(rng, c.off_path_mm);
-        let position = [centre.0 + off * heading.cos(), centre.1 + off * heading.sin(), -uniform(rng, c.below_sheet_mm)];
+        let position = [
+            centre.0 + off * heading.cos(),
+            centre.1 + off * heading.sin(),
+            -uniform(rng, c.below_sheet_mm),
+        ];
         let aim_heading = rng.uniform() * std::f64::consts::TAU;
         let aim = uniform(rng, c.aim_off_path_mm);
-        let look_at = [centre.0 + aim * aim_heading.cos(), centre.1 + aim * aim_heading.sin(), 0.0];
+        let look_at = [
+            centre.0 + aim * aim_heading.cos(),
+            centre.1 + aim * aim_heading.sin(),
+            0.0,
+        ];
         // Inside the channel head (a hemisphere on the sheet) and on the robot's side of the
         // divider plate, with room for the camera's mount.
         let sheet = &sim.session.world.sheet;
         let bowl = sheet.centre();
-        let from_bowl = ((position[0] - bowl.x).powi(2) + (position[1] - bowl.y).powi(2) + position[2].powi(2)).sqrt();
+        let from_bowl =
+            ((position[0] - bowl.x).powi(2) + (position[1] - bowl.y).powi(2) + position[2].powi(2))
+                .sqrt();
         if from_bowl > sheet.shell_radius_mm - 150.0 || position[1] < sheet.lane_y_mm() + 150.0 {
-            return Ok(Err(format!("the camera at {position:.0?} is outside the channel head")));
+            return Ok(Err(format!(
+                "the camera at {position:.0?} is outside the channel head"
+            )));
         }
         let hfov = uniform(rng, c.hfov_deg);
         let camera = format!(
@@ -432,7 +553,10 @@ impl Family {
         let _ = look_at[2];
         let camera = match c.roll_deg {
             Some(range) => {
-                let roll = uniform(&mut Rng::new(self.seed, &format!("{}/{index}/roll", self.name)), range);
+                let roll = uniform(
+                    &mut Rng::new(self.seed, &format!("{}/{index}/roll", self.name)),
+                    range,
+                );
                 camera.replacen("\n\n", &format!("\nroll_deg = {roll:.2}\n\n"), 1)
             }
             None => camera,
@@ -459,7 +583,12 @@ impl Family {
                         .map(|l| l + "\n")
                         .collect::<String>();
                     let theta: f64 = (hfov / 2.0).to_radians();
-                    (camera, hfov, "fisheye ", theta * (1.0 + k1 * theta.powi(2) + k2 * theta.powi(4)))
+                    (
+                        camera,
+                        hfov,
+                        "fisheye ",
+                        theta * (1.0 + k1 * theta.powi(2) + k2 * theta.powi(4)),
+                    )
                 } else {
                     (camera, hfov, "", (hfov / 2.0).to_radians().tan())
                 }
@@ -469,7 +598,11 @@ impl Family {
         let r = &self.render;
         let lamp_heading = rng.uniform() * std::f64::consts::TAU;
         let lamp = uniform(rng, r.lamp_offset_mm);
-        let jpeg = if rng.uniform() < r.jpeg_share { int(rng, [r.jpeg_quality[0] as i32, r.jpeg_quality[1] as i32]) } else { 0 };
+        let jpeg = if rng.uniform() < r.jpeg_share {
+            int(rng, [r.jpeg_quality[0] as i32, r.jpeg_quality[1] as i32])
+        } else {
+            0
+        };
         let render = format!(
             "[render]\ndefocus_sigma_px = {:.3}\nread_noise_dn = {:.2}\nexposure = {:.3}\nambient = {:.3}\n\
              lamp_offset_mm = [{:.1}, {:.1}, 0.0]\njpeg_quality = {jpeg}\n\n",
@@ -489,7 +622,11 @@ impl Family {
         };
         if rng.uniform() < f.cable_share {
             let claw = 1 + (rng.uniform() * 4.0) as u32;
-            faults += &format!("[[faults]]\nkind = \"cable\"\nclaws = [{}]\ncycles = {}\n\n", claw.min(4), some_cycles(rng));
+            faults += &format!(
+                "[[faults]]\nkind = \"cable\"\nclaws = [{}]\ncycles = {}\n\n",
+                claw.min(4),
+                some_cycles(rng)
+            );
             fault_names.push("cable");
         }
         if rng.uniform() < f.marker_shift_share {
@@ -518,13 +655,32 @@ impl Family {
         let mut sheet_rng = Rng::new(self.seed, &format!("{}/{index}/sheet", self.name));
         let (sheet, plugged, stays) = if sheet_rng.uniform() < self.sheet.map_share {
             let share = uniform(&mut sheet_rng, self.sheet.plugged_share);
-            let claws_tubes: std::collections::HashSet<_> = sim.session.frames.iter().flat_map(|f| f.claws.iter().map(|c| c.tube)).collect();
+            let claws_tubes: std::collections::HashSet<_> = sim
+                .session
+                .frames
+                .iter()
+                .flat_map(|f| f.claws.iter().map(|c| c.tube))
+                .collect();
             let file = format!("{name}.tubes.csv");
             // The stays from a stream of their own (a family without them draws as before).
             let mut stay_rng = Rng::new(self.seed, &format!("{}/{index}/stays", self.name));
-            let stays = uniform(&mut stay_rng, self.sheet.stay_cells).round().max(0.0) as usize;
-            let lattice = site.as_ref().map_or_else(sgloc_geometry::tubesheet::hualong_one, |s| s.lattice.clone());
-            let (plugged, stays) = write_tube_map(&dir.join(&file), &lattice, share, stays, &claws_tubes, &mut sheet_rng, &mut stay_rng)?;
+            let stays = uniform(&mut stay_rng, self.sheet.stay_cells)
+                .round()
+                .max(0.0) as usize;
+            let lattice = site
+                .as_ref()
+                .map_or_else(sgloc_geometry::tubesheet::hualong_one, |s| {
+                    s.lattice.clone()
+                });
+            let (plugged, stays) = write_tube_map(
+                &dir.join(&file),
+                &lattice,
+                share,
+                stays,
+                &claws_tubes,
+                &mut sheet_rng,
+                &mut stay_rng,
+            )?;
             (format!("[sheet]\nmap = \"{file}\"\n\n"), plugged, stays)
         } else {
             (String::new(), 0, 0)
@@ -533,14 +689,27 @@ impl Family {
         let mut surface_rng = Rng::new(self.seed, &format!("{}/{index}/surface", self.name));
         let (surface, surface_summary) = if surface_rng.uniform() < self.surface.share {
             let r = &self.surface;
-            let (crown, stains, droplets) =
-                (uniform(&mut surface_rng, r.weld_crown_mm), uniform(&mut surface_rng, r.stain_contrast), uniform(&mut surface_rng, r.droplets_per_m2));
-            let (gloss, plug_albedo, plug_gloss) =
-                (uniform(&mut surface_rng, r.gloss), uniform(&mut surface_rng, r.plug_albedo), uniform(&mut surface_rng, r.plug_gloss));
+            let (crown, stains, droplets) = (
+                uniform(&mut surface_rng, r.weld_crown_mm),
+                uniform(&mut surface_rng, r.stain_contrast),
+                uniform(&mut surface_rng, r.droplets_per_m2),
+            );
+            let (gloss, plug_albedo, plug_gloss) = (
+                uniform(&mut surface_rng, r.gloss),
+                uniform(&mut surface_rng, r.plug_albedo),
+                uniform(&mut surface_rng, r.plug_gloss),
+            );
             let seed = surface_rng.next_u64() % 1_000_000;
             // Drawn after the rest (a family without it draws its sheets as before).
             let proud = uniform(&mut surface_rng, r.plug_proud_mm);
-            let (proud_line, proud_text) = if proud > 0.0 { (format!("plug_proud_mm = {proud:.2}\n"), format!(", {proud:.1} mm proud")) } else { Default::default() };
+            let (proud_line, proud_text) = if proud > 0.0 {
+                (
+                    format!("plug_proud_mm = {proud:.2}\n"),
+                    format!(", {proud:.1} mm proud"),
+                )
+            } else {
+                Default::default()
+            };
             (
                 format!(
                     "[sheet.surface]\nweld_crown_mm = {crown:.2}\nstain_contrast = {stains:.3}\ndroplets_per_m2 = {droplets:.0}\ngloss = {gloss:.3}\nplug_albedo = {plug_albedo:.3}\nplug_gloss = {plug_gloss:.3}\n{proud_line}seed = {seed}\n\n",
@@ -550,7 +719,10 @@ impl Family {
         } else {
             (String::new(), String::new())
         };
-        let seed = self.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(index));
+        let seed = self
+            .seed
+            .wrapping_mul(1_000_003)
+            .wrapping_add(u64::from(index));
         // A narrow lens sees the calibration board from farther away, a lens wider than 95
         // degrees from closer (its squares in the image's corners too small otherwise): as far
         // as it fills the image as much as at the default lens's 450-750 mm (a lens of 70-95
@@ -558,7 +730,11 @@ impl Family {
         // 25 views: the operator guidance's most, which pins a wide lens down better than 15.
         let calibration = if !(70.0..=95.0).contains(&hfov) {
             let farther = (89.0f64 / 2.0).to_radians().tan() / half_width_over_f;
-            format!("[calibration]\nviews = 25\ndistance_mm = [{:.0}, {:.0}]\n\n", 450.0 * farther, 750.0 * farther)
+            format!(
+                "[calibration]\nviews = 25\ndistance_mm = [{:.0}, {:.0}]\n\n",
+                450.0 * farther,
+                750.0 * farther
+            )
         } else {
             "[calibration]\nviews = 25\n\n".to_owned()
         };
@@ -571,14 +747,17 @@ impl Family {
         };
         let install = sim.truth(0)?;
         if install.markers.iter().filter(|m| m.visible).count() < 4 {
-            return Ok(Err("the camera does not see all four markers at install".into()));
+            return Ok(Err(
+                "the camera does not see all four markers at install".into()
+            ));
         }
         let side = |m: &sgloc_sim::truth::MarkerTruth| {
-            (0..4).map(|k| {
-                let (a, b) = (m.corners_px[k], m.corners_px[(k + 1) % 4]);
-                (a[0] - b[0]).hypot(a[1] - b[1])
-            })
-            .fold(f64::MAX, f64::min)
+            (0..4)
+                .map(|k| {
+                    let (a, b) = (m.corners_px[k], m.corners_px[(k + 1) % 4]);
+                    (a[0] - b[0]).hypot(a[1] - b[1])
+                })
+                .fold(f64::MAX, f64::min)
         };
         let smallest = install.markers.iter().map(side).fold(f64::MAX, f64::min);
         let summary = format!(
@@ -607,8 +786,13 @@ fn write_tube_map(
 ) -> Result<(usize, usize)> {
     use std::fmt::Write as _;
     let tubes = lattice.tubes();
-    let plugs: Vec<bool> = tubes.iter().map(|t| rng.uniform() < share && !keep.contains(&t.id)).collect();
-    let mut free: Vec<usize> = (0..tubes.len()).filter(|&i| !plugs[i] && !keep.contains(&tubes[i].id)).collect();
+    let plugs: Vec<bool> = tubes
+        .iter()
+        .map(|t| rng.uniform() < share && !keep.contains(&t.id))
+        .collect();
+    let mut free: Vec<usize> = (0..tubes.len())
+        .filter(|&i| !plugs[i] && !keep.contains(&tubes[i].id))
+        .collect();
     let mut stay = vec![false; tubes.len()];
     for _ in 0..stays.min(free.len()) {
         let k = ((stay_rng.uniform() * free.len() as f64) as usize).min(free.len() - 1);
@@ -617,10 +801,17 @@ fn write_tube_map(
     let mut text = String::from("# A drawn tube map: the sheet's lattice with plugged tubes; the cells of stays are not listed.\nrow,col,x_mm,y_mm,status\n");
     for (i, tube) in tubes.iter().enumerate().filter(|&(i, _)| !stay[i]) {
         let status = if plugs[i] { "plugged" } else { "ok" };
-        writeln!(text, "{},{},{:.4},{:.4},{status}", tube.id.row, tube.id.col, tube.centre_mm.x, tube.centre_mm.y)?;
+        writeln!(
+            text,
+            "{},{},{:.4},{:.4},{status}",
+            tube.id.row, tube.id.col, tube.centre_mm.x, tube.centre_mm.y
+        )?;
     }
     std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))?;
-    Ok((plugs.iter().filter(|p| **p).count(), stay.iter().filter(|s| **s).count()))
+    Ok((
+        plugs.iter().filter(|p| **p).count(),
+        stay.iter().filter(|s| **s).count(),
+    ))
 }
 
 #[cfg(test)]
@@ -639,11 +830,22 @@ mod tests {
         std::fs::write(&path, FAMILY).unwrap();
         let family = Family::load(&path).unwrap();
         for k in 0..4 {
-            let (a, b) = (family.draw(k, &dir.join("a")).unwrap(), family.draw(k, &dir.join("b")).unwrap());
+            let (a, b) = (
+                family.draw(k, &dir.join("a")).unwrap(),
+                family.draw(k, &dir.join("b")).unwrap(),
+            );
             let text = std::fs::read_to_string(&a.path).unwrap();
-            assert_eq!(text, std::fs::read_to_string(&b.path).unwrap(), "scene {k} drawn twice differs");
+            assert_eq!(
+                text,
+                std::fs::read_to_string(&b.path).unwrap(),
+                "scene {k} drawn twice differs"
+            );
             let sim = sgloc_sim::Simulator::load(&a.path).unwrap();
-            assert!(sim.truth(0).unwrap().markers.iter().all(|m| m.visible), "scene {k}: {}", a.summary);
+            assert!(
+                sim.truth(0).unwrap().markers.iter().all(|m| m.visible),
+                "scene {k}: {}",
+                a.summary
+            );
             assert!(a.smallest_marker_px > 8.0, "scene {k}: {}", a.summary);
         }
         assert_ne!(
@@ -669,16 +871,54 @@ mod tests {
             let file = sgloc_sim::scenario::Scenario::load(&scene.path).unwrap();
             assert!(text.contains("roll_deg = "), "scene {k}");
             rolls.push(file.camera.roll_deg);
-            assert!(sgloc_sim::Simulator::load(&scene.path).unwrap().truth(0).unwrap().markers.iter().all(|m| m.visible), "scene {k}");
+            assert!(
+                sgloc_sim::Simulator::load(&scene.path)
+                    .unwrap()
+                    .truth(0)
+                    .unwrap()
+                    .markers
+                    .iter()
+                    .all(|m| m.visible),
+                "scene {k}"
+            );
         }
-        assert!(rolls.iter().all(|r| (0.0..=360.0).contains(r)) && rolls.windows(2).any(|w| (w[0] - w[1]).abs() > 20.0), "{rolls:?}");
+        assert!(
+            rolls.iter().all(|r| (0.0..=360.0).contains(r))
+                && rolls.windows(2).any(|w| (w[0] - w[1]).abs() > 20.0),
+            "{rolls:?}"
+        );
         let plain = dir.join("family.toml");
         std::fs::write(&plain, FAMILY).unwrap();
         let rolled = dir.join("family-rolled.toml");
-        std::fs::write(&rolled, FAMILY.replace("repeatability_deg = [0.0, 0.08]", "repeatability_deg = [0.0, 0.08]\nroll_deg = [10.0, 20.0]")).unwrap();
-        let a = std::fs::read_to_string(Family::load(&plain).unwrap().draw(0, &dir.join("p")).unwrap().path).unwrap();
-        let b = std::fs::read_to_string(Family::load(&rolled).unwrap().draw(0, &dir.join("r")).unwrap().path).unwrap();
-        let without_roll: String = b.lines().filter(|l| !l.starts_with("roll_deg")).map(|l| format!("{l}\n")).collect();
+        std::fs::write(
+            &rolled,
+            FAMILY.replace(
+                "repeatability_deg = [0.0, 0.08]",
+                "repeatability_deg = [0.0, 0.08]\nroll_deg = [10.0, 20.0]",
+            ),
+        )
+        .unwrap();
+        let a = std::fs::read_to_string(
+            Family::load(&plain)
+                .unwrap()
+                .draw(0, &dir.join("p"))
+                .unwrap()
+                .path,
+        )
+        .unwrap();
+        let b = std::fs::read_to_string(
+            Family::load(&rolled)
+                .unwrap()
+                .draw(0, &dir.join("r"))
+                .unwrap()
+                .path,
+        )
+        .unwrap();
+        let without_roll: String = b
+            .lines()
+            .filter(|l| !l.starts_with("roll_deg"))
+            .map(|l| format!("{l}\n"))
+            .collect();
         assert_eq!(without_roll.trim_end(), a.trim_end());
         assert_ne!(a, b);
     }
@@ -694,9 +934,19 @@ mod tests {
         let with = dir.join("envelope.toml");
         std::fs::write(&with, text).unwrap();
         let without = dir.join("envelope-no-fisheye.toml");
-        std::fs::write(&without, text.replace("[camera.fisheye]\nshare = 0.25", "[camera.fisheye]\nshare = 0.0")).unwrap();
+        std::fs::write(
+            &without,
+            text.replace(
+                "[camera.fisheye]\nshare = 0.25",
+                "[camera.fisheye]\nshare = 0.0",
+            ),
+        )
+        .unwrap();
         assert_ne!(std::fs::read_to_string(&without).unwrap(), text);
-        let (with, without) = (Family::load(&with).unwrap(), Family::load(&without).unwrap());
+        let (with, without) = (
+            Family::load(&with).unwrap(),
+            Family::load(&without).unwrap(),
+        );
         let (mut fisheyes, mut compared) = (0, 0);
         for k in 0..12 {
             let a = std::fs::read_to_string(with.draw(k, &dir.join("a")).unwrap().path).unwrap();
@@ -709,13 +959,33 @@ mod tests {
             fisheyes += 1;
             // A draw the lens made impossible (a standard lens that folds, markers out of a
             // narrower field) is drawn again: then the scenes differ from that attempt on.
-            let attempt = |t: &str| t.split("drawn at attempt ").nth(1).and_then(|r| r.split(':').next()).map(str::to_owned);
+            let attempt = |t: &str| {
+                t.split("drawn at attempt ")
+                    .nth(1)
+                    .and_then(|r| r.split(':').next())
+                    .map(str::to_owned)
+            };
             if attempt(&a) != attempt(&b) {
                 continue;
             }
             compared += 1;
-            let lens_lines = |l: &&str| ["#", "lens = ", "hfov_deg = ", "distortion = ", "[calibration]", "distance_mm = "].iter().any(|p| l.starts_with(p)) || l.is_empty();
-            let (a, b): (Vec<&str>, Vec<&str>) = (a.lines().filter(|l| !lens_lines(l)).collect(), b.lines().filter(|l| !lens_lines(l)).collect());
+            let lens_lines = |l: &&str| {
+                [
+                    "#",
+                    "lens = ",
+                    "hfov_deg = ",
+                    "distortion = ",
+                    "[calibration]",
+                    "distance_mm = ",
+                ]
+                .iter()
+                .any(|p| l.starts_with(p))
+                    || l.is_empty()
+            };
+            let (a, b): (Vec<&str>, Vec<&str>) = (
+                a.lines().filter(|l| !lens_lines(l)).collect(),
+                b.lines().filter(|l| !lens_lines(l)).collect(),
+            );
             assert_eq!(a, b, "scene {k}: more than the lens differs");
         }
         assert!((1..=7).contains(&fisheyes) && compared >= 1, "{fisheyes} fisheyes in 12 scenes at a share of 0.25, {compared} drawn at the same attempt");
@@ -737,21 +1007,44 @@ mod tests {
             let surface = &sim.scenario().sheet.surface;
             if *surface != sgloc_sim::scenario::SurfaceSpec::default() {
                 with_surface += 1;
-                assert!((0.5..=2.5).contains(&surface.weld_crown_mm), "scene {k}: {}", scene.summary);
-                assert!((0.0..=600.0).contains(&surface.droplets_per_m2) && (0.0..=1.0).contains(&surface.gloss), "scene {k}");
+                assert!(
+                    (0.5..=2.5).contains(&surface.weld_crown_mm),
+                    "scene {k}: {}",
+                    scene.summary
+                );
+                assert!(
+                    (0.0..=600.0).contains(&surface.droplets_per_m2)
+                        && (0.0..=1.0).contains(&surface.gloss),
+                    "scene {k}"
+                );
                 assert!((0.0..=10.0).contains(&surface.plug_proud_mm), "scene {k}");
-                assert!(scene.summary.contains("sheet surface") && scene.summary.contains("mm proud"), "{}", scene.summary);
+                assert!(
+                    scene.summary.contains("sheet surface") && scene.summary.contains("mm proud"),
+                    "{}",
+                    scene.summary
+                );
             }
         }
-        assert!((3..=8).contains(&with_surface), "{with_surface} of 8 scenes with a surface at share 0.75");
+        assert!(
+            (3..=8).contains(&with_surface),
+            "{with_surface} of 8 scenes with a surface at share 0.75"
+        );
         // A range the wrong way round is refused naming its field.
-        let bad = include_str!("../scenarios/sheet.toml").replace("gloss = [0.0, 1.0]", "gloss = [1.0, 0.0]");
+        let bad = include_str!("../scenarios/sheet.toml")
+            .replace("gloss = [0.0, 1.0]", "gloss = [1.0, 0.0]");
         std::fs::write(&path, bad).unwrap();
-        assert!(Family::load(&path).unwrap_err().to_string().contains("surface.gloss"));
+        assert!(Family::load(&path)
+            .unwrap_err()
+            .to_string()
+            .contains("surface.gloss"));
         // So is a negative number of stays.
-        let bad = include_str!("../scenarios/sheet.toml").replace("# stay_cells = [0, 24]", "stay_cells = [-2, 3]");
+        let bad = include_str!("../scenarios/sheet.toml")
+            .replace("# stay_cells = [0, 24]", "stay_cells = [-2, 3]");
         std::fs::write(&path, bad).unwrap();
-        assert!(Family::load(&path).unwrap_err().to_string().contains("sheet.stay_cells"));
+        assert!(Family::load(&path)
+            .unwrap_err()
+            .to_string()
+            .contains("sheet.stay_cells"));
     }
 
     /// A family whose sheets are all tube maps: each scene's map is written beside its file,
@@ -764,37 +1057,75 @@ mod tests {
         let path = dir.join("family.toml");
         let text = FAMILY
             .replace("map_share = 0.5", "map_share = 1.0")
-            .replace("plugged_share = [0.0, 0.03]", "plugged_share = [0.05, 0.05]\nstay_cells = [400, 400]");
+            .replace(
+                "plugged_share = [0.0, 0.03]",
+                "plugged_share = [0.05, 0.05]\nstay_cells = [400, 400]",
+            );
         std::fs::write(&path, text).unwrap();
         let family = Family::load(&path).unwrap();
         let scene = family.draw(2, &dir.join("scenes")).unwrap();
         let sim = sgloc_sim::Simulator::load(&scene.path).unwrap();
         let map = sim.scenario().sheet.map_tubes.clone().expect("a tube map");
-        let share = map.plugged.len() as f64 / sgloc_geometry::tubesheet::hualong_one().tubes().len() as f64;
-        assert!((0.04..0.06).contains(&share), "{} plugged ({share:.3})", map.plugged.len());
+        let share = map.plugged.len() as f64
+            / sgloc_geometry::tubesheet::hualong_one().tubes().len() as f64;
+        assert!(
+            (0.04..0.06).contains(&share),
+            "{} plugged ({share:.3})",
+            map.plugged.len()
+        );
         // Stays: cells left out of the map, drawn as plain sheet; none a claw's, and no guide
         // aimed at one.
-        assert_eq!(map.not_drilled.len(), 400, "the drawn map leaves out its stays' cells");
+        assert_eq!(
+            map.not_drilled.len(),
+            400,
+            "the drawn map leaves out its stays' cells"
+        );
         let plugged: std::collections::HashSet<_> = map.plugged.iter().copied().collect();
         let stays: std::collections::HashSet<_> = map.not_drilled.iter().copied().collect();
         for f in &sim.session.frames {
-            assert!(f.claws.iter().all(|c| !plugged.contains(&c.tube) && !stays.contains(&c.tube)), "frame {}", f.index);
+            assert!(
+                f.claws
+                    .iter()
+                    .all(|c| !plugged.contains(&c.tube) && !stays.contains(&c.tube)),
+                "frame {}",
+                f.index
+            );
             // Each guide on the axis of the tube it faces (not a stay's cell beside it).
-            let guides = sim.session.world.robot.arm.guides(f.arm_joints_rad).map(|g| f.body.to_world(&g));
+            let guides = sim
+                .session
+                .world
+                .robot
+                .arm
+                .guides(f.arm_joints_rad)
+                .map(|g| f.body.to_world(&g));
             for (g, t) in guides.iter().zip(&f.guide_tubes) {
                 let off = (g - sim.session.world.sheet.true_centre(*t)).norm();
-                assert!(off < 0.5, "frame {}: a guide {off:.1} mm off tube {t}", f.index);
+                assert!(
+                    off < 0.5,
+                    "frame {}: a guide {off:.1} mm off tube {t}",
+                    f.index
+                );
             }
         }
-        assert!(scene.summary.contains(&format!("{} tubes plugged, 400 stay cells", map.plugged.len())), "{}", scene.summary);
+        assert!(
+            scene.summary.contains(&format!(
+                "{} tubes plugged, 400 stay cells",
+                map.plugged.len()
+            )),
+            "{}",
+            scene.summary
+        );
         let camera = dir.join("camera.yml");
         std::fs::write(&camera, "").unwrap();
-        let config = crate::harness::Variant::of(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/pipeline.toml")))
-            .unwrap()
-            .session(&scene.path, &camera)
-            .unwrap()
-            .write(&dir, "mapped")
-            .unwrap();
+        let config = crate::harness::Variant::of(Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/pipeline.toml"
+        )))
+        .unwrap()
+        .session(&scene.path, &camera)
+        .unwrap()
+        .write(&dir, "mapped")
+        .unwrap();
         let written = std::fs::read_to_string(config).unwrap();
         assert!(written.contains("family-0002.tubes.csv"), "{written}");
         std::fs::remove_dir_all(&dir).ok();
@@ -830,21 +1161,39 @@ mod tests {
             let scene = family.draw(k, &dir).unwrap();
             let layout = &family.layouts[k as usize];
             assert_eq!(scene.layout, layout.name);
-            assert!(scene.summary.starts_with(&format!("{}: ", layout.name)), "{}", scene.summary);
+            assert!(
+                scene.summary.starts_with(&format!("{}: ", layout.name)),
+                "{}",
+                scene.summary
+            );
             let sim = sgloc_sim::Simulator::load(&scene.path).unwrap();
             let site = layout.read(&family.dir).unwrap();
             let drawn = &sim.scenario().site_drawing;
-            assert_eq!((drawn.lattice.kind, drawn.lattice.pitch_mm), (site.lattice.kind, site.lattice.pitch_mm), "{}", layout.name);
+            assert_eq!(
+                (drawn.lattice.kind, drawn.lattice.pitch_mm),
+                (site.lattice.kind, site.lattice.pitch_mm),
+                "{}",
+                layout.name
+            );
             assert_eq!(drawn.robot, site.robot, "{}", layout.name);
             let text = std::fs::read_to_string(&scene.path).unwrap();
-            assert!(text.contains("[site") && text.contains("numbering"), "{text}");
+            assert!(
+                text.contains("[site") && text.contains("numbering"),
+                "{text}"
+            );
         }
         let bad = dir.join("bad.toml");
         let sites = Path::new(env!("CARGO_MANIFEST_DIR")).join("sites");
-        let text = std::fs::read_to_string(&path).unwrap().replace("../sites/square.toml", "nowhere.toml").replace("\"../sites/", &format!("\"{}/", sites.display()));
+        let text = std::fs::read_to_string(&path)
+            .unwrap()
+            .replace("../sites/square.toml", "nowhere.toml")
+            .replace("\"../sites/", &format!("\"{}/", sites.display()));
         std::fs::write(&bad, text).unwrap();
         let e = format!("{:#}", Family::load(&bad).unwrap_err());
-        assert!(e.contains("layouts[1].site") && e.contains("nowhere.toml"), "{e}");
+        assert!(
+            e.contains("layouts[1].site") && e.contains("nowhere.toml"),
+            "{e}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

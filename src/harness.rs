@@ -16,13 +16,20 @@ pub struct Variant {
 }
 
 fn absolute(path: &Path) -> Result<String> {
-    Ok(std::fs::canonicalize(path).with_context(|| format!("cannot find {}", path.display()))?.to_string_lossy().into_owned())
+    Ok(std::fs::canonicalize(path)
+        .with_context(|| format!("cannot find {}", path.display()))?
+        .to_string_lossy()
+        .into_owned())
 }
 
 impl Variant {
     /// A variant of `base` (a pipeline file, itself possibly an overlay).
     pub fn of(base: &Path) -> Result<Self> {
-        Ok(Self { base: PathBuf::from(absolute(base)?), overlay: toml::Table::new(), remove: Vec::new() })
+        Ok(Self {
+            base: PathBuf::from(absolute(base)?),
+            overlay: toml::Table::new(),
+            remove: Vec::new(),
+        })
     }
 
     /// Sets the value at a dotted path (`"stages.capture.params.rate_hz"`).
@@ -53,7 +60,9 @@ impl Variant {
         // A scenario's tube map is the plant's: the pipeline snaps to it.
         let parsed = sgloc_sim::scenario::Scenario::load(scenario)?;
         let site = site_of(scenario)?;
-        let described = site.as_ref().is_some_and(|s| s.get("sheet").is_some_and(toml::Value::is_table));
+        let described = site
+            .as_ref()
+            .is_some_and(|s| s.get("sheet").is_some_and(toml::Value::is_table));
         if let Some(site) = site {
             // The scenario's site is the plant's: the pipeline is told the same robot, sheet
             // and numbering (its files found where the scenario's are).
@@ -61,21 +70,37 @@ impl Variant {
         }
         if let Some(map) = parsed.map_path(&scenario.display().to_string()) {
             // On a sheet given as its lattice, the map goes with the lattice it is drilled on.
-            self.set(if described { "site.sheet.map" } else { "site.sheet" }, absolute(&map)?);
+            self.set(
+                if described {
+                    "site.sheet.map"
+                } else {
+                    "site.sheet"
+                },
+                absolute(&map)?,
+            );
         }
         let (scenario, camera) = (absolute(scenario)?, absolute(camera)?);
         self.set("stages.capture.params.source", format!("sim:{scenario}"))
             .set("stages.robot.params.scenario", scenario.clone())
-            .set("stages.extrinsics.params.install.scenario", scenario.clone())
+            .set(
+                "stages.extrinsics.params.install.scenario",
+                scenario.clone(),
+            )
             .set("stages.extrinsics.params.camera", camera.clone())
             .set("stages.score.params.scenario", scenario);
         // The sheet stage reads the same calibration (where the base has one), and the detect
         // stage where its base gives it one.
         let base = sgloc_runtime::PipelineConfig::load(&self.base).ok();
-        if base.as_ref().is_some_and(|c| c.stages.contains_key("sheet")) {
+        if base
+            .as_ref()
+            .is_some_and(|c| c.stages.contains_key("sheet"))
+        {
             self.set("stages.sheet.params.camera", camera.clone());
         }
-        if base.as_ref().is_some_and(|c| c.stage_params::<sgloc_detect::DetectParams>("detect").is_ok_and(|p| p.camera.is_some())) {
+        if base.as_ref().is_some_and(|c| {
+            c.stage_params::<sgloc_detect::DetectParams>("detect")
+                .is_ok_and(|p| p.camera.is_some())
+        }) {
             self.set("stages.detect.params.camera", camera);
         }
         Ok(self)
@@ -83,7 +108,8 @@ impl Variant {
 
     /// Without the scoring sink and the truth it reads (what a plant runs).
     pub fn unscored(&mut self) -> &mut Self {
-        self.remove("stages.score").remove("stages.capture.outputs.truth")
+        self.remove("stages.score")
+            .remove("stages.capture.outputs.truth")
     }
 
     /// Writes the variant as `out/<name>.toml`, recording its runs under `out`.
@@ -96,22 +122,39 @@ impl Variant {
             sgloc_runtime::config::remove_entry(&mut self.overlay, dotted);
         }
         let mut file = toml::Table::new();
-        file.insert("base".into(), self.base.to_string_lossy().into_owned().into());
+        file.insert(
+            "base".into(),
+            self.base.to_string_lossy().into_owned().into(),
+        );
         if !self.remove.is_empty() {
-            file.insert("remove".into(), toml::Value::Array(self.remove.iter().cloned().map(toml::Value::String).collect()));
+            file.insert(
+                "remove".into(),
+                toml::Value::Array(
+                    self.remove
+                        .iter()
+                        .cloned()
+                        .map(toml::Value::String)
+                        .collect(),
+                ),
+            );
         }
         file.extend(self.overlay.clone());
         let path = out.join(format!("{name}.toml"));
-        std::fs::write(&path, toml::to_string(&file)?).with_context(|| format!("cannot write {}", path.display()))?;
+        std::fs::write(&path, toml::to_string(&file)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
         Ok(path)
     }
 }
 
 /// A scenario file's `[site]` table with its paths made absolute, `None` where it has none.
 pub fn site_of(scenario: &Path) -> Result<Option<toml::Table>> {
-    let text = std::fs::read_to_string(scenario).with_context(|| format!("cannot read {}", scenario.display()))?;
-    let file: toml::Table = toml::from_str(&text).with_context(|| format!("{}", scenario.display()))?;
-    let Some(toml::Value::Table(mut site)) = file.get("site").cloned() else { return Ok(None) };
+    let text = std::fs::read_to_string(scenario)
+        .with_context(|| format!("cannot read {}", scenario.display()))?;
+    let file: toml::Table =
+        toml::from_str(&text).with_context(|| format!("{}", scenario.display()))?;
+    let Some(toml::Value::Table(mut site)) = file.get("site").cloned() else {
+        return Ok(None);
+    };
     let dir = scenario.parent().unwrap_or(Path::new(""));
     let resolve = |v: &mut toml::Value, keep: &str| -> Result<()> {
         if let toml::Value::String(p) = v {
@@ -144,7 +187,10 @@ pub fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBu
     // The calibration of a session's views is kept beside them in the render cache (it is a
     // function of those images and the search recipe, `v4` since the lens model is chosen by held-out views):
     // a repeated eval does not search the boards again.
-    let kept = cached.dir.join(format!("calibration-zhang-opencv-v4-views{}.yml", sgloc_sim::CALIBRATION_VERSION));
+    let kept = cached.dir.join(format!(
+        "calibration-zhang-opencv-v4-views{}.yml",
+        sgloc_sim::CALIBRATION_VERSION
+    ));
     if let Ok(text) = std::fs::read(&kept) {
         std::fs::write(&path, text)?;
         return Ok(path);
@@ -158,7 +204,10 @@ pub fn calibrate_camera(scenario: &Path, out: &Path, seed: u64) -> Result<PathBu
 
 /// `sgloc calibrate-intrinsics`'s calibration of a session's chessboard views, the views
 /// written under `dir` for its reading and removed after.
-pub fn calibrate_views(cached: &sgloc_sim::dataset::CachedSession, dir: &Path) -> Result<(crate::chessboard::Calibration, crate::chessboard::Board)> {
+pub fn calibrate_views(
+    cached: &sgloc_sim::dataset::CachedSession,
+    dir: &Path,
+) -> Result<(crate::chessboard::Calibration, crate::chessboard::Board)> {
     let spec = cached.sim.scenario().calibration.clone();
     std::fs::create_dir_all(dir)?;
     let mut images = Vec::new();
@@ -167,7 +216,10 @@ pub fn calibrate_views(cached: &sgloc_sim::dataset::CachedSession, dir: &Path) -
         std::fs::write(&path, cached.calibration_image(k)?)?;
         images.push(path);
     }
-    let board = crate::chessboard::Board { cols: spec.inner_corners[0] as i32, rows: spec.inner_corners[1] as i32 };
+    let board = crate::chessboard::Board {
+        cols: spec.inner_corners[0] as i32,
+        rows: spec.inner_corners[1] as i32,
+    };
     let c = crate::chessboard::calibrate(board, spec.square_mm, false, None, &images, None);
     // The views' files were only for the calibration's reading (the cache keeps the views).
     let _ = std::fs::remove_dir_all(dir);
@@ -176,7 +228,13 @@ pub fn calibrate_views(cached: &sgloc_sim::dataset::CachedSession, dir: &Path) -
 
 /// Runs `reference/paper_method.py` on the session of `scenario`, written as a dataset under
 /// `out` for the run, with the given intrinsics; its JSON report (also `out/python-reference.json`).
-pub fn run_python_reference(pipelines: &Path, python: &Path, scenario: &Path, camera: &Path, out: &Path) -> Result<Value> {
+pub fn run_python_reference(
+    pipelines: &Path,
+    python: &Path,
+    scenario: &Path,
+    camera: &Path,
+    out: &Path,
+) -> Result<Value> {
     let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
     let dataset = out.join("dataset");
     let _ = std::fs::remove_dir_all(&dataset);
@@ -187,7 +245,13 @@ pub fn run_python_reference(pipelines: &Path, python: &Path, scenario: &Path, ca
     report
 }
 
-fn run_reference_script(pipelines: &Path, python: &Path, dataset: &Path, camera: &Path, out_json: &Path) -> Result<Value> {
+fn run_reference_script(
+    pipelines: &Path,
+    python: &Path,
+    dataset: &Path,
+    camera: &Path,
+    out_json: &Path,
+) -> Result<Value> {
     let script = pipelines.join("reference/paper_method.py");
     let out = std::process::Command::new(python)
         .arg(&script)
@@ -206,7 +270,8 @@ fn run_reference_script(pipelines: &Path, python: &Path, dataset: &Path, camera:
             String::from_utf8_lossy(&out.stderr)
         );
     }
-    let text = std::fs::read_to_string(out_json).with_context(|| format!("{}: not written", out_json.display()))?;
+    let text = std::fs::read_to_string(out_json)
+        .with_context(|| format!("{}: not written", out_json.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}", out_json.display()))
 }
 
@@ -240,7 +305,8 @@ pub fn bench_scenario_text(w: u32, h: u32) -> String {
 pub fn bench_session(out: &Path, w: u32, h: u32) -> Result<(PathBuf, PathBuf, u64)> {
     let key = format!("{w}x{h}");
     let scenario = out.join(format!("bench-{key}.toml"));
-    std::fs::write(&scenario, bench_scenario_text(w, h)).with_context(|| format!("cannot write {}", scenario.display()))?;
+    std::fs::write(&scenario, bench_scenario_text(w, h))
+        .with_context(|| format!("cannot write {}", scenario.display()))?;
     let sim = sgloc_sim::Simulator::load(&scenario)?;
     let play_length = sim.frame_count() as u64;
     let seed = sim.scenario().seed;
@@ -275,23 +341,41 @@ mod tests {
             .unwrap();
         let variant = sgloc_runtime::PipelineConfig::load(&path).unwrap();
         let paper = sgloc_runtime::PipelineConfig::load(&repo.join("pipeline.paper.toml")).unwrap();
-        assert_eq!(variant.dir, paper.dir, "relative paths start where the base's do");
-        assert_eq!(variant.recordings_dir(), std::fs::canonicalize(&out).unwrap());
+        assert_eq!(
+            variant.dir, paper.dir,
+            "relative paths start where the base's do"
+        );
+        assert_eq!(
+            variant.recordings_dir(),
+            std::fs::canonicalize(&out).unwrap()
+        );
         assert!(!variant.stages.contains_key("score") && paper.stages.contains_key("score"));
         assert!(!variant.stages["capture"].outputs.contains_key("truth"));
-        assert_eq!(variant.stages["capture"].params["rate_hz"].as_float(), Some(0.0));
-        assert_eq!(variant.stages["detect"].params, paper.stages["detect"].params);
+        assert_eq!(
+            variant.stages["capture"].params["rate_hz"].as_float(),
+            Some(0.0)
+        );
+        assert_eq!(
+            variant.stages["detect"].params,
+            paper.stages["detect"].params
+        );
         assert_eq!(variant.stages["extrinsics"], paper.stages["extrinsics"]);
         // `session` after `unscored` sets the scoring's scenario: the stage stays removed.
         let path = Variant::of(&repo.join("pipeline.paper.toml"))
             .unwrap()
             .unscored()
-            .session(&repo.join("scenarios/paper.toml"), &repo.join("scenarios/paper.camera.yml"))
+            .session(
+                &repo.join("scenarios/paper.toml"),
+                &repo.join("scenarios/paper.camera.yml"),
+            )
             .unwrap()
             .write(&out, "w")
             .unwrap();
         let variant = sgloc_runtime::PipelineConfig::load(&path).unwrap();
-        assert!(!variant.stages.contains_key("score") && !variant.stages["capture"].outputs.contains_key("truth"));
+        assert!(
+            !variant.stages.contains_key("score")
+                && !variant.stages["capture"].outputs.contains_key("truth")
+        );
         let _ = std::fs::remove_dir_all(&out);
     }
 }

@@ -68,15 +68,69 @@ pub struct InstallTrial {
 
 /// The wrong entries of one true install: (what was mistyped, the entry).
 pub fn wrong_entries(truth: &[(u32, TubeId)]) -> Vec<(String, Vec<(u32, TubeId)>)> {
-    let moved = |rows: i32, cols: i32| truth.iter().map(|(c, t)| (*c, TubeId { row: t.row + rows, col: t.col + cols })).collect::<Vec<_>>();
+    let moved = |rows: i32, cols: i32| {
+        truth
+            .iter()
+            .map(|(c, t)| {
+                (
+                    *c,
+                    TubeId {
+                        row: t.row + rows,
+                        col: t.col + cols,
+                    },
+                )
+            })
+            .collect::<Vec<_>>()
+    };
     let mut out = Vec::new();
-    for (rows, cols) in [(1, 0), (-1, 0), (0, 2), (0, -2), (0, 1), (0, -1), (1, 1), (-1, -1)] {
-        out.push((format!("pattern {rows:+} rows {cols:+} cols"), moved(rows, cols)));
+    for (rows, cols) in [
+        (1, 0),
+        (-1, 0),
+        (0, 2),
+        (0, -2),
+        (0, 1),
+        (0, -1),
+        (1, 1),
+        (-1, -1),
+    ] {
+        out.push((
+            format!("pattern {rows:+} rows {cols:+} cols"),
+            moved(rows, cols),
+        ));
     }
-    out.push(("other leg".to_owned(), truth.iter().map(|(c, t)| (*c, TubeId { row: -t.row, col: t.col })).collect()));
+    out.push((
+        "other leg".to_owned(),
+        truth
+            .iter()
+            .map(|(c, t)| {
+                (
+                    *c,
+                    TubeId {
+                        row: -t.row,
+                        col: t.col,
+                    },
+                )
+            })
+            .collect(),
+    ));
     for (claw, _) in truth {
         for (rows, cols) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
-            let entry = truth.iter().map(|(c, t)| if c == claw { (*c, TubeId { row: t.row + rows, col: t.col + cols }) } else { (*c, *t) }).collect();
+            let entry = truth
+                .iter()
+                .map(|(c, t)| {
+                    if c == claw {
+                        (
+                            *c,
+                            TubeId {
+                                row: t.row + rows,
+                                col: t.col + cols,
+                            },
+                        )
+                    } else {
+                        (*c, *t)
+                    }
+                })
+                .collect();
             out.push((format!("claw {claw} {rows:+} rows {cols:+} cols"), entry));
         }
     }
@@ -95,8 +149,16 @@ enum Answer {
 impl Answer {
     fn refused(&self) -> bool {
         match self {
-            Answer::RefusedAsEntered(_) | Answer::Verdict(InstallVerdict::RefusedBySheet | InstallVerdict::RefusedResidual) => true,
-            Answer::Verdict(InstallVerdict::Verified | InstallVerdict::Unverified | InstallVerdict::Proposed | InstallVerdict::SheetCannotSay)
+            Answer::RefusedAsEntered(_)
+            | Answer::Verdict(InstallVerdict::RefusedBySheet | InstallVerdict::RefusedResidual) => {
+                true
+            }
+            Answer::Verdict(
+                InstallVerdict::Verified
+                | InstallVerdict::Unverified
+                | InstallVerdict::Proposed
+                | InstallVerdict::SheetCannotSay,
+            )
             | Answer::Waiting(_) => false,
         }
     }
@@ -122,39 +184,85 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
     let field = |(f, e): (String, String)| anyhow!("{}: {f}: {e}", config_path.display());
     let sheet = config.site.sheet(&config).map_err(field)?;
     let robot = config.site.robot(&config).map_err(field)?;
-    let ext_params: ExtrinsicsParams = config.stage_params("extrinsics").map_err(|e| anyhow!("{e}"))?;
-    let mut detect_params: sgloc_detect::DetectParams = config.stage_params("detect").map_err(|e| anyhow!("{e}"))?;
+    let ext_params: ExtrinsicsParams = config
+        .stage_params("extrinsics")
+        .map_err(|e| anyhow!("{e}"))?;
+    let mut detect_params: sgloc_detect::DetectParams =
+        config.stage_params("detect").map_err(|e| anyhow!("{e}"))?;
     // One frame on its own: searched whole.
     detect_params.mode = sgloc_detect::DetectMode::Full;
-    let camera = CameraModel::load(&config.resolve(&ext_params.camera)).map_err(|e| anyhow!("{}: {e}", ext_params.camera))?;
+    let camera = CameraModel::load(&config.resolve(&ext_params.camera))
+        .map_err(|e| anyhow!("{}: {e}", ext_params.camera))?;
 
     let cached = sgloc_sim::dataset::CachedSession::new(sgloc_sim::Simulator::load(scenario)?);
     let (pgm, truth, _) = cached.frame_image(0)?;
-    let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&pgm), opencv::imgcodecs::IMREAD_GRAYSCALE)
-        .context("the install frame does not decode")?;
-    let truth_pose = sgloc_geometry::Pose::from_rvec_tvec(truth.camera_from_world.rvec.into(), truth.camera_from_world.tvec.into());
+    let image = opencv::imgcodecs::imdecode(
+        &opencv::core::Vector::<u8>::from_slice(&pgm),
+        opencv::imgcodecs::IMREAD_GRAYSCALE,
+    )
+    .context("the install frame does not decode")?;
+    let truth_pose = sgloc_geometry::Pose::from_rvec_tvec(
+        truth.camera_from_world.rvec.into(),
+        truth.camera_from_world.tvec.into(),
+    );
     let true_centre = centre(&truth_pose);
-    let true_install: Vec<(u32, TubeId)> =
-        cached.sim.scenario().install.tubes.iter().enumerate().map(|(i, t)| (i as u32 + 1, TubeId { row: t[0], col: t[1] })).collect();
+    let true_install: Vec<(u32, TubeId)> = cached
+        .sim
+        .scenario()
+        .install
+        .tubes
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            (
+                i as u32 + 1,
+                TubeId {
+                    row: t[0],
+                    col: t[1],
+                },
+            )
+        })
+        .collect();
 
     let (outline_in_view, view_width_mm) = view_of_field(&cached.sim, &truth_pose);
     let hfov_deg = cached.sim.scenario().camera.hfov_deg;
     let core = sgloc_sheet::core_from_config(&config, camera.clone())?;
     let outcome = core.frame(&image)?;
-    let fix = outcome.camera_from_world.map(|camera_from_world| SheetFix { camera_from_world, state: outcome.state, fits: outcome.fits, sequence: 0, capture_time_ns: 0 });
-    let sheet_camera_error_mm =
-        fix.filter(|f| f.state == SheetState::Absolute).map(|f| (centre(&f.camera_from_world) - true_centre).norm());
+    let fix = outcome.camera_from_world.map(|camera_from_world| SheetFix {
+        camera_from_world,
+        state: outcome.state,
+        fits: outcome.fits,
+        sequence: 0,
+        capture_time_ns: 0,
+    });
+    let sheet_camera_error_mm = fix
+        .filter(|f| f.state == SheetState::Absolute)
+        .map(|f| (centre(&f.camera_from_world) - true_centre).norm());
 
     let lens = detect_params.camera.is_some().then(|| camera.clone());
     let mut detection = sgloc_detect::Detection::new(&detect_params, lens)?;
     let mut found = sgloc_detect::FrameDetection::default();
     detection.detect(&image, &mut found)?;
-    let markers: Vec<(u32, [Point2<f64>; 4])> =
-        found.found.iter().map(|f| (f.id, f.corners_px.map(|c| Point2::new(c[0], c[1])))).collect();
-    let input = FrameInput { sequence: 0, capture_time_ns: 0, markers, anchored_mask: Some((1 << robot.claws.len()) - 1), gait: Vec::new() };
+    let markers: Vec<(u32, [Point2<f64>; 4])> = found
+        .found
+        .iter()
+        .map(|f| (f.id, f.corners_px.map(|c| Point2::new(c[0], c[1]))))
+        .collect();
+    let input = FrameInput {
+        sequence: 0,
+        capture_time_ns: 0,
+        markers,
+        anchored_mask: Some((1 << robot.claws.len()) - 1),
+        gait: Vec::new(),
+    };
 
     let fresh = || {
-        let mut ext = ExtrinsicsCore::new(camera.clone(), robot.clone(), sheet.clone(), sgloc_extrinsics::settings(&ext_params, true));
+        let mut ext = ExtrinsicsCore::new(
+            camera.clone(),
+            robot.clone(),
+            sheet.clone(),
+            sgloc_extrinsics::settings(&ext_params, true),
+        );
         if let Some(fix) = fix {
             ext.set_sheet(fix);
         }
@@ -166,9 +274,16 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
             return (Answer::RefusedAsEntered(why), None);
         }
         let out = ext.frame(&input);
-        let answer = match out.install_check.and_then(|c| InstallVerdict::from_u32(c.verdict)) {
+        let answer = match out
+            .install_check
+            .and_then(|c| InstallVerdict::from_u32(c.verdict))
+        {
             Some(verdict) => Answer::Verdict(verdict),
-            None => Answer::Waiting(out.changes.first().map_or_else(String::new, |c| c.message.clone())),
+            None => Answer::Waiting(
+                out.changes
+                    .first()
+                    .map_or_else(String::new, |c| c.message.clone()),
+            ),
         };
         (answer, ext.current().map(|c| c.camera_from_world))
     };
@@ -179,9 +294,23 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
     let mut from_sheet = fresh();
     from_sheet.set_install_from_sheet(false);
     let out = from_sheet.frame(&input);
-    let install_from_sheet = match out.install_check.and_then(|c| InstallVerdict::from_u32(c.verdict)) {
+    let install_from_sheet = match out
+        .install_check
+        .and_then(|c| InstallVerdict::from_u32(c.verdict))
+    {
         Some(InstallVerdict::Verified | InstallVerdict::Unverified) => {
-            let known: Vec<(u32, TubeId)> = from_sheet.known_tubes().map(|k| (k.claw, TubeId { row: k.row, col: k.col })).collect();
+            let known: Vec<(u32, TubeId)> = from_sheet
+                .known_tubes()
+                .map(|k| {
+                    (
+                        k.claw,
+                        TubeId {
+                            row: k.row,
+                            col: k.col,
+                        },
+                    )
+                })
+                .collect();
             if !known.is_empty() && known.iter().all(|k| true_install.contains(k)) {
                 FromSheet::Right
             } else {
@@ -189,7 +318,12 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
             }
         }
         Some(InstallVerdict::SheetCannotSay) => FromSheet::RelativeOnly,
-        Some(InstallVerdict::Proposed | InstallVerdict::RefusedBySheet | InstallVerdict::RefusedResidual) | None => FromSheet::NoAnswer,
+        Some(
+            InstallVerdict::Proposed
+            | InstallVerdict::RefusedBySheet
+            | InstallVerdict::RefusedResidual,
+        )
+        | None => FromSheet::NoAnswer,
     };
 
     let entries = wrong_entries(&true_install);
@@ -200,7 +334,11 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
         if answer.refused() {
             refused += 1;
         } else {
-            accepted.push(EntryAnswer { entry: what.clone(), refused: false, answer: answer.describe() });
+            accepted.push(EntryAnswer {
+                entry: what.clone(),
+                refused: false,
+                answer: answer.describe(),
+            });
         }
     }
     Ok(InstallTrial {
@@ -222,14 +360,23 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
 }
 
 /// Where the true camera's pixel meets the sheet, mm.
-fn on_sheet(camera: &CameraModel, camera_from_world: &sgloc_geometry::Pose, px: &Point2<f64>) -> Option<Point2<f64>> {
-    sgloc_geometry::pose::pixel_on_plane(camera, camera_from_world, px, 0.0).ok().map(|p| p.xy())
+fn on_sheet(
+    camera: &CameraModel,
+    camera_from_world: &sgloc_geometry::Pose,
+    px: &Point2<f64>,
+) -> Option<Point2<f64>> {
+    sgloc_geometry::pose::pixel_on_plane(camera, camera_from_world, px, 0.0)
+        .ok()
+        .map(|p| p.xy())
 }
 
 /// Whether the true view holds any of the sheet beyond the tube field (a pixel of a 32x18 grid
 /// that meets the sheet more than a pitch from every tube: the outline's rim, the lane), and
 /// the width of the sheet the image's middle row spans, mm.
-fn view_of_field(sim: &sgloc_sim::Simulator, camera_from_world: &sgloc_geometry::Pose) -> (bool, f64) {
+fn view_of_field(
+    sim: &sgloc_sim::Simulator,
+    camera_from_world: &sgloc_geometry::Pose,
+) -> (bool, f64) {
     let camera = &sim.session.world.camera.model;
     let field = sim.session.world.sheet.lattice.without_exclusions();
     let (w, h) = (camera.width_px as f64, camera.height_px as f64);
@@ -238,11 +385,14 @@ fn view_of_field(sim: &sgloc_sim::Simulator, camera_from_world: &sgloc_geometry:
         for j in 0..18 {
             let px = Point2::new((i as f64 + 0.5) * w / 32.0, (j as f64 + 0.5) * h / 18.0);
             if let Some(p) = on_sheet(camera, camera_from_world, &px) {
-                outside |= field.snap(&p).is_none_or(|s| s.distance_mm > field.pitch_mm);
+                outside |= field
+                    .snap(&p)
+                    .is_none_or(|s| s.distance_mm > field.pitch_mm);
             }
         }
     }
-    let ends = [Point2::new(0.0, h / 2.0), Point2::new(w, h / 2.0)].map(|px| on_sheet(camera, camera_from_world, &px));
+    let ends = [Point2::new(0.0, h / 2.0), Point2::new(w, h / 2.0)]
+        .map(|px| on_sheet(camera, camera_from_world, &px));
     let width = match ends {
         [Some(a), Some(b)] => (a - b).norm(),
         _ => f64::NAN,
@@ -259,18 +409,30 @@ mod tests {
     /// other leg, and each claw alone one tube off each way.
     #[test]
     fn the_wrong_entries_are_every_one_tube_mistake_once() {
-        let truth: Vec<(u32, TubeId)> =
-            [(1, 41, 43), (2, 41, 25), (3, 36, 25), (4, 36, 43)].iter().map(|&(c, row, col)| (c, TubeId { row, col })).collect();
+        let truth: Vec<(u32, TubeId)> = [(1, 41, 43), (2, 41, 25), (3, 36, 25), (4, 36, 43)]
+            .iter()
+            .map(|&(c, row, col)| (c, TubeId { row, col }))
+            .collect();
         let entries = wrong_entries(&truth);
         assert_eq!(entries.len(), 8 + 1 + 16);
         for (what, entry) in &entries {
             assert_ne!(entry, &truth, "{what}");
             assert_eq!(entry.len(), 4, "{what}");
         }
-        let distinct: std::collections::HashSet<Vec<(u32, i32, i32)>> =
-            entries.iter().map(|(_, e)| e.iter().map(|(c, t)| (*c, t.row, t.col)).collect()).collect();
+        let distinct: std::collections::HashSet<Vec<(u32, i32, i32)>> = entries
+            .iter()
+            .map(|(_, e)| e.iter().map(|(c, t)| (*c, t.row, t.col)).collect())
+            .collect();
         assert_eq!(distinct.len(), entries.len());
-        let (_, one) = entries.iter().find(|(w, _)| w == "claw 3 +0 rows -1 cols").unwrap();
-        assert_eq!(one.iter().filter(|(c, t)| truth.contains(&(*c, *t))).count(), 3);
+        let (_, one) = entries
+            .iter()
+            .find(|(w, _)| w == "claw 3 +0 rows -1 cols")
+            .unwrap();
+        assert_eq!(
+            one.iter()
+                .filter(|(c, t)| truth.contains(&(*c, *t)))
+                .count(),
+            3
+        );
     }
 }

@@ -27,7 +27,10 @@ pub fn validate(config: &PipelineConfig) -> Result<(), ConfigError> {
                 })
             })
             .collect();
-        checks.into_iter().map(|c| c.join().expect("config check thread")).collect()
+        checks
+            .into_iter()
+            .map(|c| c.join().expect("config check thread"))
+            .collect()
     });
     let mut described = BTreeMap::new();
     for (name, result) in config.stages.keys().zip(results) {
@@ -40,10 +43,17 @@ pub fn validate(config: &PipelineConfig) -> Result<(), ConfigError> {
 
 /// The stage's ports from `EXE --describe`; `None` (with a warning) for a binary that does not
 /// answer it: its topics' types are then not checked.
-fn describe_stage(config: &PipelineConfig, name: &str, section: &StageSection) -> Option<StageDescription> {
+fn describe_stage(
+    config: &PipelineConfig,
+    name: &str,
+    section: &StageSection,
+) -> Option<StageDescription> {
     let exe = resolve_exe(config, &section.exe).ok()?;
     let out = Command::new(&exe).arg("--describe").output().ok();
-    match out.filter(|o| o.status.success()).and_then(|o| serde_json::from_slice::<StageDescription>(&o.stdout).ok()) {
+    match out
+        .filter(|o| o.status.success())
+        .and_then(|o| serde_json::from_slice::<StageDescription>(&o.stdout).ok())
+    {
         Some(d) => Some(d),
         None => {
             eprintln!("sgloc: WARN: stage `{name}` ({}) does not answer --describe: the types on its topics are not checked", exe.display());
@@ -54,14 +64,22 @@ fn describe_stage(config: &PipelineConfig, name: &str, section: &StageSection) -
 
 /// Every topic's writer and readers carry the same message type, or the pipeline is refused,
 /// naming both stages, the topic and the two types.
-fn check_topic_types(config: &PipelineConfig, described: &BTreeMap<&str, StageDescription>) -> Result<(), ConfigError> {
+fn check_topic_types(
+    config: &PipelineConfig,
+    described: &BTreeMap<&str, StageDescription>,
+) -> Result<(), ConfigError> {
     let port_type = |d: &StageDescription, port: &str, output: bool| {
         let ports = if output { &d.outputs } else { &d.inputs };
-        ports.iter().find(|p| p.port == port).map(|p| p.message_type.clone())
+        ports
+            .iter()
+            .find(|p| p.port == port)
+            .map(|p| p.message_type.clone())
     };
     let mut writers: BTreeMap<&str, (&str, &str, String)> = BTreeMap::new();
     for (name, section) in &config.stages {
-        let Some(d) = described.get(name.as_str()) else { continue };
+        let Some(d) = described.get(name.as_str()) else {
+            continue;
+        };
         for (port, topic) in &section.outputs {
             if let Some(t) = port_type(d, port, true) {
                 writers.insert(topic.as_str(), (name.as_str(), port.as_str(), t));
@@ -69,9 +87,15 @@ fn check_topic_types(config: &PipelineConfig, described: &BTreeMap<&str, StageDe
         }
     }
     for (name, section) in &config.stages {
-        let Some(d) = described.get(name.as_str()) else { continue };
+        let Some(d) = described.get(name.as_str()) else {
+            continue;
+        };
         for (port, topic) in &section.inputs {
-            let (Some(read), Some((writer, writer_port, written))) = (port_type(d, port, false), writers.get(topic.as_str())) else { continue };
+            let (Some(read), Some((writer, writer_port, written))) =
+                (port_type(d, port, false), writers.get(topic.as_str()))
+            else {
+                continue;
+            };
             if read != *written {
                 return Err(ConfigError::new(
                     &config.path,
@@ -87,11 +111,21 @@ fn check_topic_types(config: &PipelineConfig, described: &BTreeMap<&str, StageDe
     Ok(())
 }
 
-fn check_stage(config: &PipelineConfig, name: &str, section: &StageSection) -> Result<(), ConfigError> {
+fn check_stage(
+    config: &PipelineConfig,
+    name: &str,
+    section: &StageSection,
+) -> Result<(), ConfigError> {
     let err = |msg: String| ConfigError::new(&config.path, Some(name), Some("exe"), msg);
     let exe = resolve_exe(config, &section.exe).map_err(|e| err(format!("{e:#}")))?;
     let out = Command::new(&exe)
-        .args(["--config", &config.path.to_string_lossy(), "--stage", name, "--check-config"])
+        .args([
+            "--config",
+            &config.path.to_string_lossy(),
+            "--stage",
+            name,
+            "--check-config",
+        ])
         .output()
         .map_err(|e| err(format!("cannot run {} --check-config: {e}", exe.display())))?;
     if !out.status.success() {
@@ -115,9 +149,15 @@ fn check_stage(config: &PipelineConfig, name: &str, section: &StageSection) -> R
 pub fn resolve_exe(config: &PipelineConfig, exe: &str) -> Result<PathBuf> {
     if exe.contains('/') {
         let path = config.resolve(exe);
-        return if path.is_file() { Ok(path) } else { Err(anyhow!("{} does not exist", path.display())) };
+        return if path.is_file() {
+            Ok(path)
+        } else {
+            Err(anyhow!("{} does not exist", path.display()))
+        };
     }
-    let beside = std::env::current_exe().ok().and_then(|p| p.parent().map(|d| d.join(exe)));
+    let beside = std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(|d| d.join(exe)));
     let on_path = std::env::var_os("PATH")
         .into_iter()
         .flat_map(|paths| std::env::split_paths(&paths).collect::<Vec<_>>())
@@ -166,7 +206,8 @@ fn viewer_url(viewer: &Option<Option<String>>) -> Result<Option<String>> {
         Some(Some(url)) => Ok(Some(url.clone())),
         Some(None) => {
             let opts = sgloc_runtime::rerun::SpawnOptions::default();
-            sgloc_runtime::rerun::spawn(&opts).map_err(|e| anyhow!("cannot spawn the Rerun viewer: {e}"))?;
+            sgloc_runtime::rerun::spawn(&opts)
+                .map_err(|e| anyhow!("cannot spawn the Rerun viewer: {e}"))?;
             Ok(Some(format!("rerun+http://127.0.0.1:{}/proxy", opts.port)))
         }
     }
@@ -174,7 +215,11 @@ fn viewer_url(viewer: &Option<Option<String>>) -> Result<Option<String>> {
 
 /// Frames so far (from the capture's cursor) and what the score has summed up.
 fn progress_line(run_dir: &Path) -> Option<(u32, u32, String)> {
-    let cursor = std::fs::read_dir(run_dir).ok()?.flatten().map(|e| e.path()).find(|p| p.extension().is_some_and(|e| e == "cursor"))?;
+    let cursor = std::fs::read_dir(run_dir)
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|e| e == "cursor"))?;
     let c = sgloc_runtime::cursor::read(&cursor).ok()??;
     let done = c.next_sequence as u32;
     let total = c.total_frames? as u32;
@@ -217,7 +262,10 @@ pub fn run_to_end(config: PathBuf, run_id: &str, stage_log: &Path) -> Result<()>
         stage_log: Some(stage_log.to_path_buf()),
     })?;
     if end != RunEnd::Completed {
-        bail!("run {run_id} did not complete ({end:?}); stage logs in {}", stage_log.display());
+        bail!(
+            "run {run_id} did not complete ({end:?}); stage logs in {}",
+            stage_log.display()
+        );
     }
     Ok(())
 }
@@ -243,7 +291,11 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     let config_abs = std::fs::canonicalize(&config.path)
         .with_context(|| format!("cannot resolve {}", config.path.display()))?;
     let run_id = options.run_id.unwrap_or_else(sgloc_runtime::new_run_id);
-    if run_id.is_empty() || !run_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+    if run_id.is_empty()
+        || !run_id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
         bail!("run id `{run_id}`: use only [A-Za-z0-9_-]");
     }
     // Runs that ended without cleaning their shared memory (a killed launcher) are cleaned
@@ -256,7 +308,9 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                 let dir = config.recordings_dir().join(stale);
                 if dir.is_dir() {
                     match sgloc_runtime::recording::finalize_ended_run(&dir) {
-                        Ok(n) => eprintln!("sgloc: finalized {n} recording files of {}", dir.display()),
+                        Ok(n) => {
+                            eprintln!("sgloc: finalized {n} recording files of {}", dir.display())
+                        }
                         Err(e) => eprintln!("sgloc: {e:#}"),
                     }
                 }
@@ -268,11 +322,16 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     let _run_lock = sgloc_runtime::shm::RunLock::acquire(&run_id)?;
     let run_dir = config.recordings_dir().join(&run_id);
     if run_dir.join("pipeline.toml").exists() {
-        bail!("run `{run_id}` already exists in {}: choose another --run-id", run_dir.display());
+        bail!(
+            "run `{run_id}` already exists in {}: choose another --run-id",
+            run_dir.display()
+        );
     }
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
+    std::fs::create_dir_all(&run_dir)
+        .with_context(|| format!("cannot create {}", run_dir.display()))?;
     // The configuration travels with its recording (an overlay resolved on its base).
-    std::fs::write(run_dir.join("pipeline.toml"), resolved_text(&config)).context("cannot write the config into the run")?;
+    std::fs::write(run_dir.join("pipeline.toml"), resolved_text(&config))
+        .context("cannot write the config into the run")?;
 
     let mut stages = BTreeMap::new();
     for (name, section) in &config.stages {
@@ -313,22 +372,39 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     let mut restricted_at = Instant::now();
 
     let viewer = viewer_url(&options.viewer)?;
-    eprintln!("sgloc: run {run_id}: {} stages, recording to {}", stages.len(), run_dir.display());
+    eprintln!(
+        "sgloc: run {run_id}: {} stages, recording to {}",
+        stages.len(),
+        run_dir.display()
+    );
     if let Some(url) = &viewer {
         eprintln!("sgloc: streaming every stage to the Rerun viewer at {url}");
     }
     let viewer = viewer.as_deref();
     // The viewer's layout, once per run: in the run's files and on the live viewer.
-    if let Err(e) = sgloc_runtime::layout::write(&run_dir, &config.run.application_id, &run_id, viewer) {
+    if let Err(e) =
+        sgloc_runtime::layout::write(&run_dir, &config.run.application_id, &run_id, viewer)
+    {
         eprintln!("sgloc: WARN: the viewer layout was not written: {e:#}");
     }
     let log = options
         .stage_log
         .as_ref()
-        .map(|p| std::fs::OpenOptions::new().create(true).append(true).open(p).with_context(|| format!("cannot open {}", p.display())))
+        .map(|p| {
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(p)
+                .with_context(|| format!("cannot open {}", p.display()))
+        })
         .transpose()?;
     // The highest any stage asks for: allowed that, the user is allowed every lower one.
-    let realtime = config.stages.values().map(|s| s.realtime_priority(&config.run)).max().unwrap_or(0);
+    let realtime = config
+        .stages
+        .values()
+        .map(|s| s.realtime_priority(&config.run))
+        .max()
+        .unwrap_or(0);
     if realtime > 0 {
         sgloc_runtime::background::may_raise(realtime).map_err(|e| {
             anyhow!(
@@ -354,14 +430,28 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         .transpose()?;
     let spawn = |exe: &Path, name: &str, attempt: u32| -> Result<Child> {
         let stderr = log.as_ref().map(|f| f.try_clone()).transpose()?;
-        let realtime = config.stages.get(name).map_or(0, |s| s.realtime_priority(&config.run));
-        spawn(exe, &config_abs, name, &run_id, attempt, viewer, stderr, realtime)
+        let realtime = config
+            .stages
+            .get(name)
+            .map_or(0, |s| s.realtime_priority(&config.run));
+        spawn(
+            exe,
+            &config_abs,
+            name,
+            &run_id,
+            attempt,
+            viewer,
+            stderr,
+            realtime,
+        )
     };
     for (name, stage) in stages.iter_mut() {
         stage.child = Some(spawn(&stage.exe, name, 0)?);
     }
     let run_started = Instant::now();
-    let mut bar = options.progress.then(|| crate::progress::Bar::new("frames"));
+    let mut bar = options
+        .progress
+        .then(|| crate::progress::Bar::new("frames"));
     let mut finalizer = Finalizer::start();
     let mut finalized_at = Instant::now();
 
@@ -374,8 +464,12 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         }
         let mut failure = None;
         for (name, stage) in stages.iter_mut() {
-            let Some(child) = stage.child.as_mut() else { continue };
-            let Some(status) = child.try_wait()? else { continue };
+            let Some(child) = stage.child.as_mut() else {
+                continue;
+            };
+            let Some(status) = child.try_wait()? else {
+                continue;
+            };
             let died = Instant::now();
             stage.child = None;
             if status.success() {
@@ -400,18 +494,35 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                     0.0 => "in this run".to_owned(),
                     w => format!("within {w} s"),
                 };
-                let recent = stage.restarted_at.iter().filter(|at| stage.restart.window_s == 0.0 || since_start.saturating_sub(**at).as_secs_f64() < stage.restart.window_s).count();
-                eprintln!("sgloc: restarting `{name}` (restart {recent} of {} {window}; attempt {})", stage.restart.max_restarts, stage.restarts);
+                let recent = stage
+                    .restarted_at
+                    .iter()
+                    .filter(|at| {
+                        stage.restart.window_s == 0.0
+                            || since_start.saturating_sub(**at).as_secs_f64()
+                                < stage.restart.window_s
+                    })
+                    .count();
+                eprintln!(
+                    "sgloc: restarting `{name}` (restart {recent} of {} {window}; attempt {})",
+                    stage.restart.max_restarts, stage.restarts
+                );
                 stage.child = Some(spawn(&stage.exe, name, stage.restarts)?);
                 stage.restarting_since = Some(died);
             } else {
                 let why = match stage.restart.mode {
                     RestartMode::Never => "may not restart (restart mode never)".to_owned(),
                     RestartMode::OnFailure if stage.restart.window_s == 0.0 => {
-                        format!("may not restart ({} restarts in this run already)", stage.restart.max_restarts)
+                        format!(
+                            "may not restart ({} restarts in this run already)",
+                            stage.restart.max_restarts
+                        )
                     }
                     RestartMode::OnFailure => {
-                        format!("may not restart ({} restarts within {} s already: a crash loop)", stage.restart.max_restarts, stage.restart.window_s)
+                        format!(
+                            "may not restart ({} restarts within {} s already: a crash loop)",
+                            stage.restart.max_restarts, stage.restart.window_s
+                        )
                     }
                 };
                 failure = Some(format!("stage `{name}` {} and {why}", describe(status)));
@@ -423,10 +534,18 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         // Liveness: a stage whose loop stopped beating is killed; the next pass restarts it.
         if watched {
             for (name, stage) in stages.iter_mut() {
-                let Some(child) = stage.child.as_ref().filter(|_| stage.liveness > Duration::ZERO) else { continue };
+                let Some(child) = stage
+                    .child
+                    .as_ref()
+                    .filter(|_| stage.liveness > Duration::ZERO)
+                else {
+                    continue;
+                };
                 let liveness = stage.liveness;
                 let beat = heartbeat_path(&run_dir, name, stage.restarts);
-                let Ok(modified) = std::fs::metadata(&beat).and_then(|m| m.modified()) else { continue };
+                let Ok(modified) = std::fs::metadata(&beat).and_then(|m| m.modified()) else {
+                    continue;
+                };
                 let silent = modified.elapsed().unwrap_or_default();
                 if silent >= liveness {
                     eprintln!("sgloc: stage `{name}` showed no sign of life for {silent:.1?} (stopped or hung): killing it");
@@ -437,10 +556,15 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         }
         // A restarted stage is back once its loop beats: how long the restart took.
         for (name, stage) in stages.iter_mut() {
-            let Some(since) = stage.restarting_since else { continue };
+            let Some(since) = stage.restarting_since else {
+                continue;
+            };
             if heartbeat_path(&run_dir, name, stage.restarts).exists() {
                 stage.restarting_since = None;
-                eprintln!("sgloc: `{name}` is back, {} ms after it died", since.elapsed().as_millis());
+                eprintln!(
+                    "sgloc: `{name}` is back, {} ms after it died",
+                    since.elapsed().as_millis()
+                );
             }
         }
         // Files the stages opened since (their ports, a restart's) get the run's access.
@@ -499,18 +623,28 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     }
     // What a scoring sink summed up, as it wrote it (the launcher knows no summary's format).
     let summary_path = run_dir.join("summary.json");
-    if let (true, Ok(text)) = (options.report, std::fs::read_to_string(run_dir.join("summary.txt"))) {
+    if let (true, Ok(text)) = (
+        options.report,
+        std::fs::read_to_string(run_dir.join("summary.txt")),
+    ) {
         println!("{text}");
         println!("summary: {}", summary_path.display());
     }
     // The session's report, from what the run recorded (`sgloc report` writes it again).
-    if options.report && run_dir.join(sgloc_runtime::positions::POSITIONS_FILE).is_file() {
+    if options.report
+        && run_dir
+            .join(sgloc_runtime::positions::POSITIONS_FILE)
+            .is_file()
+    {
         match crate::report::write(&run_dir) {
             Ok(r) => println!("report: {}", r.dir.join("index.html").display()),
             Err(e) => eprintln!("sgloc: the session report was not written: {e:#}"),
         }
     }
-    eprintln!("sgloc: recording: {}  (view: sgloc view {run_id})", run_dir.display());
+    eprintln!(
+        "sgloc: recording: {}  (view: sgloc view {run_id})",
+        run_dir.display()
+    );
     Ok(end)
 }
 
@@ -570,12 +704,18 @@ fn spawn(
             Ok(())
         });
     }
-    command.spawn().with_context(|| format!("cannot start stage `{stage}` ({})", exe.display()))
+    command
+        .spawn()
+        .with_context(|| format!("cannot start stage `{stage}` ({})", exe.display()))
 }
 
 /// Blocks until a signal arrives (or the timeout passes), then clears the wake-ups.
 fn wait_readable(socket: &mut UnixStream, timeout: Option<Duration>) -> Result<()> {
-    let mut fds = libc::pollfd { fd: std::os::fd::AsRawFd::as_raw_fd(socket), events: libc::POLLIN, revents: 0 };
+    let mut fds = libc::pollfd {
+        fd: std::os::fd::AsRawFd::as_raw_fd(socket),
+        events: libc::POLLIN,
+        revents: 0,
+    };
     let ms = timeout.map_or(-1, |t| t.as_millis().min(i32::MAX as u128) as i32);
     let rc = unsafe { libc::poll(&mut fds, 1, ms) };
     if rc < 0 {
@@ -602,7 +742,11 @@ const FINALIZE_EVERY: Duration = Duration::from_secs(2);
 
 /// The stage attempts running now (their newest segment is still being written).
 fn live_attempts(stages: &BTreeMap<String, StageProcess>) -> Vec<(String, u32)> {
-    stages.iter().filter(|(_, s)| s.child.is_some()).map(|(name, s)| (name.clone(), s.restarts)).collect()
+    stages
+        .iter()
+        .filter(|(_, s)| s.child.is_some())
+        .map(|(name, s)| (name.clone(), s.restarts))
+        .collect()
 }
 
 /// Gives closed recording segments their footer (`recording::finalize`), one at a time on a
@@ -633,7 +777,12 @@ impl Finalizer {
                 }
             }
         });
-        Self { queue: Some(queue), worker, worker_tid, queued: Default::default() }
+        Self {
+            queue: Some(queue),
+            worker,
+            worker_tid,
+            queued: Default::default(),
+        }
     }
 
     /// Queues every segment of the run that no live attempt writes any more.
@@ -667,11 +816,15 @@ fn stop_all(stages: &mut BTreeMap<String, StageProcess>, grace: Duration) {
     }
     let deadline = Instant::now() + grace;
     for (name, stage) in stages.iter_mut() {
-        let Some(mut child) = stage.child.take() else { continue };
+        let Some(mut child) = stage.child.take() else {
+            continue;
+        };
         loop {
             match child.try_wait() {
                 Ok(Some(_)) => break,
-                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(10)),
+                Ok(None) if Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(10))
+                }
                 _ => {
                     eprintln!("sgloc: stage `{name}` ignored SIGTERM for {grace:?}; killing it");
                     let _ = child.kill();

@@ -22,7 +22,11 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "sgloc", version, about = "Steam-generator inspection robot localisation")]
+#[command(
+    name = "sgloc",
+    version,
+    about = "Steam-generator inspection robot localisation"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Commands,
@@ -210,7 +214,11 @@ enum Commands {
         #[arg(long, default_value = "2560x1440,1920x1080", value_delimiter = ',')]
         resolutions: Vec<String>,
         /// Frame rates tried, ascending, comma-separated; the ladder stops at the first that drops.
-        #[arg(long, default_value = "5,10,15,20,30,45,60,90,120", value_delimiter = ',')]
+        #[arg(
+            long,
+            default_value = "5,10,15,20,30,45,60,90,120",
+            value_delimiter = ','
+        )]
         rates: Vec<f64>,
         /// Length of each trial, seconds (at least one play of the bench session).
         #[arg(long, default_value_t = 8.0)]
@@ -382,7 +390,15 @@ fn main() -> ExitCode {
 
 fn real_main() -> Result<ExitCode> {
     match Cli::parse().command {
-        Commands::Calibrate { run, claws, confirm, show, config, stage, timeout } => {
+        Commands::Calibrate {
+            run,
+            claws,
+            confirm,
+            show,
+            config,
+            stage,
+            timeout,
+        } => {
             let timeout = std::time::Duration::from_secs_f64(timeout);
             if show {
                 calibrate::show(&run, &config, &stage, timeout)
@@ -395,15 +411,29 @@ fn real_main() -> Result<ExitCode> {
                 calibrate::run(&run, &request, &config, &stage, timeout)
             }
         }
-        Commands::Run { check: true, config, .. } => {
+        Commands::Run {
+            check: true,
+            config,
+            ..
+        } => {
             let config = sgloc_runtime::PipelineConfig::load(&config)?;
             // Printed first: a pipeline refused below is shown as its stages would read it.
             print!("{}", launcher::resolved_text(&config));
             launcher::validate(&config)?;
-            eprintln!("sgloc: {}: {} stages, checked", config.path.display(), config.stages.len());
+            eprintln!(
+                "sgloc: {}: {} stages, checked",
+                config.path.display(),
+                config.stages.len()
+            );
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Run { config, run_id, viewer, quiet, check: false } => {
+        Commands::Run {
+            config,
+            run_id,
+            viewer,
+            quiet,
+            check: false,
+        } => {
             let end = launcher::run(launcher::RunOptions {
                 config_path: config,
                 run_id,
@@ -424,11 +454,24 @@ fn real_main() -> Result<ExitCode> {
         Commands::View { run, config } => view(&run, &config),
         Commands::Report { run, config } => {
             let written = report::write(&run_dir_of(&run, &config)?)?;
-            println!("{} cycles: {}", written.cycles, written.dir.join("index.html").display());
+            println!(
+                "{} cycles: {}",
+                written.cycles,
+                written.dir.join("index.html").display()
+            );
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Clocks { offsets_ms, config, out, json } => {
-            let report = clocks::run(&clocks::ClocksOptions { config, offsets_ms, out })?;
+        Commands::Clocks {
+            offsets_ms,
+            config,
+            out,
+            json,
+        } => {
+            let report = clocks::run(&clocks::ClocksOptions {
+                config,
+                offsets_ms,
+                out,
+            })?;
             print!("{}", clocks::table(&report));
             if let Some(path) = json {
                 std::fs::write(&path, serde_json::to_vec_pretty(&report)?)?;
@@ -436,7 +479,19 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Soak { hours, report, rate, resolution, detect_mode, warmup_minutes, window_minutes, segment_minutes, json, out, pipelines } => {
+        Commands::Soak {
+            hours,
+            report,
+            rate,
+            resolution,
+            detect_mode,
+            warmup_minutes,
+            window_minutes,
+            segment_minutes,
+            json,
+            out,
+            pipelines,
+        } => {
             if let Some(run_dir) = report {
                 let report = soak::report(&run_dir, warmup_minutes, window_minutes)?;
                 print!("{}", soak::table(&report));
@@ -465,20 +520,70 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Eval { family: Some(family), scenes, first_scene, paper, keep_renders, min_free_gb, json, out, pipelines, .. } => {
-            let out = if out == Path::new("recordings/eval") { PathBuf::from("recordings/campaign") } else { out };
-            let options = eval::CampaignOptions { family, scenes, first: first_scene, paper, keep_renders, json: json.clone(), out, pipelines, min_free_gb };
+        Commands::Eval {
+            family: Some(family),
+            scenes,
+            first_scene,
+            paper,
+            keep_renders,
+            min_free_gb,
+            json,
+            out,
+            pipelines,
+            ..
+        } => {
+            let out = if out == Path::new("recordings/eval") {
+                PathBuf::from("recordings/campaign")
+            } else {
+                out
+            };
+            let options = eval::CampaignOptions {
+                family,
+                scenes,
+                first: first_scene,
+                paper,
+                keep_renders,
+                json: json.clone(),
+                out,
+                pipelines,
+                min_free_gb,
+            };
             let report = eval::campaign(&options)?;
             print!("{}", eval::campaign_table(&report));
-            let failed = report["pooled"]["default"]["wrong_unflagged"].as_u64().unwrap_or(0);
+            let failed = report["pooled"]["default"]["wrong_unflagged"]
+                .as_u64()
+                .unwrap_or(0);
             if let Some(why) = report["stopped"].as_str() {
-                eprintln!("sgloc eval: the campaign stopped part way (its report: {}): {why}", options.out.join("campaign.json").display());
+                eprintln!(
+                    "sgloc eval: the campaign stopped part way (its report: {}): {why}",
+                    options.out.join("campaign.json").display()
+                );
                 return Ok(ExitCode::from(2));
             }
-            Ok(if failed == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
+            Ok(if failed == 0 {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            })
         }
-        Commands::Eval { scenario, runs, json, out, pipelines, python, family: None, .. } => {
-            let report = eval::run(&eval::EvalOptions { scenario, runs, json: json.clone(), out, pipelines, python })?;
+        Commands::Eval {
+            scenario,
+            runs,
+            json,
+            out,
+            pipelines,
+            python,
+            family: None,
+            ..
+        } => {
+            let report = eval::run(&eval::EvalOptions {
+                scenario,
+                runs,
+                json: json.clone(),
+                out,
+                pipelines,
+                python,
+            })?;
             print!("{}", eval::table(&report));
             println!("figure: {}", report["figure"].as_str().unwrap_or(""));
             if let Some(path) = json {
@@ -486,8 +591,25 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Bench { resolutions, rates, seconds, detect_mode, warmup_seconds, json, out, pipelines, python, realtime_priority, cpu_dma_latency_us, busy, with_sheet } => {
-            let resolutions = resolutions.iter().map(|r| bench::parse_resolution(r)).collect::<Result<Vec<_>>>()?;
+        Commands::Bench {
+            resolutions,
+            rates,
+            seconds,
+            detect_mode,
+            warmup_seconds,
+            json,
+            out,
+            pipelines,
+            python,
+            realtime_priority,
+            cpu_dma_latency_us,
+            busy,
+            with_sheet,
+        } => {
+            let resolutions = resolutions
+                .iter()
+                .map(|r| bench::parse_resolution(r))
+                .collect::<Result<Vec<_>>>()?;
             let options = bench::BenchOptions {
                 resolutions,
                 rates_hz: rates,
@@ -510,55 +632,152 @@ fn real_main() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Sim { family: Some(family), scenes, out, truth_only, .. } => {
+        Commands::Sim {
+            family: Some(family),
+            scenes,
+            out,
+            truth_only,
+            ..
+        } => {
             let family = family::Family::load(&family)?;
             for k in 0..scenes {
                 let scene = family.draw(k, &out.join("scenes"))?;
                 println!("scene {k}: {} ({})", scene.path.display(), scene.summary);
-                let name = scene.path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                let name = scene
+                    .path
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default();
                 if truth_only {
-                    sgloc_sim::dataset::write_truth(&sgloc_sim::Simulator::load(&scene.path)?, &out.join(&name))?;
+                    sgloc_sim::dataset::write_truth(
+                        &sgloc_sim::Simulator::load(&scene.path)?,
+                        &out.join(&name),
+                    )?;
                 } else {
                     sim(&scene.path, &out.join(&name))?;
                 }
             }
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Sim { scenario, out, truth_only: true, family: None, .. } => {
-            let frames = sgloc_sim::dataset::write_truth(&sgloc_sim::Simulator::load(&scenario)?, &out)?;
-            println!("written: {} (the truth of {frames} frames, the gait events, the scenario)", out.display());
+        Commands::Sim {
+            scenario,
+            out,
+            truth_only: true,
+            family: None,
+            ..
+        } => {
+            let frames =
+                sgloc_sim::dataset::write_truth(&sgloc_sim::Simulator::load(&scenario)?, &out)?;
+            println!(
+                "written: {} (the truth of {frames} frames, the gait events, the scenario)",
+                out.display()
+            );
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Sim { scenario, out, truth_only: false, family: None, .. } => sim(&scenario, &out),
-        Commands::ServeRtsp { scenario, port, address, gop, bitrate_kbps, clock, resume } => {
-            serve_rtsp::serve(&serve_rtsp::ServeOptions { scenario, port, address, gop, bitrate_kbps, clock, resume })?;
+        Commands::Sim {
+            scenario,
+            out,
+            truth_only: false,
+            family: None,
+            ..
+        } => sim(&scenario, &out),
+        Commands::ServeRtsp {
+            scenario,
+            port,
+            address,
+            gop,
+            bitrate_kbps,
+            clock,
+            resume,
+        } => {
+            serve_rtsp::serve(&serve_rtsp::ServeOptions {
+                scenario,
+                port,
+                address,
+                gop,
+                bitrate_kbps,
+                clock,
+                resume,
+            })?;
             Ok(ExitCode::SUCCESS)
         }
-        Commands::CalibrateIntrinsics { chessboard: board, square, fix_aspect_ratio, lens, output, corners, images } => {
-            let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;
-            let c = chessboard::calibrate(board, square, fix_aspect_ratio, lens, &images, corners.as_ref())?;
+        Commands::CalibrateIntrinsics {
+            chessboard: board,
+            square,
+            fix_aspect_ratio,
+            lens,
+            output,
+            corners,
+            images,
+        } => {
+            let corners = corners
+                .as_deref()
+                .map(chessboard::CornerFile::load)
+                .transpose()?;
+            let c = chessboard::calibrate(
+                board,
+                square,
+                fix_aspect_ratio,
+                lens,
+                &images,
+                corners.as_ref(),
+            )?;
             for path in &c.rejected {
-                eprintln!("rejected: {}: chessboard {}x{} not found", path.display(), board.cols, board.rows);
+                eprintln!(
+                    "rejected: {}: chessboard {}x{} not found",
+                    path.display(),
+                    board.cols,
+                    board.rows
+                );
             }
             for (path, e) in &c.per_view_px {
                 println!("view {} reprojection_error_px {e:.9}", path.display());
             }
             let k = &c.camera;
-            println!("fx {:.12} fy {:.12} cx {:.12} cy {:.12}", k.fx, k.fy, k.cx, k.cy);
+            println!(
+                "fx {:.12} fy {:.12} cx {:.12} cy {:.12}",
+                k.fx, k.fy, k.cx, k.cy
+            );
             println!("lens_model {}", k.distortion.model().name());
             println!("models_tried {}", chessboard::describe_trials(&c.trials));
             println!("distortion {:?}", k.distortion.to_vec());
-            println!("avg_reprojection_error_px {:.12}", c.avg_reprojection_error_px);
-            std::fs::write(&output, chessboard::calibration_yaml(&c, board, square, fix_aspect_ratio))
-                .with_context(|| format!("cannot write {}", output.display()))?;
+            println!(
+                "avg_reprojection_error_px {:.12}",
+                c.avg_reprojection_error_px
+            );
+            std::fs::write(
+                &output,
+                chessboard::calibration_yaml(&c, board, square, fix_aspect_ratio),
+            )
+            .with_context(|| format!("cannot write {}", output.display()))?;
             println!("written: {}", output.display());
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Lenses { family, first, lenses, json } => {
-            lenses::print(&lenses::run(&lenses::LensOptions { family, first, lenses, json })?);
+        Commands::Lenses {
+            family,
+            first,
+            lenses,
+            json,
+        } => {
+            lenses::print(&lenses::run(&lenses::LensOptions {
+                family,
+                first,
+                lenses,
+                json,
+            })?);
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Corners { views, seed, sides, max_obliquity, resolution, hfov, k1, no_lens, json } => {
+        Commands::Corners {
+            views,
+            seed,
+            sides,
+            max_obliquity,
+            resolution,
+            hfov,
+            k1,
+            no_lens,
+            json,
+        } => {
             let (width_px, height_px) = bench::parse_resolution(&resolution)?;
             let options = corners::CornerOptions {
                 views,
@@ -575,9 +794,20 @@ fn real_main() -> Result<ExitCode> {
             corners::print(&corners::run(&options)?);
             Ok(ExitCode::SUCCESS)
         }
-        Commands::Pose { camera, chessboard: board, square, corners, images } => {
-            let corners = corners.as_deref().map(chessboard::CornerFile::load).transpose()?;
-            for (path, solution) in chessboard::pose(&camera, board, square, &images, corners.as_ref())? {
+        Commands::Pose {
+            camera,
+            chessboard: board,
+            square,
+            corners,
+            images,
+        } => {
+            let corners = corners
+                .as_deref()
+                .map(chessboard::CornerFile::load)
+                .transpose()?;
+            for (path, solution) in
+                chessboard::pose(&camera, board, square, &images, corners.as_ref())?
+            {
                 println!("{}", chessboard::format_pose_line(&path, &solution));
             }
             Ok(ExitCode::SUCCESS)
@@ -600,7 +830,9 @@ fn sim(scenario: &Path, out: &Path) -> Result<ExitCode> {
         cached.dir.display()
     );
     let mut bar = progress::Bar::new("rendering");
-    let summary = sgloc_sim::dataset::write_dataset(&cached, out, &mut |done, total| bar.update(done, total))?;
+    let summary = sgloc_sim::dataset::write_dataset(&cached, out, &mut |done, total| {
+        bar.update(done, total)
+    })?;
     bar.finish();
     let seconds = started.elapsed().as_secs_f64();
     println!(
@@ -620,7 +852,11 @@ fn run_dir_of(run: &str, config: &Path) -> Result<PathBuf> {
     if as_dir.is_dir() {
         return Ok(as_dir);
     }
-    let recordings = if config.exists() { sgloc_runtime::PipelineConfig::load(config)?.recordings_dir() } else { PathBuf::from("recordings") };
+    let recordings = if config.exists() {
+        sgloc_runtime::PipelineConfig::load(config)?.recordings_dir()
+    } else {
+        PathBuf::from("recordings")
+    };
     Ok(recordings.join(run))
 }
 
@@ -628,11 +864,17 @@ fn view(run: &str, config: &Path) -> Result<ExitCode> {
     let run_dir = run_dir_of(run, config)?;
     // A run whose launcher was killed left segments without their footer: given now, unless
     // the run is still live (its newest segments are being written).
-    let run_id = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let run_id = run_dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     if run_dir.is_dir() && !sgloc_runtime::shm::run_is_live(&run_id) {
         let changed = sgloc_runtime::recording::finalize_ended_run(&run_dir)?;
         if changed > 0 {
-            eprintln!("sgloc: gave {changed} recording files of {} their footer", run_dir.display());
+            eprintln!(
+                "sgloc: gave {changed} recording files of {} their footer",
+                run_dir.display()
+            );
         }
     }
     let files = sgloc_runtime::recording::run_recordings(&run_dir)?;
@@ -641,7 +883,11 @@ fn view(run: &str, config: &Path) -> Result<ExitCode> {
     }
     // Every segment of every stage attempt carries the run's application and recording id:
     // the viewer shows them all as one recording, on one `frame` timeline.
-    eprintln!("sgloc: opening {} recording files of {}", files.len(), run_dir.display());
+    eprintln!(
+        "sgloc: opening {} recording files of {}",
+        files.len(),
+        run_dir.display()
+    );
     let status = std::process::Command::new("rerun").args(&files).status();
     match status {
         Ok(s) if s.success() => Ok(ExitCode::SUCCESS),

@@ -12,7 +12,12 @@ pub struct Bar {
 
 impl Bar {
     pub fn new(what: &'static str) -> Self {
-        Self { what, started: Instant::now(), terminal: std::io::stderr().is_terminal(), last_tenth: 0 }
+        Self {
+            what,
+            started: Instant::now(),
+            terminal: std::io::stderr().is_terminal(),
+            last_tenth: 0,
+        }
     }
 
     pub fn update(&mut self, done: u32, total: u32) {
@@ -23,7 +28,11 @@ impl Bar {
     pub fn update_with(&mut self, done: u32, total: u32, extra: &str) {
         let total = total.max(1);
         let elapsed = self.started.elapsed().as_secs_f64();
-        let eta = if done > 0 { elapsed / done as f64 * (total - done.min(total)) as f64 } else { 0.0 };
+        let eta = if done > 0 {
+            elapsed / done as f64 * (total - done.min(total)) as f64
+        } else {
+            0.0
+        };
         let line = format!(
             "{} {:>5.1}% {done}/{total}  {:.2} s each, {:.0} s left{}{extra}",
             self.what,
@@ -35,7 +44,11 @@ impl Bar {
         if self.terminal {
             let width = 30;
             let filled = (width as u64 * done as u64 / total as u64) as usize;
-            eprint!("\r[{}{}] {line}   ", "#".repeat(filled), " ".repeat(width - filled));
+            eprint!(
+                "\r[{}{}] {line}   ",
+                "#".repeat(filled),
+                " ".repeat(width - filled)
+            );
             let _ = std::io::stderr().flush();
         } else {
             let tenth = 10 * done / total;

@@ -12,7 +12,9 @@ use anyhow::{bail, Context as _, Result};
 use opencv::core::{Mat, Point, Scalar, CV_8UC3};
 use opencv::{imgcodecs, imgproc};
 use sgloc_runtime::positions::{read_lines, Position, Tube, POSITIONS_FILE};
-use sgloc_runtime::sheet_map::{from_below, read_sheet_csv, Category, SheetMap, CLAW_RGB, GUIDE_RGB, PATH_RGB, SHEET_FILE};
+use sgloc_runtime::sheet_map::{
+    from_below, read_sheet_csv, Category, SheetMap, CLAW_RGB, GUIDE_RGB, PATH_RGB, SHEET_FILE,
+};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -27,7 +29,10 @@ pub struct Written {
 pub fn write(run_dir: &Path) -> Result<Written> {
     let record_path = run_dir.join(POSITIONS_FILE);
     if !record_path.is_file() {
-        bail!("{}: no inspection record here (a run directory holds {POSITIONS_FILE})", run_dir.display());
+        bail!(
+            "{}: no inspection record here (a run directory holds {POSITIONS_FILE})",
+            run_dir.display()
+        );
     }
     let records: Vec<Position> = read_lines(&record_path)?;
     let (sheet, names) = read_sheet_csv(&run_dir.join(SHEET_FILE))?;
@@ -37,18 +42,50 @@ pub fn write(run_dir: &Path) -> Result<Written> {
     }
     let out = run_dir.join(REPORT_DIR);
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let run_id = run_dir.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    let run_id = run_dir
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
 
     let whole = whole_view(&map);
-    save_png(&draw(&map, &whole, &format!("{run_id}: the tube sheet seen from below"), false)?, &out.join("map.png"))?;
+    save_png(
+        &draw(
+            &map,
+            &whole,
+            &format!("{run_id}: the tube sheet seen from below"),
+            false,
+        )?,
+        &out.join("map.png"),
+    )?;
     if let Some(detail) = detail_view(&map) {
-        save_png(&draw(&map, &detail, &format!("{run_id}: the robot's path, cycle by cycle"), true)?, &out.join("map_detail.png"))?;
+        save_png(
+            &draw(
+                &map,
+                &detail,
+                &format!("{run_id}: the robot's path, cycle by cycle"),
+                true,
+            )?,
+            &out.join("map_detail.png"),
+        )?;
     }
     write_file(&out.join("cycles.csv"), &cycles_csv(&records, &map))?;
     write_file(&out.join("guide_tubes.csv"), &guides_csv(&records, &map))?;
-    let summary = std::fs::read_to_string(run_dir.join("summary.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
-    write_file(&out.join("index.html"), &html(&run_id, &records, &map, summary.as_ref(), out.join("map_detail.png").exists()))?;
-    Ok(Written { dir: out, cycles: records.len() })
+    let summary = std::fs::read_to_string(run_dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+    write_file(
+        &out.join("index.html"),
+        &html(
+            &run_id,
+            &records,
+            &map,
+            summary.as_ref(),
+            out.join("map_detail.png").exists(),
+        ),
+    )?;
+    Ok(Written {
+        dir: out,
+        cycles: records.len(),
+    })
 }
 
 fn write_file(path: &Path, text: &str) -> Result<()> {
@@ -56,7 +93,9 @@ fn write_file(path: &Path, text: &str) -> Result<()> {
 }
 
 fn save_png(img: &Mat, path: &Path) -> Result<()> {
-    let params: opencv::core::Vector<i32> = [imgcodecs::IMWRITE_PNG_COMPRESSION, 9].into_iter().collect();
+    let params: opencv::core::Vector<i32> = [imgcodecs::IMWRITE_PNG_COMPRESSION, 9]
+        .into_iter()
+        .collect();
     if !imgcodecs::imwrite(path, img, &params)? {
         bail!("cannot write {}", path.display());
     }
@@ -103,11 +142,13 @@ fn bounds(points: impl Iterator<Item = [f64; 2]>, pad_mm: f64) -> Option<((f64, 
         u = (u.0.min(a), u.1.max(a));
         v = (v.0.min(b), v.1.max(b));
     }
-    u.0.is_finite().then_some(((u.0 - pad_mm, u.1 + pad_mm), (v.0 - pad_mm, v.1 + pad_mm)))
+    u.0.is_finite()
+        .then_some(((u.0 - pad_mm, u.1 + pad_mm), (v.0 - pad_mm, v.1 + pad_mm)))
 }
 
 fn whole_view(map: &SheetMap) -> View {
-    let (u, v) = bounds(map.tubes.iter().map(|t| t.1), map.pitch_mm).unwrap_or(((0.0, 1.0), (0.0, 1.0)));
+    let (u, v) =
+        bounds(map.tubes.iter().map(|t| t.1), map.pitch_mm).unwrap_or(((0.0, 1.0), (0.0, 1.0)));
     // About 1,600 px across a Hualong One sheet: every tube a dot of its own.
     let px_per_mm = (1600.0 / (u.1 - u.0).max(v.1 - v.0)).clamp(0.05, 2.0);
     View { u, v, px_per_mm }
@@ -115,8 +156,15 @@ fn whole_view(map: &SheetMap) -> View {
 
 /// Around the path and every tube a claw or guide touched.
 fn detail_view(map: &SheetMap) -> Option<View> {
-    let touched = map.tubes.iter().filter(|(t, _, p)| map.category(t, *p) > Category::Plugged).map(|t| t.1);
-    let (u, v) = bounds(touched.chain(map.path_mm.iter().copied()), 4.0 * map.pitch_mm)?;
+    let touched = map
+        .tubes
+        .iter()
+        .filter(|(t, _, p)| map.category(t, *p) > Category::Plugged)
+        .map(|t| t.1);
+    let (u, v) = bounds(
+        touched.chain(map.path_mm.iter().copied()),
+        4.0 * map.pitch_mm,
+    )?;
     let px_per_mm = (1600.0 / (u.1 - u.0).max(v.1 - v.0)).clamp(0.2, 4.0);
     Some(View { u, v, px_per_mm })
 }
@@ -125,8 +173,25 @@ fn bgr(c: [u8; 3]) -> Scalar {
     Scalar::new(f64::from(c[2]), f64::from(c[1]), f64::from(c[0]), 0.0)
 }
 
-fn text(img: &mut Mat, s: &str, at: Point, scale: f64, colour: Scalar, thickness: i32) -> Result<()> {
-    imgproc::put_text(img, s, at, imgproc::FONT_HERSHEY_SIMPLEX, scale, colour, thickness, imgproc::LINE_AA, false)?;
+fn text(
+    img: &mut Mat,
+    s: &str,
+    at: Point,
+    scale: f64,
+    colour: Scalar,
+    thickness: i32,
+) -> Result<()> {
+    imgproc::put_text(
+        img,
+        s,
+        at,
+        imgproc::FONT_HERSHEY_SIMPLEX,
+        scale,
+        colour,
+        thickness,
+        imgproc::LINE_AA,
+        false,
+    )?;
     Ok(())
 }
 
@@ -138,19 +203,37 @@ fn draw(map: &SheetMap, view: &View, title: &str, detail: bool) -> Result<Mat> {
     for (tube, centre, plugged) in &map.tubes {
         if view.contains(*centre) {
             let c = map.category(tube, *plugged);
-            imgproc::circle(&mut img, view.px(*centre), r, bgr(c.rgb()), imgproc::FILLED, imgproc::LINE_AA, 0)?;
+            imgproc::circle(
+                &mut img,
+                view.px(*centre),
+                r,
+                bgr(c.rgb()),
+                imgproc::FILLED,
+                imgproc::LINE_AA,
+                0,
+            )?;
         }
     }
     // Rows labelled on the right margin, columns below, as densely as the labels fit.
     let steps = [1, 2, 5, 10, 20, 50];
-    let fits = |spacing_mm: f64, min_px: f64| steps.into_iter().find(|n| f64::from(*n) * spacing_mm * view.px_per_mm >= min_px).unwrap_or(100);
+    let fits = |spacing_mm: f64, min_px: f64| {
+        steps
+            .into_iter()
+            .find(|n| f64::from(*n) * spacing_mm * view.px_per_mm >= min_px)
+            .unwrap_or(100)
+    };
     let every_row = fits(map.pitch_mm, 18.0);
     let every_col = fits(map.column_spacing_mm(), 44.0);
     // Labelled in the plant's numbering (a row on each leg where the plant names legs).
     let mut rows: std::collections::BTreeMap<(i32, String), (f64, usize)> = Default::default();
     let mut cols: std::collections::BTreeMap<i32, (f64, usize)> = Default::default();
     for (tube, centre, _) in map.tubes.iter().filter(|t| view.contains(t.1)) {
-        let Some(plant) = map.names.plant(sgloc_geometry::TubeId { row: tube[0], col: tube[1] }) else { continue };
+        let Some(plant) = map.names.plant(sgloc_geometry::TubeId {
+            row: tube[0],
+            col: tube[1],
+        }) else {
+            continue;
+        };
         let (row, col) = (&plant.row, &plant.col);
         let p = view.px(*centre);
         if row.rem_euclid(every_row) == 0 {
@@ -165,35 +248,93 @@ fn draw(map: &SheetMap, view: &View, title: &str, detail: bool) -> Result<Mat> {
     let label_scale = if detail { 0.45 } else { 0.4 };
     for ((row, leg), (sum, n)) in rows {
         let y = (sum / n as f64).round() as i32 + 4;
-        text(&mut img, &if leg.is_empty() { format!("R{row}") } else { format!("R{row} {leg}") }, Point::new(w - MARGIN_PX + 6, y), label_scale, black, 1)?;
+        text(
+            &mut img,
+            &if leg.is_empty() {
+                format!("R{row}")
+            } else {
+                format!("R{row} {leg}")
+            },
+            Point::new(w - MARGIN_PX + 6, y),
+            label_scale,
+            black,
+            1,
+        )?;
     }
     for (col, (sum, n)) in cols {
         let x = (sum / n as f64).round() as i32 - 12;
-        text(&mut img, &format!("C{col}"), Point::new(x, h - MARGIN_PX + 22), label_scale, black, 1)?;
+        text(
+            &mut img,
+            &format!("C{col}"),
+            Point::new(x, h - MARGIN_PX + 22),
+            label_scale,
+            black,
+            1,
+        )?;
     }
     // The path, the body at each cycle, and where the robot stands last.
     let path: opencv::core::Vector<Point> = map.path_mm.iter().map(|p| view.px(*p)).collect();
     if path.len() >= 2 {
-        let strips: opencv::core::Vector<opencv::core::Vector<Point>> = std::iter::once(path.clone()).collect();
-        imgproc::polylines(&mut img, &strips, false, bgr(PATH_RGB), if detail { 3 } else { 2 }, imgproc::LINE_AA, 0)?;
+        let strips: opencv::core::Vector<opencv::core::Vector<Point>> =
+            std::iter::once(path.clone()).collect();
+        imgproc::polylines(
+            &mut img,
+            &strips,
+            false,
+            bgr(PATH_RGB),
+            if detail { 3 } else { 2 },
+            imgproc::LINE_AA,
+            0,
+        )?;
     }
     if detail {
         for (i, p) in path.iter().enumerate() {
-            imgproc::circle(&mut img, p, 4, bgr(PATH_RGB), imgproc::FILLED, imgproc::LINE_AA, 0)?;
+            imgproc::circle(
+                &mut img,
+                p,
+                4,
+                bgr(PATH_RGB),
+                imgproc::FILLED,
+                imgproc::LINE_AA,
+                0,
+            )?;
             if i == 0 || (i + 1) % 5 == 0 || i + 1 == path.len() {
-                text(&mut img, &format!("{}", i + 1), p + Point::new(6, -6), 0.55, black, 2)?;
+                text(
+                    &mut img,
+                    &format!("{}", i + 1),
+                    p + Point::new(6, -6),
+                    0.55,
+                    black,
+                    2,
+                )?;
             }
         }
     }
     if let Some(last) = &map.last {
         for c in &last.claws {
             if let Some(centre) = c.tube.and_then(|t| map.centre(&t)) {
-                imgproc::circle(&mut img, view.px(centre), r + 3, bgr(CLAW_RGB), 2, imgproc::LINE_AA, 0)?;
+                imgproc::circle(
+                    &mut img,
+                    view.px(centre),
+                    r + 3,
+                    bgr(CLAW_RGB),
+                    2,
+                    imgproc::LINE_AA,
+                    0,
+                )?;
             }
         }
         for g in last.guide_tubes.iter().flatten() {
             if let Some(centre) = map.centre(g) {
-                imgproc::circle(&mut img, view.px(centre), r + 3, bgr(GUIDE_RGB), 2, imgproc::LINE_AA, 0)?;
+                imgproc::circle(
+                    &mut img,
+                    view.px(centre),
+                    r + 3,
+                    bgr(GUIDE_RGB),
+                    2,
+                    imgproc::LINE_AA,
+                    0,
+                )?;
             }
         }
     }
@@ -203,12 +344,27 @@ fn draw(map: &SheetMap, view: &View, title: &str, detail: bool) -> Result<Mat> {
         "seen from below: the sheet's +x to the left, +y up; {} cycles; rows labelled every {every_row}, columns every {every_col}",
         map.cycles
     );
-    text(&mut img, &convention, Point::new(MARGIN_PX, 55), 0.5, black, 1)?;
+    text(
+        &mut img,
+        &convention,
+        Point::new(MARGIN_PX, 55),
+        0.5,
+        black,
+        1,
+    )?;
     let mut x = MARGIN_PX;
     let mut y = 85;
     for c in Category::ALL {
         let item = format!("{} ({})", c.label(), map.count(c));
-        imgproc::circle(&mut img, Point::new(x + 8, y - 5), 8, bgr(c.rgb()), imgproc::FILLED, imgproc::LINE_AA, 0)?;
+        imgproc::circle(
+            &mut img,
+            Point::new(x + 8, y - 5),
+            8,
+            bgr(c.rgb()),
+            imgproc::FILLED,
+            imgproc::LINE_AA,
+            0,
+        )?;
         text(&mut img, &item, Point::new(x + 22, y), 0.5, black, 1)?;
         x += 22 + 9 * item.len() as i32 + 24;
         if x > w - 300 {
@@ -217,12 +373,50 @@ fn draw(map: &SheetMap, view: &View, title: &str, detail: bool) -> Result<Mat> {
         }
     }
     let (x, y) = (MARGIN_PX, y + 30);
-    imgproc::line(&mut img, Point::new(x, y - 5), Point::new(x + 18, y - 5), bgr(PATH_RGB), 3, imgproc::LINE_AA, 0)?;
-    text(&mut img, "path (body centre at each cycle)", Point::new(x + 24, y), 0.5, black, 1)?;
-    imgproc::circle(&mut img, Point::new(x + 330, y - 5), 8, bgr(CLAW_RGB), 2, imgproc::LINE_AA, 0)?;
+    imgproc::line(
+        &mut img,
+        Point::new(x, y - 5),
+        Point::new(x + 18, y - 5),
+        bgr(PATH_RGB),
+        3,
+        imgproc::LINE_AA,
+        0,
+    )?;
+    text(
+        &mut img,
+        "path (body centre at each cycle)",
+        Point::new(x + 24, y),
+        0.5,
+        black,
+        1,
+    )?;
+    imgproc::circle(
+        &mut img,
+        Point::new(x + 330, y - 5),
+        8,
+        bgr(CLAW_RGB),
+        2,
+        imgproc::LINE_AA,
+        0,
+    )?;
     text(&mut img, "claws now", Point::new(x + 344, y), 0.5, black, 1)?;
-    imgproc::circle(&mut img, Point::new(x + 450, y - 5), 8, bgr(GUIDE_RGB), 2, imgproc::LINE_AA, 0)?;
-    text(&mut img, "probe guides now", Point::new(x + 464, y), 0.5, black, 1)?;
+    imgproc::circle(
+        &mut img,
+        Point::new(x + 450, y - 5),
+        8,
+        bgr(GUIDE_RGB),
+        2,
+        imgproc::LINE_AA,
+        0,
+    )?;
+    text(
+        &mut img,
+        "probe guides now",
+        Point::new(x + 464, y),
+        0.5,
+        black,
+        1,
+    )?;
     Ok(img)
 }
 
@@ -246,7 +440,12 @@ pub fn utc(time_ns: u64) -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{ms:03}Z", rem / 3600, rem / 60 % 60, rem % 60)
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{ms:03}Z",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
 }
 
 /// The review flags of a cycle (any claw's) and what the pose lacked.
@@ -279,7 +478,13 @@ fn witness(p: &Position, map: &SheetMap) -> String {
                 .claws
                 .iter()
                 .filter(|c| p.disagreeing.contains(&c.claw))
-                .map(|c| format!("claw {}: the sheet sees {}", c.claw, tube_name(map, c.sheet_tube)))
+                .map(|c| {
+                    format!(
+                        "claw {}: the sheet sees {}",
+                        c.claw,
+                        tube_name(map, c.sheet_tube)
+                    )
+                })
                 .collect();
             format!("DISAGREES ({})", claws.join("; "))
         }
@@ -288,15 +493,36 @@ fn witness(p: &Position, map: &SheetMap) -> String {
 }
 
 fn cycles_csv(records: &[Position], map: &SheetMap) -> String {
-    let claws = records.iter().map(|p| p.claws.len()).max().unwrap_or(4).max(1);
-    let mut out = String::from("cycle,frame,time_utc,body_x_mm,body_y_mm,heading_deg,pose_source,check");
+    let claws = records
+        .iter()
+        .map(|p| p.claws.len())
+        .max()
+        .unwrap_or(4)
+        .max(1);
+    let mut out =
+        String::from("cycle,frame,time_utc,body_x_mm,body_y_mm,heading_deg,pose_source,check");
     for k in 1..=claws {
         let _ = write!(out, ",claw{k}_tube,claw{k}_flags");
     }
     out.push_str(",guide1_tube,guide2_tube,arm_inside_field,verified,sheet_disagreeing\n");
     for p in records {
-        let body = p.body.map_or(",,".to_owned(), |b| format!("{:.2},{:.2},{:.3}", b.x_mm, b.y_mm, b.heading_rad.to_degrees()));
-        let _ = write!(out, "{},{},{},{body},{},{}", p.cycle, p.sequence, utc(p.time_ns), p.pose_source, p.check);
+        let body = p.body.map_or(",,".to_owned(), |b| {
+            format!(
+                "{:.2},{:.2},{:.3}",
+                b.x_mm,
+                b.y_mm,
+                b.heading_rad.to_degrees()
+            )
+        });
+        let _ = write!(
+            out,
+            "{},{},{},{body},{},{}",
+            p.cycle,
+            p.sequence,
+            utc(p.time_ns),
+            p.pose_source,
+            p.check
+        );
         for k in 0..claws {
             match p.claws.get(k) {
                 Some(c) => {
@@ -325,12 +551,21 @@ fn cycles_csv(records: &[Position], map: &SheetMap) -> String {
 fn guides_csv(records: &[Position], map: &SheetMap) -> String {
     let mut out = String::from("row,column,cycle,guide,time_utc,flags,tube,status\n");
     for p in records {
-        let Some(guides) = p.guide_tubes else { continue };
+        let Some(guides) = p.guide_tubes else {
+            continue;
+        };
         let flags = cycle_flags(p).join(";");
         for (i, tube) in guides.iter().enumerate() {
             let [row, col] = *tube;
             let status = map.status(tube).map_or("off_sheet", |s| s.name());
-            let _ = writeln!(out, "{row},{col},{},{},{},{flags},{},{status}", p.cycle, i + 1, utc(p.time_ns), csv_field(&map.label(tube)));
+            let _ = writeln!(
+                out,
+                "{row},{col},{},{},{},{flags},{},{status}",
+                p.cycle,
+                i + 1,
+                utc(p.time_ns),
+                csv_field(&map.label(tube))
+            );
         }
     }
     out
@@ -338,36 +573,113 @@ fn guides_csv(records: &[Position], map: &SheetMap) -> String {
 
 /// A CSV field: quoted when a plant's name holds a comma or a quote.
 fn csv_field(text: &str) -> String {
-    if text.contains([',', '"']) { format!("\"{}\"", text.replace('"', "\"\"")) } else { text.to_owned() }
+    if text.contains([',', '"']) {
+        format!("\"{}\"", text.replace('"', "\"\""))
+    } else {
+        text.to_owned()
+    }
 }
 
 fn esc(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
 }
 
-fn html(run_id: &str, records: &[Position], map: &SheetMap, summary: Option<&serde_json::Value>, detail: bool) -> String {
+fn html(
+    run_id: &str,
+    records: &[Position],
+    map: &SheetMap,
+    summary: Option<&serde_json::Value>,
+    detail: bool,
+) -> String {
     let mut figures: Vec<(String, String, &str)> = Vec::new();
     let claw_records: usize = records.iter().map(|p| p.claws.len()).sum();
-    let placed: usize = records.iter().map(|p| p.claws.iter().filter(|c| c.tube.is_some()).count()).sum();
-    let review = |name: &str| records.iter().map(|p| p.claws.iter().filter(|c| c.flags.iter().any(|f| f == name)).count()).sum::<usize>();
-    let flagged_cycles = records.iter().filter(|p| cycle_flags(p).iter().any(|f| f != "arm_outside_field")).count();
-    figures.push(("cycles".into(), records.len().to_string(), "crawl cycles recorded"));
+    let placed: usize = records
+        .iter()
+        .map(|p| p.claws.iter().filter(|c| c.tube.is_some()).count())
+        .sum();
+    let review = |name: &str| {
+        records
+            .iter()
+            .map(|p| {
+                p.claws
+                    .iter()
+                    .filter(|c| c.flags.iter().any(|f| f == name))
+                    .count()
+            })
+            .sum::<usize>()
+    };
+    let flagged_cycles = records
+        .iter()
+        .filter(|p| cycle_flags(p).iter().any(|f| f != "arm_outside_field"))
+        .count();
+    figures.push((
+        "cycles".into(),
+        records.len().to_string(),
+        "crawl cycles recorded",
+    ));
     if let (Some(first), Some(last)) = (records.first(), records.last()) {
         figures.push(("from".into(), utc(first.time_ns), "first cycle (UTC)"));
         figures.push(("to".into(), utc(last.time_ns), "last cycle (UTC)"));
     }
-    figures.push(("claws_placed".into(), format!("{placed} / {claw_records}"), "claws with a tube / claws recorded"));
-    figures.push(("needs_review".into(), review("needs_review").to_string(), "claws flagged for review"));
-    figures.push(("corrected".into(), review("corrected").to_string(), "claws corrected by the four-claw check"));
-    figures.push(("no_kinematics".into(), review("no_kinematics").to_string(), "claws without the controller's state"));
-    figures.push(("flagged_cycles".into(), flagged_cycles.to_string(), "cycles with any flag"));
+    figures.push((
+        "claws_placed".into(),
+        format!("{placed} / {claw_records}"),
+        "claws with a tube / claws recorded",
+    ));
+    figures.push((
+        "needs_review".into(),
+        review("needs_review").to_string(),
+        "claws flagged for review",
+    ));
+    figures.push((
+        "corrected".into(),
+        review("corrected").to_string(),
+        "claws corrected by the four-claw check",
+    ));
+    figures.push((
+        "no_kinematics".into(),
+        review("no_kinematics").to_string(),
+        "claws without the controller's state",
+    ));
+    figures.push((
+        "flagged_cycles".into(),
+        flagged_cycles.to_string(),
+        "cycles with any flag",
+    ));
     let verified = |state: &str| records.iter().filter(|p| p.verified == state).count();
-    figures.push(("sheet_verified".into(), verified("sheet").to_string(), "cycles the sheet verified (both witnesses put every claw in one tube)"));
-    figures.push(("sheet_unverified".into(), verified("unverified").to_string(), "cycles the sheet could not verify"));
-    figures.push(("sheet_disagree".into(), verified("disagree").to_string(), "cycles the sheet disagrees with (review them)"));
-    let faced: std::collections::BTreeSet<Tube> = records.iter().filter_map(|p| p.guide_tubes).flatten().collect();
-    figures.push(("faced".into(), faced.len().to_string(), "tubes the probe guides faced"));
-    figures.push(("doubt".into(), map.count(Category::Doubt).to_string(), "tubes in doubt"));
+    figures.push((
+        "sheet_verified".into(),
+        verified("sheet").to_string(),
+        "cycles the sheet verified (both witnesses put every claw in one tube)",
+    ));
+    figures.push((
+        "sheet_unverified".into(),
+        verified("unverified").to_string(),
+        "cycles the sheet could not verify",
+    ));
+    figures.push((
+        "sheet_disagree".into(),
+        verified("disagree").to_string(),
+        "cycles the sheet disagrees with (review them)",
+    ));
+    let faced: std::collections::BTreeSet<Tube> = records
+        .iter()
+        .filter_map(|p| p.guide_tubes)
+        .flatten()
+        .collect();
+    figures.push((
+        "faced".into(),
+        faced.len().to_string(),
+        "tubes the probe guides faced",
+    ));
+    figures.push((
+        "doubt".into(),
+        map.count(Category::Doubt).to_string(),
+        "tubes in doubt",
+    ));
     let mut sources: std::collections::BTreeMap<&str, usize> = Default::default();
     for p in records {
         *sources.entry(p.pose_source.as_str()).or_default() += 1;
@@ -375,27 +687,58 @@ fn html(run_id: &str, records: &[Position], map: &SheetMap, summary: Option<&ser
     let sources: Vec<String> = sources.iter().map(|(k, n)| format!("{k} {n}")).collect();
     figures.push(("pose_sources".into(), sources.join(", "), "pose sources"));
     let outside = records.iter().filter(|p| !p.arm_inside_field).count();
-    figures.push(("arm_outside".into(), outside.to_string(), "cycles with the arm or a guide outside the tube field"));
+    figures.push((
+        "arm_outside".into(),
+        outside.to_string(),
+        "cycles with the arm or a guide outside the tube field",
+    ));
 
     // Scored against the simulator's truth: only a simulated source has it.
     let mut score: Vec<(String, String, &str)> = Vec::new();
     if let Some(s) = summary {
         let c = &s["claws"];
         let n = |v: &serde_json::Value| v.as_u64().map_or("?".to_owned(), |x| x.to_string());
-        let mm = |v: &serde_json::Value| v.as_f64().map_or("?".to_owned(), |x| format!("{x:.2} mm"));
-        score.push(("in_true_tube".into(), format!("{} / {}", n(&c["in_true_tube"]), n(&c["estimates"])), "claws in their true tube / estimated"));
-        score.push(("wrong_unflagged".into(), n(&c["wrong_unflagged"]), "claws in a wrong tube and not flagged"));
-        score.push(("claw_error".into(), format!("mean {}, max {}", mm(&s["claw_error_mm"]["mean"]), mm(&s["claw_error_mm"]["max"])), "claw position error"));
+        let mm =
+            |v: &serde_json::Value| v.as_f64().map_or("?".to_owned(), |x| format!("{x:.2} mm"));
+        score.push((
+            "in_true_tube".into(),
+            format!("{} / {}", n(&c["in_true_tube"]), n(&c["estimates"])),
+            "claws in their true tube / estimated",
+        ));
+        score.push((
+            "wrong_unflagged".into(),
+            n(&c["wrong_unflagged"]),
+            "claws in a wrong tube and not flagged",
+        ));
+        score.push((
+            "claw_error".into(),
+            format!(
+                "mean {}, max {}",
+                mm(&s["claw_error_mm"]["mean"]),
+                mm(&s["claw_error_mm"]["max"])
+            ),
+            "claw position error",
+        ));
         score.push((
             "guides_right".into(),
-            format!("{} / {}", n(&s["probe_guides"]["right_tubes"]), n(&s["probe_guides"]["cycles"])),
+            format!(
+                "{} / {}",
+                n(&s["probe_guides"]["right_tubes"]),
+                n(&s["probe_guides"]["cycles"])
+            ),
             "cycles with both probe guides at their true tubes",
         ));
     }
     let table = |rows: &[(String, String, &str)]| {
         let mut t = String::new();
         for (key, value, what) in rows {
-            let _ = writeln!(t, "<tr data-key=\"{}\"><th>{}</th><td>{}</td></tr>", esc(key), esc(what), esc(value));
+            let _ = writeln!(
+                t,
+                "<tr data-key=\"{}\"><th>{}</th><td>{}</td></tr>",
+                esc(key),
+                esc(what),
+                esc(value)
+            );
         }
         t
     };
@@ -416,7 +759,11 @@ Maps are seen from below (the sheet's +x to the left, +y up). Files: \
         figures = table(&figures),
     );
     if !score.is_empty() {
-        let _ = write!(page, "<h2>Score against the simulator's truth</h2>\n<table id=\"score\">\n{}</table>\n", table(&score));
+        let _ = write!(
+            page,
+            "<h2>Score against the simulator's truth</h2>\n<table id=\"score\">\n{}</table>\n",
+            table(&score)
+        );
     }
     if detail {
         page.push_str("<figure><img id=\"map-detail\" src=\"map_detail.png\" alt=\"the robot's path on the tube sheet\"><figcaption>The path, cycle by cycle.</figcaption></figure>\n");
@@ -424,10 +771,34 @@ Maps are seen from below (the sheet's +x to the left, +y up). Files: \
     page.push_str("<figure><img id=\"map\" src=\"map.png\" alt=\"the whole tube sheet\"><figcaption>The whole tube sheet.</figcaption></figure>\n");
     page.push_str("<h2>Cycles</h2>\n<table id=\"cycles\">\n<tr><th>cycle</th><th>frame</th><th>time (UTC)</th><th>claws' tubes</th><th>probe guides</th><th>pose</th><th>check</th><th>the sheet</th><th>flags</th></tr>\n");
     for p in records {
-        let claws: Vec<String> = p.claws.iter().map(|c| format!("{}: {}", c.claw, if c.tube.is_some() { tube_name(map, c.tube) } else { "-".into() })).collect();
-        let guides = p.guide_tubes.map_or("-".to_owned(), |g| format!("{} {}", tube_name(map, Some(g[0])), tube_name(map, Some(g[1]))));
+        let claws: Vec<String> = p
+            .claws
+            .iter()
+            .map(|c| {
+                format!(
+                    "{}: {}",
+                    c.claw,
+                    if c.tube.is_some() {
+                        tube_name(map, c.tube)
+                    } else {
+                        "-".into()
+                    }
+                )
+            })
+            .collect();
+        let guides = p.guide_tubes.map_or("-".to_owned(), |g| {
+            format!(
+                "{} {}",
+                tube_name(map, Some(g[0])),
+                tube_name(map, Some(g[1]))
+            )
+        });
         let flags = cycle_flags(p);
-        let class = if flags.is_empty() { "" } else { " class=\"flag\"" };
+        let class = if flags.is_empty() {
+            ""
+        } else {
+            " class=\"flag\""
+        };
         let _ = writeln!(
             page,
             "<tr data-cycle=\"{}\"><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td{class}>{}</td></tr>",

@@ -39,7 +39,12 @@ fn gi_python() -> Result<String> {
     };
     let probe = "import gi; gi.require_version('GstRtspServer', '1.0'); from gi.repository import GstRtspServer";
     for python in &candidates {
-        let ok = Command::new(python).args(["-c", probe]).stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
+        let ok = Command::new(python)
+            .args(["-c", probe])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
         if ok {
             return Ok(python.clone());
         }
@@ -56,8 +61,10 @@ struct Script(PathBuf);
 
 impl Script {
     fn write() -> Result<Self> {
-        let path = std::env::temp_dir().join(format!("sgloc-rtsp-server-{}.py", std::process::id()));
-        std::fs::write(&path, SERVER_PY).with_context(|| format!("cannot write {}", path.display()))?;
+        let path =
+            std::env::temp_dir().join(format!("sgloc-rtsp-server-{}.py", std::process::id()));
+        std::fs::write(&path, SERVER_PY)
+            .with_context(|| format!("cannot write {}", path.display()))?;
         Ok(Self(path))
     }
 }
@@ -85,10 +92,17 @@ const MEASURE_EVERY: u32 = 5;
 /// and on every `MEASURE_EVERY`-th frame the markers of anchored claws found by sgloc's
 /// detector (edge refinement, whole frame) in the decoded and in the lossless frame, each
 /// corner against the truth. Written beside the units (`compression.json`) and read back while they stay.
-fn compression(cached: &sgloc_sim::dataset::CachedSession, units: &Path, count: u32) -> Result<serde_json::Value> {
+fn compression(
+    cached: &sgloc_sim::dataset::CachedSession,
+    units: &Path,
+    count: u32,
+) -> Result<serde_json::Value> {
     use opencv::prelude::*;
     let path = units.join("compression.json");
-    if let Some(v) = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()) {
+    if let Some(v) = std::fs::read(&path)
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+    {
         return Ok(v);
     }
     let stream = units.join("session.h264");
@@ -97,26 +111,40 @@ fn compression(cached: &sgloc_sim::dataset::CachedSession, units: &Path, count: 
         bytes.extend(std::fs::read(units.join(format!("{k:06}.h264")))?);
     }
     sgloc_sim::dataset::write_atomic(&stream, &bytes)?;
-    let mut capture = opencv::videoio::VideoCapture::from_file(&stream, opencv::videoio::CAP_FFMPEG)?;
+    let mut capture =
+        opencv::videoio::VideoCapture::from_file(&stream, opencv::videoio::CAP_FFMPEG)?;
     if !capture.is_opened()? {
         bail!("OpenCV cannot open {}", stream.display());
     }
-    let settings: sgloc_detect::detector::DetectorSettings =
-        toml::from_str(&format!("dictionary = \"{}\"\ncorner_refinement = \"edges\"", cached.sim.scenario().robot.dictionary))?;
+    let settings: sgloc_detect::detector::DetectorSettings = toml::from_str(&format!(
+        "dictionary = \"{}\"\ncorner_refinement = \"edges\"",
+        cached.sim.scenario().robot.dictionary
+    ))?;
     let mut detector = sgloc_detect::detector::Detector::new(&settings)?;
     let (mut decode_ns, mut errors_h264, mut errors_png) = (Vec::new(), Vec::new(), Vec::new());
     let (mut visible, mut found_h264, mut found_png) = (0u32, 0u32, 0u32);
     // The markers the localisation measures: on anchored claws (a swinging claw's is not).
-    let anchored_and_visible = |t: &sgloc_sim::truth::TruthRecord, m: &sgloc_sim::truth::MarkerTruth| {
+    let anchored_and_visible = |t: &sgloc_sim::truth::TruthRecord,
+                                m: &sgloc_sim::truth::MarkerTruth| {
         m.visible && t.claws.iter().any(|c| c.marker_id == m.id && c.anchored)
     };
-    let mut errors = |image: &opencv::core::Mat, truth: &sgloc_sim::truth::TruthRecord, out: &mut Vec<f64>| -> Result<u32> {
+    let mut errors = |image: &opencv::core::Mat,
+                      truth: &sgloc_sim::truth::TruthRecord,
+                      out: &mut Vec<f64>|
+     -> Result<u32> {
         let found = detector.detect(image)?;
         let mut n = 0;
-        for m in truth.markers.iter().filter(|m| anchored_and_visible(truth, m)) {
+        for m in truth
+            .markers
+            .iter()
+            .filter(|m| anchored_and_visible(truth, m))
+        {
             if let Some(f) = found.iter().find(|f| f.id == m.id) {
                 n += 1;
-                out.extend((0..4).map(|c| (f.corners_px[c][0] - m.corners_px[c][0]).hypot(f.corners_px[c][1] - m.corners_px[c][1])));
+                out.extend((0..4).map(|c| {
+                    (f.corners_px[c][0] - m.corners_px[c][0])
+                        .hypot(f.corners_px[c][1] - m.corners_px[c][1])
+                }));
             }
         }
         Ok(n)
@@ -134,10 +162,17 @@ fn compression(cached: &sgloc_sim::dataset::CachedSession, units: &Path, count: 
         let mut grey = opencv::core::Mat::default();
         opencv::imgproc::cvt_color_def(&frame, &mut grey, opencv::imgproc::COLOR_BGR2GRAY)?;
         let truth = cached.sim.truth(k)?;
-        visible += truth.markers.iter().filter(|m| anchored_and_visible(&truth, m)).count() as u32;
+        visible += truth
+            .markers
+            .iter()
+            .filter(|m| anchored_and_visible(&truth, m))
+            .count() as u32;
         found_h264 += errors(&grey, &truth, &mut errors_h264)?;
         let (png, _, _) = cached.frame_image(k)?;
-        let lossless = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&png), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+        let lossless = opencv::imgcodecs::imdecode(
+            &opencv::core::Vector::<u8>::from_slice(&png),
+            opencv::imgcodecs::IMREAD_GRAYSCALE,
+        )?;
         found_png += errors(&lossless, &truth, &mut errors_png)?;
     }
     let _ = std::fs::remove_file(&stream);
@@ -180,18 +215,31 @@ pub fn serve(o: &ServeOptions) -> Result<()> {
     let complete = |dir: &Path| (0..count).all(|k| dir.join(format!("{k:06}.h264")).is_file());
     if !complete(&units) {
         let _ = std::fs::remove_dir_all(&units);
-        eprintln!("sgloc serve-rtsp: encoding {count} frames as H.264 ({} kbit/s, an IDR every {gop})", o.bitrate_kbps);
+        eprintln!(
+            "sgloc serve-rtsp: encoding {count} frames as H.264 ({} kbit/s, an IDR every {gop})",
+            o.bitrate_kbps
+        );
         let status = Command::new(&python)
             .arg(script)
             .args(["encode", "--frames"])
             .arg(cached.dir.join("frames"))
-            .args(["--count", &count.to_string(), "--fps", &fps.to_string(), "--gop", &gop.to_string()])
+            .args([
+                "--count",
+                &count.to_string(),
+                "--fps",
+                &fps.to_string(),
+                "--gop",
+                &gop.to_string(),
+            ])
             .args(["--bitrate", &o.bitrate_kbps.to_string(), "--out"])
             .arg(&units)
             .status()
             .context("cannot start the encoder")?;
         if !status.success() || !complete(&units) {
-            bail!("encoding {} as H.264 failed ({status})", cached.dir.join("frames").display());
+            bail!(
+                "encoding {} as H.264 failed ({status})",
+                cached.dir.join("frames").display()
+            );
         }
     }
     let c = compression(&cached, &units, count)?;
@@ -217,8 +265,21 @@ pub fn serve(o: &ServeOptions) -> Result<()> {
     cmd.arg(script)
         .args(["serve", "--units"])
         .arg(&units)
-        .args(["--count", &count.to_string(), "--fps", &fps.to_string(), "--gop", &gop.to_string()])
-        .args(["--address", &o.address, "--port", &o.port.to_string(), "--clock"])
+        .args([
+            "--count",
+            &count.to_string(),
+            "--fps",
+            &fps.to_string(),
+            "--gop",
+            &gop.to_string(),
+        ])
+        .args([
+            "--address",
+            &o.address,
+            "--port",
+            &o.port.to_string(),
+            "--clock",
+        ])
         .arg(&o.clock)
         .stdout(Stdio::piped());
     if o.resume {
@@ -229,7 +290,9 @@ pub fn serve(o: &ServeOptions) -> Result<()> {
     for signal in [libc::SIGINT, libc::SIGTERM] {
         signal_hook::flag::register(signal, stop.clone())?;
     }
-    let mut child = cmd.spawn().context("cannot start GStreamer's RTSP server")?;
+    let mut child = cmd
+        .spawn()
+        .context("cannot start GStreamer's RTSP server")?;
     let stdout = child.stdout.take().expect("piped");
     let mut lines = BufReader::new(stdout).lines();
     let ready = lines.next().transpose()?.unwrap_or_default();
@@ -250,7 +313,11 @@ pub fn serve(o: &ServeOptions) -> Result<()> {
     std::thread::spawn(move || lines.map_while(Result::ok).for_each(|l| println!("{l}")));
     loop {
         if let Some(status) = child.try_wait()? {
-            return if status.success() { Ok(()) } else { Err(anyhow!("the RTSP server ended: {status}")) };
+            return if status.success() {
+                Ok(())
+            } else {
+                Err(anyhow!("the RTSP server ended: {status}"))
+            };
         }
         if stop.load(Ordering::Relaxed) {
             unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };

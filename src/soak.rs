@@ -39,23 +39,37 @@ const FRAMES: &str = "sgloc/camera0/frames";
 pub fn read_vitals(run_dir: &Path) -> Result<BTreeMap<String, Vec<Vitals>>> {
     let dir = run_dir.join("stats");
     let mut files: Vec<(String, u32, PathBuf)> = Vec::new();
-    for entry in std::fs::read_dir(&dir).with_context(|| format!("no vitals in {}", dir.display()))? {
+    for entry in
+        std::fs::read_dir(&dir).with_context(|| format!("no vitals in {}", dir.display()))?
+    {
         let path = entry?.path();
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let Some(stem) = name.strip_suffix(".vitals.jsonl") else { continue };
-        let Some((stage, attempt)) = stem.rsplit_once('.') else { continue };
-        let Ok(attempt) = attempt.parse::<u32>() else { continue };
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let Some(stem) = name.strip_suffix(".vitals.jsonl") else {
+            continue;
+        };
+        let Some((stage, attempt)) = stem.rsplit_once('.') else {
+            continue;
+        };
+        let Ok(attempt) = attempt.parse::<u32>() else {
+            continue;
+        };
         files.push((stage.to_owned(), attempt, path));
     }
     files.sort();
     let mut out: BTreeMap<String, Vec<Vitals>> = BTreeMap::new();
     for (stage, _, path) in files {
-        let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
         for (n, line) in text.lines().enumerate() {
             // A stage killed mid-write leaves a torn last line; it is the only one skipped.
             match serde_json::from_str::<Vitals>(line) {
                 Ok(v) => out.entry(stage.clone()).or_default().push(v),
-                Err(e) if n + 1 == text.lines().count() => eprintln!("sgloc: {}: last line torn ({e}), skipped", path.display()),
+                Err(e) if n + 1 == text.lines().count() => {
+                    eprintln!("sgloc: {}: last line torn ({e}), skipped", path.display())
+                }
                 Err(e) => bail!("{}: line {}: {e}", path.display(), n + 1),
             }
         }
@@ -77,7 +91,10 @@ fn slope(points: &[(f64, f64)]) -> Option<f64> {
     if points.len() < 3 {
         return None;
     }
-    let (mx, my) = (points.iter().map(|p| p.0).sum::<f64>() / n, points.iter().map(|p| p.1).sum::<f64>() / n);
+    let (mx, my) = (
+        points.iter().map(|p| p.0).sum::<f64>() / n,
+        points.iter().map(|p| p.1).sum::<f64>() / n,
+    );
     let sxx: f64 = points.iter().map(|p| (p.0 - mx).powi(2)).sum();
     let sxy: f64 = points.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
     (sxx > 0.0).then(|| sxy / sxx)
@@ -103,18 +120,37 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
     let mut worst_own_growth: f64 = 0.0;
     let mut worst_own_trend: f64 = 0.0;
     for (stage, lines) in &vitals {
-        let after: Vec<&Vitals> = lines.iter().filter(|v| minutes(v) >= warmup_minutes).collect();
-        let (Some(first), Some(last)) = (after.first(), after.last()) else { continue };
+        let after: Vec<&Vitals> = lines
+            .iter()
+            .filter(|v| minutes(v) >= warmup_minutes)
+            .collect();
+        let (Some(first), Some(last)) = (after.first(), after.last()) else {
+            continue;
+        };
         // The first and the last whole window after the warm-up: their typical (median) level
         // is the trend; the peak over the value at the warm-up bounds what the stage ever took.
-        let in_window = |v: &&&Vitals, from: f64| (from..from + window_minutes).contains(&minutes(v));
-        let last_from = warmup_minutes + ((end_minutes - warmup_minutes) / window_minutes).floor().max(1.0) * window_minutes - window_minutes;
+        let in_window =
+            |v: &&&Vitals, from: f64| (from..from + window_minutes).contains(&minutes(v));
+        let last_from = warmup_minutes
+            + ((end_minutes - warmup_minutes) / window_minutes)
+                .floor()
+                .max(1.0)
+                * window_minutes
+            - window_minutes;
         let growth = |pick: &dyn Fn(&Vitals) -> f64| -> Value {
             let base = pick(first);
             let max = after.iter().map(|v| pick(v)).fold(f64::MIN, f64::max);
             let pct = |x: f64, of: f64| if of > 0.0 { (x - of) / of * 100.0 } else { 0.0 };
-            let mut early: Vec<f64> = after.iter().filter(|v| in_window(v, warmup_minutes)).map(|v| pick(v)).collect();
-            let mut late: Vec<f64> = after.iter().filter(|v| in_window(v, last_from)).map(|v| pick(v)).collect();
+            let mut early: Vec<f64> = after
+                .iter()
+                .filter(|v| in_window(v, warmup_minutes))
+                .map(|v| pick(v))
+                .collect();
+            let mut late: Vec<f64> = after
+                .iter()
+                .filter(|v| in_window(v, last_from))
+                .map(|v| pick(v))
+                .collect();
             let (early, late) = (median(&mut early), median(&mut late));
             json!({
                 "at_warmup": base,
@@ -136,7 +172,10 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
         let own = growth(&|v| v.memory.rss_mb - v.memory.shared_mb);
         worst_own_trend = worst_own_trend.max(own["trend_pct"].as_f64().unwrap_or(0.0));
         worst_own_growth = worst_own_growth.max(own["max_growth_pct"].as_f64().unwrap_or(0.0));
-        let restarts = lines.windows(2).filter(|w| w[1].uptime_s < w[0].uptime_s).count();
+        let restarts = lines
+            .windows(2)
+            .filter(|w| w[1].uptime_s < w[0].uptime_s)
+            .count();
         stages.insert(
             stage.clone(),
             json!({
@@ -158,7 +197,11 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
         .get("fuse")
         .into_iter()
         .flatten()
-        .filter_map(|v| v.since_capture_ms.get(POSE).map(|w| (minutes(v), w.p50, w.p99)))
+        .filter_map(|v| {
+            v.since_capture_ms
+                .get(POSE)
+                .map(|w| (minutes(v), w.p50, w.p99))
+        })
         .filter(|(m, _, _)| *m >= warmup_minutes)
         .collect();
     let bucket_of = |m: f64| ((m - warmup_minutes) / window_minutes).floor() as u64;
@@ -197,8 +240,14 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
         _ => Value::Null,
     };
     let hours = end_minutes / 60.0;
-    let p99_points: Vec<(f64, f64)> = intervals.iter().map(|(m, _, p99)| (m / 60.0, *p99)).collect();
-    let p50_points: Vec<(f64, f64)> = intervals.iter().map(|(m, p50, _)| (m / 60.0, *p50)).collect();
+    let p99_points: Vec<(f64, f64)> = intervals
+        .iter()
+        .map(|(m, _, p99)| (m / 60.0, *p99))
+        .collect();
+    let p50_points: Vec<(f64, f64)> = intervals
+        .iter()
+        .map(|(m, p50, _)| (m / 60.0, *p50))
+        .collect();
     // Frames: what the capture sent and what reached RobotPose (final counts of each attempt).
     let final_count = |stage: &str, topic: &str| -> u64 {
         let lines = vitals.get(stage).map(|v| v.as_slice()).unwrap_or(&[]);
@@ -214,19 +263,32 @@ pub fn report(run_dir: &Path, warmup_minutes: f64, window_minutes: f64) -> Resul
     };
     let stats = StageStats::read_run(run_dir).ok().filter(|s| !s.is_empty());
     let sent_total = |stage: &str, topic: &str| -> Option<u64> {
-        stats.as_ref().map(|s| s.get(stage).into_iter().flatten().filter_map(|x| x.sent.get(topic)).sum())
+        stats.as_ref().map(|s| {
+            s.get(stage)
+                .into_iter()
+                .flatten()
+                .filter_map(|x| x.sent.get(topic))
+                .sum()
+        })
     };
     let frames = sent_total("capture", FRAMES).unwrap_or_else(|| final_count("capture", FRAMES));
     let poses = sent_total("fuse", POSE).unwrap_or_else(|| final_count("fuse", POSE));
     let mut rrd_bytes: BTreeMap<String, u64> = BTreeMap::new();
     let files = sgloc_runtime::recording::run_recordings(run_dir)?;
     for f in &files {
-        let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = f
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let stage = name.split('.').next().unwrap_or_default().to_owned();
         *rrd_bytes.entry(stage).or_default() += std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
     }
     let total_rrd: u64 = rrd_bytes.values().sum();
-    let largest = files.iter().filter_map(|f| std::fs::metadata(f).ok().map(|m| m.len())).max().unwrap_or(0);
+    let largest = files
+        .iter()
+        .filter_map(|f| std::fs::metadata(f).ok().map(|m| m.len()))
+        .max()
+        .unwrap_or(0);
     Ok(json!({
         "run": run_dir.to_string_lossy(),
         "hours": hours,
@@ -265,9 +327,13 @@ pub fn run(options: &SoakOptions) -> Result<Value> {
         bail!("--warmup-minutes >= 0 and --window-minutes > 0");
     }
     if !matches!(options.detect_mode.as_str(), "full" | "tracked") {
-        bail!("--detect-mode: full or tracked, not `{}`", options.detect_mode);
+        bail!(
+            "--detect-mode: full or tracked, not `{}`",
+            options.detect_mode
+        );
     }
-    std::fs::create_dir_all(&options.out).with_context(|| format!("cannot create {}", options.out.display()))?;
+    std::fs::create_dir_all(&options.out)
+        .with_context(|| format!("cannot create {}", options.out.display()))?;
     let (w, h) = options.resolution;
     let (scenario, camera, play_length) = crate::harness::bench_session(&options.out, w, h)?;
     let frames = (options.hours * 3600.0 * options.rate_hz).ceil() as u64;
@@ -337,31 +403,50 @@ pub fn run(options: &SoakOptions) -> Result<Value> {
         next_line += std::time::Duration::from_secs(60);
         if let Ok(vitals) = read_vitals(&run_dir) {
             let last = |stage: &str| vitals.get(stage).and_then(|v| v.last());
-            let rss: Vec<String> =
-                vitals.iter().filter_map(|(s, v)| v.last().map(|x| format!("{s} {:.0}", x.memory.rss_mb))).collect();
+            let rss: Vec<String> = vitals
+                .iter()
+                .filter_map(|(s, v)| v.last().map(|x| format!("{s} {:.0}", x.memory.rss_mb)))
+                .collect();
             eprintln!(
                 "sgloc soak: {:.0} min, frames {}, end to end p99 {:.2} ms, RSS MB: {}",
                 started.elapsed().as_secs_f64() / 60.0,
-                last("capture").and_then(|v| v.sent.get(FRAMES)).copied().unwrap_or(0),
-                last("fuse").and_then(|v| v.since_capture_ms.get(POSE)).map_or(f64::NAN, |w| w.p99),
+                last("capture")
+                    .and_then(|v| v.sent.get(FRAMES))
+                    .copied()
+                    .unwrap_or(0),
+                last("fuse")
+                    .and_then(|v| v.since_capture_ms.get(POSE))
+                    .map_or(f64::NAN, |w| w.p99),
                 rss.join(", ")
             );
         }
     }
-    let end = launcher.join().map_err(|_| anyhow::anyhow!("the launcher thread panicked"))??;
+    let end = launcher
+        .join()
+        .map_err(|_| anyhow::anyhow!("the launcher thread panicked"))??;
     let mut report = report(&run_dir, options.warmup_minutes, options.window_minutes)?;
     report["end"] = json!(format!("{end:?}"));
     report["rate_hz"] = json!(options.rate_hz);
     report["resolution"] = json!(format!("{w}x{h}"));
     report["detect_mode"] = json!(options.detect_mode);
     report["shm_files_left"] = json!(std::fs::read_dir("/dev/shm")
-        .map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&format!("sgloc_{run_id}_"))).count())
+        .map(|d| d
+            .flatten()
+            .filter(|e| e
+                .file_name()
+                .to_string_lossy()
+                .starts_with(&format!("sgloc_{run_id}_")))
+            .count())
         .unwrap_or(0));
     if let Some(path) = &options.json {
-        std::fs::write(path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("cannot write {}", path.display()))?;
+        std::fs::write(path, serde_json::to_vec_pretty(&report)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
     }
     if end != RunEnd::Completed && end != RunEnd::Interrupted {
-        bail!("the soak run ended with {end:?}; report: {}", serde_json::to_string(&report)?);
+        bail!(
+            "the soak run ended with {end:?}; report: {}",
+            serde_json::to_string(&report)?
+        );
     }
     Ok(report)
 }
@@ -404,7 +489,11 @@ pub fn table(report: &Value) -> String {
         ));
     }
     out.push_str("end to end (capture -> RobotPose), per window: from minute, p50 ms, p99 ms (median interval / worst interval)\n");
-    for w in report["end_to_end_ms_over_time"].as_array().into_iter().flatten() {
+    for w in report["end_to_end_ms_over_time"]
+        .as_array()
+        .into_iter()
+        .flatten()
+    {
         out.push_str(&format!(
             "  {:>6}  {:>6}  {:>6} / {:>6}\n",
             n(&w["from_minute"], 1),

@@ -20,7 +20,11 @@ fn face_on_markers_keep_both_poses_and_the_one_facing_the_camera_is_the_claw() {
     let sim = sgloc_sim::Simulator::load(&Path::new(REPO).join("scenarios/paper.toml")).unwrap();
     let cached = sgloc_sim::dataset::CachedSession::new(sim);
     let (encoded, truth, _) = cached.frame_image(0).unwrap();
-    let image = opencv::imgcodecs::imdecode(&Vector::<u8>::from_slice(&encoded), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap();
+    let image = opencv::imgcodecs::imdecode(
+        &Vector::<u8>::from_slice(&encoded),
+        opencv::imgcodecs::IMREAD_GRAYSCALE,
+    )
+    .unwrap();
     assert!(image.cols() > 0);
     // Detected as the default pipeline detects it.
     let params: sgloc_detect::DetectParams = toml::from_str(
@@ -38,16 +42,33 @@ fn face_on_markers_keep_both_poses_and_the_one_facing_the_camera_is_the_claw() {
     let robot = RobotModel::paper_default();
     let mut both = 0;
     for found in &out.found {
-        let Some(spec) = robot.claw_for_marker(found.id) else { continue };
-        let true_claw = truth.claws.iter().find(|t| t.marker_id == found.id).unwrap();
+        let Some(spec) = robot.claw_for_marker(found.id) else {
+            continue;
+        };
+        let true_claw = truth
+            .claws
+            .iter()
+            .find(|t| t.marker_id == found.id)
+            .unwrap();
         let corners = found.corners_px.map(|p| nalgebra::Point2::new(p[0], p[1]));
-        let e = claw_from_marker_pose(&camera, &camera_from_world, spec, robot.marker_size_mm, &corners, 0.1).unwrap();
+        let e = claw_from_marker_pose(
+            &camera,
+            &camera_from_world,
+            spec,
+            robot.marker_size_mm,
+            &corners,
+            0.1,
+        )
+        .unwrap();
         let at = nalgebra::Point2::new(true_claw.x_mm, true_claw.y_mm);
         let error = (e.position_mm - at).norm();
         eprintln!(
             "claw {}: {error:.2} mm from the truth; the other pose {}",
             spec.claw,
-            e.alternative_mm.map_or("does not fit".into(), |o| format!("{:.2} mm from it", (o - at).norm()))
+            e.alternative_mm.map_or("does not fit".into(), |o| format!(
+                "{:.2} mm from it",
+                (o - at).norm()
+            ))
         );
         // The pose taken is the claw (the paper's method is good to a few mm here).
         assert!(error < 6.0, "claw {}: {error} mm", spec.claw);
@@ -56,6 +77,13 @@ fn face_on_markers_keep_both_poses_and_the_one_facing_the_camera_is_the_claw() {
             assert!((other - at).norm() > 0.0);
         }
     }
-    assert!(out.found.len() >= 4, "the install frame shows the four markers: {:?}", out.found);
-    assert!(both >= 1, "seen nearly face-on, some marker's corners fit both poses");
+    assert!(
+        out.found.len() >= 4,
+        "the install frame shows the four markers: {:?}",
+        out.found
+    );
+    assert!(
+        both >= 1,
+        "seen nearly face-on, some marker's corners fit both poses"
+    );
 }

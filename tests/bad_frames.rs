@@ -5,7 +5,9 @@
 use opencv::imgcodecs;
 use opencv::prelude::*;
 use sgloc_msgs::{FrameHeader, MarkerDetections, PixelFormat};
-use sgloc_runtime::ports::{create_node, run_config, FrameOutput, InputPort, MessageInput, OutputPort};
+use sgloc_runtime::ports::{
+    create_node, run_config, FrameOutput, InputPort, MessageInput, OutputPort,
+};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -50,21 +52,37 @@ dictionary = "DICT_6X6_250"
     let _clean = RemoveRunFiles(run_id.clone());
     let node = create_node("test-capture", &run_config(&run_id).unwrap()).unwrap();
     let frames = FrameOutput::open(&node, "bad/frames", 640 * 480, 1).unwrap();
-    let detections = MessageInput::<MarkerDetections>::open(&node, "detections", "bad/detections").unwrap();
+    let detections =
+        MessageInput::<MarkerDetections>::open(&node, "detections", "bad/detections").unwrap();
 
-    let detect = std::path::PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name("sgloc-detect");
+    let detect =
+        std::path::PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name("sgloc-detect");
     let mut child = Command::new(detect)
-        .args(["--config", config.to_str().unwrap(), "--stage", "detect", "--run-id", &run_id])
+        .args([
+            "--config",
+            config.to_str().unwrap(),
+            "--stage",
+            "detect",
+            "--run-id",
+            &run_id,
+        ])
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
     let start = Instant::now();
     while frames.subscriber_count() == 0 {
-        assert!(start.elapsed() < Duration::from_secs(20), "detect never subscribed");
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "detect never subscribed"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
 
-    let image = imgcodecs::imread(format!("{REPO}/tests/data/aruco/singlemarkersoriginal.jpg").as_str(), imgcodecs::IMREAD_GRAYSCALE).unwrap();
+    let image = imgcodecs::imread(
+        format!("{REPO}/tests/data/aruco/singlemarkersoriginal.jpg").as_str(),
+        imgcodecs::IMREAD_GRAYSCALE,
+    )
+    .unwrap();
     let pixels = image.data_bytes().unwrap();
     let good = |sequence| FrameHeader {
         sequence,
@@ -89,8 +107,20 @@ dictionary = "DICT_6X6_250"
         std::thread::sleep(Duration::from_millis(100));
     };
     send(good(0), pixels.len());
-    send(FrameHeader { pixel_format: 99, ..good(1) }, pixels.len()); // unknown pixel format
-    send(FrameHeader { height_px: 960, ..good(2) }, pixels.len()); // header larger than payload
+    send(
+        FrameHeader {
+            pixel_format: 99,
+            ..good(1)
+        },
+        pixels.len(),
+    ); // unknown pixel format
+    send(
+        FrameHeader {
+            height_px: 960,
+            ..good(2)
+        },
+        pixels.len(),
+    ); // header larger than payload
     send(good(3), pixels.len());
     frames.send_end_of_stream(3, 1_003).unwrap();
 
@@ -103,7 +133,12 @@ dictionary = "DICT_6X6_250"
                 if d.flags & sgloc_msgs::FRAME_FLAG_END_OF_STREAM != 0 {
                     *ended = true;
                 } else {
-                    got.push((d.sequence, d.capture_time_ns, d.marker_count, d.foreign_marker_count));
+                    got.push((
+                        d.sequence,
+                        d.capture_time_ns,
+                        d.marker_count,
+                        d.foreign_marker_count,
+                    ));
                 }
             })
             .unwrap();
@@ -113,14 +148,20 @@ dictionary = "DICT_6X6_250"
         if let Some(status) = child.try_wait().unwrap() {
             break status;
         }
-        assert!(start.elapsed() < Duration::from_secs(30), "detect did not finish");
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "detect did not finish"
+        );
         std::thread::sleep(Duration::from_millis(20));
     };
     take(&mut got, &mut ended);
     let mut stderr = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
     assert!(status.success(), "detect died: {stderr}");
-    assert!(stderr.contains("frame 1: skipped") && stderr.contains("unknown pixel format"), "{stderr}");
+    assert!(
+        stderr.contains("frame 1: skipped") && stderr.contains("unknown pixel format"),
+        "{stderr}"
+    );
     assert!(stderr.contains("frame 2: payload"), "{stderr}");
     // Four robot ids configured, two of the photo's six are foreign; the bad frames are gone.
     assert_eq!(got, vec![(0, 1_000, 4, 2), (3, 1_003, 4, 2)]);

@@ -16,8 +16,14 @@ const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/chessboard_l
 
 fn images() -> Vec<PathBuf> {
     let reference: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(format!("{DATA}/reference.json")).unwrap()).unwrap();
-    reference["images"].as_array().unwrap().iter().map(|n| PathBuf::from(DATA).join(n.as_str().unwrap())).collect()
+        serde_json::from_str(&std::fs::read_to_string(format!("{DATA}/reference.json")).unwrap())
+            .unwrap();
+    reference["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| PathBuf::from(DATA).join(n.as_str().unwrap()))
+        .collect()
 }
 
 struct Published {
@@ -33,14 +39,25 @@ fn published() -> Published {
     Published {
         k: doc.matrix("camera_matrix").unwrap(),
         d: doc.matrix("distortion_coefficients").unwrap(),
-        avg: doc.scalar("avg_reprojection_error").unwrap().parse().unwrap(),
+        avg: doc
+            .scalar("avg_reprojection_error")
+            .unwrap()
+            .parse()
+            .unwrap(),
         extrinsics: doc.matrix("extrinsic_parameters").unwrap(),
     }
 }
 
 fn sgloc(args: &[&str], extra: &[PathBuf]) -> (String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_sgloc")).args(args).args(extra).output().unwrap();
-    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned());
+    let out = Command::new(env!("CARGO_BIN_EXE_sgloc"))
+        .args(args)
+        .args(extra)
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    );
     assert!(out.status.success(), "sgloc {args:?} failed: {stderr}");
     (stdout, stderr)
 }
@@ -55,35 +72,71 @@ fn parse_pose(stdout: &str) -> Vec<(String, Vector3<f64>, Vector3<f64>, f64)> {
             let v = |i: usize| f[i].parse::<f64>().unwrap();
             // At least 9 significant digits per number.
             for i in [2, 3, 4, 6, 7, 8, 10] {
-                let digits = f[i].split(['e', 'E']).next().unwrap().chars().filter(|c| c.is_ascii_digit()).count();
+                let digits = f[i]
+                    .split(['e', 'E'])
+                    .next()
+                    .unwrap()
+                    .chars()
+                    .filter(|c| c.is_ascii_digit())
+                    .count();
                 assert!(digits >= 9, "{}: {digits} digits", f[i]);
             }
-            (f[0].to_owned(), Vector3::new(v(2), v(3), v(4)), Vector3::new(v(6), v(7), v(8)), v(10))
+            (
+                f[0].to_owned(),
+                Vector3::new(v(2), v(3), v(4)),
+                Vector3::new(v(6), v(7), v(8)),
+                v(10),
+            )
         })
         .collect()
 }
 
 /// Largest rotation (rad) and translation (m) difference from the published rows.
-fn pose_errors(poses: &[(String, Vector3<f64>, Vector3<f64>, f64)], p: &Published) -> Vec<(String, f64, f64)> {
+fn pose_errors(
+    poses: &[(String, Vector3<f64>, Vector3<f64>, f64)],
+    p: &Published,
+) -> Vec<(String, f64, f64)> {
     poses
         .iter()
         .enumerate()
         .map(|(i, (name, r, t, _))| {
             let row = &p.extrinsics[6 * i..6 * i + 6];
             let r_pub = Rotation3::from_scaled_axis(Vector3::new(row[0], row[1], row[2]));
-            let dr = UnitQuaternion::from_rotation_matrix(&(Rotation3::from_scaled_axis(*r) * r_pub.inverse())).angle();
+            let dr = UnitQuaternion::from_rotation_matrix(
+                &(Rotation3::from_scaled_axis(*r) * r_pub.inverse()),
+            )
+            .angle();
             let dt = (t - Vector3::new(row[3], row[4], row[5])).norm();
             (name.clone(), dr, dt)
         })
         .collect()
 }
 
-const CAMERA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/chessboard_left/left_intrinsics.yml");
-const CORNERS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/chessboard_left/corners_opencv46.json");
+const CAMERA: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/tests/data/chessboard_left/left_intrinsics.yml"
+);
+const CORNERS: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/tests/data/chessboard_left/corners_opencv46.json"
+);
 
 #[test]
 fn pose_reproduces_published_extrinsics_from_the_recipe_corners() {
-    let (stdout, _) = sgloc(&["pose", "--camera", CAMERA, "--chessboard", "9x6", "--square", "0.025", "--corners", CORNERS], &images());
+    let (stdout, _) = sgloc(
+        &[
+            "pose",
+            "--camera",
+            CAMERA,
+            "--chessboard",
+            "9x6",
+            "--square",
+            "0.025",
+            "--corners",
+            CORNERS,
+        ],
+        &images(),
+    );
     let poses = parse_pose(&stdout);
     assert_eq!(poses.len(), 13);
     for (name, dr, dt) in pose_errors(&poses, &published()) {
@@ -93,7 +146,18 @@ fn pose_reproduces_published_extrinsics_from_the_recipe_corners() {
 
 #[test]
 fn pose_from_the_images_with_this_opencv_build() {
-    let (stdout, _) = sgloc(&["pose", "--camera", CAMERA, "--chessboard", "9x6", "--square", "0.025"], &images());
+    let (stdout, _) = sgloc(
+        &[
+            "pose",
+            "--camera",
+            CAMERA,
+            "--chessboard",
+            "9x6",
+            "--square",
+            "0.025",
+        ],
+        &images(),
+    );
     let poses = parse_pose(&stdout);
     assert_eq!(poses.len(), 13);
     let errors = pose_errors(&poses, &published());
@@ -101,7 +165,10 @@ fn pose_from_the_images_with_this_opencv_build() {
     for (name, dr, dt) in &errors {
         assert!(*dr < 2e-5 && *dt < 2e-6, "{name}: {dr:e} rad, {dt:e} m");
     }
-    let within = errors.iter().filter(|(_, dr, dt)| *dr < 1e-6 && *dt < 1e-6).count();
+    let within = errors
+        .iter()
+        .filter(|(_, dr, dt)| *dr < 1e-6 && *dt < 1e-6)
+        .count();
     assert!(within >= 12, "{errors:?}");
 }
 
@@ -110,8 +177,21 @@ fn rel(a: f64, b: f64) -> f64 {
 }
 
 fn calibrate(extra: &[&str]) -> (String, String, PathBuf) {
-    let out = std::env::temp_dir().join(format!("sgloc-calib-{}-{}.yml", std::process::id(), extra.len()));
-    let mut args = vec!["calibrate-intrinsics", "--chessboard", "9x6", "--square", "0.025", "--fix-aspect-ratio", "-o", out.to_str().unwrap()];
+    let out = std::env::temp_dir().join(format!(
+        "sgloc-calib-{}-{}.yml",
+        std::process::id(),
+        extra.len()
+    ));
+    let mut args = vec![
+        "calibrate-intrinsics",
+        "--chessboard",
+        "9x6",
+        "--square",
+        "0.025",
+        "--fix-aspect-ratio",
+        "-o",
+        out.to_str().unwrap(),
+    ];
     args.extend_from_slice(extra);
     let (stdout, stderr) = sgloc(&args, &images());
     (stdout, stderr, out)
@@ -130,11 +210,24 @@ fn calibration_reproduces_published_intrinsics_from_the_recipe_corners() {
     for (i, (a, b)) in camera.distortion.to_vec().iter().zip(&p.d).enumerate() {
         assert!(rel(*a, *b) <= 1e-6, "D[{i}]: {a} vs {b}");
     }
-    let avg: f64 = Doc::parse(&text).unwrap().scalar("avg_reprojection_error").unwrap().parse().unwrap();
+    let avg: f64 = Doc::parse(&text)
+        .unwrap()
+        .scalar("avg_reprojection_error")
+        .unwrap()
+        .parse()
+        .unwrap();
     assert!((avg - p.avg).abs() < 1e-6, "{avg} vs {}", p.avg);
-    let printed: f64 = stdout.lines().find_map(|l| l.strip_prefix("avg_reprojection_error_px ")).unwrap().parse().unwrap();
+    let printed: f64 = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("avg_reprojection_error_px "))
+        .unwrap()
+        .parse()
+        .unwrap();
     assert_eq!(format!("{printed:.6}"), "0.392591", "{stdout}");
-    assert_eq!(stdout.lines().filter(|l| l.starts_with("view ")).count(), 13);
+    assert_eq!(
+        stdout.lines().filter(|l| l.starts_with("view ")).count(),
+        13
+    );
 }
 
 #[test]
@@ -148,7 +241,12 @@ fn calibration_from_the_images_with_this_opencv_build() {
     for i in [0, 2, 4, 5] {
         assert!(rel(k[i], p.k[i]) <= 1e-5, "K[{i}]: {} vs {}", k[i], p.k[i]);
     }
-    let avg: f64 = stdout.lines().find_map(|l| l.strip_prefix("avg_reprojection_error_px ")).unwrap().parse().unwrap();
+    let avg: f64 = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("avg_reprojection_error_px "))
+        .unwrap()
+        .parse()
+        .unwrap();
     assert!((avg - p.avg).abs() < 2e-5, "{avg} vs {}", p.avg);
 }
 
@@ -156,13 +254,34 @@ fn calibration_from_the_images_with_this_opencv_build() {
 fn calibration_names_rejected_views() {
     let out = std::env::temp_dir().join(format!("sgloc-calib-reject-{}.yml", std::process::id()));
     let mut files = images();
-    files.insert(3, PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/aruco/singlemarkersoriginal.jpg")));
+    files.insert(
+        3,
+        PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/data/aruco/singlemarkersoriginal.jpg"
+        )),
+    );
     let (stdout, stderr) = sgloc(
-        &["calibrate-intrinsics", "--chessboard", "9x6", "--square", "0.025", "--fix-aspect-ratio", "-o", out.to_str().unwrap()],
+        &[
+            "calibrate-intrinsics",
+            "--chessboard",
+            "9x6",
+            "--square",
+            "0.025",
+            "--fix-aspect-ratio",
+            "-o",
+            out.to_str().unwrap(),
+        ],
         &files,
     );
-    assert!(stderr.contains("rejected:") && stderr.contains("singlemarkersoriginal.jpg"), "{stderr}");
-    assert_eq!(stdout.lines().filter(|l| l.starts_with("view ")).count(), 13);
+    assert!(
+        stderr.contains("rejected:") && stderr.contains("singlemarkersoriginal.jpg"),
+        "{stderr}"
+    );
+    assert_eq!(
+        stdout.lines().filter(|l| l.starts_with("view ")).count(),
+        13
+    );
 }
 
 /// Corners that do not fit one camera (one view's jittered by up to 8 px, as a board found
@@ -173,27 +292,59 @@ fn views_that_fit_no_camera_are_refused_naming_the_worst() {
     let mut doc: serde_json::Value = serde_json::from_str(&text).unwrap();
     let view = &mut doc["views"][4];
     let name = view["image"].as_str().unwrap().to_owned();
-    for (k, c) in view["corners"].as_array_mut().unwrap().iter_mut().enumerate() {
+    for (k, c) in view["corners"]
+        .as_array_mut()
+        .unwrap()
+        .iter_mut()
+        .enumerate()
+    {
         // A fixed, irregular jitter: no homography takes it back.
-        let (dx, dy) = (8.0 * ((k * 37 % 17) as f64 / 8.0 - 1.0), 8.0 * ((k * 53 % 13) as f64 / 6.0 - 1.0));
+        let (dx, dy) = (
+            8.0 * ((k * 37 % 17) as f64 / 8.0 - 1.0),
+            8.0 * ((k * 53 % 13) as f64 / 6.0 - 1.0),
+        );
         c[0] = (c[0].as_f64().unwrap() + dx).into();
         c[1] = (c[1].as_f64().unwrap() + dy).into();
     }
-    let corners = std::env::temp_dir().join(format!("sgloc-calib-jitter-{}.json", std::process::id()));
+    let corners =
+        std::env::temp_dir().join(format!("sgloc-calib-jitter-{}.json", std::process::id()));
     std::fs::write(&corners, doc.to_string()).unwrap();
     let out = std::env::temp_dir().join(format!("sgloc-calib-jitter-{}.yml", std::process::id()));
     let output = Command::new(env!("CARGO_BIN_EXE_sgloc"))
-        .args(["calibrate-intrinsics", "--chessboard", "9x6", "--square", "0.025", "--fix-aspect-ratio", "-o", out.to_str().unwrap()])
+        .args([
+            "calibrate-intrinsics",
+            "--chessboard",
+            "9x6",
+            "--square",
+            "0.025",
+            "--fix-aspect-ratio",
+            "-o",
+            out.to_str().unwrap(),
+        ])
         .args(["--corners", corners.to_str().unwrap()])
         .args(images())
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(!output.status.success(), "a calibration was given out: {stderr}");
-    assert!(stderr.contains("do not fit one camera") && stderr.contains(&name), "{stderr}");
+    assert!(
+        !output.status.success(),
+        "a calibration was given out: {stderr}"
+    );
+    assert!(
+        stderr.contains("do not fit one camera") && stderr.contains(&name),
+        "{stderr}"
+    );
     // It names the models tried and what to change (OpenCV's left set is 13 JPEG views).
-    assert!(stderr.contains("models tried: standard") && stderr.contains("rational"), "{stderr}");
-    assert!(stderr.contains("To calibrate:") && stderr.contains("13 of 13 are JPEG") && stderr.contains("more views"), "{stderr}");
+    assert!(
+        stderr.contains("models tried: standard") && stderr.contains("rational"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("To calibrate:")
+            && stderr.contains("13 of 13 are JPEG")
+            && stderr.contains("more views"),
+        "{stderr}"
+    );
     assert!(!out.exists(), "{} was written", out.display());
     let _ = std::fs::remove_file(&corners);
 }

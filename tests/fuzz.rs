@@ -16,9 +16,41 @@ use std::time::{Duration, Instant};
 /// What a parser meets in a damaged file: numbers out of range or not numbers, structure
 /// characters, odd bytes.
 const TOKENS: &[&str] = &[
-    "nan", "NaN", "inf", "-inf", "1e309", "-1", "0", "-0", "4294967296", "18446744073709551616", "1.5", "0x10", "\"",
-    "'", "[", "]", "[[", "]]", "{", "}", "=", ":", ",", "\n", "#", "  ", "\t", "\0", "é", "true", "null", "...", "- ",
-    "\r\n", "\u{feff}",
+    "nan",
+    "NaN",
+    "inf",
+    "-inf",
+    "1e309",
+    "-1",
+    "0",
+    "-0",
+    "4294967296",
+    "18446744073709551616",
+    "1.5",
+    "0x10",
+    "\"",
+    "'",
+    "[",
+    "]",
+    "[[",
+    "]]",
+    "{",
+    "}",
+    "=",
+    ":",
+    ",",
+    "\n",
+    "#",
+    "  ",
+    "\t",
+    "\0",
+    "é",
+    "true",
+    "null",
+    "...",
+    "- ",
+    "\r\n",
+    "\u{feff}",
 ];
 
 /// One to four mutations of `seed`: a byte changed, a token inserted, a range deleted or
@@ -47,8 +79,14 @@ fn mutate(rng: &mut Rng, seed: &[u8]) -> Vec<u8> {
             }
             4 => {
                 // A number where one was, replaced by a token.
-                let start = out[..at].iter().rposition(|b| !(b.is_ascii_digit() || *b == b'.' || *b == b'-')).map_or(0, |p| p + 1);
-                let end = out[at..].iter().position(|b| !(b.is_ascii_digit() || *b == b'.')).map_or(out.len(), |p| at + p);
+                let start = out[..at]
+                    .iter()
+                    .rposition(|b| !(b.is_ascii_digit() || *b == b'.' || *b == b'-'))
+                    .map_or(0, |p| p + 1);
+                let end = out[at..]
+                    .iter()
+                    .position(|b| !(b.is_ascii_digit() || *b == b'.'))
+                    .map_or(out.len(), |p| at + p);
                 let token = TOKENS[rng.index(10)].as_bytes();
                 out.splice(start..end, token.iter().copied());
             }
@@ -59,17 +97,28 @@ fn mutate(rng: &mut Rng, seed: &[u8]) -> Vec<u8> {
 }
 
 fn cases() -> u32 {
-    std::env::var("SGLOC_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(300)
+    std::env::var("SGLOC_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(300)
 }
 
 fn seed() -> u64 {
-    std::env::var("SGLOC_FUZZ_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(0x5e10c)
+    std::env::var("SGLOC_FUZZ_SEED")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0x5e10c)
 }
 
 /// Runs `parse` on mutated copies of `seed_text`, each written to `file` first (the parser
 /// reads it from there). Every case must return within a second; an error must name `file`.
 /// Returns (accepted, refused).
-fn fuzz(name: &str, file: &Path, seed_text: &[u8], parse: impl Fn(&Path) -> Result<(), String>) -> (u32, u32) {
+fn fuzz(
+    name: &str,
+    file: &Path,
+    seed_text: &[u8],
+    parse: impl Fn(&Path) -> Result<(), String>,
+) -> (u32, u32) {
     let mut rng = Rng::for_test(seed(), name);
     let (mut accepted, mut refused) = (0, 0);
     // The seed itself is valid.
@@ -85,11 +134,17 @@ fn fuzz(name: &str, file: &Path, seed_text: &[u8], parse: impl Fn(&Path) -> Resu
         let keep = |why: String| -> ! {
             let kept = file.with_extension(format!("case{case}"));
             std::fs::write(&kept, &input).unwrap();
-            panic!("{name} case {case} (input kept in {}): {why}", kept.display());
+            panic!(
+                "{name} case {case} (input kept in {}): {why}",
+                kept.display()
+            );
         };
         match result {
             Err(panic) => {
-                let what = panic.downcast_ref::<String>().cloned().or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()));
+                let what = panic
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()));
                 keep(format!("the parser panicked: {what:?}"))
             }
             Ok(Ok(())) => accepted += 1,
@@ -105,7 +160,10 @@ fn fuzz(name: &str, file: &Path, seed_text: &[u8], parse: impl Fn(&Path) -> Resu
             keep(format!("took {:?}", started.elapsed()));
         }
     }
-    eprintln!("{name}: {} cases, {accepted} accepted, {refused} refused with an error naming the file", cases());
+    eprintln!(
+        "{name}: {} cases, {accepted} accepted, {refused} refused with an error naming the file",
+        cases()
+    );
     (accepted, refused)
 }
 
@@ -116,30 +174,44 @@ fn pipeline_toml() {
     let dir = scratch("fuzz", "pipeline");
     // The repository's file, its relative paths made absolute so it can live elsewhere.
     let text = std::fs::read_to_string(Path::new(REPO).join("pipeline.toml")).unwrap();
-    let text = text.replace("\"scenarios/", &format!("\"{REPO}/scenarios/")).replace("\"sim:scenarios/", &format!("\"sim:{REPO}/scenarios/"));
-    let (accepted, refused) = fuzz("pipeline.toml", &dir.join("pipeline.toml"), text.as_bytes(), |path| {
-        let config = PipelineConfig::load(path).map_err(|e| e.to_string())?;
-        let check = |stage: &str| -> Result<(), String> {
-            if !config.stages.contains_key(stage) {
-                return Ok(());
-            }
-            let r = match stage {
-                "capture" => validate_stage::<sgloc_sim_camera::SimCamera>(&config, stage).map(drop),
-                "detect" => validate_stage::<sgloc_detect::Detect>(&config, stage).map(drop),
-                "extrinsics" => validate_stage::<sgloc_extrinsics::ExtrinsicsStage>(&config, stage).map(drop),
-                "snap" => validate_stage::<sgloc_snap::SnapStage>(&config, stage).map(drop),
-                "fuse" => validate_stage::<sgloc_fuse::FuseStage>(&config, stage).map(drop),
-                "robot" => validate_stage::<sgloc_robot_sim::RobotSim>(&config, stage).map(drop),
-                "score" => validate_stage::<sgloc_score::ScoreStage>(&config, stage).map(drop),
-                _ => Ok(()),
+    let text = text
+        .replace("\"scenarios/", &format!("\"{REPO}/scenarios/"))
+        .replace("\"sim:scenarios/", &format!("\"sim:{REPO}/scenarios/"));
+    let (accepted, refused) = fuzz(
+        "pipeline.toml",
+        &dir.join("pipeline.toml"),
+        text.as_bytes(),
+        |path| {
+            let config = PipelineConfig::load(path).map_err(|e| e.to_string())?;
+            let check = |stage: &str| -> Result<(), String> {
+                if !config.stages.contains_key(stage) {
+                    return Ok(());
+                }
+                let r = match stage {
+                    "capture" => {
+                        validate_stage::<sgloc_sim_camera::SimCamera>(&config, stage).map(drop)
+                    }
+                    "detect" => validate_stage::<sgloc_detect::Detect>(&config, stage).map(drop),
+                    "extrinsics" => {
+                        validate_stage::<sgloc_extrinsics::ExtrinsicsStage>(&config, stage)
+                            .map(drop)
+                    }
+                    "snap" => validate_stage::<sgloc_snap::SnapStage>(&config, stage).map(drop),
+                    "fuse" => validate_stage::<sgloc_fuse::FuseStage>(&config, stage).map(drop),
+                    "robot" => {
+                        validate_stage::<sgloc_robot_sim::RobotSim>(&config, stage).map(drop)
+                    }
+                    "score" => validate_stage::<sgloc_score::ScoreStage>(&config, stage).map(drop),
+                    _ => Ok(()),
+                };
+                r.map_err(|e| e.to_string())
             };
-            r.map_err(|e| e.to_string())
-        };
-        for stage in config.stages.keys() {
-            check(stage)?;
-        }
-        Ok(())
-    });
+            for stage in config.stages.keys() {
+                check(stage)?;
+            }
+            Ok(())
+        },
+    );
     assert!(refused > 0 && accepted + refused == cases());
 }
 
@@ -150,12 +222,23 @@ fn tube_map_csv() {
     for row in 0..6 {
         for col in 0..8 {
             let status = ["ok", "plugged", "unusable"][(row * 8 + col) % 7 % 3];
-            text += &format!("{row},{col},{:.3},{:.3},{status}\n", col as f64 * 12.5, row as f64 * 21.650_635);
+            text += &format!(
+                "{row},{col},{:.3},{:.3},{status}\n",
+                col as f64 * 12.5,
+                row as f64 * 21.650_635
+            );
         }
     }
-    fuzz("tube map", &dir.join("tubes.csv"), text.as_bytes(), |path| {
-        sgloc_geometry::tubesheet::TubeMap::load(path, 25.0).map(drop).map_err(|e| e.to_string())
-    });
+    fuzz(
+        "tube map",
+        &dir.join("tubes.csv"),
+        text.as_bytes(),
+        |path| {
+            sgloc_geometry::tubesheet::TubeMap::load(path, 25.0)
+                .map(drop)
+                .map_err(|e| e.to_string())
+        },
+    );
 }
 
 #[test]
@@ -165,7 +248,10 @@ fn camera_yaml() {
     fuzz("camera YAML", &dir.join("camera.yml"), &text, |path| {
         let camera = sgloc_geometry::camera::CameraModel::load(path).map_err(|e| e.to_string())?;
         // What it accepts is a camera: finite intrinsics, positive focal lengths and size.
-        assert!(camera.matrix().iter().all(|v| v.is_finite()) && camera.fx > 0.0 && camera.fy > 0.0, "{camera:?}");
+        assert!(
+            camera.matrix().iter().all(|v| v.is_finite()) && camera.fx > 0.0 && camera.fy > 0.0,
+            "{camera:?}"
+        );
         assert!(camera.width_px > 0 && camera.height_px > 0, "{camera:?}");
         Ok(())
     });
@@ -180,7 +266,8 @@ fn scenario_toml() {
         // What it accepts, the simulator can plan (rendering is not fuzzed: it is slow).
         let sim = sgloc_sim::Simulator::load(path).map_err(|e| format!("{e:#}"))?;
         for index in [0, sim.frame_count().saturating_sub(1)] {
-            sim.truth(index).map_err(|e| format!("{}: frame {index}: {e:#}", path.display()))?;
+            sim.truth(index)
+                .map_err(|e| format!("{}: frame {index}: {e:#}", path.display()))?;
         }
         Ok(())
     });
@@ -195,7 +282,14 @@ fn dataset_truth_jsonl() {
         text += &serde_json::to_string(&sim.truth(index).unwrap()).unwrap();
         text.push('\n');
     }
-    fuzz("truth.jsonl", &dir.join("truth.jsonl"), text.as_bytes(), |path| {
-        sgloc_sim::dataset::read_truth(path.parent().unwrap()).map(drop).map_err(|e| format!("{e:#}"))
-    });
+    fuzz(
+        "truth.jsonl",
+        &dir.join("truth.jsonl"),
+        text.as_bytes(),
+        |path| {
+            sgloc_sim::dataset::read_truth(path.parent().unwrap())
+                .map(drop)
+                .map_err(|e| format!("{e:#}"))
+        },
+    );
 }

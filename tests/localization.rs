@@ -8,7 +8,7 @@
 //! The stage binaries must be built beside `sgloc` (`cargo build --release --workspace --bins`).
 
 mod common;
-use common::{REPO, exe, scratch, stage_pid};
+use common::{exe, scratch, stage_pid, REPO};
 
 use serde_json::Value;
 use sgloc_runtime::positions::{Position, TruePosition};
@@ -70,8 +70,15 @@ fn finish(mut child: Child, limit: Duration) -> Finished {
         }
         std::thread::sleep(Duration::from_millis(50));
     };
-    let f = Finished { stdout: reader_out.join().unwrap(), stderr: reader_err.join().unwrap() };
-    assert!(status.success(), "sgloc run failed ({status}):\n{}", f.stderr);
+    let f = Finished {
+        stdout: reader_out.join().unwrap(),
+        stderr: reader_err.join().unwrap(),
+    };
+    assert!(
+        status.success(),
+        "sgloc run failed ({status}):\n{}",
+        f.stderr
+    );
     f
 }
 
@@ -81,15 +88,28 @@ fn run(config: &Path, run_id: &str) -> Finished {
 
 fn summary(dir: &Path, run_id: &str) -> Value {
     let path = dir.join("recordings").join(run_id).join("summary.json");
-    serde_json::from_str(&std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+    serde_json::from_str(
+        &std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+    )
+    .unwrap()
 }
 
 fn cycle(s: &Value, n: u64) -> &Value {
-    s["cycles"].as_array().unwrap().iter().find(|c| c["cycle"] == n).unwrap_or_else(|| panic!("no cycle {n}"))
+    s["cycles"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["cycle"] == n)
+        .unwrap_or_else(|| panic!("no cycle {n}"))
 }
 
 fn claw(c: &Value, n: u64) -> &Value {
-    c["claws"].as_array().unwrap().iter().find(|k| k["claw"] == n).unwrap()
+    c["claws"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|k| k["claw"] == n)
+        .unwrap()
 }
 
 fn has_flag(claw: &Value, flag: &str) -> bool {
@@ -105,14 +125,20 @@ const SMALL: &str = "name = \"loc-small\"\n[[path]]\ncols = 4\ncycles = 3\n";
 
 /// The run's inspection record and, beside it, the truth of the same frames.
 fn positions(run_dir: &Path) -> Vec<(Position, TruePosition)> {
-    let record: Vec<Position> = sgloc_runtime::positions::read_lines::<Position>(&run_dir.join("positions.jsonl"))
-        .unwrap()
-        .into_iter()
-        .filter(|p| p.check != "not_checked")
-        .collect();
-    let truth: Vec<TruePosition> = sgloc_runtime::positions::read_lines(&run_dir.join("positions.truth.jsonl")).unwrap();
+    let record: Vec<Position> =
+        sgloc_runtime::positions::read_lines::<Position>(&run_dir.join("positions.jsonl"))
+            .unwrap()
+            .into_iter()
+            .filter(|p| p.check != "not_checked")
+            .collect();
+    let truth: Vec<TruePosition> =
+        sgloc_runtime::positions::read_lines(&run_dir.join("positions.truth.jsonl")).unwrap();
     assert_eq!(record.len(), truth.len(), "a truth line per recorded cycle");
-    record.into_iter().zip(truth).inspect(|(r, t)| assert_eq!((r.sequence, r.cycle), (t.sequence, t.cycle))).collect()
+    record
+        .into_iter()
+        .zip(truth)
+        .inspect(|(r, t)| assert_eq!((r.sequence, r.cycle), (t.sequence, t.cycle)))
+        .collect()
 }
 
 #[test]
@@ -120,8 +146,17 @@ fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
     let dir = scratch("loc", "default");
     let mut errors = Vec::new();
     for (dynamic, run_id) in [(true, "dyn-on"), (false, "dyn-off")] {
-        let value = if dynamic { "dynamic_update = true " } else { "dynamic_update = false" };
-        let config = pipeline(&dir, "pipeline.toml", None, &[("dynamic_update = true ", value)]);
+        let value = if dynamic {
+            "dynamic_update = true "
+        } else {
+            "dynamic_update = false"
+        };
+        let config = pipeline(
+            &dir,
+            "pipeline.toml",
+            None,
+            &[("dynamic_update = true ", value)],
+        );
         let out = run(&config, run_id);
         let s = summary(&dir, run_id);
         assert_eq!(s["dynamic_update"], dynamic);
@@ -138,24 +173,53 @@ fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
         }
         let mean = f(&s["claw_error_mm"]["mean"]);
         let max = f(&s["claw_error_mm"]["max"]);
-        assert!(mean > 0.0 && max >= mean && max < 12.5, "{}", s["claw_error_mm"]);
+        assert!(
+            mean > 0.0 && max >= mean && max < 12.5,
+            "{}",
+            s["claw_error_mm"]
+        );
         assert_eq!(s["cycles"].as_array().unwrap().len(), 40);
         // The end of the run prints each cycle's claws and the summary's path.
         assert!(out.stdout.contains("summary: "), "{}", out.stdout);
-        assert!(out.stdout.lines().any(|l| l.trim_start().starts_with("40 ")), "{}", out.stdout);
-        eprintln!("dynamic_update {dynamic}: claw error mean {mean:.3} max {max:.3} mm; {}", s["claws"]);
+        assert!(
+            out.stdout
+                .lines()
+                .any(|l| l.trim_start().starts_with("40 ")),
+            "{}",
+            out.stdout
+        );
+        eprintln!(
+            "dynamic_update {dynamic}: claw error mean {mean:.3} max {max:.3} mm; {}",
+            s["claws"]
+        );
         // The inspection record: a line per completed cycle, in order, each claw in its true
         // tube and the guides facing theirs.
         let lines = positions(&dir.join("recordings").join(run_id));
         assert_eq!(lines.len(), 40, "one line per cycle");
-        assert!(lines.windows(2).all(|w| w[0].0.cycle < w[1].0.cycle && w[0].0.time_ns < w[1].0.time_ns));
+        assert!(lines
+            .windows(2)
+            .all(|w| w[0].0.cycle < w[1].0.cycle && w[0].0.time_ns < w[1].0.time_ns));
         for (record, truth) in lines.iter().filter(|_| dynamic) {
             for (claw, true_claw) in record.claws.iter().zip(&truth.claws) {
-                assert_eq!(claw.tube, true_claw.tube, "cycle {}: claw {}", record.cycle, claw.claw);
+                assert_eq!(
+                    claw.tube, true_claw.tube,
+                    "cycle {}: claw {}",
+                    record.cycle, claw.claw
+                );
             }
-            assert_eq!(record.guide_tubes, Some(truth.guide_tubes), "cycle {}", record.cycle);
+            assert_eq!(
+                record.guide_tubes,
+                Some(truth.guide_tubes),
+                "cycle {}",
+                record.cycle
+            );
             let body = record.body.expect("a pose at every cycle");
-            assert!((body.x_mm - truth.body.x_mm).hypot(body.y_mm - truth.body.y_mm) < 2.0, "cycle {}: {body:?} against {:?}", record.cycle, truth.body);
+            assert!(
+                (body.x_mm - truth.body.x_mm).hypot(body.y_mm - truth.body.y_mm) < 2.0,
+                "cycle {}: {body:?} against {:?}",
+                record.cycle,
+                truth.body
+            );
             assert_eq!(record.check, "consistent", "cycle {}", record.cycle);
         }
         errors.push((mean, max));
@@ -185,15 +249,30 @@ fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
         .args(&files)
         .output()
         .unwrap();
-    assert!(out.status.success(), "rrd_entities.py: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "rrd_entities.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let q: Value = serde_json::from_slice(&out.stdout).unwrap();
     for e in entities {
-        assert!(!q[e]["columns"].as_array().unwrap().is_empty(), "{e} is not recorded: {q}");
+        assert!(
+            !q[e]["columns"].as_array().unwrap().is_empty(),
+            "{e} is not recorded: {q}"
+        );
         if e != "/world/tube_sheet" {
-            assert!(f(&q[e]["frame_rows"]) >= 40.0, "{e} has few rows on the frame timeline: {}", q[e]);
+            assert!(
+                f(&q[e]["frame_rows"]) >= 40.0,
+                "{e} has few rows on the frame timeline: {}",
+                q[e]
+            );
         }
     }
-    assert!(q["/world/camera"]["columns"].as_array().unwrap().iter().any(|c| c == "Pinhole:image_from_camera"));
+    assert!(q["/world/camera"]["columns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|c| c == "Pinhole:image_from_camera"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -211,20 +290,45 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
     let out = run(&config, "shift");
     let s = summary(&dir, "shift");
     let c1 = claw(cycle(&s, 2), 1);
-    assert!(f(&c1["error_mm"]) > 12.5, "the displaced claw's estimate: {c1}");
-    assert!(has_flag(c1, "corrected") && has_flag(c1, "needs_review"), "{c1}");
-    assert_eq!(c1["tube"], c1["true_tube"], "corrected into its true tube: {c1}");
+    assert!(
+        f(&c1["error_mm"]) > 12.5,
+        "the displaced claw's estimate: {c1}"
+    );
+    assert!(
+        has_flag(c1, "corrected") && has_flag(c1, "needs_review"),
+        "{c1}"
+    );
+    assert_eq!(
+        c1["tube"], c1["true_tube"],
+        "corrected into its true tube: {c1}"
+    );
     for n in [1, 3] {
-        assert!(claw(cycle(&s, n), 1)["flags"].as_array().unwrap().is_empty(), "cycle {n}");
+        assert!(
+            claw(cycle(&s, n), 1)["flags"]
+                .as_array()
+                .unwrap()
+                .is_empty(),
+            "cycle {n}"
+        );
     }
     assert_eq!(s["claws"]["wrong_unflagged"], 0);
     assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
-    assert!(out.stderr.contains("REVIEW cycle 2: claw 1"), "review flags go to stderr:\n{}", out.stderr);
+    assert!(
+        out.stderr.contains("REVIEW cycle 2: claw 1"),
+        "review flags go to stderr:\n{}",
+        out.stderr
+    );
     // The inspection record says so too, with the corrected tube.
     let lines = positions(&dir.join("recordings/shift"));
-    let (record, truth) = lines.iter().find(|(r, _)| r.cycle == 2).expect("cycle 2 recorded");
+    let (record, truth) = lines
+        .iter()
+        .find(|(r, _)| r.cycle == 2)
+        .expect("cycle 2 recorded");
     let c1 = &record.claws[0];
-    assert!(c1.flags.iter().any(|f| f == "corrected") && c1.flags.iter().any(|f| f == "needs_review"), "{record:?}");
+    assert!(
+        c1.flags.iter().any(|f| f == "corrected") && c1.flags.iter().any(|f| f == "needs_review"),
+        "{record:?}"
+    );
     assert_eq!(c1.tube, truth.claws[0].tube);
     assert_eq!(record.check, "corrected");
     let _ = std::fs::remove_dir_all(&dir);
@@ -237,35 +341,85 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
     let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[]);
     let out = run(&config, "pan");
     let s = summary(&dir, "pan");
-    assert!(s["extrinsics"]["changes"]["camera_moved"].as_u64().unwrap_or(0) >= 1, "{}\n{}", s["extrinsics"], out.stderr);
+    assert!(
+        s["extrinsics"]["changes"]["camera_moved"]
+            .as_u64()
+            .unwrap_or(0)
+            >= 1,
+        "{}\n{}",
+        s["extrinsics"],
+        out.stderr
+    );
     assert_eq!(s["claws"]["in_true_tube"], 16, "{}", s["claws"]);
     assert_eq!(s["claws"]["wrong_unflagged"], 0);
-    assert!(f(&s["claw_error_mm"]["max"]) < 3.0, "{}", s["claw_error_mm"]);
+    assert!(
+        f(&s["claw_error_mm"]["max"]) < 3.0,
+        "{}",
+        s["claw_error_mm"]
+    );
     // Without either watch (the markers', the sheet's) the same pan puts claws in wrong tubes
     // (the test can fail).
-    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
-        ("camera_move_threshold_px = 4.0", "camera_move_threshold_px = 0.0"),
-        ("sheet_move_threshold_px = 0.5", "sheet_move_threshold_px = 0.0"),
-        ("dynamic_update = true ", "dynamic_update = false"),
-    ]);
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(scenario),
+        &[
+            (
+                "camera_move_threshold_px = 4.0",
+                "camera_move_threshold_px = 0.0",
+            ),
+            (
+                "sheet_move_threshold_px = 0.5",
+                "sheet_move_threshold_px = 0.0",
+            ),
+            ("dynamic_update = true ", "dynamic_update = false"),
+        ],
+    );
     run(&config, "pan-unwatched");
     let s = summary(&dir, "pan-unwatched");
-    assert!(s["claws"]["in_true_tube"].as_u64().unwrap() < 16, "a 3 degree pan must matter: {}", s["claws"]);
+    assert!(
+        s["claws"]["in_true_tube"].as_u64().unwrap() < 16,
+        "a 3 degree pan must matter: {}",
+        s["claws"]
+    );
     // The sheet alone sees it (the markers' watch off, no update): re-solved from the sheet,
     // every claw in its true tube.
-    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
-        ("camera_move_threshold_px = 4.0", "camera_move_threshold_px = 0.0"),
-        ("dynamic_update = true ", "dynamic_update = false"),
-    ]);
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(scenario),
+        &[
+            (
+                "camera_move_threshold_px = 4.0",
+                "camera_move_threshold_px = 0.0",
+            ),
+            ("dynamic_update = true ", "dynamic_update = false"),
+        ],
+    );
     let out = run(&config, "pan-sheet");
     let s = summary(&dir, "pan-sheet");
-    assert!(out.stderr.contains("re-solved from the sheet"), "{}", out.stderr);
-    assert!(s["extrinsics"]["changes"]["camera_moved"].as_u64().unwrap_or(0) >= 1, "{}", s["extrinsics"]);
+    assert!(
+        out.stderr.contains("re-solved from the sheet"),
+        "{}",
+        out.stderr
+    );
+    assert!(
+        s["extrinsics"]["changes"]["camera_moved"]
+            .as_u64()
+            .unwrap_or(0)
+            >= 1,
+        "{}",
+        s["extrinsics"]
+    );
     // The sheet stage runs off the frame path at nice 10: on a loaded machine it sees the pan a
     // cycle late, and that cycle's claws may be a tube off, flagged for review (beside two
     // spinning processes: 13 of 16, the other 3 flagged); idle, all 16.
     let in_true = s["claws"]["in_true_tube"].as_u64().unwrap();
-    assert!(in_true >= 12, "at most one cycle's claws off: {}", s["claws"]);
+    assert!(
+        in_true >= 12,
+        "at most one cycle's claws off: {}",
+        s["claws"]
+    );
     assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
     eprintln!("the sheet alone: {in_true} of 16 in their true tube");
     let _ = std::fs::remove_dir_all(&dir);
@@ -282,15 +436,26 @@ fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers()
     let s = summary(&dir, "cable");
     let covered = cycle(&s, 2);
     for k in covered["claws"].as_array().unwrap() {
-        assert!(k["tube"].is_null() && k["error_mm"].is_null(), "no claw position is invented: {k}");
+        assert!(
+            k["tube"].is_null() && k["error_mm"].is_null(),
+            "no claw position is invented: {k}"
+        );
     }
     // The kinematics kept the body within a fraction of a pitch. On a loaded machine the
     // controller's reading can miss the cycle's last settled frame (the fuse waits 100 ms for
     // it): that frame then has no pose at all ("none", nothing invented either), and the
     // kinematics must have carried the body on the frames before it.
     if covered["pose_source"] == "none" {
-        let text = Command::new("python3").arg(format!("{REPO}/tests/rrd_text.py")).arg("/logs/fuse").arg(dir.join("recordings/cable/fuse.rrd")).output().unwrap();
-        assert!(String::from_utf8_lossy(&text.stdout).contains("pose from the kinematics alone"), "{covered}");
+        let text = Command::new("python3")
+            .arg(format!("{REPO}/tests/rrd_text.py"))
+            .arg("/logs/fuse")
+            .arg(dir.join("recordings/cable/fuse.rrd"))
+            .output()
+            .unwrap();
+        assert!(
+            String::from_utf8_lossy(&text.stdout).contains("pose from the kinematics alone"),
+            "{covered}"
+        );
     } else {
         assert_eq!(covered["pose_source"], "kinematics_only", "{covered}");
         assert!(f(&covered["body_error_mm"]) < 5.0, "{covered}");
@@ -309,14 +474,25 @@ fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers()
 #[test]
 fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
     let dir = scratch("loc", "kill");
-    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 8.0 ", "rate_hz = 5.0 ")]);
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(SMALL),
+        &[("rate_hz = 8.0 ", "rate_hz = 5.0 ")],
+    );
     let run_id = format!("kill-{}", std::process::id());
     let child = start(&config, &run_id);
-    let state = dir.join("recordings").join(&run_id).join("extrinsics.state.json");
+    let state = dir
+        .join("recordings")
+        .join(&run_id)
+        .join("extrinsics.state.json");
     let started = Instant::now();
     // Kill it once the first dynamic update is saved (cycle 1 completes at frame 7).
     loop {
-        assert!(started.elapsed() < Duration::from_secs(600), "no dynamic update was saved");
+        assert!(
+            started.elapsed() < Duration::from_secs(600),
+            "no dynamic update was saved"
+        );
         let version = std::fs::read_to_string(&state)
             .ok()
             .and_then(|t| serde_json::from_str::<Value>(&t).ok())
@@ -329,16 +505,39 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
         std::thread::sleep(Duration::from_millis(20));
     }
     let out = finish(child, Duration::from_secs(600));
-    assert!(out.stderr.contains("restarting `extrinsics`"), "{}", out.stderr);
+    assert!(
+        out.stderr.contains("restarting `extrinsics`"),
+        "{}",
+        out.stderr
+    );
     assert!(out.stderr.contains("resuming from"), "{}", out.stderr);
     let s = summary(&dir, &run_id);
-    assert!(s["extrinsics"]["changes"]["resumed"].as_u64().unwrap_or(0) >= 1, "{}", s["extrinsics"]);
-    assert_eq!(s["extrinsics"]["changes"].get("install").and_then(Value::as_u64), Some(1), "not re-installed: {}", s["extrinsics"]);
+    assert!(
+        s["extrinsics"]["changes"]["resumed"].as_u64().unwrap_or(0) >= 1,
+        "{}",
+        s["extrinsics"]
+    );
+    assert_eq!(
+        s["extrinsics"]["changes"]
+            .get("install")
+            .and_then(Value::as_u64),
+        Some(1),
+        "not re-installed: {}",
+        s["extrinsics"]
+    );
     // At most the frames in flight at the kill lost their estimates; every scored claw is right.
     assert_eq!(s["claws"]["wrong_unflagged"], 0);
     assert_eq!(s["claws"]["in_true_tube"], s["claws"]["snapped"]);
-    assert!(s["claws"]["snapped"].as_u64().unwrap() >= 8, "{}", s["claws"]);
-    assert!(dir.join("recordings").join(&run_id).join("extrinsics.restart1.rrd").is_file());
+    assert!(
+        s["claws"]["snapped"].as_u64().unwrap() >= 8,
+        "{}",
+        s["claws"]
+    );
+    assert!(dir
+        .join("recordings")
+        .join(&run_id)
+        .join("extrinsics.restart1.rrd")
+        .is_file());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -350,16 +549,27 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
 fn a_python_controller_on_its_own_clock_drives_the_pipeline() {
     let dir = scratch("loc", "py-controller");
     let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[]);
-    let mut table: toml::Table = toml::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
+    let mut table: toml::Table =
+        toml::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
     table["stages"].as_table_mut().unwrap().remove("robot");
     let external = table["run"]["external_topics"].as_array_mut().unwrap();
-    external.extend(["sgloc/robot/joint_state", "sgloc/robot/gait_events"].map(|t| toml::Value::String(t.into())));
+    external.extend(
+        ["sgloc/robot/joint_state", "sgloc/robot/gait_events"]
+            .map(|t| toml::Value::String(t.into())),
+    );
     std::fs::write(&config, toml::to_string(&table).unwrap()).unwrap();
     let run_id = format!("pyctl-{}", std::process::id());
     let child = start(&config, &run_id);
     let controller = Command::new("python3")
         .arg(format!("{REPO}/examples/controller.py"))
-        .args(["--scenario", dir.join("scenario.toml").to_str().unwrap(), "--run-id", &run_id, "--clock-offset-ms", "37"])
+        .args([
+            "--scenario",
+            dir.join("scenario.toml").to_str().unwrap(),
+            "--run-id",
+            &run_id,
+            "--clock-offset-ms",
+            "37",
+        ])
         .arg("--world-clock")
         .arg(dir.join("recordings").join(&run_id).join("sim_clock.json"))
         .arg("--sgloc")
@@ -385,7 +595,14 @@ fn a_python_controller_on_its_own_clock_drives_the_pipeline() {
     let offset: f64 = out
         .stderr
         .lines()
-        .find_map(|l| l.split("[extrinsics] INFO: controller clock at the end: host = controller ").nth(1)?.split(" ms").next()?.parse().ok())
+        .find_map(|l| {
+            l.split("[extrinsics] INFO: controller clock at the end: host = controller ")
+                .nth(1)?
+                .split(" ms")
+                .next()?
+                .parse()
+                .ok()
+        })
         .unwrap_or_else(|| panic!("no clock estimate logged: {}", out.stderr));
     assert!((offset + 37.0).abs() < 5.0, "estimated {offset} ms");
     assert_eq!(positions(&dir.join("recordings").join(&run_id)).len(), 3);
@@ -398,12 +615,27 @@ fn a_python_controller_on_its_own_clock_drives_the_pipeline() {
 #[test]
 fn a_controller_clock_stepped_by_a_second_is_detected_and_the_association_recovers() {
     let dir = scratch("loc", "clock-step");
-    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("jitter_ms = 0.0 ", "jitter_ms = 0.2\nclock_step = { at_s = 1.3, by_ms = 1000.0 } ")]);
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(SMALL),
+        &[(
+            "jitter_ms = 0.0 ",
+            "jitter_ms = 0.2\nclock_step = { at_s = 1.3, by_ms = 1000.0 } ",
+        )],
+    );
     let out = run(&config, "clock-step");
     let stepped = |stage: &str| -> f64 {
         out.stderr
             .lines()
-            .find_map(|l| l.split(&format!("[{stage}] WARN: controller clock stepped by ")).nth(1)?.split(" ms").next()?.parse().ok())
+            .find_map(|l| {
+                l.split(&format!("[{stage}] WARN: controller clock stepped by "))
+                    .nth(1)?
+                    .split(" ms")
+                    .next()?
+                    .parse()
+                    .ok()
+            })
             .unwrap_or_else(|| panic!("{stage} did not notice the step: {}", out.stderr))
     };
     for stage in ["extrinsics", "fuse"] {
@@ -424,16 +656,28 @@ fn a_controller_clock_stepped_by_a_second_is_detected_and_the_association_recove
 fn frames_go_on_while_the_controller_is_silent_and_the_pose_says_so() {
     let dir = scratch("loc", "controller-silent");
     // Standing 2 s at each position, so a standing frame follows the outage.
-    let scenario = format!("{SMALL}[gait]\nsettled_frames = 8\n").replace("loc-small", "loc-silent");
-    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[("rate_hz = 8.0 ", "rate_hz = 4.0 ")]);
+    let scenario =
+        format!("{SMALL}[gait]\nsettled_frames = 8\n").replace("loc-small", "loc-silent");
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(&scenario),
+        &[("rate_hz = 8.0 ", "rate_hz = 4.0 ")],
+    );
     let run_id = format!("silent-{}", std::process::id());
     let child = start(&config, &run_id);
     let run = dir.join("recordings").join(&run_id);
     let started = Instant::now();
     // Once the capture is into the first cycle (frame 4 of 41 at 4 frames/s).
     let pid = loop {
-        assert!(started.elapsed() < Duration::from_secs(600), "the session never started");
-        let at = sgloc_runtime::cursor::read(&run.join("capture.cursor")).ok().flatten().map_or(0, |c| c.next_sequence);
+        assert!(
+            started.elapsed() < Duration::from_secs(600),
+            "the session never started"
+        );
+        let at = sgloc_runtime::cursor::read(&run.join("capture.cursor"))
+            .ok()
+            .flatten()
+            .map_or(0, |c| c.next_sequence);
         if at >= 4 {
             break stage_pid(&run_id, "robot", Some(0)).expect("the controller runs");
         }
@@ -444,16 +688,40 @@ fn frames_go_on_while_the_controller_is_silent_and_the_pose_says_so() {
     unsafe { libc::kill(pid, libc::SIGCONT) };
     let out = finish(child, Duration::from_secs(600));
     assert!(!out.stderr.contains("restarting `robot`"), "{}", out.stderr);
-    assert!(out.stderr.contains("no joint state from the controller at this frame: the pose has no kinematics"), "{}", out.stderr);
-    assert!(out.stderr.contains("no controller reading covers this frame's exposure"), "{}", out.stderr);
+    assert!(
+        out.stderr.contains(
+            "no joint state from the controller at this frame: the pose has no kinematics"
+        ),
+        "{}",
+        out.stderr
+    );
+    assert!(
+        out.stderr
+            .contains("no controller reading covers this frame's exposure"),
+        "{}",
+        out.stderr
+    );
     let s = summary(&dir, &run_id);
     assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
-    assert_eq!(s["claws"]["in_true_tube"], s["claws"]["snapped"], "{}", s["claws"]);
+    assert_eq!(
+        s["claws"]["in_true_tube"], s["claws"]["snapped"],
+        "{}",
+        s["claws"]
+    );
     // A cycle checked while the controller was stopped may leave out a claw whose anchoring
     // it had not reported yet (nothing is invented); every cycle checked with the controller
     // back has all four in their true tubes, the last ones among them.
-    let with_state: Vec<&Value> = s["cycles"].as_array().unwrap().iter().filter(|c| c["pose_source"] == "vision").collect();
-    assert!(with_state.len() >= 2 && with_state.last().unwrap()["cycle"] == 3, "{}", s["cycles"]);
+    let with_state: Vec<&Value> = s["cycles"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["pose_source"] == "vision")
+        .collect();
+    assert!(
+        with_state.len() >= 2 && with_state.last().unwrap()["cycle"] == 3,
+        "{}",
+        s["cycles"]
+    );
     for c in with_state {
         for k in c["claws"].as_array().unwrap() {
             assert_eq!(k["tube"], k["true_tube"], "cycle {}: {k}", c["cycle"]);
@@ -465,7 +733,12 @@ fn frames_go_on_while_the_controller_is_silent_and_the_pose_says_so() {
 #[test]
 fn the_python_example_reads_robot_poses_that_match_the_summary() {
     let dir = scratch("loc", "python");
-    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[("rate_hz = 8.0 ", "rate_hz = 5.0 ")]);
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(SMALL),
+        &[("rate_hz = 8.0 ", "rate_hz = 5.0 ")],
+    );
     let run_id = format!("py-{}", std::process::id());
     let child = start(&config, &run_id);
     let python = Command::new("python3")
@@ -477,22 +750,42 @@ fn the_python_example_reads_robot_poses_that_match_the_summary() {
         .unwrap();
     finish(child, Duration::from_secs(600));
     let out = python.wait_with_output().unwrap();
-    assert!(out.status.success(), "the example failed (pip install iceoryx2==0.10.0): {}", String::from_utf8_lossy(&out.stderr));
-    let poses: Vec<Value> =
-        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert!(
+        out.status.success(),
+        "the example failed (pip install iceoryx2==0.10.0): {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let poses: Vec<Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     // Each pose's age since its publication, from the topic's SampleStamp header (one clock).
-    assert!(poses.iter().all(|p| (0.0..1e6).contains(&f(&p["age_us"]))), "{poses:?}");
+    assert!(
+        poses.iter().all(|p| (0.0..1e6).contains(&f(&p["age_us"]))),
+        "{poses:?}"
+    );
     let s = summary(&dir, &run_id);
     assert_eq!(s["cycles"].as_array().unwrap().len(), 3);
     for c in s["cycles"].as_array().unwrap() {
-        let pose = poses.iter().find(|p| p["sequence"] == c["frame"]).unwrap_or_else(|| panic!("no pose of frame {}", c["frame"]));
+        let pose = poses
+            .iter()
+            .find(|p| p["sequence"] == c["frame"])
+            .unwrap_or_else(|| panic!("no pose of frame {}", c["frame"]));
         for k in 0..2 {
-            assert!((f(&pose["body_mm"][k]) - f(&c["body_mm"][k])).abs() < 1e-9, "{pose} vs {c}");
+            assert!(
+                (f(&pose["body_mm"][k]) - f(&c["body_mm"][k])).abs() < 1e-9,
+                "{pose} vs {c}"
+            );
         }
         assert_eq!(pose["guide_tubes"], c["guide_tubes"]);
         assert_eq!(pose["pose_source"], c["pose_source"]);
         for k in c["claws"].as_array().unwrap() {
-            let p = pose["claws"].as_array().unwrap().iter().find(|p| p["claw"] == k["claw"]).unwrap();
+            let p = pose["claws"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|p| p["claw"] == k["claw"])
+                .unwrap();
             assert_eq!(p["tube"], k["tube"]);
         }
     }
@@ -506,19 +799,39 @@ fn the_install_comes_from_sgloc_calibrate_checked_by_the_sheet_and_missing_marke
     let dir = scratch("loc", "calibrate");
     // Rendered beforehand, so the frames flow at the configured rate while the operator types.
     std::fs::write(dir.join("render.toml"), scenario).unwrap();
-    let out = Command::new(exe("sgloc")).args(["sim", "--scenario"]).arg(dir.join("render.toml")).arg("--out").arg(dir.join("ds")).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(exe("sgloc"))
+        .args(["sim", "--scenario"])
+        .arg(dir.join("render.toml"))
+        .arg("--out")
+        .arg(dir.join("ds"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let _ = std::fs::remove_dir_all(dir.join("ds"));
     // No install entry in the file: the stage waits for the operator.
-    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
-        ("[stages.extrinsics.params.install]\nscenario = ", "# no install entry: "),
-        ("rate_hz = 8.0 ", "rate_hz = 2.0 "),
-    ]);
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(scenario),
+        &[
+            (
+                "[stages.extrinsics.params.install]\nscenario = ",
+                "# no install entry: ",
+            ),
+            ("rate_hz = 8.0 ", "rate_hz = 2.0 "),
+        ],
+    );
     let run_id = format!("cal-{}", std::process::id());
     let child = start(&config, &run_id);
     let calibrate = |claws: &[&str], timeout: &str| {
         let mut c = Command::new(exe("sgloc"));
-        c.args(["calibrate", &run_id, "--config"]).arg(&config).args(["--timeout", timeout]);
+        c.args(["calibrate", &run_id, "--config"])
+            .arg(&config)
+            .args(["--timeout", timeout]);
         for claw in claws {
             c.args(["--claw", claw]);
         }
@@ -528,54 +841,126 @@ fn the_install_comes_from_sgloc_calibrate_checked_by_the_sheet_and_missing_marke
     // and nothing installed.
     let out = calibrate(&[], "30");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
-    for line in ["claw 1: the sheet sees it in R41C43", "claw 2: the sheet sees it in R41C25", "claw 3: the sheet sees it in R36C25"] {
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for line in [
+        "claw 1: the sheet sees it in R41C43",
+        "claw 2: the sheet sees it in R41C25",
+        "claw 3: the sheet sees it in R36C25",
+    ] {
         assert!(stdout.contains(line), "{stdout}");
     }
-    assert!(stdout.contains("--confirm") && !stdout.contains("extrinsics version"), "{stdout}");
+    assert!(
+        stdout.contains("--confirm") && !stdout.contains("extrinsics version"),
+        "{stdout}"
+    );
     // The whole pattern one tube along the rows: refused before anything is installed, each
     // claw named with its entered tube and the sheet's.
     let out = calibrate(&["1=41,45", "2=41,27", "3=36,27", "4=36,45"], "30");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
-    for line in ["claw 1: entered R41C45, the sheet sees it in R41C43", "claw 3: entered R36C27, the sheet sees it in R36C25"] {
+    for line in [
+        "claw 1: entered R41C45, the sheet sees it in R41C43",
+        "claw 3: entered R36C27, the sheet sees it in R36C25",
+    ] {
         assert!(stderr.contains(line), "{stderr}");
     }
-    assert!(stderr.contains("REFUSED") && stderr.contains("whole pattern is moved by +0 rows and +2 columns"), "{stderr}");
+    assert!(
+        stderr.contains("REFUSED")
+            && stderr.contains("whole pattern is moved by +0 rows and +2 columns"),
+        "{stderr}"
+    );
     // Claws 1, 2 and 4: only two of their markers are seen, and the answer says which is not.
     let out = calibrate(&["1=41,43", "2=41,25", "4=36,43"], "3");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(stderr.contains("claws [4]"), "{stderr}");
     // The sheet's tubes, confirmed: three claws' markers are enough.
-    let out = Command::new(exe("sgloc")).args(["calibrate", &run_id, "--confirm", "--timeout", "30", "--config"]).arg(&config).output().unwrap();
+    let out = Command::new(exe("sgloc"))
+        .args([
+            "calibrate",
+            &run_id,
+            "--confirm",
+            "--timeout",
+            "30",
+            "--config",
+        ])
+        .arg(&config)
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("extrinsics version 1") && stdout.contains("3 markers"), "{stdout}");
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("extrinsics version 1") && stdout.contains("3 markers"),
+        "{stdout}"
+    );
     // Latched: a late reader gets the extrinsics in force at once.
-    let out = Command::new(exe("sgloc")).args(["calibrate", &run_id, "--show", "--config"]).arg(&config).output().unwrap();
+    let out = Command::new(exe("sgloc"))
+        .args(["calibrate", &run_id, "--show", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
     let shown = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success() && shown.contains("extrinsics version 1 (install)"), "{shown}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success() && shown.contains("extrinsics version 1 (install)"),
+        "{shown}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let out = finish(child, Duration::from_secs(900));
-    assert!(out.stderr.contains("install entry refused: claw 1 entered R41C45"), "{}", out.stderr);
-    assert!(out.stderr.contains("install from the sheet: extrinsics from 3 markers") && out.stderr.contains("confirmed by the sheet"), "{}", out.stderr);
+    assert!(
+        out.stderr
+            .contains("install entry refused: claw 1 entered R41C45"),
+        "{}",
+        out.stderr
+    );
+    assert!(
+        out.stderr
+            .contains("install from the sheet: extrinsics from 3 markers")
+            && out.stderr.contains("confirmed by the sheet"),
+        "{}",
+        out.stderr
+    );
     let s = summary(&dir, &run_id);
     assert_eq!(s["claws"]["wrong_unflagged"], 0);
     assert_eq!(s["claws"]["in_true_tube"], 8, "{}", s["claws"]);
     // A run that is not there is named.
     let out = Command::new(exe("sgloc"))
-        .args(["calibrate", "no-such-run", "--claw", "1=1,1", "--claw", "2=1,2", "--claw", "3=2,2", "--config"])
+        .args([
+            "calibrate",
+            "no-such-run",
+            "--claw",
+            "1=1,1",
+            "--claw",
+            "2=1,2",
+            "--claw",
+            "3=2,2",
+            "--config",
+        ])
         .arg(&config)
         .output()
         .unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-run"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("no-such-run"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let left: Vec<String> = std::fs::read_dir("/dev/shm")
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
         .filter(|n| n.starts_with("sgloc_no-such-run_"))
         .collect();
-    assert!(left.is_empty(), "calibrating a run that is not there left {left:?} in /dev/shm");
+    assert!(
+        left.is_empty(),
+        "calibrating a run that is not there left {left:?} in /dev/shm"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -590,15 +975,30 @@ fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_
     // scan can take longer than a frame, so frame 1 was skipped and the install never ran. A
     // robot stands still at install for as long as the operator takes; this test is about the
     // sheet's answer.
-    let scenario = "name = \"loc-entry\"\n[gait]\ninstall_frames = 4\n[[path]]\ncols = 4\ncycles = 2\n";
-    for (name, entry) in [("shifted", "tubes = [[42, 43], [42, 25], [37, 25], [37, 43]]"), ("sheet", "from = \"sheet\"")] {
+    let scenario =
+        "name = \"loc-entry\"\n[gait]\ninstall_frames = 4\n[[path]]\ncols = 4\ncycles = 2\n";
+    for (name, entry) in [
+        (
+            "shifted",
+            "tubes = [[42, 43], [42, 25], [37, 25], [37, 43]]",
+        ),
+        ("sheet", "from = \"sheet\""),
+    ] {
         let dir = scratch("loc", &format!("entry-{name}"));
         // The install waits for the sheet's answer on its frame: on a loaded machine the sheet
         // stage (nice 10) took over the default 3 s, and this test is about the answer.
-        let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[
-            ("[stages.extrinsics.params.install]\nscenario = ", &format!("[stages.extrinsics.params.install]\n{entry}\n# scenario = ")),
-            ("sheet_wait_ms = 3000.0", "sheet_wait_ms = 60000.0"),
-        ]);
+        let config = pipeline(
+            &dir,
+            "pipeline.toml",
+            Some(scenario),
+            &[
+                (
+                    "[stages.extrinsics.params.install]\nscenario = ",
+                    &format!("[stages.extrinsics.params.install]\n{entry}\n# scenario = "),
+                ),
+                ("sheet_wait_ms = 3000.0", "sheet_wait_ms = 60000.0"),
+            ],
+        );
         let run_id = format!("entry-{name}-{}", std::process::id());
         let out = finish(start(&config, &run_id), Duration::from_secs(600));
         let s = summary(&dir, &run_id);
@@ -608,20 +1008,55 @@ fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_
         if name == "shifted" {
             for claw in 1..=4 {
                 let (row, col) = [(41, 43), (41, 25), (36, 25), (36, 43)][claw - 1];
-                let named = format!("claw {claw} entered R{}C{col}, the sheet sees it in R{row}C{col}", row + 1);
+                let named = format!(
+                    "claw {claw} entered R{}C{col}, the sheet sees it in R{row}C{col}",
+                    row + 1
+                );
                 assert!(out.stderr.contains(&named), "{}", out.stderr);
             }
-            assert!(out.stderr.contains("whole pattern is moved by +1 rows and +0 columns"), "{}", out.stderr);
+            assert!(
+                out.stderr
+                    .contains("whole pattern is moved by +1 rows and +0 columns"),
+                "{}",
+                out.stderr
+            );
             assert_eq!(s["claws"]["estimates"], 0, "{}", s["claws"]);
-            assert!(!positions.is_empty() && !positions.contains("\"tube\":["), "a claw placed from a refused entry: {positions}");
-            let text = Command::new("python3").arg(format!("{REPO}/tests/rrd_text.py")).arg("/logs/extrinsics").arg(run.join("extrinsics.rrd")).output().unwrap();
-            assert!(text.status.success(), "rrd_text.py: {}", String::from_utf8_lossy(&text.stderr));
+            assert!(
+                !positions.is_empty() && !positions.contains("\"tube\":["),
+                "a claw placed from a refused entry: {positions}"
+            );
+            let text = Command::new("python3")
+                .arg(format!("{REPO}/tests/rrd_text.py"))
+                .arg("/logs/extrinsics")
+                .arg(run.join("extrinsics.rrd"))
+                .output()
+                .unwrap();
+            assert!(
+                text.status.success(),
+                "rrd_text.py: {}",
+                String::from_utf8_lossy(&text.stderr)
+            );
             let texts = String::from_utf8_lossy(&text.stdout);
-            assert!(texts.contains("install entry refused: claw 1 entered R42C43, the sheet sees it in R41C43"), "{texts}");
+            assert!(
+                texts.contains(
+                    "install entry refused: claw 1 entered R42C43, the sheet sees it in R41C43"
+                ),
+                "{texts}"
+            );
         } else {
-            assert!(out.stderr.contains("install from the sheet: extrinsics from 4 markers") && out.stderr.contains("confirmed by the sheet"), "{}", out.stderr);
+            assert!(
+                out.stderr
+                    .contains("install from the sheet: extrinsics from 4 markers")
+                    && out.stderr.contains("confirmed by the sheet"),
+                "{}",
+                out.stderr
+            );
             assert!(f(&s["claws"]["estimates"]) >= 8.0, "{}", s["claws"]);
-            assert_eq!(s["claws"]["in_true_tube"], s["claws"]["estimates"], "{}", s["claws"]);
+            assert_eq!(
+                s["claws"]["in_true_tube"], s["claws"]["estimates"],
+                "{}",
+                s["claws"]
+            );
         }
         let _ = std::fs::remove_dir_all(&dir);
     }
@@ -630,11 +1065,19 @@ fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_
 #[test]
 fn viewer_streams_every_stage_live_beside_the_files() {
     // A Rerun gRPC server that saves what it receives stands in for an operator's viewer.
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let dir = scratch("loc", "viewer");
     let saved = dir.join("viewer.rrd");
     let mut server = Command::new("rerun");
-    server.args(["--port", &port.to_string(), "--save"]).arg(&saved).stdout(Stdio::null()).stderr(Stdio::null());
+    server
+        .args(["--port", &port.to_string(), "--save"])
+        .arg(&saved)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null());
     // A test run started in the background of a shell ignores SIGINT, and so would the server
     // (it then installs no handler of its own): it stops on SIGINT as under a terminal.
     // Safety: only async-signal-safe calls between fork and exec.
@@ -644,22 +1087,40 @@ fn viewer_streams_every_stage_live_beside_the_files() {
             Ok(())
         });
     }
-    let mut server = server.spawn().expect("the rerun CLI (pip install rerun-sdk==0.36.3)");
+    let mut server = server
+        .spawn()
+        .expect("the rerun CLI (pip install rerun-sdk==0.36.3)");
     let started = Instant::now();
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(started.elapsed() < Duration::from_secs(20), "rerun did not listen on {port}");
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "rerun did not listen on {port}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[]);
     let child = Command::new(exe("sgloc"))
-        .args(["run", "--quiet", "--run-id", "viewer", "--viewer", &format!("rerun+http://127.0.0.1:{port}/proxy"), "--config"])
+        .args([
+            "run",
+            "--quiet",
+            "--run-id",
+            "viewer",
+            "--viewer",
+            &format!("rerun+http://127.0.0.1:{port}/proxy"),
+            "--config",
+        ])
         .arg(&config)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
     let out = finish(child, Duration::from_secs(600));
-    assert!(out.stderr.contains("streaming every stage to the Rerun viewer"), "{}", out.stderr);
+    assert!(
+        out.stderr
+            .contains("streaming every stage to the Rerun viewer"),
+        "{}",
+        out.stderr
+    );
     unsafe { libc::kill(server.id() as i32, libc::SIGINT) };
     let asked = Instant::now();
     while server.try_wait().unwrap().is_none() {
@@ -671,12 +1132,26 @@ fn viewer_streams_every_stage_live_beside_the_files() {
     }
     // The files are written as before, and the viewer got every stage's data.
     assert_eq!(summary(&dir, "viewer")["claws"]["in_true_tube"], 12);
-    let entities = ["/camera/image", "/world/claws/estimates", "/world/claws/snapped", "/world/robot/body", "/score/claw1/error_mm"];
-    let q = Command::new("python3").arg(format!("{REPO}/tests/rrd_entities.py")).arg(entities.join(",")).arg(&saved).output().unwrap();
+    let entities = [
+        "/camera/image",
+        "/world/claws/estimates",
+        "/world/claws/snapped",
+        "/world/robot/body",
+        "/score/claw1/error_mm",
+    ];
+    let q = Command::new("python3")
+        .arg(format!("{REPO}/tests/rrd_entities.py"))
+        .arg(entities.join(","))
+        .arg(&saved)
+        .output()
+        .unwrap();
     assert!(q.status.success(), "{}", String::from_utf8_lossy(&q.stderr));
     let q: Value = serde_json::from_slice(&q.stdout).unwrap();
     for e in entities {
-        assert!(f(&q[e]["frame_rows"]) >= 10.0, "{e} did not reach the viewer: {q}");
+        assert!(
+            f(&q[e]["frame_rows"]) >= 10.0,
+            "{e} did not reach the viewer: {q}"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -684,24 +1159,49 @@ fn viewer_streams_every_stage_live_beside_the_files() {
 /// What a headless Chromium shows of a page: its DOM after load, and a screenshot.
 fn browse(page: &Path, shot: &Path) -> String {
     let url = format!("file://{}", page.canonicalize().unwrap().display());
-    let base = ["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars"];
-    let dom = Command::new("chromium").args(base).args(["--dump-dom", &url]).output().expect("chromium (apt install chromium)");
-    assert!(dom.status.success(), "chromium --dump-dom: {}", String::from_utf8_lossy(&dom.stderr));
+    let base = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+    ];
+    let dom = Command::new("chromium")
+        .args(base)
+        .args(["--dump-dom", &url])
+        .output()
+        .expect("chromium (apt install chromium)");
+    assert!(
+        dom.status.success(),
+        "chromium --dump-dom: {}",
+        String::from_utf8_lossy(&dom.stderr)
+    );
     let screenshot = Command::new("chromium")
         .args(base)
-        .args(["--window-size=1400,2400", &format!("--screenshot={}", shot.display()), &url])
+        .args([
+            "--window-size=1400,2400",
+            &format!("--screenshot={}", shot.display()),
+            &url,
+        ])
         .output()
         .unwrap();
-    assert!(screenshot.status.success() && shot.is_file(), "chromium --screenshot: {}", String::from_utf8_lossy(&screenshot.stderr));
+    assert!(
+        screenshot.status.success() && shot.is_file(),
+        "chromium --screenshot: {}",
+        String::from_utf8_lossy(&screenshot.stderr)
+    );
     String::from_utf8(dom.stdout).unwrap()
 }
 
 /// Pixels of a screenshot within 12 of `rgb` on every channel.
 fn pixels_of(shot: &Path, rgb: [u8; 3]) -> usize {
     use opencv::prelude::*;
-    let img = opencv::imgcodecs::imread(shot.to_str().unwrap(), opencv::imgcodecs::IMREAD_COLOR).unwrap();
+    let img =
+        opencv::imgcodecs::imread(shot.to_str().unwrap(), opencv::imgcodecs::IMREAD_COLOR).unwrap();
     let bytes = img.data_bytes().unwrap();
-    bytes.chunks_exact(3).filter(|p| (0..3).all(|k| (i32::from(p[2 - k]) - i32::from(rgb[k])).abs() <= 12)).count()
+    bytes
+        .chunks_exact(3)
+        .filter(|p| (0..3).all(|k| (i32::from(p[2 - k]) - i32::from(rgb[k])).abs() <= 12))
+        .count()
 }
 
 /// The session's report (`sgloc run` writes it at the end) as a browser shows it: the maps with
@@ -715,7 +1215,11 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
     let out = run(&config, "report");
     let run_dir = dir.join("recordings/report");
     let index = run_dir.join("report/index.html");
-    assert!(out.stdout.contains("report: ") && index.is_file(), "{}", out.stdout);
+    assert!(
+        out.stdout.contains("report: ") && index.is_file(),
+        "{}",
+        out.stdout
+    );
     let records = positions(&run_dir);
     assert_eq!(records.len(), 3);
 
@@ -725,17 +1229,33 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
     assert_eq!(cycles.lines().count(), 1 + records.len(), "{cycles}");
     let guides = std::fs::read_to_string(report.join("guide_tubes.csv")).unwrap();
     let mut lines = guides.lines();
-    assert_eq!(lines.next(), Some("row,column,cycle,guide,time_utc,flags,tube,status"));
+    assert_eq!(
+        lines.next(),
+        Some("row,column,cycle,guide,time_utc,flags,tube,status")
+    );
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     assert_eq!(rows.len(), 2 * records.len(), "{guides}");
     for (r, _) in &records {
         let g = r.guide_tubes.expect("guides known at every cycle");
         for (k, tube) in g.iter().enumerate() {
-            let row = rows.iter().find(|f| f[2] == r.cycle.to_string() && f[3] == (k + 1).to_string()).unwrap();
-            assert_eq!((row[0].parse::<i32>().unwrap(), row[1].parse::<i32>().unwrap()), (tube[0], tube[1]));
+            let row = rows
+                .iter()
+                .find(|f| f[2] == r.cycle.to_string() && f[3] == (k + 1).to_string())
+                .unwrap();
+            assert_eq!(
+                (
+                    row[0].parse::<i32>().unwrap(),
+                    row[1].parse::<i32>().unwrap()
+                ),
+                (tube[0], tube[1])
+            );
             assert_eq!(row[5].contains("corrected"), r.cycle == 2, "{row:?}");
             // The plant's name (the default site keeps the sheet's numbers) and what it is.
-            assert_eq!((row[6], row[7]), (format!("R{}C{}", tube[0], tube[1]).as_str(), "in_service"), "{row:?}");
+            assert_eq!(
+                (row[6], row[7]),
+                (format!("R{}C{}", tube[0], tube[1]).as_str(), "in_service"),
+                "{row:?}"
+            );
         }
     }
 
@@ -743,12 +1263,40 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
     let shot = dir.join("report.png");
     let dom = browse(&index, &shot);
     assert!(dom.contains("<span id=\"run\">report</span>"), "{dom}");
-    assert_eq!(dom.matches("<tr data-cycle=").count(), records.len(), "a table row per cycle");
-    let flagged = dom.split("<tr data-cycle=\"2\">").nth(1).and_then(|r| r.split("</tr>").next()).expect("cycle 2's row");
-    assert!(flagged.contains("class=\"flag\"") && flagged.contains("corrected") && flagged.contains("needs_review"), "{flagged}");
-    for (key, value) in [("cycles", "3"), ("corrected", "1"), ("needs_review", "1"), ("doubt", "3"), ("faced", "6")] {
-        assert!(dom.contains(&format!("<tr data-key=\"{key}\"><th>")), "{key}");
-        let row = dom.split(&format!("<tr data-key=\"{key}\">")).nth(1).unwrap().split("</tr>").next().unwrap();
+    assert_eq!(
+        dom.matches("<tr data-cycle=").count(),
+        records.len(),
+        "a table row per cycle"
+    );
+    let flagged = dom
+        .split("<tr data-cycle=\"2\">")
+        .nth(1)
+        .and_then(|r| r.split("</tr>").next())
+        .expect("cycle 2's row");
+    assert!(
+        flagged.contains("class=\"flag\"")
+            && flagged.contains("corrected")
+            && flagged.contains("needs_review"),
+        "{flagged}"
+    );
+    for (key, value) in [
+        ("cycles", "3"),
+        ("corrected", "1"),
+        ("needs_review", "1"),
+        ("doubt", "3"),
+        ("faced", "6"),
+    ] {
+        assert!(
+            dom.contains(&format!("<tr data-key=\"{key}\"><th>")),
+            "{key}"
+        );
+        let row = dom
+            .split(&format!("<tr data-key=\"{key}\">"))
+            .nth(1)
+            .unwrap()
+            .split("</tr>")
+            .next()
+            .unwrap();
         assert!(row.ends_with(&format!("<td>{value}</td>")), "{key}: {row}");
     }
     assert!(dom.contains("<tr data-key=\"in_true_tube\"><th>claws in their true tube / estimated</th><td>12 / 12</td>"), "{dom}");
@@ -757,37 +1305,77 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
     let faced = pixels_of(&shot, Category::Faced.rgb());
     let doubt = pixels_of(&shot, Category::Doubt.rgb());
     let visited = pixels_of(&shot, Category::Visited.rgb());
-    assert!(faced > 2000 && doubt > 1500 && visited > 2000, "faced {faced}, doubt {doubt}, visited {visited} pixels");
+    assert!(
+        faced > 2000 && doubt > 1500 && visited > 2000,
+        "faced {faced}, doubt {doubt}, visited {visited} pixels"
+    );
 
     // The viewer layout: one blueprint in the run's files, the views of the table.
     let files = sgloc_runtime::recording::run_recordings(&run_dir).unwrap();
-    let read = Command::new("python3").arg(format!("{REPO}/tests/rrd_blueprint.py")).args(&files).output().unwrap();
-    assert!(read.status.success(), "rrd_blueprint.py: {}", String::from_utf8_lossy(&read.stderr));
+    let read = Command::new("python3")
+        .arg(format!("{REPO}/tests/rrd_blueprint.py"))
+        .args(&files)
+        .output()
+        .unwrap();
+    assert!(
+        read.status.success(),
+        "rrd_blueprint.py: {}",
+        String::from_utf8_lossy(&read.stderr)
+    );
     let layouts: Value = serde_json::from_slice(&read.stdout).unwrap();
     let layouts = layouts["blueprints"].as_array().unwrap();
     assert_eq!(layouts.len(), 1, "one layout per run: {layouts:?}");
     let layout = &layouts[0];
-    assert_eq!(layout["application_id"], "sgloc", "the stages' application id (run.application_id)");
+    assert_eq!(
+        layout["application_id"], "sgloc",
+        "the stages' application id (run.application_id)"
+    );
     assert_eq!(layout["auto_views"], false);
     let views = layout["views"].as_array().unwrap();
     assert_eq!(views.len(), sgloc_runtime::layout::VIEWS.len());
     for spec in sgloc_runtime::layout::VIEWS {
-        let v = views.iter().find(|v| v["name"] == spec.name).unwrap_or_else(|| panic!("no view {}: {views:?}", spec.name));
-        assert_eq!((v["class"].as_str().unwrap(), v["origin"].as_str().unwrap()), (spec.kind.class(), spec.origin), "{}", spec.name);
-        assert_eq!(v["contents"], serde_json::json!(spec.contents), "{}", spec.name);
+        let v = views
+            .iter()
+            .find(|v| v["name"] == spec.name)
+            .unwrap_or_else(|| panic!("no view {}: {views:?}", spec.name));
+        assert_eq!(
+            (v["class"].as_str().unwrap(), v["origin"].as_str().unwrap()),
+            (spec.kind.class(), spec.origin),
+            "{}",
+            spec.name
+        );
+        assert_eq!(
+            v["contents"],
+            serde_json::json!(spec.contents),
+            "{}",
+            spec.name
+        );
     }
     // Every view hangs under the root container.
     let containers = layout["containers"].as_array().unwrap();
     let mut reached = vec![format!("/container/{}", layout["root"].as_str().unwrap())];
     let mut i = 0;
     while i < reached.len() {
-        if let Some(c) = containers.iter().find(|c| format!("/container/{}", c["id"].as_str().unwrap()) == reached[i]) {
-            reached.extend(c["children"].as_array().unwrap().iter().map(|x| x.as_str().unwrap().to_owned()));
+        if let Some(c) = containers
+            .iter()
+            .find(|c| format!("/container/{}", c["id"].as_str().unwrap()) == reached[i])
+        {
+            reached.extend(
+                c["children"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_str().unwrap().to_owned()),
+            );
         }
         i += 1;
     }
     for v in views {
-        assert!(reached.contains(&format!("/view/{}", v["id"].as_str().unwrap())), "{} is not in the layout", v["name"]);
+        assert!(
+            reached.contains(&format!("/view/{}", v["id"].as_str().unwrap())),
+            "{} is not in the layout",
+            v["name"]
+        );
     }
     // And what the views show is in the recordings: the map, the camera, the plots.
     let entities = [
@@ -812,13 +1400,31 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
         "/camera/image/sheet/openings",
         "/extrinsics/sheet_shift_px",
     ];
-    let read = Command::new("python3").arg(format!("{REPO}/tests/rrd_entities.py")).arg(entities.join(",")).args(&files).output().unwrap();
-    assert!(read.status.success(), "rrd_entities.py: {}", String::from_utf8_lossy(&read.stderr));
+    let read = Command::new("python3")
+        .arg(format!("{REPO}/tests/rrd_entities.py"))
+        .arg(entities.join(","))
+        .args(&files)
+        .output()
+        .unwrap();
+    assert!(
+        read.status.success(),
+        "rrd_entities.py: {}",
+        String::from_utf8_lossy(&read.stderr)
+    );
     let q: Value = serde_json::from_slice(&read.stdout).unwrap();
     for e in entities {
-        assert!(!q[e]["columns"].as_array().unwrap().is_empty(), "{e} is not recorded: {}", q[e]);
+        assert!(
+            !q[e]["columns"].as_array().unwrap().is_empty(),
+            "{e} is not recorded: {}",
+            q[e]
+        );
     }
-    assert_eq!(q["/map/tubes/doubt"]["frame_rows"].as_u64(), Some(3), "logged at each cycle: {}", q["/map/tubes/doubt"]);
+    assert_eq!(
+        q["/map/tubes/doubt"]["frame_rows"].as_u64(),
+        Some(3),
+        "logged at each cycle: {}",
+        q["/map/tubes/doubt"]
+    );
     // The robot on the map and the snapped tubes in the image: at every frame with a pose.
     for e in ["/map/robot/claws", "/camera/image/snapped_tubes"] {
         assert!(q[e]["frame_rows"].as_u64().unwrap() >= 15, "{e}: {}", q[e]);
@@ -828,8 +1434,19 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
 
 /// `sgloc run --check --config CONFIG`: whether the pipeline file is refused, and the words.
 fn check(config: &Path) -> (bool, String) {
-    let out = Command::new(exe("sgloc")).args(["run", "--check", "--config"]).arg(config).output().unwrap();
-    (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+    let out = Command::new(exe("sgloc"))
+        .args(["run", "--check", "--config"])
+        .arg(config)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ),
+    )
 }
 
 /// Another steam generator: a square-pitch sheet (24.89 mm) with its own robot (16 columns by
@@ -849,15 +1466,26 @@ fn a_square_sheet_runs_with_its_robot_and_every_tube_is_written_as_the_plant_num
     let names = config.site.names(&sheet).unwrap();
     let overlay = |name: &str, extra: &str| {
         let path = dir.join(format!("{name}.toml"));
-        let text = format!("base = \"{}\"\n{extra}\n[run]\nrecordings_dir = \"{}\"\n", square.display(), dir.join("recordings").display());
+        let text = format!(
+            "base = \"{}\"\n{extra}\n[run]\nrecordings_dir = \"{}\"\n",
+            square.display(),
+            dir.join("recordings").display()
+        );
         std::fs::write(&path, text).unwrap();
         path
     };
     let run_id = format!("square-{}", std::process::id());
-    let out = finish(start(&overlay("plays", ""), &run_id), Duration::from_secs(900));
+    let out = finish(
+        start(&overlay("plays", ""), &run_id),
+        Duration::from_secs(900),
+    );
     let s = summary(&dir, &run_id);
     assert_eq!(s["claws"]["estimates"], 32, "{}", s["claws"]);
-    assert_eq!(s["claws"]["in_true_tube"], 32, "{}\n{}", s["claws"], out.stderr);
+    assert_eq!(
+        s["claws"]["in_true_tube"], 32,
+        "{}\n{}",
+        s["claws"], out.stderr
+    );
     let run = dir.join("recordings").join(&run_id);
     let mut witnessed = 0;
     for (p, t) in positions(&run) {
@@ -867,53 +1495,124 @@ fn a_square_sheet_runs_with_its_robot_and_every_tube_is_written_as_the_plant_num
             let tube = c.tube.expect("placed");
             assert_eq!(Some(tube), truth.tube);
             let label = c.label.as_deref().expect("a placed claw's tube is named");
-            assert_eq!(label, names.label(sgloc_geometry::TubeId { row: tube[0], col: tube[1] }));
+            assert_eq!(
+                label,
+                names.label(sgloc_geometry::TubeId {
+                    row: tube[0],
+                    col: tube[1]
+                })
+            );
             let (front, leg) = label.split_once(' ').expect("`R{row}C{col} {leg}`");
-            assert!(front.starts_with('R') && front.contains('C') && leg == "HL", "{label}");
+            assert!(
+                front.starts_with('R') && front.contains('C') && leg == "HL",
+                "{label}"
+            );
         }
-        assert_eq!(p.guide_status.clone(), Some(["in_service".to_owned(), "in_service".to_owned()]), "{p:?}");
+        assert_eq!(
+            p.guide_status.clone(),
+            Some(["in_service".to_owned(), "in_service".to_owned()]),
+            "{p:?}"
+        );
     }
     assert!(witnessed >= 4, "the sheet verified {witnessed} of 8 cycles");
     let guides = std::fs::read_to_string(run.join("report/guide_tubes.csv")).unwrap();
-    assert!(guides.starts_with("row,column,cycle,guide,time_utc,flags,tube,status\n"), "{guides}");
-    assert!(guides.lines().skip(1).all(|l| l.ends_with(" HL,in_service")), "{guides}");
+    assert!(
+        guides.starts_with("row,column,cycle,guide,time_utc,flags,tube,status\n"),
+        "{guides}"
+    );
+    assert!(
+        guides
+            .lines()
+            .skip(1)
+            .all(|l| l.ends_with(" HL,in_service")),
+        "{guides}"
+    );
     let table = std::fs::read_to_string(run.join("summary.txt")).unwrap();
     assert!(table.contains(" HL 0."), "{table}");
 
     // The pattern one row off, in the plant's numbering: refused, in the plant's words.
-    let install: Vec<sgloc_geometry::TubeId> =
-        [[33, 56], [33, 40], [28, 40], [28, 56]].iter().map(|t| sgloc_geometry::TubeId { row: t[0], col: t[1] }).collect();
-    let off: Vec<String> = install.iter().map(|t| names.label(sgloc_geometry::TubeId { row: t.row + 1, col: t.col })).collect();
+    let install: Vec<sgloc_geometry::TubeId> = [[33, 56], [33, 40], [28, 40], [28, 56]]
+        .iter()
+        .map(|t| sgloc_geometry::TubeId {
+            row: t[0],
+            col: t[1],
+        })
+        .collect();
+    let off: Vec<String> = install
+        .iter()
+        .map(|t| {
+            names.label(sgloc_geometry::TubeId {
+                row: t.row + 1,
+                col: t.col,
+            })
+        })
+        .collect();
     let entry = format!(
         "remove = [\"stages.extrinsics.params.install.scenario\"]\n[stages.extrinsics.params]\nsheet_wait_ms = 60000.0\n[stages.extrinsics.params.install]\ntubes = [{}]\n",
         off.iter().map(|t| format!("\"{t}\"")).collect::<Vec<_>>().join(", ")
     );
     let run_id = format!("square-off-{}", std::process::id());
-    let out = finish(start(&overlay("off", &entry), &run_id), Duration::from_secs(900));
+    let out = finish(
+        start(&overlay("off", &entry), &run_id),
+        Duration::from_secs(900),
+    );
     let s = summary(&dir, &run_id);
-    assert_eq!(s["claws"]["estimates"], 0, "a claw placed from a refused entry: {}", s["claws"]);
+    assert_eq!(
+        s["claws"]["estimates"], 0,
+        "a claw placed from a refused entry: {}",
+        s["claws"]
+    );
     for (claw, (t, typed)) in install.iter().zip(&off).enumerate() {
-        let named = format!("claw {} entered {typed}, the sheet sees it in {}", claw + 1, names.label(*t));
-        assert!(out.stderr.contains(&named), "`{named}` not in {}", out.stderr);
+        let named = format!(
+            "claw {} entered {typed}, the sheet sees it in {}",
+            claw + 1,
+            names.label(*t)
+        );
+        assert!(
+            out.stderr.contains(&named),
+            "`{named}` not in {}",
+            out.stderr
+        );
     }
 
     // The sheet's own numbers where the plant numbers its tubes otherwise: not guessed at.
     let numbers = "remove = [\"stages.extrinsics.params.install.scenario\"]\n[stages.extrinsics.params.install]\ntubes = [[33, 56], [33, 40], [28, 40], [28, 56]]\n";
     let (ok, words) = check(&overlay("numbers", numbers));
-    assert!(!ok && words.contains("install.tubes[0]") && words.contains("R{row}C{col} {leg}"), "{words}");
+    assert!(
+        !ok && words.contains("install.tubes[0]") && words.contains("R{row}C{col} {leg}"),
+        "{words}"
+    );
 
     // A tube map whose line puts a tube in another's cell.
     let mut csv = String::from("row,col,x_mm,y_mm,status\n");
     let lattice = sheet.lattice().unwrap();
     for t in lattice.tubes() {
-        csv += &format!("{},{},{:.3},{:.3},ok\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+        csv += &format!(
+            "{},{},{:.3},{:.3},ok\n",
+            t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y
+        );
     }
     let lines: Vec<&str> = csv.lines().collect();
-    let (a, b): (Vec<&str>, Vec<&str>) = (lines[40].split(',').collect(), lines[41].split(',').collect());
-    let bad = csv.replacen(lines[41], &format!("{},{},{},{},ok", b[0], b[1], a[2], a[3]), 1);
+    let (a, b): (Vec<&str>, Vec<&str>) = (
+        lines[40].split(',').collect(),
+        lines[41].split(',').collect(),
+    );
+    let bad = csv.replacen(
+        lines[41],
+        &format!("{},{},{},{},ok", b[0], b[1], a[2], a[3]),
+        1,
+    );
     std::fs::write(dir.join("tubes.csv"), bad).unwrap();
-    let map = format!("[site.sheet]\nmap = \"{}\"\n", dir.join("tubes.csv").display());
+    let map = format!(
+        "[site.sheet]\nmap = \"{}\"\n",
+        dir.join("tubes.csv").display()
+    );
     let (ok, words) = check(&overlay("map", &map));
-    assert!(!ok && words.contains("tubes.csv") && words.contains("line 42") && words.contains("two tubes in one cell"), "{words}");
+    assert!(
+        !ok && words.contains("tubes.csv")
+            && words.contains("line 42")
+            && words.contains("two tubes in one cell"),
+        "{words}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

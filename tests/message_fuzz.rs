@@ -18,11 +18,13 @@ use common::{env_u64, exe, scratch, Rng};
 
 use iceoryx2::prelude::ZeroCopySend;
 use sgloc_msgs::{
-    CameraExtrinsics, ClawEstimates, ClawObservation, FrameHeader, GaitEvent, GroundTruth, InstallEntry,
-    MarkerDetection, MarkerDetections, Message, PixelFormat, RobotPose, SheetRegistration, SheetState, SnappedClaw, SnappedClaws, MAX_CLAWS,
-    MAX_MARKERS,
+    CameraExtrinsics, ClawEstimates, ClawObservation, FrameHeader, GaitEvent, GroundTruth,
+    InstallEntry, MarkerDetection, MarkerDetections, Message, PixelFormat, RobotPose,
+    SheetRegistration, SheetState, SnappedClaw, SnappedClaws, MAX_CLAWS, MAX_MARKERS,
 };
-use sgloc_runtime::ports::{create_node, run_config, FrameOutput, InputPort, MessageInput, MessageOutput, OutputPort};
+use sgloc_runtime::ports::{
+    create_node, run_config, FrameOutput, InputPort, MessageInput, MessageOutput, OutputPort,
+};
 use sgloc_runtime::PipelineConfig;
 use sgloc_sim::plan::Session;
 use sgloc_sim::Simulator;
@@ -30,7 +32,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-const SESSION: &str = "name = \"message-fuzz\"\n[gait]\nsettled_frames = 3\n[[path]]\ncols = 4\ncycles = 2\n";
+const SESSION: &str =
+    "name = \"message-fuzz\"\n[gait]\nsettled_frames = 3\n[[path]]\ncols = 4\ncycles = 2\n";
 const WIDTH: u32 = 640;
 const HEIGHT: u32 = 480;
 
@@ -107,7 +110,9 @@ impl<M: Message + Copy> FuzzOutput for Typed<M> {
         &self.output
     }
     fn send(&self, rng: &mut Rng, index: usize, sequence: u64, damaged: bool) -> bool {
-        let Some(messages) = self.session.get(index % self.session.len().max(1)) else { return false };
+        let Some(messages) = self.session.get(index % self.session.len().max(1)) else {
+            return false;
+        };
         let mut sent = false;
         for m in messages {
             let mut value = with_sequence(m, sequence);
@@ -158,9 +163,17 @@ fn sound(scenario: &Path) -> Sound {
         let t = sim.truth(index).unwrap();
         let (seq, time) = (index as u64, 1_000_000 + index as u64 * 33_000_000);
         s.truth.push(t.to_message(seq, time));
-        let mut d = MarkerDetections { sequence: seq, capture_time_ns: time, ..Default::default() };
+        let mut d = MarkerDetections {
+            sequence: seq,
+            capture_time_ns: time,
+            ..Default::default()
+        };
         for m in t.markers.iter().filter(|m| m.visible).take(MAX_MARKERS) {
-            d.markers[d.marker_count as usize] = MarkerDetection { marker_id: m.id, reserved: 0, corners_px: m.corners_px };
+            d.markers[d.marker_count as usize] = MarkerDetection {
+                marker_id: m.id,
+                reserved: 0,
+                corners_px: m.corners_px,
+            };
             d.marker_count += 1;
         }
         s.detections.push(d);
@@ -184,11 +197,26 @@ fn sound(scenario: &Path) -> Sound {
         j.gait_events_published = published;
         s.joints.push(j);
         s.gait.push(events);
-        let mut e = ClawEstimates { sequence: seq, capture_time_ns: time, cycle: t.cycle, ..Default::default() };
-        let mut sn = SnappedClaws { sequence: seq, capture_time_ns: time, cycle: t.cycle, ..Default::default() };
+        let mut e = ClawEstimates {
+            sequence: seq,
+            capture_time_ns: time,
+            cycle: t.cycle,
+            ..Default::default()
+        };
+        let mut sn = SnappedClaws {
+            sequence: seq,
+            capture_time_ns: time,
+            cycle: t.cycle,
+            ..Default::default()
+        };
         for c in t.claws.iter().take(MAX_CLAWS) {
             let k = e.claw_count as usize;
-            e.claws[k] = ClawObservation { claw: c.claw, marker_id: c.marker_id, position_mm: [c.x_mm, c.y_mm], ..Default::default() };
+            e.claws[k] = ClawObservation {
+                claw: c.claw,
+                marker_id: c.marker_id,
+                position_mm: [c.x_mm, c.y_mm],
+                ..Default::default()
+            };
             e.claw_count += 1;
             sn.claws[k] = SnappedClaw {
                 claw: c.claw,
@@ -234,16 +262,35 @@ fn pipeline(dir: &Path) -> PathBuf {
     // The controller's clock is the frames' (offset 0), so the readings cover the frames.
     // The sheet stage reads the fuzzed frames through a camera of their size.
     let camera = dir.join("camera-640x480.yml");
-    let model = sgloc_geometry::CameraModel::new(500.0, 500.0, 319.5, 239.5, sgloc_geometry::Distortion::default(), WIDTH, HEIGHT);
+    let model = sgloc_geometry::CameraModel::new(
+        500.0,
+        500.0,
+        319.5,
+        239.5,
+        sgloc_geometry::Distortion::default(),
+        WIDTH,
+        HEIGHT,
+    );
     std::fs::write(&camera, model.to_opencv_yaml(&[])).unwrap();
     let sheet_camera = format!("[stages.sheet.params]\ncamera = \"{}\"", camera.display());
-    common::repo_pipeline(dir, "pipeline.toml", &scenario, &[
-        ("upstream_timeout_ms = 5000 ", "upstream_timeout_ms = 1000 "),
-        ("segment_minutes = 10.0 ", "segment_minutes = 0 "),
-        ("controller = { max_wait_ms = 100.0 }", "controller = { clock_offset_ms = 0.0, max_wait_ms = 100.0 }"),
-        ("[stages.sheet.params]\ncamera = \"", &format!("{sheet_camera}\n# camera = \"")),
-        ("max_rate_hz = 4.0 ", "max_rate_hz = 0.0 "),
-    ])
+    common::repo_pipeline(
+        dir,
+        "pipeline.toml",
+        &scenario,
+        &[
+            ("upstream_timeout_ms = 5000 ", "upstream_timeout_ms = 1000 "),
+            ("segment_minutes = 10.0 ", "segment_minutes = 0 "),
+            (
+                "controller = { max_wait_ms = 100.0 }",
+                "controller = { clock_offset_ms = 0.0, max_wait_ms = 100.0 }",
+            ),
+            (
+                "[stages.sheet.params]\ncamera = \"",
+                &format!("{sheet_camera}\n# camera = \""),
+            ),
+            ("max_rate_hz = 4.0 ", "max_rate_hz = 0.0 "),
+        ],
+    )
 }
 
 struct RemoveRunFiles(String);
@@ -271,7 +318,12 @@ impl Tap {
     }
 }
 
-fn wait_exit(child: &mut Child, limit: Duration, tap: Option<&Tap>, seen: &mut Vec<u64>) -> std::process::ExitStatus {
+fn wait_exit(
+    child: &mut Child,
+    limit: Duration,
+    tap: Option<&Tap>,
+    seen: &mut Vec<u64>,
+) -> std::process::ExitStatus {
     let started = Instant::now();
     loop {
         if let Some(t) = tap {
@@ -307,19 +359,59 @@ fn fuzz_stage(stage: &str) -> u64 {
     let mut inputs: Vec<(String, Publisher)> = Vec::new();
     for (port, topic) in &section.inputs {
         let publisher = match port.as_str() {
-            "frames" => Publisher::Frames(Box::new(FrameOutput::open(&node, topic, (WIDTH * HEIGHT) as usize, config.consumers_of(topic)).unwrap())),
-            "detections" => Publisher::Message(Box::new(Typed { output: MessageOutput::open(&node, topic).unwrap(), session: sound.detections.iter().map(|m| vec![*m]).collect() })),
-            "joint_state" => Publisher::Message(Box::new(Typed { output: MessageOutput::open(&node, topic).unwrap(), session: sound.joints.iter().map(|m| vec![*m]).collect() })),
-            "gait_events" => Publisher::Message(Box::new(Typed { output: MessageOutput::open(&node, topic).unwrap(), session: sound.gait.clone() })),
-            "snapped" => Publisher::Message(Box::new(Typed { output: MessageOutput::open(&node, topic).unwrap(), session: sound.snapped.iter().map(|m| vec![*m]).collect() })),
-            "claw_estimates" => Publisher::Message(Box::new(Typed { output: MessageOutput::open(&node, topic).unwrap(), session: sound.estimates.iter().map(|m| vec![*m]).collect() })),
-            "truth" => Publisher::Message(Box::new(Typed { output: MessageOutput::open(&node, topic).unwrap(), session: sound.truth.iter().map(|m| vec![*m]).collect() })),
-            "robot_pose" => Publisher::Message(Box::new(Typed { output: MessageOutput::open(&node, topic).unwrap(), session: sound.poses.iter().map(|m| vec![*m]).collect() })),
-            "extrinsics" => Publisher::Message(Box::new(Typed { output: MessageOutput::open(&node, topic).unwrap(), session: sound.extrinsics.iter().map(|m| vec![*m]).collect() })),
+            "frames" => Publisher::Frames(Box::new(
+                FrameOutput::open(
+                    &node,
+                    topic,
+                    (WIDTH * HEIGHT) as usize,
+                    config.consumers_of(topic),
+                )
+                .unwrap(),
+            )),
+            "detections" => Publisher::Message(Box::new(Typed {
+                output: MessageOutput::open(&node, topic).unwrap(),
+                session: sound.detections.iter().map(|m| vec![*m]).collect(),
+            })),
+            "joint_state" => Publisher::Message(Box::new(Typed {
+                output: MessageOutput::open(&node, topic).unwrap(),
+                session: sound.joints.iter().map(|m| vec![*m]).collect(),
+            })),
+            "gait_events" => Publisher::Message(Box::new(Typed {
+                output: MessageOutput::open(&node, topic).unwrap(),
+                session: sound.gait.clone(),
+            })),
+            "snapped" => Publisher::Message(Box::new(Typed {
+                output: MessageOutput::open(&node, topic).unwrap(),
+                session: sound.snapped.iter().map(|m| vec![*m]).collect(),
+            })),
+            "claw_estimates" => Publisher::Message(Box::new(Typed {
+                output: MessageOutput::open(&node, topic).unwrap(),
+                session: sound.estimates.iter().map(|m| vec![*m]).collect(),
+            })),
+            "truth" => Publisher::Message(Box::new(Typed {
+                output: MessageOutput::open(&node, topic).unwrap(),
+                session: sound.truth.iter().map(|m| vec![*m]).collect(),
+            })),
+            "robot_pose" => Publisher::Message(Box::new(Typed {
+                output: MessageOutput::open(&node, topic).unwrap(),
+                session: sound.poses.iter().map(|m| vec![*m]).collect(),
+            })),
+            "extrinsics" => Publisher::Message(Box::new(Typed {
+                output: MessageOutput::open(&node, topic).unwrap(),
+                session: sound.extrinsics.iter().map(|m| vec![*m]).collect(),
+            })),
             // An operator's install entry now and then (not per frame).
             "install" => Publisher::Message(Box::new(Typed::<InstallEntry> {
                 output: MessageOutput::open(&node, topic).unwrap(),
-                session: (0..sound.truth.len()).map(|i| if i % 20 == 7 { vec![InstallEntry::default()] } else { vec![] }).collect(),
+                session: (0..sound.truth.len())
+                    .map(|i| {
+                        if i % 20 == 7 {
+                            vec![InstallEntry::default()]
+                        } else {
+                            vec![]
+                        }
+                    })
+                    .collect(),
             })),
             // The sheet's registration of a few frames, at the truth's camera.
             "sheet" => Publisher::Message(Box::new(Typed::<SheetRegistration> {
@@ -337,7 +429,11 @@ fn fuzz_stage(stage: &str) -> u64 {
                             camera_tvec_mm: t.camera_tvec_mm,
                             ..Default::default()
                         };
-                        if i % 5 == 0 { vec![r] } else { vec![] }
+                        if i % 5 == 0 {
+                            vec![r]
+                        } else {
+                            vec![]
+                        }
                     })
                     .collect(),
             })),
@@ -348,16 +444,33 @@ fn fuzz_stage(stage: &str) -> u64 {
     // The stage's per-frame output, read back as any robot process would.
     let topic = |port: &str| section.outputs[port].clone();
     let tap: Option<Tap> = match stage {
-        "detect" => Some(Tap(Box::new(MessageInput::<MarkerDetections>::open(&node, "tap", &topic("detections")).unwrap()))),
-        "extrinsics" => Some(Tap(Box::new(MessageInput::<ClawEstimates>::open(&node, "tap", &topic("claw_estimates")).unwrap()))),
-        "snap" => Some(Tap(Box::new(MessageInput::<SnappedClaws>::open(&node, "tap", &topic("snapped")).unwrap()))),
-        "fuse" => Some(Tap(Box::new(MessageInput::<RobotPose>::open(&node, "tap", &topic("robot_pose")).unwrap()))),
-        "sheet" => Some(Tap(Box::new(MessageInput::<SheetRegistration>::open(&node, "tap", &topic("sheet")).unwrap()))),
+        "detect" => Some(Tap(Box::new(
+            MessageInput::<MarkerDetections>::open(&node, "tap", &topic("detections")).unwrap(),
+        ))),
+        "extrinsics" => Some(Tap(Box::new(
+            MessageInput::<ClawEstimates>::open(&node, "tap", &topic("claw_estimates")).unwrap(),
+        ))),
+        "snap" => Some(Tap(Box::new(
+            MessageInput::<SnappedClaws>::open(&node, "tap", &topic("snapped")).unwrap(),
+        ))),
+        "fuse" => Some(Tap(Box::new(
+            MessageInput::<RobotPose>::open(&node, "tap", &topic("robot_pose")).unwrap(),
+        ))),
+        "sheet" => Some(Tap(Box::new(
+            MessageInput::<SheetRegistration>::open(&node, "tap", &topic("sheet")).unwrap(),
+        ))),
         _ => None,
     };
 
     let mut child = Command::new(exe(&section.exe))
-        .args(["--config", config_path.to_str().unwrap(), "--stage", stage, "--run-id", &run_id])
+        .args([
+            "--config",
+            config_path.to_str().unwrap(),
+            "--stage",
+            stage,
+            "--run-id",
+            &run_id,
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -370,8 +483,14 @@ fn fuzz_stage(stage: &str) -> u64 {
         Publisher::Message(m) => m.port().subscriber_count() > 0,
     };
     while !inputs.iter().all(|(_, p)| connected(p)) {
-        assert!(started.elapsed() < Duration::from_secs(30), "`{stage}` never subscribed to all its inputs");
-        assert!(child.try_wait().unwrap().is_none(), "`{stage}` ended before it subscribed");
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "`{stage}` never subscribed to all its inputs"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "`{stage}` ended before it subscribed"
+        );
         std::thread::sleep(Duration::from_millis(10));
     }
 
@@ -434,14 +553,19 @@ fn fuzz_stage(stage: &str) -> u64 {
                         send_frame(f, &mut rng, sequence, damaged);
                         sent += 1;
                     }
-                    Publisher::Message(m) => sent += u64::from(m.send(&mut rng, index, sequence, damaged)),
+                    Publisher::Message(m) => {
+                        sent += u64::from(m.send(&mut rng, index, sequence, damaged))
+                    }
                 }
             }
         }
         // Paced so the stage's 64-sample buffers take it all (an overflow would only drop).
         std::thread::sleep(Duration::from_millis(3));
         if let Some(status) = child.try_wait().unwrap() {
-            panic!("`{stage}` ended mid-fuzz ({status}) after {sent} messages:\n{}", stderr.join().unwrap());
+            panic!(
+                "`{stage}` ended mid-fuzz ({status}) after {sent} messages:\n{}",
+                stderr.join().unwrap()
+            );
         }
     }
     // Then sound frames past everything sent, on every input, and the end of the stream.
@@ -470,11 +594,23 @@ fn fuzz_stage(stage: &str) -> u64 {
     let mut seen = Vec::new();
     let status = wait_exit(&mut child, Duration::from_secs(60), tap.as_ref(), &mut seen);
     let stderr = stderr.join().unwrap();
-    let what = format!("`{stage}` fuzzed with {sent} messages (seed {})", env_u64("SGLOC_FUZZ_SEED", 2026));
-    assert!(!stderr.contains("panicked"), "{what}: it panicked:\n{stderr}");
-    assert!(status.success(), "{what}: it ended with {status}:\n{stderr}");
+    let what = format!(
+        "`{stage}` fuzzed with {sent} messages (seed {})",
+        env_u64("SGLOC_FUZZ_SEED", 2026)
+    );
+    assert!(
+        !stderr.contains("panicked"),
+        "{what}: it panicked:\n{stderr}"
+    );
+    assert!(
+        status.success(),
+        "{what}: it ended with {status}:\n{stderr}"
+    );
     let skipped = stderr.lines().filter(|l| l.contains("skip")).count();
-    eprintln!("{what}: ended cleanly, {skipped} log lines of skipped input; outputs at {} sequences", seen.len());
+    eprintln!(
+        "{what}: ended cleanly, {skipped} log lines of skipped input; outputs at {} sequences",
+        seen.len()
+    );
     // What it sent for the sound frames after the damage.
     let after: Vec<u64> = seen.iter().copied().filter(|s| *s >= sound_from).collect();
     match stage {
@@ -534,7 +670,11 @@ struct ShortSnappedClaws {
     claw_count: u32,
 }
 
-sgloc_msgs::impl_message!(ShortSnappedClaws, "snapped_claws", sgloc_msgs::PER_FRAME_QOS);
+sgloc_msgs::impl_message!(
+    ShortSnappedClaws,
+    "snapped_claws",
+    sgloc_msgs::PER_FRAME_QOS
+);
 
 #[test]
 fn a_message_of_another_layout_cannot_connect() {
@@ -543,8 +683,16 @@ fn a_message_of_another_layout_cannot_connect() {
     let node = create_node("test-layout", &run_config(&run_id).unwrap()).unwrap();
     let _reader = MessageInput::<SnappedClaws>::open(&node, "snapped", "fuzz/snapped").unwrap();
     let wrong = MessageOutput::<ShortSnappedClaws>::open(&node, "fuzz/snapped");
-    let why = format!("{:?}", wrong.err().expect("a payload of another size was let onto the topic"));
-    assert!(why.contains("fuzz/snapped"), "the refusal names the topic: {why}");
+    let why = format!(
+        "{:?}",
+        wrong
+            .err()
+            .expect("a payload of another size was let onto the topic")
+    );
+    assert!(
+        why.contains("fuzz/snapped"),
+        "the refusal names the topic: {why}"
+    );
     // The right layout still connects.
     MessageOutput::<SnappedClaws>::open(&node, "fuzz/snapped").unwrap();
 }

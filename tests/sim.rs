@@ -6,7 +6,7 @@
 //! the first run on a machine renders them.
 
 mod common;
-use common::{REPO, exe, scratch, stage_pid};
+use common::{exe, scratch, stage_pid, REPO};
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -14,21 +14,37 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn sim(scenario: &Path, out: &Path) -> String {
-    let output = Command::new(exe("sgloc")).args(["sim", "--scenario"]).arg(scenario).arg("--out").arg(out).output().unwrap();
+    let output = Command::new(exe("sgloc"))
+        .args(["sim", "--scenario"])
+        .arg(scenario)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "sgloc sim failed: {stderr}");
     String::from_utf8_lossy(&output.stdout).into_owned()
 }
 
 fn truth(dir: &Path) -> Vec<Value> {
-    std::fs::read_to_string(dir.join("truth.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    std::fs::read_to_string(dir.join("truth.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
 }
 
 fn dir_bytes(dir: &Path) -> u64 {
     std::fs::read_dir(dir)
         .unwrap()
         .flatten()
-        .map(|e| if e.path().is_dir() { dir_bytes(&e.path()) } else { e.metadata().unwrap().len() })
+        .map(|e| {
+            if e.path().is_dir() {
+                dir_bytes(&e.path())
+            } else {
+                e.metadata().unwrap().len()
+            }
+        })
         .sum()
 }
 
@@ -38,29 +54,49 @@ fn dir_bytes(dir: &Path) -> u64 {
 fn default_session_is_the_papers_experiment() {
     let dir = scratch("it", "paper-dataset");
     let started = Instant::now();
-    let stdout = sim(&Path::new(REPO).join("scenarios/paper.toml"), &dir.join("ds"));
-    eprintln!("sgloc sim (default scenario): {:.1} s: {stdout}", started.elapsed().as_secs_f64());
+    let stdout = sim(
+        &Path::new(REPO).join("scenarios/paper.toml"),
+        &dir.join("ds"),
+    );
+    eprintln!(
+        "sgloc sim (default scenario): {:.1} s: {stdout}",
+        started.elapsed().as_secs_f64()
+    );
     let ds = dir.join("ds");
     let records = truth(&ds);
     let frames = std::fs::read_dir(ds.join("frames")).unwrap().count();
     assert_eq!(records.len(), frames);
     // Positions: the install and every completed cycle.
-    let mut positions: Vec<u64> =
-        records.iter().filter(|r| r["phase"] == "settled" || r["phase"] == "install").map(|r| r["cycle"].as_u64().unwrap()).collect();
+    let mut positions: Vec<u64> = records
+        .iter()
+        .filter(|r| r["phase"] == "settled" || r["phase"] == "install")
+        .map(|r| r["cycle"].as_u64().unwrap())
+        .collect();
     positions.dedup();
     assert_eq!(positions, (0..=40).collect::<Vec<_>>());
     let events = std::fs::read_to_string(ds.join("events.jsonl")).unwrap();
-    assert_eq!(events.lines().filter(|l| l.contains("\"cycle_complete\"")).count(), 40);
+    assert_eq!(
+        events
+            .lines()
+            .filter(|l| l.contains("\"cycle_complete\""))
+            .count(),
+        40
+    );
 
     // Table 1 (tests/data/table1_claw_positions.csv): every true claw position is an anchored
     // claw's true position in the session (to the drilling tolerance and the table's rounding).
-    let table = std::fs::read_to_string(format!("{REPO}/tests/data/table1_claw_positions.csv")).unwrap();
+    let table =
+        std::fs::read_to_string(format!("{REPO}/tests/data/table1_claw_positions.csv")).unwrap();
     let rows: Vec<(u64, f64, f64)> = table
         .lines()
         .filter(|l| !l.starts_with('#') && !l.starts_with("figure"))
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            (f[1].parse().unwrap(), f[4].parse().unwrap(), f[5].parse().unwrap())
+            (
+                f[1].parse().unwrap(),
+                f[4].parse().unwrap(),
+                f[5].parse().unwrap(),
+            )
         })
         .collect();
     assert_eq!(rows.len(), 16);
@@ -69,26 +105,42 @@ fn default_session_is_the_papers_experiment() {
             r["claws"].as_array().unwrap().iter().any(|c| {
                 c["claw"].as_u64() == Some(claw)
                     && c["anchored"] == true
-                    && (c["x_mm"].as_f64().unwrap() - x).hypot(c["y_mm"].as_f64().unwrap() - y) < 0.2
+                    && (c["x_mm"].as_f64().unwrap() - x).hypot(c["y_mm"].as_f64().unwrap() - y)
+                        < 0.2
             })
         });
-        assert!(near, "Table 1: claw {claw} at ({x}, {y}) is not a true claw position of the session");
+        assert!(
+            near,
+            "Table 1: claw {claw} at ({x}, {y}) is not a true claw position of the session"
+        );
     }
     // Every marker of every frame is visible in the paper's experiment (no faults).
-    assert!(records.iter().all(|r| r["markers"].as_array().unwrap().iter().all(|m| m["visible"] == true)));
+    assert!(records.iter().all(|r| r["markers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|m| m["visible"] == true)));
     let bytes = dir_bytes(&ds);
     eprintln!("dataset: {frames} frames, {:.0} MB", bytes as f64 / 1e6);
     assert!(bytes < 1_000_000_000, "{bytes} bytes");
-    assert_eq!(std::fs::read_dir(ds.join("calibration")).unwrap().count(), 15);
+    assert_eq!(
+        std::fs::read_dir(ds.join("calibration")).unwrap().count(),
+        15
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn yaml_matrix(text: &str, key: &str) -> Vec<f64> {
-    let start = text.find(&format!("{key}:")).unwrap_or_else(|| panic!("{key} missing"));
+    let start = text
+        .find(&format!("{key}:"))
+        .unwrap_or_else(|| panic!("{key} missing"));
     let data = &text[start..];
     let open = data.find('[').unwrap();
     let close = data.find(']').unwrap();
-    data[open + 1..close].split(',').map(|v| v.trim().parse().unwrap()).collect()
+    data[open + 1..close]
+        .split(',')
+        .map(|v| v.trim().parse().unwrap())
+        .collect()
 }
 
 /// `sgloc calibrate-intrinsics` on the rendered chessboard views recovers the true camera.
@@ -99,22 +151,41 @@ fn calibration_views_recover_the_true_intrinsics() {
     std::fs::write(&scenario, "name = \"calib-test\"\n[[path]]\ncols = 4\n").unwrap();
     sim(&scenario, &dir.join("ds"));
     let ds = dir.join("ds");
-    let mut views: Vec<PathBuf> = std::fs::read_dir(ds.join("calibration")).unwrap().map(|e| e.unwrap().path()).collect();
+    let mut views: Vec<PathBuf> = std::fs::read_dir(ds.join("calibration"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
     views.sort();
     let out = Command::new(exe("sgloc"))
-        .args(["calibrate-intrinsics", "--chessboard", "9x6", "--square", "25", "-o"])
+        .args([
+            "calibrate-intrinsics",
+            "--chessboard",
+            "9x6",
+            "--square",
+            "25",
+            "-o",
+        ])
         .arg(dir.join("camera.yml"))
         .args(&views)
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // The sector-based search finds the board in every view (the sample's search alone missed
     // a strongly foreshortened one).
-    let rejected = String::from_utf8_lossy(&out.stderr).matches("rejected").count();
+    let rejected = String::from_utf8_lossy(&out.stderr)
+        .matches("rejected")
+        .count();
     assert_eq!(rejected, 0, "{}", String::from_utf8_lossy(&out.stderr));
     let value = |key: &str| -> f64 {
-        let line = stdout.lines().find(|l| l.starts_with(key)).unwrap_or_else(|| panic!("{key}: {stdout}"));
+        let line = stdout
+            .lines()
+            .find(|l| l.starts_with(key))
+            .unwrap_or_else(|| panic!("{key}: {stdout}"));
         line.split_whitespace().nth(1).unwrap().parse().unwrap()
     };
     let truth = std::fs::read_to_string(ds.join("camera_true.yml")).unwrap();
@@ -124,15 +195,33 @@ fn calibration_views_recover_the_true_intrinsics() {
     let committed = std::fs::read_to_string(format!("{REPO}/scenarios/paper.camera.yml")).unwrap();
     let ours = std::fs::read_to_string(dir.join("camera.yml")).unwrap();
     for key in ["camera_matrix", "distortion_coefficients"] {
-        for (a, b) in yaml_matrix(&committed, key).iter().zip(yaml_matrix(&ours, key)) {
-            assert!((a - b).abs() <= 1e-6 * a.abs().max(1e-3), "scenarios/paper.camera.yml is stale: {key} {a} vs {b}");
+        for (a, b) in yaml_matrix(&committed, key)
+            .iter()
+            .zip(yaml_matrix(&ours, key))
+        {
+            assert!(
+                (a - b).abs() <= 1e-6 * a.abs().max(1e-3),
+                "scenarios/paper.camera.yml is stale: {key} {a} vs {b}"
+            );
         }
     }
     let fx_line = stdout.lines().find(|l| l.starts_with("fx ")).unwrap();
-    let got: Vec<f64> = fx_line.split_whitespace().skip(1).step_by(2).map(|v| v.parse().unwrap()).collect();
-    for ((name, got), want) in ["fx", "fy", "cx", "cy"].iter().zip(&got).zip([k[0], k[4], k[2], k[5]]) {
+    let got: Vec<f64> = fx_line
+        .split_whitespace()
+        .skip(1)
+        .step_by(2)
+        .map(|v| v.parse().unwrap())
+        .collect();
+    for ((name, got), want) in ["fx", "fy", "cx", "cy"]
+        .iter()
+        .zip(&got)
+        .zip([k[0], k[4], k[2], k[5]])
+    {
         let rel = (got - want).abs() / want;
-        eprintln!("{name}: calibrated {got:.3}, true {want:.3} ({:.4} %)", rel * 100.0);
+        eprintln!(
+            "{name}: calibrated {got:.3}, true {want:.3} ({:.4} %)",
+            rel * 100.0
+        );
         assert!(rel < 0.005, "{name}: {got} vs {want}");
     }
     let rms = value("avg_reprojection_error_px");
@@ -159,21 +248,57 @@ fn each_lens_is_calibrated_under_the_model_its_views_support() {
         std::fs::write(&scenario, format!("name = \"lens-{name}\"\n[camera]\nwidth_px = 1280\nheight_px = 720\nprincipal_offset_px = [6.0, -4.0]\n{lens}[calibration]\nviews = 25\n[[path]]\ncols = 2\n")).unwrap();
         let ds = dir.join(format!("ds-{name}"));
         sim(&scenario, &ds);
-        let mut views: Vec<PathBuf> = std::fs::read_dir(ds.join("calibration")).unwrap().map(|e| e.unwrap().path()).collect();
+        let mut views: Vec<PathBuf> = std::fs::read_dir(ds.join("calibration"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
         views.sort();
         let file = dir.join(format!("{name}.yml"));
-        let out = Command::new(exe("sgloc")).args(["calibrate-intrinsics", "--chessboard", "9x6", "--square", "25", "-o"]).arg(&file).args(&views).output().unwrap();
+        let out = Command::new(exe("sgloc"))
+            .args([
+                "calibrate-intrinsics",
+                "--chessboard",
+                "9x6",
+                "--square",
+                "25",
+                "-o",
+            ])
+            .arg(&file)
+            .args(&views)
+            .output()
+            .unwrap();
         let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(out.status.success(), "{name}: {stdout}{}", String::from_utf8_lossy(&out.stderr));
-        let line = |key: &str| stdout.lines().find_map(|l| l.strip_prefix(key)).unwrap_or_else(|| panic!("{key}: {stdout}")).trim().to_owned();
+        assert!(
+            out.status.success(),
+            "{name}: {stdout}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let line = |key: &str| {
+            stdout
+                .lines()
+                .find_map(|l| l.strip_prefix(key))
+                .unwrap_or_else(|| panic!("{key}: {stdout}"))
+                .trim()
+                .to_owned()
+        };
         eprintln!("{name}: {} ({})", line("lens_model"), line("models_tried"));
-        assert!(models.contains(&line("lens_model").as_str()), "{name}: {stdout}");
+        assert!(
+            models.contains(&line("lens_model").as_str()),
+            "{name}: {stdout}"
+        );
         let rms: f64 = line("avg_reprojection_error_px").parse().unwrap();
         assert!(rms < 0.3, "{name}: {rms} px");
         let ours = sgloc_geometry::CameraModel::load(&file).unwrap();
         let truth = sgloc_geometry::CameraModel::load(&ds.join("camera_true.yml")).unwrap();
-        assert_eq!(ours.distortion.model() == LensModel::Fisheye, truth.distortion.model() == LensModel::Fisheye, "{name}");
-        assert!((ours.fx / truth.fx - 1.0).abs() < 0.005 && (ours.cx - truth.cx).abs() < 3.0, "{name}: {ours:?} vs {truth:?}");
+        assert_eq!(
+            ours.distortion.model() == LensModel::Fisheye,
+            truth.distortion.model() == LensModel::Fisheye,
+            "{name}"
+        );
+        assert!(
+            (ours.fx / truth.fx - 1.0).abs() < 0.005 && (ours.cx - truth.cx).abs() < 3.0,
+            "{name}: {ours:?} vs {truth:?}"
+        );
         // Across the image the calibrated camera images the true camera's rays to within 2 px
         // (measured: the CCTV lens to 0.8 px, the fisheye to 1.6 px three quarters across; the
         // image's far corners, past the boards, are `sgloc lenses`'s to measure).
@@ -181,19 +306,35 @@ fn each_lens_is_calibrated_under_the_model_its_views_support() {
             let px = nalgebra::Point2::new(u * 1280.0, v * 720.0);
             let back = ours.project(&truth.back_project(&px).unwrap()).unwrap();
             eprintln!("{name}: {px} comes back {:.2} px off", (back - px).norm());
-            assert!((back - px).norm() < 2.0, "{name}: {px} comes back at {back}");
+            assert!(
+                (back - px).norm() < 2.0,
+                "{name}: {px} comes back at {back}"
+            );
         }
         if name == "fisheye" {
             // The standard model does not predict the views it left out: at half the fisheye's
             // accuracy at best, or its fold's camera cannot image them at all.
             let held = |model: &str| -> Option<f64> {
                 let tried = line("models_tried");
-                let at = tried.find(&format!("{model} ")).unwrap_or_else(|| panic!("{tried}"));
-                tried[at + model.len() + 1..].split_whitespace().next().unwrap().parse().ok()
+                let at = tried
+                    .find(&format!("{model} "))
+                    .unwrap_or_else(|| panic!("{tried}"));
+                tried[at + model.len() + 1..]
+                    .split_whitespace()
+                    .next()
+                    .unwrap()
+                    .parse()
+                    .ok()
             };
             let fisheye = held("fisheye").unwrap();
-            assert!(held("standard").is_none_or(|standard| standard > 2.0 * fisheye), "{}", line("models_tried"));
-            assert!(std::fs::read_to_string(&file).unwrap().contains("distortion_model: equidistant"));
+            assert!(
+                held("standard").is_none_or(|standard| standard > 2.0 * fisheye),
+                "{}",
+                line("models_tried")
+            );
+            assert!(std::fs::read_to_string(&file)
+                .unwrap()
+                .contains("distortion_model: equidistant"));
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -255,7 +396,10 @@ out = "probe.jsonl"
 fn probe_lines(dir: &Path) -> Vec<Value> {
     let text = std::fs::read_to_string(dir.join("probe.jsonl")).unwrap_or_default();
     let whole = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
-    whole.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    whole
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
 }
 
 fn by_port<'a>(lines: &'a [Value], port: &str) -> Vec<&'a Value> {
@@ -268,27 +412,53 @@ const SMALL: &str = "name = \"pipeline-test\"\n[camera]\nwidth_px = 1920\nheight
 fn new_messages_travel_between_processes_in_step_with_the_frames() {
     let dir = scratch("it", "sim-pipeline");
     let config = sim_pipeline(&dir, SMALL, 0.0);
-    let out = Command::new(exe("sgloc")).args(["run", "--run-id", "simit", "--config"]).arg(&config).output().unwrap();
+    let out = Command::new(exe("sgloc"))
+        .args(["run", "--run-id", "simit", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "sgloc run failed: {stderr}");
     let lines = probe_lines(&dir);
     // 2 install frames + 2 cycles of 6.
     let frames = 14u64;
-    let sequences = |port: &str| by_port(&lines, port).iter().map(|l| l["sequence"].as_u64().unwrap()).collect::<Vec<_>>();
-    assert_eq!(sequences("truth"), (0..frames).collect::<Vec<_>>(), "{stderr}");
+    let sequences = |port: &str| {
+        by_port(&lines, port)
+            .iter()
+            .map(|l| l["sequence"].as_u64().unwrap())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        sequences("truth"),
+        (0..frames).collect::<Vec<_>>(),
+        "{stderr}"
+    );
     assert_eq!(sequences("detections"), (0..frames).collect::<Vec<_>>());
     // The controller's readings: its own counter, at its own rate (200 Hz) on its own clock
     // (here the host's), over the whole session (a frame every 0.5 s).
     let readings = by_port(&lines, "joint_state");
     let time = |l: &Value, key: &str| l[key].as_u64().unwrap();
-    assert_eq!(sequences("joint_state"), (0..readings.len() as u64).collect::<Vec<_>>());
-    let span_s = (time(readings.last().unwrap(), "controller_time_ns") - time(readings[0], "controller_time_ns")) as f64 / 1e9;
+    assert_eq!(
+        sequences("joint_state"),
+        (0..readings.len() as u64).collect::<Vec<_>>()
+    );
+    let span_s = (time(readings.last().unwrap(), "controller_time_ns")
+        - time(readings[0], "controller_time_ns")) as f64
+        / 1e9;
     let rate = readings.len() as f64 / span_s;
-    assert!((150.0..=210.0).contains(&rate), "{} readings over {span_s:.2} s: {rate:.0} a second", readings.len());
+    assert!(
+        (150.0..=210.0).contains(&rate),
+        "{} readings over {span_s:.2} s: {rate:.0} a second",
+        readings.len()
+    );
     let truth = by_port(&lines, "truth");
     let exposure = |seq: u64| time(truth[seq as usize], "capture_time_ns");
     // The controller starts with the world (its first frame): it covers every frame after it.
-    assert!(time(readings[0], "controller_time_ns") <= exposure(1), "first reading {} after frame 1", time(readings[0], "controller_time_ns"));
+    assert!(
+        time(readings[0], "controller_time_ns") <= exposure(1),
+        "first reading {} after frame 1",
+        time(readings[0], "controller_time_ns")
+    );
     assert!(time(readings.last().unwrap(), "controller_time_ns") >= exposure(frames - 1));
     // The frames are exposed on the world's schedule: 0.5 s apart.
     assert!((1..frames).all(|s| exposure(s) - exposure(s - 1) == 500_000_000));
@@ -297,15 +467,44 @@ fn new_messages_travel_between_processes_in_step_with_the_frames() {
     let gait = by_port(&lines, "gait_events");
     assert_eq!(gait.len(), 2 * 10, "{gait:?}");
     assert_eq!(sequences("gait_events"), (0..20).collect::<Vec<_>>());
-    let complete: Vec<u64> = gait.iter().filter(|g| g["kind"] == 4).map(|g| time(g, "controller_time_ns")).collect();
+    let complete: Vec<u64> = gait
+        .iter()
+        .filter(|g| g["kind"] == 4)
+        .map(|g| time(g, "controller_time_ns"))
+        .collect();
     for (at, frame) in complete.iter().zip([7u64, 13]) {
-        assert!(exposure(frame - 1) < *at && *at <= exposure(frame), "cycle complete at {at}, frame {frame} at {}", exposure(frame));
+        assert!(
+            exposure(frame - 1) < *at && *at <= exposure(frame),
+            "cycle complete at {at}, frame {frame} at {}",
+            exposure(frame)
+        );
     }
-    let truth_at = |seq: u64| by_port(&lines, "truth").into_iter().find(|t| t["sequence"] == seq).unwrap().clone();
-    assert_eq!(truth_at(7)["phase"], 5, "the cycle completes on a settled frame");
+    let truth_at = |seq: u64| {
+        by_port(&lines, "truth")
+            .into_iter()
+            .find(|t| t["sequence"] == seq)
+            .unwrap()
+            .clone()
+    };
+    assert_eq!(
+        truth_at(7)["phase"],
+        5,
+        "the cycle completes on a settled frame"
+    );
     // The controller reports a claw in the air: during a leg swing three claws hold.
-    let reading_at = |t: u64| readings.iter().min_by_key(|r| time(r, "controller_time_ns").abs_diff(t)).unwrap();
-    assert_eq!(reading_at(exposure(3))["anchored_mask"].as_u64().unwrap().count_ones(), 3);
+    let reading_at = |t: u64| {
+        readings
+            .iter()
+            .min_by_key(|r| time(r, "controller_time_ns").abs_diff(t))
+            .unwrap()
+    };
+    assert_eq!(
+        reading_at(exposure(3))["anchored_mask"]
+            .as_u64()
+            .unwrap()
+            .count_ones(),
+        3
+    );
     assert_eq!(reading_at(exposure(7))["anchored_mask"], 15);
     // Each reading counts the events published before it.
     let last = readings.last().unwrap();
@@ -313,9 +512,19 @@ fn new_messages_travel_between_processes_in_step_with_the_frames() {
     // The detector found every marker the truth calls visible.
     for d in by_port(&lines, "detections") {
         let seq = d["sequence"].as_u64().unwrap();
-        let mut found: Vec<u64> = d["marker_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        let mut found: Vec<u64> = d["marker_ids"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
         found.sort();
-        let visible: Vec<u64> = truth_at(seq)["visible_markers"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        let visible: Vec<u64> = truth_at(seq)["visible_markers"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
         assert_eq!(found, visible, "frame {seq}");
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -337,7 +546,10 @@ fn a_restarted_sim_capture_resumes_after_its_last_frame() {
     let start = Instant::now();
     // Kill the capture once the probe has seen a few frames.
     loop {
-        assert!(start.elapsed() < Duration::from_secs(300), "the session never started");
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "the session never started"
+        );
         if by_port(&probe_lines(&dir), "truth").len() >= 5 {
             if let Some(pid) = stage_pid(&run_id, "capture", Some(0)) {
                 unsafe { libc::kill(pid, libc::SIGKILL) };
@@ -350,25 +562,51 @@ fn a_restarted_sim_capture_resumes_after_its_last_frame() {
         if let Some(status) = child.try_wait().unwrap() {
             break status;
         }
-        assert!(start.elapsed() < Duration::from_secs(600), "the run did not finish");
+        assert!(
+            start.elapsed() < Duration::from_secs(600),
+            "the run did not finish"
+        );
         std::thread::sleep(Duration::from_millis(50));
     };
     let mut stderr = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
     assert!(status.success(), "{stderr}");
     assert!(stderr.contains("restarting `capture`"), "{stderr}");
-    assert!(stderr.contains("resuming the source after frame"), "{stderr}");
+    assert!(
+        stderr.contains("resuming the source after frame"),
+        "{stderr}"
+    );
     let lines = probe_lines(&dir);
-    let seen: Vec<u64> = by_port(&lines, "truth").iter().map(|l| l["sequence"].as_u64().unwrap()).collect();
-    assert!(seen.windows(2).all(|w| w[0] < w[1]), "frame numbers repeat or go back: {seen:?}");
-    assert_eq!(seen.last(), Some(&13), "the session reaches its last frame: {seen:?}");
+    let seen: Vec<u64> = by_port(&lines, "truth")
+        .iter()
+        .map(|l| l["sequence"].as_u64().unwrap())
+        .collect();
+    assert!(
+        seen.windows(2).all(|w| w[0] < w[1]),
+        "frame numbers repeat or go back: {seen:?}"
+    );
+    assert_eq!(
+        seen.last(),
+        Some(&13),
+        "the session reaches its last frame: {seen:?}"
+    );
     // The world went on while the capture was down, as a camera does: the frames exposed
     // meanwhile are lost, one run of them, no more than the restart took (well under a
     // second, 8 frames).
-    let gaps: Vec<(u64, u64)> = seen.windows(2).filter(|w| w[1] > w[0] + 1).map(|w| (w[0], w[1])).collect();
-    assert!(gaps.len() <= 1 && gaps.iter().all(|(a, b)| b - a <= 9), "{seen:?}");
+    let gaps: Vec<(u64, u64)> = seen
+        .windows(2)
+        .filter(|w| w[1] > w[0] + 1)
+        .map(|w| (w[0], w[1]))
+        .collect();
+    assert!(
+        gaps.len() <= 1 && gaps.iter().all(|(a, b)| b - a <= 9),
+        "{seen:?}"
+    );
     // Each frame keeps its place on the world's schedule.
-    let exposures: Vec<u64> = by_port(&lines, "truth").iter().map(|l| l["capture_time_ns"].as_u64().unwrap()).collect();
+    let exposures: Vec<u64> = by_port(&lines, "truth")
+        .iter()
+        .map(|l| l["capture_time_ns"].as_u64().unwrap())
+        .collect();
     for (s, t) in seen.iter().zip(&exposures) {
         assert_eq!(t - exposures[0], (s - seen[0]) * 125_000_000, "frame {s}");
     }

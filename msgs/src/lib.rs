@@ -114,7 +114,10 @@ pub struct SampleStamp {
 
 /// The clock of `published_ns`: CLOCK_MONOTONIC, ns.
 pub fn monotonic_ns() -> u64 {
-    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // Safety: a valid out-pointer; CLOCK_MONOTONIC always exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
     t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
@@ -463,8 +466,14 @@ pub enum CrawlPhase {
 }
 
 impl CrawlPhase {
-    pub const ALL: [CrawlPhase; 6] =
-        [Self::Install, Self::BodyMove, Self::LegRelease, Self::LegSwing, Self::LegAnchor, Self::Settled];
+    pub const ALL: [CrawlPhase; 6] = [
+        Self::Install,
+        Self::BodyMove,
+        Self::LegRelease,
+        Self::LegSwing,
+        Self::LegAnchor,
+        Self::Settled,
+    ];
 
     pub fn from_u32(value: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|p| *p as u32 == value)
@@ -692,9 +701,15 @@ pub enum ExtrinsicsReason {
 
 impl ExtrinsicsReason {
     pub fn from_u32(value: u32) -> Option<Self> {
-        [Self::Waiting, Self::Install, Self::DynamicUpdate, Self::CameraMoved, Self::Resumed]
-            .into_iter()
-            .find(|r| *r as u32 == value)
+        [
+            Self::Waiting,
+            Self::Install,
+            Self::DynamicUpdate,
+            Self::CameraMoved,
+            Self::Resumed,
+        ]
+        .into_iter()
+        .find(|r| *r as u32 == value)
     }
 
     pub fn name(self) -> &'static str {
@@ -754,9 +769,15 @@ pub enum Verdict {
 
 impl Verdict {
     pub fn from_u32(value: u32) -> Option<Self> {
-        [Self::NotChecked, Self::Consistent, Self::Corrected, Self::Ambiguous, Self::TooFew]
-            .into_iter()
-            .find(|v| *v as u32 == value)
+        [
+            Self::NotChecked,
+            Self::Consistent,
+            Self::Corrected,
+            Self::Ambiguous,
+            Self::TooFew,
+        ]
+        .into_iter()
+        .find(|v| *v as u32 == value)
     }
 }
 
@@ -828,7 +849,14 @@ pub enum PoseSource {
 
 impl PoseSource {
     pub fn from_u32(value: u32) -> Option<Self> {
-        [Self::None, Self::Vision, Self::VisionAndKinematics, Self::KinematicsOnly].into_iter().find(|v| *v as u32 == value)
+        [
+            Self::None,
+            Self::Vision,
+            Self::VisionAndKinematics,
+            Self::KinematicsOnly,
+        ]
+        .into_iter()
+        .find(|v| *v as u32 == value)
     }
 
     pub fn name(self) -> &'static str {
@@ -962,7 +990,9 @@ pub enum SheetState {
 
 impl SheetState {
     pub fn from_u32(value: u32) -> Option<Self> {
-        [Self::NotInView, Self::Relative, Self::Absolute].into_iter().find(|s| *s as u32 == value)
+        [Self::NotInView, Self::Relative, Self::Absolute]
+            .into_iter()
+            .find(|s| *s as u32 == value)
     }
 
     pub fn name(self) -> &'static str {
@@ -1058,9 +1088,16 @@ pub enum InstallVerdict {
 
 impl InstallVerdict {
     pub fn from_u32(value: u32) -> Option<Self> {
-        [Self::Verified, Self::Unverified, Self::RefusedBySheet, Self::RefusedResidual, Self::Proposed, Self::SheetCannotSay]
-            .into_iter()
-            .find(|v| *v as u32 == value)
+        [
+            Self::Verified,
+            Self::Unverified,
+            Self::RefusedBySheet,
+            Self::RefusedResidual,
+            Self::Proposed,
+            Self::SheetCannotSay,
+        ]
+        .into_iter()
+        .find(|v| *v as u32 == value)
     }
 
     pub fn name(self) -> &'static str {
@@ -1176,7 +1213,10 @@ mod tests {
     #[test]
     fn robot_messages_have_no_padding_holes() {
         // Sum of field sizes == struct size: nothing a C reader could misplace.
-        assert_eq!(size_of::<JointState>(), 8 * 2 + 4 * 4 + 4 * 12 + 4 * 3 + 4 + 8 * 12 + 8 * 3);
+        assert_eq!(
+            size_of::<JointState>(),
+            8 * 2 + 4 * 4 + 4 * 12 + 4 * 3 + 4 + 8 * 12 + 8 * 3
+        );
         assert_eq!(offset_of!(JointState, leg_joints_rad) % 8, 0);
         assert_eq!(size_of::<GaitEvent>(), 8 * 2 + 4 * 4 + 16);
         assert_eq!(size_of::<TruthClaw>(), 4 * 6 + 16);
@@ -1199,36 +1239,70 @@ mod tests {
         assert_eq!(SheetState::from_u32(2), Some(SheetState::Absolute));
         assert_eq!(size_of::<InstallCheckClaw>(), 4 * 6 + 8);
         assert_eq!(size_of::<InstallCheck>(), 48 + 8 + 32 * MAX_CLAWS);
-        assert_eq!(InstallVerdict::from_u32(3), Some(InstallVerdict::RefusedBySheet));
-        assert_eq!(ExtrinsicsReason::from_u32(3), Some(ExtrinsicsReason::CameraMoved));
+        assert_eq!(
+            InstallVerdict::from_u32(3),
+            Some(InstallVerdict::RefusedBySheet)
+        );
+        assert_eq!(
+            ExtrinsicsReason::from_u32(3),
+            Some(ExtrinsicsReason::CameraMoved)
+        );
         assert_eq!(Verdict::from_u32(2), Some(Verdict::Corrected));
-        assert_eq!(PoseSource::from_u32(3).map(PoseSource::name), Some("kinematics_only"));
+        assert_eq!(
+            PoseSource::from_u32(3).map(PoseSource::name),
+            Some("kinematics_only")
+        );
     }
 
     #[test]
     fn type_names_are_versioned() {
         assert_eq!(type_name_of::<FrameHeader>(), "sgloc/FrameHeader/v2");
         assert_eq!(type_name_of::<SampleStamp>(), "sgloc/SampleStamp/v1");
-        assert_eq!(type_name_of::<MarkerDetections>(), "sgloc/MarkerDetections/v1");
+        assert_eq!(
+            type_name_of::<MarkerDetections>(),
+            "sgloc/MarkerDetections/v1"
+        );
         assert_eq!(type_name_of::<JointState>(), "sgloc/JointState/v3");
         assert_eq!(type_name_of::<RobotPose>(), "sgloc/RobotPose/v1");
         assert_eq!(type_name_of::<GaitEvent>(), "sgloc/GaitEvent/v2");
         assert_eq!(type_name_of::<GroundTruth>(), "sgloc/GroundTruth/v1");
-        assert_eq!(type_name_of::<SheetRegistration>(), "sgloc/SheetRegistration/v1");
+        assert_eq!(
+            type_name_of::<SheetRegistration>(),
+            "sgloc/SheetRegistration/v1"
+        );
     }
 
     #[test]
     fn markers_slice_is_bounded_by_capacity() {
         // Corrupt counts from a foreign writer.
-        let detections = MarkerDetections { marker_count: 99, ..Default::default() };
+        let detections = MarkerDetections {
+            marker_count: 99,
+            ..Default::default()
+        };
         assert_eq!(detections.markers().len(), MAX_MARKERS);
-        let truth = GroundTruth { claw_count: 1000, ..Default::default() };
+        let truth = GroundTruth {
+            claw_count: 1000,
+            ..Default::default()
+        };
         assert_eq!(truth.claws().len(), MAX_TRUTH_CLAWS);
         // ... and such a message is refused by its readers.
-        assert!(detections.check().unwrap_err().contains("marker_count = 99"));
+        assert!(detections
+            .check()
+            .unwrap_err()
+            .contains("marker_count = 99"));
         assert!(truth.check().is_err());
-        assert!(JointState { joints_per_leg: 4, ..Default::default() }.check().is_err());
-        assert!(MarkerDetections { marker_count: MAX_MARKERS as u32, ..Default::default() }.check().is_ok());
+        assert!(JointState {
+            joints_per_leg: 4,
+            ..Default::default()
+        }
+        .check()
+        .is_err());
+        assert!(MarkerDetections {
+            marker_count: MAX_MARKERS as u32,
+            ..Default::default()
+        }
+        .check()
+        .is_ok());
         assert!(GaitEvent::default().check().is_ok());
     }
 
@@ -1247,11 +1321,22 @@ mod tests {
         let step = core::f64::consts::TAU / ENCODER_COUNTS_PER_TURN as f64;
         for angle in [-3.1, -1.0, -1e-6, 0.0, 0.5, 2.0, 3.1] {
             let back = encoder_counts_to_rad(rad_to_encoder_counts(angle));
-            assert!((back - angle).abs() <= step / 2.0 + 1e-12, "{angle} -> {back}");
+            assert!(
+                (back - angle).abs() <= step / 2.0 + 1e-12,
+                "{angle} -> {back}"
+            );
         }
         assert_eq!(rad_to_encoder_counts(-step), ENCODER_COUNTS_PER_TURN - 1);
-        assert_eq!(GaitEventKind::from_u32(4), Some(GaitEventKind::CycleComplete));
-        assert_eq!(CrawlPhase::from_u32(5).map(CrawlPhase::name), Some("settled"));
-        assert!(CrawlPhase::ALL.iter().all(|p| CrawlPhase::from_name(p.name()) == Some(*p)));
+        assert_eq!(
+            GaitEventKind::from_u32(4),
+            Some(GaitEventKind::CycleComplete)
+        );
+        assert_eq!(
+            CrawlPhase::from_u32(5).map(CrawlPhase::name),
+            Some("settled")
+        );
+        assert!(CrawlPhase::ALL
+            .iter()
+            .all(|p| CrawlPhase::from_name(p.name()) == Some(*p)));
     }
 }

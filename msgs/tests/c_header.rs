@@ -32,7 +32,10 @@ fn c_header_is_fresh() {
 /// A C compiler sees the same sizes and offsets as Rust.
 #[test]
 fn c_layout_matches_rust() {
-    use sgloc_msgs::{FrameHeader, GaitEvent, GroundTruth, JointState, MarkerDetection, MarkerDetections, TruthMarker};
+    use sgloc_msgs::{
+        FrameHeader, GaitEvent, GroundTruth, JointState, MarkerDetection, MarkerDetections,
+        TruthMarker,
+    };
     use std::mem::{offset_of, size_of};
     let crate_dir = Path::new(env!("CARGO_MANIFEST_DIR"));
     let dir = std::env::temp_dir().join(format!("sgloc-msgs-c-{}", std::process::id()));

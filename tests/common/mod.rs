@@ -9,13 +9,20 @@ pub const REPO: &str = env!("CARGO_MANIFEST_DIR");
 /// A built executable of the workspace (`sgloc`, a stage, `examples/NAME`), beside `sgloc`.
 pub fn exe(name: &str) -> PathBuf {
     let path = PathBuf::from(env!("CARGO_BIN_EXE_sgloc")).with_file_name(name);
-    assert!(path.is_file(), "{} is not built: run `cargo build --release --workspace --bins --examples`", path.display());
+    assert!(
+        path.is_file(),
+        "{} is not built: run `cargo build --release --workspace --bins --examples`",
+        path.display()
+    );
     path
 }
 
 /// `sgloc ARGS --out DIR/runs --json DIR/report.json` run from the repository, as a user
 /// runs a tool: its stdout and its JSON report (a failure shows both output streams).
-pub fn sgloc_report<S: AsRef<std::ffi::OsStr>>(args: &[S], dir: &std::path::Path) -> (String, serde_json::Value) {
+pub fn sgloc_report<S: AsRef<std::ffi::OsStr>>(
+    args: &[S],
+    dir: &std::path::Path,
+) -> (String, serde_json::Value) {
     let json = dir.join("report.json");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_sgloc"))
         .current_dir(REPO)
@@ -27,7 +34,11 @@ pub fn sgloc_report<S: AsRef<std::ffi::OsStr>>(args: &[S], dir: &std::path::Path
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let report = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     (stdout, report)
 }
@@ -35,9 +46,17 @@ pub fn sgloc_report<S: AsRef<std::ffi::OsStr>>(args: &[S], dir: &std::path::Path
 /// The repository's pipeline file `base` (`pipeline.toml`, ...) on the scenario file
 /// `scenario`, its camera file named in full, with `edits` as (from, to) replacements that
 /// must each be found: written as `DIR/pipeline.toml`, whose recordings go to `DIR/recordings`.
-pub fn repo_pipeline(dir: &std::path::Path, base: &str, scenario: &std::path::Path, edits: &[(&str, &str)]) -> PathBuf {
+pub fn repo_pipeline(
+    dir: &std::path::Path,
+    base: &str,
+    scenario: &std::path::Path,
+    edits: &[(&str, &str)],
+) -> PathBuf {
     let mut text = std::fs::read_to_string(std::path::Path::new(REPO).join(base)).unwrap();
-    text = text.replace("scenarios/paper.camera.yml", &format!("{REPO}/scenarios/paper.camera.yml"));
+    text = text.replace(
+        "scenarios/paper.camera.yml",
+        &format!("{REPO}/scenarios/paper.camera.yml"),
+    );
     text = text.replace("scenarios/paper.toml", scenario.to_str().unwrap());
     for (from, to) in edits {
         assert!(text.contains(from), "{base} has no `{from}`");
@@ -59,9 +78,16 @@ pub fn scratch(suite: &str, name: &str) -> PathBuf {
 /// The first process whose command line (its arguments, in order) `matches`, from `/proc`.
 pub fn find_pid(matches: impl Fn(&[String]) -> bool) -> Option<i32> {
     for entry in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
-        let args: Vec<String> = cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmdline
+            .split(|&b| b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
         if matches(&args) {
             return Some(pid);
         }
@@ -80,7 +106,9 @@ pub fn stage_pid(run_id: &str, stage: &str, attempt: Option<u32>) -> Option<i32>
     find_pid(|args| {
         has_arg(args, "--run-id", run_id)
             && has_arg(args, "--stage", stage)
-            && attempt.as_deref().is_none_or(|a| has_arg(args, "--attempt", a))
+            && attempt
+                .as_deref()
+                .is_none_or(|a| has_arg(args, "--attempt", a))
     })
 }
 
@@ -97,7 +125,10 @@ pub fn drain_stderr(child: &mut std::process::Child) -> std::thread::JoinHandle<
 
 /// A number from the environment, or `default`.
 pub fn env_u64(name: &str, default: u64) -> u64 {
-    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
 }
 
 /// xorshift64*: small, seeded (a failure repeats), good enough to pick mutations.
@@ -106,7 +137,10 @@ pub struct Rng(pub u64);
 impl Rng {
     /// Seeded from `seed` and `name` (each test its own stream).
     pub fn for_test(seed: u64, name: &str) -> Self {
-        Rng(seed ^ name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3)))
+        Rng(seed
+            ^ name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+                (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+            }))
     }
     pub fn next(&mut self) -> u64 {
         self.0 ^= self.0 >> 12;
@@ -135,8 +169,20 @@ pub struct Busy(Vec<std::process::Child>);
 impl Busy {
     /// As many as the environment variable `name` says (none when unset).
     pub fn from_env(name: &str) -> Self {
-        let n = std::env::var(name).ok().and_then(|n| n.parse().ok()).unwrap_or(0);
-        Busy((0..n).map(|_| std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn().unwrap()).collect())
+        let n = std::env::var(name)
+            .ok()
+            .and_then(|n| n.parse().ok())
+            .unwrap_or(0);
+        Busy(
+            (0..n)
+                .map(|_| {
+                    std::process::Command::new("sh")
+                        .args(["-c", "while :; do :; done"])
+                        .spawn()
+                        .unwrap()
+                })
+                .collect(),
+        )
     }
 }
 

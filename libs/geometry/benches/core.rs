@@ -18,7 +18,14 @@ fn camera() -> CameraModel {
         1400.0,
         960.0,
         540.0,
-        Distortion::Polynomial(sgloc_geometry::Polynomial { k1: -0.1, k2: 0.03, p1: 0.0005, p2: -0.0003, k3: 0.0, ..Default::default() }),
+        Distortion::Polynomial(sgloc_geometry::Polynomial {
+            k1: -0.1,
+            k2: 0.03,
+            p1: 0.0005,
+            p2: -0.0003,
+            k3: 0.0,
+            ..Default::default()
+        }),
         1920,
         1080,
     )
@@ -29,7 +36,10 @@ fn camera_from_world() -> Pose {
     let rotation = Rotation3::from_scaled_axis(Vector3::new(0.05, -0.03, 0.02))
         * Rotation3::from_scaled_axis(Vector3::new(std::f64::consts::PI, 0.0, 0.0));
     let centre = Vector3::new(1200.0, 700.0, 0.0);
-    Pose { rotation, translation: Vector3::new(0.0, 0.0, 2500.0) - rotation * centre }
+    Pose {
+        rotation,
+        translation: Vector3::new(0.0, 0.0, 2500.0) - rotation * centre,
+    }
 }
 
 /// The 16 corners of the four claws' markers at Table 1's Fig. 6c position, with noise.
@@ -44,7 +54,10 @@ fn four_markers() -> (Vec<Point3<f64>>, Vec<Point2<f64>>) {
             let w = Point3::new(at.0 + m.x, at.1 - m.y, -claw.marker_depth_mm);
             let p = camera.project(&pose.transform(&w)).unwrap();
             k += 1.0;
-            pixels.push(Point2::new(p.x + 0.2 * (k * 1.7).sin(), p.y + 0.2 * (k * 2.3).cos()));
+            pixels.push(Point2::new(
+                p.x + 0.2 * (k * 1.7).sin(),
+                p.y + 0.2 * (k * 2.3).cos(),
+            ));
             world.push(w);
         }
     }
@@ -55,7 +68,15 @@ fn four_markers() -> (Vec<Point3<f64>>, Vec<Point2<f64>>) {
 fn extrinsics_from_4_markers_16_points(bencher: divan::Bencher) {
     let (world, pixels) = four_markers();
     let camera = camera();
-    bencher.bench(|| solve_pnp(&camera, divan::black_box(&world), divan::black_box(&pixels), &PnpOptions::default()).unwrap());
+    bencher.bench(|| {
+        solve_pnp(
+            &camera,
+            divan::black_box(&world),
+            divan::black_box(&pixels),
+            &PnpOptions::default(),
+        )
+        .unwrap()
+    });
 }
 
 fn one_marker() -> [Point2<f64>; 4] {
@@ -67,19 +88,42 @@ fn one_marker() -> [Point2<f64>; 4] {
 fn claw_estimate_marker_pose(bencher: divan::Bencher) {
     let (camera, pose, robot) = (camera(), camera_from_world(), RobotModel::paper_default());
     let corners = one_marker();
-    bencher.bench(|| claw_from_marker_pose(&camera, &pose, &robot.claws[0], 45.0, divan::black_box(&corners), 0.2).unwrap());
+    bencher.bench(|| {
+        claw_from_marker_pose(
+            &camera,
+            &pose,
+            &robot.claws[0],
+            45.0,
+            divan::black_box(&corners),
+            0.2,
+        )
+        .unwrap()
+    });
 }
 
 #[divan::bench]
 fn claw_estimate_marker_plane(bencher: divan::Bencher) {
     let (camera, pose, robot) = (camera(), camera_from_world(), RobotModel::paper_default());
     let corners = one_marker();
-    bencher.bench(|| claw_from_marker_plane(&camera, &pose, &robot.claws[0], 45.0, divan::black_box(&corners), 0.2).unwrap());
+    bencher.bench(|| {
+        claw_from_marker_plane(
+            &camera,
+            &pose,
+            &robot.claws[0],
+            45.0,
+            divan::black_box(&corners),
+            0.2,
+        )
+        .unwrap()
+    });
 }
 
 /// 10,000 tubes (100 columns x 100 rows) of the Hualong lattice as a CSV map.
 fn map_10000() -> TubeMap {
-    let lattice = Lattice { outline: None, ..hualong_one() };
+    let lattice = Lattice {
+        outline: None,
+        ..hualong_one()
+    };
     let mut csv = String::from("row,col,x_mm,y_mm,status\n");
     for col in 0..100 {
         for row in 0..100 {
@@ -91,7 +135,14 @@ fn map_10000() -> TubeMap {
 }
 
 fn probe_points() -> Vec<Point2<f64>> {
-    (0..1024).map(|i| Point2::new(20.0 + (i as f64 * 37.77) % 2100.0, 10.0 + (i as f64 * 53.13) % 2450.0)).collect()
+    (0..1024)
+        .map(|i| {
+            Point2::new(
+                20.0 + (i as f64 * 37.77) % 2100.0,
+                10.0 + (i as f64 * 53.13) % 2450.0,
+            )
+        })
+        .collect()
 }
 
 #[divan::bench]

@@ -48,7 +48,12 @@ pub enum LensModel {
 }
 
 impl LensModel {
-    pub const ALL: [LensModel; 4] = [LensModel::Standard, LensModel::Rational, LensModel::ThinPrism, LensModel::Fisheye];
+    pub const ALL: [LensModel; 4] = [
+        LensModel::Standard,
+        LensModel::Rational,
+        LensModel::ThinPrism,
+        LensModel::Fisheye,
+    ];
 
     /// The name in sgloc's files and options.
     pub fn name(self) -> &'static str {
@@ -108,7 +113,10 @@ impl Default for Distortion {
 
 impl Polynomial {
     pub fn model(&self) -> LensModel {
-        if [self.s1, self.s2, self.s3, self.s4].iter().any(|&s| s != 0.0) {
+        if [self.s1, self.s2, self.s3, self.s4]
+            .iter()
+            .any(|&s| s != 0.0)
+        {
             LensModel::ThinPrism
         } else if [self.k4, self.k5, self.k6].iter().any(|&k| k != 0.0) {
             LensModel::Rational
@@ -128,8 +136,10 @@ impl Polynomial {
         let dden = self.k4 + 2.0 * self.k5 * r2 + 3.0 * self.k6 * r4;
         let dradial_dr2 = (dnum * den - num * dden) / (den * den);
         let (p1, p2) = (self.p1, self.p2);
-        let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) + self.s1 * r2 + self.s2 * r4;
-        let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y + self.s3 * r2 + self.s4 * r4;
+        let xd =
+            x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) + self.s1 * r2 + self.s2 * r4;
+        let yd =
+            y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y + self.s3 * r2 + self.s4 * r4;
         let dr_dx = dradial_dr2 * 2.0 * x;
         let dr_dy = dradial_dr2 * 2.0 * y;
         // d(s r² + s' r⁴)/dx = (s + 2 s' r²) 2x.
@@ -178,7 +188,9 @@ impl Fisheye {
     fn theta_d(&self, theta: f64) -> (f64, f64) {
         let t2 = theta * theta;
         let poly = 1.0 + t2 * (self.k1 + t2 * (self.k2 + t2 * (self.k3 + t2 * self.k4)));
-        let dpoly = 1.0 + t2 * (3.0 * self.k1 + t2 * (5.0 * self.k2 + t2 * (7.0 * self.k3 + t2 * 9.0 * self.k4)));
+        let dpoly = 1.0
+            + t2 * (3.0 * self.k1
+                + t2 * (5.0 * self.k2 + t2 * (7.0 * self.k3 + t2 * 9.0 * self.k4)));
         (theta * poly, dpoly)
     }
 
@@ -222,7 +234,10 @@ impl Fisheye {
             }
         }
         let (theta_d, dtheta_d) = self.theta_d(theta);
-        if !(0.0..std::f64::consts::FRAC_PI_2).contains(&theta) || dtheta_d <= 0.0 || (theta_d - rd).abs() > 1e-10 {
+        if !(0.0..std::f64::consts::FRAC_PI_2).contains(&theta)
+            || dtheta_d <= 0.0
+            || (theta_d - rd).abs() > 1e-10
+        {
             return Err(GeometryError::Numerical(format!(
                 "undistortion of ({xd}, {yd}) did not converge (outside the fisheye's valid field?)"
             )));
@@ -262,7 +277,10 @@ impl Distortion {
         match model {
             LensModel::Fisheye => match *c {
                 [k1, k2, k3, k4] => Ok(Distortion::Fisheye(Fisheye { k1, k2, k3, k4 })),
-                _ => Err(GeometryError::Invalid(format!("{} distortion coefficients: the fisheye model takes 4 (k1 k2 k3 k4)", c.len()))),
+                _ => Err(GeometryError::Invalid(format!(
+                    "{} distortion coefficients: the fisheye model takes 4 (k1 k2 k3 k4)",
+                    c.len()
+                ))),
             },
             LensModel::Standard | LensModel::Rational | LensModel::ThinPrism => {
                 let d = Self::from_slice(c)?;
@@ -290,7 +308,9 @@ impl Distortion {
     pub fn to_vec(&self) -> Vec<f64> {
         match self {
             Distortion::Polynomial(d) => {
-                let all = [d.k1, d.k2, d.p1, d.p2, d.k3, d.k4, d.k5, d.k6, d.s1, d.s2, d.s3, d.s4];
+                let all = [
+                    d.k1, d.k2, d.p1, d.p2, d.k3, d.k4, d.k5, d.k6, d.s1, d.s2, d.s3, d.s4,
+                ];
                 all[..d.model().coefficients()].to_vec()
             }
             Distortion::Fisheye(f) => vec![f.k1, f.k2, f.k3, f.k4],
@@ -319,7 +339,8 @@ impl Distortion {
         match self {
             Distortion::Polynomial(d) => {
                 let r2 = r * r;
-                r * (1.0 + d.k1 * r2 + d.k2 * r2 * r2 + d.k3 * r2 * r2 * r2) / (1.0 + d.k4 * r2 + d.k5 * r2 * r2 + d.k6 * r2 * r2 * r2)
+                r * (1.0 + d.k1 * r2 + d.k2 * r2 * r2 + d.k3 * r2 * r2 * r2)
+                    / (1.0 + d.k4 * r2 + d.k5 * r2 * r2 + d.k6 * r2 * r2 * r2)
             }
             Distortion::Fisheye(f) => f.theta_d(r.atan()).0,
         }
@@ -342,27 +363,61 @@ pub struct CameraModel {
 }
 
 impl CameraModel {
-    pub fn new(fx: f64, fy: f64, cx: f64, cy: f64, distortion: Distortion, width_px: u32, height_px: u32) -> Self {
-        Self { fx, fy, cx, cy, skew: 0.0, distortion, width_px, height_px }
+    pub fn new(
+        fx: f64,
+        fy: f64,
+        cx: f64,
+        cy: f64,
+        distortion: Distortion,
+        width_px: u32,
+        height_px: u32,
+    ) -> Self {
+        Self {
+            fx,
+            fy,
+            cx,
+            cy,
+            skew: 0.0,
+            distortion,
+            width_px,
+            height_px,
+        }
     }
 
     /// Row-major 3x3 camera matrix K.
     pub fn matrix(&self) -> [f64; 9] {
-        [self.fx, self.skew, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0]
+        [
+            self.fx, self.skew, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0,
+        ]
     }
 
-    fn from_matrix(k: &[f64], model: Option<LensModel>, dist: &[f64], width_px: u32, height_px: u32) -> Result<Self, GeometryError> {
+    fn from_matrix(
+        k: &[f64],
+        model: Option<LensModel>,
+        dist: &[f64],
+        width_px: u32,
+        height_px: u32,
+    ) -> Result<Self, GeometryError> {
         if k.len() != 9 {
-            return Err(GeometryError::Invalid(format!("camera_matrix has {} values, not 9", k.len())));
+            return Err(GeometryError::Invalid(format!(
+                "camera_matrix has {} values, not 9",
+                k.len()
+            )));
         }
         if k.iter().any(|v| !v.is_finite()) || dist.iter().any(|v| !v.is_finite()) {
-            return Err(GeometryError::Invalid(format!("camera_matrix {k:?} / distortion {dist:?}: a value is not a number")));
+            return Err(GeometryError::Invalid(format!(
+                "camera_matrix {k:?} / distortion {dist:?}: a value is not a number"
+            )));
         }
         if k[0] <= 0.0 || k[4] <= 0.0 || k[3] != 0.0 || k[6] != 0.0 || k[7] != 0.0 || k[8] != 1.0 {
-            return Err(GeometryError::Invalid(format!("camera_matrix {k:?} is not a pinhole matrix")));
+            return Err(GeometryError::Invalid(format!(
+                "camera_matrix {k:?} is not a pinhole matrix"
+            )));
         }
         if width_px == 0 || height_px == 0 {
-            return Err(GeometryError::Invalid(format!("image size {width_px}x{height_px}: both must be > 0")));
+            return Err(GeometryError::Invalid(format!(
+                "image size {width_px}x{height_px}: both must be > 0"
+            )));
         }
         Ok(Self {
             fx: k[0],
@@ -380,7 +435,10 @@ impl CameraModel {
     }
 
     /// Pixel of a point in camera coordinates (metres or mm alike), with d(pixel)/d(point).
-    pub fn project_with_jacobian(&self, p: &Vector3<f64>) -> Result<(Point2<f64>, Matrix2x3<f64>), GeometryError> {
+    pub fn project_with_jacobian(
+        &self,
+        p: &Vector3<f64>,
+    ) -> Result<(Point2<f64>, Matrix2x3<f64>), GeometryError> {
         if p.z <= 0.0 {
             return Err(GeometryError::BehindCamera);
         }
@@ -422,12 +480,21 @@ impl CameraModel {
             .find(|k| doc.has(k))
             .unwrap_or("distortion_coefficients");
         let dist = doc.matrix(dist_key)?;
-        let width = doc.scalar("image_width")?.parse::<u32>().map_err(|e| yaml::field_err("image_width", e))?;
-        let height = doc.scalar("image_height")?.parse::<u32>().map_err(|e| yaml::field_err("image_height", e))?;
+        let width = doc
+            .scalar("image_width")?
+            .parse::<u32>()
+            .map_err(|e| yaml::field_err("image_width", e))?;
+        let height = doc
+            .scalar("image_height")?
+            .parse::<u32>()
+            .map_err(|e| yaml::field_err("image_height", e))?;
         // Without a `distortion_model` the coefficients are OpenCV's pinhole model's, as its
         // sample writes them; a fisheye file must say so (its 4 values read as k1 k2 p1 p2 otherwise).
         let model = match doc.scalar("distortion_model") {
-            Ok(model) => Some(LensModel::parse(model.trim_matches('"')).map_err(|e| yaml::field_err("distortion_model", e))?),
+            Ok(model) => Some(
+                LensModel::parse(model.trim_matches('"'))
+                    .map_err(|e| yaml::field_err("distortion_model", e))?,
+            ),
             Err(_) => None,
         };
         Self::from_matrix(&k, model, &dist, width, height).map_err(|e| match e {
@@ -439,17 +506,24 @@ impl CameraModel {
     pub fn load(path: &std::path::Path) -> Result<Self, GeometryError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))?;
-        Self::from_yaml(&text).map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))
+        Self::from_yaml(&text)
+            .map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))
     }
 
     /// OpenCV FileStorage YAML, readable by `cv::FileStorage` and by `from_yaml`.
     pub fn to_opencv_yaml(&self, extra: &[(&str, String)]) -> String {
         let mut out = String::from("%YAML:1.0\n---\n");
-        out += &format!("image_width: {}\nimage_height: {}\n", self.width_px, self.height_px);
+        out += &format!(
+            "image_width: {}\nimage_height: {}\n",
+            self.width_px, self.height_px
+        );
         for (key, value) in extra {
             out += &format!("{key}: {value}\n");
         }
-        out += &format!("distortion_model: {}\n", self.distortion.model().file_name());
+        out += &format!(
+            "distortion_model: {}\n",
+            self.distortion.model().file_name()
+        );
         out += &yaml::opencv_matrix("camera_matrix", 3, 3, &self.matrix());
         let d = self.distortion.to_vec();
         out += &yaml::opencv_matrix("distortion_coefficients", d.len(), 1, &d);
@@ -460,9 +534,16 @@ impl CameraModel {
     pub fn to_ros_yaml(&self, camera_name: &str) -> String {
         let d = self.distortion.to_vec();
         let model = self.distortion.model().file_name();
-        let list = |v: &[f64]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(", ");
+        let list = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x:e}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
         let k = self.matrix();
-        let p = [k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0];
+        let p = [
+            k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0,
+        ];
         format!(
             "image_width: {}\nimage_height: {}\ncamera_name: {camera_name}\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [{}]\ndistortion_model: {model}\ndistortion_coefficients:\n  rows: 1\n  cols: {}\n  data: [{}]\nrectification_matrix:\n  rows: 3\n  cols: 3\n  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nprojection_matrix:\n  rows: 3\n  cols: 4\n  data: [{}]\n",
             self.width_px,
@@ -503,20 +584,30 @@ fn grid_rays(truth: &CameraModel) -> Vec<(Point2<f64>, Vector3<f64>)> {
 pub fn imaging_errors(truth: &CameraModel, other: &CameraModel) -> (Vec<f64>, Vec<f64>) {
     let rays = grid_rays(truth);
     let errors = |rotation: &Rotation3<f64>| -> Vec<f64> {
-        rays.iter().map(|(px, ray)| other.project(&(rotation * ray)).map_or(f64::INFINITY, |p| (p - px).norm())).collect()
+        rays.iter()
+            .map(|(px, ray)| {
+                other
+                    .project(&(rotation * ray))
+                    .map_or(f64::INFINITY, |p| (p - px).norm())
+            })
+            .collect()
     };
     let mut rotation = Rotation3::identity();
     for _ in 0..10 {
         let (mut jtj, mut jtr) = (Matrix3::<f64>::zeros(), Vector3::<f64>::zeros());
         for (px, ray) in &rays {
             let q = rotation * ray;
-            let Ok((p, j)) = other.project_with_jacobian(&q) else { continue };
+            let Ok((p, j)) = other.project_with_jacobian(&q) else {
+                continue;
+            };
             // d(exp(δ) q)/dδ = −[q]×.
             let jr = j * -q.cross_matrix();
             jtj += jr.transpose() * jr;
             jtr += jr.transpose() * (p - px);
         }
-        let Some(step) = jtj.try_inverse().map(|m| -(m * jtr)) else { break };
+        let Some(step) = jtj.try_inverse().map(|m| -(m * jtr)) else {
+            break;
+        };
         rotation = Rotation3::new(step) * rotation;
         if step.norm() < 1e-12 {
             break;
@@ -539,7 +630,9 @@ pub mod yaml {
 
     impl<'a> Doc<'a> {
         pub fn parse(text: &'a str) -> Result<Self, GeometryError> {
-            Ok(Self { lines: text.lines().collect() })
+            Ok(Self {
+                lines: text.lines().collect(),
+            })
         }
 
         fn top_level(&self, key: &str) -> Option<usize> {
@@ -552,7 +645,9 @@ pub mod yaml {
         }
 
         pub fn scalar(&self, key: &str) -> Result<&'a str, GeometryError> {
-            let i = self.top_level(key).ok_or_else(|| field_err(key, "missing"))?;
+            let i = self
+                .top_level(key)
+                .ok_or_else(|| field_err(key, "missing"))?;
             let value = self.lines[i][key.len() + 1..].trim();
             if value.is_empty() {
                 return Err(field_err(key, "is not a scalar"));
@@ -562,7 +657,9 @@ pub mod yaml {
 
         /// The `data` list of a top-level matrix block, checked against its rows x cols.
         pub fn matrix(&self, key: &str) -> Result<Vec<f64>, GeometryError> {
-            let start = self.top_level(key).ok_or_else(|| field_err(key, "missing"))?;
+            let start = self
+                .top_level(key)
+                .ok_or_else(|| field_err(key, "missing"))?;
             let mut rows = None;
             let mut cols = None;
             let mut data = String::new();
@@ -600,11 +697,17 @@ pub mod yaml {
                 .split(',')
                 .map(str::trim)
                 .filter(|s| !s.is_empty())
-                .map(|s| s.parse::<f64>().map_err(|e| field_err(key, format!("`{s}`: {e}"))))
+                .map(|s| {
+                    s.parse::<f64>()
+                        .map_err(|e| field_err(key, format!("`{s}`: {e}")))
+                })
                 .collect::<Result<Vec<_>, _>>()?;
             if let (Some(r), Some(c)) = (rows, cols) {
                 if r * c != values.len() {
-                    return Err(field_err(key, format!("{r}x{c} but {} values", values.len())));
+                    return Err(field_err(
+                        key,
+                        format!("{r}x{c} but {} values", values.len()),
+                    ));
                 }
             }
             Ok(values)
@@ -657,7 +760,9 @@ mod tests {
     }
 
     fn lcg(seed: &mut u64) -> f64 {
-        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (*seed >> 11) as f64 / (1u64 << 53) as f64
     }
 
@@ -678,32 +783,69 @@ mod tests {
     #[test]
     fn jacobian_matches_finite_differences() {
         for mut camera in cameras() {
-        camera.skew = 0.3;
-        for p in [Vector3::new(0.11, -0.07, 0.6), Vector3::new(-0.5, 0.3, 0.4), Vector3::new(1e-10, 0.0, 1.0)] {
-        let (_, j) = camera.project_with_jacobian(&p).unwrap();
-        for k in 0..3 {
-            let mut e = Vector3::zeros();
-            e[k] = 1e-7;
-            let d = (camera.project(&(p + e)).unwrap() - camera.project(&(p - e)).unwrap()) / 2e-7;
-            for r in 0..2 {
-                assert!((d[r] - j[(r, k)]).abs() < 1e-4 * (1.0 + d[r].abs()), "{:?} at {p:?}: d{r}/d{k}: {} vs {}", camera.distortion.model(), d[r], j[(r, k)]);
+            camera.skew = 0.3;
+            for p in [
+                Vector3::new(0.11, -0.07, 0.6),
+                Vector3::new(-0.5, 0.3, 0.4),
+                Vector3::new(1e-10, 0.0, 1.0),
+            ] {
+                let (_, j) = camera.project_with_jacobian(&p).unwrap();
+                for k in 0..3 {
+                    let mut e = Vector3::zeros();
+                    e[k] = 1e-7;
+                    let d = (camera.project(&(p + e)).unwrap() - camera.project(&(p - e)).unwrap())
+                        / 2e-7;
+                    for r in 0..2 {
+                        assert!(
+                            (d[r] - j[(r, k)]).abs() < 1e-4 * (1.0 + d[r].abs()),
+                            "{:?} at {p:?}: d{r}/d{k}: {} vs {}",
+                            camera.distortion.model(),
+                            d[r],
+                            j[(r, k)]
+                        );
+                    }
+                }
             }
-        }
-        }
         }
     }
 
     /// The left camera under each model: its own, rational, thin prism and a fisheye lens.
     fn cameras() -> Vec<CameraModel> {
         let left = left_camera();
-        let Distortion::Polynomial(standard) = left.distortion else { unreachable!() };
-        let rational = Polynomial { k4: 0.01, k5: -0.002, k6: 0.003, ..standard };
-        let prism = Polynomial { s1: 0.002, s2: -0.0004, s3: -0.0015, s4: 0.0003, ..rational };
-        let fisheye = Fisheye { k1: -0.03, k2: 0.004, k3: -0.002, k4: 0.0005 };
-        [Distortion::Polynomial(standard), Distortion::Polynomial(rational), Distortion::Polynomial(prism), Distortion::Fisheye(fisheye)]
-            .into_iter()
-            .map(|distortion| CameraModel { distortion, ..left.clone() })
-            .collect()
+        let Distortion::Polynomial(standard) = left.distortion else {
+            unreachable!()
+        };
+        let rational = Polynomial {
+            k4: 0.01,
+            k5: -0.002,
+            k6: 0.003,
+            ..standard
+        };
+        let prism = Polynomial {
+            s1: 0.002,
+            s2: -0.0004,
+            s3: -0.0015,
+            s4: 0.0003,
+            ..rational
+        };
+        let fisheye = Fisheye {
+            k1: -0.03,
+            k2: 0.004,
+            k3: -0.002,
+            k4: 0.0005,
+        };
+        [
+            Distortion::Polynomial(standard),
+            Distortion::Polynomial(rational),
+            Distortion::Polynomial(prism),
+            Distortion::Fisheye(fisheye),
+        ]
+        .into_iter()
+        .map(|distortion| CameraModel {
+            distortion,
+            ..left.clone()
+        })
+        .collect()
     }
 
     #[test]
@@ -712,7 +854,10 @@ mod tests {
             let opencv = c.to_opencv_yaml(&[]);
             assert_eq!(CameraModel::from_yaml(&opencv).unwrap(), c, "{opencv}");
             assert_eq!(CameraModel::from_yaml(&c.to_ros_yaml("cam")).unwrap(), c);
-            assert_eq!(c.distortion.to_vec().len(), c.distortion.model().coefficients());
+            assert_eq!(
+                c.distortion.to_vec().len(),
+                c.distortion.model().coefficients()
+            );
         }
     }
 
@@ -720,9 +865,20 @@ mod tests {
     /// count of coefficients must fit the model the file names.
     #[test]
     fn a_files_coefficients_must_fit_its_model() {
-        let e = CameraModel::from_yaml(&LEFT.replace("image_width: 640", "image_width: 640\ndistortion_model: equidistant")).unwrap_err();
-        assert!(e.to_string().contains("distortion_coefficients") && e.to_string().contains("fisheye"), "{e}");
-        let e = CameraModel::from_yaml(&LEFT.replace("image_width: 640", "image_width: 640\ndistortion_model: kannala")).unwrap_err();
+        let e = CameraModel::from_yaml(&LEFT.replace(
+            "image_width: 640",
+            "image_width: 640\ndistortion_model: equidistant",
+        ))
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("distortion_coefficients") && e.to_string().contains("fisheye"),
+            "{e}"
+        );
+        let e = CameraModel::from_yaml(&LEFT.replace(
+            "image_width: 640",
+            "image_width: 640\ndistortion_model: kannala",
+        ))
+        .unwrap_err();
         assert!(e.to_string().contains("distortion_model"), "{e}");
     }
 
@@ -746,17 +902,35 @@ mod tests {
     fn a_principal_point_off_is_a_turn_and_a_focal_length_off_is_not() {
         // A pinhole: the shift and the turn agree to first order (to 0.34 px in the corners of
         // this 73-degree 640x480 view).
-        let truth = CameraModel { distortion: Distortion::default(), ..left_camera() };
-        let shifted = CameraModel { cx: truth.cx + 1.0, ..truth.clone() };
+        let truth = CameraModel {
+            distortion: Distortion::default(),
+            ..left_camera()
+        };
+        let shifted = CameraModel {
+            cx: truth.cx + 1.0,
+            ..truth.clone()
+        };
         let (raw, turned) = imaging_errors(&truth, &shifted);
         let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
-        assert!((max(&raw) - 1.0).abs() < 1e-9 && max(&turned) < 0.4, "{} {}", max(&raw), max(&turned));
-        let longer = CameraModel { fx: truth.fx * 1.01, fy: truth.fy * 1.01, ..truth.clone() };
+        assert!(
+            (max(&raw) - 1.0).abs() < 1e-9 && max(&turned) < 0.4,
+            "{} {}",
+            max(&raw),
+            max(&turned)
+        );
+        let longer = CameraModel {
+            fx: truth.fx * 1.01,
+            fy: truth.fy * 1.01,
+            ..truth.clone()
+        };
         assert!(max(&imaging_errors(&truth, &longer).1) > 1.0);
     }
 
     #[test]
     fn behind_camera_is_an_error() {
-        assert!(matches!(left_camera().project(&Vector3::new(0.0, 0.0, -1.0)), Err(GeometryError::BehindCamera)));
+        assert!(matches!(
+            left_camera().project(&Vector3::new(0.0, 0.0, -1.0)),
+            Err(GeometryError::BehindCamera)
+        ));
     }
 }

@@ -14,7 +14,12 @@ use nalgebra::{Matrix2, Point2, Point3, Rotation2, Vector2, Vector3};
 /// Marker corners in the marker frame, OpenCV's order (TL, TR, BR, BL), z out of the face.
 pub fn marker_corners(size_mm: f64) -> [Point3<f64>; 4] {
     let h = size_mm / 2.0;
-    [Point3::new(-h, h, 0.0), Point3::new(h, h, 0.0), Point3::new(h, -h, 0.0), Point3::new(-h, -h, 0.0)]
+    [
+        Point3::new(-h, h, 0.0),
+        Point3::new(h, h, 0.0),
+        Point3::new(h, -h, 0.0),
+        Point3::new(-h, -h, 0.0),
+    ]
 }
 
 /// A claw position on the tube sheet.
@@ -35,7 +40,11 @@ pub struct ClawEstimate {
 impl ClawEstimate {
     /// Standard deviation along the worst direction, mm.
     pub fn sigma_max_mm(&self) -> f64 {
-        self.covariance_mm2.symmetric_eigenvalues().max().max(0.0).sqrt()
+        self.covariance_mm2
+            .symmetric_eigenvalues()
+            .max()
+            .max(0.0)
+            .sqrt()
     }
 }
 
@@ -52,13 +61,20 @@ pub fn claw_from_marker_pose(
     corners_px: &[Point2<f64>; 4],
     sigma_px: f64,
 ) -> Result<ClawEstimate, GeometryError> {
-    let plane: Vec<Point2<f64>> = marker_corners(marker_size_mm).iter().map(|p| Point2::new(p.x, p.y)).collect();
+    let plane: Vec<Point2<f64>> = marker_corners(marker_size_mm)
+        .iter()
+        .map(|p| Point2::new(p.x, p.y))
+        .collect();
     let (best, other) = solve_planar_pnp_both(camera, &plane, corners_px, &PnpOptions::default())?;
     let world_from_camera = camera_from_world.inverse();
     // How far the marker's face is from facing the camera along −z of the world.
-    let facing = |s: &PoseSolution| -(world_from_camera.rotation * (s.camera_from_world.rotation * Vector3::z())).z;
+    let facing = |s: &PoseSolution| {
+        -(world_from_camera.rotation * (s.camera_from_world.rotation * Vector3::z())).z
+    };
     // The other pose counts only where it fits the corners about as well as the best.
-    let fits = |o: &PoseSolution| o.report.rms_block_norm <= 2.0 * best.report.rms_block_norm + 3.0 * sigma_px;
+    let fits = |o: &PoseSolution| {
+        o.report.rms_block_norm <= 2.0 * best.report.rms_block_norm + 3.0 * sigma_px
+    };
     let (chosen, rejected) = match other {
         Some(o) if fits(&o) && facing(&o) > facing(&best) => (o, Some(best)),
         Some(o) if fits(&o) => (best, Some(o)),
@@ -66,13 +82,20 @@ pub fn claw_from_marker_pose(
     };
     let mut estimate = claw_from_solution(&world_from_camera, claw, &chosen, sigma_px)?;
     if let Some(r) = rejected {
-        estimate.alternative_mm = claw_from_solution(&world_from_camera, claw, &r, sigma_px).ok().map(|e| e.position_mm);
+        estimate.alternative_mm = claw_from_solution(&world_from_camera, claw, &r, sigma_px)
+            .ok()
+            .map(|e| e.position_mm);
     }
     Ok(estimate)
 }
 
 /// A claw from one marker pose: the marker's offset to the claw axis, into the world.
-fn claw_from_solution(world_from_camera: &Pose, claw: &ClawSpec, solution: &PoseSolution, sigma_px: f64) -> Result<ClawEstimate, GeometryError> {
+fn claw_from_solution(
+    world_from_camera: &Pose,
+    claw: &ClawSpec,
+    solution: &PoseSolution,
+    sigma_px: f64,
+) -> Result<ClawEstimate, GeometryError> {
     let camera_from_marker = solution.camera_from_world;
     let offset = Vector3::new(claw.marker_offset_mm[0], claw.marker_offset_mm[1], 0.0);
     let rotated = camera_from_marker.rotation * offset;
@@ -127,16 +150,27 @@ pub fn claw_from_marker_plane(
     let covariance = j.clone() * j.transpose() * (sigma_px * sigma_px);
     // Reprojection of the fitted square, as a quality figure.
     let depth = -claw.marker_depth_mm;
-    let centre = position - Rotation2::new(yaw) * flip(&Vector2::new(claw.marker_offset_mm[0], claw.marker_offset_mm[1]));
+    let centre = position
+        - Rotation2::new(yaw)
+            * flip(&Vector2::new(
+                claw.marker_offset_mm[0],
+                claw.marker_offset_mm[1],
+            ));
     let mut sum = 0.0;
     for (m, px) in marker_corners(marker_size_mm).iter().zip(corners_px) {
         let w = centre + Rotation2::new(yaw) * flip(&Vector2::new(m.x, m.y));
-        let projected = camera.project(&camera_from_world.transform(&Point3::new(w.x, w.y, depth)))?;
+        let projected =
+            camera.project(&camera_from_world.transform(&Point3::new(w.x, w.y, depth)))?;
         sum += (projected - px).norm_squared();
     }
     Ok(ClawEstimate {
         position_mm: Point2::from(position),
-        covariance_mm2: Matrix2::new(covariance[(0, 0)], covariance[(0, 1)], covariance[(1, 0)], covariance[(1, 1)]),
+        covariance_mm2: Matrix2::new(
+            covariance[(0, 0)],
+            covariance[(0, 1)],
+            covariance[(1, 0)],
+            covariance[(1, 1)],
+        ),
         yaw_rad: yaw,
         rms_px: (sum / 4.0).sqrt(),
         // The plane leaves one square: no second pose.
@@ -163,7 +197,10 @@ fn plane_fit(
         *hit = Vector2::new(p.x, p.y);
     }
     // Rigid 2-d fit of the (mirrored) model square to the four hits.
-    let model: Vec<Vector2<f64>> = marker_corners(marker_size_mm).iter().map(|m| flip(&Vector2::new(m.x, m.y))).collect();
+    let model: Vec<Vector2<f64>> = marker_corners(marker_size_mm)
+        .iter()
+        .map(|m| flip(&Vector2::new(m.x, m.y)))
+        .collect();
     let centre = hits.iter().sum::<Vector2<f64>>() / 4.0;
     let (mut dot, mut cross) = (0.0, 0.0);
     for (m, q) in model.iter().zip(&hits) {
@@ -172,7 +209,10 @@ fn plane_fit(
         cross += m.x * q.y - m.y * q.x;
     }
     let yaw = cross.atan2(dot);
-    let offset = flip(&Vector2::new(claw.marker_offset_mm[0], claw.marker_offset_mm[1]));
+    let offset = flip(&Vector2::new(
+        claw.marker_offset_mm[0],
+        claw.marker_offset_mm[1],
+    ));
     Ok((centre + Rotation2::new(yaw) * offset, yaw))
 }
 
@@ -182,14 +222,26 @@ mod tests {
     use crate::pose::tests::{gauss, random_pose, test_camera};
     use crate::robot::RobotModel;
 
-    fn render(camera: &CameraModel, pose: &Pose, claw: &ClawSpec, size: f64, at: Point2<f64>, yaw: f64) -> [Point2<f64>; 4] {
-        let offset = flip(&Vector2::new(claw.marker_offset_mm[0], claw.marker_offset_mm[1]));
+    fn render(
+        camera: &CameraModel,
+        pose: &Pose,
+        claw: &ClawSpec,
+        size: f64,
+        at: Point2<f64>,
+        yaw: f64,
+    ) -> [Point2<f64>; 4] {
+        let offset = flip(&Vector2::new(
+            claw.marker_offset_mm[0],
+            claw.marker_offset_mm[1],
+        ));
         let centre = at.coords - Rotation2::new(yaw) * offset;
         let c = marker_corners(size);
         let mut out = [Point2::origin(); 4];
         for (o, m) in out.iter_mut().zip(c.iter()) {
             let w = centre + Rotation2::new(yaw) * flip(&Vector2::new(m.x, m.y));
-            *o = camera.project(&pose.transform(&Point3::new(w.x, w.y, -claw.marker_depth_mm))).unwrap();
+            *o = camera
+                .project(&pose.transform(&Point3::new(w.x, w.y, -claw.marker_depth_mm)))
+                .unwrap();
         }
         out
     }
@@ -203,16 +255,37 @@ mod tests {
         let mut seed = 21;
         for _ in 0..50 {
             let pose = random_pose(&mut seed);
-            let at = Point2::new(1300.0 + 200.0 * gauss(&mut seed), 800.0 + 100.0 * gauss(&mut seed));
+            let at = Point2::new(
+                1300.0 + 200.0 * gauss(&mut seed),
+                800.0 + 100.0 * gauss(&mut seed),
+            );
             let yaw = 0.4 * gauss(&mut seed);
             let corners = render(&camera, &pose, &claw, 45.0, at, yaw);
             let a = claw_from_marker_pose(&camera, &pose, &claw, 45.0, &corners, 0.2).unwrap();
             let b = claw_from_marker_plane(&camera, &pose, &claw, 45.0, &corners, 0.2).unwrap();
-            assert!((a.position_mm - at).norm() < 1e-6, "pose method off by {}", (a.position_mm - at).norm());
-            assert!((b.position_mm - at).norm() < 1e-6, "plane method off by {}", (b.position_mm - at).norm());
-            assert!((b.yaw_rad - yaw).abs() < 1e-9 && (a.yaw_rad - yaw).abs() < 1e-6, "yaw {} {} vs {yaw}", a.yaw_rad, b.yaw_rad);
+            assert!(
+                (a.position_mm - at).norm() < 1e-6,
+                "pose method off by {}",
+                (a.position_mm - at).norm()
+            );
+            assert!(
+                (b.position_mm - at).norm() < 1e-6,
+                "plane method off by {}",
+                (b.position_mm - at).norm()
+            );
+            assert!(
+                (b.yaw_rad - yaw).abs() < 1e-9 && (a.yaw_rad - yaw).abs() < 1e-6,
+                "yaw {} {} vs {yaw}",
+                a.yaw_rad,
+                b.yaw_rad
+            );
             // The known plane constrains depth, so its estimate is far tighter.
-            assert!(b.sigma_max_mm() < a.sigma_max_mm(), "{} vs {}", b.sigma_max_mm(), a.sigma_max_mm());
+            assert!(
+                b.sigma_max_mm() < a.sigma_max_mm(),
+                "{} vs {}",
+                b.sigma_max_mm(),
+                a.sigma_max_mm()
+            );
         }
     }
 
@@ -223,9 +296,13 @@ mod tests {
         let claw = robot.claws[0].clone();
         // The camera 2 m straight below the marker, looking up at it: face-on.
         let at = Point2::new(1300.0, 800.0);
-        let rotation = nalgebra::Rotation3::from_scaled_axis(Vector3::new(std::f64::consts::PI, 0.0, 0.0));
+        let rotation =
+            nalgebra::Rotation3::from_scaled_axis(Vector3::new(std::f64::consts::PI, 0.0, 0.0));
         let below = Vector3::new(at.x, at.y, -claw.marker_depth_mm);
-        let pose = Pose { rotation, translation: Vector3::new(0.0, 0.0, 2000.0) - rotation * below };
+        let pose = Pose {
+            rotation,
+            translation: Vector3::new(0.0, 0.0, 2000.0) - rotation * below,
+        };
         let mut seed = 3;
         let mut alternatives = 0;
         for _ in 0..40 {
@@ -236,13 +313,20 @@ mod tests {
             }
             let e = claw_from_marker_pose(&camera, &pose, &claw, 45.0, &corners, 0.2).unwrap();
             // The pose facing the camera is the near-truth one, whichever fits a hair better.
-            assert!((e.position_mm - at).norm() < 3.0, "taken {} mm from the claw", (e.position_mm - at).norm());
+            assert!(
+                (e.position_mm - at).norm() < 3.0,
+                "taken {} mm from the claw",
+                (e.position_mm - at).norm()
+            );
             if let Some(other) = e.alternative_mm {
                 alternatives += 1;
                 assert!((other - e.position_mm).norm() > 0.0);
             }
         }
-        assert!(alternatives >= 30, "face-on, the mirrored pose fits too: {alternatives} of 40");
+        assert!(
+            alternatives >= 30,
+            "face-on, the mirrored pose fits too: {alternatives} of 40"
+        );
     }
 
     #[test]
@@ -255,10 +339,22 @@ mod tests {
         let at = Point2::new(1250.0, 780.0);
         let clean = render(&camera, &pose, &claw, 45.0, at, 0.1);
         let sigma = 0.25;
-        type Method = fn(&CameraModel, &Pose, &ClawSpec, f64, &[Point2<f64>; 4], f64) -> Result<ClawEstimate, GeometryError>;
-        let methods: [(&str, Method); 2] = [("pose", claw_from_marker_pose), ("plane", claw_from_marker_plane)];
+        type Method = fn(
+            &CameraModel,
+            &Pose,
+            &ClawSpec,
+            f64,
+            &[Point2<f64>; 4],
+            f64,
+        ) -> Result<ClawEstimate, GeometryError>;
+        let methods: [(&str, Method); 2] = [
+            ("pose", claw_from_marker_pose),
+            ("plane", claw_from_marker_plane),
+        ];
         for (name, method) in methods {
-            let predicted = method(&camera, &pose, &claw, 45.0, &clean, sigma).unwrap().covariance_mm2;
+            let predicted = method(&camera, &pose, &claw, 45.0, &clean, sigma)
+                .unwrap()
+                .covariance_mm2;
             let inv = predicted.try_inverse().unwrap();
             let trials = 400;
             let mut total = 0.0;
@@ -268,11 +364,17 @@ mod tests {
                     p.x += sigma * gauss(&mut seed);
                     p.y += sigma * gauss(&mut seed);
                 }
-                let e = method(&camera, &pose, &claw, 45.0, &noisy, sigma).unwrap().position_mm - at;
+                let e = method(&camera, &pose, &claw, 45.0, &noisy, sigma)
+                    .unwrap()
+                    .position_mm
+                    - at;
                 total += (e.transpose() * inv * e)[(0, 0)];
             }
             let mean = total / trials as f64;
-            assert!((1.6..2.4).contains(&mean), "{name}: mean Mahalanobis² {mean}, expected 2");
+            assert!(
+                (1.6..2.4).contains(&mean),
+                "{name}: mean Mahalanobis² {mean}, expected 2"
+            );
         }
     }
 }

@@ -22,12 +22,21 @@ pub enum Verdict {
     Consistent,
     /// One claw disagreed with at least three that agree: it belongs in `expected`.
     /// Always to be confirmed by an operator.
-    Corrected { claw: u32, observed: TubeId, expected: TubeId, expected_centre_mm: Point2<f64> },
+    Corrected {
+        claw: u32,
+        observed: TubeId,
+        expected: TubeId,
+        expected_centre_mm: Point2<f64>,
+    },
     /// Disagreement without a majority of three: nothing is corrected. `unconfirmed` are the
     /// claws that agree among themselves but are too few to outvote the rest: their tubes are
     /// no surer than the dissenters' (after a camera move, the dissenters may be the right
     /// ones), so they need review too.
-    Ambiguous { disagreeing: Vec<u32>, unconfirmed: Vec<u32>, reason: String },
+    Ambiguous {
+        disagreeing: Vec<u32>,
+        unconfirmed: Vec<u32>,
+        reason: String,
+    },
     /// Fewer than two claws visible: nothing to compare.
     TooFew,
 }
@@ -47,7 +56,9 @@ pub fn check(claws: &[SnappedClaw], sheet: &TubeSheet) -> Verdict {
     // Where each claw puts the pattern's origin.
     let origins: Vec<Point2<f64>> = claws.iter().map(|c| c.centre_mm - c.pattern_mm).collect();
     let supporters = |i: usize| -> Vec<usize> {
-        (0..claws.len()).filter(|&j| (origins[j] - origins[i]).norm() < tolerance).collect()
+        (0..claws.len())
+            .filter(|&j| (origins[j] - origins[i]).norm() < tolerance)
+            .collect()
     };
     let mut best = supporters(0);
     for i in 1..claws.len() {
@@ -63,7 +74,11 @@ pub fn check(claws: &[SnappedClaw], sheet: &TubeSheet) -> Verdict {
     let names = |idx: &[usize]| idx.iter().map(|&i| claws[i].claw).collect::<Vec<_>>();
     if outliers.len() == 1 && best.len() >= 3 {
         let k = outliers[0];
-        let origin = best.iter().map(|&i| origins[i].coords).sum::<Vector2<f64>>() / best.len() as f64;
+        let origin = best
+            .iter()
+            .map(|&i| origins[i].coords)
+            .sum::<Vector2<f64>>()
+            / best.len() as f64;
         let predicted = Point2::from(origin + claws[k].pattern_mm);
         return match sheet.snap(&predicted) {
             Some(s) if s.distance_mm < tolerance => Verdict::Corrected {
@@ -75,7 +90,10 @@ pub fn check(claws: &[SnappedClaw], sheet: &TubeSheet) -> Verdict {
             _ => Verdict::Ambiguous {
                 disagreeing: names(&outliers),
                 unconfirmed: Vec::new(),
-                reason: format!("the pattern puts claw {} at {predicted}, where there is no usable tube", claws[k].claw),
+                reason: format!(
+                    "the pattern puts claw {} at {predicted}, where there is no usable tube",
+                    claws[k].claw
+                ),
             },
         };
     }
@@ -103,7 +121,12 @@ mod tests {
             .map(|c| {
                 let p = Vector2::new(c.pattern_mm[0], c.pattern_mm[1]);
                 let s = sheet.snap(&(origin + p)).unwrap();
-                SnappedClaw { claw: c.claw, tube: s.tube, centre_mm: s.centre_mm, pattern_mm: p }
+                SnappedClaw {
+                    claw: c.claw,
+                    tube: s.tube,
+                    centre_mm: s.centre_mm,
+                    pattern_mm: p,
+                }
             })
             .collect()
     }
@@ -112,7 +135,12 @@ mod tests {
     fn table1_placements_are_consistent() {
         let sheet = TubeSheet::Lattice(hualong_one());
         // Claw 3 (pattern origin) of the four Fig. 6 positions.
-        for origin in [(634.56, 912.5), (634.56, 562.5), (1413.98, 562.5), (1760.39, 562.5)] {
+        for origin in [
+            (634.56, 912.5),
+            (634.56, 562.5),
+            (1413.98, 562.5),
+            (1760.39, 562.5),
+        ] {
             let claws = placed(&sheet, Point2::new(origin.0, origin.1));
             assert_eq!(check(&claws, &sheet), Verdict::Consistent);
         }
@@ -125,7 +153,10 @@ mod tests {
             for (dr, dc) in [(1, 0), (0, 1), (-1, -1), (2, 0)] {
                 let mut claws = placed(&sheet, Point2::new(1413.98, 562.5));
                 let truth = claws[which].tube;
-                let wrong = TubeId { row: truth.row + dr, col: truth.col + dc };
+                let wrong = TubeId {
+                    row: truth.row + dr,
+                    col: truth.col + dc,
+                };
                 claws[which].tube = wrong;
                 claws[which].centre_mm = sheet.centre(wrong).unwrap();
                 let verdict = check(&claws, &sheet);
@@ -149,13 +180,20 @@ mod tests {
         let mut claws = placed(&sheet, Point2::new(1413.98, 562.5));
         for k in [0, 1] {
             let t = claws[k].tube;
-            let wrong = TubeId { row: t.row + 1, col: t.col };
+            let wrong = TubeId {
+                row: t.row + 1,
+                col: t.col,
+            };
             claws[k].tube = wrong;
             claws[k].centre_mm = sheet.centre(wrong).unwrap();
         }
         // Two against two: neither pair is confirmed.
         match check(&claws, &sheet) {
-            Verdict::Ambiguous { mut disagreeing, mut unconfirmed, .. } => {
+            Verdict::Ambiguous {
+                mut disagreeing,
+                mut unconfirmed,
+                ..
+            } => {
                 disagreeing.append(&mut unconfirmed);
                 disagreeing.sort();
                 assert_eq!(disagreeing, vec![1, 2, 3, 4]);
@@ -165,9 +203,14 @@ mod tests {
         // Three visible, one off: two agree, which is not enough to correct.
         let mut three = placed(&sheet, Point2::new(1413.98, 562.5))[..3].to_vec();
         let t = three[0].tube;
-        three[0].tube = TubeId { row: t.row + 1, col: t.col };
+        three[0].tube = TubeId {
+            row: t.row + 1,
+            col: t.col,
+        };
         three[0].centre_mm = sheet.centre(three[0].tube).unwrap();
-        assert!(matches!(check(&three, &sheet), Verdict::Ambiguous { ref unconfirmed, .. } if unconfirmed.len() == 2));
+        assert!(
+            matches!(check(&three, &sheet), Verdict::Ambiguous { ref unconfirmed, .. } if unconfirmed.len() == 2)
+        );
         assert_eq!(check(&three[..1], &sheet), Verdict::TooFew);
     }
 }

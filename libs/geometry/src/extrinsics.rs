@@ -31,12 +31,27 @@ pub struct AnchoredMarker {
 
 /// Where a marker's corners are in the world for a yaw: the marker faces the camera, so its
 /// (x, y) map to world (x, −y) before turning by the yaw (see `claw::flip`).
-fn corner_world(claw: &ClawSpec, claw_mm: &Point2<f64>, corner: &Point3<f64>, yaw: f64) -> (Point3<f64>, Vector3<f64>) {
-    let local = Vector2::new(corner.x - claw.marker_offset_mm[0], -(corner.y - claw.marker_offset_mm[1]));
+fn corner_world(
+    claw: &ClawSpec,
+    claw_mm: &Point2<f64>,
+    corner: &Point3<f64>,
+    yaw: f64,
+) -> (Point3<f64>, Vector3<f64>) {
+    let local = Vector2::new(
+        corner.x - claw.marker_offset_mm[0],
+        -(corner.y - claw.marker_offset_mm[1]),
+    );
     let (s, c) = yaw.sin_cos();
     let turned = Vector2::new(c * local.x - s * local.y, s * local.x + c * local.y);
     let d_yaw = Vector3::new(-s * local.x - c * local.y, c * local.x - s * local.y, 0.0);
-    (Point3::new(claw_mm.x + turned.x, claw_mm.y + turned.y, -claw.marker_depth_mm), d_yaw)
+    (
+        Point3::new(
+            claw_mm.x + turned.x,
+            claw_mm.y + turned.y,
+            -claw.marker_depth_mm,
+        ),
+        d_yaw,
+    )
 }
 
 /// The extrinsics with every marker's yaw.
@@ -77,12 +92,20 @@ impl Problem for MarkerExtrinsics<'_> {
         2
     }
 
-    fn evaluate(&self, x: &PoseAndYaws, r: &mut [f64], mut jacobian: Option<&mut Mat<f64>>) -> bool {
+    fn evaluate(
+        &self,
+        x: &PoseAndYaws,
+        r: &mut [f64],
+        mut jacobian: Option<&mut Mat<f64>>,
+    ) -> bool {
         for (i, m) in self.markers.iter().enumerate() {
             for (k, corner) in self.corners.iter().enumerate() {
                 let (w, d_yaw) = corner_world(&m.claw, &m.claw_mm, corner, x.yaws[i]);
                 let rx = x.pose.rotation * w.coords;
-                let Ok((px, jp)) = self.camera.project_with_jacobian(&(rx + x.pose.translation)) else {
+                let Ok((px, jp)) = self
+                    .camera
+                    .project_with_jacobian(&(rx + x.pose.translation))
+                else {
                     return false;
                 };
                 let row = 8 * i + 2 * k;
@@ -115,7 +138,11 @@ impl Problem for MarkerExtrinsics<'_> {
 /// Rigid fit `b ≈ R a + t` of matched 3D points (Kabsch), at least three not collinear.
 pub fn kabsch(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Result<Pose, GeometryError> {
     if a.len() != b.len() || a.len() < 3 {
-        return Err(GeometryError::Invalid(format!("{} and {} points: a rigid fit needs 3 pairs", a.len(), b.len())));
+        return Err(GeometryError::Invalid(format!(
+            "{} and {} points: a rigid fit needs 3 pairs",
+            a.len(),
+            b.len()
+        )));
     }
     let n = a.len() as f64;
     let ca = a.iter().sum::<Vector3<f64>>() / n;
@@ -127,13 +154,17 @@ pub fn kabsch(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Result<Pose, GeometryEr
     let svd = h.svd(true, true);
     let (u, v_t) = (svd.u.unwrap(), svd.v_t.unwrap());
     let s = &svd.singular_values;
-    if s.min() < 1e-9 * s.max().max(1e-300) && s.iter().filter(|v| **v > 1e-9 * s.max()).count() < 2 {
+    if s.min() < 1e-9 * s.max().max(1e-300) && s.iter().filter(|v| **v > 1e-9 * s.max()).count() < 2
+    {
         return Err(GeometryError::Invalid("the points are collinear".into()));
     }
     let d = (v_t.transpose() * u.transpose()).determinant().signum();
     let r = v_t.transpose() * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();
     let rotation = Rotation3::from_matrix_unchecked(r);
-    Ok(Pose { rotation, translation: cb - rotation * ca })
+    Ok(Pose {
+        rotation,
+        translation: cb - rotation * ca,
+    })
 }
 
 /// `camera_from_world` from three or more claws in known tubes (see the module comment).
@@ -165,8 +196,10 @@ pub fn solve_extrinsics(
     let pose0 = match start {
         Some(p) => *p,
         None => {
-            let world: Vec<Vector3<f64>> =
-                markers.iter().map(|m| Vector3::new(m.claw_mm.x, m.claw_mm.y, -m.claw.marker_depth_mm)).collect();
+            let world: Vec<Vector3<f64>> = markers
+                .iter()
+                .map(|m| Vector3::new(m.claw_mm.x, m.claw_mm.y, -m.claw.marker_depth_mm))
+                .collect();
             kabsch(&world, &in_camera)?
         }
     };
@@ -178,13 +211,30 @@ pub fn solve_extrinsics(
             x.y.atan2(x.x)
         })
         .collect();
-    let problem = MarkerExtrinsics { camera, markers, corners };
-    let options = Options { loss: Loss::Squared, ..Options::default() };
-    let (x, report) =
-        lm::solve(&problem, PoseAndYaws { pose: pose0, yaws: yaws0 }, &options).map_err(GeometryError::Numerical)?;
+    let problem = MarkerExtrinsics {
+        camera,
+        markers,
+        corners,
+    };
+    let options = Options {
+        loss: Loss::Squared,
+        ..Options::default()
+    };
+    let (x, report) = lm::solve(
+        &problem,
+        PoseAndYaws {
+            pose: pose0,
+            yaws: yaws0,
+        },
+        &options,
+    )
+    .map_err(GeometryError::Numerical)?;
     let mut residuals = vec![0.0; problem.residual_count()];
     problem.evaluate(&x, &mut residuals, None);
-    let marker_rms_px = residuals.chunks(8).map(|c| (c.iter().map(|v| v * v).sum::<f64>() / 4.0).sqrt()).collect();
+    let marker_rms_px = residuals
+        .chunks(8)
+        .map(|c| (c.iter().map(|v| v * v).sum::<f64>() / 4.0).sqrt())
+        .collect();
     Ok(ExtrinsicsSolution {
         camera_from_world: x.pose,
         yaws_rad: x.yaws,
@@ -228,7 +278,9 @@ pub fn solve_about_centre(
     centre_free: bool,
 ) -> Result<CentredSolution, GeometryError> {
     if cycles.is_empty() {
-        return Err(GeometryError::Invalid("no cycle to solve the camera's turn from".into()));
+        return Err(GeometryError::Invalid(
+            "no cycle to solve the camera's turn from".into(),
+        ));
     }
     if let Some((k, c)) = cycles.iter().enumerate().find(|(_, c)| c.markers.len() < 2) {
         return Err(GeometryError::Invalid(format!(
@@ -246,13 +298,32 @@ pub fn solve_about_centre(
             yaws0.push(x.y.atan2(x.x));
         }
     }
-    let problem = AboutCentre { camera, cycles, corners, centre_free };
-    let x0 = Centred { centre: centre_mm.coords, rotations: cycles.iter().map(|c| c.start_rotation).collect(), yaws: yaws0 };
-    let options = Options { loss: Loss::Squared, ..Options::default() };
+    let problem = AboutCentre {
+        camera,
+        cycles,
+        corners,
+        centre_free,
+    };
+    let x0 = Centred {
+        centre: centre_mm.coords,
+        rotations: cycles.iter().map(|c| c.start_rotation).collect(),
+        yaws: yaws0,
+    };
+    let options = Options {
+        loss: Loss::Squared,
+        ..Options::default()
+    };
     let (x, report) = lm::solve(&problem, x0, &options).map_err(GeometryError::Numerical)?;
     Ok(CentredSolution {
         centre_mm: Point3::from(x.centre),
-        camera_from_world: x.rotations.iter().map(|r| Pose { rotation: *r, translation: -(r * x.centre) }).collect(),
+        camera_from_world: x
+            .rotations
+            .iter()
+            .map(|r| Pose {
+                rotation: *r,
+                translation: -(r * x.centre),
+            })
+            .collect(),
         rms_px: report.rms_block_norm,
         report,
     })
@@ -339,7 +410,11 @@ impl Problem for AboutCentre<'_> {
 
     fn retract(&self, x: &Centred, delta: &[f64]) -> Centred {
         let c0 = self.centre_dof();
-        let centre = if self.centre_free { x.centre + Vector3::new(delta[0], delta[1], delta[2]) } else { x.centre };
+        let centre = if self.centre_free {
+            x.centre + Vector3::new(delta[0], delta[1], delta[2])
+        } else {
+            x.centre
+        };
         let rotations = x
             .rotations
             .iter()
@@ -351,8 +426,17 @@ impl Problem for AboutCentre<'_> {
                 turned
             })
             .collect();
-        let yaws = x.yaws.iter().zip(&delta[c0 + 3 * self.cycles.len()..]).map(|(y, d)| y + d).collect();
-        Centred { centre, rotations, yaws }
+        let yaws = x
+            .yaws
+            .iter()
+            .zip(&delta[c0 + 3 * self.cycles.len()..])
+            .map(|(y, d)| y + d)
+            .collect();
+        Centred {
+            centre,
+            rotations,
+            yaws,
+        }
     }
 }
 
@@ -384,7 +468,9 @@ pub fn camera_turn(
     let svd = h.svd(true, true);
     let (u, v_t) = (svd.u.unwrap(), svd.v_t.unwrap());
     let d = (v_t.transpose() * u.transpose()).determinant().signum();
-    let turn = Rotation3::from_matrix_unchecked(v_t.transpose() * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose());
+    let turn = Rotation3::from_matrix_unchecked(
+        v_t.transpose() * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose(),
+    );
     let mut sum = 0.0;
     for (ray, a) in rays.iter().zip(after_px) {
         sum += (camera.project(&(turn * ray))? - a).norm_squared();
@@ -400,7 +486,11 @@ pub fn project_claw_marker(
     claw: &ClawSpec,
     claw_mm: &Point2<f64>,
 ) -> Result<Point2<f64>, GeometryError> {
-    camera.project(&camera_from_world.transform(&Point3::new(claw_mm.x, claw_mm.y, -claw.marker_depth_mm)))
+    camera.project(&camera_from_world.transform(&Point3::new(
+        claw_mm.x,
+        claw_mm.y,
+        -claw.marker_depth_mm,
+    )))
 }
 
 /// The image of a square's centre: the intersection of its projected diagonals (exact under
@@ -410,7 +500,9 @@ pub fn marker_centre_px(corners: &[Point2<f64>; 4]) -> Point2<f64> {
     let (q, s) = (corners[1], corners[3] - corners[1]);
     let denom = r.x * s.y - r.y * s.x;
     if denom.abs() < 1e-12 {
-        return Point2::from((corners[0].coords + corners[1].coords + corners[2].coords + corners[3].coords) / 4.0);
+        return Point2::from(
+            (corners[0].coords + corners[1].coords + corners[2].coords + corners[3].coords) / 4.0,
+        );
     }
     let t = ((q - p).x * s.y - (q - p).y * s.x) / denom;
     p + r * t
@@ -425,9 +517,16 @@ pub fn sheet_shift_px(camera: &CameraModel, before: &Pose, after: &Pose) -> Opti
     let mut shifts = Vec::with_capacity(25);
     for i in 0..5 {
         for j in 0..5 {
-            let px = Point2::new((i as f64 + 0.5) * camera.width_px as f64 / 5.0, (j as f64 + 0.5) * camera.height_px as f64 / 5.0);
-            let Ok(on_sheet) = pixel_on_plane(camera, before, &px, 0.0) else { continue };
-            let Ok(moved) = camera.project(&after.transform(&on_sheet)) else { continue };
+            let px = Point2::new(
+                (i as f64 + 0.5) * camera.width_px as f64 / 5.0,
+                (j as f64 + 0.5) * camera.height_px as f64 / 5.0,
+            );
+            let Ok(on_sheet) = pixel_on_plane(camera, before, &px, 0.0) else {
+                continue;
+            };
+            let Ok(moved) = camera.project(&after.transform(&on_sheet)) else {
+                continue;
+            };
             shifts.push((moved - px).norm());
         }
     }
@@ -450,13 +549,23 @@ mod tests {
         let before = looking_up(Vector3::new(1400.0, 800.0, -1450.0), 0.05);
         assert!(sheet_shift_px(&camera, &before, &before).unwrap() < 1e-9);
         let turn = Rotation3::from_euler_angles(0.0, 0.002, 0.0);
-        let after = Pose { rotation: turn * before.rotation, translation: turn * before.translation };
+        let after = Pose {
+            rotation: turn * before.rotation,
+            translation: turn * before.translation,
+        };
         let shift = sheet_shift_px(&camera, &before, &after).unwrap();
         // Near the image centre a small turn shifts the view by about f times the angle.
-        assert!((shift - camera.fx * 0.002).abs() < 0.2 * camera.fx * 0.002, "{shift} px");
+        assert!(
+            (shift - camera.fx * 0.002).abs() < 0.2 * camera.fx * 0.002,
+            "{shift} px"
+        );
         // Looking away from the sheet it is not in view.
-        let rotation = Rotation3::from_euler_angles(std::f64::consts::PI, 0.0, 0.0) * before.rotation;
-        let away = Pose { rotation, translation: -(rotation * before.inverse().translation) };
+        let rotation =
+            Rotation3::from_euler_angles(std::f64::consts::PI, 0.0, 0.0) * before.rotation;
+        let away = Pose {
+            rotation,
+            translation: -(rotation * before.inverse().translation),
+        };
         assert!(sheet_shift_px(&camera, &away, &before).is_none());
     }
 
@@ -465,20 +574,42 @@ mod tests {
         let camera = test_camera();
         let before = looking_up(Vector3::new(1400.0, 800.0, -1450.0), 0.05);
         let turned_from_before = Rotation3::from_euler_angles(0.02, -0.03, 0.01);
-        let after = Pose { rotation: turned_from_before * before.rotation, translation: turned_from_before * before.translation };
+        let after = Pose {
+            rotation: turned_from_before * before.rotation,
+            translation: turned_from_before * before.translation,
+        };
         let mut seed = 3;
-        let world = [Point3::new(1300.0, 700.0, -60.0), Point3::new(1500.0, 720.0, -60.0), Point3::new(1420.0, 950.0, -75.0)];
+        let world = [
+            Point3::new(1300.0, 700.0, -60.0),
+            Point3::new(1500.0, 720.0, -60.0),
+            Point3::new(1420.0, 950.0, -75.0),
+        ];
         let see = |pose: &Pose, seed: &mut u64| -> Vec<Point2<f64>> {
-            world.iter().map(|p| camera.project(&pose.transform(p)).unwrap() + Vector2::new(gauss(seed), gauss(seed)) * 0.1).collect()
+            world
+                .iter()
+                .map(|p| {
+                    camera.project(&pose.transform(p)).unwrap()
+                        + Vector2::new(gauss(seed), gauss(seed)) * 0.1
+                })
+                .collect()
         };
         let (b, a) = (see(&before, &mut seed), see(&after, &mut seed));
         let (turn, rms) = camera_turn(&camera, &b, &a).unwrap();
-        assert!(turn.angle_to(&turned_from_before) < 1.5e-3, "{}", turn.angle_to(&turned_from_before));
+        assert!(
+            turn.angle_to(&turned_from_before) < 1.5e-3,
+            "{}",
+            turn.angle_to(&turned_from_before)
+        );
         assert!(rms < 0.3, "{rms}");
         // A point of the sheet far from those seen lands within a pixel of where it is.
         let far = Point3::new(1900.0, 400.0, 0.0);
-        let turned = Pose { rotation: turn * before.rotation, translation: turn * before.translation };
-        let miss = (camera.project(&turned.transform(&far)).unwrap() - camera.project(&after.transform(&far)).unwrap()).norm();
+        let turned = Pose {
+            rotation: turn * before.rotation,
+            translation: turn * before.translation,
+        };
+        let miss = (camera.project(&turned.transform(&far)).unwrap()
+            - camera.project(&after.transform(&far)).unwrap())
+        .norm();
         assert!(miss < 1.0, "{miss}");
         // A camera that also came 100 mm nearer is no turn. (A small sideways shift passes
         // for one: over a near-planar scene it looks like a turn, and the turn fitted puts
@@ -493,10 +624,21 @@ mod tests {
         // Camera below the sheet looking up (+z world), image x near world x.
         let r = Rotation3::from_euler_angles(tilt, 0.02, 0.1);
         let camera_centre = at;
-        Pose { rotation: r, translation: -(r * camera_centre) }
+        Pose {
+            rotation: r,
+            translation: -(r * camera_centre),
+        }
     }
 
-    fn observe(camera: &CameraModel, pose: &Pose, claw: &ClawSpec, at: Point2<f64>, yaw: f64, noise: f64, seed: &mut u64) -> [Point2<f64>; 4] {
+    fn observe(
+        camera: &CameraModel,
+        pose: &Pose,
+        claw: &ClawSpec,
+        at: Point2<f64>,
+        yaw: f64,
+        noise: f64,
+        seed: &mut u64,
+    ) -> [Point2<f64>; 4] {
         let mut out = [Point2::origin(); 4];
         for (o, c) in out.iter_mut().zip(marker_corners(45.0).iter()) {
             let (w, _) = corner_world(claw, &at, c, yaw);
@@ -515,22 +657,38 @@ mod tests {
         let mut seed = 5;
         for n in [3usize, 4] {
             for trial in 0..10 {
-                let truth = looking_up(Vector3::new(1400.0 + 30.0 * gauss(&mut seed), 800.0, -1450.0), 0.05 * gauss(&mut seed));
-                let base = Point2::new(1300.0 + 100.0 * gauss(&mut seed), 780.0 + 60.0 * gauss(&mut seed));
+                let truth = looking_up(
+                    Vector3::new(1400.0 + 30.0 * gauss(&mut seed), 800.0, -1450.0),
+                    0.05 * gauss(&mut seed),
+                );
+                let base = Point2::new(
+                    1300.0 + 100.0 * gauss(&mut seed),
+                    780.0 + 60.0 * gauss(&mut seed),
+                );
                 let mut markers = Vec::new();
                 let mut yaws = Vec::new();
                 for claw in robot.claws.iter().take(n) {
                     let at = base + Vector2::new(claw.pattern_mm[0], claw.pattern_mm[1]);
                     let yaw = 0.9 * gauss(&mut seed);
                     let corners = observe(&camera, &truth, claw, at, yaw, 0.0, &mut seed);
-                    markers.push(AnchoredMarker { claw: claw.clone(), claw_mm: at, corners_px: corners });
+                    markers.push(AnchoredMarker {
+                        claw: claw.clone(),
+                        claw_mm: at,
+                        corners_px: corners,
+                    });
                     yaws.push(yaw);
                 }
                 let s = solve_extrinsics(&camera, 45.0, &markers, None).unwrap();
-                let centre_err = (s.camera_from_world.inverse().translation - truth.inverse().translation).norm();
-                assert!(centre_err < 1e-5, "n {n} trial {trial}: camera centre off by {centre_err} mm");
+                let centre_err = (s.camera_from_world.inverse().translation
+                    - truth.inverse().translation)
+                    .norm();
+                assert!(
+                    centre_err < 1e-5,
+                    "n {n} trial {trial}: camera centre off by {centre_err} mm"
+                );
                 for (got, want) in s.yaws_rad.iter().zip(&yaws) {
-                    let d = (got - want + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+                    let d = (got - want + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                        - std::f64::consts::PI;
                     assert!(d.abs() < 1e-8, "yaw {got} vs {want}");
                 }
                 assert!(s.rms_px < 1e-6);
@@ -551,14 +709,20 @@ mod tests {
             .map(|claw| {
                 let at = base + Vector2::new(claw.pattern_mm[0], claw.pattern_mm[1]);
                 let corners = observe(&camera, &truth, claw, at, 0.3, 0.1, &mut seed);
-                AnchoredMarker { claw: claw.clone(), claw_mm: at, corners_px: corners }
+                AnchoredMarker {
+                    claw: claw.clone(),
+                    claw_mm: at,
+                    corners_px: corners,
+                }
             })
             .collect();
         let s = solve_extrinsics(&camera, 45.0, &markers, None).unwrap();
         // A point on the sheet between the claws lands where it should, to a fraction of a mm.
         let probe = Point3::new(1450.0, 820.0, 0.0);
         let want = camera.project(&truth.transform(&probe)).unwrap();
-        let got = camera.project(&s.camera_from_world.transform(&probe)).unwrap();
+        let got = camera
+            .project(&s.camera_from_world.transform(&probe))
+            .unwrap();
         assert!((got - want).norm() < 0.5, "{}", (got - want).norm());
         assert!((0.03..0.2).contains(&s.rms_px), "rms {}", s.rms_px);
         assert!(solve_extrinsics(&camera, 45.0, &markers[..2], None).is_err());
@@ -574,8 +738,15 @@ mod tests {
         let centre = Vector3::new(1400.0, 800.0, -1450.0);
         let install = looking_up(centre, 0.05);
         let crept = |k: usize| {
-            let turn = Rotation3::from_euler_angles(0.0004 * k as f64, -0.0003 * k as f64, 0.0002 * k as f64);
-            Pose { rotation: turn * install.rotation, translation: turn * install.translation }
+            let turn = Rotation3::from_euler_angles(
+                0.0004 * k as f64,
+                -0.0003 * k as f64,
+                0.0002 * k as f64,
+            );
+            Pose {
+                rotation: turn * install.rotation,
+                translation: turn * install.translation,
+            }
         };
         let mut seed = 11;
         let sightings = |noise: f64, seed: &mut u64| -> (Vec<CycleSighting>, Vec<Pose>) {
@@ -592,11 +763,26 @@ mod tests {
                     .skip(4 - n)
                     .map(|claw| {
                         let at = base + Vector2::new(claw.pattern_mm[0], claw.pattern_mm[1]);
-                        let corners = observe(&camera, &truth, claw, at, 0.3 * claw.claw as f64, noise, seed);
-                        AnchoredMarker { claw: claw.clone(), claw_mm: at, corners_px: corners }
+                        let corners = observe(
+                            &camera,
+                            &truth,
+                            claw,
+                            at,
+                            0.3 * claw.claw as f64,
+                            noise,
+                            seed,
+                        );
+                        AnchoredMarker {
+                            claw: claw.clone(),
+                            claw_mm: at,
+                            corners_px: corners,
+                        }
                     })
                     .collect();
-                cycles.push(CycleSighting { markers, start_rotation: install.rotation });
+                cycles.push(CycleSighting {
+                    markers,
+                    start_rotation: install.rotation,
+                });
                 truths.push(truth);
             }
             (cycles, truths)
@@ -604,7 +790,11 @@ mod tests {
         let start = Point3::from(centre + Vector3::new(15.0, -10.0, 20.0));
         let (exact, truths) = sightings(0.0, &mut seed);
         let s = solve_about_centre(&camera, 45.0, &exact, &start, true).unwrap();
-        assert!((s.centre_mm.coords - centre).norm() < 1e-5, "centre {:?}", s.centre_mm);
+        assert!(
+            (s.centre_mm.coords - centre).norm() < 1e-5,
+            "centre {:?}",
+            s.centre_mm
+        );
         for (got, want) in s.camera_from_world.iter().zip(&truths) {
             assert!((got.rotation.matrix() - want.rotation.matrix()).norm() < 1e-8);
         }
@@ -614,21 +804,36 @@ mod tests {
         assert!(held.rms_px > 0.05, "{}", held.rms_px);
 
         let claw1 = &robot.claws[0];
-        let at = Point2::new(1400.0, 760.0) + Vector2::new(claw1.pattern_mm[0], claw1.pattern_mm[1]);
+        let at =
+            Point2::new(1400.0, 760.0) + Vector2::new(claw1.pattern_mm[0], claw1.pattern_mm[1]);
         let (mut turned_sum, mut alone_sum) = (0.0, 0.0);
         for _ in 0..10 {
             let (noisy, truths) = sightings(0.3, &mut seed);
             let truth = truths.last().unwrap();
             let want = project_claw_marker(&camera, truth, claw1, &at).unwrap();
-            let turned = *solve_about_centre(&camera, 45.0, &noisy, &Point3::from(centre), true).unwrap().camera_from_world.last().unwrap();
-            let alone = solve_extrinsics(&camera, 45.0, &noisy.last().unwrap().markers, None).unwrap().camera_from_world;
-            turned_sum += (project_claw_marker(&camera, &turned, claw1, &at).unwrap() - want).norm();
+            let turned = *solve_about_centre(&camera, 45.0, &noisy, &Point3::from(centre), true)
+                .unwrap()
+                .camera_from_world
+                .last()
+                .unwrap();
+            let alone = solve_extrinsics(&camera, 45.0, &noisy.last().unwrap().markers, None)
+                .unwrap()
+                .camera_from_world;
+            turned_sum +=
+                (project_claw_marker(&camera, &turned, claw1, &at).unwrap() - want).norm();
             alone_sum += (project_claw_marker(&camera, &alone, claw1, &at).unwrap() - want).norm();
         }
-        assert!(turned_sum < 0.5 * alone_sum, "claw 1 off by {:.3} px turned, {:.3} px alone (mean)", turned_sum / 10.0, alone_sum / 10.0);
+        assert!(
+            turned_sum < 0.5 * alone_sum,
+            "claw 1 off by {:.3} px turned, {:.3} px alone (mean)",
+            turned_sum / 10.0,
+            alone_sum / 10.0
+        );
         let mut short = exact.clone();
         short[2].markers.truncate(1);
-        let e = solve_about_centre(&camera, 45.0, &short, &start, true).unwrap_err().to_string();
+        let e = solve_about_centre(&camera, 45.0, &short, &start, true)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("cycle 2 of 5: 1 marker"), "{e}");
     }
 
@@ -642,7 +847,11 @@ mod tests {
         let corners = observe(&camera, &pose, &robot.claws[0], at, 0.7, 0.0, &mut seed);
         let want = project_claw_marker(&camera, &pose, &robot.claws[0], &at).unwrap();
         assert!((marker_centre_px(&corners) - want).norm() < 1e-9);
-        let k = kabsch(&[Vector3::x(), Vector3::y(), Vector3::z()], &[Vector3::x(), Vector3::y(), Vector3::z()]).unwrap();
+        let k = kabsch(
+            &[Vector3::x(), Vector3::y(), Vector3::z()],
+            &[Vector3::x(), Vector3::y(), Vector3::z()],
+        )
+        .unwrap();
         assert!((k.rotation.matrix() - Matrix3::identity()).norm() < 1e-12);
     }
 }

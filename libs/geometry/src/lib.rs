@@ -14,8 +14,8 @@ pub mod extrinsics;
 pub mod lm;
 pub mod numbering;
 pub mod pose;
-pub mod robot;
 pub mod registration;
+pub mod robot;
 pub mod site;
 pub mod tubesheet;
 

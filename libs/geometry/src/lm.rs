@@ -25,7 +25,12 @@ pub trait Problem {
     /// columns: dof) when asked; it comes zeroed, so a sparse problem writes only what is not
     /// zero. Returns false where the residual is undefined (a point behind the camera), which
     /// makes the solver reject the step.
-    fn evaluate(&self, x: &Self::Params, residuals: &mut [f64], jacobian: Option<&mut Mat<f64>>) -> bool;
+    fn evaluate(
+        &self,
+        x: &Self::Params,
+        residuals: &mut [f64],
+        jacobian: Option<&mut Mat<f64>>,
+    ) -> bool;
     fn retract(&self, x: &Self::Params, delta: &[f64]) -> Self::Params;
 }
 
@@ -34,9 +39,13 @@ pub trait Problem {
 pub enum Loss {
     Squared,
     /// Quadratic up to `delta`, linear beyond.
-    Huber { delta: f64 },
+    Huber {
+        delta: f64,
+    },
     /// log(1 + s/c²): strong down-weighting of outliers.
-    Cauchy { c: f64 },
+    Cauchy {
+        c: f64,
+    },
 }
 
 impl Loss {
@@ -46,7 +55,11 @@ impl Loss {
             Loss::Squared => s,
             Loss::Huber { delta } => {
                 let r = s.sqrt();
-                if r <= delta { s } else { 2.0 * delta * r - delta * delta }
+                if r <= delta {
+                    s
+                } else {
+                    2.0 * delta * r - delta * delta
+                }
             }
             Loss::Cauchy { c } => c * c * (s / (c * c)).ln_1p(),
         }
@@ -58,7 +71,11 @@ impl Loss {
             Loss::Squared => 1.0,
             Loss::Huber { delta } => {
                 let r = s.sqrt();
-                if r <= delta { 1.0 } else { delta / r }
+                if r <= delta {
+                    1.0
+                } else {
+                    delta / r
+                }
             }
             Loss::Cauchy { c } => 1.0 / (1.0 + s / (c * c)),
         }
@@ -124,12 +141,23 @@ fn zero(j: &mut Mat<f64>) {
 }
 
 fn cost(loss: &Loss, residuals: &[f64], block: usize) -> f64 {
-    0.5 * residuals.chunks(block).map(|b| loss.rho(b.iter().map(|v| v * v).sum())).sum::<f64>()
+    0.5 * residuals
+        .chunks(block)
+        .map(|b| loss.rho(b.iter().map(|v| v * v).sum()))
+        .sum::<f64>()
 }
 
 /// Minimises the problem from `x0`.
-pub fn solve<P: Problem>(problem: &P, x0: P::Params, options: &Options) -> Result<(P::Params, Report), String> {
-    let (m, n, block) = (problem.residual_count(), problem.dof(), problem.block_size());
+pub fn solve<P: Problem>(
+    problem: &P,
+    x0: P::Params,
+    options: &Options,
+) -> Result<(P::Params, Report), String> {
+    let (m, n, block) = (
+        problem.residual_count(),
+        problem.dof(),
+        problem.block_size(),
+    );
     if m < n {
         return Err(format!("{m} residuals cannot determine {n} unknowns"));
     }
@@ -182,7 +210,8 @@ pub fn solve<P: Problem>(problem: &P, x0: P::Params, options: &Options) -> Resul
                     std::mem::swap(&mut r, &mut trial_r);
                     zero(&mut j);
                     problem.evaluate(&x, &mut r, Some(&mut j));
-                    let converged_cost = decrease <= options.cost_tolerance * current_cost.max(f64::MIN_POSITIVE);
+                    let converged_cost =
+                        decrease <= options.cost_tolerance * current_cost.max(f64::MIN_POSITIVE);
                     current_cost = trial_cost;
                     lambda = (lambda / 10.0).max(1e-12);
                     accepted = true;
@@ -206,7 +235,11 @@ pub fn solve<P: Problem>(problem: &P, x0: P::Params, options: &Options) -> Resul
             break;
         }
         if !accepted {
-            termination = if any_accepted { Termination::CostConverged } else { Termination::NoProgress };
+            termination = if any_accepted {
+                Termination::CostConverged
+            } else {
+                Termination::NoProgress
+            };
             break;
         }
         if termination == Termination::CostConverged {
@@ -299,32 +332,53 @@ mod tests {
     #[test]
     fn recovers_exact_parameters() {
         let (x, report) = solve(&data(false), [1.0, 0.0], &Options::default()).unwrap();
-        assert!((x[0] - 2.0).abs() < 1e-12 && (x[1] + 1.3).abs() < 1e-12, "{x:?} {report:?}");
+        assert!(
+            (x[0] - 2.0).abs() < 1e-12 && (x[1] + 1.3).abs() < 1e-12,
+            "{x:?} {report:?}"
+        );
         assert!(report.final_cost < 1e-20 && report.initial_cost > 1.0);
         assert!(report.covariance.is_some());
     }
 
     #[test]
     fn robust_loss_resists_an_outlier() {
-        let plain = solve(&data(true), [1.0, 0.0], &Options::default()).unwrap().0;
-        let options = Options { loss: Loss::Cauchy { c: 0.05 }, ..Options::default() };
+        let plain = solve(&data(true), [1.0, 0.0], &Options::default())
+            .unwrap()
+            .0;
+        let options = Options {
+            loss: Loss::Cauchy { c: 0.05 },
+            ..Options::default()
+        };
         let robust = solve(&data(true), [1.0, 0.0], &options).unwrap().0;
         let err = |x: [f64; 2]| (x[0] - 2.0).abs() + (x[1] + 1.3).abs();
-        assert!(err(robust) < 0.01 && err(robust) < err(plain) / 10.0, "{robust:?} vs {plain:?}");
-        let huber = Options { loss: Loss::Huber { delta: 0.05 }, ..Options::default() };
+        assert!(
+            err(robust) < 0.01 && err(robust) < err(plain) / 10.0,
+            "{robust:?} vs {plain:?}"
+        );
+        let huber = Options {
+            loss: Loss::Huber { delta: 0.05 },
+            ..Options::default()
+        };
         let h = solve(&data(true), [1.0, 0.0], &huber).unwrap().0;
         assert!(err(h) < err(plain), "{h:?} vs {plain:?}");
     }
 
     #[test]
     fn too_few_residuals_is_an_error() {
-        let p = ExpFit { t: vec![0.0], y: vec![1.0] };
+        let p = ExpFit {
+            t: vec![0.0],
+            y: vec![1.0],
+        };
         assert!(solve(&p, [1.0, 0.0], &Options::default()).is_err());
     }
 
     #[test]
     fn losses_are_consistent() {
-        for loss in [Loss::Squared, Loss::Huber { delta: 1.0 }, Loss::Cauchy { c: 1.0 }] {
+        for loss in [
+            Loss::Squared,
+            Loss::Huber { delta: 1.0 },
+            Loss::Cauchy { c: 1.0 },
+        ] {
             for s in [0.01, 0.5, 4.0, 100.0] {
                 let h = 1e-6 * s;
                 let numeric = (loss.rho(s + h) - loss.rho(s - h)) / (2.0 * h);

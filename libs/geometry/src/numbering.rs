@@ -100,7 +100,10 @@ pub struct TubeNames {
 
 /// Case and spacing do not matter when a person types a tube (`r3c60 hl` is `R3C60 HL`).
 fn normalise(text: &str) -> String {
-    text.split_whitespace().collect::<Vec<_>>().join(" ").to_ascii_uppercase()
+    text.split_whitespace()
+        .collect::<Vec<_>>()
+        .join(" ")
+        .to_ascii_uppercase()
 }
 
 impl TubeNames {
@@ -113,17 +116,25 @@ impl TubeNames {
     /// without a divider lane, a format without `{row}` or `{col}`) or writes two cells the
     /// same.
     pub fn new(sheet: &TubeSheet, numbering: &Numbering) -> Result<Self, GeometryError> {
-        let invalid = |field: &str, msg: String| GeometryError::Invalid(format!("numbering.{field}: {msg}"));
+        let invalid =
+            |field: &str, msg: String| GeometryError::Invalid(format!("numbering.{field}: {msg}"));
         for needed in ["{row}", "{col}"] {
             if !numbering.format.contains(needed) {
-                return Err(invalid("format", format!("`{}` has no {needed}", numbering.format)));
+                return Err(invalid(
+                    "format",
+                    format!("`{}` has no {needed}", numbering.format),
+                ));
             }
         }
         if numbering.columns == Count::FromLane {
             return Err(invalid("columns", "`from_lane` counts rows only".into()));
         }
         let needs_legs = numbering.format.contains("{leg}") || numbering.rows == Count::FromLane;
-        let lane_y_mm = sheet.lattice().and_then(|l| l.outline).filter(|o| o.lane_half_width_mm > 0.0).map(|o| o.lane_y_mm);
+        let lane_y_mm = sheet
+            .lattice()
+            .and_then(|l| l.outline)
+            .filter(|o| o.lane_half_width_mm > 0.0)
+            .map(|o| o.lane_y_mm);
         let legs = match (&numbering.legs, needs_legs) {
             (Some(legs), _) => {
                 if lane_y_mm.is_none() {
@@ -131,10 +142,19 @@ impl TubeNames {
                 }
                 Some(legs)
             }
-            (None, true) => return Err(invalid("legs", "`{leg}` and `rows = \"from_lane\"` need the legs' names".into())),
+            (None, true) => {
+                return Err(invalid(
+                    "legs",
+                    "`{leg}` and `rows = \"from_lane\"` need the legs' names".into(),
+                ))
+            }
             (None, false) => None,
         };
-        let tubes: Vec<_> = sheet.tubes().into_iter().filter(|t| t.status != TubeStatus::NoTube).collect();
+        let tubes: Vec<_> = sheet
+            .tubes()
+            .into_iter()
+            .filter(|t| t.status != TubeStatus::NoTube)
+            .collect();
         // (row, column) on the plant's axes, before counting, and the side of the lane.
         let axes = |id: TubeId| match numbering.row_axis {
             RowAxis::Row => (id.row, id.col),
@@ -172,8 +192,18 @@ impl TubeNames {
                 rule => count(rule, r, numbering.first_row, row_range),
             };
             let col = count(numbering.columns, c, numbering.first_col, col_range);
-            let leg = legs.map_or(String::new(), |l| if side { l.above_lane.clone() } else { l.below_lane.clone() });
-            let text = numbering.format.replace("{row}", &row.to_string()).replace("{col}", &col.to_string()).replace("{leg}", &leg);
+            let leg = legs.map_or(String::new(), |l| {
+                if side {
+                    l.above_lane.clone()
+                } else {
+                    l.below_lane.clone()
+                }
+            });
+            let text = numbering
+                .format
+                .replace("{row}", &row.to_string())
+                .replace("{col}", &col.to_string())
+                .replace("{leg}", &leg);
             let text = text.trim().to_owned();
             if let Some(other) = by_text.insert(normalise(&text), t.id) {
                 return Err(GeometryError::Invalid(format!(
@@ -181,22 +211,44 @@ impl TubeNames {
                     t.id
                 )));
             }
-            by_id.insert(t.id, PlantTube { row, col, leg, text });
+            by_id.insert(
+                t.id,
+                PlantTube {
+                    row,
+                    col,
+                    leg,
+                    text,
+                },
+            );
         }
-        Ok(Self { numbering: numbering.clone(), by_id, by_text })
+        Ok(Self {
+            numbering: numbering.clone(),
+            by_id,
+            by_text,
+        })
     }
 
     /// Names read back from a record that wrote them (a run's `tube_sheet.csv`), one per cell.
-    pub fn from_plant(numbering: Numbering, tubes: impl IntoIterator<Item = (TubeId, PlantTube)>) -> Result<Self, GeometryError> {
+    pub fn from_plant(
+        numbering: Numbering,
+        tubes: impl IntoIterator<Item = (TubeId, PlantTube)>,
+    ) -> Result<Self, GeometryError> {
         let mut by_id = HashMap::new();
         let mut by_text = HashMap::new();
         for (id, plant) in tubes {
             if let Some(other) = by_text.insert(normalise(&plant.text), id) {
-                return Err(GeometryError::Invalid(format!("cells {other} and {id} are both written `{}`", plant.text)));
+                return Err(GeometryError::Invalid(format!(
+                    "cells {other} and {id} are both written `{}`",
+                    plant.text
+                )));
             }
             by_id.insert(id, plant);
         }
-        Ok(Self { numbering, by_id, by_text })
+        Ok(Self {
+            numbering,
+            by_id,
+            by_text,
+        })
     }
 
     pub fn numbering(&self) -> &Numbering {
@@ -211,7 +263,9 @@ impl TubeNames {
     /// How a person reads the tube: the plant's text, or for a cell off the sheet (a damaged
     /// estimate) the sheet's numbers with a mark that it is not a tube.
     pub fn label(&self, id: TubeId) -> String {
-        self.by_id.get(&id).map_or_else(|| format!("{id} (off the sheet)"), |p| p.text.clone())
+        self.by_id
+            .get(&id)
+            .map_or_else(|| format!("{id} (off the sheet)"), |p| p.text.clone())
     }
 
     /// A tube as a person typed it, in the plant's numbering. Refused, with an example of the
@@ -240,13 +294,21 @@ mod tests {
             orientation_deg: 0.0,
             first_row: 0,
             first_col: 0,
-            outline: Some(Outline { centre_mm: [0.0, 0.0], radius_mm: 500.0, lane_y_mm: 0.0, lane_half_width_mm: 30.0 }),
+            outline: Some(Outline {
+                centre_mm: [0.0, 0.0],
+                radius_mm: 500.0,
+                lane_y_mm: 0.0,
+                lane_half_width_mm: 30.0,
+            }),
             excluded: Default::default(),
         })
     }
 
     fn legs() -> Option<Legs> {
-        Some(Legs { above_lane: "HL".into(), below_lane: "CL".into() })
+        Some(Legs {
+            above_lane: "HL".into(),
+            below_lane: "CL".into(),
+        })
     }
 
     #[test]
@@ -256,7 +318,9 @@ mod tests {
         let id = TubeId { row: 41, col: 37 };
         assert_eq!(names.label(id), "R41C37");
         assert_eq!(names.parse(" r41c37 ").unwrap(), id);
-        assert!(names.label(TubeId { row: 900, col: 2 }).contains("off the sheet"));
+        assert!(names
+            .label(TubeId { row: 900, col: 2 })
+            .contains("off the sheet"));
         let e = names.parse("R41 C37").unwrap_err().to_string();
         assert!(e.contains("R{row}C{col}") && e.contains("such as"), "{e}");
     }
@@ -280,7 +344,10 @@ mod tests {
             for t in &tubes {
                 let p = names.plant(t.id).unwrap();
                 // Its mirror across the lane (y = 0 on both sheets) is the other end.
-                let mirror = tubes.iter().find(|m| (m.centre_mm.x - t.centre_mm.x).abs() < 1e-6 && (m.centre_mm.y + t.centre_mm.y).abs() < 1e-6);
+                let mirror = tubes.iter().find(|m| {
+                    (m.centre_mm.x - t.centre_mm.x).abs() < 1e-6
+                        && (m.centre_mm.y + t.centre_mm.y).abs() < 1e-6
+                });
                 if let Some(m) = mirror {
                     let q = names.plant(m.id).unwrap();
                     assert_eq!((p.row, p.col), (q.row, q.col), "{} and {}", p.text, q.text);
@@ -292,7 +359,11 @@ mod tests {
             }
             assert!(checked > tubes.len() / 2, "{checked} of {}", tubes.len());
             // Row 1 is next to the lane: its tubes are the nearest the lane of their column.
-            let row1 = tubes.iter().filter(|t| names.plant(t.id).unwrap().row == 1).map(|t| t.centre_mm.y.abs()).fold(0.0, f64::max);
+            let row1 = tubes
+                .iter()
+                .filter(|t| names.plant(t.id).unwrap().row == 1)
+                .map(|t| t.centre_mm.y.abs())
+                .fold(0.0, f64::max);
             let lane = sheet.lattice().unwrap().outline.unwrap().lane_half_width_mm;
             assert!(row1 < lane + sheet.pitch_mm(), "{row1}");
         }
@@ -314,7 +385,11 @@ mod tests {
         let min_row = tubes.iter().map(|t| t.id.row).min().unwrap();
         let t = tubes.iter().find(|t| t.id.col == max_col).unwrap();
         let p = names.plant(t.id).unwrap();
-        assert_eq!(p.row, 1, "the sheet's last column is the plant's row 1: {}", p.text);
+        assert_eq!(
+            p.row, 1,
+            "the sheet's last column is the plant's row 1: {}",
+            p.text
+        );
         assert_eq!(p.col, 1 + t.id.row - min_row);
         assert_eq!(p.text, format!("{}-{}", p.row, p.col));
     }
@@ -322,14 +397,53 @@ mod tests {
     #[test]
     fn a_numbering_that_cannot_apply_is_refused_naming_its_field() {
         let hualong = TubeSheet::Lattice(hualong_one());
-        let no_lane = TubeSheet::Lattice(Lattice { outline: None, ..hualong_one() });
+        let no_lane = TubeSheet::Lattice(Lattice {
+            outline: None,
+            ..hualong_one()
+        });
         for (sheet, numbering, field) in [
-            (&hualong, Numbering { format: "R{row}".into(), ..Numbering::default() }, "numbering.format"),
-            (&hualong, Numbering { format: "R{row}C{col} {leg}".into(), ..Numbering::default() }, "numbering.legs"),
-            (&no_lane, Numbering { legs: legs(), ..Numbering::default() }, "numbering.legs"),
-            (&hualong, Numbering { columns: Count::FromLane, ..Numbering::default() }, "numbering.columns"),
+            (
+                &hualong,
+                Numbering {
+                    format: "R{row}".into(),
+                    ..Numbering::default()
+                },
+                "numbering.format",
+            ),
+            (
+                &hualong,
+                Numbering {
+                    format: "R{row}C{col} {leg}".into(),
+                    ..Numbering::default()
+                },
+                "numbering.legs",
+            ),
+            (
+                &no_lane,
+                Numbering {
+                    legs: legs(),
+                    ..Numbering::default()
+                },
+                "numbering.legs",
+            ),
+            (
+                &hualong,
+                Numbering {
+                    columns: Count::FromLane,
+                    ..Numbering::default()
+                },
+                "numbering.columns",
+            ),
             // Rows from the lane without the leg in the text: both ends written the same.
-            (&hualong, Numbering { rows: Count::FromLane, legs: legs(), ..Numbering::default() }, "both be written"),
+            (
+                &hualong,
+                Numbering {
+                    rows: Count::FromLane,
+                    legs: legs(),
+                    ..Numbering::default()
+                },
+                "both be written",
+            ),
         ] {
             let e = TubeNames::new(sheet, &numbering).unwrap_err().to_string();
             assert!(e.contains(field), "{e}");

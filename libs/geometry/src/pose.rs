@@ -6,7 +6,10 @@ use crate::camera::CameraModel;
 use crate::lm::{self, Loss, Options, Problem, Report};
 use crate::GeometryError;
 use faer::Mat;
-use nalgebra::{DMatrix, Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{
+    DMatrix, Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector2,
+    Vector3,
+};
 
 /// A rigid transform taking world points into the camera frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -19,7 +22,10 @@ pub struct Pose {
 impl std::ops::Mul for Pose {
     type Output = Pose;
     fn mul(self, b_from_c: Pose) -> Pose {
-        Pose { rotation: self.rotation * b_from_c.rotation, translation: self.rotation * b_from_c.translation + self.translation }
+        Pose {
+            rotation: self.rotation * b_from_c.rotation,
+            translation: self.rotation * b_from_c.translation + self.translation,
+        }
     }
 }
 
@@ -35,7 +41,10 @@ impl Pose {
     }
 
     pub fn from_rvec_tvec(rvec: Vector3<f64>, tvec: Vector3<f64>) -> Self {
-        Self { rotation: Rotation3::from_scaled_axis(rvec), translation: tvec }
+        Self {
+            rotation: Rotation3::from_scaled_axis(rvec),
+            translation: tvec,
+        }
     }
 
     pub fn isometry(&self) -> Isometry3<f64> {
@@ -47,7 +56,10 @@ impl Pose {
 
     pub fn inverse(&self) -> Pose {
         let r = self.rotation.inverse();
-        Pose { rotation: r, translation: -(r * self.translation) }
+        Pose {
+            rotation: r,
+            translation: -(r * self.translation),
+        }
     }
 
     /// Left-multiplied update: R ← exp(ω)·R, T ← T + v, with delta = (ω, v).
@@ -94,7 +106,9 @@ impl Problem for Reprojection<'_> {
         for (i, (x, u)) in self.world.iter().zip(self.pixels).enumerate() {
             let rx = pose.rotation * x.coords;
             let p = rx + pose.translation;
-            let Ok((px, jp)) = self.camera.project_with_jacobian(&p) else { return false };
+            let Ok((px, jp)) = self.camera.project_with_jacobian(&p) else {
+                return false;
+            };
             r[2 * i] = px.x - u.x;
             r[2 * i + 1] = px.y - u.y;
             if let Some(j) = jac.as_deref_mut() {
@@ -117,12 +131,19 @@ impl Problem for Reprojection<'_> {
 
 /// Where a pixel's ray meets the world plane z = `plane_z_mm` (the sheet is z = 0, a marker
 /// hangs below it at its negative depth), in world coordinates.
-pub fn pixel_on_plane(camera: &CameraModel, camera_from_world: &Pose, px: &Point2<f64>, plane_z_mm: f64) -> Result<Point3<f64>, GeometryError> {
+pub fn pixel_on_plane(
+    camera: &CameraModel,
+    camera_from_world: &Pose,
+    px: &Point2<f64>,
+    plane_z_mm: f64,
+) -> Result<Point3<f64>, GeometryError> {
     let world_from_camera = camera_from_world.inverse();
     let origin = world_from_camera.translation;
     let ray = world_from_camera.rotation * camera.back_project(px)?;
     if ray.z.abs() < 1e-12 {
-        return Err(GeometryError::Numerical("a pixel's ray is parallel to the plane".into()));
+        return Err(GeometryError::Numerical(
+            "a pixel's ray is parallel to the plane".into(),
+        ));
     }
     let s = (plane_z_mm - origin.z) / ray.z;
     if s <= 0.0 {
@@ -142,7 +163,9 @@ impl PoseSolution {
     /// 6x6 covariance of (ω, v) for pixel noise of standard deviation `sigma_px`.
     pub fn covariance(&self, sigma_px: f64) -> Option<nalgebra::Matrix6<f64>> {
         let c = self.report.covariance.as_ref()?;
-        Some(nalgebra::Matrix6::from_fn(|r, k| c[(r, k)] * sigma_px * sigma_px))
+        Some(nalgebra::Matrix6::from_fn(|r, k| {
+            c[(r, k)] * sigma_px * sigma_px
+        }))
     }
 }
 
@@ -154,7 +177,12 @@ pub struct PnpOptions {
 
 impl Default for PnpOptions {
     fn default() -> Self {
-        Self { lm: Options { loss: Loss::Squared, ..Options::default() } }
+        Self {
+            lm: Options {
+                loss: Loss::Squared,
+                ..Options::default()
+            },
+        }
     }
 }
 
@@ -178,11 +206,23 @@ pub fn refine_pose(
     options: &PnpOptions,
 ) -> Result<PoseSolution, GeometryError> {
     if world.len() != pixels.len() {
-        return Err(GeometryError::Invalid(format!("{} world points but {} pixels", world.len(), pixels.len())));
+        return Err(GeometryError::Invalid(format!(
+            "{} world points but {} pixels",
+            world.len(),
+            pixels.len()
+        )));
     }
-    let problem = Reprojection { camera, world, pixels };
-    let (pose, report) = lm::solve(&problem, start, &options.lm).map_err(GeometryError::Numerical)?;
-    Ok(PoseSolution { camera_from_world: pose, report })
+    let problem = Reprojection {
+        camera,
+        world,
+        pixels,
+    };
+    let (pose, report) =
+        lm::solve(&problem, start, &options.lm).map_err(GeometryError::Numerical)?;
+    Ok(PoseSolution {
+        camera_from_world: pose,
+        report,
+    })
 }
 
 /// The two poses of a planar target, both refined: a plane seen nearly face-on (or small in
@@ -197,9 +237,16 @@ pub fn solve_planar_pnp_both(
     options: &PnpOptions,
 ) -> Result<(PoseSolution, Option<PoseSolution>), GeometryError> {
     if plane.len() != pixels.len() || plane.len() < 4 {
-        return Err(GeometryError::Invalid(format!("{} plane points and {} pixels: a planar pose needs 4 of each", plane.len(), pixels.len())));
+        return Err(GeometryError::Invalid(format!(
+            "{} plane points and {} pixels: a planar pose needs 4 of each",
+            plane.len(),
+            pixels.len()
+        )));
     }
-    let normalized = pixels.iter().map(|p| camera.normalize(p).map(Point2::from)).collect::<Result<Vec<_>, _>>()?;
+    let normalized = pixels
+        .iter()
+        .map(|p| camera.normalize(p).map(Point2::from))
+        .collect::<Result<Vec<_>, _>>()?;
     let world: Vec<Point3<f64>> = plane.iter().map(|p| Point3::new(p.x, p.y, 0.0)).collect();
     let [first, second] = ippe(plane, &normalized)?;
     let a = refine_pose(camera, &world, pixels, first, options)?;
@@ -220,7 +267,9 @@ pub fn ippe(plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<[Pose; 2], G
     let centred: Vec<Point2<f64>> = plane.iter().map(|p| p - centroid).collect();
     let h = homography(&centred, image)?;
     if h[(2, 2)].abs() < 1e-12 {
-        return Err(GeometryError::Numerical("the target's centre maps to infinity".into()));
+        return Err(GeometryError::Numerical(
+            "the target's centre maps to infinity".into(),
+        ));
     }
     let h = h / h[(2, 2)];
     // Where the centre goes (v) and the homography's Jacobian there (J = dv/dx).
@@ -243,15 +292,22 @@ pub fn ippe(plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<[Pose; 2], G
         m_inv[(1, 0)] - v.y * m_inv[(2, 0)],
         m_inv[(1, 1)] - v.y * m_inv[(2, 1)],
     );
-    let a = b.try_inverse().ok_or_else(|| GeometryError::Numerical("degenerate view of the target".into()))? * j;
+    let a = b
+        .try_inverse()
+        .ok_or_else(|| GeometryError::Numerical("degenerate view of the target".into()))?
+        * j;
     // A rotation's 2x2 block has largest singular value 1: the scale is 1/t_z.
     let gamma = a.singular_values().max();
     if !(gamma > 0.0 && gamma.is_finite()) {
         return Err(GeometryError::Numerical("degenerate homography".into()));
     }
     let r2 = a / gamma;
-    let b0 = (1.0 - r2[(0, 0)].powi(2) - r2[(1, 0)].powi(2)).max(0.0).sqrt();
-    let mut b1 = (1.0 - r2[(0, 1)].powi(2) - r2[(1, 1)].powi(2)).max(0.0).sqrt();
+    let b0 = (1.0 - r2[(0, 0)].powi(2) - r2[(1, 0)].powi(2))
+        .max(0.0)
+        .sqrt();
+    let mut b1 = (1.0 - r2[(0, 1)].powi(2) - r2[(1, 1)].powi(2))
+        .max(0.0)
+        .sqrt();
     // The two columns are orthogonal: b0·b1 = −(r00·r01 + r10·r11).
     if r2[(0, 0)] * r2[(0, 1)] + r2[(1, 0)] * r2[(1, 1)] > 0.0 {
         b1 = -b1;
@@ -264,40 +320,68 @@ pub fn ippe(plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<[Pose; 2], G
         let translation = planar_translation(&rotation, &centred, image)?;
         // Back to the target's own origin: x = x' + centroid.
         let translation = translation - rotation * Vector3::new(centroid.x, centroid.y, 0.0);
-        Ok(Pose { rotation, translation })
+        Ok(Pose {
+            rotation,
+            translation,
+        })
     };
     Ok([pose(-1.0)?, pose(1.0)?])
 }
 
 /// The translation that best fits `image` (normalised) for a given rotation of a planar target:
 /// x·(r₃·X + t_z) = r₁·X + t_x and the same in y, linear in t.
-fn planar_translation(rotation: &Rotation3<f64>, plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<Vector3<f64>, GeometryError> {
+fn planar_translation(
+    rotation: &Rotation3<f64>,
+    plane: &[Point2<f64>],
+    image: &[Point2<f64>],
+) -> Result<Vector3<f64>, GeometryError> {
     let mut ata = Matrix3::zeros();
     let mut atb = Vector3::zeros();
     for (p, q) in plane.iter().zip(image) {
         let x = rotation * Vector3::new(p.x, p.y, 0.0);
-        for (row, rhs) in [(Vector3::new(1.0, 0.0, -q.x), q.x * x.z - x.x), (Vector3::new(0.0, 1.0, -q.y), q.y * x.z - x.y)] {
+        for (row, rhs) in [
+            (Vector3::new(1.0, 0.0, -q.x), q.x * x.z - x.x),
+            (Vector3::new(0.0, 1.0, -q.y), q.y * x.z - x.y),
+        ] {
             ata += row * row.transpose();
             atb += row * rhs;
         }
     }
-    ata.try_inverse().map(|inv| inv * atb).ok_or_else(|| GeometryError::Numerical("the target's translation is undetermined".into()))
+    ata.try_inverse()
+        .map(|inv| inv * atb)
+        .ok_or_else(|| GeometryError::Numerical("the target's translation is undetermined".into()))
 }
 
 /// A closed-form pose that needs no prior.
-pub fn initial_pose(camera: &CameraModel, world: &[Point3<f64>], pixels: &[Point2<f64>]) -> Result<Pose, GeometryError> {
+pub fn initial_pose(
+    camera: &CameraModel,
+    world: &[Point3<f64>],
+    pixels: &[Point2<f64>],
+) -> Result<Pose, GeometryError> {
     if world.len() != pixels.len() {
-        return Err(GeometryError::Invalid(format!("{} world points but {} pixels", world.len(), pixels.len())));
+        return Err(GeometryError::Invalid(format!(
+            "{} world points but {} pixels",
+            world.len(),
+            pixels.len()
+        )));
     }
     if world.len() < 4 {
-        return Err(GeometryError::Invalid(format!("{} points: a pose needs at least 4", world.len())));
+        return Err(GeometryError::Invalid(format!(
+            "{} points: a pose needs at least 4",
+            world.len()
+        )));
     }
-    let normalized = pixels.iter().map(|p| camera.normalize(p)).collect::<Result<Vec<_>, _>>()?;
+    let normalized = pixels
+        .iter()
+        .map(|p| camera.normalize(p))
+        .collect::<Result<Vec<_>, _>>()?;
     let normalized: Vec<Point2<f64>> = normalized.into_iter().map(Point2::from).collect();
     let centroid = world.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / world.len() as f64;
     let centred = DMatrix::from_fn(world.len(), 3, |r, c| world[r][c] - centroid[c]);
     let svd = centred.clone().svd(false, true);
-    let v_t = svd.v_t.ok_or_else(|| GeometryError::Numerical("SVD failed".into()))?;
+    let v_t = svd
+        .v_t
+        .ok_or_else(|| GeometryError::Numerical("SVD failed".into()))?;
     let s = &svd.singular_values;
     let (largest, smallest) = (s.max(), s.min());
     if largest <= 0.0 {
@@ -309,7 +393,8 @@ pub fn initial_pose(camera: &CameraModel, world: &[Point3<f64>], pixels: &[Point
         let e1 = Vector3::from_iterator(v_t.row(order[0]).iter().copied());
         let e2 = Vector3::from_iterator(v_t.row(order[1]).iter().copied());
         let e3 = e1.cross(&e2);
-        let plane_from_world_r = Matrix3::from_rows(&[e1.transpose(), e2.transpose(), e3.transpose()]);
+        let plane_from_world_r =
+            Matrix3::from_rows(&[e1.transpose(), e2.transpose(), e3.transpose()]);
         let plane: Vec<Point2<f64>> = world
             .iter()
             .map(|p| {
@@ -321,7 +406,10 @@ pub fn initial_pose(camera: &CameraModel, world: &[Point3<f64>], pixels: &[Point
         // camera_from_world = camera_from_plane ∘ plane_from_world
         let r = camera_from_plane.rotation * Rotation3::from_matrix_unchecked(plane_from_world_r);
         let t = camera_from_plane.translation - r * centroid;
-        Ok(Pose { rotation: r, translation: t })
+        Ok(Pose {
+            rotation: r,
+            translation: t,
+        })
     } else {
         dlt_pose(world, &normalized)
     }
@@ -336,14 +424,27 @@ fn sorted_desc(v: &[f64]) -> Vec<usize> {
 /// Similarity that centres points and scales their mean distance to √2 (Hartley).
 fn normalizer(points: &[Point2<f64>]) -> Matrix3<f64> {
     let n = points.len() as f64;
-    let (mx, my) = points.iter().fold((0.0, 0.0), |(x, y), p| (x + p.x / n, y + p.y / n));
-    let mean_dist = points.iter().map(|p| ((p.x - mx).powi(2) + (p.y - my).powi(2)).sqrt()).sum::<f64>() / n;
-    let s = if mean_dist > 0.0 { std::f64::consts::SQRT_2 / mean_dist } else { 1.0 };
+    let (mx, my) = points
+        .iter()
+        .fold((0.0, 0.0), |(x, y), p| (x + p.x / n, y + p.y / n));
+    let mean_dist = points
+        .iter()
+        .map(|p| ((p.x - mx).powi(2) + (p.y - my).powi(2)).sqrt())
+        .sum::<f64>()
+        / n;
+    let s = if mean_dist > 0.0 {
+        std::f64::consts::SQRT_2 / mean_dist
+    } else {
+        1.0
+    };
     Matrix3::new(s, 0.0, -s * mx, 0.0, s, -s * my, 0.0, 0.0, 1.0)
 }
 
 /// Homography taking plane points to normalised image points (DLT, Hartley-normalised).
-pub fn homography(plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<Matrix3<f64>, GeometryError> {
+pub fn homography(
+    plane: &[Point2<f64>],
+    image: &[Point2<f64>],
+) -> Result<Matrix3<f64>, GeometryError> {
     let (ta, tb) = (normalizer(plane), normalizer(image));
     let mut a = DMatrix::<f64>::zeros(2 * plane.len().max(5), 9);
     for (i, (p, q)) in plane.iter().zip(image).enumerate() {
@@ -362,13 +463,17 @@ pub fn homography(plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<Matrix
     }
     let h = null_vector(a)?;
     let hn = Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]);
-    let tb_inv = tb.try_inverse().ok_or_else(|| GeometryError::Numerical("degenerate image points".into()))?;
+    let tb_inv = tb
+        .try_inverse()
+        .ok_or_else(|| GeometryError::Numerical("degenerate image points".into()))?;
     Ok(tb_inv * hn * ta)
 }
 
 fn null_vector(a: DMatrix<f64>) -> Result<Vec<f64>, GeometryError> {
     let svd = a.svd(false, true);
-    let v_t = svd.v_t.ok_or_else(|| GeometryError::Numerical("SVD failed".into()))?;
+    let v_t = svd
+        .v_t
+        .ok_or_else(|| GeometryError::Numerical("SVD failed".into()))?;
     let order = sorted_desc(svd.singular_values.as_slice());
     let last = *order.last().unwrap();
     Ok(v_t.row(last).iter().copied().collect())
@@ -387,7 +492,11 @@ fn nearest_rotation(m: &Matrix3<f64>) -> Rotation3<f64> {
 
 fn planar_pose(plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<Pose, GeometryError> {
     let h = homography(plane, image)?;
-    let (h1, h2, h3) = (h.column(0).into_owned(), h.column(1).into_owned(), h.column(2).into_owned());
+    let (h1, h2, h3) = (
+        h.column(0).into_owned(),
+        h.column(1).into_owned(),
+        h.column(2).into_owned(),
+    );
     let mut scale = 2.0 / (h1.norm() + h2.norm());
     // The plane must lie in front of the camera.
     if h3.z * scale < 0.0 {
@@ -396,7 +505,10 @@ fn planar_pose(plane: &[Point2<f64>], image: &[Point2<f64>]) -> Result<Pose, Geo
     let r1 = h1 * scale;
     let r2 = h2 * scale;
     let r = nearest_rotation(&Matrix3::from_columns(&[r1, r2, r1.cross(&r2)]));
-    Ok(Pose { rotation: r, translation: h3 * scale })
+    Ok(Pose {
+        rotation: r,
+        translation: h3 * scale,
+    })
 }
 
 fn dlt_pose(world: &[Point3<f64>], image: &[Point2<f64>]) -> Result<Pose, GeometryError> {
@@ -426,7 +538,10 @@ fn dlt_pose(world: &[Point3<f64>], image: &[Point2<f64>]) -> Result<Pose, Geomet
     }
     let r = nearest_rotation(&(m * scale));
     t *= scale;
-    Ok(Pose { rotation: r, translation: t })
+    Ok(Pose {
+        rotation: r,
+        translation: t,
+    })
 }
 
 #[cfg(test)]
@@ -440,14 +555,23 @@ pub(crate) mod tests {
             1195.0,
             960.0,
             540.0,
-            Distortion::Polynomial(crate::Polynomial { k1: -0.12, k2: 0.05, p1: 0.001, p2: -0.0005, k3: -0.01, ..Default::default() }),
+            Distortion::Polynomial(crate::Polynomial {
+                k1: -0.12,
+                k2: 0.05,
+                p1: 0.001,
+                p2: -0.0005,
+                k3: -0.01,
+                ..Default::default()
+            }),
             1920,
             1080,
         )
     }
 
     pub fn lcg(seed: &mut u64) -> f64 {
-        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (*seed >> 11) as f64 / (1u64 << 53) as f64
     }
 
@@ -459,42 +583,84 @@ pub(crate) mod tests {
     /// A camera 2–3 m below a plane of points, looking up at it from a random direction.
     pub fn random_pose(seed: &mut u64) -> Pose {
         let axis = Vector3::new(lcg(seed) - 0.5, lcg(seed) - 0.5, lcg(seed) - 0.5) * 0.6;
-        let rotation = Rotation3::from_scaled_axis(axis) * Rotation3::from_scaled_axis(Vector3::new(std::f64::consts::PI, 0.0, 0.0));
-        let centre = Vector3::new(1400.0 + 300.0 * (lcg(seed) - 0.5), 800.0 + 300.0 * (lcg(seed) - 0.5), 0.0);
+        let rotation = Rotation3::from_scaled_axis(axis)
+            * Rotation3::from_scaled_axis(Vector3::new(std::f64::consts::PI, 0.0, 0.0));
+        let centre = Vector3::new(
+            1400.0 + 300.0 * (lcg(seed) - 0.5),
+            800.0 + 300.0 * (lcg(seed) - 0.5),
+            0.0,
+        );
         let distance = 2000.0 + 1000.0 * lcg(seed);
         // Camera on the optical axis through `centre`, `distance` away.
         let translation = Vector3::new(0.0, 0.0, distance) - rotation * centre;
-        Pose { rotation, translation }
+        Pose {
+            rotation,
+            translation,
+        }
     }
 
     fn planar_points(seed: &mut u64, n: usize) -> Vec<Point3<f64>> {
-        (0..n).map(|_| Point3::new(1000.0 + 800.0 * lcg(seed), 500.0 + 600.0 * lcg(seed), 0.0)).collect()
+        (0..n)
+            .map(|_| Point3::new(1000.0 + 800.0 * lcg(seed), 500.0 + 600.0 * lcg(seed), 0.0))
+            .collect()
     }
 
     /// A 45 mm square seen at `tilt_rad` from face-on, 2 m from the camera, off the axis.
     fn square_view(tilt_rad: f64, about: Vector3<f64>) -> (Vec<Point2<f64>>, Pose) {
         let h = 22.5;
-        let plane = vec![Point2::new(-h, h), Point2::new(h, h), Point2::new(h, -h), Point2::new(-h, -h)];
-        let truth = Pose { rotation: Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(about), tilt_rad), translation: Vector3::new(150.0, -80.0, 2000.0) };
+        let plane = vec![
+            Point2::new(-h, h),
+            Point2::new(h, h),
+            Point2::new(h, -h),
+            Point2::new(-h, -h),
+        ];
+        let truth = Pose {
+            rotation: Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(about), tilt_rad),
+            translation: Vector3::new(150.0, -80.0, 2000.0),
+        };
         (plane, truth)
     }
 
     #[test]
     fn ippe_gives_the_true_pose_and_its_mirror_for_a_face_on_square() {
         let camera = test_camera();
-        for (tilt, about) in [(0.02, Vector3::new(1.0, 0.3, 0.0)), (0.15, Vector3::new(-0.2, 1.0, 0.0)), (0.6, Vector3::new(1.0, 1.0, 0.0))] {
+        for (tilt, about) in [
+            (0.02, Vector3::new(1.0, 0.3, 0.0)),
+            (0.15, Vector3::new(-0.2, 1.0, 0.0)),
+            (0.6, Vector3::new(1.0, 1.0, 0.0)),
+        ] {
             let (plane, truth) = square_view(tilt, about);
-            let pixels: Vec<Point2<f64>> = plane.iter().map(|p| camera.project(&truth.transform(&Point3::new(p.x, p.y, 0.0))).unwrap()).collect();
-            let (best, other) = solve_planar_pnp_both(&camera, &plane, &pixels, &PnpOptions::default()).unwrap();
-            let angle = |a: &Pose, b: &Pose| UnitQuaternion::from_rotation_matrix(&(a.rotation * b.rotation.inverse())).angle();
-            assert!(angle(&best.camera_from_world, &truth) < 1e-7, "tilt {tilt}: {:?}", best.camera_from_world);
+            let pixels: Vec<Point2<f64>> = plane
+                .iter()
+                .map(|p| {
+                    camera
+                        .project(&truth.transform(&Point3::new(p.x, p.y, 0.0)))
+                        .unwrap()
+                })
+                .collect();
+            let (best, other) =
+                solve_planar_pnp_both(&camera, &plane, &pixels, &PnpOptions::default()).unwrap();
+            let angle = |a: &Pose, b: &Pose| {
+                UnitQuaternion::from_rotation_matrix(&(a.rotation * b.rotation.inverse())).angle()
+            };
+            assert!(
+                angle(&best.camera_from_world, &truth) < 1e-7,
+                "tilt {tilt}: {:?}",
+                best.camera_from_world
+            );
             assert!((best.camera_from_world.translation - truth.translation).norm() < 1e-4);
             let other = other.expect("the mirrored pose");
             let normal = |p: &Pose| p.rotation * Vector3::z();
             // The other minimum tilts the other way about the line of sight.
             let tilt_other = normal(&other.camera_from_world).angle(&normal(&truth));
-            assert!(tilt_other > tilt, "tilt {tilt}: the other solution is {tilt_other} rad from the truth");
-            eprintln!("tilt {tilt}: the other pose is {tilt_other:.3} rad away, fitting to {:.2e} px", other.report.rms_block_norm);
+            assert!(
+                tilt_other > tilt,
+                "tilt {tilt}: the other solution is {tilt_other} rad from the truth"
+            );
+            eprintln!(
+                "tilt {tilt}: the other pose is {tilt_other:.3} rad away, fitting to {:.2e} px",
+                other.report.rms_block_norm
+            );
         }
     }
 
@@ -507,11 +673,22 @@ pub(crate) mod tests {
         let mut seed = 5;
         let pixels: Vec<Point2<f64>> = plane
             .iter()
-            .map(|p| camera.project(&truth.transform(&Point3::new(p.x, p.y, 0.0))).unwrap() + Vector2::new(gauss(&mut seed), gauss(&mut seed)) * 0.2)
+            .map(|p| {
+                camera
+                    .project(&truth.transform(&Point3::new(p.x, p.y, 0.0)))
+                    .unwrap()
+                    + Vector2::new(gauss(&mut seed), gauss(&mut seed)) * 0.2
+            })
             .collect();
-        let (best, other) = solve_planar_pnp_both(&camera, &plane, &pixels, &PnpOptions::default()).unwrap();
+        let (best, other) =
+            solve_planar_pnp_both(&camera, &plane, &pixels, &PnpOptions::default()).unwrap();
         let other = other.unwrap();
-        assert!(best.report.rms_block_norm < 0.5 && other.report.rms_block_norm < 0.5, "{} {}", best.report.rms_block_norm, other.report.rms_block_norm);
+        assert!(
+            best.report.rms_block_norm < 0.5 && other.report.rms_block_norm < 0.5,
+            "{} {}",
+            best.report.rms_block_norm,
+            other.report.rms_block_norm
+        );
     }
 
     #[test]
@@ -524,13 +701,31 @@ pub(crate) mod tests {
             let world: Vec<Point3<f64>> = if planar {
                 planar_points(&mut seed, 16)
             } else {
-                (0..16).map(|_| Point3::new(1000.0 + 800.0 * lcg(&mut seed), 500.0 + 600.0 * lcg(&mut seed), -200.0 * lcg(&mut seed))).collect()
+                (0..16)
+                    .map(|_| {
+                        Point3::new(
+                            1000.0 + 800.0 * lcg(&mut seed),
+                            500.0 + 600.0 * lcg(&mut seed),
+                            -200.0 * lcg(&mut seed),
+                        )
+                    })
+                    .collect()
             };
-            let pixels: Vec<Point2<f64>> = world.iter().map(|p| camera.project(&truth.transform(p)).unwrap()).collect();
+            let pixels: Vec<Point2<f64>> = world
+                .iter()
+                .map(|p| camera.project(&truth.transform(p)).unwrap())
+                .collect();
             let got = solve_pnp(&camera, &world, &pixels, &PnpOptions::default()).unwrap();
-            let dr = UnitQuaternion::from_rotation_matrix(&(got.camera_from_world.rotation * truth.rotation.inverse())).angle();
+            let dr = UnitQuaternion::from_rotation_matrix(
+                &(got.camera_from_world.rotation * truth.rotation.inverse()),
+            )
+            .angle();
             let dt = (got.camera_from_world.translation - truth.translation).norm();
-            assert!(dr < 1e-9 && dt < 1e-6, "trial {trial} planar {planar}: {dr} rad, {dt} mm, {:?}", got.report);
+            assert!(
+                dr < 1e-9 && dt < 1e-6,
+                "trial {trial} planar {planar}: {dr} rad, {dt} mm, {:?}",
+                got.report
+            );
             assert!(got.report.rms_block_norm < 1e-8);
         }
     }
@@ -542,36 +737,65 @@ pub(crate) mod tests {
         let mut seed = 5;
         let truth = random_pose(&mut seed);
         let world = planar_points(&mut seed, 16);
-        let clean: Vec<Point2<f64>> = world.iter().map(|p| camera.project(&truth.transform(p)).unwrap()).collect();
+        let clean: Vec<Point2<f64>> = world
+            .iter()
+            .map(|p| camera.project(&truth.transform(p)).unwrap())
+            .collect();
         // Mahalanobis distances of the errors, (ω, v) in the solver's update coordinates,
         // follow a chi-square law with 6 degrees of freedom (mean 6).
         let trials = 300;
         let mut total = 0.0;
         for _ in 0..trials {
-            let noisy: Vec<Point2<f64>> = clean.iter().map(|p| Point2::new(p.x + sigma * gauss(&mut seed), p.y + sigma * gauss(&mut seed))).collect();
+            let noisy: Vec<Point2<f64>> = clean
+                .iter()
+                .map(|p| {
+                    Point2::new(
+                        p.x + sigma * gauss(&mut seed),
+                        p.y + sigma * gauss(&mut seed),
+                    )
+                })
+                .collect();
             let got = solve_pnp(&camera, &world, &noisy, &PnpOptions::default()).unwrap();
             let cov = got.covariance(sigma).unwrap();
-            let w = UnitQuaternion::from_rotation_matrix(&(truth.rotation * got.camera_from_world.rotation.inverse())).scaled_axis();
+            let w = UnitQuaternion::from_rotation_matrix(
+                &(truth.rotation * got.camera_from_world.rotation.inverse()),
+            )
+            .scaled_axis();
             // Error of the truth relative to the estimate, in update coordinates.
-            let err = nalgebra::Vector6::new(w.x, w.y, w.z,
+            let err = nalgebra::Vector6::new(
+                w.x,
+                w.y,
+                w.z,
                 truth.translation.x - got.camera_from_world.translation.x,
                 truth.translation.y - got.camera_from_world.translation.y,
-                truth.translation.z - got.camera_from_world.translation.z);
+                truth.translation.z - got.camera_from_world.translation.z,
+            );
             let m = err.transpose() * cov.try_inverse().unwrap() * err;
             total += m[(0, 0)];
         }
         let mean = total / trials as f64;
-        assert!((4.8..7.2).contains(&mean), "mean Mahalanobis² {mean} should be near 6");
+        assert!(
+            (4.8..7.2).contains(&mean),
+            "mean Mahalanobis² {mean} should be near 6"
+        );
     }
 
     #[test]
     fn homography_is_exact_on_four_points() {
-        let plane = [Point2::new(0.0, 0.0), Point2::new(1.0, 0.0), Point2::new(1.0, 1.0), Point2::new(0.0, 1.0)];
+        let plane = [
+            Point2::new(0.0, 0.0),
+            Point2::new(1.0, 0.0),
+            Point2::new(1.0, 1.0),
+            Point2::new(0.0, 1.0),
+        ];
         let h_true = Matrix3::new(1.2, 0.1, 3.0, -0.2, 0.9, 1.0, 0.01, 0.02, 1.0);
-        let image: Vec<Point2<f64>> = plane.iter().map(|p| {
-            let q = h_true * Vector3::new(p.x, p.y, 1.0);
-            Point2::new(q.x / q.z, q.y / q.z)
-        }).collect();
+        let image: Vec<Point2<f64>> = plane
+            .iter()
+            .map(|p| {
+                let q = h_true * Vector3::new(p.x, p.y, 1.0);
+                Point2::new(q.x / q.z, q.y / q.z)
+            })
+            .collect();
         let h = homography(&plane, &image).unwrap();
         let h = h / h[(2, 2)];
         assert!((h - h_true).norm() < 1e-10, "{h}");

@@ -43,7 +43,10 @@ pub struct ObservedCell {
 /// The lattice's two basis vectors in its own frame (u along x, v turned by 60° or 90°), mm.
 pub fn lattice_basis(kind: PitchKind, pitch_mm: f64) -> (Vector2<f64>, Vector2<f64>) {
     match kind {
-        PitchKind::Triangular => (Vector2::new(pitch_mm, 0.0), Vector2::new(0.5 * pitch_mm, 0.75f64.sqrt() * pitch_mm)),
+        PitchKind::Triangular => (
+            Vector2::new(pitch_mm, 0.0),
+            Vector2::new(0.5 * pitch_mm, 0.75f64.sqrt() * pitch_mm),
+        ),
         PitchKind::Square => (Vector2::new(pitch_mm, 0.0), Vector2::new(0.0, pitch_mm)),
     }
 }
@@ -72,7 +75,12 @@ fn turns(kind: PitchKind) -> Vec<[[i32; 2]; 2]> {
     for _ in 1..count {
         let m: [[i32; 2]; 2] = *out.last().expect("one turn at least");
         // Columns are images of u and v: apply `one` after `m`.
-        let apply = |c: [i32; 2]| [c[0] * one[0][0] + c[1] * one[1][0], c[0] * one[0][1] + c[1] * one[1][1]];
+        let apply = |c: [i32; 2]| {
+            [
+                c[0] * one[0][0] + c[1] * one[1][0],
+                c[0] * one[0][1] + c[1] * one[1][1],
+            ]
+        };
         out.push([apply(m[0]), apply(m[1])]);
     }
     out
@@ -110,14 +118,24 @@ impl SheetGrid {
     /// its lattice place or two share a cell.
     pub fn new(sheet: &TubeSheet) -> Result<Self, GeometryError> {
         // A map's `no_tube` cells are as if it did not list them.
-        let tubes: Vec<_> = sheet.tubes().into_iter().filter(|t| t.status != TubeStatus::NoTube).collect();
+        let tubes: Vec<_> = sheet
+            .tubes()
+            .into_iter()
+            .filter(|t| t.status != TubeStatus::NoTube)
+            .collect();
         let pitch = sheet.pitch_mm();
         if tubes.len() < 7 {
-            return Err(GeometryError::Invalid(format!("the sheet has {} tubes: too few to register on", tubes.len())));
+            return Err(GeometryError::Invalid(format!(
+                "the sheet has {} tubes: too few to register on",
+                tubes.len()
+            )));
         }
         // The lattice from a tube with a full ring of neighbours near the middle.
         let n = tubes.len() as f64;
-        let mean = tubes.iter().fold(Vector2::zeros(), |s, t| s + t.centre_mm.coords) / n;
+        let mean = tubes
+            .iter()
+            .fold(Vector2::zeros(), |s, t| s + t.centre_mm.coords)
+            / n;
         let mut by_distance: Vec<usize> = (0..tubes.len()).collect();
         by_distance.sort_by(|&i, &j| {
             let d = |k: usize| (tubes[k].centre_mm.coords - mean).norm_squared();
@@ -140,18 +158,27 @@ impl SheetGrid {
             .map(|&i| (i, neighbours_of(i)))
             .find(|(_, ns)| ns.len() == 6 || ns.len() == 4)
             .ok_or_else(|| GeometryError::Invalid("no tube of the sheet has a full ring of neighbours one pitch away: is the pitch right?".into()))?;
-        let kind = if neighbours.len() == 6 { PitchKind::Triangular } else { PitchKind::Square };
+        let kind = if neighbours.len() == 6 {
+            PitchKind::Triangular
+        } else {
+            PitchKind::Square
+        };
         let step = turn_step_rad(kind);
         // u: the neighbour at the smallest angle from the x axis, counter-clockwise; v: u
         // turned by the lattice's step.
         let from_x = |d: &Vector2<f64>| (d.y.atan2(d.x) + 1e-6).rem_euclid(std::f64::consts::TAU);
-        let u = *neighbours.iter().min_by(|a, b| from_x(a).total_cmp(&from_x(b))).expect("a full ring");
+        let u = *neighbours
+            .iter()
+            .min_by(|a, b| from_x(a).total_cmp(&from_x(b)))
+            .expect("a full ring");
         let v = Rotation3::from_axis_angle(&Vector3::z_axis(), step);
         let v = (v * Vector3::new(u.x, u.y, 0.0)).xy();
         let origin = tubes[seed].centre_mm;
         let inverse = nalgebra::Matrix2::from_columns(&[u, v])
             .try_inverse()
-            .ok_or_else(|| GeometryError::Numerical("the sheet's lattice basis is singular".into()))?;
+            .ok_or_else(|| {
+                GeometryError::Numerical("the sheet's lattice basis is singular".into())
+            })?;
         let mut placed = HashMap::with_capacity(tubes.len());
         for t in &tubes {
             let ab = inverse * (t.centre_mm - origin);
@@ -164,11 +191,22 @@ impl SheetGrid {
                 )));
             }
             if let Some((other, _)) = placed.insert((a, b), (t.id, t.status)) {
-                return Err(GeometryError::Invalid(format!("tubes {other} and {} share one cell of the sheet's lattice", t.id)));
+                return Err(GeometryError::Invalid(format!(
+                    "tubes {other} and {} share one cell of the sheet's lattice",
+                    t.id
+                )));
             }
         }
-        let (amin, amax) = placed.keys().fold((i32::MAX, i32::MIN), |(lo, hi), (a, _)| (lo.min(*a), hi.max(*a)));
-        let (bmin, bmax) = placed.keys().fold((i32::MAX, i32::MIN), |(lo, hi), (_, b)| (lo.min(*b), hi.max(*b)));
+        let (amin, amax) = placed
+            .keys()
+            .fold((i32::MAX, i32::MIN), |(lo, hi), (a, _)| {
+                (lo.min(*a), hi.max(*a))
+            });
+        let (bmin, bmax) = placed
+            .keys()
+            .fold((i32::MAX, i32::MIN), |(lo, hi), (_, b)| {
+                (lo.min(*b), hi.max(*b))
+            });
         let size = ((amax - amin + 1) as usize, (bmax - bmin + 1) as usize);
         let mut cells = vec![None; size.0 * size.1];
         let mut codes = vec![CODE_NONE; size.0 * size.1];
@@ -192,14 +230,39 @@ impl SheetGrid {
                 }
             }
         }
-        let seen_from = |leg: u8| -> Vec<u8> { codes.iter().zip(&legs).map(|(c, l)| if *l == leg { *c } else { CODE_NONE }).collect() };
-        let codes_seen_from = if lane.is_some() { [seen_from(0), seen_from(1)] } else { [codes.clone(), codes.clone()] };
-        Ok(Self { kind, pitch_mm: pitch, origin_mm: origin, u_mm: u, v_mm: v, min: (amin, bmin), size, cells, legs, codes_seen_from, in_service })
+        let seen_from = |leg: u8| -> Vec<u8> {
+            codes
+                .iter()
+                .zip(&legs)
+                .map(|(c, l)| if *l == leg { *c } else { CODE_NONE })
+                .collect()
+        };
+        let codes_seen_from = if lane.is_some() {
+            [seen_from(0), seen_from(1)]
+        } else {
+            [codes.clone(), codes.clone()]
+        };
+        Ok(Self {
+            kind,
+            pitch_mm: pitch,
+            origin_mm: origin,
+            u_mm: u,
+            v_mm: v,
+            min: (amin, bmin),
+            size,
+            cells,
+            legs,
+            codes_seen_from,
+            in_service,
+        })
     }
 
     /// The tube at a cell, and its status (`None`: no tube there, or off the sheet).
     pub fn at(&self, a: i32, b: i32) -> Option<(TubeId, TubeStatus)> {
-        let (i, j) = (i64::from(a) - i64::from(self.min.0), i64::from(b) - i64::from(self.min.1));
+        let (i, j) = (
+            i64::from(a) - i64::from(self.min.0),
+            i64::from(b) - i64::from(self.min.1),
+        );
         if i < 0 || j < 0 || i >= self.size.0 as i64 || j >= self.size.1 as i64 {
             return None;
         }
@@ -247,7 +310,13 @@ impl Lane {
 /// each side). `None`: one leg (no lane the map shows).
 fn divider_lane(sheet: &TubeSheet) -> Option<Lane> {
     if let Some(l) = sheet.lattice() {
-        return l.outline.filter(|o| o.lane_half_width_mm > 0.0).map(|o| Lane { axis: 1, at_mm: o.lane_y_mm });
+        return l
+            .outline
+            .filter(|o| o.lane_half_width_mm > 0.0)
+            .map(|o| Lane {
+                axis: 1,
+                at_mm: o.lane_y_mm,
+            });
     }
     let tubes = sheet.tubes();
     let pitch = sheet.pitch_mm();
@@ -259,7 +328,13 @@ fn divider_lane(sheet: &TubeSheet) -> Option<Lane> {
         for k in tenth.max(1)..along.len().saturating_sub(tenth) {
             let gap = along[k] - along[k - 1];
             if gap >= 2.0 * pitch && best.is_none_or(|(g, _)| gap > g) {
-                best = Some((gap, Lane { axis, at_mm: 0.5 * (along[k] + along[k - 1]) }));
+                best = Some((
+                    gap,
+                    Lane {
+                        axis,
+                        at_mm: 0.5 * (along[k] + along[k - 1]),
+                    },
+                ));
             }
         }
     }
@@ -365,34 +440,66 @@ pub struct RegistrationRule {
 
 impl Default for RegistrationRule {
     fn default() -> Self {
-        Self { min_margin_cells: 8, max_unexplained_share: 0.1, max_covered_share: 0.3 }
+        Self {
+            min_margin_cells: 8,
+            max_unexplained_share: 0.1,
+            max_covered_share: 0.3,
+        }
     }
 }
 
 /// The placement of the observed cells on the sheet that explains them best, and how much
 /// better than the next. Every turn and every cell in service as L's origin is tried.
-pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &RegistrationRule) -> Option<Registration> {
+pub fn register(
+    grid: &SheetGrid,
+    observed: &[ObservedCell],
+    rule: &RegistrationRule,
+) -> Option<Registration> {
     // Cells without an opening first, then the openings next to them, then the rest: a wrong
     // placement fails on them first, and leaves the search early.
-    let open: std::collections::HashSet<(i32, i32)> =
-        observed.iter().filter(|c| c.seen == CellSeen::Open).map(|c| (c.a, c.b)).collect();
-    let mut ordered: Vec<ObservedCell> = observed.iter().copied().filter(|c| c.seen != CellSeen::Open).collect();
+    let open: std::collections::HashSet<(i32, i32)> = observed
+        .iter()
+        .filter(|c| c.seen == CellSeen::Open)
+        .map(|c| (c.a, c.b))
+        .collect();
+    let mut ordered: Vec<ObservedCell> = observed
+        .iter()
+        .copied()
+        .filter(|c| c.seen != CellSeen::Open)
+        .collect();
     // Spread over the view (a hash of the cell), so that the first few already sample every
     // part of the outline, the lane and the plugs.
-    let spread = |c: &ObservedCell| (c.a as u32 as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (c.b as u32 as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
-    ordered.sort_by_key(|c| spread(c).rotate_left(29).wrapping_mul(0x1656_67B1_9E37_79F9));
+    let spread = |c: &ObservedCell| {
+        (c.a as u32 as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ (c.b as u32 as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+    };
+    ordered.sort_by_key(|c| {
+        spread(c)
+            .rotate_left(29)
+            .wrapping_mul(0x1656_67B1_9E37_79F9)
+    });
     let informative = ordered.len() as u32;
     let near_edge = |c: &ObservedCell| {
-        [(1, 0), (-1, 0), (0, 1), (0, -1), (1, -1), (-1, 1)].iter().any(|(da, db)| !open.contains(&(c.a + da, c.b + db)))
+        [(1, 0), (-1, 0), (0, 1), (0, -1), (1, -1), (-1, 1)]
+            .iter()
+            .any(|(da, db)| !open.contains(&(c.a + da, c.b + db)))
     };
-    let (edge, inner): (Vec<ObservedCell>, Vec<ObservedCell>) =
-        observed.iter().copied().filter(|c| c.seen == CellSeen::Open).partition(near_edge);
+    let (edge, inner): (Vec<ObservedCell>, Vec<ObservedCell>) = observed
+        .iter()
+        .copied()
+        .filter(|c| c.seen == CellSeen::Open)
+        .partition(near_edge);
     ordered.extend(edge);
     ordered.extend(inner);
     let turns = turns(grid.kind);
     // The sheet's codes padded by the view's reach on every side, so a placement's cell is
     // the anchor's index plus a fixed offset, always inside (the padding has no tube).
-    let reach = ordered.iter().map(|c| c.a.abs() + c.b.abs()).max().unwrap_or(0) as usize + 1;
+    let reach = ordered
+        .iter()
+        .map(|c| c.a.abs() + c.b.abs())
+        .max()
+        .unwrap_or(0) as usize
+        + 1;
     let (w, h) = (grid.size.0 + 2 * reach, grid.size.1 + 2 * reach);
     // As a camera in each leg sees the sheet: the divider hides the other leg's tubes (a view
     // across it shows the plate, read as no tube).
@@ -400,14 +507,22 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
         let mut codes = vec![CODE_NONE; w * h];
         for j in 0..grid.size.1 {
             let row = &seen[j * grid.size.0..(j + 1) * grid.size.0];
-            codes[(j + reach) * w + reach..(j + reach) * w + reach + grid.size.0].copy_from_slice(row);
+            codes[(j + reach) * w + reach..(j + reach) * w + reach + grid.size.0]
+                .copy_from_slice(row);
         }
         codes
     };
-    let codes_from = [padded(&grid.codes_seen_from[0]), padded(&grid.codes_seen_from[1])];
-    let leg_of = |anchor: (i32, i32)| grid.legs[(anchor.1 - grid.min.1) as usize * grid.size.0 + (anchor.0 - grid.min.0) as usize] as usize;
+    let codes_from = [
+        padded(&grid.codes_seen_from[0]),
+        padded(&grid.codes_seen_from[1]),
+    ];
+    let leg_of = |anchor: (i32, i32)| {
+        grid.legs[(anchor.1 - grid.min.1) as usize * grid.size.0 + (anchor.0 - grid.min.0) as usize]
+            as usize
+    };
     let index_of = |a: i32, b: i32| -> usize {
-        ((b - grid.min.1) as i64 + reach as i64) as usize * w + ((a - grid.min.0) as i64 + reach as i64) as usize
+        ((b - grid.min.1) as i64 + reach as i64) as usize * w
+            + ((a - grid.min.0) as i64 + reach as i64) as usize
     };
     // Each cell turned, as an offset from the anchor's index, with the code that explains it.
     let turned: Vec<Vec<(isize, u8)>> = turns
@@ -417,20 +532,30 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
                 .iter()
                 .map(|c| {
                     let (a, b) = turn_cell(m, c.a, c.b);
-                    (b as isize * w as isize + a as isize, explaining_code(c.seen))
+                    (
+                        b as isize * w as isize + a as isize,
+                        explaining_code(c.seen),
+                    )
                 })
                 .collect()
         })
         .collect();
     // The anchor is a seen opening, so in the camera's leg. Counts the cells from `from` on,
     // `mismatches` already found before them, until more than `limit`.
-    let unexplained = |cells: &[(isize, u8)], anchor: (i32, i32), from: usize, mut mismatches: u32, limit: u32| {
+    let unexplained = |cells: &[(isize, u8)],
+                       anchor: (i32, i32),
+                       from: usize,
+                       mut mismatches: u32,
+                       limit: u32| {
         let codes = &codes_from[leg_of(anchor)];
         let base = index_of(anchor.0, anchor.1) as isize;
         // Eight cells at a time without a branch each: whether a cell is explained is close
         // to a coin toss for a wrong placement, which a branch per cell mispredicts.
         for group in cells[from.min(cells.len())..].chunks(8) {
-            mismatches += group.iter().map(|&(offset, wanted)| u32::from(codes[(base + offset) as usize] != wanted)).sum::<u32>();
+            mismatches += group
+                .iter()
+                .map(|&(offset, wanted)| u32::from(codes[(base + offset) as usize] != wanted))
+                .sum::<u32>();
             if mismatches > limit {
                 break;
             }
@@ -445,17 +570,45 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
     // The search on the cores there are (the sheet stage is off the frame path, at a lower
     // priority: it takes what the chain leaves).
     let bounds_of = |k: usize| -> Vec<Bound> {
-        grid.in_service.iter().map(|&anchor| (unexplained(&turned[k][..turned[k].len().min(PROBE)], anchor, 0, 0, u32::MAX), k as u8, anchor)).collect()
+        grid.in_service
+            .iter()
+            .map(|&anchor| {
+                (
+                    unexplained(
+                        &turned[k][..turned[k].len().min(PROBE)],
+                        anchor,
+                        0,
+                        0,
+                        u32::MAX,
+                    ),
+                    k as u8,
+                    anchor,
+                )
+            })
+            .collect()
     };
     let n_turns = turns.len();
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).max(1);
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .max(1);
     let bounds: Vec<Bound> = if threads > 1 {
         let threads = threads.min(n_turns);
         std::thread::scope(|scope| {
             let bounds_of = &bounds_of;
-            let handles: Vec<_> =
-                (0..threads).map(|t| scope.spawn(move || (t..n_turns).step_by(threads).flat_map(bounds_of).collect::<Vec<_>>())).collect();
-            handles.into_iter().flat_map(|h| h.join().expect("a bounds thread")).collect()
+            let handles: Vec<_> = (0..threads)
+                .map(|t| {
+                    scope.spawn(move || {
+                        (t..n_turns)
+                            .step_by(threads)
+                            .flat_map(bounds_of)
+                            .collect::<Vec<_>>()
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .flat_map(|h| h.join().expect("a bounds thread"))
+                .collect()
         })
     } else {
         (0..n_turns).flat_map(bounds_of).collect()
@@ -489,7 +642,14 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
                 continue;
             }
             let mut top = best.lock().expect("the best two");
-            top.offer(Placement { turn: k, anchor, mismatches }, order);
+            top.offer(
+                Placement {
+                    turn: k,
+                    anchor,
+                    mismatches,
+                },
+                order,
+            );
             limit.store(top.limit(), std::sync::atomic::Ordering::Relaxed);
         }
     };
@@ -511,17 +671,32 @@ pub fn register(grid: &SheetGrid, observed: &[ObservedCell], rule: &Registration
     let k = best_placement.turn as usize;
     let codes = &codes_from[leg_of(best_placement.anchor)];
     let base = index_of(best_placement.anchor.0, best_placement.anchor.1) as isize;
-    let covered = turned[k].iter().filter(|&&(offset, wanted)| wanted == CODE_NONE && codes[(base + offset) as usize] != CODE_NONE).count() as u32;
+    let covered = turned[k]
+        .iter()
+        .filter(|&&(offset, wanted)| {
+            wanted == CODE_NONE && codes[(base + offset) as usize] != CODE_NONE
+        })
+        .count() as u32;
     let contradicted = best_placement.mismatches - covered;
     let of_informative = |share: f64| share * f64::from(informative.max(1));
     let absolute = margin >= rule.min_margin_cells
         && f64::from(contradicted) <= of_informative(rule.max_unexplained_share)
         && f64::from(best_placement.mismatches) <= of_informative(rule.max_covered_share);
-    let angle = grid.u_angle_rad() + best_placement.turn as f64 * std::f64::consts::TAU / turns.len() as f64;
+    let angle = grid.u_angle_rad()
+        + best_placement.turn as f64 * std::f64::consts::TAU / turns.len() as f64;
     let origin = grid.world_mm(best_placement.anchor.0, best_placement.anchor.1);
-    let world_from_lattice =
-        Pose { rotation: Rotation3::from_axis_angle(&Vector3::z_axis(), angle), translation: Vector3::new(origin.x, origin.y, 0.0) };
-    Some(Registration { best: best_placement, runner_up, world_from_lattice, informative_cells: informative, margin, absolute })
+    let world_from_lattice = Pose {
+        rotation: Rotation3::from_axis_angle(&Vector3::z_axis(), angle),
+        translation: Vector3::new(origin.x, origin.y, 0.0),
+    };
+    Some(Registration {
+        best: best_placement,
+        runner_up,
+        world_from_lattice,
+        informative_cells: informative,
+        margin,
+        absolute,
+    })
 }
 
 /// A matched opening: its cell (a, b) and its index among the openings.
@@ -565,7 +740,11 @@ pub struct LatticeOptions {
 
 impl Default for LatticeOptions {
     fn default() -> Self {
-        Self { match_share: 0.3, min_openings: 30, margin_cells: 5 }
+        Self {
+            match_share: 0.3,
+            min_openings: 30,
+            margin_cells: 5,
+        }
     }
 }
 
@@ -582,7 +761,10 @@ struct Buckets {
 
 impl Buckets {
     fn new(points: &[Point2<f64>], size: f64) -> Self {
-        let (mut lo, mut hi) = ((f64::INFINITY, f64::INFINITY), (f64::NEG_INFINITY, f64::NEG_INFINITY));
+        let (mut lo, mut hi) = (
+            (f64::INFINITY, f64::INFINITY),
+            (f64::NEG_INFINITY, f64::NEG_INFINITY),
+        );
         for p in points {
             lo = (lo.0.min(p.x), lo.1.min(p.y));
             hi = (hi.0.max(p.x), hi.1.max(p.y));
@@ -593,8 +775,18 @@ impl Buckets {
         }
         let cols = ((hi.0 - lo.0) / size).floor() as i64 + 1;
         let rows = ((hi.1 - lo.1) / size).floor() as i64 + 1;
-        let mut buckets = Self { size, origin: lo, cols, rows, start: vec![0; (cols * rows) as usize + 1], order: vec![0; points.len()] };
-        let keys: Vec<usize> = points.iter().map(|p| buckets.index(buckets.key(p)).expect("inside the box")).collect();
+        let mut buckets = Self {
+            size,
+            origin: lo,
+            cols,
+            rows,
+            start: vec![0; (cols * rows) as usize + 1],
+            order: vec![0; points.len()],
+        };
+        let keys: Vec<usize> = points
+            .iter()
+            .map(|p| buckets.index(buckets.key(p)).expect("inside the box"))
+            .collect();
         for &k in &keys {
             buckets.start[k + 1] += 1;
         }
@@ -610,16 +802,22 @@ impl Buckets {
     }
 
     fn key(&self, p: &Point2<f64>) -> (i64, i64) {
-        (((p.x - self.origin.0) / self.size).floor() as i64, ((p.y - self.origin.1) / self.size).floor() as i64)
+        (
+            ((p.x - self.origin.0) / self.size).floor() as i64,
+            ((p.y - self.origin.1) / self.size).floor() as i64,
+        )
     }
 
     fn index(&self, (kx, ky): (i64, i64)) -> Option<usize> {
-        (kx >= 0 && ky >= 0 && kx < self.cols && ky < self.rows).then(|| (ky * self.cols + kx) as usize)
+        (kx >= 0 && ky >= 0 && kx < self.cols && ky < self.rows)
+            .then(|| (ky * self.cols + kx) as usize)
     }
 
     fn around(&self, p: &Point2<f64>) -> impl Iterator<Item = usize> + '_ {
         let (kx, ky) = self.key(p);
-        (-1..=1).flat_map(move |dy| (-1..=1).filter_map(move |dx| self.index((kx + dx, ky + dy)))).flat_map(move |k| self.order[self.start[k]..self.start[k + 1]].iter().copied())
+        (-1..=1)
+            .flat_map(move |dy| (-1..=1).filter_map(move |dx| self.index((kx + dx, ky + dy))))
+            .flat_map(move |k| self.order[self.start[k]..self.start[k + 1]].iter().copied())
     }
 
     /// The nearest point within `radius` (at most one bucket size) of `p`.
@@ -635,8 +833,16 @@ impl Buckets {
     }
 
     /// Every point within `radius` (at most one bucket size) of `p`, but `p`'s own index.
-    fn within(&self, points: &[Point2<f64>], p: &Point2<f64>, radius: f64, own: usize) -> Vec<usize> {
-        self.around(p).filter(|&i| i != own && (points[i] - p).norm_squared() <= radius * radius).collect()
+    fn within(
+        &self,
+        points: &[Point2<f64>],
+        p: &Point2<f64>,
+        radius: f64,
+        own: usize,
+    ) -> Vec<usize> {
+        self.around(p)
+            .filter(|&i| i != own && (points[i] - p).norm_squared() <= radius * radius)
+            .collect()
     }
 }
 
@@ -680,7 +886,11 @@ pub fn fit_lattice(
     // sheet's points and their pixels.
     let points = |matched: &[Matched], at_most: usize| -> (Vec<Point3<f64>>, Vec<Point2<f64>>) {
         let every = (matched.len() / at_most).max(1);
-        matched.iter().step_by(every).map(|&(a, b, i)| (plane(a, b), openings_px[i])).unzip()
+        matched
+            .iter()
+            .step_by(every)
+            .map(|&(a, b, i)| (plane(a, b), openings_px[i]))
+            .unzip()
     };
     let (world, pixels) = points(&matched, FIRST_FIT_OPENINGS);
     let start = initial_pose(camera, &world, &pixels)?;
@@ -693,8 +903,12 @@ pub fn fit_lattice(
     for pass in 0..MAX_PREDICTION_PASSES {
         let before = matched.len();
         let pose = solution.camera_from_world;
-        let (amin, amax) = matched.iter().fold((i32::MAX, i32::MIN), |(lo, hi), c| (lo.min(c.0), hi.max(c.0)));
-        let (bmin, bmax) = matched.iter().fold((i32::MAX, i32::MIN), |(lo, hi), c| (lo.min(c.1), hi.max(c.1)));
+        let (amin, amax) = matched.iter().fold((i32::MAX, i32::MIN), |(lo, hi), c| {
+            (lo.min(c.0), hi.max(c.0))
+        });
+        let (bmin, bmax) = matched.iter().fold((i32::MAX, i32::MIN), |(lo, hi), c| {
+            (lo.min(c.1), hi.max(c.1))
+        });
         let m = options.margin_cells;
         let (a0, b0) = (amin - m, bmin - m);
         let (na, nb) = ((amax + m - a0 + 2) as usize, (bmax + m - b0 + 1) as usize);
@@ -741,7 +955,11 @@ pub fn fit_lattice(
                     continue;
                 }
                 let Some(px) = at(a, b) else { continue };
-                if px.x < 0.0 || px.y < 0.0 || px.x > f64::from(camera.width_px) - 1.0 || px.y > f64::from(camera.height_px) - 1.0 {
+                if px.x < 0.0
+                    || px.y < 0.0
+                    || px.x > f64::from(camera.width_px) - 1.0
+                    || px.y > f64::from(camera.height_px) - 1.0
+                {
                     continue;
                 }
                 // The cell's spacing in the image here: its neighbour's projection.
@@ -800,7 +1018,9 @@ pub fn fit_lattice(
     let pose = solution.camera_from_world;
     let limit = (5.0 * solution.report.rms_block_norm).max(1.0);
     let (kept, dropped): (Vec<Matched>, Vec<Matched>) = matched.iter().partition(|&&(a, b, i)| {
-        camera.project(&pose.transform(&plane(a, b))).is_ok_and(|px| (px - openings_px[i]).norm() <= limit)
+        camera
+            .project(&pose.transform(&plane(a, b)))
+            .is_ok_and(|px| (px - openings_px[i]).norm() <= limit)
     });
     for &(a, b, _) in &dropped {
         if let Ok(px) = camera.project(&pose.transform(&plane(a, b))) {
@@ -833,7 +1053,10 @@ const PASS_FIT_OPENINGS: usize = 1500;
 
 /// The median distance from an opening to its nearest neighbour, px.
 fn typical_spacing(points: &[Point2<f64>]) -> Result<f64, GeometryError> {
-    let (mut lo, mut hi) = ((f64::INFINITY, f64::INFINITY), (f64::NEG_INFINITY, f64::NEG_INFINITY));
+    let (mut lo, mut hi) = (
+        (f64::INFINITY, f64::INFINITY),
+        (f64::NEG_INFINITY, f64::NEG_INFINITY),
+    );
     for p in points {
         lo = (lo.0.min(p.x), lo.1.min(p.y));
         hi = (hi.0.max(p.x), hi.1.max(p.y));
@@ -845,17 +1068,25 @@ fn typical_spacing(points: &[Point2<f64>]) -> Result<f64, GeometryError> {
     let size = 2.0 * (area / points.len() as f64).sqrt().max(1.0);
     let buckets = Buckets::new(points, size);
     // A median over a thousand openings spread over the view says as much as over them all.
-    let sampled: Vec<usize> = (0..points.len()).step_by((points.len() / 1000).max(1)).collect();
+    let sampled: Vec<usize> = (0..points.len())
+        .step_by((points.len() / 1000).max(1))
+        .collect();
     let mut nearest: Vec<f64> = Vec::with_capacity(sampled.len());
     for &i in &sampled {
         let p = &points[i];
-        let d = buckets.within(points, p, size, i).iter().map(|&j| (points[j] - p).norm()).fold(f64::INFINITY, f64::min);
+        let d = buckets
+            .within(points, p, size, i)
+            .iter()
+            .map(|&j| (points[j] - p).norm())
+            .fold(f64::INFINITY, f64::min);
         if d.is_finite() {
             nearest.push(d);
         }
     }
     if nearest.len() < sampled.len() / 2 {
-        return Err(GeometryError::Invalid("the openings do not stand in a lattice (most have no near neighbour)".into()));
+        return Err(GeometryError::Invalid(
+            "the openings do not stand in a lattice (most have no near neighbour)".into(),
+        ));
     }
     nearest.sort_by(f64::total_cmp);
     Ok(nearest[nearest.len() / 2])
@@ -881,11 +1112,17 @@ fn grow(
     let ring = neighbour_steps(kind).len();
     let centre = points.iter().fold(Vector2::zeros(), |s, p| s + p.coords) / points.len() as f64;
     let mut order: Vec<usize> = (0..points.len()).collect();
-    order.sort_by(|&i, &j| (points[i].coords - centre).norm_squared().total_cmp(&(points[j].coords - centre).norm_squared()));
+    order.sort_by(|&i, &j| {
+        (points[i].coords - centre)
+            .norm_squared()
+            .total_cmp(&(points[j].coords - centre).norm_squared())
+    });
     // Try seeds from the middle outwards until one grows over most of the openings.
     let mut best: HashMap<(i32, i32), usize> = HashMap::new();
     for &seed in order.iter().take(40) {
-        let Some([e1, e2]) = seed_basis(points, buckets, seed, ring, spacing) else { continue };
+        let Some([e1, e2]) = seed_basis(points, buckets, seed, ring, spacing) else {
+            continue;
+        };
         let cells = grow_from(points, buckets, kind, seed, e1, e2, options.match_share);
         if cells.len() > best.len() {
             best = cells;
@@ -908,9 +1145,19 @@ fn grow(
 /// lattice's (a neighbour missing, a droplet beside it). The view may be oblique: the ring is an
 /// affine image of the lattice's, foreshortened up to half along one direction (so not every
 /// neighbour is within one spacing) but still the seed's `ring` nearest points, in opposite pairs.
-fn seed_basis(points: &[Point2<f64>], buckets: &Buckets, seed: usize, ring: usize, spacing: f64) -> Option<[Vector2<f64>; 2]> {
+fn seed_basis(
+    points: &[Point2<f64>],
+    buckets: &Buckets,
+    seed: usize,
+    ring: usize,
+    spacing: f64,
+) -> Option<[Vector2<f64>; 2]> {
     let here = points[seed];
-    let mut near: Vec<Vector2<f64>> = buckets.within(points, &here, 2.0 * spacing, seed).iter().map(|&j| points[j] - here).collect();
+    let mut near: Vec<Vector2<f64>> = buckets
+        .within(points, &here, 2.0 * spacing, seed)
+        .iter()
+        .map(|&j| points[j] - here)
+        .collect();
     if near.len() < ring {
         return None;
     }
@@ -920,7 +1167,9 @@ fn seed_basis(points: &[Point2<f64>], buckets: &Buckets, seed: usize, ring: usiz
         return None;
     }
     // Each neighbour has its opposite (perspective makes them differ a little).
-    let paired = near.iter().all(|v| near.iter().any(|w| (v + w).norm() <= 0.2 * v.norm()));
+    let paired = near
+        .iter()
+        .all(|v| near.iter().any(|w| (v + w).norm() <= 0.2 * v.norm()));
     if !paired {
         return None;
     }
@@ -929,7 +1178,8 @@ fn seed_basis(points: &[Point2<f64>], buckets: &Buckets, seed: usize, ring: usiz
     // sheet's sense of turning, and an affine view keeps the ring's order).
     let angle = |d: &Vector2<f64>| d.y.atan2(d.x);
     near.sort_by(|a, b| angle(a).total_cmp(&angle(b)));
-    let first = (0..ring).min_by(|&i, &j| angle(&near[i]).abs().total_cmp(&angle(&near[j]).abs()))?;
+    let first =
+        (0..ring).min_by(|&i, &j| angle(&near[i]).abs().total_cmp(&angle(&near[j]).abs()))?;
     Some([near[first], near[(first + 1) % ring]])
 }
 
@@ -957,7 +1207,9 @@ fn grow_from(
                 continue;
             }
             let predicted = here + b1 * f64::from(da) + b2 * f64::from(db);
-            let Some(i) = buckets.nearest(points, &predicted, tolerance) else { continue };
+            let Some(i) = buckets.nearest(points, &predicted, tolerance) else {
+                continue;
+            };
             if owned[i] {
                 continue;
             }
@@ -983,7 +1235,8 @@ pub fn camera_from_world(fit: &LatticeFit, registration: &Registration) -> Pose 
     let lattice_from_world = registration.world_from_lattice.inverse();
     Pose {
         rotation: fit.camera_from_lattice.rotation * lattice_from_world.rotation,
-        translation: fit.camera_from_lattice.rotation * lattice_from_world.translation + fit.camera_from_lattice.translation,
+        translation: fit.camera_from_lattice.rotation * lattice_from_world.translation
+            + fit.camera_from_lattice.translation,
     }
 }
 
@@ -995,15 +1248,22 @@ pub fn camera_from_world(fit: &LatticeFit, registration: &Registration) -> Pose 
 /// reference's in that plane, mm. Two views of one camera differ by its move between them, a
 /// few mm, where the next placement is a pitch away; a centre further than a quarter pitch
 /// cannot say which placement is the camera's.
-pub fn nearest_placement(grid: &SheetGrid, camera_from_world: &Pose, reference: &Pose) -> (Pose, f64) {
-    let (world_from_camera, world_from_reference) = (camera_from_world.inverse(), reference.inverse());
+pub fn nearest_placement(
+    grid: &SheetGrid,
+    camera_from_world: &Pose,
+    reference: &Pose,
+) -> (Pose, f64) {
+    let (world_from_camera, world_from_reference) =
+        (camera_from_world.inverse(), reference.inverse());
     let step = turn_step_rad(grid.kind);
     let n_turns = turns(grid.kind).len();
     // The turn about cell (0, 0) that brings the camera's axes nearest the reference's.
     let turn = (0..n_turns)
         .map(|k| Rotation3::from_axis_angle(&Vector3::z_axis(), step * k as f64))
         .min_by(|a, b| {
-            let off = |t: &Rotation3<f64>| (t * world_from_camera.rotation * world_from_reference.rotation.inverse()).angle();
+            let off = |t: &Rotation3<f64>| {
+                (t * world_from_camera.rotation * world_from_reference.rotation.inverse()).angle()
+            };
             off(a).total_cmp(&off(b))
         })
         .expect("a lattice has turns");
@@ -1012,7 +1272,9 @@ pub fn nearest_placement(grid: &SheetGrid, camera_from_world: &Pose, reference: 
     // The step of the lattice that brings the centre nearest the reference's.
     let basis = nalgebra::Matrix2::from_columns(&[grid.u_mm, grid.v_mm]);
     let want = (world_from_reference.translation - centre).xy();
-    let ab = basis.try_inverse().map_or(Vector2::zeros(), |inverse| inverse * want);
+    let ab = basis
+        .try_inverse()
+        .map_or(Vector2::zeros(), |inverse| inverse * want);
     let (a0, b0) = (ab.x.round(), ab.y.round());
     let (off_mm, shift) = (-1..=1)
         .flat_map(|da| (-1..=1).map(move |db| (a0 + f64::from(da), b0 + f64::from(db))))
@@ -1022,15 +1284,26 @@ pub fn nearest_placement(grid: &SheetGrid, camera_from_world: &Pose, reference: 
         })
         .min_by(|x, y| x.0.total_cmp(&y.0))
         .expect("nine steps");
-    let placed = Pose { rotation: turn * world_from_camera.rotation, translation: centre + Vector3::new(shift.x, shift.y, 0.0) };
+    let placed = Pose {
+        rotation: turn * world_from_camera.rotation,
+        translation: centre + Vector3::new(shift.x, shift.y, 0.0),
+    };
     (placed.inverse(), off_mm)
 }
 
 /// The sheet's tube at an observed cell under a registration.
-pub fn tube_at(grid: &SheetGrid, registration: &Registration, a: i32, b: i32) -> Option<(TubeId, TubeStatus)> {
+pub fn tube_at(
+    grid: &SheetGrid,
+    registration: &Registration,
+    a: i32,
+    b: i32,
+) -> Option<(TubeId, TubeStatus)> {
     let m = turns(grid.kind)[registration.best.turn as usize];
     let (ta, tb) = turn_cell(&m, a, b);
-    grid.at(registration.best.anchor.0 + ta, registration.best.anchor.1 + tb)
+    grid.at(
+        registration.best.anchor.0 + ta,
+        registration.best.anchor.1 + tb,
+    )
 }
 
 #[cfg(test)]
@@ -1040,7 +1313,15 @@ mod tests {
     use crate::Distortion;
 
     fn camera() -> CameraModel {
-        CameraModel::new(1293.0, 1293.0, 1282.7, 717.4, Distortion::from_slice(&[-0.08, 0.015, 0.0003, -0.0002, 0.0]).unwrap(), 2560, 1440)
+        CameraModel::new(
+            1293.0,
+            1293.0,
+            1282.7,
+            717.4,
+            Distortion::from_slice(&[-0.08, 0.015, 0.0003, -0.0002, 0.0]).unwrap(),
+            2560,
+            1440,
+        )
     }
 
     /// A relative placement off by a turn and steps of the lattice is taken back onto the
@@ -1048,7 +1329,13 @@ mod tests {
     /// that moved half a pitch is told as too far to say.
     #[test]
     fn a_relative_placement_is_taken_onto_the_lattice_placement_nearest_the_last() {
-        for lattice in [hualong_one(), Lattice { kind: PitchKind::Square, ..hualong_one() }] {
+        for lattice in [
+            hualong_one(),
+            Lattice {
+                kind: PitchKind::Square,
+                ..hualong_one()
+            },
+        ] {
             let sheet = TubeSheet::Lattice(lattice.clone());
             let grid = SheetGrid::new(&sheet).unwrap();
             let truth = looking_up(1400.0, 800.0, 0.3);
@@ -1059,20 +1346,34 @@ mod tests {
                 let turn = Rotation3::from_axis_angle(&Vector3::z_axis(), step * f64::from(k));
                 let d = grid.u_mm * f64::from(a) + grid.v_mm * f64::from(b);
                 let centre = Vector3::new(o.x, o.y, 0.0);
-                let symmetry = Pose { rotation: turn, translation: centre - turn * centre + Vector3::new(d.x, d.y, 0.0) };
+                let symmetry = Pose {
+                    rotation: turn,
+                    translation: centre - turn * centre + Vector3::new(d.x, d.y, 0.0),
+                };
                 let relative = truth * symmetry;
                 let (placed, off_mm) = nearest_placement(&grid, &relative, &truth);
                 assert!(off_mm < 1e-6, "{:?} turn {k}: {off_mm} mm", lattice.kind);
                 assert!((placed.inverse().translation - truth.inverse().translation).norm() < 1e-6);
                 assert!((placed.rotation * truth.rotation.inverse()).angle() < 1e-7);
                 // The camera crept 4 mm and turned 1° between the two views.
-                let crept = Pose { rotation: Rotation3::from_euler_angles(0.0, 0.0, 0.0175), translation: Vector3::new(3.0, -2.6, 0.5) } * truth;
+                let crept = Pose {
+                    rotation: Rotation3::from_euler_angles(0.0, 0.0, 0.0175),
+                    translation: Vector3::new(3.0, -2.6, 0.5),
+                } * truth;
                 let (placed, off_mm) = nearest_placement(&grid, &(crept * symmetry), &truth);
                 let moved_mm = (placed.inverse().translation - crept.inverse().translation).norm();
-                assert!(moved_mm < 1e-6 && off_mm > 1.0 && off_mm < 0.25 * lattice.pitch_mm, "{moved_mm} mm, {off_mm} mm off");
+                assert!(
+                    moved_mm < 1e-6 && off_mm > 1.0 && off_mm < 0.25 * lattice.pitch_mm,
+                    "{moved_mm} mm, {off_mm} mm off"
+                );
                 // Half a pitch is past telling.
-                let far = Pose { rotation: Rotation3::identity(), translation: Vector3::new(0.5 * lattice.pitch_mm, 0.0, 0.0) } * truth;
-                assert!(nearest_placement(&grid, &(far * symmetry), &truth).1 > 0.25 * lattice.pitch_mm);
+                let far = Pose {
+                    rotation: Rotation3::identity(),
+                    translation: Vector3::new(0.5 * lattice.pitch_mm, 0.0, 0.0),
+                } * truth;
+                assert!(
+                    nearest_placement(&grid, &(far * symmetry), &truth).1 > 0.25 * lattice.pitch_mm
+                );
             }
         }
     }
@@ -1081,7 +1382,10 @@ mod tests {
     fn looking_up(x: f64, y: f64, yaw: f64) -> Pose {
         let world_from_camera = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw);
         let rotation = world_from_camera.inverse();
-        Pose { rotation, translation: -(rotation * Vector3::new(x, y, -1450.0)) }
+        Pose {
+            rotation,
+            translation: -(rotation * Vector3::new(x, y, -1450.0)),
+        }
     }
 
     /// Every tube in service the camera sees, as an opening (and the cells without one).
@@ -1093,7 +1397,11 @@ mod tests {
             if t.status != TubeStatus::InService {
                 continue;
             }
-            let Ok(p) = cam.project(&pose.transform(&Point3::new(t.centre_mm.x, t.centre_mm.y, 0.0))) else { continue };
+            let Ok(p) =
+                cam.project(&pose.transform(&Point3::new(t.centre_mm.x, t.centre_mm.y, 0.0)))
+            else {
+                continue;
+            };
             if p.x >= 0.0 && p.y >= 0.0 && p.x < 2559.0 && p.y < 1439.0 {
                 px.push(p);
                 ids.push(t.id);
@@ -1104,14 +1412,27 @@ mod tests {
 
     /// Cells the fit predicts without an opening, seen as the sheet has them (what the image
     /// would show: cladding, or a plug).
-    fn observed(fit: &LatticeFit, truth: &dyn Fn(i32, i32) -> Option<TubeStatus>) -> Vec<ObservedCell> {
-        let mut out: Vec<ObservedCell> = fit.matched.iter().map(|&(a, b, _)| ObservedCell { a, b, seen: CellSeen::Open }).collect();
+    fn observed(
+        fit: &LatticeFit,
+        truth: &dyn Fn(i32, i32) -> Option<TubeStatus>,
+    ) -> Vec<ObservedCell> {
+        let mut out: Vec<ObservedCell> = fit
+            .matched
+            .iter()
+            .map(|&(a, b, _)| ObservedCell {
+                a,
+                b,
+                seen: CellSeen::Open,
+            })
+            .collect();
         for &(a, b, _) in &fit.unmatched {
             let seen = match truth(a, b) {
                 None => CellSeen::Empty,
                 Some(TubeStatus::Plugged) => CellSeen::Plugged,
                 Some(TubeStatus::TieRod | TubeStatus::NoTube) => CellSeen::Empty,
-                Some(TubeStatus::InService | TubeStatus::Sleeved | TubeStatus::Unusable) => continue,
+                Some(TubeStatus::InService | TubeStatus::Sleeved | TubeStatus::Unusable) => {
+                    continue
+                }
             };
             out.push(ObservedCell { a, b, seen });
         }
@@ -1131,7 +1452,10 @@ mod tests {
                     let (ta, tb) = turn_cell(m, a, b);
                     let want = turned * (u * f64::from(a) + v * f64::from(b)).push(0.0);
                     let got = u * f64::from(ta) + v * f64::from(tb);
-                    assert!((want.xy() - got).norm() < 1e-9, "{kind:?} turn {k}: ({a},{b})");
+                    assert!(
+                        (want.xy() - got).norm() < 1e-9,
+                        "{kind:?} turn {k}: ({a},{b})"
+                    );
                 }
             }
         }
@@ -1144,7 +1468,11 @@ mod tests {
         assert_eq!(grid.kind, PitchKind::Triangular);
         for t in sheet.tubes().iter().step_by(97) {
             let (a, b) = grid.cell_of(t.id).unwrap();
-            assert!((grid.world_mm(a, b) - t.centre_mm).norm() < 1e-6, "{}", t.id);
+            assert!(
+                (grid.world_mm(a, b) - t.centre_mm).norm() < 1e-6,
+                "{}",
+                t.id
+            );
             assert_eq!(grid.at(a, b), Some((t.id, t.status)));
         }
     }
@@ -1157,19 +1485,29 @@ mod tests {
         let csv = |tubes: &[crate::tubesheet::Tube]| {
             let mut s = String::from("row,col,x_mm,y_mm,status\n");
             for t in tubes {
-                s += &format!("{},{},{},{},in_service\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+                s += &format!(
+                    "{},{},{},{},in_service\n",
+                    t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y
+                );
             }
             s
         };
         let mut off = tubes.clone();
         off[200].centre_mm.x += 9.0;
         let map = crate::tubesheet::TubeMap::from_csv(&csv(&off), 25.0).unwrap();
-        let e = SheetGrid::new(&TubeSheet::Map(map)).unwrap_err().to_string();
-        assert!(e.contains(&off[200].id.to_string()) && e.contains("off its place"), "{e}");
+        let e = SheetGrid::new(&TubeSheet::Map(map))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(&off[200].id.to_string()) && e.contains("off its place"),
+            "{e}"
+        );
         let mut twice = tubes.clone();
         twice[201].centre_mm = twice[202].centre_mm + Vector2::new(1.0, 0.0);
         let map = crate::tubesheet::TubeMap::from_csv(&csv(&twice), 25.0).unwrap();
-        let e = SheetGrid::new(&TubeSheet::Map(map)).unwrap_err().to_string();
+        let e = SheetGrid::new(&TubeSheet::Map(map))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("share one cell"), "{e}");
     }
 
@@ -1184,15 +1522,36 @@ mod tests {
         let grid = SheetGrid::new(&sheet).unwrap();
         let truth_pose = looking_up(1400.0, 800.0, 0.003);
         // The camera's leg only: the divider plate hides the other.
-        let (px, ids): (Vec<Point2<f64>>, Vec<TubeId>) =
-            { let (px, ids) = openings(&sheet, &truth_pose); px.into_iter().zip(ids).filter(|(_, id)| id.row > 0).unzip() };
+        let (px, ids): (Vec<Point2<f64>>, Vec<TubeId>) = {
+            let (px, ids) = openings(&sheet, &truth_pose);
+            px.into_iter().zip(ids).filter(|(_, id)| id.row > 0).unzip()
+        };
         assert!(px.len() > 3000, "{} openings", px.len());
         // Centroid noise of a tenth of a pixel.
         let mut seed = 7u64;
-        let noisy: Vec<Point2<f64>> =
-            px.iter().map(|p| p + Vector2::new(crate::pose::tests::gauss(&mut seed), crate::pose::tests::gauss(&mut seed)) * 0.1).collect();
-        let fit = fit_lattice(&camera(), PitchKind::Triangular, 25.0, &noisy, &LatticeOptions::default()).unwrap();
-        assert!(fit.matched.len() * 100 >= px.len() * 99, "{} of {}", fit.matched.len(), px.len());
+        let noisy: Vec<Point2<f64>> = px
+            .iter()
+            .map(|p| {
+                p + Vector2::new(
+                    crate::pose::tests::gauss(&mut seed),
+                    crate::pose::tests::gauss(&mut seed),
+                ) * 0.1
+            })
+            .collect();
+        let fit = fit_lattice(
+            &camera(),
+            PitchKind::Triangular,
+            25.0,
+            &noisy,
+            &LatticeOptions::default(),
+        )
+        .unwrap();
+        assert!(
+            fit.matched.len() * 100 >= px.len() * 99,
+            "{} of {}",
+            fit.matched.len(),
+            px.len()
+        );
         assert!(fit.rms_px < 0.2, "{}", fit.rms_px);
         // What the image shows at the cells without an opening, from the sheet itself (the
         // true placement is unknown to the search).
@@ -1200,7 +1559,9 @@ mod tests {
             let lattice_from_camera = fit.camera_from_lattice.inverse();
             // The cell's point seen through the true camera: its tube, if any.
             let p = fit.cell_mm(a, b);
-            let cam = fit.camera_from_lattice.transform(&Point3::new(p.x, p.y, 0.0));
+            let cam = fit
+                .camera_from_lattice
+                .transform(&Point3::new(p.x, p.y, 0.0));
             let world = truth_pose.inverse().transform(&Point3::from(cam));
             let _ = lattice_from_camera;
             Point2::new(world.x, world.y)
@@ -1215,16 +1576,27 @@ mod tests {
         };
         let seen = observed(&fit, &truth);
         let reg = register(&grid, &seen, &RegistrationRule::default()).unwrap();
-        assert!(reg.absolute, "margin {} best {:?} runner-up {:?}", reg.margin, reg.best, reg.runner_up);
+        assert!(
+            reg.absolute,
+            "margin {} best {:?} runner-up {:?}",
+            reg.margin, reg.best, reg.runner_up
+        );
         assert_eq!(reg.best.mismatches, 0);
         // Every matched opening is its true tube.
         for &(a, b, i) in &fit.matched {
-            assert_eq!(tube_at(&grid, &reg, a, b).map(|t| t.0), Some(ids[i]), "cell ({a},{b})");
+            assert_eq!(
+                tube_at(&grid, &reg, a, b).map(|t| t.0),
+                Some(ids[i]),
+                "cell ({a},{b})"
+            );
         }
         let pose = camera_from_world(&fit, &reg);
         let centre = pose.inverse().translation;
         let truth_centre = truth_pose.inverse().translation;
-        assert!((centre - truth_centre).norm() < 2.0, "camera at {centre:?}, truly {truth_centre:?}");
+        assert!(
+            (centre - truth_centre).norm() < 2.0,
+            "camera at {centre:?}, truly {truth_centre:?}"
+        );
     }
 
     /// A camera far off to the side, aimed across the field: the openings are foreshortened
@@ -1234,31 +1606,66 @@ mod tests {
     #[test]
     fn an_oblique_view_grows_the_lattice_from_a_foreshortened_ring() {
         for kind in [PitchKind::Triangular, PitchKind::Square] {
-            let sheet = TubeSheet::Lattice(Lattice { kind, ..hualong_one() });
+            let sheet = TubeSheet::Lattice(Lattice {
+                kind,
+                ..hualong_one()
+            });
             // 0.6 m below (1400, 500), turned 55 degrees about the image's x axis: aimed 0.86 m
             // along the sheet's y.
             let tilt = Rotation3::from_axis_angle(&Vector3::x_axis(), -55f64.to_radians());
             let rotation = tilt.inverse();
-            let pose = Pose { rotation, translation: -(rotation * Vector3::new(1400.0, 500.0, -600.0)) };
+            let pose = Pose {
+                rotation,
+                translation: -(rotation * Vector3::new(1400.0, 500.0, -600.0)),
+            };
             let (px, ids) = openings(&sheet, &pose);
             // The ring of the opening nearest the openings' centre (where the seeds are) reaches
             // well past the typical spacing.
             let centre = px.iter().fold(Vector2::zeros(), |s, p| s + p.coords) / px.len() as f64;
-            let middle = (0..px.len()).min_by(|&i, &j| (px[i].coords - centre).norm().total_cmp(&(px[j].coords - centre).norm())).unwrap();
-            let mut ring: Vec<f64> = px.iter().map(|q| (q - px[middle]).norm()).filter(|d| *d > 0.0).collect();
+            let middle = (0..px.len())
+                .min_by(|&i, &j| {
+                    (px[i].coords - centre)
+                        .norm()
+                        .total_cmp(&(px[j].coords - centre).norm())
+                })
+                .unwrap();
+            let mut ring: Vec<f64> = px
+                .iter()
+                .map(|q| (q - px[middle]).norm())
+                .filter(|d| *d > 0.0)
+                .collect();
             ring.sort_by(f64::total_cmp);
             let typical = typical_spacing(&px).unwrap();
-            assert!(ring[neighbour_steps(kind).len() - 1] > 1.4 * typical, "{kind:?}: the ring {:?}, typical {typical:.1} px", &ring[..8]);
+            assert!(
+                ring[neighbour_steps(kind).len() - 1] > 1.4 * typical,
+                "{kind:?}: the ring {:?}, typical {typical:.1} px",
+                &ring[..8]
+            );
             let fit = fit_lattice(&camera(), kind, 25.0, &px, &LatticeOptions::default()).unwrap();
-            assert!(fit.matched.len() * 100 >= px.len() * 95, "{kind:?}: {} of {}", fit.matched.len(), px.len());
+            assert!(
+                fit.matched.len() * 100 >= px.len() * 95,
+                "{kind:?}: {} of {}",
+                fit.matched.len(),
+                px.len()
+            );
             assert!(fit.rms_px < 0.05, "{kind:?}: {}", fit.rms_px);
             // One cell per tube and one tube per cell: the fit's cells are the sheet's, moved.
-            let cell = |id: TubeId| sheet.tubes().iter().find(|t| t.id == id).map(|t| t.centre_mm).unwrap();
+            let cell = |id: TubeId| {
+                sheet
+                    .tubes()
+                    .iter()
+                    .find(|t| t.id == id)
+                    .map(|t| t.centre_mm)
+                    .unwrap()
+            };
             let (a0, b0, i0) = fit.matched[0];
             for &(a, b, i) in fit.matched.iter().step_by(13) {
                 let step = fit.cell_mm(a, b) - fit.cell_mm(a0, b0);
                 let truth = cell(ids[i]) - cell(ids[i0]);
-                assert!((step.norm() - truth.norm()).abs() < 1e-6, "{kind:?}: cell ({a},{b})");
+                assert!(
+                    (step.norm() - truth.norm()).abs() < 1e-6,
+                    "{kind:?}: cell ({a},{b})"
+                );
             }
         }
     }
@@ -1278,8 +1685,15 @@ mod tests {
         let mut rows: Vec<i32> = grid.in_service.iter().map(|c| c.1).collect();
         rows.sort_unstable();
         let middle = rows[rows.len() / 2];
-        let true_anchor =
-            *grid.in_service.iter().find(|&&(a, b)| b == middle && grid.at(a - 5, b).is_none() && (-4..=0).all(|d| grid.at(a + d, b).is_some())).unwrap();
+        let true_anchor = *grid
+            .in_service
+            .iter()
+            .find(|&&(a, b)| {
+                b == middle
+                    && grid.at(a - 5, b).is_none()
+                    && (-4..=0).all(|d| grid.at(a + d, b).is_some())
+            })
+            .unwrap();
         let turn = turns(grid.kind)[1];
         let mut seen = Vec::new();
         for a in -12..12 {
@@ -1311,7 +1725,8 @@ mod tests {
         let mut counts: Vec<(u32, u8, (i32, i32))> = Vec::new();
         for (k, m) in turns(grid.kind).iter().enumerate() {
             for &anchor in &grid.in_service {
-                let leg = grid.legs[(anchor.1 - grid.min.1) as usize * grid.size.0 + (anchor.0 - grid.min.0) as usize] as usize;
+                let leg = grid.legs[(anchor.1 - grid.min.1) as usize * grid.size.0
+                    + (anchor.0 - grid.min.0) as usize] as usize;
                 let n = seen
                     .iter()
                     .filter(|c| {
@@ -1323,12 +1738,27 @@ mod tests {
             }
         }
         counts.sort_unstable();
-        assert_eq!(reg.best.mismatches, counts[0].0, "{:?} vs {:?}", reg.best, counts[0]);
-        assert_eq!(reg.runner_up.map(|r| r.mismatches), Some(counts[1].0), "{:?} vs {:?}", reg.runner_up, counts[1]);
+        assert_eq!(
+            reg.best.mismatches, counts[0].0,
+            "{:?} vs {:?}",
+            reg.best, counts[0]
+        );
+        assert_eq!(
+            reg.runner_up.map(|r| r.mismatches),
+            Some(counts[1].0),
+            "{:?} vs {:?}",
+            reg.runner_up,
+            counts[1]
+        );
         if counts[0].0 < counts[1].0 {
             assert_eq!((reg.best.turn, reg.best.anchor), (counts[0].1, counts[0].2));
         }
-        assert_eq!((reg.best.turn, reg.best.anchor), (1, true_anchor), "{:?}", reg.best);
+        assert_eq!(
+            (reg.best.turn, reg.best.anchor),
+            (1, true_anchor),
+            "{:?}",
+            reg.best
+        );
     }
 
     /// The camera is in one leg's chamber: the divider plate hides the other leg, whose cells
@@ -1340,23 +1770,43 @@ mod tests {
         let layout = TubeSheet::Lattice(lattice.clone());
         let mut csv = String::from("row,col,x_mm,y_mm,status\n");
         for t in lattice.tubes() {
-            csv += &format!("{},{},{},{},in_service\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+            csv += &format!(
+                "{},{},{},{},in_service\n",
+                t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y
+            );
         }
         let map = TubeSheet::Map(crate::tubesheet::TubeMap::from_csv(&csv, 25.0).unwrap());
         // Above the lane, on the +y leg, looking across it.
         let truth_pose = looking_up(1400.0, 250.0, 0.003);
         let (px, ids) = openings(&layout, &truth_pose);
-        let camera_leg: Vec<Point2<f64>> = px.iter().zip(&ids).filter(|(_, id)| id.row > 0).map(|(p, _)| *p).collect();
-        let fit = fit_lattice(&camera(), PitchKind::Triangular, 25.0, &camera_leg, &LatticeOptions::default()).unwrap();
+        let camera_leg: Vec<Point2<f64>> = px
+            .iter()
+            .zip(&ids)
+            .filter(|(_, id)| id.row > 0)
+            .map(|(p, _)| *p)
+            .collect();
+        let fit = fit_lattice(
+            &camera(),
+            PitchKind::Triangular,
+            25.0,
+            &camera_leg,
+            &LatticeOptions::default(),
+        )
+        .unwrap();
         let truth = |a: i32, b: i32| {
             let p = fit.cell_mm(a, b);
-            let cam = fit.camera_from_lattice.transform(&Point3::new(p.x, p.y, 0.0));
+            let cam = fit
+                .camera_from_lattice
+                .transform(&Point3::new(p.x, p.y, 0.0));
             let w = truth_pose.inverse().transform(&Point3::from(cam));
             // Across the lane: the plate, no tube seen.
             if w.y < 0.0 {
                 return None;
             }
-            let id = layout.facing(&Point2::new(w.x, w.y)).filter(|s| s.distance_mm < 5.0)?.tube;
+            let id = layout
+                .facing(&Point2::new(w.x, w.y))
+                .filter(|s| s.distance_mm < 5.0)?
+                .tube;
             layout.tubes().iter().find(|t| t.id == id).map(|t| t.status)
         };
         let seen = observed(&fit, &truth);
@@ -1366,7 +1816,10 @@ mod tests {
             assert_eq!(reg.best.mismatches, 0, "{:?}", reg.best);
             assert!(reg.absolute, "margin {}", reg.margin);
             let &(a, b, i) = &fit.matched[fit.matched.len() / 2];
-            assert_eq!(tube_at(&grid, &reg, a, b).map(|t| t.0), Some(camera_leg_id(&px, &ids, &camera_leg[i])));
+            assert_eq!(
+                tube_at(&grid, &reg, a, b).map(|t| t.0),
+                Some(camera_leg_id(&px, &ids, &camera_leg[i]))
+            );
         }
     }
 
@@ -1382,11 +1835,32 @@ mod tests {
         let pose = {
             let world_from_camera = Rotation3::identity();
             let rotation: Rotation3<f64> = world_from_camera.inverse();
-            Pose { rotation, translation: -(rotation * Vector3::new(1400.0, 700.0, -300.0)) }
+            Pose {
+                rotation,
+                translation: -(rotation * Vector3::new(1400.0, 700.0, -300.0)),
+            }
         };
         let (px, _) = openings(&sheet, &pose);
-        let fit = fit_lattice(&camera(), PitchKind::Triangular, 25.0, &px, &LatticeOptions { margin_cells: 0, ..Default::default() }).unwrap();
-        let seen: Vec<ObservedCell> = fit.matched.iter().map(|&(a, b, _)| ObservedCell { a, b, seen: CellSeen::Open }).collect();
+        let fit = fit_lattice(
+            &camera(),
+            PitchKind::Triangular,
+            25.0,
+            &px,
+            &LatticeOptions {
+                margin_cells: 0,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let seen: Vec<ObservedCell> = fit
+            .matched
+            .iter()
+            .map(|&(a, b, _)| ObservedCell {
+                a,
+                b,
+                seen: CellSeen::Open,
+            })
+            .collect();
         let reg = register(&grid, &seen, &RegistrationRule::default()).unwrap();
         assert!(!reg.absolute);
         assert_eq!(reg.margin, 0);

@@ -78,7 +78,9 @@ pub fn two_link_ik(
     }
     let t2 = elbow.signum() * c2.acos();
     let t1 = d.y.atan2(d.x) - (l2 * t2.sin()).atan2(l1 + l2 * t2.cos()) - base_angle_rad;
-    let wrap = |a: f64| (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    let wrap = |a: f64| {
+        (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+    };
     Some([wrap(t1), wrap(t2)])
 }
 
@@ -174,14 +176,20 @@ impl RobotModel {
             marker_size_mm: 45.0,
             claws,
             legs,
-            arm: Some(ArmSpec { base_mm: [0.0, 0.0], link_lengths_mm: [110.0, 90.0], guide_spacing_mm: 25.0 }),
+            arm: Some(ArmSpec {
+                base_mm: [0.0, 0.0],
+                link_lengths_mm: [110.0, 90.0],
+                guide_spacing_mm: 25.0,
+            }),
         }
     }
 
     /// The body centre in the claw pattern's frame (claw 3 at the origin): the pattern's middle.
     pub fn pattern_centre_mm(&self) -> Point2<f64> {
         let n = self.claws.len().max(1) as f64;
-        let sum = self.claws.iter().fold(Vector2::zeros(), |a, c| a + Vector2::new(c.pattern_mm[0], c.pattern_mm[1]));
+        let sum = self.claws.iter().fold(Vector2::zeros(), |a, c| {
+            a + Vector2::new(c.pattern_mm[0], c.pattern_mm[1])
+        });
         Point2::from(sum / n)
     }
 
@@ -190,7 +198,9 @@ impl RobotModel {
             return Err(GeometryError::Invalid("marker_size_mm must be > 0".into()));
         }
         if self.claws.is_empty() {
-            return Err(GeometryError::Invalid("claws: the robot needs at least one claw".into()));
+            return Err(GeometryError::Invalid(
+                "claws: the robot needs at least one claw".into(),
+            ));
         }
         for (i, a) in self.claws.iter().enumerate() {
             for b in &self.claws[i + 1..] {
@@ -204,7 +214,10 @@ impl RobotModel {
         }
         for leg in &self.legs {
             if self.claw(leg.claw).is_none() {
-                return Err(GeometryError::Invalid(format!("legs: claw {} is not among the claws", leg.claw)));
+                return Err(GeometryError::Invalid(format!(
+                    "legs: claw {} is not among the claws",
+                    leg.claw
+                )));
             }
         }
         Ok(())
@@ -221,20 +234,23 @@ impl RobotModel {
     /// Body pose that best fits the anchored claws' tube centres (world) given the legs'
     /// joint angles (2-d Procrustes, closed form). Returns the pose and the RMS misfit, which
     /// exposes an encoder or anchoring fault. Needs two claws.
-    pub fn body_pose(&self, anchored: &[(u32, Point2<f64>, Vec<f64>)]) -> Result<(BodyPose, f64), GeometryError> {
+    pub fn body_pose(
+        &self,
+        anchored: &[(u32, Point2<f64>, Vec<f64>)],
+    ) -> Result<(BodyPose, f64), GeometryError> {
         let mut body_pts = Vec::new();
         let mut world_pts = Vec::new();
         for (claw, world, joints) in anchored {
-            let leg = self
-                .legs
-                .iter()
-                .find(|l| l.claw == *claw)
-                .ok_or_else(|| GeometryError::Invalid(format!("no leg is modelled for claw {claw}")))?;
+            let leg = self.legs.iter().find(|l| l.claw == *claw).ok_or_else(|| {
+                GeometryError::Invalid(format!("no leg is modelled for claw {claw}"))
+            })?;
             body_pts.push(leg.forward(joints)?);
             world_pts.push(*world);
         }
         if body_pts.len() < 2 {
-            return Err(GeometryError::Invalid("the body pose needs at least two anchored claws".into()));
+            return Err(GeometryError::Invalid(
+                "the body pose needs at least two anchored claws".into(),
+            ));
         }
         let n = body_pts.len() as f64;
         let cb = body_pts.iter().fold(Vector2::zeros(), |a, p| a + p.coords) / n;
@@ -247,7 +263,10 @@ impl RobotModel {
         }
         let heading = cross.atan2(dot);
         let centre = Point2::from(cw - Rotation2::new(heading) * cb);
-        let pose = BodyPose { centre_mm: centre, heading_rad: heading };
+        let pose = BodyPose {
+            centre_mm: centre,
+            heading_rad: heading,
+        };
         let rms = (body_pts
             .iter()
             .zip(&world_pts)
@@ -258,7 +277,6 @@ impl RobotModel {
         Ok((pose, rms))
     }
 }
-
 
 /// The install position: each claw's tube, as the operator counted it (a scenario's
 /// `[install]` table; the default is the paper's experiment's).
@@ -272,7 +290,9 @@ pub struct Install {
 impl Default for Install {
     fn default() -> Self {
         // Fig. 6a's position moved back three cycles of four columns.
-        Self { tubes: vec![[41, 43], [41, 25], [36, 25], [36, 43]] }
+        Self {
+            tubes: vec![[41, 43], [41, 25], [36, 25], [36, 43]],
+        }
     }
 }
 
@@ -292,18 +312,28 @@ mod tests {
     #[test]
     fn body_pose_recovers_a_known_placement() {
         let robot = RobotModel::paper_default();
-        let truth = BodyPose { centre_mm: Point2::new(1200.0, 800.0), heading_rad: 0.2 };
+        let truth = BodyPose {
+            centre_mm: Point2::new(1200.0, 800.0),
+            heading_rad: 0.2,
+        };
         let anchored: Vec<(u32, Point2<f64>, Vec<f64>)> = robot
             .legs
             .iter()
             .enumerate()
             .map(|(i, leg)| {
                 let joints = vec![0.3 * i as f64 - 0.4, 0.5 - 0.2 * i as f64];
-                (leg.claw, truth.to_world(&leg.forward(&joints).unwrap()), joints)
+                (
+                    leg.claw,
+                    truth.to_world(&leg.forward(&joints).unwrap()),
+                    joints,
+                )
             })
             .collect();
         let (pose, rms) = robot.body_pose(&anchored).unwrap();
-        assert!((pose.centre_mm - truth.centre_mm).norm() < 1e-9 && (pose.heading_rad - 0.2).abs() < 1e-12);
+        assert!(
+            (pose.centre_mm - truth.centre_mm).norm() < 1e-9
+                && (pose.heading_rad - 0.2).abs() < 1e-12
+        );
         assert!(rms < 1e-9);
         // A wrong encoder reading shows up as misfit.
         let mut bad = anchored.clone();
@@ -326,20 +356,40 @@ mod tests {
         for leg in &robot.legs {
             let base = Point2::new(leg.base_mm[0], leg.base_mm[1]);
             let lengths = [leg.link_lengths_mm[0], leg.link_lengths_mm[1]];
-            for target in [base + Vector2::new(60.0, 30.0), base + Vector2::new(-100.0, -50.0), base + Vector2::new(0.0, 150.0)] {
+            for target in [
+                base + Vector2::new(60.0, 30.0),
+                base + Vector2::new(-100.0, -50.0),
+                base + Vector2::new(0.0, 150.0),
+            ] {
                 for elbow in [1.0, -1.0] {
-                    let joints = two_link_ik(base, leg.base_angle_deg.to_radians(), lengths, target, elbow).unwrap();
+                    let joints = two_link_ik(
+                        base,
+                        leg.base_angle_deg.to_radians(),
+                        lengths,
+                        target,
+                        elbow,
+                    )
+                    .unwrap();
                     assert!((leg.forward(&joints).unwrap() - target).norm() < 1e-9);
                     assert!(joints[1] * elbow >= 0.0);
                 }
             }
-            assert!(two_link_ik(base, 0.0, lengths, base + Vector2::new(170.0, 0.0), 1.0).is_none());
+            assert!(
+                two_link_ik(base, 0.0, lengths, base + Vector2::new(170.0, 0.0), 1.0).is_none()
+            );
         }
         // Every claw of the pattern is in reach at its nominal stance.
         let centre = robot.pattern_centre_mm();
         for (leg, claw) in robot.legs.iter().zip(&robot.claws) {
             let target = Point2::new(claw.pattern_mm[0], claw.pattern_mm[1]) - centre.coords;
-            assert!(two_link_ik(Point2::new(leg.base_mm[0], leg.base_mm[1]), 0.0, [80.0, 80.0], target, 1.0).is_some());
+            assert!(two_link_ik(
+                Point2::new(leg.base_mm[0], leg.base_mm[1]),
+                0.0,
+                [80.0, 80.0],
+                target,
+                1.0
+            )
+            .is_some());
         }
     }
 
@@ -366,12 +416,21 @@ link_lengths_mm = [60.0, 60.0]
 "#;
         let robot: RobotModel = toml::from_str(text).unwrap();
         robot.validate().unwrap();
-        assert_eq!(robot.claw_for_marker(8).unwrap().marker_offset_mm, [3.0, -2.0]);
-        let typo = text.replace("marker_depth_mm = 55.0\npattern_mm = [0.0", "marker_dept_mm = 55.0\npattern_mm = [0.0");
+        assert_eq!(
+            robot.claw_for_marker(8).unwrap().marker_offset_mm,
+            [3.0, -2.0]
+        );
+        let typo = text.replace(
+            "marker_depth_mm = 55.0\npattern_mm = [0.0",
+            "marker_dept_mm = 55.0\npattern_mm = [0.0",
+        );
         let e = toml::from_str::<RobotModel>(&typo).unwrap_err().to_string();
         assert!(e.contains("marker_dept_mm"), "{e}");
         let duplicate = text.replace("marker_id = 8", "marker_id = 7");
-        assert!(toml::from_str::<RobotModel>(&duplicate).unwrap().validate().is_err());
+        assert!(toml::from_str::<RobotModel>(&duplicate)
+            .unwrap()
+            .validate()
+            .is_err());
     }
 
     #[test]

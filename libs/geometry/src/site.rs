@@ -48,8 +48,14 @@ impl std::fmt::Display for SheetSource {
         match self {
             SheetSource::Named(name) => write!(f, "{name}"),
             SheetSource::Described(d) => {
-                write!(f, "a {:?} lattice of pitch {} mm", d.lattice.kind, d.lattice.pitch_mm)?;
-                d.map.as_ref().map_or(Ok(()), |m| write!(f, " mapped by {m}"))
+                write!(
+                    f,
+                    "a {:?} lattice of pitch {} mm",
+                    d.lattice.kind, d.lattice.pitch_mm
+                )?;
+                d.map
+                    .as_ref()
+                    .map_or(Ok(()), |m| write!(f, " mapped by {m}"))
             }
         }
     }
@@ -83,7 +89,12 @@ impl SiteSpec {
 
 impl Default for SiteSpec {
     fn default() -> Self {
-        Self { robot: Self::default_robot(), sheet: SheetSource::default(), sheet_pitch_mm: Self::default_pitch(), numbering: Numbering::default() }
+        Self {
+            robot: Self::default_robot(),
+            sheet: SheetSource::default(),
+            sheet_pitch_mm: Self::default_pitch(),
+            numbering: Numbering::default(),
+        }
     }
 }
 
@@ -97,7 +108,10 @@ pub struct SiteError {
 }
 
 fn site_error(field: &str, message: impl std::fmt::Display) -> SiteError {
-    SiteError { field: field.to_owned(), message: message.to_string() }
+    SiteError {
+        field: field.to_owned(),
+        message: message.to_string(),
+    }
 }
 
 /// A site read and checked.
@@ -115,27 +129,37 @@ impl SiteSpec {
             RobotModel::paper_default()
         } else {
             let path = resolve(&self.robot);
-            let text = std::fs::read_to_string(&path).map_err(|e| site_error("site.robot", format!("{}: {e}", path.display())))?;
-            toml::from_str::<RobotModel>(&text).map_err(|e| site_error("site.robot", format!("{}: {e}", path.display())))?
+            let text = std::fs::read_to_string(&path)
+                .map_err(|e| site_error("site.robot", format!("{}: {e}", path.display())))?;
+            toml::from_str::<RobotModel>(&text)
+                .map_err(|e| site_error("site.robot", format!("{}: {e}", path.display())))?
         };
-        robot.validate().map_err(|e| site_error("site.robot", format!("{}: {e}", self.robot)))?;
+        robot
+            .validate()
+            .map_err(|e| site_error("site.robot", format!("{}: {e}", self.robot)))?;
         Ok(robot)
     }
 
     pub fn sheet_from(&self, resolve: &dyn Fn(&str) -> PathBuf) -> Result<TubeSheet, SiteError> {
         match &self.sheet {
-            SheetSource::Named(name) if name == "hualong_one" => Ok(TubeSheet::Lattice(hualong_one())),
+            SheetSource::Named(name) if name == "hualong_one" => {
+                Ok(TubeSheet::Lattice(hualong_one()))
+            }
             SheetSource::Named(file) => {
                 if self.sheet_pitch_mm.is_nan() || self.sheet_pitch_mm <= 0.0 {
                     return Err(site_error("site.sheet_pitch_mm", "must be > 0"));
                 }
-                TubeMap::load(&resolve(file), self.sheet_pitch_mm).map(TubeSheet::Map).map_err(|e| site_error("site.sheet", e))
+                TubeMap::load(&resolve(file), self.sheet_pitch_mm)
+                    .map(TubeSheet::Map)
+                    .map_err(|e| site_error("site.sheet", e))
             }
             SheetSource::Described(d) => {
                 check_lattice(&d.lattice)?;
                 match &d.map {
                     None => Ok(TubeSheet::Lattice(d.lattice.clone())),
-                    Some(file) => TubeMap::load_on(&resolve(file), &d.lattice).map(TubeSheet::Map).map_err(|e| site_error("site.sheet.map", e)),
+                    Some(file) => TubeMap::load_on(&resolve(file), &d.lattice)
+                        .map(TubeSheet::Map)
+                        .map_err(|e| site_error("site.sheet.map", e)),
                 }
             }
         }
@@ -158,24 +182,64 @@ impl SiteSpec {
         let robot = self.robot_from(resolve)?;
         let sheet = self.sheet_from(resolve)?;
         let names = self.names_for(&sheet)?;
-        Ok(Site { robot, sheet, names })
+        Ok(Site {
+            robot,
+            sheet,
+            names,
+        })
     }
 
     /// Paths relative to `dir` (the declaring file's folder).
     pub fn resolver(dir: &Path) -> impl Fn(&str) -> PathBuf + '_ {
-        move |p: &str| if Path::new(p).is_absolute() { PathBuf::from(p) } else { dir.join(p) }
+        move |p: &str| {
+            if Path::new(p).is_absolute() {
+                PathBuf::from(p)
+            } else {
+                dir.join(p)
+            }
+        }
     }
 }
 
 fn check_lattice(l: &Lattice) -> Result<(), SiteError> {
-    let field = |name: &str, ok: bool, msg: &str| if ok { Ok(()) } else { Err(site_error(&format!("site.sheet.lattice.{name}"), msg)) };
-    field("pitch_mm", l.pitch_mm.is_finite() && l.pitch_mm > 1.0, "must be a pitch in mm (> 1)")?;
-    field("origin_mm", l.origin_mm.iter().all(|v| v.is_finite()), "must be finite")?;
-    field("orientation_deg", l.orientation_deg.is_finite(), "must be finite")?;
+    let field = |name: &str, ok: bool, msg: &str| {
+        if ok {
+            Ok(())
+        } else {
+            Err(site_error(&format!("site.sheet.lattice.{name}"), msg))
+        }
+    };
+    field(
+        "pitch_mm",
+        l.pitch_mm.is_finite() && l.pitch_mm > 1.0,
+        "must be a pitch in mm (> 1)",
+    )?;
+    field(
+        "origin_mm",
+        l.origin_mm.iter().all(|v| v.is_finite()),
+        "must be finite",
+    )?;
+    field(
+        "orientation_deg",
+        l.orientation_deg.is_finite(),
+        "must be finite",
+    )?;
     if let Some(o) = &l.outline {
-        field("outline.radius_mm", o.radius_mm.is_finite() && o.radius_mm > l.pitch_mm, "must be more than a pitch")?;
-        field("outline.lane_half_width_mm", o.lane_half_width_mm.is_finite() && o.lane_half_width_mm >= 0.0, "must be >= 0")?;
-        field("outline.centre_mm", o.centre_mm.iter().all(|v| v.is_finite()) && o.lane_y_mm.is_finite(), "must be finite")?;
+        field(
+            "outline.radius_mm",
+            o.radius_mm.is_finite() && o.radius_mm > l.pitch_mm,
+            "must be more than a pitch",
+        )?;
+        field(
+            "outline.lane_half_width_mm",
+            o.lane_half_width_mm.is_finite() && o.lane_half_width_mm >= 0.0,
+            "must be >= 0",
+        )?;
+        field(
+            "outline.centre_mm",
+            o.centre_mm.iter().all(|v| v.is_finite()) && o.lane_y_mm.is_finite(),
+            "must be finite",
+        )?;
     }
     Ok(())
 }
@@ -186,7 +250,11 @@ mod tests {
     use crate::tubesheet::{TubeId, TubeStatus};
 
     fn dir() -> PathBuf {
-        let d = std::env::temp_dir().join(format!("sgloc-site-{}-{:?}", std::process::id(), std::thread::current().id()));
+        let d = std::env::temp_dir().join(format!(
+            "sgloc-site-{}-{:?}",
+            std::process::id(),
+            std::thread::current().id()
+        ));
         std::fs::create_dir_all(&d).unwrap();
         d
     }
@@ -211,7 +279,14 @@ mod tests {
         let lattice = spec.lattice().unwrap();
         let mut csv = String::from("row,col,x_mm,y_mm,status\n");
         for t in lattice.tubes() {
-            csv += &format!("{},{},{:.3},{:.3},{}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y, status(t.id));
+            csv += &format!(
+                "{},{},{:.3},{:.3},{}\n",
+                t.id.row,
+                t.id.col,
+                t.centre_mm.x,
+                t.centre_mm.y,
+                status(t.id)
+            );
         }
         csv
     }
@@ -237,14 +312,21 @@ mod tests {
         for id in [rod, sleeved, empty] {
             let at = site.sheet.lattice().unwrap().lattice_centre(id);
             assert_ne!(site.sheet.snap(&at).unwrap().tube, id);
-            assert_eq!(site.sheet.facing(&at).unwrap().tube == id, id != empty, "{id}");
+            assert_eq!(
+                site.sheet.facing(&at).unwrap().tube == id,
+                id != empty,
+                "{id}"
+            );
         }
         // The lane is 30 mm either side of y = 0: sheet rows 2 and -2 are the nearest it.
         let p = site.names.plant(TubeId { row: 2, col: 0 }).unwrap();
         assert_eq!((p.row, p.leg.as_str()), (1, "HL"));
         let q = site.names.plant(TubeId { row: -2, col: 0 }).unwrap();
         assert_eq!((q.row, q.col, q.leg.as_str()), (1, p.col, "CL"));
-        assert_eq!(site.names.parse(&q.text).unwrap(), TubeId { row: -2, col: 0 });
+        assert_eq!(
+            site.names.parse(&q.text).unwrap(),
+            TubeId { row: -2, col: 0 }
+        );
     }
 
     /// A map that contradicts its lattice is refused naming the file, the line and the cell.
@@ -263,11 +345,29 @@ mod tests {
         let g: Vec<&str> = lines[6].split(',').collect();
         for (text, wanted) in [
             // Line 6's tube moved 4 mm: off its place.
-            (edit(5, format!("{},{},{:.3},{},ok", f[0], f[1], f[2].parse::<f64>().unwrap() + 4.0, f[3])), vec!["tubes.csv", "line 6", "off its lattice place"]),
+            (
+                edit(
+                    5,
+                    format!(
+                        "{},{},{:.3},{},ok",
+                        f[0],
+                        f[1],
+                        f[2].parse::<f64>().unwrap() + 4.0,
+                        f[3]
+                    ),
+                ),
+                vec!["tubes.csv", "line 6", "off its lattice place"],
+            ),
             // Line 7's tube given line 6's place: two tubes in one cell.
-            (edit(6, format!("{},{},{},{},ok", g[0], g[1], f[2], f[3])), vec!["tubes.csv", "line 7", "two tubes in one cell", "line 6"]),
+            (
+                edit(6, format!("{},{},{},{},ok", g[0], g[1], f[2], f[3])),
+                vec!["tubes.csv", "line 7", "two tubes in one cell", "line 6"],
+            ),
             // A tube in the divider lane.
-            (format!("{good}0,0,0.0,0.0,ok\n"), vec!["tubes.csv", "outside the lattice's tube field"]),
+            (
+                format!("{good}0,0,0.0,0.0,ok\n"),
+                vec!["tubes.csv", "outside the lattice's tube field"],
+            ),
         ] {
             std::fs::write(d.join("tubes.csv"), &text).unwrap();
             let e = spec.load(&SiteSpec::resolver(&d)).unwrap_err();
@@ -280,7 +380,9 @@ mod tests {
 
     #[test]
     fn the_default_site_is_hualong_one_with_its_own_numbers() {
-        let site = SiteSpec::default().load(&|p: &str| PathBuf::from(p)).unwrap();
+        let site = SiteSpec::default()
+            .load(&|p: &str| PathBuf::from(p))
+            .unwrap();
         assert_eq!(site.names.label(TubeId { row: 41, col: 37 }), "R41C37");
         assert!(matches!(site.sheet, TubeSheet::Lattice(_)));
     }

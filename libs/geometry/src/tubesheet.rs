@@ -118,7 +118,12 @@ pub fn hualong_one() -> Lattice {
         orientation_deg: 0.0,
         first_row: 0,
         first_col: 8,
-        outline: Some(Outline { centre_mm: [1400.0, 0.0], radius_mm: 1550.0, lane_y_mm: 0.0, lane_half_width_mm: 60.0 }),
+        outline: Some(Outline {
+            centre_mm: [1400.0, 0.0],
+            radius_mm: 1550.0,
+            lane_y_mm: 0.0,
+            lane_half_width_mm: 60.0,
+        }),
         excluded: HashSet::new(),
     }
 }
@@ -127,7 +132,11 @@ impl Lattice {
     /// (column spacing, row spacing, shift of odd columns along the column).
     fn spacing(&self) -> (f64, f64, f64) {
         match self.kind {
-            PitchKind::Triangular => (self.pitch_mm * 3f64.sqrt() / 2.0, self.pitch_mm, self.pitch_mm / 2.0),
+            PitchKind::Triangular => (
+                self.pitch_mm * 3f64.sqrt() / 2.0,
+                self.pitch_mm,
+                self.pitch_mm / 2.0,
+            ),
             PitchKind::Square => (self.pitch_mm, self.pitch_mm, 0.0),
         }
     }
@@ -140,8 +149,14 @@ impl Lattice {
     pub fn lattice_centre(&self, id: TubeId) -> Point2<f64> {
         let (dx, dy, shift) = self.spacing();
         // In i64: an id from a damaged message may be anywhere in i32.
-        let (r, c) = (i64::from(id.row) - i64::from(self.first_row), i64::from(id.col) - i64::from(self.first_col));
-        let local = Vector2::new(c as f64 * dx, r as f64 * dy + c.rem_euclid(2) as f64 * shift);
+        let (r, c) = (
+            i64::from(id.row) - i64::from(self.first_row),
+            i64::from(id.col) - i64::from(self.first_col),
+        );
+        let local = Vector2::new(
+            c as f64 * dx,
+            r as f64 * dy + c.rem_euclid(2) as f64 * shift,
+        );
         Point2::new(self.origin_mm[0], self.origin_mm[1]) + self.rotation() * local
     }
 
@@ -153,17 +168,28 @@ impl Lattice {
             Some(o) => {
                 // The outline's box in lattice steps from the origin, whatever the rotation.
                 let inverse = self.rotation().inverse();
-                let (mut c, mut r) = ((f64::INFINITY, f64::NEG_INFINITY), (f64::INFINITY, f64::NEG_INFINITY));
+                let (mut c, mut r) = (
+                    (f64::INFINITY, f64::NEG_INFINITY),
+                    (f64::INFINITY, f64::NEG_INFINITY),
+                );
                 for (sx, sy) in [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)] {
-                    let corner = Vector2::new(o.centre_mm[0] + sx * o.radius_mm - self.origin_mm[0], o.centre_mm[1] + sy * o.radius_mm - self.origin_mm[1]);
+                    let corner = Vector2::new(
+                        o.centre_mm[0] + sx * o.radius_mm - self.origin_mm[0],
+                        o.centre_mm[1] + sy * o.radius_mm - self.origin_mm[1],
+                    );
                     let local = inverse * corner;
                     c = (c.0.min(local.x / dx), c.1.max(local.x / dx));
                     r = (r.0.min(local.y / dy), r.1.max(local.y / dy));
                 }
-                let span = |(lo, hi): (f64, f64), first: i32| (first + lo.floor() as i32 - 1, first + hi.ceil() as i32 + 1);
+                let span = |(lo, hi): (f64, f64), first: i32| {
+                    (first + lo.floor() as i32 - 1, first + hi.ceil() as i32 + 1)
+                };
                 (span(c, self.first_col), span(r, self.first_row))
             }
-            None => ((self.first_col - 100, self.first_col + 100), (self.first_row - 100, self.first_row + 100)),
+            None => (
+                (self.first_col - 100, self.first_col + 100),
+                (self.first_row - 100, self.first_row + 100),
+            ),
         };
         let mut out = Vec::new();
         for col in cols.0..=cols.1 {
@@ -171,8 +197,16 @@ impl Lattice {
                 let id = TubeId { row, col };
                 let centre = self.lattice_centre(id);
                 if self.outline.is_none_or(|o| o.contains(&centre)) {
-                    let status = if self.excluded.contains(&id) { TubeStatus::Plugged } else { TubeStatus::InService };
-                    out.push(Tube { id, centre_mm: centre, status });
+                    let status = if self.excluded.contains(&id) {
+                        TubeStatus::Plugged
+                    } else {
+                        TubeStatus::InService
+                    };
+                    out.push(Tube {
+                        id,
+                        centre_mm: centre,
+                        status,
+                    });
                 }
             }
         }
@@ -182,7 +216,16 @@ impl Lattice {
     /// The same lattice with every tube inside the outline usable (its exclusions are plugged
     /// tubes, which still exist).
     pub fn without_exclusions(&self) -> Lattice {
-        let Lattice { kind, pitch_mm, origin_mm, orientation_deg, first_row, first_col, outline, excluded: _ } = self;
+        let Lattice {
+            kind,
+            pitch_mm,
+            origin_mm,
+            orientation_deg,
+            first_row,
+            first_col,
+            outline,
+            excluded: _,
+        } = self;
         Lattice {
             kind: *kind,
             pitch_mm: *pitch_mm,
@@ -208,7 +251,8 @@ impl Lattice {
     /// of the point's cell, widened ring by ring only where tubes are missing.
     pub fn snap(&self, p: &Point2<f64>) -> Option<Snap> {
         let (dx, dy, shift) = self.spacing();
-        let local = self.rotation().inverse() * (p - Point2::new(self.origin_mm[0], self.origin_mm[1]));
+        let local =
+            self.rotation().inverse() * (p - Point2::new(self.origin_mm[0], self.origin_mm[1]));
         // A point a kilometre off the sheet (a damaged estimate) has no tube, and its cell
         // index would overflow.
         if !(local.x.abs() <= MAX_EXTENT_MM && local.y.abs() <= MAX_EXTENT_MM) {
@@ -222,7 +266,10 @@ impl Lattice {
             for c in (c0 - reach)..=(c0 + reach) {
                 let r0 = ((local.y - c.rem_euclid(2) as f64 * shift) / dy).round() as i32;
                 for r in (r0 - reach)..=(r0 + reach) {
-                    let id = TubeId { row: r + self.first_row, col: c + self.first_col };
+                    let id = TubeId {
+                        row: r + self.first_row,
+                        col: c + self.first_col,
+                    };
                     let centre = self.lattice_centre(id);
                     if !self.usable_at(id, &centre) {
                         continue;
@@ -243,7 +290,12 @@ impl Lattice {
             let covered = (reach as f64 - 0.5) * dx.min(dy);
             if let Some((d, id)) = best {
                 if second <= covered || reach == MAX_REACH {
-                    return Some(Snap { tube: id, centre_mm: self.lattice_centre(id), distance_mm: d, second_distance_mm: second });
+                    return Some(Snap {
+                        tube: id,
+                        centre_mm: self.lattice_centre(id),
+                        distance_mm: d,
+                        second_distance_mm: second,
+                    });
                 }
             }
         }
@@ -268,8 +320,14 @@ pub enum TubeStatus {
 }
 
 impl TubeStatus {
-    pub const ALL: [TubeStatus; 6] =
-        [Self::InService, Self::Plugged, Self::Sleeved, Self::TieRod, Self::NoTube, Self::Unusable];
+    pub const ALL: [TubeStatus; 6] = [
+        Self::InService,
+        Self::Plugged,
+        Self::Sleeved,
+        Self::TieRod,
+        Self::NoTube,
+        Self::Unusable,
+    ];
 
     /// What a tube map's `status` column may say for each.
     pub fn parse(text: &str) -> Option<Self> {
@@ -348,32 +406,63 @@ impl TubeMap {
             if fields[0].eq_ignore_ascii_case("row") {
                 continue;
             }
-            let err = |msg: String| GeometryError::Invalid(format!("line {line_no}: {msg}: `{line}`"));
+            let err =
+                |msg: String| GeometryError::Invalid(format!("line {line_no}: {msg}: `{line}`"));
             if fields.len() < 4 {
-                return Err(err(format!("{} fields, expected row,col,x_mm,y_mm[,status]", fields.len())));
+                return Err(err(format!(
+                    "{} fields, expected row,col,x_mm,y_mm[,status]",
+                    fields.len()
+                )));
             }
-            let int = |i: usize, name: &str| fields[i].parse::<i32>().map_err(|e| err(format!("{name}: {e}")));
-            let num = |i: usize, name: &str| {
-                fields[i].parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| err(format!("{name} is not a number")))
+            let int = |i: usize, name: &str| {
+                fields[i]
+                    .parse::<i32>()
+                    .map_err(|e| err(format!("{name}: {e}")))
             };
-            let id = TubeId { row: int(0, "row")?, col: int(1, "col")? };
+            let num = |i: usize, name: &str| {
+                fields[i]
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| err(format!("{name} is not a number")))
+            };
+            let id = TubeId {
+                row: int(0, "row")?,
+                col: int(1, "col")?,
+            };
             let centre_mm = Point2::new(num(2, "x_mm")?, num(3, "y_mm")?);
             let status = TubeStatus::parse(fields.get(4).copied().unwrap_or(""))
                 .ok_or_else(|| err(format!("status `{}` (use ok, plugged, sleeved, tie_rod, stay_rod, no_tube or unusable)", fields[4])))?;
             if by_id.insert(id, tubes.len()).is_some() {
                 return Err(err(format!("tube {id} is listed twice")));
             }
-            tubes.push(Tube { id, centre_mm, status });
+            tubes.push(Tube {
+                id,
+                centre_mm,
+                status,
+            });
             lines.push(line_no);
         }
         if tubes.is_empty() {
             return Err(GeometryError::Invalid("the tube map lists no tubes".into()));
         }
-        let mut tree: Vec<usize> = (0..tubes.len()).filter(|&i| tubes[i].status.takes_claw()).collect();
+        let mut tree: Vec<usize> = (0..tubes.len())
+            .filter(|&i| tubes[i].status.takes_claw())
+            .collect();
         build_tree(&tubes, &mut tree, 0);
-        let mut tree_all: Vec<usize> = (0..tubes.len()).filter(|&i| tubes[i].status != TubeStatus::NoTube).collect();
+        let mut tree_all: Vec<usize> = (0..tubes.len())
+            .filter(|&i| tubes[i].status != TubeStatus::NoTube)
+            .collect();
         build_tree(&tubes, &mut tree_all, 0);
-        Ok(Self { pitch_mm, tubes, lines, by_id, tree, tree_all, lattice: None })
+        Ok(Self {
+            pitch_mm,
+            tubes,
+            lines,
+            by_id,
+            tree,
+            tree_all,
+            lattice: None,
+        })
     }
 
     /// The map checked against the lattice the plant drilled: every cell it lists at its own
@@ -388,7 +477,10 @@ impl TubeMap {
                 self.pitch_mm, lattice.pitch_mm
             )));
         }
-        let open = Lattice { outline: None, ..lattice.without_exclusions() };
+        let open = Lattice {
+            outline: None,
+            ..lattice.without_exclusions()
+        };
         let tolerance = (0.1 * lattice.pitch_mm).min(1.0);
         for (k, tube) in self.tubes.iter().enumerate() {
             let line = self.lines[k];
@@ -396,7 +488,9 @@ impl TubeMap {
             let off = (at(tube.id) - tube.centre_mm).norm();
             if off > tolerance {
                 let cell = open.snap(&tube.centre_mm).map(|s| s.tube);
-                let other = cell.filter(|c| *c != tube.id).and_then(|c| self.by_id.get(&c).map(|&j| (c, self.lines[j])));
+                let other = cell
+                    .filter(|c| *c != tube.id)
+                    .and_then(|c| self.by_id.get(&c).map(|&j| (c, self.lines[j])));
                 return Err(GeometryError::Invalid(match other {
                     Some((c, other_line)) => format!(
                         "line {line}: tube {} at ({:.2}, {:.2}) mm stands in cell {c} of the lattice, which line {other_line} gives to tube {c}: two tubes in one cell",
@@ -413,7 +507,11 @@ impl TubeMap {
                     ),
                 }));
             }
-            if tube.status != TubeStatus::NoTube && lattice.outline.is_some_and(|o| !o.contains(&tube.centre_mm)) {
+            if tube.status != TubeStatus::NoTube
+                && lattice
+                    .outline
+                    .is_some_and(|o| !o.contains(&tube.centre_mm))
+            {
                 return Err(GeometryError::Invalid(format!(
                     "line {line}: tube {} at ({:.2}, {:.2}) mm is outside the lattice's tube field (its outline or divider lane)",
                     tube.id, tube.centre_mm.x, tube.centre_mm.y
@@ -425,8 +523,10 @@ impl TubeMap {
     }
 
     pub fn load(path: &std::path::Path, pitch_mm: f64) -> Result<Self, GeometryError> {
-        let text = std::fs::read_to_string(path).map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))?;
-        Self::from_csv(&text, pitch_mm).map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))?;
+        Self::from_csv(&text, pitch_mm)
+            .map_err(|e| GeometryError::Invalid(format!("{}: {e}", path.display())))
     }
 
     /// `load`, then `with_lattice`; errors name the file.
@@ -472,13 +572,21 @@ fn build_tree(tubes: &[Tube], slice: &mut [usize], depth: usize) {
     }
     let axis = depth % 2;
     let mid = slice.len() / 2;
-    slice.select_nth_unstable_by(mid, |&a, &b| tubes[a].centre_mm[axis].total_cmp(&tubes[b].centre_mm[axis]));
+    slice.select_nth_unstable_by(mid, |&a, &b| {
+        tubes[a].centre_mm[axis].total_cmp(&tubes[b].centre_mm[axis])
+    });
     let (left, rest) = slice.split_at_mut(mid);
     build_tree(tubes, left, depth + 1);
     build_tree(tubes, &mut rest[1..], depth + 1);
 }
 
-fn nearest_two(tubes: &[Tube], slice: &[usize], depth: usize, p: &Point2<f64>, best: &mut [(f64, usize); 2]) {
+fn nearest_two(
+    tubes: &[Tube],
+    slice: &[usize],
+    depth: usize,
+    p: &Point2<f64>,
+    best: &mut [(f64, usize); 2],
+) {
     if slice.is_empty() {
         return;
     }
@@ -493,7 +601,11 @@ fn nearest_two(tubes: &[Tube], slice: &[usize], depth: usize, p: &Point2<f64>, b
         best[1] = (d, i);
     }
     let diff = p[axis] - tubes[i].centre_mm[axis];
-    let (near, far) = if diff < 0.0 { (&slice[..mid], &slice[mid + 1..]) } else { (&slice[mid + 1..], &slice[..mid]) };
+    let (near, far) = if diff < 0.0 {
+        (&slice[..mid], &slice[mid + 1..])
+    } else {
+        (&slice[mid + 1..], &slice[..mid])
+    };
     nearest_two(tubes, near, depth + 1, p, best);
     if diff.abs() < best[1].0 {
         nearest_two(tubes, far, depth + 1, p, best);
@@ -543,7 +655,10 @@ impl TubeSheet {
     pub fn centre(&self, id: TubeId) -> Option<Point2<f64>> {
         match self {
             TubeSheet::Lattice(l) => l.is_usable(id).then(|| l.lattice_centre(id)),
-            TubeSheet::Map(m) => m.get(id).filter(|t| t.status.takes_claw()).map(|t| t.centre_mm),
+            TubeSheet::Map(m) => m
+                .get(id)
+                .filter(|t| t.status.takes_claw())
+                .map(|t| t.centre_mm),
         }
     }
 
@@ -552,7 +667,13 @@ impl TubeSheet {
         match self {
             TubeSheet::Lattice(l) => {
                 let inside = l.outline.is_none_or(|o| o.contains(&l.lattice_centre(id)));
-                inside.then(|| if l.excluded.contains(&id) { TubeStatus::Plugged } else { TubeStatus::InService })
+                inside.then(|| {
+                    if l.excluded.contains(&id) {
+                        TubeStatus::Plugged
+                    } else {
+                        TubeStatus::InService
+                    }
+                })
             }
             TubeSheet::Map(m) => m.get(id).map(|t| t.status),
         }
@@ -577,13 +698,27 @@ mod tests {
         sheet.excluded.insert(TubeId { row: 30, col: 40 });
         let tubes = sheet.tubes();
         // The outline's estimate holds about 6,600 tube ends a chamber (both halves here).
-        assert!((12_000..14_500).contains(&tubes.len()), "{} tubes", tubes.len());
+        assert!(
+            (12_000..14_500).contains(&tubes.len()),
+            "{} tubes",
+            tubes.len()
+        );
         let ids: HashSet<TubeId> = tubes.iter().map(|t| t.id).collect();
         assert_eq!(ids.len(), tubes.len());
-        assert!(tubes.iter().all(|t| sheet.is_usable(t.id) || t.status == TubeStatus::Plugged));
-        assert_eq!(tubes.iter().filter(|t| t.status == TubeStatus::Plugged).count(), 1);
+        assert!(tubes
+            .iter()
+            .all(|t| sheet.is_usable(t.id) || t.status == TubeStatus::Plugged));
+        assert_eq!(
+            tubes
+                .iter()
+                .filter(|t| t.status == TubeStatus::Plugged)
+                .count(),
+            1
+        );
         // None missed: a tube just inside the edge of the field is there.
-        let inside_edge = (0..400).map(|c| TubeId { row: 5, col: c }).filter(|&id| sheet.is_usable(id));
+        let inside_edge = (0..400)
+            .map(|c| TubeId { row: 5, col: c })
+            .filter(|&id| sheet.is_usable(id));
         assert!(inside_edge.clone().count() > 50);
         assert!(inside_edge.into_iter().all(|id| ids.contains(&id)));
     }
@@ -591,13 +726,32 @@ mod tests {
     #[test]
     fn a_point_far_off_the_sheet_or_not_a_number_has_no_tube() {
         let sheet = hualong_one();
-        for p in [[1e300, 0.0], [0.0, -1e300], [f64::MAX, f64::MAX], [f64::NAN, 10.0], [f64::INFINITY, 0.0], [2.0e6, 0.0]] {
+        for p in [
+            [1e300, 0.0],
+            [0.0, -1e300],
+            [f64::MAX, f64::MAX],
+            [f64::NAN, 10.0],
+            [f64::INFINITY, 0.0],
+            [2.0e6, 0.0],
+        ] {
             assert!(sheet.snap(&Point2::new(p[0], p[1])).is_none(), "{p:?}");
         }
         assert!(sheet.snap(&Point2::new(100.0, 100.0)).is_some());
         // Any id has a centre (far off the sheet) and is not usable.
-        for id in [TubeId { row: i32::MIN, col: i32::MAX }, TubeId { row: i32::MAX, col: i32::MIN }] {
-            assert!(sheet.lattice_centre(id).x.is_finite() && !sheet.is_usable(id), "{id:?}");
+        for id in [
+            TubeId {
+                row: i32::MIN,
+                col: i32::MAX,
+            },
+            TubeId {
+                row: i32::MAX,
+                col: i32::MIN,
+            },
+        ] {
+            assert!(
+                sheet.lattice_centre(id).x.is_finite() && !sheet.is_usable(id),
+                "{id:?}"
+            );
         }
     }
 
@@ -610,11 +764,19 @@ mod tests {
         for x in TABLE1_X {
             for y in TABLE1_Y {
                 let s = sheet.snap(&Point2::new(x, y)).unwrap();
-                assert!(s.distance_mm < 0.01, "({x}, {y}) is {} mm from {}", s.distance_mm, s.tube);
+                assert!(
+                    s.distance_mm < 0.01,
+                    "({x}, {y}) is {} mm from {}",
+                    s.distance_mm,
+                    s.tube
+                );
             }
         }
         // All Table 1 columns are an even number of columns apart; their tubes sit at 12.5 + 25k.
-        let cols: Vec<i32> = TABLE1_X.iter().map(|&x| sheet.snap(&Point2::new(x, 562.5)).unwrap().tube.col).collect();
+        let cols: Vec<i32> = TABLE1_X
+            .iter()
+            .map(|&x| sheet.snap(&Point2::new(x, 562.5)).unwrap().tube.col)
+            .collect();
         assert!(cols.iter().all(|c| (c - cols[0]) % 2 == 0), "{cols:?}");
         assert_eq!(cols[1] - cols[0], 18);
         let s = sheet.snap(&Point2::new(634.56, 562.5)).unwrap();
@@ -636,23 +798,38 @@ mod tests {
             }
         }
         assert_eq!(first_col, 1);
-        assert!((6_000..7_200).contains(&upper), "{upper} tube ends in one chamber");
+        assert!(
+            (6_000..7_200).contains(&upper),
+            "{upper} tube ends in one chamber"
+        );
         let s = sheet.snap(&Point2::new(634.56, 1037.5)).unwrap();
         assert_eq!(s.tube, TubeId { row: 41, col: 37 });
     }
 
     #[test]
     fn triangular_nearest_neighbours_are_one_pitch_apart() {
-        let sheet = Lattice { outline: None, ..hualong_one() };
+        let sheet = Lattice {
+            outline: None,
+            ..hualong_one()
+        };
         let a = sheet.lattice_centre(TubeId { row: 10, col: 10 });
         for (dr, dc) in [(1, 0), (0, 1), (-1, 1), (0, -1), (-1, -1), (-1, 0)] {
-            let b = sheet.lattice_centre(TubeId { row: 10 + dr, col: 10 + dc });
-            assert!(((a - b).norm() - 25.0).abs() < 1e-9, "{dr},{dc}: {}", (a - b).norm());
+            let b = sheet.lattice_centre(TubeId {
+                row: 10 + dr,
+                col: 10 + dc,
+            });
+            assert!(
+                ((a - b).norm() - 25.0).abs() < 1e-9,
+                "{dr},{dc}: {}",
+                (a - b).norm()
+            );
         }
     }
 
     fn lcg(seed: &mut u64) -> f64 {
-        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (*seed >> 11) as f64 / (1u64 << 53) as f64
     }
 
@@ -666,11 +843,21 @@ mod tests {
     fn lattice_snap_returns_true_tube_within_12_49_mm() {
         for lattice in [
             hualong_one(),
-            Lattice { kind: PitchKind::Square, orientation_deg: 30.0, first_row: 1, first_col: 1, outline: None, ..hualong_one() },
+            Lattice {
+                kind: PitchKind::Square,
+                orientation_deg: 30.0,
+                first_row: 1,
+                first_col: 1,
+                outline: None,
+                ..hualong_one()
+            },
         ] {
             let mut seed = 3;
             for _ in 0..20_000 {
-                let id = TubeId { row: 5 + (lcg(&mut seed) * 40.0) as i32, col: 3 + (lcg(&mut seed) * 100.0) as i32 };
+                let id = TubeId {
+                    row: 5 + (lcg(&mut seed) * 40.0) as i32,
+                    col: 3 + (lcg(&mut seed) * 100.0) as i32,
+                };
                 if !lattice.is_usable(id) {
                     continue;
                 }
@@ -702,7 +889,11 @@ mod tests {
                 let id = TubeId { row, col };
                 if lattice.is_usable(id) {
                     let c = lattice.lattice_centre(id);
-                    let status = if plugged.contains(&id) { "plugged" } else { "ok" };
+                    let status = if plugged.contains(&id) {
+                        "plugged"
+                    } else {
+                        "ok"
+                    };
                     csv += &format!("{row},{col},{:.4},{:.4},{status}\n", c.x, c.y);
                 }
             }
@@ -715,12 +906,18 @@ mod tests {
         let lattice = hualong_one();
         let plugged = [TubeId { row: 30, col: 40 }];
         let map = TubeMap::from_csv(&map_csv(&lattice, &plugged), 25.0).unwrap();
-        let with_plugged = Lattice { excluded: plugged.iter().copied().collect(), ..lattice.clone() };
+        let with_plugged = Lattice {
+            excluded: plugged.iter().copied().collect(),
+            ..lattice.clone()
+        };
         assert!(map.tubes().len() > 6_000, "{}", map.tubes().len());
         let mut seed = 9;
         for _ in 0..20_000 {
             // Interior tubes, so the runner-up is on the map too.
-            let id = TubeId { row: 2 + (lcg(&mut seed) * 62.0) as i32, col: 2 + (lcg(&mut seed) * 146.0) as i32 };
+            let id = TubeId {
+                row: 2 + (lcg(&mut seed) * 62.0) as i32,
+                col: 2 + (lcg(&mut seed) * 146.0) as i32,
+            };
             let Some(t) = map.get(id) else { continue };
             let p = t.centre_mm + random_offset(&mut seed, 12.49);
             let s = map.snap(&p).unwrap();
@@ -729,7 +926,10 @@ mod tests {
             } else {
                 assert_eq!(s.tube, id, "{p}");
                 let l = with_plugged.snap(&p).unwrap();
-                assert!((l.second_distance_mm - s.second_distance_mm).abs() < 1e-3, "{p}: {l:?} vs {s:?}");
+                assert!(
+                    (l.second_distance_mm - s.second_distance_mm).abs() < 1e-3,
+                    "{p}: {l:?} vs {s:?}"
+                );
             }
         }
     }
@@ -742,7 +942,10 @@ mod tests {
         let plugged = TubeId { row: 30, col: 40 };
         let over = lattice.lattice_centre(plugged) + Vector2::new(1.0, 0.5);
         let map = TubeSheet::Map(TubeMap::from_csv(&map_csv(&lattice, &[plugged]), 25.0).unwrap());
-        let excluding = TubeSheet::Lattice(Lattice { excluded: [plugged].into_iter().collect(), ..lattice.clone() });
+        let excluding = TubeSheet::Lattice(Lattice {
+            excluded: [plugged].into_iter().collect(),
+            ..lattice.clone()
+        });
         for sheet in [map, excluding] {
             assert_eq!(sheet.facing(&over).unwrap().tube, plugged);
             assert_ne!(sheet.snap(&over).unwrap().tube, plugged);
@@ -752,7 +955,11 @@ mod tests {
     #[test]
     fn malformed_csv_rows_are_reported_by_line() {
         for (text, line, what) in [
-            ("row,col,x_mm,y_mm,status\n1,2,3.0,4.0,ok\n1,x,3,4,ok\n", "line 3", "col"),
+            (
+                "row,col,x_mm,y_mm,status\n1,2,3.0,4.0,ok\n1,x,3,4,ok\n",
+                "line 3",
+                "col",
+            ),
             ("1,2,3.0\n", "line 1", "fields"),
             ("1,2,3,4,ok\n\n1,2,5,6,ok\n", "line 3", "twice"),
             ("1,2,3,nan,ok\n", "line 1", "y_mm"),

@@ -13,7 +13,7 @@ use serde::Deserialize;
 use serde_json::json;
 use sgloc_msgs::{GaitEvent, GroundTruth, JointState, MarkerDetections};
 use sgloc_runtime::handles::Input;
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
+use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::io::Write;
 
 #[derive(Debug, Deserialize)]
@@ -35,8 +35,12 @@ const DETECTIONS: Input<MarkerDetections> = Input::new("detections");
 
 impl Stage for Probe {
     type Params = Params;
-    const INPUTS: &'static [PortSpec] =
-        &[JOINTS.spec().optional(), GAIT.spec().optional(), TRUTH.spec().optional(), DETECTIONS.spec().optional()];
+    const INPUTS: &'static [PortSpec] = &[
+        JOINTS.spec().optional(),
+        GAIT.spec().optional(),
+        TRUTH.spec().optional(),
+        DETECTIONS.spec().optional(),
+    ];
     const OUTPUTS: &'static [PortSpec] = &[];
 
     fn validate(_: &Params, _: &PipelineConfig) -> Result<(), (String, String)> {
@@ -45,7 +49,10 @@ impl Stage for Probe {
 
     fn new(params: Params, ctx: &mut Context) -> Result<Self> {
         let path = ctx.config.resolve(&params.out);
-        let out = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
+        let out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)?;
         Ok(Self { out })
     }
 }
@@ -60,7 +67,12 @@ impl Filter for Probe {
             json!({"port": "gait_events", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
                    "kind": m.kind, "cycle": m.cycle, "claw": m.claw, "step_mm": m.commanded_body_step_mm})
         } else if let Some(m) = sample.get(&TRUTH)? {
-            let visible: Vec<u32> = m.markers().iter().filter(|t| t.visible == 1).map(|t| t.marker_id).collect();
+            let visible: Vec<u32> = m
+                .markers()
+                .iter()
+                .filter(|t| t.visible == 1)
+                .map(|t| t.marker_id)
+                .collect();
             json!({"port": "truth", "sequence": m.sequence, "capture_time_ns": m.capture_time_ns, "cycle": m.cycle, "phase": m.phase,
                    "body_x_mm": m.body_x_mm, "visible_markers": visible})
         } else if let Some(m) = sample.get(&DETECTIONS)? {

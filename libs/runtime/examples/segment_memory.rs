@@ -13,7 +13,11 @@ use std::time::{Duration, Instant};
 fn memory_mb() -> (f64, f64) {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     let kb = |key: &str| {
-        status.lines().find_map(|l| l.strip_prefix(key)).and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok()).unwrap_or(0.0)
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(key))
+            .and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok())
+            .unwrap_or(0.0)
     };
     (kb("VmRSS:") / 1024.0, kb("RssAnon:") / 1024.0)
 }
@@ -28,7 +32,8 @@ fn main() -> anyhow::Result<()> {
     // As every stage does (`memory`).
     sgloc_runtime::memory::keep_freed_memory();
     std::fs::create_dir_all(&dir)?;
-    let path = |segment: u32| sgloc_runtime::recording::segment_path(&dir, "segment_memory", 0, segment);
+    let path =
+        |segment: u32| sgloc_runtime::recording::segment_path(&dir, "segment_memory", 0, segment);
     let rec = rerun::RecordingStreamBuilder::new("segment_memory")
         .batcher_config(rerun::log::ChunkBatcherConfig {
             flush_tick: Duration::from_millis(1000),
@@ -42,13 +47,29 @@ fn main() -> anyhow::Result<()> {
         for _ in 0..frames {
             let started = Instant::now();
             rec.set_time_sequence("frame", frame as i64);
-            rec.log("snap/error_mm", &rerun::Scalars::single(frame as f64 * 1e-3))?;
-            rec.log("snap/claws", &rerun::Points3D::new([(1.0, 2.0, 0.0), (4.0, 5.0, 0.0), (7.0, 8.0, 0.0), (1.0, 1.0, 0.0)]))?;
-            rec.log("logs/snap", &rerun::TextLog::new(format!("frame {frame}: 4 claws snapped")))?;
+            rec.log(
+                "snap/error_mm",
+                &rerun::Scalars::single(frame as f64 * 1e-3),
+            )?;
+            rec.log(
+                "snap/claws",
+                &rerun::Points3D::new([
+                    (1.0, 2.0, 0.0),
+                    (4.0, 5.0, 0.0),
+                    (7.0, 8.0, 0.0),
+                    (1.0, 1.0, 0.0),
+                ]),
+            )?;
+            rec.log(
+                "logs/snap",
+                &rerun::TextLog::new(format!("frame {frame}: 4 claws snapped")),
+            )?;
             frame += 1;
             std::thread::sleep(period.saturating_sub(started.elapsed()));
         }
-        rec.set_sink(Box::new(sgloc_runtime::recording::open_segment(&path(segment))?));
+        rec.set_sink(Box::new(sgloc_runtime::recording::open_segment(&path(
+            segment,
+        ))?));
         let _ = std::fs::remove_file(path(segment - 1));
         let (rss, anon) = memory_mb();
         println!("{segment} {frame} {rss:.2} {anon:.2}");

@@ -24,7 +24,11 @@ pub struct Joined<T> {
 impl<T: Default> FrameJoin<T> {
     /// `max_pending`: most frames held waiting (the oldest leave incomplete beyond it).
     pub fn new(max_pending: usize) -> Self {
-        Self { pending: BTreeMap::new(), last_emitted: None, max_pending: max_pending.max(1) }
+        Self {
+            pending: BTreeMap::new(),
+            last_emitted: None,
+            max_pending: max_pending.max(1),
+        }
     }
 
     /// The parts of frame `sequence`, or `None` if that frame has already left (a late part).
@@ -37,7 +41,12 @@ impl<T: Default> FrameJoin<T> {
 
     /// Frames ready to go, in order: every complete frame and every frame older than one.
     pub fn take_ready(&mut self, complete: impl Fn(&T) -> bool) -> Vec<Joined<T>> {
-        let newest_complete = self.pending.iter().rev().find(|(_, p)| complete(p)).map(|(s, _)| *s);
+        let newest_complete = self
+            .pending
+            .iter()
+            .rev()
+            .find(|(_, p)| complete(p))
+            .map(|(s, _)| *s);
         let mut out = Vec::new();
         while let Some((&sequence, parts)) = self.pending.iter().next() {
             let is_complete = complete(parts);
@@ -47,7 +56,11 @@ impl<T: Default> FrameJoin<T> {
             }
             let parts = self.pending.remove(&sequence).expect("present");
             self.last_emitted = Some(sequence);
-            out.push(Joined { sequence, parts, complete: is_complete });
+            out.push(Joined {
+                sequence,
+                parts,
+                complete: is_complete,
+            });
         }
         out
     }
@@ -58,7 +71,14 @@ impl<T: Default> FrameJoin<T> {
         if let Some((&last, _)) = pending.iter().next_back() {
             self.last_emitted = Some(last);
         }
-        pending.into_iter().map(|(sequence, parts)| Joined { complete: complete(&parts), sequence, parts }).collect()
+        pending
+            .into_iter()
+            .map(|(sequence, parts)| Joined {
+                complete: complete(&parts),
+                sequence,
+                parts,
+            })
+            .collect()
     }
 }
 
@@ -89,7 +109,12 @@ mod tests {
         join.entry(3).unwrap().a = true;
         join.entry(3).unwrap().b = true;
         let out = join.take_ready(done);
-        assert_eq!(out.iter().map(|j| (j.sequence, j.complete)).collect::<Vec<_>>(), vec![(2, false), (3, true)]);
+        assert_eq!(
+            out.iter()
+                .map(|j| (j.sequence, j.complete))
+                .collect::<Vec<_>>(),
+            vec![(2, false), (3, true)]
+        );
         // A late part of a frame that left is refused.
         assert!(join.entry(2).is_none());
     }

@@ -22,7 +22,8 @@ fn set_nice(tid: i32, nice: i32) -> bool {
     // Safety: plain syscalls on a thread of this process (Linux's nice is per thread).
     unsafe {
         let param = libc::sched_param { sched_priority: 0 };
-        libc::sched_setscheduler(tid, libc::SCHED_OTHER, &param) == 0 && libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice) == 0
+        libc::sched_setscheduler(tid, libc::SCHED_OTHER, &param) == 0
+            && libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice) == 0
     }
 }
 
@@ -60,9 +61,13 @@ pub fn nice_of(tid: i32) -> i32 {
 /// created after it back in the normal class (`SCHED_RESET_ON_FORK`): only the frame path runs
 /// above the machine's normal work. Async-signal-safe (called between fork and exec).
 pub fn raise_this_thread(priority: u32) -> std::io::Result<()> {
-    let param = libc::sched_param { sched_priority: priority as i32 };
+    let param = libc::sched_param {
+        sched_priority: priority as i32,
+    };
     // Safety: a plain syscall on the calling thread.
-    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO | libc::SCHED_RESET_ON_FORK, &param) } == 0 {
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO | libc::SCHED_RESET_ON_FORK, &param) }
+        == 0
+    {
         Ok(())
     } else {
         Err(std::io::Error::last_os_error())
@@ -72,23 +77,37 @@ pub fn raise_this_thread(priority: u32) -> std::io::Result<()> {
 /// Whether this process may run threads at `SCHED_FIFO` `priority` (tried on a thread of its
 /// own, which ends).
 pub fn may_raise(priority: u32) -> std::io::Result<()> {
-    std::thread::spawn(move || raise_this_thread(priority)).join().unwrap_or_else(|_| Err(std::io::Error::other("the probe thread panicked")))
+    std::thread::spawn(move || raise_this_thread(priority))
+        .join()
+        .unwrap_or_else(|_| Err(std::io::Error::other("the probe thread panicked")))
 }
 
 #[cfg(test)]
 mod tests {
     #[test]
     fn a_lowered_thread_runs_in_the_normal_class_at_the_background_nice() {
-        let caller = (unsafe { libc::sched_getscheduler(0) }, super::nice_of(super::this_thread_id()));
+        let caller = (
+            unsafe { libc::sched_getscheduler(0) },
+            super::nice_of(super::this_thread_id()),
+        );
         let (policy, nice) = std::thread::spawn(|| {
             assert!(super::lower_this_thread());
-            (unsafe { libc::sched_getscheduler(0) }, super::nice_of(super::this_thread_id()))
+            (
+                unsafe { libc::sched_getscheduler(0) },
+                super::nice_of(super::this_thread_id()),
+            )
         })
         .join()
         .unwrap();
         assert_eq!((policy, nice), (libc::SCHED_OTHER, super::BACKGROUND_NICE));
         // The caller's thread is untouched (whatever class it runs in).
-        assert_eq!((unsafe { libc::sched_getscheduler(0) }, super::nice_of(super::this_thread_id())), caller);
+        assert_eq!(
+            (
+                unsafe { libc::sched_getscheduler(0) },
+                super::nice_of(super::this_thread_id())
+            ),
+            caller
+        );
     }
 
     #[test]
@@ -123,12 +142,20 @@ mod tests {
         let (policy, child_policy) = std::thread::spawn(|| {
             super::raise_this_thread(1).unwrap();
             let policy = unsafe { libc::sched_getscheduler(0) } & !libc::SCHED_RESET_ON_FORK;
-            let child = std::thread::spawn(|| unsafe { libc::sched_getscheduler(0) }).join().unwrap();
+            let child = std::thread::spawn(|| unsafe { libc::sched_getscheduler(0) })
+                .join()
+                .unwrap();
             (policy, child)
         })
         .join()
         .unwrap();
-        assert_eq!((policy, child_policy), (libc::SCHED_FIFO, libc::SCHED_OTHER));
-        assert!(super::raise_this_thread(100).is_err(), "priority 100 is refused");
+        assert_eq!(
+            (policy, child_policy),
+            (libc::SCHED_FIFO, libc::SCHED_OTHER)
+        );
+        assert!(
+            super::raise_this_thread(100).is_err(),
+            "priority 100 is refused"
+        );
     }
 }

@@ -61,10 +61,20 @@ impl ConfigError {
         let value: serde_json::Value = serde_json::from_str(line).ok()?;
         let e = value.get("config_error")?;
         let text = |key: &str| e.get(key).and_then(|v| v.as_str()).map(str::to_owned);
-        Some(Self { file: PathBuf::from(text("file")?), stage: text("stage"), field: text("field"), message: text("message")? })
+        Some(Self {
+            file: PathBuf::from(text("file")?),
+            stage: text("stage"),
+            field: text("field"),
+            message: text("message")?,
+        })
     }
 
-    pub fn new(file: &Path, stage: Option<&str>, field: Option<&str>, message: impl Into<String>) -> Self {
+    pub fn new(
+        file: &Path,
+        stage: Option<&str>,
+        field: Option<&str>,
+        message: impl Into<String>,
+    ) -> Self {
         Self {
             file: file.to_path_buf(),
             stage: stage.map(str::to_owned),
@@ -203,7 +213,11 @@ pub struct RestartPolicy {
 
 impl Default for RestartPolicy {
     fn default() -> Self {
-        Self { mode: RestartMode::OnFailure, max_restarts: default_max_restarts(), window_s: default_restart_window_s() }
+        Self {
+            mode: RestartMode::OnFailure,
+            max_restarts: default_max_restarts(),
+            window_s: default_restart_window_s(),
+        }
     }
 }
 
@@ -215,7 +229,10 @@ impl RestartPolicy {
             return false;
         }
         let window = std::time::Duration::from_secs_f64(self.window_s);
-        let recent = restarted.iter().filter(|at| self.window_s == 0.0 || now.saturating_sub(**at) < window).count();
+        let recent = restarted
+            .iter()
+            .filter(|at| self.window_s == 0.0 || now.saturating_sub(**at) < window)
+            .count();
         recent < self.max_restarts as usize
     }
 }
@@ -301,14 +318,31 @@ impl PipelineConfig {
             return Self::parse(path, &text);
         }
         let (resolved, dir) = resolve_overlay(path, table, &mut Vec::new())?;
-        let file: PipelineFile = serde_path_to_error::deserialize(toml::Value::Table(resolved.clone())).map_err(|e| {
+        let file: PipelineFile = serde_path_to_error::deserialize(toml::Value::Table(
+            resolved.clone(),
+        ))
+        .map_err(|e| {
             let field = e.path().to_string();
-            let stage = field.strip_prefix("stages.").and_then(|rest| rest.split('.').next()).map(str::to_owned);
+            let stage = field
+                .strip_prefix("stages.")
+                .and_then(|rest| rest.split('.').next())
+                .map(str::to_owned);
             let field = match &stage {
-                Some(name) => field.strip_prefix(&format!("stages.{name}.")).unwrap_or(&field).to_owned(),
+                Some(name) => field
+                    .strip_prefix(&format!("stages.{name}."))
+                    .unwrap_or(&field)
+                    .to_owned(),
                 None => field,
             };
-            ConfigError::new(path, stage.as_deref(), Some(&field), format!("{} (after merging the overlay into its base)", e.into_inner().message()))
+            ConfigError::new(
+                path,
+                stage.as_deref(),
+                Some(&field),
+                format!(
+                    "{} (after merging the overlay into its base)",
+                    e.into_inner().message()
+                ),
+            )
         })?;
         Self::checked(path, dir, file, resolved, true)
     }
@@ -316,12 +350,30 @@ impl PipelineConfig {
     pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
         let file: PipelineFile = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
         let resolved = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
-        let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).to_path_buf();
+        let dir = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .to_path_buf();
         Self::checked(path, dir, file, resolved, false)
     }
 
-    fn checked(path: &Path, dir: PathBuf, file: PipelineFile, resolved: toml::Table, overlay: bool) -> Result<Self, ConfigError> {
-        let config = Self { path: path.to_path_buf(), dir, run: file.run, site: file.site, stages: file.stages, resolved, overlay };
+    fn checked(
+        path: &Path,
+        dir: PathBuf,
+        file: PipelineFile,
+        resolved: toml::Table,
+        overlay: bool,
+    ) -> Result<Self, ConfigError> {
+        let config = Self {
+            path: path.to_path_buf(),
+            dir,
+            run: file.run,
+            site: file.site,
+            stages: file.stages,
+            resolved,
+            overlay,
+        };
         config.check_graph()?;
         Ok(config)
     }
@@ -342,14 +394,26 @@ impl PipelineConfig {
             .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
             || self.run.application_id.is_empty()
         {
-            return err(None, Some("run.application_id"), "use only [A-Za-z0-9_-]".into());
+            return err(
+                None,
+                Some("run.application_id"),
+                "use only [A-Za-z0-9_-]".into(),
+            );
         }
         let minutes = self.run.segment_minutes;
         if !(minutes == 0.0 || (minutes.is_finite() && (0.01..=1440.0).contains(&minutes))) {
-            return err(None, Some("run.segment_minutes"), format!("{minutes}: 0 (one file) or 0.01 to 1440 minutes"));
+            return err(
+                None,
+                Some("run.segment_minutes"),
+                format!("{minutes}: 0 (one file) or 0.01 to 1440 minutes"),
+            );
         }
         if !(1..=60_000).contains(&self.run.record_flush_ms) {
-            return err(None, Some("run.record_flush_ms"), format!("{}: 1 to 60000 ms", self.run.record_flush_ms));
+            return err(
+                None,
+                Some("run.record_flush_ms"),
+                format!("{}: 1 to 60000 ms", self.run.record_flush_ms),
+            );
         }
         if let Some(group) = &self.run.shm_group {
             if let Err(e) = crate::shm::group_id(group) {
@@ -357,10 +421,18 @@ impl PipelineConfig {
             }
         }
         if self.run.realtime_priority > 99 {
-            return err(None, Some("run.realtime_priority"), format!("{}: 0 (off) or 1 to 99", self.run.realtime_priority));
+            return err(
+                None,
+                Some("run.realtime_priority"),
+                format!("{}: 0 (off) or 1 to 99", self.run.realtime_priority),
+            );
         }
         if let Some(us @ 1_000_001..) = self.run.cpu_dma_latency_us {
-            return err(None, Some("run.cpu_dma_latency_us"), format!("{us}: 0 (idle cores poll) to 1000000 us"));
+            return err(
+                None,
+                Some("run.cpu_dma_latency_us"),
+                format!("{us}: 0 (idle cores poll) to 1000000 us"),
+            );
         }
         if self.stages.is_empty() {
             return err(None, Some("stages"), "no stage is declared".into());
@@ -368,17 +440,29 @@ impl PipelineConfig {
         let mut producers: BTreeMap<&str, &str> = BTreeMap::new();
         for (name, stage) in &self.stages {
             if !is_plain_name(name) {
-                return err(Some(name), None, "stage names use only [A-Za-z0-9_-]".into());
+                return err(
+                    Some(name),
+                    None,
+                    "stage names use only [A-Za-z0-9_-]".into(),
+                );
             }
             if stage.exe.trim().is_empty() {
                 return err(Some(name), Some("exe"), "must name an executable".into());
             }
             let window = stage.restart.window_s;
             if !(window.is_finite() && (0.0..=86_400.0).contains(&window)) {
-                return err(Some(name), Some("restart.window_s"), format!("{window}: 0 (the whole run) or up to 86400 s"));
+                return err(
+                    Some(name),
+                    Some("restart.window_s"),
+                    format!("{window}: 0 (the whole run) or up to 86400 s"),
+                );
             }
             if let Some(p @ 100..) = stage.realtime_priority {
-                return err(Some(name), Some("realtime_priority"), format!("{p}: 0 (the normal class) or 1 to 99"));
+                return err(
+                    Some(name),
+                    Some("realtime_priority"),
+                    format!("{p}: 0 (the normal class) or 1 to 99"),
+                );
             }
             for (port, topic) in stage.inputs.iter().chain(&stage.outputs) {
                 if !is_topic_name(topic) {
@@ -401,7 +485,9 @@ impl PipelineConfig {
         }
         for (name, stage) in &self.stages {
             for (port, topic) in &stage.inputs {
-                if !producers.contains_key(topic.as_str()) && !self.run.external_topics.contains(topic) {
+                if !producers.contains_key(topic.as_str())
+                    && !self.run.external_topics.contains(topic)
+                {
                     return err(
                         Some(name),
                         Some(&format!("inputs.{port}")),
@@ -433,14 +519,26 @@ impl PipelineConfig {
         let value = toml::Value::Table(section.params.clone());
         serde_path_to_error::deserialize::<_, P>(value).map_err(|e| {
             let path = e.path().to_string();
-            let field = if path == "." { "params".to_owned() } else { format!("params.{path}") };
-            ConfigError::new(&self.path, Some(stage), Some(&field), e.into_inner().message().to_owned())
+            let field = if path == "." {
+                "params".to_owned()
+            } else {
+                format!("params.{path}")
+            };
+            ConfigError::new(
+                &self.path,
+                Some(stage),
+                Some(&field),
+                e.into_inner().message().to_owned(),
+            )
         })
     }
 
     /// Number of stages that read `topic`: a source waits for them before its first frame.
     pub fn consumers_of(&self, topic: &str) -> usize {
-        self.stages.values().filter(|s| s.inputs.values().any(|t| t == topic)).count()
+        self.stages
+            .values()
+            .filter(|s| s.inputs.values().any(|t| t == topic))
+            .count()
     }
 
     /// The recordings directory, resolved against the config's directory.
@@ -460,45 +558,88 @@ impl PipelineConfig {
 }
 
 fn read(path: &Path) -> Result<String, ConfigError> {
-    std::fs::read_to_string(path).map_err(|e| ConfigError::new(path, None, None, format!("cannot read: {e}")))
+    std::fs::read_to_string(path)
+        .map_err(|e| ConfigError::new(path, None, None, format!("cannot read: {e}")))
 }
 
 /// An overlay's table merged into its base's (recursively), and the first base's directory.
-fn resolve_overlay(path: &Path, mut overlay: toml::Table, chain: &mut Vec<PathBuf>) -> Result<(toml::Table, PathBuf), ConfigError> {
+fn resolve_overlay(
+    path: &Path,
+    mut overlay: toml::Table,
+    chain: &mut Vec<PathBuf>,
+) -> Result<(toml::Table, PathBuf), ConfigError> {
     let err = |field: &str, message: String| ConfigError::new(path, None, Some(field), message);
     let here = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
     if chain.contains(&here) {
-        return Err(err("base", format!("the bases form a loop: {}", chain.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" -> "))));
+        return Err(err(
+            "base",
+            format!(
+                "the bases form a loop: {}",
+                chain
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(" -> ")
+            ),
+        ));
     }
     if chain.len() >= MAX_BASES {
         return Err(err("base", format!("more than {MAX_BASES} overlays deep")));
     }
     chain.push(here);
-    let dir_of = |p: &Path| p.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new(".")).to_path_buf();
+    let dir_of = |p: &Path| {
+        p.parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .to_path_buf()
+    };
     let Some(base) = overlay.remove("base") else {
         if overlay.contains_key("remove") {
-            return Err(err("remove", "removes entries of a base: give `base` too".into()));
+            return Err(err(
+                "remove",
+                "removes entries of a base: give `base` too".into(),
+            ));
         }
         return Ok((overlay, dir_of(path)));
     };
     let toml::Value::String(base) = base else {
-        return Err(err("base", "the path of the pipeline this one changes (a string)".into()));
+        return Err(err(
+            "base",
+            "the path of the pipeline this one changes (a string)".into(),
+        ));
     };
     let removals = match overlay.remove("remove") {
         None => Vec::new(),
         Some(toml::Value::Array(entries)) => entries
             .into_iter()
-            .map(|e| e.as_str().map(str::to_owned).ok_or_else(|| err("remove", "a list of dotted paths (strings)".into())))
+            .map(|e| {
+                e.as_str()
+                    .map(str::to_owned)
+                    .ok_or_else(|| err("remove", "a list of dotted paths (strings)".into()))
+            })
             .collect::<Result<Vec<_>, _>>()?,
-        Some(_) => return Err(err("remove", "a list of dotted paths, e.g. [\"stages.score\"]".into())),
+        Some(_) => {
+            return Err(err(
+                "remove",
+                "a list of dotted paths, e.g. [\"stages.score\"]".into(),
+            ))
+        }
     };
-    let base_path = if Path::new(&base).is_absolute() { PathBuf::from(&base) } else { dir_of(path).join(&base) };
+    let base_path = if Path::new(&base).is_absolute() {
+        PathBuf::from(&base)
+    } else {
+        dir_of(path).join(&base)
+    };
     let text = read(&base_path).map_err(|e| err("base", e.to_string()))?;
-    let table: toml::Table = toml::from_str(&text).map_err(|e| toml_error(&base_path, &text, &e))?;
+    let table: toml::Table =
+        toml::from_str(&text).map_err(|e| toml_error(&base_path, &text, &e))?;
     let (mut merged, dir) = resolve_overlay(&base_path, table, chain)?;
     for entry in &removals {
         if !remove_entry(&mut merged, entry) {
-            return Err(err("remove", format!("`{entry}` is not in the base {}", base_path.display())));
+            return Err(err(
+                "remove",
+                format!("`{entry}` is not in the base {}", base_path.display()),
+            ));
         }
     }
     merge(&mut merged, overlay);
@@ -529,13 +670,18 @@ fn merge(into: &mut toml::Table, from: toml::Table) {
 }
 
 fn is_plain_name(name: &str) -> bool {
-    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+    !name.is_empty()
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
 }
 
 fn is_topic_name(name: &str) -> bool {
     !name.is_empty()
         && !name.starts_with('/')
-        && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '/'))
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '/'))
 }
 
 /// Turns a toml error into one naming the stage and field, from the error's span.
@@ -548,7 +694,11 @@ fn toml_error(path: &Path, text: &str, e: &toml::de::Error) -> ConfigError {
             let stage = before.lines().rev().find_map(|l| {
                 let l = l.trim();
                 l.strip_prefix("[stages.").map(|rest| {
-                    rest.trim_end_matches(']').split('.').next().unwrap_or("").to_owned()
+                    rest.trim_end_matches(']')
+                        .split('.')
+                        .next()
+                        .unwrap_or("")
+                        .to_owned()
                 })
             });
             (Some(line), stage)
@@ -562,7 +712,12 @@ fn toml_error(path: &Path, text: &str, e: &toml::de::Error) -> ConfigError {
         Some(line) => format!("line {line}: {message}"),
         None => message,
     };
-    ConfigError { file: path.to_path_buf(), stage, field, message: located }
+    ConfigError {
+        file: path.to_path_buf(),
+        stage,
+        field,
+        message: located,
+    }
 }
 
 #[cfg(test)]
@@ -605,7 +760,10 @@ restart = { mode = "on-failure", max_restarts = 2 }
         assert_eq!(e.stage.as_deref(), Some("detect"));
         assert_eq!(e.field.as_deref(), Some("retsart"));
         let text = e.to_string();
-        assert!(text.contains("conf/pipeline.toml") && text.contains("retsart"), "{text}");
+        assert!(
+            text.contains("conf/pipeline.toml") && text.contains("retsart"),
+            "{text}"
+        );
     }
 
     #[test]
@@ -619,56 +777,130 @@ restart = { mode = "on-failure", max_restarts = 2 }
     #[test]
     fn a_stage_may_have_its_own_liveness_deadline() {
         let text = GOOD
-            .replace("recordings_dir = \"rec\"", "recordings_dir = \"rec\"\nliveness_timeout_ms = 1000")
-            .replace("exe = \"sgloc-detect\"", "exe = \"sgloc-detect\"\nliveness_timeout_ms = 30000");
+            .replace(
+                "recordings_dir = \"rec\"",
+                "recordings_dir = \"rec\"\nliveness_timeout_ms = 1000",
+            )
+            .replace(
+                "exe = \"sgloc-detect\"",
+                "exe = \"sgloc-detect\"\nliveness_timeout_ms = 30000",
+            );
         let config = parse(&text).unwrap();
-        assert_eq!(config.stages["capture"].liveness_timeout_ms(&config.run), 1000, "unset: the run's");
-        assert_eq!(config.stages["detect"].liveness_timeout_ms(&config.run), 30000);
+        assert_eq!(
+            config.stages["capture"].liveness_timeout_ms(&config.run),
+            1000,
+            "unset: the run's"
+        );
+        assert_eq!(
+            config.stages["detect"].liveness_timeout_ms(&config.run),
+            30000
+        );
     }
 
     #[test]
     fn a_stage_may_run_at_its_own_realtime_priority() {
         let text = GOOD
-            .replace("recordings_dir = \"rec\"", "recordings_dir = \"rec\"\nrealtime_priority = 50")
-            .replace("exe = \"sgloc-detect\"", "exe = \"sgloc-detect\"\nrealtime_priority = 0");
+            .replace(
+                "recordings_dir = \"rec\"",
+                "recordings_dir = \"rec\"\nrealtime_priority = 50",
+            )
+            .replace(
+                "exe = \"sgloc-detect\"",
+                "exe = \"sgloc-detect\"\nrealtime_priority = 0",
+            );
         let config = parse(&text).unwrap();
-        assert_eq!(config.stages["capture"].realtime_priority(&config.run), 50, "unset: the run's");
-        assert_eq!(config.stages["detect"].realtime_priority(&config.run), 0, "its own, even the normal class");
-        let e = parse(&text.replace("realtime_priority = 0", "realtime_priority = 100")).unwrap_err();
-        assert_eq!((e.stage.as_deref(), e.field.as_deref()), (Some("detect"), Some("realtime_priority")));
+        assert_eq!(
+            config.stages["capture"].realtime_priority(&config.run),
+            50,
+            "unset: the run's"
+        );
+        assert_eq!(
+            config.stages["detect"].realtime_priority(&config.run),
+            0,
+            "its own, even the normal class"
+        );
+        let e =
+            parse(&text.replace("realtime_priority = 0", "realtime_priority = 100")).unwrap_err();
+        assert_eq!(
+            (e.stage.as_deref(), e.field.as_deref()),
+            (Some("detect"), Some("realtime_priority"))
+        );
     }
 
     #[test]
     fn a_cpu_latency_request_out_of_range_names_the_field() {
-        let ok = parse(&GOOD.replace("recordings_dir = \"rec\"", "recordings_dir = \"rec\"\ncpu_dma_latency_us = 0")).unwrap();
+        let ok = parse(&GOOD.replace(
+            "recordings_dir = \"rec\"",
+            "recordings_dir = \"rec\"\ncpu_dma_latency_us = 0",
+        ))
+        .unwrap();
         assert_eq!(ok.run.cpu_dma_latency_us, Some(0));
-        assert_eq!(parse(GOOD).unwrap().run.cpu_dma_latency_us, None, "unset: no request");
-        let e = parse(&GOOD.replace("recordings_dir = \"rec\"", "recordings_dir = \"rec\"\ncpu_dma_latency_us = 5000000")).unwrap_err();
+        assert_eq!(
+            parse(GOOD).unwrap().run.cpu_dma_latency_us,
+            None,
+            "unset: no request"
+        );
+        let e = parse(&GOOD.replace(
+            "recordings_dir = \"rec\"",
+            "recordings_dir = \"rec\"\ncpu_dma_latency_us = 5000000",
+        ))
+        .unwrap_err();
         assert_eq!(e.field.as_deref(), Some("run.cpu_dma_latency_us"));
     }
 
     #[test]
     fn restarts_are_counted_within_their_window() {
-        let config = parse(&GOOD.replace("max_restarts = 2 }", "max_restarts = 2, window_s = 60 }")).unwrap();
+        let config =
+            parse(&GOOD.replace("max_restarts = 2 }", "max_restarts = 2, window_s = 60 }"))
+                .unwrap();
         let policy = config.stages["detect"].restart;
         let s = std::time::Duration::from_secs;
         assert!(policy.allows(&[], s(0)));
         assert!(policy.allows(&[s(10)], s(20)));
-        assert!(!policy.allows(&[s(10), s(30)], s(40)), "a third crash within 60 s stops the run");
-        assert!(policy.allows(&[s(10), s(30)], s(75)), "the first restart left the window");
-        assert!(policy.allows(&[s(0), s(100), s(200), s(300)], s(301)), "crashes spread over hours each restart");
-        let whole = RestartPolicy { window_s: 0.0, ..policy };
-        assert!(!whole.allows(&[s(0), s(5000)], s(10_000)), "0: over the whole run");
-        let never = RestartPolicy { mode: RestartMode::Never, ..policy };
+        assert!(
+            !policy.allows(&[s(10), s(30)], s(40)),
+            "a third crash within 60 s stops the run"
+        );
+        assert!(
+            policy.allows(&[s(10), s(30)], s(75)),
+            "the first restart left the window"
+        );
+        assert!(
+            policy.allows(&[s(0), s(100), s(200), s(300)], s(301)),
+            "crashes spread over hours each restart"
+        );
+        let whole = RestartPolicy {
+            window_s: 0.0,
+            ..policy
+        };
+        assert!(
+            !whole.allows(&[s(0), s(5000)], s(10_000)),
+            "0: over the whole run"
+        );
+        let never = RestartPolicy {
+            mode: RestartMode::Never,
+            ..policy
+        };
         assert!(!never.allows(&[], s(0)));
-        assert_eq!(parse(GOOD).unwrap().stages["detect"].restart.window_s, 600.0, "the default window");
-        let e = parse(&GOOD.replace("max_restarts = 2 }", "max_restarts = 2, window_s = -1 }")).unwrap_err();
-        assert_eq!((e.stage.as_deref(), e.field.as_deref()), (Some("detect"), Some("restart.window_s")));
+        assert_eq!(
+            parse(GOOD).unwrap().stages["detect"].restart.window_s,
+            600.0,
+            "the default window"
+        );
+        let e = parse(&GOOD.replace("max_restarts = 2 }", "max_restarts = 2, window_s = -1 }"))
+            .unwrap_err();
+        assert_eq!(
+            (e.stage.as_deref(), e.field.as_deref()),
+            (Some("detect"), Some("restart.window_s"))
+        );
     }
 
     #[test]
     fn dangling_input_is_rejected() {
-        let bad = GOOD.replace("inputs = { frames = \"cam0/frames\" }", "inputs = { frames = \"cam1/frames\" }");
+        let bad = GOOD.replace(
+            "inputs = { frames = \"cam0/frames\" }",
+            "inputs = { frames = \"cam1/frames\" }",
+        );
         let e = parse(&bad).unwrap_err();
         assert_eq!(e.stage.as_deref(), Some("detect"));
         assert_eq!(e.field.as_deref(), Some("inputs.frames"));
@@ -687,7 +919,11 @@ restart = { mode = "on-failure", max_restarts = 2 }
         let config = parse(GOOD).unwrap();
         let p: Params = config.stage_params("capture").unwrap();
         assert_eq!(p.source, "dir:images");
-        let bad = parse(&GOOD.replace("source = \"dir:images\"", "source = \"dir:images\", rate_hz = \"x\"")).unwrap();
+        let bad = parse(&GOOD.replace(
+            "source = \"dir:images\"",
+            "source = \"dir:images\", rate_hz = \"x\"",
+        ))
+        .unwrap();
         let e = bad.stage_params::<Params>("capture").unwrap_err();
         assert_eq!(e.field.as_deref(), Some("params.rate_hz"));
         assert_eq!(e.stage.as_deref(), Some("capture"));
@@ -705,7 +941,11 @@ restart = { mode = "on-failure", max_restarts = 2 }
     #[test]
     fn an_overlay_is_merged_into_its_base() {
         let base_dir = scratch("overlay-base");
-        std::fs::write(base_dir.join("pipeline.toml"), format!("{GOOD}\n[site]\nsheet = \"map.csv\"\n")).unwrap();
+        std::fs::write(
+            base_dir.join("pipeline.toml"),
+            format!("{GOOD}\n[site]\nsheet = \"map.csv\"\n"),
+        )
+        .unwrap();
         let elsewhere = scratch("overlay-site");
         let overlay = elsewhere.join("site.toml");
         std::fs::write(
@@ -719,11 +959,26 @@ restart = { mode = "on-failure", max_restarts = 2 }
         let config = PipelineConfig::load(&overlay).unwrap();
         assert!(config.overlay);
         assert_eq!(config.path, overlay);
-        assert_eq!(config.stages["capture"].params["source"].as_str(), Some("dir:images"), "kept from the base");
-        assert_eq!(config.stages["capture"].params["rate_hz"].as_float(), Some(5.0), "set by the overlay");
-        assert_eq!(config.stages["detect"].restart, RestartPolicy::default(), "removed: the default again");
+        assert_eq!(
+            config.stages["capture"].params["source"].as_str(),
+            Some("dir:images"),
+            "kept from the base"
+        );
+        assert_eq!(
+            config.stages["capture"].params["rate_hz"].as_float(),
+            Some(5.0),
+            "set by the overlay"
+        );
+        assert_eq!(
+            config.stages["detect"].restart,
+            RestartPolicy::default(),
+            "removed: the default again"
+        );
         assert_eq!(config.stages["detect"].realtime_priority, Some(10));
-        assert_eq!(config.site.sheet, sgloc_geometry::site::SheetSource::Named("map.csv".into()));
+        assert_eq!(
+            config.site.sheet,
+            sgloc_geometry::site::SheetSource::Named("map.csv".into())
+        );
         assert_eq!(config.resolve("map.csv"), base_dir.join("map.csv"));
         assert_eq!(config.recordings_dir(), base_dir.join("rec"));
         let again: toml::Table = toml::from_str(&config.resolved_toml()).unwrap();
@@ -740,22 +995,36 @@ restart = { mode = "on-failure", max_restarts = 2 }
             PipelineConfig::load(&path).unwrap_err()
         };
         let e = load("base = \"pipeline.toml\"\nremove = [\"stages.nope\"]\n");
-        assert!(e.file.ends_with("overlay.toml") && e.field.as_deref() == Some("remove") && e.message.contains("stages.nope"), "{e}");
+        assert!(
+            e.file.ends_with("overlay.toml")
+                && e.field.as_deref() == Some("remove")
+                && e.message.contains("stages.nope"),
+            "{e}"
+        );
         let e = load("base = \"missing.toml\"\n");
-        assert!(e.field.as_deref() == Some("base") && e.message.contains("missing.toml"), "{e}");
+        assert!(
+            e.field.as_deref() == Some("base") && e.message.contains("missing.toml"),
+            "{e}"
+        );
         let e = load("base = \"overlay.toml\"\n");
         assert!(e.message.contains("loop"), "{e}");
-        let e = load("base = \"pipeline.toml\"\n[stages.detect]\nrestart = { mode = \"sometimes\" }\n");
-        assert!(e.stage.as_deref() == Some("detect") && e.field.as_deref() == Some("restart.mode"), "{e}");
+        let e =
+            load("base = \"pipeline.toml\"\n[stages.detect]\nrestart = { mode = \"sometimes\" }\n");
+        assert!(
+            e.stage.as_deref() == Some("detect") && e.field.as_deref() == Some("restart.mode"),
+            "{e}"
+        );
     }
 
     /// The site is the run's: a stage section carrying its own is refused, not silently used.
     #[test]
     fn a_stage_site_is_refused() {
-        let config = parse(&format!("{GOOD}\n[stages.detect.params]\nsite = {{ sheet = \"x.csv\" }}\n")).unwrap();
+        let config = parse(&format!(
+            "{GOOD}\n[stages.detect.params]\nsite = {{ sheet = \"x.csv\" }}\n"
+        ))
+        .unwrap();
         let e = config.stage_params::<toml::Table>("detect").unwrap_err();
         assert_eq!(e.field.as_deref(), Some("params.site"));
         assert!(e.message.contains("[site]"), "{e}");
     }
-
 }

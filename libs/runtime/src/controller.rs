@@ -81,19 +81,34 @@ impl ControllerParams {
     pub fn check(&self) -> Result<(), (String, String)> {
         let finite = |v: f64| v.is_finite();
         if !self.clock_offset_ms.is_none_or(finite) {
-            return Err(("controller.clock_offset_ms".into(), "must be a finite number of ms".into()));
+            return Err((
+                "controller.clock_offset_ms".into(),
+                "must be a finite number of ms".into(),
+            ));
         }
         if !(finite(self.max_wait_ms) && (0.0..=10_000.0).contains(&self.max_wait_ms)) {
-            return Err(("controller.max_wait_ms".into(), format!("{}: 0 to 10000 ms", self.max_wait_ms)));
+            return Err((
+                "controller.max_wait_ms".into(),
+                format!("{}: 0 to 10000 ms", self.max_wait_ms),
+            ));
         }
         if !(finite(self.jump_ms) && self.jump_ms > 0.0) {
-            return Err(("controller.jump_ms".into(), format!("{}: must be > 0 ms", self.jump_ms)));
+            return Err((
+                "controller.jump_ms".into(),
+                format!("{}: must be > 0 ms", self.jump_ms),
+            ));
         }
         if !(finite(self.max_gap_ms) && self.max_gap_ms > 0.0 && self.max_gap_ms <= 10_000.0) {
-            return Err(("controller.max_gap_ms".into(), format!("{}: more than 0, at most 10000 ms", self.max_gap_ms)));
+            return Err((
+                "controller.max_gap_ms".into(),
+                format!("{}: more than 0, at most 10000 ms", self.max_gap_ms),
+            ));
         }
         if !(finite(self.latch_lead_ms) && self.latch_lead_ms.abs() <= 1000.0) {
-            return Err(("controller.latch_lead_ms".into(), format!("{}: -1000 to 1000 ms", self.latch_lead_ms)));
+            return Err((
+                "controller.latch_lead_ms".into(),
+                format!("{}: -1000 to 1000 ms", self.latch_lead_ms),
+            ));
         }
         Ok(())
     }
@@ -159,7 +174,12 @@ impl ClockMap {
         if self.floors.len() < 10 || span < 10 * BUCKET_NS {
             return Some(last_floor);
         }
-        let mean_t = self.floors.iter().map(|(t, _)| (*t - last_t) as f64).sum::<f64>() / n;
+        let mean_t = self
+            .floors
+            .iter()
+            .map(|(t, _)| (*t - last_t) as f64)
+            .sum::<f64>()
+            / n;
         let mean_f = self.floors.iter().map(|(_, f)| *f).sum::<f64>() / n;
         let (mut sxy, mut sxx) = (0.0, 0.0);
         for (t, f) in &self.floors {
@@ -177,11 +197,13 @@ impl ClockMap {
         let a = self.offset_ns(self.floors.front()?.0 as u64)?;
         let b = self.offset_ns(self.floors.back()?.0 as u64)?;
         let span = (self.floors.back()?.0 - self.floors.front()?.0) as f64;
-        (self.configured_ns.is_none() && span >= 10.0 * BUCKET_NS as f64).then(|| (b - a) / span * 1e6)
+        (self.configured_ns.is_none() && span >= 10.0 * BUCKET_NS as f64)
+            .then(|| (b - a) / span * 1e6)
     }
 
     pub fn to_host(&self, controller_ns: u64) -> Option<u64> {
-        self.offset_ns(controller_ns).map(|o| (controller_ns as f64 + o).max(0.0) as u64)
+        self.offset_ns(controller_ns)
+            .map(|o| (controller_ns as f64 + o).max(0.0) as u64)
     }
 
     /// A reading stamped `controller_ns` arrived at `arrival_ns` (host clock).
@@ -202,9 +224,14 @@ impl ClockMap {
                 self.floors.clear();
                 match self.configured_ns {
                     Some(c) => self.rebase_ns = new - c,
-                    None => self.floors.push_back((controller_ns as i64 / BUCKET_NS * BUCKET_NS, new)),
+                    None => self
+                        .floors
+                        .push_back((controller_ns as i64 / BUCKET_NS * BUCKET_NS, new)),
                 }
-                return Observed::Jumped(ClockNote::Jumped { by_ms, offset_ms: new / 1e6 });
+                return Observed::Jumped(ClockNote::Jumped {
+                    by_ms,
+                    offset_ms: new / 1e6,
+                });
             }
             self.off_run.clear();
         }
@@ -222,7 +249,9 @@ impl ClockMap {
         }
         if !self.locked {
             self.locked = true;
-            return Observed::Normal(Some(ClockNote::Locked { offset_ms: self.offset_ns(controller_ns).unwrap_or(delay) / 1e6 }));
+            return Observed::Normal(Some(ClockNote::Locked {
+                offset_ms: self.offset_ns(controller_ns).unwrap_or(delay) / 1e6,
+            }));
         }
         Observed::Normal(None)
     }
@@ -261,7 +290,9 @@ pub enum Lookup {
     NotYet,
     /// Not covered within the wait (the controller is down or late), or the exposure is older
     /// than every reading held: go on without the robot's state.
-    Missing { why: &'static str },
+    Missing {
+        why: &'static str,
+    },
 }
 
 /// The cycles among a frame's gait events (those since the frame before, in order) that
@@ -341,7 +372,10 @@ impl ControllerTrack {
     /// A reading arrived at `arrival_ns` (host clock).
     pub fn reading(&mut self, j: &JointState, arrival_ns: u64) -> Vec<ClockNote> {
         let mut notes = Vec::new();
-        if self.last_reading_sequence.is_some_and(|last| j.sequence < last) {
+        if self
+            .last_reading_sequence
+            .is_some_and(|last| j.sequence < last)
+        {
             notes.push(self.restarted());
         }
         self.last_reading_sequence = Some(j.sequence);
@@ -374,7 +408,9 @@ impl ControllerTrack {
     }
 
     fn push_reading(&mut self, j: &JointState) {
-        let Some(host) = self.clock.to_host(j.controller_time_ns) else { return };
+        let Some(host) = self.clock.to_host(j.controller_time_ns) else {
+            return;
+        };
         let host = (host as i64 - (self.params.latch_lead_ms * 1e6) as i64).max(0) as u64;
         // Out of order (an older reading late): dropped, the lookups need them sorted.
         if self.readings.back().is_some_and(|(t, _)| *t > host) {
@@ -390,10 +426,22 @@ impl ControllerTrack {
         // An event is published as it happens: a stamp the map puts in the future (a damaged
         // one, or no map yet) counts from its arrival.
         let jump = (self.params.jump_ms * 1e6) as u64;
-        let host = self.clock.to_host(e.controller_time_ns).filter(|h| *h <= arrival_ns + jump).unwrap_or(arrival_ns);
-        let at = self.events.iter().rposition(|(t, _)| *t <= host).map_or(0, |i| i + 1);
+        let host = self
+            .clock
+            .to_host(e.controller_time_ns)
+            .filter(|h| *h <= arrival_ns + jump)
+            .unwrap_or(arrival_ns);
+        let at = self
+            .events
+            .iter()
+            .rposition(|(t, _)| *t <= host)
+            .map_or(0, |i| i + 1);
         self.events.insert(at, (host, *e));
-        let at = self.history.iter().rposition(|(t, _)| *t <= host).map_or(0, |i| i + 1);
+        let at = self
+            .history
+            .iter()
+            .rposition(|(t, _)| *t <= host)
+            .map_or(0, |i| i + 1);
         self.history.insert(at, (host, *e));
     }
 
@@ -408,7 +456,10 @@ impl ControllerTrack {
 
     /// A gait event arrived at `arrival_ns` (host clock).
     pub fn event(&mut self, e: &GaitEvent, arrival_ns: u64) {
-        if self.last_event_sequence.is_some_and(|last| e.sequence < last) {
+        if self
+            .last_event_sequence
+            .is_some_and(|last| e.sequence < last)
+        {
             // Counted from 0 again: the controller restarted (its readings say so too).
             self.events_received = 0;
         }
@@ -444,18 +495,35 @@ impl ControllerTrack {
         let give_up = waited_ms >= self.params.max_wait_ms;
         let after = self.readings.iter().position(|(t, _)| *t >= exposure_ns);
         let Some(after) = after else {
-            return if give_up { Lookup::Missing { why: "no controller reading covers this frame's exposure" } } else { Lookup::NotYet };
+            return if give_up {
+                Lookup::Missing {
+                    why: "no controller reading covers this frame's exposure",
+                }
+            } else {
+                Lookup::NotYet
+            };
         };
         if after == 0 && self.readings[0].0 > exposure_ns {
             // Older than every reading: the controller was not there yet (or restarted).
-            return Lookup::Missing { why: "the frame is older than the controller's first reading" };
+            return Lookup::Missing {
+                why: "the frame is older than the controller's first reading",
+            };
         }
         let (t1, r1) = self.readings[after];
-        if self.takes_events && (self.events_received as u32) < r1.gait_events_published && !give_up {
+        if self.takes_events && (self.events_received as u32) < r1.gait_events_published && !give_up
+        {
             return Lookup::NotYet;
         }
-        let (t0, r0) = if after > 0 { self.readings[after - 1] } else { (t1, r1) };
-        let (at_or_before, before) = if t1 == exposure_ns || after == 0 { (t1, r1) } else { (t0, r0) };
+        let (t0, r0) = if after > 0 {
+            self.readings[after - 1]
+        } else {
+            (t1, r1)
+        };
+        let (at_or_before, before) = if t1 == exposure_ns || after == 0 {
+            (t1, r1)
+        } else {
+            (t0, r0)
+        };
         let mut joints = before;
         let max_gap_ns = (self.params.max_gap_ms * 1e6) as u64;
         let angles_known = if t1 - t0 <= max_gap_ns {
@@ -464,7 +532,8 @@ impl ControllerTrack {
                 let lerp = |a: f64, b: f64| a + w * wrap(b - a);
                 for leg in 0..MAX_LEGS {
                     for k in 0..MAX_LEG_JOINTS {
-                        joints.leg_joints_rad[leg][k] = lerp(r0.leg_joints_rad[leg][k], r1.leg_joints_rad[leg][k]);
+                        joints.leg_joints_rad[leg][k] =
+                            lerp(r0.leg_joints_rad[leg][k], r1.leg_joints_rad[leg][k]);
                     }
                 }
                 for k in 0..joints.arm_joints_rad.len() {
@@ -475,15 +544,25 @@ impl ControllerTrack {
         } else {
             // A silence around the exposure: the legs may have moved in it, so no
             // interpolation; the nearer reading serves if it is close enough.
-            let (near_t, near) = if exposure_ns - t0 <= t1 - exposure_ns { (t0, r0) } else { (t1, r1) };
+            let (near_t, near) = if exposure_ns - t0 <= t1 - exposure_ns {
+                (t0, r0)
+            } else {
+                (t1, r1)
+            };
             joints.leg_joints_rad = near.leg_joints_rad;
             joints.arm_joints_rad = near.arm_joints_rad;
             near_t.abs_diff(exposure_ns) <= max_gap_ns / 2
         };
         if self.takes_events {
             // The events the reading had not counted, up to the exposure, change its mask.
-            for (_, e) in self.history.iter().filter(|(t, e)| *t <= exposure_ns && e.sequence >= u64::from(before.gait_events_published)) {
-                let bit = if (1..=32).contains(&e.claw) { 1u32 << (e.claw - 1) } else { 0 };
+            for (_, e) in self.history.iter().filter(|(t, e)| {
+                *t <= exposure_ns && e.sequence >= u64::from(before.gait_events_published)
+            }) {
+                let bit = if (1..=32).contains(&e.claw) {
+                    1u32 << (e.claw - 1)
+                } else {
+                    0
+                };
                 match sgloc_msgs::GaitEventKind::from_u32(e.kind) {
                     Some(sgloc_msgs::GaitEventKind::LegReleased) => joints.anchored_mask &= !bit,
                     Some(sgloc_msgs::GaitEventKind::LegAnchored) => joints.anchored_mask |= bit,
@@ -501,10 +580,19 @@ impl ControllerTrack {
             self.readings.pop_front();
         }
         let oldest_reading = self.readings.front().map_or(0, |(t, _)| *t);
-        while self.history.front().is_some_and(|(t, _)| *t < horizon.min(oldest_reading)) {
+        while self
+            .history
+            .front()
+            .is_some_and(|(t, _)| *t < horizon.min(oldest_reading))
+        {
             self.history.pop_front();
         }
-        Lookup::Ready(RobotAt { joints, events, reading_age_ns: exposure_ns.saturating_sub(at_or_before), angles_known })
+        Lookup::Ready(RobotAt {
+            joints,
+            events,
+            reading_age_ns: exposure_ns.saturating_sub(at_or_before),
+            angles_known,
+        })
     }
 }
 
@@ -516,7 +604,9 @@ pub struct Waiting<T> {
 
 impl<T> Default for Waiting<T> {
     fn default() -> Self {
-        Self { frames: VecDeque::new() }
+        Self {
+            frames: VecDeque::new(),
+        }
     }
 }
 
@@ -529,7 +619,8 @@ pub struct Released<T> {
 
 impl<T> Waiting<T> {
     pub fn push(&mut self, frame: T, exposure_ns: u64) {
-        self.frames.push_back((frame, exposure_ns, std::time::Instant::now()));
+        self.frames
+            .push_back((frame, exposure_ns, std::time::Instant::now()));
     }
 
     /// The frames whose state is known, or that waited `max_wait_ms` (every one, `all`: the
@@ -537,14 +628,22 @@ impl<T> Waiting<T> {
     pub fn ready(&mut self, track: &mut ControllerTrack, all: bool) -> Vec<Released<T>> {
         let mut out = Vec::new();
         while let Some((_, exposure_ns, arrived)) = self.frames.front() {
-            let waited_ms = if all { f64::INFINITY } else { arrived.elapsed().as_secs_f64() * 1e3 };
+            let waited_ms = if all {
+                f64::INFINITY
+            } else {
+                arrived.elapsed().as_secs_f64() * 1e3
+            };
             let robot = match track.at(*exposure_ns, waited_ms) {
                 Lookup::NotYet => break,
                 Lookup::Ready(r) => Ok(r),
                 Lookup::Missing { why } => Err(why),
             };
             let (frame, _, arrived) = self.frames.pop_front().expect("present");
-            out.push(Released { frame, robot, waited_ns: arrived.elapsed().as_nanos() as u64 });
+            out.push(Released {
+                frame,
+                robot,
+                waited_ns: arrived.elapsed().as_nanos() as u64,
+            });
         }
         out
     }
@@ -554,7 +653,11 @@ impl<T> Waiting<T> {
 fn wrap(d: f64) -> f64 {
     let tau = std::f64::consts::TAU;
     let r = d.rem_euclid(tau);
-    if r > std::f64::consts::PI { r - tau } else { r }
+    if r > std::f64::consts::PI {
+        r - tau
+    } else {
+        r
+    }
 }
 
 #[cfg(test)]
@@ -564,19 +667,42 @@ mod tests {
 
     const MS: u64 = 1_000_000;
 
-    fn reading(sequence: u64, controller_ms: u64, angle: f64, mask: u32, events: u32) -> JointState {
-        let mut j = JointState { sequence, controller_time_ns: controller_ms * MS, leg_count: 4, joints_per_leg: 2, anchored_mask: mask, gait_events_published: events, ..Default::default() };
+    fn reading(
+        sequence: u64,
+        controller_ms: u64,
+        angle: f64,
+        mask: u32,
+        events: u32,
+    ) -> JointState {
+        let mut j = JointState {
+            sequence,
+            controller_time_ns: controller_ms * MS,
+            leg_count: 4,
+            joints_per_leg: 2,
+            anchored_mask: mask,
+            gait_events_published: events,
+            ..Default::default()
+        };
         j.leg_joints_rad[0][0] = angle;
         j.arm_joints_rad[2] = angle;
         j
     }
 
     fn event(sequence: u64, controller_ms: u64, kind: GaitEventKind) -> GaitEvent {
-        GaitEvent { sequence, controller_time_ns: controller_ms * MS, kind: kind as u32, cycle: 1, ..Default::default() }
+        GaitEvent {
+            sequence,
+            controller_time_ns: controller_ms * MS,
+            kind: kind as u32,
+            cycle: 1,
+            ..Default::default()
+        }
     }
 
     fn configured(offset_ms: f64) -> ControllerParams {
-        ControllerParams { clock_offset_ms: Some(offset_ms), ..Default::default() }
+        ControllerParams {
+            clock_offset_ms: Some(offset_ms),
+            ..Default::default()
+        }
     }
 
     #[test]
@@ -587,16 +713,26 @@ mod tests {
         track.reading(&reading(1, 10_005, 0.5, 0b1110, 0), 11_005 * MS + 300_000);
         match track.at(11_002 * MS, 0.0) {
             Lookup::Ready(r) => {
-                assert!((r.joints.leg_joints_rad[0][0] - 0.2).abs() < 1e-12, "{}", r.joints.leg_joints_rad[0][0]);
+                assert!(
+                    (r.joints.leg_joints_rad[0][0] - 0.2).abs() < 1e-12,
+                    "{}",
+                    r.joints.leg_joints_rad[0][0]
+                );
                 assert!((r.joints.arm_joints_rad[2] - 0.2).abs() < 1e-12);
-                assert_eq!(r.joints.anchored_mask, 0b1111, "the mask of the reading at or before it");
+                assert_eq!(
+                    r.joints.anchored_mask, 0b1111,
+                    "the mask of the reading at or before it"
+                );
                 assert_eq!(r.reading_age_ns, 2 * MS);
             }
             other => panic!("{other:?}"),
         }
         // Past the newest reading: wait, then go on without.
         assert_eq!(track.at(11_006 * MS, 0.0), Lookup::NotYet);
-        assert!(matches!(track.at(11_006 * MS, 100.0), Lookup::Missing { .. }));
+        assert!(matches!(
+            track.at(11_006 * MS, 100.0),
+            Lookup::Missing { .. }
+        ));
     }
 
     #[test]
@@ -608,16 +744,35 @@ mod tests {
         };
         track.reading(&reading(0, 100, 0.0, 0b1111, 0), 100 * MS);
         // Silent from 100 to 1600 ms, while claw 1 was released (500) and anchored again (1200).
-        track.event(&claw(event(0, 500, GaitEventKind::LegReleased), 1), 1600 * MS);
-        track.event(&claw(event(1, 1200, GaitEventKind::LegAnchored), 1), 1600 * MS);
+        track.event(
+            &claw(event(0, 500, GaitEventKind::LegReleased), 1),
+            1600 * MS,
+        );
+        track.event(
+            &claw(event(1, 1200, GaitEventKind::LegAnchored), 1),
+            1600 * MS,
+        );
         track.reading(&reading(1, 1600, 1.0, 0b1111, 2), 1600 * MS);
-        let Lookup::Ready(r) = track.at(800 * MS, 0.0) else { panic!() };
-        assert_eq!(r.joints.anchored_mask, 0b1110, "claw 1 was in the air at 800 ms");
+        let Lookup::Ready(r) = track.at(800 * MS, 0.0) else {
+            panic!()
+        };
+        assert_eq!(
+            r.joints.anchored_mask, 0b1110,
+            "claw 1 was in the air at 800 ms"
+        );
         assert!(!r.angles_known, "no reading within 125 ms of 800");
-        let Lookup::Ready(r) = track.at(1590 * MS, 0.0) else { panic!() };
-        assert_eq!(r.joints.anchored_mask, 0b1111, "claw 1 anchored again at 1200 ms");
+        let Lookup::Ready(r) = track.at(1590 * MS, 0.0) else {
+            panic!()
+        };
+        assert_eq!(
+            r.joints.anchored_mask, 0b1111,
+            "claw 1 anchored again at 1200 ms"
+        );
         assert!(r.angles_known);
-        assert_eq!(r.joints.leg_joints_rad[0][0], 1.0, "the nearer reading's angles, not a blend across the silence");
+        assert_eq!(
+            r.joints.leg_joints_rad[0][0], 1.0,
+            "the nearer reading's angles, not a blend across the silence"
+        );
     }
 
     #[test]
@@ -625,8 +780,14 @@ mod tests {
         let mut track = ControllerTrack::new(configured(0.0));
         track.reading(&reading(0, 0, 3.1, 0, 0), 0);
         track.reading(&reading(1, 10, -3.1, 0, 0), 10 * MS);
-        let Lookup::Ready(r) = track.at(5 * MS, 0.0) else { panic!() };
-        assert!((wrap(r.joints.leg_joints_rad[0][0] - std::f64::consts::PI)).abs() < 1e-9, "{}", r.joints.leg_joints_rad[0][0]);
+        let Lookup::Ready(r) = track.at(5 * MS, 0.0) else {
+            panic!()
+        };
+        assert!(
+            (wrap(r.joints.leg_joints_rad[0][0] - std::f64::consts::PI)).abs() < 1e-9,
+            "{}",
+            r.joints.leg_joints_rad[0][0]
+        );
     }
 
     #[test]
@@ -639,11 +800,18 @@ mod tests {
         track.reading(&reading(1, 105, 0.0, 0b1111, 2), 105 * MS);
         assert_eq!(track.at(104 * MS, 0.0), Lookup::NotYet);
         track.event(&event(1, 104, GaitEventKind::LegReleased), 106 * MS);
-        let Lookup::Ready(r) = track.at(104 * MS, 0.0) else { panic!() };
-        assert_eq!(r.events.iter().map(|e| e.sequence).collect::<Vec<_>>(), [0, 1]);
+        let Lookup::Ready(r) = track.at(104 * MS, 0.0) else {
+            panic!()
+        };
+        assert_eq!(
+            r.events.iter().map(|e| e.sequence).collect::<Vec<_>>(),
+            [0, 1]
+        );
         // Given once: the next frame has none.
         track.reading(&reading(2, 110, 0.0, 0b1111, 2), 110 * MS);
-        let Lookup::Ready(r) = track.at(108 * MS, 0.0) else { panic!() };
+        let Lookup::Ready(r) = track.at(108 * MS, 0.0) else {
+            panic!()
+        };
         assert!(r.events.is_empty());
     }
 
@@ -653,7 +821,9 @@ mod tests {
         // Controller clock 50 ms behind the host and slow by 100 ppm; 0.2 to 2 ms of transport.
         let mut seed = 7u64;
         let mut jitter = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             200_000 + (seed >> 40) % 1_800_000
         };
         let mut notes = Vec::new();
@@ -670,7 +840,10 @@ mod tests {
         let offset_ms = track.clock.offset_ns(last).unwrap() / 1e6;
         // The floor is the smallest transport delay (0.2 ms) above the true offset.
         let true_offset_ms = 50.0 + 20.0 * 0.1;
-        assert!((offset_ms - true_offset_ms).abs() < 0.5, "offset {offset_ms} ms, true {true_offset_ms}");
+        assert!(
+            (offset_ms - true_offset_ms).abs() < 0.5,
+            "offset {offset_ms} ms, true {true_offset_ms}"
+        );
         let drift = track.clock.drift_ppm().unwrap();
         assert!((drift - 100.0).abs() < 20.0, "drift {drift} ppm");
     }
@@ -686,14 +859,27 @@ mod tests {
                 let controller = if i < 200 { host } else { host + 1000 * MS };
                 let mut j = reading(i, 0, i as f64 * 1e-3, 0, 0);
                 j.controller_time_ns = controller;
-                steps.extend(track.reading(&j, host + MS).into_iter().filter(|n| matches!(n, ClockNote::Jumped { .. })));
+                steps.extend(
+                    track
+                        .reading(&j, host + MS)
+                        .into_iter()
+                        .filter(|n| matches!(n, ClockNote::Jumped { .. })),
+                );
             }
             assert_eq!(steps.len(), 1, "{params:?}: {steps:?}");
-            let ClockNote::Jumped { by_ms, .. } = steps[0] else { unreachable!() };
+            let ClockNote::Jumped { by_ms, .. } = steps[0] else {
+                unreachable!()
+            };
             assert!((by_ms - 1000.0).abs() < 2.0, "a step forward: {by_ms}");
             // After the step, a frame exposed at a host time finds the reading latched then.
-            let Lookup::Ready(r) = track.at(10_000 * MS + 300 * 5 * MS + MS, 0.0) else { panic!("{params:?}") };
-            assert!((r.joints.leg_joints_rad[0][0] - 0.3).abs() < 1e-3, "{params:?}: {}", r.joints.leg_joints_rad[0][0]);
+            let Lookup::Ready(r) = track.at(10_000 * MS + 300 * 5 * MS + MS, 0.0) else {
+                panic!("{params:?}")
+            };
+            assert!(
+                (r.joints.leg_joints_rad[0][0] - 0.3).abs() < 1e-3,
+                "{params:?}: {}",
+                r.joints.leg_joints_rad[0][0]
+            );
         }
     }
 
@@ -738,22 +924,41 @@ mod tests {
         for (frame, at) in [(1u64, 101u64), (2, 103), (3, 107)] {
             waiting.push(frame, at * MS);
         }
-        assert!(waiting.ready(&mut track, false).is_empty(), "no reading covers frame 1 yet");
+        assert!(
+            waiting.ready(&mut track, false).is_empty(),
+            "no reading covers frame 1 yet"
+        );
         track.reading(&reading(1, 105, 0.0, 0b1111, 0), 105 * MS);
         let out = waiting.ready(&mut track, false);
-        assert_eq!(out.iter().map(|r| r.frame).collect::<Vec<_>>(), [1, 2], "frame 3 (107) still waits");
+        assert_eq!(
+            out.iter().map(|r| r.frame).collect::<Vec<_>>(),
+            [1, 2],
+            "frame 3 (107) still waits"
+        );
         assert!(out.iter().all(|r| r.robot.is_ok()));
         // At the end of the stream the rest go, without a state.
         let out = waiting.ready(&mut track, true);
         assert_eq!(out.len(), 1);
-        assert_eq!((out[0].frame, out[0].robot.as_ref().err().copied()), (3, Some("no controller reading covers this frame's exposure")));
+        assert_eq!(
+            (out[0].frame, out[0].robot.as_ref().err().copied()),
+            (
+                3,
+                Some("no controller reading covers this frame's exposure")
+            )
+        );
     }
 
     #[test]
     fn settings_out_of_range_name_their_field() {
-        let bad = ControllerParams { max_wait_ms: -1.0, ..Default::default() };
+        let bad = ControllerParams {
+            max_wait_ms: -1.0,
+            ..Default::default()
+        };
         assert_eq!(bad.check().unwrap_err().0, "controller.max_wait_ms");
-        let bad = ControllerParams { clock_offset_ms: Some(f64::NAN), ..Default::default() };
+        let bad = ControllerParams {
+            clock_offset_ms: Some(f64::NAN),
+            ..Default::default()
+        };
         assert_eq!(bad.check().unwrap_err().0, "controller.clock_offset_ms");
     }
 }

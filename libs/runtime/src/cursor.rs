@@ -44,7 +44,11 @@ pub struct Cursor {
 impl Cursor {
     /// Opens (or creates) the cursor at `path`, keeping what it says until the first write.
     pub fn open(path: &Path) -> Result<Self> {
-        Ok(Self { file: open_in_place(path)?, path: path.to_owned(), record: Vec::with_capacity(WIDTH) })
+        Ok(Self {
+            file: open_in_place(path)?,
+            path: path.to_owned(),
+            record: Vec::with_capacity(WIDTH),
+        })
     }
 
     pub fn write(&mut self, state: CursorState) -> Result<()> {
@@ -76,10 +80,16 @@ pub(crate) fn open_in_place(path: &Path) -> Result<std::fs::File> {
 
 /// Writes `record` over the first `width` bytes of `file` with one `pwrite`, padded to the
 /// width so a shorter record never leaves the tail of a longer one.
-pub(crate) fn write_in_place(file: &std::fs::File, record: &mut Vec<u8>, width: usize, path: &Path) -> Result<()> {
+pub(crate) fn write_in_place(
+    file: &std::fs::File,
+    record: &mut Vec<u8>,
+    width: usize,
+    path: &Path,
+) -> Result<()> {
     record.resize(width - 1, b' ');
     record.push(b'\n');
-    file.write_all_at(record, 0).map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
+    file.write_all_at(record, 0)
+        .map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
 }
 
 /// Parses a cursor record; `None` when it is not a whole one (torn by a racing write, or not a
@@ -93,7 +103,10 @@ pub fn parse(text: &str) -> Option<CursorState> {
             return None;
         }
     }
-    Some(CursorState { next_sequence, total_frames: value["total_frames"].as_u64() })
+    Some(CursorState {
+        next_sequence,
+        total_frames: value["total_frames"].as_u64(),
+    })
 }
 
 /// The cursor at `path`, `None` if there is none yet. A torn read is read again; a file that
@@ -111,7 +124,11 @@ pub fn read(path: &Path) -> Result<Option<CursorState>> {
         }
         std::thread::sleep(std::time::Duration::from_micros(100));
     }
-    Err(anyhow!("{}: not a cursor record: {:?}", path.display(), last.trim_end()))
+    Err(anyhow!(
+        "{}: not a cursor record: {:?}",
+        path.display(),
+        last.trim_end()
+    ))
 }
 
 #[cfg(test)]
@@ -119,7 +136,11 @@ mod tests {
     use super::*;
 
     fn dir() -> PathBuf {
-        let d = std::env::temp_dir().join(format!("sgloc-cursor-{}-{:?}", std::process::id(), std::thread::current().id()));
+        let d = std::env::temp_dir().join(format!(
+            "sgloc-cursor-{}-{:?}",
+            std::process::id(),
+            std::thread::current().id()
+        ));
         std::fs::create_dir_all(&d).unwrap();
         d
     }
@@ -127,34 +148,76 @@ mod tests {
     #[test]
     fn a_cursor_reads_back_what_was_written_last_whatever_the_lengths() {
         let path = dir().join("capture.cursor");
-        assert_eq!(read(&path).unwrap(), None, "no cursor before the first write");
+        assert_eq!(
+            read(&path).unwrap(),
+            None,
+            "no cursor before the first write"
+        );
         let mut c = Cursor::open(&path).unwrap();
-        let long = CursorState { next_sequence: u64::MAX, total_frames: Some(u64::MAX) };
+        let long = CursorState {
+            next_sequence: u64::MAX,
+            total_frames: Some(u64::MAX),
+        };
         c.write(long).unwrap();
         assert_eq!(read(&path).unwrap(), Some(long));
         // A shorter record over a longer one leaves nothing of it behind.
-        let short = CursorState { next_sequence: 7, total_frames: None };
+        let short = CursorState {
+            next_sequence: 7,
+            total_frames: None,
+        };
         c.write(short).unwrap();
         assert_eq!(read(&path).unwrap(), Some(short));
         assert_eq!(std::fs::metadata(&path).unwrap().len(), WIDTH as u64);
         // A restarted writer opens the same file and goes on over it.
         drop(c);
         let mut c = Cursor::open(&path).unwrap();
-        assert_eq!(read(&path).unwrap(), Some(short), "opening keeps the record");
-        c.write(CursorState { next_sequence: 8, total_frames: Some(254) }).unwrap();
-        assert_eq!(read(&path).unwrap(), Some(CursorState { next_sequence: 8, total_frames: Some(254) }));
+        assert_eq!(
+            read(&path).unwrap(),
+            Some(short),
+            "opening keeps the record"
+        );
+        c.write(CursorState {
+            next_sequence: 8,
+            total_frames: Some(254),
+        })
+        .unwrap();
+        assert_eq!(
+            read(&path).unwrap(),
+            Some(CursorState {
+                next_sequence: 8,
+                total_frames: Some(254)
+            })
+        );
     }
 
     #[test]
     fn a_torn_record_is_refused() {
         let whole = "{\"next_sequence\": 200, \"total_frames\": 254, \"next_sequence_check\": 200}";
-        assert_eq!(parse(whole), Some(CursorState { next_sequence: 200, total_frames: Some(254) }));
+        assert_eq!(
+            parse(whole),
+            Some(CursorState {
+                next_sequence: 200,
+                total_frames: Some(254)
+            })
+        );
         // The first copy written, the second still the old number: refused.
-        assert_eq!(parse("{\"next_sequence\": 200, \"total_frames\": 254, \"next_sequence_check\": 199}"), None);
+        assert_eq!(
+            parse("{\"next_sequence\": 200, \"total_frames\": 254, \"next_sequence_check\": 199}"),
+            None
+        );
         // Cut in the middle of the second copy.
-        assert_eq!(parse("{\"next_sequence\": 200, \"total_frames\": 254, \"next_sequence_check\": 2"), None);
+        assert_eq!(
+            parse("{\"next_sequence\": 200, \"total_frames\": 254, \"next_sequence_check\": 2"),
+            None
+        );
         // An earlier version's record (no check) is still read.
-        assert_eq!(parse("{\"next_sequence\": 5, \"total_frames\": null}\n"), Some(CursorState { next_sequence: 5, total_frames: None }));
+        assert_eq!(
+            parse("{\"next_sequence\": 5, \"total_frames\": null}\n"),
+            Some(CursorState {
+                next_sequence: 5,
+                total_frames: None
+            })
+        );
     }
 
     #[test]
@@ -162,6 +225,9 @@ mod tests {
         let path = dir().join("bad.cursor");
         std::fs::write(&path, "not a cursor").unwrap();
         let e = read(&path).unwrap_err().to_string();
-        assert!(e.contains("bad.cursor") && e.contains("not a cursor record"), "{e}");
+        assert!(
+            e.contains("bad.cursor") && e.contains("not a cursor record"),
+            "{e}"
+        );
     }
 }

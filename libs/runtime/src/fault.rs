@@ -29,18 +29,24 @@ pub struct FaultPlan {
 impl FaultPlan {
     /// The plan of `stage`'s attempt `attempt` from the variable's value (`None`: unset).
     pub fn parse(value: Option<&str>, stage: &str, attempt: u32) -> Result<Self> {
-        let Some(value) = value.filter(|v| !v.trim().is_empty()) else { return Ok(Self::default()) };
+        let Some(value) = value.filter(|v| !v.trim().is_empty()) else {
+            return Ok(Self::default());
+        };
         let mut at = Vec::new();
         for item in value.split(',').map(str::trim) {
             let parts: Vec<&str> = item.split(':').collect();
             let [name, frame, phase] = parts[..] else {
                 bail!("{FAULT_ENV}: `{item}` is not STAGE:FRAME:PHASE");
             };
-            let frame: u64 = frame.parse().map_err(|_| anyhow!("{FAULT_ENV}: `{item}`: frame `{frame}` is not a number"))?;
+            let frame: u64 = frame
+                .parse()
+                .map_err(|_| anyhow!("{FAULT_ENV}: `{item}`: frame `{frame}` is not a number"))?;
             let phase = match phase {
                 "holding" => Phase::Holding,
                 "handled" => Phase::Handled,
-                other => bail!("{FAULT_ENV}: `{item}`: phase `{other}` is not `holding` or `handled`"),
+                other => {
+                    bail!("{FAULT_ENV}: `{item}`: phase `{other}` is not `holding` or `handled`")
+                }
             };
             if name == stage && attempt == 0 {
                 at.push((frame, phase));
@@ -61,7 +67,10 @@ impl FaultPlan {
     pub fn at(&self, sequence: u64, phase: Phase, stage: &str) {
         if self.at.contains(&(sequence, phase)) {
             use std::io::Write as _;
-            let _ = writeln!(std::io::stderr().lock(), "[{stage}] fault injection: killed at frame {sequence} ({phase:?})");
+            let _ = writeln!(
+                std::io::stderr().lock(),
+                "[{stage}] fault injection: killed at frame {sequence} ({phase:?})"
+            );
             // Safety: sending a signal to ourselves.
             unsafe { libc::kill(libc::getpid(), libc::SIGKILL) };
         }
@@ -77,11 +86,20 @@ mod tests {
         let v = Some("detect:97:holding, fuse:41:handled,detect:3:handled");
         let p = FaultPlan::parse(v, "detect", 0).unwrap();
         assert_eq!(p.at, vec![(97, Phase::Holding), (3, Phase::Handled)]);
-        assert!(FaultPlan::parse(v, "detect", 1).unwrap().is_empty(), "the restart carries on");
+        assert!(
+            FaultPlan::parse(v, "detect", 1).unwrap().is_empty(),
+            "the restart carries on"
+        );
         assert!(FaultPlan::parse(v, "snap", 0).unwrap().is_empty());
         assert!(FaultPlan::parse(None, "detect", 0).unwrap().is_empty());
-        for (bad, says) in [("detect:97", "STAGE:FRAME:PHASE"), ("detect:x:holding", "frame `x`"), ("detect:1:later", "phase `later`")] {
-            let e = FaultPlan::parse(Some(bad), "detect", 0).unwrap_err().to_string();
+        for (bad, says) in [
+            ("detect:97", "STAGE:FRAME:PHASE"),
+            ("detect:x:holding", "frame `x`"),
+            ("detect:1:later", "phase `later`"),
+        ] {
+            let e = FaultPlan::parse(Some(bad), "detect", 0)
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(FAULT_ENV) && e.contains(says), "{bad}: {e}");
         }
     }

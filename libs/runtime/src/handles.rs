@@ -23,7 +23,10 @@ pub struct Input<M> {
 
 impl<M: Message> Input<M> {
     pub const fn new(name: &'static str) -> Self {
-        Self { name, message: PhantomData }
+        Self {
+            name,
+            message: PhantomData,
+        }
     }
 
     /// The port's spec (with `.optional()`, `.side()` and the rest as needed).
@@ -40,7 +43,10 @@ pub struct Output<M> {
 
 impl<M: Message> Output<M> {
     pub const fn new(name: &'static str) -> Self {
-        Self { name, message: PhantomData }
+        Self {
+            name,
+            message: PhantomData,
+        }
     }
 
     pub const fn spec(&self) -> PortSpec {

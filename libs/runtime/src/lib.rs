@@ -23,11 +23,13 @@ pub mod stats;
 pub mod world_clock;
 
 pub use align::{FrameJoin, Joined};
-pub use config::{ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection};
+pub use config::{
+    ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection,
+};
 pub use ports::{run_config, Delivery, FrameOutput, MessageOutput, OutputPort, Received};
 pub use stage::{
-    new_run_id, recording_path, run_filter_stage, run_source_stage, validate_stage, Context, Filter, Pacing, PortSpec,
-    Produced, Source, Stage, StageArgs,
+    new_run_id, recording_path, run_filter_stage, run_source_stage, validate_stage, Context,
+    Filter, Pacing, PortSpec, Produced, Source, Stage, StageArgs,
 };
 pub use {anyhow, rerun};
 

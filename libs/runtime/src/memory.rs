@@ -93,7 +93,11 @@ impl Populated {
 fn populate(m: &Mapping) -> std::io::Result<()> {
     // Writable mappings are populated for writing, so the publisher's first write to a chunk
     // does not fault either.
-    let advice = if m.writable { libc::MADV_POPULATE_WRITE } else { libc::MADV_POPULATE_READ };
+    let advice = if m.writable {
+        libc::MADV_POPULATE_WRITE
+    } else {
+        libc::MADV_POPULATE_READ
+    };
     let r = unsafe { libc::madvise(m.start as *mut libc::c_void, m.end - m.start, advice) };
     if r == 0 {
         return Ok(());
@@ -128,8 +132,18 @@ mod tests {
         assert_eq!(
             m,
             vec![
-                Mapping { start: 0x7f0000000000, end: 0x7f0000400000, writable: true, inode: 11 },
-                Mapping { start: 0x7f0000400000, end: 0x7f0000500000, writable: false, inode: 12 },
+                Mapping {
+                    start: 0x7f0000000000,
+                    end: 0x7f0000400000,
+                    writable: true,
+                    inode: 11
+                },
+                Mapping {
+                    start: 0x7f0000400000,
+                    end: 0x7f0000500000,
+                    writable: false,
+                    inode: 12
+                },
             ],
             "another run's files, private mappings and libraries are not the run's shared memory"
         );
@@ -140,11 +154,24 @@ mod tests {
         let run = format!("memtest{}", std::process::id());
         let path = format!("/dev/shm/sgloc_{run}_segment");
         let size = 64 * 4096;
-        let file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(true).open(&path).unwrap();
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(&path)
+            .unwrap();
         file.set_len(size as u64).unwrap();
         use std::os::fd::AsRawFd as _;
         let at = unsafe {
-            libc::mmap(std::ptr::null_mut(), size, libc::PROT_READ, libc::MAP_SHARED, file.as_raw_fd(), 0)
+            libc::mmap(
+                std::ptr::null_mut(),
+                size,
+                libc::PROT_READ,
+                libc::MAP_SHARED,
+                file.as_raw_fd(),
+                0,
+            )
         };
         assert_ne!(at, libc::MAP_FAILED);
         let resident = || {
@@ -159,7 +186,10 @@ mod tests {
         assert_eq!(populated.run_mappings(&run).unwrap(), 0, "populated once");
         unsafe { libc::munmap(at, size) };
         assert_eq!(populated.run_mappings(&run).unwrap(), 0);
-        assert!(populated.done.is_empty(), "an unmapped segment is forgotten");
+        assert!(
+            populated.done.is_empty(),
+            "an unmapped segment is forgotten"
+        );
         std::fs::remove_file(&path).unwrap();
     }
 }

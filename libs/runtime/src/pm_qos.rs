@@ -27,7 +27,10 @@ fn request_on(device: &Path, latency_us: u32) -> std::io::Result<CpuLatencyReque
     let mut file = std::fs::OpenOptions::new().write(true).open(device)?;
     // The device takes a binary s32 in µs.
     file.write_all(&(latency_us.min(i32::MAX as u32) as i32).to_ne_bytes())?;
-    Ok(CpuLatencyRequest { _file: file, latency_us })
+    Ok(CpuLatencyRequest {
+        _file: file,
+        latency_us,
+    })
 }
 
 #[cfg(test)]

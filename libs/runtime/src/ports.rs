@@ -61,7 +61,10 @@ fn service_name(name: &str) -> Result<ServiceName> {
     ServiceName::new(name).map_err(|e| anyhow!("topic `{name}` is not a valid service name: {e:?}"))
 }
 
-fn open_event(node: &Node<Ipc>, name: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>> {
+fn open_event(
+    node: &Node<Ipc>,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>> {
     node.service_builder(&service_name(name)?)
         .event()
         .max_notifiers(16)
@@ -72,7 +75,11 @@ fn open_event(node: &Node<Ipc>, name: &str) -> Result<iceoryx2::service::port_fa
 
 /// A pub/sub builder for `topic` with the QoS of `M` (shared by both payload shapes);
 /// `readers`: the pipeline's readers of the topic.
-fn pubsub_builder<P, H, M>(node: &Node<Ipc>, topic: &str, readers: usize) -> Result<PubSubBuilder<P, H, Ipc>>
+fn pubsub_builder<P, H, M>(
+    node: &Node<Ipc>,
+    topic: &str,
+    readers: usize,
+) -> Result<PubSubBuilder<P, H, Ipc>>
 where
     P: ?Sized + core::fmt::Debug + IceoryxSend,
     H: core::fmt::Debug + ZeroCopySend,
@@ -92,16 +99,29 @@ where
 }
 
 fn open_error<M: Message>(topic: &str, e: impl core::fmt::Debug) -> anyhow::Error {
-    anyhow!("cannot open topic `{topic}` ({}, {}): {e:?}", M::KIND, type_name_of::<M>())
+    anyhow!(
+        "cannot open topic `{topic}` ({}, {}): {e:?}",
+        M::KIND,
+        type_name_of::<M>()
+    )
 }
 
 /// Opens (or creates) the service of `topic` carrying fixed-size messages `M`.
-fn open_message_service<M: Message>(node: &Node<Ipc>, topic: &str) -> Result<PubSubFactory<Ipc, M, SampleStamp>> {
-    pubsub_builder::<M, SampleStamp, M>(node, topic, 0)?.open_or_create().map_err(|e| open_error::<M>(topic, e))
+fn open_message_service<M: Message>(
+    node: &Node<Ipc>,
+    topic: &str,
+) -> Result<PubSubFactory<Ipc, M, SampleStamp>> {
+    pubsub_builder::<M, SampleStamp, M>(node, topic, 0)?
+        .open_or_create()
+        .map_err(|e| open_error::<M>(topic, e))
 }
 
 /// Opens (or creates) the service of `topic` carrying frames, for `readers` pipeline readers.
-fn open_frame_service(node: &Node<Ipc>, topic: &str, readers: usize) -> Result<PubSubFactory<Ipc, [u8], FrameHeader>> {
+fn open_frame_service(
+    node: &Node<Ipc>,
+    topic: &str,
+    readers: usize,
+) -> Result<PubSubFactory<Ipc, [u8], FrameHeader>> {
     pubsub_builder::<[u8], FrameHeader, FrameHeader>(node, topic, readers)?
         .open_or_create()
         .map_err(|e| open_error::<FrameHeader>(topic, e))
@@ -127,7 +147,9 @@ impl OutputEvents {
     }
 
     fn notify(&self, topic: &str) -> Result<()> {
-        self.notifier.notify().map_err(|e| anyhow!("cannot notify readers of `{topic}`: {e:?}"))?;
+        self.notifier
+            .notify()
+            .map_err(|e| anyhow!("cannot notify readers of `{topic}`: {e:?}"))?;
         Ok(())
     }
 }
@@ -150,7 +172,10 @@ pub trait OutputPort: Any {
 
 /// Hands a publisher's history to readers that connected since the last look (`readers`: the
 /// count then), and wakes them.
-fn deliver_history<P: ?Sized + core::fmt::Debug + IceoryxSend, H: core::fmt::Debug + ZeroCopySend>(
+fn deliver_history<
+    P: ?Sized + core::fmt::Debug + IceoryxSend,
+    H: core::fmt::Debug + ZeroCopySend,
+>(
     publisher: &Publisher<Ipc, P, H>,
     events: &OutputEvents,
     topic: &str,
@@ -181,16 +206,30 @@ impl<M: Message> MessageOutput<M> {
     pub fn open(node: &Node<Ipc>, topic: &str) -> Result<Self> {
         let events = OutputEvents::open(node, topic)?;
         let service = open_message_service::<M>(node, topic)?;
-        let publisher =
-            service.publisher_builder().create().map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
-        Ok(Self { topic: topic.into(), service, publisher, events, readers: std::cell::Cell::new(0) })
+        let publisher = service
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
+        Ok(Self {
+            topic: topic.into(),
+            service,
+            publisher,
+            events,
+            readers: std::cell::Cell::new(0),
+        })
     }
 
     pub fn send(&self, value: &M) -> Result<()> {
         let topic = &self.topic;
-        let mut sample = self.publisher.loan_uninit().map_err(|e| anyhow!("cannot loan on `{topic}`: {e:?}"))?;
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| anyhow!("cannot loan on `{topic}`: {e:?}"))?;
         sample.user_header_mut().published_ns = monotonic_ns();
-        sample.write_payload(*value).send().map_err(|e| anyhow!("cannot send on `{topic}`: {e:?}"))?;
+        sample
+            .write_payload(*value)
+            .send()
+            .map_err(|e| anyhow!("cannot send on `{topic}`: {e:?}"))?;
         self.events.notify(topic)
     }
 }
@@ -216,7 +255,13 @@ impl<M: Message> OutputPort for MessageOutput<M> {
     }
     fn refresh(&self) {
         if M::QOS.history_size > 0 {
-            deliver_history(&self.publisher, &self.events, &self.topic, self.subscriber_count(), &self.readers);
+            deliver_history(
+                &self.publisher,
+                &self.events,
+                &self.topic,
+                self.subscriber_count(),
+                &self.readers,
+            );
         }
     }
     fn resumable(&self) -> bool {
@@ -236,7 +281,12 @@ pub struct FrameOutput {
 
 impl FrameOutput {
     /// `readers`: the pipeline's readers of the topic, which size the frame pool.
-    pub fn open(node: &Node<Ipc>, topic: &str, max_frame_bytes: usize, readers: usize) -> Result<Self> {
+    pub fn open(
+        node: &Node<Ipc>,
+        topic: &str,
+        max_frame_bytes: usize,
+        readers: usize,
+    ) -> Result<Self> {
         let events = OutputEvents::open(node, topic)?;
         let service = open_frame_service(node, topic, readers)?;
         let publisher = service
@@ -247,7 +297,13 @@ impl FrameOutput {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))?;
-        Ok(Self { topic: topic.into(), service, publisher, events, readers: std::cell::Cell::new(0) })
+        Ok(Self {
+            topic: topic.into(),
+            service,
+            publisher,
+            events,
+            readers: std::cell::Cell::new(0),
+        })
     }
 
     /// Loans a frame sample of `len` bytes, lets `fill` write the pixels once, straight into
@@ -269,7 +325,9 @@ impl FrameOutput {
         // Safety: `fill` wrote every byte (its contract).
         let mut sample = unsafe { sample.assume_init() };
         sample.user_header_mut().published_ns = monotonic_ns();
-        sample.send().map_err(|e| anyhow!("cannot send frame on `{topic}`: {e:?}"))?;
+        sample
+            .send()
+            .map_err(|e| anyhow!("cannot send frame on `{topic}`: {e:?}"))?;
         self.events.notify(topic)
     }
 }
@@ -288,14 +346,24 @@ impl OutputPort for FrameOutput {
         &self.events.consumed
     }
     fn send_end_of_stream(&self, sequence: u64, capture_time_ns: u64) -> Result<()> {
-        self.send_frame(FrameHeader::end_of_stream(sequence, capture_time_ns), 0, |_| Ok(()))
+        self.send_frame(
+            FrameHeader::end_of_stream(sequence, capture_time_ns),
+            0,
+            |_| Ok(()),
+        )
     }
     fn as_any(&self) -> &dyn Any {
         self
     }
     fn refresh(&self) {
         if FrameHeader::QOS.history_size > 0 {
-            deliver_history(&self.publisher, &self.events, &self.topic, self.subscriber_count(), &self.readers);
+            deliver_history(
+                &self.publisher,
+                &self.events,
+                &self.topic,
+                self.subscriber_count(),
+                &self.readers,
+            );
         }
     }
     fn resumable(&self) -> bool {
@@ -305,8 +373,15 @@ impl OutputPort for FrameOutput {
 
 /// What a received sample holds.
 enum Body<'a> {
-    Message { value: &'a dyn Any, type_name: &'static str },
-    Frame { header: &'a FrameHeader, pixels: &'a [u8], in_shared_memory: bool },
+    Message {
+        value: &'a dyn Any,
+        type_name: &'static str,
+    },
+    Frame {
+        header: &'a FrameHeader,
+        pixels: &'a [u8],
+        in_shared_memory: bool,
+    },
 }
 
 /// One received sample, borrowed from shared memory for the duration of a handler call.
@@ -333,7 +408,10 @@ impl<'a> Received<'a> {
     }
 
     /// The frame header and pixels, if the sample came in on `input`.
-    pub fn get_frame(&self, input: &crate::handles::FramesIn) -> Result<Option<(&'a FrameHeader, &'a [u8])>> {
+    pub fn get_frame(
+        &self,
+        input: &crate::handles::FramesIn,
+    ) -> Result<Option<(&'a FrameHeader, &'a [u8])>> {
         if self.port != input.name {
             return Ok(None);
         }
@@ -343,9 +421,9 @@ impl<'a> Received<'a> {
     /// The message, if this port carries `M`.
     pub fn message<M: Message>(&self) -> Result<&'a M> {
         match self.body {
-            Body::Message { value, type_name } => value.downcast_ref::<M>().ok_or_else(|| {
-                anyhow!("sample is a {type_name}, not a {}", type_name_of::<M>())
-            }),
+            Body::Message { value, type_name } => value
+                .downcast_ref::<M>()
+                .ok_or_else(|| anyhow!("sample is a {type_name}, not a {}", type_name_of::<M>())),
             Body::Frame { .. } => bail!("sample is a frame, not a {}", type_name_of::<M>()),
         }
     }
@@ -353,7 +431,11 @@ impl<'a> Received<'a> {
     /// Pixel bytes of a frame that are not read in place from shared memory (0 for a message).
     pub fn frame_bytes_copied(&self) -> usize {
         match self.body {
-            Body::Frame { pixels, in_shared_memory: false, .. } => pixels.len(),
+            Body::Frame {
+                pixels,
+                in_shared_memory: false,
+                ..
+            } => pixels.len(),
             _ => 0,
         }
     }
@@ -395,7 +477,9 @@ pub enum Taken<'a> {
     /// A sample that cannot be interpreted, and why.
     Bad(String),
     /// Passed over for the newer sample waiting behind it (`Delivery::Newest`).
-    PassedOver { sequence: u64 },
+    PassedOver {
+        sequence: u64,
+    },
 }
 
 /// What one `InputPort::take` did.
@@ -465,7 +549,12 @@ pub trait InputPort {
     /// Takes the samples waiting, in order, acknowledging each, and hands them to `handle`: at
     /// most `limit` of them (for `Delivery::Newest`, the newest waiting, and the sample before
     /// an end of stream), and every sample passed over on the way.
-    fn take(&self, delivery: Delivery, limit: usize, handle: &mut dyn FnMut(Taken<'_>)) -> Result<Receipt>;
+    fn take(
+        &self,
+        delivery: Delivery,
+        limit: usize,
+        handle: &mut dyn FnMut(Taken<'_>),
+    ) -> Result<Receipt>;
 
     /// Calls `handle` for every sample waiting, in order, and acknowledges each. A sample that
     /// cannot be interpreted is passed as an error string.
@@ -497,7 +586,12 @@ impl InputEvents {
             .notifier_builder()
             .create()
             .map_err(|e| anyhow!("cannot create notifier on `{topic}{CONSUMED_SUFFIX}`: {e:?}"))?;
-        Ok(Self { port: port.into(), topic: topic.into(), listener, consumed })
+        Ok(Self {
+            port: port.into(),
+            topic: topic.into(),
+            listener,
+            consumed,
+        })
     }
 
     fn acknowledge(&self) {
@@ -536,20 +630,35 @@ impl<M: Message> InputPort for MessageInput<M> {
     fn listener(&self) -> &Listener<Ipc> {
         &self.events.listener
     }
-    fn take(&self, delivery: Delivery, limit: usize, handle: &mut dyn FnMut(Taken<'_>)) -> Result<Receipt> {
+    fn take(
+        &self,
+        delivery: Delivery,
+        limit: usize,
+        handle: &mut dyn FnMut(Taken<'_>),
+    ) -> Result<Receipt> {
         let topic = &self.events.topic;
         take_in_order(
             delivery,
             limit,
-            || self.subscriber.receive().map_err(|e| anyhow!("receive on `{topic}` failed: {e:?}")),
+            || {
+                self.subscriber
+                    .receive()
+                    .map_err(|e| anyhow!("receive on `{topic}` failed: {e:?}"))
+            },
             |sample| sample.payload().is_end_of_stream(),
             || self.subscriber.has_samples().unwrap_or(false),
             |sample, passed_over| {
                 let value: &M = sample.payload();
                 if passed_over {
-                    handle(Taken::PassedOver { sequence: value.sequence() });
+                    handle(Taken::PassedOver {
+                        sequence: value.sequence(),
+                    });
                 } else if let Err(why) = value.check() {
-                    handle(Taken::Bad(format!("{} of frame {}: {why}", M::KIND, value.sequence())));
+                    handle(Taken::Bad(format!(
+                        "{} of frame {}: {why}",
+                        M::KIND,
+                        value.sequence()
+                    )));
                 } else {
                     handle(Taken::Sample(Received {
                         port: "",
@@ -557,7 +666,10 @@ impl<M: Message> InputPort for MessageInput<M> {
                         capture_time_ns: value.capture_time_ns(),
                         published_ns: sample.user_header().published_ns,
                         end_of_stream: value.is_end_of_stream(),
-                        body: Body::Message { value, type_name: type_name_of::<M>() },
+                        body: Body::Message {
+                            value,
+                            type_name: type_name_of::<M>(),
+                        },
                     }));
                 }
                 self.events.acknowledge();
@@ -581,7 +693,11 @@ impl FrameInput {
             .subscriber_builder()
             .create()
             .map_err(|e| anyhow!("cannot subscribe to `{topic}`: {e:?}"))?;
-        Ok(Self { events, subscriber, shared: Default::default() })
+        Ok(Self {
+            events,
+            subscriber,
+            shared: Default::default(),
+        })
     }
 }
 
@@ -595,8 +711,12 @@ pub struct SharedMappings {
 
 impl SharedMappings {
     pub fn contains(&mut self, bytes: &[u8]) -> bool {
-        let (start, end) = (bytes.as_ptr() as usize, bytes.as_ptr() as usize + bytes.len());
-        let inside = |ranges: &[(usize, usize)]| ranges.iter().any(|&(a, b)| a <= start && end <= b);
+        let (start, end) = (
+            bytes.as_ptr() as usize,
+            bytes.as_ptr() as usize + bytes.len(),
+        );
+        let inside =
+            |ranges: &[(usize, usize)]| ranges.iter().any(|&(a, b)| a <= start && end <= b);
         if inside(&self.ranges) {
             return true;
         }
@@ -611,7 +731,10 @@ fn shared_memory_ranges() -> Vec<(usize, usize)> {
         .filter(|line| line.contains("/dev/shm/"))
         .filter_map(|line| {
             let (a, b) = line.split_whitespace().next()?.split_once('-')?;
-            Some((usize::from_str_radix(a, 16).ok()?, usize::from_str_radix(b, 16).ok()?))
+            Some((
+                usize::from_str_radix(a, 16).ok()?,
+                usize::from_str_radix(b, 16).ok()?,
+            ))
         })
         .collect()
 }
@@ -629,19 +752,30 @@ impl InputPort for FrameInput {
     fn listener(&self) -> &Listener<Ipc> {
         &self.events.listener
     }
-    fn take(&self, delivery: Delivery, limit: usize, handle: &mut dyn FnMut(Taken<'_>)) -> Result<Receipt> {
+    fn take(
+        &self,
+        delivery: Delivery,
+        limit: usize,
+        handle: &mut dyn FnMut(Taken<'_>),
+    ) -> Result<Receipt> {
         let topic = &self.events.topic;
         take_in_order(
             delivery,
             limit,
-            || self.subscriber.receive().map_err(|e| anyhow!("receive on `{topic}` failed: {e:?}")),
+            || {
+                self.subscriber
+                    .receive()
+                    .map_err(|e| anyhow!("receive on `{topic}` failed: {e:?}"))
+            },
             |sample| sample.user_header().is_end_of_stream(),
             || self.subscriber.has_samples().unwrap_or(false),
             |sample, passed_over| {
                 let header = sample.user_header();
                 let pixels: &[u8] = sample.payload();
                 if passed_over {
-                    handle(Taken::PassedOver { sequence: header.sequence });
+                    handle(Taken::PassedOver {
+                        sequence: header.sequence,
+                    });
                 } else if !header.is_end_of_stream() && pixels.len() < header.payload_len_bytes() {
                     handle(Taken::Bad(format!(
                         "frame {}: payload of {} bytes is shorter than its header's {}x{} with stride {}",
@@ -652,14 +786,19 @@ impl InputPort for FrameInput {
                         header.stride_bytes
                     )));
                 } else {
-                    let in_shared_memory = pixels.is_empty() || self.shared.borrow_mut().contains(pixels);
+                    let in_shared_memory =
+                        pixels.is_empty() || self.shared.borrow_mut().contains(pixels);
                     handle(Taken::Sample(Received {
                         port: "",
                         sequence: header.sequence,
                         capture_time_ns: header.capture_time_ns,
                         published_ns: header.published_ns,
                         end_of_stream: header.is_end_of_stream(),
-                        body: Body::Frame { header, pixels, in_shared_memory },
+                        body: Body::Frame {
+                            header,
+                            pixels,
+                            in_shared_memory,
+                        },
                     }));
                 }
                 self.events.acknowledge();
@@ -718,16 +857,25 @@ mod tests {
         const DETECTIONS: Input<MarkerDetections> = Input::new("detections");
         const JOINTS: Input<JointState> = Input::new("joint_state");
         // A reading that says it is a JointState and comes in on `joint_state`.
-        let joints = JointState { sequence: 7, ..Default::default() };
+        let joints = JointState {
+            sequence: 7,
+            ..Default::default()
+        };
         let sample = Received {
             port: "joint_state",
             sequence: 7,
             capture_time_ns: 0,
             published_ns: 0,
             end_of_stream: false,
-            body: Body::Message { value: &joints, type_name: type_name_of::<JointState>() },
+            body: Body::Message {
+                value: &joints,
+                type_name: type_name_of::<JointState>(),
+            },
         };
-        assert!(sample.get(&DETECTIONS).unwrap().is_none(), "not the detections port");
+        assert!(
+            sample.get(&DETECTIONS).unwrap().is_none(),
+            "not the detections port"
+        );
         assert_eq!(sample.get(&JOINTS).unwrap().map(|j| j.sequence), Some(7));
         // A handle of the port's name but another type is an error, never a reinterpretation.
         const WRONG: Input<MarkerDetections> = Input::new("joint_state");
@@ -735,7 +883,11 @@ mod tests {
     }
 
     /// What one `take` handed over: (sequence, passed over).
-    fn take_all(input: &dyn InputPort, delivery: Delivery, limit: usize) -> (Vec<(u64, bool)>, Receipt) {
+    fn take_all(
+        input: &dyn InputPort,
+        delivery: Delivery,
+        limit: usize,
+    ) -> (Vec<(u64, bool)>, Receipt) {
         let mut seen = Vec::new();
         let receipt = input
             .take(delivery, limit, &mut |taken| match taken {
@@ -754,16 +906,31 @@ mod tests {
         let config = run_config(&run_id).unwrap();
         let node = create_node("ports-test", &config).unwrap();
         let output = MessageOutput::<MarkerDetections>::open(&node, "t/detections").unwrap();
-        let input = MessageInput::<MarkerDetections>::open(&node, "detections", "t/detections").unwrap();
+        let input =
+            MessageInput::<MarkerDetections>::open(&node, "detections", "t/detections").unwrap();
         let send = |sequences: std::ops::Range<u64>| {
             for sequence in sequences {
-                output.send(&MarkerDetections { sequence, ..Default::default() }).unwrap();
+                output
+                    .send(&MarkerDetections {
+                        sequence,
+                        ..Default::default()
+                    })
+                    .unwrap();
             }
         };
         send(0..5);
         let (seen, receipt) = take_all(&input, Delivery::Newest, 16);
-        assert_eq!(seen, [(0, true), (1, true), (2, true), (3, true), (4, false)]);
-        assert_eq!(receipt, Receipt { received: 5, more: false });
+        assert_eq!(
+            seen,
+            [(0, true), (1, true), (2, true), (3, true), (4, false)]
+        );
+        assert_eq!(
+            receipt,
+            Receipt {
+                received: 5,
+                more: false
+            }
+        );
         // End of stream is never passed over, even with a sample behind it.
         output.send(&MarkerDetections::end_of_stream(4, 0)).unwrap();
         send(5..6);
@@ -774,18 +941,42 @@ mod tests {
         send(6..11);
         let (seen, receipt) = take_all(&input, Delivery::Every, 3);
         assert_eq!(seen, [(6, false), (7, false), (8, false)]);
-        assert_eq!(receipt, Receipt { received: 3, more: true });
+        assert_eq!(
+            receipt,
+            Receipt {
+                received: 3,
+                more: true
+            }
+        );
         let (seen, receipt) = take_all(&input, Delivery::Every, 3);
         assert_eq!(seen, [(9, false), (10, false)]);
-        assert_eq!(receipt, Receipt { received: 2, more: false });
-        assert_eq!(take_all(&input, Delivery::Newest, 3).1, Receipt::default(), "nothing twice");
+        assert_eq!(
+            receipt,
+            Receipt {
+                received: 2,
+                more: false
+            }
+        );
+        assert_eq!(
+            take_all(&input, Delivery::Newest, 3).1,
+            Receipt::default(),
+            "nothing twice"
+        );
         // Nor is the sample an end of stream follows passed over: a stream's last frame is
         // handled, then its end (before, the last frame of a stage behind was lost).
         send(11..14);
-        output.send(&MarkerDetections::end_of_stream(13, 0)).unwrap();
+        output
+            .send(&MarkerDetections::end_of_stream(13, 0))
+            .unwrap();
         let (seen, receipt) = take_all(&input, Delivery::Newest, 16);
         assert_eq!(seen, [(11, true), (12, true), (13, false), (13, false)]);
-        assert_eq!(receipt, Receipt { received: 4, more: false });
+        assert_eq!(
+            receipt,
+            Receipt {
+                received: 4,
+                more: false
+            }
+        );
         drop((input, output, node));
         let _ = crate::shm::remove_run_files(&run_id);
     }

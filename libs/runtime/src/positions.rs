@@ -9,12 +9,13 @@
 //! killed mid-session loses no line it wrote, and a restarted one appends after them.
 
 use serde::{Deserialize, Serialize};
-use sgloc_msgs::{
-    PoseSource, RobotPose, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_FROM_KINEMATICS,
-    CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SHEET_PLACED, CLAW_SNAPPED,
-};
 use sgloc_geometry::numbering::TubeNames;
 use sgloc_geometry::{TubeId, TubeSheet};
+use sgloc_msgs::{
+    PoseSource, RobotPose, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED,
+    CLAW_FROM_KINEMATICS, CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE,
+    CLAW_SHEET_PLACED, CLAW_SNAPPED,
+};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -94,16 +95,25 @@ fn unverified() -> String {
 /// The snapping's and the four-claw check's flags of `flags` by name (`summary.json` and
 /// `positions.jsonl` both name them so).
 pub fn review_flag_names(flags: u32) -> Vec<String> {
-    [(CLAW_CORRECTED, "corrected"), (CLAW_NEEDS_REVIEW, "needs_review"), (CLAW_AMBIGUOUS, "ambiguous"), (CLAW_OFF_TUBE, "off_tube"), (CLAW_OFF_CENTRE, "off_centre")]
-        .into_iter()
-        .filter(|(bit, _)| flags & bit != 0)
-        .map(|(_, name)| name.to_owned())
-        .collect()
+    [
+        (CLAW_CORRECTED, "corrected"),
+        (CLAW_NEEDS_REVIEW, "needs_review"),
+        (CLAW_AMBIGUOUS, "ambiguous"),
+        (CLAW_OFF_TUBE, "off_tube"),
+        (CLAW_OFF_CENTRE, "off_centre"),
+    ]
+    .into_iter()
+    .filter(|(bit, _)| flags & bit != 0)
+    .map(|(_, name)| name.to_owned())
+    .collect()
 }
 
 fn flag_names(snapped_flags: u32, pose_flags: u32, kinematics: bool) -> Vec<String> {
     let mut names = review_flag_names(snapped_flags | pose_flags);
-    for (bit, name) in [(CLAW_FROM_VISION, "from_vision"), (CLAW_FROM_KINEMATICS, "from_kinematics")] {
+    for (bit, name) in [
+        (CLAW_FROM_VISION, "from_vision"),
+        (CLAW_FROM_KINEMATICS, "from_kinematics"),
+    ] {
         if pose_flags & bit != 0 {
             names.push(name.to_owned());
         }
@@ -143,13 +153,19 @@ impl Position {
                     claw: c.claw,
                     tube: known.then_some([c.tube_row, c.tube_col]),
                     flags: flag_names(snapped_flags, c.claw_flags, kinematics),
-                    sheet_tube: s.filter(|s| s.claw_flags & CLAW_SHEET_PLACED != 0).map(|s| [s.sheet_tube_row, s.sheet_tube_col]),
+                    sheet_tube: s
+                        .filter(|s| s.claw_flags & CLAW_SHEET_PLACED != 0)
+                        .map(|s| [s.sheet_tube_row, s.sheet_tube_col]),
                     label: None,
                     sheet_label: None,
                 }
             })
             .collect::<Vec<_>>();
-        let disagreeing: Vec<u32> = claws.iter().filter(|c| c.sheet_tube.is_some_and(|t| c.tube.is_some_and(|k| k != t))).map(|c| c.claw).collect();
+        let disagreeing: Vec<u32> = claws
+            .iter()
+            .filter(|c| c.sheet_tube.is_some_and(|t| c.tube.is_some_and(|k| k != t)))
+            .map(|c| c.claw)
+            .collect();
         let placed: Vec<&ClawPosition> = claws.iter().filter(|c| c.tube.is_some()).collect();
         let verified = if !disagreeing.is_empty() {
             "disagree"
@@ -163,9 +179,17 @@ impl Position {
             sequence: pose.sequence,
             time_ns: pose.capture_time_ns,
             claws,
-            body: has_pose.then_some(Body { x_mm: pose.body_x_mm, y_mm: pose.body_y_mm, heading_rad: pose.body_heading_rad }),
-            guide_tubes: (has_pose && pose.guides_valid != 0)
-                .then(|| [[pose.guides[0].tube_row, pose.guides[0].tube_col], [pose.guides[1].tube_row, pose.guides[1].tube_col]]),
+            body: has_pose.then_some(Body {
+                x_mm: pose.body_x_mm,
+                y_mm: pose.body_y_mm,
+                heading_rad: pose.body_heading_rad,
+            }),
+            guide_tubes: (has_pose && pose.guides_valid != 0).then(|| {
+                [
+                    [pose.guides[0].tube_row, pose.guides[0].tube_col],
+                    [pose.guides[1].tube_row, pose.guides[1].tube_col],
+                ]
+            }),
             pose_source: source.name().to_owned(),
             check: check_name(snapped.verdict).to_owned(),
             arm_inside_field: pose.arm_inside_field != 0,
@@ -178,13 +202,28 @@ impl Position {
 
     /// The record with its tubes written as the plant writes them, and what the guides face.
     pub fn named(mut self, names: &TubeNames, sheet: &TubeSheet) -> Self {
-        let label = |t: Tube| names.label(TubeId { row: t[0], col: t[1] });
+        let label = |t: Tube| {
+            names.label(TubeId {
+                row: t[0],
+                col: t[1],
+            })
+        };
         for c in &mut self.claws {
             c.label = c.tube.map(label);
             c.sheet_label = c.sheet_tube.map(label);
         }
         self.guide_labels = self.guide_tubes.map(|g| g.map(label));
-        self.guide_status = self.guide_tubes.map(|g| g.map(|t| sheet.status(TubeId { row: t[0], col: t[1] }).map_or("off_sheet", |s| s.name()).to_owned()));
+        self.guide_status = self.guide_tubes.map(|g| {
+            g.map(|t| {
+                sheet
+                    .status(TubeId {
+                        row: t[0],
+                        col: t[1],
+                    })
+                    .map_or("off_sheet", |s| s.name())
+                    .to_owned()
+            })
+        });
         self
     }
 
@@ -195,7 +234,14 @@ impl Position {
     pub fn without_a_check(cycle: u32, pose: &RobotPose) -> Self {
         let claws = pose.claws[..(pose.claw_count as usize).min(pose.claws.len())]
             .iter()
-            .map(|c| ClawPosition { claw: c.claw, tube: None, flags: vec!["no_check".to_owned()], sheet_tube: None, label: None, sheet_label: None })
+            .map(|c| ClawPosition {
+                claw: c.claw,
+                tube: None,
+                flags: vec!["no_check".to_owned()],
+                sheet_tube: None,
+                label: None,
+                sheet_label: None,
+            })
             .collect();
         Self {
             cycle,
@@ -243,8 +289,15 @@ pub struct JsonLines {
 impl JsonLines {
     pub fn open(run_dir: &Path, name: &str) -> std::io::Result<Self> {
         let path = run_dir.join(name);
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
-        Ok(Self { path, file, line: Vec::new() })
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)?;
+        Ok(Self {
+            path,
+            file,
+            line: Vec::new(),
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -262,11 +315,15 @@ impl JsonLines {
 /// Reads a JSON-lines file; an unreadable line names the file and its line number.
 pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &Path) -> anyhow::Result<Vec<T>> {
     use anyhow::Context as _;
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}:{}: not a record", path.display(), i + 1)))
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("{}:{}: not a record", path.display(), i + 1))
+        })
         .collect()
 }
 
@@ -277,15 +334,34 @@ mod tests {
 
     #[test]
     fn a_cycle_no_frame_showed_has_a_line_that_says_so() {
-        let mut pose = RobotPose { sequence: 41, capture_time_ns: 7, claw_count: 4, ..Default::default() };
+        let mut pose = RobotPose {
+            sequence: 41,
+            capture_time_ns: 7,
+            claw_count: 4,
+            ..Default::default()
+        };
         for (k, c) in pose.claws.iter_mut().enumerate() {
             c.claw = k as u32 + 1;
         }
         let line = Position::without_a_check(6, &pose);
         assert_eq!((line.cycle, line.sequence, line.time_ns), (6, 41, 7));
-        assert_eq!(line.claws.iter().map(|c| c.claw).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
-        assert!(line.claws.iter().all(|c| c.tube.is_none() && c.flags == ["no_check"]));
-        assert_eq!((line.check.as_str(), line.pose_source.as_str(), line.body, line.guide_tubes), ("not_checked", "none", None, None));
+        assert_eq!(
+            line.claws.iter().map(|c| c.claw).collect::<Vec<_>>(),
+            vec![1, 2, 3, 4]
+        );
+        assert!(line
+            .claws
+            .iter()
+            .all(|c| c.tube.is_none() && c.flags == ["no_check"]));
+        assert_eq!(
+            (
+                line.check.as_str(),
+                line.pose_source.as_str(),
+                line.body,
+                line.guide_tubes
+            ),
+            ("not_checked", "none", None, None)
+        );
         let text = serde_json::to_string(&line).unwrap();
         assert_eq!(serde_json::from_str::<Position>(&text).unwrap(), line);
     }
@@ -293,14 +369,22 @@ mod tests {
     #[test]
     fn a_cycle_released_again_before_a_frame_has_no_frame() {
         use sgloc_msgs::{GaitEvent, GaitEventKind};
-        let e = |kind: GaitEventKind, cycle: u32| GaitEvent { kind: kind as u32, cycle, ..Default::default() };
+        let e = |kind: GaitEventKind, cycle: u32| GaitEvent {
+            kind: kind as u32,
+            cycle,
+            ..Default::default()
+        };
         let events = [
             e(GaitEventKind::CycleComplete, 4),
             e(GaitEventKind::CycleStarted, 5),
             e(GaitEventKind::LegReleased, 5),
             e(GaitEventKind::CycleComplete, 5),
         ];
-        assert_eq!(crate::controller::cycles_without_a_frame(&events), vec![4], "cycle 5's claws still stand: this frame checks it");
+        assert_eq!(
+            crate::controller::cycles_without_a_frame(&events),
+            vec![4],
+            "cycle 5's claws still stand: this frame checks it"
+        );
         assert!(crate::controller::cycles_without_a_frame(&events[..1]).is_empty());
     }
 
@@ -319,31 +403,71 @@ mod tests {
             ..Default::default()
         };
         for claw in 1..=4u32 {
-            let from = if claw == 4 { CLAW_FROM_KINEMATICS } else { CLAW_FROM_VISION };
-            p.claws[claw as usize - 1] = PoseClaw { claw, claw_flags: CLAW_ANCHORED | CLAW_SNAPPED | from, tube_row: 10, tube_col: claw as i32, ..Default::default() };
+            let from = if claw == 4 {
+                CLAW_FROM_KINEMATICS
+            } else {
+                CLAW_FROM_VISION
+            };
+            p.claws[claw as usize - 1] = PoseClaw {
+                claw,
+                claw_flags: CLAW_ANCHORED | CLAW_SNAPPED | from,
+                tube_row: 10,
+                tube_col: claw as i32,
+                ..Default::default()
+            };
         }
         p.claws[1].claw_flags |= CLAW_NEEDS_REVIEW;
-        p.guides = [GuideTube { tube_row: 11, tube_col: 2, ..Default::default() }, GuideTube { tube_row: 11, tube_col: 4, ..Default::default() }];
+        p.guides = [
+            GuideTube {
+                tube_row: 11,
+                tube_col: 2,
+                ..Default::default()
+            },
+            GuideTube {
+                tube_row: 11,
+                tube_col: 4,
+                ..Default::default()
+            },
+        ];
         p
     }
 
     #[test]
     fn a_cycle_record_holds_each_claws_tube_and_flags_and_the_guides() {
-        let mut snapped = SnappedClaws { cycle: 3, sequence: 120, verdict: Verdict::Corrected as u32, claw_count: 3, ..Default::default() };
+        let mut snapped = SnappedClaws {
+            cycle: 3,
+            sequence: 120,
+            verdict: Verdict::Corrected as u32,
+            claw_count: 3,
+            ..Default::default()
+        };
         for claw in 1..=3u32 {
-            snapped.claws[claw as usize - 1] = SnappedClaw { claw, claw_flags: CLAW_SNAPPED, ..Default::default() };
+            snapped.claws[claw as usize - 1] = SnappedClaw {
+                claw,
+                claw_flags: CLAW_SNAPPED,
+                ..Default::default()
+            };
         }
         snapped.claws[1].claw_flags |= CLAW_CORRECTED | CLAW_NEEDS_REVIEW;
         let record = Position::of(&pose(), &snapped);
         assert_eq!(record.cycle, 3);
         assert_eq!(record.claws.len(), 4);
         assert_eq!(record.claws[1].tube, Some([10, 2]));
-        assert_eq!(record.claws[1].flags, ["corrected", "needs_review", "from_vision"]);
+        assert_eq!(
+            record.claws[1].flags,
+            ["corrected", "needs_review", "from_vision"]
+        );
         assert_eq!(record.claws[3].flags, ["from_kinematics"]);
         assert_eq!(record.guide_tubes, Some([[11, 2], [11, 4]]));
-        assert_eq!((record.pose_source.as_str(), record.check.as_str()), ("vision+kinematics", "corrected"));
+        assert_eq!(
+            (record.pose_source.as_str(), record.check.as_str()),
+            ("vision+kinematics", "corrected")
+        );
         let line = serde_json::to_string(&record).unwrap();
-        assert!(line.contains(r#""tube":[10,2]"#) && line.contains(r#""body":{"x_mm":12.5"#), "{line}");
+        assert!(
+            line.contains(r#""tube":[10,2]"#) && line.contains(r#""body":{"x_mm":12.5"#),
+            "{line}"
+        );
         assert_eq!(serde_json::from_str::<Position>(&line).unwrap(), record);
     }
 
@@ -356,7 +480,10 @@ mod tests {
         }
         let record = Position::of(&p, &SnappedClaws::default());
         assert_eq!((record.body, record.guide_tubes), (None, None));
-        assert!(record.claws.iter().all(|c| c.tube.is_none() && c.flags == ["not_anchored"]));
+        assert!(record
+            .claws
+            .iter()
+            .all(|c| c.tube.is_none() && c.flags == ["not_anchored"]));
         assert_eq!(record.pose_source, "none");
     }
 
@@ -366,9 +493,15 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let _ = std::fs::remove_file(dir.join(POSITIONS_FILE));
         let record = Position::of(&pose(), &SnappedClaws::default());
-        JsonLines::open(&dir, POSITIONS_FILE).unwrap().append(&record).unwrap();
+        JsonLines::open(&dir, POSITIONS_FILE)
+            .unwrap()
+            .append(&record)
+            .unwrap();
         // A restarted stage appends after what was there.
-        JsonLines::open(&dir, POSITIONS_FILE).unwrap().append(&record).unwrap();
+        JsonLines::open(&dir, POSITIONS_FILE)
+            .unwrap()
+            .append(&record)
+            .unwrap();
         let back: Vec<Position> = read_lines(&dir.join(POSITIONS_FILE)).unwrap();
         assert_eq!(back, [record.clone(), record]);
         std::fs::write(dir.join(POSITIONS_FILE), "{\"cycle\": 1}\n").unwrap();

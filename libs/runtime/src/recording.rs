@@ -20,13 +20,26 @@ use std::path::{Path, PathBuf};
 
 /// A stage's sink for one segment: written as it goes, without the footer (see the module).
 pub fn open_segment(path: &Path) -> Result<rerun::sink::FileSink, rerun::sink::FileSinkError> {
-    rerun::sink::FileSink::with_options(path, rerun::sink::FileSinkOptions { write_footer: false })
+    rerun::sink::FileSink::with_options(
+        path,
+        rerun::sink::FileSinkOptions {
+            write_footer: false,
+        },
+    )
 }
 
 /// The file of segment `segment` of attempt `attempt` of stage `stage`.
 pub fn segment_path(run_dir: &Path, stage: &str, attempt: u32, segment: u32) -> PathBuf {
-    let attempt_part = if attempt == 0 { String::new() } else { format!(".restart{attempt}") };
-    let segment_part = if segment == 0 { String::new() } else { format!(".seg{segment}") };
+    let attempt_part = if attempt == 0 {
+        String::new()
+    } else {
+        format!(".restart{attempt}")
+    };
+    let segment_part = if segment == 0 {
+        String::new()
+    } else {
+        format!(".seg{segment}")
+    };
     run_dir.join(format!("{stage}{attempt_part}{segment_part}.rrd"))
 }
 
@@ -59,7 +72,10 @@ pub fn run_recordings(run_dir: &Path) -> Result<Vec<PathBuf>> {
         .filter(|p| p.extension().is_some_and(|e| e == "rrd") && p.is_file())
         .collect();
     files.sort_by_key(|p| {
-        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let stage = name.split('.').next().unwrap_or_default().to_owned();
         let order = parse_segment_name(&name, &stage).unwrap_or((u32::MAX, u32::MAX));
         (stage, order, name)
@@ -84,7 +100,10 @@ pub enum Finalized {
 /// message) is rewritten, through a temporary file and a rename, with every whole message and
 /// a footer, so `rerun rrd verify` and every reader accept it. A whole file is left as it is.
 pub fn finalize(path: &Path) -> Result<Finalized> {
-    let open = || std::fs::File::open(path).with_context(|| format!("cannot open recording {}", path.display()));
+    let open = || {
+        std::fs::File::open(path)
+            .with_context(|| format!("cannot open recording {}", path.display()))
+    };
     let size = open()?.metadata().map(|m| m.len()).unwrap_or(0);
     // First pass: is it whole? (Reads the file once; holds one message at a time.)
     let mut decoder = DecoderApp::decode_lazy(BufReader::new(open()?));
@@ -108,15 +127,21 @@ pub fn finalize(path: &Path) -> Result<Finalized> {
     if chunks == 0 {
         // A stage killed as it opened the segment: nothing was recorded in it (at most the
         // recording's name), and an .rrd without data cannot have a footer.
-        std::fs::remove_file(path).with_context(|| format!("cannot remove the empty segment {}", path.display()))?;
+        std::fs::remove_file(path)
+            .with_context(|| format!("cannot remove the empty segment {}", path.display()))?;
         return Ok(Finalized::Empty);
     }
     // Second pass: every whole message into a new file, streamed, then the footer.
     let tmp = path.with_extension("rrd.finalizing");
-    let out = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    let out =
+        std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
     let written = (|| -> Result<u64> {
-        let mut encoder = Encoder::new_eager(CrateVersion::LOCAL, EncodingOptions::PROTOBUF_COMPRESSED, BufWriter::new(out))
-            .map_err(|e| anyhow!("{e}"))?;
+        let mut encoder = Encoder::new_eager(
+            CrateVersion::LOCAL,
+            EncodingOptions::PROTOBUF_COMPRESSED,
+            BufWriter::new(out),
+        )
+        .map_err(|e| anyhow!("{e}"))?;
         let mut messages = 0;
         for message in DecoderApp::decode_lazy(BufReader::new(open()?)) {
             let Ok(message) = message else { break };
@@ -124,7 +149,11 @@ pub fn finalize(path: &Path) -> Result<Finalized> {
             messages += 1;
         }
         encoder.finish().map_err(|e| anyhow!("{e}"))?;
-        let file = encoder.into_inner().map_err(|e| anyhow!("{e}"))?.into_inner().map_err(|e| anyhow!("{e}"))?;
+        let file = encoder
+            .into_inner()
+            .map_err(|e| anyhow!("{e}"))?
+            .into_inner()
+            .map_err(|e| anyhow!("{e}"))?;
         file.sync_all()?;
         Ok(messages)
     })();
@@ -135,8 +164,12 @@ pub fn finalize(path: &Path) -> Result<Finalized> {
             return Err(e.context(format!("cannot rewrite recording {}", path.display())));
         }
     };
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {} with its finalized copy", path.display()))?;
-    Ok(Finalized::Repaired { messages, dropped_bytes: size - whole_bytes })
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("cannot replace {} with its finalized copy", path.display()))?;
+    Ok(Finalized::Repaired {
+        messages,
+        dropped_bytes: size - whole_bytes,
+    })
 }
 
 /// Written in a run directory once every segment of the run has its footer.
@@ -156,35 +189,52 @@ pub fn finalize_ended_run(run_dir: &Path) -> Result<usize> {
             changed += 1;
         }
     }
-    std::fs::write(whole_marker(run_dir), b"").with_context(|| format!("cannot write {}", whole_marker(run_dir).display()))?;
+    std::fs::write(whole_marker(run_dir), b"")
+        .with_context(|| format!("cannot write {}", whole_marker(run_dir).display()))?;
     Ok(changed)
 }
 
 /// Where a running stage attempt says which segment it writes (written once the previous one
 /// is closed, so every segment below it is whole on disk).
 pub fn writing_marker(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
-    run_dir.join("live").join(format!("{stage}.{attempt}.segment"))
+    run_dir
+        .join("live")
+        .join(format!("{stage}.{attempt}.segment"))
 }
 
 /// The segments of a run to finalize now: every recording of an attempt not in `live`, and of
 /// a live one those below the segment it writes, skipping those in `done`.
-pub fn closed_segments(run_dir: &Path, live: &[(String, u32)], done: &std::collections::HashSet<PathBuf>) -> Vec<PathBuf> {
-    let Ok(files) = run_recordings(run_dir) else { return Vec::new() };
+pub fn closed_segments(
+    run_dir: &Path,
+    live: &[(String, u32)],
+    done: &std::collections::HashSet<PathBuf>,
+) -> Vec<PathBuf> {
+    let Ok(files) = run_recordings(run_dir) else {
+        return Vec::new();
+    };
     // Each live attempt's marker, read once.
     let writing: Vec<(&str, u32, u32)> = live
         .iter()
         .map(|(stage, attempt)| {
             let marker = std::fs::read_to_string(writing_marker(run_dir, stage, *attempt));
-            (stage.as_str(), *attempt, marker.ok().and_then(|t| t.trim().parse().ok()).unwrap_or(0))
+            (
+                stage.as_str(),
+                *attempt,
+                marker.ok().and_then(|t| t.trim().parse().ok()).unwrap_or(0),
+            )
         })
         .collect();
     files
         .into_iter()
         .filter(|f| !done.contains(f))
         .filter(|f| {
-            let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             !writing.iter().any(|&(stage, attempt, current)| {
-                parse_segment_name(&name, stage).is_some_and(|(a, segment)| a == attempt && segment >= current)
+                parse_segment_name(&name, stage)
+                    .is_some_and(|(a, segment)| a == attempt && segment >= current)
             })
         })
         .collect()
@@ -197,22 +247,43 @@ mod tests {
     #[test]
     fn segment_names_round_trip() {
         let dir = Path::new("/r");
-        for (attempt, segment, name) in
-            [(0, 0, "detect.rrd"), (0, 3, "detect.seg3.rrd"), (2, 0, "detect.restart2.rrd"), (2, 1, "detect.restart2.seg1.rrd")]
-        {
-            assert_eq!(segment_path(dir, "detect", attempt, segment), dir.join(name));
-            assert_eq!(parse_segment_name(name, "detect"), Some((attempt, segment)), "{name}");
+        for (attempt, segment, name) in [
+            (0, 0, "detect.rrd"),
+            (0, 3, "detect.seg3.rrd"),
+            (2, 0, "detect.restart2.rrd"),
+            (2, 1, "detect.restart2.seg1.rrd"),
+        ] {
+            assert_eq!(
+                segment_path(dir, "detect", attempt, segment),
+                dir.join(name)
+            );
+            assert_eq!(
+                parse_segment_name(name, "detect"),
+                Some((attempt, segment)),
+                "{name}"
+            );
         }
-        for other in ["detector.rrd", "detect.seg0.rrd", "detect.restart0.rrd", "detect.x.rrd", "detect.rrd.finalizing", "capture.rrd"] {
+        for other in [
+            "detector.rrd",
+            "detect.seg0.rrd",
+            "detect.restart0.rrd",
+            "detect.x.rrd",
+            "detect.rrd.finalizing",
+            "capture.rrd",
+        ] {
             assert_eq!(parse_segment_name(other, "detect"), None, "{other}");
         }
     }
 
     fn write_recording(path: &Path, points: usize) {
-        let rec = rerun::RecordingStreamBuilder::new("sgloc-test").recording_id("finalize-test").save(path).unwrap();
+        let rec = rerun::RecordingStreamBuilder::new("sgloc-test")
+            .recording_id("finalize-test")
+            .save(path)
+            .unwrap();
         for i in 0..points {
             rec.set_time_sequence("frame", i as i64);
-            rec.log("points", &rerun::Points2D::new([(i as f32, 1.0)])).unwrap();
+            rec.log("points", &rerun::Points2D::new([(i as f32, 1.0)]))
+                .unwrap();
         }
         rec.flush_blocking().unwrap();
     }
@@ -234,29 +305,46 @@ mod tests {
         write_recording(&whole, 50);
         let bytes = std::fs::read(&whole).unwrap();
         assert_eq!(finalize(&whole).unwrap(), Finalized::Complete);
-        assert_eq!(std::fs::read(&whole).unwrap(), bytes, "a whole file is not rewritten");
+        assert_eq!(
+            std::fs::read(&whole).unwrap(),
+            bytes,
+            "a whole file is not rewritten"
+        );
 
         // As a kill leaves it: cut inside the last messages, no footer.
         let torn = dir.join("torn.rrd");
         std::fs::write(&torn, &bytes[..bytes.len() * 3 / 4]).unwrap();
-        let messages_before = DecoderApp::decode_lazy(BufReader::new(std::fs::File::open(&torn).unwrap()))
-            .take_while(Result::is_ok)
-            .count();
+        let messages_before =
+            DecoderApp::decode_lazy(BufReader::new(std::fs::File::open(&torn).unwrap()))
+                .take_while(Result::is_ok)
+                .count();
         assert!(messages_before > 1, "the cut file still holds messages");
         match finalize(&torn).unwrap() {
-            Finalized::Repaired { messages, dropped_bytes } => {
+            Finalized::Repaired {
+                messages,
+                dropped_bytes,
+            } => {
                 assert_eq!(messages as usize, messages_before);
                 assert!(dropped_bytes > 0, "the cut tore a message");
             }
             other => panic!("a torn file must be repaired, got {other:?}"),
         }
-        assert_eq!(read_messages(&torn), messages_before, "every whole message is kept");
-        assert_eq!(finalize(&torn).unwrap(), Finalized::Complete, "the repair has a footer");
+        assert_eq!(
+            read_messages(&torn),
+            messages_before,
+            "every whole message is kept"
+        );
+        assert_eq!(
+            finalize(&torn).unwrap(),
+            Finalized::Complete,
+            "the repair has a footer"
+        );
         assert!(!dir.join("torn.rrd.finalizing").exists());
         // Killed as it opened a segment: the recording's name only, no data.
         let empty = dir.join("empty.rrd");
         let first_message_end = {
-            let mut d = DecoderApp::decode_lazy(BufReader::new(std::fs::File::open(&whole).unwrap()));
+            let mut d =
+                DecoderApp::decode_lazy(BufReader::new(std::fs::File::open(&whole).unwrap()));
             let _ = d.next().unwrap().unwrap();
             d.num_bytes_processed() as usize
         };
@@ -272,28 +360,44 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("sgloc-segment-footer-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("fuse.rrd");
-        let rec = rerun::RecordingStreamBuilder::new("sgloc-test").set_sinks((open_segment(&path).unwrap(),)).unwrap();
+        let rec = rerun::RecordingStreamBuilder::new("sgloc-test")
+            .set_sinks((open_segment(&path).unwrap(),))
+            .unwrap();
         for i in 0..20 {
             rec.set_time_sequence("frame", i);
-            rec.log("points", &rerun::Points2D::new([(i as f32, 1.0)])).unwrap();
+            rec.log("points", &rerun::Points2D::new([(i as f32, 1.0)]))
+                .unwrap();
         }
         rec.flush_blocking().unwrap();
         drop(rec);
         let messages = read_messages(&path);
         match finalize(&path).unwrap() {
-            Finalized::Repaired { messages: kept, dropped_bytes: 0 } => assert_eq!(kept as usize, messages),
+            Finalized::Repaired {
+                messages: kept,
+                dropped_bytes: 0,
+            } => assert_eq!(kept as usize, messages),
             other => panic!("a segment without a footer is finalized whole, got {other:?}"),
         }
         assert_eq!(finalize(&path).unwrap(), Finalized::Complete);
         assert_eq!(read_messages(&path), messages);
         let live = [("fuse".to_owned(), 0)];
         let none = std::collections::HashSet::new();
-        assert!(closed_segments(&dir, &live, &none).is_empty(), "the segment a live attempt writes is left alone");
+        assert!(
+            closed_segments(&dir, &live, &none).is_empty(),
+            "the segment a live attempt writes is left alone"
+        );
         assert_eq!(closed_segments(&dir, &[], &none), vec![path.clone()]);
         std::fs::create_dir_all(dir.join("live")).unwrap();
         std::fs::write(writing_marker(&dir, "fuse", 0), "1").unwrap();
-        assert_eq!(closed_segments(&dir, &live, &none), vec![path.clone()], "below the one it writes: closed");
-        assert!(closed_segments(&dir, &live, &[path].into_iter().collect()).is_empty(), "done once");
+        assert_eq!(
+            closed_segments(&dir, &live, &none),
+            vec![path.clone()],
+            "below the one it writes: closed"
+        );
+        assert!(
+            closed_segments(&dir, &live, &[path].into_iter().collect()).is_empty(),
+            "done once"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -301,12 +405,31 @@ mod tests {
     fn recordings_sort_by_stage_attempt_and_segment() {
         let dir = std::env::temp_dir().join(format!("sgloc-segments-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        for name in ["snap.rrd", "detect.seg10.rrd", "detect.restart1.rrd", "detect.seg2.rrd", "detect.rrd", "notes.txt"] {
+        for name in [
+            "snap.rrd",
+            "detect.seg10.rrd",
+            "detect.restart1.rrd",
+            "detect.seg2.rrd",
+            "detect.rrd",
+            "notes.txt",
+        ] {
             std::fs::write(dir.join(name), b"").unwrap();
         }
-        let names: Vec<String> =
-            run_recordings(&dir).unwrap().iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
-        assert_eq!(names, ["detect.rrd", "detect.seg2.rrd", "detect.seg10.rrd", "detect.restart1.rrd", "snap.rrd"]);
+        let names: Vec<String> = run_recordings(&dir)
+            .unwrap()
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "detect.rrd",
+                "detect.seg2.rrd",
+                "detect.seg10.rrd",
+                "detect.restart1.rrd",
+                "snap.rrd"
+            ]
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

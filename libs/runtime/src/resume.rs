@@ -77,7 +77,13 @@ impl ResumeLog {
     /// attempt left, so a restart that dies before finishing anything keeps it).
     pub fn open(path: &Path, state: ResumeState) -> Result<Self> {
         let file = crate::cursor::open_in_place(path)?;
-        Ok(Self { file, path: path.to_owned(), written: state.clone(), state, record: Vec::with_capacity(WIDTH) })
+        Ok(Self {
+            file,
+            path: path.to_owned(),
+            written: state.clone(),
+            state,
+            record: Vec::with_capacity(WIDTH),
+        })
     }
 
     /// Writes the record if it changed since the last write.
@@ -88,7 +94,11 @@ impl ResumeLog {
         self.record.clear();
         serde_json::to_writer(&mut self.record, &self.state)?;
         if self.record.len() >= WIDTH {
-            return Err(anyhow!("{}: a record of {} inputs does not fit", self.path.display(), self.state.taken.len()));
+            return Err(anyhow!(
+                "{}: a record of {} inputs does not fit",
+                self.path.display(),
+                self.state.taken.len()
+            ));
         }
         crate::cursor::write_in_place(&self.file, &mut self.record, WIDTH, &self.path)?;
         self.written = self.state.clone();
@@ -116,7 +126,11 @@ mod tests {
     #[test]
     fn a_frame_is_finished_once_sent_on_and_a_sinks_sample_once_taken() {
         let mut s = ResumeState::default();
-        assert_eq!(s.finished(0, true), None, "nothing sent: hand on everything");
+        assert_eq!(
+            s.finished(0, true),
+            None,
+            "nothing sent: hand on everything"
+        );
         // Died holding 97: taken off the queue, its frame not sent on.
         s.note_taken(0, 97);
         s.note_sent(96);
@@ -150,11 +164,20 @@ mod tests {
         let mut short = ResumeLog::open(&path, ResumeState::default()).unwrap();
         short.state.note_taken(0, 7);
         short.flush().unwrap();
-        assert_eq!(read(&path).unwrap(), Some(ResumeState { sent: None, taken: vec![Some(7)] }));
+        assert_eq!(
+            read(&path).unwrap(),
+            Some(ResumeState {
+                sent: None,
+                taken: vec![Some(7)]
+            })
+        );
         assert_eq!(std::fs::metadata(&path).unwrap().len(), WIDTH as u64);
         std::fs::write(&path, "{\"sent\": \"x\"}").unwrap();
         let e = read(&path).unwrap_err().to_string();
-        assert!(e.contains("detect.resume") && e.contains("not a resume record"), "{e}");
+        assert!(
+            e.contains("detect.resume") && e.contains("not a resume record"),
+            "{e}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -49,7 +49,12 @@ impl Category {
     ];
 
     /// The categories a sheet's cells have before any cycle (drawn once).
-    pub const STATIC: [Category; 4] = [Category::InService, Category::Plugged, Category::Sleeved, Category::TieRod];
+    pub const STATIC: [Category; 4] = [
+        Category::InService,
+        Category::Plugged,
+        Category::Sleeved,
+        Category::TieRod,
+    ];
 
     fn of_status(status: TubeStatus) -> Category {
         match status {
@@ -110,7 +115,12 @@ pub const GUIDE_RGB: [u8; 3] = [240, 200, 0];
 
 /// The flags that put a claw's tube in doubt.
 fn in_doubt(flags: &[String]) -> bool {
-    flags.iter().any(|f| matches!(f.as_str(), "needs_review" | "corrected" | "ambiguous" | "off_tube" | "off_centre"))
+    flags.iter().any(|f| {
+        matches!(
+            f.as_str(),
+            "needs_review" | "corrected" | "ambiguous" | "off_tube" | "off_centre"
+        )
+    })
 }
 
 pub struct SheetMap {
@@ -146,7 +156,13 @@ impl SheetMap {
             .tubes()
             .into_iter()
             .filter(|t| t.status != TubeStatus::NoTube)
-            .map(|t| ([t.id.row, t.id.col], [t.centre_mm.x, t.centre_mm.y], t.status))
+            .map(|t| {
+                (
+                    [t.id.row, t.id.col],
+                    [t.centre_mm.x, t.centre_mm.y],
+                    t.status,
+                )
+            })
             .collect();
         let centres = tubes.iter().map(|(id, c, _)| (*id, *c)).collect();
         let statuses = tubes.iter().map(|(id, _, s)| (*id, *s)).collect();
@@ -197,7 +213,10 @@ impl SheetMap {
 
     /// How a person reads a tube of the map.
     pub fn label(&self, tube: &Tube) -> String {
-        self.names.label(TubeId { row: tube[0], col: tube[1] })
+        self.names.label(TubeId {
+            row: tube[0],
+            col: tube[1],
+        })
     }
 
     pub fn category(&self, tube: &Tube, status: TubeStatus) -> Category {
@@ -221,8 +240,17 @@ impl SheetMap {
         for ([_, col], c, _) in &self.tubes {
             xs.entry(*col).or_insert(c[0]);
         }
-        let spacing = xs.values().zip(xs.values().skip(1)).map(|(a, b)| (b - a).abs()).filter(|d| *d > 1e-6).fold(f64::INFINITY, f64::min);
-        if spacing.is_finite() { spacing } else { self.pitch_mm }
+        let spacing = xs
+            .values()
+            .zip(xs.values().skip(1))
+            .map(|(a, b)| (b - a).abs())
+            .filter(|d| *d > 1e-6)
+            .fold(f64::INFINITY, f64::min);
+        if spacing.is_finite() {
+            spacing
+        } else {
+            self.pitch_mm
+        }
     }
 
     /// What the sheet has at a tube (`None`: no tube of the sheet).
@@ -238,13 +266,18 @@ impl SheetMap {
     pub fn by_category(&self) -> BTreeMap<Category, Vec<(Tube, [f64; 2])>> {
         let mut out: BTreeMap<Category, Vec<(Tube, [f64; 2])>> = BTreeMap::new();
         for (tube, centre, status) in &self.tubes {
-            out.entry(self.category(tube, *status)).or_default().push((*tube, *centre));
+            out.entry(self.category(tube, *status))
+                .or_default()
+                .push((*tube, *centre));
         }
         out
     }
 
     pub fn count(&self, category: Category) -> usize {
-        self.tubes.iter().filter(|(t, _, p)| self.category(t, *p) == category).count()
+        self.tubes
+            .iter()
+            .filter(|(t, _, p)| self.category(t, *p) == category)
+            .count()
     }
 
     /// Row and column labels in the plant's numbering: (text, sheet point) every `every` rows
@@ -254,7 +287,12 @@ impl SheetMap {
         let mut rows: BTreeMap<(i32, String), [f64; 2]> = BTreeMap::new();
         let mut cols: BTreeMap<i32, [f64; 2]> = BTreeMap::new();
         for (tube, c, _) in &self.tubes {
-            let Some(PlantTube { row, col, leg, .. }) = self.names.plant(TubeId { row: tube[0], col: tube[1] }) else { continue };
+            let Some(PlantTube { row, col, leg, .. }) = self.names.plant(TubeId {
+                row: tube[0],
+                col: tube[1],
+            }) else {
+                continue;
+            };
             if row.rem_euclid(every) == 0 {
                 let e = rows.entry((*row, leg.clone())).or_insert(*c);
                 if c[0] < e[0] {
@@ -270,8 +308,20 @@ impl SheetMap {
         }
         let off = 1.5 * self.pitch_mm;
         rows.into_iter()
-            .map(|((r, leg), c)| (if leg.is_empty() { format!("R{r}") } else { format!("R{r} {leg}") }, [c[0] - off, c[1]]))
-            .chain(cols.into_iter().map(|(k, c)| (format!("C{k}"), [c[0], c[1] - off])))
+            .map(|((r, leg), c)| {
+                (
+                    if leg.is_empty() {
+                        format!("R{r}")
+                    } else {
+                        format!("R{r} {leg}")
+                    },
+                    [c[0] - off, c[1]],
+                )
+            })
+            .chain(
+                cols.into_iter()
+                    .map(|(k, c)| (format!("C{k}"), [c[0], c[1] - off])),
+            )
             .collect()
     }
 
@@ -279,9 +329,16 @@ impl SheetMap {
     pub fn log_static(&self, rec: &rerun::RecordingStream) -> rerun::RecordingStreamResult<()> {
         let radius = (0.4 * self.pitch_mm) as f32;
         for category in Category::STATIC {
-            let points: Vec<[f32; 2]> =
-                self.tubes.iter().filter(|(_, _, s)| Category::of_status(*s) == category).map(|(_, c, _)| point(*c)).collect();
-            rec.log_static(format!("map/tubes/{}", category.name()), &points2d(points, radius, category.rgb()))?;
+            let points: Vec<[f32; 2]> = self
+                .tubes
+                .iter()
+                .filter(|(_, _, s)| Category::of_status(*s) == category)
+                .map(|(_, c, _)| point(*c))
+                .collect();
+            rec.log_static(
+                format!("map/tubes/{}", category.name()),
+                &points2d(points, radius, category.rgb()),
+            )?;
         }
         let labels = self.labels(5);
         rec.log_static(
@@ -299,16 +356,30 @@ impl SheetMap {
     pub fn log_cycle(&self, rec: &rerun::RecordingStream) -> rerun::RecordingStreamResult<()> {
         let radius = (0.4 * self.pitch_mm) as f32;
         let by = self.by_category();
-        for category in [Category::Unwitnessed, Category::Visited, Category::Faced, Category::Doubt] {
-            let points: Vec<[f32; 2]> = by.get(&category).map_or(Vec::new(), |v| v.iter().map(|(_, c)| point(*c)).collect());
-            rec.log(format!("map/tubes/{}", category.name()), &points2d(points, radius, category.rgb()))?;
+        for category in [
+            Category::Unwitnessed,
+            Category::Visited,
+            Category::Faced,
+            Category::Doubt,
+        ] {
+            let points: Vec<[f32; 2]> = by
+                .get(&category)
+                .map_or(Vec::new(), |v| v.iter().map(|(_, c)| point(*c)).collect());
+            rec.log(
+                format!("map/tubes/{}", category.name()),
+                &points2d(points, radius, category.rgb()),
+            )?;
         }
         if self.path_mm.len() >= 2 {
             rec.log(
                 "map/path",
-                &rerun::LineStrips2D::new([self.path_mm.iter().map(|p| point(*p)).collect::<Vec<_>>()])
-                    .with_colors([rgb(PATH_RGB)])
-                    .with_radii([(0.15 * self.pitch_mm) as f32]),
+                &rerun::LineStrips2D::new([self
+                    .path_mm
+                    .iter()
+                    .map(|p| point(*p))
+                    .collect::<Vec<_>>()])
+                .with_colors([rgb(PATH_RGB)])
+                .with_radii([(0.15 * self.pitch_mm) as f32]),
             )?;
         }
         Ok(())
@@ -321,7 +392,11 @@ impl SheetMap {
 pub const SHEET_FILE: &str = "tube_sheet.csv";
 
 /// Beside each tube, the plant's name of it (`tube`, and its row, column and leg).
-pub fn write_sheet_csv(sheet: &TubeSheet, names: &TubeNames, path: &std::path::Path) -> std::io::Result<()> {
+pub fn write_sheet_csv(
+    sheet: &TubeSheet,
+    names: &TubeNames,
+    path: &std::path::Path,
+) -> std::io::Result<()> {
     use std::fmt::Write as _;
     let mut text = format!("# pitch_mm = {}\n# numbering = {}\nrow,col,x_mm,y_mm,status,tube,plant_row,plant_col,leg\n", sheet.pitch_mm(), names.numbering().format);
     for t in sheet.tubes() {
@@ -329,8 +404,14 @@ pub fn write_sheet_csv(sheet: &TubeSheet, names: &TubeNames, path: &std::path::P
             TubeStatus::InService => "ok",
             other => other.name(),
         };
-        let plant = names.plant(t.id).map_or(",,,".to_owned(), |p| format!("{},{},{},{}", p.text, p.row, p.col, p.leg));
-        let _ = writeln!(text, "{},{},{:.4},{:.4},{status},{plant}", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+        let plant = names.plant(t.id).map_or(",,,".to_owned(), |p| {
+            format!("{},{},{},{}", p.text, p.row, p.col, p.leg)
+        });
+        let _ = writeln!(
+            text,
+            "{},{},{:.4},{:.4},{status},{plant}",
+            t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y
+        );
     }
     // Whole or not at all: written beside, then renamed.
     let partial = path.with_extension("csv.partial");
@@ -342,15 +423,20 @@ pub fn write_sheet_csv(sheet: &TubeSheet, names: &TubeNames, path: &std::path::P
 /// an older run has none: the sheet's own numbers).
 pub fn read_sheet_csv(path: &std::path::Path) -> anyhow::Result<(TubeSheet, TubeNames)> {
     use anyhow::Context as _;
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let pitch = text
         .lines()
         .find_map(|l| l.strip_prefix("# pitch_mm = "))
         .and_then(|v| v.trim().parse::<f64>().ok())
         .with_context(|| format!("{}: no `# pitch_mm = ` line", path.display()))?;
-    let map = sgloc_geometry::tubesheet::TubeMap::from_csv(&text, pitch).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let map = sgloc_geometry::tubesheet::TubeMap::from_csv(&text, pitch)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let sheet = TubeSheet::Map(map);
-    let format = text.lines().find_map(|l| l.strip_prefix("# numbering = ")).map(str::trim);
+    let format = text
+        .lines()
+        .find_map(|l| l.strip_prefix("# numbering = "))
+        .map(str::trim);
     let Some(format) = format else {
         let names = TubeNames::sheet_numbers(&sheet);
         return Ok((sheet, names));
@@ -361,19 +447,42 @@ pub fn read_sheet_csv(path: &std::path::Path) -> anyhow::Result<(TubeSheet, Tube
         if line.starts_with('#') || f.len() < 9 || f[0] == "row" || f[5].is_empty() {
             continue;
         }
-        let bad = || anyhow::anyhow!("{}: line {}: the plant's row or column is not a number: `{line}`", path.display(), k + 1);
-        let id = TubeId { row: f[0].parse().map_err(|_| bad())?, col: f[1].parse().map_err(|_| bad())? };
-        let tube = PlantTube { row: f[6].parse().map_err(|_| bad())?, col: f[7].parse().map_err(|_| bad())?, leg: f[8].to_owned(), text: f[5].to_owned() };
+        let bad = || {
+            anyhow::anyhow!(
+                "{}: line {}: the plant's row or column is not a number: `{line}`",
+                path.display(),
+                k + 1
+            )
+        };
+        let id = TubeId {
+            row: f[0].parse().map_err(|_| bad())?,
+            col: f[1].parse().map_err(|_| bad())?,
+        };
+        let tube = PlantTube {
+            row: f[6].parse().map_err(|_| bad())?,
+            col: f[7].parse().map_err(|_| bad())?,
+            leg: f[8].to_owned(),
+            text: f[5].to_owned(),
+        };
         plant.push((id, tube));
     }
-    let numbering = Numbering { format: format.to_owned(), ..Numbering::default() };
-    let names = TubeNames::from_plant(numbering, plant).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let numbering = Numbering {
+        format: format.to_owned(),
+        ..Numbering::default()
+    };
+    let names = TubeNames::from_plant(numbering, plant)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     Ok((sheet, names))
 }
 
 /// The robot at a frame on the map: its claws (anchored ones labelled with their tube), the
 /// probe guides with the tubes they face, the body's centre.
-pub fn log_robot(rec: &rerun::RecordingStream, pose: &sgloc_msgs::RobotPose, pitch_mm: f64, names: &TubeNames) -> rerun::RecordingStreamResult<()> {
+pub fn log_robot(
+    rec: &rerun::RecordingStream,
+    pose: &sgloc_msgs::RobotPose,
+    pitch_mm: f64,
+    names: &TubeNames,
+) -> rerun::RecordingStreamResult<()> {
     use sgloc_msgs::{PoseSource, CLAW_ANCHORED, CLAW_SNAPPED};
     if pose.pose_source == PoseSource::None as u32 {
         return Ok(());
@@ -381,7 +490,14 @@ pub fn log_robot(rec: &rerun::RecordingStream, pose: &sgloc_msgs::RobotPose, pit
     let claws = &pose.claws[..(pose.claw_count as usize).min(pose.claws.len())];
     let label = |c: &sgloc_msgs::PoseClaw| {
         if c.claw_flags & CLAW_ANCHORED != 0 && c.claw_flags & CLAW_SNAPPED != 0 {
-            format!("claw {} {}", c.claw, names.label(TubeId { row: c.tube_row, col: c.tube_col }))
+            format!(
+                "claw {} {}",
+                c.claw,
+                names.label(TubeId {
+                    row: c.tube_row,
+                    col: c.tube_col
+                })
+            )
         } else {
             format!("claw {} (moving)", c.claw)
         }
@@ -399,13 +515,23 @@ pub fn log_robot(rec: &rerun::RecordingStream, pose: &sgloc_msgs::RobotPose, pit
             &rerun::Points2D::new(pose.guides.iter().map(|g| point([g.x_mm, g.y_mm])))
                 .with_radii([(0.55 * pitch_mm) as f32])
                 .with_colors([rgb(GUIDE_RGB)])
-                .with_labels(pose.guides.iter().map(|g| format!("guide {}", names.label(TubeId { row: g.tube_row, col: g.tube_col })))),
+                .with_labels(pose.guides.iter().map(|g| {
+                    format!(
+                        "guide {}",
+                        names.label(TubeId {
+                            row: g.tube_row,
+                            col: g.tube_col
+                        })
+                    )
+                })),
         )?;
     }
     if pose.body_x_mm.is_finite() && pose.body_y_mm.is_finite() {
         rec.log(
             "map/robot/body",
-            &rerun::Points2D::new([point([pose.body_x_mm, pose.body_y_mm])]).with_radii([(0.3 * pitch_mm) as f32]).with_colors([rgb(PATH_RGB)]),
+            &rerun::Points2D::new([point([pose.body_x_mm, pose.body_y_mm])])
+                .with_radii([(0.3 * pitch_mm) as f32])
+                .with_colors([rgb(PATH_RGB)]),
         )?;
     }
     Ok(())
@@ -422,7 +548,9 @@ fn rgb(c: [u8; 3]) -> rerun::Color {
 }
 
 fn points2d(points: Vec<[f32; 2]>, radius: f32, colour: [u8; 3]) -> rerun::Points2D {
-    rerun::Points2D::new(points).with_radii([radius]).with_colors([rgb(colour)])
+    rerun::Points2D::new(points)
+        .with_radii([radius])
+        .with_colors([rgb(colour)])
 }
 
 #[cfg(test)]
@@ -438,9 +566,20 @@ mod tests {
             claws: claws
                 .iter()
                 .enumerate()
-                .map(|(i, (t, f))| ClawPosition { claw: i as u32 + 1, tube: Some(*t), flags: f.iter().map(|s| s.to_string()).collect(), sheet_tube: Some(*t), label: None, sheet_label: None })
+                .map(|(i, (t, f))| ClawPosition {
+                    claw: i as u32 + 1,
+                    tube: Some(*t),
+                    flags: f.iter().map(|s| s.to_string()).collect(),
+                    sheet_tube: Some(*t),
+                    label: None,
+                    sheet_label: None,
+                })
                 .collect(),
-            body: Some(Body { x_mm: 800.0 + f64::from(cycle) * 86.6, y_mm: 700.0, heading_rad: 0.0 }),
+            body: Some(Body {
+                x_mm: 800.0 + f64::from(cycle) * 86.6,
+                y_mm: 700.0,
+                heading_rad: 0.0,
+            }),
             guide_tubes: Some(guides),
             pose_source: "vision".into(),
             check: "consistent".into(),
@@ -455,7 +594,9 @@ mod tests {
     #[test]
     fn the_sheet_csv_reads_back_to_the_same_tubes_plugged_ones_too() {
         let mut lattice = sgloc_geometry::tubesheet::hualong_one();
-        lattice.excluded.insert(sgloc_geometry::TubeId { row: 12, col: 30 });
+        lattice
+            .excluded
+            .insert(sgloc_geometry::TubeId { row: 12, col: 30 });
         let sheet = TubeSheet::Lattice(lattice);
         let path = std::env::temp_dir().join(format!("sgloc-sheet-{}.csv", std::process::id()));
         write_sheet_csv(&sheet, &TubeNames::sheet_numbers(&sheet), &path).unwrap();
@@ -464,7 +605,12 @@ mod tests {
         let (a, b) = (SheetMap::new(&sheet), SheetMap::named(&back, names));
         assert_eq!(a.tubes.len(), b.tubes.len());
         assert_eq!(b.label(&[41, 37]), "R41C37");
-        let plugged: Vec<Tube> = b.tubes.iter().filter(|t| t.2 != TubeStatus::InService).map(|t| t.0).collect();
+        let plugged: Vec<Tube> = b
+            .tubes
+            .iter()
+            .filter(|t| t.2 != TubeStatus::InService)
+            .map(|t| t.0)
+            .collect();
         assert_eq!(plugged, vec![[12, 30]]);
         let p = nalgebra::Point2::new(1000.0, 700.0);
         assert_eq!(sheet.snap(&p).unwrap().tube, back.snap(&p).unwrap().tube);
@@ -473,30 +619,84 @@ mod tests {
     #[test]
     fn categories_follow_the_records_and_doubt_wins() {
         let mut sheet = sgloc_geometry::tubesheet::hualong_one();
-        sheet.excluded.insert(sgloc_geometry::TubeId { row: 10, col: 40 });
+        sheet
+            .excluded
+            .insert(sgloc_geometry::TubeId { row: 10, col: 40 });
         let mut map = SheetMap::new(&TubeSheet::Lattice(sheet));
-        map.add(&position(1, [([41, 47], &[]), ([41, 29], &[]), ([36, 29], &[]), ([36, 47], &[])], [[38, 40], [39, 40]]));
-        map.add(&position(2, [([41, 51], &[]), ([41, 33], &["needs_review", "corrected"]), ([36, 33], &[]), ([36, 51], &[])], [[38, 44], [39, 44]]));
-        assert_eq!(map.category(&[41, 47], TubeStatus::InService), Category::Visited);
-        assert_eq!(map.category(&[38, 40], TubeStatus::InService), Category::Faced);
-        assert_eq!(map.category(&[41, 33], TubeStatus::InService), Category::Doubt, "a corrected claw's tube");
-        assert_eq!(map.category(&[38, 44], TubeStatus::InService), Category::Doubt, "faced from a position in doubt");
+        map.add(&position(
+            1,
+            [
+                ([41, 47], &[]),
+                ([41, 29], &[]),
+                ([36, 29], &[]),
+                ([36, 47], &[]),
+            ],
+            [[38, 40], [39, 40]],
+        ));
+        map.add(&position(
+            2,
+            [
+                ([41, 51], &[]),
+                ([41, 33], &["needs_review", "corrected"]),
+                ([36, 33], &[]),
+                ([36, 51], &[]),
+            ],
+            [[38, 44], [39, 44]],
+        ));
+        assert_eq!(
+            map.category(&[41, 47], TubeStatus::InService),
+            Category::Visited
+        );
+        assert_eq!(
+            map.category(&[38, 40], TubeStatus::InService),
+            Category::Faced
+        );
+        assert_eq!(
+            map.category(&[41, 33], TubeStatus::InService),
+            Category::Doubt,
+            "a corrected claw's tube"
+        );
+        assert_eq!(
+            map.category(&[38, 44], TubeStatus::InService),
+            Category::Doubt,
+            "faced from a position in doubt"
+        );
         assert_eq!(map.count(Category::Plugged), 1);
-        assert_eq!(map.count(Category::Visited), 7, "8 claw tubes, one in doubt");
+        assert_eq!(
+            map.count(Category::Visited),
+            7,
+            "8 claw tubes, one in doubt"
+        );
         assert_eq!(map.count(Category::Faced), 2);
         assert_eq!(map.count(Category::Doubt), 3);
         assert_eq!(map.path_mm.len(), 2);
         assert_eq!(map.cycles, 2);
         // A cycle the sheet could not verify: its claws' tubes are visited, not witnessed.
-        let mut unverified = position(3, [([41, 55], &[]), ([41, 37], &[]), ([36, 37], &[]), ([36, 55], &[])], [[38, 48], [39, 48]]);
+        let mut unverified = position(
+            3,
+            [
+                ([41, 55], &[]),
+                ([41, 37], &[]),
+                ([36, 37], &[]),
+                ([36, 55], &[]),
+            ],
+            [[38, 48], [39, 48]],
+        );
         for c in &mut unverified.claws {
             c.sheet_tube = None;
         }
         unverified.verified = "unverified".into();
         map.add(&unverified);
-        assert_eq!(map.category(&[41, 55], TubeStatus::InService), Category::Unwitnessed);
+        assert_eq!(
+            map.category(&[41, 55], TubeStatus::InService),
+            Category::Unwitnessed
+        );
         assert_eq!(map.count(Category::Unwitnessed), 4);
-        assert_eq!(map.count(Category::Visited), 7, "the first two cycles' tubes stay witnessed");
+        assert_eq!(
+            map.count(Category::Visited),
+            7,
+            "the first two cycles' tubes stay witnessed"
+        );
     }
 
     #[test]
@@ -506,12 +706,21 @@ mod tests {
         let map = SheetMap::new(&TubeSheet::Lattice(sgloc_geometry::tubesheet::hualong_one()));
         let labels = map.labels(10);
         let (rows, cols): (Vec<_>, Vec<_>) = labels.iter().partition(|(t, _)| t.starts_with('R'));
-        assert!(rows.iter().any(|(t, _)| t == "R40") && cols.iter().any(|(t, _)| t == "C50"), "{labels:?}");
+        assert!(
+            rows.iter().any(|(t, _)| t == "R40") && cols.iter().any(|(t, _)| t == "C50"),
+            "{labels:?}"
+        );
         // A row's label beyond its smallest-x tube (right of the row on the page), a column's
         // below its lowest tube.
         for (text, at) in &labels {
             let n: i32 = text[1..].parse().unwrap();
-            let of_it = map.tubes.iter().filter(|([r, c], _, _)| if text.starts_with('R') { *r == n } else { *c == n });
+            let of_it = map.tubes.iter().filter(|([r, c], _, _)| {
+                if text.starts_with('R') {
+                    *r == n
+                } else {
+                    *c == n
+                }
+            });
             if text.starts_with('R') {
                 assert!(of_it.into_iter().all(|(_, c, _)| at[0] < c[0]), "{text}");
             } else {

@@ -38,11 +38,14 @@ pub fn remove_run_files(run_id: &str) -> Result<usize> {
 
 /// The id of group `name`, from the system's group database.
 pub fn group_id(name: &str) -> Result<u32> {
-    let c_name = std::ffi::CString::new(name).map_err(|_| anyhow!("group `{name}`: a NUL in the name"))?;
+    let c_name =
+        std::ffi::CString::new(name).map_err(|_| anyhow!("group `{name}`: a NUL in the name"))?;
     // Safety: getgrnam returns a pointer to static storage or null; read at once.
     let group = unsafe { libc::getgrnam(c_name.as_ptr()) };
     if group.is_null() {
-        return Err(anyhow!("no group `{name}` on this machine (see /etc/group)"));
+        return Err(anyhow!(
+            "no group `{name}` on this machine (see /etc/group)"
+        ));
     }
     Ok(unsafe { (*group).gr_gid })
 }
@@ -67,7 +70,10 @@ pub fn restrict_run_files(run_id: &str, access: Access) -> Result<usize> {
     let prefix = run_file_prefix(run_id);
     let me = unsafe { libc::geteuid() };
     let mut changed = 0;
-    for entry in std::fs::read_dir(SHM).with_context(|| format!("cannot list {SHM}"))?.flatten() {
+    for entry in std::fs::read_dir(SHM)
+        .with_context(|| format!("cannot list {SHM}"))?
+        .flatten()
+    {
         if !entry.file_name().to_string_lossy().starts_with(&prefix) {
             continue;
         }
@@ -83,14 +89,18 @@ pub fn restrict_run_files(run_id: &str, access: Access) -> Result<usize> {
         };
         if let Access::Group(gid) = access {
             if meta.gid() != gid {
-                let path = std::ffi::CString::new(entry.path().as_os_str().as_encoded_bytes()).expect("no NUL in a path");
+                let path = std::ffi::CString::new(entry.path().as_os_str().as_encoded_bytes())
+                    .expect("no NUL in a path");
                 // Safety: a valid path; uid -1 leaves the owner.
                 if unsafe { libc::chown(path.as_ptr(), u32::MAX, gid) } != 0 {
                     let e = std::io::Error::last_os_error();
                     if e.kind() == std::io::ErrorKind::NotFound {
                         continue;
                     }
-                    return Err(anyhow!("cannot give {} to group {gid}: {e} (is the run's user in it?)", entry.path().display()));
+                    return Err(anyhow!(
+                        "cannot give {} to group {gid}: {e} (is the run's user in it?)",
+                        entry.path().display()
+                    ));
                 }
                 changed += 1;
             }
@@ -121,14 +131,25 @@ impl RunLock {
         // opening our lock in it costs another try.
         let mut tries = 0;
         let file = loop {
-            std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-            match std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path) {
+            std::fs::create_dir_all(&dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
+            match std::fs::OpenOptions::new()
+                .create(true)
+                .truncate(false)
+                .write(true)
+                .open(&path)
+            {
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound && tries < 3 => tries += 1,
-                opened => break opened.with_context(|| format!("cannot open {}", path.display()))?,
+                opened => {
+                    break opened.with_context(|| format!("cannot open {}", path.display()))?
+                }
             }
         };
         if !try_lock(&file) {
-            return Err(anyhow!("run `{run_id}` is live (another process holds {})", path.display()));
+            return Err(anyhow!(
+                "run `{run_id}` is live (another process holds {})",
+                path.display()
+            ));
         }
         Ok(Self { file, path })
     }
@@ -182,11 +203,16 @@ pub fn wait_until_live(run_id: &str, timeout: std::time::Duration) -> bool {
 
 /// Whether a process of run `run_id` (a stage or its launcher) is still alive.
 fn run_has_processes(run_id: &str) -> bool {
-    let Ok(entries) = std::fs::read_dir("/proc") else { return false };
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return false;
+    };
     entries.flatten().any(|entry| {
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { return false };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            return false;
+        };
         let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
-        args.windows(2).any(|w| w[0] == b"--run-id" && w[1] == run_id.as_bytes())
+        args.windows(2)
+            .any(|w| w[0] == b"--run-id" && w[1] == run_id.as_bytes())
     })
 }
 
@@ -195,14 +221,23 @@ fn run_has_processes(run_id: &str) -> bool {
 /// has no process left. Returns the runs cleaned and the files removed.
 pub fn clean_stale_runs() -> Result<(Vec<String>, usize)> {
     let dir = locks_dir();
-    let Ok(entries) = std::fs::read_dir(&dir) else { return Ok((Vec::new(), 0)) };
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Ok((Vec::new(), 0));
+    };
     let (mut runs, mut files) = (Vec::new(), 0);
     for entry in entries.flatten() {
         let path = entry.path();
-        let Some(run_id) = path.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_suffix(".lock")).map(str::to_owned) else {
+        let Some(run_id) = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.strip_suffix(".lock"))
+            .map(str::to_owned)
+        else {
             continue;
         };
-        let Ok(file) = std::fs::OpenOptions::new().write(true).open(&path) else { continue };
+        let Ok(file) = std::fs::OpenOptions::new().write(true).open(&path) else {
+            continue;
+        };
         if !try_lock(&file) || run_has_processes(&run_id) {
             continue; // live
         }
@@ -231,10 +266,16 @@ mod tests {
         std::fs::write(&file, b"x").unwrap();
         assert!(!run_is_live(&run));
         let lock = RunLock::acquire(&run).unwrap();
-        assert!(RunLock::acquire(&run).is_err(), "a second live run with the same id");
+        assert!(
+            RunLock::acquire(&run).is_err(),
+            "a second live run with the same id"
+        );
         assert!(run_is_live(&run) && wait_until_live(&run, std::time::Duration::ZERO));
         let (cleaned, _) = clean_stale_runs().unwrap();
-        assert!(!cleaned.contains(&run) && file.exists(), "a live run is left alone");
+        assert!(
+            !cleaned.contains(&run) && file.exists(),
+            "a live run is left alone"
+        );
         drop(lock);
         assert!(!run_is_live(&run));
         // A launcher that died leaves its lock file, locked by nobody.
@@ -245,7 +286,11 @@ mod tests {
         assert!(!file.exists() && !locks_dir().join(format!("{run}.lock")).exists());
         // Other runs on this machine may be live; otherwise the directory went with the last lock.
         let dir = locks_dir();
-        assert!(!dir.exists() || std::fs::read_dir(&dir).unwrap().next().is_some(), "an empty {} stays", dir.display());
+        assert!(
+            !dir.exists() || std::fs::read_dir(&dir).unwrap().next().is_some(),
+            "an empty {} stays",
+            dir.display()
+        );
         let again = RunLock::acquire(&run).expect("a lock after the directory went");
         drop(again);
     }

@@ -32,11 +32,15 @@ fn field_error(e: SiteError) -> FieldError {
 
 impl SiteParams {
     pub fn robot(&self, config: &PipelineConfig) -> Result<RobotModel, FieldError> {
-        self.0.robot_from(&|p: &str| config.resolve(p)).map_err(field_error)
+        self.0
+            .robot_from(&|p: &str| config.resolve(p))
+            .map_err(field_error)
     }
 
     pub fn sheet(&self, config: &PipelineConfig) -> Result<TubeSheet, FieldError> {
-        self.0.sheet_from(&|p: &str| config.resolve(p)).map_err(field_error)
+        self.0
+            .sheet_from(&|p: &str| config.resolve(p))
+            .map_err(field_error)
     }
 
     /// The plant's names of the sheet's tubes.
@@ -46,7 +50,11 @@ impl SiteParams {
 }
 
 /// The calibrated camera (OpenCV or ROS YAML, as `sgloc calibrate-intrinsics` writes it).
-pub fn load_camera(config: &PipelineConfig, field: &str, path: &str) -> Result<CameraModel, FieldError> {
+pub fn load_camera(
+    config: &PipelineConfig,
+    field: &str,
+    path: &str,
+) -> Result<CameraModel, FieldError> {
     let resolved = config.resolve(path);
     CameraModel::load(&resolved).map_err(|e| (field.to_owned(), e.to_string()))
 }

@@ -91,7 +91,12 @@ impl Series {
         self.window.sort_unstable();
         let v = &self.window;
         let at = |q: f64| nearest_rank(v, q).map_or(0.0, |x| x as f64 * scale);
-        let w = Window { count: self.window_count, p50: at(0.5), p99: at(0.99), max: at(1.0) };
+        let w = Window {
+            count: self.window_count,
+            p50: at(0.5),
+            p99: at(0.99),
+            max: at(1.0),
+        };
         self.window.clear();
         self.window_count = 0;
         Some(w)
@@ -132,15 +137,22 @@ pub struct Vitals {
 
 impl Vitals {
     pub fn path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
-        run_dir.join("stats").join(format!("{stage}.{attempt}.vitals.jsonl"))
+        run_dir
+            .join("stats")
+            .join(format!("{stage}.{attempt}.vitals.jsonl"))
     }
 }
 
 /// Open file descriptors and threads of this process.
 fn open_files_and_threads() -> (u64, u64) {
-    let fds = std::fs::read_dir("/proc/self/fd").map(|d| d.count() as u64).unwrap_or(0);
+    let fds = std::fs::read_dir("/proc/self/fd")
+        .map(|d| d.count() as u64)
+        .unwrap_or(0);
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let threads = status.lines().find_map(|l| l.strip_prefix("Threads:")?.trim().parse().ok()).unwrap_or(0);
+    let threads = status
+        .lines()
+        .find_map(|l| l.strip_prefix("Threads:")?.trim().parse().ok())
+        .unwrap_or(0);
     // read_dir's own descriptor is among those it listed.
     (fds.saturating_sub(1), threads)
 }
@@ -193,7 +205,14 @@ impl Memory {
         let kb = |key: &str| -> f64 {
             status
                 .lines()
-                .find_map(|l| l.strip_prefix(key)?.trim().strip_suffix("kB")?.trim().parse::<f64>().ok())
+                .find_map(|l| {
+                    l.strip_prefix(key)?
+                        .trim()
+                        .strip_suffix("kB")?
+                        .trim()
+                        .parse::<f64>()
+                        .ok()
+                })
                 .unwrap_or(0.0)
         };
         Self {
@@ -207,15 +226,29 @@ impl Memory {
 
 impl StageStats {
     pub fn new(stage: &str, attempt: u32) -> Self {
-        Self { stage: stage.into(), attempt, pid: std::process::id(), ..Default::default() }
+        Self {
+            stage: stage.into(),
+            attempt,
+            pid: std::process::id(),
+            ..Default::default()
+        }
     }
 
     /// A sample the stage loop took from input `port`, woken at `woke` after waiting since
     /// `idle_since` (both `sgloc_msgs::monotonic_ns`).
-    pub fn count_received(&mut self, port: &str, sample: &crate::ports::Received<'_>, idle_since: u64, woke: u64) {
+    pub fn count_received(
+        &mut self,
+        port: &str,
+        sample: &crate::ports::Received<'_>,
+        idle_since: u64,
+        woke: u64,
+    ) {
         *self.received.entry(port.to_owned()).or_default() += 1;
         if sample.published_ns >= idle_since && sample.published_ns <= woke {
-            self.hops.entry(port.to_owned()).or_default().push(sample.sequence, woke - sample.published_ns);
+            self.hops
+                .entry(port.to_owned())
+                .or_default()
+                .push(sample.sequence, woke - sample.published_ns);
         }
         self.frame_bytes_received += sample.frame_bytes() as u64;
         self.frame_bytes_copied += sample.frame_bytes_copied() as u64;
@@ -226,12 +259,18 @@ impl StageStats {
     pub fn push_age(&mut self, port: &str, sequence: u64, ns: u64) {
         match self.age.get_mut(port) {
             Some(series) => series.push(sequence, ns),
-            None => self.age.entry(port.to_owned()).or_default().push(sequence, ns),
+            None => self
+                .age
+                .entry(port.to_owned())
+                .or_default()
+                .push(sequence, ns),
         }
     }
 
     pub fn path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
-        run_dir.join("stats").join(format!("{stage}.{attempt}.json"))
+        run_dir
+            .join("stats")
+            .join(format!("{stage}.{attempt}.json"))
     }
 
     fn all_series(&mut self) -> impl Iterator<Item = &mut Series> {
@@ -246,7 +285,9 @@ impl StageStats {
     pub fn vitals(&mut self, uptime: std::time::Duration) -> Vitals {
         let (open_files, threads) = open_files_and_threads();
         let windows = |m: &mut BTreeMap<String, Series>| -> BTreeMap<String, Window> {
-            m.iter_mut().filter_map(|(k, s)| Some((k.clone(), s.take_window(1e-6)?))).collect()
+            m.iter_mut()
+                .filter_map(|(k, s)| Some((k.clone(), s.take_window(1e-6)?)))
+                .collect()
         };
         // Hops are not summed up per interval; their windows are emptied all the same.
         for s in self.hops.values_mut() {
@@ -275,10 +316,13 @@ impl StageStats {
         use anyhow::Context as _;
         let dir = run_dir.join("stats");
         let mut out: BTreeMap<String, Vec<StageStats>> = BTreeMap::new();
-        for entry in std::fs::read_dir(&dir).with_context(|| format!("no measurements in {}", dir.display()))? {
+        for entry in std::fs::read_dir(&dir)
+            .with_context(|| format!("no measurements in {}", dir.display()))?
+        {
             let path = entry?.path();
             if path.extension().is_some_and(|e| e == "json") {
-                let s: StageStats = serde_json::from_slice(&std::fs::read(&path)?).with_context(|| format!("{}", path.display()))?;
+                let s: StageStats = serde_json::from_slice(&std::fs::read(&path)?)
+                    .with_context(|| format!("{}", path.display()))?;
                 out.entry(s.stage.clone()).or_default().push(s);
             }
         }
@@ -302,7 +346,10 @@ impl StageStats {
 
 /// Nanoseconds since the Unix epoch (the clock of `capture_time_ns`).
 pub fn realtime_ns() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
 }
 
 /// When a sample was published, on the REALTIME clock: its publisher's CLOCK_MONOTONIC stamp
@@ -333,7 +380,10 @@ mod tests {
     #[test]
     fn memory_is_read_from_proc_status() {
         let m = Memory::parse("Name:\tx\nVmHWM:\t  20480 kB\nVmRSS:\t   10240 kB\nRssAnon:\t    2048 kB\nRssShmem:\t 4096 kB\n");
-        assert_eq!((m.rss_mb, m.peak_rss_mb, m.anon_mb, m.shared_mb), (10.0, 20.0, 2.0, 4.0));
+        assert_eq!(
+            (m.rss_mb, m.peak_rss_mb, m.anon_mb, m.shared_mb),
+            (10.0, 20.0, 2.0, 4.0)
+        );
         assert!(Memory::of_this_process().rss_mb > 0.0);
     }
 
@@ -346,10 +396,21 @@ mod tests {
             s.push(i, i);
         }
         assert_eq!((s.records.len(), s.left_out), (MAX_RECORDS, 3));
-        assert_eq!((s.records.capacity(), s.records.as_ptr()), (capacity, at), "no reallocation");
+        assert_eq!(
+            (s.records.capacity(), s.records.as_ptr()),
+            (capacity, at),
+            "no reallocation"
+        );
         s.in_order();
-        assert_eq!(s.records.first(), Some(&(3, 3)), "the oldest kept comes first");
-        assert_eq!(s.records.last(), Some(&(MAX_RECORDS as u64 + 2, MAX_RECORDS as u64 + 2)));
+        assert_eq!(
+            s.records.first(),
+            Some(&(3, 3)),
+            "the oldest kept comes first"
+        );
+        assert_eq!(
+            s.records.last(),
+            Some(&(MAX_RECORDS as u64 + 2, MAX_RECORDS as u64 + 2))
+        );
         assert!(s.records.windows(2).all(|w| w[0].0 + 1 == w[1].0));
     }
 
@@ -357,7 +418,11 @@ mod tests {
     fn vitals_sum_up_the_interval_and_start_the_next() {
         let mut stats = StageStats::new("fuse", 0);
         for (i, ms) in [1.0, 2.0, 3.0, 100.0].iter().enumerate() {
-            stats.since_capture.entry("sgloc/robot/pose".into()).or_default().push(i as u64, (ms * 1e6) as u64);
+            stats
+                .since_capture
+                .entry("sgloc/robot/pose".into())
+                .or_default()
+                .push(i as u64, (ms * 1e6) as u64);
         }
         let v = stats.vitals(std::time::Duration::from_secs(10));
         let w = v.since_capture_ms["sgloc/robot/pose"];
@@ -365,8 +430,15 @@ mod tests {
         assert!(v.open_files >= 3 && v.threads >= 1 && v.memory.rss_mb > 0.0);
         assert!(v.process_ms.is_none(), "nothing processed");
         let next = stats.vitals(std::time::Duration::from_secs(20));
-        assert!(next.since_capture_ms.is_empty(), "the interval starts empty");
-        assert_eq!(stats.since_capture["sgloc/robot/pose"].records.len(), 4, "the records stay");
+        assert!(
+            next.since_capture_ms.is_empty(),
+            "the interval starts empty"
+        );
+        assert_eq!(
+            stats.since_capture["sgloc/robot/pose"].records.len(),
+            4,
+            "the records stay"
+        );
     }
 
     #[test]

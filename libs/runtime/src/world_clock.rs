@@ -50,13 +50,20 @@ impl WorldClock {
     }
 
     pub fn write(&self, run_dir: &Path) -> Result<()> {
-        Ok(crate::write_atomic(&Self::path(run_dir), &serde_json::to_vec_pretty(self)?)?)
+        Ok(crate::write_atomic(
+            &Self::path(run_dir),
+            &serde_json::to_vec_pretty(self)?,
+        )?)
     }
 
     pub fn read(run_dir: &Path) -> Result<Option<Self>> {
         let path = Self::path(run_dir);
         match std::fs::read(&path) {
-            Ok(bytes) => Ok(Some(serde_json::from_slice(&bytes).with_context(|| format!("{}: not a world clock", path.display()))?)),
+            Ok(bytes) => {
+                Ok(Some(serde_json::from_slice(&bytes).with_context(|| {
+                    format!("{}: not a world clock", path.display())
+                })?))
+            }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
         }
@@ -69,7 +76,12 @@ mod tests {
 
     #[test]
     fn frames_are_exposed_on_the_schedule_and_a_restart_finds_its_place() {
-        let clock = WorldClock { epoch_ns: 1_000_000_000, period_ns: 125_000_000, frames_per_play: 10, plays: 2 };
+        let clock = WorldClock {
+            epoch_ns: 1_000_000_000,
+            period_ns: 125_000_000,
+            frames_per_play: 10,
+            plays: 2,
+        };
         assert_eq!(clock.exposure_ns(4), 1_500_000_000);
         assert_eq!(clock.next_frame_at(1_500_000_000), 4);
         assert_eq!(clock.next_frame_at(1_500_000_001), 5);

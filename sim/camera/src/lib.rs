@@ -49,7 +49,9 @@ impl Session for RenderedSession {
 
 fn open(scenario: &Path) -> Result<Box<dyn Session>> {
     let sim = sgloc_sim::Simulator::load(scenario)?;
-    Ok(Box::new(RenderedSession { cached: CachedSession::new(sim) }))
+    Ok(Box::new(RenderedSession {
+        cached: CachedSession::new(sim),
+    }))
 }
 
 /// The simulator as a capture's `sim:` source.
@@ -61,7 +63,8 @@ impl Simulation for Simulated {
 
     fn check(scenario: &Path) -> Result<(), String> {
         let parsed = sgloc_sim::scenario::Scenario::load(scenario).map_err(|e| format!("{e:#}"))?;
-        sgloc_sim::plan::Session::plan(&parsed).map_err(|e| format!("{}: {e:#}", scenario.display()))?;
+        sgloc_sim::plan::Session::plan(&parsed)
+            .map_err(|e| format!("{}: {e:#}", scenario.display()))?;
         Ok(())
     }
 }

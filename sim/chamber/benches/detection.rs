@@ -30,11 +30,18 @@ fn frames() -> &'static Vec<(Mat, Vec<Region>)> {
             .step_by(24)
             .map(|i| {
                 let (encoded, _, _) = cached.frame_image(i).expect("frame");
-                let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&encoded), opencv::imgcodecs::IMREAD_GRAYSCALE)
-                    .expect("decode");
+                let image = opencv::imgcodecs::imdecode(
+                    &opencv::core::Vector::<u8>::from_slice(&encoded),
+                    opencv::imgcodecs::IMREAD_GRAYSCALE,
+                )
+                .expect("decode");
                 let found = detector.detect(&image).expect("detect");
                 let mut tracker = Tracker::new(TrackingSettings::default(), ROBOT.to_vec());
-                let robot: Vec<_> = found.iter().filter(|f| ROBOT.contains(&f.id)).map(|f| (f.id, f.corners_px)).collect();
+                let robot: Vec<_> = found
+                    .iter()
+                    .filter(|f| ROBOT.contains(&f.id))
+                    .map(|f| (f.id, f.corners_px))
+                    .collect();
                 tracker.observe(&robot, true);
                 let regions = tracker.regions(image.cols(), image.rows());
                 (image, regions)
@@ -53,7 +60,11 @@ fn detector(extra: &str) -> Detector {
 #[divan::bench(sample_count = 10)]
 fn full_frame(b: divan::Bencher) {
     let (frames, mut d) = (frames(), detector(""));
-    b.bench_local(|| for (image, _) in frames { divan::black_box(d.detect(image).unwrap()); });
+    b.bench_local(|| {
+        for (image, _) in frames {
+            divan::black_box(d.detect(image).unwrap());
+        }
+    });
 }
 
 /// Tracked mode's full scan: candidates on the frame reduced so the smallest marker (0.8 of
@@ -83,7 +94,15 @@ fn followed_by_edges(b: divan::Bencher) {
         .iter()
         .map(|(image, _)| {
             let found = detector("").detect(image).unwrap();
-            found.iter().filter_map(|f| patterns.iter().position(|p| p.id == f.id).map(|k| (k, f.corners_px))).collect()
+            found
+                .iter()
+                .filter_map(|f| {
+                    patterns
+                        .iter()
+                        .position(|p| p.id == f.id)
+                        .map(|k| (k, f.corners_px))
+                })
+                .collect()
         })
         .collect();
     b.bench_local(|| {
@@ -99,12 +118,20 @@ fn followed_by_edges(b: divan::Bencher) {
 #[divan::bench(sample_count = 20)]
 fn tracked_regions(b: divan::Bencher) {
     let (frames, mut d) = (frames(), detector(""));
-    b.bench_local(|| for (image, regions) in frames { divan::black_box(d.detect_regions(image, regions, 0).unwrap()); });
+    b.bench_local(|| {
+        for (image, regions) in frames {
+            divan::black_box(d.detect_regions(image, regions, 0).unwrap());
+        }
+    });
 }
 
 /// The default pipeline's: one threshold window (13 px) in the regions.
 #[divan::bench(sample_count = 20)]
 fn tracked_regions_one_threshold_window(b: divan::Bencher) {
     let (frames, mut d) = (frames(), detector(""));
-    b.bench_local(|| for (image, regions) in frames { divan::black_box(d.detect_regions(image, regions, 13).unwrap()); });
+    b.bench_local(|| {
+        for (image, regions) in frames {
+            divan::black_box(d.detect_regions(image, regions, 13).unwrap());
+        }
+    });
 }

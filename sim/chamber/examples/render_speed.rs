@@ -10,7 +10,9 @@ use std::time::Instant;
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
-    let scenario = args.next().unwrap_or_else(|| concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/paper.toml").into());
+    let scenario = args.next().unwrap_or_else(|| {
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/paper.toml").into()
+    });
     let frames: u32 = args.next().map(|n| n.parse()).transpose()?.unwrap_or(24);
     let sim = Simulator::load(std::path::Path::new(&scenario))?;
     let frames = frames.min(sim.frame_count());
@@ -19,7 +21,8 @@ fn main() -> anyhow::Result<()> {
     let (mut over_s, mut whole_s) = (Vec::new(), Vec::new());
     let mut diffs: Vec<u8> = Vec::new();
     let mut identical = 0;
-    let cached = sgloc_sim::dataset::CachedSession::new(Simulator::load(std::path::Path::new(&scenario))?);
+    let cached =
+        sgloc_sim::dataset::CachedSession::new(Simulator::load(std::path::Path::new(&scenario))?);
     let (mut compared, mut same_as_cached) = (0, 0);
     for index in 0..frames {
         let started = Instant::now();
@@ -29,10 +32,18 @@ fn main() -> anyhow::Result<()> {
         let whole = sim.render_whole(index)?;
         whole_s.push(started.elapsed().as_secs_f64());
         let before = diffs.len();
-        diffs.extend(over.pixels.iter().zip(&whole.pixels).map(|(a, b)| a.abs_diff(*b)));
+        diffs.extend(
+            over.pixels
+                .iter()
+                .zip(&whole.pixels)
+                .map(|(a, b)| a.abs_diff(*b)),
+        );
         identical += u32::from(diffs[before..].iter().all(|&d| d == 0));
         if let Ok(encoded) = std::fs::read(cached.frame_path(index)) {
-            let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&encoded), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+            let image = opencv::imgcodecs::imdecode(
+                &opencv::core::Vector::<u8>::from_slice(&encoded),
+                opencv::imgcodecs::IMREAD_GRAYSCALE,
+            )?;
             compared += 1;
             same_as_cached += u32::from(image.data_bytes()? == over.pixels.as_slice());
         }
@@ -59,7 +70,10 @@ fn main() -> anyhow::Result<()> {
         diffs.last().copied().unwrap_or(0)
     );
     if compared > 0 {
-        println!("{same_as_cached} of {compared} frames the same as in the render cache ({})", cached.dir.display());
+        println!(
+            "{same_as_cached} of {compared} frames the same as in the render cache ({})",
+            cached.dir.display()
+        );
     }
     Ok(())
 }

@@ -46,11 +46,18 @@ fn cached_frame_name(index: u32) -> String {
 
 /// Writes `bytes` to `path` so that a reader never sees half a file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().ok_or_else(|| anyhow!("{} has no directory", path.display()))?;
+    let dir = path
+        .parent()
+        .ok_or_else(|| anyhow!("{} has no directory", path.display()))?;
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let tmp = dir.join(format!(".{}.{}.tmp", path.file_name().and_then(|n| n.to_str()).unwrap_or("file"), std::process::id()));
+    let tmp = dir.join(format!(
+        ".{}.{}.tmp",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("file"),
+        std::process::id()
+    ));
     std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} into place", path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("cannot move {} into place", path.display()))?;
     Ok(())
 }
 
@@ -90,20 +97,27 @@ impl CachedSession {
     /// Renders every frame the cache lacks, the writing of one frame on a thread of its own
     /// while the next one renders; how many it rendered. `progress(done)` follows each frame.
     pub fn render_missing(&self, progress: &mut dyn FnMut(u32)) -> Result<u32> {
-        let missing: Vec<u32> = (0..self.sim.frame_count()).filter(|&i| !self.frame_path(i).is_file()).collect();
+        let missing: Vec<u32> = (0..self.sim.frame_count())
+            .filter(|&i| !self.frame_path(i).is_file())
+            .collect();
         let (frames, to_write) = std::sync::mpsc::sync_channel::<(u32, Frame)>(1);
         std::thread::scope(|scope| {
             let writer = scope.spawn(move || -> Result<()> {
                 for (index, frame) in to_write {
                     // The cache is an optimisation: a full disk must not stop the session.
-                    if let Err(e) = write_atomic(&self.frame_path(index), &crate::encode_pgm(&frame)) {
+                    if let Err(e) =
+                        write_atomic(&self.frame_path(index), &crate::encode_pgm(&frame))
+                    {
                         eprintln!("sgloc-sim: not cached: {e:#}");
                     }
                 }
                 Ok(())
             });
             let rendered = missing.iter().enumerate().try_for_each(|(done, &index)| {
-                let (frame, _) = self.sim.render(index).with_context(|| format!("simulated frame {index}"))?;
+                let (frame, _) = self
+                    .sim
+                    .render(index)
+                    .with_context(|| format!("simulated frame {index}"))?;
                 // A writer that stopped says why below.
                 if frames.send((index, frame)).is_ok() {
                     progress(done as u32 + 1);
@@ -111,7 +125,9 @@ impl CachedSession {
                 anyhow::Ok(())
             });
             drop(frames);
-            let written = writer.join().map_err(|_| anyhow!("the frame writer panicked"))?;
+            let written = writer
+                .join()
+                .map_err(|_| anyhow!("the frame writer panicked"))?;
             rendered.and(written)
         })?;
         Ok(missing.len() as u32)
@@ -119,7 +135,10 @@ impl CachedSession {
 
     /// A rendered calibration view (binary PGM), cached like the frames.
     pub fn calibration_image(&self, k: u32) -> Result<Vec<u8>> {
-        let path = self.dir.join(format!("calibration-v{}", crate::CALIBRATION_VERSION)).join(format!("{k:02}.pgm"));
+        let path = self
+            .dir
+            .join(format!("calibration-v{}", crate::CALIBRATION_VERSION))
+            .join(format!("{k:02}.pgm"));
         if let Ok(bytes) = std::fs::read(&path) {
             return Ok(bytes);
         }
@@ -151,19 +170,28 @@ pub struct DatasetSummary {
 
 /// Writes the session as a dataset into `out`, reusing and filling the cache.
 /// `progress(done, total)` is called after every image.
-pub fn write_dataset(cached: &CachedSession, out: &Path, progress: &mut dyn FnMut(u32, u32)) -> Result<DatasetSummary> {
+pub fn write_dataset(
+    cached: &CachedSession,
+    out: &Path,
+    progress: &mut dyn FnMut(u32, u32),
+) -> Result<DatasetSummary> {
     let sim = &cached.sim;
-    std::fs::create_dir_all(out.join("frames")).with_context(|| format!("cannot create {}", out.display()))?;
+    std::fs::create_dir_all(out.join("frames"))
+        .with_context(|| format!("cannot create {}", out.display()))?;
     let views = sim.scenario().calibration.views;
     let total = sim.frame_count() + views;
     let mut bytes = 0u64;
     let mut rendered = cached.render_missing(&mut |done| progress(done, total))?;
     let mut truth = std::io::BufWriter::new(
-        std::fs::File::create(out.join("truth.jsonl")).with_context(|| format!("cannot write {}/truth.jsonl", out.display()))?,
+        std::fs::File::create(out.join("truth.jsonl"))
+            .with_context(|| format!("cannot write {}/truth.jsonl", out.display()))?,
     );
     // The dataset's frames are PNG (the cache's PGM coded again, on every core).
     let to_png = |path: &Path, pgm: &[u8]| -> Result<u64> {
-        let png = crate::encode_png(&crate::decode_pgm(pgm).with_context(|| format!("the cached image for {}", path.display()))?)?;
+        let png = crate::encode_png(
+            &crate::decode_pgm(pgm)
+                .with_context(|| format!("the cached image for {}", path.display()))?,
+        )?;
         write_atomic(path, &png)?;
         Ok(png.len() as u64)
     };
@@ -175,7 +203,11 @@ pub fn write_dataset(cached: &CachedSession, out: &Path, progress: &mut dyn FnMu
             .par_iter()
             .map(|&index| {
                 let (pgm, record, fresh) = cached.frame_image(index)?;
-                Ok((record, fresh, to_png(&out.join("frames").join(frame_name(index)), &pgm)?))
+                Ok((
+                    record,
+                    fresh,
+                    to_png(&out.join("frames").join(frame_name(index)), &pgm)?,
+                ))
             })
             .collect::<Result<_>>()?;
         for (record, fresh, size) in &frames {
@@ -188,18 +220,31 @@ pub fn write_dataset(cached: &CachedSession, out: &Path, progress: &mut dyn FnMu
     }
     truth.flush()?;
     for k in 0..views {
-        bytes += to_png(&out.join("calibration").join(format!("{k:02}.png")), &cached.calibration_image(k)?)?;
+        bytes += to_png(
+            &out.join("calibration").join(format!("{k:02}.png")),
+            &cached.calibration_image(k)?,
+        )?;
         progress(sim.frame_count() + k + 1, total);
     }
     write_events(sim, out)?;
     let camera = &sim.session.world.camera.model;
     write_atomic(
         &out.join("camera_true.yml"),
-        camera.to_opencv_yaml(&[("sgloc_note", "\"the simulator's true camera: for scoring only\"".into())]).as_bytes(),
+        camera
+            .to_opencv_yaml(&[(
+                "sgloc_note",
+                "\"the simulator's true camera: for scoring only\"".into(),
+            )])
+            .as_bytes(),
     )?;
     write_atomic(&out.join("scenario.toml"), sim.scenario_text.as_bytes())?;
     write_atomic(&out.join("preview.jpg"), &preview(cached)?)?;
-    Ok(DatasetSummary { frames: sim.frame_count(), rendered, calibration_views: views, bytes })
+    Ok(DatasetSummary {
+        frames: sim.frame_count(),
+        rendered,
+        calibration_views: views,
+        bytes,
+    })
 }
 
 fn write_events(sim: &crate::Simulator, out: &Path) -> Result<()> {
@@ -211,7 +256,13 @@ fn write_events(sim: &crate::Simulator, out: &Path) -> Result<()> {
             sgloc_msgs::GaitEventKind::LegAnchored => "leg_anchored",
             sgloc_msgs::GaitEventKind::CycleComplete => "cycle_complete",
         };
-        events += &serde_json::to_string(&EventRecord { frame: e.frame, kind, cycle: e.cycle, claw: e.claw, step_mm: e.step_mm })?;
+        events += &serde_json::to_string(&EventRecord {
+            frame: e.frame,
+            kind,
+            cycle: e.cycle,
+            claw: e.claw,
+            step_mm: e.step_mm,
+        })?;
         events.push('\n');
     }
     write_atomic(&out.join("events.jsonl"), events.as_bytes())
@@ -242,33 +293,58 @@ pub fn preview(cached: &CachedSession) -> Result<Vec<u8>> {
         .find(|f| f.phase == sgloc_msgs::CrawlPhase::LegSwing)
         .map_or(frames.len() as u32 - 1, |f| f.index);
     let (pgm, _, _) = cached.frame_image(index)?;
-    let image = opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(&pgm), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+    let image = opencv::imgcodecs::imdecode(
+        &opencv::core::Vector::<u8>::from_slice(&pgm),
+        opencv::imgcodecs::IMREAD_GRAYSCALE,
+    )?;
     let scale = 1280.0 / image.cols().max(1) as f64;
     let mut small = opencv::core::Mat::default();
-    opencv::imgproc::resize(&image, &mut small, opencv::core::Size::default(), scale, scale, opencv::imgproc::INTER_AREA)?;
+    opencv::imgproc::resize(
+        &image,
+        &mut small,
+        opencv::core::Size::default(),
+        scale,
+        scale,
+        opencv::imgproc::INTER_AREA,
+    )?;
     let mut jpeg = opencv::core::Vector::<u8>::new();
-    opencv::imgcodecs::imencode(".jpg", &small, &mut jpeg, &opencv::core::Vector::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, 88]))?;
+    opencv::imgcodecs::imencode(
+        ".jpg",
+        &small,
+        &mut jpeg,
+        &opencv::core::Vector::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, 88]),
+    )?;
     Ok(jpeg.to_vec())
 }
 
 /// Reads a dataset's `truth.jsonl`; errors name the line.
 pub fn read_truth(dir: &Path) -> Result<Vec<TruthRecord>> {
     let path = dir.join("truth.jsonl");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).map_err(|e| anyhow!("{}: line {}: {e}", path.display(), i + 1)))
+        .map(|(i, l)| {
+            serde_json::from_str(l).map_err(|e| anyhow!("{}: line {}: {e}", path.display(), i + 1))
+        })
         .collect()
 }
 
 /// Frame `f` of the dataset as a grey image (for tools and tests).
 pub fn read_frame(dir: &Path, index: u32) -> Result<Frame> {
     let path = dir.join("frames").join(frame_name(index));
-    let mat = opencv::imgcodecs::imread(path.to_string_lossy().as_ref(), opencv::imgcodecs::IMREAD_GRAYSCALE)?;
+    let mat = opencv::imgcodecs::imread(
+        path.to_string_lossy().as_ref(),
+        opencv::imgcodecs::IMREAD_GRAYSCALE,
+    )?;
     use opencv::prelude::*;
     if mat.empty() {
         return Err(anyhow!("{} is not a readable image", path.display()));
     }
-    Ok(Frame { width: mat.cols() as usize, height: mat.rows() as usize, pixels: mat.data_bytes()?.to_vec() })
+    Ok(Frame {
+        width: mat.cols() as usize,
+        height: mat.rows() as usize,
+        pixels: mat.data_bytes()?.to_vec(),
+    })
 }

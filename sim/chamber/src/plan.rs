@@ -109,7 +109,12 @@ impl Session {
         planner.run()?;
         let frames = planner.frames;
         let events = derive_events(&frames);
-        Ok(Self { scenario: scenario.clone(), world, frames, events })
+        Ok(Self {
+            scenario: scenario.clone(),
+            world,
+            frames,
+            events,
+        })
     }
 
     pub fn frame_count(&self) -> u32 {
@@ -124,9 +129,15 @@ impl Session {
         let joints = f.leg_joints_rad[(claw - 1) as usize];
         let link = f.body.heading_rad + leg.base_angle_deg.to_radians() + joints[0] + joints[1];
         let yaw = link + mount.yaw_rad;
-        let mut centre = state.position_mm + Rotation2::new(link) * Vector2::new(mount.offset_mm[0], mount.offset_mm[1]);
+        let mut centre = state.position_mm
+            + Rotation2::new(link) * Vector2::new(mount.offset_mm[0], mount.offset_mm[1]);
         for fault in &self.scenario.faults {
-            if let Fault::MarkerShift { claw: c, offset_mm, cycles } = fault {
+            if let Fault::MarkerShift {
+                claw: c,
+                offset_mm,
+                cycles,
+            } = fault
+            {
                 if *c == claw && cycles.contains(&f.cycle) {
                     centre += Vector2::new(offset_mm[0], offset_mm[1]);
                 }
@@ -159,7 +170,12 @@ impl Session {
         let camera = self.world.camera.position_mm;
         let mut hoses = Vec::new();
         for claw in 1..=f.claws.len() as u32 {
-            if !self.scenario.faults.iter().any(|fault| fault.cable_over(claw, f.cycle)) {
+            if !self
+                .scenario
+                .faults
+                .iter()
+                .any(|fault| fault.cable_over(claw, f.cycle))
+            {
                 continue;
             }
             let m = self.marker(f, claw);
@@ -169,13 +185,25 @@ impl Session {
             let s = HOSE_DROP_MM / sight.z.abs().max(0.2);
             let low = m.centre + sight * s;
             let out = m.centre.coords.xy() - f.body.centre_mm.coords;
-            let out = Vector3::new(out.x, out.y, 0.0).try_normalize(1e-9).unwrap_or(Vector3::x());
+            let out = Vector3::new(out.x, out.y, 0.0)
+                .try_normalize(1e-9)
+                .unwrap_or(Vector3::x());
             let (a, b) = (low - out * 40.0, low + out * 220.0);
             let leg = &self.world.robot.legs[(claw - 1) as usize];
-            let hip = f.body.to_world(&Point2::new(leg.base_mm[0], leg.base_mm[1]));
+            let hip = f
+                .body
+                .to_world(&Point2::new(leg.base_mm[0], leg.base_mm[1]));
             let hip = Point3::new(hip.x, hip.y, -50.0);
-            hoses.push(Hose { a, b, radius_mm: HOSE_RADIUS_MM });
-            hoses.push(Hose { a: hip, b: a, radius_mm: HOSE_RADIUS_MM });
+            hoses.push(Hose {
+                a,
+                b,
+                radius_mm: HOSE_RADIUS_MM,
+            });
+            hoses.push(Hose {
+                a: hip,
+                b: a,
+                radius_mm: HOSE_RADIUS_MM,
+            });
         }
         hoses
     }
@@ -195,7 +223,15 @@ struct Planner<'a> {
 
 impl<'a> Planner<'a> {
     fn new(scenario: &'a Scenario, world: &'a World) -> Result<Self> {
-        let tubes: Vec<TubeId> = scenario.install.tubes.iter().map(|t| TubeId { row: t[0], col: t[1] }).collect();
+        let tubes: Vec<TubeId> = scenario
+            .install
+            .tubes
+            .iter()
+            .map(|t| TubeId {
+                row: t[0],
+                col: t[1],
+            })
+            .collect();
         let planner = Self {
             scenario,
             world,
@@ -216,11 +252,19 @@ impl<'a> Planner<'a> {
         let model = &self.world.robot.nominal;
         let origin = lattice.lattice_centre(tubes[2]);
         for (k, (tube, claw)) in tubes.iter().zip(&model.claws).enumerate() {
-            let what = if cycle == 0 { "install.tubes".to_owned() } else { format!("path (cycle {cycle})") };
+            let what = if cycle == 0 {
+                "install.tubes".to_owned()
+            } else {
+                format!("path (cycle {cycle})")
+            };
             if !lattice.is_usable(*tube) {
                 bail!("field `{what}`: claw {} would be in tube {tube}, which is not on the tube sheet", k + 1);
             }
-            let expected = origin + Vector2::new(claw.pattern_mm[0] - model.claws[2].pattern_mm[0], claw.pattern_mm[1] - model.claws[2].pattern_mm[1]);
+            let expected = origin
+                + Vector2::new(
+                    claw.pattern_mm[0] - model.claws[2].pattern_mm[0],
+                    claw.pattern_mm[1] - model.claws[2].pattern_mm[1],
+                );
             let off = (lattice.lattice_centre(*tube) - expected).norm();
             if off > 0.5 {
                 bail!(
@@ -235,7 +279,9 @@ impl<'a> Planner<'a> {
     fn body_at(&self, tubes: &[TubeId]) -> Point2<f64> {
         let model = &self.world.robot.nominal;
         let claw3 = self.world.sheet.lattice.lattice_centre(tubes[2]);
-        claw3 + (model.pattern_centre_mm() - Point2::new(model.claws[2].pattern_mm[0], model.claws[2].pattern_mm[1]))
+        claw3
+            + (model.pattern_centre_mm()
+                - Point2::new(model.claws[2].pattern_mm[0], model.claws[2].pattern_mm[1]))
     }
 
     fn run(&mut self) -> Result<()> {
@@ -265,13 +311,25 @@ impl<'a> Planner<'a> {
         }
         for cycle in 1..=self.scenario.cycles() {
             for fault in &self.scenario.faults {
-                if let Fault::CameraPan { before_cycle, pan_deg, tilt_deg } = fault {
+                if let Fault::CameraPan {
+                    before_cycle,
+                    pan_deg,
+                    tilt_deg,
+                } = fault
+                {
                     if *before_cycle == cycle {
                         self.move_head(*pan_deg, *tilt_deg);
                         let claws = standing(&self.tubes, &self.world.sheet);
                         let body = self.body_at(&self.tubes.clone());
                         for _ in 0..g.settled_frames {
-                            self.push(cycle - 1, CrawlPhase::Settled, 0, body, claws.clone(), [0.0; 2])?;
+                            self.push(
+                                cycle - 1,
+                                CrawlPhase::Settled,
+                                0,
+                                body,
+                                claws.clone(),
+                                [0.0; 2],
+                            )?;
                         }
                     }
                 }
@@ -285,7 +343,13 @@ impl<'a> Planner<'a> {
             }
             let (rows, cols) = self.scenario.step(cycle).expect("cycle within the path");
             let old = self.tubes.clone();
-            let new: Vec<TubeId> = old.iter().map(|t| TubeId { row: t.row + rows, col: t.col + cols }).collect();
+            let new: Vec<TubeId> = old
+                .iter()
+                .map(|t| TubeId {
+                    row: t.row + rows,
+                    col: t.col + cols,
+                })
+                .collect();
             self.check_pattern(&new, cycle)?;
             let (body_old, body_new) = (self.body_at(&old), self.body_at(&new));
             let step = body_new - body_old;
@@ -302,25 +366,55 @@ impl<'a> Planner<'a> {
                 claws[k].anchored = false;
                 for f in 1..=g.leg_release_frames {
                     claws[k].lift_mm = retract * f as f64 / g.leg_release_frames as f64;
-                    self.push(cycle, CrawlPhase::LegRelease, claw, body_new, claws.clone(), step_mm)?;
+                    self.push(
+                        cycle,
+                        CrawlPhase::LegRelease,
+                        claw,
+                        body_new,
+                        claws.clone(),
+                        step_mm,
+                    )?;
                 }
                 claws[k].lift_mm = retract;
                 for f in 1..=g.leg_swing_frames {
-                    claws[k].position_mm = from + (to - from) * (f as f64 / (g.leg_swing_frames + 1) as f64);
-                    self.push(cycle, CrawlPhase::LegSwing, claw, body_new, claws.clone(), step_mm)?;
+                    claws[k].position_mm =
+                        from + (to - from) * (f as f64 / (g.leg_swing_frames + 1) as f64);
+                    self.push(
+                        cycle,
+                        CrawlPhase::LegSwing,
+                        claw,
+                        body_new,
+                        claws.clone(),
+                        step_mm,
+                    )?;
                 }
                 claws[k].position_mm = to;
                 claws[k].tube = new[k];
                 for f in 1..=g.leg_anchor_frames {
-                    claws[k].lift_mm = retract * (1.0 - f as f64 / (g.leg_anchor_frames + 1) as f64);
-                    self.push(cycle, CrawlPhase::LegAnchor, claw, body_new, claws.clone(), step_mm)?;
+                    claws[k].lift_mm =
+                        retract * (1.0 - f as f64 / (g.leg_anchor_frames + 1) as f64);
+                    self.push(
+                        cycle,
+                        CrawlPhase::LegAnchor,
+                        claw,
+                        body_new,
+                        claws.clone(),
+                        step_mm,
+                    )?;
                 }
                 claws[k].lift_mm = 0.0;
                 claws[k].anchored = true;
             }
             self.tubes = new;
             for _ in 0..g.settled_frames {
-                self.push(cycle, CrawlPhase::Settled, 0, body_new, claws.clone(), step_mm)?;
+                self.push(
+                    cycle,
+                    CrawlPhase::Settled,
+                    0,
+                    body_new,
+                    claws.clone(),
+                    step_mm,
+                )?;
             }
         }
         Ok(())
@@ -346,16 +440,33 @@ impl<'a> Planner<'a> {
         step_mm: [f64; 2],
     ) -> Result<()> {
         let index = self.frames.len() as u32;
-        let body = BodyPose { centre_mm: body_centre, heading_rad: 0.0 };
+        let body = BodyPose {
+            centre_mm: body_centre,
+            heading_rad: 0.0,
+        };
         let robot = &self.world.robot;
-        let to_body = |p: &Point2<f64>| Point2::from(Rotation2::new(-body.heading_rad) * (p - body.centre_mm));
+        let to_body = |p: &Point2<f64>| {
+            Point2::from(Rotation2::new(-body.heading_rad) * (p - body.centre_mm))
+        };
         let mut leg_joints_rad = Vec::new();
         for (claw, leg) in claws.iter().zip(&robot.legs) {
             let base = Point2::new(leg.base_mm[0], leg.base_mm[1]);
             let elbow = -(leg.base_mm[0].signum() * leg.base_mm[1].signum());
             let lengths = [leg.link_lengths_mm[0], leg.link_lengths_mm[1]];
-            let joints = two_link_ik(base, leg.base_angle_deg.to_radians(), lengths, to_body(&claw.position_mm), elbow)
-                .ok_or_else(|| anyhow!("cycle {cycle}: claw {} at {:.1?} is out of its leg's reach", claw.claw, claw.position_mm))?;
+            let joints = two_link_ik(
+                base,
+                leg.base_angle_deg.to_radians(),
+                lengths,
+                to_body(&claw.position_mm),
+                elbow,
+            )
+            .ok_or_else(|| {
+                anyhow!(
+                    "cycle {cycle}: claw {} at {:.1?} is out of its leg's reach",
+                    claw.claw,
+                    claw.position_mm
+                )
+            })?;
             leg_joints_rad.push(joints);
         }
         // The arm aims its guide pair at the tube nearest a point ahead of the body centre and
@@ -363,8 +474,13 @@ impl<'a> Planner<'a> {
         // passed over for the nearest without).
         let sheet = &self.world.sheet;
         let aim = body.to_world(&Point2::new(60.0, 0.0));
-        let next = |t: TubeId| TubeId { row: t.row + 1, col: t.col };
-        let nearest = sheet.nearest(&aim).ok_or_else(|| anyhow!("cycle {cycle}: no tube near the arm"))?;
+        let next = |t: TubeId| TubeId {
+            row: t.row + 1,
+            col: t.col,
+        };
+        let nearest = sheet
+            .nearest(&aim)
+            .ok_or_else(|| anyhow!("cycle {cycle}: no tube near the arm"))?;
         let t1 = if sheet.drilled(next(nearest)).is_some() {
             nearest
         } else {
@@ -372,22 +488,39 @@ impl<'a> Planner<'a> {
                 .lattice
                 .tubes()
                 .into_iter()
-                .filter(|t| sheet.lattice.is_usable(t.id) && sheet.drilled(next(t.id)).is_some() && (t.centre_mm - aim).norm() < 3.0 * sheet.lattice.pitch_mm)
-                .min_by(|a, b| (a.centre_mm - aim).norm().total_cmp(&(b.centre_mm - aim).norm()))
+                .filter(|t| {
+                    sheet.lattice.is_usable(t.id)
+                        && sheet.drilled(next(t.id)).is_some()
+                        && (t.centre_mm - aim).norm() < 3.0 * sheet.lattice.pitch_mm
+                })
+                .min_by(|a, b| {
+                    (a.centre_mm - aim)
+                        .norm()
+                        .total_cmp(&(b.centre_mm - aim).norm())
+                })
                 .map_or(nearest, |t| t.id)
         };
         let t2 = next(t1);
         let (c1, c2) = (sheet.true_centre(t1), sheet.true_centre(t2));
         let wrist = to_body(&Point2::from((c1.coords + c2.coords) / 2.0));
         let arm = &robot.arm;
-        let [a1, a2] = two_link_ik(Point2::new(arm.base_mm[0], arm.base_mm[1]), 0.0, arm.link_lengths_mm, wrist, 1.0)
-            .ok_or_else(|| anyhow!("cycle {cycle}: the arm cannot reach tubes {t1}, {t2}"))?;
+        let [a1, a2] = two_link_ik(
+            Point2::new(arm.base_mm[0], arm.base_mm[1]),
+            0.0,
+            arm.link_lengths_mm,
+            wrist,
+            1.0,
+        )
+        .ok_or_else(|| anyhow!("cycle {cycle}: the arm cannot reach tubes {t1}, {t2}"))?;
         let dir = c2 - c1;
         let a3 = dir.y.atan2(dir.x) - body.heading_rad - a1 - a2;
         let arm_joints_rad = [a1, a2, a3];
         let guides = arm.guides(arm_joints_rad).map(|g| body.to_world(&g));
         let guide_tubes = guides.map(|g| sheet.facing(&g).unwrap_or(t1));
-        let camera_from_world = self.world.camera.camera_from_world(self.head_actual[0], self.head_actual[1]);
+        let camera_from_world = self
+            .world
+            .camera
+            .camera_from_world(self.head_actual[0], self.head_actual[1]);
         self.frames.push(FrameState {
             index,
             session_time_ns: index as u64 * self.scenario.gait.frame_interval_ms * 1_000_000,
@@ -412,7 +545,13 @@ fn derive_events(frames: &[FrameState]) -> Vec<PlannedEvent> {
     let mut events = Vec::new();
     for (i, f) in frames.iter().enumerate() {
         let prev = i.checked_sub(1).map(|p| &frames[p]);
-        let event = |kind, claw| PlannedEvent { frame: f.index, kind, cycle: f.cycle, claw, step_mm: f.step_mm };
+        let event = |kind, claw| PlannedEvent {
+            frame: f.index,
+            kind,
+            cycle: f.cycle,
+            claw,
+            step_mm: f.step_mm,
+        };
         if f.cycle > 0 && prev.is_none_or(|p| p.cycle != f.cycle) {
             events.push(event(GaitEventKind::CycleStarted, 0));
         }
@@ -429,7 +568,10 @@ fn derive_events(frames: &[FrameState]) -> Vec<PlannedEvent> {
                 }
             }
         }
-        if f.cycle > 0 && f.phase == CrawlPhase::Settled && prev.is_some_and(|p| p.phase != CrawlPhase::Settled) {
+        if f.cycle > 0
+            && f.phase == CrawlPhase::Settled
+            && prev.is_some_and(|p| p.phase != CrawlPhase::Settled)
+        {
             events.push(event(GaitEventKind::CycleComplete, 0));
         }
     }
@@ -441,7 +583,11 @@ mod tests {
     use super::*;
 
     fn small() -> Scenario {
-        Scenario::parse("[[path]]\ncols = 4\ncycles = 2\n[[path]]\nrows = -2\ncycles = 1\n", "small").unwrap()
+        Scenario::parse(
+            "[[path]]\ncols = 4\ncycles = 2\n[[path]]\nrows = -2\ncycles = 1\n",
+            "small",
+        )
+        .unwrap()
     }
 
     #[test]
@@ -452,7 +598,12 @@ mod tests {
         assert_eq!(last.claws[2].tube, TubeId { row: 34, col: 33 });
         // Per cycle: body move, four leg swings, settled.
         assert_eq!(s.frame_count(), 2 + 3 * 6);
-        let kinds: Vec<_> = s.events.iter().filter(|e| e.cycle == 1).map(|e| (e.kind, e.claw)).collect();
+        let kinds: Vec<_> = s
+            .events
+            .iter()
+            .filter(|e| e.cycle == 1)
+            .map(|e| (e.kind, e.claw))
+            .collect();
         use GaitEventKind::*;
         assert_eq!(
             kinds,
@@ -469,9 +620,16 @@ mod tests {
                 (CycleComplete, 0)
             ]
         );
-        let complete = s.events.iter().find(|e| e.kind == CycleComplete && e.cycle == 1).unwrap();
+        let complete = s
+            .events
+            .iter()
+            .find(|e| e.kind == CycleComplete && e.cycle == 1)
+            .unwrap();
         assert_eq!(s.frames[complete.frame as usize].phase, CrawlPhase::Settled);
-        assert!((complete.step_mm[0] - 4.0 * 25.0 * 3f64.sqrt() / 2.0).abs() < 1e-9 && complete.step_mm[1] == 0.0);
+        assert!(
+            (complete.step_mm[0] - 4.0 * 25.0 * 3f64.sqrt() / 2.0).abs() < 1e-9
+                && complete.step_mm[1] == 0.0
+        );
     }
 
     #[test]
@@ -483,11 +641,18 @@ mod tests {
                 let p = f.body.to_world(&leg.forward(&f.leg_joints_rad[k]).unwrap());
                 assert!((p - claw.position_mm).norm() < 1e-9);
                 if claw.anchored {
-                    assert!((claw.position_mm - s.world.sheet.true_centre(claw.tube)).norm() < 1e-12);
+                    assert!(
+                        (claw.position_mm - s.world.sheet.true_centre(claw.tube)).norm() < 1e-12
+                    );
                 }
             }
             let [g1, g2] = f.guide_tubes;
-            assert_eq!((g2.row - g1.row, g2.col - g1.col), (1, 0), "frame {}", f.index);
+            assert_eq!(
+                (g2.row - g1.row, g2.col - g1.col),
+                (1, 0),
+                "frame {}",
+                f.index
+            );
         }
     }
 
@@ -495,7 +660,12 @@ mod tests {
     fn the_paper_path_passes_fig6_positions() {
         let s = Session::plan(&Scenario::default()).unwrap();
         assert_eq!(s.frames.iter().map(|f| f.cycle).max(), Some(40));
-        let settled = |cycle: u32| s.frames.iter().find(|f| f.cycle == cycle && f.phase == CrawlPhase::Settled).unwrap();
+        let settled = |cycle: u32| {
+            s.frames
+                .iter()
+                .find(|f| f.cycle == cycle && f.phase == CrawlPhase::Settled)
+                .unwrap()
+        };
         // Fig. 6a after cycle 3: claw 3 at (634.56, 912.5) (Table 1).
         let p = settled(3).claws[2].position_mm;
         assert!((p - Point2::new(634.56, 912.5)).norm() < 0.2, "{p}");
@@ -506,16 +676,29 @@ mod tests {
     #[test]
     fn camera_pan_adds_standing_frames_and_moves_the_camera() {
         let mut scenario = small();
-        scenario.faults.push(Fault::CameraPan { before_cycle: 2, pan_deg: 3.0, tilt_deg: -1.0 });
+        scenario.faults.push(Fault::CameraPan {
+            before_cycle: 2,
+            pan_deg: 3.0,
+            tilt_deg: -1.0,
+        });
         let s = Session::plan(&scenario).unwrap();
         assert_eq!(s.frame_count(), 2 + 3 * 6 + 1);
         let before = &s.frames[7];
         let after = &s.frames[8];
-        assert_eq!((before.cycle, after.cycle, after.phase), (1, 1, CrawlPhase::Settled));
+        assert_eq!(
+            (before.cycle, after.cycle, after.phase),
+            (1, 1, CrawlPhase::Settled)
+        );
         assert!((after.head_rad[0] - 3f64.to_radians()).abs() < 0.3f64.to_radians());
         assert_ne!(before.camera_from_world, after.camera_from_world);
         // The extra standing frames do not complete the cycle again.
-        assert_eq!(s.events.iter().filter(|e| e.kind == GaitEventKind::CycleComplete).count(), 3);
+        assert_eq!(
+            s.events
+                .iter()
+                .filter(|e| e.kind == GaitEventKind::CycleComplete)
+                .count(),
+            3
+        );
     }
 
     #[test]
@@ -523,21 +706,54 @@ mod tests {
         let mut scenario = small();
         scenario.camera.pan_tilt_repeatability_deg = 0.0;
         scenario.camera.pan_tilt_creep_deg_per_cycle = [0.01, -0.02];
-        scenario.faults.push(Fault::CameraPan { before_cycle: 3, pan_deg: 1.0, tilt_deg: 0.0 });
+        scenario.faults.push(Fault::CameraPan {
+            before_cycle: 3,
+            pan_deg: 1.0,
+            tilt_deg: 0.0,
+        });
         let s = Session::plan(&scenario).unwrap();
-        let head = |cycle: u32| s.frames.iter().find(|f| f.cycle == cycle && f.phase == CrawlPhase::Settled).unwrap().head_rad;
+        let head = |cycle: u32| {
+            s.frames
+                .iter()
+                .find(|f| f.cycle == cycle && f.phase == CrawlPhase::Settled)
+                .unwrap()
+                .head_rad
+        };
         let deg = |v: f64| v.to_radians();
-        assert_eq!(s.frames[0].head_rad, [0.0, 0.0], "no creep before the first cycle");
-        assert!((head(2)[0] - deg(0.02)).abs() < 1e-12 && (head(2)[1] - deg(-0.04)).abs() < 1e-12, "{:?}", head(2));
-        assert!((head(3)[0] - deg(1.03)).abs() < 1e-12 && (head(3)[1] - deg(-0.06)).abs() < 1e-12, "{:?}", head(3));
+        assert_eq!(
+            s.frames[0].head_rad,
+            [0.0, 0.0],
+            "no creep before the first cycle"
+        );
+        assert!(
+            (head(2)[0] - deg(0.02)).abs() < 1e-12 && (head(2)[1] - deg(-0.04)).abs() < 1e-12,
+            "{:?}",
+            head(2)
+        );
+        assert!(
+            (head(3)[0] - deg(1.03)).abs() < 1e-12 && (head(3)[1] - deg(-0.06)).abs() < 1e-12,
+            "{:?}",
+            head(3)
+        );
     }
 
     #[test]
     fn a_path_off_the_sheet_is_refused_naming_the_cycle() {
-        let s = Scenario::parse("[[path]]\ncols = 4\n[[path]]\nrows = 12\ncycles = 3\n", "off").unwrap();
+        let s = Scenario::parse(
+            "[[path]]\ncols = 4\n[[path]]\nrows = 12\ncycles = 3\n",
+            "off",
+        )
+        .unwrap();
         let e = Session::plan(&s).unwrap_err().to_string();
-        assert!(e.contains("cycle 2") && e.contains("not on the tube sheet"), "{e}");
-        let s = Scenario::parse("[install]\ntubes = [[41, 43], [41, 25], [36, 25], [36, 45]]\n", "bad").unwrap();
+        assert!(
+            e.contains("cycle 2") && e.contains("not on the tube sheet"),
+            "{e}"
+        );
+        let s = Scenario::parse(
+            "[install]\ntubes = [[41, 43], [41, 25], [36, 25], [36, 45]]\n",
+            "bad",
+        )
+        .unwrap();
         let e = Session::plan(&s).unwrap_err().to_string();
         assert!(e.contains("install.tubes") && e.contains("claw 4"), "{e}");
     }

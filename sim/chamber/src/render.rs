@@ -43,7 +43,9 @@ impl RayGrid {
         let mut farthest: f64 = 0.0;
         let mut at = |i: usize, j: usize| -> Result<()> {
             let px = Point2::new(i as f64 - 0.5, j as f64 - 0.5);
-            camera.normalize(&px).map_err(|e| anyhow::anyhow!("camera model: corner row {j}: {e}"))?;
+            camera
+                .normalize(&px)
+                .map_err(|e| anyhow::anyhow!("camera model: corner row {j}: {e}"))?;
             let yd = (px.y - camera.cy) / camera.fy;
             let xd = (px.x - camera.cx - camera.skew * yd) / camera.fx;
             farthest = farthest.max(xd.hypot(yd));
@@ -93,7 +95,15 @@ impl RayGrid {
             rays.extend(row.map_err(|e| anyhow::anyhow!("camera model: corner row {j}: {e}"))?);
         }
         let (cols, tile_rows) = (width.div_ceil(TILE_PX), height.div_ceil(TILE_PX));
-        let mut tile_bounds = vec![[f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY]; cols * tile_rows];
+        let mut tile_bounds = vec![
+            [
+                f64::INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::NEG_INFINITY
+            ];
+            cols * tile_rows
+        ];
         for j in 0..=height {
             for i in 0..=width {
                 let [x, y] = rays[j * (width + 1) + i];
@@ -106,7 +116,13 @@ impl RayGrid {
                 }
             }
         }
-        Ok(Self { camera: camera.clone(), width, height, rays, tile_bounds })
+        Ok(Self {
+            camera: camera.clone(),
+            width,
+            height,
+            rays,
+            tile_bounds,
+        })
     }
 
     fn corner(&self, i: usize, j: usize) -> [f64; 2] {
@@ -116,8 +132,15 @@ impl RayGrid {
     /// The camera-frame ray at (u, v) within pixel (i, j), u, v in [0, 1], bilinear between its
     /// corners (the distortion is smooth over a pixel).
     fn ray(&self, i: usize, j: usize, u: f64, v: f64) -> Vector3<f64> {
-        let (a, b, c, d) = (self.corner(i, j), self.corner(i + 1, j), self.corner(i, j + 1), self.corner(i + 1, j + 1));
-        let lerp = |k: usize| (a[k] * (1.0 - u) + b[k] * u) * (1.0 - v) + (c[k] * (1.0 - u) + d[k] * u) * v;
+        let (a, b, c, d) = (
+            self.corner(i, j),
+            self.corner(i + 1, j),
+            self.corner(i, j + 1),
+            self.corner(i + 1, j + 1),
+        );
+        let lerp = |k: usize| {
+            (a[k] * (1.0 - u) + b[k] * u) * (1.0 - v) + (c[k] * (1.0 - u) + d[k] * u) * v
+        };
         Vector3::new(lerp(0), lerp(1), 1.0)
     }
 }
@@ -237,7 +260,12 @@ struct Tiles {
 impl Tiles {
     fn none(w: usize, h: usize) -> Self {
         let (cols, rows) = (w.div_ceil(TILE_PX), h.div_ceil(TILE_PX));
-        Self { cols, rows, dirty: vec![false; cols * rows], objects: vec![u64::MAX; cols * rows] }
+        Self {
+            cols,
+            rows,
+            dirty: vec![false; cols * rows],
+            objects: vec![u64::MAX; cols * rows],
+        }
     }
 
     fn all(w: usize, h: usize) -> Self {
@@ -248,13 +276,18 @@ impl Tiles {
 
     /// The objects a ray through pixel (i, j), or through pixel corner (i, j), may meet.
     fn objects_at(&self, i: usize, j: usize) -> u64 {
-        self.objects[(j / TILE_PX).min(self.rows - 1) * self.cols + (i / TILE_PX).min(self.cols - 1)]
+        self.objects
+            [(j / TILE_PX).min(self.rows - 1) * self.cols + (i / TILE_PX).min(self.cols - 1)]
     }
 
     /// The columns of the traced tiles in pixel row `j`.
     fn in_row(&self, j: usize) -> impl Iterator<Item = usize> + '_ {
         let r = (j / TILE_PX).min(self.rows - 1);
-        self.dirty[r * self.cols..(r + 1) * self.cols].iter().enumerate().filter(|(_, d)| **d).map(|(t, _)| t)
+        self.dirty[r * self.cols..(r + 1) * self.cols]
+            .iter()
+            .enumerate()
+            .filter(|(_, d)| **d)
+            .map(|(t, _)| t)
     }
 
     fn count(&self) -> usize {
@@ -268,7 +301,12 @@ impl Tiles {
         let mut hit = Self::none(grid.width, grid.height);
         hit.objects.fill(0);
         for (bit, lo, hi) in scene.object_boxes() {
-            let mut rect = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+            let mut rect = [
+                f64::INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::NEG_INFINITY,
+            ];
             for k in 0..8 {
                 let corner = Point3::new(
                     if k & 1 == 0 { lo.x } else { hi.x },
@@ -280,13 +318,22 @@ impl Tiles {
                     return None;
                 }
                 let (x, y) = (p.x / p.z, p.y / p.z);
-                rect = [rect[0].min(x), rect[1].min(y), rect[2].max(x), rect[3].max(y)];
+                rect = [
+                    rect[0].min(x),
+                    rect[1].min(y),
+                    rect[2].max(x),
+                    rect[3].max(y),
+                ];
             }
             // A box in front of the camera projects inside the hull of its corners; the margin
             // is for rounding.
             let margin = 1e-6 * (1.0 + rect[2].abs().max(rect[3].abs()));
             for (t, b) in grid.tile_bounds.iter().enumerate() {
-                if b[0] <= rect[2] + margin && b[2] >= rect[0] - margin && b[1] <= rect[3] + margin && b[3] >= rect[1] - margin {
+                if b[0] <= rect[2] + margin
+                    && b[2] >= rect[0] - margin
+                    && b[1] <= rect[3] + margin
+                    && b[3] >= rect[1] - margin
+                {
                     hit.dirty[t] = true;
                     hit.objects[t] |= bit;
                 }
@@ -345,10 +392,26 @@ impl StaticView {
         let (w, h) = (grid.width, grid.height);
         let all = Tiles::all(w, h);
         let scratch = scratch.sized(w, h);
-        trace_tiles(&background, grid, camera_from_world, spec, lighting, &all, None, scratch);
+        trace_tiles(
+            &background,
+            grid,
+            camera_from_world,
+            spec,
+            lighting,
+            &all,
+            None,
+            scratch,
+        );
         let vignette = std::sync::Arc::new(vignetting(grid, spec));
         let mut image = vec![0.0; w * h];
-        vignetted(&scratch.radiance, &vignette, &all, &scratch.kinds, w, &mut image);
+        vignetted(
+            &scratch.radiance,
+            &vignette,
+            &all,
+            &scratch.kinds,
+            w,
+            &mut image,
+        );
         Self {
             key: view_key(&background, grid, spec, lighting),
             camera_from_world: *camera_from_world,
@@ -360,12 +423,25 @@ impl StaticView {
     }
 
     /// Whether frames of `scene` from `camera_from_world` under `lighting` see this view.
-    pub fn fits(&self, scene: &Scene, grid: &RayGrid, camera_from_world: &Pose, spec: &RenderSpec, lighting: &Lighting) -> bool {
+    pub fn fits(
+        &self,
+        scene: &Scene,
+        grid: &RayGrid,
+        camera_from_world: &Pose,
+        spec: &RenderSpec,
+        lighting: &Lighting,
+    ) -> bool {
         self.camera_from_world == *camera_from_world && self.sees(scene, grid, spec, lighting)
     }
 
     /// Whether this view is of `scene`'s background under `lighting`, from whatever pose.
-    pub fn sees(&self, scene: &Scene, grid: &RayGrid, spec: &RenderSpec, lighting: &Lighting) -> bool {
+    pub fn sees(
+        &self,
+        scene: &Scene,
+        grid: &RayGrid,
+        spec: &RenderSpec,
+        lighting: &Lighting,
+    ) -> bool {
         self.key == view_key(scene, grid, spec, lighting)
     }
 
@@ -373,7 +449,12 @@ impl StaticView {
     /// panned or tilted; `None` otherwise or when the view is itself resampled): each pixel's
     /// background is the traced radiance bilinearly interpolated where its ray meets the
     /// traced image. The share of tiles left `missing` is the second value.
-    pub fn resampled(&self, camera: &CameraModel, grid: &RayGrid, camera_from_world: &Pose) -> Option<(Self, f64)> {
+    pub fn resampled(
+        &self,
+        camera: &CameraModel,
+        grid: &RayGrid,
+        camera_from_world: &Pose,
+    ) -> Option<(Self, f64)> {
         let radiance = self.radiance.as_ref()?;
         let centre = |p: &Pose| p.inverse().translation;
         if (centre(&self.camera_from_world) - centre(camera_from_world)).norm() > 1e-6 {
@@ -381,7 +462,8 @@ impl StaticView {
         }
         let (w, h) = (grid.width, grid.height);
         // Rays of the new pose in the traced pose's camera frame.
-        let traced_from_new = self.camera_from_world.rotation * camera_from_world.rotation.inverse();
+        let traced_from_new =
+            self.camera_from_world.rotation * camera_from_world.rotation.inverse();
         let cols = w.div_ceil(TILE_PX);
         let mut image = vec![0.0f32; w * h];
         let missing_pixels: Vec<Vec<usize>> = {
@@ -392,7 +474,9 @@ impl StaticView {
                 for (k, out) in out.iter_mut().enumerate() {
                     let (i, j) = (k % w, band * TILE_PX + k / w);
                     let ray = traced_from_new * grid.ray(i, j, 0.5, 0.5);
-                    let inside = |p: &nalgebra::Point2<f64>| p.x >= 0.0 && p.y >= 0.0 && p.x <= (w - 1) as f64 && p.y <= (h - 1) as f64;
+                    let inside = |p: &nalgebra::Point2<f64>| {
+                        p.x >= 0.0 && p.y >= 0.0 && p.x <= (w - 1) as f64 && p.y <= (h - 1) as f64
+                    };
                     let Some(p) = camera.project(&ray).ok().filter(inside) else {
                         missing.push((j / TILE_PX) * cols + i / TILE_PX);
                         continue;
@@ -404,7 +488,10 @@ impl StaticView {
                         + (at(i0, j0 + 1) * (1.0 - fx) + at(i0 + 1, j0 + 1) * fx) * fy;
                     *out = (value * f64::from(self.vignette[j * w + i])) as f32;
                 }
-                lists.lock().unwrap_or_else(|e| e.into_inner()).push(missing);
+                lists
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .push(missing);
             });
             bands
         };
@@ -429,9 +516,23 @@ impl StaticView {
 /// the rays, the background.
 fn view_key(scene: &Scene, grid: &RayGrid, spec: &RenderSpec, lighting: &Lighting) -> Vec<u64> {
     let mut key: Vec<u64> = lighting.lamp.iter().map(|v| v.to_bits()).collect();
-    key.extend([lighting.ambient.to_bits(), lighting.reference_mm.to_bits(), spec.vignetting.to_bits()]);
-    key.extend([spec.edge_samples as u64, spec.marker_edge_samples as u64, grid.width as u64, grid.height as u64]);
-    key.extend(grid.rays.iter().step_by(4099).flat_map(|r| [r[0].to_bits(), r[1].to_bits()]));
+    key.extend([
+        lighting.ambient.to_bits(),
+        lighting.reference_mm.to_bits(),
+        spec.vignetting.to_bits(),
+    ]);
+    key.extend([
+        spec.edge_samples as u64,
+        spec.marker_edge_samples as u64,
+        grid.width as u64,
+        grid.height as u64,
+    ]);
+    key.extend(
+        grid.rays
+            .iter()
+            .step_by(4099)
+            .flat_map(|r| [r[0].to_bits(), r[1].to_bits()]),
+    );
     key.push(scene.background_key());
     key
 }
@@ -451,7 +552,14 @@ fn vignetting(grid: &RayGrid, spec: &RenderSpec) -> Vec<f32> {
 /// The traced pixels of `tiles` (those not `KEPT` from a view): radiance times vignetting,
 /// into `image` (one product for a frame traced whole and one over a view, so the two agree to
 /// the bit).
-fn vignetted(radiance: &[f64], vignette: &[f32], tiles: &Tiles, kinds: &[u8], w: usize, image: &mut [f32]) {
+fn vignetted(
+    radiance: &[f64],
+    vignette: &[f32],
+    tiles: &Tiles,
+    kinds: &[u8],
+    w: usize,
+    image: &mut [f32],
+) {
     parallel_bands(image, w, |j, row| {
         for t in tiles.in_row(j) {
             for i in t * TILE_PX..((t + 1) * TILE_PX).min(w) {
@@ -477,8 +585,24 @@ pub fn render(
     let all = Tiles::all(w, h);
     let mut scratch = Scratch::default();
     let scratch = scratch.sized(w, h);
-    trace_tiles(scene, grid, camera_from_world, spec, lighting, &all, None, scratch);
-    vignetted(&scratch.radiance, &vignetting(grid, spec), &all, &scratch.kinds, w, &mut scratch.image);
+    trace_tiles(
+        scene,
+        grid,
+        camera_from_world,
+        spec,
+        lighting,
+        &all,
+        None,
+        scratch,
+    );
+    vignetted(
+        &scratch.radiance,
+        &vignetting(grid, spec),
+        &all,
+        &scratch.kinds,
+        w,
+        &mut scratch.image,
+    );
     finish(scratch, w, h, spec, noise_key)
 }
 
@@ -503,9 +627,25 @@ pub fn render_over(
     }
     let (w, h) = (grid.width, grid.height);
     let scratch = scratch.sized(w, h);
-    trace_tiles(scene, grid, camera_from_world, spec, lighting, &tiles, Some(&view.missing), scratch);
+    trace_tiles(
+        scene,
+        grid,
+        camera_from_world,
+        spec,
+        lighting,
+        &tiles,
+        Some(&view.missing),
+        scratch,
+    );
     scratch.image.copy_from_slice(&view.image);
-    vignetted(&scratch.radiance, &view.vignette, &tiles, &scratch.kinds, w, &mut scratch.image);
+    vignetted(
+        &scratch.radiance,
+        &view.vignette,
+        &tiles,
+        &scratch.kinds,
+        w,
+        &mut scratch.image,
+    );
     finish(scratch, w, h, spec, noise_key)
 }
 
@@ -538,31 +678,45 @@ fn trace_tiles(
         (hit.id, lighting.radiance(&hit, &origin))
     };
     // Every traced pixel's corners once, a row of corners at a time.
-    parallel_band_pairs(&mut scratch.ids, &mut scratch.corner_radiance, w + 1, |j, ids, values| {
-        // Corner row j bounds pixel rows j - 1 and j; a tile's corners are one more than its
-        // pixels, shared with the next tile.
-        let mut traced = vec![false; w + 1];
-        for row in [j.saturating_sub(1), j.min(h - 1)] {
-            for t in tiles.in_row(row) {
-                traced[t * TILE_PX..((t + 1) * TILE_PX).min(w) + 1].fill(true);
+    parallel_band_pairs(
+        &mut scratch.ids,
+        &mut scratch.corner_radiance,
+        w + 1,
+        |j, ids, values| {
+            // Corner row j bounds pixel rows j - 1 and j; a tile's corners are one more than its
+            // pixels, shared with the next tile.
+            let mut traced = vec![false; w + 1];
+            for row in [j.saturating_sub(1), j.min(h - 1)] {
+                for t in tiles.in_row(row) {
+                    traced[t * TILE_PX..((t + 1) * TILE_PX).min(w) + 1].fill(true);
+                }
             }
-        }
-        for (i, _) in traced.iter().enumerate().filter(|(_, t)| **t) {
-            let [x, y] = grid.corner(i, j);
-            (ids[i], values[i]) = trace(&Vector3::new(x, y, 1.0), tiles.objects_at(i, j));
-        }
-    });
+            for (i, _) in traced.iter().enumerate().filter(|(_, t)| **t) {
+                let [x, y] = grid.corner(i, j);
+                (ids[i], values[i]) = trace(&Vector3::new(x, y, 1.0), tiles.objects_at(i, j));
+            }
+        },
+    );
     let (ids, corner_radiance) = (&scratch.ids, &scratch.corner_radiance);
     let corner_id = |i: usize, j: usize| ids[j * (w + 1) + i];
     // A pixel a cell's corner may poke into is sampled too, though its corners see one surface.
     let pokes = poked_pixels(scene, grid, camera_from_world);
-    let poke_at = |i: usize, j: usize| pokes.binary_search_by_key(&(j * w + i), |p| p.0).map_or(0, |k| pokes[k].1);
+    let poke_at = |i: usize, j: usize| {
+        pokes
+            .binary_search_by_key(&(j * w + i), |p| p.0)
+            .map_or(0, |k| pokes[k].1)
+    };
     let cols = w.div_ceil(TILE_PX);
     parallel_bands(&mut scratch.kinds, w, |j, kinds| {
         for t in tiles.in_row(j) {
             let view_has = view_lacks.is_some_and(|lacks| !lacks[(j / TILE_PX) * cols + t]);
             for i in t * TILE_PX..((t + 1) * TILE_PX).min(w) {
-                let c = [corner_id(i, j), corner_id(i + 1, j), corner_id(i, j + 1), corner_id(i + 1, j + 1)];
+                let c = [
+                    corner_id(i, j),
+                    corner_id(i + 1, j),
+                    corner_id(i, j + 1),
+                    corner_id(i + 1, j + 1),
+                ];
                 let poke = poke_at(i, j);
                 let background = poke == 0 && c.iter().all(|k| is_background(*k));
                 let one_surface = c.iter().all(|k| *k == c[0]);
@@ -589,7 +743,11 @@ fn trace_tiles(
                 let (n, among) = match kind {
                     KEPT => continue,
                     FLAT => {
-                        out[i] = (corner_value(i, j) + corner_value(i + 1, j) + corner_value(i, j + 1) + corner_value(i + 1, j + 1)) / 4.0;
+                        out[i] = (corner_value(i, j)
+                            + corner_value(i + 1, j)
+                            + corner_value(i, j + 1)
+                            + corner_value(i + 1, j + 1))
+                            / 4.0;
                         continue;
                     }
                     MARKER_EDGE => (spec.marker_edge_samples, tiles.objects_at(i, j)),
@@ -622,7 +780,9 @@ fn poked_pixels(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose) -> Vec<
     let mut pokes: Vec<(usize, u8)> = Vec::new();
     for (point, marker) in scene.colour_vertices() {
         let p = camera_from_world.transform(&point);
-        let Ok(px) = grid.camera.project(&p) else { continue };
+        let Ok(px) = grid.camera.project(&p) else {
+            continue;
+        };
         let (i0, j0) = (px.x.round() as isize, px.y.round() as isize);
         for j in j0 - 1..=j0 + 1 {
             for i in i0 - 1..=i0 + 1 {
@@ -641,7 +801,10 @@ fn poked_pixels(scene: &Scene, grid: &RayGrid, camera_from_world: &Pose) -> Vec<
 /// Defocus, exposure, shot and read noise: the pixels of the scratch's traced `image`.
 fn finish(scratch: &mut Scratch, w: usize, h: usize, spec: &RenderSpec, noise_key: u64) -> Frame {
     let gain = (FULL_SCALE_DN * spec.exposure) as f32;
-    let (read2, shot) = ((spec.read_noise_dn * spec.read_noise_dn) as f32, spec.shot_noise_gain as f32);
+    let (read2, shot) = (
+        (spec.read_noise_dn * spec.read_noise_dn) as f32,
+        spec.shot_noise_gain as f32,
+    );
     let normal = crate::rng::standard_normal_table();
     let ideal = spec.ideal;
     let to_level = |k: usize, value: f32| {
@@ -650,7 +813,11 @@ fn finish(scratch: &mut Scratch, w: usize, h: usize, spec: &RenderSpec, noise_ke
             signal
         } else {
             let sigma = (read2 + shot * signal.max(0.0)).sqrt();
-            signal + sigma * normal.draw(crate::rng::mix(noise_key ^ (k as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)))
+            signal
+                + sigma
+                    * normal.draw(crate::rng::mix(
+                        noise_key ^ (k as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93),
+                    ))
         };
         // Rounded to the nearest level; `as` saturates at 0 and 255.
         (noisy + 0.5) as u8
@@ -675,29 +842,44 @@ fn finish(scratch: &mut Scratch, w: usize, h: usize, spec: &RenderSpec, noise_ke
             }
         });
     }
-    Frame { width: w, height: h, pixels }
+    Frame {
+        width: w,
+        height: h,
+        pixels,
+    }
 }
 
 /// Runs `f(band, slice)` for every band of `band_len` items of `data` on all cores (the
 /// robot's bands cost more: the pool's threads take bands as they go).
 fn parallel_bands<T: Send>(data: &mut [T], band_len: usize, f: impl Fn(usize, &mut [T]) + Sync) {
     use rayon::prelude::*;
-    data.par_chunks_mut(band_len.max(1)).enumerate().for_each(|(band, slice)| f(band, slice));
+    data.par_chunks_mut(band_len.max(1))
+        .enumerate()
+        .for_each(|(band, slice)| f(band, slice));
 }
 
 /// `parallel_bands` over two slices of one length at once, band by band.
-fn parallel_band_pairs<A: Send, B: Send>(a: &mut [A], b: &mut [B], band_len: usize, f: impl Fn(usize, &mut [A], &mut [B]) + Sync) {
+fn parallel_band_pairs<A: Send, B: Send>(
+    a: &mut [A],
+    b: &mut [B],
+    band_len: usize,
+    f: impl Fn(usize, &mut [A], &mut [B]) + Sync,
+) {
     use rayon::prelude::*;
     assert_eq!(a.len(), b.len(), "paired bands");
     let band_len = band_len.max(1);
-    a.par_chunks_mut(band_len).zip(b.par_chunks_mut(band_len)).enumerate().for_each(|(band, (a, b))| f(band, a, b));
+    a.par_chunks_mut(band_len)
+        .zip(b.par_chunks_mut(band_len))
+        .enumerate()
+        .for_each(|(band, (a, b))| f(band, a, b));
 }
 
 /// A normalised Gaussian kernel of `sigma` px, out to 3 sigma.
 fn gaussian_kernel(sigma: f64) -> Vec<f32> {
     let radius = (3.0 * sigma).ceil() as usize;
-    let mut kernel: Vec<f32> =
-        (0..=2 * radius).map(|k| (-((k as f64 - radius as f64).powi(2)) / (2.0 * sigma * sigma)).exp() as f32).collect();
+    let mut kernel: Vec<f32> = (0..=2 * radius)
+        .map(|k| (-((k as f64 - radius as f64).powi(2)) / (2.0 * sigma * sigma)).exp() as f32)
+        .collect();
     let total: f32 = kernel.iter().sum();
     kernel.iter_mut().for_each(|k| *k /= total);
     kernel
@@ -723,12 +905,22 @@ fn blur_rows(image: &[f32], w: usize, kernel: &[f32], out: &mut [f32]) {
 }
 
 /// Row `j` of `rows_blurred` blurred down its columns into `out`, edges clamped.
-fn blur_column_into(rows_blurred: &[f32], w: usize, h: usize, j: usize, kernel: &[f32], out: &mut [f32]) {
+fn blur_column_into(
+    rows_blurred: &[f32],
+    w: usize,
+    h: usize,
+    j: usize,
+    kernel: &[f32],
+    out: &mut [f32],
+) {
     let radius = kernel.len() / 2;
     out.fill(0.0);
     for (t, k) in kernel.iter().enumerate() {
         let source = (j + t).saturating_sub(radius).min(h - 1);
-        for (o, p) in out.iter_mut().zip(&rows_blurred[source * w..(source + 1) * w]) {
+        for (o, p) in out
+            .iter_mut()
+            .zip(&rows_blurred[source * w..(source + 1) * w])
+        {
             *o += k * p;
         }
     }
@@ -740,7 +932,9 @@ pub fn gaussian_blur(image: &[f32], w: usize, h: usize, sigma: f64) -> Vec<f32> 
     let mut rows = vec![0.0f32; w * h];
     blur_rows(image, w, &kernel, &mut rows);
     let mut out = vec![0.0f32; w * h];
-    parallel_bands(&mut out, w, |j, out| blur_column_into(&rows, w, h, j, &kernel, out));
+    parallel_bands(&mut out, w, |j, out| {
+        blur_column_into(&rows, w, h, j, &kernel, out)
+    });
     out
 }
 
@@ -768,10 +962,30 @@ mod tests {
             class: 16,
             object: 0,
         };
-        let scene = Scene::new(vec![plate], vec![], Background::Wall { albedo: 1.0, distance_mm: 2000.0 });
-        let spec = RenderSpec { ideal: true, edge_samples: 16, vignetting: 0.0, exposure: 1.0, ..RenderSpec::default() };
-        let lighting = Lighting { lamp: Point3::origin(), ambient: 0.0, reference_mm: 2000.0 };
-        let pose = Pose { rotation: nalgebra::Rotation3::identity(), translation: Vector3::zeros() };
+        let scene = Scene::new(
+            vec![plate],
+            vec![],
+            Background::Wall {
+                albedo: 1.0,
+                distance_mm: 2000.0,
+            },
+        );
+        let spec = RenderSpec {
+            ideal: true,
+            edge_samples: 16,
+            vignetting: 0.0,
+            exposure: 1.0,
+            ..RenderSpec::default()
+        };
+        let lighting = Lighting {
+            lamp: Point3::origin(),
+            ambient: 0.0,
+            reference_mm: 2000.0,
+        };
+        let pose = Pose {
+            rotation: nalgebra::Rotation3::identity(),
+            translation: Vector3::zeros(),
+        };
         let frame = render(&scene, &grid, &pose, &spec, &lighting, 1);
         // Sum of brightness along row 24 = number of white pixels + the edge's fraction.
         let row: Vec<f64> = (0..64).map(|i| frame.pixels[24 * 64 + i] as f64).collect();
@@ -786,6 +1000,9 @@ mod tests {
         let blurred = gaussian_blur(&image, 10, 10, 1.0);
         let (a, b): (f32, f32) = (image.iter().sum(), blurred.iter().sum());
         assert!((a - b).abs() / a < 0.05);
-        assert_eq!(parallel_rows(37, |r| r * 2), (0..37).map(|r| r * 2).collect::<Vec<_>>());
+        assert_eq!(
+            parallel_rows(37, |r| r * 2),
+            (0..37).map(|r| r * 2).collect::<Vec<_>>()
+        );
     }
 }

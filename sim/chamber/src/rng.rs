@@ -46,20 +46,50 @@ pub fn standard_normal_table() -> &'static NormalTable {
     static TABLE: std::sync::OnceLock<NormalTable> = std::sync::OnceLock::new();
     TABLE.get_or_init(|| {
         let bins = 1 << 16;
-        NormalTable { quantiles: (0..bins).map(|k| inverse_normal_cdf((k as f64 + 0.5) / bins as f64) as f32).collect() }
+        NormalTable {
+            quantiles: (0..bins)
+                .map(|k| inverse_normal_cdf((k as f64 + 0.5) / bins as f64) as f32)
+                .collect(),
+        }
     })
 }
 
 /// The standard normal quantile of `p` in (0, 1): Acklam's rational approximation (relative
 /// error under 1.2e-9), which is ample for noise.
 pub fn inverse_normal_cdf(p: f64) -> f64 {
-    const A: [f64; 6] = [-3.969683028665376e1, 2.209460984245205e2, -2.759285104469687e2, 1.383577518672690e2, -3.066479806614716e1, 2.506628277459239];
-    const B: [f64; 5] = [-5.447609879822406e1, 1.615858368580409e2, -1.556989798598866e2, 6.680131188771972e1, -1.328068155288572e1];
-    const C: [f64; 6] = [-7.784894002430293e-3, -3.223964580411365e-1, -2.400758277161838, -2.549732539343734, 4.374664141464968, 2.938163982698783];
-    const D: [f64; 4] = [7.784695709041462e-3, 3.224671290700398e-1, 2.445134137142996, 3.754408661907416];
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] = [
+        7.784695709041462e-3,
+        3.224671290700398e-1,
+        2.445134137142996,
+        3.754408661907416,
+    ];
     let tail = |q: f64| {
         let q = (-2.0 * q.ln()).sqrt();
-        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5]) / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
     };
     if p < 0.02425 {
         tail(p)
@@ -82,7 +112,9 @@ pub struct Rng {
 impl Rng {
     pub fn new(seed: u64, stream: &str) -> Self {
         let tag = stream.bytes().fold(0u64, |h, b| mix(h ^ u64::from(b)));
-        Self { state: hash(&[seed, tag]) }
+        Self {
+            state: hash(&[seed, tag]),
+        }
     }
 
     pub fn next_u64(&mut self) -> u64 {
@@ -114,7 +146,10 @@ mod tests {
         let draws: Vec<f64> = (0..n).map(|_| a.gauss()).collect();
         let mean = draws.iter().sum::<f64>() / n as f64;
         let var = draws.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / n as f64;
-        assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.05, "{mean} {var}");
+        assert!(
+            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
+            "{mean} {var}"
+        );
     }
 
     /// The table's draws are standard normal: mean, variance and the share beyond 1σ, 2σ, 3σ
@@ -126,10 +161,16 @@ mod tests {
         let draws: Vec<f64> = (0..n).map(|k| f64::from(table.draw(mix(k)))).collect();
         let mean = draws.iter().sum::<f64>() / n as f64;
         let var = draws.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / n as f64;
-        assert!(mean.abs() < 0.005 && (var - 1.0).abs() < 0.005, "mean {mean}, variance {var}");
+        assert!(
+            mean.abs() < 0.005 && (var - 1.0).abs() < 0.005,
+            "mean {mean}, variance {var}"
+        );
         for (sigmas, share) in [(1.0, 0.3173), (2.0, 0.0455), (3.0, 0.0027)] {
             let beyond = draws.iter().filter(|d| d.abs() > sigmas).count() as f64 / n as f64;
-            assert!((beyond - share).abs() < 0.1 * share + 2e-4, "beyond {sigmas} sigma: {beyond} (normal: {share})");
+            assert!(
+                (beyond - share).abs() < 0.1 * share + 2e-4,
+                "beyond {sigmas} sigma: {beyond} (normal: {share})"
+            );
         }
         assert!((inverse_normal_cdf(0.975) - 1.959964).abs() < 1e-6);
         assert!((inverse_normal_cdf(0.001) + 3.090232).abs() < 1e-6);

@@ -47,7 +47,10 @@ pub struct SiteDrawing {
 
 impl Default for SiteDrawing {
     fn default() -> Self {
-        Self { lattice: sgloc_geometry::tubesheet::hualong_one(), robot: RobotModel::paper_default() }
+        Self {
+            lattice: sgloc_geometry::tubesheet::hualong_one(),
+            robot: RobotModel::paper_default(),
+        }
     }
 }
 
@@ -137,7 +140,10 @@ impl CameraSpec {
     pub fn distortion_model(&self) -> Result<sgloc_geometry::Distortion> {
         let model = match self.lens {
             Lens::Standard => sgloc_geometry::Distortion::from_slice(&self.distortion),
-            Lens::Fisheye => sgloc_geometry::Distortion::for_model(sgloc_geometry::LensModel::Fisheye, &self.distortion),
+            Lens::Fisheye => sgloc_geometry::Distortion::for_model(
+                sgloc_geometry::LensModel::Fisheye,
+                &self.distortion,
+            ),
         };
         model.map_err(|e| anyhow!("field `camera.distortion`: {e}"))
     }
@@ -268,7 +274,14 @@ impl SurfaceSpec {
         let (fx, fy) = (x - i, y - j);
         let smooth = |t: f64| t * t * (3.0 - 2.0 * t);
         let (sx, sy) = (smooth(fx), smooth(fy));
-        let at = |di: f64, dj: f64| 2.0 * crate::rng::unit(crate::rng::hash(&[self.seed, 0x57A1, (i + di) as i64 as u64, (j + dj) as i64 as u64])) - 1.0;
+        let at = |di: f64, dj: f64| {
+            2.0 * crate::rng::unit(crate::rng::hash(&[
+                self.seed,
+                0x57A1,
+                (i + di) as i64 as u64,
+                (j + dj) as i64 as u64,
+            ])) - 1.0
+        };
         let top = at(0.0, 0.0) * (1.0 - sx) + at(1.0, 0.0) * sx;
         let bottom = at(0.0, 1.0) * (1.0 - sx) + at(1.0, 1.0) * sx;
         (1.0 + self.stain_contrast * (top * (1.0 - sy) + bottom * sy)).max(0.05)
@@ -279,7 +292,10 @@ impl SurfaceSpec {
         if self.droplets_per_m2 <= 0.0 {
             return None;
         }
-        let (i, j) = ((p.x / DROPLET_CELL_MM).floor(), (p.y / DROPLET_CELL_MM).floor());
+        let (i, j) = (
+            (p.x / DROPLET_CELL_MM).floor(),
+            (p.y / DROPLET_CELL_MM).floor(),
+        );
         let key = crate::rng::hash(&[self.seed, 0xD209, i as i64 as u64, j as i64 as u64]);
         let chance = self.droplets_per_m2 * DROPLET_CELL_MM * DROPLET_CELL_MM / 1e6;
         if crate::rng::unit(key) >= chance {
@@ -295,18 +311,51 @@ impl SurfaceSpec {
 
     /// Every field in its range; errors name it.
     pub fn validate(&self) -> Result<()> {
-        let field = |name: &str, ok: bool, want: &str| if ok { Ok(()) } else { Err(anyhow!("field `sheet.surface.{name}`: {want}")) };
-        field("weld_crown_mm", (0.0..=3.5).contains(&self.weld_crown_mm), "must be within 0..=3.5 mm (the ligament between tubes)")?;
-        field("stain_contrast", (0.0..=0.9).contains(&self.stain_contrast), "must be within 0..=0.9")?;
+        let field = |name: &str, ok: bool, want: &str| {
+            if ok {
+                Ok(())
+            } else {
+                Err(anyhow!("field `sheet.surface.{name}`: {want}"))
+            }
+        };
+        field(
+            "weld_crown_mm",
+            (0.0..=3.5).contains(&self.weld_crown_mm),
+            "must be within 0..=3.5 mm (the ligament between tubes)",
+        )?;
+        field(
+            "stain_contrast",
+            (0.0..=0.9).contains(&self.stain_contrast),
+            "must be within 0..=0.9",
+        )?;
         field("stain_scale_mm", self.stain_scale_mm > 0.0, "must be > 0")?;
-        field("droplets_per_m2", self.droplets_per_m2 >= 0.0 && self.droplets_per_m2 <= 2500.0, "must be within 0..=2500 (one a 20 mm cell)")?;
+        field(
+            "droplets_per_m2",
+            self.droplets_per_m2 >= 0.0 && self.droplets_per_m2 <= 2500.0,
+            "must be within 0..=2500 (one a 20 mm cell)",
+        )?;
         let [lo, hi] = self.droplet_radius_mm;
-        field("droplet_radius_mm", lo > 0.0 && lo <= hi && hi <= 8.0, "must be [lo, hi] with 0 < lo <= hi <= 8 mm")?;
-        field("plug_proud_mm", (0.0..=20.0).contains(&self.plug_proud_mm), "must be within 0..=20 mm")?;
-        for (name, v) in [("weld_crown_albedo", self.weld_crown_albedo), ("plug_albedo", self.plug_albedo)] {
+        field(
+            "droplet_radius_mm",
+            lo > 0.0 && lo <= hi && hi <= 8.0,
+            "must be [lo, hi] with 0 < lo <= hi <= 8 mm",
+        )?;
+        field(
+            "plug_proud_mm",
+            (0.0..=20.0).contains(&self.plug_proud_mm),
+            "must be within 0..=20 mm",
+        )?;
+        for (name, v) in [
+            ("weld_crown_albedo", self.weld_crown_albedo),
+            ("plug_albedo", self.plug_albedo),
+        ] {
             field(name, (0.0..=1.0).contains(&v), "must be within 0..=1")?;
         }
-        for (name, v) in [("gloss", self.gloss), ("droplet_gloss", self.droplet_gloss), ("plug_gloss", self.plug_gloss)] {
+        for (name, v) in [
+            ("gloss", self.gloss),
+            ("droplet_gloss", self.droplet_gloss),
+            ("plug_gloss", self.plug_gloss),
+        ] {
             field(name, (0.0..=5.0).contains(&v), "must be within 0..=5")?;
         }
         Ok(())
@@ -337,8 +386,18 @@ impl SheetMapTubes {
                 TubeStatus::TieRod | TubeStatus::NoTube => tubes.not_drilled.push(tube.id),
             }
         }
-        tubes.not_drilled.extend(lattice.tubes().into_iter().map(|t| t.id).filter(|id| map.get(*id).is_none()));
-        for list in [&mut tubes.plugged, &mut tubes.not_drilled, &mut tubes.no_claw] {
+        tubes.not_drilled.extend(
+            lattice
+                .tubes()
+                .into_iter()
+                .map(|t| t.id)
+                .filter(|id| map.get(*id).is_none()),
+        );
+        for list in [
+            &mut tubes.plugged,
+            &mut tubes.not_drilled,
+            &mut tubes.no_claw,
+        ] {
             list.sort_unstable_by_key(|t| (t.row, t.col));
         }
         Ok(tubes)
@@ -451,12 +510,36 @@ fn one() -> u32 {
 /// cycle 3, 6b after cycle 10, 6c after cycle 19, 6d after cycle 23; then back up the sheet.
 pub fn paper_path() -> Vec<PathLeg> {
     vec![
-        PathLeg { rows: 0, cols: 4, cycles: 3 },
-        PathLeg { rows: -2, cols: 0, cycles: 7 },
-        PathLeg { rows: 0, cols: 4, cycles: 9 },
-        PathLeg { rows: 0, cols: 4, cycles: 4 },
-        PathLeg { rows: 2, cols: 0, cycles: 7 },
-        PathLeg { rows: 0, cols: -4, cycles: 10 },
+        PathLeg {
+            rows: 0,
+            cols: 4,
+            cycles: 3,
+        },
+        PathLeg {
+            rows: -2,
+            cols: 0,
+            cycles: 7,
+        },
+        PathLeg {
+            rows: 0,
+            cols: 4,
+            cycles: 9,
+        },
+        PathLeg {
+            rows: 0,
+            cols: 4,
+            cycles: 4,
+        },
+        PathLeg {
+            rows: 2,
+            cols: 0,
+            cycles: 7,
+        },
+        PathLeg {
+            rows: 0,
+            cols: -4,
+            cycles: 10,
+        },
     ]
 }
 
@@ -521,7 +604,12 @@ pub struct CalibrationSpec {
 
 impl Default for CalibrationSpec {
     fn default() -> Self {
-        Self { views: 15, inner_corners: [9, 6], square_mm: 25.0, distance_mm: [450.0, 750.0] }
+        Self {
+            views: 15,
+            inner_corners: [9, 6],
+            square_mm: 25.0,
+            distance_mm: [450.0, 750.0],
+        }
     }
 }
 
@@ -533,10 +621,18 @@ pub enum Fault {
     Cable { claws: Vec<u32>, cycles: Vec<u32> },
     /// A marker plate knocked on its mount: its marker sits `offset_mm` (sheet axes) off the
     /// claw axis during the cycles, so its claw appears that far away.
-    MarkerShift { claw: u32, offset_mm: [f64; 2], cycles: Vec<u32> },
+    MarkerShift {
+        claw: u32,
+        offset_mm: [f64; 2],
+        cycles: Vec<u32>,
+    },
     /// The pan/tilt head is sent by (pan, tilt) while the robot stands, just before the cycle.
     /// It stops within `camera.pan_tilt_repeatability_deg` of where it was sent.
-    CameraPan { before_cycle: u32, pan_deg: f64, tilt_deg: f64 },
+    CameraPan {
+        before_cycle: u32,
+        pan_deg: f64,
+        tilt_deg: f64,
+    },
 }
 
 impl Fault {
@@ -555,16 +651,24 @@ impl Scenario {
             let path = e.path().to_string();
             anyhow!("{origin}: field `{path}`: {}", e.into_inner().message())
         })?;
-        scenario.read_site(origin).map_err(|e| anyhow!("{origin}: {e:#}"))?;
+        scenario
+            .read_site(origin)
+            .map_err(|e| anyhow!("{origin}: {e:#}"))?;
         scenario.validate().map_err(|e| anyhow!("{origin}: {e}"))?;
         Ok(scenario)
     }
 
     /// Reads the site's robot, lattice and tube map (relative to the scenario file `origin`).
     fn read_site(&mut self, origin: &str) -> Result<()> {
-        let dir = Path::new(origin).parent().unwrap_or(Path::new("")).to_path_buf();
+        let dir = Path::new(origin)
+            .parent()
+            .unwrap_or(Path::new(""))
+            .to_path_buf();
         let resolve = SiteSpec::resolver(&dir);
-        let robot = self.site.robot_from(&resolve).map_err(|e| anyhow!("field `{}`: {}", e.field, e.message))?;
+        let robot = self
+            .site
+            .robot_from(&resolve)
+            .map_err(|e| anyhow!("field `{}`: {}", e.field, e.message))?;
         let Some(lattice) = self.site.lattice() else {
             bail!("field `site.sheet`: the simulator drills the sheet on a lattice: give `sheet = {{ lattice = {{ ... }}, map = \"...\" }}` (a tube map alone has no lattice to draw)");
         };
@@ -579,10 +683,15 @@ impl Scenario {
             (None, None) => None,
         };
         if let Some((field, path)) = map {
-            self.sheet.map_tubes = Some(SheetMapTubes::load(&path, &lattice).map_err(|e| anyhow!("field `{field}`: {e}"))?);
+            self.sheet.map_tubes = Some(
+                SheetMapTubes::load(&path, &lattice)
+                    .map_err(|e| anyhow!("field `{field}`: {e}"))?,
+            );
         }
         // The whole site as the pipeline would read it (its numbering too).
-        self.site.load(&resolve).map_err(|e| anyhow!("field `{}`: {}", e.field, e.message))?;
+        self.site
+            .load(&resolve)
+            .map_err(|e| anyhow!("field `{}`: {}", e.field, e.message))?;
         self.site_drawing = SiteDrawing { lattice, robot };
         Ok(())
     }
@@ -597,7 +706,8 @@ impl Scenario {
     }
 
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| anyhow!("cannot read scenario {}: {e}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow!("cannot read scenario {}: {e}", path.display()))?;
         Self::parse(&text, &path.display().to_string())
     }
 
@@ -611,8 +721,14 @@ impl Scenario {
             bail!("field `camera.hfov_deg`: 10..=150 degrees");
         }
         c.distortion_model()?;
-        if !c.pan_tilt_creep_deg_per_cycle.iter().all(|v| v.is_finite() && v.abs() <= 1.0) {
-            bail!("field `camera.pan_tilt_creep_deg_per_cycle`: finite, at most 1 degree per cycle");
+        if !c
+            .pan_tilt_creep_deg_per_cycle
+            .iter()
+            .all(|v| v.is_finite() && v.abs() <= 1.0)
+        {
+            bail!(
+                "field `camera.pan_tilt_creep_deg_per_cycle`: finite, at most 1 degree per cycle"
+            );
         }
         if c.position_mm[2] >= -100.0 {
             bail!("field `camera.position_mm`: the camera must be below the sheet (z < -100 mm)");
@@ -620,17 +736,29 @@ impl Scenario {
         if self.sheet.layout != "hualong_one" {
             bail!("field `sheet.layout`: `{}`: give another sheet as `[site] sheet` (a lattice, with its tube map)", self.sheet.layout);
         }
-        let outline_mm = self.site_drawing.lattice.outline.map_or(0.0, |o| o.radius_mm);
-        if self.sheet.shell_radius_mm.is_some_and(|r| !(r.is_finite() && r >= outline_mm + 50.0)) {
+        let outline_mm = self
+            .site_drawing
+            .lattice
+            .outline
+            .map_or(0.0, |o| o.radius_mm);
+        if self
+            .sheet
+            .shell_radius_mm
+            .is_some_and(|r| !(r.is_finite() && r >= outline_mm + 50.0))
+        {
             bail!("field `sheet.shell_radius_mm`: the channel head must hold the tube field (radius {outline_mm} mm) with 50 mm to spare");
         }
-        if !(self.sheet.tube_inner_diameter_mm > 0.0 && self.sheet.tube_inner_diameter_mm < self.sheet.tube_outer_diameter_mm)
+        if !(self.sheet.tube_inner_diameter_mm > 0.0
+            && self.sheet.tube_inner_diameter_mm < self.sheet.tube_outer_diameter_mm)
         {
             bail!("field `sheet.tube_inner_diameter_mm`: must be > 0 and below the outer diameter");
         }
         self.sheet.surface.validate()?;
         if self.install.tubes.len() != 4 {
-            bail!("field `install.tubes`: give the tubes of claws 1, 2, 3 and 4 ({} given)", self.install.tubes.len());
+            bail!(
+                "field `install.tubes`: give the tubes of claws 1, 2, 3 and 4 ({} given)",
+                self.install.tubes.len()
+            );
         }
         let r = &self.render;
         if !(1..=16).contains(&r.edge_samples) || !(1..=16).contains(&r.marker_edge_samples) {
@@ -655,7 +783,10 @@ impl Scenario {
         let mut order = self.gait.leg_order.clone();
         order.sort_unstable();
         if order != [1, 2, 3, 4] {
-            bail!("field `gait.leg_order`: each of claws 1..4 exactly once ({:?})", self.gait.leg_order);
+            bail!(
+                "field `gait.leg_order`: each of claws 1..4 exactly once ({:?})",
+                self.gait.leg_order
+            );
         }
         if self.gait.settled_frames == 0 {
             bail!("field `gait.settled_frames`: at least 1 (the frame where a cycle completes)");
@@ -714,18 +845,39 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let site = std::fs::read_to_string(repo.join("sites/square.toml"))
             .unwrap()
-            .replace("robot = \"square.robot.toml\"", &format!("robot = \"{}\"", repo.join("sites/square.robot.toml").display()));
-        let (sleeved, rod, empty, plugged) =
-            (TubeId { row: 30, col: 50 }, TubeId { row: 31, col: 50 }, TubeId { row: 32, col: 50 }, TubeId { row: 33, col: 50 });
-        let spec: SiteSpec = toml::from_str::<toml::Table>(&site).unwrap()["site"].clone().try_into().unwrap();
+            .replace(
+                "robot = \"square.robot.toml\"",
+                &format!(
+                    "robot = \"{}\"",
+                    repo.join("sites/square.robot.toml").display()
+                ),
+            );
+        let (sleeved, rod, empty, plugged) = (
+            TubeId { row: 30, col: 50 },
+            TubeId { row: 31, col: 50 },
+            TubeId { row: 32, col: 50 },
+            TubeId { row: 33, col: 50 },
+        );
+        let spec: SiteSpec = toml::from_str::<toml::Table>(&site).unwrap()["site"]
+            .clone()
+            .try_into()
+            .unwrap();
         let lattice = spec.lattice().unwrap();
         let mut csv = String::from("row,col,x_mm,y_mm,status\n");
         for t in lattice.tubes() {
-            let status = [(sleeved, "sleeved"), (rod, "tie_rod"), (empty, "no_tube"), (plugged, "plugged")]
-                .iter()
-                .find(|(id, _)| *id == t.id)
-                .map_or("ok", |(_, s)| s);
-            csv += &format!("{},{},{:.3},{:.3},{status}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+            let status = [
+                (sleeved, "sleeved"),
+                (rod, "tie_rod"),
+                (empty, "no_tube"),
+                (plugged, "plugged"),
+            ]
+            .iter()
+            .find(|(id, _)| *id == t.id)
+            .map_or("ok", |(_, s)| s);
+            csv += &format!(
+                "{},{},{:.3},{:.3},{status}\n",
+                t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y
+            );
         }
         std::fs::write(dir.join("tubes.csv"), &csv).unwrap();
         let origin = dir.join("scene.toml").display().to_string();
@@ -733,26 +885,61 @@ mod tests {
             "{site}\n[sheet]\nmap = \"tubes.csv\"\n[install]\ntubes = [[26, 76], [26, 60], [21, 60], [21, 76]]\n[[path]]\ncols = 3\ncycles = 2\n"
         );
         let scenario = Scenario::parse(&text, &origin).unwrap();
-        assert_eq!((scenario.site_drawing.lattice.kind, scenario.site_drawing.lattice.pitch_mm), (PitchKind::Square, 24.89));
+        assert_eq!(
+            (
+                scenario.site_drawing.lattice.kind,
+                scenario.site_drawing.lattice.pitch_mm
+            ),
+            (PitchKind::Square, 24.89)
+        );
         let world = crate::world::World::new(&scenario).unwrap();
         assert_eq!(world.robot.nominal.claws[0].pattern_mm, [398.24, 124.45]);
         let sheet = &world.sheet;
-        assert_eq!(sheet.drilled(sleeved), Some(false), "a sleeved tube is open");
+        assert_eq!(
+            sheet.drilled(sleeved),
+            Some(false),
+            "a sleeved tube is open"
+        );
         assert!(!sheet.lattice.is_usable(sleeved), "and takes no claw");
-        assert_eq!((sheet.drilled(rod), sheet.drilled(empty)), (None, None), "rods' and empty cells are plain sheet");
+        assert_eq!(
+            (sheet.drilled(rod), sheet.drilled(empty)),
+            (None, None),
+            "rods' and empty cells are plain sheet"
+        );
         assert_eq!(sheet.drilled(plugged), Some(true));
-        assert!((sheet.shell_radius_mm - 1630.0).abs() < 1e-9, "150 mm beyond the field: {}", sheet.shell_radius_mm);
+        assert!(
+            (sheet.shell_radius_mm - 1630.0).abs() < 1e-9,
+            "150 mm beyond the field: {}",
+            sheet.shell_radius_mm
+        );
         crate::plan::Session::plan(&scenario).unwrap();
         // A claw installed in the sleeved tube is refused.
-        let e = Scenario::parse(&text.replace("[21, 60]", "[30, 50]").replace("[26, 76], [26, 60]", "[35, 66], [35, 50]").replace("[21, 76]", "[30, 66]"), &origin)
-            .and_then(|s| crate::plan::Session::plan(&s).map(|_| ()))
-            .unwrap_err();
+        let e = Scenario::parse(
+            &text
+                .replace("[21, 60]", "[30, 50]")
+                .replace("[26, 76], [26, 60]", "[35, 66], [35, 50]")
+                .replace("[21, 76]", "[30, 66]"),
+            &origin,
+        )
+        .and_then(|s| crate::plan::Session::plan(&s).map(|_| ()))
+        .unwrap_err();
         assert!(format!("{e:#}").contains("R30C50"), "{e:#}");
         // A map off its lattice.
-        let moved = csv.replacen(&format!("{},{},", lattice.tubes()[7].id.row, lattice.tubes()[7].id.col), "900,900,", 1);
+        let moved = csv.replacen(
+            &format!(
+                "{},{},",
+                lattice.tubes()[7].id.row,
+                lattice.tubes()[7].id.col
+            ),
+            "900,900,",
+            1,
+        );
         std::fs::write(dir.join("tubes.csv"), moved).unwrap();
         let e = format!("{:#}", Scenario::parse(&text, &origin).unwrap_err());
-        assert!(e.contains("sheet.map") && e.contains("tubes.csv") && e.contains("line 9"), "{e}");
+        assert!(
+            e.contains("sheet.map") && e.contains("tubes.csv") && e.contains("line 9"),
+            "{e}"
+        );
         // A site whose sheet is a map alone: nothing to drill.
         let alone = "[site]\nsheet = \"tubes.csv\"\n";
         let e = format!("{:#}", Scenario::parse(alone, &origin).unwrap_err());
@@ -769,18 +956,33 @@ mod tests {
         assert_eq!(s.step(4), Some((-2, 0)));
         assert_eq!(s.step(40), Some((0, -4)));
         assert_eq!(s.step(41), None);
-        assert!((s.camera.fx_px() - 1300.0).abs() < 15.0, "{}", s.camera.fx_px());
+        assert!(
+            (s.camera.fx_px() - 1300.0).abs() < 15.0,
+            "{}",
+            s.camera.fx_px()
+        );
     }
 
     #[test]
     fn errors_name_the_field() {
-        let e = Scenario::parse("[camera]\nwidth_px = \"wide\"\n", "s.toml").unwrap_err().to_string();
+        let e = Scenario::parse("[camera]\nwidth_px = \"wide\"\n", "s.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("s.toml") && e.contains("camera.width_px"), "{e}");
-        let e = Scenario::parse("[render]\nsamples = 3\n", "s.toml").unwrap_err().to_string();
+        let e = Scenario::parse("[render]\nsamples = 3\n", "s.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("samples"), "{e}");
-        let e = Scenario::parse("[[faults]]\nkind = \"cable\"\nclaws = [7]\ncycles = [1]\n", "s.toml").unwrap_err().to_string();
+        let e = Scenario::parse(
+            "[[faults]]\nkind = \"cable\"\nclaws = [7]\ncycles = [1]\n",
+            "s.toml",
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("faults[0]") && e.contains("claw 7"), "{e}");
-        let e = Scenario::parse("[[faults]]\nkind = \"meteor\"\n", "s.toml").unwrap_err().to_string();
+        let e = Scenario::parse("[[faults]]\nkind = \"meteor\"\n", "s.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("meteor"), "{e}");
     }
 

@@ -66,7 +66,13 @@ pub struct Plate {
 pub enum Texture {
     Uniform(f32),
     /// Square cells, `cols` x `rows`, row-major from the top-left; true = white.
-    Cells { cols: usize, rows: usize, white: Vec<bool>, white_albedo: f32, black_albedo: f32 },
+    Cells {
+        cols: usize,
+        rows: usize,
+        white: Vec<bool>,
+        white_albedo: f32,
+        black_albedo: f32,
+    },
 }
 
 /// A capsule: a hose.
@@ -127,7 +133,12 @@ pub struct Scene {
 
 impl Scene {
     pub fn new(plates: Vec<Plate>, capsules: Vec<Capsule>, background: Background) -> Self {
-        let mut scene = Self { plates, capsules, bounds: None, background };
+        let mut scene = Self {
+            plates,
+            capsules,
+            bounds: None,
+            background,
+        };
         scene.bounds = scene.compute_bounds();
         scene
     }
@@ -140,8 +151,13 @@ impl Scene {
     /// A number that changes with anything that changes how the background looks.
     pub fn background_key(&self) -> u64 {
         match &self.background {
-            Background::Wall { albedo, distance_mm } => crate::rng::hash(&[1, u64::from(albedo.to_bits()), distance_mm.to_bits()]),
-            Background::Chamber(c) => crate::rng::hash(&[2, c.side.to_bits(), c.sheet.key(), c.surface.key()]),
+            Background::Wall {
+                albedo,
+                distance_mm,
+            } => crate::rng::hash(&[1, u64::from(albedo.to_bits()), distance_mm.to_bits()]),
+            Background::Chamber(c) => {
+                crate::rng::hash(&[2, c.side.to_bits(), c.sheet.key(), c.surface.key()])
+            }
         }
     }
 
@@ -152,7 +168,8 @@ impl Scene {
         let mut boxes = Vec::new();
         for (k, p) in self.plates.iter().enumerate() {
             // The rectangle's (or disc's) extent along each world axis.
-            let reach = Vector3::from_fn(|k, _| p.x[k].abs() * p.half_mm[0] + p.y[k].abs() * p.half_mm[1]);
+            let reach =
+                Vector3::from_fn(|k, _| p.x[k].abs() * p.half_mm[0] + p.y[k].abs() * p.half_mm[1]);
             boxes.push((self.object_bit(k), p.centre - reach, p.centre + reach));
         }
         for (k, c) in self.capsules.iter().enumerate() {
@@ -175,17 +192,31 @@ impl Scene {
     pub fn colour_vertices(&self) -> Vec<(Point3<f64>, bool)> {
         let mut out = Vec::new();
         for p in &self.plates {
-            let Texture::Cells { cols, rows, white, .. } = &p.texture else { continue };
+            let Texture::Cells {
+                cols, rows, white, ..
+            } = &p.texture
+            else {
+                continue;
+            };
             let (cols, rows) = (*cols as isize, *rows as isize);
             let cell = 2.0 * p.half_mm[0] / cols as f64;
-            let colour = |i: isize, j: isize| (i >= 0 && j >= 0 && i < cols && j < rows).then(|| white[(j * cols + i) as usize]);
+            let colour = |i: isize, j: isize| {
+                (i >= 0 && j >= 0 && i < cols && j < rows).then(|| white[(j * cols + i) as usize])
+            };
             for b in 0..=rows {
                 for a in 0..=cols {
-                    let around = [colour(a - 1, b - 1), colour(a, b - 1), colour(a - 1, b), colour(a, b)];
+                    let around = [
+                        colour(a - 1, b - 1),
+                        colour(a, b - 1),
+                        colour(a - 1, b),
+                        colour(a, b),
+                    ];
                     if around.iter().all(|c| c.is_some() && *c == around[0]) {
                         continue;
                     }
-                    let point = p.centre + p.x * (-p.half_mm[0] + a as f64 * cell) + p.y * (p.half_mm[1] - b as f64 * cell);
+                    let point = p.centre
+                        + p.x * (-p.half_mm[0] + a as f64 * cell)
+                        + p.y * (p.half_mm[1] - b as f64 * cell);
                     out.push((point, p.class & MARKER_CLASS != 0));
                 }
             }
@@ -232,7 +263,9 @@ impl Scene {
             }
         }
         let limit = nearest.as_ref().map_or(f64::INFINITY, |n| n.t);
-        self.background_hit_within(o, d, limit).or(nearest).expect("the background closes every ray")
+        self.background_hit_within(o, d, limit)
+            .or(nearest)
+            .expect("the background closes every ray")
     }
 
     fn compute_bounds(&self) -> Option<(Point3<f64>, Point3<f64>)> {
@@ -263,9 +296,19 @@ impl Scene {
     /// and the wall close every ray, so with no limit there always is one).
     fn background_hit_within(&self, o: &Point3<f64>, d: &Vector3<f64>, limit: f64) -> Option<Hit> {
         match &self.background {
-            Background::Wall { albedo, distance_mm } => {
+            Background::Wall {
+                albedo,
+                distance_mm,
+            } => {
                 let t = distance_mm / d.norm();
-                (t <= limit).then(|| Hit { t, id: id(6, 0, 0), albedo: *albedo, point: o + d * t, normal: -d.normalize(), gloss: 0.0 })
+                (t <= limit).then(|| Hit {
+                    t,
+                    id: id(6, 0, 0),
+                    albedo: *albedo,
+                    point: o + d * t,
+                    normal: -d.normalize(),
+                    gloss: 0.0,
+                })
             }
             Background::Chamber(chamber) => chamber.hit_within(o, d, limit),
         }
@@ -273,7 +316,13 @@ impl Scene {
 }
 
 /// Whether the ray meets the box before `t_max`.
-fn slab_hit(o: &Point3<f64>, d: &Vector3<f64>, lo: &Point3<f64>, hi: &Point3<f64>, t_max: f64) -> bool {
+fn slab_hit(
+    o: &Point3<f64>,
+    d: &Vector3<f64>,
+    lo: &Point3<f64>,
+    hi: &Point3<f64>,
+    t_max: f64,
+) -> bool {
     let (mut t0, mut t1) = (0.0f64, t_max);
     for k in 0..3 {
         if d[k].abs() < 1e-15 {
@@ -317,20 +366,50 @@ impl Plate {
         if !inside {
             return None;
         }
-        let normal = if denom < 0.0 { self.normal } else { -self.normal };
-        let object = if self.class & MARKER_CLASS != 0 { self.object } else { index };
+        let normal = if denom < 0.0 {
+            self.normal
+        } else {
+            -self.normal
+        };
+        let object = if self.class & MARKER_CLASS != 0 {
+            self.object
+        } else {
+            index
+        };
         let (part, albedo) = match &self.texture {
             Texture::Uniform(albedo) => (0, *albedo),
-            Texture::Cells { cols, rows, white, white_albedo, black_albedo } => {
+            Texture::Cells {
+                cols,
+                rows,
+                white,
+                white_albedo,
+                black_albedo,
+            } => {
                 let cell = 2.0 * self.half_mm[0] / *cols as f64;
-                let i = (((a + self.half_mm[0]) / cell).floor() as isize).clamp(0, *cols as isize - 1) as usize;
-                let j = (((self.half_mm[1] - b) / cell).floor() as isize).clamp(0, *rows as isize - 1) as usize;
+                let i = (((a + self.half_mm[0]) / cell).floor() as isize)
+                    .clamp(0, *cols as isize - 1) as usize;
+                let j = (((self.half_mm[1] - b) / cell).floor() as isize)
+                    .clamp(0, *rows as isize - 1) as usize;
                 let is_white = white[j * cols + i];
                 // A surface per colour, not per cell: only a change of colour is an edge to sample.
-                (1 + u64::from(is_white), if is_white { *white_albedo } else { *black_albedo })
+                (
+                    1 + u64::from(is_white),
+                    if is_white {
+                        *white_albedo
+                    } else {
+                        *black_albedo
+                    },
+                )
             }
         };
-        Some(Hit { t, id: id(self.class, object, part), albedo, point: q, normal, gloss: 0.0 })
+        Some(Hit {
+            t,
+            id: id(self.class, object, part),
+            albedo,
+            point: q,
+            normal,
+            gloss: 0.0,
+        })
     }
 }
 
@@ -370,7 +449,14 @@ impl Capsule {
                 }
             }
         }
-        best.map(|(t, normal)| Hit { t, id: id(7, self.object, 0), albedo: self.albedo, point: o + d * t, normal, gloss: 0.0 })
+        best.map(|(t, normal)| Hit {
+            t,
+            id: id(7, self.object, 0),
+            albedo: self.albedo,
+            point: o + d * t,
+            normal,
+            gloss: 0.0,
+        })
     }
 }
 
@@ -413,9 +499,25 @@ impl Chamber {
         }
         let p = o + d * t;
         Some(match surface {
-            Surface::Bowl => Hit { t, id: id(4, 0, 0), albedo: albedo::BOWL, point: p, normal: (centre - p).normalize(), gloss: 0.0 },
-            Surface::Sheet => self.proud_plug_hit(o, d, t).unwrap_or_else(|| self.sheet_hit(t, p)),
-            Surface::Divider => Hit { t, id: id(5, 0, 0), albedo: albedo::DIVIDER, point: p, normal: Vector3::new(0.0, self.side, 0.0), gloss: 0.0 },
+            Surface::Bowl => Hit {
+                t,
+                id: id(4, 0, 0),
+                albedo: albedo::BOWL,
+                point: p,
+                normal: (centre - p).normalize(),
+                gloss: 0.0,
+            },
+            Surface::Sheet => self
+                .proud_plug_hit(o, d, t)
+                .unwrap_or_else(|| self.sheet_hit(t, p)),
+            Surface::Divider => Hit {
+                t,
+                id: id(5, 0, 0),
+                albedo: albedo::DIVIDER,
+                point: p,
+                normal: Vector3::new(0.0, self.side, 0.0),
+                gloss: 0.0,
+            },
         })
     }
 
@@ -429,24 +531,53 @@ impl Chamber {
             return None;
         }
         let radius = self.sheet.tube_inner_radius_mm;
-        let plug_at = |q: &Point3<f64>| self.tube_at(&Point2::new(q.x, q.y)).filter(|&(_, r, plugged, _)| plugged && r < radius);
+        let plug_at = |q: &Point3<f64>| {
+            self.tube_at(&Point2::new(q.x, q.y))
+                .filter(|&(_, r, plugged, _)| plugged && r < radius)
+        };
         let t_head = (-h - o.z) / d.z;
         if t_head > 0.0 {
             let q = o + d * t_head;
             if let Some((tube, ..)) = plug_at(&q) {
-                return Some(Hit { t: t_head, id: id(2, tube_key(tube), 1), albedo: f.plug_albedo, point: q, normal: -Vector3::z(), gloss: f.plug_gloss });
+                return Some(Hit {
+                    t: t_head,
+                    id: id(2, tube_key(tube), 1),
+                    albedo: f.plug_albedo,
+                    point: q,
+                    normal: -Vector3::z(),
+                    gloss: f.plug_gloss,
+                });
             }
         }
-        let (sample, (tube, r, _, towards)) = [o + d * (0.5 * (t + t_head.max(0.0))), o + d * t].into_iter().find_map(|q| plug_at(&q).map(|hit| (q, hit)))?;
+        let (sample, (tube, r, _, towards)) = [o + d * (0.5 * (t + t_head.max(0.0))), o + d * t]
+            .into_iter()
+            .find_map(|q| plug_at(&q).map(|hit| (q, hit)))?;
         // Where the ray enters the plug's cylinder: back along it from inside to the radius.
         let centre = Point2::new(sample.x, sample.y) - towards * r;
         let (from, along) = (Point2::new(o.x, o.y) - centre, Vector2::new(d.x, d.y));
-        let (a, b, c) = (along.norm_squared(), from.dot(&along), from.norm_squared() - radius * radius);
-        let enters = if a > 1e-12 { (-b - (b * b - a * c).max(0.0).sqrt()) / a } else { t };
+        let (a, b, c) = (
+            along.norm_squared(),
+            from.dot(&along),
+            from.norm_squared() - radius * radius,
+        );
+        let enters = if a > 1e-12 {
+            (-b - (b * b - a * c).max(0.0).sqrt()) / a
+        } else {
+            t
+        };
         let enters = enters.clamp(t_head.max(0.0), t);
         let entry = o + d * enters;
-        let normal = Vector3::new(entry.x - centre.x, entry.y - centre.y, 0.0).try_normalize(1e-12).unwrap_or(-Vector3::z());
-        Some(Hit { t: enters, id: id(2, tube_key(tube), 2), albedo: f.plug_albedo, point: entry, normal, gloss: f.plug_gloss })
+        let normal = Vector3::new(entry.x - centre.x, entry.y - centre.y, 0.0)
+            .try_normalize(1e-12)
+            .unwrap_or(-Vector3::z());
+        Some(Hit {
+            t: enters,
+            id: id(2, tube_key(tube), 2),
+            albedo: f.plug_albedo,
+            point: entry,
+            normal,
+            gloss: f.plug_gloss,
+        })
     }
 
     /// The sheet's face at `p` (z = 0): a tube bore (or the plug in it), a tube wall, or the
@@ -454,12 +585,21 @@ impl Chamber {
     fn sheet_hit(&self, t: f64, p: Point3<f64>) -> Hit {
         let flat = -Vector3::z();
         let f = &self.surface;
-        let (outer, inner) = (self.sheet.tube_outer_radius_mm, self.sheet.tube_inner_radius_mm);
+        let (outer, inner) = (
+            self.sheet.tube_outer_radius_mm,
+            self.sheet.tube_inner_radius_mm,
+        );
         let on = Point2::new(p.x, p.y);
         let (surface, object, part, albedo, gloss, normal) = match self.tube_at(&on) {
-            Some((tube, r, true, _)) if r < inner => (2, tube_key(tube), 1, f.plug_albedo, f.plug_gloss, flat),
-            Some((tube, r, false, _)) if r < inner => (2, tube_key(tube), 0, albedo::TUBE_BORE, 0.0, flat),
-            Some((tube, r, _, _)) if r < outer => (3, tube_key(tube), 0, albedo::TUBE_WALL, f.gloss, flat),
+            Some((tube, r, true, _)) if r < inner => {
+                (2, tube_key(tube), 1, f.plug_albedo, f.plug_gloss, flat)
+            }
+            Some((tube, r, false, _)) if r < inner => {
+                (2, tube_key(tube), 0, albedo::TUBE_BORE, 0.0, flat)
+            }
+            Some((tube, r, _, _)) if r < outer => {
+                (3, tube_key(tube), 0, albedo::TUBE_WALL, f.gloss, flat)
+            }
             Some((tube, r, _, towards)) => {
                 // The weld crown: a bead around the tube's end, its face sloping down to the
                 // cladding on either side (lit unevenly by a lamp to one side), each weld a
@@ -467,15 +607,45 @@ impl Chamber {
                 let across = (r - outer) / f.weld_crown_mm;
                 let slope = 0.8 * (std::f64::consts::PI * across).cos();
                 let normal = (flat + Vector3::new(towards.x, towards.y, 0.0) * slope).normalize();
-                let spread = 1.0 + 0.25 * (2.0 * crate::rng::unit(crate::rng::hash(&[tube_key(tube), 0xC0])) - 1.0);
-                (3, tube_key(tube), 1, (f.weld_crown_albedo as f64 * spread) as f32, f.gloss, normal)
+                let spread = 1.0
+                    + 0.25
+                        * (2.0 * crate::rng::unit(crate::rng::hash(&[tube_key(tube), 0xC0])) - 1.0);
+                (
+                    3,
+                    tube_key(tube),
+                    1,
+                    (f.weld_crown_albedo as f64 * spread) as f32,
+                    f.gloss,
+                    normal,
+                )
             }
             None => match f.droplet_at(&on) {
-                Some(k) => (1, 0, 1 + (k & 0xFF_FFFE), albedo::DROPLET, f.droplet_gloss, flat),
-                None => (1, 0, 0, (albedo::CLADDING as f64 * f.stain(&on)) as f32, f.gloss, flat),
+                Some(k) => (
+                    1,
+                    0,
+                    1 + (k & 0xFF_FFFE),
+                    albedo::DROPLET,
+                    f.droplet_gloss,
+                    flat,
+                ),
+                None => (
+                    1,
+                    0,
+                    0,
+                    (albedo::CLADDING as f64 * f.stain(&on)) as f32,
+                    f.gloss,
+                    flat,
+                ),
             },
         };
-        Hit { t, id: id(surface, object, part), albedo, point: p, normal, gloss }
+        Hit {
+            t,
+            id: id(surface, object, part),
+            albedo,
+            point: p,
+            normal,
+            gloss,
+        }
     }
 
     /// The drilled tube whose true centre is nearest to `p`, the distance, whether it is
@@ -504,14 +674,27 @@ impl Chamber {
         if d2 > reach * reach {
             return None;
         }
-        let tube = TubeId { row: r + l.first_row, col: c + l.first_col };
+        let tube = TubeId {
+            row: r + l.first_row,
+            col: c + l.first_col,
+        };
         let cell = match tubes.get(r, c) {
             Some(known) => known?,
-            None => crate::world::TubeCell { centre: self.sheet.true_centre(tube), plugged: self.sheet.drilled(tube)? },
+            None => crate::world::TubeCell {
+                centre: self.sheet.true_centre(tube),
+                plugged: self.sheet.drilled(tube)?,
+            },
         };
         let from_centre = p - cell.centre;
         let distance = from_centre.norm();
-        (distance < outer).then(|| (tube, distance, cell.plugged, from_centre / distance.max(1e-9)))
+        (distance < outer).then(|| {
+            (
+                tube,
+                distance,
+                cell.plugged,
+                from_centre / distance.max(1e-9),
+            )
+        })
     }
 }
 
@@ -538,12 +721,24 @@ pub fn marker_texture(bits: &[bool], bits_side: usize) -> Texture {
             white[(j + 1) * n + (i + 1)] = bits[j * bits_side + i];
         }
     }
-    Texture::Cells { cols: n, rows: n, white, white_albedo: albedo::MARKER_WHITE, black_albedo: albedo::MARKER_BLACK }
+    Texture::Cells {
+        cols: n,
+        rows: n,
+        white,
+        white_albedo: albedo::MARKER_WHITE,
+        black_albedo: albedo::MARKER_BLACK,
+    }
 }
 
 /// A chessboard of `inner` corners (cols, rows) and `square_mm` squares with a one-square white
 /// margin, centred on `centre` with the given axes (x along its rows, y towards its top).
-pub fn chessboard_plate(centre: Point3<f64>, x: Vector3<f64>, y: Vector3<f64>, inner: [u32; 2], square_mm: f64) -> Plate {
+pub fn chessboard_plate(
+    centre: Point3<f64>,
+    x: Vector3<f64>,
+    y: Vector3<f64>,
+    inner: [u32; 2],
+    square_mm: f64,
+) -> Plate {
     let (cols, rows) = (inner[0] as usize + 3, inner[1] as usize + 3);
     let mut white = vec![true; cols * rows];
     for j in 1..rows - 1 {
@@ -558,7 +753,13 @@ pub fn chessboard_plate(centre: Point3<f64>, x: Vector3<f64>, y: Vector3<f64>, i
         normal: x.cross(&y),
         half_mm: [cols as f64 * square_mm / 2.0, rows as f64 * square_mm / 2.0],
         round: false,
-        texture: Texture::Cells { cols, rows, white, white_albedo: 0.8, black_albedo: 0.05 },
+        texture: Texture::Cells {
+            cols,
+            rows,
+            white,
+            white_albedo: 0.8,
+            black_albedo: 0.05,
+        },
         class: 0x30,
         object: 0,
     }
@@ -591,34 +792,70 @@ pub const GUIDE_Z_MM: f64 = -57.0;
 pub const BODY_HALF_MM: [f64; 2] = [165.0, 55.0];
 
 /// The chamber and the robot at frame `f`. `marker_bits(marker_id)` gives each marker's cells.
-pub fn chamber_scene(session: &Session, f: &FrameState, marker_bits: &dyn Fn(u32) -> Texture) -> Scene {
+pub fn chamber_scene(
+    session: &Session,
+    f: &FrameState,
+    marker_bits: &dyn Fn(u32) -> Texture,
+) -> Scene {
     let world = &session.world;
     let robot = &world.robot;
     let mut plates = Vec::new();
-    plates.push(flat(f.body.centre_mm, BODY_Z_MM, f.body.heading_rad, BODY_HALF_MM, albedo::BODY, 16));
+    plates.push(flat(
+        f.body.centre_mm,
+        BODY_Z_MM,
+        f.body.heading_rad,
+        BODY_HALF_MM,
+        albedo::BODY,
+        16,
+    ));
     for (leg, joints) in robot.legs.iter().zip(&f.leg_joints_rad) {
         let mut angle = f.body.heading_rad + leg.base_angle_deg.to_radians();
-        let mut p = f.body.to_world(&Point2::new(leg.base_mm[0], leg.base_mm[1]));
+        let mut p = f
+            .body
+            .to_world(&Point2::new(leg.base_mm[0], leg.base_mm[1]));
         for (theta, length) in joints.iter().zip(&leg.link_lengths_mm) {
             angle += theta;
             let next = p + nalgebra::Vector2::new(angle.cos(), angle.sin()) * *length;
             let mid = Point2::from((p.coords + next.coords) / 2.0);
-            plates.push(flat(mid, LEG_Z_MM, angle, [length / 2.0 + 12.0, 12.0], albedo::LEG, 17));
+            plates.push(flat(
+                mid,
+                LEG_Z_MM,
+                angle,
+                [length / 2.0 + 12.0, 12.0],
+                albedo::LEG,
+                17,
+            ));
             p = next;
         }
     }
     let arm = &robot.arm;
     let mut angle = f.body.heading_rad;
-    let mut p = f.body.to_world(&Point2::new(arm.base_mm[0], arm.base_mm[1]));
+    let mut p = f
+        .body
+        .to_world(&Point2::new(arm.base_mm[0], arm.base_mm[1]));
     for (theta, length) in f.arm_joints_rad.iter().take(2).zip(arm.link_lengths_mm) {
         angle += theta;
         let next = p + nalgebra::Vector2::new(angle.cos(), angle.sin()) * length;
         let mid = Point2::from((p.coords + next.coords) / 2.0);
-        plates.push(flat(mid, ARM_Z_MM, angle, [length / 2.0 + 10.0, 10.0], albedo::ARM, 18));
+        plates.push(flat(
+            mid,
+            ARM_Z_MM,
+            angle,
+            [length / 2.0 + 10.0, 10.0],
+            albedo::ARM,
+            18,
+        ));
         p = next;
     }
     for g in arm.guides(f.arm_joints_rad) {
-        let mut disc = flat(f.body.to_world(&g), GUIDE_Z_MM, 0.0, [8.0, 8.0], albedo::GUIDE, 19);
+        let mut disc = flat(
+            f.body.to_world(&g),
+            GUIDE_Z_MM,
+            0.0,
+            [8.0, 8.0],
+            albedo::GUIDE,
+            19,
+        );
         disc.round = true;
         plates.push(disc);
     }
@@ -629,12 +866,30 @@ pub fn chamber_scene(session: &Session, f: &FrameState, marker_bits: &dyn Fn(u32
         .hoses(f)
         .into_iter()
         .enumerate()
-        .map(|(i, h)| Capsule { a: h.a, b: h.b, radius_mm: h.radius_mm, albedo: albedo::HOSE, object: i as u64 })
+        .map(|(i, h)| Capsule {
+            a: h.a,
+            b: h.b,
+            radius_mm: h.radius_mm,
+            albedo: albedo::HOSE,
+            object: i as u64,
+        })
         .collect();
     let camera_y = world.camera.position_mm.y;
-    let side = if camera_y >= world.sheet.lane_y_mm() { 1.0 } else { -1.0 };
+    let side = if camera_y >= world.sheet.lane_y_mm() {
+        1.0
+    } else {
+        -1.0
+    };
     let surface = session.scenario.sheet.surface.clone();
-    Scene::new(plates, capsules, Background::Chamber(Chamber { sheet: world.sheet.clone(), side, surface }))
+    Scene::new(
+        plates,
+        capsules,
+        Background::Chamber(Chamber {
+            sheet: world.sheet.clone(),
+            side,
+            surface,
+        }),
+    )
 }
 
 /// A marker's plate: the black square of `size_mm` plus one cell of white quiet zone around it.
@@ -665,7 +920,11 @@ mod tests {
 
     #[test]
     fn rays_find_tubes_markers_and_hoses() {
-        let scenario = Scenario::parse("[[path]]\ncols = 4\n[[faults]]\nkind = \"cable\"\nclaws = [2]\ncycles = [1]\n", "t").unwrap();
+        let scenario = Scenario::parse(
+            "[[path]]\ncols = 4\n[[faults]]\nkind = \"cable\"\nclaws = [2]\ncycles = [1]\n",
+            "t",
+        )
+        .unwrap();
         let session = Session::plan(&scenario).unwrap();
         let bits = |_id: u32| marker_texture(&[false; 36], 6);
         let install = &session.frames[0];
@@ -691,7 +950,10 @@ mod tests {
         let m = session.marker(f, 2);
         assert_eq!(class_of(scene.trace(&o, &(m.centre - o)).id), 7);
         // Away from the sheet, towards the wall: the bowl.
-        assert_eq!(class_of(scene.trace(&o, &Vector3::new(1.0, 0.0, 0.05)).id), 4);
+        assert_eq!(
+            class_of(scene.trace(&o, &Vector3::new(1.0, 0.0, 0.05)).id),
+            4
+        );
         // Towards the divider plate (y = 25 mm face).
         let hit = scene.trace(&o, &Vector3::new(0.0, -1.0, 0.1));
         assert_eq!(class_of(hit.id), 5);
@@ -711,35 +973,64 @@ mod tests {
         .unwrap();
         let scene_of = |scenario: &Scenario| {
             let session = Session::plan(scenario).unwrap();
-            let scene = chamber_scene(&session, &session.frames[0], &|_| marker_texture(&[false; 36], 6));
+            let scene = chamber_scene(&session, &session.frames[0], &|_| {
+                marker_texture(&[false; 36], 6)
+            });
             (scene, session.world.camera.position_mm)
         };
         let ((rough_scene, o), (plain_scene, _)) = (scene_of(&rough), scene_of(&plain));
-        let trace_at = |scene: &Scene, p: Point2<f64>| scene.trace(&o, &(Point3::new(p.x, p.y, 0.0) - o));
+        let trace_at =
+            |scene: &Scene, p: Point2<f64>| scene.trace(&o, &(Point3::new(p.x, p.y, 0.0) - o));
         let session = Session::plan(&rough).unwrap();
-        let c = session.world.sheet.true_centre(TubeId { row: 30, col: 120 });
+        let c = session
+            .world
+            .sheet
+            .true_centre(TubeId { row: 30, col: 120 });
         let outer = session.world.sheet.tube_outer_radius_mm;
         // Just past the tube's outer radius: the crown, a surface of its own, sloped.
         let crown = trace_at(&rough_scene, Point2::new(c.x + outer + 0.3, c.y));
         assert_eq!((class_of(crown.id), crown.id & 0xFF_FFFF), (3, 1));
         assert!(crown.normal.x.abs() > 0.1, "{:?}", crown.normal);
         let bare = trace_at(&plain_scene, Point2::new(c.x + outer + 0.3, c.y));
-        assert_eq!((class_of(bare.id), bare.albedo, bare.gloss), (1, albedo::CLADDING, 0.0));
+        assert_eq!(
+            (class_of(bare.id), bare.albedo, bare.gloss),
+            (1, albedo::CLADDING, 0.0)
+        );
         // The cladding varies from place to place, and glints.
         let surface = &rough.sheet.surface;
-        let levels: Vec<f64> = (0..20).map(|k| surface.stain(&Point2::new(f64::from(k) * 37.0, 500.0))).collect();
-        let (lo, hi) = levels.iter().fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
-        assert!(lo < 0.95 && hi > 1.05 && lo >= 0.6 && hi <= 1.4, "{lo} {hi}");
+        let levels: Vec<f64> = (0..20)
+            .map(|k| surface.stain(&Point2::new(f64::from(k) * 37.0, 500.0)))
+            .collect();
+        let (lo, hi) = levels
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+        assert!(
+            lo < 0.95 && hi > 1.05 && lo >= 0.6 && hi <= 1.4,
+            "{lo} {hi}"
+        );
         // A droplet: found by its cell, drawn as a surface of its own.
         let droplet = (0..400)
-            .flat_map(|i| (0..400).map(move |j| Point2::new(1000.0 + f64::from(i) * 0.5, 300.0 + f64::from(j) * 0.5)))
-            .find(|p| surface.droplet_at(p).is_some() && trace_at(&plain_scene, *p).id == bare.id && class_of(trace_at(&rough_scene, *p).id) == 1)
+            .flat_map(|i| {
+                (0..400).map(move |j| {
+                    Point2::new(1000.0 + f64::from(i) * 0.5, 300.0 + f64::from(j) * 0.5)
+                })
+            })
+            .find(|p| {
+                surface.droplet_at(p).is_some()
+                    && trace_at(&plain_scene, *p).id == bare.id
+                    && class_of(trace_at(&rough_scene, *p).id) == 1
+            })
             .expect("a droplet on the cladding of a 200 mm square at 2000 a square metre");
         let wet = trace_at(&rough_scene, droplet);
         assert_eq!((class_of(wet.id), wet.albedo), (1, albedo::DROPLET));
         assert_ne!(wet.id, bare.id, "a droplet's edge is an edge");
         assert!(crown.gloss > 0.0 && wet.gloss > 0.0);
-        assert!(Scenario::parse("[sheet.surface]\nweld_crown_mm = 5.0\n", "t").unwrap_err().to_string().contains("sheet.surface.weld_crown_mm"));
+        assert!(
+            Scenario::parse("[sheet.surface]\nweld_crown_mm = 5.0\n", "t")
+                .unwrap_err()
+                .to_string()
+                .contains("sheet.surface.weld_crown_mm")
+        );
     }
 
     /// A scenario's tube map: its plugged tube is drawn with a plug in its bore, a tube it does
@@ -754,23 +1045,44 @@ mod tests {
         let mut csv = String::from("row,col,x_mm,y_mm,status\n");
         for t in layout.tubes().iter().filter(|t| t.id != missing) {
             let status = if t.id == plugged { "plugged" } else { "ok" };
-            csv += &format!("{},{},{:.4},{:.4},{status}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+            csv += &format!(
+                "{},{},{:.4},{:.4},{status}\n",
+                t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y
+            );
         }
         std::fs::write(dir.join("map.csv"), &csv).unwrap();
         let origin = dir.join("scene.toml").display().to_string();
-        let scenario = Scenario::parse("[sheet]\nmap = \"map.csv\"\n[[path]]\ncols = 4\n", &origin).unwrap();
+        let scenario =
+            Scenario::parse("[sheet]\nmap = \"map.csv\"\n[[path]]\ncols = 4\n", &origin).unwrap();
         let session = Session::plan(&scenario).unwrap();
-        let scene = chamber_scene(&session, &session.frames[0], &|_| marker_texture(&[false; 36], 6));
+        let scene = chamber_scene(&session, &session.frames[0], &|_| {
+            marker_texture(&[false; 36], 6)
+        });
         let o = session.world.camera.position_mm;
         let at = |t: TubeId| {
             let c = session.world.sheet.true_centre(t);
             scene.trace(&o, &(Point3::new(c.x, c.y, 0.0) - o))
         };
         let plug = at(plugged);
-        assert_eq!((class_of(plug.id), plug.id & 0xFF_FFFF, plug.albedo), (2, 1, albedo::PLUG), "the plugged tube's centre");
-        assert_eq!(class_of(at(missing).id), 1, "a tube the map does not list is plain sheet");
-        assert_eq!(class_of(at(TubeId { row: 32, col: 120 }).id), 2, "an open tube's bore");
-        assert!(!session.world.sheet.lattice.is_usable(plugged) && !session.world.sheet.lattice.is_usable(missing));
+        assert_eq!(
+            (class_of(plug.id), plug.id & 0xFF_FFFF, plug.albedo),
+            (2, 1, albedo::PLUG),
+            "the plugged tube's centre"
+        );
+        assert_eq!(
+            class_of(at(missing).id),
+            1,
+            "a tube the map does not list is plain sheet"
+        );
+        assert_eq!(
+            class_of(at(TubeId { row: 32, col: 120 }).id),
+            2,
+            "an open tube's bore"
+        );
+        assert!(
+            !session.world.sheet.lattice.is_usable(plugged)
+                && !session.world.sheet.lattice.is_usable(missing)
+        );
         // A claw installed in the plugged tube.
         let e = Scenario::parse("[sheet]\nmap = \"map.csv\"\n[install]\ntubes = [[30, 120], [30, 102], [25, 102], [25, 120]]\n[[path]]\ncols = 4\n", &origin)
             .and_then(|s| Session::plan(&s).map(|_| ()))
@@ -778,10 +1090,19 @@ mod tests {
         assert!(format!("{e:#}").contains("R30C120"), "{e:#}");
         // A tube 2 mm off its place.
         let t = layout.tubes()[10];
-        let moved = csv.replace(&format!("{},{},{:.4},", t.id.row, t.id.col, t.centre_mm.x), &format!("{},{},{:.4},", t.id.row, t.id.col, t.centre_mm.x + 2.0));
+        let moved = csv.replace(
+            &format!("{},{},{:.4},", t.id.row, t.id.col, t.centre_mm.x),
+            &format!("{},{},{:.4},", t.id.row, t.id.col, t.centre_mm.x + 2.0),
+        );
         std::fs::write(dir.join("moved.csv"), moved).unwrap();
-        let e = format!("{:#}", Scenario::parse("[sheet]\nmap = \"moved.csv\"\n", &origin).unwrap_err());
-        assert!(e.contains("moved.csv") && e.contains(&t.id.to_string()) && e.contains("sheet.map"), "{e}");
+        let e = format!(
+            "{:#}",
+            Scenario::parse("[sheet]\nmap = \"moved.csv\"\n", &origin).unwrap_err()
+        );
+        assert!(
+            e.contains("moved.csv") && e.contains(&t.id.to_string()) && e.contains("sheet.map"),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 
@@ -795,19 +1116,38 @@ mod tests {
         let origin = dir.join("scene.toml").display().to_string();
         let plan = |left_out: Option<TubeId>| {
             let mut csv = String::from("row,col,x_mm,y_mm,status\n");
-            for t in sgloc_geometry::tubesheet::hualong_one().tubes().iter().filter(|t| Some(t.id) != left_out) {
-                csv += &format!("{},{},{:.4},{:.4},ok\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+            for t in sgloc_geometry::tubesheet::hualong_one()
+                .tubes()
+                .iter()
+                .filter(|t| Some(t.id) != left_out)
+            {
+                csv += &format!(
+                    "{},{},{:.4},{:.4},ok\n",
+                    t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y
+                );
             }
             std::fs::write(dir.join("map.csv"), &csv).unwrap();
-            Session::plan(&Scenario::parse("[sheet]\nmap = \"map.csv\"\n[[path]]\ncols = 4\n", &origin).unwrap()).unwrap()
+            Session::plan(
+                &Scenario::parse("[sheet]\nmap = \"map.csv\"\n[[path]]\ncols = 4\n", &origin)
+                    .unwrap(),
+            )
+            .unwrap()
         };
         let before = plan(None).frames[0].guide_tubes;
         let session = plan(Some(before[1]));
         let f = &session.frames[0];
         assert!(!f.guide_tubes.contains(&before[1]), "{:?}", f.guide_tubes);
-        let guides = session.world.robot.arm.guides(f.arm_joints_rad).map(|g| f.body.to_world(&g));
+        let guides = session
+            .world
+            .robot
+            .arm
+            .guides(f.arm_joints_rad)
+            .map(|g| f.body.to_world(&g));
         for (g, t) in guides.iter().zip(&f.guide_tubes) {
-            assert!((g - session.world.sheet.true_centre(*t)).norm() < 0.5, "a guide off tube {t}");
+            assert!(
+                (g - session.world.sheet.true_centre(*t)).norm() < 0.5,
+                "a guide off tube {t}"
+            );
         }
         std::fs::remove_dir_all(&dir).ok();
     }
@@ -824,14 +1164,19 @@ mod tests {
         let mut csv = String::from("row,col,x_mm,y_mm,status\n");
         for t in sgloc_geometry::tubesheet::hualong_one().tubes() {
             let status = if t.id == plugged { "plugged" } else { "ok" };
-            csv += &format!("{},{},{:.4},{:.4},{status}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+            csv += &format!(
+                "{},{},{:.4},{:.4},{status}\n",
+                t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y
+            );
         }
         std::fs::write(dir.join("map.csv"), &csv).unwrap();
         let origin = dir.join("scene.toml").display().to_string();
         let trace = |proud: f64, aim: &dyn Fn(Point2<f64>) -> Point3<f64>| {
             let text = format!("[sheet]\nmap = \"map.csv\"\n[sheet.surface]\nplug_proud_mm = {proud}\n[[path]]\ncols = 4\n");
             let session = Session::plan(&Scenario::parse(&text, &origin).unwrap()).unwrap();
-            let scene = chamber_scene(&session, &session.frames[0], &|_| marker_texture(&[false; 36], 6));
+            let scene = chamber_scene(&session, &session.frames[0], &|_| {
+                marker_texture(&[false; 36], 6)
+            });
             let c = session.world.sheet.true_centre(plugged);
             // 600 mm below and 600 mm along -x of the plug: 45 degrees off its axis.
             let o = Point3::new(c.x - 600.0, c.y, -600.0);
@@ -844,30 +1189,58 @@ mod tests {
         // Proud: the side (part 2) facing the camera, the head (part 1) at its height.
         let side = trace(8.0, &centre);
         assert_eq!(part(&side), (2, 2), "{side:?}");
-        assert!(side.normal.x < -0.99 && (-8.0..0.0).contains(&side.point.z), "{side:?}");
+        assert!(
+            side.normal.x < -0.99 && (-8.0..0.0).contains(&side.point.z),
+            "{side:?}"
+        );
         let top = trace(8.0, &head);
         assert_eq!(part(&top), (2, 1));
         assert!((top.point.z + 8.0).abs() < 1e-9 && top.albedo == albedo::PLUG);
-        assert_eq!(part(&trace(8.0, &behind)), (2, 1), "the head hides the sheet behind it");
+        assert_eq!(
+            part(&trace(8.0, &behind)),
+            (2, 1),
+            "the head hides the sheet behind it"
+        );
         // Flush: the plug's face on the sheet, and the tube's end behind it.
         let face = trace(0.0, &centre);
         assert_eq!(part(&face), (2, 1));
         assert!(face.point.z.abs() < 1e-9);
         assert_eq!(class_of(trace(0.0, &behind).id), 3, "the tube's end");
-        assert!(Scenario::parse("[sheet.surface]\nplug_proud_mm = 30.0\n", "t").unwrap_err().to_string().contains("sheet.surface.plug_proud_mm"));
+        assert!(
+            Scenario::parse("[sheet.surface]\nplug_proud_mm = 30.0\n", "t")
+                .unwrap_err()
+                .to_string()
+                .contains("sheet.surface.plug_proud_mm")
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
     fn capsule_and_plate_intersections() {
-        let cap = Capsule { a: Point3::new(-10.0, 0.0, 0.0), b: Point3::new(10.0, 0.0, 0.0), radius_mm: 2.0, albedo: 0.1, object: 0 };
-        let hit = cap.intersect(&Point3::new(0.0, 0.0, -10.0), &Vector3::z()).unwrap();
+        let cap = Capsule {
+            a: Point3::new(-10.0, 0.0, 0.0),
+            b: Point3::new(10.0, 0.0, 0.0),
+            radius_mm: 2.0,
+            albedo: 0.1,
+            object: 0,
+        };
+        let hit = cap
+            .intersect(&Point3::new(0.0, 0.0, -10.0), &Vector3::z())
+            .unwrap();
         assert!((hit.t - 8.0).abs() < 1e-12);
-        let hit = cap.intersect(&Point3::new(11.0, 0.0, -10.0), &Vector3::z()).unwrap();
+        let hit = cap
+            .intersect(&Point3::new(11.0, 0.0, -10.0), &Vector3::z())
+            .unwrap();
         assert!((hit.t - (10.0 - 3f64.sqrt())).abs() < 1e-9);
-        assert!(cap.intersect(&Point3::new(13.0, 0.0, -10.0), &Vector3::z()).is_none());
+        assert!(cap
+            .intersect(&Point3::new(13.0, 0.0, -10.0), &Vector3::z())
+            .is_none());
         let plate = flat(Point2::new(0.0, 0.0), -5.0, 0.3, [4.0, 2.0], 0.5, 16);
-        assert!(plate.intersect(&Point3::new(0.0, 0.0, -20.0), &Vector3::z(), 0).is_some());
-        assert!(plate.intersect(&Point3::new(4.5, 0.0, -20.0), &Vector3::z(), 0).is_none());
+        assert!(plate
+            .intersect(&Point3::new(0.0, 0.0, -20.0), &Vector3::z(), 0)
+            .is_some());
+        assert!(plate
+            .intersect(&Point3::new(4.5, 0.0, -20.0), &Vector3::z(), 0)
+            .is_none());
     }
 }

@@ -75,7 +75,10 @@ pub fn truth_record(session: &Session, f: &FrameState, scene: &Scene) -> TruthRe
     let pose = f.camera_from_world;
     let origin = Point3::from(pose.inverse().translation);
     let inside = |p: &nalgebra::Point2<f64>| {
-        p.x >= 0.0 && p.y >= 0.0 && p.x <= model.width_px as f64 - 1.0 && p.y <= model.height_px as f64 - 1.0
+        p.x >= 0.0
+            && p.y >= 0.0
+            && p.x <= model.width_px as f64 - 1.0
+            && p.y <= model.height_px as f64 - 1.0
     };
     let markers = session
         .markers(f)
@@ -91,20 +94,30 @@ pub fn truth_record(session: &Session, f: &FrameState, scene: &Scene) -> TruthRe
             let h = m.size_mm / 2.0 - 0.05;
             for j in 0..n {
                 for i in 0..n {
-                    let (a, b) = (-h + 2.0 * h * i as f64 / (n - 1) as f64, -h + 2.0 * h * j as f64 / (n - 1) as f64);
+                    let (a, b) = (
+                        -h + 2.0 * h * i as f64 / (n - 1) as f64,
+                        -h + 2.0 * h * j as f64 / (n - 1) as f64,
+                    );
                     let p = m.centre + m.x * a + m.y * b;
                     let Some(px) = project(&p) else { continue };
                     if !facing || !inside(&px) {
                         continue;
                     }
                     let hit = scene.trace(&origin, &(p - origin));
-                    if class_of(hit.id) & MARKER_CLASS != 0 && object_of(hit.id) == m.marker_id as u64 {
+                    if class_of(hit.id) & MARKER_CLASS != 0
+                        && object_of(hit.id) == m.marker_id as u64
+                    {
                         seen += 1;
                     }
                 }
             }
             let fraction = seen as f64 / (n * n) as f64;
-            MarkerTruth { id: m.marker_id, corners_px, visible: seen == n * n, visible_fraction: fraction }
+            MarkerTruth {
+                id: m.marker_id,
+                corners_px,
+                visible: seen == n * n,
+                visible_fraction: fraction,
+            }
         })
         .collect();
     let rvec = pose.rvec();
@@ -113,8 +126,15 @@ pub fn truth_record(session: &Session, f: &FrameState, scene: &Scene) -> TruthRe
         time_ns: f.session_time_ns,
         cycle: f.cycle,
         phase: f.phase.name().to_owned(),
-        camera_from_world: CameraTruth { rvec: [rvec.x, rvec.y, rvec.z], tvec: [pose.translation.x, pose.translation.y, pose.translation.z] },
-        body: BodyTruth { x_mm: f.body.centre_mm.x, y_mm: f.body.centre_mm.y, heading_rad: f.body.heading_rad },
+        camera_from_world: CameraTruth {
+            rvec: [rvec.x, rvec.y, rvec.z],
+            tvec: [pose.translation.x, pose.translation.y, pose.translation.z],
+        },
+        body: BodyTruth {
+            x_mm: f.body.centre_mm.x,
+            y_mm: f.body.centre_mm.y,
+            heading_rad: f.body.heading_rad,
+        },
         claws: f
             .claws
             .iter()
@@ -175,7 +195,11 @@ impl TruthRecord {
                 visible_fraction: m.visible_fraction,
             };
         }
-        for (leg, joints) in msg.leg_joints_rad.iter_mut().zip(self.joints_rad.legs.iter().take(MAX_LEGS)) {
+        for (leg, joints) in msg
+            .leg_joints_rad
+            .iter_mut()
+            .zip(self.joints_rad.legs.iter().take(MAX_LEGS))
+        {
             for (slot, j) in leg.iter_mut().zip(joints) {
                 *slot = *j;
             }

@@ -61,7 +61,10 @@ impl TubeTable {
     /// Cell (r, c)'s tube: `Some(None)` none drilled there, `Some(Some(cell))`, `None` outside
     /// the table (work it out).
     pub fn get(&self, r: i32, c: i32) -> Option<Option<TubeCell>> {
-        let (r, c) = (i64::from(r) - i64::from(self.first_cell.0), i64::from(c) - i64::from(self.first_cell.1));
+        let (r, c) = (
+            i64::from(r) - i64::from(self.first_cell.0),
+            i64::from(c) - i64::from(self.first_cell.1),
+        );
         if r < 0 || c < 0 || r >= self.rows as i64 || c >= self.cols as i64 {
             return None;
         }
@@ -82,7 +85,14 @@ impl TrueSheet {
         shell_radius_mm: f64,
         divider_half_thickness_mm: f64,
     ) -> Self {
-        let empty = TubeTable { spacing: (0.0, 0.0, 0.0), sin_cos: (0.0, 1.0), first_cell: (0, 0), cols: 0, rows: 0, centres: Vec::new() };
+        let empty = TubeTable {
+            spacing: (0.0, 0.0, 0.0),
+            sin_cos: (0.0, 1.0),
+            first_cell: (0, 0),
+            cols: 0,
+            rows: 0,
+            centres: Vec::new(),
+        };
         let mut sheet = Self {
             lattice,
             sigma_mm,
@@ -121,17 +131,36 @@ impl TrueSheet {
         let centre = self.centre();
         let (vx, vy) = (centre.x - l.origin_mm[0], centre.y - l.origin_mm[1]);
         let (lx, ly) = (cth * vx + s * vy, -s * vx + cth * vy);
-        let (half_cols, half_rows) = ((self.shell_radius_mm / spacing.0).ceil() as i32 + 3, (self.shell_radius_mm / spacing.1).ceil() as i32 + 3);
-        let first_cell = ((ly / spacing.1).round() as i32 - half_rows, (lx / spacing.0).round() as i32 - half_cols);
+        let (half_cols, half_rows) = (
+            (self.shell_radius_mm / spacing.0).ceil() as i32 + 3,
+            (self.shell_radius_mm / spacing.1).ceil() as i32 + 3,
+        );
+        let first_cell = (
+            (ly / spacing.1).round() as i32 - half_rows,
+            (lx / spacing.0).round() as i32 - half_cols,
+        );
         let (rows, cols) = ((2 * half_rows + 1) as usize, (2 * half_cols + 1) as usize);
         let mut centres = Vec::with_capacity(rows * cols);
         for r in 0..rows as i32 {
             for c in 0..cols as i32 {
-                let tube = TubeId { row: first_cell.0 + r + l.first_row, col: first_cell.1 + c + l.first_col };
-                centres.push(self.drilled(tube).map(|plugged| TubeCell { centre: self.true_centre(tube), plugged }));
+                let tube = TubeId {
+                    row: first_cell.0 + r + l.first_row,
+                    col: first_cell.1 + c + l.first_col,
+                };
+                centres.push(self.drilled(tube).map(|plugged| TubeCell {
+                    centre: self.true_centre(tube),
+                    plugged,
+                }));
             }
         }
-        TubeTable { spacing, sin_cos, first_cell, cols, rows, centres }
+        TubeTable {
+            spacing,
+            sin_cos,
+            first_cell,
+            cols,
+            rows,
+            centres,
+        }
     }
 
     /// Whether a tube is drilled at `tube`, and then whether it is plugged.
@@ -155,8 +184,15 @@ impl TrueSheet {
             v.sort_unstable();
             v
         };
-        let (excluded, plugged, open) = (sorted(&self.lattice.excluded), sorted(&self.plugged), sorted(&self.open));
-        let lattice = Lattice { excluded: Default::default(), ..self.lattice.clone() };
+        let (excluded, plugged, open) = (
+            sorted(&self.lattice.excluded),
+            sorted(&self.plugged),
+            sorted(&self.open),
+        );
+        let lattice = Lattice {
+            excluded: Default::default(),
+            ..self.lattice.clone()
+        };
         let text = format!(
             "{lattice:?}/{excluded:?}/{plugged:?}/{open:?}/{}/{}/{}/{}/{}/{}",
             self.sigma_mm,
@@ -177,7 +213,8 @@ impl TrueSheet {
         }
         let key = [self.seed, id.row as u64, id.col as u64];
         let h = |k: u64| hash(&[key[0], key[1], key[2], k]);
-        nominal + nalgebra::Vector2::new(gauss_from(h(1), h(2)), gauss_from(h(3), h(4))) * self.sigma_mm
+        nominal
+            + nalgebra::Vector2::new(gauss_from(h(1), h(2)), gauss_from(h(3), h(4))) * self.sigma_mm
     }
 
     /// The usable tube nearest to a point, by the nominal lattice.
@@ -188,7 +225,9 @@ impl TrueSheet {
     /// The drilled tube nearest to a point, plugged or not (what a probe guide faces).
     pub fn facing(&self, p: &Point2<f64>) -> Option<TubeId> {
         let mut drilled = self.lattice.clone();
-        drilled.excluded.retain(|t| !self.plugged.contains(t) && !self.open.contains(t));
+        drilled
+            .excluded
+            .retain(|t| !self.plugged.contains(t) && !self.open.contains(t));
         drilled.snap(p).map(|s| s.tube)
     }
 
@@ -246,7 +285,10 @@ impl TrueCamera {
             * self.world_from_camera_base
             * Rotation3::from_axis_angle(&Vector3::x_axis(), tilt_rad);
         let rotation = world_from_camera.inverse();
-        Pose { rotation, translation: -(rotation * self.position_mm.coords) }
+        Pose {
+            rotation,
+            translation: -(rotation * self.position_mm.coords),
+        }
     }
 }
 
@@ -270,10 +312,18 @@ impl World {
         let mut sleeved = Vec::new();
         if let Some(map) = &s.map_tubes {
             plugged.extend(map.plugged.iter().copied());
-            lattice.excluded.extend(map.plugged.iter().chain(&map.not_drilled).chain(&map.no_claw).copied());
+            lattice.excluded.extend(
+                map.plugged
+                    .iter()
+                    .chain(&map.not_drilled)
+                    .chain(&map.no_claw)
+                    .copied(),
+            );
             sleeved.extend(map.no_claw.iter().copied());
         }
-        let shell_radius_mm = s.shell_radius_mm.unwrap_or_else(|| lattice.outline.map_or(1700.0, |o| o.radius_mm + 150.0));
+        let shell_radius_mm = s
+            .shell_radius_mm
+            .unwrap_or_else(|| lattice.outline.map_or(1700.0, |o| o.radius_mm + 150.0));
         let sheet = TrueSheet::new(
             lattice,
             plugged,
@@ -295,11 +345,20 @@ impl World {
         let legs: Vec<LegSpec> = nominal
             .legs
             .iter()
-            .map(|l| LegSpec { link_lengths_mm: l.link_lengths_mm.iter().map(|&len| jitter(len)).collect(), ..l.clone() })
+            .map(|l| LegSpec {
+                link_lengths_mm: l.link_lengths_mm.iter().map(|&len| jitter(len)).collect(),
+                ..l.clone()
+            })
             .collect();
-        let arm_nominal = nominal.arm.clone().ok_or_else(|| anyhow!("the robot model has no arm"))?;
+        let arm_nominal = nominal
+            .arm
+            .clone()
+            .ok_or_else(|| anyhow!("the robot model has no arm"))?;
         let arm = ArmSpec {
-            link_lengths_mm: [jitter(arm_nominal.link_lengths_mm[0]), jitter(arm_nominal.link_lengths_mm[1])],
+            link_lengths_mm: [
+                jitter(arm_nominal.link_lengths_mm[0]),
+                jitter(arm_nominal.link_lengths_mm[1]),
+            ],
             ..arm_nominal
         };
         let markers = nominal
@@ -320,7 +379,13 @@ impl World {
                 ],
             })
             .collect();
-        let robot = TrueRobot { marker_size_mm: nominal.marker_size_mm, nominal, legs, arm, markers };
+        let robot = TrueRobot {
+            marker_size_mm: nominal.marker_size_mm,
+            nominal,
+            legs,
+            arm,
+            markers,
+        };
 
         let c = &scenario.camera;
         let fx = c.fx_px();
@@ -334,23 +399,40 @@ impl World {
             c.height_px,
         );
         let position = Point3::from(c.position_mm);
-        let z = (Point3::from(c.look_at_mm) - position).try_normalize(1e-9).ok_or_else(|| {
-            anyhow!("camera.look_at_mm: must differ from camera.position_mm")
-        })?;
+        let z = (Point3::from(c.look_at_mm) - position)
+            .try_normalize(1e-9)
+            .ok_or_else(|| anyhow!("camera.look_at_mm: must differ from camera.position_mm"))?;
         // Image x along the sheet's x axis as far as the optical axis allows.
-        let x = (Vector3::x() - z * z.x).try_normalize(1e-9).ok_or_else(|| anyhow!("camera.look_at_mm: the optical axis may not lie along the sheet's x axis"))?;
+        let x = (Vector3::x() - z * z.x)
+            .try_normalize(1e-9)
+            .ok_or_else(|| {
+                anyhow!("camera.look_at_mm: the optical axis may not lie along the sheet's x axis")
+            })?;
         let y = z.cross(&x);
         // Then turned about the optical axis by the mount's roll.
         let (sin, cos) = c.roll_deg.to_radians().sin_cos();
         let (x, y) = (x * cos + y * sin, y * cos - x * sin);
         let base = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
-        let camera = TrueCamera { model, position_mm: position, world_from_camera_base: base };
+        let camera = TrueCamera {
+            model,
+            position_mm: position,
+            world_from_camera_base: base,
+        };
         let dictionary = dictionary_id(&scenario.robot.dictionary)?;
-        Ok(Self { sheet, robot, camera, dictionary })
+        Ok(Self {
+            sheet,
+            robot,
+            camera,
+            dictionary,
+        })
     }
 
     pub fn mount(&self, claw: u32) -> &MarkerMount {
-        self.robot.markers.iter().find(|m| m.claw == claw).expect("every claw has a marker")
+        self.robot
+            .markers
+            .iter()
+            .find(|m| m.claw == claw)
+            .expect("every claw has a marker")
     }
 }
 
@@ -383,5 +465,7 @@ pub fn dictionary_id(name: &str) -> Result<i32> {
         .iter()
         .position(|n| *n == name)
         .map(|i| i as i32)
-        .ok_or_else(|| anyhow!("field `robot.dictionary`: `{name}` is not an OpenCV predefined dictionary"))
+        .ok_or_else(|| {
+            anyhow!("field `robot.dictionary`: `{name}` is not an OpenCV predefined dictionary")
+        })
 }

@@ -43,7 +43,11 @@ fn detector() -> Detector {
 }
 
 fn decode(encoded: &[u8]) -> opencv::core::Mat {
-    opencv::imgcodecs::imdecode(&opencv::core::Vector::<u8>::from_slice(encoded), opencv::imgcodecs::IMREAD_GRAYSCALE).unwrap()
+    opencv::imgcodecs::imdecode(
+        &opencv::core::Vector::<u8>::from_slice(encoded),
+        opencv::imgcodecs::IMREAD_GRAYSCALE,
+    )
+    .unwrap()
 }
 
 fn robot(found: &[Found]) -> Vec<&Found> {
@@ -95,14 +99,20 @@ fn compare(cached: &CachedSession) -> (Tally, Vec<Vec<u32>>) {
         assert_eq!(id_list(&a), id_list(&b), "frame {index}: full-frame and tracked detection found different robot markers ({searched:?})");
         for (f, t) in a.iter().zip(&b) {
             for k in 0..4 {
-                let d = (f.corners_px[k][0] - t.corners_px[k][0]).hypot(f.corners_px[k][1] - t.corners_px[k][1]);
+                let d = (f.corners_px[k][0] - t.corners_px[k][0])
+                    .hypot(f.corners_px[k][1] - t.corners_px[k][1]);
                 tally.worst_px = tally.worst_px.max(d);
             }
         }
         if searched.full.is_none() {
             for t in &b {
                 let moved = prev.iter().find(|p| p.id == t.id).map(|p| {
-                    (0..4).map(|k| (p.corners_px[k][0] - t.corners_px[k][0]).hypot(p.corners_px[k][1] - t.corners_px[k][1])).fold(0.0, f64::max)
+                    (0..4)
+                        .map(|k| {
+                            (p.corners_px[k][0] - t.corners_px[k][0])
+                                .hypot(p.corners_px[k][1] - t.corners_px[k][1])
+                        })
+                        .fold(0.0, f64::max)
                 });
                 if moved.is_some_and(|m| m < 1.0) {
                     tally.still += 1;
@@ -126,12 +136,23 @@ fn tracked_mode_finds_what_full_frame_detection_finds_on_the_default_session() {
     let (tally, _) = compare(&cached);
     let frames = cached.sim.frame_count();
     eprintln!("tracked on {frames} frames: {tally:?}");
-    assert!(tally.worst_px <= 0.02, "corners {} px from full-frame detection", tally.worst_px);
+    assert!(
+        tally.worst_px <= 0.02,
+        "corners {} px from full-frame detection",
+        tally.worst_px
+    );
     // It does track: most frames need no full scan, and a marker that stood still is followed
     // by its edges (this session's frames are 0.5 s apart: a moving leg's marker is 8-75 px
     // from where it was, and is found by a region search).
-    assert!(tally.without_full_scan * 2 > frames, "only {} of {frames} frames tracked", tally.without_full_scan);
-    assert!(tally.still > 0 && tally.still_not_followed == 0, "{tally:?}");
+    assert!(
+        tally.without_full_scan * 2 > frames,
+        "only {} of {frames} frames tracked",
+        tally.without_full_scan
+    );
+    assert!(
+        tally.still > 0 && tally.still_not_followed == 0,
+        "{tally:?}"
+    );
 }
 
 #[test]
@@ -146,7 +167,11 @@ fn a_marker_is_found_again_on_the_frame_it_leaves_the_cable() {
         let truth = cached.sim.truth(index).unwrap();
         for m in truth.markers.iter().filter(|m| ROBOT.contains(&m.id)) {
             if m.visible && m.visible_fraction >= 0.999 {
-                assert!(ids[index as usize].contains(&m.id), "frame {index}: visible marker {} not found", m.id);
+                assert!(
+                    ids[index as usize].contains(&m.id),
+                    "frame {index}: visible marker {} not found",
+                    m.id
+                );
                 let before = index.checked_sub(1).map(|p| cached.sim.truth(p).unwrap());
                 if before.is_some_and(|b| b.markers.iter().any(|o| o.id == m.id && !o.visible)) {
                     hidden_then_seen += 1;
@@ -154,7 +179,10 @@ fn a_marker_is_found_again_on_the_frame_it_leaves_the_cable() {
             }
         }
     }
-    assert!(hidden_then_seen >= 1, "the session has no marker coming out from behind the cable");
+    assert!(
+        hidden_then_seen >= 1,
+        "the session has no marker coming out from behind the cable"
+    );
 }
 
 /// The frame path of tracked mode allocates nothing: a frame whose markers are all followed by
@@ -164,7 +192,10 @@ fn a_marker_is_found_again_on_the_frame_it_leaves_the_cable() {
 fn following_markers_allocates_nothing() {
     let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenarios/paper.toml");
     let cached = CachedSession::new(Simulator::load(&scenario).unwrap());
-    let (first, second) = (decode(&cached.frame_image(0).unwrap().0), decode(&cached.frame_image(1).unwrap().0));
+    let (first, second) = (
+        decode(&cached.frame_image(0).unwrap().0),
+        decode(&cached.frame_image(1).unwrap().0),
+    );
     let (mut detection, mut frame) = (tracked(), FrameDetection::default());
     detection.detect(&first, &mut frame).unwrap();
     detection.detect(&second, &mut frame).unwrap(); // the buffers reach their size

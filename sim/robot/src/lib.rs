@@ -14,16 +14,17 @@
 use anyhow::{anyhow, Result};
 use serde::Deserialize;
 use sgloc_msgs::{
-    encoder_counts_to_rad, rad_to_encoder_counts, GaitEvent, GaitEventKind, JointState, MAX_LEGS, MAX_LEG_JOINTS,
+    encoder_counts_to_rad, rad_to_encoder_counts, GaitEvent, GaitEventKind, JointState, MAX_LEGS,
+    MAX_LEG_JOINTS,
 };
 use sgloc_runtime::handles::Output;
 use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Source, Stage};
 
 const JOINTS: Output<JointState> = Output::new("joint_state");
 const GAIT: Output<GaitEvent> = Output::new("gait_events");
+use sgloc_runtime::world_clock::WorldClock;
 use sgloc_sim::plan::{FrameState, PlannedEvent, Session};
 use sgloc_sim::scenario::Scenario;
-use sgloc_runtime::world_clock::WorldClock;
 use std::path::Path;
 use std::time::Duration;
 
@@ -98,7 +99,8 @@ pub fn joint_state(a: &FrameState, b: &FrameState, w: f64, anchored: &[bool]) ->
             msg.anchored_mask |= 1 << leg;
         }
         for j in 0..a.leg_joints_rad[leg].len().min(MAX_LEG_JOINTS) {
-            let counts = rad_to_encoder_counts(lerp(a.leg_joints_rad[leg][j], b.leg_joints_rad[leg][j]));
+            let counts =
+                rad_to_encoder_counts(lerp(a.leg_joints_rad[leg][j], b.leg_joints_rad[leg][j]));
             msg.leg_encoder_counts[leg][j] = counts;
             msg.leg_joints_rad[leg][j] = encoder_counts_to_rad(counts);
         }
@@ -112,12 +114,20 @@ pub fn joint_state(a: &FrameState, b: &FrameState, w: f64, anchored: &[bool]) ->
 }
 
 pub fn gait_event(e: &PlannedEvent) -> GaitEvent {
-    GaitEvent { kind: e.kind as u32, cycle: e.cycle, claw: e.claw, commanded_body_step_mm: e.step_mm, ..Default::default() }
+    GaitEvent {
+        kind: e.kind as u32,
+        cycle: e.cycle,
+        claw: e.claw,
+        commanded_body_step_mm: e.step_mm,
+        ..Default::default()
+    }
 }
 
 fn describe(e: &PlannedEvent) -> String {
     match e.kind {
-        GaitEventKind::CycleStarted => format!("cycle {} started, body step {:.2?} mm", e.cycle, e.step_mm),
+        GaitEventKind::CycleStarted => {
+            format!("cycle {} started, body step {:.2?} mm", e.cycle, e.step_mm)
+        }
         GaitEventKind::LegReleased => format!("cycle {}: claw {} released", e.cycle, e.claw),
         GaitEventKind::LegAnchored => format!("cycle {}: claw {} anchored", e.cycle, e.claw),
         GaitEventKind::CycleComplete => format!("cycle {} complete", e.cycle),
@@ -137,10 +147,21 @@ impl RobotSim {
         let n = self.session.frames.len();
         let in_play = frames.max(0.0) % n as f64;
         let play_ended = frames >= self.world.total_frames() as f64 - 1.0;
-        let (i, w) = if play_ended { (n - 1, 0.0) } else { (in_play.floor() as usize, in_play.fract()) };
-        let (a, b) = (&self.session.frames[i], &self.session.frames[(i + 1).min(n - 1)]);
+        let (i, w) = if play_ended {
+            (n - 1, 0.0)
+        } else {
+            (in_play.floor() as usize, in_play.fract())
+        };
+        let (a, b) = (
+            &self.session.frames[i],
+            &self.session.frames[(i + 1).min(n - 1)],
+        );
         // The anchored claws change at the events, half way to the next frame.
-        let anchored: Vec<bool> = if w >= 0.5 && i + 1 < n { b } else { a }.claws.iter().map(|c| c.anchored).collect();
+        let anchored: Vec<bool> = if w >= 0.5 && i + 1 < n { b } else { a }
+            .claws
+            .iter()
+            .map(|c| c.anchored)
+            .collect();
         joint_state(a, b, w, &anchored)
     }
 
@@ -148,8 +169,15 @@ impl RobotSim {
     fn controller_ns(&mut self, host_ns: u64) -> u64 {
         let p = &self.params;
         let since_s = (host_ns as f64 - self.world.epoch_ns as f64) / 1e9;
-        let step = p.clock_step.filter(|s| since_s >= s.at_s).map_or(0.0, |s| s.by_ms);
-        let jitter = if p.jitter_ms > 0.0 { p.jitter_ms * gauss(&mut self.noise) } else { 0.0 };
+        let step = p
+            .clock_step
+            .filter(|s| since_s >= s.at_s)
+            .map_or(0.0, |s| s.by_ms);
+        let jitter = if p.jitter_ms > 0.0 {
+            p.jitter_ms * gauss(&mut self.noise)
+        } else {
+            0.0
+        };
         let ms = p.clock_offset_ms + p.drift_ppm * 1e-6 * since_s * 1e3 + step + jitter;
         (host_ns as f64 + ms * 1e6).max(0.0) as u64
     }
@@ -157,7 +185,9 @@ impl RobotSim {
 
 fn gauss(seed: &mut u64) -> f64 {
     let mut u = || {
-        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((*seed >> 11) as f64 / (1u64 << 53) as f64).max(1e-300)
     };
     let (a, b) = (u(), u());
@@ -190,12 +220,21 @@ impl Stage for RobotSim {
 
     fn validate(p: &RobotSimParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         let path = config.resolve(&p.scenario);
-        let scenario = Scenario::load(&path).map_err(|e| ("scenario".to_owned(), format!("{e:#}")))?;
-        Session::plan(&scenario).map_err(|e| ("scenario".to_owned(), format!("{}: {e:#}", path.display())))?;
+        let scenario =
+            Scenario::load(&path).map_err(|e| ("scenario".to_owned(), format!("{e:#}")))?;
+        Session::plan(&scenario)
+            .map_err(|e| ("scenario".to_owned(), format!("{}: {e:#}", path.display())))?;
         if !(p.rate_hz.is_finite() && (1.0..=10_000.0).contains(&p.rate_hz)) {
-            return Err(("rate_hz".into(), format!("{}: 1 to 10000 readings a second", p.rate_hz)));
+            return Err((
+                "rate_hz".into(),
+                format!("{}: 1 to 10000 readings a second", p.rate_hz),
+            ));
         }
-        for (field, v) in [("clock_offset_ms", p.clock_offset_ms), ("drift_ppm", p.drift_ppm), ("jitter_ms", p.jitter_ms)] {
+        for (field, v) in [
+            ("clock_offset_ms", p.clock_offset_ms),
+            ("drift_ppm", p.drift_ppm),
+            ("jitter_ms", p.jitter_ms),
+        ] {
             if !v.is_finite() {
                 return Err((field.into(), "must be a finite number".into()));
             }
@@ -246,7 +285,16 @@ impl Stage for RobotSim {
             None => now,
         };
         let noise = 0x5eed ^ u64::from(ctx.attempt);
-        Ok(Self { session, params, world, readings: 0, events: 0, last_frames, last_reading_ns: None, noise })
+        Ok(Self {
+            session,
+            params,
+            world,
+            readings: 0,
+            events: 0,
+            last_frames,
+            last_reading_ns: None,
+            noise,
+        })
     }
 }
 
@@ -267,7 +315,9 @@ impl Source for RobotSim {
         // the gap (which the pipeline would interpolate across a step of the body).
         let period = (1e9 / self.params.rate_hz) as u64;
         let mut at = match self.last_reading_ns {
-            Some(last) if now > last + 2 * period => (last + period).max(now - MAX_CATCH_UP * period),
+            Some(last) if now > last + 2 * period => {
+                (last + period).max(now - MAX_CATCH_UP * period)
+            }
             _ => now,
         };
         loop {
@@ -307,11 +357,16 @@ impl RobotSim {
             msg.controller_time_ns = self.controller_ns(at_host as u64);
             ctx.send_to(&GAIT, &msg)?;
             self.events += 1;
-            let _ = ctx.rec.log("robot/gait", &rerun::TextLog::new(describe(&e)).with_level(rerun::TextLogLevel::INFO));
+            let _ = ctx.rec.log(
+                "robot/gait",
+                &rerun::TextLog::new(describe(&e)).with_level(rerun::TextLogLevel::INFO),
+            );
         }
         self.last_frames = self.last_frames.max(frames);
         if published {
-            ctx.save_state(&EventLog { published_until_frames: self.last_frames })?;
+            ctx.save_state(&EventLog {
+                published_until_frames: self.last_frames,
+            })?;
         }
         let mut joints = self.state_at(frames);
         joints.sequence = self.readings;
@@ -321,7 +376,8 @@ impl RobotSim {
         self.readings += 1;
         // The readings at a tenth of their rate into the recording: enough to plot them.
         if self.readings % 10 == 1 {
-            ctx.rec.set_timestamp_nanos_since_epoch("capture_time", host as i64);
+            ctx.rec
+                .set_timestamp_nanos_since_epoch("capture_time", host as i64);
             for leg in 0..joints.leg_count as usize {
                 for j in 0..joints.joints_per_leg as usize {
                     let _ = ctx.rec.log(
@@ -330,7 +386,10 @@ impl RobotSim {
                     );
                 }
             }
-            let _ = ctx.rec.log("robot/anchored_claws", &rerun::Scalars::single(joints.anchored_mask.count_ones() as f64));
+            let _ = ctx.rec.log(
+                "robot/anchored_claws",
+                &rerun::Scalars::single(joints.anchored_mask.count_ones() as f64),
+            );
         }
         Ok(())
     }
@@ -343,9 +402,30 @@ mod tests {
     fn sim(text: &str) -> RobotSim {
         let scenario = Scenario::parse(text, "t").unwrap();
         let session = Session::plan(&scenario).unwrap();
-        let world = WorldClock { epoch_ns: 1_000_000_000_000, period_ns: 100_000_000, frames_per_play: session.frame_count(), plays: 1 };
-        let params = RobotSimParams { scenario: String::new(), rate_hz: 200.0, clock_offset_ms: 0.0, drift_ppm: 0.0, jitter_ms: 0.0, clock_step: None };
-        RobotSim { session, params, world, readings: 0, events: 0, last_frames: 0.0, last_reading_ns: None, noise: 1 }
+        let world = WorldClock {
+            epoch_ns: 1_000_000_000_000,
+            period_ns: 100_000_000,
+            frames_per_play: session.frame_count(),
+            plays: 1,
+        };
+        let params = RobotSimParams {
+            scenario: String::new(),
+            rate_hz: 200.0,
+            clock_offset_ms: 0.0,
+            drift_ppm: 0.0,
+            jitter_ms: 0.0,
+            clock_step: None,
+        };
+        RobotSim {
+            session,
+            params,
+            world,
+            readings: 0,
+            events: 0,
+            last_frames: 0.0,
+            last_reading_ns: None,
+            noise: 1,
+        }
     }
 
     #[test]
@@ -355,11 +435,22 @@ mod tests {
         for f in &s.session.frames {
             let msg = s.state_at(f.index as f64);
             assert_eq!(msg.leg_count, 4);
-            assert_eq!(msg.anchored_mask.count_ones() as usize, f.claws.iter().filter(|c| c.anchored).count(), "frame {}", f.index);
+            assert_eq!(
+                msg.anchored_mask.count_ones() as usize,
+                f.claws.iter().filter(|c| c.anchored).count(),
+                "frame {}",
+                f.index
+            );
             for leg in 0..4 {
                 for j in 0..2 {
-                    assert!((msg.leg_joints_rad[leg][j] - f.leg_joints_rad[leg][j]).abs() <= step / 2.0 + 1e-12);
-                    assert_eq!(msg.leg_encoder_counts[leg][j] >> sgloc_msgs::ENCODER_BITS, 0);
+                    assert!(
+                        (msg.leg_joints_rad[leg][j] - f.leg_joints_rad[leg][j]).abs()
+                            <= step / 2.0 + 1e-12
+                    );
+                    assert_eq!(
+                        msg.leg_encoder_counts[leg][j] >> sgloc_msgs::ENCODER_BITS,
+                        0
+                    );
                 }
             }
         }
@@ -368,15 +459,27 @@ mod tests {
     #[test]
     fn between_frames_the_joints_move_and_the_claws_change_at_the_events() {
         let s = sim("[[path]]\ncols = 4\n");
-        let released = s.session.events.iter().find(|e| e.kind == GaitEventKind::LegReleased).unwrap();
+        let released = s
+            .session
+            .events
+            .iter()
+            .find(|e| e.kind == GaitEventKind::LegReleased)
+            .unwrap();
         let leg = (released.claw - 1) as usize;
         let at = event_frames(0, s.world.frames_per_play, released);
         assert!(s.state_at(at - 0.01).is_anchored(leg) && !s.state_at(at + 0.01).is_anchored(leg));
         // Half way between two frames, the joints are half way.
-        let (a, b) = (&s.session.frames[released.frame as usize - 1], &s.session.frames[released.frame as usize]);
+        let (a, b) = (
+            &s.session.frames[released.frame as usize - 1],
+            &s.session.frames[released.frame as usize],
+        );
         let mid = s.state_at(at);
         let want = 0.5 * (a.leg_joints_rad[leg][0] + b.leg_joints_rad[leg][0]);
-        assert!((mid.leg_joints_rad[leg][0] - want).abs() < 1e-4, "{} vs {want}", mid.leg_joints_rad[leg][0]);
+        assert!(
+            (mid.leg_joints_rad[leg][0] - want).abs() < 1e-4,
+            "{} vs {want}",
+            mid.leg_joints_rad[leg][0]
+        );
     }
 
     #[test]
@@ -384,10 +487,16 @@ mod tests {
         let mut s = sim("[[path]]\ncols = 4\n");
         s.params.clock_offset_ms = 50.0;
         s.params.drift_ppm = 100.0;
-        s.params.clock_step = Some(ClockStep { at_s: 5.0, by_ms: 1000.0 });
+        s.params.clock_step = Some(ClockStep {
+            at_s: 5.0,
+            by_ms: 1000.0,
+        });
         let epoch = s.world.epoch_ns;
         assert_eq!(s.controller_ns(epoch), epoch + 50_000_000);
         // 10 s in: 50 ms + 1 ms of drift + the step.
-        assert_eq!(s.controller_ns(epoch + 10_000_000_000), epoch + 10_000_000_000 + 1_051_000_000);
+        assert_eq!(
+            s.controller_ns(epoch + 10_000_000_000),
+            epoch + 10_000_000_000 + 1_051_000_000
+        );
     }
 }

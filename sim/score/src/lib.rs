@@ -14,12 +14,12 @@ pub mod table;
 use anyhow::{Context as _, Result};
 use serde::{Deserialize, Serialize};
 use sgloc_msgs::{
-    CameraExtrinsics, ClawEstimates, ClawObservation, CrawlPhase, ExtrinsicsReason, GroundTruth, PoseSource, RobotPose, SheetRegistration,
-    SheetState, SnappedClaws, TruthClaw,
-    CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE,
+    CameraExtrinsics, ClawEstimates, ClawObservation, CrawlPhase, ExtrinsicsReason, GroundTruth,
+    PoseSource, RobotPose, SheetRegistration, SheetState, SnappedClaws, TruthClaw, CLAW_SEEN,
+    CLAW_SNAPPED, EVENT_CYCLE_COMPLETE,
 };
 use sgloc_runtime::handles::Input;
-use sgloc_runtime::{Context, FrameJoin, PipelineConfig, PortSpec, Filter, Received, Stage};
+use sgloc_runtime::{Context, Filter, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
 
 fn default_out() -> String {
@@ -92,7 +92,11 @@ impl Stats {
         }
         let mut v = values.to_vec();
         v.sort_by(f64::total_cmp);
-        Self { mean: Some(v.iter().sum::<f64>() / v.len() as f64), max: v.last().copied(), p95: sgloc_runtime::stats::nearest_rank(&v, 0.95) }
+        Self {
+            mean: Some(v.iter().sum::<f64>() / v.len() as f64),
+            max: v.last().copied(),
+            p95: sgloc_runtime::stats::nearest_rank(&v, 0.95),
+        }
     }
 }
 
@@ -169,7 +173,8 @@ fn claw_error_mm(o: &ClawObservation, t: &TruthClaw) -> f64 {
 
 /// The sheet's witness of a claw against the truth, when it placed the claw.
 fn sheet_claw_error_mm(o: &ClawObservation, t: &TruthClaw) -> Option<f64> {
-    (o.claw_flags & sgloc_msgs::CLAW_SHEET_PLACED != 0).then(|| (o.sheet_position_mm[0] - t.x_mm).hypot(o.sheet_position_mm[1] - t.y_mm))
+    (o.claw_flags & sgloc_msgs::CLAW_SHEET_PLACED != 0)
+        .then(|| (o.sheet_position_mm[0] - t.x_mm).hypot(o.sheet_position_mm[1] - t.y_mm))
 }
 
 /// A frame's parts.
@@ -183,7 +188,10 @@ pub struct Parts {
 
 impl Parts {
     pub fn complete(&self) -> bool {
-        self.truth.is_some() && self.estimates.is_some() && self.snapped.is_some() && self.pose.is_some()
+        self.truth.is_some()
+            && self.estimates.is_some()
+            && self.snapped.is_some()
+            && self.pose.is_some()
     }
 }
 
@@ -197,7 +205,11 @@ pub struct FrameErrors {
 impl Scorer {
     pub fn frame(&mut self, sequence: u64, p: &Parts) -> FrameErrors {
         self.frames += 1;
-        let mut errors = FrameErrors { claws: Vec::new(), body_mm: None, scored_cycle: None };
+        let mut errors = FrameErrors {
+            claws: Vec::new(),
+            body_mm: None,
+            scored_cycle: None,
+        };
         let Some(truth) = &p.truth else { return errors };
         let truth_claw = |claw: u32| truth.claws().iter().find(|c| c.claw == claw).copied();
         if let Some(est) = &p.estimates {
@@ -209,9 +221,13 @@ impl Scorer {
                 }
             }
         }
-        let pose_valid = p.pose.as_ref().filter(|q| q.pose_source != PoseSource::None as u32);
+        let pose_valid = p
+            .pose
+            .as_ref()
+            .filter(|q| q.pose_source != PoseSource::None as u32);
         if let Some(q) = pose_valid {
-            errors.body_mm = Some((q.body_x_mm - truth.body_x_mm).hypot(q.body_y_mm - truth.body_y_mm));
+            errors.body_mm =
+                Some((q.body_x_mm - truth.body_x_mm).hypot(q.body_y_mm - truth.body_y_mm));
         }
         // Where the cycle completes: the cycle's first settled frame, or, if no claw was
         // snapped on it (the view covered, a stage restarting or behind and skipping it), the
@@ -219,19 +235,35 @@ impl Scorer {
         // `EVENT_CYCLE_COMPLETE`; the body may be moving on by then, its claws still in their
         // tubes), scored against the truth of that frame.
         let settled = truth.phase == CrawlPhase::Settled as u32 && truth.cycle > 0;
-        let any_snapped = p.snapped.as_ref().is_some_and(|s| s.claws().iter().any(|c| c.claw_flags & CLAW_SNAPPED != 0));
+        let any_snapped = p
+            .snapped
+            .as_ref()
+            .is_some_and(|s| s.claws().iter().any(|c| c.claw_flags & CLAW_SNAPPED != 0));
         // The last cycle scored, if the frame it was scored on did not settle it (see
         // `ScoredOn`) and this one does.
         let open_last = |cycle: u32| {
             self.cycles.last().is_some_and(|c| c.cycle == cycle)
-                && self.last_cycle_scored_on.rescored_by(any_snapped, p.pose.is_some())
+                && self
+                    .last_cycle_scored_on
+                    .rescored_by(any_snapped, p.pose.is_some())
         };
-        let checked = p.snapped.as_ref().filter(|s| s.events & EVENT_CYCLE_COMPLETE != 0).map(|s| s.cycle);
-        let rescore = [settled.then_some(truth.cycle), checked].into_iter().flatten().find(|c| open_last(*c));
+        let checked = p
+            .snapped
+            .as_ref()
+            .filter(|s| s.events & EVENT_CYCLE_COMPLETE != 0)
+            .map(|s| s.cycle);
+        let rescore = [settled.then_some(truth.cycle), checked]
+            .into_iter()
+            .flatten()
+            .find(|c| open_last(*c));
         if rescore.is_some() {
             self.cycles.pop();
         }
-        let scored = if settled && self.last_cycle_scored != Some(truth.cycle) { Some(truth.cycle) } else { rescore };
+        let scored = if settled && self.last_cycle_scored != Some(truth.cycle) {
+            Some(truth.cycle)
+        } else {
+            rescore
+        };
         if let Some(cycle) = scored {
             self.last_cycle_scored = Some(cycle);
             self.last_cycle_scored_on = ScoredOn::of(p, truth, any_snapped);
@@ -242,12 +274,22 @@ impl Scorer {
                 let est = p
                     .estimates
                     .as_ref()
-                    .and_then(|e| e.claws().iter().find(|o| o.claw == t.claw && o.claw_flags & CLAW_SEEN != 0).copied())
+                    .and_then(|e| {
+                        e.claws()
+                            .iter()
+                            .find(|o| o.claw == t.claw && o.claw_flags & CLAW_SEEN != 0)
+                            .copied()
+                    })
                     .filter(|_| t.anchored == 1);
                 let snap = p
                     .snapped
                     .as_ref()
-                    .and_then(|s| s.claws().iter().find(|c| c.claw == t.claw && c.claw_flags & CLAW_SNAPPED != 0).copied())
+                    .and_then(|s| {
+                        s.claws()
+                            .iter()
+                            .find(|c| c.claw == t.claw && c.claw_flags & CLAW_SNAPPED != 0)
+                            .copied()
+                    })
                     .filter(|_| t.anchored == 1);
                 claws.push(ClawScore {
                     claw: t.claw,
@@ -255,13 +297,18 @@ impl Scorer {
                     true_tube: [t.tube_row, t.tube_col],
                     error_mm: est.map(|o| claw_error_mm(&o, t)),
                     estimate_mm: est.map(|o| o.position_mm),
-                    flags: snap.map(|s| sgloc_runtime::positions::review_flag_names(s.claw_flags)).unwrap_or_default(),
-                    sheet_tube: snap.filter(|s| s.claw_flags & sgloc_msgs::CLAW_SHEET_PLACED != 0).map(|s| [s.sheet_tube_row, s.sheet_tube_col]),
+                    flags: snap
+                        .map(|s| sgloc_runtime::positions::review_flag_names(s.claw_flags))
+                        .unwrap_or_default(),
+                    sheet_tube: snap
+                        .filter(|s| s.claw_flags & sgloc_msgs::CLAW_SHEET_PLACED != 0)
+                        .map(|s| [s.sheet_tube_row, s.sheet_tube_col]),
                     sheet_error_mm: est.and_then(|o| sheet_claw_error_mm(&o, t)),
                 });
             }
             let guides_right = pose_valid.filter(|q| q.guides_valid == 1).map(|q| {
-                let mut got: Vec<[i32; 2]> = q.guides.iter().map(|g| [g.tube_row, g.tube_col]).collect();
+                let mut got: Vec<[i32; 2]> =
+                    q.guides.iter().map(|g| [g.tube_row, g.tube_col]).collect();
                 let mut want = truth.guide_tubes.to_vec();
                 got.sort();
                 want.sort();
@@ -277,7 +324,12 @@ impl Scorer {
                     .filter(|q| q.guides_valid == 1)
                     .map(|q| q.guides.map(|g| [g.tube_row, g.tube_col])),
                 true_guide_tubes: truth.guide_tubes,
-                pose_source: p.pose.as_ref().and_then(|q| PoseSource::from_u32(q.pose_source)).map_or("missing", PoseSource::name).to_owned(),
+                pose_source: p
+                    .pose
+                    .as_ref()
+                    .and_then(|q| PoseSource::from_u32(q.pose_source))
+                    .map_or("missing", PoseSource::name)
+                    .to_owned(),
                 guides_right,
             });
         }
@@ -287,7 +339,9 @@ impl Scorer {
     pub fn extrinsics(&mut self, e: &CameraExtrinsics, truth: Option<&GroundTruth>) -> Option<f64> {
         let name = ExtrinsicsReason::from_u32(e.reason).map_or("unknown", ExtrinsicsReason::name);
         *self.extrinsics_changes.entry(name.to_owned()).or_default() += 1;
-        let (truth, true) = (truth?, e.version > 0) else { return None };
+        let (truth, true) = (truth?, e.version > 0) else {
+            return None;
+        };
         // The true camera centre: −Rᵀ t of the truth's rvec / tvec.
         let r = nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::from(truth.camera_rvec));
         let centre = -(r.inverse() * nalgebra::Vector3::from(truth.camera_tvec_mm));
@@ -301,30 +355,58 @@ impl Scorer {
     pub fn sheet(&mut self, r: &SheetRegistration, truth: Option<&GroundTruth>) -> Option<f64> {
         if !sgloc_msgs::Message::is_end_of_stream(r) {
             self.sheet_frame_ms.push(r.duration_ns as f64 / 1e6);
-            *self.sheet_states.entry(SheetState::from_u32(r.state).map_or("unknown", SheetState::name).to_owned()).or_default() += 1;
+            *self
+                .sheet_states
+                .entry(
+                    SheetState::from_u32(r.state)
+                        .map_or("unknown", SheetState::name)
+                        .to_owned(),
+                )
+                .or_default() += 1;
         }
         if SheetState::from_u32(r.state) != Some(SheetState::Absolute) {
             return None;
         }
         let truth = truth.filter(|t| t.sequence == r.sequence)?;
-        let rotation = nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::from(truth.camera_rvec));
+        let rotation =
+            nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::from(truth.camera_rvec));
         let centre = -(rotation.inverse() * nalgebra::Vector3::from(truth.camera_tvec_mm));
         let err = (nalgebra::Vector3::from(r.camera_position_mm) - centre).norm();
         self.sheet_camera_errors_mm.push(err);
         Some(err)
     }
 
-    pub fn summary(&self, run_id: &str, scenario: &str, method: &str, dynamic_update: Option<bool>) -> serde_json::Value {
+    pub fn summary(
+        &self,
+        run_id: &str,
+        scenario: &str,
+        method: &str,
+        dynamic_update: Option<bool>,
+    ) -> serde_json::Value {
         let all: Vec<&ClawScore> = self.cycles.iter().flat_map(|c| &c.claws).collect();
         let estimated: Vec<&&ClawScore> = all.iter().filter(|c| c.error_mm.is_some()).collect();
         let errors: Vec<f64> = estimated.iter().filter_map(|c| c.error_mm).collect();
         let has = |c: &ClawScore, f: &str| c.flags.iter().any(|x| x == f);
         let snapped: Vec<&&ClawScore> = all.iter().filter(|c| c.tube.is_some()).collect();
-        let in_true = snapped.iter().filter(|c| c.tube == Some(c.true_tube)).count();
-        let wrong_unflagged = snapped.iter().filter(|c| c.tube != Some(c.true_tube) && !has(c, "needs_review")).count();
+        let in_true = snapped
+            .iter()
+            .filter(|c| c.tube == Some(c.true_tube))
+            .count();
+        let wrong_unflagged = snapped
+            .iter()
+            .filter(|c| c.tube != Some(c.true_tube) && !has(c, "needs_review"))
+            .count();
         let body: Vec<f64> = self.cycles.iter().filter_map(|c| c.body_error_mm).collect();
-        let guide_cycles = self.cycles.iter().filter(|c| c.guides_right.is_some()).count();
-        let guides_right = self.cycles.iter().filter(|c| c.guides_right == Some(true)).count();
+        let guide_cycles = self
+            .cycles
+            .iter()
+            .filter(|c| c.guides_right.is_some())
+            .count();
+        let guides_right = self
+            .cycles
+            .iter()
+            .filter(|c| c.guides_right == Some(true))
+            .count();
         let body_stats = Stats::of(&body);
         serde_json::json!({
             "run_id": run_id,
@@ -362,10 +444,17 @@ impl Scorer {
     /// was right), and the cycles it verified; its camera against the truth.
     fn sheet_summary(&self, snapped: &[&&ClawScore]) -> serde_json::Value {
         let placed: Vec<&&&ClawScore> = snapped.iter().filter(|c| c.sheet_tube.is_some()).collect();
-        let disagree: Vec<&&&ClawScore> = placed.iter().copied().filter(|c| c.sheet_tube != c.tube).collect();
+        let disagree: Vec<&&&ClawScore> = placed
+            .iter()
+            .copied()
+            .filter(|c| c.sheet_tube != c.tube)
+            .collect();
         let cycle_state = |c: &CycleScore| {
             let placed: Vec<&ClawScore> = c.claws.iter().filter(|k| k.tube.is_some()).collect();
-            if placed.iter().any(|k| k.sheet_tube.is_some_and(|t| Some(t) != k.tube)) {
+            if placed
+                .iter()
+                .any(|k| k.sheet_tube.is_some_and(|t| Some(t) != k.tube))
+            {
                 "disagree"
             } else if !placed.is_empty() && placed.iter().all(|k| k.sheet_tube == k.tube) {
                 "sheet"
@@ -373,10 +462,18 @@ impl Scorer {
                 "unverified"
             }
         };
-        let count = |state: &str| self.cycles.iter().filter(|c| cycle_state(c) == state).count();
+        let count = |state: &str| {
+            self.cycles
+                .iter()
+                .filter(|c| cycle_state(c) == state)
+                .count()
+        };
         // Side by side on the claws both witnesses placed: the marker chain's error and the
         // sheet's (the same marker through the sheet's extrinsics).
-        let both: Vec<(f64, f64)> = snapped.iter().filter_map(|c| Some((c.error_mm?, c.sheet_error_mm?))).collect();
+        let both: Vec<(f64, f64)> = snapped
+            .iter()
+            .filter_map(|c| Some((c.error_mm?, c.sheet_error_mm?)))
+            .collect();
         let quantiles = |mut v: Vec<f64>| {
             v.sort_by(f64::total_cmp);
             let q = |p: f64| sgloc_runtime::stats::nearest_rank(&v, p);
@@ -431,8 +528,14 @@ const SHEET: Input<SheetRegistration> = Input::new("sheet");
 
 impl Stage for ScoreStage {
     type Params = ScoreParams;
-    const INPUTS: &'static [PortSpec] =
-        &[TRUTH.spec(), ESTIMATES.spec(), SNAPPED.spec(), POSE.spec(), EXTRINSICS.spec().side(), SHEET.spec().side()];
+    const INPUTS: &'static [PortSpec] = &[
+        TRUTH.spec(),
+        ESTIMATES.spec(),
+        SNAPPED.spec(),
+        POSE.spec(),
+        EXTRINSICS.spec().side(),
+        SHEET.spec().side(),
+    ];
     const OUTPUTS: &'static [PortSpec] = &[];
 
     fn validate(p: &ScoreParams, _config: &PipelineConfig) -> Result<(), (String, String)> {
@@ -445,8 +548,17 @@ impl Stage for ScoreStage {
     fn new(p: ScoreParams, ctx: &mut Context) -> Result<Self> {
         let (method, dynamic_update) = match ctx.config.stages.get(&p.estimator_stage) {
             Some(s) => (
-                s.params.get("method").and_then(|v| v.as_str()).unwrap_or("unknown").to_owned(),
-                Some(s.params.get("dynamic_update").and_then(|v| v.as_bool()).unwrap_or(true)),
+                s.params
+                    .get("method")
+                    .and_then(|v| v.as_str())
+                    .unwrap_or("unknown")
+                    .to_owned(),
+                Some(
+                    s.params
+                        .get("dynamic_update")
+                        .and_then(|v| v.as_bool())
+                        .unwrap_or(true),
+                ),
             ),
             None => ("unknown".to_owned(), None),
         };
@@ -462,8 +574,16 @@ impl Stage for ScoreStage {
             }
             None => Scorer::default(),
         };
-        let sheet = ctx.config.site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
-        let names = ctx.config.site.names(&sheet).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        let sheet = ctx
+            .config
+            .site
+            .sheet(&ctx.config)
+            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        let names = ctx
+            .config
+            .site
+            .names(&sheet)
+            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
         Ok(Self {
             names,
             scorer,
@@ -474,8 +594,17 @@ impl Stage for ScoreStage {
             dynamic_update,
             last_truth: None,
             recent_truth: Default::default(),
-            truth_positions: sgloc_runtime::positions::JsonLines::open(&ctx.run_dir, sgloc_runtime::positions::TRUTH_FILE)
-                .with_context(|| format!("cannot open {} in {}", sgloc_runtime::positions::TRUTH_FILE, ctx.run_dir.display()))?,
+            truth_positions: sgloc_runtime::positions::JsonLines::open(
+                &ctx.run_dir,
+                sgloc_runtime::positions::TRUTH_FILE,
+            )
+            .with_context(|| {
+                format!(
+                    "cannot open {} in {}",
+                    sgloc_runtime::positions::TRUTH_FILE,
+                    ctx.run_dir.display()
+                )
+            })?,
         })
     }
 
@@ -494,14 +623,25 @@ impl Filter for ScoreStage {
         let seq = sample.sequence;
         if let Some(e) = sample.get(&EXTRINSICS)? {
             if let Some(err) = self.scorer.extrinsics(e, self.last_truth.as_ref()) {
-                ctx.rec.log("score/camera_position_error_mm", &rerun::Scalars::single(err))?;
+                ctx.rec.log(
+                    "score/camera_position_error_mm",
+                    &rerun::Scalars::single(err),
+                )?;
             }
             return Ok(());
         } else if let Some(r) = sample.get(&SHEET)? {
-            let truth = self.recent_truth.iter().rev().find(|t| t.sequence == r.sequence).copied();
+            let truth = self
+                .recent_truth
+                .iter()
+                .rev()
+                .find(|t| t.sequence == r.sequence)
+                .copied();
             if let Some(err) = self.scorer.sheet(r, truth.as_ref()) {
                 ctx.set_frame_time(r.sequence, r.capture_time_ns);
-                ctx.rec.log("score/sheet_camera_position_error_mm", &rerun::Scalars::single(err))?;
+                ctx.rec.log(
+                    "score/sheet_camera_position_error_mm",
+                    &rerun::Scalars::single(err),
+                )?;
             }
             return Ok(());
         } else if let Some(t) = sample.get(&TRUTH)? {
@@ -543,15 +683,22 @@ impl ScoreStage {
             if snapped.events & EVENT_CYCLE_COMPLETE != 0 {
                 let line = true_position(snapped.cycle, t);
                 if let Err(e) = self.truth_positions.append(&line) {
-                    ctx.error(&format!("frame {sequence}: cannot write {}: {e}", self.truth_positions.path().display()));
+                    ctx.error(&format!(
+                        "frame {sequence}: cannot write {}: {e}",
+                        self.truth_positions.path().display()
+                    ));
                 }
             }
         }
         for (claw, e) in &errors.claws {
-            ctx.rec.log(format!("score/claw{claw}/error_mm"), &rerun::Scalars::single(*e))?;
+            ctx.rec.log(
+                format!("score/claw{claw}/error_mm"),
+                &rerun::Scalars::single(*e),
+            )?;
         }
         if let Some(b) = errors.body_mm {
-            ctx.rec.log("score/body_error_mm", &rerun::Scalars::single(b))?;
+            ctx.rec
+                .log("score/body_error_mm", &rerun::Scalars::single(b))?;
         }
         if let Some(cycle) = errors.scored_cycle {
             let c = self.scorer.cycles.last().expect("just scored");
@@ -562,15 +709,23 @@ impl ScoreStage {
                     (Some(t), Some(e)) => format!(
                         "{}:{}{} {e:.2}mm",
                         s.claw,
-                        self.names.label(sgloc_geometry::TubeId { row: t[0], col: t[1] }),
+                        self.names.label(sgloc_geometry::TubeId {
+                            row: t[0],
+                            col: t[1]
+                        }),
                         if t == s.true_tube { "" } else { "(WRONG)" }
                     ),
                     _ => format!("{}:unseen", s.claw),
                 })
                 .collect();
             ctx.info(&format!("cycle {cycle}: {}", text.join("  ")));
-            let wrong = c.claws.iter().filter(|s| s.tube.is_some_and(|t| t != s.true_tube)).count();
-            ctx.rec.log("score/wrong_tubes", &rerun::Scalars::single(wrong as f64))?;
+            let wrong = c
+                .claws
+                .iter()
+                .filter(|s| s.tube.is_some_and(|t| t != s.true_tube))
+                .count();
+            ctx.rec
+                .log("score/wrong_tubes", &rerun::Scalars::single(wrong as f64))?;
             // A run cut short still leaves its summary so far, and a restarted stage its sums.
             self.write(ctx)?;
             ctx.save_state(&self.scorer)?;
@@ -579,10 +734,22 @@ impl ScoreStage {
     }
 
     fn write(&self, ctx: &Context) -> Result<()> {
-        let summary = serde_json::to_value(self.scorer.summary(&ctx.run_id, &self.scenario, &self.method, self.dynamic_update))?;
+        let summary = serde_json::to_value(self.scorer.summary(
+            &ctx.run_id,
+            &self.scenario,
+            &self.method,
+            self.dynamic_update,
+        ))?;
         let text = self.out.with_extension("txt");
-        for (path, bytes) in [(&self.out, serde_json::to_vec_pretty(&summary)?), (&text, table::cycle_table(&summary, &self.names).into_bytes())] {
-            sgloc_runtime::write_atomic(path, &bytes).with_context(|| format!("cannot write {}", path.display()))?;
+        for (path, bytes) in [
+            (&self.out, serde_json::to_vec_pretty(&summary)?),
+            (
+                &text,
+                table::cycle_table(&summary, &self.names).into_bytes(),
+            ),
+        ] {
+            sgloc_runtime::write_atomic(path, &bytes)
+                .with_context(|| format!("cannot write {}", path.display()))?;
         }
         Ok(())
     }
@@ -595,8 +762,19 @@ pub fn true_position(cycle: u32, t: &GroundTruth) -> sgloc_runtime::positions::T
         cycle,
         sequence: t.sequence,
         time_ns: t.capture_time_ns,
-        claws: t.claws().iter().map(|c| TrueClaw { claw: c.claw, tube: (c.anchored != 0).then_some([c.tube_row, c.tube_col]) }).collect(),
-        body: Body { x_mm: t.body_x_mm, y_mm: t.body_y_mm, heading_rad: t.body_heading_rad },
+        claws: t
+            .claws()
+            .iter()
+            .map(|c| TrueClaw {
+                claw: c.claw,
+                tube: (c.anchored != 0).then_some([c.tube_row, c.tube_col]),
+            })
+            .collect(),
+        body: Body {
+            x_mm: t.body_x_mm,
+            y_mm: t.body_y_mm,
+            heading_rad: t.body_heading_rad,
+        },
         guide_tubes: t.guide_tubes,
     }
 }
@@ -604,17 +782,59 @@ pub fn true_position(cycle: u32, t: &GroundTruth) -> sgloc_runtime::positions::T
 #[cfg(test)]
 mod tests {
     use super::*;
-    use sgloc_msgs::{ClawObservation, SnappedClaw, TruthClaw, TruthMarker, CLAW_ANCHORED, CLAW_NEEDS_REVIEW};
+    use sgloc_msgs::{
+        ClawObservation, SnappedClaw, TruthClaw, TruthMarker, CLAW_ANCHORED, CLAW_NEEDS_REVIEW,
+    };
 
     fn parts(cycle: u32, phase: CrawlPhase, est_x: f64, tube_col: i32, flags: u32) -> Parts {
-        let mut truth = GroundTruth { cycle, phase: phase as u32, claw_count: 1, ..Default::default() };
-        truth.claws[0] = TruthClaw { claw: 1, anchored: 1, tube_row: 5, tube_col: 9, x_mm: 100.0, y_mm: 50.0, ..Default::default() };
-        let mut est = ClawEstimates { claw_count: 1, ..Default::default() };
-        est.claws[0] = ClawObservation { claw: 1, claw_flags: CLAW_SEEN | CLAW_ANCHORED, position_mm: [est_x, 50.0], ..Default::default() };
-        let mut snapped = SnappedClaws { claw_count: 1, ..Default::default() };
-        snapped.claws[0] = SnappedClaw { claw: 1, claw_flags: CLAW_SNAPPED | flags, tube_row: 5, tube_col, ..Default::default() };
-        truth.markers[0] = TruthMarker { marker_id: 1, visible: 1, visible_fraction: 1.0, ..Default::default() };
-        Parts { truth: Some(truth), estimates: Some(est), snapped: Some(snapped), pose: Some(RobotPose::default()) }
+        let mut truth = GroundTruth {
+            cycle,
+            phase: phase as u32,
+            claw_count: 1,
+            ..Default::default()
+        };
+        truth.claws[0] = TruthClaw {
+            claw: 1,
+            anchored: 1,
+            tube_row: 5,
+            tube_col: 9,
+            x_mm: 100.0,
+            y_mm: 50.0,
+            ..Default::default()
+        };
+        let mut est = ClawEstimates {
+            claw_count: 1,
+            ..Default::default()
+        };
+        est.claws[0] = ClawObservation {
+            claw: 1,
+            claw_flags: CLAW_SEEN | CLAW_ANCHORED,
+            position_mm: [est_x, 50.0],
+            ..Default::default()
+        };
+        let mut snapped = SnappedClaws {
+            claw_count: 1,
+            ..Default::default()
+        };
+        snapped.claws[0] = SnappedClaw {
+            claw: 1,
+            claw_flags: CLAW_SNAPPED | flags,
+            tube_row: 5,
+            tube_col,
+            ..Default::default()
+        };
+        truth.markers[0] = TruthMarker {
+            marker_id: 1,
+            visible: 1,
+            visible_fraction: 1.0,
+            ..Default::default()
+        };
+        Parts {
+            truth: Some(truth),
+            estimates: Some(est),
+            snapped: Some(snapped),
+            pose: Some(RobotPose::default()),
+        }
     }
 
     #[test]
@@ -624,7 +844,10 @@ mod tests {
         s.frame(1, &parts(1, CrawlPhase::Settled, 102.0, 9, 0));
         s.frame(2, &parts(1, CrawlPhase::Settled, 101.0, 9, 0)); // same cycle: not again
         s.frame(3, &parts(2, CrawlPhase::Settled, 104.0, 10, 0)); // wrong, unflagged
-        s.frame(4, &parts(3, CrawlPhase::Settled, 100.5, 11, CLAW_NEEDS_REVIEW)); // wrong, flagged
+        s.frame(
+            4,
+            &parts(3, CrawlPhase::Settled, 100.5, 11, CLAW_NEEDS_REVIEW),
+        ); // wrong, flagged
         let j = s.summary("r", "t", "plane", Some(true));
         assert_eq!(j["claws"]["estimates"], 3);
         assert_eq!(j["claws"]["in_true_tube"], 1);
@@ -633,7 +856,10 @@ mod tests {
         assert_eq!(j["claw_error_mm"]["max"], 4.0);
         assert!((j["claw_error_mm"]["mean"].as_f64().unwrap() - 6.5 / 3.0).abs() < 1e-12);
         assert_eq!(j["cycles"].as_array().unwrap().len(), 3);
-        assert_eq!(j["cycles"][0]["claws"][0]["tube"], serde_json::json!([5, 9]));
+        assert_eq!(
+            j["cycles"][0]["claws"][0]["tube"],
+            serde_json::json!([5, 9])
+        );
         assert_eq!(Stats::of(&[1.0, 2.0, 3.0, 4.0]).p95, Some(4.0));
     }
 
@@ -653,7 +879,10 @@ mod tests {
         s.frame(1, &parts(1, CrawlPhase::Settled, 101.0, 9, 0));
         s.frame(2, &parts(1, CrawlPhase::Settled, 103.0, 10, 0)); // scored already: not again
         assert_eq!(s.cycles.len(), 1);
-        assert_eq!((s.cycles[0].frame, s.cycles[0].claws[0].tube), (1, Some([5, 9])));
+        assert_eq!(
+            (s.cycles[0].frame, s.cycles[0].claws[0].tube),
+            (1, Some([5, 9]))
+        );
     }
 
     /// A cycle whose only settled frame showed no claw (skipped by a stage behind) is scored
@@ -669,16 +898,32 @@ mod tests {
         s.frame(1, &moving_on);
         s.frame(2, &moving_on); // checked already: not again
         assert_eq!(s.cycles.len(), 1);
-        assert_eq!((s.cycles[0].cycle, s.cycles[0].frame, s.cycles[0].claws[0].tube), (1, 1, Some([5, 9])));
+        assert_eq!(
+            (
+                s.cycles[0].cycle,
+                s.cycles[0].frame,
+                s.cycles[0].claws[0].tube
+            ),
+            (1, 1, Some([5, 9]))
+        );
         assert!((s.cycles[0].claws[0].error_mm.unwrap() - 0.2).abs() < 1e-9);
         s.frame(3, &parts(2, CrawlPhase::Settled, 101.0, 9, 0));
-        assert_eq!(s.cycles.iter().map(|c| (c.cycle, c.frame)).collect::<Vec<_>>(), [(1, 1), (2, 3)]);
+        assert_eq!(
+            s.cycles
+                .iter()
+                .map(|c| (c.cycle, c.frame))
+                .collect::<Vec<_>>(),
+            [(1, 1), (2, 3)]
+        );
 
         let mut s = Scorer::default();
         s.frame(0, &unseen_settled());
         moving_on.truth.as_mut().unwrap().claws[0].anchored = 0;
         s.frame(1, &moving_on);
-        assert_eq!((s.cycles[0].claws[0].tube, s.cycles[0].claws[0].error_mm), (None, None));
+        assert_eq!(
+            (s.cycles[0].claws[0].tube, s.cycles[0].claws[0].error_mm),
+            (None, None)
+        );
     }
 
     /// A cycle whose settled frame showed no marker at all (a hose over every one) saw nothing
@@ -693,12 +938,24 @@ mod tests {
         moving_on.snapped.as_mut().unwrap().events = EVENT_CYCLE_COMPLETE;
         moving_on.snapped.as_mut().unwrap().cycle = 1;
         s.frame(1, &moving_on);
-        assert_eq!(s.cycles.iter().map(|c| (c.cycle, c.frame, c.claws[0].tube)).collect::<Vec<_>>(), [(1, 0, None)]);
+        assert_eq!(
+            s.cycles
+                .iter()
+                .map(|c| (c.cycle, c.frame, c.claws[0].tube))
+                .collect::<Vec<_>>(),
+            [(1, 0, None)]
+        );
         // The same frames with the marker in view: missed, so scored where it was checked.
         let mut s = Scorer::default();
         s.frame(0, &unseen_settled());
         s.frame(1, &moving_on);
-        assert_eq!(s.cycles.iter().map(|c| (c.cycle, c.frame, c.claws[0].tube)).collect::<Vec<_>>(), [(1, 1, Some([5, 9]))]);
+        assert_eq!(
+            s.cycles
+                .iter()
+                .map(|c| (c.cycle, c.frame, c.claws[0].tube))
+                .collect::<Vec<_>>(),
+            [(1, 1, Some([5, 9]))]
+        );
     }
 
     /// A covered cycle's settled frame the pipeline passed over (a stage behind: no pose for
@@ -709,16 +966,26 @@ mod tests {
         let mut s = Scorer::default();
         let mut covered = unseen_settled();
         covered.truth.as_mut().unwrap().markers[0].visible = 0;
-        let passed_over = Parts { truth: covered.truth, ..Default::default() };
+        let passed_over = Parts {
+            truth: covered.truth,
+            ..Default::default()
+        };
         s.frame(0, &passed_over);
-        assert_eq!((s.cycles.len(), s.cycles[0].pose_source.as_str()), (1, "missing"));
+        assert_eq!(
+            (s.cycles.len(), s.cycles[0].pose_source.as_str()),
+            (1, "missing")
+        );
         covered.pose.as_mut().unwrap().pose_source = PoseSource::KinematicsOnly as u32;
         s.frame(1, &covered);
         let mut moving_on = parts(2, CrawlPhase::BodyMove, 100.2, 9, 0);
         moving_on.snapped.as_mut().unwrap().events = EVENT_CYCLE_COMPLETE;
         moving_on.snapped.as_mut().unwrap().cycle = 1;
         s.frame(2, &moving_on);
-        let scored: Vec<_> = s.cycles.iter().map(|c| (c.cycle, c.frame, c.claws[0].tube, c.pose_source.as_str())).collect();
+        let scored: Vec<_> = s
+            .cycles
+            .iter()
+            .map(|c| (c.cycle, c.frame, c.claws[0].tube, c.pose_source.as_str()))
+            .collect();
         assert_eq!(scored, [(1, 1, None, "kinematics_only")]);
     }
 }

@@ -3,9 +3,14 @@
 
 /// The per-cycle table of a run's summary and its totals (`summary.txt`, which `sgloc run`
 /// prints at the end).
-pub fn cycle_table(summary: &serde_json::Value, names: &sgloc_geometry::numbering::TubeNames) -> String {
+pub fn cycle_table(
+    summary: &serde_json::Value,
+    names: &sgloc_geometry::numbering::TubeNames,
+) -> String {
     let mut out = String::new();
-    let Some(cycles) = summary["cycles"].as_array() else { return out };
+    let Some(cycles) = summary["cycles"].as_array() else {
+        return out;
+    };
     let num = |v: &serde_json::Value| v.as_f64().map_or("-".to_owned(), |x| format!("{x:.2}"));
     out.push_str("cycle  claw: tube (true tube if wrong) error mm [flags]\n");
     for c in cycles {
@@ -15,22 +20,42 @@ pub fn cycle_table(summary: &serde_json::Value, names: &sgloc_geometry::numberin
             .flatten()
             .map(|k| {
                 let tube = |t: &serde_json::Value| match (t[0].as_i64(), t[1].as_i64()) {
-                    (Some(r), Some(col)) => names.label(sgloc_geometry::TubeId { row: r as i32, col: col as i32 }),
+                    (Some(r), Some(col)) => names.label(sgloc_geometry::TubeId {
+                        row: r as i32,
+                        col: col as i32,
+                    }),
                     _ => "unseen".into(),
                 };
                 let wrong = k["tube"].is_array() && k["tube"] != k["true_tube"];
-                let flags: Vec<&str> = k["flags"].as_array().into_iter().flatten().filter_map(|f| f.as_str()).collect();
+                let flags: Vec<&str> = k["flags"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|f| f.as_str())
+                    .collect();
                 format!(
                     "{}: {}{} {}{}",
                     k["claw"],
                     tube(&k["tube"]),
-                    if wrong { format!(" (true {})", tube(&k["true_tube"])) } else { String::new() },
+                    if wrong {
+                        format!(" (true {})", tube(&k["true_tube"]))
+                    } else {
+                        String::new()
+                    },
                     num(&k["error_mm"]),
-                    if flags.is_empty() { String::new() } else { format!(" [{}]", flags.join(",")) }
+                    if flags.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" [{}]", flags.join(","))
+                    }
                 )
             })
             .collect();
-        out.push_str(&format!("{:>5}  {}\n", c["cycle"].as_u64().unwrap_or(0), claws.join("   ")));
+        out.push_str(&format!(
+            "{:>5}  {}\n",
+            c["cycle"].as_u64().unwrap_or(0),
+            claws.join("   ")
+        ));
     }
     let claws = &summary["claws"];
     let err = &summary["claw_error_mm"];
@@ -72,10 +97,19 @@ mod tests {
             outline: None,
             ..sgloc_geometry::tubesheet::hualong_one()
         });
-        let table = cycle_table(&summary, &sgloc_geometry::numbering::TubeNames::sheet_numbers(&sheet));
-        let row = table.lines().find(|l| l.trim_start().starts_with("3 ")).unwrap();
+        let table = cycle_table(
+            &summary,
+            &sgloc_geometry::numbering::TubeNames::sheet_numbers(&sheet),
+        );
+        let row = table
+            .lines()
+            .find(|l| l.trim_start().starts_with("3 "))
+            .unwrap();
         assert!(row.contains("1: R5C9 1.00"), "{row}");
-        assert!(row.contains("2: R6C9 (true R5C11) 2.00 [needs_review]"), "{row}");
+        assert!(
+            row.contains("2: R6C9 (true R5C11) 2.00 [needs_review]"),
+            "{row}"
+        );
         assert!(row.contains("3: unseen -"), "{row}");
         assert!(table.contains("1 flagged for review"), "{table}");
     }

@@ -205,26 +205,44 @@ struct ImageLog {
 const QUEUED: usize = 2;
 
 impl ImageLog {
-    fn start(rec: rerun::RecordingStream, mode: ImageLogMode, quality: i32, format: PixelFormat) -> Result<Self> {
+    fn start(
+        rec: rerun::RecordingStream,
+        mode: ImageLogMode,
+        quality: i32,
+        format: PixelFormat,
+    ) -> Result<Self> {
         let (to_worker, jobs) = std::sync::mpsc::sync_channel::<(u64, u64, Mat)>(QUEUED);
         let (give_back, spare) = std::sync::mpsc::channel();
         let worker_tid = std::sync::Arc::new(std::sync::atomic::AtomicI32::new(0));
         let tid = worker_tid.clone();
-        let worker = std::thread::Builder::new().name("image-log".into()).spawn(move || -> Result<()> {
-            // Known before it is lowered: lowered first, it could be starved before the
-            // capture could ever lift it.
-            tid.store(sgloc_runtime::background::this_thread_id(), std::sync::atomic::Ordering::Release);
-            sgloc_runtime::background::lower_this_thread();
-            for (sequence, capture_time_ns, frame) in jobs {
-                // Rerun's time is per thread: this image on its frame's place on the timelines.
-                rec.set_time_sequence("frame", sequence as i64);
-                rec.set_timestamp_nanos_since_epoch("capture_time", capture_time_ns as i64);
-                log_image(&rec, mode, quality, format, &frame)?;
-                let _ = give_back.send(frame);
-            }
-            Ok(())
-        })?;
-        Ok(Self { to_worker: Some(to_worker), spare, worker: Some(worker), worker_tid, waited: 0, offered: 0 })
+        let worker =
+            std::thread::Builder::new()
+                .name("image-log".into())
+                .spawn(move || -> Result<()> {
+                    // Known before it is lowered: lowered first, it could be starved before the
+                    // capture could ever lift it.
+                    tid.store(
+                        sgloc_runtime::background::this_thread_id(),
+                        std::sync::atomic::Ordering::Release,
+                    );
+                    sgloc_runtime::background::lower_this_thread();
+                    for (sequence, capture_time_ns, frame) in jobs {
+                        // Rerun's time is per thread: this image on its frame's place on the timelines.
+                        rec.set_time_sequence("frame", sequence as i64);
+                        rec.set_timestamp_nanos_since_epoch("capture_time", capture_time_ns as i64);
+                        log_image(&rec, mode, quality, format, &frame)?;
+                        let _ = give_back.send(frame);
+                    }
+                    Ok(())
+                })?;
+        Ok(Self {
+            to_worker: Some(to_worker),
+            spare,
+            worker: Some(worker),
+            worker_tid,
+            waited: 0,
+            offered: 0,
+        })
     }
 
     /// Hands a copy of `frame` to the worker (waiting if it is `QUEUED` images behind).
@@ -232,7 +250,10 @@ impl ImageLog {
         let mut buffer = self.spare.try_recv().unwrap_or_default();
         frame.copy_to(&mut buffer)?;
         self.offered += 1;
-        let sender = self.to_worker.as_ref().ok_or_else(|| anyhow!("the image log is stopped"))?;
+        let sender = self
+            .to_worker
+            .as_ref()
+            .ok_or_else(|| anyhow!("the image log is stopped"))?;
         let job = match sender.try_send((sequence, capture_time_ns, buffer)) {
             Ok(()) => return Ok(()),
             Err(std::sync::mpsc::TrySendError::Full(job)) => job,
@@ -298,7 +319,10 @@ impl<W: Simulation> Stage for Capture<W> {
             _ => {}
         }
         if !(p.rate_hz >= 0.0 && p.rate_hz.is_finite()) {
-            return Err(("rate_hz".into(), "must be a finite number >= 0 (0: as fast as readers take frames)".into()));
+            return Err((
+                "rate_hz".into(),
+                "must be a finite number >= 0 (0: as fast as readers take frames)".into(),
+            ));
         }
         if !(0..=100).contains(&p.log_jpeg_quality) {
             return Err(("log_jpeg_quality".into(), "must be 0..=100".into()));
@@ -307,7 +331,10 @@ impl<W: Simulation> Stage for Capture<W> {
             return Err(("log_every_n".into(), "must be >= 1".into()));
         }
         if !(p.log_image_max_hz.is_finite() && p.log_image_max_hz >= 0.0) {
-            return Err(("log_image_max_hz".into(), "must be >= 0 (0: no limit)".into()));
+            return Err((
+                "log_image_max_hz".into(),
+                "must be >= 0 (0: no limit)".into(),
+            ));
         }
         if p.max_frame_bytes == Some(0) {
             return Err(("max_frame_bytes".into(), "must be > 0 (or left out)".into()));
@@ -339,24 +366,48 @@ impl<W: Simulation> Stage for Capture<W> {
             match std::env::var(OPTIONS) {
                 Ok(v) => ctx.info(&format!("{OPTIONS}={v} from the environment")),
                 // Read by OpenCV when the stream opens; set before any other thread reads it.
-                Err(_) => std::env::set_var(OPTIONS, if params.rtsp_transport == RtspTransport::Tcp { "rtsp_transport;tcp" } else { "rtsp_transport;udp" }),
+                Err(_) => std::env::set_var(
+                    OPTIONS,
+                    if params.rtsp_transport == RtspTransport::Tcp {
+                        "rtsp_transport;tcp"
+                    } else {
+                        "rtsp_transport;udp"
+                    },
+                ),
             }
         }
-        let mut source = FrameSource::open(&spec, colour, params.repeat, Duration::from_millis(params.reconnect_ms), W::SESSIONS)?;
-        let mut world = source.sim_frame_interval_ns().map(|interval_ns| sgloc_runtime::world_clock::WorldClock {
-            epoch_ns: 0,
-            period_ns: if params.rate_hz > 0.0 { (1e9 / params.rate_hz) as u64 } else { interval_ns },
-            frames_per_play: source.play_length().unwrap_or(0) as u32,
-            plays: params.repeat.max(1),
+        let mut source = FrameSource::open(
+            &spec,
+            colour,
+            params.repeat,
+            Duration::from_millis(params.reconnect_ms),
+            W::SESSIONS,
+        )?;
+        let mut world = source.sim_frame_interval_ns().map(|interval_ns| {
+            sgloc_runtime::world_clock::WorldClock {
+                epoch_ns: 0,
+                period_ns: if params.rate_hz > 0.0 {
+                    (1e9 / params.rate_hz) as u64
+                } else {
+                    interval_ns
+                },
+                frames_per_play: source.play_length().unwrap_or(0) as u32,
+                plays: params.repeat.max(1),
+            }
         });
         if world.is_some() && !params.preload {
             // The world's clock cannot wait for a render: every frame is rendered (or found in
             // the cache) before the first one goes out.
             let started = std::time::Instant::now();
-            ctx.info("rendering the session's frames not in the cache before starting the world's clock");
+            ctx.info(
+                "rendering the session's frames not in the cache before starting the world's clock",
+            );
             let rendered = source.render_all()?;
             if rendered > 0 {
-                ctx.info(&format!("rendered {rendered} frames in {:.1} s before starting the world's clock", started.elapsed().as_secs_f64()));
+                ctx.info(&format!(
+                    "rendered {rendered} frames in {:.1} s before starting the world's clock",
+                    started.elapsed().as_secs_f64()
+                ));
             }
         }
         if params.preload {
@@ -368,10 +419,21 @@ impl<W: Simulation> Stage for Capture<W> {
                 started.elapsed().as_secs_f64()
             ));
         }
-        ctx.info(&format!("source {spec:?}, {:?}, rate {} Hz", params.pixel_format, params.rate_hz));
-        let format = if colour { PixelFormat::Bgr8 } else { PixelFormat::Gray8 };
+        ctx.info(&format!(
+            "source {spec:?}, {:?}, rate {} Hz",
+            params.pixel_format, params.rate_hz
+        ));
+        let format = if colour {
+            PixelFormat::Bgr8
+        } else {
+            PixelFormat::Gray8
+        };
         let cursor_file = cursor_path(&ctx.run_dir, &ctx.stage);
-        let next_sequence = if ctx.attempt > 0 { read_cursor(&cursor_file)? } else { 0 };
+        let next_sequence = if ctx.attempt > 0 {
+            read_cursor(&cursor_file)?
+        } else {
+            0
+        };
         let cursor = Cursor::open(&cursor_file)?;
         let mut next_sequence = next_sequence;
         if let Some(w) = world.as_mut() {
@@ -388,19 +450,46 @@ impl<W: Simulation> Stage for Capture<W> {
         }
         if next_sequence > 0 {
             if source.is_live() {
-                ctx.info(&format!("restarted: the camera continues at frame {next_sequence}"));
+                ctx.info(&format!(
+                    "restarted: the camera continues at frame {next_sequence}"
+                ));
             } else if source.seek(next_sequence)? {
-                ctx.info(&format!("restarted: resuming the source after frame {}", next_sequence - 1));
+                ctx.info(&format!(
+                    "restarted: resuming the source after frame {}",
+                    next_sequence - 1
+                ));
             } else {
-                ctx.info(&format!("restarted: the source had already ended (next frame {next_sequence})"));
+                ctx.info(&format!(
+                    "restarted: the source had already ended (next frame {next_sequence})"
+                ));
             }
         }
         let image_log = match params.log_image {
             ImageLogMode::Off => None,
-            mode => Some(ImageLog::start(ctx.rec.clone(), mode, params.log_jpeg_quality, format)?),
+            mode => Some(ImageLog::start(
+                ctx.rec.clone(),
+                mode,
+                params.log_jpeg_quality,
+                format,
+            )?),
         };
         let stream_clock = stream_clock::StreamClock::new(params.stream_latency_ms);
-        Ok(Self { _simulation: std::marker::PhantomData, params, source, format, live_sequence: next_sequence, cursor, converted: Mat::default(), image_log, last_image_ns: None, world, stream_clock, arrival_stamps: 0, backlog: 0, repeated: 0 })
+        Ok(Self {
+            _simulation: std::marker::PhantomData,
+            params,
+            source,
+            format,
+            live_sequence: next_sequence,
+            cursor,
+            converted: Mat::default(),
+            image_log,
+            last_image_ns: None,
+            world,
+            stream_clock,
+            arrival_stamps: 0,
+            backlog: 0,
+            repeated: 0,
+        })
     }
 }
 
@@ -440,20 +529,27 @@ impl<W: Simulation> Source for Capture<W> {
             if matches!(self.source.spec(), Some(SourceSpec::Url(_))) {
                 // FFmpeg's first frame after opening a stream was decoded while probing it,
                 // before the stream's timing was known: its time is not its exposure's.
-                ctx.info(&format!("{what}: connected; its first frame (probed, of unknown time) is not sent"));
+                ctx.info(&format!(
+                    "{what}: connected; its first frame (probed, of unknown time) is not sent"
+                ));
                 return Ok(Produced::Nothing);
             }
         }
         // A live frame's exposure, from the stream's clock (a sim: source has its world's).
-        let live_stamp = (self.source.is_live() && self.world.is_none())
-            .then(|| self.stream_clock.stamp(self.source.last_stream_ms, arrival_ns));
+        let live_stamp = (self.source.is_live() && self.world.is_none()).then(|| {
+            self.stream_clock
+                .stamp(self.source.last_stream_ms, arrival_ns)
+        });
         if live_stamp == Some(stream_clock::Stamp::Backlog) {
             self.backlog += 1;
             return Ok(Produced::Nothing);
         }
         if live_stamp == Some(stream_clock::Stamp::Repeated) {
             self.repeated += 1;
-            let _ = ctx.rec.log("capture/repeated_frames", &rerun::Scalars::single(self.repeated as f64));
+            let _ = ctx.rec.log(
+                "capture/repeated_frames",
+                &rerun::Scalars::single(self.repeated as f64),
+            );
             if self.repeated.is_power_of_two() {
                 ctx.warn(&format!("{what}: a frame whose stream time repeats the last one's is not sent ({} so far)", self.repeated));
             }
@@ -489,7 +585,10 @@ impl<W: Simulation> Source for Capture<W> {
             }
             None => match live_stamp {
                 Some(stamp) => {
-                    let _ = ctx.rec.log("capture/stream_delay_ms", &rerun::Scalars::single((arrival_ns as f64 - stamp.ns() as f64) / 1e6));
+                    let _ = ctx.rec.log(
+                        "capture/stream_delay_ms",
+                        &rerun::Scalars::single((arrival_ns as f64 - stamp.ns() as f64) / 1e6),
+                    );
                     if let stream_clock::Stamp::Arrival(_) = stamp {
                         self.arrival_stamps += 1;
                         if self.arrival_stamps.is_power_of_two() {
@@ -517,11 +616,24 @@ impl<W: Simulation> Source for Capture<W> {
         ctx.set_frame_time(sequence, capture_time_ns);
         // The number is claimed before anything goes out: a capture killed mid-send restarts
         // after it (at worst a gap on the timeline, never the same number twice).
-        let total = self.source.play_length().map(|n| n * self.params.repeat.max(1) as u64);
-        self.cursor.write(CursorState { next_sequence: sequence + 1, total_frames: total })?;
+        let total = self
+            .source
+            .play_length()
+            .map(|n| n * self.params.repeat.max(1) as u64);
+        self.cursor.write(CursorState {
+            next_sequence: sequence + 1,
+            total_frames: total,
+        })?;
         // The truth goes out first, so a scoring sink has it when the frame's results arrive.
         if let (Some(truth), true) = (self.source.last_truth.take(), ctx.has_output(TRUTH.name)) {
-            ctx.send_to(&TRUTH, &GroundTruth { sequence, capture_time_ns, ..truth })?;
+            ctx.send_to(
+                &TRUTH,
+                &GroundTruth {
+                    sequence,
+                    capture_time_ns,
+                    ..truth
+                },
+            )?;
         }
         ctx.send_frame_to(&FRAMES, header, stride * rows as usize, |bytes| {
             // A Mat header over the loaned shared memory: copy_to writes every byte once.
@@ -537,16 +649,28 @@ impl<W: Simulation> Source for Capture<W> {
             frame.copy_to(&mut target)?;
             Ok(())
         })?;
-        let min_gap_ns = if self.params.log_image_max_hz > 0.0 { (1e9 / self.params.log_image_max_hz) as u64 } else { 0 };
+        let min_gap_ns = if self.params.log_image_max_hz > 0.0 {
+            (1e9 / self.params.log_image_max_hz) as u64
+        } else {
+            0
+        };
         let due = sequence.is_multiple_of(self.params.log_every_n)
-            && self.last_image_ns.is_none_or(|last| capture_time_ns.saturating_sub(last) >= min_gap_ns);
+            && self
+                .last_image_ns
+                .is_none_or(|last| capture_time_ns.saturating_sub(last) >= min_gap_ns);
         if let Some(log) = self.image_log.as_mut().filter(|_| due) {
             log.offer(sequence, capture_time_ns, &frame)?;
             self.last_image_ns = Some(capture_time_ns);
         }
-        let _ = ctx.rec.log("capture/source", &rerun::TextLog::new(what).with_level(rerun::TextLogLevel::DEBUG));
+        let _ = ctx.rec.log(
+            "capture/source",
+            &rerun::TextLog::new(what).with_level(rerun::TextLogLevel::DEBUG),
+        );
         if self.source.rendered() > 0 {
-            let _ = ctx.rec.log("capture/sim_frames_rendered", &rerun::Scalars::single(self.source.rendered() as f64));
+            let _ = ctx.rec.log(
+                "capture/sim_frames_rendered",
+                &rerun::Scalars::single(self.source.rendered() as f64),
+            );
         }
         Ok(Produced::Sent)
     }
@@ -555,7 +679,11 @@ impl<W: Simulation> Source for Capture<W> {
 impl<W: Simulation> Capture<W> {
     /// Brings a decoded or captured frame to the configured pixel format.
     fn convert_format(&mut self, frame: Mat) -> Result<Mat> {
-        let wanted = if self.format == PixelFormat::Bgr8 { 3 } else { 1 };
+        let wanted = if self.format == PixelFormat::Bgr8 {
+            3
+        } else {
+            1
+        };
         let code = match (frame.channels(), wanted) {
             (c, w) if c == w => return Ok(frame),
             (3, 1) => imgproc::COLOR_BGR2GRAY,
@@ -570,21 +698,36 @@ impl<W: Simulation> Capture<W> {
 }
 
 /// One frame's image into the recording, as `log_image` says.
-fn log_image(rec: &rerun::RecordingStream, mode: ImageLogMode, quality: i32, format: PixelFormat, frame: &Mat) -> Result<()> {
+fn log_image(
+    rec: &rerun::RecordingStream,
+    mode: ImageLogMode,
+    quality: i32,
+    format: PixelFormat,
+    frame: &Mat,
+) -> Result<()> {
     match mode {
         ImageLogMode::Off => Ok(()),
         ImageLogMode::Jpeg => {
             let mut jpeg = Vector::<u8>::new();
             let quality = Vector::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, quality]);
             imgcodecs::imencode(".jpg", frame, &mut jpeg, &quality)?;
-            rec.log("camera/image", &rerun::EncodedImage::from_file_contents(jpeg.to_vec()).with_media_type(rerun::MediaType::JPEG))?;
+            rec.log(
+                "camera/image",
+                &rerun::EncodedImage::from_file_contents(jpeg.to_vec())
+                    .with_media_type(rerun::MediaType::JPEG),
+            )?;
             Ok(())
         }
         ImageLogMode::Raw => {
             let (w, h) = (frame.cols() as u32, frame.rows() as u32);
             let bytes = frame.data_bytes()?.to_vec();
             let image = if format == PixelFormat::Bgr8 {
-                rerun::Image::from_color_model_and_bytes(bytes, [w, h], rerun::ColorModel::BGR, rerun::ChannelDatatype::U8)
+                rerun::Image::from_color_model_and_bytes(
+                    bytes,
+                    [w, h],
+                    rerun::ColorModel::BGR,
+                    rerun::ChannelDatatype::U8,
+                )
             } else {
                 rerun::Image::from_l8(bytes, [w, h])
             };
@@ -622,18 +765,28 @@ mod tests {
                     sgloc_runtime::background::lift(sgloc_runtime::background::this_thread_id());
                     let mut x = 0u64;
                     while !stop.load(Ordering::Relaxed) {
-                        x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                        x = std::hint::black_box(
+                            x.wrapping_mul(6364136223846793005).wrapping_add(1),
+                        );
                     }
                 })
             })
             .collect();
-        let frame = Mat::new_rows_cols_with_default(1440, 2560, opencv::core::CV_8UC1, opencv::core::Scalar::all(128.0)).unwrap();
+        let frame = Mat::new_rows_cols_with_default(
+            1440,
+            2560,
+            opencv::core::CV_8UC1,
+            opencv::core::Scalar::all(128.0),
+        )
+        .unwrap();
         let (done, finished) = std::sync::mpsc::channel();
         let capture = std::thread::spawn(move || {
             // A capture in the normal class (the test may run below it), whose threads (the
             // recording's, the worker before it lowers itself) start there too.
             sgloc_runtime::background::lift(sgloc_runtime::background::this_thread_id());
-            let (rec, _storage) = rerun::RecordingStreamBuilder::new("capture-test").memory().unwrap();
+            let (rec, _storage) = rerun::RecordingStreamBuilder::new("capture-test")
+                .memory()
+                .unwrap();
             let mut log = ImageLog::start(rec, ImageLogMode::Jpeg, 85, PixelFormat::Gray8).unwrap();
             let mut longest = Duration::ZERO;
             for i in 0..(2 * QUEUED as u64 + 4) {
@@ -650,12 +803,19 @@ mod tests {
         for h in hogs {
             h.join().unwrap();
         }
-        let (waited, longest) = result.expect("the capture was held behind its image log for minutes");
+        let (waited, longest) =
+            result.expect("the capture was held behind its image log for minutes");
         capture.join().unwrap();
-        assert!(waited > 0, "the capture never got ahead of its image log: nothing was checked");
+        assert!(
+            waited > 0,
+            "the capture never got ahead of its image log: nothing was checked"
+        );
         // A starved worker holds it for seconds an image (its class's share of a busy core);
         // lifted, one encode at a normal share. A second is the liveness deadline the fault
         // tests run with, far beyond an encode.
-        assert!(longest < Duration::from_secs(1), "the capture waited {longest:?} for its image log");
+        assert!(
+            longest < Duration::from_secs(1),
+            "the capture waited {longest:?} for its image log"
+        );
     }
 }

@@ -4,10 +4,10 @@
 //! is tested on its own.
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use sgloc_msgs::GroundTruth;
 use opencv::core::{Mat, Vector};
 use opencv::prelude::*;
 use opencv::{imgcodecs, videoio};
+use sgloc_msgs::GroundTruth;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -45,7 +45,9 @@ pub trait Session: Send {
 /// Opens the session of a `sim:` scenario file.
 pub type OpenSession = fn(&Path) -> Result<Box<dyn Session>>;
 
-const IMAGE_EXTENSIONS: &[&str] = &["jpg", "jpeg", "png", "bmp", "tif", "tiff", "pgm", "ppm", "webp"];
+const IMAGE_EXTENSIONS: &[&str] = &[
+    "jpg", "jpeg", "png", "bmp", "tif", "tiff", "pgm", "ppm", "webp",
+];
 
 impl SourceSpec {
     pub fn parse(text: &str) -> Result<Self, String> {
@@ -145,9 +147,20 @@ pub struct FrameSource {
 }
 
 enum SourceKind {
-    Files { files: Vec<PathBuf>, next: usize },
-    Video { path: String, capture: videoio::VideoCapture, length: u64 },
-    Sim { session: Box<dyn Session>, next: u32, rendered: u32 },
+    Files {
+        files: Vec<PathBuf>,
+        next: usize,
+    },
+    Video {
+        path: String,
+        capture: videoio::VideoCapture,
+        length: u64,
+    },
+    Sim {
+        session: Box<dyn Session>,
+        next: u32,
+        rendered: u32,
+    },
     /// `opening`: an attempt to open the source under way on its own thread (an RTSP open
     /// can block for `STREAM_OPEN_TIMEOUT_MS`, and the stage must still stop when told).
     /// `retry`: the delay before the next attempt, doubling from `FIRST_RETRY` up to `retry_max`.
@@ -160,7 +173,11 @@ enum SourceKind {
         retry_max: Duration,
     },
     /// One play of a finite source, decoded into memory (`preload`).
-    Memory { name: String, frames: Vec<(Mat, Option<GroundTruth>)>, next: usize },
+    Memory {
+        name: String,
+        frames: Vec<(Mat, Option<GroundTruth>)>,
+        next: usize,
+    },
 }
 
 /// Why a `sim:` source does not open in the plant's capture.
@@ -218,33 +235,61 @@ impl FrameSource {
     /// `repeat`: how many times a finite source (dir, video) is played; live sources never end.
     /// `retry`: the longest delay between attempts to reopen a live source.
     /// `sessions` opens a `sim:` source's scenario (none in a plant build).
-    pub fn open(spec: &SourceSpec, colour: bool, repeat: u32, retry: Duration, sessions: Option<OpenSession>) -> Result<Self> {
+    pub fn open(
+        spec: &SourceSpec,
+        colour: bool,
+        repeat: u32,
+        retry: Duration,
+        sessions: Option<OpenSession>,
+    ) -> Result<Self> {
         let kind = match spec {
-            SourceSpec::Dir(d) => SourceKind::Files { files: list_images(d)?, next: 0 },
+            SourceSpec::Dir(d) => SourceKind::Files {
+                files: list_images(d)?,
+                next: 0,
+            },
             SourceSpec::Video(path) => {
                 if !Path::new(path).is_file() {
                     bail!("video file {path} does not exist");
                 }
                 let capture = open_capture(spec)?;
-                let length = capture.get(videoio::CAP_PROP_FRAME_COUNT).unwrap_or(0.0).max(0.0) as u64;
-                SourceKind::Video { path: path.clone(), capture, length }
-            }
-            SourceSpec::Sim(scenario) => {
-                let Some(open) = sessions else { bail!("{}", NO_SIMULATOR) };
-                SourceKind::Sim { session: open(Path::new(scenario))?, next: 0, rendered: 0 }
-            }
-            SourceSpec::Camera(_) | SourceSpec::Url(_) => {
-                SourceKind::Live {
-                    spec: spec.clone(),
-                    capture: None,
-                    opening: None,
-                    retry_at: Instant::now(),
-                    retry: first_retry(retry),
-                    retry_max: retry,
+                let length = capture
+                    .get(videoio::CAP_PROP_FRAME_COUNT)
+                    .unwrap_or(0.0)
+                    .max(0.0) as u64;
+                SourceKind::Video {
+                    path: path.clone(),
+                    capture,
+                    length,
                 }
             }
+            SourceSpec::Sim(scenario) => {
+                let Some(open) = sessions else {
+                    bail!("{}", NO_SIMULATOR)
+                };
+                SourceKind::Sim {
+                    session: open(Path::new(scenario))?,
+                    next: 0,
+                    rendered: 0,
+                }
+            }
+            SourceSpec::Camera(_) | SourceSpec::Url(_) => SourceKind::Live {
+                spec: spec.clone(),
+                capture: None,
+                opening: None,
+                retry_at: Instant::now(),
+                retry: first_retry(retry),
+                retry_max: retry,
+            },
         };
-        Ok(Self { kind, plays_left: repeat.max(1) - 1, colour, position: 0, last_truth: None, last_stream_ms: None, first_after_open: false })
+        Ok(Self {
+            kind,
+            plays_left: repeat.max(1) - 1,
+            colour,
+            position: 0,
+            last_truth: None,
+            last_stream_ms: None,
+            first_after_open: false,
+        })
     }
 
     /// Decodes one play of a finite source into memory, so frames go out at rates decoding
@@ -267,7 +312,10 @@ impl FrameSource {
                 Next::Frame(mat) => {
                     bytes += mat.total() * mat.elem_size()?;
                     if bytes > max_bytes {
-                        bail!("field `preload`: one play of {name} is over {} MB of pixels", max_bytes >> 20);
+                        bail!(
+                            "field `preload`: one play of {name} is over {} MB of pixels",
+                            max_bytes >> 20
+                        );
                     }
                     frames.push((mat, self.last_truth.take()));
                 }
@@ -278,7 +326,11 @@ impl FrameSource {
         if frames.is_empty() {
             bail!("field `preload`: {name} gave no frame");
         }
-        self.kind = SourceKind::Memory { name, frames, next: 0 };
+        self.kind = SourceKind::Memory {
+            name,
+            frames,
+            next: 0,
+        };
         self.plays_left = plays_left;
         self.position = 0;
         Ok(())
@@ -292,7 +344,10 @@ impl FrameSource {
                 let (w, h) = session.frame_size_px();
                 Some(w as usize * h as usize * bpp)
             }
-            SourceKind::Memory { frames, .. } => frames.iter().map(|(m, _)| m.cols() as usize * m.rows() as usize * bpp).max(),
+            SourceKind::Memory { frames, .. } => frames
+                .iter()
+                .map(|(m, _)| m.cols() as usize * m.rows() as usize * bpp)
+                .max(),
             SourceKind::Video { capture, .. } => {
                 let w = capture.get(videoio::CAP_PROP_FRAME_WIDTH).unwrap_or(0.0);
                 let h = capture.get(videoio::CAP_PROP_FRAME_HEIGHT).unwrap_or(0.0);
@@ -324,7 +379,12 @@ impl FrameSource {
 
     /// Renders every frame of a `sim:` source not in the cache yet; how many it rendered.
     pub fn render_all(&mut self) -> Result<u32> {
-        let SourceKind::Sim { session, rendered, .. } = &mut self.kind else { return Ok(0) };
+        let SourceKind::Sim {
+            session, rendered, ..
+        } = &mut self.kind
+        else {
+            return Ok(0);
+        };
         let count = session.render_missing()?;
         *rendered += count;
         Ok(count)
@@ -369,7 +429,9 @@ impl FrameSource {
                 SourceKind::Files { files, next } => *next = files.len(),
                 SourceKind::Sim { session, next, .. } => *next = session.frame_count(),
                 SourceKind::Memory { frames, next, .. } => *next = frames.len(),
-                SourceKind::Video { capture, length, .. } => {
+                SourceKind::Video {
+                    capture, length, ..
+                } => {
                     capture.set(videoio::CAP_PROP_POS_FRAMES, *length as f64)?;
                 }
                 SourceKind::Live { .. } => {}
@@ -444,7 +506,11 @@ impl FrameSource {
                     Err(e) => Next::Failed(e),
                 }
             }
-            SourceKind::Sim { session, next, rendered } => {
+            SourceKind::Sim {
+                session,
+                next,
+                rendered,
+            } => {
                 if *next == session.frame_count() {
                     if self.plays_left == 0 {
                         return Next::Exhausted;
@@ -462,7 +528,9 @@ impl FrameSource {
                                 self.last_truth = Some(truth);
                                 Next::Frame(mat)
                             }
-                            Ok(_) => Next::Failed(anyhow!("simulated frame {index} does not decode")),
+                            Ok(_) => {
+                                Next::Failed(anyhow!("simulated frame {index} does not decode"))
+                            }
                             Err(e) => Next::Failed(anyhow!("simulated frame {index}: {e}")),
                         }
                     }
@@ -513,7 +581,14 @@ impl FrameSource {
                     Err(e) => Next::Failed(anyhow!("reading {path}: {e}")),
                 }
             }
-            SourceKind::Live { spec, capture, opening, retry_at, retry, retry_max } => {
+            SourceKind::Live {
+                spec,
+                capture,
+                opening,
+                retry_at,
+                retry,
+                retry_max,
+            } => {
                 self.last_stream_ms = None;
                 self.first_after_open = capture.is_none();
                 if capture.is_none() {
@@ -530,7 +605,9 @@ impl FrameSource {
                     };
                     let opened = match attempt.try_recv() {
                         Err(std::sync::mpsc::TryRecvError::Empty) => return Next::Waiting,
-                        Err(std::sync::mpsc::TryRecvError::Disconnected) => Err(anyhow!("opening {spec:?} panicked")),
+                        Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                            Err(anyhow!("opening {spec:?} panicked"))
+                        }
                         Ok(opened) => opened,
                     };
                     *opening = None;
@@ -546,7 +623,9 @@ impl FrameSource {
                 let ok = capture.as_mut().map(|c| c.read(&mut mat));
                 match ok {
                     Some(Ok(true)) if !mat.empty() => {
-                        self.last_stream_ms = capture.as_ref().and_then(|c| c.get(videoio::CAP_PROP_POS_MSEC).ok());
+                        self.last_stream_ms = capture
+                            .as_ref()
+                            .and_then(|c| c.get(videoio::CAP_PROP_POS_MSEC).ok());
                         *retry = first_retry(*retry_max);
                         Next::Frame(mat)
                     }
@@ -568,7 +647,8 @@ impl FrameSource {
 
 /// Reads an image file; errors name the file.
 pub fn read_image(path: &Path, flags: i32) -> Result<Mat> {
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    let bytes =
+        std::fs::read(path).with_context(|| format!("cannot read image {}", path.display()))?;
     let mat = imgcodecs::imdecode(&Vector::<u8>::from_slice(&bytes), flags)
         .with_context(|| format!("cannot decode image {}", path.display()))?;
     if mat.empty() {
@@ -583,8 +663,14 @@ mod tests {
 
     #[test]
     fn parses_sources() {
-        assert_eq!(SourceSpec::parse("dir:a/b"), Ok(SourceSpec::Dir("a/b".into())));
-        assert_eq!(SourceSpec::parse("camera:0"), Ok(SourceSpec::Camera("0".into())));
+        assert_eq!(
+            SourceSpec::parse("dir:a/b"),
+            Ok(SourceSpec::Dir("a/b".into()))
+        );
+        assert_eq!(
+            SourceSpec::parse("camera:0"),
+            Ok(SourceSpec::Camera("0".into()))
+        );
         assert_eq!(
             SourceSpec::parse("rtsp://10.0.0.5/stream1"),
             Ok(SourceSpec::Url("rtsp://10.0.0.5/stream1".into()))
@@ -604,7 +690,13 @@ mod tests {
     }
 
     fn write_png(path: &Path, value: u8) {
-        let mat = Mat::new_rows_cols_with_default(4, 6, opencv::core::CV_8UC1, opencv::core::Scalar::all(f64::from(value))).unwrap();
+        let mat = Mat::new_rows_cols_with_default(
+            4,
+            6,
+            opencv::core::CV_8UC1,
+            opencv::core::Scalar::all(f64::from(value)),
+        )
+        .unwrap();
         imgcodecs::imwrite(path.to_str().unwrap(), &mat, &Vector::new()).unwrap();
     }
 
@@ -672,18 +764,36 @@ mod tests {
         assert_eq!(levels.len(), 10, "two plays of five frames");
         // MJPG is lossy: the levels come back close, in order, twice.
         for (i, level) in levels.iter().enumerate() {
-            assert!((*level as i32 - 40 * (i as i32 % 5)).abs() <= 3, "frame {i}: {level}");
+            assert!(
+                (*level as i32 - 40 * (i as i32 % 5)).abs() <= 3,
+                "frame {i}: {level}"
+            );
         }
     }
 
     /// Writes a 5-frame MJPG AVI whose frames have grey levels 0, 40, 80, 120, 160.
     fn write_clip(path: &Path) {
         let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
-        let mut writer =
-            videoio::VideoWriter::new(path.to_str().unwrap(), fourcc, 10.0, opencv::core::Size::new(64, 48), true).unwrap();
-        assert!(writer.is_opened().unwrap(), "OpenCV cannot write MJPG AVI here");
+        let mut writer = videoio::VideoWriter::new(
+            path.to_str().unwrap(),
+            fourcc,
+            10.0,
+            opencv::core::Size::new(64, 48),
+            true,
+        )
+        .unwrap();
+        assert!(
+            writer.is_opened().unwrap(),
+            "OpenCV cannot write MJPG AVI here"
+        );
         for i in 0..5 {
-            let frame = Mat::new_rows_cols_with_default(48, 64, opencv::core::CV_8UC3, opencv::core::Scalar::all(40.0 * i as f64)).unwrap();
+            let frame = Mat::new_rows_cols_with_default(
+                48,
+                64,
+                opencv::core::CV_8UC3,
+                opencv::core::Scalar::all(40.0 * i as f64),
+            )
+            .unwrap();
             writer.write(&frame).unwrap();
         }
         writer.release().unwrap();
@@ -711,7 +821,8 @@ mod tests {
             }
         });
         let spec = SourceSpec::parse(&format!("http://127.0.0.1:{port}/clip.avi")).unwrap();
-        let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(10), None).unwrap();
+        let mut source =
+            FrameSource::open(&spec, false, 1, Duration::from_millis(10), None).unwrap();
         let mut frames = 0;
         let mut lost = false;
         let started = Instant::now();
@@ -733,12 +844,23 @@ mod tests {
         }
         assert_eq!(frames, 5);
         assert!(lost);
-        assert!(matches!(source.next_frame(), Next::Waiting | Next::Frame(_) | Next::Failed(_)));
+        assert!(matches!(
+            source.next_frame(),
+            Next::Waiting | Next::Frame(_) | Next::Failed(_)
+        ));
     }
 
     #[test]
     fn missing_video_is_an_error_naming_it() {
-        let e = FrameSource::open(&SourceSpec::Video("/nonexistent/clip.avi".into()), false, 1, Duration::from_secs(1), None).err().unwrap();
+        let e = FrameSource::open(
+            &SourceSpec::Video("/nonexistent/clip.avi".into()),
+            false,
+            1,
+            Duration::from_secs(1),
+            None,
+        )
+        .err()
+        .unwrap();
         assert!(e.to_string().contains("/nonexistent/clip.avi"), "{e}");
     }
 
@@ -755,7 +877,9 @@ mod tests {
         let started = Instant::now();
         loop {
             match source.next_frame() {
-                Next::Waiting if started.elapsed() < Duration::from_secs(60) => std::thread::sleep(Duration::from_millis(5)),
+                Next::Waiting if started.elapsed() < Duration::from_secs(60) => {
+                    std::thread::sleep(Duration::from_millis(5))
+                }
                 next => return next,
             }
         }
@@ -777,11 +901,20 @@ mod tests {
             drop(held);
         });
         let spec = SourceSpec::parse(&format!("rtsp://127.0.0.1:{port}/never")).unwrap();
-        let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(100), None).unwrap();
-        assert!(matches!(source.next_frame(), Next::Waiting), "the attempt starts on its own thread");
-        accepted.recv_timeout(Duration::from_secs(60)).expect("the source connects");
+        let mut source =
+            FrameSource::open(&spec, false, 1, Duration::from_millis(100), None).unwrap();
+        assert!(
+            matches!(source.next_frame(), Next::Waiting),
+            "the attempt starts on its own thread"
+        );
+        accepted
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the source connects");
         for _ in 0..3 {
-            assert!(matches!(source.next_frame(), Next::Waiting), "the server has not answered: nothing to give yet");
+            assert!(
+                matches!(source.next_frame(), Next::Waiting),
+                "the server has not answered: nothing to give yet"
+            );
         }
         // The server goes away: the attempt fails and is retried.
         release_tx.send(()).unwrap();
@@ -797,11 +930,17 @@ mod tests {
     #[test]
     fn reconnection_attempts_back_off_to_the_configured_delay() {
         let spec = SourceSpec::Camera("/dev/video-does-not-exist".into());
-        let mut source = FrameSource::open(&spec, false, 1, Duration::from_millis(300), None).unwrap();
+        let mut source =
+            FrameSource::open(&spec, false, 1, Duration::from_millis(300), None).unwrap();
         let mut delays = Vec::new();
         while delays.len() < 4 {
             match until_not_waiting(&mut source) {
-                Next::Failed(e) => delays.push(format!("{e:#}").split("will retry in ").nth(1).map(|d| d.split(':').next().unwrap().to_owned())),
+                Next::Failed(e) => delays.push(
+                    format!("{e:#}")
+                        .split("will retry in ")
+                        .nth(1)
+                        .map(|d| d.split(':').next().unwrap().to_owned()),
+                ),
                 _ => panic!("no such camera"),
             }
         }

@@ -57,7 +57,14 @@ pub struct StreamClock {
 
 impl StreamClock {
     pub fn new(latency_ms: f64) -> Self {
-        Self { latency_ns: (latency_ms * 1e6) as i64, floor: VecDeque::new(), index: 0, last_stream_ns: None, live: false, restarts: 0 }
+        Self {
+            latency_ns: (latency_ms * 1e6) as i64,
+            floor: VecDeque::new(),
+            index: 0,
+            last_stream_ns: None,
+            live: false,
+            restarts: 0,
+        }
     }
 
     /// The stream was (re)opened: its clock starts anew.
@@ -70,7 +77,9 @@ impl StreamClock {
     /// The exposure of a frame that arrived at `arrival_ns` (host, ns since the Unix epoch)
     /// with stream time `stream_ms` (None: the source has none).
     pub fn stamp(&mut self, stream_ms: Option<f64>, arrival_ns: u64) -> Stamp {
-        let Some(ms) = stream_ms.filter(|ms| ms.is_finite()) else { return Stamp::Arrival(arrival_ns) };
+        let Some(ms) = stream_ms.filter(|ms| ms.is_finite()) else {
+            return Stamp::Arrival(arrival_ns);
+        };
         let t = (ms * 1e6).round() as i64;
         if let Some(last) = self.last_stream_ns {
             if t <= last - JUMP_BACK_NS || t > last + JUMP_FORWARD_NS {
@@ -86,7 +95,9 @@ impl StreamClock {
         // In a backlog each frame is less late than the last (it is read faster than the
         // stream's spacing); at the live edge the lateness stops falling. A decode's own time
         // cannot pass for that, as a gap between arrivals could.
-        if let (false, Some(last), Some((_, floor))) = (self.live, self.last_stream_ns, self.floor.front()) {
+        if let (false, Some(last), Some((_, floor))) =
+            (self.live, self.last_stream_ns, self.floor.front())
+        {
             self.live = offset >= floor - (t - last) / 4;
         }
         self.last_stream_ns = Some(t);
@@ -95,7 +106,11 @@ impl StreamClock {
             self.floor.pop_back();
         }
         self.floor.push_back((self.index, offset));
-        while self.floor.front().is_some_and(|(i, _)| *i + (WINDOW as u64) <= self.index) {
+        while self
+            .floor
+            .front()
+            .is_some_and(|(i, _)| *i + (WINDOW as u64) <= self.index)
+        {
             self.floor.pop_front();
         }
         if !self.live {
@@ -129,7 +144,11 @@ mod tests {
         // (20 ms) less the latency (5 ms).
         assert_eq!(stamps[0], Stamp::Backlog, "the first frame of a connection");
         for (k, s) in stamps.iter().enumerate().skip(2) {
-            assert_eq!(*s, Stamp::Stream(epoch + k as u64 * 40 * MS + 15 * MS), "frame {k}");
+            assert_eq!(
+                *s,
+                Stamp::Stream(epoch + k as u64 * 40 * MS + 15 * MS),
+                "frame {k}"
+            );
         }
         // Before it, the floor was not known yet: later, never earlier.
         assert_eq!(stamps[1], Stamp::Stream(epoch + 40 * MS + 25 * MS));
@@ -144,8 +163,16 @@ mod tests {
         for k in 0..29u64 {
             // Exposed at k * 40 ms; frames 0..27 read 4 ms apart a second after the stream
             // began, frame 28 at 5 ms after its exposure but only 17 ms after frame 27.
-            let arrival = if k < 28 { e0 + 1000 * MS + k * 4 * MS } else { e0 + k * 40 * MS + 5 * MS };
-            assert_eq!(clock.stamp(Some(k as f64 * 40.0), arrival), Stamp::Backlog, "frame {k}");
+            let arrival = if k < 28 {
+                e0 + 1000 * MS + k * 4 * MS
+            } else {
+                e0 + k * 40 * MS + 5 * MS
+            };
+            assert_eq!(
+                clock.stamp(Some(k as f64 * 40.0), arrival),
+                Stamp::Backlog,
+                "frame {k}"
+            );
         }
         let live = clock.stamp(Some(29.0 * 40.0), e0 + 29 * 40 * MS + 5 * MS);
         assert_eq!(live, Stamp::Stream(e0 + 29 * 40 * MS + 5 * MS));
@@ -155,14 +182,24 @@ mod tests {
     fn a_repeated_frame_is_not_sent_and_a_new_stream_starts_over() {
         let mut clock = StreamClock::new(0.0);
         assert_eq!(clock.stamp(Some(1000.0), 10_000 * MS), Stamp::Backlog);
-        assert!(matches!(clock.stamp(Some(1040.0), 10_040 * MS), Stamp::Stream(_)));
+        assert!(matches!(
+            clock.stamp(Some(1040.0), 10_040 * MS),
+            Stamp::Stream(_)
+        ));
         assert_eq!(clock.stamp(Some(1040.0), 10_050 * MS), Stamp::Repeated);
-        assert_eq!(clock.stamp(Some(1020.0), 10_055 * MS), Stamp::Repeated, "out of order");
+        assert_eq!(
+            clock.stamp(Some(1020.0), 10_055 * MS),
+            Stamp::Repeated,
+            "out of order"
+        );
         assert_eq!(clock.stamp(None, 10_060 * MS), Stamp::Arrival(10_060 * MS));
         // The camera restarted: its clock from 0 again, and a new floor.
         assert_eq!(clock.stamp(Some(0.0), 20_000 * MS), Stamp::Backlog);
         assert_eq!(clock.restarts, 1);
-        assert_eq!(clock.stamp(Some(40.0), 20_030 * MS), Stamp::Stream(20_030 * MS));
+        assert_eq!(
+            clock.stamp(Some(40.0), 20_030 * MS),
+            Stamp::Stream(20_030 * MS)
+        );
     }
 
     #[test]
@@ -174,6 +211,9 @@ mod tests {
             clock.stamp(Some(k as f64 * 40.0), k * 40 * MS + 30 * MS);
         }
         let k = WINDOW as u64 + 1;
-        assert_eq!(clock.stamp(Some(k as f64 * 40.0), k * 40 * MS + 30 * MS), Stamp::Stream(k * 40 * MS + 30 * MS));
+        assert_eq!(
+            clock.stamp(Some(k as f64 * 40.0), k * 40 * MS + 30 * MS),
+            Stamp::Stream(k * 40 * MS + 30 * MS)
+        );
     }
 }

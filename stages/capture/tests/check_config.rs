@@ -20,16 +20,31 @@ fn check_config_accepts_and_refuses() {
     let images = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/data/aruco");
     let run = |config: &std::path::Path| {
         Command::new(env!("CARGO_BIN_EXE_sgloc-capture"))
-            .args(["--config", config.to_str().unwrap(), "--stage", "cam", "--check-config"])
+            .args([
+                "--config",
+                config.to_str().unwrap(),
+                "--stage",
+                "cam",
+                "--check-config",
+            ])
             .output()
             .unwrap()
     };
     let good = run(&write(&dir, &format!("dir:{images}")));
-    assert!(good.status.success(), "{}", String::from_utf8_lossy(&good.stderr));
+    assert!(
+        good.status.success(),
+        "{}",
+        String::from_utf8_lossy(&good.stderr)
+    );
     let bad = run(&write(&dir, "tape:/dev/st0"));
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success());
-    assert!(stderr.contains("pipeline.toml") && stderr.contains("stage `cam`") && stderr.contains("params.source"), "{stderr}");
+    assert!(
+        stderr.contains("pipeline.toml")
+            && stderr.contains("stage `cam`")
+            && stderr.contains("params.source"),
+        "{stderr}"
+    );
 }
 
 /// The plant's capture has no simulator: a `sim:` source is refused before start, naming the
@@ -40,10 +55,19 @@ fn the_plant_capture_refuses_a_simulated_source() {
     std::fs::create_dir_all(&dir).unwrap();
     let scenario = concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/paper.toml");
     let out = Command::new(env!("CARGO_BIN_EXE_sgloc-capture"))
-        .args(["--config", write(&dir, &format!("sim:{scenario}")).to_str().unwrap(), "--stage", "cam", "--check-config"])
+        .args([
+            "--config",
+            write(&dir, &format!("sim:{scenario}")).to_str().unwrap(),
+            "--stage",
+            "cam",
+            "--check-config",
+        ])
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(stderr.contains("params.source") && stderr.contains("sgloc-sim-camera"), "{stderr}");
+    assert!(
+        stderr.contains("params.source") && stderr.contains("sgloc-sim-camera"),
+        "{stderr}"
+    );
 }

@@ -1,13 +1,13 @@
 //! ArUco detection with OpenCV 4.6's contrib module (`opencv::aruco`), no IPC.
 
+use crate::marker_fit::{FitCache, PoorFit, Start};
+use crate::tracker::{shortest_side, Region};
 use anyhow::{anyhow, Result};
 use opencv::aruco;
-use crate::marker_fit::{FitCache, PoorFit, Start};
-use sgloc_geometry::CameraModel;
-use crate::tracker::{shortest_side, Region};
 use opencv::core::{Mat, Point2f, Ptr, Rect, Vector};
 use opencv::prelude::*;
 use serde::Deserialize;
+use sgloc_geometry::CameraModel;
 
 /// OpenCV's predefined ArUco dictionaries, by their OpenCV names.
 #[allow(non_camel_case_types)]
@@ -49,7 +49,9 @@ impl DictionaryName {
             DICT_4X4_50 | DICT_5X5_50 | DICT_6X6_50 | DICT_7X7_50 => 50,
             DICT_4X4_100 | DICT_5X5_100 | DICT_6X6_100 | DICT_7X7_100 => 100,
             DICT_4X4_250 | DICT_5X5_250 | DICT_6X6_250 | DICT_7X7_250 => 250,
-            DICT_4X4_1000 | DICT_5X5_1000 | DICT_6X6_1000 | DICT_7X7_1000 | DICT_ARUCO_ORIGINAL => 1024,
+            DICT_4X4_1000 | DICT_5X5_1000 | DICT_6X6_1000 | DICT_7X7_1000 | DICT_ARUCO_ORIGINAL => {
+                1024
+            }
             DICT_APRILTAG_16h5 => 30,
             DICT_APRILTAG_25h9 => 35,
             DICT_APRILTAG_36h10 => 2320,
@@ -164,7 +166,9 @@ impl Detector {
         let mut parameters = aruco::DetectorParameters::create()?;
         let method = match settings.corner_refinement {
             CornerRefinement::None => aruco::CORNER_REFINE_NONE,
-            CornerRefinement::Subpix | CornerRefinement::Edges | CornerRefinement::Marker => aruco::CORNER_REFINE_SUBPIX,
+            CornerRefinement::Subpix | CornerRefinement::Edges | CornerRefinement::Marker => {
+                aruco::CORNER_REFINE_SUBPIX
+            }
             CornerRefinement::Contour => aruco::CORNER_REFINE_CONTOUR,
             CornerRefinement::Apriltag => aruco::CORNER_REFINE_APRILTAG,
         };
@@ -174,7 +178,8 @@ impl Detector {
         parameters.set_corner_refinement_min_accuracy(settings.corner_refinement_min_accuracy);
         parameters.set_use_aruco3_detection(settings.aruco3);
         parameters.set_min_side_length_canonical_img(settings.aruco3_min_side_length_canonical_px);
-        parameters.set_min_marker_length_ratio_original_img(settings.aruco3_min_marker_length_ratio);
+        parameters
+            .set_min_marker_length_ratio_original_img(settings.aruco3_min_marker_length_ratio);
         if let Some(v) = settings.adaptive_thresh_win_size_min {
             parameters.set_adaptive_thresh_win_size_min(v);
         }
@@ -184,15 +189,20 @@ impl Detector {
         if let Some(v) = settings.adaptive_thresh_win_size_step {
             parameters.set_adaptive_thresh_win_size_step(v);
         }
-        let (min_perimeter_rate, max_perimeter_rate) =
-            (parameters.min_marker_perimeter_rate(), parameters.max_marker_perimeter_rate());
+        let (min_perimeter_rate, max_perimeter_rate) = (
+            parameters.min_marker_perimeter_rate(),
+            parameters.max_marker_perimeter_rate(),
+        );
         Ok(Self {
             dictionary,
             parameters,
             corners: Vector::new(),
             ids: Vector::new(),
             rejected: Vector::new(),
-            edges: matches!(settings.corner_refinement, CornerRefinement::Edges | CornerRefinement::Marker),
+            edges: matches!(
+                settings.corner_refinement,
+                CornerRefinement::Edges | CornerRefinement::Marker
+            ),
             fit: settings.corner_refinement == CornerRefinement::Marker,
             patterns: Vec::new(),
             poor: Vec::new(),
@@ -224,7 +234,13 @@ impl Detector {
     /// of a full-resolution search, for the cost of a reduced one. Appends to `found`.
     /// `full_resolution: false` keeps the reduced image's corners, mapped back (to learn where
     /// markers are, for less).
-    pub fn detect_reduced(&mut self, image: &Mat, scale: f64, full_resolution: bool, found: &mut Vec<Found>) -> Result<()> {
+    pub fn detect_reduced(
+        &mut self,
+        image: &Mat,
+        scale: f64,
+        full_resolution: bool,
+        found: &mut Vec<Found>,
+    ) -> Result<()> {
         if scale >= 1.0 {
             return self.detect_appending(image, found);
         }
@@ -233,7 +249,14 @@ impl Detector {
             ((f64::from(image.cols()) * scale).round() as i32).max(1),
             ((f64::from(image.rows()) * scale).round() as i32).max(1),
         );
-        opencv::imgproc::resize(image, &mut self.reduced, size, 0.0, 0.0, opencv::imgproc::INTER_AREA)?;
+        opencv::imgproc::resize(
+            image,
+            &mut self.reduced,
+            size,
+            0.0,
+            0.0,
+            opencv::imgproc::INTER_AREA,
+        )?;
         let reduced = std::mem::take(&mut self.reduced);
         let detected = self.detect_into(&reduced, (0, 0), found);
         self.reduced = reduced;
@@ -241,7 +264,10 @@ impl Detector {
         // Each candidate found again at full resolution in a box around it, so its corners are
         // the ones a full-resolution search gives (a reduced image rounds a partly covered
         // corner differently). Pixel centres: x_full + 0.5 = (x_reduced + 0.5) · full / reduced.
-        let (sx, sy) = (f64::from(image.cols()) / f64::from(size.width), f64::from(image.rows()) / f64::from(size.height));
+        let (sx, sy) = (
+            f64::from(image.cols()) / f64::from(size.width),
+            f64::from(image.rows()) / f64::from(size.height),
+        );
         if !full_resolution {
             for f in &mut found[from..] {
                 for c in &mut f.corners_px {
@@ -254,13 +280,30 @@ impl Detector {
         for f in found.drain(from..) {
             let xs = f.corners_px.map(|c| (c[0] + 0.5) * sx - 0.5);
             let ys = f.corners_px.map(|c| (c[1] + 0.5) * sy - 0.5);
-            let (x0, x1) = (xs.iter().cloned().fold(f64::MAX, f64::min), xs.iter().cloned().fold(f64::MIN, f64::max));
-            let (y0, y1) = (ys.iter().cloned().fold(f64::MAX, f64::min), ys.iter().cloned().fold(f64::MIN, f64::max));
+            let (x0, x1) = (
+                xs.iter().cloned().fold(f64::MAX, f64::min),
+                xs.iter().cloned().fold(f64::MIN, f64::max),
+            );
+            let (y0, y1) = (
+                ys.iter().cloned().fold(f64::MAX, f64::min),
+                ys.iter().cloned().fold(f64::MIN, f64::max),
+            );
             let pad = 0.5 * (x1 - x0).max(y1 - y0) + 2.0 * sx.max(sy);
-            let (rx0, ry0) = (((x0 - pad).floor() as i32).max(0), ((y0 - pad).floor() as i32).max(0));
-            let (rx1, ry1) = (((x1 + pad).ceil() as i32).min(image.cols()), ((y1 + pad).ceil() as i32).min(image.rows()));
+            let (rx0, ry0) = (
+                ((x0 - pad).floor() as i32).max(0),
+                ((y0 - pad).floor() as i32).max(0),
+            );
+            let (rx1, ry1) = (
+                ((x1 + pad).ceil() as i32).min(image.cols()),
+                ((y1 + pad).ceil() as i32).min(image.rows()),
+            );
             if rx1 > rx0 && ry1 > ry0 {
-                regions.push(Region { x: rx0, y: ry0, width: rx1 - rx0, height: ry1 - ry0 });
+                regions.push(Region {
+                    x: rx0,
+                    y: ry0,
+                    width: rx1 - rx0,
+                    height: ry1 - ry0,
+                });
             }
         }
         crate::tracker::merge_overlapping(&mut regions);
@@ -297,7 +340,12 @@ impl Detector {
     /// A marker found in two regions is kept once. `rejected_count` covers the last region.
     /// `threshold_window_px` (> 0): one adaptive-threshold window for the regions instead of
     /// the configured range.
-    pub fn detect_regions(&mut self, image: &Mat, regions: &[Region], threshold_window_px: i32) -> Result<Vec<Found>> {
+    pub fn detect_regions(
+        &mut self,
+        image: &Mat,
+        regions: &[Region],
+        threshold_window_px: i32,
+    ) -> Result<Vec<Found>> {
         let mut found = Vec::new();
         self.detect_regions_appending(image, regions, threshold_window_px, &mut found)?;
         Ok(found)
@@ -318,17 +366,23 @@ impl Detector {
             self.parameters.adaptive_thresh_win_size_max(),
         );
         if threshold_window_px > 0 {
-            self.parameters.set_adaptive_thresh_win_size_min(threshold_window_px);
-            self.parameters.set_adaptive_thresh_win_size_max(threshold_window_px);
+            self.parameters
+                .set_adaptive_thresh_win_size_min(threshold_window_px);
+            self.parameters
+                .set_adaptive_thresh_win_size_max(threshold_window_px);
         }
         for r in regions {
             let roi = Mat::roi(image, Rect::new(r.x, r.y, r.width, r.height))?;
             let scale = frame_side / f64::from(r.width.max(r.height).max(1));
-            self.parameters.set_min_marker_perimeter_rate(self.min_perimeter_rate * scale);
-            self.parameters.set_max_marker_perimeter_rate(self.max_perimeter_rate * scale);
+            self.parameters
+                .set_min_marker_perimeter_rate(self.min_perimeter_rate * scale);
+            self.parameters
+                .set_max_marker_perimeter_rate(self.max_perimeter_rate * scale);
             let searched = self.detect_into(&roi, (r.x, r.y), found);
-            self.parameters.set_min_marker_perimeter_rate(self.min_perimeter_rate);
-            self.parameters.set_max_marker_perimeter_rate(self.max_perimeter_rate);
+            self.parameters
+                .set_min_marker_perimeter_rate(self.min_perimeter_rate);
+            self.parameters
+                .set_max_marker_perimeter_rate(self.max_perimeter_rate);
             if searched.is_err() {
                 self.parameters.set_adaptive_thresh_win_size_min(windows.0);
                 self.parameters.set_adaptive_thresh_win_size_max(windows.1);
@@ -359,7 +413,12 @@ impl Detector {
     }
 
     /// OpenCV's detection on `image`, corners shifted by `offset` into `found`.
-    fn detect_into(&mut self, image: &impl opencv::core::ToInputArray, offset: (i32, i32), found: &mut Vec<Found>) -> Result<()> {
+    fn detect_into(
+        &mut self,
+        image: &impl opencv::core::ToInputArray,
+        offset: (i32, i32),
+        found: &mut Vec<Found>,
+    ) -> Result<()> {
         aruco::detect_markers(
             image,
             &self.dictionary,
@@ -371,13 +430,19 @@ impl Detector {
         let (dx, dy) = (f64::from(offset.0), f64::from(offset.1));
         for (id, corners) in self.ids.iter().zip(self.corners.iter()) {
             if corners.len() != 4 {
-                return Err(anyhow!("marker {id} came back with {} corners", corners.len()));
+                return Err(anyhow!(
+                    "marker {id} came back with {} corners",
+                    corners.len()
+                ));
             }
             let mut corners_px = [[0.0; 2]; 4];
             for (k, p) in corners.iter().enumerate() {
                 corners_px[k] = [f64::from(p.x) + dx, f64::from(p.y) + dy];
             }
-            found.push(Found { id: id as u32, corners_px });
+            found.push(Found {
+                id: id as u32,
+                corners_px,
+            });
         }
         Ok(())
     }
@@ -415,8 +480,19 @@ impl Detector {
                 None => Start::Rough(opencv),
             };
             if self.fit {
-                let pattern = self.patterns.iter().find(|p| p.id == f.id).expect("drawn above");
-                match self.fits.fitted_corners(f.id, &view, pattern, &start, &opencv, self.lens.as_ref()) {
+                let pattern = self
+                    .patterns
+                    .iter()
+                    .find(|p| p.id == f.id)
+                    .expect("drawn above");
+                match self.fits.fitted_corners(
+                    f.id,
+                    &view,
+                    pattern,
+                    &start,
+                    &opencv,
+                    self.lens.as_ref(),
+                ) {
                     Ok(corners) => f.corners_px = corners,
                     Err(why) => {
                         // Kept for the caller to log; bounded where nobody takes them.
@@ -488,12 +564,24 @@ impl<'a> GreyView<'a> {
         let height = mat.rows() as usize;
         let width = mat.cols() as usize;
         // Safety: a continuous or strided 8-bit Mat of `rows` rows of `step` bytes.
-        let pixels = unsafe { std::slice::from_raw_parts(mat.data(), stride * (height.saturating_sub(1)) + width) };
-        Ok(Self { pixels, width, height, stride })
+        let pixels = unsafe {
+            std::slice::from_raw_parts(mat.data(), stride * (height.saturating_sub(1)) + width)
+        };
+        Ok(Self {
+            pixels,
+            width,
+            height,
+            stride,
+        })
     }
 
     pub fn from_slice(pixels: &'a [u8], width: usize, height: usize) -> Self {
-        Self { pixels, width, height, stride: width }
+        Self {
+            pixels,
+            width,
+            height,
+            stride: width,
+        }
     }
 
     pub fn width(&self) -> usize {
@@ -531,7 +619,11 @@ impl<'a> GreyView<'a> {
         let row0 = y0 * self.stride;
         // On the last row or column the weight of the one beyond is 0: read the edge pixel again.
         let dx = usize::from(x0 + 1 < self.width);
-        let row1 = if y0 + 1 < self.height { row0 + self.stride } else { row0 };
+        let row1 = if y0 + 1 < self.height {
+            row0 + self.stride
+        } else {
+            row0
+        };
         let p = |i: usize| f64::from(self.pixels[i]);
         let top = p(row0 + x0) + (p(row0 + x0 + dx) - p(row0 + x0)) * fx;
         let bottom = p(row1 + x0) + (p(row1 + x0 + dx) - p(row1 + x0)) * fx;
@@ -555,7 +647,9 @@ fn edge_crossing(view: &GreyView, q: [f64; 2], n: [f64; 2], reach: f64) -> Optio
     let mut profile = [(0.0, 0.0); MAX_PROFILE];
     // A straight profile is inside the image when both its ends are: one check for all of it.
     let last = -reach + steps as f64 * PROFILE_STEP;
-    if !(view.contains(q[0] - n[0] * reach, q[1] - n[1] * reach) && view.contains(q[0] + n[0] * last, q[1] + n[1] * last)) {
+    if !(view.contains(q[0] - n[0] * reach, q[1] - n[1] * reach)
+        && view.contains(q[0] + n[0] * last, q[1] + n[1] * last))
+    {
         return None;
     }
     for (k, slot) in profile.iter_mut().enumerate().take(steps + 1) {
@@ -565,14 +659,23 @@ fn edge_crossing(view: &GreyView, q: [f64; 2], n: [f64; 2], reach: f64) -> Optio
     let profile = &profile[..=steps];
     let end = (0.75 / PROFILE_STEP) as usize + 1;
     let dark = profile[..end].iter().map(|p| p.1).sum::<f64>() / end as f64;
-    let light = profile[profile.len() - end..].iter().map(|p| p.1).sum::<f64>() / end as f64;
+    let light = profile[profile.len() - end..]
+        .iter()
+        .map(|p| p.1)
+        .sum::<f64>()
+        / end as f64;
     if light - dark < 12.0 {
         return None; // no edge here: covered, or too little contrast
     }
     let mid = (dark + light) / 2.0;
-    let k = profile.windows(2).position(|w| w[0].1 < mid && w[1].1 >= mid)?;
+    let k = profile
+        .windows(2)
+        .position(|w| w[0].1 < mid && w[1].1 >= mid)?;
     // One crossing only: a second edge in the profile means it is not a clean marker edge.
-    if profile[k + 1..].windows(2).any(|w| w[0].1 >= mid && w[1].1 < mid) {
+    if profile[k + 1..]
+        .windows(2)
+        .any(|w| w[0].1 >= mid && w[1].1 < mid)
+    {
         return None;
     }
     let (a, b) = (profile[k], profile[k + 1]);
@@ -586,7 +689,10 @@ fn fit_line(points: &[[f64; 2]]) -> Option<([f64; 2], [f64; 2], f64)> {
         return None;
     }
     let n = points.len() as f64;
-    let c = [points.iter().map(|p| p[0]).sum::<f64>() / n, points.iter().map(|p| p[1]).sum::<f64>() / n];
+    let c = [
+        points.iter().map(|p| p[0]).sum::<f64>() / n,
+        points.iter().map(|p| p[1]).sum::<f64>() / n,
+    ];
     let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
     for p in points {
         let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
@@ -596,7 +702,12 @@ fn fit_line(points: &[[f64; 2]]) -> Option<([f64; 2], [f64; 2], f64)> {
     }
     let angle = 0.5 * (2.0 * sxy).atan2(sxx - syy);
     let d = [angle.cos(), angle.sin()];
-    let rms = (points.iter().map(|p| ((p[0] - c[0]) * -d[1] + (p[1] - c[1]) * d[0]).powi(2)).sum::<f64>() / n).sqrt();
+    let rms = (points
+        .iter()
+        .map(|p| ((p[0] - c[0]) * -d[1] + (p[1] - c[1]) * d[0]).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt();
     Some((c, d, rms))
 }
 
@@ -604,7 +715,10 @@ fn fit_line(points: &[[f64; 2]]) -> Option<([f64; 2], [f64; 2], f64)> {
 /// profiles across it (at least `min_found` of them must find it) and a line fitted, the
 /// corners taken where adjacent lines meet.
 fn edge_pass(view: &GreyView, current: &[[f64; 2]; 4], min_found: f64) -> Option<[[f64; 2]; 4]> {
-    let centre = [current.iter().map(|c| c[0]).sum::<f64>() / 4.0, current.iter().map(|c| c[1]).sum::<f64>() / 4.0];
+    let centre = [
+        current.iter().map(|c| c[0]).sum::<f64>() / 4.0,
+        current.iter().map(|c| c[1]).sum::<f64>() / 4.0,
+    ];
     let mut lines = [([0.0; 2], [0.0; 2]); 4];
     let mut points = [[0.0; 2]; MAX_EDGE_SAMPLES];
     for (k, line) in lines.iter_mut().enumerate() {
@@ -625,7 +739,12 @@ fn edge_pass(view: &GreyView, current: &[[f64; 2]; 4], min_found: f64) -> Option
         let mut found = 0;
         for i in 0..samples {
             let f = 0.15 + 0.7 * (i as f64 + 0.5) / samples as f64;
-            if let Some(p) = edge_crossing(view, [p0[0] + t[0] * len * f, p0[1] + t[1] * len * f], n, reach) {
+            if let Some(p) = edge_crossing(
+                view,
+                [p0[0] + t[0] * len * f, p0[1] + t[1] * len * f],
+                n,
+                reach,
+            ) {
                 points[found] = p;
                 found += 1;
             }
@@ -655,13 +774,20 @@ fn edge_pass(view: &GreyView, current: &[[f64; 2]; 4], min_found: f64) -> Option
 }
 
 fn corner_distance(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4]) -> f64 {
-    (0..4).map(|k| (a[k][0] - b[k][0]).hypot(a[k][1] - b[k][1])).fold(0.0, f64::max)
+    (0..4)
+        .map(|k| (a[k][0] - b[k][0]).hypot(a[k][1] - b[k][1]))
+        .fold(0.0, f64::max)
 }
 
 /// Edge passes from `start` until the corners settle (the lines' fixed point, whatever the
 /// start: full-frame and tracked detection end on the same corners); `None` if a pass fails,
 /// they do not settle, or a corner ends more than `max_move_px` from `start`.
-fn settle_edges(view: &GreyView, start: &[[f64; 2]; 4], min_found: f64, max_move_px: f64) -> Option<[[f64; 2]; 4]> {
+fn settle_edges(
+    view: &GreyView,
+    start: &[[f64; 2]; 4],
+    min_found: f64,
+    max_move_px: f64,
+) -> Option<[[f64; 2]; 4]> {
     const SETTLED_PX: f64 = 5e-3;
     const MAX_PASSES: usize = 8;
     let mut current = *start;
@@ -722,7 +848,9 @@ impl MarkerPattern {
     /// white cell clearly lighter than every dark one. Each cell is read at 3x3 points of its
     /// middle half, through the square-to-quad homography (the marker is planar).
     pub fn matches(&self, view: &GreyView, corners: &[[f64; 2]; 4]) -> bool {
-        let Some(h) = SquareToQuad::new(corners) else { return false };
+        let Some(h) = SquareToQuad::new(corners) else {
+            return false;
+        };
         let n = self.cells as f64;
         let (mut min_white, mut max_dark) = (f64::MAX, f64::MIN);
         let (mut sum_white, mut sum_dark, mut whites) = (0.0, 0.0, 0usize);
@@ -731,7 +859,8 @@ impl MarkerPattern {
                 let mut sum = 0.0;
                 for dv in [-0.25, 0.0, 0.25] {
                     for du in [-0.25, 0.0, 0.25] {
-                        let (x, y) = h.map((col as f64 + 0.5 + du) / n, (row as f64 + 0.5 + dv) / n);
+                        let (x, y) =
+                            h.map((col as f64 + 0.5 + du) / n, (row as f64 + 0.5 + dv) / n);
                         let Some(v) = view.at(x, y) else { return false };
                         sum += v;
                     }
@@ -774,7 +903,13 @@ impl MarkerPattern {
     /// A cell centre per cell on a grid of a third of a cell, then 3x3 points per cell on a
     /// grid of a sixth around the best: about 10^4 samples, against 10^5-10^6 for a search of
     /// the marker's region.
-    pub fn best_shift(&self, view: &GreyView, corners: &[[f64; 2]; 4], moved: [f64; 2], reach_px: f64) -> Option<[f64; 2]> {
+    pub fn best_shift(
+        &self,
+        view: &GreyView,
+        corners: &[[f64; 2]; 4],
+        moved: [f64; 2],
+        reach_px: f64,
+    ) -> Option<[f64; 2]> {
         let h = SquareToQuad::new(corners)?;
         let n = self.cells;
         if n > MAX_CELLS {
@@ -792,7 +927,10 @@ impl MarkerPattern {
                 for col in 0..n {
                     for dv in offsets {
                         for du in offsets {
-                            let (x, y) = h.map((col as f64 + 0.5 + du) / n as f64, (row as f64 + 0.5 + dv) / n as f64);
+                            let (x, y) = h.map(
+                                (col as f64 + 0.5 + du) / n as f64,
+                                (row as f64 + 0.5 + dv) / n as f64,
+                            );
                             points[k] = [x, y];
                             k += 1;
                         }
@@ -817,22 +955,40 @@ impl MarkerPattern {
             (whites > 0 && darks > 0).then(|| white / whites as f64 - dark / darks as f64)
         };
         let cell = shortest_side(corners) / n as f64;
-        let best_on = |points: &[[f64; 2]], per_cell: usize, grid: &mut dyn Iterator<Item = [f64; 2]>| {
-            grid.filter_map(|d| Some((contrast(points, per_cell, d[0], d[1])?, d))).fold(None, |best: Option<(f64, [f64; 2])>, c| {
-                if best.is_none_or(|b| c.0 > b.0) { Some(c) } else { best }
-            })
-        };
+        let best_on =
+            |points: &[[f64; 2]], per_cell: usize, grid: &mut dyn Iterator<Item = [f64; 2]>| {
+                grid.filter_map(|d| Some((contrast(points, per_cell, d[0], d[1])?, d)))
+                    .fold(None, |best: Option<(f64, [f64; 2])>, c| {
+                        if best.is_none_or(|b| c.0 > b.0) {
+                            Some(c)
+                        } else {
+                            best
+                        }
+                    })
+            };
         // Coarse: cell centres on a grid of a third of a cell over the whole reach.
         let used = place(&ONE, &mut points);
         let step = (cell / 3.0).max(0.5);
         let (x0, y0) = (moved[0].min(0.0) - reach_px, moved[1].min(0.0) - reach_px);
-        let (nx, ny) = (((moved[0].abs() + 2.0 * reach_px) / step) as i32, ((moved[1].abs() + 2.0 * reach_px) / step) as i32);
-        let mut coarse_grid = (0..=ny).flat_map(|j| (0..=nx).map(move |i| [x0 + f64::from(i) * step, y0 + f64::from(j) * step]));
+        let (nx, ny) = (
+            ((moved[0].abs() + 2.0 * reach_px) / step) as i32,
+            ((moved[1].abs() + 2.0 * reach_px) / step) as i32,
+        );
+        let mut coarse_grid = (0..=ny).flat_map(|j| {
+            (0..=nx).map(move |i| [x0 + f64::from(i) * step, y0 + f64::from(j) * step])
+        });
         let (_, coarse) = best_on(&points[..used], 1, &mut coarse_grid)?;
         // Fine: the spread points, a sixth of a cell apart, over a cell around the coarse best.
         let used = place(&SPREAD, &mut points);
         let fine = cell / 6.0;
-        let mut fine_grid = (-3..=3).flat_map(|j| (-3..=3).map(move |i| [coarse[0] + f64::from(i) * fine, coarse[1] + f64::from(j) * fine]));
+        let mut fine_grid = (-3..=3).flat_map(|j| {
+            (-3..=3).map(move |i| {
+                [
+                    coarse[0] + f64::from(i) * fine,
+                    coarse[1] + f64::from(j) * fine,
+                ]
+            })
+        });
         let best = best_on(&points[..used], 9, &mut fine_grid);
         best.filter(|b| b.0 >= MIN_CELL_CONTRAST).map(|b| b.1)
     }
@@ -853,8 +1009,16 @@ struct SquareToQuad {
 impl SquareToQuad {
     /// (0,0), (1,0), (1,1), (0,1) onto `q[0..4]`.
     fn new(q: &[[f64; 2]; 4]) -> Option<Self> {
-        let (dx1, dx2, dx3) = (q[1][0] - q[2][0], q[3][0] - q[2][0], q[0][0] - q[1][0] + q[2][0] - q[3][0]);
-        let (dy1, dy2, dy3) = (q[1][1] - q[2][1], q[3][1] - q[2][1], q[0][1] - q[1][1] + q[2][1] - q[3][1]);
+        let (dx1, dx2, dx3) = (
+            q[1][0] - q[2][0],
+            q[3][0] - q[2][0],
+            q[0][0] - q[1][0] + q[2][0] - q[3][0],
+        );
+        let (dy1, dy2, dy3) = (
+            q[1][1] - q[2][1],
+            q[3][1] - q[2][1],
+            q[0][1] - q[1][1] + q[2][1] - q[3][1],
+        );
         let det = dx1 * dy2 - dx2 * dy1;
         if det.abs() < 1e-9 {
             return None;
@@ -875,7 +1039,10 @@ impl SquareToQuad {
 
     fn map(&self, u: f64, v: f64) -> (f64, f64) {
         let w = self.g * u + self.h * v + 1.0;
-        ((self.a * u + self.b * v + self.c) / w, (self.d * u + self.e * v + self.f) / w)
+        (
+            (self.a * u + self.b * v + self.c) / w,
+            (self.d * u + self.e * v + self.f) / w,
+        )
     }
 }
 
@@ -883,7 +1050,12 @@ impl SquareToQuad {
 /// until the corners settle (at most `max_move_px` from the prediction), then its cells must
 /// read as `pattern`. Nearly every profile must find its edge (a cable over an edge fails the
 /// marker, which is then searched for as OpenCV finds markers).
-pub fn track_edges(view: &GreyView, predicted: &[[f64; 2]; 4], pattern: &MarkerPattern, max_move_px: f64) -> Option<[[f64; 2]; 4]> {
+pub fn track_edges(
+    view: &GreyView,
+    predicted: &[[f64; 2]; 4],
+    pattern: &MarkerPattern,
+    max_move_px: f64,
+) -> Option<[[f64; 2]; 4]> {
     let corners = settle_edges(view, predicted, 0.9, max_move_px)?;
     pattern.matches(view, &corners).then_some(corners)
 }
@@ -917,7 +1089,13 @@ mod tests {
 
     /// A 6x6-cell marker (a 4x4 code in its dark border), `side` px, its top-left corner at
     /// `origin`, on light grey.
-    fn marker_image(pattern: &MarkerPattern, origin: [f64; 2], side: f64, w: usize, h: usize) -> Vec<u8> {
+    fn marker_image(
+        pattern: &MarkerPattern,
+        origin: [f64; 2],
+        side: f64,
+        w: usize,
+        h: usize,
+    ) -> Vec<u8> {
         let n = pattern.cells as f64;
         let shade = |x: f64, y: f64| -> f64 {
             let (u, v) = ((x - origin[0]) / side, (y - origin[1]) / side);
@@ -925,7 +1103,11 @@ mod tests {
                 return 190.0;
             }
             let (col, row) = ((u * n) as usize, (v * n) as usize);
-            if pattern.white[row * pattern.cells + col] { 200.0 } else { 25.0 }
+            if pattern.white[row * pattern.cells + col] {
+                200.0
+            } else {
+                25.0
+            }
         };
         supersampled(w, h, shade)
     }
@@ -939,7 +1121,10 @@ mod tests {
                 let mut sum = 0.0;
                 for sj in 0..16 {
                     for si in 0..16 {
-                        sum += shade(i as f64 - 0.5 + (si as f64 + 0.5) / 16.0, j as f64 - 0.5 + (sj as f64 + 0.5) / 16.0);
+                        sum += shade(
+                            i as f64 - 0.5 + (si as f64 + 0.5) / 16.0,
+                            j as f64 - 0.5 + (sj as f64 + 0.5) / 16.0,
+                        );
                     }
                 }
                 pixels[j * w + i] = (sum / 256.0).round() as u8;
@@ -964,19 +1149,42 @@ mod tests {
         let now = [was[0] + 5.2, was[1] - 3.1];
         let pixels = marker_image(&pattern, now, side, w, h);
         let view = GreyView::from_slice(&pixels, w, h);
-        let square = |o: [f64; 2]| [[o[0], o[1]], [o[0] + side, o[1]], [o[0] + side, o[1] + side], [o[0], o[1] + side]];
+        let square = |o: [f64; 2]| {
+            [
+                [o[0], o[1]],
+                [o[0] + side, o[1]],
+                [o[0] + side, o[1] + side],
+                [o[0], o[1] + side],
+            ]
+        };
         let (truth, last) = (square(now), square(was));
-        assert!(track_edges(&view, &last, &pattern, 8.0).is_none(), "too far for the edges alone");
-        let shift = pattern.best_shift(&view, &last, [0.0, 0.0], 8.0).expect("a shift");
+        assert!(
+            track_edges(&view, &last, &pattern, 8.0).is_none(),
+            "too far for the edges alone"
+        );
+        let shift = pattern
+            .best_shift(&view, &last, [0.0, 0.0], 8.0)
+            .expect("a shift");
         assert!((shift[0] - 5.2).hypot(shift[1] + 3.1) < 1.5, "{shift:?}");
         let shifted = last.map(|c| [c[0] + shift[0], c[1] + shift[1]]);
-        let followed = track_edges(&view, &shifted, &pattern, 8.0).expect("followed from the shift");
+        let followed =
+            track_edges(&view, &shifted, &pattern, 8.0).expect("followed from the shift");
         for (f, t) in followed.iter().zip(&truth) {
-            assert!((f[0] - t[0]).hypot(f[1] - t[1]) < 0.1, "{f:?} vs {t:?}: {}", (f[0] - t[0]).hypot(f[1] - t[1]));
+            assert!(
+                (f[0] - t[0]).hypot(f[1] - t[1]) < 0.1,
+                "{f:?} vs {t:?}: {}",
+                (f[0] - t[0]).hypot(f[1] - t[1])
+            );
         }
         // Another marker's code does not read there: no shift passes its cells' check.
         let other = MarkerPattern::new(8, 6, pattern.white.iter().map(|w| !w).collect());
         let wrong = other.best_shift(&view, &last, [0.0, 0.0], 8.0);
-        assert!(wrong.is_none_or(|s| track_edges(&view, &last.map(|c| [c[0] + s[0], c[1] + s[1]]), &other, 8.0).is_none()));
+        assert!(wrong.is_none_or(|s| track_edges(
+            &view,
+            &last.map(|c| [c[0] + s[0], c[1] + s[1]]),
+            &other,
+            8.0
+        )
+        .is_none()));
     }
 }

@@ -11,13 +11,15 @@ use marker_fit::{PoorFit, Start};
 use opencv::core::Mat;
 use opencv::prelude::*;
 use serde::Deserialize;
-use sgloc_msgs::{CameraExtrinsics, ExtrinsicsReason, MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS};
-use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};
 use sgloc_geometry::CameraModel;
+use sgloc_msgs::{
+    CameraExtrinsics, ExtrinsicsReason, MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS,
+};
 use sgloc_runtime::handles::{FramesIn, Input, Output};
 use sgloc_runtime::site::load_camera;
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
+use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
+use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -123,7 +125,8 @@ impl Detection {
         } else {
             Vec::new()
         };
-        let tracker = tracked.then(|| Tracker::new(params.tracking.clone(), params.robot_marker_ids.clone()));
+        let tracker =
+            tracked.then(|| Tracker::new(params.tracking.clone(), params.robot_marker_ids.clone()));
         let robot_ids = params.robot_marker_ids.clone();
         Ok(Self {
             detector,
@@ -175,7 +178,9 @@ impl Detection {
                     let mut cache = std::mem::take(self.detector.fit_cache());
                     let view = self.detector.grey(image)?;
                     for (id, moved, last) in tracker.predicted() {
-                        let Some(pattern) = self.patterns.iter().find(|p| p.id == id) else { continue };
+                        let Some(pattern) = self.patterns.iter().find(|p| p.id == id) else {
+                            continue;
+                        };
                         // At its speed first; a marker that just stopped is where it was; one
                         // that started or stopped within the frame is where its cells read
                         // best, between the two.
@@ -192,7 +197,16 @@ impl Detection {
                                 if !fits {
                                     return Some(edges);
                                 }
-                                cache.fitted_corners(id, &view, pattern, &Start::Settled(edges), &edges, lens.as_ref()).ok()
+                                cache
+                                    .fitted_corners(
+                                        id,
+                                        &view,
+                                        pattern,
+                                        &Start::Settled(edges),
+                                        &edges,
+                                        lens.as_ref(),
+                                    )
+                                    .ok()
                             });
                         match followed {
                             Some(corners_px) => {
@@ -205,17 +219,33 @@ impl Detection {
                     *self.detector.fit_cache() = cache;
                 }
                 if !self.lost.is_empty() {
-                    tracker.regions_of(&self.lost, image.cols(), image.rows(), &mut out.searched.regions);
+                    tracker.regions_of(
+                        &self.lost,
+                        image.cols(),
+                        image.rows(),
+                        &mut out.searched.regions,
+                    );
                     let window = tracker.settings().region_threshold_window_px;
                     let from = out.found.len();
-                    self.detector.detect_regions_appending(image, &out.searched.regions, window, &mut out.found)?;
+                    self.detector.detect_regions_appending(
+                        image,
+                        &out.searched.regions,
+                        window,
+                        &mut out.found,
+                    )?;
                     let lost = &self.lost;
-                    let complete = |found: &[Found]| lost.iter().all(|id| found.iter().any(|f| f.id == *id));
+                    let complete =
+                        |found: &[Found]| lost.iter().all(|id| found.iter().any(|f| f.id == *id));
                     if !complete(&out.found[from..]) && window > 0 {
                         // One threshold window lost a marker (a smaller one, other lighting): the
                         // regions again with every window before the whole frame.
                         out.found.truncate(from);
-                        self.detector.detect_regions_appending(image, &out.searched.regions, 0, &mut out.found)?;
+                        self.detector.detect_regions_appending(
+                            image,
+                            &out.searched.regions,
+                            0,
+                            &mut out.found,
+                        )?;
                     }
                     if !complete(&out.found[from..]) {
                         // A marker left its region (or went behind something): look everywhere now.
@@ -236,10 +266,20 @@ impl Detection {
             // they found (a pan moves every marker out of its region at once: at 3840x2160 a
             // full-resolution scan would take 0.4 s and skip the frames that show the move);
             // only the periodic look for markers entering the view stays reduced.
-            let reduced =
-                matches!(reason, FullReason::Periodic | FullReason::First | FullReason::CameraMoved | FullReason::RegionMiss);
-            let scale = if reduced { tracker.scan_scale(self.detector.marker_cells()) } else { 1.0 };
-            self.detector.detect_reduced(image, scale, true, &mut out.found)?;
+            let reduced = matches!(
+                reason,
+                FullReason::Periodic
+                    | FullReason::First
+                    | FullReason::CameraMoved
+                    | FullReason::RegionMiss
+            );
+            let scale = if reduced {
+                tracker.scan_scale(self.detector.marker_cells())
+            } else {
+                1.0
+            };
+            self.detector
+                .detect_reduced(image, scale, true, &mut out.found)?;
             out.searched.multiscale = scale < 1.0;
             // A marker a full-resolution scan already missed (behind a hose) is not what a
             // region miss looks for: a swinging leg's marker is. Scanning the frame at full
@@ -247,23 +287,41 @@ impl Detection {
             // leg swung and skipped the frames between; its last sighting's wide box is searched
             // at full resolution instead, as on a tracked frame, and the worker scans the rest.
             let hidden: Vec<u32> =
-                if reason == FullReason::RegionMiss && tracker.missing_search_due() { tracker.missing().collect() } else { Vec::new() };
+                if reason == FullReason::RegionMiss && tracker.missing_search_due() {
+                    tracker.missing().collect()
+                } else {
+                    Vec::new()
+                };
             let robot_ids = &self.robot_ids;
-            let complete =
-                |found: &[Found]| robot_ids.iter().filter(|id| !hidden.contains(id)).all(|id| found.iter().any(|f| f.id == *id));
+            let complete = |found: &[Found]| {
+                robot_ids
+                    .iter()
+                    .filter(|id| !hidden.contains(id))
+                    .all(|id| found.iter().any(|f| f.id == *id))
+            };
             if scale < 1.0 && reason != FullReason::Periodic && !complete(&out.found) {
                 out.found.clear();
-                self.detector.detect_reduced(image, 1.0, true, &mut out.found)?;
+                self.detector
+                    .detect_reduced(image, 1.0, true, &mut out.found)?;
                 out.searched.multiscale = false;
             }
-            if out.searched.multiscale && hidden.iter().any(|id| !out.found.iter().any(|f| f.id == *id)) {
+            if out.searched.multiscale
+                && hidden
+                    .iter()
+                    .any(|id| !out.found.iter().any(|f| f.id == *id))
+            {
                 search_missing_boxes(tracker, &mut self.detector, &mut self.boxes, image, out)?;
             }
         }
         out.searched.fits_kept = self.detector.fit_cache().take_kept();
         let (found, robot_ids) = (&out.found, &self.robot_ids);
         tracker.observe_with(
-            |id| found.iter().find(|f| f.id == id && robot_ids.contains(&id)).map(|f| f.corners_px),
+            |id| {
+                found
+                    .iter()
+                    .find(|f| f.id == id && robot_ids.contains(&id))
+                    .map(|f| f.corners_px)
+            },
             out.searched.full.is_some(),
         );
         Ok(())
@@ -273,7 +331,13 @@ impl Detection {
 /// Searches the wide boxes where the markers a full scan missed were last seen, at full
 /// resolution and every threshold window, as a full scan would (the worker scans the rest of
 /// the frame), appending to `out` the missing markers found there, once each.
-fn search_missing_boxes(tracker: &Tracker, detector: &mut Detector, boxes: &mut Vec<Region>, image: &Mat, out: &mut FrameDetection) -> Result<()> {
+fn search_missing_boxes(
+    tracker: &Tracker,
+    detector: &mut Detector,
+    boxes: &mut Vec<Region>,
+    image: &Mat,
+    out: &mut FrameDetection,
+) -> Result<()> {
     tracker.missing_regions(image.cols(), image.rows(), boxes);
     let from = out.found.len();
     detector.detect_regions_appending(image, boxes, 0, &mut out.found)?;
@@ -315,7 +379,11 @@ pub fn to_message<'a>(
     };
     let mut count = 0;
     for (slot, f) in msg.markers.iter_mut().zip(robot) {
-        *slot = MarkerDetection { marker_id: f.id, reserved: 0, corners_px: f.corners_px };
+        *slot = MarkerDetection {
+            marker_id: f.id,
+            reserved: 0,
+            corners_px: f.corners_px,
+        };
         count += 1;
     }
     msg.marker_count = count;
@@ -347,20 +415,39 @@ impl BackgroundScan {
         let (to_worker, jobs) = std::sync::mpsc::sync_channel::<(u64, Mat, f64)>(1);
         let (results, from_worker) = std::sync::mpsc::channel();
         let mut detector = Detector::new(settings)?;
-        let worker = std::thread::Builder::new().name("full-scan".into()).spawn(move || {
-            // Below every frame-path thread: the scan takes what the frame path leaves.
-            sgloc_runtime::background::lower_this_thread();
-            for (sequence, frame, scale) in jobs {
-                let started = Instant::now();
-                let mut found = Vec::new();
-                let found = detector.detect_reduced(&frame, scale, false, &mut found).map(|()| found).map_err(|e| format!("{e:#}"));
-                let duration_ns = started.elapsed().as_nanos() as u64;
-                if results.send(ScanResult { sequence, found, duration_ns, buffer: frame }).is_err() {
-                    break;
+        let worker = std::thread::Builder::new()
+            .name("full-scan".into())
+            .spawn(move || {
+                // Below every frame-path thread: the scan takes what the frame path leaves.
+                sgloc_runtime::background::lower_this_thread();
+                for (sequence, frame, scale) in jobs {
+                    let started = Instant::now();
+                    let mut found = Vec::new();
+                    let found = detector
+                        .detect_reduced(&frame, scale, false, &mut found)
+                        .map(|()| found)
+                        .map_err(|e| format!("{e:#}"));
+                    let duration_ns = started.elapsed().as_nanos() as u64;
+                    if results
+                        .send(ScanResult {
+                            sequence,
+                            found,
+                            duration_ns,
+                            buffer: frame,
+                        })
+                        .is_err()
+                    {
+                        break;
+                    }
                 }
-            }
-        })?;
-        Ok(Self { to_worker: Some(to_worker), from_worker, worker: Some(worker), busy: false, spare: Mat::default() })
+            })?;
+        Ok(Self {
+            to_worker: Some(to_worker),
+            from_worker,
+            worker: Some(worker),
+            busy: false,
+            spare: Mat::default(),
+        })
     }
 
     /// Starts a scan of `image` (reduced by `scale`) unless one is running; true if it started.
@@ -370,8 +457,13 @@ impl BackgroundScan {
         }
         let mut buffer = std::mem::take(&mut self.spare);
         image.copy_to(&mut buffer)?;
-        let sender = self.to_worker.as_ref().ok_or_else(|| anyhow!("the scan worker is stopped"))?;
-        sender.send((sequence, buffer, scale)).map_err(|_| anyhow!("the full-scan worker stopped"))?;
+        let sender = self
+            .to_worker
+            .as_ref()
+            .ok_or_else(|| anyhow!("the scan worker is stopped"))?;
+        sender
+            .send((sequence, buffer, scale))
+            .map_err(|_| anyhow!("the full-scan worker stopped"))?;
         self.busy = true;
         Ok(true)
     }
@@ -415,10 +507,16 @@ impl Stage for Detect {
 
     fn validate(p: &DetectParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         if p.robot_marker_ids.is_empty() {
-            return Err(("robot_marker_ids".into(), "list the robot's marker ids".into()));
+            return Err((
+                "robot_marker_ids".into(),
+                "list the robot's marker ids".into(),
+            ));
         }
         if p.robot_marker_ids.len() > MAX_MARKERS {
-            return Err(("robot_marker_ids".into(), format!("at most {MAX_MARKERS} ids")));
+            return Err((
+                "robot_marker_ids".into(),
+                format!("at most {MAX_MARKERS} ids"),
+            ));
         }
         let size = p.aruco.dictionary.size();
         if let Some(id) = p.robot_marker_ids.iter().find(|&&id| id >= size) {
@@ -436,7 +534,10 @@ impl Stage for Detect {
         }
         let w = p.aruco.corner_refinement_win_size;
         if !(1..=50).contains(&w) {
-            return Err(("aruco.corner_refinement_win_size".into(), "must be 1..=50".into()));
+            return Err((
+                "aruco.corner_refinement_win_size".into(),
+                "must be 1..=50".into(),
+            ));
         }
         Ok(())
     }
@@ -446,7 +547,9 @@ impl Stage for Detect {
             opencv::core::set_num_threads(params.opencv_threads as i32)?;
         }
         let lens = match &params.camera {
-            Some(path) => Some(load_camera(&ctx.config, "camera", path).map_err(|(f, m)| anyhow!("{f}: {m}"))?),
+            Some(path) => Some(
+                load_camera(&ctx.config, "camera", path).map_err(|(f, m)| anyhow!("{f}: {m}"))?,
+            ),
             None => None,
         };
         let detection = Detection::new(&params, lens)?;
@@ -465,7 +568,12 @@ impl Stage for Detect {
         } else {
             None
         };
-        Ok(Self { params, detection, frame: FrameDetection::default(), background })
+        Ok(Self {
+            params,
+            detection,
+            frame: FrameDetection::default(),
+            background,
+        })
     }
 }
 
@@ -475,7 +583,10 @@ impl Filter for Detect {
             if ExtrinsicsReason::from_u32(e.reason) == Some(ExtrinsicsReason::CameraMoved) {
                 if let Some(t) = self.detection.tracker_mut() {
                     t.camera_moved();
-                    ctx.info(&format!("the camera moved (frame {}): the next frame is scanned whole", e.sequence));
+                    ctx.info(&format!(
+                        "the camera moved (frame {}): the next frame is scanned whole",
+                        e.sequence
+                    ));
                 }
             }
             return Ok(());
@@ -507,8 +618,15 @@ impl Filter for Detect {
         ctx.measure(self.frame.searched.path(), header.sequence, duration_ns);
         let robot_ids = &self.params.robot_marker_ids;
         let msg = to_message(
-            self.frame.found.iter().filter(|f| robot_ids.contains(&f.id)),
-            self.frame.found.iter().filter(|f| !robot_ids.contains(&f.id)).count(),
+            self.frame
+                .found
+                .iter()
+                .filter(|f| robot_ids.contains(&f.id)),
+            self.frame
+                .found
+                .iter()
+                .filter(|f| !robot_ids.contains(&f.id))
+                .count(),
             header.sequence,
             header.capture_time_ns,
             header.camera_id,
@@ -519,49 +637,97 @@ impl Filter for Detect {
         // went out, not before.
         let full = self.frame.searched.full.is_some();
         let cells = self.detection.marker_cells();
-        if let (Some(tracker), Some(background)) = (self.detection.tracker_mut(), self.background.as_mut()) {
+        if let (Some(tracker), Some(background)) =
+            (self.detection.tracker_mut(), self.background.as_mut())
+        {
             // A missing marker is looked for at full resolution, frame after frame.
             let missing = tracker.missing_search_due();
-            let scale = if missing { 1.0 } else { tracker.scan_scale(cells) };
-            if !full && (missing || tracker.periodic_due()) && background.offer(header.sequence, &image, scale)? {
+            let scale = if missing {
+                1.0
+            } else {
+                tracker.scan_scale(cells)
+            };
+            if !full
+                && (missing || tracker.periodic_due())
+                && background.offer(header.sequence, &image, scale)?
+            {
                 tracker.background_scan_started();
             }
         }
         let (robot, foreign) = partition(self.frame.found.clone(), robot_ids);
-        log_frame(ctx, &robot, &foreign, duration_ns, self.detection.rejected_count())?;
+        log_frame(
+            ctx,
+            &robot,
+            &foreign,
+            duration_ns,
+            self.detection.rejected_count(),
+        )?;
         let mut poor = Vec::new();
         self.detection.take_poor_fits(&mut poor);
         log_poor_fits(ctx, header.sequence, &poor, robot_ids)?;
         if self.params.mode == DetectMode::Tracked {
-            log_search(ctx, &self.frame.searched, &self.frame.found, f64::from(header.width_px) * f64::from(header.height_px))?;
+            log_search(
+                ctx,
+                &self.frame.searched,
+                &self.frame.found,
+                f64::from(header.width_px) * f64::from(header.height_px),
+            )?;
         }
         Ok(())
     }
 }
 
 /// Robot markers OpenCV found whose fit was poor (dropped): a warning each, and their count.
-fn log_poor_fits(ctx: &Context, sequence: u64, poor: &[(u32, PoorFit)], robot_ids: &[u32]) -> Result<()> {
+fn log_poor_fits(
+    ctx: &Context,
+    sequence: u64,
+    poor: &[(u32, PoorFit)],
+    robot_ids: &[u32],
+) -> Result<()> {
     let mut robot = 0;
     for (id, why) in poor.iter().filter(|(id, _)| robot_ids.contains(id)) {
         robot += 1;
         let text = format!("frame {sequence}: marker {id} dropped, its fit is poor: {why}");
-        ctx.rec.log("detect/poor_fit", &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::WARN))?;
+        ctx.rec.log(
+            "detect/poor_fit",
+            &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::WARN),
+        )?;
     }
-    ctx.rec.log("detect/poor_fits", &rerun::Scalars::single(f64::from(robot)))?;
+    ctx.rec.log(
+        "detect/poor_fits",
+        &rerun::Scalars::single(f64::from(robot)),
+    )?;
     Ok(())
 }
 
 fn outline(f: &Found) -> Vec<[f32; 2]> {
     let c = f.corners_px;
-    [c[0], c[1], c[2], c[3], c[0]].iter().map(|p| [p[0] as f32, p[1] as f32]).collect()
+    [c[0], c[1], c[2], c[3], c[0]]
+        .iter()
+        .map(|p| [p[0] as f32, p[1] as f32])
+        .collect()
 }
 
-fn log_frame(ctx: &Context, robot: &[Found], foreign: &[Found], duration_ns: u64, rejected: usize) -> Result<()> {
+fn log_frame(
+    ctx: &Context,
+    robot: &[Found],
+    foreign: &[Found],
+    duration_ns: u64,
+    rejected: usize,
+) -> Result<()> {
     let rec = &ctx.rec;
     // All robot corners in one entity per frame, class id = marker id, so nothing stale lingers.
-    let corners: Vec<[f32; 2]> = robot.iter().flat_map(|f| f.corners_px.map(|p| [p[0] as f32, p[1] as f32])).collect();
+    let corners: Vec<[f32; 2]> = robot
+        .iter()
+        .flat_map(|f| f.corners_px.map(|p| [p[0] as f32, p[1] as f32]))
+        .collect();
     let ids: Vec<u16> = robot.iter().flat_map(|f| [f.id as u16; 4]).collect();
-    rec.log("camera/image/marker_corners", &rerun::Points2D::new(corners).with_class_ids(ids).with_radii([2.0]))?;
+    rec.log(
+        "camera/image/marker_corners",
+        &rerun::Points2D::new(corners)
+            .with_class_ids(ids)
+            .with_radii([2.0]),
+    )?;
     rec.log(
         "camera/image/markers",
         &rerun::LineStrips2D::new(robot.iter().map(outline))
@@ -574,12 +740,25 @@ fn log_frame(ctx: &Context, robot: &[Found], foreign: &[Found], duration_ns: u64
             .with_labels(foreign.iter().map(|f| format!("foreign id {}", f.id)))
             .with_colors([rerun::Color::from_rgb(160, 160, 160)]),
     )?;
-    rec.log("detect/time_ms", &rerun::Scalars::single(duration_ns as f64 / 1e6))?;
-    rec.log("detect/robot_markers", &rerun::Scalars::single(robot.len() as f64))?;
-    rec.log("detect/rejected_candidates", &rerun::Scalars::single(rejected as f64))?;
+    rec.log(
+        "detect/time_ms",
+        &rerun::Scalars::single(duration_ns as f64 / 1e6),
+    )?;
+    rec.log(
+        "detect/robot_markers",
+        &rerun::Scalars::single(robot.len() as f64),
+    )?;
+    rec.log(
+        "detect/rejected_candidates",
+        &rerun::Scalars::single(rejected as f64),
+    )?;
     if !foreign.is_empty() {
         let ids: Vec<u32> = foreign.iter().map(|f| f.id).collect();
-        rec.log("detect/foreign", &rerun::TextLog::new(format!("foreign marker ids {ids:?}")).with_level(rerun::TextLogLevel::DEBUG))?;
+        rec.log(
+            "detect/foreign",
+            &rerun::TextLog::new(format!("foreign marker ids {ids:?}"))
+                .with_level(rerun::TextLogLevel::DEBUG),
+        )?;
     }
     Ok(())
 }
@@ -587,23 +766,42 @@ fn log_frame(ctx: &Context, robot: &[Found], foreign: &[Found], duration_ns: u64
 impl Detect {
     /// A finished background scan: its robot markers join the tracker; it is logged.
     fn take_background_scan(&mut self, ctx: &Context) -> Result<()> {
-        let Some(result) = self.background.as_mut().and_then(BackgroundScan::poll) else { return Ok(()) };
+        let Some(result) = self.background.as_mut().and_then(BackgroundScan::poll) else {
+            return Ok(());
+        };
         let found = match result.found {
             Ok(found) => found,
             Err(e) => {
-                ctx.warn(&format!("background full-frame scan of frame {} failed: {e}", result.sequence));
+                ctx.warn(&format!(
+                    "background full-frame scan of frame {} failed: {e}",
+                    result.sequence
+                ));
                 return Ok(());
             }
         };
         let (robot, foreign) = partition(found, &self.params.robot_marker_ids);
         if let Some(t) = self.detection.tracker_mut() {
-            t.merge_background(&robot.iter().map(|f| (f.id, f.corners_px)).collect::<Vec<_>>());
+            t.merge_background(
+                &robot
+                    .iter()
+                    .map(|f| (f.id, f.corners_px))
+                    .collect::<Vec<_>>(),
+            );
         }
-        ctx.rec.log("detect/background_scan_ms", &rerun::Scalars::single(result.duration_ns as f64 / 1e6))?;
+        ctx.rec.log(
+            "detect/background_scan_ms",
+            &rerun::Scalars::single(result.duration_ns as f64 / 1e6),
+        )?;
         if !foreign.is_empty() {
             let ids: Vec<u32> = foreign.iter().map(|f| f.id).collect();
-            let text = format!("background scan of frame {}: foreign marker ids {ids:?}", result.sequence);
-            ctx.rec.log("detect/foreign", &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::DEBUG))?;
+            let text = format!(
+                "background scan of frame {}: foreign marker ids {ids:?}",
+                result.sequence
+            );
+            ctx.rec.log(
+                "detect/foreign",
+                &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::DEBUG),
+            )?;
         }
         Ok(())
     }
@@ -621,8 +819,14 @@ fn log_search(ctx: &Context, searched: &Searched, found: &[Found], frame_px: f64
         .with_colors([colour])
     };
     let (regions, missing) = (&searched.regions, &searched.missing_regions);
-    rec.log("camera/image/search_regions", &boxes(regions, rerun::Color::from_rgb(0, 160, 255)))?;
-    rec.log("camera/image/missing_search_regions", &boxes(missing, rerun::Color::from_rgb(255, 90, 0)))?;
+    rec.log(
+        "camera/image/search_regions",
+        &boxes(regions, rerun::Color::from_rgb(0, 160, 255)),
+    )?;
+    rec.log(
+        "camera/image/missing_search_regions",
+        &boxes(missing, rerun::Color::from_rgb(255, 90, 0)),
+    )?;
     // A followed marker's edges are read within 4 px of its corners' box.
     let followed: Vec<[f32; 4]> = found
         .iter()
@@ -630,27 +834,67 @@ fn log_search(ctx: &Context, searched: &Searched, found: &[Found], frame_px: f64
         .map(|f| {
             let xs = f.corners_px.map(|c| c[0]);
             let ys = f.corners_px.map(|c| c[1]);
-            let (x0, x1) = (xs.iter().cloned().fold(f64::MAX, f64::min) - 4.0, xs.iter().cloned().fold(f64::MIN, f64::max) + 4.0);
-            let (y0, y1) = (ys.iter().cloned().fold(f64::MAX, f64::min) - 4.0, ys.iter().cloned().fold(f64::MIN, f64::max) + 4.0);
+            let (x0, x1) = (
+                xs.iter().cloned().fold(f64::MAX, f64::min) - 4.0,
+                xs.iter().cloned().fold(f64::MIN, f64::max) + 4.0,
+            );
+            let (y0, y1) = (
+                ys.iter().cloned().fold(f64::MAX, f64::min) - 4.0,
+                ys.iter().cloned().fold(f64::MIN, f64::max) + 4.0,
+            );
             [x0 as f32, y0 as f32, (x1 - x0) as f32, (y1 - y0) as f32]
         })
         .collect();
     rec.log(
         "camera/image/followed_markers",
-        &rerun::Boxes2D::from_mins_and_sizes(followed.iter().map(|b| [b[0], b[1]]), followed.iter().map(|b| [b[2], b[3]]))
-            .with_colors([rerun::Color::from_rgb(255, 200, 0)]),
+        &rerun::Boxes2D::from_mins_and_sizes(
+            followed.iter().map(|b| [b[0], b[1]]),
+            followed.iter().map(|b| [b[2], b[3]]),
+        )
+        .with_colors([rerun::Color::from_rgb(255, 200, 0)]),
     )?;
-    let region_px: f64 = regions.iter().chain(missing).map(|r| r.area() as f64).sum::<f64>() + followed.iter().map(|b| f64::from(b[2] * b[3])).sum::<f64>();
-    let searched_px = if searched.full.is_some() { frame_px } else { region_px };
-    rec.log("detect/searched_fraction", &rerun::Scalars::single(searched_px / frame_px.max(1.0)))?;
-    rec.log("detect/full_scan", &rerun::Scalars::single(f64::from(u8::from(searched.full.is_some()))))?;
-    rec.log("detect/followed_markers", &rerun::Scalars::single(searched.followed.len() as f64))?;
-    rec.log("detect/fits_kept", &rerun::Scalars::single(searched.fits_kept as f64))?;
-    rec.log("detect/region_searches", &rerun::Scalars::single(regions.len() as f64))?;
+    let region_px: f64 = regions
+        .iter()
+        .chain(missing)
+        .map(|r| r.area() as f64)
+        .sum::<f64>()
+        + followed.iter().map(|b| f64::from(b[2] * b[3])).sum::<f64>();
+    let searched_px = if searched.full.is_some() {
+        frame_px
+    } else {
+        region_px
+    };
+    rec.log(
+        "detect/searched_fraction",
+        &rerun::Scalars::single(searched_px / frame_px.max(1.0)),
+    )?;
+    rec.log(
+        "detect/full_scan",
+        &rerun::Scalars::single(f64::from(u8::from(searched.full.is_some()))),
+    )?;
+    rec.log(
+        "detect/followed_markers",
+        &rerun::Scalars::single(searched.followed.len() as f64),
+    )?;
+    rec.log(
+        "detect/fits_kept",
+        &rerun::Scalars::single(searched.fits_kept as f64),
+    )?;
+    rec.log(
+        "detect/region_searches",
+        &rerun::Scalars::single(regions.len() as f64),
+    )?;
     if let Some(reason) = searched.full {
-        let scale = if searched.multiscale { "reduced image" } else { "full resolution" };
+        let scale = if searched.multiscale {
+            "reduced image"
+        } else {
+            "full resolution"
+        };
         let text = format!("full-frame scan ({scale}): {}", reason.name());
-        rec.log("detect/search", &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::DEBUG))?;
+        rec.log(
+            "detect/search",
+            &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::DEBUG),
+        )?;
     }
     Ok(())
 }
@@ -661,7 +905,10 @@ mod tests {
 
     #[test]
     fn partition_keeps_foreign_apart() {
-        let f = |id| Found { id, corners_px: [[0.0; 2]; 4] };
+        let f = |id| Found {
+            id,
+            corners_px: [[0.0; 2]; 4],
+        };
         let (robot, foreign) = partition(vec![f(1), f(7), f(2)], &[1, 2]);
         assert_eq!(robot.iter().map(|f| f.id).collect::<Vec<_>>(), vec![1, 2]);
         assert_eq!(foreign.len(), 1);
@@ -675,7 +922,12 @@ mod tests {
     fn each_search_path_is_measured_apart() {
         let mut s = Searched::default();
         assert_eq!(s.path(), "detection_followed");
-        s.regions.push(Region { x: 0, y: 0, width: 10, height: 10 });
+        s.regions.push(Region {
+            x: 0,
+            y: 0,
+            width: 10,
+            height: 10,
+        });
         assert_eq!(s.path(), "detection_regions");
         // Regions that missed their marker end in a full scan: the frame is a full scan's.
         s.full = Some(FullReason::RegionMiss);

@@ -178,11 +178,20 @@ impl FitCache {
         if let Some(k) = self.fits.iter().find(|k| k.id == id && still(&k.start)) {
             self.kept += 1;
             let (s, c) = (&k.start, &k.corners);
-            return Ok(std::array::from_fn(|i| [c[i][0] + from[i][0] - s[i][0], c[i][1] + from[i][1] - s[i][1]]));
+            return Ok(std::array::from_fn(|i| {
+                [
+                    c[i][0] + from[i][0] - s[i][0],
+                    c[i][1] + from[i][1] - s[i][1],
+                ]
+            }));
         }
         self.fits.retain(|k| k.id != id);
         let corners = fitted_corners(view, pattern, start, found, lens)?;
-        self.fits.push(KeptFit { id, start: from, corners });
+        self.fits.push(KeptFit {
+            id,
+            start: from,
+            corners,
+        });
         Ok(corners)
     }
 
@@ -524,7 +533,10 @@ pub fn fit_marker(
         let h = Homography::new(&corners, n)?;
         gather(&candidates, &h, n, &mut samples)?;
         let columns = jacobian(&cells, &corners, log_sigma, n, &samples, &mut shades)?;
-        let loss = Loss { huber: 2.0 * noise, reject };
+        let loss = Loss {
+            huber: 2.0 * noise,
+            reject,
+        };
         let (light, cost) = solve_light(&samples, &shades, loss, &mut residuals)?;
         let columns = scaled(columns, &samples, &light);
         let (jtj, jtr) = normal_equations(&columns, &residuals, loss);
@@ -695,7 +707,15 @@ fn finish(
     let (first, _) = solve_light(samples, &shades, Loss::SQUARES, &mut residuals)?;
     let mut spread = residuals.clone();
     let far = far_off(robust_sigma(&mut spread), first[3]);
-    let (light, _) = solve_light(samples, &shades, Loss { huber: f64::INFINITY, reject: far }, &mut residuals)?;
+    let (light, _) = solve_light(
+        samples,
+        &shades,
+        Loss {
+            huber: f64::INFINITY,
+            reject: far,
+        },
+        &mut residuals,
+    )?;
     let contrast = light[3];
     let mut spread = residuals.clone();
     let residual_sigma = robust_sigma(&mut spread).max(0.5);
@@ -710,7 +730,14 @@ fn finish(
         &light,
     );
     // From the pixels the model explains: what lies in front of the marker tells nothing.
-    let (jtj, _) = normal_equations(&columns, &residuals, Loss { huber: f64::INFINITY, reject: far });
+    let (jtj, _) = normal_equations(
+        &columns,
+        &residuals,
+        Loss {
+            huber: f64::INFINITY,
+            reject: far,
+        },
+    );
     let covariance = jtj.try_inverse()?;
     let corner_sigma_px = (0..4)
         .map(|k| {
@@ -811,7 +838,10 @@ struct Loss {
 }
 
 impl Loss {
-    const SQUARES: Loss = Loss { huber: f64::INFINITY, reject: f64::INFINITY };
+    const SQUARES: Loss = Loss {
+        huber: f64::INFINITY,
+        reject: f64::INFINITY,
+    };
 
     #[inline(always)]
     fn weight(&self, r: f64) -> f64 {
@@ -1032,21 +1062,28 @@ mod tests {
         for width in [3.0, 6.0, 10.0, 14.0] {
             for (a, b) in [(1.0, -1.0), (1.0, 0.3), (0.2, 1.0)] {
                 let norm = f64::hypot(a, b);
-                let cover = |x: f64, y: f64| ((x - 32.3) * a + (y - 31.7) * b).abs() / norm < width / 2.0;
+                let cover =
+                    |x: f64, y: f64| ((x - 32.3) * a + (y - 31.7) * b).abs() / norm < width / 2.0;
                 let pixels = image(&p, &truth, 64, 64, 2.0, cover);
                 let view = GreyView::from_slice(&pixels, 64, 64);
                 match fitted_corners(&view, &p, &Start::Rough(start), &start, None) {
                     Ok(corners) => {
                         published += 1;
                         for (c, t) in corners.iter().zip(&truth) {
-                            assert!(dist(*c, *t) < 0.3, "hose {width} px at ({a}, {b}): {c:?} vs {t:?}");
+                            assert!(
+                                dist(*c, *t) < 0.3,
+                                "hose {width} px at ({a}, {b}): {c:?} vs {t:?}"
+                            );
                         }
                     }
                     Err(_) => poor += 1,
                 }
             }
         }
-        assert!(published >= 3 && poor >= 1, "{published} published, {poor} poor");
+        assert!(
+            published >= 3 && poor >= 1,
+            "{published} published, {poor} poor"
+        );
         // Another marker's cells where this one's are.
         let pixels = image(&pattern(true), &truth, 64, 64, 2.0, |_, _| false);
         let view = GreyView::from_slice(&pixels, 64, 64);
@@ -1112,7 +1149,9 @@ mod tests {
         );
         let plane = Plane::Undistorted(&camera);
         for p in [[3.0, 60.0], [31.5, 31.5], [50.2, 7.7]] {
-            let back = plane.plane_to_image(plane.image_to_plane(p).unwrap()).unwrap();
+            let back = plane
+                .plane_to_image(plane.image_to_plane(p).unwrap())
+                .unwrap();
             assert!(dist(back, p) < 1e-6, "{p:?} -> {back:?}");
         }
     }

@@ -129,21 +129,42 @@ impl TrackingSettings {
         if !(self.pad_sides.is_finite() && (0.25..=20.0).contains(&self.pad_sides)) {
             return Err(("tracking.pad_sides".into(), "must be 0.25..=20".into()));
         }
-        if !(self.missing_pad_sides.is_finite() && (0.25..=50.0).contains(&self.missing_pad_sides)) {
-            return Err(("tracking.missing_pad_sides".into(), "must be 0.25..=50".into()));
+        if !(self.missing_pad_sides.is_finite() && (0.25..=50.0).contains(&self.missing_pad_sides))
+        {
+            return Err((
+                "tracking.missing_pad_sides".into(),
+                "must be 0.25..=50".into(),
+            ));
         }
         let w = self.region_threshold_window_px;
         if w != 0 && !((3..=255).contains(&w) && w % 2 == 1) {
-            return Err(("tracking.region_threshold_window_px".into(), "0, or an odd number of pixels 3..=255".into()));
+            return Err((
+                "tracking.region_threshold_window_px".into(),
+                "0, or an odd number of pixels 3..=255".into(),
+            ));
         }
-        if !(self.follow_max_move_px.is_finite() && (0.5..=100.0).contains(&self.follow_max_move_px)) {
-            return Err(("tracking.follow_max_move_px".into(), "must be 0.5..=100".into()));
+        if !(self.follow_max_move_px.is_finite()
+            && (0.5..=100.0).contains(&self.follow_max_move_px))
+        {
+            return Err((
+                "tracking.follow_max_move_px".into(),
+                "must be 0.5..=100".into(),
+            ));
         }
-        if !(self.multiscale_cell_px.is_finite() && (1.5..=50.0).contains(&self.multiscale_cell_px)) {
-            return Err(("tracking.multiscale_cell_px".into(), "must be 1.5..=50".into()));
+        if !(self.multiscale_cell_px.is_finite() && (1.5..=50.0).contains(&self.multiscale_cell_px))
+        {
+            return Err((
+                "tracking.multiscale_cell_px".into(),
+                "must be 1.5..=50".into(),
+            ));
         }
-        if !(self.multiscale_min_marker_side_px.is_finite() && (8.0..=4000.0).contains(&self.multiscale_min_marker_side_px)) {
-            return Err(("tracking.multiscale_min_marker_side_px".into(), "must be 8..=4000".into()));
+        if !(self.multiscale_min_marker_side_px.is_finite()
+            && (8.0..=4000.0).contains(&self.multiscale_min_marker_side_px))
+        {
+            return Err((
+                "tracking.multiscale_min_marker_side_px".into(),
+                "must be 8..=4000".into(),
+            ));
         }
         if !(self.min_pad_px.is_finite() && (4.0..=2000.0).contains(&self.min_pad_px)) {
             return Err(("tracking.min_pad_px".into(), "must be 4..=2000".into()));
@@ -163,13 +184,24 @@ pub struct Region {
 
 impl Region {
     fn overlaps(&self, o: &Region) -> bool {
-        self.x < o.x + o.width && o.x < self.x + self.width && self.y < o.y + o.height && o.y < self.y + self.height
+        self.x < o.x + o.width
+            && o.x < self.x + self.width
+            && self.y < o.y + o.height
+            && o.y < self.y + self.height
     }
 
     fn union(&self, o: &Region) -> Region {
         let (x0, y0) = (self.x.min(o.x), self.y.min(o.y));
-        let (x1, y1) = ((self.x + self.width).max(o.x + o.width), (self.y + self.height).max(o.y + o.height));
-        Region { x: x0, y: y0, width: x1 - x0, height: y1 - y0 }
+        let (x1, y1) = (
+            (self.x + self.width).max(o.x + o.width),
+            (self.y + self.height).max(o.y + o.height),
+        );
+        Region {
+            x: x0,
+            y: y0,
+            width: x1 - x0,
+            height: y1 - y0,
+        }
     }
 
     pub fn area(&self) -> i64 {
@@ -236,8 +268,22 @@ pub struct Tracker {
 
 impl Tracker {
     pub fn new(settings: TrackingSettings, expected: Vec<u32>) -> Self {
-        let tracks = expected.iter().map(|&id| Track { id, last: None, before: None, seen: None }).collect();
-        Self { settings, tracks, since_full: 0, camera_moved: false, missing_scanned: false }
+        let tracks = expected
+            .iter()
+            .map(|&id| Track {
+                id,
+                last: None,
+                before: None,
+                seen: None,
+            })
+            .collect();
+        Self {
+            settings,
+            tracks,
+            since_full: 0,
+            camera_moved: false,
+            missing_scanned: false,
+        }
     }
 
     /// The markers found in the last frame, with where each should be in the next: moved on
@@ -246,7 +292,12 @@ impl Tracker {
         self.tracks.iter().filter_map(|t| {
             let last = t.last?;
             let moved = match t.before {
-                Some(before) => std::array::from_fn(|k| [2.0 * last[k][0] - before[k][0], 2.0 * last[k][1] - before[k][1]]),
+                Some(before) => std::array::from_fn(|k| {
+                    [
+                        2.0 * last[k][0] - before[k][0],
+                        2.0 * last[k][1] - before[k][1],
+                    ]
+                }),
                 None => last,
             };
             Some((t.id, moved, last))
@@ -260,15 +311,28 @@ impl Tracker {
         if !self.settings.multiscale {
             return 1.0;
         }
-        let smallest_seen = self.tracks.iter().filter_map(|t| t.last.as_ref()).map(shortest_side).fold(f64::MAX, f64::min);
-        let min_side = if smallest_seen < f64::MAX { 0.8 * smallest_seen } else { self.settings.multiscale_min_marker_side_px };
+        let smallest_seen = self
+            .tracks
+            .iter()
+            .filter_map(|t| t.last.as_ref())
+            .map(shortest_side)
+            .fold(f64::MAX, f64::min);
+        let min_side = if smallest_seen < f64::MAX {
+            0.8 * smallest_seen
+        } else {
+            self.settings.multiscale_min_marker_side_px
+        };
         (f64::from(cells) * self.settings.multiscale_cell_px / min_side).clamp(0.25, 1.0)
     }
 
     /// Padded boxes around the last corners of `ids` (clipped, overlapping ones merged) into
     /// `out`, which is cleared first.
     pub fn regions_of(&self, ids: &[u32], width: i32, height: i32, out: &mut Vec<Region>) {
-        let corners = self.tracks.iter().filter(|t| ids.contains(&t.id)).filter_map(|t| t.last.as_ref());
+        let corners = self
+            .tracks
+            .iter()
+            .filter(|t| ids.contains(&t.id))
+            .filter_map(|t| t.last.as_ref());
         self.boxes_into(corners, self.settings.pad_sides, width, height, out);
     }
 
@@ -301,18 +365,27 @@ impl Tracker {
     /// An expected marker a full scan missed is missing still: search its last sighting's
     /// wide box (`missing_regions`) and give the worker a whole frame at full resolution.
     pub fn missing_search_due(&self) -> bool {
-        self.settings.background_scan && self.missing_scanned && self.tracks.iter().any(|t| t.last.is_none())
+        self.settings.background_scan
+            && self.missing_scanned
+            && self.tracks.iter().any(|t| t.last.is_none())
     }
 
     /// The ids of the expected markers missing in the last frame.
     pub fn missing(&self) -> impl Iterator<Item = u32> + '_ {
-        self.tracks.iter().filter(|t| t.last.is_none()).map(|t| t.id)
+        self.tracks
+            .iter()
+            .filter(|t| t.last.is_none())
+            .map(|t| t.id)
     }
 
     /// Wide boxes around the last sightings of the missing markers (clipped, overlapping ones
     /// merged) into `out`, which is cleared first.
     pub fn missing_regions(&self, width: i32, height: i32, out: &mut Vec<Region>) {
-        let corners = self.tracks.iter().filter(|t| t.last.is_none()).filter_map(|t| t.seen.as_ref());
+        let corners = self
+            .tracks
+            .iter()
+            .filter(|t| t.last.is_none())
+            .filter_map(|t| t.seen.as_ref());
         self.boxes_into(corners, self.settings.missing_pad_sides, width, height, out);
     }
 
@@ -345,7 +418,11 @@ impl Tracker {
     /// searched from there on (their region is padded, and a miss scans the frame whole).
     pub fn merge_background(&mut self, found: &[(u32, [[f64; 2]; 4])]) {
         for (id, corners) in found {
-            if let Some(t) = self.tracks.iter_mut().find(|t| t.id == *id && t.last.is_none()) {
+            if let Some(t) = self
+                .tracks
+                .iter_mut()
+                .find(|t| t.id == *id && t.last.is_none())
+            {
                 t.last = Some(*corners);
             }
         }
@@ -362,7 +439,13 @@ impl Tracker {
 
     /// The box `pad_sides` marker sides around `corners`, clipped to the frame (`None` if
     /// outside it).
-    fn padded_by(&self, corners: &[[f64; 2]; 4], pad_sides: f64, width: i32, height: i32) -> Option<Region> {
+    fn padded_by(
+        &self,
+        corners: &[[f64; 2]; 4],
+        pad_sides: f64,
+        width: i32,
+        height: i32,
+    ) -> Option<Region> {
         let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
         for [x, y] in corners {
             x0 = x0.min(*x);
@@ -377,19 +460,36 @@ impl Tracker {
             })
             .fold(0.0, f64::max);
         let pad = (side * pad_sides).max(self.settings.min_pad_px);
-        let (rx0, ry0) = (((x0 - pad).floor() as i32).max(0), ((y0 - pad).floor() as i32).max(0));
-        let (rx1, ry1) = (((x1 + pad).ceil() as i32).min(width), ((y1 + pad).ceil() as i32).min(height));
-        (rx1 > rx0 && ry1 > ry0).then_some(Region { x: rx0, y: ry0, width: rx1 - rx0, height: ry1 - ry0 })
+        let (rx0, ry0) = (
+            ((x0 - pad).floor() as i32).max(0),
+            ((y0 - pad).floor() as i32).max(0),
+        );
+        let (rx1, ry1) = (
+            ((x1 + pad).ceil() as i32).min(width),
+            ((y1 + pad).ceil() as i32).min(height),
+        );
+        (rx1 > rx0 && ry1 > ry0).then_some(Region {
+            x: rx0,
+            y: ry0,
+            width: rx1 - rx0,
+            height: ry1 - ry0,
+        })
     }
 
     /// Whether a region search found every marker it was looking for.
     pub fn regions_complete(&self, found_ids: &[u32]) -> bool {
-        self.tracks.iter().filter(|t| t.last.is_some()).all(|t| found_ids.contains(&t.id))
+        self.tracks
+            .iter()
+            .filter(|t| t.last.is_some())
+            .all(|t| found_ids.contains(&t.id))
     }
 
     /// What this frame's search found (robot markers), `full` if the whole frame was scanned.
     pub fn observe(&mut self, found: &[(u32, [[f64; 2]; 4])], full: bool) {
-        self.observe_with(|id| found.iter().find(|(i, _)| *i == id).map(|(_, c)| *c), full);
+        self.observe_with(
+            |id| found.iter().find(|(i, _)| *i == id).map(|(_, c)| *c),
+            full,
+        );
     }
 
     /// `observe`, each expected marker's corners looked up by id (`None`: not found).
@@ -414,7 +514,11 @@ impl Tracker {
 }
 
 pub(crate) fn shortest_side(corners: &[[f64; 2]; 4]) -> f64 {
-    (0..4).map(|k| (corners[k][0] - corners[(k + 1) % 4][0]).hypot(corners[k][1] - corners[(k + 1) % 4][1])).fold(f64::MAX, f64::min)
+    (0..4)
+        .map(|k| {
+            (corners[k][0] - corners[(k + 1) % 4][0]).hypot(corners[k][1] - corners[(k + 1) % 4][1])
+        })
+        .fold(f64::MAX, f64::min)
 }
 
 /// Merges boxes until no two overlap: a marker is searched once, whole.
@@ -445,30 +549,77 @@ mod tests {
 
     #[test]
     fn full_scans_first_then_regions_until_the_period() {
-        let s = TrackingSettings { full_every_n: 3, background_scan: false, ..Default::default() };
+        let s = TrackingSettings {
+            full_every_n: 3,
+            background_scan: false,
+            ..Default::default()
+        };
         let mut t = Tracker::new(s, vec![0, 1]);
         assert_eq!(t.plan(), Plan::Full(FullReason::First));
-        t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0)), (7, square(10.0, 10.0, 40.0))], true);
+        t.observe(
+            &[
+                (0, square(100.0, 100.0, 40.0)),
+                (1, square(600.0, 500.0, 40.0)),
+                (7, square(10.0, 10.0, 40.0)),
+            ],
+            true,
+        );
         assert_eq!(t.plan(), Plan::Track);
         let r = t.regions(1000, 800);
         // Pad 1.5 sides = 60 px around each 40 px marker; the foreign marker 7 is not tracked.
-        assert_eq!(r, vec![Region { x: 40, y: 40, width: 160, height: 160 }, Region { x: 540, y: 440, width: 160, height: 160 }]);
-        t.observe(&[(0, square(102.0, 100.0, 40.0)), (1, square(600.0, 503.0, 40.0))], false);
+        assert_eq!(
+            r,
+            vec![
+                Region {
+                    x: 40,
+                    y: 40,
+                    width: 160,
+                    height: 160
+                },
+                Region {
+                    x: 540,
+                    y: 440,
+                    width: 160,
+                    height: 160
+                }
+            ]
+        );
+        t.observe(
+            &[
+                (0, square(102.0, 100.0, 40.0)),
+                (1, square(600.0, 503.0, 40.0)),
+            ],
+            false,
+        );
         assert_eq!(t.plan(), Plan::Track);
-        t.observe(&[(0, square(104.0, 100.0, 40.0)), (1, square(600.0, 506.0, 40.0))], false);
+        t.observe(
+            &[
+                (0, square(104.0, 100.0, 40.0)),
+                (1, square(600.0, 506.0, 40.0)),
+            ],
+            false,
+        );
         assert_eq!(t.plan(), Plan::Full(FullReason::Periodic));
     }
 
     #[test]
     fn background_scans_leave_the_frame_to_the_regions() {
-        let s = TrackingSettings { full_every_n: 2, background_scan: true, ..Default::default() };
+        let s = TrackingSettings {
+            full_every_n: 2,
+            background_scan: true,
+            ..Default::default()
+        };
         let mut t = Tracker::new(s, vec![0, 1]);
         let (a, b) = (square(100.0, 100.0, 40.0), square(600.0, 500.0, 40.0));
         t.observe(&[(0, a), (1, b)], true);
         assert!(!t.periodic_due());
         t.observe(&[(0, a), (1, b)], false);
         assert!(t.periodic_due());
-        assert_eq!(t.plan(), Plan::Track, "the periodic scan is in the background");
+        assert_eq!(
+            t.plan(),
+            Plan::Track,
+            "the periodic scan is in the background"
+        );
         t.background_scan_started();
         assert!(!t.periodic_due());
         // A background scan's find is tracked from then on; a foreign id is not.
@@ -483,18 +634,37 @@ mod tests {
 
     #[test]
     fn a_missing_marker_or_a_camera_move_scans_the_whole_frame() {
-        let on_the_path = TrackingSettings { background_scan: false, ..TrackingSettings::default() };
+        let on_the_path = TrackingSettings {
+            background_scan: false,
+            ..TrackingSettings::default()
+        };
         let mut t = Tracker::new(on_the_path, vec![0, 1]);
         t.observe(&[(0, square(100.0, 100.0, 40.0))], true);
         assert_eq!(t.plan(), Plan::Full(FullReason::Missing));
         t.observe(&[(0, square(100.0, 100.0, 40.0))], true);
-        assert_eq!(t.plan(), Plan::Full(FullReason::Missing), "every frame while it is missing");
-        t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
+        assert_eq!(
+            t.plan(),
+            Plan::Full(FullReason::Missing),
+            "every frame while it is missing"
+        );
+        t.observe(
+            &[
+                (0, square(100.0, 100.0, 40.0)),
+                (1, square(600.0, 500.0, 40.0)),
+            ],
+            true,
+        );
         assert_eq!(t.plan(), Plan::Track);
         assert!(t.regions_complete(&[1, 0]) && !t.regions_complete(&[0]));
         t.camera_moved();
         assert_eq!(t.plan(), Plan::Full(FullReason::CameraMoved));
-        t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
+        t.observe(
+            &[
+                (0, square(100.0, 100.0, 40.0)),
+                (1, square(600.0, 500.0, 40.0)),
+            ],
+            true,
+        );
         assert_eq!(t.plan(), Plan::Track);
     }
 
@@ -503,12 +673,19 @@ mod tests {
     #[test]
     fn a_marker_that_stays_missing_is_searched_near_its_last_sighting_and_by_the_worker() {
         let mut t = Tracker::new(TrackingSettings::default(), vec![0, 1]);
-        let both = [(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))];
+        let both = [
+            (0, square(100.0, 100.0, 40.0)),
+            (1, square(600.0, 500.0, 40.0)),
+        ];
         t.observe(&both, true);
         assert!(!t.missing_search_due());
         // Marker 1 goes behind a cable: its region misses, and the frame is scanned whole.
         t.observe(&both[..1], false);
-        assert_eq!(t.plan(), Plan::Full(FullReason::Missing), "no full scan has missed it yet");
+        assert_eq!(
+            t.plan(),
+            Plan::Full(FullReason::Missing),
+            "no full scan has missed it yet"
+        );
         t.observe(&both[..1], true);
         assert_eq!(t.plan(), Plan::Track);
         assert!(t.missing_search_due());
@@ -516,7 +693,15 @@ mod tests {
         let mut boxes = Vec::new();
         t.missing_regions(2000, 2000, &mut boxes);
         // 40 px marker, 4 sides a side: 600-160 .. 640+160.
-        assert_eq!(boxes, vec![Region { x: 440, y: 340, width: 360, height: 360 }]);
+        assert_eq!(
+            boxes,
+            vec![Region {
+                x: 440,
+                y: 340,
+                width: 360,
+                height: 360
+            }]
+        );
         t.observe(&both[..1], false);
         assert!(t.missing_search_due(), "still missing: still searched");
         t.observe(&both, false);
@@ -530,39 +715,103 @@ mod tests {
     #[test]
     fn regions_are_clipped_and_overlapping_ones_merged() {
         let mut t = Tracker::new(TrackingSettings::default(), vec![0, 1, 2]);
-        t.observe(&[(0, square(5.0, 5.0, 40.0)), (1, square(70.0, 20.0, 40.0)), (2, square(900.0, 700.0, 40.0))], true);
+        t.observe(
+            &[
+                (0, square(5.0, 5.0, 40.0)),
+                (1, square(70.0, 20.0, 40.0)),
+                (2, square(900.0, 700.0, 40.0)),
+            ],
+            true,
+        );
         let r = t.regions(960, 760);
         assert_eq!(r.len(), 2, "{r:?}");
-        assert!(r.contains(&Region { x: 0, y: 0, width: 170, height: 120 }), "{r:?}");
-        assert!(r.contains(&Region { x: 840, y: 640, width: 120, height: 120 }), "{r:?}");
+        assert!(
+            r.contains(&Region {
+                x: 0,
+                y: 0,
+                width: 170,
+                height: 120
+            }),
+            "{r:?}"
+        );
+        assert!(
+            r.contains(&Region {
+                x: 840,
+                y: 640,
+                width: 120,
+                height: 120
+            }),
+            "{r:?}"
+        );
     }
 
     #[test]
     fn a_marker_is_predicted_on_at_the_speed_it_moved() {
         let mut t = Tracker::new(TrackingSettings::default(), vec![0, 1]);
-        t.observe(&[(0, square(100.0, 100.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
-        t.observe(&[(0, square(103.0, 98.0, 40.0)), (1, square(600.0, 500.0, 40.0))], false);
+        t.observe(
+            &[
+                (0, square(100.0, 100.0, 40.0)),
+                (1, square(600.0, 500.0, 40.0)),
+            ],
+            true,
+        );
+        t.observe(
+            &[
+                (0, square(103.0, 98.0, 40.0)),
+                (1, square(600.0, 500.0, 40.0)),
+            ],
+            false,
+        );
         let p: Vec<_> = t.predicted().collect();
-        assert_eq!(p[0], (0, square(106.0, 96.0, 40.0), square(103.0, 98.0, 40.0)));
+        assert_eq!(
+            p[0],
+            (0, square(106.0, 96.0, 40.0), square(103.0, 98.0, 40.0))
+        );
         assert_eq!(p[1].1, square(600.0, 500.0, 40.0));
         // Lost for a frame: no speed from before it.
         t.observe(&[(1, square(600.0, 500.0, 40.0))], false);
-        t.observe(&[(0, square(110.0, 90.0, 40.0)), (1, square(600.0, 500.0, 40.0))], true);
+        t.observe(
+            &[
+                (0, square(110.0, 90.0, 40.0)),
+                (1, square(600.0, 500.0, 40.0)),
+            ],
+            true,
+        );
         assert_eq!(t.predicted().next().unwrap().1, square(110.0, 90.0, 40.0));
         let mut only = Vec::new();
         t.regions_of(&[1], 1000, 800, &mut only);
-        assert_eq!(only, vec![Region { x: 540, y: 440, width: 160, height: 160 }]);
+        assert_eq!(
+            only,
+            vec![Region {
+                x: 540,
+                y: 440,
+                width: 160,
+                height: 160
+            }]
+        );
         // 6-cell markers of 40 px (the smallest, 0.8 of it: 32 px) at 3 px a cell: 18 / 32.
         assert!((t.scan_scale(6) - 18.0 / 32.0).abs() < 1e-9);
-        let fresh = Tracker::new(TrackingSettings { multiscale_min_marker_side_px: 12.0, ..Default::default() }, vec![0]);
+        let fresh = Tracker::new(
+            TrackingSettings {
+                multiscale_min_marker_side_px: 12.0,
+                ..Default::default()
+            },
+            vec![0],
+        );
         assert_eq!(fresh.scan_scale(6), 1.0, "too small to reduce");
     }
 
     #[test]
     fn bad_settings_name_the_field() {
-        let s = TrackingSettings { full_every_n: 0, ..Default::default() };
+        let s = TrackingSettings {
+            full_every_n: 0,
+            ..Default::default()
+        };
         assert_eq!(s.validate().unwrap_err().0, "tracking.full_every_n");
-        let s = TrackingSettings { pad_sides: f64::NAN, ..Default::default() };
+        let s = TrackingSettings {
+            pad_sides: f64::NAN,
+            ..Default::default()
+        };
         assert_eq!(s.validate().unwrap_err().0, "tracking.pad_sides");
     }
 }

@@ -2,22 +2,23 @@
 //! it from the install entry, re-solves it after each crawl cycle from the snapped claws
 //! (the paper's dynamic update) and after a camera move, and estimates every seen claw.
 
+use crate::install::{self, PendingInstall, SheetFix};
 use nalgebra::{Point2, Point3, Vector2};
 use serde::{Deserialize, Serialize};
 use sgloc_geometry::claw::{claw_from_marker_plane, claw_from_marker_pose, ClawEstimate};
 use sgloc_geometry::extrinsics::{
-    sheet_shift_px,
-    camera_turn, marker_centre_px, solve_about_centre, solve_extrinsics, AnchoredMarker, CycleSighting, ExtrinsicsSolution,
+    camera_turn, marker_centre_px, sheet_shift_px, solve_about_centre, solve_extrinsics,
+    AnchoredMarker, CycleSighting, ExtrinsicsSolution,
 };
+use sgloc_geometry::numbering::TubeNames;
 use sgloc_geometry::registration::{nearest_placement, SheetGrid};
 use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::{
-    ClawEstimates, ClawMethod, ClawObservation, ExtrinsicsReason, GaitEvent, GaitEventKind, SnappedClaws, CLAW_AMBIGUOUS, CLAW_CORRECTED, CLAW_NEEDS_REVIEW,
-    CLAW_ANCHORED, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, EVENT_CYCLE_STARTED, MAX_CLAWS,
+    ClawEstimates, ClawMethod, ClawObservation, ExtrinsicsReason, GaitEvent, GaitEventKind,
+    SnappedClaws, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_NEEDS_REVIEW, CLAW_SEEN,
+    CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, EVENT_CYCLE_STARTED, MAX_CLAWS,
 };
-use sgloc_geometry::numbering::TubeNames;
-use crate::install::{self, PendingInstall, SheetFix};
 use sgloc_msgs::{InstallCheck, InstallVerdict, SheetState, CLAW_SHEET_PLACED};
 use std::collections::{BTreeMap, VecDeque};
 
@@ -338,7 +339,12 @@ impl ExtrinsicsCore {
         &self.names
     }
 
-    pub fn new(camera: CameraModel, robot: RobotModel, sheet: TubeSheet, settings: Settings) -> Self {
+    pub fn new(
+        camera: CameraModel,
+        robot: RobotModel,
+        sheet: TubeSheet,
+        settings: Settings,
+    ) -> Self {
         let grid = SheetGrid::new(&sheet).ok();
         let names = TubeNames::sheet_numbers(&sheet);
         Self {
@@ -399,14 +405,23 @@ impl ExtrinsicsCore {
             }
             if self.sheet.centre(*tube).is_none() {
                 let what = match self.sheet.status(*tube) {
-                    Some(status) => format!("is {} (no claw anchors there)", status.name().replace('_', " ")),
+                    Some(status) => format!(
+                        "is {} (no claw anchors there)",
+                        status.name().replace('_', " ")
+                    ),
                     None => "is not a tube of the sheet".to_owned(),
                 };
-                return Err(format!("claw {claw}: tube {} {what}", self.names.label(*tube)));
+                return Err(format!(
+                    "claw {claw}: tube {} {what}",
+                    self.names.label(*tube)
+                ));
             }
         }
         if claws.len() < 3 {
-            return Err(format!("{} claws given: the install entry needs at least 3", claws.len()));
+            return Err(format!(
+                "{} claws given: the install entry needs at least 3",
+                claws.len()
+            ));
         }
         self.install = Some(PendingInstall::Entry(claws));
         self.last_missing = None;
@@ -430,7 +445,12 @@ impl ExtrinsicsCore {
                 self.absolute_fixes.pop_front();
             }
         }
-        if let Some(frame) = self.recent.iter().find(|f| f.sequence == fix.sequence).cloned() {
+        if let Some(frame) = self
+            .recent
+            .iter()
+            .find(|f| f.sequence == fix.sequence)
+            .cloned()
+        {
             self.place_claws_by_sheet(&fix, &frame.markers, &frame.anchorings);
         }
         self.watch_sheet(&fix)
@@ -438,18 +458,45 @@ impl ExtrinsicsCore {
 
     /// The sheet's placement of each claw anchored and seen on the fix's own frame, with that
     /// frame's markers (absolute fixes only: a relative one may be any of several placements).
-    fn place_claws_by_sheet(&mut self, fix: &SheetFix, markers: &[(u32, [Point2<f64>; 4])], anchorings: &[(u32, u64)]) {
+    fn place_claws_by_sheet(
+        &mut self,
+        fix: &SheetFix,
+        markers: &[(u32, [Point2<f64>; 4])],
+        anchorings: &[(u32, u64)],
+    ) {
         if fix.state != SheetState::Absolute {
             return;
         }
         for &(claw, anchored_since) in anchorings {
-            let Some(spec) = self.robot.claw(claw) else { continue };
-            let Some((_, corners)) = markers.iter().find(|(id, _)| *id == spec.marker_id) else { continue };
-            if self.sheet_claws.get(&claw).is_some_and(|w| w.anchored_since == anchored_since && w.sequence >= fix.sequence) {
+            let Some(spec) = self.robot.claw(claw) else {
+                continue;
+            };
+            let Some((_, corners)) = markers.iter().find(|(id, _)| *id == spec.marker_id) else {
+                continue;
+            };
+            if self
+                .sheet_claws
+                .get(&claw)
+                .is_some_and(|w| w.anchored_since == anchored_since && w.sequence >= fix.sequence)
+            {
                 continue;
             }
-            if let Ok(w) = claw_from_marker_plane(&self.camera, &fix.camera_from_world, spec, self.robot.marker_size_mm, corners, self.settings.corner_sigma_px) {
-                self.sheet_claws.insert(claw, SheetClaw { position_mm: w.position_mm, anchored_since, sequence: fix.sequence });
+            if let Ok(w) = claw_from_marker_plane(
+                &self.camera,
+                &fix.camera_from_world,
+                spec,
+                self.robot.marker_size_mm,
+                corners,
+                self.settings.corner_sigma_px,
+            ) {
+                self.sheet_claws.insert(
+                    claw,
+                    SheetClaw {
+                        position_mm: w.position_mm,
+                        anchored_since,
+                        sequence: fix.sequence,
+                    },
+                );
             }
         }
     }
@@ -457,7 +504,11 @@ impl ExtrinsicsCore {
     /// The extrinsics that stood for frame `sequence`: the latest adopted that were solved on
     /// it or before it (`None`: older than those kept).
     fn adopted_for(&self, sequence: u64) -> Option<Adopted> {
-        self.adopted.iter().rev().find(|a| a.sequence <= sequence).copied()
+        self.adopted
+            .iter()
+            .rev()
+            .find(|a| a.sequence <= sequence)
+            .copied()
     }
 
     /// The sheet's camera-move watch. A placement is paired with the extrinsics that stood for
@@ -502,22 +553,42 @@ impl ExtrinsicsCore {
         let sheet_camera_from_world = if absolute && anchor.absolute {
             fix.camera_from_world
         } else {
-            let (placed, off_mm) = nearest_placement(self.grid.as_ref()?, &fix.camera_from_world, &anchor.sheet_camera_from_world);
+            let (placed, off_mm) = nearest_placement(
+                self.grid.as_ref()?,
+                &fix.camera_from_world,
+                &anchor.sheet_camera_from_world,
+            );
             if off_mm > MAX_RELATIVE_MOVE_PITCHES * self.sheet.pitch_mm() {
                 return None;
             }
             placed
         };
-        let pair = |camera_from_world: Pose, version: u32| SheetAnchor { sheet_camera_from_world, camera_from_world, sequence: fix.sequence, version, absolute };
+        let pair = |camera_from_world: Pose, version: u32| SheetAnchor {
+            sheet_camera_from_world,
+            camera_from_world,
+            sequence: fix.sequence,
+            version,
+            absolute,
+        };
         let now_from_then = sheet_camera_from_world * anchor.sheet_camera_from_world.inverse();
         let moved = now_from_then * anchor.camera_from_world;
         let shift_px = sheet_shift_px(&self.camera, &then.camera_from_world, &moved)?;
         // Re-solved from the claws since the pair: their update is news of the camera too, and
         // differs from the sheet's by its noise; only a move the markers' watch would call one
         // overrules it (a pan before the update, which it did not see).
-        let limit = if then.version == anchor.version { threshold } else { threshold.max(UPDATE_AGREES_PX) };
+        let limit = if then.version == anchor.version {
+            threshold
+        } else {
+            threshold.max(UPDATE_AGREES_PX)
+        };
         if shift_px > limit {
-            self.sheet_move = Some(SheetMove { camera_from_world: moved, shift_px, sequence: fix.sequence, capture_time_ns: fix.capture_time_ns, since: anchor.sequence });
+            self.sheet_move = Some(SheetMove {
+                camera_from_world: moved,
+                shift_px,
+                sequence: fix.sequence,
+                capture_time_ns: fix.capture_time_ns,
+                since: anchor.sequence,
+            });
             self.sheet_anchor = Some(pair(moved, anchor.version));
         } else if then.version != anchor.version || absolute != anchor.absolute {
             self.sheet_anchor = Some(pair(then.camera_from_world, then.version));
@@ -527,16 +598,30 @@ impl ExtrinsicsCore {
 
     /// Takes up a move the sheet saw: the extrinsics it gives, and every standing claw
     /// referenced in this frame under them (their old references are from before the move).
-    fn take_sheet_move(&mut self, input: &FrameInput, changes: &mut Vec<Change>, reviews: &mut Vec<String>) {
-        let Some(m) = self.sheet_move.take() else { return };
+    fn take_sheet_move(
+        &mut self,
+        input: &FrameInput,
+        changes: &mut Vec<Change>,
+        reviews: &mut Vec<String>,
+    ) {
+        let Some(m) = self.sheet_move.take() else {
+            return;
+        };
         if self.install.is_some() || self.current.is_none() {
             return;
         }
         // The sheet answers frames late: the cycles checked since its last view that agreed were
         // placed under the extrinsics from before the move. A move the markers' watch would call
         // one can put a claw in the next tube: those cycles are for review.
-        let stale: Vec<u32> = self.checks.iter().filter(|(sequence, _)| *sequence > m.since).map(|(_, cycle)| *cycle).collect();
-        if m.shift_px > self.settings.camera_move_threshold_px.max(STILL_CAMERA_PX) && !stale.is_empty() {
+        let stale: Vec<u32> = self
+            .checks
+            .iter()
+            .filter(|(sequence, _)| *sequence > m.since)
+            .map(|(_, cycle)| *cycle)
+            .collect();
+        if m.shift_px > self.settings.camera_move_threshold_px.max(STILL_CAMERA_PX)
+            && !stale.is_empty()
+        {
             reviews.push(format!(
                 "cycles {stale:?}: checked after frame {} under the extrinsics from before the camera move the sheet saw on frame {} ({:.1} px): their claws' tubes may be off by the move; review them",
                 m.since, m.sequence, m.shift_px
@@ -544,7 +629,14 @@ impl ExtrinsicsCore {
         }
         let rms_px = self.current.as_ref().map_or(0.0, |c| c.rms_px);
         self.window.clear();
-        let current = self.adopt_pose(m.camera_from_world, rms_px, ExtrinsicsReason::CameraMoved, 0, m.sequence, m.capture_time_ns);
+        let current = self.adopt_pose(
+            m.camera_from_world,
+            rms_px,
+            ExtrinsicsReason::CameraMoved,
+            0,
+            m.sequence,
+            m.capture_time_ns,
+        );
         if let Some(anchor) = &mut self.sheet_anchor {
             anchor.version = current.version;
         }
@@ -552,7 +644,13 @@ impl ExtrinsicsCore {
             .robot
             .claws
             .iter()
-            .filter_map(|c| input.markers.iter().find(|(id, _)| *id == c.marker_id).map(|(_, corners)| (c.claw, *corners)))
+            .filter_map(|c| {
+                input
+                    .markers
+                    .iter()
+                    .find(|(id, _)| *id == c.marker_id)
+                    .map(|(_, corners)| (c.claw, *corners))
+            })
             .collect();
         self.reference_standing_at(&seen);
         // This frame's markers are the references now: the markers' watch compares with them.
@@ -580,7 +678,9 @@ impl ExtrinsicsCore {
     /// later one (the sheet takes frames at its own pace; the install is checked on a frame
     /// the sheet saw).
     pub fn install_waits_for_sheet(&self, sequence: u64) -> bool {
-        self.install.is_some() && self.settings.sheet_connected && self.sheet_fix.is_none_or(|f| f.sequence < sequence)
+        self.install.is_some()
+            && self.settings.sheet_connected
+            && self.sheet_fix.is_none_or(|f| f.sequence < sequence)
     }
 
     pub fn install_pending(&self) -> bool {
@@ -598,9 +698,11 @@ impl ExtrinsicsCore {
             let spec = self.robot.claw(*claw).expect("checked claw");
             let centre = self.sheet.centre(*tube);
             match (markers.iter().find(|(id, _)| *id == spec.marker_id), centre) {
-                (Some((_, corners)), Some(c)) => {
-                    found.push(AnchoredMarker { claw: spec.clone(), claw_mm: c, corners_px: *corners })
-                }
+                (Some((_, corners)), Some(c)) => found.push(AnchoredMarker {
+                    claw: spec.clone(),
+                    claw_mm: c,
+                    corners_px: *corners,
+                }),
                 _ => missing.push(*claw),
             }
         }
@@ -611,8 +713,13 @@ impl ExtrinsicsCore {
         let started = std::time::Instant::now();
         let start = self.current.as_ref().map(|c| c.camera_from_world);
         // From the last extrinsics when there are some; a bad start falls back to closed form.
-        let solved = solve_extrinsics(&self.camera, self.robot.marker_size_mm, markers, start.as_ref())
-            .or_else(|_| solve_extrinsics(&self.camera, self.robot.marker_size_mm, markers, None));
+        let solved = solve_extrinsics(
+            &self.camera,
+            self.robot.marker_size_mm,
+            markers,
+            start.as_ref(),
+        )
+        .or_else(|_| solve_extrinsics(&self.camera, self.robot.marker_size_mm, markers, None));
         self.solve_ns.push(started.elapsed().as_nanos() as u64);
         solved.map_err(|e| e.to_string())
     }
@@ -622,7 +729,14 @@ impl ExtrinsicsCore {
         std::mem::take(&mut self.solve_ns)
     }
 
-    fn adopt(&mut self, s: &ExtrinsicsSolution, reason: ExtrinsicsReason, n: usize, sequence: u64, time: u64) -> Current {
+    fn adopt(
+        &mut self,
+        s: &ExtrinsicsSolution,
+        reason: ExtrinsicsReason,
+        n: usize,
+        sequence: u64,
+        time: u64,
+    ) -> Current {
         self.adopt_pose(s.camera_from_world, s.rms_px, reason, n, sequence, time)
     }
 
@@ -646,7 +760,12 @@ impl ExtrinsicsCore {
             capture_time_ns: time,
         };
         self.current = Some(current.clone());
-        self.adopted.push_back(Adopted { sequence, camera_from_world, version, moved: reason == ExtrinsicsReason::CameraMoved });
+        self.adopted.push_back(Adopted {
+            sequence,
+            camera_from_world,
+            version,
+            moved: reason == ExtrinsicsReason::CameraMoved,
+        });
         while self.adopted.len() > ADOPTED_KEPT {
             self.adopted.pop_front();
         }
@@ -659,7 +778,9 @@ impl ExtrinsicsCore {
             }
             // Solved afresh from the claws: the sheet's pair stands (its next view checks these),
             // and a move it saw on an earlier frame is void (the next view says if it stands).
-            ExtrinsicsReason::DynamicUpdate | ExtrinsicsReason::Resumed | ExtrinsicsReason::Waiting => {
+            ExtrinsicsReason::DynamicUpdate
+            | ExtrinsicsReason::Resumed
+            | ExtrinsicsReason::Waiting => {
                 if self.sheet_move.is_some_and(|m| m.sequence <= sequence) {
                     self.sheet_move = None;
                 }
@@ -677,7 +798,11 @@ impl ExtrinsicsCore {
         self.absolute_fixes
             .iter()
             .rev()
-            .find(|f| self.is_fresh(f, input.sequence) && f.sequence <= input.sequence && (f.sequence == input.sequence || since <= f.sequence))
+            .find(|f| {
+                self.is_fresh(f, input.sequence)
+                    && f.sequence <= input.sequence
+                    && (f.sequence == input.sequence || since <= f.sequence)
+            })
             .map(|f| f.camera_from_world)
     }
 
@@ -686,7 +811,11 @@ impl ExtrinsicsCore {
     /// a time, so the chain goes on as the legs take turns). The drift is the median claw's
     /// move summed over the frames (a landing claw's marker still moving a few px is not it); a
     /// pan moves them all. A chain broken starts again at this frame.
-    fn still_chain(&self, input: &FrameInput, anchored: &dyn Fn(u32) -> bool) -> Option<(u64, Vector2<f64>)> {
+    fn still_chain(
+        &self,
+        input: &FrameInput,
+        anchored: &dyn Fn(u32) -> bool,
+    ) -> Option<(u64, Vector2<f64>)> {
         let mut moves: Vec<Vector2<f64>> = self
             .robot
             .claws
@@ -706,7 +835,9 @@ impl ExtrinsicsCore {
         // Of two, the smaller (as the markers' watch takes them).
         let median = moves[(moves.len() - 1) / 2];
         match self.still_since {
-            Some((since, drift)) if (drift + median).norm() <= STILL_CAMERA_PX => Some((since, drift + median)),
+            Some((since, drift)) if (drift + median).norm() <= STILL_CAMERA_PX => {
+                Some((since, drift + median))
+            }
             _ => restart,
         }
     }
@@ -715,13 +846,16 @@ impl ExtrinsicsCore {
     /// frame `sequence` and not from before the last camera move: what checks that frame (its
     /// claws, an install on it).
     fn fresh_sheet_fix(&self, sequence: u64) -> Option<&SheetFix> {
-        self.sheet_fix.as_ref().filter(|f| self.is_fresh(f, sequence))
+        self.sheet_fix
+            .as_ref()
+            .filter(|f| self.is_fresh(f, sequence))
     }
 
     /// A sheet fix stands for frame `sequence`: at most `SHEET_FIX_FRAMES` from it, and not from
     /// before the last camera move.
     fn is_fresh(&self, fix: &SheetFix, sequence: u64) -> bool {
-        fix.sequence.abs_diff(sequence) <= SHEET_FIX_FRAMES && self.moved_at.is_none_or(|m| fix.sequence >= m)
+        fix.sequence.abs_diff(sequence) <= SHEET_FIX_FRAMES
+            && self.moved_at.is_none_or(|m| fix.sequence >= m)
     }
 
     /// Where the extrinsics in force put the claw of a marker, mm.
@@ -731,8 +865,15 @@ impl ExtrinsicsCore {
             Method::MarkerPose => claw_from_marker_pose,
             Method::Plane => claw_from_marker_plane,
         };
-        estimate_claw(&self.camera, &current.camera_from_world, spec, self.robot.marker_size_mm, corners, self.settings.corner_sigma_px)
-            .ok()
+        estimate_claw(
+            &self.camera,
+            &current.camera_from_world,
+            spec,
+            self.robot.marker_size_mm,
+            corners,
+            self.settings.corner_sigma_px,
+        )
+        .ok()
     }
 
     /// After a camera move: the standing claws seen in this frame (`now`, claw to corners) are
@@ -766,14 +907,21 @@ impl ExtrinsicsCore {
 
     /// References the claws `anchored` says stand, are seen and have no reference yet.
     /// `settled`: the frame shows the robot standing (the install's), so no claw waits.
-    fn reference_new(&mut self, markers: &[(u32, [Point2<f64>; 4])], anchored: impl Fn(u32) -> bool, settled: bool) {
+    fn reference_new(
+        &mut self,
+        markers: &[(u32, [Point2<f64>; 4])],
+        anchored: impl Fn(u32) -> bool,
+        settled: bool,
+    ) {
         let claws: Vec<u32> = self.robot.claws.iter().map(|c| c.claw).collect();
         for claw in claws {
             if self.standing.contains_key(&claw) || !anchored(claw) {
                 self.settling.remove(&claw);
                 continue;
             }
-            let Some(spec) = self.robot.claw(claw) else { continue };
+            let Some(spec) = self.robot.claw(claw) else {
+                continue;
+            };
             let Some((_, corners)) = markers.iter().find(|(id, _)| *id == spec.marker_id) else {
                 self.settling.remove(&claw);
                 continue;
@@ -789,7 +937,14 @@ impl ExtrinsicsCore {
             }
             self.settling.remove(&claw);
             if let Some(e) = self.estimate_claw(claw, corners) {
-                self.standing.insert(claw, StandingClaw { claw, reference_corners_px: *corners, position_mm: e.position_mm });
+                self.standing.insert(
+                    claw,
+                    StandingClaw {
+                        claw,
+                        reference_corners_px: *corners,
+                        position_mm: e.position_mm,
+                    },
+                );
             }
         }
     }
@@ -828,10 +983,17 @@ impl ExtrinsicsCore {
         if completed.is_some() {
             events |= EVENT_CYCLE_COMPLETE;
         }
-        let anchored = |claw: u32| input.anchored_mask.is_none_or(|m| claw >= 1 && m & (1 << (claw - 1)) != 0);
+        let anchored = |claw: u32| {
+            input
+                .anchored_mask
+                .is_none_or(|m| claw >= 1 && m & (1 << (claw - 1)) != 0)
+        };
         // The operator counted the tubes where the robot stood: once it moves, the entry is void.
         let moved = input.gait.iter().any(|e| {
-            matches!(GaitEventKind::from_u32(e.kind), Some(GaitEventKind::CycleStarted | GaitEventKind::LegReleased))
+            matches!(
+                GaitEventKind::from_u32(e.kind),
+                Some(GaitEventKind::CycleStarted | GaitEventKind::LegReleased)
+            )
         });
         if moved && self.install.is_some() {
             self.install = None;
@@ -850,15 +1012,24 @@ impl ExtrinsicsCore {
         // begins a new one when it is next anchored; the sheet's placement of it stands within one.
         for spec in &self.robot.claws {
             if anchored(spec.claw) {
-                self.anchored_since.entry(spec.claw).or_insert(input.sequence);
+                self.anchored_since
+                    .entry(spec.claw)
+                    .or_insert(input.sequence);
             } else {
                 self.anchored_since.remove(&spec.claw);
             }
         }
         let anchored_since = &self.anchored_since;
-        self.sheet_claws.retain(|claw, w| anchored_since.get(claw) == Some(&w.anchored_since));
-        let anchorings: Vec<(u32, u64)> = self.anchored_since.iter().map(|(c, s)| (*c, *s)).collect();
-        if let Some(fix) = self.absolute_fixes.iter().find(|f| f.sequence == input.sequence).copied() {
+        self.sheet_claws
+            .retain(|claw, w| anchored_since.get(claw) == Some(&w.anchored_since));
+        let anchorings: Vec<(u32, u64)> =
+            self.anchored_since.iter().map(|(c, s)| (*c, *s)).collect();
+        if let Some(fix) = self
+            .absolute_fixes
+            .iter()
+            .find(|f| f.sequence == input.sequence)
+            .copied()
+        {
             self.place_claws_by_sheet(&fix, &input.markers, &anchorings);
         }
 
@@ -879,7 +1050,13 @@ impl ExtrinsicsCore {
             .claws
             .iter()
             .filter(|c| anchored(c.claw))
-            .filter_map(|c| input.markers.iter().find(|(id, _)| *id == c.marker_id).map(|(_, corners)| (c.claw, *corners)))
+            .filter_map(|c| {
+                input
+                    .markers
+                    .iter()
+                    .find(|(id, _)| *id == c.marker_id)
+                    .map(|(_, corners)| (c.claw, *corners))
+            })
             .collect();
 
         let mut estimates = ClawEstimates {
@@ -897,13 +1074,18 @@ impl ExtrinsicsCore {
         let still_sheet_pose = self.sheet_pose_while_still(input);
         let still_sheet_pose = still_sheet_pose.as_ref();
         for (slot, spec) in self.robot.claws.iter().take(MAX_CLAWS).enumerate() {
-            let mut obs = ClawObservation { claw: spec.claw, marker_id: spec.marker_id, ..Default::default() };
+            let mut obs = ClawObservation {
+                claw: spec.claw,
+                marker_id: spec.marker_id,
+                ..Default::default()
+            };
             if anchored(spec.claw) && input.anchored_mask.is_some() {
                 obs.claw_flags |= CLAW_ANCHORED;
             }
-            if let (Some(_), Some((_, corners))) =
-                (&self.current, input.markers.iter().find(|(id, _)| *id == spec.marker_id))
-            {
+            if let (Some(_), Some((_, corners))) = (
+                &self.current,
+                input.markers.iter().find(|(id, _)| *id == spec.marker_id),
+            ) {
                 let started = std::time::Instant::now();
                 let estimate = self.estimate_claw(spec.claw, corners);
                 claw_estimate_ns.push(started.elapsed().as_nanos() as u64);
@@ -925,11 +1107,24 @@ impl ExtrinsicsCore {
                     // The second witness: the sheet's placement of the claw in this anchoring, from
                     // a frame the sheet registered; else this marker through the sheet's view of an
                     // earlier frame, when the frames since show the camera still.
-                    let witness = self.sheet_claws.get(&spec.claw).map(|w| w.position_mm).or_else(|| {
-                        let pose = still_sheet_pose?;
-                        let spec = self.robot.claw(spec.claw)?;
-                        claw_from_marker_plane(&self.camera, pose, spec, self.robot.marker_size_mm, corners, self.settings.corner_sigma_px).ok().map(|w| w.position_mm)
-                    });
+                    let witness = self
+                        .sheet_claws
+                        .get(&spec.claw)
+                        .map(|w| w.position_mm)
+                        .or_else(|| {
+                            let pose = still_sheet_pose?;
+                            let spec = self.robot.claw(spec.claw)?;
+                            claw_from_marker_plane(
+                                &self.camera,
+                                pose,
+                                spec,
+                                self.robot.marker_size_mm,
+                                corners,
+                                self.settings.corner_sigma_px,
+                            )
+                            .ok()
+                            .map(|w| w.position_mm)
+                        });
                     if let Some(w) = witness {
                         obs.claw_flags |= CLAW_SHEET_PLACED;
                         obs.sheet_position_mm = [w.x, w.y];
@@ -957,7 +1152,16 @@ impl ExtrinsicsCore {
                 self.checks.pop_front();
             }
         }
-        FrameOutput { estimates, changes, claws, shift_px, claw_estimate_ns, unchecked_cycles, install_check, reviews }
+        FrameOutput {
+            estimates,
+            changes,
+            claws,
+            shift_px,
+            claw_estimate_ns,
+            unchecked_cycles,
+            install_check,
+            reviews,
+        }
     }
 
     /// The pending install on this frame: checked against the sheet, solved, and refused when
@@ -985,8 +1189,15 @@ impl ExtrinsicsCore {
             PendingInstall::Entry(claws) => claws.clone(),
             PendingInstall::FromSheet { dry_run } => {
                 let seen = check.sheet_tubes();
-                let listed: Vec<String> = seen.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
-                let missing: Vec<u32> = self.robot.claws.iter().map(|c| c.claw).filter(|c| !seen.iter().any(|(s, _)| s == c)).collect();
+                let listed: Vec<String> =
+                    seen.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+                let missing: Vec<u32> = self
+                    .robot
+                    .claws
+                    .iter()
+                    .map(|c| c.claw)
+                    .filter(|c| !seen.iter().any(|(s, _)| s == c))
+                    .collect();
                 if state != SheetState::Absolute {
                     // The sheet cannot say: a dry run is answered; an install waits for it
                     // (the robot may uncover the outline), said once.
@@ -1000,7 +1211,13 @@ impl ExtrinsicsCore {
                             state.name()
                         );
                         changes.push(self.waiting(input, missing, message));
-                        return Some(install::message(&check, InstallVerdict::SheetCannotSay, 0.0, sequence, time));
+                        return Some(install::message(
+                            &check,
+                            InstallVerdict::SheetCannotSay,
+                            0.0,
+                            sequence,
+                            time,
+                        ));
                     }
                     return None;
                 }
@@ -1015,8 +1232,21 @@ impl ExtrinsicsCore {
                 if *dry_run {
                     self.install = None;
                     self.last_missing = None;
-                    changes.push(self.waiting(input, missing, format!("the sheet sees {} (nothing installed: confirm to install)", listed.join(", "))));
-                    return Some(install::message(&check, InstallVerdict::Proposed, 0.0, sequence, time));
+                    changes.push(self.waiting(
+                        input,
+                        missing,
+                        format!(
+                            "the sheet sees {} (nothing installed: confirm to install)",
+                            listed.join(", ")
+                        ),
+                    ));
+                    return Some(install::message(
+                        &check,
+                        InstallVerdict::Proposed,
+                        0.0,
+                        sequence,
+                        time,
+                    ));
                 }
                 seen
             }
@@ -1025,8 +1255,17 @@ impl ExtrinsicsCore {
         if !disagreeing.is_empty() {
             self.install = None;
             self.last_missing = None;
-            changes.push(Change { refused: true, ..self.waiting(input, disagreeing, install::refusal(&check, &self.names)) });
-            return Some(install::message(&check, InstallVerdict::RefusedBySheet, 0.0, sequence, time));
+            changes.push(Change {
+                refused: true,
+                ..self.waiting(input, disagreeing, install::refusal(&check, &self.names))
+            });
+            return Some(install::message(
+                &check,
+                InstallVerdict::RefusedBySheet,
+                0.0,
+                sequence,
+                time,
+            ));
         }
         let (found, missing) = self.anchored_markers(&tubes, &input.markers);
         if found.len() < 3 {
@@ -1042,7 +1281,11 @@ impl ExtrinsicsCore {
         let s = match self.solve(&found) {
             Ok(s) => s,
             Err(e) => {
-                changes.push(self.waiting(input, missing, format!("install: the solve failed: {e}")));
+                changes.push(self.waiting(
+                    input,
+                    missing,
+                    format!("install: the solve failed: {e}"),
+                ));
                 return None;
             }
         };
@@ -1060,7 +1303,12 @@ impl ExtrinsicsCore {
                 .then(|| {
                     (0..found.len())
                         .filter_map(|k| {
-                            let others: Vec<AnchoredMarker> = found.iter().enumerate().filter(|(i, _)| *i != k).map(|(_, m)| m.clone()).collect();
+                            let others: Vec<AnchoredMarker> = found
+                                .iter()
+                                .enumerate()
+                                .filter(|(i, _)| *i != k)
+                                .map(|(_, m)| m.clone())
+                                .collect();
                             self.solve(&others).ok().map(|o| (k, o.rms_px))
                         })
                         .min_by(|a, b| a.1.total_cmp(&b.1))
@@ -1068,16 +1316,30 @@ impl ExtrinsicsCore {
                 })
                 .flatten();
             let (worst, how) = match left_out {
-                Some((k, rms)) => (found[k].claw.claw, format!("the other claws fit to {rms:.2} px without it")),
+                Some((k, rms)) => (
+                    found[k].claw.claw,
+                    format!("the other claws fit to {rms:.2} px without it"),
+                ),
                 None => {
-                    let (m, r) = found.iter().zip(&s.marker_rms_px).max_by(|a, b| a.1.total_cmp(b.1)).expect("three markers");
-                    (m.claw.claw, format!("its marker fits worst ({r:.2} px); more than one claw may be off"))
+                    let (m, r) = found
+                        .iter()
+                        .zip(&s.marker_rms_px)
+                        .max_by(|a, b| a.1.total_cmp(b.1))
+                        .expect("three markers");
+                    (
+                        m.claw.claw,
+                        format!("its marker fits worst ({r:.2} px); more than one claw may be off"),
+                    )
                 }
             };
             if let Some(c) = check.claws.iter_mut().find(|c| c.claw == worst) {
                 c.worst_fit = true;
             }
-            let tube = tubes.iter().find(|(c, _)| *c == worst).map(|(_, t)| *t).expect("an entered claw");
+            let tube = tubes
+                .iter()
+                .find(|(c, _)| *c == worst)
+                .map(|(_, t)| *t)
+                .expect("an entered claw");
             self.install = None;
             self.last_missing = None;
             let message = format!(
@@ -1085,14 +1347,48 @@ impl ExtrinsicsCore {
                 s.rms_px,
                 self.names.label(tube)
             );
-            changes.push(Change { refused: true, ..self.waiting(input, vec![worst], message) });
-            return Some(install::message(&check, InstallVerdict::RefusedResidual, s.rms_px, sequence, time));
+            changes.push(Change {
+                refused: true,
+                ..self.waiting(input, vec![worst], message)
+            });
+            return Some(install::message(
+                &check,
+                InstallVerdict::RefusedResidual,
+                s.rms_px,
+                sequence,
+                time,
+            ));
         }
-        let verified = state == SheetState::Absolute && found.iter().all(|m| check.claws.iter().any(|c| c.claw == m.claw.claw && c.sheet.is_some()));
-        let verdict = if verified { InstallVerdict::Verified } else { InstallVerdict::Unverified };
+        let verified = state == SheetState::Absolute
+            && found.iter().all(|m| {
+                check
+                    .claws
+                    .iter()
+                    .any(|c| c.claw == m.claw.claw && c.sheet.is_some())
+            });
+        let verdict = if verified {
+            InstallVerdict::Verified
+        } else {
+            InstallVerdict::Unverified
+        };
         let current = self.adopt(&s, ExtrinsicsReason::Install, found.len(), sequence, time);
-        self.window = VecDeque::from([CycleSighting { markers: found.clone(), start_rotation: s.camera_from_world.rotation }]);
-        self.known = tubes.iter().map(|(claw, t)| (*claw, KnownTube { claw: *claw, row: t.row, col: t.col })).collect();
+        self.window = VecDeque::from([CycleSighting {
+            markers: found.clone(),
+            start_rotation: s.camera_from_world.rotation,
+        }]);
+        self.known = tubes
+            .iter()
+            .map(|(claw, t)| {
+                (
+                    *claw,
+                    KnownTube {
+                        claw: *claw,
+                        row: t.row,
+                        col: t.col,
+                    },
+                )
+            })
+            .collect();
         self.rereference();
         self.standing.clear();
         self.reference_new(&input.markers, anchored, true);
@@ -1104,14 +1400,21 @@ impl ExtrinsicsCore {
         let witness = if verified {
             "every claw's tube confirmed by the sheet".to_owned()
         } else {
-            format!("UNVERIFIED: the sheet's registration is {}, so the tubes rest on the entry alone", state.name())
+            format!(
+                "UNVERIFIED: the sheet's registration is {}, so the tubes rest on the entry alone",
+                state.name()
+            )
         };
         changes.push(Change {
             message: format!(
                 "install from {source}: extrinsics from {} markers, RMS {:.3} px{}; {witness}",
                 found.len(),
                 s.rms_px,
-                if missing.is_empty() { String::new() } else { format!(" (claws {missing:?} not seen)") }
+                if missing.is_empty() {
+                    String::new()
+                } else {
+                    format!(" (claws {missing:?} not seen)")
+                }
             ),
             current: Some(current),
             missing_claws: missing,
@@ -1138,17 +1441,26 @@ impl ExtrinsicsCore {
     /// The camera moved if the standing claws' marker centres all shifted in the image (their
     /// tubes did not move). Then re-solve from where the old extrinsics put those claws.
     fn watch_camera(&mut self, input: &FrameInput, changes: &mut Vec<Change>) -> Option<f64> {
-        if self.settings.camera_move_threshold_px <= 0.0 || self.current.is_none() || self.install.is_some() {
+        if self.settings.camera_move_threshold_px <= 0.0
+            || self.current.is_none()
+            || self.install.is_some()
+        {
             return None;
         }
         // (standing claw, its marker's corners now, its shift px)
         let mut seen: Vec<(StandingClaw, [Point2<f64>; 4], f64)> = Vec::new();
         for k in self.standing.values() {
-            let Some(spec) = self.robot.claw(k.claw) else { continue };
+            let Some(spec) = self.robot.claw(k.claw) else {
+                continue;
+            };
             if let Some((_, corners)) = input.markers.iter().find(|(id, _)| *id == spec.marker_id) {
                 let now = marker_centre_px(corners);
                 let reference = k.reference_px();
-                seen.push((*k, *corners, (now.x - reference.x).hypot(now.y - reference.y)));
+                seen.push((
+                    *k,
+                    *corners,
+                    (now.x - reference.x).hypot(now.y - reference.y),
+                ));
             }
         }
         // Three or more claws anchored through the last two frames whose markers jumped as one
@@ -1159,18 +1471,31 @@ impl ExtrinsicsCore {
         let mut jumps: Vec<(StandingClaw, [Point2<f64>; 4], f64)> = Vec::new();
         if !self.camera_moved {
             for (claw, before) in &self.last_frame {
-                let Some(spec) = self.robot.claw(*claw) else { continue };
-                let Some((_, corners)) = input.markers.iter().find(|(id, _)| *id == spec.marker_id) else { continue };
+                let Some(spec) = self.robot.claw(*claw) else {
+                    continue;
+                };
+                let Some((_, corners)) = input.markers.iter().find(|(id, _)| *id == spec.marker_id)
+                else {
+                    continue;
+                };
                 let (b, a) = (marker_centre_px(before), marker_centre_px(corners));
-                let Some(e) = self.estimate_claw(*claw, before) else { continue };
-                let reference = StandingClaw { claw: *claw, reference_corners_px: *before, position_mm: e.position_mm };
+                let Some(e) = self.estimate_claw(*claw, before) else {
+                    continue;
+                };
+                let reference = StandingClaw {
+                    claw: *claw,
+                    reference_corners_px: *before,
+                    position_mm: e.position_mm,
+                };
                 jumps.push((reference, *corners, (a - b).norm()));
             }
         }
         let jumped = jumps.len() >= 3 && median_shift(&jumps).is_some_and(|m| m > threshold) && {
             let before: Vec<Point2<f64>> = jumps.iter().map(|(k, _, _)| k.reference_px()).collect();
-            let after: Vec<Point2<f64>> = jumps.iter().map(|(_, c, _)| marker_centre_px(c)).collect();
-            camera_turn(&self.camera, &before, &after).is_ok_and(|(_, rms_px)| rms_px <= MAX_TURN_RMS_PX)
+            let after: Vec<Point2<f64>> =
+                jumps.iter().map(|(_, c, _)| marker_centre_px(c)).collect();
+            camera_turn(&self.camera, &before, &after)
+                .is_ok_and(|(_, rms_px)| rms_px <= MAX_TURN_RMS_PX)
         };
         let mut from_jumps = false;
         let median = median_shift(&seen);
@@ -1183,11 +1508,15 @@ impl ExtrinsicsCore {
             // Three or more standing claws all shifted is a move on the frame itself: no one
             // bad corner does that, and the next frames may show a leg or two stepping (the
             // claws that stood through the move are those that tell it).
-            let all_shifted = seen.len() >= 3 && seen.iter().all(|(_, _, shift)| *shift > threshold);
-            let by_standing = self.move_frames >= self.settings.camera_move_frames.max(1) || all_shifted;
+            let all_shifted =
+                seen.len() >= 3 && seen.iter().all(|(_, _, shift)| *shift > threshold);
+            let by_standing =
+                self.move_frames >= self.settings.camera_move_frames.max(1) || all_shifted;
             if by_standing || jumped {
                 self.camera_moved = true;
-                self.move_frames = self.move_frames.max(self.settings.camera_move_frames.max(1));
+                self.move_frames = self
+                    .move_frames
+                    .max(self.settings.camera_move_frames.max(1));
             }
             if !by_standing && jumped {
                 seen = jumps;
@@ -1198,8 +1527,10 @@ impl ExtrinsicsCore {
             // A claw referenced after the move (it landed meanwhile) did not shift, and the old
             // extrinsics put it in the wrong place: only the claws that shifted say where they
             // are. (The jumps' references are all from the frame before the move.)
-            let stood: Vec<&(StandingClaw, [Point2<f64>; 4], f64)> =
-                seen.iter().filter(|(_, _, shift)| from_jumps || *shift > threshold).collect();
+            let stood: Vec<&(StandingClaw, [Point2<f64>; 4], f64)> = seen
+                .iter()
+                .filter(|(_, _, shift)| from_jumps || *shift > threshold)
+                .collect();
             let claws: Vec<u32> = stood.iter().map(|(k, _, _)| k.claw).collect();
             // A pan-tilt head turns the camera about its centre: the turn follows from the
             // markers' centres before and after, from two claws on (not their corners: a
@@ -1208,13 +1539,26 @@ impl ExtrinsicsCore {
             // more claws.
             let mut solved = None;
             if stood.len() >= 2 {
-                let before: Vec<Point2<f64>> = stood.iter().map(|(k, _, _)| k.reference_px()).collect();
-                let after: Vec<Point2<f64>> = stood.iter().map(|(_, c, _)| marker_centre_px(c)).collect();
+                let before: Vec<Point2<f64>> =
+                    stood.iter().map(|(k, _, _)| k.reference_px()).collect();
+                let after: Vec<Point2<f64>> =
+                    stood.iter().map(|(_, c, _)| marker_centre_px(c)).collect();
                 if let Ok((turn, rms_px)) = camera_turn(&self.camera, &before, &after) {
                     if rms_px <= MAX_TURN_RMS_PX {
-                        let old = self.current.as_ref().expect("watched with extrinsics").camera_from_world;
-                        let turned = Pose { rotation: turn * old.rotation, translation: turn * old.translation };
-                        solved = Some((turned, rms_px, format!("turned about its centre, from claws {claws:?}")));
+                        let old = self
+                            .current
+                            .as_ref()
+                            .expect("watched with extrinsics")
+                            .camera_from_world;
+                        let turned = Pose {
+                            rotation: turn * old.rotation,
+                            translation: turn * old.translation,
+                        };
+                        solved = Some((
+                            turned,
+                            rms_px,
+                            format!("turned about its centre, from claws {claws:?}"),
+                        ));
                     }
                 }
             }
@@ -1223,11 +1567,19 @@ impl ExtrinsicsCore {
                     .iter()
                     .filter_map(|(k, corners, _)| {
                         let spec = self.robot.claw(k.claw)?.clone();
-                        Some(AnchoredMarker { claw: spec, claw_mm: k.position_mm, corners_px: *corners })
+                        Some(AnchoredMarker {
+                            claw: spec,
+                            claw_mm: k.position_mm,
+                            corners_px: *corners,
+                        })
                     })
                     .collect();
                 if let Ok(s) = self.solve(&found) {
-                    solved = Some((s.camera_from_world, s.rms_px, format!("re-solved from claws {claws:?} where the old extrinsics saw them")));
+                    solved = Some((
+                        s.camera_from_world,
+                        s.rms_px,
+                        format!("re-solved from claws {claws:?} where the old extrinsics saw them"),
+                    ));
                 }
             }
             if let Some((camera_from_world, rms_px, how)) = solved {
@@ -1241,7 +1593,8 @@ impl ExtrinsicsCore {
                     input.capture_time_ns,
                 );
                 // Every standing claw is referenced in this frame, under the new extrinsics.
-                let now: BTreeMap<u32, [Point2<f64>; 4]> = seen.iter().map(|(k, c, _)| (k.claw, *c)).collect();
+                let now: BTreeMap<u32, [Point2<f64>; 4]> =
+                    seen.iter().map(|(k, c, _)| (k.claw, *c)).collect();
                 self.reference_standing_at(&now);
                 changes.push(Change {
                     message: format!(
@@ -1257,7 +1610,13 @@ impl ExtrinsicsCore {
                 });
             } else if self.move_frames == self.settings.camera_move_frames.max(1) {
                 self.move_frames += 1; // say it once
-                let missing: Vec<u32> = self.robot.claws.iter().map(|c| c.claw).filter(|c| !claws.contains(c)).collect();
+                let missing: Vec<u32> = self
+                    .robot
+                    .claws
+                    .iter()
+                    .map(|c| c.claw)
+                    .filter(|c| !claws.contains(c))
+                    .collect();
                 changes.push(self.waiting(
                     input,
                     missing,
@@ -1283,21 +1642,44 @@ impl ExtrinsicsCore {
             .iter()
             .filter(|c| c.claw_flags & CLAW_SNAPPED != 0 && c.claw_flags & CLAW_AMBIGUOUS == 0)
             .filter(|c| c.claw_flags & CLAW_ANCHORED != 0)
-            .map(|c| (c.claw, TubeId { row: c.tube_row, col: c.tube_col }))
+            .map(|c| {
+                (
+                    c.claw,
+                    TubeId {
+                        row: c.tube_row,
+                        col: c.tube_col,
+                    },
+                )
+            })
             .filter(|(claw, _)| self.robot.claw(*claw).is_some())
             .collect();
-        let frame = self.recent.iter().find(|f| f.sequence == snapped.sequence).cloned();
+        let frame = self
+            .recent
+            .iter()
+            .find(|f| f.sequence == snapped.sequence)
+            .cloned();
         // A move seen late (the sheet answers frames late) on this frame or before it, taken up
         // after the frame's claws were estimated: they were placed under the extrinsics from
         // before the move, and their tubes may be off by the move. They are not taken (an
         // update from them would undo the move).
-        if let Some(m) = frame.as_ref().and_then(|f| self.adopted.iter().find(|a| a.moved && a.version > f.extrinsics_version && a.sequence <= snapped.sequence)) {
+        if let Some(m) = frame.as_ref().and_then(|f| {
+            self.adopted.iter().find(|a| {
+                a.moved && a.version > f.extrinsics_version && a.sequence <= snapped.sequence
+            })
+        }) {
             let why = format!("its claws were placed under the extrinsics from before the camera move seen on frame {}: their tubes are not taken", m.sequence);
             return Some(self.kept(snapped, why));
         }
         let frame = frame.map(|f| (f.sequence, f.capture_time_ns, f.markers));
         for (claw, tube) in &usable {
-            self.known.insert(*claw, KnownTube { claw: *claw, row: tube.row, col: tube.col });
+            self.known.insert(
+                *claw,
+                KnownTube {
+                    claw: *claw,
+                    row: tube.row,
+                    col: tube.col,
+                },
+            );
         }
         if !self.settings.dynamic_update {
             return None;
@@ -1311,20 +1693,32 @@ impl ExtrinsicsCore {
             .iter()
             .copied()
             .filter(|(claw, _)| {
-                snapped.claws().iter().any(|c| c.claw == *claw && c.claw_flags & (CLAW_CORRECTED | CLAW_NEEDS_REVIEW) == 0)
+                snapped.claws().iter().any(|c| {
+                    c.claw == *claw && c.claw_flags & (CLAW_CORRECTED | CLAW_NEEDS_REVIEW) == 0
+                })
             })
             .collect();
         let (found, _) = self.anchored_markers(&trusted, &markers);
         if found.len() < 3 {
-            return Some(self.kept(snapped, format!("{} snapped claws seen, the update needs 3", found.len())));
+            return Some(self.kept(
+                snapped,
+                format!("{} snapped claws seen, the update needs 3", found.len()),
+            ));
         }
         // With a claw unseen, a full pose from three claws has no equation to spare, and their
         // as-built markers go straight into it (at 1080p, 31-39 px markers, the fourth claw
         // came back 1-2 mm off). The camera's head creeps as the robot steps: it turns, and
         // stays where it is mounted. So the update solves one centre over the cycles since the
         // camera last moved, and this cycle's turn about it.
-        let about = self.current.as_ref().expect("checked above").camera_from_world;
-        self.window.push_back(CycleSighting { markers: found.clone(), start_rotation: about.rotation });
+        let about = self
+            .current
+            .as_ref()
+            .expect("checked above")
+            .camera_from_world;
+        self.window.push_back(CycleSighting {
+            markers: found.clone(),
+            start_rotation: about.rotation,
+        });
         if self.window.len() > WINDOW_CYCLES {
             self.window.pop_front();
         }
@@ -1333,9 +1727,20 @@ impl ExtrinsicsCore {
             let started = std::time::Instant::now();
             let cycles: Vec<CycleSighting> = self.window.iter().cloned().collect();
             let centre = Point3::from(about.inverse().translation);
-            let s = solve_about_centre(&self.camera, self.robot.marker_size_mm, &cycles, &centre, cycles.len() > 1)
-                .map(|s| (*s.camera_from_world.last().expect("one pose a cycle"), s.rms_px))
-                .map_err(|e| e.to_string());
+            let s = solve_about_centre(
+                &self.camera,
+                self.robot.marker_size_mm,
+                &cycles,
+                &centre,
+                cycles.len() > 1,
+            )
+            .map(|s| {
+                (
+                    *s.camera_from_world.last().expect("one pose a cycle"),
+                    s.rms_px,
+                )
+            })
+            .map_err(|e| e.to_string());
             self.solve_ns.push(started.elapsed().as_nanos() as u64);
             s
         } else {
@@ -1343,10 +1748,21 @@ impl ExtrinsicsCore {
         };
         match solved {
             Ok((camera_from_world, rms_px)) => {
-                let current = self.adopt_pose(camera_from_world, rms_px, ExtrinsicsReason::DynamicUpdate, found.len(), sequence, time);
+                let current = self.adopt_pose(
+                    camera_from_world,
+                    rms_px,
+                    ExtrinsicsReason::DynamicUpdate,
+                    found.len(),
+                    sequence,
+                    time,
+                );
                 self.rereference();
                 let how = if partial {
-                    format!(" of {}: the camera's turn, about its centre from {} cycles", self.robot.claws.len(), self.window.len())
+                    format!(
+                        " of {}: the camera's turn, about its centre from {} cycles",
+                        self.robot.claws.len(),
+                        self.window.len()
+                    )
                 } else {
                     String::new()
                 };
@@ -1397,7 +1813,9 @@ impl ExtrinsicsCore {
             cycle: self.cycle,
             known: self.known.values().copied().collect(),
             install: match &self.install {
-                Some(PendingInstall::Entry(v)) => Some(v.iter().map(|(c, t)| (*c, t.row, t.col)).collect()),
+                Some(PendingInstall::Entry(v)) => {
+                    Some(v.iter().map(|(c, t)| (*c, t.row, t.col)).collect())
+                }
                 Some(PendingInstall::FromSheet { .. }) | None => None,
             },
         })
@@ -1415,7 +1833,12 @@ impl ExtrinsicsCore {
             sequence: s.sequence,
             capture_time_ns: s.capture_time_ns,
         });
-        self.adopted = VecDeque::from([Adopted { sequence: s.sequence, camera_from_world: pose, version: s.version, moved: false }]);
+        self.adopted = VecDeque::from([Adopted {
+            sequence: s.sequence,
+            camera_from_world: pose,
+            version: s.version,
+            moved: false,
+        }]);
         self.cycle = s.cycle;
         // The claws' tubes are not taken up: the robot may have stepped while the stage was
         // down (the state is saved at extrinsics changes, not at every step), and a claw held
@@ -1424,7 +1847,13 @@ impl ExtrinsicsCore {
         // watch has nothing to compare).
         self.known.clear();
         self.standing.clear();
-        self.install = s.install.as_ref().map(|v| PendingInstall::Entry(v.iter().map(|(c, r, k)| (*c, TubeId { row: *r, col: *k })).collect()));
+        self.install = s.install.as_ref().map(|v| {
+            PendingInstall::Entry(
+                v.iter()
+                    .map(|(c, r, k)| (*c, TubeId { row: *r, col: *k }))
+                    .collect(),
+            )
+        });
     }
 }
 
@@ -1451,12 +1880,23 @@ mod tests {
     use sgloc_msgs::{SnappedClaw, INSTALL_CLAW_WORST_FIT};
 
     fn camera() -> CameraModel {
-        CameraModel::new(1300.0, 1300.0, 1280.0, 720.0, Default::default(), 2560, 1440)
+        CameraModel::new(
+            1300.0,
+            1300.0,
+            1280.0,
+            720.0,
+            Default::default(),
+            2560,
+            1440,
+        )
     }
 
     fn truth_pose(pan: f64) -> Pose {
         let r = Rotation3::from_euler_angles(0.01, pan, 0.02);
-        Pose { rotation: r, translation: -(r * Vector3::new(1400.0, 800.0, -1450.0)) }
+        Pose {
+            rotation: r,
+            translation: -(r * Vector3::new(1400.0, 800.0, -1450.0)),
+        }
     }
 
     fn sheet() -> TubeSheet {
@@ -1476,7 +1916,11 @@ mod tests {
     }
 
     /// `markers`, each turned `turn` rad more about its claw (its leg turned as the body moved).
-    fn markers_turned(pose: &Pose, tubes: &[(u32, TubeId)], turn: f64) -> Vec<(u32, [Point2<f64>; 4])> {
+    fn markers_turned(
+        pose: &Pose,
+        tubes: &[(u32, TubeId)],
+        turn: f64,
+    ) -> Vec<(u32, [Point2<f64>; 4])> {
         let robot = RobotModel::paper_default();
         tubes
             .iter()
@@ -1488,7 +1932,11 @@ mod tests {
                 for (o, m) in px.iter_mut().zip(marker_corners(45.0).iter()) {
                     let local = Vector2::new(m.x, -m.y);
                     let turned = nalgebra::Rotation2::new(yaw) * local;
-                    let w = nalgebra::Point3::new(c.x + turned.x, c.y + turned.y, -spec.marker_depth_mm);
+                    let w = nalgebra::Point3::new(
+                        c.x + turned.x,
+                        c.y + turned.y,
+                        -spec.marker_depth_mm,
+                    );
                     *o = camera().project(&pose.transform(&w)).unwrap();
                 }
                 (spec.marker_id, px)
@@ -1514,8 +1962,18 @@ mod tests {
         )
     }
 
-    fn input(sequence: u64, markers: Vec<(u32, [Point2<f64>; 4])>, gait: Vec<GaitEvent>) -> FrameInput {
-        FrameInput { sequence, capture_time_ns: sequence * 10, markers, anchored_mask: Some(0b1111), gait }
+    fn input(
+        sequence: u64,
+        markers: Vec<(u32, [Point2<f64>; 4])>,
+        gait: Vec<GaitEvent>,
+    ) -> FrameInput {
+        FrameInput {
+            sequence,
+            capture_time_ns: sequence * 10,
+            markers,
+            anchored_mask: Some(0b1111),
+            gait,
+        }
     }
 
     #[test]
@@ -1529,7 +1987,10 @@ mod tests {
         assert!(out.changes[0].message.contains("[3, 4]"));
         assert_eq!(out.estimates.extrinsics_version, 0);
         // The same frame again says nothing new.
-        assert!(core.frame(&input(1, markers(&truth_pose(0.0), &INSTALL[..2]), vec![])).changes.is_empty());
+        assert!(core
+            .frame(&input(1, markers(&truth_pose(0.0), &INSTALL[..2]), vec![]))
+            .changes
+            .is_empty());
         let out = core.frame(&input(2, markers(&truth_pose(0.0), &INSTALL[..3]), vec![]));
         assert_eq!(out.changes[0].reason, ExtrinsicsReason::Install);
         let got = out.changes[0].current.as_ref().unwrap().camera_from_world;
@@ -1539,7 +2000,9 @@ mod tests {
             let tube = INSTALL.iter().find(|(c, _)| c == claw).unwrap().1;
             assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-4);
         }
-        assert!(core.set_install(vec![(9, TubeId { row: 1, col: 1 })]).is_err());
+        assert!(core
+            .set_install(vec![(9, TubeId { row: 1, col: 1 })])
+            .is_err());
     }
 
     /// An entry naming a cell no claw anchors in is refused saying what the cell is, in the
@@ -1551,23 +2014,58 @@ mod tests {
         let (sleeved, rod) = (INSTALL[0].1, INSTALL[1].1);
         let mut csv = String::from("row,col,x_mm,y_mm,status\n");
         for t in hualong_one().tubes() {
-            let status = if t.id == sleeved { "sleeved" } else if t.id == rod { "tie_rod" } else { "ok" };
-            csv += &format!("{},{},{:.4},{:.4},{status}\n", t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y);
+            let status = if t.id == sleeved {
+                "sleeved"
+            } else if t.id == rod {
+                "tie_rod"
+            } else {
+                "ok"
+            };
+            csv += &format!(
+                "{},{},{:.4},{:.4},{status}\n",
+                t.id.row, t.id.col, t.centre_mm.x, t.centre_mm.y
+            );
         }
-        let sheet = TubeSheet::Map(TubeMap::from_csv(&csv, 25.0).unwrap().with_lattice(&hualong_one()).unwrap());
-        let numbering = Numbering { format: "T{row}/{col}".into(), ..Numbering::default() };
+        let sheet = TubeSheet::Map(
+            TubeMap::from_csv(&csv, 25.0)
+                .unwrap()
+                .with_lattice(&hualong_one())
+                .unwrap(),
+        );
+        let numbering = Numbering {
+            format: "T{row}/{col}".into(),
+            ..Numbering::default()
+        };
         let names = TubeNames::new(&sheet, &numbering).unwrap();
-        let mut core = ExtrinsicsCore { sheet, ..core(true) }.with_names(names);
+        let mut core = ExtrinsicsCore {
+            sheet,
+            ..core(true)
+        }
+        .with_names(names);
         let e = core.set_install(INSTALL.to_vec()).unwrap_err();
-        assert!(e.contains("claw 1: tube T41/43 is sleeved (no claw anchors there)"), "{e}");
+        assert!(
+            e.contains("claw 1: tube T41/43 is sleeved (no claw anchors there)"),
+            "{e}"
+        );
         let e = core.set_install(INSTALL[1..].to_vec()).unwrap_err();
         assert!(e.contains("claw 2: tube T41/25 is tie rod"), "{e}");
-        let e = core.set_install(vec![(1, TubeId { row: 900, col: 1 }), INSTALL[2], INSTALL[3]]).unwrap_err();
+        let e = core
+            .set_install(vec![
+                (1, TubeId { row: 900, col: 1 }),
+                INSTALL[2],
+                INSTALL[3],
+            ])
+            .unwrap_err();
         assert!(e.contains("is not a tube of the sheet"), "{e}");
     }
 
     fn snapped_at(sequence: u64, tubes: &[(u32, TubeId)]) -> SnappedClaws {
-        let mut s = SnappedClaws { sequence, events: EVENT_CYCLE_COMPLETE, cycle: 1, ..Default::default() };
+        let mut s = SnappedClaws {
+            sequence,
+            events: EVENT_CYCLE_COMPLETE,
+            cycle: 1,
+            ..Default::default()
+        };
         for (i, (claw, t)) in tubes.iter().enumerate() {
             s.claws[i] = SnappedClaw {
                 claw: *claw,
@@ -1589,21 +2087,48 @@ mod tests {
         let mut core = core(true);
         core.set_install(INSTALL.to_vec()).unwrap();
         core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
-        let event = |kind: GaitEventKind, cycle: u32| GaitEvent { kind: kind as u32, cycle, ..Default::default() };
-        let released = GaitEvent { kind: GaitEventKind::LegReleased as u32, cycle: 0, claw: 1, ..Default::default() };
+        let event = |kind: GaitEventKind, cycle: u32| GaitEvent {
+            kind: kind as u32,
+            cycle,
+            ..Default::default()
+        };
+        let released = GaitEvent {
+            kind: GaitEventKind::LegReleased as u32,
+            cycle: 0,
+            claw: 1,
+            ..Default::default()
+        };
         let mut missed = Vec::new();
         for cycle in 1..=2 {
-            missed.extend([event(GaitEventKind::CycleStarted, cycle), released, event(GaitEventKind::CycleComplete, cycle)]);
+            missed.extend([
+                event(GaitEventKind::CycleStarted, cycle),
+                released,
+                event(GaitEventKind::CycleComplete, cycle),
+            ]);
         }
         missed.extend([event(GaitEventKind::CycleStarted, 3), released]);
         let out = core.frame(&input(40, vec![], missed));
-        assert_eq!(out.estimates.events & EVENT_CYCLE_COMPLETE, 0, "mid-cycle 3, a claw in the air: no check");
+        assert_eq!(
+            out.estimates.events & EVENT_CYCLE_COMPLETE,
+            0,
+            "mid-cycle 3, a claw in the air: no check"
+        );
         assert_eq!(out.estimates.cycle, 3);
         assert_eq!(out.unchecked_cycles, vec![1, 2]);
         // Cycle 3 completes; the frame of its completion is skipped, and the next one comes
         // as the body starts cycle 4 (no claw released yet): it is cycle 3's check.
-        let out = core.frame(&input(41, vec![], vec![event(GaitEventKind::CycleComplete, 3), event(GaitEventKind::CycleStarted, 4)]));
-        assert_eq!(out.estimates.events & EVENT_CYCLE_COMPLETE, EVENT_CYCLE_COMPLETE);
+        let out = core.frame(&input(
+            41,
+            vec![],
+            vec![
+                event(GaitEventKind::CycleComplete, 3),
+                event(GaitEventKind::CycleStarted, 4),
+            ],
+        ));
+        assert_eq!(
+            out.estimates.events & EVENT_CYCLE_COMPLETE,
+            EVENT_CYCLE_COMPLETE
+        );
         assert_eq!(out.estimates.cycle, 3);
         assert!(out.unchecked_cycles.is_empty());
         let out = core.frame(&input(42, vec![], vec![]));
@@ -1611,11 +2136,28 @@ mod tests {
     }
 
     fn sheet_fix(pose: Pose, state: SheetState) -> SheetFix {
-        SheetFix { camera_from_world: pose, state, fits: true, sequence: 0, capture_time_ns: 0 }
+        SheetFix {
+            camera_from_world: pose,
+            state,
+            fits: true,
+            sequence: 0,
+            capture_time_ns: 0,
+        }
     }
 
     fn moved(tubes: &[(u32, TubeId)], rows: i32, cols: i32) -> Vec<(u32, TubeId)> {
-        tubes.iter().map(|(c, t)| (*c, TubeId { row: t.row + rows, col: t.col + cols })).collect()
+        tubes
+            .iter()
+            .map(|(c, t)| {
+                (
+                    *c,
+                    TubeId {
+                        row: t.row + rows,
+                        col: t.col + cols,
+                    },
+                )
+            })
+            .collect()
     }
 
     /// An entry the sheet contradicts is refused before anything is installed, naming each
@@ -1627,7 +2169,10 @@ mod tests {
         let fix = sheet_fix(truth_pose(0.0), SheetState::Absolute);
         // The pattern one step along the rows, the columns, the diagonal, and each claw alone.
         let mut wrong: Vec<(Vec<(u32, TubeId)>, Option<(i32, i32)>)> =
-            [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1)].iter().map(|&(r, c)| (moved(&INSTALL, r, c), Some((r, c)))).collect();
+            [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1)]
+                .iter()
+                .map(|&(r, c)| (moved(&INSTALL, r, c), Some((r, c))))
+                .collect();
         for k in 0..INSTALL.len() {
             let mut one = INSTALL.to_vec();
             one[k].1.col += 1;
@@ -1639,13 +2184,33 @@ mod tests {
             ext.set_install(entry.clone()).unwrap();
             let out = ext.frame(&input(0, seen.clone(), vec![]));
             let check = out.install_check.expect("an answer");
-            assert_eq!(InstallVerdict::from_u32(check.verdict), Some(InstallVerdict::RefusedBySheet), "{entry:?}");
-            assert!(ext.current().is_none() && !ext.install_pending(), "nothing installed from {entry:?}");
-            assert_eq!(out.estimates.claws().iter().filter(|c| c.claw_flags & CLAW_SEEN != 0).count(), 0, "no claw placed");
+            assert_eq!(
+                InstallVerdict::from_u32(check.verdict),
+                Some(InstallVerdict::RefusedBySheet),
+                "{entry:?}"
+            );
+            assert!(
+                ext.current().is_none() && !ext.install_pending(),
+                "nothing installed from {entry:?}"
+            );
+            assert_eq!(
+                out.estimates
+                    .claws()
+                    .iter()
+                    .filter(|c| c.claw_flags & CLAW_SEEN != 0)
+                    .count(),
+                0,
+                "no claw placed"
+            );
             let message = &out.changes.last().unwrap().message;
             for ((claw, entered), (_, truth)) in entry.iter().zip(INSTALL.iter()) {
                 if entered != truth {
-                    assert!(message.contains(&format!("claw {claw} entered {entered}, the sheet sees it in {truth}")), "{message}");
+                    assert!(
+                        message.contains(&format!(
+                            "claw {claw} entered {entered}, the sheet sees it in {truth}"
+                        )),
+                        "{message}"
+                    );
                 }
             }
             assert_eq!(check.pattern_shifted != 0, shift.is_some(), "{message}");
@@ -1658,7 +2223,10 @@ mod tests {
         ext.set_sheet(fix);
         ext.set_install(INSTALL.to_vec()).unwrap();
         let out = ext.frame(&input(0, seen.clone(), vec![]));
-        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Verified as u32));
+        assert_eq!(
+            out.install_check.map(|c| c.verdict),
+            Some(InstallVerdict::Verified as u32)
+        );
         assert!(ext.current().is_some());
         // A registration of a frame long before the install's is no check of it (the stage
         // waits for the sheet's view of the install's frame): the entry stands, unverified.
@@ -1666,13 +2234,19 @@ mod tests {
         ext.set_sheet(fix);
         ext.set_install(moved(&INSTALL, 1, 0)).unwrap();
         let out = ext.frame(&input(SHEET_FIX_FRAMES + 10, seen.clone(), vec![]));
-        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Unverified as u32));
+        assert_eq!(
+            out.install_check.map(|c| c.verdict),
+            Some(InstallVerdict::Unverified as u32)
+        );
         // Only relative: the entry stands, unverified.
         let mut ext = core(true);
         ext.set_sheet(sheet_fix(truth_pose(0.0), SheetState::Relative));
         ext.set_install(moved(&INSTALL, 1, 0)).unwrap();
         let out = ext.frame(&input(0, seen, vec![]));
-        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Unverified as u32));
+        assert_eq!(
+            out.install_check.map(|c| c.verdict),
+            Some(InstallVerdict::Unverified as u32)
+        );
         assert!(out.changes.last().unwrap().message.contains("UNVERIFIED"));
     }
 
@@ -1688,16 +2262,33 @@ mod tests {
             ext.set_install(entry.clone()).unwrap();
             let out = ext.frame(&input(0, seen.clone(), vec![]));
             let check = out.install_check.expect("an answer");
-            assert_eq!(InstallVerdict::from_u32(check.verdict), Some(InstallVerdict::RefusedResidual), "claw {}", entry[k].0);
+            assert_eq!(
+                InstallVerdict::from_u32(check.verdict),
+                Some(InstallVerdict::RefusedResidual),
+                "claw {}",
+                entry[k].0
+            );
             assert!(ext.current().is_none());
-            let worst = check.claws().iter().find(|c| c.flags & INSTALL_CLAW_WORST_FIT != 0).map(|c| c.claw);
+            let worst = check
+                .claws()
+                .iter()
+                .find(|c| c.flags & INSTALL_CLAW_WORST_FIT != 0)
+                .map(|c| c.claw);
             assert_eq!(worst, Some(entry[k].0), "rms {}", check.rms_px);
-            assert!(out.changes.last().unwrap().message.contains(&format!("check claw {}'s tube {}", entry[k].0, entry[k].1)));
+            assert!(out
+                .changes
+                .last()
+                .unwrap()
+                .message
+                .contains(&format!("check claw {}'s tube {}", entry[k].0, entry[k].1)));
         }
         let mut ext = core(true);
         ext.set_install(INSTALL.to_vec()).unwrap();
         let out = ext.frame(&input(0, seen, vec![]));
-        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Unverified as u32));
+        assert_eq!(
+            out.install_check.map(|c| c.verdict),
+            Some(InstallVerdict::Unverified as u32)
+        );
     }
 
     /// No count: the sheet's tubes are proposed (a dry run installs nothing), then installed.
@@ -1708,28 +2299,63 @@ mod tests {
         ext.set_sheet(sheet_fix(truth_pose(0.0), SheetState::Relative));
         ext.set_install_from_sheet(false);
         let out = ext.frame(&input(0, seen.clone(), vec![]));
-        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::SheetCannotSay as u32));
+        assert_eq!(
+            out.install_check.map(|c| c.verdict),
+            Some(InstallVerdict::SheetCannotSay as u32)
+        );
         assert!(ext.current().is_none() && ext.install_pending());
         ext.set_sheet(sheet_fix(truth_pose(0.0), SheetState::Absolute));
         ext.set_install_from_sheet(true);
         let out = ext.frame(&input(1, seen.clone(), vec![]));
         let check = out.install_check.unwrap();
         assert_eq!(check.verdict, InstallVerdict::Proposed as u32);
-        let proposed: Vec<(u32, TubeId)> = check.claws().iter().map(|c| (c.claw, TubeId { row: c.sheet_row, col: c.sheet_col })).collect();
+        let proposed: Vec<(u32, TubeId)> = check
+            .claws()
+            .iter()
+            .map(|c| {
+                (
+                    c.claw,
+                    TubeId {
+                        row: c.sheet_row,
+                        col: c.sheet_col,
+                    },
+                )
+            })
+            .collect();
         assert_eq!(proposed, INSTALL.to_vec());
         assert!(ext.current().is_none() && !ext.install_pending());
         ext.set_install_from_sheet(false);
         let out = ext.frame(&input(2, seen, vec![]));
-        assert_eq!(out.install_check.map(|c| c.verdict), Some(InstallVerdict::Verified as u32));
-        let known: Vec<(u32, TubeId)> = ext.known_tubes().map(|k| (k.claw, TubeId { row: k.row, col: k.col })).collect();
+        assert_eq!(
+            out.install_check.map(|c| c.verdict),
+            Some(InstallVerdict::Verified as u32)
+        );
+        let known: Vec<(u32, TubeId)> = ext
+            .known_tubes()
+            .map(|k| {
+                (
+                    k.claw,
+                    TubeId {
+                        row: k.row,
+                        col: k.col,
+                    },
+                )
+            })
+            .collect();
         assert_eq!(known, INSTALL.to_vec());
     }
 
     /// Corners off by a fixed pseudo-random pattern of up to `px`.
-    fn jittered(mut m: Vec<(u32, [Point2<f64>; 4])>, px: f64, seed: u64) -> Vec<(u32, [Point2<f64>; 4])> {
+    fn jittered(
+        mut m: Vec<(u32, [Point2<f64>; 4])>,
+        px: f64,
+        seed: u64,
+    ) -> Vec<(u32, [Point2<f64>; 4])> {
         let mut state = seed;
         let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((state >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 2.0 * px
         };
         for (_, corners) in &mut m {
@@ -1747,13 +2373,31 @@ mod tests {
     }
 
     /// Every claw stepped four columns on from `tubes` in `cycle`.
-    fn every_claw_stepped_on(tubes: &[(u32, TubeId)], cycle: u32) -> (Vec<(u32, TubeId)>, Vec<GaitEvent>) {
-        let moved: Vec<(u32, TubeId)> = tubes.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+    fn every_claw_stepped_on(
+        tubes: &[(u32, TubeId)],
+        cycle: u32,
+    ) -> (Vec<(u32, TubeId)>, Vec<GaitEvent>) {
+        let moved: Vec<(u32, TubeId)> = tubes
+            .iter()
+            .map(|(c, t)| {
+                (
+                    *c,
+                    TubeId {
+                        row: t.row,
+                        col: t.col + 4,
+                    },
+                )
+            })
+            .collect();
         let gait = moved
             .iter()
             .flat_map(|(claw, _)| {
-                [GaitEventKind::LegReleased, GaitEventKind::LegAnchored]
-                    .map(|kind| GaitEvent { kind: kind as u32, cycle, claw: *claw, ..Default::default() })
+                [GaitEventKind::LegReleased, GaitEventKind::LegAnchored].map(|kind| GaitEvent {
+                    kind: kind as u32,
+                    cycle,
+                    claw: *claw,
+                    ..Default::default()
+                })
             })
             .collect();
         (moved, gait)
@@ -1766,13 +2410,19 @@ mod tests {
     fn an_update_from_three_claws_solves_the_cameras_turn() {
         let mut core = core(true);
         core.set_install(INSTALL.to_vec()).unwrap();
-        core.frame(&input(0, jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 1), vec![]));
+        core.frame(&input(
+            0,
+            jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 1),
+            vec![],
+        ));
         let robot = RobotModel::paper_default();
         let claw1 = robot.claw(1).unwrap().clone();
         // Where a pose sees claw 1's marker centre in a tube, against where the truth does.
         let miss = |pose: &Pose, crept: &Pose, tube: TubeId| {
             let at = sheet().centre(tube).unwrap();
-            let px = |p: &Pose| sgloc_geometry::extrinsics::project_claw_marker(&camera(), p, &claw1, &at).unwrap();
+            let px = |p: &Pose| {
+                sgloc_geometry::extrinsics::project_claw_marker(&camera(), p, &claw1, &at).unwrap()
+            };
             (px(pose) - px(crept)).norm()
         };
         let mut tubes = INSTALL.to_vec();
@@ -1780,13 +2430,20 @@ mod tests {
             // The head creeps 0.5 mrad a cycle; claw 1 is under a hose.
             let crept = truth_pose(0.0005 * cycle as f64);
             let (moved, mut gait) = every_claw_stepped_on(&tubes, cycle);
-            gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle, ..Default::default() });
+            gait.push(GaitEvent {
+                kind: GaitEventKind::CycleComplete as u32,
+                cycle,
+                ..Default::default()
+            });
             let sequence = 5 * cycle as u64;
             let seen = jittered(markers(&crept, &moved[1..]), 0.3, 2 + cycle as u64);
             core.frame(&input(sequence, seen.clone(), gait));
             let change = core.snapped(&snapped_at(sequence, &moved[1..])).unwrap();
             assert_eq!(change.reason, ExtrinsicsReason::DynamicUpdate);
-            let how = format!("3 snapped claws of 4: the camera's turn, about its centre from {} cycles, RMS", cycle + 1);
+            let how = format!(
+                "3 snapped claws of 4: the camera's turn, about its centre from {} cycles, RMS",
+                cycle + 1
+            );
             assert!(change.message.contains(&how), "{}", change.message);
             let three: Vec<AnchoredMarker> = moved[1..]
                 .iter()
@@ -1797,18 +2454,35 @@ mod tests {
                     corners_px: *corners,
                 })
                 .collect();
-            let alone = solve_extrinsics(&camera(), 45.0, &three, None).unwrap().camera_from_world;
+            let alone = solve_extrinsics(&camera(), 45.0, &three, None)
+                .unwrap()
+                .camera_from_world;
             let turned = core.current().unwrap().camera_from_world;
-            let (turned_px, alone_px) = (miss(&turned, &crept, moved[0].1), miss(&alone, &crept, moved[0].1));
+            let (turned_px, alone_px) = (
+                miss(&turned, &crept, moved[0].1),
+                miss(&alone, &crept, moved[0].1),
+            );
             assert!(turned_px < 0.5 && turned_px < alone_px, "cycle {cycle}: claw 1 {turned_px:.2} px off turned, {alone_px:.2} px from three alone");
             tubes = moved;
         }
         // All four seen again: a full solve, the centre free.
         let (moved, mut gait) = every_claw_stepped_on(&tubes, 3);
-        gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 3, ..Default::default() });
-        core.frame(&input(15, jittered(markers(&truth_pose(0.0015), &moved), 0.3, 9), gait));
+        gait.push(GaitEvent {
+            kind: GaitEventKind::CycleComplete as u32,
+            cycle: 3,
+            ..Default::default()
+        });
+        core.frame(&input(
+            15,
+            jittered(markers(&truth_pose(0.0015), &moved), 0.3, 9),
+            gait,
+        ));
         let change = core.snapped(&snapped_at(15, &moved)).unwrap();
-        assert!(change.message.contains("from 4 snapped claws, RMS"), "{}", change.message);
+        assert!(
+            change.message.contains("from 4 snapped claws, RMS"),
+            "{}",
+            change.message
+        );
     }
 
     #[test]
@@ -1819,9 +2493,16 @@ mod tests {
             core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
             // Each leg stepped (frames not shown), and the cycle completed.
             let (moved, mut gait) = every_claw_stepped();
-            gait.push(GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() });
+            gait.push(GaitEvent {
+                kind: GaitEventKind::CycleComplete as u32,
+                cycle: 1,
+                ..Default::default()
+            });
             let out = core.frame(&input(5, markers(&truth_pose(0.0), &moved), gait));
-            assert_eq!(out.estimates.events & EVENT_CYCLE_COMPLETE, EVENT_CYCLE_COMPLETE);
+            assert_eq!(
+                out.estimates.events & EVENT_CYCLE_COMPLETE,
+                EVENT_CYCLE_COMPLETE
+            );
             let change = core.snapped(&snapped_at(5, &moved));
             if dynamic {
                 let c = change.unwrap();
@@ -1845,7 +2526,10 @@ mod tests {
         let mut core = core(false);
         core.set_install(INSTALL.to_vec()).unwrap();
         core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
-        assert!(core.frame(&input(1, markers(&truth_pose(0.0), &INSTALL), vec![])).changes.is_empty());
+        assert!(core
+            .frame(&input(1, markers(&truth_pose(0.0), &INSTALL), vec![]))
+            .changes
+            .is_empty());
         let panned = truth_pose(0.03);
         // Four standing claws all shifted: the frame itself tells the move.
         let out = core.frame(&input(2, markers(&panned, &INSTALL), vec![]));
@@ -1854,9 +2538,17 @@ mod tests {
         let got = core.current().unwrap().camera_from_world;
         assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
         // Back to quiet.
-        assert!(core.frame(&input(3, markers(&panned, &INSTALL), vec![])).changes.is_empty());
+        assert!(core
+            .frame(&input(3, markers(&panned, &INSTALL), vec![]))
+            .changes
+            .is_empty());
         // One claw's marker shifted alone (knocked) is no camera move.
-        assert_quiet(&mut core, 4..8, &knocked(markers(&panned, &INSTALL), 1, Vector2::new(30.0, 0.0)), 0b1111);
+        assert_quiet(
+            &mut core,
+            4..8,
+            &knocked(markers(&panned, &INSTALL), 1, Vector2::new(30.0, 0.0)),
+            0b1111,
+        );
     }
 
     /// The sheet sees a pan the markers cannot (no claw in view): the extrinsics move with the
@@ -1870,8 +2562,17 @@ mod tests {
         core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
         let installed = core.current().unwrap().camera_from_world;
         // The sheet's placement of the camera: 3 mm off along its view.
-        let sheet_error = Pose { rotation: Rotation3::identity(), translation: Vector3::new(0.4, -0.3, 3.0) };
-        let fix = |pose: Pose, sequence: u64| SheetFix { camera_from_world: sheet_error * pose, state: SheetState::Absolute, fits: true, sequence, capture_time_ns: sequence * 10 };
+        let sheet_error = Pose {
+            rotation: Rotation3::identity(),
+            translation: Vector3::new(0.4, -0.3, 3.0),
+        };
+        let fix = |pose: Pose, sequence: u64| SheetFix {
+            camera_from_world: sheet_error * pose,
+            state: SheetState::Absolute,
+            fits: true,
+            sequence,
+            capture_time_ns: sequence * 10,
+        };
         assert_eq!(core.set_sheet(fix(truth_pose(0.0), 0)), Some(0.0));
         // Still: its next view is no move.
         let still = core.set_sheet(fix(truth_pose(0.0), 1)).unwrap();
@@ -1884,20 +2585,30 @@ mod tests {
         let out = core.frame(&input(3, vec![], vec![]));
         assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
         assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
-        assert!(out.changes[0].message.contains("re-solved from the sheet"), "{}", out.changes[0].message);
+        assert!(
+            out.changes[0].message.contains("re-solved from the sheet"),
+            "{}",
+            out.changes[0].message
+        );
         let got = core.current().unwrap();
         assert_eq!(got.sequence, 2, "the extrinsics are the sheet's frame's");
-        let expected = fix(panned, 2).camera_from_world * fix(truth_pose(0.0), 0).camera_from_world.inverse() * installed;
+        let expected = fix(panned, 2).camera_from_world
+            * fix(truth_pose(0.0), 0).camera_from_world.inverse()
+            * installed;
         assert!(sheet_shift_px(&camera(), &got.camera_from_world, &expected).unwrap() < 1e-6);
         // The sheet's 3 mm error cancels in the move: the camera lands where the pan put it.
-        let off_mm = (got.camera_from_world.inverse().translation - panned.inverse().translation).norm();
+        let off_mm =
+            (got.camera_from_world.inverse().translation - panned.inverse().translation).norm();
         assert!(off_mm < 0.2, "{off_mm} mm");
         assert!(sheet_shift_px(&camera(), &got.camera_from_world, &panned).unwrap() < 0.1);
         // A late view from before the pan moves nothing back; the next view of the panned
         // camera agrees.
         assert!(core.set_sheet(fix(truth_pose(0.0), 1)).is_none());
         assert!(core.set_sheet(fix(panned, 4)).unwrap() < 1e-6);
-        assert!(core.frame(&input(4, markers(&panned, &INSTALL), vec![])).changes.is_empty());
+        assert!(core
+            .frame(&input(4, markers(&panned, &INSTALL), vec![]))
+            .changes
+            .is_empty());
         // The markers' watch takes its references from the frame after the sheet's move:
         // quiet on.
         assert_quiet(&mut core, 5..8, &markers(&panned, &INSTALL), 0b1111);
@@ -1907,19 +2618,46 @@ mod tests {
     /// the sheet, more than a tube): no claw stands through the pan, so no marker shows it.
     /// Returns the tubes they stand in and the panned camera.
     fn step_through_an_unseen_pan(core: &mut ExtrinsicsCore) -> (Vec<(u32, TubeId)>, Pose) {
-        let event = |kind: GaitEventKind, claw: u32| GaitEvent { kind: kind as u32, cycle: 1, claw, ..Default::default() };
+        let event = |kind: GaitEventKind, claw: u32| GaitEvent {
+            kind: kind as u32,
+            cycle: 1,
+            claw,
+            ..Default::default()
+        };
         let stepped = moved(&INSTALL, 0, 1);
         let panned = truth_pose(0.03);
-        let mut released = input(2, vec![], (1..=4).map(|c| event(GaitEventKind::LegReleased, c)).collect());
+        let mut released = input(
+            2,
+            vec![],
+            (1..=4)
+                .map(|c| event(GaitEventKind::LegReleased, c))
+                .collect(),
+        );
         released.anchored_mask = Some(0);
         assert!(core.frame(&released).changes.is_empty());
-        let out = core.frame(&input(3, markers(&panned, &stepped), (1..=4).map(|c| event(GaitEventKind::LegAnchored, c)).collect()));
-        assert!(out.changes.is_empty(), "no watch saw the pan: {:?}", out.changes);
+        let out = core.frame(&input(
+            3,
+            markers(&panned, &stepped),
+            (1..=4)
+                .map(|c| event(GaitEventKind::LegAnchored, c))
+                .collect(),
+        ));
+        assert!(
+            out.changes.is_empty(),
+            "no watch saw the pan: {:?}",
+            out.changes
+        );
         (stepped, panned)
     }
 
     fn absolute_fix(pose: Pose, sequence: u64) -> SheetFix {
-        SheetFix { camera_from_world: pose, state: SheetState::Absolute, fits: true, sequence, capture_time_ns: sequence * 10 }
+        SheetFix {
+            camera_from_world: pose,
+            state: SheetState::Absolute,
+            fits: true,
+            sequence,
+            capture_time_ns: sequence * 10,
+        }
     }
 
     /// The sheet's witness of a claw is its view of a frame on which the claw stood in the same
@@ -1940,42 +2678,78 @@ mod tests {
                 .claws()
                 .iter()
                 .filter(|c| c.claw_flags & CLAW_SHEET_PLACED != 0)
-                .map(|c| (c.claw, Point2::from(c.position_mm), Point2::from(c.sheet_position_mm)))
+                .map(|c| {
+                    (
+                        c.claw,
+                        Point2::from(c.position_mm),
+                        Point2::from(c.sheet_position_mm),
+                    )
+                })
                 .collect()
         };
         // Standing and unmoved: both witnesses on every claw, agreeing.
         let out = core.frame(&input(1, markers(&still, &INSTALL), vec![]));
         assert_eq!(placed(&out).len(), 4);
-        assert!(placed(&out).iter().all(|(_, markers, sheet)| (markers - sheet).norm() < 0.1));
+        assert!(placed(&out)
+            .iter()
+            .all(|(_, markers, sheet)| (markers - sheet).norm() < 0.1));
         let (stepped, panned) = step_through_an_unseen_pan(&mut core);
         let out = core.frame(&input(4, markers(&panned, &stepped), vec![]));
         for (claw, e) in &out.claws {
             let tube = stepped.iter().find(|(c, _)| c == claw).unwrap().1;
-            assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() > 20.0, "the stale extrinsics put claw {claw} off its tube");
+            assert!(
+                (e.position_mm - sheet().centre(tube).unwrap()).norm() > 20.0,
+                "the stale extrinsics put claw {claw} off its tube"
+            );
         }
-        assert!(placed(&out).is_empty(), "no sheet view of a frame since the pan: {:?}", placed(&out));
+        assert!(
+            placed(&out).is_empty(),
+            "no sheet view of a frame since the pan: {:?}",
+            placed(&out)
+        );
         // The sheet's view of frame 3 comes: each claw in its true tube, the markers' far from it.
         core.set_sheet(absolute_fix(panned, 3));
         let out = core.frame(&input(5, markers(&panned, &stepped), vec![]));
         assert_eq!(placed(&out).len(), 4);
         for (claw, markers, sheet_mm) in placed(&out) {
-            let tube = sheet().centre(stepped.iter().find(|(c, _)| *c == claw).unwrap().1).unwrap();
-            assert!((sheet_mm - tube).norm() < 0.1, "claw {claw}: the sheet {sheet_mm} mm, its tube {tube} mm");
+            let tube = sheet()
+                .centre(stepped.iter().find(|(c, _)| *c == claw).unwrap().1)
+                .unwrap();
+            assert!(
+                (sheet_mm - tube).norm() < 0.1,
+                "claw {claw}: the sheet {sheet_mm} mm, its tube {tube} mm"
+            );
             assert!((markers - tube).norm() > 20.0, "claw {claw}");
         }
         // Claw 1 steps two columns, the camera still: the claws anchored through each frame
         // show it still, so the view of frame 3 places claw 1 in its new tube too.
-        let event = |kind: GaitEventKind| GaitEvent { kind: kind as u32, cycle: 2, claw: 1, ..Default::default() };
+        let event = |kind: GaitEventKind| GaitEvent {
+            kind: kind as u32,
+            cycle: 2,
+            claw: 1,
+            ..Default::default()
+        };
         let mut after = stepped.clone();
         after[0].1.col += 2;
-        let mut released = input(6, markers(&panned, &stepped[1..]), vec![event(GaitEventKind::LegReleased)]);
+        let mut released = input(
+            6,
+            markers(&panned, &stepped[1..]),
+            vec![event(GaitEventKind::LegReleased)],
+        );
         released.anchored_mask = Some(0b1110);
         core.frame(&released);
-        core.frame(&input(7, markers(&panned, &after), vec![event(GaitEventKind::LegAnchored)]));
+        core.frame(&input(
+            7,
+            markers(&panned, &after),
+            vec![event(GaitEventKind::LegAnchored)],
+        ));
         let out = core.frame(&input(8, markers(&panned, &after), vec![]));
         assert_eq!(placed(&out).len(), 4, "{:?}", placed(&out));
         let (_, _, sheet_mm) = placed(&out)[0];
-        assert!((sheet_mm - sheet().centre(after[0].1).unwrap()).norm() < 0.1, "claw 1 at {sheet_mm} mm");
+        assert!(
+            (sheet_mm - sheet().centre(after[0].1).unwrap()).norm() < 0.1,
+            "claw 1 at {sheet_mm} mm"
+        );
     }
 
     /// The sheet answers frames late: its view of a frame is checked against the extrinsics that
@@ -1992,31 +2766,58 @@ mod tests {
         assert_eq!(core.set_sheet(absolute_fix(still, 0)), Some(0.0));
         let (stepped, panned) = step_through_an_unseen_pan(&mut core);
         core.frame(&input(4, markers(&panned, &stepped), vec![]));
-        let complete = GaitEvent { kind: GaitEventKind::CycleComplete as u32, cycle: 1, ..Default::default() };
+        let complete = GaitEvent {
+            kind: GaitEventKind::CycleComplete as u32,
+            cycle: 1,
+            ..Default::default()
+        };
         let out = core.frame(&input(5, markers(&panned, &stepped), vec![complete]));
         // The tubes the snap stage gives under the stale extrinsics, and the update from them.
-        let stale: Vec<(u32, TubeId)> = out.claws.iter().map(|(c, e)| (*c, sheet().snap(&e.position_mm).unwrap().tube)).collect();
+        let stale: Vec<(u32, TubeId)> = out
+            .claws
+            .iter()
+            .map(|(c, e)| (*c, sheet().snap(&e.position_mm).unwrap().tube))
+            .collect();
         assert_ne!(stale, stepped);
         let update = core.snapped(&snapped_at(5, &stale)).unwrap();
-        assert_eq!(update.reason, ExtrinsicsReason::DynamicUpdate, "{}", update.message);
-        let shift = core.set_sheet(absolute_fix(panned, 4)).expect("the view of frame 4 is checked");
+        assert_eq!(
+            update.reason,
+            ExtrinsicsReason::DynamicUpdate,
+            "{}",
+            update.message
+        );
+        let shift = core
+            .set_sheet(absolute_fix(panned, 4))
+            .expect("the view of frame 4 is checked");
         assert!(shift > 20.0, "{shift} px");
         let out = core.frame(&input(6, markers(&panned, &stepped), vec![]));
         assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
         assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
         // Cycle 1 was checked on frame 5, before the sheet's view of the move came: for review.
         assert_eq!(out.reviews.len(), 1, "{:?}", out.reviews);
-        assert!(out.reviews[0].starts_with("cycles [1]: checked after frame 0"), "{}", out.reviews[0]);
+        assert!(
+            out.reviews[0].starts_with("cycles [1]: checked after frame 0"),
+            "{}",
+            out.reviews[0]
+        );
         for (claw, e) in &out.claws {
             let tube = stepped.iter().find(|(c, _)| c == claw).unwrap().1;
-            assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3, "claw {claw}");
+            assert!(
+                (e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3,
+                "claw {claw}"
+            );
         }
         // The snap stage's answer for a frame estimated before the move was taken up comes
         // late: its tubes are the stale ones, and they move nothing back.
         let before = core.current().unwrap().clone();
         let kept = core.snapped(&snapped_at(5, &stale)).unwrap();
         assert_eq!(kept.reason, ExtrinsicsReason::Waiting);
-        assert!(kept.message.contains("before the camera move seen on frame 4"), "{}", kept.message);
+        assert!(
+            kept.message
+                .contains("before the camera move seen on frame 4"),
+            "{}",
+            kept.message
+        );
         assert_eq!(core.current().unwrap(), &before);
     }
 
@@ -2028,10 +2829,18 @@ mod tests {
     fn a_relative_sheet_placement_sees_a_pan_on_the_lattice_placement_nearest_the_last() {
         // A symmetry of the sheet's lattice: 60° about claw 1's tube and two steps along it.
         let tube = sheet().centre(INSTALL[0].1).unwrap();
-        let step = sheet().tubes().iter().map(|t| t.centre_mm - tube).find(|d| (d.norm() - sheet().pitch_mm()).abs() < 1e-6).unwrap();
+        let step = sheet()
+            .tubes()
+            .iter()
+            .map(|t| t.centre_mm - tube)
+            .find(|d| (d.norm() - sheet().pitch_mm()).abs() < 1e-6)
+            .unwrap();
         let turn = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_3);
         let about = Vector3::new(tube.x, tube.y, 0.0);
-        let symmetry = Pose { rotation: turn, translation: about - turn * about + Vector3::new(2.0 * step.x, 2.0 * step.y, 0.0) };
+        let symmetry = Pose {
+            rotation: turn,
+            translation: about - turn * about + Vector3::new(2.0 * step.x, 2.0 * step.y, 0.0),
+        };
         let relative = |pose: Pose, sequence: u64, fits: bool| SheetFix {
             camera_from_world: pose * symmetry,
             state: SheetState::Relative,
@@ -2043,12 +2852,18 @@ mod tests {
             let mut core = core(false);
             core.set_install(INSTALL.to_vec()).unwrap();
             core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
-            assert_eq!(core.set_sheet(relative(truth_pose(0.0), 0, true)), Some(0.0));
+            assert_eq!(
+                core.set_sheet(relative(truth_pose(0.0), 0, true)),
+                Some(0.0)
+            );
             core
         };
         let panned = truth_pose(0.03);
         let mut core = installed();
-        assert!(core.set_sheet(relative(truth_pose(0.0), 1, true)).unwrap() < 1e-6, "still");
+        assert!(
+            core.set_sheet(relative(truth_pose(0.0), 1, true)).unwrap() < 1e-6,
+            "still"
+        );
         assert!(core.set_sheet(relative(panned, 2, true)).unwrap() > 20.0);
         let out = core.frame(&input(3, vec![], vec![]));
         assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
@@ -2058,17 +2873,34 @@ mod tests {
         assert!(sheet_shift_px(&camera(), &got, &panned).unwrap() < 1e-6);
         // No claw is placed from a relative view.
         let out = core.frame(&input(4, markers(&panned, &INSTALL), vec![]));
-        assert!(out.estimates.claws().iter().all(|c| c.claw_flags & CLAW_SHEET_PLACED == 0));
+        assert!(out
+            .estimates
+            .claws()
+            .iter()
+            .all(|c| c.claw_flags & CLAW_SHEET_PLACED == 0));
 
         let mut core = installed();
-        assert!(core.set_sheet(relative(panned, 1, false)).is_none(), "a lattice the camera model does not fit");
-        let half_pitch = Pose { rotation: Rotation3::identity(), translation: Vector3::new(0.5 * sheet().pitch_mm(), 0.0, 0.0) } * panned;
-        assert!(core.set_sheet(relative(half_pitch, 2, true)).is_none(), "half a pitch");
+        assert!(
+            core.set_sheet(relative(panned, 1, false)).is_none(),
+            "a lattice the camera model does not fit"
+        );
+        let half_pitch = Pose {
+            rotation: Rotation3::identity(),
+            translation: Vector3::new(0.5 * sheet().pitch_mm(), 0.0, 0.0),
+        } * panned;
+        assert!(
+            core.set_sheet(relative(half_pitch, 2, true)).is_none(),
+            "half a pitch"
+        );
         assert!(core.frame(&input(3, vec![], vec![])).changes.is_empty());
     }
 
     /// `m` with the first `n` markers moved by `by` px (knocked on their mounts).
-    fn knocked(mut m: Vec<(u32, [Point2<f64>; 4])>, n: usize, by: Vector2<f64>) -> Vec<(u32, [Point2<f64>; 4])> {
+    fn knocked(
+        mut m: Vec<(u32, [Point2<f64>; 4])>,
+        n: usize,
+        by: Vector2<f64>,
+    ) -> Vec<(u32, [Point2<f64>; 4])> {
         for marker in &mut m[..n] {
             marker.1 = marker.1.map(|p| p + by);
         }
@@ -2076,7 +2908,12 @@ mod tests {
     }
 
     /// Frames `sequences` showing `markers`, the claws in `anchored_mask` anchored, change nothing.
-    fn assert_quiet(core: &mut ExtrinsicsCore, sequences: std::ops::Range<u64>, markers: &[(u32, [Point2<f64>; 4])], anchored_mask: u32) {
+    fn assert_quiet(
+        core: &mut ExtrinsicsCore,
+        sequences: std::ops::Range<u64>,
+        markers: &[(u32, [Point2<f64>; 4])],
+        anchored_mask: u32,
+    ) {
         for seq in sequences {
             let mut frame = input(seq, markers.to_vec(), vec![]);
             frame.anchored_mask = Some(anchored_mask);
@@ -2092,18 +2929,41 @@ mod tests {
         let mut core = core(true);
         core.set_install(INSTALL.to_vec()).unwrap();
         core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
-        let event = |kind: GaitEventKind, cycle: u32, claw: u32| GaitEvent { kind: kind as u32, cycle, claw, ..Default::default() };
+        let event = |kind: GaitEventKind, cycle: u32, claw: u32| GaitEvent {
+            kind: kind as u32,
+            cycle,
+            claw,
+            ..Default::default()
+        };
         // Cycle 1: every claw steps four columns; no frame shows them all standing, and no
         // snapped claws come back, so no tube is known.
-        let stepped: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        let stepped: Vec<(u32, TubeId)> = INSTALL
+            .iter()
+            .map(|(c, t)| {
+                (
+                    *c,
+                    TubeId {
+                        row: t.row,
+                        col: t.col + 4,
+                    },
+                )
+            })
+            .collect();
         let mut seq = 1;
         for (i, (claw, _)) in stepped.iter().enumerate() {
-            let mut gait = vec![event(GaitEventKind::LegReleased, 1, *claw), event(GaitEventKind::LegAnchored, 1, *claw)];
+            let mut gait = vec![
+                event(GaitEventKind::LegReleased, 1, *claw),
+                event(GaitEventKind::LegAnchored, 1, *claw),
+            ];
             if i == 0 {
                 gait.insert(0, event(GaitEventKind::CycleStarted, 1, 0));
             }
-            let tubes: Vec<(u32, TubeId)> =
-                INSTALL.iter().zip(&stepped).enumerate().map(|(j, (old, new))| if j <= i { *new } else { *old }).collect();
+            let tubes: Vec<(u32, TubeId)> = INSTALL
+                .iter()
+                .zip(&stepped)
+                .enumerate()
+                .map(|(j, (old, new))| if j <= i { *new } else { *old })
+                .collect();
             core.frame(&input(seq, markers(&truth_pose(0.0), &tubes), gait));
             seq += 1;
         }
@@ -2116,25 +2976,46 @@ mod tests {
         // Claw 1 is released as the camera pans, and lands again two frames later.
         let panned = truth_pose(0.03);
         let release = event(GaitEventKind::LegReleased, 2, 1);
-        let mut frame = input(seq, markers(&panned, &stepped[1..]), vec![event(GaitEventKind::CycleStarted, 2, 0), release]);
+        let mut frame = input(
+            seq,
+            markers(&panned, &stepped[1..]),
+            vec![event(GaitEventKind::CycleStarted, 2, 0), release],
+        );
         frame.anchored_mask = Some(0b1110);
         let out = core.frame(&frame);
         assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
         assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
-        assert!(out.changes[0].message.contains("[2, 3, 4]"), "{}", out.changes[0].message);
+        assert!(
+            out.changes[0].message.contains("[2, 3, 4]"),
+            "{}",
+            out.changes[0].message
+        );
         let got = core.current().unwrap().camera_from_world;
         assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
-        let landed = (1, TubeId { row: stepped[0].1.row, col: stepped[0].1.col + 4 });
+        let landed = (
+            1,
+            TubeId {
+                row: stepped[0].1.row,
+                col: stepped[0].1.col + 4,
+            },
+        );
         let mut after: Vec<(u32, TubeId)> = vec![landed];
         after.extend_from_slice(&stepped[1..]);
-        let out = core.frame(&input(seq + 1, markers(&panned, &after), vec![event(GaitEventKind::LegAnchored, 2, 1)]));
+        let out = core.frame(&input(
+            seq + 1,
+            markers(&panned, &after),
+            vec![event(GaitEventKind::LegAnchored, 2, 1)],
+        ));
         assert!(out.changes.is_empty(), "{:?}", out.changes);
         // Every claw, the one that landed too, is where it stands.
         let out = core.frame(&input(seq + 2, markers(&panned, &after), vec![]));
         assert!(out.changes.is_empty(), "{:?}", out.changes);
         for (claw, e) in &out.claws {
             let tube = after.iter().find(|(c, _)| c == claw).unwrap().1;
-            assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3, "claw {claw}");
+            assert!(
+                (e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3,
+                "claw {claw}"
+            );
         }
     }
 
@@ -2145,8 +3026,17 @@ mod tests {
         let mut core = core(false);
         core.set_install(INSTALL.to_vec()).unwrap();
         core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
-        let released = |claw| GaitEvent { kind: GaitEventKind::LegReleased as u32, cycle: 1, claw, ..Default::default() };
-        let mut frame = input(1, markers(&truth_pose(0.0), &INSTALL[2..]), vec![released(1), released(2)]);
+        let released = |claw| GaitEvent {
+            kind: GaitEventKind::LegReleased as u32,
+            cycle: 1,
+            claw,
+            ..Default::default()
+        };
+        let mut frame = input(
+            1,
+            markers(&truth_pose(0.0), &INSTALL[2..]),
+            vec![released(1), released(2)],
+        );
         frame.anchored_mask = Some(0b1100);
         core.frame(&frame);
         let panned = truth_pose(-0.04);
@@ -2155,14 +3045,31 @@ mod tests {
             let mut frame = input(seq, markers_turned(&panned, &INSTALL[2..], 0.1), vec![]);
             frame.anchored_mask = Some(0b1100);
             let out = core.frame(&frame);
-            assert_eq!(out.changes.len(), (seq == 3) as usize, "frame {seq}: {:?}", out.changes);
+            assert_eq!(
+                out.changes.len(),
+                (seq == 3) as usize,
+                "frame {seq}: {:?}",
+                out.changes
+            );
         }
-        assert_eq!(core.current().unwrap().reason, ExtrinsicsReason::CameraMoved);
+        assert_eq!(
+            core.current().unwrap().reason,
+            ExtrinsicsReason::CameraMoved
+        );
         let got = core.current().unwrap().camera_from_world;
         assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
         assert!((got.rotation.matrix() - panned.rotation.matrix()).norm() < 1e-6);
         // Of two standing claws, one marker knocked is no camera move.
-        assert_quiet(&mut core, 4..8, &knocked(markers_turned(&panned, &INSTALL[2..], 0.1), 1, Vector2::new(0.0, 25.0)), 0b1100);
+        assert_quiet(
+            &mut core,
+            4..8,
+            &knocked(
+                markers_turned(&panned, &INSTALL[2..], 0.1),
+                1,
+                Vector2::new(0.0, 25.0),
+            ),
+            0b1100,
+        );
     }
 
     /// With one leg swinging per frame a claw stands only a few frames: at a pan, the claws
@@ -2174,7 +3081,14 @@ mod tests {
         let landed = |c: &mut ExtrinsicsCore| {
             c.set_install(INSTALL.to_vec()).unwrap();
             c.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
-            assert!(c.frame(&input(1, markers(&truth_pose(0.0), &stepped), landing.clone())).changes.is_empty());
+            assert!(c
+                .frame(&input(
+                    1,
+                    markers(&truth_pose(0.0), &stepped),
+                    landing.clone()
+                ))
+                .changes
+                .is_empty());
         };
 
         let mut c = core(false);
@@ -2183,14 +3097,21 @@ mod tests {
         let out = c.frame(&input(2, markers(&panned, &stepped), vec![]));
         assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
         assert_eq!(out.changes[0].reason, ExtrinsicsReason::CameraMoved);
-        assert!(out.changes[0].message.contains("[1, 2, 3, 4]"), "{}", out.changes[0].message);
+        assert!(
+            out.changes[0].message.contains("[1, 2, 3, 4]"),
+            "{}",
+            out.changes[0].message
+        );
         let got = c.current().unwrap().camera_from_world;
         assert!((got.inverse().translation - panned.inverse().translation).norm() < 1e-3);
         let out = c.frame(&input(3, markers(&panned, &stepped), vec![]));
         assert!(out.changes.is_empty(), "{:?}", out.changes);
         for (claw, e) in &out.claws {
             let tube = stepped.iter().find(|(c, _)| c == claw).unwrap().1;
-            assert!((e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3, "claw {claw}");
+            assert!(
+                (e.position_mm - sheet().centre(tube).unwrap()).norm() < 1e-3,
+                "claw {claw}"
+            );
         }
 
         // A turn about the ray to claw 4's marker (a pan about the sheet's normal turns the
@@ -2200,34 +3121,73 @@ mod tests {
         landed(&mut c);
         let before = truth_pose(0.0);
         let seen_before = markers(&before, &stepped);
-        let axis = camera().back_project(&marker_centre_px(&seen_before[3].1)).unwrap();
+        let axis = camera()
+            .back_project(&marker_centre_px(&seen_before[3].1))
+            .unwrap();
         let turn = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), 0.03);
-        let panned = Pose { rotation: turn * before.rotation, translation: turn * before.translation };
+        let panned = Pose {
+            rotation: turn * before.rotation,
+            translation: turn * before.translation,
+        };
         let seen_after = markers(&panned, &stepped);
-        let shift = |i: usize| (marker_centre_px(&seen_after[i].1) - marker_centre_px(&seen_before[i].1)).norm();
-        assert!(shift(3) < 0.1 && shift(0) < 4.0 && shift(1) > 4.0 && shift(2) > 4.0, "{:?}", (0..4).map(shift).collect::<Vec<_>>());
+        let shift = |i: usize| {
+            (marker_centre_px(&seen_after[i].1) - marker_centre_px(&seen_before[i].1)).norm()
+        };
+        assert!(
+            shift(3) < 0.1 && shift(0) < 4.0 && shift(1) > 4.0 && shift(2) > 4.0,
+            "{:?}",
+            (0..4).map(shift).collect::<Vec<_>>()
+        );
         let out = c.frame(&input(2, seen_after, vec![]));
         assert_eq!(out.changes.len(), 1, "{:?}", out.changes);
-        assert!(out.changes[0].message.contains("[1, 2, 3, 4]"), "{}", out.changes[0].message);
+        assert!(
+            out.changes[0].message.contains("[1, 2, 3, 4]"),
+            "{}",
+            out.changes[0].message
+        );
         let got = c.current().unwrap().camera_from_world;
         assert!((got.rotation.matrix() - panned.rotation.matrix()).norm() < 1e-6);
 
         // Two markers jumping (the others still) are no camera move, and fit no turn.
         let mut c = core(false);
         landed(&mut c);
-        assert_quiet(&mut c, 2..6, &knocked(markers(&truth_pose(0.0), &stepped), 2, Vector2::new(30.0, 0.0)), 0b1111);
+        assert_quiet(
+            &mut c,
+            2..6,
+            &knocked(
+                markers(&truth_pose(0.0), &stepped),
+                2,
+                Vector2::new(30.0, 0.0),
+            ),
+            0b1111,
+        );
     }
 
     #[test]
     fn an_install_entry_is_dropped_when_the_robot_moves_first() {
         let mut core = core(true);
         core.set_install(INSTALL.to_vec()).unwrap();
-        let started = GaitEvent { kind: GaitEventKind::CycleStarted as u32, cycle: 1, ..Default::default() };
-        let out = core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL[..2]), vec![started]));
-        assert!(out.changes.iter().any(|c| c.message.contains("dropped")), "{:?}", out.changes);
+        let started = GaitEvent {
+            kind: GaitEventKind::CycleStarted as u32,
+            cycle: 1,
+            ..Default::default()
+        };
+        let out = core.frame(&input(
+            0,
+            markers(&truth_pose(0.0), &INSTALL[..2]),
+            vec![started],
+        ));
+        assert!(
+            out.changes.iter().any(|c| c.message.contains("dropped")),
+            "{:?}",
+            out.changes
+        );
         assert!(!core.install_pending());
         // Markers seen later are not taken for the old entry.
-        assert!(core.frame(&input(1, markers(&truth_pose(0.0), &INSTALL), vec![])).changes.is_empty());
+        assert!(core
+            .frame(&input(1, markers(&truth_pose(0.0), &INSTALL), vec![]))
+            .changes
+            .is_empty());
         assert!(core.current().is_none());
     }
 
@@ -2236,18 +3196,45 @@ mod tests {
         let mut core = core(true);
         core.set_install(INSTALL.to_vec()).unwrap();
         core.frame(&input(0, markers(&truth_pose(0.0), &INSTALL), vec![]));
-        let release = GaitEvent { kind: GaitEventKind::LegReleased as u32, cycle: 1, claw: 2, ..Default::default() };
-        core.frame(&input(1, markers(&truth_pose(0.0), &INSTALL), vec![release]));
-        assert_eq!(core.known_tubes().map(|k| k.claw).collect::<Vec<_>>(), vec![1, 3, 4]);
+        let release = GaitEvent {
+            kind: GaitEventKind::LegReleased as u32,
+            cycle: 1,
+            claw: 2,
+            ..Default::default()
+        };
+        core.frame(&input(
+            1,
+            markers(&truth_pose(0.0), &INSTALL),
+            vec![release],
+        ));
+        assert_eq!(
+            core.known_tubes().map(|k| k.claw).collect::<Vec<_>>(),
+            vec![1, 3, 4]
+        );
         let saved = core.save().unwrap();
         let mut other = self::core(true);
         other.resume(&saved);
         assert_eq!(other.current().unwrap().version, 1);
         assert_eq!(other.current().unwrap().reason, ExtrinsicsReason::Resumed);
-        assert_eq!(other.known_tubes().count(), 0, "tubes are not taken up over a restart");
+        assert_eq!(
+            other.known_tubes().count(),
+            0,
+            "tubes are not taken up over a restart"
+        );
         // The robot stepped while the stage was down: its markers shifted by four columns is
         // not a camera move to the resumed stage.
-        let stepped: Vec<(u32, TubeId)> = INSTALL.iter().map(|(c, t)| (*c, TubeId { row: t.row, col: t.col + 4 })).collect();
+        let stepped: Vec<(u32, TubeId)> = INSTALL
+            .iter()
+            .map(|(c, t)| {
+                (
+                    *c,
+                    TubeId {
+                        row: t.row,
+                        col: t.col + 4,
+                    },
+                )
+            })
+            .collect();
         for seq in 2..6 {
             let out = other.frame(&input(seq, markers(&truth_pose(0.0), &stepped), vec![]));
             assert!(out.changes.is_empty(), "frame {seq}: {:?}", out.changes);
@@ -2255,8 +3242,20 @@ mod tests {
         assert_eq!(other.current().unwrap().version, 1);
         let json = serde_json::to_string(&saved).unwrap();
         let back = serde_json::from_str::<SavedState>(&json).unwrap();
-        let tubes = |s: &SavedState| s.known.iter().map(|k| (k.claw, k.row, k.col)).collect::<Vec<_>>();
-        assert_eq!((back.version, tubes(&back), back.install.is_none()), (saved.version, tubes(&saved), true));
-        assert!(back.tvec_mm.iter().zip(&saved.tvec_mm).all(|(a, b)| (a - b).abs() < 1e-9));
+        let tubes = |s: &SavedState| {
+            s.known
+                .iter()
+                .map(|k| (k.claw, k.row, k.col))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(
+            (back.version, tubes(&back), back.install.is_none()),
+            (saved.version, tubes(&saved), true)
+        );
+        assert!(back
+            .tvec_mm
+            .iter()
+            .zip(&saved.tvec_mm)
+            .all(|(a, b)| (a - b).abs() < 1e-9));
     }
 }

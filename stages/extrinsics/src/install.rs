@@ -8,8 +8,9 @@ use sgloc_geometry::claw::claw_from_marker_plane;
 use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::{
-    InstallCheck, InstallCheckClaw, InstallVerdict, SheetState, INSTALL_CLAW_AGREES, INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED,
-    INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN, INSTALL_CLAW_WORST_FIT, MAX_CLAWS,
+    InstallCheck, InstallCheckClaw, InstallVerdict, SheetState, INSTALL_CLAW_AGREES,
+    INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED, INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN,
+    INSTALL_CLAW_WORST_FIT, MAX_CLAWS,
 };
 
 /// The sheet stage's latest placement of the camera.
@@ -69,11 +70,16 @@ pub struct Check {
 
 impl Check {
     pub fn disagreeing(&self) -> impl Iterator<Item = &ClawCheck> {
-        self.claws.iter().filter(|c| matches!((c.entered, c.sheet), (Some(e), Some(s)) if e != s))
+        self.claws
+            .iter()
+            .filter(|c| matches!((c.entered, c.sheet), (Some(e), Some(s)) if e != s))
     }
 
     pub fn sheet_tubes(&self) -> Vec<(u32, TubeId)> {
-        self.claws.iter().filter_map(|c| c.sheet.map(|t| (c.claw, t))).collect()
+        self.claws
+            .iter()
+            .filter_map(|c| c.sheet.map(|t| (c.claw, t)))
+            .collect()
     }
 }
 
@@ -95,29 +101,60 @@ pub fn check(
     let entered = pending.entered();
     let mut claws = Vec::new();
     for spec in &robot.claws {
-        let entry = entered.iter().find(|(c, _)| *c == spec.claw).map(|(_, t)| *t);
+        let entry = entered
+            .iter()
+            .find(|(c, _)| *c == spec.claw)
+            .map(|(_, t)| *t);
         if entry.is_none() && (!entered.is_empty() || !anchored(spec.claw)) {
             continue;
         }
         let Some((_, corners)) = markers.iter().find(|(id, _)| *id == spec.marker_id) else {
             if entry.is_some() {
-                claws.push(ClawCheck { claw: spec.claw, entered: entry, sheet: None, seen: false, marker_rms_px: 0.0, worst_fit: false });
+                claws.push(ClawCheck {
+                    claw: spec.claw,
+                    entered: entry,
+                    sheet: None,
+                    seen: false,
+                    marker_rms_px: 0.0,
+                    worst_fit: false,
+                });
             }
             continue;
         };
         let seen = absolute.and_then(|f| {
-            let e = claw_from_marker_plane(camera, &f.camera_from_world, spec, robot.marker_size_mm, corners, corner_sigma_px).ok()?;
+            let e = claw_from_marker_plane(
+                camera,
+                &f.camera_from_world,
+                spec,
+                robot.marker_size_mm,
+                corners,
+                corner_sigma_px,
+            )
+            .ok()?;
             sheet.snap(&e.position_mm).map(|s| s.tube)
         });
-        claws.push(ClawCheck { claw: spec.claw, entered: entry, sheet: seen, seen: true, marker_rms_px: 0.0, worst_fit: false });
+        claws.push(ClawCheck {
+            claw: spec.claw,
+            entered: entry,
+            sheet: seen,
+            seen: true,
+            marker_rms_px: 0.0,
+            worst_fit: false,
+        });
     }
     let offsets: Vec<(i32, i32)> = claws
         .iter()
         .filter_map(|c| Some((c.entered?, c.sheet?)))
         .map(|(e, s)| (e.row - s.row, e.col - s.col))
         .collect();
-    let pattern_shift = (offsets.len() >= 2 && offsets[0] != (0, 0) && offsets.iter().all(|o| *o == offsets[0])).then(|| offsets[0]);
-    Check { claws, sheet_state, pattern_shift }
+    let pattern_shift =
+        (offsets.len() >= 2 && offsets[0] != (0, 0) && offsets.iter().all(|o| *o == offsets[0]))
+            .then(|| offsets[0]);
+    Check {
+        claws,
+        sheet_state,
+        pattern_shift,
+    }
 }
 
 /// The refusal's words: each disagreeing claw with both tubes, and the pattern's move.
@@ -125,8 +162,14 @@ pub fn refusal(check: &Check, names: &sgloc_geometry::numbering::TubeNames) -> S
     let claws: Vec<String> = check
         .disagreeing()
         .map(|c| {
-            let (entered, seen) = (names.label(c.entered.expect("entered")), names.label(c.sheet.expect("seen")));
-            format!("claw {} entered {entered}, the sheet sees it in {seen}", c.claw)
+            let (entered, seen) = (
+                names.label(c.entered.expect("entered")),
+                names.label(c.sheet.expect("seen")),
+            );
+            format!(
+                "claw {} entered {entered}, the sheet sees it in {seen}",
+                c.claw
+            )
         })
         .collect();
     let mut text = format!("install entry refused: {}", claws.join("; "));
@@ -139,7 +182,13 @@ pub fn refusal(check: &Check, names: &sgloc_geometry::numbering::TubeNames) -> S
 }
 
 /// The `install_check` message.
-pub fn message(check: &Check, verdict: InstallVerdict, rms_px: f64, sequence: u64, capture_time_ns: u64) -> InstallCheck {
+pub fn message(
+    check: &Check,
+    verdict: InstallVerdict,
+    rms_px: f64,
+    sequence: u64,
+    capture_time_ns: u64,
+) -> InstallCheck {
     let mut msg = InstallCheck {
         sequence,
         capture_time_ns,

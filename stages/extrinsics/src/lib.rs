@@ -18,12 +18,13 @@ use sgloc_geometry::numbering::{Numbering, TubeNames};
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::Message as _;
 use sgloc_msgs::{
-    CameraExtrinsics, ClawEstimates, ExtrinsicsReason, GaitEvent, InstallCheck, InstallEntry, JointState, MarkerDetections, SheetRegistration,
-    SheetState, SnappedClaws, INSTALL_DRY_RUN, INSTALL_FROM_SHEET, SHEET_FLAG_FITS,
+    CameraExtrinsics, ClawEstimates, ExtrinsicsReason, GaitEvent, InstallCheck, InstallEntry,
+    JointState, MarkerDetections, SheetRegistration, SheetState, SnappedClaws, INSTALL_DRY_RUN,
+    INSTALL_FROM_SHEET, SHEET_FLAG_FITS,
 };
-use sgloc_runtime::site::load_camera;
 use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
+use sgloc_runtime::site::load_camera;
+use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
 
 fn default_sigma() -> f64 {
     0.1
@@ -109,7 +110,11 @@ pub struct ExtrinsicsParams {
 
 type FieldError = (String, String);
 
-fn install_entry(p: &InstallParams, config: &PipelineConfig, names: &TubeNames) -> Result<PendingInstall, FieldError> {
+fn install_entry(
+    p: &InstallParams,
+    config: &PipelineConfig,
+    names: &TubeNames,
+) -> Result<PendingInstall, FieldError> {
     let tubes = match (&p.tubes, &p.scenario, p.from.as_deref()) {
         (Some(t), None, None) => {
             let mut tubes = Vec::with_capacity(t.len());
@@ -132,13 +137,44 @@ fn install_entry(p: &InstallParams, config: &PipelineConfig, names: &TubeNames) 
         }
         (None, Some(s), None) => {
             let path = config.resolve(s);
-            scenario_install(&path).map_err(|e| ("install.scenario".to_owned(), format!("{}: {e}", path.display())))?.tubes
+            scenario_install(&path)
+                .map_err(|e| {
+                    (
+                        "install.scenario".to_owned(),
+                        format!("{}: {e}", path.display()),
+                    )
+                })?
+                .tubes
         }
         (None, None, Some("sheet")) => return Ok(PendingInstall::FromSheet { dry_run: false }),
-        (None, None, Some(other)) => return Err(("install.from".into(), format!("`{other}`: the one source is \"sheet\""))),
-        _ => return Err(("install".into(), "give exactly one of `tubes`, `scenario` or `from = \"sheet\"`".into())),
+        (None, None, Some(other)) => {
+            return Err((
+                "install.from".into(),
+                format!("`{other}`: the one source is \"sheet\""),
+            ))
+        }
+        _ => {
+            return Err((
+                "install".into(),
+                "give exactly one of `tubes`, `scenario` or `from = \"sheet\"`".into(),
+            ))
+        }
     };
-    Ok(PendingInstall::Entry(tubes.iter().enumerate().map(|(i, t)| (i as u32 + 1, TubeId { row: t[0], col: t[1] })).collect()))
+    Ok(PendingInstall::Entry(
+        tubes
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                (
+                    i as u32 + 1,
+                    TubeId {
+                        row: t[0],
+                        col: t[1],
+                    },
+                )
+            })
+            .collect(),
+    ))
 }
 
 /// A simulated session's install: the scenario file's `[install]` table, or the default the
@@ -151,7 +187,9 @@ fn scenario_install(path: &std::path::Path) -> Result<sgloc_geometry::robot::Ins
         install: sgloc_geometry::robot::Install,
     }
     let text = std::fs::read_to_string(path).map_err(|e| e.to_string())?;
-    toml::from_str::<InstallOnly>(&text).map(|s| s.install).map_err(|e| e.to_string())
+    toml::from_str::<InstallOnly>(&text)
+        .map(|s| s.install)
+        .map_err(|e| e.to_string())
 }
 
 struct Loaded {
@@ -171,10 +209,16 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
         return Err(("corner_sigma_px".into(), "must be > 0".into()));
     }
     if p.camera_move_threshold_px.is_nan() || p.camera_move_threshold_px < 0.0 {
-        return Err(("camera_move_threshold_px".into(), "must be >= 0 (0: off)".into()));
+        return Err((
+            "camera_move_threshold_px".into(),
+            "must be >= 0 (0: off)".into(),
+        ));
     }
     if p.sheet_move_threshold_px.is_nan() || p.sheet_move_threshold_px < 0.0 {
-        return Err(("sheet_move_threshold_px".into(), "must be >= 0 (0: off)".into()));
+        return Err((
+            "sheet_move_threshold_px".into(),
+            "must be >= 0 (0: off)".into(),
+        ));
     }
     p.controller.check()?;
     if p.max_install_rms_px.is_nan() || p.max_install_rms_px <= 0.0 {
@@ -183,12 +227,30 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
     if p.sheet_wait_ms.is_nan() || p.sheet_wait_ms < 0.0 {
         return Err(("sheet_wait_ms".into(), "must be >= 0".into()));
     }
-    let install = p.install.as_ref().map(|i| install_entry(i, config, &names)).transpose()?;
+    let install = p
+        .install
+        .as_ref()
+        .map(|i| install_entry(i, config, &names))
+        .transpose()?;
     if let Some(PendingInstall::Entry(tubes)) = &install {
-        let mut probe = ExtrinsicsCore::new(camera.clone(), robot.clone(), sheet.clone(), settings(p, false)).with_names(names.clone());
-        probe.set_install(tubes.clone()).map_err(|e| ("install".to_owned(), e))?;
+        let mut probe = ExtrinsicsCore::new(
+            camera.clone(),
+            robot.clone(),
+            sheet.clone(),
+            settings(p, false),
+        )
+        .with_names(names.clone());
+        probe
+            .set_install(tubes.clone())
+            .map_err(|e| ("install".to_owned(), e))?;
     }
-    Ok(Loaded { camera, robot, sheet, names, install })
+    Ok(Loaded {
+        camera,
+        robot,
+        sheet,
+        names,
+        install,
+    })
 }
 
 /// The core's settings from the stage's parameters (`sheet_connected`: a sheet stage feeds it).
@@ -215,7 +277,11 @@ pub struct ExtrinsicsStage {
     camera: CameraModel,
     last_published: Option<CameraExtrinsics>,
     /// Frames held for the sheet's answer while an install is pending, with when they came.
-    held: std::collections::VecDeque<(MarkerDetections, Option<Option<sgloc_runtime::controller::RobotAt>>, std::time::Instant)>,
+    held: std::collections::VecDeque<(
+        MarkerDetections,
+        Option<Option<sgloc_runtime::controller::RobotAt>>,
+        std::time::Instant,
+    )>,
     sheet_wait: std::time::Duration,
 }
 
@@ -231,9 +297,19 @@ const EXTRINSICS: Output<CameraExtrinsics> = Output::new("extrinsics");
 
 impl Stage for ExtrinsicsStage {
     type Params = ExtrinsicsParams;
-    const INPUTS: &'static [PortSpec] =
-        &[DETECTIONS.spec(), JOINTS.spec(), GAIT.spec(), SNAPPED.spec().feedback(), INSTALL.spec().side(), SHEET.spec().side()];
-    const OUTPUTS: &'static [PortSpec] = &[ESTIMATES.spec(), EXTRINSICS.spec(), INSTALL_CHECK.spec().optional()];
+    const INPUTS: &'static [PortSpec] = &[
+        DETECTIONS.spec(),
+        JOINTS.spec(),
+        GAIT.spec(),
+        SNAPPED.spec().feedback(),
+        INSTALL.spec().side(),
+        SHEET.spec().side(),
+    ];
+    const OUTPUTS: &'static [PortSpec] = &[
+        ESTIMATES.spec(),
+        EXTRINSICS.spec(),
+        INSTALL_CHECK.spec().optional(),
+    ];
 
     fn validate(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<(), FieldError> {
         load(p, config).map(|_| ())
@@ -241,9 +317,17 @@ impl Stage for ExtrinsicsStage {
 
     fn new(params: ExtrinsicsParams, ctx: &mut Context) -> Result<Self> {
         let loaded = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
-        let sheet_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(SHEET.name));
-        let mut core = ExtrinsicsCore::new(loaded.camera.clone(), loaded.robot, loaded.sheet.clone(), settings(&params, sheet_connected))
-            .with_names(loaded.names.clone());
+        let sheet_connected = ctx
+            .config
+            .stage(&ctx.stage)
+            .is_ok_and(|s| s.inputs.contains_key(SHEET.name));
+        let mut core = ExtrinsicsCore::new(
+            loaded.camera.clone(),
+            loaded.robot,
+            loaded.sheet.clone(),
+            settings(&params, sheet_connected),
+        )
+        .with_names(loaded.names.clone());
         // A restart takes up the extrinsics it had (the runtime's resume state, as every stage's).
         let saved: Option<SavedState> = ctx.load_state()?;
         match &saved {
@@ -258,30 +342,46 @@ impl Stage for ExtrinsicsStage {
                     s.known.len()
                 ));
             }
-            None => {
-                match loaded.install {
-                    Some(PendingInstall::Entry(tubes)) => {
-                        let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
-                        ctx.info(&format!("install entry from pipeline.toml: {}", text.join(", ")));
-                        core.set_install(tubes).map_err(|e| anyhow!("install: {e}"))?;
-                    }
-                    Some(PendingInstall::FromSheet { .. }) => {
-                        ctx.info("install from the sheet (pipeline.toml): each claw's tube from the sheet's registration");
-                        core.set_install_from_sheet(false);
-                    }
-                    None => ctx.info("no install entry: waiting for `sgloc calibrate`"),
+            None => match loaded.install {
+                Some(PendingInstall::Entry(tubes)) => {
+                    let text: Vec<String> =
+                        tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+                    ctx.info(&format!(
+                        "install entry from pipeline.toml: {}",
+                        text.join(", ")
+                    ));
+                    core.set_install(tubes)
+                        .map_err(|e| anyhow!("install: {e}"))?;
                 }
-            }
+                Some(PendingInstall::FromSheet { .. }) => {
+                    ctx.info("install from the sheet (pipeline.toml): each claw's tube from the sheet's registration");
+                    core.set_install_from_sheet(false);
+                }
+                None => ctx.info("no install entry: waiting for `sgloc calibrate`"),
+            },
         }
         ctx.info(&format!(
             "method {:?}, dynamic update {}, camera-move watch {} px over {} frames",
-            params.method, params.dynamic_update, params.camera_move_threshold_px, params.camera_move_frames
+            params.method,
+            params.dynamic_update,
+            params.camera_move_threshold_px,
+            params.camera_move_frames
         ));
         log_sheet(ctx, &loaded.sheet)?;
-        let joints_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(JOINTS.name));
-        let events_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(GAIT.name));
-        let controller =
-            joints_connected.then(|| sgloc_runtime::controller::ControllerTrack::with_events(params.controller, events_connected));
+        let joints_connected = ctx
+            .config
+            .stage(&ctx.stage)
+            .is_ok_and(|s| s.inputs.contains_key(JOINTS.name));
+        let events_connected = ctx
+            .config
+            .stage(&ctx.stage)
+            .is_ok_and(|s| s.inputs.contains_key(GAIT.name));
+        let controller = joints_connected.then(|| {
+            sgloc_runtime::controller::ControllerTrack::with_events(
+                params.controller,
+                events_connected,
+            )
+        });
         if let Some(c) = &controller {
             ctx.info(&describe_controller(c.params()));
         }
@@ -325,8 +425,14 @@ impl Stage for ExtrinsicsStage {
         // The clock map as the session left it (the first estimate is one message's delay).
         if let Some(c) = &self.controller {
             if let Some(offset) = c.covered_until_ns().and_then(|t| c.clock.offset_ns(t)) {
-                let drift = c.clock.drift_ppm().map_or(String::new(), |d| format!(", drift {d:+.1} ppm"));
-                ctx.info(&format!("controller clock at the end: host = controller {:+.3} ms{drift}", offset / 1e6));
+                let drift = c
+                    .clock
+                    .drift_ppm()
+                    .map_or(String::new(), |d| format!(", drift {d:+.1} ppm"));
+                ctx.info(&format!(
+                    "controller clock at the end: host = controller {:+.3} ms{drift}",
+                    offset / 1e6
+                ));
             }
         }
         Ok(())
@@ -344,12 +450,18 @@ impl Filter for ExtrinsicsStage {
             }
         } else if let Some(j) = sample.get(&JOINTS)? {
             if let Some(c) = self.controller.as_mut() {
-                let notes = c.reading(j, sgloc_runtime::stats::published_realtime_ns(sample.published_ns));
+                let notes = c.reading(
+                    j,
+                    sgloc_runtime::stats::published_realtime_ns(sample.published_ns),
+                );
                 log_clock(ctx, c, &notes);
             }
         } else if let Some(g) = sample.get(&GAIT)? {
             if let Some(c) = self.controller.as_mut() {
-                c.event(g, sgloc_runtime::stats::published_realtime_ns(sample.published_ns));
+                c.event(
+                    g,
+                    sgloc_runtime::stats::published_realtime_ns(sample.published_ns),
+                );
             }
         } else if let Some(s) = sample.get(&SNAPPED)? {
             self.log_snapped_in_image(ctx, s)?;
@@ -370,19 +482,44 @@ impl Filter for ExtrinsicsStage {
                 self.core.set_install_from_sheet(dry_run);
                 return Ok(());
             }
-            let tubes: Vec<(u32, TubeId)> = e.claws().iter().map(|c| (c.claw, TubeId { row: c.tube_row, col: c.tube_col })).collect();
+            let tubes: Vec<(u32, TubeId)> = e
+                .claws()
+                .iter()
+                .map(|c| {
+                    (
+                        c.claw,
+                        TubeId {
+                            row: c.tube_row,
+                            col: c.tube_col,
+                        },
+                    )
+                })
+                .collect();
             let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
             match self.core.set_install(tubes) {
-                Ok(()) => ctx.info(&format!("install entry from `sgloc calibrate`: {}", text.join(", "))),
+                Ok(()) => ctx.info(&format!(
+                    "install entry from `sgloc calibrate`: {}",
+                    text.join(", ")
+                )),
                 Err(why) => ctx.error(&format!("install entry refused: {why}")),
             }
             return Ok(());
         } else if let Some(r) = sample.get(&SHEET)? {
             if let (Some(state), false) = (SheetState::from_u32(r.state), r.is_end_of_stream()) {
-                let camera_from_world = Pose::from_rvec_tvec(r.camera_rvec.into(), r.camera_tvec_mm.into());
-                if let Some(shift_px) = self.core.set_sheet(SheetFix { camera_from_world, state, fits: r.flags & SHEET_FLAG_FITS != 0, sequence: r.sequence, capture_time_ns: r.capture_time_ns }) {
+                let camera_from_world =
+                    Pose::from_rvec_tvec(r.camera_rvec.into(), r.camera_tvec_mm.into());
+                if let Some(shift_px) = self.core.set_sheet(SheetFix {
+                    camera_from_world,
+                    state,
+                    fits: r.flags & SHEET_FLAG_FITS != 0,
+                    sequence: r.sequence,
+                    capture_time_ns: r.capture_time_ns,
+                }) {
                     ctx.set_frame_time(r.sequence, r.capture_time_ns);
-                    ctx.rec.log("extrinsics/sheet_shift_px", &rerun::Scalars::single(shift_px))?;
+                    ctx.rec.log(
+                        "extrinsics/sheet_shift_px",
+                        &rerun::Scalars::single(shift_px),
+                    )?;
                 }
             }
             return self.release_held(ctx, false);
@@ -404,11 +541,18 @@ pub fn describe_controller(p: &sgloc_runtime::controller::ControllerParams) -> S
         Some(ms) => format!("offset {ms} ms (configured)"),
         None => "offset estimated from the messages' arrival".to_owned(),
     };
-    format!("controller clock: {clock}; a frame waits at most {} ms for its reading", p.max_wait_ms)
+    format!(
+        "controller clock: {clock}; a frame waits at most {} ms for its reading",
+        p.max_wait_ms
+    )
 }
 
 /// What the clock map noticed, in the log and the recording.
-pub fn log_clock(ctx: &Context, c: &sgloc_runtime::controller::ControllerTrack, notes: &[sgloc_runtime::controller::ClockNote]) {
+pub fn log_clock(
+    ctx: &Context,
+    c: &sgloc_runtime::controller::ControllerTrack,
+    notes: &[sgloc_runtime::controller::ClockNote],
+) {
     use sgloc_runtime::controller::ClockNote;
     for note in notes {
         match note {
@@ -421,7 +565,10 @@ pub fn log_clock(ctx: &Context, c: &sgloc_runtime::controller::ControllerTrack, 
     }
     if !notes.is_empty() {
         if let Some(t) = c.covered_until_ns() {
-            let _ = ctx.rec.log("controller/offset_ms", &rerun::Scalars::single(c.clock.offset_ns(t).unwrap_or(f64::NAN) / 1e6));
+            let _ = ctx.rec.log(
+                "controller/offset_ms",
+                &rerun::Scalars::single(c.clock.offset_ns(t).unwrap_or(f64::NAN) / 1e6),
+            );
         }
     }
 }
@@ -431,22 +578,49 @@ impl ExtrinsicsStage {
     /// depth, with the extrinsics the frame was estimated with), over the detected markers: a
     /// tube off its marker is a wrong tube the operator sees.
     fn log_snapped_in_image(&self, ctx: &mut Context, s: &SnappedClaws) -> Result<()> {
-        let Some(current) = self.core.current() else { return Ok(()) };
+        let Some(current) = self.core.current() else {
+            return Ok(());
+        };
         let mut points = Vec::new();
         let mut labels = Vec::new();
-        for c in s.claws().iter().filter(|c| c.claw_flags & sgloc_msgs::CLAW_SNAPPED != 0) {
-            let depth = self.core.robot().claw(c.claw).map_or(0.0, |spec| spec.marker_depth_mm);
+        for c in s
+            .claws()
+            .iter()
+            .filter(|c| c.claw_flags & sgloc_msgs::CLAW_SNAPPED != 0)
+        {
+            let depth = self
+                .core
+                .robot()
+                .claw(c.claw)
+                .map_or(0.0, |spec| spec.marker_depth_mm);
             let world = nalgebra::Point3::new(c.snapped_mm[0], c.snapped_mm[1], -depth);
-            if let Ok(px) = self.camera.project(&current.camera_from_world.transform(&world)) {
+            if let Ok(px) = self
+                .camera
+                .project(&current.camera_from_world.transform(&world))
+            {
                 points.push([px.x as f32, px.y as f32]);
-                let review = if c.claw_flags & sgloc_msgs::CLAW_NEEDS_REVIEW != 0 { " (review)" } else { "" };
-                labels.push(format!("claw {} {}{review}", c.claw, self.core.names().label(TubeId { row: c.tube_row, col: c.tube_col })));
+                let review = if c.claw_flags & sgloc_msgs::CLAW_NEEDS_REVIEW != 0 {
+                    " (review)"
+                } else {
+                    ""
+                };
+                labels.push(format!(
+                    "claw {} {}{review}",
+                    c.claw,
+                    self.core.names().label(TubeId {
+                        row: c.tube_row,
+                        col: c.tube_col
+                    })
+                ));
             }
         }
         ctx.set_frame_time(s.sequence, s.capture_time_ns);
         ctx.rec.log(
             "camera/image/snapped_tubes",
-            &rerun::Points2D::new(points).with_labels(labels).with_radii([6.0f32]).with_colors([rerun::Color::from_rgb(40, 170, 80)]),
+            &rerun::Points2D::new(points)
+                .with_labels(labels)
+                .with_radii([6.0f32])
+                .with_colors([rerun::Color::from_rgb(40, 170, 80)]),
         )?;
         Ok(())
     }
@@ -461,7 +635,9 @@ impl ExtrinsicsStage {
     /// Hands on every waiting frame whose robot state is known (or waited long enough), in
     /// order; `all` at the end of the stream.
     fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
-        let Some(controller) = self.controller.as_mut() else { return Ok(()) };
+        let Some(controller) = self.controller.as_mut() else {
+            return Ok(());
+        };
         for r in self.waiting.ready(controller, all) {
             let d = r.frame;
             // How long the frame waited for the controller (`controller_wait` in the stats).
@@ -470,7 +646,10 @@ impl ExtrinsicsStage {
                 Ok(at) => Some(at),
                 Err(why) => {
                     ctx.set_frame_time(d.sequence, d.capture_time_ns);
-                    ctx.warn(&format!("frame {}: {why}: no claw taken as anchored", d.sequence));
+                    ctx.warn(&format!(
+                        "frame {}: {why}: no claw taken as anchored",
+                        d.sequence
+                    ));
                     None
                 }
             };
@@ -481,7 +660,12 @@ impl ExtrinsicsStage {
 
     /// One frame, or held for the sheet's answer while an install waits for it (frames stay
     /// in order: once one is held, the ones after it are too).
-    fn process(&mut self, ctx: &mut Context, d: &MarkerDetections, robot: Option<Option<sgloc_runtime::controller::RobotAt>>) -> Result<()> {
+    fn process(
+        &mut self,
+        ctx: &mut Context,
+        d: &MarkerDetections,
+        robot: Option<Option<sgloc_runtime::controller::RobotAt>>,
+    ) -> Result<()> {
         if !self.held.is_empty() || self.core.install_waits_for_sheet(d.sequence) {
             self.held.push_back((*d, robot, std::time::Instant::now()));
             return self.release_held(ctx, false);
@@ -513,7 +697,12 @@ impl ExtrinsicsStage {
 
     /// One frame. `robot`: `None` without a controller, `Some(None)` when its state at this
     /// frame is not known.
-    fn process_now(&mut self, ctx: &mut Context, d: &MarkerDetections, robot: Option<Option<sgloc_runtime::controller::RobotAt>>) -> Result<()> {
+    fn process_now(
+        &mut self,
+        ctx: &mut Context,
+        d: &MarkerDetections,
+        robot: Option<Option<sgloc_runtime::controller::RobotAt>>,
+    ) -> Result<()> {
         let (sequence, capture_time_ns) = (d.sequence, d.capture_time_ns);
         // The robot's state at a frame the controller did not cover (it is restarting) is
         // unknown: a claw may be stepping, so none is taken as anchored (none is held in its
@@ -529,7 +718,10 @@ impl ExtrinsicsStage {
             if m.corners_px.iter().flatten().all(|v| v.is_finite()) {
                 markers.push((m.marker_id, m.corners_px.map(|c| Point2::new(c[0], c[1]))));
             } else {
-                ctx.warn(&format!("frame {sequence}: marker {} has non-finite corners; skipped", m.marker_id));
+                ctx.warn(&format!(
+                    "frame {sequence}: marker {} has non-finite corners; skipped",
+                    m.marker_id
+                ));
             }
         }
         let input = FrameInput {
@@ -560,8 +752,11 @@ impl ExtrinsicsStage {
         }
         ctx.send_to(&ESTIMATES, &out.estimates)?;
         let rec = &ctx.rec;
-        let points: Vec<[f32; 3]> =
-            out.claws.iter().map(|(_, e)| [e.position_mm.x as f32, e.position_mm.y as f32, 0.0]).collect();
+        let points: Vec<[f32; 3]> = out
+            .claws
+            .iter()
+            .map(|(_, e)| [e.position_mm.x as f32, e.position_mm.y as f32, 0.0])
+            .collect();
         rec.log(
             "world/claws/estimates",
             &rerun::Points3D::new(points)
@@ -570,11 +765,20 @@ impl ExtrinsicsStage {
                 .with_colors([rerun::Color::from_rgb(255, 160, 0)]),
         )?;
         for (claw, e) in &out.claws {
-            rec.log(format!("extrinsics/claw{claw}/sigma_mm"), &rerun::Scalars::single(e.sigma_max_mm()))?;
-            rec.log(format!("extrinsics/claw{claw}/marker_rms_px"), &rerun::Scalars::single(e.rms_px))?;
+            rec.log(
+                format!("extrinsics/claw{claw}/sigma_mm"),
+                &rerun::Scalars::single(e.sigma_max_mm()),
+            )?;
+            rec.log(
+                format!("extrinsics/claw{claw}/marker_rms_px"),
+                &rerun::Scalars::single(e.rms_px),
+            )?;
         }
         if let Some(shift) = out.shift_px {
-            rec.log("extrinsics/anchored_marker_shift_px", &rerun::Scalars::single(shift))?;
+            rec.log(
+                "extrinsics/anchored_marker_shift_px",
+                &rerun::Scalars::single(shift),
+            )?;
         }
         Ok(())
     }
@@ -604,7 +808,11 @@ impl ExtrinsicsStage {
             sequence: change.sequence,
             capture_time_ns: change.capture_time_ns,
             reason: change.reason as u32,
-            missing_claws_mask: change.missing_claws.iter().filter(|c| (1..=32).contains(*c)).fold(0, |m, c| m | 1 << (c - 1)),
+            missing_claws_mask: change
+                .missing_claws
+                .iter()
+                .filter(|c| (1..=32).contains(*c))
+                .fold(0, |m, c| m | 1 << (c - 1)),
             ..Default::default()
         };
         if let Some(c) = &change.current {
@@ -618,10 +826,18 @@ impl ExtrinsicsStage {
             msg.camera_tvec_mm = [t.x, t.y, t.z];
             msg.camera_position_mm = [centre.x, centre.y, centre.z];
             log_camera(ctx, &self.camera, &c.camera_from_world)?;
-            ctx.rec.log("extrinsics/rms_px", &rerun::Scalars::single(c.rms_px))?;
-            ctx.rec.log("extrinsics/version", &rerun::Scalars::single(c.version as f64))?;
+            ctx.rec
+                .log("extrinsics/rms_px", &rerun::Scalars::single(c.rms_px))?;
+            ctx.rec.log(
+                "extrinsics/version",
+                &rerun::Scalars::single(c.version as f64),
+            )?;
         }
-        if self.last_published.as_ref().is_some_and(|last| *last == msg) {
+        if self
+            .last_published
+            .as_ref()
+            .is_some_and(|last| *last == msg)
+        {
             return Ok(());
         }
         ctx.send_to(&EXTRINSICS, &msg)?;
@@ -671,12 +887,19 @@ fn log_sheet(ctx: &Context, sheet: &TubeSheet) -> Result<()> {
             }
             out
         }
-        TubeSheet::Map(m) => m.tubes().iter().map(|t| [t.centre_mm.x as f32, t.centre_mm.y as f32, 0.0]).collect(),
+        TubeSheet::Map(m) => m
+            .tubes()
+            .iter()
+            .map(|t| [t.centre_mm.x as f32, t.centre_mm.y as f32, 0.0])
+            .collect(),
     };
     ctx.rec.log_static(
         "world/tube_sheet",
-        &rerun::Points3D::new(centres).with_radii([3.0f32]).with_colors([rerun::Color::from_rgb(90, 90, 110)]),
+        &rerun::Points3D::new(centres)
+            .with_radii([3.0f32])
+            .with_colors([rerun::Color::from_rgb(90, 90, 110)]),
     )?;
-    ctx.rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
+    ctx.rec
+        .log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
     Ok(())
 }

@@ -1,1 +1,3 @@
-fn main() -> std::process::ExitCode { sgloc_runtime::run_filter_stage::<sgloc_extrinsics::ExtrinsicsStage>() }
+fn main() -> std::process::ExitCode {
+    sgloc_runtime::run_filter_stage::<sgloc_extrinsics::ExtrinsicsStage>()
+}

@@ -33,7 +33,12 @@ impl CycleLedger {
     pub fn new(recorded: impl IntoIterator<Item = u32>, first: Option<u32>) -> Self {
         let recorded: BTreeSet<u32> = recorded.into_iter().collect();
         let first = first.into_iter().chain(recorded.first().copied()).min();
-        Self { recorded, completed: BTreeSet::new(), first, over_through: None }
+        Self {
+            recorded,
+            completed: BTreeSet::new(),
+            first,
+            over_through: None,
+        }
     }
 
     pub fn first(&self) -> Option<u32> {
@@ -51,7 +56,10 @@ impl CycleLedger {
     /// controller's count (a damaged message): it ends nothing.
     fn over_before(&mut self, cycle: u32, out: &mut Vec<u32>) {
         let Some(first) = self.first else { return };
-        let from = self.over_through.map_or(first, |c| c.saturating_add(1)).max(first);
+        let from = self
+            .over_through
+            .map_or(first, |c| c.saturating_add(1))
+            .max(first);
         if cycle <= from || cycle - from > MAX_CYCLE_JUMP {
             return;
         }
@@ -67,7 +75,9 @@ impl CycleLedger {
     /// Whether `cycle` can be the controller's count: not more than `MAX_CYCLE_JUMP` past
     /// what is known.
     fn plausible(&self, cycle: u32) -> bool {
-        self.over_through.or(self.first).is_none_or(|known| cycle <= known.saturating_add(MAX_CYCLE_JUMP))
+        self.over_through
+            .or(self.first)
+            .is_none_or(|known| cycle <= known.saturating_add(MAX_CYCLE_JUMP))
     }
 
     /// Takes a frame's gait events; returns the cycles now over without a line (to record as
@@ -123,7 +133,10 @@ impl CycleLedger {
 
     /// The stream ended: every completed cycle without a line is over.
     pub fn ended(&mut self) -> Vec<u32> {
-        std::mem::take(&mut self.completed).into_iter().filter(|c| !self.recorded.contains(c)).collect()
+        std::mem::take(&mut self.completed)
+            .into_iter()
+            .filter(|c| !self.recorded.contains(c))
+            .collect()
     }
 
     /// Cycle `cycle` has its line now.
@@ -139,7 +152,12 @@ mod tests {
     use super::*;
 
     fn event(kind: GaitEventKind, cycle: u32) -> GaitEvent {
-        GaitEvent { kind: kind as u32, cycle, claw: 1, ..Default::default() }
+        GaitEvent {
+            kind: kind as u32,
+            cycle,
+            claw: 1,
+            ..Default::default()
+        }
     }
     use GaitEventKind::*;
 
@@ -156,7 +174,9 @@ mod tests {
         let mut l = CycleLedger::default();
         let mut lines = Vec::new();
         // Cycle 1 checked on its frame.
-        assert!(l.events(&[event(CycleStarted, 1), event(LegReleased, 1)]).is_empty());
+        assert!(l
+            .events(&[event(CycleStarted, 1), event(LegReleased, 1)])
+            .is_empty());
         assert!(l.events(&[event(CycleComplete, 1)]).is_empty());
         let (over, own) = l.checked(1);
         assert!(over.is_empty() && own);
@@ -164,8 +184,17 @@ mod tests {
         lines.push((1, true));
         // Cycle 2 completes; its settled frame dies with a stage. The next frame that comes
         // carries the next cycle's start (claws still standing: no line yet), then a release.
-        assert!(l.events(&[event(CycleStarted, 2), event(LegReleased, 2), event(CycleComplete, 2)]).is_empty());
-        assert!(l.events(&[event(CycleStarted, 3)]).is_empty(), "the claws still stand: its check may come");
+        assert!(l
+            .events(&[
+                event(CycleStarted, 2),
+                event(LegReleased, 2),
+                event(CycleComplete, 2)
+            ])
+            .is_empty());
+        assert!(
+            l.events(&[event(CycleStarted, 3)]).is_empty(),
+            "the claws still stand: its check may come"
+        );
         let over = l.events(&[event(LegReleased, 3)]);
         assert_eq!(over, vec![2]);
         record(&mut l, &mut lines, over);
@@ -199,9 +228,17 @@ mod tests {
     fn a_damaged_cycle_number_ends_nothing_and_costs_nothing() {
         let mut l = CycleLedger::new([1], None);
         let started = std::time::Instant::now();
-        assert!(l.events(&[event(CycleComplete, u32::MAX), event(LegReleased, u32::MAX - 1)]).is_empty());
+        assert!(l
+            .events(&[
+                event(CycleComplete, u32::MAX),
+                event(LegReleased, u32::MAX - 1)
+            ])
+            .is_empty());
         assert_eq!(l.checked(u32::MAX), (vec![], true));
-        assert!(started.elapsed() < std::time::Duration::from_secs(5), "no loop over the numbers");
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(5),
+            "no loop over the numbers"
+        );
         // The real count goes on.
         assert_eq!(l.events(&[event(LegReleased, 3)]), vec![2]);
     }
@@ -209,12 +246,20 @@ mod tests {
     #[test]
     fn a_pipeline_started_amid_a_session_records_from_the_first_cycle_it_saw() {
         let mut l = CycleLedger::default();
-        assert!(l.events(&[event(CycleStarted, 57), event(LegReleased, 57)]).is_empty());
+        assert!(l
+            .events(&[event(CycleStarted, 57), event(LegReleased, 57)])
+            .is_empty());
         assert_eq!(l.first(), Some(57));
         assert!(l.events(&[event(CycleComplete, 57)]).is_empty());
-        assert_eq!(l.events(&[event(CycleStarted, 58), event(LegReleased, 58)]), vec![57]);
+        assert_eq!(
+            l.events(&[event(CycleStarted, 58), event(LegReleased, 58)]),
+            vec![57]
+        );
         // Saved and taken up by a restart with an empty record, the start is kept.
-        assert_eq!(CycleLedger::new([], l.first()).checked(60), (vec![57, 58, 59], true));
+        assert_eq!(
+            CycleLedger::new([], l.first()).checked(60),
+            (vec![57, 58, 59], true)
+        );
         // A release whose cycle the controller does not say (0) ends only the completed ones.
         let mut l = CycleLedger::new([], Some(1));
         assert!(l.events(&[event(CycleComplete, 1)]).is_empty());

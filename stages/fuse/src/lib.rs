@@ -20,11 +20,12 @@ use serde::Deserialize;
 use sgloc_geometry::robot::{BodyPose, RobotModel};
 use sgloc_geometry::{TubeId, TubeSheet};
 use sgloc_msgs::{
-    GaitEvent, GaitEventKind, GuideTube, JointState, PoseClaw, PoseSource, RobotPose, SnappedClaws, CLAW_ANCHORED, CLAW_FROM_KINEMATICS,
-    CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_SNAPPED, MAX_LEGS,
+    GaitEvent, GaitEventKind, GuideTube, JointState, PoseClaw, PoseSource, RobotPose, SnappedClaws,
+    CLAW_ANCHORED, CLAW_FROM_KINEMATICS, CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_SNAPPED,
+    MAX_LEGS,
 };
 use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
+use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
 
 mod ledger;
@@ -55,7 +56,12 @@ pub struct FuseCore {
 
 impl FuseCore {
     pub fn new(robot: RobotModel, sheet: TubeSheet) -> Self {
-        Self { robot, sheet, tubes: BTreeMap::new(), last_pose: None }
+        Self {
+            robot,
+            sheet,
+            tubes: BTreeMap::new(),
+            last_pose: None,
+        }
     }
 
     fn leg_joints(joints: &JointState, leg: usize) -> Vec<f64> {
@@ -81,7 +87,13 @@ impl FuseCore {
         let leg = self.robot.legs.iter().find(|l| l.claw == *claw)?;
         let in_body = leg.forward(q).ok()?;
         let centre = centre - nalgebra::Rotation2::new(heading) * in_body.coords;
-        Some((BodyPose { centre_mm: centre, heading_rad: heading }, 0.0))
+        Some((
+            BodyPose {
+                centre_mm: centre,
+                heading_rad: heading,
+            },
+            0.0,
+        ))
     }
 
     /// A frame without the controller's joint state: each claw seen in its snapped tube, no
@@ -98,7 +110,10 @@ impl FuseCore {
             ..Default::default()
         };
         for (slot, s) in snapped.claws().iter().take(MAX_LEGS).enumerate() {
-            let mut c = PoseClaw { claw: s.claw, ..Default::default() };
+            let mut c = PoseClaw {
+                claw: s.claw,
+                ..Default::default()
+            };
             if s.claw_flags & CLAW_SNAPPED != 0 {
                 c.claw_flags = CLAW_SNAPPED | CLAW_FROM_VISION | (s.claw_flags & CLAW_NEEDS_REVIEW);
                 c.tube_row = s.tube_row;
@@ -119,7 +134,12 @@ impl FuseCore {
     /// The pose at a frame from its snapped claws, the joints at its exposure and the gait
     /// events since the last frame handled (a claw released among them left its tube, whatever
     /// the mask says now).
-    pub fn process(&mut self, snapped: &SnappedClaws, joints: &JointState, events: &[GaitEvent]) -> RobotPose {
+    pub fn process(
+        &mut self,
+        snapped: &SnappedClaws,
+        joints: &JointState,
+        events: &[GaitEvent],
+    ) -> RobotPose {
         let mut pose = RobotPose {
             sequence: snapped.sequence,
             capture_time_ns: snapped.capture_time_ns,
@@ -127,23 +147,43 @@ impl FuseCore {
             ..Default::default()
         };
         let legs = (joints.leg_count as usize).min(MAX_LEGS);
-        let anchored = |claw: u32| claw >= 1 && (claw as usize) <= legs && joints.is_anchored(claw as usize - 1);
+        let anchored = |claw: u32| {
+            claw >= 1 && (claw as usize) <= legs && joints.is_anchored(claw as usize - 1)
+        };
         // A claw that stepped since the last frame, or is in the air, has left its tube.
-        for e in events.iter().filter(|e| GaitEventKind::from_u32(e.kind) == Some(GaitEventKind::LegReleased)) {
+        for e in events
+            .iter()
+            .filter(|e| GaitEventKind::from_u32(e.kind) == Some(GaitEventKind::LegReleased))
+        {
             self.tubes.remove(&e.claw);
         }
         self.tubes.retain(|claw, _| anchored(*claw));
         let mut vision = 0;
         for s in snapped.claws() {
             if s.claw_flags & CLAW_SNAPPED != 0 && anchored(s.claw) {
-                let tube = TubeId { row: s.tube_row, col: s.tube_col };
+                let tube = TubeId {
+                    row: s.tube_row,
+                    col: s.tube_col,
+                };
                 let centre = Point2::new(s.snapped_mm[0], s.snapped_mm[1]);
-                self.tubes.insert(s.claw, ClawTube { tube, centre, from_vision: true, review: s.claw_flags & CLAW_NEEDS_REVIEW != 0 });
+                self.tubes.insert(
+                    s.claw,
+                    ClawTube {
+                        tube,
+                        centre,
+                        from_vision: true,
+                        review: s.claw_flags & CLAW_NEEDS_REVIEW != 0,
+                    },
+                );
                 vision += 1;
             }
         }
-        let seen: Vec<u32> =
-            snapped.claws().iter().filter(|s| s.claw_flags & CLAW_SNAPPED != 0 && anchored(s.claw)).map(|s| s.claw).collect();
+        let seen: Vec<u32> = snapped
+            .claws()
+            .iter()
+            .filter(|s| s.claw_flags & CLAW_SNAPPED != 0 && anchored(s.claw))
+            .map(|s| s.claw)
+            .collect();
         for t in self.tubes.iter_mut().filter(|(c, _)| !seen.contains(c)) {
             t.1.from_vision = false;
         }
@@ -155,13 +195,23 @@ impl FuseCore {
                 if !anchored(spec.claw) || self.tubes.contains_key(&spec.claw) {
                     continue;
                 }
-                let Some(leg) = self.robot.legs.iter().find(|l| l.claw == spec.claw) else { continue };
-                let Ok(in_body) = leg.forward(&Self::leg_joints(joints, spec.claw as usize - 1)) else { continue };
+                let Some(leg) = self.robot.legs.iter().find(|l| l.claw == spec.claw) else {
+                    continue;
+                };
+                let Ok(in_body) = leg.forward(&Self::leg_joints(joints, spec.claw as usize - 1))
+                else {
+                    continue;
+                };
                 if let Some(snap) = self.sheet.snap(&b.to_world(&in_body)) {
                     if snap.distance_mm < self.sheet.pitch_mm() / 2.0 {
                         self.tubes.insert(
                             spec.claw,
-                            ClawTube { tube: snap.tube, centre: snap.centre_mm, from_vision: false, review: false },
+                            ClawTube {
+                                tube: snap.tube,
+                                centre: snap.centre_mm,
+                                from_vision: false,
+                                review: false,
+                            },
                         );
                         placed = true;
                     }
@@ -190,9 +240,18 @@ impl FuseCore {
         pose.body_heading_rad = b.heading_rad;
         pose.fit_rms_mm = rms;
         for (slot, spec) in self.robot.claws.iter().take(MAX_LEGS).enumerate() {
-            let mut c = PoseClaw { claw: spec.claw, ..Default::default() };
+            let mut c = PoseClaw {
+                claw: spec.claw,
+                ..Default::default()
+            };
             if let Some(t) = self.tubes.get(&spec.claw) {
-                c.claw_flags = CLAW_ANCHORED | CLAW_SNAPPED | if t.from_vision { CLAW_FROM_VISION } else { CLAW_FROM_KINEMATICS };
+                c.claw_flags = CLAW_ANCHORED
+                    | CLAW_SNAPPED
+                    | if t.from_vision {
+                        CLAW_FROM_VISION
+                    } else {
+                        CLAW_FROM_KINEMATICS
+                    };
                 if t.review {
                     c.claw_flags |= CLAW_NEEDS_REVIEW;
                     pose.review_mask |= 1 << (spec.claw - 1).min(31);
@@ -205,7 +264,12 @@ impl FuseCore {
                 // In the air (or unplaced): where the leg puts it.
                 if let Ok(p) = leg.forward(&Self::leg_joints(joints, slot)) {
                     let w = b.to_world(&p);
-                    c.claw_flags = CLAW_FROM_KINEMATICS | if anchored(spec.claw) { CLAW_ANCHORED } else { 0 };
+                    c.claw_flags = CLAW_FROM_KINEMATICS
+                        | if anchored(spec.claw) {
+                            CLAW_ANCHORED
+                        } else {
+                            0
+                        };
                     c.x_mm = w.x;
                     c.y_mm = w.y;
                 }
@@ -239,7 +303,13 @@ impl FuseCore {
 
     /// The elbow, the wrist and both guides over the tube field (a guide facing no tube within
     /// half a pitch is outside it).
-    fn arm_inside(&self, b: &BodyPose, arm: &sgloc_geometry::robot::ArmSpec, q: [f64; 3], guides: &[GuideTube; 2]) -> bool {
+    fn arm_inside(
+        &self,
+        b: &BodyPose,
+        arm: &sgloc_geometry::robot::ArmSpec,
+        q: [f64; 3],
+        guides: &[GuideTube; 2],
+    ) -> bool {
         let base = Point2::new(arm.base_mm[0], arm.base_mm[1]);
         let elbow = base + nalgebra::Vector2::new(q[0].cos(), q[0].sin()) * arm.link_lengths_mm[0];
         let points = [b.to_world(&elbow)];
@@ -248,9 +318,15 @@ impl FuseCore {
             TubeSheet::Lattice(l) => l.outline.as_ref().is_none_or(|o| {
                 (p - Point2::new(o.centre_mm[0], o.centre_mm[1])).norm() <= o.radius_mm
             }),
-            TubeSheet::Map(_) => self.sheet.snap(p).is_some_and(|s| s.distance_mm < 2.0 * self.sheet.pitch_mm()),
+            TubeSheet::Map(_) => self
+                .sheet
+                .snap(p)
+                .is_some_and(|s| s.distance_mm < 2.0 * self.sheet.pitch_mm()),
         };
-        points.iter().all(over_field) && guides.iter().all(|g| g.misalignment_mm < half && over_field(&Point2::new(g.x_mm, g.y_mm)))
+        points.iter().all(over_field)
+            && guides
+                .iter()
+                .all(|g| g.misalignment_mm < half && over_field(&Point2::new(g.x_mm, g.y_mm)))
     }
 }
 
@@ -291,7 +367,10 @@ impl Stage for FuseStage {
     fn validate(p: &FuseParams, config: &PipelineConfig) -> Result<(), (String, String)> {
         let robot = config.site.robot(config)?;
         if robot.legs.is_empty() {
-            return Err(("site.robot".into(), "the robot model has no legs: the kinematics need them".into()));
+            return Err((
+                "site.robot".into(),
+                "the robot model has no legs: the kinematics need them".into(),
+            ));
         }
         let sheet = config.site.sheet(config)?;
         config.site.names(&sheet)?;
@@ -300,19 +379,48 @@ impl Stage for FuseStage {
     }
 
     fn new(p: FuseParams, ctx: &mut Context) -> Result<Self> {
-        let robot = ctx.config.site.robot(&ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
-        let sheet = ctx.config.site.sheet(&ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
-        let names = ctx.config.site.names(&sheet).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
-        ctx.info(&format!("{} legs, arm {}", robot.legs.len(), if robot.arm.is_some() { "modelled" } else { "not modelled" }));
-        let positions = sgloc_runtime::positions::JsonLines::open(&ctx.run_dir, sgloc_runtime::positions::POSITIONS_FILE)
-            .map_err(|e| anyhow!("cannot open the inspection record in {}: {e}", ctx.run_dir.display()))?;
+        let robot = ctx
+            .config
+            .site
+            .robot(&ctx.config)
+            .map_err(|(f, m)| anyhow!("{f}: {m}"))?;
+        let sheet = ctx
+            .config
+            .site
+            .sheet(&ctx.config)
+            .map_err(|(f, m)| anyhow!("{f}: {m}"))?;
+        let names = ctx
+            .config
+            .site
+            .names(&sheet)
+            .map_err(|(f, m)| anyhow!("{f}: {m}"))?;
+        ctx.info(&format!(
+            "{} legs, arm {}",
+            robot.legs.len(),
+            if robot.arm.is_some() {
+                "modelled"
+            } else {
+                "not modelled"
+            }
+        ));
+        let positions = sgloc_runtime::positions::JsonLines::open(
+            &ctx.run_dir,
+            sgloc_runtime::positions::POSITIONS_FILE,
+        )
+        .map_err(|e| {
+            anyhow!(
+                "cannot open the inspection record in {}: {e}",
+                ctx.run_dir.display()
+            )
+        })?;
         let sheet_csv = ctx.run_dir.join(sgloc_runtime::sheet_map::SHEET_FILE);
         if let Err(e) = sgloc_runtime::sheet_map::write_sheet_csv(&sheet, &names, &sheet_csv) {
             ctx.warn(&format!("cannot write {}: {e}", sheet_csv.display()));
         }
         let mut map = sgloc_runtime::sheet_map::SheetMap::named(&sheet, names);
         // A restarted fuse stage draws the cycles its record already holds.
-        let earlier: Vec<sgloc_runtime::positions::Position> = sgloc_runtime::positions::read_lines(positions.path()).unwrap_or_default();
+        let earlier: Vec<sgloc_runtime::positions::Position> =
+            sgloc_runtime::positions::read_lines(positions.path()).unwrap_or_default();
         for p in &earlier {
             map.add(p);
         }
@@ -321,8 +429,14 @@ impl Stage for FuseStage {
             map.log_cycle(&ctx.rec)?;
         }
         let saved: Option<FuseResume> = ctx.load_state()?;
-        let ledger = CycleLedger::new(earlier.iter().map(|p| p.cycle), saved.and_then(|s| s.first_cycle));
-        let events_connected = ctx.config.stage(&ctx.stage).is_ok_and(|s| s.inputs.contains_key(GAIT.name));
+        let ledger = CycleLedger::new(
+            earlier.iter().map(|p| p.cycle),
+            saved.and_then(|s| s.first_cycle),
+        );
+        let events_connected = ctx
+            .config
+            .stage(&ctx.stage)
+            .is_ok_and(|s| s.inputs.contains_key(GAIT.name));
         if !events_connected {
             ctx.warn("gait_events is not connected: a hidden claw that steps between two frames handled keeps its old tube");
         }
@@ -331,7 +445,10 @@ impl Stage for FuseStage {
             core: FuseCore::new(robot, sheet),
             waiting: Default::default(),
             // With the gait events, a frame waits for those published before its reading.
-            controller: sgloc_runtime::controller::ControllerTrack::with_events(p.controller, events_connected),
+            controller: sgloc_runtime::controller::ControllerTrack::with_events(
+                p.controller,
+                events_connected,
+            ),
             last_source: None,
             positions,
             saved_first: ledger.first(),
@@ -347,10 +464,20 @@ impl Stage for FuseStage {
         let pose = self.last_pose.unwrap_or_default();
         let events = self.controller.take_remaining_events();
         for cycle in self.ledger.events(&events) {
-            self.not_checked(ctx, cycle, &pose, "its claws left their tubes before a frame showed it");
+            self.not_checked(
+                ctx,
+                cycle,
+                &pose,
+                "its claws left their tubes before a frame showed it",
+            );
         }
         for cycle in self.ledger.ended() {
-            self.not_checked(ctx, cycle, &pose, "the stream ended before a frame showed it");
+            self.not_checked(
+                ctx,
+                cycle,
+                &pose,
+                "the stream ended before a frame showed it",
+            );
         }
         Ok(())
     }
@@ -361,14 +488,20 @@ impl Filter for FuseStage {
         if let Some(s) = sample.get(&SNAPPED)? {
             self.waiting.push(*s, s.capture_time_ns);
         } else if let Some(j) = sample.get(&JOINTS)? {
-            let notes = self.controller.reading(j, sgloc_runtime::stats::published_realtime_ns(sample.published_ns));
+            let notes = self.controller.reading(
+                j,
+                sgloc_runtime::stats::published_realtime_ns(sample.published_ns),
+            );
             for note in notes {
                 if let sgloc_runtime::controller::ClockNote::Jumped { by_ms, .. } = note {
                     ctx.warn(&format!("controller clock stepped by {by_ms:+.1} ms"));
                 }
             }
         } else if let Some(e) = sample.get(&GAIT)? {
-            self.controller.event(e, sgloc_runtime::stats::published_realtime_ns(sample.published_ns));
+            self.controller.event(
+                e,
+                sgloc_runtime::stats::published_realtime_ns(sample.published_ns),
+            );
         }
         self.release(ctx, false)
     }
@@ -384,7 +517,12 @@ impl FuseStage {
         Ok(())
     }
 
-    fn process(&mut self, ctx: &mut Context, snapped: SnappedClaws, robot: Option<sgloc_runtime::controller::RobotAt>) -> Result<()> {
+    fn process(
+        &mut self,
+        ctx: &mut Context,
+        snapped: SnappedClaws,
+        robot: Option<sgloc_runtime::controller::RobotAt>,
+    ) -> Result<()> {
         let sequence = snapped.sequence;
         ctx.set_frame_time(sequence, snapped.capture_time_ns);
         let pose = match &robot {
@@ -397,26 +535,44 @@ impl FuseStage {
         if snapped.events & sgloc_msgs::EVENT_CYCLE_COMPLETE != 0 {
             let (over, own) = self.ledger.checked(pose.cycle);
             for cycle in over {
-                self.not_checked(ctx, cycle, &pose, &format!("no frame showed it before cycle {}'s check", pose.cycle));
+                self.not_checked(
+                    ctx,
+                    cycle,
+                    &pose,
+                    &format!("no frame showed it before cycle {}'s check", pose.cycle),
+                );
             }
             if own {
                 // Every completed cycle is in the record, with or without the kinematics (its
                 // flags say which).
-                let record = sgloc_runtime::positions::Position::of(&pose, &snapped).named(&self.map.names, &self.core.sheet);
+                let record = sgloc_runtime::positions::Position::of(&pose, &snapped)
+                    .named(&self.map.names, &self.core.sheet);
                 if let Err(e) = self.positions.append(&record) {
-                    ctx.error(&format!("frame {sequence}: cycle {} not written to {}: {e}", pose.cycle, self.positions.path().display()));
+                    ctx.error(&format!(
+                        "frame {sequence}: cycle {} not written to {}: {e}",
+                        pose.cycle,
+                        self.positions.path().display()
+                    ));
                 }
                 self.ledger.recorded(pose.cycle);
                 self.map.add(&record);
                 self.map.log_cycle(&ctx.rec)?;
             } else {
-                ctx.warn(&format!("frame {sequence}: cycle {} is in the record already: not written again", pose.cycle));
+                ctx.warn(&format!(
+                    "frame {sequence}: cycle {} is in the record already: not written again",
+                    pose.cycle
+                ));
             }
         }
         // A cycle no frame showed still took place: its line says nothing was seen of it.
         let events = robot.as_ref().map_or(&[][..], |at| at.events.as_slice());
         for cycle in self.ledger.events(events) {
-            self.not_checked(ctx, cycle, &pose, "its claws left their tubes before a frame showed it");
+            self.not_checked(
+                ctx,
+                cycle,
+                &pose,
+                "its claws left their tubes before a frame showed it",
+            );
         }
         let first = self.ledger.first();
         if first.is_some() && self.saved_first != first {
@@ -425,7 +581,11 @@ impl FuseStage {
         }
         ctx.send_to(&POSE, &pose)?;
         self.last_pose = Some(pose);
-        let source = if robot.is_none() { u32::MAX } else { pose.pose_source };
+        let source = if robot.is_none() {
+            u32::MAX
+        } else {
+            pose.pose_source
+        };
         if self.last_source != Some(source) {
             let name = PoseSource::from_u32(pose.pose_source).map_or("?", PoseSource::name);
             match PoseSource::from_u32(source) {
@@ -445,16 +605,28 @@ impl FuseStage {
 impl FuseStage {
     /// Cycle `cycle`'s line, with nothing seen of it.
     fn not_checked(&mut self, ctx: &mut Context, cycle: u32, pose: &RobotPose, why: &str) {
-        let record = sgloc_runtime::positions::Position::without_a_check(cycle, pose).named(&self.map.names, &self.core.sheet);
-        ctx.warn(&format!("frame {}: cycle {cycle} recorded as `not_checked`: {why}", pose.sequence));
+        let record = sgloc_runtime::positions::Position::without_a_check(cycle, pose)
+            .named(&self.map.names, &self.core.sheet);
+        ctx.warn(&format!(
+            "frame {}: cycle {cycle} recorded as `not_checked`: {why}",
+            pose.sequence
+        ));
         if let Err(e) = self.positions.append(&record) {
-            ctx.error(&format!("frame {}: cycle {cycle} not written to {}: {e}", pose.sequence, self.positions.path().display()));
+            ctx.error(&format!(
+                "frame {}: cycle {cycle} not written to {}: {e}",
+                pose.sequence,
+                self.positions.path().display()
+            ));
         }
         self.ledger.recorded(cycle);
     }
 }
 
-fn log_pose(ctx: &Context, pose: &RobotPose, names: &sgloc_geometry::numbering::TubeNames) -> Result<()> {
+fn log_pose(
+    ctx: &Context,
+    pose: &RobotPose,
+    names: &sgloc_geometry::numbering::TubeNames,
+) -> Result<()> {
     if pose.pose_source == PoseSource::None as u32 {
         return Ok(());
     }
@@ -464,27 +636,50 @@ fn log_pose(ctx: &Context, pose: &RobotPose, names: &sgloc_geometry::numbering::
     // The body: lines from its centre to each claw; the guides and the tubes they face.
     rec.log(
         "world/robot/legs",
-        &rerun::LineStrips3D::new(claws.iter().map(|c| vec![[x, y, -40.0], [c.x_mm as f32, c.y_mm as f32, 0.0]]))
-            .with_colors([rerun::Color::from_rgb(80, 160, 255)]),
+        &rerun::LineStrips3D::new(
+            claws
+                .iter()
+                .map(|c| vec![[x, y, -40.0], [c.x_mm as f32, c.y_mm as f32, 0.0]]),
+        )
+        .with_colors([rerun::Color::from_rgb(80, 160, 255)]),
     )?;
     rec.log(
         "world/robot/body",
-        &rerun::Points3D::new([[x, y, -40.0]]).with_radii([12.0f32]).with_labels([format!("cycle {}", pose.cycle)]),
+        &rerun::Points3D::new([[x, y, -40.0]])
+            .with_radii([12.0f32])
+            .with_labels([format!("cycle {}", pose.cycle)]),
     )?;
     rec.log(
         "world/robot/guides",
-        &rerun::Points3D::new(pose.guides.iter().map(|g| [g.x_mm as f32, g.y_mm as f32, 0.0]))
-            .with_labels(pose.guides.iter().map(|g| {
-                format!("{} ({:.1} mm)", names.label(sgloc_geometry::TubeId { row: g.tube_row, col: g.tube_col }), g.misalignment_mm)
-            }))
-            .with_radii([5.0f32])
-            .with_colors([rerun::Color::from_rgb(250, 230, 60)]),
+        &rerun::Points3D::new(
+            pose.guides
+                .iter()
+                .map(|g| [g.x_mm as f32, g.y_mm as f32, 0.0]),
+        )
+        .with_labels(pose.guides.iter().map(|g| {
+            format!(
+                "{} ({:.1} mm)",
+                names.label(sgloc_geometry::TubeId {
+                    row: g.tube_row,
+                    col: g.tube_col
+                }),
+                g.misalignment_mm
+            )
+        }))
+        .with_radii([5.0f32])
+        .with_colors([rerun::Color::from_rgb(250, 230, 60)]),
     )?;
     rec.log("fuse/body_x_mm", &rerun::Scalars::single(pose.body_x_mm))?;
     rec.log("fuse/body_y_mm", &rerun::Scalars::single(pose.body_y_mm))?;
     rec.log("fuse/fit_rms_mm", &rerun::Scalars::single(pose.fit_rms_mm))?;
-    rec.log("fuse/vision_claws", &rerun::Scalars::single(pose.vision_claws as f64))?;
-    rec.log("fuse/arm_inside_field", &rerun::Scalars::single(pose.arm_inside_field as f64))?;
+    rec.log(
+        "fuse/vision_claws",
+        &rerun::Scalars::single(pose.vision_claws as f64),
+    )?;
+    rec.log(
+        "fuse/arm_inside_field",
+        &rerun::Scalars::single(pose.arm_inside_field as f64),
+    )?;
     Ok(())
 }
 
@@ -506,8 +701,16 @@ mod tests {
     fn standing(origin: TubeId) -> (Placed, JointState, BodyPose) {
         let robot = RobotModel::paper_default();
         let o = sheet().centre(origin).unwrap();
-        let body = BodyPose { centre_mm: o + robot.pattern_centre_mm().coords, heading_rad: 0.0 };
-        let mut joints = JointState { leg_count: 4, joints_per_leg: 2, anchored_mask: 15, ..Default::default() };
+        let body = BodyPose {
+            centre_mm: o + robot.pattern_centre_mm().coords,
+            heading_rad: 0.0,
+        };
+        let mut joints = JointState {
+            leg_count: 4,
+            joints_per_leg: 2,
+            anchored_mask: 15,
+            ..Default::default()
+        };
         let mut claws = Vec::new();
         for (i, c) in robot.claws.iter().enumerate() {
             let w = o + nalgebra::Vector2::new(c.pattern_mm[0], c.pattern_mm[1]);
@@ -516,7 +719,10 @@ mod tests {
             reach(&mut joints, &body, i, s.centre_mm);
         }
         // The arm aims its guides at two tubes of one column, 150 mm ahead of the body.
-        let a = sheet().snap(&(body.centre_mm + nalgebra::Vector2::new(150.0, 0.0))).unwrap().centre_mm;
+        let a = sheet()
+            .snap(&(body.centre_mm + nalgebra::Vector2::new(150.0, 0.0)))
+            .unwrap()
+            .centre_mm;
         let mid = a + nalgebra::Vector2::new(0.0, 12.5) - body.centre_mm;
         let q = two_link_ik(Point2::origin(), 0.0, [110.0, 90.0], Point2::from(mid), 1.0).unwrap();
         joints.arm_joints_rad = [q[0], q[1], std::f64::consts::FRAC_PI_2 - q[0] - q[1]];
@@ -527,18 +733,38 @@ mod tests {
     fn reach(joints: &mut JointState, body: &BodyPose, i: usize, w: Point2<f64>) {
         let leg = &RobotModel::paper_default().legs[i];
         let local = nalgebra::Rotation2::new(-body.heading_rad) * (w - body.centre_mm);
-        let q = two_link_ik(Point2::new(leg.base_mm[0], leg.base_mm[1]), leg.base_angle_deg.to_radians(), [80.0, 80.0], Point2::from(local), 1.0).unwrap();
+        let q = two_link_ik(
+            Point2::new(leg.base_mm[0], leg.base_mm[1]),
+            leg.base_angle_deg.to_radians(),
+            [80.0, 80.0],
+            Point2::from(local),
+            1.0,
+        )
+        .unwrap();
         joints.leg_joints_rad[i][..2].copy_from_slice(&q);
     }
 
     fn gait(steps: &[(u32, GaitEventKind)]) -> Vec<GaitEvent> {
-        steps.iter().map(|(claw, kind)| GaitEvent { claw: *claw, kind: *kind as u32, ..Default::default() }).collect()
+        steps
+            .iter()
+            .map(|(claw, kind)| GaitEvent {
+                claw: *claw,
+                kind: *kind as u32,
+                ..Default::default()
+            })
+            .collect()
     }
 
     fn snapped(claws: &[(u32, TubeId, Point2<f64>)], seen: &[u32]) -> SnappedClaws {
-        let mut s = SnappedClaws { claw_count: claws.len() as u32, ..Default::default() };
+        let mut s = SnappedClaws {
+            claw_count: claws.len() as u32,
+            ..Default::default()
+        };
         for (i, (claw, tube, c)) in claws.iter().enumerate() {
-            s.claws[i] = SnappedClaw { claw: *claw, ..Default::default() };
+            s.claws[i] = SnappedClaw {
+                claw: *claw,
+                ..Default::default()
+            };
             if seen.contains(claw) {
                 s.claws[i].claw_flags = CLAW_SNAPPED | CLAW_ANCHORED;
                 s.claws[i].tube_row = tube.row;
@@ -558,7 +784,11 @@ mod tests {
         assert!((Point2::new(pose.body_x_mm, pose.body_y_mm) - body.centre_mm).norm() < 1e-3);
         assert!(pose.fit_rms_mm < 1e-3);
         assert_eq!(pose.guides_valid, 1);
-        assert!(pose.guides.iter().all(|g| g.misalignment_mm < 1e-6), "{:?}", pose.guides);
+        assert!(
+            pose.guides.iter().all(|g| g.misalignment_mm < 1e-6),
+            "{:?}",
+            pose.guides
+        );
         assert_eq!(pose.arm_inside_field, 1);
     }
 
@@ -570,7 +800,10 @@ mod tests {
         assert_eq!(pose.pose_source, PoseSource::VisionAndKinematics as u32);
         // Claws 2 and 4 placed by the kinematics in their true tubes.
         for (slot, (_, tube, _)) in claws.iter().enumerate() {
-            assert_eq!((pose.claws[slot].tube_row, pose.claws[slot].tube_col), (tube.row, tube.col));
+            assert_eq!(
+                (pose.claws[slot].tube_row, pose.claws[slot].tube_col),
+                (tube.row, tube.col)
+            );
         }
         assert_ne!(pose.claws[1].claw_flags & CLAW_FROM_KINEMATICS, 0);
         let pose = core.process(&snapped(&claws, &[]), &joints, &[]);
@@ -579,7 +812,12 @@ mod tests {
         assert!((Point2::new(pose.body_x_mm, pose.body_y_mm) - body.centre_mm).norm() < 1e-3);
         // Nothing known at all: no pose.
         let mut fresh = FuseCore::new(RobotModel::paper_default(), sheet());
-        assert_eq!(fresh.process(&snapped(&claws, &[]), &joints, &[]).pose_source, PoseSource::None as u32);
+        assert_eq!(
+            fresh
+                .process(&snapped(&claws, &[]), &joints, &[])
+                .pose_source,
+            PoseSource::None as u32
+        );
     }
 
     /// Every marker hidden while the robot crawls two columns and no frame handled shows a claw
@@ -596,25 +834,53 @@ mod tests {
         for i in [0, 1] {
             reach(&mut joints1, &body0, i, after[i].2);
         }
-        let front = gait(&[(1, GaitEventKind::LegReleased), (1, GaitEventKind::LegAnchored), (2, GaitEventKind::LegReleased), (2, GaitEventKind::LegAnchored)]);
-        let rear = gait(&[(3, GaitEventKind::LegReleased), (3, GaitEventKind::LegAnchored), (4, GaitEventKind::LegReleased), (4, GaitEventKind::LegAnchored)]);
-        let tubes = |p: &RobotPose| p.claws[..4].iter().map(|c| TubeId { row: c.tube_row, col: c.tube_col }).collect::<Vec<_>>();
+        let front = gait(&[
+            (1, GaitEventKind::LegReleased),
+            (1, GaitEventKind::LegAnchored),
+            (2, GaitEventKind::LegReleased),
+            (2, GaitEventKind::LegAnchored),
+        ]);
+        let rear = gait(&[
+            (3, GaitEventKind::LegReleased),
+            (3, GaitEventKind::LegAnchored),
+            (4, GaitEventKind::LegReleased),
+            (4, GaitEventKind::LegAnchored),
+        ]);
+        let tubes = |p: &RobotPose| {
+            p.claws[..4]
+                .iter()
+                .map(|c| TubeId {
+                    row: c.tube_row,
+                    col: c.tube_col,
+                })
+                .collect::<Vec<_>>()
+        };
         let ahead_tubes: Vec<TubeId> = after.iter().map(|c| c.1).collect();
 
         let mut core = FuseCore::new(RobotModel::paper_default(), sheet());
         core.process(&snapped(&before, &[1, 2, 3, 4]), &joints0, &[]);
         let pose = core.process(&snapped(&before, &[]), &joints1, &front);
         assert_eq!(tubes(&pose)[..2], ahead_tubes[..2], "{pose:?}");
-        assert_eq!(tubes(&pose)[2..], before.iter().map(|c| c.1).collect::<Vec<_>>()[2..]);
+        assert_eq!(
+            tubes(&pose)[2..],
+            before.iter().map(|c| c.1).collect::<Vec<_>>()[2..]
+        );
         let pose = core.process(&snapped(&before, &[]), &joints2, &rear);
         assert_eq!(pose.pose_source, PoseSource::KinematicsOnly as u32);
         assert_eq!(tubes(&pose), ahead_tubes, "{pose:?}");
-        assert!((Point2::new(pose.body_x_mm, pose.body_y_mm) - body2.centre_mm).norm() < 1e-3, "{pose:?}");
+        assert!(
+            (Point2::new(pose.body_x_mm, pose.body_y_mm) - body2.centre_mm).norm() < 1e-3,
+            "{pose:?}"
+        );
 
         let mut blind = FuseCore::new(RobotModel::paper_default(), sheet());
         blind.process(&snapped(&before, &[1, 2, 3, 4]), &joints0, &[]);
         blind.process(&snapped(&before, &[]), &joints1, &[]);
         let pose = blind.process(&snapped(&before, &[]), &joints2, &[]);
-        assert_ne!(tubes(&pose), ahead_tubes, "without the events the claws stay in their old tubes");
+        assert_ne!(
+            tubes(&pose),
+            ahead_tubes,
+            "without the events the claws stay in their old tubes"
+        );
     }
 }

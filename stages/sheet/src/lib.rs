@@ -11,15 +11,17 @@ pub mod openings;
 
 use anyhow::{anyhow, Result};
 use nalgebra::{Matrix3, Matrix6, Point2, Point3};
-use openings::{classify_cell, find_openings, is_plug_head, GrayView, OpeningSettings};
 use opencv::core::Mat;
+use openings::{classify_cell, find_openings, is_plug_head, GrayView, OpeningSettings};
 use serde::Deserialize;
 use sgloc_geometry::registration::{
-    camera_from_world, fit_lattice, neighbour_steps, register, tube_at, CellSeen, LatticeFit, LatticeOptions, ObservedCell, Registration,
-    RegistrationRule, SheetGrid,
+    camera_from_world, fit_lattice, neighbour_steps, register, tube_at, CellSeen, LatticeFit,
+    LatticeOptions, ObservedCell, Registration, RegistrationRule, SheetGrid,
 };
 use sgloc_geometry::{CameraModel, Pose};
-use sgloc_msgs::{PixelFormat, SheetRegistration, SheetState, SHEET_FLAG_FITS, SHEET_MARGIN_UNBOUNDED};
+use sgloc_msgs::{
+    PixelFormat, SheetRegistration, SheetState, SHEET_FLAG_FITS, SHEET_MARGIN_UNBOUNDED,
+};
 use sgloc_runtime::handles::{FramesIn, Output};
 use sgloc_runtime::site::load_camera;
 use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
@@ -121,7 +123,11 @@ pub struct SheetCore {
 
 impl SheetCore {
     pub fn new(camera: CameraModel, grid: SheetGrid, params: SheetParams) -> Self {
-        Self { camera, grid, params }
+        Self {
+            camera,
+            grid,
+            params,
+        }
     }
 
     pub fn grid(&self) -> &SheetGrid {
@@ -150,9 +156,18 @@ impl SheetCore {
             state: SheetState::NotInView,
             fits: false,
             failure: None,
-            timings: SheetTimings { openings_ns, ..Default::default() },
+            timings: SheetTimings {
+                openings_ns,
+                ..Default::default()
+            },
         };
-        let fit = match fit_lattice(&self.camera, self.grid.kind, self.grid.pitch_mm, &found.centres_px, &LatticeOptions::default()) {
+        let fit = match fit_lattice(
+            &self.camera,
+            self.grid.kind,
+            self.grid.pitch_mm,
+            &found.centres_px,
+            &LatticeOptions::default(),
+        ) {
             Ok(fit) => fit,
             Err(e) => {
                 outcome.failure = Some(e.to_string());
@@ -177,7 +192,11 @@ impl SheetCore {
             // lens model) cannot be trusted to have its cells right: never absolute.
             let fits = fit.rms_px <= self.params.max_fit_rms_px;
             outcome.fits = fits;
-            outcome.state = if r.absolute && fits { SheetState::Absolute } else { SheetState::Relative };
+            outcome.state = if r.absolute && fits {
+                SheetState::Absolute
+            } else {
+                SheetState::Relative
+            };
             if r.absolute && !fits {
                 outcome.failure = Some(format!(
                     "the openings fit the lattice to {:.2} px RMS, over max_fit_rms_px {:.2}: only relative (is params.camera this camera's calibration?)",
@@ -192,14 +211,23 @@ impl SheetCore {
 
     /// Each cell the fit predicts: an opening where one was matched, else what the image shows
     /// there against the cladding level of the openings near it.
-    fn observe(&self, view: &GrayView, fit: &LatticeFit, openings: &[Point2<f64>]) -> Vec<ObservedCell> {
+    fn observe(
+        &self,
+        view: &GrayView,
+        fit: &LatticeFit,
+        openings: &[Point2<f64>],
+    ) -> Vec<ObservedCell> {
         let pose = &fit.camera_from_lattice;
         let cell_px = |a: i32, b: i32| {
             let p = fit.cell_mm(a, b);
-            self.camera.project(&pose.transform(&Point3::new(p.x, p.y, 0.0))).ok()
+            self.camera
+                .project(&pose.transform(&Point3::new(p.x, p.y, 0.0)))
+                .ok()
         };
         // Pixels per mm at a cell, from its neighbour's projection.
-        let scale = |a: i32, b: i32, px: &Point2<f64>| cell_px(a + 1, b).map(|q| (q - px).norm() / self.grid.pitch_mm);
+        let scale = |a: i32, b: i32, px: &Point2<f64>| {
+            cell_px(a + 1, b).map(|q| (q - px).norm() / self.grid.pitch_mm)
+        };
         let bore_mm = 0.5 * self.params.tube_inner_diameter_mm;
         let outer_mm = 0.5 * self.params.tube_outer_diameter_mm;
         // The cladding ring: halfway from a tube's outside to the middle between two tubes.
@@ -207,14 +235,23 @@ impl SheetCore {
         // The cladding's level is a median over squares of about two tube spacings (64 px at
         // least): each holds a few openings whatever the lens and distance (a camera 0.7 m
         // below a 4K sensor sees the tubes 67 px apart).
-        let mut spacings: Vec<f64> =
-            fit.matched.iter().step_by((fit.matched.len() / 64).max(1)).filter_map(|&(a, b, i)| scale(a, b, &openings[i])).map(|s| s * self.grid.pitch_mm).collect();
+        let mut spacings: Vec<f64> = fit
+            .matched
+            .iter()
+            .step_by((fit.matched.len() / 64).max(1))
+            .filter_map(|&(a, b, i)| scale(a, b, &openings[i]))
+            .map(|s| s * self.grid.pitch_mm)
+            .collect();
         spacings.sort_by(f64::total_cmp);
         let spacing_px = spacings.get(spacings.len() / 2).copied().unwrap_or(0.0);
         let mut levels = LevelGrid::new(view.width, view.height, (2.0 * spacing_px).max(64.0));
         let mut out = Vec::with_capacity(fit.matched.len() + fit.unmatched.len());
         for &(a, b, i) in &fit.matched {
-            out.push(ObservedCell { a, b, seen: CellSeen::Open });
+            out.push(ObservedCell {
+                a,
+                b,
+                seen: CellSeen::Open,
+            });
             let px = openings[i];
             if let Some(s) = scale(a, b, &px) {
                 if let Some((level, _)) = view.circle(&px, cladding_mm * s, 16) {
@@ -231,22 +268,43 @@ impl SheetCore {
         let towards_camera = pose.inverse().translation.z.signum();
         let head_px = |a: i32, b: i32, h: f64| {
             let p = fit.cell_mm(a, b);
-            self.camera.project(&pose.transform(&Point3::new(p.x, p.y, towards_camera * h))).ok()
+            self.camera
+                .project(&pose.transform(&Point3::new(p.x, p.y, towards_camera * h)))
+                .ok()
         };
-        let open: std::collections::HashSet<(i32, i32)> = fit.matched.iter().map(|&(a, b, _)| (a, b)).collect();
+        let open: std::collections::HashSet<(i32, i32)> =
+            fit.matched.iter().map(|&(a, b, _)| (a, b)).collect();
         let ring = neighbour_steps(self.grid.kind);
-        let amid_openings = |a: i32, b: i32| 2 * ring.iter().filter(|(da, db)| open.contains(&(a + da, b + db))).count() >= ring.len();
-        let heights: Vec<f64> = (1..).map(|k| f64::from(k) * PLUG_HEIGHT_STEP_MM).take_while(|h| *h <= self.params.plug_max_proud_mm + 1e-9).collect();
+        let amid_openings = |a: i32, b: i32| {
+            2 * ring
+                .iter()
+                .filter(|(da, db)| open.contains(&(a + da, b + db)))
+                .count()
+                >= ring.len()
+        };
+        let heights: Vec<f64> = (1..)
+            .map(|k| f64::from(k) * PLUG_HEIGHT_STEP_MM)
+            .take_while(|h| *h <= self.params.plug_max_proud_mm + 1e-9)
+            .collect();
         for &(a, b, px) in &fit.unmatched {
             let Some(s) = scale(a, b, &px) else { continue };
-            let Some(level) = levels.near(&px) else { continue };
+            let Some(level) = levels.near(&px) else {
+                continue;
+            };
             let mut seen = classify_cell(view, &px, bore_mm * s, cladding_mm * s, level);
             // (Not a bore whose opening was missed: that is dark at the cell's centre.)
-            let no_bore = view.sample(px.x, px.y).is_some_and(|v| v > NOT_A_BORE * level);
+            let no_bore = view
+                .sample(px.x, px.y)
+                .is_some_and(|v| v > NOT_A_BORE * level);
             if seen.is_none() && !heights.is_empty() && no_bore && amid_openings(a, b) {
                 // Out to half a pitch off the cell: past it, the neighbour's.
                 let within = |q: &Point2<f64>| (q - px).norm() <= 0.5 * self.grid.pitch_mm * s;
-                if heights.iter().filter_map(|&h| head_px(a, b, h)).take_while(within).any(|q| is_plug_head(view, &q, bore_mm * s, level)) {
+                if heights
+                    .iter()
+                    .filter_map(|&h| head_px(a, b, h))
+                    .take_while(within)
+                    .any(|q| is_plug_head(view, &q, bore_mm * s, level))
+                {
                     seen = Some(CellSeen::Plugged);
                 }
             }
@@ -258,7 +316,13 @@ impl SheetCore {
     }
 
     /// The message for an outcome.
-    pub fn message(&self, outcome: &SheetOutcome, sequence: u64, capture_time_ns: u64, duration_ns: u64) -> SheetRegistration {
+    pub fn message(
+        &self,
+        outcome: &SheetOutcome,
+        sequence: u64,
+        capture_time_ns: u64,
+        duration_ns: u64,
+    ) -> SheetRegistration {
         let mut msg = SheetRegistration {
             sequence,
             capture_time_ns,
@@ -267,11 +331,21 @@ impl SheetCore {
             duration_ns,
             ..Default::default()
         };
-        let (Some(fit), Some(r), Some(pose)) = (&outcome.fit, &outcome.registration, &outcome.camera_from_world) else { return msg };
+        let (Some(fit), Some(r), Some(pose)) = (
+            &outcome.fit,
+            &outcome.registration,
+            &outcome.camera_from_world,
+        ) else {
+            return msg;
+        };
         msg.openings_matched = fit.matched.len() as u32;
         msg.informative_cells = r.informative_cells;
         msg.unexplained_cells = r.best.mismatches;
-        msg.margin_cells = if r.runner_up.is_some() { r.margin } else { SHEET_MARGIN_UNBOUNDED };
+        msg.margin_cells = if r.runner_up.is_some() {
+            r.margin
+        } else {
+            SHEET_MARGIN_UNBOUNDED
+        };
         msg.lattice_turn = u32::from(r.best.turn);
         msg.rms_px = fit.rms_px;
         if outcome.fits {
@@ -326,12 +400,23 @@ struct Levels {
 
 impl LevelGrid {
     fn new(width: usize, height: usize, size: f64) -> Self {
-        let (cols, rows) = ((width as f64 / size).ceil() as usize, (height as f64 / size).ceil() as usize);
-        Self { size, cols, rows, values: vec![Vec::new(); cols * rows] }
+        let (cols, rows) = (
+            (width as f64 / size).ceil() as usize,
+            (height as f64 / size).ceil() as usize,
+        );
+        Self {
+            size,
+            cols,
+            rows,
+            values: vec![Vec::new(); cols * rows],
+        }
     }
 
     fn index(size: f64, cols: usize, rows: usize, p: &Point2<f64>) -> (usize, usize) {
-        (((p.x / size) as usize).min(cols - 1), ((p.y / size) as usize).min(rows - 1))
+        (
+            ((p.x / size) as usize).min(cols - 1),
+            ((p.y / size) as usize).min(rows - 1),
+        )
     }
 
     fn add(&mut self, p: &Point2<f64>, level: f64) {
@@ -350,7 +435,12 @@ impl LevelGrid {
                 })
             })
             .collect();
-        Levels { size: self.size, cols: self.cols, rows: self.rows, medians }
+        Levels {
+            size: self.size,
+            cols: self.cols,
+            rows: self.rows,
+            medians,
+        }
     }
 }
 
@@ -396,7 +486,10 @@ const FRAMES: FramesIn = FramesIn::new("frames");
 const SHEET_NICE: libc::c_int = 10;
 const SHEET: Output<SheetRegistration> = Output::new("sheet");
 
-fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetGrid), (String, String)> {
+fn load(
+    p: &SheetParams,
+    config: &PipelineConfig,
+) -> Result<(CameraModel, SheetGrid), (String, String)> {
     let camera = load_camera(config, "camera", &p.camera)?;
     Ok((camera, site_grid(p, config)?))
 }
@@ -406,25 +499,43 @@ fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetG
 fn site_grid(p: &SheetParams, config: &PipelineConfig) -> Result<SheetGrid, (String, String)> {
     let sheet = config.site.sheet(config)?;
     let grid = SheetGrid::new(&sheet).map_err(|e| ("site.sheet".to_owned(), e.to_string()))?;
-    for (field, v) in [("tube_inner_diameter_mm", p.tube_inner_diameter_mm), ("tube_outer_diameter_mm", p.tube_outer_diameter_mm)] {
+    for (field, v) in [
+        ("tube_inner_diameter_mm", p.tube_inner_diameter_mm),
+        ("tube_outer_diameter_mm", p.tube_outer_diameter_mm),
+    ] {
         if !(v > 0.0 && v < grid.pitch_mm) {
-            return Err((field.into(), format!("{v} mm: must be > 0 and under the sheet's pitch ({} mm)", grid.pitch_mm)));
+            return Err((
+                field.into(),
+                format!(
+                    "{v} mm: must be > 0 and under the sheet's pitch ({} mm)",
+                    grid.pitch_mm
+                ),
+            ));
         }
     }
     if p.tube_inner_diameter_mm >= p.tube_outer_diameter_mm {
-        return Err(("tube_inner_diameter_mm".into(), "must be under tube_outer_diameter_mm".into()));
+        return Err((
+            "tube_inner_diameter_mm".into(),
+            "must be under tube_outer_diameter_mm".into(),
+        ));
     }
     if !(p.max_unexplained_share >= 0.0 && p.max_unexplained_share < 1.0) {
         return Err(("max_unexplained_share".into(), "must be in [0, 1)".into()));
     }
     if !(p.max_covered_share >= p.max_unexplained_share && p.max_covered_share < 1.0) {
-        return Err(("max_covered_share".into(), "must be in [max_unexplained_share, 1)".into()));
+        return Err((
+            "max_covered_share".into(),
+            "must be in [max_unexplained_share, 1)".into(),
+        ));
     }
     if p.max_fit_rms_px.is_nan() || p.max_fit_rms_px <= 0.0 {
         return Err(("max_fit_rms_px".into(), "must be > 0".into()));
     }
     if !(0.0..=50.0).contains(&p.plug_max_proud_mm) {
-        return Err(("plug_max_proud_mm".into(), "must be within 0..=50 mm (0: plugs flush)".into()));
+        return Err((
+            "plug_max_proud_mm".into(),
+            "must be within 0..=50 mm (0: plugs flush)".into(),
+        ));
     }
     if p.max_rate_hz.is_nan() || p.max_rate_hz < 0.0 {
         return Err(("max_rate_hz".into(), "must be >= 0 (0: no limit)".into()));
@@ -440,7 +551,8 @@ fn site_grid(p: &SheetParams, config: &PipelineConfig) -> Result<SheetGrid, (Str
 /// process (an install trial, a bench) on the camera they calibrated.
 pub fn core_from_config(config: &PipelineConfig, camera: CameraModel) -> Result<SheetCore> {
     let params: SheetParams = config.stage_params("sheet").map_err(|e| anyhow!("{e}"))?;
-    let grid = site_grid(&params, config).map_err(|(f, m)| anyhow!("{}: stages.sheet: {f}: {m}", config.path.display()))?;
+    let grid = site_grid(&params, config)
+        .map_err(|(f, m)| anyhow!("{}: stages.sheet: {f}: {m}", config.path.display()))?;
     Ok(SheetCore::new(camera, grid, params))
 }
 
@@ -466,10 +578,23 @@ impl Stage for SheetStage {
         // Below the frame path's share of the cores: the chain must not wait for the witness.
         // Safety: setpriority on this process, no pointers.
         if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, SHEET_NICE) } != 0 {
-            ctx.warn(&format!("cannot lower the sheet stage's priority to nice {SHEET_NICE}: {}", std::io::Error::last_os_error()));
+            ctx.warn(&format!(
+                "cannot lower the sheet stage's priority to nice {SHEET_NICE}: {}",
+                std::io::Error::last_os_error()
+            ));
         }
-        let min_interval_ns = if params.max_rate_hz > 0.0 { (1e9 / params.max_rate_hz) as u64 } else { 0 };
-        Ok(Self { core: SheetCore::new(camera, grid, params), min_interval_ns, last_ns: None, last_state: None, last_failure: None })
+        let min_interval_ns = if params.max_rate_hz > 0.0 {
+            (1e9 / params.max_rate_hz) as u64
+        } else {
+            0
+        };
+        Ok(Self {
+            core: SheetCore::new(camera, grid, params),
+            min_interval_ns,
+            last_ns: None,
+            last_state: None,
+            last_failure: None,
+        })
     }
 }
 
@@ -479,10 +604,17 @@ impl Filter for SheetStage {
             return Err(anyhow!("no input `{}`", sample.port));
         };
         if PixelFormat::from_u32(header.pixel_format) != Some(PixelFormat::Gray8) {
-            return Err(anyhow!("frame {}: the sheet stage reads grey frames (pixel format {})", header.sequence, header.pixel_format));
+            return Err(anyhow!(
+                "frame {}: the sheet stage reads grey frames (pixel format {})",
+                header.sequence,
+                header.pixel_format
+            ));
         }
         let now = sgloc_msgs::monotonic_ns();
-        if self.last_ns.is_some_and(|t| now.saturating_sub(t) < self.min_interval_ns) {
+        if self
+            .last_ns
+            .is_some_and(|t| now.saturating_sub(t) < self.min_interval_ns)
+        {
             return Ok(());
         }
         self.last_ns = Some(now);
@@ -511,7 +643,12 @@ impl Filter for SheetStage {
         let outcome = self.core.frame(&image)?;
         let duration_ns = started.elapsed().as_nanos() as u64;
         ctx.measure("sheet_registration", header.sequence, duration_ns);
-        let msg = self.core.message(&outcome, header.sequence, header.capture_time_ns, duration_ns);
+        let msg = self.core.message(
+            &outcome,
+            header.sequence,
+            header.capture_time_ns,
+            duration_ns,
+        );
         ctx.send_to(&SHEET, &msg)?;
         ctx.set_frame_time(header.sequence, header.capture_time_ns);
         self.log(ctx, &outcome, &msg)?;
@@ -520,7 +657,12 @@ impl Filter for SheetStage {
 }
 
 impl SheetStage {
-    fn log(&mut self, ctx: &mut Context, outcome: &SheetOutcome, msg: &SheetRegistration) -> Result<()> {
+    fn log(
+        &mut self,
+        ctx: &mut Context,
+        outcome: &SheetOutcome,
+        msg: &SheetRegistration,
+    ) -> Result<()> {
         let changed = self.last_state != Some(outcome.state);
         if changed || (outcome.failure.is_some() && outcome.failure != self.last_failure) {
             let text = match (&outcome.registration, &outcome.failure) {
@@ -551,27 +693,61 @@ impl SheetStage {
         self.last_failure = outcome.failure.clone();
         let rec = &ctx.rec;
         rec.log("sheet/state", &rerun::Scalars::single(f64::from(msg.state)))?;
-        rec.log("sheet/openings_found", &rerun::Scalars::single(f64::from(msg.openings_found)))?;
-        rec.log("sheet/openings_matched", &rerun::Scalars::single(f64::from(msg.openings_matched)))?;
-        rec.log("sheet/time_ms", &rerun::Scalars::single(msg.duration_ns as f64 / 1e6))?;
+        rec.log(
+            "sheet/openings_found",
+            &rerun::Scalars::single(f64::from(msg.openings_found)),
+        )?;
+        rec.log(
+            "sheet/openings_matched",
+            &rerun::Scalars::single(f64::from(msg.openings_matched)),
+        )?;
+        rec.log(
+            "sheet/time_ms",
+            &rerun::Scalars::single(msg.duration_ns as f64 / 1e6),
+        )?;
         let t = outcome.timings;
-        for (name, ns) in [("openings", t.openings_ns), ("lattice", t.lattice_ns), ("cells", t.cells_ns), ("search", t.search_ns)] {
-            rec.log(format!("sheet/step_ms/{name}"), &rerun::Scalars::single(ns as f64 / 1e6))?;
+        for (name, ns) in [
+            ("openings", t.openings_ns),
+            ("lattice", t.lattice_ns),
+            ("cells", t.cells_ns),
+            ("search", t.search_ns),
+        ] {
+            rec.log(
+                format!("sheet/step_ms/{name}"),
+                &rerun::Scalars::single(ns as f64 / 1e6),
+            )?;
         }
         if let (Some(fit), Some(r)) = (&outcome.fit, &outcome.registration) {
             rec.log("sheet/rms_px", &rerun::Scalars::single(fit.rms_px))?;
-            rec.log("sheet/unexplained_cells", &rerun::Scalars::single(f64::from(r.best.mismatches)))?;
+            rec.log(
+                "sheet/unexplained_cells",
+                &rerun::Scalars::single(f64::from(r.best.mismatches)),
+            )?;
             if r.runner_up.is_some() {
-                rec.log("sheet/runner_up_margin_cells", &rerun::Scalars::single(f64::from(r.margin)))?;
+                rec.log(
+                    "sheet/runner_up_margin_cells",
+                    &rerun::Scalars::single(f64::from(r.margin)),
+                )?;
             }
             // The openings on the lattice, and the cells read without one, over the image.
-            let matched: Vec<[f32; 2]> = fit.matched.iter().map(|&(_, _, i)| outcome.openings_px[i]).map(|p| [p.x as f32, p.y as f32]).collect();
+            let matched: Vec<[f32; 2]> = fit
+                .matched
+                .iter()
+                .map(|&(_, _, i)| outcome.openings_px[i])
+                .map(|p| [p.x as f32, p.y as f32])
+                .collect();
             rec.log(
                 "camera/image/sheet/openings",
-                &rerun::Points2D::new(matched).with_radii([1.5f32]).with_colors([rerun::Color::from_rgb(60, 200, 255)]),
+                &rerun::Points2D::new(matched)
+                    .with_radii([1.5f32])
+                    .with_colors([rerun::Color::from_rgb(60, 200, 255)]),
             )?;
             // Each cell's pixel by its cell: a search per cell would be quadratic, every frame.
-            let pixels: std::collections::HashMap<(i32, i32), Point2<f64>> = fit.unmatched.iter().map(|&(a, b, px)| ((a, b), px)).collect();
+            let pixels: std::collections::HashMap<(i32, i32), Point2<f64>> = fit
+                .unmatched
+                .iter()
+                .map(|&(a, b, px)| ((a, b), px))
+                .collect();
             let read: Vec<(Point2<f64>, CellSeen)> = outcome
                 .observed
                 .iter()
@@ -602,11 +778,14 @@ impl SheetStage {
             }
             rec.log(
                 "camera/image/sheet/tubes",
-                &rerun::Points2D::new(points).with_labels(labels).with_radii([3.0f32]).with_colors([if r.absolute {
-                    rerun::Color::from_rgb(40, 220, 90)
-                } else {
-                    rerun::Color::from_rgb(240, 140, 40)
-                }]),
+                &rerun::Points2D::new(points)
+                    .with_labels(labels)
+                    .with_radii([3.0f32])
+                    .with_colors([if r.absolute {
+                        rerun::Color::from_rgb(40, 220, 90)
+                    } else {
+                        rerun::Color::from_rgb(240, 140, 40)
+                    }]),
             )?;
         }
         Ok(())

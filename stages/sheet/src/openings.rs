@@ -21,24 +21,39 @@ pub struct GrayView<'a> {
 impl<'a> GrayView<'a> {
     /// The bytes of a `CV_8UC1` Mat.
     pub fn of(mat: &'a Mat) -> Result<Self> {
-        anyhow::ensure!(mat.typ() == opencv::core::CV_8UC1, "the sheet stage reads grey frames (CV_8UC1), not type {}", mat.typ());
+        anyhow::ensure!(
+            mat.typ() == opencv::core::CV_8UC1,
+            "the sheet stage reads grey frames (CV_8UC1), not type {}",
+            mat.typ()
+        );
         let (width, height) = (mat.cols() as usize, mat.rows() as usize);
         let stride = mat.step1(0)?;
         // Safety: a Mat of `height` rows of `stride` bytes from `data()`, alive for 'a.
-        let data = unsafe { std::slice::from_raw_parts(mat.data(), stride * height.saturating_sub(1) + width) };
-        Ok(Self { data, width, height, stride })
+        let data = unsafe {
+            std::slice::from_raw_parts(mat.data(), stride * height.saturating_sub(1) + width)
+        };
+        Ok(Self {
+            data,
+            width,
+            height,
+            stride,
+        })
     }
 
     /// Bilinear grey level at (x, y); `None` off the image.
     pub fn sample(&self, x: f64, y: f64) -> Option<f64> {
-        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64) {
+        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64)
+        {
             return None;
         }
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
         let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
         let (fx, fy) = (x - x0 as f64, y - y0 as f64);
         let p = |x: usize, y: usize| f64::from(self.data[y * self.stride + x]);
-        Some((p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx) * (1.0 - fy) + (p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx) * fy)
+        Some(
+            (p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx) * (1.0 - fy)
+                + (p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx) * fy,
+        )
     }
 
     /// Mean and standard deviation of the samples on a circle (`None` if any is off the image).
@@ -83,7 +98,11 @@ impl OpeningSettings {
 
 impl Default for OpeningSettings {
     fn default() -> Self {
-        Self { window_px: 0, contrast: Self::default_contrast(), min_area_px: Self::default_min_area() }
+        Self {
+            window_px: 0,
+            contrast: Self::default_contrast(),
+            min_area_px: Self::default_min_area(),
+        }
     }
 }
 
@@ -129,7 +148,14 @@ pub fn find_openings(image: &Mat, settings: &OpeningSettings) -> Result<Openings
     let min_area_at = |scale: i32| (settings.min_area_px / (scale * scale) as u32).max(4);
     let reduce = |from: &Mat| -> Result<Mat> {
         let mut to = Mat::default();
-        opencv::imgproc::resize(from, &mut to, opencv::core::Size::new(0, 0), 0.5, 0.5, opencv::imgproc::INTER_AREA)?;
+        opencv::imgproc::resize(
+            from,
+            &mut to,
+            opencv::core::Size::new(0, 0),
+            0.5,
+            0.5,
+            opencv::imgproc::INTER_AREA,
+        )?;
         Ok(to)
     };
     // (scale, blobs at that scale, the openings' diameter in full-frame px)
@@ -148,7 +174,9 @@ pub fn find_openings(image: &Mat, settings: &OpeningSettings) -> Result<Openings
         let at_half_blobs = threshold_blobs(&half, PROBE_WINDOW_PX, c)?;
         let at_quarter_blobs = threshold_blobs(&quarter, PROBE_WINDOW_PX, c)?;
         let at_half = round_blobs(&at_half_blobs, min_area_at(2)).map(|(n, d)| (n, 2.0 * d));
-        let at_quarter = round_blobs(&at_quarter_blobs, min_area_at(4)).map(|(n, d)| (n, 4.0 * d)).filter(|(_, d)| *d > 40.0);
+        let at_quarter = round_blobs(&at_quarter_blobs, min_area_at(4))
+            .map(|(n, d)| (n, 4.0 * d))
+            .filter(|(_, d)| *d > 40.0);
         let d = match (at_half, at_quarter) {
             (Some((n, d)), Some((m, e))) => Some(if m > n { e } else { d }),
             (Some((_, d)), None) | (None, Some((_, d))) => Some(d),
@@ -156,7 +184,10 @@ pub fn find_openings(image: &Mat, settings: &OpeningSettings) -> Result<Openings
         };
         match d {
             Some(d) => {
-                let scale = [(4, DETECT_MIN_PX[0]), (2, DETECT_MIN_PX[1])].into_iter().find(|&(s, min)| d / f64::from(s) >= min).map_or(1, |(s, _)| s);
+                let scale = [(4, DETECT_MIN_PX[0]), (2, DETECT_MIN_PX[1])]
+                    .into_iter()
+                    .find(|&(s, min)| d / f64::from(s) >= min)
+                    .map_or(1, |(s, _)| s);
                 let window = ((3.0 * d / f64::from(scale)).round() as i32).clamp(11, 401) | 1;
                 // The probe's window serves from two thirds to one and a half of it.
                 let reusable = (19..=47).contains(&window);
@@ -173,15 +204,28 @@ pub fn find_openings(image: &Mat, settings: &OpeningSettings) -> Result<Openings
             None => (PROBE_WINDOW_PX, 2, at_half_blobs, None),
         }
     };
-    let Some(d) = diameter else { return Ok(Openings { centres_px: Vec::new(), diameter_px: 0.0, window_px: window }) };
+    let Some(d) = diameter else {
+        return Ok(Openings {
+            centres_px: Vec::new(),
+            diameter_px: 0.0,
+            window_px: window,
+        });
+    };
     // At the detection scale from here.
     let ds = d / f64::from(scale);
     let typical_area = std::f64::consts::FRAC_PI_4 * ds * ds;
-    let (width, height) = ((view.width as i32 + scale - 1) / scale, (view.height as i32 + scale - 1) / scale);
+    let (width, height) = (
+        (view.width as i32 + scale - 1) / scale,
+        (view.height as i32 + scale - 1) / scale,
+    );
     let mut centres = Vec::new();
     for b in &blobs {
         let area = f64::from(b.area);
-        if b.area < min_area_at(scale) as i32 || area < 0.3 * typical_area || area > 2.5 * typical_area || !b.is_round() {
+        if b.area < min_area_at(scale) as i32
+            || area < 0.3 * typical_area
+            || area > 2.5 * typical_area
+            || !b.is_round()
+        {
             continue;
         }
         // Not cut by the image's edge.
@@ -191,15 +235,27 @@ pub fn find_openings(image: &Mat, settings: &OpeningSettings) -> Result<Openings
         // The box at full resolution, grown past what the reduction blurred; then, about the
         // centre it gives, a disc two pixels past the bore (the box's corners take in the weld
         // crown's shading and the stains around the bore, and not symmetrically).
-        let full = Blob { x: b.x * scale, y: b.y * scale, w: b.w * scale, h: b.h * scale, area: b.area * scale * scale };
-        let Some((first, level)) = dark_centroid(&view, &full, 1 + scale) else { continue };
+        let full = Blob {
+            x: b.x * scale,
+            y: b.y * scale,
+            w: b.w * scale,
+            h: b.h * scale,
+            area: b.area * scale * scale,
+        };
+        let Some((first, level)) = dark_centroid(&view, &full, 1 + scale) else {
+            continue;
+        };
         // The bore's radius from the blob's area, two pixels past it.
         let radius = (f64::from(full.area) / std::f64::consts::PI).sqrt() + 2.0;
         if let Some(p) = dark_centroid_in_disc(&view, &first, radius, level) {
             centres.push(p);
         }
     }
-    Ok(Openings { centres_px: centres, diameter_px: d, window_px: window * scale })
+    Ok(Openings {
+        centres_px: centres,
+        diameter_px: d,
+        window_px: window * scale,
+    })
 }
 
 /// The threshold's window while the openings' size is not known yet, px.
@@ -239,11 +295,22 @@ fn threshold_blobs(image: &Mat, window: i32, c: f64) -> Result<Vec<Blob>> {
         c,
     )?;
     let (mut labels, mut stats, mut centroids) = (Mat::default(), Mat::default(), Mat::default());
-    let n = opencv::imgproc::connected_components_with_stats(&binary, &mut labels, &mut stats, &mut centroids, 8, opencv::core::CV_32S)?;
+    let n = opencv::imgproc::connected_components_with_stats(
+        &binary,
+        &mut labels,
+        &mut stats,
+        &mut centroids,
+        8,
+        opencv::core::CV_32S,
+    )?;
     // One row of CC_STAT_MAX values per component, the background first.
     let columns = opencv::imgproc::CC_STAT_MAX as usize;
     let table = stats.data_typed::<i32>()?;
-    anyhow::ensure!(table.len() >= n as usize * columns, "connected components: {} stats for {n} components", table.len());
+    anyhow::ensure!(
+        table.len() >= n as usize * columns,
+        "connected components: {} stats for {n} components",
+        table.len()
+    );
     Ok(table
         .chunks_exact(columns)
         .take(n as usize)
@@ -260,12 +327,19 @@ fn threshold_blobs(image: &Mat, window: i32, c: f64) -> Result<Vec<Blob>> {
 
 /// How many round blobs there are and their median diameter, px (`None`: too few to say).
 fn round_blobs(blobs: &[Blob], min_area: u32) -> Option<(usize, f64)> {
-    let mut areas: Vec<i32> = blobs.iter().filter(|b| b.area >= min_area as i32 && b.is_round()).map(|b| b.area).collect();
+    let mut areas: Vec<i32> = blobs
+        .iter()
+        .filter(|b| b.area >= min_area as i32 && b.is_round())
+        .map(|b| b.area)
+        .collect();
     if areas.len() < 20 {
         return None;
     }
     areas.sort_unstable();
-    Some((areas.len(), (4.0 * f64::from(areas[areas.len() / 2]) / std::f64::consts::PI).sqrt()))
+    Some((
+        areas.len(),
+        (4.0 * f64::from(areas[areas.len() / 2]) / std::f64::consts::PI).sqrt(),
+    ))
 }
 
 /// The centre of a blob's darkness below the level around it: each pixel of its box (grown by
@@ -273,7 +347,10 @@ fn round_blobs(blobs: &[Blob], min_area: u32) -> Option<(usize, f64)> {
 /// the share of the bore it holds.
 fn dark_centroid(view: &GrayView, b: &Blob, grow: i32) -> Option<(Point2<f64>, f64)> {
     let (x0, y0) = ((b.x - grow).max(0) as usize, (b.y - grow).max(0) as usize);
-    let (x1, y1) = (((b.x + b.w + grow) as usize).min(view.width), ((b.y + b.h + grow) as usize).min(view.height));
+    let (x1, y1) = (
+        ((b.x + b.w + grow) as usize).min(view.width),
+        ((b.y + b.h + grow) as usize).min(view.height),
+    );
     let p = |x: usize, y: usize| f64::from(view.data[y * view.stride + x]);
     let mut border = 0.0;
     let mut count = 0.0;
@@ -300,9 +377,20 @@ fn dark_centroid(view: &GrayView, b: &Blob, grow: i32) -> Option<(Point2<f64>, f
 
 /// The centre of the darkness below `level` within `radius` of `around` (the pixels whose
 /// centres are within it): a window as symmetric about the bore as the first centre is near it.
-fn dark_centroid_in_disc(view: &GrayView, around: &Point2<f64>, radius: f64, level: f64) -> Option<Point2<f64>> {
-    let (x0, y0) = ((around.x - radius).floor().max(0.0) as usize, (around.y - radius).floor().max(0.0) as usize);
-    let (x1, y1) = (((around.x + radius).ceil() as usize + 1).min(view.width), ((around.y + radius).ceil() as usize + 1).min(view.height));
+fn dark_centroid_in_disc(
+    view: &GrayView,
+    around: &Point2<f64>,
+    radius: f64,
+    level: f64,
+) -> Option<Point2<f64>> {
+    let (x0, y0) = (
+        (around.x - radius).floor().max(0.0) as usize,
+        (around.y - radius).floor().max(0.0) as usize,
+    );
+    let (x1, y1) = (
+        ((around.x + radius).ceil() as usize + 1).min(view.width),
+        ((around.y + radius).ceil() as usize + 1).min(view.height),
+    );
     let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
     for y in y0..y1 {
         let dy = y as f64 - around.y;
@@ -326,18 +414,33 @@ fn dark_centroid_in_disc(view: &GrayView, around: &Point2<f64>, radius: f64, lev
 /// sheet behind; not the robot's plate or a marker's white border, bright on past it). The
 /// ring at the cladding's level is not asked for: about a head off the sheet it takes in the
 /// plug's side.
-pub fn is_plug_head(view: &GrayView, centre: &Point2<f64>, bore_radius_px: f64, cladding_level: f64) -> bool {
+pub fn is_plug_head(
+    view: &GrayView,
+    centre: &Point2<f64>,
+    bore_radius_px: f64,
+    cladding_level: f64,
+) -> bool {
     if cladding_level.is_nan() || cladding_level <= 0.0 || cladding_level >= SATURATED_DN {
         return false;
     }
-    let (Some((disc, spread)), Some(middle)) = (view.circle(centre, 0.5 * bore_radius_px, 8), view.sample(centre.x, centre.y)) else { return false };
+    let (Some((disc, spread)), Some(middle)) = (
+        view.circle(centre, 0.5 * bore_radius_px, 8),
+        view.sample(centre.x, centre.y),
+    ) else {
+        return false;
+    };
     let disc = 0.5 * (disc + middle);
-    let bright = if disc >= SATURATED_DN { cladding_level < 0.8 * SATURATED_DN } else { spread < 0.12 * cladding_level && disc / cladding_level > 1.18 };
+    let bright = if disc >= SATURATED_DN {
+        cladding_level < 0.8 * SATURATED_DN
+    } else {
+        spread < 0.12 * cladding_level && disc / cladding_level > 1.18
+    };
     let around = 1.5 * bore_radius_px;
     bright
         && (0..16).all(|k| {
             let (sin, cos) = (f64::from(k) * std::f64::consts::TAU / 16.0).sin_cos();
-            view.sample(centre.x + around * cos, centre.y + around * sin).is_some_and(|v| v < HEAD_EDGE * disc)
+            view.sample(centre.x + around * cos, centre.y + around * sin)
+                .is_some_and(|v| v < HEAD_EDGE * disc)
         })
 }
 
@@ -372,7 +475,8 @@ pub fn classify_cell(
         return None;
     }
     let (d, r) = (disc / cladding_level, ring / cladding_level);
-    let uniform = (disc_spread < 0.12 * cladding_level || disc >= SATURATED_DN) && ring_spread < 0.2 * cladding_level;
+    let uniform = (disc_spread < 0.12 * cladding_level || disc >= SATURATED_DN)
+        && ring_spread < 0.2 * cladding_level;
     if !uniform || (r - 1.0).abs() > 0.2 {
         return None;
     }

@@ -9,16 +9,17 @@ use anyhow::{bail, Result};
 use nalgebra::{Matrix2, Point2, Vector2};
 use serde::Deserialize;
 use sgloc_geometry::consistency::{self, Verdict as CheckVerdict};
-use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::numbering::TubeNames;
+use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{TubeId, TubeSheet};
 use sgloc_msgs::{
-    ClawEstimates, SnappedClaw, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED, CLAW_NEEDS_REVIEW, CLAW_SHEET_AGREES,
-    CLAW_SHEET_DISAGREES, CLAW_SHEET_PLACED,
-    CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SEEN, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE, MAX_CLAWS,
+    ClawEstimates, SnappedClaw, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED,
+    CLAW_CORRECTED, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SEEN,
+    CLAW_SHEET_AGREES, CLAW_SHEET_DISAGREES, CLAW_SHEET_PLACED, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE,
+    MAX_CLAWS,
 };
 use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, PipelineConfig, PortSpec, Filter, Received, Stage};
+use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
 
 fn default_sigmas() -> f64 {
@@ -79,7 +80,15 @@ pub struct SnapState {
 impl SnapCore {
     pub fn new(robot: RobotModel, sheet: TubeSheet, ambiguity_sigmas: f64) -> Self {
         let names = TubeNames::sheet_numbers(&sheet);
-        Self { robot, sheet, names, ambiguity_sigmas, off_centre_mm: 0.0, checked: BTreeMap::new(), last_sequence: None }
+        Self {
+            robot,
+            sheet,
+            names,
+            ambiguity_sigmas,
+            off_centre_mm: 0.0,
+            checked: BTreeMap::new(),
+            last_sequence: None,
+        }
     }
 
     /// The same core writing tubes in the plant's numbering.
@@ -93,26 +102,40 @@ impl SnapCore {
 
     /// The same core flagging claws farther than `mm` from their tube's centre (0: off).
     pub fn with_off_centre_mm(self, mm: f64) -> Self {
-        Self { off_centre_mm: mm, ..self }
+        Self {
+            off_centre_mm: mm,
+            ..self
+        }
     }
 
     /// What a restarted stage resumes from.
     pub fn state(&self) -> SnapState {
         SnapState {
             last_sequence: self.last_sequence,
-            checked: self.checked.iter().map(|(claw, (tube, flags))| (*claw, tube.row, tube.col, *flags)).collect(),
+            checked: self
+                .checked
+                .iter()
+                .map(|(claw, (tube, flags))| (*claw, tube.row, tube.col, *flags))
+                .collect(),
         }
     }
 
     pub fn resume(&mut self, state: &SnapState) {
         self.last_sequence = state.last_sequence;
-        self.checked = state.checked.iter().map(|&(claw, row, col, flags)| (claw, (TubeId { row, col }, flags))).collect();
+        self.checked = state
+            .checked
+            .iter()
+            .map(|&(claw, row, col, flags)| (claw, (TubeId { row, col }, flags)))
+            .collect();
     }
 
     /// One frame's estimates to snapped claws, and the reviews the check raised.
     pub fn process(&mut self, est: &ClawEstimates) -> (SnappedClaws, Vec<Review>) {
         // A claw "still anchored" across frames that never came may have stepped meanwhile.
-        if self.last_sequence.is_some_and(|last| est.sequence > last + 1) {
+        if self
+            .last_sequence
+            .is_some_and(|last| est.sequence > last + 1)
+        {
             self.checked.clear();
         }
         self.last_sequence = Some(est.sequence);
@@ -125,7 +148,11 @@ impl SnapCore {
         };
         let half_pitch = self.sheet.pitch_mm() / 2.0;
         for (slot, obs) in est.claws().iter().enumerate().take(MAX_CLAWS) {
-            let mut s = SnappedClaw { claw: obs.claw, claw_flags: obs.claw_flags & (CLAW_SEEN | CLAW_ANCHORED), ..Default::default() };
+            let mut s = SnappedClaw {
+                claw: obs.claw,
+                claw_flags: obs.claw_flags & (CLAW_SEEN | CLAW_ANCHORED),
+                ..Default::default()
+            };
             // Extrinsics found the marker's two poses in different tubes (the planar ambiguity).
             if obs.claw_flags & CLAW_AMBIGUOUS != 0 && obs.claw_flags & CLAW_ANCHORED != 0 {
                 s.claw_flags |= CLAW_AMBIGUOUS | CLAW_NEEDS_REVIEW;
@@ -134,12 +161,20 @@ impl SnapCore {
             if !anchored {
                 self.checked.remove(&obs.claw);
             }
-            let finite = obs.position_mm.iter().chain(&obs.covariance_mm2).all(|v| v.is_finite());
+            let finite = obs
+                .position_mm
+                .iter()
+                .chain(&obs.covariance_mm2)
+                .all(|v| v.is_finite());
             if anchored && obs.claw_flags & CLAW_SEEN != 0 && finite {
                 let p = Point2::new(obs.position_mm[0], obs.position_mm[1]);
                 s.measured_mm = obs.position_mm;
                 let c = obs.covariance_mm2;
-                s.sigma_mm = Matrix2::new(c[0], c[1], c[1], c[2]).symmetric_eigenvalues().max().max(0.0).sqrt();
+                s.sigma_mm = Matrix2::new(c[0], c[1], c[1], c[2])
+                    .symmetric_eigenvalues()
+                    .max()
+                    .max(0.0)
+                    .sqrt();
                 if let Some(snap) = self.sheet.snap(&p) {
                     s.claw_flags |= CLAW_SNAPPED;
                     s.tube_row = snap.tube.row;
@@ -183,16 +218,33 @@ impl SnapCore {
     /// The sheet's witness beside the markers' tube: each claw the sheet placed agrees or
     /// disagrees; a disagreement is for review, and at a cycle's check says both tubes (and
     /// names a whole pattern moved by one step).
-    fn witness(&self, est: &ClawEstimates, out: &mut SnappedClaws, check_frame: bool, reviews: &mut Vec<Review>) {
+    fn witness(
+        &self,
+        est: &ClawEstimates,
+        out: &mut SnappedClaws,
+        check_frame: bool,
+        reviews: &mut Vec<Review>,
+    ) {
         let mut disagreeing = Vec::new();
         for (obs, s) in est.claws().iter().zip(out.claws.iter_mut()) {
-            if obs.claw_flags & CLAW_SHEET_PLACED == 0 || s.claw_flags & CLAW_SNAPPED == 0 || !obs.sheet_position_mm.iter().all(|v| v.is_finite()) {
+            if obs.claw_flags & CLAW_SHEET_PLACED == 0
+                || s.claw_flags & CLAW_SNAPPED == 0
+                || !obs.sheet_position_mm.iter().all(|v| v.is_finite())
+            {
                 continue;
             }
-            let Some(seen) = self.sheet.snap(&Point2::new(obs.sheet_position_mm[0], obs.sheet_position_mm[1])) else { continue };
+            let Some(seen) = self.sheet.snap(&Point2::new(
+                obs.sheet_position_mm[0],
+                obs.sheet_position_mm[1],
+            )) else {
+                continue;
+            };
             s.claw_flags |= CLAW_SHEET_PLACED;
             (s.sheet_tube_row, s.sheet_tube_col) = (seen.tube.row, seen.tube.col);
-            let tube = TubeId { row: s.tube_row, col: s.tube_col };
+            let tube = TubeId {
+                row: s.tube_row,
+                col: s.tube_col,
+            };
             if seen.tube == tube {
                 s.claw_flags |= CLAW_SHEET_AGREES;
             } else {
@@ -203,12 +255,26 @@ impl SnapCore {
         if !check_frame || disagreeing.is_empty() {
             return;
         }
-        let offsets: Vec<(i32, i32)> = disagreeing.iter().map(|(_, t, w)| (t.row - w.row, t.col - w.col)).collect();
-        let placed = out.claws().iter().filter(|c| c.claw_flags & CLAW_SHEET_PLACED != 0).count();
-        let pattern = (disagreeing.len() >= 2 && disagreeing.len() == placed && offsets.iter().all(|o| *o == offsets[0])).then(|| offsets[0]);
+        let offsets: Vec<(i32, i32)> = disagreeing
+            .iter()
+            .map(|(_, t, w)| (t.row - w.row, t.col - w.col))
+            .collect();
+        let placed = out
+            .claws()
+            .iter()
+            .filter(|c| c.claw_flags & CLAW_SHEET_PLACED != 0)
+            .count();
+        let pattern = (disagreeing.len() >= 2
+            && disagreeing.len() == placed
+            && offsets.iter().all(|o| *o == offsets[0]))
+        .then(|| offsets[0]);
         for (claw, tube, seen) in &disagreeing {
             let (tube, seen) = (self.names.label(*tube), self.names.label(*seen));
-            let whole = pattern.map_or(String::new(), |(r, c)| format!(" (the whole pattern is moved by {r:+} rows and {c:+} columns of the sheet)"));
+            let whole = pattern.map_or(String::new(), |(r, c)| {
+                format!(
+                    " (the whole pattern is moved by {r:+} rows and {c:+} columns of the sheet)"
+                )
+            });
             reviews.push(Review {
                 claw: *claw,
                 message: format!("cycle {}: claw {claw}: the markers put it in {tube}, the sheet sees it in {seen}{whole}: review it", out.cycle),
@@ -227,11 +293,19 @@ impl SnapCore {
     fn check(&mut self, out: &mut SnappedClaws, reviews: &mut Vec<Review>) -> Verdict {
         let n = out.claw_count as usize;
         let mut placed = Vec::new();
-        for s in out.claws[..n].iter().filter(|s| s.claw_flags & CLAW_SNAPPED != 0) {
-            let Some(spec) = self.robot.claw(s.claw) else { continue };
+        for s in out.claws[..n]
+            .iter()
+            .filter(|s| s.claw_flags & CLAW_SNAPPED != 0)
+        {
+            let Some(spec) = self.robot.claw(s.claw) else {
+                continue;
+            };
             placed.push(consistency::SnappedClaw {
                 claw: s.claw,
-                tube: TubeId { row: s.tube_row, col: s.tube_col },
+                tube: TubeId {
+                    row: s.tube_row,
+                    col: s.tube_col,
+                },
                 centre_mm: Point2::new(s.snapped_mm[0], s.snapped_mm[1]),
                 pattern_mm: Vector2::new(spec.pattern_mm[0], spec.pattern_mm[1]),
             });
@@ -240,13 +314,19 @@ impl SnapCore {
         let wire = match &verdict {
             CheckVerdict::Consistent => Verdict::Consistent,
             CheckVerdict::TooFew => Verdict::TooFew,
-            CheckVerdict::Corrected { claw, observed, expected, .. } => {
+            CheckVerdict::Corrected {
+                claw,
+                observed,
+                expected,
+                ..
+            } => {
                 if let Some(s) = out.claws[..n].iter_mut().find(|s| s.claw == *claw) {
                     let tube = *expected;
                     self.set_tube(s, tube);
                     s.claw_flags |= CLAW_CORRECTED | CLAW_NEEDS_REVIEW;
                 }
-                let (observed, expected) = (self.names.label(*observed), self.names.label(*expected));
+                let (observed, expected) =
+                    (self.names.label(*observed), self.names.label(*expected));
                 reviews.push(Review {
                     claw: *claw,
                     message: format!(
@@ -256,8 +336,15 @@ impl SnapCore {
                 });
                 Verdict::Corrected
             }
-            CheckVerdict::Ambiguous { disagreeing, unconfirmed, reason } => {
-                for s in out.claws[..n].iter_mut().filter(|s| disagreeing.contains(&s.claw) || unconfirmed.contains(&s.claw)) {
+            CheckVerdict::Ambiguous {
+                disagreeing,
+                unconfirmed,
+                reason,
+            } => {
+                for s in out.claws[..n]
+                    .iter_mut()
+                    .filter(|s| disagreeing.contains(&s.claw) || unconfirmed.contains(&s.claw))
+                {
                     s.claw_flags |= CLAW_NEEDS_REVIEW;
                 }
                 for claw in disagreeing {
@@ -275,7 +362,10 @@ impl SnapCore {
                 Verdict::Ambiguous
             }
         };
-        for s in out.claws[..n].iter().filter(|s| s.claw_flags & (CLAW_AMBIGUOUS | CLAW_OFF_TUBE) != 0) {
+        for s in out.claws[..n]
+            .iter()
+            .filter(|s| s.claw_flags & (CLAW_AMBIGUOUS | CLAW_OFF_TUBE) != 0)
+        {
             reviews.push(Review {
                 claw: s.claw,
                 message: format!(
@@ -289,7 +379,10 @@ impl SnapCore {
                 ),
             });
         }
-        for s in out.claws[..n].iter().filter(|s| s.claw_flags & CLAW_OFF_CENTRE != 0) {
+        for s in out.claws[..n]
+            .iter()
+            .filter(|s| s.claw_flags & CLAW_OFF_CENTRE != 0)
+        {
             reviews.push(Review {
                 claw: s.claw,
                 message: format!(
@@ -305,7 +398,18 @@ impl SnapCore {
         self.checked = out.claws[..n]
             .iter()
             .filter(|s| s.claw_flags & CLAW_SNAPPED != 0)
-            .map(|s| (s.claw, (TubeId { row: s.tube_row, col: s.tube_col }, s.claw_flags)))
+            .map(|s| {
+                (
+                    s.claw,
+                    (
+                        TubeId {
+                            row: s.tube_row,
+                            col: s.tube_col,
+                        },
+                        s.claw_flags,
+                    ),
+                )
+            })
             .collect();
         wire
     }
@@ -330,7 +434,10 @@ impl Stage for SnapStage {
             return Err(("ambiguity_sigmas".into(), "must be >= 0".into()));
         }
         if !(p.off_centre_mm.is_finite() && p.off_centre_mm >= 0.0) {
-            return Err(("off_centre_mm".into(), "must be a finite number >= 0 (0: off)".into()));
+            return Err((
+                "off_centre_mm".into(),
+                "must be a finite number >= 0 (0: off)".into(),
+            ));
         }
         config.site.robot(config)?;
         let sheet = config.site.sheet(config)?;
@@ -340,9 +447,15 @@ impl Stage for SnapStage {
 
     fn new(p: SnapParams, ctx: &mut Context) -> Result<Self> {
         let site = &ctx.config.site;
-        let robot = site.robot(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
-        let sheet = site.sheet(&ctx.config).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
-        let names = site.names(&sheet).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        let robot = site
+            .robot(&ctx.config)
+            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        let sheet = site
+            .sheet(&ctx.config)
+            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        let names = site
+            .names(&sheet)
+            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
         ctx.info(&format!(
             "snapping to {} (pitch {} mm, tubes written `{}`), ambiguous below {} sigma",
             site.sheet,
@@ -350,7 +463,9 @@ impl Stage for SnapStage {
             names.numbering().format,
             p.ambiguity_sigmas
         ));
-        let mut core = SnapCore::new(robot, sheet, p.ambiguity_sigmas).with_off_centre_mm(p.off_centre_mm).with_names(names);
+        let mut core = SnapCore::new(robot, sheet, p.ambiguity_sigmas)
+            .with_off_centre_mm(p.off_centre_mm)
+            .with_names(names);
         let mut saved = Vec::new();
         if let Some(state) = ctx.load_state::<SnapState>()? {
             ctx.info(&format!(
@@ -368,7 +483,9 @@ impl Stage for SnapStage {
 
 impl Filter for SnapStage {
     fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
-        let Some(est) = sample.get(&ESTIMATES)? else { bail!("no input `{}`", sample.port) };
+        let Some(est) = sample.get(&ESTIMATES)? else {
+            bail!("no input `{}`", sample.port)
+        };
         let (out, reviews) = self.core.process(est);
         ctx.send_to(&SNAPPED, &out)?;
         // The consistency check's memory survives a restart (saved when it changes; the
@@ -385,23 +502,58 @@ impl Filter for SnapStage {
             let tubes: Vec<String> = out
                 .claws()
                 .iter()
-                .map(|s| if s.claw_flags & CLAW_SNAPPED != 0 { format!("{}:{}", s.claw, self.core.label(s.tube_row, s.tube_col)) } else { format!("{}:-", s.claw) })
+                .map(|s| {
+                    if s.claw_flags & CLAW_SNAPPED != 0 {
+                        format!("{}:{}", s.claw, self.core.label(s.tube_row, s.tube_col))
+                    } else {
+                        format!("{}:-", s.claw)
+                    }
+                })
                 .collect();
-            ctx.info(&format!("cycle {} complete: {} ({:?})", out.cycle, tubes.join(" "), Verdict::from_u32(out.verdict)));
+            ctx.info(&format!(
+                "cycle {} complete: {} ({:?})",
+                out.cycle,
+                tubes.join(" "),
+                Verdict::from_u32(out.verdict)
+            ));
         }
-        let snapped: Vec<&SnappedClaw> = out.claws().iter().filter(|s| s.claw_flags & CLAW_SNAPPED != 0).collect();
+        let snapped: Vec<&SnappedClaw> = out
+            .claws()
+            .iter()
+            .filter(|s| s.claw_flags & CLAW_SNAPPED != 0)
+            .collect();
         ctx.rec.log(
             "world/claws/snapped",
-            &rerun::Points3D::new(snapped.iter().map(|s| [s.snapped_mm[0] as f32, s.snapped_mm[1] as f32, 0.0]))
-                .with_labels(snapped.iter().map(|s| format!("claw {} {}", s.claw, self.core.label(s.tube_row, s.tube_col))))
-                .with_radii([8.0f32])
-                .with_colors(snapped.iter().map(|s| {
-                    if s.claw_flags & CLAW_NEEDS_REVIEW != 0 { rerun::Color::from_rgb(230, 40, 40) } else { rerun::Color::from_rgb(40, 200, 80) }
-                })),
+            &rerun::Points3D::new(
+                snapped
+                    .iter()
+                    .map(|s| [s.snapped_mm[0] as f32, s.snapped_mm[1] as f32, 0.0]),
+            )
+            .with_labels(snapped.iter().map(|s| {
+                format!(
+                    "claw {} {}",
+                    s.claw,
+                    self.core.label(s.tube_row, s.tube_col)
+                )
+            }))
+            .with_radii([8.0f32])
+            .with_colors(snapped.iter().map(|s| {
+                if s.claw_flags & CLAW_NEEDS_REVIEW != 0 {
+                    rerun::Color::from_rgb(230, 40, 40)
+                } else {
+                    rerun::Color::from_rgb(40, 200, 80)
+                }
+            })),
         )?;
         for s in &snapped {
-            ctx.rec.log(format!("snap/claw{}/distance_mm", s.claw), &rerun::Scalars::single(s.distance_mm))?;
-            ctx.rec.log(format!("snap/claw{}/margin_mm", s.claw), &rerun::Scalars::single(s.margin_mm))?;
+            ctx.rec.log(
+                format!("snap/claw{}/distance_mm", s.claw),
+                &rerun::Scalars::single(s.distance_mm),
+            )?;
+            ctx.rec.log(
+                format!("snap/claw{}/margin_mm", s.claw),
+                &rerun::Scalars::single(s.margin_mm),
+            )?;
         }
         Ok(())
     }
@@ -418,13 +570,31 @@ mod tests {
     }
 
     /// Estimates of the four claws standing with claw 3 in `origin`, each `offset` mm off.
-    fn estimates(origin: TubeId, offsets: [[f64; 2]; 4], events: u32, anchored: u32) -> ClawEstimates {
+    fn estimates(
+        origin: TubeId,
+        offsets: [[f64; 2]; 4],
+        events: u32,
+        anchored: u32,
+    ) -> ClawEstimates {
         let robot = RobotModel::paper_default();
         let o = sheet().centre(origin).unwrap();
-        let mut e = ClawEstimates { sequence: 9, events, cycle: 2, claw_count: 4, ..Default::default() };
+        let mut e = ClawEstimates {
+            sequence: 9,
+            events,
+            cycle: 2,
+            claw_count: 4,
+            ..Default::default()
+        };
         for (i, c) in robot.claws.iter().enumerate() {
-            let p = o + Vector2::new(c.pattern_mm[0], c.pattern_mm[1]) + Vector2::new(offsets[i][0], offsets[i][1]);
-            let flags = CLAW_SEEN | if anchored & (1 << i) != 0 { CLAW_ANCHORED } else { 0 };
+            let p = o
+                + Vector2::new(c.pattern_mm[0], c.pattern_mm[1])
+                + Vector2::new(offsets[i][0], offsets[i][1]);
+            let flags = CLAW_SEEN
+                | if anchored & (1 << i) != 0 {
+                    CLAW_ANCHORED
+                } else {
+                    0
+                };
             e.claws[i] = ClawObservation {
                 claw: c.claw,
                 marker_id: c.marker_id,
@@ -440,10 +610,19 @@ mod tests {
     #[test]
     fn claws_snap_with_margins_and_a_claw_in_the_air_is_in_no_tube() {
         let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
-        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[2.0, -1.0]; 4], 0, 0b1011));
+        let (out, reviews) = core.process(&estimates(
+            TubeId { row: 22, col: 37 },
+            [[2.0, -1.0]; 4],
+            0,
+            0b1011,
+        ));
         assert!(reviews.is_empty());
         let claws = out.claws();
-        assert_eq!(claws[2].claw_flags & CLAW_SNAPPED, 0, "claw 3 is in the air");
+        assert_eq!(
+            claws[2].claw_flags & CLAW_SNAPPED,
+            0,
+            "claw 3 is in the air"
+        );
         assert_eq!((claws[2].tube_row, claws[2].tube_col), (0, 0));
         assert_eq!((claws[0].tube_row, claws[0].tube_col), (27, 55));
         assert!((claws[0].distance_mm - 5f64.sqrt()).abs() < 1e-3);
@@ -455,15 +634,28 @@ mod tests {
     fn a_claw_off_by_a_tube_is_corrected_and_kept_while_anchored() {
         let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
         // Claw 2's estimate lands 20 mm off: nearer the next tube.
-        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]], EVENT_CYCLE_COMPLETE, 15));
+        let (out, reviews) = core.process(&estimates(
+            TubeId { row: 22, col: 37 },
+            [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]],
+            EVENT_CYCLE_COMPLETE,
+            15,
+        ));
         assert_eq!(out.verdict, Verdict::Corrected as u32);
         let c2 = out.claws()[1];
-        assert_eq!(c2.claw_flags & (CLAW_CORRECTED | CLAW_NEEDS_REVIEW), CLAW_CORRECTED | CLAW_NEEDS_REVIEW);
+        assert_eq!(
+            c2.claw_flags & (CLAW_CORRECTED | CLAW_NEEDS_REVIEW),
+            CLAW_CORRECTED | CLAW_NEEDS_REVIEW
+        );
         assert_eq!((c2.tube_row, c2.tube_col), (27, 37));
         assert_eq!(reviews.len(), 1);
         assert!(reviews[0].message.contains("claw 2"));
         // The next standing frame keeps the checked tube.
-        let (out, _) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]], 0, 15));
+        let (out, _) = core.process(&estimates(
+            TubeId { row: 22, col: 37 },
+            [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]],
+            0,
+            15,
+        ));
         assert_eq!((out.claws()[1].tube_row, out.claws()[1].tube_col), (27, 37));
         assert_ne!(out.claws()[1].claw_flags & CLAW_CORRECTED, 0);
     }
@@ -475,14 +667,21 @@ mod tests {
     #[test]
     fn the_sheet_witness_agrees_or_names_both_tubes() {
         let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
-        let mut est = estimates(TubeId { row: 22, col: 37 }, [[0.0; 2]; 4], EVENT_CYCLE_COMPLETE, 15);
+        let mut est = estimates(
+            TubeId { row: 22, col: 37 },
+            [[0.0; 2]; 4],
+            EVENT_CYCLE_COMPLETE,
+            15,
+        );
         for c in est.claws.iter_mut().take(4) {
             c.claw_flags |= CLAW_SHEET_PLACED;
             c.sheet_position_mm = [c.position_mm[0] + 1.0, c.position_mm[1]];
         }
         let (out, reviews) = core.process(&est);
         assert!(reviews.is_empty(), "{reviews:?}");
-        assert!(out.claws().iter().all(|c| c.claw_flags & CLAW_SHEET_AGREES != 0 && c.claw_flags & CLAW_NEEDS_REVIEW == 0));
+        assert!(out.claws().iter().all(
+            |c| c.claw_flags & CLAW_SHEET_AGREES != 0 && c.claw_flags & CLAW_NEEDS_REVIEW == 0
+        ));
         // The sheet sees every claw one row on (25 mm along y): the markers' count is off.
         for c in est.claws.iter_mut().take(4) {
             c.sheet_position_mm = [c.position_mm[0], c.position_mm[1] + 25.0];
@@ -491,20 +690,47 @@ mod tests {
         let (out, reviews) = core.process(&est);
         assert_eq!(reviews.len(), 4, "{reviews:?}");
         for (c, r) in out.claws().iter().zip(&reviews) {
-            assert_eq!(c.claw_flags & (CLAW_SHEET_DISAGREES | CLAW_NEEDS_REVIEW), CLAW_SHEET_DISAGREES | CLAW_NEEDS_REVIEW);
-            assert_eq!((c.sheet_tube_row, c.sheet_tube_col), (c.tube_row + 1, c.tube_col));
-            let both = format!("the markers put it in R{}C{}, the sheet sees it in R{}C{}", c.tube_row, c.tube_col, c.tube_row + 1, c.tube_col);
-            assert!(r.message.contains(&both) && r.message.contains("whole pattern is moved by -1 rows"), "{}", r.message);
+            assert_eq!(
+                c.claw_flags & (CLAW_SHEET_DISAGREES | CLAW_NEEDS_REVIEW),
+                CLAW_SHEET_DISAGREES | CLAW_NEEDS_REVIEW
+            );
+            assert_eq!(
+                (c.sheet_tube_row, c.sheet_tube_col),
+                (c.tube_row + 1, c.tube_col)
+            );
+            let both = format!(
+                "the markers put it in R{}C{}, the sheet sees it in R{}C{}",
+                c.tube_row,
+                c.tube_col,
+                c.tube_row + 1,
+                c.tube_col
+            );
+            assert!(
+                r.message.contains(&both)
+                    && r.message.contains("whole pattern is moved by -1 rows"),
+                "{}",
+                r.message
+            );
         }
     }
 
     #[test]
     fn two_against_two_puts_every_claw_up_for_review() {
         let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 0.0);
-        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 0.0], [0.0, 20.0], [0.0, 20.0], [0.0; 2]], EVENT_CYCLE_COMPLETE, 15));
+        let (out, reviews) = core.process(&estimates(
+            TubeId { row: 22, col: 37 },
+            [[0.0, 0.0], [0.0, 20.0], [0.0, 20.0], [0.0; 2]],
+            EVENT_CYCLE_COMPLETE,
+            15,
+        ));
         assert_eq!(out.verdict, Verdict::Ambiguous as u32);
         for c in out.claws() {
-            assert_eq!(c.claw_flags & CLAW_NEEDS_REVIEW, CLAW_NEEDS_REVIEW, "claw {}", c.claw);
+            assert_eq!(
+                c.claw_flags & CLAW_NEEDS_REVIEW,
+                CLAW_NEEDS_REVIEW,
+                "claw {}",
+                c.claw
+            );
             assert_eq!(c.claw_flags & CLAW_CORRECTED, 0, "claw {}", c.claw);
         }
         assert_eq!(reviews.len(), 4, "{reviews:?}");
@@ -514,7 +740,12 @@ mod tests {
     fn checked_tubes_are_not_kept_across_missing_frames() {
         let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
         let offsets = [[0.0, 0.0], [0.0, 20.0], [0.0; 2], [0.0; 2]];
-        let (out, _) = core.process(&estimates(TubeId { row: 22, col: 37 }, offsets, EVENT_CYCLE_COMPLETE, 15));
+        let (out, _) = core.process(&estimates(
+            TubeId { row: 22, col: 37 },
+            offsets,
+            EVENT_CYCLE_COMPLETE,
+            15,
+        ));
         assert_eq!(out.claws()[1].claw_flags & CLAW_CORRECTED, CLAW_CORRECTED);
         let state = core.state();
         assert_eq!((state.last_sequence, state.checked.len()), (Some(9), 4));
@@ -523,7 +754,11 @@ mod tests {
         later.sequence = 11;
         let (out, _) = core.process(&later);
         let c2 = out.claws()[1];
-        assert_eq!(c2.claw_flags & CLAW_CORRECTED, 0, "not held in its checked tube");
+        assert_eq!(
+            c2.claw_flags & CLAW_CORRECTED,
+            0,
+            "not held in its checked tube"
+        );
         assert_ne!((c2.tube_row, c2.tube_col), (27, 37));
         // A restarted stage resumes the state it saved.
         let mut other = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
@@ -536,22 +771,53 @@ mod tests {
     #[test]
     fn a_claw_too_far_from_its_tube_centre_is_flagged() {
         let offsets = [[0.0, 7.0], [2.0, 0.0], [0.0; 2], [0.0; 2]];
-        let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0).with_off_centre_mm(3.0);
-        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, offsets, EVENT_CYCLE_COMPLETE, 15));
+        let mut core =
+            SnapCore::new(RobotModel::paper_default(), sheet(), 3.0).with_off_centre_mm(3.0);
+        let (out, reviews) = core.process(&estimates(
+            TubeId { row: 22, col: 37 },
+            offsets,
+            EVENT_CYCLE_COMPLETE,
+            15,
+        ));
         let (c1, c2) = (out.claws()[0], out.claws()[1]);
         assert_eq!((c1.tube_row, c1.tube_col), (27, 55), "still its tube");
-        assert_eq!(c1.claw_flags & (CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW), CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW);
-        assert_eq!(c2.claw_flags & (CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW), 0, "2 mm is a seated claw's error");
-        assert!(reviews.iter().any(|r| r.claw == 1 && r.message.contains("7.0 mm from the centre of R27C55")), "{reviews:?}");
+        assert_eq!(
+            c1.claw_flags & (CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW),
+            CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW
+        );
+        assert_eq!(
+            c2.claw_flags & (CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW),
+            0,
+            "2 mm is a seated claw's error"
+        );
+        assert!(
+            reviews
+                .iter()
+                .any(|r| r.claw == 1 && r.message.contains("7.0 mm from the centre of R27C55")),
+            "{reviews:?}"
+        );
         let mut off = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
-        let (out, _) = off.process(&estimates(TubeId { row: 22, col: 37 }, offsets, EVENT_CYCLE_COMPLETE, 15));
-        assert_eq!(out.claws()[0].claw_flags & (CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW), 0);
+        let (out, _) = off.process(&estimates(
+            TubeId { row: 22, col: 37 },
+            offsets,
+            EVENT_CYCLE_COMPLETE,
+            15,
+        ));
+        assert_eq!(
+            out.claws()[0].claw_flags & (CLAW_OFF_CENTRE | CLAW_NEEDS_REVIEW),
+            0
+        );
     }
 
     #[test]
     fn a_snap_between_two_tubes_is_ambiguous() {
         let mut core = SnapCore::new(RobotModel::paper_default(), sheet(), 3.0);
-        let (out, reviews) = core.process(&estimates(TubeId { row: 22, col: 37 }, [[0.0, 12.0], [0.0; 2], [0.0; 2], [0.0; 2]], EVENT_CYCLE_COMPLETE, 15));
+        let (out, reviews) = core.process(&estimates(
+            TubeId { row: 22, col: 37 },
+            [[0.0, 12.0], [0.0; 2], [0.0; 2], [0.0; 2]],
+            EVENT_CYCLE_COMPLETE,
+            15,
+        ));
         assert_ne!(out.claws()[0].claw_flags & CLAW_AMBIGUOUS, 0);
         assert!(reviews.iter().any(|r| r.claw == 1));
     }

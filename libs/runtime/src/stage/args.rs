@@ -35,7 +35,9 @@ impl StageArgs {
                 "--stage" => stage = Some(value("--stage")?),
                 "--run-id" => run_id = Some(value("--run-id")?),
                 "--attempt" => {
-                    attempt = value("--attempt")?.parse().map_err(|e| anyhow!("--attempt: {e}"))?
+                    attempt = value("--attempt")?
+                        .parse()
+                        .map_err(|e| anyhow!("--attempt: {e}"))?
                 }
                 "--check-config" => check_config = true,
                 "--viewer" => viewer = Some(value("--viewer")?),

@@ -88,13 +88,21 @@ impl Context {
             if h.last.elapsed() >= HEARTBEAT_EVERY {
                 h.last = Instant::now();
                 let _ = h.file.set_modified(std::time::SystemTime::now());
-                if self.segments.as_ref().is_some_and(|s| s.started.elapsed() >= s.every) {
+                if self
+                    .segments
+                    .as_ref()
+                    .is_some_and(|s| s.started.elapsed() >= s.every)
+                {
                     self.next_segment();
                 }
                 if Instant::now() >= self.populate_at {
                     self.populate_shared_memory();
                 }
-                if self.vitals.as_ref().is_some_and(|v| v.last.elapsed() >= crate::stats::VITALS_EVERY) {
+                if self
+                    .vitals
+                    .as_ref()
+                    .is_some_and(|v| v.last.elapsed() >= crate::stats::VITALS_EVERY)
+                {
                     self.write_vitals();
                 }
             }
@@ -107,17 +115,29 @@ impl Context {
     /// restart's new segments).
     pub(super) fn populate_shared_memory(&mut self) {
         let starting = self.heartbeat.is_none();
-        self.populate_at = Instant::now() + if starting { Duration::from_secs(1) } else { POPULATE_EVERY };
+        self.populate_at = Instant::now()
+            + if starting {
+                Duration::from_secs(1)
+            } else {
+                POPULATE_EVERY
+            };
         match self.populated.run_mappings(&self.run_id) {
             Ok(0) => {}
-            Ok(bytes) => self.info(&format!("{} kB of the run's shared memory made resident", bytes / 1000)),
-            Err(e) => self.warn(&format!("cannot make the run's shared memory resident: {e}")),
+            Ok(bytes) => self.info(&format!(
+                "{} kB of the run's shared memory made resident",
+                bytes / 1000
+            )),
+            Err(e) => self.warn(&format!(
+                "cannot make the run's shared memory resident: {e}"
+            )),
         }
     }
 
     /// One line of vitals to the stage's file and to the recording.
     pub(super) fn write_vitals(&mut self) {
-        let Some(log) = self.vitals.as_mut() else { return };
+        let Some(log) = self.vitals.as_mut() else {
+            return;
+        };
         log.last = Instant::now();
         let v = self.stats.vitals(log.started.elapsed());
         if let Ok(mut line) = serde_json::to_vec(&v) {
@@ -127,7 +147,9 @@ impl Context {
         }
         let base = format!("vitals/{}", self.stage);
         let scalar = |name: &str, value: f64| {
-            let _ = self.rec.log(format!("{base}/{name}"), &rerun::Scalars::single(value));
+            let _ = self
+                .rec
+                .log(format!("{base}/{name}"), &rerun::Scalars::single(value));
         };
         scalar("rss_mb", v.memory.rss_mb);
         scalar("anon_mb", v.memory.anon_mb);
@@ -137,7 +159,10 @@ impl Context {
             scalar("process_p99_ms", w.p99);
         }
         for (topic, w) in &v.since_capture_ms {
-            scalar(&format!("since_capture_p99_ms/{}", topic.replace('/', "_")), w.p99);
+            scalar(
+                &format!("since_capture_p99_ms/{}", topic.replace('/', "_")),
+                w.p99,
+            );
         }
         for (port, n) in &v.frames_skipped {
             scalar(&format!("frames_skipped/{port}"), *n as f64);
@@ -150,7 +175,9 @@ impl Context {
     /// Closes the recording's current file (the launcher gives it its footer) and goes on in
     /// the next. Every thread's next log goes to the new file: the sink is swapped under all.
     pub(super) fn next_segment(&mut self) {
-        let Some(segments) = self.segments.as_mut() else { return };
+        let Some(segments) = self.segments.as_mut() else {
+            return;
+        };
         let next = segments.index + 1;
         let path = crate::recording::segment_path(&self.run_dir, &self.stage, self.attempt, next);
         let file = match crate::recording::open_segment(&path) {
@@ -158,7 +185,10 @@ impl Context {
             Err(e) => {
                 // Recording on in the current file beats losing it; retried next segment time.
                 segments.started = Instant::now();
-                self.warn(&format!("cannot open the next recording segment {}: {e}; the current one goes on", path.display()));
+                self.warn(&format!(
+                    "cannot open the next recording segment {}: {e}; the current one goes on",
+                    path.display()
+                ));
                 return;
             }
         };
@@ -180,20 +210,31 @@ impl Context {
     pub(super) fn start_heartbeat(&mut self) -> Result<()> {
         let path = heartbeat_path(&self.run_dir, &self.stage, self.attempt);
         if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
+            std::fs::create_dir_all(dir)
+                .map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
         }
-        let file = std::fs::File::create(&path).map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?;
-        self.heartbeat = Some(Heartbeat { file, path, last: Instant::now() });
+        let file = std::fs::File::create(&path)
+            .map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?;
+        self.heartbeat = Some(Heartbeat {
+            file,
+            path,
+            last: Instant::now(),
+        });
         let vitals = crate::stats::Vitals::path(&self.run_dir, &self.stage, self.attempt);
         if let Some(dir) = vitals.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
+            std::fs::create_dir_all(dir)
+                .map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
         }
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(&vitals)
             .map_err(|e| anyhow!("cannot open {}: {e}", vitals.display()))?;
-        self.vitals = Some(VitalsLog { file, started: Instant::now(), last: Instant::now() });
+        self.vitals = Some(VitalsLog {
+            file,
+            started: Instant::now(),
+            last: Instant::now(),
+        });
         Ok(())
     }
 
@@ -223,14 +264,22 @@ impl Context {
         if self.attempt == 0 || !path.exists() {
             return Ok(None);
         }
-        let text = std::fs::read(&path).map_err(|e| anyhow!("cannot read {}: {e}", path.display()))?;
-        serde_json::from_slice(&text).map(Some).map_err(|e| anyhow!("{}: not a resume state of `{}`: {e}", path.display(), self.stage))
+        let text =
+            std::fs::read(&path).map_err(|e| anyhow!("cannot read {}: {e}", path.display()))?;
+        serde_json::from_slice(&text).map(Some).map_err(|e| {
+            anyhow!(
+                "{}: not a resume state of `{}`: {e}",
+                path.display(),
+                self.stage
+            )
+        })
     }
 
     /// Puts everything logged next on the capture frame's timelines.
     pub fn set_frame_time(&self, sequence: u64, capture_time_ns: u64) {
         self.rec.set_time_sequence("frame", sequence as i64);
-        self.rec.set_timestamp_nanos_since_epoch("capture_time", capture_time_ns as i64);
+        self.rec
+            .set_timestamp_nanos_since_epoch("capture_time", capture_time_ns as i64);
     }
 
     pub fn info(&self, message: &str) {
@@ -266,7 +315,10 @@ impl Context {
     }
 
     pub(super) fn output_index(&self, name: &str) -> Result<usize> {
-        self.output_names.iter().position(|n| *n == name).ok_or_else(|| anyhow!("the stage declares no output `{name}`"))
+        self.output_names
+            .iter()
+            .position(|n| *n == name)
+            .ok_or_else(|| anyhow!("the stage declares no output `{name}`"))
     }
 
     /// Whether the output is connected in `pipeline.toml` (optional ports may not be).
@@ -275,7 +327,11 @@ impl Context {
     }
 
     /// Publishes `value` on `port`; remembers it for end-of-stream.
-    pub fn send_to<M: Message>(&mut self, port: &crate::handles::Output<M>, value: &M) -> Result<()> {
+    pub fn send_to<M: Message>(
+        &mut self,
+        port: &crate::handles::Output<M>,
+        value: &M,
+    ) -> Result<()> {
         let index = self.output_index(port.name)?;
         self.send(index, value)
     }
@@ -304,9 +360,17 @@ impl Context {
     /// end-of-stream.
     pub(super) fn send<M: Message>(&mut self, index: usize, value: &M) -> Result<()> {
         let port = self.port(index)?;
-        let output = port.as_any().downcast_ref::<MessageOutput<M>>().ok_or_else(|| {
-            anyhow!("output `{}` carries {}, not {}", port.topic(), port.type_name(), type_name_of::<M>())
-        })?;
+        let output = port
+            .as_any()
+            .downcast_ref::<MessageOutput<M>>()
+            .ok_or_else(|| {
+                anyhow!(
+                    "output `{}` carries {}, not {}",
+                    port.topic(),
+                    port.type_name(),
+                    type_name_of::<M>()
+                )
+            })?;
         output.send(value)?;
         let resumable = output.resumable();
         if resumable {
@@ -328,10 +392,13 @@ impl Context {
         fill: impl FnOnce(&mut [core::mem::MaybeUninit<u8>]) -> Result<()>,
     ) -> Result<()> {
         let port = self.port(index)?;
-        let output = port
-            .as_any()
-            .downcast_ref::<FrameOutput>()
-            .ok_or_else(|| anyhow!("output `{}` carries {}, not frames", port.topic(), port.type_name()))?;
+        let output = port.as_any().downcast_ref::<FrameOutput>().ok_or_else(|| {
+            anyhow!(
+                "output `{}` carries {}, not frames",
+                port.topic(),
+                port.type_name()
+            )
+        })?;
         output.send_frame(header, len, fill)?;
         self.note_sent(header.sequence);
         self.last_sent = Some((header.sequence, header.capture_time_ns));
@@ -356,7 +423,11 @@ impl Context {
     /// (`inputs/<port>/skipped`, so a frame missing from the stage's log is told from one it
     /// lost), and the first time, the stage says so.
     pub(super) fn frames_skipped(&mut self, port: &str, frames: std::ops::Range<u64>) {
-        let count = self.stats.frames_skipped.entry(port.to_owned()).or_default();
+        let count = self
+            .stats
+            .frames_skipped
+            .entry(port.to_owned())
+            .or_default();
         let first = *count == 0;
         *count += frames.end - frames.start;
         if first {
@@ -370,17 +441,26 @@ impl Context {
             let _ = self.rec.log(entity.as_str(), &rerun::Scalars::single(1.0));
         }
         if frames.end - frames.start > MAX_SKIPS_MARKED as u64 {
-            self.warn(&format!("input `{port}`: frames {}..{} skipped, the first {MAX_SKIPS_MARKED} marked", frames.start, frames.end));
+            self.warn(&format!(
+                "input `{port}`: frames {}..{} skipped, the first {MAX_SKIPS_MARKED} marked",
+                frames.start, frames.end
+            ));
         }
     }
 
     /// Adds a measurement of the stage's own work (ns) to its measurements file.
     pub fn measure(&mut self, name: &str, sequence: u64, ns: u64) {
-        self.stats.custom.entry(name.to_owned()).or_default().push(sequence, ns);
+        self.stats
+            .custom
+            .entry(name.to_owned())
+            .or_default()
+            .push(sequence, ns);
     }
 
     pub(super) fn count_sent(&mut self, index: usize, sequence: u64, capture_time_ns: Option<u64>) {
-        let Some(Some(port)) = self.outputs.get(index) else { return };
+        let Some(Some(port)) = self.outputs.get(index) else {
+            return;
+        };
         let topic = port.topic();
         *self.stats.sent.entry(topic.to_owned()).or_default() += 1;
         let now = crate::stats::realtime_ns();
@@ -388,7 +468,11 @@ impl Context {
         self.stats.last_sent_ns = Some(now);
         if let Some(captured) = capture_time_ns {
             let since = now.saturating_sub(captured);
-            self.stats.since_capture.entry(topic.to_owned()).or_default().push(sequence, since);
+            self.stats
+                .since_capture
+                .entry(topic.to_owned())
+                .or_default()
+                .push(sequence, since);
         }
     }
 

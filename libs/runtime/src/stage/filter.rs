@@ -56,9 +56,16 @@ impl SkipCount {
     /// taken (overwritten in the queue while the stage was busy), and itself when it is passed
     /// over. End of stream repeats the last frame's sequence, so there only the frames after
     /// the last one taken count.
-    pub(super) fn at(&mut self, sequence: u64, passed_over: bool, end_of_stream: bool) -> std::ops::Range<u64> {
+    pub(super) fn at(
+        &mut self,
+        sequence: u64,
+        passed_over: bool,
+        end_of_stream: bool,
+    ) -> std::ops::Range<u64> {
         let skipped = match self.last_taken {
-            Some(last) if sequence > last => last + 1..sequence + u64::from(passed_over || end_of_stream),
+            Some(last) if sequence > last => {
+                last + 1..sequence + u64::from(passed_over || end_of_stream)
+            }
             None if passed_over => sequence..sequence + 1,
             _ => 0..0,
         };
@@ -88,7 +95,9 @@ pub(super) fn run_filter<S: Filter>(
                 .map_err(|e| anyhow!("cannot wait on `{}`: {e:?}", input.port.topic()))
         })
         .collect::<Result<Vec<_>>>()?;
-    let _tick = ws.attach_interval(SAFETY_TICK).map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
+    let _tick = ws
+        .attach_interval(SAFETY_TICK)
+        .map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
     // What the previous attempt finished, so this one takes up the rest from the history.
     let path = crate::resume::resume_path(&ctx.run_dir, &ctx.stage);
     let previous = if ctx.attempt > 0 {
@@ -104,8 +113,11 @@ pub(super) fn run_filter<S: Filter>(
         .iter()
         .map(|input| {
             let resumes = input.port.resumable() && input.is_main();
-            let catch_up = (resumes && ctx.attempt > 0)
-                .then(|| previous.as_ref().and_then(|p| p.finished(input.index, sends_frames)));
+            let catch_up = (resumes && ctx.attempt > 0).then(|| {
+                previous
+                    .as_ref()
+                    .and_then(|p| p.finished(input.index, sends_frames))
+            });
             InputProgress {
                 ended: input.side,
                 silent: false,
@@ -118,7 +130,10 @@ pub(super) fn run_filter<S: Filter>(
             }
         })
         .collect();
-    ctx.resume = Some(crate::resume::ResumeLog::open(&path, previous.unwrap_or_default())?);
+    ctx.resume = Some(crate::resume::ResumeLog::open(
+        &path,
+        previous.unwrap_or_default(),
+    )?);
     let mut last = (0u64, 0u64);
     // When the main inputs all ended, and whether the last pass left samples waiting.
     let mut main_ended_at: Option<Instant> = None;
@@ -147,8 +162,13 @@ pub(super) fn run_filter<S: Filter>(
             drain_wakeups(input.port.as_ref());
             let catching_up = progress.catch_up.is_some();
             // Catching up, every sample after the finished one is handled, in order.
-            let delivery = if catching_up { Delivery::Every } else { input.delivery };
-            let (index, feedback, newest_only) = (input.index, input.feedback, delivery == Delivery::Newest);
+            let delivery = if catching_up {
+                Delivery::Every
+            } else {
+                input.delivery
+            };
+            let (index, feedback, newest_only) =
+                (input.index, input.feedback, delivery == Delivery::Newest);
             // A controller's samples carry its own counter and clock, not a frame's.
             let on_frame_clock = input.clock == MessageClock::Frame;
             let main = input.is_main();
@@ -157,8 +177,12 @@ pub(super) fn run_filter<S: Filter>(
             let resumes = progress.resumes;
             let finished = progress.catch_up.flatten();
             let mut taken_up: Vec<u64> = Vec::new();
-            let (ended, newest, skips, last_taken) =
-                (&mut progress.ended, &mut progress.newest, &mut progress.skips, &mut progress.last_taken);
+            let (ended, newest, skips, last_taken) = (
+                &mut progress.ended,
+                &mut progress.newest,
+                &mut progress.skips,
+                &mut progress.last_taken,
+            );
             let receipt = port.take(delivery, EVERY_PER_PASS, &mut |taken| {
                 // A sample the previous attempt finished, or one handed twice (an upstream
                 // that died between sending it and noting it sent sends it again): dropped.
@@ -271,7 +295,10 @@ pub(super) fn run_filter<S: Filter>(
                 && progress.last_sample.elapsed() >= upstream_timeout
             {
                 progress.silent = true;
-                ctx.warn(&format!("input `{name}` (topic `{}`) silent for {upstream_timeout:?}", port.topic()));
+                ctx.warn(&format!(
+                    "input `{name}` (topic `{}`) silent for {upstream_timeout:?}",
+                    port.topic()
+                ));
             }
         }
         if progress.iter().all(|p| p.ended) {
@@ -286,9 +313,14 @@ pub(super) fn run_filter<S: Filter>(
             let since = *main_ended_at.get_or_insert_with(Instant::now);
             let streams = || inputs.iter().zip(progress.iter());
             // The last frame: a controller's counter is not one.
-            let main_last = streams().filter(|(i, _)| !i.side && i.clock == MessageClock::Frame).filter_map(|(_, p)| p.newest).max();
+            let main_last = streams()
+                .filter(|(i, _)| !i.side && i.clock == MessageClock::Frame)
+                .filter_map(|(_, p)| p.newest)
+                .max();
             let waiting: Vec<&str> = streams()
-                .filter(|(i, p)| i.feedback && main_last.is_some_and(|m| p.newest.is_none_or(|n| n < m)))
+                .filter(|(i, p)| {
+                    i.feedback && main_last.is_some_and(|m| p.newest.is_none_or(|n| n < m))
+                })
                 .map(|(i, _)| i.port.port())
                 .collect();
             if waiting.is_empty() || since.elapsed() >= FEEDBACK_GRACE {

@@ -16,41 +16,59 @@ mod source;
 mod spec;
 
 pub use args::StageArgs;
+use context::*;
 pub use context::{heartbeat_path, recording_path, Context};
 pub use filter::FEEDBACK_GRACE;
-pub use run_id::new_run_id;
-pub use spec::{validate_stage, Filter, Pacing, PortDescription, PortSpec, Produced, Source, Stage, StageDescription};
-use context::*;
 use filter::*;
 use outputs::*;
+pub use run_id::new_run_id;
 use source::*;
+pub use spec::{
+    validate_stage, Filter, Pacing, PortDescription, PortSpec, Produced, Source, Stage,
+    StageDescription,
+};
 
 use crate::config::{ConfigError, PipelineConfig, StageSection};
 use crate::ports::{
-    create_node, drain_wakeups, run_config, Delivery, FrameInput, FrameOutput, InputPort, Ipc, MessageInput,
-    MessageOutput, OutputPort, Received, Taken, DEFAULT_MAX_FRAME_BYTES,
+    create_node, drain_wakeups, run_config, Delivery, FrameInput, FrameOutput, InputPort, Ipc,
+    MessageInput, MessageOutput, OutputPort, Received, Taken, DEFAULT_MAX_FRAME_BYTES,
 };
+use crate::stats::StageStats;
 use anyhow::{anyhow, bail, Result};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use serde::de::DeserializeOwned;
-use crate::stats::StageStats;
 use sgloc_msgs::{monotonic_ns, type_name_of, FrameHeader, Message, MessageClock};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-
 /// `main` of a stage with inputs.
 pub fn run_filter_stage<S: Filter>() -> ExitCode {
-    const { assert!(!S::INPUTS.is_empty(), "a filter stage declares inputs (a stage without is a Source)") };
-    run_stage::<S>(Drive { max_frame_bytes: |_| DEFAULT_MAX_FRAME_BYTES, run: run_filter::<S> })
+    const {
+        assert!(
+            !S::INPUTS.is_empty(),
+            "a filter stage declares inputs (a stage without is a Source)"
+        )
+    };
+    run_stage::<S>(Drive {
+        max_frame_bytes: |_| DEFAULT_MAX_FRAME_BYTES,
+        run: run_filter::<S>,
+    })
 }
 
 /// `main` of a stage without inputs.
 pub fn run_source_stage<S: Source>() -> ExitCode {
-    const { assert!(S::INPUTS.is_empty(), "a source stage declares no inputs (a stage with them is a Filter)") };
-    run_stage::<S>(Drive { max_frame_bytes: S::max_frame_bytes, run: |stage, ctx, _, timeout| run_source(stage, ctx, timeout) })
+    const {
+        assert!(
+            S::INPUTS.is_empty(),
+            "a source stage declares no inputs (a stage with them is a Filter)"
+        )
+    };
+    run_stage::<S>(Drive {
+        max_frame_bytes: S::max_frame_bytes,
+        run: |stage, ctx, _, timeout| run_source(stage, ctx, timeout),
+    })
 }
 
 /// What the loop that drives a stage needs of it beyond `Stage`.
@@ -106,12 +124,21 @@ fn run_stage<S: Stage>(drive: Drive<S>) -> ExitCode {
     }
 }
 
-fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Params, drive: Drive<S>) -> Result<()> {
+fn run_loaded<S: Stage>(
+    args: &StageArgs,
+    config: PipelineConfig,
+    params: S::Params,
+    drive: Drive<S>,
+) -> Result<()> {
     crate::memory::keep_freed_memory();
     let section = config.stage(&args.stage)?.clone();
     let run_dir = config.recordings_dir().join(&args.run_id);
-    std::fs::create_dir_all(&run_dir)
-        .map_err(|e| anyhow!("cannot create recordings directory {}: {e}", run_dir.display()))?;
+    std::fs::create_dir_all(&run_dir).map_err(|e| {
+        anyhow!(
+            "cannot create recordings directory {}: {e}",
+            run_dir.display()
+        )
+    })?;
     let rrd = recording_path(&run_dir, &args.stage, args.attempt);
     let builder = rerun::RecordingStreamBuilder::new(
         rerun::ApplicationId::try_from(config.run.application_id.clone())
@@ -125,9 +152,13 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     let viewer = args
         .viewer
         .as_ref()
-        .map(|url| url.parse::<rerun::external::re_uri::ProxyUri>().map_err(|e| anyhow!("--viewer {url}: {e}")))
+        .map(|url| {
+            url.parse::<rerun::external::re_uri::ProxyUri>()
+                .map_err(|e| anyhow!("--viewer {url}: {e}"))
+        })
         .transpose()?;
-    let file = crate::recording::open_segment(&rrd).map_err(|e| anyhow!("cannot open recording {}: {e}", rrd.display()))?;
+    let file = crate::recording::open_segment(&rrd)
+        .map_err(|e| anyhow!("cannot open recording {}: {e}", rrd.display()))?;
     let rec = match &viewer {
         None => builder.set_sinks((file,)),
         // The file as always, and the live stream beside it.
@@ -177,9 +208,12 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     let mut outputs = Vec::new();
     for spec in S::OUTPUTS {
         outputs.push(match section.outputs.get(spec.name) {
-            Some(topic) => {
-                Some((spec.open_output)(&node, topic, (drive.max_frame_bytes)(&stage), ctx.config.consumers_of(topic))?)
-            }
+            Some(topic) => Some((spec.open_output)(
+                &node,
+                topic,
+                (drive.max_frame_bytes)(&stage),
+                ctx.config.consumers_of(topic),
+            )?),
             None => None,
         });
     }
@@ -210,7 +244,10 @@ fn run_loaded<S: Stage>(args: &StageArgs, config: PipelineConfig, params: S::Par
     }
     drop(stage);
     if let Err(e) = ctx.stats.write(&run_dir) {
-        ctx.warn(&format!("cannot write the stage's measurements under {}: {e:#}", run_dir.display()));
+        ctx.warn(&format!(
+            "cannot write the stage's measurements under {}: {e:#}",
+            run_dir.display()
+        ));
     }
     // The footer is written when the stream is dropped; flush first so nothing is lost.
     let _ = ctx.rec.flush_blocking();
@@ -234,7 +271,9 @@ fn is_signal(result: &WaitSetRunResult) -> bool {
         WaitSetRunResult::TerminationRequest => true,
         // Any signal interrupts the wait (a SIGCONT after a SIGSTOP, say): only SIGTERM or
         // SIGINT stop the stage. A stage that took SIGCONT for a stop ended mid-session.
-        WaitSetRunResult::Interrupt => iceoryx2_bb_posix::signal::SignalHandler::termination_requested(),
+        WaitSetRunResult::Interrupt => {
+            iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
+        }
         _ => false,
     }
 }
@@ -246,8 +285,17 @@ mod tests {
     #[test]
     fn args_parse() {
         let a = StageArgs::parse(
-            ["--config", "p.toml", "--stage", "detect", "--run-id", "r1", "--attempt", "2"]
-                .map(String::from),
+            [
+                "--config",
+                "p.toml",
+                "--stage",
+                "detect",
+                "--run-id",
+                "r1",
+                "--attempt",
+                "2",
+            ]
+            .map(String::from),
         )
         .unwrap();
         assert_eq!(a.stage, "detect");
@@ -283,7 +331,10 @@ mod tests {
     #[test]
     fn ports_declare_their_delivery() {
         assert_eq!(PortSpec::frames("frames").delivery, Delivery::Newest);
-        assert_eq!(PortSpec::frames("frames").every_sample().delivery, Delivery::Every);
+        assert_eq!(
+            PortSpec::frames("frames").every_sample().delivery,
+            Delivery::Every
+        );
         let message = PortSpec::message::<sgloc_msgs::MarkerDetections>("detections");
         assert_eq!(message.delivery, Delivery::Every);
         assert_eq!(message.newest_only().side().delivery, Delivery::Newest);
@@ -293,7 +344,9 @@ mod tests {
     fn restart_recordings_do_not_overwrite() {
         let dir = Path::new("rec/run1");
         assert_eq!(recording_path(dir, "detect", 0), dir.join("detect.rrd"));
-        assert_eq!(recording_path(dir, "detect", 1), dir.join("detect.restart1.rrd"));
+        assert_eq!(
+            recording_path(dir, "detect", 1),
+            dir.join("detect.restart1.rrd")
+        );
     }
 }
-

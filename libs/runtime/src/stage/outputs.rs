@@ -10,7 +10,11 @@ pub(super) fn end_stage<S: Stage>(stage: &mut S, ctx: &mut Context) {
 
 /// Sends end-of-stream on every output and waits (bounded) until readers took it, so the
 /// last samples are not lost with this process's shared memory.
-pub(super) fn finish_outputs(ctx: &Context, (sequence, time_ns): (u64, u64), timeout: Duration) -> Result<()> {
+pub(super) fn finish_outputs(
+    ctx: &Context,
+    (sequence, time_ns): (u64, u64),
+    timeout: Duration,
+) -> Result<()> {
     for output in ctx.connected() {
         let readers = output.subscriber_count();
         drain_acks(output);
@@ -29,7 +33,11 @@ pub(super) fn drain_acks(output: &dyn OutputPort) -> u64 {
 pub(super) const SAFETY_TICK: Duration = Duration::from_millis(20);
 
 /// Waits until `readers` acknowledgements arrived or `timeout` passed; false on timeout.
-pub(super) fn wait_for_acks(output: &dyn OutputPort, readers: usize, timeout: Duration) -> Result<bool> {
+pub(super) fn wait_for_acks(
+    output: &dyn OutputPort,
+    readers: usize,
+    timeout: Duration,
+) -> Result<bool> {
     let mut acks = 0u64;
     let deadline = Instant::now() + timeout;
     while acks < readers as u64 {

@@ -5,7 +5,12 @@ use super::*;
 
 /// Waits (bounded) until every output has as many readers as the pipeline declares; true when
 /// a termination signal arrived meanwhile.
-pub(super) fn wait_for_readers(ws: &WaitSet<Ipc>, ctx: &mut Context, timeout: Duration, what: &str) -> Result<bool> {
+pub(super) fn wait_for_readers(
+    ws: &WaitSet<Ipc>,
+    ctx: &mut Context,
+    timeout: Duration,
+    what: &str,
+) -> Result<bool> {
     let pending = |ctx: &Context| -> Vec<String> {
         ctx.connected()
             .filter(|o| o.subscriber_count() < ctx.config.consumers_of(o.topic()))
@@ -44,7 +49,11 @@ pub(super) fn wait_for_readers(ws: &WaitSet<Ipc>, ctx: &mut Context, timeout: Du
     }
 }
 
-pub(super) fn run_source<S: Source>(stage: &mut S, ctx: &mut Context, upstream_timeout: Duration) -> Result<Ending> {
+pub(super) fn run_source<S: Source>(
+    stage: &mut S,
+    ctx: &mut Context,
+    upstream_timeout: Duration,
+) -> Result<Ending> {
     let ws = waitset()?;
     // Frames sent before every reader is connected would be lost (history 0): wait for them.
     if wait_for_readers(&ws, ctx, upstream_timeout, "starting")? {
@@ -55,14 +64,16 @@ pub(super) fn run_source<S: Source>(stage: &mut S, ctx: &mut Context, upstream_t
     let mut last = (0u64, 0u64);
     let produce = |stage: &mut S, ctx: &mut Context| -> Result<Option<Produced>> {
         if let Some((sequence, _)) = ctx.last_sent {
-            ctx.faults.at(sequence + 1, crate::fault::Phase::Holding, &ctx.stage);
+            ctx.faults
+                .at(sequence + 1, crate::fault::Phase::Holding, &ctx.stage);
         }
         let started = monotonic_ns();
         match stage.produce(ctx) {
             Ok(produced) => {
                 if let (Produced::Sent, Some((sequence, _))) = (produced, ctx.last_sent) {
                     ctx.stats.process.push(sequence, monotonic_ns() - started);
-                    ctx.faults.at(sequence, crate::fault::Phase::Handled, &ctx.stage);
+                    ctx.faults
+                        .at(sequence, crate::fault::Phase::Handled, &ctx.stage);
                 }
                 Ok(Some(produced))
             }
@@ -75,7 +86,9 @@ pub(super) fn run_source<S: Source>(stage: &mut S, ctx: &mut Context, upstream_t
     };
     match stage.pacing() {
         Pacing::Interval(period) => {
-            let _tick = ws.attach_interval(period).map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
+            let _tick = ws
+                .attach_interval(period)
+                .map_err(|e| anyhow!("cannot attach interval: {e:?}"))?;
             loop {
                 let result = ws
                     .wait_and_process_once(|_| CallbackProgression::Continue)
@@ -94,7 +107,8 @@ pub(super) fn run_source<S: Source>(stage: &mut S, ctx: &mut Context, upstream_t
         }
         Pacing::Downstream => {
             let all_outputs = std::rc::Rc::clone(&ctx.outputs);
-            let outputs: Vec<&dyn OutputPort> = all_outputs.iter().filter_map(|o| o.as_deref()).collect();
+            let outputs: Vec<&dyn OutputPort> =
+                all_outputs.iter().filter_map(|o| o.as_deref()).collect();
             let _guards = outputs
                 .iter()
                 .map(|o| {
@@ -119,7 +133,10 @@ pub(super) fn run_source<S: Source>(stage: &mut S, ctx: &mut Context, upstream_t
                         end_stage(stage, ctx);
                         return Ok(Ending::Signal);
                     }
-                    let readers: Vec<u64> = outputs.iter().map(|o| o.subscriber_count() as u64).collect();
+                    let readers: Vec<u64> = outputs
+                        .iter()
+                        .map(|o| o.subscriber_count() as u64)
+                        .collect();
                     let produced = produce(stage, ctx)?;
                     last = ctx.last_sent.unwrap_or(last);
                     match produced {
@@ -156,7 +173,10 @@ pub(super) fn run_source<S: Source>(stage: &mut S, ctx: &mut Context, upstream_t
                     *n = (*n).min(output.subscriber_count() as u64);
                 }
                 if owed.iter().any(|&n| n > 0) && progress.elapsed() >= upstream_timeout {
-                    ctx.warn(&format!("a reader did not take frame {} within {upstream_timeout:?}; going on", last.0));
+                    ctx.warn(&format!(
+                        "a reader did not take frame {} within {upstream_timeout:?}; going on",
+                        last.0
+                    ));
                     owed.iter_mut().for_each(|n| *n = 0);
                 }
             }

@@ -46,7 +46,12 @@ impl std::fmt::Debug for PortSpec {
     }
 }
 
-pub(super) fn open_message_input<M: Message>(node: &Node<Ipc>, port: &str, topic: &str, _readers: usize) -> Result<Box<dyn InputPort>> {
+pub(super) fn open_message_input<M: Message>(
+    node: &Node<Ipc>,
+    port: &str,
+    topic: &str,
+    _readers: usize,
+) -> Result<Box<dyn InputPort>> {
     Ok(Box::new(MessageInput::<M>::open(node, port, topic)?))
 }
 
@@ -59,12 +64,27 @@ pub(super) fn open_message_output<M: Message>(
     Ok(Box::new(MessageOutput::<M>::open(node, topic)?))
 }
 
-pub(super) fn open_frame_input(node: &Node<Ipc>, port: &str, topic: &str, readers: usize) -> Result<Box<dyn InputPort>> {
+pub(super) fn open_frame_input(
+    node: &Node<Ipc>,
+    port: &str,
+    topic: &str,
+    readers: usize,
+) -> Result<Box<dyn InputPort>> {
     Ok(Box::new(FrameInput::open(node, port, topic, readers)?))
 }
 
-pub(super) fn open_frame_output(node: &Node<Ipc>, topic: &str, max_frame_bytes: usize, readers: usize) -> Result<Box<dyn OutputPort>> {
-    Ok(Box::new(FrameOutput::open(node, topic, max_frame_bytes, readers)?))
+pub(super) fn open_frame_output(
+    node: &Node<Ipc>,
+    topic: &str,
+    max_frame_bytes: usize,
+    readers: usize,
+) -> Result<Box<dyn OutputPort>> {
+    Ok(Box::new(FrameOutput::open(
+        node,
+        topic,
+        max_frame_bytes,
+        readers,
+    )?))
 }
 
 impl PortSpec {
@@ -103,28 +123,46 @@ impl PortSpec {
 
     /// The same port, allowed to stay unconnected.
     pub const fn optional(self) -> Self {
-        Self { optional: true, ..self }
+        Self {
+            optional: true,
+            ..self
+        }
     }
 
     /// The same port as a side input (see `side`); side inputs are optional.
     pub const fn side(self) -> Self {
-        Self { side: true, optional: true, ..self }
+        Self {
+            side: true,
+            optional: true,
+            ..self
+        }
     }
 
     /// The same port as a feedback input (see `feedback`): a side input the end waits for.
     pub const fn feedback(self) -> Self {
-        Self { side: true, optional: true, feedback: true, ..self }
+        Self {
+            side: true,
+            optional: true,
+            feedback: true,
+            ..self
+        }
     }
 
     /// The same input, handling every sample in order however far behind it falls.
     pub const fn every_sample(self) -> Self {
-        Self { delivery: Delivery::Every, ..self }
+        Self {
+            delivery: Delivery::Every,
+            ..self
+        }
     }
 
     /// The same input, handling only the newest sample waiting (older ones are passed over and
     /// counted in the stage's `frames_skipped`).
     pub const fn newest_only(self) -> Self {
-        Self { delivery: Delivery::Newest, ..self }
+        Self {
+            delivery: Delivery::Newest,
+            ..self
+        }
     }
 
     /// The versioned type name the port carries.
@@ -158,10 +196,18 @@ impl StageDescription {
         let ports = |specs: &[PortSpec]| {
             specs
                 .iter()
-                .map(|p| PortDescription { port: p.name.to_owned(), message_type: p.type_name().to_owned(), kind: p.kind.to_owned(), optional: p.optional })
+                .map(|p| PortDescription {
+                    port: p.name.to_owned(),
+                    message_type: p.type_name().to_owned(),
+                    kind: p.kind.to_owned(),
+                    optional: p.optional,
+                })
                 .collect()
         };
-        Self { inputs: ports(S::INPUTS), outputs: ports(S::OUTPUTS) }
+        Self {
+            inputs: ports(S::INPUTS),
+            outputs: ports(S::OUTPUTS),
+        }
     }
 }
 
@@ -215,7 +261,6 @@ pub trait Stage: Sized {
         let _ = ctx;
         Ok(())
     }
-
 }
 
 /// A stage driven by its inputs (`run_filter_stage`): the filter loop hands it each sample.
@@ -252,13 +297,20 @@ pub trait Source: Stage {
 
 /// Validates a stage's section in `config` (ports and parameters) and returns its parameters
 /// (used by the launcher, `--check-config` and the stage itself).
-pub fn validate_stage<S: Stage>(config: &PipelineConfig, stage: &str) -> Result<S::Params, ConfigError> {
+pub fn validate_stage<S: Stage>(
+    config: &PipelineConfig,
+    stage: &str,
+) -> Result<S::Params, ConfigError> {
     let section = config.stage(stage)?;
     check_ports(config, stage, section, S::INPUTS, S::OUTPUTS)?;
     let params: S::Params = config.stage_params(stage)?;
     S::validate(&params, config).map_err(|(field, message)| {
         // The run's `[site]` is no stage's params (the stage that refused it is still named).
-        let field = if field.starts_with("site.") { field } else { format!("params.{field}") };
+        let field = if field.starts_with("site.") {
+            field
+        } else {
+            format!("params.{field}")
+        };
         ConfigError::new(&config.path, Some(stage), Some(&field), message)
     })?;
     Ok(params)
@@ -271,9 +323,10 @@ pub(super) fn check_ports(
     inputs: &[PortSpec],
     outputs: &[PortSpec],
 ) -> Result<(), ConfigError> {
-    for (what, declared, given) in
-        [("inputs", inputs, &section.inputs), ("outputs", outputs, &section.outputs)]
-    {
+    for (what, declared, given) in [
+        ("inputs", inputs, &section.inputs),
+        ("outputs", outputs, &section.outputs),
+    ] {
         for port in given.keys() {
             if !declared.iter().any(|p| p.name == port) {
                 let known: Vec<_> = declared.iter().map(|p| p.name).collect();
