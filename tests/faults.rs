@@ -698,7 +698,9 @@ fn every_stage_killed_at_each_phase_of_a_cycle_leaves_one_line_per_cycle() {
     let s = |k: usize| checked[k - 1];
     let config = session_pipeline(&dir, ONE_SETTLED, 1000);
     // Each run faults five stages, each in its own cycle (each stage once: its restart budget).
-    let runs: Vec<(&str, Vec<(&str, u64, &str)>)> = vec![
+    // Each fault: the stage, the cycle's settled frame, and the phase it is killed in.
+    type Faults = Vec<(&'static str, u64, &'static str)>;
+    let runs: Vec<(&str, Faults)> = vec![
         (
             "holding the settled frame",
             vec![

@@ -562,10 +562,11 @@ fn vignetted(
 ) {
     parallel_bands(image, w, |j, row| {
         for t in tiles.in_row(j) {
-            for i in t * TILE_PX..((t + 1) * TILE_PX).min(w) {
+            let span = t * TILE_PX..((t + 1) * TILE_PX).min(w);
+            for (i, pixel) in span.clone().zip(&mut row[span]) {
                 let k = j * w + i;
                 if kinds[k] != KEPT {
-                    row[i] = (radiance[k] * f64::from(vignette[k])) as f32;
+                    *pixel = (radiance[k] * f64::from(vignette[k])) as f32;
                 }
             }
         }
@@ -710,7 +711,8 @@ fn trace_tiles(
     parallel_bands(&mut scratch.kinds, w, |j, kinds| {
         for t in tiles.in_row(j) {
             let view_has = view_lacks.is_some_and(|lacks| !lacks[(j / TILE_PX) * cols + t]);
-            for i in t * TILE_PX..((t + 1) * TILE_PX).min(w) {
+            let span = t * TILE_PX..((t + 1) * TILE_PX).min(w);
+            for (i, kind) in span.clone().zip(&mut kinds[span]) {
                 let c = [
                     corner_id(i, j),
                     corner_id(i + 1, j),
@@ -720,7 +722,7 @@ fn trace_tiles(
                 let poke = poke_at(i, j);
                 let background = poke == 0 && c.iter().all(|k| is_background(*k));
                 let one_surface = c.iter().all(|k| *k == c[0]);
-                kinds[i] = if background && view_has {
+                *kind = if background && view_has {
                     KEPT
                 } else if one_surface {
                     poke

@@ -88,8 +88,8 @@ pub struct Capsule {
 /// What lies behind the foreground objects.
 #[derive(Debug, Clone)]
 pub enum Background {
-    /// The water chamber: tube sheet, divider plate, bowl.
-    Chamber(Chamber),
+    /// The water chamber: tube sheet, divider plate, bowl (boxed: a wall is a few bytes).
+    Chamber(Box<Chamber>),
     /// A flat grey wall facing the camera (calibration views).
     Wall { albedo: f32, distance_mm: f64 },
 }
@@ -884,11 +884,11 @@ pub fn chamber_scene(
     Scene::new(
         plates,
         capsules,
-        Background::Chamber(Chamber {
+        Background::Chamber(Box::new(Chamber {
             sheet: world.sheet.clone(),
             side,
             surface,
-        }),
+        })),
     )
 }
 

@@ -2168,7 +2168,9 @@ mod tests {
         let seen = jittered(markers(&truth_pose(0.0), &INSTALL), 0.2, 3);
         let fix = sheet_fix(truth_pose(0.0), SheetState::Absolute);
         // The pattern one step along the rows, the columns, the diagonal, and each claw alone.
-        let mut wrong: Vec<(Vec<(u32, TubeId)>, Option<(i32, i32)>)> =
+        // Each wrong entry, with the step the whole pattern was moved by (none: one claw).
+        type Entry = Vec<(u32, TubeId)>;
+        let mut wrong: Vec<(Entry, Option<(i32, i32)>)> =
             [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1)]
                 .iter()
                 .map(|&(r, c)| (moved(&INSTALL, r, c), Some((r, c))))
