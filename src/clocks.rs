@@ -8,6 +8,7 @@
 use crate::launcher;
 use anyhow::{bail, Context as _, Result};
 use serde_json::{json, Value};
+use sgloc_score::Summary;
 use std::path::{Path, PathBuf};
 
 pub struct ClocksOptions {
@@ -43,19 +44,19 @@ fn pipeline_for(
     variant.write(out, name)
 }
 
-fn figures(summary: &Value) -> Value {
-    let c = &summary["claws"];
+fn figures(summary: &Summary) -> Value {
+    let c = &summary.claws;
     json!({
-        "estimates": c["estimates"],
-        "in_true_tube": c["in_true_tube"],
-        "wrong_unflagged": c["wrong_unflagged"],
-        "needs_review": c["needs_review"],
-        "corrected": c["corrected"],
-        "claw_error_mean_mm": summary["claw_error_mm"]["mean"],
-        "claw_error_max_mm": summary["claw_error_mm"]["max"],
-        "body_error_mean_mm": summary["body_error_mm"]["mean"],
-        "guides_right": summary["probe_guides"]["right_tubes"],
-        "cycles": summary["probe_guides"]["cycles"],
+        "estimates": c.estimates,
+        "in_true_tube": c.in_true_tube,
+        "wrong_unflagged": c.wrong_unflagged,
+        "needs_review": c.needs_review,
+        "corrected": c.corrected,
+        "claw_error_mean_mm": summary.claw_error_mm.mean,
+        "claw_error_max_mm": summary.claw_error_mm.max,
+        "body_error_mean_mm": summary.body_error_mm.mean,
+        "guides_right": summary.probe_guides.right_tubes,
+        "cycles": summary.probe_guides.cycles,
     })
 }
 
@@ -96,11 +97,7 @@ pub fn run(options: &ClocksOptions) -> Result<Value> {
         let run_id = format!("{name}-{}", std::process::id());
         eprintln!("sgloc clocks: controller clock {offset:+} ms off, the stages' offset {mode}");
         launcher::run_to_end(config, &run_id, &stage_log)?;
-        let path = out.join(&run_id).join("summary.json");
-        let summary: Value = serde_json::from_str(
-            &std::fs::read_to_string(&path)
-                .with_context(|| format!("{}: no summary", path.display()))?,
-        )?;
+        let summary = Summary::read(&out.join(&run_id).join("summary.json"))?;
         let mut row = figures(&summary);
         row["controller_clock_off_ms"] = json!(offset);
         row["stages_offset"] = json!(mode);

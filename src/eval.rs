@@ -8,6 +8,7 @@ use crate::launcher;
 use anyhow::{bail, Context as _, Result};
 use serde_json::{json, Value};
 use sgloc_runtime::stats::StageStats;
+use sgloc_score::Summary;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -74,25 +75,18 @@ pub struct RunErrors {
     pub estimates: u64,
 }
 
-pub fn run_errors(summary: &Value) -> RunErrors {
+pub fn run_errors(summary: &Summary) -> RunErrors {
     let mut out = RunErrors {
-        in_true_tube: summary["claws"]["in_true_tube"].as_u64().unwrap_or(0),
-        wrong_unflagged: summary["claws"]["wrong_unflagged"].as_u64().unwrap_or(0),
-        estimates: summary["claws"]["estimates"].as_u64().unwrap_or(0),
+        in_true_tube: summary.claws.in_true_tube,
+        wrong_unflagged: summary.claws.wrong_unflagged,
+        estimates: summary.claws.estimates,
         ..Default::default()
     };
-    for c in summary["cycles"].as_array().into_iter().flatten() {
-        let e: Vec<f64> = c["claws"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter_map(|k| k["error_mm"].as_f64())
-            .collect();
+    for c in &summary.cycles {
+        let e: Vec<f64> = c.claws.iter().filter_map(|k| k.error_mm).collect();
         if !e.is_empty() {
-            out.per_position_mm.push((
-                c["cycle"].as_u64().unwrap_or(0),
-                e.iter().sum::<f64>() / e.len() as f64,
-            ));
+            out.per_position_mm
+                .push((u64::from(c.cycle), e.iter().sum::<f64>() / e.len() as f64));
         }
         out.errors_mm.extend(e);
     }
@@ -205,10 +199,7 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
                     .write(&options.out, &name)?;
                 let run_id = format!("eval-{name}-{}", std::process::id());
                 launcher::run_to_end(config, &run_id, &stage_log)?;
-                let path = options.out.join(&run_id).join("summary.json");
-                let text = std::fs::read_to_string(&path)
-                    .with_context(|| format!("{}: no summary", path.display()))?;
-                let summary: Value = serde_json::from_str(&text)?;
+                let summary = Summary::read(&options.out.join(&run_id).join("summary.json"))?;
                 if r == 0 && *method == "paper" && *dynamic {
                     first_paper_run = Some((
                         summary.clone(),
@@ -319,7 +310,7 @@ fn short_of_disk(what: &str, path: &Path, min_free_gb: f64, k: u32) -> Option<St
 fn scene_result(
     scene: &crate::family::Scene,
     method: &str,
-    summary: Option<&Value>,
+    summary: Option<&Summary>,
     error: Option<String>,
     seconds: f64,
     prepared: PrepareSeconds,
@@ -339,12 +330,12 @@ fn scene_result(
         "placements": errors.estimates,
         "in_true_tube": errors.in_true_tube,
         "wrong_unflagged": errors.wrong_unflagged,
-        "flagged": summary.and_then(|s| s["claws"]["needs_review"].as_u64()).unwrap_or(0),
-        "missing": summary.and_then(|s| s["claws"]["missing"].as_u64()).unwrap_or(0),
+        "flagged": summary.map_or(0, |s| s.claws.needs_review),
+        "missing": summary.map_or(0, |s| s.claws.missing),
         "claw_error_mm": {"p50": q(0.5), "p95": q(0.95), "p99": q(0.99), "max": sorted.last()},
         "errors_mm": errors.errors_mm,
         // The session's own figures of the two witnesses (the sheet's, the markers' extrinsics).
-        "session": summary.map(|s| json!({"sheet": s["sheet"], "extrinsics": s["extrinsics"]})),
+        "session": summary.map(|s| json!({"sheet": s.sheet, "extrinsics": s.extrinsics})),
         "seconds": seconds,
         "prepare_seconds": {"draw": prepared.draw, "render": prepared.render, "calibrate": prepared.calibrate},
     })
@@ -648,7 +639,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
         };
         for (method, file) in &methods {
             let scene_started = std::time::Instant::now();
-            let run = |camera: &PathBuf| -> Result<(Value, PathBuf)> {
+            let run = |camera: &PathBuf| -> Result<(Summary, PathBuf)> {
                 let name = format!("{method}-{}-{k:04}", family.name);
                 // Each scene plays on its own clock (the family's frame interval), not at the
                 // pipeline's default rate.
@@ -657,10 +648,8 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                     .write(&options.out, &name)?;
                 let run_id = format!("{name}-{}", std::process::id());
                 launcher::run_to_end(config.clone(), &run_id, &stage_log)?;
-                let path = options.out.join(&run_id).join("summary.json");
-                let text = std::fs::read_to_string(&path)
-                    .with_context(|| format!("{}: no summary", path.display()))?;
-                Ok((serde_json::from_str(&text)?, config))
+                let summary = Summary::read(&options.out.join(&run_id).join("summary.json"))?;
+                Ok((summary, config))
             };
             let outcome = match &camera {
                 Ok(camera) => run(camera).map_err(|e| format!("{e:#}")),
@@ -904,7 +893,7 @@ pub fn campaign_table(report: &Value) -> String {
 fn python_reference(
     options: &EvalOptions,
     python: &Path,
-    sgloc: &Value,
+    sgloc: &Summary,
     sgloc_ms: Option<f64>,
     scenario: &Path,
     camera: &Path,
@@ -919,22 +908,17 @@ fn python_reference(
     // Claw by claw at every scored position.
     let mut diffs = Vec::new();
     for e in reference["estimates"].as_array().into_iter().flatten() {
-        let cycle = sgloc["cycles"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .find(|c| c["cycle"] == e["cycle"]);
+        let cycle = sgloc
+            .cycles
+            .iter()
+            .find(|c| Some(u64::from(c.cycle)) == e["cycle"].as_u64());
         let ours = cycle.and_then(|c| {
-            c["claws"]
-                .as_array()?
+            c.claws
                 .iter()
-                .find(|k| k["claw"] == e["claw"])
-                .cloned()
+                .find(|k| Some(u64::from(k.claw)) == e["claw"].as_u64())
         });
-        match ours
-            .and_then(|k| Some((k["estimate_mm"][0].as_f64()?, k["estimate_mm"][1].as_f64()?)))
-        {
-            Some((x, y)) => diffs.push(
+        match ours.and_then(|k| k.estimate_mm) {
+            Some([x, y]) => diffs.push(
                 ((x - e["x_mm"].as_f64().unwrap_or(f64::NAN)).powi(2)
                     + (y - e["y_mm"].as_f64().unwrap_or(f64::NAN)).powi(2))
                 .sqrt(),

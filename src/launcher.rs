@@ -223,16 +223,14 @@ fn progress_line(run_dir: &Path) -> Option<(u32, u32, String)> {
     let c = sgloc_runtime::cursor::read(&cursor).ok()??;
     let done = c.next_sequence as u32;
     let total = c.total_frames? as u32;
-    let extra = std::fs::read_to_string(run_dir.join("summary.json"))
+    // The progress line reads the summary as it is being written: one it cannot read yet is
+    // left out of this line.
+    let extra = sgloc_score::Summary::read(&run_dir.join("summary.json"))
         .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
         .map(|s| {
             format!(
                 "cycles {}, claws in true tube {}/{}, review flags {}",
-                s["claws"]["positions"],
-                s["claws"]["in_true_tube"],
-                s["claws"]["snapped"],
-                s["claws"]["needs_review"]
+                s.claws.positions, s.claws.in_true_tube, s.claws.snapped, s.claws.needs_review
             )
         })
         .unwrap_or_default();

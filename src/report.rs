@@ -69,9 +69,16 @@ pub fn write(run_dir: &Path) -> Result<Written> {
     }
     write_file(&out.join("cycles.csv"), &cycles_csv(&records, &map))?;
     write_file(&out.join("guide_tubes.csv"), &guides_csv(&records, &map))?;
-    let summary = std::fs::read_to_string(run_dir.join("summary.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+    // Only a simulated source is scored; a summary this sgloc cannot read is said so and left
+    // out, the inspection record's report still written.
+    let summary_path = run_dir.join("summary.json");
+    let summary = summary_path
+        .exists()
+        .then(|| sgloc_score::Summary::read(&summary_path))
+        .and_then(|read| {
+            read.map_err(|e| eprintln!("sgloc report: {e:#}; the report leaves the score out"))
+                .ok()
+        });
     write_file(
         &out.join("index.html"),
         &html(
@@ -591,7 +598,7 @@ fn html(
     run_id: &str,
     records: &[Position],
     map: &SheetMap,
-    summary: Option<&serde_json::Value>,
+    summary: Option<&sgloc_score::Summary>,
     detail: bool,
 ) -> String {
     let mut figures: Vec<(String, String, &str)> = Vec::new();
@@ -696,36 +703,30 @@ fn html(
     // Scored against the simulator's truth: only a simulated source has it.
     let mut score: Vec<(String, String, &str)> = Vec::new();
     if let Some(s) = summary {
-        let c = &s["claws"];
-        let n = |v: &serde_json::Value| v.as_u64().map_or("?".to_owned(), |x| x.to_string());
-        let mm =
-            |v: &serde_json::Value| v.as_f64().map_or("?".to_owned(), |x| format!("{x:.2} mm"));
+        let c = &s.claws;
+        let mm = |v: Option<f64>| v.map_or("?".to_owned(), |x| format!("{x:.2} mm"));
         score.push((
             "in_true_tube".into(),
-            format!("{} / {}", n(&c["in_true_tube"]), n(&c["estimates"])),
+            format!("{} / {}", c.in_true_tube, c.estimates),
             "claws in their true tube / estimated",
         ));
         score.push((
             "wrong_unflagged".into(),
-            n(&c["wrong_unflagged"]),
+            c.wrong_unflagged.to_string(),
             "claws in a wrong tube and not flagged",
         ));
         score.push((
             "claw_error".into(),
             format!(
                 "mean {}, max {}",
-                mm(&s["claw_error_mm"]["mean"]),
-                mm(&s["claw_error_mm"]["max"])
+                mm(s.claw_error_mm.mean),
+                mm(s.claw_error_mm.max)
             ),
             "claw position error",
         ));
         score.push((
             "guides_right".into(),
-            format!(
-                "{} / {}",
-                n(&s["probe_guides"]["right_tubes"]),
-                n(&s["probe_guides"]["cycles"])
-            ),
+            format!("{} / {}", s.probe_guides.right_tubes, s.probe_guides.cycles),
             "cycles with both probe guides at their true tubes",
         ));
     }

@@ -22,6 +22,7 @@ mod common;
 use common::{env_u64, exe, find_pid, has_arg, scratch, stage_pid, Busy, REPO};
 
 use serde_json::Value;
+use sgloc_score::Summary;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -151,31 +152,18 @@ fn next_frame(run: &Path) -> Option<u64> {
     )
 }
 
-fn summary(run: &Path) -> Value {
-    let path = run.join("summary.json");
-    serde_json::from_str(
-        &std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
-    )
-    .unwrap()
+fn summary(run: &Path) -> Summary {
+    Summary::read(&run.join("summary.json")).unwrap_or_else(|e| panic!("{e:#}"))
 }
 
+/// Each cycle with its claws' tubes (none: not placed).
+type Identification = Vec<(u32, Vec<Option<[i32; 2]>>)>;
+
 /// Per cycle, each claw's tube.
-fn identification(s: &Value) -> Vec<(u64, Vec<Value>)> {
-    s["cycles"]
-        .as_array()
-        .unwrap()
+fn identification(s: &Summary) -> Identification {
+    s.cycles
         .iter()
-        .map(|c| {
-            (
-                c["cycle"].as_u64().unwrap(),
-                c["claws"]
-                    .as_array()
-                    .unwrap()
-                    .iter()
-                    .map(|k| k["tube"].clone())
-                    .collect(),
-            )
-        })
+        .map(|c| (c.cycle, c.claws.iter().map(|k| k.tube).collect()))
         .collect()
 }
 
@@ -262,7 +250,7 @@ struct Fault<'a> {
 }
 
 /// Runs one fault and checks the run against `baseline`; returns the restart time, ms.
-fn trial(dir: &Path, config: &Path, baseline: &[(u64, Vec<Value>)], fault: Fault<'_>) -> u64 {
+fn trial(dir: &Path, config: &Path, baseline: &Identification, fault: Fault<'_>) -> u64 {
     let Fault {
         stage,
         entity,
@@ -320,9 +308,9 @@ fn trial(dir: &Path, config: &Path, baseline: &[(u64, Vec<Value>)], fault: Fault
     );
 
     let s = summary(&run);
-    assert_eq!(s["claws"]["wrong_unflagged"], 0, "{what}: {}", s["claws"]);
+    assert_eq!(s.claws.wrong_unflagged, 0, "{what}: {}", s.claws);
     assert_eq!(
-        identification(&s),
+        &identification(&s),
         baseline,
         "{what}: the claws' identification differs from the fault-free run"
     );
@@ -432,8 +420,8 @@ fn taken_up(stderr: &str, stage: &str) -> Vec<u64> {
 /// The fault-free run every faulted one is held to: per cycle, each claw's tube. Run once
 /// per test process, with the default liveness deadline: its first play renders the session
 /// into the cache (seconds a frame), which a 1 s deadline would take for a hang.
-fn baseline() -> &'static [(u64, Vec<Value>)] {
-    static BASELINE: std::sync::OnceLock<Vec<(u64, Vec<Value>)>> = std::sync::OnceLock::new();
+fn baseline() -> &'static Identification {
+    static BASELINE: std::sync::OnceLock<Identification> = std::sync::OnceLock::new();
     BASELINE.get_or_init(|| {
         let dir = scratch("faults", "baseline");
         let config = pipeline_with_liveness(&dir, 10_000);
@@ -442,12 +430,12 @@ fn baseline() -> &'static [(u64, Vec<Value>)] {
         assert!(ok, "the fault-free run failed:\n{stderr}");
         let run = dir.join("recordings").join(&run_id);
         let s = summary(&run);
-        assert_eq!(s["claws"]["wrong_unflagged"], 0);
+        assert_eq!(s.claws.wrong_unflagged, 0);
         let ids = identification(&s);
         assert_eq!(ids.len(), 3, "three cycles scored: {s}");
         assert!(
             ids.iter()
-                .all(|(_, claws)| claws.len() == 4 && claws.iter().all(Value::is_array)),
+                .all(|(_, claws)| claws.len() == 4 && claws.iter().all(Option::is_some)),
             "every claw identified: {s}"
         );
         verify_all(&run);
@@ -631,9 +619,9 @@ fn phases_run(
     assert!(ok, "{run_id} ({inject}): the run failed:\n{stderr}");
     let s = summary(&run);
     assert_eq!(
-        s["claws"]["wrong_unflagged"], 0,
+        s.claws.wrong_unflagged, 0,
         "{run_id} ({inject}): {}",
-        s["claws"]
+        s.claws
     );
     verify_all(&run);
     let lines = record(&run);

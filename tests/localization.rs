@@ -12,6 +12,7 @@ use common::{exe, scratch, stage_pid, REPO};
 
 use serde_json::Value;
 use sgloc_runtime::positions::{Position, TruePosition};
+use sgloc_score::{ClawScore, CycleScore, Summary};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -86,38 +87,33 @@ fn run(config: &Path, run_id: &str) -> Finished {
     finish(start(config, run_id), Duration::from_secs(1200))
 }
 
-fn summary(dir: &Path, run_id: &str) -> Value {
-    let path = dir.join("recordings").join(run_id).join("summary.json");
-    serde_json::from_str(
-        &std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
-    )
-    .unwrap()
+fn summary(dir: &Path, run_id: &str) -> Summary {
+    Summary::read(&dir.join("recordings").join(run_id).join("summary.json"))
+        .unwrap_or_else(|e| panic!("{e:#}"))
 }
 
-fn cycle(s: &Value, n: u64) -> &Value {
-    s["cycles"]
-        .as_array()
-        .unwrap()
+fn cycle(s: &Summary, n: u32) -> &CycleScore {
+    s.cycles
         .iter()
-        .find(|c| c["cycle"] == n)
+        .find(|c| c.cycle == n)
         .unwrap_or_else(|| panic!("no cycle {n}"))
 }
 
-fn claw(c: &Value, n: u64) -> &Value {
-    c["claws"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|k| k["claw"] == n)
-        .unwrap()
+fn claw(c: &CycleScore, n: u32) -> &ClawScore {
+    c.claws.iter().find(|k| k.claw == n).unwrap()
 }
 
-fn has_flag(claw: &Value, flag: &str) -> bool {
-    claw["flags"].as_array().unwrap().iter().any(|f| f == flag)
+fn has_flag(claw: &ClawScore, flag: &str) -> bool {
+    claw.flags.iter().any(|f| f == flag)
 }
 
 fn f(v: &Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+/// A figure the summary has (null when there was nothing to sum).
+fn mm(v: Option<f64>) -> f64 {
+    v.unwrap_or_else(|| panic!("no figure"))
 }
 
 /// Three cycles of four columns: 2 install frames + 3 x 6.
@@ -159,26 +155,26 @@ fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
         );
         let out = run(&config, run_id);
         let s = summary(&dir, run_id);
-        assert_eq!(s["dynamic_update"], dynamic);
-        assert_eq!(s["method"], "plane");
-        assert_eq!(s["claws"]["positions"], 40);
-        assert_eq!(s["claws"]["estimates"], 160, "{}", s["claws"]);
-        assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
+        assert_eq!(s.dynamic_update, Some(dynamic));
+        assert_eq!(s.method, "plane");
+        assert_eq!(s.claws.positions, 40);
+        assert_eq!(s.claws.estimates, 160, "{:?}", s.claws);
+        assert_eq!(s.claws.wrong_unflagged, 0, "{:?}", s.claws);
         if dynamic {
-            assert_eq!(s["claws"]["in_true_tube"], 160, "{}", s["claws"]);
-            assert_eq!(s["probe_guides"]["right_tubes"], 40);
-            assert_eq!(s["extrinsics"]["changes"]["dynamic_update"], 40);
+            assert_eq!(s.claws.in_true_tube, 160, "{:?}", s.claws);
+            assert_eq!(s.probe_guides.right_tubes, 40);
+            assert_eq!(s.extrinsics.count("dynamic_update"), 40);
         } else {
-            assert!(s["extrinsics"]["changes"].get("dynamic_update").is_none());
+            assert!(!s.extrinsics.changes.contains_key("dynamic_update"));
         }
-        let mean = f(&s["claw_error_mm"]["mean"]);
-        let max = f(&s["claw_error_mm"]["max"]);
+        let mean = mm(s.claw_error_mm.mean);
+        let max = mm(s.claw_error_mm.max);
         assert!(
             mean > 0.0 && max >= mean && max < 12.5,
             "{}",
-            s["claw_error_mm"]
+            s.claw_error_mm
         );
-        assert_eq!(s["cycles"].as_array().unwrap().len(), 40);
+        assert_eq!(s.cycles.len(), 40);
         // The end of the run prints each cycle's claws and the summary's path.
         assert!(out.stdout.contains("summary: "), "{}", out.stdout);
         assert!(
@@ -190,7 +186,7 @@ fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
         );
         eprintln!(
             "dynamic_update {dynamic}: claw error mean {mean:.3} max {max:.3} mm; {}",
-            s["claws"]
+            s.claws
         );
         // The inspection record: a line per completed cycle, in order, each claw in its true
         // tube and the guides facing theirs.
@@ -291,7 +287,7 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
     let s = summary(&dir, "shift");
     let c1 = claw(cycle(&s, 2), 1);
     assert!(
-        f(&c1["error_mm"]) > 12.5,
+        mm(c1.error_mm) > 12.5,
         "the displaced claw's estimate: {c1}"
     );
     assert!(
@@ -299,20 +295,15 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
         "{c1}"
     );
     assert_eq!(
-        c1["tube"], c1["true_tube"],
+        c1.tube,
+        Some(c1.true_tube),
         "corrected into its true tube: {c1}"
     );
     for n in [1, 3] {
-        assert!(
-            claw(cycle(&s, n), 1)["flags"]
-                .as_array()
-                .unwrap()
-                .is_empty(),
-            "cycle {n}"
-        );
+        assert!(claw(cycle(&s, n), 1).flags.is_empty(), "cycle {n}");
     }
-    assert_eq!(s["claws"]["wrong_unflagged"], 0);
-    assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
+    assert_eq!(s.claws.wrong_unflagged, 0);
+    assert_eq!(s.claws.in_true_tube, 12, "{:?}", s.claws);
     assert!(
         out.stderr.contains("REVIEW cycle 2: claw 1"),
         "review flags go to stderr:\n{}",
@@ -342,21 +333,14 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
     let out = run(&config, "pan");
     let s = summary(&dir, "pan");
     assert!(
-        s["extrinsics"]["changes"]["camera_moved"]
-            .as_u64()
-            .unwrap_or(0)
-            >= 1,
+        s.extrinsics.count("camera_moved") >= 1,
         "{}\n{}",
-        s["extrinsics"],
+        s.extrinsics,
         out.stderr
     );
-    assert_eq!(s["claws"]["in_true_tube"], 16, "{}", s["claws"]);
-    assert_eq!(s["claws"]["wrong_unflagged"], 0);
-    assert!(
-        f(&s["claw_error_mm"]["max"]) < 3.0,
-        "{}",
-        s["claw_error_mm"]
-    );
+    assert_eq!(s.claws.in_true_tube, 16, "{:?}", s.claws);
+    assert_eq!(s.claws.wrong_unflagged, 0);
+    assert!(mm(s.claw_error_mm.max) < 3.0, "{}", s.claw_error_mm);
     // Without either watch (the markers', the sheet's) the same pan puts claws in wrong tubes
     // (the test can fail).
     let config = pipeline(
@@ -378,9 +362,9 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
     run(&config, "pan-unwatched");
     let s = summary(&dir, "pan-unwatched");
     assert!(
-        s["claws"]["in_true_tube"].as_u64().unwrap() < 16,
+        s.claws.in_true_tube < 16,
         "a 3 degree pan must matter: {}",
-        s["claws"]
+        s.claws
     );
     // The sheet alone sees it (the markers' watch off, no update): re-solved from the sheet,
     // every claw in its true tube.
@@ -403,24 +387,13 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
         "{}",
         out.stderr
     );
-    assert!(
-        s["extrinsics"]["changes"]["camera_moved"]
-            .as_u64()
-            .unwrap_or(0)
-            >= 1,
-        "{}",
-        s["extrinsics"]
-    );
+    assert!(s.extrinsics.count("camera_moved") >= 1, "{}", s.extrinsics);
     // The sheet stage runs off the frame path at nice 10: on a loaded machine it sees the pan a
     // cycle late, and that cycle's claws may be a tube off, flagged for review (beside two
     // spinning processes: 13 of 16, the other 3 flagged); idle, all 16.
-    let in_true = s["claws"]["in_true_tube"].as_u64().unwrap();
-    assert!(
-        in_true >= 12,
-        "at most one cycle's claws off: {}",
-        s["claws"]
-    );
-    assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
+    let in_true = s.claws.in_true_tube;
+    assert!(in_true >= 12, "at most one cycle's claws off: {}", s.claws);
+    assert_eq!(s.claws.wrong_unflagged, 0, "{:?}", s.claws);
     eprintln!("the sheet alone: {in_true} of 16 in their true tube");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -435,17 +408,18 @@ fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers()
     run(&config, "cable");
     let s = summary(&dir, "cable");
     let covered = cycle(&s, 2);
-    for k in covered["claws"].as_array().unwrap() {
+    for k in &covered.claws {
         assert!(
-            k["tube"].is_null() && k["error_mm"].is_null(),
+            k.tube.is_none() && k.error_mm.is_none(),
             "no claw position is invented: {k}"
         );
     }
     // The kinematics kept the body within a fraction of a pitch. On a loaded machine the
     // controller's reading can miss the cycle's last settled frame (the fuse waits 100 ms for
-    // it): that frame then has no pose at all ("none", nothing invented either), and the
-    // kinematics must have carried the body on the frames before it.
-    if covered["pose_source"] == "none" {
+    // it): that frame then has no pose at all ("none", or "missing" when the fuse, behind,
+    // published none for it; nothing invented either), and the kinematics must have carried
+    // the body on the frames before it.
+    if matches!(covered.pose_source.as_str(), "none" | "missing") {
         let text = Command::new("python3")
             .arg(format!("{REPO}/tests/rrd_text.py"))
             .arg("/logs/fuse")
@@ -454,20 +428,20 @@ fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers()
             .unwrap();
         assert!(
             String::from_utf8_lossy(&text.stdout).contains("pose from the kinematics alone"),
-            "{covered}"
+            "{covered:?}"
         );
     } else {
-        assert_eq!(covered["pose_source"], "kinematics_only", "{covered}");
-        assert!(f(&covered["body_error_mm"]) < 5.0, "{covered}");
+        assert_eq!(covered.pose_source, "kinematics_only", "{covered:?}");
+        assert!(mm(covered.body_error_mm) < 5.0, "{covered:?}");
     }
     let next = cycle(&s, 3);
-    assert_eq!(next["pose_source"], "vision");
-    for k in next["claws"].as_array().unwrap() {
-        assert_eq!(k["tube"], k["true_tube"], "{k}");
+    assert_eq!(next.pose_source, "vision");
+    for k in &next.claws {
+        assert_eq!(k.tube, Some(k.true_tube), "{k}");
     }
-    assert_eq!(s["claws"]["estimates"], 8);
-    assert_eq!(s["claws"]["missing"], 4);
-    assert_eq!(s["claws"]["wrong_unflagged"], 0);
+    assert_eq!(s.claws.estimates, 8);
+    assert_eq!(s.claws.missing, 4);
+    assert_eq!(s.claws.wrong_unflagged, 0);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -512,27 +486,17 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
     );
     assert!(out.stderr.contains("resuming from"), "{}", out.stderr);
     let s = summary(&dir, &run_id);
-    assert!(
-        s["extrinsics"]["changes"]["resumed"].as_u64().unwrap_or(0) >= 1,
-        "{}",
-        s["extrinsics"]
-    );
+    assert!(s.extrinsics.count("resumed") >= 1, "{}", s.extrinsics);
     assert_eq!(
-        s["extrinsics"]["changes"]
-            .get("install")
-            .and_then(Value::as_u64),
-        Some(1),
+        s.extrinsics.count("install"),
+        1,
         "not re-installed: {}",
-        s["extrinsics"]
+        s.extrinsics
     );
     // At most the frames in flight at the kill lost their estimates; every scored claw is right.
-    assert_eq!(s["claws"]["wrong_unflagged"], 0);
-    assert_eq!(s["claws"]["in_true_tube"], s["claws"]["snapped"]);
-    assert!(
-        s["claws"]["snapped"].as_u64().unwrap() >= 8,
-        "{}",
-        s["claws"]
-    );
+    assert_eq!(s.claws.wrong_unflagged, 0);
+    assert_eq!(s.claws.in_true_tube, s.claws.snapped);
+    assert!(s.claws.snapped >= 8, "{}", s.claws);
     assert!(dir
         .join("recordings")
         .join(&run_id)
@@ -586,10 +550,10 @@ fn a_python_controller_on_its_own_clock_drives_the_pipeline() {
     assert!(py.status.success(), "controller.py: {py_err}");
     assert!(py_err.contains("the session is over"), "{py_err}");
     let s = summary(&dir, &run_id);
-    assert_eq!(s["claws"]["estimates"], 12, "{}", s["claws"]);
-    assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
-    assert_eq!(s["claws"]["wrong_unflagged"], 0);
-    assert_eq!(s["probe_guides"]["right_tubes"], 3, "{}", s["probe_guides"]);
+    assert_eq!(s.claws.estimates, 12, "{:?}", s.claws);
+    assert_eq!(s.claws.in_true_tube, 12, "{:?}", s.claws);
+    assert_eq!(s.claws.wrong_unflagged, 0);
+    assert_eq!(s.probe_guides.right_tubes, 3, "{:?}", s.probe_guides);
     // The stages found the controller's clock 37 ms ahead (within the transport's floor, the
     // smallest delay of a second of readings).
     let offset: f64 = out
@@ -643,9 +607,9 @@ fn a_controller_clock_stepped_by_a_second_is_detected_and_the_association_recove
         assert!((by - 1000.0).abs() < 5.0, "{stage}: stepped by {by} ms");
     }
     let s = summary(&dir, "clock-step");
-    assert_eq!(s["claws"]["in_true_tube"], 12, "{}", s["claws"]);
-    assert_eq!(s["claws"]["wrong_unflagged"], 0);
-    assert_eq!(s["probe_guides"]["right_tubes"], 3, "{}", s["probe_guides"]);
+    assert_eq!(s.claws.in_true_tube, 12, "{:?}", s.claws);
+    assert_eq!(s.claws.wrong_unflagged, 0);
+    assert_eq!(s.probe_guides.right_tubes, 3, "{:?}", s.probe_guides);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -702,29 +666,24 @@ fn frames_go_on_while_the_controller_is_silent_and_the_pose_says_so() {
         out.stderr
     );
     let s = summary(&dir, &run_id);
-    assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
-    assert_eq!(
-        s["claws"]["in_true_tube"], s["claws"]["snapped"],
-        "{}",
-        s["claws"]
-    );
+    assert_eq!(s.claws.wrong_unflagged, 0, "{:?}", s.claws);
+    assert_eq!(s.claws.in_true_tube, s.claws.snapped, "{}", s.claws);
     // A cycle checked while the controller was stopped may leave out a claw whose anchoring
     // it had not reported yet (nothing is invented); every cycle checked with the controller
     // back has all four in their true tubes, the last ones among them.
-    let with_state: Vec<&Value> = s["cycles"]
-        .as_array()
-        .unwrap()
+    let with_state: Vec<&CycleScore> = s
+        .cycles
         .iter()
-        .filter(|c| c["pose_source"] == "vision")
+        .filter(|c| c.pose_source == "vision")
         .collect();
     assert!(
-        with_state.len() >= 2 && with_state.last().unwrap()["cycle"] == 3,
-        "{}",
-        s["cycles"]
+        with_state.len() >= 2 && with_state.last().unwrap().cycle == 3,
+        "{:?}",
+        s.cycles
     );
     for c in with_state {
-        for k in c["claws"].as_array().unwrap() {
-            assert_eq!(k["tube"], k["true_tube"], "cycle {}: {k}", c["cycle"]);
+        for k in &c.claws {
+            assert_eq!(k.tube, Some(k.true_tube), "cycle {}: {k}", c.cycle);
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -765,28 +724,29 @@ fn the_python_example_reads_robot_poses_that_match_the_summary() {
         "{poses:?}"
     );
     let s = summary(&dir, &run_id);
-    assert_eq!(s["cycles"].as_array().unwrap().len(), 3);
-    for c in s["cycles"].as_array().unwrap() {
+    assert_eq!(s.cycles.len(), 3);
+    for c in &s.cycles {
         let pose = poses
             .iter()
-            .find(|p| p["sequence"] == c["frame"])
-            .unwrap_or_else(|| panic!("no pose of frame {}", c["frame"]));
+            .find(|p| p["sequence"] == c.frame)
+            .unwrap_or_else(|| panic!("no pose of frame {}", c.frame));
+        let body_mm = c.body_mm.unwrap_or_else(|| panic!("no body in {c}"));
         for k in 0..2 {
             assert!(
-                (f(&pose["body_mm"][k]) - f(&c["body_mm"][k])).abs() < 1e-9,
+                (f(&pose["body_mm"][k]) - body_mm[k]).abs() < 1e-9,
                 "{pose} vs {c}"
             );
         }
-        assert_eq!(pose["guide_tubes"], c["guide_tubes"]);
-        assert_eq!(pose["pose_source"], c["pose_source"]);
-        for k in c["claws"].as_array().unwrap() {
+        assert_eq!(pose["guide_tubes"], serde_json::json!(c.guide_tubes));
+        assert_eq!(pose["pose_source"], c.pose_source.as_str());
+        for k in &c.claws {
             let p = pose["claws"]
                 .as_array()
                 .unwrap()
                 .iter()
-                .find(|p| p["claw"] == k["claw"])
+                .find(|p| p["claw"] == k.claw)
                 .unwrap();
-            assert_eq!(p["tube"], k["tube"]);
+            assert_eq!(p["tube"], serde_json::json!(k.tube));
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -928,8 +888,8 @@ fn the_install_comes_from_sgloc_calibrate_checked_by_the_sheet_and_missing_marke
         out.stderr
     );
     let s = summary(&dir, &run_id);
-    assert_eq!(s["claws"]["wrong_unflagged"], 0);
-    assert_eq!(s["claws"]["in_true_tube"], 8, "{}", s["claws"]);
+    assert_eq!(s.claws.wrong_unflagged, 0);
+    assert_eq!(s.claws.in_true_tube, 8, "{:?}", s.claws);
     // A run that is not there is named.
     let out = Command::new(exe("sgloc"))
         .args([
@@ -1002,7 +962,7 @@ fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_
         let run_id = format!("entry-{name}-{}", std::process::id());
         let out = finish(start(&config, &run_id), Duration::from_secs(600));
         let s = summary(&dir, &run_id);
-        assert_eq!(s["claws"]["wrong_unflagged"], 0, "{}", s["claws"]);
+        assert_eq!(s.claws.wrong_unflagged, 0, "{:?}", s.claws);
         let run = dir.join("recordings").join(&run_id);
         let positions = std::fs::read_to_string(run.join("positions.jsonl")).unwrap();
         if name == "shifted" {
@@ -1020,7 +980,7 @@ fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_
                 "{}",
                 out.stderr
             );
-            assert_eq!(s["claws"]["estimates"], 0, "{}", s["claws"]);
+            assert_eq!(s.claws.estimates, 0, "{:?}", s.claws);
             assert!(
                 !positions.is_empty() && !positions.contains("\"tube\":["),
                 "a claw placed from a refused entry: {positions}"
@@ -1051,12 +1011,8 @@ fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_
                 "{}",
                 out.stderr
             );
-            assert!(f(&s["claws"]["estimates"]) >= 8.0, "{}", s["claws"]);
-            assert_eq!(
-                s["claws"]["in_true_tube"], s["claws"]["estimates"],
-                "{}",
-                s["claws"]
-            );
+            assert!(s.claws.estimates >= 8, "{:?}", s.claws);
+            assert_eq!(s.claws.in_true_tube, s.claws.estimates, "{}", s.claws);
         }
         let _ = std::fs::remove_dir_all(&dir);
     }
@@ -1131,7 +1087,7 @@ fn viewer_streams_every_stage_live_beside_the_files() {
         std::thread::sleep(Duration::from_millis(100));
     }
     // The files are written as before, and the viewer got every stage's data.
-    assert_eq!(summary(&dir, "viewer")["claws"]["in_true_tube"], 12);
+    assert_eq!(summary(&dir, "viewer").claws.in_true_tube, 12);
     let entities = [
         "/camera/image",
         "/world/claws/estimates",
@@ -1480,12 +1436,8 @@ fn a_square_sheet_runs_with_its_robot_and_every_tube_is_written_as_the_plant_num
         Duration::from_secs(900),
     );
     let s = summary(&dir, &run_id);
-    assert_eq!(s["claws"]["estimates"], 32, "{}", s["claws"]);
-    assert_eq!(
-        s["claws"]["in_true_tube"], 32,
-        "{}\n{}",
-        s["claws"], out.stderr
-    );
+    assert_eq!(s.claws.estimates, 32, "{:?}", s.claws);
+    assert_eq!(s.claws.in_true_tube, 32, "{}\n{}", s.claws, out.stderr);
     let run = dir.join("recordings").join(&run_id);
     let mut witnessed = 0;
     for (p, t) in positions(&run) {
@@ -1558,9 +1510,9 @@ fn a_square_sheet_runs_with_its_robot_and_every_tube_is_written_as_the_plant_num
     );
     let s = summary(&dir, &run_id);
     assert_eq!(
-        s["claws"]["estimates"], 0,
+        s.claws.estimates, 0,
         "a claw placed from a refused entry: {}",
-        s["claws"]
+        s.claws
     );
     for (claw, (t, typed)) in install.iter().zip(&off).enumerate() {
         let named = format!(

@@ -616,8 +616,7 @@ fn fuzz_stage(stage: &str) -> u64 {
     match stage {
         "score" => {
             let summary = dir.join("recordings").join(&run_id).join("summary.json");
-            let text = std::fs::read_to_string(&summary).unwrap_or_else(|e| panic!("{what}: {}: {e}", summary.display()));
-            serde_json::from_str::<serde_json::Value>(&text).unwrap_or_else(|e| panic!("{what}: summary.json: {e}"));
+            sgloc_score::Summary::read(&summary).unwrap_or_else(|e| panic!("{what}: {e:#}"));
         }
         _ => assert!(
             !after.is_empty(),

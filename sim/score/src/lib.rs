@@ -9,7 +9,10 @@
 //! was snapped there, on the next settled frame with one or the frame the pipeline checked the
 //! cycle on, against the truth of that frame.
 
+pub mod summary;
 pub mod table;
+
+pub use summary::{Summary, SUMMARY_SCHEMA};
 
 use anyhow::{Context as _, Result};
 use serde::{Deserialize, Serialize};
@@ -78,7 +81,8 @@ pub struct CycleScore {
     pub guides_right: Option<bool>,
 }
 
-#[derive(Debug, Clone, Serialize, Default, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq)]
+#[serde(deny_unknown_fields)]
 pub struct Stats {
     pub mean: Option<f64>,
     pub max: Option<f64>,
@@ -382,7 +386,7 @@ impl Scorer {
         scenario: &str,
         method: &str,
         dynamic_update: Option<bool>,
-    ) -> serde_json::Value {
+    ) -> Summary {
         let all: Vec<&ClawScore> = self.cycles.iter().flat_map(|c| &c.claws).collect();
         let estimated: Vec<&&ClawScore> = all.iter().filter(|c| c.error_mm.is_some()).collect();
         let errors: Vec<f64> = estimated.iter().filter_map(|c| c.error_mm).collect();
@@ -408,41 +412,50 @@ impl Scorer {
             .filter(|c| c.guides_right == Some(true))
             .count();
         let body_stats = Stats::of(&body);
-        serde_json::json!({
-            "run_id": run_id,
-            "scenario": scenario,
-            "method": method,
-            "dynamic_update": dynamic_update,
-            "frames": self.frames,
-            "claws": {
-                "positions": self.cycles.len(),
-                "estimates": estimated.len(),
-                "snapped": snapped.len(),
-                "missing": all.len() - estimated.len(),
-                "in_true_tube": in_true,
-                "corrected": snapped.iter().filter(|c| has(c, "corrected")).count(),
-                "needs_review": snapped.iter().filter(|c| has(c, "needs_review")).count(),
-                "ambiguous": snapped.iter().filter(|c| has(c, "ambiguous")).count(),
-                "wrong_unflagged": wrong_unflagged,
+        let count = |n: usize| n as u64;
+        let flagged = |f: &str| count(snapped.iter().filter(|c| has(c, f)).count());
+        Summary {
+            schema: SUMMARY_SCHEMA.to_owned(),
+            run_id: run_id.to_owned(),
+            scenario: scenario.to_owned(),
+            method: method.to_owned(),
+            dynamic_update,
+            frames: self.frames,
+            claws: summary::ClawCounts {
+                positions: count(self.cycles.len()),
+                estimates: count(estimated.len()),
+                snapped: count(snapped.len()),
+                missing: count(all.len() - estimated.len()),
+                in_true_tube: count(in_true),
+                corrected: flagged("corrected"),
+                needs_review: flagged("needs_review"),
+                ambiguous: flagged("ambiguous"),
+                wrong_unflagged: count(wrong_unflagged),
             },
-            "claw_error_mm": Stats::of(&errors),
-            "claw_error_all_frames_mm": Stats::of(&self.frame_claw_errors_mm),
-            "probe_guides": { "cycles": guide_cycles, "right_tubes": guides_right },
-            "body_error_mm": { "mean": body_stats.mean, "max": body_stats.max },
-            "extrinsics": {
-                "changes": self.extrinsics_changes,
-                "camera_position_error_mm": Stats::of(&self.camera_position_errors_mm),
+            claw_error_mm: Stats::of(&errors),
+            claw_error_all_frames_mm: Stats::of(&self.frame_claw_errors_mm),
+            probe_guides: summary::GuideCounts {
+                cycles: count(guide_cycles),
+                right_tubes: count(guides_right),
             },
-            "sheet": self.sheet_summary(&snapped),
-            "cycles": self.cycles,
-        })
+            body_error_mm: summary::BodyError {
+                mean: body_stats.mean,
+                max: body_stats.max,
+            },
+            extrinsics: summary::ExtrinsicsSummary {
+                changes: self.extrinsics_changes.clone(),
+                camera_position_error_mm: Stats::of(&self.camera_position_errors_mm),
+            },
+            sheet: self.sheet_summary(&snapped),
+            cycles: self.cycles.clone(),
+        }
     }
 }
 
 impl Scorer {
     /// The second witness: how many claws the sheet placed, agreed or disagreed on (and which
     /// was right), and the cycles it verified; its camera against the truth.
-    fn sheet_summary(&self, snapped: &[&&ClawScore]) -> serde_json::Value {
+    fn sheet_summary(&self, snapped: &[&&ClawScore]) -> summary::SheetSummary {
         let placed: Vec<&&&ClawScore> = snapped.iter().filter(|c| c.sheet_tube.is_some()).collect();
         let disagree: Vec<&&&ClawScore> = placed
             .iter()
@@ -466,7 +479,7 @@ impl Scorer {
             self.cycles
                 .iter()
                 .filter(|c| cycle_state(c) == state)
-                .count()
+                .count() as u64
         };
         // Side by side on the claws both witnesses placed: the marker chain's error and the
         // sheet's (the same marker through the sheet's extrinsics).
@@ -477,29 +490,44 @@ impl Scorer {
         let quantiles = |mut v: Vec<f64>| {
             v.sort_by(f64::total_cmp);
             let q = |p: f64| sgloc_runtime::stats::nearest_rank(&v, p);
-            serde_json::json!({"p50": q(0.5), "p99": q(0.99), "max": v.last()})
+            summary::Quantiles {
+                p50: q(0.5),
+                p99: q(0.99),
+                max: v.last().copied(),
+            }
         };
         let frame_ms = {
             let mut v = self.sheet_frame_ms.clone();
             v.sort_by(f64::total_cmp);
-            serde_json::json!({"p50": sgloc_runtime::stats::nearest_rank(&v, 0.5), "p95": sgloc_runtime::stats::nearest_rank(&v, 0.95), "max": v.last()})
+            summary::FrameTimes {
+                p50: sgloc_runtime::stats::nearest_rank(&v, 0.5),
+                p95: sgloc_runtime::stats::nearest_rank(&v, 0.95),
+                max: v.last().copied(),
+            }
         };
-        serde_json::json!({
-            "claws_both_placed": both.len(),
-            "claw_error_mm": quantiles(both.iter().map(|b| b.1).collect()),
-            "marker_claw_error_mm": quantiles(both.iter().map(|b| b.0).collect()),
-            "claws_placed": placed.len(),
-            "claws_agree": placed.len() - disagree.len(),
-            "claws_disagree": disagree.len(),
-            "disagree_sheet_right": disagree.iter().filter(|c| c.sheet_tube == Some(c.true_tube)).count(),
-            "sheet_wrong": placed.iter().filter(|c| c.sheet_tube != Some(c.true_tube)).count(),
-            "cycles_verified": count("sheet"),
-            "cycles_unverified": count("unverified"),
-            "cycles_disagree": count("disagree"),
-            "camera_position_error_mm": Stats::of(&self.sheet_camera_errors_mm),
-            "frames": self.sheet_states,
-            "frame_ms": frame_ms,
-        })
+        let n = |n: usize| n as u64;
+        summary::SheetSummary {
+            claws_both_placed: n(both.len()),
+            claw_error_mm: quantiles(both.iter().map(|b| b.1).collect()),
+            marker_claw_error_mm: quantiles(both.iter().map(|b| b.0).collect()),
+            claws_placed: n(placed.len()),
+            claws_agree: n(placed.len() - disagree.len()),
+            claws_disagree: n(disagree.len()),
+            disagree_sheet_right: n(disagree
+                .iter()
+                .filter(|c| c.sheet_tube == Some(c.true_tube))
+                .count()),
+            sheet_wrong: n(placed
+                .iter()
+                .filter(|c| c.sheet_tube != Some(c.true_tube))
+                .count()),
+            cycles_verified: count("sheet"),
+            cycles_unverified: count("unverified"),
+            cycles_disagree: count("disagree"),
+            camera_position_error_mm: Stats::of(&self.sheet_camera_errors_mm),
+            frames: self.sheet_states.clone(),
+            frame_ms,
+        }
     }
 }
 
@@ -734,12 +762,12 @@ impl ScoreStage {
     }
 
     fn write(&self, ctx: &Context) -> Result<()> {
-        let summary = serde_json::to_value(self.scorer.summary(
+        let summary = self.scorer.summary(
             &ctx.run_id,
             &self.scenario,
             &self.method,
             self.dynamic_update,
-        ))?;
+        );
         let text = self.out.with_extension("txt");
         for (path, bytes) in [
             (&self.out, serde_json::to_vec_pretty(&summary)?),
@@ -849,17 +877,14 @@ mod tests {
             &parts(3, CrawlPhase::Settled, 100.5, 11, CLAW_NEEDS_REVIEW),
         ); // wrong, flagged
         let j = s.summary("r", "t", "plane", Some(true));
-        assert_eq!(j["claws"]["estimates"], 3);
-        assert_eq!(j["claws"]["in_true_tube"], 1);
-        assert_eq!(j["claws"]["wrong_unflagged"], 1);
-        assert_eq!(j["claws"]["needs_review"], 1);
-        assert_eq!(j["claw_error_mm"]["max"], 4.0);
-        assert!((j["claw_error_mm"]["mean"].as_f64().unwrap() - 6.5 / 3.0).abs() < 1e-12);
-        assert_eq!(j["cycles"].as_array().unwrap().len(), 3);
-        assert_eq!(
-            j["cycles"][0]["claws"][0]["tube"],
-            serde_json::json!([5, 9])
-        );
+        assert_eq!(j.claws.estimates, 3);
+        assert_eq!(j.claws.in_true_tube, 1);
+        assert_eq!(j.claws.wrong_unflagged, 1);
+        assert_eq!(j.claws.needs_review, 1);
+        assert_eq!(j.claw_error_mm.max, Some(4.0));
+        assert!((j.claw_error_mm.mean.unwrap() - 6.5 / 3.0).abs() < 1e-12);
+        assert_eq!(j.cycles.len(), 3);
+        assert_eq!(j.cycles[0].claws[0].tube, Some([5, 9]));
         assert_eq!(Stats::of(&[1.0, 2.0, 3.0, 4.0]).p95, Some(4.0));
     }
 
