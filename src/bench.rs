@@ -291,10 +291,17 @@ fn trial(
         .filter(|q| !steady(**q))
         .count() as u64;
     let poses: Vec<(u64, u64)> = all_poses.into_iter().filter(|r| steady(r.0)).collect();
-    let after_detect: Vec<u64> = poses
-        .iter()
-        .filter_map(|(q, pose)| detected.get(q).map(|d| pose.saturating_sub(*d)))
-        .collect();
+    // Per frame, from its detections to the first pose after them: a pose the fuse published
+    // for the frame from the joint state alone while detection was behind (a busy machine)
+    // came before them and is no part of this.
+    let mut first_pose_after: BTreeMap<u64, u64> = BTreeMap::new();
+    for (q, pose) in &poses {
+        if let Some(d) = detected.get(q).filter(|d| pose >= *d) {
+            let since = first_pose_after.entry(*q).or_insert(u64::MAX);
+            *since = (*since).min(pose - d);
+        }
+    }
+    let after_detect: Vec<u64> = first_pose_after.into_values().collect();
     let mut stages_ms = serde_json::Map::new();
     let mut measures_ms = serde_json::Map::new();
     let mut rss_mb = serde_json::Map::new();
