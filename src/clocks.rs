@@ -97,7 +97,7 @@ pub fn run(options: &ClocksOptions) -> Result<Value> {
         let run_id = format!("{name}-{}", std::process::id());
         eprintln!("sgloc clocks: controller clock {offset:+} ms off, the stages' offset {mode}");
         launcher::run_to_end(config, &run_id, &stage_log)?;
-        let summary = Summary::read(&out.join(&run_id).join("summary.json"))?;
+        let summary = Summary::read_run(&out.join(&run_id))?;
         let mut row = figures(&summary);
         row["controller_clock_off_ms"] = json!(offset);
         row["stages_offset"] = json!(mode);

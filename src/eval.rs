@@ -199,7 +199,7 @@ pub fn run(options: &EvalOptions) -> Result<Value> {
                     .write(&options.out, &name)?;
                 let run_id = format!("eval-{name}-{}", std::process::id());
                 launcher::run_to_end(config, &run_id, &stage_log)?;
-                let summary = Summary::read(&options.out.join(&run_id).join("summary.json"))?;
+                let summary = Summary::read_run(&options.out.join(&run_id))?;
                 if r == 0 && *method == "paper" && *dynamic {
                     first_paper_run = Some((
                         summary.clone(),
@@ -648,7 +648,7 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
                     .write(&options.out, &name)?;
                 let run_id = format!("{name}-{}", std::process::id());
                 launcher::run_to_end(config.clone(), &run_id, &stage_log)?;
-                let summary = Summary::read(&options.out.join(&run_id).join("summary.json"))?;
+                let summary = Summary::read_run(&options.out.join(&run_id))?;
                 Ok((summary, config))
             };
             let outcome = match &camera {

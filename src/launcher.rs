@@ -225,7 +225,7 @@ fn progress_line(run_dir: &Path) -> Option<(u32, u32, String)> {
     let total = c.total_frames? as u32;
     // The progress line reads the summary as it is being written: one it cannot read yet is
     // left out of this line.
-    let extra = sgloc_score::Summary::read(&run_dir.join("summary.json"))
+    let extra = sgloc_score::Summary::read_run(run_dir)
         .ok()
         .map(|s| {
             format!(

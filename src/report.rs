@@ -71,7 +71,7 @@ pub fn write(run_dir: &Path) -> Result<Written> {
     write_file(&out.join("guide_tubes.csv"), &guides_csv(&records, &map))?;
     // Only a simulated source is scored; a summary this sgloc cannot read is said so and left
     // out, the inspection record's report still written.
-    let summary_path = run_dir.join("summary.json");
+    let summary_path = run_dir.join(sgloc_score::SUMMARY_FILE);
     let summary = summary_path
         .exists()
         .then(|| sgloc_score::Summary::read(&summary_path))

@@ -153,7 +153,7 @@ fn next_frame(run: &Path) -> Option<u64> {
 }
 
 fn summary(run: &Path) -> Summary {
-    Summary::read(&run.join("summary.json")).unwrap_or_else(|e| panic!("{e:#}"))
+    Summary::read_run(run).unwrap_or_else(|e| panic!("{e:#}"))
 }
 
 /// Each cycle with its claws' tubes (none: not placed).

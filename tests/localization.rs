@@ -88,8 +88,7 @@ fn run(config: &Path, run_id: &str) -> Finished {
 }
 
 fn summary(dir: &Path, run_id: &str) -> Summary {
-    Summary::read(&dir.join("recordings").join(run_id).join("summary.json"))
-        .unwrap_or_else(|e| panic!("{e:#}"))
+    Summary::read_run(&dir.join("recordings").join(run_id)).unwrap_or_else(|e| panic!("{e:#}"))
 }
 
 fn cycle(s: &Summary, n: u32) -> &CycleScore {

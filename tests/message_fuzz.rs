@@ -615,8 +615,8 @@ fn fuzz_stage(stage: &str) -> u64 {
     let after: Vec<u64> = seen.iter().copied().filter(|s| *s >= sound_from).collect();
     match stage {
         "score" => {
-            let summary = dir.join("recordings").join(&run_id).join("summary.json");
-            sgloc_score::Summary::read(&summary).unwrap_or_else(|e| panic!("{what}: {e:#}"));
+            sgloc_score::Summary::read_run(&dir.join("recordings").join(&run_id))
+                .unwrap_or_else(|e| panic!("{what}: {e:#}"));
         }
         _ => assert!(
             !after.is_empty(),

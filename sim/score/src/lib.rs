@@ -12,7 +12,7 @@
 pub mod summary;
 pub mod table;
 
-pub use summary::{Summary, SUMMARY_SCHEMA};
+pub use summary::{Summary, SUMMARY_FILE, SUMMARY_SCHEMA};
 
 use anyhow::{Context as _, Result};
 use serde::{Deserialize, Serialize};
@@ -26,7 +26,7 @@ use sgloc_runtime::{Context, Filter, FrameJoin, PipelineConfig, PortSpec, Receiv
 use std::collections::BTreeMap;
 
 fn default_out() -> String {
-    "summary.json".into()
+    SUMMARY_FILE.into()
 }
 fn default_estimator() -> String {
     "extrinsics".into()
@@ -412,8 +412,7 @@ impl Scorer {
             .filter(|c| c.guides_right == Some(true))
             .count();
         let body_stats = Stats::of(&body);
-        let count = |n: usize| n as u64;
-        let flagged = |f: &str| count(snapped.iter().filter(|c| has(c, f)).count());
+        let flagged = |f: &str| tally(snapped.iter().filter(|c| has(c, f)).count());
         Summary {
             schema: SUMMARY_SCHEMA.to_owned(),
             run_id: run_id.to_owned(),
@@ -422,21 +421,21 @@ impl Scorer {
             dynamic_update,
             frames: self.frames,
             claws: summary::ClawCounts {
-                positions: count(self.cycles.len()),
-                estimates: count(estimated.len()),
-                snapped: count(snapped.len()),
-                missing: count(all.len() - estimated.len()),
-                in_true_tube: count(in_true),
+                positions: tally(self.cycles.len()),
+                estimates: tally(estimated.len()),
+                snapped: tally(snapped.len()),
+                missing: tally(all.len() - estimated.len()),
+                in_true_tube: tally(in_true),
                 corrected: flagged("corrected"),
                 needs_review: flagged("needs_review"),
                 ambiguous: flagged("ambiguous"),
-                wrong_unflagged: count(wrong_unflagged),
+                wrong_unflagged: tally(wrong_unflagged),
             },
             claw_error_mm: Stats::of(&errors),
             claw_error_all_frames_mm: Stats::of(&self.frame_claw_errors_mm),
             probe_guides: summary::GuideCounts {
-                cycles: count(guide_cycles),
-                right_tubes: count(guides_right),
+                cycles: tally(guide_cycles),
+                right_tubes: tally(guides_right),
             },
             body_error_mm: summary::BodyError {
                 mean: body_stats.mean,
@@ -505,22 +504,25 @@ impl Scorer {
                 max: v.last().copied(),
             }
         };
-        let n = |n: usize| n as u64;
         summary::SheetSummary {
-            claws_both_placed: n(both.len()),
+            claws_both_placed: tally(both.len()),
             claw_error_mm: quantiles(both.iter().map(|b| b.1).collect()),
             marker_claw_error_mm: quantiles(both.iter().map(|b| b.0).collect()),
-            claws_placed: n(placed.len()),
-            claws_agree: n(placed.len() - disagree.len()),
-            claws_disagree: n(disagree.len()),
-            disagree_sheet_right: n(disagree
-                .iter()
-                .filter(|c| c.sheet_tube == Some(c.true_tube))
-                .count()),
-            sheet_wrong: n(placed
-                .iter()
-                .filter(|c| c.sheet_tube != Some(c.true_tube))
-                .count()),
+            claws_placed: tally(placed.len()),
+            claws_agree: tally(placed.len() - disagree.len()),
+            claws_disagree: tally(disagree.len()),
+            disagree_sheet_right: tally(
+                disagree
+                    .iter()
+                    .filter(|c| c.sheet_tube == Some(c.true_tube))
+                    .count(),
+            ),
+            sheet_wrong: tally(
+                placed
+                    .iter()
+                    .filter(|c| c.sheet_tube != Some(c.true_tube))
+                    .count(),
+            ),
             cycles_verified: count("sheet"),
             cycles_unverified: count("unverified"),
             cycles_disagree: count("disagree"),
@@ -529,6 +531,11 @@ impl Scorer {
             frame_ms,
         }
     }
+}
+
+/// A count as the summary writes it.
+fn tally(n: usize) -> u64 {
+    n as u64
 }
 
 pub struct ScoreStage {

@@ -11,6 +11,9 @@ use std::path::Path;
 /// The contract's name and version, written as `schema`.
 pub const SUMMARY_SCHEMA: &str = "sgloc/summary/v1";
 
+/// The summary's file in a run's directory (the score stage's default `out`).
+pub const SUMMARY_FILE: &str = "summary.json";
+
 /// A run's scores against the simulator's truth.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -190,6 +193,11 @@ impl Summary {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("{}: cannot read the summary: {e}", path.display()))?;
         Self::parse(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
+    /// Reads the summary in the run directory `run_dir` ([`SUMMARY_FILE`]).
+    pub fn read_run(run_dir: &Path) -> anyhow::Result<Self> {
+        Self::read(&run_dir.join(SUMMARY_FILE))
     }
 
     /// Parses a summary's text (see [`Summary::read`]).
