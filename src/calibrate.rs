@@ -8,8 +8,9 @@ use sgloc_geometry::numbering::{Numbering, TubeNames};
 use sgloc_geometry::TubeId;
 use sgloc_msgs::{
     CameraExtrinsics, ExtrinsicsReason, InstallCheck, InstallClaw, InstallEntry, InstallVerdict,
-    INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED, INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN,
-    INSTALL_CLAW_WORST_FIT, INSTALL_DRY_RUN, INSTALL_FROM_SHEET, MAX_CLAWS,
+    INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED, INSTALL_CLAW_OFF_PATTERN,
+    INSTALL_CLAW_PATTERN_PLACED, INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN, INSTALL_CLAW_WORST_FIT,
+    INSTALL_DRY_RUN, INSTALL_FROM_SHEET, MAX_CLAWS,
 };
 use sgloc_runtime::ports::{create_node, InputPort, MessageInput, MessageOutput, OutputPort};
 use sgloc_runtime::{run_config, PipelineConfig};
@@ -201,6 +202,15 @@ pub fn describe_check(c: &InstallCheck, names: &TubeNames) -> Vec<String> {
             if k.flags & INSTALL_CLAW_DISAGREES != 0 {
                 line += "  <-- DISAGREES";
             }
+            if k.flags & INSTALL_CLAW_PATTERN_PLACED != 0 {
+                line += &format!(
+                    "; the claw pattern of the others puts it in {}",
+                    tube(k.pattern_row, k.pattern_col)
+                );
+            }
+            if k.flags & INSTALL_CLAW_OFF_PATTERN != 0 {
+                line += "  <-- OFF THE CLAW PATTERN";
+            }
             if k.marker_rms_px > 0.0 {
                 line += &format!(" (marker fits to {:.2} px)", k.marker_rms_px);
             }
@@ -324,6 +334,7 @@ pub fn run(
                 Some(
                     InstallVerdict::RefusedBySheet
                     | InstallVerdict::RefusedResidual
+                    | InstallVerdict::RefusedByPattern
                     | InstallVerdict::SheetCannotSay,
                 )
                 | None => {

@@ -150,9 +150,11 @@ impl Answer {
     fn refused(&self) -> bool {
         match self {
             Answer::RefusedAsEntered(_)
-            | Answer::Verdict(InstallVerdict::RefusedBySheet | InstallVerdict::RefusedResidual) => {
-                true
-            }
+            | Answer::Verdict(
+                InstallVerdict::RefusedBySheet
+                | InstallVerdict::RefusedResidual
+                | InstallVerdict::RefusedByPattern,
+            ) => true,
             Answer::Verdict(
                 InstallVerdict::Verified
                 | InstallVerdict::Unverified
@@ -321,7 +323,8 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
         Some(
             InstallVerdict::Proposed
             | InstallVerdict::RefusedBySheet
-            | InstallVerdict::RefusedResidual,
+            | InstallVerdict::RefusedResidual
+            | InstallVerdict::RefusedByPattern,
         )
         | None => FromSheet::NoAnswer,
     };

@@ -362,6 +362,17 @@ enum Commands {
     /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     /// The session's report in RUN/report/: the tube-sheet map (PNG), the cycles and the
     /// tubes the probe guides faced (CSV), and one HTML page with the run's figures.
+    /// Try a simulated scene's install as operators would meet it, on its install frame
+    /// through the stages' own cores: the install from the sheet alone, the true entry, and
+    /// every wrong entry by one tube (the whole pattern a step each way, the other leg, each
+    /// claw alone). Prints the answers as JSON (`sgloc eval` adds the same to each scene).
+    InstallTrial {
+        /// The scene's scenario file.
+        scenario: PathBuf,
+        /// Pipeline file with a sheet stage (the settings the answers are given with).
+        #[arg(long, default_value = "pipeline.toml")]
+        config: PathBuf,
+    },
     Report {
         /// A run id under the recordings directory, or a run directory.
         run: String,
@@ -452,6 +463,11 @@ fn real_main() -> Result<ExitCode> {
             })
         }
         Commands::View { run, config } => view(&run, &config),
+        Commands::InstallTrial { scenario, config } => {
+            let trial = install_trial::trial(&config, &scenario)?;
+            println!("{}", serde_json::to_string_pretty(&trial)?);
+            Ok(ExitCode::SUCCESS)
+        }
         Commands::Report { run, config } => {
             let written = report::write(&run_dir_of(&run, &config)?)?;
             println!(

@@ -11,7 +11,7 @@
 use anyhow::{bail, Context as _, Result};
 use opencv::core::{Mat, Point, Scalar, CV_8UC3};
 use opencv::{imgcodecs, imgproc};
-use sgloc_runtime::positions::{read_lines, Position, Tube, POSITIONS_FILE};
+use sgloc_runtime::positions::{ClawSource, Position, Review, Tube, POSITIONS_FILE};
 use sgloc_runtime::sheet_map::{
     from_below, read_sheet_csv, Category, SheetMap, CLAW_RGB, GUIDE_RGB, PATH_RGB, SHEET_FILE,
 };
@@ -34,7 +34,7 @@ pub fn write(run_dir: &Path) -> Result<Written> {
             run_dir.display()
         );
     }
-    let records: Vec<Position> = read_lines(&record_path)?;
+    let records = Position::read(&record_path)?;
     let (sheet, names) = read_sheet_csv(&run_dir.join(SHEET_FILE))?;
     let mut map = SheetMap::named(&sheet, names);
     for r in &records {
@@ -455,15 +455,29 @@ pub fn utc(time_ns: u64) -> String {
     )
 }
 
+/// A cycle no frame showed (its claws `no_check`).
+fn unseen(p: &Position) -> bool {
+    p.claws.iter().any(|c| c.review.contains(&Review::NoCheck))
+}
+
 /// The review flags of a cycle (any claw's) and what the pose lacked.
 fn cycle_flags(p: &Position) -> Vec<String> {
     let mut flags: Vec<String> = Vec::new();
-    for c in &p.claws {
-        for f in &c.flags {
-            if !matches!(f.as_str(), "from_vision" | "from_kinematics") && !flags.contains(f) {
-                flags.push(f.clone());
-            }
+    let mut add = |flag: &str| {
+        if !flags.iter().any(|f| f == flag) {
+            flags.push(flag.to_owned());
         }
+    };
+    for c in &p.claws {
+        for r in &c.review {
+            add(r.name());
+        }
+        if c.anchored == Some(false) {
+            add("not_anchored");
+        }
+    }
+    if !p.kinematics && !unseen(p) {
+        add("no_kinematics");
     }
     if p.body.is_none() {
         flags.push("no_pose".into());
@@ -509,7 +523,7 @@ fn cycles_csv(records: &[Position], map: &SheetMap) -> String {
     let mut out =
         String::from("cycle,frame,time_utc,body_x_mm,body_y_mm,heading_deg,pose_source,check");
     for k in 1..=claws {
-        let _ = write!(out, ",claw{k}_tube,claw{k}_flags");
+        let _ = write!(out, ",claw{k}_tube,claw{k}_source,claw{k}_review");
     }
     out.push_str(",guide1_tube,guide2_tube,arm_inside_field,verified,sheet_disagreeing\n");
     for p in records {
@@ -533,9 +547,20 @@ fn cycles_csv(records: &[Position], map: &SheetMap) -> String {
         for k in 0..claws {
             match p.claws.get(k) {
                 Some(c) => {
-                    let _ = write!(out, ",{},{}", tube_name(map, c.tube), c.flags.join(";"));
+                    let review: Vec<&str> = c.review.iter().map(|r| r.name()).collect();
+                    let source = match c.source {
+                        ClawSource::Vision => "vision",
+                        ClawSource::Kinematics => "kinematics",
+                        ClawSource::None => "none",
+                    };
+                    let _ = write!(
+                        out,
+                        ",{},{source},{}",
+                        tube_name(map, c.tube),
+                        review.join(";")
+                    );
                 }
-                None => out.push_str(",,"),
+                None => out.push_str(",,,"),
             }
         }
         let g = p.guide_tubes;
@@ -607,17 +632,22 @@ fn html(
         .iter()
         .map(|p| p.claws.iter().filter(|c| c.tube.is_some()).count())
         .sum();
-    let review = |name: &str| {
+    let review = |wanted: Review| {
         records
             .iter()
             .map(|p| {
                 p.claws
                     .iter()
-                    .filter(|c| c.flags.iter().any(|f| f == name))
+                    .filter(|c| c.review.contains(&wanted))
                     .count()
             })
             .sum::<usize>()
     };
+    let without_kinematics: usize = records
+        .iter()
+        .filter(|p| !p.kinematics && !unseen(p))
+        .map(|p| p.claws.len())
+        .sum();
     let flagged_cycles = records
         .iter()
         .filter(|p| cycle_flags(p).iter().any(|f| f != "arm_outside_field"))
@@ -638,17 +668,17 @@ fn html(
     ));
     figures.push((
         "needs_review".into(),
-        review("needs_review").to_string(),
+        review(Review::NeedsReview).to_string(),
         "claws flagged for review",
     ));
     figures.push((
         "corrected".into(),
-        review("corrected").to_string(),
+        review(Review::Corrected).to_string(),
         "claws corrected by the four-claw check",
     ));
     figures.push((
         "no_kinematics".into(),
-        review("no_kinematics").to_string(),
+        without_kinematics.to_string(),
         "claws without the controller's state",
     ));
     figures.push((

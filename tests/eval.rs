@@ -270,3 +270,37 @@ fn a_campaign_over_a_family_runs_each_drawn_scene_and_pools_them() {
         "{kept}"
     );
 }
+
+/// `sgloc install-trial`: the default session's install as operators would meet it, on its
+/// install frame through the stages' cores. The sheet's tubes are the true ones, the true
+/// entry is verified, and every wrong entry by one tube is refused.
+#[test]
+fn the_install_trial_refuses_every_wrong_entry_on_the_default_session() {
+    let out = Command::new(common::exe("sgloc"))
+        .current_dir(REPO)
+        .args([
+            "install-trial",
+            "scenarios/paper.toml",
+            "--config",
+            "pipeline.toml",
+        ])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let trial: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(trial["install_from_sheet"], "right", "{trial}");
+    assert_eq!(trial["true_entry"], "verified", "{trial}");
+    let tried = trial["wrong_entries_tried"].as_u64().unwrap();
+    assert!(tried >= 20, "{trial}");
+    assert_eq!(
+        trial["wrong_entries_refused"].as_u64(),
+        Some(tried),
+        "{trial}"
+    );
+    assert_eq!(trial["accepted"], serde_json::json!([]), "{trial}");
+}

@@ -588,8 +588,7 @@ const PHASE_CYCLES: u32 = 6;
 
 /// The inspection record of `run`: its lines.
 fn record(run: &Path) -> Vec<sgloc_runtime::positions::Position> {
-    sgloc_runtime::positions::read_lines(&run.join(sgloc_runtime::positions::POSITIONS_FILE))
-        .unwrap()
+    sgloc_runtime::positions::Position::read_run(run).unwrap()
 }
 
 fn tubes(p: &sgloc_runtime::positions::Position) -> Vec<Option<[i32; 2]>> {

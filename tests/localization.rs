@@ -11,7 +11,7 @@ mod common;
 use common::{exe, scratch, stage_pid, REPO};
 
 use serde_json::Value;
-use sgloc_runtime::positions::{Position, TruePosition};
+use sgloc_runtime::positions::{Position, Review, TruePosition};
 use sgloc_score::{ClawScore, CycleScore, Summary};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -120,12 +120,11 @@ const SMALL: &str = "name = \"loc-small\"\n[[path]]\ncols = 4\ncycles = 3\n";
 
 /// The run's inspection record and, beside it, the truth of the same frames.
 fn positions(run_dir: &Path) -> Vec<(Position, TruePosition)> {
-    let record: Vec<Position> =
-        sgloc_runtime::positions::read_lines::<Position>(&run_dir.join("positions.jsonl"))
-            .unwrap()
-            .into_iter()
-            .filter(|p| p.check != "not_checked")
-            .collect();
+    let record: Vec<Position> = Position::read_run(run_dir)
+        .unwrap()
+        .into_iter()
+        .filter(|p| p.check != "not_checked")
+        .collect();
     let truth: Vec<TruePosition> =
         sgloc_runtime::positions::read_lines(&run_dir.join("positions.truth.jsonl")).unwrap();
     assert_eq!(record.len(), truth.len(), "a truth line per recorded cycle");
@@ -316,7 +315,7 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
         .expect("cycle 2 recorded");
     let c1 = &record.claws[0];
     assert!(
-        c1.flags.iter().any(|f| f == "corrected") && c1.flags.iter().any(|f| f == "needs_review"),
+        c1.review.contains(&Review::Corrected) && c1.review.contains(&Review::NeedsReview),
         "{record:?}"
     );
     assert_eq!(c1.tube, truth.claws[0].tube);
@@ -830,6 +829,16 @@ fn the_install_comes_from_sgloc_calibrate_checked_by_the_sheet_and_missing_marke
     assert!(
         stderr.contains("REFUSED")
             && stderr.contains("whole pattern is moved by +0 rows and +2 columns"),
+        "{stderr}"
+    );
+    // Claw 4 a column off while its marker is under the hose: neither the sheet nor the solve
+    // can see it, the robot's claw pattern does.
+    let out = calibrate(&["1=41,43", "2=41,25", "3=36,25", "4=36,44"], "30");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{stderr}");
+    assert!(
+        stderr.contains("REFUSED (refused_by_pattern)")
+            && stderr.contains("claw 4: entered R36C44, its marker is not seen; the claw pattern of the others puts it in R36C43  <-- OFF THE CLAW PATTERN"),
         "{stderr}"
     );
     // Claws 1, 2 and 4: only two of their markers are seen, and the answer says which is not.
@@ -1525,6 +1534,25 @@ fn a_square_sheet_runs_with_its_robot_and_every_tube_is_written_as_the_plant_num
             out.stderr
         );
     }
+
+    // One claw a column off the robot's pattern in the pipeline file: refused before any
+    // process starts, naming the claw and the tube the other three put it in.
+    let mut one_off: Vec<String> = install.iter().map(|t| names.label(*t)).collect();
+    one_off[0] = names.label(sgloc_geometry::TubeId {
+        row: install[0].row,
+        col: install[0].col + 1,
+    });
+    let entry = format!(
+        "remove = [\"stages.extrinsics.params.install.scenario\"]\n[stages.extrinsics.params.install]\ntubes = [{}]\n",
+        one_off.iter().map(|t| format!("\"{t}\"")).collect::<Vec<_>>().join(", ")
+    );
+    let (ok, words) = check(&overlay("one-off", &entry));
+    let named = format!(
+        "claw 1 entered {}, but the robot's claw pattern puts it in {}",
+        one_off[0],
+        names.label(install[0])
+    );
+    assert!(!ok && words.contains(&named), "`{named}` not in {words}");
 
     // The sheet's own numbers where the plant numbers its tubes otherwise: not guessed at.
     let numbers = "remove = [\"stages.extrinsics.params.install.scenario\"]\n[stages.extrinsics.params.install]\ntubes = [[33, 56], [33, 40], [28, 40], [28, 56]]\n";

@@ -257,8 +257,7 @@ fn session(dir: &Path, name: &str, outage_s: Option<f64>) -> Session {
     let compression = server.compression.clone();
     server.stop();
     let stderr = run_err.join().unwrap();
-    let positions =
-        sgloc_runtime::positions::read_lines(&run_dir.join("positions.jsonl")).unwrap_or_default();
+    let positions = Position::read_run(&run_dir).unwrap_or_default();
     Session {
         positions,
         stderr,
@@ -296,11 +295,7 @@ fn score(positions: &[Position]) -> Score {
             let true_tube = t.claws.iter().find(|k| k.claw == c.claw).unwrap().tube;
             if tube == true_tube {
                 s.in_true_tube += 1;
-            } else if c
-                .flags
-                .iter()
-                .all(|f| f == "from_vision" || f == "from_kinematics")
-            {
+            } else if c.review.is_empty() {
                 s.wrong_unflagged += 1;
             }
         }
@@ -336,12 +331,7 @@ fn lockstep(dir: &Path) -> Score {
         "lockstep run: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    score(
-        &sgloc_runtime::positions::read_lines(
-            &dir.join("recordings").join(&run_id).join("positions.jsonl"),
-        )
-        .unwrap(),
-    )
+    score(&Position::read_run(&dir.join("recordings").join(&run_id)).unwrap())
 }
 
 /// Capture to RobotPose, ms (the frame's exposure stamp to the pose sent), p50 and p99.

@@ -193,6 +193,16 @@
 #define SGLOC_INSTALL_CLAW_PLACED 32
 
 /**
+ * The entered tube is off the robot's claw pattern as the other entered claws place it.
+ */
+#define INSTALL_CLAW_OFF_PATTERN 64
+
+/**
+ * The other entered claws' pattern puts this claw in `pattern_row`, `pattern_col`.
+ */
+#define INSTALL_CLAW_PATTERN_PLACED 128
+
+/**
  * Where the crawl cycle stands at a frame.
  */
 enum SglocCrawlPhase
@@ -470,6 +480,11 @@ enum SglocInstallVerdict
    * or too few claws' markers are seen): nothing installed.
    */
   SglocInstallVerdict_SheetCannotSay = 6,
+  /**
+   * Refused: the entered tubes do not hold the robot's claw pattern (a claw off the tube
+   * the others put it in, or no three that agree). Needs neither the sheet nor the markers.
+   */
+  SglocInstallVerdict_RefusedByPattern = 7,
 };
 #if __STDC_VERSION__ >= 202311L
 typedef enum SglocInstallVerdict SglocInstallVerdict;
@@ -1091,6 +1106,11 @@ typedef struct SglocInstallCheckClaw {
    */
   int32_t sheet_row;
   int32_t sheet_col;
+  /**
+   * Valid with `INSTALL_CLAW_PATTERN_PLACED`.
+   */
+  int32_t pattern_row;
+  int32_t pattern_col;
   /**
    * RMS reprojection error of the claw's marker under the solve from the entry, px (0 when
    * not solved).

@@ -1084,6 +1084,9 @@ pub enum InstallVerdict {
     /// An install from the sheet that the sheet cannot give (its registration is not absolute,
     /// or too few claws' markers are seen): nothing installed.
     SheetCannotSay = 6,
+    /// Refused: the entered tubes do not hold the robot's claw pattern (a claw off the tube
+    /// the others put it in, or no three that agree). Needs neither the sheet nor the markers.
+    RefusedByPattern = 7,
 }
 
 impl InstallVerdict {
@@ -1095,6 +1098,7 @@ impl InstallVerdict {
             Self::RefusedResidual,
             Self::Proposed,
             Self::SheetCannotSay,
+            Self::RefusedByPattern,
         ]
         .into_iter()
         .find(|v| *v as u32 == value)
@@ -1108,6 +1112,7 @@ impl InstallVerdict {
             Self::RefusedResidual => "refused_residual",
             Self::Proposed => "proposed",
             Self::SheetCannotSay => "sheet_cannot_say",
+            Self::RefusedByPattern => "refused_by_pattern",
         }
     }
 
@@ -1129,11 +1134,15 @@ pub const INSTALL_CLAW_WORST_FIT: u32 = 8;
 pub const INSTALL_CLAW_ENTERED: u32 = 16;
 /// The sheet places the claw in `sheet_row`, `sheet_col`.
 pub const INSTALL_CLAW_PLACED: u32 = 32;
+/// The entered tube is off the robot's claw pattern as the other entered claws place it.
+pub const INSTALL_CLAW_OFF_PATTERN: u32 = 64;
+/// The other entered claws' pattern puts this claw in `pattern_row`, `pattern_col`.
+pub const INSTALL_CLAW_PATTERN_PLACED: u32 = 128;
 
 /// One claw of an install check: the tube entered and the tube the sheet sees it in.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("sgloc/InstallCheckClaw/v1")]
+#[type_name("sgloc/InstallCheckClaw/v2")]
 pub struct InstallCheckClaw {
     pub claw: u32,
     /// `INSTALL_CLAW_*` bits.
@@ -1143,6 +1152,9 @@ pub struct InstallCheckClaw {
     /// Valid with `INSTALL_CLAW_PLACED`.
     pub sheet_row: i32,
     pub sheet_col: i32,
+    /// Valid with `INSTALL_CLAW_PATTERN_PLACED`.
+    pub pattern_row: i32,
+    pub pattern_col: i32,
     /// RMS reprojection error of the claw's marker under the solve from the entry, px (0 when
     /// not solved).
     pub marker_rms_px: f64,
@@ -1152,7 +1164,7 @@ pub struct InstallCheckClaw {
 /// installed or refused, and each claw's entered and seen tube.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("sgloc/InstallCheck/v1")]
+#[type_name("sgloc/InstallCheck/v2")]
 pub struct InstallCheck {
     /// The frame the entry was checked on.
     pub sequence: u64,
@@ -1237,8 +1249,12 @@ mod tests {
         assert_eq!(size_of::<InstallEntry>(), 24 + 16 * MAX_CLAWS);
         assert_eq!(size_of::<SheetRegistration>(), 48 + 8 + 72 + 8 * 21 + 8);
         assert_eq!(SheetState::from_u32(2), Some(SheetState::Absolute));
-        assert_eq!(size_of::<InstallCheckClaw>(), 4 * 6 + 8);
-        assert_eq!(size_of::<InstallCheck>(), 48 + 8 + 32 * MAX_CLAWS);
+        assert_eq!(size_of::<InstallCheckClaw>(), 4 * 8 + 8);
+        assert_eq!(size_of::<InstallCheck>(), 48 + 8 + 40 * MAX_CLAWS);
+        assert_eq!(
+            InstallVerdict::from_u32(7),
+            Some(InstallVerdict::RefusedByPattern)
+        );
         assert_eq!(
             InstallVerdict::from_u32(3),
             Some(InstallVerdict::RefusedBySheet)

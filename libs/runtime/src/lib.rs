@@ -4,6 +4,7 @@
 pub mod align;
 pub mod background;
 pub mod config;
+pub mod contract;
 pub mod controller;
 pub mod cursor;
 pub mod fault;

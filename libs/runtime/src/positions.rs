@@ -21,31 +21,77 @@ use std::path::{Path, PathBuf};
 
 pub const POSITIONS_FILE: &str = "positions.jsonl";
 pub const TRUTH_FILE: &str = "positions.truth.jsonl";
+/// Every line of `positions.jsonl` says its form; a reader refuses any other.
+pub const POSITIONS_SCHEMA: &str = "sgloc/positions/v2";
 
 /// A tube as `[row, col]`.
 pub type Tube = [i32; 2];
 
+/// Where a claw's tube comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClawSource {
+    /// Its marker, estimated and snapped at this cycle.
+    Vision,
+    /// The legs' kinematics from a tube seen before (its marker not seen at this cycle).
+    Kinematics,
+    /// Not known: not seen and not placed.
+    None,
+}
+
+/// What a person must look at in a claw's tube.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Review {
+    /// The four-claw check moved the claw to the tube the pattern puts it in.
+    Corrected,
+    /// The claw's tube is in doubt (corrected, in a disagreement, or the sheet sees it elsewhere).
+    NeedsReview,
+    /// Claws disagreed with no majority of three: none corrected.
+    Ambiguous,
+    /// The estimate is nearer no usable tube than half a pitch.
+    OffTube,
+    /// The estimate is in its tube but further off its centre than the snapping trusts.
+    OffCentre,
+    /// No frame showed the cycle: the tube is not known.
+    NoCheck,
+}
+
+impl Review {
+    pub fn name(self) -> &'static str {
+        match self {
+            Review::Corrected => "corrected",
+            Review::NeedsReview => "needs_review",
+            Review::Ambiguous => "ambiguous",
+            Review::OffTube => "off_tube",
+            Review::OffCentre => "off_centre",
+            Review::NoCheck => "no_check",
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ClawPosition {
     pub claw: u32,
     /// The tube the claw stands in; `null` when it is not known (not seen and not placed).
     pub tube: Option<Tube>,
-    /// Empty when none: `corrected`, `needs_review`, `ambiguous`, `off_tube`, `off_centre`, `from_vision`,
-    /// `from_kinematics`, `not_anchored`, `no_kinematics` (the controller's state did not
-    /// cover the frame), `no_check` (no frame showed the cycle).
-    pub flags: Vec<String>,
+    pub source: ClawSource,
+    /// What a person must look at; empty when nothing.
+    pub review: Vec<Review>,
+    /// Whether the controller has the claw anchored; `null` when its state did not cover the
+    /// frame.
+    pub anchored: Option<bool>,
     /// The tube the sheet's witness puts the claw in (its marker through the sheet stage's
     /// extrinsics); `null` when the sheet did not place it.
-    #[serde(default)]
     pub sheet_tube: Option<Tube>,
     /// `tube` and `sheet_tube` as the plant writes them (`[site] numbering`); `null` with them.
-    #[serde(default)]
     pub label: Option<String>,
-    #[serde(default)]
     pub sheet_label: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Body {
     pub x_mm: f64,
     pub y_mm: f64,
@@ -54,13 +100,19 @@ pub struct Body {
 
 /// One line of `positions.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Position {
+    /// [`POSITIONS_SCHEMA`].
+    pub schema: String,
     pub cycle: u32,
     /// The capture frame at which the cycle completed, and its exposure time (ns since the
     /// Unix epoch, the run's clock).
     pub sequence: u64,
     pub time_ns: u64,
     pub claws: Vec<ClawPosition>,
+    /// Whether the controller's joint state covered the frame (false on a cycle no frame
+    /// showed).
+    pub kinematics: bool,
     /// `null` when there is no pose (`pose_source` `none`).
     pub body: Option<Body>,
     /// The tubes the two probe guides face; `null` when they are not known.
@@ -76,54 +128,33 @@ pub struct Position {
     /// markers do, `disagree` when it puts one elsewhere (`disagreeing` names them; each is
     /// `needs_review`), `unverified` when it could not say for every claw (no absolute
     /// registration, a claw placed from the kinematics).
-    #[serde(default = "unverified")]
     pub verified: String,
-    #[serde(default)]
     pub disagreeing: Vec<u32>,
     /// `guide_tubes` as the plant writes them, and what each is (`in_service`, `plugged`,
     /// `sleeved`, `tie_rod`, `unusable`; a guide facing a plugged or sleeved tube is said so).
-    #[serde(default)]
     pub guide_labels: Option<[String; 2]>,
-    #[serde(default)]
     pub guide_status: Option<[String; 2]>,
 }
 
-fn unverified() -> String {
-    "unverified".to_owned()
+/// The snapping's and the four-claw check's flags of `flags` by name (`summary.json` names
+/// them so).
+pub fn review_flag_names(flags: u32) -> Vec<String> {
+    reviews(flags).iter().map(|r| r.name().to_owned()).collect()
 }
 
-/// The snapping's and the four-claw check's flags of `flags` by name (`summary.json` and
-/// `positions.jsonl` both name them so).
-pub fn review_flag_names(flags: u32) -> Vec<String> {
+/// The snapping's and the four-claw check's flags of `flags`.
+pub fn reviews(flags: u32) -> Vec<Review> {
     [
-        (CLAW_CORRECTED, "corrected"),
-        (CLAW_NEEDS_REVIEW, "needs_review"),
-        (CLAW_AMBIGUOUS, "ambiguous"),
-        (CLAW_OFF_TUBE, "off_tube"),
-        (CLAW_OFF_CENTRE, "off_centre"),
+        (CLAW_CORRECTED, Review::Corrected),
+        (CLAW_NEEDS_REVIEW, Review::NeedsReview),
+        (CLAW_AMBIGUOUS, Review::Ambiguous),
+        (CLAW_OFF_TUBE, Review::OffTube),
+        (CLAW_OFF_CENTRE, Review::OffCentre),
     ]
     .into_iter()
     .filter(|(bit, _)| flags & bit != 0)
-    .map(|(_, name)| name.to_owned())
+    .map(|(_, review)| review)
     .collect()
-}
-
-fn flag_names(snapped_flags: u32, pose_flags: u32, kinematics: bool) -> Vec<String> {
-    let mut names = review_flag_names(snapped_flags | pose_flags);
-    for (bit, name) in [
-        (CLAW_FROM_VISION, "from_vision"),
-        (CLAW_FROM_KINEMATICS, "from_kinematics"),
-    ] {
-        if pose_flags & bit != 0 {
-            names.push(name.to_owned());
-        }
-    }
-    if !kinematics {
-        names.push("no_kinematics".to_owned());
-    } else if pose_flags & CLAW_ANCHORED == 0 {
-        names.push("not_anchored".to_owned());
-    }
-    names
 }
 
 pub fn check_name(verdict: u32) -> &'static str {
@@ -149,10 +180,21 @@ impl Position {
                 let s = snapped.claws().iter().find(|s| s.claw == c.claw);
                 let snapped_flags = s.map_or(0, |s| s.claw_flags);
                 let known = c.claw_flags & CLAW_SNAPPED != 0;
+                let source = if !known {
+                    ClawSource::None
+                } else if c.claw_flags & CLAW_FROM_VISION != 0 {
+                    ClawSource::Vision
+                } else if c.claw_flags & CLAW_FROM_KINEMATICS != 0 {
+                    ClawSource::Kinematics
+                } else {
+                    ClawSource::None
+                };
                 ClawPosition {
                     claw: c.claw,
                     tube: known.then_some([c.tube_row, c.tube_col]),
-                    flags: flag_names(snapped_flags, c.claw_flags, kinematics),
+                    source,
+                    review: reviews(snapped_flags | c.claw_flags),
+                    anchored: kinematics.then_some(c.claw_flags & CLAW_ANCHORED != 0),
                     sheet_tube: s
                         .filter(|s| s.claw_flags & CLAW_SHEET_PLACED != 0)
                         .map(|s| [s.sheet_tube_row, s.sheet_tube_col]),
@@ -175,10 +217,12 @@ impl Position {
             "unverified"
         };
         Self {
+            schema: POSITIONS_SCHEMA.to_owned(),
             cycle: pose.cycle,
             sequence: pose.sequence,
             time_ns: pose.capture_time_ns,
             claws,
+            kinematics,
             body: has_pose.then_some(Body {
                 x_mm: pose.body_x_mm,
                 y_mm: pose.body_y_mm,
@@ -237,27 +281,66 @@ impl Position {
             .map(|c| ClawPosition {
                 claw: c.claw,
                 tube: None,
-                flags: vec!["no_check".to_owned()],
+                source: ClawSource::None,
+                review: vec![Review::NoCheck],
+                anchored: None,
                 sheet_tube: None,
                 label: None,
                 sheet_label: None,
             })
             .collect();
         Self {
+            schema: POSITIONS_SCHEMA.to_owned(),
             cycle,
             sequence: pose.sequence,
             time_ns: pose.capture_time_ns,
             claws,
+            kinematics: false,
             body: None,
             guide_tubes: None,
             pose_source: PoseSource::None.name().to_owned(),
             check: check_name(Verdict::NotChecked as u32).to_owned(),
             arm_inside_field: false,
-            verified: unverified(),
+            verified: "unverified".to_owned(),
             disagreeing: Vec::new(),
             guide_labels: None,
             guide_status: None,
         }
+    }
+}
+
+impl Position {
+    /// Reads a run's `positions.jsonl` (or any file of its lines). A line of another form is
+    /// refused naming the file and the line: the first form (no `schema`, each claw's review
+    /// and source in one `flags` list) is told as such, a field missing, renamed or of another
+    /// type by its path.
+    pub fn read(path: &Path) -> anyhow::Result<Vec<Self>> {
+        use anyhow::Context as _;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        text.lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+            .map(|(i, l)| Self::parse(l).with_context(|| format!("{}:{}", path.display(), i + 1)))
+            .collect()
+    }
+
+    /// Reads the record in the run directory `run_dir` ([`POSITIONS_FILE`]).
+    pub fn read_run(run_dir: &Path) -> anyhow::Result<Vec<Self>> {
+        Self::read(&run_dir.join(POSITIONS_FILE))
+    }
+
+    /// Parses one line (see [`Position::read`]).
+    pub fn parse(line: &str) -> anyhow::Result<Self> {
+        crate::contract::parse(
+            line,
+            POSITIONS_SCHEMA,
+            &format!(
+                "a record of the first form of positions.jsonl (each claw's review and source in \
+                 one `flags` list): this sgloc reads {POSITIONS_SCHEMA} (`review` and `source` \
+                 apart). Play the run again, or read it with the sgloc that wrote it"
+            ),
+        )
     }
 }
 
@@ -352,7 +435,7 @@ mod tests {
         assert!(line
             .claws
             .iter()
-            .all(|c| c.tube.is_none() && c.flags == ["no_check"]));
+            .all(|c| c.tube.is_none() && c.review == [Review::NoCheck]));
         assert_eq!(
             (
                 line.check.as_str(),
@@ -454,10 +537,13 @@ mod tests {
         assert_eq!(record.claws.len(), 4);
         assert_eq!(record.claws[1].tube, Some([10, 2]));
         assert_eq!(
-            record.claws[1].flags,
-            ["corrected", "needs_review", "from_vision"]
+            record.claws[1].review,
+            [Review::Corrected, Review::NeedsReview]
         );
-        assert_eq!(record.claws[3].flags, ["from_kinematics"]);
+        assert_eq!(record.claws[1].source, ClawSource::Vision);
+        assert!(record.claws[3].review.is_empty());
+        assert_eq!(record.claws[3].source, ClawSource::Kinematics);
+        assert_eq!(record.claws[3].anchored, Some(true));
         assert_eq!(record.guide_tubes, Some([[11, 2], [11, 4]]));
         assert_eq!(
             (record.pose_source.as_str(), record.check.as_str()),
@@ -465,10 +551,13 @@ mod tests {
         );
         let line = serde_json::to_string(&record).unwrap();
         assert!(
-            line.contains(r#""tube":[10,2]"#) && line.contains(r#""body":{"x_mm":12.5"#),
+            line.contains(r#""tube":[10,2]"#)
+                && line.contains(r#""body":{"x_mm":12.5"#)
+                && line.contains(r#""source":"vision","review":["corrected","needs_review"]"#)
+                && line.starts_with(r#"{"schema":"sgloc/positions/v2""#),
             "{line}"
         );
-        assert_eq!(serde_json::from_str::<Position>(&line).unwrap(), record);
+        assert_eq!(Position::parse(&line).unwrap(), record);
     }
 
     #[test]
@@ -480,10 +569,10 @@ mod tests {
         }
         let record = Position::of(&p, &SnappedClaws::default());
         assert_eq!((record.body, record.guide_tubes), (None, None));
-        assert!(record
-            .claws
-            .iter()
-            .all(|c| c.tube.is_none() && c.flags == ["not_anchored"]));
+        assert!(record.claws.iter().all(|c| c.tube.is_none()
+            && c.review.is_empty()
+            && c.source == ClawSource::None
+            && c.anchored == Some(false)));
         assert_eq!(record.pose_source, "none");
     }
 
@@ -502,11 +591,33 @@ mod tests {
             .unwrap()
             .append(&record)
             .unwrap();
-        let back: Vec<Position> = read_lines(&dir.join(POSITIONS_FILE)).unwrap();
-        assert_eq!(back, [record.clone(), record]);
-        std::fs::write(dir.join(POSITIONS_FILE), "{\"cycle\": 1}\n").unwrap();
-        let e = read_lines::<Position>(&dir.join(POSITIONS_FILE)).unwrap_err();
-        assert!(format!("{e:#}").contains("positions.jsonl:1"), "{e:#}");
+        let back = Position::read_run(&dir).unwrap();
+        assert_eq!(back, [record.clone(), record.clone()]);
+        let path = dir.join(POSITIONS_FILE);
+        let refused = |text: &str| {
+            std::fs::write(&path, text).unwrap();
+            format!("{:#}", Position::read(&path).unwrap_err())
+        };
+        let good = serde_json::to_string(&record).unwrap();
+        // A line without its form, the second line of the file.
+        let e = refused(&format!("{good}\n{{\"cycle\": 1}}\n"));
+        assert!(
+            e.contains("positions.jsonl:2") && e.contains("schema"),
+            "{e}"
+        );
+        // The first form: told as such, not read as a record without reviews.
+        let first = r#"{"cycle":1,"sequence":6,"time_ns":0,"claws":[{"claw":1,"tube":[1,2],"flags":["from_vision"]}],"body":null,"guide_tubes":null,"pose_source":"vision","check":"consistent","arm_inside_field":true}"#;
+        let e = refused(&format!("{first}\n"));
+        assert!(
+            e.contains("positions.jsonl:1") && e.contains("first form"),
+            "{e}"
+        );
+        // A renamed field, by its path.
+        let e = refused(&format!(
+            "{}\n",
+            good.replacen("\"review\"", "\"reviews\"", 1)
+        ));
+        assert!(e.contains("field claws[0]"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

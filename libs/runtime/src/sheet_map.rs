@@ -113,16 +113,6 @@ pub const PATH_RGB: [u8; 3] = [250, 150, 20];
 pub const CLAW_RGB: [u8; 3] = [20, 60, 170];
 pub const GUIDE_RGB: [u8; 3] = [240, 200, 0];
 
-/// The flags that put a claw's tube in doubt.
-fn in_doubt(flags: &[String]) -> bool {
-    flags.iter().any(|f| {
-        matches!(
-            f.as_str(),
-            "needs_review" | "corrected" | "ambiguous" | "off_tube" | "off_centre"
-        )
-    })
-}
-
 pub struct SheetMap {
     pub pitch_mm: f64,
     /// Every cell with a tube or a rod: (tube, centre on the sheet, status).
@@ -184,14 +174,14 @@ impl SheetMap {
 
     /// A completed cycle's record.
     pub fn add(&mut self, p: &Position) {
-        let doubtful = p.claws.iter().any(|c| in_doubt(&c.flags));
+        let doubtful = p.claws.iter().any(|c| !c.review.is_empty());
         for c in &p.claws {
             if let Some(tube) = c.tube {
                 self.visited.insert(tube);
                 if c.sheet_tube == Some(tube) {
                     self.witnessed.insert(tube);
                 }
-                if in_doubt(&c.flags) {
+                if !c.review.is_empty() {
                     self.doubt.insert(tube);
                 }
             }
@@ -556,20 +546,24 @@ fn points2d(points: Vec<[f32; 2]>, radius: f32, colour: [u8; 3]) -> rerun::Point
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::positions::{Body, ClawPosition};
+    use crate::positions::{Body, ClawPosition, ClawSource, Review};
 
-    fn position(cycle: u32, claws: [(Tube, &[&str]); 4], guides: [Tube; 2]) -> Position {
+    fn position(cycle: u32, claws: [(Tube, &[Review]); 4], guides: [Tube; 2]) -> Position {
         Position {
+            schema: crate::positions::POSITIONS_SCHEMA.to_owned(),
             cycle,
             sequence: u64::from(cycle) * 6,
             time_ns: 0,
+            kinematics: true,
             claws: claws
                 .iter()
                 .enumerate()
                 .map(|(i, (t, f))| ClawPosition {
                     claw: i as u32 + 1,
                     tube: Some(*t),
-                    flags: f.iter().map(|s| s.to_string()).collect(),
+                    source: ClawSource::Vision,
+                    review: f.to_vec(),
+                    anchored: Some(true),
                     sheet_tube: Some(*t),
                     label: None,
                     sheet_label: None,
@@ -637,7 +631,7 @@ mod tests {
             2,
             [
                 ([41, 51], &[]),
-                ([41, 33], &["needs_review", "corrected"]),
+                ([41, 33], &[Review::NeedsReview, Review::Corrected]),
                 ([36, 33], &[]),
                 ([36, 51], &[]),
             ],

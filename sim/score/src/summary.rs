@@ -202,20 +202,14 @@ impl Summary {
 
     /// Parses a summary's text (see [`Summary::read`]).
     pub fn parse(text: &str) -> anyhow::Result<Self> {
-        let value: serde_json::Value =
-            serde_json::from_str(text).map_err(|e| anyhow::anyhow!("not JSON: {e}"))?;
-        match value.get("schema").and_then(|s| s.as_str()) {
-            Some(SUMMARY_SCHEMA) => {}
-            Some(other) => anyhow::bail!(
-                "field schema: {other:?} is not {SUMMARY_SCHEMA:?}, the summary this sgloc reads"
+        sgloc_runtime::contract::parse(
+            text,
+            SUMMARY_SCHEMA,
+            &format!(
+                "a summary written before {SUMMARY_SCHEMA} (play the run again with this sgloc to \
+                 score it anew)"
             ),
-            None => anyhow::bail!(
-                "field schema: missing; a summary written before {SUMMARY_SCHEMA} (play the run \
-                 again with this sgloc to score it anew)"
-            ),
-        }
-        serde_path_to_error::deserialize(value)
-            .map_err(|e| anyhow::anyhow!("field {}: {}", e.path(), e.inner()))
+        )
     }
 }
 

@@ -1164,8 +1164,9 @@ impl ExtrinsicsCore {
         }
     }
 
-    /// The pending install on this frame: checked against the sheet, solved, and refused when
-    /// the sheet sees a claw elsewhere or the markers do not fit the entry.
+    /// The pending install on this frame: checked against the sheet and the claw pattern,
+    /// solved, and refused when the sheet sees a claw elsewhere, the entry does not hold the
+    /// robot's claw pattern, or the markers do not fit the entry.
     fn try_install(
         &mut self,
         input: &FrameInput,
@@ -1266,6 +1267,33 @@ impl ExtrinsicsCore {
                 sequence,
                 time,
             ));
+        }
+        // The sheet checks only the claws whose markers it sees; the pattern holds every
+        // entered claw, seen or not.
+        if let PendingInstall::Entry(entered) = pending {
+            let verdict = install::pattern_check(&self.robot, &self.sheet, entered);
+            if check.apply_pattern(&verdict) {
+                let message = install::pattern_refusal(&verdict, entered, &self.names);
+                let off: Vec<u32> = check
+                    .claws
+                    .iter()
+                    .filter(|c| c.off_pattern)
+                    .map(|c| c.claw)
+                    .collect();
+                self.install = None;
+                self.last_missing = None;
+                changes.push(Change {
+                    refused: true,
+                    ..self.waiting(input, off, message)
+                });
+                return Some(install::message(
+                    &check,
+                    InstallVerdict::RefusedByPattern,
+                    0.0,
+                    sequence,
+                    time,
+                ));
+            }
         }
         let (found, missing) = self.anchored_markers(&tubes, &input.markers);
         if found.len() < 3 {
@@ -1877,7 +1905,9 @@ mod tests {
     use nalgebra::{Rotation3, Vector2, Vector3};
     use sgloc_geometry::claw::marker_corners;
     use sgloc_geometry::tubesheet::hualong_one;
-    use sgloc_msgs::{SnappedClaw, INSTALL_CLAW_WORST_FIT};
+    use sgloc_msgs::{
+        SnappedClaw, INSTALL_CLAW_OFF_PATTERN, INSTALL_CLAW_PATTERN_PLACED, INSTALL_CLAW_WORST_FIT,
+    };
 
     fn camera() -> CameraModel {
         CameraModel::new(
@@ -2252,23 +2282,25 @@ mod tests {
         assert!(out.changes.last().unwrap().message.contains("UNVERIFIED"));
     }
 
-    /// Without a sheet, one claw mistyped by a tube leaves the solve far above the corner
-    /// noise: refused, naming that claw. The true entry at the same noise is installed.
+    /// Without a sheet, markers that do not fit an entry holding the claw pattern (claw k's
+    /// leg stands a tube off the pattern, the entry says it does not) leave the solve far above
+    /// the corner noise: refused, naming that claw. The true entry at the same noise is
+    /// installed.
     #[test]
     fn an_install_the_markers_do_not_fit_is_refused_naming_the_claw() {
-        let seen = jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 5);
         for k in 0..INSTALL.len() {
-            let mut entry = INSTALL.to_vec();
-            entry[k].1.row += 1;
+            let mut standing = INSTALL.to_vec();
+            standing[k].1.row += 1;
+            let seen = jittered(markers(&truth_pose(0.0), &standing), 0.3, 5);
             let mut ext = core(true);
-            ext.set_install(entry.clone()).unwrap();
+            ext.set_install(INSTALL.to_vec()).unwrap();
             let out = ext.frame(&input(0, seen.clone(), vec![]));
             let check = out.install_check.expect("an answer");
             assert_eq!(
                 InstallVerdict::from_u32(check.verdict),
                 Some(InstallVerdict::RefusedResidual),
                 "claw {}",
-                entry[k].0
+                INSTALL[k].0
             );
             assert!(ext.current().is_none());
             let worst = check
@@ -2276,17 +2308,103 @@ mod tests {
                 .iter()
                 .find(|c| c.flags & INSTALL_CLAW_WORST_FIT != 0)
                 .map(|c| c.claw);
-            assert_eq!(worst, Some(entry[k].0), "rms {}", check.rms_px);
-            assert!(out
-                .changes
-                .last()
-                .unwrap()
-                .message
-                .contains(&format!("check claw {}'s tube {}", entry[k].0, entry[k].1)));
+            assert_eq!(worst, Some(INSTALL[k].0), "rms {}", check.rms_px);
+            assert!(out.changes.last().unwrap().message.contains(&format!(
+                "check claw {}'s tube {}",
+                INSTALL[k].0, INSTALL[k].1
+            )));
         }
+        let seen = jittered(markers(&truth_pose(0.0), &INSTALL), 0.3, 5);
         let mut ext = core(true);
         ext.set_install(INSTALL.to_vec()).unwrap();
         let out = ext.frame(&input(0, seen, vec![]));
+        assert_eq!(
+            out.install_check.map(|c| c.verdict),
+            Some(InstallVerdict::Unverified as u32)
+        );
+    }
+
+    /// An entry off the robot's claw pattern is refused whether or not the camera sees the
+    /// claw's marker or the sheet can place it: one claw of four a tube off is named with the
+    /// tube the other three put it in (with and without its marker, with an absolute sheet and
+    /// with none); one of three is named with the two it disagrees with. Nothing is installed.
+    #[test]
+    fn an_install_off_the_claw_pattern_is_refused_naming_the_claw() {
+        let all = jittered(markers(&truth_pose(0.0), &INSTALL), 0.2, 7);
+        let fix = sheet_fix(truth_pose(0.0), SheetState::Absolute);
+        for k in 0..INSTALL.len() {
+            for (dr, dc) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
+                let mut entry = INSTALL.to_vec();
+                entry[k].1.row += dr;
+                entry[k].1.col += dc;
+                let claw = entry[k].0;
+                let spec = RobotModel::paper_default().claw(claw).unwrap().clone();
+                // Its marker unseen: neither the sheet nor the solve can check it.
+                let unseen: Vec<_> = all
+                    .iter()
+                    .filter(|(id, _)| *id != spec.marker_id)
+                    .cloned()
+                    .collect();
+                for (sheet, seen) in [
+                    (Some(fix), unseen.clone()),
+                    (None, unseen),
+                    (None, all.clone()),
+                ] {
+                    let mut ext = core(true);
+                    if let Some(f) = sheet {
+                        ext.set_sheet(f);
+                    }
+                    ext.set_install(entry.clone()).unwrap();
+                    let out = ext.frame(&input(0, seen, vec![]));
+                    let check = out.install_check.expect("an answer");
+                    assert_eq!(
+                        InstallVerdict::from_u32(check.verdict),
+                        Some(InstallVerdict::RefusedByPattern),
+                        "{entry:?}"
+                    );
+                    assert!(ext.current().is_none() && !ext.install_pending());
+                    let named = check
+                        .claws()
+                        .iter()
+                        .find(|c| c.flags & INSTALL_CLAW_OFF_PATTERN != 0)
+                        .expect("the claw off the pattern");
+                    assert_eq!(named.claw, claw);
+                    assert!(named.flags & INSTALL_CLAW_PATTERN_PLACED != 0);
+                    assert_eq!(
+                        (named.pattern_row, named.pattern_col),
+                        (INSTALL[k].1.row, INSTALL[k].1.col)
+                    );
+                    let change = out.changes.last().unwrap();
+                    assert!(change.refused);
+                    assert!(
+                        change.message.contains(&format!(
+                            "claw {claw} entered {}, but the robot's claw pattern puts it in {}",
+                            entry[k].1, INSTALL[k].1
+                        )),
+                        "{}",
+                        change.message
+                    );
+                }
+            }
+        }
+        // Three claws entered, one off: two against one, so no claw is named as the one off.
+        let mut three = INSTALL[..3].to_vec();
+        three[0].1.col += 1;
+        let mut ext = core(true);
+        ext.set_install(three).unwrap();
+        let out = ext.frame(&input(0, all.clone(), vec![]));
+        let check = out.install_check.expect("an answer");
+        assert_eq!(check.verdict, InstallVerdict::RefusedByPattern as u32);
+        let message = &out.changes.last().unwrap().message;
+        assert!(message.contains("no three claws agree"), "{message}");
+        assert!(check
+            .claws()
+            .iter()
+            .all(|c| c.flags & INSTALL_CLAW_PATTERN_PLACED == 0));
+        // The true entry holds the pattern with a claw's marker unseen: installed.
+        let mut ext = core(true);
+        ext.set_install(INSTALL.to_vec()).unwrap();
+        let out = ext.frame(&input(0, all[1..].to_vec(), vec![]));
         assert_eq!(
             out.install_check.map(|c| c.verdict),
             Some(InstallVerdict::Unverified as u32)

@@ -1,16 +1,20 @@
 //! The install entry checked against the second witness: each claw's tube as the sheet stage's
 //! `camera_from_world` and the claw's marker put it, beside the tube the operator entered. An
 //! entry the sheet contradicts is refused before anything is installed, naming each claw with
-//! both tubes; a whole pattern moved by one step is named as such.
+//! both tubes; a whole pattern moved by one step is named as such. The entry is also held to
+//! the robot's claw pattern, which needs neither the sheet nor the markers: a claw whose marker
+//! the camera cannot see at install is still checked.
 
-use nalgebra::Point2;
+use nalgebra::{Point2, Vector2};
 use sgloc_geometry::claw::claw_from_marker_plane;
+use sgloc_geometry::consistency::{self, SnappedClaw};
 use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::{
     InstallCheck, InstallCheckClaw, InstallVerdict, SheetState, INSTALL_CLAW_AGREES,
-    INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED, INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN,
-    INSTALL_CLAW_WORST_FIT, MAX_CLAWS,
+    INSTALL_CLAW_DISAGREES, INSTALL_CLAW_ENTERED, INSTALL_CLAW_OFF_PATTERN,
+    INSTALL_CLAW_PATTERN_PLACED, INSTALL_CLAW_PLACED, INSTALL_CLAW_SEEN, INSTALL_CLAW_WORST_FIT,
+    MAX_CLAWS,
 };
 
 /// The sheet stage's latest placement of the camera.
@@ -56,6 +60,10 @@ pub struct ClawCheck {
     pub seen: bool,
     pub marker_rms_px: f64,
     pub worst_fit: bool,
+    /// Its entered tube is off the claw pattern the other entered claws hold.
+    pub off_pattern: bool,
+    /// The tube the other entered claws' pattern puts it in (one claw off, three agreeing).
+    pub pattern: Option<TubeId>,
 }
 
 /// An entry against the sheet.
@@ -117,6 +125,8 @@ pub fn check(
                     seen: false,
                     marker_rms_px: 0.0,
                     worst_fit: false,
+                    off_pattern: false,
+                    pattern: None,
                 });
             }
             continue;
@@ -140,6 +150,8 @@ pub fn check(
             seen: true,
             marker_rms_px: 0.0,
             worst_fit: false,
+            off_pattern: false,
+            pattern: None,
         });
     }
     let offsets: Vec<(i32, i32)> = claws
@@ -155,6 +167,100 @@ pub fn check(
         sheet_state,
         pattern_shift,
     }
+}
+
+/// The entered tubes against the robot's claw pattern: the robot stands in its pattern at
+/// install, so each entered claw puts the pattern's origin somewhere, and they must agree
+/// (the same check the snap stage makes after every crawl cycle). Every entered claw must be
+/// one of the robot's and a usable tube (`set_install` holds that).
+pub fn pattern_check(
+    robot: &RobotModel,
+    sheet: &TubeSheet,
+    entered: &[(u32, TubeId)],
+) -> consistency::Verdict {
+    let claws: Vec<SnappedClaw> = entered
+        .iter()
+        .filter_map(|&(claw, tube)| {
+            let spec = robot.claw(claw)?;
+            Some(SnappedClaw {
+                claw,
+                tube,
+                centre_mm: sheet.centre(tube)?,
+                pattern_mm: Vector2::new(spec.pattern_mm[0], spec.pattern_mm[1]),
+            })
+        })
+        .collect();
+    consistency::check(&claws, sheet)
+}
+
+impl Check {
+    /// Marks the claws the pattern check found off (and where the others put them). Returns
+    /// whether the entry is to be refused.
+    pub fn apply_pattern(&mut self, verdict: &consistency::Verdict) -> bool {
+        match verdict {
+            consistency::Verdict::Consistent | consistency::Verdict::TooFew => false,
+            consistency::Verdict::Corrected { claw, expected, .. } => {
+                for c in self.claws.iter_mut().filter(|c| c.claw == *claw) {
+                    c.off_pattern = true;
+                    c.pattern = Some(*expected);
+                }
+                true
+            }
+            consistency::Verdict::Ambiguous { disagreeing, .. } => {
+                for c in self
+                    .claws
+                    .iter_mut()
+                    .filter(|c| disagreeing.contains(&c.claw))
+                {
+                    c.off_pattern = true;
+                }
+                true
+            }
+        }
+    }
+}
+
+/// The words of a refusal by the claw pattern.
+pub fn pattern_refusal(
+    verdict: &consistency::Verdict,
+    entered: &[(u32, TubeId)],
+    names: &sgloc_geometry::numbering::TubeNames,
+) -> String {
+    let tube_of = |claw: u32| {
+        entered
+            .iter()
+            .find(|(c, _)| *c == claw)
+            .map_or_else(|| "?".to_owned(), |(_, t)| names.label(*t))
+    };
+    let listed = |claws: &[u32]| {
+        claws
+            .iter()
+            .map(|c| format!("claw {c} {}", tube_of(*c)))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let body = match verdict {
+        consistency::Verdict::Consistent | consistency::Verdict::TooFew => {
+            return "the entry holds the robot's claw pattern".to_owned()
+        }
+        consistency::Verdict::Corrected {
+            claw, expected, ..
+        } => format!(
+            "claw {claw} entered {}, but the robot's claw pattern puts it in {} from the other claws' tubes",
+            tube_of(*claw),
+            names.label(*expected)
+        ),
+        consistency::Verdict::Ambiguous {
+            disagreeing,
+            unconfirmed,
+            ..
+        } => format!(
+            "the entered tubes do not hold the robot's claw pattern ({} against {}), and no three claws agree to say which is off",
+            listed(unconfirmed),
+            listed(disagreeing)
+        ),
+    };
+    format!("install entry refused: {body}. Nothing is installed: check the claws' tubes, or install from the sheet (`sgloc calibrate RUN --confirm`)")
 }
 
 /// The refusal's words: each disagreeing claw with both tubes, and the pattern's move.
@@ -219,8 +325,15 @@ pub fn message(
         if c.worst_fit {
             flags |= INSTALL_CLAW_WORST_FIT;
         }
+        if c.off_pattern {
+            flags |= INSTALL_CLAW_OFF_PATTERN;
+        }
+        if c.pattern.is_some() {
+            flags |= INSTALL_CLAW_PATTERN_PLACED;
+        }
         let entered = c.entered.unwrap_or(TubeId { row: 0, col: 0 });
         let seen = c.sheet.unwrap_or(TubeId { row: 0, col: 0 });
+        let pattern = c.pattern.unwrap_or(TubeId { row: 0, col: 0 });
         *slot = InstallCheckClaw {
             claw: c.claw,
             flags,
@@ -228,6 +341,8 @@ pub fn message(
             entered_col: entered.col,
             sheet_row: seen.row,
             sheet_col: seen.col,
+            pattern_row: pattern.row,
+            pattern_col: pattern.col,
             marker_rms_px: c.marker_rms_px,
         };
     }

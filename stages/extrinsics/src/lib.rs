@@ -243,6 +243,13 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
         probe
             .set_install(tubes.clone())
             .map_err(|e| ("install".to_owned(), e))?;
+        let verdict = install::pattern_check(&robot, &sheet, tubes);
+        if verdict.needs_review() {
+            return Err((
+                "install".to_owned(),
+                install::pattern_refusal(&verdict, tubes, &names),
+            ));
+        }
     }
     Ok(Loaded {
         camera,

@@ -419,8 +419,16 @@ impl Stage for FuseStage {
         }
         let mut map = sgloc_runtime::sheet_map::SheetMap::named(&sheet, names);
         // A restarted fuse stage draws the cycles its record already holds.
-        let earlier: Vec<sgloc_runtime::positions::Position> =
-            sgloc_runtime::positions::read_lines(positions.path()).unwrap_or_default();
+        let earlier = match sgloc_runtime::positions::Position::read(positions.path()) {
+            Ok(lines) => lines,
+            Err(e) if positions.path().metadata().is_ok_and(|m| m.len() > 0) => {
+                ctx.warn(&format!(
+                    "the record's earlier lines are not drawn on the map: {e:#}"
+                ));
+                Vec::new()
+            }
+            Err(_) => Vec::new(),
+        };
         for p in &earlier {
             map.add(p);
         }
