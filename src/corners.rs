@@ -7,7 +7,9 @@
 use anyhow::{anyhow, Context as _, Result};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use sgloc_detect::detector::{refine_edges, Detector, DetectorSettings, GreyView};
+use sgloc_detect::detector::{Detector, DetectorSettings};
+use sgloc_detect::edges::refine_edges;
+use sgloc_detect::grey::GreyView;
 use sgloc_detect::marker_fit::{fit_marker, Start};
 use sgloc_geometry::{CameraModel, Distortion};
 use sgloc_sim::marker_views::{render_marker, MarkerView};

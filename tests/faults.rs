@@ -85,19 +85,13 @@ fn pipeline_with_liveness(dir: &Path, liveness_ms: u64) -> PathBuf {
 fn session_pipeline(dir: &Path, session: &str, liveness_ms: u64) -> PathBuf {
     let scenario = dir.join("scenario.toml");
     std::fs::write(&scenario, session).unwrap();
-    let liveness = format!("liveness_timeout_ms = {liveness_ms} ");
     common::repo_pipeline(
         dir,
         "pipeline.toml",
         &scenario,
-        &[
-            ("rate_hz = 8.0 ", RATE),
-            ("liveness_timeout_ms = 10000 ", &liveness),
-            (
-                "segment_minutes = 10.0 ",
-                "segment_minutes = 0.02\nrecord_flush_ms = 100 ",
-            ),
-        ],
+        &format!(
+            "[run]\nliveness_timeout_ms = {liveness_ms}\nsegment_minutes = 0.02\nrecord_flush_ms = 100\n[stages.capture.params]\n{RATE}"
+        ),
     )
 }
 

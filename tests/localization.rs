@@ -18,8 +18,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// The repository's `pipeline.toml` (or `pipeline.paper.toml`) pointed at `scenario` (TOML
-/// text, or `None` for the default session), with `edits` applied as (from, to) replacements.
-fn pipeline(dir: &Path, base: &str, scenario: Option<&str>, edits: &[(&str, &str)]) -> PathBuf {
+/// text, or `None` for the default session), with `overlay` (pipeline TOML) on top.
+fn pipeline(dir: &Path, base: &str, scenario: Option<&str>, overlay: &str) -> PathBuf {
     let scenario_path = match scenario {
         Some(s) => {
             let p = dir.join("scenario.toml");
@@ -28,7 +28,7 @@ fn pipeline(dir: &Path, base: &str, scenario: Option<&str>, edits: &[(&str, &str
         }
         None => Path::new(REPO).join("scenarios/paper.toml"),
     };
-    common::repo_pipeline(dir, base, &scenario_path, edits)
+    common::repo_pipeline(dir, base, &scenario_path, overlay)
 }
 
 fn start(config: &Path, run_id: &str) -> Child {
@@ -140,16 +140,11 @@ fn default_session_every_claw_in_its_true_tube_with_and_without_the_update() {
     let dir = scratch("loc", "default");
     let mut errors = Vec::new();
     for (dynamic, run_id) in [(true, "dyn-on"), (false, "dyn-off")] {
-        let value = if dynamic {
-            "dynamic_update = true "
-        } else {
-            "dynamic_update = false"
-        };
         let config = pipeline(
             &dir,
             "pipeline.toml",
             None,
-            &[("dynamic_update = true ", value)],
+            &format!("[stages.extrinsics.params]\ndynamic_update = {dynamic}"),
         );
         let out = run(&config, run_id);
         let s = summary(&dir, run_id);
@@ -280,7 +275,7 @@ fn shifted_marker_scenario() -> String {
 fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
     let scenario = shifted_marker_scenario();
     let dir = scratch("loc", "shift");
-    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), &[]);
+    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), "");
     let out = run(&config, "shift");
     let s = summary(&dir, "shift");
     let c1 = claw(cycle(&s, 2), 1);
@@ -327,7 +322,7 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
 fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
     let scenario = "name = \"loc-pan\"\n[[path]]\ncols = 4\ncycles = 4\n[[faults]]\nkind = \"camera_pan\"\nbefore_cycle = 3\npan_deg = 3.0\ntilt_deg = -1.0\n";
     let dir = scratch("loc", "pan");
-    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[]);
+    let config = pipeline(&dir, "pipeline.toml", Some(scenario), "");
     let out = run(&config, "pan");
     let s = summary(&dir, "pan");
     assert!(
@@ -345,17 +340,7 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
         &dir,
         "pipeline.toml",
         Some(scenario),
-        &[
-            (
-                "camera_move_threshold_px = 4.0",
-                "camera_move_threshold_px = 0.0",
-            ),
-            (
-                "sheet_move_threshold_px = 0.5",
-                "sheet_move_threshold_px = 0.0",
-            ),
-            ("dynamic_update = true ", "dynamic_update = false"),
-        ],
+        "[stages.extrinsics.params]\ncamera_move_threshold_px = 0.0\nsheet_move_threshold_px = 0.0\ndynamic_update = false",
     );
     run(&config, "pan-unwatched");
     let s = summary(&dir, "pan-unwatched");
@@ -370,13 +355,7 @@ fn a_camera_pan_between_positions_is_noticed_and_identification_stays_right() {
         &dir,
         "pipeline.toml",
         Some(scenario),
-        &[
-            (
-                "camera_move_threshold_px = 4.0",
-                "camera_move_threshold_px = 0.0",
-            ),
-            ("dynamic_update = true ", "dynamic_update = false"),
-        ],
+        "[stages.extrinsics.params]\ncamera_move_threshold_px = 0.0\ndynamic_update = false",
     );
     let out = run(&config, "pan-sheet");
     let s = summary(&dir, "pan-sheet");
@@ -402,7 +381,7 @@ fn every_marker_covered_for_one_position_invents_nothing_and_the_next_recovers()
     // newest frame), and the cycle is then checked on the next, under the hose too.
     let scenario = "name = \"loc-cable\"\n[gait]\nsettled_frames = 3\n[[path]]\ncols = 4\ncycles = 3\n[[faults]]\nkind = \"cable\"\nclaws = [1, 2, 3, 4]\ncycles = [2]\n";
     let dir = scratch("loc", "cable");
-    let config = pipeline(&dir, "pipeline.toml", Some(scenario), &[]);
+    let config = pipeline(&dir, "pipeline.toml", Some(scenario), "");
     run(&config, "cable");
     let s = summary(&dir, "cable");
     let covered = cycle(&s, 2);
@@ -450,7 +429,7 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
         &dir,
         "pipeline.toml",
         Some(SMALL),
-        &[("rate_hz = 8.0 ", "rate_hz = 5.0 ")],
+        "[stages.capture.params]\nrate_hz = 5.0",
     );
     let run_id = format!("kill-{}", std::process::id());
     let child = start(&config, &run_id);
@@ -510,7 +489,7 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
 #[test]
 fn a_python_controller_on_its_own_clock_drives_the_pipeline() {
     let dir = scratch("loc", "py-controller");
-    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[]);
+    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), "");
     let mut table: toml::Table =
         toml::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
     table["stages"].as_table_mut().unwrap().remove("robot");
@@ -581,10 +560,7 @@ fn a_controller_clock_stepped_by_a_second_is_detected_and_the_association_recove
         &dir,
         "pipeline.toml",
         Some(SMALL),
-        &[(
-            "jitter_ms = 0.0 ",
-            "jitter_ms = 0.2\nclock_step = { at_s = 1.3, by_ms = 1000.0 } ",
-        )],
+        "[stages.robot.params]\njitter_ms = 0.2\nclock_step = { at_s = 1.3, by_ms = 1000.0 }",
     );
     let out = run(&config, "clock-step");
     let stepped = |stage: &str| -> f64 {
@@ -624,7 +600,7 @@ fn frames_go_on_while_the_controller_is_silent_and_the_pose_says_so() {
         &dir,
         "pipeline.toml",
         Some(&scenario),
-        &[("rate_hz = 8.0 ", "rate_hz = 4.0 ")],
+        "[stages.capture.params]\nrate_hz = 4.0",
     );
     let run_id = format!("silent-{}", std::process::id());
     let child = start(&config, &run_id);
@@ -694,7 +670,7 @@ fn the_python_example_reads_robot_poses_that_match_the_summary() {
         &dir,
         "pipeline.toml",
         Some(SMALL),
-        &[("rate_hz = 8.0 ", "rate_hz = 5.0 ")],
+        "[stages.capture.params]\nrate_hz = 5.0",
     );
     let run_id = format!("py-{}", std::process::id());
     let child = start(&config, &run_id);
@@ -775,13 +751,7 @@ fn the_install_comes_from_sgloc_calibrate_checked_by_the_sheet_and_missing_marke
         &dir,
         "pipeline.toml",
         Some(scenario),
-        &[
-            (
-                "[stages.extrinsics.params.install]\nscenario = ",
-                "# no install entry: ",
-            ),
-            ("rate_hz = 8.0 ", "rate_hz = 2.0 "),
-        ],
+        "remove = [\"stages.extrinsics.params.install\"]\n[stages.capture.params]\nrate_hz = 2.0",
     );
     let run_id = format!("cal-{}", std::process::id());
     let child = start(&config, &run_id);
@@ -959,13 +929,9 @@ fn an_install_entry_the_sheet_contradicts_places_no_claw_and_one_from_the_sheet_
             &dir,
             "pipeline.toml",
             Some(scenario),
-            &[
-                (
-                    "[stages.extrinsics.params.install]\nscenario = ",
-                    &format!("[stages.extrinsics.params.install]\n{entry}\n# scenario = "),
-                ),
-                ("sheet_wait_ms = 3000.0", "sheet_wait_ms = 60000.0"),
-            ],
+            &format!(
+                "remove = [\"stages.extrinsics.params.install.scenario\"]\n[stages.extrinsics.params]\nsheet_wait_ms = 60000.0\n[stages.extrinsics.params.install]\n{entry}"
+            ),
         );
         let run_id = format!("entry-{name}-{}", std::process::id());
         let out = finish(start(&config, &run_id), Duration::from_secs(600));
@@ -1062,7 +1028,7 @@ fn viewer_streams_every_stage_live_beside_the_files() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), &[]);
+    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), "");
     let child = Command::new(exe("sgloc"))
         .args([
             "run",
@@ -1175,7 +1141,7 @@ fn pixels_of(shot: &Path, rgb: [u8; 3]) -> usize {
 fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_reads_back() {
     use sgloc_runtime::sheet_map::Category;
     let dir = scratch("loc", "report");
-    let config = pipeline(&dir, "pipeline.toml", Some(&shifted_marker_scenario()), &[]);
+    let config = pipeline(&dir, "pipeline.toml", Some(&shifted_marker_scenario()), "");
     let out = run(&config, "report");
     let run_dir = dir.join("recordings/report");
     let index = run_dir.join("report/index.html");

@@ -272,24 +272,15 @@ fn pipeline(dir: &Path) -> PathBuf {
         HEIGHT,
     );
     std::fs::write(&camera, model.to_opencv_yaml(&[])).unwrap();
-    let sheet_camera = format!("[stages.sheet.params]\ncamera = \"{}\"", camera.display());
+    let controller = "controller = { clock_offset_ms = 0.0, max_wait_ms = 100.0 }";
     common::repo_pipeline(
         dir,
         "pipeline.toml",
         &scenario,
-        &[
-            ("upstream_timeout_ms = 5000 ", "upstream_timeout_ms = 1000 "),
-            ("segment_minutes = 10.0 ", "segment_minutes = 0 "),
-            (
-                "controller = { max_wait_ms = 100.0 }",
-                "controller = { clock_offset_ms = 0.0, max_wait_ms = 100.0 }",
-            ),
-            (
-                "[stages.sheet.params]\ncamera = \"",
-                &format!("{sheet_camera}\n# camera = \""),
-            ),
-            ("max_rate_hz = 4.0 ", "max_rate_hz = 0.0 "),
-        ],
+        &format!(
+            "[run]\nupstream_timeout_ms = 1000\nsegment_minutes = 0\n[stages.extrinsics.params]\n{controller}\n[stages.fuse.params]\n{controller}\n[stages.sheet.params]\ncamera = \"{}\"\nmax_rate_hz = 0.0",
+            camera.display()
+        ),
     )
 }
 

@@ -62,6 +62,18 @@ corner_refinement = "{refinement}"
     path
 }
 
+/// `config` with `overlay` (pipeline TOML) on top: an overlay file beside it, as a user would
+/// write one.
+fn with_overlay(config: &Path, overlay: &str) -> PathBuf {
+    let path = config.with_extension("overlay.toml");
+    std::fs::write(
+        &path,
+        format!("base = \"{}\"\n{overlay}\n", config.display()),
+    )
+    .unwrap();
+    path
+}
+
 fn aruco_dir() -> String {
     format!("dir:{REPO}/tests/data/aruco")
 }
@@ -252,15 +264,10 @@ fn killed_detect_is_restarted_and_nothing_recorded_is_lost() {
     // stage's recording cut into segments of 0.6 s, so the kill lands in a run of segments,
     // and its logs written every 0.1 s (a kill loses at most the last `record_flush_ms`).
     let config = pipeline(&dir, &aruco_dir(), 60.0, 300, "subpix");
-    let text = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(
+    let config = with_overlay(
         &config,
-        text.replace(
-            "[run]\n",
-            "[run]\nsegment_minutes = 0.01\nrecord_flush_ms = 100\n",
-        ),
-    )
-    .unwrap();
+        "[run]\nsegment_minutes = 0.01\nrecord_flush_ms = 100",
+    );
     let run_id = format!("kill-{}", std::process::id());
     let run = dir.join("recordings").join(&run_id);
     let stderr = signal_detect_during_run(&config, &run_id, libc::SIGKILL);
@@ -535,13 +542,10 @@ fn stages_end_when_the_launcher_dies() {
 fn a_crash_beyond_the_restart_limit_stops_the_run() {
     let dir = scratch("it", "limit");
     let config = pipeline(&dir, &aruco_dir(), 30.0, 1000, "subpix");
-    std::fs::write(
+    let config = with_overlay(
         &config,
-        std::fs::read_to_string(&config)
-            .unwrap()
-            .replace("max_restarts = 2", "max_restarts = 0"),
-    )
-    .unwrap();
+        "[stages.capture]\nrestart = { mode = \"on-failure\", max_restarts = 0 }\n[stages.detect]\nrestart = { mode = \"on-failure\", max_restarts = 0 }",
+    );
     let run_id = format!("limit-{}", std::process::id());
     let mut child = sgloc()
         .args(["run", "--run-id", &run_id, "--config"])
@@ -603,14 +607,10 @@ fn beating_detect(run_id: &str, run: &Path, attempt: u32) -> i32 {
 fn crashes_spread_over_the_restart_window_each_restart_and_a_crash_loop_stops_the_run() {
     let dir = scratch("it", "window");
     let config = pipeline(&dir, &aruco_dir(), 30.0, 3000, "subpix");
-    let text = std::fs::read_to_string(&config).unwrap();
-    let detect_restart =
-        "detections = \"it/detections\" }\nrestart = { mode = \"on-failure\", max_restarts = 2 }";
-    assert!(text.contains(detect_restart));
-    std::fs::write(&config, text.replace(detect_restart, "detections = \"it/detections\" }\nrestart = { mode = \"on-failure\", max_restarts = 1, window_s = 4 }")).unwrap();
-    assert!(std::fs::read_to_string(&config)
-        .unwrap()
-        .contains("window_s = 4 }"));
+    let config = with_overlay(
+        &config,
+        "[stages.detect]\nrestart = { mode = \"on-failure\", max_restarts = 1, window_s = 4 }",
+    );
     let run_id = format!("window-{}", std::process::id());
     let run = dir.join("recordings").join(&run_id);
     let mut child = sgloc()
@@ -835,12 +835,7 @@ fn a_configured_group_shares_the_run_and_nobody_else_does() {
     use std::os::unix::fs::{MetadataExt, PermissionsExt};
     let dir = scratch("it", "group");
     let config = pipeline(&dir, &aruco_dir(), 20.0, 1000, "subpix");
-    let text = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(
-        &config,
-        text.replacen("[run]\n", "[run]\nshm_group = \"nogroup\"\n", 1),
-    )
-    .unwrap();
+    let config = with_overlay(&config, "[run]\nshm_group = \"nogroup\"");
     let gid = sgloc_runtime::shm::group_id("nogroup").expect("Debian's `nogroup`");
     let run_id = format!("group-{}", std::process::id());
     let (mut child, files) = live_run(&dir, &config, &run_id);
@@ -885,12 +880,7 @@ fn a_configured_group_shares_the_run_and_nobody_else_does() {
 fn an_unknown_shm_group_is_refused() {
     let dir = scratch("it", "nogroupname");
     let config = pipeline(&dir, &aruco_dir(), 20.0, 1, "subpix");
-    let text = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(
-        &config,
-        text.replacen("[run]\n", "[run]\nshm_group = \"no-such-group-xyz\"\n", 1),
-    )
-    .unwrap();
+    let config = with_overlay(&config, "[run]\nshm_group = \"no-such-group-xyz\"");
     let out = sgloc()
         .args(["run", "--config"])
         .arg(&config)
@@ -910,15 +900,7 @@ fn an_unknown_shm_group_is_refused() {
 fn a_stopped_stage_is_noticed_and_restarted() {
     let dir = scratch("it", "stopped");
     let config = pipeline(&dir, &aruco_dir(), 30.0, 300, "subpix");
-    let text = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(
-        &config,
-        text.replace(
-            "shutdown_grace_ms = 3000",
-            "shutdown_grace_ms = 3000\nliveness_timeout_ms = 1000",
-        ),
-    )
-    .unwrap();
+    let config = with_overlay(&config, "[run]\nliveness_timeout_ms = 1000");
     let run_id = format!("stopped-{}", std::process::id());
     let run = dir.join("recordings").join(&run_id);
     let stderr = signal_detect_during_run(&config, &run_id, libc::SIGSTOP);
@@ -1041,21 +1023,10 @@ fn a_detect_stage_slower_than_its_camera_skips_to_the_newest_frame_and_lives() {
         frames,
         "subpix",
     );
-    let text = std::fs::read_to_string(&config)
-        .unwrap()
-        .replace(
-            "shutdown_grace_ms = 3000",
-            "shutdown_grace_ms = 3000\nliveness_timeout_ms = 3000",
-        )
-        .replace(
-            "log_image = \"jpeg\"",
-            "log_image = \"off\"\npreload = true",
-        )
-        .replace(
-            "robot_marker_ids = [",
-            "mode = \"full\"\nrobot_marker_ids = [",
-        );
-    std::fs::write(&config, text).unwrap();
+    let config = with_overlay(
+        &config,
+        "[run]\nliveness_timeout_ms = 3000\n[stages.capture.params]\nlog_image = \"off\"\npreload = true\n[stages.detect.params]\nmode = \"full\"",
+    );
     let run_id = format!("overload-{}", std::process::id());
     let mut child = sgloc()
         .args(["run", "--run-id", &run_id, "--config"])

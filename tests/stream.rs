@@ -318,7 +318,7 @@ fn lockstep(dir: &Path) -> Score {
         dir,
         "pipeline.toml",
         &scenario,
-        &[("rate_hz = 8.0 ", "rate_hz = 25.0 ")],
+        "[stages.capture.params]\nrate_hz = 25.0",
     );
     let run_id = format!("lockstep-{}", std::process::id());
     let out = Command::new(exe("sgloc"))

@@ -43,27 +43,56 @@ pub fn sgloc_report<S: AsRef<std::ffi::OsStr>>(
     (stdout, report)
 }
 
-/// The repository's pipeline file `base` (`pipeline.toml`, ...) on the scenario file
-/// `scenario`, its camera file named in full, with `edits` as (from, to) replacements that
-/// must each be found: written as `DIR/pipeline.toml`, whose recordings go to `DIR/recordings`.
+/// The repository's pipeline file `base` (`pipeline.toml`, ...) played on the scenario file
+/// `scenario`, its recordings in `DIR/recordings`, with `overlay` on top (TOML as an overlay
+/// writes it: `remove = [...]` first, then the tables and keys that replace the base's). Both
+/// are overlays, as a user would write them (`DIR/session.toml` on the base, `DIR/pipeline.toml`
+/// on that); the base's relative paths stay the repository's. Returns `DIR/pipeline.toml`.
 pub fn repo_pipeline(
     dir: &std::path::Path,
     base: &str,
     scenario: &std::path::Path,
-    edits: &[(&str, &str)],
+    overlay: &str,
 ) -> PathBuf {
-    let mut text = std::fs::read_to_string(std::path::Path::new(REPO).join(base)).unwrap();
-    text = text.replace(
-        "scenarios/paper.camera.yml",
-        &format!("{REPO}/scenarios/paper.camera.yml"),
-    );
-    text = text.replace("scenarios/paper.toml", scenario.to_str().unwrap());
-    for (from, to) in edits {
-        assert!(text.contains(from), "{base} has no `{from}`");
-        text = text.replace(from, to);
+    let base_path = std::path::Path::new(REPO).join(base);
+    let base_table: toml::Table =
+        toml::from_str(&std::fs::read_to_string(&base_path).unwrap()).unwrap();
+    // Every entry of the base that names its own session names `scenario` instead.
+    fn renamed(from: &toml::Table, scenario: &str, into: &mut toml::Table) {
+        for (key, value) in from {
+            match value {
+                toml::Value::String(s) if s.ends_with("scenarios/paper.toml") => {
+                    let named = s.replace("scenarios/paper.toml", scenario);
+                    into.insert(key.clone(), toml::Value::String(named));
+                }
+                toml::Value::Table(inner) => {
+                    let mut sub = toml::Table::new();
+                    renamed(inner, scenario, &mut sub);
+                    if !sub.is_empty() {
+                        into.insert(key.clone(), toml::Value::Table(sub));
+                    }
+                }
+                _ => {}
+            }
+        }
     }
+    let mut session = toml::Table::new();
+    renamed(&base_table, scenario.to_str().unwrap(), &mut session);
+    let mut run = toml::Table::new();
+    run.insert(
+        "recordings_dir".into(),
+        dir.join("recordings").display().to_string().into(),
+    );
+    session.insert("run".into(), toml::Value::Table(run));
+    session.insert("base".into(), base_path.display().to_string().into());
+    let session_path = dir.join("session.toml");
+    std::fs::write(&session_path, toml::to_string(&session).unwrap()).unwrap();
     let path = dir.join("pipeline.toml");
-    std::fs::write(&path, text).unwrap();
+    std::fs::write(
+        &path,
+        format!("base = \"{}\"\n{overlay}\n", session_path.display()),
+    )
+    .unwrap();
     path
 }
 

@@ -6,7 +6,9 @@
 
 use opencv::core::Mat;
 use opencv::prelude::*;
-use sgloc_detect::detector::{track_edges, Detector, DetectorSettings, GreyView};
+use sgloc_detect::detector::{Detector, DetectorSettings};
+use sgloc_detect::edges::track_edges;
+use sgloc_detect::grey::GreyView;
 use sgloc_detect::tracker::{Region, Tracker, TrackingSettings};
 use sgloc_sim::dataset::CachedSession;
 use sgloc_sim::Simulator;

@@ -158,20 +158,10 @@ enum SourceKind {
     },
     Sim {
         session: Box<dyn Session>,
-        next: u32,
+        next: usize,
         rendered: u32,
     },
-    /// `opening`: an attempt to open the source under way on its own thread (an RTSP open
-    /// can block for `STREAM_OPEN_TIMEOUT_MS`, and the stage must still stop when told).
-    /// `retry`: the delay before the next attempt, doubling from `FIRST_RETRY` up to `retry_max`.
-    Live {
-        spec: SourceSpec,
-        capture: Option<videoio::VideoCapture>,
-        opening: Option<std::sync::mpsc::Receiver<Result<videoio::VideoCapture>>>,
-        retry_at: Instant,
-        retry: Duration,
-        retry_max: Duration,
-    },
+    Live(LiveSource),
     /// One play of a finite source, decoded into memory (`preload`).
     Memory {
         name: String,
@@ -190,6 +180,20 @@ const STREAM_OPEN_TIMEOUT_MS: i32 = 10_000;
 /// one still down back off to the configured delay.
 const FIRST_RETRY: Duration = Duration::from_millis(100);
 const STREAM_READ_TIMEOUT_MS: i32 = 3_000;
+
+/// The index of the next frame of a finite source whose play is `len` frames long, starting
+/// the next play when this one is over; `None` when every play is over.
+fn next_in_play(next: &mut usize, len: usize, plays_left: &mut u32) -> Option<usize> {
+    if *next == len {
+        if *plays_left == 0 {
+            return None;
+        }
+        *plays_left -= 1;
+        *next = 0;
+    }
+    *next += 1;
+    Some(*next - 1)
+}
 
 /// The delay before the first attempt after a live source went (or before it was opened).
 fn first_retry(retry_max: Duration) -> Duration {
@@ -272,14 +276,14 @@ impl FrameSource {
                     rendered: 0,
                 }
             }
-            SourceSpec::Camera(_) | SourceSpec::Url(_) => SourceKind::Live {
+            SourceSpec::Camera(_) | SourceSpec::Url(_) => SourceKind::Live(LiveSource {
                 spec: spec.clone(),
                 capture: None,
                 opening: None,
                 retry_at: Instant::now(),
                 retry: first_retry(retry),
                 retry_max: retry,
-            },
+            }),
         };
         Ok(Self {
             kind,
@@ -353,7 +357,7 @@ impl FrameSource {
                 let h = capture.get(videoio::CAP_PROP_FRAME_HEIGHT).unwrap_or(0.0);
                 (w > 0.0 && h > 0.0).then_some(w as usize * h as usize * bpp)
             }
-            SourceKind::Files { .. } | SourceKind::Live { .. } => None,
+            SourceKind::Files { .. } | SourceKind::Live(_) => None,
         }
     }
 
@@ -365,7 +369,7 @@ impl FrameSource {
             SourceKind::Files { files, .. } => Some(files.len() as u64),
             SourceKind::Video { length, .. } => (*length > 0).then_some(*length),
             SourceKind::Sim { session, .. } => Some(session.frame_count() as u64),
-            SourceKind::Live { .. } => None,
+            SourceKind::Live(_) => None,
         }
     }
 
@@ -393,14 +397,14 @@ impl FrameSource {
     /// What a live source reads (None for the others).
     pub fn spec(&self) -> Option<&SourceSpec> {
         match &self.kind {
-            SourceKind::Live { spec, .. } => Some(spec),
+            SourceKind::Live(live) => Some(&live.spec),
             _ => None,
         }
     }
 
     /// Whether the source is a camera or stream (it cannot be rewound or resumed).
     pub fn is_live(&self) -> bool {
-        matches!(self.kind, SourceKind::Live { .. })
+        matches!(self.kind, SourceKind::Live(_))
     }
 
     /// The next frame's place in the play order (plays times play length plus index).
@@ -427,14 +431,14 @@ impl FrameSource {
             self.plays_left = 0;
             match &mut self.kind {
                 SourceKind::Files { files, next } => *next = files.len(),
-                SourceKind::Sim { session, next, .. } => *next = session.frame_count(),
+                SourceKind::Sim { session, next, .. } => *next = session.frame_count() as usize,
                 SourceKind::Memory { frames, next, .. } => *next = frames.len(),
                 SourceKind::Video {
                     capture, length, ..
                 } => {
                     capture.set(videoio::CAP_PROP_POS_FRAMES, *length as f64)?;
                 }
-                SourceKind::Live { .. } => {}
+                SourceKind::Live(_) => {}
             }
             self.position = position;
             return Ok(false);
@@ -443,14 +447,14 @@ impl FrameSource {
         self.plays_left -= play as u32;
         match &mut self.kind {
             SourceKind::Files { next, .. } => *next = index as usize,
-            SourceKind::Sim { next, .. } => *next = index as u32,
+            SourceKind::Sim { next, .. } => *next = index as usize,
             SourceKind::Memory { next, .. } => *next = index as usize,
             SourceKind::Video { capture, path, .. } => {
                 if !capture.set(videoio::CAP_PROP_POS_FRAMES, index as f64)? {
                     bail!("cannot seek {path} to frame {index}");
                 }
             }
-            SourceKind::Live { .. } => {}
+            SourceKind::Live(_) => {}
         }
         self.position = position;
         Ok(true)
@@ -474,7 +478,7 @@ impl FrameSource {
             SourceKind::Video { path, .. } => path.clone(),
             SourceKind::Sim { session, next, .. } => format!("{} frame {next}", session.name()),
             SourceKind::Memory { name, next, .. } => format!("{name} (preloaded) frame {next}"),
-            SourceKind::Live { spec, .. } => format!("{spec:?}"),
+            SourceKind::Live(live) => format!("{:?}", live.spec),
         }
     }
 
@@ -492,16 +496,10 @@ impl FrameSource {
         self.last_truth = None;
         match &mut self.kind {
             SourceKind::Files { files, next } => {
-                if *next == files.len() {
-                    if self.plays_left == 0 {
-                        return Next::Exhausted;
-                    }
-                    self.plays_left -= 1;
-                    *next = 0;
-                }
-                let path = files[*next].clone();
-                *next += 1;
-                match read_image(&path, flags) {
+                let Some(index) = next_in_play(next, files.len(), &mut self.plays_left) else {
+                    return Next::Exhausted;
+                };
+                match read_image(&files[index], flags) {
                     Ok(mat) => Next::Frame(mat),
                     Err(e) => Next::Failed(e),
                 }
@@ -511,15 +509,11 @@ impl FrameSource {
                 next,
                 rendered,
             } => {
-                if *next == session.frame_count() {
-                    if self.plays_left == 0 {
-                        return Next::Exhausted;
-                    }
-                    self.plays_left -= 1;
-                    *next = 0;
-                }
-                let index = *next;
-                *next += 1;
+                let len = session.frame_count() as usize;
+                let Some(index) = next_in_play(next, len, &mut self.plays_left) else {
+                    return Next::Exhausted;
+                };
+                let index = index as u32;
                 match session.frame(index) {
                     Ok((encoded, truth, fresh)) => {
                         *rendered += u32::from(fresh);
@@ -538,15 +532,10 @@ impl FrameSource {
                 }
             }
             SourceKind::Memory { frames, next, .. } => {
-                if *next == frames.len() {
-                    if self.plays_left == 0 {
-                        return Next::Exhausted;
-                    }
-                    self.plays_left -= 1;
-                    *next = 0;
-                }
-                let (mat, truth) = &frames[*next];
-                *next += 1;
+                let Some(index) = next_in_play(next, frames.len(), &mut self.plays_left) else {
+                    return Next::Exhausted;
+                };
+                let (mat, truth) = &frames[index];
                 self.last_truth = *truth;
                 // A header over the stored pixels, not a copy (`Mat::clone` copies): the capture
                 // copies them once, into the shared-memory loan.
@@ -581,65 +570,97 @@ impl FrameSource {
                     Err(e) => Next::Failed(anyhow!("reading {path}: {e}")),
                 }
             }
-            SourceKind::Live {
-                spec,
-                capture,
-                opening,
-                retry_at,
-                retry,
-                retry_max,
-            } => {
-                self.last_stream_ms = None;
-                self.first_after_open = capture.is_none();
-                if capture.is_none() {
-                    let Some(attempt) = opening else {
-                        if Instant::now() >= *retry_at {
-                            let (tx, rx) = std::sync::mpsc::channel();
-                            let spec = spec.clone();
-                            std::thread::spawn(move || {
-                                let _ = tx.send(open_capture(&spec));
-                            });
-                            *opening = Some(rx);
-                        }
-                        return Next::Waiting;
-                    };
-                    let opened = match attempt.try_recv() {
-                        Err(std::sync::mpsc::TryRecvError::Empty) => return Next::Waiting,
-                        Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                            Err(anyhow!("opening {spec:?} panicked"))
-                        }
-                        Ok(opened) => opened,
-                    };
-                    *opening = None;
-                    match opened {
-                        Ok(c) => *capture = Some(c),
-                        Err(e) => {
-                            let delay = back_off(retry_at, retry, *retry_max);
-                            return Next::Failed(e.context(format!("will retry in {delay:?}")));
-                        }
-                    }
-                }
-                let mut mat = Mat::default();
-                let ok = capture.as_mut().map(|c| c.read(&mut mat));
-                match ok {
-                    Some(Ok(true)) if !mat.empty() => {
-                        self.last_stream_ms = capture
-                            .as_ref()
-                            .and_then(|c| c.get(videoio::CAP_PROP_POS_MSEC).ok());
-                        *retry = first_retry(*retry_max);
-                        Next::Frame(mat)
-                    }
-                    other => {
-                        // A vanished camera or dropped stream: reopen after the retry delay.
-                        *capture = None;
-                        let delay = back_off(retry_at, retry, *retry_max);
-                        let why = match other {
-                            Some(Err(e)) => e.to_string(),
-                            _ => "no frame".into(),
-                        };
-                        Next::Failed(anyhow!("{spec:?} lost ({why}); will retry in {delay:?}"))
-                    }
-                }
+            SourceKind::Live(live) => {
+                let (next, stream_ms, first_after_open) = live.read();
+                self.last_stream_ms = stream_ms;
+                self.first_after_open = first_after_open;
+                next
+            }
+        }
+    }
+}
+
+/// A camera or a stream: opened on its own thread, reopened after a back-off when it goes.
+struct LiveSource {
+    spec: SourceSpec,
+    capture: Option<videoio::VideoCapture>,
+    /// An attempt to open the source under way on its own thread (an RTSP open can block for
+    /// `STREAM_OPEN_TIMEOUT_MS`, and the stage must still stop when told).
+    opening: Option<std::sync::mpsc::Receiver<Result<videoio::VideoCapture>>>,
+    retry_at: Instant,
+    /// The delay before the next attempt, doubling from `FIRST_RETRY` up to `retry_max`.
+    retry: Duration,
+    retry_max: Duration,
+}
+
+impl LiveSource {
+    /// The next frame, the stream's own time of it (ms), and whether it is the first since
+    /// the stream was (re)opened.
+    fn read(&mut self) -> (Next, Option<f64>, bool) {
+        let first_after_open = self.capture.is_none();
+        if self.capture.is_none() {
+            if let Err(next) = self.open() {
+                return (next, None, first_after_open);
+            }
+        }
+        let mut mat = Mat::default();
+        let ok = self.capture.as_mut().map(|c| c.read(&mut mat));
+        let next = match ok {
+            Some(Ok(true)) if !mat.empty() => {
+                let stream_ms = self
+                    .capture
+                    .as_ref()
+                    .and_then(|c| c.get(videoio::CAP_PROP_POS_MSEC).ok());
+                self.retry = first_retry(self.retry_max);
+                return (Next::Frame(mat), stream_ms, first_after_open);
+            }
+            other => {
+                // A vanished camera or dropped stream: reopen after the retry delay.
+                self.capture = None;
+                let delay = back_off(&mut self.retry_at, &mut self.retry, self.retry_max);
+                let why = match other {
+                    Some(Err(e)) => e.to_string(),
+                    _ => "no frame".into(),
+                };
+                Next::Failed(anyhow!(
+                    "{:?} lost ({why}); will retry in {delay:?}",
+                    self.spec
+                ))
+            }
+        };
+        (next, None, first_after_open)
+    }
+
+    /// Starts an attempt to open the source when the retry delay is over, or takes the one
+    /// under way; `Err` with what to say when there is no capture yet.
+    fn open(&mut self) -> Result<(), Next> {
+        let Some(attempt) = &self.opening else {
+            if Instant::now() >= self.retry_at {
+                let (tx, rx) = std::sync::mpsc::channel();
+                let spec = self.spec.clone();
+                std::thread::spawn(move || {
+                    let _ = tx.send(open_capture(&spec));
+                });
+                self.opening = Some(rx);
+            }
+            return Err(Next::Waiting);
+        };
+        let opened = match attempt.try_recv() {
+            Err(std::sync::mpsc::TryRecvError::Empty) => return Err(Next::Waiting),
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                Err(anyhow!("opening {:?} panicked", self.spec))
+            }
+            Ok(opened) => opened,
+        };
+        self.opening = None;
+        match opened {
+            Ok(c) => {
+                self.capture = Some(c);
+                Ok(())
+            }
+            Err(e) => {
+                let delay = back_off(&mut self.retry_at, &mut self.retry, self.retry_max);
+                Err(Next::Failed(e.context(format!("will retry in {delay:?}"))))
             }
         }
     }

@@ -2,14 +2,19 @@
 //! (the configured ids) are published; other ids of the dictionary are logged and kept apart.
 
 pub mod detector;
+pub mod edges;
+pub mod grey;
 pub mod marker_fit;
+pub mod pattern;
 pub mod tracker;
 
 use anyhow::{anyhow, Result};
-use detector::{track_edges, Detector, DetectorSettings, Found, MarkerPattern};
+use detector::{Detector, DetectorSettings, Found};
+use edges::track_edges;
 use marker_fit::{PoorFit, Start};
 use opencv::core::Mat;
 use opencv::prelude::*;
+use pattern::MarkerPattern;
 use serde::Deserialize;
 use sgloc_geometry::CameraModel;
 use sgloc_msgs::{

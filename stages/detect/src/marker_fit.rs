@@ -14,7 +14,8 @@
 //! along the marker's two axes wherever the cells are wider than the blur, and smooth in the
 //! corners, so Gauss-Newton converges on it.
 
-use crate::detector::{GreyView, MarkerPattern};
+use crate::grey::GreyView;
+use crate::pattern::MarkerPattern;
 use nalgebra::{Point2, SMatrix, SVector, Vector3};
 use sgloc_geometry::CameraModel;
 

@@ -220,14 +220,16 @@ impl Check {
     }
 }
 
-/// The words of a refusal by the claw pattern.
+/// The words of a refusal by the claw pattern, of the operator's entry or (`from_sheet`) of
+/// the tubes the sheet sees the claws in.
 pub fn pattern_refusal(
     verdict: &consistency::Verdict,
-    entered: &[(u32, TubeId)],
+    tubes: &[(u32, TubeId)],
     names: &sgloc_geometry::numbering::TubeNames,
+    from_sheet: bool,
 ) -> String {
     let tube_of = |claw: u32| {
-        entered
+        tubes
             .iter()
             .find(|(c, _)| *c == claw)
             .map_or_else(|| "?".to_owned(), |(_, t)| names.label(*t))
@@ -239,28 +241,44 @@ pub fn pattern_refusal(
             .collect::<Vec<_>>()
             .join(", ")
     };
+    let (what, whose) = if from_sheet {
+        ("install from the sheet refused", "the tubes the sheet sees")
+    } else {
+        ("install entry refused", "the entered tubes")
+    };
     let body = match verdict {
         consistency::Verdict::Consistent | consistency::Verdict::TooFew => {
-            return "the entry holds the robot's claw pattern".to_owned()
+            return format!("{whose} hold the robot's claw pattern")
         }
         consistency::Verdict::Corrected {
             claw, expected, ..
-        } => format!(
-            "claw {claw} entered {}, but the robot's claw pattern puts it in {} from the other claws' tubes",
-            tube_of(*claw),
-            names.label(*expected)
-        ),
+        } => {
+            let placed = if from_sheet {
+                format!("the sheet sees claw {claw} in {}", tube_of(*claw))
+            } else {
+                format!("claw {claw} entered {}", tube_of(*claw))
+            };
+            format!(
+                "{placed}, but the robot's claw pattern puts it in {} from the other claws' tubes",
+                names.label(*expected)
+            )
+        }
         consistency::Verdict::Ambiguous {
             disagreeing,
             unconfirmed,
             ..
         } => format!(
-            "the entered tubes do not hold the robot's claw pattern ({} against {}), and no three claws agree to say which is off",
+            "{whose} do not hold the robot's claw pattern ({} against {}), and no three claws agree to say which is off",
             listed(unconfirmed),
             listed(disagreeing)
         ),
     };
-    format!("install entry refused: {body}. Nothing is installed: check the claws' tubes, or install from the sheet (`sgloc calibrate RUN --confirm`)")
+    let next = if from_sheet {
+        "a claw's marker may be off its claw: enter the claws' tubes (`sgloc calibrate RUN --claw ...`)"
+    } else {
+        "check the claws' tubes, or install from the sheet (`sgloc calibrate RUN --confirm`)"
+    };
+    format!("{what}: {body}. Nothing is installed: {next}")
 }
 
 /// The refusal's words: each disagreeing claw with both tubes, and the pattern's move.

@@ -247,7 +247,7 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
         if verdict.needs_review() {
             return Err((
                 "install".to_owned(),
-                install::pattern_refusal(&verdict, tubes, &names),
+                install::pattern_refusal(&verdict, tubes, &names, false),
             ));
         }
     }
