@@ -489,16 +489,13 @@ fn a_killed_extrinsics_stage_resumes_with_the_current_extrinsics() {
 #[test]
 fn a_python_controller_on_its_own_clock_drives_the_pipeline() {
     let dir = scratch("loc", "py-controller");
-    let config = pipeline(&dir, "pipeline.toml", Some(SMALL), "");
-    let mut table: toml::Table =
-        toml::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
-    table["stages"].as_table_mut().unwrap().remove("robot");
-    let external = table["run"]["external_topics"].as_array_mut().unwrap();
-    external.extend(
-        ["sgloc/robot/joint_state", "sgloc/robot/gait_events"]
-            .map(|t| toml::Value::String(t.into())),
+    // No simulated controller: its topics come from outside the pipeline.
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(SMALL),
+        "remove = [\"stages.robot\"]\n[run]\nexternal_topics = [\"sgloc/extrinsics/install\", \"sgloc/robot/joint_state\", \"sgloc/robot/gait_events\"]",
     );
-    std::fs::write(&config, toml::to_string(&table).unwrap()).unwrap();
     let run_id = format!("pyctl-{}", std::process::id());
     let child = start(&config, &run_id);
     let controller = Command::new("python3")
