@@ -599,29 +599,15 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
             stopped = Some(why);
             break;
         }
-        // Waiting for the preparer (a scene's renders and its lens's calibration can take
-        // minutes) is no reason to keep Ctrl-C waiting.
-        let next = loop {
-            match to_play.recv_timeout(std::time::Duration::from_millis(200)) {
-                Ok(next) => break next,
-                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
-                    if let Some(why) = interrupted_at(k) {
-                        stopped = Some(why);
-                        break 'scenes;
-                    }
-                }
-                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-                    bail!("preparing scene {k} panicked")
-                }
-            }
-        };
         let Prepared {
             scene,
             camera,
             took: prepared,
             renders,
             short_of_disk,
-        } = next;
+        } = to_play
+            .recv()
+            .map_err(|_| anyhow::anyhow!("preparing scene {k} panicked"))?;
         if let Some(why) = short_of_disk {
             stopped = Some(why);
             break;
@@ -733,22 +719,14 @@ pub fn campaign(options: &CampaignOptions) -> Result<Value> {
     // Scenes prepared and not played (a campaign stopped short of disk) leave the render cache
     // too: a short disk most of all needs their space.
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let was_interrupted = interrupted.load(std::sync::atomic::Ordering::Relaxed);
-    let remove_unplayed = |unplayed: Prepared| {
+    for unplayed in to_play.iter() {
         if let Some(dir) = unplayed.renders.filter(|_| !options.keep_renders) {
             let _ = std::fs::remove_dir_all(&dir);
         }
-    };
-    if was_interrupted {
-        // Told to stop: the scene being prepared is not waited for (its renders stay in the
-        // cache for the run that goes on), and the preparer ends with the process.
-        to_play.try_iter().for_each(remove_unplayed);
-    } else {
-        to_play.iter().for_each(remove_unplayed);
-        preparer
-            .join()
-            .map_err(|_| anyhow::anyhow!("the scene preparer panicked"))?;
     }
+    preparer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the scene preparer panicked"))?;
     let played = scenes.iter().filter(|s| s["method"] == "default").count() as u32;
     write_campaign_report(
         options,

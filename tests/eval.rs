@@ -228,8 +228,7 @@ fn a_campaign_over_a_family_runs_each_drawn_scene_and_pools_them() {
         "{kept}"
     );
     // SIGTERM (or Ctrl-C) while a scene plays stops the campaign there, not only that scene's
-    // run, and without waiting for the next scene to be prepared: the scene cut short is not
-    // scored, the report is kept and says where to go on.
+    // run: the scene cut short is not scored, the report is kept and says where to go on.
     let cut = dir.join("cut-runs");
     let mut child = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_sgloc")))
         .current_dir(REPO)
@@ -255,17 +254,9 @@ fn a_campaign_over_a_family_runs_each_drawn_scene_and_pools_them() {
         }
     }
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let told = std::time::Instant::now();
     std::io::Read::read_to_string(&mut stderr, &mut seen).unwrap();
     let status = child.wait().unwrap();
     assert_eq!(status.code(), Some(2), "{seen}");
-    // Stopping waits for the scene's run to stop, not for the next scene's preparation (its
-    // renders and its lens's calibration: minutes on a busy machine).
-    let took = told.elapsed();
-    assert!(
-        took < std::time::Duration::from_secs(60),
-        "{took:?} to stop:\n{seen}"
-    );
     assert!(
         seen.contains("interrupted") && seen.contains("--first-scene 0"),
         "{seen}"
