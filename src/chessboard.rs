@@ -365,9 +365,37 @@ pub struct Calibration {
 }
 
 /// A camera solved by OpenCV on some of the views, with each view's pose.
+#[derive(Clone)]
 struct Solved {
     camera: CameraModel,
     camera_from_board: Vec<Pose>,
+    /// OpenCV's reprojection error of the solve, what the solves from several starts compare.
+    rms_px: f64,
+}
+
+/// The lowest error of `solves`, the first of equals.
+fn lowest(solves: impl IntoIterator<Item = Solved>) -> Option<Solved> {
+    solves
+        .into_iter()
+        .fold(None, |best: Option<Solved>, s| match best {
+            Some(b) if b.rms_px <= s.rms_px => Some(b),
+            _ => Some(s),
+        })
+}
+
+/// A model's solve from OpenCV's own start (the identity's K; for the standard model beyond
+/// [`SEARCH_WIDTH_PX`] also with k3 held, then freed): computed, or the answer of an earlier
+/// solve on the same views, which it would repeat.
+enum FromIdentity<'a> {
+    Solve,
+    Known(Option<&'a Solved>),
+}
+
+/// A solve's lowest-error answer, and its answer from the identity (`None` where every such
+/// solve failed: the fisheye's may).
+struct Solves {
+    best: Solved,
+    from_identity: Option<Solved>,
 }
 
 impl Solved {
@@ -399,6 +427,11 @@ fn squared_errors(
         .sum()
 }
 
+/// The solves stop when a step changes the parameters by less than this, relative: converged
+/// to far below what the corners resolve. (At `f64::EPSILON` no step is ever that small and
+/// every solve ran out its iterations, for the same answer.)
+const CONVERGED: f64 = 1e-12;
+
 /// OpenCV's calibration of `model` on `views`: K from the identity, as in OpenCV's sample, and
 /// from each of `starts` (a simpler model's answer, or this model's on some of the views), the
 /// lowest error kept.
@@ -407,8 +440,10 @@ fn solve(
     views: &[&View],
     object: &[Point3<f64>],
     fix_aspect_ratio: bool,
+    identity: FromIdentity,
     starts: &[&Solved],
-) -> Result<Solved> {
+) -> Result<Solves> {
+    let from_identity = matches!(identity, FromIdentity::Solve);
     let size = views[0].size;
     let object_f: Vector<Point3f> = object
         .iter()
@@ -425,9 +460,8 @@ fn solve(
     } else {
         0
     };
-    // The sample's 30 iterations on OpenCV's own sets' size; beyond it a wide lens's solve was
-    // seen still far from its minimum at 30 (0.9 px where the true camera fits 0.08 px, fx 10 %
-    // off) and there at 300: it stops at convergence either way.
+    // The sample's 30 iterations on OpenCV's own sets' size; beyond it a wide lens's solve can
+    // be far from its minimum at 30 (docs/results.md, "Lens calibration") and is there at 300.
     let iterations = if size.width > SEARCH_WIDTH_PX {
         300
     } else {
@@ -436,7 +470,7 @@ fn solve(
     let criteria = TermCriteria::new(
         opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
         iterations,
-        f64::EPSILON,
+        CONVERGED,
     )?;
     type Answer = (f64, Mat, Mat, Vector<Mat>, Vector<Mat>);
     let pinhole = |flags: i32, start: Option<(&Mat, &Mat)>| -> Result<Answer> {
@@ -477,30 +511,34 @@ fn solve(
         d.resize(n, 0.0);
         Ok((k, Mat::from_slice(&d)?.try_clone()?))
     };
-    let best = match model {
+    // The candidate solves are independent (a start each, the identity's besides): each on its
+    // own thread, the lowest error kept in the order they are listed, as one thread would.
+    type Candidate<'a> = Box<dyn FnOnce() -> Result<Answer> + Send + 'a>;
+    // Each candidate, and whether it is a solve from the identity.
+    let mut candidates: Vec<(bool, Candidate)> = Vec::new();
+    match model {
         LensModel::Standard => {
-            let mut best = pinhole(0, None)?;
+            if from_identity {
+                candidates.push((true, Box::new(|| pinhole(0, None))));
+            }
             for s in starts {
                 let (k, d) = start_from(s, 5)?;
-                let started = pinhole(0, Some((&k, &d)))?;
-                if started.0 < best.0 {
-                    best = started;
-                }
+                candidates.push((false, Box::new(move || pinhole(0, Some((&k, &d))))));
             }
             // Beyond OpenCV's own sets' size (the sample's recipe, kept exactly up to that
             // width), a wide lens can leave the sample's solve in a false minimum (every view
             // several pixels off, k2 and k3 in the tens): solved again with k3 held at 0, and
             // from there with k3 free, the lowest error kept.
-            if size.width > SEARCH_WIDTH_PX {
-                let held = pinhole(calib3d::CALIB_FIX_K3, None)?;
-                let freed = pinhole(0, Some((&held.1, &held.2)))?;
-                for candidate in [held, freed] {
-                    if candidate.0 < best.0 {
-                        best = candidate;
-                    }
-                }
+            if from_identity && size.width > SEARCH_WIDTH_PX {
+                candidates.push((
+                    true,
+                    Box::new(|| {
+                        let held = pinhole(calib3d::CALIB_FIX_K3, None)?;
+                        let freed = pinhole(0, Some((&held.1, &held.2)))?;
+                        Ok(if freed.0 < held.0 { freed } else { held })
+                    }),
+                ));
             }
-            best
         }
         LensModel::Rational | LensModel::ThinPrism => {
             let flags = calib3d::CALIB_RATIONAL_MODEL
@@ -509,33 +547,22 @@ fn solve(
                 } else {
                     0
                 };
-            let mut best = pinhole(flags, None)?;
+            if from_identity {
+                candidates.push((true, Box::new(move || pinhole(flags, None))));
+            }
             for s in starts {
                 let (k, d) = start_from(s, model.coefficients())?;
-                let started = pinhole(flags, Some((&k, &d)))?;
-                if started.0 < best.0 {
-                    best = started;
-                }
+                candidates.push((false, Box::new(move || pinhole(flags, Some((&k, &d))))));
             }
-            best
         }
         LensModel::Fisheye => {
             // cv::fisheye has no fixed aspect ratio; its skew is held at 0 as the pinhole's is.
             // Its own start (the focal length from the views' homographies without distortion)
             // was seen to fail or stall on views in a wide lens's corners (66 px); the standard
             // model's K with no distortion starts it near (0.088 px on the same views).
-            let fisheye = |start: Option<&Solved>| -> Result<Answer> {
+            let fisheye = |start: Option<(Mat, Mat, i32)>| -> Result<Answer> {
                 let (mut k, mut d, guess) = match start {
-                    // A fisheye's answer with its coefficients; a pinhole's K alone.
-                    Some(s) => {
-                        let (k, d) = start_from(s, 4)?;
-                        let d = if s.camera.distortion.model() == LensModel::Fisheye {
-                            d
-                        } else {
-                            Mat::zeros(4, 1, opencv::core::CV_64F)?.to_mat()?
-                        };
-                        (k, d, calib3d::Fisheye_CALIB_USE_INTRINSIC_GUESS)
-                    }
+                    Some(start) => start,
                     None => (
                         Mat::eye(3, 3, opencv::core::CV_64F)?.to_mat()?,
                         Mat::zeros(4, 1, opencv::core::CV_64F)?.to_mat()?,
@@ -549,7 +576,7 @@ fn solve(
                 let criteria = TermCriteria::new(
                     opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
                     100,
-                    f64::EPSILON,
+                    CONVERGED,
                 )?;
                 let rms = calib3d::calibrate(
                     &object_points,
@@ -564,18 +591,77 @@ fn solve(
                 )?;
                 Ok((rms, k, d, rvecs, tvecs))
             };
-            let mut best = fisheye(None);
-            for s in starts {
-                match (&best, fisheye(Some(s))) {
-                    (Ok(b), Ok(started)) if started.0 < b.0 => best = Ok(started),
-                    (Err(_), Ok(started)) => best = Ok(started),
-                    _ => {}
-                }
+            if from_identity {
+                candidates.push((true, Box::new(move || fisheye(None))));
             }
-            best?
+            for s in starts {
+                // A fisheye's answer with its coefficients; a pinhole's K alone.
+                let (k, d) = start_from(s, 4)?;
+                let d = if s.camera.distortion.model() == LensModel::Fisheye {
+                    d
+                } else {
+                    Mat::zeros(4, 1, opencv::core::CV_64F)?.to_mat()?
+                };
+                let start = (k, d, calib3d::Fisheye_CALIB_USE_INTRINSIC_GUESS);
+                candidates.push((false, Box::new(move || fisheye(Some(start)))));
+            }
         }
+    }
+    let answers: Vec<(bool, Result<Answer>)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = candidates
+            .into_iter()
+            .map(|(identity, candidate)| (identity, scope.spawn(candidate)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|(identity, h)| {
+                let answer = h
+                    .join()
+                    .unwrap_or_else(|_| Err(anyhow!("a calibration solve panicked")));
+                (identity, answer)
+            })
+            .collect()
+    });
+    // A pinhole solve that fails fails the model, as OpenCV's own call would; the fisheye's
+    // solves fail on some starts (`InitExtrinsics`), so any that succeeds will do; a solve
+    // that diverged is not an answer.
+    let (mut from_identity_solves, mut from_starts, mut first_error) =
+        (Vec::new(), Vec::new(), None);
+    for (identity, answer) in answers {
+        match answer.and_then(|a| solved_from(model, size, views.len(), a)) {
+            Ok(Some(solved)) if identity => from_identity_solves.push(solved),
+            Ok(Some(solved)) => from_starts.push(solved),
+            Ok(None) => {
+                first_error.get_or_insert(anyhow!("the {} model's solve diverged", model.name()));
+            }
+            Err(e) if model == LensModel::Fisheye => {
+                first_error.get_or_insert(e);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    let from_identity = match identity {
+        FromIdentity::Solve => lowest(from_identity_solves),
+        FromIdentity::Known(known) => known.cloned(),
     };
-    let (_, k, dist, rvecs, tvecs) = best;
+    match lowest(from_identity.iter().cloned().chain(from_starts)) {
+        Some(best) => Ok(Solves {
+            best,
+            from_identity,
+        }),
+        None => Err(first_error
+            .unwrap_or_else(|| anyhow!("the {} model had no solve to start from", model.name()))),
+    }
+}
+
+/// OpenCV's answer as a camera and the views' poses; `None` where its numbers diverged (are
+/// not finite).
+fn solved_from(
+    model: LensModel,
+    size: Size,
+    views: usize,
+    (rms_px, k, dist, rvecs, tvecs): (f64, Mat, Mat, Vector<Mat>, Vector<Mat>),
+) -> Result<Option<Solved>> {
     let kv: Vec<f64> = (0..9)
         .map(|i| k.at_2d::<f64>(i / 3, i % 3).copied())
         .collect::<opencv::Result<_>>()?;
@@ -586,8 +672,13 @@ fn solve(
     if dv.len() > model.coefficients() && dv[model.coefficients()..].iter().all(|&v| v == 0.0) {
         dv.truncate(model.coefficients());
     }
-    if kv.iter().chain(&dv).any(|v| !v.is_finite()) {
-        bail!("the {} model's solve diverged", model.name());
+    if kv
+        .iter()
+        .chain(&dv)
+        .chain([&rms_px])
+        .any(|v| !v.is_finite())
+    {
+        return Ok(None);
     }
     let distortion = Distortion::for_model(model, &dv).map_err(|e| anyhow!("{e}"))?;
     let mut camera = CameraModel::new(
@@ -607,7 +698,7 @@ fn solve(
             *m.at::<f64>(2)?,
         ))
     };
-    let camera_from_board = (0..views.len())
+    let camera_from_board = (0..views)
         .map(|i| {
             Ok(Pose::from_rvec_tvec(
                 vec3(&rvecs.get(i)?)?,
@@ -615,10 +706,11 @@ fn solve(
             ))
         })
         .collect::<Result<Vec<_>>>()?;
-    Ok(Solved {
+    Ok(Some(Solved {
         camera,
         camera_from_board,
-    })
+        rms_px,
+    }))
 }
 
 /// A model solved on all views and, to choose among models, on each of 5 folds.
@@ -643,13 +735,15 @@ fn evaluate(
     simpler: Option<&Evaluated>,
     hold_out: bool,
 ) -> Result<Evaluated> {
-    let all = solve(
+    let first = solve(
         model,
         views,
         object,
         fix_aspect_ratio,
+        FromIdentity::Solve,
         &simpler.map(|s| &s.all).into_iter().collect::<Vec<_>>(),
     )?;
+    let all = first.best;
     if !hold_out {
         return Ok(Evaluated {
             all,
@@ -657,8 +751,8 @@ fn evaluate(
             held_out_px: None,
         });
     }
-    let (mut total, mut n, mut folds) = (0.0, 0usize, Vec::new());
-    for fold in 0..FOLDS {
+    // One fold's camera and its held-out views' squared errors and points.
+    let fold_solve = |fold: usize| -> Result<(Solved, f64, usize)> {
         let train: Vec<&View> = views
             .iter()
             .enumerate()
@@ -672,17 +766,56 @@ fn evaluate(
             .into_iter()
             .chain([&all])
             .collect();
-        let solved = solve(model, &train, object, fix_aspect_ratio, &starts)?;
+        let solved = solve(
+            model,
+            &train,
+            object,
+            fix_aspect_ratio,
+            FromIdentity::Solve,
+            &starts,
+        )?
+        .best;
+        let (mut total, mut n) = (0.0, 0usize);
         for v in views.iter().skip(fold).step_by(FOLDS) {
             let pose = solve_pnp(&solved.camera, object, &pixels(v), &PnpOptions::default())
                 .map_err(|e| anyhow!("{}: posing the held-out view: {e}", v.path.display()))?;
             total += squared_errors(&solved.camera, &pose.camera_from_world, object, v);
             n += object.len();
         }
+        Ok((solved, total, n))
+    };
+    // The folds are independent solves (most of a large camera's calibration time): each on
+    // its own thread, the answers gathered in fold order.
+    let answers: Vec<Result<(Solved, f64, usize)>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..FOLDS)
+            .map(|fold| scope.spawn(move || fold_solve(fold)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow!("a fold's solve panicked")))
+            })
+            .collect()
+    });
+    let (mut total, mut n, mut folds) = (0.0, 0usize, Vec::new());
+    for answer in answers {
+        let (solved, fold_total, fold_n) = answer?;
+        total += fold_total;
+        n += fold_n;
         folds.push(solved);
     }
+    // From the identity it would repeat the first solve's answer: that answer is taken.
     let starts: Vec<&Solved> = [&all].into_iter().chain(&folds).collect();
-    let all = solve(model, views, object, fix_aspect_ratio, &starts)?;
+    let all = solve(
+        model,
+        views,
+        object,
+        fix_aspect_ratio,
+        FromIdentity::Known(first.from_identity.as_ref()),
+        &starts,
+    )?
+    .best;
     Ok(Evaluated {
         all,
         folds,
