@@ -359,9 +359,6 @@ enum Commands {
         #[arg(long)]
         json: Option<PathBuf>,
     },
-    /// Open all stage recordings of a run in the Rerun viewer, as one recording.
-    /// The session's report in RUN/report/: the tube-sheet map (PNG), the cycles and the
-    /// tubes the probe guides faced (CSV), and one HTML page with the run's figures.
     /// Try a simulated scene's install as operators would meet it, on its install frame
     /// through the stages' own cores: the install from the sheet alone, the true entry, and
     /// every wrong entry by one tube (the whole pattern a step each way, the other leg, each
@@ -373,6 +370,8 @@ enum Commands {
         #[arg(long, default_value = "pipeline.toml")]
         config: PathBuf,
     },
+    /// The session's report in RUN/report/: the tube-sheet map (PNG), the cycles and the
+    /// tubes the probe guides faced (CSV), and one HTML page with the run's figures.
     Report {
         /// A run id under the recordings directory, or a run directory.
         run: String,
@@ -380,6 +379,7 @@ enum Commands {
         #[arg(long, default_value = "pipeline.toml")]
         config: PathBuf,
     },
+    /// Open all stage recordings of a run in the Rerun viewer, as one recording.
     View {
         /// A run id under the recordings directory, or a run directory.
         run: String,
@@ -912,5 +912,34 @@ fn view(run: &str, config: &Path) -> Result<ExitCode> {
             bail!("the Rerun viewer is not installed: pip install rerun-sdk==0.36.3")
         }
         Err(e) => Err(e).context("cannot start rerun"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::CommandFactory;
+
+    /// `sgloc --help` is how an operator finds a command: each says what it does, in its own words.
+    #[test]
+    fn every_command_says_what_it_does() {
+        let cli = Cli::command();
+        let mut abouts = std::collections::HashSet::new();
+        for command in cli.get_subcommands() {
+            let about = command
+                .get_about()
+                .map(|a| a.to_string())
+                .unwrap_or_default();
+            assert!(
+                !about.is_empty(),
+                "`sgloc {}` has no description",
+                command.get_name()
+            );
+            assert!(
+                abouts.insert(about.clone()),
+                "`sgloc {}` has another command's description: {about}",
+                command.get_name()
+            );
+        }
     }
 }
