@@ -301,18 +301,7 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
         .and_then(|c| InstallVerdict::from_u32(c.verdict))
     {
         Some(InstallVerdict::Verified | InstallVerdict::Unverified) => {
-            let known: Vec<(u32, TubeId)> = from_sheet
-                .known_tubes()
-                .map(|k| {
-                    (
-                        k.claw,
-                        TubeId {
-                            row: k.row,
-                            col: k.col,
-                        },
-                    )
-                })
-                .collect();
+            let known = from_sheet.known_install();
             if !known.is_empty() && known.iter().all(|k| true_install.contains(k)) {
                 FromSheet::Right
             } else {

@@ -57,17 +57,31 @@ pub fn repo_pipeline(
     let base_path = std::path::Path::new(REPO).join(base);
     let base_table: toml::Table =
         toml::from_str(&std::fs::read_to_string(&base_path).unwrap()).unwrap();
-    // Every entry of the base that names its own session names `scenario` instead.
-    fn renamed(from: &toml::Table, scenario: &str, into: &mut toml::Table) {
+    // The base's own session is what its capture plays (`sim:SCENARIO`); every entry that
+    // names it names `scenario` instead.
+    let played = ["stages", "capture", "params"]
+        .iter()
+        .try_fold(&base_table, |t, key| t.get(*key)?.as_table())
+        .and_then(|params| params.get("source")?.as_str()?.strip_prefix("sim:"))
+        .unwrap_or_else(|| {
+            panic!(
+                "{}: the capture plays no simulated session",
+                base_path.display()
+            )
+        })
+        .to_string();
+    fn renamed(from: &toml::Table, played: &str, scenario: &str, into: &mut toml::Table) {
         for (key, value) in from {
             match value {
-                toml::Value::String(s) if s.ends_with("scenarios/paper.toml") => {
-                    let named = s.replace("scenarios/paper.toml", scenario);
-                    into.insert(key.clone(), toml::Value::String(named));
+                toml::Value::String(s) if s == played => {
+                    into.insert(key.clone(), scenario.into());
+                }
+                toml::Value::String(s) if s.strip_prefix("sim:") == Some(played) => {
+                    into.insert(key.clone(), format!("sim:{scenario}").into());
                 }
                 toml::Value::Table(inner) => {
                     let mut sub = toml::Table::new();
-                    renamed(inner, scenario, &mut sub);
+                    renamed(inner, played, scenario, &mut sub);
                     if !sub.is_empty() {
                         into.insert(key.clone(), toml::Value::Table(sub));
                     }
@@ -77,7 +91,12 @@ pub fn repo_pipeline(
         }
     }
     let mut session = toml::Table::new();
-    renamed(&base_table, scenario.to_str().unwrap(), &mut session);
+    renamed(
+        &base_table,
+        &played,
+        scenario.to_str().unwrap(),
+        &mut session,
+    );
     let mut run = toml::Table::new();
     run.insert(
         "recordings_dir".into(),

@@ -194,19 +194,16 @@ pub fn pattern_check(
 }
 
 impl Check {
-    /// Marks the claws the pattern check found off (and where the others put them). Returns
-    /// whether the entry is to be refused.
-    pub fn apply_pattern(&mut self, verdict: &consistency::Verdict) -> bool {
-        match verdict {
-            consistency::Verdict::Consistent | consistency::Verdict::TooFew => false,
-            consistency::Verdict::Corrected { claw, expected, .. } => {
+    /// Marks the claws off the claw pattern, and where the pattern puts the one it places.
+    pub fn apply_pattern(&mut self, off: &OffPattern) {
+        match off {
+            OffPattern::One { claw, expected } => {
                 for c in self.claws.iter_mut().filter(|c| c.claw == *claw) {
                     c.off_pattern = true;
                     c.pattern = Some(*expected);
                 }
-                true
             }
-            consistency::Verdict::Ambiguous { disagreeing, .. } => {
+            OffPattern::NoMajority { disagreeing, .. } => {
                 for c in self
                     .claws
                     .iter_mut()
@@ -214,8 +211,40 @@ impl Check {
                 {
                     c.off_pattern = true;
                 }
-                true
             }
+        }
+    }
+}
+
+/// Tubes that do not hold the robot's claw pattern: the claw pattern's verdicts that refuse an
+/// install.
+pub enum OffPattern<'a> {
+    /// One claw off, three agreeing on where it belongs.
+    One { claw: u32, expected: TubeId },
+    /// Claws off with no three agreeing to say which.
+    NoMajority {
+        disagreeing: &'a [u32],
+        unconfirmed: &'a [u32],
+    },
+}
+
+impl<'a> OffPattern<'a> {
+    /// `None` where the tubes hold the pattern (or are too few to hold it to).
+    pub fn of(verdict: &'a consistency::Verdict) -> Option<Self> {
+        match verdict {
+            consistency::Verdict::Consistent | consistency::Verdict::TooFew => None,
+            consistency::Verdict::Corrected { claw, expected, .. } => Some(OffPattern::One {
+                claw: *claw,
+                expected: *expected,
+            }),
+            consistency::Verdict::Ambiguous {
+                disagreeing,
+                unconfirmed,
+                ..
+            } => Some(OffPattern::NoMajority {
+                disagreeing,
+                unconfirmed,
+            }),
         }
     }
 }
@@ -223,7 +252,7 @@ impl Check {
 /// The words of a refusal by the claw pattern, of the operator's entry or (`from_sheet`) of
 /// the tubes the sheet sees the claws in.
 pub fn pattern_refusal(
-    verdict: &consistency::Verdict,
+    off: &OffPattern,
     tubes: &[(u32, TubeId)],
     names: &sgloc_geometry::numbering::TubeNames,
     from_sheet: bool,
@@ -246,13 +275,8 @@ pub fn pattern_refusal(
     } else {
         ("install entry refused", "the entered tubes")
     };
-    let body = match verdict {
-        consistency::Verdict::Consistent | consistency::Verdict::TooFew => {
-            return format!("{whose} hold the robot's claw pattern")
-        }
-        consistency::Verdict::Corrected {
-            claw, expected, ..
-        } => {
+    let body = match off {
+        OffPattern::One { claw, expected } => {
             let placed = if from_sheet {
                 format!("the sheet sees claw {claw} in {}", tube_of(*claw))
             } else {
@@ -263,10 +287,9 @@ pub fn pattern_refusal(
                 names.label(*expected)
             )
         }
-        consistency::Verdict::Ambiguous {
+        OffPattern::NoMajority {
             disagreeing,
             unconfirmed,
-            ..
         } => format!(
             "{whose} do not hold the robot's claw pattern ({} against {}), and no three claws agree to say which is off",
             listed(unconfirmed),

@@ -244,10 +244,10 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
             .set_install(tubes.clone())
             .map_err(|e| ("install".to_owned(), e))?;
         let verdict = install::pattern_check(&robot, &sheet, tubes);
-        if verdict.needs_review() {
+        if let Some(off) = install::OffPattern::of(&verdict) {
             return Err((
                 "install".to_owned(),
-                install::pattern_refusal(&verdict, tubes, &names, false),
+                install::pattern_refusal(&off, tubes, &names, false),
             ));
         }
     }

@@ -221,18 +221,7 @@ impl ExtrinsicsCore {
         if let Some(anchor) = &mut self.sheet_anchor {
             anchor.version = current.version;
         }
-        let seen: BTreeMap<u32, [Point2<f64>; 4]> = self
-            .robot
-            .claws
-            .iter()
-            .filter_map(|c| {
-                input
-                    .markers
-                    .iter()
-                    .find(|(id, _)| *id == c.marker_id)
-                    .map(|(_, corners)| (c.claw, *corners))
-            })
-            .collect();
+        let seen = self.claw_corners(&input.markers, |_| true);
         self.reference_standing_at(&seen);
         // This frame's markers are the references now: the markers' watch compares with them.
         self.last_frame.clear();

@@ -131,26 +131,15 @@ impl ExtrinsicsCore {
                 // A claw the sheet puts off the robot's claw pattern (its marker knocked off
                 // its claw, say) is not installed from the sheet, nor proposed.
                 let verdict = install::pattern_check(&self.robot, &self.sheet, &seen);
-                if check.apply_pattern(&verdict) {
-                    let off: Vec<u32> = check
-                        .claws
-                        .iter()
-                        .filter(|c| c.off_pattern)
-                        .map(|c| c.claw)
-                        .collect();
-                    self.install = None;
-                    self.last_missing = None;
-                    let message = install::pattern_refusal(&verdict, &seen, &self.names, true);
-                    changes.push(Change {
-                        refused: true,
-                        ..self.waiting(input, off, message)
-                    });
-                    return Some(install::message(
+                if let Some(off) = install::OffPattern::of(&verdict) {
+                    check.apply_pattern(&off);
+                    let message = install::pattern_refusal(&off, &seen, &self.names, true);
+                    return Some(self.refuse_by_pattern(
+                        input,
                         &check,
+                        message,
                         InstallVerdict::SheetCannotSay,
-                        0.0,
-                        sequence,
-                        time,
+                        changes,
                     ));
                 }
                 if *dry_run {
@@ -195,26 +184,15 @@ impl ExtrinsicsCore {
         // entered claw, seen or not.
         if let PendingInstall::Entry(entered) = pending {
             let verdict = install::pattern_check(&self.robot, &self.sheet, entered);
-            if check.apply_pattern(&verdict) {
-                let message = install::pattern_refusal(&verdict, entered, &self.names, false);
-                let off: Vec<u32> = check
-                    .claws
-                    .iter()
-                    .filter(|c| c.off_pattern)
-                    .map(|c| c.claw)
-                    .collect();
-                self.install = None;
-                self.last_missing = None;
-                changes.push(Change {
-                    refused: true,
-                    ..self.waiting(input, off, message)
-                });
-                return Some(install::message(
+            if let Some(off) = install::OffPattern::of(&verdict) {
+                check.apply_pattern(&off);
+                let message = install::pattern_refusal(&off, entered, &self.names, false);
+                return Some(self.refuse_by_pattern(
+                    input,
                     &check,
+                    message,
                     InstallVerdict::RefusedByPattern,
-                    0.0,
-                    sequence,
-                    time,
+                    changes,
                 ));
             }
         }
@@ -371,6 +349,31 @@ impl ExtrinsicsCore {
             ..Change::solved(current, sequence, time, message)
         });
         Some(install::message(&check, verdict, s.rms_px, sequence, time))
+    }
+
+    /// The install refused because its tubes (entered, or the sheet's) do not hold the robot's
+    /// claw pattern: nothing installed, the claws off the pattern named in the change.
+    fn refuse_by_pattern(
+        &mut self,
+        input: &FrameInput,
+        check: &install::Check,
+        message: String,
+        verdict: InstallVerdict,
+        changes: &mut Vec<Change>,
+    ) -> InstallCheck {
+        let off: Vec<u32> = check
+            .claws
+            .iter()
+            .filter(|c| c.off_pattern)
+            .map(|c| c.claw)
+            .collect();
+        self.install = None;
+        self.last_missing = None;
+        changes.push(Change {
+            refused: true,
+            ..self.waiting(input, off, message)
+        });
+        install::message(check, verdict, 0.0, input.sequence, input.capture_time_ns)
     }
 
     pub(super) fn waiting(&self, input: &FrameInput, missing: Vec<u32>, message: String) -> Change {

@@ -127,6 +127,15 @@ pub struct KnownTube {
     pub col: i32,
 }
 
+impl KnownTube {
+    pub fn tube(&self) -> TubeId {
+        TubeId {
+            row: self.row,
+            col: self.col,
+        }
+    }
+}
+
 /// A claw anchored since it was first seen under the extrinsics in force: where its marker
 /// was in the image then, and where that put the claw. Its tube need not be known: the
 /// camera-move watch needs only that it has not moved, and a re-solve after a move takes the
@@ -407,6 +416,30 @@ impl ExtrinsicsCore {
 
     pub fn known_tubes(&self) -> impl Iterator<Item = &KnownTube> {
         self.known.values()
+    }
+
+    /// The known tubes as an install entry: each claw and its tube.
+    pub fn known_install(&self) -> Vec<(u32, TubeId)> {
+        self.known_tubes().map(|k| (k.claw, k.tube())).collect()
+    }
+
+    /// The corners of the robot's markers among `markers`, by claw, for the claws `keep` takes.
+    fn claw_corners(
+        &self,
+        markers: &[(u32, [Point2<f64>; 4])],
+        keep: impl Fn(u32) -> bool,
+    ) -> BTreeMap<u32, [Point2<f64>; 4]> {
+        self.robot
+            .claws
+            .iter()
+            .filter(|c| keep(c.claw))
+            .filter_map(|c| {
+                markers
+                    .iter()
+                    .find(|(id, _)| *id == c.marker_id)
+                    .map(|(_, corners)| (c.claw, *corners))
+            })
+            .collect()
     }
 
     pub fn sheet_fix(&self) -> Option<&SheetFix> {
@@ -720,19 +753,7 @@ impl ExtrinsicsCore {
         if !self.camera_moved {
             self.reference_new(&input.markers, anchored, false);
         }
-        self.last_frame = self
-            .robot
-            .claws
-            .iter()
-            .filter(|c| anchored(c.claw))
-            .filter_map(|c| {
-                input
-                    .markers
-                    .iter()
-                    .find(|(id, _)| *id == c.marker_id)
-                    .map(|(_, corners)| (c.claw, *corners))
-            })
-            .collect();
+        self.last_frame = self.claw_corners(&input.markers, anchored);
 
         let mut estimates = ClawEstimates {
             sequence: input.sequence,

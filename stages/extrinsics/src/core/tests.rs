@@ -538,18 +538,7 @@ fn an_install_from_the_sheet_needs_an_absolute_registration() {
         out.install_check.map(|c| c.verdict),
         Some(InstallVerdict::Verified as u32)
     );
-    let known: Vec<(u32, TubeId)> = ext
-        .known_tubes()
-        .map(|k| {
-            (
-                k.claw,
-                TubeId {
-                    row: k.row,
-                    col: k.col,
-                },
-            )
-        })
-        .collect();
+    let known = ext.known_install();
     assert_eq!(known, INSTALL.to_vec());
 }
 
