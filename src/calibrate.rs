@@ -13,7 +13,7 @@ use sgloc_msgs::{
     INSTALL_DRY_RUN, INSTALL_FROM_SHEET, MAX_CLAWS,
 };
 use sgloc_runtime::ports::{create_node, InputPort, MessageInput, MessageOutput, OutputPort};
-use sgloc_runtime::{run_config, PipelineConfig};
+use sgloc_runtime::{run_config, FieldError, PipelineConfig};
 use std::path::Path;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -225,7 +225,7 @@ pub fn describe_check(c: &InstallCheck, names: &TubeNames) -> Vec<String> {
 /// The plant's names of the tubes of the pipeline's site.
 fn site_names(config_path: &Path) -> Result<TubeNames> {
     let config = PipelineConfig::load(config_path)?;
-    let field = |(f, m): (String, String)| anyhow!("{}: {f}: {m}", config_path.display());
+    let field = |e: FieldError| anyhow!("{}: {e}", config_path.display());
     let sheet = config.site.sheet(&config).map_err(field)?;
     config.site.names(&sheet).map_err(field)
 }

@@ -15,7 +15,7 @@ use sgloc_extrinsics::install::SheetFix;
 use sgloc_extrinsics::ExtrinsicsParams;
 use sgloc_geometry::{CameraModel, TubeId};
 use sgloc_msgs::{InstallVerdict, SheetState};
-use sgloc_runtime::PipelineConfig;
+use sgloc_runtime::{FieldError, PipelineConfig};
 use std::path::Path;
 
 /// What the install from the sheet alone gave.
@@ -183,7 +183,7 @@ fn centre(pose: &sgloc_geometry::Pose) -> nalgebra::Vector3<f64> {
 /// plays with: its site, its stages' settings, the scene's calibrated camera).
 pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
     let config = PipelineConfig::load(config_path).map_err(|e| anyhow!("{e}"))?;
-    let field = |(f, e): (String, String)| anyhow!("{}: {f}: {e}", config_path.display());
+    let field = |e: FieldError| anyhow!("{}: {e}", config_path.display());
     let sheet = config.site.sheet(&config).map_err(field)?;
     let robot = config.site.robot(&config).map_err(field)?;
     let ext_params: ExtrinsicsParams = config

@@ -13,7 +13,7 @@ use serde::Deserialize;
 use serde_json::json;
 use sgloc_msgs::{GaitEvent, GroundTruth, JointState, MarkerDetections};
 use sgloc_runtime::handles::Input;
-use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::io::Write;
 
 #[derive(Debug, Deserialize)]
@@ -43,7 +43,7 @@ impl Stage for Probe {
     ];
     const OUTPUTS: &'static [PortSpec] = &[];
 
-    fn validate(_: &Params, _: &PipelineConfig) -> Result<(), (String, String)> {
+    fn validate(_: &Params, _: &PipelineConfig) -> Result<(), FieldError> {
         Ok(())
     }
 

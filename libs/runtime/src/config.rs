@@ -43,6 +43,25 @@ impl fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
+/// A parameter a stage refused (its `validate`, or loading what a field names): the field's
+/// dotted path (`rate_hz`, `install.tubes`; `site.sheet` for the run's `[site]`) and why. The
+/// launcher places it in its file and stage as a [`ConfigError`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct FieldError {
+    pub field: String,
+    pub message: String,
+}
+
+impl FieldError {
+    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
 impl ConfigError {
     /// One JSON line: how a stage's `--check-config` hands its error to the launcher.
     pub fn to_json(&self) -> String {

@@ -17,6 +17,7 @@
 //!   that reading has arrived (`gait_events_published`); a frame not covered within
 //!   `max_wait_ms` goes on without the robot's state, never holding the stream.
 
+use crate::config::FieldError;
 use serde::Deserialize;
 use sgloc_msgs::{GaitEvent, JointState, MAX_LEGS, MAX_LEG_JOINTS};
 use std::collections::VecDeque;
@@ -78,35 +79,35 @@ impl Default for ControllerParams {
 
 impl ControllerParams {
     /// The field and why, for a setting out of range.
-    pub fn check(&self) -> Result<(), (String, String)> {
+    pub fn check(&self) -> Result<(), FieldError> {
         let finite = |v: f64| v.is_finite();
         if !self.clock_offset_ms.is_none_or(finite) {
-            return Err((
-                "controller.clock_offset_ms".into(),
-                "must be a finite number of ms".into(),
+            return Err(FieldError::new(
+                "controller.clock_offset_ms",
+                "must be a finite number of ms",
             ));
         }
         if !(finite(self.max_wait_ms) && (0.0..=10_000.0).contains(&self.max_wait_ms)) {
-            return Err((
-                "controller.max_wait_ms".into(),
+            return Err(FieldError::new(
+                "controller.max_wait_ms",
                 format!("{}: 0 to 10000 ms", self.max_wait_ms),
             ));
         }
         if !(finite(self.jump_ms) && self.jump_ms > 0.0) {
-            return Err((
-                "controller.jump_ms".into(),
+            return Err(FieldError::new(
+                "controller.jump_ms",
                 format!("{}: must be > 0 ms", self.jump_ms),
             ));
         }
         if !(finite(self.max_gap_ms) && self.max_gap_ms > 0.0 && self.max_gap_ms <= 10_000.0) {
-            return Err((
-                "controller.max_gap_ms".into(),
+            return Err(FieldError::new(
+                "controller.max_gap_ms",
                 format!("{}: more than 0, at most 10000 ms", self.max_gap_ms),
             ));
         }
         if !(finite(self.latch_lead_ms) && self.latch_lead_ms.abs() <= 1000.0) {
-            return Err((
-                "controller.latch_lead_ms".into(),
+            return Err(FieldError::new(
+                "controller.latch_lead_ms",
                 format!("{}: -1000 to 1000 ms", self.latch_lead_ms),
             ));
         }
@@ -954,11 +955,11 @@ mod tests {
             max_wait_ms: -1.0,
             ..Default::default()
         };
-        assert_eq!(bad.check().unwrap_err().0, "controller.max_wait_ms");
+        assert_eq!(bad.check().unwrap_err().field, "controller.max_wait_ms");
         let bad = ControllerParams {
             clock_offset_ms: Some(f64::NAN),
             ..Default::default()
         };
-        assert_eq!(bad.check().unwrap_err().0, "controller.clock_offset_ms");
+        assert_eq!(bad.check().unwrap_err().field, "controller.clock_offset_ms");
     }
 }

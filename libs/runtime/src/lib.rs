@@ -25,7 +25,7 @@ pub mod world_clock;
 
 pub use align::{FrameJoin, Joined};
 pub use config::{
-    ConfigError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection,
+    ConfigError, FieldError, PipelineConfig, RestartMode, RestartPolicy, RunSection, StageSection,
 };
 pub use ports::{run_config, Delivery, FrameOutput, MessageOutput, OutputPort, Received};
 pub use stage::{

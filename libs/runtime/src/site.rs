@@ -4,7 +4,7 @@
 //! simulator's scenarios too), and the camera, which the stages that need it name in their
 //! `params`.
 
-use crate::config::PipelineConfig;
+use crate::config::{FieldError, PipelineConfig};
 use serde::Deserialize;
 use sgloc_geometry::numbering::TubeNames;
 use sgloc_geometry::robot::RobotModel;
@@ -23,11 +23,9 @@ impl std::ops::Deref for SiteParams {
     }
 }
 
-/// Errors name the field (`site.robot`, `site.sheet`, `camera`) and the file.
-pub type FieldError = (String, String);
-
+// Errors name the field (`site.robot`, `site.sheet`, `camera`) and the file.
 fn field_error(e: SiteError) -> FieldError {
-    (e.field, e.message)
+    FieldError::new(e.field, e.message)
 }
 
 impl SiteParams {
@@ -56,5 +54,5 @@ pub fn load_camera(
     path: &str,
 ) -> Result<CameraModel, FieldError> {
     let resolved = config.resolve(path);
-    CameraModel::load(&resolved).map_err(|e| (field.to_owned(), e.to_string()))
+    CameraModel::load(&resolved).map_err(|e| FieldError::new(field, e.to_string()))
 }

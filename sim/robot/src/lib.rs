@@ -18,7 +18,9 @@ use sgloc_msgs::{
     MAX_LEG_JOINTS,
 };
 use sgloc_runtime::handles::Output;
-use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Source, Stage};
+use sgloc_runtime::{
+    Context, FieldError, Pacing, PipelineConfig, PortSpec, Produced, Source, Stage,
+};
 
 const JOINTS: Output<JointState> = Output::new("joint_state");
 const GAIT: Output<GaitEvent> = Output::new("gait_events");
@@ -218,15 +220,15 @@ impl Stage for RobotSim {
     const INPUTS: &'static [PortSpec] = &[];
     const OUTPUTS: &'static [PortSpec] = &[JOINTS.spec(), GAIT.spec()];
 
-    fn validate(p: &RobotSimParams, config: &PipelineConfig) -> Result<(), (String, String)> {
+    fn validate(p: &RobotSimParams, config: &PipelineConfig) -> Result<(), FieldError> {
         let path = config.resolve(&p.scenario);
         let scenario =
-            Scenario::load(&path).map_err(|e| ("scenario".to_owned(), format!("{e:#}")))?;
+            Scenario::load(&path).map_err(|e| FieldError::new("scenario", format!("{e:#}")))?;
         Session::plan(&scenario)
-            .map_err(|e| ("scenario".to_owned(), format!("{}: {e:#}", path.display())))?;
+            .map_err(|e| FieldError::new("scenario", format!("{}: {e:#}", path.display())))?;
         if !(p.rate_hz.is_finite() && (1.0..=10_000.0).contains(&p.rate_hz)) {
-            return Err((
-                "rate_hz".into(),
+            return Err(FieldError::new(
+                "rate_hz",
                 format!("{}: 1 to 10000 readings a second", p.rate_hz),
             ));
         }
@@ -236,11 +238,11 @@ impl Stage for RobotSim {
             ("jitter_ms", p.jitter_ms),
         ] {
             if !v.is_finite() {
-                return Err((field.into(), "must be a finite number".into()));
+                return Err(FieldError::new(field, "must be a finite number"));
             }
         }
         if p.jitter_ms < 0.0 {
-            return Err(("jitter_ms".into(), "must be >= 0".into()));
+            return Err(FieldError::new("jitter_ms", "must be >= 0"));
         }
         Ok(())
     }

@@ -22,7 +22,9 @@ use sgloc_msgs::{
     CLAW_SNAPPED, EVENT_CYCLE_COMPLETE,
 };
 use sgloc_runtime::handles::Input;
-use sgloc_runtime::{Context, Filter, FrameJoin, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{
+    Context, FieldError, Filter, FrameJoin, PipelineConfig, PortSpec, Received, Stage,
+};
 use std::collections::BTreeMap;
 
 fn default_out() -> String {
@@ -573,9 +575,9 @@ impl Stage for ScoreStage {
     ];
     const OUTPUTS: &'static [PortSpec] = &[];
 
-    fn validate(p: &ScoreParams, _config: &PipelineConfig) -> Result<(), (String, String)> {
+    fn validate(p: &ScoreParams, _config: &PipelineConfig) -> Result<(), FieldError> {
         if p.out.is_empty() || p.out.contains('/') {
-            return Err(("out".into(), "a file name in the run's directory".into()));
+            return Err(FieldError::new("out", "a file name in the run's directory"));
         }
         Ok(())
     }
@@ -609,16 +611,8 @@ impl Stage for ScoreStage {
             }
             None => Scorer::default(),
         };
-        let sheet = ctx
-            .config
-            .site
-            .sheet(&ctx.config)
-            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
-        let names = ctx
-            .config
-            .site
-            .names(&sheet)
-            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        let sheet = ctx.config.site.sheet(&ctx.config)?;
+        let names = ctx.config.site.names(&sheet)?;
         Ok(Self {
             names,
             scorer,

@@ -22,7 +22,9 @@ use serde::Deserialize;
 use sgloc_msgs::{FrameHeader, GroundTruth, PixelFormat};
 use sgloc_runtime::cursor::{Cursor, CursorState};
 use sgloc_runtime::handles::{FramesOut, Output};
-use sgloc_runtime::{Context, Pacing, PipelineConfig, PortSpec, Produced, Source, Stage};
+use sgloc_runtime::{
+    Context, FieldError, Pacing, PipelineConfig, PortSpec, Produced, Source, Stage,
+};
 
 pub const FRAMES: FramesOut = FramesOut::new("frames");
 /// What only the simulator knows, for the scoring sink (a `sim:` source only).
@@ -306,41 +308,49 @@ impl<W: Simulation> Stage for Capture<W> {
     const INPUTS: &'static [PortSpec] = &[];
     const OUTPUTS: &'static [PortSpec] = W::OUTPUTS;
 
-    fn validate(p: &CaptureParams, config: &PipelineConfig) -> Result<(), (String, String)> {
-        let spec = SourceSpec::parse(&p.source).map_err(|e| ("source".to_owned(), e))?;
+    fn validate(p: &CaptureParams, config: &PipelineConfig) -> Result<(), FieldError> {
+        let spec = SourceSpec::parse(&p.source).map_err(|e| FieldError::new("source", e))?;
         match spec.resolved(&config.resolve("")) {
             SourceSpec::Dir(d) => {
-                source::list_images(&d).map_err(|e| ("source".to_owned(), format!("{e:#}")))?;
+                source::list_images(&d).map_err(|e| FieldError::new("source", format!("{e:#}")))?;
             }
             SourceSpec::Video(f) if !std::path::Path::new(&f).is_file() => {
-                return Err(("source".into(), format!("video file {f} does not exist")));
+                return Err(FieldError::new(
+                    "source",
+                    format!("video file {f} does not exist"),
+                ));
             }
-            SourceSpec::Sim(f) => W::check(Path::new(&f)).map_err(|e| ("source".to_owned(), e))?,
+            SourceSpec::Sim(f) => {
+                W::check(Path::new(&f)).map_err(|e| FieldError::new("source", e))?
+            }
             _ => {}
         }
         if !(p.rate_hz >= 0.0 && p.rate_hz.is_finite()) {
-            return Err((
-                "rate_hz".into(),
-                "must be a finite number >= 0 (0: as fast as readers take frames)".into(),
+            return Err(FieldError::new(
+                "rate_hz",
+                "must be a finite number >= 0 (0: as fast as readers take frames)",
             ));
         }
         if !(0..=100).contains(&p.log_jpeg_quality) {
-            return Err(("log_jpeg_quality".into(), "must be 0..=100".into()));
+            return Err(FieldError::new("log_jpeg_quality", "must be 0..=100"));
         }
         if p.log_every_n == 0 {
-            return Err(("log_every_n".into(), "must be >= 1".into()));
+            return Err(FieldError::new("log_every_n", "must be >= 1"));
         }
         if !(p.log_image_max_hz.is_finite() && p.log_image_max_hz >= 0.0) {
-            return Err((
-                "log_image_max_hz".into(),
-                "must be >= 0 (0: no limit)".into(),
+            return Err(FieldError::new(
+                "log_image_max_hz",
+                "must be >= 0 (0: no limit)",
             ));
         }
         if p.max_frame_bytes == Some(0) {
-            return Err(("max_frame_bytes".into(), "must be > 0 (or left out)".into()));
+            return Err(FieldError::new(
+                "max_frame_bytes",
+                "must be > 0 (or left out)",
+            ));
         }
         if p.repeat == 0 {
-            return Err(("repeat".into(), "must be >= 1".into()));
+            return Err(FieldError::new("repeat", "must be >= 1"));
         }
         Ok(())
     }

@@ -22,7 +22,7 @@ use sgloc_msgs::{
 };
 use sgloc_runtime::handles::{FramesIn, Input, Output};
 use sgloc_runtime::site::load_camera;
-use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
 use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};
 
@@ -510,23 +510,23 @@ impl Stage for Detect {
     const INPUTS: &'static [PortSpec] = &[FRAMES.spec(), EXTRINSICS.spec().optional().side()];
     const OUTPUTS: &'static [PortSpec] = &[DETECTIONS.spec()];
 
-    fn validate(p: &DetectParams, config: &PipelineConfig) -> Result<(), (String, String)> {
+    fn validate(p: &DetectParams, config: &PipelineConfig) -> Result<(), FieldError> {
         if p.robot_marker_ids.is_empty() {
-            return Err((
-                "robot_marker_ids".into(),
-                "list the robot's marker ids".into(),
+            return Err(FieldError::new(
+                "robot_marker_ids",
+                "list the robot's marker ids",
             ));
         }
         if p.robot_marker_ids.len() > MAX_MARKERS {
-            return Err((
-                "robot_marker_ids".into(),
+            return Err(FieldError::new(
+                "robot_marker_ids",
                 format!("at most {MAX_MARKERS} ids"),
             ));
         }
         let size = p.aruco.dictionary.size();
         if let Some(id) = p.robot_marker_ids.iter().find(|&&id| id >= size) {
-            return Err((
-                "robot_marker_ids".into(),
+            return Err(FieldError::new(
+                "robot_marker_ids",
                 format!("id {id} is not in {:?} (ids 0..{size})", p.aruco.dictionary),
             ));
         }
@@ -535,13 +535,13 @@ impl Stage for Detect {
             load_camera(config, "camera", path)?;
         }
         if p.opencv_threads > 64 {
-            return Err(("opencv_threads".into(), "0 (one per core) to 64".into()));
+            return Err(FieldError::new("opencv_threads", "0 (one per core) to 64"));
         }
         let w = p.aruco.corner_refinement_win_size;
         if !(1..=50).contains(&w) {
-            return Err((
-                "aruco.corner_refinement_win_size".into(),
-                "must be 1..=50".into(),
+            return Err(FieldError::new(
+                "aruco.corner_refinement_win_size",
+                "must be 1..=50",
             ));
         }
         Ok(())
@@ -552,9 +552,7 @@ impl Stage for Detect {
             opencv::core::set_num_threads(params.opencv_threads as i32)?;
         }
         let lens = match &params.camera {
-            Some(path) => Some(
-                load_camera(&ctx.config, "camera", path).map_err(|(f, m)| anyhow!("{f}: {m}"))?,
-            ),
+            Some(path) => Some(load_camera(&ctx.config, "camera", path)?),
             None => None,
         };
         let detection = Detection::new(&params, lens)?;

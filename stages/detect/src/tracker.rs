@@ -18,6 +18,7 @@
 //! not a full-resolution one for the hidden marker's sake (`Detection::detect`).
 
 use serde::Deserialize;
+use sgloc_runtime::FieldError;
 
 fn default_full_every_n() -> u32 {
     30
@@ -122,52 +123,52 @@ impl Default for TrackingSettings {
 }
 
 impl TrackingSettings {
-    pub fn validate(&self) -> Result<(), (String, String)> {
+    pub fn validate(&self) -> Result<(), FieldError> {
         if self.full_every_n == 0 {
-            return Err(("tracking.full_every_n".into(), "must be >= 1".into()));
+            return Err(FieldError::new("tracking.full_every_n", "must be >= 1"));
         }
         if !(self.pad_sides.is_finite() && (0.25..=20.0).contains(&self.pad_sides)) {
-            return Err(("tracking.pad_sides".into(), "must be 0.25..=20".into()));
+            return Err(FieldError::new("tracking.pad_sides", "must be 0.25..=20"));
         }
         if !(self.missing_pad_sides.is_finite() && (0.25..=50.0).contains(&self.missing_pad_sides))
         {
-            return Err((
-                "tracking.missing_pad_sides".into(),
-                "must be 0.25..=50".into(),
+            return Err(FieldError::new(
+                "tracking.missing_pad_sides",
+                "must be 0.25..=50",
             ));
         }
         let w = self.region_threshold_window_px;
         if w != 0 && !((3..=255).contains(&w) && w % 2 == 1) {
-            return Err((
-                "tracking.region_threshold_window_px".into(),
-                "0, or an odd number of pixels 3..=255".into(),
+            return Err(FieldError::new(
+                "tracking.region_threshold_window_px",
+                "0, or an odd number of pixels 3..=255",
             ));
         }
         if !(self.follow_max_move_px.is_finite()
             && (0.5..=100.0).contains(&self.follow_max_move_px))
         {
-            return Err((
-                "tracking.follow_max_move_px".into(),
-                "must be 0.5..=100".into(),
+            return Err(FieldError::new(
+                "tracking.follow_max_move_px",
+                "must be 0.5..=100",
             ));
         }
         if !(self.multiscale_cell_px.is_finite() && (1.5..=50.0).contains(&self.multiscale_cell_px))
         {
-            return Err((
-                "tracking.multiscale_cell_px".into(),
-                "must be 1.5..=50".into(),
+            return Err(FieldError::new(
+                "tracking.multiscale_cell_px",
+                "must be 1.5..=50",
             ));
         }
         if !(self.multiscale_min_marker_side_px.is_finite()
             && (8.0..=4000.0).contains(&self.multiscale_min_marker_side_px))
         {
-            return Err((
-                "tracking.multiscale_min_marker_side_px".into(),
-                "must be 8..=4000".into(),
+            return Err(FieldError::new(
+                "tracking.multiscale_min_marker_side_px",
+                "must be 8..=4000",
             ));
         }
         if !(self.min_pad_px.is_finite() && (4.0..=2000.0).contains(&self.min_pad_px)) {
-            return Err(("tracking.min_pad_px".into(), "must be 4..=2000".into()));
+            return Err(FieldError::new("tracking.min_pad_px", "must be 4..=2000"));
         }
         Ok(())
     }
@@ -807,11 +808,11 @@ mod tests {
             full_every_n: 0,
             ..Default::default()
         };
-        assert_eq!(s.validate().unwrap_err().0, "tracking.full_every_n");
+        assert_eq!(s.validate().unwrap_err().field, "tracking.full_every_n");
         let s = TrackingSettings {
             pad_sides: f64::NAN,
             ..Default::default()
         };
-        assert_eq!(s.validate().unwrap_err().0, "tracking.pad_sides");
+        assert_eq!(s.validate().unwrap_err().field, "tracking.pad_sides");
     }
 }

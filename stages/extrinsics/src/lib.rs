@@ -24,7 +24,7 @@ use sgloc_msgs::{
 };
 use sgloc_runtime::handles::{Input, Output};
 use sgloc_runtime::site::load_camera;
-use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 
 fn default_sigma() -> f64 {
     0.1
@@ -108,8 +108,6 @@ pub struct ExtrinsicsParams {
     pub controller: sgloc_runtime::controller::ControllerParams,
 }
 
-type FieldError = (String, String);
-
 fn install_entry(
     p: &InstallParams,
     config: &PipelineConfig,
@@ -121,12 +119,12 @@ fn install_entry(
             for (k, entry) in t.iter().enumerate() {
                 let field = format!("install.tubes[{k}]");
                 tubes.push(match entry {
-                    TubeEntry::Written(text) => names.parse(text).map(|id| [id.row, id.col]).map_err(|e| (field, format!("claw {}: {e}", k + 1)))?,
+                    TubeEntry::Written(text) => names.parse(text).map(|id| [id.row, id.col]).map_err(|e| FieldError::new(field, format!("claw {}: {e}", k + 1)))?,
                     // A plant's row and column are not the sheet's: typed as numbers they
                     // would be read as the sheet's, so they are refused.
                     TubeEntry::Sheet(rc) if *names.numbering() == Numbering::default() => *rc,
                     TubeEntry::Sheet(rc) => {
-                        return Err((
+                        return Err(FieldError::new(
                             field,
                             format!("claw {}: {rc:?} is the sheet's numbering; the site numbers its tubes `{}`: write the tube so", k + 1, names.numbering().format),
                         ))
@@ -139,24 +137,21 @@ fn install_entry(
             let path = config.resolve(s);
             scenario_install(&path)
                 .map_err(|e| {
-                    (
-                        "install.scenario".to_owned(),
-                        format!("{}: {e}", path.display()),
-                    )
+                    FieldError::new("install.scenario", format!("{}: {e}", path.display()))
                 })?
                 .tubes
         }
         (None, None, Some("sheet")) => return Ok(PendingInstall::FromSheet { dry_run: false }),
         (None, None, Some(other)) => {
-            return Err((
-                "install.from".into(),
+            return Err(FieldError::new(
+                "install.from",
                 format!("`{other}`: the one source is \"sheet\""),
             ))
         }
         _ => {
-            return Err((
-                "install".into(),
-                "give exactly one of `tubes`, `scenario` or `from = \"sheet\"`".into(),
+            return Err(FieldError::new(
+                "install",
+                "give exactly one of `tubes`, `scenario` or `from = \"sheet\"`",
             ))
         }
     };
@@ -206,26 +201,26 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
     let sheet = config.site.sheet(config)?;
     let names = config.site.names(&sheet)?;
     if p.corner_sigma_px.is_nan() || p.corner_sigma_px <= 0.0 {
-        return Err(("corner_sigma_px".into(), "must be > 0".into()));
+        return Err(FieldError::new("corner_sigma_px", "must be > 0"));
     }
     if p.camera_move_threshold_px.is_nan() || p.camera_move_threshold_px < 0.0 {
-        return Err((
-            "camera_move_threshold_px".into(),
-            "must be >= 0 (0: off)".into(),
+        return Err(FieldError::new(
+            "camera_move_threshold_px",
+            "must be >= 0 (0: off)",
         ));
     }
     if p.sheet_move_threshold_px.is_nan() || p.sheet_move_threshold_px < 0.0 {
-        return Err((
-            "sheet_move_threshold_px".into(),
-            "must be >= 0 (0: off)".into(),
+        return Err(FieldError::new(
+            "sheet_move_threshold_px",
+            "must be >= 0 (0: off)",
         ));
     }
     p.controller.check()?;
     if p.max_install_rms_px.is_nan() || p.max_install_rms_px <= 0.0 {
-        return Err(("max_install_rms_px".into(), "must be > 0".into()));
+        return Err(FieldError::new("max_install_rms_px", "must be > 0"));
     }
     if p.sheet_wait_ms.is_nan() || p.sheet_wait_ms < 0.0 {
-        return Err(("sheet_wait_ms".into(), "must be >= 0".into()));
+        return Err(FieldError::new("sheet_wait_ms", "must be >= 0"));
     }
     let install = p
         .install
@@ -242,11 +237,11 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
         .with_names(names.clone());
         probe
             .set_install(tubes.clone())
-            .map_err(|e| ("install".to_owned(), e))?;
+            .map_err(|e| FieldError::new("install", e))?;
         let verdict = install::pattern_check(&robot, &sheet, tubes);
         if let Some(off) = install::OffPattern::of(&verdict) {
-            return Err((
-                "install".to_owned(),
+            return Err(FieldError::new(
+                "install",
                 install::pattern_refusal(&off, tubes, &names, false),
             ));
         }
@@ -323,7 +318,7 @@ impl Stage for ExtrinsicsStage {
     }
 
     fn new(params: ExtrinsicsParams, ctx: &mut Context) -> Result<Self> {
-        let loaded = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
+        let loaded = load(&params, &ctx.config)?;
         let sheet_connected = ctx
             .config
             .stage(&ctx.stage)

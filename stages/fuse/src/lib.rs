@@ -25,7 +25,7 @@ use sgloc_msgs::{
     MAX_LEGS,
 };
 use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
 
 mod ledger;
@@ -364,12 +364,12 @@ impl Stage for FuseStage {
     const INPUTS: &'static [PortSpec] = &[SNAPPED.spec(), JOINTS.spec(), GAIT.spec().optional()];
     const OUTPUTS: &'static [PortSpec] = &[POSE.spec()];
 
-    fn validate(p: &FuseParams, config: &PipelineConfig) -> Result<(), (String, String)> {
+    fn validate(p: &FuseParams, config: &PipelineConfig) -> Result<(), FieldError> {
         let robot = config.site.robot(config)?;
         if robot.legs.is_empty() {
-            return Err((
-                "site.robot".into(),
-                "the robot model has no legs: the kinematics need them".into(),
+            return Err(FieldError::new(
+                "site.robot",
+                "the robot model has no legs: the kinematics need them",
             ));
         }
         let sheet = config.site.sheet(config)?;
@@ -379,21 +379,9 @@ impl Stage for FuseStage {
     }
 
     fn new(p: FuseParams, ctx: &mut Context) -> Result<Self> {
-        let robot = ctx
-            .config
-            .site
-            .robot(&ctx.config)
-            .map_err(|(f, m)| anyhow!("{f}: {m}"))?;
-        let sheet = ctx
-            .config
-            .site
-            .sheet(&ctx.config)
-            .map_err(|(f, m)| anyhow!("{f}: {m}"))?;
-        let names = ctx
-            .config
-            .site
-            .names(&sheet)
-            .map_err(|(f, m)| anyhow!("{f}: {m}"))?;
+        let robot = ctx.config.site.robot(&ctx.config)?;
+        let sheet = ctx.config.site.sheet(&ctx.config)?;
+        let names = ctx.config.site.names(&sheet)?;
         ctx.info(&format!(
             "{} legs, arm {}",
             robot.legs.len(),

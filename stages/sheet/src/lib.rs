@@ -24,7 +24,7 @@ use sgloc_msgs::{
 };
 use sgloc_runtime::handles::{FramesIn, Output};
 use sgloc_runtime::site::load_camera;
-use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
 
 fn default_min_margin() -> u32 {
@@ -486,26 +486,23 @@ const FRAMES: FramesIn = FramesIn::new("frames");
 const SHEET_NICE: libc::c_int = 10;
 const SHEET: Output<SheetRegistration> = Output::new("sheet");
 
-fn load(
-    p: &SheetParams,
-    config: &PipelineConfig,
-) -> Result<(CameraModel, SheetGrid), (String, String)> {
+fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetGrid), FieldError> {
     let camera = load_camera(config, "camera", &p.camera)?;
     Ok((camera, site_grid(p, config)?))
 }
 
 /// The site's sheet as the search indexes it, with the settings checked against it; errors
 /// name the field.
-fn site_grid(p: &SheetParams, config: &PipelineConfig) -> Result<SheetGrid, (String, String)> {
+fn site_grid(p: &SheetParams, config: &PipelineConfig) -> Result<SheetGrid, FieldError> {
     let sheet = config.site.sheet(config)?;
-    let grid = SheetGrid::new(&sheet).map_err(|e| ("site.sheet".to_owned(), e.to_string()))?;
+    let grid = SheetGrid::new(&sheet).map_err(|e| FieldError::new("site.sheet", e.to_string()))?;
     for (field, v) in [
         ("tube_inner_diameter_mm", p.tube_inner_diameter_mm),
         ("tube_outer_diameter_mm", p.tube_outer_diameter_mm),
     ] {
         if !(v > 0.0 && v < grid.pitch_mm) {
-            return Err((
-                field.into(),
+            return Err(FieldError::new(
+                field,
                 format!(
                     "{v} mm: must be > 0 and under the sheet's pitch ({} mm)",
                     grid.pitch_mm
@@ -514,34 +511,37 @@ fn site_grid(p: &SheetParams, config: &PipelineConfig) -> Result<SheetGrid, (Str
         }
     }
     if p.tube_inner_diameter_mm >= p.tube_outer_diameter_mm {
-        return Err((
-            "tube_inner_diameter_mm".into(),
-            "must be under tube_outer_diameter_mm".into(),
+        return Err(FieldError::new(
+            "tube_inner_diameter_mm",
+            "must be under tube_outer_diameter_mm",
         ));
     }
     if !(p.max_unexplained_share >= 0.0 && p.max_unexplained_share < 1.0) {
-        return Err(("max_unexplained_share".into(), "must be in [0, 1)".into()));
+        return Err(FieldError::new(
+            "max_unexplained_share",
+            "must be in [0, 1)",
+        ));
     }
     if !(p.max_covered_share >= p.max_unexplained_share && p.max_covered_share < 1.0) {
-        return Err((
-            "max_covered_share".into(),
-            "must be in [max_unexplained_share, 1)".into(),
+        return Err(FieldError::new(
+            "max_covered_share",
+            "must be in [max_unexplained_share, 1)",
         ));
     }
     if p.max_fit_rms_px.is_nan() || p.max_fit_rms_px <= 0.0 {
-        return Err(("max_fit_rms_px".into(), "must be > 0".into()));
+        return Err(FieldError::new("max_fit_rms_px", "must be > 0"));
     }
     if !(0.0..=50.0).contains(&p.plug_max_proud_mm) {
-        return Err((
-            "plug_max_proud_mm".into(),
-            "must be within 0..=50 mm (0: plugs flush)".into(),
+        return Err(FieldError::new(
+            "plug_max_proud_mm",
+            "must be within 0..=50 mm (0: plugs flush)",
         ));
     }
     if p.max_rate_hz.is_nan() || p.max_rate_hz < 0.0 {
-        return Err(("max_rate_hz".into(), "must be >= 0 (0: no limit)".into()));
+        return Err(FieldError::new("max_rate_hz", "must be >= 0 (0: no limit)"));
     }
     if !(p.openings.contrast > 0.0 && p.openings.contrast < 1.0) {
-        return Err(("openings.contrast".into(), "must be in (0, 1)".into()));
+        return Err(FieldError::new("openings.contrast", "must be in (0, 1)"));
     }
     Ok(grid)
 }
@@ -552,7 +552,7 @@ fn site_grid(p: &SheetParams, config: &PipelineConfig) -> Result<SheetGrid, (Str
 pub fn core_from_config(config: &PipelineConfig, camera: CameraModel) -> Result<SheetCore> {
     let params: SheetParams = config.stage_params("sheet").map_err(|e| anyhow!("{e}"))?;
     let grid = site_grid(&params, config)
-        .map_err(|(f, m)| anyhow!("{}: stages.sheet: {f}: {m}", config.path.display()))?;
+        .map_err(|e| anyhow!("{}: stages.sheet: {e}", config.path.display()))?;
     Ok(SheetCore::new(camera, grid, params))
 }
 
@@ -561,12 +561,12 @@ impl Stage for SheetStage {
     const INPUTS: &'static [PortSpec] = &[FRAMES.spec()];
     const OUTPUTS: &'static [PortSpec] = &[SHEET.spec()];
 
-    fn validate(p: &SheetParams, config: &PipelineConfig) -> Result<(), (String, String)> {
+    fn validate(p: &SheetParams, config: &PipelineConfig) -> Result<(), FieldError> {
         load(p, config).map(|_| ())
     }
 
     fn new(params: SheetParams, ctx: &mut Context) -> Result<Self> {
-        let (camera, grid) = load(&params, &ctx.config).map_err(|(f, m)| anyhow!("{f}: {m}"))?;
+        let (camera, grid) = load(&params, &ctx.config)?;
         ctx.info(&format!(
             "sheet: {:?} lattice of pitch {} mm; absolute when the runner-up fails {} more cells and the best at most {:.0} % of the cells without an opening ({:.0} % counting plain surface where the site has a tube)",
             grid.kind,

@@ -19,7 +19,7 @@ use sgloc_msgs::{
     MAX_CLAWS,
 };
 use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::collections::BTreeMap;
 
 fn default_sigmas() -> f64 {
@@ -429,14 +429,14 @@ impl Stage for SnapStage {
     const INPUTS: &'static [PortSpec] = &[ESTIMATES.spec()];
     const OUTPUTS: &'static [PortSpec] = &[SNAPPED.spec()];
 
-    fn validate(p: &SnapParams, config: &PipelineConfig) -> Result<(), (String, String)> {
+    fn validate(p: &SnapParams, config: &PipelineConfig) -> Result<(), FieldError> {
         if p.ambiguity_sigmas.is_nan() || p.ambiguity_sigmas < 0.0 {
-            return Err(("ambiguity_sigmas".into(), "must be >= 0".into()));
+            return Err(FieldError::new("ambiguity_sigmas", "must be >= 0"));
         }
         if !(p.off_centre_mm.is_finite() && p.off_centre_mm >= 0.0) {
-            return Err((
-                "off_centre_mm".into(),
-                "must be a finite number >= 0 (0: off)".into(),
+            return Err(FieldError::new(
+                "off_centre_mm",
+                "must be a finite number >= 0 (0: off)",
             ));
         }
         config.site.robot(config)?;
@@ -447,15 +447,9 @@ impl Stage for SnapStage {
 
     fn new(p: SnapParams, ctx: &mut Context) -> Result<Self> {
         let site = &ctx.config.site;
-        let robot = site
-            .robot(&ctx.config)
-            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
-        let sheet = site
-            .sheet(&ctx.config)
-            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
-        let names = site
-            .names(&sheet)
-            .map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+        let robot = site.robot(&ctx.config)?;
+        let sheet = site.sheet(&ctx.config)?;
+        let names = site.names(&sheet)?;
         ctx.info(&format!(
             "snapping to {} (pitch {} mm, tubes written `{}`), ambiguous below {} sigma",
             site.sheet,

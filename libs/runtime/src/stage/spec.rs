@@ -2,6 +2,7 @@
 //! source is paced, the `Stage` trait with its hooks, and the check of a stage's section.
 
 use super::*;
+use crate::config::FieldError;
 
 /// (node, port, topic, the pipeline's readers of the topic).
 pub(super) type OpenInput = fn(&Node<Ipc>, &str, &str, usize) -> Result<Box<dyn InputPort>>;
@@ -244,7 +245,7 @@ pub trait Stage: Sized {
 
     /// Checks the parameters beyond their types (files exist, names are known), so the
     /// launcher can refuse a bad config before any process starts. Return the field and why.
-    fn validate(params: &Self::Params, config: &PipelineConfig) -> Result<(), (String, String)>;
+    fn validate(params: &Self::Params, config: &PipelineConfig) -> Result<(), FieldError>;
 
     fn new(params: Self::Params, ctx: &mut Context) -> Result<Self>;
 
@@ -304,7 +305,7 @@ pub fn validate_stage<S: Stage>(
     let section = config.stage(stage)?;
     check_ports(config, stage, section, S::INPUTS, S::OUTPUTS)?;
     let params: S::Params = config.stage_params(stage)?;
-    S::validate(&params, config).map_err(|(field, message)| {
+    S::validate(&params, config).map_err(|FieldError { field, message }| {
         // The run's `[site]` is no stage's params (the stage that refused it is still named).
         let field = if field.starts_with("site.") {
             field
