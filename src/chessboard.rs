@@ -607,21 +607,10 @@ fn solve(
             }
         }
     }
-    let answers: Vec<(bool, Result<Answer>)> = std::thread::scope(|scope| {
-        let handles: Vec<_> = candidates
-            .into_iter()
-            .map(|(identity, candidate)| (identity, scope.spawn(candidate)))
-            .collect();
-        handles
-            .into_iter()
-            .map(|(identity, h)| {
-                let answer = h
-                    .join()
-                    .unwrap_or_else(|_| Err(anyhow!("a calibration solve panicked")));
-                (identity, answer)
-            })
-            .collect()
-    });
+    let (identities, jobs): (Vec<bool>, Vec<Candidate>) = candidates.into_iter().unzip();
+    let answers = identities
+        .into_iter()
+        .zip(each_on_its_thread(jobs, "a calibration solve"));
     // A pinhole solve that fails fails the model, as OpenCV's own call would; the fisheye's
     // solves fail on some starts (`InitExtrinsics`), so any that succeeds will do; a solve
     // that diverged is not an answer.
@@ -652,6 +641,21 @@ fn solve(
         None => Err(first_error
             .unwrap_or_else(|| anyhow!("the {} model had no solve to start from", model.name()))),
     }
+}
+
+/// Each of `jobs` on its own thread, the answers in the jobs' order (`what` names a job that
+/// panicked).
+fn each_on_its_thread<T: Send, F: FnOnce() -> Result<T> + Send>(
+    jobs: Vec<F>,
+    what: &str,
+) -> Vec<Result<T>> {
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = jobs.into_iter().map(|job| scope.spawn(job)).collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(anyhow!("{what} panicked"))))
+            .collect()
+    })
 }
 
 /// OpenCV's answer as a camera and the views' poses; `None` where its numbers diverged (are
@@ -786,18 +790,11 @@ fn evaluate(
     };
     // The folds are independent solves (most of a large camera's calibration time): each on
     // its own thread, the answers gathered in fold order.
-    let answers: Vec<Result<(Solved, f64, usize)>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..FOLDS)
-            .map(|fold| scope.spawn(move || fold_solve(fold)))
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join()
-                    .unwrap_or_else(|_| Err(anyhow!("a fold's solve panicked")))
-            })
-            .collect()
-    });
+    let fold_solve = &fold_solve;
+    let answers = each_on_its_thread(
+        (0..FOLDS).map(|fold| move || fold_solve(fold)).collect(),
+        "a fold's solve",
+    );
     let (mut total, mut n, mut folds) = (0.0, 0usize, Vec::new());
     for answer in answers {
         let (solved, fold_total, fold_n) = answer?;
