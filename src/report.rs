@@ -5,13 +5,19 @@
 //!   robot's last position; `map_detail.png`: the same around the path, with the cycles.
 //! - `cycles.csv`: a line per completed crawl cycle (claws' tubes and flags, body, guides).
 //! - `guide_tubes.csv`: the tubes the probe guides faced, one line per guide and cycle
-//!   (`row,column,cycle,guide,time_utc,flags`), what a tube-list tool reads.
+//!   (`row,column,cycle,guide,time_utc,flags,tube,status`), what a tube-list tool reads.
+//!
+//! Both CSVs are typed records (`sgloc_runtime::report_records`), read back by the same types.
 //! - `index.html`: one page with the figures, the maps and the table.
 
 use anyhow::{bail, Context as _, Result};
 use opencv::core::{Mat, Point, Scalar, CV_8UC3};
 use opencv::{imgcodecs, imgproc};
-use sgloc_runtime::positions::{ClawSource, Position, Review, Tube, POSITIONS_FILE};
+use sgloc_runtime::positions::{Position, Review, Tube, POSITIONS_FILE};
+use sgloc_runtime::report_records::{
+    write_cycles, write_guide_tubes, CycleBody, CycleClaw, CycleRow, GuideTubeRow, CYCLES_FILE,
+    GUIDE_TUBES_FILE,
+};
 use sgloc_runtime::sheet_map::{
     from_below, read_sheet_csv, Category, SheetMap, CLAW_RGB, GUIDE_RGB, PATH_RGB, SHEET_FILE,
 };
@@ -67,8 +73,14 @@ pub fn write(run_dir: &Path) -> Result<Written> {
             &out.join("map_detail.png"),
         )?;
     }
-    write_file(&out.join("cycles.csv"), &cycles_csv(&records, &map))?;
-    write_file(&out.join("guide_tubes.csv"), &guides_csv(&records, &map))?;
+    write_file(
+        &out.join(CYCLES_FILE),
+        &write_cycles(&cycles_rows(&records, &map)),
+    )?;
+    write_file(
+        &out.join(GUIDE_TUBES_FILE),
+        &write_guide_tubes(&guide_rows(&records, &map)),
+    )?;
     // Only a simulated source is scored; a summary this sgloc cannot read is said so and left
     // out, the inspection record's report still written.
     let summary_path = run_dir.join(sgloc_score::SUMMARY_FILE);
@@ -513,103 +525,63 @@ fn witness(p: &Position, map: &SheetMap) -> String {
     }
 }
 
-fn cycles_csv(records: &[Position], map: &SheetMap) -> String {
-    let claws = records
+fn cycles_rows(records: &[Position], map: &SheetMap) -> Vec<CycleRow> {
+    records
         .iter()
-        .map(|p| p.claws.len())
-        .max()
-        .unwrap_or(4)
-        .max(1);
-    let mut out =
-        String::from("cycle,frame,time_utc,body_x_mm,body_y_mm,heading_deg,pose_source,check");
-    for k in 1..=claws {
-        let _ = write!(out, ",claw{k}_tube,claw{k}_source,claw{k}_review");
-    }
-    out.push_str(",guide1_tube,guide2_tube,arm_inside_field,verified,sheet_disagreeing\n");
-    for p in records {
-        let body = p.body.map_or(",,".to_owned(), |b| {
-            format!(
-                "{:.2},{:.2},{:.3}",
-                b.x_mm,
-                b.y_mm,
-                b.heading_rad.to_degrees()
-            )
-        });
-        let _ = write!(
-            out,
-            "{},{},{},{body},{},{}",
-            p.cycle,
-            p.sequence,
-            utc(p.time_ns),
-            p.pose_source,
-            p.check
-        );
-        for k in 0..claws {
-            match p.claws.get(k) {
-                Some(c) => {
-                    let review: Vec<&str> = c.review.iter().map(|r| r.name()).collect();
-                    let source = match c.source {
-                        ClawSource::Vision => "vision",
-                        ClawSource::Kinematics => "kinematics",
-                        ClawSource::None => "none",
-                    };
-                    let _ = write!(
-                        out,
-                        ",{},{source},{}",
-                        tube_name(map, c.tube),
-                        review.join(";")
-                    );
-                }
-                None => out.push_str(",,,"),
-            }
-        }
-        let g = p.guide_tubes;
-        let disagreeing: Vec<String> = p.disagreeing.iter().map(|c| c.to_string()).collect();
-        let _ = writeln!(
-            out,
-            ",{},{},{},{},{}",
-            tube_name(map, g.map(|g| g[0])),
-            tube_name(map, g.map(|g| g[1])),
-            p.arm_inside_field,
-            p.verified,
-            disagreeing.join(";")
-        );
-    }
-    out
+        .map(|p| CycleRow {
+            cycle: p.cycle,
+            frame: p.sequence,
+            time_utc: utc(p.time_ns),
+            body: p.body.map(|b| CycleBody {
+                x_mm: b.x_mm,
+                y_mm: b.y_mm,
+                heading_deg: b.heading_rad.to_degrees(),
+            }),
+            pose_source: p.pose_source.clone(),
+            check: p.check.clone(),
+            claws: p
+                .claws
+                .iter()
+                .map(|c| {
+                    Some(CycleClaw {
+                        tube: tube_name(map, c.tube),
+                        source: c.source,
+                        review: c.review.clone(),
+                    })
+                })
+                .collect(),
+            guide_tubes: [
+                tube_name(map, p.guide_tubes.map(|g| g[0])),
+                tube_name(map, p.guide_tubes.map(|g| g[1])),
+            ],
+            arm_inside_field: p.arm_inside_field,
+            verified: p.verified.clone(),
+            sheet_disagreeing: p.disagreeing.clone(),
+        })
+        .collect()
 }
 
-/// `row,column` are the sheet's numbers, `tube` the plant's name, `status` what the guide
-/// faced (`in_service`, `plugged`, `sleeved`, `tie_rod`, `unusable`, or `off_sheet`).
-fn guides_csv(records: &[Position], map: &SheetMap) -> String {
-    let mut out = String::from("row,column,cycle,guide,time_utc,flags,tube,status\n");
+/// A line per guide and cycle whose guides are known; `status` is what the guide faced.
+fn guide_rows(records: &[Position], map: &SheetMap) -> Vec<GuideTubeRow> {
+    let mut rows = Vec::new();
     for p in records {
         let Some(guides) = p.guide_tubes else {
             continue;
         };
-        let flags = cycle_flags(p).join(";");
+        let flags = cycle_flags(p);
         for (i, tube) in guides.iter().enumerate() {
-            let [row, col] = *tube;
-            let status = map.status(tube).map_or("off_sheet", |s| s.name());
-            let _ = writeln!(
-                out,
-                "{row},{col},{},{},{},{flags},{},{status}",
-                p.cycle,
-                i + 1,
-                utc(p.time_ns),
-                csv_field(&map.label(tube))
-            );
+            rows.push(GuideTubeRow {
+                tube: *tube,
+                cycle: p.cycle,
+                guide: i as u8 + 1,
+                time_utc: utc(p.time_ns),
+                flags: flags.clone(),
+                label: map.label(tube),
+                status: map.status(tube),
+            });
         }
     }
-    out
-}
-
-/// A CSV field: quoted when a plant's name holds a comma or a quote.
-fn csv_field(text: &str) -> String {
-    if text.contains([',', '"']) {
-        format!("\"{}\"", text.replace('"', "\"\""))
-    } else {
-        text.to_owned()
-    }
+    rows
 }
 
 fn esc(s: &str) -> String {

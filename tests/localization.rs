@@ -11,7 +11,9 @@ mod common;
 use common::{exe, scratch, stage_pid, REPO};
 
 use serde_json::Value;
+use sgloc_geometry::tubesheet::TubeStatus;
 use sgloc_runtime::positions::{Position, Review, TruePosition};
+use sgloc_runtime::report_records::{read_cycles, read_guide_tubes, CYCLES_FILE, GUIDE_TUBES_FILE};
 use sgloc_score::{ClawScore, CycleScore, Summary};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -1152,37 +1154,37 @@ fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_re
 
     // The CSVs: a line per cycle; a line per guide and cycle with the record's tubes.
     let report = run_dir.join("report");
-    let cycles = std::fs::read_to_string(report.join("cycles.csv")).unwrap();
-    assert_eq!(cycles.lines().count(), 1 + records.len(), "{cycles}");
-    let guides = std::fs::read_to_string(report.join("guide_tubes.csv")).unwrap();
-    let mut lines = guides.lines();
-    assert_eq!(
-        lines.next(),
-        Some("row,column,cycle,guide,time_utc,flags,tube,status")
-    );
-    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
-    assert_eq!(rows.len(), 2 * records.len(), "{guides}");
+    let cycles = read_cycles(&report.join(CYCLES_FILE)).unwrap();
+    assert_eq!(cycles.len(), records.len(), "{cycles:?}");
+    let guides = read_guide_tubes(&report.join(GUIDE_TUBES_FILE)).unwrap();
+    assert_eq!(guides.len(), 2 * records.len(), "{guides:?}");
     for (r, _) in &records {
+        let c = cycles.iter().find(|c| c.cycle == r.cycle).unwrap();
+        assert_eq!(c.frame, r.sequence);
+        assert_eq!(c.claws.len(), r.claws.len());
+        for (cell, claw) in c.claws.iter().zip(&r.claws) {
+            let cell = cell
+                .as_ref()
+                .expect("every claw of the record has its columns");
+            assert_eq!((cell.source, &cell.review), (claw.source, &claw.review));
+            assert_eq!(cell.tube, claw.label.clone().unwrap_or_default());
+        }
         let g = r.guide_tubes.expect("guides known at every cycle");
         for (k, tube) in g.iter().enumerate() {
-            let row = rows
+            let row = guides
                 .iter()
-                .find(|f| f[2] == r.cycle.to_string() && f[3] == (k + 1).to_string())
+                .find(|f| f.cycle == r.cycle && usize::from(f.guide) == k + 1)
                 .unwrap();
+            assert_eq!(row.tube, *tube);
             assert_eq!(
-                (
-                    row[0].parse::<i32>().unwrap(),
-                    row[1].parse::<i32>().unwrap()
-                ),
-                (tube[0], tube[1])
-            );
-            assert_eq!(row[5].contains("corrected"), r.cycle == 2, "{row:?}");
-            // The plant's name (the default site keeps the sheet's numbers) and what it is.
-            assert_eq!(
-                (row[6], row[7]),
-                (format!("R{}C{}", tube[0], tube[1]).as_str(), "in_service"),
+                row.flags.iter().any(|f| f == "corrected"),
+                r.cycle == 2,
                 "{row:?}"
             );
+            // The plant's name (the default site keeps the sheet's numbers) and what it is.
+            assert_eq!(row.label, format!("R{}C{}", tube[0], tube[1]), "{row:?}");
+            assert_eq!(c.guide_tubes[k], row.label);
+            assert_eq!(row.status, Some(TubeStatus::InService), "{row:?}");
         }
     }
 
@@ -1438,17 +1440,13 @@ fn a_square_sheet_runs_with_its_robot_and_every_tube_is_written_as_the_plant_num
         );
     }
     assert!(witnessed >= 4, "the sheet verified {witnessed} of 8 cycles");
-    let guides = std::fs::read_to_string(run.join("report/guide_tubes.csv")).unwrap();
+    let guides = read_guide_tubes(&run.join("report").join(GUIDE_TUBES_FILE)).unwrap();
     assert!(
-        guides.starts_with("row,column,cycle,guide,time_utc,flags,tube,status\n"),
-        "{guides}"
-    );
-    assert!(
-        guides
-            .lines()
-            .skip(1)
-            .all(|l| l.ends_with(" HL,in_service")),
-        "{guides}"
+        !guides.is_empty()
+            && guides
+                .iter()
+                .all(|g| g.label.ends_with(" HL") && g.status == Some(TubeStatus::InService)),
+        "{guides:?}"
     );
     let table = std::fs::read_to_string(run.join("summary.txt")).unwrap();
     assert!(table.contains(" HL 0."), "{table}");

@@ -10,6 +10,7 @@
 pub mod camera;
 pub mod claw;
 pub mod consistency;
+pub mod csv;
 pub mod extrinsics;
 pub mod lm;
 pub mod numbering;

@@ -126,6 +126,23 @@ impl TubeNames {
                 ));
             }
         }
+        // A name is one field of the run's CSV records and one line of a REVIEW message.
+        let texts = std::iter::once(("format", &numbering.format)).chain(
+            numbering.legs.iter().flat_map(|l| {
+                [
+                    ("legs.above_lane", &l.above_lane),
+                    ("legs.below_lane", &l.below_lane),
+                ]
+            }),
+        );
+        for (field, text) in texts {
+            if text.chars().any(char::is_control) {
+                return Err(invalid(
+                    field,
+                    format!("{text:?} holds a line break or control character"),
+                ));
+            }
+        }
         if numbering.columns == Count::FromLane {
             return Err(invalid("columns", "`from_lane` counts rows only".into()));
         }
@@ -433,6 +450,26 @@ mod tests {
                     ..Numbering::default()
                 },
                 "numbering.columns",
+            ),
+            (
+                &hualong,
+                Numbering {
+                    format: "R{row}\nC{col}".into(),
+                    ..Numbering::default()
+                },
+                "numbering.format",
+            ),
+            (
+                &hualong,
+                Numbering {
+                    format: "R{row}C{col} {leg}".into(),
+                    legs: Some(Legs {
+                        above_lane: "HL".into(),
+                        below_lane: "C\tL".into(),
+                    }),
+                    ..Numbering::default()
+                },
+                "numbering.legs.below_lane",
             ),
             // Rows from the lane without the leg in the text: both ends written the same.
             (

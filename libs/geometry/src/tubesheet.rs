@@ -331,7 +331,12 @@ impl TubeStatus {
 
     /// What a tube map's `status` column may say for each.
     pub fn parse(text: &str) -> Option<Self> {
-        match text.trim().to_ascii_lowercase().replace('-', "_").as_str() {
+        match text
+            .trim()
+            .to_ascii_lowercase()
+            .replace(['-', ' '], "_")
+            .as_str()
+        {
             "" | "ok" | "active" | "in_service" | "open" => Some(Self::InService),
             "plugged" => Some(Self::Plugged),
             "sleeved" => Some(Self::Sleeved),
@@ -402,12 +407,12 @@ impl TubeMap {
             if line.is_empty() || line.starts_with('#') {
                 continue;
             }
-            let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+            let err =
+                |msg: String| GeometryError::Invalid(format!("line {line_no}: {msg}: `{line}`"));
+            let fields = crate::csv::split(line).map_err(err)?;
             if fields[0].eq_ignore_ascii_case("row") {
                 continue;
             }
-            let err =
-                |msg: String| GeometryError::Invalid(format!("line {line_no}: {msg}: `{line}`"));
             if fields.len() < 4 {
                 return Err(err(format!(
                     "{} fields, expected row,col,x_mm,y_mm[,status]",
@@ -431,7 +436,7 @@ impl TubeMap {
                 col: int(1, "col")?,
             };
             let centre_mm = Point2::new(num(2, "x_mm")?, num(3, "y_mm")?);
-            let status = TubeStatus::parse(fields.get(4).copied().unwrap_or(""))
+            let status = TubeStatus::parse(fields.get(4).map_or("", String::as_str))
                 .ok_or_else(|| err(format!("status `{}` (use ok, plugged, sleeved, tie_rod, stay_rod, no_tube or unusable)", fields[4])))?;
             if by_id.insert(id, tubes.len()).is_some() {
                 return Err(err(format!("tube {id} is listed twice")));
@@ -964,9 +969,20 @@ mod tests {
             ("1,2,3,4,ok\n\n1,2,5,6,ok\n", "line 3", "twice"),
             ("1,2,3,nan,ok\n", "line 1", "y_mm"),
             ("1,2,3,4,melted\n", "line 1", "melted"),
+            ("1,2,3,4,\"ok\n", "line 1", "never closes"),
         ] {
             let e = TubeMap::from_csv(text, 25.0).unwrap_err().to_string();
             assert!(e.contains(line) && e.contains(what), "{e}");
         }
+    }
+
+    /// A spreadsheet's export: quoted fields, spaces, and a status written in words.
+    #[test]
+    fn a_quoted_csv_reads_like_a_plain_one() {
+        let text = "\"row\",\"col\",\"x_mm\",\"y_mm\",\"status\"\n\"1\", \"2\" ,3.5,4,\"In service\"\n1,3,28.5,4,\"Plugged\"\n";
+        let map = TubeMap::from_csv(text, 25.0).unwrap();
+        let statuses: Vec<TubeStatus> = map.tubes.iter().map(|t| t.status).collect();
+        assert_eq!(statuses, [TubeStatus::InService, TubeStatus::Plugged]);
+        assert_eq!(map.tubes[0].id, TubeId { row: 1, col: 2 });
     }
 }

@@ -15,6 +15,7 @@ pub mod pm_qos;
 pub mod ports;
 pub mod positions;
 pub mod recording;
+pub mod report_records;
 pub mod resume;
 pub mod sheet_map;
 pub mod shm;

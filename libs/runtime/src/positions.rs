@@ -58,6 +58,15 @@ pub enum Review {
 }
 
 impl Review {
+    pub const ALL: [Review; 6] = [
+        Review::Corrected,
+        Review::NeedsReview,
+        Review::Ambiguous,
+        Review::OffTube,
+        Review::OffCentre,
+        Review::NoCheck,
+    ];
+
     pub fn name(self) -> &'static str {
         match self {
             Review::Corrected => "corrected",

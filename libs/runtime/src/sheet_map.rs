@@ -14,6 +14,7 @@
 //! in it, and the sheet could not say), `plugged` (the tube map says so), `in_service`.
 
 use crate::positions::{Position, Tube};
+use sgloc_geometry::csv;
 use sgloc_geometry::numbering::{Numbering, PlantTube, TubeNames};
 use sgloc_geometry::tubesheet::TubeStatus;
 use sgloc_geometry::{TubeId, TubeSheet};
@@ -395,7 +396,13 @@ pub fn write_sheet_csv(
             other => other.name(),
         };
         let plant = names.plant(t.id).map_or(",,,".to_owned(), |p| {
-            format!("{},{},{},{}", p.text, p.row, p.col, p.leg)
+            format!(
+                "{},{},{},{}",
+                csv::field(&p.text),
+                p.row,
+                p.col,
+                csv::field(&p.leg)
+            )
         });
         let _ = writeln!(
             text,
@@ -433,8 +440,12 @@ pub fn read_sheet_csv(path: &std::path::Path) -> anyhow::Result<(TubeSheet, Tube
     };
     let mut plant = Vec::new();
     for (k, line) in text.lines().enumerate() {
-        let f: Vec<&str> = line.split(',').map(str::trim).collect();
-        if line.starts_with('#') || f.len() < 9 || f[0] == "row" || f[5].is_empty() {
+        if line.starts_with('#') {
+            continue;
+        }
+        let f = csv::split(line)
+            .map_err(|e| anyhow::anyhow!("{}: line {}: {e}", path.display(), k + 1))?;
+        if f.len() < 9 || f[0] == "row" || f[5].is_empty() {
             continue;
         }
         let bad = || {
@@ -451,8 +462,8 @@ pub fn read_sheet_csv(path: &std::path::Path) -> anyhow::Result<(TubeSheet, Tube
         let tube = PlantTube {
             row: f[6].parse().map_err(|_| bad())?,
             col: f[7].parse().map_err(|_| bad())?,
-            leg: f[8].to_owned(),
-            text: f[5].to_owned(),
+            leg: f[8].clone(),
+            text: f[5].clone(),
         };
         plant.push((id, tube));
     }
@@ -608,6 +619,41 @@ mod tests {
         assert_eq!(plugged, vec![[12, 30]]);
         let p = nalgebra::Point2::new(1000.0, 700.0);
         assert_eq!(sheet.snap(&p).unwrap().tube, back.snap(&p).unwrap().tube);
+    }
+
+    /// A plant whose names hold commas and quotes: the run's sheet file quotes them and
+    /// reads them back as the plant wrote them.
+    #[test]
+    fn plant_names_with_commas_and_quotes_read_back_whole() {
+        use sgloc_geometry::numbering::{Count, Legs};
+        let sheet = TubeSheet::Lattice(sgloc_geometry::tubesheet::hualong_one());
+        let numbering = Numbering {
+            format: "R{row}, C{col} \"{leg}\"".into(),
+            rows: Count::FromLane,
+            legs: Some(Legs {
+                above_lane: "HL, hot".into(),
+                below_lane: "CL".into(),
+            }),
+            ..Numbering::default()
+        };
+        let names = TubeNames::new(&sheet, &numbering).unwrap();
+        let path =
+            std::env::temp_dir().join(format!("sgloc-sheet-names-{}.csv", std::process::id()));
+        write_sheet_csv(&sheet, &names, &path).unwrap();
+        let read = read_sheet_csv(&path);
+        let _ = std::fs::remove_file(&path);
+        let (_, back) = read.unwrap();
+        let mut compared = 0;
+        for t in sheet.tubes() {
+            if let Some(p) = names.plant(t.id) {
+                assert_eq!(back.plant(t.id), Some(p));
+                compared += 1;
+            }
+        }
+        assert!(compared > 1000, "{compared}");
+        assert!(back
+            .plant(sgloc_geometry::TubeId { row: 41, col: 37 })
+            .is_some_and(|p| p.text.contains(", C") && p.text.contains('"')));
     }
 
     #[test]
