@@ -271,10 +271,9 @@ fn trial(
     })
     .into_iter()
     .collect();
-    // A frame counts when it was detected and reached RobotPose. A detect stage that falls
-    // behind skips frames (its queue overflows) while the robot's joint state still gives those
-    // frames a pose (no marker seen): posed alone, a full-frame detect at 56 ms a frame passed
-    // 45 frames/s with "none dropped".
+    // A frame counts when it was detected and reached RobotPose: a detect stage that falls
+    // behind skips frames while the robot's joint state still poses them, so poses alone
+    // would count a slow detect as keeping up.
     let all_poses: Vec<(u64, u64)> = series("fuse", &|s| {
         s.since_capture
             .get(POSE)

@@ -557,9 +557,8 @@ fn solve(
         }
         LensModel::Fisheye => {
             // cv::fisheye has no fixed aspect ratio; its skew is held at 0 as the pinhole's is.
-            // Its own start (the focal length from the views' homographies without distortion)
-            // was seen to fail or stall on views in a wide lens's corners (66 px); the standard
-            // model's K with no distortion starts it near (0.088 px on the same views).
+            // It starts from the standard model's K with no distortion: its own start fails or
+            // stalls on views in a wide lens's corners (docs/results.md).
             let fisheye = |start: Option<(Mat, Mat, i32)>| -> Result<Answer> {
                 let (mut k, mut d, guess) = match start {
                     Some(start) => start,

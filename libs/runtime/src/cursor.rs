@@ -3,10 +3,10 @@
 //! source, the frames of the whole run (the launcher's progress line).
 //!
 //! It is written before every frame goes out, so it must be cheap: one `pwrite` of a
-//! fixed-width record over the same bytes of an open file (about 1 us: no rename, no new inode). A temporary file and a
-//! rename, the usual atomic replace, cost 0.2-0.5 ms per frame here and up to 2.6 ms at p99
-//! (ext4 starts writing the old file's data back on every rename over it), which was a third of
-//! the frame's capture-to-pose latency.
+//! fixed-width record over the same bytes of an open file (no rename, no new inode). A temporary
+//! file and a rename, the usual atomic replace, makes ext4 write the old file's data back on
+//! every rename over it, a large share of a frame's latency (docs/results.md, "Measurements
+//! behind choices in the code").
 //!
 //! A `pwrite` is not atomic for a reader racing it (the page is copied into without a lock
 //! readers take), so the record holds the number twice and a reader takes it only when both

@@ -343,9 +343,9 @@ pub fn to_mat(frame: &Frame) -> Result<Mat> {
     Ok(mat.try_clone()?)
 }
 
-/// A frame as binary PGM (P5), the way the render cache keeps frames: a header and the pixels
-/// (at 3840x2160, 8.3 MB written in milliseconds, where a Huffman-only PNG took 0.19 s of a
-/// core for 4.3 MB, as long as the render, and its decoding the capture's share of a core).
+/// A frame as binary PGM (P5), the way the render cache keeps frames: a header and the pixels,
+/// written and read at memory speed where a PNG's coding cost as much as the render
+/// (docs/results.md, "Measurements behind choices in the code").
 pub fn encode_pgm(frame: &Frame) -> Vec<u8> {
     let header = format!("P5\n{} {}\n255\n", frame.width, frame.height);
     let mut out = Vec::with_capacity(header.len() + frame.pixels.len());

@@ -287,10 +287,10 @@ impl Detection {
                 .detect_reduced(image, scale, true, &mut out.found)?;
             out.searched.multiscale = scale < 1.0;
             // A marker a full-resolution scan already missed (behind a hose) is not what a
-            // region miss looks for: a swinging leg's marker is. Scanning the frame at full
-            // resolution again for the hidden one, at 3840x2160, took 250 ms on every frame a
-            // leg swung and skipped the frames between; its last sighting's wide box is searched
-            // at full resolution instead, as on a tracked frame, and the worker scans the rest.
+            // region miss looks for: a swinging leg's marker is. Its last sighting's wide box
+            // is searched at full resolution, as on a tracked frame, and the worker scans the
+            // rest: a whole-frame rescan on every swing skipped frames (docs/results.md,
+            // "Measurements behind choices in the code").
             let hidden: Vec<u32> =
                 if reason == FullReason::RegionMiss && tracker.missing_search_due() {
                     tracker.missing().collect()

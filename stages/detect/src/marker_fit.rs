@@ -78,7 +78,7 @@ const MAX_CORNER_SIGMA_PX: f64 = 0.3;
 
 impl MarkerFit {
     /// `verdict` for a marker OpenCV found at `found`: the corners may move by a cell and 3 px
-    /// (OpenCV's corners of a 20 px marker seen obliquely are up to 4 px off).
+    /// (OpenCV's corners of a small marker seen obliquely are pixels off; docs/results.md).
     pub fn judged(&self, pattern: &MarkerPattern, found: &[[f64; 2]; 4]) -> Result<(), PoorFit> {
         let side_px = (0..4)
             .map(|k| dist(found[k], found[(k + 1) % 4]))
