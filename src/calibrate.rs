@@ -4,6 +4,7 @@
 //! stage is still waiting for).
 
 use anyhow::{anyhow, bail, Context as _, Result};
+use sgloc_domain::site::site_of;
 use sgloc_geometry::numbering::{Numbering, TubeNames};
 use sgloc_geometry::TubeId;
 use sgloc_msgs::{
@@ -226,8 +227,9 @@ pub fn describe_check(c: &InstallCheck, names: &TubeNames) -> Vec<String> {
 fn site_names(config_path: &Path) -> Result<TubeNames> {
     let config = PipelineConfig::load(config_path)?;
     let field = |e: FieldError| anyhow!("{}: {e}", config_path.display());
-    let sheet = config.site.sheet(&config).map_err(field)?;
-    config.site.names(&sheet).map_err(field)
+    let site = site_of(&config).map_err(field)?;
+    let sheet = site.sheet(&config).map_err(field)?;
+    site.names(&sheet).map_err(field)
 }
 
 pub fn run(

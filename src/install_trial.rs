@@ -10,6 +10,7 @@
 use anyhow::{anyhow, Context as _, Result};
 use nalgebra::Point2;
 use serde::Serialize;
+use sgloc_domain::site::site_of;
 use sgloc_extrinsics::core::{ExtrinsicsCore, FrameInput};
 use sgloc_extrinsics::install::SheetFix;
 use sgloc_extrinsics::ExtrinsicsParams;
@@ -184,8 +185,9 @@ fn centre(pose: &sgloc_geometry::Pose) -> nalgebra::Vector3<f64> {
 pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
     let config = PipelineConfig::load(config_path).map_err(|e| anyhow!("{e}"))?;
     let field = |e: FieldError| anyhow!("{}: {e}", config_path.display());
-    let sheet = config.site.sheet(&config).map_err(field)?;
-    let robot = config.site.robot(&config).map_err(field)?;
+    let site = site_of(&config).map_err(field)?;
+    let sheet = site.sheet(&config).map_err(field)?;
+    let robot = site.robot(&config).map_err(field)?;
     let ext_params: ExtrinsicsParams = config
         .stage_params("extrinsics")
         .map_err(|e| anyhow!("{e}"))?;

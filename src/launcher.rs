@@ -16,6 +16,9 @@ use std::time::{Duration, Instant};
 /// `--check-config` (the contract every stage binary honours), so a built-in stage is swapped
 /// exactly as a user's own is. The stages are checked in parallel.
 pub fn validate(config: &PipelineConfig) -> Result<(), ConfigError> {
+    // The run's site once, before any stage reads it.
+    sgloc_domain::site::site_of(config)
+        .map_err(|e| ConfigError::new(&config.path, None, Some(&e.field), e.message))?;
     let results: Vec<Result<Option<StageDescription>, ConfigError>> = std::thread::scope(|scope| {
         let checks: Vec<_> = config
             .stages
@@ -631,7 +634,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     // The session's report, from what the run recorded (`sgloc report` writes it again).
     if options.report
         && run_dir
-            .join(sgloc_runtime::positions::POSITIONS_FILE)
+            .join(sgloc_domain::positions::POSITIONS_FILE)
             .is_file()
     {
         match crate::report::write(&run_dir) {

@@ -7,18 +7,18 @@
 //! - `guide_tubes.csv`: the tubes the probe guides faced, one line per guide and cycle
 //!   (`row,column,cycle,guide,time_utc,flags,tube,status`), what a tube-list tool reads.
 //!
-//! Both CSVs are typed records (`sgloc_runtime::report_records`), read back by the same types.
+//! Both CSVs are typed records (`sgloc_domain::report_records`), read back by the same types.
 //! - `index.html`: one page with the figures, the maps and the table.
 
 use anyhow::{bail, Context as _, Result};
 use opencv::core::{Mat, Point, Scalar, CV_8UC3};
 use opencv::{imgcodecs, imgproc};
-use sgloc_runtime::positions::{Position, Review, Tube, POSITIONS_FILE};
-use sgloc_runtime::report_records::{
+use sgloc_domain::positions::{Position, Review, Tube, POSITIONS_FILE};
+use sgloc_domain::report_records::{
     write_cycles, write_guide_tubes, CycleBody, CycleClaw, CycleRow, GuideTubeRow, CYCLES_FILE,
     GUIDE_TUBES_FILE,
 };
-use sgloc_runtime::sheet_map::{
+use sgloc_domain::sheet_map::{
     from_below, read_sheet_csv, Category, SheetMap, CLAW_RGB, GUIDE_RGB, PATH_RGB, SHEET_FILE,
 };
 use std::fmt::Write as _;

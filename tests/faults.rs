@@ -581,11 +581,11 @@ const ONE_SETTLED: &str =
 const PHASE_CYCLES: u32 = 6;
 
 /// The inspection record of `run`: its lines.
-fn record(run: &Path) -> Vec<sgloc_runtime::positions::Position> {
-    sgloc_runtime::positions::Position::read_run(run).unwrap()
+fn record(run: &Path) -> Vec<sgloc_domain::positions::Position> {
+    sgloc_domain::positions::Position::read_run(run).unwrap()
 }
 
-fn tubes(p: &sgloc_runtime::positions::Position) -> Vec<Option<[i32; 2]>> {
+fn tubes(p: &sgloc_domain::positions::Position) -> Vec<Option<[i32; 2]>> {
     p.claws.iter().map(|c| c.tube).collect()
 }
 
@@ -597,7 +597,7 @@ fn phases_run(
     run_id: &str,
     inject: &str,
     during: impl FnOnce(&Path),
-) -> (String, Vec<sgloc_runtime::positions::Position>) {
+) -> (String, Vec<sgloc_domain::positions::Position>) {
     let child = Command::new(exe("sgloc"))
         .args(["run", "--quiet", "--run-id", run_id, "--config"])
         .arg(config)
@@ -629,8 +629,8 @@ fn phases_run(
 /// Every cycle has exactly one line; a checked one has the fault-free run's tubes.
 fn one_line_per_cycle(
     what: &str,
-    lines: &[sgloc_runtime::positions::Position],
-    baseline: &[sgloc_runtime::positions::Position],
+    lines: &[sgloc_domain::positions::Position],
+    baseline: &[sgloc_domain::positions::Position],
 ) {
     let mut cycles: Vec<u32> = lines.iter().map(|p| p.cycle).collect();
     cycles.sort_unstable();

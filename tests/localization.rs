@@ -11,9 +11,9 @@ mod common;
 use common::{exe, scratch, stage_pid, REPO};
 
 use serde_json::Value;
+use sgloc_domain::positions::{Position, Review, TruePosition};
+use sgloc_domain::report_records::{read_cycles, read_guide_tubes, CYCLES_FILE, GUIDE_TUBES_FILE};
 use sgloc_geometry::tubesheet::TubeStatus;
-use sgloc_runtime::positions::{Position, Review, TruePosition};
-use sgloc_runtime::report_records::{read_cycles, read_guide_tubes, CYCLES_FILE, GUIDE_TUBES_FILE};
 use sgloc_score::{ClawScore, CycleScore, Summary};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -128,7 +128,7 @@ fn positions(run_dir: &Path) -> Vec<(Position, TruePosition)> {
         .filter(|p| p.check != "not_checked")
         .collect();
     let truth: Vec<TruePosition> =
-        sgloc_runtime::positions::read_lines(&run_dir.join("positions.truth.jsonl")).unwrap();
+        sgloc_domain::positions::read_lines(&run_dir.join("positions.truth.jsonl")).unwrap();
     assert_eq!(record.len(), truth.len(), "a truth line per recorded cycle");
     record
         .into_iter()
@@ -1138,7 +1138,7 @@ fn pixels_of(shot: &Path, rgb: [u8; 3]) -> usize {
 /// viewer layout in the run's recordings, read back with the Rerun SDK.
 #[test]
 fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_reads_back() {
-    use sgloc_runtime::sheet_map::Category;
+    use sgloc_domain::sheet_map::Category;
     let dir = scratch("loc", "report");
     let config = pipeline(&dir, "pipeline.toml", Some(&shifted_marker_scenario()), "");
     let out = run(&config, "report");
@@ -1391,8 +1391,9 @@ fn a_square_sheet_runs_with_its_robot_and_every_tube_is_written_as_the_plant_num
     let dir = scratch("loc", "square");
     let square = Path::new(REPO).join("pipeline.square.toml");
     let config = sgloc_runtime::PipelineConfig::load(&square).unwrap();
-    let sheet = config.site.sheet(&config).unwrap();
-    let names = config.site.names(&sheet).unwrap();
+    let site = sgloc_domain::site::site_of(&config).unwrap();
+    let sheet = site.sheet(&config).unwrap();
+    let names = site.names(&sheet).unwrap();
     let overlay = |name: &str, extra: &str| {
         let path = dir.join(format!("{name}.toml"));
         let text = format!(

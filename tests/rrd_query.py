@@ -31,7 +31,14 @@ def query(path: str) -> dict:
     if entries:
         out["recording_id"] = str(getattr(entries[0], "recording_id", ""))
         out["application_id"] = str(getattr(entries[0], "application_id", ""))
-    corners = store.reader(index="frame", contents="/camera/image/marker_corners").to_arrow_table()
+    try:
+        corners = store.reader(index="frame", contents="/camera/image/marker_corners").to_arrow_table()
+    except ValueError as e:
+        # A stage killed before its first frame (a busy machine's slow start) logged no frame:
+        # its recording has no frame index, and no markers or images to read.
+        if "Index 'frame' does not exist" in str(e):
+            return out
+        raise
     frames = column(corners, "frame") or []
     positions = column(corners, "Points2D:positions") or []
     class_ids = column(corners, "Points2D:class_ids") or []

@@ -8,7 +8,7 @@
 mod common;
 
 use common::{drain_stderr, exe, scratch, stage_pid, REPO};
-use sgloc_runtime::positions::Position;
+use sgloc_domain::positions::Position;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

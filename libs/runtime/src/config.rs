@@ -10,7 +10,6 @@
 //! base's). Relative paths, in the base and the overlay alike, are relative to the directory of
 //! the first base (the installation's), so an overlay can live anywhere.
 
-use crate::site::SiteParams;
 use serde::de::DeserializeOwned;
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -303,7 +302,7 @@ struct PipelineFile {
     #[serde(default)]
     run: RunSection,
     #[serde(default)]
-    site: SiteParams,
+    site: toml::Table,
     stages: BTreeMap<String, StageSection>,
 }
 
@@ -315,8 +314,9 @@ pub struct PipelineConfig {
     /// Where relative paths start: the directory of the file, or of an overlay's first base.
     pub dir: PathBuf,
     pub run: RunSection,
-    /// The robot model and the tube sheet, declared once for the run.
-    pub site: SiteParams,
+    /// The run's `[site]` table as written (the robot model, the tube sheet, the plant's
+    /// numbering, declared once for the run); `sgloc_domain::site` reads it.
+    pub site: toml::Table,
     pub stages: BTreeMap<String, StageSection>,
     /// The whole pipeline as the stages read it, an overlay merged into its base.
     pub resolved: toml::Table,
@@ -994,10 +994,7 @@ restart = { mode = "on-failure", max_restarts = 2 }
             "removed: the default again"
         );
         assert_eq!(config.stages["detect"].realtime_priority, Some(10));
-        assert_eq!(
-            config.site.sheet,
-            sgloc_geometry::site::SheetSource::Named("map.csv".into())
-        );
+        assert_eq!(config.site["sheet"].as_str(), Some("map.csv"));
         assert_eq!(config.resolve("map.csv"), base_dir.join("map.csv"));
         assert_eq!(config.recordings_dir(), base_dir.join("rec"));
         let again: toml::Table = toml::from_str(&config.resolved_toml()).unwrap();

@@ -304,7 +304,7 @@ impl Scorer {
                     error_mm: est.map(|o| claw_error_mm(&o, t)),
                     estimate_mm: est.map(|o| o.position_mm),
                     flags: snap
-                        .map(|s| sgloc_runtime::positions::review_flag_names(s.claw_flags))
+                        .map(|s| sgloc_domain::positions::review_flag_names(s.claw_flags))
                         .unwrap_or_default(),
                     sheet_tube: snap
                         .filter(|s| s.claw_flags & sgloc_msgs::CLAW_SHEET_PLACED != 0)
@@ -551,7 +551,7 @@ pub struct ScoreStage {
     /// The last frames' truth, for the sheet's registrations (it runs a few frames behind).
     recent_truth: std::collections::VecDeque<GroundTruth>,
     /// The truth of each cycle the pipeline recorded, beside its `positions.jsonl`.
-    truth_positions: sgloc_runtime::positions::JsonLines,
+    truth_positions: sgloc_domain::positions::JsonLines,
     /// How `summary.txt` writes a tube (the plant's numbering of the run's site).
     names: sgloc_geometry::numbering::TubeNames,
 }
@@ -611,8 +611,9 @@ impl Stage for ScoreStage {
             }
             None => Scorer::default(),
         };
-        let sheet = ctx.config.site.sheet(&ctx.config)?;
-        let names = ctx.config.site.names(&sheet)?;
+        let site = sgloc_domain::site::site_of(&ctx.config)?;
+        let sheet = site.sheet(&ctx.config)?;
+        let names = site.names(&sheet)?;
         Ok(Self {
             names,
             scorer,
@@ -623,14 +624,14 @@ impl Stage for ScoreStage {
             dynamic_update,
             last_truth: None,
             recent_truth: Default::default(),
-            truth_positions: sgloc_runtime::positions::JsonLines::open(
+            truth_positions: sgloc_domain::positions::JsonLines::open(
                 &ctx.run_dir,
-                sgloc_runtime::positions::TRUTH_FILE,
+                sgloc_domain::positions::TRUTH_FILE,
             )
             .with_context(|| {
                 format!(
                     "cannot open {} in {}",
-                    sgloc_runtime::positions::TRUTH_FILE,
+                    sgloc_domain::positions::TRUTH_FILE,
                     ctx.run_dir.display()
                 )
             })?,
@@ -785,8 +786,8 @@ impl ScoreStage {
 }
 
 /// Where the robot really was at the frame on which the pipeline recorded cycle `cycle`.
-pub fn true_position(cycle: u32, t: &GroundTruth) -> sgloc_runtime::positions::TruePosition {
-    use sgloc_runtime::positions::{Body, TrueClaw, TruePosition};
+pub fn true_position(cycle: u32, t: &GroundTruth) -> sgloc_domain::positions::TruePosition {
+    use sgloc_domain::positions::{Body, TrueClaw, TruePosition};
     TruePosition {
         cycle,
         sequence: t.sequence,

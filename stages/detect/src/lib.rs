@@ -16,12 +16,12 @@ use opencv::core::Mat;
 use opencv::prelude::*;
 use pattern::MarkerPattern;
 use serde::Deserialize;
+use sgloc_domain::site::load_camera;
 use sgloc_geometry::CameraModel;
 use sgloc_msgs::{
     CameraExtrinsics, ExtrinsicsReason, MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS,
 };
 use sgloc_runtime::handles::{FramesIn, Input, Output};
-use sgloc_runtime::site::load_camera;
 use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
 use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};

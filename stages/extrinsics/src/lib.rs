@@ -14,6 +14,7 @@ use crate::install::{PendingInstall, SheetFix};
 use anyhow::{anyhow, Result};
 use nalgebra::Point2;
 use serde::Deserialize;
+use sgloc_domain::site::{load_camera, site_of};
 use sgloc_geometry::numbering::{Numbering, TubeNames};
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::Message as _;
@@ -23,7 +24,6 @@ use sgloc_msgs::{
     INSTALL_FROM_SHEET, SHEET_FLAG_FITS,
 };
 use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::site::load_camera;
 use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 
 fn default_sigma() -> f64 {
@@ -105,7 +105,7 @@ pub struct ExtrinsicsParams {
     pub sheet_wait_ms: f64,
     /// How the controller's clock maps to the host's, and how long a frame waits for it.
     #[serde(default)]
-    pub controller: sgloc_runtime::controller::ControllerParams,
+    pub controller: sgloc_domain::controller::ControllerParams,
 }
 
 fn install_entry(
@@ -197,9 +197,10 @@ struct Loaded {
 
 fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldError> {
     let camera = load_camera(config, "camera", &p.camera)?;
-    let robot = config.site.robot(config)?;
-    let sheet = config.site.sheet(config)?;
-    let names = config.site.names(&sheet)?;
+    let site = site_of(config)?;
+    let robot = site.robot(config)?;
+    let sheet = site.sheet(config)?;
+    let names = site.names(&sheet)?;
     if p.corner_sigma_px.is_nan() || p.corner_sigma_px <= 0.0 {
         return Err(FieldError::new("corner_sigma_px", "must be > 0"));
     }
@@ -272,16 +273,16 @@ pub fn settings(p: &ExtrinsicsParams, sheet_connected: bool) -> Settings {
 pub struct ExtrinsicsStage {
     core: ExtrinsicsCore,
     /// Frames whose robot state is not known yet.
-    waiting: sgloc_runtime::controller::Waiting<MarkerDetections>,
+    waiting: sgloc_domain::controller::Waiting<MarkerDetections>,
     /// The controller's readings and events on the host's clock; `None` without a controller
     /// (then every claw counts as anchored).
-    controller: Option<sgloc_runtime::controller::ControllerTrack>,
+    controller: Option<sgloc_domain::controller::ControllerTrack>,
     camera: CameraModel,
     last_published: Option<CameraExtrinsics>,
     /// Frames held for the sheet's answer while an install is pending, with when they came.
     held: std::collections::VecDeque<(
         MarkerDetections,
-        Option<Option<sgloc_runtime::controller::RobotAt>>,
+        Option<Option<sgloc_domain::controller::RobotAt>>,
         std::time::Instant,
     )>,
     sheet_wait: std::time::Duration,
@@ -379,7 +380,7 @@ impl Stage for ExtrinsicsStage {
             .stage(&ctx.stage)
             .is_ok_and(|s| s.inputs.contains_key(GAIT.name));
         let controller = joints_connected.then(|| {
-            sgloc_runtime::controller::ControllerTrack::with_events(
+            sgloc_domain::controller::ControllerTrack::with_events(
                 params.controller,
                 events_connected,
             )
@@ -538,7 +539,7 @@ impl Filter for ExtrinsicsStage {
 }
 
 /// The controller settings in a log line.
-pub fn describe_controller(p: &sgloc_runtime::controller::ControllerParams) -> String {
+pub fn describe_controller(p: &sgloc_domain::controller::ControllerParams) -> String {
     let clock = match p.clock_offset_ms {
         Some(ms) => format!("offset {ms} ms (configured)"),
         None => "offset estimated from the messages' arrival".to_owned(),
@@ -552,10 +553,10 @@ pub fn describe_controller(p: &sgloc_runtime::controller::ControllerParams) -> S
 /// What the clock map noticed, in the log and the recording.
 pub fn log_clock(
     ctx: &Context,
-    c: &sgloc_runtime::controller::ControllerTrack,
-    notes: &[sgloc_runtime::controller::ClockNote],
+    c: &sgloc_domain::controller::ControllerTrack,
+    notes: &[sgloc_domain::controller::ClockNote],
 ) {
-    use sgloc_runtime::controller::ClockNote;
+    use sgloc_domain::controller::ClockNote;
     for note in notes {
         match note {
             ClockNote::Locked { offset_ms } => ctx.info(&format!("controller clock: host = controller {offset_ms:+.3} ms")),
@@ -666,7 +667,7 @@ impl ExtrinsicsStage {
         &mut self,
         ctx: &mut Context,
         d: &MarkerDetections,
-        robot: Option<Option<sgloc_runtime::controller::RobotAt>>,
+        robot: Option<Option<sgloc_domain::controller::RobotAt>>,
     ) -> Result<()> {
         if !self.held.is_empty() || self.core.install_waits_for_sheet(d.sequence) {
             self.held.push_back((*d, robot, std::time::Instant::now()));
@@ -703,7 +704,7 @@ impl ExtrinsicsStage {
         &mut self,
         ctx: &mut Context,
         d: &MarkerDetections,
-        robot: Option<Option<sgloc_runtime::controller::RobotAt>>,
+        robot: Option<Option<sgloc_domain::controller::RobotAt>>,
     ) -> Result<()> {
         let (sequence, capture_time_ns) = (d.sequence, d.capture_time_ns);
         // The robot's state at a frame the controller did not cover (it is restarting) is

@@ -17,6 +17,7 @@
 use anyhow::{anyhow, Result};
 use nalgebra::Point2;
 use serde::Deserialize;
+use sgloc_domain::site::site_of;
 use sgloc_geometry::robot::{BodyPose, RobotModel};
 use sgloc_geometry::{TubeId, TubeSheet};
 use sgloc_msgs::{
@@ -36,7 +37,7 @@ pub use ledger::CycleLedger;
 pub struct FuseParams {
     /// How the controller's clock maps to the host's, and how long a frame waits for it.
     #[serde(default)]
-    pub controller: sgloc_runtime::controller::ControllerParams,
+    pub controller: sgloc_domain::controller::ControllerParams,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -333,13 +334,13 @@ impl FuseCore {
 pub struct FuseStage {
     core: FuseCore,
     /// Frames whose joint state is not known yet.
-    waiting: sgloc_runtime::controller::Waiting<SnappedClaws>,
-    controller: sgloc_runtime::controller::ControllerTrack,
+    waiting: sgloc_domain::controller::Waiting<SnappedClaws>,
+    controller: sgloc_domain::controller::ControllerTrack,
     last_source: Option<u32>,
     /// The inspection record: a line per completed crawl cycle.
-    positions: sgloc_runtime::positions::JsonLines,
+    positions: sgloc_domain::positions::JsonLines,
     /// The tube-sheet map, logged live at each completed cycle.
-    map: sgloc_runtime::sheet_map::SheetMap,
+    map: sgloc_domain::sheet_map::SheetMap,
     /// Which cycles the record holds and which the controller shows over (a line each).
     ledger: CycleLedger,
     /// The last pose sent (what a cycle found over at the end is recorded with).
@@ -365,23 +366,25 @@ impl Stage for FuseStage {
     const OUTPUTS: &'static [PortSpec] = &[POSE.spec()];
 
     fn validate(p: &FuseParams, config: &PipelineConfig) -> Result<(), FieldError> {
-        let robot = config.site.robot(config)?;
+        let site = site_of(config)?;
+        let robot = site.robot(config)?;
         if robot.legs.is_empty() {
             return Err(FieldError::new(
                 "site.robot",
                 "the robot model has no legs: the kinematics need them",
             ));
         }
-        let sheet = config.site.sheet(config)?;
-        config.site.names(&sheet)?;
+        let sheet = site.sheet(config)?;
+        site.names(&sheet)?;
         p.controller.check()?;
         Ok(())
     }
 
     fn new(p: FuseParams, ctx: &mut Context) -> Result<Self> {
-        let robot = ctx.config.site.robot(&ctx.config)?;
-        let sheet = ctx.config.site.sheet(&ctx.config)?;
-        let names = ctx.config.site.names(&sheet)?;
+        let site = site_of(&ctx.config)?;
+        let robot = site.robot(&ctx.config)?;
+        let sheet = site.sheet(&ctx.config)?;
+        let names = site.names(&sheet)?;
         ctx.info(&format!(
             "{} legs, arm {}",
             robot.legs.len(),
@@ -391,9 +394,9 @@ impl Stage for FuseStage {
                 "not modelled"
             }
         ));
-        let positions = sgloc_runtime::positions::JsonLines::open(
+        let positions = sgloc_domain::positions::JsonLines::open(
             &ctx.run_dir,
-            sgloc_runtime::positions::POSITIONS_FILE,
+            sgloc_domain::positions::POSITIONS_FILE,
         )
         .map_err(|e| {
             anyhow!(
@@ -401,13 +404,13 @@ impl Stage for FuseStage {
                 ctx.run_dir.display()
             )
         })?;
-        let sheet_csv = ctx.run_dir.join(sgloc_runtime::sheet_map::SHEET_FILE);
-        if let Err(e) = sgloc_runtime::sheet_map::write_sheet_csv(&sheet, &names, &sheet_csv) {
+        let sheet_csv = ctx.run_dir.join(sgloc_domain::sheet_map::SHEET_FILE);
+        if let Err(e) = sgloc_domain::sheet_map::write_sheet_csv(&sheet, &names, &sheet_csv) {
             ctx.warn(&format!("cannot write {}: {e}", sheet_csv.display()));
         }
-        let mut map = sgloc_runtime::sheet_map::SheetMap::named(&sheet, names);
+        let mut map = sgloc_domain::sheet_map::SheetMap::named(&sheet, names);
         // A restarted fuse stage draws the cycles its record already holds.
-        let earlier = match sgloc_runtime::positions::Position::read(positions.path()) {
+        let earlier = match sgloc_domain::positions::Position::read(positions.path()) {
             Ok(lines) => lines,
             Err(e) if positions.path().metadata().is_ok_and(|m| m.len() > 0) => {
                 ctx.warn(&format!(
@@ -441,7 +444,7 @@ impl Stage for FuseStage {
             core: FuseCore::new(robot, sheet),
             waiting: Default::default(),
             // With the gait events, a frame waits for those published before its reading.
-            controller: sgloc_runtime::controller::ControllerTrack::with_events(
+            controller: sgloc_domain::controller::ControllerTrack::with_events(
                 p.controller,
                 events_connected,
             ),
@@ -489,7 +492,7 @@ impl Filter for FuseStage {
                 sgloc_runtime::stats::published_realtime_ns(sample.published_ns),
             );
             for note in notes {
-                if let sgloc_runtime::controller::ClockNote::Jumped { by_ms, .. } = note {
+                if let sgloc_domain::controller::ClockNote::Jumped { by_ms, .. } = note {
                     ctx.warn(&format!("controller clock stepped by {by_ms:+.1} ms"));
                 }
             }
@@ -517,7 +520,7 @@ impl FuseStage {
         &mut self,
         ctx: &mut Context,
         snapped: SnappedClaws,
-        robot: Option<sgloc_runtime::controller::RobotAt>,
+        robot: Option<sgloc_domain::controller::RobotAt>,
     ) -> Result<()> {
         let sequence = snapped.sequence;
         ctx.set_frame_time(sequence, snapped.capture_time_ns);
@@ -541,7 +544,7 @@ impl FuseStage {
             if own {
                 // Every completed cycle is in the record, with or without the kinematics (its
                 // flags say which).
-                let record = sgloc_runtime::positions::Position::of(&pose, &snapped)
+                let record = sgloc_domain::positions::Position::of(&pose, &snapped)
                     .named(&self.map.names, &self.core.sheet);
                 if let Err(e) = self.positions.append(&record) {
                     ctx.error(&format!(
@@ -593,7 +596,7 @@ impl FuseStage {
             }
             self.last_source = Some(source);
         }
-        sgloc_runtime::sheet_map::log_robot(&ctx.rec, &pose, self.map.pitch_mm, &self.map.names)?;
+        sgloc_domain::sheet_map::log_robot(&ctx.rec, &pose, self.map.pitch_mm, &self.map.names)?;
         log_pose(ctx, &pose, &self.map.names)
     }
 }
@@ -601,7 +604,7 @@ impl FuseStage {
 impl FuseStage {
     /// Cycle `cycle`'s line, with nothing seen of it.
     fn not_checked(&mut self, ctx: &mut Context, cycle: u32, pose: &RobotPose, why: &str) {
-        let record = sgloc_runtime::positions::Position::without_a_check(cycle, pose)
+        let record = sgloc_domain::positions::Position::without_a_check(cycle, pose)
             .named(&self.map.names, &self.core.sheet);
         ctx.warn(&format!(
             "frame {}: cycle {cycle} recorded as `not_checked`: {why}",

@@ -14,6 +14,7 @@ use nalgebra::{Matrix3, Matrix6, Point2, Point3};
 use opencv::core::Mat;
 use openings::{classify_cell, find_openings, is_plug_head, GrayView, OpeningSettings};
 use serde::Deserialize;
+use sgloc_domain::site::{load_camera, site_of};
 use sgloc_geometry::registration::{
     camera_from_world, fit_lattice, neighbour_steps, register, tube_at, CellSeen, LatticeFit,
     LatticeOptions, ObservedCell, Registration, RegistrationRule, SheetGrid,
@@ -23,7 +24,6 @@ use sgloc_msgs::{
     PixelFormat, SheetRegistration, SheetState, SHEET_FLAG_FITS, SHEET_MARGIN_UNBOUNDED,
 };
 use sgloc_runtime::handles::{FramesIn, Output};
-use sgloc_runtime::site::load_camera;
 use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
 
@@ -494,7 +494,7 @@ fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetG
 /// The site's sheet as the search indexes it, with the settings checked against it; errors
 /// name the field.
 fn site_grid(p: &SheetParams, config: &PipelineConfig) -> Result<SheetGrid, FieldError> {
-    let sheet = config.site.sheet(config)?;
+    let sheet = site_of(config)?.sheet(config)?;
     let grid = SheetGrid::new(&sheet).map_err(|e| FieldError::new("site.sheet", e.to_string()))?;
     for (field, v) in [
         ("tube_inner_diameter_mm", p.tube_inner_diameter_mm),

@@ -8,6 +8,7 @@
 use anyhow::{bail, Result};
 use nalgebra::{Matrix2, Point2, Vector2};
 use serde::Deserialize;
+use sgloc_domain::site::site_of;
 use sgloc_geometry::consistency::{self, Verdict as CheckVerdict};
 use sgloc_geometry::numbering::TubeNames;
 use sgloc_geometry::robot::RobotModel;
@@ -439,14 +440,15 @@ impl Stage for SnapStage {
                 "must be a finite number >= 0 (0: off)",
             ));
         }
-        config.site.robot(config)?;
-        let sheet = config.site.sheet(config)?;
-        config.site.names(&sheet)?;
+        let site = site_of(config)?;
+        site.robot(config)?;
+        let sheet = site.sheet(config)?;
+        site.names(&sheet)?;
         Ok(())
     }
 
     fn new(p: SnapParams, ctx: &mut Context) -> Result<Self> {
-        let site = &ctx.config.site;
+        let site = site_of(&ctx.config)?;
         let robot = site.robot(&ctx.config)?;
         let sheet = site.sheet(&ctx.config)?;
         let names = site.names(&sheet)?;

@@ -666,7 +666,7 @@ impl ExtrinsicsCore {
         // released). After an outage the events of several cycles come with one frame; a
         // cycle whose claws were released again had no frame of its own (it goes unchecked).
         let mut completed = None;
-        let unchecked_cycles = sgloc_runtime::controller::cycles_without_a_frame(&input.gait);
+        let unchecked_cycles = sgloc_domain::controller::cycles_without_a_frame(&input.gait);
         for e in &input.gait {
             match GaitEventKind::from_u32(e.kind) {
                 Some(GaitEventKind::CycleStarted) => {

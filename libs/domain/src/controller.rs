@@ -17,9 +17,9 @@
 //!   that reading has arrived (`gait_events_published`); a frame not covered within
 //!   `max_wait_ms` goes on without the robot's state, never holding the stream.
 
-use crate::config::FieldError;
 use serde::Deserialize;
 use sgloc_msgs::{GaitEvent, JointState, MAX_LEGS, MAX_LEG_JOINTS};
+use sgloc_runtime::config::FieldError;
 use std::collections::VecDeque;
 
 /// Readings held (a few seconds at 1000 Hz).

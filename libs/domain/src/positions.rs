@@ -341,7 +341,7 @@ impl Position {
 
     /// Parses one line (see [`Position::read`]).
     pub fn parse(line: &str) -> anyhow::Result<Self> {
-        crate::contract::parse(
+        sgloc_runtime::contract::parse(
             line,
             POSITIONS_SCHEMA,
             &format!(
