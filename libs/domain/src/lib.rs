@@ -4,6 +4,7 @@
 //! inspection record (`positions.jsonl`), the report's CSV records, and the sheet map.
 
 pub mod controller;
+pub mod controller_join;
 pub mod positions;
 pub mod report_records;
 pub mod sheet_map;

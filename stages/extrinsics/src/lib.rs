@@ -14,6 +14,7 @@ use crate::install::{PendingInstall, SheetFix};
 use anyhow::{anyhow, Result};
 use nalgebra::Point2;
 use serde::Deserialize;
+use sgloc_domain::controller_join::ControllerJoin;
 use sgloc_domain::site::{load_camera, site_of};
 use sgloc_geometry::numbering::{Numbering, TubeNames};
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
@@ -272,11 +273,10 @@ pub fn settings(p: &ExtrinsicsParams, sheet_connected: bool) -> Settings {
 
 pub struct ExtrinsicsStage {
     core: ExtrinsicsCore,
-    /// Frames whose robot state is not known yet.
-    waiting: sgloc_domain::controller::Waiting<MarkerDetections>,
-    /// The controller's readings and events on the host's clock; `None` without a controller
-    /// (then every claw counts as anchored).
-    controller: Option<sgloc_domain::controller::ControllerTrack>,
+    /// The controller's readings and events on the host's clock, and the frames whose robot
+    /// state is not known yet; `None` without a controller (then every claw counts as
+    /// anchored).
+    controller: Option<ControllerJoin<MarkerDetections>>,
     camera: CameraModel,
     last_published: Option<CameraExtrinsics>,
     /// Frames held for the sheet's answer while an install is pending, with when they came.
@@ -379,15 +379,8 @@ impl Stage for ExtrinsicsStage {
             .config
             .stage(&ctx.stage)
             .is_ok_and(|s| s.inputs.contains_key(GAIT.name));
-        let controller = joints_connected.then(|| {
-            sgloc_domain::controller::ControllerTrack::with_events(
-                params.controller,
-                events_connected,
-            )
-        });
-        if let Some(c) = &controller {
-            ctx.info(&describe_controller(c.params()));
-        }
+        let controller =
+            joints_connected.then(|| ControllerJoin::new(ctx, params.controller, events_connected));
         if sheet_connected {
             ctx.info(&format!(
                 "the sheet stage checks every install entry; while one is pending a frame waits at most {} ms for its answer",
@@ -396,7 +389,6 @@ impl Stage for ExtrinsicsStage {
         }
         Ok(Self {
             core,
-            waiting: Default::default(),
             controller,
             camera: loaded.camera,
             last_published: None,
@@ -427,16 +419,7 @@ impl Stage for ExtrinsicsStage {
         self.release_held(ctx, true)?;
         // The clock map as the session left it (the first estimate is one message's delay).
         if let Some(c) = &self.controller {
-            if let Some(offset) = c.covered_until_ns().and_then(|t| c.clock.offset_ns(t)) {
-                let drift = c
-                    .clock
-                    .drift_ppm()
-                    .map_or(String::new(), |d| format!(", drift {d:+.1} ppm"));
-                ctx.info(&format!(
-                    "controller clock at the end: host = controller {:+.3} ms{drift}",
-                    offset / 1e6
-                ));
-            }
+            c.log_end(ctx);
         }
         Ok(())
     }
@@ -446,25 +429,18 @@ impl Filter for ExtrinsicsStage {
     fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
         if let Some(d) = sample.get(&DETECTIONS)? {
             let d = *d;
-            match self.controller {
+            match self.controller.as_mut() {
                 // Without a controller every claw counts as anchored: nothing to wait for.
                 None => return self.process(ctx, &d, None),
-                Some(_) => self.waiting.push(d, d.capture_time_ns),
+                Some(c) => c.push(d, d.capture_time_ns),
             }
         } else if let Some(j) = sample.get(&JOINTS)? {
             if let Some(c) = self.controller.as_mut() {
-                let notes = c.reading(
-                    j,
-                    sgloc_runtime::stats::published_realtime_ns(sample.published_ns),
-                );
-                log_clock(ctx, c, &notes);
+                c.reading(ctx, j, sample.published_ns);
             }
         } else if let Some(g) = sample.get(&GAIT)? {
             if let Some(c) = self.controller.as_mut() {
-                c.event(
-                    g,
-                    sgloc_runtime::stats::published_realtime_ns(sample.published_ns),
-                );
+                c.event(g, sample.published_ns);
             }
         } else if let Some(s) = sample.get(&SNAPPED)? {
             self.log_snapped_in_image(ctx, s)?;
@@ -538,44 +514,6 @@ impl Filter for ExtrinsicsStage {
     }
 }
 
-/// The controller settings in a log line.
-pub fn describe_controller(p: &sgloc_domain::controller::ControllerParams) -> String {
-    let clock = match p.clock_offset_ms {
-        Some(ms) => format!("offset {ms} ms (configured)"),
-        None => "offset estimated from the messages' arrival".to_owned(),
-    };
-    format!(
-        "controller clock: {clock}; a frame waits at most {} ms for its reading",
-        p.max_wait_ms
-    )
-}
-
-/// What the clock map noticed, in the log and the recording.
-pub fn log_clock(
-    ctx: &Context,
-    c: &sgloc_domain::controller::ControllerTrack,
-    notes: &[sgloc_domain::controller::ClockNote],
-) {
-    use sgloc_domain::controller::ClockNote;
-    for note in notes {
-        match note {
-            ClockNote::Locked { offset_ms } => ctx.info(&format!("controller clock: host = controller {offset_ms:+.3} ms")),
-            ClockNote::Jumped { by_ms, offset_ms } => ctx.warn(&format!(
-                "controller clock stepped by {by_ms:+.1} ms: host = controller {offset_ms:+.3} ms from now on"
-            )),
-            ClockNote::Restarted => ctx.warn("the controller restarted (its reading counter went back)"),
-        }
-    }
-    if !notes.is_empty() {
-        if let Some(t) = c.covered_until_ns() {
-            let _ = ctx.rec.log(
-                "controller/offset_ms",
-                &rerun::Scalars::single(c.clock.offset_ns(t).unwrap_or(f64::NAN) / 1e6),
-            );
-        }
-    }
-}
-
 impl ExtrinsicsStage {
     /// The snapped claws' tubes projected back into the camera image (at their marker's
     /// depth, with the extrinsics the frame was estimated with), over the detected markers: a
@@ -641,10 +579,8 @@ impl ExtrinsicsStage {
         let Some(controller) = self.controller.as_mut() else {
             return Ok(());
         };
-        for r in self.waiting.ready(controller, all) {
+        for r in controller.ready(ctx, all) {
             let d = r.frame;
-            // How long the frame waited for the controller (`controller_wait` in the stats).
-            ctx.measure("controller_wait", d.sequence, r.waited_ns);
             let robot = match r.robot {
                 Ok(at) => Some(at),
                 Err(why) => {

@@ -17,6 +17,7 @@
 use anyhow::{anyhow, Result};
 use nalgebra::Point2;
 use serde::Deserialize;
+use sgloc_domain::controller_join::ControllerJoin;
 use sgloc_domain::site::site_of;
 use sgloc_geometry::robot::{BodyPose, RobotModel};
 use sgloc_geometry::{TubeId, TubeSheet};
@@ -334,8 +335,7 @@ impl FuseCore {
 pub struct FuseStage {
     core: FuseCore,
     /// Frames whose joint state is not known yet.
-    waiting: sgloc_domain::controller::Waiting<SnappedClaws>,
-    controller: sgloc_domain::controller::ControllerTrack,
+    controller: ControllerJoin<SnappedClaws>,
     last_source: Option<u32>,
     /// The inspection record: a line per completed crawl cycle.
     positions: sgloc_domain::positions::JsonLines,
@@ -442,12 +442,8 @@ impl Stage for FuseStage {
         Ok(Self {
             map,
             core: FuseCore::new(robot, sheet),
-            waiting: Default::default(),
             // With the gait events, a frame waits for those published before its reading.
-            controller: sgloc_domain::controller::ControllerTrack::with_events(
-                p.controller,
-                events_connected,
-            ),
+            controller: ControllerJoin::new(ctx, p.controller, events_connected),
             last_source: None,
             positions,
             saved_first: ledger.first(),
@@ -461,6 +457,7 @@ impl Stage for FuseStage {
         // The session's last cycle completed, and no frame came to check it (its events came
         // with no frame after them).
         let pose = self.last_pose.unwrap_or_default();
+        self.controller.log_end(ctx);
         let events = self.controller.take_remaining_events();
         for cycle in self.ledger.events(&events) {
             self.not_checked(
@@ -485,22 +482,11 @@ impl Stage for FuseStage {
 impl Filter for FuseStage {
     fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
         if let Some(s) = sample.get(&SNAPPED)? {
-            self.waiting.push(*s, s.capture_time_ns);
+            self.controller.push(*s, s.capture_time_ns);
         } else if let Some(j) = sample.get(&JOINTS)? {
-            let notes = self.controller.reading(
-                j,
-                sgloc_runtime::stats::published_realtime_ns(sample.published_ns),
-            );
-            for note in notes {
-                if let sgloc_domain::controller::ClockNote::Jumped { by_ms, .. } = note {
-                    ctx.warn(&format!("controller clock stepped by {by_ms:+.1} ms"));
-                }
-            }
+            self.controller.reading(ctx, j, sample.published_ns);
         } else if let Some(e) = sample.get(&GAIT)? {
-            self.controller.event(
-                e,
-                sgloc_runtime::stats::published_realtime_ns(sample.published_ns),
-            );
+            self.controller.event(e, sample.published_ns);
         }
         self.release(ctx, false)
     }
@@ -509,8 +495,7 @@ impl Filter for FuseStage {
 impl FuseStage {
     /// Hands on every waiting frame whose joint state is known (or waited long enough).
     fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
-        for r in self.waiting.ready(&mut self.controller, all) {
-            ctx.measure("controller_wait", r.frame.sequence, r.waited_ns);
+        for r in self.controller.ready(ctx, all) {
             self.process(ctx, r.frame, r.robot.ok().filter(|at| at.angles_known))?;
         }
         Ok(())
