@@ -57,29 +57,48 @@ impl Stage for Probe {
     }
 }
 
+sgloc_runtime::inputs! {
+    enum ProbeInput<'a> {
+        Joints(JOINTS: &'a JointState),
+        Gait(GAIT: &'a GaitEvent),
+        Truth(TRUTH: &'a GroundTruth),
+        Detections(DETECTIONS: &'a MarkerDetections),
+    }
+}
+
 impl Filter for Probe {
-    fn on_input(&mut self, _ctx: &mut Context, sample: Received<'_>) -> Result<()> {
-        let line = if let Some(m) = sample.get(&JOINTS)? {
-            json!({"port": "joint_state", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
+    type Input<'a> = ProbeInput<'a>;
+
+    fn on_input<'s>(
+        &mut self,
+        _ctx: &mut Context,
+        input: ProbeInput<'s>,
+        _sample: &Received<'s>,
+    ) -> Result<()> {
+        let line = match input {
+            ProbeInput::Joints(m) => {
+                json!({"port": "joint_state", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
                    "anchored_mask": m.anchored_mask, "gait_events_published": m.gait_events_published,
                    "leg_joints_rad": m.leg_joints_rad, "leg_encoder_counts": m.leg_encoder_counts})
-        } else if let Some(m) = sample.get(&GAIT)? {
-            json!({"port": "gait_events", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
+            }
+            ProbeInput::Gait(m) => {
+                json!({"port": "gait_events", "sequence": m.sequence, "controller_time_ns": m.controller_time_ns,
                    "kind": m.kind, "cycle": m.cycle, "claw": m.claw, "step_mm": m.commanded_body_step_mm})
-        } else if let Some(m) = sample.get(&TRUTH)? {
-            let visible: Vec<u32> = m
-                .markers()
-                .iter()
-                .filter(|t| t.visible == 1)
-                .map(|t| t.marker_id)
-                .collect();
-            json!({"port": "truth", "sequence": m.sequence, "capture_time_ns": m.capture_time_ns, "cycle": m.cycle, "phase": m.phase,
+            }
+            ProbeInput::Truth(m) => {
+                let visible: Vec<u32> = m
+                    .markers()
+                    .iter()
+                    .filter(|t| t.visible == 1)
+                    .map(|t| t.marker_id)
+                    .collect();
+                json!({"port": "truth", "sequence": m.sequence, "capture_time_ns": m.capture_time_ns, "cycle": m.cycle, "phase": m.phase,
                    "body_x_mm": m.body_x_mm, "visible_markers": visible})
-        } else if let Some(m) = sample.get(&DETECTIONS)? {
-            let ids: Vec<u32> = m.markers().iter().map(|d| d.marker_id).collect();
-            json!({"port": "detections", "sequence": m.sequence, "marker_ids": ids})
-        } else {
-            anyhow::bail!("no input `{}`", sample.port)
+            }
+            ProbeInput::Detections(m) => {
+                let ids: Vec<u32> = m.markers().iter().map(|d| d.marker_id).collect();
+                json!({"port": "detections", "sequence": m.sequence, "marker_ids": ids})
+            }
         };
         writeln!(self.out, "{line}")?;
         Ok(())

@@ -38,3 +38,8 @@ pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()>
     std::fs::write(&tmp, bytes)?;
     std::fs::rename(&tmp, path)
 }
+
+/// The guide to writing a stage (`docs/writing-a-stage.md`); its example stage is compiled
+/// with the crate's doctests.
+#[doc = include_str!("../../../docs/writing-a-stage.md")]
+pub mod writing_a_stage {}

@@ -648,52 +648,77 @@ impl Stage for ScoreStage {
     }
 }
 
+sgloc_runtime::inputs! {
+    pub enum ScoreInput<'a> {
+        Truth(TRUTH: &'a GroundTruth),
+        Estimates(ESTIMATES: &'a ClawEstimates),
+        Snapped(SNAPPED: &'a SnappedClaws),
+        Pose(POSE: &'a RobotPose),
+        Extrinsics(EXTRINSICS: &'a CameraExtrinsics),
+        Sheet(SHEET: &'a SheetRegistration),
+    }
+}
+
 impl Filter for ScoreStage {
-    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
+    type Input<'a> = ScoreInput<'a>;
+
+    fn on_input<'s>(
+        &mut self,
+        ctx: &mut Context,
+        input: ScoreInput<'s>,
+        sample: &Received<'s>,
+    ) -> Result<()> {
         let seq = sample.sequence;
-        if let Some(e) = sample.get(&EXTRINSICS)? {
-            if let Some(err) = self.scorer.extrinsics(e, self.last_truth.as_ref()) {
-                ctx.rec.log(
-                    "score/camera_position_error_mm",
-                    &rerun::Scalars::single(err),
-                )?;
+        match input {
+            ScoreInput::Extrinsics(e) => {
+                if let Some(err) = self.scorer.extrinsics(e, self.last_truth.as_ref()) {
+                    ctx.rec.log(
+                        "score/camera_position_error_mm",
+                        &rerun::Scalars::single(err),
+                    )?;
+                }
+                return Ok(());
             }
-            return Ok(());
-        } else if let Some(r) = sample.get(&SHEET)? {
-            let truth = self
-                .recent_truth
-                .iter()
-                .rev()
-                .find(|t| t.sequence == r.sequence)
-                .copied();
-            if let Some(err) = self.scorer.sheet(r, truth.as_ref()) {
-                ctx.set_frame_time(r.sequence, r.capture_time_ns);
-                ctx.rec.log(
-                    "score/sheet_camera_position_error_mm",
-                    &rerun::Scalars::single(err),
-                )?;
+            ScoreInput::Sheet(r) => {
+                let truth = self
+                    .recent_truth
+                    .iter()
+                    .rev()
+                    .find(|t| t.sequence == r.sequence)
+                    .copied();
+                if let Some(err) = self.scorer.sheet(r, truth.as_ref()) {
+                    ctx.set_frame_time(r.sequence, r.capture_time_ns);
+                    ctx.rec.log(
+                        "score/sheet_camera_position_error_mm",
+                        &rerun::Scalars::single(err),
+                    )?;
+                }
+                return Ok(());
             }
-            return Ok(());
-        } else if let Some(t) = sample.get(&TRUTH)? {
-            self.recent_truth.push_back(*t);
-            while self.recent_truth.len() > 64 {
-                self.recent_truth.pop_front();
+            ScoreInput::Truth(t) => {
+                self.recent_truth.push_back(*t);
+                while self.recent_truth.len() > 64 {
+                    self.recent_truth.pop_front();
+                }
+                self.last_truth = Some(*t);
+                if let Some(p) = self.join.entry(seq) {
+                    p.truth = Some(*t);
+                }
             }
-            self.last_truth = Some(*t);
-            if let Some(p) = self.join.entry(seq) {
-                p.truth = Some(*t);
+            ScoreInput::Estimates(m) => {
+                if let Some(p) = self.join.entry(seq) {
+                    p.estimates = Some(*m);
+                }
             }
-        } else if let Some(m) = sample.get(&ESTIMATES)? {
-            if let Some(p) = self.join.entry(seq) {
-                p.estimates = Some(*m);
+            ScoreInput::Snapped(m) => {
+                if let Some(p) = self.join.entry(seq) {
+                    p.snapped = Some(*m);
+                }
             }
-        } else if let Some(m) = sample.get(&SNAPPED)? {
-            if let Some(p) = self.join.entry(seq) {
-                p.snapped = Some(*m);
-            }
-        } else if let Some(m) = sample.get(&POSE)? {
-            if let Some(p) = self.join.entry(seq) {
-                p.pose = Some(*m);
+            ScoreInput::Pose(m) => {
+                if let Some(p) = self.join.entry(seq) {
+                    p.pose = Some(*m);
+                }
             }
         }
         for joined in self.join.take_ready(Parts::complete) {

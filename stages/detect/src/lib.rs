@@ -21,7 +21,7 @@ use sgloc_geometry::CameraModel;
 use sgloc_msgs::{
     CameraExtrinsics, ExtrinsicsReason, MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS,
 };
-use sgloc_runtime::handles::{FramesIn, Input, Output};
+use sgloc_runtime::handles::{Frame, FramesIn, Input, Output};
 use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
 use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};
@@ -580,22 +580,36 @@ impl Stage for Detect {
     }
 }
 
+sgloc_runtime::inputs! {
+    pub enum DetectInput<'a> {
+        Frames(FRAMES: Frame<'a>),
+        Extrinsics(EXTRINSICS: &'a CameraExtrinsics),
+    }
+}
+
 impl Filter for Detect {
-    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
-        if let Some(e) = sample.get(&EXTRINSICS)? {
-            if ExtrinsicsReason::from_u32(e.reason) == Some(ExtrinsicsReason::CameraMoved) {
-                if let Some(t) = self.detection.tracker_mut() {
-                    t.camera_moved();
-                    ctx.info(&format!(
-                        "the camera moved (frame {}): the next frame is scanned whole",
-                        e.sequence
-                    ));
+    type Input<'a> = DetectInput<'a>;
+
+    fn on_input<'s>(
+        &mut self,
+        ctx: &mut Context,
+        input: DetectInput<'s>,
+        _sample: &Received<'s>,
+    ) -> Result<()> {
+        let (header, pixels) = match input {
+            DetectInput::Extrinsics(e) => {
+                if ExtrinsicsReason::from_u32(e.reason) == Some(ExtrinsicsReason::CameraMoved) {
+                    if let Some(t) = self.detection.tracker_mut() {
+                        t.camera_moved();
+                        ctx.info(&format!(
+                            "the camera moved (frame {}): the next frame is scanned whole",
+                            e.sequence
+                        ));
+                    }
                 }
+                return Ok(());
             }
-            return Ok(());
-        }
-        let Some((header, pixels)) = sample.get_frame(&FRAMES)? else {
-            return Err(anyhow!("no input `{}`", sample.port));
+            DetectInput::Frames(frame) => frame,
         };
         let typ = match PixelFormat::from_u32(header.pixel_format) {
             Some(PixelFormat::Gray8) => opencv::core::CV_8UC1,

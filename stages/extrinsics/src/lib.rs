@@ -425,92 +425,125 @@ impl Stage for ExtrinsicsStage {
     }
 }
 
+sgloc_runtime::inputs! {
+    pub enum ExtrinsicsInput<'a> {
+        Detections(DETECTIONS: &'a MarkerDetections),
+        Joints(JOINTS: &'a JointState),
+        Gait(GAIT: &'a GaitEvent),
+        Snapped(SNAPPED: &'a SnappedClaws),
+        Install(INSTALL: &'a InstallEntry),
+        Sheet(SHEET: &'a SheetRegistration),
+    }
+}
+
 impl Filter for ExtrinsicsStage {
-    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
-        if let Some(d) = sample.get(&DETECTIONS)? {
-            let d = *d;
-            match self.controller.as_mut() {
-                // Without a controller every claw counts as anchored: nothing to wait for.
-                None => return self.process(ctx, &d, None),
-                Some(c) => c.push(d, d.capture_time_ns),
-            }
-        } else if let Some(j) = sample.get(&JOINTS)? {
-            if let Some(c) = self.controller.as_mut() {
-                c.reading(ctx, j, sample.published_ns);
-            }
-        } else if let Some(g) = sample.get(&GAIT)? {
-            if let Some(c) = self.controller.as_mut() {
-                c.event(g, sample.published_ns);
-            }
-        } else if let Some(s) = sample.get(&SNAPPED)? {
-            self.log_snapped_in_image(ctx, s)?;
-            let change = self.core.snapped(s);
-            self.record_solves(ctx, s.sequence);
-            if let Some(change) = change {
-                self.apply(ctx, &change)?;
-            }
-            return Ok(());
-        } else if let Some(e) = sample.get(&INSTALL)? {
-            if e.flags & INSTALL_FROM_SHEET != 0 {
-                let dry_run = e.flags & INSTALL_DRY_RUN != 0;
-                ctx.info(if dry_run {
-                    "`sgloc calibrate`: which tubes does the sheet see the claws in?"
-                } else {
-                    "install from the sheet (`sgloc calibrate --confirm`)"
-                });
-                self.core.set_install_from_sheet(dry_run);
-                return Ok(());
-            }
-            let tubes: Vec<(u32, TubeId)> = e
-                .claws()
-                .iter()
-                .map(|c| {
-                    (
-                        c.claw,
-                        TubeId {
-                            row: c.tube_row,
-                            col: c.tube_col,
-                        },
-                    )
-                })
-                .collect();
-            let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
-            match self.core.set_install(tubes) {
-                Ok(()) => ctx.info(&format!(
-                    "install entry from `sgloc calibrate`: {}",
-                    text.join(", ")
-                )),
-                Err(why) => ctx.error(&format!("install entry refused: {why}")),
-            }
-            return Ok(());
-        } else if let Some(r) = sample.get(&SHEET)? {
-            if let (Some(state), false) = (SheetState::from_u32(r.state), r.is_end_of_stream()) {
-                let camera_from_world =
-                    Pose::from_rvec_tvec(r.camera_rvec.into(), r.camera_tvec_mm.into());
-                if let Some(shift_px) = self.core.set_sheet(SheetFix {
-                    camera_from_world,
-                    state,
-                    fits: r.flags & SHEET_FLAG_FITS != 0,
-                    sequence: r.sequence,
-                    capture_time_ns: r.capture_time_ns,
-                }) {
-                    ctx.set_frame_time(r.sequence, r.capture_time_ns);
-                    ctx.rec.log(
-                        "extrinsics/sheet_shift_px",
-                        &rerun::Scalars::single(shift_px),
-                    )?;
+    type Input<'a> = ExtrinsicsInput<'a>;
+
+    fn on_input<'s>(
+        &mut self,
+        ctx: &mut Context,
+        input: ExtrinsicsInput<'s>,
+        sample: &Received<'s>,
+    ) -> Result<()> {
+        match input {
+            ExtrinsicsInput::Detections(d) => {
+                let d = *d;
+                match self.controller.as_mut() {
+                    // Without a controller every claw counts as anchored: nothing to wait for.
+                    None => self.process(ctx, &d, None),
+                    Some(c) => {
+                        c.push(d, d.capture_time_ns);
+                        self.release(ctx, false)
+                    }
                 }
             }
-            return self.release_held(ctx, false);
-        } else {
-            return Err(anyhow!("no input `{}`", sample.port));
+            ExtrinsicsInput::Joints(j) => {
+                if let Some(c) = self.controller.as_mut() {
+                    c.reading(ctx, j, sample.published_ns);
+                }
+                self.release(ctx, false)
+            }
+            ExtrinsicsInput::Gait(g) => {
+                if let Some(c) = self.controller.as_mut() {
+                    c.event(g, sample.published_ns);
+                }
+                self.release(ctx, false)
+            }
+            ExtrinsicsInput::Snapped(s) => {
+                self.log_snapped_in_image(ctx, s)?;
+                let change = self.core.snapped(s);
+                self.record_solves(ctx, s.sequence);
+                match change {
+                    Some(change) => self.apply(ctx, &change),
+                    None => Ok(()),
+                }
+            }
+            ExtrinsicsInput::Install(e) => self.take_install_entry(ctx, e),
+            ExtrinsicsInput::Sheet(r) => {
+                if let (Some(state), false) = (SheetState::from_u32(r.state), r.is_end_of_stream())
+                {
+                    let camera_from_world =
+                        Pose::from_rvec_tvec(r.camera_rvec.into(), r.camera_tvec_mm.into());
+                    if let Some(shift_px) = self.core.set_sheet(SheetFix {
+                        camera_from_world,
+                        state,
+                        fits: r.flags & SHEET_FLAG_FITS != 0,
+                        sequence: r.sequence,
+                        capture_time_ns: r.capture_time_ns,
+                    }) {
+                        ctx.set_frame_time(r.sequence, r.capture_time_ns);
+                        ctx.rec.log(
+                            "extrinsics/sheet_shift_px",
+                            &rerun::Scalars::single(shift_px),
+                        )?;
+                    }
+                }
+                self.release_held(ctx, false)
+            }
         }
-        self.release(ctx, false)
     }
 
     fn on_inputs_ended(&mut self, ctx: &mut Context) -> Result<()> {
         self.release(ctx, true)?;
         self.release_held(ctx, true)
+    }
+}
+
+impl ExtrinsicsStage {
+    /// An install entry from `sgloc calibrate`: the claws' tubes, or "from the sheet".
+    fn take_install_entry(&mut self, ctx: &mut Context, e: &InstallEntry) -> Result<()> {
+        if e.flags & INSTALL_FROM_SHEET != 0 {
+            let dry_run = e.flags & INSTALL_DRY_RUN != 0;
+            ctx.info(if dry_run {
+                "`sgloc calibrate`: which tubes does the sheet see the claws in?"
+            } else {
+                "install from the sheet (`sgloc calibrate --confirm`)"
+            });
+            self.core.set_install_from_sheet(dry_run);
+            return Ok(());
+        }
+        let tubes: Vec<(u32, TubeId)> = e
+            .claws()
+            .iter()
+            .map(|c| {
+                (
+                    c.claw,
+                    TubeId {
+                        row: c.tube_row,
+                        col: c.tube_col,
+                    },
+                )
+            })
+            .collect();
+        let text: Vec<String> = tubes.iter().map(|(c, t)| format!("claw {c} {t}")).collect();
+        match self.core.set_install(tubes) {
+            Ok(()) => ctx.info(&format!(
+                "install entry from `sgloc calibrate`: {}",
+                text.join(", ")
+            )),
+            Err(why) => ctx.error(&format!("install entry refused: {why}")),
+        }
+        Ok(())
     }
 }
 

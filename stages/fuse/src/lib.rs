@@ -479,14 +479,27 @@ impl Stage for FuseStage {
     }
 }
 
+sgloc_runtime::inputs! {
+    pub enum FuseInput<'a> {
+        Snapped(SNAPPED: &'a SnappedClaws),
+        Joints(JOINTS: &'a JointState),
+        Gait(GAIT: &'a GaitEvent),
+    }
+}
+
 impl Filter for FuseStage {
-    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
-        if let Some(s) = sample.get(&SNAPPED)? {
-            self.controller.push(*s, s.capture_time_ns);
-        } else if let Some(j) = sample.get(&JOINTS)? {
-            self.controller.reading(ctx, j, sample.published_ns);
-        } else if let Some(e) = sample.get(&GAIT)? {
-            self.controller.event(e, sample.published_ns);
+    type Input<'a> = FuseInput<'a>;
+
+    fn on_input<'s>(
+        &mut self,
+        ctx: &mut Context,
+        input: FuseInput<'s>,
+        sample: &Received<'s>,
+    ) -> Result<()> {
+        match input {
+            FuseInput::Snapped(s) => self.controller.push(*s, s.capture_time_ns),
+            FuseInput::Joints(j) => self.controller.reading(ctx, j, sample.published_ns),
+            FuseInput::Gait(e) => self.controller.event(e, sample.published_ns),
         }
         self.release(ctx, false)
     }

@@ -23,7 +23,7 @@ use sgloc_geometry::{CameraModel, Pose};
 use sgloc_msgs::{
     PixelFormat, SheetRegistration, SheetState, SHEET_FLAG_FITS, SHEET_MARGIN_UNBOUNDED,
 };
-use sgloc_runtime::handles::{FramesIn, Output};
+use sgloc_runtime::handles::{Frame, FramesIn, Output};
 use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
 use std::time::Instant;
 
@@ -598,11 +598,22 @@ impl Stage for SheetStage {
     }
 }
 
+sgloc_runtime::inputs! {
+    pub enum SheetInput<'a> {
+        Frames(FRAMES: Frame<'a>),
+    }
+}
+
 impl Filter for SheetStage {
-    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
-        let Some((header, pixels)) = sample.get_frame(&FRAMES)? else {
-            return Err(anyhow!("no input `{}`", sample.port));
-        };
+    type Input<'a> = SheetInput<'a>;
+
+    fn on_input<'s>(
+        &mut self,
+        ctx: &mut Context,
+        input: SheetInput<'s>,
+        _sample: &Received<'s>,
+    ) -> Result<()> {
+        let SheetInput::Frames((header, pixels)) = input;
         if PixelFormat::from_u32(header.pixel_format) != Some(PixelFormat::Gray8) {
             return Err(anyhow!(
                 "frame {}: the sheet stage reads grey frames (pixel format {})",

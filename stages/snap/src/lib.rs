@@ -5,7 +5,7 @@
 //! A claw checked at a cycle's completion keeps its checked tube while it stays anchored; a
 //! claw in the air is in no tube.
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use nalgebra::{Matrix2, Point2, Vector2};
 use serde::Deserialize;
 use sgloc_domain::site::site_of;
@@ -477,11 +477,22 @@ impl Stage for SnapStage {
     }
 }
 
+sgloc_runtime::inputs! {
+    pub enum SnapInput<'a> {
+        Estimates(ESTIMATES: &'a ClawEstimates),
+    }
+}
+
 impl Filter for SnapStage {
-    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()> {
-        let Some(est) = sample.get(&ESTIMATES)? else {
-            bail!("no input `{}`", sample.port)
-        };
+    type Input<'a> = SnapInput<'a>;
+
+    fn on_input<'s>(
+        &mut self,
+        ctx: &mut Context,
+        input: SnapInput<'s>,
+        _sample: &Received<'s>,
+    ) -> Result<()> {
+        let SnapInput::Estimates(est) = input;
         let (out, reviews) = self.core.process(est);
         ctx.send_to(&SNAPPED, &out)?;
         // The consistency check's memory survives a restart (saved when it changes; the

@@ -282,6 +282,13 @@ impl Context {
             .set_timestamp_nanos_since_epoch("capture_time", capture_time_ns as i64);
     }
 
+    /// Whether this stage's section connects `port` (an optional input may be left out).
+    pub fn has_input(&self, port: &impl crate::handles::Port) -> bool {
+        self.config
+            .stage(&self.stage)
+            .is_ok_and(|s| s.inputs.contains_key(port.name()))
+    }
+
     pub fn info(&self, message: &str) {
         self.log(rerun::TextLogLevel::INFO, message);
     }

@@ -252,7 +252,8 @@ pub(super) fn run_filter<S: Filter>(
                         let started = monotonic_ns();
                         let mut sample = sample;
                         sample.port = S::INPUTS[index].name;
-                        let handled = stage.on_input(ctx, sample);
+                        let handled = <S::Input<'_> as crate::handles::Inputs>::of(&sample)
+                            .and_then(|input| stage.on_input(ctx, input, &sample));
                         ctx.stats.process.push(sequence, monotonic_ns() - started);
                         if main {
                             ctx.faults.at(sequence, crate::fault::Phase::Handled, &ctx.stage);

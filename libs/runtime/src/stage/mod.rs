@@ -49,6 +49,13 @@ pub fn run_filter_stage<S: Filter>() -> ExitCode {
         assert!(
             !S::INPUTS.is_empty(),
             "a filter stage declares inputs (a stage without is a Source)"
+        );
+        assert!(
+            crate::handles::same_ports(
+                S::INPUTS,
+                <S::Input<'static> as crate::handles::Inputs<'static>>::PORTS
+            ),
+            "the stage's Input enum must have a variant for each port of INPUTS, and no other"
         )
     };
     run_stage::<S>(Drive {

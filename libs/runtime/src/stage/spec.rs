@@ -266,9 +266,18 @@ pub trait Stage: Sized {
 
 /// A stage driven by its inputs (`run_filter_stage`): the filter loop hands it each sample.
 pub trait Filter: Stage {
-    /// One input sample; `sample.get(&PORT)?` (a typed handle, see `handles`) says whether it
-    /// came in on that port. An error is logged and the sample skipped; the stage goes on.
-    fn on_input(&mut self, ctx: &mut Context, sample: Received<'_>) -> Result<()>;
+    /// The stage's inputs, a variant per port of `INPUTS` (declared with `inputs!`; a stage
+    /// whose enum names other ports than `INPUTS` does not build).
+    type Input<'a>: crate::handles::Inputs<'a>;
+
+    /// One input sample, as its port's variant; `sample` has its sequence, times and port. An
+    /// error is logged and the sample skipped; the stage goes on.
+    fn on_input<'s>(
+        &mut self,
+        ctx: &mut Context,
+        input: Self::Input<'s>,
+        sample: &Received<'s>,
+    ) -> Result<()>;
 
     /// Called once every main input ended, before the stage waits for the feedback on its last
     /// frame: hand on what waits for inputs that will not come.
@@ -307,7 +316,7 @@ pub fn validate_stage<S: Stage>(
     let params: S::Params = config.stage_params(stage)?;
     S::validate(&params, config).map_err(|FieldError { field, message }| {
         // The run's `[site]` is no stage's params (the stage that refused it is still named).
-        let field = if field.starts_with("site.") {
+        let field = if field == "site" || field.starts_with("site.") {
             field
         } else {
             format!("params.{field}")
