@@ -320,10 +320,7 @@ impl Stage for ExtrinsicsStage {
 
     fn new(params: ExtrinsicsParams, ctx: &mut Context) -> Result<Self> {
         let loaded = load(&params, &ctx.config)?;
-        let sheet_connected = ctx
-            .config
-            .stage(&ctx.stage)
-            .is_ok_and(|s| s.inputs.contains_key(SHEET.name));
+        let sheet_connected = ctx.has_input(&SHEET);
         let mut core = ExtrinsicsCore::new(
             loaded.camera.clone(),
             loaded.robot,
@@ -371,14 +368,8 @@ impl Stage for ExtrinsicsStage {
             params.camera_move_frames
         ));
         log_sheet(ctx, &loaded.sheet)?;
-        let joints_connected = ctx
-            .config
-            .stage(&ctx.stage)
-            .is_ok_and(|s| s.inputs.contains_key(JOINTS.name));
-        let events_connected = ctx
-            .config
-            .stage(&ctx.stage)
-            .is_ok_and(|s| s.inputs.contains_key(GAIT.name));
+        let joints_connected = ctx.has_input(&JOINTS);
+        let events_connected = ctx.has_input(&GAIT);
         let controller =
             joints_connected.then(|| ControllerJoin::new(ctx, params.controller, events_connected));
         if sheet_connected {

@@ -432,10 +432,7 @@ impl Stage for FuseStage {
             earlier.iter().map(|p| p.cycle),
             saved.and_then(|s| s.first_cycle),
         );
-        let events_connected = ctx
-            .config
-            .stage(&ctx.stage)
-            .is_ok_and(|s| s.inputs.contains_key(GAIT.name));
+        let events_connected = ctx.has_input(&GAIT);
         if !events_connected {
             ctx.warn("gait_events is not connected: a hidden claw that steps between two frames handled keeps its old tube");
         }
