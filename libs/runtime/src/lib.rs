@@ -26,7 +26,7 @@ pub use config::{
 pub use ports::{run_config, Delivery, FrameOutput, MessageOutput, OutputPort, Received};
 pub use stage::{
     new_run_id, recording_path, run_filter_stage, run_source_stage, validate_stage, Context,
-    Filter, Pacing, PortSpec, Produced, Source, Stage, StageArgs,
+    Filter, Pacing, PortSpec, Produced, RestartState, Source, Stage, StageArgs,
 };
 pub use {anyhow, rerun};
 

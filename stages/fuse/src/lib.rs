@@ -345,14 +345,19 @@ pub struct FuseStage {
     ledger: CycleLedger,
     /// The last pose sent (what a cycle found over at the end is recorded with).
     last_pose: Option<RobotPose>,
-    /// The ledger's first cycle as last saved.
-    saved_first: Option<u32>,
 }
 
 /// What a restarted fuse stage takes up: where the session's cycles began.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
 struct FuseResume {
     first_cycle: Option<u32>,
+}
+
+impl sgloc_runtime::RestartState for FuseResume {
+    type Key = Option<u32>;
+    fn key(&self) -> Option<u32> {
+        self.first_cycle
+    }
 }
 
 const SNAPPED: Input<SnappedClaws> = Input::new("snapped");
@@ -427,7 +432,7 @@ impl Stage for FuseStage {
         if !earlier.is_empty() {
             map.log_cycle(&ctx.rec)?;
         }
-        let saved: Option<FuseResume> = ctx.load_state()?;
+        let saved: Option<FuseResume> = ctx.resume_state()?;
         let ledger = CycleLedger::new(
             earlier.iter().map(|p| p.cycle),
             saved.and_then(|s| s.first_cycle),
@@ -443,7 +448,6 @@ impl Stage for FuseStage {
             controller: ControllerJoin::new(ctx, p.controller, events_connected),
             last_source: None,
             positions,
-            saved_first: ledger.first(),
             ledger,
             last_pose: None,
         })
@@ -569,9 +573,8 @@ impl FuseStage {
             );
         }
         let first = self.ledger.first();
-        if first.is_some() && self.saved_first != first {
-            ctx.save_state(&FuseResume { first_cycle: first })?;
-            self.saved_first = first;
+        if first.is_some() {
+            ctx.keep_state(&FuseResume { first_cycle: first })?;
         }
         ctx.send_to(&POSE, &pose)?;
         self.last_pose = Some(pose);

@@ -78,6 +78,15 @@ pub struct SnapState {
     pub checked: Vec<(u32, i32, i32, u32)>,
 }
 
+/// Saved when the checked claws change; the frame it was saved at tells the restarted stage
+/// whether frames went missing since.
+impl sgloc_runtime::RestartState for SnapState {
+    type Key = Vec<(u32, i32, i32, u32)>;
+    fn key(&self) -> Self::Key {
+        self.checked.clone()
+    }
+}
+
 impl SnapCore {
     pub fn new(robot: RobotModel, sheet: TubeSheet, ambiguity_sigmas: f64) -> Self {
         let names = TubeNames::sheet_numbers(&sheet);
@@ -418,8 +427,6 @@ impl SnapCore {
 
 pub struct SnapStage {
     core: SnapCore,
-    /// The checked claws last saved in the resume state.
-    saved: Vec<(u32, i32, i32, u32)>,
 }
 
 const ESTIMATES: Input<ClawEstimates> = Input::new("claw_estimates");
@@ -462,8 +469,7 @@ impl Stage for SnapStage {
         let mut core = SnapCore::new(robot, sheet, p.ambiguity_sigmas)
             .with_off_centre_mm(p.off_centre_mm)
             .with_names(names);
-        let mut saved = Vec::new();
-        if let Some(state) = ctx.load_state::<SnapState>()? {
+        if let Some(state) = ctx.resume_state::<SnapState>()? {
             ctx.info(&format!(
                 "restarted: resuming after frame {:?} with {} checked claws from {}",
                 state.last_sequence,
@@ -471,9 +477,8 @@ impl Stage for SnapStage {
                 ctx.state_path().display()
             ));
             core.resume(&state);
-            saved = state.checked;
         }
-        Ok(Self { core, saved })
+        Ok(Self { core })
     }
 }
 
@@ -495,13 +500,8 @@ impl Filter for SnapStage {
         let SnapInput::Estimates(est) = input;
         let (out, reviews) = self.core.process(est);
         ctx.send_to(&SNAPPED, &out)?;
-        // The consistency check's memory survives a restart (saved when it changes; the
-        // frame it was saved at tells the restarted stage whether frames went missing since).
-        let state = self.core.state();
-        if state.checked != self.saved {
-            ctx.save_state(&state)?;
-            self.saved = state.checked;
-        }
+        // The consistency check's memory survives a restart.
+        ctx.keep_state(&self.core.state())?;
         for r in &reviews {
             ctx.warn(&format!("REVIEW {}", r.message));
         }

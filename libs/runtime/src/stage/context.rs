@@ -43,6 +43,8 @@ pub struct Context {
     pub(super) populate_at: Instant,
     /// What this attempt was done with, for the next one (a filter stage's; see `resume`).
     pub(super) resume: Option<crate::resume::ResumeLog>,
+    /// The `RestartState::key` of the state last saved or resumed (`keep_state`).
+    pub(super) kept_key: Option<Box<dyn std::any::Any>>,
     /// Faults on cue (`SGLOC_FAULT_INJECT`; see `fault`).
     pub(super) faults: crate::fault::FaultPlan,
 }
@@ -255,6 +257,33 @@ impl Context {
         let path = self.state_path();
         crate::write_atomic(&path, &serde_json::to_vec(state)?)
             .map_err(|e| anyhow!("cannot save the resume state {}: {e}", path.display()))
+    }
+
+    /// Saves `state` when its key changed since it was last saved or resumed; whether it did.
+    /// A stage hands its state here after every sample and keeps no copy to see changes.
+    pub fn keep_state<T: super::RestartState>(&mut self, state: &T) -> Result<bool> {
+        let key = state.key();
+        let same = self
+            .kept_key
+            .as_ref()
+            .and_then(|k| k.downcast_ref::<T::Key>())
+            .is_some_and(|k| *k == key);
+        if same {
+            return Ok(false);
+        }
+        self.save_state(state)?;
+        self.kept_key = Some(Box::new(key));
+        Ok(true)
+    }
+
+    /// A restarted attempt's `RestartState` (`None` on a first start or when none was saved),
+    /// remembered as kept: `keep_state` saves again only once it changes.
+    pub fn resume_state<T: super::RestartState>(&mut self) -> Result<Option<T>> {
+        let state: Option<T> = self.load_state()?;
+        if let Some(s) = &state {
+            self.kept_key = Some(Box::new(s.key()));
+        }
+        Ok(state)
     }
 
     /// A restarted attempt's resume state (`None` on a first start or when none was saved); an

@@ -24,8 +24,8 @@ use outputs::*;
 pub use run_id::new_run_id;
 use source::*;
 pub use spec::{
-    validate_stage, Filter, Pacing, PortDescription, PortSpec, Produced, Source, Stage,
-    StageDescription,
+    validate_stage, Filter, Pacing, PortDescription, PortSpec, Produced, RestartState, Source,
+    Stage, StageDescription,
 };
 
 use crate::config::{ConfigError, PipelineConfig, StageSection};
@@ -201,6 +201,7 @@ fn run_loaded<S: Stage>(
         populated: Default::default(),
         populate_at: Instant::now(),
         resume: None,
+        kept_key: None,
         faults: crate::fault::FaultPlan::from_env(&args.stage, args.attempt)?,
     };
     ctx.info(&format!(

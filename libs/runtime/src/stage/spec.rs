@@ -264,6 +264,15 @@ pub trait Stage: Sized {
     }
 }
 
+/// What a stage keeps across its restarts, in `<run>/<stage>.state.json`: `Context::keep_state`
+/// saves it when its key changes (what a restarted attempt needs, not the bookkeeping that
+/// changes every frame beside it), `Context::resume_state` reads it back.
+pub trait RestartState: serde::Serialize + DeserializeOwned {
+    type Key: PartialEq + 'static;
+    /// The part of the state whose change makes it worth saving again.
+    fn key(&self) -> Self::Key;
+}
+
 /// A stage driven by its inputs (`run_filter_stage`): the filter loop hands it each sample.
 pub trait Filter: Stage {
     /// The stage's inputs, a variant per port of `INPUTS` (declared with `inputs!`; a stage
