@@ -275,7 +275,7 @@ pub fn trial(config_path: &Path, scenario: &Path) -> Result<InstallTrial> {
     let answer = |entry: &[(u32, TubeId)]| -> (Answer, Option<sgloc_geometry::Pose>) {
         let mut ext = fresh();
         if let Err(why) = ext.set_install(entry.to_vec()) {
-            return (Answer::RefusedAsEntered(why), None);
+            return (Answer::RefusedAsEntered(why.to_string()), None);
         }
         let out = ext.frame(&input);
         let answer = match out

@@ -227,8 +227,7 @@ pub fn solve_extrinsics(
             yaws: yaws0,
         },
         &options,
-    )
-    .map_err(GeometryError::Numerical)?;
+    )?;
     let mut residuals = vec![0.0; problem.residual_count()];
     problem.evaluate(&x, &mut residuals, None);
     let marker_rms_px = residuals
@@ -313,7 +312,7 @@ pub fn solve_about_centre(
         loss: Loss::Squared,
         ..Options::default()
     };
-    let (x, report) = lm::solve(&problem, x0, &options).map_err(GeometryError::Numerical)?;
+    let (x, report) = lm::solve(&problem, x0, &options)?;
     Ok(CentredSolution {
         centre_mm: Point3::from(x.centre),
         camera_from_world: x

@@ -5,6 +5,7 @@
 //! rotation update composed on the left), so the solver never sees a parametrisation's
 //! singularities.
 
+use crate::GeometryError::Numerical;
 use faer::linalg::solvers::DenseSolveCore;
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
@@ -147,28 +148,34 @@ fn cost(loss: &Loss, residuals: &[f64], block: usize) -> f64 {
         .sum::<f64>()
 }
 
-/// Minimises the problem from `x0`.
+/// Minimises the problem from `x0`; a problem it cannot start on is a `Numerical` error.
 pub fn solve<P: Problem>(
     problem: &P,
     x0: P::Params,
     options: &Options,
-) -> Result<(P::Params, Report), String> {
+) -> Result<(P::Params, Report), crate::GeometryError> {
     let (m, n, block) = (
         problem.residual_count(),
         problem.dof(),
         problem.block_size(),
     );
     if m < n {
-        return Err(format!("{m} residuals cannot determine {n} unknowns"));
+        return Err(Numerical(format!(
+            "{m} residuals cannot determine {n} unknowns"
+        )));
     }
     if block == 0 || m % block != 0 {
-        return Err(format!("{m} residuals do not split into blocks of {block}"));
+        return Err(Numerical(format!(
+            "{m} residuals do not split into blocks of {block}"
+        )));
     }
     let mut x = x0;
     let mut r = vec![0.0; m];
     let mut j = Mat::<f64>::zeros(m, n);
     if !problem.evaluate(&x, &mut r, Some(&mut j)) {
-        return Err("the residual is undefined at the initial guess".into());
+        return Err(Numerical(
+            "the residual is undefined at the initial guess".into(),
+        ));
     }
     let initial_cost = cost(&options.loss, &r, block);
     let mut current_cost = initial_cost;

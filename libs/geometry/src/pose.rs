@@ -217,8 +217,7 @@ pub fn refine_pose(
         world,
         pixels,
     };
-    let (pose, report) =
-        lm::solve(&problem, start, &options.lm).map_err(GeometryError::Numerical)?;
+    let (pose, report) = lm::solve(&problem, start, &options.lm)?;
     Ok(PoseSolution {
         camera_from_world: pose,
         report,

@@ -239,7 +239,7 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
         .with_names(names.clone());
         probe
             .set_install(tubes.clone())
-            .map_err(|e| FieldError::new("install", e))?;
+            .map_err(|e| FieldError::new("install", e.to_string()))?;
         let verdict = install::pattern_check(&robot, &sheet, tubes);
         if let Some(off) = install::OffPattern::of(&verdict) {
             return Err(FieldError::new(

@@ -8,33 +8,43 @@ use sgloc_geometry::TubeId;
 use sgloc_msgs::{ExtrinsicsReason, InstallCheck, InstallVerdict, SheetState};
 use std::collections::VecDeque;
 
+/// Why an install entry is refused as soon as it is given, before any frame.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EntryRefused {
+    #[error("claw {0} is not one of the robot's claws")]
+    UnknownClaw(u32),
+    /// The cell cannot take a claw: its status (`None` off the sheet).
+    #[error("claw {claw}: tube {tube} {}", match cell {
+        Some(status) => format!("is {} (no claw anchors there)", status.name().replace('_', " ")),
+        None => "is not a tube of the sheet".to_owned(),
+    })]
+    NoAnchor {
+        claw: u32,
+        tube: String,
+        cell: Option<sgloc_geometry::tubesheet::TubeStatus>,
+    },
+    #[error("{0} claws given: the install entry needs at least 3")]
+    TooFew(usize),
+}
+
 impl ExtrinsicsCore {
     /// The operator's entry: each claw's tube. It replaces any extrinsics at the next frame
     /// with three of its claws' markers.
-    pub fn set_install(&mut self, claws: Vec<(u32, TubeId)>) -> Result<(), String> {
+    pub fn set_install(&mut self, claws: Vec<(u32, TubeId)>) -> Result<(), EntryRefused> {
         for (claw, tube) in &claws {
             if self.robot.claw(*claw).is_none() {
-                return Err(format!("claw {claw} is not one of the robot's claws"));
+                return Err(EntryRefused::UnknownClaw(*claw));
             }
             if self.sheet.centre(*tube).is_none() {
-                let what = match self.sheet.status(*tube) {
-                    Some(status) => format!(
-                        "is {} (no claw anchors there)",
-                        status.name().replace('_', " ")
-                    ),
-                    None => "is not a tube of the sheet".to_owned(),
-                };
-                return Err(format!(
-                    "claw {claw}: tube {} {what}",
-                    self.names.label(*tube)
-                ));
+                return Err(EntryRefused::NoAnchor {
+                    claw: *claw,
+                    tube: self.names.label(*tube),
+                    cell: self.sheet.status(*tube),
+                });
             }
         }
         if claws.len() < 3 {
-            return Err(format!(
-                "{} claws given: the install entry needs at least 3",
-                claws.len()
-            ));
+            return Err(EntryRefused::TooFew(claws.len()));
         }
         self.install = Some(PendingInstall::Entry(claws));
         self.last_missing = None;

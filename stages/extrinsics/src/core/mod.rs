@@ -468,7 +468,10 @@ impl ExtrinsicsCore {
         (found, missing)
     }
 
-    fn solve(&mut self, markers: &[AnchoredMarker]) -> Result<ExtrinsicsSolution, String> {
+    fn solve(
+        &mut self,
+        markers: &[AnchoredMarker],
+    ) -> Result<ExtrinsicsSolution, sgloc_geometry::GeometryError> {
         let started = std::time::Instant::now();
         let start = self.current.as_ref().map(|c| c.camera_from_world);
         // From the last extrinsics when there are some; a bad start falls back to closed form.
@@ -480,7 +483,7 @@ impl ExtrinsicsCore {
         )
         .or_else(|_| solve_extrinsics(&self.camera, self.robot.marker_size_mm, markers, None));
         self.solve_ns.push(started.elapsed().as_nanos() as u64);
-        solved.map_err(|e| e.to_string())
+        solved
     }
 
     /// The durations of the solves since the last call, ns.

@@ -160,12 +160,15 @@ fn an_entry_in_a_cell_that_takes_no_claw_says_what_the_cell_is() {
         ..core(true)
     }
     .with_names(names);
-    let e = core.set_install(INSTALL.to_vec()).unwrap_err();
+    let e = core.set_install(INSTALL.to_vec()).unwrap_err().to_string();
     assert!(
         e.contains("claw 1: tube T41/43 is sleeved (no claw anchors there)"),
         "{e}"
     );
-    let e = core.set_install(INSTALL[1..].to_vec()).unwrap_err();
+    let e = core
+        .set_install(INSTALL[1..].to_vec())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("claw 2: tube T41/25 is tie rod"), "{e}");
     let e = core
         .set_install(vec![
@@ -173,7 +176,8 @@ fn an_entry_in_a_cell_that_takes_no_claw_says_what_the_cell_is() {
             INSTALL[2],
             INSTALL[3],
         ])
-        .unwrap_err();
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("is not a tube of the sheet"), "{e}");
 }
 

@@ -120,8 +120,7 @@ impl ExtrinsicsCore {
                     *s.camera_from_world.last().expect("one pose a cycle"),
                     s.rms_px,
                 )
-            })
-            .map_err(|e| e.to_string());
+            });
             self.solve_ns.push(started.elapsed().as_nanos() as u64);
             s
         } else {
