@@ -194,14 +194,13 @@ fn cycles_header(claws: usize) -> Vec<String> {
     header
 }
 
-/// A line's number (from 1) and its fields.
-type Numbered = (usize, Vec<String>);
-
-/// The lines of a record after its header (checked by `header_ok`), split into fields.
-fn read_lines(
+/// The lines of a record after its header (checked by `header_ok`), each split into fields
+/// and read by `row` (given the header and the fields); a refusal names the line.
+fn read_rows<T>(
     path: &Path,
     header_ok: impl FnOnce(&[String]) -> Result<(), String>,
-) -> Result<(Vec<String>, Vec<Numbered>), RecordError> {
+    row: impl Fn(&[String], &[String]) -> Result<T, String>,
+) -> Result<Vec<T>, RecordError> {
     let error = |line: usize, message: String| RecordError {
         path: path.to_owned(),
         line,
@@ -226,9 +225,9 @@ fn read_lines(
                 format!("{} fields, the header has {}", fields.len(), header.len()),
             ));
         }
-        rows.push((k + 1, fields));
+        rows.push(row(&header, &fields).map_err(|e| error(k + 1, e))?);
     }
-    Ok((header, rows))
+    Ok(rows)
 }
 
 fn wrong_header(expected: &[String], found: &[String]) -> String {
@@ -267,110 +266,97 @@ fn by_name<T: Copy>(
 
 pub fn read_guide_tubes(path: &Path) -> Result<Vec<GuideTubeRow>, RecordError> {
     let expected: Vec<String> = GUIDE_TUBES_HEADER.iter().map(|s| (*s).to_owned()).collect();
-    let (header, lines) = read_lines(path, |h| {
-        (h == expected.as_slice())
-            .then_some(())
-            .ok_or_else(|| wrong_header(&expected, h))
-    })?;
-    lines
-        .into_iter()
-        .map(|(line, f)| {
-            let row = || -> Result<GuideTubeRow, String> {
-                let status = match f[7].as_str() {
-                    "off_sheet" => None,
-                    cell => Some(by_name(&TubeStatus::ALL, TubeStatus::name, cell, "status")?),
-                };
-                Ok(GuideTubeRow {
-                    tube: [parse(&f, &header, 0)?, parse(&f, &header, 1)?],
-                    cycle: parse(&f, &header, 2)?,
-                    guide: parse(&f, &header, 3)?,
-                    time_utc: f[4].clone(),
-                    flags: unlist(&f[5]).into_iter().map(str::to_owned).collect(),
-                    label: f[6].clone(),
-                    status,
-                })
+    read_rows(
+        path,
+        |h| {
+            (h == expected.as_slice())
+                .then_some(())
+                .ok_or_else(|| wrong_header(&expected, h))
+        },
+        |header, f| {
+            let status = match f[7].as_str() {
+                "off_sheet" => None,
+                cell => Some(by_name(&TubeStatus::ALL, TubeStatus::name, cell, "status")?),
             };
-            row().map_err(|message| RecordError {
-                path: path.to_owned(),
-                line,
-                message,
+            Ok(GuideTubeRow {
+                tube: [parse(f, header, 0)?, parse(f, header, 1)?],
+                cycle: parse(f, header, 2)?,
+                guide: parse(f, header, 3)?,
+                time_utc: f[4].clone(),
+                flags: unlist(&f[5]).into_iter().map(str::to_owned).collect(),
+                label: f[6].clone(),
+                status,
             })
-        })
-        .collect()
+        },
+    )
 }
 
 pub fn read_cycles(path: &Path) -> Result<Vec<CycleRow>, RecordError> {
-    let mut claws = 0;
-    let (header, lines) = read_lines(path, |h| {
-        let groups = h
-            .len()
-            .saturating_sub(CYCLES_HEAD.len() + CYCLES_TAIL.len());
-        claws = groups / 3;
-        let expected = cycles_header(claws.max(1));
-        (groups % 3 == 0 && h == expected.as_slice())
-            .then_some(())
-            .ok_or_else(|| wrong_header(&expected, h))
-    })?;
     let sources = [ClawSource::Vision, ClawSource::Kinematics, ClawSource::None];
-    lines
-        .into_iter()
-        .map(|(line, f)| {
-            let row = || -> Result<CycleRow, String> {
-                let body = if f[3].is_empty() && f[4].is_empty() && f[5].is_empty() {
-                    None
-                } else {
-                    Some(CycleBody {
-                        x_mm: parse(&f, &header, 3)?,
-                        y_mm: parse(&f, &header, 4)?,
-                        heading_deg: parse(&f, &header, 5)?,
-                    })
-                };
-                let mut claw_cells = Vec::with_capacity(claws);
-                for k in 0..claws {
-                    let i = CYCLES_HEAD.len() + 3 * k;
-                    if f[i].is_empty() && f[i + 1].is_empty() && f[i + 2].is_empty() {
-                        claw_cells.push(None);
-                        continue;
-                    }
-                    let review = unlist(&f[i + 2])
-                        .into_iter()
-                        .map(|cell| by_name(&Review::ALL, Review::name, cell, &header[i + 2]))
-                        .collect::<Result<_, _>>()?;
-                    claw_cells.push(Some(CycleClaw {
-                        tube: f[i].clone(),
-                        source: by_name(&sources, claw_source_name, &f[i + 1], &header[i + 1])?,
-                        review,
-                    }));
-                }
-                let t = CYCLES_HEAD.len() + 3 * claws;
-                let disagreeing = unlist(&f[t + 4])
-                    .into_iter()
-                    .map(|c| {
-                        c.parse()
-                            .map_err(|_| format!("{}: `{c}` is not a claw", header[t + 4]))
-                    })
-                    .collect::<Result<_, _>>()?;
-                Ok(CycleRow {
-                    cycle: parse(&f, &header, 0)?,
-                    frame: parse(&f, &header, 1)?,
-                    time_utc: f[2].clone(),
-                    body,
-                    pose_source: f[6].clone(),
-                    check: f[7].clone(),
-                    claws: claw_cells,
-                    guide_tubes: [f[t].clone(), f[t + 1].clone()],
-                    arm_inside_field: parse(&f, &header, t + 2)?,
-                    verified: f[t + 3].clone(),
-                    sheet_disagreeing: disagreeing,
+    let claw_columns = |h: &[String]| {
+        h.len()
+            .saturating_sub(CYCLES_HEAD.len() + CYCLES_TAIL.len())
+    };
+    read_rows(
+        path,
+        |h| {
+            let groups = claw_columns(h);
+            let expected = cycles_header((groups / 3).max(1));
+            (groups % 3 == 0 && h == expected.as_slice())
+                .then_some(())
+                .ok_or_else(|| wrong_header(&expected, h))
+        },
+        |header, f| {
+            let claws = claw_columns(header) / 3;
+            let body = if f[3].is_empty() && f[4].is_empty() && f[5].is_empty() {
+                None
+            } else {
+                Some(CycleBody {
+                    x_mm: parse(f, header, 3)?,
+                    y_mm: parse(f, header, 4)?,
+                    heading_deg: parse(f, header, 5)?,
                 })
             };
-            row().map_err(|message| RecordError {
-                path: path.to_owned(),
-                line,
-                message,
+            let mut claw_cells = Vec::with_capacity(claws);
+            for k in 0..claws {
+                let i = CYCLES_HEAD.len() + 3 * k;
+                if f[i].is_empty() && f[i + 1].is_empty() && f[i + 2].is_empty() {
+                    claw_cells.push(None);
+                    continue;
+                }
+                let review = unlist(&f[i + 2])
+                    .into_iter()
+                    .map(|cell| by_name(&Review::ALL, Review::name, cell, &header[i + 2]))
+                    .collect::<Result<_, _>>()?;
+                claw_cells.push(Some(CycleClaw {
+                    tube: f[i].clone(),
+                    source: by_name(&sources, claw_source_name, &f[i + 1], &header[i + 1])?,
+                    review,
+                }));
+            }
+            let t = CYCLES_HEAD.len() + 3 * claws;
+            let disagreeing = unlist(&f[t + 4])
+                .into_iter()
+                .map(|c| {
+                    c.parse()
+                        .map_err(|_| format!("{}: `{c}` is not a claw", header[t + 4]))
+                })
+                .collect::<Result<_, _>>()?;
+            Ok(CycleRow {
+                cycle: parse(f, header, 0)?,
+                frame: parse(f, header, 1)?,
+                time_utc: f[2].clone(),
+                body,
+                pose_source: f[6].clone(),
+                check: f[7].clone(),
+                claws: claw_cells,
+                guide_tubes: [f[t].clone(), f[t + 1].clone()],
+                arm_inside_field: parse(f, header, t + 2)?,
+                verified: f[t + 3].clone(),
+                sheet_disagreeing: disagreeing,
             })
-        })
-        .collect()
+        },
+    )
 }
 
 #[cfg(test)]
