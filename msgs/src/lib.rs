@@ -143,10 +143,31 @@ pub trait Message: ZeroCopySend + Copy + core::fmt::Debug + Send + Sync + 'stati
     fn end_of_stream(sequence: u64, capture_time_ns: u64) -> Self;
     /// Whether the message is well formed: every count within its array's capacity. Readers
     /// skip (and log) one that is not, rather than read its arrays clamped.
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<(), OverCapacity> {
         Ok(())
     }
 }
+
+/// A message whose count says more entries than its array holds (`Message::check`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OverCapacity {
+    /// The count field (`marker_count`).
+    pub field: &'static str,
+    pub count: u64,
+    pub capacity: usize,
+}
+
+impl core::fmt::Display for OverCapacity {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "{} = {} is over its capacity {}",
+            self.field, self.count, self.capacity
+        )
+    }
+}
+
+impl std::error::Error for OverCapacity {}
 
 /// Whose clock a message's `sequence` and time are on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -191,10 +212,14 @@ macro_rules! impl_message {
             fn end_of_stream(sequence: u64, time_ns: u64) -> Self {
                 Self { sequence, $time: time_ns, flags: $crate::FRAME_FLAG_END_OF_STREAM, ..Default::default() }
             }
-            fn check(&self) -> Result<(), String> {
+            fn check(&self) -> Result<(), $crate::OverCapacity> {
                 $(
                     if self.$count as usize > $cap {
-                        return Err(format!("{} = {} is over its capacity {}", stringify!($count), self.$count, $cap));
+                        return Err($crate::OverCapacity {
+                            field: stringify!($count),
+                            count: self.$count as u64,
+                            capacity: $cap,
+                        });
                     }
                 )*
                 Ok(())
@@ -1302,9 +1327,18 @@ mod tests {
         };
         assert_eq!(truth.claws().len(), MAX_TRUTH_CLAWS);
         // ... and such a message is refused by its readers.
+        assert_eq!(
+            detections.check(),
+            Err(OverCapacity {
+                field: "marker_count",
+                count: 99,
+                capacity: MAX_MARKERS
+            })
+        );
         assert!(detections
             .check()
             .unwrap_err()
+            .to_string()
             .contains("marker_count = 99"));
         assert!(truth.check().is_err());
         assert!(JointState {

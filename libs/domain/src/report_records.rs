@@ -214,11 +214,11 @@ fn read_rows<T>(
     let (_, first) = lines
         .next()
         .ok_or_else(|| error(1, "empty: no header line".into()))?;
-    let header = csv::split(first).map_err(|e| error(1, e))?;
+    let header = csv::split(first).map_err(|e| error(1, e.to_string()))?;
     header_ok(&header).map_err(|e| error(1, e))?;
     let mut rows = Vec::new();
     for (k, line) in lines {
-        let fields = csv::split(line).map_err(|e| error(k + 1, e))?;
+        let fields = csv::split(line).map_err(|e| error(k + 1, e.to_string()))?;
         if fields.len() != header.len() {
             return Err(error(
                 k + 1,

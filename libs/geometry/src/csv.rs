@@ -24,9 +24,18 @@ pub fn line<S: AsRef<str>>(fields: &[S]) -> String {
         .join(",")
 }
 
+/// Why a CSV line cannot be split into fields (`field` counts from 1).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SplitError {
+    #[error("field {field} opens a quote it never closes")]
+    OpenQuote { field: usize },
+    #[error("field {field}: `{after}` after its closing quote")]
+    TextAfterQuote { field: usize, after: char },
+}
+
 /// The fields of one CSV line, each trimmed of the spaces around it (inside quotes they are
 /// kept). Refused, saying where, when a quote is left open or text follows a closing quote.
-pub fn split(line: &str) -> Result<Vec<String>, String> {
+pub fn split(line: &str) -> Result<Vec<String>, SplitError> {
     let mut fields = Vec::new();
     let mut chars = line.chars().peekable();
     loop {
@@ -39,21 +48,20 @@ pub fn split(line: &str) -> Result<Vec<String>, String> {
                     Some('"') => break,
                     Some(c) => value.push(c),
                     None => {
-                        return Err(format!(
-                            "field {} opens a quote it never closes",
-                            fields.len() + 1
-                        ))
+                        return Err(SplitError::OpenQuote {
+                            field: fields.len() + 1,
+                        })
                     }
                 }
             }
             while chars.next_if(|c| *c == ' ' || *c == '\t').is_some() {}
             match chars.peek() {
                 None | Some(',') => {}
-                Some(c) => {
-                    return Err(format!(
-                        "field {}: `{c}` after its closing quote",
-                        fields.len() + 1
-                    ))
+                Some(&after) => {
+                    return Err(SplitError::TextAfterQuote {
+                        field: fields.len() + 1,
+                        after,
+                    })
                 }
             }
         } else {
@@ -100,12 +108,15 @@ mod tests {
     #[test]
     fn broken_quoting_is_refused_with_its_field() {
         assert_eq!(
-            split("1,\"R3C60").unwrap_err(),
+            split("1,\"R3C60").unwrap_err().to_string(),
             "field 2 opens a quote it never closes"
         );
         assert_eq!(
             split("\"R3\"C60,1").unwrap_err(),
-            "field 1: `C` after its closing quote"
+            SplitError::TextAfterQuote {
+                field: 1,
+                after: 'C'
+            }
         );
     }
 }

@@ -409,7 +409,7 @@ impl TubeMap {
             }
             let err =
                 |msg: String| GeometryError::Invalid(format!("line {line_no}: {msg}: `{line}`"));
-            let fields = crate::csv::split(line).map_err(err)?;
+            let fields = crate::csv::split(line).map_err(|e| err(e.to_string()))?;
             if fields[0].eq_ignore_ascii_case("row") {
                 continue;
             }

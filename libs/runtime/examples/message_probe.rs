@@ -12,8 +12,9 @@ use anyhow::Result;
 use serde::Deserialize;
 use serde_json::json;
 use sgloc_msgs::{GaitEvent, GroundTruth, JointState, MarkerDetections};
-use sgloc_runtime::handles::Input;
-use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::stage_api::{
+    Context, FieldError, Filter, Input, PipelineConfig, PortSpec, Received, Stage,
+};
 use std::io::Write;
 
 #[derive(Debug, Deserialize)]
@@ -35,6 +36,7 @@ const DETECTIONS: Input<MarkerDetections> = Input::new("detections");
 
 impl Stage for Probe {
     type Params = Params;
+    type Outputs = ();
     const INPUTS: &'static [PortSpec] = &[
         JOINTS.spec().optional(),
         GAIT.spec().optional(),
@@ -72,6 +74,7 @@ impl Filter for Probe {
     fn on_input<'s>(
         &mut self,
         _ctx: &mut Context,
+        _: &(),
         input: ProbeInput<'s>,
         _sample: &Received<'s>,
     ) -> Result<()> {

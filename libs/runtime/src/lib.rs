@@ -43,3 +43,18 @@ pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()>
 /// with the crate's doctests.
 #[doc = include_str!("../../../docs/writing-a-stage.md")]
 pub mod writing_a_stage {}
+
+/// Everything a stage's code uses, in one place: `use sgloc_runtime::stage_api::*` or name
+/// what it takes (see [`writing_a_stage`]).
+pub mod stage_api {
+    pub use crate::config::{FieldError, PipelineConfig};
+    pub use crate::handles::{
+        Frame, FrameSender, FramesIn, FramesOut, Input, Inputs, Output, Outputs, Sender,
+    };
+    pub use crate::ports::{Received, DEFAULT_MAX_FRAME_BYTES};
+    pub use crate::stage::{
+        run_filter_stage, run_source_stage, Context, Filter, Pacing, PortSpec, Produced,
+        RestartState, Source, Stage,
+    };
+    pub use crate::{inputs, outputs};
+}

@@ -162,7 +162,8 @@ pub trait OutputPort: Any {
     fn consumed_listener(&self) -> &Listener<Ipc>;
     /// Tells readers the stream is over.
     fn send_end_of_stream(&self, sequence: u64, capture_time_ns: u64) -> Result<()>;
-    fn as_any(&self) -> &dyn Any;
+    /// The port as its own type (resolving a stage's outputs once, at its start).
+    fn into_any(self: std::rc::Rc<Self>) -> std::rc::Rc<dyn Any>;
     /// Topics with a history: hands it to readers that connected since the last call (a late
     /// or restarted reader), and wakes them. Called by the stage loop on every wake-up.
     fn refresh(&self) {}
@@ -250,7 +251,7 @@ impl<M: Message> OutputPort for MessageOutput<M> {
     fn send_end_of_stream(&self, sequence: u64, capture_time_ns: u64) -> Result<()> {
         self.send(&M::end_of_stream(sequence, capture_time_ns))
     }
-    fn as_any(&self) -> &dyn Any {
+    fn into_any(self: std::rc::Rc<Self>) -> std::rc::Rc<dyn Any> {
         self
     }
     fn refresh(&self) {
@@ -352,7 +353,7 @@ impl OutputPort for FrameOutput {
             |_| Ok(()),
         )
     }
-    fn as_any(&self) -> &dyn Any {
+    fn into_any(self: std::rc::Rc<Self>) -> std::rc::Rc<dyn Any> {
         self
     }
     fn refresh(&self) {
@@ -397,27 +398,6 @@ pub struct Received<'a> {
 }
 
 impl<'a> Received<'a> {
-    /// The message, if the sample came in on `input` (`None` if on another port). Matching is
-    /// by the port's name, and the handle carries the port's type: reordering a stage's
-    /// `INPUTS` cannot route a sample to the wrong handler.
-    pub fn get<M: Message>(&self, input: &crate::handles::Input<M>) -> Result<Option<&'a M>> {
-        if self.port != input.name {
-            return Ok(None);
-        }
-        self.message::<M>().map(Some)
-    }
-
-    /// The frame header and pixels, if the sample came in on `input`.
-    pub fn get_frame(
-        &self,
-        input: &crate::handles::FramesIn,
-    ) -> Result<Option<(&'a FrameHeader, &'a [u8])>> {
-        if self.port != input.name {
-            return Ok(None);
-        }
-        self.frame().map(Some)
-    }
-
     /// The message, if this port carries `M`.
     pub fn message<M: Message>(&self) -> Result<&'a M> {
         match self.body {
@@ -852,7 +832,7 @@ mod tests {
 
     #[test]
     fn a_sample_goes_to_the_handle_of_the_port_it_came_in_on_whatever_the_order() {
-        use crate::handles::Input;
+        use crate::handles::{Input, Take};
         use sgloc_msgs::JointState;
         const DETECTIONS: Input<MarkerDetections> = Input::new("detections");
         const JOINTS: Input<JointState> = Input::new("joint_state");
@@ -873,13 +853,13 @@ mod tests {
             },
         };
         assert!(
-            sample.get(&DETECTIONS).unwrap().is_none(),
+            DETECTIONS.take(&sample).unwrap().is_none(),
             "not the detections port"
         );
-        assert_eq!(sample.get(&JOINTS).unwrap().map(|j| j.sequence), Some(7));
+        assert_eq!(JOINTS.take(&sample).unwrap().map(|j| j.sequence), Some(7));
         // A handle of the port's name but another type is an error, never a reinterpretation.
         const WRONG: Input<MarkerDetections> = Input::new("joint_state");
-        assert!(sample.get(&WRONG).is_err());
+        assert!(WRONG.take(&sample).is_err());
     }
 
     /// What one `take` handed over: (sequence, passed over).

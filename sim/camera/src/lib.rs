@@ -5,11 +5,11 @@
 //! It lives with the simulator so that the plant's `sgloc-capture` links no simulator: the
 //! frame path (pacing, the shared-memory frame, the cursor, the image log) is the same code.
 
-use anyhow::Result;
+use anyhow::{Context as _, Result};
 use sgloc_capture::source::{OpenSession, Session};
-use sgloc_capture::{Capture, Simulation, FRAMES, TRUTH};
+use sgloc_capture::{Capture, CaptureOutputs, Simulation, FRAMES, TRUTH};
 use sgloc_msgs::GroundTruth;
-use sgloc_runtime::PortSpec;
+use sgloc_runtime::stage_api::{FrameSender, PortSpec, Sender};
 use sgloc_sim::dataset::CachedSession;
 use std::path::Path;
 
@@ -54,17 +54,34 @@ fn open(scenario: &Path) -> Result<Box<dyn Session>> {
     }))
 }
 
+sgloc_runtime::outputs! {
+    /// The simulated camera's frames, and the truth beside them for a scoring sink.
+    pub struct FramesAndTruth {
+        frames(FRAMES): FrameSender,
+        truth(TRUTH): Option<Sender<GroundTruth>>,
+    }
+}
+
+impl CaptureOutputs for FramesAndTruth {
+    fn frames(&self) -> &FrameSender {
+        &self.frames
+    }
+    fn truth(&self) -> Option<&Sender<GroundTruth>> {
+        self.truth.as_ref()
+    }
+}
+
 /// The simulator as a capture's `sim:` source.
 pub struct Simulated;
 
 impl Simulation for Simulated {
     const OUTPUTS: &'static [PortSpec] = &[FRAMES.spec(), TRUTH.spec().optional()];
+    type Outputs = FramesAndTruth;
     const SESSIONS: Option<OpenSession> = Some(open);
 
-    fn check(scenario: &Path) -> Result<(), String> {
-        let parsed = sgloc_sim::scenario::Scenario::load(scenario).map_err(|e| format!("{e:#}"))?;
-        sgloc_sim::plan::Session::plan(&parsed)
-            .map_err(|e| format!("{}: {e:#}", scenario.display()))?;
+    fn check(scenario: &Path) -> Result<()> {
+        let parsed = sgloc_sim::scenario::Scenario::load(scenario)?;
+        sgloc_sim::plan::Session::plan(&parsed).with_context(|| scenario.display().to_string())?;
         Ok(())
     }
 }

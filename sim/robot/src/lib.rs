@@ -17,13 +17,19 @@ use sgloc_msgs::{
     encoder_counts_to_rad, rad_to_encoder_counts, GaitEvent, GaitEventKind, JointState, MAX_LEGS,
     MAX_LEG_JOINTS,
 };
-use sgloc_runtime::handles::Output;
-use sgloc_runtime::{
-    Context, FieldError, Pacing, PipelineConfig, PortSpec, Produced, Source, Stage,
+use sgloc_runtime::stage_api::{
+    Context, FieldError, Output, Pacing, PipelineConfig, PortSpec, Produced, Sender, Source, Stage,
 };
 
 const JOINTS: Output<JointState> = Output::new("joint_state");
 const GAIT: Output<GaitEvent> = Output::new("gait_events");
+
+sgloc_runtime::outputs! {
+    pub struct RobotOut {
+        joints(JOINTS): Sender<JointState>,
+        gait(GAIT): Sender<GaitEvent>,
+    }
+}
 use sgloc_runtime::world_clock::WorldClock;
 use sgloc_sim::plan::{FrameState, PlannedEvent, Session};
 use sgloc_sim::scenario::Scenario;
@@ -217,6 +223,7 @@ fn wait_for_world(ctx: &mut Context) -> Result<WorldClock> {
 
 impl Stage for RobotSim {
     type Params = RobotSimParams;
+    type Outputs = RobotOut;
     const INPUTS: &'static [PortSpec] = &[];
     const OUTPUTS: &'static [PortSpec] = &[JOINTS.spec(), GAIT.spec()];
 
@@ -305,7 +312,7 @@ impl Source for RobotSim {
         Pacing::Interval(Duration::from_secs_f64(1.0 / self.params.rate_hz))
     }
 
-    fn produce(&mut self, ctx: &mut Context) -> Result<Produced> {
+    fn produce(&mut self, ctx: &mut Context, out: &RobotOut) -> Result<Produced> {
         let now = sgloc_runtime::stats::realtime_ns();
         // The session is over once its last frame is covered by a reading after it.
         if self.world.frames_at(now) > self.world.total_frames() as f64 + 1.0 {
@@ -323,7 +330,7 @@ impl Source for RobotSim {
             _ => now,
         };
         loop {
-            self.publish_at(ctx, at)?;
+            self.publish_at(ctx, out, at)?;
             if at + period / 2 >= now {
                 break;
             }
@@ -336,7 +343,7 @@ impl Source for RobotSim {
 
 impl RobotSim {
     /// The gait events due by host time `host`, then the reading taken then.
-    fn publish_at(&mut self, ctx: &mut Context, host: u64) -> Result<()> {
+    fn publish_at(&mut self, ctx: &mut Context, out: &RobotOut, host: u64) -> Result<()> {
         let frames = self.world.frames_at(host);
         // Events since the last reading, in order, each stamped when it happened.
         let per_play = self.world.frames_per_play;
@@ -357,7 +364,7 @@ impl RobotSim {
             let mut msg = gait_event(&e);
             msg.sequence = self.events;
             msg.controller_time_ns = self.controller_ns(at_host as u64);
-            ctx.send_to(&GAIT, &msg)?;
+            ctx.send(&out.gait, &msg)?;
             self.events += 1;
             let _ = ctx.rec.log(
                 "robot/gait",
@@ -374,7 +381,7 @@ impl RobotSim {
         joints.sequence = self.readings;
         joints.controller_time_ns = self.controller_ns(host);
         joints.gait_events_published = self.events as u32;
-        ctx.send_to(&JOINTS, &joints)?;
+        ctx.send(&out.joints, &joints)?;
         self.readings += 1;
         // The readings at a tenth of their rate into the recording: enough to plot them.
         if self.readings % 10 == 1 {

@@ -21,10 +21,10 @@ use sgloc_msgs::{
     PoseSource, RobotPose, SheetRegistration, SheetState, SnappedClaws, TruthClaw, CLAW_SEEN,
     CLAW_SNAPPED, EVENT_CYCLE_COMPLETE,
 };
-use sgloc_runtime::handles::Input;
-use sgloc_runtime::{
-    Context, FieldError, Filter, FrameJoin, PipelineConfig, PortSpec, Received, Stage,
+use sgloc_runtime::stage_api::{
+    Context, FieldError, Filter, Input, PipelineConfig, PortSpec, Received, Stage,
 };
+use sgloc_runtime::FrameJoin;
 use std::collections::BTreeMap;
 
 fn default_out() -> String {
@@ -565,6 +565,7 @@ const SHEET: Input<SheetRegistration> = Input::new("sheet");
 
 impl Stage for ScoreStage {
     type Params = ScoreParams;
+    type Outputs = ();
     const INPUTS: &'static [PortSpec] = &[
         TRUTH.spec(),
         ESTIMATES.spec(),
@@ -638,7 +639,7 @@ impl Stage for ScoreStage {
         })
     }
 
-    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+    fn on_end(&mut self, ctx: &mut Context, _: &()) -> Result<()> {
         for joined in self.join.drain(Parts::complete) {
             self.score(ctx, joined.sequence, &joined.parts)?;
         }
@@ -665,6 +666,7 @@ impl Filter for ScoreStage {
     fn on_input<'s>(
         &mut self,
         ctx: &mut Context,
+        _: &(),
         input: ScoreInput<'s>,
         sample: &Received<'s>,
     ) -> Result<()> {

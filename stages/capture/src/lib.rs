@@ -21,9 +21,9 @@ use opencv::{imgcodecs, imgproc};
 use serde::Deserialize;
 use sgloc_msgs::{FrameHeader, GroundTruth, PixelFormat};
 use sgloc_runtime::cursor::{Cursor, CursorState};
-use sgloc_runtime::handles::{FramesOut, Output};
-use sgloc_runtime::{
-    Context, FieldError, Pacing, PipelineConfig, PortSpec, Produced, Source, Stage,
+use sgloc_runtime::stage_api::{
+    Context, FieldError, FrameSender, FramesOut, Output, Outputs, Pacing, PipelineConfig, PortSpec,
+    Produced, Sender, Source, Stage,
 };
 
 pub const FRAMES: FramesOut = FramesOut::new("frames");
@@ -141,10 +141,35 @@ pub enum RtspTransport {
 pub trait Simulation: 'static {
     /// The stage's outputs (a simulation adds the truth).
     const OUTPUTS: &'static [PortSpec];
+    /// The senders of `OUTPUTS`.
+    type Outputs: CaptureOutputs;
     /// Opens a `sim:` scenario (`None`: this build has no simulator).
     const SESSIONS: Option<OpenSession>;
     /// Checks a `sim:` scenario before anything starts.
-    fn check(scenario: &Path) -> Result<(), String>;
+    fn check(scenario: &Path) -> Result<()>;
+}
+
+/// What a capture sends through: its frames, and a simulation's truth.
+pub trait CaptureOutputs: Outputs {
+    fn frames(&self) -> &FrameSender;
+    /// `None`: no truth in this build, or nobody reads it.
+    fn truth(&self) -> Option<&Sender<GroundTruth>>;
+}
+
+sgloc_runtime::outputs! {
+    /// The plant's capture sends frames only.
+    pub struct FramesOnly {
+        frames(FRAMES): FrameSender,
+    }
+}
+
+impl CaptureOutputs for FramesOnly {
+    fn frames(&self) -> &FrameSender {
+        &self.frames
+    }
+    fn truth(&self) -> Option<&Sender<GroundTruth>> {
+        None
+    }
 }
 
 /// The plant's capture: no simulator.
@@ -152,9 +177,10 @@ pub struct NoSimulation;
 
 impl Simulation for NoSimulation {
     const OUTPUTS: &'static [PortSpec] = &[FRAMES.spec()];
+    type Outputs = FramesOnly;
     const SESSIONS: Option<OpenSession> = None;
-    fn check(_: &Path) -> Result<(), String> {
-        Err(source::NO_SIMULATOR.to_owned())
+    fn check(_: &Path) -> Result<()> {
+        Err(anyhow!(source::NO_SIMULATOR))
     }
 }
 
@@ -305,11 +331,13 @@ pub fn read_cursor(path: &Path) -> Result<u64> {
 
 impl<W: Simulation> Stage for Capture<W> {
     type Params = CaptureParams;
+    type Outputs = W::Outputs;
     const INPUTS: &'static [PortSpec] = &[];
     const OUTPUTS: &'static [PortSpec] = W::OUTPUTS;
 
     fn validate(p: &CaptureParams, config: &PipelineConfig) -> Result<(), FieldError> {
-        let spec = SourceSpec::parse(&p.source).map_err(|e| FieldError::new("source", e))?;
+        let spec =
+            SourceSpec::parse(&p.source).map_err(|e| FieldError::new("source", e.to_string()))?;
         match spec.resolved(&config.resolve("")) {
             SourceSpec::Dir(d) => {
                 source::list_images(&d).map_err(|e| FieldError::new("source", format!("{e:#}")))?;
@@ -321,7 +349,7 @@ impl<W: Simulation> Stage for Capture<W> {
                 ));
             }
             SourceSpec::Sim(f) => {
-                W::check(Path::new(&f)).map_err(|e| FieldError::new("source", e))?
+                W::check(Path::new(&f)).map_err(|e| FieldError::new("source", format!("{e:#}")))?
             }
             _ => {}
         }
@@ -355,7 +383,7 @@ impl<W: Simulation> Stage for Capture<W> {
         Ok(())
     }
 
-    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
+    fn on_end(&mut self, ctx: &mut Context, _: &W::Outputs) -> Result<()> {
         if let Some(mut log) = self.image_log.take() {
             log.stop()?;
             ctx.info(&format!(
@@ -367,9 +395,7 @@ impl<W: Simulation> Stage for Capture<W> {
     }
 
     fn new(params: CaptureParams, ctx: &mut Context) -> Result<Self> {
-        let spec = SourceSpec::parse(&params.source)
-            .map_err(|e| anyhow!(e))?
-            .resolved(&ctx.config.resolve(""));
+        let spec = SourceSpec::parse(&params.source)?.resolved(&ctx.config.resolve(""));
         let colour = params.pixel_format == PixelFormatParam::Bgr;
         if matches!(spec, SourceSpec::Url(_)) {
             const OPTIONS: &str = "OPENCV_FFMPEG_CAPTURE_OPTIONS";
@@ -521,7 +547,7 @@ impl<W: Simulation> Source for Capture<W> {
             .unwrap_or(sgloc_runtime::ports::DEFAULT_MAX_FRAME_BYTES)
     }
 
-    fn produce(&mut self, ctx: &mut Context) -> Result<Produced> {
+    fn produce(&mut self, ctx: &mut Context, out: &W::Outputs) -> Result<Produced> {
         let what = self.source.describe_next();
         let position = self.source.position();
         let frame = match self.source.next_frame() {
@@ -635,9 +661,9 @@ impl<W: Simulation> Source for Capture<W> {
             total_frames: total,
         })?;
         // The truth goes out first, so a scoring sink has it when the frame's results arrive.
-        if let (Some(truth), true) = (self.source.last_truth.take(), ctx.has_output(TRUTH.name)) {
-            ctx.send_to(
-                &TRUTH,
+        if let (Some(truth), Some(truth_out)) = (self.source.last_truth.take(), out.truth()) {
+            ctx.send(
+                truth_out,
                 &GroundTruth {
                     sequence,
                     capture_time_ns,
@@ -645,7 +671,7 @@ impl<W: Simulation> Source for Capture<W> {
                 },
             )?;
         }
-        ctx.send_frame_to(&FRAMES, header, stride * rows as usize, |bytes| {
+        ctx.send_frame(out.frames(), header, stride * rows as usize, |bytes| {
             // A Mat header over the loaned shared memory: copy_to writes every byte once.
             let mut target = unsafe {
                 Mat::new_rows_cols_with_data_unsafe(

@@ -49,8 +49,24 @@ const IMAGE_EXTENSIONS: &[&str] = &[
     "jpg", "jpeg", "png", "bmp", "tif", "tiff", "pgm", "ppm", "webp",
 ];
 
+/// A `params.source` that names no kind of source.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NotASource(pub String);
+
+impl std::fmt::Display for NotASource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "`{}` is not a source: use dir:PATH, dir:GLOB, video:FILE, sim:SCENARIO.toml, camera:N, camera:/dev/videoN or an rtsp:// / http:// URL",
+            self.0
+        )
+    }
+}
+
+impl std::error::Error for NotASource {}
+
 impl SourceSpec {
-    pub fn parse(text: &str) -> Result<Self, String> {
+    pub fn parse(text: &str) -> Result<Self, NotASource> {
         let text = text.trim();
         if let Some(rest) = text.strip_prefix("dir:") {
             return Ok(Self::Dir(rest.to_owned()));
@@ -69,9 +85,7 @@ impl SourceSpec {
                 return Ok(Self::Url(text.to_owned()));
             }
         }
-        Err(format!(
-            "`{text}` is not a source: use dir:PATH, dir:GLOB, video:FILE, sim:SCENARIO.toml, camera:N, camera:/dev/videoN or an rtsp:// / http:// URL"
-        ))
+        Err(NotASource(text.to_owned()))
     }
 
     /// Resolves relative paths against `base` (the config file's directory).

@@ -21,8 +21,10 @@ use sgloc_geometry::CameraModel;
 use sgloc_msgs::{
     CameraExtrinsics, ExtrinsicsReason, MarkerDetection, MarkerDetections, PixelFormat, MAX_MARKERS,
 };
-use sgloc_runtime::handles::{Frame, FramesIn, Input, Output};
-use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::stage_api::{
+    Context, FieldError, Filter, Frame, FramesIn, Input, Output, PipelineConfig, PortSpec,
+    Received, Sender, Stage,
+};
 use std::time::Instant;
 use tracker::{FullReason, Plan, Region, Tracker, TrackingSettings};
 
@@ -503,8 +505,15 @@ const FRAMES: FramesIn = FramesIn::new("frames");
 const EXTRINSICS: Input<CameraExtrinsics> = Input::new("extrinsics");
 const DETECTIONS: Output<MarkerDetections> = Output::new("detections");
 
+sgloc_runtime::outputs! {
+    pub struct DetectOut {
+        detections(DETECTIONS): Sender<MarkerDetections>,
+    }
+}
+
 impl Stage for Detect {
     type Params = DetectParams;
+    type Outputs = DetectOut;
     // `extrinsics` (optional): a camera move the extrinsics stage saw makes the next frame a
     // full scan.
     const INPUTS: &'static [PortSpec] = &[FRAMES.spec(), EXTRINSICS.spec().optional().side()];
@@ -593,6 +602,7 @@ impl Filter for Detect {
     fn on_input<'s>(
         &mut self,
         ctx: &mut Context,
+        out: &DetectOut,
         input: DetectInput<'s>,
         _sample: &Received<'s>,
     ) -> Result<()> {
@@ -649,7 +659,7 @@ impl Filter for Detect {
             header.camera_id,
             duration_ns,
         );
-        ctx.send_to(&DETECTIONS, &msg)?;
+        ctx.send(&out.detections, &msg)?;
         // The periodic scan's copy of the frame (0.6 ms at 2560x1440) after the detections
         // went out, not before.
         let full = self.frame.searched.full.is_some();

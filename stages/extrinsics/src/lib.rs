@@ -24,8 +24,9 @@ use sgloc_msgs::{
     JointState, MarkerDetections, SheetRegistration, SheetState, SnappedClaws, INSTALL_DRY_RUN,
     INSTALL_FROM_SHEET, SHEET_FLAG_FITS,
 };
-use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::stage_api::{
+    Context, FieldError, Filter, Input, Output, PipelineConfig, PortSpec, Received, Sender, Stage,
+};
 
 fn default_sigma() -> f64 {
     0.1
@@ -176,16 +177,25 @@ fn install_entry(
 /// A simulated session's install: the scenario file's `[install]` table, or the default the
 /// simulator gives a scenario without one. Read here without the simulator (a plant build has
 /// none); the rest of the scenario is not this stage's.
-fn scenario_install(path: &std::path::Path) -> Result<sgloc_geometry::robot::Install, String> {
+fn scenario_install(
+    path: &std::path::Path,
+) -> Result<sgloc_geometry::robot::Install, ScenarioInstallError> {
     #[derive(serde::Deserialize)]
     struct InstallOnly {
         #[serde(default)]
         install: sgloc_geometry::robot::Install,
     }
-    let text = std::fs::read_to_string(path).map_err(|e| e.to_string())?;
-    toml::from_str::<InstallOnly>(&text)
-        .map(|s| s.install)
-        .map_err(|e| e.to_string())
+    let text = std::fs::read_to_string(path)?;
+    Ok(toml::from_str::<InstallOnly>(&text)?.install)
+}
+
+/// Why a scenario's `[install]` could not be read.
+#[derive(Debug, thiserror::Error)]
+enum ScenarioInstallError {
+    #[error(transparent)]
+    Read(#[from] std::io::Error),
+    #[error(transparent)]
+    Parse(#[from] toml::de::Error),
 }
 
 struct Loaded {
@@ -298,8 +308,17 @@ const INSTALL_CHECK: Output<InstallCheck> = Output::new("install_check");
 const ESTIMATES: Output<ClawEstimates> = Output::new("claw_estimates");
 const EXTRINSICS: Output<CameraExtrinsics> = Output::new("extrinsics");
 
+sgloc_runtime::outputs! {
+    pub struct ExtrinsicsOut {
+        estimates(ESTIMATES): Sender<ClawEstimates>,
+        extrinsics(EXTRINSICS): Sender<CameraExtrinsics>,
+        install_check(INSTALL_CHECK): Option<Sender<InstallCheck>>,
+    }
+}
+
 impl Stage for ExtrinsicsStage {
     type Params = ExtrinsicsParams;
+    type Outputs = ExtrinsicsOut;
     const INPUTS: &'static [PortSpec] = &[
         DETECTIONS.spec(),
         JOINTS.spec(),
@@ -388,7 +407,7 @@ impl Stage for ExtrinsicsStage {
         })
     }
 
-    fn on_start(&mut self, ctx: &mut Context) -> Result<()> {
+    fn on_start(&mut self, ctx: &mut Context, out: &ExtrinsicsOut) -> Result<()> {
         // A restarted stage publishes what it resumed at once (latched for late readers).
         if let Some(c) = self.core.current().cloned() {
             let change = Change {
@@ -400,14 +419,14 @@ impl Stage for ExtrinsicsStage {
                 message: "resumed".into(),
                 refused: false,
             };
-            self.publish(ctx, &change)?;
+            self.publish(ctx, out, &change)?;
         }
         Ok(())
     }
 
-    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
-        self.release(ctx, true)?;
-        self.release_held(ctx, true)?;
+    fn on_end(&mut self, ctx: &mut Context, out: &ExtrinsicsOut) -> Result<()> {
+        self.release(ctx, out, true)?;
+        self.release_held(ctx, out, true)?;
         // The clock map as the session left it (the first estimate is one message's delay).
         if let Some(c) = &self.controller {
             c.log_end(ctx);
@@ -433,6 +452,7 @@ impl Filter for ExtrinsicsStage {
     fn on_input<'s>(
         &mut self,
         ctx: &mut Context,
+        out: &ExtrinsicsOut,
         input: ExtrinsicsInput<'s>,
         sample: &Received<'s>,
     ) -> Result<()> {
@@ -441,10 +461,10 @@ impl Filter for ExtrinsicsStage {
                 let d = *d;
                 match self.controller.as_mut() {
                     // Without a controller every claw counts as anchored: nothing to wait for.
-                    None => self.process(ctx, &d, None),
+                    None => self.process(ctx, out, &d, None),
                     Some(c) => {
                         c.push(d, d.capture_time_ns);
-                        self.release(ctx, false)
+                        self.release(ctx, out, false)
                     }
                 }
             }
@@ -452,20 +472,20 @@ impl Filter for ExtrinsicsStage {
                 if let Some(c) = self.controller.as_mut() {
                     c.reading(ctx, j, sample.published_ns);
                 }
-                self.release(ctx, false)
+                self.release(ctx, out, false)
             }
             ExtrinsicsInput::Gait(g) => {
                 if let Some(c) = self.controller.as_mut() {
                     c.event(g, sample.published_ns);
                 }
-                self.release(ctx, false)
+                self.release(ctx, out, false)
             }
             ExtrinsicsInput::Snapped(s) => {
                 self.log_snapped_in_image(ctx, s)?;
                 let change = self.core.snapped(s);
                 self.record_solves(ctx, s.sequence);
                 match change {
-                    Some(change) => self.apply(ctx, &change),
+                    Some(change) => self.apply(ctx, out, &change),
                     None => Ok(()),
                 }
             }
@@ -489,14 +509,14 @@ impl Filter for ExtrinsicsStage {
                         )?;
                     }
                 }
-                self.release_held(ctx, false)
+                self.release_held(ctx, out, false)
             }
         }
     }
 
-    fn on_inputs_ended(&mut self, ctx: &mut Context) -> Result<()> {
-        self.release(ctx, true)?;
-        self.release_held(ctx, true)
+    fn on_inputs_ended(&mut self, ctx: &mut Context, out: &ExtrinsicsOut) -> Result<()> {
+        self.release(ctx, out, true)?;
+        self.release_held(ctx, out, true)
     }
 }
 
@@ -599,7 +619,7 @@ impl ExtrinsicsStage {
 
     /// Hands on every waiting frame whose robot state is known (or waited long enough), in
     /// order; `all` at the end of the stream.
-    fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
+    fn release(&mut self, ctx: &mut Context, out: &ExtrinsicsOut, all: bool) -> Result<()> {
         let Some(controller) = self.controller.as_mut() else {
             return Ok(());
         };
@@ -616,7 +636,7 @@ impl ExtrinsicsStage {
                     None
                 }
             };
-            self.process(ctx, &d, Some(robot))?;
+            self.process(ctx, out, &d, Some(robot))?;
         }
         Ok(())
     }
@@ -626,19 +646,20 @@ impl ExtrinsicsStage {
     fn process(
         &mut self,
         ctx: &mut Context,
+        out: &ExtrinsicsOut,
         d: &MarkerDetections,
         robot: Option<Option<sgloc_domain::controller::RobotAt>>,
     ) -> Result<()> {
         if !self.held.is_empty() || self.core.install_waits_for_sheet(d.sequence) {
             self.held.push_back((*d, robot, std::time::Instant::now()));
-            return self.release_held(ctx, false);
+            return self.release_held(ctx, out, false);
         }
-        self.process_now(ctx, d, robot)
+        self.process_now(ctx, out, d, robot)
     }
 
     /// Hands on the held frames the sheet has answered for, and those that waited
     /// `sheet_wait_ms` (the install goes on unverified); `all` at the end of the stream.
-    fn release_held(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
+    fn release_held(&mut self, ctx: &mut Context, out: &ExtrinsicsOut, all: bool) -> Result<()> {
         while let Some((d, _, since)) = self.held.front() {
             let waited = since.elapsed() >= self.sheet_wait;
             if !all && !waited && self.core.install_waits_for_sheet(d.sequence) {
@@ -653,7 +674,7 @@ impl ExtrinsicsStage {
                 ));
             }
             let (d, robot, _) = self.held.pop_front().expect("a held frame");
-            self.process_now(ctx, &d, robot)?;
+            self.process_now(ctx, out, &d, robot)?;
         }
         Ok(())
     }
@@ -663,6 +684,7 @@ impl ExtrinsicsStage {
     fn process_now(
         &mut self,
         ctx: &mut Context,
+        out: &ExtrinsicsOut,
         d: &MarkerDetections,
         robot: Option<Option<sgloc_domain::controller::RobotAt>>,
     ) -> Result<()> {
@@ -694,28 +716,30 @@ impl ExtrinsicsStage {
             anchored_mask,
             gait,
         };
-        let out = self.core.frame(&input);
-        if let Some(check) = &out.install_check {
-            ctx.send_to(&INSTALL_CHECK, check)?;
+        let done = self.core.frame(&input);
+        if let Some(check) = &done.install_check {
+            if let Some(install_check) = &out.install_check {
+                ctx.send(install_check, check)?;
+            }
         }
-        for cycle in &out.unchecked_cycles {
+        for cycle in &done.unchecked_cycles {
             ctx.warn(&format!(
                 "frame {sequence}: cycle {cycle} completed and a claw stepped again with no frame between (the camera or the controller was away): cycle {cycle} has no check"
             ));
         }
-        for ns in &out.claw_estimate_ns {
+        for ns in &done.claw_estimate_ns {
             ctx.measure("claw_estimate", sequence, *ns);
         }
         self.record_solves(ctx, sequence);
-        for change in &out.changes {
-            self.apply(ctx, change)?;
+        for change in &done.changes {
+            self.apply(ctx, out, change)?;
         }
-        for review in &out.reviews {
+        for review in &done.reviews {
             ctx.warn(&format!("REVIEW {review}"));
         }
-        ctx.send_to(&ESTIMATES, &out.estimates)?;
+        ctx.send(&out.estimates, &done.estimates)?;
         let rec = &ctx.rec;
-        let points: Vec<[f32; 3]> = out
+        let points: Vec<[f32; 3]> = done
             .claws
             .iter()
             .map(|(_, e)| [e.position_mm.x as f32, e.position_mm.y as f32, 0.0])
@@ -723,11 +747,11 @@ impl ExtrinsicsStage {
         rec.log(
             "world/claws/estimates",
             &rerun::Points3D::new(points)
-                .with_labels(out.claws.iter().map(|(c, _)| format!("claw {c}")))
+                .with_labels(done.claws.iter().map(|(c, _)| format!("claw {c}")))
                 .with_radii([4.0f32])
                 .with_colors([rerun::Color::from_rgb(255, 160, 0)]),
         )?;
-        for (claw, e) in &out.claws {
+        for (claw, e) in &done.claws {
             rec.log(
                 format!("extrinsics/claw{claw}/sigma_mm"),
                 &rerun::Scalars::single(e.sigma_max_mm()),
@@ -737,7 +761,7 @@ impl ExtrinsicsStage {
                 &rerun::Scalars::single(e.rms_px),
             )?;
         }
-        if let Some(shift) = out.shift_px {
+        if let Some(shift) = done.shift_px {
             rec.log(
                 "extrinsics/anchored_marker_shift_px",
                 &rerun::Scalars::single(shift),
@@ -746,7 +770,7 @@ impl ExtrinsicsStage {
         Ok(())
     }
 
-    fn apply(&mut self, ctx: &mut Context, change: &Change) -> Result<()> {
+    fn apply(&mut self, ctx: &mut Context, out: &ExtrinsicsOut, change: &Change) -> Result<()> {
         ctx.set_frame_time(change.sequence, change.capture_time_ns);
         if change.refused {
             ctx.error(&change.message);
@@ -755,7 +779,7 @@ impl ExtrinsicsStage {
         } else {
             ctx.info(&change.message);
         }
-        self.publish(ctx, change)?;
+        self.publish(ctx, out, change)?;
         if change.reason != ExtrinsicsReason::Waiting {
             if let Some(state) = self.core.save() {
                 // Written before anything else happens, and atomically: a kill now leaves the
@@ -766,7 +790,7 @@ impl ExtrinsicsStage {
         Ok(())
     }
 
-    fn publish(&mut self, ctx: &mut Context, change: &Change) -> Result<()> {
+    fn publish(&mut self, ctx: &mut Context, out: &ExtrinsicsOut, change: &Change) -> Result<()> {
         let mut msg = CameraExtrinsics {
             sequence: change.sequence,
             capture_time_ns: change.capture_time_ns,
@@ -803,7 +827,7 @@ impl ExtrinsicsStage {
         {
             return Ok(());
         }
-        ctx.send_to(&EXTRINSICS, &msg)?;
+        ctx.send(&out.extrinsics, &msg)?;
         self.last_published = Some(msg);
         Ok(())
     }

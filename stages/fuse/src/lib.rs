@@ -26,8 +26,9 @@ use sgloc_msgs::{
     CLAW_ANCHORED, CLAW_FROM_KINEMATICS, CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_SNAPPED,
     MAX_LEGS,
 };
-use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::stage_api::{
+    Context, FieldError, Filter, Input, Output, PipelineConfig, PortSpec, Received, Sender, Stage,
+};
 use std::collections::BTreeMap;
 
 mod ledger;
@@ -365,8 +366,15 @@ const JOINTS: Input<JointState> = Input::new("joint_state");
 const GAIT: Input<GaitEvent> = Input::new("gait_events");
 const POSE: Output<RobotPose> = Output::new("robot_pose");
 
+sgloc_runtime::outputs! {
+    pub struct FuseOut {
+        pose(POSE): Sender<RobotPose>,
+    }
+}
+
 impl Stage for FuseStage {
     type Params = FuseParams;
+    type Outputs = FuseOut;
     const INPUTS: &'static [PortSpec] = &[SNAPPED.spec(), JOINTS.spec(), GAIT.spec().optional()];
     const OUTPUTS: &'static [PortSpec] = &[POSE.spec()];
 
@@ -453,8 +461,8 @@ impl Stage for FuseStage {
         })
     }
 
-    fn on_end(&mut self, ctx: &mut Context) -> Result<()> {
-        self.release(ctx, true)?;
+    fn on_end(&mut self, ctx: &mut Context, out: &FuseOut) -> Result<()> {
+        self.release(ctx, out, true)?;
         // The session's last cycle completed, and no frame came to check it (its events came
         // with no frame after them).
         let pose = self.last_pose.unwrap_or_default();
@@ -494,6 +502,7 @@ impl Filter for FuseStage {
     fn on_input<'s>(
         &mut self,
         ctx: &mut Context,
+        out: &FuseOut,
         input: FuseInput<'s>,
         sample: &Received<'s>,
     ) -> Result<()> {
@@ -502,15 +511,15 @@ impl Filter for FuseStage {
             FuseInput::Joints(j) => self.controller.reading(ctx, j, sample.published_ns),
             FuseInput::Gait(e) => self.controller.event(e, sample.published_ns),
         }
-        self.release(ctx, false)
+        self.release(ctx, out, false)
     }
 }
 
 impl FuseStage {
     /// Hands on every waiting frame whose joint state is known (or waited long enough).
-    fn release(&mut self, ctx: &mut Context, all: bool) -> Result<()> {
+    fn release(&mut self, ctx: &mut Context, out: &FuseOut, all: bool) -> Result<()> {
         for r in self.controller.ready(ctx, all) {
-            self.process(ctx, r.frame, r.robot.ok().filter(|at| at.angles_known))?;
+            self.process(ctx, out, r.frame, r.robot.ok().filter(|at| at.angles_known))?;
         }
         Ok(())
     }
@@ -518,6 +527,7 @@ impl FuseStage {
     fn process(
         &mut self,
         ctx: &mut Context,
+        out: &FuseOut,
         snapped: SnappedClaws,
         robot: Option<sgloc_domain::controller::RobotAt>,
     ) -> Result<()> {
@@ -576,7 +586,7 @@ impl FuseStage {
         if first.is_some() {
             ctx.keep_state(&FuseResume { first_cycle: first })?;
         }
-        ctx.send_to(&POSE, &pose)?;
+        ctx.send(&out.pose, &pose)?;
         self.last_pose = Some(pose);
         let source = if robot.is_none() {
             u32::MAX

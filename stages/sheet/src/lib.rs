@@ -23,8 +23,10 @@ use sgloc_geometry::{CameraModel, Pose};
 use sgloc_msgs::{
     PixelFormat, SheetRegistration, SheetState, SHEET_FLAG_FITS, SHEET_MARGIN_UNBOUNDED,
 };
-use sgloc_runtime::handles::{Frame, FramesIn, Output};
-use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::stage_api::{
+    Context, FieldError, Filter, Frame, FramesIn, Output, PipelineConfig, PortSpec, Received,
+    Sender, Stage,
+};
 use std::time::Instant;
 
 fn default_min_margin() -> u32 {
@@ -486,6 +488,12 @@ const FRAMES: FramesIn = FramesIn::new("frames");
 const SHEET_NICE: libc::c_int = 10;
 const SHEET: Output<SheetRegistration> = Output::new("sheet");
 
+sgloc_runtime::outputs! {
+    pub struct SheetOut {
+        sheet(SHEET): Sender<SheetRegistration>,
+    }
+}
+
 fn load(p: &SheetParams, config: &PipelineConfig) -> Result<(CameraModel, SheetGrid), FieldError> {
     let camera = load_camera(config, "camera", &p.camera)?;
     Ok((camera, site_grid(p, config)?))
@@ -558,6 +566,7 @@ pub fn core_from_config(config: &PipelineConfig, camera: CameraModel) -> Result<
 
 impl Stage for SheetStage {
     type Params = SheetParams;
+    type Outputs = SheetOut;
     const INPUTS: &'static [PortSpec] = &[FRAMES.spec()];
     const OUTPUTS: &'static [PortSpec] = &[SHEET.spec()];
 
@@ -610,6 +619,7 @@ impl Filter for SheetStage {
     fn on_input<'s>(
         &mut self,
         ctx: &mut Context,
+        out: &SheetOut,
         input: SheetInput<'s>,
         _sample: &Received<'s>,
     ) -> Result<()> {
@@ -660,7 +670,7 @@ impl Filter for SheetStage {
             header.capture_time_ns,
             duration_ns,
         );
-        ctx.send_to(&SHEET, &msg)?;
+        ctx.send(&out.sheet, &msg)?;
         ctx.set_frame_time(header.sequence, header.capture_time_ns);
         self.log(ctx, &outcome, &msg)?;
         Ok(())

@@ -19,8 +19,9 @@ use sgloc_msgs::{
     CLAW_SHEET_AGREES, CLAW_SHEET_DISAGREES, CLAW_SHEET_PLACED, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE,
     MAX_CLAWS,
 };
-use sgloc_runtime::handles::{Input, Output};
-use sgloc_runtime::{Context, FieldError, Filter, PipelineConfig, PortSpec, Received, Stage};
+use sgloc_runtime::stage_api::{
+    Context, FieldError, Filter, Input, Output, PipelineConfig, PortSpec, Received, Sender, Stage,
+};
 use std::collections::BTreeMap;
 
 fn default_sigmas() -> f64 {
@@ -432,8 +433,15 @@ pub struct SnapStage {
 const ESTIMATES: Input<ClawEstimates> = Input::new("claw_estimates");
 const SNAPPED: Output<SnappedClaws> = Output::new("snapped");
 
+sgloc_runtime::outputs! {
+    pub struct SnapOut {
+        snapped(SNAPPED): Sender<SnappedClaws>,
+    }
+}
+
 impl Stage for SnapStage {
     type Params = SnapParams;
+    type Outputs = SnapOut;
     const INPUTS: &'static [PortSpec] = &[ESTIMATES.spec()];
     const OUTPUTS: &'static [PortSpec] = &[SNAPPED.spec()];
 
@@ -494,19 +502,20 @@ impl Filter for SnapStage {
     fn on_input<'s>(
         &mut self,
         ctx: &mut Context,
+        out: &SnapOut,
         input: SnapInput<'s>,
         _sample: &Received<'s>,
     ) -> Result<()> {
         let SnapInput::Estimates(est) = input;
-        let (out, reviews) = self.core.process(est);
-        ctx.send_to(&SNAPPED, &out)?;
+        let (msg, reviews) = self.core.process(est);
+        ctx.send(&out.snapped, &msg)?;
         // The consistency check's memory survives a restart.
         ctx.keep_state(&self.core.state())?;
         for r in &reviews {
             ctx.warn(&format!("REVIEW {}", r.message));
         }
-        if out.events & EVENT_CYCLE_COMPLETE != 0 {
-            let tubes: Vec<String> = out
+        if msg.events & EVENT_CYCLE_COMPLETE != 0 {
+            let tubes: Vec<String> = msg
                 .claws()
                 .iter()
                 .map(|s| {
@@ -519,12 +528,12 @@ impl Filter for SnapStage {
                 .collect();
             ctx.info(&format!(
                 "cycle {} complete: {} ({:?})",
-                out.cycle,
+                msg.cycle,
                 tubes.join(" "),
-                Verdict::from_u32(out.verdict)
+                Verdict::from_u32(msg.verdict)
             ));
         }
-        let snapped: Vec<&SnappedClaw> = out
+        let snapped: Vec<&SnappedClaw> = msg
             .claws()
             .iter()
             .filter(|s| s.claw_flags & CLAW_SNAPPED != 0)

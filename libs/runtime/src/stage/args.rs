@@ -1,6 +1,7 @@
 //! The command line the launcher gives a stage binary.
 
-use super::*;
+use anyhow::{anyhow, bail, Result};
+use std::path::PathBuf;
 
 /// What the launcher passes to every stage process.
 #[derive(Debug, Clone, PartialEq)]

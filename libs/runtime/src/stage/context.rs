@@ -2,7 +2,16 @@
 //! housekeeping the loops do through it: the heartbeat, the recording's segments, the vitals,
 //! resident shared memory and the restart state.
 
-use super::*;
+use crate::config::PipelineConfig;
+use crate::handles::{FrameSender, Port, Sender};
+use crate::ports::OutputPort;
+use crate::stats::StageStats;
+use anyhow::{anyhow, Result};
+use serde::de::DeserializeOwned;
+use sgloc_msgs::{FrameHeader, Message, MessageClock};
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+use std::time::{Duration, Instant};
 
 /// Where a stage's recording starts: `<recordings>/<run>/<stage>.rrd`, and for the n-th restart
 /// `<stage>.restart<n>.rrd`, so a crash never overwrites what was already recorded (later
@@ -10,6 +19,18 @@ use super::*;
 pub fn recording_path(run_dir: &Path, stage: &str, attempt: u32) -> PathBuf {
     crate::recording::segment_path(run_dir, stage, attempt, 0)
 }
+
+/// What a stage keeps across its restarts, in `<run>/<stage>.state.json`: `Context::keep_state`
+/// saves it when its key changes (what a restarted attempt needs, not the bookkeeping that
+/// changes every frame beside it), `Context::resume_state` reads it back.
+pub trait RestartState: serde::Serialize + DeserializeOwned {
+    type Key: PartialEq + 'static;
+    /// The part of the state whose change makes it worth saving again.
+    fn key(&self) -> Self::Key;
+}
+
+/// Most skipped frames of one gap marked in the recording one by one (a stream that jumped).
+const MAX_SKIPS_MARKED: usize = 256;
 
 /// What a stage's hooks can use.
 pub struct Context {
@@ -21,11 +42,10 @@ pub struct Context {
     pub run_dir: PathBuf,
     /// 0 for the first start, n for the n-th restart.
     pub attempt: u32,
-    /// One entry per declared output, `None` where an optional port is not connected. Shared so
-    /// a WaitSet can watch the outputs' listeners while the stage sends.
-    pub outputs: std::rc::Rc<[Option<Box<dyn OutputPort>>]>,
-    /// The declared outputs' names, in `outputs`' order (what `send_to` finds its port by).
-    pub(super) output_names: Vec<&'static str>,
+    /// One entry per declared output, `None` where an optional port is not connected (the
+    /// stage sends through its `Outputs`, resolved from these). Shared so a WaitSet can watch
+    /// the outputs' listeners while the stage sends.
+    pub(super) outputs: Rc<[Option<Rc<dyn OutputPort>>]>,
     /// Sequence number and capture time of the last sample a source sent.
     pub last_sent: Option<(u64, u64)>,
     pub(super) log_entity: String,
@@ -261,7 +281,7 @@ impl Context {
 
     /// Saves `state` when its key changed since it was last saved or resumed; whether it did.
     /// A stage hands its state here after every sample and keeps no copy to see changes.
-    pub fn keep_state<T: super::RestartState>(&mut self, state: &T) -> Result<bool> {
+    pub fn keep_state<T: RestartState>(&mut self, state: &T) -> Result<bool> {
         let key = state.key();
         let same = self
             .kept_key
@@ -278,7 +298,7 @@ impl Context {
 
     /// A restarted attempt's `RestartState` (`None` on a first start or when none was saved),
     /// remembered as kept: `keep_state` saves again only once it changes.
-    pub fn resume_state<T: super::RestartState>(&mut self) -> Result<Option<T>> {
+    pub fn resume_state<T: RestartState>(&mut self) -> Result<Option<T>> {
         let state: Option<T> = self.load_state()?;
         if let Some(s) = &state {
             self.kept_key = Some(Box::new(s.key()));
@@ -312,7 +332,7 @@ impl Context {
     }
 
     /// Whether this stage's section connects `port` (an optional input may be left out).
-    pub fn has_input(&self, port: &impl crate::handles::Port) -> bool {
+    pub fn has_input(&self, port: &impl Port) -> bool {
         self.config
             .stage(&self.stage)
             .is_ok_and(|s| s.inputs.contains_key(port.name()))
@@ -345,100 +365,32 @@ impl Context {
         );
     }
 
-    /// Whether output `index` is connected (optional ports may not be).
-    pub(super) fn is_connected(&self, index: usize) -> bool {
-        self.outputs.get(index).is_some_and(Option::is_some)
-    }
-
-    pub(super) fn output_index(&self, name: &str) -> Result<usize> {
-        self.output_names
-            .iter()
-            .position(|n| *n == name)
-            .ok_or_else(|| anyhow!("the stage declares no output `{name}`"))
-    }
-
-    /// Whether the output is connected in `pipeline.toml` (optional ports may not be).
-    pub fn has_output(&self, name: &str) -> bool {
-        self.output_index(name).is_ok_and(|i| self.is_connected(i))
-    }
-
-    /// Publishes `value` on `port`; remembers it for end-of-stream.
-    pub fn send_to<M: Message>(
-        &mut self,
-        port: &crate::handles::Output<M>,
-        value: &M,
-    ) -> Result<()> {
-        let index = self.output_index(port.name)?;
-        self.send(index, value)
-    }
-
-    /// A frame on `port`: see `FrameOutput::send_frame`; remembered for end-of-stream.
-    pub fn send_frame_to(
-        &mut self,
-        port: &crate::handles::FramesOut,
-        header: FrameHeader,
-        len: usize,
-        fill: impl FnOnce(&mut [core::mem::MaybeUninit<u8>]) -> Result<()>,
-    ) -> Result<()> {
-        let index = self.output_index(port.name)?;
-        self.send_frame(index, header, len, fill)
-    }
-
-    pub(super) fn port(&self, index: usize) -> Result<&dyn OutputPort> {
-        match self.outputs.get(index) {
-            Some(Some(port)) => Ok(port.as_ref()),
-            Some(None) => bail!("output {index} is not connected"),
-            None => bail!("the stage has no output {index}"),
-        }
-    }
-
-    /// Publishes `value` on output `index`, which must carry `M`; remembers it for
+    /// Publishes `value` through `sender` (a field of the stage's outputs); remembers it for
     /// end-of-stream.
-    pub(super) fn send<M: Message>(&mut self, index: usize, value: &M) -> Result<()> {
-        let port = self.port(index)?;
-        let output = port
-            .as_any()
-            .downcast_ref::<MessageOutput<M>>()
-            .ok_or_else(|| {
-                anyhow!(
-                    "output `{}` carries {}, not {}",
-                    port.topic(),
-                    port.type_name(),
-                    type_name_of::<M>()
-                )
-            })?;
-        output.send(value)?;
-        let resumable = output.resumable();
-        if resumable {
+    pub fn send<M: Message>(&mut self, sender: &Sender<M>, value: &M) -> Result<()> {
+        sender.port.send(value)?;
+        if sender.port.resumable() {
             self.note_sent(value.sequence());
         }
         self.last_sent = Some((value.sequence(), value.capture_time_ns()));
         // A controller's message has no capture time to measure from.
         let captured = (M::CLOCK == MessageClock::Frame).then(|| value.capture_time_ns());
-        self.count_sent(index, value.sequence(), captured);
+        self.count_sent(sender.index, value.sequence(), captured);
         Ok(())
     }
 
-    /// A frame on output `index`: see `FrameOutput::send_frame`; remembered for end-of-stream.
-    pub(super) fn send_frame(
+    /// A frame through `sender`: see `FrameOutput::send_frame`; remembered for end-of-stream.
+    pub fn send_frame(
         &mut self,
-        index: usize,
+        sender: &FrameSender,
         header: FrameHeader,
         len: usize,
         fill: impl FnOnce(&mut [core::mem::MaybeUninit<u8>]) -> Result<()>,
     ) -> Result<()> {
-        let port = self.port(index)?;
-        let output = port.as_any().downcast_ref::<FrameOutput>().ok_or_else(|| {
-            anyhow!(
-                "output `{}` carries {}, not frames",
-                port.topic(),
-                port.type_name()
-            )
-        })?;
-        output.send_frame(header, len, fill)?;
+        sender.port.send_frame(header, len, fill)?;
         self.note_sent(header.sequence);
         self.last_sent = Some((header.sequence, header.capture_time_ns));
-        self.count_sent(index, header.sequence, Some(header.capture_time_ns));
+        self.count_sent(sender.index, header.sequence, Some(header.capture_time_ns));
         Ok(())
     }
 

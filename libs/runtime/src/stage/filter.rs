@@ -1,7 +1,16 @@
 //! The filter loop: a stage with inputs waits on their listeners in a WaitSet and hands each
 //! sample to its handler, each input by its delivery (the newest frame, or every sample).
 
-use super::*;
+use super::context::Context;
+use super::outputs::{end_stage, finish_outputs, SAFETY_TICK};
+use super::spec::Filter;
+use super::waiting::{is_signal, waitset, Ending};
+use crate::handles::Inputs;
+use crate::ports::{drain_wakeups, Delivery, InputPort, Taken};
+use anyhow::{anyhow, Result};
+use iceoryx2::prelude::CallbackProgression;
+use sgloc_msgs::{monotonic_ns, MessageClock};
+use std::time::{Duration, Instant};
 
 /// One connected input of a filter stage, as declared.
 pub(super) struct Input {
@@ -74,9 +83,6 @@ impl SkipCount {
     }
 }
 
-/// Most skipped frames of one gap marked in the recording one by one (a stream that jumped).
-pub(super) const MAX_SKIPS_MARKED: usize = 256;
-
 /// Most samples of one every-sample input handled before the loop looks at its other inputs,
 /// its heartbeat and stop requests again.
 pub(super) const EVERY_PER_PASS: usize = 16;
@@ -84,6 +90,7 @@ pub(super) const EVERY_PER_PASS: usize = 16;
 pub(super) fn run_filter<S: Filter>(
     stage: &mut S,
     ctx: &mut Context,
+    out: &S::Outputs,
     inputs: &[Input],
     upstream_timeout: Duration,
 ) -> Result<Ending> {
@@ -149,7 +156,7 @@ pub(super) fn run_filter<S: Filter>(
         ctx.beat();
         if is_signal(&result) {
             ctx.stop_heartbeat();
-            end_stage(stage, ctx);
+            end_stage(stage, ctx, out);
             return Ok(Ending::Signal);
         }
         for output in ctx.connected() {
@@ -252,8 +259,8 @@ pub(super) fn run_filter<S: Filter>(
                         let started = monotonic_ns();
                         let mut sample = sample;
                         sample.port = S::INPUTS[index].name;
-                        let handled = <S::Input<'_> as crate::handles::Inputs>::of(&sample)
-                            .and_then(|input| stage.on_input(ctx, input, &sample));
+                        let handled = <S::Input<'_> as Inputs>::of(&sample)
+                            .and_then(|input| stage.on_input(ctx, out, input, &sample));
                         ctx.stats.process.push(sequence, monotonic_ns() - started);
                         if main {
                             ctx.faults.at(sequence, crate::fault::Phase::Handled, &ctx.stage);
@@ -306,7 +313,7 @@ pub(super) fn run_filter<S: Filter>(
             if main_ended_at.is_none() {
                 // What waits for inputs that will not come goes on now, so the feedback on it
                 // can come back.
-                if let Err(e) = stage.on_inputs_ended(ctx) {
+                if let Err(e) = stage.on_inputs_ended(ctx, out) {
                     ctx.error(&format!("at the end of the inputs: {e:#}"));
                 }
             }
@@ -329,7 +336,7 @@ pub(super) fn run_filter<S: Filter>(
                     ctx.warn(&format!("ending without the feedback on the last frame from {waiting:?} ({FEEDBACK_GRACE:?})"));
                 }
                 ctx.stop_heartbeat();
-                end_stage(stage, ctx);
+                end_stage(stage, ctx, out);
                 finish_outputs(ctx, last, upstream_timeout)?;
                 return Ok(Ending::EndOfStream);
             }

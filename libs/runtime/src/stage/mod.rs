@@ -14,34 +14,29 @@ mod outputs;
 mod run_id;
 mod source;
 mod spec;
+mod waiting;
 
+pub use crate::handles::PortSpec;
 pub use args::StageArgs;
-use context::*;
-pub use context::{heartbeat_path, recording_path, Context};
+pub use context::{heartbeat_path, recording_path, Context, RestartState};
 pub use filter::FEEDBACK_GRACE;
-use filter::*;
-use outputs::*;
 pub use run_id::new_run_id;
-use source::*;
 pub use spec::{
-    validate_stage, Filter, Pacing, PortDescription, PortSpec, Produced, RestartState, Source,
-    Stage, StageDescription,
+    validate_stage, Filter, Pacing, PortDescription, Produced, Source, Stage, StageDescription,
 };
 
-use crate::config::{ConfigError, PipelineConfig, StageSection};
-use crate::ports::{
-    create_node, drain_wakeups, run_config, Delivery, FrameInput, FrameOutput, InputPort, Ipc,
-    MessageInput, MessageOutput, OutputPort, Received, Taken, DEFAULT_MAX_FRAME_BYTES,
-};
+use crate::config::PipelineConfig;
+use crate::handles::{same_ports, Inputs, OpenedOutputs, Outputs};
+use crate::ports::{create_node, run_config, DEFAULT_MAX_FRAME_BYTES};
 use crate::stats::StageStats;
-use anyhow::{anyhow, bail, Result};
-use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
-use serde::de::DeserializeOwned;
-use sgloc_msgs::{monotonic_ns, type_name_of, FrameHeader, Message, MessageClock};
-use std::path::{Path, PathBuf};
+use anyhow::{anyhow, Result};
+use context::Segments;
+use filter::{run_filter, Input};
+use source::run_source;
 use std::process::ExitCode;
+use std::rc::Rc;
 use std::time::{Duration, Instant};
+use waiting::Ending;
 
 /// `main` of a stage with inputs.
 pub fn run_filter_stage<S: Filter>() -> ExitCode {
@@ -51,10 +46,7 @@ pub fn run_filter_stage<S: Filter>() -> ExitCode {
             "a filter stage declares inputs (a stage without is a Source)"
         );
         assert!(
-            crate::handles::same_ports(
-                S::INPUTS,
-                <S::Input<'static> as crate::handles::Inputs<'static>>::PORTS
-            ),
+            same_ports(S::INPUTS, <S::Input<'static> as Inputs<'static>>::PORTS),
             "the stage's Input enum must have a variant for each port of INPUTS, and no other"
         )
     };
@@ -74,17 +66,28 @@ pub fn run_source_stage<S: Source>() -> ExitCode {
     };
     run_stage::<S>(Drive {
         max_frame_bytes: S::max_frame_bytes,
-        run: |stage, ctx, _, timeout| run_source(stage, ctx, timeout),
+        run: |stage, ctx, out, _, timeout| run_source(stage, ctx, out, timeout),
     })
 }
 
+/// The loop that drives a stage: (stage, context, its outputs, its connected inputs, the
+/// upstream timeout).
+type Loop<S> =
+    fn(&mut S, &mut Context, &<S as Stage>::Outputs, &[Input], Duration) -> Result<Ending>;
+
 /// What the loop that drives a stage needs of it beyond `Stage`.
-struct Drive<S> {
+struct Drive<S: Stage> {
     max_frame_bytes: fn(&S) -> usize,
-    run: fn(&mut S, &mut Context, &[Input], Duration) -> Result<Ending>,
+    run: Loop<S>,
 }
 
 fn run_stage<S: Stage>(drive: Drive<S>) -> ExitCode {
+    const {
+        assert!(
+            same_ports(S::OUTPUTS, S::Outputs::PORTS),
+            "the stage's Outputs struct must have a field for each port of OUTPUTS, and no other"
+        )
+    };
     // Install iceoryx2's SIGTERM/SIGINT handler now (it is lazy): a stop request during start-up
     // must end the stage by returning, with its recording's footer, not by the default action.
     let _ = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
@@ -190,8 +193,7 @@ fn run_loaded<S: Stage>(
         rec,
         run_dir: run_dir.clone(),
         attempt: args.attempt,
-        outputs: std::rc::Rc::from(Vec::new()),
-        output_names: S::OUTPUTS.iter().map(|spec| spec.name).collect(),
+        outputs: Rc::from(Vec::new()),
         last_sent: None,
         log_entity: format!("logs/{}", args.stage),
         stats: StageStats::new(&args.stage, args.attempt),
@@ -226,7 +228,12 @@ fn run_loaded<S: Stage>(
         });
     }
     ctx.outputs = outputs.into();
-    stage.on_start(&mut ctx)?;
+    // Resolved once: the stage sends through typed fields, looking nothing up per sample.
+    let out = S::Outputs::resolve(&OpenedOutputs {
+        specs: S::OUTPUTS,
+        ports: &ctx.outputs,
+    })?;
+    stage.on_start(&mut ctx, &out)?;
     // Inputs keep their declared index, so `on_input` knows which port a sample came from.
     let mut inputs: Vec<Input> = Vec::new();
     for (index, spec) in S::INPUTS.iter().enumerate() {
@@ -244,13 +251,14 @@ fn run_loaded<S: Stage>(
     ctx.populate_shared_memory();
     ctx.start_heartbeat()?;
 
-    let outcome = (drive.run)(&mut stage, &mut ctx, &inputs, upstream_timeout);
+    let outcome = (drive.run)(&mut stage, &mut ctx, &out, &inputs, upstream_timeout);
     match &outcome {
         Ok(Ending::EndOfStream) => ctx.info("end of stream: finished"),
         Ok(Ending::Signal) => ctx.info("termination requested: stopping"),
         Err(e) => ctx.error(&format!("stopping on error: {e:#}")),
     }
     drop(stage);
+    drop(out);
     if let Err(e) = ctx.stats.write(&run_dir) {
         ctx.warn(&format!(
             "cannot write the stage's measurements under {}: {e:#}",
@@ -262,33 +270,12 @@ fn run_loaded<S: Stage>(
     outcome.map(|_| ())
 }
 
-enum Ending {
-    EndOfStream,
-    Signal,
-}
-
-fn waitset() -> Result<WaitSet<Ipc>> {
-    WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-        .create::<Ipc>()
-        .map_err(|e| anyhow!("cannot create WaitSet: {e:?}"))
-}
-
-fn is_signal(result: &WaitSetRunResult) -> bool {
-    match result {
-        WaitSetRunResult::TerminationRequest => true,
-        // Any signal interrupts the wait (a SIGCONT after a SIGSTOP, say): only SIGTERM or
-        // SIGINT stop the stage. A stage that took SIGCONT for a stop ended mid-session.
-        WaitSetRunResult::Interrupt => {
-            iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
-        }
-        _ => false,
-    }
-}
-
 #[cfg(test)]
 mod tests {
+    use super::filter::SkipCount;
     use super::*;
+    use crate::ports::Delivery;
+    use std::path::Path;
 
     #[test]
     fn args_parse() {

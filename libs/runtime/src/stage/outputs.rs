@@ -1,9 +1,13 @@
 //! A stage's end: its last hooks, and its outputs' end of stream once every reader took it.
 
-use super::*;
+use super::context::Context;
+use super::spec::Stage;
+use crate::ports::OutputPort;
+use anyhow::{anyhow, Result};
+use std::time::{Duration, Instant};
 
-pub(super) fn end_stage<S: Stage>(stage: &mut S, ctx: &mut Context) {
-    if let Err(e) = stage.on_end(ctx) {
+pub(super) fn end_stage<S: Stage>(stage: &mut S, ctx: &mut Context, out: &S::Outputs) {
+    if let Err(e) = stage.on_end(ctx, out) {
         ctx.error(&format!("at the end: {e:#}"));
     }
 }

@@ -1,7 +1,15 @@
 //! The source loop: a stage without inputs produces samples at its pacing, once its readers
 //! are there.
 
-use super::*;
+use super::context::Context;
+use super::outputs::{drain_acks, end_stage, finish_outputs, SAFETY_TICK};
+use super::spec::{Pacing, Produced, Source};
+use super::waiting::{is_signal, waitset, Ending};
+use crate::ports::{Ipc, OutputPort};
+use anyhow::{anyhow, Result};
+use iceoryx2::prelude::*;
+use sgloc_msgs::monotonic_ns;
+use std::time::{Duration, Instant};
 
 /// Waits (bounded) until every output has as many readers as the pipeline declares; true when
 /// a termination signal arrived meanwhile.
@@ -52,12 +60,13 @@ pub(super) fn wait_for_readers(
 pub(super) fn run_source<S: Source>(
     stage: &mut S,
     ctx: &mut Context,
+    out: &S::Outputs,
     upstream_timeout: Duration,
 ) -> Result<Ending> {
     let ws = waitset()?;
     // Frames sent before every reader is connected would be lost (history 0): wait for them.
     if wait_for_readers(&ws, ctx, upstream_timeout, "starting")? {
-        end_stage(stage, ctx);
+        end_stage(stage, ctx, out);
         return Ok(Ending::Signal);
     }
 
@@ -68,7 +77,7 @@ pub(super) fn run_source<S: Source>(
                 .at(sequence + 1, crate::fault::Phase::Holding, &ctx.stage);
         }
         let started = monotonic_ns();
-        match stage.produce(ctx) {
+        match stage.produce(ctx, out) {
             Ok(produced) => {
                 if let (Produced::Sent, Some((sequence, _))) = (produced, ctx.last_sent) {
                     ctx.stats.process.push(sequence, monotonic_ns() - started);
@@ -96,7 +105,7 @@ pub(super) fn run_source<S: Source>(
                 ctx.beat();
                 if is_signal(&result) {
                     ctx.stop_heartbeat();
-                    end_stage(stage, ctx);
+                    end_stage(stage, ctx, out);
                     return Ok(Ending::Signal);
                 }
                 if let Some(Produced::Exhausted) = produce(stage, ctx)? {
@@ -130,7 +139,7 @@ pub(super) fn run_source<S: Source>(
                 if owed.iter().all(|&n| n == 0) {
                     // A reader that is restarting would miss what is sent now: wait for it.
                     if wait_for_readers(&ws, ctx, upstream_timeout, "going on")? {
-                        end_stage(stage, ctx);
+                        end_stage(stage, ctx, out);
                         return Ok(Ending::Signal);
                     }
                     let readers: Vec<u64> = outputs
@@ -157,7 +166,7 @@ pub(super) fn run_source<S: Source>(
                 ctx.beat();
                 if is_signal(&result) {
                     ctx.stop_heartbeat();
-                    end_stage(stage, ctx);
+                    end_stage(stage, ctx, out);
                     return Ok(Ending::Signal);
                 }
                 // Whatever woke the loop, take every acknowledgement that arrived.
@@ -185,7 +194,7 @@ pub(super) fn run_source<S: Source>(
     ctx.stop_heartbeat();
     // A source flushes what it holds (its image log) before end of stream goes downstream,
     // as a filter does.
-    end_stage(stage, ctx);
+    end_stage(stage, ctx, out);
     finish_outputs(ctx, last, upstream_timeout)?;
     Ok(Ending::EndOfStream)
 }
