@@ -12,6 +12,16 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
+/// A line on stderr in one write: the stages write to the same stderr, and `eprintln!`
+/// writes its pieces apart, so a stage's line could land inside one of the launcher's.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let line = format!("{}\n", format_args!($($arg)*));
+        let _ = std::io::stderr().lock().write_all(line.as_bytes());
+    }};
+}
+
 /// Validates every stage's section the one way any stage is checked: its executable is run with
 /// `--check-config` (the contract every stage binary honours), so a built-in stage is swapped
 /// exactly as a user's own is. The stages are checked in parallel.
@@ -59,7 +69,7 @@ fn describe_stage(
     {
         Some(d) => Some(d),
         None => {
-            eprintln!("sgloc: WARN: stage `{name}` ({}) does not answer --describe: the types on its topics are not checked", exe.display());
+            say!("sgloc: WARN: stage `{name}` ({}) does not answer --describe: the types on its topics are not checked", exe.display());
             None
         }
     }
@@ -303,22 +313,22 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     // now; this one holds its lock until it ends.
     match sgloc_runtime::shm::clean_stale_runs() {
         Ok((runs, files)) if !runs.is_empty() => {
-            eprintln!("sgloc: removed {files} shared-memory files of runs that ended without cleaning up: {runs:?}");
+            say!("sgloc: removed {files} shared-memory files of runs that ended without cleaning up: {runs:?}");
             // Their recordings here lack the footers their launcher would have given them.
             for stale in &runs {
                 let dir = config.recordings_dir().join(stale);
                 if dir.is_dir() {
                     match sgloc_runtime::recording::finalize_ended_run(&dir) {
                         Ok(n) => {
-                            eprintln!("sgloc: finalized {n} recording files of {}", dir.display())
+                            say!("sgloc: finalized {n} recording files of {}", dir.display())
                         }
-                        Err(e) => eprintln!("sgloc: {e:#}"),
+                        Err(e) => say!("sgloc: {e:#}"),
                     }
                 }
             }
         }
         Ok(_) => {}
-        Err(e) => eprintln!("sgloc: cleaning runs that ended without cleaning up: {e:#}"),
+        Err(e) => say!("sgloc: cleaning runs that ended without cleaning up: {e:#}"),
     }
     let _run_lock = sgloc_runtime::shm::RunLock::acquire(&run_id)?;
     let run_dir = config.recordings_dir().join(&run_id);
@@ -373,20 +383,20 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     let mut restricted_at = Instant::now();
 
     let viewer = viewer_url(&options.viewer)?;
-    eprintln!(
+    say!(
         "sgloc: run {run_id}: {} stages, recording to {}",
         stages.len(),
         run_dir.display()
     );
     if let Some(url) = &viewer {
-        eprintln!("sgloc: streaming every stage to the Rerun viewer at {url}");
+        say!("sgloc: streaming every stage to the Rerun viewer at {url}");
     }
     let viewer = viewer.as_deref();
     // The viewer's layout, once per run: in the run's files and on the live viewer.
     if let Err(e) =
         sgloc_runtime::layout::write(&run_dir, &config.run.application_id, &run_id, viewer)
     {
-        eprintln!("sgloc: WARN: the viewer layout was not written: {e:#}");
+        say!("sgloc: WARN: the viewer layout was not written: {e:#}");
     }
     let log = options
         .stage_log
@@ -477,13 +487,13 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                 // A restart that came back after the stream ended finishes before the launcher
                 // sees it beat: it was back by the time it finished.
                 if let Some(since) = stage.restarting_since.take() {
-                    eprintln!("sgloc: `{name}` is back, {} ms after it died (and finished: its stream had ended)", since.elapsed().as_millis());
+                    say!("sgloc: `{name}` is back, {} ms after it died (and finished: its stream had ended)", since.elapsed().as_millis());
                 }
-                eprintln!("sgloc: stage `{name}` finished");
+                say!("sgloc: stage `{name}` finished");
                 stage.finished = true;
                 continue;
             }
-            eprintln!("sgloc: stage `{name}` {}", describe(status));
+            say!("sgloc: stage `{name}` {}", describe(status));
             // What the dead process held in shared memory must go before its successor opens.
             sgloc_runtime::ports::remove_dead_nodes(&iox_config);
 
@@ -504,9 +514,10 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                                 < stage.restart.window_s
                     })
                     .count();
-                eprintln!(
+                say!(
                     "sgloc: restarting `{name}` (restart {recent} of {} {window}; attempt {})",
-                    stage.restart.max_restarts, stage.restarts
+                    stage.restart.max_restarts,
+                    stage.restarts
                 );
                 stage.child = Some(spawn(&stage.exe, name, stage.restarts)?);
                 stage.restarting_since = Some(died);
@@ -549,7 +560,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
                 };
                 let silent = modified.elapsed().unwrap_or_default();
                 if silent >= liveness {
-                    eprintln!("sgloc: stage `{name}` showed no sign of life for {silent:.1?} (stopped or hung): killing it");
+                    say!("sgloc: stage `{name}` showed no sign of life for {silent:.1?} (stopped or hung): killing it");
                     let _ = std::fs::remove_file(&beat);
                     unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
                 }
@@ -562,7 +573,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             };
             if heartbeat_path(&run_dir, name, stage.restarts).exists() {
                 stage.restarting_since = None;
-                eprintln!(
+                say!(
                     "sgloc: `{name}` is back, {} ms after it died",
                     since.elapsed().as_millis()
                 );
@@ -572,7 +583,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
         if restricted_at.elapsed() >= ACCESS_EVERY {
             restricted_at = Instant::now();
             if let Err(e) = sgloc_runtime::shm::restrict_run_files(&run_id, access) {
-                eprintln!("sgloc: {e:#}");
+                say!("sgloc: {e:#}");
             }
         }
         // Closed segments get their footer while the run goes on.
@@ -589,7 +600,7 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
             drain_deadline = Some(Instant::now() + grace);
         }
         if drain_deadline.is_some_and(|d| Instant::now() >= d) {
-            eprintln!("sgloc: source finished; stopping stages still running after {grace:?}");
+            say!("sgloc: source finished; stopping stages still running after {grace:?}");
             break RunEnd::Completed;
         }
         let mut timeout = drain_deadline.map(|d| d.saturating_duration_since(Instant::now()));
@@ -615,12 +626,12 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     finalizer.closed(&run_dir, &[]);
     finalizer.finish();
     if let Err(e) = std::fs::write(sgloc_runtime::recording::whole_marker(&run_dir), b"") {
-        eprintln!("sgloc: cannot mark the run's recordings whole: {e}");
+        say!("sgloc: cannot mark the run's recordings whole: {e}");
     }
     // Every stage is reaped: nothing of this run may stay in /dev/shm (iceoryx2 keeps its
     // management file, and a killed stage's services, after the last node is gone).
     if let Err(e) = sgloc_runtime::shm::remove_run_files(&run_id) {
-        eprintln!("sgloc: {e:#}");
+        say!("sgloc: {e:#}");
     }
     // What a scoring sink summed up, as it wrote it (the launcher knows no summary's format).
     let summary_path = run_dir.join("summary.json");
@@ -639,10 +650,10 @@ pub fn run(options: RunOptions) -> Result<RunEnd> {
     {
         match crate::report::write(&run_dir) {
             Ok(r) => println!("report: {}", r.dir.join("index.html").display()),
-            Err(e) => eprintln!("sgloc: the session report was not written: {e:#}"),
+            Err(e) => say!("sgloc: the session report was not written: {e:#}"),
         }
     }
-    eprintln!(
+    say!(
         "sgloc: recording: {}  (view: sgloc view {run_id})",
         run_dir.display()
     );
@@ -769,12 +780,12 @@ impl Finalizer {
             sgloc_runtime::background::lower_this_thread();
             for path in jobs {
                 match sgloc_runtime::recording::finalize(&path) {
-                    Ok(sgloc_runtime::recording::Finalized::Repaired { dropped_bytes, .. }) if dropped_bytes > 0 => eprintln!(
+                    Ok(sgloc_runtime::recording::Finalized::Repaired { dropped_bytes, .. }) if dropped_bytes > 0 => say!(
                         "sgloc: {} ended in a torn message (its stage was killed): kept every whole message, dropped the last {dropped_bytes} bytes",
                         path.display()
                     ),
                     Ok(_) => {}
-                    Err(e) => eprintln!("sgloc: {e:#}"),
+                    Err(e) => say!("sgloc: {e:#}"),
                 }
             }
         });
@@ -827,7 +838,7 @@ fn stop_all(stages: &mut BTreeMap<String, StageProcess>, grace: Duration) {
                     std::thread::sleep(Duration::from_millis(10))
                 }
                 _ => {
-                    eprintln!("sgloc: stage `{name}` ignored SIGTERM for {grace:?}; killing it");
+                    say!("sgloc: stage `{name}` ignored SIGTERM for {grace:?}; killing it");
                     let _ = child.kill();
                     let _ = child.wait();
                     break;

@@ -10,8 +10,11 @@ use std::process::Command;
 /// `cargo tree`'s packages with their features, one line each (`name vX (path) features`),
 /// resolved over the edges given: without dev-dependencies Cargo resolves as the bins' build does.
 fn packages_with_features(packages: &[&str], edges: &str) -> BTreeSet<String> {
-    let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let output = Command::new(env!("CARGO"))
+    // Cargo's values as it runs the test, not those compiled in: a target directory shared by
+    // two checkouts may hand this one a binary built in the other, whose paths are gone.
+    let var = |name: &str, built: &str| std::env::var_os(name).unwrap_or_else(|| built.into());
+    let workspace = Path::new(&var("CARGO_MANIFEST_DIR", env!("CARGO_MANIFEST_DIR"))).join("../..");
+    let output = Command::new(var("CARGO", env!("CARGO")))
         .current_dir(&workspace)
         .args([
             "tree", "--locked", "--prefix", "none", "--format", "{p} {f}", "--edges", edges,
