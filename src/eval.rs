@@ -68,6 +68,8 @@ pub fn paper_table2() -> Result<Value> {
 #[derive(Debug, Clone, Default)]
 pub struct RunErrors {
     pub errors_mm: Vec<f64>,
+    /// The errors of the placements not flagged for review (what sgloc vouches for unread).
+    pub unflagged_errors_mm: Vec<f64>,
     /// Per scored position: the mean error of its seen claws (Fig. 7).
     pub per_position_mm: Vec<(u64, f64)>,
     pub in_true_tube: u64,
@@ -84,6 +86,12 @@ pub fn run_errors(summary: &Summary) -> RunErrors {
     };
     for c in &summary.cycles {
         let e: Vec<f64> = c.claws.iter().filter_map(|k| k.error_mm).collect();
+        out.unflagged_errors_mm.extend(
+            c.claws
+                .iter()
+                .filter(|k| k.flags.is_empty())
+                .filter_map(|k| k.error_mm),
+        );
         if !e.is_empty() {
             out.per_position_mm
                 .push((u64::from(c.cycle), e.iter().sum::<f64>() / e.len() as f64));
@@ -334,6 +342,7 @@ fn scene_result(
         "missing": summary.map_or(0, |s| s.claws.missing),
         "claw_error_mm": {"p50": q(0.5), "p95": q(0.95), "p99": q(0.99), "max": sorted.last()},
         "errors_mm": errors.errors_mm,
+        "unflagged_errors_mm": errors.unflagged_errors_mm,
         // The session's own figures of the two witnesses (the sheet's, the markers' extrinsics).
         "session": summary.map(|s| json!({"sheet": s.sheet, "extrinsics": s.extrinsics})),
         "seconds": seconds,
@@ -371,6 +380,23 @@ fn pooled(scenes: &[Value], method: &str) -> Value {
         .iter()
         .filter_map(|s| s["claw_error_mm"]["p99"].as_f64())
         .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
+    // The target's own population: every placement of those scenes pooled, and those of them
+    // not flagged for review.
+    let large_quantiles = |key: &str| {
+        let mut v: Vec<f64> = large
+            .iter()
+            .flat_map(|s| {
+                s[key]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .filter_map(Value::as_f64)
+            })
+            .collect();
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| sgloc_runtime::stats::nearest_rank(&v, p);
+        json!({"n": v.len(), "p50": q(0.5), "p99": q(0.99), "max": v.last()})
+    };
     let install = pooled_install(&of);
     json!({
         "install": install,
@@ -384,6 +410,8 @@ fn pooled(scenes: &[Value], method: &str) -> Value {
         "claw_error_mm": {"p50": q(0.5), "p95": q(0.95), "p99": q(0.99), "max": errors.last()},
         "scenes_with_markers_24px_or_more": large.len(),
         "worst_p99_mm_with_markers_24px_or_more": worst_large_p99,
+        "claw_error_mm_markers_24px_or_more": large_quantiles("errors_mm"),
+        "unflagged_claw_error_mm_markers_24px_or_more": large_quantiles("unflagged_errors_mm"),
     })
 }
 
@@ -807,11 +835,8 @@ fn write_campaign_report(
         "pooled": per_method,
         "per_layout": per_layout,
         "worst_scenes": worst,
-        "per_scene": scenes.iter().map(|s| {
-            let mut s = s.clone();
-            s.as_object_mut().map(|o| o.remove("errors_mm"));
-            s
-        }).collect::<Vec<_>>(),
+        // With each scene's errors, so the parts of a campaign split by `--first-scene` pool.
+        "per_scene": scenes,
         "stage_logs": stage_log.to_string_lossy(),
     });
     // Always beside the scenes; also where `--json` says.
@@ -847,10 +872,14 @@ pub fn campaign_table(report: &Value) -> String {
     for (layout, methods) in report["per_layout"].as_object().into_iter().flatten() {
         for (method, p) in methods.as_object().into_iter().flatten() {
             out += &format!(
-                "  {layout}, {method}: {} scenes, {} placements, {} in their true tube, {} wrong and unflagged, {} flagged; claw error p50 {} p99 {} max {} mm; worst p99 on scenes with markers >= 24 px: {} mm ({} scenes)\n",
+                "  {layout}, {method}: {} scenes, {} placements, {} in their true tube, {} wrong and unflagged, {} flagged; claw error p50 {} p99 {} max {} mm; on the {} scenes with markers >= 24 px: p99 {} mm ({} not flagged: p99 {} mm), worst scene's p99 {} mm\n",
                 p["scenes"], p["placements"], p["in_true_tube"], p["wrong_unflagged"], p["flagged"],
                 mm(&p["claw_error_mm"]["p50"]), mm(&p["claw_error_mm"]["p99"]), mm(&p["claw_error_mm"]["max"]),
-                mm(&p["worst_p99_mm_with_markers_24px_or_more"]), p["scenes_with_markers_24px_or_more"]
+                p["scenes_with_markers_24px_or_more"],
+                mm(&p["claw_error_mm_markers_24px_or_more"]["p99"]),
+                p["unflagged_claw_error_mm_markers_24px_or_more"]["n"],
+                mm(&p["unflagged_claw_error_mm_markers_24px_or_more"]["p99"]),
+                mm(&p["worst_p99_mm_with_markers_24px_or_more"])
             );
         }
     }
