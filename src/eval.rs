@@ -350,25 +350,32 @@ fn scene_result(
     })
 }
 
-/// Every scene of `method` pooled: placements, tubes, flags and the error's quantiles.
-fn pooled(scenes: &[Value], method: &str) -> Value {
-    let of: Vec<&Value> = scenes.iter().filter(|s| s["method"] == method).collect();
-    let sum = |key: &str| of.iter().filter_map(|s| s[key].as_u64()).sum::<u64>();
-    let mut errors: Vec<f64> = of
+/// The errors of `scenes` under `key` (a per-scene array, mm), pooled and sorted.
+fn sorted_errors(scenes: &[&Value], key: &str) -> Vec<f64> {
+    let mut v: Vec<f64> = scenes
         .iter()
         .flat_map(|s| {
-            s["errors_mm"]
+            s[key]
                 .as_array()
                 .into_iter()
                 .flatten()
                 .filter_map(Value::as_f64)
         })
         .collect();
-    errors.sort_by(f64::total_cmp);
+    v.sort_by(f64::total_cmp);
+    v
+}
+
+/// Every scene of `method` pooled: placements, tubes, flags and the error's quantiles.
+fn pooled(scenes: &[Value], method: &str) -> Value {
+    let of: Vec<&Value> = scenes.iter().filter(|s| s["method"] == method).collect();
+    let sum = |key: &str| of.iter().filter_map(|s| s[key].as_u64()).sum::<u64>();
+    let errors = sorted_errors(&of, "errors_mm");
     let q = |p: f64| sgloc_runtime::stats::nearest_rank(&errors, p);
     // The default method's target holds on scenes whose markers are at least 24 px.
-    let large: Vec<&&Value> = of
+    let large: Vec<&Value> = of
         .iter()
+        .copied()
         .filter(|s| {
             s["smallest_marker_px"]
                 .as_f64()
@@ -383,17 +390,7 @@ fn pooled(scenes: &[Value], method: &str) -> Value {
     // The target's own population: every placement of those scenes pooled, and those of them
     // not flagged for review.
     let large_quantiles = |key: &str| {
-        let mut v: Vec<f64> = large
-            .iter()
-            .flat_map(|s| {
-                s[key]
-                    .as_array()
-                    .into_iter()
-                    .flatten()
-                    .filter_map(Value::as_f64)
-            })
-            .collect();
-        v.sort_by(f64::total_cmp);
+        let v = sorted_errors(&large, key);
         let q = |p: f64| sgloc_runtime::stats::nearest_rank(&v, p);
         json!({"n": v.len(), "p50": q(0.5), "p99": q(0.99), "max": v.last()})
     };
