@@ -273,11 +273,18 @@ fn shifted_marker_scenario() -> String {
     format!("{SMALL}[[faults]]\nkind = \"marker_shift\"\nclaw = 1\noffset_mm = [0.0, 18.0]\ncycles = [2]\n").replace("loc-small", "loc-shift")
 }
 
+/// With the watch for markers off their claws turned off, the displaced claw's estimate is its
+/// marker's: the four-claw check corrects it into its tube and flags it.
 #[test]
 fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
     let scenario = shifted_marker_scenario();
     let dir = scratch("loc", "shift");
-    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), "");
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(&scenario),
+        "[stages.extrinsics.params]\nmarker_offset_mm = 0.0\n",
+    );
     let out = run(&config, "shift");
     let s = summary(&dir, "shift");
     let c1 = claw(cycle(&s, 2), 1);
@@ -317,6 +324,56 @@ fn a_displaced_marker_is_corrected_by_the_consistency_check_and_flagged() {
     );
     assert_eq!(c1.tube, truth.claws[0].tube);
     assert_eq!(record.check, "corrected");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The default pipeline sees the marker leave its claw while the claw still stands in the tube
+/// cycle 1 left it in: the offset is learned there and taken off the claw's estimate after it
+/// steps, so the claw is placed within a millimetre, in its tube, flagged `marker_offset` for
+/// review (not corrected); when the marker is back on its axis the next cycle, it is said and
+/// the claw's estimates are its marker's again.
+#[test]
+fn a_marker_knocked_off_its_claw_is_learned_where_the_claw_stands_and_taken_off_its_estimate() {
+    let scenario = shifted_marker_scenario();
+    let dir = scratch("loc", "offset");
+    let config = pipeline(&dir, "pipeline.toml", Some(&scenario), "");
+    let out = run(&config, "offset");
+    let s = summary(&dir, "offset");
+    let c1 = claw(cycle(&s, 2), 1);
+    assert!(mm(c1.error_mm) < 1.0, "through its marker's offset: {c1}");
+    assert!(
+        has_flag(c1, "marker_offset") && has_flag(c1, "needs_review") && !has_flag(c1, "corrected"),
+        "{c1}"
+    );
+    assert_eq!(c1.tube, Some(c1.true_tube), "{c1}");
+    for n in [1, 3] {
+        let c = claw(cycle(&s, n), 1);
+        assert!(c.flags.is_empty() && mm(c.error_mm) < 1.0, "cycle {n}: {c}");
+    }
+    assert_eq!(s.claws.wrong_unflagged, 0);
+    assert_eq!(s.claws.in_true_tube, 12, "{:?}", s.claws);
+    for said in [
+        "claw 1's marker is off its claw",
+        "REVIEW cycle 2: claw 1",
+        "claw 1's marker is back on its claw",
+    ] {
+        assert!(
+            out.stderr.contains(said),
+            "`{said}` on stderr:\n{}",
+            out.stderr
+        );
+    }
+    let lines = positions(&dir.join("recordings/offset"));
+    let (record, truth) = lines
+        .iter()
+        .find(|(r, _)| r.cycle == 2)
+        .expect("cycle 2 recorded");
+    let c1 = &record.claws[0];
+    assert!(
+        c1.review.contains(&Review::MarkerOffset) && c1.review.contains(&Review::NeedsReview),
+        "{record:?}"
+    );
+    assert_eq!(c1.tube, truth.claws[0].tube);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -124,6 +124,12 @@
 #define SGLOC_CLAW_SHEET_DISAGREES 4096
 
 /**
+ * Its marker was found off its claw (knocked on its mount) while the claw stood in a known
+ * tube: the estimate is taken through that offset, and the claw is for review.
+ */
+#define CLAW_MARKER_OFFSET 8192
+
+/**
  * `ClawEstimates::events` and `SnappedClaws::events` bits.
  */
 #define SGLOC_EVENT_CYCLE_COMPLETE 1

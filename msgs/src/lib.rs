@@ -642,6 +642,9 @@ pub const CLAW_SHEET_PLACED: u32 = 1024;
 pub const CLAW_SHEET_AGREES: u32 = 2048;
 /// The sheet's witness puts the claw in another tube: review it.
 pub const CLAW_SHEET_DISAGREES: u32 = 4096;
+/// Its marker was found off its claw (knocked on its mount) while the claw stood in a known
+/// tube: the estimate is taken through that offset, and the claw is for review.
+pub const CLAW_MARKER_OFFSET: u32 = 8192;
 
 /// `ClawEstimates::events` and `SnappedClaws::events` bits.
 pub const EVENT_CYCLE_COMPLETE: u32 = 1;

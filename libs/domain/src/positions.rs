@@ -13,8 +13,8 @@ use sgloc_geometry::numbering::TubeNames;
 use sgloc_geometry::{TubeId, TubeSheet};
 use sgloc_msgs::{
     PoseSource, RobotPose, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED, CLAW_CORRECTED,
-    CLAW_FROM_KINEMATICS, CLAW_FROM_VISION, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE,
-    CLAW_SHEET_PLACED, CLAW_SNAPPED,
+    CLAW_FROM_KINEMATICS, CLAW_FROM_VISION, CLAW_MARKER_OFFSET, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE,
+    CLAW_OFF_TUBE, CLAW_SHEET_PLACED, CLAW_SNAPPED,
 };
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -55,16 +55,20 @@ pub enum Review {
     OffCentre,
     /// No frame showed the cycle: the tube is not known.
     NoCheck,
+    /// Its marker was found off its claw (knocked on its mount): the claw is estimated through
+    /// that offset, learned where it stood in a known tube; check the marker's mount.
+    MarkerOffset,
 }
 
 impl Review {
-    pub const ALL: [Review; 6] = [
+    pub const ALL: [Review; 7] = [
         Review::Corrected,
         Review::NeedsReview,
         Review::Ambiguous,
         Review::OffTube,
         Review::OffCentre,
         Review::NoCheck,
+        Review::MarkerOffset,
     ];
 
     pub fn name(self) -> &'static str {
@@ -75,6 +79,7 @@ impl Review {
             Review::OffTube => "off_tube",
             Review::OffCentre => "off_centre",
             Review::NoCheck => "no_check",
+            Review::MarkerOffset => "marker_offset",
         }
     }
 }
@@ -159,6 +164,7 @@ pub fn reviews(flags: u32) -> Vec<Review> {
         (CLAW_AMBIGUOUS, Review::Ambiguous),
         (CLAW_OFF_TUBE, Review::OffTube),
         (CLAW_OFF_CENTRE, Review::OffCentre),
+        (CLAW_MARKER_OFFSET, Review::MarkerOffset),
     ]
     .into_iter()
     .filter(|(bit, _)| flags & bit != 0)

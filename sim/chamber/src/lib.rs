@@ -115,7 +115,19 @@ impl Simulator {
     /// A key that changes with anything that changes the render: the parsed scenario (so
     /// comments and formatting do not matter) and the renderer version.
     pub fn cache_key(&self) -> String {
-        let text = format!("{:?}/{RENDER_VERSION}", self.session.scenario);
+        // A knocked marker's offset turns with its link since version 5 was cut: only the
+        // sessions with one render differently, so only their key moves.
+        let knocked = self
+            .session
+            .scenario
+            .faults
+            .iter()
+            .any(|f| matches!(f, scenario::Fault::MarkerShift { .. }));
+        let text = format!(
+            "{:?}/{RENDER_VERSION}{}",
+            self.session.scenario,
+            if knocked { "/offset-in-link-axes" } else { "" }
+        );
         format!(
             "{}-{:016x}",
             self.session.scenario.name,

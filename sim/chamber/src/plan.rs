@@ -138,8 +138,9 @@ impl Session {
                 cycles,
             } = fault
             {
+                // The plate stays on its mount: its offset turns with the link it is on.
                 if *c == claw && cycles.contains(&f.cycle) {
-                    centre += Vector2::new(offset_mm[0], offset_mm[1]);
+                    centre += Rotation2::new(link) * Vector2::new(offset_mm[0], offset_mm[1]);
                 }
             }
         }

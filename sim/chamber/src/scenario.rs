@@ -619,8 +619,10 @@ impl Default for CalibrationSpec {
 pub enum Fault {
     /// A hose loop sags between the camera and each listed claw's marker during the cycles.
     Cable { claws: Vec<u32>, cycles: Vec<u32> },
-    /// A marker plate knocked on its mount: its marker sits `offset_mm` (sheet axes) off the
-    /// claw axis during the cycles, so its claw appears that far away.
+    /// A marker plate knocked on its mount: its marker sits `offset_mm` off the claw axis during
+    /// the cycles, so its claw appears that far away. The offset is in the axes of the leg's last
+    /// link (x along the link, as the sheet's x when the link points that way): the plate stays
+    /// on its mount and turns with the link.
     MarkerShift {
         claw: u32,
         offset_mm: [f64; 2],

@@ -49,6 +49,9 @@ fn default_install_rms() -> f64 {
 fn default_sheet_wait() -> f64 {
     3000.0
 }
+fn default_marker_offset() -> f64 {
+    3.0
+}
 
 /// The operator's install entry in `pipeline.toml`: each claw's tube, by hand or from the
 /// simulated scenario (the operator's count for a simulated session).
@@ -95,6 +98,11 @@ pub struct ExtrinsicsParams {
     /// moved and is re-solved from the sheet, px; 0 leaves camera moves to the markers' watch.
     #[serde(default = "default_sheet_move_px")]
     pub sheet_move_threshold_px: f64,
+    /// A claw standing in a known tube whose estimate sits farther than this off its centre,
+    /// frame after frame, while the other claws sit on theirs, has its marker off its claw: the
+    /// offset is learned, taken off its estimates and flagged, mm; 0 turns the watch off.
+    #[serde(default = "default_marker_offset")]
+    pub marker_offset_mm: f64,
     /// Without it the stage waits for `sgloc calibrate`.
     pub install: Option<InstallParams>,
     /// An install solve whose RMS corner error is above this is refused, naming the claw that
@@ -227,6 +235,9 @@ fn load(p: &ExtrinsicsParams, config: &PipelineConfig) -> Result<Loaded, FieldEr
             "must be >= 0 (0: off)",
         ));
     }
+    if !(p.marker_offset_mm.is_finite() && p.marker_offset_mm >= 0.0) {
+        return Err(FieldError::new("marker_offset_mm", "must be >= 0 (0: off)"));
+    }
     p.controller.check()?;
     if p.max_install_rms_px.is_nan() || p.max_install_rms_px <= 0.0 {
         return Err(FieldError::new("max_install_rms_px", "must be > 0"));
@@ -278,6 +289,7 @@ pub fn settings(p: &ExtrinsicsParams, sheet_connected: bool) -> Settings {
         camera_move_threshold_px: p.camera_move_threshold_px,
         camera_move_frames: p.camera_move_frames,
         sheet_move_threshold_px: p.sheet_move_threshold_px,
+        marker_offset_mm: p.marker_offset_mm,
     }
 }
 
@@ -380,11 +392,12 @@ impl Stage for ExtrinsicsStage {
             },
         }
         ctx.info(&format!(
-            "method {:?}, dynamic update {}, camera-move watch {} px over {} frames",
+            "method {:?}, dynamic update {}, camera-move watch {} px over {} frames, markers off their claws watched past {} mm",
             params.method,
             params.dynamic_update,
             params.camera_move_threshold_px,
-            params.camera_move_frames
+            params.camera_move_frames,
+            params.marker_offset_mm
         ));
         log_sheet(ctx, &loaded.sheet)?;
         let joints_connected = ctx.has_input(&JOINTS);
@@ -759,6 +772,16 @@ impl ExtrinsicsStage {
             rec.log(
                 format!("extrinsics/claw{claw}/marker_rms_px"),
                 &rerun::Scalars::single(e.rms_px),
+            )?;
+            // How far its marker sits off its claw (0 while none is known).
+            let offset_mm = self
+                .core
+                .marker_offsets()
+                .get(claw)
+                .map_or(0.0, |o| o.offset_marker_mm.norm());
+            rec.log(
+                format!("extrinsics/claw{claw}/marker_offset_mm"),
+                &rerun::Scalars::single(offset_mm),
             )?;
         }
         if let Some(shift) = done.shift_px {

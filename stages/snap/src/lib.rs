@@ -15,9 +15,9 @@ use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{TubeId, TubeSheet};
 use sgloc_msgs::{
     ClawEstimates, SnappedClaw, SnappedClaws, Verdict, CLAW_AMBIGUOUS, CLAW_ANCHORED,
-    CLAW_CORRECTED, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE, CLAW_SEEN,
-    CLAW_SHEET_AGREES, CLAW_SHEET_DISAGREES, CLAW_SHEET_PLACED, CLAW_SNAPPED, EVENT_CYCLE_COMPLETE,
-    MAX_CLAWS,
+    CLAW_CORRECTED, CLAW_MARKER_OFFSET, CLAW_NEEDS_REVIEW, CLAW_OFF_CENTRE, CLAW_OFF_TUBE,
+    CLAW_SEEN, CLAW_SHEET_AGREES, CLAW_SHEET_DISAGREES, CLAW_SHEET_PLACED, CLAW_SNAPPED,
+    EVENT_CYCLE_COMPLETE, MAX_CLAWS,
 };
 use sgloc_runtime::stage_api::{
     Context, FieldError, Filter, Input, Output, PipelineConfig, PortSpec, Received, Sender, Stage,
@@ -169,6 +169,10 @@ impl SnapCore {
                 s.claw_flags |= CLAW_AMBIGUOUS | CLAW_NEEDS_REVIEW;
             }
             let anchored = obs.claw_flags & CLAW_ANCHORED != 0;
+            // Extrinsics found its marker off its claw and took the offset off its estimate.
+            if obs.claw_flags & CLAW_MARKER_OFFSET != 0 && anchored {
+                s.claw_flags |= CLAW_MARKER_OFFSET | CLAW_NEEDS_REVIEW;
+            }
             if !anchored {
                 self.checked.remove(&obs.claw);
             }
@@ -403,6 +407,20 @@ impl SnapCore {
                     s.distance_mm,
                     self.label(s.tube_row, s.tube_col),
                     self.off_centre_mm
+                ),
+            });
+        }
+        for s in out.claws[..n]
+            .iter()
+            .filter(|s| s.claw_flags & CLAW_MARKER_OFFSET != 0 && s.claw_flags & CLAW_SNAPPED != 0)
+        {
+            reviews.push(Review {
+                claw: s.claw,
+                message: format!(
+                    "cycle {}: claw {} in {}, estimated through its marker's offset (the marker was found off its claw): check the marker's mount and the tube",
+                    out.cycle,
+                    s.claw,
+                    self.label(s.tube_row, s.tube_col),
                 ),
             });
         }

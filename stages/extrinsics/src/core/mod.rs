@@ -15,7 +15,8 @@ use sgloc_geometry::robot::RobotModel;
 use sgloc_geometry::{CameraModel, Pose, TubeId, TubeSheet};
 use sgloc_msgs::{
     ClawEstimates, ClawMethod, ClawObservation, ExtrinsicsReason, GaitEvent, GaitEventKind,
-    CLAW_ANCHORED, CLAW_SEEN, EVENT_CYCLE_COMPLETE, EVENT_CYCLE_STARTED, MAX_CLAWS,
+    CLAW_ANCHORED, CLAW_MARKER_OFFSET, CLAW_SEEN, EVENT_CYCLE_COMPLETE, EVENT_CYCLE_STARTED,
+    MAX_CLAWS,
 };
 use sgloc_msgs::{InstallCheck, CLAW_SHEET_PLACED};
 use std::collections::{BTreeMap, VecDeque};
@@ -57,6 +58,10 @@ pub struct Settings {
     /// How far the sheet's view may shift against the extrinsics in force before the camera is
     /// taken to have moved and is re-solved from the sheet, px (0: the sheet does not watch).
     pub sheet_move_threshold_px: f64,
+    /// A claw standing in a known tube whose estimate sits farther than this off its centre,
+    /// while the other claws sit on theirs, has its marker off its claw: the offset is learned
+    /// and taken off its estimates, mm (0: not watched).
+    pub marker_offset_mm: f64,
 }
 
 /// The sheet's placement of the camera on a frame, beside the extrinsics in force then: a later
@@ -304,6 +309,8 @@ pub struct ExtrinsicsCore {
     window: VecDeque<CycleSighting>,
     /// How long each extrinsics solve took, ns, until `take_solve_ns`.
     solve_ns: Vec<u64>,
+    /// Markers found off their claws.
+    offset_watch: OffsetWatch,
 }
 
 /// Cycles whose claws hold the camera's centre in an update that sees fewer than every claw.
@@ -399,6 +406,7 @@ impl ExtrinsicsCore {
             last_missing: None,
             window: VecDeque::new(),
             solve_ns: Vec::new(),
+            offset_watch: OffsetWatch::default(),
         }
     }
 
@@ -772,6 +780,27 @@ impl ExtrinsicsCore {
         let mut claw_estimate_ns = Vec::new();
         let still_sheet_pose = self.sheet_pose_while_still(input);
         let still_sheet_pose = still_sheet_pose.as_ref();
+        // Each seen claw through its marker as seen; a marker found off its claw is learned
+        // from them before its claw's estimate is taken through it.
+        let mut raw = Vec::new();
+        if self.current.is_some() {
+            for spec in self.robot.claws.iter().take(MAX_CLAWS) {
+                if let Some((_, corners)) =
+                    input.markers.iter().find(|(id, _)| *id == spec.marker_id)
+                {
+                    let started = std::time::Instant::now();
+                    let estimate = self.estimate_claw(spec.claw, corners);
+                    claw_estimate_ns.push(started.elapsed().as_nanos() as u64);
+                    if let Some(e) = estimate {
+                        raw.push((spec.claw, e));
+                    }
+                }
+            }
+        }
+        // Only the controller says a claw stands: without its joint state nothing is learned.
+        if input.anchored_mask.is_some() {
+            self.watch_marker_offsets(input.sequence, &raw, anchored, &mut reviews);
+        }
         for (slot, spec) in self.robot.claws.iter().take(MAX_CLAWS).enumerate() {
             let mut obs = ClawObservation {
                 claw: spec.claw,
@@ -781,55 +810,54 @@ impl ExtrinsicsCore {
             if anchored(spec.claw) && input.anchored_mask.is_some() {
                 obs.claw_flags |= CLAW_ANCHORED;
             }
-            if let (Some(_), Some((_, corners))) = (
-                &self.current,
+            if let (Some((_, e)), Some((_, corners))) = (
+                raw.iter().find(|(claw, _)| *claw == spec.claw),
                 input.markers.iter().find(|(id, _)| *id == spec.marker_id),
             ) {
-                let started = std::time::Instant::now();
-                let estimate = self.estimate_claw(spec.claw, corners);
-                claw_estimate_ns.push(started.elapsed().as_nanos() as u64);
-                if let Some(e) = estimate {
-                    obs.claw_flags |= CLAW_SEEN;
-                    // A marker seen nearly face-on whose two poses put its claw in different
-                    // tubes: which tube depends on the plane prior alone; snap flags it.
-                    if let Some(other) = e.alternative_mm {
-                        let tube = |p: &nalgebra::Point2<f64>| self.sheet.snap(p).map(|s| s.tube);
-                        if tube(&e.position_mm) != tube(&other) {
-                            obs.claw_flags |= sgloc_msgs::CLAW_AMBIGUOUS;
-                        }
-                    }
-                    obs.position_mm = [e.position_mm.x, e.position_mm.y];
-                    let c = e.covariance_mm2;
-                    obs.covariance_mm2 = [c[(0, 0)], c[(0, 1)], c[(1, 1)]];
-                    obs.yaw_rad = e.yaw_rad;
-                    obs.rms_px = e.rms_px;
-                    // The second witness: the sheet's placement of the claw in this anchoring, from
-                    // a frame the sheet registered; else this marker through the sheet's view of an
-                    // earlier frame, when the frames since show the camera still.
-                    let witness = self
-                        .sheet_claws
-                        .get(&spec.claw)
-                        .map(|w| w.position_mm)
-                        .or_else(|| {
-                            let pose = still_sheet_pose?;
-                            let spec = self.robot.claw(spec.claw)?;
-                            claw_from_marker_plane(
-                                &self.camera,
-                                pose,
-                                spec,
-                                self.robot.marker_size_mm,
-                                corners,
-                                self.settings.corner_sigma_px,
-                            )
-                            .ok()
-                            .map(|w| w.position_mm)
-                        });
-                    if let Some(w) = witness {
-                        obs.claw_flags |= CLAW_SHEET_PLACED;
-                        obs.sheet_position_mm = [w.x, w.y];
-                    }
-                    claws.push((spec.claw, e));
+                let (e, offset) = self.through_marker_offset(spec.claw, *e);
+                if offset {
+                    obs.claw_flags |= CLAW_MARKER_OFFSET;
                 }
+                obs.claw_flags |= CLAW_SEEN;
+                // A marker seen nearly face-on whose two poses put its claw in different
+                // tubes: which tube depends on the plane prior alone; snap flags it.
+                if let Some(other) = e.alternative_mm {
+                    let tube = |p: &nalgebra::Point2<f64>| self.sheet.snap(p).map(|s| s.tube);
+                    if tube(&e.position_mm) != tube(&other) {
+                        obs.claw_flags |= sgloc_msgs::CLAW_AMBIGUOUS;
+                    }
+                }
+                obs.position_mm = [e.position_mm.x, e.position_mm.y];
+                let c = e.covariance_mm2;
+                obs.covariance_mm2 = [c[(0, 0)], c[(0, 1)], c[(1, 1)]];
+                obs.yaw_rad = e.yaw_rad;
+                obs.rms_px = e.rms_px;
+                // The second witness: the sheet's placement of the claw in this anchoring, from
+                // a frame the sheet registered; else this marker through the sheet's view of an
+                // earlier frame, when the frames since show the camera still.
+                let witness = self
+                    .sheet_claws
+                    .get(&spec.claw)
+                    .map(|w| w.position_mm)
+                    .or_else(|| {
+                        let pose = still_sheet_pose?;
+                        let spec = self.robot.claw(spec.claw)?;
+                        claw_from_marker_plane(
+                            &self.camera,
+                            pose,
+                            spec,
+                            self.robot.marker_size_mm,
+                            corners,
+                            self.settings.corner_sigma_px,
+                        )
+                        .ok()
+                        .map(|w| w.position_mm)
+                    });
+                if let Some(w) = witness {
+                    obs.claw_flags |= CLAW_SHEET_PLACED;
+                    obs.sheet_position_mm = [w.x, w.y];
+                }
+                claws.push((spec.claw, e));
             }
             estimates.claws[slot] = obs;
             estimates.claw_count = slot as u32 + 1;
@@ -954,7 +982,11 @@ fn median_shift(seen: &[StandingSighting]) -> Option<f64> {
 
 mod camera_watch;
 mod installing;
+mod marker_offsets;
 mod update;
+
+pub use marker_offsets::MarkerOffset;
+use marker_offsets::OffsetWatch;
 
 #[cfg(test)]
 mod tests;

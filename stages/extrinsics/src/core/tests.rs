@@ -46,12 +46,26 @@ fn markers(pose: &Pose, tubes: &[(u32, TubeId)]) -> Vec<(u32, [Point2<f64>; 4])>
 
 /// `markers`, each turned `turn` rad more about its claw (its leg turned as the body moved).
 fn markers_turned(pose: &Pose, tubes: &[(u32, TubeId)], turn: f64) -> Vec<(u32, [Point2<f64>; 4])> {
+    markers_off(pose, tubes, turn, None)
+}
+
+/// `markers_turned`, with one claw's marker plate off its claw by `(claw, offset)`: the
+/// offset is on the sheet when the marker is not turned, and turns with it.
+fn markers_off(
+    pose: &Pose,
+    tubes: &[(u32, TubeId)],
+    turn: f64,
+    knocked: Option<(u32, Vector2<f64>)>,
+) -> Vec<(u32, [Point2<f64>; 4])> {
     let robot = RobotModel::paper_default();
     tubes
         .iter()
         .map(|(claw, tube)| {
             let spec = robot.claw(*claw).unwrap();
-            let c = sheet().centre(*tube).unwrap();
+            let mut c = sheet().centre(*tube).unwrap();
+            if let Some((_, by)) = knocked.filter(|(k, _)| k == claw) {
+                c += nalgebra::Rotation2::new(turn) * by;
+            }
             let yaw = 0.3 * *claw as f64 - 0.5 + turn;
             let mut px = [Point2::origin(); 4];
             for (o, m) in px.iter_mut().zip(marker_corners(45.0).iter()) {
@@ -80,6 +94,7 @@ fn core(dynamic: bool) -> ExtrinsicsCore {
             max_install_rms_px: 2.0,
             sheet_connected: false,
             sheet_move_threshold_px: 1.0,
+            marker_offset_mm: 3.0,
         },
     )
 }
@@ -1499,4 +1514,182 @@ fn a_released_claw_leaves_its_tube_and_state_round_trips() {
         .iter()
         .zip(&saved.tvec_mm)
         .all(|(a, b)| (a - b).abs() < 1e-9));
+}
+
+/// Flags of `claw` in a frame's estimates.
+fn flags_of(out: &FrameOutput, claw: u32) -> u32 {
+    out.estimates
+        .claws()
+        .iter()
+        .find(|o| o.claw == claw)
+        .map_or(0, |o| o.claw_flags)
+}
+
+/// Where a frame's estimates put `claw`, off the centre of `tube`, mm.
+fn off_tube_mm(out: &FrameOutput, claw: u32, tube: TubeId) -> f64 {
+    let (_, e) = out.claws.iter().find(|(c, _)| *c == claw).unwrap();
+    (e.position_mm - sheet().centre(tube).unwrap()).norm()
+}
+
+/// A marker plate knocked on a standing claw (its claw puts itself 8.6 mm off the tube it
+/// stands in, the others sit on theirs) is learned on that frame; the claw's estimates are
+/// then taken through the offset, turning with the marker, wherever it steps, flagged for
+/// review, until its marker is seen back on its axis. With the watch off, nothing is learned.
+#[test]
+fn a_marker_knocked_on_a_standing_claw_is_learned_and_taken_off_its_estimates() {
+    let pose = truth_pose(0.0);
+    let by = Vector2::new(5.0, 7.0);
+    for limit in [3.0, 0.0] {
+        let mut core = core(true);
+        core.settings.marker_offset_mm = limit;
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, markers(&pose, &INSTALL), vec![]));
+        let knocked = markers_off(&pose, &INSTALL, 0.0, Some((2, by)));
+        let out = core.frame(&input(1, knocked.clone(), vec![]));
+        if limit == 0.0 {
+            assert!(core.marker_offsets().is_empty());
+            assert!((off_tube_mm(&out, 2, INSTALL[1].1) - by.norm()).abs() < 0.05);
+            assert_eq!(flags_of(&out, 2) & CLAW_MARKER_OFFSET, 0);
+            assert!(out.reviews.is_empty(), "{:?}", out.reviews);
+            continue;
+        }
+        assert!(
+            out.reviews.len() == 1
+                && out.reviews[0].contains("claw 2's marker is off its claw")
+                && out.reviews[0].contains("8.6 mm"),
+            "{:?}",
+            out.reviews
+        );
+        assert!(off_tube_mm(&out, 2, INSTALL[1].1) < 0.05);
+        assert_eq!(flags_of(&out, 2) & CLAW_MARKER_OFFSET, CLAW_MARKER_OFFSET);
+        for claw in [1, 3, 4] {
+            assert_eq!(flags_of(&out, claw) & CLAW_MARKER_OFFSET, 0, "claw {claw}");
+        }
+        // The next frames say nothing new.
+        let out = core.frame(&input(2, knocked.clone(), vec![]));
+        assert!(out.reviews.is_empty(), "{:?}", out.reviews);
+        // Every claw steps on four columns, its leg turned 0.2 rad: the knocked claw is
+        // estimated at its new tube, through its offset turned with its marker.
+        let (moved, mut gait) = every_claw_stepped();
+        gait.push(GaitEvent {
+            kind: GaitEventKind::CycleComplete as u32,
+            cycle: 1,
+            ..Default::default()
+        });
+        let out = core.frame(&input(
+            9,
+            markers_off(&pose, &moved, 0.2, Some((2, by))),
+            gait,
+        ));
+        assert!(out.reviews.is_empty(), "{:?}", out.reviews);
+        assert!(off_tube_mm(&out, 2, moved[1].1) < 0.05);
+        assert_eq!(flags_of(&out, 2) & CLAW_MARKER_OFFSET, CLAW_MARKER_OFFSET);
+        // Its marker does not pull the camera: the update leaves the flagged claw out.
+        let mut snapped = snapped_at(9, &moved);
+        snapped.claws[1].claw_flags |= CLAW_MARKER_OFFSET | sgloc_msgs::CLAW_NEEDS_REVIEW;
+        let c = core.snapped(&snapped).unwrap();
+        assert_eq!(c.reason, ExtrinsicsReason::DynamicUpdate);
+        let got = c.current.unwrap().camera_from_world;
+        assert!((got.inverse().translation - pose.inverse().translation).norm() < 1e-3);
+        // Standing in its known tube, the marker is seen back on its axis: forgotten.
+        let out = core.frame(&input(10, markers_turned(&pose, &moved, 0.2), vec![]));
+        assert!(
+            out.reviews.len() == 1
+                && out.reviews[0].contains("claw 2's marker is back on its claw"),
+            "{:?}",
+            out.reviews
+        );
+        assert!(core.marker_offsets().is_empty());
+        assert!(off_tube_mm(&out, 2, moved[1].1) < 0.05);
+        assert_eq!(flags_of(&out, 2) & CLAW_MARKER_OFFSET, 0);
+    }
+}
+
+/// A claw with an offset that lands where, through it, it sits on no tube's centre (its plate
+/// was set right while it swung) drops the offset and is estimated from its marker again.
+#[test]
+fn an_offset_that_puts_a_landed_claw_off_every_tube_is_dropped() {
+    let pose = truth_pose(0.0);
+    let mut core = core(true);
+    core.set_install(INSTALL.to_vec()).unwrap();
+    core.frame(&input(0, markers(&pose, &INSTALL), vec![]));
+    core.frame(&input(
+        1,
+        markers_off(&pose, &INSTALL, 0.0, Some((3, Vector2::new(-6.0, 2.0)))),
+        vec![],
+    ));
+    assert_eq!(core.marker_offsets().len(), 1);
+    let (moved, gait) = every_claw_stepped();
+    let out = core.frame(&input(5, markers(&pose, &moved), gait));
+    assert!(
+        out.reviews.len() == 1 && out.reviews[0].contains("claw 3 landed 6.3 mm"),
+        "{:?}",
+        out.reviews
+    );
+    assert!(core.marker_offsets().is_empty());
+    assert!(off_tube_mm(&out, 3, moved[2].1) < 0.05);
+    assert_eq!(flags_of(&out, 3) & CLAW_MARKER_OFFSET, 0);
+}
+
+/// What is not a marker off its claw teaches nothing: every claw off its tube alike (the
+/// camera crept, under the move watch's threshold), two of four claws off, a claw off by more
+/// than a pitch (said once: its known tube is in doubt), a frame without the controller's
+/// joint state.
+#[test]
+fn only_a_minority_of_standing_claws_off_their_tubes_is_a_marker_off_its_claw() {
+    let pose = truth_pose(0.0);
+    let off_by = |knocked: &[(u32, Vector2<f64>)]| {
+        INSTALL
+            .iter()
+            .flat_map(|(claw, tube)| {
+                let by = knocked
+                    .iter()
+                    .find(|(k, _)| k == claw)
+                    .map(|(_, by)| (*claw, *by));
+                markers_off(&pose, &[(*claw, *tube)], 0.0, by)
+            })
+            .collect::<Vec<_>>()
+    };
+    let by = Vector2::new(3.5, 0.0);
+    /// (case, each knocked claw and its offset, whether the frames have the joint state)
+    type Case = (&'static str, Vec<(u32, Vector2<f64>)>, bool);
+    let cases: [Case; 4] = [
+        ("all four", (1..=4).map(|c| (c, by)).collect(), true),
+        ("two of four", vec![(1, by), (3, by * 1.5)], true),
+        (
+            "more than a pitch",
+            vec![(4, Vector2::new(0.0, 30.0))],
+            true,
+        ),
+        ("no joint state", vec![(2, Vector2::new(6.0, 0.0))], false),
+    ];
+    for (case, knocked, joints) in cases {
+        let mut core = core(true);
+        core.set_install(INSTALL.to_vec()).unwrap();
+        core.frame(&input(0, markers(&pose, &INSTALL), vec![]));
+        let seen = off_by(&knocked);
+        let mut said = Vec::new();
+        for seq in 1..=4 {
+            let mut frame = input(seq, seen.clone(), vec![]);
+            if !joints {
+                frame.anchored_mask = None;
+            }
+            let out = core.frame(&frame);
+            assert!(
+                out.changes.is_empty(),
+                "{case}: frame {seq}: {:?}",
+                out.changes
+            );
+            said.extend(out.reviews);
+        }
+        assert!(core.marker_offsets().is_empty(), "{case}");
+        if case == "more than a pitch" {
+            assert!(
+                said.len() == 1 && said[0].contains("more than a pitch"),
+                "{case}: {said:?}"
+            );
+        } else {
+            assert!(said.is_empty(), "{case}: {said:?}");
+        }
+    }
 }
