@@ -1197,7 +1197,14 @@ fn pixels_of(shot: &Path, rgb: [u8; 3]) -> usize {
 fn the_session_report_shows_the_map_and_the_flags_in_a_browser_and_the_layout_reads_back() {
     use sgloc_domain::sheet_map::Category;
     let dir = scratch("loc", "report");
-    let config = pipeline(&dir, "pipeline.toml", Some(&shifted_marker_scenario()), "");
+    // The watch for markers off their claws off: the four-claw check corrects the claw, and
+    // the report shows a corrected claw.
+    let config = pipeline(
+        &dir,
+        "pipeline.toml",
+        Some(&shifted_marker_scenario()),
+        "[stages.extrinsics.params]\nmarker_offset_mm = 0.0\n",
+    );
     let out = run(&config, "report");
     let run_dir = dir.join("recordings/report");
     let index = run_dir.join("report/index.html");
