@@ -9,7 +9,13 @@ use opencv::prelude::*;
 use opencv::{imgcodecs, videoio};
 use sgloc_msgs::GroundTruth;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+mod live;
+mod played;
+
+use live::LiveSource;
+use played::{DirSource, MemorySource, Played, SimSource, VideoSource};
 
 /// A parsed `source` parameter.
 #[derive(Debug, Clone, PartialEq)]
@@ -143,6 +149,38 @@ pub enum Next {
     Exhausted,
 }
 
+/// A source: one of the finite ones, or a camera or stream.
+enum SourceKind {
+    Dir(DirSource),
+    Video(VideoSource),
+    Sim(SimSource),
+    Memory(MemorySource),
+    Live(LiveSource),
+}
+
+impl SourceKind {
+    /// The source as one with an end (`None`: a camera or stream).
+    fn played(&self) -> Option<&dyn Played> {
+        match self {
+            Self::Dir(s) => Some(s),
+            Self::Video(s) => Some(s),
+            Self::Sim(s) => Some(s),
+            Self::Memory(s) => Some(s),
+            Self::Live(_) => None,
+        }
+    }
+
+    fn played_mut(&mut self) -> Option<&mut dyn Played> {
+        match self {
+            Self::Dir(s) => Some(s),
+            Self::Video(s) => Some(s),
+            Self::Sim(s) => Some(s),
+            Self::Memory(s) => Some(s),
+            Self::Live(_) => None,
+        }
+    }
+}
+
 pub struct FrameSource {
     kind: SourceKind,
     /// Whole plays of a finite source still to go after this one.
@@ -160,59 +198,12 @@ pub struct FrameSource {
     pub first_after_open: bool,
 }
 
-enum SourceKind {
-    Files {
-        files: Vec<PathBuf>,
-        next: usize,
-    },
-    Video {
-        path: String,
-        capture: videoio::VideoCapture,
-        length: u64,
-    },
-    Sim {
-        session: Box<dyn Session>,
-        next: usize,
-        rendered: u32,
-    },
-    Live(LiveSource),
-    /// One play of a finite source, decoded into memory (`preload`).
-    Memory {
-        name: String,
-        frames: Vec<(Mat, Option<GroundTruth>)>,
-        next: usize,
-    },
-}
-
 /// Why a `sim:` source does not open in the plant's capture.
 pub const NO_SIMULATOR: &str =
     "`sim:` sources are the simulator's: the plant's sgloc-capture has no simulator in it; run this stage as `exe = \"sgloc-sim-camera\"`";
 
 const STREAM_OPEN_TIMEOUT_MS: i32 = 10_000;
-/// The first delay before reopening a live source: a camera that comes up after the pipeline,
-/// or back from a reboot, is read within a fifth of a second of being there, and attempts on
-/// one still down back off to the configured delay.
-const FIRST_RETRY: Duration = Duration::from_millis(100);
 const STREAM_READ_TIMEOUT_MS: i32 = 3_000;
-
-/// The index of the next frame of a finite source whose play is `len` frames long, starting
-/// the next play when this one is over; `None` when every play is over.
-fn next_in_play(next: &mut usize, len: usize, plays_left: &mut u32) -> Option<usize> {
-    if *next == len {
-        if *plays_left == 0 {
-            return None;
-        }
-        *plays_left -= 1;
-        *next = 0;
-    }
-    *next += 1;
-    Some(*next - 1)
-}
-
-/// The delay before the first attempt after a live source went (or before it was opened).
-fn first_retry(retry_max: Duration) -> Duration {
-    FIRST_RETRY.min(retry_max)
-}
 
 fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
     let capture = match spec {
@@ -240,15 +231,6 @@ fn open_capture(spec: &SourceSpec) -> Result<videoio::VideoCapture> {
     Ok(capture)
 }
 
-/// Schedules the next attempt on a live source after a failed one, `retry` from now, and
-/// doubles the delay for the attempt after it; returns this delay.
-fn back_off(retry_at: &mut Instant, retry: &mut Duration, retry_max: Duration) -> Duration {
-    let delay = *retry;
-    *retry_at = Instant::now() + delay;
-    *retry = (delay * 2).min(retry_max);
-    delay
-}
-
 impl FrameSource {
     /// `repeat`: how many times a finite source (dir, video) is played; live sources never end.
     /// `retry`: the longest delay between attempts to reopen a live source.
@@ -261,43 +243,17 @@ impl FrameSource {
         sessions: Option<OpenSession>,
     ) -> Result<Self> {
         let kind = match spec {
-            SourceSpec::Dir(d) => SourceKind::Files {
-                files: list_images(d)?,
-                next: 0,
-            },
-            SourceSpec::Video(path) => {
-                if !Path::new(path).is_file() {
-                    bail!("video file {path} does not exist");
-                }
-                let capture = open_capture(spec)?;
-                let length = capture
-                    .get(videoio::CAP_PROP_FRAME_COUNT)
-                    .unwrap_or(0.0)
-                    .max(0.0) as u64;
-                SourceKind::Video {
-                    path: path.clone(),
-                    capture,
-                    length,
-                }
-            }
+            SourceSpec::Dir(d) => SourceKind::Dir(DirSource::new(list_images(d)?)),
+            SourceSpec::Video(path) => SourceKind::Video(VideoSource::open(path)?),
             SourceSpec::Sim(scenario) => {
                 let Some(open) = sessions else {
                     bail!("{}", NO_SIMULATOR)
                 };
-                SourceKind::Sim {
-                    session: open(Path::new(scenario))?,
-                    next: 0,
-                    rendered: 0,
-                }
+                SourceKind::Sim(SimSource::new(open(Path::new(scenario))?))
             }
-            SourceSpec::Camera(_) | SourceSpec::Url(_) => SourceKind::Live(LiveSource {
-                spec: spec.clone(),
-                capture: None,
-                opening: None,
-                retry_at: Instant::now(),
-                retry: first_retry(retry),
-                retry_max: retry,
-            }),
+            SourceSpec::Camera(_) | SourceSpec::Url(_) => {
+                SourceKind::Live(LiveSource::new(spec, retry))
+            }
         };
         Ok(Self {
             kind,
@@ -344,11 +300,7 @@ impl FrameSource {
         if frames.is_empty() {
             bail!("field `preload`: {name} gave no frame");
         }
-        self.kind = SourceKind::Memory {
-            name,
-            frames,
-            next: 0,
-        };
+        self.kind = SourceKind::Memory(MemorySource::new(name, frames));
         self.plays_left = plays_left;
         self.position = 0;
         Ok(())
@@ -357,55 +309,29 @@ impl FrameSource {
     /// Bytes of one frame, where the source says before its first frame.
     pub fn frame_bytes_hint(&self) -> Option<usize> {
         let bpp = if self.colour { 3 } else { 1 };
-        match &self.kind {
-            SourceKind::Sim { session, .. } => {
-                let (w, h) = session.frame_size_px();
-                Some(w as usize * h as usize * bpp)
-            }
-            SourceKind::Memory { frames, .. } => frames
-                .iter()
-                .map(|(m, _)| m.cols() as usize * m.rows() as usize * bpp)
-                .max(),
-            SourceKind::Video { capture, .. } => {
-                let w = capture.get(videoio::CAP_PROP_FRAME_WIDTH).unwrap_or(0.0);
-                let h = capture.get(videoio::CAP_PROP_FRAME_HEIGHT).unwrap_or(0.0);
-                (w > 0.0 && h > 0.0).then_some(w as usize * h as usize * bpp)
-            }
-            SourceKind::Files { .. } | SourceKind::Live(_) => None,
-        }
+        self.kind.played()?.frame_bytes_hint(bpp)
     }
 
     /// Frames in one play of a finite source (`None` for a live one, or a video that does not
     /// say).
     pub fn play_length(&self) -> Option<u64> {
-        match &self.kind {
-            SourceKind::Memory { frames, .. } => Some(frames.len() as u64),
-            SourceKind::Files { files, .. } => Some(files.len() as u64),
-            SourceKind::Video { length, .. } => (*length > 0).then_some(*length),
-            SourceKind::Sim { session, .. } => Some(session.frame_count() as u64),
-            SourceKind::Live(_) => None,
-        }
+        self.kind.played()?.play_length()
     }
 
     /// A `sim:` source's simulated time between frames, ns.
     pub fn sim_frame_interval_ns(&self) -> Option<u64> {
         match &self.kind {
-            SourceKind::Sim { session, .. } => Some(session.frame_interval_ns()),
+            SourceKind::Sim(sim) => Some(sim.frame_interval_ns()),
             _ => None,
         }
     }
 
     /// Renders every frame of a `sim:` source not in the cache yet; how many it rendered.
     pub fn render_all(&mut self) -> Result<u32> {
-        let SourceKind::Sim {
-            session, rendered, ..
-        } = &mut self.kind
-        else {
-            return Ok(0);
-        };
-        let count = session.render_missing()?;
-        *rendered += count;
-        Ok(count)
+        match &mut self.kind {
+            SourceKind::Sim(sim) => sim.render_all(),
+            _ => Ok(0),
+        }
     }
 
     /// What a live source reads (None for the others).
@@ -429,7 +355,7 @@ impl FrameSource {
     /// Frames this source rendered itself (a `sim:` source without a cached render).
     pub fn rendered(&self) -> u32 {
         match &self.kind {
-            SourceKind::Sim { rendered, .. } => *rendered,
+            SourceKind::Sim(sim) => sim.rendered(),
             _ => 0,
         }
     }
@@ -441,37 +367,19 @@ impl FrameSource {
             return Ok(true);
         };
         let plays_total = self.plays_left as u64 + 1;
-        if position >= length * plays_total {
+        let past_end = position >= length * plays_total;
+        let index = if past_end {
             self.plays_left = 0;
-            match &mut self.kind {
-                SourceKind::Files { files, next } => *next = files.len(),
-                SourceKind::Sim { session, next, .. } => *next = session.frame_count() as usize,
-                SourceKind::Memory { frames, next, .. } => *next = frames.len(),
-                SourceKind::Video {
-                    capture, length, ..
-                } => {
-                    capture.set(videoio::CAP_PROP_POS_FRAMES, *length as f64)?;
-                }
-                SourceKind::Live(_) => {}
-            }
-            self.position = position;
-            return Ok(false);
-        }
-        let (play, index) = (position / length, position % length);
-        self.plays_left -= play as u32;
-        match &mut self.kind {
-            SourceKind::Files { next, .. } => *next = index as usize,
-            SourceKind::Sim { next, .. } => *next = index as usize,
-            SourceKind::Memory { next, .. } => *next = index as usize,
-            SourceKind::Video { capture, path, .. } => {
-                if !capture.set(videoio::CAP_PROP_POS_FRAMES, index as f64)? {
-                    bail!("cannot seek {path} to frame {index}");
-                }
-            }
-            SourceKind::Live(_) => {}
+            None
+        } else {
+            self.plays_left -= (position / length) as u32;
+            Some(position % length)
+        };
+        if let Some(played) = self.kind.played_mut() {
+            played.seek(index)?;
         }
         self.position = position;
-        Ok(true)
+        Ok(!past_end)
     }
 
     fn imread_flags(&self) -> i32 {
@@ -485,14 +393,8 @@ impl FrameSource {
     /// A short description of where the current frame came from, for error messages.
     pub fn describe_next(&self) -> String {
         match &self.kind {
-            SourceKind::Files { files, next } => files
-                .get(*next)
-                .map(|p| p.display().to_string())
-                .unwrap_or_else(|| "end of directory".into()),
-            SourceKind::Video { path, .. } => path.clone(),
-            SourceKind::Sim { session, next, .. } => format!("{} frame {next}", session.name()),
-            SourceKind::Memory { name, next, .. } => format!("{name} (preloaded) frame {next}"),
             SourceKind::Live(live) => format!("{:?}", live.spec),
+            kind => kind.played().map(|p| p.describe_next()).unwrap_or_default(),
         }
     }
 
@@ -508,174 +410,31 @@ impl FrameSource {
     fn read_next(&mut self) -> Next {
         let flags = self.imread_flags();
         self.last_truth = None;
-        match &mut self.kind {
-            SourceKind::Files { files, next } => {
-                let Some(index) = next_in_play(next, files.len(), &mut self.plays_left) else {
-                    return Next::Exhausted;
-                };
-                match read_image(&files[index], flags) {
-                    Ok(mat) => Next::Frame(mat),
-                    Err(e) => Next::Failed(e),
-                }
-            }
-            SourceKind::Sim {
-                session,
-                next,
-                rendered,
-            } => {
-                let len = session.frame_count() as usize;
-                let Some(index) = next_in_play(next, len, &mut self.plays_left) else {
-                    return Next::Exhausted;
-                };
-                let index = index as u32;
-                match session.frame(index) {
-                    Ok((encoded, truth, fresh)) => {
-                        *rendered += u32::from(fresh);
-                        match imgcodecs::imdecode(&Vector::<u8>::from_slice(&encoded), flags) {
-                            Ok(mat) if !mat.empty() => {
-                                self.last_truth = Some(truth);
-                                Next::Frame(mat)
-                            }
-                            Ok(_) => {
-                                Next::Failed(anyhow!("simulated frame {index} does not decode"))
-                            }
-                            Err(e) => Next::Failed(anyhow!("simulated frame {index}: {e}")),
-                        }
-                    }
-                    Err(e) => Next::Failed(e.context(format!("simulated frame {index}"))),
-                }
-            }
-            SourceKind::Memory { frames, next, .. } => {
-                let Some(index) = next_in_play(next, frames.len(), &mut self.plays_left) else {
-                    return Next::Exhausted;
-                };
-                let (mat, truth) = &frames[index];
-                self.last_truth = *truth;
-                // A header over the stored pixels, not a copy (`Mat::clone` copies): the capture
-                // copies them once, into the shared-memory loan.
-                // Safety: the stored frames are never changed or dropped while the source lives,
-                // and the capture drops each frame before asking for the next.
-                let header = unsafe {
-                    Mat::new_rows_cols_with_data_unsafe(
-                        mat.rows(),
-                        mat.cols(),
-                        mat.typ(),
-                        mat.data() as *mut std::ffi::c_void,
-                        opencv::core::Mat_AUTO_STEP,
-                    )
-                };
-                match header {
-                    Ok(m) => Next::Frame(m),
-                    Err(e) => Next::Failed(anyhow!("preloaded frame: {e}")),
-                }
-            }
-            SourceKind::Video { path, capture, .. } => {
-                let mut mat = Mat::default();
-                match capture.read(&mut mat) {
-                    Ok(true) if !mat.empty() => Next::Frame(mat),
-                    Ok(_) if self.plays_left > 0 => {
-                        self.plays_left -= 1;
-                        match capture.set(videoio::CAP_PROP_POS_FRAMES, 0.0) {
-                            Ok(_) => self.read_next(),
-                            Err(e) => Next::Failed(anyhow!("cannot rewind {path}: {e}")),
-                        }
-                    }
-                    Ok(_) => Next::Exhausted,
-                    Err(e) => Next::Failed(anyhow!("reading {path}: {e}")),
-                }
-            }
-            SourceKind::Live(live) => {
-                let (next, stream_ms, first_after_open) = live.read();
-                self.last_stream_ms = stream_ms;
-                self.first_after_open = first_after_open;
-                next
-            }
+        if let SourceKind::Live(live) = &mut self.kind {
+            let (next, stream_ms, first_after_open) = live.read();
+            self.last_stream_ms = stream_ms;
+            self.first_after_open = first_after_open;
+            return next;
         }
-    }
-}
-
-/// A camera or a stream: opened on its own thread, reopened after a back-off when it goes.
-struct LiveSource {
-    spec: SourceSpec,
-    capture: Option<videoio::VideoCapture>,
-    /// An attempt to open the source under way on its own thread (an RTSP open can block for
-    /// `STREAM_OPEN_TIMEOUT_MS`, and the stage must still stop when told).
-    opening: Option<std::sync::mpsc::Receiver<Result<videoio::VideoCapture>>>,
-    retry_at: Instant,
-    /// The delay before the next attempt, doubling from `FIRST_RETRY` up to `retry_max`.
-    retry: Duration,
-    retry_max: Duration,
-}
-
-impl LiveSource {
-    /// The next frame, the stream's own time of it (ms), and whether it is the first since
-    /// the stream was (re)opened.
-    fn read(&mut self) -> (Next, Option<f64>, bool) {
-        let first_after_open = self.capture.is_none();
-        if self.capture.is_none() {
-            if let Err(next) = self.open() {
-                return (next, None, first_after_open);
+        let played = self.kind.played_mut().expect("not live");
+        // The end of a play: the next play from its first frame, while plays are left.
+        let read = match played.read(flags) {
+            None if self.plays_left > 0 => {
+                self.plays_left -= 1;
+                if let Err(e) = played.rewind() {
+                    return Next::Failed(e);
+                }
+                played.read(flags)
             }
-        }
-        let mut mat = Mat::default();
-        let ok = self.capture.as_mut().map(|c| c.read(&mut mat));
-        let next = match ok {
-            Some(Ok(true)) if !mat.empty() => {
-                let stream_ms = self
-                    .capture
-                    .as_ref()
-                    .and_then(|c| c.get(videoio::CAP_PROP_POS_MSEC).ok());
-                self.retry = first_retry(self.retry_max);
-                return (Next::Frame(mat), stream_ms, first_after_open);
-            }
-            other => {
-                // A vanished camera or dropped stream: reopen after the retry delay.
-                self.capture = None;
-                let delay = back_off(&mut self.retry_at, &mut self.retry, self.retry_max);
-                let why = match other {
-                    Some(Err(e)) => e.to_string(),
-                    _ => "no frame".into(),
-                };
-                Next::Failed(anyhow!(
-                    "{:?} lost ({why}); will retry in {delay:?}",
-                    self.spec
-                ))
-            }
+            read => read,
         };
-        (next, None, first_after_open)
-    }
-
-    /// Starts an attempt to open the source when the retry delay is over, or takes the one
-    /// under way; `Err` with what to say when there is no capture yet.
-    fn open(&mut self) -> Result<(), Next> {
-        let Some(attempt) = &self.opening else {
-            if Instant::now() >= self.retry_at {
-                let (tx, rx) = std::sync::mpsc::channel();
-                let spec = self.spec.clone();
-                std::thread::spawn(move || {
-                    let _ = tx.send(open_capture(&spec));
-                });
-                self.opening = Some(rx);
+        match read {
+            Some(Ok((mat, truth))) => {
+                self.last_truth = truth;
+                Next::Frame(mat)
             }
-            return Err(Next::Waiting);
-        };
-        let opened = match attempt.try_recv() {
-            Err(std::sync::mpsc::TryRecvError::Empty) => return Err(Next::Waiting),
-            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                Err(anyhow!("opening {:?} panicked", self.spec))
-            }
-            Ok(opened) => opened,
-        };
-        self.opening = None;
-        match opened {
-            Ok(c) => {
-                self.capture = Some(c);
-                Ok(())
-            }
-            Err(e) => {
-                let delay = back_off(&mut self.retry_at, &mut self.retry, self.retry_max);
-                Err(Next::Failed(e.context(format!("will retry in {delay:?}"))))
-            }
+            Some(Err(e)) => Next::Failed(e),
+            None => Next::Exhausted,
         }
     }
 }
@@ -695,6 +454,7 @@ pub fn read_image(path: &Path, flags: i32) -> Result<Mat> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::time::Instant;
 
     #[test]
     fn parses_sources() {
