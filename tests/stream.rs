@@ -385,8 +385,8 @@ fn the_camera_pipeline_on_a_real_rtsp_stream_and_a_python_controller() {
         live.positions,
         live.stderr
     );
-    assert_eq!(s.claws, 12, "{s:?}");
-    assert_eq!(s.in_true_tube, 12, "{s:?}");
+    assert_eq!(s.claws, 12, "{s:?}\n{}", live.stderr);
+    assert_eq!(s.in_true_tube, 12, "{s:?}\n{}", live.stderr);
     assert_eq!(s.wrong_unflagged, 0);
     // The camera stood still: the stream's estimated frame times put a landing's last frames
     // among the anchored, and that must not pass for a camera move.
