@@ -50,7 +50,7 @@ fn default_sheet_wait() -> f64 {
     3000.0
 }
 fn default_marker_offset() -> f64 {
-    3.0
+    0.0
 }
 
 /// The operator's install entry in `pipeline.toml`: each claw's tube, by hand or from the
@@ -100,7 +100,8 @@ pub struct ExtrinsicsParams {
     pub sheet_move_threshold_px: f64,
     /// A claw standing in a known tube whose estimate sits farther than this off its centre,
     /// frame after frame, while the other claws sit on theirs, has its marker off its claw: the
-    /// offset is learned, taken off its estimates and flagged, mm; 0 turns the watch off.
+    /// offset is learned, taken off its estimates and flagged, mm; 0 (the default) turns the
+    /// watch off.
     #[serde(default = "default_marker_offset")]
     pub marker_offset_mm: f64,
     /// Without it the stage waits for `sgloc calibrate`.
